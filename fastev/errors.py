@@ -1,0 +1,29 @@
+"""Errors that fastev raises for bad input: each names the file, the field and what was expected."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class FastevError(Exception):
+    """Base of every error fastev raises on purpose."""
+
+
+class InputError(FastevError, ValueError):
+    """Bad input data: says which file (or object), which field, and what was expected.
+
+    >>> str(InputError("scene/events.npz", "t", "sorted timestamps", "t[5] < t[4]"))
+    'scene/events.npz: field t: expected sorted timestamps; got t[5] < t[4]'
+    """
+
+    def __init__(self, where: str | Path | None, field: str, expected: str, got: str | None = None):
+        self.where = str(where) if where is not None else None
+        self.field = field
+        self.expected = expected
+        self.got = got
+        head = f"{self.where}: " if self.where else ""
+        tail = f"; got {got}" if got else ""
+        super().__init__(f"{head}field {field}: expected {expected}{tail}")
+
+
+class TrainingError(FastevError, RuntimeError):
+    """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""

@@ -1,0 +1,69 @@
+"""Training windows: the event-loss windows of EventNeRF, shared by the priors and the trainer.
+
+A window ends at a pose frame ``i`` (the "end view") and starts ``L_i`` frames earlier, with
+``L_i`` drawn once per end view, uniformly from [min_frames, max_frames] (EventNeRF: U[1, 50]
+synthetic, U[1, 100] real), from a seeded generator so that the priors and the trainer agree.
+The events of window w are those with ``t0[w] <= t < t1[w]``.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["Windows", "make_windows"]
+
+
+@dataclass(frozen=True)
+class Windows:
+    """W windows over a trajectory's frames.
+
+    start_frames, end_frames: [W] int64 indices into the frame times (start < end)
+    t0, t1: [W] float64 seconds (frame_times[start], frame_times[end])
+    """
+
+    start_frames: np.ndarray
+    end_frames: np.ndarray
+    t0: np.ndarray
+    t1: np.ndarray
+    max_frames: int
+    seed: int
+
+    def __len__(self) -> int:
+        return len(self.end_frames)
+
+    def key(self) -> str:
+        """A short hash of the window definition, for cache keys."""
+        h = hashlib.sha1()
+        for a in (self.start_frames, self.end_frames, self.t0, self.t1):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
+
+
+def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_frames: int = 1) -> Windows:
+    """Windows ending at every frame but the first.
+
+    frame_times: [F] float64 seconds, increasing. ``max_frames`` >= ``min_frames`` >= 1.
+    A window that would start before frame 0 is clipped to start at frame 0.
+
+    >>> w = make_windows(np.linspace(0, 1, 5), max_frames=2, seed=0)
+    >>> w.end_frames.tolist(), bool(np.all(w.end_frames - w.start_frames >= 1))
+    ([1, 2, 3, 4], True)
+    """
+    frame_times = np.asarray(frame_times, dtype=np.float64)
+    if frame_times.ndim != 1 or len(frame_times) < 2:
+        raise InputError("trajectory", "timestamps", "at least two frame times")
+    if np.any(np.diff(frame_times) <= 0):
+        raise InputError("trajectory", "timestamps", "strictly increasing frame times")
+    if not 1 <= min_frames <= max_frames:
+        raise InputError("config", "window.max_frames", f"an integer >= min_frames ({min_frames})", str(max_frames))
+    rng = np.random.default_rng(seed)
+    n = len(frame_times)
+    lengths = rng.integers(min_frames, max_frames + 1, size=n)
+    end = np.arange(1, n, dtype=np.int64)
+    start = np.maximum(0, end - lengths[1:]).astype(np.int64)
+    return Windows(start_frames=start, end_frames=end, t0=frame_times[start], t1=frame_times[end],
+                   max_frames=int(max_frames), seed=int(seed))

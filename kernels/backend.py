@@ -1,0 +1,104 @@
+"""Backend selection shared by every kernel in this package.
+
+Taichi and Warp are initialised lazily, the first time a kernel runs, on the arch that matches
+the device of the tensors handed to it (``cpu`` tensors -> ``ti.cpu`` / Warp ``cpu``; ``cuda``
+tensors -> ``ti.cuda`` / Warp ``cuda``). Nothing is initialised at import time.
+
+Taichi can only be initialised for one arch per process: a later call with tensors on another
+device raises a clear error instead of silently copying between host and device (the Taichi
+trap described in DESIGN.md section 2).
+"""
+from __future__ import annotations
+
+import os
+import threading
+
+import torch
+
+__all__ = [
+    "KernelInputError",
+    "ensure_taichi",
+    "ensure_warp",
+    "taichi_arch_name",
+    "check_tensor",
+    "force_reference",
+]
+
+_lock = threading.Lock()
+_taichi_device: str | None = None
+_warp_ready = False
+
+
+class KernelInputError(ValueError):
+    """An argument handed to a kernel has the wrong device, dtype, shape or layout."""
+
+
+def force_reference() -> bool:
+    """True when ``FASTEV_KERNELS_REFERENCE=1``: public ops then run their torch reference.
+
+    Meant for debugging and for comparing against the kernels; never the default.
+    """
+    return os.environ.get("FASTEV_KERNELS_REFERENCE", "0") == "1"
+
+
+def ensure_taichi(device: torch.device) -> None:
+    """Initialise Taichi once, on the arch that matches ``device`` (cpu or cuda)."""
+    global _taichi_device
+    kind = torch.device(device).type
+    if kind not in ("cpu", "cuda"):
+        raise KernelInputError(f"Taichi kernels run on cpu or cuda tensors, got device {device}")
+    with _lock:
+        if _taichi_device is None:
+            import taichi as ti
+
+            arch = ti.cuda if kind == "cuda" else ti.cpu
+            # offline cache keeps compiled kernels across processes (fast test start-up)
+            extra = {"device_memory_GB": 1.0} if kind == "cuda" else {}
+            ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
+                    log_level=ti.WARN, **extra)
+            _taichi_device = kind
+        elif _taichi_device != kind:
+            raise KernelInputError(
+                f"Taichi was initialised for {_taichi_device} tensors in this process; got a {kind} "
+                "tensor. Keep all tensors given to fastev_kernels on one device per process.")
+
+
+def taichi_arch_name() -> str | None:
+    """'cpu' or 'cuda' once Taichi is initialised, else None."""
+    return _taichi_device
+
+
+def ensure_warp() -> None:
+    """Initialise Warp once (quietly). Warp serves cpu and cuda devices from one init."""
+    global _warp_ready
+    with _lock:
+        if not _warp_ready:
+            import warp as wp
+
+            wp.config.quiet = True
+            wp.init()
+            _warp_ready = True
+
+
+def check_tensor(name: str, t: torch.Tensor, *, dtype: torch.dtype | tuple[torch.dtype, ...] | None = None,
+                 shape: tuple[int | None, ...] | None = None, device: torch.device | None = None) -> None:
+    """Raise :class:`KernelInputError` naming ``name`` unless ``t`` matches.
+
+    ``shape`` entries that are ``None`` match any size. Non-contiguous tensors are refused
+    (Taichi and Warp read raw memory).
+    """
+    if not isinstance(t, torch.Tensor):
+        raise KernelInputError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if dtype is not None:
+        allowed = dtype if isinstance(dtype, tuple) else (dtype,)
+        if t.dtype not in allowed:
+            raise KernelInputError(f"{name}: expected dtype {' or '.join(map(str, allowed))}, got {t.dtype}")
+    if shape is not None:
+        ok = t.dim() == len(shape) and all(s is None or s == d for s, d in zip(shape, t.shape))
+        if not ok:
+            want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
+            raise KernelInputError(f"{name}: expected shape {want}, got {list(t.shape)}")
+    if device is not None and t.device != torch.device(device):
+        raise KernelInputError(f"{name}: expected a tensor on {device}, got {t.device}")
+    if not t.is_contiguous():
+        raise KernelInputError(f"{name}: expected a contiguous tensor (call .contiguous())")

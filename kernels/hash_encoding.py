@@ -1,0 +1,297 @@
+"""Multi-resolution hash encoding (Instant-NGP), one Taichi launch for all points and levels.
+
+Level ``l`` lays a grid of ``res_l`` cells per axis over the unit cube, i.e. ``(res_l + 1)**3``
+vertices. A vertex ``(x, y, z)`` owns one row of that level's feature table:
+
+- dense levels, where ``(res_l + 1)**3 <= table_size``: row ``x + y*(res_l+1) + z*(res_l+1)**2``;
+- hashed levels: row ``(x*1 ^ y*2654435761 ^ z*805459861) mod table_size``, products in
+  uint32 arithmetic (``table_size`` is a power of two, so the modulo is a bit mask).
+
+A point's feature at one level is the trilinear interpolation of its cell's 8 corner rows.
+Positions are clamped to ``[0, 1]``; a point at 1 lies in the last cell (local coordinate 1).
+
+The backward pass scatters (atomic adds) into a fresh zero tensor that it returns, and, when
+``positions.requires_grad``, also returns the gradient of the trilinear weights with respect to
+the positions (zero along an axis where the position was clamped). It is differentiable once
+(no double backward).
+"""
+import functools
+import math
+
+import torch
+from torch import Tensor
+
+from .backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+
+__all__ = ["hash_encode", "HashGridEncoding"]
+
+_PRIME_Y = 2654435761
+_PRIME_Z = 805459861
+
+# number of Taichi launches per direction, read by the tests to prove the kernel ran
+_launch_counts = {"forward": 0, "backward": 0}
+
+
+def _max_dense_side(table_size: int) -> int:
+    """Largest vertex count per axis ``s`` with ``s**3 <= table_size`` (exact integers)."""
+    side = round(table_size ** (1.0 / 3.0))
+    while side ** 3 > table_size:
+        side -= 1
+    while (side + 1) ** 3 <= table_size:
+        side += 1
+    return side
+
+
+def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None:
+    check_tensor("positions", positions, dtype=torch.float32, shape=(None, 3))
+    check_tensor("table", table, dtype=torch.float32, shape=(None, None, None), device=positions.device)
+    n_levels, table_size, n_features = table.shape
+    check_tensor("resolutions", resolutions, dtype=torch.int32, shape=(n_levels,), device=positions.device)
+    if n_levels < 1 or n_features < 1:
+        raise KernelInputError(f"table: expected at least one level and one feature, got {list(table.shape)}")
+    if table_size < 1 or table_size & (table_size - 1):
+        raise KernelInputError(f"table: the table size (dim 1) must be a power of two, got {table_size}")
+
+
+@functools.lru_cache(maxsize=None)
+def _kernels(n_features: int, position_grad: bool):
+    """Forward and backward Taichi kernels for ``n_features`` features per level.
+
+    ``position_grad`` compiles the backward that also returns the gradient of the positions.
+    Threads run over (level, point) pairs, level-major, so that a warp shares one level (no
+    divergence between dense and hashed levels, coalesced position reads).
+    """
+    import taichi as ti
+
+    F = n_features
+
+    @ti.func
+    def locate(positions: ti.template(), point, res):
+        """Cell (integer corner 0) and local coordinates in [0, 1] of a clamped position."""
+        p = ti.math.clamp(ti.Vector([positions[point, 0], positions[point, 1], positions[point, 2]]), 0.0, 1.0)
+        scaled = p * ti.cast(res, ti.f32)
+        cell = ti.min(ti.cast(ti.floor(scaled), ti.i32), res - 1)
+        return cell, scaled - ti.cast(cell, ti.f32)
+
+    @ti.func
+    def vertex_row(cell, corner: ti.template(), side, dense, mask):
+        """Table row of corner ``corner`` (bit 0: +x, bit 1: +y, bit 2: +z) of ``cell``."""
+        x = cell[0] + (corner & 1)
+        y = cell[1] + ((corner >> 1) & 1)
+        z = cell[2] + ((corner >> 2) & 1)
+        row = 0
+        if dense:
+            row = x + side * (y + side * z)
+        else:
+            h = ti.cast(x, ti.u32) ^ (ti.cast(y, ti.u32) * ti.u32(_PRIME_Y)) ^ (ti.cast(z, ti.u32) * ti.u32(_PRIME_Z))
+            row = ti.cast(h & mask, ti.i32)
+        return row
+
+    @ti.func
+    def axis_weights(frac, corner: ti.template()):
+        """The three 1-D linear weights of ``corner`` and their derivative signs."""
+        wx = frac[0] if corner & 1 else 1.0 - frac[0]
+        wy = frac[1] if corner & 2 else 1.0 - frac[1]
+        wz = frac[2] if corner & 4 else 1.0 - frac[2]
+        return wx, wy, wz
+
+    @ti.kernel
+    def forward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                max_dense_side: ti.i32,
+                out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        n_points = positions.shape[0]
+        mask = ti.cast(table.shape[1] - 1, ti.u32)
+        for i in range(table.shape[0] * n_points):
+            level = i // n_points
+            point = i - level * n_points
+            res = resolutions[level]
+            side = res + 1
+            dense = side <= max_dense_side
+            cell, frac = locate(positions, point, res)
+            feat = ti.Vector.zero(ti.f32, F)
+            for corner in ti.static(range(8)):
+                row = vertex_row(cell, corner, side, dense, mask)
+                wx, wy, wz = axis_weights(frac, corner)
+                w = wx * wy * wz
+                for f in ti.static(range(F)):
+                    feat[f] += w * table[level, row, f]
+            for f in ti.static(range(F)):
+                out[point, level * F + f] = feat[f]
+
+    @ti.kernel
+    def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                 max_dense_side: ti.i32,
+                 grad_out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 grad_table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        n_points = positions.shape[0]
+        mask = ti.cast(table.shape[1] - 1, ti.u32)
+        for i in range(table.shape[0] * n_points):
+            level = i // n_points
+            point = i - level * n_points
+            res = resolutions[level]
+            side = res + 1
+            dense = side <= max_dense_side
+            cell, frac = locate(positions, point, res)
+            g = ti.Vector([grad_out[point, level * F + f] for f in ti.static(range(F))])
+            dfrac = ti.Vector.zero(ti.f32, 3)
+            for corner in ti.static(range(8)):
+                row = vertex_row(cell, corner, side, dense, mask)
+                wx, wy, wz = axis_weights(frac, corner)
+                w = wx * wy * wz
+                for f in ti.static(range(F)):
+                    grad_table[level, row, f] += w * g[f]
+                if ti.static(position_grad):
+                    gdot = 0.0
+                    for f in ti.static(range(F)):
+                        gdot += g[f] * table[level, row, f]
+                    sx = 1.0 if corner & 1 else -1.0
+                    sy = 1.0 if corner & 2 else -1.0
+                    sz = 1.0 if corner & 4 else -1.0
+                    dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
+            if ti.static(position_grad):
+                scale = ti.cast(res, ti.f32)
+                for d in ti.static(range(3)):
+                    p = positions[point, d]
+                    if 0.0 <= p and p <= 1.0:
+                        grad_positions[point, d] += dfrac[d] * scale
+
+    return forward, backward
+
+
+class _HashEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, positions: Tensor, table: Tensor, resolutions: Tensor) -> Tensor:
+        positions, table, resolutions = positions.detach(), table.detach(), resolutions.detach()
+        n_levels, table_size, n_features = table.shape
+        ensure_taichi(positions.device)
+        forward_kernel, _ = _kernels(n_features, False)
+        out = torch.empty(positions.shape[0], n_levels * n_features, dtype=torch.float32, device=positions.device)
+        if positions.shape[0] > 0:
+            forward_kernel(positions, table, resolutions, _max_dense_side(table_size), out)
+            _launch_counts["forward"] += 1
+        ctx.save_for_backward(positions, table, resolutions)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        positions, table, resolutions = ctx.saved_tensors
+        position_grad = ctx.needs_input_grad[0]
+        grad_out = grad_out.detach().contiguous()
+        grad_table = torch.zeros_like(table)
+        # the position-free kernel never touches its grad_positions argument
+        grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
+        if positions.shape[0] > 0:
+            _, backward_kernel = _kernels(table.shape[2], position_grad)
+            backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out,
+                            grad_table, grad_positions)
+            _launch_counts["backward"] += 1
+        return (grad_positions if position_grad else None), grad_table, None
+
+
+def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outside are clamped)
+                table: Tensor,        # [L, 2**T, F] float32, the trainable feature tables
+                resolutions: Tensor,  # [L] int32, grid resolution per level (cells per axis, >= 1)
+                ) -> Tensor:          # [N, L*F] float32, level-major (level 0 features first)
+    """Encode points with a multi-resolution hash grid (trilinear interpolation per level).
+
+    Differentiable (once) with respect to ``table`` and, when it requires grad, ``positions``
+    (units: feature per unit of the normalised [0, 1] coordinate). All tensors on one device
+    (cpu or cuda), contiguous.
+
+    Example::
+
+        >>> import torch
+        >>> table = torch.zeros(2, 2**10, 2)
+        >>> table[0, :, 0] = 1.0  # level 0, feature 0 is 1 at every vertex
+        >>> out = hash_encode(torch.rand(5, 3), table, torch.tensor([4, 16], dtype=torch.int32))
+        >>> out.shape, bool(torch.allclose(out[:, 0], torch.ones(5)))
+        (torch.Size([5, 4]), True)
+    """
+    _check_inputs(positions, table, resolutions)
+    if force_reference():
+        return _hash_encode_reference(positions, table, resolutions)
+    return _HashEncode.apply(positions, table, resolutions)
+
+
+def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor) -> Tensor:
+    """Pure-torch :func:`hash_encode` (same rows, same weights), differentiable by autograd."""
+    n_levels, table_size, n_features = table.shape
+    max_side = _max_dense_side(table_size)
+    p = positions.clamp(0.0, 1.0)
+    bits = torch.arange(8, device=positions.device)
+    offsets = torch.stack([bits & 1, (bits >> 1) & 1, (bits >> 2) & 1], dim=-1)  # [8, 3]
+    upper = offsets.bool()
+    features = []
+    for level, res in enumerate(resolutions.tolist()):
+        scaled = p * float(res)
+        cell = torch.floor(scaled).clamp(max=res - 1).long()  # [N, 3]
+        frac = scaled - cell.to(scaled.dtype)
+        vertices = cell[:, None, :] + offsets  # [N, 8, 3]
+        side = res + 1
+        if side <= max_side:
+            rows = vertices[..., 0] + side * (vertices[..., 1] + side * vertices[..., 2])
+        else:
+            h = vertices[..., 0] ^ (vertices[..., 1] * _PRIME_Y) ^ (vertices[..., 2] * _PRIME_Z)
+            rows = (h & 0xFFFFFFFF) & (table_size - 1)
+        axis_w = torch.where(upper, frac[:, None, :], 1.0 - frac[:, None, :])  # [N, 8, 3]
+        weights = axis_w[..., 0] * axis_w[..., 1] * axis_w[..., 2]  # [N, 8]
+        corner_features = table[level][rows]  # [N, 8, F]
+        features.append((weights[..., None] * corner_features).sum(dim=1))
+    return torch.cat(features, dim=1)
+
+
+def _level_resolutions(n_levels: int, base_resolution: int, finest_resolution: int) -> list[int]:
+    """``floor(base * b**l)`` with ``b = exp((ln finest - ln base) / (L - 1))``.
+
+    A relative 1e-9 guard keeps rounding error from dropping an exact power (finest itself)
+    to the integer below.
+    """
+    if n_levels == 1:
+        return [base_resolution]
+    growth = math.exp((math.log(finest_resolution) - math.log(base_resolution)) / (n_levels - 1))
+    return [int(math.floor(base_resolution * growth ** level * (1.0 + 1e-9))) for level in range(n_levels)]
+
+
+class HashGridEncoding(torch.nn.Module):
+    """Trainable multi-resolution hash grid: ``[N, 3]`` positions in [0, 1] -> ``[N, L*F]`` features.
+
+    Defaults follow Instant-NGP (16 levels x 2 features, 2**19 rows per level, resolutions 16 to
+    2048 cells per axis in geometric progression). The table is initialised uniform in
+    ``[-init_scale, init_scale]``.
+
+    Example::
+
+        >>> enc = HashGridEncoding(n_levels=4, log2_table_size=12, finest_resolution=64)
+        >>> enc(torch.rand(8, 3)).shape
+        torch.Size([8, 8])
+    """
+
+    def __init__(self, n_levels: int = 16, n_features: int = 2, log2_table_size: int = 19,
+                 base_resolution: int = 16, finest_resolution: int = 2048, init_scale: float = 1e-4):
+        super().__init__()
+        if n_levels < 1 or n_features < 1 or not 0 <= log2_table_size <= 31:
+            raise ValueError(f"need n_levels >= 1, n_features >= 1, 0 <= log2_table_size <= 31; got "
+                             f"{n_levels}, {n_features}, {log2_table_size}")
+        if not 1 <= base_resolution <= finest_resolution:
+            raise ValueError(f"need 1 <= base_resolution <= finest_resolution, got {base_resolution}, "
+                             f"{finest_resolution}")
+        self.n_levels = n_levels
+        self.n_features = n_features
+        self.out_dim = n_levels * n_features
+        table = torch.empty(n_levels, 2 ** log2_table_size, n_features).uniform_(-init_scale, init_scale)
+        self.table = torch.nn.Parameter(table)
+        resolutions = _level_resolutions(n_levels, base_resolution, finest_resolution)
+        self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.int32))
+
+    def forward(self, positions: Tensor) -> Tensor:  # [N, 3] in [0, 1] -> [N, L*F]
+        return hash_encode(positions, self.table, self.resolutions)
+
+    def extra_repr(self) -> str:
+        return (f"n_levels={self.n_levels}, n_features={self.n_features}, table_size={self.table.shape[1]}, "
+                f"resolutions={self.resolutions.tolist()}")

@@ -1,0 +1,3 @@
+# PAEv3d ablation: without the geometry loss.
+train:
+  losses: {geo: {weight: 0.0}}

@@ -1,0 +1,3 @@
+# Sampling ablation: patches anchored on random event pixels (all losses on).
+train:
+  sampling: {strategy: anchor_patches}

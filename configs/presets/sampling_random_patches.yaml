@@ -1,0 +1,3 @@
+# Sampling ablation: uniformly random 2x2 patches (all losses on).
+train:
+  sampling: {strategy: random_patches}

@@ -1,0 +1,87 @@
+# Every training default of fastev, in one place. Presets in configs/presets/ override parts of it;
+# the command line overrides any entry: `fastev train SCENE train.steps=500 losses.grad.weight=0`
+# (keys below are relative to `train`, write them as train.<key>).
+
+arch: hashgrid            # hashgrid (Taichi hash grid + occupancy marching) | mlp (EventNeRF baseline)
+steps: 5000               # optimiser steps
+time_budget_s: null       # stop after this many seconds of training (null: run all steps)
+seed: 0
+device: auto              # auto (cuda if present) | cpu | cuda
+
+event:
+  contrast_threshold: null  # C; null: the scene's (scene.yaml contrast_threshold), else 0.25
+  log_eps: null             # eps in log(I^gamma + eps); null: the scene's (simulator), else 0.1 (EventNeRF synthetic)
+  gamma: 2.2
+  background: 0.6235294     # constant grey 159/255 behind the object (EventNeRF)
+  learn_threshold: false    # optimise log C jointly (Robust e-NeRF / SaENeRF style)
+
+window:
+  max_frames: 50            # window length per end view drawn once from U[1, max_frames] (EventNeRF synthetic 50, real 100)
+  min_frames: 1
+  seed: 0                   # window lengths are seeded so priors and training agree
+  windows_per_step: 4       # windows sampled per step (rays are split evenly among them)
+
+sampling:
+  strategy: density_patches # density_patches (PAEv3d) | eventnerf_pixels | random_patches | anchor_patches
+  rays_per_step: 4096       # pixels per step, per pose (each pixel is rendered at both ends of its window)
+  adaptive_rays: true       # hashgrid: scale the ray count so a step marches about target_samples samples
+  target_samples: 262144
+  max_rays_per_step: 65536
+  event_fraction: 0.9       # eventnerf_pixels: share of rays on pixels with non-zero net polarity
+  patch_size: 2             # n of the n x n patches
+  density_rule: linear      # linear (paper: p ~ n_e + offset) | quotas (released code: 5/25/25/25/176 of 256)
+  linear_offset: 1.0        # f(n_e) = n_e + offset, so empty patches are still drawn
+  quotas: [5, 25, 25, 25, 176]
+
+losses:
+  event: {weight: 1.0}
+  grad: {weight: 0.01}      # gradient loss: L1(-grad(log I) . flow, E)
+  geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000}
+
+hashgrid:
+  n_levels: 16
+  n_features: 2
+  log2_table_size: 19
+  base_resolution: 16
+  finest_resolution: 2048
+  hidden: 64
+  geo_features: 15
+  color_layers: 2
+  lr: 0.01
+  eps: 1.0e-15
+  weight_decay: 1.0e-6
+  grid_resolution: 128
+  grid_cascades: 1
+  grid_ema_decay: 0.95
+  grid_threshold: 0.01
+  grid_warmup_steps: 256
+  grid_update_every: 16
+  step_size: 0.0016914558    # sqrt(3) / 1024 of the unit-radius scene
+  max_samples_per_ray: 1024
+  density_bias: -1.0         # initial density offset before exp
+
+mlp:
+  pos_freqs: 12
+  dir_freqs: 4
+  depth: 8
+  width: 256
+  skip: 4
+  coarse_samples: 64
+  fine_samples: 128
+  lr: 0.0005
+  use_viewdirs: true
+  chunk: 32768
+
+near: null                  # metres; null: from the scene bounds and the camera distance
+far: null
+
+log_every: 50
+val_every: 1000             # validation renders (images) every N steps; 0 = never
+val_views: 2
+checkpoint_every: 1000
+keep_checkpoints: 2
+divergence:
+  max_loss: 1.0e+6          # a loss above this (or NaN/inf) counts as divergence
+  max_rollbacks: 3          # rollbacks to the last good checkpoint before giving up
+  lr_decay_on_rollback: 0.5
+progress: true

@@ -1,0 +1,48 @@
+"""The ``fastev`` command line: a thin layer over library calls.
+
+Each sub-command lives in ``fastev/commands/<name>.py`` with ``register(subparsers)`` adding its
+parser and setting ``func`` (a function of the parsed arguments returning an exit code).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import FastevError
+
+COMMANDS = ("simulate", "convert", "inspect", "priors", "train", "eval", "render", "bench", "demo")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fastev", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"fastev {importlib.import_module('fastev').__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"fastev.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"fastev.commands.{name}":
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except FastevError as e:
+        print(f"fastev {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except FileExistsError as e:
+        print(f"fastev {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fastev {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

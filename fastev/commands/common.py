@@ -1,0 +1,20 @@
+"""Argument helpers shared by the sub-commands."""
+from __future__ import annotations
+
+import argparse
+
+from ..config import load_config
+
+
+def add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", action="append", default=[], metavar="NAME",
+                   help="a preset of configs/presets (synthetic, real, mlp, ablation_*); repeatable")
+    p.add_argument("--config", action="append", default=[], metavar="FILE", help="a YAML file of overrides; repeatable")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
+                   help="config overrides, e.g. train.steps=2000 train.losses.geo.weight=0")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def config_from_args(args: argparse.Namespace, overrides_prefix: str = "") -> dict:
+    ov = [o if "." in o.split("=", 1)[0] or not overrides_prefix else f"{overrides_prefix}.{o}" for o in args.overrides]
+    return load_config([*args.preset, *args.config], ov)

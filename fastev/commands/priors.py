@@ -1,0 +1,26 @@
+"""fastev priors SCENE: contrast-maximisation motion prior for the training windows (cached)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .common import add_config_args, config_from_args
+
+
+def register(sub) -> None:
+    p = sub.add_parser("priors", help="compute (or reload) the motion prior of a scene", description=__doc__)
+    p.add_argument("scene", help="a fastev scene folder")
+    p.add_argument("--images", type=int, default=4, metavar="N", help="write images of N windows (0: none)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    add_config_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..priors.prior import compute_scene_prior
+
+    cfg = config_from_args(args, "priors")
+    prior, images = compute_scene_prior(Path(args.scene), cfg, device=args.device, progress=not args.quiet,
+                                        n_images=args.images)
+    print(json.dumps({**prior.summary(), "images": [str(p) for p in images]}, indent=2, default=str))
+    return 0

@@ -1,0 +1,157 @@
+"""The field's evaluation protocol (EventNeRF metric/main.py, reused by PAEv3d).
+
+Events fix brightness only up to an affine map in log space, so before any metric, per colour
+channel, fit f(GT) ~ A f(pred) + B by least squares pooled over all pixels of all test views, with
+f(v) = log(v^gamma + eps) (gamma 2.2, eps 0.1), map back with g(y) = max(0, exp(y) - eps)^(1/gamma),
+and compute PSNR over the pooled pixels, SSIM (skimage, data_range 1) and LPIPS (alex) per image,
+averaged. The "log" variant (Robust e-NeRF) fits in plain log intensity, log(v + eps).
+Every number says which variant produced it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "ssim_mean", "depth_errors", "evaluate_images",
+           "lpips_status"]
+
+
+@dataclass
+class AffineFit:
+    """Per-channel A, B of f(GT) ~ A f(pred) + B in the named space."""
+
+    space: str          # "eventnerf" (log(v^gamma + eps)) or "log" (log(v + eps))
+    A: np.ndarray       # [C]
+    B: np.ndarray       # [C]
+    gamma: float
+    eps: float
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        v = np.clip(v, 0, None)
+        return np.log(v ** self.gamma + self.eps) if self.space == "eventnerf" else np.log(v + self.eps)
+
+    def inverse(self, y: np.ndarray) -> np.ndarray:
+        if self.space == "eventnerf":
+            return np.maximum(0.0, np.exp(y) - self.eps) ** (1.0 / self.gamma)
+        return np.maximum(0.0, np.exp(y) - self.eps)
+
+
+def _channels(a: np.ndarray) -> np.ndarray:
+    """[V, H, W] or [V, H, W, C] -> [V, H, W, C] float64."""
+    a = np.asarray(a, dtype=np.float64)
+    return a[..., None] if a.ndim == 3 else a
+
+
+def fit_affine(pred: np.ndarray, gt: np.ndarray, space: str = "eventnerf", gamma: float = 2.2,
+               eps: float = 0.1) -> AffineFit:
+    """Least-squares A, B per channel, pooled over all pixels of all views.
+
+    pred, gt: [V, H, W] or [V, H, W, C] display values in [0, 1].
+    """
+    p, g = _channels(pred), _channels(gt)
+    if p.shape != g.shape:
+        raise ValueError(f"prediction shape {p.shape} differs from ground truth {g.shape}")
+    fit = AffineFit(space, np.ones(p.shape[-1]), np.zeros(p.shape[-1]), gamma, eps)
+    fp, fg = fit.forward(p), fit.forward(g)
+    for c in range(p.shape[-1]):
+        x, y = fp[..., c].ravel(), fg[..., c].ravel()
+        X = np.stack([x, np.ones_like(x)], 1)
+        (a, b), *_ = np.linalg.lstsq(X, y, rcond=None)
+        fit.A[c], fit.B[c] = a, b
+    return fit
+
+
+def apply_affine(pred: np.ndarray, fit: AffineFit) -> np.ndarray:
+    """Map predictions through the fit: g(A f(pred) + B), same shape as ``pred``, clipped to [0, 1]."""
+    p = _channels(pred)
+    out = np.clip(fit.inverse(fit.A * fit.forward(p) + fit.B), 0, 1)
+    return out[..., 0] if np.asarray(pred).ndim == 3 else out
+
+
+def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
+    """PSNR in dB over all pooled pixels (data range 1)."""
+    mse = float(np.mean((np.asarray(pred, np.float64) - np.asarray(gt, np.float64)) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def ssim_mean(pred: np.ndarray, gt: np.ndarray) -> float | None:
+    """Mean SSIM per image (skimage, data_range 1); None when scikit-image is not installed."""
+    try:
+        from skimage.metrics import structural_similarity
+    except ImportError:
+        return None
+    vals = []
+    for p, g in zip(_channels(pred), _channels(gt)):
+        vals.append(structural_similarity(g, p, data_range=1.0, channel_axis=-1))
+    return float(np.mean(vals))
+
+
+def lpips_status() -> str | None:
+    """None when LPIPS (alex) can run offline, else the reason it cannot."""
+    try:
+        import lpips  # noqa: F401
+        import torchvision  # noqa: F401
+    except ImportError as e:
+        return f"not available: {e.name} is not installed"
+    from pathlib import Path
+
+    import torch
+
+    hub = Path(torch.hub.get_dir()) / "checkpoints"
+    if not any(hub.glob("alexnet-*.pth")):
+        return f"not available: AlexNet weights are not in {hub} (no download is attempted)"
+    return None
+
+
+def _lpips_mean(pred: np.ndarray, gt: np.ndarray) -> float:
+    import lpips
+    import torch
+
+    net = lpips.LPIPS(net="alex", verbose=False)
+    vals = []
+    for p, g in zip(_channels(pred), _channels(gt)):
+        tp = torch.from_numpy(np.repeat(p, 3 // p.shape[-1], -1)).permute(2, 0, 1)[None].float() * 2 - 1
+        tg = torch.from_numpy(np.repeat(g, 3 // g.shape[-1], -1)).permute(2, 0, 1)[None].float() * 2 - 1
+        vals.append(float(net(tp, tg)))
+    return float(np.mean(vals))
+
+
+def depth_errors(pred: np.ndarray,  # [V, H, W] metres
+                 gt: np.ndarray,    # [V, H, W] metres, 0 = background
+                 mask: np.ndarray | None = None,  # [V, H, W] bool foreground
+                 ) -> dict[str, float]:
+    """AbsRel and RMSE (metres) of rendered depth over ground-truth foreground pixels."""
+    m = np.asarray(gt) > 0
+    if mask is not None:
+        m &= np.asarray(mask, bool)
+    m &= np.isfinite(pred)
+    if not m.any():
+        return {"abs_rel": float("nan"), "rmse_m": float("nan"), "pixels": 0}
+    p, g = np.asarray(pred, np.float64)[m], np.asarray(gt, np.float64)[m]
+    return {"abs_rel": float(np.mean(np.abs(p - g) / g)), "rmse_m": float(np.sqrt(np.mean((p - g) ** 2))),
+            "pixels": int(m.sum())}
+
+
+def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metrics of predictions against ground truth under the configured protocol(s).
+
+    pred, gt: [V, H, W] or [V, H, W, C] in [0, 1]. Returns (metrics, {space: mapped predictions}).
+    """
+    spaces = [("eventnerf", cfg["fit_gamma"], cfg["fit_eps"])]
+    if cfg["also_log_variant"]:
+        spaces.append(("log", 1.0, cfg["log_variant_eps"]))
+    reason = lpips_status() if cfg["lpips"] == "auto" else "not available: disabled in the config (eval.lpips)"
+    metrics, mapped = {}, {}
+    for space, gamma, eps in spaces:
+        fit = fit_affine(pred, gt, space, gamma, eps)
+        m = apply_affine(pred, fit)
+        mapped[space] = m
+        entry = {"protocol": "EventNeRF metric/main.py: per-channel affine fit in log(v^2.2 + 0.1), pooled"
+                 if space == "eventnerf" else "Robust e-NeRF variant: per-channel affine fit in log(v + eps), pooled",
+                 "psnr_db": psnr(m, gt), "ssim": ssim_mean(m, gt),
+                 "lpips": _lpips_mean(m, gt) if reason is None else reason,
+                 "fit": {"A": fit.A.tolist(), "B": fit.B.tolist(), "gamma": gamma, "eps": eps}}
+        metrics[space] = entry
+    metrics["raw"] = {"psnr_db": psnr(np.clip(pred, 0, 1), gt), "protocol": "no fit (raw renders)"}
+    return metrics, mapped

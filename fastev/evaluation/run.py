@@ -1,0 +1,94 @@
+"""Load a trained run and evaluate it against the scene's ground-truth views."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from ..errors import InputError
+from ..io_utils import write_json
+from ..plots import depth_to_color, save_panel, to_uint8
+from ..rendering import render_image
+from ..scene import Scene
+from ..train.checkpoint import latest_checkpoint, load_checkpoint
+from ..train.trainer import Model, build_model, resolve_device
+from .protocol import depth_errors, evaluate_images
+
+__all__ = ["load_run", "evaluate_run", "render_views"]
+
+
+def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
+             ) -> tuple[Scene, dict, Model, int]:
+    """(scene, config, model with the newest checkpoint's weights, its step)."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.yaml"
+    if not cfg_path.is_file():
+        raise InputError(run_dir, "config.yaml", "a fastev run folder (made by fastev train)")
+    doc = yaml.safe_load(cfg_path.read_text())
+    if not isinstance(doc, dict) or "scene" not in doc or "config" not in doc:
+        raise InputError(cfg_path, "scene/config", "the scene path and the config of the run")
+    ck = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
+    if ck is None:
+        raise InputError(run_dir / "checkpoints", "step_*.pt", "at least one checkpoint")
+    dev = resolve_device(device)
+    scene = Scene.load(doc["scene"])
+    cfg = doc["config"]
+    model = build_model(scene, cfg, dev)
+    state = load_checkpoint(ck, map_location=dev)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return scene, cfg, model, int(state["step"])
+
+
+def render_views(model: Model, scene: Scene, poses: np.ndarray,  # [V, 4, 4] camera-to-world
+                 chunk: int, progress: bool = True) -> dict[str, np.ndarray]:
+    """Render views: color [V, H, W, C], depth [V, H, W] metres, opacity [V, H, W]."""
+    dev = next(model.parameters()).device
+    dirs = torch.from_numpy(scene.camera.pixel_directions()).to(dev)
+    out: dict[str, list[np.ndarray]] = {"color": [], "depth": [], "opacity": []}
+    for i, c2w in enumerate(poses):
+        r = render_image(model.renderer, dirs, torch.from_numpy(np.asarray(c2w)).float().to(dev), chunk)
+        for k in out:
+            out[k].append(r[k].cpu().numpy())
+        if progress:
+            print(f"\rrendering {i + 1}/{len(poses)}", end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto",
+                 progress: bool = True) -> dict:
+    """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
+    scene, cfg, model, step = load_run(run_dir, device)
+    gt = scene.gt
+    if gt is None or gt.intensity is None:
+        raise InputError(scene.root, "gt.npz", "ground-truth intensity views to evaluate against "
+                         "(a simulated scene, or a dataset converted with its frames)")
+    out_dir = Path(out_dir) if out_dir else Path(run_dir) / "eval"
+    V = len(gt) if eval_cfg["max_views"] is None else min(len(gt), int(eval_cfg["max_views"]))
+    r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress)
+    pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
+    ref = gt.intensity[:V]
+    if pred.shape != ref.shape:
+        raise InputError(scene.root / "gt.npz", "intensity", f"views shaped like the renders {pred.shape}", str(ref.shape))
+    metrics, mapped = evaluate_images(pred, ref, eval_cfg)
+    if gt.depth is not None:
+        metrics["depth"] = depth_errors(r["depth"], gt.depth[:V], None if gt.mask is None else gt.mask[:V])
+    metrics.update({"step": step, "views": V, "arch": cfg["train"]["arch"], "run": str(run_dir)})
+    for i in range(V):
+        mask = gt.mask[i] if gt.mask is not None else None
+        err = np.abs(mapped["eventnerf"][i] - ref[i])
+        err = err.mean(-1) if err.ndim == 3 else err
+        tiles = [to_uint8(ref[i]), to_uint8(mapped["eventnerf"][i]), to_uint8(np.clip(err * 4, 0, 1)),
+                 depth_to_color(r["depth"][i], r["opacity"][i] > 0.5)]
+        labels = ["ground truth", "render (fitted)", "|error| x4", "depth"]
+        if gt.depth is not None:
+            tiles.append(depth_to_color(gt.depth[i], mask))
+            labels.append("gt depth")
+        save_panel(out_dir / f"view_{i:03d}.png", tiles, labels)
+    write_json(out_dir / "metrics.json", metrics)
+    return metrics

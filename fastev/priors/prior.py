@@ -1,0 +1,314 @@
+"""The motion prior of every training window: compute (contrast maximisation), cache, reload.
+
+``compute_motion_prior`` fits the motion of each window (``fastev.priors.cmax``) and derives the
+per-pixel flow, the event density and the image of warped events (IWE, a sharp edge map at t0).
+``load_or_compute_prior`` keeps the result in ``scene_dir/priors/motion_<key>.npz``, where the key
+hashes the windows, the events and every setting that changes the result; a file that is missing,
+unreadable or does not match is recomputed and rewritten atomically, never loaded.
+
+Flow sign convention: ``flow[w, y, x] = (dx, dy)`` is the displacement in pixels, over window w
+(from t0 to t1), of the image content that sits at pixel (x, y) at t0: forward optical flow.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import sys
+import time
+import zipfile
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fastev_kernels.event_warp import iwe_contrast, param_count, warp_events
+
+from ..errors import InputError
+from ..io_utils import write_npz
+from ..scene.events import EventStream
+from .cmax import CMaxSettings, EventBatch, fit_windows, flow_from_params
+from .windows import Windows
+
+__all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prior_cache_key",
+           "settings_from_config"]
+
+log = logging.getLogger(__name__)
+
+_FORMAT = 1                  # bump when the cache layout or the algorithm changes
+_FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
+_CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
+_D = CMaxSettings()
+
+
+@dataclass
+class MotionPrior:
+    """Per-window motion prior of W windows on an H x Wd sensor.
+
+    flow: [W, H, Wd, 2] float16 displacement (dx, dy) in pixels over the window of the content at
+        each pixel at t0 (forward optical flow), from the fitted model; zero where not valid.
+    density: [W, H, Wd] uint16 events per pixel in the window (saturates at 65535).
+    iwe: [W, H, Wd] float16 image of warped events at t0 after the fit (an edge map); zero where
+        not valid.
+    params: [W, K] float32 fitted motion per window (``fastev.priors.cmax``); zero where not valid.
+    valid: [W] bool, False where the window had fewer than ``min_events`` events.
+    gain: [W] float32 IWE contrast (variance, sigma-smoothed, all events) after / before the fit;
+        NaN where not valid.
+    diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
+    model: the motion model; patch_grid: its patches (patch_flow); settings: every setting used.
+    """
+
+    flow: np.ndarray
+    density: np.ndarray
+    iwe: np.ndarray
+    params: np.ndarray
+    valid: np.ndarray
+    gain: np.ndarray
+    diverged: np.ndarray
+    model: str
+    patch_grid: tuple[int, int] = (1, 1)
+    settings: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.valid)
+
+    def summary(self) -> dict:
+        """Counts and statistics for logs and reports (plain Python types)."""
+        v = self.valid
+        gains = self.gain[v]
+        mag = np.linalg.norm(self.flow[v].astype(np.float32), axis=-1).mean(axis=(1, 2)) if v.any() else np.zeros(0)
+        min_events = self.settings.get("min_events")
+        return {
+            "model": self.model,
+            "windows": int(len(v)),
+            "valid": int(v.sum()),
+            "invalid": int((~v).sum()),
+            "invalid_reason": f"fewer than {min_events} events in the window" if min_events else "too few events",
+            "diverged": int(self.diverged.sum()),
+            "median_gain": float(np.median(gains)) if gains.size else float("nan"),
+            "min_gain": float(gains.min()) if gains.size else float("nan"),
+            "median_mean_flow_px": float(np.median(mag)) if mag.size else float("nan"),
+            "max_mean_flow_px": float(mag.max()) if mag.size else float("nan"),
+        }
+
+
+def settings_from_config(config: dict | None) -> CMaxSettings:
+    """CMaxSettings from a config mapping (its keys are CMaxSettings fields; absent keys: defaults)."""
+    config = dict(config or {})
+    known = {f.name for f in fields(CMaxSettings)}
+    unknown = sorted(set(config) - known)
+    if unknown:
+        raise InputError("priors config", unknown[0], f"one of {sorted(known)}", repr(unknown[0]))
+    return CMaxSettings(**config)
+
+
+# ----------------------------------------------------------------------------------- compute
+def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = _D.model,
+                         patch_grid: tuple[int, int] = _D.patch_grid, iterations: int = _D.iterations,
+                         lr: float = _D.lr, sigma: float = _D.sigma, min_events: int = _D.min_events,
+                         multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
+                         levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
+                         batch_windows: int = _D.batch_windows, progress: bool = True) -> MotionPrior:
+    """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
+
+    Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
+    ascent step, on ``device`` ("cpu" or "cuda"). A progress line (windows done / total, rate)
+    goes to stderr unless ``progress`` is False.
+
+    >>> import numpy as np
+    >>> from fastev.priors.windows import make_windows
+    >>> ev = EventStream.from_arrays([1, 2], [0, 1], [0.1, 0.5], [1, -1], width=4, height=3)
+    >>> prior = compute_motion_prior(ev, make_windows(np.array([0.0, 1.0]), 1), progress=False)
+    >>> prior.valid.tolist(), prior.summary()["invalid"]
+    ([False], 1)
+    """
+    s = CMaxSettings(model=model, patch_grid=patch_grid, iterations=iterations, lr=lr, sigma=sigma,
+                     min_events=min_events, multi_start=multi_start, search_radius=search_radius,
+                     levels=levels, max_events=max_events, batch_windows=batch_windows)
+    dev = torch.device(device)
+    n_win = len(windows)
+    height, width = events.height, events.width
+    k = param_count(s.model, s.patch_grid)
+    ranges = np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)], dtype=np.int64)
+    ranges = ranges.reshape(n_win, 2)
+    valid = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
+
+    flow = np.zeros((n_win, height, width, 2), dtype=np.float16)
+    density = np.zeros((n_win, height, width), dtype=np.uint16)
+    iwe = np.zeros((n_win, height, width), dtype=np.float16)
+    params = np.zeros((n_win, k), dtype=np.float32)
+    gain = np.full(n_win, np.nan, dtype=np.float32)
+    diverged = np.zeros(n_win, dtype=bool)
+
+    for w in np.flatnonzero(~valid):
+        density[w] = np.minimum(events.counts(windows.t0[w], windows.t1[w]), 65535).astype(np.uint16)
+
+    todo = np.flatnonzero(valid)
+    meter = _Progress(len(todo), enabled=progress)
+    for start in range(0, len(todo), s.batch_windows):
+        ids = todo[start:start + s.batch_windows]
+        batch = _gather(events, windows, ranges, ids, dev)
+        fit = fit_windows(batch, s)
+        p = fit.params.detach().float()
+        iwe_fit, counts, g = _final_pass(batch, s, p)
+        params[ids] = p.cpu().numpy()
+        diverged[ids] = fit.diverged.cpu().numpy()
+        iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
+        density[ids] = np.minimum(np.rint(counts), 65535).astype(np.uint16)
+        gain[ids] = g
+        flow[ids] = flow_from_params(s.model, params[ids], s.patch_grid, height, width).astype(np.float16)
+        meter.update(len(ids))
+    meter.close()
+    return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
+                       diverged=diverged, model=s.model, patch_grid=s.patch_grid, settings=s.result_settings())
+
+
+def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,
+            device: torch.device) -> EventBatch:
+    """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``."""
+    parts = [np.arange(ranges[w, 0], ranges[w, 1]) for w in ids]
+    lengths = np.array([len(a) for a in parts], dtype=np.int64)
+    idx = np.concatenate(parts)
+    wid = np.repeat(np.arange(len(ids), dtype=np.int32), lengths)
+    t0 = windows.t0[ids][wid]
+    dur = (windows.t1[ids] - windows.t0[ids])[wid]
+    tau = ((events.t[idx] - t0) / dur).astype(np.float32)
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+
+    def put(a: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+    return EventBatch(xs=put(events.x[idx].astype(np.float32)), ys=put(events.y[idx].astype(np.float32)),
+                      tau=put(tau), window_ids=put(wid), offsets=put(offsets), height=events.height,
+                      width=events.width)
+
+
+def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IWE after the fit, per-pixel counts (the IWE at rest) and contrast gain, with every event."""
+    n_win = batch.n_windows
+    iwe_fit = torch.zeros((n_win, batch.height, batch.width), device=params.device)
+    iwe_rest = torch.zeros_like(iwe_fit)
+    offsets = batch.offsets.cpu().numpy()
+    start = 0
+    while start < n_win:
+        stop = start + 1
+        while stop < n_win and offsets[stop + 1] - offsets[start] <= _FINAL_EVENTS:
+            stop += 1
+        a, b = int(offsets[start]), int(offsets[stop])
+        xs, ys, tau = batch.xs[a:b], batch.ys[a:b], batch.tau[a:b]
+        wid = (batch.window_ids[a:b] - start).contiguous()
+        ones = torch.ones_like(xs)
+        with torch.no_grad():
+            iwe_fit[start:stop] = warp_events(xs, ys, tau, ones, wid, params[start:stop].contiguous(),
+                                              model=s.model, height=batch.height, width=batch.width,
+                                              patch_grid=s.patch_grid)
+            iwe_rest[start:stop] = warp_events(xs, ys, tau, ones, wid, torch.zeros_like(params[start:stop]),
+                                               model=s.model, height=batch.height, width=batch.width,
+                                               patch_grid=s.patch_grid)
+        start = stop
+    with torch.no_grad():
+        gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-20)
+    return iwe_fit.cpu().numpy(), iwe_rest.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
+
+
+class _Progress:
+    """A one-line progress meter on stderr: windows done / total and rate."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total = total
+        self.done = 0
+        self.enabled = enabled and total > 0
+        self.t0 = time.perf_counter()
+
+    def update(self, n: int) -> None:
+        self.done += n
+        if self.enabled:
+            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+            sys.stderr.write(f"\rmotion prior: {self.done}/{self.total} windows ({rate:.1f} windows/s)")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+# ----------------------------------------------------------------------------------- cache
+def _events_fingerprint(events: EventStream) -> dict:
+    n = len(events)
+    step = max(1, n // _CHECKSUM_SAMPLES)
+    h = hashlib.sha1()
+    for a in (events.x, events.y, events.t, events.p):
+        h.update(np.ascontiguousarray(a[::step]).tobytes())
+    return {"n": n, "t_first": events.t_start, "t_last": events.t_end, "width": events.width,
+            "height": events.height, "sample_sha1": h.hexdigest()}
+
+
+def _cache_meta(events: EventStream, windows: Windows, s: CMaxSettings) -> dict:
+    return {"format": _FORMAT, "windows": windows.key(), "n_windows": len(windows),
+            "events": _events_fingerprint(events), "settings": s.result_settings()}
+
+
+def prior_cache_key(events: EventStream, windows: Windows, settings: CMaxSettings) -> str:
+    """16 hex digits identifying (windows, events, result settings, cache format)."""
+    blob = json.dumps(_cache_meta(events, windows, settings), sort_keys=True).encode()
+    return hashlib.sha1(blob).hexdigest()[:16]
+
+
+def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows, config: dict | None,
+                          device: str = "cpu", progress: bool = True) -> MotionPrior:
+    """The motion prior of ``windows``, from ``scene_dir/priors/motion_<key>.npz`` when it matches.
+
+    config: the priors settings (``CMaxSettings`` field names; missing ones take the defaults).
+    A missing, unreadable or mismatched cache file is recomputed and rewritten atomically.
+    """
+    s = settings_from_config(config)
+    meta = _cache_meta(events, windows, s)
+    key = prior_cache_key(events, windows, s)
+    path = Path(scene_dir) / "priors" / f"motion_{key}.npz"
+    if path.exists():
+        prior = _load(path, meta, s)
+        if prior is not None:
+            log.info("motion prior: loaded %s", path)
+            return prior
+    prior = compute_motion_prior(events, windows, **s.result_settings(), batch_windows=s.batch_windows,
+                                 device=device, progress=progress)
+    _save(path, prior, meta)
+    log.info("motion prior: computed and cached %s", path)
+    return prior
+
+
+def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
+    write_npz(path, compressed=True, meta=np.array(json.dumps(meta, sort_keys=True)),
+              density=prior.density, iwe=prior.iwe, params=prior.params, valid=prior.valid,
+              gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged)
+
+
+def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
+    """The cached prior, or None (logged) if the file is unreadable or does not match ``meta``."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            stored = json.loads(str(z["meta"]))
+            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
+        return None
+    if stored != json.loads(json.dumps(meta, sort_keys=True)):
+        log.warning("motion prior: cache %s does not match the events, windows or settings; recomputing", path)
+        return None
+    n, h, w = meta["n_windows"], meta["events"]["height"], meta["events"]["width"]
+    k = param_count(s.model, s.patch_grid)
+    want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
+            "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_)}
+    for name, (shape, dtype) in want.items():
+        if arrays[name].shape != shape or arrays[name].dtype != dtype:
+            log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
+            return None
+    valid = arrays["valid"]
+    flow = flow_from_params(s.model, arrays["params"], s.patch_grid, h, w).astype(np.float16)
+    flow[~valid] = 0
+    return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
+                       valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
+                       diverged=arrays["diverged"], model=s.model, patch_grid=s.patch_grid,
+                       settings=s.result_settings())

@@ -1,0 +1,156 @@
+"""Volume rendering of rays through a field.
+
+``hashgrid``: occupancy-grid ray marching and compositing with the Taichi kernels.
+``mlp``: EventNeRF's stratified coarse + importance-sampled fine passes, in torch (the baseline,
+as the original renders it).
+Both add the constant background through the remaining transmittance: C = sum w c + (1 - AO) bg.
+"""
+from __future__ import annotations
+
+import torch
+
+from fastev_kernels.compositing import composite
+from fastev_kernels.marching import march_rays
+from fastev_kernels.occupancy import OccupancyGrid
+
+from .field.base import Field
+
+__all__ = ["Renderer", "scene_near_far"]
+
+
+def scene_near_far(aabb, camera_centres: torch.Tensor) -> tuple[float, float]:
+    """Near and far (metres) covering the scene's bounding sphere from every camera centre."""
+    a = torch.as_tensor(aabb, dtype=torch.float32)
+    centre, radius = (a[:3] + a[3:]) / 2, float(torch.linalg.norm(a[3:] - a[:3]) / 2)
+    dist = torch.linalg.norm(camera_centres.float().cpu() - centre, dim=-1)
+    return max(1e-3, float(dist.min()) - radius), float(dist.max()) + radius
+
+
+class Renderer(torch.nn.Module):
+    """Renders rays with ``field``; owns the occupancy grid of a hashgrid field.
+
+    near, far: metres along the ray; background: display value of the constant background.
+    """
+
+    def __init__(self, field: Field, train_cfg: dict, near: float, far: float, background: float):
+        super().__init__()
+        self.field = field
+        self.near, self.far = float(near), float(far)
+        self.background = float(background)
+        if field.arch == "hashgrid":
+            hc = train_cfg["hashgrid"]
+            self.grid = OccupancyGrid(field.aabb.tolist(), resolution=hc["grid_resolution"],
+                                      n_cascades=hc["grid_cascades"], ema_decay=hc["grid_ema_decay"],
+                                      threshold=hc["grid_threshold"], warmup_steps=hc["grid_warmup_steps"],
+                                      update_every=hc["grid_update_every"])
+            self.step_size = float(hc["step_size"])
+            self.max_samples = int(hc["max_samples_per_ray"])
+        else:
+            mc = train_cfg["mlp"]
+            self.grid = None
+            self.n_coarse, self.n_fine = int(mc["coarse_samples"]), int(mc["fine_samples"])
+
+    def update_grid(self, step: int) -> bool:
+        if self.grid is None:
+            return False
+        with torch.no_grad():
+            return self.grid.update(step, self.field.density, self.step_size)
+
+    def forward(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
+                rays_d: torch.Tensor,        # [R, 3] unit directions
+                jitter: torch.Tensor | None = None,  # [R] in [0, 1): training jitter
+                ) -> dict[str, torch.Tensor]:
+        """Returns color [R, C] (background included), depth [R] (expected depth, metres, normalised
+        by opacity), opacity [R], n_samples (int tensor); mlp adds color_coarse [R, C]."""
+        if self.grid is not None:
+            return self._render_hashgrid(rays_o, rays_d, jitter)
+        return self._render_mlp(rays_o, rays_d, jitter)
+
+    # ------------------------------------------------------------------ hashgrid
+    def _render_hashgrid(self, rays_o, rays_d, jitter):
+        with torch.no_grad():
+            s = march_rays(rays_o, rays_d, self.grid, near=self.near, far=self.far, step_size=self.step_size,
+                           max_samples_per_ray=self.max_samples, jitter=jitter)
+        R, C = rays_o.shape[0], self.field.channels
+        if s.ray_indices.numel() == 0:
+            zeros = rays_o.new_zeros(R)
+            return {"color": rays_o.new_full((R, C), self.background), "depth": zeros, "opacity": zeros,
+                    "n_samples": torch.tensor(0)}
+        mid = (s.t_starts + s.t_ends) * 0.5
+        pos = rays_o[s.ray_indices] + rays_d[s.ray_indices] * mid[:, None]
+        sigma, rgb = self.field(pos.contiguous(), rays_d[s.ray_indices].contiguous())
+        color, depth, opacity, _ = composite(sigma.contiguous(), rgb.contiguous(), s.t_starts, s.t_ends,
+                                             s.packed_info)
+        return {"color": color + (1 - opacity)[:, None] * self.background,
+                "depth": depth / opacity.clamp(min=1e-6), "opacity": opacity,
+                "n_samples": torch.tensor(int(s.ray_indices.numel()))}
+
+    # ------------------------------------------------------------------ mlp (EventNeRF)
+    def _render_mlp(self, rays_o, rays_d, jitter):
+        R = rays_o.shape[0]
+        t = torch.linspace(self.near, self.far, self.n_coarse + 1, device=rays_o.device)
+        lo, hi = t[:-1].expand(R, -1), t[1:].expand(R, -1)
+        u = torch.rand(R, self.n_coarse, device=rays_o.device) if jitter is not None else torch.full_like(lo, 0.5)
+        z_coarse = lo + (hi - lo) * u
+        coarse = self._dense(self.field.coarse, rays_o, rays_d, z_coarse)
+        with torch.no_grad():
+            mids = 0.5 * (z_coarse[:, 1:] + z_coarse[:, :-1])
+            z_fine = _sample_pdf(mids, coarse["weights"][:, 1:-1], self.n_fine, deterministic=jitter is None)
+        z_all, _ = torch.sort(torch.cat([z_coarse, z_fine], dim=-1), dim=-1)
+        fine = self._dense(self.field.fine, rays_o, rays_d, z_all)
+        return {"color": fine["color"], "depth": fine["depth"], "opacity": fine["opacity"],
+                "color_coarse": coarse["color"], "n_samples": torch.tensor(R * (self.n_coarse + z_all.shape[1]))}
+
+    def _dense(self, net, rays_o, rays_d, z):
+        R, S = z.shape
+        pos = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
+        dirs = rays_d[:, None, :].expand(R, S, 3)
+        sigma, rgb = net(pos.reshape(-1, 3), dirs.reshape(-1, 3))
+        sigma, rgb = sigma.reshape(R, S), rgb.reshape(R, S, -1)
+        delta = torch.cat([z[:, 1:] - z[:, :-1], torch.full_like(z[:, :1], 1e10)], dim=-1)
+        alpha = 1 - torch.exp(-sigma * delta)
+        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], dim=-1), dim=-1)[:, :-1]
+        w = alpha * trans
+        opacity = w.sum(-1)
+        color = (w[..., None] * rgb).sum(1) + (1 - opacity)[:, None] * self.background
+        depth = (w * z).sum(-1) / opacity.clamp(min=1e-6)
+        return {"color": color, "depth": depth, "opacity": opacity, "weights": w}
+
+
+def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
+                weights: torch.Tensor,  # [R, B]
+                n: int, deterministic: bool) -> torch.Tensor:  # [R, n]
+    """Inverse-transform sampling of the coarse weights (NeRF's hierarchical sampling)."""
+    w = weights + 1e-5
+    pdf = w / w.sum(-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1)
+    if deterministic:
+        u = torch.linspace(0, 1, n, device=bins.device).expand(cdf.shape[0], n).contiguous()
+    else:
+        u = torch.rand(cdf.shape[0], n, device=bins.device)
+    idx = torch.searchsorted(cdf, u, right=True)
+    below = (idx - 1).clamp(min=0)
+    above = idx.clamp(max=cdf.shape[-1] - 1)
+    cdf_lo, cdf_hi = cdf.gather(1, below), cdf.gather(1, above)
+    b_lo, b_hi = bins.gather(1, below), bins.gather(1, above)
+    denom = torch.where(cdf_hi - cdf_lo < 1e-5, torch.ones_like(cdf_lo), cdf_hi - cdf_lo)
+    return b_lo + (u - cdf_lo) / denom * (b_hi - b_lo)
+
+
+@torch.no_grad()
+def render_image(renderer: Renderer, dirs_cam: torch.Tensor,  # [H, W, 3] unit camera-frame directions
+                 c2w: torch.Tensor,                           # [4, 4] camera-to-world, OpenCV axes
+                 chunk: int = 16384) -> dict[str, torch.Tensor]:
+    """Render a whole view: color [H, W, C] in [0, 1], depth [H, W] metres, opacity [H, W]."""
+    from .scene.camera import rays_from_directions
+
+    H, W, _ = dirs_cam.shape
+    d = dirs_cam.reshape(-1, 3)
+    outs: dict[str, list[torch.Tensor]] = {"color": [], "depth": [], "opacity": []}
+    for i in range(0, d.shape[0], chunk):
+        o, dw = rays_from_directions(d[i:i + chunk], c2w)
+        r = renderer(o, dw)
+        for k in outs:
+            outs[k].append(r[k])
+    return {"color": torch.cat(outs["color"]).reshape(H, W, -1), "depth": torch.cat(outs["depth"]).reshape(H, W),
+            "opacity": torch.cat(outs["opacity"]).reshape(H, W)}

@@ -1,0 +1,164 @@
+"""Which pixels of which windows a training step renders.
+
+Strategies (``train.sampling.strategy``):
+- ``eventnerf_pixels``: EventNeRF's per-pixel sampling: a share ``event_fraction`` of the pixels
+  uniformly among those with non-zero net polarity, the rest uniformly over the image
+  ("negative sampling").
+- ``density_patches``: PAEv3d's density-guided patches: the image is tiled into n x n patches; a
+  patch holding n_e event pixels (0..n^2) is drawn with probability f(n_e) / sum f, with
+  f(n_e) = n_e + offset ("linear", the paper), or by the released code's fixed quotas per n_e
+  (5/25/25/25/176 of 256 for n = 2, "quotas").
+- ``random_patches``: patches uniformly over the tiling.
+- ``anchor_patches``: a patch around a random event pixel (the anchor at a random position in it).
+
+Patch strategies return pixels patch-major: P patches x n x n pixels, row-major inside a patch,
+so renders reshape to [P, n, n, C] for the patch-gradient kernel.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .errors import InputError
+
+__all__ = ["PixelBatch", "PixelSampler", "STRATEGIES", "patch_probabilities"]
+
+STRATEGIES = ("eventnerf_pixels", "density_patches", "random_patches", "anchor_patches")
+
+
+@dataclass
+class PixelBatch:
+    """Pixels to render: ``window`` [R] index of each pixel's window, ``y``/``x`` [R] int64 rows and
+    columns, ``target`` [R] float32 accumulated polarity count (sum of p, not yet times C).
+    ``patch_size`` n > 0 when pixels come as patches (R = P * n * n), else 0."""
+
+    window: torch.Tensor
+    y: torch.Tensor
+    x: torch.Tensor
+    target: torch.Tensor
+    patch_size: int
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+
+def patch_probabilities(n_e: torch.Tensor,  # [Q] int, event pixels per patch (0..n*n)
+                        rule: str, offset: float, quotas: list[int], n: int) -> torch.Tensor:
+    """[Q] float64 probability of drawing each patch (sums to 1)."""
+    n_e = n_e.long()
+    if rule == "linear":
+        w = n_e.double() + float(offset)
+    elif rule == "quotas":
+        if len(quotas) != n * n + 1:
+            raise InputError("config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})",
+                             str(quotas))
+        counts = torch.bincount(n_e, minlength=n * n + 1).double()
+        q = torch.tensor(quotas, dtype=torch.float64)
+        q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
+        w = (q / counts.clamp(min=1))[n_e]
+    else:
+        raise InputError("config", "train.sampling.density_rule", "linear or quotas", repr(rule))
+    if float(w.sum()) <= 0:
+        w = torch.ones_like(w)
+    return w / w.sum()
+
+
+class PixelSampler:
+    """Draws pixel batches for windows, from the per-frame cumulative polarity sums.
+
+    cumulative: [F, H, W] int16/int32 tensor (``EventStream.cumulative_at(frame_times)``), on the
+    training device; start_frames / end_frames: [W] int64 of the windows. All random draws use the
+    given CPU generator (reproducible, and saved in checkpoints).
+    """
+
+    def __init__(self, cumulative: torch.Tensor, start_frames: torch.Tensor, end_frames: torch.Tensor,
+                 cfg: dict, generator: torch.Generator):
+        self.cum = cumulative
+        self.start = start_frames.long().cpu()
+        self.end = end_frames.long().cpu()
+        self.cfg = cfg
+        self.gen = generator
+        self.strategy = cfg["strategy"]
+        if self.strategy not in STRATEGIES:
+            raise InputError("config", "train.sampling.strategy", f"one of {STRATEGIES}", repr(self.strategy))
+        self.n = int(cfg["patch_size"]) if self.strategy != "eventnerf_pixels" else 0
+        if self.strategy != "eventnerf_pixels" and self.n < 2:
+            raise InputError("config", "train.sampling.patch_size", "an integer >= 2", str(cfg["patch_size"]))
+        _, self.H, self.W = cumulative.shape
+
+    @property
+    def uses_patches(self) -> bool:
+        return self.n > 0
+
+    def window_events(self, w: int) -> torch.Tensor:
+        """[H, W] int32 net polarity count of window ``w`` (CPU)."""
+        return (self.cum[int(self.end[w])].int() - self.cum[int(self.start[w])].int()).cpu()
+
+    def sample(self, n_pixels: int, windows_per_step: int) -> PixelBatch:
+        n_win = len(self.end)
+        wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen)
+        per = max(1, n_pixels // windows_per_step)
+        parts = [self._sample_window(int(w), per) for w in wins]
+        win = torch.cat([torch.full((len(p[0]),), int(w), dtype=torch.long) for w, p in zip(wins, parts)])
+        y = torch.cat([p[0] for p in parts])
+        x = torch.cat([p[1] for p in parts])
+        target = torch.cat([p[2] for p in parts]).float()
+        return PixelBatch(window=win, y=y, x=x, target=target, patch_size=self.n)
+
+    # ---------------------------------------------------------------- strategies
+    def _sample_window(self, w: int, count: int):
+        ev = self.window_events(w)
+        if self.strategy == "eventnerf_pixels":
+            y, x = self._eventnerf_pixels(ev, count)
+        else:
+            P = max(1, count // (self.n * self.n))
+            py, px = getattr(self, f"_{self.strategy}")(ev, P)
+            y, x = self._expand(py, px)
+        return y, x, ev[y, x]
+
+    def _eventnerf_pixels(self, ev: torch.Tensor, count: int):
+        n_ev = int(round(count * float(self.cfg["event_fraction"])))
+        flat = torch.nonzero(ev.flatten() != 0).flatten()
+        if len(flat) == 0:
+            n_ev = 0
+        idx_ev = flat[torch.randint(0, max(1, len(flat)), (n_ev,), generator=self.gen)] if n_ev else flat[:0]
+        idx_uni = torch.randint(0, self.H * self.W, (count - n_ev,), generator=self.gen)
+        idx = torch.cat([idx_ev, idx_uni])
+        return idx // self.W, idx % self.W
+
+    def _patch_counts(self, ev: torch.Tensor) -> torch.Tensor:
+        n = self.n
+        hp, wp = self.H // n, self.W // n
+        mask = (ev[: hp * n, : wp * n] != 0).int()
+        return mask.reshape(hp, n, wp, n).sum(dim=(1, 3)).flatten()  # [hp * wp]
+
+    def _density_patches(self, ev: torch.Tensor, P: int):
+        counts = self._patch_counts(ev)
+        prob = patch_probabilities(counts, self.cfg["density_rule"], self.cfg["linear_offset"],
+                                   list(self.cfg["quotas"]), self.n)
+        idx = torch.multinomial(prob, P, replacement=True, generator=self.gen)
+        wp = self.W // self.n
+        return (idx // wp) * self.n, (idx % wp) * self.n
+
+    def _random_patches(self, ev: torch.Tensor, P: int):
+        hp, wp = self.H // self.n, self.W // self.n
+        idx = torch.randint(0, hp * wp, (P,), generator=self.gen)
+        return (idx // wp) * self.n, (idx % wp) * self.n
+
+    def _anchor_patches(self, ev: torch.Tensor, P: int):
+        flat = torch.nonzero(ev.flatten() != 0).flatten()
+        if len(flat) == 0:
+            return self._random_patches(ev, P)
+        a = flat[torch.randint(0, len(flat), (P,), generator=self.gen)]
+        off = torch.randint(0, self.n, (2, P), generator=self.gen)
+        y0 = (a // self.W - off[0]).clamp(0, self.H - self.n)
+        x0 = (a % self.W - off[1]).clamp(0, self.W - self.n)
+        return y0, x0
+
+    def _expand(self, py: torch.Tensor, px: torch.Tensor):
+        """Top-left corners [P] -> pixel coordinates [P * n * n], patch-major, row-major inside."""
+        dy, dx = torch.meshgrid(torch.arange(self.n), torch.arange(self.n), indexing="ij")
+        y = (py[:, None] + dy.flatten()[None]).flatten()
+        x = (px[:, None] + dx.flatten()[None]).flatten()
+        return y, x

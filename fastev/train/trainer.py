@@ -1,0 +1,379 @@
+"""The training loop: event loss (EventNeRF) + PAEv3d's gradient and geometry losses.
+
+A run folder holds ``config.yaml`` (the full merged config and the scene path), ``log.jsonl``
+(one JSON object of scalars per logged step), ``checkpoints/step_XXXXXXX.pt`` (atomic), ``val/``
+(validation renders) and ``summary.json``. Every random draw of step k comes from generators
+seeded with (seed, k), so a resumed run repeats exactly the steps an uninterrupted run takes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from ..errors import InputError, TrainingError
+from ..field import make_field
+from ..io_utils import write_json, write_text
+from ..losses import event_loss, geometry_loss, gradient_loss, log_intensity, opacity_threshold
+from ..priors.windows import Windows, make_windows
+from ..rendering import Renderer, render_image, scene_near_far
+from ..sampling import PixelBatch, PixelSampler
+from ..scene import Scene
+from ..scene.camera import rays_from_directions
+from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+
+__all__ = ["Trainer", "resolve_device", "build_model", "event_settings", "Model"]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("config", "train.device", "a device that exists (no CUDA device is visible)", "cuda")
+    if name not in ("cpu", "cuda"):
+        raise InputError("config", "train.device", "auto, cpu or cuda", repr(name))
+    return torch.device(name)
+
+
+def event_settings(scene: Scene, tcfg: dict) -> tuple[float, float, float]:
+    """(contrast threshold C, log eps, gamma): the config's, else the scene's, else EventNeRF's."""
+    ecfg = tcfg["event"]
+    C = ecfg["contrast_threshold"] if ecfg["contrast_threshold"] is not None else scene.meta.contrast_threshold
+    eps = ecfg["log_eps"] if ecfg["log_eps"] is not None else scene.meta.extra.get("log_eps")
+    gamma = scene.meta.extra.get("gamma", ecfg["gamma"])
+    return float(0.25 if C is None else C), float(0.1 if eps is None else eps), float(gamma)
+
+
+class Model(torch.nn.Module):
+    """Everything that trains or is saved: the renderer (field + occupancy grid) and log C."""
+
+    def __init__(self, renderer: Renderer, contrast_threshold: float, learn_threshold: bool):
+        super().__init__()
+        self.renderer = renderer
+        self.log_c = torch.nn.Parameter(torch.tensor(math.log(contrast_threshold)), requires_grad=learn_threshold)
+
+    @property
+    def field(self):
+        return self.renderer.field
+
+
+def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
+    """The field and renderer a config describes, for a scene (its bounds, colour, camera path)."""
+    tcfg = cfg["train"]
+    channels = 3 if scene.meta.color == "bayer_rggb" else 1
+    field = make_field(tcfg["arch"], scene.meta.aabb, channels, tcfg)
+    centres = torch.from_numpy(scene.require_poses().centres)
+    near, far = scene_near_far(scene.meta.aabb, centres)
+    near = tcfg["near"] if tcfg["near"] is not None else near
+    far = tcfg["far"] if tcfg["far"] is not None else far
+    C, _, _ = event_settings(scene, tcfg)
+    renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"])
+    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"])).to(device)
+
+
+@dataclass
+class _Data:
+    windows: Windows
+    sampler: PixelSampler
+    dirs_cam: torch.Tensor      # [H, W, 3]
+    poses: torch.Tensor         # [F, 4, 4] float32 c2w of the frames
+    flow: torch.Tensor | None   # [W, H, Wd, 2] float16 prior displacement (pixels) per window
+    prior_valid: torch.Tensor | None  # [W] bool
+
+
+class Trainer:
+    """Trains one field on one scene into ``run_dir``. ``cfg`` is the full merged config."""
+
+    def __init__(self, scene_path: str | Path, cfg: dict, run_dir: str | Path, resume: bool = False,
+                 progress: bool | None = None):
+        self.cfg = cfg
+        self.tcfg = tcfg = cfg["train"]
+        self.run_dir = Path(run_dir)
+        self.progress = tcfg["progress"] if progress is None else progress
+        self.scene_path = Path(scene_path).resolve()
+        self.scene = Scene.load(self.scene_path)
+        self.scene.require_poses("training")
+        self.device = resolve_device(tcfg["device"])
+        self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
+        self._check_config()
+        existing = latest_checkpoint(self.run_dir)
+        if existing is not None and not resume:
+            raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
+                                  "or choose another --out")
+        self.model = build_model(self.scene, cfg, self.device)
+        self.optimizers = self._make_optimizers()
+        self.data = self._prepare_data()
+        self.step = 0
+        self.rollbacks = 0
+        self.lr_scale = 1.0
+        self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
+        self.elapsed = 0.0
+        if existing is not None:
+            self._restore(load_checkpoint(existing, map_location=self.device))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        doc = {"scene": str(self.scene_path), "config": cfg}
+        write_text(self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))
+
+    # ------------------------------------------------------------------ set-up
+    def _check_config(self) -> None:
+        s, L = self.tcfg["sampling"], self.tcfg["losses"]
+        if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
+            raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "
+                             "(the gradient loss needs patches: use a patch strategy)", str(L["grad"]["weight"]))
+
+    def _make_optimizers(self) -> list[torch.optim.Optimizer]:
+        field, tcfg = self.model.field, self.tcfg
+        extra = [self.model.log_c] if self.model.log_c.requires_grad else []
+        if field.arch == "hashgrid":
+            hc = tcfg["hashgrid"]
+            groups = field.param_groups(hc)
+            if extra:
+                groups.append({"params": extra, "weight_decay": 0.0})
+            return [torch.optim.Adam(groups, lr=hc["lr"], eps=hc["eps"], betas=(0.9, 0.99))]
+        lr = tcfg["mlp"]["lr"]
+        coarse, fine = field.param_groups(tcfg["mlp"])
+        return [torch.optim.Adam(coarse, lr=lr), torch.optim.Adam(fine + extra, lr=lr)]
+
+    def _prepare_data(self) -> _Data:
+        tr, wc = self.scene.trajectory, self.tcfg["window"]
+        windows = make_windows(tr.timestamps, wc["max_frames"], wc["seed"], wc["min_frames"])
+        cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps)).to(self.device)
+        sampler = PixelSampler(cum, torch.from_numpy(windows.start_frames), torch.from_numpy(windows.end_frames),
+                               self.tcfg["sampling"], torch.Generator())
+        dirs = torch.from_numpy(self.scene.camera.pixel_directions()).to(self.device)
+        poses = torch.from_numpy(tr.poses).float().to(self.device)
+        flow = valid = None
+        L = self.tcfg["losses"]
+        if L["grad"]["weight"] > 0 or L["geo"]["weight"] > 0:
+            from ..priors.prior import load_or_compute_prior
+
+            prior = load_or_compute_prior(self.scene_path, self.scene.events, windows, self.cfg["priors"],
+                                          device=str(self.device), progress=self.progress)
+            flow = torch.from_numpy(prior.flow).to(self.device)
+            valid = torch.from_numpy(prior.valid).to(self.device)
+        return _Data(windows, sampler, dirs, poses, flow, valid)
+
+    # ------------------------------------------------------------------ one step
+    def _seed_step(self, step: int) -> None:
+        seed = int(self.tcfg["seed"]) * 1_000_003 + step
+        self.data.sampler.gen.manual_seed(seed)
+        torch.manual_seed(seed)
+
+    def _n_pixels(self) -> int:
+        s = self.tcfg["sampling"]
+        quantum = max(1, s["patch_size"] ** 2 if self.data.sampler.uses_patches else 1) * self.tcfg["window"]["windows_per_step"]
+        return max(quantum, (self.rays_per_step // quantum) * quantum)
+
+    def compute_losses(self, batch: PixelBatch, step: int) -> dict[str, torch.Tensor]:
+        """Render both ends of every sampled window and evaluate the configured losses."""
+        d, dev, L = self.data, self.device, self.tcfg["losses"]
+        win = batch.window.to(dev)
+        y, x = batch.y.to(dev), batch.x.to(dev)
+        R = len(batch)
+        dirs = d.dirs_cam[y, x]
+        start = torch.from_numpy(d.windows.start_frames).to(dev)[win]
+        end = torch.from_numpy(d.windows.end_frames).to(dev)[win]
+        o0, d0 = rays_from_directions(dirs, d.poses[start])
+        o1, d1 = rays_from_directions(dirs, d.poses[end])
+        jitter = torch.rand(2 * R, device=dev)
+        out = self.model.renderer(torch.cat([o0, o1]), torch.cat([d0, d1]), jitter=jitter)
+        channel = self._channel(y, x)
+        C = torch.exp(self.model.log_c)
+        target = C * batch.target.to(dev)
+
+        def logi(color):
+            return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
+
+        L0, L1 = logi(out["color"][:R]), logi(out["color"][R:])
+        losses = {"event": event_loss(L0, L1, target)}
+        if "color_coarse" in out:  # EventNeRF trains the coarse network on the same loss
+            losses["event"] = losses["event"] + event_loss(logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]), target)
+        if d.flow is not None:
+            flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
+            if L["grad"]["weight"] > 0:
+                n = batch.patch_size
+                losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
+                                               target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]])
+            if L["geo"]["weight"] > 0:
+                ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
+                thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
+                losses["geo"] = geometry_loss(flow[ev].norm(dim=-1), out["depth"][:R][ev], out["opacity"][:R][ev], thr)
+        total = sum(L[k]["weight"] * v for k, v in losses.items())
+        losses["total"] = total
+        losses["n_samples"] = out["n_samples"]
+        return losses
+
+    def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """[R] int64 channel each pixel sees: 0 for mono; R/G/G/B of an RGGB mosaic for colour."""
+        if self.model.field.channels == 1:
+            return torch.zeros_like(y)
+        return (y % 2) + (x % 2)
+
+    def train_step(self) -> dict[str, float]:
+        """One optimiser step (with the occupancy-grid update); returns its scalars."""
+        step = self.step
+        self._seed_step(step)
+        self.model.train()
+        self.model.renderer.update_grid(step)
+        batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
+        losses = self.compute_losses(batch, step)
+        total = losses["total"]
+        if not self._healthy(total):
+            return {"total": float(total.detach()), "diverged": 1.0}
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        total.backward()
+        for opt in self.optimizers:
+            opt.step()
+        self.step += 1
+        n_samples = int(losses["n_samples"])
+        self._adapt_rays(n_samples, len(batch))
+        return {k: float(v.detach()) for k, v in losses.items()} | {"rays": 2 * len(batch), "samples": n_samples}
+
+    def _healthy(self, total: torch.Tensor) -> bool:
+        v = float(total.detach())
+        return math.isfinite(v) and v <= float(self.tcfg["divergence"]["max_loss"])
+
+    def _adapt_rays(self, n_samples: int, n_pixels: int) -> None:
+        s = self.tcfg["sampling"]
+        if self.model.field.arch != "hashgrid" or not s["adaptive_rays"] or n_samples == 0:
+            return
+        per_ray = n_samples / (2 * n_pixels)
+        want = s["target_samples"] / (2 * per_ray)
+        self.rays_per_step = int(min(s["max_rays_per_step"], max(256, 0.9 * self.rays_per_step + 0.1 * want)))
+
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict:
+        return {"step": self.step, "model": self.model.state_dict(),
+                "optimizers": [o.state_dict() for o in self.optimizers], "config": self.cfg,
+                "scene": str(self.scene_path), "rays_per_step": self.rays_per_step, "elapsed": self.elapsed,
+                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks}
+
+    def _restore(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        for opt, s in zip(self.optimizers, state["optimizers"]):
+            opt.load_state_dict(s)
+        self.step = int(state["step"])
+        self.rays_per_step = int(state.get("rays_per_step", self.rays_per_step))
+        self.elapsed = float(state.get("elapsed", 0.0))
+        self.lr_scale = float(state.get("lr_scale", 1.0))
+        self.rollbacks = int(state.get("rollbacks", 0))
+
+    def save(self) -> Path:
+        return save_checkpoint(self.run_dir, self.step, self.state(), int(self.tcfg["keep_checkpoints"]))
+
+    def _rollback(self, bad_value: float) -> None:
+        dcfg = self.tcfg["divergence"]
+        ck = latest_checkpoint(self.run_dir)
+        if ck is None or self.rollbacks >= int(dcfg["max_rollbacks"]):
+            raise TrainingError(f"training diverged at step {self.step} (loss {bad_value}); "
+                                f"{'no checkpoint to roll back to' if ck is None else 'too many rollbacks'}")
+        bad_step, rollbacks, scale = self.step, self.rollbacks + 1, self.lr_scale * float(dcfg["lr_decay_on_rollback"])
+        self._restore(load_checkpoint(ck, map_location=self.device))
+        ratio = scale / self.lr_scale  # the checkpoint's optimisers carry its own scale
+        self.rollbacks, self.lr_scale = rollbacks, scale
+        for opt in self.optimizers:
+            for g in opt.param_groups:
+                g["lr"] = g["lr"] * ratio
+        self._log({"event": "rollback", "bad_step": bad_step, "loss": bad_value, "to_step": self.step,
+                   "lr_scale": self.lr_scale})
+        print(f"fastev train: loss {bad_value} at step {bad_step}: rolled back to step {self.step}, "
+              f"learning rate x{self.lr_scale:g}", file=sys.stderr)
+
+    # ------------------------------------------------------------------ loop
+    def _log(self, record: dict) -> None:
+        with open(self.run_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def run(self) -> dict:
+        tcfg = self.tcfg
+        steps, budget = int(tcfg["steps"]), tcfg["time_budget_s"]
+        if self.step == 0 and latest_checkpoint(self.run_dir) is None:
+            self.save()  # step-0 checkpoint: the rollback target before the first periodic one
+        t_last, rays_acc, last = time.perf_counter(), 0, {}
+        while self.step < steps and (budget is None or self.elapsed < float(budget)):
+            t0 = time.perf_counter()
+            scalars = self.train_step()
+            if scalars.get("diverged"):
+                self._rollback(scalars["total"])
+                continue
+            self._sync()
+            self.elapsed += time.perf_counter() - t0
+            rays_acc += scalars["rays"]
+            last = scalars
+            s = self.step
+            if s % int(tcfg["log_every"]) == 0 or s == steps:
+                now = time.perf_counter()
+                rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,
+                       "rays_per_s": rays_acc / max(now - t_last, 1e-9), "C": float(torch.exp(self.model.log_c))}
+                if self.model.renderer.grid is not None:
+                    rec["occupancy"] = self.model.renderer.grid.occupancy_fraction()
+                self._log(rec)
+                if self.progress:
+                    print(f"\rstep {s}/{steps}  loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
+                          f"{rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}s", end="", file=sys.stderr, flush=True)
+                t_last, rays_acc = now, 0
+            if int(tcfg["val_every"]) and s % int(tcfg["val_every"]) == 0:
+                self.validate()
+            if s % int(tcfg["checkpoint_every"]) == 0:
+                self.save()
+        if self.progress:
+            print(file=sys.stderr)
+        final = self.save()
+        summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
+                   "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
+                   "contrast_threshold": float(torch.exp(self.model.log_c))}
+        write_json(self.run_dir / "summary.json", summary)
+        self._plot_losses()
+        return summary
+
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    @torch.no_grad()
+    def validate(self) -> list[Path]:
+        """Render a few views (ground-truth views where present) into ``val/``."""
+        from ..plots import depth_to_color, save_panel, to_uint8
+
+        self.model.eval()
+        gt = self.scene.gt
+        n = int(self.tcfg["val_views"])
+        if gt is not None and len(gt):
+            idx = np.linspace(0, len(gt) - 1, n).round().astype(int)
+            poses = [(gt.poses[i], gt.intensity[i] if gt.intensity is not None else None) for i in idx]
+        else:
+            tr = self.scene.trajectory
+            idx = np.linspace(0, len(tr) - 1, n).round().astype(int)
+            poses = [(tr.poses[i], None) for i in idx]
+        paths = []
+        for k, (c2w, ref) in enumerate(poses):
+            r = render_image(self.model.renderer, self.data.dirs_cam, torch.from_numpy(c2w).float().to(self.device))
+            tiles = [to_uint8(r["color"].cpu().numpy()), depth_to_color(r["depth"].cpu().numpy(),
+                                                                        r["opacity"].cpu().numpy() > 0.5)]
+            labels = ["render", "depth"]
+            if ref is not None:
+                tiles.insert(0, to_uint8(ref))
+                labels.insert(0, "ground truth")
+            paths.append(save_panel(self.run_dir / "val" / f"step_{self.step:07d}_view{k}.png", tiles, labels))
+        self.model.train()
+        return paths
+
+    def _plot_losses(self) -> None:
+        from ..plots import plot_curves
+
+        rows = [json.loads(l) for l in (self.run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
+        rows = [r for r in rows if "step" in r and "event" in r]
+        if not rows:
+            return
+        keys = [k for k in ("total", "event", "grad", "geo") if k in rows[-1]]
+        series = {k: (np.array([r["step"] for r in rows if k in r]), np.array([r[k] for r in rows if k in r]))
+                  for k in keys}
+        plot_curves(self.run_dir / "loss.png", series, "training losses", "step", "loss", log_y=True)

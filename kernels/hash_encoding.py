@@ -51,6 +51,11 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
         raise KernelInputError(f"table: expected at least one level and one feature, got {list(table.shape)}")
     if table_size < 1 or table_size & (table_size - 1):
         raise KernelInputError(f"table: the table size (dim 1) must be a power of two, got {table_size}")
+    if table.numel() >= 2 ** 31:
+        raise KernelInputError(f"table: {table.numel()} entries overflow the kernels' 32-bit indices")
+    if positions.shape[0] * n_levels * n_features >= 2 ** 31:
+        raise KernelInputError(f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
+                               "the kernels' 32-bit indices; encode in chunks")
 
 
 @functools.lru_cache(maxsize=None)
@@ -89,7 +94,7 @@ def _kernels(n_features: int, position_grad: bool):
 
     @ti.func
     def axis_weights(frac, corner: ti.template()):
-        """The three 1-D linear weights of ``corner`` and their derivative signs."""
+        """The three 1-D linear weights (x, y, z) of ``corner`` at local coordinates ``frac``."""
         wx = frac[0] if corner & 1 else 1.0 - frac[0]
         wy = frac[1] if corner & 2 else 1.0 - frac[1]
         wz = frac[2] if corner & 4 else 1.0 - frac[2]

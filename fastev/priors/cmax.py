@@ -37,10 +37,13 @@ from ..errors import InputError
 
 __all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "ascend", "flow_from_params", "COLLAPSE"]
 
+T_REF = 0.5              # reference time of the warp, as a fraction of the window (middle)
+MODEL_LEVELS = 2         # the final model is fitted on the finest MODEL_LEVELS pyramid levels
 COLLAPSE = 0.5            # last / best contrast below this -> the window diverged
 _CANDIDATE_EVENTS = 4096  # events per window scored for each multi-start candidate
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-12
+_MIN_LEVEL_PX = 32       # coarsest pyramid level keeps at least this many pixels on its short side
 _LR_FLOOR = 0.05          # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -103,36 +106,54 @@ class CMaxSettings:
 
 @dataclass
 class EventBatch:
-    """The events of B windows on one device, grouped by window (window b owns a contiguous run).
+    """The events of B windows on one device.
 
-    xs, ys: [N] float32 pixels; tau: [N] float32 (t - t0) / (t1 - t0) in [0, 1);
-    window_ids: [N] int32 in [0, B); offsets: [B + 1] int64 start of each window's run.
+    xs, ys: [N] float32 pixels; tau: [N] float32 time relative to the window's reference time, in
+    window durations ((t - t0) / (t1 - t0) - T_REF); window_ids: [N] int32 in [0, n_windows);
+    offsets: [n_windows + 1] int64 start of each window's run when the events are grouped by
+    window (window b owns events offsets[b]:offsets[b + 1]), else None.
     """
 
     xs: Tensor
     ys: Tensor
     tau: Tensor
     window_ids: Tensor
-    offsets: Tensor
+    n_windows: int
     height: int
     width: int
-
-    @property
-    def n_windows(self) -> int:
-        return self.offsets.numel() - 1
+    offsets: Tensor | None = None
 
     def subsample(self, per_window: int) -> "EventBatch":
         """At most ``per_window`` events of each window, by a fixed stride (deterministic)."""
+        if self.offsets is None:
+            raise ValueError("subsample needs events grouped by window (offsets)")
         counts = self.offsets[1:] - self.offsets[:-1]
+        if int(counts.max()) <= per_window:
+            return self
         stride = torch.clamp(torch.ceil(counts.double() / per_window), min=1).long()
         wid = self.window_ids.long()
         rank = torch.arange(self.xs.numel(), device=self.xs.device) - self.offsets[wid]
         keep = rank % stride[wid] == 0
-        kept = torch.bincount(wid[keep], minlength=self.n_windows)
         offsets = torch.zeros_like(self.offsets)
-        offsets[1:] = torch.cumsum(kept, 0)
-        return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep], offsets,
+        offsets[1:] = torch.cumsum(torch.bincount(wid[keep], minlength=self.n_windows), 0)
+        return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep],
+                          self.n_windows, self.height, self.width, offsets)
+
+    def by_patch(self, patch_grid: tuple[int, int]) -> "EventBatch":
+        """The same events with one "window" per (window, patch): id = window * P + patch.
+
+        The patch of an event is that of its original position, as in the patch_flow kernel.
+        """
+        rows, cols = patch_grid
+        r = torch.clamp(torch.floor(self.ys * rows / self.height), 0, rows - 1).long()
+        c = torch.clamp(torch.floor(self.xs * cols / self.width), 0, cols - 1).long()
+        wid = self.window_ids.long() * (rows * cols) + r * cols + c
+        return EventBatch(self.xs, self.ys, self.tau, wid.to(torch.int32), self.n_windows * rows * cols,
                           self.height, self.width)
+
+    def counts(self) -> Tensor:
+        """[n_windows] int64 events per window."""
+        return torch.bincount(self.window_ids.long(), minlength=self.n_windows)
 
     def at_scale(self, scale: float) -> tuple[Tensor, Tensor, int, int]:
         """Event coordinates and image size at a pyramid level (pixel centres kept aligned)."""
@@ -193,8 +214,12 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
 
 
 # ----------------------------------------------------------------------------------- the fit
-def _levels(n: int) -> list[float]:
-    return [0.5 ** k for k in range(n - 1, -1, -1)]
+def _levels(n: int, height: int, width: int) -> list[float]:
+    """Pyramid scales, coarse to fine: up to ``n`` halvings that keep the short side >= _MIN_LEVEL_PX."""
+    out = [1.0]
+    while len(out) < n and min(height, width) * out[0] * 0.5 >= _MIN_LEVEL_PX:
+        out.insert(0, out[0] * 0.5)
+    return out
 
 
 def _kernel_scale(model: str, k: int, scale: float, device: torch.device) -> Tensor:
@@ -210,29 +235,32 @@ def _lr(model: str, k: int, s: CMaxSettings, height: int, width: int, scale: flo
 
 
 def _contrast_fn(xs: Tensor, ys: Tensor, batch: EventBatch, height: int, width: int, model: str,
-                 patch_grid: tuple[int, int], kscale: Tensor, sigma: float, ones: Tensor,
-                 ref: Tensor | None) -> Callable[[Tensor], Tensor]:
+                 kscale: Tensor, sigma: float, ones: Tensor, ref: Tensor | None) -> Callable[[Tensor], Tensor]:
+    """theta [B, K] -> [B] IWE contrast at one level (relative to ``ref`` when given)."""
     def objective(theta: Tensor) -> Tensor:
         iwe = warp_events(xs, ys, batch.tau, ones, batch.window_ids, theta * kscale, model=model,
-                          height=height, width=width, patch_grid=patch_grid)
+                          height=height, width=width)
         c = iwe_contrast(iwe, sigma)
         return c if ref is None else c / ref
     return objective
 
 
-def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Tensor, s: CMaxSettings,
-           active: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Ascent of one model over the pyramid, coarse to fine. Returns (theta, diverged)."""
+def _stage(batch: EventBatch, model: str, theta: Tensor, s: CMaxSettings, active: Tensor | None,
+           scales: list[float]) -> tuple[Tensor, Tensor]:
+    """Ascent of a translation or homography per window over pyramid ``scales``, coarse to fine.
+
+    Returns (theta [B, K], diverged [B]).
+    """
     k = theta.shape[1]
     ones = torch.ones_like(batch.xs)
     diverged = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
-    for scale in _levels(s.levels):
+    for scale in scales:
         xs, ys, h, w = batch.at_scale(scale)
         kscale = _kernel_scale(model, k, scale, theta.device)
         with torch.no_grad():
-            ref = _contrast_fn(xs, ys, batch, h, w, model, patch_grid, kscale, s.sigma, ones, None)(
+            ref = _contrast_fn(xs, ys, batch, h, w, model, kscale, s.sigma, ones, None)(
                 torch.zeros_like(theta)).clamp_min(1e-20)
-        objective = _contrast_fn(xs, ys, batch, h, w, model, patch_grid, kscale, s.sigma, ones, ref)
+        objective = _contrast_fn(xs, ys, batch, h, w, model, kscale, s.sigma, ones, ref)
         theta, _, bad = ascend(objective, theta, steps=s.iterations,
                                lr=_lr(model, k, s, h, w, scale, theta.device), active=active)
         diverged |= bad
@@ -246,7 +274,7 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     if s.multi_start == 1:
         return torch.zeros((n_windows, 2), dtype=torch.float32, device=device)
     sub = batch.subsample(_CANDIDATE_EVENTS)
-    scale = _levels(s.levels)[0]
+    scale = _levels(s.levels, batch.height, batch.width)[0]
     xs, ys, h, w = sub.at_scale(scale)
     radius = s.search_radius * max(batch.height, batch.width)
     axis = torch.linspace(-radius, radius, s.multi_start, device=device)
@@ -263,12 +291,8 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     return cand[score.argmax(dim=1)]
 
 
-def _init_from_translation(model: str, trans: Tensor, patch_grid: tuple[int, int], height: int,
-                           width: int) -> Tensor:
-    if model == "translation":
-        return trans
-    if model == "patch_flow":
-        return trans.repeat(1, patch_grid[0] * patch_grid[1])
+def _homography_from_translation(trans: Tensor, height: int, width: int) -> Tensor:
+    """[B, 8] homography velocities equal to the translations [B, 2] (px per window)."""
     h = torch.zeros((trans.shape[0], 8), dtype=trans.dtype, device=trans.device)
     f = float(max(height, width))
     h[:, 2] = trans[:, 0] / f
@@ -276,27 +300,25 @@ def _init_from_translation(model: str, trans: Tensor, patch_grid: tuple[int, int
     return h
 
 
-def _patch_active(batch: EventBatch, patch_grid: tuple[int, int], min_events: int) -> Tensor:
-    """[B, K] bool: patch parameters with at least ``min_events`` events in their patch."""
-    rows, cols = patch_grid
-    r = torch.clamp(torch.floor(batch.ys * rows / batch.height), 0, rows - 1).long()
-    c = torch.clamp(torch.floor(batch.xs * cols / batch.width), 0, cols - 1).long()
-    idx = batch.window_ids.long() * (rows * cols) + r * cols + c
-    counts = torch.bincount(idx, minlength=batch.n_windows * rows * cols).view(batch.n_windows, rows * cols)
-    return (counts >= min_events).repeat_interleave(2, dim=1)
-
-
 def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
-    """Fit ``s.model`` to every window of ``batch`` (events already on the compute device)."""
+    """Fit ``s.model`` to every window of ``batch`` (events grouped by window, on the compute device)."""
     sub = batch.subsample(s.max_events)
-    trans = _search_translation(sub, s)
-    trans, diverged = _stage(sub, "translation", (1, 1), trans, s, None)
+    scales = _levels(s.levels, batch.height, batch.width)
+    trans, diverged = _stage(sub, "translation", _search_translation(sub, s), s, None, scales)
     if s.model == "translation":
         return FitResult(trans, diverged)
-    theta = _init_from_translation(s.model, trans, s.patch_grid, batch.height, batch.width)
-    active = _patch_active(sub, s.patch_grid, s.min_events) if s.model == "patch_flow" else None
-    theta, bad = _stage(sub, s.model, s.patch_grid, theta, s, active)
-    return FitResult(theta, diverged | bad)
+    if s.model == "homography":
+        theta = _homography_from_translation(trans, batch.height, batch.width)
+        theta, bad = _stage(sub, "homography", theta, s, None, scales[-MODEL_LEVELS:])
+        return FitResult(theta, diverged | bad)
+    # patch_flow: each patch's events on their own image, so that a patch cannot gain contrast by
+    # piling its events onto another patch's edges; patches with few events keep the translation
+    patches = sub.by_patch(s.patch_grid)
+    n_patch = s.patch_grid[0] * s.patch_grid[1]
+    theta = trans.repeat_interleave(n_patch, dim=0)                                  # [B * P, 2]
+    active = (patches.counts() >= s.min_events)[:, None].expand(-1, 2)
+    theta, bad = _stage(patches, "translation", theta, s, active, scales[-MODEL_LEVELS:])
+    return FitResult(theta.reshape(batch.n_windows, 2 * n_patch), diverged | bad.view(-1, n_patch).any(dim=1))
 
 
 # ----------------------------------------------------------------------------------- flow
@@ -333,10 +355,11 @@ def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     for i in range(n):
         h = params[i]
         a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
-        m = np.eye(3) - a
-        if abs(np.linalg.det(m)) < 1e-12:
+        m1 = np.eye(3) - (1.0 - T_REF) * a
+        m0 = np.eye(3) + T_REF * a
+        if abs(np.linalg.det(m1)) < 1e-12:
             continue
-        p = q @ np.linalg.inv(m).T
+        p = q @ (np.linalg.inv(m1) @ m0).T
         ok = p[..., 2] > 1e-8
         z = np.where(ok, p[..., 2], 1.0)
         dx = np.where(ok, cx + f * p[..., 0] / z - xs, 0.0)

@@ -28,7 +28,7 @@ from fastev_kernels.event_warp import iwe_contrast, param_count, warp_events
 from ..errors import InputError
 from ..io_utils import write_npz
 from ..scene.events import EventStream
-from .cmax import CMaxSettings, EventBatch, fit_windows, flow_from_params
+from .cmax import T_REF, CMaxSettings, EventBatch, fit_windows, flow_from_params
 from .windows import Windows
 
 __all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prior_cache_key",
@@ -148,14 +148,14 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter = _Progress(len(todo), enabled=progress)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
-        batch = _gather(events, windows, ranges, ids, dev)
+        batch, counts = _gather(events, windows, ranges, ids, dev)
         fit = fit_windows(batch, s)
         p = fit.params.detach().float()
-        iwe_fit, counts, g = _final_pass(batch, s, p)
+        iwe_fit, g = _final_pass(batch, s, p)
         params[ids] = p.cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
-        density[ids] = np.minimum(np.rint(counts), 65535).astype(np.uint16)
+        density[ids] = np.minimum(counts, 65535).astype(np.uint16)
         gain[ids] = g
         flow[ids] = flow_from_params(s.model, params[ids], s.patch_grid, height, width).astype(np.float16)
         meter.update(len(ids))
@@ -165,33 +165,51 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
 
 
 def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,
-            device: torch.device) -> EventBatch:
-    """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``."""
+            device: torch.device) -> tuple[EventBatch, np.ndarray]:
+    """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``, and their
+    per-pixel counts ([len(ids), H, Wd] int64)."""
     parts = [np.arange(ranges[w, 0], ranges[w, 1]) for w in ids]
     lengths = np.array([len(a) for a in parts], dtype=np.int64)
     idx = np.concatenate(parts)
     wid = np.repeat(np.arange(len(ids), dtype=np.int32), lengths)
     t0 = windows.t0[ids][wid]
     dur = (windows.t1[ids] - windows.t0[ids])[wid]
-    tau = ((events.t[idx] - t0) / dur).astype(np.float32)
+    tau = ((events.t[idx] - t0) / dur - T_REF).astype(np.float32)
     offsets = np.concatenate([[0], np.cumsum(lengths)])
 
     def put(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a)).to(device)
 
-    return EventBatch(xs=put(events.x[idx].astype(np.float32)), ys=put(events.y[idx].astype(np.float32)),
-                      tau=put(tau), window_ids=put(wid), offsets=put(offsets), height=events.height,
-                      width=events.width)
+    hw = events.height * events.width
+    pix = wid.astype(np.int64) * hw + events.y[idx].astype(np.int64) * events.width + events.x[idx]
+    counts = np.bincount(pix, minlength=len(ids) * hw).reshape(len(ids), events.height, events.width)
+    jx, jy = _subpixel_jitter(idx)
+    batch = EventBatch(xs=put(events.x[idx] + jx), ys=put(events.y[idx] + jy), tau=put(tau),
+                      window_ids=put(wid), n_windows=len(ids), height=events.height, width=events.width,
+                      offsets=put(offsets))
+    return batch, counts
 
 
-def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """IWE after the fit, per-pixel counts (the IWE at rest) and contrast gain, with every event."""
+def _subpixel_jitter(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed offset in [-0.5, 0.5) px per event (R2 low-discrepancy sequence of its index).
+
+    Events are known to a pixel only. Voting them at the exact pixel centres would favour the
+    warp at rest (an unwarped event hits one pixel, a warped one splits over four); spreading them
+    over their pixel removes that bias. The offset depends on the event only, not on the batching.
+    """
+    jx = np.mod(0.5 + idx * 0.7548776662466927, 1.0) - 0.5
+    jy = np.mod(0.5 + idx * 0.5698402909980532, 1.0) - 0.5
+    return jx.astype(np.float32), jy.astype(np.float32)
+
+
+def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """IWE after the fit ([B, H, Wd] float32) and contrast gain ([B], after / at rest), every event."""
     n_win = batch.n_windows
     iwe_fit = torch.zeros((n_win, batch.height, batch.width), device=params.device)
     iwe_rest = torch.zeros_like(iwe_fit)
     offsets = batch.offsets.cpu().numpy()
     start = 0
-    while start < n_win:
+    while start < n_win:  # launches of at most _FINAL_EVENTS events (or one window)
         stop = start + 1
         while stop < n_win and offsets[stop + 1] - offsets[start] <= _FINAL_EVENTS:
             stop += 1
@@ -199,17 +217,16 @@ def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tup
         xs, ys, tau = batch.xs[a:b], batch.ys[a:b], batch.tau[a:b]
         wid = (batch.window_ids[a:b] - start).contiguous()
         ones = torch.ones_like(xs)
+        p = params[start:stop].contiguous()
         with torch.no_grad():
-            iwe_fit[start:stop] = warp_events(xs, ys, tau, ones, wid, params[start:stop].contiguous(),
-                                              model=s.model, height=batch.height, width=batch.width,
-                                              patch_grid=s.patch_grid)
-            iwe_rest[start:stop] = warp_events(xs, ys, tau, ones, wid, torch.zeros_like(params[start:stop]),
-                                               model=s.model, height=batch.height, width=batch.width,
-                                               patch_grid=s.patch_grid)
+            iwe_fit[start:stop] = warp_events(xs, ys, tau, ones, wid, p, model=s.model, height=batch.height,
+                                              width=batch.width, patch_grid=s.patch_grid)
+            iwe_rest[start:stop] = warp_events(xs, ys, tau, ones, wid, torch.zeros_like(p), model=s.model,
+                                               height=batch.height, width=batch.width, patch_grid=s.patch_grid)
         start = stop
     with torch.no_grad():
         gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-20)
-    return iwe_fit.cpu().numpy(), iwe_rest.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
+    return iwe_fit.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
 
 
 class _Progress:

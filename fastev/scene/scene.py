@@ -24,7 +24,7 @@ import numpy as np
 import yaml
 
 from ..errors import InputError
-from ..io_utils import write_npz, write_text
+from ..io_utils import _umask, write_npz, write_text
 from .camera import PinholeCamera
 from .events import EventStream
 from .trajectory import Trajectory
@@ -141,6 +141,7 @@ class Scene:
             raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite to replace it)")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
         try:
             self._write_into(tmp)
             if path.exists():

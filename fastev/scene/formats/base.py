@@ -70,6 +70,7 @@ class Recording:
       the source's own clock (seconds), that the events' t = 0 stands for (non-zero when integer
       timestamps were shifted to start at the first event, or a format has an offset such as DSEC's
       t_offset); pose files given to convert are read in the source's clock and shifted by it.
+    aabb: the scene bounds if the format records them (metres), else None (SceneMeta's default).
     """
 
     events: EventStream
@@ -80,6 +81,7 @@ class Recording:
     contrast_threshold: float | None = None
     color: str = "mono"
     name: str = ""
+    aabb: tuple[float, ...] | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -178,6 +180,7 @@ def atomic_folder(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
         raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite to replace it)")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    tmp.chmod(0o755)  # mkdtemp makes it private; the result is an ordinary folder
     try:
         yield tmp
         if path.exists():

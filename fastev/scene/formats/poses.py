@@ -15,6 +15,7 @@ Intrinsics (pixels; pixel centres at integer coordinates, as OpenCV):
 """
 from __future__ import annotations
 
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -24,8 +25,8 @@ from ...errors import InputError
 from ..camera import PinholeCamera
 from ..trajectory import Trajectory, quaternion_to_rotation
 
-__all__ = ["read_pose_file", "read_pose_text", "poses_from_quaternions", "read_intrinsics_file",
-           "read_numeric_text", "load_npz_any"]
+__all__ = ["read_poses", "read_pose_text", "poses_from_quaternions", "read_intrinsics",
+           "camera_from_vector", "camera_from_matrix", "read_numeric_text", "load_npz_any"]
 
 
 def read_numeric_text(path: Path, columns: int | None = None, what: str = "numbers") -> np.ndarray:
@@ -33,10 +34,14 @@ def read_numeric_text(path: Path, columns: int | None = None, what: str = "numbe
     if not path.is_file():
         raise InputError(path, "file", f"an existing text file of {what}", "no such file")
     try:
-        rows = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
+            rows = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
     except ValueError as e:
         raise InputError(path, "text", f"{what}, whitespace-separated", str(e).splitlines()[-1]) from None
-    if columns is not None and rows.size and rows.shape[1] != columns:
+    if rows.size == 0:
+        return np.zeros((0, columns or 0))
+    if columns is not None and rows.shape[1] != columns:
         raise InputError(path, "columns", f"{columns} numbers a line ({what})", f"{rows.shape[1]}")
     return rows
 
@@ -84,7 +89,7 @@ def load_npz_any(path: Path) -> dict[str, np.ndarray]:
         raise InputError(path, "file", "a readable .npz archive (truncated or corrupt?)", str(e)) from None
 
 
-def read_pose_file(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:
+def read_poses(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:
     """A pose file (text or npz, see the module docstring) -> Trajectory in the scene's clock.
 
     The file's times are in the source recording's clock (seconds); ``time_origin_s`` is subtracted.
@@ -132,9 +137,9 @@ def camera_from_matrix(K: np.ndarray, dist, width: int, height: int, where: str 
         raise InputError(where, e.field, e.expected, e.got) from None
 
 
-def read_intrinsics_file(path: str | Path, width: int, height: int) -> PinholeCamera:
+def read_intrinsics(path: str | Path, width: int, height: int) -> PinholeCamera:
     """An intrinsics file (see the module docstring) -> PinholeCamera for a width x height sensor."""
-    from .eventnerf import parse_intrinsics
+    from .eventnerf import parse_intrinsics  # here, not at the top: eventnerf imports this module
 
     path = Path(path)
     if path.suffix.lower() == ".npz":

@@ -1,0 +1,334 @@
+"""Ray marching through an :class:`~fastev_kernels.occupancy.OccupancyGrid` into packed samples.
+
+Sample lattice. Each ray is clipped to the outermost cascade's box and to ``[near, far]``, giving
+``[t0, t_max]`` (metres along the unit direction). Samples sit on a fixed lattice: sample ``k``
+(integer, from 0) spans ``[T(k + j), T(k + j + 1)]`` where ``j`` in [0, 1) is the ray's jitter and
+
+- fixed steps (``cone_angle = 0``, the default): ``T(u) = t0 + u * step_size``;
+- exponential steps (``cone_angle = a > 0``, instant-ngp's cone tracing): the same until the step
+  ``a * t`` exceeds ``step_size``, i.e. up to ``t_sw = max(t0, step_size / a)``; beyond it
+  ``T(u) = t_sw * (1 + a) ** (u - u_sw)`` with ``u_sw = (t_sw - t0) / step_size``.
+
+A sample is kept when its midpoint lies before ``t_max`` and in an occupied cell, up to
+``max_samples_per_ray`` per ray, in order. The Taichi kernel skips empty cells DDA-style (from a
+sample in an empty cell it jumps to the last sample that ends before that cell's exit), so it
+produces exactly the samples of dense stepping (``_march_rays_reference``), with far fewer
+lookups.
+
+Packing: two launches over all rays (count, then write at the exclusive cumsum of the counts); no
+``[n_rays, max_samples]`` buffer. Marching has no gradient.
+"""
+
+import functools
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from fastev_kernels.backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+from fastev_kernels.occupancy import OccupancyGrid
+
+__all__ = ["PackedSamples", "march_rays"]
+
+# a direction component below this (in magnitude) counts as parallel to that axis
+_PARALLEL = 1e-9
+# inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
+_BIG = 1e9
+
+# Taichi launches per pass, read by the tests to prove the kernel ran
+_launch_counts = {"count": 0, "write": 0}
+
+
+@dataclass
+class PackedSamples:
+    """Samples of many rays, packed ray after ray.
+
+    Attributes:
+        ray_indices: [S] int64, the ray of each sample (sorted, ascending).
+        t_starts: [S] float32, interval start, metres along the unit ray direction.
+        t_ends: [S] float32, interval end, metres.
+        packed_info: [R, 2] int32, (index of the ray's first sample, number of samples) per ray.
+    """
+
+    ray_indices: Tensor
+    t_starts: Tensor
+    t_ends: Tensor
+    packed_info: Tensor
+
+    def positions(self, rays_o: Tensor,  # [R, 3] float32 world origins
+                  rays_d: Tensor,        # [R, 3] float32 unit directions
+                  ) -> Tensor:
+        """World positions [S, 3] of the sample midpoints, metres."""
+        mid = (self.t_starts + self.t_ends) * 0.5
+        return rays_o[self.ray_indices] + mid[:, None] * rays_d[self.ray_indices]
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel():
+    """The Taichi marching kernel. Compile-time flags: ``write`` selects the write pass (else the
+    count pass), ``exponential`` the cone-angle lattice."""
+    import taichi as ti
+
+    f32, i32 = ti.f32, ti.i32
+    arr = ti.types.ndarray
+
+    @ti.func
+    def lattice_t(u, t0, step, t_sw, u_sw, log_growth, exponential: ti.template()):
+        """T(u): start of the interval with continuous lattice index u."""
+        t = t0 + u * step
+        if ti.static(exponential):
+            if u > u_sw:
+                t = t_sw * ti.exp(log_growth * (u - u_sw))
+        return t
+
+    @ti.func
+    def lattice_u(t, t0, inv_step, t_sw, u_sw, log_growth, exponential: ti.template()):
+        """Inverse of lattice_t (up to rounding; only used to jump ahead)."""
+        u = (t - t0) * inv_step
+        if ti.static(exponential):
+            if t > t_sw:
+                u = u_sw + ti.log(t / t_sw) / log_growth
+        return u
+
+    @ti.kernel
+    def march(rays_o: arr(dtype=f32, ndim=2), rays_d: arr(dtype=f32, ndim=2), jitter: arr(dtype=f32, ndim=1),
+              aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1), res: i32, n_cascades: i32,
+              near: f32, far: f32, step: f32, switch_t: f32, log_growth: f32, max_samples: i32,
+              counts: arr(dtype=i32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
+              ray_indices: arr(dtype=ti.i64, ndim=1), t_starts: arr(dtype=f32, ndim=1),
+              t_ends: arr(dtype=f32, ndim=1), write: ti.template(), exponential: ti.template()):
+        for r in range(rays_o.shape[0]):
+            o = ti.Vector([rays_o[r, 0], rays_o[r, 1], rays_o[r, 2]])
+            d = ti.Vector([rays_d[r, 0], rays_d[r, 1], rays_d[r, 2]])
+            lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
+            hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
+            centre = (lo + hi) * 0.5
+            half = (hi - lo) * 0.5
+            inv_half = 1.0 / half
+            inv_step = 1.0 / step
+            cell_frac = 2.0 / ti.cast(res, f32)
+            outer = half * ti.cast(1 << (n_cascades - 1), f32)
+            parallel = ti.abs(d) <= _PARALLEL
+            inv = ti.select(parallel, _BIG, 1.0 / ti.select(parallel, 1.0, d))
+            ta = (centre - outer - o) * inv
+            tb = (centre + outer - o) * inv
+            t0 = ti.max(ti.min(ta, tb).max(), near)
+            t_max = ti.min(ti.max(ta, tb).min(), far)
+            j = jitter[r]
+            t_sw = t0
+            u_sw = 0.0
+            if ti.static(exponential):
+                t_sw = ti.max(t0, switch_t)
+                u_sw = (t_sw - t0) / step
+            base = 0
+            if ti.static(write):
+                base = packed_info[r, 0]
+            n = 0
+            k = 0
+            while t0 < t_max and n < max_samples:
+                u = ti.cast(k, f32) + j
+                ts = lattice_t(u, t0, step, t_sw, u_sw, log_growth, exponential)
+                te = lattice_t(u + 1.0, t0, step, t_sw, u_sw, log_growth, exponential)
+                mid = (ts + te) * 0.5
+                if mid >= t_max:
+                    break
+                g = (o + mid * d - centre) * inv_half
+                m = ti.abs(g).max()
+                c = 0
+                scale = 1.0
+                while c < n_cascades and m > scale:
+                    c += 1
+                    scale *= 2.0
+                if c >= n_cascades:
+                    k += 1
+                    continue
+                ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
+                cell = ((c * res + ijk[0]) * res + ijk[1]) * res + ijk[2]
+                if (ti.cast(bitfield[cell >> 3], i32) >> (cell & 7)) & 1:
+                    if ti.static(write):
+                        ray_indices[base + n] = r
+                        t_starts[base + n] = ts
+                        t_ends[base + n] = te
+                    n += 1
+                    k += 1
+                else:
+                    # DDA: leave the empty cell, jumping to the first sample whose midpoint may lie
+                    # past the cell's exit (with a margin of 1% of a step for rounding). Fixed
+                    # steps have their midpoint at u + 0.5; exponential ones (convex T) between
+                    # u + 0.5 and u + 1, so there the jump lands on the sample straddling the exit.
+                    cell_size = half * (scale * cell_frac)
+                    cell_lo = centre - half * scale + ti.cast(ijk, f32) * cell_size
+                    cell_hi = cell_lo + cell_size
+                    bound = ti.select(d > 0.0, cell_hi, cell_lo)
+                    t_exit = ti.select(parallel, t_max, (bound - o) * inv).min()
+                    t_exit = ti.min(t_exit, t_max)
+                    u_exit = lattice_u(t_exit, t0, inv_step, t_sw, u_sw, log_growth, exponential)
+                    k = k + 1
+            if ti.static(not write):
+                counts[r] = n
+
+    return march
+
+
+def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: float, far: float,
+                  step_size: float, max_samples_per_ray: int, jitter: Tensor | None, cone_angle: float) -> None:
+    check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3))
+    device = rays_o.device
+    check_tensor("rays_d", rays_d, dtype=torch.float32, shape=(rays_o.shape[0], 3), device=device)
+    if jitter is not None:
+        check_tensor("jitter", jitter, dtype=torch.float32, shape=(rays_o.shape[0],), device=device)
+    if not isinstance(grid, OccupancyGrid):
+        raise KernelInputError(f"grid: expected an OccupancyGrid, got {type(grid).__name__}")
+    check_tensor("grid.bitfield", grid.bitfield, dtype=torch.uint8, device=device)
+    check_tensor("grid.aabb", grid.aabb, dtype=torch.float32, shape=(6,), device=device)
+    if not step_size > 0.0:
+        raise KernelInputError(f"step_size: expected > 0 metres, got {step_size}")
+    if not 0.0 <= near <= far:
+        raise KernelInputError(f"near, far: expected 0 <= near <= far, got near={near}, far={far}")
+    if max_samples_per_ray < 1:
+        raise KernelInputError(f"max_samples_per_ray: expected >= 1, got {max_samples_per_ray}")
+    if cone_angle < 0.0:
+        raise KernelInputError(f"cone_angle: expected >= 0, got {cone_angle}")
+
+
+def _cone_constants(step_size: float, cone_angle: float) -> tuple[float, float]:
+    """(t where exponential steps start, log(1 + cone_angle)); unused when cone_angle == 0."""
+    if cone_angle == 0.0:
+        return 0.0, 0.0
+    return step_size / cone_angle, math.log1p(cone_angle)
+
+
+def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
+               rays_d: Tensor,  # [R, 3] float32 unit directions
+               grid: OccupancyGrid, *, near: float, far: float, step_size: float,
+               max_samples_per_ray: int = 1024,
+               jitter: Tensor | None = None,  # [R] float32 in [0, 1): start offset in steps; None = 0
+               cone_angle: float = 0.0,
+               ) -> PackedSamples:
+    """March rays through the occupied cells of ``grid``; see the module docstring for the lattice.
+
+    Args:
+        near, far: clip range in metres along each ray (``0 <= near <= far``).
+        step_size: lattice step in metres (the minimum step when ``cone_angle > 0``).
+        max_samples_per_ray: at most this many samples per ray (the first ones).
+        jitter: per-ray offset of the lattice in steps (random during training).
+        cone_angle: exponential stepping, step ``max(step_size, cone_angle * t)``; 0 = fixed steps.
+
+    Returns:
+        :class:`PackedSamples`; rays that miss the grid's outermost box have no samples.
+
+    Example::
+
+        grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+        o = torch.tensor([[0.0, 0.0, -3.0]])
+        d = torch.tensor([[0.0, 0.0, 1.0]])
+        s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1)
+        assert s.packed_info.tolist() == [[0, 20]]        # the box spans t in [2, 4]
+    """
+    _check_inputs(rays_o, rays_d, grid, near, far, step_size, max_samples_per_ray, jitter, cone_angle)
+    device = rays_o.device
+    n_rays = rays_o.shape[0]
+    if jitter is None:
+        jitter = torch.zeros(n_rays, dtype=torch.float32, device=device)
+    if force_reference():
+        return _march_rays_reference(rays_o, rays_d, grid, near=near, far=far, step_size=step_size,
+                                     max_samples_per_ray=max_samples_per_ray, jitter=jitter, cone_angle=cone_angle)
+    if n_rays == 0:
+        return _pack(torch.zeros(0, dtype=torch.int32, device=device), None, None, None)
+    ensure_taichi(device)
+    march = _kernel()
+    switch_t, log_growth = _cone_constants(step_size, cone_angle)
+    scalars = (grid.resolution, grid.n_cascades, near, far, step_size, switch_t, log_growth, max_samples_per_ray)
+    exponential = cone_angle > 0.0
+    counts = torch.empty(n_rays, dtype=torch.int32, device=device)
+    dummy_i32 = torch.zeros(1, 2, dtype=torch.int32, device=device)
+    dummy_i64 = torch.zeros(1, dtype=torch.int64, device=device)
+    dummy_f32 = torch.zeros(1, dtype=torch.float32, device=device)
+    march(rays_o.detach(), rays_d.detach(), jitter.detach(), grid.aabb, grid.bitfield, *scalars,
+          counts, dummy_i32, dummy_i64, dummy_f32, dummy_f32, False, exponential)
+    _launch_counts["count"] += 1
+    samples = _pack(counts, None, None, None)
+    if samples.ray_indices.numel():
+        march(rays_o.detach(), rays_d.detach(), jitter.detach(), grid.aabb, grid.bitfield, *scalars,
+              counts, samples.packed_info, samples.ray_indices, samples.t_starts, samples.t_ends, True, exponential)
+        _launch_counts["write"] += 1
+    return samples
+
+
+def _pack(counts: Tensor, ray_indices: Tensor | None, t_starts: Tensor | None,
+          t_ends: Tensor | None) -> PackedSamples:
+    """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given."""
+    ends = torch.cumsum(counts.to(torch.int64), 0)
+    total = int(ends[-1]) if counts.numel() else 0
+    if total >= 2 ** 31:
+        raise KernelInputError(f"march_rays: {total} samples exceed int32 indexing; march fewer rays")
+    device = counts.device
+    packed_info = torch.stack((ends - counts, counts.to(torch.int64)), dim=1).to(torch.int32)
+    if ray_indices is None:
+        ray_indices = torch.empty(total, dtype=torch.int64, device=device)
+        t_starts = torch.empty(total, dtype=torch.float32, device=device)
+        t_ends = torch.empty(total, dtype=torch.float32, device=device)
+    return PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous())
+
+
+def _lattice_t(u: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,
+               log_growth: Tensor) -> Tensor:
+    t = t0 + u * step
+    if cone > 0.0:
+        t = torch.where(u > u_sw, t_sw * torch.exp(log_growth * (u - u_sw)), t)
+    return t
+
+
+def _lattice_u(t: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,
+               log_growth: Tensor) -> Tensor:
+    u = (t - t0) / step
+    if cone > 0.0:
+        u = torch.where(t > t_sw, u_sw + torch.log(t / t_sw) / log_growth, u)
+    return u
+
+
+def _march_rays_reference(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, *, near: float, far: float,
+                          step_size: float, max_samples_per_ray: int = 1024, jitter: Tensor | None = None,
+                          cone_angle: float = 0.0) -> PackedSamples:
+    """Dense torch version of :func:`march_rays`: every lattice sample up to ``t_max``, then keep
+    those whose midpoint is occupied (``grid.query`` on the bool grid), capped per ray.
+
+    Memory is [R, steps of the longest ray]: for tests and benchmarks, not for training.
+    """
+    device = rays_o.device
+    n_rays = rays_o.shape[0]
+    if jitter is None:
+        jitter = torch.zeros(n_rays, dtype=torch.float32, device=device)
+    f32 = lambda v: torch.tensor(v, dtype=torch.float32, device=device)  # noqa: E731
+    step, cone = f32(step_size), float(cone_angle)
+    switch_t, log_growth = (f32(v) for v in _cone_constants(step_size, cone_angle))
+    lo, hi = grid.aabb[:3], grid.aabb[3:]
+    centre, half = (lo + hi) * 0.5, (hi - lo) * 0.5
+    outer = half * float(2 ** (grid.n_cascades - 1))
+    parallel = rays_d.abs() <= _PARALLEL
+    inv = torch.where(parallel, f32(_BIG), 1.0 / torch.where(parallel, f32(1.0), rays_d))
+    ta = (centre - outer - rays_o) * inv
+    tb = (centre + outer - rays_o) * inv
+    t0 = torch.clamp(torch.minimum(ta, tb).amax(dim=1), min=near)
+    t_max = torch.clamp(torch.maximum(ta, tb).amin(dim=1), max=far)
+    hit = t0 < t_max
+    t_sw, u_sw = t0, torch.zeros_like(t0)
+    if cone > 0.0:
+        t_sw = torch.maximum(t0, switch_t)
+        u_sw = (t_sw - t0) / step
+    args = (t0, step, cone, t_sw, u_sw, log_growth)
+    u_last = torch.where(hit, _lattice_u(t_max, *args), torch.zeros_like(t0))
+    n_steps = int(torch.ceil(u_last.max()).item()) + 2 if n_rays else 0
+    u = torch.arange(n_steps, dtype=torch.float32, device=device)[None] + jitter[:, None]
+    cols = [a[:, None] if isinstance(a, Tensor) and a.dim() == 1 else a for a in args]
+    ts = _lattice_t(u, *cols)
+    te = _lattice_t(u + 1.0, *cols)
+    mid = (ts + te) * 0.5
+    keep = hit[:, None] & (mid < t_max[:, None])
+    points = rays_o[:, None] + mid[..., None] * rays_d[:, None]
+    keep &= grid.query(points.reshape(-1, 3)).reshape(keep.shape)
+    keep &= torch.cumsum(keep.to(torch.int64), dim=1) <= max_samples_per_ray
+    rows, _ = torch.nonzero(keep, as_tuple=True)
+    counts = keep.sum(dim=1).to(torch.int32)
+    return _pack(counts, rows, ts[keep].contiguous(), te[keep].contiguous())

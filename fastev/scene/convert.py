@@ -1,0 +1,129 @@
+"""Turn a recording in any supported format into a fastev scene (or another writable format).
+
+``read_scene`` reads and assembles a Scene in memory; ``convert`` also writes it (atomically).
+Poses and intrinsics come from the recording when its format has them, or from files given here
+(they take precedence); a recording without poses becomes a valid events-only scene, which
+training refuses later (``Scene.require_poses``).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .formats import WRITABLE, ReadOptions, detect_format, read_recording, write_scene
+from .formats.base import nominal_camera
+from .formats.poses import read_intrinsics, read_poses
+from .events import EventStream
+from .scene import Scene, SceneMeta
+from .trajectory import Trajectory
+
+__all__ = ["read_scene", "convert"]
+
+
+def _say(progress: bool, msg: str) -> None:
+    if progress:
+        print(f"fastev: {msg}", file=sys.stderr, flush=True)
+
+
+def _trim(events: EventStream, traj: Trajectory) -> tuple[EventStream, int]:
+    """The events with traj.t_start <= t <= traj.t_end, and how many were dropped."""
+    i0 = int(np.searchsorted(events.t, traj.t_start, side="left"))
+    i1 = int(np.searchsorted(events.t, traj.t_end, side="right"))
+    kept = events.slice_index(i0, max(i0, i1))
+    return kept, len(events) - len(kept)
+
+
+def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path | None = None,
+               intrinsics: str | Path | None = None, width: int | None = None, height: int | None = None,
+               contrast_threshold: float | None = None, aabb: tuple[float, ...] | None = None,
+               color: str | None = None, name: str | None = None, time_unit: str = "auto",
+               h5_dataset: str | None = None, sort: bool = False, trim_to_poses: bool = False,
+               progress: bool = True) -> Scene:
+    """Read ``src`` and assemble a validated Scene (nothing is written).
+
+    format: a name of ``formats.READABLE`` (None: detected). poses: a pose file (text ``t px py pz
+    qx qy qz qw`` or npz, see ``formats.poses``) in the recording's own clock, seconds; it replaces
+    the recording's poses. intrinsics: an intrinsics file (see ``formats.poses``); without one and
+    without intrinsics in the recording, a nominal camera stands in (``extra.intrinsics: nominal``).
+    width, height: sensor size in pixels for formats that do not record it. contrast_threshold,
+    aabb (xmin ymin zmin xmax ymax zmax, metres), color ("mono" | "bayer_rggb"), name: override
+    the recording's. time_unit: "auto" or s/ms/us/ns for formats whose unit is not fixed.
+    h5_dataset: PAEv3d's dataset name. sort: sort events by time instead of refusing unsorted input.
+    trim_to_poses: drop events outside the trajectory's span instead of refusing them.
+    """
+    src = Path(src)
+    fmt = format or detect_format(src)
+    t0 = time.perf_counter()
+    _say(progress, f"reading {src} ({fmt})")
+    opts = ReadOptions(width=width, height=height, time_unit=time_unit, dataset=h5_dataset, sort=sort)
+    rec = read_recording(src, fmt, opts)
+    events = rec.events
+    extra = dict(rec.extra)
+    extra["time_origin_s"] = rec.time_origin_s
+    _say(progress, f"read {len(events):,} events ({events.width} x {events.height}, {events.duration:.3f} s) "
+                   f"in {time.perf_counter() - t0:.2f} s")
+
+    if intrinsics is not None:
+        camera = read_intrinsics(intrinsics, events.width, events.height)
+        extra["intrinsics"] = f"file {intrinsics}"
+    elif rec.camera is not None:
+        camera = rec.camera
+        extra.setdefault("intrinsics", "recording")
+    else:
+        camera = nominal_camera(events.width, events.height)
+        extra["intrinsics"] = "nominal"
+
+    trajectory = rec.trajectory
+    if poses is not None:
+        trajectory = read_poses(poses, rec.time_origin_s)
+        extra["poses"] = f"file {poses}"
+    if trajectory is not None and len(events):
+        if trim_to_poses:
+            events, dropped = _trim(events, trajectory)
+            extra["trimmed_events"] = dropped
+            _say(progress and dropped > 0, f"dropped {dropped:,} events outside the poses' span")
+        if not trajectory.covers(events.t_start, events.t_end):
+            raise InputError(trajectory.source, "timestamps",
+                             f"poses covering the events' span [{events.t_start:.6f}, {events.t_end:.6f}] s "
+                             f"(scene clock; source clock minus {rec.time_origin_s:.6f} s), or --trim-to-poses "
+                             "to drop the events outside them",
+                             f"[{trajectory.t_start:.6f}, {trajectory.t_end:.6f}] s")
+
+    meta_kwargs = {}
+    if aabb is not None or rec.aabb is not None:
+        meta_kwargs["aabb"] = tuple(aabb if aabb is not None else rec.aabb)
+    c = contrast_threshold if contrast_threshold is not None else rec.contrast_threshold
+    meta = SceneMeta(name=name or rec.name or src.stem, contrast_threshold=c, color=color or rec.color,
+                     source=f"{fmt}:{src}", extra=extra, **meta_kwargs)
+    return Scene(events=events, camera=camera, trajectory=trajectory, meta=meta, gt=rec.gt)
+
+
+def convert(src: str | Path, dst: str | Path, *, to: str = "fastev", overwrite: bool = False,
+            n_poses: int | None = None, progress: bool = True, **options) -> Scene:
+    """Read ``src`` (see ``read_scene`` for ``options``) and write it to ``dst`` in format ``to``.
+
+    ``to``: "fastev" (a scene folder) or another writable format (``formats.WRITABLE``: e.g.
+    "eventnerf" writes EventNeRF's layout; ``n_poses`` sets its number of training poses).
+    Nothing is half-written: a failure leaves ``dst`` as it was. Returns the Scene.
+    """
+    dst = Path(dst)
+    if to not in WRITABLE:
+        raise InputError("options", "to", f"a writable format ({', '.join(WRITABLE)})", repr(to))
+    if dst.exists() and not overwrite:
+        raise FileExistsError(f"{dst} exists (pass overwrite=True / --overwrite to replace it)")
+    writer_opts = {}
+    if n_poses is not None:
+        if to != "eventnerf":
+            raise InputError("options", "n_poses", "--to eventnerf (only EventNeRF's layout takes a pose count)",
+                             f"--to {to}")
+        writer_opts["n_poses"] = n_poses
+    scene = read_scene(src, progress=progress, **options)
+    t0 = time.perf_counter()
+    report = write_scene(scene, dst, to, overwrite=overwrite, **writer_opts)
+    facts = ", ".join(f"{k} {v}" for k, v in report.items() if k != "path")
+    _say(progress, f"wrote {dst} ({to}: {facts}) in {time.perf_counter() - t0:.2f} s")
+    return scene

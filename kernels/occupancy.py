@@ -1,0 +1,222 @@
+"""Cascaded occupancy grid (instant-ngp style) that lets ray marching skip empty space.
+
+Geometry. The grid covers an axis-aligned box ``aabb = (xmin, ymin, zmin, xmax, ymax, zmax)`` in
+world units (metres). Cascade ``c`` covers that box scaled by ``2**c`` about its centre (``c = 0``
+is the given box) with ``R**3`` cells. A point belongs to the finest cascade whose box contains it
+(``max_k |p_k - centre_k| / half_k <= 2**c``); inside it, the cell is
+``floor(((p - centre) / half / 2**c + 1) / 2 * R)`` per axis, clamped to ``[0, R - 1]``.
+
+Cell order (``density``, ``occupied`` and ``bitfield``): linear, ``i = ((c*R + x)*R + y)*R + z``
+(z fastest). Bit ``i % 8`` (least significant first) of byte ``i // 8`` of ``bitfield`` is cell
+``i``'s occupancy.
+
+State. ``density`` holds an exponential moving maximum of each cell's opacity
+``1 - exp(-sigma * step_size)``; ``-1`` marks a cell that no training camera sees (never occupied).
+A new grid is fully occupied, so that marching works before the first :meth:`OccupancyGrid.update`.
+
+Example::
+
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=32)
+    sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # sigma in 1/m
+    grid.update(0, sphere, step_size=3 ** 0.5 / 1024)
+    assert 0.0 < grid.occupancy_fraction() < 0.1
+"""
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from .backend import KernelInputError, check_tensor
+
+__all__ = ["OccupancyGrid"]
+
+# density queries per call of density_fn during update()
+_QUERY_CHUNK = 1 << 18
+# camera x cell pairs projected at once in mark_invisible_cells()
+_PROJECT_CHUNK = 1 << 22
+
+
+class OccupancyGrid(torch.nn.Module):
+    """Cascaded occupancy grid over an axis-aligned box (world units, metres), instant-ngp style.
+
+    Cascade c covers the box scaled by 2**c about its centre (c = 0 is the given box).
+
+    Args:
+        aabb: (xmin, ymin, zmin, xmax, ymax, zmax) in metres.
+        resolution: cells per axis per cascade: even (so the bitfield has whole bytes), and a
+            multiple of 4 when ``n_cascades > 1`` (so that no cell straddles a finer cascade's box).
+        n_cascades: number of cascades, >= 1.
+        ema_decay: decay of the moving maximum of each cell's opacity per update.
+        threshold: upper bound of the occupancy threshold (opacity units); the threshold used is
+            ``min(mean density of visible cells, threshold)``.
+        warmup_steps: updates at steps below this evaluate every cell.
+        update_every: :meth:`update` acts on steps that are multiples of this.
+
+    Buffers (in ``state_dict``, moved by ``.to(device)``): ``aabb`` [6] float32, ``density``
+    [C, R, R, R] float32, ``occupied`` [C, R, R, R] bool, ``bitfield`` [C*R**3 // 8] uint8.
+    """
+
+    def __init__(self, aabb: Sequence[float], resolution: int = 128, n_cascades: int = 1,
+                 ema_decay: float = 0.95, threshold: float = 0.01, warmup_steps: int = 256,
+                 update_every: int = 16):
+        super().__init__()
+        box = [float(v) for v in aabb]
+        if len(box) != 6 or not all(hi > lo for lo, hi in zip(box[:3], box[3:])):
+            raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax) with max > min, got {aabb}")
+        if resolution < 2 or resolution % 2:
+            raise ValueError(f"resolution must be an even integer >= 2, got {resolution}")
+        if n_cascades < 1:
+            raise ValueError(f"n_cascades must be >= 1, got {n_cascades}")
+        if n_cascades > 1 and resolution % 4:
+            raise ValueError(f"resolution must be a multiple of 4 with several cascades, got {resolution}")
+        if not 0.0 <= ema_decay <= 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1], got {ema_decay}")
+        if update_every < 1:
+            raise ValueError(f"update_every must be >= 1, got {update_every}")
+        self.resolution = int(resolution)
+        self.n_cascades = int(n_cascades)
+        self.ema_decay = float(ema_decay)
+        self.threshold = float(threshold)
+        self.warmup_steps = int(warmup_steps)
+        self.update_every = int(update_every)
+        shape = (self.n_cascades,) + (self.resolution,) * 3
+        n_cells = self.n_cascades * self.resolution ** 3
+        self.register_buffer("aabb", torch.tensor(box, dtype=torch.float32))
+        self.register_buffer("density", torch.zeros(shape, dtype=torch.float32))
+        self.register_buffer("occupied", torch.ones(shape, dtype=torch.bool))
+        self.register_buffer("bitfield", torch.full((n_cells // 8,), 255, dtype=torch.uint8))
+
+    @property
+    def n_cells(self) -> int:
+        """Cells over all cascades, C * R**3."""
+        return self.n_cascades * self.resolution ** 3
+
+    def _centre_half(self) -> tuple[Tensor, Tensor]:
+        lo, hi = self.aabb[:3], self.aabb[3:]
+        return (lo + hi) * 0.5, (hi - lo) * 0.5
+
+    def cell_points(self, cells: Tensor,  # [N] int64 linear cell indices
+                    offsets: Tensor,      # [N, 3] float32 in [0, 1]: position inside the cell
+                    ) -> Tensor:
+        """World positions [N, 3] (metres) at ``offsets`` inside ``cells`` (0.5 = cell centre)."""
+        r = self.resolution
+        cascade = cells // r ** 3
+        rem = cells % r ** 3
+        ijk = torch.stack((rem // (r * r), (rem // r) % r, rem % r), dim=-1).to(torch.float32)
+        centre, half = self._centre_half()
+        scale = torch.pow(2.0, cascade.to(torch.float32))[:, None]
+        return centre + ((ijk + offsets) / r * 2.0 - 1.0) * half * scale
+
+    def query(self, positions: Tensor,  # [N, 3] float32 world positions, metres
+              ) -> Tensor:
+        """Occupancy [N] bool of the cell holding each point (finest cascade containing it).
+
+        Points outside the outermost cascade are unoccupied. This is the lookup that ray
+        marching performs on the bitfield, written in torch.
+        """
+        centre, half = self._centre_half()
+        g = (positions - centre) * (1.0 / half)
+        m = g.abs().amax(dim=-1)
+        cascade = torch.zeros(positions.shape[0], dtype=torch.int64, device=positions.device)
+        for c in range(self.n_cascades):
+            cascade += (m > 2.0 ** c).to(torch.int64)
+        inside = cascade < self.n_cascades
+        cascade = cascade.clamp(max=self.n_cascades - 1)
+        inv_scale = torch.pow(0.5, cascade.to(torch.float32))[:, None]
+        r = self.resolution
+        ijk = torch.floor((g * inv_scale + 1.0) * 0.5 * r).to(torch.int64).clamp(0, r - 1)
+        cells = ((cascade * r + ijk[:, 0]) * r + ijk[:, 1]) * r + ijk[:, 2]
+        return self.occupied.reshape(-1)[cells] & inside
+
+    @torch.no_grad()
+    def update(self, step: int,
+               density_fn: Callable[[Tensor], Tensor],  # [M, 3] world positions -> [M] sigma (1/m)
+               step_size: float) -> bool:
+        """Refresh the grid from the field's density; acts every ``update_every`` steps.
+
+        Evaluates ``density_fn`` (in chunks of 2**18 points, without gradients) at one uniformly
+        jittered point in each chosen cell: every cell while ``step < warmup_steps``; afterwards
+        every occupied cell plus as many uniformly drawn cells (at least 1/64 of all cells, so that
+        an emptied grid can recover). The opacity ``1 - exp(-sigma * step_size)`` (``step_size`` in
+        metres) enters a moving maximum, as instant-ngp: every visible cell decays by
+        ``ema_decay`` and a sampled cell keeps ``max(old * decay, opacity)``. A cell is occupied
+        when its value exceeds ``min(mean over visible cells, threshold)``. Invisible cells
+        (density -1) are never queried and stay empty. Returns True when it updated.
+        """
+        if step % self.update_every:
+            return False
+        flat = self.density.view(-1)
+        device = flat.device
+        if step < self.warmup_steps:
+            cells = torch.arange(self.n_cells, device=device)
+        else:
+            occupied = torch.nonzero(self.occupied.view(-1)).squeeze(1)
+            n_random = max(occupied.numel(), self.n_cells // 64)
+            cells = torch.cat((occupied, torch.randint(self.n_cells, (n_random,), device=device)))
+        cells = cells[flat[cells] >= 0]
+        opacity = torch.empty(cells.numel(), dtype=torch.float32, device=device)
+        for a in range(0, cells.numel(), _QUERY_CHUNK):
+            chunk = cells[a:a + _QUERY_CHUNK]
+            points = self.cell_points(chunk, torch.rand(chunk.numel(), 3, device=device))
+            sigma = density_fn(points).reshape(-1)
+            if sigma.numel() != chunk.numel():
+                raise ValueError(f"density_fn returned {sigma.numel()} values for {chunk.numel()} points")
+            opacity[a:a + _QUERY_CHUNK] = 1.0 - torch.exp(-sigma.to(torch.float32).clamp(min=0.0) * step_size)
+        fresh = torch.zeros_like(flat).scatter_reduce_(0, cells, opacity, reduce="amax")
+        visible = flat >= 0
+        flat.copy_(torch.where(visible, torch.maximum(flat * self.ema_decay, fresh), flat))
+        self._rebuild()
+        return True
+
+    @torch.no_grad()
+    def mark_invisible_cells(self, K: Tensor,    # [3, 3] float32 pinhole intrinsics, pixels
+                             c2w: Tensor,        # [M, 4, 4] camera-to-world, OpenCV axes (x right, y down, z forward)
+                             width: int, height: int, near: float = 0.0) -> None:
+        """Mark cells whose centre no camera sees as invisible (density -1, never occupied).
+
+        Other cells keep their density and occupancy (a new grid stays occupied where seen).
+
+        A camera sees a point when it lies more than ``near`` metres in front of it (camera z)
+        and projects inside its ``width`` x ``height`` pixel image (``0 <= u < width``,
+        ``0 <= v < height``).
+        """
+        device = self.density.device
+        check_tensor("K", K, dtype=torch.float32, shape=(3, 3), device=device)
+        check_tensor("c2w", c2w, dtype=torch.float32, shape=(None, 4, 4), device=device)
+        if c2w.shape[0] == 0:
+            raise KernelInputError("c2w: expected at least one camera")
+        rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
+        flat = self.density.view(-1)
+        chunk = max(1, _PROJECT_CHUNK // c2w.shape[0])
+        for a in range(0, self.n_cells, chunk):
+            cells = torch.arange(a, min(a + chunk, self.n_cells), device=device)
+            centres = self.cell_points(cells, torch.full((cells.numel(), 3), 0.5, device=device))
+            cam = (centres[None] - origin[:, None]) @ rot        # [M, N, 3], camera frame
+            pix = cam @ K.T
+            z = cam[..., 2]
+            seen = z > near
+            u = pix[..., 0] / torch.where(seen, z, torch.ones_like(z))
+            v = pix[..., 1] / torch.where(seen, z, torch.ones_like(z))
+            seen &= (u >= 0) & (u < width) & (v >= 0) & (v < height)
+            flat[cells[~seen.any(dim=0)]] = -1.0
+        self.occupied &= self.density >= 0
+        self._pack()
+
+    def occupancy_fraction(self) -> float:
+        """Fraction of all cells (every cascade) that are occupied."""
+        return float(self.occupied.float().mean())
+
+    def _rebuild(self) -> None:
+        """Threshold ``density`` into ``occupied`` and pack ``bitfield``."""
+        visible = self.density >= 0
+        mean = self.density[visible].mean() if bool(visible.any()) else self.density.new_tensor(0.0)
+        self.occupied.copy_((self.density > torch.clamp(mean, max=self.threshold)) & visible)
+        self._pack()
+
+    def _pack(self) -> None:
+        """Pack ``occupied`` into ``bitfield``."""
+        bits = self.occupied.view(-1, 8).to(torch.uint8)
+        shifts = torch.arange(8, device=bits.device, dtype=torch.uint8)
+        self.bitfield.copy_((bits << shifts).sum(dim=1).to(torch.uint8))

@@ -1,0 +1,158 @@
+"""composite: Taichi forward/backward against the torch reference, gradcheck, edge cases."""
+import math
+
+import pytest
+import torch
+
+from fastev_kernels import KernelInputError
+from fastev_kernels import compositing
+from fastev_kernels.compositing import _composite_reference, composite
+
+
+def random_rays(seed, n_rays=64, max_count=40, channels=3, sigma_scale=30.0, dtype=torch.float32):
+    """Packed samples with varied counts (including empty rays) and a few dense rays."""
+    gen = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, max_count + 1, (n_rays,), generator=gen)
+    counts[:3] = torch.tensor([0, 1, max_count])
+    n = int(counts.sum())
+    starts = torch.cumsum(counts, 0) - counts
+    info = torch.stack((starts, counts), 1).to(torch.int32)
+    dt = 0.01 + 0.05 * torch.rand(n, generator=gen)
+    first = torch.repeat_interleave(starts, counts)
+    t_ends = torch.cumsum(dt, 0)
+    t_starts = t_ends - dt
+    base = t_starts[first] - 0.5
+    sigmas = sigma_scale * torch.rand(n, generator=gen) ** 2
+    sigmas[torch.rand(n, generator=gen) < 0.1] = 0.0
+    values = torch.rand(n, channels, generator=gen)
+    return [x.to(dtype) for x in (sigmas, values, t_starts - base, t_ends - base)] + [info]
+
+
+def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(True, True, True, True)):
+    sigmas = sigmas.clone().requires_grad_(True)
+    values = values.clone().requires_grad_(True)
+    out = fn(sigmas, values, t_starts, t_ends, info)
+    gen = torch.Generator().manual_seed(seed)
+    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype) * o).sum() for o, u in zip(out, use) if u)
+    grads = torch.autograd.grad(loss, (sigmas, values), allow_unused=True)
+    g_sigma, g_values = (torch.zeros_like(x) if g is None else g for g, x in zip(grads, (sigmas, values)))
+    return out, g_sigma, g_values
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+def test_forward_backward_match_reference(channels):
+    inputs = random_rays(channels, channels=channels)
+    got = outputs_and_grads(composite, *inputs, seed=0)
+    want = outputs_and_grads(_composite_reference, *inputs, seed=0)
+    for g, w in zip(got[0], want[0]):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got[2], want[2], rtol=1e-5, atol=1e-5)
+    # early termination happened on some rays
+    assert (1.0 - got[0][2]).min() < 1e-4
+
+
+@pytest.mark.parametrize("use", [(True, False, False, False), (False, True, False, False),
+                                 (False, False, True, False), (False, False, False, True)])
+def test_gradients_from_each_output_alone(use):
+    inputs = random_rays(11, n_rays=32)
+    got = outputs_and_grads(composite, *inputs, seed=1, use=use)
+    want = outputs_and_grads(_composite_reference, *inputs, seed=1, use=use)
+    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(got[2], want[2], rtol=1e-5, atol=1e-5)
+
+
+def test_reference_gradcheck_float64():
+    sigmas, values, t_starts, t_ends, info = random_rays(5, n_rays=6, max_count=6, channels=2, sigma_scale=20.0,
+                                                         dtype=torch.float64)
+    sigmas = sigmas.clamp(min=0.1).requires_grad_(True)
+    values = values.requires_grad_(True)
+    fn = lambda s, v: _composite_reference(s, v, t_starts, t_ends, info, 0.0)  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (sigmas, values))
+
+
+def test_kernel_gradient_against_finite_differences():
+    sigmas, values, t_starts, t_ends, info = random_rays(6, n_rays=4, max_count=8, channels=1, sigma_scale=10.0)
+    sigmas = sigmas.clamp(min=0.5)
+    w = torch.randn(4, 1)
+
+    def loss(s):
+        color, depth, opacity, _ = composite(s, values, t_starts, t_ends, info)
+        return (color * w).sum() + depth.sum() + opacity.sum()
+
+    s = sigmas.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(loss(s), s)
+    eps = 1e-2
+    for i in range(sigmas.numel()):
+        e = torch.zeros_like(sigmas)
+        e[i] = eps
+        fd = (loss(sigmas + e) - loss(sigmas - e)) / (2 * eps)
+        assert grad[i].item() == pytest.approx(fd.item(), rel=2e-2, abs=1e-4)
+
+
+def test_edge_cases():
+    # ray 0: empty; ray 1: one sample; ray 2: opaque first sample terminates the ray; ray 3: sigma 0
+    sigmas = torch.tensor([2.0, 1e4, 5.0, 7.0, 0.0, 0.0])
+    values = torch.tensor([[0.5], [1.0], [0.3], [0.2], [0.9], [0.9]])
+    t_starts = torch.tensor([1.0, 2.0, 2.1, 2.2, 0.0, 0.5])
+    t_ends = t_starts + torch.tensor([0.5, 0.1, 0.1, 0.1, 0.5, 0.5])
+    info = torch.tensor([[0, 0], [0, 1], [1, 3], [4, 2]], dtype=torch.int32)
+    s = sigmas.clone().requires_grad_(True)
+    v = values.clone().requires_grad_(True)
+    color, depth, opacity, weights = composite(s, v, t_starts, t_ends, info)
+    a = 1.0 - math.exp(-1.0)
+    torch.testing.assert_close(weights, torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(color[:, 0], torch.tensor([0.0, 0.5 * a, 1.0, 0.0]))
+    torch.testing.assert_close(depth, torch.tensor([0.0, 1.25 * a, 2.05, 0.0]))
+    torch.testing.assert_close(opacity, torch.tensor([0.0, a, 1.0, 0.0]))
+    (color.sum() + depth.sum() + opacity.sum()).backward()
+    assert (s.grad[2:4] == 0).all() and (v.grad[2:4] == 0).all()    # after termination
+    torch.testing.assert_close(v.grad[:, 0], torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0]))
+    # d/dsigma of (0.5 + 1.25 + 1) * (1 - exp(-0.5 sigma)) at sigma = 2
+    assert s.grad[0].item() == pytest.approx(2.75 * 0.5 * math.exp(-1.0), rel=1e-5)
+    # sigma 0: weight 0, but the gradient is dt * (T_next * dL/dw_i - sum_{k>i} w_k dL/dw_k)
+    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)]))
+    ref = _composite_reference(sigmas, values, t_starts, t_ends, info)
+    for g, w in zip((color, depth, opacity, weights), ref):
+        torch.testing.assert_close(g, w)
+
+
+def test_no_samples_and_gaps_in_packing():
+    empty = torch.zeros(0)
+    out = composite(empty, torch.zeros(0, 3), empty, empty, torch.zeros(5, 2, dtype=torch.int32))
+    assert out[0].shape == (5, 3) and (out[0] == 0).all() and out[3].shape == (0,)
+    sigmas, values, t_starts, t_ends, info = random_rays(8, n_rays=16)
+    sparse = info[::2].contiguous()                       # every other ray: samples in between unused
+    got = outputs_and_grads(composite, sigmas, values, t_starts, t_ends, sparse, seed=2)
+    want = outputs_and_grads(_composite_reference, sigmas, values, t_starts, t_ends, sparse, seed=2)
+    for g, w in zip(got[0] + got[1:], want[0] + want[1:]):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+
+
+def test_kernel_really_runs_and_reference_switch(monkeypatch):
+    inputs = random_rays(9, n_rays=8)
+    before = dict(compositing._launch_counts)
+    got = outputs_and_grads(composite, *inputs, seed=3)
+    assert compositing._launch_counts == {"forward": before["forward"] + 1, "backward": before["backward"] + 1}
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
+    ref = outputs_and_grads(composite, *inputs, seed=3)
+    assert compositing._launch_counts == {"forward": before["forward"] + 1, "backward": before["backward"] + 1}
+    torch.testing.assert_close(got[1], ref[1], rtol=1e-4, atol=1e-4)
+
+
+def test_bad_inputs():
+    sigmas, values, t_starts, t_ends, info = random_rays(10, n_rays=4)
+    with pytest.raises(KernelInputError, match="sigmas"):
+        composite(sigmas.double(), values, t_starts, t_ends, info)
+    with pytest.raises(KernelInputError, match="values"):
+        composite(sigmas, values[:-1], t_starts, t_ends, info)
+    with pytest.raises(KernelInputError, match="values"):
+        composite(sigmas, values.t().contiguous().t(), t_starts, t_ends, info)
+    with pytest.raises(KernelInputError, match="t_ends"):
+        composite(sigmas, values, t_starts, t_ends.to("meta"), info)
+    with pytest.raises(KernelInputError, match="packed_info"):
+        composite(sigmas, values, t_starts, t_ends, info.long())
+    bad = info.clone()
+    bad[-1, 1] += 1
+    with pytest.raises(KernelInputError, match="packed_info"):
+        composite(sigmas, values, t_starts, t_ends, bad)

@@ -1,0 +1,205 @@
+"""Tests of fastev_kernels.hash_encoding: Taichi kernel vs torch reference, index rules, edges."""
+import doctest
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fastev_kernels import hash_encoding
+from fastev_kernels.backend import KernelInputError
+from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
+
+# 2**10 rows: levels with res <= 9 are dense ((res+1)**3 <= 1024), the others hashed
+RESOLUTIONS = [2, 7, 9, 10, 31, 64]
+TABLE_ROWS = 2 ** 10
+
+
+def _inputs(n_points=2000, n_features=2, seed=0, outside=True):
+    gen = torch.Generator().manual_seed(seed)
+    table = torch.empty(len(RESOLUTIONS), TABLE_ROWS, n_features).uniform_(-1.0, 1.0, generator=gen)
+    positions = torch.rand(n_points, 3, generator=gen)
+    if outside:
+        positions = positions * 1.4 - 0.2
+    return positions, table, torch.tensor(RESOLUTIONS, dtype=torch.int32)
+
+
+def _border_positions():
+    """Points at 0, at 1, on cell borders of several levels, and outside the unit cube."""
+    return torch.tensor([
+        [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.5], [1.0, 0.0, 0.25],
+        [1 / 2, 1 / 7, 3 / 9], [5 / 31, 16 / 64, 1 / 10], [0.5, 0.5, 0.5], [0.25, 0.75, 0.125],
+        [-0.3, 0.5, 1.7], [2.0, -1.0, 0.5], [1.0 + 1e-6, -1e-6, 0.5],
+    ])
+
+
+def _table_and_position_grads(fn, positions, table, resolutions, grad_out):
+    positions = positions.clone().requires_grad_(True)
+    table = table.clone().requires_grad_(True)
+    out = fn(positions, table, resolutions)
+    grad_table, grad_positions = torch.autograd.grad(out, [table, positions], grad_out)
+    return out, grad_table, grad_positions
+
+
+def _close(actual, expected):
+    """fp32 comparison scaled by the magnitude (position grads sum many terms of size ~res)."""
+    torch.testing.assert_close(actual, expected, rtol=1e-4, atol=1e-5 * max(1.0, expected.abs().max().item()))
+
+
+@pytest.mark.parametrize("n_features", [1, 2, 4])
+def test_forward_and_backward_match_reference(n_features):
+    positions, table, resolutions = _inputs(n_features=n_features)
+    positions = torch.cat([_border_positions(), positions])
+    grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * n_features)
+    out, g_table, g_pos = _table_and_position_grads(hash_encode, positions, table, resolutions, grad_out)
+    ref, r_table, r_pos = _table_and_position_grads(_hash_encode_reference, positions, table, resolutions, grad_out)
+    assert out.shape == (positions.shape[0], len(RESOLUTIONS) * n_features)
+    torch.testing.assert_close(out, ref)
+    _close(g_table, r_table)
+    _close(g_pos, r_pos)
+
+
+def test_table_only_backward_without_position_grad():
+    positions, table, resolutions = _inputs()
+    table = table.requires_grad_(True)
+    grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * 2)
+    (g_table,) = torch.autograd.grad(hash_encode(positions, table, resolutions), [table], grad_out)
+    (r_table,) = torch.autograd.grad(_hash_encode_reference(positions, table, resolutions), [table], grad_out)
+    _close(g_table, r_table)
+
+
+def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
+    positions, table, resolutions = _inputs(n_points=64)
+    table.requires_grad_(True)
+    before = dict(hash_encoding._launch_counts)
+    hash_encode(positions, table, resolutions).sum().backward()
+    assert hash_encoding._launch_counts["forward"] == before["forward"] + 1
+    assert hash_encoding._launch_counts["backward"] == before["backward"] + 1
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
+    forced = hash_encode(positions, table, resolutions)
+    assert hash_encoding._launch_counts["forward"] == before["forward"] + 1
+    torch.testing.assert_close(forced, _hash_encode_reference(positions, table, resolutions))
+
+
+def test_vertex_rows_follow_dense_and_hash_rules():
+    """Each row holds its own index: at a grid vertex the output is that vertex's row number."""
+    rows = 2 ** 19
+    resolutions = [16, 79, 80, 128, 2048]  # 80**3 <= 2**19 < 81**3: res 79 is dense, 80 hashed
+    table = torch.arange(rows, dtype=torch.float32).repeat(len(resolutions), 1)[..., None].contiguous()
+    res_t = torch.tensor(resolutions, dtype=torch.int32)
+    gen = np.random.default_rng(1)
+    for level, res in enumerate(resolutions):
+        vertices = gen.integers(0, res + 1, size=(2000, 3))
+        vertices[:3] = [[0, 0, 0], [res, res, res], [res, 0, res]]
+        positions = torch.from_numpy(vertices / res).float()
+        exact = (positions * res == torch.from_numpy(vertices).float()).all(dim=1)  # fp32 hits the vertex
+        assert exact[:3].all() and exact.sum() > 100
+        vertices, positions = vertices[exact.numpy()], positions[exact]
+        out = hash_encode(positions, table, res_t)[:, level]
+        v = vertices.astype(np.uint32)
+        if (res + 1) ** 3 <= rows:
+            expected = v[:, 0] + v[:, 1] * (res + 1) + v[:, 2] * (res + 1) ** 2
+        else:
+            with np.errstate(over="ignore"):  # uint32 wrap-around is the hash's arithmetic
+                h = v[:, 0] ^ (v[:, 1] * np.uint32(2654435761)) ^ (v[:, 2] * np.uint32(805459861))
+            expected = h % np.uint32(rows)
+        np.testing.assert_array_equal(out.numpy(), expected.astype(np.float32))
+
+
+def test_clamping_and_cube_corners():
+    positions, table, resolutions = _inputs(n_points=500)
+    clamped = positions.clamp(0.0, 1.0)
+    torch.testing.assert_close(hash_encode(positions, table, resolutions), hash_encode(clamped, table, resolutions))
+    # the origin is vertex (0, 0, 0): row 0 at every level, dense or hashed
+    at_origin = hash_encode(torch.zeros(1, 3), table, resolutions).view(len(RESOLUTIONS), -1)
+    torch.testing.assert_close(at_origin, table[:, 0])
+
+
+def test_position_grad_is_zero_along_clamped_axes():
+    positions, table, resolutions = _inputs(n_points=4)
+    positions = torch.tensor([[-0.5, 0.3, 0.6], [0.2, 1.5, 0.4], [0.41, 0.52, 0.63], [2.0, -1.0, 3.0]])
+    positions.requires_grad_(True)
+    out = hash_encode(positions, table, resolutions)
+    (grad,) = torch.autograd.grad(out, positions, torch.ones_like(out))
+    outside = (positions < 0) | (positions > 1)
+    assert torch.all(grad[outside] == 0)
+    assert torch.all(grad[~outside] != 0)
+
+
+def test_gradient_is_written_once_into_the_parameter():
+    enc = HashGridEncoding(n_levels=3, n_features=2, log2_table_size=10, base_resolution=4,
+                           finest_resolution=32, init_scale=1.0)
+    positions = _inputs(n_points=300)[0]
+    enc(positions).square().sum().backward()
+    table = enc.table.detach().clone().requires_grad_(True)
+    _hash_encode_reference(positions, table, enc.resolutions).square().sum().backward()
+    _close(enc.table.grad, table.grad)
+
+
+def test_gradcheck_reference_float64():
+    gen = torch.Generator().manual_seed(3)
+    table = torch.randn(3, 2 ** 6, 2, dtype=torch.float64, generator=gen, requires_grad=True)
+    positions = (torch.rand(6, 3, dtype=torch.float64, generator=gen) * 0.9 + 0.05).requires_grad_(True)
+    resolutions = torch.tensor([2, 5, 11], dtype=torch.int32)  # 2 dense, 2 hashed levels
+    assert torch.autograd.gradcheck(lambda p, t: _hash_encode_reference(p, t, resolutions), (positions, table))
+
+
+def test_empty_batch():
+    _, table, resolutions = _inputs()
+    table.requires_grad_(True)
+    out = hash_encode(torch.zeros(0, 3), table, resolutions)
+    assert out.shape == (0, len(RESOLUTIONS) * 2)
+    out.sum().backward()
+    assert torch.all(table.grad == 0)
+
+
+def test_no_double_backward():
+    positions, table, resolutions = _inputs(n_points=8)
+    positions.requires_grad_(True)
+    out = hash_encode(positions, table, resolutions)
+    (grad,) = torch.autograd.grad(out.sum(), positions, create_graph=True)
+    with pytest.raises(RuntimeError):
+        grad.sum().backward()
+
+
+def test_default_module_resolutions_and_init():
+    enc = HashGridEncoding(log2_table_size=12)
+    growth = math.exp((math.log(2048) - math.log(16)) / 15)
+    assert enc.resolutions.dtype == torch.int32 and enc.resolutions.shape == (16,)
+    assert enc.resolutions[0].item() == 16 and enc.resolutions[-1].item() == 2048
+    expected = [math.floor(16 * growth ** level + 1e-6) for level in range(16)]
+    assert enc.resolutions.tolist() == expected
+    assert enc.out_dim == 32 and enc.table.shape == (16, 2 ** 12, 2)
+    assert enc.table.abs().max().item() <= 1e-4 and enc.table.std().item() > 1e-5
+    assert "resolutions" in dict(enc.named_buffers()) and "table" in dict(enc.named_parameters())
+    assert enc(torch.rand(7, 3)).shape == (7, 32)
+    assert HashGridEncoding(n_levels=1, base_resolution=8).resolutions.tolist() == [8]
+
+
+@pytest.mark.parametrize("make, name", [
+    (lambda p, t, r: (p.double(), t, r), "positions"),
+    (lambda p, t, r: (p[:, :2].contiguous(), t, r), "positions"),
+    (lambda p, t, r: (p.t().contiguous().t(), t, r), "positions"),
+    (lambda p, t, r: (p, t[:, :1000].contiguous(), r), "table"),
+    (lambda p, t, r: (p, t[0], r), "table"),
+    (lambda p, t, r: (p, t.to("meta"), r), "table"),
+    (lambda p, t, r: (p, t, r.long()), "resolutions"),
+    (lambda p, t, r: (p, t, r[:-1].contiguous()), "resolutions"),
+])
+def test_bad_inputs_raise(make, name):
+    args = make(*_inputs(n_points=16))
+    with pytest.raises(KernelInputError, match=name):
+        hash_encode(*args)
+
+
+def test_index_overflow_is_refused():
+    positions = torch.empty(2 ** 26, 3, device="meta")
+    table = torch.empty(16, 2 ** 10, 2, device="meta")
+    resolutions = torch.empty(16, dtype=torch.int32, device="meta")
+    with pytest.raises(KernelInputError, match="chunks"):
+        hash_encode(positions, table, resolutions)
+
+
+def test_docstring_examples_run():
+    result = doctest.testmod(hash_encoding, raise_on_error=False)
+    assert result.attempted > 0 and result.failed == 0

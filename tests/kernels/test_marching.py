@@ -1,0 +1,150 @@
+"""march_rays: Taichi kernel (DDA skipping) against the dense torch reference, packing, clipping."""
+import pytest
+import torch
+
+from fastev_kernels import KernelInputError
+from fastev_kernels import marching
+from fastev_kernels.marching import _march_rays_reference, march_rays
+from fastev_kernels.occupancy import OccupancyGrid
+
+
+def random_grid(seed, resolution=16, n_cascades=1, fill=0.3):
+    gen = torch.Generator().manual_seed(seed)
+    grid = OccupancyGrid([-1.0, -0.5, -1.0, 1.0, 1.5, 0.5], resolution=resolution, n_cascades=n_cascades)
+    grid.density.copy_((torch.rand(grid.density.shape, generator=gen) < fill).float())
+    grid._rebuild()
+    return grid
+
+
+def random_rays(seed, n, radius):
+    gen = torch.Generator().manual_seed(seed)
+    o = torch.randn(n, 3, generator=gen)
+    o = o / o.norm(dim=1, keepdim=True) * radius
+    d = -o + 0.8 * torch.randn(n, 3, generator=gen) if radius > 1 else torch.randn(n, 3, generator=gen)
+    return o, d / d.norm(dim=1, keepdim=True), torch.rand(n, generator=gen)
+
+
+def assert_same_samples(a, b):
+    assert torch.equal(a.packed_info, b.packed_info)
+    assert torch.equal(a.ray_indices, b.ray_indices)
+    torch.testing.assert_close(a.t_starts, b.t_starts, rtol=1e-6, atol=2e-6)
+    torch.testing.assert_close(a.t_ends, b.t_ends, rtol=1e-6, atol=2e-6)
+
+
+@pytest.mark.parametrize("n_cascades,resolution,cone_angle,radius,jittered", [
+    (1, 16, 0.0, 3.0, True),
+    (1, 32, 0.0, 0.5, False),
+    (3, 8, 0.0, 3.0, True),
+    (2, 16, 0.02, 3.0, True),
+    (3, 16, 0.05, 0.5, True),
+])
+def test_kernel_matches_dense_reference(n_cascades, resolution, cone_angle, radius, jittered):
+    seed = 7 * n_cascades + resolution
+    grid = random_grid(seed, resolution, n_cascades)
+    o, d, jitter = random_rays(seed, 400, radius)
+    kw = dict(near=0.05, far=20.0, step_size=0.013, max_samples_per_ray=300, cone_angle=cone_angle,
+              jitter=jitter if jittered else None)
+    got = march_rays(o, d, grid, **kw)
+    want = _march_rays_reference(o, d, grid, **kw)
+    assert want.t_starts.numel() > 2000
+    assert_same_samples(got, want)
+
+
+def test_docstring_example_and_lattice():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+    o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 0.0, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1, jitter=torch.tensor([0.0, 0.25]))
+    assert s.packed_info.tolist() == [[0, 20], [20, 20]]   # the box spans t in [2, 4]
+    assert s.ray_indices.tolist() == [0] * 20 + [1] * 20
+    lattice = 2.0 + 0.1 * torch.arange(20)
+    torch.testing.assert_close(s.t_starts[:20], lattice)
+    torch.testing.assert_close(s.t_starts[20:], lattice + 0.025)   # the last one ends past the box
+    torch.testing.assert_close(s.t_ends - s.t_starts, torch.full((40,), 0.1))
+    torch.testing.assert_close(s.positions(o, d)[:2], torch.tensor([[0.0, 0.0, -0.95], [0.0, 0.0, -0.85]]))
+
+
+def test_samples_lie_in_occupied_cells_and_cover_them():
+    grid = random_grid(3, fill=0.2)
+    o, d, jitter = random_rays(3, 300, 3.0)
+    s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.01, jitter=jitter)
+    assert s.t_starts.numel() > 1000
+    assert grid.query(s.positions(o, d)).all()
+    # a full grid gives contiguous intervals from box entry to exit
+    full = OccupancyGrid([-1.0, -0.5, -1.0, 1.0, 1.5, 0.5], resolution=16)
+    f = march_rays(o, d, full, near=0.0, far=10.0, step_size=0.01)
+    same_ray = f.ray_indices[1:] == f.ray_indices[:-1]
+    torch.testing.assert_close(f.t_starts[1:][same_ray], f.t_ends[:-1][same_ray])
+    assert f.t_starts.numel() > 3 * s.t_starts.numel()
+
+
+def test_missing_rays_near_far_and_cap():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+    o = torch.tensor([[0.0, 0.0, -3.0], [5.0, 0.0, -3.0], [0.0, 0.0, -3.0], [0.0, 0.0, 0.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.6, 0.0, 0.8]])
+    s = march_rays(o, d, grid, near=2.5, far=3.5, step_size=0.1)
+    counts = s.packed_info[:, 1].tolist()
+    assert counts[1] == 0 and counts[2] == 0        # misses the box / points away from it
+    first = s.t_starts[s.ray_indices == 0]
+    assert counts[0] == 10 and first.min() >= 2.5 and ((first + 0.05) < 3.5).all()
+    assert counts[3] == 0                           # starts inside, but leaves the box before near
+    capped = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1, max_samples_per_ray=7)
+    assert capped.packed_info[:, 1].tolist() == [7, 0, 0, 7]
+    torch.testing.assert_close(capped.t_starts[:7], 2.0 + 0.1 * torch.arange(7))
+
+
+def test_empty_grid_and_no_rays():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    grid.density.zero_()
+    grid._rebuild()
+    o, d, _ = random_rays(0, 50, 3.0)
+    s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.01)
+    assert s.t_starts.shape == (0,) and s.ray_indices.dtype == torch.int64
+    assert s.packed_info.shape == (50, 2) and s.packed_info.dtype == torch.int32
+    assert (s.packed_info == 0).all()
+    none = march_rays(o[:0], d[:0], grid, near=0.0, far=10.0, step_size=0.01)
+    assert none.packed_info.shape == (0, 2) and none.t_starts.numel() == 0
+
+
+def test_kernel_really_runs_and_reference_switch(monkeypatch):
+    grid = random_grid(1)
+    o, d, jitter = random_rays(1, 64, 3.0)
+    before = dict(marching._launch_counts)
+    got = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02, jitter=jitter)
+    assert marching._launch_counts["count"] == before["count"] + 1
+    assert marching._launch_counts["write"] == before["write"] + 1
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
+    ref = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02, jitter=jitter)
+    assert marching._launch_counts["count"] == before["count"] + 1
+    assert_same_samples(got, ref)
+
+
+def test_kernel_reads_the_bitfield():
+    grid = random_grid(2)
+    o, d, _ = random_rays(2, 64, 3.0)
+    a = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02)
+    grid.bitfield.zero_()                     # occupied untouched: only the kernel sees the change
+    b = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02)
+    assert a.t_starts.numel() > 0 and b.t_starts.numel() == 0
+
+
+def test_bad_inputs():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    o, d, jitter = random_rays(0, 8, 3.0)
+    kw = dict(near=0.0, far=10.0, step_size=0.01)
+    with pytest.raises(KernelInputError, match="rays_o"):
+        march_rays(o.double(), d, grid, **kw)
+    with pytest.raises(KernelInputError, match="rays_d"):
+        march_rays(o, d[:4], grid, **kw)
+    with pytest.raises(KernelInputError, match="rays_d"):
+        march_rays(o, torch.cat((d, d), 1)[:, ::2], grid, **kw)
+    with pytest.raises(KernelInputError, match="rays_d"):
+        march_rays(o, d.to("meta"), grid, **kw)
+    with pytest.raises(KernelInputError, match="jitter"):
+        march_rays(o, d, grid, jitter=jitter[:3], **kw)
+    with pytest.raises(KernelInputError, match="step_size"):
+        march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.0)
+    with pytest.raises(KernelInputError, match="near"):
+        march_rays(o, d, grid, near=2.0, far=1.0, step_size=0.1)
+    with pytest.raises(KernelInputError, match="grid"):
+        march_rays(o, d, "grid", **kw)

@@ -1,0 +1,196 @@
+"""OccupancyGrid: update schedule, EMA, threshold, bitfield layout, cascades, invisible cells."""
+import math
+
+import pytest
+import torch
+
+from fastev_kernels import KernelInputError
+from fastev_kernels.occupancy import OccupancyGrid
+
+STEP = math.sqrt(3) / 1024
+
+
+class Recorder:
+    """density_fn that records every chunk it is asked for and returns sigma(x)."""
+
+    def __init__(self, sigma):
+        self.sigma = sigma
+        self.chunks = []
+
+    def __call__(self, x):
+        self.chunks.append(x.clone())
+        return self.sigma(x)
+
+    @property
+    def n_points(self):
+        return sum(c.shape[0] for c in self.chunks)
+
+
+def constant(value):
+    return lambda x: torch.full((x.shape[0],), float(value))
+
+
+def unpack(bitfield):
+    shifts = torch.arange(8, dtype=torch.uint8)
+    return ((bitfield[:, None] >> shifts) & 1).bool().reshape(-1)
+
+
+def test_new_grid_is_fully_occupied():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, n_cascades=2)
+    assert grid.density.shape == (2, 8, 8, 8)
+    assert grid.occupied.all() and grid.occupancy_fraction() == 1.0
+    assert grid.bitfield.dtype == torch.uint8 and grid.bitfield.shape == (2 * 8 ** 3 // 8,)
+    assert (grid.bitfield == 255).all()
+    assert set(grid.state_dict()) == {"aabb", "density", "occupied", "bitfield"}
+
+
+def test_update_only_every_n_steps():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=16)
+    fn = Recorder(constant(0.0))
+    assert grid.update(3, fn, STEP) is False
+    assert fn.n_points == 0 and grid.occupied.all()
+    assert grid.update(32, fn, STEP) is True
+    assert fn.n_points == 8 ** 3
+
+
+def test_warmup_queries_every_cell_in_bounded_chunks():
+    grid = OccupancyGrid([-1, -2, -1, 1, 0, 3], resolution=64, n_cascades=2)
+    fn = Recorder(constant(1.0))
+    grid.update(0, fn, STEP)
+    assert fn.n_points == grid.n_cells
+    assert len(fn.chunks) == 2 and max(c.shape[0] for c in fn.chunks) <= 2 ** 18
+    points = torch.cat(fn.chunks)
+    centre, half = torch.tensor([0.0, -1.0, 1.0]), torch.tensor([1.0, 1.0, 2.0])
+    g = ((points - centre) / half).abs().amax(dim=1)
+    assert g.max() <= 2.0 + 1e-6                       # inside cascade 1 (box scaled by 2)
+    assert (g <= 1.0).float().mean().item() == pytest.approx(0.5 + 0.5 / 8, abs=0.01)
+
+
+def test_constant_density_gives_opacity_then_decays():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, ema_decay=0.9)
+    grid.update(0, constant(50.0), 0.01)
+    expected = 1.0 - math.exp(-50.0 * 0.01)
+    torch.testing.assert_close(grid.density, torch.full_like(grid.density, expected))
+    grid.update(16, constant(0.0), 0.01)
+    torch.testing.assert_close(grid.density, torch.full_like(grid.density, expected * 0.9))
+    grid.update(32, constant(1000.0), 0.01)                     # max(old * decay, new)
+    torch.testing.assert_close(grid.density, torch.full_like(grid.density, 1.0 - math.exp(-10.0)))
+
+
+def sphere_sigma(radius=0.5, value=100.0):
+    return lambda x: value * (x.norm(dim=-1) < radius).float()
+
+
+def test_threshold_is_min_of_mean_and_threshold_and_bitfield_is_linear():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, threshold=0.01)
+    grid.update(0, sphere_sigma(), STEP)
+    thr = min(grid.density.mean().item(), 0.01)
+    torch.testing.assert_close(grid.occupied, grid.density > thr)
+    assert torch.equal(unpack(grid.bitfield), grid.occupied.reshape(-1))
+    # cell (x, y, z) is linear index (x*R + y)*R + z: the occupied ones form a ball of radius 0.5
+    idx = torch.nonzero(grid.occupied.reshape(-1)).squeeze(1)
+    centres = grid.cell_points(idx, torch.full((idx.numel(), 3), 0.5))
+    assert centres.norm(dim=1).max() < 0.5 + math.sqrt(3) / 16
+    assert 0.01 < grid.occupancy_fraction() < 0.1
+    # a high threshold is capped by the mean: cells above the (tiny) mean opacity are occupied
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, threshold=0.5)
+    grid.update(0, lambda x: 1.0 + x[:, 0], STEP)
+    assert 0.3 < grid.occupancy_fraction() < 0.7
+
+
+def test_after_warmup_queries_occupied_plus_as_many_random_cells():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=16)
+    grid.update(0, sphere_sigma(radius=0.8), STEP)
+    n_occ = int(grid.occupied.sum())
+    assert n_occ > grid.n_cells // 64
+    fn = Recorder(sphere_sigma(radius=0.8))
+    grid.update(16, fn, STEP)
+    assert fn.n_points == 2 * n_occ
+    # an emptied grid still samples 1/64 of its cells, so it can recover
+    empty = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=0)
+    empty.update(0, constant(0.0), STEP)
+    assert empty.occupancy_fraction() == 0.0
+    fn = Recorder(sphere_sigma(radius=0.8))
+    empty.update(16, fn, STEP)
+    assert fn.n_points == empty.n_cells // 64 and empty.occupancy_fraction() > 0.0
+
+
+def looking_down_z(near_z=0.0):
+    """One camera at (0, 0, near_z) looking along +z with a 90 degree field of view."""
+    K = torch.tensor([[50.0, 0.0, 50.0], [0.0, 50.0, 50.0], [0.0, 0.0, 1.0]])
+    c2w = torch.eye(4)[None].clone()
+    c2w[0, 2, 3] = near_z
+    return K, c2w
+
+
+def test_mark_invisible_cells_matches_projection():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    K, c2w = looking_down_z()
+    grid.mark_invisible_cells(K, c2w, 100, 100)
+    idx = torch.arange(grid.n_cells)
+    c = grid.cell_points(idx, torch.full((idx.numel(), 3), 0.5))
+    z = c[:, 2].clamp(min=1e-6)
+    u, v = (50 * c[:, 0] + 50 * z) / z, (50 * c[:, 1] + 50 * z) / z
+    seen = (c[:, 2] > 0) & (u >= 0) & (u < 100) & (v >= 0) & (v < 100)
+    assert 0 < seen.sum() < grid.n_cells // 2
+    assert torch.equal(grid.density.reshape(-1) < 0, ~seen)
+    assert not grid.occupied.reshape(-1)[~seen].any()
+    assert grid.occupied.reshape(-1)[seen].all()
+    assert torch.equal(unpack(grid.bitfield), grid.occupied.reshape(-1))
+    # a second camera looking back along -z sees the other half; near hides the closest cells
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    back = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))[None]
+    grid.mark_invisible_cells(K, torch.cat((c2w, back)), 100, 100, near=0.3)
+    invisible = grid.density.reshape(-1) < 0
+    assert invisible[(c[:, 2].abs() < 0.3)].all()
+    assert not invisible[(c[:, 2].abs() > 0.5) & (c[:, 0].abs() < 0.4) & (c[:, 1].abs() < 0.4)].any()
+
+
+def test_invisible_cells_stay_empty_and_are_never_queried():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, warmup_steps=16)
+    grid.mark_invisible_cells(*looking_down_z(), 100, 100)
+    invisible = grid.density < 0
+    fn = Recorder(constant(1e4))
+    for step in (0, 16, 32):
+        grid.update(step, fn, STEP)
+    assert (grid.density[invisible] == -1).all() and not grid.occupied[invisible].any()
+    assert grid.occupied[~invisible].all()
+    pts = torch.cat(fn.chunks)
+    assert (pts[:, 2] >= 0.0).all()          # no point of a hidden cell (every cell with z < 0)
+
+
+def test_query_uses_the_finest_cascade():
+    grid = OccupancyGrid([0, 0, 0, 2, 2, 2], resolution=4, n_cascades=2)
+    grid.density.zero_()
+    grid.density[1, 0, 0, 0] = 1.0                         # cascade 1 covers [-1, 3]^3, cell size 1
+    grid.density[0, 3, 3, 3] = 1.0                         # cascade 0 covers [0, 2]^3, cell size 0.5
+    grid._rebuild()
+    pts = torch.tensor([[-0.5, -0.5, -0.5], [1.75, 1.75, 1.75], [1.25, 1.75, 1.75], [3.5, 0.0, 0.0],
+                        [0.25, 0.25, 0.25]])
+    assert grid.query(pts).tolist() == [True, True, False, False, False]
+
+
+def test_state_dict_round_trip():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    grid.update(0, sphere_sigma(), STEP)
+    other = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    other.load_state_dict(grid.state_dict())
+    for name in ("density", "occupied", "bitfield"):
+        assert torch.equal(getattr(other, name), getattr(grid, name))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError):
+        OccupancyGrid([1, -1, -1, -1, 1, 1])
+    with pytest.raises(ValueError):
+        OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=7)
+    with pytest.raises(ValueError):
+        OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=6, n_cascades=2)
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    with pytest.raises(ValueError, match="density_fn"):
+        grid.update(0, lambda x: torch.zeros(3), STEP)
+    K, c2w = looking_down_z()
+    with pytest.raises(KernelInputError, match="c2w"):
+        grid.mark_invisible_cells(K, c2w[0], 100, 100)
+    with pytest.raises(KernelInputError, match="K"):
+        grid.mark_invisible_cells(K.double(), c2w, 100, 100)

@@ -1,0 +1,136 @@
+#!/usr/bin/env python3
+"""Time every kernel against its torch reference on the same inputs; print a table.
+
+    python tools/bench_kernels.py [--device cuda] [--quick] [--repeats 20] [--markdown OUT.md] [--json OUT.json]
+
+Each tools/bench/<group>.py exposes ``bench_cases(device, quick)``; every case is timed forward and
+forward + backward, kernel and reference, as the median of ``--repeats`` runs after warm-up
+(CUDA-synchronised). Ratio = reference ms / kernel ms (forward + backward).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import torch
+
+GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp")
+
+
+def _load(group: str):
+    path = Path(__file__).resolve().parent / "bench" / f"{group}.py"
+    spec = importlib.util.spec_from_file_location(f"fastev_bench_{group}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _time(fn, device: str, repeats: int) -> float:
+    """Median milliseconds of ``fn()`` over ``repeats`` runs (two warm-up runs first)."""
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    for _ in range(2):
+        fn()
+    sync()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def machine() -> dict:
+    info = {"python": platform.python_version(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine()}
+    for mod in ("taichi", "warp"):
+        try:
+            m = __import__(mod)
+            v = m.__version__
+            info[mod] = ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
+        except Exception as e:  # report, never guess
+            info[mod] = f"unavailable ({type(e).__name__})"
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+        info["cuda"] = torch.version.cuda
+        try:
+            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                                            capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            info["driver"] = "unknown"
+    try:
+        info["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                        cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        info["commit"] = "unknown"
+    return info
+
+
+def run(device: str, quick: bool, repeats: int, groups=GROUPS) -> list[dict]:
+    rows = []
+    for g in groups:
+        for case in _load(g).bench_cases(device, quick):
+            r = {"op": case["op"], "size": case["size"], "items": case["items"], "unit": case["unit"]}
+            for key in ("kernel_fwd", "kernel_fwdbwd", "ref_fwd", "ref_fwdbwd"):
+                r[key + "_ms"] = _time(case[key], device, repeats) if case.get(key) else None
+            kf, rf = r["kernel_fwdbwd_ms"], r["ref_fwdbwd_ms"]
+            r["ratio_fwdbwd"] = rf / kf if kf and rf else None
+            r["ratio_fwd"] = r["ref_fwd_ms"] / r["kernel_fwd_ms"] if r["kernel_fwd_ms"] and r["ref_fwd_ms"] else None
+            r["throughput_fwd_per_s"] = case["items"] / (r["kernel_fwd_ms"] / 1e3) if r["kernel_fwd_ms"] else None
+            rows.append(r)
+            print(_fmt_row(r), flush=True)
+            del case
+            if device == "cuda":
+                torch.cuda.empty_cache()
+    return rows
+
+
+def _f(v, spec=".3f"):
+    return "-" if v is None else format(v, spec)
+
+
+def _fmt_row(r: dict) -> str:
+    bwd = None if r["kernel_fwdbwd_ms"] is None or r["kernel_fwd_ms"] is None else r["kernel_fwdbwd_ms"] - r["kernel_fwd_ms"]
+    return (f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_f(bwd)} | {_f(r['ref_fwd_ms'])} | "
+            f"{_f(r['ref_fwdbwd_ms'])} | {_f(r['ratio_fwd'], '.1f')}x | {_f(r['ratio_fwdbwd'], '.1f')}x | "
+            f"{_f(r['throughput_fwd_per_s'], '.3g')} {r['unit']}/s |")
+
+
+HEADER = ("| op | size | kernel fwd ms | kernel bwd ms | ref fwd ms | ref fwd+bwd ms | ratio fwd | ratio fwd+bwd | "
+          "kernel throughput (fwd) |\n|---|---|---|---|---|---|---|---|---|")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--groups", nargs="*", default=list(GROUPS))
+    ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    info = machine()
+    print(json.dumps(info), flush=True)
+    print(HEADER, flush=True)
+    rows = run(a.device, a.quick, a.repeats, a.groups)
+    cmd = "python tools/bench_kernels.py " + " ".join(sys.argv[1:])
+    if a.markdown:
+        md = [f"Kernels vs torch references, {date.today()}, commit {info['commit']}, "
+              f"{info.get('gpu', info['cpu'])} (torch {info['torch']}, taichi {info['taichi']}, warp {info['warp']}"
+              f"{', CUDA ' + str(info.get('cuda')) + ', driver ' + info.get('driver', '') if 'gpu' in info else ''}); "
+              f"`{cmd}`; medians of {a.repeats} runs.", "", HEADER, *(_fmt_row(r) for r in rows), ""]
+        a.markdown.write_text("\n".join(md))
+    if a.json:
+        a.json.write_text(json.dumps({"machine": info, "rows": rows, "command": cmd}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""The pixel samplers: patch probabilities (chi-square on many draws), layouts, strategies."""
+import numpy as np
+import pytest
+import torch
+
+from fastev.config import load_defaults
+from fastev.errors import InputError
+from fastev.sampling import PixelSampler, patch_probabilities
+
+SAMPLING = load_defaults()["train"]["sampling"]
+
+
+def _sampler(ev_map: torch.Tensor, **over) -> PixelSampler:
+    cfg = {**SAMPLING, **over}
+    cum = torch.stack([torch.zeros_like(ev_map), ev_map]).to(torch.int16)  # one window: frame 0 -> 1
+    return PixelSampler(cum, torch.tensor([0]), torch.tensor([1]), cfg, torch.Generator().manual_seed(0))
+
+
+def _chi2_ok(observed: np.ndarray, expected: np.ndarray) -> bool:
+    from scipy.stats import chi2
+
+    keep = expected > 0
+    stat = float((((observed - expected) ** 2)[keep] / expected[keep]).sum())
+    return stat < chi2.ppf(0.999, keep.sum() - 1)
+
+
+def test_linear_rule_probabilities():
+    n_e = torch.tensor([0, 1, 4, 2])
+    p = patch_probabilities(n_e, "linear", 1.0, [5, 25, 25, 25, 176], 2)
+    torch.testing.assert_close(p, torch.tensor([1, 2, 5, 3], dtype=torch.float64) / 11)
+
+
+def test_quota_rule_gives_each_class_its_share():
+    n_e = torch.tensor([0, 0, 4, 4, 4, 1])
+    p = patch_probabilities(n_e, "quotas", 1.0, [5, 25, 25, 25, 176], 2)
+    # classes present: 0 (quota 5), 1 (25), 4 (176): shares 5/206, 25/206, 176/206 split among members
+    share = {0: 5 / 206, 1: 25 / 206, 4: 176 / 206}
+    for c, s in share.items():
+        assert float(p[n_e == c].sum()) == pytest.approx(s)
+
+
+def test_density_patches_follow_the_linear_rule_chi_square():
+    pytest.importorskip("scipy")
+    ev = torch.zeros(4, 4, dtype=torch.int32)
+    ev[0, 0] = 1            # patch 0: 1 event pixel
+    ev[0:2, 2:4] = -1       # patch 1: 4 event pixels
+    ev[2, 0] = 2            # patch 2: 1
+    s = _sampler(ev, strategy="density_patches", density_rule="linear", linear_offset=1.0)
+    b = s.sample(4 * 20000, 1)
+    corners = (b.y[::4] // 2) * 2 + b.x[::4] // 2
+    observed = np.bincount(corners.numpy(), minlength=4)
+    expected = np.array([2, 5, 2, 1]) / 10 * len(corners)
+    assert _chi2_ok(observed, expected)
+
+
+def test_patch_layout_is_patch_major_row_major():
+    ev = torch.ones(6, 8, dtype=torch.int32)
+    b = _sampler(ev, strategy="random_patches").sample(4 * 10, 1)
+    y, x = b.y.reshape(-1, 2, 2), b.x.reshape(-1, 2, 2)
+    assert torch.all(y[:, 1] == y[:, 0] + 1) and torch.all(x[:, :, 1] == x[:, :, 0] + 1)
+    assert torch.all(y[:, 0, 0] % 2 == 0) and torch.all(x[:, 0, 0] % 2 == 0)
+    assert b.patch_size == 2 and torch.all(b.target == 1)
+
+
+def test_eventnerf_pixels_event_fraction():
+    ev = torch.zeros(10, 10, dtype=torch.int32)
+    ev[:, :1] = 3  # 10% of the pixels carry events
+    b = _sampler(ev, strategy="eventnerf_pixels", event_fraction=0.9).sample(10000, 1)
+    frac = float((b.target != 0).float().mean())
+    # 90% drawn from event pixels + 10% uniform (of which 10% land on event pixels) = 0.91
+    assert frac == pytest.approx(0.91, abs=0.02)
+    assert b.patch_size == 0
+
+
+def test_anchor_patches_contain_their_anchor_event():
+    ev = torch.zeros(8, 8, dtype=torch.int32)
+    ev[5, 3] = 1
+    b = _sampler(ev, strategy="anchor_patches").sample(4 * 200, 1)
+    hit = (b.target.reshape(-1, 4) != 0).any(dim=1)
+    assert bool(hit.all())
+
+
+def test_unknown_strategy_is_named():
+    with pytest.raises(InputError, match="train.sampling.strategy"):
+        _sampler(torch.zeros(4, 4, dtype=torch.int32), strategy="nope")

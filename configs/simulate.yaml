@@ -6,7 +6,7 @@
 
 name: null                # scene name in scene.yaml; null: "builtin" or the mesh file's stem
 scene: builtin            # builtin (textured primitives made in code, no file) | mesh (an OBJ file)
-mesh_path: null           # scene: mesh -> the OBJ file (v, vt, f; polygons are fan-triangulated)
+mesh_path: null           # scene: mesh -> the OBJ file (v, vt, f; polygons are fan-triangulated); unused otherwise
 texture_path: null        # image for the mesh's UVs (vt); null: the procedural `material` below
 mesh_up_axis: y           # the mesh file's up axis (x | y | z), turned to world +z (OBJ files are mostly y-up)
 scene_radius: 1.0         # the mesh is centred and scaled to fit this sphere (EventNeRF: the unit sphere)
@@ -49,7 +49,7 @@ material:                 # procedural colour of an untextured mesh, evaluated a
   sharpness: 3.0          # edge steepness: pattern = 0.5 + 0.5 tanh(sharpness * s)
   color_a: [0.10, 0.12, 0.30]   # RGB display values where the pattern is 0
   color_b: [0.95, 0.90, 0.75]   # ... and where it is 1
-builtin:                  # the built-in scene (scene: builtin)
+builtin:                  # the built-in scene (read only when scene: builtin)
   segments: 64            # tessellation of spheres and tori (segments around; half as many rings)
   primitives:             # shape sphere (radius) | torus (radius, tube, axis) | box (size, axis); material index
     - {shape: sphere, center: [0.0, 0.0, 0.05], radius: 0.55, material: 0}
@@ -69,7 +69,7 @@ events:
   log_eps: 0.1                  # L = log(log_eps + v**gamma), v the display value (EventNeRF synthetic: 0.1)
   gamma: 2.2
   adaptive_fraction: 0.5        # adaptive frame rate: cut a view interval into ceil(max|dL| / (fraction * C))
-  max_subdivisions: 8           # ... equal parts, at most this many (1: render the views only)
+  max_subdivisions: 4           # ... equal parts, at most this many (1: views only; 8: finer timestamps, twice the time)
   refractory: 0.0               # seconds after an event during which a pixel's crossings are dropped (0: off)
   shot_noise_rate: 0.0          # random events, Hz per pixel (0: off)
   leak_rate: 0.0                # leak (positive) events, Hz per pixel (0: off)

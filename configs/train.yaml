@@ -20,6 +20,7 @@ window:
   min_frames: 1
   seed: 0                   # window lengths are seeded so priors and training agree
   windows_per_step: 4       # windows sampled per step (rays are split evenly among them)
+  events_only_fps: 1000     # fastev priors on a recording without poses: frames cut at this rate
 
 sampling:
   strategy: density_patches # density_patches (PAEv3d) | eventnerf_pixels | random_patches | anchor_patches

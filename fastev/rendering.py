@@ -14,6 +14,7 @@ from fastev_kernels.marching import march_rays
 from fastev_kernels.occupancy import OccupancyGrid
 
 from .field.base import Field
+from .timing import PHASES
 
 __all__ = ["Renderer", "scene_near_far"]
 
@@ -68,7 +69,7 @@ class Renderer(torch.nn.Module):
 
     # ------------------------------------------------------------------ hashgrid
     def _render_hashgrid(self, rays_o, rays_d, jitter):
-        with torch.no_grad():
+        with torch.no_grad(), PHASES("marching"):
             s = march_rays(rays_o, rays_d, self.grid, near=self.near, far=self.far, step_size=self.step_size,
                            max_samples_per_ray=self.max_samples, jitter=jitter)
         R, C = rays_o.shape[0], self.field.channels
@@ -78,9 +79,11 @@ class Renderer(torch.nn.Module):
                     "n_samples": torch.tensor(0)}
         mid = (s.t_starts + s.t_ends) * 0.5
         pos = rays_o[s.ray_indices] + rays_d[s.ray_indices] * mid[:, None]
-        sigma, rgb = self.field(pos.contiguous(), rays_d[s.ray_indices].contiguous())
-        color, depth, opacity, _ = composite(sigma.contiguous(), rgb.contiguous(), s.t_starts, s.t_ends,
-                                             s.packed_info)
+        with PHASES("field (encoding + MLP)"):
+            sigma, rgb = self.field(pos.contiguous(), rays_d[s.ray_indices].contiguous())
+        with PHASES("compositing"):
+            color, depth, opacity, _ = composite(sigma.contiguous(), rgb.contiguous(), s.t_starts, s.t_ends,
+                                                 s.packed_info)
         return {"color": color + (1 - opacity)[:, None] * self.background,
                 "depth": depth / opacity.clamp(min=1e-6), "opacity": opacity,
                 "n_samples": torch.tensor(int(s.ray_indices.numel()))}
@@ -105,7 +108,8 @@ class Renderer(torch.nn.Module):
         R, S = z.shape
         pos = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
         dirs = rays_d[:, None, :].expand(R, S, 3)
-        sigma, rgb = net(pos.reshape(-1, 3), dirs.reshape(-1, 3))
+        with PHASES("field (encoding + MLP)"):
+            sigma, rgb = net(pos.reshape(-1, 3), dirs.reshape(-1, 3))
         sigma, rgb = sigma.reshape(R, S), rgb.reshape(R, S, -1)
         delta = torch.cat([z[:, 1:] - z[:, :-1], torch.full_like(z[:, :1], 1e10)], dim=-1)
         alpha = 1 - torch.exp(-sigma * delta)

@@ -17,7 +17,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..priors.prior import compute_scene_prior
+    from ..priors.scene_prior import compute_scene_prior
 
     cfg = config_from_args(args, "priors")
     prior, images = compute_scene_prior(Path(args.scene), cfg, device=args.device, progress=not args.quiet,

@@ -16,7 +16,8 @@ def register(subparsers) -> None:
                     "and write a fastev scene folder. Defaults: configs/simulate.yaml.")
     p.add_argument("--config", action="append", default=[], metavar="FILE",
                    help="a YAML file of overrides (top-level key `simulate:`); repeatable")
-    p.add_argument("--preset", action="append", default=[], metavar="NAME", help="a preset of configs/presets; repeatable")
+    p.add_argument("--preset", action="append", default=[], metavar="NAME",
+                   help="a preset of configs/presets; repeatable")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                    help="simulate settings, e.g. width=64 views=200 scene=mesh mesh_path=cow.obj "
                         "events.contrast_threshold=0.3 (the `simulate.` prefix is optional)")

@@ -1,25 +1,41 @@
 """Contrast maximisation (CMax): fit one motion model per window by gradient ascent on IWE contrast.
 
-For each window [t0, t1) the events are warped to t_ref = t0 with a time normalised by the window
-duration, ``tau = (t - t0) / (t1 - t0)`` in [0, 1), so the parameters are "motion per window":
+Time. The events of window [t0, t1) are warped to the middle of the window, t_ref = t0 + T_REF
+(t1 - t0), with their time in window durations, ``tau = (t - t0) / (t1 - t0) - T_REF`` in
+[-0.5, 0.5): the parameters are "motion per window". (A reference in the middle rather than at t0
+halves the largest warp, and, measured on zooming scenes, keeps the homography from contracting
+all events towards a point, the "event collapse" of CMax.)
 
-- ``translation`` / ``patch_flow``: pixels of displacement over the whole window;
-- ``homography``: the velocity matrix A of ``fastev_kernels.event_warp`` per window (normalised
-  image coordinates, ``H(tau) = I - tau A``).
+Parameters per window (``param_count``):
 
-The objective is the variance of the Gaussian-smoothed image of warped events (IWE), maximised
-with Adam, all windows of a batch in one ``warp_events`` launch per step, coarse to fine:
+- ``translation`` (2): (dx, dy), pixels of displacement over the window;
+- ``homography`` (8): the velocity matrix A of ``fastev_kernels.event_warp`` per window
+  (normalised image coordinates, ``H(tau) = I - tau A``);
+- ``patch_flow`` (2 + 2 P, P = rows x cols): the window's translation (gx, gy), then (dx, dy) of
+  each patch, row-major, pixels over the window. The patch of a piece of content is the one that
+  holds it at t_ref *under the window's translation*, i.e. the patch of ``x - tau gx,
+  y - tau gy``. (Measured: assigning an event to the patch of its raw position lets a patch whose
+  content crosses it during the window prefer a wrong flow, because the contrast of events confined
+  to the patch grows as they are pulled together; with the reference-time assignment the patches
+  only refine a residual flow.) In ``fastev_kernels.event_warp`` terms this is the ``patch_flow``
+  model applied to the events pre-warped by the translation, with the residual (patch - g) flows.
+
+Objective: the variance of the Gaussian-smoothed image of warped events (IWE), maximised with Adam,
+every window of a batch in one ``warp_events`` launch per step, coarse to fine:
 
 1. multi-start: a grid of translation candidates (``multi_start`` per axis, spanning
    +-``search_radius`` x the image size) scored at the coarsest pyramid level; the best per window
    starts the ascent, so fast motion is not trapped in the local maximum at rest;
-2. translation ascent over the pyramid (``levels`` levels, 1/2^(levels-1) ... 1 resolution);
-3. the final model (homography or patch_flow), initialised from the translation, over the pyramid.
-   A patch holding fewer than ``min_events`` events keeps the window's translation.
+2. translation ascent over the pyramid (``levels`` levels, halving down to >= 32 px);
+3. the final model (homography or patch_flow), from the translation, on the ``MODEL_LEVELS``
+   finest levels. A patch holding fewer than ``min_events`` events, or whose own contrast its
+   residual flow raises by less than ``MIN_PATCH_GAIN``, keeps the translation (measured: this
+   removes most of the noise of sparse patches on a pure translation and costs nothing with
+   parallax).
 
-At each level the best iterate is kept. A window whose objective turns non-finite is frozen at its
-best iterate; a window whose last objective fell below ``COLLAPSE`` x its best is "diverged" (its
-best iterate is still used). ``flow_from_params`` turns parameters into per-pixel displacement.
+At each level the best iterate is kept. A window whose objective or gradient turns non-finite is
+frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x its best is also
+"diverged" (its best iterate is kept). ``flow_from_params`` turns parameters into per-pixel flow.
 """
 from __future__ import annotations
 
@@ -31,38 +47,40 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fastev_kernels.event_warp import MODELS, iwe_contrast, param_count, warp_events
+from fastev_kernels.event_warp import MODELS, iwe_contrast, warp_events
 
 from ..errors import InputError
 
-__all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "ascend", "flow_from_params", "COLLAPSE"]
+__all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "window_iwe", "ascend",
+           "flow_from_params", "param_count", "T_REF", "COLLAPSE"]
 
 T_REF = 0.5              # reference time of the warp, as a fraction of the window (middle)
 MODEL_LEVELS = 2         # the final model is fitted on the finest MODEL_LEVELS pyramid levels
-COLLAPSE = 0.5            # last / best contrast below this -> the window diverged
+MIN_PATCH_GAIN = 0.02    # a patch leaves the window's translation only if that raises its contrast 2 %
+COLLAPSE = 0.5           # last / best contrast below this -> the window diverged
 _CANDIDATE_EVENTS = 4096  # events per window scored for each multi-start candidate
+_MIN_LEVEL_PX = 32       # the coarsest pyramid level keeps at least this many pixels on its short side
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-12
-_MIN_LEVEL_PX = 32       # coarsest pyramid level keeps at least this many pixels on its short side
-_LR_FLOOR = 0.05          # cosine decay of the step from lr to lr * _LR_FLOOR over each level
+_LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
 @dataclass(frozen=True)
 class CMaxSettings:
     """Every setting of the motion prior (the single place where their defaults live).
 
-    model: "patch_flow" (default, chosen by measurement on a parallax stream), "homography" or
+    model: "patch_flow" (default, chosen by measurement on parallax streams), "homography" or
         "translation".
     patch_grid: (rows, cols) of flow patches for patch_flow.
     iterations: Adam steps per pyramid level and stage.
-    lr: Adam step in pixels of the current pyramid level (homography: the equivalent in
-        normalised units, lr / level focal length).
+    lr: Adam step in pixels of the current pyramid level (homography: the same displacement in
+        normalised units, lr / level size).
     sigma: Gaussian smoothing of the IWE in pixels of the current level.
     min_events: fewer events in a window -> no prior (valid False); fewer in a patch -> the patch
         keeps the window's translation.
     multi_start: translation candidates per axis at the coarsest level (1: start at rest).
-    search_radius: candidates span +- this fraction of max(width, height) pixels per window.
-    levels: pyramid levels (3: 1/4, 1/2, 1 resolution).
+    search_radius: the candidates span +- this fraction of max(width, height) pixels per window.
+    levels: at most this many pyramid levels (3: 1/4, 1/2, 1 resolution).
     max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
         density and the final IWE always use every event.
     batch_windows: windows per launch (does not change the result).
@@ -81,20 +99,26 @@ class CMaxSettings:
     batch_windows: int = 64
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "patch_grid", tuple(int(v) for v in self.patch_grid))
         where = "priors config"
+        try:
+            grid = tuple(int(v) for v in self.patch_grid)
+        except (TypeError, ValueError):
+            raise InputError(where, "patch_grid", "two positive integers (rows, cols)", repr(self.patch_grid))
+        object.__setattr__(self, "patch_grid", grid)
         if self.model not in MODELS:
             raise InputError(where, "model", f"one of {MODELS}", repr(self.model))
-        if len(self.patch_grid) != 2 or min(self.patch_grid) < 1:
+        if len(grid) != 2 or min(grid) < 1:
             raise InputError(where, "patch_grid", "two positive integers (rows, cols)", str(self.patch_grid))
         for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows"):
-            if int(getattr(self, name)) < 1:
-                raise InputError(where, name, "a positive integer", str(getattr(self, name)))
-        for name in ("lr", "search_radius"):
-            if not float(getattr(self, name)) > 0:
-                raise InputError(where, name, "a positive number", str(getattr(self, name)))
-        if not float(self.sigma) >= 0:
-            raise InputError(where, "sigma", "a number >= 0", str(self.sigma))
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise InputError(where, name, "a positive integer", repr(value))
+        for name in ("lr", "search_radius", "sigma"):
+            value = getattr(self, name)
+            ok = isinstance(value, (int, float, np.floating)) and math.isfinite(value)
+            if not ok or value < 0 or (value == 0 and name != "sigma"):
+                raise InputError(where, name, "a positive number" if name != "sigma" else "a number >= 0",
+                                 repr(value))
 
     def result_settings(self) -> dict:
         """The settings that change the result (for cache keys): all but batch_windows."""
@@ -104,31 +128,47 @@ class CMaxSettings:
         return d
 
 
+def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
+    """Parameters per window of a fitted ``model`` (see the module docstring).
+
+    >>> param_count("translation"), param_count("homography"), param_count("patch_flow", (4, 4))
+    (2, 8, 34)
+    """
+    if model == "translation":
+        return 2
+    if model == "homography":
+        return 8
+    if model == "patch_flow":
+        return 2 + 2 * int(patch_grid[0]) * int(patch_grid[1])
+    raise InputError("motion prior", "model", f"one of {MODELS}", repr(model))
+
+
 @dataclass
 class EventBatch:
     """The events of B windows on one device.
 
     xs, ys: [N] float32 pixels; tau: [N] float32 time relative to the window's reference time, in
     window durations ((t - t0) / (t1 - t0) - T_REF); window_ids: [N] int32 in [0, n_windows);
-    offsets: [n_windows + 1] int64 start of each window's run when the events are grouped by
-    window (window b owns events offsets[b]:offsets[b + 1]), else None.
+    offsets: [n_windows + 1] int64 start of each window's run (window b owns the events
+    offsets[b]:offsets[b + 1]).
     """
 
     xs: Tensor
     ys: Tensor
     tau: Tensor
     window_ids: Tensor
-    n_windows: int
+    offsets: Tensor
     height: int
     width: int
-    offsets: Tensor | None = None
+
+    @property
+    def n_windows(self) -> int:
+        return self.offsets.numel() - 1
 
     def subsample(self, per_window: int) -> "EventBatch":
         """At most ``per_window`` events of each window, by a fixed stride (deterministic)."""
-        if self.offsets is None:
-            raise ValueError("subsample needs events grouped by window (offsets)")
         counts = self.offsets[1:] - self.offsets[:-1]
-        if int(counts.max()) <= per_window:
+        if counts.numel() == 0 or int(counts.max()) <= per_window:
             return self
         stride = torch.clamp(torch.ceil(counts.double() / per_window), min=1).long()
         wid = self.window_ids.long()
@@ -136,24 +176,41 @@ class EventBatch:
         keep = rank % stride[wid] == 0
         offsets = torch.zeros_like(self.offsets)
         offsets[1:] = torch.cumsum(torch.bincount(wid[keep], minlength=self.n_windows), 0)
-        return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep],
-                          self.n_windows, self.height, self.width, offsets)
-
-    def by_patch(self, patch_grid: tuple[int, int]) -> "EventBatch":
-        """The same events with one "window" per (window, patch): id = window * P + patch.
-
-        The patch of an event is that of its original position, as in the patch_flow kernel.
-        """
-        rows, cols = patch_grid
-        r = torch.clamp(torch.floor(self.ys * rows / self.height), 0, rows - 1).long()
-        c = torch.clamp(torch.floor(self.xs * cols / self.width), 0, cols - 1).long()
-        wid = self.window_ids.long() * (rows * cols) + r * cols + c
-        return EventBatch(self.xs, self.ys, self.tau, wid.to(torch.int32), self.n_windows * rows * cols,
+        return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep], offsets,
                           self.height, self.width)
 
-    def counts(self) -> Tensor:
-        """[n_windows] int64 events per window."""
-        return torch.bincount(self.window_ids.long(), minlength=self.n_windows)
+    def windows(self, start: int, stop: int) -> "EventBatch":
+        """Windows [start, stop) of the batch (views; ids renumbered from 0)."""
+        a, b = int(self.offsets[start]), int(self.offsets[stop])
+        return EventBatch(self.xs[a:b], self.ys[a:b], self.tau[a:b], (self.window_ids[a:b] - start).contiguous(),
+                          (self.offsets[start:stop + 1] - a).contiguous(), self.height, self.width)
+
+    def translated(self, trans: Tensor) -> "EventBatch":
+        """The events warped to the reference time by a translation per window ([B, 2] px/window)."""
+        t = trans[self.window_ids.long()]
+        return EventBatch((self.xs - self.tau * t[:, 0]).contiguous(), (self.ys - self.tau * t[:, 1]).contiguous(),
+                          self.tau, self.window_ids, self.offsets, self.height, self.width)
+
+    def patch_crops(self, patch_grid: tuple[int, int]) -> "EventBatch":
+        """One window per (window, patch), id ``window * P + patch``, each on its own crop image.
+
+        The patch of an event is that of its position (as the patch_flow kernel). A crop is the
+        patch enlarged by half a patch on every side, so a patch's events are scored only against
+        each other (no gain from piling them onto another patch's edges), and drift far from
+        the patch costs contrast as the events leave the crop.
+        """
+        rows, cols = patch_grid
+        ph, pw = self.height / rows, self.width / cols
+        r = torch.clamp(torch.floor(self.ys / ph), 0, rows - 1)
+        c = torch.clamp(torch.floor(self.xs / pw), 0, cols - 1)
+        vid = self.window_ids.long() * (rows * cols) + (r * cols + c).long()
+        order = torch.argsort(vid, stable=True)
+        xs = self.xs - (c * pw - 0.5 * pw)
+        ys = self.ys - (r * ph - 0.5 * ph)
+        offsets = torch.zeros(self.n_windows * rows * cols + 1, dtype=torch.int64, device=self.xs.device)
+        offsets[1:] = torch.cumsum(torch.bincount(vid, minlength=self.n_windows * rows * cols), 0)
+        return EventBatch(xs[order].contiguous(), ys[order].contiguous(), self.tau[order].contiguous(),
+                          vid[order].to(torch.int32), offsets, int(math.ceil(2 * ph)), int(math.ceil(2 * pw)))
 
     def at_scale(self, scale: float) -> tuple[Tensor, Tensor, int, int]:
         """Event coordinates and image size at a pyramid level (pixel centres kept aligned)."""
@@ -166,16 +223,19 @@ class EventBatch:
 
 @dataclass
 class FitResult:
-    params: Tensor    # [B, K] float32 motion per window (see module docstring)
+    params: Tensor    # [B, param_count] float32 motion per window (see the module docstring)
     diverged: Tensor  # [B] bool
 
 
 def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, lr: Tensor,
-           active: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Maximise ``objective(theta)`` ([B] values, one per row of ``theta`` [B, K]) by Adam ascent.
+           active: Tensor | None = None, isotropic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """Maximise ``objective(theta)`` ([B] positive values, one per row of ``theta`` [B, K]) by Adam.
 
     lr: [K] step per parameter (cosine-decayed to 5 % over the steps); active: [B, K] bool, the
-    entries allowed to move. Rows are independent. Returns (best theta [B, K], best value [B],
+    entries allowed to move. Rows are independent. ``isotropic``: one second-moment estimate per
+    row (for parameters of one unit, e.g. a displacement in pixels) instead of one per parameter,
+    so that a flat direction (an edge sliding along itself: the aperture problem) gets a step in
+    proportion to its gradient instead of a full Adam step. Returns (best theta [B, K], best value [B],
     diverged [B] bool): a row whose value or gradient turns non-finite is frozen at its best iterate
     and marked diverged, as is a row whose last value fell below ``COLLAPSE`` x its best.
     """
@@ -195,7 +255,7 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
         val = val.detach()
         ok = torch.isfinite(val) & torch.isfinite(grad).all(dim=1) & torch.isfinite(theta).all(dim=1)
         frozen |= ~ok
-        better = ok & ~frozen & (val > best_val)
+        better = ~frozen & (val > best_val)
         best = torch.where(better[:, None], theta, best)
         best_val = torch.where(better, val, best_val)
         last_val = torch.where(frozen, torch.full_like(val, math.nan), val)
@@ -203,10 +263,11 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
             break
         grad = torch.where(move & ~frozen[:, None], grad, torch.zeros_like(grad))
         m = b1 * m + (1 - b1) * grad
-        v = b2 * v + (1 - b2) * grad * grad
+        g2 = grad * grad
+        v = b2 * v + (1 - b2) * (g2.mean(dim=1, keepdim=True).expand_as(g2) if isotropic else g2)
         mh = m / (1 - b1 ** (i + 1))
         vh = v / (1 - b2 ** (i + 1))
-        decay = _LR_FLOOR + (1 - _LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * i / max(1, steps - 1)))
+        decay = _LR_FLOOR + (1 - _LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * i / max(1, steps - 2)))
         theta = theta + (lr * decay) * mh / (torch.sqrt(vh) + _ADAM_EPS)
         theta = torch.where(frozen[:, None], best, theta)
     collapsed = torch.isfinite(last_val) & (last_val < COLLAPSE * best_val)
@@ -215,56 +276,49 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
 
 # ----------------------------------------------------------------------------------- the fit
 def _levels(n: int, height: int, width: int) -> list[float]:
-    """Pyramid scales, coarse to fine: up to ``n`` halvings that keep the short side >= _MIN_LEVEL_PX."""
+    """Pyramid scales, coarse to fine: up to ``n`` levels, halving while the short side stays >= 32 px."""
     out = [1.0]
     while len(out) < n and min(height, width) * out[0] * 0.5 >= _MIN_LEVEL_PX:
         out.insert(0, out[0] * 0.5)
     return out
 
 
-def _kernel_scale(model: str, k: int, scale: float, device: torch.device) -> Tensor:
-    """Multiplier from optimiser parameters (full-resolution units) to kernel parameters at a level."""
-    return torch.full((k,), 1.0 if model == "homography" else scale, dtype=torch.float32, device=device)
+def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale: float,
+               sigma: float) -> Callable[[Tensor], Tensor]:
+    """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level, relative to rest."""
+    xs, ys, h, w = batch.at_scale(scale)
+    ones = torch.ones_like(xs)
+    # translation-like parameters are pixels: scale them to the level; homography is scale free
+    kscale = 1.0 if model == "homography" else scale
+
+    def contrast(theta: Tensor) -> Tensor:
+        iwe = warp_events(xs, ys, batch.tau, ones, batch.window_ids, (theta * kscale).contiguous(), model=model,
+                          height=h, width=w, patch_grid=patch_grid)
+        return iwe_contrast(iwe, sigma)
+
+    return contrast
 
 
-def _lr(model: str, k: int, s: CMaxSettings, height: int, width: int, scale: float, device) -> Tensor:
-    """Adam step per parameter: ``s.lr`` pixels of the level, in each parameter's own unit."""
-    if model == "homography":
-        return torch.full((k,), s.lr / max(height, width), dtype=torch.float32, device=device)
-    return torch.full((k,), s.lr / scale, dtype=torch.float32, device=device)
+def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Tensor, s: CMaxSettings,
+           active: Tensor | None, scales: list[float]) -> tuple[Tensor, Tensor, Tensor]:
+    """Ascent of one kernel model (its own parameters) over pyramid ``scales``, coarse to fine.
 
-
-def _contrast_fn(xs: Tensor, ys: Tensor, batch: EventBatch, height: int, width: int, model: str,
-                 kscale: Tensor, sigma: float, ones: Tensor, ref: Tensor | None) -> Callable[[Tensor], Tensor]:
-    """theta [B, K] -> [B] IWE contrast at one level (relative to ``ref`` when given)."""
-    def objective(theta: Tensor) -> Tensor:
-        iwe = warp_events(xs, ys, batch.tau, ones, batch.window_ids, theta * kscale, model=model,
-                          height=height, width=width)
-        c = iwe_contrast(iwe, sigma)
-        return c if ref is None else c / ref
-    return objective
-
-
-def _stage(batch: EventBatch, model: str, theta: Tensor, s: CMaxSettings, active: Tensor | None,
-           scales: list[float]) -> tuple[Tensor, Tensor]:
-    """Ascent of a translation or homography per window over pyramid ``scales``, coarse to fine.
-
-    Returns (theta [B, K], diverged [B]).
+    Returns (theta [B, K], diverged [B], contrast gain [B] over rest at the finest level).
     """
-    k = theta.shape[1]
-    ones = torch.ones_like(batch.xs)
     diverged = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+    gain = torch.ones(theta.shape[0], dtype=theta.dtype, device=theta.device)
     for scale in scales:
-        xs, ys, h, w = batch.at_scale(scale)
-        kscale = _kernel_scale(model, k, scale, theta.device)
+        contrast = _objective(batch, model, patch_grid, scale, s.sigma)
         with torch.no_grad():
-            ref = _contrast_fn(xs, ys, batch, h, w, model, kscale, s.sigma, ones, None)(
-                torch.zeros_like(theta)).clamp_min(1e-20)
-        objective = _contrast_fn(xs, ys, batch, h, w, model, kscale, s.sigma, ones, ref)
-        theta, _, bad = ascend(objective, theta, steps=s.iterations,
-                               lr=_lr(model, k, s, h, w, scale, theta.device), active=active)
+            ref = contrast(torch.zeros_like(theta)).clamp_min(1e-30)
+        if model == "homography":   # s.lr level pixels in normalised units
+            lr = s.lr / max(batch.at_scale(scale)[2:])
+        else:                       # s.lr level pixels in full-resolution pixels
+            lr = s.lr / scale
+        theta, gain, bad = ascend(lambda th: contrast(th) / ref, theta, steps=s.iterations,
+                                  lr=torch.full_like(theta[0], lr), active=active, isotropic=model != "homography")
         diverged |= bad
-    return theta, diverged
+    return theta, diverged, gain
 
 
 def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
@@ -280,12 +334,11 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     axis = torch.linspace(-radius, radius, s.multi_start, device=device)
     cand = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)   # [C, 2]
     c = cand.shape[0]
-    n = xs.numel()
-    rep = lambda t: t.repeat(c)  # noqa: E731  (candidate-major copies of the events)
+    # one virtual window per (window, candidate), candidate-major copies of the events
     wid = (sub.window_ids.long()[None, :] * c + torch.arange(c, device=device)[:, None]).reshape(-1)
     params = (cand[None, :, :].expand(n_windows, c, 2).reshape(-1, 2) * scale).contiguous()
     with torch.no_grad():
-        iwe = warp_events(rep(xs), rep(ys), rep(sub.tau), torch.ones(n * c, device=device),
+        iwe = warp_events(xs.repeat(c), ys.repeat(c), sub.tau.repeat(c), torch.ones(xs.numel() * c, device=device),
                           wid.to(torch.int32), params, model="translation", height=h, width=w)
         score = iwe_contrast(iwe, s.sigma).view(n_windows, c)
     return cand[score.argmax(dim=1)]
@@ -301,24 +354,39 @@ def _homography_from_translation(trans: Tensor, height: int, width: int) -> Tens
 
 
 def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
-    """Fit ``s.model`` to every window of ``batch`` (events grouped by window, on the compute device)."""
+    """Fit ``s.model`` to every window of ``batch`` (events on the compute device)."""
     sub = batch.subsample(s.max_events)
     scales = _levels(s.levels, batch.height, batch.width)
-    trans, diverged = _stage(sub, "translation", _search_translation(sub, s), s, None, scales)
+    trans, diverged, _ = _stage(sub, "translation", (1, 1), _search_translation(sub, s), s, None, scales)
     if s.model == "translation":
         return FitResult(trans, diverged)
     if s.model == "homography":
         theta = _homography_from_translation(trans, batch.height, batch.width)
-        theta, bad = _stage(sub, "homography", theta, s, None, scales[-MODEL_LEVELS:])
+        theta, bad, _ = _stage(sub, "homography", (1, 1), theta, s, None, scales[-MODEL_LEVELS:])
         return FitResult(theta, diverged | bad)
-    # patch_flow: each patch's events on their own image, so that a patch cannot gain contrast by
-    # piling its events onto another patch's edges; patches with few events keep the translation
-    patches = sub.by_patch(s.patch_grid)
+    # patch_flow: per-patch residual translations of the events pre-warped by the window's translation
+    crops = sub.translated(trans).patch_crops(s.patch_grid)
     n_patch = s.patch_grid[0] * s.patch_grid[1]
-    theta = trans.repeat_interleave(n_patch, dim=0)                                  # [B * P, 2]
-    active = (patches.counts() >= s.min_events)[:, None].expand(-1, 2)
-    theta, bad = _stage(patches, "translation", theta, s, active, scales[-MODEL_LEVELS:])
-    return FitResult(theta.reshape(batch.n_windows, 2 * n_patch), diverged | bad.view(-1, n_patch).any(dim=1))
+    active = ((crops.offsets[1:] - crops.offsets[:-1]) >= s.min_events)[:, None].expand(-1, 2)
+    residual = torch.zeros((crops.n_windows, 2), dtype=trans.dtype, device=trans.device)
+    residual, bad, gain = _stage(crops, "translation", (1, 1), residual, s, active, scales[-MODEL_LEVELS:])
+    residual = torch.where((gain >= 1.0 + MIN_PATCH_GAIN)[:, None], residual, torch.zeros_like(residual))
+    patches = trans.repeat(1, n_patch) + residual.reshape(batch.n_windows, 2 * n_patch)
+    return FitResult(torch.cat([trans, patches], dim=1), diverged | bad.view(-1, n_patch).any(dim=1))
+
+
+def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Tensor:
+    """[B, H, Wd] float32 IWE of every event of the batch under fitted ``params`` (None: at rest)."""
+    if params is None:
+        return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
+                           torch.zeros((batch.n_windows, 2), device=batch.xs.device), model="translation",
+                           height=batch.height, width=batch.width)
+    if s.model == "patch_flow":
+        batch = batch.translated(params[:, :2])
+        params = (params[:, 2:] - params[:, :2].repeat(1, (params.shape[1] - 2) // 2)).contiguous()
+    return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
+                       params.contiguous(), model=s.model, height=batch.height, width=batch.width,
+                       patch_grid=s.patch_grid)
 
 
 # ----------------------------------------------------------------------------------- flow
@@ -327,13 +395,17 @@ def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     """[W, H, Wd, 2] float32 displacement (dx, dy) in pixels over each window, from fitted params.
 
     ``flow[w, y, x]`` is where the content at pixel (x, y) at t0 has moved to by t1, minus (x, y):
-    the forward optical flow over the window. params: [W, K] as returned by ``fit_windows``.
-    Homography: the content at q at t0 is at H(1)^-1 q at t1 (projective); a pixel whose
-    image under H(1)^-1 is undefined (singular H or non-positive depth) gets zero flow.
+    the forward optical flow over the window. params: [W, param_count] as ``fit_windows`` gives.
+    patch_flow: the flow of the patch holding ``(x, y) + T_REF * g`` (that content's position at
+    t_ref). Homography: the content at q at t0 is at H(1 - T_REF)^-1 H(-T_REF) q at t1
+    (projective); where that is undefined (singular, non-positive depth) the flow is zero.
+
+    >>> flow_from_params("translation", np.array([[3.0, -1.0]]), (1, 1), 2, 2)[0, 1, 1].tolist()
+    [3.0, -1.0]
     """
     params = np.asarray(params, dtype=np.float64)
     n = params.shape[0]
-    if params.shape[1] != param_count(model, patch_grid):
+    if params.ndim != 2 or params.shape[1] != param_count(model, patch_grid):
         raise InputError("motion prior", "params", f"[W, {param_count(model, patch_grid)}] for {model}",
                          str(params.shape))
     out = np.zeros((n, height, width, 2), dtype=np.float32)
@@ -343,11 +415,11 @@ def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     if model == "patch_flow":
         rows, cols = patch_grid
-        r = np.clip(np.floor(ys * rows / height), 0, rows - 1).astype(np.int64)
-        c = np.clip(np.floor(xs * cols / width), 0, cols - 1).astype(np.int64)
-        patch = r * cols + c
-        per_patch = params.reshape(n, rows * cols, 2)
-        out[:] = per_patch[:, patch, :]
+        per_patch = params[:, 2:].reshape(n, rows * cols, 2)
+        for i in range(n):
+            r = np.clip(np.floor((ys + T_REF * params[i, 1]) * rows / height), 0, rows - 1).astype(np.int64)
+            c = np.clip(np.floor((xs + T_REF * params[i, 0]) * cols / width), 0, cols - 1).astype(np.int64)
+            out[i] = per_patch[i, r * cols + c]
         return out
     f = float(max(width, height))
     cx, cy = width * 0.5, height * 0.5
@@ -355,15 +427,13 @@ def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     for i in range(n):
         h = params[i]
         a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
-        m1 = np.eye(3) - (1.0 - T_REF) * a
-        m0 = np.eye(3) + T_REF * a
-        if abs(np.linalg.det(m1)) < 1e-12:
+        to_ref = np.eye(3) + T_REF * a             # H(-T_REF): t0 -> t_ref
+        from_ref = np.eye(3) - (1.0 - T_REF) * a   # H(1 - T_REF): t1 -> t_ref
+        if abs(np.linalg.det(from_ref)) < 1e-12:
             continue
-        p = q @ (np.linalg.inv(m1) @ m0).T
+        p = q @ (np.linalg.inv(from_ref) @ to_ref).T
         ok = p[..., 2] > 1e-8
         z = np.where(ok, p[..., 2], 1.0)
-        dx = np.where(ok, cx + f * p[..., 0] / z - xs, 0.0)
-        dy = np.where(ok, cy + f * p[..., 1] / z - ys, 0.0)
-        out[i, ..., 0] = dx
-        out[i, ..., 1] = dy
+        out[i, ..., 0] = np.where(ok, cx + f * p[..., 0] / z - xs, 0.0)
+        out[i, ..., 1] = np.where(ok, cy + f * p[..., 1] / z - ys, 0.0)
     return out

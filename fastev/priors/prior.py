@@ -1,7 +1,8 @@
 """The motion prior of every training window: compute (contrast maximisation), cache, reload.
 
 ``compute_motion_prior`` fits the motion of each window (``fastev.priors.cmax``) and derives the
-per-pixel flow, the event density and the image of warped events (IWE, a sharp edge map at t0).
+per-pixel flow, the event density and the image of warped events (IWE: the events moved to the
+middle of their window, a sharp edge map there).
 ``load_or_compute_prior`` keeps the result in ``scene_dir/priors/motion_<key>.npz``, where the key
 hashes the windows, the events and every setting that changes the result; a file that is missing,
 unreadable or does not match is recomputed and rewritten atomically, never loaded.
@@ -23,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fastev_kernels.event_warp import iwe_contrast, param_count, warp_events
+from fastev_kernels.event_warp import iwe_contrast
 
 from ..errors import InputError
 from ..io_utils import write_npz
 from ..scene.events import EventStream
-from .cmax import T_REF, CMaxSettings, EventBatch, fit_windows, flow_from_params
+from .cmax import T_REF, CMaxSettings, EventBatch, fit_windows, flow_from_params, param_count, window_iwe
 from .windows import Windows
 
 __all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prior_cache_key",
@@ -49,9 +50,11 @@ class MotionPrior:
     flow: [W, H, Wd, 2] float16 displacement (dx, dy) in pixels over the window of the content at
         each pixel at t0 (forward optical flow), from the fitted model; zero where not valid.
     density: [W, H, Wd] uint16 events per pixel in the window (saturates at 65535).
-    iwe: [W, H, Wd] float16 image of warped events at t0 after the fit (an edge map); zero where
-        not valid.
-    params: [W, K] float32 fitted motion per window (``fastev.priors.cmax``); zero where not valid.
+    iwe: [W, H, Wd] float16 image of the window's events warped to its middle time by the fit
+        (bilinear votes: an edge map); zero where not valid.
+    params: [W, K] float32 fitted motion per window, K = ``cmax.param_count(model, patch_grid)``
+        (translation: px over the window; homography: velocity matrix per window; patch_flow:
+        the window's translation then each patch's, px over the window); zero where not valid.
     valid: [W] bool, False where the window had fewer than ``min_events`` events.
     gain: [W] float32 IWE contrast (variance, sigma-smoothed, all events) after / before the fit;
         NaN where not valid.
@@ -185,8 +188,7 @@ def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.n
     counts = np.bincount(pix, minlength=len(ids) * hw).reshape(len(ids), events.height, events.width)
     jx, jy = _subpixel_jitter(idx)
     batch = EventBatch(xs=put(events.x[idx] + jx), ys=put(events.y[idx] + jy), tau=put(tau),
-                      window_ids=put(wid), n_windows=len(ids), height=events.height, width=events.width,
-                      offsets=put(offsets))
+                       window_ids=put(wid), offsets=put(offsets), height=events.height, width=events.width)
     return batch, counts
 
 
@@ -209,23 +211,16 @@ def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tup
     iwe_rest = torch.zeros_like(iwe_fit)
     offsets = batch.offsets.cpu().numpy()
     start = 0
-    while start < n_win:  # launches of at most _FINAL_EVENTS events (or one window)
-        stop = start + 1
-        while stop < n_win and offsets[stop + 1] - offsets[start] <= _FINAL_EVENTS:
-            stop += 1
-        a, b = int(offsets[start]), int(offsets[stop])
-        xs, ys, tau = batch.xs[a:b], batch.ys[a:b], batch.tau[a:b]
-        wid = (batch.window_ids[a:b] - start).contiguous()
-        ones = torch.ones_like(xs)
-        p = params[start:stop].contiguous()
-        with torch.no_grad():
-            iwe_fit[start:stop] = warp_events(xs, ys, tau, ones, wid, p, model=s.model, height=batch.height,
-                                              width=batch.width, patch_grid=s.patch_grid)
-            iwe_rest[start:stop] = warp_events(xs, ys, tau, ones, wid, torch.zeros_like(p), model=s.model,
-                                               height=batch.height, width=batch.width, patch_grid=s.patch_grid)
-        start = stop
     with torch.no_grad():
-        gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-20)
+        while start < n_win:  # launches of at most _FINAL_EVENTS events (or one window)
+            stop = start + 1
+            while stop < n_win and offsets[stop + 1] - offsets[start] <= _FINAL_EVENTS:
+                stop += 1
+            part = batch.windows(start, stop)
+            iwe_fit[start:stop] = window_iwe(part, s, params[start:stop])
+            iwe_rest[start:stop] = window_iwe(part, s, None)
+            start = stop
+        gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-30)
     return iwe_fit.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
 
 

@@ -198,14 +198,14 @@ def noise_waves(count: int, rng: np.random.Generator) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- config
-def load_mesh_scene(s: Section, waves: np.ndarray) -> TriangleMesh:
-    """The ``scene: mesh`` scene of a simulate config: ``mesh_path`` (OBJ), optional ``texture_path``,
-    ``mesh_up_axis``, normalised to ``scene_radius``; ``material`` colours untextured meshes."""
+def load_mesh_scene(s: Section, material: Material, waves: np.ndarray) -> TriangleMesh:
+    """The ``scene: mesh`` scene of a simulate config (``s``: the ``simulate`` section):
+    ``mesh_path`` (OBJ), optional ``texture_path``, ``mesh_up_axis``, normalised to
+    ``scene_radius``; ``material`` colours an untextured mesh."""
     mesh_path = s.path("mesh_path", what="OBJ mesh file")
     tex_path = s.path("texture_path", none=True, what="texture image")
     up = s.choice("mesh_up_axis", ("x", "y", "z"))
     radius = s.number("scene_radius", lo=0, lo_open=True)
-    material = Material.from_section(s.section("material"))
     V, F, corner_uv = load_obj(mesh_path)
     texture = None
     if tex_path is not None:

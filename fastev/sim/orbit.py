@@ -56,7 +56,7 @@ class Orbit:
         return self.radius * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
 
     def poses_at(self, times: np.ndarray) -> np.ndarray:
-        """[M] seconds -> [M, 4, 4] camera-to-world poses looking at the origin (any time, also outside [0, duration])."""
+        """[M] seconds -> [M, 4, 4] camera-to-world poses looking at the origin (any t, also outside [0, duration])."""
         return np.stack([look_at(e, np.zeros(3)) for e in self.eyes(np.atleast_1d(times))])
 
 

@@ -21,7 +21,7 @@ from ..scene.scene import GroundTruth, Scene, SceneMeta
 from ..scene.trajectory import Trajectory
 from .builtin import build_builtin_scene
 from .esim import COLOR_MODES, EsimSettings, EventBuffer, EventGenerator, log_intensity, sensor_image, subdivisions
-from .mesh import TriangleMesh, load_mesh_scene, noise_waves
+from .mesh import Material, TriangleMesh, load_mesh_scene, noise_waves
 from .orbit import FilePath, OrbitPath, make_path
 from .renderer import Renderer, Shading, cpu_threads, fov_to_frame, optical_flow, resolve_device
 from .settings import WHERE, Section
@@ -48,6 +48,7 @@ class SimSettings:
     scene_radius: float
     aabb_margin: float
     noise_waves: int
+    material: Material
     esim: EsimSettings
     shading: Shading
     gt_every: int
@@ -74,6 +75,7 @@ class SimSettings:
             scene_radius=s.number("scene_radius", lo=0, lo_open=True),
             aabb_margin=s.number("aabb_margin", lo=0),
             noise_waves=s.integer("noise_waves", lo=1, hi=64),
+            material=Material.from_section(s.section("material")),
             esim=esim,
             shading=Shading.from_section(s, esim.gamma),
             gt_every=g.integer("every", lo=1),
@@ -96,7 +98,7 @@ def build_scene_mesh(s: Section, settings: SimSettings) -> TriangleMesh:
     waves = noise_waves(settings.noise_waves, seeded_rngs(settings.seed)[0])
     if settings.scene == "builtin":
         return build_builtin_scene(s, waves)
-    return load_mesh_scene(s, waves)
+    return load_mesh_scene(s, settings.material, waves)
 
 
 def make_camera(settings: SimSettings, path: OrbitPath | FilePath) -> PinholeCamera:
@@ -181,15 +183,16 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
     source = "fastev simulate: built-in scene" if st.scene == "builtin" else f"fastev simulate: {s.raw('mesh_path')}"
     extra = {"log_eps": st.esim.log_eps, "gamma": st.esim.gamma, "background": st.shading.background,
              "seed": st.seed, "generator": {"model": "esim", **st.esim.to_dict(), "frames_rendered": rendered},
-             "test_views": {"every": st.gt_every, "offset_frames": st.gt_offset}, "config": cfg}
+             "test_views": {"every": st.gt_every, "offset_frames": st.gt_offset}, "config": _plain_config(cfg)}
     meta = SceneMeta(name=mesh.name, aabb=aabb, contrast_threshold=st.esim.contrast_threshold, color=st.color,
                      source=source, extra=extra)
     trajectory = Trajectory(view_times, view_poses, source="fastev simulate")
     scene = Scene(events=events, camera=camera, trajectory=trajectory, meta=meta, gt=gt)
     if out_dir is not None:
+        preview = preview_image(scene, st.preview_window_frames) if st.preview else None
         scene.save(out_dir, overwrite=overwrite)
-        if st.preview:
-            write_image(Path(out_dir) / "preview.png", preview_image(scene, st.preview_window_frames))
+        if preview is not None:
+            write_image(Path(out_dir) / "preview.png", preview)
     return scene
 
 
@@ -269,6 +272,15 @@ def preview_image(scene: Scene, window_frames: int) -> np.ndarray:
     colour = np.where(net[:, :, None] > 0, red, blue)
     right = (1 - a) * 1.0 + a * colour
     return (np.concatenate([left, right], axis=1) * 255 + 0.5).astype(np.uint8)
+
+
+def _plain_config(d):
+    """The config with paths as strings (for scene.yaml)."""
+    if isinstance(d, dict):
+        return {k: _plain_config(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_plain_config(v) for v in d]
+    return str(d) if isinstance(d, Path) else d
 
 
 class _Progress:

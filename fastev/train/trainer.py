@@ -22,11 +22,13 @@ from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..io_utils import write_json, write_text
 from ..losses import event_loss, geometry_loss, gradient_loss, log_intensity, opacity_threshold
-from ..priors.windows import Windows, make_windows
+from ..priors.scene_prior import scene_windows
+from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
 from ..scene.camera import rays_from_directions
+from ..timing import PHASES
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 
 __all__ = ["Trainer", "resolve_device", "build_model", "event_settings", "Model"]
@@ -142,8 +144,8 @@ class Trainer:
         return [torch.optim.Adam(coarse, lr=lr), torch.optim.Adam(fine + extra, lr=lr)]
 
     def _prepare_data(self) -> _Data:
-        tr, wc = self.scene.trajectory, self.tcfg["window"]
-        windows = make_windows(tr.timestamps, wc["max_frames"], wc["seed"], wc["min_frames"])
+        tr = self.scene.trajectory
+        windows = scene_windows(self.scene, self.tcfg)
         cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps)).to(self.device)
         sampler = PixelSampler(cum, torch.from_numpy(windows.start_frames), torch.from_numpy(windows.end_frames),
                                self.tcfg["sampling"], torch.Generator())
@@ -173,7 +175,7 @@ class Trainer:
 
     def compute_losses(self, batch: PixelBatch, step: int) -> dict[str, torch.Tensor]:
         """Render both ends of every sampled window and evaluate the configured losses."""
-        d, dev, L = self.data, self.device, self.tcfg["losses"]
+        d, dev = self.data, self.device
         win = batch.window.to(dev)
         y, x = batch.y.to(dev), batch.x.to(dev)
         R = len(batch)
@@ -184,7 +186,18 @@ class Trainer:
         o1, d1 = rays_from_directions(dirs, d.poses[end])
         jitter = torch.rand(2 * R, device=dev)
         out = self.model.renderer(torch.cat([o0, o1]), torch.cat([d0, d1]), jitter=jitter)
-        channel = self._channel(y, x)
+        flow = None
+        if d.flow is not None:
+            with PHASES("prior lookup"):
+                flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
+        with PHASES("losses"):
+            return self._losses(out, batch, win, self._channel(y, x), flow, step)
+
+    def _losses(self, out: dict, batch: PixelBatch, win: torch.Tensor,  # [R] window of each pixel
+                channel: torch.Tensor,    # [R] int64 colour channel each pixel sees
+                flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
+                step: int) -> dict[str, torch.Tensor]:
+        d, dev, L, R = self.data, self.device, self.tcfg["losses"], len(batch)
         C = torch.exp(self.model.log_c)
         target = C * batch.target.to(dev)
 
@@ -195,8 +208,7 @@ class Trainer:
         losses = {"event": event_loss(L0, L1, target)}
         if "color_coarse" in out:  # EventNeRF trains the coarse network on the same loss
             losses["event"] = losses["event"] + event_loss(logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]), target)
-        if d.flow is not None:
-            flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
+        if flow is not None:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
@@ -221,17 +233,21 @@ class Trainer:
         step = self.step
         self._seed_step(step)
         self.model.train()
-        self.model.renderer.update_grid(step)
-        batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
+        with PHASES("occupancy update"):
+            self.model.renderer.update_grid(step)
+        with PHASES("sampling"):
+            batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
         losses = self.compute_losses(batch, step)
         total = losses["total"]
         if not self._healthy(total):
             return {"total": float(total.detach()), "diverged": 1.0}
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
-        total.backward()
-        for opt in self.optimizers:
-            opt.step()
+        with PHASES("backward"):
+            total.backward()
+        with PHASES("optimiser"):
+            for opt in self.optimizers:
+                opt.step()
         self.step += 1
         n_samples = int(losses["n_samples"])
         self._adapt_rays(n_samples, len(batch))

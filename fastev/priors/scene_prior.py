@@ -1,0 +1,42 @@
+"""The motion prior of a scene folder for the trainer's windows (``fastev priors SCENE``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..scene import Scene
+from .prior import MotionPrior, load_or_compute_prior
+from .windows import Windows, make_windows
+
+__all__ = ["scene_windows", "compute_scene_prior"]
+
+
+def scene_windows(scene: Scene, train_cfg: dict) -> Windows:
+    """The training windows of a scene (``train.window``). An events-only scene has no frames:
+    its windows are cut at ``train.window.events_only_fps`` frames per second over the events."""
+    wc = train_cfg["window"]
+    if scene.trajectory is not None:
+        times = scene.trajectory.timestamps
+    else:
+        ev = scene.events
+        n = max(2, int(round(ev.duration * float(wc["events_only_fps"]))) + 1)
+        times = np.linspace(ev.t_start, ev.t_end + 1e-9, n)
+    return make_windows(times, wc["max_frames"], wc["seed"], wc["min_frames"])
+
+
+def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progress: bool = True,
+                        n_images: int = 4) -> tuple[MotionPrior, list[Path]]:
+    """Compute (or reload from the scene's cache) the prior and write images of ``n_images`` windows
+    into ``scene_dir/priors/images``. ``cfg`` is the full config (``priors`` and ``train.window``)."""
+    import torch
+
+    from .images import write_prior_images
+
+    scene = Scene.load(scene_dir, load_gt=False)
+    windows = scene_windows(scene, cfg["train"])
+    dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    prior = load_or_compute_prior(Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress)
+    images = write_prior_images(prior, scene.events, windows, Path(scene_dir) / "priors" / "images", n_images) \
+        if n_images else []
+    return prior, images

@@ -1,0 +1,96 @@
+"""End to end on the CPU: train both archs with all losses, resume, roll back a NaN, eval, render."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import TINY_TRAIN
+from fastev.config import load_config
+from fastev.errors import InputError
+from fastev.evaluation.novel import render_run
+from fastev.evaluation.run import evaluate_run
+from fastev.scene import Scene
+from fastev.train.checkpoint import latest_checkpoint, load_checkpoint
+from fastev.train.trainer import Trainer
+
+
+def _cfg(*extra, presets=()):
+    return load_config(list(presets), [*TINY_TRAIN, *extra])
+
+
+@pytest.mark.parametrize("arch", ["hashgrid", "mlp"])
+def test_two_steps_then_eval_and_render(tiny_scene, tmp_path, arch):
+    # mlp runs here with all losses on too (the gradient loss on patches), not just its preset
+    cfg = _cfg(f"train.arch={arch}")
+    run = tmp_path / arch
+    summary = Trainer(tiny_scene, cfg, run).run()
+    assert summary["steps"] == 2 and summary["rollbacks"] == 0
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    last = [r for r in rows if r.get("step") == 2][-1]
+    for key in ("event", "grad", "geo", "total"):
+        assert key in last and math.isfinite(last[key])
+    assert list((run / "val").glob("*.png")) and (run / "loss.png").is_file()
+    metrics = evaluate_run(run, cfg["eval"], progress=False)
+    assert math.isfinite(metrics["eventnerf"]["psnr_db"]) and metrics["views"] == 1
+    assert (run / "eval" / "metrics.json").is_file() and (run / "eval" / "view_000.png").is_file()
+    written = render_run(run, cfg["render"], progress=False)
+    assert len(written["images"]) == 2 and len(written["depth"]) == 2
+
+
+def test_resume_reproduces_the_next_steps(tiny_scene, tmp_path):
+    straight = tmp_path / "straight"
+    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), straight).run()
+    split = tmp_path / "split"
+    Trainer(tiny_scene, _cfg("train.steps=2"), split).run()
+    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), split, resume=True).run()
+    a = load_checkpoint(latest_checkpoint(straight))["model"]
+    b = load_checkpoint(latest_checkpoint(split))["model"]
+    assert load_checkpoint(latest_checkpoint(split))["step"] == 4
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"state {k} differs after resume")
+
+
+def test_existing_run_needs_resume(tiny_scene, tmp_path):
+    Trainer(tiny_scene, _cfg(), tmp_path / "r").run()
+    with pytest.raises(FileExistsError, match="--resume"):
+        Trainer(tiny_scene, _cfg(), tmp_path / "r")
+
+
+def test_planted_nan_rolls_back_to_last_good_checkpoint(tiny_scene, tmp_path, monkeypatch):
+    run = tmp_path / "nan"
+    trainer = Trainer(tiny_scene, _cfg("train.steps=5", "train.checkpoint_every=2"), run)
+    original = trainer.compute_losses
+    planted = {"done": False}
+
+    def poisoned(batch, step):
+        out = original(batch, step)
+        if step == 3 and not planted["done"]:
+            planted["done"] = True
+            out["total"] = out["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(trainer, "compute_losses", poisoned)
+    summary = trainer.run()
+    assert planted["done"] and summary["rollbacks"] == 1 and summary["steps"] == 5
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    rb = [r for r in rows if r.get("event") == "rollback"]
+    assert rb and rb[0]["bad_step"] == 3 and rb[0]["to_step"] == 2
+    state = load_checkpoint(latest_checkpoint(run))["model"]
+    assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+
+
+def test_events_only_scene_is_refused(tiny_scene, tmp_path):
+    s = Scene.load(tiny_scene)
+    s.trajectory, s.gt = None, None
+    s.save(tmp_path / "events_only")
+    with pytest.raises(InputError, match="poses"):
+        Trainer(tmp_path / "events_only", _cfg(), tmp_path / "run")
+
+
+def test_gradient_loss_needs_patches(tiny_scene, tmp_path):
+    with pytest.raises(InputError, match="train.losses.grad.weight"):
+        Trainer(tiny_scene, _cfg("train.sampling.strategy=eventnerf_pixels"), tmp_path / "run")

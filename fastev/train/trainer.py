@@ -308,7 +308,9 @@ class Trainer:
         with open(self.run_dir / "log.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
 
-    def run(self) -> dict:
+    def run(self, callback=None, callback_every: int = 0) -> dict:
+        """Train until ``train.steps`` or ``train.time_budget_s``. ``callback(trainer)`` runs every
+        ``callback_every`` steps (and at the end), outside the timed training time."""
         tcfg = self.tcfg
         steps, budget = int(tcfg["steps"]), tcfg["time_budget_s"]
         if self.step == 0 and latest_checkpoint(self.run_dir) is None:
@@ -340,6 +342,10 @@ class Trainer:
                 self.validate()
             if s % int(tcfg["checkpoint_every"]) == 0:
                 self.save()
+            if callback is not None and callback_every and s % callback_every == 0:
+                callback(self)
+        if callback is not None:
+            callback(self)
         if self.progress:
             print(file=sys.stderr)
         final = self.save()

@@ -1,0 +1,18 @@
+# Benchmark suites (fastev bench SUITE). Each run trains for the same wall-clock budget.
+budget_s: 120               # training seconds per run (priors are timed separately and added for hashgrid)
+curve_every: 100            # steps between PSNR points of the learning curves
+curve_views: 4              # ground-truth views rendered for each curve point (EventNeRF protocol fit on them)
+eval_views: 20              # views of the final evaluation (null: all)
+profile_steps: 20           # extra steps timed phase by phase after training
+window_sizes: [10, 50, 100] # window-size robustness suite (train.window.max_frames)
+noise:                      # noise-robustness suite: the simulator settings turned up
+  threshold_sigma: 0.1
+  shot_noise_rate: 2.0
+  leak_rate: 0.5
+  refractory: 0.0005
+quick:                      # --quick: tiny sizes for the CPU (CI)
+  budget_s: 4
+  curve_every: 2
+  curve_views: 1
+  eval_views: 1
+  profile_steps: 2

@@ -1,0 +1,292 @@
+"""Benchmark suites: speed against the MLP baseline, the paper's ablations, window sizes, noise.
+
+Every run trains for the same wall-clock budget, logs a PSNR-against-seconds curve (EventNeRF
+protocol, fitted on a few ground-truth views at each point), then is evaluated on the test views.
+Each suite appends a Markdown section (machine, date, commit, command, table, images) to
+``OUT/report.md``; the figures are also written as ``OUT/<suite>.json``.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import load_config
+from .evaluation.protocol import evaluate_images
+from .evaluation.run import evaluate_run, render_views
+from .io_utils import write_json
+from .plots import depth_to_color, plot_curves, save_panel, to_uint8
+from .timing import PHASES
+from .train.trainer import Trainer
+
+__all__ = ["SUITES", "run_suite", "machine_info"]
+
+ABLATIONS = [  # (row label, presets)
+    ("full (density patches, event + grad + geo)", []),
+    ("without geometry loss", ["ablation_no_geo"]),
+    ("without gradient loss", ["ablation_no_grad"]),
+    ("event loss only (EventNeRF pixels)", ["event_only"]),
+    ("sampling: random patches", ["sampling_random_patches"]),
+    ("sampling: anchor patches", ["sampling_anchor_patches"]),
+    ("sampling: EventNeRF pixels (+ geo)", ["sampling_eventnerf_pixels"]),
+]
+SUITES = ("speed", "ablation", "windows", "noise")
+
+
+def machine_info() -> dict:
+    info = {"date": str(date.today()), "python": platform.python_version(), "torch": torch.__version__,
+            "cpu": platform.processor() or platform.machine()}
+    for mod in ("taichi", "warp"):
+        try:
+            v = __import__(mod).__version__
+            info[mod] = ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
+        except ImportError:
+            info[mod] = "not installed"
+    if torch.cuda.is_available():
+        info.update(gpu=torch.cuda.get_device_name(0), cuda=torch.version.cuda)
+        try:
+            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                                            capture_output=True, text=True, check=True).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            info["driver"] = "unknown"
+    try:
+        info["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                        cwd=Path(__file__).parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        info["commit"] = "unknown"
+    return info
+
+
+class _Curve:
+    """Callback: PSNR (EventNeRF protocol, fitted on ``views`` ground-truth views) against train time."""
+
+    def __init__(self, views: int, eval_cfg: dict):
+        self.views, self.eval_cfg, self.points = views, eval_cfg, []
+
+    def __call__(self, trainer: Trainer) -> None:
+        gt = trainer.scene.gt
+        if self.points and self.points[-1]["step"] == trainer.step:
+            return
+        idx = np.linspace(0, len(gt) - 1, min(self.views, len(gt))).round().astype(int)
+        trainer.model.eval()
+        r = render_views(trainer.model, trainer.scene, gt.poses[idx], int(self.eval_cfg["chunk_rays"]), progress=False)
+        trainer.model.train()
+        pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
+        m, _ = evaluate_images(pred, gt.intensity[idx], {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
+        self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
+
+
+def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
+                    profile: bool = False, progress: bool = True) -> dict:
+    """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
+    ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs)."""
+    cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, f"train.time_budget_s={bcfg['budget_s']}", "train.steps=100000000",
+                                "train.val_every=0", f"eval.max_views={bcfg['eval_views']}"])
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    trainer = Trainer(scene, cfg, run_dir, progress=progress)
+    setup_s = time.perf_counter() - t0
+    curve = _Curve(int(bcfg["curve_views"]), cfg["eval"])
+    summary = trainer.run(callback=curve, callback_every=int(bcfg["curve_every"]))
+    peak = torch.cuda.max_memory_allocated() / 2 ** 20 if cuda else None
+    rows = [json.loads(l) for l in (run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
+    rps = [r["rays_per_s"] for r in rows if "rays_per_s" in r][1:]  # the first window includes compilation
+    phases = None
+    if profile:
+        PHASES.enable(cuda=cuda)
+        for _ in range(int(bcfg["profile_steps"])):
+            trainer.train_step()
+        phases = {k: v / int(bcfg["profile_steps"]) for k, v in PHASES.report().items()}
+        PHASES.disable()
+        trainer.save()
+    metrics = evaluate_run(run_dir, cfg["eval"], progress=False)
+    return {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
+            "setup_s": setup_s, "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
+            "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
+            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
+            "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
+            "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir)}
+
+
+def _time_to(curve: list[dict], target: float) -> float | None:
+    for p in curve:
+        if p["psnr_db"] >= target:
+            return p["time_s"]
+    return None
+
+
+def _f(v, spec=".2f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, str):
+        return "n/a"
+    return format(v, spec)
+
+
+def _section(title: str, info: dict, command: str, lines: list[str]) -> str:
+    where = info.get("gpu", info["cpu"])
+    head = (f"## {title}\n\n{info['date']}, commit {info['commit']}, {where} (torch {info['torch']}, taichi "
+            f"{info['taichi']}, warp {info['warp']}" + (f", CUDA {info['cuda']}, driver {info['driver']}" if "gpu" in info else "")
+            + f"). Command: `{command}`\n")
+    return "\n".join([head, *lines, ""])
+
+
+def _append(out: Path, text: str) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "report.md", "a") as f:
+        f.write(text + "\n")
+
+
+def _clear_prior_cache(scene: Path) -> None:
+    shutil.rmtree(scene / "priors", ignore_errors=True)
+
+
+def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
+    _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
+    t0 = time.perf_counter()
+    from .priors.scene_prior import compute_scene_prior
+
+    compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
+    prior_s = time.perf_counter() - t0
+    runs = {"hashgrid (all priors)": _train_and_eval(scene, [], extra, out / "speed_hashgrid", bcfg, True, progress),
+            "mlp (EventNeRF)": _train_and_eval(scene, ["mlp"], extra, out / "speed_mlp", bcfg, True, progress)}
+    h, m = runs["hashgrid (all priors)"], runs["mlp (EventNeRF)"]
+    common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
+    th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
+    th_total = None if th is None else th + prior_s
+    res = {"runs": runs, "prior_s": prior_s, "common_psnr_db": common, "time_to_common_s": {"hashgrid": th_total, "mlp": tm},
+           "speedup_to_common": (tm / th_total) if th_total and tm else None,
+           "step_speedup": m["ms_per_step"] / h["ms_per_step"],
+           "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
+    plot_curves(out / "speed_psnr_vs_time.png", {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if "hash" in k else 0),
+                                                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
+                "PSNR (EventNeRF protocol) against training time", "seconds (hashgrid: priors included)", "PSNR dB")
+    phases = sorted(set(h["phases_ms"] or {}) | set(m["phases_ms"] or {}))
+    lines = ["| | hashgrid (all priors) | mlp (EventNeRF) | ratio |", "|---|---|---|---|",
+             f"| ms per step | {_f(h['ms_per_step'])} | {_f(m['ms_per_step'])} | {_f(res['step_speedup'], '.1f')}x |",
+             f"| rays per second (median) | {_f(h['rays_per_s'], '.3g')} | {_f(m['rays_per_s'], '.3g')} | {_f(res['rays_per_s_ratio'], '.1f')}x |",
+             f"| steps in {bcfg['budget_s']} s | {h['steps']} | {m['steps']} | |",
+             f"| peak GPU memory MiB | {_f(h['peak_gpu_mib'], '.0f')} | {_f(m['peak_gpu_mib'], '.0f')} | |",
+             f"| final PSNR dB (EventNeRF protocol) | {_f(h['psnr_db'])} | {_f(m['psnr_db'])} | |",
+             f"| SSIM | {_f(h['ssim'], '.3f')} | {_f(m['ssim'], '.3f')} | |",
+             f"| depth AbsRel | {_f(h['depth_abs_rel'], '.3f')} | {_f(m['depth_abs_rel'], '.3f')} | |",
+             f"| seconds to {common:.2f} dB (hashgrid: + {prior_s:.1f} s priors) | {_f(th_total, '.1f')} | {_f(tm, '.1f')} | "
+             f"{_f(res['speedup_to_common'], '.1f')}x |", "",
+             "Per-phase ms per step (synchronised, from extra profiled steps):", "",
+             "| phase | hashgrid | mlp |", "|---|---|---|",
+             *[f"| {p} | {_f((h['phases_ms'] or {}).get(p), '.3f')} | {_f((m['phases_ms'] or {}).get(p), '.3f')} |" for p in phases],
+             "", "![PSNR against time](speed_psnr_vs_time.png)"]
+    return res, lines
+
+
+def _table(runs: dict[str, dict]) -> list[str]:
+    lines = ["| run | PSNR dB | SSIM | LPIPS | depth AbsRel | steps | PSNR dB (log variant) |", "|---|---|---|---|---|---|---|"]
+    for k, r in runs.items():
+        lp = r["lpips"] if not isinstance(r["lpips"], str) else None
+        lines.append(f"| {k} | {_f(r['psnr_db'])} | {_f(r['ssim'], '.3f')} | {_f(lp, '.3f')} | "
+                     f"{_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
+    lp = next((r["lpips"] for r in runs.values() if isinstance(r["lpips"], str)), None)
+    if lp:
+        lines.append(f"\nLPIPS {lp}.")
+    return lines
+
+
+def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
+    tiles, labels = [], []
+    for k, r in runs.items():
+        panel = Path(r["run"]) / "eval" / "view_000.png"
+        if panel.is_file():
+            import cv2
+
+            img = cv2.imread(str(panel))
+            w = img.shape[1] // (5 if img.shape[1] > 4 * img.shape[0] else 4)
+            if not tiles:
+                tiles.append(img[:, :w])
+                labels.append("ground truth")
+            tiles.append(img[:, w + 4: 2 * w])
+            labels.append(k[:18])
+    if tiles:
+        h = min(t.shape[0] for t in tiles)
+        save_panel(out / f"{name}.png", [t[:h] for t in tiles], labels)
+    return f"![{name}]({name}.png)"
+
+
+def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None):
+    rows = rows or ABLATIONS
+    runs = {label: _train_and_eval(scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
+            for i, (label, presets) in enumerate(rows)}
+    return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs)]
+
+
+def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool):
+    runs = {}
+    for size in bcfg["window_sizes"]:
+        for label, presets in (("priors", []), ("event only", ["event_only"])):
+            runs[f"{label}, max window {size}"] = _train_and_eval(
+                scene, presets, [*extra, f"train.window.max_frames={size}"], out / f"windows_{label[:5]}_{size}", bcfg,
+                False, progress)
+    spread = {lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)])) for lab in ("priors", "event only")}
+    return {"runs": runs, "psnr_spread_db": spread}, [
+        *_table(runs), "", f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, "
+                           f"event only {spread['event only']:.2f} dB."]
+
+
+def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str]):
+    from .sim.simulate import simulate
+
+    noisy = out / "noisy_scene"
+    n = bcfg["noise"]
+    ov = [*sim_overrides, f"simulate.events.threshold_sigma={n['threshold_sigma']}",
+          f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
+          f"simulate.events.refractory={n['refractory']}"]
+    simulate(load_config(bcfg["base_presets"], ov)["simulate"], noisy, progress=progress, overwrite=True)
+    runs = {}
+    for sname, sc in (("clean", scene), ("noisy", noisy)):
+        for label, presets in (("full", []), ("event only", ["event_only"])):
+            runs[f"{sname}, {label}"] = _train_and_eval(sc, presets, extra, out / f"noise_{sname}_{label[:5]}", bcfg,
+                                                        False, progress)
+    return {"runs": runs, "noise": n}, [f"Noisy scene: {n}.", "", *_table(runs)]
+
+
+def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),
+              progress: bool = True, command: str = "") -> Path:
+    """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``."""
+    cfg = load_config([], [o for o in extra if o.startswith("bench.")])
+    extra = [o for o in extra if not o.startswith("bench.")]
+    bcfg = copy.deepcopy(cfg["bench"])
+    if quick:
+        bcfg.update(bcfg.pop("quick"))
+    bcfg["base_presets"] = ["bench_quick"] if quick else []
+    extra, sim_ov = list(extra), []
+    if scene is None:
+        from .sim.simulate import simulate
+
+        scene = out / "scene"
+        if not (scene / "scene.yaml").is_file():
+            simulate(load_config(bcfg["base_presets"], sim_ov)["simulate"], scene, progress=progress)
+    info = machine_info()
+    fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
+    if suite == "noise":
+        res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov)
+    elif fn is not None:
+        res, lines = fn(Path(scene), out, bcfg, extra, progress)
+    else:
+        raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
+    write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
+    _append(out, _section(f"{suite} ({Path(scene).name}, {bcfg['budget_s']} s per run)", info, command or
+                          f"fastev bench {suite}", lines))
+    print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
+    return out / "report.md"

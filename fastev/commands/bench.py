@@ -1,0 +1,27 @@
+"""fastev bench SUITE: speed vs the MLP baseline, ablations, window sizes, noise (Markdown report)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    from ..bench import SUITES
+
+    p = sub.add_parser("bench", help="run a benchmark suite and write a Markdown report", description=__doc__)
+    p.add_argument("suite", choices=SUITES)
+    p.add_argument("--scene", help="scene folder (default: simulate the built-in scene into --out)")
+    p.add_argument("--out", required=True, help="report folder (report.md is appended to)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides for every run (bench.* too)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..bench import run_suite
+
+    report = run_suite(args.suite, Path(args.scene) if args.scene else None, Path(args.out), quick=args.quick,
+                       extra=args.overrides, progress=not args.quiet, command="fastev " + " ".join(sys.argv[1:]))
+    print(f"report: {report}")
+    return 0

@@ -109,6 +109,7 @@ class Trainer:
         if existing is not None and not resume:
             raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
                                   "or choose another --out")
+        torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
         self.model = build_model(self.scene, cfg, self.device)
         self.optimizers = self._make_optimizers()
         self.data = self._prepare_data()

@@ -1,0 +1,13 @@
+# Motion prior (contrast maximisation) defaults: fastev priors SCENE, and the trainer's priors.
+# The windows are the trainer's (train.window); see fastev/priors/cmax.py for the method.
+model: patch_flow         # patch_flow (per-patch linear flow; handles parallax) | homography (the paper) | translation
+patch_grid: [4, 4]        # (rows, cols) of flow patches for patch_flow
+iterations: 100           # Adam steps per pyramid level and stage
+lr: 0.5                   # Adam step, pixels of the current pyramid level
+sigma: 1.0                # Gaussian smoothing of the image of warped events, pixels of the current level
+min_events: 100           # fewer events in a window: no prior for it (marked invalid, never invented)
+multi_start: 7            # translation candidates per axis at the coarsest level (1: start at rest)
+search_radius: 0.25       # candidates span +- this fraction of max(width, height) pixels per window
+levels: 3                 # pyramid levels (3: 1/4, 1/2, 1 resolution)
+max_events: 200000        # events per window used by the optimiser (strided subsample above)
+batch_windows: 64         # windows per kernel launch (does not change the result)

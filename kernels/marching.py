@@ -126,11 +126,16 @@ def _kernel():
                 t_sw = ti.max(t0, switch_t)
                 u_sw = (t_sw - t0) / step
             base = 0
+            cap = max_samples
             if ti.static(write):
                 base = packed_info[r, 0]
+                # the write pass must fill exactly the slots the count pass reserved, even if
+                # fast-math rounding makes it find one sample more or less on a float tie
+                cap = counts[r]
             n = 0
             k = 0
-            while t0 < t_max and n < max_samples:
+            t_last = t0
+            while t0 < t_max and n < cap:
                 u = ti.cast(k, f32) + j
                 ts = lattice_t(u, t0, step, t_sw, u_sw, log_growth, exponential)
                 te = lattice_t(u + 1.0, t0, step, t_sw, u_sw, log_growth, exponential)
@@ -154,6 +159,7 @@ def _kernel():
                         ray_indices[base + n] = r
                         t_starts[base + n] = ts
                         t_ends[base + n] = te
+                    t_last = te
                     n += 1
                     k += 1
                 else:
@@ -171,6 +177,12 @@ def _kernel():
                     k = ti.max(k + 1, ti.cast(ti.ceil(u_exit - j - ti.static(1.0 if exponential else 0.51)), i32))
             if ti.static(not write):
                 counts[r] = n
+            if ti.static(write):
+                while n < cap:  # zero-width padding: alpha 0, contributes nothing
+                    ray_indices[base + n] = r
+                    t_starts[base + n] = t_last
+                    t_ends[base + n] = t_last
+                    n += 1
 
     return march
 

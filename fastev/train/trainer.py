@@ -336,8 +336,10 @@ class Trainer:
                     rec["occupancy"] = self.model.renderer.grid.occupancy_fraction()
                 self._log(rec)
                 if self.progress:
-                    print(f"\rstep {s}/{steps}  loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
-                          f"{rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}s", end="", file=sys.stderr, flush=True)
+                    tty = sys.stderr.isatty()
+                    print(f"{chr(13) if tty else ''}step {s}/{steps}  loss {scalars['total']:.5f}  event "
+                          f"{scalars['event']:.5f}  {rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}s",
+                          end="" if tty else "\n", file=sys.stderr, flush=True)
                 t_last, rays_acc = now, 0
             if int(tcfg["val_every"]) and s % int(tcfg["val_every"]) == 0:
                 self.validate()
@@ -347,7 +349,7 @@ class Trainer:
                 callback(self)
         if callback is not None:
             callback(self)
-        if self.progress:
+        if self.progress and sys.stderr.isatty():
             print(file=sys.stderr)
         final = self.save()
         summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),

@@ -75,8 +75,8 @@ def ensure_warp() -> None:
         if not _warp_ready:
             import warp as wp
 
-            wp.config.quiet = True
-            wp.init()
+            with wp.ScopedLogLevel(wp.LOG_WARNING):  # no start-up banner on stdout
+                wp.init()
             _warp_ready = True
 
 

@@ -79,7 +79,7 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
     raise KernelInputError(f"model: expected one of {MODELS}, got {model!r}")
 
 
-# ------------------------------------------------------------------------------------ Warp code (model ids: 0 translation, 1 homography, 2 patch_flow)
+# ------------------------------------------------------------ Warp code (model ids: 0 translation, 1 homography, 2 patch_flow)
 @wp.func
 def _patch_offset(x: float, y: float, height: int, width: int, rows: int, cols: int) -> int:
     r = wp.clamp(int(wp.floor(y * float(rows) / float(height))), 0, rows - 1)
@@ -245,7 +245,7 @@ class _WarpEvents(torch.autograd.Function):
         if xs.numel():
             _launch(_backward_kernel, xs.numel(), params.device,
                     [xs, ys, dts, weights, window_ids, params], list(ctx.consts),
-                    [grad_iwe.contiguous(), grad_params])
+                    [grad_iwe.to(torch.float32).contiguous(), grad_params])
             _launches["backward"] += 1
         return None, None, None, None, None, grad_params, None, None, None, None, None
 

@@ -74,10 +74,12 @@ def test_reference_invariant_with_per_pixel_threshold_spread():
     assert 0.02 < c_pos.std() < 0.04
     resid = L - (L[0] + c_pos * counts_upto(scene, tr.timestamps, 1) - c_neg * counts_upto(scene, tr.timestamps, -1))
     assert np.all(resid < c_pos + 1e-6) and np.all(resid > -c_neg - 1e-6)
-    # within one threshold plus the spread, in terms of the nominal C
+    # in terms of the nominal C: within one threshold plus the pixel's spread for each event
     dev = C * scene.events.cumulative_at(np.nextafter(tr.timestamps, np.inf)) - (L - L[0])
     n = counts_upto(scene, tr.timestamps, 1) + counts_upto(scene, tr.timestamps, -1)
-    assert np.all(np.abs(dev) <= C + 3 * 0.03 + np.abs(np.maximum(c_pos, c_neg) - C) * n + 1e-6)
+    spread = np.maximum(np.abs(c_pos - C), np.abs(c_neg - C))
+    assert np.all(np.abs(dev) <= C + spread * (n + 1) + 1e-6)
+    assert np.any(np.abs(dev) > C)  # the spread shows
 
 
 def test_flow_and_depth_of_a_translating_camera_match_the_analytic_values(tmp_path):
@@ -106,30 +108,33 @@ def test_flow_and_depth_of_a_translating_camera_match_the_analytic_values(tmp_pa
 
 
 def test_flow_moves_the_rendered_image():
-    """Warping frame t+dt back by the flow reproduces frame t on textured interior pixels."""
+    """Warping frame t+dt back by the flow reproduces frame t on textured interior pixels, and the
+    flow's own scale fits better than 0.8 or 1.2 times it."""
     c = cfg(width=96, height=72, views=40, preview__enabled="false")
     scene = simulate(c, progress=False)
     path = make_path(Section(c))
-    dt = 2e-3
-    ratios = []
+    dt = 5e-3  # about one pixel of motion
+    yy, xx = np.mgrid[0:72, 0:96].astype(np.float32)
     with make_renderer(c) as r:
         for k in (1, 2):
             t = scene.gt.times[k]
             a, b = r.render_many(path.poses_at(np.array([t, t + dt])))
-            np.testing.assert_allclose(sensor_image(a.rgb, "mono"), scene.gt.intensity[k], atol=1e-6)
+            Ia, Ib = sensor_image(a.rgb, "mono"), sensor_image(b.rgb, "mono")
+            np.testing.assert_allclose(Ia, scene.gt.intensity[k], atol=1e-6)
             flow = scene.gt.flow[k]
             ok = cv2.erode((a.mask & b.mask).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
             gy, gx = np.gradient(a.depth)
             ok &= np.hypot(gx, gy) < 0.05  # no occlusion edge nearby
-            yy, xx = np.mgrid[0:72, 0:96].astype(np.float32)
-            Ib = sensor_image(b.rgb, "mono")
-            warped = cv2.remap(Ib, xx + flow[..., 0] * dt, yy + flow[..., 1] * dt, cv2.INTER_LINEAR)
-            Ia = sensor_image(a.rgb, "mono")
-            err_flow = np.abs(warped - Ia)[ok].mean()
-            err_static = np.abs(Ib - Ia)[ok].mean()
-            assert ok.sum() > 300 and err_static > 2e-3
-            ratios.append(err_flow / err_static)
-    assert max(ratios) < 0.35, ratios
+            assert ok.sum() > 300
+
+            def err(scale: float) -> float:
+                warped = cv2.remap(Ib, xx + scale * flow[..., 0] * dt, yy + scale * flow[..., 1] * dt,
+                                   cv2.INTER_LINEAR)
+                return float(np.abs(warped - Ia)[ok].mean())
+
+            e0, e1 = err(0.0), err(1.0)
+            assert e0 > 5e-3 and e1 < 0.3 * e0, (e0, e1)
+            assert e1 < err(0.8) and e1 < err(1.2)
 
 
 def test_same_seed_gives_byte_identical_scene_folders(tmp_path):
@@ -141,6 +146,9 @@ def test_same_seed_gives_byte_identical_scene_folders(tmp_path):
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     assert (tmp_path / "a" / "events.npz").read_bytes() != (tmp_path / "c" / "events.npz").read_bytes()
+    one, two = (simulate(small(seed=3, threads=n, **kw), progress=False).events for n in (1, 2))
+    np.testing.assert_array_equal(one.t, two.t)
+    np.testing.assert_array_equal(one.x, two.x)
 
 
 def test_bayer_events_follow_each_pixels_colour_channel():

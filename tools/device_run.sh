@@ -5,7 +5,7 @@
 # Leaves at most 8 files in $OUT (the device tool's limit): log, kernel table, prior summary, report.
 set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
-BUDGET=${1:-90}
+BUDGET=${1:-60}
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
 exec > >(tee "$OUT/log.txt") 2>&1
@@ -15,7 +15,7 @@ echo "== kernels"; timeout 150 python3 tools/bench_kernels.py --device cuda --re
 echo "== simulate built-in (defaults)"; /usr/bin/time -f "simulate_s %e" timeout 150 \
   fastev simulate --out "$WORK/builtin" --quiet 2>&1 | tail -n 3
 fastev inspect "$WORK/builtin" --no-image | head -n 12
-echo "== priors built-in"; /usr/bin/time -f "priors_s %e" timeout 90 fastev priors "$WORK/builtin" --quiet \
+echo "== priors built-in"; /usr/bin/time -f "priors_s %e" timeout 90 fastev priors "$WORK/builtin" --quiet --images 2 \
   > "$OUT/priors_builtin.json"; tail -n 25 "$OUT/priors_builtin.json"
 iwe=$(ls "$WORK"/builtin/priors/images/window_*_iwe.png 2>/dev/null | head -n 1); [ -n "$iwe" ] && cp "$iwe" "$OUT/prior_iwe.png"
 rm -rf "$WORK/builtin/priors"   # the speed suite times the priors itself

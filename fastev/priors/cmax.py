@@ -285,7 +285,7 @@ def _levels(n: int, height: int, width: int) -> list[float]:
 
 def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale: float,
                sigma: float) -> Callable[[Tensor], Tensor]:
-    """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level, relative to rest."""
+    """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level."""
     xs, ys, h, w = batch.at_scale(scale)
     ones = torch.ones_like(xs)
     # translation-like parameters are pixels: scale them to the level; homography is scale free

@@ -72,7 +72,7 @@ class GroundTruth:
 
     times: np.ndarray                    # [V] float64 seconds
     poses: np.ndarray                    # [V, 4, 4] float64 camera-to-world
-    intensity: np.ndarray | None = None  # [V, H, W] or [V, H, W, 3] float32 in [0, 1] (linear)
+    intensity: np.ndarray | None = None  # [V, H, W] or [V, H, W, 3] float32 display values in [0, 1]
     depth: np.ndarray | None = None      # [V, H, W] float32 metres along the optical axis, 0 = background
     mask: np.ndarray | None = None       # [V, H, W] bool foreground
     flow: np.ndarray | None = None       # [V, H, W, 2] float32 optical flow, pixels per second

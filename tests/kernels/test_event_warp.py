@@ -1,0 +1,247 @@
+"""fastev_kernels.event_warp: the Warp kernel against its torch reference, semantics, edge cases."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fastev_kernels import KernelInputError
+from fastev_kernels import event_warp as ew
+from fastev_kernels.event_warp import _warp_events_reference, iwe_contrast, param_count, warp_events
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+H, WD = 20, 30
+GRID = (2, 3)
+
+
+def _inputs(model: str, n: int = 3000, windows: int = 3, device: str = "cpu", dtype=torch.float32, seed: int = 0,
+            height: int = H, width: int = WD):
+    g = torch.Generator().manual_seed(seed)
+    xs = torch.rand(n, generator=g, dtype=dtype) * width
+    ys = torch.rand(n, generator=g, dtype=dtype) * height
+    dts = torch.rand(n, generator=g, dtype=dtype) - 0.5
+    weights = torch.randn(n, generator=g, dtype=dtype)
+    wid = torch.randint(0, windows, (n,), generator=g, dtype=torch.int32)
+    k = param_count(model, GRID)
+    scale = 0.2 if model == "homography" else 6.0
+    params = torch.randn(windows, k, generator=g, dtype=dtype) * scale
+    return [t.to(device) for t in (xs, ys, dts, weights, wid, params)]
+
+
+def _run(fn, args, model, **kw):
+    xs, ys, dts, weights, wid, params = args
+    return fn(xs, ys, dts, weights, wid, params, model=model, height=kw.get("height", H),
+              width=kw.get("width", WD), patch_grid=GRID)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("model", ew.MODELS)
+def test_forward_and_backward_match_reference(model, device):
+    args = _inputs(model, device=device)
+    p_k = args[5].clone().requires_grad_(True)
+    p_r = args[5].clone().requires_grad_(True)
+    iwe_k = _run(warp_events, args[:5] + [p_k], model)
+    iwe_r = _run(_warp_events_reference, args[:5] + [p_r], model)
+    torch.testing.assert_close(iwe_k, iwe_r, atol=1e-4, rtol=1e-4)
+    assert iwe_k.abs().sum() > 0
+    grad_out = torch.randn_like(iwe_k)
+    (g_k,) = torch.autograd.grad(iwe_k, p_k, grad_out)
+    (g_r,) = torch.autograd.grad(iwe_r, p_r, grad_out)
+    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
+    assert g_k.abs().sum() > 0
+
+
+@pytest.mark.parametrize("model", ew.MODELS)
+def test_reference_gradcheck_float64(model):
+    xs, ys, dts, weights, wid, params = _inputs(model, n=40, windows=2, dtype=torch.float64, seed=3)
+    params = params.clone().requires_grad_(True)
+
+    def f(p):
+        return _warp_events_reference(xs, ys, dts, weights, wid, p, model=model, height=H, width=WD,
+                                      patch_grid=GRID)
+
+    assert torch.autograd.gradcheck(f, (params,), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("model", ew.MODELS)
+def test_kernel_backward_against_finite_differences(model):
+    # smooth objective (contrast) so that the float32 kernel gradient is checked without the reference
+    args = _inputs(model, n=4000, windows=2, seed=5)
+    params = args[5].clone().requires_grad_(True)
+    value = iwe_contrast(_run(warp_events, args[:5] + [params], model), sigma=2.0).sum()
+    (grad,) = torch.autograd.grad(value, params)
+    # along the gradient the directional derivative is largest, so float32 differences resolve it
+    step = 1e-3
+    direction = grad / grad.norm()
+    with torch.no_grad():
+        up = iwe_contrast(_run(warp_events, args[:5] + [params + step * direction], model), sigma=2.0).sum()
+        down = iwe_contrast(_run(warp_events, args[:5] + [params - step * direction], model), sigma=2.0).sum()
+    numeric = (up - down) / (2 * step)
+    analytic = (grad * direction).sum()
+    assert float(analytic) > 0
+    assert abs(float(numeric - analytic)) <= 0.1 * float(analytic)
+
+
+def test_the_warp_kernel_ran_and_reference_switch(monkeypatch):
+    args = _inputs("translation")
+    before = ew.launch_counts()
+    p = args[5].clone().requires_grad_(True)
+    iwe = _run(warp_events, args[:5] + [p], "translation")
+    iwe.sum().backward()
+    after = ew.launch_counts()
+    assert after["forward"] == before["forward"] + 1 and after["backward"] == before["backward"] + 1
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
+    ref = _run(warp_events, args, "translation")
+    assert ew.launch_counts() == after
+    torch.testing.assert_close(ref, iwe.detach(), atol=1e-4, rtol=1e-4)
+
+
+def test_translation_moves_events_back_and_votes_bilinearly():
+    # event at x = 5.25, y = 2.0, dt = 0.5 with vx = 2 -> x' = 4.25: votes 0.75 to x=4, 0.25 to x=5
+    xs, ys, dts = torch.tensor([5.25]), torch.tensor([2.0]), torch.tensor([0.5])
+    iwe = warp_events(xs, ys, dts, torch.tensor([2.0]), torch.zeros(1, dtype=torch.int32),
+                      torch.tensor([[2.0, 0.0]]), model="translation", height=4, width=8)
+    expected = torch.zeros(1, 4, 8)
+    expected[0, 2, 4] = 1.5
+    expected[0, 2, 5] = 0.5
+    torch.testing.assert_close(iwe, expected)
+
+
+def test_homography_velocity_of_a_translation_equals_translation():
+    args = _inputs("translation", n=500, windows=2, seed=7)
+    f = float(max(H, WD))
+    h = torch.zeros(2, 8)
+    h[:, 2] = args[5][:, 0] / f
+    h[:, 5] = args[5][:, 1] / f
+    a = _run(warp_events, args, "translation")
+    b = _run(warp_events, args[:5] + [h], "homography")
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_homography_scaling_contracts_about_the_image_centre():
+    # A = s I (h0 = h4 = s): u' = u (1 - dt s); an event at the centre stays, others move towards it
+    xs, ys = torch.tensor([15.0, 25.0]), torch.tensor([10.0, 10.0])
+    h = torch.zeros(1, 8)
+    h[0, 0] = h[0, 4] = 0.5
+    iwe = warp_events(xs, ys, torch.ones(2), torch.ones(2), torch.zeros(2, dtype=torch.int32), h,
+                      model="homography", height=H, width=WD)
+    assert iwe[0, 10, 15] == pytest.approx(1.0)     # centre (cx, cy) = (15, 10)
+    assert iwe[0, 10, 20] == pytest.approx(1.0)     # 25 -> 15 + 10 * 0.5
+
+
+def test_patch_flow_uses_the_patch_of_the_original_position():
+    # grid (1, 2): left half moves by +4 px, right half by -4 px (warp subtracts dt * v)
+    xs, ys = torch.tensor([3.0, 20.0]), torch.tensor([5.0, 5.0])
+    params = torch.tensor([[-4.0, 0.0, 4.0, 0.0]])
+    iwe = warp_events(xs, ys, torch.ones(2), torch.ones(2), torch.zeros(2, dtype=torch.int32), params,
+                      model="patch_flow", height=H, width=WD, patch_grid=(1, 2))
+    assert iwe[0, 5, 7] == pytest.approx(1.0)
+    assert iwe[0, 5, 16] == pytest.approx(1.0)
+    assert iwe.sum() == pytest.approx(2.0)
+
+
+def test_zero_events_give_zero_image_and_zero_gradient():
+    empty = torch.zeros(0)
+    params = torch.randn(4, 8, requires_grad=True)
+    iwe = warp_events(empty, empty, empty, empty, torch.zeros(0, dtype=torch.int32), params, model="homography",
+                      height=5, width=6)
+    assert iwe.shape == (4, 5, 6) and float(iwe.detach().abs().sum()) == 0.0
+    (g,) = torch.autograd.grad(iwe.sum(), params)
+    assert float(g.abs().sum()) == 0.0
+
+
+def test_events_outside_are_dropped_and_border_votes_are_partial():
+    # x' = -0.25 keeps 0.75 of its vote in column 0; x' = -1.5 and x' = 8.2 (width 8) vanish
+    xs = torch.tensor([0.75, 0.0, 7.0])
+    ys = torch.tensor([1.0, 1.0, 1.0])
+    dts = torch.tensor([1.0, 1.0, -1.0])
+    params = torch.tensor([[1.0, 0.0], [1.5, 0.0], [1.2, 0.0]])
+    wid = torch.arange(3, dtype=torch.int32)
+    p = params.clone().requires_grad_(True)
+    iwe = warp_events(xs, ys, dts, torch.ones(3), wid, p, model="translation", height=3, width=8)
+    out = iwe.detach()
+    assert float(out[0, 1, 0]) == pytest.approx(0.75) and float(out[0].sum()) == pytest.approx(0.75)
+    assert float(out[1].sum()) == 0.0 and float(out[2].sum()) == 0.0
+    ref = _warp_events_reference(xs, ys, dts, torch.ones(3), wid, params, model="translation", height=3, width=8)
+    torch.testing.assert_close(out, ref)
+    (g,) = torch.autograd.grad(iwe[0, 1, 0], p)
+    assert float(g[0, 0]) == pytest.approx(-1.0)    # vote = frac(x'), dx'/dvx = -dt = -1
+    # a homography with non-positive depth drops the event
+    h = torch.zeros(1, 8)
+    h[0, 6] = 100.0
+    deep = warp_events(torch.tensor([29.0]), torch.tensor([5.0]), torch.ones(1), torch.ones(1),
+                       torch.zeros(1, dtype=torch.int32), h, model="homography", height=H, width=WD)
+    assert float(deep.sum()) == 0.0
+
+
+def test_many_windows_in_one_launch_equal_one_window_at_a_time():
+    xs, ys, dts, weights, wid, params = _inputs("patch_flow", n=4000, windows=40, seed=11)
+    together = _run(warp_events, [xs, ys, dts, weights, wid, params], "patch_flow")
+    for w in (0, 17, 39):
+        m = wid == w
+        alone = _run(warp_events, [xs[m].contiguous(), ys[m].contiguous(), dts[m].contiguous(),
+                                   weights[m].contiguous(), torch.zeros(int(m.sum()), dtype=torch.int32),
+                                   params[w:w + 1].contiguous()], "patch_flow")
+        torch.testing.assert_close(together[w], alone[0], atol=1e-5, rtol=1e-5)
+
+
+def test_contrast_gradient_points_to_the_true_velocity():
+    # a dot moving at vx = 10 px per unit dt: the contrast gradient at vx = 8 must push vx up
+    g = torch.Generator().manual_seed(0)
+    dts = torch.rand(400, generator=g) - 0.5
+    xs = 15.0 + 10.0 * dts
+    ys = torch.full_like(xs, 10.0)
+    params = torch.tensor([[8.0, 0.0]], requires_grad=True)
+    c = iwe_contrast(warp_events(xs.contiguous(), ys, dts, torch.ones_like(xs), torch.zeros(400, dtype=torch.int32),
+                                 params, model="translation", height=H, width=WD))
+    (grad,) = torch.autograd.grad(c.sum(), params)
+    assert grad[0, 0] > 0
+    with torch.no_grad():
+        at_truth = iwe_contrast(warp_events(xs.contiguous(), ys, dts, torch.ones_like(xs),
+                                            torch.zeros(400, dtype=torch.int32), torch.tensor([[10.0, 0.0]]),
+                                            model="translation", height=H, width=WD))
+    assert at_truth > c
+
+
+def test_iwe_contrast_mask_sigma_and_gradcheck():
+    img = torch.rand(2, 9, 11, dtype=torch.float64)
+    # sigma 0: plain population variance
+    torch.testing.assert_close(iwe_contrast(img, sigma=0.0), img.var(dim=(1, 2), unbiased=False))
+    mask = torch.zeros(9, 11, dtype=torch.bool)
+    mask[2:5, 3:8] = True
+    masked = iwe_contrast(img, sigma=0.0, mask=mask)
+    torch.testing.assert_close(masked, img[:, 2:5, 3:8].reshape(2, -1).var(dim=1, unbiased=False))
+    # smoothing with normalised taps keeps an interior mass
+    dot = torch.zeros(1, 15, 15, dtype=torch.float64)
+    dot[0, 7, 7] = 1.0
+    k = ew._blur_axis(ew._blur_axis(dot, ew._gaussian_1d(1.5, dot.dtype, dot.device), 2),
+                      ew._gaussian_1d(1.5, dot.dtype, dot.device), 1)
+    assert float(k.sum()) == pytest.approx(1.0)
+    x = img.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: iwe_contrast(t, sigma=1.3, mask=mask), (x,))
+
+
+def test_bad_inputs_raise_kernel_input_error():
+    xs, ys, dts, weights, wid, params = _inputs("translation", n=10)
+    call = dict(model="translation", height=H, width=WD)
+    with pytest.raises(KernelInputError, match="xs"):
+        warp_events(xs.double(), ys, dts, weights, wid, params, **call)
+    with pytest.raises(KernelInputError, match="window_ids"):
+        warp_events(xs, ys, dts, weights, wid.long(), params, **call)
+    with pytest.raises(KernelInputError, match="params"):
+        warp_events(xs, ys, dts, weights, wid, torch.zeros(3, 8), **call)
+    with pytest.raises(KernelInputError, match="ys"):
+        warp_events(xs, ys[:5], dts, weights, wid, params, **call)
+    with pytest.raises(KernelInputError, match="contiguous"):
+        warp_events(xs, torch.rand(20)[::2], dts, weights, wid, params, **call)
+    with pytest.raises(KernelInputError, match="window_ids"):
+        warp_events(xs, ys, dts, weights, wid + 3, params, **call)
+    with pytest.raises(KernelInputError, match="model"):
+        warp_events(xs, ys, dts, weights, wid, params, model="affine", height=H, width=WD)
+    with pytest.raises(KernelInputError, match="patch_grid"):
+        warp_events(xs, ys, dts, weights, wid, params, model="patch_flow", height=H, width=WD, patch_grid=(0, 2))
+    with pytest.raises(KernelInputError, match="height"):
+        warp_events(xs, ys, dts, weights, wid, params, model="translation", height=0, width=WD)
+    with pytest.raises(KernelInputError, match="xs: expected a tensor on"):
+        warp_events(xs.to("meta"), ys, dts, weights, wid, params, **call)
+    with pytest.raises(KernelInputError, match="iwe"):
+        iwe_contrast(torch.zeros(4, 4))

@@ -1,0 +1,42 @@
+"""`fastev bench --quick`: every suite runs end to end on the CPU and writes its report."""
+import json
+
+import pytest
+
+from fastev.bench import run_suite
+
+
+@pytest.fixture(scope="module")
+def bench_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench")
+
+
+def test_speed_suite_quick(bench_dir):
+    report = run_suite("speed", None, bench_dir, quick=True, progress=False)
+    text = report.read_text()
+    assert "ms per step" in text and "hashgrid" in text and "Command:" in text
+    res = json.loads((bench_dir / "speed.json").read_text())
+    h, m = res["runs"]["hashgrid (all priors)"], res["runs"]["mlp (EventNeRF)"]
+    assert h["steps"] > 0 and m["steps"] > 0 and h["curve"] and m["curve"]
+    assert res["prior_s"] > 0 and "marching" in h["phases_ms"] and "backward" in m["phases_ms"]
+    assert (bench_dir / "speed_psnr_vs_time.png").is_file()
+
+
+def test_ablation_suite_quick(bench_dir):
+    run_suite("ablation", bench_dir / "scene", bench_dir, quick=True, progress=False,
+              extra=["bench.budget_s=1"])
+    res = json.loads((bench_dir / "ablation.json").read_text())
+    assert len(res["runs"]) == 7
+    assert all(r["steps"] > 0 and r["psnr_db"] == r["psnr_db"] for r in res["runs"].values())
+    assert (bench_dir / "ablation_row.png").is_file()
+    assert "without geometry loss" in (bench_dir / "report.md").read_text()
+
+
+def test_window_and_noise_suites_quick(bench_dir):
+    run_suite("windows", bench_dir / "scene", bench_dir, quick=True, progress=False,
+              extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])
+    res = json.loads((bench_dir / "windows.json").read_text())
+    assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
+    run_suite("noise", bench_dir / "scene", bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
+    res = json.loads((bench_dir / "noise.json").read_text())
+    assert len(res["runs"]) == 4

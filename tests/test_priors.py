@@ -1,0 +1,315 @@
+"""The contrast-maximisation motion prior: flow recovery on synthetic streams, invalid windows,
+divergence, the cache, and the pictures. CPU, ~1e4 events per stream."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fastev.errors import InputError
+from fastev.priors import cmax, prior as prior_mod
+from fastev.priors.cmax import CMaxSettings, ascend, flow_from_params, param_count
+from fastev.priors.images import flow_to_color, write_prior_images
+from fastev.priors.prior import compute_motion_prior, load_or_compute_prior, prior_cache_key
+from fastev.priors.windows import make_windows
+from fastev.scene.events import EventStream
+
+W, H = 96, 72
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # the tensors here are tiny: several OpenMP threads only spin against each other (measured:
+    # up to 18x slower on a loaded 2-core machine)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# ------------------------------------------------------------------------------ synthetic streams
+def translation(v):
+    v = np.asarray(v, dtype=float)
+    return lambda p, t: p + t[:, None] * v
+
+
+def zoom_rotate(center, rate, omega):
+    c = np.asarray(center, dtype=float)
+
+    def motion(p, t):
+        s, a = np.exp(rate * t), omega * t
+        d = p - c
+        rot = np.stack([np.cos(a) * d[:, 0] - np.sin(a) * d[:, 1], np.sin(a) * d[:, 0] + np.cos(a) * d[:, 1]], 1)
+        return c + s[:, None] * rot
+    return motion
+
+
+def parallax(v_near, v_far, split_row):
+    """Rows above ``split_row`` (at t = 0) are near and move at v_near, the others at v_far."""
+    vn, vf = np.asarray(v_near, dtype=float), np.asarray(v_far, dtype=float)
+    return lambda p, t: p + t[:, None] * np.where((p[:, 1] < split_row)[:, None], vn, vf)
+
+
+def edge_stream(motion, *, n_events=10_000, n_edges=60, length=12.0, shift=(0.0, 0.0), margin=0.3, seed=0):
+    """Events sampled on moving line segments (0.5 px spread), over 1 s; and edge sample points at t=0."""
+    rng = np.random.default_rng(seed)
+    centres = np.stack([rng.uniform(-margin * W, (1 + margin) * W, n_edges),
+                        rng.uniform(-margin * H, (1 + margin) * H, n_edges)], 1) + np.asarray(shift)
+    ang = rng.uniform(0, np.pi, n_edges)
+    direc = np.stack([np.cos(ang), np.sin(ang)], 1)
+    k = rng.integers(0, n_edges, 3 * n_events)
+    p = centres[k] + rng.uniform(-0.5, 0.5, 3 * n_events)[:, None] * length * direc[k]
+    t = np.sort(rng.uniform(0.0, 1.0, 3 * n_events))
+    xy = np.rint(motion(p, t) + rng.normal(0, 0.5, p.shape)).astype(np.int64)
+    inside = np.flatnonzero((xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H))
+    keep = np.sort(rng.choice(inside, min(n_events, len(inside)), replace=False))
+    ev = EventStream.from_arrays(xy[keep, 0], xy[keep, 1], t[keep], rng.choice([-1, 1], len(keep)), width=W, height=H)
+    samples = (centres[:, None] + np.linspace(-0.5, 0.5, 7)[None, :, None] * length * direc[:, None]).reshape(-1, 2)
+    return ev, samples
+
+
+def endpoint_errors(prior, motion, samples, windows):
+    """Mean endpoint error (px) per valid window, at the edge points inside the image at t0."""
+    out = []
+    for w in np.flatnonzero(prior.valid):
+        a = motion(samples, np.full(len(samples), windows.t0[w]))
+        b = motion(samples, np.full(len(samples), windows.t1[w]))
+        xy = np.rint(a).astype(int)
+        ok = (xy[:, 0] >= 0) & (xy[:, 0] < W) & (xy[:, 1] >= 0) & (xy[:, 1] < H)
+        est = prior.flow[w, xy[ok, 1], xy[ok, 0]].astype(np.float64)
+        out.append(float(np.linalg.norm(est - (b - a)[ok], axis=1).mean()))
+    return np.array(out)
+
+
+WINDOWS = make_windows(np.linspace(0.0, 1.0, 6), max_frames=3, seed=0)
+
+
+@pytest.fixture(scope="module")
+def translating():
+    v = (40.0, -15.0)   # px/s: 8 to 24 px over a window
+    return v, *edge_stream(translation(v), shift=(-0.5 * 40, 0.5 * 15))
+
+
+# ------------------------------------------------------------------------------ flow recovery
+@pytest.mark.parametrize("model", ["translation", "patch_flow"])
+def test_recovers_a_translation_with_forward_flow_sign(translating, model):
+    v, ev, samples = translating
+    prior = compute_motion_prior(ev, WINDOWS, model=model, progress=False)
+    assert prior.valid.all() and not prior.diverged.any()
+    epe = endpoint_errors(prior, translation(v), samples, WINDOWS)
+    assert epe.max() < 1.0, epe
+    # sign convention: flow[w, y, x] = (dx, dy) moved from t0 to t1 (content moves right and up)
+    dur = WINDOWS.t1 - WINDOWS.t0
+    mean_flow = prior.flow.astype(np.float64).mean(axis=(1, 2))
+    np.testing.assert_allclose(mean_flow, dur[:, None] * np.array(v)[None], atol=1.0)
+    assert (prior.gain > 1.2).all()
+    assert prior.flow.dtype == np.float16 and prior.flow.shape == (len(WINDOWS), H, W, 2)
+    assert prior.params.shape == (len(WINDOWS), param_count(model, (4, 4)))
+    np.testing.assert_array_equal(prior.density.sum(axis=(1, 2)),
+                                  [len(ev.slice_time(a, b).t) for a, b in zip(WINDOWS.t0, WINDOWS.t1)])
+
+
+def test_homography_recovers_zoom_and_rotation():
+    motion = zoom_rotate((W / 2, H / 2), rate=0.3, omega=0.3)
+    ev, samples = edge_stream(motion, margin=0.3, seed=2)
+    prior = compute_motion_prior(ev, WINDOWS, model="homography", progress=False)
+    epe = endpoint_errors(prior, motion, samples, WINDOWS)
+    assert epe.max() < 1.0, epe
+    flat = compute_motion_prior(ev, WINDOWS, model="translation", progress=False)
+    assert endpoint_errors(flat, motion, samples, WINDOWS).mean() > 2 * epe.mean()
+
+
+def test_patch_flow_beats_homography_with_parallax():
+    # the measurement behind the default model: two depth layers, flow 4x apart
+    motion = parallax((60.0, 0.0), (15.0, 0.0), H / 2)
+    ev, samples = edge_stream(motion, n_events=20_000, shift=(-30.0, 0.0), seed=3)
+    errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
+                                 WINDOWS).mean() for m in ("homography", "patch_flow")}
+    assert errors["patch_flow"] < 0.75 * errors["homography"], errors
+    assert CMaxSettings().model == "patch_flow"
+
+
+def test_batching_does_not_change_the_result(translating):
+    _, ev, _ = translating
+    one = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=1, progress=False)
+    all_ = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=64, progress=False)
+    np.testing.assert_allclose(one.params, all_.params, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------ invalid / diverged
+def test_windows_with_too_few_events_are_invalid(translating):
+    _, ev, _ = translating
+    # a window in a gap of the stream: cut the events of (0.4, 0.6)
+    keep = (ev.t < 0.4) | (ev.t >= 0.6)
+    gappy = EventStream.from_arrays(ev.x[keep], ev.y[keep], ev.t[keep], ev.p[keep], width=W, height=H)
+    windows = make_windows(np.array([0.0, 0.2, 0.4, 0.45, 0.6, 0.8, 1.0]), max_frames=1)
+    prior = compute_motion_prior(gappy, windows, model="patch_flow", iterations=20, progress=False)
+    assert prior.valid.tolist() == [True, True, False, False, True, True]
+    assert float(np.abs(prior.flow[~prior.valid]).max()) == 0.0
+    assert float(np.abs(prior.iwe[~prior.valid]).max()) == 0.0
+    assert np.isnan(prior.gain[~prior.valid]).all() and np.isfinite(prior.gain[prior.valid]).all()
+    summary = prior.summary()
+    assert summary["invalid"] == 2 and summary["valid"] == 4 and "fewer than 100 events" in summary["invalid_reason"]
+
+
+def test_ascend_freezes_a_row_at_its_best_when_it_turns_nan():
+    calls = {"n": 0}
+
+    def objective(theta):          # positive like a contrast; row 0 peaks at 3, row 1 at -2 but turns NaN
+        calls["n"] += 1
+        val = 20.0 - (theta[:, 0] - torch.tensor([3.0, -2.0])) ** 2
+        if calls["n"] >= 5:
+            val = torch.stack([val[0], val[1] * torch.tensor(float("nan"))])
+        return val
+
+    best, best_val, diverged = ascend(objective, torch.zeros(2, 1), steps=200, lr=torch.tensor([0.1]))
+    assert diverged.tolist() == [False, True]
+    assert abs(float(best[0, 0]) - 3.0) < 0.05
+    assert torch.isfinite(best).all() and -2.0 < float(best[1, 0]) < 0.0 and torch.isfinite(best_val).all()
+
+
+def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(translating):
+    _, ev, _ = translating
+    prior = compute_motion_prior(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1,
+                                 progress=False)
+    assert prior.diverged.any()
+    assert np.isfinite(prior.params).all() and (prior.gain >= 0.999).all()
+    assert prior.summary()["diverged"] == int(prior.diverged.sum())
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(InputError, match="model"):
+        CMaxSettings(model="affine")
+    with pytest.raises(InputError, match="patch_grid"):
+        CMaxSettings(patch_grid=(0, 4))
+    with pytest.raises(InputError, match="iterations"):
+        CMaxSettings(iterations=0)
+    with pytest.raises(InputError, match="lr"):
+        CMaxSettings(lr=float("nan"))
+    with pytest.raises(InputError, match="bogus"):
+        prior_mod.settings_from_config({"bogus": 1})
+
+
+# ------------------------------------------------------------------------------ flow from params
+def test_flow_from_params_conventions():
+    f = float(max(W, H))
+    trans = flow_from_params("translation", np.array([[5.0, -2.0]]), (1, 1), H, W)
+    assert np.allclose(trans[0], [5.0, -2.0])
+    # a homography that is a translation gives the same flow; at rest, zero flow
+    h = np.zeros((2, 8))
+    h[0, 2], h[0, 5] = 5.0 / f, -2.0 / f
+    homo = flow_from_params("homography", h, (1, 1), H, W)
+    np.testing.assert_allclose(homo[0], trans[0], atol=1e-4)
+    assert np.abs(homo[1]).max() == 0.0
+    # patch_flow: global (0, 0); left patch moves +3 in x, right patch -3
+    patches = flow_from_params("patch_flow", np.array([[0.0, 0.0, 3.0, 0.0, -3.0, 0.0]]), (1, 2), H, W)
+    assert patches[0, 10, 5, 0] == 3.0 and patches[0, 10, W - 5, 0] == -3.0
+    # with a global motion the patch is the one holding the content at the middle of the window
+    shifted = flow_from_params("patch_flow", np.array([[20.0, 0.0, 3.0, 0.0, -3.0, 0.0]]), (1, 2), H, W)
+    assert shifted[0, 10, W // 2 - 5, 0] == -3.0      # x + 0.5 * 20 lies in the right patch
+    with pytest.raises(InputError):
+        flow_from_params("patch_flow", np.zeros((1, 4)), (1, 2), H, W)
+
+
+# ------------------------------------------------------------------------------ cache
+CONFIG = {"iterations": 5, "multi_start": 3, "levels": 1}
+
+
+def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
+    _, ev, _ = translating
+    calls = []
+    real = prior_mod.compute_motion_prior
+
+    def counting(*args, **kw):
+        calls.append(kw)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(prior_mod, "compute_motion_prior", counting)
+    first = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    files = list((tmp_path / "priors").glob("motion_*.npz"))
+    assert len(calls) == 1 and len(files) == 1
+    assert files[0].name == f"motion_{prior_cache_key(ev, WINDOWS, CMaxSettings(**CONFIG))}.npz"
+
+    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)   # hit
+    assert len(calls) == 1
+    for name in ("flow", "density", "iwe", "params", "valid", "diverged"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
+    np.testing.assert_array_equal(np.isnan(again.gain), np.isnan(first.gain))
+    assert again.summary() == first.summary()
+
+    # batch_windows does not change the result: same cache
+    load_or_compute_prior(tmp_path, ev, WINDOWS, {**CONFIG, "batch_windows": 2}, device="cpu", progress=False)
+    assert len(calls) == 1
+    # a changed setting, changed events, changed windows -> recompute under a new key
+    load_or_compute_prior(tmp_path, ev, WINDOWS, {**CONFIG, "sigma": 2.0}, device="cpu", progress=False)
+    assert len(calls) == 2
+    shifted = EventStream.from_arrays(ev.x, ev.y, ev.t + 1e-4, ev.p, width=W, height=H)
+    load_or_compute_prior(tmp_path, shifted, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 3
+    flipped = EventStream.from_arrays(ev.x, ev.y, ev.t, -ev.p, width=W, height=H)
+    settings = CMaxSettings(**CONFIG)
+    assert prior_cache_key(flipped, WINDOWS, settings) != prior_cache_key(ev, WINDOWS, settings)
+    other = make_windows(np.linspace(0.0, 1.0, 6), max_frames=3, seed=1)
+    assert prior_cache_key(ev, other, settings) != prior_cache_key(ev, WINDOWS, settings)
+
+    # corrupt file -> recompute and rewrite a readable one
+    files[0].write_bytes(b"not a zip file")
+    fixed = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 4
+    np.testing.assert_array_equal(fixed.params, first.params)
+    with np.load(files[0]) as z:
+        assert json.loads(str(z["meta"]))["settings"]["iterations"] == 5
+
+    # a file under the right name whose content belongs to other settings is never loaded
+    with np.load(files[0]) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    meta["settings"]["sigma"] = 3.0
+    arrays["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    np.savez(files[0], **arrays)
+    load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 5
+    # a truncated array is refused too
+    with np.load(files[0]) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["params"] = arrays["params"][:2]
+    np.savez(files[0], **arrays)
+    load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 6
+
+
+# ------------------------------------------------------------------------------ images and progress
+def test_images_are_written(tmp_path, translating, capsys):
+    _, ev, _ = translating
+    prior = compute_motion_prior(ev, WINDOWS, iterations=5, progress=True)
+    assert "motion prior: 5/5 windows" in capsys.readouterr().err
+    paths = write_prior_images(prior, ev, WINDOWS, tmp_path / "img", n=2)
+    assert len(paths) == 2 * 3 + 1 and all(p.exists() for p in paths)
+    for p in paths[:-1]:
+        img = cv2.imread(str(p))
+        assert img.shape == (H, W, 3)
+    flow_img = cv2.imread(str(paths[2]))
+    assert flow_img.std() > 0 or np.ptp(prior.flow[0].astype(np.float32)) == 0
+    # colours: rightwards red, no motion white
+    wheel = flow_to_color(np.array([[[1.0, 0.0], [0.0, 0.0]]]))
+    assert wheel[0, 0].tolist() == [0, 0, 255] and wheel[0, 1].tolist() == [255, 255, 255]
+
+
+def test_progress_is_silent_when_off(translating, capsys):
+    _, ev, _ = translating
+    compute_motion_prior(ev, WINDOWS, iterations=2, multi_start=1, progress=False)
+    assert capsys.readouterr().err == ""
+
+
+def test_cmax_uses_the_warp_kernel(translating):
+    from fastev_kernels import event_warp
+
+    _, ev, _ = translating
+    before = event_warp.launch_counts()
+    compute_motion_prior(ev, WINDOWS, iterations=3, multi_start=1, levels=1, progress=False)
+    after = event_warp.launch_counts()
+    assert after["backward"] > before["backward"] and after["forward"] > before["forward"]
+    assert cmax.T_REF == 0.5

@@ -8,6 +8,6 @@ sigma: 1.0                # Gaussian smoothing of the image of warped events, pi
 min_events: 100           # fewer events in a window: no prior for it (marked invalid, never invented)
 multi_start: 7            # translation candidates per axis at the coarsest level (1: start at rest)
 search_radius: 0.25       # candidates span +- this fraction of max(width, height) pixels per window
-levels: 3                 # pyramid levels (3: 1/4, 1/2, 1 resolution)
+levels: 3                 # up to this many pyramid levels (3: 1/4, 1/2, 1 resolution), the coarsest >= 32 px
 max_events: 200000        # events per window used by the optimiser (strided subsample above)
 batch_windows: 64         # windows per kernel launch (does not change the result)

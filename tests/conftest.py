@@ -4,6 +4,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
+
+# the tests use tiny tensors, where torch's intra-op threads only spin (measured up to 18x slower
+# with 2 threads on the 2-core CI machine); Taichi keeps its own thread pool
+torch.set_num_threads(1)
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

@@ -13,6 +13,7 @@ from fastev.errors import InputError
 from fastev.priors import cmax, prior as prior_mod
 from fastev.priors.cmax import CMaxSettings, ascend, flow_from_params, param_count
 from fastev.priors.images import flow_to_color, write_prior_images
+from fastev.priors.prior import settings_from_config
 from fastev.priors.prior import compute_motion_prior, load_or_compute_prior, prior_cache_key
 from fastev.priors.windows import make_windows
 from fastev.scene.events import EventStream
@@ -129,7 +130,7 @@ def test_patch_flow_beats_homography_with_parallax():
     errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
                                  WINDOWS).mean() for m in ("homography", "patch_flow")}
     assert errors["patch_flow"] < 0.75 * errors["homography"], errors
-    assert CMaxSettings().model == "patch_flow"
+    assert CMaxSettings.defaults().model == "patch_flow"
 
 
 def test_batching_does_not_change_the_result(translating):
@@ -182,13 +183,13 @@ def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(transla
 
 def test_bad_settings_are_refused():
     with pytest.raises(InputError, match="model"):
-        CMaxSettings(model="affine")
+        settings_from_config({"model": "affine"})
     with pytest.raises(InputError, match="patch_grid"):
-        CMaxSettings(patch_grid=(0, 4))
+        settings_from_config({"patch_grid": (0, 4)})
     with pytest.raises(InputError, match="iterations"):
-        CMaxSettings(iterations=0)
+        settings_from_config({"iterations": 0})
     with pytest.raises(InputError, match="lr"):
-        CMaxSettings(lr=float("nan"))
+        settings_from_config({"lr": float("nan")})
     with pytest.raises(InputError, match="bogus"):
         prior_mod.settings_from_config({"bogus": 1})
 
@@ -231,7 +232,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     first = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
     files = list((tmp_path / "priors").glob("motion_*.npz"))
     assert len(calls) == 1 and len(files) == 1
-    assert files[0].name == f"motion_{prior_cache_key(ev, WINDOWS, CMaxSettings(**CONFIG))}.npz"
+    assert files[0].name == f"motion_{prior_cache_key(ev, WINDOWS, settings_from_config(CONFIG))}.npz"
 
     again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)   # hit
     assert len(calls) == 1
@@ -250,7 +251,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     load_or_compute_prior(tmp_path, shifted, WINDOWS, CONFIG, device="cpu", progress=False)
     assert len(calls) == 3
     flipped = EventStream.from_arrays(ev.x, ev.y, ev.t, -ev.p, width=W, height=H)
-    settings = CMaxSettings(**CONFIG)
+    settings = settings_from_config(CONFIG)
     assert prior_cache_key(flipped, WINDOWS, settings) != prior_cache_key(ev, WINDOWS, settings)
     other = make_windows(np.linspace(0.0, 1.0, 6), max_frames=3, seed=1)
     assert prior_cache_key(ev, other, settings) != prior_cache_key(ev, WINDOWS, settings)

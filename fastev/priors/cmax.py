@@ -67,7 +67,7 @@ _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR ov
 
 @dataclass(frozen=True)
 class CMaxSettings:
-    """Every setting of the motion prior (the single place where their defaults live).
+    """Every setting of the motion prior. The defaults live in ``configs/priors.yaml`` (``defaults()``).
 
     model: "patch_flow" (default, chosen by measurement on parallax streams), "homography" or
         "translation".
@@ -86,17 +86,17 @@ class CMaxSettings:
     batch_windows: windows per launch (does not change the result).
     """
 
-    model: str = "patch_flow"
-    patch_grid: tuple[int, int] = (4, 4)
-    iterations: int = 100
-    lr: float = 0.5
-    sigma: float = 1.0
-    min_events: int = 100
-    multi_start: int = 7
-    search_radius: float = 0.25
-    levels: int = 3
-    max_events: int = 200_000
-    batch_windows: int = 64
+    model: str
+    patch_grid: tuple[int, int]
+    iterations: int
+    lr: float
+    sigma: float
+    min_events: int
+    multi_start: int
+    search_radius: float
+    levels: int
+    max_events: int
+    batch_windows: int
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -119,6 +119,13 @@ class CMaxSettings:
             if not ok or value < 0 or (value == 0 and name != "sigma"):
                 raise InputError(where, name, "a positive number" if name != "sigma" else "a number >= 0",
                                  repr(value))
+
+    @classmethod
+    def defaults(cls) -> "CMaxSettings":
+        """The defaults of ``configs/priors.yaml``."""
+        from ..config import load_defaults
+
+        return cls(**load_defaults()["priors"])
 
     def result_settings(self) -> dict:
         """The settings that change the result (for cache keys): all but batch_windows."""

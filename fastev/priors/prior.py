@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 _FORMAT = 1                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
-_D = CMaxSettings()
+_D = CMaxSettings.defaults()
 
 
 @dataclass
@@ -97,8 +97,9 @@ class MotionPrior:
 
 
 def settings_from_config(config: dict | None) -> CMaxSettings:
-    """CMaxSettings from a config mapping (its keys are CMaxSettings fields; absent keys: defaults)."""
-    config = dict(config or {})
+    """CMaxSettings from a config mapping (its keys are CMaxSettings fields; absent keys: the
+    defaults of configs/priors.yaml)."""
+    config = {**vars(_D), **dict(config or {})}
     known = {f.name for f in fields(CMaxSettings)}
     unknown = sorted(set(config) - known)
     if unknown:

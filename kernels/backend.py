@@ -10,7 +10,9 @@ trap described in DESIGN.md section 2).
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import threading
 
 import torch
@@ -49,13 +51,15 @@ def ensure_taichi(device: torch.device) -> None:
         raise KernelInputError(f"Taichi kernels run on cpu or cuda tensors, got device {device}")
     with _lock:
         if _taichi_device is None:
-            import taichi as ti
+            # Taichi prints its banner on stdout; keep stdout for the program's own output
+            with contextlib.redirect_stdout(sys.stderr):
+                import taichi as ti
 
-            arch = ti.cuda if kind == "cuda" else ti.cpu
-            # offline cache keeps compiled kernels across processes (fast test start-up)
-            extra = {"device_memory_GB": 1.0} if kind == "cuda" else {}
-            ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
-                    log_level=ti.WARN, **extra)
+                arch = ti.cuda if kind == "cuda" else ti.cpu
+                # offline cache keeps compiled kernels across processes (fast test start-up)
+                extra = {"device_memory_GB": 1.0} if kind == "cuda" else {}
+                ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
+                        log_level=ti.WARN, **extra)
             _taichi_device = kind
         elif _taichi_device != kind:
             raise KernelInputError(
@@ -75,8 +79,8 @@ def ensure_warp() -> None:
         if not _warp_ready:
             import warp as wp
 
-            with wp.ScopedLogLevel(wp.LOG_WARNING):  # no start-up banner on stdout
-                wp.init()
+            wp.config.log_level = wp.LOG_WARNING  # no banner or module-load lines on stdout
+            wp.init()
             _warp_ready = True
 
 

@@ -1,0 +1,27 @@
+"""The command line: priors, train (--arch, overrides anywhere), eval, render, and error exits."""
+import json
+
+from conftest import TINY_TRAIN
+from fastev.cli import main
+
+
+def test_priors_train_eval_render_commands(tiny_scene, tmp_path, capsys):
+    assert main(["priors", str(tiny_scene), "--quiet", "--images", "1", "priors.iterations=3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["windows"] > 0 and out["images"]
+    run = tmp_path / "run"
+    assert main(["train", str(tiny_scene), *TINY_TRAIN, "--out", str(run), "--arch", "mlp"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["arch"] == "mlp" and summary["steps"] == 2
+    assert main(["eval", str(run), "--quiet", "eval.max_views=1"]) == 0
+    assert "psnr_db" in capsys.readouterr().out
+    assert main(["render", str(run), "--quiet", "render.views=2", "render.video=false"]) == 0
+    assert len(list((run / "render").glob("frame_*.png"))) == 2
+
+
+def test_bad_input_exits_2_with_a_message(tmp_path, capsys):
+    assert main(["train", str(tmp_path / "missing"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "scene.yaml" in err and "error" in err
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "r"), "train.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err

@@ -1,0 +1,102 @@
+#!/usr/bin/env python3
+"""Validate the motion prior: endpoint error against ground-truth flow, contrast gain on real data.
+
+    python tools/validate_prior.py SCENE [SCENE ...] [--frames 4] [--device cpu] [--json OUT]
+
+For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
+centred on every test view; the prior's displacement over the window is compared with the
+ground-truth flow times the window's duration, on pixels with events inside the object mask.
+For an events-only recording (no ground truth) the contrast gain of the trainer's windows is
+reported. Prints a Markdown table row per scene.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fastev.config import load_config
+from fastev.priors.prior import compute_motion_prior
+from fastev.priors.scene_prior import scene_windows
+from fastev.priors.windows import Windows
+from fastev.scene import Scene
+
+
+def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int) -> Windows:
+    """One window of ``frames`` frames around each view time (clipped to the trajectory)."""
+    k = np.searchsorted(frame_times, view_times)
+    start = np.clip(k - frames // 2, 0, len(frame_times) - 1 - frames)
+    end = start + frames
+    return Windows(start.astype(np.int64), end.astype(np.int64), frame_times[start], frame_times[end], frames, 0)
+
+
+def flow_errors(scene: Scene, frames: int, device: str, settings: dict) -> dict:
+    gt = scene.gt
+    w = centred_windows(scene.trajectory.timestamps, gt.times, frames)
+    t0 = time.perf_counter()
+    prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
+    seconds = time.perf_counter() - t0
+    epe, rel, mags = [], [], []
+    for i in np.flatnonzero(prior.valid):
+        dt = w.t1[i] - w.t0[i]
+        ref = gt.flow[i] * dt  # [H, W, 2] pixels over the window
+        m = (prior.density[i] > 0) & (gt.mask[i] if gt.mask is not None else True)
+        if m.sum() < 20:
+            continue
+        err = np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]
+        mag = np.linalg.norm(ref, axis=-1)[m]
+        epe.append(float(np.mean(err)))
+        mags.append(float(np.mean(mag)))
+        rel.append(float(np.mean(err)) / max(float(np.mean(mag)), 1e-6))
+    return {"scene": scene.meta.name, "windows": len(epe), "frames_per_window": frames,
+            "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
+            "median_relative_epe": float(np.median(rel)), "median_flow_px": float(np.median(mags)),
+            "median_gain": float(np.nanmedian(prior.gain[prior.valid])), "seconds": seconds,
+            "windows_per_s": len(w) / seconds, "model": prior.model}
+
+
+def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict) -> dict:
+    w = scene_windows(scene, train_cfg)
+    t0 = time.perf_counter()
+    prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
+    seconds = time.perf_counter() - t0
+    g = prior.gain[prior.valid]
+    return {"scene": scene.meta.name, "windows": int(prior.valid.sum()), "invalid": int((~prior.valid).sum()),
+            "median_gain": float(np.median(g)), "min_gain": float(g.min()), "fraction_gain_above_1.5":
+            float(np.mean(g > 1.5)), "seconds": seconds, "model": prior.model}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenes", nargs="+", type=Path)
+    ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE")
+    a = ap.parse_args(argv)
+    cfg = load_config([], a.overrides)
+    settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
+    rows = []
+    for path in a.scenes:
+        scene = Scene.load(path)
+        if scene.gt is not None and scene.gt.flow is not None:
+            r = flow_errors(scene, a.frames, a.device, settings)
+            print(f"| {r['scene']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
+                  f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
+        else:
+            r = contrast_gains(scene, a.device, settings, cfg["train"])
+            print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
+                  f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
+        rows.append(r)
+        sys.stdout.flush()
+    if a.json:
+        a.json.write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

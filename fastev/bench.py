@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import copy
 import json
-import platform
 import shutil
-import subprocess
 import sys
 import time
-from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +21,12 @@ from .config import load_config
 from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
 from .io_utils import write_json
+from .machine import machine_info
 from .plots import depth_to_color, plot_curves, save_panel, to_uint8
 from .timing import PHASES
 from .train.trainer import Trainer
 
-__all__ = ["SUITES", "run_suite", "machine_info"]
+__all__ = ["SUITES", "run_suite"]
 
 ABLATIONS = [  # (row label, presets)
     ("full (density patches, event + grad + geo)", []),
@@ -40,30 +38,6 @@ ABLATIONS = [  # (row label, presets)
     ("sampling: EventNeRF pixels (+ geo)", ["sampling_eventnerf_pixels"]),
 ]
 SUITES = ("speed", "ablation", "windows", "noise")
-
-
-def machine_info() -> dict:
-    info = {"date": str(date.today()), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine()}
-    for mod in ("taichi", "warp"):
-        try:
-            v = __import__(mod).__version__
-            info[mod] = ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
-        except ImportError:
-            info[mod] = "not installed"
-    if torch.cuda.is_available():
-        info.update(gpu=torch.cuda.get_device_name(0), cuda=torch.version.cuda)
-        try:
-            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
-                                            capture_output=True, text=True, check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            info["driver"] = "unknown"
-    try:
-        info["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                        cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        info["commit"] = "unknown"
-    return info
 
 
 class _Curve:

@@ -12,15 +12,16 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import platform
 import statistics
-import subprocess
 import sys
 import time
 from datetime import date
 from pathlib import Path
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # fastev.machine without installing
+from fastev.machine import machine_info  # noqa: E402
 
 GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp")
 
@@ -46,31 +47,6 @@ def _time(fn, device: str, repeats: int) -> float:
         sync()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
-
-
-def machine() -> dict:
-    info = {"python": platform.python_version(), "torch": torch.__version__, "cpu": platform.processor() or platform.machine()}
-    for mod in ("taichi", "warp"):
-        try:
-            m = __import__(mod)
-            v = m.__version__
-            info[mod] = ".".join(map(str, v)) if isinstance(v, tuple) else str(v)
-        except Exception as e:  # report, never guess
-            info[mod] = f"unavailable ({type(e).__name__})"
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-        info["cuda"] = torch.version.cuda
-        try:
-            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
-                                            capture_output=True, text=True, check=True).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            info["driver"] = "unknown"
-    try:
-        info["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                        cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        info["commit"] = "unknown"
-    return info
 
 
 def run(device: str, quick: bool, repeats: int, groups=GROUPS) -> list[dict]:
@@ -116,7 +92,7 @@ def main(argv=None) -> int:
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    info = machine()
+    info = machine_info()
     print(json.dumps(info), flush=True)
     print(HEADER, flush=True)
     rows = run(a.device, a.quick, a.repeats, a.groups)

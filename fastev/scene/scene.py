@@ -14,8 +14,6 @@ Folder layout (format version 1; see docs/SCENE_FORMAT.md):
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +22,7 @@ import numpy as np
 import yaml
 
 from ..errors import InputError
-from ..io_utils import _umask, write_npz, write_text
+from ..io_utils import atomic_folder, write_npz, write_text
 from .camera import PinholeCamera
 from .events import EventStream
 from .trajectory import Trajectory
@@ -137,24 +135,8 @@ class Scene:
         """Write the scene folder. Written into a temporary folder beside ``path`` and renamed,
         so a failure leaves nothing half-written. ``overwrite`` replaces an existing scene."""
         path = Path(path)
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite to replace it)")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-        tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700
-        try:
+        with atomic_folder(path, overwrite) as tmp:
             self._write_into(tmp)
-            if path.exists():
-                old = path.with_name(f".{path.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                path.rename(old)
-                tmp.rename(path)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                tmp.rename(path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         self.root = path
         return path
 

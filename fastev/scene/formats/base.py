@@ -1,16 +1,13 @@
 """What every reader returns, the options readers share, time units, and atomic folder output."""
 from __future__ import annotations
 
-import contextlib
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ...errors import FastevError, InputError
+from ...io_utils import atomic_folder
 from ..camera import PinholeCamera
 from ..events import EventStream
 from ..scene import GroundTruth
@@ -167,30 +164,3 @@ def polarity_mode(p: np.ndarray, where: str | Path, field_name: str = "p") -> st
 def nominal_camera(width: int, height: int) -> PinholeCamera:
     """The stand-in camera for recordings without intrinsics (see NOMINAL_FOV_X_DEG)."""
     return PinholeCamera.from_fov(width, height, NOMINAL_FOV_X_DEG)
-
-
-@contextlib.contextmanager
-def atomic_folder(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; on success it replaces ``path``.
-
-    A failure removes the temporary folder, leaving ``path`` as it was (absent, or the old one).
-    """
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    tmp.chmod(0o755)  # mkdtemp makes it private; the result is an ordinary folder
-    try:
-        yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            path.rename(old)
-            tmp.rename(path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise

@@ -236,14 +236,14 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
 
 def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),
-              progress: bool = True, command: str = "") -> Path:
+              progress: bool = True, command: str = "", presets: list[str] = ()) -> Path:
     """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``."""
     cfg = load_config([], [o for o in extra if o.startswith("bench.")])
     extra = [o for o in extra if not o.startswith("bench.")]
     bcfg = copy.deepcopy(cfg["bench"])
     if quick:
         bcfg.update(bcfg.pop("quick"))
-    bcfg["base_presets"] = ["bench_quick"] if quick else []
+    bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
     extra, sim_ov = list(extra), []
     if scene is None:
         from .sim.simulate import simulate

@@ -13,6 +13,8 @@ def register(sub) -> None:
     p.add_argument("--scene", help="scene folder (default: simulate the built-in scene into --out)")
     p.add_argument("--out", required=True, help="report folder (report.md is appended to)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    p.add_argument("--preset", action="append", default=[], metavar="NAME",
+                   help="presets applied to every run (and the simulated scene), e.g. demo_cpu; repeatable")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="config overrides for every run (bench.* too)")
     p.set_defaults(func=run)
@@ -22,6 +24,6 @@ def run(args) -> int:
     from ..bench import run_suite
 
     report = run_suite(args.suite, Path(args.scene) if args.scene else None, Path(args.out), quick=args.quick,
-                       extra=args.overrides, progress=not args.quiet, command="fastev " + " ".join(sys.argv[1:]))
+                       extra=args.overrides, presets=args.preset, progress=not args.quiet, command="fastev " + " ".join(sys.argv[1:]))
     print(f"report: {report}")
     return 0

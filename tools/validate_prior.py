@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Validate the motion prior: endpoint error against ground-truth flow, contrast gain on real data.
 
-    python tools/validate_prior.py SCENE [SCENE ...] [--frames 4] [--device cpu] [--json OUT]
+    python tools/validate_prior.py SCENE [SCENE ...] [--frames 4] [--device cpu] [--json OUT] [KEY=VALUE ...]
 
 For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
 centred on every test view; the prior's displacement over the window is compared with the
@@ -34,17 +34,24 @@ def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int
     return Windows(start.astype(np.int64), end.astype(np.int64), frame_times[start], frame_times[end], frames, 0)
 
 
-def flow_errors(scene: Scene, frames: int, device: str, settings: dict) -> dict:
+def _subset(n: int, count: int | None) -> np.ndarray:
+    """``count`` indices evenly spread over range(n) (all when None)."""
+    return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
+
+
+def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: int | None) -> dict:
     gt = scene.gt
-    w = centred_windows(scene.trajectory.timestamps, gt.times, frames)
+    pick = _subset(len(gt), views)
+    w = centred_windows(scene.trajectory.timestamps, gt.times[pick], frames)
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
     seconds = time.perf_counter() - t0
     epe, rel, mags = [], [], []
     for i in np.flatnonzero(prior.valid):
         dt = w.t1[i] - w.t0[i]
-        ref = gt.flow[i] * dt  # [H, W, 2] pixels over the window
-        m = (prior.density[i] > 0) & (gt.mask[i] if gt.mask is not None else True)
+        v = pick[i]
+        ref = gt.flow[v] * dt  # [H, W, 2] pixels over the window
+        m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
         if m.sum() < 20:
             continue
         err = np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]
@@ -59,8 +66,10 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict) -> dict:
             "windows_per_s": len(w) / seconds, "model": prior.model}
 
 
-def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict) -> dict:
+def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, views: int | None) -> dict:
     w = scene_windows(scene, train_cfg)
+    pick = _subset(len(w), views)
+    w = Windows(w.start_frames[pick], w.end_frames[pick], w.t0[pick], w.t1[pick], w.max_frames, w.seed)
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
     seconds = time.perf_counter() - t0
@@ -76,19 +85,22 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=4)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
-    ap.add_argument("overrides", nargs="*", default=[], metavar="KEY=VALUE")
-    a = ap.parse_args(argv)
-    cfg = load_config([], a.overrides)
+    ap.add_argument("--views", type=int, default=None, help="use this many windows, evenly spread (default all)")
+    a, overrides = ap.parse_known_args(argv)  # trailing KEY=VALUE config overrides
+    bad = [o for o in overrides if "=" not in o or o.startswith("-")]
+    if bad:
+        ap.error(f"unrecognized arguments: {' '.join(bad)}")
+    cfg = load_config([], overrides)
     settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
     rows = []
     for path in a.scenes:
         scene = Scene.load(path)
         if scene.gt is not None and scene.gt.flow is not None:
-            r = flow_errors(scene, a.frames, a.device, settings)
+            r = flow_errors(scene, a.frames, a.device, settings, a.views)
             print(f"| {r['scene']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
                   f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
         else:
-            r = contrast_gains(scene, a.device, settings, cfg["train"])
+            r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
             print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
                   f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
         rows.append(r)

@@ -349,6 +349,10 @@ class Trainer:
                 callback(self)
         if callback is not None:
             callback(self)
+        if last and self.step % int(tcfg["log_every"]) != 0 and self.step != steps:
+            # stopped by the time budget between log steps: log where it ended
+            self._log({"step": self.step, "time_s": round(self.elapsed, 4), **last,
+                       "rays_per_s": rays_acc / max(time.perf_counter() - t_last, 1e-9)})
         if self.progress and sys.stderr.isatty():
             print(file=sys.stderr)
         final = self.save()
@@ -394,7 +398,10 @@ class Trainer:
     def _plot_losses(self) -> None:
         from ..plots import plot_curves
 
-        rows = [json.loads(l) for l in (self.run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
+        log = self.run_dir / "log.jsonl"
+        if not log.is_file():
+            return
+        rows = [json.loads(l) for l in log.read_text().splitlines() if l.strip()]
         rows = [r for r in rows if "step" in r and "event" in r]
         if not rows:
             return

@@ -494,7 +494,7 @@ def test_eventnerf_write_without_gt_and_refusals(tmp_path):
     assert sorted(p.name for p in (tmp_path / "en").iterdir()) == ["train", "validation"]
     assert len(list((tmp_path / "en" / "validation" / "pose").iterdir())) == eventnerf.VALIDATION_VIEWS_WITHOUT_GT
     back = read_recording(tmp_path / "en")
-    assert back.gt is None and len(back.trajectory) == 31          # black placeholder frames are no ground truth
+    assert back.gt is None and len(back.trajectory) == 31          # black stand-in frames are no ground truth
     with pytest.raises(FileExistsError):
         write_scene(sc, tmp_path / "en", "eventnerf")
     only = Scene(sc.events, sc.camera, None, SceneMeta())

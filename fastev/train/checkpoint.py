@@ -25,7 +25,7 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 
 def save_checkpoint(run_dir: Path, step: int, state: dict, keep: int) -> Path:
-    """Write ``run_dir/checkpoints/step_XXXXXXX.pt`` atomically; delete all but the newest ``keep``."""
+    """Write ``run_dir/checkpoints/step_<7-digit step>.pt`` atomically; delete all but the newest ``keep``."""
     path = Path(run_dir) / "checkpoints" / f"step_{step:07d}.pt"
     with atomic_path(path) as tmp:
         torch.save(state, tmp)

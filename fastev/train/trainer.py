@@ -1,7 +1,7 @@
 """The training loop: event loss (EventNeRF) + PAEv3d's gradient and geometry losses.
 
 A run folder holds ``config.yaml`` (the full merged config and the scene path), ``log.jsonl``
-(one JSON object of scalars per logged step), ``checkpoints/step_XXXXXXX.pt`` (atomic), ``val/``
+(one JSON object of scalars per logged step), ``checkpoints/step_<7-digit step>.pt`` (atomic), ``val/``
 (validation renders) and ``summary.json``. Every random draw of step k comes from generators
 seeded with (seed, k), so a resumed run repeats exactly the steps an uninterrupted run takes.
 """

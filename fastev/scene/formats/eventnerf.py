@@ -274,7 +274,7 @@ def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, 
                                  "different values")
         read = [_read_image(f, width, height) for f in imgs]
         if not any(im.any() for im, _ in read):
-            continue  # black placeholders (as written without ground truth) carry no ground truth
+            continue  # the black stand-in frames written without ground truth carry none
         shapes = {im.shape for im, _ in read}
         if len(shapes) > 1:
             read = [(np.repeat(im[..., None], 3, -1) if im.ndim == 2 else im, m) for im, m in read]

@@ -3,6 +3,6 @@
 # This is the README's test command; .ci/run calls it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python3 -m pip install -q "torch==2.13.0" 2>/dev/null || python3 -m pip install -q torch
+python3 -c "import torch" 2>/dev/null || python3 -m pip install -q "torch==2.13.0" || python3 -m pip install -q torch
 python3 -m pip install -q -e ".[test]"
 exec python3 -m pytest -q "$@"

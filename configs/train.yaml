@@ -11,7 +11,7 @@ device: auto              # auto (cuda if present) | cpu | cuda
 event:
   contrast_threshold: null  # C; null: the scene's (scene.yaml contrast_threshold), else 0.25
   log_eps: null             # eps in log(I^gamma + eps); null: the scene's (simulator), else 0.1 (EventNeRF synthetic)
-  gamma: 2.2
+  gamma: null              # gamma in log(I^gamma + eps); null: the scene's (simulator), else 2.2
   background: 0.6235294     # constant grey 159/255 behind the object (EventNeRF)
   learn_threshold: false    # optimise log C jointly (Robust e-NeRF / SaENeRF style)
 

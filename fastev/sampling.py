@@ -67,8 +67,8 @@ def patch_probabilities(n_e: torch.Tensor,  # [Q] int, event pixels per patch (0
 class PixelSampler:
     """Draws pixel batches for windows, from the per-frame cumulative polarity sums.
 
-    cumulative: [F, H, W] int16/int32 tensor (``EventStream.cumulative_at(frame_times)``), on the
-    training device; start_frames / end_frames: [W] int64 of the windows. All random draws use the
+    cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``); the
+    draws happen on the CPU; start_frames / end_frames: [W] int64 of the windows. All random draws use the
     given CPU generator (reproducible, and saved in checkpoints).
     """
 

@@ -49,8 +49,8 @@ def event_settings(scene: Scene, tcfg: dict) -> tuple[float, float, float]:
     ecfg = tcfg["event"]
     C = ecfg["contrast_threshold"] if ecfg["contrast_threshold"] is not None else scene.meta.contrast_threshold
     eps = ecfg["log_eps"] if ecfg["log_eps"] is not None else scene.meta.extra.get("log_eps")
-    gamma = scene.meta.extra.get("gamma", ecfg["gamma"])
-    return float(0.25 if C is None else C), float(0.1 if eps is None else eps), float(gamma)
+    gamma = ecfg["gamma"] if ecfg["gamma"] is not None else scene.meta.extra.get("gamma")
+    return float(0.25 if C is None else C), float(0.1 if eps is None else eps), float(2.2 if gamma is None else gamma)
 
 
 class Model(torch.nn.Module):
@@ -83,6 +83,8 @@ def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
 @dataclass
 class _Data:
     windows: Windows
+    start_frames: torch.Tensor  # [W] int64 on the device (the windows' start frames)
+    end_frames: torch.Tensor    # [W] int64 on the device
     sampler: PixelSampler
     dirs_cam: torch.Tensor      # [H, W, 3]
     poses: torch.Tensor         # [F, 4, 4] float32 c2w of the frames
@@ -147,7 +149,8 @@ class Trainer:
     def _prepare_data(self) -> _Data:
         tr = self.scene.trajectory
         windows = scene_windows(self.scene, self.tcfg)
-        cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps)).to(self.device)
+        # the sampler draws on the CPU: keeping the per-frame sums there avoids a device round trip a window
+        cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps))
         sampler = PixelSampler(cum, torch.from_numpy(windows.start_frames), torch.from_numpy(windows.end_frames),
                                self.tcfg["sampling"], torch.Generator())
         dirs = torch.from_numpy(self.scene.camera.pixel_directions()).to(self.device)
@@ -161,7 +164,9 @@ class Trainer:
                                           device=str(self.device), progress=self.progress)
             flow = torch.from_numpy(prior.flow).to(self.device)
             valid = torch.from_numpy(prior.valid).to(self.device)
-        return _Data(windows, sampler, dirs, poses, flow, valid)
+        start = torch.from_numpy(windows.start_frames).to(self.device)
+        end = torch.from_numpy(windows.end_frames).to(self.device)
+        return _Data(windows, start, end, sampler, dirs, poses, flow, valid)
 
     # ------------------------------------------------------------------ one step
     def _seed_step(self, step: int) -> None:
@@ -181,8 +186,7 @@ class Trainer:
         y, x = batch.y.to(dev), batch.x.to(dev)
         R = len(batch)
         dirs = d.dirs_cam[y, x]
-        start = torch.from_numpy(d.windows.start_frames).to(dev)[win]
-        end = torch.from_numpy(d.windows.end_frames).to(dev)[win]
+        start, end = d.start_frames[win], d.end_frames[win]
         o0, d0 = rays_from_directions(dirs, d.poses[start])
         o1, d1 = rays_from_directions(dirs, d.poses[end])
         jitter = torch.rand(2 * R, device=dev)

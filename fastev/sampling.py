@@ -69,7 +69,7 @@ class PixelSampler:
 
     cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``); the
     draws happen on the CPU; start_frames / end_frames: [W] int64 of the windows. All random draws use the
-    given CPU generator (reproducible, and saved in checkpoints).
+    given CPU generator, which the trainer reseeds from (seed, step) every step (reproducible on resume).
     """
 
     def __init__(self, cumulative: torch.Tensor, start_frames: torch.Tensor, end_frames: torch.Tensor,

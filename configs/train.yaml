@@ -28,6 +28,7 @@ sampling:
   adaptive_rays: true       # hashgrid: scale the ray count so a step marches about target_samples samples
   target_samples: 262144
   max_rays_per_step: 65536
+  max_samples_per_step: 1048576 # hashgrid: a step marching more keeps only its leading pixels (null: no cap)
   event_fraction: 0.9       # eventnerf_pixels: share of rays on pixels with non-zero net polarity
   patch_size: 2             # n of the n x n patches
   density_rule: linear      # linear (paper: p ~ n_e + offset) | quotas (released code: 5/25/25/25/176 of 256)

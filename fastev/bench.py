@@ -38,6 +38,11 @@ ABLATIONS = [  # (row label, presets)
     ("sampling: EventNeRF pixels (+ geo)", ["sampling_eventnerf_pixels"]),
 ]
 SUITES = ("speed", "ablation", "windows", "noise")
+SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field without priors, the baseline
+    ("hashgrid (all priors)", [], "speed_hashgrid"),
+    ("mlp (EventNeRF)", ["mlp"], "speed_mlp"),
+    ("hashgrid (event loss only)", ["event_only"], "speed_event_only"),
+]
 
 
 class _Curve:
@@ -135,9 +140,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
     compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
     prior_s = time.perf_counter() - t0
-    runs = {"hashgrid (all priors)": _train_and_eval(scene, [], extra, out / "speed_hashgrid", bcfg, True, progress),
-            "mlp (EventNeRF)": _train_and_eval(scene, ["mlp"], extra, out / "speed_mlp", bcfg, True, progress)}
-    h, m = runs["hashgrid (all priors)"], runs["mlp (EventNeRF)"]
+    runs = {}
+    for label, presets, folder in SPEED_RUNS:
+        runs[label] = _train_and_eval(scene, presets, extra, out / folder, bcfg, True, progress)
+        # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
+        write_json(out / "speed.partial.json", {"prior_s": prior_s, "runs": runs})
+    h, m, e = (runs[label] for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
@@ -145,23 +153,32 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
            "speedup_to_common": (tm / th_total) if th_total and tm else None,
            "step_speedup": m["ms_per_step"] / h["ms_per_step"],
            "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
-    plot_curves(out / "speed_psnr_vs_time.png", {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if "hash" in k else 0),
-                                                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
-                "PSNR (EventNeRF protocol) against training time", "seconds (hashgrid: priors included)", "PSNR dB")
-    phases = sorted(set(h["phases_ms"] or {}) | set(m["phases_ms"] or {}))
-    lines = ["| | hashgrid (all priors) | mlp (EventNeRF) | ratio |", "|---|---|---|---|",
-             f"| ms per step | {_f(h['ms_per_step'])} | {_f(m['ms_per_step'])} | {_f(res['step_speedup'], '.1f')}x |",
-             f"| rays per second (median) | {_f(h['rays_per_s'], '.3g')} | {_f(m['rays_per_s'], '.3g')} | {_f(res['rays_per_s_ratio'], '.1f')}x |",
-             f"| steps in {bcfg['budget_s']} s | {h['steps']} | {m['steps']} | |",
-             f"| peak GPU memory MiB | {_f(h['peak_gpu_mib'], '.0f')} | {_f(m['peak_gpu_mib'], '.0f')} | |",
-             f"| final PSNR dB (EventNeRF protocol) | {_f(h['psnr_db'])} | {_f(m['psnr_db'])} | |",
-             f"| SSIM | {_f(h['ssim'], '.3f')} | {_f(m['ssim'], '.3f')} | |",
-             f"| depth AbsRel | {_f(h['depth_abs_rel'], '.3f')} | {_f(m['depth_abs_rel'], '.3f')} | |",
-             f"| seconds to {common:.2f} dB (hashgrid: + {prior_s:.1f} s priors) | {_f(th_total, '.1f')} | {_f(tm, '.1f')} | "
-             f"{_f(res['speedup_to_common'], '.1f')}x |", "",
+    uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
+    plot_curves(out / "speed_psnr_vs_time.png",
+                {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
+                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
+                "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
+                "PSNR dB")
+    cols = [h, e, m]
+
+    def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
+        return f"| {name} | " + " | ".join(_f(r[key], spec) for r in cols) + f" | {ratio} |"
+
+    phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
+    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) | ratio hashgrid (priors) / mlp |",
+             "|---|---|---|---|---|",
+             row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
+             row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
+             row(f"steps in {bcfg['budget_s']} s", "steps", "d"),
+             row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
+             row("final PSNR dB (EventNeRF protocol)", "psnr_db"),
+             row("SSIM", "ssim", ".3f"),
+             row("depth AbsRel", "depth_abs_rel", ".3f"),
+             f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
+             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} | {_f(res['speedup_to_common'], '.1f')}x |", "",
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
-             "| phase | hashgrid | mlp |", "|---|---|---|",
-             *[f"| {p} | {_f((h['phases_ms'] or {}).get(p), '.3f')} | {_f((m['phases_ms'] or {}).get(p), '.3f')} |" for p in phases],
+             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
+             *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
              "", "![PSNR against time](speed_psnr_vs_time.png)"]
     return res, lines
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from fastev_kernels.compositing import composite
-from fastev_kernels.marching import march_rays
+from fastev_kernels.marching import PackedSamples, march_rays
 from fastev_kernels.occupancy import OccupancyGrid
 
 from .field.base import Field
@@ -60,18 +60,26 @@ class Renderer(torch.nn.Module):
     def forward(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
                 rays_d: torch.Tensor,        # [R, 3] unit directions
                 jitter: torch.Tensor | None = None,  # [R] in [0, 1): training jitter
+                samples: PackedSamples | None = None,  # hashgrid: these rays' samples from :meth:`march`
                 ) -> dict[str, torch.Tensor]:
         """Returns color [R, C] (background included), depth [R] (expected depth, metres, normalised
         by opacity), opacity [R], n_samples (int tensor); mlp adds color_coarse [R, C]."""
         if self.grid is not None:
-            return self._render_hashgrid(rays_o, rays_d, jitter)
+            return self._render_hashgrid(rays_o, rays_d, jitter, samples)
         return self._render_mlp(rays_o, rays_d, jitter)
 
     # ------------------------------------------------------------------ hashgrid
-    def _render_hashgrid(self, rays_o, rays_d, jitter):
+    def march(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
+              rays_d: torch.Tensor,         # [R, 3] unit directions
+              jitter: torch.Tensor | None = None,  # [R] in [0, 1): training jitter
+              ) -> PackedSamples:
+        """The hashgrid field's samples of these rays (occupancy-grid marching, no gradients)."""
         with torch.no_grad(), PHASES("marching"):
-            s = march_rays(rays_o, rays_d, self.grid, near=self.near, far=self.far, step_size=self.step_size,
-                           max_samples_per_ray=self.max_samples, jitter=jitter)
+            return march_rays(rays_o, rays_d, self.grid, near=self.near, far=self.far, step_size=self.step_size,
+                              max_samples_per_ray=self.max_samples, jitter=jitter)
+
+    def _render_hashgrid(self, rays_o, rays_d, jitter, samples: PackedSamples | None = None):
+        s = self.march(rays_o, rays_d, jitter) if samples is None else samples
         R, C = rays_o.shape[0], self.field.channels
         if s.ray_indices.numel() == 0:
             zeros = rays_o.new_zeros(R)

@@ -17,7 +17,10 @@ def test_speed_suite_quick(bench_dir):
     assert "ms per step" in text and "hashgrid" in text and "Command:" in text
     res = json.loads((bench_dir / "speed.json").read_text())
     h, m = res["runs"]["hashgrid (all priors)"], res["runs"]["mlp (EventNeRF)"]
-    assert h["steps"] > 0 and m["steps"] > 0 and h["curve"] and m["curve"]
+    e = res["runs"]["hashgrid (event loss only)"]
+    assert h["steps"] > 0 and m["steps"] > 0 and e["steps"] > 0 and h["curve"] and m["curve"] and e["curve"]
+    assert "hashgrid (event loss only)" in text
+    assert json.loads((bench_dir / "speed.partial.json").read_text())["runs"].keys() == res["runs"].keys()
     assert res["prior_s"] > 0 and "marching" in h["phases_ms"] and "backward" in m["phases_ms"]
     assert (bench_dir / "speed_psnr_vs_time.png").is_file()
 

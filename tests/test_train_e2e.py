@@ -94,3 +94,16 @@ def test_events_only_scene_is_refused(tiny_scene, tmp_path):
 def test_gradient_loss_needs_patches(tiny_scene, tmp_path):
     with pytest.raises(InputError, match="train.losses.grad.weight"):
         Trainer(tiny_scene, _cfg("train.sampling.strategy=eventnerf_pixels"), tmp_path / "run")
+
+
+def test_sample_cap_trims_the_batch_to_whole_patches(tiny_scene, tmp_path):
+    # an occupancy grid that opens up under an adapted ray count must not blow up one step's samples
+    free = Trainer(tiny_scene, _cfg("train.sampling.max_samples_per_step=null"), tmp_path / "free")
+    full = free.train_step()
+    cap = full["samples"] // 3
+    capped = Trainer(tiny_scene, _cfg(f"train.sampling.max_samples_per_step={cap}"), tmp_path / "capped")
+    cut = capped.train_step()
+    n = capped.tcfg["sampling"]["patch_size"]
+    assert 0 < cut["samples"] <= cap < full["samples"]
+    assert cut["rays"] < full["rays"] and (cut["rays"] // 2) % (n * n) == 0
+    assert math.isfinite(cut["total"])

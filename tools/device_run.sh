@@ -1,26 +1,68 @@
 #!/usr/bin/env bash
-# The GPU figures of docs/BENCHMARKS.md: run on the device machine after the wheels are installed
-# (see ../shared/device/README.md), from the repository root, with OUT set to a results folder.
-#   bash tools/device_run.sh [SPEED_BUDGET_S]
-# Leaves at most 8 files in $OUT (the device tool's limit): log, kernel table, prior summary, report.
+# The GPU figures of docs/BENCHMARKS.md, in stages that each fit one 10-minute device call. Run on the
+# GPU machine from the repository root after the wheels are installed (../shared/device/README.md),
+# with OUT set to a results folder (at most 8 files come back):
+#   bash tools/device_run.sh check [MESHES]   CUDA correctness of every op, the kernel table, the
+#                                             benchmark scenes (built-in, Spot from MESHES/spot/), their
+#                                             priors timed, a short train + eval of both archs
+#   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
+# 'speed' runs only after a 'check' on the same machine passed (a marker in $WORK), so that a broken
+# CUDA path costs seconds, not a whole call. SIM_EXTRA="width=48 height=36 views=40" (simulate overrides)
+# makes the scenes tiny, for a dry run of the script on a CPU machine.
 set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
-BUDGET=${1:-60}
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-exec > >(tee "$OUT/log.txt") 2>&1
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
-echo "== kernels"; timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 10 \
-  --markdown "$OUT/kernels.md" 2>&1 | tail -n 30
-echo "== simulate built-in (defaults)"; /usr/bin/time -f "simulate_s %e" timeout 150 \
-  fastev simulate --out "$WORK/builtin" --quiet 2>&1 | tail -n 3
-fastev inspect "$WORK/builtin" --no-image | head -n 12
-echo "== priors built-in"; /usr/bin/time -f "priors_s %e" timeout 90 fastev priors "$WORK/builtin" --quiet --images 2 \
-  > "$OUT/priors_builtin.json"; tail -n 25 "$OUT/priors_builtin.json"
-iwe=$(ls "$WORK"/builtin/priors/images/window_*_iwe.png 2>/dev/null | head -n 1); [ -n "$iwe" ] && cp "$iwe" "$OUT/prior_iwe.png"
-rm -rf "$WORK/builtin/priors"   # the speed suite times the priors itself
-echo "== speed suite"; timeout 420 fastev bench speed --scene "$WORK/builtin" --out "$WORK/bench" --quiet \
-  bench.budget_s="$BUDGET" bench.curve_every=200 bench.eval_views=10 2>&1 | tail -n 40
-cp "$WORK/bench/report.md" "$WORK/bench/speed.json" "$WORK/bench/speed_psnr_vs_time.png" "$OUT"/ 2>/dev/null
-cp "$WORK/bench/speed_hashgrid/eval/view_000.png" "$OUT/hashgrid_view0.png" 2>/dev/null
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS}
+exec > >(tee "$OUT/log_$stage.txt") 2>&1
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+git log -1 --format='commit %h %s' 2>/dev/null || true
+t() { local name=$1; shift; local s=$SECONDS; "$@"; local rc=$?; echo "-- $name: rc $rc, $((SECONDS - s)) s" >&2; return $rc; }
+
+if [ "$stage" = check ]; then
+  meshes=${2:-.gpudata}
+  rm -f "$WORK/ok"
+  echo "== every op on CUDA against its torch reference"
+  t check_cuda timeout 150 python3 tools/check_cuda.py; ops=$?
+  echo "== benchmark scenes (simulator defaults: 346 x 260, 1000 views)"
+  for s in builtin spot; do
+    if [ ! -f "$WORK/scenes/$s/scene.yaml" ]; then
+      t "simulate $s" timeout 150 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only $s --shared "$meshes" --quiet ${SIM_EXTRA:-} \
+        || t "simulate $s (cpu renderer)" timeout 150 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only $s \
+             --shared "$meshes" --quiet --overwrite device=cpu ${SIM_EXTRA:-}
+    fi
+  done
+  echo "== motion priors of the benchmark scenes (999 windows each), timed"
+  for s in builtin spot; do
+    rm -rf "$WORK/scenes/$s/priors"
+    t "priors $s" timeout 120 fastev priors "$WORK/scenes/$s" --quiet --images 2 > "$OUT/priors_$s.json"
+    python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
+      "$OUT/priors_$s.json" 2>&1 | head -c 1500; echo
+  done
+  iwe=$(ls "$WORK"/scenes/spot/priors/images/*iwe*.png 2>/dev/null | head -n 1); [ -n "$iwe" ] && cp "$iwe" "$OUT/prior_iwe_spot.png"
+  echo "== short training of both archs on Spot, then eval"
+  sm=0; rm -rf "$WORK/smoke_hash" "$WORK/smoke_mlp"
+  t "train hashgrid" timeout 120 fastev train "$WORK/scenes/spot" --out "$WORK/smoke_hash" train.steps=${HASH_STEPS:-300} \
+    train.progress=false train.val_every=0 || sm=1
+  t "eval hashgrid" timeout 60 fastev eval "$WORK/smoke_hash" eval.max_views=4 || sm=1
+  t "train mlp" timeout 90 fastev train "$WORK/scenes/spot" --out "$WORK/smoke_mlp" --preset mlp train.steps=30 \
+    train.progress=false train.val_every=0 || sm=1
+  t "eval mlp" timeout 60 fastev eval "$WORK/smoke_mlp" eval.max_views=2 || sm=1
+  tail -n 2 "$WORK/smoke_hash/log.jsonl" "$WORK/smoke_mlp/log.jsonl" 2>/dev/null
+  [ "$ops" = 0 ] && [ "$sm" = 0 ] && touch "$WORK/ok" && echo "CHECK PASSED"
+  echo "== kernel table"
+  t bench_kernels timeout $((540 - SECONDS)) python3 tools/bench_kernels.py --device cuda --repeats 10 --markdown "$OUT/kernels.md" | tail -n 30
+elif [ "$stage" = speed ]; then
+  scene=${2:?scene name}; budget=${3:?seconds per run}
+  [ -f "$WORK/ok" ] || { echo "no passed check on this machine: run 'device_run.sh check' first"; exit 3; }
+  out="$WORK/bench_$scene"; rm -rf "$out"
+  t "bench speed $scene" timeout $((560 - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" --out "$out" --quiet \
+    bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40
+  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
+    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
+  done
+  [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+else
+  echo "unknown stage $stage"; exit 2
+fi
 ls "$OUT"

@@ -182,21 +182,48 @@ class Trainer:
     def compute_losses(self, batch: PixelBatch, step: int) -> dict[str, torch.Tensor]:
         """Render both ends of every sampled window and evaluate the configured losses."""
         d, dev = self.data, self.device
-        win = batch.window.to(dev)
-        y, x = batch.y.to(dev), batch.x.to(dev)
-        R = len(batch)
-        dirs = d.dirs_cam[y, x]
-        start, end = d.start_frames[win], d.end_frames[win]
-        o0, d0 = rays_from_directions(dirs, d.poses[start])
-        o1, d1 = rays_from_directions(dirs, d.poses[end])
-        jitter = torch.rand(2 * R, device=dev)
-        out = self.model.renderer(torch.cat([o0, o1]), torch.cat([d0, d1]), jitter=jitter)
+        jitter = torch.rand(2 * len(batch), device=dev)
+        win, y, x, rays_o, rays_d = self._rays(batch)
+        samples = None
+        if self.model.renderer.grid is not None:
+            samples = self.model.renderer.march(rays_o, rays_d, jitter)
+            cap = self.tcfg["sampling"]["max_samples_per_step"]
+            if cap is not None and samples.t_starts.numel() > int(cap):
+                # the grid changed under an adapted ray count: keep the first pixels that fit the cap
+                batch, jitter = self._trim(batch, jitter, samples.packed_info[:, 1], int(cap))
+                win, y, x, rays_o, rays_d = self._rays(batch)
+                samples = self.model.renderer.march(rays_o, rays_d, jitter)
+        out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
+        out["n_pixels"] = torch.tensor(len(batch))
         flow = None
         if d.flow is not None:
             with PHASES("prior lookup"):
                 flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
         with PHASES("losses"):
             return self._losses(out, batch, win, self._channel(y, x), flow, step)
+
+    def _rays(self, batch: PixelBatch):
+        """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
+        ends of each pixel's window: the window's start pose first, then its end pose."""
+        d, dev = self.data, self.device
+        win, y, x = batch.window.to(dev), batch.y.to(dev), batch.x.to(dev)
+        dirs = d.dirs_cam[y, x]
+        o0, d0 = rays_from_directions(dirs, d.poses[d.start_frames[win]])
+        o1, d1 = rays_from_directions(dirs, d.poses[d.end_frames[win]])
+        return win, y, x, torch.cat([o0, o1]), torch.cat([d0, d1])
+
+    def _trim(self, batch: PixelBatch, jitter: torch.Tensor,  # [2R] the rays' jitter
+              counts: torch.Tensor,  # [2R] int32 samples of each ray
+              cap: int) -> tuple[PixelBatch, torch.Tensor]:
+        """The leading pixels of ``batch`` (whole patches and windows stay whole where they fit)
+        whose rays at both window ends march at most ``cap`` samples together, and their jitter."""
+        R = len(batch)
+        per_pixel = (counts[:R] + counts[R:]).long()
+        k = int((torch.cumsum(per_pixel, 0) <= cap).sum())
+        q = max(1, batch.patch_size ** 2)
+        k = max(q, k // q * q)
+        cut = PixelBatch(batch.window[:k], batch.y[:k], batch.x[:k], batch.target[:k], batch.patch_size)
+        return cut, torch.cat([jitter[:k], jitter[R:R + k]])
 
     def _losses(self, out: dict, batch: PixelBatch, win: torch.Tensor,  # [R] window of each pixel
                 channel: torch.Tensor,    # [R] int64 colour channel each pixel sees
@@ -225,6 +252,7 @@ class Trainer:
         total = sum(L[k]["weight"] * v for k, v in losses.items())
         losses["total"] = total
         losses["n_samples"] = out["n_samples"]
+        losses["n_pixels"] = out["n_pixels"]
         return losses
 
     def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -254,9 +282,9 @@ class Trainer:
             for opt in self.optimizers:
                 opt.step()
         self.step += 1
-        n_samples = int(losses["n_samples"])
-        self._adapt_rays(n_samples, len(batch))
-        return {k: float(v.detach()) for k, v in losses.items()} | {"rays": 2 * len(batch), "samples": n_samples}
+        n_samples, n_pixels = int(losses.pop("n_samples")), int(losses.pop("n_pixels"))
+        self._adapt_rays(n_samples, n_pixels)
+        return {k: float(v.detach()) for k, v in losses.items()} | {"rays": 2 * n_pixels, "samples": n_samples}
 
     def _healthy(self, total: torch.Tensor) -> bool:
         v = float(total.detach())
@@ -268,7 +296,9 @@ class Trainer:
             return
         per_ray = n_samples / (2 * n_pixels)
         want = s["target_samples"] / (2 * per_ray)
-        self.rays_per_step = int(min(s["max_rays_per_step"], max(256, 0.9 * self.rays_per_step + 0.1 * want)))
+        # up slowly (moving average), down at once when a step marched far more than the target
+        new = want if n_samples > 1.5 * s["target_samples"] else 0.9 * self.rays_per_step + 0.1 * want
+        self.rays_per_step = int(min(s["max_rays_per_step"], max(256, new)))
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:

@@ -1,0 +1,179 @@
+"""Check every fastev_kernels op on CUDA against its torch reference (forward and backward).
+
+    python tools/check_cuda.py [--size small|bench]
+
+The CPU tests (tests/kernels) cover the CPU backends; this is their counterpart for a GPU
+machine, where Taichi must be initialised for CUDA in its own process. Each check prints
+``PASS`` or ``FAIL`` with the largest difference seen; the exit status is the number of failures.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+
+import torch
+
+DEV = "cuda"
+
+
+def _close(name: str, a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-4, atol_rel: float = 1e-5) -> float:
+    """assert_close with an absolute tolerance scaled by the reference's magnitude; returns max |a - b|."""
+    scale = max(1.0, b.abs().max().item()) if b.numel() else 1.0
+    torch.testing.assert_close(a, b, rtol=rtol, atol=atol_rel * scale, msg=lambda m: f"{name}: {m}")
+    return (a - b).abs().max().item() if a.numel() else 0.0
+
+
+def check_hash_encoding(n: int) -> str:
+    from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
+
+    torch.manual_seed(0)
+    enc = HashGridEncoding(init_scale=1.0).to(DEV)
+    x = torch.rand(n, 3, device=DEV) * 1.2 - 0.1  # some points outside the unit cube
+    x[:4] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 0.25, 1.0], [1 / 16, 2 / 16, 3 / 16]], device=DEV)
+    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
+    out = hash_encode(x1, enc.table, enc.resolutions)
+    ref = _hash_encode_reference(x2, enc.table, enc.resolutions)
+    g = torch.randn_like(out)
+    gt, gp = torch.autograd.grad(out, [enc.table, x1], g)
+    rt, rp = torch.autograd.grad(ref, [enc.table, x2], g)
+    d = [_close("forward", out, ref), _close("grad table", gt, rt), _close("grad positions", gp, rp)]
+    return f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e} positions {d[2]:.2e}"
+
+
+def check_patch_gradient(n: int) -> str:
+    from fastev_kernels.patch_grad import _patch_gradient_reference, patch_gradient
+
+    torch.manual_seed(1)
+    v = torch.randn(n, 3, 3, 2, device=DEV, requires_grad=True)
+    gx, gy = patch_gradient(v)
+    rx, ry = _patch_gradient_reference(v)
+    a, b = torch.randn_like(gx), torch.randn_like(gy)
+    gk = torch.autograd.grad((gx, gy), v, (a, b))[0]
+    gr = torch.autograd.grad((rx, ry), v, (a, b))[0]
+    d = [_close("gx", gx, rx), _close("gy", gy, ry), _close("grad", gk, gr)]
+    return f"{n} patches 3x3x2, max diff {max(d):.2e}"
+
+
+def check_marching(rays: int) -> str:
+    from fastev_kernels.marching import _march_rays_reference, march_rays
+    from fastev_kernels.occupancy import OccupancyGrid
+
+    differ = total = 0
+    for seed in range(6):
+        torch.manual_seed(seed)
+        grid = OccupancyGrid([-1, -0.5, -1, 1, 1.5, 0.5], resolution=[8, 16, 32][seed % 3],
+                             n_cascades=[1, 2, 3][seed % 3]).to(DEV)
+        grid.density.copy_((torch.rand_like(grid.density) < 0.3).float())
+        grid._rebuild()
+        o = torch.randn(rays, 3, device=DEV)
+        o = o / o.norm(dim=1, keepdim=True) * (3.0 if seed % 2 else 0.5)
+        d = torch.randn(rays, 3, device=DEV)
+        d = d / d.norm(dim=1, keepdim=True)
+        kw = dict(near=0.05, far=20.0, step_size=0.013, jitter=torch.rand(rays, device=DEV),
+                  cone_angle=0.0 if seed % 4 < 2 else 0.02, max_samples_per_ray=300)
+        a, b = march_rays(o, d, grid, **kw), _march_rays_reference(o, d, grid, **kw)
+        differ += int((a.packed_info[:, 1] != b.packed_info[:, 1]).sum())
+        total += b.t_starts.numel()
+        same = a.packed_info[:, 1] == b.packed_info[:, 1]
+        if same.all():
+            _close("t_starts", a.t_starts, b.t_starts, atol_rel=1e-6)
+    # fp32 ray-box arithmetic on another chip may move a sample across a cell border: allow 0.1 %
+    if differ > 0.001 * rays * 6:
+        raise AssertionError(f"{differ} of {rays * 6} rays got another sample count than the reference")
+    return f"{rays * 6} rays, {total} samples, {differ} rays with another count"
+
+
+def check_compositing(rays: int, per_ray: int = 64) -> str:
+    from fastev_kernels.compositing import _composite_reference, composite
+
+    torch.manual_seed(2)
+    n = rays * per_ray
+    info = torch.stack((torch.arange(rays) * per_ray, torch.full((rays,), per_ray)), 1).int().to(DEV)
+    ts = (1 + 0.01 * torch.arange(per_ray)).repeat(rays).to(DEV)
+    te = ts + 0.01
+    s = (50 * torch.rand(n, device=DEV)).requires_grad_()
+    v = torch.rand(n, 3, device=DEV).requires_grad_()
+    gc = torch.randn(rays, 3, device=DEV)
+    outs = []
+    for fn in (composite, _composite_reference):
+        c, depth, op, w = fn(s, v, ts, te, info)
+        loss = (c * gc).sum() + depth.sum() + op.sum() + (w ** 2).sum()
+        outs.append((c, depth, op, w, *torch.autograd.grad(loss, (s, v))))
+    names = ("color", "depth", "opacity", "weights", "grad sigma", "grad values")
+    d = [_close(k, a, b, rtol=1e-3, atol_rel=1e-4) for k, a, b in zip(names, *outs)]
+    return f"{n} samples, max diff {max(d):.2e}"
+
+
+def check_event_warp(n: int) -> str:
+    from fastev_kernels.event_warp import _warp_events_reference, param_count, warp_events
+
+    g = torch.Generator(device=DEV).manual_seed(3)
+    windows, h, w = 8, 60, 80
+    xs, ys = torch.rand(n, device=DEV, generator=g) * w, torch.rand(n, device=DEV, generator=g) * h
+    dts, wts = torch.rand(n, device=DEV, generator=g) - 0.5, torch.ones(n, device=DEV)
+    ids = torch.sort(torch.randint(0, windows, (n,), device=DEV, generator=g, dtype=torch.int32)).values
+    report = []
+    for model, scale, grid in (("translation", 10.0, (1, 1)), ("homography", 0.05, (1, 1)), ("patch_flow", 10.0, (2, 3))):
+        p = torch.randn(windows, param_count(model, grid), device=DEV, generator=g) * scale
+        go = torch.randn(windows, h, w, device=DEV, generator=g)
+        res = []
+        for fn in (warp_events, _warp_events_reference):
+            pp = p.clone().requires_grad_()
+            iwe = fn(xs, ys, dts, wts, ids, pp, model=model, height=h, width=w, patch_grid=grid)
+            res.append((iwe, torch.autograd.grad(iwe, pp, go)[0]))
+        report.append(max(_close(f"{model} iwe", res[0][0], res[1][0], rtol=1e-3, atol_rel=1e-4),
+                          _close(f"{model} grad", res[0][1], res[1][1], rtol=1e-3, atol_rel=1e-3)))
+    return f"{n} events, 3 models, max diff {max(report):.2e}"
+
+
+def check_occupancy_update() -> str:
+    from fastev_kernels.occupancy import OccupancyGrid
+
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=32, n_cascades=2).to(DEV)
+    ball = lambda p: 100.0 * (p.norm(dim=-1) < 0.5).float()  # noqa: E731 - a sphere of density 100 / m
+    for step in range(grid.warmup_steps + 2):
+        grid.update(step, ball, step_size=0.01)
+    inside = grid.query(torch.tensor([[0.0, 0, 0], [0.1, -0.2, 0.1]], device=DEV))
+    outside = grid.query(torch.tensor([[0.9, 0.9, 0.9], [1.8, 0, 0]], device=DEV))
+    if not bool(inside.all()) or bool(outside.any()):
+        raise AssertionError(f"occupancy of a ball: inside {inside.tolist()}, outside {outside.tolist()}")
+    return f"occupied fraction {grid.occupancy_fraction():.4f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", choices=("small", "bench"), default="bench")
+    p.add_argument("--device", default="cuda", help="cuda (default); cpu runs the same checks on the CPU backends")
+    args = p.parse_args(argv)
+    global DEV
+    DEV = args.device
+    if DEV == "cuda" and not torch.cuda.is_available():
+        print("no CUDA device visible: nothing to check (the CPU backends are covered by tests/kernels)")
+        return 0
+    big = args.size == "bench"
+    checks = [("hash_encoding", lambda: check_hash_encoding(2 ** 18 if big else 4096)),
+              ("patch_gradient", lambda: check_patch_gradient(2 ** 16 if big else 512)),
+              ("marching", lambda: check_marching(2000)),
+              ("compositing", lambda: check_compositing(4096 if big else 256)),
+              ("event_warp", lambda: check_event_warp(2 ** 16 if big else 4096)),
+              ("occupancy_update", check_occupancy_update)]
+    print(f"device: {torch.cuda.get_device_name() if DEV == 'cuda' else 'cpu'}", flush=True)
+    failures = 0
+    for name, fn in checks:
+        t0 = time.perf_counter()
+        try:
+            msg = fn()
+            if DEV == "cuda":
+                torch.cuda.synchronize()
+            print(f"PASS {name:18s} {msg}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+        except Exception as e:  # report every check, then fail
+            failures += 1
+            print(f"FAIL {name:18s} {type(e).__name__}: {e}", flush=True)
+            traceback.print_exc(file=sys.stdout)
+    return failures
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -52,6 +52,17 @@ if [ "$stage" = check ]; then
   [ "$ops" = 0 ] && [ "$sm" = 0 ] && touch "$WORK/ok" && echo "CHECK PASSED"
   echo "== kernel table"
   t bench_kernels timeout $((540 - SECONDS)) python3 tools/bench_kernels.py --device cuda --repeats 10 --markdown "$OUT/kernels.md" | tail -n 30
+  left=$((480 - SECONDS))
+  if [ -f "$WORK/ok" ] && [ $left -ge 100 ]; then
+    b=$((left - 70 < 180 ? left - 70 : 180))
+    echo "== built-in: hashgrid with all priors (cached above) for $b s of training, then eval"
+    rm -rf "$WORK/builtin_hash"
+    t "train builtin" timeout $((b + 60)) fastev train "$WORK/scenes/builtin" --out "$WORK/builtin_hash" \
+      train.steps=1000000 train.time_budget_s=$b train.progress=false train.val_every=0 train.log_every=200
+    t "eval builtin" timeout 60 fastev eval "$WORK/builtin_hash" --quiet eval.max_views=20 > "$OUT/builtin_hash_metrics.json"
+    tail -n 3 "$WORK/builtin_hash/log.jsonl"
+    cp "$WORK/builtin_hash/eval/view_000.png" "$OUT/builtin_hash_view0.png" 2>/dev/null
+  fi
 elif [ "$stage" = speed ]; then
   scene=${2:?scene name}; budget=${3:?seconds per run}
   [ -f "$WORK/ok" ] || { echo "no passed check on this machine: run 'device_run.sh check' first"; exit 3; }

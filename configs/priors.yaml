@@ -1,6 +1,7 @@
 # Motion prior (contrast maximisation) defaults: fastev priors SCENE, and the trainer's priors.
 # The windows are the trainer's (train.window); see fastev/priors/cmax.py for the method.
-model: patch_flow         # patch_flow (per-patch linear flow; handles parallax) | homography (the paper) | translation
+model: homography         # homography (the paper; lowest flow error on the benchmark scenes, docs/BENCHMARKS.md) |
+                          # patch_flow (per-patch linear flow: parallax of separate layers) | translation
 patch_grid: [4, 4]        # (rows, cols) of flow patches for patch_flow
 iterations: 100           # Adam steps per pyramid level and stage
 lr: 0.5                   # Adam step, pixels of the current pyramid level

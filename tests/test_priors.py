@@ -124,13 +124,14 @@ def test_homography_recovers_zoom_and_rotation():
 
 
 def test_patch_flow_beats_homography_with_parallax():
-    # the measurement behind the default model: two depth layers, flow 4x apart
+    # two depth layers, flow 4x apart: where per-patch flow pays (the default is homography, chosen on
+    # the benchmark scenes' ground-truth flow, docs/BENCHMARKS.md)
     motion = parallax((60.0, 0.0), (15.0, 0.0), H / 2)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-30.0, 0.0), seed=3)
     errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
                                  WINDOWS).mean() for m in ("homography", "patch_flow")}
     assert errors["patch_flow"] < 0.75 * errors["homography"], errors
-    assert CMaxSettings.defaults().model == "patch_flow"
+    assert CMaxSettings.defaults().model == "homography"
 
 
 def test_batching_does_not_change_the_result(translating):

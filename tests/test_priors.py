@@ -11,7 +11,7 @@ import torch
 
 from fastev.errors import InputError
 from fastev.priors import cmax, prior as prior_mod
-from fastev.priors.cmax import CMaxSettings, ascend, flow_from_params, param_count
+from fastev.priors.cmax import MAX_FLOW_FRACTION, CMaxSettings, ascend, flow_and_defined, flow_from_params, param_count
 from fastev.priors.images import flow_to_color, write_prior_images
 from fastev.priors.prior import settings_from_config
 from fastev.priors.prior import compute_motion_prior, load_or_compute_prior, prior_cache_key
@@ -214,6 +214,32 @@ def test_flow_from_params_conventions():
     assert shifted[0, 10, W // 2 - 5, 0] == -3.0      # x + 0.5 * 20 lies in the right patch
     with pytest.raises(InputError):
         flow_from_params("patch_flow", np.zeros((1, 4)), (1, 2), H, W)
+
+
+def test_flow_is_zero_and_undefined_where_a_homography_breaks_down():
+    # strong perspective: the map's depth turns negative past a line, and blows up next to it
+    h = np.zeros((2, 8))
+    h[0, 6] = 3.0
+    h[1, 2] = 3.0   # a translation of 3 x the longer side (normalised units): beyond the bound
+    flow, defined = flow_and_defined("homography", h, (1, 1), H, W)
+    assert np.isfinite(flow).all() and flow.dtype == np.float32
+    assert defined[0].any() and not defined[0].all()
+    assert np.abs(flow[0][~defined[0]]).max() == 0.0
+    assert np.linalg.norm(flow[0][defined[0]], axis=-1).max() <= MAX_FLOW_FRACTION * max(H, W)
+    assert not defined[1].any() and np.abs(flow[1]).max() == 0.0
+    np.testing.assert_array_equal(flow_from_params("homography", h, (1, 1), H, W), flow)
+
+
+def test_summary_counts_implausible_windows():
+    n = 3
+    density = np.zeros((n, H, W), dtype=np.uint16)
+    density[:, 5, 5] = [500, 500, 3]   # the third window has too few events
+    prior = prior_mod.MotionPrior(flow=np.zeros((n, H, W, 2), np.float16), density=density,
+                                  iwe=np.zeros((n, H, W), np.float16), params=np.zeros((n, 2), np.float32),
+                                  valid=np.array([True, False, False]), gain=np.array([1.5, np.nan, np.nan], np.float32),
+                                  diverged=np.zeros(n, bool), model="translation", settings={"min_events": 100})
+    summary = prior.summary()
+    assert summary["invalid"] == 2 and summary["implausible"] == 1
 
 
 # ------------------------------------------------------------------------------ cache

@@ -52,12 +52,13 @@ from fastev_kernels.event_warp import MODELS, iwe_contrast, warp_events
 from ..errors import InputError
 
 __all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "window_iwe", "ascend",
-           "flow_from_params", "param_count", "T_REF", "COLLAPSE"]
+           "flow_from_params", "flow_and_defined", "param_count", "T_REF", "COLLAPSE", "MAX_FLOW_FRACTION"]
 
 T_REF = 0.5              # reference time of the warp, as a fraction of the window (middle)
 MODEL_LEVELS = 2         # the final model is fitted on the finest MODEL_LEVELS pyramid levels
 MIN_PATCH_GAIN = 0.02    # a patch leaves the window's translation only if that raises its contrast 2 %
 COLLAPSE = 0.5           # last / best contrast below this -> the window diverged
+MAX_FLOW_FRACTION = 1.0  # a displacement over one window beyond this x the longer side is undefined
 _CANDIDATE_EVENTS = 4096  # events per window scored for each multi-start candidate
 _MIN_LEVEL_PX = 32       # the coarsest pyramid level keeps at least this many pixels on its short side
 _ADAM_BETAS = (0.9, 0.999)
@@ -399,23 +400,75 @@ def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Ten
 # ----------------------------------------------------------------------------------- flow
 def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
                      width: int) -> np.ndarray:
-    """[W, H, Wd, 2] float32 displacement (dx, dy) in pixels over each window, from fitted params.
+    """[W, H, Wd, 2] float32 displacement (dx, dy) in pixels over each window, from fitted params;
+    zero where the motion is undefined (see :func:`flow_and_defined`)."""
+    return flow_and_defined(model, params, patch_grid, height, width)[0]
+
+
+def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
+                     width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel flow [W, H, Wd, 2] float32 from fitted params, and where it is defined [W, H, Wd] bool.
 
     ``flow[w, y, x]`` is where the content at pixel (x, y) at t0 has moved to by t1, minus (x, y):
     the forward optical flow over the window. params: [W, param_count] as ``fit_windows`` gives.
     patch_flow: the flow of the patch holding ``(x, y) + T_REF * g`` (that content's position at
     t_ref). Homography: the content at q at t0 is at H(1 - T_REF)^-1 H(-T_REF) q at t1
-    (projective); where that is undefined (singular, non-positive depth) the flow is zero.
+    (projective). The flow is undefined, and zero, where that map is (singular, non-positive
+    depth) and wherever a displacement exceeds ``MAX_FLOW_FRACTION`` x the sensor's longer side
+    (content leaving the image by more than its size within one window: the model is outside the
+    region it was fitted on, e.g. near a homography's horizon).
 
     >>> flow_from_params("translation", np.array([[3.0, -1.0]]), (1, 1), 2, 2)[0, 1, 1].tolist()
     [3.0, -1.0]
     """
     params = np.asarray(params, dtype=np.float64)
-    n = params.shape[0]
     if params.ndim != 2 or params.shape[1] != param_count(model, patch_grid):
         raise InputError("motion prior", "params", f"[W, {param_count(model, patch_grid)}] for {model}",
                          str(params.shape))
-    out = np.zeros((n, height, width, 2), dtype=np.float32)
+    n, bound = params.shape[0], MAX_FLOW_FRACTION * max(height, width)
+    flow = np.zeros((n, height, width, 2), dtype=np.float32)
+    defined = np.zeros((n, height, width), dtype=bool)
+    for a in range(0, n, 16):  # float64 work in chunks of windows
+        raw = _raw_flow(model, params[a:a + 16], patch_grid, height, width)
+        ok = np.isfinite(raw).all(axis=-1) & ((raw ** 2).sum(axis=-1) <= bound * bound)
+        ok &= ~_undefined_projection(model, params[a:a + 16], height, width)
+        flow[a:a + 16] = np.where(ok[..., None], raw, 0.0)
+        defined[a:a + 16] = ok
+    return flow, defined
+
+
+def _homography_maps(params: np.ndarray, height: int, width: int):
+    """Per window: the 3x3 map from t0 to t1 in normalised coordinates (None where singular), the
+    normalised pixel grid q [H, Wd, 3], and (f, cx, cy)."""
+    f = float(max(width, height))
+    cx, cy = width * 0.5, height * 0.5
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    q = np.stack([(xs - cx) / f, (ys - cy) / f, np.ones_like(xs)], axis=-1)      # [H, Wd, 3]
+    maps = []
+    for h in params:
+        a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
+        to_ref = np.eye(3) + T_REF * a             # H(-T_REF): t0 -> t_ref
+        from_ref = np.eye(3) - (1.0 - T_REF) * a   # H(1 - T_REF): t1 -> t_ref
+        maps.append(None if abs(np.linalg.det(from_ref)) < 1e-12 else np.linalg.inv(from_ref) @ to_ref)
+    return maps, q, (f, cx, cy)
+
+
+def _undefined_projection(model: str, params: np.ndarray, height: int, width: int) -> np.ndarray:
+    """[W, H, Wd] bool: pixels where a homography's map is singular or sends them behind the camera."""
+    out = np.zeros((len(params), height, width), dtype=bool)
+    if model != "homography":
+        return out
+    maps, q, _ = _homography_maps(np.asarray(params, dtype=np.float64), height, width)
+    for i, m in enumerate(maps):
+        out[i] = True if m is None else (q @ m.T)[..., 2] <= 1e-8
+    return out
+
+
+def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
+              width: int) -> np.ndarray:
+    """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check."""
+    n = params.shape[0]
+    out = np.zeros((n, height, width, 2), dtype=np.float64)
     if model == "translation":
         out[:] = params[:, None, None, :]
         return out
@@ -428,17 +481,11 @@ def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int]
             c = np.clip(np.floor((xs + T_REF * params[i, 0]) * cols / width), 0, cols - 1).astype(np.int64)
             out[i] = per_patch[i, r * cols + c]
         return out
-    f = float(max(width, height))
-    cx, cy = width * 0.5, height * 0.5
-    q = np.stack([(xs - cx) / f, (ys - cy) / f, np.ones_like(xs)], axis=-1)      # [H, Wd, 3]
-    for i in range(n):
-        h = params[i]
-        a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
-        to_ref = np.eye(3) + T_REF * a             # H(-T_REF): t0 -> t_ref
-        from_ref = np.eye(3) - (1.0 - T_REF) * a   # H(1 - T_REF): t1 -> t_ref
-        if abs(np.linalg.det(from_ref)) < 1e-12:
+    maps, q, (f, cx, cy) = _homography_maps(params, height, width)
+    for i, m in enumerate(maps):
+        if m is None:
             continue
-        p = q @ (np.linalg.inv(from_ref) @ to_ref).T
+        p = q @ m.T
         ok = p[..., 2] > 1e-8
         z = np.where(ok, p[..., 2], 1.0)
         out[i, ..., 0] = np.where(ok, cx + f * p[..., 0] / z - xs, 0.0)

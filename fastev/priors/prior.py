@@ -29,7 +29,8 @@ from fastev_kernels.event_warp import iwe_contrast
 from ..errors import InputError
 from ..io_utils import write_npz
 from ..scene.events import EventStream
-from .cmax import T_REF, CMaxSettings, EventBatch, fit_windows, flow_from_params, param_count, window_iwe
+from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, flow_from_params, param_count,
+                   window_iwe)
 from .windows import Windows
 
 __all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prior_cache_key",
@@ -37,7 +38,7 @@ __all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prio
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 1                  # bump when the cache layout or the algorithm changes
+_FORMAT = 2                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()
@@ -55,7 +56,8 @@ class MotionPrior:
     params: [W, K] float32 fitted motion per window, K = ``cmax.param_count(model, patch_grid)``
         (translation: px over the window; homography: velocity matrix per window; patch_flow:
         the window's translation then each patch's, px over the window); zero where not valid.
-    valid: [W] bool, False where the window had fewer than ``min_events`` events.
+    valid: [W] bool, False where the window had fewer than ``min_events`` events, or where the fitted
+        motion is undefined on its event pixels (``cmax.flow_and_defined``; counted as implausible).
     gain: [W] float32 IWE contrast (variance, sigma-smoothed, all events) after / before the fit;
         NaN where not valid.
     diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
@@ -88,6 +90,9 @@ class MotionPrior:
             "valid": int(v.sum()),
             "invalid": int((~v).sum()),
             "invalid_reason": f"fewer than {min_events} events in the window" if min_events else "too few events",
+            "implausible": int((~v & (self.density.sum(axis=(1, 2), dtype=np.int64) >= (min_events or 1))).sum()),
+            "implausible_reason": "enough events, but the fitted motion is undefined or moves content by more "
+                                  "than the sensor's size on the window's event pixels",
             "diverged": int(self.diverged.sum()),
             "median_gain": float(np.median(gains)) if gains.size else float("nan"),
             "min_gain": float(gains.min()) if gains.size else float("nan"),
@@ -161,7 +166,12 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
         gain[ids] = g
-        flow[ids] = flow_from_params(s.model, params[ids], s.patch_grid, height, width).astype(np.float16)
+        f, defined = flow_and_defined(s.model, params[ids], s.patch_grid, height, width)
+        # a fit whose motion is undefined on the window's own event pixels gives no prior
+        wild = ids[((~defined) & (counts > 0)).any(axis=(1, 2))]
+        valid[wild] = False
+        params[wild], gain[wild], iwe[wild], f[np.isin(ids, wild)] = 0.0, np.nan, 0.0, 0.0
+        flow[ids] = f.astype(np.float16)
         meter.update(len(ids))
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,

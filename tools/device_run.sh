@@ -52,7 +52,7 @@ if [ "$stage" = check ]; then
   [ "$ops" = 0 ] && [ "$sm" = 0 ] && touch "$WORK/ok" && echo "CHECK PASSED"
   echo "== kernel table"
   t bench_kernels timeout $((540 - SECONDS)) python3 tools/bench_kernels.py --device cuda --repeats 10 --markdown "$OUT/kernels.md" | tail -n 30
-  left=$((480 - SECONDS))
+  left=$((${CHECK_UNTIL:-480} - SECONDS))  # CHECK_UNTIL: the second of the stage by which it should end
   if [ -f "$WORK/ok" ] && [ $left -ge 100 ]; then
     b=$((left - 70 < 180 ? left - 70 : 180))
     echo "== built-in: hashgrid with all priors (cached above) for $b s of training, then eval"

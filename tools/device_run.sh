@@ -6,6 +6,8 @@
 #                                             benchmark scenes (built-in, Spot from MESHES/spot/), their
 #                                             priors timed, a short train + eval of both archs
 #   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
+#   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
+#                                             kernel table, the speed suite (default spot, 75 s per run)
 # 'speed' runs only after a 'check' on the same machine passed (a marker in $WORK), so that a broken
 # CUDA path costs seconds, not a whole call. SIM_EXTRA="width=48 height=36 views=40" (simulate overrides)
 # makes the scenes tiny, for a dry run of the script on a CPU machine.
@@ -13,7 +15,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log -1 --format='commit %h %s' 2>/dev/null || true
@@ -69,6 +71,21 @@ elif [ "$stage" = speed ]; then
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene" timeout $((560 - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" --out "$out" --quiet \
     bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40
+  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
+    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
+  done
+  [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+elif [ "$stage" = all ]; then
+  # one call for when device time is short: CUDA checks, Spot, the kernel table, then the speed suite
+  # on Spot (its prior time is the 1000-view figure), each step bounded so the call ends in ~560 s
+  scene=${2:-spot}; budget=${3:-75}; meshes=${4:-.gpudata}
+  t check_cuda timeout 120 python3 tools/check_cuda.py || { echo "CUDA check failed: stopping"; exit 1; }
+  t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
+    --shared "$meshes" --quiet ${SIM_EXTRA:-} || exit 1
+  t bench_kernels timeout 120 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
+  out="$WORK/bench_$scene"; rm -rf "$out"
+  t "bench speed $scene" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
+    --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40
   for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
     [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
   done

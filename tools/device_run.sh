@@ -19,6 +19,18 @@ stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | all [SCEN
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log -1 --format='commit %h %s' 2>/dev/null || true
+if ! python3 -c "import fastev.cli, fastev_kernels" 2>/dev/null; then
+  # not installed (pip install -e failed there): the same layout as the package, by links
+  echo "fastev is not installed: running it from links in /tmp/fastev-pkgs"
+  rm -rf /tmp/fastev-pkgs; mkdir -p /tmp/fastev-pkgs; cp -r fastev /tmp/fastev-pkgs/fastev
+  ln -s "$PWD/configs" /tmp/fastev-pkgs/fastev/configs; ln -s "$PWD/kernels" /tmp/fastev-pkgs/fastev_kernels
+  export PYTHONPATH=/tmp/fastev-pkgs:${PYTHONPATH:-}
+fi
+if ! command -v fastev >/dev/null; then  # the console script, for timeout to run
+  mkdir -p /tmp/fastev-pkgs/bin
+  printf '#!/usr/bin/env python3\nimport sys\nfrom fastev.cli import main\nsys.exit(main())\n' > /tmp/fastev-pkgs/bin/fastev
+  chmod +x /tmp/fastev-pkgs/bin/fastev; export PATH=/tmp/fastev-pkgs/bin:$PATH
+fi
 t() { local name=$1; shift; local s=$SECONDS; "$@"; local rc=$?; echo "-- $name: rc $rc, $((SECONDS - s)) s" >&2; return $rc; }
 
 if [ "$stage" = check ]; then

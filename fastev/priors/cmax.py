@@ -26,7 +26,8 @@ every window of a batch in one ``warp_events`` launch per step, coarse to fine:
 1. multi-start: a grid of translation candidates (``multi_start`` per axis, spanning
    +-``search_radius`` x the image size) scored at the coarsest pyramid level; the best per window
    starts the ascent, so fast motion is not trapped in the local maximum at rest;
-2. translation ascent over the pyramid (``levels`` levels, halving down to >= 32 px);
+2. translation ascent over the pyramid (``levels`` levels, halving down to >= 32 px; all but the
+   finest when a homography follows);
 3. the final model (homography or patch_flow), from the translation, on the ``MODEL_LEVELS``
    finest levels. A patch holding fewer than ``min_events`` events, or whose own contrast its
    residual flow raises by less than ``MIN_PATCH_GAIN``, keeps the translation (measured: this
@@ -365,7 +366,10 @@ def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
     """Fit ``s.model`` to every window of ``batch`` (events on the compute device)."""
     sub = batch.subsample(s.max_events)
     scales = _levels(s.levels, batch.height, batch.width)
-    trans, diverged, _ = _stage(sub, "translation", (1, 1), _search_translation(sub, s), s, None, scales)
+    # a homography refines the translation on the finest levels anyway: its translation stage stops one
+    # level short (measured on the benchmark scenes: the same flow error, about 20 % less time)
+    tscales = scales[:-1] if s.model == "homography" and len(scales) > 1 else scales
+    trans, diverged, _ = _stage(sub, "translation", (1, 1), _search_translation(sub, s), s, None, tscales)
     if s.model == "translation":
         return FitResult(trans, diverged)
     if s.model == "homography":

@@ -38,7 +38,7 @@ __all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prio
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 2                  # bump when the cache layout or the algorithm changes
+_FORMAT = 3                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()

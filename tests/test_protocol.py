@@ -58,3 +58,26 @@ def test_depth_errors_inside_mask():
     assert e["pixels"] == 3
     assert e["abs_rel"] == pytest.approx((0.5 + 0 + 0) / 3)
     assert e["rmse_m"] == pytest.approx(np.sqrt(1 / 3))
+
+
+@pytest.mark.parametrize("shape", [(24, 32), (31, 17, 3), (7, 9, 1)])
+def test_ssim_matches_skimage(shape):
+    skm = pytest.importorskip("skimage.metrics")
+    from fastev.evaluation.protocol import ssim_image
+
+    rng = np.random.default_rng(len(shape))
+    gt = rng.random(shape)
+    pred = np.clip(gt * 0.7 + 0.2 * rng.random(shape), 0, 1)
+    kw = {"channel_axis": -1} if len(shape) == 3 else {}
+    want = skm.structural_similarity(gt, pred, data_range=1.0, **kw)
+    assert ssim_image(pred, gt) == pytest.approx(want, abs=1e-10)
+    assert ssim_image(gt, gt) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_ssim_refuses_tiny_or_mismatched_images():
+    from fastev.evaluation.protocol import ssim_image
+
+    with pytest.raises(ValueError, match="at least 7"):
+        ssim_image(np.zeros((5, 9)), np.zeros((5, 9)))
+    with pytest.raises(ValueError, match="differ"):
+        ssim_image(np.zeros((8, 9)), np.zeros((9, 8)))

@@ -3,7 +3,7 @@
 Events fix brightness only up to an affine map in log space, so before any metric, per colour
 channel, fit f(GT) ~ A f(pred) + B by least squares pooled over all pixels of all test views, with
 f(v) = log(v^gamma + eps) (gamma 2.2, eps 0.1), map back with g(y) = max(0, exp(y) - eps)^(1/gamma),
-and compute PSNR over the pooled pixels, SSIM (skimage, data_range 1) and LPIPS (alex) per image,
+and compute PSNR over the pooled pixels, SSIM (skimage's definition, data_range 1) and LPIPS (alex) per image,
 averaged. The "log" variant (Robust e-NeRF) fits in plain log intensity, log(v + eps).
 Every number says which variant produced it.
 """
@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "ssim_mean", "depth_errors", "evaluate_images",
+__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "ssim_image", "ssim_mean", "depth_errors", "evaluate_images",
            "lpips_status"]
 
 
@@ -75,16 +76,45 @@ def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
 
 
-def ssim_mean(pred: np.ndarray, gt: np.ndarray) -> float | None:
-    """Mean SSIM per image (skimage, data_range 1); None when scikit-image is not installed."""
-    try:
-        from skimage.metrics import structural_similarity
-    except ImportError:
-        return None
+_SSIM_WIN = 7                     # skimage's defaults: 7 x 7 uniform window, sample covariance
+_SSIM_K1, _SSIM_K2 = 0.01, 0.03
+
+
+def ssim_image(pred: np.ndarray,  # [H, W] or [H, W, C] float in [0, 1]
+               gt: np.ndarray,    # same shape
+               ) -> float:
+    """SSIM of one image, data range 1: skimage's ``structural_similarity(gt, pred, data_range=1,
+    channel_axis=-1)`` with its defaults (7 x 7 uniform window, sample covariance, K1 0.01,
+    K2 0.03, the border of 3 px left out, channels averaged), computed here with OpenCV box filters
+    so that evaluation needs no scikit-image. The tests compare it with skimage."""
+    p, g = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    if p.shape != g.shape:
+        raise ValueError(f"ssim: prediction {p.shape} and ground truth {g.shape} differ")
+    if min(p.shape[:2]) < _SSIM_WIN:
+        raise ValueError(f"ssim: images of at least {_SSIM_WIN} x {_SSIM_WIN} pixels, got {p.shape[:2]}")
+    if p.ndim == 2:
+        p, g = p[..., None], g[..., None]
+    blur = lambda a: cv2.boxFilter(a, cv2.CV_64F, (_SSIM_WIN, _SSIM_WIN), normalize=True,  # noqa: E731
+                                   borderType=cv2.BORDER_REFLECT_101)
+    n = _SSIM_WIN ** 2
+    cov = n / (n - 1.0)
+    c1, c2 = _SSIM_K1 ** 2, _SSIM_K2 ** 2
+    r = (_SSIM_WIN - 1) // 2
     vals = []
-    for p, g in zip(_channels(pred), _channels(gt)):
-        vals.append(structural_similarity(g, p, data_range=1.0, channel_axis=-1))
+    for ch in range(p.shape[-1]):
+        x, y = np.ascontiguousarray(g[..., ch]), np.ascontiguousarray(p[..., ch])
+        ux, uy = blur(x), blur(y)
+        vx = cov * (blur(x * x) - ux * ux)
+        vy = cov * (blur(y * y) - uy * uy)
+        vxy = cov * (blur(x * y) - ux * uy)
+        s = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
+        vals.append(s[r:s.shape[0] - r, r:s.shape[1] - r].mean())
     return float(np.mean(vals))
+
+
+def ssim_mean(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean SSIM over views: pred, gt [V, H, W] or [V, H, W, C] in [0, 1] (see :func:`ssim_image`)."""
+    return float(np.mean([ssim_image(p, g) for p, g in zip(_channels(pred), _channels(gt))]))
 
 
 def lpips_status() -> str | None:

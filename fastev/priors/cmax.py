@@ -71,8 +71,8 @@ _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR ov
 class CMaxSettings:
     """Every setting of the motion prior. The defaults live in ``configs/priors.yaml`` (``defaults()``).
 
-    model: "patch_flow" (default, chosen by measurement on parallax streams), "homography" or
-        "translation".
+    model: "homography" (default, chosen by ground-truth flow error on the benchmark scenes),
+        "patch_flow" (separate parallax layers) or "translation".
     patch_grid: (rows, cols) of flow patches for patch_flow.
     iterations: Adam steps per pyramid level and stage.
     lr: Adam step in pixels of the current pyramid level (homography: the same displacement in
@@ -434,8 +434,8 @@ def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     defined = np.zeros((n, height, width), dtype=bool)
     for a in range(0, n, 16):  # float64 work in chunks of windows
         raw = _raw_flow(model, params[a:a + 16], patch_grid, height, width)
-        ok = np.isfinite(raw).all(axis=-1) & ((raw ** 2).sum(axis=-1) <= bound * bound)
-        ok &= ~_undefined_projection(model, params[a:a + 16], height, width)
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN marks where the model's map is undefined
+            ok = np.isfinite(raw).all(axis=-1) & ((raw ** 2).sum(axis=-1) <= bound * bound)
         flow[a:a + 16] = np.where(ok[..., None], raw, 0.0)
         defined[a:a + 16] = ok
     return flow, defined
@@ -457,20 +457,10 @@ def _homography_maps(params: np.ndarray, height: int, width: int):
     return maps, q, (f, cx, cy)
 
 
-def _undefined_projection(model: str, params: np.ndarray, height: int, width: int) -> np.ndarray:
-    """[W, H, Wd] bool: pixels where a homography's map is singular or sends them behind the camera."""
-    out = np.zeros((len(params), height, width), dtype=bool)
-    if model != "homography":
-        return out
-    maps, q, _ = _homography_maps(np.asarray(params, dtype=np.float64), height, width)
-    for i, m in enumerate(maps):
-        out[i] = True if m is None else (q @ m.T)[..., 2] <= 1e-8
-    return out
-
-
 def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
               width: int) -> np.ndarray:
-    """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check."""
+    """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check;
+    NaN where a homography's map is undefined (singular, or depth <= 0)."""
     n = params.shape[0]
     out = np.zeros((n, height, width, 2), dtype=np.float64)
     if model == "translation":
@@ -488,10 +478,11 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
     maps, q, (f, cx, cy) = _homography_maps(params, height, width)
     for i, m in enumerate(maps):
         if m is None:
+            out[i] = np.nan
             continue
         p = q @ m.T
         ok = p[..., 2] > 1e-8
         z = np.where(ok, p[..., 2], 1.0)
-        out[i, ..., 0] = np.where(ok, cx + f * p[..., 0] / z - xs, 0.0)
-        out[i, ..., 1] = np.where(ok, cy + f * p[..., 1] / z - ys, 0.0)
+        out[i, ..., 0] = np.where(ok, cx + f * p[..., 0] / z - xs, np.nan)
+        out[i, ..., 1] = np.where(ok, cy + f * p[..., 1] / z - ys, np.nan)
     return out

@@ -168,9 +168,9 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         gain[ids] = g
         f, defined = flow_and_defined(s.model, params[ids], s.patch_grid, height, width)
         # a fit whose motion is undefined on the window's own event pixels gives no prior
-        wild = ids[((~defined) & (counts > 0)).any(axis=(1, 2))]
-        valid[wild] = False
-        params[wild], gain[wild], iwe[wild], f[np.isin(ids, wild)] = 0.0, np.nan, 0.0, 0.0
+        wild = ((~defined) & (counts > 0)).any(axis=(1, 2))  # [len(ids)] bool
+        valid[ids[wild]] = False
+        params[ids[wild]], gain[ids[wild]], iwe[ids[wild]], f[wild] = 0.0, np.nan, 0.0, 0.0
         flow[ids] = f.astype(np.float16)
         meter.update(len(ids))
     meter.close()

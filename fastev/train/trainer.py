@@ -194,13 +194,14 @@ class Trainer:
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
         out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
-        out["n_pixels"] = torch.tensor(len(batch))
         flow = None
         if d.flow is not None:
             with PHASES("prior lookup"):
                 flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
         with PHASES("losses"):
-            return self._losses(out, batch, win, self._channel(y, x), flow, step)
+            losses = self._losses(out, batch, win, self._channel(y, x), flow, step)
+        losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
+        return losses
 
     def _rays(self, batch: PixelBatch):
         """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
@@ -215,8 +216,8 @@ class Trainer:
     def _trim(self, batch: PixelBatch, jitter: torch.Tensor,  # [2R] the rays' jitter
               counts: torch.Tensor,  # [2R] int32 samples of each ray
               cap: int) -> tuple[PixelBatch, torch.Tensor]:
-        """The leading pixels of ``batch`` (whole patches and windows stay whole where they fit)
-        whose rays at both window ends march at most ``cap`` samples together, and their jitter."""
+        """The leading pixels of ``batch`` (in whole patches, at least one) whose rays at both window
+        ends march at most ``cap`` samples together, and their jitter."""
         R = len(batch)
         per_pixel = (counts[:R] + counts[R:]).long()
         k = int((torch.cumsum(per_pixel, 0) <= cap).sum())
@@ -252,7 +253,6 @@ class Trainer:
         total = sum(L[k]["weight"] * v for k, v in losses.items())
         losses["total"] = total
         losses["n_samples"] = out["n_samples"]
-        losses["n_pixels"] = out["n_pixels"]
         return losses
 
     def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

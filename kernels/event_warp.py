@@ -35,6 +35,14 @@ vx and ``p[2 * (r * cols + c) + 1]`` = vy, picked by the event's original (unwar
 
     x' = x - dt * vx[patch(x, y)],   y' = y - dt * vy[patch(x, y)]
 
+``grid_flow`` (K = 2 * rows * cols): a smooth flow field, bilinear between ``patch_grid = (rows,
+cols)`` nodes that span the image from border to border (node ``(r, c)`` at column
+``-0.5 + c * width / (cols - 1)``, row ``-0.5 + r * height / (rows - 1)``; one node on an axis: a
+constant along it), node ``(r, c)``'s velocity at ``p[2 * (r * cols + c)]`` (vx) and the next entry
+(vy). The field is read at the event's original position, clamped to the image::
+
+    x' = x - dt * vx(x, y),   y' = y - dt * vy(x, y)   (vx, vy bilinear in the nodes)
+
 The backward pass gives the gradient with respect to ``params`` only (events are data), through
 the bilinear weights, by a hand-written Warp kernel. All windows go in one launch.
 """
@@ -51,8 +59,8 @@ from .backend import KernelInputError, check_tensor, ensure_warp, force_referenc
 
 __all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts"]
 
-MODELS = ("translation", "homography", "patch_flow")
-_MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2}
+MODELS = ("translation", "homography", "patch_flow", "grid_flow")
+_MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2, "grid_flow": 3}
 _MIN_DEPTH = 1e-8
 
 # number of Warp launches made by the public op (tests use it to prove the kernel ran)
@@ -74,17 +82,51 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
         return 2
     if model == "homography":
         return 8
-    if model == "patch_flow":
+    if model in ("patch_flow", "grid_flow"):
         return 2 * int(patch_grid[0]) * int(patch_grid[1])
     raise KernelInputError(f"model: expected one of {MODELS}, got {model!r}")
 
 
-# ------------------------------------------------------------ Warp code (model ids: 0 translation, 1 homography, 2 patch_flow)
+# ---------------------------------------- Warp code (model ids: 0 translation, 1 homography, 2 patch_flow, 3 grid_flow)
 @wp.func
 def _patch_offset(x: float, y: float, height: int, width: int, rows: int, cols: int) -> int:
     r = wp.clamp(int(wp.floor(y * float(rows) / float(height))), 0, rows - 1)
     c = wp.clamp(int(wp.floor(x * float(cols) / float(width))), 0, cols - 1)
     return 2 * (r * cols + c)
+
+
+@wp.func
+def _node_axis(x: float, size: int, nodes: int) -> wp.vec2:
+    # (index of the lower node, fraction towards the next) of position x on an axis of `nodes` nodes
+    if nodes == 1:
+        return wp.vec2(0.0, 0.0)
+    u = wp.clamp((x + 0.5) * float(nodes - 1) / float(size), 0.0, float(nodes - 1))
+    i0 = wp.min(wp.floor(u), float(nodes - 2))
+    return wp.vec2(i0, u - i0)
+
+
+@wp.func
+def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, height: int, width: int,
+                   rows: int, cols: int) -> wp.vec2:
+    cu = _node_axis(x, width, cols)
+    rv = _node_axis(y, height, rows)
+    c0 = int(cu[0])
+    r0 = int(rv[0])
+    c1 = wp.min(c0 + 1, cols - 1)
+    r1 = wp.min(r0 + 1, rows - 1)
+    fx = cu[1]
+    fy = rv[1]
+    k00 = 2 * (r0 * cols + c0)
+    k01 = 2 * (r0 * cols + c1)
+    k10 = 2 * (r1 * cols + c0)
+    k11 = 2 * (r1 * cols + c1)
+    w00 = (1.0 - fx) * (1.0 - fy)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = fx * fy
+    vx = w00 * params[w, k00] + w01 * params[w, k01] + w10 * params[w, k10] + w11 * params[w, k11]
+    vy = w00 * params[w, k00 + 1] + w01 * params[w, k01 + 1] + w10 * params[w, k10 + 1] + w11 * params[w, k11 + 1]
+    return wp.vec2(vx, vy)
 
 
 @wp.func
@@ -103,6 +145,9 @@ def _warp_point(x: float, y: float, dt: float, params: wp.array2d(dtype=float), 
         if c > 1.0e-8:
             return wp.vec3(cx + f * a / c, cy + f * b / c, 1.0)
         return wp.vec3(0.0, 0.0, 0.0)
+    if model == 3:
+        vel = _grid_velocity(x, y, params, w, height, width, rows, cols)
+        return wp.vec3(x - dt * vel[0], y - dt * vel[1], 1.0)
     k = int(0)
     if model == 2:
         k = _patch_offset(x, y, height, width, rows, cols)
@@ -151,6 +196,12 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
     _vote(iwe, w, y0, x0 + 1, m * fx * (1.0 - fy), height, width)
     _vote(iwe, w, y0 + 1, x0, m * (1.0 - fx) * fy, height, width)
     _vote(iwe, w, y0 + 1, x0 + 1, m * fx * fy, height, width)
+
+
+@wp.func
+def _add_node(grad_params: wp.array2d(dtype=float), w: int, k: int, ex: float, ey: float, wt: float):
+    wp.atomic_add(grad_params, w, k, ex * wt)
+    wp.atomic_add(grad_params, w, k + 1, ey * wt)
 
 
 @wp.kernel
@@ -206,6 +257,23 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
         wp.atomic_add(grad_params, w, 5, gb)
         wp.atomic_add(grad_params, w, 6, gc * u)
         wp.atomic_add(grad_params, w, 7, gc * v)
+        return
+    if model == 3:
+        # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
+        cu = _node_axis(x, width, cols)
+        rv = _node_axis(y, height, rows)
+        c0 = int(cu[0])
+        r0 = int(rv[0])
+        c1 = wp.min(c0 + 1, cols - 1)
+        r1 = wp.min(r0 + 1, rows - 1)
+        ex = -dt * gx
+        ey = -dt * gy
+        fx = cu[1]
+        fy = rv[1]
+        _add_node(grad_params, w, 2 * (r0 * cols + c0), ex, ey, (1.0 - fx) * (1.0 - fy))
+        _add_node(grad_params, w, 2 * (r0 * cols + c1), ex, ey, fx * (1.0 - fy))
+        _add_node(grad_params, w, 2 * (r1 * cols + c0), ex, ey, (1.0 - fx) * fy)
+        _add_node(grad_params, w, 2 * (r1 * cols + c1), ex, ey, fx * fy)
         return
     k = int(0)
     if model == 2:
@@ -282,7 +350,7 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
                 window_ids: Tensor,  # [N] int32 window of each event, in [0, W)
                 params: Tensor,      # [W, K] float32 motion parameters per window (K by model)
                 *, model: str, height: int, width: int,
-                patch_grid: tuple[int, int] = (1, 1),  # (rows, cols) of flow patches for patch_flow
+                patch_grid: tuple[int, int] = (1, 1),  # (rows, cols) of patches (patch_flow) or nodes (grid_flow)
                 ) -> Tensor:         # [W, height, width] float32 image of warped events (IWE)
     """Warp events to their window's reference time and vote them bilinearly into one IWE per window.
 
@@ -330,6 +398,10 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
         c = torch.where(ok, c, torch.ones_like(c))
         xw = cx + f * a / c
         yw = cy + f * b / c
+    elif model == "grid_flow":
+        vx, vy = _grid_velocity_reference(xs, ys, p, height, width, rows, cols)
+        xw = xs - dts * vx
+        yw = ys - dts * vy
     else:
         if model == "patch_flow":
             r = torch.clamp(torch.floor(ys * rows / height), 0, rows - 1).long()
@@ -359,6 +431,30 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
         idx = (wid * height + yy.clamp(0, height - 1)) * width + xx.clamp(0, width - 1)
         flat = flat.index_add(0, idx, wt * m * keep.to(m.dtype))
     return flat.view(params.shape[0], height, width)
+
+
+def _node_axis_reference(x: Tensor, size: int, nodes: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(lower node [N] long, upper node [N] long, fraction [N]) of positions x on an axis of ``nodes`` nodes."""
+    if nodes == 1:
+        zero = torch.zeros_like(x, dtype=torch.long)
+        return zero, zero, torch.zeros_like(x)
+    u = torch.clamp((x + 0.5) * (nodes - 1) / size, 0.0, nodes - 1.0)
+    i0 = torch.clamp(torch.floor(u), max=nodes - 2).detach()
+    return i0.long(), i0.long() + 1, u - i0
+
+
+def _grid_velocity_reference(xs: Tensor, ys: Tensor, p: Tensor, height: int, width: int, rows: int,
+                             cols: int) -> tuple[Tensor, Tensor]:
+    """Bilinear node velocities (vx [N], vy [N]) at the events' positions; p: [N, 2 rows cols] their window's nodes."""
+    c0, c1, fx = _node_axis_reference(xs, width, cols)
+    r0, r1, fy = _node_axis_reference(ys, height, rows)
+    vx = torch.zeros_like(xs)
+    vy = torch.zeros_like(xs)
+    for r, c, wt in ((r0, c0, (1 - fx) * (1 - fy)), (r0, c1, fx * (1 - fy)), (r1, c0, (1 - fx) * fy), (r1, c1, fx * fy)):
+        k = (2 * (r * cols + c))[:, None]
+        vx = vx + wt * p.gather(1, k)[:, 0]
+        vy = vy + wt * p.gather(1, k + 1)[:, 0]
+    return vx, vy
 
 
 def _gaussian_1d(sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:

@@ -139,6 +139,26 @@ def test_patch_flow_uses_the_patch_of_the_original_position():
     assert iwe.sum() == pytest.approx(2.0)
 
 
+def test_grid_flow_interpolates_between_nodes_from_border_to_border():
+    # nodes (1, 2): vx = -8 at the left border (x = -0.5), 0 at the right border (x = WD - 0.5);
+    # the middle column x = 14.5 moves by +4 px, an event left of the first node keeps its velocity
+    xs, ys = torch.tensor([14.5, -2.0, 29.4]), torch.tensor([5.0, 5.0, 5.0])
+    params = torch.tensor([[-8.0, 0.0, 0.0, 0.0]])
+    iwe = warp_events(xs, ys, torch.ones(3), torch.ones(3), torch.zeros(3, dtype=torch.int32), params,
+                      model="grid_flow", height=H, width=WD, patch_grid=(1, 2))
+    assert iwe[0, 5, 18:20].sum() == pytest.approx(1.0)          # 14.5 + 4 = 18.5
+    assert iwe[0, 5, 18] == pytest.approx(0.5)
+    assert iwe[0, 5, 6] == pytest.approx(1.0)                    # -2 + 8 = 6
+    assert iwe[0, 5, 29] == pytest.approx(1.0 - (29.4 + 8.0 * 0.1 / 30.0 - 29.0), abs=1e-4)  # vx = -8 * 0.5 / 150
+    # all nodes equal: a translation
+    t = torch.tensor([[2.5, -1.0]])
+    args = (torch.rand(200) * WD, torch.rand(200) * H, torch.rand(200) - 0.5, torch.ones(200),
+            torch.zeros(200, dtype=torch.int32))
+    torch.testing.assert_close(warp_events(*args, t.repeat(1, 6), model="grid_flow", height=H, width=WD,
+                                           patch_grid=(2, 3)),
+                               warp_events(*args, t, model="translation", height=H, width=WD))
+
+
 def test_zero_events_give_zero_image_and_zero_gradient():
     empty = torch.zeros(0)
     params = torch.randn(4, 8, requires_grad=True)

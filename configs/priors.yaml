@@ -1,9 +1,13 @@
 # Motion prior (contrast maximisation) defaults: fastev priors SCENE, and the trainer's priors.
 # The windows are the trainer's (train.window); see fastev/priors/cmax.py for the method.
-model: homography         # homography (the paper; lowest flow error on the benchmark scenes, docs/BENCHMARKS.md) |
+model: grid_flow          # grid_flow (a smooth field on grid_nodes, refined from a homography; lowest flow error on the
+                          # benchmark scenes, docs/BENCHMARKS.md) | homography (the paper's) |
                           # patch_flow (per-patch linear flow: parallax of separate layers) | translation
 patch_grid: [4, 4]        # (rows, cols) of flow patches for patch_flow
-iterations: 100           # Adam steps per pyramid level and stage
+grid_nodes: [17, 17]      # (rows, cols) of flow nodes for grid_flow (a smooth field: parallax across an object)
+grid_smooth: 0.003        # grid_flow: weight of the penalty on neighbouring nodes' velocity differences (px^2)
+grid_events_per_node: 200 # grid_flow: a node moves only with this many events around it (else: the coarser field)
+iterations: 50            # Adam steps per pyramid level and stage
 lr: 0.5                   # Adam step, pixels of the current pyramid level
 sigma: 1.0                # Gaussian smoothing of the image of warped events, pixels of the current level
 min_events: 100           # fewer events in a window: no prior for it (marked invalid, never invented)

@@ -2,6 +2,7 @@
 divergence, the cache, and the pictures. CPU, ~1e4 events per stream."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -95,7 +96,18 @@ def translating():
 
 
 # ------------------------------------------------------------------------------ flow recovery
-@pytest.mark.parametrize("model", ["translation", "patch_flow"])
+def depth_bump(v_far, v_near, center, radius):
+    """A smooth parallax field: content near ``center`` (a bump towards the camera) moves at v_near,
+    far from it at v_far, blended by a Gaussian of ``radius`` px of the position at t = 0."""
+    vf, vn, c = (np.asarray(a, dtype=float) for a in (v_far, v_near, center))
+
+    def motion(p, t):
+        near = np.exp(-0.5 * ((p - c) ** 2).sum(axis=1) / radius ** 2)[:, None]
+        return p + t[:, None] * (vf + near * (vn - vf))
+    return motion
+
+
+@pytest.mark.parametrize("model", ["translation", "patch_flow", "grid_flow"])
 def test_recovers_a_translation_with_forward_flow_sign(translating, model):
     v, ev, samples = translating
     prior = compute_motion_prior(ev, WINDOWS, model=model, progress=False)
@@ -108,7 +120,8 @@ def test_recovers_a_translation_with_forward_flow_sign(translating, model):
     np.testing.assert_allclose(mean_flow, dur[:, None] * np.array(v)[None], atol=1.0)
     assert (prior.gain > 1.2).all()
     assert prior.flow.dtype == np.float16 and prior.flow.shape == (len(WINDOWS), H, W, 2)
-    assert prior.params.shape == (len(WINDOWS), param_count(model, (4, 4)))
+    grid = dataclasses.replace(CMaxSettings.defaults(), model=model).grid
+    assert prior.params.shape == (len(WINDOWS), param_count(model, grid))
     np.testing.assert_array_equal(prior.density.sum(axis=(1, 2)),
                                   [len(ev.slice_time(a, b).t) for a, b in zip(WINDOWS.t0, WINDOWS.t1)])
 
@@ -124,14 +137,38 @@ def test_homography_recovers_zoom_and_rotation():
 
 
 def test_patch_flow_beats_homography_with_parallax():
-    # two depth layers, flow 4x apart: where per-patch flow pays (the default is homography, chosen on
+    # two depth layers, flow 4x apart: where per-patch flow pays (the default is grid_flow, chosen on
     # the benchmark scenes' ground-truth flow, docs/BENCHMARKS.md)
     motion = parallax((60.0, 0.0), (15.0, 0.0), H / 2)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-30.0, 0.0), seed=3)
     errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
                                  WINDOWS).mean() for m in ("homography", "patch_flow")}
     assert errors["patch_flow"] < 0.75 * errors["homography"], errors
-    assert CMaxSettings.defaults().model == "homography"
+    assert CMaxSettings.defaults().model == "grid_flow"
+
+
+def test_grid_flow_follows_a_smooth_parallax_field_that_a_homography_cannot():
+    # the flow of an object seen from an orbit changes with depth across it: a bump moving 3x faster
+    motion = depth_bump((15.0, 0.0), (45.0, 10.0), (W / 2, H / 2), radius=14.0)
+    ev, samples = edge_stream(motion, n_events=20_000, shift=(-15.0, 0.0), seed=5)
+    errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
+                                 WINDOWS).mean() for m in ("homography", "grid_flow")}
+    assert errors["grid_flow"] < 0.75 * errors["homography"], errors
+    assert errors["grid_flow"] < 1.5, errors
+
+
+def test_node_grids_refine_exactly():
+    assert cmax._node_stages((17, 17)) == [(3, 3), (5, 5), (9, 9), (17, 17)]
+    assert cmax._node_stages((2, 9)) == [(2, 3), (2, 5), (2, 9)]
+    coarse = torch.randn(2, 2 * 3 * 5)
+    fine = cmax._refine_nodes(coarse, (3, 5), (5, 9))
+    # a bilinear field on 3 x 5 nodes is the same field on 5 x 9 nodes: compare at random points
+    xy = np.random.default_rng(0).uniform(0, [W - 1, H - 1], (50, 2))
+    params = lambda nodes: np.concatenate([np.zeros((2, 2)), nodes.numpy()], axis=1)
+    a = flow_from_params("grid_flow", params(coarse), (3, 5), H, W)
+    b = flow_from_params("grid_flow", params(fine), (5, 9), H, W)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    assert np.abs(a).max() > 0.1
 
 
 def test_batching_does_not_change_the_result(translating):
@@ -187,6 +224,12 @@ def test_bad_settings_are_refused():
         settings_from_config({"model": "affine"})
     with pytest.raises(InputError, match="patch_grid"):
         settings_from_config({"patch_grid": (0, 4)})
+    with pytest.raises(InputError, match="grid_nodes"):
+        settings_from_config({"grid_nodes": (1, 9)})
+    with pytest.raises(InputError, match="grid_nodes"):
+        settings_from_config({"grid_nodes": (9.5, 9)})
+    with pytest.raises(InputError, match="grid_smooth"):
+        settings_from_config({"grid_smooth": -1.0})
     with pytest.raises(InputError, match="iterations"):
         settings_from_config({"iterations": 0})
     with pytest.raises(InputError, match="lr"):
@@ -214,6 +257,11 @@ def test_flow_from_params_conventions():
     assert shifted[0, 10, W // 2 - 5, 0] == -3.0      # x + 0.5 * 20 lies in the right patch
     with pytest.raises(InputError):
         flow_from_params("patch_flow", np.zeros((1, 4)), (1, 2), H, W)
+    # grid_flow on 2 x 2 nodes: vx = 8 on the left border nodes, 0 on the right ones; the field is
+    # read at the content's position at the middle of the window (x + 0.5 * gx)
+    grid = flow_from_params("grid_flow", np.array([[0.0, 0.0, 8.0, 0.0, 0.0, 0.0, 8.0, 0.0, 0.0, 0.0]]), (2, 2), H, W)
+    np.testing.assert_allclose(grid[0, :, :, 0], 8.0 * (1 - (np.arange(W) + 0.5) / W)[None, :].repeat(H, 0), atol=1e-5)
+    assert np.abs(grid[0, :, :, 1]).max() == 0.0
 
 
 def test_flow_is_zero_and_undefined_where_a_homography_breaks_down():

@@ -115,7 +115,8 @@ def check_event_warp(n: int) -> str:
     dts, wts = torch.rand(n, device=DEV, generator=g) - 0.5, torch.ones(n, device=DEV)
     ids = torch.sort(torch.randint(0, windows, (n,), device=DEV, generator=g, dtype=torch.int32)).values
     report = []
-    for model, scale, grid in (("translation", 10.0, (1, 1)), ("homography", 0.05, (1, 1)), ("patch_flow", 10.0, (2, 3))):
+    for model, scale, grid in (("translation", 10.0, (1, 1)), ("homography", 0.05, (1, 1)), ("patch_flow", 10.0, (2, 3)),
+                               ("grid_flow", 10.0, (5, 7))):
         p = torch.randn(windows, param_count(model, grid), device=DEV, generator=g) * scale
         go = torch.randn(windows, h, w, device=DEV, generator=g)
         res = []
@@ -125,7 +126,7 @@ def check_event_warp(n: int) -> str:
             res.append((iwe, torch.autograd.grad(iwe, pp, go)[0]))
         report.append(max(_close(f"{model} iwe", res[0][0], res[1][0], rtol=1e-3, atol_rel=1e-4),
                           _close(f"{model} grad", res[0][1], res[1][1], rtol=1e-3, atol_rel=1e-3)))
-    return f"{n} events, 3 models, max diff {max(report):.2e}"
+    return f"{n} events, {len(report)} models, max diff {max(report):.2e}"
 
 
 def check_occupancy_update() -> str:

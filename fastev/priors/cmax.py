@@ -19,6 +19,12 @@ Parameters per window (``param_count``):
   to the patch grows as they are pulled together; with the reference-time assignment the patches
   only refine a residual flow.) In ``fastev_kernels.event_warp`` terms this is the ``patch_flow``
   model applied to the events pre-warped by the translation, with the residual (patch - g) flows.
+- ``grid_flow`` (2 + 2 R C, (R, C) = ``grid_nodes``): the window's translation (gx, gy), then the
+  velocity (dx, dy) of each node of a smooth field, bilinear between R x C nodes spanning the image
+  border to border, row-major, pixels over the window; read, like the patches, at the content's
+  position at t_ref under the window's translation (the kernel's ``grid_flow`` on pre-warped events).
+  This follows the parallax of an object seen from an orbit, where the flow changes with depth
+  across the object (a homography, one plane, cannot).
 
 Objective: the variance of the Gaussian-smoothed image of warped events (IWE), maximised with Adam,
 every window of a batch in one ``warp_events`` launch per step, coarse to fine:
@@ -29,7 +35,11 @@ every window of a batch in one ``warp_events`` launch per step, coarse to fine:
 2. translation ascent over the pyramid (``levels`` levels, halving down to >= 32 px; all but the
    finest when a homography follows);
 3. the final model (homography or patch_flow), from the translation, on the ``MODEL_LEVELS``
-   finest levels. A patch holding fewer than ``min_events`` events, or whose own contrast its
+   finest levels; grid_flow refines coarse to fine in its nodes too (3 x 3, 5 x 5, ... up to
+   ``grid_nodes``, each stage's field carried exactly to the next; a node with fewer than
+   ``grid_events_per_node`` events around it keeps the coarser field there), the coarse grids on the
+   coarse levels, with a smoothness penalty ``grid_smooth`` x the mean squared difference of
+   neighbouring nodes' velocities (pixels per window) subtracted from the contrast. A patch holding fewer than ``min_events`` events, or whose own contrast its
    residual flow raises by less than ``MIN_PATCH_GAIN``, keeps the translation (measured: this
    removes most of the noise of sparse patches on a pure translation and costs nothing with
    parallax).
@@ -74,6 +84,10 @@ class CMaxSettings:
     model: "homography" (default, chosen by ground-truth flow error on the benchmark scenes),
         "patch_flow" (separate parallax layers) or "translation".
     patch_grid: (rows, cols) of flow patches for patch_flow.
+    grid_nodes: (rows, cols) of flow nodes for grid_flow (each >= 2).
+    grid_smooth: weight of grid_flow's smoothness penalty (0: none).
+    grid_events_per_node: grid_flow moves a node of a stage only if at least this many events lie
+        around it (bilinear weights); the others keep the coarser stage's field.
     iterations: Adam steps per pyramid level and stage.
     lr: Adam step in pixels of the current pyramid level (homography: the same displacement in
         normalised units, lr / level size).
@@ -90,6 +104,9 @@ class CMaxSettings:
 
     model: str
     patch_grid: tuple[int, int]
+    grid_nodes: tuple[int, int]
+    grid_smooth: float
+    grid_events_per_node: int
     iterations: int
     lr: float
     sigma: float
@@ -102,25 +119,34 @@ class CMaxSettings:
 
     def __post_init__(self) -> None:
         where = "priors config"
-        try:
-            grid = tuple(int(v) for v in self.patch_grid)
-        except (TypeError, ValueError):
-            raise InputError(where, "patch_grid", "two positive integers (rows, cols)", repr(self.patch_grid))
-        object.__setattr__(self, "patch_grid", grid)
+        for name, least in (("patch_grid", 1), ("grid_nodes", 2)):
+            what = f"two integers >= {least} (rows, cols)"
+            raw = getattr(self, name)
+            try:
+                grid = tuple(int(v) for v in raw)
+            except (TypeError, ValueError):
+                raise InputError(where, name, what, repr(raw))
+            if len(grid) != 2 or min(grid) < least or any(int(v) != v for v in raw):
+                raise InputError(where, name, what, str(raw))
+            object.__setattr__(self, name, grid)
         if self.model not in MODELS:
             raise InputError(where, "model", f"one of {MODELS}", repr(self.model))
-        if len(grid) != 2 or min(grid) < 1:
-            raise InputError(where, "patch_grid", "two positive integers (rows, cols)", str(self.patch_grid))
-        for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows"):
+        for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows",
+                     "grid_events_per_node"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(where, name, "a positive integer", repr(value))
-        for name in ("lr", "search_radius", "sigma"):
+        for name in ("lr", "search_radius", "sigma", "grid_smooth"):
             value = getattr(self, name)
-            ok = isinstance(value, (int, float, np.floating)) and math.isfinite(value)
-            if not ok or value < 0 or (value == 0 and name != "sigma"):
-                raise InputError(where, name, "a positive number" if name != "sigma" else "a number >= 0",
-                                 repr(value))
+            ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
+            zero_ok = name in ("sigma", "grid_smooth")
+            if not ok or value < 0 or (value == 0 and not zero_ok):
+                raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """The model's grid: patches (patch_flow), nodes (grid_flow), (1, 1) otherwise."""
+        return {"patch_flow": self.patch_grid, "grid_flow": self.grid_nodes}.get(self.model, (1, 1))
 
     @classmethod
     def defaults(cls) -> "CMaxSettings":
@@ -134,11 +160,14 @@ class CMaxSettings:
         d = asdict(self)
         d.pop("batch_windows")
         d["patch_grid"] = list(self.patch_grid)
+        d["grid_nodes"] = list(self.grid_nodes)
         return d
 
 
 def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
     """Parameters per window of a fitted ``model`` (see the module docstring).
+
+    ``patch_grid``: the model's grid (``CMaxSettings.grid``: patches or nodes).
 
     >>> param_count("translation"), param_count("homography"), param_count("patch_flow", (4, 4))
     (2, 8, 34)
@@ -147,7 +176,7 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
         return 2
     if model == "homography":
         return 8
-    if model == "patch_flow":
+    if model in ("patch_flow", "grid_flow"):
         return 2 + 2 * int(patch_grid[0]) * int(patch_grid[1])
     raise InputError("motion prior", "model", f"one of {MODELS}", repr(model))
 
@@ -309,10 +338,12 @@ def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale
 
 
 def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Tensor, s: CMaxSettings,
-           active: Tensor | None, scales: list[float]) -> tuple[Tensor, Tensor, Tensor]:
+           active: Tensor | None, scales: list[float],
+           penalty: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Ascent of one kernel model (its own parameters) over pyramid ``scales``, coarse to fine.
 
-    Returns (theta [B, K], diverged [B], contrast gain [B] over rest at the finest level).
+    penalty: theta [B, K] -> [B], subtracted from the contrast gain (e.g. a smoothness term).
+    Returns (theta [B, K], diverged [B], objective [B] over the contrast at rest, finest level).
     """
     diverged = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
     gain = torch.ones(theta.shape[0], dtype=theta.dtype, device=theta.device)
@@ -324,7 +355,11 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
             lr = s.lr / max(batch.at_scale(scale)[2:])
         else:                       # s.lr level pixels in full-resolution pixels
             lr = s.lr / scale
-        theta, gain, bad = ascend(lambda th: contrast(th) / ref, theta, steps=s.iterations,
+        def objective(th: Tensor, contrast=contrast, ref=ref) -> Tensor:
+            value = contrast(th) / ref
+            return value if penalty is None else value - penalty(th)
+
+        theta, gain, bad = ascend(objective, theta, steps=s.iterations,
                                   lr=torch.full_like(theta[0], lr), active=active, isotropic=model != "homography")
         diverged |= bad
     return theta, diverged, gain
@@ -362,20 +397,109 @@ def _homography_from_translation(trans: Tensor, height: int, width: int) -> Tens
     return h
 
 
+def _node_stages(nodes: tuple[int, int]) -> list[tuple[int, int]]:
+    """Node grids coarse to fine, each axis (n - 1) halving down to 3 (or its own size), ending at ``nodes``."""
+    out = [tuple(nodes)]
+    while max(out[0]) > 3:
+        out.insert(0, tuple(max(2, min(n, (n - 1) // 2 + 1)) if n > 3 else n for n in out[0]))
+    return out
+
+
+def _refine_nodes(theta: Tensor, old: tuple[int, int], new: tuple[int, int]) -> Tensor:
+    """[B, 2 R C] node velocities on grid ``old`` resampled onto grid ``new`` (bilinear, so a field
+    on a grid whose nodes nest in the new one is carried exactly)."""
+    b = theta.shape[0]
+    img = theta.view(b, old[0], old[1], 2).permute(0, 3, 1, 2)
+    out = torch.nn.functional.interpolate(img, size=new, mode="bilinear", align_corners=True)
+    return out.permute(0, 2, 3, 1).reshape(b, 2 * new[0] * new[1]).contiguous()
+
+
+def _node_support(batch: EventBatch, nodes: tuple[int, int]) -> Tensor:
+    """[B, R C] events around each node of each window: the sum of the events' bilinear weights to it
+    (the kernel's grid_flow weights at the events' positions)."""
+    rows, cols = nodes
+
+    def axis(x: Tensor, size: int, n: int) -> tuple[Tensor, Tensor]:
+        u = torch.clamp((x + 0.5) * (n - 1) / size, 0.0, n - 1.0)
+        i0 = torch.clamp(torch.floor(u), max=n - 2)
+        return i0.long(), u - i0
+
+    c0, fx = axis(batch.xs, batch.width, cols)
+    r0, fy = axis(batch.ys, batch.height, rows)
+    base = batch.window_ids.long() * (rows * cols)
+    out = torch.zeros(batch.n_windows * rows * cols, dtype=batch.xs.dtype, device=batch.xs.device)
+    for dr, dc, wt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+        out.index_add_(0, base + (r0 + dr) * cols + c0 + dc, wt)
+    return out.view(batch.n_windows, rows * cols)
+
+
+def _smoothness(nodes: tuple[int, int], weight: float) -> Callable[[Tensor], Tensor]:
+    """theta [B, 2 R C] -> [B] weight x mean squared velocity difference of neighbouring nodes."""
+    def penalty(theta: Tensor) -> Tensor:
+        v = theta.view(theta.shape[0], nodes[0], nodes[1], 2)
+        dx = (v[:, :, 1:] - v[:, :, :-1]).pow(2).sum(dim=(1, 2, 3))
+        dy = (v[:, 1:] - v[:, :-1]).pow(2).sum(dim=(1, 2, 3))
+        edges = nodes[0] * (nodes[1] - 1) + (nodes[0] - 1) * nodes[1]
+        return weight * (dx + dy) / edges
+
+    return penalty
+
+
+def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, int], height: int,
+                         width: int) -> Tensor:
+    """[B, 2 R C] a fitted homography's displacement over the window at the nodes of a grid, minus
+    the window's translation (grid_flow's residual start; the translation where it is undefined)."""
+    rows, cols = nodes
+    xs = -0.5 + np.arange(cols) * width / max(cols - 1, 1)
+    ys = -0.5 + np.arange(rows) * height / max(rows - 1, 1)
+    gx, gy = np.meshgrid(xs, ys)
+    out = _homography_displacement(homography.detach().cpu().double().numpy(), gx, gy, height, width)  # [B, R, C, 2]
+    t = trans.detach().cpu().double().numpy()[:, None, None, :]
+    res = np.where(np.isfinite(out), out - t, 0.0)
+    return torch.from_numpy(res.reshape(len(res), -1)).to(trans)
+
+
+def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings,
+              scales: list[float]) -> tuple[Tensor, Tensor]:
+    """grid_flow's node velocities [B, 2 R C] (px per window; the translation included) and diverged [B],
+    refined from a fitted homography on node grids from the first of >= 5 nodes per axis up."""
+    moved = sub.translated(trans)
+    stages = _node_stages(s.grid_nodes)
+    stages = [n for n in stages if max(n) >= 5] or stages[-1:]
+    residual = _homography_at_nodes(homography, trans, stages[0], sub.height, sub.width)
+    diverged = torch.zeros(sub.n_windows, dtype=torch.bool, device=trans.device)
+    for i, nodes in enumerate(stages):
+        if i:
+            residual = _refine_nodes(residual, stages[i - 1], nodes)
+        # a node with too few events around it keeps the coarser field there (carried exactly)
+        active = _node_support(moved, nodes) >= s.grid_events_per_node          # [B, R C]
+        if not bool(active.any()):
+            continue
+        level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
+        residual, bad, _ = _stage(moved, "grid_flow", nodes, residual, s, active.repeat_interleave(2, dim=1),
+                                  [level], penalty=_smoothness(nodes, s.grid_smooth) if s.grid_smooth > 0 else None)
+        diverged |= bad & active.any(dim=1)
+    n = s.grid_nodes[0] * s.grid_nodes[1]
+    return trans.repeat(1, n) + residual, diverged
+
+
 def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
     """Fit ``s.model`` to every window of ``batch`` (events on the compute device)."""
     sub = batch.subsample(s.max_events)
     scales = _levels(s.levels, batch.height, batch.width)
     # a homography refines the translation on the finest levels anyway: its translation stage stops one
     # level short (measured on the benchmark scenes: the same flow error, about 20 % less time)
-    tscales = scales[:-1] if s.model == "homography" and len(scales) > 1 else scales
+    tscales = scales[:-1] if s.model in ("homography", "grid_flow") and len(scales) > 1 else scales
     trans, diverged, _ = _stage(sub, "translation", (1, 1), _search_translation(sub, s), s, None, tscales)
     if s.model == "translation":
         return FitResult(trans, diverged)
-    if s.model == "homography":
+    if s.model in ("homography", "grid_flow"):
         theta = _homography_from_translation(trans, batch.height, batch.width)
         theta, bad, _ = _stage(sub, "homography", (1, 1), theta, s, None, scales[-MODEL_LEVELS:])
-        return FitResult(theta, diverged | bad)
+        if s.model == "homography":
+            return FitResult(theta, diverged | bad)
+        nodes, bad_grid = _fit_grid(sub, trans, theta, s, scales)
+        return FitResult(torch.cat([trans, nodes], dim=1), diverged | bad | bad_grid)
     # patch_flow: per-patch residual translations of the events pre-warped by the window's translation
     crops = sub.translated(trans).patch_crops(s.patch_grid)
     n_patch = s.patch_grid[0] * s.patch_grid[1]
@@ -393,12 +517,12 @@ def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Ten
         return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
                            torch.zeros((batch.n_windows, 2), device=batch.xs.device), model="translation",
                            height=batch.height, width=batch.width)
-    if s.model == "patch_flow":
+    if s.model in ("patch_flow", "grid_flow"):
         batch = batch.translated(params[:, :2])
         params = (params[:, 2:] - params[:, :2].repeat(1, (params.shape[1] - 2) // 2)).contiguous()
     return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
                        params.contiguous(), model=s.model, height=batch.height, width=batch.width,
-                       patch_grid=s.patch_grid)
+                       patch_grid=s.grid)
 
 
 # ----------------------------------------------------------------------------------- flow
@@ -416,7 +540,7 @@ def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     ``flow[w, y, x]`` is where the content at pixel (x, y) at t0 has moved to by t1, minus (x, y):
     the forward optical flow over the window. params: [W, param_count] as ``fit_windows`` gives.
     patch_flow: the flow of the patch holding ``(x, y) + T_REF * g`` (that content's position at
-    t_ref). Homography: the content at q at t0 is at H(1 - T_REF)^-1 H(-T_REF) q at t1
+    t_ref); grid_flow: the nodes' bilinear field read there. Homography: the content at q at t0 is at H(1 - T_REF)^-1 H(-T_REF) q at t1
     (projective). The flow is undefined, and zero, where that map is (singular, non-positive
     depth) and wherever a displacement exceeds ``MAX_FLOW_FRACTION`` x the sensor's longer side
     (content leaving the image by more than its size within one window: the model is outside the
@@ -442,19 +566,17 @@ def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int]
 
 
 def _homography_maps(params: np.ndarray, height: int, width: int):
-    """Per window: the 3x3 map from t0 to t1 in normalised coordinates (None where singular), the
-    normalised pixel grid q [H, Wd, 3], and (f, cx, cy)."""
+    """Per window: the 3x3 map from t0 to t1 in normalised coordinates (None where singular), and
+    (f, cx, cy) of the normalisation."""
     f = float(max(width, height))
     cx, cy = width * 0.5, height * 0.5
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    q = np.stack([(xs - cx) / f, (ys - cy) / f, np.ones_like(xs)], axis=-1)      # [H, Wd, 3]
     maps = []
     for h in params:
         a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
         to_ref = np.eye(3) + T_REF * a             # H(-T_REF): t0 -> t_ref
         from_ref = np.eye(3) - (1.0 - T_REF) * a   # H(1 - T_REF): t1 -> t_ref
         maps.append(None if abs(np.linalg.det(from_ref)) < 1e-12 else np.linalg.inv(from_ref) @ to_ref)
-    return maps, q, (f, cx, cy)
+    return maps, (f, cx, cy)
 
 
 def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
@@ -467,6 +589,19 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
         out[:] = params[:, None, None, :]
         return out
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    if model == "grid_flow":
+        rows, cols = patch_grid
+        nodes = params[:, 2:].reshape(n, rows, cols, 2)
+        for i in range(n):
+            u = np.clip((xs + T_REF * params[i, 0] + 0.5) * (cols - 1) / width, 0, cols - 1)
+            v = np.clip((ys + T_REF * params[i, 1] + 0.5) * (rows - 1) / height, 0, rows - 1)
+            c0 = np.minimum(np.floor(u), cols - 2).astype(np.int64)
+            r0 = np.minimum(np.floor(v), rows - 2).astype(np.int64)
+            fx, fy = (u - c0)[..., None], (v - r0)[..., None]
+            g = nodes[i]
+            out[i] = ((1 - fy) * ((1 - fx) * g[r0, c0] + fx * g[r0, c0 + 1])
+                      + fy * ((1 - fx) * g[r0 + 1, c0] + fx * g[r0 + 1, c0 + 1]))
+        return out
     if model == "patch_flow":
         rows, cols = patch_grid
         per_patch = params[:, 2:].reshape(n, rows * cols, 2)
@@ -475,10 +610,18 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
             c = np.clip(np.floor((xs + T_REF * params[i, 0]) * cols / width), 0, cols - 1).astype(np.int64)
             out[i] = per_patch[i, r * cols + c]
         return out
-    maps, q, (f, cx, cy) = _homography_maps(params, height, width)
+    return _homography_displacement(params, xs, ys, height, width)
+
+
+def _homography_displacement(params: np.ndarray, xs: np.ndarray, ys: np.ndarray, height: int,
+                             width: int) -> np.ndarray:
+    """[W, *xs.shape, 2] float64 displacement over each window of the content at pixels (xs, ys) at t0
+    under fitted homographies ``params`` [W, 8]; NaN where the map is undefined (singular, depth <= 0)."""
+    maps, (f, cx, cy) = _homography_maps(params, height, width)
+    q = np.stack([(xs - cx) / f, (ys - cy) / f, np.ones_like(xs)], axis=-1)
+    out = np.full((len(maps), *np.shape(xs), 2), np.nan)
     for i, m in enumerate(maps):
         if m is None:
-            out[i] = np.nan
             continue
         p = q @ m.T
         ok = p[..., 2] > 1e-8

@@ -114,7 +114,9 @@ def settings_from_config(config: dict | None) -> CMaxSettings:
 
 # ----------------------------------------------------------------------------------- compute
 def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = _D.model,
-                         patch_grid: tuple[int, int] = _D.patch_grid, iterations: int = _D.iterations,
+                         patch_grid: tuple[int, int] = _D.patch_grid, grid_nodes: tuple[int, int] = _D.grid_nodes,
+                         grid_smooth: float = _D.grid_smooth, grid_events_per_node: int = _D.grid_events_per_node,
+                         iterations: int = _D.iterations,
                          lr: float = _D.lr, sigma: float = _D.sigma, min_events: int = _D.min_events,
                          multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
                          levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
@@ -132,13 +134,15 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     >>> prior.valid.tolist(), prior.summary()["invalid"]
     ([False], 1)
     """
-    s = CMaxSettings(model=model, patch_grid=patch_grid, iterations=iterations, lr=lr, sigma=sigma,
+    s = CMaxSettings(model=model, patch_grid=patch_grid, grid_nodes=grid_nodes, grid_smooth=grid_smooth,
+                     grid_events_per_node=grid_events_per_node,
+                     iterations=iterations, lr=lr, sigma=sigma,
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius,
                      levels=levels, max_events=max_events, batch_windows=batch_windows)
     dev = torch.device(device)
     n_win = len(windows)
     height, width = events.height, events.width
-    k = param_count(s.model, s.patch_grid)
+    k = param_count(s.model, s.grid)
     ranges = np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)], dtype=np.int64)
     ranges = ranges.reshape(n_win, 2)
     valid = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
@@ -166,7 +170,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
         gain[ids] = g
-        f, defined = flow_and_defined(s.model, params[ids], s.patch_grid, height, width)
+        f, defined = flow_and_defined(s.model, params[ids], s.grid, height, width)
         # a fit whose motion is undefined on the window's own event pixels gives no prior
         wild = ((~defined) & (counts > 0)).any(axis=(1, 2))  # [len(ids)] bool
         valid[ids[wild]] = False
@@ -175,7 +179,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         meter.update(len(ids))
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
-                       diverged=diverged, model=s.model, patch_grid=s.patch_grid, settings=s.result_settings())
+                       diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings())
 
 
 def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,
@@ -321,7 +325,7 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
         log.warning("motion prior: cache %s does not match the events, windows or settings; recomputing", path)
         return None
     n, h, w = meta["n_windows"], meta["events"]["height"], meta["events"]["width"]
-    k = param_count(s.model, s.patch_grid)
+    k = param_count(s.model, s.grid)
     want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
             "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_)}
     for name, (shape, dtype) in want.items():
@@ -329,9 +333,9 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
             return None
     valid = arrays["valid"]
-    flow = flow_from_params(s.model, arrays["params"], s.patch_grid, h, w).astype(np.float16)
+    flow = flow_from_params(s.model, arrays["params"], s.grid, h, w).astype(np.float16)
     flow[~valid] = 0
     return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
-                       diverged=arrays["diverged"], model=s.model, patch_grid=s.patch_grid,
+                       diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
                        settings=s.result_settings())

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Validate the motion prior: endpoint error against ground-truth flow, contrast gain on real data.
 
-    python tools/validate_prior.py SCENE [SCENE ...] [--frames 4] [--device cpu] [--json OUT] [KEY=VALUE ...]
+    python tools/validate_prior.py SCENE [SCENE ...] [--frames 4 | --frames-max 50] [--device cpu] [--json OUT]
+        [KEY=VALUE ...]
 
 For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
 centred on every test view; the prior's displacement over the window is compared with the
@@ -26,12 +27,22 @@ from fastev.priors.windows import Windows
 from fastev.scene import Scene
 
 
-def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int) -> Windows:
-    """One window of ``frames`` frames around each view time (clipped to the trajectory)."""
+def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int | np.ndarray) -> Windows:
+    """One window of ``frames`` frames (one count, or one per view) around each view time (clipped to
+    the trajectory)."""
+    frames = np.broadcast_to(np.asarray(frames, dtype=np.int64), view_times.shape)
     k = np.searchsorted(frame_times, view_times)
     start = np.clip(k - frames // 2, 0, len(frame_times) - 1 - frames)
     end = start + frames
-    return Windows(start.astype(np.int64), end.astype(np.int64), frame_times[start], frame_times[end], frames, 0)
+    return Windows(start.astype(np.int64), end.astype(np.int64), frame_times[start], frame_times[end],
+                   int(frames.max()), 0)
+
+
+def window_lengths(count: int, frames: int, frames_max: int | None, seed: int = 0) -> np.ndarray:
+    """[count] frames per window: ``frames`` each, or drawn from U[1, frames_max] as the trainer draws them."""
+    if not frames_max:
+        return np.full(count, frames, dtype=np.int64)
+    return np.random.default_rng(seed).integers(1, frames_max + 1, size=count)
 
 
 def _subset(n: int, count: int | None) -> np.ndarray:
@@ -39,10 +50,12 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
-def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: int | None) -> dict:
+def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: int | None,
+                frames_max: int | None = None) -> dict:
     gt = scene.gt
     pick = _subset(len(gt), views)
-    w = centred_windows(scene.trajectory.timestamps, gt.times[pick], frames)
+    lengths = window_lengths(len(pick), frames, frames_max)
+    w = centred_windows(scene.trajectory.timestamps, gt.times[pick], lengths)
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
     seconds = time.perf_counter() - t0
@@ -59,7 +72,8 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
         epe.append(float(np.mean(err)))
         mags.append(float(np.mean(mag)))
         rel.append(float(np.mean(err)) / max(float(np.mean(mag)), 1e-6))
-    return {"scene": scene.meta.name, "windows": len(epe), "frames_per_window": frames,
+    return {"scene": scene.meta.name, "windows": len(epe),
+            "frames_per_window": f"U[1, {frames_max}] (median {np.median(lengths):g})" if frames_max else frames,
             "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
             "median_relative_epe": float(np.median(rel)), "median_flow_px": float(np.median(mags)),
             "median_gain": float(np.nanmedian(prior.gain[prior.valid])), "seconds": seconds,
@@ -83,6 +97,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenes", nargs="+", type=Path)
     ap.add_argument("--frames", type=int, default=4)
+    ap.add_argument("--frames-max", type=int, default=None,
+                    help="draw each window's frames from U[1, FRAMES_MAX] (the trainer's windows) instead")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--views", type=int, default=None, help="use this many windows, evenly spread (default all)")
@@ -96,8 +112,8 @@ def main(argv=None) -> int:
     for path in a.scenes:
         scene = Scene.load(path)
         if scene.gt is not None and scene.gt.flow is not None:
-            r = flow_errors(scene, a.frames, a.device, settings, a.views)
-            print(f"| {r['scene']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
+            r = flow_errors(scene, a.frames, a.device, settings, a.views, a.frames_max)
+            print(f"| {r['scene']} | {r['frames_per_window']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
                   f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
         else:
             r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)

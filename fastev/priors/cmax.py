@@ -81,8 +81,8 @@ _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR ov
 class CMaxSettings:
     """Every setting of the motion prior. The defaults live in ``configs/priors.yaml`` (``defaults()``).
 
-    model: "homography" (default, chosen by ground-truth flow error on the benchmark scenes),
-        "patch_flow" (separate parallax layers) or "translation".
+    model: "grid_flow" (default, chosen by ground-truth flow error on the benchmark scenes),
+        "homography" (the paper's), "patch_flow" (separate parallax layers) or "translation".
     patch_grid: (rows, cols) of flow patches for patch_flow.
     grid_nodes: (rows, cols) of flow nodes for grid_flow (each >= 2).
     grid_smooth: weight of grid_flow's smoothness penalty (0: none).

@@ -54,14 +54,16 @@ class MotionPrior:
     iwe: [W, H, Wd] float16 image of the window's events warped to its middle time by the fit
         (bilinear votes: an edge map); zero where not valid.
     params: [W, K] float32 fitted motion per window, K = ``cmax.param_count(model, patch_grid)``
-        (translation: px over the window; homography: velocity matrix per window; patch_flow:
-        the window's translation then each patch's, px over the window); zero where not valid.
+        (translation: px over the window; homography: velocity matrix per window; patch_flow /
+        grid_flow: the window's translation then each patch's / node's, px over the window); zero
+        where not valid.
     valid: [W] bool, False where the window had fewer than ``min_events`` events, or where the fitted
         motion is undefined on its event pixels (``cmax.flow_and_defined``; counted as implausible).
     gain: [W] float32 IWE contrast (variance, sigma-smoothed, all events) after / before the fit;
         NaN where not valid.
     diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
-    model: the motion model; patch_grid: its patches (patch_flow); settings: every setting used.
+    model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
+    settings: every setting used.
     """
 
     flow: np.ndarray

@@ -1,0 +1,66 @@
+"""tools/validate_prior.py and tools/prior_model_floor.py (the commands behind the prior's tables in
+docs/BENCHMARKS.md) on a tiny scene."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+def _tool(name: str = "validate_prior"):
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_window_lengths_follow_the_trainers_draw():
+    tool = _tool()
+    assert tool.window_lengths(5, 4, None).tolist() == [4] * 5
+    drawn = tool.window_lengths(2000, 4, 50)
+    assert drawn.min() >= 1 and drawn.max() <= 50 and 20 < np.median(drawn) < 31
+
+
+def test_centred_windows_hold_their_view_and_stay_on_the_trajectory():
+    tool = _tool()
+    frames = np.linspace(0.0, 1.0, 21)
+    w = tool.centred_windows(frames, np.array([0.0, 0.5, 1.0]), np.array([4, 6, 4]))
+    assert (w.end_frames - w.start_frames).tolist() == [4, 6, 4]
+    assert w.start_frames.min() >= 0 and w.end_frames.max() <= 20
+    assert w.t0[1] <= 0.5 <= w.t1[1]
+
+
+def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
+    out = tmp_path / "rows.json"
+    rc = _tool().main([str(tiny_scene), "--frames-max", "5", "--json", str(out), "priors.iterations=5",
+                       "priors.min_events=10"])
+    assert rc == 0
+    (row,) = json.loads(out.read_text())
+    assert row["windows"] >= 1 and row["frames_per_window"].startswith("U[1, 5]")
+    assert math.isfinite(row["median_epe_px"]) and 0 <= row["median_epe_px"] < 10 * max(row["median_flow_px"], 1)
+    assert row["model"] == "grid_flow"
+    assert capsys.readouterr().out.count("|") > 5   # the Markdown row
+
+
+def test_model_floor_fits_what_each_model_can_represent():
+    floor = _tool("prior_model_floor")
+    g = np.random.default_rng(0)
+    xy = g.uniform([0, 0], [79, 59], (400, 2))   # pixel positions of an 80 x 60 image
+    # a translation plus a zoom about the centre: a homography fits exactly, and so does any node field
+    # (it is affine); a depth-like bump in the flow: only fine node fields follow it
+    affine = 2.0 + 0.05 * (xy - [40, 30])
+    assert floor.homography_residual(xy, affine) < 1e-6
+    assert floor.node_field_residual(xy, affine, 3, 60, 80) < 1e-6
+    bump = np.exp(-((xy - [40, 30]) ** 2).sum(1) / 200.0)[:, None] * [6.0, 0.0]
+    coarse, fine = (floor.node_field_residual(xy, bump, n, 60, 80) for n in (3, 17))
+    assert fine < 0.5 * coarse and floor.homography_residual(xy, bump) > fine
+
+
+def test_model_floor_runs_on_a_tiny_scene(tiny_scene, capsys):
+    assert _tool("prior_model_floor").main([str(tiny_scene), "--views", "3", "--frames", "4", "--nodes", "3"]) == 0
+    assert capsys.readouterr().out.count("homography") >= 1

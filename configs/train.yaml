@@ -78,6 +78,7 @@ near: null                  # metres; null: from the scene bounds and the camera
 far: null
 
 log_every: 50
+tensorboard: auto           # also write RUN/tensorboard scalars: auto (when the tensorboard package is installed) | true | false
 val_every: 1000             # validation renders (images) every N steps; 0 = never
 val_views: 2
 checkpoint_every: 1000

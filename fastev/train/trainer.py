@@ -30,6 +30,7 @@ from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..timing import PHASES
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from .scalar_log import ScalarLog
 
 __all__ = ["Trainer", "resolve_device", "build_model", "event_settings", "Model"]
 
@@ -101,6 +102,9 @@ class Trainer:
         self.tcfg = tcfg = cfg["train"]
         self.run_dir = Path(run_dir)
         self.progress = tcfg["progress"] if progress is None else progress
+        self.scalar_log: ScalarLog | None = None   # opened at the first record
+        if tcfg.get("tensorboard", "auto") not in ("auto", True, False):
+            raise InputError("train config", "tensorboard", "auto, true or false", repr(tcfg["tensorboard"]))
         self.scene_path = Path(scene_path).resolve()
         self.scene = Scene.load(self.scene_path)
         self.scene.require_poses("training")
@@ -340,8 +344,9 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def _log(self, record: dict) -> None:
-        with open(self.run_dir / "log.jsonl", "a") as f:
-            f.write(json.dumps(record) + "\n")
+        if self.scalar_log is None:
+            self.scalar_log = ScalarLog(self.run_dir, self.tcfg.get("tensorboard", "auto"))
+        self.scalar_log.write(record)
 
     def run(self, callback=None, callback_every: int = 0) -> dict:
         """Train until ``train.steps`` or ``train.time_budget_s``. ``callback(trainer)`` runs every
@@ -390,6 +395,9 @@ class Trainer:
         if self.progress and sys.stderr.isatty():
             print(file=sys.stderr)
         final = self.save()
+        if self.scalar_log is not None:
+            self.scalar_log.close()
+            self.scalar_log = None
         summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
                    "contrast_threshold": float(torch.exp(self.model.log_c))}

@@ -38,8 +38,19 @@ def check_hash_encoding(n: int) -> str:
     g = torch.randn_like(out)
     gt, gp = torch.autograd.grad(out, [enc.table, x1], g)
     rt, rp = torch.autograd.grad(ref, [enc.table, x2], g)
-    d = [_close("forward", out, ref), _close("grad table", gt, rt), _close("grad positions", gp, rp)]
-    return f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e} positions {d[2]:.2e}"
+    # d(output)/d(position) jumps across cell borders (trilinear weights are only C0): a point within
+    # float32 rounding of a border at any level may fall in the other cell on the GPU (measured on an
+    # H100: 0.5 % of the coordinates of 2^18 points), so positions are compared off the borders only
+    p = x.clamp(0.0, 1.0)
+    near = torch.zeros_like(p, dtype=torch.bool)
+    for res in enc.resolutions.tolist():
+        f = p * float(res)
+        near |= (f - torch.round(f)).abs() < 1e-3
+    off = ~near.any(dim=1)
+    d = [_close("forward", out, ref), _close("grad table", gt, rt),
+         _close("grad positions (off cell borders)", gp[off], rp[off])]
+    return (f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e} positions {d[2]:.2e} "
+            f"({int(off.sum())} points off cell borders)")
 
 
 def check_patch_gradient(n: int) -> str:

@@ -91,7 +91,8 @@ elif [ "$stage" = all ]; then
   # one call for when device time is short: CUDA checks, Spot, the kernel table, then the speed suite
   # on Spot (its prior time is the 1000-view figure), each step bounded so the call ends in ~560 s
   scene=${2:-spot}; budget=${3:-75}; meshes=${4:-.gpudata}
-  t check_cuda timeout 120 python3 tools/check_cuda.py || { echo "CUDA check failed: stopping"; exit 1; }
+  # a failed op check is reported and the figures still taken (device time is scarce); 'check' gates 'speed'
+  t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
     --shared "$meshes" --quiet ${SIM_EXTRA:-} || exit 1
   t bench_kernels timeout 120 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30

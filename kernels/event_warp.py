@@ -108,14 +108,13 @@ def _node_axis(x: float, size: int, nodes: int) -> wp.vec2:
 @wp.func
 def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, height: int, width: int,
                    rows: int, cols: int) -> wp.vec2:
-    cu = _node_axis(x, width, cols)
-    rv = _node_axis(y, height, rows)
-    c0 = int(cu[0])
-    r0 = int(rv[0])
-    c1 = wp.min(c0 + 1, cols - 1)
+    q = _node_corners(x, y, height, width, rows, cols)
+    r0 = int(q[0])
+    c0 = int(q[1])
     r1 = wp.min(r0 + 1, rows - 1)
-    fx = cu[1]
-    fy = rv[1]
+    c1 = wp.min(c0 + 1, cols - 1)
+    fy = q[2]
+    fx = q[3]
     k00 = 2 * (r0 * cols + c0)
     k01 = 2 * (r0 * cols + c1)
     k10 = 2 * (r1 * cols + c0)
@@ -129,21 +128,38 @@ def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, 
     return wp.vec2(vx, vy)
 
 
+_vec6 = wp.types.vector(length=6, dtype=float)
+
+
+@wp.func
+def _homography_terms(x: float, y: float, dt: float, params: wp.array2d(dtype=float), w: int, height: int,
+                      width: int) -> _vec6:
+    # (u, v, a, b, c, f): normalised position, the homogeneous warped point [a, b, c] = H(dt) [u, v, 1], scale f
+    f = float(wp.max(width, height))
+    u = (x - float(width) * 0.5) / f
+    v = (y - float(height) * 0.5) / f
+    a = u - dt * (params[w, 0] * u + params[w, 1] * v + params[w, 2])
+    b = v - dt * (params[w, 3] * u + params[w, 4] * v + params[w, 5])
+    c = 1.0 - dt * (params[w, 6] * u + params[w, 7] * v)
+    return _vec6(u, v, a, b, c, f)
+
+
+@wp.func
+def _node_corners(x: float, y: float, height: int, width: int, rows: int, cols: int) -> wp.vec4:
+    # (lower row, lower column, fraction down, fraction right) of position (x, y) among the nodes
+    cu = _node_axis(x, width, cols)
+    rv = _node_axis(y, height, rows)
+    return wp.vec4(rv[0], cu[0], rv[1], cu[1])
+
+
 @wp.func
 def _warp_point(x: float, y: float, dt: float, params: wp.array2d(dtype=float), w: int, model: int,
                 height: int, width: int, rows: int, cols: int) -> wp.vec3:
     # returns (x', y', ok) with ok = 1 when the warp is defined
     if model == 1:
-        f = float(wp.max(width, height))
-        cx = float(width) * 0.5
-        cy = float(height) * 0.5
-        u = (x - cx) / f
-        v = (y - cy) / f
-        a = u - dt * (params[w, 0] * u + params[w, 1] * v + params[w, 2])
-        b = v - dt * (params[w, 3] * u + params[w, 4] * v + params[w, 5])
-        c = 1.0 - dt * (params[w, 6] * u + params[w, 7] * v)
-        if c > 1.0e-8:
-            return wp.vec3(cx + f * a / c, cy + f * b / c, 1.0)
+        h = _homography_terms(x, y, dt, params, w, height, width)
+        if h[4] > 1.0e-8:
+            return wp.vec3(float(width) * 0.5 + h[5] * h[2] / h[4], float(height) * 0.5 + h[5] * h[3] / h[4], 1.0)
         return wp.vec3(0.0, 0.0, 0.0)
     if model == 3:
         vel = _grid_velocity(x, y, params, w, height, width, rows, cols)
@@ -236,14 +252,13 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     if gx == 0.0 and gy == 0.0:
         return
     if model == 1:
-        f = float(wp.max(width, height))
-        cx = float(width) * 0.5
-        cy = float(height) * 0.5
-        u = (x - cx) / f
-        v = (y - cy) / f
-        a = u - dt * (params[w, 0] * u + params[w, 1] * v + params[w, 2])
-        b = v - dt * (params[w, 3] * u + params[w, 4] * v + params[w, 5])
-        c = 1.0 - dt * (params[w, 6] * u + params[w, 7] * v)
+        h = _homography_terms(x, y, dt, params, w, height, width)
+        u = h[0]
+        v = h[1]
+        a = h[2]
+        b = h[3]
+        c = h[4]
+        f = h[5]
         s = -dt * f / c               # d(f a / c)/da times da/dh = -dt * (u, v, 1)
         ga = gx * s
         gb = gy * s
@@ -260,20 +275,19 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
         return
     if model == 3:
         # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
-        cu = _node_axis(x, width, cols)
-        rv = _node_axis(y, height, rows)
-        c0 = int(cu[0])
-        r0 = int(rv[0])
-        c1 = wp.min(c0 + 1, cols - 1)
+        nq = _node_corners(x, y, height, width, rows, cols)
+        r0 = int(nq[0])
+        c0 = int(nq[1])
         r1 = wp.min(r0 + 1, rows - 1)
+        c1 = wp.min(c0 + 1, cols - 1)
         ex = -dt * gx
         ey = -dt * gy
-        fx = cu[1]
-        fy = rv[1]
-        _add_node(grad_params, w, 2 * (r0 * cols + c0), ex, ey, (1.0 - fx) * (1.0 - fy))
-        _add_node(grad_params, w, 2 * (r0 * cols + c1), ex, ey, fx * (1.0 - fy))
-        _add_node(grad_params, w, 2 * (r1 * cols + c0), ex, ey, (1.0 - fx) * fy)
-        _add_node(grad_params, w, 2 * (r1 * cols + c1), ex, ey, fx * fy)
+        ny = nq[2]
+        nx = nq[3]
+        _add_node(grad_params, w, 2 * (r0 * cols + c0), ex, ey, (1.0 - nx) * (1.0 - ny))
+        _add_node(grad_params, w, 2 * (r0 * cols + c1), ex, ey, nx * (1.0 - ny))
+        _add_node(grad_params, w, 2 * (r1 * cols + c0), ex, ey, (1.0 - nx) * ny)
+        _add_node(grad_params, w, 2 * (r1 * cols + c1), ex, ey, nx * ny)
         return
     k = int(0)
     if model == 2:

@@ -8,6 +8,9 @@
 #   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
+# The meshes (MESHES, default .gpudata: meshes/spot/ with the OBJ and texture, git-ignored) must be in
+# the carry of the very call that runs a stage: a carried path does not stay for later calls
+# (seen 2026-12-15). The installed wheels in /tmp/site do stay while the machine is warm.
 # 'speed' runs only after a 'check' on the same machine passed (a marker in $WORK), so that a broken
 # CUDA path costs seconds, not a whole call. SIM_EXTRA="width=48 height=36 views=40" (simulate overrides)
 # makes the scenes tiny, for a dry run of the script on a CPU machine.

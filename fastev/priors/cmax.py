@@ -35,14 +35,17 @@ every window of a batch in one ``warp_events`` launch per step, coarse to fine:
 2. translation ascent over the pyramid (``levels`` levels, halving down to >= 32 px; all but the
    finest when a homography follows);
 3. the final model (homography or patch_flow), from the translation, on the ``MODEL_LEVELS``
-   finest levels; grid_flow refines coarse to fine in its nodes too (3 x 3, 5 x 5, ... up to
-   ``grid_nodes``, each stage's field carried exactly to the next; a node with fewer than
-   ``grid_events_per_node`` events around it keeps the coarser field there), the coarse grids on the
-   coarse levels, with a smoothness penalty ``grid_smooth`` x the mean squared difference of
-   neighbouring nodes' velocities (pixels per window) subtracted from the contrast. A patch holding fewer than ``min_events`` events, or whose own contrast its
+   finest levels. A patch holding fewer than ``min_events`` events, or whose own contrast its
    residual flow raises by less than ``MIN_PATCH_GAIN``, keeps the translation (measured: this
    removes most of the noise of sparse patches on a pure translation and costs nothing with
-   parallax).
+   parallax);
+4. grid_flow: the homography of step 3, sampled at 5 x 5 nodes, refined coarse to fine in its
+   nodes (5 x 5, 9 x 9, ... up to ``grid_nodes``, each stage's field carried exactly to the next;
+   the first stage on the second finest level, the others at full resolution), with a smoothness
+   penalty ``grid_smooth`` x the mean squared velocity difference of neighbouring nodes (pixels
+   per window) subtracted from the contrast gain. A node with fewer than ``grid_events_per_node``
+   events around it does not move (measured: free nodes overfit sparse windows), so a sparse region
+   keeps the coarser field, in the end the homography's.
 
 At each level the best iterate is kept. A window whose objective or gradient turns non-finite is
 frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x its best is also

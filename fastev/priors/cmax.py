@@ -549,7 +549,7 @@ def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     (content leaving the image by more than its size within one window: the model is outside the
     region it was fitted on, e.g. near a homography's horizon).
 
-    >>> flow_from_params("translation", np.array([[3.0, -1.0]]), (1, 1), 2, 2)[0, 1, 1].tolist()
+    >>> flow_from_params("translation", np.array([[3.0, -1.0]]), (1, 1), 8, 8)[0, 1, 1].tolist()
     [3.0, -1.0]
     """
     params = np.asarray(params, dtype=np.float64)

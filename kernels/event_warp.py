@@ -171,6 +171,14 @@ def _warp_point(x: float, y: float, dt: float, params: wp.array2d(dtype=float), 
 
 
 @wp.func
+def _bilinear_corner(q: wp.vec3) -> wp.vec4:
+    # (column, row of the upper-left pixel of the four a warped point votes into, fractions right, down)
+    x0 = wp.floor(q[0])
+    y0 = wp.floor(q[1])
+    return wp.vec4(x0, y0, q[0] - x0, q[1] - y0)
+
+
+@wp.func
 def _inside(xw: float, yw: float, height: int, width: int) -> bool:
     # True when at least one of the four bilinear neighbours lies in the image (NaN -> False)
     return xw > -1.0 and xw < float(width) and yw > -1.0 and yw < float(height)
@@ -189,6 +197,18 @@ def _read(g: wp.array3d(dtype=float), w: int, yy: int, xx: int, height: int, wid
     return 0.0
 
 
+@wp.func
+def _vote_gradient(g: wp.array3d(dtype=float), w: int, c: wp.vec4, height: int, width: int) -> wp.vec2:
+    # d(sum of g over the four bilinear votes of a unit weight at corner c) / d(x', y')
+    x0 = int(c[0])
+    y0 = int(c[1])
+    g00 = _read(g, w, y0, x0, height, width)
+    g01 = _read(g, w, y0, x0 + 1, height, width)
+    g10 = _read(g, w, y0 + 1, x0, height, width)
+    g11 = _read(g, w, y0 + 1, x0 + 1, height, width)
+    return wp.vec2((1.0 - c[3]) * (g01 - g00) + c[3] * (g11 - g10), (1.0 - c[2]) * (g10 - g00) + c[2] * (g11 - g01))
+
+
 @wp.kernel
 def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
                     weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
@@ -201,17 +221,14 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
     q = _warp_point(xs[i], ys[i], dts[i], params, w, model, height, width, rows, cols)
     if q[2] == 0.0 or not _inside(q[0], q[1], height, width):
         return
-    x0f = wp.floor(q[0])
-    y0f = wp.floor(q[1])
-    fx = q[0] - x0f
-    fy = q[1] - y0f
-    x0 = int(x0f)
-    y0 = int(y0f)
+    c = _bilinear_corner(q)
+    x0 = int(c[0])
+    y0 = int(c[1])
     m = weights[i]
-    _vote(iwe, w, y0, x0, m * (1.0 - fx) * (1.0 - fy), height, width)
-    _vote(iwe, w, y0, x0 + 1, m * fx * (1.0 - fy), height, width)
-    _vote(iwe, w, y0 + 1, x0, m * (1.0 - fx) * fy, height, width)
-    _vote(iwe, w, y0 + 1, x0 + 1, m * fx * fy, height, width)
+    _vote(iwe, w, y0, x0, m * (1.0 - c[2]) * (1.0 - c[3]), height, width)
+    _vote(iwe, w, y0, x0 + 1, m * c[2] * (1.0 - c[3]), height, width)
+    _vote(iwe, w, y0 + 1, x0, m * (1.0 - c[2]) * c[3], height, width)
+    _vote(iwe, w, y0 + 1, x0 + 1, m * c[2] * c[3], height, width)
 
 
 @wp.func
@@ -235,20 +252,10 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     q = _warp_point(x, y, dt, params, w, model, height, width, rows, cols)
     if q[2] == 0.0 or not _inside(q[0], q[1], height, width):
         return
-    x0f = wp.floor(q[0])
-    y0f = wp.floor(q[1])
-    fx = q[0] - x0f
-    fy = q[1] - y0f
-    x0 = int(x0f)
-    y0 = int(y0f)
-    g00 = _read(grad_iwe, w, y0, x0, height, width)
-    g01 = _read(grad_iwe, w, y0, x0 + 1, height, width)
-    g10 = _read(grad_iwe, w, y0 + 1, x0, height, width)
-    g11 = _read(grad_iwe, w, y0 + 1, x0 + 1, height, width)
-    m = weights[i]
     # dL/dx', dL/dy' through the bilinear weights
-    gx = m * ((1.0 - fy) * (g01 - g00) + fy * (g11 - g10))
-    gy = m * ((1.0 - fx) * (g10 - g00) + fx * (g11 - g01))
+    gw = _vote_gradient(grad_iwe, w, _bilinear_corner(q), height, width) * weights[i]
+    gx = gw[0]
+    gy = gw[1]
     if gx == 0.0 and gy == 0.0:
         return
     if model == 1:

@@ -57,7 +57,7 @@ from torch.autograd.function import once_differentiable
 
 from .backend import KernelInputError, check_tensor, ensure_warp, force_reference
 
-__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts"]
+__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights"]
 
 MODELS = ("translation", "homography", "patch_flow", "grid_flow")
 _MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2, "grid_flow": 3}
@@ -106,26 +106,29 @@ def _node_axis(x: float, size: int, nodes: int) -> wp.vec2:
 
 
 @wp.func
-def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, height: int, width: int,
-                   rows: int, cols: int) -> wp.vec2:
-    q = _node_corners(x, y, height, width, rows, cols)
-    r0 = int(q[0])
-    c0 = int(q[1])
+def _node_stencil(x: float, y: float, height: int, width: int, rows: int, cols: int):
+    # the four nodes around (x, y): their vx offsets into a window's params, and their bilinear weights
+    cu = _node_axis(x, width, cols)
+    rv = _node_axis(y, height, rows)
+    r0 = int(rv[0])
+    c0 = int(cu[0])
     r1 = wp.min(r0 + 1, rows - 1)
     c1 = wp.min(c0 + 1, cols - 1)
-    fy = q[2]
-    fx = q[3]
-    k00 = 2 * (r0 * cols + c0)
-    k01 = 2 * (r0 * cols + c1)
-    k10 = 2 * (r1 * cols + c0)
-    k11 = 2 * (r1 * cols + c1)
-    w00 = (1.0 - fx) * (1.0 - fy)
-    w01 = fx * (1.0 - fy)
-    w10 = (1.0 - fx) * fy
-    w11 = fx * fy
-    vx = w00 * params[w, k00] + w01 * params[w, k01] + w10 * params[w, k10] + w11 * params[w, k11]
-    vy = w00 * params[w, k00 + 1] + w01 * params[w, k01 + 1] + w10 * params[w, k10 + 1] + w11 * params[w, k11 + 1]
-    return wp.vec2(vx, vy)
+    fy = rv[1]
+    fx = cu[1]
+    k = wp.vec4i(2 * (r0 * cols + c0), 2 * (r0 * cols + c1), 2 * (r1 * cols + c0), 2 * (r1 * cols + c1))
+    wt = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
+    return k, wt
+
+
+@wp.func
+def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, height: int, width: int,
+                   rows: int, cols: int) -> wp.vec2:
+    k, wt = _node_stencil(x, y, height, width, rows, cols)
+    vel = wp.vec2(0.0, 0.0)
+    for j in range(4):
+        vel += wt[j] * wp.vec2(params[w, k[j]], params[w, k[j] + 1])
+    return vel
 
 
 _vec6 = wp.types.vector(length=6, dtype=float)
@@ -142,14 +145,6 @@ def _homography_terms(x: float, y: float, dt: float, params: wp.array2d(dtype=fl
     b = v - dt * (params[w, 3] * u + params[w, 4] * v + params[w, 5])
     c = 1.0 - dt * (params[w, 6] * u + params[w, 7] * v)
     return _vec6(u, v, a, b, c, f)
-
-
-@wp.func
-def _node_corners(x: float, y: float, height: int, width: int, rows: int, cols: int) -> wp.vec4:
-    # (lower row, lower column, fraction down, fraction right) of position (x, y) among the nodes
-    cu = _node_axis(x, width, cols)
-    rv = _node_axis(y, height, rows)
-    return wp.vec4(rv[0], cu[0], rv[1], cu[1])
 
 
 @wp.func
@@ -231,12 +226,6 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
     _vote(iwe, w, y0 + 1, x0 + 1, m * c[2] * c[3], height, width)
 
 
-@wp.func
-def _add_node(grad_params: wp.array2d(dtype=float), w: int, k: int, ex: float, ey: float, wt: float):
-    wp.atomic_add(grad_params, w, k, ex * wt)
-    wp.atomic_add(grad_params, w, k + 1, ey * wt)
-
-
 @wp.kernel
 def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
                      weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
@@ -282,19 +271,10 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
         return
     if model == 3:
         # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
-        nq = _node_corners(x, y, height, width, rows, cols)
-        r0 = int(nq[0])
-        c0 = int(nq[1])
-        r1 = wp.min(r0 + 1, rows - 1)
-        c1 = wp.min(c0 + 1, cols - 1)
-        ex = -dt * gx
-        ey = -dt * gy
-        ny = nq[2]
-        nx = nq[3]
-        _add_node(grad_params, w, 2 * (r0 * cols + c0), ex, ey, (1.0 - nx) * (1.0 - ny))
-        _add_node(grad_params, w, 2 * (r0 * cols + c1), ex, ey, nx * (1.0 - ny))
-        _add_node(grad_params, w, 2 * (r1 * cols + c0), ex, ey, (1.0 - nx) * ny)
-        _add_node(grad_params, w, 2 * (r1 * cols + c1), ex, ey, nx * ny)
+        nk, nw = _node_stencil(x, y, height, width, rows, cols)
+        for j in range(4):
+            wp.atomic_add(grad_params, w, nk[j], -dt * gx * nw[j])
+            wp.atomic_add(grad_params, w, nk[j] + 1, -dt * gy * nw[j])
         return
     k = int(0)
     if model == 2:
@@ -454,28 +434,41 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
     return flat.view(params.shape[0], height, width)
 
 
-def _node_axis_reference(x: Tensor, size: int, nodes: int) -> tuple[Tensor, Tensor, Tensor]:
-    """(lower node [N] long, upper node [N] long, fraction [N]) of positions x on an axis of ``nodes`` nodes."""
-    if nodes == 1:
-        zero = torch.zeros_like(x, dtype=torch.long)
-        return zero, zero, torch.zeros_like(x)
-    u = torch.clamp((x + 0.5) * (nodes - 1) / size, 0.0, nodes - 1.0)
-    i0 = torch.clamp(torch.floor(u), max=nodes - 2).detach()
-    return i0.long(), i0.long() + 1, u - i0
+def grid_node_weights(xs: Tensor,   # [...] pixel column of each point
+                      ys: Tensor,   # [...] pixel row
+                      height: int, width: int,
+                      nodes: tuple[int, int],  # (rows, cols) of grid_flow's nodes
+                      ) -> tuple[Tensor, Tensor]:  # node index [..., 4] long (r * cols + c), weight [..., 4]
+    """The four grid_flow nodes around each point and their bilinear weights (summing to 1): the
+    stencil the Warp kernel uses, for callers that need the field's nodes (e.g. events per node).
+    Positions outside the image are clamped to its border; differentiable in the weights.
+
+    >>> idx, w = grid_node_weights(torch.tensor([14.5]), torch.tensor([1.5]), 20, 30, (2, 2))
+    >>> idx.tolist(), [round(v, 3) for v in w[0].tolist()]   # halfway across, a tenth of the way down
+    ([[0, 1, 2, 3]], [0.45, 0.45, 0.05, 0.05])
+    """
+    rows, cols = (int(v) for v in nodes)
+
+    def axis(x: Tensor, size: int, n: int) -> tuple[Tensor, Tensor, Tensor]:
+        if n == 1:
+            zero = torch.zeros_like(x, dtype=torch.long)
+            return zero, zero, torch.zeros_like(x)
+        u = torch.clamp((x + 0.5) * (n - 1) / size, 0.0, n - 1.0)
+        i0 = torch.clamp(torch.floor(u), max=n - 2).detach()
+        return i0.long(), i0.long() + 1, u - i0
+
+    c0, c1, fx = axis(xs, width, cols)
+    r0, r1, fy = axis(ys, height, rows)
+    idx = torch.stack([r0 * cols + c0, r0 * cols + c1, r1 * cols + c0, r1 * cols + c1], dim=-1)
+    wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1)
+    return idx, wts
 
 
 def _grid_velocity_reference(xs: Tensor, ys: Tensor, p: Tensor, height: int, width: int, rows: int,
                              cols: int) -> tuple[Tensor, Tensor]:
     """Bilinear node velocities (vx [N], vy [N]) at the events' positions; p: [N, 2 rows cols] their window's nodes."""
-    c0, c1, fx = _node_axis_reference(xs, width, cols)
-    r0, r1, fy = _node_axis_reference(ys, height, rows)
-    vx = torch.zeros_like(xs)
-    vy = torch.zeros_like(xs)
-    for r, c, wt in ((r0, c0, (1 - fx) * (1 - fy)), (r0, c1, fx * (1 - fy)), (r1, c0, (1 - fx) * fy), (r1, c1, fx * fy)):
-        k = (2 * (r * cols + c))[:, None]
-        vx = vx + wt * p.gather(1, k)[:, 0]
-        vy = vy + wt * p.gather(1, k + 1)[:, 0]
-    return vx, vy
+    idx, wts = grid_node_weights(xs, ys, height, width, (rows, cols))
+    return (wts * p.gather(1, 2 * idx)).sum(dim=1), (wts * p.gather(1, 2 * idx + 1)).sum(dim=1)
 
 
 def _gaussian_1d(sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:

@@ -17,11 +17,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_prior import _subset, centred_windows  # noqa: E402
 
 from fastev.scene import Scene  # noqa: E402
+from fastev_kernels.event_warp import grid_node_weights  # noqa: E402
 
 
 def event_pixels(scene: Scene, t0: float, t1: float) -> np.ndarray:
@@ -37,17 +39,12 @@ def homography_residual(xy: np.ndarray, disp: np.ndarray) -> float:
 
 
 def node_field_residual(xy: np.ndarray, disp: np.ndarray, nodes: int, height: int, width: int) -> float:
-    """Mean residual (px) of the least-squares bilinear field on nodes x nodes (border to border)."""
-    u = np.clip((xy[:, 0] + 0.5) * (nodes - 1) / width, 0, nodes - 1)
-    v = np.clip((xy[:, 1] + 0.5) * (nodes - 1) / height, 0, nodes - 1)
-    c0 = np.minimum(np.floor(u), nodes - 2).astype(int)
-    r0 = np.minimum(np.floor(v), nodes - 2).astype(int)
-    fx, fy = u - c0, v - r0
+    """Mean residual (px) of the least-squares bilinear field on nodes x nodes (grid_flow's stencil,
+    ``fastev_kernels.event_warp.grid_node_weights``)."""
+    idx, wts = grid_node_weights(torch.from_numpy(xy[:, 0]), torch.from_numpy(xy[:, 1]), height, width,
+                                 (nodes, nodes))
     a = np.zeros((len(xy), nodes * nodes))
-    rows = np.arange(len(xy))
-    for dr, wr in ((0, 1 - fy), (1, fy)):
-        for dc, wc in ((0, 1 - fx), (1, fx)):
-            a[rows, (r0 + dr) * nodes + c0 + dc] += wr * wc
+    np.add.at(a, (np.arange(len(xy))[:, None], idx.numpy()), wts.numpy())
     coef, *_ = np.linalg.lstsq(a, disp, rcond=None)
     return float(np.linalg.norm(a @ coef - disp, axis=1).mean())
 

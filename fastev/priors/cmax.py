@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fastev_kernels.event_warp import MODELS, iwe_contrast, warp_events
+from fastev_kernels.event_warp import MODELS, grid_node_weights, iwe_contrast, warp_events
 
 from ..errors import InputError
 
@@ -420,20 +420,11 @@ def _refine_nodes(theta: Tensor, old: tuple[int, int], new: tuple[int, int]) -> 
 def _node_support(batch: EventBatch, nodes: tuple[int, int]) -> Tensor:
     """[B, R C] events around each node of each window: the sum of the events' bilinear weights to it
     (the kernel's grid_flow weights at the events' positions)."""
-    rows, cols = nodes
-
-    def axis(x: Tensor, size: int, n: int) -> tuple[Tensor, Tensor]:
-        u = torch.clamp((x + 0.5) * (n - 1) / size, 0.0, n - 1.0)
-        i0 = torch.clamp(torch.floor(u), max=n - 2)
-        return i0.long(), u - i0
-
-    c0, fx = axis(batch.xs, batch.width, cols)
-    r0, fy = axis(batch.ys, batch.height, rows)
-    base = batch.window_ids.long() * (rows * cols)
-    out = torch.zeros(batch.n_windows * rows * cols, dtype=batch.xs.dtype, device=batch.xs.device)
-    for dr, dc, wt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
-        out.index_add_(0, base + (r0 + dr) * cols + c0 + dc, wt)
-    return out.view(batch.n_windows, rows * cols)
+    n = nodes[0] * nodes[1]
+    idx, wts = grid_node_weights(batch.xs, batch.ys, batch.height, batch.width, nodes)   # [N, 4]
+    out = torch.zeros(batch.n_windows * n, dtype=batch.xs.dtype, device=batch.xs.device)
+    out.index_add_(0, (batch.window_ids.long()[:, None] * n + idx).reshape(-1), wts.reshape(-1))
+    return out.view(batch.n_windows, n)
 
 
 def _smoothness(nodes: tuple[int, int], weight: float) -> Callable[[Tensor], Tensor]:
@@ -593,17 +584,11 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
         return out
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
     if model == "grid_flow":
-        rows, cols = patch_grid
-        nodes = params[:, 2:].reshape(n, rows, cols, 2)
+        nodes = torch.from_numpy(params[:, 2:]).view(n, -1, 2)                    # [W, R C, 2]
         for i in range(n):
-            u = np.clip((xs + T_REF * params[i, 0] + 0.5) * (cols - 1) / width, 0, cols - 1)
-            v = np.clip((ys + T_REF * params[i, 1] + 0.5) * (rows - 1) / height, 0, rows - 1)
-            c0 = np.minimum(np.floor(u), cols - 2).astype(np.int64)
-            r0 = np.minimum(np.floor(v), rows - 2).astype(np.int64)
-            fx, fy = (u - c0)[..., None], (v - r0)[..., None]
-            g = nodes[i]
-            out[i] = ((1 - fy) * ((1 - fx) * g[r0, c0] + fx * g[r0, c0 + 1])
-                      + fy * ((1 - fx) * g[r0 + 1, c0] + fx * g[r0 + 1, c0 + 1]))
+            idx, wts = grid_node_weights(torch.from_numpy(xs + T_REF * params[i, 0]),
+                                         torch.from_numpy(ys + T_REF * params[i, 1]), height, width, patch_grid)
+            out[i] = (wts[..., None] * nodes[i][idx]).sum(dim=-2).numpy()      # [H, Wd, 2]
         return out
     if model == "patch_flow":
         rows, cols = patch_grid

@@ -159,6 +159,25 @@ def test_grid_flow_interpolates_between_nodes_from_border_to_border():
                                warp_events(*args, t, model="translation", height=H, width=WD))
 
 
+def test_grid_node_weights_are_the_kernels_stencil():
+    g = torch.Generator().manual_seed(4)
+    xs, ys = torch.rand(500, generator=g) * WD, torch.rand(500, generator=g) * H
+    idx, w = ew.grid_node_weights(xs, ys, H, WD, (4, 5))
+    torch.testing.assert_close(w.sum(dim=1), torch.ones(500))
+    assert int(idx.min()) >= 0 and int(idx.max()) < 20 and bool((w >= 0).all())
+    # the field they interpolate is the one the kernel warps with: one event per point, dt = 1
+    nodes = torch.randn(1, 40, generator=g) * 3.0
+    vx = (w * nodes[0, 2 * idx]).sum(dim=1)
+    vy = (w * nodes[0, 2 * idx + 1]).sum(dim=1)
+    for i in range(0, 500, 97):
+        iwe = warp_events(xs[i:i + 1], ys[i:i + 1], torch.ones(1), torch.ones(1), torch.zeros(1, dtype=torch.int32),
+                          nodes, model="grid_flow", height=H, width=WD, patch_grid=(4, 5))
+        ref = _warp_events_reference(xs[i:i + 1] - vx[i], ys[i:i + 1] - vy[i],
+                                     torch.zeros(1), torch.ones(1), torch.zeros(1, dtype=torch.int32),
+                                     torch.zeros(1, 2), model="translation", height=H, width=WD)
+        torch.testing.assert_close(iwe, ref, atol=1e-4, rtol=1e-4)
+
+
 def test_zero_events_give_zero_image_and_zero_gradient():
     empty = torch.zeros(0)
     params = torch.randn(4, 8, requires_grad=True)

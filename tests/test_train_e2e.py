@@ -96,6 +96,12 @@ def test_gradient_loss_needs_patches(tiny_scene, tmp_path):
         Trainer(tiny_scene, _cfg("train.sampling.strategy=eventnerf_pixels"), tmp_path / "run")
 
 
+def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
+    with pytest.raises(InputError, match="tensorboard: expected auto, true or false"):
+        Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_sample_cap_trims_the_batch_to_whole_patches(tiny_scene, tmp_path):
     # an occupancy grid that opens up under an adapted ray count must not blow up one step's samples
     free = Trainer(tiny_scene, _cfg("train.sampling.max_samples_per_step=null"), tmp_path / "free")

@@ -3,7 +3,8 @@
 ``tensorboard`` (config ``train.tensorboard``): ``"auto"`` writes ``RUN/tensorboard/`` when the
 ``tensorboard`` package is installed, ``true`` requires it (a clear error if it is missing),
 ``false`` never. Each numeric entry of a record with a ``step`` becomes the scalar ``train/<name>``
-(the numbers of an event record, e.g. a rollback, become ``event/<name>`` at its ``bad_step``); the JSON lines hold every record as it is.
+(the numbers of an event record, e.g. a rollback, become ``event/<name>`` at its ``bad_step``);
+the JSON lines hold every record as it is.
 """
 from __future__ import annotations
 
@@ -13,11 +14,13 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["ScalarLog", "tensorboard_writer"]
+__all__ = ["ScalarLog", "tensorboard_writer", "tensorboard_writer_class"]
 
 
-def tensorboard_writer(setting, log_dir: Path):
-    """A ``torch.utils.tensorboard.SummaryWriter`` on ``log_dir``, or None (setting "auto"/True/False)."""
+def tensorboard_writer_class(setting):
+    """``torch.utils.tensorboard.SummaryWriter`` when ``setting`` ("auto", True or False) asks for
+    TensorBoard and the package is there, else None; a bad setting, or True without the package,
+    is an InputError (checked when a run is set up, before any training)."""
     if setting not in ("auto", True, False):
         raise InputError("train config", "tensorboard", "auto, true or false", repr(setting))
     if setting is False:
@@ -29,7 +32,13 @@ def tensorboard_writer(setting, log_dir: Path):
             raise InputError("train config", "tensorboard", "the tensorboard package installed "
                              "(pip install tensorboard), or auto / false", f"true ({err})") from None
         return None
-    return SummaryWriter(log_dir=str(log_dir))
+    return SummaryWriter
+
+
+def tensorboard_writer(setting, log_dir: Path):
+    """A ``SummaryWriter`` on ``log_dir``, or None (see :func:`tensorboard_writer_class`)."""
+    cls = tensorboard_writer_class(setting)
+    return None if cls is None else cls(log_dir=str(log_dir))
 
 
 class ScalarLog:

@@ -30,7 +30,7 @@ from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..timing import PHASES
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from .scalar_log import ScalarLog
+from .scalar_log import ScalarLog, tensorboard_writer_class
 
 __all__ = ["Trainer", "resolve_device", "build_model", "event_settings", "Model"]
 
@@ -103,8 +103,6 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.progress = tcfg["progress"] if progress is None else progress
         self.scalar_log: ScalarLog | None = None   # opened at the first record
-        if tcfg.get("tensorboard", "auto") not in ("auto", True, False):
-            raise InputError("train config", "tensorboard", "auto, true or false", repr(tcfg["tensorboard"]))
         self.scene_path = Path(scene_path).resolve()
         self.scene = Scene.load(self.scene_path)
         self.scene.require_poses("training")
@@ -132,6 +130,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ set-up
     def _check_config(self) -> None:
+        tensorboard_writer_class(self.tcfg.get("tensorboard", "auto"))  # a bad setting fails here, not at step 50
         s, L = self.tcfg["sampling"], self.tcfg["losses"]
         if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
             raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "

@@ -64,3 +64,18 @@ def test_model_floor_fits_what_each_model_can_represent():
 def test_model_floor_runs_on_a_tiny_scene(tiny_scene, capsys):
     assert _tool("prior_model_floor").main([str(tiny_scene), "--views", "3", "--frames", "4", "--nodes", "3"]) == 0
     assert capsys.readouterr().out.count("homography") >= 1
+
+
+def test_contrast_check_scores_the_prior_against_the_ground_truth_field(tiny_scene, capsys):
+    floor = _tool("prior_model_floor")
+    from fastev.scene import Scene
+
+    rows = floor.contrast_check(Scene.load(tiny_scene), 3, 4, ["priors.iterations=5", "priors.min_events=10",
+                                                              "priors.grid_nodes=[5,5]"])
+    assert rows
+    for view, g_fit, g_gt, e_fit, e_gt in rows:
+        assert math.isfinite(g_fit) and math.isfinite(g_gt) and g_fit > 0 and g_gt > 0
+        assert e_gt <= e_fit + 1e-6   # least squares on the held nodes: never worse than the prior's field
+    assert floor.main([str(tiny_scene), "--contrast", "--views", "3", "--frames", "4", "priors.iterations=5",
+                       "priors.min_events=10"]) == 0
+    assert "contrast gain prior" in capsys.readouterr().out

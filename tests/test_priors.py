@@ -15,7 +15,7 @@ from fastev.priors import cmax, prior as prior_mod
 from fastev.priors.cmax import MAX_FLOW_FRACTION, CMaxSettings, ascend, flow_and_defined, flow_from_params, param_count
 from fastev.priors.images import flow_to_color, write_prior_images
 from fastev.priors.prior import settings_from_config
-from fastev.priors.prior import compute_motion_prior, load_or_compute_prior, prior_cache_key
+from fastev.priors.prior import compute_motion_prior, contrast_gain, load_or_compute_prior, prior_cache_key
 from fastev.priors.windows import make_windows
 from fastev.scene.events import EventStream
 
@@ -176,6 +176,16 @@ def test_batching_does_not_change_the_result(translating):
     one = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=1, progress=False)
     all_ = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=64, progress=False)
     np.testing.assert_allclose(one.params, all_.params, atol=1e-3)
+
+
+def test_contrast_gain_rescores_a_fit_as_the_prior_scored_it(translating):
+    _, ev, _ = translating
+    prior = compute_motion_prior(ev, WINDOWS, model="translation", iterations=20, progress=False)
+    s = dataclasses.replace(CMaxSettings.defaults(), model="translation", iterations=20)
+    np.testing.assert_allclose(contrast_gain(ev, WINDOWS, prior.params, s), prior.gain, rtol=1e-5)
+    np.testing.assert_allclose(contrast_gain(ev, WINDOWS, np.zeros_like(prior.params), s), 1.0, rtol=1e-5)
+    wrong = contrast_gain(ev, WINDOWS, -prior.params, s)    # the opposite motion smears the edges twice over
+    assert (wrong < 1.0).all() and (prior.gain > 1.2).all()
 
 
 # ------------------------------------------------------------------------------ invalid / diverged

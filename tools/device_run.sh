@@ -8,6 +8,8 @@
 #   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
+#                                             (SKIP_CHECK=1 / SKIP_KERNELS=1: without the CUDA checks / the
+#                                             kernel table, for a second scene on the same machine)
 # The meshes (MESHES, default .gpudata: meshes/spot/ with the OBJ and texture, git-ignored) must be in
 # the carry of the very call that runs a stage: a carried path does not stay for later calls
 # (seen 2026-12-15). The installed wheels in /tmp/site do stay while the machine is warm.
@@ -95,10 +97,14 @@ elif [ "$stage" = all ]; then
   # on Spot (its prior time is the 1000-view figure), each step bounded so the call ends in ~560 s
   scene=${2:-spot}; budget=${3:-75}; meshes=${4:-.gpudata}
   # a failed op check is reported and the figures still taken (device time is scarce); 'check' gates 'speed'
-  t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+  if [ -z "${SKIP_CHECK:-}" ]; then
+    t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+  fi
   t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
     --shared "$meshes" --quiet ${SIM_EXTRA:-} || exit 1
-  t bench_kernels timeout 120 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
+  if [ -z "${SKIP_KERNELS:-}" ]; then
+    t bench_kernels timeout 120 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
+  fi
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
     --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40

@@ -33,7 +33,7 @@ from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_define
                    window_iwe)
 from .windows import Windows
 
-__all__ = ["MotionPrior", "compute_motion_prior", "load_or_compute_prior", "prior_cache_key",
+__all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_compute_prior", "prior_cache_key",
            "settings_from_config"]
 
 log = logging.getLogger(__name__)
@@ -182,6 +182,18 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings())
+
+
+def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings,
+                  device: str = "cpu") -> np.ndarray:
+    """[W] float32 contrast gain (IWE variance after / at rest, sigma-smoothed, every event) of any
+    motion ``params`` [W, K] (``settings.model``'s layout, as ``MotionPrior.params``) on ``windows``:
+    the prior's objective, to score a fit against another motion (e.g. one fitted to ground truth)."""
+    ranges = np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)],
+                      dtype=np.int64).reshape(len(windows), 2)
+    batch, _ = _gather(events, windows, ranges, np.arange(len(windows)), torch.device(device))
+    p = torch.as_tensor(np.asarray(params, dtype=np.float32), device=batch.xs.device)
+    return _final_pass(batch, settings, p)[1]
 
 
 def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,

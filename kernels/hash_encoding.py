@@ -79,6 +79,18 @@ def _kernels(n_features: int, position_grad: bool):
         return cell, scaled - ti.cast(cell, ti.f32)
 
     @ti.func
+    def thread_cell(i, positions: ti.template(), resolutions: ti.template(), max_dense_side):
+        """Thread ``i``'s level and point (level-major), the level's resolution, vertices per side,
+        whether it is dense, and the point's cell and local coordinates there."""
+        n_points = positions.shape[0]
+        level = i // n_points
+        point = i - level * n_points
+        res = resolutions[level]
+        side = res + 1
+        cell, frac = locate(positions, point, res)
+        return level, point, res, side, side <= max_dense_side, cell, frac
+
+    @ti.func
     def vertex_row(cell, corner: ti.template(), side, dense, mask):
         """Table row of corner ``corner`` (bit 0: +x, bit 1: +y, bit 2: +z) of ``cell``."""
         x = cell[0] + (corner & 1)
@@ -106,15 +118,9 @@ def _kernels(n_features: int, position_grad: bool):
                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                 max_dense_side: ti.i32,
                 out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-        n_points = positions.shape[0]
         mask = ti.cast(table.shape[1] - 1, ti.u32)
-        for i in range(table.shape[0] * n_points):
-            level = i // n_points
-            point = i - level * n_points
-            res = resolutions[level]
-            side = res + 1
-            dense = side <= max_dense_side
-            cell, frac = locate(positions, point, res)
+        for i in range(table.shape[0] * positions.shape[0]):
+            level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
             feat = ti.Vector.zero(ti.f32, F)
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
@@ -133,15 +139,9 @@ def _kernels(n_features: int, position_grad: bool):
                  grad_out: ti.types.ndarray(dtype=ti.f32, ndim=2),
                  grad_table: ti.types.ndarray(dtype=ti.f32, ndim=3),
                  grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-        n_points = positions.shape[0]
         mask = ti.cast(table.shape[1] - 1, ti.u32)
-        for i in range(table.shape[0] * n_points):
-            level = i // n_points
-            point = i - level * n_points
-            res = resolutions[level]
-            side = res + 1
-            dense = side <= max_dense_side
-            cell, frac = locate(positions, point, res)
+        for i in range(table.shape[0] * positions.shape[0]):
+            level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
             g = ti.Vector([grad_out[point, level * F + f] for f in ti.static(range(F))])
             dfrac = ti.Vector.zero(ti.f32, 3)
             for corner in ti.static(range(8)):

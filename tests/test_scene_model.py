@@ -217,37 +217,36 @@ def _saved(tmp_path: Path) -> Path:
     return _scene().save(tmp_path / "s")
 
 
+def _refused(d, file: str, field: str) -> None:
+    """Scene.load(d) fails with an InputError naming ``file`` and ``field``."""
+    with pytest.raises(InputError) as e:
+        Scene.load(d)
+    assert e.value.where.endswith(file) and e.value.field == field
+
+
 def test_scene_load_truncated_npz_names_file(tmp_path):
     d = _saved(tmp_path)
     data = (d / "events.npz").read_bytes()
     (d / "events.npz").write_bytes(data[: len(data) // 2])
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("events.npz") and e.value.field == "file"
+    _refused(d, "events.npz", "file")
 
 
 def test_scene_load_missing_array_and_wrong_shapes(tmp_path):
     d = _saved(tmp_path)
     z = dict(np.load(d / "events.npz"))
     np.savez(d / "events.npz", x=z["x"], y=z["y"], t=z["t"])
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("events.npz") and e.value.field == "p"
+    _refused(d, "events.npz", "p")
 
     d = _saved(tmp_path / "b")
     tr = dict(np.load(d / "trajectory.npz"))
     np.savez(d / "trajectory.npz", timestamps=tr["timestamps"], poses=tr["poses"][:, :3, :])
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("trajectory.npz") and e.value.field == "poses"
+    _refused(d, "trajectory.npz", "poses")
 
     d = _saved(tmp_path / "c")
     g = dict(np.load(d / "gt.npz"))
     g["depth"] = g["depth"][:, :-1]
     np.savez(d / "gt.npz", **g)
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("gt.npz") and e.value.field == "depth"
+    _refused(d, "gt.npz", "depth")
 
 
 def test_scene_load_events_outside_sensor_and_unsorted(tmp_path):
@@ -255,9 +254,7 @@ def test_scene_load_events_outside_sensor_and_unsorted(tmp_path):
     z = dict(np.load(d / "events.npz"))
     z["x"][3] = W + 2
     np.savez(d / "events.npz", **z)
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("events.npz") and e.value.field == "x"
+    _refused(d, "events.npz", "x")
     z["x"][3] = 0
     z["t"][[3, 4]] = z["t"][[4, 3]] + np.array([0.0, 1e-3])
     np.savez(d / "events.npz", **z)
@@ -271,9 +268,7 @@ def test_scene_load_non_rigid_and_nan_poses(tmp_path):
     tr = dict(np.load(d / "trajectory.npz"))
     tr["poses"][2, :3, :3] *= 2
     np.savez(d / "trajectory.npz", **tr)
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("trajectory.npz") and e.value.field == "poses[2]"
+    _refused(d, "trajectory.npz", "poses[2]")
     tr["poses"][2, :3, :3] /= 2
     tr["poses"][1, 0, 3] = np.nan
     np.savez(d / "trajectory.npz", **tr)
@@ -289,9 +284,7 @@ def test_scene_load_yaml_errors(tmp_path):
     d = _saved(tmp_path)
     text = (d / "scene.yaml").read_text()
     (d / "scene.yaml").write_text(text.replace("format_version: 1", "format_version: 7"))
-    with pytest.raises(InputError) as e:
-        Scene.load(d)
-    assert e.value.where.endswith("scene.yaml") and e.value.field == "format_version"
+    _refused(d, "scene.yaml", "format_version")
     (d / "scene.yaml").write_text(text.replace("count: 50", "count: 51"))
     with pytest.raises(InputError) as e:
         Scene.load(d)

@@ -6,6 +6,17 @@ import argparse
 from ..config import load_config
 
 
+def add_run_args(p: argparse.ArgumentParser, out_help: str) -> None:
+    """The arguments of a command that reads a run folder: RUN, --out, --device."""
+    p.add_argument("run", help="a run folder made by fastev train")
+    p.add_argument("--out", help=out_help)
+    add_device_arg(p)
+
+
+def add_device_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+
+
 def add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", action="append", default=[], metavar="NAME",
                    help="a preset of configs/presets (synthetic, real, mlp, ablation_*); repeatable")

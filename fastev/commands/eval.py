@@ -3,14 +3,12 @@ from __future__ import annotations
 
 import json
 
-from .common import add_config_args, config_from_args
+from .common import add_config_args, add_run_args, config_from_args
 
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a run against the scene's ground truth", description=__doc__)
-    p.add_argument("run", help="a run folder made by fastev train")
-    p.add_argument("--out", help="where to write metrics.json and images (default RUN/eval)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    add_run_args(p, "where to write metrics.json and images (default RUN/eval)")
     add_config_args(p)
     p.set_defaults(func=run)
 

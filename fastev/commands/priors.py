@@ -4,14 +4,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .common import add_config_args, config_from_args
+from .common import add_config_args, add_device_arg, config_from_args
 
 
 def register(sub) -> None:
     p = sub.add_parser("priors", help="compute (or reload) the motion prior of a scene", description=__doc__)
     p.add_argument("scene", help="a fastev scene folder")
     p.add_argument("--images", type=int, default=4, metavar="N", help="write images of N windows (0: none)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    add_device_arg(p)
     add_config_args(p)
     p.set_defaults(func=run)
 

@@ -3,15 +3,13 @@ from __future__ import annotations
 
 import json
 
-from .common import add_config_args, config_from_args
+from .common import add_config_args, add_run_args, config_from_args
 
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="render novel views of a run", description=__doc__)
-    p.add_argument("run", help="a run folder made by fastev train")
-    p.add_argument("--out", help="output folder (default RUN/render)")
+    add_run_args(p, "output folder (default RUN/render)")
     p.add_argument("--poses", help="a trajectory file (t px py pz qx qy qz qw lines, or npz timestamps/poses)")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     add_config_args(p)
     p.set_defaults(func=run)
 

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from .config import load_config
+from .errors import InputError
 from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
 from .io_utils import write_json
@@ -64,12 +65,28 @@ class _Curve:
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
 
 
+def _length(bcfg: dict) -> list[str]:
+    """The train overrides of a run's length: equal wall-clock (bench.budget_s) or, with bench.steps,
+    equal steps."""
+    steps = bcfg.get("steps")
+    if steps is None:
+        return [f"train.time_budget_s={bcfg['budget_s']}", "train.steps=100000000"]
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise InputError("bench config", "steps", "null or a positive integer", repr(steps))
+    return ["train.time_budget_s=null", f"train.steps={steps}"]
+
+
+def _run_length(bcfg: dict) -> str:
+    """How long each run trains, for the report's titles."""
+    return f"{bcfg['budget_s']} s per run" if bcfg.get("steps") is None else f"{bcfg['steps']} steps per run"
+
+
 def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
                     profile: bool = False, progress: bool = True) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
     ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs)."""
-    cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, f"train.time_budget_s={bcfg['budget_s']}", "train.steps=100000000",
-                                "train.val_every=0", f"eval.max_views={bcfg['eval_views']}"])
+    cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, *_length(bcfg), "train.val_every=0",
+                                                              f"eval.max_views={bcfg['eval_views']}"])
     if run_dir.exists():
         shutil.rmtree(run_dir)
     cuda = torch.cuda.is_available()
@@ -169,7 +186,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "|---|---|---|---|---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
-             row(f"steps in {bcfg['budget_s']} s", "steps", "d"),
+             row(f"steps in {bcfg['budget_s']} s" if bcfg.get("steps") is None else "steps", "steps", "d"),
              row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
              row("final PSNR dB (EventNeRF protocol)", "psnr_db"),
              row("SSIM", "ssim", ".3f"),
@@ -261,6 +278,7 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     if quick:
         bcfg.update(bcfg.pop("quick"))
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
+    _length(bcfg)   # a bad bench.steps fails here, before any simulation or training
     extra, sim_ov = list(extra), []
     if scene is None:
         from .sim.simulate import simulate
@@ -277,7 +295,7 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     else:
         raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
     write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
-    _append(out, _section(f"{suite} ({Path(scene).name}, {bcfg['budget_s']} s per run)", info, command or
+    _append(out, _section(f"{suite} ({Path(scene).name}, {_run_length(bcfg)})", info, command or
                           f"fastev bench {suite}", lines))
     print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
     return out / "report.md"

@@ -4,6 +4,7 @@ import json
 import pytest
 
 from fastev.bench import run_suite
+from fastev.errors import InputError
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +27,22 @@ def test_speed_suite_quick(bench_dir):
 
 
 def test_ablation_suite_quick(bench_dir):
+    # equal steps (bench.steps) rather than equal wall-clock: every row trains exactly that many
     run_suite("ablation", bench_dir / "scene", bench_dir, quick=True, progress=False,
-              extra=["bench.budget_s=1"])
+              extra=["bench.steps=3"])
     res = json.loads((bench_dir / "ablation.json").read_text())
     assert len(res["runs"]) == 7
-    assert all(r["steps"] > 0 and r["psnr_db"] == r["psnr_db"] for r in res["runs"].values())
+    assert all(r["steps"] == 3 and r["psnr_db"] == r["psnr_db"] for r in res["runs"].values())
     assert (bench_dir / "ablation_row.png").is_file()
-    assert "without geometry loss" in (bench_dir / "report.md").read_text()
+    text = (bench_dir / "report.md").read_text()
+    assert "without geometry loss" in text and "3 steps per run" in text
+
+
+@pytest.mark.parametrize("steps", ["0", "2.5", "true"])
+def test_a_bad_step_count_is_refused_before_any_work(tmp_path, steps):
+    with pytest.raises(InputError, match="steps"):
+        run_suite("ablation", None, tmp_path, quick=True, progress=False, extra=[f"bench.steps={steps}"])
+    assert not (tmp_path / "scene").exists()
 
 
 def test_window_and_noise_suites_quick(bench_dir):

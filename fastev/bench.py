@@ -23,7 +23,7 @@ from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
 from .io_utils import write_json
 from .machine import machine_info
-from .plots import depth_to_color, plot_curves, save_panel, to_uint8
+from .plots import LABEL_BAND, depth_to_color, plot_curves, save_panel, to_uint8
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -212,6 +212,12 @@ def _table(runs: dict[str, dict]) -> list[str]:
     return lines
 
 
+def _short(label: str) -> str:
+    """A row label short enough for a tile: "sampling: random patches" -> "random patches",
+    "without geometry loss" -> "no geometry loss", "full (density ...)" -> "full"."""
+    return label.split(" (")[0].removeprefix("sampling: ").replace("without ", "no ")
+
+
 def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
     tiles, labels = [], []
     for k, r in runs.items():
@@ -219,13 +225,13 @@ def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
         if panel.is_file():
             import cv2
 
-            img = cv2.imread(str(panel))
+            img = cv2.imread(str(panel))[LABEL_BAND:]   # the eval panel's own labels are dropped
             w = img.shape[1] // (5 if img.shape[1] > 4 * img.shape[0] else 4)
             if not tiles:
-                tiles.append(img[:, :w])
+                tiles.append(img[:, :w - 4])        # each tile is followed by 4 px of padding
                 labels.append("ground truth")
-            tiles.append(img[:, w + 4: 2 * w])
-            labels.append(k[:18])
+            tiles.append(img[:, w: 2 * w - 4])
+            labels.append(_short(k))
     if tiles:
         h = min(t.shape[0] for t in tiles)
         save_panel(out / f"{name}.png", [t[:h] for t in tiles], labels)

@@ -41,16 +41,23 @@ def depth_to_color(depth: np.ndarray, mask: np.ndarray | None = None, lo: float 
     return out
 
 
+LABEL_BAND = 16   # px: height of the strip above a labelled panel's tiles that holds their labels
+
+
 def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = None) -> Path:
-    """Tiles (uint8 BGR, same height) side by side with optional labels, written atomically."""
+    """Tiles (uint8 BGR) side by side, 4 px apart, written atomically; with ``labels``, each tile's
+    label in a black strip of ``LABEL_BAND`` px above it (never over the image)."""
     h = max(t.shape[0] for t in tiles)
     padded = [np.pad(t, ((0, h - t.shape[0]), (0, 4), (0, 0))) for t in tiles]
     panel = np.concatenate(padded, axis=1)
     if labels:
+        band = np.zeros((LABEL_BAND, panel.shape[1], 3), np.uint8)
         x = 0
         for t, lab in zip(padded, labels):
-            cv2.putText(panel, lab, (x + 3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(band, lab, (x + 3, LABEL_BAND - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
+                        cv2.LINE_AA)
             x += t.shape[1]
+        panel = np.concatenate([band, panel], axis=0)
     write_image(path, panel)
     return Path(path)
 

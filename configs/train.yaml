@@ -37,7 +37,9 @@ sampling:
 
 losses:
   event: {weight: 1.0}
-  grad: {weight: 0.01}      # gradient loss: L1(-grad(log I) . flow, E)
+  grad: {weight: 0.01, max_flow_px: 4.0}  # gradient loss: L1(-grad(log I) . flow, E), on pixels whose prior
+                            # displacement is <= max_flow_px (null: all); beyond ~4 px the linear model predicts
+                            # the simulator's events worse than zero does (tools/check_event_model.py)
   geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000}
 
 hashgrid:

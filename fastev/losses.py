@@ -29,19 +29,26 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
                   flow: torch.Tensor,         # [P, n, n, 2] prior displacement over the window, pixels (dx, dy)
                   target: torch.Tensor,       # [P, n, n] C * accumulated polarity
                   valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
+                  max_flow_px: float | None = None,
                   ) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
-    grad L is the finite difference inside each rendered patch (Taichi kernel).
+    grad L is the finite difference inside each rendered patch (Taichi kernel). ``max_flow_px``:
+    only pixels whose displacement over the window is at most this many pixels count (None: all).
+    The model is a first-order expansion; on the simulator's ground truth it predicts the events
+    worse than "no events" beyond a few pixels (``tools/check_event_model.py``).
     """
     gx, gy = patch_gradient(log_patches.unsqueeze(-1).contiguous())
     pred = -(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1])
     err = (pred - target).abs()
+    keep = torch.ones_like(err, dtype=torch.bool)
     if valid is not None:
-        if not bool(valid.any()):
-            return log_patches.sum() * 0.0
-        err = err[valid]
-    return err.mean()
+        keep &= valid[:, None, None]
+    if max_flow_px is not None:
+        keep &= flow.norm(dim=-1) <= max_flow_px
+    if not bool(keep.any()):
+        return log_patches.sum() * 0.0
+    return err[keep].mean()
 
 
 def geometry_loss(flow_magnitude: torch.Tensor,  # [R] |prior flow| at event rays, pixels

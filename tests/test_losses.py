@@ -35,6 +35,18 @@ def test_gradient_loss_hand_value():
     assert float(gradient_loss(L, flow, target, valid)) == 0.0
 
 
+def test_gradient_loss_counts_only_pixels_within_the_displacement_cap():
+    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])        # gx = [[1, 1], [2, 2]], gy = [[2, 3], [2, 3]]
+    flow = torch.zeros(1, 2, 2, 2)
+    flow[0, :, :, 0] = torch.tensor([[1.0, 6.0], [1.0, 6.0]])   # the right column moves 6 px
+    target = torch.zeros(1, 2, 2)
+    # left column: pred = -(1 * 1), -(2 * 1); the right column (|d| = 6 > 4) is left out
+    assert float(gradient_loss(L, flow, target, max_flow_px=4.0)) == pytest.approx((1 + 2) / 2)
+    assert float(gradient_loss(L, flow, target)) == pytest.approx((1 + 6 + 2 + 12) / 4)
+    zero = gradient_loss(L, flow, target, max_flow_px=0.5)  # nothing left: zero, still differentiable
+    assert float(zero) == 0.0 and zero.requires_grad is L.requires_grad
+
+
 def test_gradient_loss_is_zero_for_consistent_motion():
     # a linear ramp L = 0.3 x moved by d = 2 px to the right: dL = -0.3 * 2 everywhere
     x = torch.arange(2.0)

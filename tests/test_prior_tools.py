@@ -79,3 +79,19 @@ def test_contrast_check_scores_the_prior_against_the_ground_truth_field(tiny_sce
     assert floor.main([str(tiny_scene), "--contrast", "--views", "3", "--frames", "4", "priors.iterations=5",
                        "priors.min_events=10"]) == 0
     assert "contrast gain prior" in capsys.readouterr().out
+
+
+def test_event_model_check_on_a_tiny_scene(tiny_scene, capsys):
+    tool = _tool("check_event_model")
+    from fastev.scene import Scene
+
+    scene = Scene.load(tiny_scene)
+    rows = tool.linear_model_errors(scene, 4, [1.0, 4.0])
+    assert len(rows) == 3 and sum(n for _, _, n in rows) > 0
+    assert all(e >= 0 and z >= 0 and math.isfinite(e) for e, z, _ in rows)
+    # the summed polarity is what the stream holds: its total equals the sum of signs in the interval
+    t0, t1 = float(scene.events.t[0]), float(scene.events.t[-1]) + 1e-6
+    assert tool.summed_polarity(scene, t0, t1).sum() == np.sign(scene.events.p.astype(float)).sum()
+    assert tool.main([str(tiny_scene), "--frames", "2", "4", "--bins", "1", "4"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n| 2 |") + out.count("\n| 4 |") == 2 and "|d| >= 4 px" in out

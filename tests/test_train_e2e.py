@@ -96,6 +96,13 @@ def test_gradient_loss_needs_patches(tiny_scene, tmp_path):
         Trainer(tiny_scene, _cfg("train.sampling.strategy=eventnerf_pixels"), tmp_path / "run")
 
 
+@pytest.mark.parametrize("cap", ["0", "-1", "true", "four"])
+def test_a_bad_gradient_loss_cap_fails_before_training(tiny_scene, tmp_path, cap):
+    with pytest.raises(InputError, match="max_flow_px"):
+        Trainer(tiny_scene, _cfg(f"train.losses.grad.max_flow_px={cap}"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
     with pytest.raises(InputError, match="tensorboard: expected auto, true or false"):
         Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")

@@ -135,6 +135,9 @@ class Trainer:
         if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
             raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "
                              "(the gradient loss needs patches: use a patch strategy)", str(L["grad"]["weight"]))
+        cap = L["grad"].get("max_flow_px")
+        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
+            raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
 
     def _make_optimizers(self) -> list[torch.optim.Optimizer]:
         field, tcfg = self.model.field, self.tcfg
@@ -248,7 +251,8 @@ class Trainer:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
-                                               target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]])
+                                               target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
+                                               L["grad"].get("max_flow_px"))
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])

@@ -178,6 +178,13 @@ def test_batching_does_not_change_the_result(translating):
     np.testing.assert_allclose(one.params, all_.params, atol=1e-3)
 
 
+def test_windows_take_keeps_the_chosen_windows_in_order():
+    sub = WINDOWS.take([3, 0])
+    assert sub.start_frames.tolist() == [WINDOWS.start_frames[3], WINDOWS.start_frames[0]]
+    assert sub.t1.tolist() == [WINDOWS.t1[3], WINDOWS.t1[0]] and len(sub) == 2
+    assert (sub.max_frames, sub.seed) == (WINDOWS.max_frames, WINDOWS.seed)
+
+
 def test_contrast_gain_rescores_a_fit_as_the_prior_scored_it(translating):
     _, ev, _ = translating
     prior = compute_motion_prior(ev, WINDOWS, model="translation", iterations=20, progress=False)

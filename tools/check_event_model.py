@@ -23,7 +23,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_prior import centred_windows  # noqa: E402
 
+from fastev.config import load_config  # noqa: E402
 from fastev.losses import log_intensity  # noqa: E402
+from fastev.train.trainer import event_settings  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
 
 
@@ -40,8 +42,7 @@ def linear_model_errors(scene: Scene, frames: int, bins: list[float]) -> list[tu
     gt = scene.gt
     import torch
 
-    C = float(scene.meta.contrast_threshold or 0.25)
-    eps, gamma = float(scene.meta.extra.get("log_eps", 0.1)), float(scene.meta.extra.get("gamma", 2.2))
+    C, eps, gamma = event_settings(scene, load_config([], [])["train"])   # as the trainer reads them
     w = centred_windows(scene.trajectory.timestamps, gt.times, frames)
     edges = np.array([0.0, *bins, np.inf])
     acc = np.zeros((len(edges) - 1, 3))

@@ -30,9 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_prior import _subset, centred_windows  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
-from fastev.priors.cmax import CMaxSettings  # noqa: E402
-from fastev.priors.prior import compute_motion_prior, contrast_gain  # noqa: E402
-from fastev.priors.windows import Windows  # noqa: E402
+from fastev.priors.prior import compute_motion_prior, contrast_gain, settings_from_config  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
 from fastev_kernels.event_warp import grid_node_weights  # noqa: E402
 
@@ -87,7 +85,7 @@ def contrast_check(scene: Scene, views: int, frames: int, overrides: list[str]) 
     """Per window (view, gain of the prior, gain of the ground-truth node field, EPE of each, px), for
     grid_flow: see the module docstring."""
     cfg = dict(load_config([], overrides)["priors"])
-    s = CMaxSettings(**cfg)
+    s = settings_from_config(cfg)
     if s.model != "grid_flow":
         raise SystemExit(f"--contrast compares grid_flow node fields; priors.model is {s.model!r}")
     pick, w, targets = window_targets(scene, views, frames)
@@ -108,9 +106,10 @@ def contrast_check(scene: Scene, views: int, frames: int, overrides: list[str]) 
         truth[i, 2:] = gt_nodes.reshape(-1)
         rows.append([int(pick[i]), i, float(np.linalg.norm(a @ nodes - t[1], axis=1).mean()),
                      float(np.linalg.norm(a @ gt_nodes - t[1], axis=1).mean())])
+    if not rows:
+        return []
     keep = np.array([r[1] for r in rows], dtype=np.int64)
-    sub = Windows(w.start_frames[keep], w.end_frames[keep], w.t0[keep], w.t1[keep], w.max_frames, w.seed)
-    gains = contrast_gain(scene.events, sub, truth[keep], s)
+    gains = contrast_gain(scene.events, w.take(keep), truth[keep], s)
     return [(v, float(prior.gain[i]), float(g), e_fit, e_gt) for (v, i, e_fit, e_gt), g in zip(rows, gains)]
 
 
@@ -142,8 +141,7 @@ def main(argv=None) -> int:
             print(f"| {name} | {a.frames} | {len(r)} | {np.median(r[:, 2]):.2f} | {np.median(r[:, 3]):.2f} | "
                   f"{np.median(r[:, 0]):.3f} | {np.median(r[:, 1]):.3f} | {higher} of {len(r)} |")
             continue
-        _, _, targets = window_targets(scene, a.views, a.frames)
-        pick = _subset(len(scene.gt), a.views)
+        pick, _, targets = window_targets(scene, a.views, a.frames)
         rows = []
         for v, t in zip(pick, targets):
             if t is None:

@@ -83,7 +83,7 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
 def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, views: int | None) -> dict:
     w = scene_windows(scene, train_cfg)
     pick = _subset(len(w), views)
-    w = Windows(w.start_frames[pick], w.end_frames[pick], w.t0[pick], w.t1[pick], w.max_frames, w.seed)
+    w = w.take(pick)
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
     seconds = time.perf_counter() - t0

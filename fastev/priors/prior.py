@@ -145,8 +145,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     n_win = len(windows)
     height, width = events.height, events.width
     k = param_count(s.model, s.grid)
-    ranges = np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)], dtype=np.int64)
-    ranges = ranges.reshape(n_win, 2)
+    ranges = _event_ranges(events, windows)
     valid = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
 
     flow = np.zeros((n_win, height, width, 2), dtype=np.float16)
@@ -189,11 +188,16 @@ def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, set
     """[W] float32 contrast gain (IWE variance after / at rest, sigma-smoothed, every event) of any
     motion ``params`` [W, K] (``settings.model``'s layout, as ``MotionPrior.params``) on ``windows``:
     the prior's objective, to score a fit against another motion (e.g. one fitted to ground truth)."""
-    ranges = np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)],
-                      dtype=np.int64).reshape(len(windows), 2)
-    batch, _ = _gather(events, windows, ranges, np.arange(len(windows)), torch.device(device))
+    batch, _ = _gather(events, windows, _event_ranges(events, windows), np.arange(len(windows)),
+                       torch.device(device))
     p = torch.as_tensor(np.asarray(params, dtype=np.float32), device=batch.xs.device)
     return _final_pass(batch, settings, p)[1]
+
+
+def _event_ranges(events: EventStream, windows: Windows) -> np.ndarray:
+    """[W, 2] int64 (first, end) indices of each window's events in the time-sorted stream."""
+    return np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)],
+                    dtype=np.int64).reshape(len(windows), 2)
 
 
 def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,

@@ -35,6 +35,12 @@ class Windows:
     def __len__(self) -> int:
         return len(self.end_frames)
 
+    def take(self, idx: np.ndarray) -> "Windows":
+        """The windows at ``idx`` ([K] int indices), in that order."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return Windows(self.start_frames[idx], self.end_frames[idx], self.t0[idx], self.t1[idx], self.max_frames,
+                       self.seed)
+
     def key(self) -> str:
         """A short hash of the window definition, for cache keys."""
         h = hashlib.sha1()

@@ -44,11 +44,14 @@ constant along it), node ``(r, c)``'s velocity at ``p[2 * (r * cols + c)]`` (vx)
     x' = x - dt * vx(x, y),   y' = y - dt * vy(x, y)   (vx, vy bilinear in the nodes)
 
 The backward pass gives the gradient with respect to ``params`` only (events are data), through
-the bilinear weights, by a hand-written Warp kernel. All windows go in one launch.
+the bilinear weights, by a hand-written Warp kernel. All windows go in one launch; on the CPU,
+where Warp runs a launch on one core, a batch sorted by window is split at window boundaries into
+one launch per torch CPU thread, run concurrently (the same votes, so the same result).
 """
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import warp as wp
@@ -283,24 +286,75 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     wp.atomic_add(grad_params, w, k + 1, -dt * gy)
 
 
-def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list) -> None:
-    wa = [wp.from_torch(t.detach(), requires_grad=False) for t in arrays]
+def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list,
+            chunks: list[tuple[int, int]] | None = None) -> None:
+    """Launch ``kernel`` over the ``n`` events; on the CPU, over each event range of ``chunks`` in its
+    own thread (Warp's CPU backend runs a launch on one core; a launch releases the GIL)."""
     wo = [wp.from_torch(t.detach(), requires_grad=False) for t in outputs]
     wdev = wp.device_from_torch(device)
     if device.type == "cuda":
+        wa = [wp.from_torch(t.detach(), requires_grad=False) for t in arrays]
         with wp.ScopedStream(wp.stream_from_torch(device)):
             wp.launch(kernel, dim=n, inputs=wa + scalars, outputs=wo, device=wdev)
-    else:
-        wp.launch(kernel, dim=n, inputs=wa + scalars, outputs=wo, device=wdev)
+        return
+    chunks = chunks or [(0, n)]
+
+    def run(a: int, b: int) -> None:
+        # events are the leading arrays (per-event, sliced); params is per window (whole)
+        wa = [wp.from_torch(t.detach()[a:b] if t.dim() == 1 else t.detach(), requires_grad=False) for t in arrays]
+        wp.launch(kernel, dim=b - a, inputs=wa + scalars, outputs=wo, device=wdev)
+
+    if kernel not in _loaded or len(chunks) == 1:   # the first launch loads the module: not concurrently
+        run(*chunks[0])
+        _loaded.add(kernel)
+        chunks = chunks[1:]
+    for f in [_pool(len(chunks)).submit(run, a, b) for a, b in chunks]:
+        f.result()
+
+
+_loaded: set = set()
+_pools: dict[int, ThreadPoolExecutor] = {}
+_MIN_CHUNK = 1 << 16   # events per CPU thread below which splitting a launch does not pay
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    if workers not in _pools:
+        _pools[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="fastev-warp")
+    return _pools[workers]
+
+
+def _window_chunks(window_ids: Tensor) -> list[tuple[int, int]] | None:
+    """CPU launch ranges [a, b) that never split a window (so no two threads write to one window's
+    IWE or gradient row), about equal in size, one per torch CPU thread; None for one range.
+
+    Needs ``window_ids`` [N] non-decreasing (every fastev caller sorts its events by window); an
+    unsorted batch runs as one range.
+    """
+    n = window_ids.numel()
+    threads = min(torch.get_num_threads(), n // _MIN_CHUNK)
+    if window_ids.device.type != "cpu" or threads < 2 or bool((window_ids[1:] < window_ids[:-1]).any()):
+        return None
+    cuts = [0]
+    for j in range(1, threads):
+        target = j * n // threads
+        w = window_ids[target:target + 1]
+        lo = int(torch.searchsorted(window_ids, w, right=False))   # start of that window's run
+        hi = int(torch.searchsorted(window_ids, w, right=True))    # its end
+        cut = lo if target - lo <= hi - target else hi
+        if cuts[-1] < cut < n:
+            cuts.append(cut)
+    cuts.append(n)
+    return None if len(cuts) < 3 else list(zip(cuts[:-1], cuts[1:]))
 
 
 class _WarpEvents(torch.autograd.Function):
     @staticmethod
     def forward(ctx, xs, ys, dts, weights, window_ids, params, model_id, height, width, rows, cols):
         iwe = torch.zeros((params.shape[0], height, width), dtype=torch.float32, device=params.device)
+        ctx.chunks = _window_chunks(window_ids) if xs.numel() else None
         if xs.numel():
             _launch(_forward_kernel, xs.numel(), params.device, [xs, ys, dts, weights, window_ids, params],
-                    [model_id, height, width, rows, cols], [iwe])
+                    [model_id, height, width, rows, cols], [iwe], ctx.chunks)
             _launches["forward"] += 1
         ctx.save_for_backward(xs, ys, dts, weights, window_ids, params)
         ctx.consts = (model_id, height, width, rows, cols)
@@ -314,7 +368,7 @@ class _WarpEvents(torch.autograd.Function):
         if xs.numel():
             _launch(_backward_kernel, xs.numel(), params.device,
                     [xs, ys, dts, weights, window_ids, params], list(ctx.consts),
-                    [grad_iwe.to(torch.float32).contiguous(), grad_params])
+                    [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks)
             _launches["backward"] += 1
         return None, None, None, None, None, grad_params, None, None, None, None, None
 
@@ -481,26 +535,76 @@ def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
     """Zero-padded 1-D convolution of ``img`` [W, H, Wd] along ``dim`` (1 or 2) by shifted sums.
 
     Measured on CPU: 12x faster than ``conv2d`` with a 1 x n kernel on single-channel images, and
-    as fast on GPU (memory bound); autograd handles the backward.
+    as fast on GPU (memory bound); accumulating in place halves it again (16 x 260 x 346 images,
+    both axes: 4.5 ms against 9.8 ms on the dev CPU). ``k`` [n] holds the taps (n odd).
     """
     r = (k.numel() - 1) // 2
     n = img.shape[dim]
     pad = (r, r) if dim == 2 else (0, 0, r, r)
     padded = torch.nn.functional.pad(img, pad)
-    out = k[0] * padded.narrow(dim, 0, n)
-    for i in range(1, k.numel()):
-        out = out + k[i] * padded.narrow(dim, i, n)
+    taps = k.tolist()
+    out = padded.narrow(dim, 0, n) * taps[0]
+    for i in range(1, len(taps)):
+        out.add_(padded.narrow(dim, i, n), alpha=taps[i])
     return out
+
+
+def _smooth(img: Tensor, k: Tensor | None) -> Tensor:
+    """The separable Gaussian of ``iwe_contrast`` on [W, H, Wd] (``k`` None: none)."""
+    return img if k is None else _blur_axis(_blur_axis(img, k, 2), k, 1)
+
+
+class _SmoothedVariance(torch.autograd.Function):
+    """Variance of the smoothed IWE with a hand-written backward: the zero-padded blur with symmetric
+    taps is its own adjoint, so d var / d iwe = blur(2 m (blur(iwe) - mean) / total); autograd
+    through the shifted sums costs about 3x more on the CPU."""
+
+    @staticmethod
+    def forward(ctx, iwe, k, mask):
+        img = _smooth(iwe, k)
+        if mask is None:
+            mean = img.mean(dim=(1, 2), keepdim=True)
+            centred = img - mean
+            out = centred.pow(2).mean(dim=(1, 2))
+            centred.mul_(1.0 / (img.shape[1] * img.shape[2]))
+        else:
+            m = mask.to(img.dtype).expand_as(img)
+            total = m.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+            mean = (img * m).sum(dim=(1, 2), keepdim=True) / total
+            centred = (img - mean) * m
+            out = (centred * (img - mean)).sum(dim=(1, 2)) / total[:, 0, 0]
+            centred.div_(total)
+        ctx.save_for_backward(centred)
+        ctx.k = k
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        (centred,) = ctx.saved_tensors
+        return _smooth(centred * (2.0 * grad_out)[:, None, None], ctx.k), None, None
+
+
+def _check_contrast_inputs(iwe, sigma, mask) -> None:
+    if not isinstance(iwe, torch.Tensor) or iwe.dim() != 3:
+        raise KernelInputError(f"iwe: expected a [W, H, Wd] tensor, got {getattr(iwe, 'shape', type(iwe))}")
+    if sigma < 0:
+        raise KernelInputError(f"sigma: expected >= 0, got {sigma}")
+    if mask is not None and mask.shape != iwe.shape[1:] and mask.shape != iwe.shape:
+        raise KernelInputError(f"mask: expected shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
+                               f"got {list(mask.shape)}")
 
 
 def iwe_contrast(iwe: Tensor,               # [W, H, Wd] image of warped events per window
                  sigma: float = 1.0,        # Gaussian smoothing in pixels (0: none)
                  mask: Tensor | None = None,  # [H, Wd] or [W, H, Wd] pixels to use (bool or weights)
                  ) -> Tensor:               # [W] variance of the smoothed IWE over the (masked) pixels
-    """Contrast of each IWE: the variance of its Gaussian-smoothed image (pure torch, differentiable).
+    """Contrast of each IWE: the variance of its Gaussian-smoothed image (torch, differentiable in ``iwe``).
 
     The smoothing is a separable Gaussian (radius ceil(3 sigma), normalised taps) with zero
-    padding, so the gradient of the variance flows back through ``warp_events`` to the motion parameters.
+    padding, so the gradient of the variance flows back through ``warp_events`` to the motion
+    parameters. The backward is hand-written (``_iwe_contrast_reference`` is the autograd one);
+    no gradient flows into ``mask``.
 
     >>> import torch
     >>> sharp = torch.zeros(1, 9, 9); sharp[0, 4, 4] = 4.0
@@ -508,19 +612,19 @@ def iwe_contrast(iwe: Tensor,               # [W, H, Wd] image of warped events 
     >>> bool(iwe_contrast(sharp) > iwe_contrast(blurred))
     True
     """
-    if not isinstance(iwe, torch.Tensor) or iwe.dim() != 3:
-        raise KernelInputError(f"iwe: expected a [W, H, Wd] tensor, got {getattr(iwe, 'shape', type(iwe))}")
-    if sigma < 0:
-        raise KernelInputError(f"sigma: expected >= 0, got {sigma}")
-    img = iwe
-    if sigma > 0:
-        k = _gaussian_1d(sigma, iwe.dtype, iwe.device)
-        img = _blur_axis(_blur_axis(img, k, 2), k, 1)
+    _check_contrast_inputs(iwe, sigma, mask)
+    if force_reference():
+        return _iwe_contrast_reference(iwe, sigma, mask)
+    k = _gaussian_1d(sigma, iwe.dtype, iwe.device) if sigma > 0 else None
+    return _SmoothedVariance.apply(iwe, k, None if mask is None else mask.detach())
+
+
+def _iwe_contrast_reference(iwe: Tensor, sigma: float = 1.0, mask: Tensor | None = None) -> Tensor:
+    """``iwe_contrast`` by plain autograd (the same math)."""
+    _check_contrast_inputs(iwe, sigma, mask)
+    img = _smooth(iwe, _gaussian_1d(sigma, iwe.dtype, iwe.device) if sigma > 0 else None)
     if mask is None:
         return img.var(dim=(1, 2), unbiased=False)
-    if mask.shape != iwe.shape[1:] and mask.shape != iwe.shape:
-        raise KernelInputError(f"mask: expected shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
-                               f"got {list(mask.shape)}")
     m = mask.to(img.dtype).expand_as(img)
     total = m.sum(dim=(1, 2)).clamp_min(1e-12)
     mean = (img * m).sum(dim=(1, 2)) / total

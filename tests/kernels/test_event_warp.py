@@ -223,6 +223,56 @@ def test_many_windows_in_one_launch_equal_one_window_at_a_time():
         torch.testing.assert_close(together[w], alone[0], atol=1e-5, rtol=1e-5)
 
 
+def test_cpu_launch_split_at_window_boundaries_gives_the_same_images_and_gradients(monkeypatch):
+    # a batch sorted by window is split into one launch per CPU thread; lower the size threshold so a
+    # small batch splits, and compare with the single launch
+    xs, ys, dts, weights, wid, params = _inputs("grid_flow", n=6000, windows=7, seed=5)
+    order = torch.argsort(wid, stable=True)
+    args = [t[order].contiguous() for t in (xs, ys, dts, weights, wid)] + [params]
+    monkeypatch.setattr(ew, "_MIN_CHUNK", 1000)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 3)
+    chunks = ew._window_chunks(args[4])
+    assert chunks is not None and len(chunks) == 3
+    assert chunks[0][0] == 0 and chunks[-1][1] == 6000
+    for (a, b), (c, _) in zip(chunks[:-1], chunks[1:]):
+        assert b == c and args[4][b - 1] != args[4][b]          # a cut never falls inside a window
+    p = params.clone().requires_grad_(True)
+    split = _run(warp_events, args[:5] + [p], "grid_flow")
+    (split * torch.linspace(-1, 1, split.numel()).view_as(split)).sum().backward()
+    monkeypatch.setattr(ew, "_window_chunks", lambda window_ids: None)
+    q = params.clone().requires_grad_(True)
+    whole = _run(warp_events, args[:5] + [q], "grid_flow")
+    (whole * torch.linspace(-1, 1, whole.numel()).view_as(whole)).sum().backward()
+    torch.testing.assert_close(split, whole, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(p.grad, q.grad, atol=1e-4, rtol=1e-4)
+
+
+def test_window_chunks_refuse_unsorted_or_small_batches(monkeypatch):
+    monkeypatch.setattr(ew, "_MIN_CHUNK", 10)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    assert ew._window_chunks(torch.tensor([1, 0] * 50, dtype=torch.int32)) is None    # not sorted
+    assert ew._window_chunks(torch.zeros(100, dtype=torch.int32)) is None             # one window
+    assert ew._window_chunks(torch.zeros(15, dtype=torch.int32)) is None              # too few events
+    assert ew._window_chunks(torch.tensor([0] * 90 + [1] * 10, dtype=torch.int32)) == [(0, 90), (90, 100)]
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.3])
+@pytest.mark.parametrize("mask_kind", [None, "shared", "per_window"])
+def test_iwe_contrast_matches_its_autograd_reference(sigma, mask_kind):
+    g = torch.Generator().manual_seed(3)
+    img = torch.rand(3, 9, 11, generator=g)
+    mask = None if mask_kind is None else torch.rand(*((9, 11) if mask_kind == "shared" else (3, 9, 11)),
+                                                     generator=g) > 0.4
+    a = img.clone().requires_grad_(True)
+    b = img.clone().requires_grad_(True)
+    out, ref = iwe_contrast(a, sigma, mask), ew._iwe_contrast_reference(b, sigma, mask)
+    torch.testing.assert_close(out, ref)
+    w = torch.tensor([0.5, -2.0, 1.0])
+    (out * w).sum().backward()
+    (ref * w).sum().backward()
+    torch.testing.assert_close(a.grad, b.grad)
+
+
 def test_contrast_gradient_points_to_the_true_velocity():
     # a dot moving at vx = 10 px per unit dt: the contrast gradient at vx = 8 must push vx up
     g = torch.Generator().manual_seed(0)

@@ -91,6 +91,15 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
 
 
 # ---------------------------------------- Warp code (model ids: 0 translation, 1 homography, 2 patch_flow, 3 grid_flow)
+# Measured on the CPU backend (533k events of the built-in scene, 16 windows): Warp functions that take
+# arrays cost 2-3x in these kernels, so the functions below take and return values only, and the kernels
+# read ``params`` and write the images themselves, with a fast path for the four votes of an event
+# whose bilinear neighbours all lie inside (the common case).
+_vec6 = wp.types.vector(length=6, dtype=float)
+_vec8 = wp.types.vector(length=8, dtype=float)
+_vec8i = wp.types.vector(length=8, dtype=wp.int32)
+
+
 @wp.func
 def _patch_offset(x: float, y: float, height: int, width: int, rows: int, cols: int) -> int:
     r = wp.clamp(int(wp.floor(y * float(rows) / float(height))), 0, rows - 1)
@@ -109,63 +118,73 @@ def _node_axis(x: float, size: int, nodes: int) -> wp.vec2:
 
 
 @wp.func
-def _node_stencil(x: float, y: float, height: int, width: int, rows: int, cols: int):
-    # the four nodes around (x, y): their vx offsets into a window's params, and their bilinear weights
-    cu = _node_axis(x, width, cols)
-    rv = _node_axis(y, height, rows)
-    r0 = int(rv[0])
-    c0 = int(cu[0])
-    r1 = wp.min(r0 + 1, rows - 1)
-    c1 = wp.min(c0 + 1, cols - 1)
-    fy = rv[1]
-    fx = cu[1]
-    k = wp.vec4i(2 * (r0 * cols + c0), 2 * (r0 * cols + c1), 2 * (r1 * cols + c0), 2 * (r1 * cols + c1))
-    wt = wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
-    return k, wt
+def _param_slots(x: float, y: float, model: int, height: int, width: int, rows: int, cols: int):
+    # the 8 entries of its window's params that the warp of an event at (x, y) reads, and grid_flow's
+    # bilinear fractions (fx, fy): translation / patch_flow (vx, vy) in slots 0, 1 (repeated);
+    # homography h0..h7; grid_flow (vx, vy) of the nodes around (x, y), in the order 00, 01, 10, 11
+    if model == 1:
+        return _vec8i(0, 1, 2, 3, 4, 5, 6, 7), wp.vec2(0.0, 0.0)
+    if model == 3:
+        cu = _node_axis(x, width, cols)
+        rv = _node_axis(y, height, rows)
+        r0 = int(rv[0])
+        c0 = int(cu[0])
+        r1 = wp.min(r0 + 1, rows - 1)
+        c1 = wp.min(c0 + 1, cols - 1)
+        k00 = 2 * (r0 * cols + c0)
+        k01 = 2 * (r0 * cols + c1)
+        k10 = 2 * (r1 * cols + c0)
+        k11 = 2 * (r1 * cols + c1)
+        return _vec8i(k00, k00 + 1, k01, k01 + 1, k10, k10 + 1, k11, k11 + 1), wp.vec2(cu[1], rv[1])
+    k = int(0)
+    if model == 2:
+        k = _patch_offset(x, y, height, width, rows, cols)
+    return _vec8i(k, k + 1, k, k + 1, k, k + 1, k, k + 1), wp.vec2(0.0, 0.0)
 
 
 @wp.func
-def _grid_velocity(x: float, y: float, params: wp.array2d(dtype=float), w: int, height: int, width: int,
-                   rows: int, cols: int) -> wp.vec2:
-    k, wt = _node_stencil(x, y, height, width, rows, cols)
-    vel = wp.vec2(0.0, 0.0)
-    for j in range(4):
-        vel += wt[j] * wp.vec2(params[w, k[j]], params[w, k[j] + 1])
-    return vel
-
-
-_vec6 = wp.types.vector(length=6, dtype=float)
+def _node_weights(fr: wp.vec2) -> wp.vec4:
+    # grid_flow's bilinear weights of the nodes 00, 01, 10, 11 from the fractions (fx, fy)
+    fx = fr[0]
+    fy = fr[1]
+    return wp.vec4((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy)
 
 
 @wp.func
-def _homography_terms(x: float, y: float, dt: float, params: wp.array2d(dtype=float), w: int, height: int,
-                      width: int) -> _vec6:
+def _homography_terms(x: float, y: float, dt: float, p: _vec8, height: int, width: int) -> _vec6:
     # (u, v, a, b, c, f): normalised position, the homogeneous warped point [a, b, c] = H(dt) [u, v, 1], scale f
     f = float(wp.max(width, height))
     u = (x - float(width) * 0.5) / f
     v = (y - float(height) * 0.5) / f
-    a = u - dt * (params[w, 0] * u + params[w, 1] * v + params[w, 2])
-    b = v - dt * (params[w, 3] * u + params[w, 4] * v + params[w, 5])
-    c = 1.0 - dt * (params[w, 6] * u + params[w, 7] * v)
+    a = u - dt * (p[0] * u + p[1] * v + p[2])
+    b = v - dt * (p[3] * u + p[4] * v + p[5])
+    c = 1.0 - dt * (p[6] * u + p[7] * v)
     return _vec6(u, v, a, b, c, f)
 
 
 @wp.func
-def _warp_point(x: float, y: float, dt: float, params: wp.array2d(dtype=float), w: int, model: int,
-                height: int, width: int, rows: int, cols: int) -> wp.vec3:
-    # returns (x', y', ok) with ok = 1 when the warp is defined
+def _warp_point(x: float, y: float, dt: float, p: _vec8, fr: wp.vec2, model: int, height: int,
+                width: int) -> wp.vec3:
+    # (x', y', ok) from the params p that _param_slots picked; ok = 0 where the warp is undefined or
+    # every bilinear neighbour of (x', y') lies outside the image (NaN included)
+    xw = float(0.0)
+    yw = float(0.0)
     if model == 1:
-        h = _homography_terms(x, y, dt, params, w, height, width)
-        if h[4] > 1.0e-8:
-            return wp.vec3(float(width) * 0.5 + h[5] * h[2] / h[4], float(height) * 0.5 + h[5] * h[3] / h[4], 1.0)
-        return wp.vec3(0.0, 0.0, 0.0)
-    if model == 3:
-        vel = _grid_velocity(x, y, params, w, height, width, rows, cols)
-        return wp.vec3(x - dt * vel[0], y - dt * vel[1], 1.0)
-    k = int(0)
-    if model == 2:
-        k = _patch_offset(x, y, height, width, rows, cols)
-    return wp.vec3(x - dt * params[w, k], y - dt * params[w, k + 1], 1.0)
+        h = _homography_terms(x, y, dt, p, height, width)
+        if not (h[4] > 1.0e-8):
+            return wp.vec3(0.0, 0.0, 0.0)
+        xw = float(width) * 0.5 + h[5] * h[2] / h[4]
+        yw = float(height) * 0.5 + h[5] * h[3] / h[4]
+    elif model == 3:
+        nw = _node_weights(fr)
+        xw = x - dt * (nw[0] * p[0] + nw[1] * p[2] + nw[2] * p[4] + nw[3] * p[6])
+        yw = y - dt * (nw[0] * p[1] + nw[1] * p[3] + nw[2] * p[5] + nw[3] * p[7])
+    else:
+        xw = x - dt * p[0]
+        yw = y - dt * p[1]
+    if xw > -1.0 and xw < float(width) and yw > -1.0 and yw < float(height):
+        return wp.vec3(xw, yw, 1.0)
+    return wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.func
@@ -174,37 +193,6 @@ def _bilinear_corner(q: wp.vec3) -> wp.vec4:
     x0 = wp.floor(q[0])
     y0 = wp.floor(q[1])
     return wp.vec4(x0, y0, q[0] - x0, q[1] - y0)
-
-
-@wp.func
-def _inside(xw: float, yw: float, height: int, width: int) -> bool:
-    # True when at least one of the four bilinear neighbours lies in the image (NaN -> False)
-    return xw > -1.0 and xw < float(width) and yw > -1.0 and yw < float(height)
-
-
-@wp.func
-def _vote(iwe: wp.array3d(dtype=float), w: int, yy: int, xx: int, val: float, height: int, width: int):
-    if xx >= 0 and xx < width and yy >= 0 and yy < height:
-        wp.atomic_add(iwe, w, yy, xx, val)
-
-
-@wp.func
-def _read(g: wp.array3d(dtype=float), w: int, yy: int, xx: int, height: int, width: int) -> float:
-    if xx >= 0 and xx < width and yy >= 0 and yy < height:
-        return g[w, yy, xx]
-    return 0.0
-
-
-@wp.func
-def _vote_gradient(g: wp.array3d(dtype=float), w: int, c: wp.vec4, height: int, width: int) -> wp.vec2:
-    # d(sum of g over the four bilinear votes of a unit weight at corner c) / d(x', y')
-    x0 = int(c[0])
-    y0 = int(c[1])
-    g00 = _read(g, w, y0, x0, height, width)
-    g01 = _read(g, w, y0, x0 + 1, height, width)
-    g10 = _read(g, w, y0 + 1, x0, height, width)
-    g11 = _read(g, w, y0 + 1, x0 + 1, height, width)
-    return wp.vec2((1.0 - c[3]) * (g01 - g00) + c[3] * (g11 - g10), (1.0 - c[2]) * (g10 - g00) + c[2] * (g11 - g01))
 
 
 @wp.kernel
@@ -216,17 +204,37 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
     w = int(wids[i])
     if w < 0 or w >= params.shape[0]:
         return
-    q = _warp_point(xs[i], ys[i], dts[i], params, w, model, height, width, rows, cols)
-    if q[2] == 0.0 or not _inside(q[0], q[1], height, width):
+    x = xs[i]
+    y = ys[i]
+    sl, fr = _param_slots(x, y, model, height, width, rows, cols)
+    p = _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
+              params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
+    q = _warp_point(x, y, dts[i], p, fr, model, height, width)
+    if q[2] == 0.0:
         return
     c = _bilinear_corner(q)
     x0 = int(c[0])
     y0 = int(c[1])
     m = weights[i]
-    _vote(iwe, w, y0, x0, m * (1.0 - c[2]) * (1.0 - c[3]), height, width)
-    _vote(iwe, w, y0, x0 + 1, m * c[2] * (1.0 - c[3]), height, width)
-    _vote(iwe, w, y0 + 1, x0, m * (1.0 - c[2]) * c[3], height, width)
-    _vote(iwe, w, y0 + 1, x0 + 1, m * c[2] * c[3], height, width)
+    v00 = m * (1.0 - c[2]) * (1.0 - c[3])
+    v01 = m * c[2] * (1.0 - c[3])
+    v10 = m * (1.0 - c[2]) * c[3]
+    v11 = m * c[2] * c[3]
+    if x0 >= 0 and x0 + 1 < width and y0 >= 0 and y0 + 1 < height:
+        wp.atomic_add(iwe, w, y0, x0, v00)
+        wp.atomic_add(iwe, w, y0, x0 + 1, v01)
+        wp.atomic_add(iwe, w, y0 + 1, x0, v10)
+        wp.atomic_add(iwe, w, y0 + 1, x0 + 1, v11)
+        return
+    # at the border: each vote that falls outside is dropped
+    if y0 >= 0 and x0 >= 0:
+        wp.atomic_add(iwe, w, y0, x0, v00)
+    if y0 >= 0 and x0 + 1 < width:
+        wp.atomic_add(iwe, w, y0, x0 + 1, v01)
+    if y0 + 1 < height and x0 >= 0:
+        wp.atomic_add(iwe, w, y0 + 1, x0, v10)
+    if y0 + 1 < height and x0 + 1 < width:
+        wp.atomic_add(iwe, w, y0 + 1, x0 + 1, v11)
 
 
 @wp.kernel
@@ -241,28 +249,52 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     x = xs[i]
     y = ys[i]
     dt = dts[i]
-    q = _warp_point(x, y, dt, params, w, model, height, width, rows, cols)
-    if q[2] == 0.0 or not _inside(q[0], q[1], height, width):
+    sl, fr = _param_slots(x, y, model, height, width, rows, cols)
+    p = _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
+              params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
+    q = _warp_point(x, y, dt, p, fr, model, height, width)
+    if q[2] == 0.0:
         return
-    # dL/dx', dL/dy' through the bilinear weights
-    gw = _vote_gradient(grad_iwe, w, _bilinear_corner(q), height, width) * weights[i]
-    gx = gw[0]
-    gy = gw[1]
+    # dL/dx', dL/dy' through the bilinear weights of the four votes (outside pixels: no vote, no gradient)
+    c = _bilinear_corner(q)
+    x0 = int(c[0])
+    y0 = int(c[1])
+    g00 = float(0.0)
+    g01 = float(0.0)
+    g10 = float(0.0)
+    g11 = float(0.0)
+    if x0 >= 0 and x0 + 1 < width and y0 >= 0 and y0 + 1 < height:
+        g00 = grad_iwe[w, y0, x0]
+        g01 = grad_iwe[w, y0, x0 + 1]
+        g10 = grad_iwe[w, y0 + 1, x0]
+        g11 = grad_iwe[w, y0 + 1, x0 + 1]
+    else:
+        if y0 >= 0 and x0 >= 0:
+            g00 = grad_iwe[w, y0, x0]
+        if y0 >= 0 and x0 + 1 < width:
+            g01 = grad_iwe[w, y0, x0 + 1]
+        if y0 + 1 < height and x0 >= 0:
+            g10 = grad_iwe[w, y0 + 1, x0]
+        if y0 + 1 < height and x0 + 1 < width:
+            g11 = grad_iwe[w, y0 + 1, x0 + 1]
+    m = weights[i]
+    gx = ((1.0 - c[3]) * (g01 - g00) + c[3] * (g11 - g10)) * m
+    gy = ((1.0 - c[2]) * (g10 - g00) + c[2] * (g11 - g01)) * m
     if gx == 0.0 and gy == 0.0:
         return
     if model == 1:
-        h = _homography_terms(x, y, dt, params, w, height, width)
+        h = _homography_terms(x, y, dt, p, height, width)
         u = h[0]
         v = h[1]
         a = h[2]
         b = h[3]
-        c = h[4]
+        cc = h[4]
         f = h[5]
-        s = -dt * f / c               # d(f a / c)/da times da/dh = -dt * (u, v, 1)
+        s = -dt * f / cc              # d(f a / c)/da times da/dh = -dt * (u, v, 1)
         ga = gx * s
         gb = gy * s
         # d(x')/dc = -f a / c^2, dc/dh6 = -dt u -> f a dt u / c^2 (likewise y', h7)
-        gc = (gx * a + gy * b) * dt * f / (c * c)
+        gc = (gx * a + gy * b) * dt * f / (cc * cc)
         wp.atomic_add(grad_params, w, 0, ga * u)
         wp.atomic_add(grad_params, w, 1, ga * v)
         wp.atomic_add(grad_params, w, 2, ga)
@@ -274,16 +306,13 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
         return
     if model == 3:
         # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
-        nk, nw = _node_stencil(x, y, height, width, rows, cols)
+        nw = _node_weights(fr)
         for j in range(4):
-            wp.atomic_add(grad_params, w, nk[j], -dt * gx * nw[j])
-            wp.atomic_add(grad_params, w, nk[j] + 1, -dt * gy * nw[j])
+            wp.atomic_add(grad_params, w, sl[2 * j], -dt * gx * nw[j])
+            wp.atomic_add(grad_params, w, sl[2 * j + 1], -dt * gy * nw[j])
         return
-    k = int(0)
-    if model == 2:
-        k = _patch_offset(x, y, height, width, rows, cols)
-    wp.atomic_add(grad_params, w, k, -dt * gx)
-    wp.atomic_add(grad_params, w, k + 1, -dt * gy)
+    wp.atomic_add(grad_params, w, sl[0], -dt * gx)
+    wp.atomic_add(grad_params, w, sl[1], -dt * gy)
 
 
 def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list,

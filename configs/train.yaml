@@ -37,9 +37,10 @@ sampling:
 
 losses:
   event: {weight: 1.0}
-  grad: {weight: 0.01, max_flow_px: 4.0}  # gradient loss: L1(-grad(log I) . flow, E), on pixels whose prior
-                            # displacement is <= max_flow_px (null: all); beyond ~4 px the linear model predicts
-                            # the simulator's events worse than zero does (tools/check_event_model.py)
+  grad: {weight: 0.01, max_flow_px: 4.0, min_flow_px: 0.0}  # gradient loss: L1(-grad(log I) . flow, E), on
+                            # pixels whose prior displacement is in [min_flow_px, max_flow_px] (max null: no bound);
+                            # beyond ~4 px the linear model predicts the simulator's events worse than zero does
+                            # (tools/check_event_model.py), and below ~1 px too (quantised events)
   geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000}
 
 hashgrid:

@@ -30,13 +30,15 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
                   target: torch.Tensor,       # [P, n, n] C * accumulated polarity
                   valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
                   max_flow_px: float | None = None,
+                  min_flow_px: float = 0.0,
                   ) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
-    grad L is the finite difference inside each rendered patch (Taichi kernel). ``max_flow_px``:
-    only pixels whose displacement over the window is at most this many pixels count (None: all).
-    The model is a first-order expansion; on the simulator's ground truth it predicts the events
-    worse than "no events" beyond a few pixels (``tools/check_event_model.py``).
+    grad L is the finite difference inside each rendered patch (Taichi kernel). Only pixels whose
+    displacement over the window is at least ``min_flow_px`` and at most ``max_flow_px`` pixels
+    count (None: no upper bound). The model is a first-order expansion; on the simulator's ground
+    truth it predicts the events worse than "no events" beyond a few pixels, and below about one
+    pixel, where a displacement makes at most one quantised event (``tools/check_event_model.py``).
     """
     gx, gy = patch_gradient(log_patches.unsqueeze(-1).contiguous())
     pred = -(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1])
@@ -46,6 +48,8 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
         keep &= valid[:, None, None]
     if max_flow_px is not None:
         keep &= flow.norm(dim=-1) <= max_flow_px
+    if min_flow_px > 0:
+        keep &= flow.norm(dim=-1) >= min_flow_px
     if not bool(keep.any()):
         return log_patches.sum() * 0.0
     return err[keep].mean()

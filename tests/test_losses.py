@@ -47,6 +47,16 @@ def test_gradient_loss_counts_only_pixels_within_the_displacement_cap():
     assert float(zero) == 0.0 and zero.requires_grad is L.requires_grad
 
 
+def test_gradient_loss_lower_bound_drops_small_displacements():
+    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])        # gx = [[1, 1], [2, 2]]
+    flow = torch.zeros(1, 2, 2, 2)
+    flow[0, :, :, 0] = torch.tensor([[0.5, 3.0], [0.5, 3.0]])   # the left column moves 0.5 px
+    target = torch.zeros(1, 2, 2)
+    # right column only: pred = -(1 * 3), -(2 * 3)
+    assert float(gradient_loss(L, flow, target, max_flow_px=4.0, min_flow_px=1.0)) == pytest.approx((3 + 6) / 2)
+    assert float(gradient_loss(L, flow, target, min_flow_px=0.5)) == pytest.approx((0.5 + 3 + 1 + 6) / 4)
+
+
 def test_gradient_loss_is_zero_for_consistent_motion():
     # a linear ramp L = 0.3 x moved by d = 2 px to the right: dL = -0.3 * 2 everywhere
     x = torch.arange(2.0)

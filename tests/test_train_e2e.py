@@ -103,6 +103,14 @@ def test_a_bad_gradient_loss_cap_fails_before_training(tiny_scene, tmp_path, cap
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.parametrize("low", ["-1", "true", "one", "4.0"])
+def test_a_bad_gradient_loss_lower_bound_fails_before_training(tiny_scene, tmp_path, low):
+    # 4.0: not below the default max_flow_px (4 px), so no pixel could count
+    with pytest.raises(InputError, match="min_flow_px"):
+        Trainer(tiny_scene, _cfg(f"train.losses.grad.min_flow_px={low}"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
     with pytest.raises(InputError, match="tensorboard: expected auto, true or false"):
         Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")

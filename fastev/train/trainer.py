@@ -138,6 +138,11 @@ class Trainer:
         cap = L["grad"].get("max_flow_px")
         if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
             raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
+        low = L["grad"].get("min_flow_px", 0.0)
+        if isinstance(low, bool) or not isinstance(low, (int, float)) or not low >= 0 or (cap is not None and low >= cap):
+            raise InputError("config", "train.losses.grad.min_flow_px",
+                             "a number of pixels >= 0" + (f" and below max_flow_px ({cap})" if cap is not None else ""),
+                             repr(low))
 
     def _make_optimizers(self) -> list[torch.optim.Optimizer]:
         field, tcfg = self.model.field, self.tcfg
@@ -252,7 +257,7 @@ class Trainer:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
-                                               L["grad"].get("max_flow_px"))
+                                               L["grad"].get("max_flow_px"), L["grad"].get("min_flow_px", 0.0))
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])

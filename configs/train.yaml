@@ -41,7 +41,11 @@ losses:
                             # pixels whose prior displacement is in [min_flow_px, max_flow_px] (max null: no bound);
                             # beyond ~4 px the linear model predicts the simulator's events worse than zero does
                             # (tools/check_event_model.py), and below ~1 px too (quantised events)
-  geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000}
+  geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000, flow: derotated}
+                            # geometry loss: L1(s / max s, D_min / D) per window on event rays; s = flow: magnitude
+                            # (the paper's |F|) or derotated (the inverse distance the flow implies once the known
+                            # camera rotation is removed; on orbits |F| asks for depths 70-90 % off, the de-rotated
+                            # flow for the true ones: tools/check_geometry_prior.py)
 
 hashgrid:
   n_levels: 16

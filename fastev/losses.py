@@ -9,7 +9,8 @@ import torch
 
 from fastev_kernels.patch_grad import patch_gradient
 
-__all__ = ["log_intensity", "event_loss", "gradient_loss", "geometry_loss", "opacity_threshold"]
+__all__ = ["log_intensity", "event_loss", "gradient_loss", "geometry_loss", "flow_inverse_distance",
+           "opacity_threshold"]
 
 
 def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
@@ -55,23 +56,73 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
     return err[keep].mean()
 
 
-def geometry_loss(flow_magnitude: torch.Tensor,  # [R] |prior flow| at event rays, pixels
+def geometry_loss(flow_magnitude: torch.Tensor,  # [R] |prior flow| at event rays, pixels over the ray's window
                   depth: torch.Tensor,           # [R] rendered depth, metres (> 0)
                   opacity: torch.Tensor,         # [R] accumulated opacity AO of the rays
                   threshold: float,
+                  windows: torch.Tensor | None = None,  # [R] int64 window of each ray (None: one window)
                   ) -> torch.Tensor:
     """L1 between |F| / max|F| and D_min / D over rays with AO >= threshold and non-zero flow.
 
-    Under a locally translating camera flow magnitude is proportional to inverse depth; both sides
-    are normalised over the batch, so the unknown scale drops out.
+    Under a locally translating camera the flow magnitude is proportional to inverse depth; both
+    sides are normalised, so the unknown scale drops out. The normalisation is per window: |F| is a
+    displacement over the ray's window, which scales with the window's duration and its camera
+    motion, so rays of windows of different lengths share no scale (pooling them would ask a short
+    window's rays to be far away). A window with fewer than two kept rays adds nothing.
     """
     keep = (opacity >= threshold) & (flow_magnitude > 0) & (depth > 1e-6)
-    if int(keep.sum()) < 2:
+    wid = torch.zeros_like(flow_magnitude, dtype=torch.int64) if windows is None else windows.long()
+    if keep.any():
+        _, wid_k = torch.unique(wid[keep], return_inverse=True)
+        count = torch.bincount(wid_k)
+    if not keep.any() or int((count >= 2).sum()) == 0:
         return depth.sum() * 0.0
-    f = flow_magnitude[keep]
-    d = depth[keep]
-    inv = d.min().detach() / d
-    return (f / f.max() - inv).abs().mean()
+    f, d = flow_magnitude[keep], depth[keep]
+    n = count.numel()
+    f_max = torch.zeros(n, dtype=f.dtype, device=f.device).scatter_reduce(0, wid_k, f, "amax", include_self=False)
+    d_min = torch.zeros(n, dtype=d.dtype, device=d.device).scatter_reduce(0, wid_k, d.detach(), "amin",
+                                                                           include_self=False)
+    err = (f / f_max[wid_k] - d_min[wid_k] / d).abs()
+    use = count[wid_k] >= 2
+    return err[use].mean()
+
+
+def flow_inverse_distance(flow: torch.Tensor,      # [R, 2] displacement over the window at the ray's pixel, pixels
+                          dirs_cam: torch.Tensor,  # [R, 3] unit ray direction of the pixel, camera frame (OpenCV)
+                          pose0: torch.Tensor,     # [R, 4, 4] camera-to-world at the window's start (OpenCV axes)
+                          pose1: torch.Tensor,     # [R, 4, 4] camera-to-world at its end
+                          fx: float, fy: float,    # focal lengths, pixels
+                          ) -> torch.Tensor:       # [R] inverse distance up to one scale per window, >= 0; NaN: none
+    """The inverse distance along the ray that a flow implies, once the known camera rotation is removed.
+
+    A point at distance rho along the unit direction d at the start moves to X1 = rho R d + t in the
+    end camera (R = R1^T R0, t = R1^T (c0 - c1)). Its image splits into the rotation's part,
+    the projection of R d (independent of depth), and the translation's, to first order
+    (1 / rho) g with g = (fx (t_x - a t_z), fy (t_y - b t_z)) / r_z, r = R d, (a, b) = (r_x, r_y) / r_z.
+    The returned value is the least-squares 1 / rho of the flow minus the rotation's part along g,
+    clamped at 0; NaN where |g| is below 1e-3 of the largest |g| of the batch (a ray through the
+    epipole, whose flow says nothing about its depth) or the rotated ray points backwards.
+
+    This is what PAEv3d's geometry loss assumes |F| to be ("flow magnitude proportional to inverse
+    depth", true for a camera that only translates sideways). For a camera that turns to keep the
+    object in view (an orbit), |F| ~ |1/D - 1/D_fixated| instead, and the raw magnitude asks for
+    depths off by ~70-90 % (``tools/check_geometry_prior.py``). Lens distortion is ignored here.
+    """
+    R0, R1 = pose0[:, :3, :3], pose1[:, :3, :3]
+    rel = R1.transpose(1, 2) @ R0                                              # [R, 3, 3]
+    t = torch.einsum("rji,rj->ri", R1, pose0[:, :3, 3] - pose1[:, :3, 3])     # R1^T (c0 - c1)
+    r = torch.einsum("rij,rj->ri", rel, dirs_cam)
+    ok = r[:, 2] > 1e-6
+    rz = torch.where(ok, r[:, 2], torch.ones_like(r[:, 2]))
+    a, b = r[:, 0] / rz, r[:, 1] / rz
+    # the start pixel's normalised position: flow is measured from there, the rotation moves it to (a, b)
+    z0 = dirs_cam[:, 2].clamp(min=1e-6)
+    rot_flow = torch.stack([fx * (a - dirs_cam[:, 0] / z0), fy * (b - dirs_cam[:, 1] / z0)], dim=-1)
+    g = torch.stack([fx * (t[:, 0] - a * t[:, 2]), fy * (t[:, 1] - b * t[:, 2])], dim=-1) / rz[:, None]
+    g2 = (g * g).sum(dim=-1)
+    ok &= g2 > (1e-3 ** 2) * g2.max().clamp(min=1e-30) if g2.numel() else ok
+    inv = ((flow - rot_flow) * g).sum(dim=-1) / g2.clamp(min=1e-30)
+    return torch.where(ok, inv.clamp(min=0.0), torch.full_like(inv, float("nan")))
 
 
 def opacity_threshold(step: int, maximum: float, warmup_steps: int) -> float:

@@ -153,7 +153,9 @@ def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
 def render_image(renderer: Renderer, dirs_cam: torch.Tensor,  # [H, W, 3] unit camera-frame directions
                  c2w: torch.Tensor,                           # [4, 4] camera-to-world, OpenCV axes
                  chunk: int = 16384) -> dict[str, torch.Tensor]:
-    """Render a whole view: color [H, W, C] in [0, 1], depth [H, W] metres, opacity [H, W]."""
+    """Render a whole view: color [H, W, C] in [0, 1], depth [H, W] metres along the optical axis (the
+    camera-frame z of the expected hit, as depth maps and the simulator's ground truth are; the
+    renderer's per-ray depth is the distance along the ray), opacity [H, W]."""
     from .scene.camera import rays_from_directions
 
     H, W, _ = dirs_cam.shape
@@ -164,5 +166,6 @@ def render_image(renderer: Renderer, dirs_cam: torch.Tensor,  # [H, W, 3] unit c
         r = renderer(o, dw)
         for k in outs:
             outs[k].append(r[k])
-    return {"color": torch.cat(outs["color"]).reshape(H, W, -1), "depth": torch.cat(outs["depth"]).reshape(H, W),
+    z_depth = torch.cat(outs["depth"]) * d[:, 2]   # distance along the unit ray -> optical-axis depth
+    return {"color": torch.cat(outs["color"]).reshape(H, W, -1), "depth": z_depth.reshape(H, W),
             "opacity": torch.cat(outs["opacity"]).reshape(H, W)}

@@ -1,6 +1,7 @@
 """Each loss against a value computed by hand on a tiny case."""
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -77,6 +78,63 @@ def test_geometry_loss_hand_value_and_gate():
     assert float(geometry_loss(flow, depth2, opacity, 0.5)) == pytest.approx(0.25 / 3)
     # the gate drops the low-opacity ray: only rays 1 and 2 remain: [0.5, 1] vs [0.5, 1] -> 0
     assert float(geometry_loss(flow, depth2, torch.tensor([0.1, 1.0, 1.0]), 0.5)) == pytest.approx(0.0)
+
+
+def test_geometry_loss_normalises_each_window_on_its_own():
+    # two windows of one scene, the second twice as long: its displacements are twice as large
+    flow = torch.tensor([1.0, 2.0, 4.0, 2.0, 4.0, 8.0])
+    depth = torch.tensor([4.0, 2.0, 1.0, 4.0, 2.0, 1.0])
+    opacity = torch.ones(6)
+    windows = torch.tensor([0, 0, 0, 1, 1, 1])
+    assert float(geometry_loss(flow, depth, opacity, 0.5, windows)) == pytest.approx(0.0)
+    # pooled, the short window's rays would be asked to be twice as far: |F|/max = [1/8, 1/4, 1/2] vs [1/4, 1/2, 1]
+    assert float(geometry_loss(flow, depth, opacity, 0.5)) == pytest.approx((1 / 8 + 1 / 4 + 1 / 2) / 6)
+    # per window against hand values: window 1 with depth [2, 2, 1] -> |0.25 - 0.5| over its 3 rays;
+    # a window with a single kept ray (id 7) adds nothing
+    depth2 = torch.tensor([4.0, 2.0, 1.0, 2.0, 2.0, 1.0, 3.0])
+    got = geometry_loss(torch.cat([flow, torch.tensor([5.0])]), depth2, torch.ones(7), 0.5,
+                        torch.tensor([0, 0, 0, 1, 1, 1, 7]))
+    assert float(got) == pytest.approx(0.25 / 6)
+    lone = geometry_loss(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 2.0]), torch.ones(2), 0.5, torch.tensor([0, 1]))
+    assert float(lone) == 0.0
+
+
+def _pose(R, c):
+    P = torch.eye(4, dtype=torch.float64)
+    P[:3, :3], P[:3, 3] = R, torch.as_tensor(c, dtype=torch.float64)
+    return P
+
+
+def _project(X, fx, fy):   # camera-frame points [N, 3] -> pixels relative to the principal point
+    return torch.stack([fx * X[:, 0] / X[:, 2], fy * X[:, 1] / X[:, 2]], dim=-1)
+
+
+def test_flow_inverse_distance_recovers_distances_and_ignores_rotation():
+    from fastev.losses import flow_inverse_distance
+    g = torch.Generator().manual_seed(0)
+    n, fx, fy = 200, 300.0, 280.0
+    dirs = torch.nn.functional.normalize(torch.cat([(torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.6,
+                                                    torch.ones(n, 1, dtype=torch.float64)], dim=1), dim=1)
+    rho = 2.0 + 3.0 * torch.rand(n, generator=g, dtype=torch.float64)       # distances along the rays, metres
+    X0 = rho[:, None] * dirs                                                  # start camera = world frame
+    a = 0.02                                                                  # a small turn about y, and a sideways step
+    R1 = torch.tensor([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]], dtype=torch.float64)
+    c1 = torch.tensor([0.01, -0.004, 0.002], dtype=torch.float64)
+    X1 = (X0 - c1) @ R1                                                       # R1^T (X - c1), row-wise
+    flow = _project(X1, fx, fy) - _project(X0, fx, fy)
+    p0 = _pose(torch.eye(3, dtype=torch.float64), [0, 0, 0]).expand(n, 4, 4)
+    p1 = _pose(R1, c1).expand(n, 4, 4)
+    s = flow_inverse_distance(flow, dirs, p0, p1, fx, fy)
+    # one scale per window: s is 1 / rho up to a constant factor (first order in the step: within 1 %)
+    ratio = s * rho
+    assert float(ratio.std() / ratio.mean()) < 0.01
+    # the same turn without the step: no translation, nothing said about depth (|g| = 0 -> NaN)
+    pure = flow_inverse_distance(_project(X0 @ R1, fx, fy) - _project(X0, fx, fy), dirs, p0,
+                                 _pose(R1, [0, 0, 0]).expand(n, 4, 4), fx, fy)
+    assert bool(torch.isnan(pure).all())
+    # the paper's |F| under a turn plus step is far from proportional to 1 / rho
+    raw = flow.norm(dim=-1) * rho
+    assert float(raw.std() / raw.mean()) > 0.1
 
 
 def test_opacity_threshold_ramps():

@@ -111,6 +111,12 @@ def test_a_bad_gradient_loss_lower_bound_fails_before_training(tiny_scene, tmp_p
     assert not (tmp_path / "run").exists()
 
 
+def test_a_bad_geometry_flow_setting_fails_before_training(tiny_scene, tmp_path):
+    with pytest.raises(InputError, match="train.losses.geo.flow"):
+        Trainer(tiny_scene, _cfg("train.losses.geo.flow=raw"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
     with pytest.raises(InputError, match="tensorboard: expected auto, true or false"):
         Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")

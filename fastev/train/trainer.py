@@ -21,7 +21,7 @@ import yaml
 from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..io_utils import write_json, write_text
-from ..losses import event_loss, geometry_loss, gradient_loss, log_intensity, opacity_threshold
+from ..losses import event_loss, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity, opacity_threshold
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
@@ -138,6 +138,8 @@ class Trainer:
         cap = L["grad"].get("max_flow_px")
         if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
             raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
+        if L["geo"].get("flow", "derotated") not in ("derotated", "magnitude"):
+            raise InputError("config", "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"].get("flow")))
         low = L["grad"].get("min_flow_px", 0.0)
         if isinstance(low, bool) or not isinstance(low, (int, float)) or not low >= 0 or (cap is not None and low >= cap):
             raise InputError("config", "train.losses.grad.min_flow_px",
@@ -205,14 +207,29 @@ class Trainer:
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
         out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
-        flow = None
+        flow = geo_signal = None
         if d.flow is not None:
             with PHASES("prior lookup"):
                 flow = d.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
+                geo_signal = self._geo_signal(flow, win, y, x)
         with PHASES("losses"):
-            losses = self._losses(out, batch, win, self._channel(y, x), flow, step)
+            losses = self._losses(out, batch, win, self._channel(y, x), flow, geo_signal, step)
         losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
         return losses
+
+    def _geo_signal(self, flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
+                    win: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor | None:  # [R] each
+        """[R] what the geometry loss compares with inverse depth (None when the loss is off): the flow
+        magnitude (``train.losses.geo.flow: magnitude``, the paper's) or the inverse distance the flow
+        implies once the window's known camera rotation is removed (``derotated``)."""
+        geo = self.tcfg["losses"]["geo"]
+        if geo["weight"] <= 0:
+            return None
+        if geo.get("flow", "derotated") == "magnitude":
+            return flow.norm(dim=-1)
+        d, cam = self.data, self.scene.camera
+        return flow_inverse_distance(flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]],
+                                     cam.fx, cam.fy)
 
     def _rays(self, batch: PixelBatch):
         """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
@@ -240,6 +257,7 @@ class Trainer:
     def _losses(self, out: dict, batch: PixelBatch, win: torch.Tensor,  # [R] window of each pixel
                 channel: torch.Tensor,    # [R] int64 colour channel each pixel sees
                 flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
+                geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
                 step: int) -> dict[str, torch.Tensor]:
         d, dev, L, R = self.data, self.device, self.tcfg["losses"], len(batch)
         C = torch.exp(self.model.log_c)
@@ -261,7 +279,7 @@ class Trainer:
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
-                losses["geo"] = geometry_loss(flow[ev].norm(dim=-1), out["depth"][:R][ev], out["opacity"][:R][ev], thr)
+                losses["geo"] = geometry_loss(geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev])
         total = sum(L[k]["weight"] * v for k, v in losses.items())
         losses["total"] = total
         losses["n_samples"] = out["n_samples"]

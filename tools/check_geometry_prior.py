@@ -1,0 +1,104 @@
+#!/usr/bin/env python3
+"""Does the geometry loss's assumption hold on a simulated scene? Ground truth in place of render and prior.
+
+    python tools/check_geometry_prior.py SCENE [SCENE ...]
+
+PAEv3d's geometry loss asks s / max(s) = D_min / D on event rays, s the flow magnitude |F| (the
+paper: proportional to inverse depth, as for a camera that translates sideways); fastev can instead
+use s = the inverse distance the flow implies once the window's known camera rotation is removed
+(``fastev.losses.flow_inverse_distance``). This tool puts the simulator's ground truth in place of
+the prior's flow and the rendered depth (D: distance along the ray, as rendered), at every
+ground-truth view, on the object's pixels, and reports for each choice of s (medians over views):
+
+- corr: the correlation of s with 1 / D (1: the assumption's shape holds up to an offset);
+- offset: b / (a mean(1 / D)) of the least-squares fit s = a / D + b (0: proportional, as the loss
+  assumes; strongly negative for |F| under a camera that turns to keep the object in view, where
+  |F| ~ |1/D - 1/D_fixated|);
+- loss at the true depth, and at a constant depth, by ``fastev.losses.geometry_loss`` itself (all
+  rays kept): a loss whose target were right would be 0 at the true depth;
+- depth error of the target: the distance the loss asks for, D_min max(s) / s, against the true one,
+  median |D_target / D - 1| (pixels with s above 1 % of its maximum).
+
+The flow over a short interval h (a tenth of a frame) stands in for a window: the ground-truth flow
+(pixels per second at the view) times h, with the trajectory's poses at t and t + h.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fastev.losses import flow_inverse_distance, geometry_loss
+from fastev.scene import Scene
+
+
+def figures(s: np.ndarray, dist: np.ndarray) -> dict | None:
+    """The figures above for values s [N] against true distances dist [N] (metres)."""
+    ok = np.isfinite(s) & np.isfinite(dist) & (dist > 0)
+    s, dist = s[ok], dist[ok]
+    keep = s > 0.01 * s.max() if s.size else np.zeros(0, dtype=bool)
+    if keep.sum() < 20:
+        return None
+    s, dist = s[keep].astype(np.float64), dist[keep].astype(np.float64)
+    inv = 1.0 / dist
+    a, b = np.polyfit(inv, s, 1)
+    ones = torch.ones(s.size, dtype=torch.float64)
+    st = torch.from_numpy(s)
+    return {"corr": float(np.corrcoef(s, inv)[0, 1]),
+            "offset": float(b / (a * inv.mean())) if a != 0 else float("nan"),
+            "loss_true": float(geometry_loss(st, torch.from_numpy(dist), ones, 0.0)),
+            "loss_const": float(geometry_loss(st, ones * float(np.median(dist)), ones, 0.0)),
+            "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0)))}
+
+
+def view_values(scene: Scene, v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(|F|, the de-rotated inverse distance, the true distance), each [N], on view v's object pixels."""
+    gt, cam, tr = scene.gt, scene.camera, scene.trajectory
+    dirs = cam.pixel_directions()                                   # [H, W, 3] unit, camera frame
+    m = (gt.depth[v] > 0) & np.isfinite(gt.depth[v])
+    if gt.mask is not None:
+        m &= gt.mask[v]
+    if m.sum() < 20:
+        return None
+    h = 0.1 * float(np.median(np.diff(tr.timestamps)))
+    t = float(np.clip(gt.times[v], tr.t_start, tr.t_end - h))
+    p0, p1 = tr.interpolate(np.array([t, t + h]))
+    d = dirs[m].astype(np.float64)
+    flow = gt.flow[v][m].astype(np.float64) * h                     # displacement over h, pixels
+    n = len(d)
+    s = flow_inverse_distance(torch.from_numpy(flow), torch.from_numpy(d), torch.from_numpy(p0).expand(n, 4, 4),
+                              torch.from_numpy(p1).expand(n, 4, 4), cam.fx, cam.fy).numpy()
+    dist = gt.depth[v][m] / d[:, 2]                                 # optical-axis depth -> distance along the ray
+    return np.linalg.norm(flow, axis=-1), s, dist
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenes", type=Path, nargs="+")
+    args = ap.parse_args(argv)
+    print("| scene | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth | loss at constant depth "
+          "| median depth error of the loss's target |")
+    print("|---|---|---|---|---|---|---|---|")
+    for path in args.scenes:
+        scene = Scene.load(path)
+        gt = scene.gt
+        if gt is None or gt.flow is None or gt.depth is None or scene.trajectory is None:
+            print(f"{path}: no ground-truth flow, depth and poses (simulated scenes carry them)", file=sys.stderr)
+            return 2
+        values = [x for v in range(len(gt.times)) if (x := view_values(scene, v)) is not None]
+        for name, k in (("abs F (the paper)", 0), ("de-rotated", 1)):
+            rows = [r for x in values if (r := figures(x[k], x[2])) is not None]
+            if not rows:
+                print(f"{path}: no view with enough object pixels", file=sys.stderr)
+                return 2
+            med = {key: float(np.nanmedian([r[key] for r in rows])) for key in rows[0]}
+            print(f"| {scene.meta.name} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
+                  f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -91,10 +91,11 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
 
 
 # ---------------------------------------- Warp code (model ids: 0 translation, 1 homography, 2 patch_flow, 3 grid_flow)
-# Measured on the CPU backend (533k events of the built-in scene, 16 windows): Warp functions that take
-# arrays cost 2-3x in these kernels, so the functions below take and return values only, and the kernels
-# read ``params`` and write the images themselves, with a fast path for the four votes of an event
-# whose bilinear neighbours all lie inside (the common case).
+# Measured on the CPU backend (533k events of the built-in scene, 16 windows): the earlier form, where
+# the motion model read ``params`` inside a branching function and each vote was a function writing
+# the image with its own bounds check, cost 2-3x. Now one small function gathers the 8 parameters an
+# event needs (as fast as inline reads), the others take and return values, and the kernels write the
+# images themselves, with a fast path for the four votes of an event whose neighbours all lie inside.
 _vec6 = wp.types.vector(length=6, dtype=float)
 _vec8 = wp.types.vector(length=8, dtype=float)
 _vec8i = wp.types.vector(length=8, dtype=wp.int32)
@@ -140,6 +141,13 @@ def _param_slots(x: float, y: float, model: int, height: int, width: int, rows: 
     if model == 2:
         k = _patch_offset(x, y, height, width, rows, cols)
     return _vec8i(k, k + 1, k, k + 1, k, k + 1, k, k + 1), wp.vec2(0.0, 0.0)
+
+
+@wp.func
+def _gather_params(params: wp.array2d(dtype=float), w: int, sl: _vec8i) -> _vec8:
+    # the 8 entries of window w's params at the slots _param_slots picked
+    return _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
+                 params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
 
 
 @wp.func
@@ -207,8 +215,7 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
     x = xs[i]
     y = ys[i]
     sl, fr = _param_slots(x, y, model, height, width, rows, cols)
-    p = _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
-              params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
+    p = _gather_params(params, w, sl)
     q = _warp_point(x, y, dts[i], p, fr, model, height, width)
     if q[2] == 0.0:
         return
@@ -250,8 +257,7 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     y = ys[i]
     dt = dts[i]
     sl, fr = _param_slots(x, y, model, height, width, rows, cols)
-    p = _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
-              params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
+    p = _gather_params(params, w, sl)
     q = _warp_point(x, y, dt, p, fr, model, height, width)
     if q[2] == 0.0:
         return

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Does the geometry loss's assumption hold on a simulated scene? Ground truth in place of render and prior.
 
-    python tools/check_geometry_prior.py SCENE [SCENE ...]
+    python tools/check_geometry_prior.py SCENE [SCENE ...] [--prior-frames K] [KEY=VALUE ...]
 
 PAEv3d's geometry loss asks s / max(s) = D_min / D on event rays, s the flow magnitude |F| (the
 paper: proportional to inverse depth, as for a camera that translates sideways); fastev can instead
@@ -21,6 +21,10 @@ ground-truth view, on the object's pixels, and reports for each choice of s (med
 
 The flow over a short interval h (a tenth of a frame) stands in for a window: the ground-truth flow
 (pixels per second at the view) times h, with the trajectory's poses at t and t + h.
+
+``--prior-frames K`` adds the rows that training sees: the motion prior's flow (default settings,
+or KEY=VALUE overrides of ``priors.*``) over a window of K frames that starts at each view, with the
+window's end poses, in place of the ground-truth flow (event pixels of the object only).
 """
 from __future__ import annotations
 
@@ -31,7 +35,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fastev.config import load_config
 from fastev.losses import flow_inverse_distance, geometry_loss
+from fastev.priors.prior import compute_motion_prior
+from fastev.priors.windows import Windows
 from fastev.scene import Scene
 
 
@@ -75,27 +82,59 @@ def view_values(scene: Scene, v: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return np.linalg.norm(flow, axis=-1), s, dist
 
 
+def prior_values(scene: Scene, frames: int, settings: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per view: (|F|, de-rotated inverse distance, true distance) from the prior's flow over the
+    window of ``frames`` frames starting at the view, on the object's event pixels."""
+    gt, cam, tr = scene.gt, scene.camera, scene.trajectory
+    ft = tr.timestamps
+    k = np.clip(np.searchsorted(ft, gt.times), 0, len(ft) - 1 - frames)
+    w = Windows(k, k + frames, ft[k], ft[k + frames], frames, 0)
+    prior = compute_motion_prior(scene.events, w, progress=False, **settings)
+    dirs = cam.pixel_directions()
+    out = []
+    for v in np.flatnonzero(prior.valid):
+        m = (gt.depth[v] > 0) & np.isfinite(gt.depth[v]) & (prior.density[v] > 0)
+        if gt.mask is not None:
+            m &= gt.mask[v]
+        if m.sum() < 20:
+            continue
+        d = dirs[m].astype(np.float64)
+        flow = prior.flow[v][m].astype(np.float64)
+        n = len(d)
+        p0, p1 = (torch.from_numpy(tr.poses[i]).expand(n, 4, 4) for i in (k[v], k[v] + frames))
+        s = flow_inverse_distance(torch.from_numpy(flow), torch.from_numpy(d), p0, p1, cam.fx, cam.fy).numpy()
+        out.append((np.linalg.norm(flow, axis=-1), s, gt.depth[v][m] / d[:, 2]))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scenes", type=Path, nargs="+")
+    ap.add_argument("items", nargs="+", metavar="SCENE or KEY=VALUE", help="scene folders, then priors.* overrides")
+    ap.add_argument("--prior-frames", type=int, default=0, help="also with the prior's flow over K-frame windows")
     args = ap.parse_args(argv)
-    print("| scene | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth | loss at constant depth "
+    scenes = [Path(x) for x in args.items if "=" not in x]
+    cfg = load_config(overrides=[x for x in args.items if "=" in x])
+    settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
+    print("| scene | flow | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth | loss at constant depth "
           "| median depth error of the loss's target |")
-    print("|---|---|---|---|---|---|---|---|")
-    for path in args.scenes:
+    print("|---|---|---|---|---|---|---|---|---|")
+    for path in scenes:
         scene = Scene.load(path)
         gt = scene.gt
         if gt is None or gt.flow is None or gt.depth is None or scene.trajectory is None:
             print(f"{path}: no ground-truth flow, depth and poses (simulated scenes carry them)", file=sys.stderr)
             return 2
-        values = [x for v in range(len(gt.times)) if (x := view_values(scene, v)) is not None]
-        for name, k in (("abs F (the paper)", 0), ("de-rotated", 1)):
+        sources = [("ground-truth flow", [x for v in range(len(gt.times)) if (x := view_values(scene, v)) is not None])]
+        if args.prior_frames:
+            sources.append((f"prior, {args.prior_frames}-frame windows", prior_values(scene, args.prior_frames, settings)))
+        for (source, values), (name, k) in ((src, kind) for src in sources
+                                            for kind in (("abs F (the paper)", 0), ("de-rotated", 1))):
             rows = [r for x in values if (r := figures(x[k], x[2])) is not None]
             if not rows:
                 print(f"{path}: no view with enough object pixels", file=sys.stderr)
                 return 2
             med = {key: float(np.nanmedian([r[key] for r in rows])) for key in rows[0]}
-            print(f"| {scene.meta.name} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
+            print(f"| {scene.meta.name} | {source} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
                   f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} |")
     return 0
 

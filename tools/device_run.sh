@@ -6,6 +6,8 @@
 #                                             benchmark scenes (built-in, Spot from MESHES/spot/), their
 #                                             priors timed, a short train + eval of both archs
 #   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
+#   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
+#                                             built-in scene and its prior timed (999 windows)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
 #                                             (SKIP_CHECK=1 / SKIP_KERNELS=1: without the CUDA checks / the
@@ -20,7 +22,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | all [SCENE SECONDS [MESHES]]}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | kernels | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log -1 --format='commit %h %s' 2>/dev/null || true
@@ -112,6 +114,14 @@ elif [ "$stage" = all ]; then
     [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
   done
   [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+elif [ "$stage" = kernels ]; then
+  t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+  t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
+  t "simulate builtin" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only builtin --quiet ${SIM_EXTRA:-} || exit 1
+  rm -rf "$WORK/scenes/builtin/priors"
+  t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 2 > "$OUT/priors_builtin.json"
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
+    "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
 else
   echo "unknown stage $stage"; exit 2
 fi

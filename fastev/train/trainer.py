@@ -138,9 +138,9 @@ class Trainer:
         cap = L["grad"].get("max_flow_px")
         if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
             raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
-        if L["geo"].get("flow", "derotated") not in ("derotated", "magnitude"):
+        if L["geo"]["flow"] not in ("derotated", "magnitude"):
             raise InputError("config", "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"].get("flow")))
-        low = L["grad"].get("min_flow_px", 0.0)
+        low = L["grad"]["min_flow_px"]
         if isinstance(low, bool) or not isinstance(low, (int, float)) or not low >= 0 or (cap is not None and low >= cap):
             raise InputError("config", "train.losses.grad.min_flow_px",
                              "a number of pixels >= 0" + (f" and below max_flow_px ({cap})" if cap is not None else ""),
@@ -225,7 +225,7 @@ class Trainer:
         geo = self.tcfg["losses"]["geo"]
         if geo["weight"] <= 0:
             return None
-        if geo.get("flow", "derotated") == "magnitude":
+        if geo["flow"] == "magnitude":
             return flow.norm(dim=-1)
         d, cam = self.data, self.scene.camera
         return flow_inverse_distance(flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]],
@@ -275,7 +275,7 @@ class Trainer:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
-                                               L["grad"].get("max_flow_px"), L["grad"].get("min_flow_px", 0.0))
+                                               L["grad"].get("max_flow_px"), L["grad"]["min_flow_px"])
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])

@@ -95,3 +95,19 @@ def test_event_model_check_on_a_tiny_scene(tiny_scene, capsys):
     assert tool.main([str(tiny_scene), "--frames", "2", "4", "--bins", "1", "4"]) == 0
     out = capsys.readouterr().out
     assert out.count("\n| 2 |") + out.count("\n| 4 |") == 2 and "|d| >= 4 px" in out
+
+
+def test_geometry_check_finds_the_de_rotated_flow_exact_and_the_magnitude_off(tiny_scene, capsys):
+    # ground truth in the geometry loss: on the built-in orbit the de-rotated flow gives the true depths
+    # (loss ~0 at the true depth), the paper's |F| does not; the prior's rows run and are finite
+    rc = _tool("check_geometry_prior").main([str(tiny_scene), "--prior-frames", "3", "priors.iterations=5",
+                                            "priors.min_events=10"])
+    assert rc == 0
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| builtin")]
+    by = {(r[1].strip(), r[2].strip()): [float(v) for v in r[3:]] for r in rows}
+    views, corr, offset, loss_true, loss_const, target_err = by[("ground-truth flow", "de-rotated")]
+    assert loss_true < 0.01 and target_err < 0.02 and corr > 0.99
+    views, corr, offset, loss_true_f, loss_const_f, target_err_f = by[("ground-truth flow", "abs F (the paper)")]
+    assert loss_true_f > 0.1 and target_err_f > 0.3 and offset < -0.3
+    assert any(k[0].startswith("prior, 3-frame") for k in by)
+    assert all(np.isfinite(v).all() for v in by.values())

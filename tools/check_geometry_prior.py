@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("items", nargs="+", metavar="SCENE or KEY=VALUE", help="scene folders, then priors.* overrides")
     ap.add_argument("--prior-frames", type=int, default=0, help="also with the prior's flow over K-frame windows")
-    args = ap.parse_args(argv)
+    args = ap.parse_intermixed_args(argv)   # scenes and overrides on either side of --prior-frames
     scenes = [Path(x) for x in args.items if "=" not in x]
     cfg = load_config(overrides=[x for x in args.items if "=" in x])
     settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}

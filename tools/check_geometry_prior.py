@@ -61,49 +61,54 @@ def figures(s: np.ndarray, dist: np.ndarray) -> dict | None:
             "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0)))}
 
 
-def view_values(scene: Scene, v: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(|F|, the de-rotated inverse distance, the true distance), each [N], on view v's object pixels."""
-    gt, cam, tr = scene.gt, scene.camera, scene.trajectory
-    dirs = cam.pixel_directions()                                   # [H, W, 3] unit, camera frame
+def _values(scene: Scene, dirs: np.ndarray, v: int, flow: np.ndarray, pose0: np.ndarray, pose1: np.ndarray,
+            pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(|F|, the de-rotated inverse distance, the true distance), each [N], on view v's object pixels
+    (and ``pixels`` [H, W] bool, if given), from a displacement map ``flow`` [H, W, 2] px between the
+    camera-to-world poses ``pose0`` and ``pose1`` [4, 4]; ``dirs`` [H, W, 3] the unit pixel directions."""
+    gt, cam = scene.gt, scene.camera
     m = (gt.depth[v] > 0) & np.isfinite(gt.depth[v])
     if gt.mask is not None:
         m &= gt.mask[v]
+    if pixels is not None:
+        m &= pixels
     if m.sum() < 20:
         return None
-    h = 0.1 * float(np.median(np.diff(tr.timestamps)))
-    t = float(np.clip(gt.times[v], tr.t_start, tr.t_end - h))
-    p0, p1 = tr.interpolate(np.array([t, t + h]))
     d = dirs[m].astype(np.float64)
-    flow = gt.flow[v][m].astype(np.float64) * h                     # displacement over h, pixels
+    f = flow[m].astype(np.float64)
     n = len(d)
-    s = flow_inverse_distance(torch.from_numpy(flow), torch.from_numpy(d), torch.from_numpy(p0).expand(n, 4, 4),
-                              torch.from_numpy(p1).expand(n, 4, 4), cam.fx, cam.fy).numpy()
-    dist = gt.depth[v][m] / d[:, 2]                                 # optical-axis depth -> distance along the ray
-    return np.linalg.norm(flow, axis=-1), s, dist
+    s = flow_inverse_distance(torch.from_numpy(f), torch.from_numpy(d), torch.from_numpy(pose0).expand(n, 4, 4),
+                              torch.from_numpy(pose1).expand(n, 4, 4), cam.fx, cam.fy).numpy()
+    return np.linalg.norm(f, axis=-1), s, gt.depth[v][m] / d[:, 2]   # optical-axis depth -> distance along the ray
 
 
-def prior_values(scene: Scene, frames: int, settings: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per view: (|F|, de-rotated inverse distance, true distance) from the prior's flow over the
-    window of ``frames`` frames starting at the view, on the object's event pixels."""
-    gt, cam, tr = scene.gt, scene.camera, scene.trajectory
+def truth_values(scene: Scene, dirs: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per view: ``_values`` of the ground-truth flow over a tenth of a frame from the view's time."""
+    gt, tr = scene.gt, scene.trajectory
+    h = 0.1 * float(np.median(np.diff(tr.timestamps)))
+    out = []
+    for v in range(len(gt.times)):
+        t = float(np.clip(gt.times[v], tr.t_start, tr.t_end - h))
+        p0, p1 = tr.interpolate(np.array([t, t + h]))
+        if (x := _values(scene, dirs, v, gt.flow[v] * h, p0, p1)) is not None:
+            out.append(x)
+    return out
+
+
+def prior_values(scene: Scene, dirs: np.ndarray, frames: int,
+                 settings: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per view: ``_values`` of the prior's flow over the window of ``frames`` frames starting at the
+    view, on the object's event pixels."""
+    gt, tr = scene.gt, scene.trajectory
     ft = tr.timestamps
     k = np.clip(np.searchsorted(ft, gt.times), 0, len(ft) - 1 - frames)
     w = Windows(k, k + frames, ft[k], ft[k + frames], frames, 0)
     prior = compute_motion_prior(scene.events, w, progress=False, **settings)
-    dirs = cam.pixel_directions()
     out = []
     for v in np.flatnonzero(prior.valid):
-        m = (gt.depth[v] > 0) & np.isfinite(gt.depth[v]) & (prior.density[v] > 0)
-        if gt.mask is not None:
-            m &= gt.mask[v]
-        if m.sum() < 20:
-            continue
-        d = dirs[m].astype(np.float64)
-        flow = prior.flow[v][m].astype(np.float64)
-        n = len(d)
-        p0, p1 = (torch.from_numpy(tr.poses[i]).expand(n, 4, 4) for i in (k[v], k[v] + frames))
-        s = flow_inverse_distance(torch.from_numpy(flow), torch.from_numpy(d), p0, p1, cam.fx, cam.fy).numpy()
-        out.append((np.linalg.norm(flow, axis=-1), s, gt.depth[v][m] / d[:, 2]))
+        x = _values(scene, dirs, v, prior.flow[v], tr.poses[k[v]], tr.poses[k[v] + frames], prior.density[v] > 0)
+        if x is not None:
+            out.append(x)
     return out
 
 
@@ -124,9 +129,11 @@ def main(argv=None) -> int:
         if gt is None or gt.flow is None or gt.depth is None or scene.trajectory is None:
             print(f"{path}: no ground-truth flow, depth and poses (simulated scenes carry them)", file=sys.stderr)
             return 2
-        sources = [("ground-truth flow", [x for v in range(len(gt.times)) if (x := view_values(scene, v)) is not None])]
+        dirs = scene.camera.pixel_directions()                     # [H, W, 3] unit, camera frame
+        sources = [("ground-truth flow", truth_values(scene, dirs))]
         if args.prior_frames:
-            sources.append((f"prior, {args.prior_frames}-frame windows", prior_values(scene, args.prior_frames, settings)))
+            sources.append((f"prior, {args.prior_frames}-frame windows",
+                            prior_values(scene, dirs, args.prior_frames, settings)))
         for (source, values), (name, k) in ((src, kind) for src in sources
                                             for kind in (("abs F (the paper)", 0), ("de-rotated", 1))):
             rows = [r for x in values if (r := figures(x[k], x[2])) is not None]

@@ -56,28 +56,30 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
     return err[keep].mean()
 
 
-def geometry_loss(flow_magnitude: torch.Tensor,  # [R] |prior flow| at event rays, pixels over the ray's window
+def geometry_loss(flow_signal: torch.Tensor,  # [R] s at event rays: |prior flow| (px over the ray's window) or
+                                              # flow_inverse_distance's value; NaN or <= 0: the ray is left out
                   depth: torch.Tensor,           # [R] rendered depth, metres (> 0)
                   opacity: torch.Tensor,         # [R] accumulated opacity AO of the rays
                   threshold: float,
                   windows: torch.Tensor | None = None,  # [R] int64 window of each ray (None: one window)
                   ) -> torch.Tensor:
-    """L1 between |F| / max|F| and D_min / D over rays with AO >= threshold and non-zero flow.
+    """L1 between s / max s and D_min / D over rays with AO >= threshold and s > 0.
 
-    Under a locally translating camera the flow magnitude is proportional to inverse depth; both
-    sides are normalised, so the unknown scale drops out. The normalisation is per window: |F| is a
-    displacement over the ray's window, which scales with the window's duration and its camera
-    motion, so rays of windows of different lengths share no scale (pooling them would ask a short
-    window's rays to be far away). A window with fewer than two kept rays adds nothing.
+    s is the flow side: PAEv3d's flow magnitude |F|, proportional to inverse depth under a locally
+    translating camera, or the inverse distance the flow implies once the camera's rotation is
+    removed (:func:`flow_inverse_distance`). Both sides are normalised, so the unknown scale drops
+    out. The normalisation is per window: s scales with the window's duration and its camera motion,
+    so rays of windows of different lengths share no scale (pooling them would ask a short window's
+    rays to be far away). A window with fewer than two kept rays adds nothing.
     """
-    keep = (opacity >= threshold) & (flow_magnitude > 0) & (depth > 1e-6)
-    wid = torch.zeros_like(flow_magnitude, dtype=torch.int64) if windows is None else windows.long()
+    keep = (opacity >= threshold) & (flow_signal > 0) & (depth > 1e-6)
+    wid = torch.zeros_like(flow_signal, dtype=torch.int64) if windows is None else windows.long()
     if keep.any():
         _, wid_k = torch.unique(wid[keep], return_inverse=True)
         count = torch.bincount(wid_k)
     if not keep.any() or int((count >= 2).sum()) == 0:
         return depth.sum() * 0.0
-    f, d = flow_magnitude[keep], depth[keep]
+    f, d = flow_signal[keep], depth[keep]
     n = count.numel()
     f_max = torch.zeros(n, dtype=f.dtype, device=f.device).scatter_reduce(0, wid_k, f, "amax", include_self=False)
     d_min = torch.zeros(n, dtype=d.dtype, device=d.device).scatter_reduce(0, wid_k, d.detach(), "amin",

@@ -135,11 +135,11 @@ class Trainer:
         if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
             raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "
                              "(the gradient loss needs patches: use a patch strategy)", str(L["grad"]["weight"]))
-        cap = L["grad"].get("max_flow_px")
+        cap = L["grad"]["max_flow_px"]
         if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
             raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
         if L["geo"]["flow"] not in ("derotated", "magnitude"):
-            raise InputError("config", "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"].get("flow")))
+            raise InputError("config", "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"]["flow"]))
         low = L["grad"]["min_flow_px"]
         if isinstance(low, bool) or not isinstance(low, (int, float)) or not low >= 0 or (cap is not None and low >= cap):
             raise InputError("config", "train.losses.grad.min_flow_px",
@@ -275,7 +275,7 @@ class Trainer:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
-                                               L["grad"].get("max_flow_px"), L["grad"]["min_flow_px"])
+                                               L["grad"]["max_flow_px"], L["grad"]["min_flow_px"])
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])

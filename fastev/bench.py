@@ -23,7 +23,7 @@ from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
 from .io_utils import write_json
 from .machine import machine_info
-from .plots import LABEL_BAND, depth_to_color, plot_curves, save_panel, to_uint8
+from .plots import LABEL_BAND, plot_curves, save_panel
 from .timing import PHASES
 from .train.trainer import Trainer
 

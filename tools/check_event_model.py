@@ -74,7 +74,7 @@ def main(argv=None) -> int:
         print(f"{a.scene}: needs ground-truth intensity and flow (a simulated scene)", file=sys.stderr)
         return 2
     labels = [f"{lo:g}-{hi:g}" for lo, hi in zip([0, *a.bins[:-1]], a.bins)] + [f">= {a.bins[-1]:g}"]
-    print(f"| frames per window | " + " | ".join(f"|d| {x} px" for x in labels) + " |")
+    print("| frames per window | " + " | ".join(f"|d| {x} px" for x in labels) + " |")
     print("|---" * (len(labels) + 1) + "|")
     for k in a.frames:
         rows = linear_model_errors(scene, k, a.bins)

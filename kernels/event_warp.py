@@ -91,11 +91,11 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
 
 
 # ---------------------------------------- Warp code (model ids: 0 translation, 1 homography, 2 patch_flow, 3 grid_flow)
-# Measured on the CPU backend (533k events of the built-in scene, 16 windows): the earlier form, where
-# the motion model read ``params`` inside a branching function and each vote was a function writing
-# the image with its own bounds check, cost 2-3x. Now one small function gathers the 8 parameters an
-# event needs (as fast as inline reads), the others take and return values, and the kernels write the
-# images themselves, with a fast path for the four votes of an event whose neighbours all lie inside.
+# On the CPU backend the earlier form, where the motion model read ``params`` inside a branching
+# function and each vote was a function writing the image with its own bounds check, was slow (the
+# prior as a whole: 1.8-1.9x, docs/BENCHMARKS.md). Now one small function gathers the 8 parameters an
+# event needs, the others take and return values, and the kernels write the images themselves, with
+# a fast path for the four votes of an event whose neighbours all lie inside.
 _vec6 = wp.types.vector(length=6, dtype=float)
 _vec8 = wp.types.vector(length=8, dtype=float)
 _vec8i = wp.types.vector(length=8, dtype=wp.int32)
@@ -570,8 +570,8 @@ def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
     """Zero-padded 1-D convolution of ``img`` [W, H, Wd] along ``dim`` (1 or 2) by shifted sums.
 
     Measured on CPU: 12x faster than ``conv2d`` with a 1 x n kernel on single-channel images, and
-    as fast on GPU (memory bound); accumulating in place halves it again (16 x 260 x 346 images,
-    both axes: 4.5 ms against 9.8 ms on the dev CPU). ``k`` [n] holds the taps (n odd).
+    as fast on GPU (memory bound); it accumulates in place (no temporary per tap). ``k`` [n] holds the
+    taps (n odd).
     """
     r = (k.numel() - 1) // 2
     n = img.shape[dim]
@@ -591,8 +591,8 @@ def _smooth(img: Tensor, k: Tensor | None) -> Tensor:
 
 class _SmoothedVariance(torch.autograd.Function):
     """Variance of the smoothed IWE with a hand-written backward: the zero-padded blur with symmetric
-    taps is its own adjoint, so d var / d iwe = blur(2 m (blur(iwe) - mean) / total); autograd
-    through the shifted sums costs about 3x more on the CPU."""
+    taps is its own adjoint, so d var / d iwe = blur(2 m (blur(iwe) - mean) / total): two blurs and
+    one saved image instead of autograd's graph through every shifted sum."""
 
     @staticmethod
     def forward(ctx, iwe, k, mask):

@@ -36,6 +36,8 @@ __all__ = ["OccupancyGrid"]
 _QUERY_CHUNK = 1 << 18
 # camera x cell pairs projected at once in mark_invisible_cells()
 _PROJECT_CHUNK = 1 << 22
+# relative margin below the occupancy threshold that still counts as occupied (see _rebuild)
+FLAT_MARGIN = 1e-3
 
 
 class OccupancyGrid(torch.nn.Module):
@@ -50,7 +52,8 @@ class OccupancyGrid(torch.nn.Module):
         n_cascades: number of cascades, >= 1.
         ema_decay: decay of the moving maximum of each cell's opacity per update.
         threshold: upper bound of the occupancy threshold (opacity units); the threshold used is
-            ``min(mean density of visible cells, threshold)``.
+            ``min(mean density of visible cells, threshold) * (1 - FLAT_MARGIN)``, so that a flat
+            field (a new one) is fully occupied rather than empty.
         warmup_steps: updates at steps below this evaluate every cell.
         update_every: :meth:`update` acts on steps that are multiples of this.
 
@@ -142,8 +145,8 @@ class OccupancyGrid(torch.nn.Module):
         an emptied grid can recover). The opacity ``1 - exp(-sigma * step_size)`` (``step_size`` in
         metres) enters a moving maximum, as instant-ngp: every visible cell decays by
         ``ema_decay`` and a sampled cell keeps ``max(old * decay, opacity)``. A cell is occupied
-        when its value exceeds ``min(mean over visible cells, threshold)``. Invisible cells
-        (density -1) are never queried and stay empty. Returns True when it updated.
+        when its value exceeds ``min(mean over visible cells, threshold) * (1 - FLAT_MARGIN)``.
+        Invisible cells (density -1) are never queried and stay empty. Returns True when it updated.
         """
         if step % self.update_every:
             return False
@@ -212,7 +215,11 @@ class OccupancyGrid(torch.nn.Module):
         """Threshold ``density`` into ``occupied`` and pack ``bitfield``."""
         visible = self.density >= 0
         mean = self.density[visible].mean() if bool(visible.any()) else self.density.new_tensor(0.0)
-        self.occupied.copy_((self.density > torch.clamp(mean, max=self.threshold)) & visible)
+        thr = torch.clamp(mean, max=self.threshold)
+        # a flat field (a new one: every cell's opacity equal up to float rounding, which puts the
+        # mean above most cells) must come out fully occupied, not empty: cells within FLAT_MARGIN
+        # of the threshold count as above it
+        self.occupied.copy_((self.density > thr * (1.0 - FLAT_MARGIN)) & visible)
         self._pack()
 
     def _pack(self) -> None:

@@ -10,7 +10,7 @@ import torch
 
 from conftest import TINY_TRAIN
 from fastev.config import load_config
-from fastev.errors import InputError
+from fastev.errors import InputError, TrainingError
 from fastev.evaluation.novel import render_run
 from fastev.evaluation.run import evaluate_run
 from fastev.scene import Scene
@@ -81,6 +81,33 @@ def test_planted_nan_rolls_back_to_last_good_checkpoint(tiny_scene, tmp_path, mo
     assert rb and rb[0]["bad_step"] == 3 and rb[0]["to_step"] == 2
     state = load_checkpoint(latest_checkpoint(run))["model"]
     assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())
+
+
+def _empty_grid(trainer, monkeypatch):
+    grid = trainer.model.renderer.grid
+    grid.occupied.zero_()
+    grid.bitfield.zero_()
+    monkeypatch.setattr(trainer.model.renderer, "update_grid", lambda step: False)  # and it stays so
+
+
+def test_a_step_that_marches_no_sample_changes_nothing_and_counts(tiny_scene, tmp_path, monkeypatch):
+    # an empty occupancy grid (seen on CUDA with a new field): no optimiser step, no crash
+    trainer = Trainer(tiny_scene, _cfg("train.steps=1", "train.event.learn_threshold=true"), tmp_path / "e")
+    _empty_grid(trainer, monkeypatch)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.run()
+    assert trainer.step == 1 and trainer.empty_steps == 1
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(v, before[k]), f"{k} changed on a step without samples"
+    rows = [json.loads(l) for l in (tmp_path / "e" / "log.jsonl").read_text().splitlines()]
+    assert [r["empty"] for r in rows if r.get("step") == 1] == [1.0]
+
+
+def test_a_grid_that_stays_empty_is_an_error(tiny_scene, tmp_path, monkeypatch):
+    trainer = Trainer(tiny_scene, _cfg("train.steps=100", "train.hashgrid.grid_update_every=4"), tmp_path / "e")
+    _empty_grid(trainer, monkeypatch)
+    with pytest.raises(TrainingError, match="17 steps in a row marched no sample"):
+        trainer.run()
 
 
 def test_events_only_scene_is_refused(tiny_scene, tmp_path):

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from fastev_kernels import KernelInputError
-from fastev_kernels.occupancy import OccupancyGrid
+from fastev_kernels.occupancy import FLAT_MARGIN, OccupancyGrid
 
 STEP = math.sqrt(3) / 1024
 
@@ -77,6 +77,20 @@ def test_constant_density_gives_opacity_then_decays():
     torch.testing.assert_close(grid.density, torch.full_like(grid.density, 1.0 - math.exp(-10.0)))
 
 
+def test_a_flat_field_is_fully_occupied_not_empty():
+    """A new field's density is the same everywhere up to float rounding, which puts the mean above
+    most cells: strictly-above-the-mean would empty the grid, and training on CUDA then had no
+    sample to learn from (seen on an H100, 2026-12-15)."""
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+    gen = torch.Generator().manual_seed(0)
+    rounding = lambda x: 0.37 * (1 + 1e-4 * (torch.rand(x.shape[0], generator=gen) < 1e-3))
+    grid.update(0, rounding, STEP)
+    assert grid.density.max() > grid.density.min()          # the rounding is there
+    assert grid.occupancy_fraction() == 1.0
+    grid.update(16, sphere_sigma(), STEP)                   # a real contrast still empties space
+    assert grid.occupancy_fraction() < 0.2
+
+
 def sphere_sigma(radius=0.5, value=100.0):
     return lambda x: value * (x.norm(dim=-1) < radius).float()
 
@@ -85,7 +99,7 @@ def test_threshold_is_min_of_mean_and_threshold_and_bitfield_is_linear():
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, threshold=0.01)
     grid.update(0, sphere_sigma(), STEP)
     thr = min(grid.density.mean().item(), 0.01)
-    torch.testing.assert_close(grid.occupied, grid.density > thr)
+    torch.testing.assert_close(grid.occupied, grid.density > thr * (1 - FLAT_MARGIN))
     assert torch.equal(unpack(grid.bitfield), grid.occupied.reshape(-1))
     # cell (x, y, z) is linear index (x*R + y)*R + z: the occupied ones form a ball of radius 0.5
     idx = torch.nonzero(grid.occupied.reshape(-1)).squeeze(1)

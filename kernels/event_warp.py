@@ -244,23 +244,25 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
         wp.atomic_add(iwe, w, y0 + 1, x0 + 1, v11)
 
 
-@wp.kernel
-def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
-                     weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
-                     params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
-                     cols: int, grad_iwe: wp.array3d(dtype=float), grad_params: wp.array2d(dtype=float)):
-    i = wp.tid()
+@wp.func
+def _event_param_grad(i: int, xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
+                      weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
+                      params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
+                      cols: int, grad_iwe: wp.array3d(dtype=float)):
+    # event i's gradient of the loss with respect to its window's params: (window, -1 for none; the 8
+    # slots of _param_slots; the 8 values, 0 where a slot is repeated or unused)
+    none = _vec8(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     w = int(wids[i])
-    if w < 0 or w >= params.shape[0]:
-        return
     x = xs[i]
     y = ys[i]
     dt = dts[i]
     sl, fr = _param_slots(x, y, model, height, width, rows, cols)
+    if w < 0 or w >= params.shape[0]:
+        return -1, sl, none
     p = _gather_params(params, w, sl)
     q = _warp_point(x, y, dt, p, fr, model, height, width)
     if q[2] == 0.0:
-        return
+        return -1, sl, none
     # dL/dx', dL/dy' through the bilinear weights of the four votes (outside pixels: no vote, no gradient)
     c = _bilinear_corner(q)
     x0 = int(c[0])
@@ -286,58 +288,84 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     m = weights[i]
     gx = ((1.0 - c[3]) * (g01 - g00) + c[3] * (g11 - g10)) * m
     gy = ((1.0 - c[2]) * (g10 - g00) + c[2] * (g11 - g01)) * m
-    if gx == 0.0 and gy == 0.0:
-        return
     if model == 1:
         h = _homography_terms(x, y, dt, p, height, width)
         u = h[0]
         v = h[1]
-        a = h[2]
-        b = h[3]
-        cc = h[4]
-        f = h[5]
-        s = -dt * f / cc              # d(f a / c)/da times da/dh = -dt * (u, v, 1)
+        s = -dt * h[5] / h[4]         # d(f a / c)/da times da/dh = -dt * (u, v, 1)
         ga = gx * s
         gb = gy * s
         # d(x')/dc = -f a / c^2, dc/dh6 = -dt u -> f a dt u / c^2 (likewise y', h7)
-        gc = (gx * a + gy * b) * dt * f / (cc * cc)
-        wp.atomic_add(grad_params, w, 0, ga * u)
-        wp.atomic_add(grad_params, w, 1, ga * v)
-        wp.atomic_add(grad_params, w, 2, ga)
-        wp.atomic_add(grad_params, w, 3, gb * u)
-        wp.atomic_add(grad_params, w, 4, gb * v)
-        wp.atomic_add(grad_params, w, 5, gb)
-        wp.atomic_add(grad_params, w, 6, gc * u)
-        wp.atomic_add(grad_params, w, 7, gc * v)
-        return
+        gc = (gx * h[2] + gy * h[3]) * dt * h[5] / (h[4] * h[4])
+        return w, sl, _vec8(ga * u, ga * v, ga, gb * u, gb * v, gb, gc * u, gc * v)
     if model == 3:
         # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
         nw = _node_weights(fr)
-        for j in range(4):
-            wp.atomic_add(grad_params, w, sl[2 * j], -dt * gx * nw[j])
-            wp.atomic_add(grad_params, w, sl[2 * j + 1], -dt * gy * nw[j])
-        return
-    wp.atomic_add(grad_params, w, sl[0], -dt * gx)
-    wp.atomic_add(grad_params, w, sl[1], -dt * gy)
+        return w, sl, _vec8(-dt * gx * nw[0], -dt * gy * nw[0], -dt * gx * nw[1], -dt * gy * nw[1],
+                            -dt * gx * nw[2], -dt * gy * nw[2], -dt * gx * nw[3], -dt * gy * nw[3])
+    return w, sl, _vec8(-dt * gx, -dt * gy, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@wp.func
+def _add_param_grad(grad_params: wp.array2d(dtype=float), w: int, sl: _vec8i, g: _vec8):
+    for j in range(8):
+        if g[j] != 0.0:
+            wp.atomic_add(grad_params, w, sl[j], g[j])
+
+
+@wp.kernel
+def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
+                     weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
+                     params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
+                     cols: int, per_thread: int, grad_iwe: wp.array3d(dtype=float),
+                     grad_params: wp.array2d(dtype=float)):
+    # thread t takes events [t * per_thread, (t + 1) * per_thread): consecutive events of one window
+    # whose gradients land in the same slots (always for translation and homography) are summed in
+    # registers and added once. With one add per event, every event of a window hit the same 8
+    # entries: the homography's backward was slower than its torch reference on an H100 (atomic
+    # contention, docs/BENCHMARKS.md); per_thread = 1 is that one-add-per-event form.
+    t = wp.tid()
+    n = xs.shape[0]
+    a = t * per_thread
+    b = wp.min(a + per_thread, n)
+    run_w = int(-1)
+    run_sl = _vec8i(0, 0, 0, 0, 0, 0, 0, 0)
+    acc = _vec8(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for i in range(a, b):
+        w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols,
+                                     grad_iwe)
+        if w >= 0:
+            same = w == run_w and (model <= 1 or (model == 2 and sl[0] == run_sl[0]))
+            if not same:
+                if run_w >= 0:
+                    _add_param_grad(grad_params, run_w, run_sl, acc)
+                run_w = w
+                run_sl = sl
+                acc = g
+            else:
+                acc = acc + g
+    if run_w >= 0:
+        _add_param_grad(grad_params, run_w, run_sl, acc)
 
 
 def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list,
-            chunks: list[tuple[int, int]] | None = None) -> None:
-    """Launch ``kernel`` over the ``n`` events; on the CPU, over each event range of ``chunks`` in its
-    own thread (Warp's CPU backend runs a launch on one core; a launch releases the GIL)."""
+            chunks: list[tuple[int, int]] | None = None, per_thread: int = 1) -> None:
+    """Launch ``kernel`` over the ``n`` events, ``per_thread`` consecutive events per thread; on the
+    CPU, over each event range of ``chunks`` in its own thread (Warp's CPU backend runs a launch on
+    one core; a launch releases the GIL)."""
     wo = [wp.from_torch(t.detach(), requires_grad=False) for t in outputs]
     wdev = wp.device_from_torch(device)
     if device.type == "cuda":
         wa = [wp.from_torch(t.detach(), requires_grad=False) for t in arrays]
         with wp.ScopedStream(wp.stream_from_torch(device)):
-            wp.launch(kernel, dim=n, inputs=wa + scalars, outputs=wo, device=wdev)
+            wp.launch(kernel, dim=-(-n // per_thread), inputs=wa + scalars, outputs=wo, device=wdev)
         return
     chunks = chunks or [(0, n)]
 
     def run(a: int, b: int) -> None:
         # events are the leading arrays (per-event, sliced); params is per window (whole)
         wa = [wp.from_torch(t.detach()[a:b] if t.dim() == 1 else t.detach(), requires_grad=False) for t in arrays]
-        wp.launch(kernel, dim=b - a, inputs=wa + scalars, outputs=wo, device=wdev)
+        wp.launch(kernel, dim=-(-(b - a) // per_thread), inputs=wa + scalars, outputs=wo, device=wdev)
 
     if kernel not in _loaded or len(chunks) == 1:   # the first launch loads the module: not concurrently
         run(*chunks[0])
@@ -347,6 +375,16 @@ def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, o
         f.result()
 
 
+def _run_length(model_id: int, device: torch.device) -> int:
+    """Events per thread of the backward launch: runs of one window are summed before one atomic add
+    where every event of a window writes the same entries (translation, homography; patch_flow on the
+    CPU, where a thread is sequential anyway); grid_flow's events write scattered nodes: one each."""
+    if model_id == 3 or (model_id == 2 and device.type == "cuda"):
+        return 1
+    return _RUN_LENGTH[device.type]
+
+
+_RUN_LENGTH = {"cuda": 32, "cpu": 256}
 _loaded: set = set()
 _pools: dict[int, ThreadPoolExecutor] = {}
 _MIN_CHUNK = 1 << 16   # events per CPU thread below which splitting a launch does not pay
@@ -401,9 +439,10 @@ class _WarpEvents(torch.autograd.Function):
         xs, ys, dts, weights, window_ids, params = ctx.saved_tensors
         grad_params = torch.zeros_like(params)
         if xs.numel():
+            per_thread = _run_length(ctx.consts[0], params.device)
             _launch(_backward_kernel, xs.numel(), params.device,
-                    [xs, ys, dts, weights, window_ids, params], list(ctx.consts),
-                    [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks)
+                    [xs, ys, dts, weights, window_ids, params], [*ctx.consts, per_thread],
+                    [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks, per_thread)
             _launches["backward"] += 1
         return None, None, None, None, None, grad_params, None, None, None, None, None
 

@@ -39,18 +39,30 @@ def check_hash_encoding(n: int) -> str:
     gt, gp = torch.autograd.grad(out, [enc.table, x1], g)
     rt, rp = torch.autograd.grad(ref, [enc.table, x2], g)
     # d(output)/d(position) jumps across cell borders (trilinear weights are only C0): a point within
-    # float32 rounding of a border at any level may fall in the other cell on the GPU (measured on an
-    # H100: 0.5 % of the coordinates of 2^18 points), so positions are compared off the borders only
+    # float32 rounding of a border at any level may fall in the other cell on the GPU, so positions are
+    # compared off the borders only. There, the float32 rounding of the local coordinate (p * res - cell,
+    # which the GPU may fuse into one exact operation) times the resolution (up to 2048) already moves
+    # the gradient by ~1 (measured on an H100: 1 % of the coordinates beyond a 1e-5-of-the-maximum
+    # tolerance, twice, after lost updates were ruled out): both float32 results are held to a float64
+    # reference, and the kernel must be no further from it than the float32 reference (+ 10 %).
     p = x.clamp(0.0, 1.0)
     near = torch.zeros_like(p, dtype=torch.bool)
     for res in enc.resolutions.tolist():
         f = p * float(res)
         near |= (f - torch.round(f)).abs() < 1e-3
     off = ~near.any(dim=1)
-    d = [_close("forward", out, ref), _close("grad table", gt, rt),
-         _close("grad positions (off cell borders)", gp[off], rp[off])]
-    return (f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e} positions {d[2]:.2e} "
-            f"({int(off.sum())} points off cell borders)")
+    x3 = x.double().requires_grad_()
+    ref64 = _hash_encode_reference(x3, enc.table.double(), enc.resolutions)
+    (rp64,) = torch.autograd.grad(ref64, [x3], g.double())
+    err_kernel = (gp[off].double() - rp64[off]).abs().max().item()
+    err_ref32 = (rp[off].double() - rp64[off]).abs().max().item()
+    if not err_kernel <= 1.1 * err_ref32 + 1e-6:
+        raise AssertionError(f"grad positions (off cell borders): kernel {err_kernel:.3g} from the float64 "
+                             f"reference, the float32 reference {err_ref32:.3g}")
+    d = [_close("forward", out, ref), _close("grad table", gt, rt)]
+    return (f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e}; positions off cell borders "
+            f"({int(off.sum())} points): max |error| against float64 {err_kernel:.3g} (float32 reference "
+            f"{err_ref32:.3g}, gradient scale {rp64[off].abs().max().item():.3g})")
 
 
 def check_patch_gradient(n: int) -> str:

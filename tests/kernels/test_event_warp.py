@@ -247,6 +247,27 @@ def test_cpu_launch_split_at_window_boundaries_gives_the_same_images_and_gradien
     torch.testing.assert_close(p.grad, q.grad, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.parametrize("model", ew.MODELS)
+@pytest.mark.parametrize("sort", [True, False])
+@pytest.mark.parametrize("run", [1, 7, 4096])
+def test_backward_sums_runs_of_events_to_the_same_gradient(model, sort, run, monkeypatch):
+    # the backward sums consecutive events of one window in registers (one atomic add per run): any
+    # run length, sorted or interleaved windows, events outside the image, gives the reference's gradient
+    xs, ys, dts, weights, wid, params = _inputs(model, n=2000, windows=4, seed=8)
+    xs = xs * 1.2 - 0.1 * WD            # some events warp outside
+    if sort:
+        order = torch.argsort(wid, stable=True)
+        xs, ys, dts, weights, wid = (t[order].contiguous() for t in (xs, ys, dts, weights, wid))
+    monkeypatch.setitem(ew._RUN_LENGTH, "cpu", run)
+    monkeypatch.setattr(ew, "_window_chunks", lambda window_ids: None)
+    p_k, p_r = params.clone().requires_grad_(True), params.clone().requires_grad_(True)
+    out = torch.randn(4, H, WD, generator=torch.Generator().manual_seed(2))
+    (g_k,) = torch.autograd.grad((_run(warp_events, [xs, ys, dts, weights, wid, p_k], model) * out).sum(), p_k)
+    (g_r,) = torch.autograd.grad((_run(_warp_events_reference, [xs, ys, dts, weights, wid, p_r], model) * out).sum(), p_r)
+    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
+    assert ew._run_length(ew._MODEL_ID[model], torch.device("cpu")) == (1 if model == "grid_flow" else run)
+
+
 def test_window_chunks_refuse_unsorted_or_small_batches(monkeypatch):
     monkeypatch.setattr(ew, "_MIN_CHUNK", 10)
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)

@@ -55,7 +55,8 @@ class OccupancyGrid(torch.nn.Module):
             ``min(mean density of visible cells, threshold) * (1 - FLAT_MARGIN)``, so that a flat
             field (a new one) is fully occupied rather than empty.
         warmup_steps: updates at steps below this evaluate every cell.
-        update_every: :meth:`update` acts on steps that are multiples of this.
+        update_every: :meth:`update` acts on steps that are multiples of this (and on every step
+            below it).
 
     Buffers (in ``state_dict``, moved by ``.to(device)``): ``aabb`` [6] float32, ``density``
     [C, R, R, R] float32, ``occupied`` [C, R, R, R] bool, ``bitfield`` [C*R**3 // 8] uint8.
@@ -137,7 +138,9 @@ class OccupancyGrid(torch.nn.Module):
     def update(self, step: int,
                density_fn: Callable[[Tensor], Tensor],  # [M, 3] world positions -> [M] sigma (1/m)
                step_size: float) -> bool:
-        """Refresh the grid from the field's density; acts every ``update_every`` steps.
+        """Refresh the grid from the field's density; acts every ``update_every`` steps, and at every
+        step below ``update_every``: a new field is flat (the grid fully occupied, see ``_rebuild``),
+        and its first steps give the grid its first contrast.
 
         Evaluates ``density_fn`` (in chunks of 2**18 points, without gradients) at one uniformly
         jittered point in each chosen cell: every cell while ``step < warmup_steps``; afterwards
@@ -148,7 +151,7 @@ class OccupancyGrid(torch.nn.Module):
         when its value exceeds ``min(mean over visible cells, threshold) * (1 - FLAT_MARGIN)``.
         Invisible cells (density -1) are never queried and stay empty. Returns True when it updated.
         """
-        if step % self.update_every:
+        if step % self.update_every and step >= self.update_every:
             return False
         flat = self.density.view(-1)
         device = flat.device

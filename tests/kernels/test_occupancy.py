@@ -47,10 +47,13 @@ def test_new_grid_is_fully_occupied():
 def test_update_only_every_n_steps():
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=16)
     fn = Recorder(constant(0.0))
-    assert grid.update(3, fn, STEP) is False
+    assert grid.update(19, fn, STEP) is False
     assert fn.n_points == 0 and grid.occupied.all()
     assert grid.update(32, fn, STEP) is True
     assert fn.n_points == 8 ** 3
+    # below update_every, every step updates (a new field's first steps give the grid its contrast)
+    assert all(OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=16).update(s, fn, STEP)
+               for s in (1, 7, 15))
 
 
 def test_warmup_queries_every_cell_in_bounded_chunks():

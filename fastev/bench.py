@@ -44,6 +44,7 @@ SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field wi
     ("mlp (EventNeRF)", ["mlp"], "speed_mlp"),
     ("hashgrid (event loss only)", ["event_only"], "speed_event_only"),
 ]
+SPEED_RUN_NAMES = {folder.removeprefix("speed_"): label for label, _, folder in SPEED_RUNS}  # bench.runs
 
 
 class _Curve:
@@ -150,18 +151,59 @@ def _clear_prior_cache(scene: Path) -> None:
     shutil.rmtree(scene / "priors", ignore_errors=True)
 
 
-def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
-    _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
-    t0 = time.perf_counter()
-    from .priors.scene_prior import compute_scene_prior
+def _speed_plan(bcfg: dict, scene: Path, info: dict) -> tuple[list[str], dict, float | None]:
+    """The speed runs this call trains (labels), the finished ones it takes over from
+    ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine), and
+    their prior time."""
+    names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
+    bad = [n for n in names if n not in SPEED_RUN_NAMES] if isinstance(names, list) else names
+    if bad or not names:
+        raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
+    done, prior_s = {}, None
+    if bcfg.get("resume"):
+        path = Path(bcfg["resume"])
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise InputError(path, "(file)", "a speed.partial.json written by fastev bench speed", str(e)) from None
+        for key, want in (("machine.gpu", info.get("gpu", info["cpu"])), ("scene", scene.name),
+                          ("budget", _run_length(bcfg))):
+            got = old.get("machine", {}).get("gpu", old.get("machine", {}).get("cpu")) if key == "machine.gpu" else old.get(key)
+            if got != want:  # a ratio is only a ratio on one machine, scene and budget
+                raise InputError(path, key, f"{want!r} (this call's)", repr(got))
+        done, prior_s = old["runs"], old.get("prior_s")
+    todo = [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done]
+    return todo, done, prior_s
 
-    compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
-    prior_s = time.perf_counter() - t0
-    runs = {}
+
+def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
+    """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
+    ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
+    ``bench.resume`` takes over the finished runs of an earlier call; the table comes once all three
+    are there, until then the result is marked partial."""
+    info = machine_info()
+    todo, runs, prior_s = _speed_plan(bcfg, scene, info)
+    hash_label = SPEED_RUNS[0][0]
+    if hash_label in todo:
+        _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
+        t0 = time.perf_counter()
+        from .priors.scene_prior import compute_scene_prior
+
+        compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
+        prior_s = time.perf_counter() - t0
     for label, presets, folder in SPEED_RUNS:
+        if label not in todo:
+            continue
         runs[label] = _train_and_eval(scene, presets, extra, out / folder, bcfg, True, progress)
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
-        write_json(out / "speed.partial.json", {"prior_s": prior_s, "runs": runs})
+        write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
+                                                "prior_s": prior_s, "runs": runs})
+    missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
+    if missing:
+        return {"partial": True, "runs": runs, "prior_s": prior_s}, [
+            f"speed suite partial: done {[n for n in SPEED_RUN_NAMES if n not in missing]}, missing {missing}; "
+            f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
+            "kind of machine"]
     h, m, e = (runs[label] for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
@@ -300,6 +342,9 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
         res, lines = fn(Path(scene), out, bcfg, extra, progress)
     else:
         raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
+    if res.get("partial"):  # a split speed suite: no table yet (speed.partial.json holds the runs)
+        print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
+        return out / "speed.partial.json"
     write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
     _append(out, _section(f"{suite} ({Path(scene).name}, {_run_length(bcfg)})", info, command or
                           f"fastev bench {suite}", lines))

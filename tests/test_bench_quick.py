@@ -26,6 +26,32 @@ def test_speed_suite_quick(bench_dir):
     assert (bench_dir / "speed_psnr_vs_time.png").is_file()
 
 
+def test_speed_suite_split_over_calls(bench_dir, tmp_path):
+    # a GPU call too short for all three runs: one call trains hashgrid (and the prior), a second the
+    # other two, taking the first's run over; the table appears only once all three are there
+    scene = bench_dir / "scene"            # simulated by test_speed_suite_quick
+    first = tmp_path / "a"
+    out = run_suite("speed", scene, first, quick=True, progress=False, extra=["bench.runs=[hashgrid]"])
+    assert out.name == "speed.partial.json" and not (first / "report.md").exists()
+    part = json.loads(out.read_text())
+    assert list(part["runs"]) == ["hashgrid (all priors)"] and part["prior_s"] > 0
+    second = tmp_path / "b"
+    report = run_suite("speed", scene, second, quick=True, progress=False,
+                       extra=["bench.runs=[mlp, event_only]", f"bench.resume={out}"])
+    res = json.loads((second / "speed.json").read_text())
+    assert set(res["runs"]) == {"hashgrid (all priors)", "mlp (EventNeRF)", "hashgrid (event loss only)"}
+    assert res["runs"]["hashgrid (all priors)"] == part["runs"]["hashgrid (all priors)"]
+    assert res["prior_s"] == part["prior_s"] and "ms per step" in report.read_text()
+    # another machine (or scene, or budget) is not the same comparison: refused, naming the field
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**part, "machine": {**part["machine"], "cpu": "another", "gpu": "another"}}))
+    with pytest.raises(InputError, match="field machine.gpu"):
+        run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
+                  extra=["bench.runs=[mlp]", f"bench.resume={other}"])
+    with pytest.raises(InputError, match="field runs"):
+        run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
+
+
 def test_ablation_suite_quick(bench_dir):
     # equal steps (bench.steps) rather than equal wall-clock: every row trains exactly that many
     run_suite("ablation", bench_dir / "scene", bench_dir, quick=True, progress=False,

@@ -6,6 +6,12 @@
 #                                             benchmark scenes (built-in, Spot from MESHES/spot/), their
 #                                             priors timed, a short train + eval of both archs
 #   bash tools/device_run.sh speed SCENE S    fastev bench speed on that scene, S seconds per run
+#   bash tools/device_run.sh part SCENE S RUNS [RESUME]
+#                                             the speed suite split over calls (machines were taken back
+#                                             during long calls, returning nothing): simulate SCENE, train
+#                                             RUNS (e.g. hashgrid, or mlp,event_only) for S s each, taking over
+#                                             the runs of RESUME (an earlier call's speed.partial.json, carried
+#                                             in .gpudata/); the table comes with the last part
 #   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
 #                                             built-in scene and its prior timed (999 windows)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
@@ -114,6 +120,19 @@ elif [ "$stage" = all ]; then
     [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
   done
   [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+elif [ "$stage" = part ]; then
+  scene=${2:?scene name}; budget=${3:?seconds per run}; runs=${4:?runs, e.g. hashgrid or mlp,event_only}
+  if [ ! -f "$WORK/scenes/$scene/scene.yaml" ]; then
+    t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
+      --shared "${MESHES:-.gpudata}" --quiet ${SIM_EXTRA:-} || exit 1
+  fi
+  out="$WORK/bench_$scene"; rm -rf "$out"
+  t "bench speed $scene [$runs]" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
+    --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 "bench.runs=[$runs]" \
+    ${5:+bench.resume=$5} | tail -n 40
+  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
+    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
+  done
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30

@@ -151,10 +151,10 @@ def _clear_prior_cache(scene: Path) -> None:
     shutil.rmtree(scene / "priors", ignore_errors=True)
 
 
-def _speed_plan(bcfg: dict, scene: Path, info: dict) -> tuple[list[str], dict, float | None]:
+def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[list[str], dict, float | None]:
     """The speed runs this call trains (labels), the finished ones it takes over from
-    ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine), and
-    their prior time."""
+    ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
+    budget and run overrides), and their prior time."""
     names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
     bad = [n for n in names if n not in SPEED_RUN_NAMES] if isinstance(names, list) else names
     if bad or not names:
@@ -167,7 +167,7 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict) -> tuple[list[str], dict, f
         except (OSError, ValueError) as e:
             raise InputError(path, "(file)", "a speed.partial.json written by fastev bench speed", str(e)) from None
         for key, want in (("machine.gpu", info.get("gpu", info["cpu"])), ("scene", scene.name),
-                          ("budget", _run_length(bcfg))):
+                          ("budget", _run_length(bcfg)), ("overrides", list(extra))):
             got = old.get("machine", {}).get("gpu", old.get("machine", {}).get("cpu")) if key == "machine.gpu" else old.get(key)
             if got != want:  # a ratio is only a ratio on one machine, scene and budget
                 raise InputError(path, key, f"{want!r} (this call's)", repr(got))
@@ -182,7 +182,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once all three
     are there, until then the result is marked partial."""
     info = machine_info()
-    todo, runs, prior_s = _speed_plan(bcfg, scene, info)
+    todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
     if hash_label in todo:
         _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
@@ -197,7 +197,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
         runs[label] = _train_and_eval(scene, presets, extra, out / folder, bcfg, True, progress)
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
-                                                "prior_s": prior_s, "runs": runs})
+                                                "overrides": list(extra), "prior_s": prior_s, "runs": runs})
     missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
     if missing:
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [

@@ -48,6 +48,9 @@ def test_speed_suite_split_over_calls(bench_dir, tmp_path):
     with pytest.raises(InputError, match="field machine.gpu"):
         run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
                   extra=["bench.runs=[mlp]", f"bench.resume={other}"])
+    with pytest.raises(InputError, match="field overrides"):   # other settings for the runs
+        run_suite("speed", scene, tmp_path / "e", quick=True, progress=False,
+                  extra=["bench.runs=[mlp]", f"bench.resume={out}", "train.seed=3"])
     with pytest.raises(InputError, match="field runs"):
         run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
 

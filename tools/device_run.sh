@@ -23,7 +23,8 @@
 # (seen 2026-12-15). The installed wheels in /tmp/site do stay while the machine is warm.
 # 'speed' runs only after a 'check' on the same machine passed (a marker in $WORK), so that a broken
 # CUDA path costs seconds, not a whole call. SIM_EXTRA="width=48 height=36 views=40" (simulate overrides)
-# makes the scenes tiny, for a dry run of the script on a CPU machine.
+# makes the scenes tiny, for a dry run of the script on a CPU machine (with BENCH_EXTRA="bench.profile_steps=1
+# train.sampling.rays_per_step=64": more overrides of the 'part' stage's runs, so the MLP's CPU steps stay short).
 set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
@@ -129,7 +130,7 @@ elif [ "$stage" = part ]; then
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene [$runs]" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
     --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 "bench.runs=[$runs]" \
-    ${5:+bench.resume=$5} | tail -n 40
+    ${5:+bench.resume=$5} ${BENCH_EXTRA:-} | tail -n 40
   for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
     [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
   done

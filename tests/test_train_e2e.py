@@ -33,6 +33,8 @@ def test_two_steps_then_eval_and_render(tiny_scene, tmp_path, arch):
     last = [r for r in rows if r.get("step") == 2][-1]
     for key in ("event", "grad", "geo", "total"):
         assert key in last and math.isfinite(last[key])
+    # a new field's grid is not empty: every step marched samples (on CUDA it once had none)
+    assert all(r["samples"] > 0 and "empty" not in r for r in rows if "samples" in r)
     assert list((run / "val").glob("*.png")) and (run / "loss.png").is_file()
     metrics = evaluate_run(run, cfg["eval"], progress=False)
     assert math.isfinite(metrics["eventnerf"]["psnr_db"]) and metrics["views"] == 1

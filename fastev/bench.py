@@ -151,29 +151,35 @@ def _clear_prior_cache(scene: Path) -> None:
     shutil.rmtree(scene / "priors", ignore_errors=True)
 
 
+def _machine_name(info: dict) -> str:
+    """The GPU's name, or the CPU's where there is none (what a speed ratio was measured on)."""
+    return info.get("gpu", info["cpu"])
+
+
 def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[list[str], dict, float | None]:
     """The speed runs this call trains (labels), the finished ones it takes over from
     ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
     budget and run overrides), and their prior time."""
     names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
-    bad = [n for n in names if n not in SPEED_RUN_NAMES] if isinstance(names, list) else names
-    if bad or not names:
+    if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
-    done, prior_s = {}, None
-    if bcfg.get("resume"):
-        path = Path(bcfg["resume"])
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, ValueError) as e:
-            raise InputError(path, "(file)", "a speed.partial.json written by fastev bench speed", str(e)) from None
-        for key, want in (("machine.gpu", info.get("gpu", info["cpu"])), ("scene", scene.name),
-                          ("budget", _run_length(bcfg)), ("overrides", list(extra))):
-            got = old.get("machine", {}).get("gpu", old.get("machine", {}).get("cpu")) if key == "machine.gpu" else old.get(key)
-            if got != want:  # a ratio is only a ratio on one machine, scene and budget
-                raise InputError(path, key, f"{want!r} (this call's)", repr(got))
-        done, prior_s = old["runs"], old.get("prior_s")
-    todo = [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done]
-    return todo, done, prior_s
+    if not bcfg.get("resume"):
+        return [SPEED_RUN_NAMES[n] for n in names], {}, None
+    path = Path(bcfg["resume"])
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(path, "(file)", "a speed.partial.json written by fastev bench speed", str(e)) from None
+    if not isinstance(old, dict) or not isinstance(old.get("runs"), dict) or not isinstance(old.get("machine"), dict):
+        raise InputError(path, "runs", "a speed.partial.json written by fastev bench speed", "another JSON document")
+    # a ratio is only a ratio on one kind of machine, scene, budget and configuration
+    for key, want, got in (("machine", _machine_name(info), _machine_name({"cpu": None, **old["machine"]})),
+                           ("scene", scene.name, old.get("scene")), ("budget", _run_length(bcfg), old.get("budget")),
+                           ("overrides", list(extra), old.get("overrides"))):
+        if got != want:
+            raise InputError(path, key, f"{want!r} (this call's)", repr(got))
+    done = old["runs"]
+    return [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done], done, old.get("prior_s")
 
 
 def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:

@@ -45,7 +45,7 @@ def test_speed_suite_split_over_calls(bench_dir, tmp_path):
     # another machine (or scene, or budget) is not the same comparison: refused, naming the field
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**part, "machine": {**part["machine"], "cpu": "another", "gpu": "another"}}))
-    with pytest.raises(InputError, match="field machine.gpu"):
+    with pytest.raises(InputError, match="field machine:"):
         run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
                   extra=["bench.runs=[mlp]", f"bench.resume={other}"])
     with pytest.raises(InputError, match="field overrides"):   # other settings for the runs

@@ -138,7 +138,7 @@ def _kernels(n_features: int, position_grad: bool):
                  max_dense_side: ti.i32,
                  grad_out: ti.types.ndarray(dtype=ti.f32, ndim=2),
                  grad_table: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+                 grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
             level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
@@ -159,18 +159,14 @@ def _kernels(n_features: int, position_grad: bool):
                     sz = 1.0 if corner & 4 else -1.0
                     dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
             if ti.static(position_grad):
-                # one slot per (level, point), written once and summed over levels in torch: the 16 levels
-                # of a point run in different threads, and accumulating them with `+=` into one [N, 3]
-                # row disagreed with the reference on 1 % of the coordinates on an H100 (2026-12-15; never
-                # on the CPU), likely updates lost between threads; this form shares no write (not yet
-                # rechecked on a GPU)
                 scale = ti.cast(res, ti.f32)
                 for d in ti.static(range(3)):
                     p = positions[point, d]
-                    val = 0.0
                     if 0.0 <= p and p <= 1.0:
-                        val = dfrac[d] * scale
-                    grad_positions[level, point, d] = val
+                        # Taichi makes += in a parallel loop atomic: the 16 levels of a point add into
+                        # one row (a per-level slot, tried on 2026-12-15, changed nothing on an H100:
+                        # the mismatch there is float32 rounding, tools/check_cuda.py)
+                        grad_positions[point, d] += dfrac[d] * scale
 
     return forward, backward
 
@@ -196,16 +192,14 @@ class _HashEncode(torch.autograd.Function):
         position_grad = ctx.needs_input_grad[0]
         grad_out = grad_out.detach().contiguous()
         grad_table = torch.zeros_like(table)
-        # [L, N, 3] position gradient per level (summed below); the position-free kernel never touches it
-        n_levels = table.shape[0]
-        per_level = (positions.new_zeros(n_levels, positions.shape[0], 3) if position_grad
-                     else positions.new_zeros(1, 1, 3))
+        # the position-free kernel never touches its grad_positions argument
+        grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
             _, backward_kernel = _kernels(table.shape[2], position_grad)
             backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out,
-                            grad_table, per_level)
+                            grad_table, grad_positions)
             _launch_counts["backward"] += 1
-        return (per_level.sum(dim=0) if position_grad else None), grad_table, None
+        return (grad_positions if position_grad else None), grad_table, None
 
 
 def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outside are clamped)

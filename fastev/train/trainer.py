@@ -119,7 +119,7 @@ class Trainer:
         self.data = self._prepare_data()
         self.step = 0
         self.rollbacks = 0
-        self.empty_steps = 0  # consecutive steps that marched no sample (see _empty_step)
+        self.empty_steps = 0  # consecutive steps that marched no sample (see _count_empty_step)
         self.lr_scale = 1.0
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
@@ -305,35 +305,34 @@ class Trainer:
         total = losses["total"]
         if not self._healthy(total):
             return {"total": float(total.detach()), "diverged": 1.0}
-        if int(losses["n_samples"]) == 0:
-            return self._empty_step(losses)
-        self.empty_steps = 0
-        for opt in self.optimizers:
-            opt.zero_grad(set_to_none=True)
-        with PHASES("backward"):
-            total.backward()
-        with PHASES("optimiser"):
-            for opt in self.optimizers:
-                opt.step()
-        self.step += 1
         n_samples, n_pixels = int(losses.pop("n_samples")), int(losses.pop("n_pixels"))
-        self._adapt_rays(n_samples, n_pixels)
-        return {k: float(v.detach()) for k, v in losses.items()} | {"rays": 2 * n_pixels, "samples": n_samples}
-
-    def _empty_step(self, losses: dict[str, torch.Tensor]) -> dict[str, float]:
-        """A step whose rays marched no sample (the occupancy grid holds nothing they cross): nothing
-        to learn from (a learned contrast threshold would only shrink), so no optimiser step; the
-        step still counts, so that the grid's next update comes. Too many in a row is an error."""
+        extra = {"rays": 2 * n_pixels, "samples": n_samples}
+        if n_samples == 0:
+            self._count_empty_step()
+            extra["empty"] = 1.0
+        else:
+            self.empty_steps = 0
+            for opt in self.optimizers:
+                opt.zero_grad(set_to_none=True)
+            with PHASES("backward"):
+                total.backward()
+            with PHASES("optimiser"):
+                for opt in self.optimizers:
+                    opt.step()
+            self._adapt_rays(n_samples, n_pixels)
         self.step += 1
+        return {k: float(v.detach()) for k, v in losses.items()} | extra
+
+    def _count_empty_step(self) -> None:
+        """A step whose rays marched no sample (the occupancy grid holds nothing they cross) has
+        nothing to learn from (a learned contrast threshold would only shrink): no optimiser step, but
+        the step counts, so that the grid's next update comes. Too many in a row is an error."""
         self.empty_steps += 1
         limit = 4 * int(self.tcfg["hashgrid"]["grid_update_every"])
         if self.empty_steps > limit:
-            raise TrainingError(f"step {self.step}: {self.empty_steps} steps in a row marched no sample (the "
+            raise TrainingError(f"step {self.step + 1}: {self.empty_steps} steps in a row marched no sample (the "
                                 "occupancy grid has no occupied cell on the sampled rays); check the scene's "
                                 "bounds (scene.yaml aabb) and train.hashgrid.grid_threshold")
-        n_pixels = int(losses.pop("n_pixels"))
-        losses.pop("n_samples")
-        return {k: float(v.detach()) for k, v in losses.items()} | {"rays": 2 * n_pixels, "samples": 0, "empty": 1.0}
 
     def _healthy(self, total: torch.Tensor) -> bool:
         v = float(total.detach())
@@ -341,7 +340,7 @@ class Trainer:
 
     def _adapt_rays(self, n_samples: int, n_pixels: int) -> None:
         s = self.tcfg["sampling"]
-        if self.model.field.arch != "hashgrid" or not s["adaptive_rays"] or n_samples == 0:
+        if self.model.field.arch != "hashgrid" or not s["adaptive_rays"]:
             return
         per_ray = n_samples / (2 * n_pixels)
         want = s["target_samples"] / (2 * per_ray)

@@ -2,7 +2,7 @@
 budget_s: 120               # training seconds per run (priors are timed separately and added for hashgrid)
 steps: null                 # null: every run trains for budget_s (equal wall-clock); N: every run trains N steps (equal steps)
 runs: null                  # speed suite: null (all three) or some of [hashgrid, mlp, event_only], for GPU calls too short for all
-resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget) whose runs are kept
+resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget, overrides) whose runs are kept
 curve_every: 100            # steps between PSNR points of the learning curves
 curve_views: 4              # ground-truth views rendered for each curve point (EventNeRF protocol fit on them)
 eval_views: 20              # views of the final evaluation (null: all)

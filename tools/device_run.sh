@@ -29,7 +29,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | kernels | all [SCENE SECONDS [MESHES]]}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | kernels | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 git log -1 --format='commit %h %s' 2>/dev/null || true
@@ -46,6 +46,20 @@ if ! command -v fastev >/dev/null; then  # the console script, for timeout to ru
   chmod +x /tmp/fastev-pkgs/bin/fastev; export PATH=/tmp/fastev-pkgs/bin:$PATH
 fi
 t() { local name=$1; shift; local s=$SECONDS; "$@"; local rc=$?; echo "-- $name: rc $rc, $((SECONDS - s)) s" >&2; return $rc; }
+# the benchmark scene NAME in $WORK/scenes, simulated unless this machine already has it
+scene_once() {
+  [ -f "$WORK/scenes/$1/scene.yaml" ] && return 0
+  t "simulate $1" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$1" \
+    --shared "${2:-.gpudata}" --quiet ${SIM_EXTRA:-}
+}
+# the speed suite's report, figures and curve image of scene $1 from folder $2 into $OUT
+speed_outputs() {
+  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
+    [ -f "$2/$f" ] && cp "$2/$f" "$OUT/${1}_$f"
+  done
+  [ -f "$2/speed_hashgrid/eval/view_000.png" ] && cp "$2/speed_hashgrid/eval/view_000.png" "$OUT/${1}_hashgrid_view0.png"
+  return 0
+}
 
 if [ "$stage" = check ]; then
   meshes=${2:-.gpudata}
@@ -97,10 +111,7 @@ elif [ "$stage" = speed ]; then
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene" timeout $((560 - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" --out "$out" --quiet \
     bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40
-  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
-    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
-  done
-  [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+  speed_outputs "$scene" "$out"
 elif [ "$stage" = all ]; then
   # one call for when device time is short: CUDA checks, Spot, the kernel table, then the speed suite
   # on Spot (its prior time is the 1000-view figure), each step bounded so the call ends in ~560 s
@@ -109,35 +120,26 @@ elif [ "$stage" = all ]; then
   if [ -z "${SKIP_CHECK:-}" ]; then
     t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   fi
-  t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
-    --shared "$meshes" --quiet ${SIM_EXTRA:-} || exit 1
+  scene_once "$scene" "$meshes" || exit 1
   if [ -z "${SKIP_KERNELS:-}" ]; then
     t bench_kernels timeout 120 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
   fi
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
     --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 | tail -n 40
-  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
-    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
-  done
-  [ -f "$out/speed_hashgrid/eval/view_000.png" ] && cp "$out/speed_hashgrid/eval/view_000.png" "$OUT/${scene}_hashgrid_view0.png"
+  speed_outputs "$scene" "$out"
 elif [ "$stage" = part ]; then
   scene=${2:?scene name}; budget=${3:?seconds per run}; runs=${4:?runs, e.g. hashgrid or mlp,event_only}
-  if [ ! -f "$WORK/scenes/$scene/scene.yaml" ]; then
-    t "simulate $scene" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$scene" \
-      --shared "${MESHES:-.gpudata}" --quiet ${SIM_EXTRA:-} || exit 1
-  fi
+  scene_once "$scene" "${MESHES:-.gpudata}" || exit 1
   out="$WORK/bench_$scene"; rm -rf "$out"
   t "bench speed $scene [$runs]" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench speed --scene "$WORK/scenes/$scene" \
     --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 "bench.runs=[$runs]" \
     ${5:+bench.resume=$5} ${BENCH_EXTRA:-} | tail -n 40
-  for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
-    [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"
-  done
+  speed_outputs "$scene" "$out"
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
-  t "simulate builtin" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only builtin --quiet ${SIM_EXTRA:-} || exit 1
+  scene_once builtin || exit 1
   rm -rf "$WORK/scenes/builtin/priors"
   t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 2 > "$OUT/priors_builtin.json"
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \

@@ -25,5 +25,6 @@ def run(args) -> int:
 
     report = run_suite(args.suite, Path(args.scene) if args.scene else None, Path(args.out), quick=args.quick,
                        extra=args.overrides, presets=args.preset, progress=not args.quiet, command="fastev " + " ".join(sys.argv[1:]))
-    print(f"report: {report}")
+    # a split speed suite (bench.runs) that is not complete yet has only its partial results
+    print(f"{'partial results' if report.name == 'speed.partial.json' else 'report'}: {report}")
     return 0

@@ -74,7 +74,9 @@ mlp:
   dir_freqs: 4
   depth: 8
   width: 256
-  skip: 4
+  skip: 4                  # the encoded position joins again after this layer
+  activation: tanh         # hidden layers: tanh (EventNeRF's configs) | relu (NeRF's)
+  sigma_init_gain: 5.0     # density head: Xavier gain and bias std of EventNeRF's init (0: PyTorch's default)
   coarse_samples: 64
   fine_samples: 128
   lr: 0.0005

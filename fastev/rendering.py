@@ -119,7 +119,9 @@ class Renderer(torch.nn.Module):
         with PHASES("field (encoding + MLP)"):
             sigma, rgb = net(pos.reshape(-1, 3), dirs.reshape(-1, 3))
         sigma, rgb = sigma.reshape(R, S), rgb.reshape(R, S, -1)
-        delta = torch.cat([z[:, 1:] - z[:, :-1], torch.full_like(z[:, :1], 1e10)], dim=-1)
+        # the last sample's segment ends at `far` (EventNeRF / NeRF++ end it at the scene's sphere), so the
+        # constant background shows through what the field leaves; NeRF's 1e10 would hide it behind any density
+        delta = torch.cat([z[:, 1:] - z[:, :-1], (self.far - z[:, -1:]).clamp(min=0.0)], dim=-1)
         alpha = 1 - torch.exp(-sigma * delta)
         trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], dim=-1), dim=-1)[:, :-1]
         w = alpha * trans

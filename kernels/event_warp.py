@@ -348,6 +348,20 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
         _add_param_grad(grad_params, run_w, run_sl, acc)
 
 
+@wp.kernel
+def _backward_single_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
+                            weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
+                            params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
+                            cols: int, per_thread: int, grad_iwe: wp.array3d(dtype=float),
+                            grad_params: wp.array2d(dtype=float)):
+    # _backward_kernel at per_thread = 1 without the run bookkeeping (grid_flow; patch_flow on CUDA):
+    # with it, those two backwards took 1.4 ms more on an H100 than the one-add form before it
+    i = wp.tid()
+    w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols, grad_iwe)
+    if w >= 0:
+        _add_param_grad(grad_params, w, sl, g)
+
+
 def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list,
             chunks: list[tuple[int, int]] | None = None, per_thread: int = 1) -> None:
     """Launch ``kernel`` over the ``n`` events, ``per_thread`` consecutive events per thread; on the
@@ -440,7 +454,8 @@ class _WarpEvents(torch.autograd.Function):
         grad_params = torch.zeros_like(params)
         if xs.numel():
             per_thread = _run_length(ctx.consts[0], params.device)
-            _launch(_backward_kernel, xs.numel(), params.device,
+            kernel = _backward_single_kernel if per_thread == 1 else _backward_kernel
+            _launch(kernel, xs.numel(), params.device,
                     [xs, ys, dts, weights, window_ids, params], [*ctx.consts, per_thread],
                     [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks, per_thread)
             _launches["backward"] += 1

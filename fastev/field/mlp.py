@@ -1,8 +1,15 @@
 """EventNeRF's field, the baseline: positional encoding + 8 x 256 MLPs, coarse and fine networks.
 
-As in EventNeRF (and NeRF): 12 position / 4 direction frequencies, a skip connection into layer 4,
-density from the trunk, colour from trunk features + encoded view direction through one 128-wide
-layer, coarse 64 + fine 128 samples (the renderer does the hierarchical sampling).
+As in EventNeRF's released network (nerf_network.py and its configs, e.g. configs/nerf/lego.txt):
+12 position / 4 direction frequencies (2^0 .. 2^11), tanh hidden layers (``activation = tanh``), the
+encoded position concatenated again after layer ``skip`` (4), density = |softplus(linear)| with the
+density head initialised Xavier-uniform at gain 5 and its bias from N(0, 5^2), colour from a linear
+remap of the trunk + encoded view direction through one 128-wide layer and a sigmoid; coarse 64 + fine
+128 samples (the renderer does the hierarchical sampling).
+
+The density head's init matters: with PyTorch's default init and a ReLU the first Adam steps push
+every density below zero, the field renders only the background and, with no gradient through the
+ReLU, never recovers (seen on an H100: 1800 steps at a constant PSNR, depth AbsRel 1.0).
 """
 from __future__ import annotations
 
@@ -21,38 +28,47 @@ def positional_encoding(x: torch.Tensor,  # [N, D]
     return torch.cat([x, torch.sin(xb).flatten(1), torch.cos(xb).flatten(1)], dim=-1)
 
 
+ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
+
+
 class NeRFMLP(nn.Module):
     def __init__(self, channels: int, cfg: dict):
         super().__init__()
         self.pos_freqs, self.dir_freqs = cfg["pos_freqs"], cfg["dir_freqs"]
         self.use_viewdirs = bool(cfg["use_viewdirs"])
+        if cfg["activation"] not in ACTIVATIONS:
+            raise ValueError(f"train.mlp.activation: expected one of {sorted(ACTIVATIONS)}, got {cfg['activation']!r}")
+        self.act = ACTIVATIONS[cfg["activation"]]
         d_pos = 3 * (1 + 2 * self.pos_freqs)
         d_dir = 3 * (1 + 2 * self.dir_freqs)
         w, self.skip = cfg["width"], cfg["skip"]
         self.trunk = nn.ModuleList()
-        for i in range(cfg["depth"]):
-            d_in = d_pos if i == 0 else (w + d_pos if i == self.skip else w)
+        for i in range(cfg["depth"]):  # the encoded position joins again after layer `skip`
+            d_in = d_pos if i == 0 else (w + d_pos if i == self.skip + 1 else w)
             self.trunk.append(nn.Linear(d_in, w))
         self.sigma = nn.Linear(w, 1)
-        if self.use_viewdirs:
-            self.feature = nn.Linear(w, w)
-            self.view = nn.Linear(w + d_dir, w // 2)
-            self.rgb = nn.Linear(w // 2, channels)
-        else:
-            self.rgb = nn.Linear(w, channels)
+        gain = float(cfg["sigma_init_gain"])
+        if gain > 0:  # EventNeRF's weights_init on the density head
+            nn.init.xavier_uniform_(self.sigma.weight, gain=gain)
+            nn.init.normal_(self.sigma.bias, mean=0.0, std=gain)
+        self.feature = nn.Linear(w, w)
+        self.view = nn.Linear(w + (d_dir if self.use_viewdirs else 0), w // 2)
+        self.rgb = nn.Linear(w // 2, channels)
 
-    def forward(self, positions: torch.Tensor, directions: torch.Tensor):
+    def forward(self, positions: torch.Tensor,   # [N, 3] world positions, metres
+                directions: torch.Tensor):       # [N, 3] unit view directions
+        """Returns density [N] (1/metre) and colour [N, channels] in [0, 1]."""
         xe = positional_encoding(positions, self.pos_freqs)
         h = xe
         for i, layer in enumerate(self.trunk):
-            if i == self.skip:
-                h = torch.cat([h, xe], dim=-1)
-            h = torch.relu(layer(h))
-        sigma = torch.relu(self.sigma(h)[:, 0])
+            if i == self.skip + 1:
+                h = torch.cat([xe, h], dim=-1)
+            h = self.act(layer(h))
+        sigma = torch.nn.functional.softplus(self.sigma(h)[:, 0]).abs()
+        feat = self.feature(h)
         if self.use_viewdirs:
-            de = positional_encoding(directions, self.dir_freqs)
-            h = torch.relu(self.view(torch.cat([self.feature(h), de], dim=-1)))
-        return sigma, torch.sigmoid(self.rgb(h))
+            feat = torch.cat([feat, positional_encoding(directions, self.dir_freqs)], dim=-1)
+        return sigma, torch.sigmoid(self.rgb(self.act(self.view(feat))))
 
 
 class MLPField(Field):

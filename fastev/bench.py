@@ -125,6 +125,18 @@ def _time_to(curve: list[dict], target: float) -> float | None:
     return None
 
 
+def _flat_runs(runs: dict[str, dict], tol_db: float = 0.05) -> list[str]:
+    """Labels of the runs whose learning curve has at least two points within ``tol_db`` of each
+    other everywhere: a field that learned nothing in its budget (the MLP whose density died, seen
+    on an H100), for which a time to a common PSNR measures its first curve point only."""
+    flat = []
+    for label, r in runs.items():
+        ps = [p["psnr_db"] for p in r.get("curve") or []]
+        if len(ps) >= 2 and max(ps) - min(ps) <= tol_db:
+            flat.append(label)
+    return flat
+
+
 def _f(v, spec=".2f") -> str:
     if v is None:
         return "-"
@@ -245,6 +257,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
              "", "![PSNR against time](speed_psnr_vs_time.png)"]
+    res["flat_runs"] = _flat_runs(runs)
+    for label in res["flat_runs"]:
+        ps = [p["psnr_db"] for p in runs[label]["curve"]]
+        lines += ["", f"**{label} did not learn in its budget**: its PSNR stayed within {max(ps) - min(ps):.2f} dB of "
+                      f"{ps[0]:.2f} dB at all {len(ps)} curve points, so a time to {common:.2f} dB measures its first "
+                      "curve point, not convergence."]
     return res, lines
 
 

@@ -82,3 +82,15 @@ def test_window_and_noise_suites_quick(bench_dir):
     run_suite("noise", bench_dir / "scene", bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
     assert len(res["runs"]) == 4
+
+
+def test_flat_learning_curves_are_named():
+    # the H100's MLP rendered only background: the same PSNR at every curve point. Such a run is named
+    # (and the report says a time to a common PSNR then measures its first point, not convergence)
+    from fastev.bench import _flat_runs
+
+    curve = lambda *ps: {"curve": [{"step": i, "time_s": float(i), "psnr_db": p} for i, p in enumerate(ps)]}
+    runs = {"dead": curve(19.84, 19.84, 19.84), "learns": curve(21.0, 26.5, 30.4), "one point": curve(20.0),
+            "noisy but flat": curve(20.40, 20.35, 20.42)}
+    assert _flat_runs(runs) == ["dead"]
+    assert _flat_runs(runs, tol_db=0.1) == ["dead", "noisy but flat"]

@@ -162,8 +162,7 @@ def test_node_grids_refine_exactly():
     assert cmax._node_stages((2, 9)) == [(2, 3), (2, 5), (2, 9)]
     coarse = torch.randn(2, 2 * 3 * 5)
     fine = cmax._refine_nodes(coarse, (3, 5), (5, 9))
-    # a bilinear field on 3 x 5 nodes is the same field on 5 x 9 nodes: compare at random points
-    xy = np.random.default_rng(0).uniform(0, [W - 1, H - 1], (50, 2))
+    # a bilinear field on 3 x 5 nodes is the same field on 5 x 9 nodes: compare the flow maps
     params = lambda nodes: np.concatenate([np.zeros((2, 2)), nodes.numpy()], axis=1)
     a = flow_from_params("grid_flow", params(coarse), (3, 5), H, W)
     b = flow_from_params("grid_flow", params(fine), (5, 9), H, W)

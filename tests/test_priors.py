@@ -405,3 +405,22 @@ def test_cmax_uses_the_warp_kernel(translating):
     after = event_warp.launch_counts()
     assert after["backward"] > before["backward"] and after["forward"] > before["forward"]
     assert cmax.T_REF == 0.5
+
+
+@pytest.mark.parametrize("grid", [(17, 17), (3, 5), (1, 4)])
+def test_grid_flow_map_equals_the_kernels_node_stencil(grid):
+    # the per-pixel flow map is built separably (along x, then y); it must equal grid_node_weights'
+    # four-node stencil read at (x, y) + T_REF * g, the form the Warp kernel warps events with
+    from fastev_kernels.event_warp import grid_node_weights
+
+    rng = np.random.default_rng(3)
+    params = np.concatenate([rng.normal(0, 20, (5, 2)), rng.normal(0, 4, (5, 2 * grid[0] * grid[1]))], axis=1)
+    params[0, :2] = [-1e3, 2e3]     # a shift far outside the image: both axes clamp
+    got = cmax._raw_flow("grid_flow", params, grid, H, W)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    for i in range(len(params)):
+        idx, wts = grid_node_weights(torch.from_numpy(xs + cmax.T_REF * params[i, 0]),
+                                     torch.from_numpy(ys + cmax.T_REF * params[i, 1]), H, W, grid)
+        nodes = torch.from_numpy(params[i, 2:]).view(-1, 2)
+        want = (wts[..., None] * nodes[idx]).sum(dim=-2).numpy()
+        np.testing.assert_allclose(got[i], want, atol=1e-9)

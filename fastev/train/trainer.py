@@ -104,7 +104,10 @@ class Trainer:
         self.progress = tcfg["progress"] if progress is None else progress
         self.scalar_log: ScalarLog | None = None   # opened at the first record
         self.scene_path = Path(scene_path).resolve()
+        t0 = time.perf_counter()
+        self.setup_s: dict[str, float] = {}  # seconds of set-up by part (outside the training time)
         self.scene = Scene.load(self.scene_path)
+        self.setup_s["scene"] = time.perf_counter() - t0
         self.scene.require_poses("training")
         self.device = resolve_device(tcfg["device"])
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
@@ -114,8 +117,10 @@ class Trainer:
             raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
                                   "or choose another --out")
         torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
+        t0 = time.perf_counter()
         self.model = build_model(self.scene, cfg, self.device)
         self.optimizers = self._make_optimizers()
+        self.setup_s["model"] = time.perf_counter() - t0
         self.data = self._prepare_data()
         self.step = 0
         self.rollbacks = 0
@@ -174,10 +179,12 @@ class Trainer:
         if L["grad"]["weight"] > 0 or L["geo"]["weight"] > 0:
             from ..priors.prior import load_or_compute_prior
 
+            t0 = time.perf_counter()
             prior = load_or_compute_prior(self.scene_path, self.scene.events, windows, self.cfg["priors"],
                                           device=str(self.device), progress=self.progress)
             flow = torch.from_numpy(prior.flow).to(self.device)
             valid = torch.from_numpy(prior.valid).to(self.device)
+            self.setup_s["prior (load or compute)"] = time.perf_counter() - t0
         start = torch.from_numpy(windows.start_frames).to(self.device)
         end = torch.from_numpy(windows.end_frames).to(self.device)
         return _Data(windows, start, end, sampler, dirs, poses, flow, valid)
@@ -444,7 +451,8 @@ class Trainer:
             self.scalar_log = None
         summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
-                   "contrast_threshold": float(torch.exp(self.model.log_c))}
+                   "contrast_threshold": float(torch.exp(self.model.log_c)),
+                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
         write_json(self.run_dir / "summary.json", summary)
         self._plot_losses()
         return summary

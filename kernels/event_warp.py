@@ -60,7 +60,8 @@ from torch.autograd.function import once_differentiable
 
 from .backend import KernelInputError, check_tensor, ensure_warp, force_reference
 
-__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights"]
+__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights",
+           "grid_axis_stencil"]
 
 MODELS = ("translation", "homography", "patch_flow", "grid_flow")
 _MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2, "grid_flow": 3}
@@ -579,6 +580,20 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
     return flat.view(params.shape[0], height, width)
 
 
+def grid_axis_stencil(x: Tensor,    # [...] coordinate along one image axis, pixels
+                      size: int,      # the image's extent along that axis, pixels
+                      n: int,         # grid_flow's nodes along that axis
+                      ) -> tuple[Tensor, Tensor, Tensor]:  # node i0, i1 [...] long, weight of i1 [...]
+    """grid_flow's bilinear stencil along one axis (nodes spread over the image, positions outside
+    clamped to its border); :func:`grid_node_weights` is its product over the two axes."""
+    if n == 1:
+        zero = torch.zeros_like(x, dtype=torch.long)
+        return zero, zero, torch.zeros_like(x)
+    u = torch.clamp((x + 0.5) * (n - 1) / size, 0.0, n - 1.0)
+    i0 = torch.clamp(torch.floor(u), max=n - 2).detach()
+    return i0.long(), i0.long() + 1, u - i0
+
+
 def grid_node_weights(xs: Tensor,   # [...] pixel column of each point
                       ys: Tensor,   # [...] pixel row
                       height: int, width: int,
@@ -593,17 +608,8 @@ def grid_node_weights(xs: Tensor,   # [...] pixel column of each point
     ([[0, 1, 2, 3]], [0.45, 0.45, 0.05, 0.05])
     """
     rows, cols = (int(v) for v in nodes)
-
-    def axis(x: Tensor, size: int, n: int) -> tuple[Tensor, Tensor, Tensor]:
-        if n == 1:
-            zero = torch.zeros_like(x, dtype=torch.long)
-            return zero, zero, torch.zeros_like(x)
-        u = torch.clamp((x + 0.5) * (n - 1) / size, 0.0, n - 1.0)
-        i0 = torch.clamp(torch.floor(u), max=n - 2).detach()
-        return i0.long(), i0.long() + 1, u - i0
-
-    c0, c1, fx = axis(xs, width, cols)
-    r0, r1, fy = axis(ys, height, rows)
+    c0, c1, fx = grid_axis_stencil(xs, width, cols)
+    r0, r1, fy = grid_axis_stencil(ys, height, rows)
     idx = torch.stack([r0 * cols + c0, r0 * cols + c1, r1 * cols + c0, r1 * cols + c1], dim=-1)
     wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1)
     return idx, wts

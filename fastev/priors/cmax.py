@@ -61,7 +61,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fastev_kernels.event_warp import MODELS, grid_node_weights, iwe_contrast, warp_events
+from fastev_kernels.event_warp import MODELS, grid_axis_stencil, grid_node_weights, iwe_contrast, warp_events
 
 from ..errors import InputError
 
@@ -577,14 +577,14 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
               width: int) -> np.ndarray:
     """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check;
     NaN where a homography's map is undefined (singular, or depth <= 0)."""
+    if model == "grid_flow":
+        return _grid_flow_field(params, patch_grid, height, width)
     n = params.shape[0]
     out = np.zeros((n, height, width, 2), dtype=np.float64)
     if model == "translation":
         out[:] = params[:, None, None, :]
         return out
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    if model == "grid_flow":
-        return _grid_flow_field(params, patch_grid, height, width)
     if model == "patch_flow":
         rows, cols = patch_grid
         per_patch = params[:, 2:].reshape(n, rows * cols, 2)
@@ -596,29 +596,20 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
     return _homography_displacement(params, xs, ys, height, width)
 
 
-def _axis_stencil(x: np.ndarray,  # [W, S] coordinate along one image axis, pixels
-                  size: int, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """grid_node_weights' stencil along one axis: node indices i0, i1 [W, S] and the weight of i1."""
-    if count == 1:
-        zero = np.zeros(x.shape, dtype=np.int64)
-        return zero, zero, np.zeros_like(x)
-    u = np.clip((x + 0.5) * (count - 1) / size, 0.0, count - 1.0)
-    i0 = np.minimum(np.floor(u), count - 2)
-    return i0.astype(np.int64), i0.astype(np.int64) + 1, u - i0
-
-
 def _grid_flow_field(params: np.ndarray,  # [W, 2 + 2 R C] float64 grid_flow params
                      patch_grid: tuple[int, int], height: int, width: int) -> np.ndarray:  # [W, H, Wd, 2]
     """grid_flow's bilinear node field at every pixel, read at (x, y) + T_REF * g as the Warp kernel
-    does. The stencil is separable (columns depend on x only, rows on y only), so the field is
+    does. The stencil (``grid_axis_stencil`` per axis) is separable (columns depend on x only, rows on y only), so the field is
     interpolated along x on each node row first ([W, R, Wd, 2]) and then along y: two gathers of an
     image per window instead of grid_node_weights' four-node stencil at every pixel (which made
     loading a cached 999-window prior take most of a minute)."""
     rows, cols = (int(v) for v in patch_grid)
     n = params.shape[0]
     nodes = params[:, 2:].reshape(n, rows, cols, 2)
-    c0, c1, fx = _axis_stencil(np.arange(width)[None, :] + T_REF * params[:, :1], width, cols)   # [W, Wd]
-    r0, r1, fy = _axis_stencil(np.arange(height)[None, :] + T_REF * params[:, 1:2], height, rows)  # [W, H]
+    c0, c1, fx = (t.numpy() for t in grid_axis_stencil(
+        torch.from_numpy(np.arange(width)[None, :] + T_REF * params[:, :1]), width, cols))        # [W, Wd]
+    r0, r1, fy = (t.numpy() for t in grid_axis_stencil(
+        torch.from_numpy(np.arange(height)[None, :] + T_REF * params[:, 1:2]), height, rows))     # [W, H]
     win = np.arange(n)[:, None, None]
     rr = np.arange(rows)[None, :, None]
     along_x = ((1 - fx)[:, None, :, None] * nodes[win, rr, c0[:, None, :]]

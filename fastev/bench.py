@@ -111,7 +111,7 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
         trainer.save()
     metrics = evaluate_run(run_dir, cfg["eval"], progress=False)
     return {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
-            "setup_s": setup_s, "setup_parts_s": summary.get("setup_s"),
+            "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
             "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],

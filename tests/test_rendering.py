@@ -68,3 +68,14 @@ def test_mlp_density_head_has_eventnerfs_init_and_a_live_gradient():
     # the default-init, relu alternative stays available for comparison
     relu = _mlp_renderer(activation="relu", sigma_init_gain=0).field.fine
     assert float(relu.sigma.bias.detach().abs()) < 1.0
+
+
+def test_mlp_settings_are_checked_by_name():
+    import pytest
+
+    from fastev.errors import InputError
+
+    with pytest.raises(InputError, match="train.mlp.activation"):
+        _mlp_renderer(activation="sine")
+    with pytest.raises(InputError, match="train.mlp.sigma_init_gain"):
+        _mlp_renderer(sigma_init_gain=-1)

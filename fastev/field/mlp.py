@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import InputError
 from .base import Field
 
 __all__ = ["NeRFMLP", "MLPField", "positional_encoding"]
@@ -37,7 +38,11 @@ class NeRFMLP(nn.Module):
         self.pos_freqs, self.dir_freqs = cfg["pos_freqs"], cfg["dir_freqs"]
         self.use_viewdirs = bool(cfg["use_viewdirs"])
         if cfg["activation"] not in ACTIVATIONS:
-            raise ValueError(f"train.mlp.activation: expected one of {sorted(ACTIVATIONS)}, got {cfg['activation']!r}")
+            raise InputError("config", "train.mlp.activation", f"one of {sorted(ACTIVATIONS)}", repr(cfg["activation"]))
+        gain = cfg["sigma_init_gain"]
+        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not gain >= 0:
+            raise InputError("config", "train.mlp.sigma_init_gain", "a number >= 0 (0: PyTorch's default init)",
+                             repr(gain))
         self.act = ACTIVATIONS[cfg["activation"]]
         d_pos = 3 * (1 + 2 * self.pos_freqs)
         d_dir = 3 * (1 + 2 * self.dir_freqs)
@@ -47,7 +52,6 @@ class NeRFMLP(nn.Module):
             d_in = d_pos if i == 0 else (w + d_pos if i == self.skip + 1 else w)
             self.trunk.append(nn.Linear(d_in, w))
         self.sigma = nn.Linear(w, 1)
-        gain = float(cfg["sigma_init_gain"])
         if gain > 0:  # EventNeRF's weights_init on the density head
             nn.init.xavier_uniform_(self.sigma.weight, gain=gain)
             nn.init.normal_(self.sigma.bias, mean=0.0, std=gain)

@@ -64,7 +64,10 @@ def _kernels(n_features: int, position_grad: bool):
 
     ``position_grad`` compiles the backward that also returns the gradient of the positions.
     Threads run over (level, point) pairs, level-major, so that a warp shares one level (no
-    divergence between dense and hashed levels, coalesced position reads).
+    divergence between dense and hashed levels, coalesced position reads). Features are written
+    to (and their gradients read from) a feature-major ``[L*F, N]`` buffer, so that the threads of
+    a warp touch consecutive addresses, as tiny-cuda-nn does; the public op hands out its
+    transpose, a ``[N, L*F]`` view that matrix products take without a copy.
     """
     import taichi as ti
 
@@ -117,7 +120,7 @@ def _kernels(n_features: int, position_grad: bool):
                 table: ti.types.ndarray(dtype=ti.f32, ndim=3),
                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                 max_dense_side: ti.i32,
-                out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+                out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
             level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
@@ -129,20 +132,20 @@ def _kernels(n_features: int, position_grad: bool):
                 for f in ti.static(range(F)):
                     feat[f] += w * table[level, row, f]
             for f in ti.static(range(F)):
-                out[point, level * F + f] = feat[f]
+                out_t[level * F + f, point] = feat[f]
 
     @ti.kernel
     def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
                  table: ti.types.ndarray(dtype=ti.f32, ndim=3),
                  resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                  max_dense_side: ti.i32,
-                 grad_out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
                  grad_table: ti.types.ndarray(dtype=ti.f32, ndim=3),
                  grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
             level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
-            g = ti.Vector([grad_out[point, level * F + f] for f in ti.static(range(F))])
+            g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
             dfrac = ti.Vector.zero(ti.f32, 3)
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
@@ -178,25 +181,25 @@ class _HashEncode(torch.autograd.Function):
         n_levels, table_size, n_features = table.shape
         ensure_taichi(positions.device)
         forward_kernel, _ = _kernels(n_features, False)
-        out = torch.empty(positions.shape[0], n_levels * n_features, dtype=torch.float32, device=positions.device)
+        out_t = torch.empty(n_levels * n_features, positions.shape[0], dtype=torch.float32, device=positions.device)
         if positions.shape[0] > 0:
-            forward_kernel(positions, table, resolutions, _max_dense_side(table_size), out)
+            forward_kernel(positions, table, resolutions, _max_dense_side(table_size), out_t)
             _launch_counts["forward"] += 1
         ctx.save_for_backward(positions, table, resolutions)
-        return out
+        return out_t.t()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out: Tensor):
         positions, table, resolutions = ctx.saved_tensors
         position_grad = ctx.needs_input_grad[0]
-        grad_out = grad_out.detach().contiguous()
+        grad_out_t = grad_out.detach().t().contiguous()  # [L*F, N]; free when it is out_t's layout
         grad_table = torch.zeros_like(table)
         # the position-free kernel never touches its grad_positions argument
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
             _, backward_kernel = _kernels(table.shape[2], position_grad)
-            backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out,
+            backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out_t,
                             grad_table, grad_positions)
             _launch_counts["backward"] += 1
         return (grad_positions if position_grad else None), grad_table, None
@@ -205,7 +208,8 @@ class _HashEncode(torch.autograd.Function):
 def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outside are clamped)
                 table: Tensor,        # [L, 2**T, F] float32, the trainable feature tables
                 resolutions: Tensor,  # [L] int32, grid resolution per level (cells per axis, >= 1)
-                ) -> Tensor:          # [N, L*F] float32, level-major (level 0 features first)
+                ) -> Tensor:          # [N, L*F] float32, level-major (level 0 features first); a
+                                      # transposed view of [L*F, N] storage (.contiguous() if needed)
     """Encode points with a multi-resolution hash grid (trilinear interpolation per level).
 
     Differentiable (once) with respect to ``table`` and, when it requires grad, ``positions``

@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke run)")
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--groups", nargs="*", default=list(GROUPS))
+    ap.add_argument("--groups", nargs="*", default=list(GROUPS), choices=GROUPS)
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)

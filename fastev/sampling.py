@@ -86,6 +86,22 @@ class PixelSampler:
         if self.strategy != "eventnerf_pixels" and self.n < 2:
             raise InputError("config", "train.sampling.patch_size", "an integer >= 2", str(cfg["patch_size"]))
         _, self.H, self.W = cumulative.shape
+        # density_patches: the event pixels per patch of every window, counted once (uint8, n*n <= 255
+        # is checked), so that a step draws from a table instead of differencing full frames
+        self._counts = self._all_patch_counts() if self.strategy == "density_patches" else None
+
+    def _all_patch_counts(self, chunk: int = 64) -> torch.Tensor:
+        """[W, hp*wp] uint8 event pixels per n x n patch of each window."""
+        if self.n * self.n > 255:
+            raise InputError("config", "train.sampling.patch_size", "n with n*n <= 255 for density_patches",
+                             str(self.n))
+        n, hp, wp = self.n, self.H // self.n, self.W // self.n
+        out = torch.empty(len(self.end), hp * wp, dtype=torch.uint8)
+        for a in range(0, len(self.end), chunk):
+            b = min(a + chunk, len(self.end))
+            ev = self.cum[self.end[a:b]][:, : hp * n, : wp * n] != self.cum[self.start[a:b]][:, : hp * n, : wp * n]
+            out[a:b] = ev.reshape(b - a, hp, n, wp, n).sum(dim=(2, 4), dtype=torch.int32).reshape(b - a, -1)
+        return out
 
     @property
     def uses_patches(self) -> bool:
@@ -108,6 +124,11 @@ class PixelSampler:
 
     # ---------------------------------------------------------------- strategies
     def _sample_window(self, w: int, count: int):
+        if self._counts is not None:  # density_patches from the table: the targets by gathering
+            P = max(1, count // (self.n * self.n))
+            py, px = self._density_patches(self._counts[w], P)
+            y, x = self._expand(py, px)
+            return y, x, self.cum[self.end[w], y, x].int() - self.cum[self.start[w], y, x].int()
         ev = self.window_events(w)
         if self.strategy == "eventnerf_pixels":
             y, x = self._eventnerf_pixels(ev, count)
@@ -127,14 +148,7 @@ class PixelSampler:
         idx = torch.cat([idx_ev, idx_uni])
         return idx // self.W, idx % self.W
 
-    def _patch_counts(self, ev: torch.Tensor) -> torch.Tensor:
-        n = self.n
-        hp, wp = self.H // n, self.W // n
-        mask = (ev[: hp * n, : wp * n] != 0).int()
-        return mask.reshape(hp, n, wp, n).sum(dim=(1, 3)).flatten()  # [hp * wp]
-
-    def _density_patches(self, ev: torch.Tensor, P: int):
-        counts = self._patch_counts(ev)
+    def _density_patches(self, counts: torch.Tensor, P: int):  # counts: [hp*wp] event pixels per patch
         prob = patch_probabilities(counts, self.cfg["density_rule"], self.cfg["linear_offset"],
                                    list(self.cfg["quotas"]), self.n)
         idx = torch.multinomial(prob, P, replacement=True, generator=self.gen)

@@ -83,3 +83,22 @@ def test_anchor_patches_contain_their_anchor_event():
 def test_unknown_strategy_is_named():
     with pytest.raises(InputError, match="train.sampling.strategy"):
         _sampler(torch.zeros(4, 4, dtype=torch.int32), strategy="nope")
+
+
+def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
+    """The per-window table of event pixels per patch (counted once at set-up, odd image sizes
+    cropped to whole patches) equals the count from each window's own frame difference, and the
+    drawn pixels carry that window's net polarity."""
+    g = torch.Generator().manual_seed(3)
+    steps = torch.randint(-1, 2, (6, 7, 9), generator=g) * (torch.rand(6, 7, 9, generator=g) < 0.3)
+    cum = torch.cumsum(steps, 0).to(torch.int16)
+    start, end = torch.tensor([0, 1, 2, 0]), torch.tensor([5, 3, 4, 1])
+    s = PixelSampler(cum, start, end, {**SAMPLING, "strategy": "density_patches"}, torch.Generator().manual_seed(0))
+    for w in range(4):
+        ev = s.window_events(w)
+        direct = (ev[:6, :8] != 0).int().reshape(3, 2, 4, 2).sum(dim=(1, 3)).flatten()
+        assert torch.equal(s._counts[w].int(), direct)
+    b = s.sample(4 * 50, 4)
+    for w in range(4):
+        sel = b.window == w
+        assert torch.equal(b.target[sel], s.window_events(w)[b.y[sel], b.x[sel]].float())

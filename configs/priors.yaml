@@ -15,4 +15,5 @@ multi_start: 7            # translation candidates per axis at the coarsest leve
 search_radius: 0.25       # candidates span +- this fraction of max(width, height) pixels per window
 levels: 3                 # up to this many pyramid levels (3: 1/4, 1/2, 1 resolution), the coarsest >= 32 px
 max_events: 200000        # events per window used by the optimiser (strided subsample above)
+coarse_thinning: 2.0      # levels at scale s < 1 fit on every round(s^-p)-th event (p = this; 0: all), >= 2000 a window
 batch_windows: 64         # windows per kernel launch (does not change the result)

@@ -424,3 +424,19 @@ def test_grid_flow_map_equals_the_kernels_node_stencil(grid):
         nodes = torch.from_numpy(params[i, 2:]).view(-1, 2)
         want = (wts[..., None] * nodes[idx]).sum(dim=-2).numpy()
         np.testing.assert_allclose(got[i], want, atol=1e-9)
+
+
+def test_coarse_thinning_keeps_every_kth_event_and_the_floor():
+    from fastev.priors.cmax import EventBatch
+
+    counts = [10_000, 3_000, 40_000]
+    n = sum(counts)
+    wid = torch.repeat_interleave(torch.arange(3, dtype=torch.int32), torch.tensor(counts))
+    offsets = torch.tensor([0, 10_000, 13_000, n])
+    xs = torch.arange(n, dtype=torch.float32)
+    batch = EventBatch(xs, xs.clone(), torch.zeros(n), wid, offsets, 8, 8)
+    thin = batch.thinned(1 / 16, 2000)
+    # strides min(16, count // 2000): 5, 1, 16 -> 2000, 3000, 2500 events, from each window's first
+    assert (thin.offsets[1:] - thin.offsets[:-1]).tolist() == [2000, 3000, 2500]
+    assert thin.xs[:3].tolist() == [0.0, 5.0, 10.0] and float(thin.xs[2000]) == 10_000.0
+    assert batch.thinned(1.0, 2000) is batch

@@ -77,6 +77,7 @@ _CANDIDATE_EVENTS = 4096  # events per window scored for each multi-start candid
 _MIN_LEVEL_PX = 32       # the coarsest pyramid level keeps at least this many pixels on its short side
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-12
+_COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -103,6 +104,9 @@ class CMaxSettings:
     max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
         density and the final IWE always use every event.
     batch_windows: windows per launch (does not change the result).
+    coarse_thinning: the window's translation and homography fit a pyramid level at scale s < 1 on
+        every round(s**-p)-th event of a window (p = coarse_thinning; 0: all events), never fewer
+        than 2000 per window (patches and grid nodes always use all).
     """
 
     model: str
@@ -119,6 +123,7 @@ class CMaxSettings:
     levels: int
     max_events: int
     batch_windows: int
+    coarse_thinning: float
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -139,10 +144,10 @@ class CMaxSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(where, name, "a positive integer", repr(value))
-        for name in ("lr", "search_radius", "sigma", "grid_smooth"):
+        for name in ("lr", "search_radius", "sigma", "grid_smooth", "coarse_thinning"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
-            zero_ok = name in ("sigma", "grid_smooth")
+            zero_ok = name in ("sigma", "grid_smooth", "coarse_thinning")
             if not ok or value < 0 or (value == 0 and not zero_ok):
                 raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
 
@@ -211,7 +216,20 @@ class EventBatch:
         counts = self.offsets[1:] - self.offsets[:-1]
         if counts.numel() == 0 or int(counts.max()) <= per_window:
             return self
-        stride = torch.clamp(torch.ceil(counts.double() / per_window), min=1).long()
+        return self._strided(torch.clamp(torch.ceil(counts.double() / per_window), min=1).long())
+
+    def thinned(self, share: float, floor: int) -> "EventBatch":
+        """About ``share`` of each window's events (every k-th, k = round(1 / share)), but no window
+        thinned below ``floor`` events (deterministic)."""
+        k = max(1, int(round(1.0 / share)))
+        counts = self.offsets[1:] - self.offsets[:-1]
+        if k == 1 or counts.numel() == 0:
+            return self
+        stride = torch.clamp(torch.minimum(torch.full_like(counts, k), counts // max(1, floor)), min=1)
+        return self if int(stride.max()) == 1 else self._strided(stride)
+
+    def _strided(self, stride: Tensor) -> "EventBatch":
+        """Every ``stride[w]``-th event of window w ([B] int64 >= 1), from its first."""
         wid = self.window_ids.long()
         rank = torch.arange(self.xs.numel(), device=self.xs.device) - self.offsets[wid]
         keep = rank % stride[wid] == 0
@@ -351,7 +369,11 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
     diverged = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
     gain = torch.ones(theta.shape[0], dtype=theta.dtype, device=theta.device)
     for scale in scales:
-        contrast = _objective(batch, model, patch_grid, scale, s.sigma)
+        # thinned only where no event-count rule decides which parameters move (active None: the
+        # window's translation and homography), so that a patch or node keeps the events it was counted on
+        thin = scale < 1.0 and s.coarse_thinning > 0 and active is None
+        level_batch = batch.thinned(scale ** s.coarse_thinning, _COARSE_FLOOR) if thin else batch
+        contrast = _objective(level_batch, model, patch_grid, scale, s.sigma)
         with torch.no_grad():
             ref = contrast(torch.zeros_like(theta)).clamp_min(1e-30)
         if model == "homography":   # s.lr level pixels in normalised units

@@ -122,7 +122,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          lr: float = _D.lr, sigma: float = _D.sigma, min_events: int = _D.min_events,
                          multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
                          levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
-                         batch_windows: int = _D.batch_windows, progress: bool = True) -> MotionPrior:
+                         batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
+                         progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -140,7 +141,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                      grid_events_per_node=grid_events_per_node,
                      iterations=iterations, lr=lr, sigma=sigma,
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius,
-                     levels=levels, max_events=max_events, batch_windows=batch_windows)
+                     levels=levels, max_events=max_events, batch_windows=batch_windows,
+                     coarse_thinning=coarse_thinning)
     dev = torch.device(device)
     n_win = len(windows)
     height, width = events.height, events.width

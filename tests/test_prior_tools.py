@@ -111,3 +111,18 @@ def test_geometry_check_finds_the_de_rotated_flow_exact_and_the_magnitude_off(ti
     assert loss_true_f > 0.1 and target_err_f > 0.3 and offset < -0.3
     assert any(k[0].startswith("prior, 3-frame") for k in by)
     assert all(np.isfinite(v).all() for v in by.values())
+
+
+def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path, capsys):
+    from fastev.priors import cmax
+
+    stage = cmax._stage
+    out = tmp_path / "rows.json"
+    assert _tool().main([str(tiny_scene), "--frames", "4", "--stage-times", "--json", str(out),
+                         "priors.iterations=3", "priors.min_events=10"]) == 0
+    (row,) = json.loads(out.read_text())
+    assert any(k.startswith("translation 1x1") for k in row["stage_seconds"])
+    assert any(k.startswith("grid_flow") for k in row["stage_seconds"])
+    assert all(v >= 0 for v in row["stage_seconds"].values())
+    assert cmax._stage is stage   # the timers are gone after the command
+    assert "multi-start search" in capsys.readouterr().out

@@ -2,7 +2,7 @@
 """Validate the motion prior: endpoint error against ground-truth flow, contrast gain on real data.
 
     python tools/validate_prior.py SCENE [SCENE ...] [--frames 4 | --frames-max 50] [--device cpu] [--json OUT]
-        [KEY=VALUE ...]
+        [--stage-times] [KEY=VALUE ...]
 
 For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
 centred on every test view; the prior's displacement over the window is compared with the
@@ -13,6 +13,7 @@ reported. Prints a Markdown table row per scene.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -93,6 +94,35 @@ def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, v
             float(np.mean(g > 1.5)), "seconds": seconds, "model": prior.model}
 
 
+@contextlib.contextmanager
+def stage_timer():
+    """Inside, the prior's ascent stages and its multi-start search run under timers; yields the
+    {stage: seconds} they fill (a stage named by its model, node or patch grid and pyramid scales)."""
+    from fastev.priors import cmax
+
+    times: dict = {}
+    stage, search = cmax._stage, cmax._search_translation
+
+    def timed_stage(batch, model, grid, theta, s, active, scales, penalty=None):
+        t = time.perf_counter()
+        out = stage(batch, model, grid, theta, s, active, scales, penalty=penalty)
+        key = f"{model} {grid[0]}x{grid[1]} at scales {', '.join(f'{v:g}' for v in scales)}"
+        times[key] = times.get(key, 0.0) + time.perf_counter() - t
+        return out
+
+    def timed_search(batch, s):
+        t = time.perf_counter()
+        out = search(batch, s)
+        times["multi-start search"] = times.get("multi-start search", 0.0) + time.perf_counter() - t
+        return out
+
+    cmax._stage, cmax._search_translation = timed_stage, timed_search
+    try:
+        yield times
+    finally:
+        cmax._stage, cmax._search_translation = stage, search
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenes", nargs="+", type=Path)
@@ -102,28 +132,39 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--views", type=int, default=None, help="use this many windows, evenly spread (default all)")
+    ap.add_argument("--stage-times", action="store_true",
+                    help="also print the seconds spent in each ascent stage (model, nodes, pyramid scales)")
     a, overrides = ap.parse_known_args(argv)  # trailing KEY=VALUE config overrides
     bad = [o for o in overrides if "=" not in o or o.startswith("-")]
     if bad:
         ap.error(f"unrecognized arguments: {' '.join(bad)}")
     cfg = load_config([], overrides)
     settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
-    rows = []
-    for path in a.scenes:
-        scene = Scene.load(path)
-        if scene.gt is not None and scene.gt.flow is not None:
-            r = flow_errors(scene, a.frames, a.device, settings, a.views, a.frames_max)
-            print(f"| {r['scene']} | {r['frames_per_window']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
-                  f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
-        else:
-            r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
-            print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
-                  f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
-        rows.append(r)
-        sys.stdout.flush()
+    with stage_timer() if a.stage_times else contextlib.nullcontext() as stage_times:
+        rows = [_validate(path, a, settings, cfg, stage_times) for path in a.scenes]
     if a.json:
         a.json.write_text(json.dumps(rows, indent=2))
     return 0
+
+
+def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stage_times: dict | None) -> dict:
+    """One scene's table row (printed), and its stage times when timed."""
+    scene = Scene.load(path)
+    if scene.gt is not None and scene.gt.flow is not None:
+        r = flow_errors(scene, a.frames, a.device, settings, a.views, a.frames_max)
+        print(f"| {r['scene']} | {r['frames_per_window']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
+              f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
+    else:
+        r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
+        print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
+              f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
+    if stage_times is not None:
+        r["stage_seconds"] = dict(stage_times)
+        for key, sec in sorted(stage_times.items(), key=lambda kv: -kv[1]):
+            print(f"  {sec:7.2f} s  {key}")
+        stage_times.clear()
+    sys.stdout.flush()
+    return r
 
 
 if __name__ == "__main__":

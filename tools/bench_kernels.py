@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # fastev.machine without installing
 from fastev.machine import machine_info  # noqa: E402
 
-GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp")
+GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp", "launch")
 
 
 def _load(group: str):
@@ -72,10 +72,14 @@ def _f(v, spec=".3f"):
     return "-" if v is None else format(v, spec)
 
 
+def _x(ratio) -> str:
+    return "-" if ratio is None else f"{ratio:.1f}x"
+
+
 def _fmt_row(r: dict) -> str:
     bwd = None if r["kernel_fwdbwd_ms"] is None or r["kernel_fwd_ms"] is None else r["kernel_fwdbwd_ms"] - r["kernel_fwd_ms"]
     return (f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_f(bwd)} | {_f(r['ref_fwd_ms'])} | "
-            f"{_f(r['ref_fwdbwd_ms'])} | {_f(r['ratio_fwd'], '.1f')}x | {_f(r['ratio_fwdbwd'], '.1f')}x | "
+            f"{_f(r['ref_fwdbwd_ms'])} | {_x(r['ratio_fwd'])} | {_x(r['ratio_fwdbwd'])} | "
             f"{_f(r['throughput_fwd_per_s'], '.3g')} {r['unit']}/s |")
 
 

@@ -4,6 +4,7 @@ Imports only torch and the standard library, so kernel-only tools can use it too
 """
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 from datetime import date
@@ -30,9 +31,22 @@ def machine_info() -> dict:
                                             capture_output=True, text=True, check=True).stdout.strip()
         except (OSError, subprocess.CalledProcessError):
             info["driver"] = "unknown"
-    try:
-        info["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                        cwd=Path(__file__).parent, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        info["commit"] = "unknown"
+    info["commit"] = os.environ.get("FASTEV_COMMIT") or _git_commit(Path(__file__).parent)
     return info
+
+
+def _git_commit(where: Path) -> str:
+    """HEAD's short hash, with "+local changes" when tracked files differ from it ("unknown" without git).
+
+    A copied working tree can carry an older .git than its files (seen on the GPU machine, whose
+    .git printed a commit two hours older than the tree): the marker says so instead of naming a
+    commit whose code did not run; FASTEV_COMMIT, when set, names the commit instead.
+    """
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=where, check=True).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                 text=True, cwd=where, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{head}+local changes" if changed else head

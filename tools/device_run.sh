@@ -32,7 +32,12 @@ export PYTHONUNBUFFERED=1
 stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | kernels | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-git log -1 --format='commit %h %s' 2>/dev/null || true
+# the tree's commit: FASTEV_COMMIT when the caller sets it (a copied .git there was once two hours older
+# than the files), else git's, marked when tracked files differ from it
+if [ -n "${FASTEV_COMMIT:-}" ]; then echo "commit $FASTEV_COMMIT (FASTEV_COMMIT)"; else
+  git log -1 --format='commit %h %s' 2>/dev/null || true
+  [ -n "$(git status --porcelain --untracked-files=no 2>/dev/null)" ] && echo "(tracked files differ from that commit)"
+fi
 if ! python3 -c "import fastev.cli, fastev_kernels" 2>/dev/null; then
   # not installed (pip install -e failed there): the same layout as the package, by links
   echo "fastev is not installed: running it from links in /tmp/fastev-pkgs"

@@ -358,7 +358,8 @@ def _backward_single_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float)
     # _backward_kernel at per_thread = 1 without the run bookkeeping (grid_flow; patch_flow on CUDA):
     # with it, those two backwards took 1.4 ms more on an H100 than the one-add form before it. A
     # kernel of its own (same arguments, as Warp needs them spelled out) rather than a branch inside
-    # _backward_kernel, whose registers are sized for the run loop; not yet timed on a GPU.
+    # _backward_kernel, whose registers are sized for the run loop. On an H100 (docs/BENCHMARKS.md):
+    # patch_flow 3.57 -> 2.0 ms, grid_flow 4.71 -> 2.9 ms at 4M events.
     i = wp.tid()
     w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols, grad_iwe)
     if w >= 0:

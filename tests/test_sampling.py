@@ -102,3 +102,10 @@ def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
     for w in range(4):
         sel = b.window == w
         assert torch.equal(b.target[sel], s.window_events(w)[b.y[sel], b.x[sel]].float())
+
+
+def test_density_patches_refuse_patches_too_large_for_the_count_table():
+    ev = torch.zeros(32, 32, dtype=torch.int32)
+    with pytest.raises(InputError, match="train.sampling.patch_size"):
+        _sampler(ev, strategy="density_patches", patch_size=16)   # 256 pixels: more than uint8 counts
+    assert _sampler(ev, strategy="random_patches", patch_size=16).sample(256, 1).patch_size == 16

@@ -4,6 +4,9 @@ steps: null                 # null: every run trains for budget_s (equal wall-cl
 runs: null                  # speed suite: null (all three) or some of [hashgrid, mlp, event_only], for GPU calls too short for all
 resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget, overrides) whose runs are kept
 curve_every: 100            # steps between PSNR points of the learning curves
+mlp_budget_s: null          # speed suite: the MLP baseline's own training seconds (null: budget_s), so that a slow
+                            # baseline can reach the PSNR it is compared at; the report names both budgets
+mlp_curve_every: null       # speed suite: steps between the MLP's curve points (null: curve_every); its renders are slow
 curve_views: 4              # ground-truth views rendered for each curve point (EventNeRF protocol fit on them)
 eval_views: 20              # views of the final evaluation (null: all)
 profile_steps: 20           # extra steps timed phase by phase after training

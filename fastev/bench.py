@@ -82,6 +82,30 @@ def _run_length(bcfg: dict) -> str:
     return f"{bcfg['budget_s']} s per run" if bcfg.get("steps") is None else f"{bcfg['steps']} steps per run"
 
 
+def _positive(bcfg: dict, key: str, kind: type) -> None:
+    """``bench.<key>`` is null or a positive number of ``kind``, else an InputError naming it."""
+    v = bcfg.get(key)
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (kind, int)) or v <= 0):
+        raise InputError("bench config", key, f"null or a positive {kind.__name__}", repr(v))
+
+
+def _mlp_bcfg(bcfg: dict) -> dict:
+    """The bench settings of the MLP baseline's speed run: ``mlp_budget_s`` and ``mlp_curve_every``
+    in place of ``budget_s`` and ``curve_every`` where set (a longer budget lets the baseline reach
+    the PSNR it is compared at; its curve renders cost seconds each). Only with equal wall-clock."""
+    for key, kind in (("mlp_budget_s", float), ("mlp_curve_every", int)):
+        _positive(bcfg, key, kind)
+    if bcfg.get("mlp_budget_s") is not None and bcfg.get("steps") is not None:
+        raise InputError("bench config", "mlp_budget_s", "null when bench.steps is set (equal steps)",
+                         repr(bcfg["mlp_budget_s"]))
+    out = dict(bcfg)
+    if bcfg.get("mlp_budget_s") is not None:
+        out["budget_s"] = bcfg["mlp_budget_s"]
+    if bcfg.get("mlp_curve_every") is not None:
+        out["curve_every"] = bcfg["mlp_curve_every"]
+    return out
+
+
 def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
                     profile: bool = False, progress: bool = True) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
@@ -201,6 +225,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once all three
     are there, until then the result is marked partial."""
     info = machine_info()
+    _mlp_bcfg(bcfg)  # a bad mlp_budget_s / mlp_curve_every fails before the first run
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
     if hash_label in todo:
@@ -213,7 +238,9 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     for label, presets, folder in SPEED_RUNS:
         if label not in todo:
             continue
-        runs[label] = _train_and_eval(scene, presets, extra, out / folder, bcfg, True, progress)
+        rcfg = _mlp_bcfg(bcfg) if presets == ["mlp"] else bcfg
+        runs[label] = _train_and_eval(scene, presets, extra, out / folder, rcfg, True, progress)
+        runs[label]["budget"] = _run_length(rcfg)
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
                                                 "overrides": list(extra), "prior_s": prior_s, "runs": runs})
@@ -247,7 +274,8 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "|---|---|---|---|---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
-             row(f"steps in {bcfg['budget_s']} s" if bcfg.get("steps") is None else "steps", "steps", "d"),
+             f"| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
+             row("steps", "steps", "d"),
              row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
              row("final PSNR dB (EventNeRF protocol)", "psnr_db"),
              row("SSIM", "ssim", ".3f"),
@@ -346,11 +374,13 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
               progress: bool = True, command: str = "", presets: list[str] = ()) -> Path:
     """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``."""
     cfg = load_config([], [o for o in extra if o.startswith("bench.")])
-    extra = [o for o in extra if not o.startswith("bench.")]
     bcfg = copy.deepcopy(cfg["bench"])
-    if quick:
-        bcfg.update(bcfg.pop("quick"))
+    quick_sizes = bcfg.pop("quick")
+    if quick:  # the tiny sizes, except where the command line set a bench entry itself
+        given = {o.split("=", 1)[0].removeprefix("bench.").split(".")[0] for o in extra if o.startswith("bench.")}
+        bcfg.update({k: v for k, v in quick_sizes.items() if k not in given})
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
+    extra = [o for o in extra if not o.startswith("bench.")]
     _length(bcfg)   # a bad bench.steps fails here, before any simulation or training
     extra, sim_ov = list(extra), []
     if scene is None:
@@ -371,7 +401,8 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
         print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
         return out / "speed.partial.json"
     write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
-    _append(out, _section(f"{suite} ({Path(scene).name}, {_run_length(bcfg)})", info, command or
+    length = _run_length(bcfg) + (f", mlp {bcfg['mlp_budget_s']} s" if suite == "speed" and bcfg.get("mlp_budget_s") else "")
+    _append(out, _section(f"{suite} ({Path(scene).name}, {length})", info, command or
                           f"fastev bench {suite}", lines))
     print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
     return out / "report.md"

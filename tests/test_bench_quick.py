@@ -55,6 +55,31 @@ def test_speed_suite_split_over_calls(bench_dir, tmp_path):
         run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
 
 
+def test_speed_suite_mlp_own_budget(bench_dir, tmp_path):
+    # the slow baseline may train longer than the hash grid (so that it reaches the PSNR it is
+    # compared at), with its own curve spacing; the report names both budgets
+    scene = bench_dir / "scene"            # simulated by test_speed_suite_quick
+    part = run_suite("speed", scene, tmp_path / "a", quick=True, progress=False,
+                     extra=["bench.runs=[hashgrid, event_only]", "bench.budget_s=1"])
+    report = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False,
+                       extra=["bench.runs=[mlp]", f"bench.resume={part}", "bench.budget_s=1",
+                              "bench.mlp_budget_s=3", "bench.mlp_curve_every=1"])
+    res = json.loads((tmp_path / "b" / "speed.json").read_text())
+    m = res["runs"]["mlp (EventNeRF)"]
+    assert m["budget"] == "3 s per run" and m["train_s"] >= 3 and len(m["curve"]) == m["steps"]
+    assert res["runs"]["hashgrid (all priors)"]["budget"] == "1 s per run"
+    text = report.read_text()
+    assert "| training budget | 1 s | 1 s | 3 s |" in text and "mlp 3 s" in text
+    for bad, field in (("bench.mlp_budget_s=-2", "mlp_budget_s"), ("bench.mlp_curve_every=0.5", "mlp_curve_every"),
+                       ("bench.mlp_curve_every=true", "mlp_curve_every")):
+        with pytest.raises(InputError, match=f"field {field}"):
+            run_suite("speed", scene, tmp_path / "c", quick=True, progress=False, extra=["bench.runs=[mlp]", bad])
+    with pytest.raises(InputError, match="field mlp_budget_s.*bench.steps"):
+        run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
+                  extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"])
+    assert not (tmp_path / "c").exists()   # refused before anything was written
+
+
 def test_ablation_suite_quick(bench_dir):
     # equal steps (bench.steps) rather than equal wall-clock: every row trains exactly that many
     run_suite("ablation", bench_dir / "scene", bench_dir, quick=True, progress=False,

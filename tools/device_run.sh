@@ -12,6 +12,8 @@
 #                                             RUNS (e.g. hashgrid, or mlp,event_only) for S s each, taking over
 #                                             the runs of RESUME (an earlier call's speed.partial.json, carried
 #                                             in .gpudata/); the table comes with the last part
+#                                             (BENCH_EXTRA="bench.mlp_budget_s=420 bench.mlp_curve_every=800":
+#                                             the MLP baseline trains longer than S, with fewer curve renders)
 #   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
 #                                             built-in scene and its prior timed (999 windows)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the

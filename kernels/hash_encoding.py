@@ -67,11 +67,13 @@ def _kernels(n_features: int, position_grad: bool):
     divergence between dense and hashed levels, coalesced position reads). Features are written
     to (and their gradients read from) a feature-major ``[L*F, N]`` buffer, so that the threads of
     a warp touch consecutive addresses, as tiny-cuda-nn does; the public op hands out its
-    transpose, a ``[N, L*F]`` view that matrix products take without a copy.
+    transpose, a ``[N, L*F]`` view that matrix products take without a copy. The table is read as
+    ``[L, T]`` rows of F-vectors (one vector load per corner instead of F scalar loads).
     """
     import taichi as ti
 
     F = n_features
+    row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
 
     @ti.func
     def locate(positions: ti.template(), point, res):
@@ -117,7 +119,7 @@ def _kernels(n_features: int, position_grad: bool):
 
     @ti.kernel
     def forward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                table: ti.types.ndarray(dtype=row_t, ndim=2),
                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                 max_dense_side: ti.i32,
                 out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
@@ -128,19 +130,17 @@ def _kernels(n_features: int, position_grad: bool):
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
                 wx, wy, wz = axis_weights(frac, corner)
-                w = wx * wy * wz
-                for f in ti.static(range(F)):
-                    feat[f] += w * table[level, row, f]
+                feat += (wx * wy * wz) * table[level, row]
             for f in ti.static(range(F)):
                 out_t[level * F + f, point] = feat[f]
 
     @ti.kernel
     def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 table: ti.types.ndarray(dtype=row_t, ndim=2),
                  resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                  max_dense_side: ti.i32,
                  grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 grad_table: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                 grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
                  grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
@@ -150,13 +150,9 @@ def _kernels(n_features: int, position_grad: bool):
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
                 wx, wy, wz = axis_weights(frac, corner)
-                w = wx * wy * wz
-                for f in ti.static(range(F)):
-                    grad_table[level, row, f] += w * g[f]
+                grad_table[level, row] += (wx * wy * wz) * g
                 if ti.static(position_grad):
-                    gdot = 0.0
-                    for f in ti.static(range(F)):
-                        gdot += g[f] * table[level, row, f]
+                    gdot = g.dot(table[level, row])
                     sx = 1.0 if corner & 1 else -1.0
                     sy = 1.0 if corner & 2 else -1.0
                     sz = 1.0 if corner & 4 else -1.0

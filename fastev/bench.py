@@ -245,12 +245,13 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
                                                 "overrides": list(extra), "prior_s": prior_s, "runs": runs})
     missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
-    if missing:
+    if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [
             f"speed suite partial: done {[n for n in SPEED_RUN_NAMES if n not in missing]}, missing {missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
             "kind of machine"]
-    h, m, e = (runs[label] for label, _, _ in SPEED_RUNS)
+    # a run not trained (bench.runs without event_only) shows as "-" in its column
+    h, m, e = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
@@ -267,7 +268,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     cols = [h, e, m]
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
-        return f"| {name} | " + " | ".join(_f(r[key], spec) for r in cols) + f" | {ratio} |"
+        return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
     lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) | ratio hashgrid (priors) / mlp |",

@@ -59,17 +59,18 @@ def test_speed_suite_mlp_own_budget(bench_dir, tmp_path):
     # the slow baseline may train longer than the hash grid (so that it reaches the PSNR it is
     # compared at), with its own curve spacing; the report names both budgets
     scene = bench_dir / "scene"            # simulated by test_speed_suite_quick
-    part = run_suite("speed", scene, tmp_path / "a", quick=True, progress=False,
-                     extra=["bench.runs=[hashgrid, event_only]", "bench.budget_s=1"])
+    # one call for the ratio alone: hashgrid and the MLP, no event-only column ("-" there)
     report = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False,
-                       extra=["bench.runs=[mlp]", f"bench.resume={part}", "bench.budget_s=1",
+                       extra=["bench.runs=[hashgrid, mlp]", "bench.budget_s=1",
                               "bench.mlp_budget_s=3", "bench.mlp_curve_every=1"])
     res = json.loads((tmp_path / "b" / "speed.json").read_text())
     m = res["runs"]["mlp (EventNeRF)"]
     assert m["budget"] == "3 s per run" and m["train_s"] >= 3 and len(m["curve"]) == m["steps"]
     assert res["runs"]["hashgrid (all priors)"]["budget"] == "1 s per run"
+    assert "hashgrid (event loss only)" not in res["runs"] and res["step_speedup"] > 0
     text = report.read_text()
-    assert "| training budget | 1 s | 1 s | 3 s |" in text and "mlp 3 s" in text
+    assert "| training budget | 1 s | not run | 3 s |" in text and "mlp 3 s" in text
+    assert "| steps | " in text and " | - | " in text
     for bad, field in (("bench.mlp_budget_s=-2", "mlp_budget_s"), ("bench.mlp_curve_every=0.5", "mlp_curve_every"),
                        ("bench.mlp_curve_every=true", "mlp_curve_every")):
         with pytest.raises(InputError, match=f"field {field}"):

@@ -14,6 +14,9 @@
 #                                             in .gpudata/); the table comes with the last part
 #                                             (BENCH_EXTRA="bench.mlp_budget_s=420 bench.mlp_curve_every=800":
 #                                             the MLP baseline trains longer than S, with fewer curve renders)
+#   bash tools/device_run.sh suite NAME SCENE [KEY=VALUE ...]
+#                                             another suite of fastev bench (ablation, windows, noise) on
+#                                             SCENE, e.g. 'suite ablation spot bench.steps=1000' (equal steps)
 #   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
 #                                             built-in scene and its prior timed (999 windows)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
@@ -31,7 +34,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | kernels | all [SCENE SECONDS [MESHES]]}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | suite NAME SCENE [KEY=VALUE ...] | kernels | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 # the tree's commit: FASTEV_COMMIT when the caller sets it (a copied .git there was once two hours older
@@ -143,6 +146,14 @@ elif [ "$stage" = part ]; then
     --out "$out" --quiet bench.budget_s="$budget" bench.curve_every=250 bench.eval_views=10 "bench.runs=[$runs]" \
     ${5:+bench.resume=$5} ${BENCH_EXTRA:-} | tail -n 40
   speed_outputs "$scene" "$out"
+elif [ "$stage" = suite ]; then
+  suite=${2:?suite name}; scene=${3:?scene name}; shift 3
+  scene_once "$scene" "${MESHES:-.gpudata}" || exit 1
+  out="$WORK/${suite}_$scene"; rm -rf "$out"
+  t "bench $suite $scene" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench "$suite" --scene "$WORK/scenes/$scene" \
+    --out "$out" --quiet "$@" | tail -n 40
+  for f in report.md "$suite.json"; do [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"; done
+  for f in "$out"/*.png; do [ -f "$f" ] && cp "$f" "$OUT/${scene}_$(basename "$f")"; done
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30

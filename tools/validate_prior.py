@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unrecognized arguments: {' '.join(bad)}")
     cfg = load_config([], overrides)
-    settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
+    settings = dict(cfg["priors"])
     with stage_timer() if a.stage_times else contextlib.nullcontext() as stage_times:
         rows = [_validate(path, a, settings, cfg, stage_times) for path in a.scenes]
     if a.json:

@@ -312,6 +312,19 @@ def test_contrast_gradient_points_to_the_true_velocity():
     assert at_truth > c
 
 
+@pytest.mark.parametrize("dim", [1, 2])
+@pytest.mark.parametrize("size", [9, 2])   # 2: narrower than the kernel's radius
+def test_blur_axis_is_a_zero_padded_convolution(dim, size):
+    # against conv1d (cross-correlation, zero padding) with taps that are not symmetric
+    g = torch.Generator().manual_seed(5)
+    img = torch.rand(2, size, size + 3, generator=g, dtype=torch.float64)
+    k = torch.rand(7, generator=g, dtype=torch.float64)
+    x = img.movedim(dim, -1)                                   # the blurred axis last
+    ref = torch.nn.functional.conv1d(x.reshape(-1, 1, x.shape[-1]), k.view(1, 1, -1), padding=3)
+    ref = ref.view(x.shape).movedim(-1, dim)
+    torch.testing.assert_close(ew._blur_axis(img, k, dim), ref)
+
+
 def test_iwe_contrast_mask_sigma_and_gradcheck():
     img = torch.rand(2, 9, 11, dtype=torch.float64)
     # sigma 0: plain population variance

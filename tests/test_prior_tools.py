@@ -47,6 +47,21 @@ def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
     assert capsys.readouterr().out.count("|") > 5   # the Markdown row
 
 
+def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
+    # priors.batch_windows reaches the prior (windows per launch), and does not change the flow error
+    tool, seen = _tool(), []
+    real = tool.compute_motion_prior
+    tool.compute_motion_prior = lambda *a, **k: (seen.append(k["batch_windows"]), real(*a, **k))[1]
+    rows = []
+    for b in (1, 64):
+        out = tmp_path / f"rows{b}.json"
+        assert tool.main([str(tiny_scene), "--frames-max", "5", "--json", str(out), "priors.iterations=5",
+                          "priors.min_events=10", f"priors.batch_windows={b}"]) == 0
+        rows.append(json.loads(out.read_text())[0])
+    assert seen == [1, 64]
+    assert math.isclose(rows[0]["median_epe_px"], rows[1]["median_epe_px"], rel_tol=1e-3, abs_tol=1e-4)
+
+
 def test_model_floor_fits_what_each_model_can_represent():
     floor = _tool("prior_model_floor")
     g = np.random.default_rng(0)

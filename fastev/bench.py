@@ -1,6 +1,7 @@
 """Benchmark suites: speed against the MLP baseline, the paper's ablations, window sizes, noise.
 
-Every run trains for the same wall-clock budget, logs a PSNR-against-seconds curve (EventNeRF
+Every run trains for the same wall-clock budget (or, with ``bench.steps``, the same steps; the speed
+suite's MLP may have a longer budget of its own, ``bench.mlp_budget_s``), logs a PSNR-against-seconds curve (EventNeRF
 protocol, fitted on a few ground-truth views at each point), then is evaluated on the test views.
 Each suite appends a Markdown section (machine, date, commit, command, table, images) to
 ``OUT/report.md``; the figures are also written as ``OUT/<suite>.json``.
@@ -222,8 +223,9 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
 def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
     ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
-    ``bench.resume`` takes over the finished runs of an earlier call; the table comes once all three
-    are there, until then the result is marked partial."""
+    ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
+    and the MLP are there (event-only is an optional third column), until then the result is marked
+    partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
     info = machine_info()
     _mlp_bcfg(bcfg)  # a bad mlp_budget_s / mlp_curve_every fails before the first run
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)

@@ -227,7 +227,6 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     and the MLP are there (event-only is an optional third column), until then the result is marked
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
     info = machine_info()
-    _mlp_bcfg(bcfg)  # a bad mlp_budget_s / mlp_curve_every fails before the first run
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
     if hash_label in todo:
@@ -384,7 +383,8 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
         bcfg.update({k: v for k, v in quick_sizes.items() if k not in given})
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
     extra = [o for o in extra if not o.startswith("bench.")]
-    _length(bcfg)   # a bad bench.steps fails here, before any simulation or training
+    _length(bcfg)   # a bad bench.steps (or MLP budget) fails here, before any simulation or training
+    _mlp_bcfg(bcfg)
     extra, sim_ov = list(extra), []
     if scene is None:
         from .sim.simulate import simulate

@@ -78,6 +78,8 @@ def test_speed_suite_mlp_own_budget(bench_dir, tmp_path):
     with pytest.raises(InputError, match="field mlp_budget_s.*bench.steps"):
         run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
                   extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"])
+    with pytest.raises(InputError, match="field mlp_budget_s"):   # before the built-in scene is simulated
+        run_suite("speed", None, tmp_path / "c", quick=True, progress=False, extra=["bench.mlp_budget_s=0"])
     assert not (tmp_path / "c").exists()   # refused before anything was written
 
 

@@ -226,6 +226,23 @@ def test_ascend_freezes_a_row_at_its_best_when_it_turns_nan():
     assert torch.isfinite(best).all() and -2.0 < float(best[1, 0]) < 0.0 and torch.isfinite(best_val).all()
 
 
+def test_ascend_stops_early_only_once_every_row_has_settled():
+    calls = {"n": 0}
+    peaks = torch.tensor([1.0, 6.0])     # row 1's peak is far: at lr 0.1 it takes ~60 steps to get there
+
+    def objective(theta):
+        calls["n"] += 1
+        return 20.0 - (theta[:, 0] - peaks) ** 2
+
+    best, _, diverged = ascend(objective, torch.zeros(2, 1), steps=300, lr=torch.tensor([0.1]))
+    assert calls["n"] == 300 and not diverged.any()
+    calls["n"] = 0
+    cmax._early_stops.clear()
+    early, _, diverged = ascend(objective, torch.zeros(2, 1), steps=300, lr=torch.tensor([0.1]), stop_tol=1e-4)
+    assert 60 < calls["n"] < 300 and cmax._early_stops == [(calls["n"], 300)]
+    assert not diverged.any() and torch.allclose(early[:, 0], peaks, atol=0.05)   # both rows at their peaks
+
+
 def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(translating):
     _, ev, _ = translating
     prior = compute_motion_prior(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1,
@@ -250,6 +267,8 @@ def test_bad_settings_are_refused():
         settings_from_config({"iterations": 0})
     with pytest.raises(InputError, match="lr"):
         settings_from_config({"lr": float("nan")})
+    with pytest.raises(InputError, match="stop_tol"):
+        settings_from_config({"stop_tol": -0.1})
     with pytest.raises(InputError, match="bogus"):
         prior_mod.settings_from_config({"bogus": 1})
 

@@ -78,6 +78,9 @@ _MIN_LEVEL_PX = 32       # the coarsest pyramid level keeps at least this many p
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-12
 _COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
+_STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
+_STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
+_early_stops: list[tuple[int, int]] = []  # (steps taken, steps planned) of every early stop, for tools and tests
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -104,6 +107,8 @@ class CMaxSettings:
     max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
         density and the final IWE always use every event.
     batch_windows: windows per launch (does not change the result).
+    stop_tol: an ascent stage of a batch ends before ``iterations`` once no window's best contrast
+        rose by more than this fraction over the last 10 steps (0: always every iteration).
     coarse_thinning: the window's translation and homography fit a pyramid level at scale s < 1 on
         every round(s**-p)-th event of a window (p = coarse_thinning; 0: all events), never fewer
         than 2000 per window (patches and grid nodes always use all).
@@ -124,6 +129,7 @@ class CMaxSettings:
     max_events: int
     batch_windows: int
     coarse_thinning: float
+    stop_tol: float
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -144,10 +150,10 @@ class CMaxSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise InputError(where, name, "a positive integer", repr(value))
-        for name in ("lr", "search_radius", "sigma", "grid_smooth", "coarse_thinning"):
+        for name in ("lr", "search_radius", "sigma", "grid_smooth", "coarse_thinning", "stop_tol"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
-            zero_ok = name in ("sigma", "grid_smooth", "coarse_thinning")
+            zero_ok = name in ("sigma", "grid_smooth", "coarse_thinning", "stop_tol")
             if not ok or value < 0 or (value == 0 and not zero_ok):
                 raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
 
@@ -287,7 +293,8 @@ class FitResult:
 
 
 def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, lr: Tensor,
-           active: Tensor | None = None, isotropic: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+           active: Tensor | None = None, isotropic: bool = False,
+           stop_tol: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
     """Maximise ``objective(theta)`` ([B] positive values, one per row of ``theta`` [B, K]) by Adam.
 
     lr: [K] step per parameter (cosine-decayed to 5 % over the steps); active: [B, K] bool, the
@@ -297,6 +304,9 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
     proportion to its gradient instead of a full Adam step. Returns (best theta [B, K], best value [B],
     diverged [B] bool): a row whose value or gradient turns non-finite is frozen at its best iterate
     and marked diverged, as is a row whose last value fell below ``COLLAPSE`` x its best.
+    ``stop_tol`` > 0 ends the ascent early once no row's best value has risen by more than that
+    fraction over the last ``_STOP_WINDOW`` steps (rows share the objective's launches, so all
+    must have settled).
     """
     theta = theta.detach().clone()
     best = theta.clone()
@@ -307,7 +317,15 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
     move = torch.ones_like(theta, dtype=torch.bool) if active is None else active
     b1, b2 = _ADAM_BETAS
     last_val = best_val
+    window_best = []  # best_val every _STOP_EVERY steps, for the early stop
     for i in range(steps):
+        if stop_tol > 0 and i % _STOP_EVERY == 0:
+            window_best.append(best_val)
+            back = _STOP_WINDOW // _STOP_EVERY
+            then = window_best[-1 - back] if len(window_best) > back else None
+            if then is not None and bool((torch.isfinite(then) & (best_val - then <= stop_tol * then.abs())).all()):
+                _early_stops.append((i, steps))
+                break
         th = theta.clone().requires_grad_(True)
         val = objective(th)
         (grad,) = torch.autograd.grad(val.sum(), th)
@@ -384,8 +402,8 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
             value = contrast(th) / ref
             return value if penalty is None else value - penalty(th)
 
-        theta, gain, bad = ascend(objective, theta, steps=s.iterations,
-                                  lr=torch.full_like(theta[0], lr), active=active, isotropic=model != "homography")
+        theta, gain, bad = ascend(objective, theta, steps=s.iterations, lr=torch.full_like(theta[0], lr),
+                                  active=active, isotropic=model != "homography", stop_tol=s.stop_tol)
         diverged |= bad
     return theta, diverged, gain
 

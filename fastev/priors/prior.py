@@ -123,7 +123,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
                          levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
                          batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
-                         progress: bool = True) -> MotionPrior:
+                         stop_tol: float = _D.stop_tol, progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -142,7 +142,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                      iterations=iterations, lr=lr, sigma=sigma,
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius,
                      levels=levels, max_events=max_events, batch_windows=batch_windows,
-                     coarse_thinning=coarse_thinning)
+                     coarse_thinning=coarse_thinning, stop_tol=stop_tol)
     dev = torch.device(device)
     n_win = len(windows)
     height, width = events.height, events.width

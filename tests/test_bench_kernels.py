@@ -1,19 +1,14 @@
 """tools/bench_kernels.py (the command behind the GPU kernel table) at its --quick sizes on the CPU."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "bench_kernels.py"
+from tool_loader import load_tool
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("bench_kernels", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("bench_kernels")
 
 
 def test_quick_table_times_kernels_and_references(tmp_path, capsys):

@@ -1,20 +1,15 @@
 """tools/bench_sampler.py (the command behind the sampler's per-step figures) at a tiny size."""
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "bench_sampler.py"
+from tool_loader import load_tool
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("bench_sampler", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("bench_sampler")
 
 
 def test_windows_lie_inside_the_stream():

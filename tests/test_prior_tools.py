@@ -2,21 +2,16 @@
 docs/BENCHMARKS.md) on a tiny scene."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
+from tool_loader import load_tool
 
 
 def _tool(name: str = "validate_prior"):
-    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool(name)
 
 
 def test_window_lengths_follow_the_trainers_draw():

@@ -14,6 +14,8 @@ from fastev.sim.orbit import Orbit, read_trajectory_file
 from fastev.sim.settings import Section
 from fastev.sim.simulate import make_renderer, simulate
 
+from tool_loader import load_tool
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MATERIAL = Material("checker", 5.0, 3.0, (0.1, 0.1, 0.1), (0.9, 0.9, 0.9))
 WAVES = noise_waves(8, np.random.default_rng(0))
@@ -167,13 +169,7 @@ def test_spot_with_its_texture_renders_from_the_shared_data():
 
 
 def _benchmark_tool():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "make_benchmark_scenes.py"
-    spec = importlib.util.spec_from_file_location("make_benchmark_scenes", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_tool("make_benchmark_scenes")
 
 
 def test_benchmark_scene_tool_makes_small_scenes(tmp_path, capsys):

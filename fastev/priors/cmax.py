@@ -54,6 +54,7 @@ frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x i
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -80,7 +81,7 @@ _ADAM_EPS = 1e-12
 _COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
 _STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
 _STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
-_early_stops: list[tuple[int, int]] = []  # (steps taken, steps planned) of every early stop, for tools and tests
+_early_stops: deque[tuple[int, int]] = deque(maxlen=4096)  # (steps taken, steps planned) of the last early stops
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 

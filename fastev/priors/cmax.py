@@ -422,12 +422,18 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     axis = torch.linspace(-radius, radius, s.multi_start, device=device)
     cand = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)   # [C, 2]
     c = cand.shape[0]
-    # one virtual window per (window, candidate), candidate-major copies of the events
-    wid = (sub.window_ids.long()[None, :] * c + torch.arange(c, device=device)[:, None]).reshape(-1)
-    params = (cand[None, :, :].expand(n_windows, c, 2).reshape(-1, 2) * scale).contiguous()
+    # one virtual window b * C + k per (window b, candidate k), each a copy of b's events, in that order
+    # (ids sorted: the CPU launch splits over the torch threads at window boundaries)
+    lengths = (sub.offsets[1:] - sub.offsets[:-1]).repeat_interleave(c)             # [B C]
+    starts = sub.offsets[:-1].repeat_interleave(c)
+    ends = torch.cumsum(lengths, 0)
+    total = int(ends[-1]) if ends.numel() else 0
+    idx = torch.repeat_interleave(starts - (ends - lengths), lengths) + torch.arange(total, device=device)
+    wid = torch.repeat_interleave(torch.arange(n_windows * c, device=device, dtype=torch.int32), lengths)
+    params = (cand.repeat(n_windows, 1) * scale).contiguous()
     with torch.no_grad():
-        iwe = warp_events(xs.repeat(c), ys.repeat(c), sub.tau.repeat(c), torch.ones(xs.numel() * c, device=device),
-                          wid.to(torch.int32), params, model="translation", height=h, width=w)
+        iwe = warp_events(xs[idx], ys[idx], sub.tau[idx], torch.ones(idx.numel(), device=device), wid, params,
+                          model="translation", height=h, width=w)
         score = iwe_contrast(iwe, s.sigma).view(n_windows, c)
     return cand[score.argmax(dim=1)]
 

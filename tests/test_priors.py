@@ -177,6 +177,27 @@ def test_batching_does_not_change_the_result(translating):
     np.testing.assert_allclose(one.params, all_.params, atol=1e-3)
 
 
+def test_multi_start_search_scores_every_candidate_of_every_window_alone(translating):
+    from fastev.priors.prior import _event_ranges, _gather
+    _, ev, _ = translating
+    batch, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"))
+    s = dataclasses.replace(CMaxSettings.defaults(), multi_start=5)
+    found = cmax._search_translation(batch, s)                                     # [B, 2]
+    # the same search, one window and one candidate per launch
+    sub = batch.subsample(cmax._CANDIDATE_EVENTS)
+    scale = cmax._levels(s.levels, H, W)[0]
+    radius = s.search_radius * max(H, W)
+    axis = torch.linspace(-radius, radius, s.multi_start)
+    cand = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)
+    for b in range(batch.n_windows):
+        one = sub.windows(b, b + 1)
+        xs, ys, h, w = one.at_scale(scale)
+        scores = [float(cmax.iwe_contrast(cmax.warp_events(xs, ys, one.tau, torch.ones_like(xs), one.window_ids,
+                                                           (c[None] * scale).contiguous(), model="translation",
+                                                           height=h, width=w), s.sigma)[0]) for c in cand]
+        assert torch.equal(found[b], cand[int(np.argmax(scores))]), b
+
+
 def test_windows_take_keeps_the_chosen_windows_in_order():
     sub = WINDOWS.take([3, 0])
     assert sub.start_frames.tolist() == [WINDOWS.start_frames[3], WINDOWS.start_frames[0]]

@@ -258,9 +258,8 @@ def test_ascend_stops_early_only_once_every_row_has_settled():
     best, _, diverged = ascend(objective, torch.zeros(2, 1), steps=300, lr=torch.tensor([0.1]))
     assert calls["n"] == 300 and not diverged.any()
     calls["n"] = 0
-    cmax._early_stops.clear()
     early, _, diverged = ascend(objective, torch.zeros(2, 1), steps=300, lr=torch.tensor([0.1]), stop_tol=1e-4)
-    assert 60 < calls["n"] < 300 and list(cmax._early_stops) == [(calls["n"], 300)]
+    assert 60 < calls["n"] < 300   # stopped early, and only after the far row had arrived
     assert not diverged.any() and torch.allclose(early[:, 0], peaks, atol=0.05)   # both rows at their peaks
 
 

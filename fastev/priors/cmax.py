@@ -54,7 +54,6 @@ frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x i
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -81,7 +80,6 @@ _ADAM_EPS = 1e-12
 _COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
 _STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
 _STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
-_early_stops: deque[tuple[int, int]] = deque(maxlen=4096)  # (steps taken, steps planned) of the last early stops
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -108,11 +106,11 @@ class CMaxSettings:
     max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
         density and the final IWE always use every event.
     batch_windows: windows per launch (does not change the result).
-    stop_tol: an ascent stage of a batch ends before ``iterations`` once no window's best contrast
-        rose by more than this fraction over the last 10 steps (0: always every iteration).
     coarse_thinning: the window's translation and homography fit a pyramid level at scale s < 1 on
         every round(s**-p)-th event of a window (p = coarse_thinning; 0: all events), never fewer
         than 2000 per window (patches and grid nodes always use all).
+    stop_tol: an ascent stage of a batch ends before ``iterations`` once no window's best contrast
+        rose by more than this fraction over the last 10 steps (0: always every iteration).
     """
 
     model: str
@@ -325,7 +323,6 @@ def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, 
             back = _STOP_WINDOW // _STOP_EVERY
             then = window_best[-1 - back] if len(window_best) > back else None
             if then is not None and bool((torch.isfinite(then) & (best_val - then <= stop_tol * then.abs())).all()):
-                _early_stops.append((i, steps))
                 break
         th = theta.clone().requires_grad_(True)
         val = objective(th)

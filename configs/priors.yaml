@@ -17,5 +17,5 @@ levels: 3                 # up to this many pyramid levels (3: 1/4, 1/2, 1 resol
 max_events: 200000        # events per window used by the optimiser (strided subsample above)
 coarse_thinning: 2.0      # levels at scale s < 1 fit on every round(s^-p)-th event (p = this; 0: all), >= 2000 a window
 stop_tol: 0.003           # a batch's ascent stage stops early once no window's best contrast rose by more than this
-                          # fraction in 10 steps (0: all iterations; 1.3x less time, same flow error, BENCHMARKS)
+                          # fraction in 10 steps (0: all iterations; 1.15-1.4x less time, same flow error, BENCHMARKS)
 batch_windows: 64         # windows per kernel launch (does not change the result)

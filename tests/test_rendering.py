@@ -79,3 +79,19 @@ def test_mlp_settings_are_checked_by_name():
         _mlp_renderer(activation="sine")
     with pytest.raises(InputError, match="train.mlp.sigma_init_gain"):
         _mlp_renderer(sigma_init_gain=-1)
+
+
+def test_mlp_initial_optical_depth_finds_a_network_that_starts_empty():
+    # EventNeRF's N(0, 25) density-head bias: at a strongly negative draw a network has no density
+    # anywhere and almost no gradient (seen on an H100: 3763 steps at the empty scene's PSNR)
+    field = _mlp_renderer().field
+    with torch.no_grad():
+        field.fine.sigma.bias.fill_(-30.0)
+        field.coarse.sigma.bias.fill_(8.0)
+    depth = field.initial_optical_depth()
+    diag = 2 * np.sqrt(3.0)
+    assert depth["fine"] < 1e-9
+    assert depth["coarse"] > diag  # density above 1 / m across the box
+    state = torch.get_rng_state()
+    field.initial_optical_depth()
+    assert torch.equal(state, torch.get_rng_state())  # the training's random stream is untouched

@@ -165,3 +165,18 @@ def test_sample_cap_trims_the_batch_to_whole_patches(tiny_scene, tmp_path):
     assert 0 < cut["samples"] <= cap < full["samples"]
     assert cut["rays"] < full["rays"] and (cut["rays"] // 2) % (n * n) == 0
     assert math.isfinite(cut["total"])
+
+
+def test_an_mlp_network_that_starts_empty_is_reported_with_the_seed(tiny_scene, tmp_path, monkeypatch, capsys):
+    from fastev.field.mlp import MLPField
+
+    monkeypatch.setattr(MLPField, "initial_optical_depth", lambda self: {"coarse": 0.7, "fine": 3e-7})
+    trainer = Trainer(tiny_scene, _cfg("train.arch=mlp", "train.seed=4"), tmp_path / "dead")
+    err = capsys.readouterr().err
+    assert "train.seed=4" in err and "fine network starts with no density" in err and "coarse network" not in err
+    assert trainer.init_report == {"coarse": 0.7, "fine": 3e-7}
+    monkeypatch.setattr(MLPField, "initial_optical_depth", lambda self: {"coarse": 0.7, "fine": 0.5})
+    Trainer(tiny_scene, _cfg("train.arch=mlp"), tmp_path / "alive")
+    assert "no density" not in capsys.readouterr().err
+    hashgrid = Trainer(tiny_scene, _cfg(), tmp_path / "hashgrid")
+    assert hashgrid.init_report is None

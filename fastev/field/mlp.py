@@ -95,6 +95,26 @@ class MLPField(Field):
     def forward(self, positions: torch.Tensor, directions: torch.Tensor):
         return self.fine(positions, directions)
 
+    @torch.no_grad()
+    def initial_optical_depth(self, n_points: int = 4096) -> dict[str, float]:
+        """Per network, the optical depth across the scene box at its median density (unitless).
+
+        median density (1/m) at ``n_points`` uniform points of the box times the box diagonal
+        (metres), from a generator of its own so the training's random stream is untouched.
+        EventNeRF's init draws the density head's bias from N(0, 25): at some seeds a network starts
+        with no density anywhere (optical depth ~1e-6), and its softplus passes a gradient of the
+        same order, so it renders only the background for thousands of steps.
+        """
+        lo, hi = self.aabb.reshape(2, 3)  # [3] min and max corners, metres
+        gen = torch.Generator(device="cpu").manual_seed(0)
+        unit = torch.rand(n_points, 3, generator=gen).to(self.aabb.device)
+        pts = lo + unit * (hi - lo)
+        dirs = torch.zeros_like(pts)
+        dirs[:, 2] = 1
+        diag = float(torch.linalg.norm(hi - lo))
+        return {name: float(net(pts, dirs)[0].median()) * diag
+                for name, net in (("coarse", self.coarse), ("fine", self.fine))}
+
     def param_groups(self, cfg: dict) -> list[list[nn.Parameter]]:
         """Two optimisers' parameter lists: coarse, fine."""
         return [list(self.coarse.parameters()), list(self.fine.parameters())]

@@ -128,6 +128,7 @@ class Trainer:
         self.lr_scale = 1.0
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
+        self.init_report = self._report_dead_init() if existing is None else None
         if existing is not None:
             self._restore(load_checkpoint(existing, map_location=self.device))
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -135,6 +136,23 @@ class Trainer:
         write_text(self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))
 
     # ------------------------------------------------------------------ set-up
+    DEAD_OPTICAL_DEPTH = 0.01  # a ray across the box would keep 99 % of the background
+
+    def _report_dead_init(self) -> dict[str, float] | None:
+        """The MLP's starting optical depth per network; says so on stderr when one starts empty."""
+        field = self.model.field
+        if not hasattr(field, "initial_optical_depth"):
+            return None
+        depth = field.initial_optical_depth()
+        dead = [name for name, tau in depth.items() if tau < self.DEAD_OPTICAL_DEPTH]
+        if dead:
+            print(f"fastev train: warning: at train.seed={self.tcfg['seed']} the MLP's {' and '.join(dead)} "
+                  f"network starts with no density (optical depth across the box "
+                  f"{', '.join(f'{k} {v:.2g}' for k, v in depth.items())}); EventNeRF's density-head init "
+                  "N(0, 25) leaves such a network on the background for thousands of steps: try another "
+                  "train.seed (EventNeRF's configs pick one per scene)", file=sys.stderr)
+        return depth
+
     def _check_config(self) -> None:
         tensorboard_writer_class(self.tcfg.get("tensorboard", "auto"))  # a bad setting fails here, not at step 50
         s, L = self.tcfg["sampling"], self.tcfg["losses"]
@@ -453,6 +471,8 @@ class Trainer:
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
                    "contrast_threshold": float(torch.exp(self.model.log_c)),
                    "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
+        if self.init_report is not None:
+            summary["initial_optical_depth"] = self.init_report
         write_json(self.run_dir / "summary.json", summary)
         self._plot_losses()
         return summary

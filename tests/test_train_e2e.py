@@ -180,3 +180,14 @@ def test_an_mlp_network_that_starts_empty_is_reported_with_the_seed(tiny_scene, 
     assert "no density" not in capsys.readouterr().err
     hashgrid = Trainer(tiny_scene, _cfg(), tmp_path / "hashgrid")
     assert hashgrid.init_report is None
+
+
+def test_mlp_init_scan_reports_what_the_trainer_starts_from(tiny_scene, tmp_path):
+    from tool_loader import load_tool
+
+    mlp = [o for o in TINY_TRAIN if o.startswith("train.mlp.")]
+    rows = load_tool("mlp_init_scan").scan(tiny_scene, [0, 5], mlp)
+    assert [r[0] for r in rows] == [0, 5]
+    for seed, coarse, fine in rows:
+        trainer = Trainer(tiny_scene, load_config(["mlp"], [*TINY_TRAIN, f"train.seed={seed}"]), tmp_path / str(seed))
+        assert trainer.init_report == pytest.approx({"coarse": coarse, "fine": fine}, rel=1e-6)

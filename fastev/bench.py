@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from .config import load_config
 from .errors import InputError
@@ -355,6 +356,26 @@ def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress
                            f"event only {spread['event only']:.2f} dB."]
 
 
+def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
+    """The simulate settings a simulated scene was made with (scene.yaml extra.config), with
+    ``simulate.*`` overrides: the same scene (mesh, size, path, seed) with other event settings."""
+    from .config import apply_overrides, merge
+
+    meta = scene / "scene.yaml"
+    try:
+        doc = yaml.safe_load(meta.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(meta, "(file)", "a fastev scene.yaml", str(e)) from None
+    stored = ((doc or {}).get("extra") or {}).get("config") if isinstance(doc, dict) else None
+    if not isinstance(stored, dict):
+        raise InputError(meta, "extra.config", "the simulate settings `fastev simulate` stores (the noise suite "
+                         "simulates the same scene again with more noise, so it needs a simulated scene)",
+                         "missing (a converted or recorded scene?)")
+    # the defaults first, so that a scene written before a setting existed still simulates
+    cfg = merge(load_config()["simulate"], stored, f"{meta} extra.config")
+    return apply_overrides({"simulate": cfg}, overrides)["simulate"]
+
+
 def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str]):
     from .sim.simulate import simulate
 
@@ -363,7 +384,7 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     ov = [*sim_overrides, f"simulate.events.threshold_sigma={n['threshold_sigma']}",
           f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
           f"simulate.events.refractory={n['refractory']}"]
-    simulate(load_config(bcfg["base_presets"], ov)["simulate"], noisy, progress=progress, overwrite=True)
+    simulate(_resimulation_config(Path(scene), ov), noisy, progress=progress, overwrite=True)
     runs = {}
     for sname, sc in (("clean", scene), ("noisy", noisy)):
         for label, presets in (("full", []), ("event only", ["event_only"])):

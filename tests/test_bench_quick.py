@@ -122,3 +122,29 @@ def test_flat_learning_curves_are_named():
             "noisy but flat": curve(20.40, 20.35, 20.42)}
     assert _flat_runs(runs) == ["dead"]
     assert _flat_runs(runs, tol_db=0.1) == ["dead", "noisy but flat"]
+
+
+def test_noise_suite_simulates_the_given_scene_again(tmp_path):
+    # the noisy scene is the clean one (mesh, size, path, seed) with noisier events, not the defaults:
+    # given Spot, the suite once simulated the built-in scene
+    from fastev.bench import _resimulation_config
+    from fastev.config import load_config
+    from fastev.scene import Scene
+    from fastev.sim.simulate import simulate
+
+    cfg = load_config(["bench_quick"], ["simulate.width=20", "simulate.height=14", "simulate.views=6",
+                                        "simulate.orbit.radius=3.5", "simulate.seed=3"])["simulate"]
+    clean = tmp_path / "clean"
+    simulate(cfg, clean, progress=False)
+    again = _resimulation_config(clean, ["simulate.events.shot_noise_rate=2.0"])
+    assert again["width"] == 20 and again["views"] == 6 and again["seed"] == 3 and again["orbit"]["radius"] == 3.5
+    assert again["events"]["shot_noise_rate"] == 2.0 and cfg["events"]["shot_noise_rate"] == 0.0
+    same = tmp_path / "same"
+    simulate(_resimulation_config(clean, []), same, progress=False)
+    a, b = Scene.load(clean), Scene.load(same)
+    assert a.meta.aabb == b.meta.aabb and len(a.events.t) == len(b.events.t)
+    # a scene without its simulate settings (converted, recorded) is refused by name
+    text = (clean / "scene.yaml").read_text()
+    (same / "scene.yaml").write_text(text.replace("  config:", "  was_config:"))
+    with pytest.raises(InputError, match="extra.config"):
+        _resimulation_config(same, [])

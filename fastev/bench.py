@@ -142,7 +142,19 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
             "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
-            "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir)}
+            "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
+            "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth")}
+
+
+def _empty_start_note(run: dict) -> str:
+    """A sentence naming the MLP networks that started with no density (Trainer.DEAD_OPTICAL_DEPTH), or ''."""
+    depth = run.get("initial_optical_depth") or {}
+    dead = {k: v for k, v in depth.items() if v < Trainer.DEAD_OPTICAL_DEPTH}
+    if not dead:
+        return ""
+    return (f" At train.seed={run.get('seed')} its {' and '.join(dead)} network started with no density (optical "
+            f"depth across the box {', '.join(f'{k} {v:.2g}' for k, v in dead.items())}): another seed "
+            "(`python tools/mlp_init_scan.py SCENE`) gives it a start.")
 
 
 def _time_to(curve: list[dict], target: float) -> float | None:
@@ -294,7 +306,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
         ps = [p["psnr_db"] for p in runs[label]["curve"]]
         lines += ["", f"**{label} did not learn in its budget**: its PSNR stayed within {max(ps) - min(ps):.2f} dB of "
                       f"{ps[0]:.2f} dB at all {len(ps)} curve points, so a time to {common:.2f} dB measures its first "
-                      "curve point, not convergence."]
+                      "curve point, not convergence." + _empty_start_note(runs[label])]
     return res, lines
 
 

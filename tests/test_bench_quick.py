@@ -124,6 +124,15 @@ def test_flat_learning_curves_are_named():
     assert _flat_runs(runs, tol_db=0.1) == ["dead", "noisy but flat"]
 
 
+def test_a_flat_run_that_started_empty_is_explained():
+    from fastev.bench import _empty_start_note
+
+    note = _empty_start_note({"seed": 0, "initial_optical_depth": {"coarse": 1.7, "fine": 6.3e-7}})
+    assert "train.seed=0" in note and "fine network" in note and "coarse" not in note
+    assert _empty_start_note({"seed": 5, "initial_optical_depth": {"coarse": 3.9, "fine": 3.1}}) == ""
+    assert _empty_start_note({"seed": 0, "initial_optical_depth": None}) == ""  # hashgrid runs have none
+
+
 def test_noise_suite_simulates_the_given_scene_again(tmp_path):
     # the noisy scene is the clean one (mesh, size, path, seed) with noisier events, not the defaults:
     # given Spot, the suite once simulated the built-in scene

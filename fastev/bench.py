@@ -23,6 +23,7 @@ from .config import load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
+from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
 from .plots import LABEL_BAND, plot_curves, save_panel
@@ -147,9 +148,8 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
 
 
 def _empty_start_note(run: dict) -> str:
-    """A sentence naming the MLP networks that started with no density (Trainer.DEAD_OPTICAL_DEPTH), or ''."""
-    depth = run.get("initial_optical_depth") or {}
-    dead = {k: v for k, v in depth.items() if v < Trainer.DEAD_OPTICAL_DEPTH}
+    """A sentence naming the MLP networks that started with no density (``empty_networks``), or ''."""
+    dead = empty_networks(run.get("initial_optical_depth"))
     if not dead:
         return ""
     return (f" At train.seed={run.get('seed')} its {' and '.join(dead)} network started with no density (optical "

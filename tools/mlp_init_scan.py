@@ -7,7 +7,7 @@ For each seed, the coarse and fine networks are built exactly as ``fastev train 
 builds them (``torch.manual_seed(train.seed)`` then the field; overrides as on the command line)
 and their optical depth across the scene box at their median density is printed
 (``MLPField.initial_optical_depth``). EventNeRF's density-head bias is drawn from N(0, 25): below
-an optical depth of 0.01 a network renders only the background and the trainer warns.
+``DEAD_OPTICAL_DEPTH`` (0.01) a network renders only the background and the trainer warns.
 """
 from __future__ import annotations
 
@@ -18,20 +18,19 @@ from pathlib import Path
 import torch
 
 from fastev.config import load_config
-from fastev.field import make_field
+from fastev.field.mlp import empty_networks
 from fastev.scene import Scene
-from fastev.train.trainer import Trainer
+from fastev.train.trainer import build_model
 
 
 def scan(scene_path: Path, seeds: list[int], overrides: list[str]) -> list[tuple[int, float, float]]:
     """[(seed, coarse optical depth, fine optical depth)] on the scene's box."""
-    scene = Scene.load(scene_path)
+    scene = Scene.load(scene_path, load_gt=False)
     rows = []
     for seed in seeds:
-        tcfg = load_config(["mlp"], [*overrides, f"train.seed={seed}"])["train"]
-        torch.manual_seed(seed)
-        field = make_field("mlp", scene.meta.aabb, 1, tcfg)
-        depth = field.initial_optical_depth()
+        cfg = load_config(["mlp"], [*overrides, f"train.seed={seed}"])
+        torch.manual_seed(seed)   # as the trainer: the seed, then the model
+        depth = build_model(scene, cfg, torch.device("cpu")).field.initial_optical_depth()
         rows.append((seed, depth["coarse"], depth["fine"]))
     return rows
 
@@ -45,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| seed | coarse optical depth | fine optical depth | starts empty |")
     print("|---|---|---|---|")
     for seed, c, f in scan(args.scene, args.seeds, args.overrides):
-        empty = [n for n, v in (("coarse", c), ("fine", f)) if v < Trainer.DEAD_OPTICAL_DEPTH]
+        empty = empty_networks({"coarse": c, "fine": f})
         print(f"| {seed} | {c:.3g} | {f:.3g} | {', '.join(empty) or '-'} |")
     return 0
 

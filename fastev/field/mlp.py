@@ -19,7 +19,14 @@ from torch import nn
 from ..errors import InputError
 from .base import Field
 
-__all__ = ["NeRFMLP", "MLPField", "positional_encoding"]
+__all__ = ["NeRFMLP", "MLPField", "positional_encoding", "DEAD_OPTICAL_DEPTH", "empty_networks"]
+
+DEAD_OPTICAL_DEPTH = 0.01  # below this a ray across the box keeps 99 % of the background: no density to train
+
+
+def empty_networks(depth: dict[str, float] | None) -> dict[str, float]:
+    """The entries of ``MLPField.initial_optical_depth()`` below ``DEAD_OPTICAL_DEPTH`` (none: {})."""
+    return {name: tau for name, tau in (depth or {}).items() if tau < DEAD_OPTICAL_DEPTH}
 
 
 def positional_encoding(x: torch.Tensor,  # [N, D]

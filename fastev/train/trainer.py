@@ -20,6 +20,7 @@ import yaml
 
 from ..errors import InputError, TrainingError
 from ..field import make_field
+from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
 from ..losses import event_loss, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity, opacity_threshold
 from ..priors.scene_prior import scene_windows
@@ -136,15 +137,13 @@ class Trainer:
         write_text(self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))
 
     # ------------------------------------------------------------------ set-up
-    DEAD_OPTICAL_DEPTH = 0.01  # a ray across the box would keep 99 % of the background
-
     def _report_dead_init(self) -> dict[str, float] | None:
         """The MLP's starting optical depth per network; says so on stderr when one starts empty."""
         field = self.model.field
         if not hasattr(field, "initial_optical_depth"):
             return None
         depth = field.initial_optical_depth()
-        dead = [name for name, tau in depth.items() if tau < self.DEAD_OPTICAL_DEPTH]
+        dead = empty_networks(depth)
         if dead:
             print(f"fastev train: warning: at train.seed={self.tcfg['seed']} the MLP's {' and '.join(dead)} "
                   f"network starts with no density (optical depth across the box "

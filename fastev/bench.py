@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from .config import load_config
 from .errors import InputError
@@ -372,13 +371,10 @@ def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
     """The simulate settings a simulated scene was made with (scene.yaml extra.config), with
     ``simulate.*`` overrides: the same scene (mesh, size, path, seed) with other event settings."""
     from .config import apply_overrides, merge
+    from .scene import Scene
 
     meta = scene / "scene.yaml"
-    try:
-        doc = yaml.safe_load(meta.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(meta, "(file)", "a fastev scene.yaml", str(e)) from None
-    stored = ((doc or {}).get("extra") or {}).get("config") if isinstance(doc, dict) else None
+    stored = Scene.load(scene, load_gt=False).meta.extra.get("config")
     if not isinstance(stored, dict):
         raise InputError(meta, "extra.config", "the simulate settings `fastev simulate` stores (the noise suite "
                          "simulates the same scene again with more noise, so it needs a simulated scene)",

@@ -7,12 +7,18 @@ For the samples ``i`` of one ray, in order: ``tau_i = sigma_i * (t_end_i - t_sta
 transmittance threshold get weight 0 (early termination). The background is the caller's:
 ``color + (1 - opacity) * background``.
 
-One Taichi thread per ray. The backward pass does not store transmittance: it walks the ray
-again, instant-ngp style, using the ray's saved outputs for the suffix sums
-``sum_{k>i} w_k dL/dw_k``.
+Each ray is split into ``L`` lanes of consecutive samples (``L`` from the mean samples per ray, about
+8 samples a lane, at most 32 lanes), one Taichi thread per (ray, lane): a first pass sums each lane's
+``tau``, the second composites each lane from its transmittance at entry (the exclusive sum of the
+lanes before it) and writes the lane's partial colour, depth and opacity, summed over lanes in torch
+(no atomics: the result does not depend on thread order). One thread per ray left a GPU with a few
+thousand threads each walking 64 or more samples in a dependent chain. The backward pass is one
+launch: each lane rebuilds ``sum_k w_k dL/dw_k`` of the whole ray and of the lanes before it from the
+saved lane partials, then walks its samples again (instant-ngp style, no stored transmittance).
 """
 
 import functools
+import math
 
 import torch
 from torch import Tensor
@@ -24,28 +30,57 @@ __all__ = ["composite"]
 # Taichi launches per direction, read by the tests to prove the kernel ran
 _launch_counts = {"forward": 0, "backward": 0}
 
+SAMPLES_PER_LANE = 8   # target samples per (ray, lane) thread
+MAX_LANES = 32
+
+
+def lanes_for(n_samples: int, n_rays: int) -> int:
+    """Lanes per ray for ``n_samples`` packed samples over ``n_rays`` rays (host-side shapes only, no sync)."""
+    mean = n_samples / max(n_rays, 1)
+    return int(min(MAX_LANES, max(1, math.ceil(mean / SAMPLES_PER_LANE))))
+
 
 @functools.lru_cache(maxsize=None)
 def _kernels(n_channels: int):
-    """Forward and backward kernels for ``n_channels`` values per sample (unrolled)."""
+    """Lane-sum, forward and backward kernels for ``n_channels`` values per sample (unrolled)."""
     import taichi as ti
 
     C = n_channels
     f32, i32 = ti.f32, ti.i32
     arr = ti.types.ndarray
 
+    @ti.func
+    def lane_range(start: i32, count: i32, lane: i32, n_lanes: i32):
+        seg = (count + n_lanes - 1) // n_lanes
+        a = start + lane * seg
+        return a, ti.min(start + count, a + seg)
+
+    @ti.kernel
+    def lane_optical_depth(sigmas: arr(dtype=f32, ndim=1), t_starts: arr(dtype=f32, ndim=1),
+                           t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
+                           lane_tau: arr(dtype=f32, ndim=2)):
+        L = lane_tau.shape[1]
+        for r, lane in ti.ndrange(packed_info.shape[0], L):
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            s = 0.0
+            for i in range(a, b):
+                s += sigmas[i] * (t_ends[i] - t_starts[i])
+            lane_tau[r, lane] = s
+
     @ti.kernel
     def forward(sigmas: arr(dtype=f32, ndim=1), values: arr(dtype=f32, ndim=2), t_starts: arr(dtype=f32, ndim=1),
                 t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2), threshold: f32,
-                color: arr(dtype=f32, ndim=2), depth: arr(dtype=f32, ndim=1), opacity: arr(dtype=f32, ndim=1),
-                weights: arr(dtype=f32, ndim=1)):
-        for r in range(packed_info.shape[0]):
-            start = packed_info[r, 0]
+                lane_tau: arr(dtype=f32, ndim=2), lane_out: arr(dtype=f32, ndim=3), weights: arr(dtype=f32, ndim=1)):
+        L = lane_tau.shape[1]
+        for r, lane in ti.ndrange(packed_info.shape[0], L):
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
             tau_sum = 0.0
+            for k in range(lane):
+                tau_sum += lane_tau[r, k]
             acc = ti.Vector([0.0] * C)
             dep = 0.0
             opa = 0.0
-            for i in range(start, start + packed_info[r, 1]):
+            for i in range(a, b):
                 trans = ti.exp(-tau_sum)
                 if trans < threshold:
                     break
@@ -58,40 +93,50 @@ def _kernels(n_channels: int):
                 opa += w
                 tau_sum += tau
             for ch in ti.static(range(C)):
-                color[r, ch] = acc[ch]
-            depth[r] = dep
-            opacity[r] = opa
+                lane_out[ch, r, lane] = acc[ch]
+            lane_out[C, r, lane] = dep
+            lane_out[C + 1, r, lane] = opa
+
+    @ti.kernel
+    def lane_weight_grads(weights: arr(dtype=f32, ndim=1), grad_weights: arr(dtype=f32, ndim=1),
+                          packed_info: arr(dtype=i32, ndim=2), lane_wg: arr(dtype=f32, ndim=2)):
+        L = lane_wg.shape[1]
+        for r, lane in ti.ndrange(packed_info.shape[0], L):
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            s = 0.0
+            for i in range(a, b):
+                s += weights[i] * grad_weights[i]
+            lane_wg[r, lane] = s
 
     @ti.kernel
     def backward(sigmas: arr(dtype=f32, ndim=1), values: arr(dtype=f32, ndim=2), t_starts: arr(dtype=f32, ndim=1),
                  t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2), threshold: f32,
-                 color: arr(dtype=f32, ndim=2), depth: arr(dtype=f32, ndim=1), opacity: arr(dtype=f32, ndim=1),
+                 lane_tau: arr(dtype=f32, ndim=2), lane_out: arr(dtype=f32, ndim=3),
                  grad_color: arr(dtype=f32, ndim=2), grad_depth: arr(dtype=f32, ndim=1),
                  grad_opacity: arr(dtype=f32, ndim=1), grad_weights: arr(dtype=f32, ndim=1),
-                 has_grad_weights: ti.template(),
+                 lane_wg: arr(dtype=f32, ndim=2), has_grad_weights: ti.template(),
                  grad_sigmas: arr(dtype=f32, ndim=1), grad_values: arr(dtype=f32, ndim=2)):
-        for r in range(packed_info.shape[0]):
-            start = packed_info[r, 0]
-            end = start + packed_info[r, 1]
+        L = lane_tau.shape[1]
+        for r, lane in ti.ndrange(packed_info.shape[0], L):
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
             gc = ti.Vector([grad_color[r, ch] for ch in ti.static(range(C))])
             gd = grad_depth[r]
             go = grad_opacity[r]
-            # total = sum_k w_k dL/dw_k, from the saved outputs (plus the direct weight gradients)
-            total = gd * depth[r] + go * opacity[r]
-            for ch in ti.static(range(C)):
-                total += gc[ch] * color[r, ch]
-            if ti.static(has_grad_weights):
-                tau_sum = 0.0
-                for i in range(start, end):
-                    trans = ti.exp(-tau_sum)
-                    if trans < threshold:
-                        break
-                    tau = sigmas[i] * (t_ends[i] - t_starts[i])
-                    total += trans * (1.0 - ti.exp(-tau)) * grad_weights[i]
-                    tau_sum += tau
-            tau_sum = 0.0
+            # sum_k w_k dL/dw_k over the whole ray (total) and over the lanes before this one (prefix)
+            total = 0.0
             prefix = 0.0
-            for i in range(start, end):
+            tau_sum = 0.0
+            for k in range(L):
+                part = gd * lane_out[C, r, k] + go * lane_out[C + 1, r, k]
+                for ch in ti.static(range(C)):
+                    part += gc[ch] * lane_out[ch, r, k]
+                if ti.static(has_grad_weights):
+                    part += lane_wg[r, k]
+                total += part
+                if k < lane:
+                    prefix += part
+                    tau_sum += lane_tau[r, k]
+            for i in range(a, b):
                 trans = ti.exp(-tau_sum)
                 if trans < threshold:
                     break
@@ -110,7 +155,7 @@ def _kernels(n_channels: int):
                 grad_sigmas[i] = dt * (trans * keep * g_w - (total - prefix))
                 tau_sum += tau
 
-    return forward, backward
+    return lane_optical_depth, forward, lane_weight_grads, backward
 
 
 class _Composite(torch.autograd.Function):
@@ -119,38 +164,47 @@ class _Composite(torch.autograd.Function):
                 threshold: float):
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         device = sigmas.device
-        color = torch.zeros(n_rays, n_channels, dtype=torch.float32, device=device)
-        depth = torch.zeros(n_rays, dtype=torch.float32, device=device)
-        opacity = torch.zeros(n_rays, dtype=torch.float32, device=device)
+        n_lanes = lanes_for(sigmas.shape[0], n_rays)
+        lane_tau = torch.zeros(n_rays, n_lanes, dtype=torch.float32, device=device)
+        lane_out = torch.zeros(n_channels + 2, n_rays, n_lanes, dtype=torch.float32, device=device)
         weights = torch.zeros_like(sigmas)
         if n_rays and sigmas.numel():
             ensure_taichi(device)
-            forward, _ = _kernels(n_channels)
-            forward(sigmas.detach(), values.detach(), t_starts.detach(), t_ends.detach(), packed_info, threshold,
-                    color, depth, opacity, weights)
+            lane_optical_depth, forward, _, _ = _kernels(n_channels)
+            s, v, t0, t1 = sigmas.detach(), values.detach(), t_starts.detach(), t_ends.detach()
+            lane_optical_depth(s, t0, t1, packed_info, lane_tau)
+            forward(s, v, t0, t1, packed_info, threshold, lane_tau, lane_out, weights)
             _launch_counts["forward"] += 1
+        totals = lane_out.sum(dim=2)                       # [C + 2, R]
+        color = totals[:n_channels].t().contiguous()
+        depth, opacity = totals[n_channels], totals[n_channels + 1]
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(sigmas, values, t_starts, t_ends, packed_info, color, depth, opacity)
+        ctx.save_for_backward(sigmas, values, t_starts, t_ends, packed_info, lane_tau, lane_out, weights)
         ctx.threshold = threshold
         return color, depth, opacity, weights
 
     @staticmethod
     def backward(ctx, grad_color, grad_depth, grad_opacity, grad_weights):
-        sigmas, values, t_starts, t_ends, packed_info, color, depth, opacity = ctx.saved_tensors
+        sigmas, values, t_starts, t_ends, packed_info, lane_tau, lane_out, weights = ctx.saved_tensors
         grad_sigmas = torch.zeros_like(sigmas)
         grad_values = torch.zeros_like(values)
-        n_rays = packed_info.shape[0]
+        n_rays, n_channels = packed_info.shape[0], values.shape[1]
         no_grads = all(g is None for g in (grad_color, grad_depth, grad_opacity, grad_weights))
         if n_rays and sigmas.numel() and not no_grads:
-            def ready(g, like):
-                return torch.zeros_like(like.detach()) if g is None else g.detach().to(torch.float32).contiguous()
+            def ready(g, shape):
+                if g is None:
+                    return torch.zeros(shape, dtype=torch.float32, device=sigmas.device)
+                return g.detach().to(torch.float32).contiguous()
 
-            _, backward = _kernels(values.shape[1])
+            _, _, lane_weight_grads, backward = _kernels(n_channels)
+            g_weights = ready(grad_weights, (1,))
+            lane_wg = torch.zeros_like(lane_tau)
+            if grad_weights is not None:
+                lane_weight_grads(weights.detach(), g_weights, packed_info, lane_wg)
             backward(sigmas.detach(), values.detach(), t_starts.detach(), t_ends.detach(), packed_info,
-                     ctx.threshold, color.detach(), depth.detach(), opacity.detach(),
-                     ready(grad_color, color), ready(grad_depth, depth),
-                     ready(grad_opacity, opacity), ready(grad_weights, sigmas[:1]), grad_weights is not None,
-                     grad_sigmas, grad_values)
+                     ctx.threshold, lane_tau, lane_out, ready(grad_color, (n_rays, n_channels)),
+                     ready(grad_depth, (n_rays,)), ready(grad_opacity, (n_rays,)), g_weights, lane_wg,
+                     grad_weights is not None, grad_sigmas, grad_values)
             _launch_counts["backward"] += 1
         needs = ctx.needs_input_grad
         return (grad_sigmas if needs[0] else None, grad_values if needs[1] else None, None, None, None, None)

@@ -156,3 +156,18 @@ def test_bad_inputs():
     bad[-1, 1] += 1
     with pytest.raises(KernelInputError, match="packed_info"):
         composite(sigmas, values, t_starts, t_ends, bad)
+
+
+@pytest.mark.parametrize("samples_per_lane", [1, 3, 10_000])
+def test_any_lane_split_matches_reference(monkeypatch, samples_per_lane):
+    """One lane per sample (up to MAX_LANES), a few samples a lane, one lane per ray: same result,
+    including lanes that start after the ray terminated and lanes past a short ray's end."""
+    monkeypatch.setattr(compositing, "SAMPLES_PER_LANE", samples_per_lane)
+    inputs = random_rays(12, n_rays=24, max_count=90, sigma_scale=80.0)
+    lanes = compositing.lanes_for(inputs[0].shape[0], 24)
+    assert lanes == {1: compositing.MAX_LANES, 3: math.ceil(inputs[0].shape[0] / 24 / 3), 10_000: 1}[samples_per_lane]
+    got = outputs_and_grads(composite, *inputs, seed=4)
+    want = outputs_and_grads(_composite_reference, *inputs, seed=4)
+    for g, w in zip(got[0] + got[1:], want[0] + want[1:]):
+        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+    assert (1.0 - got[0][2]).min() < 1e-4                  # some rays terminated early

@@ -5,10 +5,11 @@ channel). Inside each patch, independently, the gradient follows ``numpy.gradien
 pixel spacing: central differences ``(v[i+1] - v[i-1]) / 2`` in the interior and one-sided first
 differences ``v[1] - v[0]``, ``v[n-1] - v[n-2]`` on the patch border. No data crosses patches.
 
-The backward pass is the transpose of that stencil, hand-written, scattered into a fresh zero
-buffer; either incoming gradient (of gx or of gy) may be absent.
+The backward pass is the transpose of that stencil, hand-written as a gather (each pixel sums the
+taps that read it); either incoming gradient (of gx or of gy) may be absent.
 """
 import functools
+import math
 
 import torch
 from torch import Tensor
@@ -67,30 +68,40 @@ def _forward_kernel():
 
 
 @functools.lru_cache(maxsize=None)
-def _backward_kernel(grad_x: bool, grad_y: bool):
-    """Taichi kernel scattering the transposed stencil of the incoming gradients present.
+def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
+    """Taichi kernel applying the transposed stencil to the incoming gradients present.
 
-    ``grad_x`` / ``grad_y``: whether a gradient of gx / gy arrives (the other argument is unread).
+    ``grad_x`` / ``grad_y``: whether a gradient of gx / gy arrives (the other argument is unread);
+    ``double``: float64 arrays (the accumulator's type). Each value pixel gathers from the (at most three) pixels of its row / column whose stencil reads
+    it, so every output is written once: no atomics, no zeroed buffer (a scatter with ``+=`` made
+    four atomic adds per pixel, 7x the forward's time on a GPU).
     """
     import taichi as ti
 
     stencil = _stencil()
+    real = ti.f64 if double else ti.f32
 
     @ti.kernel
     def backward(grad_gx: ti.types.ndarray(ndim=4), grad_gy: ti.types.ndarray(ndim=4),
                  grad_values: ti.types.ndarray(ndim=4)):
         n = grad_values.shape[1]
         for p, y, x, c in ti.ndrange(grad_values.shape[0], n, n, grad_values.shape[3]):
+            g = ti.cast(0.0, real)
             if ti.static(grad_x):
-                lo, hi, scale = stencil(x, n)
-                g = scale * grad_gx[p, y, x, c]
-                grad_values[p, y, hi, c] += g
-                grad_values[p, y, lo, c] -= g
+                for xs in range(ti.max(0, x - 1), ti.min(n, x + 2)):
+                    lo, hi, scale = stencil(xs, n)
+                    if hi == x:
+                        g += scale * grad_gx[p, y, xs, c]
+                    if lo == x:
+                        g -= scale * grad_gx[p, y, xs, c]
             if ti.static(grad_y):
-                lo, hi, scale = stencil(y, n)
-                g = scale * grad_gy[p, y, x, c]
-                grad_values[p, hi, x, c] += g
-                grad_values[p, lo, x, c] -= g
+                for ys in range(ti.max(0, y - 1), ti.min(n, y + 2)):
+                    lo, hi, scale = stencil(ys, n)
+                    if hi == y:
+                        g += scale * grad_gy[p, ys, x, c]
+                    if lo == y:
+                        g -= scale * grad_gy[p, ys, x, c]
+            grad_values[p, y, x, c] = g
 
     return backward
 
@@ -113,14 +124,14 @@ class _PatchGradient(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_gx: Tensor | None, grad_gy: Tensor | None):
-        grad_values = torch.zeros(ctx.shape, dtype=ctx.dtype, device=ctx.device)
         has_x, has_y = grad_gx is not None, grad_gy is not None
-        if not (has_x or has_y) or grad_values.numel() == 0:
-            return grad_values
+        if not (has_x or has_y) or not math.prod(ctx.shape):
+            return torch.zeros(ctx.shape, dtype=ctx.dtype, device=ctx.device)
+        grad_values = torch.empty(ctx.shape, dtype=ctx.dtype, device=ctx.device)  # every entry written
         # the kernel compiled without a gradient never reads its argument: pass a stand-in
         grad_gx = grad_gx.detach().contiguous() if has_x else grad_values
         grad_gy = grad_gy.detach().contiguous() if has_y else grad_values
-        _backward_kernel(has_x, has_y)(grad_gx, grad_gy, grad_values)
+        _backward_kernel(has_x, has_y, ctx.dtype == torch.float64)(grad_gx, grad_gy, grad_values)
         _launch_counts["backward"] += 1
         return grad_values
 

@@ -42,12 +42,20 @@ def lanes_for(n_samples: int, n_rays: int) -> int:
 
 @functools.lru_cache(maxsize=None)
 def _kernels(n_channels: int):
-    """Lane-sum, forward and backward kernels for ``n_channels`` values per sample (unrolled)."""
+    """Lane-sum, forward and backward kernels for ``n_channels`` values per sample (unrolled).
+
+    Arguments are packed into few arrays because a Taichi launch from torch costs about 0.02 ms per
+    array argument on top of 0.07 ms (docs/BENCHMARKS.md, "The Taichi launch floor"):
+    ``samples[S, 3]`` = (sigma, t_start, t_end); ``lanes[C + 3, R, L]`` = the lanes' partial colour
+    channels, depth, opacity, then their optical depth; ``grads[R, C + 2]`` = the incoming gradients
+    of colour, depth and opacity.
+    """
     import taichi as ti
 
     C = n_channels
     f32, i32 = ti.f32, ti.i32
     arr = ti.types.ndarray
+    DEPTH, OPACITY, TAU = C, C + 1, C + 2    # rows of `lanes`
 
     @ti.func
     def lane_range(start: i32, count: i32, lane: i32, n_lanes: i32):
@@ -56,27 +64,26 @@ def _kernels(n_channels: int):
         return a, ti.min(start + count, a + seg)
 
     @ti.kernel
-    def lane_optical_depth(sigmas: arr(dtype=f32, ndim=1), t_starts: arr(dtype=f32, ndim=1),
-                           t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
-                           lane_tau: arr(dtype=f32, ndim=2)):
-        L = lane_tau.shape[1]
+    def lane_optical_depth(samples: arr(dtype=f32, ndim=2), packed_info: arr(dtype=i32, ndim=2),
+                           lanes: arr(dtype=f32, ndim=3)):
+        L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
             s = 0.0
             for i in range(a, b):
-                s += sigmas[i] * (t_ends[i] - t_starts[i])
-            lane_tau[r, lane] = s
+                s += samples[i, 0] * (samples[i, 2] - samples[i, 1])
+            lanes[TAU, r, lane] = s
 
     @ti.kernel
-    def forward(sigmas: arr(dtype=f32, ndim=1), values: arr(dtype=f32, ndim=2), t_starts: arr(dtype=f32, ndim=1),
-                t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2), threshold: f32,
-                lane_tau: arr(dtype=f32, ndim=2), lane_out: arr(dtype=f32, ndim=3), weights: arr(dtype=f32, ndim=1)):
-        L = lane_tau.shape[1]
+    def forward(samples: arr(dtype=f32, ndim=2), values: arr(dtype=f32, ndim=2),
+                packed_info: arr(dtype=i32, ndim=2), threshold: f32,
+                lanes: arr(dtype=f32, ndim=3), weights: arr(dtype=f32, ndim=1)):
+        L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
             tau_sum = 0.0
             for k in range(lane):
-                tau_sum += lane_tau[r, k]
+                tau_sum += lanes[TAU, r, k]
             acc = ti.Vector([0.0] * C)
             dep = 0.0
             opa = 0.0
@@ -84,18 +91,18 @@ def _kernels(n_channels: int):
                 trans = ti.exp(-tau_sum)
                 if trans < threshold:
                     break
-                tau = sigmas[i] * (t_ends[i] - t_starts[i])
+                tau = samples[i, 0] * (samples[i, 2] - samples[i, 1])
                 w = trans * (1.0 - ti.exp(-tau))
                 weights[i] = w
                 for ch in ti.static(range(C)):
                     acc[ch] += w * values[i, ch]
-                dep += w * (t_starts[i] + t_ends[i]) * 0.5
+                dep += w * (samples[i, 1] + samples[i, 2]) * 0.5
                 opa += w
                 tau_sum += tau
             for ch in ti.static(range(C)):
-                lane_out[ch, r, lane] = acc[ch]
-            lane_out[C, r, lane] = dep
-            lane_out[C + 1, r, lane] = opa
+                lanes[ch, r, lane] = acc[ch]
+            lanes[DEPTH, r, lane] = dep
+            lanes[OPACITY, r, lane] = opa
 
     @ti.kernel
     def lane_weight_grads(weights: arr(dtype=f32, ndim=1), grad_weights: arr(dtype=f32, ndim=1),
@@ -109,42 +116,40 @@ def _kernels(n_channels: int):
             lane_wg[r, lane] = s
 
     @ti.kernel
-    def backward(sigmas: arr(dtype=f32, ndim=1), values: arr(dtype=f32, ndim=2), t_starts: arr(dtype=f32, ndim=1),
-                 t_ends: arr(dtype=f32, ndim=1), packed_info: arr(dtype=i32, ndim=2), threshold: f32,
-                 lane_tau: arr(dtype=f32, ndim=2), lane_out: arr(dtype=f32, ndim=3),
-                 grad_color: arr(dtype=f32, ndim=2), grad_depth: arr(dtype=f32, ndim=1),
-                 grad_opacity: arr(dtype=f32, ndim=1), grad_weights: arr(dtype=f32, ndim=1),
+    def backward(samples: arr(dtype=f32, ndim=2), values: arr(dtype=f32, ndim=2),
+                 packed_info: arr(dtype=i32, ndim=2), threshold: f32, lanes: arr(dtype=f32, ndim=3),
+                 grads: arr(dtype=f32, ndim=2), grad_weights: arr(dtype=f32, ndim=1),
                  lane_wg: arr(dtype=f32, ndim=2), has_grad_weights: ti.template(),
                  grad_sigmas: arr(dtype=f32, ndim=1), grad_values: arr(dtype=f32, ndim=2)):
-        L = lane_tau.shape[1]
+        L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
-            gc = ti.Vector([grad_color[r, ch] for ch in ti.static(range(C))])
-            gd = grad_depth[r]
-            go = grad_opacity[r]
+            gc = ti.Vector([grads[r, ch] for ch in ti.static(range(C))])
+            gd = grads[r, DEPTH]
+            go = grads[r, OPACITY]
             # sum_k w_k dL/dw_k over the whole ray (total) and over the lanes before this one (prefix)
             total = 0.0
             prefix = 0.0
             tau_sum = 0.0
             for k in range(L):
-                part = gd * lane_out[C, r, k] + go * lane_out[C + 1, r, k]
+                part = gd * lanes[DEPTH, r, k] + go * lanes[OPACITY, r, k]
                 for ch in ti.static(range(C)):
-                    part += gc[ch] * lane_out[ch, r, k]
+                    part += gc[ch] * lanes[ch, r, k]
                 if ti.static(has_grad_weights):
                     part += lane_wg[r, k]
                 total += part
                 if k < lane:
                     prefix += part
-                    tau_sum += lane_tau[r, k]
+                    tau_sum += lanes[TAU, r, k]
             for i in range(a, b):
                 trans = ti.exp(-tau_sum)
                 if trans < threshold:
                     break
-                dt = t_ends[i] - t_starts[i]
-                tau = sigmas[i] * dt
+                dt = samples[i, 2] - samples[i, 1]
+                tau = samples[i, 0] * dt
                 keep = ti.exp(-tau)
                 w = trans * (1.0 - keep)
-                g_w = gd * (t_starts[i] + t_ends[i]) * 0.5 + go
+                g_w = gd * (samples[i, 1] + samples[i, 2]) * 0.5 + go
                 for ch in ti.static(range(C)):
                     g_w += gc[ch] * values[i, ch]
                     grad_values[i, ch] = w * gc[ch]
@@ -165,45 +170,45 @@ class _Composite(torch.autograd.Function):
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         device = sigmas.device
         n_lanes = lanes_for(sigmas.shape[0], n_rays)
-        lane_tau = torch.zeros(n_rays, n_lanes, dtype=torch.float32, device=device)
-        lane_out = torch.zeros(n_channels + 2, n_rays, n_lanes, dtype=torch.float32, device=device)
+        lanes = torch.zeros(n_channels + 3, n_rays, n_lanes, dtype=torch.float32, device=device)
         weights = torch.zeros_like(sigmas)
+        samples = torch.stack((sigmas.detach(), t_starts.detach(), t_ends.detach()), dim=1)  # [S, 3]
+        values = values.detach()
         if n_rays and sigmas.numel():
             ensure_taichi(device)
             lane_optical_depth, forward, _, _ = _kernels(n_channels)
-            s, v, t0, t1 = sigmas.detach(), values.detach(), t_starts.detach(), t_ends.detach()
-            lane_optical_depth(s, t0, t1, packed_info, lane_tau)
-            forward(s, v, t0, t1, packed_info, threshold, lane_tau, lane_out, weights)
+            lane_optical_depth(samples, packed_info, lanes)
+            forward(samples, values, packed_info, threshold, lanes, weights)
             _launch_counts["forward"] += 1
-        totals = lane_out.sum(dim=2)                       # [C + 2, R]
+        totals = lanes[:n_channels + 2].sum(dim=2)          # [C + 2, R]
         color = totals[:n_channels].t().contiguous()
         depth, opacity = totals[n_channels], totals[n_channels + 1]
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(sigmas, values, t_starts, t_ends, packed_info, lane_tau, lane_out, weights)
+        ctx.save_for_backward(samples, values, packed_info, lanes, weights)
         ctx.threshold = threshold
         return color, depth, opacity, weights
 
     @staticmethod
     def backward(ctx, grad_color, grad_depth, grad_opacity, grad_weights):
-        sigmas, values, t_starts, t_ends, packed_info, lane_tau, lane_out, weights = ctx.saved_tensors
-        grad_sigmas = torch.zeros_like(sigmas)
+        samples, values, packed_info, lanes, weights = ctx.saved_tensors
+        grad_sigmas = torch.zeros_like(weights)
         grad_values = torch.zeros_like(values)
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         no_grads = all(g is None for g in (grad_color, grad_depth, grad_opacity, grad_weights))
-        if n_rays and sigmas.numel() and not no_grads:
+        if n_rays and samples.shape[0] and not no_grads:
             def ready(g, shape):
                 if g is None:
-                    return torch.zeros(shape, dtype=torch.float32, device=sigmas.device)
-                return g.detach().to(torch.float32).contiguous()
+                    return torch.zeros(shape, dtype=torch.float32, device=samples.device)
+                return g.detach().to(torch.float32)
 
             _, _, lane_weight_grads, backward = _kernels(n_channels)
-            g_weights = ready(grad_weights, (1,))
-            lane_wg = torch.zeros_like(lane_tau)
+            grads = torch.cat((ready(grad_color, (n_rays, n_channels)), ready(grad_depth, (n_rays,))[:, None],
+                               ready(grad_opacity, (n_rays,))[:, None]), dim=1)    # [R, C + 2]
+            g_weights = ready(grad_weights, (1,)).contiguous()
+            lane_wg = torch.zeros(n_rays, lanes.shape[2], dtype=torch.float32, device=samples.device)
             if grad_weights is not None:
                 lane_weight_grads(weights.detach(), g_weights, packed_info, lane_wg)
-            backward(sigmas.detach(), values.detach(), t_starts.detach(), t_ends.detach(), packed_info,
-                     ctx.threshold, lane_tau, lane_out, ready(grad_color, (n_rays, n_channels)),
-                     ready(grad_depth, (n_rays,)), ready(grad_opacity, (n_rays,)), g_weights, lane_wg,
+            backward(samples, values, packed_info, ctx.threshold, lanes, grads, g_weights, lane_wg,
                      grad_weights is not None, grad_sigmas, grad_values)
             _launch_counts["backward"] += 1
         needs = ctx.needs_input_grad

@@ -10,10 +10,11 @@ vertices. A vertex ``(x, y, z)`` owns one row of that level's feature table:
 A point's feature at one level is the trilinear interpolation of its cell's 8 corner rows.
 Positions are clamped to ``[0, 1]``; a point at 1 lies in the last cell (local coordinate 1).
 
-The backward pass scatters (atomic adds) into a fresh zero tensor that it returns, and, when
-``positions.requires_grad``, also returns the gradient of the trilinear weights with respect to
-the positions (zero along an axis where the position was clamped). It is differentiable once
-(no double backward).
+The backward pass scatters (atomic adds) into a fresh zero tensor that it returns, one add per
+corner for each run of consecutive points in one cell (a thread takes 8 consecutive points of one
+level), and, when ``positions.requires_grad``, also returns the gradient of the trilinear weights
+with respect to the positions (zero along an axis where the position was clamped). It is
+differentiable once (no double backward).
 """
 import functools
 import math
@@ -59,8 +60,11 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(n_features: int, position_grad: bool):
+def _kernels(n_features: int, position_grad: bool, run: int = 8):
     """Forward and backward Taichi kernels for ``n_features`` features per level.
+
+    ``run``: consecutive points per backward thread (per level), whose gradients are summed in
+    registers while they stay in one cell before the atomic adds into the table.
 
     ``position_grad`` compiles the backward that also returns the gradient of the positions.
     Threads run over (level, point) pairs, level-major, so that a warp shares one level (no
@@ -73,6 +77,7 @@ def _kernels(n_features: int, position_grad: bool):
     import taichi as ti
 
     F = n_features
+    RUN = run
     row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
 
     @ti.func
@@ -134,6 +139,13 @@ def _kernels(n_features: int, position_grad: bool):
             for f in ti.static(range(F)):
                 out_t[level * F + f, point] = feat[f]
 
+    @ti.func
+    def add_corners(grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template()):
+        """Atomically add the 8 accumulated corner gradients ``acc`` (rows of [8, F]) of ``cell``."""
+        for corner in ti.static(range(8)):
+            row = vertex_row(cell, corner, side, dense, mask)
+            grad_table[level, row] += ti.Vector([acc[corner, f] for f in ti.static(range(F))])
+
     @ti.kernel
     def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
                  table: ti.types.ndarray(dtype=row_t, ndim=2),
@@ -143,29 +155,49 @@ def _kernels(n_features: int, position_grad: bool):
                  grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
                  grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
-        for i in range(table.shape[0] * positions.shape[0]):
-            level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
-            g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
-            dfrac = ti.Vector.zero(ti.f32, 3)
-            for corner in ti.static(range(8)):
-                row = vertex_row(cell, corner, side, dense, mask)
-                wx, wy, wz = axis_weights(frac, corner)
-                grad_table[level, row] += (wx * wy * wz) * g
+        n_points = positions.shape[0]
+        n_runs = (n_points + RUN - 1) // RUN
+        for i in range(table.shape[0] * n_runs):
+            # thread = (level, RUN consecutive points), level-major; while consecutive points stay in
+            # one cell their corner gradients add up in registers and reach the table in one atomic
+            # add per corner (ray samples in order share the coarse levels' cells)
+            level = i // n_runs
+            first = (i - level * n_runs) * RUN
+            res = resolutions[level]
+            side = res + 1
+            dense = side <= max_dense_side
+            acc = ti.Matrix.zero(ti.f32, 8, F)
+            held = ti.Vector([-1, -1, -1])
+            for point in range(first, ti.min(first + RUN, n_points)):
+                cell, frac = locate(positions, point, res)
+                if held[0] >= 0 and (cell != held).any():
+                    add_corners(grad_table, level, held, side, dense, mask, acc)
+                    acc = ti.Matrix.zero(ti.f32, 8, F)
+                held = cell
+                g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
+                dfrac = ti.Vector.zero(ti.f32, 3)
+                for corner in ti.static(range(8)):
+                    wx, wy, wz = axis_weights(frac, corner)
+                    for f in ti.static(range(F)):
+                        acc[corner, f] += (wx * wy * wz) * g[f]
+                    if ti.static(position_grad):
+                        row = vertex_row(cell, corner, side, dense, mask)
+                        gdot = g.dot(table[level, row])
+                        sx = 1.0 if corner & 1 else -1.0
+                        sy = 1.0 if corner & 2 else -1.0
+                        sz = 1.0 if corner & 4 else -1.0
+                        dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
                 if ti.static(position_grad):
-                    gdot = g.dot(table[level, row])
-                    sx = 1.0 if corner & 1 else -1.0
-                    sy = 1.0 if corner & 2 else -1.0
-                    sz = 1.0 if corner & 4 else -1.0
-                    dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
-            if ti.static(position_grad):
-                scale = ti.cast(res, ti.f32)
-                for d in ti.static(range(3)):
-                    p = positions[point, d]
-                    if 0.0 <= p and p <= 1.0:
-                        # Taichi makes += in a parallel loop atomic: the 16 levels of a point add into
-                        # one row (a per-level slot, tried on 2026-12-15, changed nothing on an H100:
-                        # the mismatch there is float32 rounding, tools/check_cuda.py)
-                        grad_positions[point, d] += dfrac[d] * scale
+                    scale = ti.cast(res, ti.f32)
+                    for d in ti.static(range(3)):
+                        p = positions[point, d]
+                        if 0.0 <= p and p <= 1.0:
+                            # Taichi makes += in a parallel loop atomic: the levels of a point add
+                            # into one row (float32 rounding differs from the reference's sum order,
+                            # tools/check_cuda.py)
+                            grad_positions[point, d] += dfrac[d] * scale
+            if held[0] >= 0:
+                add_corners(grad_table, level, held, side, dense, mask, acc)
 
     return forward, backward
 

@@ -203,3 +203,24 @@ def test_index_overflow_is_refused():
 def test_docstring_examples_run():
     result = doctest.testmod(hash_encoding, raise_on_error=False)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_backward_of_ray_ordered_points_matches_reference():
+    """Samples along rays, in order: runs of points share a cell at the coarse levels, and their
+    gradients reach the table summed (one add per run); the result must not change."""
+    gen = torch.Generator().manual_seed(5)
+    origins, dirs = torch.rand(6, 1, 3, generator=gen), torch.randn(6, 1, 3, generator=gen)
+    t = torch.linspace(0.0, 0.6, 37)[None, :, None]
+    positions = (origins + t * dirs * 0.5).reshape(-1, 3).clamp(0.0, 1.0)   # 222 points, ray by ray
+    table = torch.randn(3, 2 ** 10, 2, generator=gen)
+    res = torch.tensor([2, 5, 40], dtype=torch.int32)
+    grad_out = torch.randn(positions.shape[0], 6, generator=gen)
+    for fn in (hash_encode, _hash_encode_reference):
+        tab, pos = table.clone().requires_grad_(True), positions.clone().requires_grad_(True)
+        (fn(pos, tab, res) * grad_out).sum().backward()
+        if fn is hash_encode:
+            got = (tab.grad, pos.grad)
+        else:
+            want = (tab.grad, pos.grad)
+    torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)

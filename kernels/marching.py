@@ -96,15 +96,16 @@ def _kernel():
         return u
 
     @ti.kernel
-    def march(rays_o: arr(dtype=f32, ndim=2), rays_d: arr(dtype=f32, ndim=2), jitter: arr(dtype=f32, ndim=1),
-              aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1), res: i32, n_cascades: i32,
-              near: f32, far: f32, step: f32, switch_t: f32, log_growth: f32, max_samples: i32,
-              counts: arr(dtype=i32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
-              ray_indices: arr(dtype=ti.i64, ndim=1), t_starts: arr(dtype=f32, ndim=1),
-              t_ends: arr(dtype=f32, ndim=1), write: ti.template(), exponential: ti.template()):
-        for r in range(rays_o.shape[0]):
-            o = ti.Vector([rays_o[r, 0], rays_o[r, 1], rays_o[r, 2]])
-            d = ti.Vector([rays_d[r, 0], rays_d[r, 1], rays_d[r, 2]])
+    def march(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1),
+              res: i32, n_cascades: i32, near: f32, far: f32, step: f32, switch_t: f32, log_growth: f32,
+              max_samples: i32, counts: arr(dtype=i32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
+              ray_indices: arr(dtype=ti.i64, ndim=1), intervals: arr(dtype=f32, ndim=2),
+              write: ti.template(), exponential: ti.template()):
+        # rays[R, 7] = (origin, direction, jitter); intervals[2, S] = (t_starts, t_ends): packed, as a
+        # Taichi launch from torch costs about 0.02 ms per array argument (docs/BENCHMARKS.md)
+        for r in range(rays.shape[0]):
+            o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
+            d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
             lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
             hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
             centre = (lo + hi) * 0.5
@@ -119,7 +120,7 @@ def _kernel():
             tb = (centre + outer - o) * inv
             t0 = ti.max(ti.min(ta, tb).max(), near)
             t_max = ti.min(ti.max(ta, tb).min(), far)
-            j = jitter[r]
+            j = rays[r, 6]
             t_sw = t0
             u_sw = 0.0
             if ti.static(exponential):
@@ -157,8 +158,8 @@ def _kernel():
                 if (ti.cast(bitfield[cell >> 3], i32) >> (cell & 7)) & 1:
                     if ti.static(write):
                         ray_indices[base + n] = r
-                        t_starts[base + n] = ts
-                        t_ends[base + n] = te
+                        intervals[0, base + n] = ts
+                        intervals[1, base + n] = te
                     t_last = te
                     n += 1
                     k += 1
@@ -180,8 +181,8 @@ def _kernel():
             if ti.static(write):
                 while n < cap:  # zero-width padding: alpha 0, contributes nothing
                     ray_indices[base + n] = r
-                    t_starts[base + n] = t_last
-                    t_ends[base + n] = t_last
+                    intervals[0, base + n] = t_last
+                    intervals[1, base + n] = t_last
                     n += 1
 
     return march
@@ -258,34 +259,39 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
     scalars = (grid.resolution, grid.n_cascades, near, far, step_size, switch_t, log_growth, max_samples_per_ray)
     exponential = cone_angle > 0.0
     counts = torch.empty(n_rays, dtype=torch.int32, device=device)
+    rays = torch.cat((rays_o.detach(), rays_d.detach(), jitter.detach()[:, None]), dim=1)   # [R, 7]
     dummy_i32 = torch.zeros(1, 2, dtype=torch.int32, device=device)
     dummy_i64 = torch.zeros(1, dtype=torch.int64, device=device)
-    dummy_f32 = torch.zeros(1, dtype=torch.float32, device=device)
-    march(rays_o.detach(), rays_d.detach(), jitter.detach(), grid.aabb, grid.bitfield, *scalars,
-          counts, dummy_i32, dummy_i64, dummy_f32, dummy_f32, False, exponential)
+    dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
+    march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
     _launch_counts["count"] += 1
-    samples = _pack(counts)
+    samples, intervals = _pack(counts, fresh_intervals=True)
     if samples.ray_indices.numel():
-        march(rays_o.detach(), rays_d.detach(), jitter.detach(), grid.aabb, grid.bitfield, *scalars,
-              counts, samples.packed_info, samples.ray_indices, samples.t_starts, samples.t_ends, True, exponential)
+        march(rays, grid.aabb, grid.bitfield, *scalars, counts, samples.packed_info, samples.ray_indices,
+              intervals, True, exponential)
         _launch_counts["write"] += 1
     return samples
 
 
 def _pack(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
-          t_ends: Tensor | None = None) -> PackedSamples:
-    """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given."""
+          t_ends: Tensor | None = None, fresh_intervals: bool = False):
+    """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given.
+
+    ``fresh_intervals``: return ``(samples, intervals)``, where ``intervals`` [2, S] is the one buffer
+    whose rows are the fresh ``t_starts`` and ``t_ends`` (contiguous views), for the write pass."""
     ends = torch.cumsum(counts.to(torch.int64), 0)
     total = int(ends[-1]) if counts.numel() else 0
     if total >= 2 ** 31:
         raise KernelInputError(f"march_rays: {total} samples exceed int32 indexing; march fewer rays")
     device = counts.device
     packed_info = torch.stack((ends - counts, counts.to(torch.int64)), dim=1).to(torch.int32)
+    intervals = None
     if ray_indices is None:
         ray_indices = torch.empty(total, dtype=torch.int64, device=device)
-        t_starts = torch.empty(total, dtype=torch.float32, device=device)
-        t_ends = torch.empty(total, dtype=torch.float32, device=device)
-    return PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous())
+        intervals = torch.empty(2, total, dtype=torch.float32, device=device)
+        t_starts, t_ends = intervals[0], intervals[1]
+    samples = PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous())
+    return (samples, intervals) if fresh_intervals else samples
 
 
 def _lattice_t(u: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,

@@ -59,6 +59,7 @@ def _grid_update_case(device: str, resolution: int, step: int, label: str) -> di
 def _march_case(device: str, resolution: int, n_rays: int) -> dict:
     generator = torch.Generator().manual_seed(0)
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=resolution).to(device)
+    torch.manual_seed(0)  # the update's random points in cells: the same grid, hence samples, every run
     grid.update(0, _shell_density, _STEP)
     rays_o, rays_d = _camera_rays(n_rays, 16, device, generator)
     jitter = torch.rand(n_rays, generator=generator).to(device)

@@ -81,6 +81,27 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
     stencil = _stencil()
     real = ti.f64 if double else ti.f32
 
+    @ti.func
+    def gather_taps(grad: ti.template(), p, y, x, c, n, along_x: ti.template()):
+        """Sum of the taps of ``grad`` (of gx if ``along_x``, else of gy) that read pixel (y, x):
+        only the pixels at most one away along that axis have a stencil touching it."""
+        i = y
+        if ti.static(along_x):
+            i = x
+        g = ti.cast(0.0, real)
+        for k in range(ti.max(0, i - 1), ti.min(n, i + 2)):
+            lo, hi, scale = stencil(k, n)
+            v = ti.cast(0.0, real)
+            if ti.static(along_x):
+                v = grad[p, y, k, c]
+            else:
+                v = grad[p, k, x, c]
+            if hi == i:
+                g += scale * v
+            if lo == i:
+                g -= scale * v
+        return g
+
     @ti.kernel
     def backward(grad_gx: ti.types.ndarray(ndim=4), grad_gy: ti.types.ndarray(ndim=4),
                  grad_values: ti.types.ndarray(ndim=4)):
@@ -88,19 +109,9 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
         for p, y, x, c in ti.ndrange(grad_values.shape[0], n, n, grad_values.shape[3]):
             g = ti.cast(0.0, real)
             if ti.static(grad_x):
-                for xs in range(ti.max(0, x - 1), ti.min(n, x + 2)):
-                    lo, hi, scale = stencil(xs, n)
-                    if hi == x:
-                        g += scale * grad_gx[p, y, xs, c]
-                    if lo == x:
-                        g -= scale * grad_gx[p, y, xs, c]
+                g += gather_taps(grad_gx, p, y, x, c, n, True)
             if ti.static(grad_y):
-                for ys in range(ti.max(0, y - 1), ti.min(n, y + 2)):
-                    lo, hi, scale = stencil(ys, n)
-                    if hi == y:
-                        g += scale * grad_gy[p, ys, x, c]
-                    if lo == y:
-                        g -= scale * grad_gy[p, ys, x, c]
+                g += gather_taps(grad_gy, p, y, x, c, n, False)
             grad_values[p, y, x, c] = g
 
     return backward

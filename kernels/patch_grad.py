@@ -72,9 +72,10 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
     """Taichi kernel applying the transposed stencil to the incoming gradients present.
 
     ``grad_x`` / ``grad_y``: whether a gradient of gx / gy arrives (the other argument is unread);
-    ``double``: float64 arrays (the accumulator's type). Each value pixel gathers from the (at most three) pixels of its row / column whose stencil reads
-    it, so every output is written once: no atomics, no zeroed buffer (a scatter with ``+=`` made
-    four atomic adds per pixel, 7x the forward's time on a GPU).
+    ``double``: float64 arrays (the accumulator's type). Each value pixel gathers from the (at most
+    three) pixels of its row / column whose stencil reads it, so every output is written once: no
+    atomics, no zeroed buffer (a scatter with ``+=`` made four atomic adds per pixel; on the H100 its
+    backward took 1.0 ms against the forward's 0.23 ms).
     """
     import taichi as ti
 

@@ -265,7 +265,7 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
     dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
     march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
     _launch_counts["count"] += 1
-    samples, intervals = _pack(counts, fresh_intervals=True)
+    samples, intervals = _pack_with_intervals(counts)
     if samples.ray_indices.numel():
         march(rays, grid.aabb, grid.bitfield, *scalars, counts, samples.packed_info, samples.ray_indices,
               intervals, True, exponential)
@@ -274,11 +274,15 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
 
 
 def _pack(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
-          t_ends: Tensor | None = None, fresh_intervals: bool = False):
-    """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given.
+          t_ends: Tensor | None = None) -> PackedSamples:
+    """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given."""
+    return _pack_with_intervals(counts, ray_indices, t_starts, t_ends)[0]
 
-    ``fresh_intervals``: return ``(samples, intervals)``, where ``intervals`` [2, S] is the one buffer
-    whose rows are the fresh ``t_starts`` and ``t_ends`` (contiguous views), for the write pass."""
+
+def _pack_with_intervals(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
+                         t_ends: Tensor | None = None) -> tuple[PackedSamples, Tensor | None]:
+    """:func:`_pack`, and the [2, S] buffer whose rows are the fresh ``t_starts`` and ``t_ends``
+    (contiguous views; None when the caller gave the buffers), for the write pass."""
     ends = torch.cumsum(counts.to(torch.int64), 0)
     total = int(ends[-1]) if counts.numel() else 0
     if total >= 2 ** 31:
@@ -290,8 +294,7 @@ def _pack(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | 
         ray_indices = torch.empty(total, dtype=torch.int64, device=device)
         intervals = torch.empty(2, total, dtype=torch.float32, device=device)
         t_starts, t_ends = intervals[0], intervals[1]
-    samples = PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous())
-    return (samples, intervals) if fresh_intervals else samples
+    return PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous()), intervals
 
 
 def _lattice_t(u: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,

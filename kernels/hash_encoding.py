@@ -29,6 +29,10 @@ __all__ = ["hash_encode", "HashGridEncoding"]
 _PRIME_Y = 2654435761
 _PRIME_Z = 805459861
 
+# consecutive points per backward thread (per level): their corner gradients are summed in registers
+# while they stay in one cell, before the atomic adds into the table
+_BACKWARD_RUN = 8
+
 # number of Taichi launches per direction, read by the tests to prove the kernel ran
 _launch_counts = {"forward": 0, "backward": 0}
 
@@ -60,14 +64,12 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(n_features: int, position_grad: bool, run: int = 8):
+def _kernels(n_features: int, position_grad: bool):
     """Forward and backward Taichi kernels for ``n_features`` features per level.
 
-    ``run``: consecutive points per backward thread (per level), whose gradients are summed in
-    registers while they stay in one cell before the atomic adds into the table.
-
     ``position_grad`` compiles the backward that also returns the gradient of the positions.
-    Threads run over (level, point) pairs, level-major, so that a warp shares one level (no
+    Forward threads run over (level, point) pairs, backward threads over (level, run of
+    ``_BACKWARD_RUN`` consecutive points), level-major, so that a warp shares one level (no
     divergence between dense and hashed levels, coalesced position reads). Features are written
     to (and their gradients read from) a feature-major ``[L*F, N]`` buffer, so that the threads of
     a warp touch consecutive addresses, as tiny-cuda-nn does; the public op hands out its
@@ -77,7 +79,7 @@ def _kernels(n_features: int, position_grad: bool, run: int = 8):
     import taichi as ti
 
     F = n_features
-    RUN = run
+    RUN = _BACKWARD_RUN
     row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
 
     @ti.func

@@ -13,8 +13,9 @@ Each ray is split into ``L`` lanes of consecutive samples (``L`` from the mean s
 lanes before it) and writes the lane's partial colour, depth and opacity, summed over lanes in torch
 (no atomics: the result does not depend on thread order). One thread per ray left a GPU with a few
 thousand threads each walking 64 or more samples in a dependent chain. The backward pass is one
-launch: each lane rebuilds ``sum_k w_k dL/dw_k`` of the whole ray and of the lanes before it from the
-saved lane partials, then walks its samples again (instant-ngp style, no stored transmittance).
+launch (two when the weights themselves receive a gradient: their per-lane sums first): each lane
+rebuilds ``sum_k w_k dL/dw_k`` of the whole ray and of the lanes before it from the saved lane
+partials, then walks its samples again (instant-ngp style, no stored transmittance).
 """
 
 import functools

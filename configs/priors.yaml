@@ -19,3 +19,4 @@ coarse_thinning: 2.0      # levels at scale s < 1 fit on every round(s^-p)-th ev
 stop_tol: 0.003           # a batch's ascent stage stops early once no window's best contrast rose by more than this
                           # fraction in 10 steps (0: all iterations; 1.15-1.4x less time, same flow error, BENCHMARKS)
 batch_windows: 64         # windows per kernel launch (does not change the result)
+polarity: together        # together (one image of warped events per window) | split (one per polarity, contrasts summed)

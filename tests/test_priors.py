@@ -198,6 +198,47 @@ def test_multi_start_search_scores_every_candidate_of_every_window_alone(transla
         assert torch.equal(found[b], cand[int(np.argmax(scores))]), b
 
 
+def test_split_polarity_objective_is_the_sum_of_each_polaritys_contrast(translating):
+    from fastev.priors.prior import _event_ranges, _gather
+    _, ev, _ = translating
+    batch, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"),
+                       by_polarity=True)
+    plain, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"))
+    # the same events per window, negatives first inside each window
+    assert torch.equal(batch.offsets, plain.offsets) and plain.positive is None
+    for b in range(batch.n_windows):
+        a, z = int(batch.offsets[b]), int(batch.offsets[b + 1])
+        pos = batch.positive[a:z].to(torch.int8)
+        assert bool((pos[1:] >= pos[:-1]).all()) and 0 < int(pos.sum()) < z - a
+    theta = torch.randn(batch.n_windows, 8, generator=torch.Generator().manual_seed(0)) * 0.05
+    theta[:, 6:] = 0.0
+    split = cmax._objective(batch, "homography", (1, 1), 0.5, 1.0, "split")(theta)     # [B]
+    xs, ys, h, w = batch.at_scale(0.5)
+    for b in range(batch.n_windows):
+        want = 0.0
+        for sign in (False, True):
+            m = (batch.window_ids == b) & (batch.positive == sign)
+            iwe = cmax.warp_events(xs[m], ys[m], batch.tau[m], torch.ones(int(m.sum())),
+                                   torch.zeros(int(m.sum()), dtype=torch.int32), theta[b:b + 1].contiguous(),
+                                   model="homography", height=h, width=w)
+            want += float(cmax.iwe_contrast(iwe, 1.0)[0])
+        assert float(split[b]) == pytest.approx(want, rel=1e-5)
+    together = cmax._objective(plain, "homography", (1, 1), 0.5, 1.0)(theta)
+    assert not torch.allclose(split, together)
+    with pytest.raises(ValueError, match="polarities"):
+        cmax._objective(plain, "homography", (1, 1), 0.5, 1.0, "split")
+
+
+@pytest.mark.parametrize("model", ["translation", "grid_flow"])
+def test_split_polarity_recovers_a_translation(translating, model):
+    v, ev, samples = translating
+    prior = compute_motion_prior(ev, WINDOWS, model=model, polarity="split", progress=False)
+    assert prior.valid.all() and not prior.diverged.any()
+    epe = endpoint_errors(prior, translation(v), samples, WINDOWS)
+    assert epe.max() < 1.0, epe
+    assert prior.settings["polarity"] == "split"
+
+
 def test_windows_take_keeps_the_chosen_windows_in_order():
     sub = WINDOWS.take([3, 0])
     assert sub.start_frames.tolist() == [WINDOWS.start_frames[3], WINDOWS.start_frames[0]]
@@ -289,6 +330,8 @@ def test_bad_settings_are_refused():
         settings_from_config({"lr": float("nan")})
     with pytest.raises(InputError, match="stop_tol"):
         settings_from_config({"stop_tol": -0.1})
+    with pytest.raises(InputError, match="polarity"):
+        settings_from_config({"polarity": "both"})
     with pytest.raises(InputError, match="bogus"):
         prior_mod.settings_from_config({"bogus": 1})
 

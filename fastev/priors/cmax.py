@@ -80,6 +80,7 @@ _ADAM_EPS = 1e-12
 _COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
 _STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
 _STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
+POLARITY_MODES = ("together", "split")
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -111,6 +112,9 @@ class CMaxSettings:
         than 2000 per window (patches and grid nodes always use all).
     stop_tol: an ascent stage of a batch ends before ``iterations`` once no window's best contrast
         rose by more than this fraction over the last 10 steps (0: always every iteration).
+    polarity: "together" (one image of warped events per window, every event a vote of 1) or "split"
+        (one image per polarity, the objective the sum of their contrasts: a positive and a negative
+        edge passing one pixel no longer fill each other in).
     """
 
     model: str
@@ -129,6 +133,7 @@ class CMaxSettings:
     batch_windows: int
     coarse_thinning: float
     stop_tol: float
+    polarity: str
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -144,6 +149,8 @@ class CMaxSettings:
             object.__setattr__(self, name, grid)
         if self.model not in MODELS:
             raise InputError(where, "model", f"one of {MODELS}", repr(self.model))
+        if self.polarity not in POLARITY_MODES:
+            raise InputError(where, "polarity", f"one of {POLARITY_MODES}", repr(self.polarity))
         for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows",
                      "grid_events_per_node"):
             value = getattr(self, name)
@@ -201,7 +208,8 @@ class EventBatch:
     xs, ys: [N] float32 pixels; tau: [N] float32 time relative to the window's reference time, in
     window durations ((t - t0) / (t1 - t0) - T_REF); window_ids: [N] int32 in [0, n_windows);
     offsets: [n_windows + 1] int64 start of each window's run (window b owns the events
-    offsets[b]:offsets[b + 1]).
+    offsets[b]:offsets[b + 1]); positive: [N] bool polarity > 0 of each event, or None (inside a
+    window the negative events come first, so that (window, polarity) ids stay sorted).
     """
 
     xs: Tensor
@@ -211,6 +219,10 @@ class EventBatch:
     offsets: Tensor
     height: int
     width: int
+    positive: Tensor | None = None
+
+    def _take(self, sel) -> Tensor | None:
+        return None if self.positive is None else self.positive[sel]
 
     @property
     def n_windows(self) -> int:
@@ -241,19 +253,20 @@ class EventBatch:
         offsets = torch.zeros_like(self.offsets)
         offsets[1:] = torch.cumsum(torch.bincount(wid[keep], minlength=self.n_windows), 0)
         return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep], offsets,
-                          self.height, self.width)
+                          self.height, self.width, self._take(keep))
 
     def windows(self, start: int, stop: int) -> "EventBatch":
         """Windows [start, stop) of the batch (views; ids renumbered from 0)."""
         a, b = int(self.offsets[start]), int(self.offsets[stop])
         return EventBatch(self.xs[a:b], self.ys[a:b], self.tau[a:b], (self.window_ids[a:b] - start).contiguous(),
-                          (self.offsets[start:stop + 1] - a).contiguous(), self.height, self.width)
+                          (self.offsets[start:stop + 1] - a).contiguous(), self.height, self.width,
+                          self._take(slice(a, b)))
 
     def translated(self, trans: Tensor) -> "EventBatch":
         """The events warped to the reference time by a translation per window ([B, 2] px/window)."""
         t = trans[self.window_ids.long()]
         return EventBatch((self.xs - self.tau * t[:, 0]).contiguous(), (self.ys - self.tau * t[:, 1]).contiguous(),
-                          self.tau, self.window_ids, self.offsets, self.height, self.width)
+                          self.tau, self.window_ids, self.offsets, self.height, self.width, self.positive)
 
     def patch_crops(self, patch_grid: tuple[int, int]) -> "EventBatch":
         """One window per (window, patch), id ``window * P + patch``, each on its own crop image.
@@ -274,7 +287,8 @@ class EventBatch:
         offsets = torch.zeros(self.n_windows * rows * cols + 1, dtype=torch.int64, device=self.xs.device)
         offsets[1:] = torch.cumsum(torch.bincount(vid, minlength=self.n_windows * rows * cols), 0)
         return EventBatch(xs[order].contiguous(), ys[order].contiguous(), self.tau[order].contiguous(),
-                          vid[order].to(torch.int32), offsets, int(math.ceil(2 * ph)), int(math.ceil(2 * pw)))
+                          vid[order].to(torch.int32), offsets, int(math.ceil(2 * ph)), int(math.ceil(2 * pw)),
+                          self._take(order))
 
     def at_scale(self, scale: float) -> tuple[Tensor, Tensor, int, int]:
         """Event coordinates and image size at a pyramid level (pixel centres kept aligned)."""
@@ -359,17 +373,26 @@ def _levels(n: int, height: int, width: int) -> list[float]:
 
 
 def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale: float,
-               sigma: float) -> Callable[[Tensor], Tensor]:
-    """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level."""
+               sigma: float, polarity: str = "together") -> Callable[[Tensor], Tensor]:
+    """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level.
+
+    polarity "split" (needs ``batch.positive``): the sum of the contrasts of the two polarities' images,
+    from one launch over (window, polarity) images that share the window's parameters."""
     xs, ys, h, w = batch.at_scale(scale)
     ones = torch.ones_like(xs)
     # translation-like parameters are pixels: scale them to the level; homography is scale free
     kscale = 1.0 if model == "homography" else scale
+    split = polarity == "split"
+    if split and batch.positive is None:
+        raise ValueError("polarity 'split' needs the events' polarities (EventBatch.positive)")
+    ids = (batch.window_ids * 2 + batch.positive.to(torch.int32)).contiguous() if split else batch.window_ids
 
     def contrast(theta: Tensor) -> Tensor:
-        iwe = warp_events(xs, ys, batch.tau, ones, batch.window_ids, (theta * kscale).contiguous(), model=model,
+        params = (theta * kscale).repeat_interleave(2, dim=0) if split else theta * kscale
+        iwe = warp_events(xs, ys, batch.tau, ones, ids, params.contiguous(), model=model,
                           height=h, width=w, patch_grid=patch_grid)
-        return iwe_contrast(iwe, sigma)
+        c = iwe_contrast(iwe, sigma)
+        return c.view(-1, 2).sum(dim=1) if split else c
 
     return contrast
 
@@ -389,7 +412,7 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
         # window's translation and homography), so that a patch or node keeps the events it was counted on
         thin = scale < 1.0 and s.coarse_thinning > 0 and active is None
         level_batch = batch.thinned(scale ** s.coarse_thinning, _COARSE_FLOOR) if thin else batch
-        contrast = _objective(level_batch, model, patch_grid, scale, s.sigma)
+        contrast = _objective(level_batch, model, patch_grid, scale, s.sigma, s.polarity)
         with torch.no_grad():
             ref = contrast(torch.zeros_like(theta)).clamp_min(1e-30)
         if model == "homography":   # s.lr level pixels in normalised units

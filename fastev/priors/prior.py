@@ -123,7 +123,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
                          levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
                          batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
-                         stop_tol: float = _D.stop_tol, progress: bool = True) -> MotionPrior:
+                         stop_tol: float = _D.stop_tol, polarity: str = _D.polarity,
+                         progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -140,7 +141,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     s = CMaxSettings(model=model, patch_grid=patch_grid, grid_nodes=grid_nodes, grid_smooth=grid_smooth,
                      grid_events_per_node=grid_events_per_node,
                      iterations=iterations, lr=lr, sigma=sigma,
-                     min_events=min_events, multi_start=multi_start, search_radius=search_radius,
+                     min_events=min_events, multi_start=multi_start, search_radius=search_radius, polarity=polarity,
                      levels=levels, max_events=max_events, batch_windows=batch_windows,
                      coarse_thinning=coarse_thinning, stop_tol=stop_tol)
     dev = torch.device(device)
@@ -164,7 +165,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter = _Progress(len(todo), enabled=progress)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
-        batch, counts = _gather(events, windows, ranges, ids, dev)
+        batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
         fit = fit_windows(batch, s)
         p = fit.params.detach().float()
         iwe_fit, g = _final_pass(batch, s, p)
@@ -203,10 +204,13 @@ def _event_ranges(events: EventStream, windows: Windows) -> np.ndarray:
 
 
 def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,
-            device: torch.device) -> tuple[EventBatch, np.ndarray]:
+            device: torch.device, by_polarity: bool = False) -> tuple[EventBatch, np.ndarray]:
     """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``, and their
-    per-pixel counts ([len(ids), H, Wd] int64)."""
+    per-pixel counts ([len(ids), H, Wd] int64). ``by_polarity``: inside each window the negative
+    events first (stable), with ``positive`` set, for the split-polarity objective."""
     parts = [np.arange(ranges[w, 0], ranges[w, 1]) for w in ids]
+    if by_polarity:   # (window, polarity) ids stay sorted, so the CPU launches still split at their bounds
+        parts = [a[np.argsort(events.p[a] > 0, kind="stable")] for a in parts]
     lengths = np.array([len(a) for a in parts], dtype=np.int64)
     idx = np.concatenate(parts)
     wid = np.repeat(np.arange(len(ids), dtype=np.int32), lengths)
@@ -223,7 +227,8 @@ def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.n
     counts = np.bincount(pix, minlength=len(ids) * hw).reshape(len(ids), events.height, events.width)
     jx, jy = _subpixel_jitter(idx)
     batch = EventBatch(xs=put(events.x[idx] + jx), ys=put(events.y[idx] + jy), tau=put(tau),
-                       window_ids=put(wid), offsets=put(offsets), height=events.height, width=events.width)
+                       window_ids=put(wid), offsets=put(offsets), height=events.height, width=events.width,
+                       positive=put(events.p[idx] > 0) if by_polarity else None)
     return batch, counts
 
 

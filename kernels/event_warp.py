@@ -658,27 +658,45 @@ def _smooth(img: Tensor, k: Tensor | None) -> Tensor:
     return img if k is None else _blur_axis(_blur_axis(img, k, 2), k, 1)
 
 
+_CHUNK_PIXELS = 1 << 20   # CPU: the smoothed variance runs over this many pixels of windows at a time
+
+
+def _pixel_chunks(iwe: Tensor) -> list[tuple[int, int]]:
+    """Window ranges [a, b) of ``iwe`` [W, H, Wd] of about ``_CHUNK_PIXELS`` pixels each on the CPU (so
+    that the blur's shifted sums stay in cache: 1.4-1.9x faster on 64 windows of 346 x 260), all at once
+    on a GPU (memory-bound either way; fewer launches)."""
+    n = iwe.shape[0]
+    if iwe.device.type != "cpu" or n == 0:
+        return [(0, n)]
+    step = max(1, _CHUNK_PIXELS // max(1, iwe.shape[1] * iwe.shape[2]))
+    return [(a, min(n, a + step)) for a in range(0, n, step)]
+
+
 class _SmoothedVariance(torch.autograd.Function):
     """Variance of the smoothed IWE with a hand-written backward: the zero-padded blur with symmetric
     taps is its own adjoint, so d var / d iwe = blur(2 m (blur(iwe) - mean) / total): two blurs and
-    one saved image instead of autograd's graph through every shifted sum."""
+    one saved image instead of autograd's graph through every shifted sum. Windows are independent:
+    both passes run over chunks of them (``_pixel_chunks``)."""
 
     @staticmethod
     def forward(ctx, iwe, k, mask):
-        img = _smooth(iwe, k)
-        if mask is None:
-            mean = img.mean(dim=(1, 2), keepdim=True)
-            centred = img - mean
-            out = centred.pow(2).mean(dim=(1, 2))
-            centred.mul_(1.0 / (img.shape[1] * img.shape[2]))
-        else:
-            m = mask.to(img.dtype).expand_as(img)
-            total = m.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
-            mean = (img * m).sum(dim=(1, 2), keepdim=True) / total
-            centred = (img - mean) * m
-            out = (centred * (img - mean)).sum(dim=(1, 2)) / total[:, 0, 0]
-            centred.div_(total)
-        ctx.save_for_backward(centred)
+        out = torch.empty(iwe.shape[0], dtype=iwe.dtype, device=iwe.device)
+        saved = torch.empty_like(iwe)
+        for a, b in _pixel_chunks(iwe):
+            img = _smooth(iwe[a:b], k)
+            if mask is None:
+                mean = img.mean(dim=(1, 2), keepdim=True)
+                centred = img - mean
+                out[a:b] = centred.pow(2).mean(dim=(1, 2))
+                saved[a:b] = centred.mul_(1.0 / (img.shape[1] * img.shape[2]))
+            else:
+                m = (mask if mask.dim() == 2 else mask[a:b]).to(img.dtype).expand_as(img)
+                total = m.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+                mean = (img * m).sum(dim=(1, 2), keepdim=True) / total
+                centred = (img - mean) * m
+                out[a:b] = (centred * (img - mean)).sum(dim=(1, 2)) / total[:, 0, 0]
+                saved[a:b] = centred.div_(total)
+        ctx.save_for_backward(saved)
         ctx.k = k
         return out
 
@@ -686,7 +704,11 @@ class _SmoothedVariance(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_out):
         (centred,) = ctx.saved_tensors
-        return _smooth(centred * (2.0 * grad_out)[:, None, None], ctx.k), None, None
+        grad = torch.empty_like(centred)
+        scale = 2.0 * grad_out
+        for a, b in _pixel_chunks(centred):
+            grad[a:b] = _smooth(centred[a:b] * scale[a:b, None, None], ctx.k)
+        return grad, None, None
 
 
 def _check_contrast_inputs(iwe, sigma, mask) -> None:

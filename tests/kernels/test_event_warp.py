@@ -279,9 +279,13 @@ def test_window_chunks_refuse_unsorted_or_small_batches(monkeypatch):
 
 @pytest.mark.parametrize("sigma", [0.0, 1.3])
 @pytest.mark.parametrize("mask_kind", [None, "shared", "per_window"])
-def test_iwe_contrast_matches_its_autograd_reference(sigma, mask_kind):
+@pytest.mark.parametrize("chunk_pixels", [None, 99, 250])   # one chunk; one window a chunk; two, then one
+def test_iwe_contrast_matches_its_autograd_reference(sigma, mask_kind, chunk_pixels, monkeypatch):
+    if chunk_pixels is not None:
+        monkeypatch.setattr(ew, "_CHUNK_PIXELS", chunk_pixels)
     g = torch.Generator().manual_seed(3)
     img = torch.rand(3, 9, 11, generator=g)
+    assert len(ew._pixel_chunks(img)) == {None: 1, 99: 3, 250: 2}[chunk_pixels]
     mask = None if mask_kind is None else torch.rand(*((9, 11) if mask_kind == "shared" else (3, 9, 11)),
                                                      generator=g) > 0.4
     a = img.clone().requires_grad_(True)

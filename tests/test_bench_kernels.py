@@ -13,14 +13,15 @@ def _tool():
 
 def test_quick_table_times_kernels_and_references(tmp_path, capsys):
     md, js = tmp_path / "k.md", tmp_path / "k.json"
-    assert _tool().main(["--device", "cpu", "--quick", "--repeats", "1", "--groups", "patch_grad", "launch",
+    assert _tool().main(["--device", "cpu", "--quick", "--repeats", "1", "--groups", "patch_grad", "contrast", "launch",
                          "--markdown", str(md), "--json", str(js)]) == 0
     rows = json.loads(js.read_text())["rows"]
     ops = [r["op"] for r in rows]
-    assert ops == ["patch_gradient", "taichi launch, 1 ndarray arg", "taichi launch, 8 ndarray args"]
+    assert ops == ["patch_gradient", "iwe_contrast", "taichi launch, 1 ndarray arg", "taichi launch, 8 ndarray args"]
     for r in rows:
         assert r["kernel_fwd_ms"] > 0 and r["ref_fwd_ms"] > 0 and math.isfinite(r["ratio_fwd"])
-    assert rows[0]["kernel_fwdbwd_ms"] > 0 and rows[1]["kernel_fwdbwd_ms"] is None   # a launch has no backward
+    assert rows[0]["kernel_fwdbwd_ms"] > 0 and rows[1]["kernel_fwdbwd_ms"] > 0
+    assert rows[2]["kernel_fwdbwd_ms"] is None   # a launch has no backward
     table = md.read_text()
-    assert table.count("\n| ") == 4 and "| - |" in table   # header + 3 rows; "-" where there is no backward
+    assert table.count("\n| ") == 5 and "| - |" in table   # header + 4 rows; "-" where there is no backward
     assert "patch_gradient" in capsys.readouterr().out

@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # fastev.machine without installing
 from fastev.machine import machine_info  # noqa: E402
 
-GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp", "launch")
+GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp", "contrast", "launch")
 
 
 def _load(group: str):

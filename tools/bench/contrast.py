@@ -28,13 +28,8 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
             return torch.autograd.grad(fn(iwe, 1.0).sum(), iwe)
         return run
 
-    return [{
-        "op": "iwe_contrast",
-        "size": f"W={windows} {width}x{height} sigma=1",
-        "items": windows * height * width,
-        "unit": "pixels",
-        "kernel_fwd": forward(iwe_contrast),
-        "kernel_fwdbwd": forward_backward(iwe_contrast),
-        "ref_fwd": forward(_iwe_contrast_reference),
-        "ref_fwdbwd": forward_backward(_iwe_contrast_reference),
-    }]
+    case = {"op": "iwe_contrast", "size": f"W={windows} {width}x{height} sigma=1",
+            "items": windows * height * width, "unit": "pixels"}
+    for name, fn in (("kernel", iwe_contrast), ("ref", _iwe_contrast_reference)):
+        case[f"{name}_fwd"], case[f"{name}_fwdbwd"] = forward(fn), forward_backward(fn)
+    return [case]

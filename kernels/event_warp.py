@@ -663,13 +663,18 @@ _CHUNK_PIXELS = 1 << 20   # CPU: the smoothed variance runs over this many pixel
 
 def _pixel_chunks(iwe: Tensor) -> list[tuple[int, int]]:
     """Window ranges [a, b) of ``iwe`` [W, H, Wd] of about ``_CHUNK_PIXELS`` pixels each on the CPU (so
-    that the blur's shifted sums stay in cache: 1.4-1.9x faster on 64 windows of 346 x 260), all at once
-    on a GPU (memory-bound either way; fewer launches)."""
+    that the blur's shifted sums stay in cache: about 2x on 64 windows of 346 x 260, ``tools/bench_kernels.py
+    --groups contrast``), all at once on a GPU (memory-bound either way; fewer launches)."""
     n = iwe.shape[0]
     if iwe.device.type != "cpu" or n == 0:
         return [(0, n)]
     step = max(1, _CHUNK_PIXELS // max(1, iwe.shape[1] * iwe.shape[2]))
     return [(a, min(n, a + step)) for a in range(0, n, step)]
+
+
+def _joined(parts: list[Tensor]) -> Tensor:
+    """The chunks' results in window order (no copy for a single chunk)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 class _SmoothedVariance(torch.autograd.Function):
@@ -680,35 +685,32 @@ class _SmoothedVariance(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, iwe, k, mask):
-        out = torch.empty(iwe.shape[0], dtype=iwe.dtype, device=iwe.device)
-        saved = torch.empty_like(iwe)
+        outs, saved = [], []
         for a, b in _pixel_chunks(iwe):
             img = _smooth(iwe[a:b], k)
             if mask is None:
                 mean = img.mean(dim=(1, 2), keepdim=True)
                 centred = img - mean
-                out[a:b] = centred.pow(2).mean(dim=(1, 2))
-                saved[a:b] = centred.mul_(1.0 / (img.shape[1] * img.shape[2]))
+                outs.append(centred.pow(2).mean(dim=(1, 2)))
+                saved.append(centred.mul_(1.0 / (img.shape[1] * img.shape[2])))
             else:
                 m = (mask if mask.dim() == 2 else mask[a:b]).to(img.dtype).expand_as(img)
                 total = m.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
                 mean = (img * m).sum(dim=(1, 2), keepdim=True) / total
                 centred = (img - mean) * m
-                out[a:b] = (centred * (img - mean)).sum(dim=(1, 2)) / total[:, 0, 0]
-                saved[a:b] = centred.div_(total)
-        ctx.save_for_backward(saved)
+                outs.append((centred * (img - mean)).sum(dim=(1, 2)) / total[:, 0, 0])
+                saved.append(centred.div_(total))
+        ctx.save_for_backward(_joined(saved))
         ctx.k = k
-        return out
+        return _joined(outs)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out):
         (centred,) = ctx.saved_tensors
-        grad = torch.empty_like(centred)
         scale = 2.0 * grad_out
-        for a, b in _pixel_chunks(centred):
-            grad[a:b] = _smooth(centred[a:b] * scale[a:b, None, None], ctx.k)
-        return grad, None, None
+        return _joined([_smooth(centred[a:b] * scale[a:b, None, None], ctx.k)
+                        for a, b in _pixel_chunks(centred)]), None, None
 
 
 def _check_contrast_inputs(iwe, sigma, mask) -> None:

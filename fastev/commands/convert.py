@@ -5,6 +5,7 @@ import argparse
 
 from ..scene.formats import READABLE, WRITABLE
 from ..scene.formats.base import TIME_UNITS
+from ..scene.hot_pixels import DEFAULT_FACTOR
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sort", action="store_true", help="sort events by time instead of refusing unsorted input")
     p.add_argument("--trim-to-poses", action="store_true",
                    help="drop events outside the poses' time span instead of refusing them")
+    p.add_argument("--drop-hot-pixels", nargs="?", type=float, const=DEFAULT_FACTOR, metavar="FACTOR",
+                   help="drop the events of hot pixels: at least FACTOR x the median active pixel's count and more "
+                        "than FACTOR x (their neighbours' mean + 1) over the stream (default FACTOR "
+                        f"{DEFAULT_FACTOR:g}; recorded in scene.yaml; fastev inspect lists them)")
     p.add_argument("--poses-count", type=int, metavar="N", help="training poses to write with --to eventnerf "
                    "(default: EventNeRF's 1001)")
     p.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
@@ -51,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
                     width=args.width, height=args.height, contrast_threshold=args.contrast_threshold,
                     aabb=tuple(args.aabb) if args.aabb else None, color=args.color, name=args.name,
                     time_unit=args.time_unit, h5_dataset=args.h5_dataset, sort=args.sort,
-                    trim_to_poses=args.trim_to_poses)
+                    trim_to_poses=args.trim_to_poses, hot_pixel_factor=args.drop_hot_pixels)
     poses = f"{len(scene.trajectory):,} poses" if scene.trajectory is not None else "no poses (events-only)"
     print(f"{args.dst}: {len(scene.events):,} events, {scene.events.width} x {scene.events.height}, "
           f"{scene.events.duration:.3f} s, {poses}, intrinsics {scene.meta.extra.get('intrinsics')}")

@@ -18,6 +18,7 @@ from .formats import WRITABLE, ReadOptions, detect_format, read_recording, write
 from .formats.base import nominal_camera
 from .formats.poses import read_intrinsics, read_poses
 from .events import EventStream
+from .hot_pixels import drop_hot_pixels, find_hot_pixels
 from .scene import Scene, SceneMeta
 from .trajectory import Trajectory
 
@@ -42,7 +43,7 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
                contrast_threshold: float | None = None, aabb: tuple[float, ...] | None = None,
                color: str | None = None, name: str | None = None, time_unit: str = "auto",
                h5_dataset: str | None = None, sort: bool = False, trim_to_poses: bool = False,
-               progress: bool = True) -> Scene:
+               hot_pixel_factor: float | None = None, progress: bool = True) -> Scene:
     """Read ``src`` and assemble a validated Scene (nothing is written).
 
     format: a name of ``formats.READABLE`` (None: detected). poses: a pose file (text ``t px py pz
@@ -54,8 +55,12 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
     the recording's. time_unit: "auto" or s/ms/us/ns for formats whose unit is not fixed.
     h5_dataset: PAEv3d's dataset name. sort: sort events by time instead of refusing unsorted input.
     trim_to_poses: drop events outside the trajectory's span instead of refusing them.
+    hot_pixel_factor: drop the events of hot pixels found with this factor (``hot_pixels``; None keeps
+    every event); what was dropped is recorded in ``meta.extra["hot_pixels_dropped"]``.
     """
     src = Path(src)
+    if hot_pixel_factor is not None and not (np.isfinite(hot_pixel_factor) and hot_pixel_factor > 1.0):
+        raise InputError("options", "hot_pixel_factor (--drop-hot-pixels)", "a number > 1", repr(hot_pixel_factor))
     fmt = format or detect_format(src)
     t0 = time.perf_counter()
     _say(progress, f"reading {src} ({fmt})")
@@ -66,6 +71,12 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
     extra["time_origin_s"] = rec.time_origin_s
     _say(progress, f"read {len(events):,} events ({events.width} x {events.height}, {events.duration:.3f} s) "
                    f"in {time.perf_counter() - t0:.2f} s")
+    if hot_pixel_factor is not None:
+        hot = find_hot_pixels(events, hot_pixel_factor)
+        events = drop_hot_pixels(events, hot)
+        extra["hot_pixels_dropped"] = hot.to_dict()
+        _say(progress, f"dropped {int(hot.counts.sum()):,} events ({100 * hot.event_share:.1f} %) of {len(hot)} hot "
+                       f"pixels (factor {hot_pixel_factor:g})")
 
     if intrinsics is not None:
         camera = read_intrinsics(intrinsics, events.width, events.height)

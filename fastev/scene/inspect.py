@@ -7,6 +7,7 @@ import numpy as np
 
 from ..io_utils import write_image
 from .events import EventStream
+from .hot_pixels import find_hot_pixels
 from .scene import Scene
 
 __all__ = ["inspect_scene", "format_summary", "event_image", "IMAGE_NAME"]
@@ -68,6 +69,8 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
         "resolution": [ev.width, ev.height],
         "positive_fraction": ev.polarity_balance() if len(ev) else None,
         "active_pixel_fraction": float(np.mean(counts > 0)), "max_events_per_pixel": int(counts.max()),
+        "hot_pixels": find_hot_pixels(ev).to_dict(),
+        "hot_pixels_dropped": meta.extra.get("hot_pixels_dropped"),
         "camera": cam.to_dict(), "intrinsics": meta.extra.get("intrinsics", "recording"),
         "color": meta.color, "contrast_threshold": meta.contrast_threshold, "aabb": list(meta.aabb),
         "poses": _trajectory_facts(scene),
@@ -91,6 +94,17 @@ def _fmt(v, unit: str = "", digits: int = 4) -> str:
     return f"{v}{unit}"
 
 
+def _hot_line(info: dict) -> str:
+    h, dropped = info["hot_pixels"], info.get("hot_pixels_dropped")
+    line = (f"{h['pixels']:,} ({100 * h['event_share']:.1f}% of the events; worst x, y, events: "
+            + "; ".join(f"{x}, {y}, {c:,}" for x, y, c in h["worst"][:3]) + ")") if h["pixels"] else "none"
+    if h["pixels"] and not dropped:
+        line += "  -- fastev convert --drop-hot-pixels drops them"
+    if dropped:
+        line += f"  ({dropped['pixels']:,} dropped at conversion, {100 * dropped['event_share']:.1f}% of the events)"
+    return line
+
+
 def format_summary(info: dict) -> str:
     """A few aligned lines of text for a person, from ``inspect_scene``'s dict."""
     cam = info["camera"]
@@ -106,6 +120,7 @@ def format_summary(info: dict) -> str:
          f"{100 * info['positive_fraction']:.1f}% positive, {100 * (1 - info['positive_fraction']):.1f}% negative"),
         ("active pixels", f"{100 * info['active_pixel_fraction']:.1f}%  (max {info['max_events_per_pixel']:,} "
                           "events at one pixel)"),
+        ("hot pixels", _hot_line(info)),
         ("camera", f"fx {cam['fx']:.2f} fy {cam['fy']:.2f} cx {cam['cx']:.2f} cy {cam['cy']:.2f}"
                    + ("  distortion " + " ".join(f"{d:.4g}" for d in cam["distortion"])
                       if any(cam["distortion"]) else "") + f"  ({info['intrinsics']})"),

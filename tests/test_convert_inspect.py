@@ -216,6 +216,7 @@ def test_aedat4_recording_converts_to_events_only_scene(tmp_path):
     assert info["events"] == 111_954 and info["resolution"] == [320, 240]
     assert 0.58 < info["duration_s"] < 0.60 and info["poses"] is None
     assert 0.4 < info["positive_fraction"] < 0.6
+    assert info["hot_pixels"]["pixels"] == 56 and 0.08 < info["hot_pixels"]["event_share"] < 0.09
     assert (tmp_path / "dvx" / "inspect.png").is_file()
     sc = Scene.load(tmp_path / "dvx")
     assert sc.meta.extra["time_origin_s"] == pytest.approx(1605537493.718345)

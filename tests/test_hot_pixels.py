@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from fastev.cli import main
-from fastev.scene import EventStream, Scene
+from fastev.scene import EventStream, Scene, hot_pixels
 from fastev.scene.convert import read_scene
-from fastev.scene.hot_pixels import drop_hot_pixels, find_hot_pixels
+from fastev.scene.hot_pixels import drop_hot_pixels, find_hot_pixels, hot_pixel_warning
 from fastev.scene.inspect import format_summary, inspect_scene
 
 W, H = 40, 30
@@ -113,3 +113,12 @@ def test_convert_drops_them_and_records_it(tmp_path, capsys):
     assert main(["convert", str(tmp_path / "ev.npz"), str(tmp_path / "bad"), "--drop-hot-pixels", "0.5",
                  "--quiet"]) == 2
     assert "factor" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_warning_names_the_scene_above_one_percent(monkeypatch):
+    msg = hot_pixel_warning(_stream(), "scenes/x")            # 512 of 5300 events on hot pixels
+    assert msg.startswith("warning: scenes/x: 3 hot pixels hold 9.7 % of the events") and "--drop-hot-pixels" in msg
+    assert "1.1 %" in hot_pixel_warning(_stream(hot=[(5, 7, 50)]), "s")        # 54 of 4850
+    assert hot_pixel_warning(_stream(hot=[]), "s") is None
+    monkeypatch.setattr(hot_pixels, "WARN_SHARE", 0.02)                        # under the share: quiet
+    assert hot_pixel_warning(_stream(hot=[(5, 7, 50)]), "s") is None

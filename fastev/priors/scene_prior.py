@@ -5,7 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
+import sys
+
 from ..scene import Scene
+from ..scene.hot_pixels import hot_pixel_warning
 from .prior import MotionPrior, load_or_compute_prior
 from .windows import Windows, make_windows
 
@@ -34,6 +37,9 @@ def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progre
     from .images import write_prior_images
 
     scene = Scene.load(scene_dir, load_gt=False)
+    warning = hot_pixel_warning(scene.events, str(scene_dir)) if progress else None
+    if warning:
+        print(f"fastev priors: {warning}", file=sys.stderr)
     windows = scene_windows(scene, cfg["train"])
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
     prior = load_or_compute_prior(Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress)

@@ -18,10 +18,12 @@ import numpy as np
 
 from .events import EventStream
 
-__all__ = ["HotPixels", "find_hot_pixels", "drop_hot_pixels", "DEFAULT_FACTOR"]
+__all__ = ["HotPixels", "find_hot_pixels", "drop_hot_pixels", "hot_pixel_warning", "DEFAULT_FACTOR", "WARN_SHARE"]
 
 #: a pixel is hot at this many times the median active pixel's count and its neighbours' mean count
 DEFAULT_FACTOR = 10.0
+#: ``fastev priors`` and ``fastev train`` warn when hot pixels hold at least this share of a scene's events
+WARN_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -96,3 +98,12 @@ def drop_hot_pixels(events: EventStream, hot: HotPixels) -> EventStream:
     keep = ~hot.mask(events.height, events.width)[events.y.astype(np.int64), events.x.astype(np.int64)]
     return EventStream(x=events.x[keep], y=events.y[keep], t=events.t[keep], p=events.p[keep],
                        width=events.width, height=events.height, source=events.source)
+
+
+def hot_pixel_warning(events: EventStream, scene: str) -> str | None:
+    """A one-line warning naming ``scene`` when its hot pixels hold >= WARN_SHARE of the events, else None."""
+    hot = find_hot_pixels(events)
+    if len(hot) == 0 or hot.event_share < WARN_SHARE:
+        return None
+    return (f"warning: {scene}: {len(hot):,} hot pixels hold {100 * hot.event_share:.1f} % of the events "
+            "(they follow no motion); `fastev convert SRC DST --drop-hot-pixels` writes a scene without them")

@@ -29,6 +29,7 @@ from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
 from ..scene.camera import rays_from_directions
+from ..scene.hot_pixels import hot_pixel_warning
 from ..timing import PHASES
 from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from .scalar_log import ScalarLog, tensorboard_writer_class
@@ -110,6 +111,9 @@ class Trainer:
         self.scene = Scene.load(self.scene_path)
         self.setup_s["scene"] = time.perf_counter() - t0
         self.scene.require_poses("training")
+        warning = hot_pixel_warning(self.scene.events, str(self.scene_path))
+        if warning:
+            print(f"fastev train: {warning}", file=sys.stderr)
         self.device = resolve_device(tcfg["device"])
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
         self._check_config()

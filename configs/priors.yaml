@@ -20,3 +20,6 @@ stop_tol: 0.003           # a batch's ascent stage stops early once no window's 
                           # fraction in 10 steps (0: all iterations; 1.15-1.4x less time, same flow error, BENCHMARKS)
 batch_windows: 64         # windows per kernel launch (does not change the result)
 polarity: together        # together (one image of warped events per window) | split (one per polarity, contrasts summed)
+anchor_frames: 20         # 0: fit every training window itself; A > 0: fit windows of A frames ("anchors") and give
+                          # each training window the integral of their velocities over its span
+anchor_stride: 10         # frames between neighbouring anchors' centres (anchor_frames > 0)

@@ -89,6 +89,12 @@ def endpoint_errors(prior, motion, samples, windows):
 WINDOWS = make_windows(np.linspace(0.0, 1.0, 6), max_frames=3, seed=0)
 
 
+def fit_each_window(events, windows, **settings):
+    """The prior fitted window by window (``anchor_frames=0``): the tests of the motion models, whose
+    windows of 1-3 frames of a 5-frame stream are shorter than the default anchor of 20 frames."""
+    return compute_motion_prior(events, windows, anchor_frames=0, **settings)
+
+
 @pytest.fixture(scope="module")
 def translating():
     v = (40.0, -15.0)   # px/s: 8 to 24 px over a window
@@ -110,7 +116,7 @@ def depth_bump(v_far, v_near, center, radius):
 @pytest.mark.parametrize("model", ["translation", "patch_flow", "grid_flow"])
 def test_recovers_a_translation_with_forward_flow_sign(translating, model):
     v, ev, samples = translating
-    prior = compute_motion_prior(ev, WINDOWS, model=model, progress=False)
+    prior = fit_each_window(ev, WINDOWS, model=model, progress=False)
     assert prior.valid.all() and not prior.diverged.any()
     epe = endpoint_errors(prior, translation(v), samples, WINDOWS)
     assert epe.max() < 1.0, epe
@@ -129,10 +135,10 @@ def test_recovers_a_translation_with_forward_flow_sign(translating, model):
 def test_homography_recovers_zoom_and_rotation():
     motion = zoom_rotate((W / 2, H / 2), rate=0.3, omega=0.3)
     ev, samples = edge_stream(motion, margin=0.3, seed=2)
-    prior = compute_motion_prior(ev, WINDOWS, model="homography", progress=False)
+    prior = fit_each_window(ev, WINDOWS, model="homography", progress=False)
     epe = endpoint_errors(prior, motion, samples, WINDOWS)
     assert epe.max() < 1.0, epe
-    flat = compute_motion_prior(ev, WINDOWS, model="translation", progress=False)
+    flat = fit_each_window(ev, WINDOWS, model="translation", progress=False)
     assert endpoint_errors(flat, motion, samples, WINDOWS).mean() > 2 * epe.mean()
 
 
@@ -141,7 +147,7 @@ def test_patch_flow_beats_homography_with_parallax():
     # the benchmark scenes' ground-truth flow, docs/BENCHMARKS.md)
     motion = parallax((60.0, 0.0), (15.0, 0.0), H / 2)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-30.0, 0.0), seed=3)
-    errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
+    errors = {m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples,
                                  WINDOWS).mean() for m in ("homography", "patch_flow")}
     assert errors["patch_flow"] < 0.75 * errors["homography"], errors
     assert CMaxSettings.defaults().model == "grid_flow"
@@ -151,7 +157,7 @@ def test_grid_flow_follows_a_smooth_parallax_field_that_a_homography_cannot():
     # the flow of an object seen from an orbit changes with depth across it: a bump moving 3x faster
     motion = depth_bump((15.0, 0.0), (45.0, 10.0), (W / 2, H / 2), radius=14.0)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-15.0, 0.0), seed=5)
-    errors = {m: endpoint_errors(compute_motion_prior(ev, WINDOWS, model=m, progress=False), motion, samples,
+    errors = {m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples,
                                  WINDOWS).mean() for m in ("homography", "grid_flow")}
     assert errors["grid_flow"] < 0.75 * errors["homography"], errors
     assert errors["grid_flow"] < 1.5, errors
@@ -172,8 +178,8 @@ def test_node_grids_refine_exactly():
 
 def test_batching_does_not_change_the_result(translating):
     _, ev, _ = translating
-    one = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=1, progress=False)
-    all_ = compute_motion_prior(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=64, progress=False)
+    one = fit_each_window(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=1, progress=False)
+    all_ = fit_each_window(ev, WINDOWS, model="patch_flow", iterations=10, batch_windows=64, progress=False)
     np.testing.assert_allclose(one.params, all_.params, atol=1e-3)
 
 
@@ -232,11 +238,39 @@ def test_split_polarity_objective_is_the_sum_of_each_polaritys_contrast(translat
 @pytest.mark.parametrize("model", ["translation", "grid_flow"])
 def test_split_polarity_recovers_a_translation(translating, model):
     v, ev, samples = translating
-    prior = compute_motion_prior(ev, WINDOWS, model=model, polarity="split", progress=False)
+    prior = fit_each_window(ev, WINDOWS, model=model, polarity="split", progress=False)
     assert prior.valid.all() and not prior.diverged.any()
     epe = endpoint_errors(prior, translation(v), samples, WINDOWS)
     assert epe.max() < 1.0, epe
     assert prior.settings["polarity"] == "split"
+
+
+def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating, monkeypatch):
+    v, ev, samples = translating
+    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)       # 1-2 frames: 2-8 px, ~500 events
+    fitted = []
+    real_fit = prior_mod.fit_windows
+
+    def counting(batch, s):
+        fitted.append(batch.n_windows)
+        return real_fit(batch, s)
+
+    monkeypatch.setattr(prior_mod, "fit_windows", counting)
+    prior = compute_motion_prior(ev, short, model="grid_flow", anchor_frames=6, anchor_stride=2, progress=False)
+    assert sum(fitted) == 8                         # anchors of 0.3 s every 0.1 s, not the 20 windows
+    assert prior.valid.all() and not prior.diverged.any()
+    epe = endpoint_errors(prior, translation(v), samples, short)
+    assert epe.max() < 0.5, epe
+    dur = short.t1 - short.t0
+    np.testing.assert_allclose(prior.params[:, :2], dur[:, None] * np.array(v)[None], atol=0.5)
+    # the final pass still scores every window on its own events
+    np.testing.assert_array_equal(prior.density.sum(axis=(1, 2)),
+                                  [len(ev.slice_time(a, b).t) for a, b in zip(short.t0, short.t1)])
+    assert np.isfinite(prior.gain).all()
+    with pytest.raises(InputError, match="anchor_stride"):
+        settings_from_config({"anchor_stride": 0})
+    with pytest.raises(InputError, match="anchor_frames"):
+        settings_from_config({"anchor_frames": -1})
 
 
 def test_windows_take_keeps_the_chosen_windows_in_order():
@@ -248,7 +282,7 @@ def test_windows_take_keeps_the_chosen_windows_in_order():
 
 def test_contrast_gain_rescores_a_fit_as_the_prior_scored_it(translating):
     _, ev, _ = translating
-    prior = compute_motion_prior(ev, WINDOWS, model="translation", iterations=20, progress=False)
+    prior = fit_each_window(ev, WINDOWS, model="translation", iterations=20, progress=False)
     s = dataclasses.replace(CMaxSettings.defaults(), model="translation", iterations=20)
     np.testing.assert_allclose(contrast_gain(ev, WINDOWS, prior.params, s), prior.gain, rtol=1e-5)
     np.testing.assert_allclose(contrast_gain(ev, WINDOWS, np.zeros_like(prior.params), s), 1.0, rtol=1e-5)
@@ -263,7 +297,7 @@ def test_windows_with_too_few_events_are_invalid(translating):
     keep = (ev.t < 0.4) | (ev.t >= 0.6)
     gappy = EventStream.from_arrays(ev.x[keep], ev.y[keep], ev.t[keep], ev.p[keep], width=W, height=H)
     windows = make_windows(np.array([0.0, 0.2, 0.4, 0.45, 0.6, 0.8, 1.0]), max_frames=1)
-    prior = compute_motion_prior(gappy, windows, model="patch_flow", iterations=20, progress=False)
+    prior = fit_each_window(gappy, windows, model="patch_flow", iterations=20, progress=False)
     assert prior.valid.tolist() == [True, True, False, False, True, True]
     assert float(np.abs(prior.flow[~prior.valid]).max()) == 0.0
     assert float(np.abs(prior.iwe[~prior.valid]).max()) == 0.0
@@ -306,7 +340,7 @@ def test_ascend_stops_early_only_once_every_row_has_settled():
 
 def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(translating):
     _, ev, _ = translating
-    prior = compute_motion_prior(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1,
+    prior = fit_each_window(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1,
                                  progress=False)
     assert prior.diverged.any()
     assert np.isfinite(prior.params).all() and (prior.gain >= 0.999).all()

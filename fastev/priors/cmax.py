@@ -115,6 +115,10 @@ class CMaxSettings:
     polarity: "together" (one image of warped events per window, every event a vote of 1) or "split"
         (one image per polarity, the objective the sum of their contrasts: a positive and a negative
         edge passing one pixel no longer fill each other in).
+    anchor_frames: 0 fits every window itself; A > 0 fits anchor windows of A frames instead, their
+        centres ``anchor_stride`` frames apart, and gives each window the integral of their
+        velocities over its span (``fastev.priors.anchors``).
+    anchor_stride: frames between the centres of neighbouring anchors (anchor_frames > 0).
     """
 
     model: str
@@ -134,6 +138,8 @@ class CMaxSettings:
     coarse_thinning: float
     stop_tol: float
     polarity: str
+    anchor_frames: int
+    anchor_stride: int
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -152,10 +158,11 @@ class CMaxSettings:
         if self.polarity not in POLARITY_MODES:
             raise InputError(where, "polarity", f"one of {POLARITY_MODES}", repr(self.polarity))
         for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows",
-                     "grid_events_per_node"):
+                     "grid_events_per_node", "anchor_stride", "anchor_frames"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise InputError(where, name, "a positive integer", repr(value))
+            least = 0 if name == "anchor_frames" else 1
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise InputError(where, name, "an integer >= 0" if least == 0 else "a positive integer", repr(value))
         for name in ("lr", "search_radius", "sigma", "grid_smooth", "coarse_thinning", "stop_tol"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)

@@ -1,8 +1,10 @@
 """The motion prior of every training window: compute (contrast maximisation), cache, reload.
 
-``compute_motion_prior`` fits the motion of each window (``fastev.priors.cmax``) and derives the
-per-pixel flow, the event density and the image of warped events (IWE: the events moved to the
-middle of their window, a sharp edge map there).
+``compute_motion_prior`` fits the motion (``fastev.priors.cmax``) of anchor windows of
+``anchor_frames`` frames and gives each window the integral of their velocities over its span
+(``fastev.priors.anchors``; ``anchor_frames=0``: each window fitted on its own events), then derives
+the per-pixel flow, the event density and the image of warped events (IWE: the events moved to the
+middle of their window, a sharp edge map there) from each window's own events.
 ``load_or_compute_prior`` keeps the result in ``scene_dir/priors/motion_<key>.npz``, where the key
 hashes the windows, the events and every setting that changes the result; a file that is missing,
 unreadable or does not match is recomputed and rewritten atomically, never loaded.
@@ -31,6 +33,7 @@ from ..io_utils import write_npz
 from ..scene.events import EventStream
 from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, flow_from_params, param_count,
                    window_iwe)
+from .anchors import anchor_windows, params_from_anchors
 from .windows import Windows
 
 __all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_compute_prior", "prior_cache_key",
@@ -91,7 +94,9 @@ class MotionPrior:
             "windows": int(len(v)),
             "valid": int(v.sum()),
             "invalid": int((~v).sum()),
-            "invalid_reason": f"fewer than {min_events} events in the window" if min_events else "too few events",
+            "invalid_reason": (f"fewer than {min_events} events in the window" if min_events else "too few events")
+                              + (" or in every anchor window overlapping it" if self.settings.get("anchor_frames")
+                                 else ""),
             "implausible": int((~v & (self.density.sum(axis=(1, 2), dtype=np.int64) >= (min_events or 1))).sum()),
             "implausible_reason": "enough events, but the fitted motion is undefined or moves content by more "
                                   "than the sensor's size on the window's event pixels",
@@ -124,12 +129,14 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
                          batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
                          stop_tol: float = _D.stop_tol, polarity: str = _D.polarity,
+                         anchor_frames: int = _D.anchor_frames, anchor_stride: int = _D.anchor_stride,
                          progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
-    ascent step, on ``device`` ("cpu" or "cuda"). A progress line (windows done / total, rate)
-    goes to stderr unless ``progress`` is False.
+    ascent step, on ``device`` ("cpu" or "cuda"). With ``anchor_frames`` > 0 the fit runs on anchor
+    windows and each window's motion comes from theirs (``fastev.priors.anchors``). A progress line
+    (windows done / total, rate) goes to stderr unless ``progress`` is False.
 
     >>> import numpy as np
     >>> from fastev.priors.windows import make_windows
@@ -143,7 +150,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                      iterations=iterations, lr=lr, sigma=sigma,
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius, polarity=polarity,
                      levels=levels, max_events=max_events, batch_windows=batch_windows,
-                     coarse_thinning=coarse_thinning, stop_tol=stop_tol)
+                     coarse_thinning=coarse_thinning, stop_tol=stop_tol, anchor_frames=anchor_frames,
+                     anchor_stride=anchor_stride)
     dev = torch.device(device)
     n_win = len(windows)
     height, width = events.height, events.width
@@ -161,16 +169,24 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     for w in np.flatnonzero(~valid):
         density[w] = np.minimum(events.counts(windows.t0[w], windows.t1[w]), 65535).astype(np.uint16)
 
+    from_anchors = None
+    if s.anchor_frames > 0 and valid.any():
+        from_anchors = _fit_anchors(events, windows, s, dev, progress)
+        valid &= from_anchors[1]
     todo = np.flatnonzero(valid)
     meter = _Progress(len(todo), enabled=progress)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
-        fit = fit_windows(batch, s)
-        p = fit.params.detach().float()
+        if from_anchors is None:
+            fit = fit_windows(batch, s)
+            p = fit.params.detach().float()
+            diverged[ids] = fit.diverged.cpu().numpy()
+        else:
+            p = torch.from_numpy(from_anchors[0][ids]).to(dev)
+            diverged[ids] = from_anchors[2][ids]
         iwe_fit, g = _final_pass(batch, s, p)
         params[ids] = p.cpu().numpy()
-        diverged[ids] = fit.diverged.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
         gain[ids] = g
@@ -184,6 +200,32 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings())
+
+
+def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
+                 progress: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
+    (params [W, K] float32, has_prior [W] bool, diverged [W] bool). An anchor with fewer than
+    ``min_events`` events, or whose motion is undefined on its event pixels, is not used."""
+    anchors = anchor_windows(windows, s.anchor_frames, s.anchor_stride)
+    aw = anchors.windows
+    ranges = _event_ranges(events, aw)
+    ok = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
+    params = np.zeros((len(aw), param_count(s.model, s.grid)), dtype=np.float32)
+    diverged = np.zeros(len(aw), dtype=bool)
+    todo = np.flatnonzero(ok)
+    meter = _Progress(len(todo), enabled=progress, what="anchor windows")
+    for start in range(0, len(todo), s.batch_windows):
+        ids = todo[start:start + s.batch_windows]
+        batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
+        fit = fit_windows(batch, s)
+        params[ids] = fit.params.detach().float().cpu().numpy()
+        diverged[ids] = fit.diverged.cpu().numpy()
+        _, defined = flow_and_defined(s.model, params[ids], s.grid, events.height, events.width)
+        ok[ids[((~defined) & (counts > 0)).any(axis=(1, 2))]] = False
+        meter.update(len(ids))
+    meter.close()
+    return params_from_anchors(windows, anchors, params, ok, diverged)
 
 
 def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings,
@@ -267,7 +309,8 @@ def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tup
 class _Progress:
     """A one-line progress meter on stderr: windows done / total and rate."""
 
-    def __init__(self, total: int, enabled: bool):
+    def __init__(self, total: int, enabled: bool, what: str = "windows"):
+        self.what = what
         self.total = total
         self.done = 0
         self.enabled = enabled and total > 0
@@ -277,7 +320,7 @@ class _Progress:
         self.done += n
         if self.enabled:
             rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-            sys.stderr.write(f"\rmotion prior: {self.done}/{self.total} windows ({rate:.1f} windows/s)")
+            sys.stderr.write(f"\rmotion prior: {self.done}/{self.total} {self.what} ({rate:.1f}/s)")
             sys.stderr.flush()
 
     def close(self) -> None:

@@ -273,6 +273,38 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
         settings_from_config({"anchor_frames": -1})
 
 
+def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
+    # the motion reverses at t = 0.5 s; anchors of 0.6 s average over the turn, and the window
+    # across it gets a motion that blurs its own events: it is fitted alone and keeps the sharper fit
+    v = np.array([40.0, -15.0])
+
+    def zigzag(p, t):
+        return p + (np.minimum(t, 0.5) - np.maximum(t - 0.5, 0.0))[:, None] * v
+
+    ev, _ = edge_stream(zigzag, shift=(-10.0, 4.0))
+    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
+    kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
+    blurred = []
+    real = prior_mod._refit_blurred
+
+    def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted):
+        blurred.extend(ids[g < 1.0].tolist())
+        return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted)
+
+    monkeypatch.setattr(prior_mod, "_refit_blurred", spy)
+    prior = compute_motion_prior(ev, short, **kw)
+    assert blurred and prior.refitted[blurred].all() and prior.refitted.sum() == len(blurred)
+    assert (prior.gain[prior.refitted] >= 1.0).all() and prior.summary()["refitted"] == len(blurred)
+    alone = fit_each_window(ev, short.take(blurred), model="translation", progress=False)
+    np.testing.assert_allclose(prior.params[blurred], alone.params, atol=1e-4)
+    # the flag survives the cache
+    cfg = {"model": "translation", "anchor_frames": 12, "anchor_stride": 2}
+    first = load_or_compute_prior(tmp_path, ev, short, cfg, device="cpu", progress=False)
+    again = load_or_compute_prior(tmp_path, ev, short, cfg, device="cpu", progress=False)
+    np.testing.assert_array_equal(first.refitted, again.refitted)
+    assert again.refitted.any()
+
+
 def test_windows_take_keeps_the_chosen_windows_in_order():
     sub = WINDOWS.take([3, 0])
     assert sub.start_frames.tolist() == [WINDOWS.start_frames[3], WINDOWS.start_frames[0]]

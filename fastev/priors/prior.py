@@ -41,7 +41,7 @@ __all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_comp
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 3                  # bump when the cache layout or the algorithm changes
+_FORMAT = 4                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()
@@ -65,6 +65,8 @@ class MotionPrior:
     gain: [W] float32 IWE contrast (variance, sigma-smoothed, all events) after / before the fit;
         NaN where not valid.
     diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
+    refitted: [W] bool, the anchors' motion left the window's own events blurrier than at rest
+        (gain < 1), so the window was fitted on its own events instead (anchor_frames > 0 only).
     model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
     settings: every setting used.
     """
@@ -79,6 +81,11 @@ class MotionPrior:
     model: str
     patch_grid: tuple[int, int] = (1, 1)
     settings: dict = field(default_factory=dict)
+    refitted: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.refitted is None:
+            self.refitted = np.zeros(len(self.valid), dtype=bool)
 
     def __len__(self) -> int:
         return len(self.valid)
@@ -101,6 +108,7 @@ class MotionPrior:
             "implausible_reason": "enough events, but the fitted motion is undefined or moves content by more "
                                   "than the sensor's size on the window's event pixels",
             "diverged": int(self.diverged.sum()),
+            "refitted": int(self.refitted.sum()),
             "median_gain": float(np.median(gains)) if gains.size else float("nan"),
             "min_gain": float(gains.min()) if gains.size else float("nan"),
             "median_mean_flow_px": float(np.median(mag)) if mag.size else float("nan"),
@@ -165,6 +173,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     params = np.zeros((n_win, k), dtype=np.float32)
     gain = np.full(n_win, np.nan, dtype=np.float32)
     diverged = np.zeros(n_win, dtype=bool)
+    refitted = np.zeros(n_win, dtype=bool)
 
     for w in np.flatnonzero(~valid):
         density[w] = np.minimum(events.counts(windows.t0[w], windows.t1[w]), 65535).astype(np.uint16)
@@ -182,10 +191,12 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
             fit = fit_windows(batch, s)
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
+            iwe_fit, g = _final_pass(batch, s, p)
         else:
             p = torch.from_numpy(from_anchors[0][ids]).to(dev)
             diverged[ids] = from_anchors[2][ids]
-        iwe_fit, g = _final_pass(batch, s, p)
+            iwe_fit, g = _final_pass(batch, s, p)
+            p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted)
         params[ids] = p.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
@@ -199,7 +210,31 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         meter.update(len(ids))
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
-                       diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings())
+                       diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
+                       refitted=refitted)
+
+
+def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray, s: CMaxSettings,
+                   dev: torch.device, p: torch.Tensor, iwe_fit: np.ndarray, g: np.ndarray, diverged: np.ndarray,
+                   refitted: np.ndarray) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] < 1):
+    fit them on their own events, and keep that fit where it scores higher. Updates ``diverged`` and
+    ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
+    worse = np.flatnonzero(g < 1.0)
+    if worse.size == 0:
+        return p, iwe_fit, g
+    sub, _ = _gather(events, windows, ranges, ids[worse], dev, by_polarity=s.polarity == "split")
+    fit = fit_windows(sub, s)
+    q = fit.params.detach().float()
+    iwe_q, g_q = _final_pass(sub, s, q)
+    better = g_q > g[worse]
+    take = worse[better]
+    p = p.clone()
+    p[torch.from_numpy(take).to(p.device)] = q[torch.from_numpy(np.flatnonzero(better)).to(q.device)]
+    iwe_fit[take], g[take] = iwe_q[better], g_q[better]
+    diverged[ids[take]] = fit.diverged.cpu().numpy()[better]
+    refitted[ids[take]] = True
+    return p, iwe_fit, g
 
 
 def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
@@ -377,7 +412,8 @@ def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows
 def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
     write_npz(path, compressed=True, meta=np.array(json.dumps(meta, sort_keys=True)),
               density=prior.density, iwe=prior.iwe, params=prior.params, valid=prior.valid,
-              gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged)
+              gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged,
+              refitted=prior.refitted)
 
 
 def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
@@ -385,7 +421,7 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             stored = json.loads(str(z["meta"]))
-            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged")}
+            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged", "refitted")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
         return None
@@ -395,7 +431,8 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     n, h, w = meta["n_windows"], meta["events"]["height"], meta["events"]["width"]
     k = param_count(s.model, s.grid)
     want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
-            "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_)}
+            "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_),
+            "refitted": ((n,), np.bool_)}
     for name, (shape, dtype) in want.items():
         if arrays[name].shape != shape or arrays[name].dtype != dtype:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
@@ -406,4 +443,4 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
                        diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
-                       settings=s.result_settings())
+                       settings=s.result_settings(), refitted=arrays["refitted"])

@@ -19,6 +19,8 @@
 #                                             SCENE, e.g. 'suite ablation spot bench.steps=1000' (equal steps)
 #   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
 #                                             built-in scene and its prior timed (999 windows)
+#   bash tools/device_run.sh priors           the built-in scene's prior timed on anchor windows (the
+#                                             default) and fitted window by window (priors.anchor_frames=0)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
 #                                             (SKIP_CHECK=1 / SKIP_KERNELS=1: without the CUDA checks / the
@@ -34,7 +36,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | suite NAME SCENE [KEY=VALUE ...] | kernels | all [SCENE SECONDS [MESHES]]}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | suite NAME SCENE [KEY=VALUE ...] | kernels | priors | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 # the tree's commit: FASTEV_COMMIT when the caller sets it (a copied .git there was once two hours older
@@ -154,6 +156,15 @@ elif [ "$stage" = suite ]; then
     --out "$out" --quiet "$@" | tail -n 40
   for f in report.md "$suite.json"; do [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"; done
   for f in "$out"/*.png; do [ -f "$f" ] && cp "$f" "$OUT/${scene}_$(basename "$f")"; done
+elif [ "$stage" = priors ]; then
+  scene_once builtin || exit 1
+  for a in 20 0; do   # the anchor windows (default) against the per-window fit, same scene and machine
+    rm -rf "$WORK/scenes/builtin/priors"
+    t "priors builtin anchor_frames=$a" timeout 150 fastev priors "$WORK/scenes/builtin" --quiet --images 0 \
+      priors.anchor_frames=$a > "$OUT/priors_builtin_anchor$a.json"
+    python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
+      "$OUT/priors_builtin_anchor$a.json" 2>&1 | head -c 1500; echo
+  done
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30

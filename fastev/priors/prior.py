@@ -191,19 +191,17 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
             fit = fit_windows(batch, s)
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
-            iwe_fit, g = _final_pass(batch, s, p)
         else:
             p = torch.from_numpy(from_anchors[0][ids]).to(dev)
             diverged[ids] = from_anchors[2][ids]
-            iwe_fit, g = _final_pass(batch, s, p)
+        iwe_fit, g = _final_pass(batch, s, p)
+        if from_anchors is not None:
             p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted)
         params[ids] = p.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
         gain[ids] = g
-        f, defined = flow_and_defined(s.model, params[ids], s.grid, height, width)
-        # a fit whose motion is undefined on the window's own event pixels gives no prior
-        wild = ((~defined) & (counts > 0)).any(axis=(1, 2))  # [len(ids)] bool
+        f, wild = _flow_unless_undefined(s, params[ids], counts)
         valid[ids[wild]] = False
         params[ids[wild]], gain[ids[wild]], iwe[ids[wild]], f[wild] = 0.0, np.nan, 0.0, 0.0
         flow[ids] = f.astype(np.float16)
@@ -212,6 +210,15 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
                        refitted=refitted)
+
+
+def _flow_unless_undefined(s: CMaxSettings, params: np.ndarray,   # [B, K] fitted motion
+                           counts: np.ndarray,                     # [B, H, Wd] events per pixel
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """(flow [B, H, Wd, 2] px, wild [B] bool): a fit whose motion is undefined on the window's own event
+    pixels gives no prior (wild)."""
+    f, defined = flow_and_defined(s.model, params, s.grid, counts.shape[1], counts.shape[2])
+    return f, ((~defined) & (counts > 0)).any(axis=(1, 2))
 
 
 def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray, s: CMaxSettings,
@@ -256,8 +263,7 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
         fit = fit_windows(batch, s)
         params[ids] = fit.params.detach().float().cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
-        _, defined = flow_and_defined(s.model, params[ids], s.grid, events.height, events.width)
-        ok[ids[((~defined) & (counts > 0)).any(axis=(1, 2))]] = False
+        ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
         meter.update(len(ids))
     meter.close()
     return params_from_anchors(windows, anchors, params, ok, diverged)

@@ -1,11 +1,10 @@
 """The motion prior of a scene folder for the trainer's windows (``fastev priors SCENE``)."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
-
-import sys
 
 from ..scene import Scene
 from ..scene.hot_pixels import hot_pixel_warning

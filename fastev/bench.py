@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import load_config
+from .config import check_ranges, load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, render_views
@@ -66,6 +66,11 @@ class _Curve:
         pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
         m, _ = evaluate_images(pred, gt.intensity[idx], {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
+
+
+# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
+_BENCH_RANGES = (("budget_s", 0, False, False), ("curve_every", 1, True, False), ("curve_views", 1, True, False),
+                 ("eval_views", 1, True, False), ("profile_steps", 0, True, False))
 
 
 def _length(bcfg: dict) -> list[str]:
@@ -413,6 +418,11 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
     extra = [o for o in extra if not o.startswith("bench.")]
     _length(bcfg)   # a bad bench.steps (or MLP budget) fails here, before any simulation or training
+    check_ranges(bcfg, "bench", _BENCH_RANGES)
+    if not bcfg["window_sizes"] or any(isinstance(v, bool) or not isinstance(v, int) or v < 1
+                                       for v in bcfg["window_sizes"]):
+        raise InputError("config", "bench.window_sizes", "a list of window sizes in frames, each an integer >= 1",
+                         repr(bcfg["window_sizes"]))
     _mlp_bcfg(bcfg)
     extra, sim_ov = list(extra), []
     if scene is None:

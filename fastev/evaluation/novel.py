@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import atomic_path, write_text
 from ..plots import depth_to_color, to_uint8
@@ -13,6 +14,10 @@ from ..scene.trajectory import look_at
 from .run import load_run, render_views
 
 __all__ = ["orbit_poses", "render_run"]
+
+# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
+_RENDER_RANGES = (("views", 1, True, False), ("radius", 0, False, True), ("fps", 0, False, False),
+                  ("mesh_resolution", 8, True, False), ("chunk_rays", 1, True, False))
 
 
 def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -28,6 +33,7 @@ def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0
 def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None, poses_file: str | Path | None = None,
                device: str = "auto", progress: bool = True) -> dict:
     """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote."""
+    check_ranges(cfg, "render", _RENDER_RANGES)
     scene, _, model, step = load_run(run_dir, device)
     out_dir = Path(out_dir) if out_dir else Path(run_dir) / "render"
     if cfg["trajectory"] == "file" or poses_file:

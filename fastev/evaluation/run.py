@@ -8,6 +8,7 @@ import numpy as np
 import torch
 import yaml
 
+from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import write_json
 from ..plots import depth_to_color, save_panel, to_uint8
@@ -18,6 +19,10 @@ from ..train.trainer import Model, build_model, resolve_device
 from .protocol import depth_errors, evaluate_images
 
 __all__ = ["load_run", "evaluate_run", "render_views"]
+
+# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
+_EVAL_RANGES = (("fit_eps", 0, False, False), ("fit_gamma", 0, False, False), ("log_variant_eps", 0, False, False),
+                ("max_views", 1, True, True), ("chunk_rays", 1, True, False))
 
 
 def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
@@ -63,6 +68,7 @@ def render_views(model: Model, scene: Scene, poses: np.ndarray,  # [V, 4, 4] cam
 def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto",
                  progress: bool = True) -> dict:
     """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
+    check_ranges(eval_cfg, "eval", _EVAL_RANGES)
     scene, cfg, model, step = load_run(run_dir, device)
     gt = scene.gt
     if gt is None or gt.intensity is None:

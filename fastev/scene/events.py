@@ -87,7 +87,7 @@ class EventStream:
         if np.any(dt < 0):
             bad = int(np.flatnonzero(dt < 0)[0]) + 1
             raise InputError(src, "t", "timestamps sorted in time",
-                             f"t[{bad}] = {self.t[bad]!r} < t[{bad - 1}] = {self.t[bad - 1]!r}")
+                             f"t[{bad}] = {float(self.t[bad])!r} s < t[{bad - 1}] = {float(self.t[bad - 1])!r} s")
         for name, lim in (("x", self.width), ("y", self.height)):
             a = getattr(self, name)
             out = (a < 0) | (a >= lim)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import yaml
 
+from ..config import check_ranges
 from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
@@ -95,6 +96,27 @@ class _Data:
     prior_valid: torch.Tensor | None  # [W] bool
 
 
+# The numeric train settings a run cannot start without (config.check_ranges: key, lowest value, whether
+# it is allowed, whether null is): a step count of 0, a zero learning rate or a negative weight would
+# train nothing (or write untrained weights) instead of failing.
+_RANGES = (
+    ("steps", 1, True, False), ("time_budget_s", 0, False, True), ("seed", 0, True, False),
+    ("window.max_frames", 1, True, False), ("window.min_frames", 1, True, False),
+    ("window.windows_per_step", 1, True, False), ("window.events_only_fps", 0, False, False),
+    ("sampling.rays_per_step", 1, True, False), ("sampling.target_samples", 1, True, False),
+    ("sampling.max_rays_per_step", 1, True, False), ("sampling.max_samples_per_step", 1, True, True),
+    ("sampling.patch_size", 2, True, False), ("sampling.linear_offset", 0, True, False),
+    ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
+    ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
+    ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
+    ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
+    ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("val_every", 0, True, False),
+    ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
+    ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),
+    ("divergence.lr_decay_on_rollback", 0, False, False),
+)
+
+
 class Trainer:
     """Trains one field on one scene into ``run_dir``. ``cfg`` is the full merged config."""
 
@@ -158,6 +180,11 @@ class Trainer:
 
     def _check_config(self) -> None:
         tensorboard_writer_class(self.tcfg.get("tensorboard", "auto"))  # a bad setting fails here, not at step 50
+        check_ranges(self.tcfg, "train", _RANGES)
+        w = self.tcfg["window"]
+        if w["min_frames"] > w["max_frames"]:
+            raise InputError("config", "train.window.min_frames", f"at most train.window.max_frames ({w['max_frames']})",
+                             repr(w["min_frames"]))
         s, L = self.tcfg["sampling"], self.tcfg["losses"]
         if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
             raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "

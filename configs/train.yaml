@@ -68,6 +68,7 @@ hashgrid:
   step_size: 0.0016914558    # sqrt(3) / 1024 of the unit-radius scene
   max_samples_per_ray: 1024
   density_bias: -1.0         # initial density offset before exp
+  half_table_reads: false    # the hash encoding's forward reads a float16 copy of its table (gradients stay float32)
 
 mlp:
   pos_freqs: 12

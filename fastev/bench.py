@@ -293,7 +293,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "|---|---|---|---|---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
-             f"| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
+             "| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
              row("steps", "steps", "d"),
              row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
              row("final PSNR dB (EventNeRF protocol)", "psnr_db"),

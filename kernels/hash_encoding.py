@@ -64,10 +64,12 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
 
 
 @functools.lru_cache(maxsize=None)
-def _kernels(n_features: int, position_grad: bool):
+def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     """Forward and backward Taichi kernels for ``n_features`` features per level.
 
-    ``position_grad`` compiles the backward that also returns the gradient of the positions.
+    ``position_grad`` compiles the backward that also returns the gradient of the positions;
+    ``half_reads`` a forward that reads a float16 copy of the table (half the bytes per corner, so
+    twice the rows fit a cache) and interpolates in float32 (the backward always takes the float32 table).
     Forward threads run over (level, point) pairs, backward threads over (level, run of
     ``_BACKWARD_RUN`` consecutive points), level-major, so that a warp shares one level (no
     divergence between dense and hashed levels, coalesced position reads). Features are written
@@ -81,6 +83,7 @@ def _kernels(n_features: int, position_grad: bool):
     F = n_features
     RUN = _BACKWARD_RUN
     row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
+    read_t = ti.types.vector(F, ti.f16) if half_reads else row_t   # the forward's rows
 
     @ti.func
     def locate(positions: ti.template(), point, res):
@@ -126,7 +129,7 @@ def _kernels(n_features: int, position_grad: bool):
 
     @ti.kernel
     def forward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                table: ti.types.ndarray(dtype=row_t, ndim=2),
+                table: ti.types.ndarray(dtype=read_t, ndim=2),
                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
                 max_dense_side: ti.i32,
                 out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
@@ -137,7 +140,7 @@ def _kernels(n_features: int, position_grad: bool):
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
                 wx, wy, wz = axis_weights(frac, corner)
-                feat += (wx * wy * wz) * table[level, row]
+                feat += (wx * wy * wz) * ti.cast(table[level, row], ti.f32)
             for f in ti.static(range(F)):
                 out_t[level * F + f, point] = feat[f]
 
@@ -206,16 +209,19 @@ def _kernels(n_features: int, position_grad: bool):
 
 class _HashEncode(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, positions: Tensor, table: Tensor, resolutions: Tensor) -> Tensor:
+    def forward(ctx, positions: Tensor, table: Tensor, resolutions: Tensor, half_reads: bool) -> Tensor:
         positions, table, resolutions = positions.detach(), table.detach(), resolutions.detach()
         n_levels, table_size, n_features = table.shape
         ensure_taichi(positions.device)
-        forward_kernel, _ = _kernels(n_features, False)
+        forward_kernel, _ = _kernels(n_features, False, half_reads)
         out_t = torch.empty(n_levels * n_features, positions.shape[0], dtype=torch.float32, device=positions.device)
         if positions.shape[0] > 0:
-            forward_kernel(positions, table, resolutions, _max_dense_side(table_size), out_t)
+            rows = table.half() if half_reads else table     # one cast per call: [L, T, F] float16
+            forward_kernel(positions, rows, resolutions, _max_dense_side(table_size), out_t)
             _launch_counts["forward"] += 1
-        ctx.save_for_backward(positions, table, resolutions)
+            ctx.save_for_backward(positions, rows, resolutions)
+        else:
+            ctx.save_for_backward(positions, table, resolutions)
         return out_t.t()
 
     @staticmethod
@@ -224,7 +230,12 @@ class _HashEncode(torch.autograd.Function):
         positions, table, resolutions = ctx.saved_tensors
         position_grad = ctx.needs_input_grad[0]
         grad_out_t = grad_out.detach().t().contiguous()  # [L*F, N]; free when it is out_t's layout
-        grad_table = torch.zeros_like(table)
+        grad_table = torch.zeros(table.shape, dtype=torch.float32, device=table.device)
+        if table.dtype != torch.float32:
+            # half_reads saved the float16 rows: the position gradient takes the values the forward
+            # interpolated (the reference's straight-through rounding); without it the kernel reads no
+            # row, and any float32 array of the table's shape fills the argument
+            table = table.float() if position_grad else grad_table
         # the position-free kernel never touches its grad_positions argument
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
@@ -232,19 +243,22 @@ class _HashEncode(torch.autograd.Function):
             backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out_t,
                             grad_table, grad_positions)
             _launch_counts["backward"] += 1
-        return (grad_positions if position_grad else None), grad_table, None
+        return (grad_positions if position_grad else None), grad_table, None, None
 
 
 def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outside are clamped)
                 table: Tensor,        # [L, 2**T, F] float32, the trainable feature tables
                 resolutions: Tensor,  # [L] int32, grid resolution per level (cells per axis, >= 1)
+                half_reads: bool = False,
                 ) -> Tensor:          # [N, L*F] float32, level-major (level 0 features first); a
                                       # transposed view of [L*F, N] storage (.contiguous() if needed)
     """Encode points with a multi-resolution hash grid (trilinear interpolation per level).
 
     Differentiable (once) with respect to ``table`` and, when it requires grad, ``positions``
     (units: feature per unit of the normalised [0, 1] coordinate). All tensors on one device
-    (cpu or cuda), contiguous.
+    (cpu or cuda), contiguous. ``half_reads``: the forward interpolates the table rounded to float16
+    (a float16 copy made per call, read at half the bytes); the gradients stay float32, as if the
+    rounding were not there (straight through).
 
     Example::
 
@@ -257,12 +271,14 @@ def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outs
     """
     _check_inputs(positions, table, resolutions)
     if force_reference():
-        return _hash_encode_reference(positions, table, resolutions)
-    return _HashEncode.apply(positions, table, resolutions)
+        return _hash_encode_reference(positions, table, resolutions, half_reads)
+    return _HashEncode.apply(positions, table, resolutions, bool(half_reads))
 
 
-def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor) -> Tensor:
+def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor, half_reads: bool = False) -> Tensor:
     """Pure-torch :func:`hash_encode` (same rows, same weights), differentiable by autograd."""
+    if half_reads:   # float16 values forward, the float32 gradient backward
+        table = table + (table.detach().half().to(table.dtype) - table.detach())
     n_levels, table_size, n_features = table.shape
     max_side = _max_dense_side(table_size)
     p = positions.clamp(0.0, 1.0)
@@ -315,8 +331,10 @@ class HashGridEncoding(torch.nn.Module):
     """
 
     def __init__(self, n_levels: int = 16, n_features: int = 2, log2_table_size: int = 19,
-                 base_resolution: int = 16, finest_resolution: int = 2048, init_scale: float = 1e-4):
+                 base_resolution: int = 16, finest_resolution: int = 2048, init_scale: float = 1e-4,
+                 half_reads: bool = False):
         super().__init__()
+        self.half_reads = bool(half_reads)   # the forward reads a float16 copy of the table (hash_encode)
         if n_levels < 1 or n_features < 1 or not 0 <= log2_table_size <= 31:
             raise ValueError(f"need n_levels >= 1, n_features >= 1, 0 <= log2_table_size <= 31; got "
                              f"{n_levels}, {n_features}, {log2_table_size}")
@@ -332,8 +350,8 @@ class HashGridEncoding(torch.nn.Module):
         self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.int32))
 
     def forward(self, positions: Tensor) -> Tensor:  # [N, 3] in [0, 1] -> [N, L*F]
-        return hash_encode(positions, self.table, self.resolutions)
+        return hash_encode(positions, self.table, self.resolutions, self.half_reads)
 
     def extra_repr(self) -> str:
         return (f"n_levels={self.n_levels}, n_features={self.n_features}, table_size={self.table.shape[1]}, "
-                f"resolutions={self.resolutions.tolist()}")
+                f"resolutions={self.resolutions.tolist()}" + (", half_reads=True" if self.half_reads else ""))

@@ -65,6 +65,23 @@ def check_hash_encoding(n: int) -> str:
             f"{err_ref32:.3g}, gradient scale {rp64[off].abs().max().item():.3g})")
 
 
+def check_hash_half_reads(n: int) -> str:
+    """The float16-read forward against the straight-through reference, and its gradients."""
+    from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
+
+    torch.manual_seed(1)
+    enc = HashGridEncoding(init_scale=1.0).to(DEV)
+    x = torch.rand(n, 3, device=DEV)
+    out = hash_encode(x, enc.table, enc.resolutions, True)
+    ref = _hash_encode_reference(x, enc.table, enc.resolutions, True)
+    g = torch.randn_like(out)
+    (gt,) = torch.autograd.grad(out, [enc.table], g)
+    (rt,) = torch.autograd.grad(ref, [enc.table], g)
+    d = [_close("forward (fp16 reads)", out, ref), _close("grad table (fp16 reads)", gt, rt)]
+    gap = (out - hash_encode(x, enc.table, enc.resolutions)).abs().max().item()
+    return f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e}; from the float32 reads {gap:.2e}"
+
+
 def check_patch_gradient(n: int) -> str:
     from fastev_kernels.patch_grad import _patch_gradient_reference, patch_gradient
 
@@ -178,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     big = args.size == "bench"
     checks = [("hash_encoding", lambda: check_hash_encoding(2 ** 18 if big else 4096)),
+              ("hash_half_reads", lambda: check_hash_half_reads(2 ** 18 if big else 4096)),
               ("patch_gradient", lambda: check_patch_gradient(2 ** 16 if big else 512)),
               ("marching", lambda: check_marching(2000)),
               ("compositing", lambda: check_compositing(4096 if big else 256)),

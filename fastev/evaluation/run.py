@@ -8,7 +8,7 @@ import numpy as np
 import torch
 import yaml
 
-from ..config import check_ranges
+from ..config import check_ranges, load_defaults, merge
 from ..errors import InputError
 from ..io_utils import write_json
 from ..plots import depth_to_color, save_panel, to_uint8
@@ -40,7 +40,8 @@ def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path |
         raise InputError(run_dir / "checkpoints", "step_*.pt", "at least one checkpoint")
     dev = resolve_device(device)
     scene = Scene.load(doc["scene"])
-    cfg = doc["config"]
+    # a run made before a setting existed gets that setting's default (what it ran with)
+    cfg = merge(load_defaults(), doc["config"], str(cfg_path))
     model = build_model(scene, cfg, dev)
     state = load_checkpoint(ck, map_location=dev)
     model.load_state_dict(state["model"])

@@ -36,7 +36,8 @@ class HashGridField(Field):
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
         self.encoding = HashGridEncoding(
             n_levels=cfg["n_levels"], n_features=cfg["n_features"], log2_table_size=cfg["log2_table_size"],
-            base_resolution=cfg["base_resolution"], finest_resolution=cfg["finest_resolution"])
+            base_resolution=cfg["base_resolution"], finest_resolution=cfg["finest_resolution"],
+            half_reads=cfg["half_table_reads"])
         self.geo_features = cfg["geo_features"]
         self.density_bias = float(cfg["density_bias"])
         self.density_net = _mlp(self.encoding.out_dim, cfg["hidden"], 1 + self.geo_features, 1)

@@ -224,3 +224,40 @@ def test_backward_of_ray_ordered_points_matches_reference():
             want = (tab.grad, pos.grad)
     torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
+
+
+def test_half_reads_match_the_rounded_reference_with_float32_gradients():
+    """half_reads: the forward interpolates the table rounded to float16 (so it differs from the
+    float32 forward by that rounding), the table gradient is the float32 one, and the position
+    gradient takes the rounded values, all as the straight-through reference."""
+    positions, table, resolutions = _inputs(n_features=2)
+    positions = torch.cat([_border_positions(), positions])
+    grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * 2)
+
+    def half(fn):
+        return lambda p, t, r: fn(p, t, r, True)
+
+    out, g_table, g_pos = _table_and_position_grads(half(hash_encode), positions, table, resolutions, grad_out)
+    ref, r_table, r_pos = _table_and_position_grads(half(_hash_encode_reference), positions, table, resolutions,
+                                                    grad_out)
+    torch.testing.assert_close(out, ref)
+    _close(g_table, r_table)
+    _close(g_pos, r_pos)
+    assert g_table.dtype == torch.float32 and out.dtype == torch.float32
+    full = hash_encode(positions, table, resolutions)
+    gap = (out - full).abs().max().item()
+    assert 1e-5 < gap < 2e-3        # float16 rounding of values in [-1, 1] (2**-11 relative), no more
+    # the table gradient does not depend on the values read: equal to the float32 forward's
+    tab = table.clone().requires_grad_(True)
+    (g32,) = torch.autograd.grad(hash_encode(positions, tab, resolutions), [tab], grad_out)
+    torch.testing.assert_close(g_table, g32, rtol=0, atol=0)
+
+
+def test_half_reads_module_option_runs_the_kernel():
+    enc = HashGridEncoding(n_levels=3, log2_table_size=10, finest_resolution=32, init_scale=1.0, half_reads=True)
+    before = hash_encoding._launch_counts["forward"]
+    x = torch.rand(50, 3)
+    out = enc(x)
+    assert hash_encoding._launch_counts["forward"] == before + 1
+    torch.testing.assert_close(out, _hash_encode_reference(x, enc.table, enc.resolutions, True))
+    assert "half_reads=True" in repr(enc)

@@ -4,8 +4,11 @@
 times them (CUDA-synchronised medians). Realistic size: 2**20 points, 16 levels x 2 features,
 2**19 rows per level, resolutions 16 to 2048. Points uniform in the unit cube (the issue's case,
 no two consecutive points alike) and, as a renderer feeds them, samples along rays in order
-(4096 chords of the cube, 256 evenly spaced samples each).
+(4096 chords of the cube, 256 evenly spaced samples each); and both reading a float16 copy of
+the table.
 """
+import inspect
+
 import torch
 
 from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
@@ -21,7 +24,7 @@ def _ray_samples(n_points: int, device: str, generator: torch.Generator) -> torc
 
 
 def _cases_for(op: str, device: str, n_points: int, encoding: HashGridEncoding, position_grad: bool,
-               rays: bool = False) -> dict:
+               rays: bool = False, half_reads: bool = False) -> dict:
     generator = torch.Generator(device=device).manual_seed(0)
     positions = (_ray_samples(n_points, device, generator) if rays else
                  torch.rand(n_points, 3, device=device, generator=generator))
@@ -29,23 +32,25 @@ def _cases_for(op: str, device: str, n_points: int, encoding: HashGridEncoding, 
     positions.requires_grad_(position_grad)
     table, resolutions = encoding.table, encoding.resolutions
     grad_out = torch.randn(n_points, encoding.out_dim, device=device, generator=generator)
+    half = (True,) if half_reads else ()   # no fourth argument otherwise: an older kernel file benches too
     wrt = [table, positions] if position_grad else [table]
 
     def forward(fn):
         def run():
             with torch.no_grad():
-                return fn(positions, table, resolutions)
+                return fn(positions, table, resolutions, *half)
         return run
 
     def forward_backward(fn):
         def run():
-            return torch.autograd.grad(fn(positions, table, resolutions), wrt, grad_out)
+            return torch.autograd.grad(fn(positions, table, resolutions, *half), wrt, grad_out)
         return run
 
     levels, rows, features = table.shape
     return {
         "op": op,
-        "size": f"N={n_points} L={levels} F={features} T=2^{rows.bit_length() - 1}" + (" ray samples" if rays else ""),
+        "size": f"N={n_points} L={levels} F={features} T=2^{rows.bit_length() - 1}" + (" ray samples" if rays else "")
+                + (" fp16 reads" if half_reads else ""),
         "items": n_points,
         "unit": "points",
         "kernel_fwd": forward(hash_encode),
@@ -57,7 +62,8 @@ def _cases_for(op: str, device: str, n_points: int, encoding: HashGridEncoding, 
 
 def bench_cases(device: str, quick: bool) -> list[dict]:
     """Hash encoding, backward into the table only and into table and positions; uniform points,
-    then ray samples in order (table only)."""
+    then ray samples in order (table only); then both table-only cases reading a float16 copy of the
+    table (``half_reads``)."""
     if quick:
         n_points = 2 ** 12
         encoding = HashGridEncoding(n_levels=4, log2_table_size=12, finest_resolution=128)
@@ -70,4 +76,7 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
         _cases_for("hash_encode", device, n_points, encoding, position_grad=False),
         _cases_for("hash_encode+position_grad", device, n_points, encoding, position_grad=True),
         _cases_for("hash_encode", device, n_points, encoding, position_grad=False, rays=True),
-    ]
+    ] + ([
+        _cases_for("hash_encode", device, n_points, encoding, position_grad=False, half_reads=True),
+        _cases_for("hash_encode", device, n_points, encoding, position_grad=False, rays=True, half_reads=True),
+    ] if "half_reads" in inspect.signature(hash_encode).parameters else [])

@@ -83,6 +83,9 @@ def _checked_leaf(default: Any, value: Any, where: str, key: str) -> Any:
     ending in ``_s``, may be fractional), a bool for a bool, text (or true / false) for text, a list
     for a list; null anywhere (the stage says whether it may be null); never NaN or infinity.
     A default of null (or an empty mapping) takes any kind."""
+    if (isinstance(value, str) and isinstance(default, (int, float)) and not isinstance(default, bool)
+            and _NUMBER.fullmatch(value.strip())):
+        value = float(value)   # a YAML file's 1e-3 (YAML 1.1 reads it as text)
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(where, key, "a finite number", repr(value))
     if value is None or default is None or (isinstance(default, dict) and not default):

@@ -81,3 +81,13 @@ def test_eval_render_and_bench_check_their_ranges_first(tmp_path):
     with pytest.raises(InputError, match=r"bench\.window_sizes: expected a list of window sizes"):
         run_suite("windows", None, tmp_path / "bench", quick=True, extra=["bench.window_sizes=[0, 10]"])
     assert not (tmp_path / "bench").exists()
+
+
+def test_a_yaml_file_may_write_exponents_too(tmp_path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("train:\n  hashgrid: {lr: 1e-3}\n  steps: 2e3\n")
+    cfg = load_config([f])
+    assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3) and cfg["train"]["steps"] == 2000
+    f.write_text("train:\n  steps: lots\n")
+    with pytest.raises(InputError, match=r"mine\.yaml: field train\.steps: expected an integer; got 'lots'"):
+        load_config([f])

@@ -213,15 +213,14 @@ class _HashEncode(torch.autograd.Function):
         positions, table, resolutions = positions.detach(), table.detach(), resolutions.detach()
         n_levels, table_size, n_features = table.shape
         ensure_taichi(positions.device)
-        forward_kernel, _ = _kernels(n_features, False, half_reads)
+        forward_kernel = _kernels(n_features, False, half_reads)[0]
         out_t = torch.empty(n_levels * n_features, positions.shape[0], dtype=torch.float32, device=positions.device)
         if positions.shape[0] > 0:
             rows = table.half() if half_reads else table     # one cast per call: [L, T, F] float16
             forward_kernel(positions, rows, resolutions, _max_dense_side(table_size), out_t)
             _launch_counts["forward"] += 1
-            ctx.save_for_backward(positions, rows, resolutions)
-        else:
-            ctx.save_for_backward(positions, table, resolutions)
+        ctx.half_reads = half_reads
+        ctx.save_for_backward(positions, table, resolutions)   # the float32 table: no copy kept
         return out_t.t()
 
     @staticmethod
@@ -230,12 +229,11 @@ class _HashEncode(torch.autograd.Function):
         positions, table, resolutions = ctx.saved_tensors
         position_grad = ctx.needs_input_grad[0]
         grad_out_t = grad_out.detach().t().contiguous()  # [L*F, N]; free when it is out_t's layout
-        grad_table = torch.zeros(table.shape, dtype=torch.float32, device=table.device)
-        if table.dtype != torch.float32:
-            # half_reads saved the float16 rows: the position gradient takes the values the forward
-            # interpolated (the reference's straight-through rounding); without it the kernel reads no
-            # row, and any float32 array of the table's shape fills the argument
-            table = table.float() if position_grad else grad_table
+        grad_table = torch.zeros_like(table)
+        if ctx.half_reads and position_grad:
+            # the position gradient takes the values the forward interpolated (the reference's
+            # straight-through rounding); the table gradient reads no value
+            table = table.half().float()
         # the position-free kernel never touches its grad_positions argument
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:

@@ -82,10 +82,10 @@ def _checked_leaf(default: Any, value: Any, where: str, key: str) -> Any:
     number for a number (an integral float becomes an int where the default is one; seconds, keys
     ending in ``_s``, may be fractional), a bool for a bool, text (or true / false) for text, a list
     for a list; null anywhere (the stage says whether it may be null); never NaN or infinity.
-    A default of null (or an empty mapping) takes any kind."""
-    if (isinstance(value, str) and isinstance(default, (int, float)) and not isinstance(default, bool)
-            and _NUMBER.fullmatch(value.strip())):
-        value = float(value)   # a YAML file's 1e-3 (YAML 1.1 reads it as text)
+    A default of null (or an empty mapping) takes any kind; text that reads as a number is one
+    unless the default is text."""
+    if isinstance(value, str) and not isinstance(default, str) and _NUMBER.fullmatch(value.strip()):
+        value = float(value)   # 1e-3, 5e3, nan: YAML 1.1 reads them as text (command line and files alike)
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(where, key, "a finite number", repr(value))
     if value is None or default is None or (isinstance(default, dict) and not default):
@@ -115,25 +115,17 @@ def _checked_leaf(default: Any, value: Any, where: str, key: str) -> Any:
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.IGNORECASE)
 
 
-def _parse_value(raw: str) -> Any:
-    """A command-line value as YAML, with the numbers YAML 1.1 leaves as text (1e-3, 5e3, nan) read as
-    floats."""
-    try:
-        value = yaml.safe_load(raw)
-    except yaml.YAMLError:
-        return raw
-    if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
-        return float(value)
-    return value
-
-
 def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
     """Apply ``a.b.c=value`` overrides (value parsed as YAML, numbers such as 1e-3 as numbers: true, [1, 2], text)."""
     for item in overrides:
         if "=" not in item:
             raise InputError("command line", item, "an override of the form key.sub=value")
         key, raw = item.split("=", 1)
-        nested: Any = _parse_value(raw)
+        try:
+            value = yaml.safe_load(raw)   # numbers YAML leaves as text become numbers in merge
+        except yaml.YAMLError:
+            value = raw
+        nested: Any = value
         for part in reversed(key.strip().split(".")):
             nested = {part: nested}
         cfg = merge(cfg, nested, "command line")

@@ -85,9 +85,10 @@ def test_eval_render_and_bench_check_their_ranges_first(tmp_path):
 
 def test_a_yaml_file_may_write_exponents_too(tmp_path):
     f = tmp_path / "mine.yaml"
-    f.write_text("train:\n  hashgrid: {lr: 1e-3}\n  steps: 2e3\n")
+    f.write_text("train:\n  hashgrid: {lr: 1e-3}\n  steps: 2e3\n  time_budget_s: 1.5e2\n")
     cfg = load_config([f])
     assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3) and cfg["train"]["steps"] == 2000
+    assert cfg["train"]["time_budget_s"] == 150.0     # a null default, in a file too
     f.write_text("train:\n  steps: lots\n")
     with pytest.raises(InputError, match=r"mine\.yaml: field train\.steps: expected an integer; got 'lots'"):
         load_config([f])

@@ -11,6 +11,7 @@ trap described in DESIGN.md section 2).
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 import threading
@@ -24,6 +25,7 @@ __all__ = [
     "taichi_arch_name",
     "check_tensor",
     "force_reference",
+    "first_order_backward",
 ]
 
 _lock = threading.Lock()
@@ -41,6 +43,29 @@ def force_reference() -> bool:
     Meant for debugging and for comparing against the kernels; never the default.
     """
     return os.environ.get("FASTEV_KERNELS_REFERENCE", "0") == "1"
+
+
+def first_order_backward(op: str):
+    """Decorator for the ``backward`` of a kernel's autograd Function: first derivatives only.
+
+    A kernel's backward builds no autograd graph, so a backward asked for one (``create_graph=True``,
+    e.g. a penalty on the gradient of an encoding with respect to its positions) would hand back
+    gradients whose own derivatives are silently zero -- torch's ``once_differentiable`` only raises
+    when a gradient flowing in requires grad. This raises instead, naming ``op`` and the way out (its
+    torch reference, ``FASTEV_KERNELS_REFERENCE=1``); an ordinary backward runs under ``no_grad``.
+    """
+    def wrap(fn):
+        @functools.wraps(fn)
+        def backward(ctx, *grads):
+            if torch.is_grad_enabled():
+                raise RuntimeError(
+                    f"{op}: the kernel has first derivatives only, and this backward was asked to build "
+                    "a graph for second ones (create_graph=True); set FASTEV_KERNELS_REFERENCE=1 to run "
+                    "the torch reference, which has them")
+            with torch.no_grad():
+                return fn(ctx, *grads)
+        return backward
+    return wrap
 
 
 def ensure_taichi(device: torch.device) -> None:

@@ -24,7 +24,7 @@ import math
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
 
 __all__ = ["composite"]
 
@@ -190,6 +190,7 @@ class _Composite(torch.autograd.Function):
         return color, depth, opacity, weights
 
     @staticmethod
+    @first_order_backward("composite")
     def backward(ctx, grad_color, grad_depth, grad_opacity, grad_weights):
         samples, values, packed_info, lanes, weights = ctx.saved_tensors
         grad_sigmas = torch.zeros_like(weights)
@@ -248,12 +249,13 @@ def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
 
     Example::
 
-        sigmas = torch.tensor([0.0, 10.0, 1e4])
-        values = torch.tensor([[1.0], [0.5], [0.2]])
-        t0 = torch.tensor([0.0, 0.1, 0.2])
-        info = torch.tensor([[0, 3]], dtype=torch.int32)
-        color, depth, opacity, w = composite(sigmas, values, t0, t0 + 0.1, info)
-        # w = [0, 1 - e^-1, e^-1]: the last sample absorbs everything left
+        >>> sigmas = torch.tensor([0.0, 10.0, 1e4])
+        >>> values = torch.tensor([[1.0], [0.5], [0.2]])
+        >>> t0 = torch.tensor([0.0, 0.1, 0.2])
+        >>> info = torch.tensor([[0, 3]], dtype=torch.int32)
+        >>> color, depth, opacity, w = composite(sigmas, values, t0, t0 + 0.1, info)
+        >>> [round(x, 4) for x in w.tolist()]             # [0, 1 - e^-1, e^-1]: the last sample takes the rest
+        [0.0, 0.6321, 0.3679]
     """
     _check_inputs(sigmas, values, t_starts, t_ends, packed_info, torch.float32)
     if force_reference():

@@ -56,9 +56,8 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 import warp as wp
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
-from .backend import KernelInputError, check_tensor, ensure_warp, force_reference
+from .backend import KernelInputError, check_tensor, ensure_warp, first_order_backward, force_reference
 
 __all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights",
            "grid_axis_stencil"]
@@ -452,7 +451,7 @@ class _WarpEvents(torch.autograd.Function):
         return iwe
 
     @staticmethod
-    @once_differentiable
+    @first_order_backward("warp_events")
     def backward(ctx, grad_iwe):
         xs, ys, dts, weights, window_ids, params = ctx.saved_tensors
         grad_params = torch.zeros_like(params)
@@ -705,7 +704,7 @@ class _SmoothedVariance(torch.autograd.Function):
         return _joined(outs)
 
     @staticmethod
-    @once_differentiable
+    @first_order_backward("iwe_contrast")
     def backward(ctx, grad_out):
         (centred,) = ctx.saved_tensors
         scale = 2.0 * grad_out

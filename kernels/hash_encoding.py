@@ -22,7 +22,7 @@ import math
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -224,7 +224,7 @@ class _HashEncode(torch.autograd.Function):
         return out_t.t()
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
+    @first_order_backward("hash_encode")
     def backward(ctx, grad_out: Tensor):
         positions, table, resolutions = ctx.saved_tensors
         position_grad = ctx.needs_input_grad[0]

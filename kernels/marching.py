@@ -237,11 +237,12 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
 
     Example::
 
-        grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
-        o = torch.tensor([[0.0, 0.0, -3.0]])
-        d = torch.tensor([[0.0, 0.0, 1.0]])
-        s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1)
-        assert s.packed_info.tolist() == [[0, 20]]        # the box spans t in [2, 4]
+        >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+        >>> o = torch.tensor([[0.0, 0.0, -3.0]])
+        >>> d = torch.tensor([[0.0, 0.0, 1.0]])
+        >>> s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1)
+        >>> s.packed_info.tolist()                        # the box spans t in [2, 4]
+        [[0, 20]]
     """
     _check_inputs(rays_o, rays_d, grid, near, far, step_size, max_samples_per_ray, jitter, cone_angle)
     device = rays_o.device

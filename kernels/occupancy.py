@@ -16,10 +16,12 @@ A new grid is fully occupied, so that marching works before the first :meth:`Occ
 
 Example::
 
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=32)
-    sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # sigma in 1/m
-    grid.update(0, sphere, step_size=3 ** 0.5 / 1024)
-    assert 0.0 < grid.occupancy_fraction() < 0.1
+    >>> grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=32)
+    >>> sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # sigma in 1/m
+    >>> grid.update(0, sphere, step_size=3 ** 0.5 / 1024)            # True: it acted at this step
+    True
+    >>> 0.0 < grid.occupancy_fraction() < 0.1
+    True
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ import math
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
 
 __all__ = ["patch_gradient"]
 
@@ -134,7 +134,7 @@ class _PatchGradient(torch.autograd.Function):
         return gx, gy
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
+    @first_order_backward("patch_gradient")
     def backward(ctx, grad_gx: Tensor | None, grad_gy: Tensor | None):
         has_x, has_y = grad_gx is not None, grad_gy is not None
         if not (has_x or has_y) or not math.prod(ctx.shape):

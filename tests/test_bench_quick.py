@@ -4,12 +4,24 @@ import json
 import pytest
 
 from fastev.bench import run_suite
+from fastev.config import load_config
+from fastev.sim.simulate import simulate
 from fastev.errors import InputError
 
 
 @pytest.fixture(scope="module")
 def bench_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("bench")
+
+
+@pytest.fixture(scope="module")
+def scene(bench_dir):
+    """The quick suites' built-in scene, as run_suite simulates it into its out folder (shared by the
+    module's tests, so any one of them also runs alone or in another order)."""
+    path = bench_dir / "scene"
+    if not (path / "scene.yaml").is_file():
+        simulate(load_config(["bench_quick"], [])["simulate"], path, progress=False)
+    return path
 
 
 def test_speed_suite_quick(bench_dir):
@@ -26,10 +38,9 @@ def test_speed_suite_quick(bench_dir):
     assert (bench_dir / "speed_psnr_vs_time.png").is_file()
 
 
-def test_speed_suite_split_over_calls(bench_dir, tmp_path):
+def test_speed_suite_split_over_calls(scene, tmp_path):
     # a GPU call too short for all three runs: one call trains hashgrid (and the prior), a second the
     # other two, taking the first's run over; the table appears only once all three are there
-    scene = bench_dir / "scene"            # simulated by test_speed_suite_quick
     first = tmp_path / "a"
     out = run_suite("speed", scene, first, quick=True, progress=False, extra=["bench.runs=[hashgrid]"])
     assert out.name == "speed.partial.json" and not (first / "report.md").exists()
@@ -55,10 +66,9 @@ def test_speed_suite_split_over_calls(bench_dir, tmp_path):
         run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
 
 
-def test_speed_suite_mlp_own_budget(bench_dir, tmp_path):
+def test_speed_suite_mlp_own_budget(scene, tmp_path):
     # the slow baseline may train longer than the hash grid (so that it reaches the PSNR it is
     # compared at), with its own curve spacing; the report names both budgets
-    scene = bench_dir / "scene"            # simulated by test_speed_suite_quick
     # one call for the ratio alone: hashgrid and the MLP, no event-only column ("-" there)
     report = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False,
                        extra=["bench.runs=[hashgrid, mlp]", "bench.budget_s=1",
@@ -83,9 +93,9 @@ def test_speed_suite_mlp_own_budget(bench_dir, tmp_path):
     assert not (tmp_path / "c").exists()   # refused before anything was written
 
 
-def test_ablation_suite_quick(bench_dir):
+def test_ablation_suite_quick(scene, bench_dir):
     # equal steps (bench.steps) rather than equal wall-clock: every row trains exactly that many
-    run_suite("ablation", bench_dir / "scene", bench_dir, quick=True, progress=False,
+    run_suite("ablation", scene, bench_dir, quick=True, progress=False,
               extra=["bench.steps=3"])
     res = json.loads((bench_dir / "ablation.json").read_text())
     assert len(res["runs"]) == 7
@@ -102,12 +112,12 @@ def test_a_bad_step_count_is_refused_before_any_work(tmp_path, steps):
     assert not (tmp_path / "scene").exists()
 
 
-def test_window_and_noise_suites_quick(bench_dir):
-    run_suite("windows", bench_dir / "scene", bench_dir, quick=True, progress=False,
+def test_window_and_noise_suites_quick(scene, bench_dir):
+    run_suite("windows", scene, bench_dir, quick=True, progress=False,
               extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])
     res = json.loads((bench_dir / "windows.json").read_text())
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
-    run_suite("noise", bench_dir / "scene", bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
+    run_suite("noise", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
     assert len(res["runs"]) == 4
 

@@ -533,6 +533,42 @@ def test_aedat4_sample_recording():
     assert rec.camera is None and rec.trajectory is None
 
 
+def _write_aedat4(path, width, height, t_us, x, y, on):
+    """A tiny events-only aedat4 recording written with dv-processing (the reader's own library)."""
+    dv = pytest.importorskip("dv_processing")
+    writer = dv.io.MonoCameraWriter(str(path), dv.io.MonoCameraWriter.EventOnlyConfig("DVXplorer_test",
+                                                                                      (width, height)))
+    store = dv.EventStore()
+    for t, a, b, c in zip(t_us.tolist(), x.tolist(), y.tolist(), on.tolist()):
+        store.push_back(t, a, b, c)
+    writer.writeEvents(store)
+    del writer                                            # closes the file
+
+
+def test_aedat4_written_recording_reads_back(tmp_path):
+    """The decode path on CI too (the real recording lives in ../shared): every event's x, y,
+    polarity and time in seconds from the first event, the sensor size and the Unix-epoch origin."""
+    g = np.random.default_rng(0)
+    n = 500
+    t_us = 1_605_537_493_000_000 + np.cumsum(g.integers(0, 300, n))
+    x, y, on = g.integers(0, 40, n), g.integers(0, 30, n), g.random(n) < 0.5
+    path = tmp_path / "syn.aedat4"
+    _write_aedat4(path, 40, 30, t_us, x, y, on)
+    assert detect_format(path) == "aedat4"
+    rec = read_recording(path)
+    ev = rec.events
+    assert (ev.width, ev.height) == (40, 30) and len(ev) == n
+    np.testing.assert_array_equal(ev.x, x)
+    np.testing.assert_array_equal(ev.y, y)
+    np.testing.assert_array_equal(ev.p, np.where(on, 1, -1))
+    np.testing.assert_allclose(ev.t, (t_us - t_us[0]) * 1e-6, atol=1e-9)
+    assert rec.time_origin_s == pytest.approx(t_us[0] * 1e-6)
+    assert rec.extra["camera_model"] == "DVXplorer_test"
+    (tmp_path / "trunc.aedat4").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    e = _err(read_recording, tmp_path / "trunc.aedat4")
+    assert e.where.endswith("trunc.aedat4") and e.field == "file"
+
+
 def test_aedat4_corrupt(tmp_path):
     pytest.importorskip("dv_processing")
     (tmp_path / "bad.aedat4").write_bytes(b"#!AER-DV4\r\n" + b"\x00" * 40)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from fastev_kernels.patch_grad import _patch_gradient_reference
 from fastev.losses import event_loss, geometry_loss, gradient_loss, log_intensity, opacity_threshold
 
 
@@ -44,8 +45,11 @@ def test_gradient_loss_counts_only_pixels_within_the_displacement_cap():
     # left column: pred = -(1 * 1), -(2 * 1); the right column (|d| = 6 > 4) is left out
     assert float(gradient_loss(L, flow, target, max_flow_px=4.0)) == pytest.approx((1 + 2) / 2)
     assert float(gradient_loss(L, flow, target)) == pytest.approx((1 + 6 + 2 + 12) / 4)
+    L = L.clone().requires_grad_(True)
     zero = gradient_loss(L, flow, target, max_flow_px=0.5)  # nothing left: zero, still differentiable
-    assert float(zero) == 0.0 and zero.requires_grad is L.requires_grad
+    assert float(zero) == 0.0 and zero.requires_grad
+    zero.backward()
+    assert L.grad is not None and (L.grad == 0).all()
 
 
 def test_gradient_loss_lower_bound_drops_small_displacements():
@@ -145,7 +149,16 @@ def test_opacity_threshold_ramps():
 
 
 def test_gradient_loss_backpropagates_to_the_render():
-    L = torch.rand(3, 2, 2, requires_grad=True)
-    flow = torch.randn(3, 2, 2, 2)
-    gradient_loss(L, flow, torch.zeros(3, 2, 2)).backward()
-    assert L.grad is not None and torch.isfinite(L.grad).all() and L.grad.abs().sum() > 0
+    """The loss's gradient through the Taichi patch gradient equals the one through its torch reference."""
+    gen = torch.Generator().manual_seed(0)
+    L0 = torch.rand(3, 4, 4, generator=gen)
+    flow = torch.randn(3, 4, 4, 2, generator=gen)
+    target = torch.randn(3, 4, 4, generator=gen)
+    L = L0.clone().requires_grad_(True)
+    gradient_loss(L, flow, target, max_flow_px=2.0).backward()
+    R = L0.clone().requires_grad_(True)
+    gx, gy = _patch_gradient_reference(R.unsqueeze(-1))
+    err = (-(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1]) - target).abs()
+    err[flow.norm(dim=-1) <= 2.0].mean().backward()
+    assert L.grad.abs().sum() > 0
+    torch.testing.assert_close(L.grad, R.grad)

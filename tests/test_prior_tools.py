@@ -6,7 +6,9 @@ import json
 import math
 
 import numpy as np
+import pytest
 
+from fastev.scene import Scene
 from tool_loader import load_tool
 
 
@@ -37,9 +39,38 @@ def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
     assert rc == 0
     (row,) = json.loads(out.read_text())
     assert row["windows"] >= 1 and row["frames_per_window"].startswith("U[1, 5]")
-    assert math.isfinite(row["median_epe_px"]) and 0 <= row["median_epe_px"] < 10 * max(row["median_flow_px"], 1)
+    # the row's plumbing only: at 32 x 24 and 12 degrees of orbit a frame, 5 iterations recover little (the
+    # optimiser's accuracy is tested on streams of known flow in test_priors.py, the error's arithmetic below)
+    assert math.isfinite(row["median_epe_px"]) and row["median_epe_px"] >= 0 and row["median_flow_px"] > 0
     assert row["model"] == "grid_flow"
     assert capsys.readouterr().out.count("|") > 5   # the Markdown row
+
+
+@pytest.mark.parametrize("answer", ["truth", "rest"])
+def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answer):
+    """The error arithmetic itself (units, sign, the window's duration): a prior that answers the ground
+    truth's displacement scores ~0 px, one that answers "no motion" scores the flow's own size."""
+    tool = _tool()
+    scene = Scene.load(tiny_scene)
+    real = tool.compute_motion_prior
+
+    def oracle(events, windows, **kw):
+        prior = real(events, windows, **kw)
+        dt = (windows.t1 - windows.t0)[:, None, None, None]
+        truth = scene.gt.flow[: len(windows)] * dt              # every ground-truth view, in order
+        prior.flow = (truth if answer == "truth" else 0.0 * truth).astype(np.float16)
+        return prior
+
+    tool.compute_motion_prior = oracle
+    out = tmp_path / "rows.json"
+    assert tool.main([str(tiny_scene), "--frames", "4", "--json", str(out), "priors.iterations=2",
+                      "priors.min_events=10"]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["windows"] >= 2 and row["median_flow_px"] > 0.5
+    if answer == "truth":
+        assert row["median_epe_px"] < 0.01 * row["median_flow_px"]
+    else:
+        assert row["median_relative_epe"] == pytest.approx(1.0, abs=1e-3)
 
 
 def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
@@ -78,7 +109,6 @@ def test_model_floor_runs_on_a_tiny_scene(tiny_scene, capsys):
 
 def test_contrast_check_scores_the_prior_against_the_ground_truth_field(tiny_scene, capsys):
     floor = _tool("prior_model_floor")
-    from fastev.scene import Scene
 
     rows = floor.contrast_check(Scene.load(tiny_scene), 3, 4, ["priors.iterations=5", "priors.min_events=10",
                                                               "priors.grid_nodes=[5,5]"])
@@ -93,7 +123,6 @@ def test_contrast_check_scores_the_prior_against_the_ground_truth_field(tiny_sce
 
 def test_event_model_check_on_a_tiny_scene(tiny_scene, capsys):
     tool = _tool("check_event_model")
-    from fastev.scene import Scene
 
     scene = Scene.load(tiny_scene)
     rows = tool.linear_model_errors(scene, 4, [1.0, 4.0])

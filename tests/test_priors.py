@@ -531,8 +531,12 @@ def test_images_are_written(tmp_path, translating, capsys):
     for p in paths[:-1]:
         img = cv2.imread(str(p))
         assert img.shape == (H, W, 3)
-    flow_img = cv2.imread(str(paths[2]))
-    assert flow_img.std() > 0 or np.ptp(prior.flow[0].astype(np.float32)) == 0
+    flow_path = paths[2]
+    assert flow_path.name.endswith("_flow.png")
+    w = int(flow_path.name.split("_")[1])
+    flow_img = cv2.imread(str(flow_path))
+    assert np.array_equal(flow_img, flow_to_color(prior.flow[w].astype(np.float32)))   # the window's own flow
+    assert (flow_img != 255).any()                         # the stream moves 8-24 px: not the white of rest
     # colours: rightwards red, no motion white
     wheel = flow_to_color(np.array([[[1.0, 0.0], [0.0, 0.0]]]))
     assert wheel[0, 0].tolist() == [0, 0, 255] and wheel[0, 1].tolist() == [255, 255, 255]

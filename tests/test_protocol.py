@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from fastev.config import load_defaults
-from fastev.evaluation.protocol import apply_affine, depth_errors, evaluate_images, fit_affine, psnr
+from fastev.evaluation.protocol import apply_affine, depth_errors, evaluate_images, fit_affine, lpips_status, psnr
 
 EVAL = load_defaults()["eval"]
 rng = np.random.default_rng(0)
@@ -47,7 +47,10 @@ def test_psnr_known_value():
 def test_lpips_never_invented():
     m, _ = evaluate_images(rng.uniform(0, 1, (1, 8, 8)), rng.uniform(0, 1, (1, 8, 8)), EVAL)
     v = m["eventnerf"]["lpips"]
-    assert isinstance(v, float) or v.startswith("not available")
+    if lpips_status() is None:                # the package and its weights are there: a real distance
+        assert isinstance(v, float) and 0.0 < v < 2.0
+    else:                                     # never a number without the network
+        assert isinstance(v, str) and v.startswith("not available")
 
 
 def test_depth_errors_inside_mask():

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
+import types
 
 import pytest
 
@@ -66,3 +68,25 @@ def test_with_the_package_auto_writes_event_files(tmp_path):
     log.write({"step": 1, "total": 1.0})
     log.close()
     assert any((tmp_path / "tensorboard").iterdir())
+
+
+def test_auto_and_true_build_the_summary_writer_when_the_package_imports(tmp_path, monkeypatch):
+    """The import path itself, whether or not tensorboard is installed here: a stand-in module."""
+    made = []
+
+    class FakeSummaryWriter(_Writer):
+        def __init__(self, log_dir):
+            super().__init__()
+            made.append(log_dir)
+
+    fake = types.ModuleType("torch.utils.tensorboard")
+    fake.SummaryWriter = FakeSummaryWriter
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", fake)
+    for setting in ("auto", True):
+        assert isinstance(tensorboard_writer(setting, tmp_path / "tb"), FakeSummaryWriter)
+    assert made == [str(tmp_path / "tb")] * 2
+    log = ScalarLog(tmp_path, tensorboard="auto")
+    log.write({"step": 3, "total": 0.5})
+    assert log.writer.scalars == [("train/total", 0.5, 3)]
+    log.close()
+    assert tensorboard_writer(False, tmp_path) is None

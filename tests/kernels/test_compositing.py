@@ -8,6 +8,11 @@ from fastev_kernels import KernelInputError
 from fastev_kernels import compositing
 from fastev_kernels.compositing import _composite_reference, composite
 
+# Kernel against reference: the kernels agree to ~1e-7 here, while typical sigma gradients of these rays
+# are ~1e-3 and value gradients ~2e-3, so an absolute floor of 1e-6 still checks every entry.
+OUT_TOL = dict(rtol=1e-5, atol=1e-6)
+GRAD_TOL = dict(rtol=1e-5, atol=1e-6)
+
 
 def random_rays(seed, n_rays=64, max_count=40, channels=3, sigma_scale=30.0, dtype=torch.float32):
     """Packed samples with varied counts (including empty rays) and a few dense rays."""
@@ -39,17 +44,26 @@ def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(Tru
     return out, g_sigma, g_values
 
 
-@pytest.mark.parametrize("channels", [1, 3])
-def test_forward_backward_match_reference(channels):
-    inputs = random_rays(channels, channels=channels)
-    got = outputs_and_grads(composite, *inputs, seed=0)
-    want = outputs_and_grads(_composite_reference, *inputs, seed=0)
+def assert_all_close(got, want):
+    """Four outputs, then the sigma and value gradients, of the kernel against the reference."""
     for g, w in zip(got[0], want[0]):
-        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(got[2], want[2], rtol=1e-5, atol=1e-5)
-    # early termination happened on some rays
-    assert (1.0 - got[0][2]).min() < 1e-4
+        torch.testing.assert_close(g, w, **OUT_TOL)
+    torch.testing.assert_close(got[1], want[1], **GRAD_TOL)
+    torch.testing.assert_close(got[2], want[2], **GRAD_TOL)
+
+
+@pytest.mark.parametrize("channels", [1, 3])
+@pytest.mark.parametrize("threshold", [0.0, 1e-4, 0.3])
+def test_forward_backward_match_reference(channels, threshold):
+    """Every output and both gradients, with no early stop (0), the default stop and an early one (0.3)."""
+    inputs = random_rays(channels, channels=channels)
+    got = outputs_and_grads(lambda *a: composite(*a, transmittance_threshold=threshold), *inputs, seed=0)
+    want = outputs_and_grads(lambda *a: _composite_reference(*a, threshold), *inputs, seed=0)
+    assert_all_close(got, want)
+    g_sigma = got[1].abs()
+    assert g_sigma[g_sigma > 0].median() > 100 * GRAD_TOL["atol"]   # the tolerance is small against them
+    if threshold > 0:                                        # samples with density but no weight: past a stop
+        assert ((got[0][3] == 0) & (inputs[0] > 0)).any()
 
 
 @pytest.mark.parametrize("use", [(True, False, False, False), (False, True, False, False),
@@ -58,8 +72,8 @@ def test_gradients_from_each_output_alone(use):
     inputs = random_rays(11, n_rays=32)
     got = outputs_and_grads(composite, *inputs, seed=1, use=use)
     want = outputs_and_grads(_composite_reference, *inputs, seed=1, use=use)
-    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(got[2], want[2], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got[1], want[1], **GRAD_TOL)
+    torch.testing.assert_close(got[2], want[2], **GRAD_TOL)
 
 
 def test_reference_gradcheck_float64():
@@ -125,8 +139,7 @@ def test_no_samples_and_gaps_in_packing():
     sparse = info[::2].contiguous()                       # every other ray: samples in between unused
     got = outputs_and_grads(composite, sigmas, values, t_starts, t_ends, sparse, seed=2)
     want = outputs_and_grads(_composite_reference, sigmas, values, t_starts, t_ends, sparse, seed=2)
-    for g, w in zip(got[0] + got[1:], want[0] + want[1:]):
-        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+    assert_all_close(got, want)
 
 
 def test_kernel_really_runs_and_reference_switch(monkeypatch):
@@ -137,7 +150,7 @@ def test_kernel_really_runs_and_reference_switch(monkeypatch):
     monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
     ref = outputs_and_grads(composite, *inputs, seed=3)
     assert compositing._launch_counts == {"forward": before["forward"] + 1, "backward": before["backward"] + 1}
-    torch.testing.assert_close(got[1], ref[1], rtol=1e-4, atol=1e-4)
+    assert_all_close(got, ref)                            # the switch gives the reference's result
 
 
 def test_bad_inputs():
@@ -168,6 +181,5 @@ def test_any_lane_split_matches_reference(monkeypatch, samples_per_lane):
     assert lanes == {1: compositing.MAX_LANES, 3: math.ceil(inputs[0].shape[0] / 24 / 3), 10_000: 1}[samples_per_lane]
     got = outputs_and_grads(composite, *inputs, seed=4)
     want = outputs_and_grads(_composite_reference, *inputs, seed=4)
-    for g, w in zip(got[0] + got[1:], want[0] + want[1:]):
-        torch.testing.assert_close(g, w, rtol=1e-4, atol=1e-4)
+    assert_all_close(got, want)
     assert (1.0 - got[0][2]).min() < 1e-4                  # some rays terminated early

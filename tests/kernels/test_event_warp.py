@@ -372,3 +372,27 @@ def test_bad_inputs_raise_kernel_input_error():
         warp_events(xs.to("meta"), ys, dts, weights, wid, params, **call)
     with pytest.raises(KernelInputError, match="iwe"):
         iwe_contrast(torch.zeros(4, 4))
+
+
+def test_homography_with_events_behind_the_camera_matches_reference():
+    """Large perspective parts put the projective depth c of many events at or below 0 (dropped) and others
+    at small positive c (warped far, mostly outside): kernel and reference agree forward and backward."""
+    xs, ys, dts, weights, wid, params = _inputs("homography", n=3000, windows=2, seed=21)
+    params[:, 6:] = torch.tensor([[8.0, -6.0], [-5.0, 9.0]])
+    f = float(max(WD, H))
+    u, v = (xs - WD * 0.5) / f, (ys - H * 0.5) / f
+    p = params[wid.long()]
+    c = 1.0 - dts * (p[:, 6] * u + p[:, 7] * v)
+    assert (c <= 0).sum() > 100 and ((c > 0) & (c < 0.5)).sum() > 100 and (c > 0.9).sum() > 100
+    p_k = params.clone().requires_grad_(True)
+    p_r = params.clone().requires_grad_(True)
+    iwe_k = _run(warp_events, [xs, ys, dts, weights, wid, p_k], "homography")
+    iwe_r = _run(_warp_events_reference, [xs, ys, dts, weights, wid, p_r], "homography")
+    torch.testing.assert_close(iwe_k, iwe_r, atol=1e-4, rtol=1e-4)
+    kept = float(iwe_k.detach().abs().sum())
+    assert 0 < kept < float(weights.abs().sum()) * 0.9         # some votes land, many are dropped
+    grad_out = torch.randn_like(iwe_k)
+    (g_k,) = torch.autograd.grad(iwe_k, p_k, grad_out)
+    (g_r,) = torch.autograd.grad(iwe_r, p_r, grad_out)
+    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
+    assert g_k[:, 6:].abs().sum() > 0

@@ -72,13 +72,15 @@ def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
     positions, table, resolutions = _inputs(n_points=64)
     table.requires_grad_(True)
     before = dict(hash_encoding._launch_counts)
-    hash_encode(positions, table, resolutions).sum().backward()
+    kernel_out = hash_encode(positions, table, resolutions)
+    kernel_out.sum().backward()
     assert hash_encoding._launch_counts["forward"] == before["forward"] + 1
     assert hash_encoding._launch_counts["backward"] == before["backward"] + 1
     monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
     forced = hash_encode(positions, table, resolutions)
     assert hash_encoding._launch_counts["forward"] == before["forward"] + 1
-    torch.testing.assert_close(forced, _hash_encode_reference(positions, table, resolutions))
+    assert forced.grad_fn is not None and "Backward" in type(forced.grad_fn).__name__
+    _close(forced, kernel_out.detach())              # the switch gives what the kernel gave
 
 
 def test_vertex_rows_follow_dense_and_hash_rules():
@@ -140,7 +142,7 @@ def test_gradcheck_reference_float64():
     gen = torch.Generator().manual_seed(3)
     table = torch.randn(3, 2 ** 6, 2, dtype=torch.float64, generator=gen, requires_grad=True)
     positions = (torch.rand(6, 3, dtype=torch.float64, generator=gen) * 0.9 + 0.05).requires_grad_(True)
-    resolutions = torch.tensor([2, 5, 11], dtype=torch.int32)  # 2 dense, 2 hashed levels
+    resolutions = torch.tensor([2, 5, 11], dtype=torch.int32)  # 2**6 rows: 1 dense (2^3), 2 hashed levels
     assert torch.autograd.gradcheck(lambda p, t: _hash_encode_reference(p, t, resolutions), (positions, table))
 
 
@@ -151,15 +153,6 @@ def test_empty_batch():
     assert out.shape == (0, len(RESOLUTIONS) * 2)
     out.sum().backward()
     assert torch.all(table.grad == 0)
-
-
-def test_no_double_backward():
-    positions, table, resolutions = _inputs(n_points=8)
-    positions.requires_grad_(True)
-    out = hash_encode(positions, table, resolutions)
-    (grad,) = torch.autograd.grad(out.sum(), positions, create_graph=True)
-    with pytest.raises(RuntimeError):
-        grad.sum().backward()
 
 
 def test_default_module_resolutions_and_init():

@@ -42,11 +42,19 @@ def test_kernel_matches_dense_reference(n_cascades, resolution, cone_angle, radi
     seed = 7 * n_cascades + resolution
     grid = random_grid(seed, resolution, n_cascades)
     o, d, jitter = random_rays(seed, 400, radius)
+    # axis-parallel rays too (a direction component of 0: the DDA's "never crosses" branch), some
+    # lying exactly in the plane of a cell boundary of the finest cascade
+    o[:48] = o[:48] * 0.2
+    d[:48] = 0.0
+    d[torch.arange(48), torch.arange(48) % 3] = torch.where(torch.arange(48) % 2 == 0, 1.0, -1.0)
+    o[:48] -= d[:48] * 3.0
+    o[:8, 0] = -1.0 + 2.0 / resolution * 3                # on a cell face along x
     kw = dict(near=0.05, far=20.0, step_size=0.013, max_samples_per_ray=300, cone_angle=cone_angle,
               jitter=jitter if jittered else None)
     got = march_rays(o, d, grid, **kw)
     want = _march_rays_reference(o, d, grid, **kw)
     assert want.t_starts.numel() > 2000
+    assert int((want.packed_info[:48, 1] > 0).sum()) > 24      # most axis-parallel rays sample the grid
     assert_same_samples(got, want)
 
 

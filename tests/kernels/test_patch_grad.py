@@ -81,10 +81,15 @@ def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
     (gx.sum() + gy.square().sum()).backward()
     assert patch_grad._launch_counts["forward"] == before["forward"] + 1
     assert patch_grad._launch_counts["backward"] == before["backward"] + 1
+    kernel_grad = values.grad.clone()
+    values.grad = None
     monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
     forced = patch_gradient(values)
-    assert patch_grad._launch_counts["forward"] == before["forward"] + 1
-    torch.testing.assert_close(forced, _patch_gradient_reference(values))
+    (forced[0].sum() + forced[1].square().sum()).backward()
+    assert patch_grad._launch_counts == before | {"forward": before["forward"] + 1,
+                                                  "backward": before["backward"] + 1}
+    torch.testing.assert_close(forced, (gx, gy))           # the switch gives what the kernel gave
+    torch.testing.assert_close(values.grad, kernel_grad)
 
 
 def test_empty_batch():

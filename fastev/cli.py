@@ -9,7 +9,7 @@ import argparse
 import importlib
 import sys
 
-from .errors import FastevError
+from .errors import run_reporting_errors
 
 COMMANDS = ("simulate", "convert", "inspect", "priors", "train", "eval", "render", "bench", "demo")
 
@@ -38,17 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
     if extra:
         args.overrides = [*args.overrides, *extra]
-    try:
-        return int(args.func(args) or 0)
-    except FastevError as e:
-        print(f"fastev {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except FileExistsError as e:
-        print(f"fastev {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"fastev {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_reporting_errors(f"fastev {args.command}", lambda: args.func(args))
 
 
 if __name__ == "__main__":

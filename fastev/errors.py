@@ -1,7 +1,9 @@
 """Errors that fastev raises for bad input: each names the file, the field and what was expected."""
 from __future__ import annotations
 
+import sys
 from pathlib import Path
+from typing import Callable
 
 
 class FastevError(Exception):
@@ -27,3 +29,17 @@ class InputError(FastevError, ValueError):
 
 class TrainingError(FastevError, RuntimeError):
     """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""
+
+
+def run_reporting_errors(name: str, main: Callable[[], int | None]) -> int:
+    """Run a command's ``main`` and return its exit status; fastev's own errors (and a refused
+    overwrite) become one line ``NAME: error: ...`` on stderr with status 2 instead of a traceback,
+    Ctrl-C status 130. Used by ``fastev`` and by the scripts under ``tools/``."""
+    try:
+        return int(main() or 0)
+    except (FastevError, FileExistsError) as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{name}: interrupted", file=sys.stderr)
+        return 130

@@ -25,3 +25,19 @@ def test_bad_input_exits_2_with_a_message(tmp_path, capsys):
     assert "scene.yaml" in err and "error" in err
     assert main(["train", str(tmp_path), "--out", str(tmp_path / "r"), "train.no_such_key=1"]) == 2
     assert "no_such_key" in capsys.readouterr().err
+
+
+def test_tools_report_bad_input_in_one_line(tmp_path):
+    """The scripts under tools/ end as the fastev command does on bad input: one line naming the
+    file and field, status 2, no traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "validate_prior.py"
+    res = subprocess.run([sys.executable, str(tool), str(tmp_path / "missing")], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("validate_prior.py:")]
+    assert len(lines) == 1 and "missing: field scene.yaml: expected a fastev scene folder" in lines[0]
+    assert "Traceback" not in res.stderr

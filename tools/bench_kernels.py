@@ -113,4 +113,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fastev.errors import run_reporting_errors
+
+    sys.exit(run_reporting_errors("bench_kernels.py", main))

@@ -80,4 +80,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fastev.errors import run_reporting_errors
+
+    sys.exit(run_reporting_errors("bench_sampler.py", main))

@@ -50,4 +50,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fastev.errors import run_reporting_errors
+
+    sys.exit(run_reporting_errors("mlp_init_scan.py", main))

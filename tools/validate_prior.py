@@ -168,4 +168,6 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fastev.errors import run_reporting_errors
+
+    sys.exit(run_reporting_errors("validate_prior.py", main))

@@ -14,6 +14,8 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from .errors import InputError
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
@@ -23,6 +25,8 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     extension (cv2.imwrite, np.savez) behave. On any exception the temporary file is removed.
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "path", "a file to write (a folder of that name is in the way)", "a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
                                dir=path.parent)
@@ -77,7 +81,25 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    """Write ``obj`` as JSON atomically; NaN and infinities become null (strict JSON, no NaN on disk)."""
+    text = json.dumps(finite_or_null(obj), indent=2, sort_keys=False, default=_json_default, allow_nan=False)
+    write_text(path, text + "\n")
+
+
+def finite_or_null(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, +-inf; Python or numpy scalars) replaced by None, in
+    nested dicts, lists and tuples: what strict JSON can hold ("not measured" rather than NaN).
+
+    >>> finite_or_null({"gain": float("nan"), "runs": [1.5, float("inf")]})
+    {'gain': None, 'runs': [1.5, None]}
+    """
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_or_null(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def write_npz(path: str | Path, compressed: bool = False, **arrays: np.ndarray) -> None:
@@ -94,6 +116,9 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
     """Write an 8-bit or 16-bit image (H x W or H x W x 3 in BGR order, as OpenCV) atomically."""
     import cv2
 
+    if not cv2.haveImageWriter(str(path)):
+        raise InputError(path, "file name", "an image file name OpenCV can write (.png, .jpg, .tif, ...)",
+                         repr(Path(path).name))
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"{path}: OpenCV could not write the image")

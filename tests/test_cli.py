@@ -5,9 +5,35 @@ from conftest import TINY_TRAIN
 from fastev.cli import main
 
 
+def _no_nan(name):
+    raise AssertionError(f"{name} in JSON output")
+
+
+def test_priors_summary_of_a_prior_without_valid_windows_is_strict_json(tiny_scene, capsys):
+    """No window has enough events: the gains are "not measured", printed as null, never NaN."""
+    assert main(["priors", str(tiny_scene), "--quiet", "--images", "0", "priors.iterations=3",
+                 "priors.min_events=100000000"]) == 0
+    out = json.loads(capsys.readouterr().out, parse_constant=_no_nan)
+    assert out["valid"] == 0 and out["median_gain"] is None
+
+
+def test_bad_option_values_exit_2_naming_the_option(tiny_scene, tmp_path, capsys):
+    import pytest
+
+    with pytest.raises(SystemExit) as e:
+        main(["priors", str(tiny_scene), "--images", "-1"])
+    assert e.value.code == 2 and "argument --images: expected an integer >= 0, got -1" in capsys.readouterr().err
+    assert main(["inspect", str(tiny_scene), "--image", str(tmp_path / "events.jpgx")]) == 2
+    assert "field file name: expected an image file name OpenCV can write" in capsys.readouterr().err
+    (tmp_path / "events.png").mkdir()                                            # a folder in the way
+    assert main(["inspect", str(tiny_scene), "--image", str(tmp_path / "events.png")]) == 2
+    assert "a folder of that name is in the way" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["events.png"]                # nothing left behind
+
+
 def test_priors_train_eval_render_commands(tiny_scene, tmp_path, capsys):
     assert main(["priors", str(tiny_scene), "--quiet", "--images", "1", "priors.iterations=3"]) == 0
-    out = json.loads(capsys.readouterr().out)
+    out = json.loads(capsys.readouterr().out, parse_constant=_no_nan)     # strict JSON: no NaN
     assert out["windows"] > 0 and out["images"]
     run = tmp_path / "run"
     assert main(["train", str(tiny_scene), *TINY_TRAIN, "--out", str(run), "--arch", "mlp"]) == 0

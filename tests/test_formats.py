@@ -533,15 +533,17 @@ def test_aedat4_sample_recording():
     assert rec.camera is None and rec.trajectory is None
 
 
-def _write_aedat4(path, width, height, t_us, x, y, on):
-    """A tiny events-only aedat4 recording written with dv-processing (the reader's own library)."""
+def _write_aedat4(path, width, height, t_us, x, y, on, packets=1):
+    """A tiny events-only aedat4 recording written with dv-processing (the reader's own library), in
+    ``packets`` packets."""
     dv = pytest.importorskip("dv_processing")
     writer = dv.io.MonoCameraWriter(str(path), dv.io.MonoCameraWriter.EventOnlyConfig("DVXplorer_test",
                                                                                       (width, height)))
-    store = dv.EventStore()
-    for t, a, b, c in zip(t_us.tolist(), x.tolist(), y.tolist(), on.tolist()):
-        store.push_back(t, a, b, c)
-    writer.writeEvents(store)
+    for part in np.array_split(np.arange(len(t_us)), packets):
+        store = dv.EventStore()
+        for i in part.tolist():
+            store.push_back(int(t_us[i]), int(x[i]), int(y[i]), bool(on[i]))
+        writer.writeEvents(store)
     del writer                                            # closes the file
 
 
@@ -567,6 +569,29 @@ def test_aedat4_written_recording_reads_back(tmp_path):
     (tmp_path / "trunc.aedat4").write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     e = _err(read_recording, tmp_path / "trunc.aedat4")
     assert e.where.endswith("trunc.aedat4") and e.field == "file"
+
+
+def test_aedat4_corrupt_packet_is_reported_not_hung(tmp_path, monkeypatch):
+    """dv-processing loops for ever on this corruption (bytes flipped mid-file): the decoder runs in a
+    child process, stopped once it sends nothing for STALL_S seconds, and the file is named as corrupt."""
+    from fastev.scene.formats import aedat4
+
+    g = np.random.default_rng(1)
+    n = 20_000
+    t_us = 1_600_000_000_000_000 + np.cumsum(g.integers(1, 20, n))
+    path = tmp_path / "rec.aedat4"
+    _write_aedat4(path, 40, 30, t_us, g.integers(0, 40, n), g.integers(0, 30, n), g.random(n) < 0.5, packets=40)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 2000] = bytes(b ^ 0x5A for b in data[mid:mid + 2000])
+    path.write_bytes(bytes(data))
+    monkeypatch.setattr(aedat4, "STALL_S", 2.0)
+    e = _err(read_recording, path)
+    assert e.where.endswith("rec.aedat4") and e.field == "file" and "no progress for 2 s" in e.got
+    # a recording cut inside its header names the reason, not the last line of a native stack trace
+    (tmp_path / "head.aedat4").write_bytes(b"#!AER-DV4\r\n")
+    e = _err(read_recording, tmp_path / "head.aedat4")
+    assert "End-Of-File" in e.got and "Stacktrace" not in e.got and "_start" not in e.got
 
 
 def test_aedat4_corrupt(tmp_path):

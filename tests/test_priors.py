@@ -519,6 +519,27 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     np.savez(files[0], **arrays)
     load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
     assert len(calls) == 6
+    # values the prior never writes are refused as well: NaN parameters (crashed the flow's indexing),
+    # parameters moving content beyond the sensor in a valid window, NaN gains or images, a gain <= 0
+    valid_w = int(np.flatnonzero(first.valid)[0])
+    damages = {"params": lambda a: a.__setitem__((valid_w, 0), np.nan),
+               "params ": lambda a: a.__setitem__(valid_w, 1e30),
+               "gain": lambda a: a.__setitem__(valid_w, np.nan),
+               "gain ": lambda a: a.__setitem__(valid_w, -1.0),
+               "iwe": lambda a: a.__setitem__((valid_w, 0, 0), np.nan)}
+    for n, (name, damage) in enumerate(damages.items()):
+        with np.load(files[0]) as z:
+            arrays = {k: z[k] for k in z.files}
+        damage(arrays[name.strip()])
+        np.savez(files[0], **arrays)
+        again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+        assert len(calls) == 7 + n, name
+        np.testing.assert_array_equal(again.params, first.params)
+    # a folder where the cache file goes: a clear error naming it, not IsADirectoryError
+    files[0].unlink()
+    files[0].mkdir()
+    with pytest.raises(InputError, match="a folder of that name is in the way"):
+        load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
 
 
 # ------------------------------------------------------------------------------ images and progress

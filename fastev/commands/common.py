@@ -29,3 +29,17 @@ def add_config_args(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace, overrides_prefix: str = "") -> dict:
     ov = [o if "." in o.split("=", 1)[0] or not overrides_prefix else f"{overrides_prefix}.{o}" for o in args.overrides]
     return load_config([*args.preset, *args.config], ov)
+
+
+def int_at_least(low: int):
+    """An argparse ``type`` for an integer option >= ``low`` (argparse then names the option)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+    return parse
+

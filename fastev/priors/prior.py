@@ -31,7 +31,7 @@ from fastev_kernels.event_warp import iwe_contrast
 from ..errors import InputError
 from ..io_utils import write_npz
 from ..scene.events import EventStream
-from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, flow_from_params, param_count,
+from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, param_count,
                    window_iwe)
 from .anchors import anchor_windows, params_from_anchors
 from .windows import Windows
@@ -422,6 +422,26 @@ def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
               refitted=prior.refitted)
 
 
+def _cached_flow(arrays: dict, s: CMaxSettings, height: int, width: int) -> tuple[np.ndarray | None, str | None]:
+    """(flow [W, H, Wd, 2] float16, zero where not valid; None) from a cached prior's parameters, or
+    (None, what is wrong) where its values are what compute_motion_prior never writes: non-finite
+    parameters, images or gains, a valid window with a gain <= 0 or with motion undefined on its own
+    event pixels (such a window is written as invalid)."""
+    valid = arrays["valid"]
+    for name in ("params", "iwe", "gain"):
+        if not np.isfinite(arrays[name]).all():
+            return None, f"non-finite {name}"
+    if (arrays["gain"][valid] <= 0).any():
+        return None, "a gain <= 0 in a valid window"
+    flow, defined = flow_and_defined(s.model, arrays["params"], s.grid, height, width)
+    wild = valid & ((~defined) & (arrays["density"] > 0)).any(axis=(1, 2))
+    if wild.any():
+        return None, f"motion undefined on the event pixels of valid window {int(np.argmax(wild))}"
+    flow = flow.astype(np.float16)
+    flow[~valid] = 0
+    return flow, None
+
+
 def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     """The cached prior, or None (logged) if the file is unreadable or does not match ``meta``."""
     try:
@@ -444,8 +464,10 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
             return None
     valid = arrays["valid"]
-    flow = flow_from_params(s.model, arrays["params"], s.grid, h, w).astype(np.float16)
-    flow[~valid] = 0
+    flow, bad = _cached_flow(arrays, s, h, w)
+    if bad:
+        log.warning("motion prior: cache %s holds %s; recomputing", path, bad)
+        return None
     return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
                        diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,

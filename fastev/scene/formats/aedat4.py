@@ -9,6 +9,8 @@ metadata. aedat4 files carry no intrinsics; IMU, frame and pose streams are not 
 from __future__ import annotations
 
 import importlib
+import multiprocessing
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,28 +36,87 @@ def _dv():
                                      "(or pip install dv-processing)") from None
 
 
-def read(path: Path, opts: ReadOptions) -> Recording:
-    dv = _dv()
-    if not path.is_file():
-        raise InputError(path, "file", "an existing aedat4 recording", "no such file")
+STALL_S = 30.0   # seconds without a decoded batch after which the decoder counts as stuck
+
+
+def _reason(err: Exception) -> str:
+    """dv-processing's message without the native stack trace it appends (whose last line said
+    nothing, e.g. ``26# _start in .../python3.11``)."""
+    head = str(err).split("Stacktrace:")[0].strip().splitlines()
+    return head[-1].strip() if head else type(err).__name__
+
+
+def _decode(path: str, conn) -> None:
+    """In a child process: decode the recording batch by batch, each sent over ``conn`` as it comes:
+    ("meta", resolution or None, camera name), ("batch", structured array) ..., then ("done",), or
+    ("no_events", stream names) / ("error", reason)."""
     try:
-        rec = dv.io.MonoCameraRecording(str(path))
+        rec = importlib.import_module("dv_processing").io.MonoCameraRecording(path)
         if not rec.isEventStreamAvailable():
-            raise InputError(path, "events", "an event stream in the recording", f"streams {rec.getStreamNames()}")
-        resolution = rec.getEventResolution()
-        camera_name = rec.getCameraName()
-        batches = []
+            conn.send(("no_events", list(rec.getStreamNames())))
+            return
+        res = rec.getEventResolution()
+        conn.send(("meta", None if res is None else (int(res[0]), int(res[1])), str(rec.getCameraName())))
         while rec.isRunning():
             batch = rec.getNextEventBatch()
             if batch is None:
                 break
             if len(batch):
-                batches.append(batch.numpy())
+                conn.send(("batch", batch.numpy()))
+        conn.send(("done",))
     except RuntimeError as e:
-        raise InputError(path, "file", "a readable aedat4 recording (truncated or corrupt?)",
-                         str(e).strip().splitlines()[-1]) from None
-    recorded = (int(resolution[0]), int(resolution[1])) if resolution is not None else None
-    width, height = sensor_size(opts, path, recorded)
+        conn.send(("error", _reason(e)))
+    finally:
+        conn.close()
+
+
+def _read_batches(path: Path) -> tuple[tuple[int, int] | None, str, list[np.ndarray]]:
+    """(recorded resolution, camera name, event batches) of the recording, decoded in a child process:
+    dv-processing can loop for ever inside one call on a corrupt packet (a native call that no signal
+    interrupts), so a decoder that sends nothing for ``STALL_S`` seconds is stopped and the file
+    reported as corrupt, instead of hanging the command."""
+    ctx = multiprocessing.get_context("fork" if sys.platform == "linux" else "spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_decode, args=(str(path), send), daemon=True)
+    proc.start()
+    send.close()
+    resolution, camera, batches, n = None, "", [], 0
+    expected = "a readable aedat4 recording (truncated or corrupt?)"
+    try:
+        while True:
+            if not recv.poll(STALL_S):
+                raise InputError(path, "file", expected, f"the decoder made no progress for {STALL_S:g} s after "
+                                                         f"{n:,} events (a corrupt packet?)")
+            try:
+                msg = recv.recv()
+            except EOFError:
+                proc.join(5)
+                raise InputError(path, "file", expected,
+                                 f"the decoder ended without a result (exit code {proc.exitcode})") from None
+            if msg[0] == "done":
+                return resolution, camera, batches
+            if msg[0] == "batch":
+                batches.append(msg[1])
+                n += len(msg[1])
+            elif msg[0] == "meta":
+                resolution, camera = msg[1], msg[2]
+            elif msg[0] == "no_events":
+                raise InputError(path, "events", "an event stream in the recording", f"streams {msg[1]}")
+            else:
+                raise InputError(path, "file", expected, msg[1])
+    finally:
+        recv.close()
+        if proc.is_alive():
+            proc.kill()
+        proc.join()
+
+
+def read(path: Path, opts: ReadOptions) -> Recording:
+    _dv()   # a missing package is said here, before any child process
+    if not path.is_file():
+        raise InputError(path, "file", "an existing aedat4 recording", "no such file")
+    resolution, camera_name, batches = _read_batches(path)
+    width, height = sensor_size(opts, path, resolution)
     a = np.concatenate(batches) if batches else np.zeros(0, dtype=[("timestamp", "<i8"), ("x", "<i2"),
                                                                     ("y", "<i2"), ("polarity", "i1")])
     ts = a["timestamp"]

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from .fields import integer, number, numbers
 
 __all__ = ["PinholeCamera"]
 
@@ -71,13 +72,22 @@ class PinholeCamera:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "camera") -> "PinholeCamera":
-        try:
-            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]),
-                       int(d["height"]), tuple(d.get("distortion", (0.0,) * 5)))
-        except KeyError as e:
-            raise InputError(where, f"camera.{e.args[0]}", "a value") from None
-        except (TypeError, ValueError) as e:
-            raise InputError(where, "camera", "numbers fx, fy, cx, cy, width, height", str(e)) from None
+        """A camera from ``to_dict``'s mapping (scene.yaml ``camera``); every value is checked, and a
+        bad one is an InputError naming ``where`` and the key (``camera.fx``). ``distortion`` may be
+        left out here (zeros); ``Scene.load`` requires it."""
+        prefix = "camera."
+        if not isinstance(d, dict):
+            raise InputError(where, "camera", "a mapping with fx, fy, cx, cy, width, height, distortion",
+                             repr(d))
+        for k in ("fx", "fy", "cx", "cy", "width", "height"):
+            if d.get(k) is None:
+                raise InputError(where, prefix + k, "a value")
+        fx, fy = (number(d[k], where, prefix + k, above=0) for k in ("fx", "fy"))
+        cx, cy = (number(d[k], where, prefix + k) for k in ("cx", "cy"))
+        width, height = (integer(d[k], where, prefix + k, minimum=1) for k in ("width", "height"))
+        dist = d.get("distortion")
+        dist = (0.0,) * 5 if dist is None else numbers(dist, where, prefix + "distortion", 5, "k1 k2 p1 p2 k3")
+        return cls(fx, fy, cx, cy, width, height, dist)
 
     # ------------------------------------------------------------------ projection
     def undistort_points(self, u: np.ndarray, v: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:

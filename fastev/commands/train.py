@@ -11,7 +11,9 @@ def register(sub) -> None:
     p.add_argument("scene", help="a fastev scene folder (fastev simulate / fastev convert)")
     p.add_argument("--out", required=True, help="the run folder to write")
     p.add_argument("--arch", choices=("hashgrid", "mlp"), help="field architecture (default: the config's)")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest checkpoint in --out: the same SCENE and model settings, a "
+                        "train.steps beyond the checkpoint's step")
     add_config_args(p)
     p.set_defaults(func=run)
 

@@ -11,7 +11,8 @@ from ..errors import InputError
 from ..io_utils import atomic_path, write_text
 from ..plots import depth_to_color, to_uint8
 from ..scene.trajectory import look_at
-from .run import load_run, render_views
+from ..train.run_folder import check_output_folder
+from .run import check_finite_renders, load_run, render_views
 
 __all__ = ["orbit_poses", "render_run"]
 
@@ -34,8 +35,8 @@ def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None
                device: str = "auto", progress: bool = True) -> dict:
     """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote."""
     check_ranges(cfg, "render", _RENDER_RANGES)
+    out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "render", "--out")
     scene, _, model, step = load_run(run_dir, device)
-    out_dir = Path(out_dir) if out_dir else Path(run_dir) / "render"
     if cfg["trajectory"] == "file" or poses_file:
         if not poses_file:
             raise InputError("config", "render.trajectory", "a --poses FILE with trajectory 'file'")
@@ -49,6 +50,7 @@ def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None
         radius = cfg["radius"] or float(np.linalg.norm(centres - centre, axis=1).mean())
         poses = orbit_poses(int(cfg["views"]), radius, float(cfg["elevation_deg"]), centre)
     r = render_views(model, scene, poses, int(cfg["chunk_rays"]), progress)
+    check_finite_renders(r, run_dir)
     written = {"images": [], "depth": [], "video": None, "mesh": None, "step": step}
     frames = []
     for i in range(len(poses)):

@@ -6,15 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
-from ..config import check_ranges, load_defaults, merge
+from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import write_json
 from ..plots import depth_to_color, save_panel, to_uint8
 from ..rendering import render_image
 from ..scene import Scene
-from ..train.checkpoint import latest_checkpoint, load_checkpoint
+from ..train.checkpoint import latest_checkpoint, load_checkpoint, load_model_state
+from ..train.run_folder import check_output_folder, read_run_config
 from ..train.trainer import Model, build_model, resolve_device
 from .protocol import depth_errors, evaluate_images
 
@@ -27,24 +27,19 @@ _EVAL_RANGES = (("fit_eps", 0, False, False), ("fit_gamma", 0, False, False), ("
 
 def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
              ) -> tuple[Scene, dict, Model, int]:
-    """(scene, config, model with the newest checkpoint's weights, its step)."""
+    """(scene, config, model with the newest checkpoint's weights, its step). The run's config.yaml gets
+    the train command's checks; a checkpoint that is damaged, holds non-finite weights or does not fit
+    the model the config builds is an InputError naming it."""
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.yaml"
-    if not cfg_path.is_file():
-        raise InputError(run_dir, "config.yaml", "a fastev run folder (made by fastev train)")
-    doc = yaml.safe_load(cfg_path.read_text())
-    if not isinstance(doc, dict) or "scene" not in doc or "config" not in doc:
-        raise InputError(cfg_path, "scene/config", "the scene path and the config of the run")
+    scene_path, cfg = read_run_config(run_dir)
     ck = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
     if ck is None:
         raise InputError(run_dir / "checkpoints", "step_*.pt", "at least one checkpoint")
     dev = resolve_device(device)
-    scene = Scene.load(doc["scene"])
-    # a run made before a setting existed gets that setting's default (what it ran with)
-    cfg = merge(load_defaults(), doc["config"], str(cfg_path))
-    model = build_model(scene, cfg, dev)
     state = load_checkpoint(ck, map_location=dev)
-    model.load_state_dict(state["model"])
+    scene = Scene.load(scene_path)
+    model = build_model(scene, cfg, dev)
+    load_model_state(model, state, ck, cfg)
     model.eval()
     return scene, cfg, model, int(state["step"])
 
@@ -66,18 +61,29 @@ def render_views(model: Model, scene: Scene, poses: np.ndarray,  # [V, 4, 4] cam
     return {k: np.stack(v) for k, v in out.items()}
 
 
+def check_finite_renders(r: dict[str, np.ndarray], run_dir: str | Path) -> None:
+    """An InputError naming the run when a render holds NaN or inf (nothing of it is written then)."""
+    for k in ("color", "depth", "opacity"):
+        bad = ~np.isfinite(r[k])
+        if bad.any():
+            view = int(np.argwhere(bad)[0][0])
+            raise InputError(run_dir, "checkpoint", "weights whose renders are finite",
+                             f"{int(bad.sum())} NaN / inf values of {k} (first in view {view})")
+
+
 def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto",
                  progress: bool = True) -> dict:
     """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
     check_ranges(eval_cfg, "eval", _EVAL_RANGES)
+    out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "eval", "--out")
     scene, cfg, model, step = load_run(run_dir, device)
     gt = scene.gt
     if gt is None or gt.intensity is None:
         raise InputError(scene.root, "gt.npz", "ground-truth intensity views to evaluate against "
                          "(a simulated scene, or a dataset converted with its frames)")
-    out_dir = Path(out_dir) if out_dir else Path(run_dir) / "eval"
     V = len(gt) if eval_cfg["max_views"] is None else min(len(gt), int(eval_cfg["max_views"]))
     r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress)
+    check_finite_renders(r, run_dir)
     pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
     ref = gt.intensity[:V]
     if pred.shape != ref.shape:

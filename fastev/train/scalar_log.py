@@ -4,7 +4,8 @@
 ``tensorboard`` package is installed, ``true`` requires it (a clear error if it is missing),
 ``false`` never. Each numeric entry of a record with a ``step`` becomes the scalar ``train/<name>``
 (the numbers of an event record, e.g. a rollback, become ``event/<name>`` at its ``bad_step``);
-the JSON lines hold every record as it is.
+the JSON lines hold every record as it is, except that a NaN or infinite number is written as
+``null`` (JSON has no NaN: a line stays valid JSON, and TensorBoard skips such a value).
 """
 from __future__ import annotations
 
@@ -41,6 +42,17 @@ def tensorboard_writer(setting, log_dir: Path):
     return None if cls is None else cls(log_dir=str(log_dir))
 
 
+def _finite_or_null(value):
+    """``value`` with every NaN or infinite float (in nested dicts and lists too) replaced by None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
 class ScalarLog:
     """Append-only scalar records of a run (JSON lines; optional TensorBoard mirror)."""
 
@@ -49,8 +61,9 @@ class ScalarLog:
         self.writer = writer if writer is not None else tensorboard_writer(tensorboard, Path(run_dir) / "tensorboard")
 
     def write(self, record: dict) -> None:
+        line = json.dumps(_finite_or_null(record), allow_nan=False)
         with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+            f.write(line + "\n")
         if self.writer is None or "step" not in record and "bad_step" not in record:
             return
         step = int(record.get("step", record.get("bad_step", 0)))

@@ -4,11 +4,17 @@ A run folder holds ``config.yaml`` (the full merged config and the scene path), 
 (one JSON object of scalars per logged step), ``checkpoints/step_<7-digit step>.pt`` (atomic), ``val/``
 (validation renders) and ``summary.json``. Every random draw of step k comes from generators
 seeded with (seed, k), so a resumed run repeats exactly the steps an uninterrupted run takes.
+
+``resume`` continues the newest checkpoint of an existing run on the same scene, with a config that
+builds the same model, up to a ``train.steps`` beyond the checkpoint's step; anything else is an
+error before the run folder is touched. A new run that ends in a TrainingError before any checkpoint
+past step 0 exists leaves no run folder behind (the error says so).
 """
 from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -18,7 +24,6 @@ import numpy as np
 import torch
 import yaml
 
-from ..config import check_ranges
 from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
@@ -32,8 +37,10 @@ from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
 from ..timing import PHASES
-from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from .scalar_log import ScalarLog, tensorboard_writer_class
+from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
+                         save_checkpoint)
+from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
+from .scalar_log import ScalarLog
 
 __all__ = ["Trainer", "resolve_device", "build_model", "event_settings", "Model"]
 
@@ -96,25 +103,7 @@ class _Data:
     prior_valid: torch.Tensor | None  # [W] bool
 
 
-# The numeric train settings a run cannot start without (config.check_ranges: key, lowest value, whether
-# it is allowed, whether null is): a step count of 0, a zero learning rate or a negative weight would
-# train nothing (or write untrained weights) instead of failing.
-_RANGES = (
-    ("steps", 1, True, False), ("time_budget_s", 0, False, True), ("seed", 0, True, False),
-    ("window.max_frames", 1, True, False), ("window.min_frames", 1, True, False),
-    ("window.windows_per_step", 1, True, False), ("window.events_only_fps", 0, False, False),
-    ("sampling.rays_per_step", 1, True, False), ("sampling.target_samples", 1, True, False),
-    ("sampling.max_rays_per_step", 1, True, False), ("sampling.max_samples_per_step", 1, True, True),
-    ("sampling.patch_size", 2, True, False), ("sampling.linear_offset", 0, True, False),
-    ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
-    ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
-    ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
-    ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
-    ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("val_every", 0, True, False),
-    ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
-    ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),
-    ("divergence.lr_decay_on_rollback", 0, False, False),
-)
+_RANGES = TRAIN_RANGES  # the train settings' ranges (run_folder.TRAIN_RANGES)
 
 
 class Trainer:
@@ -128,6 +117,7 @@ class Trainer:
         self.progress = tcfg["progress"] if progress is None else progress
         self.scalar_log: ScalarLog | None = None   # opened at the first record
         self.scene_path = Path(scene_path).resolve()
+        existing = self._check_run_folder(resume)
         t0 = time.perf_counter()
         self.setup_s: dict[str, float] = {}  # seconds of set-up by part (outside the training time)
         self.scene = Scene.load(self.scene_path)
@@ -139,10 +129,14 @@ class Trainer:
         self.device = resolve_device(tcfg["device"])
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
         self._check_config()
-        existing = latest_checkpoint(self.run_dir)
-        if existing is not None and not resume:
-            raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
-                                  "or choose another --out")
+        state = None
+        if existing is not None:
+            state = load_checkpoint(existing, map_location=self.device)
+            done, steps = int(state["step"]), int(tcfg["steps"])
+            if done >= steps:
+                raise InputError(existing, "train.steps", f"more than the {done} steps this checkpoint has done "
+                                 f"(a resumed run trains from step {done} up to train.steps)",
+                                 f"train.steps={steps}: nothing to train")
         torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
         t0 = time.perf_counter()
         self.model = build_model(self.scene, cfg, self.device)
@@ -156,8 +150,12 @@ class Trainer:
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
         self.init_report = self._report_dead_init() if existing is None else None
-        if existing is not None:
-            self._restore(load_checkpoint(existing, map_location=self.device))
+        if state is not None:
+            self._restore(state, existing)
+        # what this call adds to the run folder (removed again if a new run fails before its first checkpoint)
+        self.fresh = existing is None
+        self.created_dir = not self.run_dir.exists()
+        self.entries_before = set() if self.created_dir else {p.name for p in self.run_dir.iterdir()}
         self.run_dir.mkdir(parents=True, exist_ok=True)
         doc = {"scene": str(self.scene_path), "config": cfg}
         write_text(self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))
@@ -178,27 +176,30 @@ class Trainer:
                   "train.seed (EventNeRF's configs pick one per scene)", file=sys.stderr)
         return depth
 
+    def _check_run_folder(self, resume: bool) -> Path | None:
+        """The checkpoint to resume from (None for a new run), after the checks that need no scene: a new run
+        needs an --out without checkpoints, a resumed one a checkpoint, a readable config.yaml and the
+        scene it was trained on."""
+        check_output_folder(self.run_dir, "--out")
+        existing = latest_checkpoint(self.run_dir)
+        if not resume:
+            if existing is not None:
+                raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
+                                      "or choose another --out")
+            return None
+        if existing is None:
+            raise InputError(self.run_dir, "--resume", "a run folder holding a checkpoint to continue (leave out "
+                             "--resume to start a new run)",
+                             f"nothing to resume: no checkpoint under {self.run_dir / 'checkpoints'}")
+        old_scene, _ = read_run_config(self.run_dir, check=False)   # the config it is about to replace
+        if not same_path(old_scene, self.scene_path):
+            raise InputError(self.run_dir / "config.yaml", "scene", f"the scene the run was trained on "
+                             f"({old_scene}) to resume it (start a new run for another scene)",
+                             f"SCENE {self.scene_path}")
+        return existing
+
     def _check_config(self) -> None:
-        tensorboard_writer_class(self.tcfg.get("tensorboard", "auto"))  # a bad setting fails here, not at step 50
-        check_ranges(self.tcfg, "train", _RANGES)
-        w = self.tcfg["window"]
-        if w["min_frames"] > w["max_frames"]:
-            raise InputError("config", "train.window.min_frames", f"at most train.window.max_frames ({w['max_frames']})",
-                             repr(w["min_frames"]))
-        s, L = self.tcfg["sampling"], self.tcfg["losses"]
-        if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
-            raise InputError("config", "train.losses.grad.weight", "0 with sampling.strategy eventnerf_pixels "
-                             "(the gradient loss needs patches: use a patch strategy)", str(L["grad"]["weight"]))
-        cap = L["grad"]["max_flow_px"]
-        if cap is not None and (isinstance(cap, bool) or not isinstance(cap, (int, float)) or not cap > 0):
-            raise InputError("config", "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
-        if L["geo"]["flow"] not in ("derotated", "magnitude"):
-            raise InputError("config", "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"]["flow"]))
-        low = L["grad"]["min_flow_px"]
-        if isinstance(low, bool) or not isinstance(low, (int, float)) or not low >= 0 or (cap is not None and low >= cap):
-            raise InputError("config", "train.losses.grad.min_flow_px",
-                             "a number of pixels >= 0" + (f" and below max_flow_px ({cap})" if cap is not None else ""),
-                             repr(low))
+        check_train_config(self.tcfg, "config")
 
     def _make_optimizers(self) -> list[torch.optim.Optimizer]:
         field, tcfg = self.model.field, self.tcfg
@@ -410,10 +411,19 @@ class Trainer:
                 "scene": str(self.scene_path), "rays_per_step": self.rays_per_step, "elapsed": self.elapsed,
                 "lr_scale": self.lr_scale, "rollbacks": self.rollbacks}
 
-    def _restore(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        for opt, s in zip(self.optimizers, state["optimizers"]):
-            opt.load_state_dict(s)
+    def _restore(self, state: dict, path: Path) -> None:
+        load_model_state(self.model, state, path, self.cfg)
+        saved = state.get("optimizers")
+        if not isinstance(saved, list) or len(saved) != len(self.optimizers):
+            raise InputError(path, "optimizers", f"{len(self.optimizers)} optimiser state(s), as train.arch "
+                             f"{self.tcfg['arch']} with this config trains", repr(type(saved).__name__ if not
+                             isinstance(saved, list) else len(saved)))
+        for opt, s in zip(self.optimizers, saved):
+            try:
+                opt.load_state_dict(s)
+            except (ValueError, KeyError, TypeError) as e:   # parameter groups of another config
+                raise InputError(path, "optimizers", "optimiser states that fit this config's parameters "
+                                 "(same train.arch, field sizes and train.event.learn_threshold)", str(e)) from None
         self.step = int(state["step"])
         self.rays_per_step = int(state.get("rays_per_step", self.rays_per_step))
         self.elapsed = float(state.get("elapsed", 0.0))
@@ -423,22 +433,27 @@ class Trainer:
     def save(self) -> Path:
         return save_checkpoint(self.run_dir, self.step, self.state(), int(self.tcfg["keep_checkpoints"]))
 
-    def _rollback(self, bad_value: float) -> None:
+    def _non_finite_weight(self) -> str | None:
+        """The first weight (state-dict entry) holding NaN or inf, else None."""
+        return first_non_finite(self.model.state_dict())
+
+    def _rollback(self, bad_value: float, reason: str | None = None) -> None:
         dcfg = self.tcfg["divergence"]
         ck = latest_checkpoint(self.run_dir)
+        what = reason or f"loss {bad_value}"
         if ck is None or self.rollbacks >= int(dcfg["max_rollbacks"]):
-            raise TrainingError(f"training diverged at step {self.step} (loss {bad_value}); "
+            raise TrainingError(f"training diverged at step {self.step} ({what}); "
                                 f"{'no checkpoint to roll back to' if ck is None else 'too many rollbacks'}")
         bad_step, rollbacks, scale = self.step, self.rollbacks + 1, self.lr_scale * float(dcfg["lr_decay_on_rollback"])
-        self._restore(load_checkpoint(ck, map_location=self.device))
+        self._restore(load_checkpoint(ck, map_location=self.device), ck)
         ratio = scale / self.lr_scale  # the checkpoint's optimisers carry its own scale
         self.rollbacks, self.lr_scale = rollbacks, scale
         for opt in self.optimizers:
             for g in opt.param_groups:
                 g["lr"] = g["lr"] * ratio
         self._log({"event": "rollback", "bad_step": bad_step, "loss": bad_value, "to_step": self.step,
-                   "lr_scale": self.lr_scale})
-        print(f"fastev train: loss {bad_value} at step {bad_step}: rolled back to step {self.step}, "
+                   "lr_scale": self.lr_scale, **({"reason": reason} if reason else {})})
+        print(f"fastev train: {what} at step {bad_step}: rolled back to step {self.step}, "
               f"learning rate x{self.lr_scale:g}", file=sys.stderr)
 
     # ------------------------------------------------------------------ loop
@@ -449,7 +464,38 @@ class Trainer:
 
     def run(self, callback=None, callback_every: int = 0) -> dict:
         """Train until ``train.steps`` or ``train.time_budget_s``. ``callback(trainer)`` runs every
-        ``callback_every`` steps (and at the end), outside the timed training time."""
+        ``callback_every`` steps (and at the end), outside the timed training time. A TrainingError of a
+        new run before any checkpoint past step 0 removes what this call wrote (see :meth:`_discard`)."""
+        try:
+            return self._run(callback, callback_every)
+        except TrainingError as e:
+            note = self._discard()
+            if note is None:
+                raise
+            raise TrainingError(f"{e}; {note}") from None
+
+    def _discard(self) -> str | None:
+        """For a new run with no checkpoint past step 0: remove the run folder this call created (or, in a
+        folder that was there before, the entries this call added) and say so; else None (a resumed run, or
+        one with a later checkpoint, keeps its folder)."""
+        if self.scalar_log is not None:
+            self.scalar_log.close()
+            self.scalar_log = None
+        if not self.fresh or any(p.name != "step_0000000.pt" for p in list_checkpoints(self.run_dir)):
+            return None
+        if self.created_dir:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+            return f"removed the run folder {self.run_dir} (no checkpoint past step 0 was saved)"
+        for p in self.run_dir.iterdir():
+            if p.name in self.entries_before:
+                continue
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        return f"removed what this call wrote in {self.run_dir} (no checkpoint past step 0 was saved)"
+
+    def _run(self, callback, callback_every: int) -> dict:
         tcfg = self.tcfg
         steps, budget = int(tcfg["steps"]), tcfg["time_budget_s"]
         if self.step == 0 and latest_checkpoint(self.run_dir) is None:
@@ -463,9 +509,15 @@ class Trainer:
                 continue
             self._sync()
             self.elapsed += time.perf_counter() - t0
+            s = self.step
+            ending = s >= steps or (budget is not None and self.elapsed >= float(budget))
+            if s % int(tcfg["checkpoint_every"]) == 0 or ending:
+                bad = self._non_finite_weight()   # no checkpoint ever holds NaN / inf weights
+                if bad is not None:
+                    self._rollback(scalars["total"], f"weight {bad} not finite after the step")
+                    continue
             rays_acc += scalars["rays"]
             last = scalars
-            s = self.step
             if s % int(tcfg["log_every"]) == 0 or s == steps:
                 now = time.perf_counter()
                 rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,
@@ -550,6 +602,7 @@ class Trainer:
         if not rows:
             return
         keys = [k for k in ("total", "event", "grad", "geo") if k in rows[-1]]
-        series = {k: (np.array([r["step"] for r in rows if k in r]), np.array([r[k] for r in rows if k in r]))
+        series = {k: (np.array([r["step"] for r in rows if k in r]),   # a non-finite value is logged as null
+                      np.array([np.nan if r[k] is None else r[k] for r in rows if k in r], dtype=float))
                   for k in keys}
         plot_curves(self.run_dir / "loss.png", series, "training losses", "step", "loss", log_y=True)

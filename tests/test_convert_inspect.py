@@ -225,3 +225,27 @@ def test_aedat4_recording_converts_to_events_only_scene(tmp_path):
     _orbit_text(tmp_path / "poses.txt", origin - 0.01, origin + 0.6)
     with_poses = read_scene(AEDAT, poses=tmp_path / "poses.txt", progress=False)
     assert with_poses.require_poses().t_start == pytest.approx(-0.01, abs=1e-6)
+
+
+def test_convert_options_are_checked_by_name_before_reading(tmp_path, capsys):
+    src = tmp_path / "ev.npz"
+    _events_npz(src)
+    dst = tmp_path / "out"
+    for opts, said in ((["--contrast-threshold", "-1"], "argument --contrast-threshold: expected a finite number > 0"),
+                       (["--width", "0"], "argument --width: expected an integer >= 1"),
+                       (["--contrast-threshold", "nan"], "argument --contrast-threshold: expected a finite number")):
+        with pytest.raises(SystemExit):
+            main(["convert", str(src), str(dst), *opts])
+        assert said in capsys.readouterr().err
+    assert main(["convert", str(src), str(dst), "--aabb", "1", "1", "1", "-1", "-1", "-1"]) == 2
+    assert "field --aabb: expected XMIN YMIN ZMIN XMAX YMAX ZMAX, finite, each min below its max" in \
+        capsys.readouterr().err
+    assert not dst.exists()
+
+
+def test_a_text_file_named_npz_is_not_called_pickled(tmp_path):
+    bad = tmp_path / "events.npz"
+    bad.write_text("0.1 3 4 1\n")
+    with pytest.raises(InputError, match="not a zip archive") as e:
+        convert(bad, tmp_path / "out", format="npz", width=8, height=8, progress=False)
+    assert "allow_pickle" not in str(e.value) and not (tmp_path / "out").exists()

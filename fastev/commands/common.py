@@ -43,3 +43,16 @@ def int_at_least(low: int):
         return value
     return parse
 
+
+def float_above(low: float):
+    """An argparse ``type`` for a finite number option > ``low`` (argparse then names the option)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number > {low:g}, got {text!r}") from None
+        if not (value > low and value < float("inf")):
+            raise argparse.ArgumentTypeError(f"expected a finite number > {low:g}, got {text}")
+        return value
+    return parse
+

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..scene.formats import READABLE, WRITABLE
 from ..scene.formats.base import TIME_UNITS
 from ..scene.hot_pixels import DEFAULT_FACTOR
+from .common import float_above, int_at_least
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,9 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(timestamps + poses); times in seconds of the recording's own clock")
     p.add_argument("--intrinsics", metavar="FILE", help="intrinsics: text 'fx fy cx cy [k1 k2 p1 p2 k3]', a 3x3 K, "
                    "EventNeRF's 4x4 (+ distortion row), or npz with intrinsics/K")
-    p.add_argument("--width", type=int, help="sensor width in pixels (formats that do not record it)")
-    p.add_argument("--height", type=int, help="sensor height in pixels")
-    p.add_argument("--contrast-threshold", type=float, metavar="C", help="the sensor's contrast threshold")
+    p.add_argument("--width", type=int_at_least(1), help="sensor width in pixels (formats that do not record it)")
+    p.add_argument("--height", type=int_at_least(1), help="sensor height in pixels")
+    p.add_argument("--contrast-threshold", type=float_above(0.0), metavar="C", help="the sensor's contrast threshold")
     p.add_argument("--aabb", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                    help="scene bounds in metres (world frame)")
     p.add_argument("--color", choices=("mono", "bayer_rggb"), help="colour layout of the sensor")
@@ -49,8 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..errors import InputError
     from ..scene.convert import convert
 
+    if args.aabb and not (all(math.isfinite(v) for v in args.aabb)
+                          and all(a < b for a, b in zip(args.aabb[:3], args.aabb[3:]))):
+        raise InputError("command line", "--aabb", "XMIN YMIN ZMIN XMAX YMAX ZMAX, finite, each min below its max",
+                         " ".join(f"{v:g}" for v in args.aabb))
     scene = convert(args.src, args.dst, to=args.to, overwrite=args.overwrite, n_poses=args.poses_count,
                     progress=not args.quiet, format=args.format, poses=args.poses, intrinsics=args.intrinsics,
                     width=args.width, height=args.height, contrast_threshold=args.contrast_threshold,

@@ -82,10 +82,18 @@ def load_npz_any(path: Path) -> dict[str, np.ndarray]:
     """All arrays of an .npz, with errors naming the file (missing, truncated, corrupt)."""
     if not path.is_file():
         raise InputError(path, "file", "an existing .npz file", "no such file")
+    if not zipfile.is_zipfile(path):   # np.load would advise allow_pickle for a text file
+        raise InputError(path, "file", "a readable .npz archive (a zip of .npy arrays, as numpy.savez writes)",
+                         "not a zip archive (not an npz file, or truncated)")
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+    except ValueError as e:
+        if "allow_pickle" in str(e):
+            raise InputError(path, "file", "arrays of numbers (fastev does not unpickle Python objects)",
+                             "an array of Python objects") from None
+        raise InputError(path, "file", "a readable .npz archive (truncated or corrupt?)", str(e)) from None
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
         raise InputError(path, "file", "a readable .npz archive (truncated or corrupt?)", str(e)) from None
 
 

@@ -264,6 +264,15 @@ def test_resume_with_no_steps_left_says_so(tiny_scene, run, steps):
     assert _snapshot(run) == before
 
 
+def test_resume_with_the_time_budget_spent_says_so(tiny_scene, run):
+    before = _snapshot(run)
+    with pytest.raises(InputError) as e:
+        Trainer(tiny_scene, _cfg("train.steps=50", "train.time_budget_s=0.000001"), run, resume=True)
+    msg = str(e.value)
+    assert "field train.time_budget_s: expected more than the" in msg and "nothing to train" in msg
+    assert _snapshot(run) == before
+
+
 # ---------------------------------------------------------------- 6. a run config gets the train command's range checks
 def test_a_run_config_out_of_range_is_refused_by_eval_and_render(run):
     _edit_config(run, steps=-5)

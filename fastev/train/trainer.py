@@ -137,6 +137,11 @@ class Trainer:
                 raise InputError(existing, "train.steps", f"more than the {done} steps this checkpoint has done "
                                  f"(a resumed run trains from step {done} up to train.steps)",
                                  f"train.steps={steps}: nothing to train")
+            budget, spent = tcfg["time_budget_s"], float(state.get("elapsed", 0.0))
+            if budget is not None and spent >= float(budget):
+                raise InputError(existing, "train.time_budget_s", f"more than the {spent:.1f} s this checkpoint "
+                                 "has trained (the budget counts the run's whole training time; null: none)",
+                                 f"train.time_budget_s={budget}: nothing to train")
         torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
         t0 = time.perf_counter()
         self.model = build_model(self.scene, cfg, self.device)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from ..config import load_config
 
@@ -31,28 +32,27 @@ def config_from_args(args: argparse.Namespace, overrides_prefix: str = "") -> di
     return load_config([*args.preset, *args.config], ov)
 
 
-def int_at_least(low: int):
-    """An argparse ``type`` for an integer option >= ``low`` (argparse then names the option)."""
-    def parse(text: str) -> int:
+def _bounded(kind: type, low: float, strict: bool, what: str):
+    """An argparse ``type``: a finite ``kind`` (int or float) >= ``low`` (> with ``strict``); argparse then
+    names the option in its error."""
+    bound = f"{'>' if strict else '>='} {low:g}"
+
+    def parse(text: str):
         try:
-            value = int(text)
+            value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+            raise argparse.ArgumentTypeError(f"expected {what} {bound}, got {text!r}") from None
+        if not (math.isfinite(value) and (value > low if strict else value >= low)):
+            raise argparse.ArgumentTypeError(f"expected {what} {bound}, got {text}")
         return value
     return parse
+
+
+def int_at_least(low: int):
+    """An integer option >= ``low``."""
+    return _bounded(int, low, False, "an integer")
 
 
 def float_above(low: float):
-    """An argparse ``type`` for a finite number option > ``low`` (argparse then names the option)."""
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number > {low:g}, got {text!r}") from None
-        if not (value > low and value < float("inf")):
-            raise argparse.ArgumentTypeError(f"expected a finite number > {low:g}, got {text}")
-        return value
-    return parse
-
+    """A finite number option > ``low``."""
+    return _bounded(float, low, True, "a finite number")

@@ -11,22 +11,24 @@ from pathlib import Path
 
 import torch
 
-from ..config import load_config
+from ..config import check_ranges, load_config
+from .common import float_above
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="the end-to-end demo on the built-in scene", description=__doc__)
     p.add_argument("--out", default="fastev-demo", help="folder for the scene, the run and the images")
-    p.add_argument("--minutes", type=float, default=None, help="training time budget (default: the preset's)")
+    p.add_argument("--minutes", type=float_above(0.0), default=None, help="training time budget (default: the preset's)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ..evaluation.novel import render_run
-    from ..evaluation.run import evaluate_run
+    from ..evaluation.novel import _RENDER_RANGES, render_run
+    from ..evaluation.run import _EVAL_RANGES, evaluate_run
     from ..sim.simulate import simulate
+    from ..train.run_folder import check_train_config
     from ..train.trainer import Trainer
 
     out = Path(args.out)
@@ -34,6 +36,10 @@ def run(args) -> int:
     cfg = load_config(presets)
     if args.minutes is not None:
         cfg["train"]["time_budget_s"] = 60.0 * args.minutes
+    # every stage's settings are checked before the scene is simulated: a bad one leaves no folder
+    check_train_config(cfg["train"], "demo config")
+    check_ranges(cfg["eval"], "eval", _EVAL_RANGES)
+    check_ranges(cfg["render"], "render", _RENDER_RANGES)
     say = (lambda m: None) if args.quiet else (lambda m: print(f"[fastev demo] {m}", file=sys.stderr))
     say(f"presets {presets}; simulating the built-in scene into {out / 'scene'}")
     simulate(cfg["simulate"], out / "scene", progress=not args.quiet, overwrite=args.overwrite)

@@ -425,6 +425,11 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
                          repr(bcfg["window_sizes"]))
     _mlp_bcfg(bcfg)
     extra, sim_ov = list(extra), []
+    # the overrides given for every run are checked before the scene is simulated or a run starts
+    from .train.run_folder import check_train_config
+
+    check_train_config(load_config(bcfg["base_presets"], [o for o in extra if o.startswith("train.")])["train"],
+                       "command line")
     if scene is None:
         from .sim.simulate import simulate
 

@@ -112,6 +112,13 @@ def test_a_bad_step_count_is_refused_before_any_work(tmp_path, steps):
     assert not (tmp_path / "scene").exists()
 
 
+@pytest.mark.parametrize("suite", ["speed", "ablation", "windows", "noise"])
+def test_a_bad_train_override_is_refused_before_the_scene_is_simulated(tmp_path, suite):
+    with pytest.raises(InputError, match="field train.hashgrid.lr: expected a number > 0"):
+        run_suite(suite, None, tmp_path, quick=True, progress=False, extra=["train.hashgrid.lr=-1"])
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_window_and_noise_suites_quick(scene, bench_dir):
     run_suite("windows", scene, bench_dir, quick=True, progress=False,
               extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])

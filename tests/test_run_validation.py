@@ -90,6 +90,17 @@ def test_a_checkpoint_of_another_arch_or_size_is_refused_naming_it(run):
                             "(the config builds [4, 8192, 2])", "train.hashgrid.log2_table_size 12 (config 13)")
 
 
+def test_a_config_edit_of_a_size_kept_in_a_buffer_is_refused(run):
+    """finest_resolution changes no tensor shape, only the levels' resolutions buffer: the checkpoint's
+    values would load over the config's without a word."""
+    ck = latest_checkpoint(run)
+    finest = yaml.safe_load((run / "config.yaml").read_text())["config"]["train"]["hashgrid"]["finest_resolution"]
+    _edit_config(run, hashgrid__finest_resolution=2 * finest)
+    _eval_and_render_refuse(run, f"{ck}: field model", "setting buffer(s) that differ: "
+                            "renderer.field.encoding.resolutions",
+                            f"train.hashgrid.finest_resolution {finest} (config {2 * finest})")
+
+
 def test_a_checkpoint_with_an_edited_tensor_shape_is_refused(run):
     ck = latest_checkpoint(run)
     state = torch.load(ck, weights_only=False)

@@ -113,6 +113,9 @@ def _settings_that_differ(saved: object, cfg: dict | None) -> list[str]:
     return out
 
 
+_FIXED_BUFFERS = ("encoding.resolutions", ".aabb")   # state-dict entries set by the config / scene alone
+
+
 def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict | None = None) -> None:
     """Load a checkpoint's ``model`` entry into ``model`` (built from ``cfg``); an InputError naming ``path``
     when its tensors do not fit (missing, unexpected and mismatched keys, the first few, and the train
@@ -129,6 +132,13 @@ def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict 
         parts.append(f"{len(unexpected)} unexpected key(s): {_first(unexpected)}")
     if shapes:
         parts.append(f"{len(shapes)} mismatched shape(s): {_first(shapes)}")
+    # buffers the config and the scene fix, not training (the levels' resolutions, the scene box): a
+    # config edited after training would otherwise load the checkpoint's values and say nothing
+    fixed = [f"{k} {have[k].tolist()} (the config builds {want[k].tolist()})" for k in want
+             if k.endswith(_FIXED_BUFFERS) and k in have and have[k].shape == want[k].shape
+             and not torch.equal(have[k].to(want[k].device, want[k].dtype), want[k])]
+    if fixed:
+        parts.append(f"{len(fixed)} setting buffer(s) that differ: {_first(fixed)}")
     if parts:
         differ = _settings_that_differ(state.get("config"), cfg)
         if differ:

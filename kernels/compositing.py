@@ -228,10 +228,24 @@ def _check_inputs(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tens
     if values.shape[1] < 1:
         raise KernelInputError("values: expected at least one channel")
     if packed_info.shape[0]:
-        start, count = packed_info[:, 0], packed_info[:, 1]
+        start, count = packed_info[:, 0].long(), packed_info[:, 1].long()   # int64: no wrap-around in the sum
         if bool(((start < 0) | (count < 0) | (start + count > n)).any()):
             raise KernelInputError(f"packed_info: every (start, count) must satisfy start, count >= 0 and "
                                    f"start + count <= {n} samples")
+        used = count > 0
+        s0, order = torch.sort(start[used])
+        if s0.numel() > 1 and bool((s0[1:] < (s0 + count[used][order])[:-1]).any()):
+            raise KernelInputError("packed_info: expected rays whose sample ranges do not overlap (a sample "
+                                   "belongs to one ray)")
+    for name, t in (("t_starts", t_starts), ("t_ends", t_ends)):
+        if t.requires_grad and torch.is_grad_enabled():
+            raise KernelInputError(f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
+                                   "does not require grad (e.g. .detach())")
+    # NaN densities pass (training's divergence check sees them in the loss); negative ones have no meaning
+    if n and bool((sigmas < 0).any()):
+        raise KernelInputError("sigmas: expected densities >= 0 (1/m)")
+    if n and bool((t_ends < t_starts).any()):
+        raise KernelInputError("t_starts, t_ends: expected t_ends >= t_starts for every sample")
 
 
 def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
@@ -258,6 +272,8 @@ def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
         [0.0, 0.6321, 0.3679]
     """
     _check_inputs(sigmas, values, t_starts, t_ends, packed_info, torch.float32)
+    if not 0.0 <= transmittance_threshold < 1.0:
+        raise KernelInputError(f"transmittance_threshold: expected a number in [0, 1), got {transmittance_threshold}")
     if force_reference():
         return _composite_reference(sigmas, values, t_starts, t_ends, packed_info, transmittance_threshold)
     return _Composite.apply(sigmas, values, t_starts, t_ends, packed_info, float(transmittance_threshold))

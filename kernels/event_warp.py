@@ -51,6 +51,7 @@ one launch per torch CPU thread, run concurrently (the same votes, so the same r
 from __future__ import annotations
 
 import math
+import numbers
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -469,11 +470,14 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
                   float_dtypes) -> tuple[int, int]:
     if model not in MODELS:
         raise KernelInputError(f"model: expected one of {MODELS}, got {model!r}")
-    if int(height) <= 0 or int(width) <= 0:
-        raise KernelInputError(f"height, width: expected positive image size, got {height} x {width}")
+
+    def size(v) -> bool:
+        return not isinstance(v, bool) and isinstance(v, numbers.Integral) and 1 <= v < 2 ** 20
+    if not (size(height) and size(width)):
+        raise KernelInputError(f"height, width: expected image sizes, integers in [1, 2**20), got {height!r} x {width!r}")
+    if not (isinstance(patch_grid, (tuple, list)) and len(patch_grid) == 2 and all(size(v) for v in patch_grid)):
+        raise KernelInputError(f"patch_grid: expected (rows, cols), two integers >= 1, got {patch_grid!r}")
     rows, cols = (int(v) for v in patch_grid)
-    if rows <= 0 or cols <= 0:
-        raise KernelInputError(f"patch_grid: expected positive (rows, cols), got {patch_grid}")
     device = params.device if isinstance(params, torch.Tensor) else None
     check_tensor("params", params, dtype=float_dtypes, shape=(None, param_count(model, (rows, cols))))
     n = xs.shape[0] if isinstance(xs, torch.Tensor) and xs.dim() == 1 else None
@@ -715,11 +719,16 @@ class _SmoothedVariance(torch.autograd.Function):
 def _check_contrast_inputs(iwe, sigma, mask) -> None:
     if not isinstance(iwe, torch.Tensor) or iwe.dim() != 3:
         raise KernelInputError(f"iwe: expected a [W, H, Wd] tensor, got {getattr(iwe, 'shape', type(iwe))}")
-    if sigma < 0:
-        raise KernelInputError(f"sigma: expected >= 0, got {sigma}")
-    if mask is not None and mask.shape != iwe.shape[1:] and mask.shape != iwe.shape:
-        raise KernelInputError(f"mask: expected shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
-                               f"got {list(mask.shape)}")
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not 0 <= sigma <= 1e3:
+        raise KernelInputError(f"sigma: expected a number of pixels in [0, 1000], got {sigma!r}")
+    if iwe.shape[1] == 0 or iwe.shape[2] == 0:
+        raise KernelInputError(f"iwe: expected images of at least one pixel, got {list(iwe.shape)}")
+    if mask is not None:
+        if not isinstance(mask, torch.Tensor) or (mask.shape != iwe.shape[1:] and mask.shape != iwe.shape):
+            raise KernelInputError(f"mask: expected a tensor of shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
+                                   f"got {getattr(mask, 'shape', type(mask).__name__)}")
+        if mask.dtype != torch.bool and bool((mask < 0).any()):
+            raise KernelInputError("mask: expected weights >= 0 (or a bool mask)")
 
 
 def iwe_contrast(iwe: Tensor,               # [W, H, Wd] image of warped events per window

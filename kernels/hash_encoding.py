@@ -18,6 +18,7 @@ differentiable once (no double backward).
 """
 import functools
 import math
+import numbers
 
 import torch
 from torch import Tensor
@@ -47,6 +48,9 @@ def _max_dense_side(table_size: int) -> int:
     return side
 
 
+MAX_RESOLUTION = 1 << 24   # cells per axis of a level at most
+
+
 def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None:
     check_tensor("positions", positions, dtype=torch.float32, shape=(None, 3))
     check_tensor("table", table, dtype=torch.float32, shape=(None, None, None), device=positions.device)
@@ -61,6 +65,11 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
     if positions.shape[0] * n_levels * n_features >= 2 ** 31:
         raise KernelInputError(f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
                                "the kernels' 32-bit indices; encode in chunks")
+    if resolutions.numel() and not bool(((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all()):
+        raise KernelInputError(f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid "
+                               f"coordinates stay exact in float32), got {resolutions.tolist()}")
+    if positions.numel() and not bool(torch.isfinite(positions).all()):
+        raise KernelInputError("positions: expected finite values (NaN or inf has no cell to read)")
 
 
 @functools.lru_cache(maxsize=None)
@@ -333,12 +342,19 @@ class HashGridEncoding(torch.nn.Module):
                  half_reads: bool = False):
         super().__init__()
         self.half_reads = bool(half_reads)   # the forward reads a float16 copy of the table (hash_encode)
-        if n_levels < 1 or n_features < 1 or not 0 <= log2_table_size <= 31:
-            raise ValueError(f"need n_levels >= 1, n_features >= 1, 0 <= log2_table_size <= 31; got "
-                             f"{n_levels}, {n_features}, {log2_table_size}")
-        if not 1 <= base_resolution <= finest_resolution:
-            raise ValueError(f"need 1 <= base_resolution <= finest_resolution, got {base_resolution}, "
-                             f"{finest_resolution}")
+        def whole(name, v, low, high):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not low <= v <= high:
+                raise KernelInputError(f"{name}: expected an integer in [{low}, {high}], got {v!r}")
+        whole("n_levels", n_levels, 1, 1 << 10)
+        whole("n_features", n_features, 1, 1 << 10)
+        whole("log2_table_size", log2_table_size, 0, 30)
+        whole("base_resolution", base_resolution, 1, MAX_RESOLUTION)
+        whole("finest_resolution", finest_resolution, base_resolution, MAX_RESOLUTION)
+        if n_levels * n_features << log2_table_size >= 2 ** 31:
+            raise KernelInputError(f"table: {n_levels} x 2**{log2_table_size} x {n_features} entries overflow the "
+                                   "kernels' 32-bit indices")
+        if isinstance(init_scale, bool) or not isinstance(init_scale, (int, float)) or not 0 <= init_scale < math.inf:
+            raise KernelInputError(f"init_scale: expected a finite number >= 0, got {init_scale!r}")
         self.n_levels = n_levels
         self.n_features = n_features
         self.out_dim = n_levels * n_features

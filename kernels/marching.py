@@ -25,6 +25,7 @@ Packing: two launches over all rays (count, then write at the exclusive cumsum o
 
 import functools
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -188,6 +189,9 @@ def _kernel():
     return march
 
 
+_MAX_LATTICE = 2 ** 30   # lattice steps from t = 0 to far at most
+
+
 def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: float, far: float,
                   step_size: float, max_samples_per_ray: int, jitter: Tensor | None, cone_angle: float) -> None:
     check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3))
@@ -201,12 +205,25 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
     check_tensor("grid.aabb", grid.aabb, dtype=torch.float32, shape=(6,), device=device)
     if not step_size > 0.0:
         raise KernelInputError(f"step_size: expected > 0 metres, got {step_size}")
-    if not 0.0 <= near <= far:
-        raise KernelInputError(f"near, far: expected 0 <= near <= far, got near={near}, far={far}")
-    if max_samples_per_ray < 1:
-        raise KernelInputError(f"max_samples_per_ray: expected >= 1, got {max_samples_per_ray}")
-    if cone_angle < 0.0:
-        raise KernelInputError(f"cone_angle: expected >= 0, got {cone_angle}")
+    if not 0.0 <= near <= far < math.inf:
+        raise KernelInputError(f"near, far: expected 0 <= near <= far, finite, got near={near}, far={far}")
+    if far / step_size >= _MAX_LATTICE:   # the lattice index is an int32: beyond it the march stops advancing
+        raise KernelInputError(f"step_size: expected far / step_size < 2**30 lattice steps, got far={far}, "
+                               f"step_size={step_size}")
+    if isinstance(max_samples_per_ray, bool) or not isinstance(max_samples_per_ray, numbers.Integral) or \
+            not 1 <= max_samples_per_ray < 2 ** 31:
+        raise KernelInputError(f"max_samples_per_ray: expected an integer in [1, 2**31), got {max_samples_per_ray!r}")
+    if not 0.0 <= cone_angle < math.inf:
+        raise KernelInputError(f"cone_angle: expected a finite number >= 0, got {cone_angle}")
+    if rays_o.numel():
+        if not bool(torch.isfinite(rays_o).all()):
+            raise KernelInputError("rays_o: expected finite origins (NaN or inf)")
+        norms = rays_d.norm(dim=1)
+        if not bool(((norms - 1.0).abs() < 1e-3).all()):   # also catches NaN / inf and zero directions
+            bad = int(torch.nonzero(~((norms - 1.0).abs() < 1e-3))[0, 0])
+            raise KernelInputError(f"rays_d: expected unit directions, got |rays_d[{bad}]| = {float(norms[bad])}")
+        if jitter is not None and not bool(((jitter >= 0.0) & (jitter < 1.0)).all()):
+            raise KernelInputError("jitter: expected values in [0, 1) (a fraction of a step)")
 
 
 def _cone_constants(step_size: float, cone_angle: float) -> tuple[float, float]:

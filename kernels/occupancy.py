@@ -25,6 +25,8 @@ Example::
 """
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Callable, Sequence
 
 import torch
@@ -69,18 +71,27 @@ class OccupancyGrid(torch.nn.Module):
                  update_every: int = 16):
         super().__init__()
         box = [float(v) for v in aabb]
-        if len(box) != 6 or not all(hi > lo for lo, hi in zip(box[:3], box[3:])):
-            raise ValueError(f"aabb must be (xmin, ymin, zmin, xmax, ymax, zmax) with max > min, got {aabb}")
-        if resolution < 2 or resolution % 2:
-            raise ValueError(f"resolution must be an even integer >= 2, got {resolution}")
-        if n_cascades < 1:
-            raise ValueError(f"n_cascades must be >= 1, got {n_cascades}")
+        if len(box) != 6 or not all(math.isfinite(v) for v in box) or \
+                not all(hi > lo for lo, hi in zip(box[:3], box[3:])):
+            raise KernelInputError(f"aabb: expected (xmin, ymin, zmin, xmax, ymax, zmax), finite, with max > min, "
+                                   f"got {aabb}")
+
+        def whole(name, v, low, high=None):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
+                raise KernelInputError(f"{name}: expected an integer >= {low}" + (f" and <= {high}" if high else "")
+                                       + f", got {v!r}")
+        whole("resolution", resolution, 2, 1 << 10)
+        if resolution % 2:
+            raise KernelInputError(f"resolution: expected an even integer >= 2, got {resolution}")
+        whole("n_cascades", n_cascades, 1, 16)   # cascade c spans 2**c times the box
         if n_cascades > 1 and resolution % 4:
-            raise ValueError(f"resolution must be a multiple of 4 with several cascades, got {resolution}")
+            raise KernelInputError(f"resolution: expected a multiple of 4 with several cascades, got {resolution}")
         if not 0.0 <= ema_decay <= 1.0:
-            raise ValueError(f"ema_decay must lie in [0, 1], got {ema_decay}")
-        if update_every < 1:
-            raise ValueError(f"update_every must be >= 1, got {update_every}")
+            raise KernelInputError(f"ema_decay: expected a number in [0, 1], got {ema_decay}")
+        if not 0.0 <= threshold <= 1.0:
+            raise KernelInputError(f"threshold: expected an opacity in [0, 1], got {threshold}")
+        whole("warmup_steps", warmup_steps, 0)
+        whole("update_every", update_every, 1)
         self.resolution = int(resolution)
         self.n_cascades = int(n_cascades)
         self.ema_decay = float(ema_decay)
@@ -153,6 +164,8 @@ class OccupancyGrid(torch.nn.Module):
         when its value exceeds ``min(mean over visible cells, threshold) * (1 - FLAT_MARGIN)``.
         Invisible cells (density -1) are never queried and stay empty. Returns True when it updated.
         """
+        if not 0.0 < step_size < math.inf:
+            raise KernelInputError(f"step_size: expected a finite number > 0 metres, got {step_size}")
         if step % self.update_every and step >= self.update_every:
             return False
         flat = self.density.view(-1)
@@ -171,7 +184,9 @@ class OccupancyGrid(torch.nn.Module):
             sigma = density_fn(points).reshape(-1)
             if sigma.numel() != chunk.numel():
                 raise ValueError(f"density_fn returned {sigma.numel()} values for {chunk.numel()} points")
-            opacity[a:a + _QUERY_CHUNK] = 1.0 - torch.exp(-sigma.to(torch.float32).clamp(min=0.0) * step_size)
+            # a NaN density (a diverging field) counts as empty this time, not as NaN for good
+            sigma = torch.nan_to_num(sigma.to(torch.float32), nan=0.0).clamp(min=0.0)
+            opacity[a:a + _QUERY_CHUNK] = 1.0 - torch.exp(-sigma * step_size)
         fresh = torch.zeros_like(flat).scatter_reduce_(0, cells, opacity, reduce="amax")
         visible = flat >= 0
         flat.copy_(torch.where(visible, torch.maximum(flat * self.ema_decay, fresh), flat))
@@ -195,6 +210,13 @@ class OccupancyGrid(torch.nn.Module):
         check_tensor("c2w", c2w, dtype=torch.float32, shape=(None, 4, 4), device=device)
         if c2w.shape[0] == 0:
             raise KernelInputError("c2w: expected at least one camera")
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise KernelInputError(f"{name}: expected an image size in pixels >= 1, got {v!r}")
+        if not 0.0 <= near < math.inf:
+            raise KernelInputError(f"near: expected a finite distance >= 0 metres, got {near}")
+        if not (bool(torch.isfinite(K).all()) and bool(torch.isfinite(c2w).all())):
+            raise KernelInputError("K, c2w: expected finite intrinsics and poses")
         rot, origin = c2w[:, :3, :3], c2w[:, :3, 3]
         flat = self.density.view(-1)
         chunk = max(1, _PROJECT_CHUNK // c2w.shape[0])

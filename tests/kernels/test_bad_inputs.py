@@ -1,0 +1,173 @@
+"""Arguments that crashed, hung or silently gave wrong answers before they were checked: each is now a
+KernelInputError naming the argument (found by probing the public ops with tiny inputs)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fastev_kernels import KernelInputError
+from fastev_kernels.compositing import composite
+from fastev_kernels.event_warp import iwe_contrast, warp_events
+from fastev_kernels.hash_encoding import HashGridEncoding, hash_encode
+from fastev_kernels.marching import march_rays
+from fastev_kernels.occupancy import OccupancyGrid
+
+
+# ------------------------------------------------------------------------------------- hash encoding
+@pytest.mark.parametrize("res", [2 ** 31 - 1, -1000, -3, 0])
+def test_hash_resolutions_out_of_range_are_refused(res):
+    """2**31 - 1 and -1000 segfaulted (the vertex count wrapped), -3 read outside the table, 0 was a constant."""
+    with pytest.raises(KernelInputError, match="resolutions: expected cells per axis in"):
+        hash_encode(torch.rand(5, 3), torch.randn(2, 64, 2), torch.tensor([res, 16], dtype=torch.int32))
+
+
+def test_hash_non_finite_positions_are_refused():
+    x = torch.rand(4, 3)
+    x[1, 2] = math.nan
+    with pytest.raises(KernelInputError, match="positions: expected finite values"):
+        hash_encode(x, torch.randn(2, 64, 2), torch.tensor([2, 16], dtype=torch.int32))
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(base_resolution=2 ** 31 - 1, finest_resolution=2 ** 31 - 1), "base_resolution"),
+    (dict(log2_table_size=12.5), "log2_table_size"), (dict(log2_table_size=31), "log2_table_size"),
+    (dict(init_scale=math.nan), "init_scale"), (dict(n_levels=0), "n_levels"),
+    (dict(base_resolution=32, finest_resolution=16), "finest_resolution"),
+])
+def test_hash_module_settings_are_refused_by_name(kw, said):
+    with pytest.raises(KernelInputError, match=said):
+        HashGridEncoding(**{"n_levels": 2, "log2_table_size": 8, **kw})
+    assert HashGridEncoding(n_levels=np.int64(2), log2_table_size=8, base_resolution=4, finest_resolution=8).out_dim == 4
+
+
+# ------------------------------------------------------------------------------------------ marching
+def _grid():
+    g = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
+    return g
+
+
+O, D = torch.tensor([[0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(step_size=1e-11), "step_size: expected far / step_size < 2\\*\\*30"),     # hung: the int32 lattice index
+    (dict(max_samples_per_ray=2 ** 40), "max_samples_per_ray"),                   # wrapped to 0 samples
+    (dict(max_samples_per_ray=2.5), "max_samples_per_ray"),                       # a Taichi type error
+    (dict(cone_angle=math.nan), "cone_angle"), (dict(far=math.inf), "near, far"),
+])
+def test_march_settings_are_refused_by_name(kw, said):
+    with pytest.raises(KernelInputError, match=said):
+        march_rays(O, D, _grid(), **{"near": 0.0, "far": 10.0, "step_size": 0.01, **kw})
+
+
+@pytest.mark.parametrize("what", ["nan_origin", "nan_direction", "zero_direction", "long_direction", "jitter"])
+def test_march_rays_must_be_finite_unit_and_jitter_in_range(what):
+    o, d, jitter = O.clone(), D.clone(), None
+    if what == "nan_origin":
+        o[0, 0] = math.nan
+    elif what == "nan_direction":
+        d[0, 1] = math.nan
+    elif what == "zero_direction":
+        d.zero_()
+    elif what == "long_direction":
+        d *= 2.0
+    else:
+        jitter = torch.tensor([5.0])
+    said = {"nan_origin": "rays_o", "jitter": "jitter"}.get(what, "rays_d: expected unit directions")
+    with pytest.raises(KernelInputError, match=said):
+        march_rays(o, d, _grid(), near=0.0, far=10.0, step_size=0.01, jitter=jitter)
+
+
+# --------------------------------------------------------------------------------------- compositing
+def _samples(n=4):
+    t = torch.arange(n, dtype=torch.float32) * 0.1
+    return torch.full((n,), 2.0), torch.rand(n, 3), t, t + 0.1
+
+
+@pytest.mark.parametrize("info, said", [
+    ([[2 ** 31 - 1, 1]], "start \\+ count <= 4"),        # start + count wrapped in int32: all zeros came back
+    ([[0, 3], [1, 3]], "do not overlap"),               # two rays sharing samples raced in the kernel
+])
+def test_composite_packing_is_checked(info, said):
+    with pytest.raises(KernelInputError, match=said):
+        composite(*_samples(), torch.tensor(info, dtype=torch.int32))
+
+
+def test_composite_values_and_threshold_are_checked():
+    sigmas, values, t0, t1 = _samples()
+    info = torch.tensor([[0, 4]], dtype=torch.int32)
+    with pytest.raises(KernelInputError, match="sigmas: expected densities >= 0"):
+        composite(-sigmas, values, t0, t1, info)
+    with pytest.raises(KernelInputError, match="t_ends >= t_starts"):
+        composite(sigmas, values, t1, t0, info)
+    with pytest.raises(KernelInputError, match="transmittance_threshold"):
+        composite(sigmas, values, t0, t1, info, transmittance_threshold=2.0)
+    with pytest.raises(KernelInputError, match="t_starts: the kernel gives no gradient"):
+        composite(sigmas, values, t0.clone().requires_grad_(True), t1, info)
+    nan = sigmas.clone()
+    nan[1] = math.nan                                   # NaN passes: training's divergence check sees it
+    assert torch.isnan(composite(nan, values, t0, t1, info)[0]).any()
+
+
+# ----------------------------------------------------------------------------------------- occupancy
+@pytest.mark.parametrize("kw, said", [
+    (dict(threshold=math.nan), "threshold"), (dict(threshold=-1.0), "threshold"),
+    (dict(n_cascades=33), "n_cascades"), (dict(resolution=4.0), "resolution"),
+    (dict(aabb=[-1, -1, -1, 1, 1, math.inf]), "aabb"),
+])
+def test_occupancy_settings_are_refused_by_name(kw, said):
+    args = {"aabb": [-1, -1, -1, 1, 1, 1], "resolution": 8, **kw}
+    with pytest.raises(KernelInputError, match=said):
+        OccupancyGrid(args.pop("aabb"), **args)
+
+
+def test_occupancy_nan_density_does_not_empty_the_grid_for_good():
+    """A NaN density made every cell NaN, which counts as invisible and is never refreshed again."""
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=1000)
+    sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # noqa: E731
+    grid.update(0, lambda x: torch.full((x.shape[0],), math.nan), step_size=0.01)
+    assert not torch.isnan(grid.density).any()
+    for step in range(1, 4):
+        grid.update(step, sphere, step_size=0.01)
+    assert 0.0 < grid.occupancy_fraction() < 0.2
+    with pytest.raises(KernelInputError, match="step_size"):
+        grid.update(5, sphere, step_size=math.nan)
+    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]])
+    c2w = torch.eye(4)[None].clone()
+    c2w[0, 2, 3] = -3.0
+    for bad in (dict(width=0, height=16), dict(width=16, height=-5)):
+        with pytest.raises(KernelInputError, match="width|height"):
+            grid.mark_invisible_cells(K, c2w, **bad)
+    with pytest.raises(KernelInputError, match="finite intrinsics"):
+        grid.mark_invisible_cells(K * math.nan, c2w, 16, 16)
+
+
+# ------------------------------------------------------------------------------------- event warping
+def _events(n=50):
+    g = torch.Generator().manual_seed(0)
+    return (torch.rand(n, generator=g) * 6, torch.rand(n, generator=g) * 4, torch.rand(n, generator=g) - 0.5,
+            torch.ones(n), torch.zeros(n, dtype=torch.int32), torch.zeros(1, 2))
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(height=3.7), "height, width"), (dict(height="4"), "height, width"), (dict(height=2 ** 31), "height"),
+    (dict(patch_grid=(2, 2, 2)), "patch_grid"), (dict(patch_grid=2), "patch_grid"), (dict(patch_grid=(1.7, 2)), "patch_grid"),
+])
+def test_warp_sizes_must_be_integers(kw, said):
+    with pytest.raises(KernelInputError, match=said):
+        warp_events(*_events(), **{"model": "translation", "height": 4, "width": 6, **kw})
+    assert warp_events(*_events(), model="translation", height=np.int64(4), width=6).shape == (1, 4, 6)
+
+
+@pytest.mark.parametrize("kw, said", [
+    (dict(sigma=math.nan), "sigma"), (dict(sigma=math.inf), "sigma"), (dict(sigma="1"), "sigma"),
+    (dict(mask=[[True]]), "mask"), (dict(mask=-torch.ones(4, 6)), "mask: expected weights >= 0"),
+])
+def test_contrast_settings_are_refused_by_name(kw, said):
+    with pytest.raises(KernelInputError, match=said):
+        iwe_contrast(torch.rand(2, 4, 6), **kw)
+    with pytest.raises(KernelInputError, match="at least one pixel"):
+        iwe_contrast(torch.rand(2, 0, 6))

@@ -484,6 +484,10 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
     for name, t in (("xs", xs), ("ys", ys), ("dts", dts), ("weights", weights)):
         check_tensor(name, t, dtype=params.dtype, shape=(n,), device=device)
     check_tensor("window_ids", window_ids, dtype=torch.int32, shape=(n,), device=device)
+    for name, t in (("xs", xs), ("ys", ys), ("dts", dts), ("weights", weights)):
+        if t.requires_grad and torch.is_grad_enabled():
+            raise KernelInputError(f"{name}: the kernel gives gradients for params only; pass a tensor that "
+                                   "does not require grad (e.g. .detach())")
     if n and params.shape[0] == 0:
         raise KernelInputError("params: expected at least one window when events are given")
     if n:

@@ -613,3 +613,23 @@ def test_coarse_thinning_keeps_every_kth_event_and_the_floor():
     assert (thin.offsets[1:] - thin.offsets[:-1]).tolist() == [2000, 3000, 2500]
     assert thin.xs[:3].tolist() == [0.0, 5.0, 10.0] and float(thin.xs[2000]) == 10_000.0
     assert batch.thinned(1.0, 2000) is batch
+
+
+def test_windows_and_event_streams_built_by_hand_are_checked():
+    from fastev.priors.windows import Windows
+
+    with pytest.raises(InputError, match="window 1: t0 = 0.5, t1 = 0.5"):
+        Windows(np.array([0, 1]), np.array([1, 2]), np.array([0.0, 0.5]), np.array([0.5, 0.5]), 2, 0)
+    with pytest.raises(InputError, match="t0, t1"):
+        Windows(np.array([0]), np.array([1]), np.array([np.nan]), np.array([0.5]), 1, 0)
+    with pytest.raises(InputError, match="end_frames"):
+        Windows(np.array([0, 1]), np.array([1]), np.array([0.0, 0.5]), np.array([0.5, 1.0]), 2, 0)
+    ok = dict(x=[1], y=[1], t=[0.1], width=4, height=4)
+    with pytest.raises(InputError, match="field p: expected polarity \\+1 or -1; got p\\[0\\] = 1.5"):
+        EventStream.from_arrays(p=[1.5], **ok)
+    for size in ("5", 4.7, True):
+        with pytest.raises(InputError, match="sensor size"):
+            EventStream.from_arrays(p=[1], **{**ok, "width": size})
+    with pytest.raises(InputError, match="field x: expected a 1-D numpy array of integers"):
+        EventStream(x=np.array([1.0]), y=np.array([1], np.int16), t=np.array([0.1]), p=np.array([1], np.int8),
+                    width=4, height=4)

@@ -32,6 +32,19 @@ class Windows:
     max_frames: int
     seed: int
 
+    def __post_init__(self) -> None:
+        n = len(np.asarray(self.t0))
+        for name in ("start_frames", "end_frames", "t0", "t1"):
+            a = np.asarray(getattr(self, name))
+            if a.ndim != 1 or len(a) != n:
+                raise InputError("windows", name, f"a 1-D array of length {n} (as t0)", f"shape {a.shape}")
+        t0, t1 = np.asarray(self.t0, dtype=np.float64), np.asarray(self.t1, dtype=np.float64)
+        bad = ~(np.isfinite(t0) & np.isfinite(t1) & (t1 > t0))
+        if bad.any():
+            w = int(np.flatnonzero(bad)[0])
+            raise InputError("windows", "t0, t1", "finite times with t1 > t0 for every window",
+                             f"window {w}: t0 = {float(t0[w])!r}, t1 = {float(t1[w])!r}")
+
     def __len__(self) -> int:
         return len(self.end_frames)
 

@@ -68,10 +68,21 @@ class EventStream:
             order = np.argsort(t, kind="stable")
             x, y, t, p = x[order], y[order], t[order], p[order]
         return cls(x=_as_int(x, source, "x"), y=_as_int(y, source, "y"), t=_as_time(t, source),
-                   p=_as_pol(p, source), width=int(width), height=int(height), source=source)
+                   p=_as_pol(p, source), width=_size(width, source, "width"), height=_size(height, source, "height"),
+                   source=source)
 
     def __post_init__(self) -> None:
         src = self.source
+        want = {"x": "iu", "y": "iu", "t": "f", "p": "i"}   # from_arrays converts; a direct build must match
+        for name, kinds in want.items():
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.ndim != 1 or a.dtype.kind not in kinds:
+                raise InputError(src, name, f"a 1-D numpy array of {'integers' if kinds != 'f' else 'float seconds'} "
+                                 "(EventStream.from_arrays converts array-likes)",
+                                 f"{type(a).__name__}" + (f" of {a.dtype}, shape {a.shape}" if isinstance(a, np.ndarray)
+                                                          else ""))
+        _size(self.width, src, "width")
+        _size(self.height, src, "height")
         if self.width <= 0 or self.height <= 0:
             raise InputError(src, "sensor size", "positive width and height", f"{self.width} x {self.height}")
         n = len(self.t)
@@ -213,4 +224,15 @@ def _as_time(t: np.ndarray, src: str) -> np.ndarray:
 def _as_pol(p: np.ndarray, src: str) -> np.ndarray:
     if p.dtype.kind not in "fiub" and len(p):
         raise InputError(src, "p", "numeric polarity", f"dtype {p.dtype}")
+    if p.dtype.kind == "f" and len(p) and not np.all(np.isin(p, (-1.0, 1.0))):
+        bad = int(np.flatnonzero(~np.isin(p, (-1.0, 1.0)))[0])
+        raise InputError(src, "p", "polarity +1 or -1", f"p[{bad}] = {float(p[bad])!r}")
     return np.ascontiguousarray(p, dtype=np.int8)
+
+
+def _size(v, src: str, name: str) -> int:
+    """A sensor size: an integer (or an integral float), never text or a fraction."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer, float, np.floating)) or \
+            not float(v).is_integer():
+        raise InputError(src, "sensor size", f"an integer {name} in pixels", repr(v))
+    return int(v)

@@ -171,3 +171,9 @@ def test_contrast_settings_are_refused_by_name(kw, said):
         iwe_contrast(torch.rand(2, 4, 6), **kw)
     with pytest.raises(KernelInputError, match="at least one pixel"):
         iwe_contrast(torch.rand(2, 0, 6))
+
+
+def test_warp_refuses_gradients_it_does_not_give():
+    xs, ys, dts, w, ids, p = _events()
+    with pytest.raises(KernelInputError, match="xs: the kernel gives gradients for params only"):
+        warp_events(xs.requires_grad_(True), ys, dts, w, ids, p, model="translation", height=4, width=6)

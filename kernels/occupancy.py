@@ -118,6 +118,8 @@ class OccupancyGrid(torch.nn.Module):
                     offsets: Tensor,      # [N, 3] float32 in [0, 1]: position inside the cell
                     ) -> Tensor:
         """World positions [N, 3] (metres) at ``offsets`` inside ``cells`` (0.5 = cell centre)."""
+        if cells.numel() and not bool(((cells >= 0) & (cells < self.n_cells)).all()):
+            raise KernelInputError(f"cells: expected cell indices in [0, {self.n_cells})")
         r = self.resolution
         cascade = cells // r ** 3
         rem = cells % r ** 3
@@ -130,16 +132,17 @@ class OccupancyGrid(torch.nn.Module):
               ) -> Tensor:
         """Occupancy [N] bool of the cell holding each point (finest cascade containing it).
 
-        Points outside the outermost cascade are unoccupied. This is the lookup that ray
-        marching performs on the bitfield, written in torch.
+        Points outside the outermost cascade, and non-finite ones, are unoccupied. This is the lookup
+        that ray marching performs on the bitfield, written in torch.
         """
+        check_tensor("positions", positions, dtype=torch.float32, shape=(None, 3), device=self.density.device)
         centre, half = self._centre_half()
         g = (positions - centre) * (1.0 / half)
         m = g.abs().amax(dim=-1)
         cascade = torch.zeros(positions.shape[0], dtype=torch.int64, device=positions.device)
         for c in range(self.n_cascades):
             cascade += (m > 2.0 ** c).to(torch.int64)
-        inside = cascade < self.n_cascades
+        inside = (cascade < self.n_cascades) & torch.isfinite(m)   # NaN fails every comparison above
         cascade = cascade.clamp(max=self.n_cascades - 1)
         inv_scale = torch.pow(0.5, cascade.to(torch.float32))[:, None]
         r = self.resolution

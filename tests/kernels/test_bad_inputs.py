@@ -177,3 +177,13 @@ def test_warp_refuses_gradients_it_does_not_give():
     xs, ys, dts, w, ids, p = _events()
     with pytest.raises(KernelInputError, match="xs: the kernel gives gradients for params only"):
         warp_events(xs.requires_grad_(True), ys, dts, w, ids, p, model="translation", height=4, width=6)
+
+
+def test_occupancy_query_and_cell_points_check_their_inputs():
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)       # new: fully occupied
+    pts = torch.tensor([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]])
+    assert grid.query(pts).tolist() == [True, False]                 # NaN was "occupied"
+    with pytest.raises(KernelInputError, match="positions"):
+        grid.query(torch.zeros(3, 2))
+    with pytest.raises(KernelInputError, match="cells: expected cell indices in"):
+        grid.cell_points(torch.tensor([grid.n_cells]), torch.zeros(1, 3))

@@ -26,6 +26,7 @@ __all__ = [
     "check_tensor",
     "force_reference",
     "first_order_backward",
+    "check_values",
 ]
 
 _lock = threading.Lock()
@@ -66,6 +67,20 @@ def first_order_backward(op: str):
                 return fn(ctx, *grads)
         return backward
     return wrap
+
+
+def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:
+    """Raise :class:`KernelInputError` with the message of the first ``(bad, message)`` whose ``bad``
+    (a 0-d bool tensor: "some value is wrong") is true; a ``None`` message only reports its flag. All
+    flags come to the host in one transfer, so an op's value checks cost one synchronisation of a CUDA
+    stream, not one each. Returns the flags."""
+    if not checks:
+        return []
+    flags = torch.stack([bad.reshape(()) for bad, _ in checks]).tolist()
+    for flag, (_, message) in zip(flags, checks):
+        if flag and message is not None:
+            raise KernelInputError(message)
+    return flags
 
 
 def ensure_taichi(device: torch.device) -> None:

@@ -24,7 +24,8 @@ import math
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
+from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
+                      force_reference)
 
 __all__ = ["composite"]
 
@@ -227,25 +228,29 @@ def _check_inputs(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tens
     check_tensor("packed_info", packed_info, dtype=torch.int32, shape=(None, 2), device=device)
     if values.shape[1] < 1:
         raise KernelInputError("values: expected at least one channel")
-    if packed_info.shape[0]:
-        start, count = packed_info[:, 0].long(), packed_info[:, 1].long()   # int64: no wrap-around in the sum
-        if bool(((start < 0) | (count < 0) | (start + count > n)).any()):
-            raise KernelInputError(f"packed_info: every (start, count) must satisfy start, count >= 0 and "
-                                   f"start + count <= {n} samples")
-        used = count > 0
-        s0, order = torch.sort(start[used])
-        if s0.numel() > 1 and bool((s0[1:] < (s0 + count[used][order])[:-1]).any()):
-            raise KernelInputError("packed_info: expected rays whose sample ranges do not overlap (a sample "
-                                   "belongs to one ray)")
     for name, t in (("t_starts", t_starts), ("t_ends", t_ends)):
         if t.requires_grad and torch.is_grad_enabled():
             raise KernelInputError(f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
                                    "does not require grad (e.g. .detach())")
-    # NaN densities pass (training's divergence check sees them in the loss); negative ones have no meaning
-    if n and bool((sigmas < 0).any()):
-        raise KernelInputError("sigmas: expected densities >= 0 (1/m)")
-    if n and bool((t_ends < t_starts).any()):
-        raise KernelInputError("t_starts, t_ends: expected t_ends >= t_starts for every sample")
+    overlap = "packed_info: expected rays whose sample ranges do not overlap (a sample belongs to one ray)"
+    checks = []
+    if n:
+        # NaN densities pass (training's divergence check sees them in the loss); negative ones have no meaning
+        checks.append(((sigmas < 0).any(), "sigmas: expected densities >= 0 (1/m)"))
+        checks.append(((t_ends < t_starts).any(), "t_starts, t_ends: expected t_ends >= t_starts for every sample"))
+    if packed_info.shape[0]:
+        start, count = packed_info[:, 0].long(), packed_info[:, 1].long()   # int64: no wrap-around in the sum
+        end = start + count
+        checks.append((((start < 0) | (count < 0) | (end > n)).any(),
+                       f"packed_info: every (start, count) must satisfy start, count >= 0 and start + count <= {n} "
+                       "samples"))
+        # rays in sample order (as march_rays packs them) cannot overlap; any other order is sorted first
+        checks.append(((start[1:] < end[:-1]).any(), None))
+    flags = check_values(*checks)
+    if packed_info.shape[0] and flags[-1]:
+        used = count > 0
+        s0, order = torch.sort(start[used])
+        check_values(((s0[1:] < end[used][order][:-1]).any(), overlap))
 
 
 def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0

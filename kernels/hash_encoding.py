@@ -23,7 +23,8 @@ import numbers
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
+from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
+                      force_reference)
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -65,11 +66,11 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
     if positions.shape[0] * n_levels * n_features >= 2 ** 31:
         raise KernelInputError(f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
                                "the kernels' 32-bit indices; encode in chunks")
-    if resolutions.numel() and not bool(((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all()):
-        raise KernelInputError(f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid "
-                               f"coordinates stay exact in float32), got {resolutions.tolist()}")
-    if positions.numel() and not bool(torch.isfinite(positions).all()):
-        raise KernelInputError("positions: expected finite values (NaN or inf has no cell to read)")
+    check_values((~((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all(),
+                  f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid coordinates stay "
+                  "exact in float32)"),
+                 (~torch.isfinite(positions).all(), "positions: expected finite values (NaN or inf has no cell "
+                                                    "to read)"))
 
 
 @functools.lru_cache(maxsize=None)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_taichi, force_reference
+from .backend import KernelInputError, check_tensor, check_values, ensure_taichi, force_reference
 from .occupancy import OccupancyGrid
 
 __all__ = ["PackedSamples", "march_rays"]
@@ -216,14 +216,14 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
     if not 0.0 <= cone_angle < math.inf:
         raise KernelInputError(f"cone_angle: expected a finite number >= 0, got {cone_angle}")
     if rays_o.numel():
-        if not bool(torch.isfinite(rays_o).all()):
-            raise KernelInputError("rays_o: expected finite origins (NaN or inf)")
-        norms = rays_d.norm(dim=1)
-        if not bool(((norms - 1.0).abs() < 1e-3).all()):   # also catches NaN / inf and zero directions
-            bad = int(torch.nonzero(~((norms - 1.0).abs() < 1e-3))[0, 0])
-            raise KernelInputError(f"rays_d: expected unit directions, got |rays_d[{bad}]| = {float(norms[bad])}")
-        if jitter is not None and not bool(((jitter >= 0.0) & (jitter < 1.0)).all()):
-            raise KernelInputError("jitter: expected values in [0, 1) (a fraction of a step)")
+        checks = [(~torch.isfinite(rays_o).all(), "rays_o: expected finite origins (no NaN or inf)"),
+                  # "not close to 1" also catches NaN, inf and zero directions
+                  (~((rays_d.norm(dim=1) - 1.0).abs() < 1e-3).all(),
+                   "rays_d: expected unit directions (|d| within 1e-3 of 1; no NaN, inf or zero)")]
+        if jitter is not None:
+            checks.append((~((jitter >= 0.0) & (jitter < 1.0)).all(), "jitter: expected values in [0, 1) (a fraction "
+                                                                      "of a step)"))
+        check_values(*checks)
 
 
 def _cone_constants(step_size: float, cone_angle: float) -> tuple[float, float]:

@@ -53,7 +53,7 @@ class SceneMeta:
     def __post_init__(self) -> None:
         where = "scene.yaml"
         self.aabb = _aabb(self.aabb, where)
-        if self.color not in COLOR_LAYOUTS:
+        if not isinstance(self.color, str) or self.color not in COLOR_LAYOUTS:
             raise InputError(where, "color", f"one of {', '.join(COLOR_LAYOUTS)}", repr(self.color))
         if self.contrast_threshold is not None:
             self.contrast_threshold = number(self.contrast_threshold, where, "contrast_threshold", above=0)
@@ -301,19 +301,17 @@ def _read_meta(doc: dict, where: Path, default_name: str) -> tuple[SceneMeta, in
     for key, want, got in (("width", width, camera.width), ("height", height, camera.height)):
         if got != want:
             raise InputError(where, f"camera.{key}", f"the sensor's {key}, {want} (sensor.{key})", str(got))
-    color = doc.get("color", "mono")
-    if not isinstance(color, str) or color not in COLOR_LAYOUTS:
-        raise InputError(where, "color", f"one of {', '.join(COLOR_LAYOUTS)}", repr(color))
-    c = doc.get("contrast_threshold")
-    c = None if c is None else number(c, where, "contrast_threshold", above=0)
     bounds = mapping(doc["bounds"], where, "bounds", ("aabb",), ("aabb",))
-    aabb = _aabb(bounds["aabb"], where)
     name = default_name if doc.get("name") is None else text(doc["name"], where, "name")
     if not name.strip():
         raise InputError(where, "name", "a non-empty name", repr(name))
     source = "" if doc.get("source") is None else text(doc["source"], where, "source")
     extra = _read_extra(doc.get("extra"), where)
-    meta = SceneMeta(name=name, aabb=aabb, contrast_threshold=c, color=color, source=source, extra=extra)
+    try:   # SceneMeta checks colour, threshold and box; its errors name scene.yaml without the folder
+        meta = SceneMeta(name=name, aabb=bounds["aabb"], contrast_threshold=doc.get("contrast_threshold"),
+                         color=doc.get("color", "mono"), source=source, extra=extra)
+    except InputError as e:
+        raise InputError(where, e.field, e.expected, e.got) from None
     return meta, width, height, camera
 
 
@@ -356,8 +354,9 @@ def _check_seconds(t: np.ndarray, where: Path, field: str, what: str, fix: str) 
     raise InputError(where, field, f"float64 seconds; convert integer {what} times to seconds, e.g. {fix}", got)
 
 
-def load_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
-    """Read named arrays from an .npz, with errors naming the file and the missing/corrupt field."""
+def load_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] | None = ()) -> dict[str, np.ndarray]:
+    """Read named arrays from an .npz, with errors naming the file and the missing/corrupt field
+    (``optional`` None: every array of the file besides the required ones)."""
     if not path.is_file():
         raise InputError(path, "file", "an existing .npz file", "a folder" if path.is_dir() else "no such file")
     if not zipfile.is_zipfile(path):
@@ -370,7 +369,7 @@ def load_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] = 
             if missing:
                 raise InputError(path, missing[0], f"arrays {', '.join(required)}", f"arrays {sorted(names)}")
             out = {}
-            for k in (*required, *optional):
+            for k in (*required, *(sorted(names - set(required)) if optional is None else optional)):
                 if k not in names:
                     continue
                 try:

@@ -16,13 +16,13 @@ Intrinsics (pixels; pixel centres at integer coordinates, as OpenCV):
 from __future__ import annotations
 
 import warnings
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ...errors import InputError
 from ..camera import PinholeCamera
+from ..scene import load_npz
 from ..trajectory import Trajectory, quaternion_to_rotation
 
 __all__ = ["read_poses", "read_pose_text", "poses_from_quaternions", "read_intrinsics",
@@ -79,22 +79,8 @@ def read_pose_text(path: Path, time_origin_s: float = 0.0) -> Trajectory:
 
 
 def load_npz_any(path: Path) -> dict[str, np.ndarray]:
-    """All arrays of an .npz, with errors naming the file (missing, truncated, corrupt)."""
-    if not path.is_file():
-        raise InputError(path, "file", "an existing .npz file", "no such file")
-    if not zipfile.is_zipfile(path):   # np.load would advise allow_pickle for a text file
-        raise InputError(path, "file", "a readable .npz archive (a zip of .npy arrays, as numpy.savez writes)",
-                         "not a zip archive (not an npz file, or truncated)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except ValueError as e:
-        if "allow_pickle" in str(e):
-            raise InputError(path, "file", "arrays of numbers (fastev does not unpickle Python objects)",
-                             "an array of Python objects") from None
-        raise InputError(path, "file", "a readable .npz archive (truncated or corrupt?)", str(e)) from None
-    except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise InputError(path, "file", "a readable .npz archive (truncated or corrupt?)", str(e)) from None
+    """All arrays of an .npz, with errors naming the file (missing, truncated, corrupt, not an npz)."""
+    return load_npz(Path(path), (), None)
 
 
 def read_poses(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:

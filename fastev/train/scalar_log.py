@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 from ..errors import InputError
+from ..io_utils import finite_or_null
 
 __all__ = ["ScalarLog", "tensorboard_writer", "tensorboard_writer_class"]
 
@@ -42,17 +43,6 @@ def tensorboard_writer(setting, log_dir: Path):
     return None if cls is None else cls(log_dir=str(log_dir))
 
 
-def _finite_or_null(value):
-    """``value`` with every NaN or infinite float (in nested dicts and lists too) replaced by None."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite_or_null(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_or_null(v) for v in value]
-    return value
-
-
 class ScalarLog:
     """Append-only scalar records of a run (JSON lines; optional TensorBoard mirror)."""
 
@@ -61,7 +51,7 @@ class ScalarLog:
         self.writer = writer if writer is not None else tensorboard_writer(tensorboard, Path(run_dir) / "tensorboard")
 
     def write(self, record: dict) -> None:
-        line = json.dumps(_finite_or_null(record), allow_nan=False)
+        line = json.dumps(finite_or_null(record), allow_nan=False)
         with open(self.path, "a") as f:
             f.write(line + "\n")
         if self.writer is None or "step" not in record and "bad_step" not in record:

@@ -422,7 +422,7 @@ def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
               refitted=prior.refitted)
 
 
-def _cached_flow(arrays: dict, s: CMaxSettings, height: int, width: int) -> tuple[np.ndarray | None, str | None]:
+def _cached_flow(arrays: dict, s: CMaxSettings) -> tuple[np.ndarray | None, str | None]:
     """(flow [W, H, Wd, 2] float16, zero where not valid; None) from a cached prior's parameters, or
     (None, what is wrong) where its values are what compute_motion_prior never writes: non-finite
     parameters, images or gains, a valid window with a gain <= 0 or with motion undefined on its own
@@ -433,8 +433,8 @@ def _cached_flow(arrays: dict, s: CMaxSettings, height: int, width: int) -> tupl
             return None, f"non-finite {name}"
     if (arrays["gain"][valid] <= 0).any():
         return None, "a gain <= 0 in a valid window"
-    flow, defined = flow_and_defined(s.model, arrays["params"], s.grid, height, width)
-    wild = valid & ((~defined) & (arrays["density"] > 0)).any(axis=(1, 2))
+    flow, wild = _flow_unless_undefined(s, arrays["params"], arrays["density"])
+    wild &= valid
     if wild.any():
         return None, f"motion undefined on the event pixels of valid window {int(np.argmax(wild))}"
     flow = flow.astype(np.float16)
@@ -464,7 +464,7 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
             return None
     valid = arrays["valid"]
-    flow, bad = _cached_flow(arrays, s, h, w)
+    flow, bad = _cached_flow(arrays, s)
     if bad:
         log.warning("motion prior: cache %s holds %s; recomputing", path, bad)
         return None

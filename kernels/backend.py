@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import numbers
 import os
 import sys
 import threading
@@ -27,6 +28,7 @@ __all__ = [
     "force_reference",
     "first_order_backward",
     "check_values",
+    "check_int",
 ]
 
 _lock = threading.Lock()
@@ -67,6 +69,15 @@ def first_order_backward(op: str):
                 return fn(ctx, *grads)
         return backward
     return wrap
+
+
+def check_int(name: str, v, low: int, high: int | None = None) -> int:
+    """``v`` as an int when it is an integer (numpy's too, never a bool) in [low, high] (``high`` None: no
+    upper bound); else a :class:`KernelInputError` naming ``name``."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
+        bound = f"in [{low}, {high}]" if high is not None else f">= {low}"
+        raise KernelInputError(f"{name}: expected an integer {bound}, got {v!r}")
+    return int(v)
 
 
 def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:

@@ -51,14 +51,13 @@ one launch per torch CPU thread, run concurrently (the same votes, so the same r
 from __future__ import annotations
 
 import math
-import numbers
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 import warp as wp
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, ensure_warp, first_order_backward, force_reference
+from .backend import KernelInputError, check_int, check_tensor, ensure_warp, first_order_backward, force_reference
 
 __all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights",
            "grid_axis_stencil"]
@@ -466,18 +465,18 @@ class _WarpEvents(torch.autograd.Function):
         return None, None, None, None, None, grad_params, None, None, None, None, None
 
 
+_MAX_SIDE = 1 << 20   # pixels (or patches, nodes) along an image side at most
+
+
 def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid,
                   float_dtypes) -> tuple[int, int]:
     if model not in MODELS:
         raise KernelInputError(f"model: expected one of {MODELS}, got {model!r}")
-
-    def size(v) -> bool:
-        return not isinstance(v, bool) and isinstance(v, numbers.Integral) and 1 <= v < 2 ** 20
-    if not (size(height) and size(width)):
-        raise KernelInputError(f"height, width: expected image sizes, integers in [1, 2**20), got {height!r} x {width!r}")
-    if not (isinstance(patch_grid, (tuple, list)) and len(patch_grid) == 2 and all(size(v) for v in patch_grid)):
+    check_int("height", height, 1, _MAX_SIDE)
+    check_int("width", width, 1, _MAX_SIDE)
+    if not (isinstance(patch_grid, (tuple, list)) and len(patch_grid) == 2):
         raise KernelInputError(f"patch_grid: expected (rows, cols), two integers >= 1, got {patch_grid!r}")
-    rows, cols = (int(v) for v in patch_grid)
+    rows, cols = (check_int(f"patch_grid[{i}]", v, 1, _MAX_SIDE) for i, v in enumerate(patch_grid))
     device = params.device if isinstance(params, torch.Tensor) else None
     check_tensor("params", params, dtype=float_dtypes, shape=(None, param_count(model, (rows, cols))))
     n = xs.shape[0] if isinstance(xs, torch.Tensor) and xs.dim() == 1 else None

@@ -18,12 +18,11 @@ differentiable once (no double backward).
 """
 import functools
 import math
-import numbers
 
 import torch
 from torch import Tensor
 
-from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
+from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, first_order_backward,
                       force_reference)
 
 __all__ = ["hash_encode", "HashGridEncoding"]
@@ -343,14 +342,11 @@ class HashGridEncoding(torch.nn.Module):
                  half_reads: bool = False):
         super().__init__()
         self.half_reads = bool(half_reads)   # the forward reads a float16 copy of the table (hash_encode)
-        def whole(name, v, low, high):
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not low <= v <= high:
-                raise KernelInputError(f"{name}: expected an integer in [{low}, {high}], got {v!r}")
-        whole("n_levels", n_levels, 1, 1 << 10)
-        whole("n_features", n_features, 1, 1 << 10)
-        whole("log2_table_size", log2_table_size, 0, 30)
-        whole("base_resolution", base_resolution, 1, MAX_RESOLUTION)
-        whole("finest_resolution", finest_resolution, base_resolution, MAX_RESOLUTION)
+        check_int("n_levels", n_levels, 1, 1 << 10)
+        check_int("n_features", n_features, 1, 1 << 10)
+        check_int("log2_table_size", log2_table_size, 0, 30)
+        check_int("base_resolution", base_resolution, 1, MAX_RESOLUTION)
+        check_int("finest_resolution", finest_resolution, base_resolution, MAX_RESOLUTION)
         if n_levels * n_features << log2_table_size >= 2 ** 31:
             raise KernelInputError(f"table: {n_levels} x 2**{log2_table_size} x {n_features} entries overflow the "
                                    "kernels' 32-bit indices")

@@ -25,13 +25,12 @@ Packing: two launches over all rays (count, then write at the exclusive cumsum o
 
 import functools
 import math
-import numbers
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor, check_values, ensure_taichi, force_reference
+from .backend import KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference
 from .occupancy import OccupancyGrid
 
 __all__ = ["PackedSamples", "march_rays"]
@@ -210,9 +209,7 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
     if far / step_size >= _MAX_LATTICE:   # the lattice index is an int32: beyond it the march stops advancing
         raise KernelInputError(f"step_size: expected far / step_size < 2**30 lattice steps, got far={far}, "
                                f"step_size={step_size}")
-    if isinstance(max_samples_per_ray, bool) or not isinstance(max_samples_per_ray, numbers.Integral) or \
-            not 1 <= max_samples_per_ray < 2 ** 31:
-        raise KernelInputError(f"max_samples_per_ray: expected an integer in [1, 2**31), got {max_samples_per_ray!r}")
+    check_int("max_samples_per_ray", max_samples_per_ray, 1, 2 ** 31 - 1)
     if not 0.0 <= cone_angle < math.inf:
         raise KernelInputError(f"cone_angle: expected a finite number >= 0, got {cone_angle}")
     if rays_o.numel():

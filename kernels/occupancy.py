@@ -26,13 +26,12 @@ Example::
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_tensor
+from .backend import KernelInputError, check_int, check_tensor
 
 __all__ = ["OccupancyGrid"]
 
@@ -75,23 +74,18 @@ class OccupancyGrid(torch.nn.Module):
                 not all(hi > lo for lo, hi in zip(box[:3], box[3:])):
             raise KernelInputError(f"aabb: expected (xmin, ymin, zmin, xmax, ymax, zmax), finite, with max > min, "
                                    f"got {aabb}")
-
-        def whole(name, v, low, high=None):
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
-                raise KernelInputError(f"{name}: expected an integer >= {low}" + (f" and <= {high}" if high else "")
-                                       + f", got {v!r}")
-        whole("resolution", resolution, 2, 1 << 10)
+        check_int("resolution", resolution, 2, 1 << 10)
         if resolution % 2:
             raise KernelInputError(f"resolution: expected an even integer >= 2, got {resolution}")
-        whole("n_cascades", n_cascades, 1, 16)   # cascade c spans 2**c times the box
+        check_int("n_cascades", n_cascades, 1, 16)   # cascade c spans 2**c times the box
         if n_cascades > 1 and resolution % 4:
             raise KernelInputError(f"resolution: expected a multiple of 4 with several cascades, got {resolution}")
         if not 0.0 <= ema_decay <= 1.0:
             raise KernelInputError(f"ema_decay: expected a number in [0, 1], got {ema_decay}")
         if not 0.0 <= threshold <= 1.0:
             raise KernelInputError(f"threshold: expected an opacity in [0, 1], got {threshold}")
-        whole("warmup_steps", warmup_steps, 0)
-        whole("update_every", update_every, 1)
+        check_int("warmup_steps", warmup_steps, 0)
+        check_int("update_every", update_every, 1)
         self.resolution = int(resolution)
         self.n_cascades = int(n_cascades)
         self.ema_decay = float(ema_decay)
@@ -213,9 +207,8 @@ class OccupancyGrid(torch.nn.Module):
         check_tensor("c2w", c2w, dtype=torch.float32, shape=(None, 4, 4), device=device)
         if c2w.shape[0] == 0:
             raise KernelInputError("c2w: expected at least one camera")
-        for name, v in (("width", width), ("height", height)):
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-                raise KernelInputError(f"{name}: expected an image size in pixels >= 1, got {v!r}")
+        check_int("width", width, 1)
+        check_int("height", height, 1)
         if not 0.0 <= near < math.inf:
             raise KernelInputError(f"near: expected a finite distance >= 0 metres, got {near}")
         if not (bool(torch.isfinite(K).all()) and bool(torch.isfinite(c2w).all())):

@@ -153,7 +153,8 @@ def _events(n=50):
 
 
 @pytest.mark.parametrize("kw, said", [
-    (dict(height=3.7), "height, width"), (dict(height="4"), "height, width"), (dict(height=2 ** 31), "height"),
+    (dict(height=3.7), "height: expected an integer"), (dict(height="4"), "height: expected an integer"),
+    (dict(height=2 ** 31), "height: expected an integer in \\[1, 1048576\\]"),
     (dict(patch_grid=(2, 2, 2)), "patch_grid"), (dict(patch_grid=2), "patch_grid"), (dict(patch_grid=(1.7, 2)), "patch_grid"),
 ])
 def test_warp_sizes_must_be_integers(kw, said):

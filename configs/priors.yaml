@@ -7,6 +7,11 @@ patch_grid: [4, 4]        # (rows, cols) of flow patches for patch_flow
 grid_nodes: [17, 17]      # (rows, cols) of flow nodes for grid_flow (a smooth field: parallax across an object)
 grid_smooth: 0.003        # grid_flow: weight of the penalty on neighbouring nodes' velocity differences (px^2)
 grid_events_per_node: 200 # grid_flow: a node moves only with this many events around it (else: the coarser field)
+epipolar: auto            # grid_flow with the scene's poses: auto (use them when the scene has them) | poses (require
+                          # them) | none (ignore them). With poses each node moves only along the line the camera's
+                          # motion allows (fastev/priors/epipolar.py): one unknown per node instead of two
+epipolar_smooth: 0.001    # grid_flow on lines: weight of the penalty on neighbouring nodes' displacements along them (px^2)
+epipolar_events_per_node: 100  # grid_flow on lines: a node moves only with this many events around it
 iterations: 50            # Adam steps per pyramid level and stage
 lr: 0.5                   # Adam step, pixels of the current pyramid level
 sigma: 1.0                # Gaussian smoothing of the image of warped events, pixels of the current level

@@ -251,9 +251,9 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
     fitted = []
     real_fit = prior_mod.fit_windows
 
-    def counting(batch, s):
+    def counting(batch, s, lines=None):
         fitted.append(batch.n_windows)
-        return real_fit(batch, s)
+        return real_fit(batch, s, lines)
 
     monkeypatch.setattr(prior_mod, "fit_windows", counting)
     prior = compute_motion_prior(ev, short, model="grid_flow", anchor_frames=6, anchor_stride=2, progress=False)
@@ -287,9 +287,9 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
     blurred = []
     real = prior_mod._refit_blurred
 
-    def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted):
+    def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, motion=None):
         blurred.extend(ids[g < 1.0].tolist())
-        return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted)
+        return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, motion)
 
     monkeypatch.setattr(prior_mod, "_refit_blurred", spy)
     prior = compute_motion_prior(ev, short, **kw)

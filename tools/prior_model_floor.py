@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_prior import _subset, centred_windows  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
+from fastev.priors.epipolar import scene_motion  # noqa: E402
 from fastev.priors.prior import compute_motion_prior, contrast_gain, settings_from_config  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
 from fastev_kernels.event_warp import grid_node_weights  # noqa: E402
@@ -90,7 +91,7 @@ def contrast_check(scene: Scene, views: int, frames: int, overrides: list[str]) 
         raise SystemExit(f"--contrast compares grid_flow node fields; priors.model is {s.model!r}")
     pick, w, targets = window_targets(scene, views, frames)
     settings = {k: v for k, v in cfg.items() if k != "batch_windows"}
-    prior = compute_motion_prior(scene.events, w, progress=False, **settings)
+    prior = compute_motion_prior(scene.events, w, progress=False, motion=scene_motion(scene), **settings)
     h, wd = scene.events.height, scene.events.width
     truth = prior.params.copy()
     rows = []

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fastev.config import load_config
+from fastev.priors.epipolar import scene_motion
 from fastev.priors.prior import compute_motion_prior
 from fastev.priors.scene_prior import scene_windows
 from fastev.priors.windows import Windows
@@ -58,7 +59,7 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
     lengths = window_lengths(len(pick), frames, frames_max)
     w = centred_windows(scene.trajectory.timestamps, gt.times[pick], lengths)
     t0 = time.perf_counter()
-    prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
+    prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
     seconds = time.perf_counter() - t0
     epe, rel, mags = [], [], []
     for i in np.flatnonzero(prior.valid):
@@ -86,7 +87,7 @@ def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, v
     pick = _subset(len(w), views)
     w = w.take(pick)
     t0 = time.perf_counter()
-    prior = compute_motion_prior(scene.events, w, device=device, progress=False, **settings)
+    prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
     seconds = time.perf_counter() - t0
     g = prior.gain[prior.valid]
     return {"scene": scene.meta.name, "windows": int(prior.valid.sum()), "invalid": int((~prior.valid).sum()),
@@ -103,9 +104,9 @@ def stage_timer():
     times: dict = {}
     stage, search = cmax._stage, cmax._search_translation
 
-    def timed_stage(batch, model, grid, theta, s, active, scales, penalty=None):
+    def timed_stage(batch, model, grid, theta, s, active, scales, penalty=None, reparam=None):
         t = time.perf_counter()
-        out = stage(batch, model, grid, theta, s, active, scales, penalty=penalty)
+        out = stage(batch, model, grid, theta, s, active, scales, penalty=penalty, reparam=reparam)
         key = f"{model} {grid[0]}x{grid[1]} at scales {', '.join(f'{v:g}' for v in scales)}"
         times[key] = times.get(key, 0.0) + time.perf_counter() - t
         return out

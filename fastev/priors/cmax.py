@@ -46,6 +46,12 @@ every window of a batch in one ``warp_events`` launch per step, coarse to fine:
    per window) subtracted from the contrast gain. A node with fewer than ``grid_events_per_node``
    events around it does not move (measured: free nodes overfit sparse windows), so a sparse region
    keeps the coarser field, in the end the homography's.
+   With the scene's camera motion (``lines``, ``priors.epipolar``, ``fastev.priors.epipolar``) each node
+   moves only along the line its flow must lie on: the rotation's displacement a plus d times the
+   translation's direction e, one parameter d (pixels) per node, started at the coarser field's
+   projection onto the line; the smoothness penalty (``epipolar_smooth``) then acts on neighbouring
+   nodes' d, and a node moves with ``epipolar_events_per_node`` events. Every node with a line is put
+   on it, a sparse one at that projection.
 
 At each level the best iterate is kept. A window whose objective or gradient turns non-finite is
 frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x its best is also
@@ -65,7 +71,7 @@ from fastev_kernels.event_warp import MODELS, grid_axis_stencil, grid_node_weigh
 
 from ..errors import InputError
 
-__all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "window_iwe", "ascend",
+__all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "window_iwe", "ascend", "node_positions",
            "flow_from_params", "flow_and_defined", "param_count", "T_REF", "COLLAPSE", "MAX_FLOW_FRACTION"]
 
 T_REF = 0.5              # reference time of the warp, as a fraction of the window (middle)
@@ -81,6 +87,7 @@ _COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events th
 _STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
 _STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
 POLARITY_MODES = ("together", "split")
+EPIPOLAR_MODES = ("auto", "poses", "none")
 _LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
@@ -95,6 +102,12 @@ class CMaxSettings:
     grid_smooth: weight of grid_flow's smoothness penalty (0: none).
     grid_events_per_node: grid_flow moves a node of a stage only if at least this many events lie
         around it (bilinear weights); the others keep the coarser stage's field.
+    epipolar: grid_flow with known camera motion: "auto" (use the scene's poses where given), "poses"
+        (require them: an events-only scene is an error) or "none" (ignore them). With poses a node's
+        flow lies on the line the camera's motion allows it (``fastev.priors.epipolar``): a rotation's
+        displacement plus a free multiple of the translation's direction.
+    epipolar_smooth, epipolar_events_per_node: grid_smooth and grid_events_per_node for a fit on lines
+        (the penalty then acts on the displacements along the lines).
     iterations: Adam steps per pyramid level and stage.
     lr: Adam step in pixels of the current pyramid level (homography: the same displacement in
         normalised units, lr / level size).
@@ -126,6 +139,9 @@ class CMaxSettings:
     grid_nodes: tuple[int, int]
     grid_smooth: float
     grid_events_per_node: int
+    epipolar: str
+    epipolar_smooth: float
+    epipolar_events_per_node: int
     iterations: int
     lr: float
     sigma: float
@@ -157,16 +173,18 @@ class CMaxSettings:
             raise InputError(where, "model", f"one of {MODELS}", repr(self.model))
         if self.polarity not in POLARITY_MODES:
             raise InputError(where, "polarity", f"one of {POLARITY_MODES}", repr(self.polarity))
+        if self.epipolar not in EPIPOLAR_MODES:
+            raise InputError(where, "epipolar", f"one of {EPIPOLAR_MODES}", repr(self.epipolar))
         for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows",
-                     "grid_events_per_node", "anchor_stride", "anchor_frames"):
+                     "grid_events_per_node", "epipolar_events_per_node", "anchor_stride", "anchor_frames"):
             value = getattr(self, name)
             least = 0 if name == "anchor_frames" else 1
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
                 raise InputError(where, name, "an integer >= 0" if least == 0 else "a positive integer", repr(value))
-        for name in ("lr", "search_radius", "sigma", "grid_smooth", "coarse_thinning", "stop_tol"):
+        for name in ("lr", "search_radius", "sigma", "grid_smooth", "epipolar_smooth", "coarse_thinning", "stop_tol"):
             value = getattr(self, name)
             ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
-            zero_ok = name in ("sigma", "grid_smooth", "coarse_thinning", "stop_tol")
+            zero_ok = name in ("sigma", "grid_smooth", "epipolar_smooth", "coarse_thinning", "stop_tol")
             if not ok or value < 0 or (value == 0 and not zero_ok):
                 raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
 
@@ -406,12 +424,16 @@ def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale
 
 def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Tensor, s: CMaxSettings,
            active: Tensor | None, scales: list[float],
-           penalty: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Ascent of one kernel model (its own parameters) over pyramid ``scales``, coarse to fine.
+           penalty: Callable[[Tensor], Tensor] | None = None,
+           reparam: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Ascent of one kernel model over pyramid ``scales``, coarse to fine.
 
-    penalty: theta [B, K] -> [B], subtracted from the contrast gain (e.g. a smoothness term).
-    Returns (theta [B, K], diverged [B], objective [B] over the contrast at rest, finest level).
+    theta: [B, J] the ascended parameters: the model's own ([B, K]), or those that ``reparam`` maps
+    to them ([B, J] -> [B, K], differentiable; e.g. one displacement along a known line per node).
+    penalty: the ascended parameters [B, J] -> [B], subtracted from the contrast gain (e.g. a smoothness term).
+    Returns (theta [B, J], diverged [B], objective [B] over the contrast at rest, finest level).
     """
+    to_model = (lambda th: th) if reparam is None else reparam
     diverged = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
     gain = torch.ones(theta.shape[0], dtype=theta.dtype, device=theta.device)
     for scale in scales:
@@ -421,13 +443,13 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
         level_batch = batch.thinned(scale ** s.coarse_thinning, _COARSE_FLOOR) if thin else batch
         contrast = _objective(level_batch, model, patch_grid, scale, s.sigma, s.polarity)
         with torch.no_grad():
-            ref = contrast(torch.zeros_like(theta)).clamp_min(1e-30)
+            ref = contrast(torch.zeros_like(to_model(theta))).clamp_min(1e-30)
         if model == "homography":   # s.lr level pixels in normalised units
             lr = s.lr / max(batch.at_scale(scale)[2:])
         else:                       # s.lr level pixels in full-resolution pixels
             lr = s.lr / scale
         def objective(th: Tensor, contrast=contrast, ref=ref) -> Tensor:
-            value = contrast(th) / ref
+            value = contrast(to_model(th)) / ref
             return value if penalty is None else value - penalty(th)
 
         theta, gain, bad = ascend(objective, theta, steps=s.iterations, lr=torch.full_like(theta[0], lr),
@@ -502,9 +524,10 @@ def _node_support(batch: EventBatch, nodes: tuple[int, int]) -> Tensor:
 
 
 def _smoothness(nodes: tuple[int, int], weight: float) -> Callable[[Tensor], Tensor]:
-    """theta [B, 2 R C] -> [B] weight x mean squared velocity difference of neighbouring nodes."""
+    """theta [B, k R C] (k values per node, row-major) -> [B] weight x mean squared difference of
+    neighbouring nodes' values (velocities, k = 2; displacements along their lines, k = 1)."""
     def penalty(theta: Tensor) -> Tensor:
-        v = theta.view(theta.shape[0], nodes[0], nodes[1], 2)
+        v = theta.view(theta.shape[0], nodes[0], nodes[1], -1)
         dx = (v[:, :, 1:] - v[:, :, :-1]).pow(2).sum(dim=(1, 2, 3))
         dy = (v[:, 1:] - v[:, :-1]).pow(2).sum(dim=(1, 2, 3))
         edges = nodes[0] * (nodes[1] - 1) + (nodes[0] - 1) * nodes[1]
@@ -513,24 +536,38 @@ def _smoothness(nodes: tuple[int, int], weight: float) -> Callable[[Tensor], Ten
     return penalty
 
 
+def node_positions(nodes: tuple[int, int], height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """([R C] x, [R C] y) float64 pixel positions of a grid's nodes, row-major, border to border
+    (x from -0.5 to width - 0.5), where the kernel's grid_flow places them."""
+    rows, cols = nodes
+    gx, gy = np.meshgrid(-0.5 + np.arange(cols) * width / max(cols - 1, 1),
+                         -0.5 + np.arange(rows) * height / max(rows - 1, 1))
+    return gx.ravel(), gy.ravel()
+
+
 def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, int], height: int,
                          width: int) -> Tensor:
     """[B, 2 R C] a fitted homography's displacement over the window at the nodes of a grid, minus
     the window's translation (grid_flow's residual start; the translation where it is undefined)."""
-    rows, cols = nodes
-    xs = -0.5 + np.arange(cols) * width / max(cols - 1, 1)
-    ys = -0.5 + np.arange(rows) * height / max(rows - 1, 1)
-    gx, gy = np.meshgrid(xs, ys)
-    out = _homography_displacement(homography.detach().cpu().double().numpy(), gx, gy, height, width)  # [B, R, C, 2]
-    t = trans.detach().cpu().double().numpy()[:, None, None, :]
+    gx, gy = node_positions(nodes, height, width)
+    out = _homography_displacement(homography.detach().cpu().double().numpy(), gx, gy, height, width)  # [B, R C, 2]
+    t = trans.detach().cpu().double().numpy()[:, None, :]
     res = np.where(np.isfinite(out), out - t, 0.0)
     return torch.from_numpy(res.reshape(len(res), -1)).to(trans)
 
 
+NodeLines = Callable[[tuple[int, int]], tuple[Tensor, Tensor, Tensor]]
+"""nodes (rows, cols) -> (a [B, R C, 2], e [B, R C, 2], ok [B, R C] bool) on the batch's device: each node's
+flow over its window is a + d e, d in pixels (``fastev.priors.epipolar.CameraMotion.node_lines``)."""
+
+
 def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings,
-              scales: list[float]) -> tuple[Tensor, Tensor]:
+              scales: list[float], lines: NodeLines | None = None) -> tuple[Tensor, Tensor]:
     """grid_flow's node velocities [B, 2 R C] (px per window; the translation included) and diverged [B],
-    refined from a fitted homography on node grids from the first of >= 5 nodes per axis up."""
+    refined from a fitted homography on node grids from the first of >= 5 nodes per axis up.
+
+    lines: the known line of each node's flow (the camera's motion, ``fastev.priors.epipolar``); a node
+    on one then moves only along it (one parameter), starting from the coarser field's projection."""
     moved = sub.translated(trans)
     stages = _node_stages(s.grid_nodes)
     stages = [n for n in stages if max(n) >= 5] or stages[-1:]
@@ -540,19 +577,51 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
         if i:
             residual = _refine_nodes(residual, stages[i - 1], nodes)
         # a node with too few events around it keeps the coarser field there (carried exactly)
-        active = _node_support(moved, nodes) >= s.grid_events_per_node          # [B, R C]
+        least, smooth = ((s.grid_events_per_node, s.grid_smooth) if lines is None
+                         else (s.epipolar_events_per_node, s.epipolar_smooth))
+        active = _node_support(moved, nodes) >= least                            # [B, R C]
+        level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
+        penalty = _smoothness(nodes, smooth) if smooth > 0 else None
+        if lines is not None:
+            along, reparam, move = _along_lines(residual, trans, active, *lines(nodes))
+            if bool(move.any()):
+                along, bad, _ = _stage(moved, "grid_flow", nodes, along, s, move, [level], penalty=penalty,
+                                       reparam=reparam)
+                diverged |= bad & move.any(dim=1)
+            residual = reparam(along).detach()
+            continue
         if not bool(active.any()):
             continue
-        level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
         residual, bad, _ = _stage(moved, "grid_flow", nodes, residual, s, active.repeat_interleave(2, dim=1),
-                                  [level], penalty=_smoothness(nodes, s.grid_smooth) if s.grid_smooth > 0 else None)
+                                  [level], penalty=penalty)
         diverged |= bad & active.any(dim=1)
     n = s.grid_nodes[0] * s.grid_nodes[1]
     return trans.repeat(1, n) + residual, diverged
 
 
-def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
-    """Fit ``s.model`` to every window of ``batch`` (events on the compute device)."""
+def _along_lines(residual: Tensor,   # [B, 2 R C] node velocities minus the window's translation, px
+                 trans: Tensor,      # [B, 2] the window's translation, px
+                 active: Tensor,     # [B, R C] bool nodes with enough events to move
+                 a: Tensor, e: Tensor, ok: Tensor,  # [B, R C, 2], [B, R C, 2], [B, R C] (NodeLines)
+                 ) -> tuple[Tensor, Callable[[Tensor], Tensor], Tensor]:
+    """grid_flow's nodes as displacements d along their lines: (d [B, R C], starting at the coarser field's
+    projection onto each line; reparam: d -> residual [B, 2 R C]; the nodes that move [B, R C]). Every node
+    with a line is put on it (one with too few events stays at the projection); one without keeps the
+    coarser field."""
+    b, n = active.shape
+    coarse = residual.view(b, n, 2)
+    start = ((coarse + trans[:, None, :] - a) * e).sum(dim=-1)
+
+    def reparam(d: Tensor) -> Tensor:
+        on_line = a + d[..., None] * e - trans[:, None, :]
+        return torch.where(ok[..., None], on_line, coarse).reshape(b, 2 * n)
+
+    return start, reparam, active & ok
+
+
+def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = None) -> FitResult:
+    """Fit ``s.model`` to every window of ``batch`` (events on the compute device). ``lines``: grid_flow's
+    nodes move along these (the camera's known motion, see ``_fit_grid``); ignored by the other models."""
     sub = batch.subsample(s.max_events)
     scales = _levels(s.levels, batch.height, batch.width)
     # a homography refines the translation on the finest levels anyway: its translation stage stops one
@@ -566,7 +635,7 @@ def fit_windows(batch: EventBatch, s: CMaxSettings) -> FitResult:
         theta, bad, _ = _stage(sub, "homography", (1, 1), theta, s, None, scales[-MODEL_LEVELS:])
         if s.model == "homography":
             return FitResult(theta, diverged | bad)
-        nodes, bad_grid = _fit_grid(sub, trans, theta, s, scales)
+        nodes, bad_grid = _fit_grid(sub, trans, theta, s, scales, lines)
         return FitResult(torch.cat([trans, nodes], dim=1), diverged | bad | bad_grid)
     # patch_flow: per-patch residual translations of the events pre-warped by the window's translation
     crops = sub.translated(trans).patch_crops(s.patch_grid)

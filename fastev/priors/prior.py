@@ -34,6 +34,7 @@ from ..scene.events import EventStream
 from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, param_count,
                    window_iwe)
 from .anchors import anchor_windows, params_from_anchors
+from .epipolar import CameraMotion
 from .windows import Windows
 
 __all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_compute_prior", "prior_cache_key",
@@ -41,7 +42,7 @@ __all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_comp
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 4                  # bump when the cache layout or the algorithm changes
+_FORMAT = 5                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()
@@ -67,6 +68,8 @@ class MotionPrior:
     diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
     refitted: [W] bool, the anchors' motion left the window's own events blurrier than at rest
         (gain < 1), so the window was fitted on its own events instead (anchor_frames > 0 only).
+    epipolar: the fit moved grid_flow's nodes along the lines of the scene's known camera motion
+        (``settings["epipolar"]``, ``fastev.priors.epipolar``).
     model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
     settings: every setting used.
     """
@@ -82,6 +85,7 @@ class MotionPrior:
     patch_grid: tuple[int, int] = (1, 1)
     settings: dict = field(default_factory=dict)
     refitted: np.ndarray | None = None
+    epipolar: bool = False
 
     def __post_init__(self) -> None:
         if self.refitted is None:
@@ -98,6 +102,7 @@ class MotionPrior:
         min_events = self.settings.get("min_events")
         return {
             "model": self.model,
+            "epipolar": bool(self.epipolar),
             "windows": int(len(v)),
             "valid": int(v.sum()),
             "invalid": int((~v).sum()),
@@ -131,6 +136,8 @@ def settings_from_config(config: dict | None) -> CMaxSettings:
 def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = _D.model,
                          patch_grid: tuple[int, int] = _D.patch_grid, grid_nodes: tuple[int, int] = _D.grid_nodes,
                          grid_smooth: float = _D.grid_smooth, grid_events_per_node: int = _D.grid_events_per_node,
+                         epipolar: str = _D.epipolar, epipolar_smooth: float = _D.epipolar_smooth,
+                         epipolar_events_per_node: int = _D.epipolar_events_per_node,
                          iterations: int = _D.iterations,
                          lr: float = _D.lr, sigma: float = _D.sigma, min_events: int = _D.min_events,
                          multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
@@ -138,7 +145,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
                          stop_tol: float = _D.stop_tol, polarity: str = _D.polarity,
                          anchor_frames: int = _D.anchor_frames, anchor_stride: int = _D.anchor_stride,
-                         progress: bool = True) -> MotionPrior:
+                         motion: CameraMotion | None = None, progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -154,12 +161,14 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     ([False], 1)
     """
     s = CMaxSettings(model=model, patch_grid=patch_grid, grid_nodes=grid_nodes, grid_smooth=grid_smooth,
-                     grid_events_per_node=grid_events_per_node,
+                     grid_events_per_node=grid_events_per_node, epipolar=epipolar, epipolar_smooth=epipolar_smooth,
+                     epipolar_events_per_node=epipolar_events_per_node,
                      iterations=iterations, lr=lr, sigma=sigma,
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius, polarity=polarity,
                      levels=levels, max_events=max_events, batch_windows=batch_windows,
                      coarse_thinning=coarse_thinning, stop_tol=stop_tol, anchor_frames=anchor_frames,
                      anchor_stride=anchor_stride)
+    motion = _motion_used(s, motion, windows)
     dev = torch.device(device)
     n_win = len(windows)
     height, width = events.height, events.width
@@ -180,7 +189,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
 
     from_anchors = None
     if s.anchor_frames > 0 and valid.any():
-        from_anchors = _fit_anchors(events, windows, s, dev, progress)
+        from_anchors = _fit_anchors(events, windows, s, dev, progress, motion)
         valid &= from_anchors[1]
     todo = np.flatnonzero(valid)
     meter = _Progress(len(todo), enabled=progress)
@@ -188,7 +197,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
         if from_anchors is None:
-            fit = fit_windows(batch, s)
+            fit = fit_windows(batch, s, _lines(motion, windows, ids, events, dev))
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
         else:
@@ -196,7 +205,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
             diverged[ids] = from_anchors[2][ids]
         iwe_fit, g = _final_pass(batch, s, p)
         if from_anchors is not None:
-            p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted)
+            p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted,
+                                           motion)
         params[ids] = p.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
@@ -209,7 +219,24 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
-                       refitted=refitted)
+                       refitted=refitted, epipolar=motion is not None)
+
+
+def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows) -> CameraMotion | None:
+    """The camera motion the fit uses (``s.epipolar``): None for "none", for a model other than grid_flow
+    (only its nodes move along lines) and, under "auto", for a scene without poses; an InputError for
+    "poses" without them, or for poses that do not span the windows."""
+    if s.epipolar == "poses" and motion is None:
+        raise InputError("motion prior", "priors.epipolar",
+                         "a scene with poses (trajectory.npz) for 'poses'; 'auto' or 'none' for an events-only scene",
+                         "no poses")
+    if s.epipolar == "none" or s.model != "grid_flow" or motion is None:
+        return None
+    if not motion.covers(windows.t0, windows.t1):
+        raise InputError(motion.trajectory.source, "timestamps", "poses over every window of the prior",
+                         f"windows from {float(windows.t0.min())} to {float(windows.t1.max())} s, poses from "
+                         f"{motion.trajectory.t_start} to {motion.trajectory.t_end} s")
+    return motion
 
 
 def _flow_unless_undefined(s: CMaxSettings, params: np.ndarray,   # [B, K] fitted motion
@@ -223,7 +250,8 @@ def _flow_unless_undefined(s: CMaxSettings, params: np.ndarray,   # [B, K] fitte
 
 def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray, s: CMaxSettings,
                    dev: torch.device, p: torch.Tensor, iwe_fit: np.ndarray, g: np.ndarray, diverged: np.ndarray,
-                   refitted: np.ndarray) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+                   refitted: np.ndarray, motion: CameraMotion | None = None,
+                   ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] < 1):
     fit them on their own events, and keep that fit where it scores higher. Updates ``diverged`` and
     ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
@@ -231,7 +259,7 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
     if worse.size == 0:
         return p, iwe_fit, g
     sub, _ = _gather(events, windows, ranges, ids[worse], dev, by_polarity=s.polarity == "split")
-    fit = fit_windows(sub, s)
+    fit = fit_windows(sub, s, _lines(motion, windows, ids[worse], events, dev))
     q = fit.params.detach().float()
     iwe_q, g_q = _final_pass(sub, s, q)
     better = g_q > g[worse]
@@ -245,7 +273,7 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
 
 
 def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
-                 progress: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 progress: bool, motion: CameraMotion | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
     (params [W, K] float32, has_prior [W] bool, diverged [W] bool). An anchor with fewer than
     ``min_events`` events, or whose motion is undefined on its event pixels, is not used."""
@@ -260,13 +288,21 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
-        fit = fit_windows(batch, s)
+        fit = fit_windows(batch, s, _lines(motion, aw, ids, events, dev))
         params[ids] = fit.params.detach().float().cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
         ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
         meter.update(len(ids))
     meter.close()
     return params_from_anchors(windows, anchors, params, ok, diverged)
+
+
+def _lines(motion: CameraMotion | None, windows: Windows, ids: np.ndarray, events: EventStream,
+           dev: torch.device):
+    """The known lines of grid_flow's nodes in windows ``ids`` (``cmax.NodeLines``), None without poses."""
+    if motion is None:
+        return None
+    return motion.batch_lines(windows.t0[ids], windows.t1[ids], events.height, events.width, dev)
 
 
 def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings,
@@ -381,27 +417,41 @@ def _events_fingerprint(events: EventStream) -> dict:
             "height": events.height, "sample_sha1": h.hexdigest()}
 
 
-def _cache_meta(events: EventStream, windows: Windows, s: CMaxSettings) -> dict:
+def _motion_fingerprint(motion: CameraMotion | None) -> dict | None:
+    """The camera and poses a fit moves grid_flow's nodes along (None: no poses used)."""
+    if motion is None:
+        return None
+    h = hashlib.sha1()
+    for a in (motion.trajectory.timestamps, motion.trajectory.poses):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return {"camera": motion.camera.to_dict(), "poses": len(motion.trajectory), "poses_sha1": h.hexdigest()}
+
+
+def _cache_meta(events: EventStream, windows: Windows, s: CMaxSettings, motion: CameraMotion | None = None) -> dict:
     return {"format": _FORMAT, "windows": windows.key(), "n_windows": len(windows),
-            "events": _events_fingerprint(events), "settings": s.result_settings()}
+            "events": _events_fingerprint(events), "settings": s.result_settings(),
+            "motion": _motion_fingerprint(_motion_used(s, motion, windows))}
 
 
-def prior_cache_key(events: EventStream, windows: Windows, settings: CMaxSettings) -> str:
-    """16 hex digits identifying (windows, events, result settings, cache format)."""
-    blob = json.dumps(_cache_meta(events, windows, settings), sort_keys=True).encode()
+def prior_cache_key(events: EventStream, windows: Windows, settings: CMaxSettings,
+                    motion: CameraMotion | None = None) -> str:
+    """16 hex digits identifying (windows, events, result settings, the camera motion used, cache format)."""
+    blob = json.dumps(_cache_meta(events, windows, settings, motion), sort_keys=True).encode()
     return hashlib.sha1(blob).hexdigest()[:16]
 
 
 def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows, config: dict | None,
-                          device: str = "cpu", progress: bool = True) -> MotionPrior:
+                          device: str = "cpu", progress: bool = True,
+                          motion: CameraMotion | None = None) -> MotionPrior:
     """The motion prior of ``windows``, from ``scene_dir/priors/motion_<key>.npz`` when it matches.
 
     config: the priors settings (``CMaxSettings`` field names; missing ones take the defaults).
+    motion: the scene's camera and poses (None for an events-only scene; see ``priors.epipolar``).
     A missing, unreadable or mismatched cache file is recomputed and rewritten atomically.
     """
     s = settings_from_config(config)
-    meta = _cache_meta(events, windows, s)
-    key = prior_cache_key(events, windows, s)
+    meta = _cache_meta(events, windows, s, motion)
+    key = prior_cache_key(events, windows, s, motion)
     path = Path(scene_dir) / "priors" / f"motion_{key}.npz"
     if path.exists():
         prior = _load(path, meta, s)
@@ -409,7 +459,7 @@ def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows
             log.info("motion prior: loaded %s", path)
             return prior
     prior = compute_motion_prior(events, windows, **s.result_settings(), batch_windows=s.batch_windows,
-                                 device=device, progress=progress)
+                                 device=device, progress=progress, motion=motion)
     _save(path, prior, meta)
     log.info("motion prior: computed and cached %s", path)
     return prior
@@ -471,4 +521,4 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
                        diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
-                       settings=s.result_settings(), refitted=arrays["refitted"])
+                       settings=s.result_settings(), refitted=arrays["refitted"], epipolar=meta["motion"] is not None)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..scene import Scene
 from ..scene.hot_pixels import hot_pixel_warning
+from .epipolar import scene_motion
 from .prior import MotionPrior, load_or_compute_prior
 from .windows import Windows, make_windows
 
@@ -41,7 +42,8 @@ def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progre
         print(f"fastev priors: {warning}", file=sys.stderr)
     windows = scene_windows(scene, cfg["train"])
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    prior = load_or_compute_prior(Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress)
+    prior = load_or_compute_prior(Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress,
+                                  motion=scene_motion(scene))
     images = write_prior_images(prior, scene.events, windows, Path(scene_dir) / "priors" / "images", n_images) \
         if n_images else []
     return prior, images

@@ -231,11 +231,13 @@ class Trainer:
         flow = valid = None
         L = self.tcfg["losses"]
         if L["grad"]["weight"] > 0 or L["geo"]["weight"] > 0:
+            from ..priors.epipolar import scene_motion
             from ..priors.prior import load_or_compute_prior
 
             t0 = time.perf_counter()
             prior = load_or_compute_prior(self.scene_path, self.scene.events, windows, self.cfg["priors"],
-                                          device=str(self.device), progress=self.progress)
+                                          device=str(self.device), progress=self.progress,
+                                          motion=scene_motion(self.scene))
             flow = torch.from_numpy(prior.flow).to(self.device)
             valid = torch.from_numpy(prior.valid).to(self.device)
             self.setup_s["prior (load or compute)"] = time.perf_counter() - t0

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from fastev.errors import InputError
 from fastev.priors import cmax
@@ -15,19 +14,13 @@ from fastev.priors.windows import make_windows
 from fastev.scene.camera import PinholeCamera
 from fastev.scene.trajectory import Trajectory, look_at
 
-from test_priors import H, W, depth_bump, edge_stream, endpoint_errors
+from test_priors import H, W, _one_torch_thread, depth_bump, edge_stream, endpoint_errors
+
+pytestmark = pytest.mark.usefixtures(_one_torch_thread.__name__)   # one torch thread: tiny tensors
 
 CAMERA = PinholeCamera(80.0, 80.0, (W - 1) / 2, (H - 1) / 2, W, H)
 TIMES = np.linspace(0.0, 1.0, 6)
 WINDOWS = make_windows(TIMES, max_frames=3, seed=0)
-
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def sliding(direction, speed=0.5) -> CameraMotion:

@@ -489,11 +489,13 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
                                    "does not require grad (e.g. .detach())")
     if n and params.shape[0] == 0:
         raise KernelInputError("params: expected at least one window when events are given")
-    if n:
+    if n:   # one host sync for both checks
         lo, hi = torch.aminmax(window_ids)
-        if int(lo) < 0 or int(hi) >= params.shape[0]:
-            raise KernelInputError(f"window_ids: expected values in [0, {params.shape[0]}), "
-                                   f"got range [{int(lo)}, {int(hi)}]")
+        lo, hi, bad = torch.stack([lo.long(), hi.long(), (~torch.isfinite(weights)).any().long()]).tolist()
+        if lo < 0 or hi >= params.shape[0]:
+            raise KernelInputError(f"window_ids: expected values in [0, {params.shape[0]}), got range [{lo}, {hi}]")
+        if bad:
+            raise KernelInputError("weights: expected finite vote weights, got NaN or infinity")
     return rows, cols
 
 
@@ -509,8 +511,9 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
     """Warp events to their window's reference time and vote them bilinearly into one IWE per window.
 
     The models and their parameters are described in the module docstring; velocities are per
-    unit of ``dts`` (pixels per second when ``dts`` is in seconds). Differentiable with respect to
-    ``params`` only. Runs on the Warp device matching the tensors (cpu or cuda), all windows in one
+    unit of ``dts`` (pixels per second when ``dts`` is in seconds). An event whose warped position
+    is not finite (NaN or infinite xs, ys, dts or params) votes nowhere, as one warped off the image;
+    vote weights must be finite. Differentiable with respect to ``params`` only. Runs on the Warp device matching the tensors (cpu or cuda), all windows in one
     launch; with ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
 
     >>> import torch

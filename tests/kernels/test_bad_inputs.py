@@ -174,6 +174,26 @@ def test_contrast_settings_are_refused_by_name(kw, said):
         iwe_contrast(torch.rand(2, 0, 6))
 
 
+@pytest.mark.parametrize("reference", [False, True])
+def test_warp_drops_events_without_a_position_and_refuses_non_finite_weights(reference, monkeypatch):
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1" if reference else "0")
+    xs, ys, dts, w, ids, p = _events()
+    clean = warp_events(xs, ys, dts, w, ids, p, model="translation", height=4, width=6)
+    xs_nan = xs.clone()
+    xs_nan[0] = math.nan
+    without = warp_events(xs_nan, ys, dts, w, ids, p, model="translation", height=4, width=6)
+    rest = warp_events(xs[1:], ys[1:], dts[1:], w[1:], ids[1:], p, model="translation", height=4, width=6)
+    torch.testing.assert_close(without, rest)   # the others still vote
+    assert float(clean.sum()) > float(rest.sum())
+    nowhere = warp_events(xs, ys, dts, w, ids, torch.full_like(p, math.nan), model="translation", height=4, width=6)
+    assert float(nowhere.abs().sum()) == 0.0
+    for bad in (math.nan, math.inf):
+        w_bad = w.clone()
+        w_bad[-1] = bad
+        with pytest.raises(KernelInputError, match="weights: expected finite"):
+            warp_events(xs, ys, dts, w_bad, ids, p, model="translation", height=4, width=6)
+
+
 def test_warp_refuses_gradients_it_does_not_give():
     xs, ys, dts, w, ids, p = _events()
     with pytest.raises(KernelInputError, match="xs: the kernel gives gradients for params only"):

@@ -2,6 +2,8 @@
 projection, and the fit on synthetic streams whose flow a camera's motion explains. CPU, tiny sizes."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -93,13 +95,21 @@ def test_the_flow_of_any_point_lies_on_its_nodes_line():
         assert np.abs(across).max() < 0.01 * np.linalg.norm(flow, axis=-1).max(), (depth, np.abs(across).max())
 
 
-def test_nodes_behind_the_camera_have_no_line():
-    # +-60 degrees of yaw either side of t_ref: the side columns (31 degrees off the axis) turn behind
-    # the camera at t0 or t1, the middle column does not; at +-100 degrees none is left
-    _, _, ok = turning(300.0).node_lines(np.array([0.2]), np.array([0.6]), (3, 3), H, W)
+def test_nodes_behind_the_camera_and_windows_that_turn_too_far_have_no_lines():
+    # +-14 degrees of yaw either side of t_ref: a fish-eye-wide pinhole (78 degrees
+    # from the axis at the sensor's side edges) turns its side columns behind it, the middle one not
+    wide = dataclasses.replace(CAMERA, fx=10.0, fy=10.0)
+    _, _, ok = dataclasses.replace(turning(70.0), camera=wide).node_lines(np.array([0.2]), np.array([0.6]), (3, 3), H, W)
     assert ok.reshape(3, 3).tolist() == [[False, True, False]] * 3
-    _, _, ok = turning(500.0).node_lines(np.array([0.2]), np.array([0.6]), (3, 3), H, W)
-    assert not ok.any()
+    # an orbit that turns far within a window bends the lines past MAX_LINE_ERROR_PX: no line at any node
+    def orbit(deg: float) -> CameraMotion:
+        poses = np.stack([look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5]), np.zeros(3))
+                          for a in np.deg2rad(deg) * TIMES])
+        return CameraMotion(CAMERA, Trajectory(TIMES, poses))
+
+    assert orbit(20.0).node_lines(np.array([0.0]), np.array([1.0]), (5, 5), H, W)[2].all()
+    bent = orbit(120.0).node_lines(np.array([0.0]), np.array([1.0]), (5, 5), H, W)[2]
+    assert bent.mean() < 0.5   # the centre column still sees the orbit's centre on its line; the window is fitted free
 
 
 def test_lines_need_the_events_sensor_and_poses_over_the_windows():
@@ -182,6 +192,7 @@ def test_the_cache_key_holds_the_poses_used(tmp_path, parallax_stream, monkeypat
     first = load_or_compute_prior(tmp_path, ev, WINDOWS, cfg, progress=False, motion=right)
     again = load_or_compute_prior(tmp_path, ev, WINDOWS, cfg, progress=False, motion=right)
     assert len(calls) == 1 and again.epipolar and first.epipolar
+    assert again.fits_on_lines == first.fits_on_lines == (len(WINDOWS), len(WINDOWS))
     np.testing.assert_array_equal(again.flow, first.flow)
     load_or_compute_prior(tmp_path, ev, WINDOWS, cfg, progress=False, motion=down)
     assert len(calls) == 2
@@ -193,3 +204,25 @@ def test_scene_motion_is_none_without_poses():
         camera = CAMERA
 
     assert scene_motion(EventsOnly()) is None
+
+
+def test_windows_where_the_camera_turns_too_far_are_fitted_without_lines(parallax_stream):
+    # the camera slides right, and from t = 0.4 s also spins (200 degrees by 1 s): the windows after
+    # 0.4 s have no lines and are fitted as without poses, the others on their lines, in one batch
+    _, ev, _ = parallax_stream
+    poses = sliding((1.0, 0.0, 0.0)).trajectory.poses.copy()
+    for i, t in enumerate(TIMES):
+        a = np.deg2rad(max(0.0, t - 0.4) * 200.0 / 0.6)
+        poses[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    spinning = CameraMotion(CAMERA, Trajectory(TIMES, poses))
+    exact = dict(stop_tol=0.0, iterations=10)   # rows stop together otherwise: batches would differ
+    mixed = fit(ev, spinning, **exact)
+    on = WINDOWS.t1 <= 0.4 + 1e-9
+    assert 0 < on.sum() < len(WINDOWS)
+    assert mixed.fits_on_lines == (int(on.sum()), len(WINDOWS)) and mixed.epipolar
+    assert mixed.summary()["fits_on_lines"] == int(on.sum()) and mixed.summary()["fits_with_poses"] == len(WINDOWS)
+    free = fit(ev, None, **exact)
+    np.testing.assert_allclose(mixed.params[~on], free.params[~on], atol=1e-5)
+    lines = fit(ev, sliding((1.0, 0.0, 0.0)), **exact)
+    np.testing.assert_allclose(mixed.params[on], lines.params[on], atol=1e-5)
+    assert np.abs(mixed.flow[on][..., 1]).max() == 0.0

@@ -19,8 +19,9 @@
 #                                             SCENE, e.g. 'suite ablation spot bench.steps=1000' (equal steps)
 #   bash tools/device_run.sh kernels          the least device time: CUDA checks, the kernel table, the
 #                                             built-in scene and its prior timed (999 windows)
-#   bash tools/device_run.sh priors           the built-in scene's prior timed on anchor windows (the
-#                                             default) and fitted window by window (priors.anchor_frames=0)
+#   bash tools/device_run.sh priors           the built-in scene's prior timed: the default (anchor windows,
+#                                             nodes on the poses' lines), the free field (priors.epipolar=none)
+#                                             and the per-window fit (priors.anchor_frames=0)
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
 #                                             (SKIP_CHECK=1 / SKIP_KERNELS=1: without the CUDA checks / the
@@ -158,12 +159,14 @@ elif [ "$stage" = suite ]; then
   for f in "$out"/*.png; do [ -f "$f" ] && cp "$f" "$OUT/${scene}_$(basename "$f")"; done
 elif [ "$stage" = priors ]; then
   scene_once builtin || exit 1
-  for a in 20 0; do   # the anchor windows (default) against the per-window fit, same scene and machine
-    rm -rf "$WORK/scenes/builtin/priors"
-    t "priors builtin anchor_frames=$a" timeout 150 fastev priors "$WORK/scenes/builtin" --quiet --images 0 \
-      priors.anchor_frames=$a > "$OUT/priors_builtin_anchor$a.json"
+  # the default (anchor windows, nodes on the poses' lines) against the free field and the per-window fit,
+  # same scene and machine
+  for run in default:priors.anchor_frames=20 free:priors.epipolar=none window:priors.anchor_frames=0; do
+    name=${run%%:*}; rm -rf "$WORK/scenes/builtin/priors"
+    t "priors builtin $name (${run#*:})" timeout 150 fastev priors "$WORK/scenes/builtin" --quiet --images 0 \
+      "${run#*:}" > "$OUT/priors_builtin_$name.json"
     python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
-      "$OUT/priors_builtin_anchor$a.json" 2>&1 | head -c 1500; echo
+      "$OUT/priors_builtin_$name.json" 2>&1 | head -c 1500; echo
   done
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"

@@ -79,7 +79,8 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
             "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
             "median_relative_epe": float(np.median(rel)), "median_flow_px": float(np.median(mags)),
             "median_gain": float(np.nanmedian(prior.gain[prior.valid])), "seconds": seconds,
-            "windows_per_s": len(w) / seconds, "model": prior.model}
+            "windows_per_s": len(w) / seconds, "model": prior.model,
+            "fits_on_lines": list(prior.fits_on_lines)}
 
 
 def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, views: int | None) -> dict:
@@ -154,7 +155,8 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
     if scene.gt is not None and scene.gt.flow is not None:
         r = flow_errors(scene, a.frames, a.device, settings, a.views, a.frames_max)
         print(f"| {r['scene']} | {r['frames_per_window']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
-              f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |")
+              f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |"
+              + (" fits on the poses' lines: {} of {}".format(*r["fits_on_lines"]) if r["fits_on_lines"][1] else ""))
     else:
         r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
         print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "

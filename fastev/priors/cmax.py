@@ -287,6 +287,17 @@ class EventBatch:
                           (self.offsets[start:stop + 1] - a).contiguous(), self.height, self.width,
                           self._take(slice(a, b)))
 
+    def select(self, keep: Tensor) -> "EventBatch":
+        """The windows where ``keep`` ([n_windows] bool) is True, in order (ids renumbered from 0)."""
+        counts = (self.offsets[1:] - self.offsets[:-1])[keep]
+        sel = keep[self.window_ids.long()]
+        new_id = torch.cumsum(keep.long(), 0) - 1
+        offsets = torch.zeros(counts.numel() + 1, dtype=torch.int64, device=self.xs.device)
+        offsets[1:] = torch.cumsum(counts, 0)
+        return EventBatch(self.xs[sel], self.ys[sel], self.tau[sel],
+                          new_id[self.window_ids[sel].long()].to(torch.int32), offsets, self.height, self.width,
+                          self._take(sel))
+
     def translated(self, trans: Tensor) -> "EventBatch":
         """The events warped to the reference time by a translation per window ([B, 2] px/window)."""
         t = trans[self.window_ids.long()]
@@ -328,6 +339,7 @@ class EventBatch:
 class FitResult:
     params: Tensor    # [B, param_count] float32 motion per window (see the module docstring)
     diverged: Tensor  # [B] bool
+    on_lines: Tensor | None = None  # [B] bool grid_flow windows fitted on their lines (None: no lines given)
 
 
 def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, lr: Tensor,
@@ -558,32 +570,55 @@ def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, in
 
 NodeLines = Callable[[tuple[int, int]], tuple[Tensor, Tensor, Tensor]]
 """nodes (rows, cols) -> (a [B, R C, 2], e [B, R C, 2], ok [B, R C] bool) on the batch's device: each node's
-flow over its window is a + d e, d in pixels (``fastev.priors.epipolar.CameraMotion.node_lines``)."""
+flow over its window is a + d e, d in pixels (``fastev.priors.epipolar.CameraMotion.node_lines``); ok False
+where a node has no line (then its whole window is fitted without lines)."""
 
 
-def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings,
-              scales: list[float], lines: NodeLines | None = None) -> tuple[Tensor, Tensor]:
-    """grid_flow's node velocities [B, 2 R C] (px per window; the translation included) and diverged [B],
-    refined from a fitted homography on node grids from the first of >= 5 nodes per axis up.
+def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings, scales: list[float],
+              lines: NodeLines | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """grid_flow's node velocities [B, 2 R C] (px per window; the translation included), diverged [B] and
+    the windows fitted on lines ([B] bool; None without ``lines``), refined from a fitted homography on
+    node grids from the first of >= 5 nodes per axis up.
 
-    lines: the known line of each node's flow (the camera's motion, ``fastev.priors.epipolar``); a node
-    on one then moves only along it (one parameter), starting from the coarser field's projection."""
-    moved = sub.translated(trans)
+    lines: the known line of each node's flow (the camera's motion, ``fastev.priors.epipolar``). A window
+    whose every node of every stage has one is fitted on them (``_refine_nodes_on_lines``); the others
+    as without poses."""
     stages = _node_stages(s.grid_nodes)
     stages = [n for n in stages if max(n) >= 5] or stages[-1:]
+    if lines is None:
+        return (*_refine_grid(sub, trans, homography, s, scales, stages, None), None)
+    per_stage = [lines(nodes) for nodes in stages]
+    on = torch.stack([ok.all(dim=1) for _, _, ok in per_stage]).all(dim=0)          # [B]
+    if bool(on.all()) or not bool(on.any()):
+        nodes, diverged = _refine_grid(sub, trans, homography, s, scales, stages, per_stage if bool(on.all()) else None)
+        return nodes, diverged, on
+    out, diverged = torch.zeros((sub.n_windows, 2 * stages[-1][0] * stages[-1][1]), dtype=trans.dtype,
+                                device=trans.device), torch.zeros_like(on)
+    for part, part_lines in ((on, [tuple(t[on] for t in st) for st in per_stage]), (~on, None)):
+        out[part], diverged[part] = _refine_grid(sub.select(part), trans[part], homography[part], s, scales, stages,
+                                                 part_lines)
+    return out, diverged, on
+
+
+def _refine_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings, scales: list[float],
+                 stages: list[tuple[int, int]],
+                 lines: list[tuple[Tensor, Tensor, Tensor]] | None) -> tuple[Tensor, Tensor]:
+    """The node stages of ``_fit_grid`` for windows all fitted one way: free (lines None) or each node
+    along its line (``lines``: (a, e, ok) per stage)."""
+    moved = sub.translated(trans)
     residual = _homography_at_nodes(homography, trans, stages[0], sub.height, sub.width)
     diverged = torch.zeros(sub.n_windows, dtype=torch.bool, device=trans.device)
+    least, smooth = ((s.grid_events_per_node, s.grid_smooth) if lines is None
+                     else (s.epipolar_events_per_node, s.epipolar_smooth))
     for i, nodes in enumerate(stages):
         if i:
             residual = _refine_nodes(residual, stages[i - 1], nodes)
         # a node with too few events around it keeps the coarser field there (carried exactly)
-        least, smooth = ((s.grid_events_per_node, s.grid_smooth) if lines is None
-                         else (s.epipolar_events_per_node, s.epipolar_smooth))
         active = _node_support(moved, nodes) >= least                            # [B, R C]
         level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
         penalty = _smoothness(nodes, smooth) if smooth > 0 else None
         if lines is not None:
-            along, reparam, move = _along_lines(residual, trans, active, *lines(nodes))
+            along, reparam, move = _along_lines(residual, trans, active, *lines[i])
             if bool(move.any()):
                 along, bad, _ = _stage(moved, "grid_flow", nodes, along, s, move, [level], penalty=penalty,
                                        reparam=reparam)
@@ -595,7 +630,7 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
         residual, bad, _ = _stage(moved, "grid_flow", nodes, residual, s, active.repeat_interleave(2, dim=1),
                                   [level], penalty=penalty)
         diverged |= bad & active.any(dim=1)
-    n = s.grid_nodes[0] * s.grid_nodes[1]
+    n = stages[-1][0] * stages[-1][1]
     return trans.repeat(1, n) + residual, diverged
 
 
@@ -635,8 +670,8 @@ def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = No
         theta, bad, _ = _stage(sub, "homography", (1, 1), theta, s, None, scales[-MODEL_LEVELS:])
         if s.model == "homography":
             return FitResult(theta, diverged | bad)
-        nodes, bad_grid = _fit_grid(sub, trans, theta, s, scales, lines)
-        return FitResult(torch.cat([trans, nodes], dim=1), diverged | bad | bad_grid)
+        nodes, bad_grid, on_lines = _fit_grid(sub, trans, theta, s, scales, lines)
+        return FitResult(torch.cat([trans, nodes], dim=1), diverged | bad | bad_grid, on_lines)
     # patch_flow: per-patch residual translations of the events pre-warped by the window's translation
     crops = sub.translated(trans).patch_crops(s.patch_grid)
     n_patch = s.patch_grid[0] * s.patch_grid[1]

@@ -30,10 +30,13 @@ from ..scene.camera import PinholeCamera
 from ..scene.trajectory import Trajectory
 from .cmax import T_REF, node_positions
 
-__all__ = ["CameraMotion", "scene_motion"]
+__all__ = ["CameraMotion", "MAX_LINE_ERROR_PX", "scene_motion"]
 
 _INV_DEPTH_STEP = 1e-4   # finite-difference step of the inverse depth, as a fraction of 1 / |camera travel|
 _MIN_TRAVEL = 1e-12      # a window whose camera centre moves less (world units) only rotates
+MAX_LINE_ERROR_PX = 0.25  # a window has lines only where they are this close to the exact flow of a point at
+                          # the depth its camera would orbit (first order: an orbit of 346 x 260 px, 60-degree
+                          # field, strays from them by 0.1 px at 30 degrees a window, 1 px at 45, 4 px at 60)
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,10 @@ class CameraMotion:
         a: the rotation's displacement over the window, pixels (the flow of a point at infinity);
         e: the unit direction of the translation's (zero where the camera does not move, so the
         flow is a alone); ok: False where the point, or the point at infinity, is behind the camera
-        at t0 or t1 (no line: such a node keeps the flow it would have without poses).
+        at t0 or t1, and where the line is more than ``MAX_LINE_ERROR_PX`` from the exact flow of
+        the point at the test depth travel / turn (the lines are first order in the inverse depth:
+        a camera that turns far within the window bends them). A window with a node without a line is
+        fitted as without poses.
         """
         if (height, width) != (self.camera.height, self.camera.width):
             raise InputError("motion prior", "camera", f"a {width} x {height} sensor (the events')",
@@ -94,6 +100,15 @@ class CameraMotion:
         norm = np.linalg.norm(np.where(ok[..., None], db, 0.0), axis=-1, keepdims=True)
         moves = (travel > _MIN_TRAVEL)[:, None, None] & (norm > 0)
         e = np.where(moves, db / np.where(norm > 0, norm, 1.0), 0.0)
+        # the line against the exact flow of a point at the depth an orbit of this turn and travel would keep
+        # in view (travel / turn; a camera that does not turn bends no line)
+        rot = np.einsum("bji,bjk->bik", p0[:, :3, :3], p1[:, :3, :3])              # R0^T R1
+        turn = np.arccos(np.clip((np.trace(rot, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))  # [B] radians
+        orbit = turn / np.maximum(travel, _MIN_TRAVEL)                                  # [B] inverse depth
+        r = seen(p1, orbit) - seen(p0, orbit) - a
+        across = np.abs(r[..., 0] * e[..., 1] - r[..., 1] * e[..., 0])               # [B, N] px
+        with np.errstate(invalid="ignore"):
+            ok &= np.isfinite(across) & (across <= MAX_LINE_ERROR_PX)
         return np.where(ok[..., None], a, 0.0), np.where(ok[..., None], e, 0.0), ok
 
     def batch_lines(self, t0: np.ndarray,  # [B] window starts, seconds

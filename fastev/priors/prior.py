@@ -31,7 +31,7 @@ from fastev_kernels.event_warp import iwe_contrast
 from ..errors import InputError
 from ..io_utils import write_npz
 from ..scene.events import EventStream
-from .cmax import (T_REF, CMaxSettings, EventBatch, fit_windows, flow_and_defined, param_count,
+from .cmax import (T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count,
                    window_iwe)
 from .anchors import anchor_windows, params_from_anchors
 from .epipolar import CameraMotion
@@ -42,7 +42,7 @@ __all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_comp
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 5                  # bump when the cache layout or the algorithm changes
+_FORMAT = 6                  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()
@@ -70,6 +70,9 @@ class MotionPrior:
         (gain < 1), so the window was fitted on its own events instead (anchor_frames > 0 only).
     epipolar: the fit moved grid_flow's nodes along the lines of the scene's known camera motion
         (``settings["epipolar"]``, ``fastev.priors.epipolar``).
+    fits_on_lines: (fitted on lines, given lines): the fits (anchor windows or windows) with poses, and
+        how many of them the lines held (a window where the camera turns by more than
+        ``epipolar.MAX_TURN_DEG``, or with a node behind the camera, is fitted without).
     model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
     settings: every setting used.
     """
@@ -86,6 +89,7 @@ class MotionPrior:
     settings: dict = field(default_factory=dict)
     refitted: np.ndarray | None = None
     epipolar: bool = False
+    fits_on_lines: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         if self.refitted is None:
@@ -103,6 +107,8 @@ class MotionPrior:
         return {
             "model": self.model,
             "epipolar": bool(self.epipolar),
+            "fits_on_lines": int(self.fits_on_lines[0]),
+            "fits_with_poses": int(self.fits_on_lines[1]),
             "windows": int(len(v)),
             "valid": int(v.sum()),
             "invalid": int((~v).sum()),
@@ -170,6 +176,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                      anchor_stride=anchor_stride)
     motion = _motion_used(s, motion, windows)
     dev = torch.device(device)
+    poses = None if motion is None else _PoseLines(motion, events, dev)
     n_win = len(windows)
     height, width = events.height, events.width
     k = param_count(s.model, s.grid)
@@ -189,7 +196,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
 
     from_anchors = None
     if s.anchor_frames > 0 and valid.any():
-        from_anchors = _fit_anchors(events, windows, s, dev, progress, motion)
+        from_anchors = _fit_anchors(events, windows, s, dev, progress, poses)
         valid &= from_anchors[1]
     todo = np.flatnonzero(valid)
     meter = _Progress(len(todo), enabled=progress)
@@ -197,7 +204,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
         if from_anchors is None:
-            fit = fit_windows(batch, s, _lines(motion, windows, ids, events, dev))
+            fit = _fit(batch, s, poses, windows, ids)
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
         else:
@@ -206,7 +213,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         iwe_fit, g = _final_pass(batch, s, p)
         if from_anchors is not None:
             p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted,
-                                           motion)
+                                           poses)
         params[ids] = p.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
@@ -219,7 +226,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     meter.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
-                       refitted=refitted, epipolar=motion is not None)
+                       refitted=refitted, epipolar=motion is not None,
+                       fits_on_lines=(0, 0) if poses is None else (poses.on_lines, poses.fits))
 
 
 def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows) -> CameraMotion | None:
@@ -250,7 +258,7 @@ def _flow_unless_undefined(s: CMaxSettings, params: np.ndarray,   # [B, K] fitte
 
 def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray, s: CMaxSettings,
                    dev: torch.device, p: torch.Tensor, iwe_fit: np.ndarray, g: np.ndarray, diverged: np.ndarray,
-                   refitted: np.ndarray, motion: CameraMotion | None = None,
+                   refitted: np.ndarray, poses: "_PoseLines | None" = None,
                    ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] < 1):
     fit them on their own events, and keep that fit where it scores higher. Updates ``diverged`` and
@@ -259,7 +267,7 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
     if worse.size == 0:
         return p, iwe_fit, g
     sub, _ = _gather(events, windows, ranges, ids[worse], dev, by_polarity=s.polarity == "split")
-    fit = fit_windows(sub, s, _lines(motion, windows, ids[worse], events, dev))
+    fit = _fit(sub, s, poses, windows, ids[worse])
     q = fit.params.detach().float()
     iwe_q, g_q = _final_pass(sub, s, q)
     better = g_q > g[worse]
@@ -273,7 +281,7 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
 
 
 def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
-                 progress: bool, motion: CameraMotion | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 progress: bool, poses: "_PoseLines | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
     (params [W, K] float32, has_prior [W] bool, diverged [W] bool). An anchor with fewer than
     ``min_events`` events, or whose motion is undefined on its event pixels, is not used."""
@@ -288,7 +296,7 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
-        fit = fit_windows(batch, s, _lines(motion, aw, ids, events, dev))
+        fit = _fit(batch, s, poses, aw, ids)
         params[ids] = fit.params.detach().float().cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
         ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
@@ -297,12 +305,28 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
     return params_from_anchors(windows, anchors, params, ok, diverged)
 
 
-def _lines(motion: CameraMotion | None, windows: Windows, ids: np.ndarray, events: EventStream,
-           dev: torch.device):
-    """The known lines of grid_flow's nodes in windows ``ids`` (``cmax.NodeLines``), None without poses."""
-    if motion is None:
-        return None
-    return motion.batch_lines(windows.t0[ids], windows.t1[ids], events.height, events.width, dev)
+class _PoseLines:
+    """The scene's camera motion for the fits of one prior, and a tally: fits (windows or anchors) given
+    lines, and fitted on them (``cmax._fit_grid``: a window where the camera turns too far, or a node has
+    no line, is fitted without)."""
+
+    def __init__(self, motion: CameraMotion, events: EventStream, dev: torch.device):
+        self.motion, self.events, self.dev = motion, events, dev
+        self.fits = self.on_lines = 0
+
+    def fit(self, batch: EventBatch, s: CMaxSettings, windows: Windows, ids: np.ndarray) -> FitResult:
+        lines = self.motion.batch_lines(windows.t0[ids], windows.t1[ids], self.events.height, self.events.width,
+                                        self.dev)
+        out = fit_windows(batch, s, lines)
+        if out.on_lines is not None:
+            self.fits += len(ids)
+            self.on_lines += int(out.on_lines.sum())
+        return out
+
+
+def _fit(batch: EventBatch, s: CMaxSettings, poses: _PoseLines | None, windows: Windows, ids: np.ndarray) -> FitResult:
+    """``fit_windows`` of windows ``ids`` of ``windows`` (their events: ``batch``), on the poses' lines if given."""
+    return fit_windows(batch, s) if poses is None else poses.fit(batch, s, windows, ids)
 
 
 def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings,
@@ -469,7 +493,7 @@ def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
     write_npz(path, compressed=True, meta=np.array(json.dumps(meta, sort_keys=True)),
               density=prior.density, iwe=prior.iwe, params=prior.params, valid=prior.valid,
               gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged,
-              refitted=prior.refitted)
+              refitted=prior.refitted, fits_on_lines=np.asarray(prior.fits_on_lines, dtype=np.int64))
 
 
 def _cached_flow(arrays: dict, s: CMaxSettings) -> tuple[np.ndarray | None, str | None]:
@@ -497,7 +521,8 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             stored = json.loads(str(z["meta"]))
-            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged", "refitted")}
+            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged", "refitted",
+                                                 "fits_on_lines")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
         return None
@@ -508,7 +533,7 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     k = param_count(s.model, s.grid)
     want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
             "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_),
-            "refitted": ((n,), np.bool_)}
+            "refitted": ((n,), np.bool_), "fits_on_lines": ((2,), np.int64)}
     for name, (shape, dtype) in want.items():
         if arrays[name].shape != shape or arrays[name].dtype != dtype:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
@@ -521,4 +546,5 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
                        diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
-                       settings=s.result_settings(), refitted=arrays["refitted"], epipolar=meta["motion"] is not None)
+                       settings=s.result_settings(), refitted=arrays["refitted"], epipolar=meta["motion"] is not None,
+                       fits_on_lines=tuple(int(v) for v in arrays["fits_on_lines"]))

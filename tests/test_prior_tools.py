@@ -144,10 +144,10 @@ def test_geometry_check_finds_the_de_rotated_flow_exact_and_the_magnitude_off(ti
     assert rc == 0
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| builtin")]
     by = {(r[1].strip(), r[2].strip()): [float(v) for v in r[3:]] for r in rows}
-    views, corr, offset, loss_true, loss_const, target_err = by[("ground-truth flow", "de-rotated")]
-    assert loss_true < 0.01 and target_err < 0.02 and corr > 0.99
-    views, corr, offset, loss_true_f, loss_const_f, target_err_f = by[("ground-truth flow", "abs F (the paper)")]
-    assert loss_true_f > 0.1 and target_err_f > 0.3 and offset < -0.3
+    views, corr, offset, loss_true, loss_const, target_err, shape_err = by[("ground-truth flow", "de-rotated")]
+    assert loss_true < 0.01 and target_err < 0.02 and shape_err < 0.02 and corr > 0.99
+    views, corr, offset, loss_true_f, loss_const_f, target_err_f, shape_err_f = by[("ground-truth flow", "abs F (the paper)")]
+    assert loss_true_f > 0.1 and target_err_f > 0.3 and shape_err_f > 0.1 and offset < -0.3
     assert any(k[0].startswith("prior, 3-frame") for k in by)
     assert all(np.isfinite(v).all() for v in by.values())
 

@@ -17,7 +17,8 @@ ground-truth view, on the object's pixels, and reports for each choice of s (med
 - loss at the true depth, and at a constant depth, by ``fastev.losses.geometry_loss`` itself (all
   rays kept): a loss whose target were right would be 0 at the true depth;
 - depth error of the target: the distance the loss asks for, D_min max(s) / s, against the true one,
-  median |D_target / D - 1| (pixels with s above 1 % of its maximum).
+  median |D_target / D - 1| (pixels with s above 1 % of its maximum); and the same with both sides
+  scaled by the median of s D instead (the shape of s alone, without the two extreme pixels).
 
 The flow over a short interval h (a tenth of a frame) stands in for a window: the ground-truth flow
 (pixels per second at the view) times h, with the trajectory's poses at t and t + h.
@@ -59,7 +60,10 @@ def figures(s: np.ndarray, dist: np.ndarray) -> dict | None:
             "offset": float(b / (a * inv.mean())) if a != 0 else float("nan"),
             "loss_true": float(geometry_loss(st, torch.from_numpy(dist), ones, 0.0)),
             "loss_const": float(geometry_loss(st, ones * float(np.median(dist)), ones, 0.0)),
-            "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0)))}
+            "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0))),
+            # the same with both sides scaled by their median product instead of max s and min D: the
+            # shape of s alone, without the two extreme pixels the loss's normalisation rests on
+            "shape_depth_error": float(np.median(np.abs(np.median(s * dist) / s / dist - 1.0)))}
 
 
 def _values(scene: Scene, dirs: np.ndarray, v: int, flow: np.ndarray, pose0: np.ndarray, pose1: np.ndarray,
@@ -122,8 +126,8 @@ def main(argv=None) -> int:
     cfg = load_config(overrides=[x for x in args.items if "=" in x])
     settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
     print("| scene | flow | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth | loss at constant depth "
-          "| median depth error of the loss's target |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| median depth error of the loss's target | the same, scaled by the median instead of the extremes |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for path in scenes:
         scene = Scene.load(path)
         gt = scene.gt
@@ -143,7 +147,8 @@ def main(argv=None) -> int:
                 return 2
             med = {key: float(np.nanmedian([r[key] for r in rows])) for key in rows[0]}
             print(f"| {scene.meta.name} | {source} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
-                  f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} |")
+                  f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} | "
+                  f"{med['shape_depth_error']:.3f} |")
     return 0
 
 

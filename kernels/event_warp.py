@@ -513,8 +513,9 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
     The models and their parameters are described in the module docstring; velocities are per
     unit of ``dts`` (pixels per second when ``dts`` is in seconds). An event whose warped position
     is not finite (NaN or infinite xs, ys, dts or params) votes nowhere, as one warped off the image;
-    vote weights must be finite. Differentiable with respect to ``params`` only. Runs on the Warp device matching the tensors (cpu or cuda), all windows in one
-    launch; with ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
+    vote weights must be finite. Differentiable with respect to ``params`` only. Runs on the Warp
+    device matching the tensors (cpu or cuda), all windows in one launch; with
+    ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
 
     >>> import torch
     >>> xs, ys = torch.tensor([2.0, 3.0]), torch.tensor([1.0, 1.0])

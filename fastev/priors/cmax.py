@@ -50,8 +50,8 @@ every window of a batch in one ``warp_events`` launch per step, coarse to fine:
    moves only along the line its flow must lie on: the rotation's displacement a plus d times the
    translation's direction e, one parameter d (pixels) per node, started at the coarser field's
    projection onto the line; the smoothness penalty (``epipolar_smooth``) then acts on neighbouring
-   nodes' d, and a node moves with ``epipolar_events_per_node`` events. Every node with a line is put
-   on it, a sparse one at that projection.
+   nodes' d, and a node moves with ``epipolar_events_per_node`` events (a sparse one stays at that
+   projection). A window with a node without a line is fitted as without poses.
 
 At each level the best iterate is kept. A window whose objective or gradient turns non-finite is
 frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x its best is also
@@ -581,7 +581,7 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
     node grids from the first of >= 5 nodes per axis up.
 
     lines: the known line of each node's flow (the camera's motion, ``fastev.priors.epipolar``). A window
-    whose every node of every stage has one is fitted on them (``_refine_nodes_on_lines``); the others
+    whose every node of every stage has one is fitted on them (``_refine_grid`` with lines); the others
     as without poses."""
     stages = _node_stages(s.grid_nodes)
     stages = [n for n in stages if max(n) >= 5] or stages[-1:]
@@ -589,12 +589,13 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
         return (*_refine_grid(sub, trans, homography, s, scales, stages, None), None)
     per_stage = [lines(nodes) for nodes in stages]
     on = torch.stack([ok.all(dim=1) for _, _, ok in per_stage]).all(dim=0)          # [B]
+    along = [(a, e) for a, e, _ in per_stage]
     if bool(on.all()) or not bool(on.any()):
-        nodes, diverged = _refine_grid(sub, trans, homography, s, scales, stages, per_stage if bool(on.all()) else None)
+        nodes, diverged = _refine_grid(sub, trans, homography, s, scales, stages, along if bool(on.all()) else None)
         return nodes, diverged, on
     out, diverged = torch.zeros((sub.n_windows, 2 * stages[-1][0] * stages[-1][1]), dtype=trans.dtype,
                                 device=trans.device), torch.zeros_like(on)
-    for part, part_lines in ((on, [tuple(t[on] for t in st) for st in per_stage]), (~on, None)):
+    for part, part_lines in ((on, [(a[on], e[on]) for a, e in along]), (~on, None)):
         out[part], diverged[part] = _refine_grid(sub.select(part), trans[part], homography[part], s, scales, stages,
                                                  part_lines)
     return out, diverged, on
@@ -602,9 +603,9 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
 
 def _refine_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings, scales: list[float],
                  stages: list[tuple[int, int]],
-                 lines: list[tuple[Tensor, Tensor, Tensor]] | None) -> tuple[Tensor, Tensor]:
-    """The node stages of ``_fit_grid`` for windows all fitted one way: free (lines None) or each node
-    along its line (``lines``: (a, e, ok) per stage)."""
+                 lines: list[tuple[Tensor, Tensor]] | None) -> tuple[Tensor, Tensor]:
+    """The node stages of ``_fit_grid`` for windows all fitted one way: free (lines None) or every node
+    along its line (``lines``: (a, e) of ``NodeLines`` per stage, every node having one)."""
     moved = sub.translated(trans)
     residual = _homography_at_nodes(homography, trans, stages[0], sub.height, sub.width)
     diverged = torch.zeros(sub.n_windows, dtype=torch.bool, device=trans.device)
@@ -618,11 +619,11 @@ def _refine_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSett
         level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
         penalty = _smoothness(nodes, smooth) if smooth > 0 else None
         if lines is not None:
-            along, reparam, move = _along_lines(residual, trans, active, *lines[i])
-            if bool(move.any()):
-                along, bad, _ = _stage(moved, "grid_flow", nodes, along, s, move, [level], penalty=penalty,
+            along, reparam = _along_lines(residual, trans, *lines[i])
+            if bool(active.any()):
+                along, bad, _ = _stage(moved, "grid_flow", nodes, along, s, active, [level], penalty=penalty,
                                        reparam=reparam)
-                diverged |= bad & move.any(dim=1)
+                diverged |= bad & active.any(dim=1)
             residual = reparam(along).detach()
             continue
         if not bool(active.any()):
@@ -636,22 +637,17 @@ def _refine_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSett
 
 def _along_lines(residual: Tensor,   # [B, 2 R C] node velocities minus the window's translation, px
                  trans: Tensor,      # [B, 2] the window's translation, px
-                 active: Tensor,     # [B, R C] bool nodes with enough events to move
-                 a: Tensor, e: Tensor, ok: Tensor,  # [B, R C, 2], [B, R C, 2], [B, R C] (NodeLines)
-                 ) -> tuple[Tensor, Callable[[Tensor], Tensor], Tensor]:
+                 a: Tensor, e: Tensor,  # [B, R C, 2] each: every node's line (NodeLines)
+                 ) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
     """grid_flow's nodes as displacements d along their lines: (d [B, R C], starting at the coarser field's
-    projection onto each line; reparam: d -> residual [B, 2 R C]; the nodes that move [B, R C]). Every node
-    with a line is put on it (one with too few events stays at the projection); one without keeps the
-    coarser field."""
-    b, n = active.shape
-    coarse = residual.view(b, n, 2)
-    start = ((coarse + trans[:, None, :] - a) * e).sum(dim=-1)
+    projection onto each line; reparam: d -> residual [B, 2 R C])."""
+    b = residual.shape[0]
+    start = ((residual.view(b, -1, 2) + trans[:, None, :] - a) * e).sum(dim=-1)
 
     def reparam(d: Tensor) -> Tensor:
-        on_line = a + d[..., None] * e - trans[:, None, :]
-        return torch.where(ok[..., None], on_line, coarse).reshape(b, 2 * n)
+        return (a + d[..., None] * e - trans[:, None, :]).reshape(b, -1)
 
-    return start, reparam, active & ok
+    return start, reparam
 
 
 def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = None) -> FitResult:

@@ -47,9 +47,12 @@ class CameraMotion:
     trajectory: Trajectory
     t_ref: float = T_REF   # reference time as a fraction of the window
 
-    def covers(self, t0: np.ndarray, t1: np.ndarray) -> bool:
-        """Whether the trajectory spans every window [t0, t1) (seconds, [B] each)."""
-        return bool(len(t0) == 0 or (self.trajectory.covers(float(np.min(t0)), float(np.max(t1)))))
+    def check_covers(self, t0: np.ndarray, t1: np.ndarray) -> None:
+        """An InputError naming the trajectory unless its poses span every window [t0, t1) (seconds, [B] each)."""
+        if len(t0) and not self.trajectory.covers(float(np.min(t0)), float(np.max(t1))):
+            raise InputError(self.trajectory.source, "timestamps", "poses over every window of the prior",
+                             f"windows from {float(np.min(t0))} to {float(np.max(t1))} s, poses from "
+                             f"{self.trajectory.t_start} to {self.trajectory.t_end} s")
 
     def node_lines(self, t0: np.ndarray,  # [B] window starts, seconds
                    t1: np.ndarray,        # [B] window ends, seconds
@@ -70,10 +73,7 @@ class CameraMotion:
                              f"{self.camera.width} x {self.camera.height}")
         t0 = np.asarray(t0, dtype=np.float64)
         t1 = np.asarray(t1, dtype=np.float64)
-        if not self.covers(t0, t1):
-            raise InputError(self.trajectory.source, "timestamps", "poses over every window of the prior",
-                             f"windows from {float(np.min(t0))} to {float(np.max(t1))} s, poses from "
-                             f"{self.trajectory.t_start} to {self.trajectory.t_end} s")
+        self.check_covers(t0, t1)
         b = len(t0)
         tr = t0 + self.t_ref * (t1 - t0)
         poses = self.trajectory.interpolate(np.concatenate([t0, tr, t1])).reshape(3, b, 4, 4)

@@ -71,8 +71,9 @@ class MotionPrior:
     epipolar: the fit moved grid_flow's nodes along the lines of the scene's known camera motion
         (``settings["epipolar"]``, ``fastev.priors.epipolar``).
     fits_on_lines: (fitted on lines, given lines): the fits (anchor windows or windows) with poses, and
-        how many of them the lines held (a window where the camera turns by more than
-        ``epipolar.MAX_TURN_DEG``, or with a node behind the camera, is fitted without).
+        how many of them the lines held (a window where a node's line strays more than
+        ``epipolar.MAX_LINE_ERROR_PX`` from the exact flow, or a node is behind the camera, is fitted
+        without).
     model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
     settings: every setting used.
     """
@@ -240,10 +241,7 @@ def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows)
                          "no poses")
     if s.epipolar == "none" or s.model != "grid_flow" or motion is None:
         return None
-    if not motion.covers(windows.t0, windows.t1):
-        raise InputError(motion.trajectory.source, "timestamps", "poses over every window of the prior",
-                         f"windows from {float(windows.t0.min())} to {float(windows.t1.max())} s, poses from "
-                         f"{motion.trajectory.t_start} to {motion.trajectory.t_end} s")
+    motion.check_covers(windows.t0, windows.t1)
     return motion
 
 
@@ -307,8 +305,8 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
 
 class _PoseLines:
     """The scene's camera motion for the fits of one prior, and a tally: fits (windows or anchors) given
-    lines, and fitted on them (``cmax._fit_grid``: a window where the camera turns too far, or a node has
-    no line, is fitted without)."""
+    lines, and fitted on them (``cmax._fit_grid``: a window with a node without a line is fitted
+    without)."""
 
     def __init__(self, motion: CameraMotion, events: EventStream, dev: torch.device):
         self.motion, self.events, self.dev = motion, events, dev

@@ -287,9 +287,9 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
     blurred = []
     real = prior_mod._refit_blurred
 
-    def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, motion=None):
+    def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses=None):
         blurred.extend(ids[g < 1.0].tolist())
-        return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, motion)
+        return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses)
 
     monkeypatch.setattr(prior_mod, "_refit_blurred", spy)
     prior = compute_motion_prior(ev, short, **kw)

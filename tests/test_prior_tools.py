@@ -165,3 +165,20 @@ def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path
     assert all(v >= 0 for v in row["stage_seconds"].values())
     assert cmax._stage is stage   # the timers are gone after the command
     assert "multi-start search" in capsys.readouterr().out
+
+
+def test_error_parts_split_the_flow_error_and_check_the_lines(tiny_scene, capsys):
+    tool = _tool("prior_error_parts")
+    assert tool.main([str(tiny_scene), "--views", "2", "--frames", "2", "priors.iterations=5",
+                      "priors.min_events=10"]) == 0
+    lines = [r.split("|")[1:-1] for r in capsys.readouterr().out.splitlines() if r.startswith("| ")]
+    header, median = [c.strip() for c in lines[0]], [float(c) for c in lines[-1][1:]]
+    assert header[1:] == ["epe_px", "true_px", "mean_flow_error_px", "best_scale", "epe_rescaled_px",
+                          "truth_off_line_px"]
+    assert np.isfinite(median).all() and median[0] > 0 and median[1] > 0
+    # the simulator's true flow lies on the poses' lines (to the error of flow x duration over 24-degree windows)
+    assert median[-1] < 0.05 * median[1], median
+    # the orbit: exact on lines at small turns, bent past MAX_LINE_ERROR_PX at large ones
+    errors = dict(tool.orbit_line_errors(96, 72, 60.0))
+    assert errors[2.0] < 0.01 and errors[90.0] > 1.0
+    assert all(errors[a] <= errors[b] for a, b in zip(sorted(errors), sorted(errors)[1:]))

@@ -35,8 +35,9 @@ __all__ = ["CameraMotion", "MAX_LINE_ERROR_PX", "scene_motion"]
 _INV_DEPTH_STEP = 1e-4   # finite-difference step of the inverse depth, as a fraction of 1 / |camera travel|
 _MIN_TRAVEL = 1e-12      # a window whose camera centre moves less (world units) only rotates
 MAX_LINE_ERROR_PX = 0.25  # a window has lines only where they are this close to the exact flow of a point at
-                          # the depth its camera would orbit (first order: an orbit of 346 x 260 px, 60-degree
-                          # field, strays from them by 0.1 px at 30 degrees a window, 1 px at 45, 4 px at 60)
+                          # the depth its camera would orbit (first order: on an orbit of 346 x 260 px, 60-degree
+                          # field, the exact flow strays from them by 0.12 px at 30 degrees a window, 0.95 px at
+                          # 45, 4.1 px at 60: `python tools/prior_error_parts.py --orbit`)
 
 
 @dataclass(frozen=True)
@@ -56,14 +57,14 @@ class CameraMotion:
 
     def node_lines(self, t0: np.ndarray,  # [B] window starts, seconds
                    t1: np.ndarray,        # [B] window ends, seconds
-                   nodes: tuple[int, int], height: int, width: int,
+                   nodes: tuple[int, int], height: int, width: int, max_error_px: float = MAX_LINE_ERROR_PX,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a [B, R C, 2], e [B, R C, 2], ok [B, R C] bool) at the nodes of a grid on a height x width sensor.
 
         a: the rotation's displacement over the window, pixels (the flow of a point at infinity);
         e: the unit direction of the translation's (zero where the camera does not move, so the
         flow is a alone); ok: False where the point, or the point at infinity, is behind the camera
-        at t0 or t1, and where the line is more than ``MAX_LINE_ERROR_PX`` from the exact flow of
+        at t0 or t1, and where the line is more than ``max_error_px`` from the exact flow of
         the point at the test depth travel / turn (the lines are first order in the inverse depth:
         a camera that turns far within the window bends them). A window with a node without a line is
         fitted as without poses.
@@ -108,7 +109,7 @@ class CameraMotion:
         r = seen(p1, orbit) - seen(p0, orbit) - a
         across = np.abs(r[..., 0] * e[..., 1] - r[..., 1] * e[..., 0])               # [B, N] px
         with np.errstate(invalid="ignore"):
-            ok &= np.isfinite(across) & (across <= MAX_LINE_ERROR_PX)
+            ok &= np.isfinite(across) & (across <= max_error_px)
         return np.where(ok[..., None], a, 0.0), np.where(ok[..., None], e, 0.0), ok
 
     def batch_lines(self, t0: np.ndarray,  # [B] window starts, seconds

@@ -28,3 +28,6 @@ polarity: together        # together (one image of warped events per window) | s
 anchor_frames: 20         # 0: fit every training window itself; A > 0: fit windows of A frames ("anchors") and give
                           # each training window the integral of their velocities over its span
 anchor_stride: 10         # frames between neighbouring anchors' centres (anchor_frames > 0)
+refit_below: 0.99         # anchor_frames > 0: a window whose contrast gain under the anchors' motion is below this is
+                          # fitted on its own events too (keeps the sharper fit); 1.0 refits any gain < 1, but gains
+                          # of 0.997-1 are noise of short windows, whose own fits were 10-40x worse (BENCHMARKS)

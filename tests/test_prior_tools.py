@@ -73,6 +73,21 @@ def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answ
         assert row["median_relative_epe"] == pytest.approx(1.0, abs=1e-3)
 
 
+def test_refit_report_scores_each_blurred_window_both_ways(tiny_scene, tmp_path, capsys):
+    # --refits: the windows below gain 1 on the anchors' motion, with that motion and with their own fit
+    out = tmp_path / "rows.json"
+    assert _tool().main([str(tiny_scene), "--frames-max", "2", "--refits", "--json", str(out), "priors.iterations=5",
+                         "priors.min_events=10", "priors.anchor_frames=4", "priors.anchor_stride=2"]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["refits"], "this tiny case has a window blurred by the anchors (gain 0.995)"
+    for q in row["refits"]:
+        assert q["gain_anchors"] < 1.0 and 1 <= q["frames"] <= 2
+        assert (q["gain_own"] > q["gain_anchors"]) if q["refitted"] else (q["gain_own"] == q["gain_anchors"])
+        assert math.isfinite(q["epe_anchors_px"]) and math.isfinite(q["epe_own_px"])
+        assert q["refitted"] or q["epe_own_px"] == q["epe_anchors_px"]
+    assert "on the anchors' motion" in capsys.readouterr().out
+
+
 def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
     # priors.batch_windows reaches the prior (windows per launch), and does not change the flow error
     tool, seen = _tool(), []

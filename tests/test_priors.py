@@ -273,27 +273,31 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
         settings_from_config({"anchor_frames": -1})
 
 
+def reversal_blip(p, t):
+    """Positions [N, 2] px at times [N] s: 40 / -15 px/s, reversed for 0.45 s < t < 0.6 s."""
+    return p + (t - 2.0 * np.clip(t - 0.45, 0.0, 0.15))[:, None] * np.array([40.0, -15.0])
+
+
 def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
-    # the motion reverses at t = 0.5 s; anchors of 0.6 s average over the turn, and the window
-    # across it gets a motion that blurs its own events: it is fitted alone and keeps the sharper fit
-    v = np.array([40.0, -15.0])
-
-    def zigzag(p, t):
-        return p + (np.minimum(t, 0.5) - np.maximum(t - 0.5, 0.0))[:, None] * v
-
-    ev, _ = edge_stream(zigzag, shift=(-10.0, 4.0))
+    # the motion reverses for 0.15 s from t = 0.45 s; anchors of 0.6 s average over it, and the windows
+    # across it get a motion that blurs their own events: they are fitted alone and keep the sharper fit
+    ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
     kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
     blurred = []
     real = prior_mod._refit_blurred
 
+    anchor_gains = {}
+
     def spy(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses=None):
-        blurred.extend(ids[g < 1.0].tolist())
+        blurred.extend(ids[g < s.refit_below].tolist())
+        anchor_gains.update(zip(ids.tolist(), g.tolist()))
         return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses)
 
     monkeypatch.setattr(prior_mod, "_refit_blurred", spy)
     prior = compute_motion_prior(ev, short, **kw)
     assert blurred and prior.refitted[blurred].all() and prior.refitted.sum() == len(blurred)
+    assert min(anchor_gains[i] for i in blurred) < 0.95  # the reversal blurs them well beyond noise
     assert (prior.gain[prior.refitted] >= 1.0).all() and prior.summary()["refitted"] == len(blurred)
     alone = fit_each_window(ev, short.take(blurred), model="translation", progress=False)
     np.testing.assert_allclose(prior.params[blurred], alone.params, atol=1e-4)
@@ -303,6 +307,23 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
     again = load_or_compute_prior(tmp_path, ev, short, cfg, device="cpu", progress=False)
     np.testing.assert_array_equal(first.refitted, again.refitted)
     assert again.refitted.any()
+
+
+def test_a_window_at_rest_level_gain_keeps_the_anchors_motion():
+    # gains just under 1 are the noise of short windows, whose own fits overfit it (BENCHMARKS): only a
+    # gain below refit_below triggers the refit; with a tiny threshold nothing is refitted
+    ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
+    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
+    kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
+    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)
+    assert not kept.refitted.any() and np.nanmin(kept.gain[kept.valid]) < 0.95
+    default = compute_motion_prior(ev, short, **kw)
+    assert default.refitted.any()
+    same = ~default.refitted
+    np.testing.assert_array_equal(kept.params[same], default.params[same])
+    for bad in (0.0, 1.5, True, "0.9"):
+        with pytest.raises(InputError, match="refit_below"):
+            settings_from_config({"refit_below": bad})
 
 
 def test_windows_take_keeps_the_chosen_windows_in_order():

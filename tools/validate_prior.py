@@ -2,7 +2,7 @@
 """Validate the motion prior: endpoint error against ground-truth flow, contrast gain on real data.
 
     python tools/validate_prior.py SCENE [SCENE ...] [--frames 4 | --frames-max 50] [--device cpu] [--json OUT]
-        [--stage-times] [KEY=VALUE ...]
+        [--stage-times] [--refits] [KEY=VALUE ...]
 
 For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
 centred on every test view; the prior's displacement over the window is compared with the
@@ -52,6 +52,44 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
+def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(EPE [W], true displacement [W]), px means over each window's event pixels inside the object mask,
+    for the windows ``w`` centred on ground-truth views ``pick`` [W]; NaN where the window has no prior
+    or fewer than 20 such pixels."""
+    gt = scene.gt
+    epe, mag = np.full(len(w), np.nan), np.full(len(w), np.nan)
+    for i in np.flatnonzero(prior.valid):
+        v = pick[i]
+        ref = gt.flow[v] * (w.t1[i] - w.t0[i])  # [H, W, 2] pixels over the window
+        m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
+        if m.sum() < 20:
+            continue
+        epe[i] = float(np.mean(np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]))
+        mag[i] = float(np.mean(np.linalg.norm(ref, axis=-1)[m]))
+    return epe, mag
+
+
+def refit_report(scene: Scene, frames: int, device: str, settings: dict, views: int | None,
+                 frames_max: int | None = None) -> list[dict]:
+    """The windows whose contrast gain under the anchors' motion is below 1, each scored twice: with the
+    anchors' motion (``refit_below`` ~ 0: no refit) and with its own fit where that scores higher
+    (``refit_below`` = 1). One dict per such window: frames, the two gains and, with ground truth, EPEs."""
+    pick = _subset(len(scene.gt), views)
+    lengths = window_lengths(len(pick), frames, frames_max)
+    w = centred_windows(scene.trajectory.timestamps, scene.gt.times[pick], lengths)
+    run = {}
+    for name, below in (("anchors", 1e-9), ("own", 1.0)):
+        run[name] = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene),
+                                         **{**settings, "refit_below": below})
+    errs = {name: window_errors(scene, p, w, pick)[0] for name, p in run.items()}
+    rows = []
+    for i in np.flatnonzero(run["anchors"].valid & (run["anchors"].gain < 1.0)):
+        rows.append({"window": int(i), "frames": int(lengths[i]), "gain_anchors": float(run["anchors"].gain[i]),
+                     "gain_own": float(run["own"].gain[i]), "refitted": bool(run["own"].refitted[i]),
+                     "epe_anchors_px": float(errs["anchors"][i]), "epe_own_px": float(errs["own"][i])})
+    return rows
+
+
 def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: int | None,
                 frames_max: int | None = None) -> dict:
     gt = scene.gt
@@ -61,19 +99,10 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
     seconds = time.perf_counter() - t0
-    epe, rel, mags = [], [], []
-    for i in np.flatnonzero(prior.valid):
-        dt = w.t1[i] - w.t0[i]
-        v = pick[i]
-        ref = gt.flow[v] * dt  # [H, W, 2] pixels over the window
-        m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
-        if m.sum() < 20:
-            continue
-        err = np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]
-        mag = np.linalg.norm(ref, axis=-1)[m]
-        epe.append(float(np.mean(err)))
-        mags.append(float(np.mean(mag)))
-        rel.append(float(np.mean(err)) / max(float(np.mean(mag)), 1e-6))
+    epe_all, mag_all = window_errors(scene, prior, w, pick)
+    scored = np.isfinite(epe_all)
+    epe, mags = epe_all[scored].tolist(), mag_all[scored].tolist()
+    rel = [e / max(m, 1e-6) for e, m in zip(epe, mags)]
     return {"scene": scene.meta.name, "windows": len(epe),
             "frames_per_window": f"U[1, {frames_max}] (median {np.median(lengths):g})" if frames_max else frames,
             "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
@@ -134,6 +163,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--views", type=int, default=None, help="use this many windows, evenly spread (default all)")
+    ap.add_argument("--refits", action="store_true",
+                    help="also list the windows the anchors' motion leaves below gain 1, with the anchors' "
+                         "motion and with their own fit (gain, EPE): what priors.refit_below trades")
     ap.add_argument("--stage-times", action="store_true",
                     help="also print the seconds spent in each ascent stage (model, nodes, pyramid scales)")
     a, overrides = ap.parse_known_args(argv)  # trailing KEY=VALUE config overrides
@@ -161,6 +193,14 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
         r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
         print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
               f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
+    if a.refits and scene.gt is not None and scene.gt.flow is not None:
+        r["refits"] = refit_report(scene, a.frames, a.device, settings, a.views, a.frames_max)
+        for q in r["refits"]:
+            print(f"  window {q['window']}, {q['frames']} frames: gain {q['gain_anchors']:.4f} on the anchors' motion, "
+                  f"{q['gain_own']:.4f} refitted{'' if q['refitted'] else ' (not taken)'}; "
+                  f"EPE {q['epe_anchors_px']:.3f} px -> {q['epe_own_px']:.3f} px")
+        if not r["refits"]:
+            print("  no window below gain 1 on the anchors' motion")
     if stage_times is not None:
         r["stage_seconds"] = dict(stage_times)
         for key, sec in sorted(stage_times.items(), key=lambda kv: -kv[1]):

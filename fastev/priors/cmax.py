@@ -132,6 +132,9 @@ class CMaxSettings:
         centres ``anchor_stride`` frames apart, and gives each window the integral of their
         velocities over its span (``fastev.priors.anchors``).
     anchor_stride: frames between the centres of neighbouring anchors (anchor_frames > 0).
+    refit_below: with anchors, a window whose contrast gain under the anchors' motion is below this
+        (the anchors left it blurrier than at rest, by more than noise) is also fitted on its own
+        events, and keeps whichever fit scores higher; in (0, 1].
     """
 
     model: str
@@ -156,6 +159,7 @@ class CMaxSettings:
     polarity: str
     anchor_frames: int
     anchor_stride: int
+    refit_below: float
 
     def __post_init__(self) -> None:
         where = "priors config"
@@ -187,6 +191,9 @@ class CMaxSettings:
             zero_ok = name in ("sigma", "grid_smooth", "epipolar_smooth", "coarse_thinning", "stop_tol")
             if not ok or value < 0 or (value == 0 and not zero_ok):
                 raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
+        r = self.refit_below
+        if isinstance(r, bool) or not isinstance(r, (int, float, np.floating)) or not 0.0 < r <= 1.0:
+            raise InputError(where, "refit_below", "a number in (0, 1] (a contrast gain)", repr(r))
 
     @property
     def grid(self) -> tuple[int, int]:

@@ -67,7 +67,8 @@ class MotionPrior:
         NaN where not valid.
     diverged: [W] bool, the ascent diverged in that window (its best iterate is kept).
     refitted: [W] bool, the anchors' motion left the window's own events blurrier than at rest
-        (gain < 1), so the window was fitted on its own events instead (anchor_frames > 0 only).
+        (gain below ``refit_below``), so the window was fitted on its own events instead (anchor_frames > 0
+        only).
     epipolar: the fit moved grid_flow's nodes along the lines of the scene's known camera motion
         (``settings["epipolar"]``, ``fastev.priors.epipolar``).
     fits_on_lines: (fitted on lines, given lines): the fits (anchor windows or windows) with poses, and
@@ -152,7 +153,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                          batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
                          stop_tol: float = _D.stop_tol, polarity: str = _D.polarity,
                          anchor_frames: int = _D.anchor_frames, anchor_stride: int = _D.anchor_stride,
-                         motion: CameraMotion | None = None, progress: bool = True) -> MotionPrior:
+                         refit_below: float = _D.refit_below, motion: CameraMotion | None = None,
+                         progress: bool = True) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -174,7 +176,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
                      min_events=min_events, multi_start=multi_start, search_radius=search_radius, polarity=polarity,
                      levels=levels, max_events=max_events, batch_windows=batch_windows,
                      coarse_thinning=coarse_thinning, stop_tol=stop_tol, anchor_frames=anchor_frames,
-                     anchor_stride=anchor_stride)
+                     anchor_stride=anchor_stride, refit_below=refit_below)
     motion = _motion_used(s, motion, windows)
     dev = torch.device(device)
     poses = None if motion is None else _PoseLines(motion, events, dev)
@@ -258,10 +260,10 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
                    dev: torch.device, p: torch.Tensor, iwe_fit: np.ndarray, g: np.ndarray, diverged: np.ndarray,
                    refitted: np.ndarray, poses: "_PoseLines | None" = None,
                    ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
-    """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] < 1):
-    fit them on their own events, and keep that fit where it scores higher. Updates ``diverged`` and
-    ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
-    worse = np.flatnonzero(g < 1.0)
+    """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] below
+    ``s.refit_below``): fit them on their own events, and keep that fit where it scores higher. Updates
+    ``diverged`` and ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
+    worse = np.flatnonzero(g < s.refit_below)
     if worse.size == 0:
         return p, iwe_fit, g
     sub, _ = _gather(events, windows, ranges, ids[worse], dev, by_polarity=s.polarity == "split")

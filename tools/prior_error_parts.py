@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validate_prior import _subset, centred_windows  # noqa: E402
+from validate_prior import _subset, centred_windows, scored_truth  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
 from fastev.priors import cmax  # noqa: E402
@@ -50,11 +50,10 @@ def error_parts(scene: Scene, views: int, frames: int, settings: dict) -> list[d
     h, wd = scene.events.height, scene.events.width
     rows = []
     for i in np.flatnonzero(prior.valid):
-        v = pick[i]
-        ref = gt.flow[v] * (w.t1[i] - w.t0[i])                      # [H, W, 2] px over the window
-        m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
-        if m.sum() < 20:
+        truth = scored_truth(scene, prior, w, pick, i)
+        if truth is None:
             continue
+        (ref, m), v = truth, pick[i]
         p, r = prior.flow[i].astype(np.float64)[m], ref[m].astype(np.float64)
         scale = float((p * r).sum() / (r * r).sum())
         row = {"view": int(v), "epe_px": float(np.linalg.norm(p - r, axis=1).mean()),

@@ -52,18 +52,26 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
+def scored_truth(scene: Scene, prior, w: Windows, pick: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Window ``i``'s ground truth: (displacement [H, W, 2] px over the window, scored pixels [H, W] bool:
+    the window's event pixels inside the object mask), the window centred on ground-truth view
+    ``pick[i]``; None with fewer than 20 scored pixels."""
+    gt, v = scene.gt, pick[i]
+    ref = gt.flow[v] * (w.t1[i] - w.t0[i])
+    m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
+    return (ref, m) if m.sum() >= 20 else None
+
+
 def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(EPE [W], true displacement [W]), px means over each window's event pixels inside the object mask,
+    """(EPE [W], true displacement [W]), px means over each window's scored pixels (``scored_truth``)
     for the windows ``w`` centred on ground-truth views ``pick`` [W]; NaN where the window has no prior
-    or fewer than 20 such pixels."""
-    gt = scene.gt
+    or too few scored pixels."""
     epe, mag = np.full(len(w), np.nan), np.full(len(w), np.nan)
     for i in np.flatnonzero(prior.valid):
-        v = pick[i]
-        ref = gt.flow[v] * (w.t1[i] - w.t0[i])  # [H, W, 2] pixels over the window
-        m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
-        if m.sum() < 20:
+        truth = scored_truth(scene, prior, w, pick, i)
+        if truth is None:
             continue
+        ref, m = truth
         epe[i] = float(np.mean(np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]))
         mag[i] = float(np.mean(np.linalg.norm(ref, axis=-1)[m]))
     return epe, mag

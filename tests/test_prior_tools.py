@@ -182,17 +182,40 @@ def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path
     assert "multi-start search" in capsys.readouterr().out
 
 
+def test_window_displacement_is_exact_for_known_motions():
+    from fastev.scene.camera import PinholeCamera
+
+    tool = _tool("prior_error_parts")
+    cam = PinholeCamera.from_fov(16, 12, 60.0)
+    depth = np.full((12, 16), 2.0)
+    depth[0, 0] = 0.0                                  # no depth there: no displacement
+    still = np.eye(4)
+    assert np.allclose(np.nan_to_num(tool.window_displacement(cam, depth, still, still, still)), 0.0)
+    # the camera moving 0.1 m along +x (OpenCV axes): a plane at 2 m moves by -fx * 0.1 / 2 px in u
+    t0, t1 = still.copy(), still.copy()
+    t0[0, 3], t1[0, 3] = -0.05, 0.05
+    d = tool.window_displacement(cam, depth, still, t0, t1)
+    assert np.isnan(d[0, 0]).all()
+    np.testing.assert_allclose(d[1:, :, 0], -cam.fx * 0.1 / 2.0, rtol=1e-9)
+    np.testing.assert_allclose(d[1:, :, 1], 0.0, atol=1e-9)
+    # a nearer point moves more (parallax), in proportion to its inverse depth
+    depth[5, 5] = 1.0
+    assert tool.window_displacement(cam, depth, still, t0, t1)[5, 5, 0] == pytest.approx(-cam.fx * 0.1)
+
+
 def test_error_parts_split_the_flow_error_and_check_the_lines(tiny_scene, capsys):
     tool = _tool("prior_error_parts")
     assert tool.main([str(tiny_scene), "--views", "2", "--frames", "2", "priors.iterations=5",
                       "priors.min_events=10"]) == 0
     lines = [r.split("|")[1:-1] for r in capsys.readouterr().out.splitlines() if r.startswith("| ")]
     header, median = [c.strip() for c in lines[0]], [float(c) for c in lines[-1][1:]]
-    assert header[1:] == ["epe_px", "true_px", "mean_flow_error_px", "best_scale", "epe_rescaled_px",
-                          "truth_off_line_px"]
-    assert np.isfinite(median).all() and median[0] > 0 and median[1] > 0
+    assert header[1:] == ["frames", "epe_px", "true_px", "mean_flow_error_px", "best_scale", "epe_rescaled_px",
+                          "truth_linearised_px", "truth_off_line_px"]
+    assert np.isfinite(median).all() and median[0] == 2 and median[1] > 0 and median[2] > 0
     # the simulator's true flow lies on the poses' lines (to the error of flow x duration over 24-degree windows)
-    assert median[-1] < 0.05 * median[1], median
+    assert median[-1] < 0.05 * median[2], median
+    # flow x duration is close to the exact displacement, not equal to it over 24 degrees of orbit
+    assert 0 < median[-2] < 0.25 * median[2], median
     # the orbit: exact on lines at small turns, bent past MAX_LINE_ERROR_PX at large ones
     errors = dict(tool.orbit_line_errors(96, 72, 60.0))
     assert errors[2.0] < 0.01 and errors[90.0] > 1.0

@@ -1,16 +1,19 @@
 #!/usr/bin/env python3
 """Where the motion prior's flow error sits, and how well the poses' lines hold.
 
-    python tools/prior_error_parts.py SCENE [--views 12] [--frames 20] [KEY=VALUE ...]
+    python tools/prior_error_parts.py SCENE [--views 12] [--frames 20 | --frames-max 50] [KEY=VALUE ...]
     python tools/prior_error_parts.py --orbit [--width 346 --height 260 --fov 60]
 
 SCENE mode (a simulated scene with ground-truth flow): one window of ``--frames`` frames centred on
 each of ``--views`` ground-truth views (as ``tools/validate_prior.py``), the prior fitted with the
 settings given, and per window, on the object's event pixels: the endpoint error (EPE, px); the error
 of the window's mean flow (a global motion error); the best single scale of the prior's flow against
-the truth and the EPE left after that rescaling (a speed error); and, where the scene has poses, the
-mean distance of the true displacement from its point's line (``fastev.priors.epipolar``: how well the
-first-order lines hold on that scene). Prints one row per window and the medians.
+the truth and the EPE left after that rescaling (a speed error); how far the truth used (the view's
+flow x the window's duration) is from the exact displacement over the window (each pixel's point
+unprojected with the view's depth, projected at the window's two poses: the truth's own error, which
+grows with the window); and, where the scene has poses, the mean distance of the true displacement
+from its point's line (``fastev.priors.epipolar``: how well the first-order lines hold on that scene).
+Prints one row per window and the medians (``--frames-max``: also by window length).
 
 ``--orbit`` mode: a camera orbiting a centre at 4 m (looking at it), for turns of 2 to 90 degrees a
 window: the largest distance of the exact flow of points 3-5 m away from their nodes' lines (px),
@@ -25,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validate_prior import _subset, centred_windows, scored_truth  # noqa: E402
+from validate_prior import _subset, centred_windows, scored_truth, window_lengths  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
 from fastev.priors import cmax  # noqa: E402
@@ -41,10 +44,27 @@ def _across(r: np.ndarray, e: np.ndarray) -> np.ndarray:
     return np.abs(r[:, 0] * e[:, 1] - r[:, 1] * e[:, 0])
 
 
-def error_parts(scene: Scene, views: int, frames: int, settings: dict) -> list[dict]:
+def window_displacement(camera: PinholeCamera,
+                        depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
+                        c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
+                        c2w_0: np.ndarray,      # [4, 4] pose at the window's start
+                        c2w_1: np.ndarray,      # [4, 4] pose at its end
+                        ) -> np.ndarray:
+    """[H, W, 2] px: the exact displacement over a window of the static point each pixel of the view sees
+    (unprojected with its depth, projected at the window's two poses); NaN where no depth."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = camera.undistort_points(u.ravel(), v.ravel())
+    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
+    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
+    uv = [np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1) for P in (c2w_0, c2w_1)]
+    return (uv[1] - uv[0]).reshape(h, w, 2)
+
+
+def error_parts(scene: Scene, views: int, frames: int, settings: dict, frames_max: int | None = None) -> list[dict]:
     gt = scene.gt
     pick = _subset(len(gt), views)
-    w = centred_windows(scene.trajectory.timestamps, gt.times[pick], np.full(len(pick), frames))
+    w = centred_windows(scene.trajectory.timestamps, gt.times[pick], window_lengths(len(pick), frames, frames_max))
     motion = scene_motion(scene)
     prior = compute_motion_prior(scene.events, w, progress=False, motion=motion, **settings)
     h, wd = scene.events.height, scene.events.width
@@ -56,10 +76,15 @@ def error_parts(scene: Scene, views: int, frames: int, settings: dict) -> list[d
         (ref, m), v = truth, pick[i]
         p, r = prior.flow[i].astype(np.float64)[m], ref[m].astype(np.float64)
         scale = float((p * r).sum() / (r * r).sum())
-        row = {"view": int(v), "epe_px": float(np.linalg.norm(p - r, axis=1).mean()),
+        row = {"view": int(v), "frames": int(w.end_frames[i] - w.start_frames[i]),
+               "epe_px": float(np.linalg.norm(p - r, axis=1).mean()),
                "true_px": float(np.linalg.norm(r, axis=1).mean()),
                "mean_flow_error_px": float(np.linalg.norm(p.mean(0) - r.mean(0))),
                "best_scale": scale, "epe_rescaled_px": float(np.linalg.norm(p / scale - r, axis=1).mean())}
+        if gt.depth is not None:   # the truth itself: flow x duration against the exact displacement
+            exact = window_displacement(scene.camera, gt.depth[v], gt.poses[v],
+                                        *scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]])))[m]
+            row["truth_linearised_px"] = float(np.nanmean(np.linalg.norm(r - exact, axis=1)))
         if motion is not None:   # the lines at every pixel (a node grid of the sensor's own size)
             a, e, ok = motion.node_lines(w.t0[i:i + 1], w.t1[i:i + 1], (h, wd), h, wd)
             a, e, ok = a.reshape(h, wd, 2)[m], e.reshape(h, wd, 2)[m], ok.reshape(h, wd)[m]
@@ -96,6 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("scene", nargs="?", type=Path)
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--frames-max", type=int, default=None,
+                    help="draw each window's frames from U[1, FRAMES_MAX] (the trainer's windows) instead")
     ap.add_argument("--orbit", action="store_true", help="the lines' first-order error on an orbit instead")
     ap.add_argument("--width", type=int, default=346)
     ap.add_argument("--height", type=int, default=260)
@@ -112,15 +139,26 @@ def main(argv=None) -> int:
     if scene.gt is None or scene.gt.flow is None:
         ap.error(f"{a.scene}: no ground-truth flow (simulated scenes carry it)")
     settings = {k: v for k, v in load_config([], overrides)["priors"].items() if k != "batch_windows"}
-    rows = error_parts(scene, a.views, a.frames, settings)
+    rows = error_parts(scene, a.views, a.frames, settings, a.frames_max)
     if not rows:
         print(f"{a.scene}: no window with enough event pixels on the object", file=sys.stderr)
         return 2
     keys = [k for k in rows[0] if k != "view"]
     print("| view | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 1))
+    def cells(values: dict) -> str:
+        return " | ".join(f"{values[k]:.0f}" if k == "frames" else f"{values[k]:.3f}" for k in keys)
+
+    def medians(sel: list[dict]) -> dict:
+        return {k: np.nanmedian([r[k] for r in sel]) for k in keys}
+
     for r in rows:
-        print(f"| {r['view']} | " + " | ".join(f"{r[k]:.3f}" for k in keys) + " |")
-    print("| median | " + " | ".join(f"{np.nanmedian([r[k] for r in rows]):.3f}" for k in keys) + " |")
+        print(f"| {r['view']} | {cells(r)} |")
+    print(f"| median | {cells(medians(rows))} |")
+    if a.frames_max:
+        for lo, hi in ((1, 10), (11, 20), (21, 30), (31, 40), (41, a.frames_max)):
+            sel = [r for r in rows if lo <= r["frames"] <= hi]
+            if sel:
+                print(f"| median of {len(sel)}, {lo}-{hi} frames | {cells(medians(sel))} |")
     return 0
 
 

@@ -88,6 +88,49 @@ def test_refit_report_scores_each_blurred_window_both_ways(tiny_scene, tmp_path,
     assert "on the anchors' motion" in capsys.readouterr().out
 
 
+def test_start_time_error_reads_the_flow_where_the_content_was_at_the_start():
+    # a camera moving +0.1 m/s along x past a plane at 2 m, then one with a nearer strip (parallax): a flow
+    # that is exact in the start convention scores 0, one off by 1 px scores 1, and the middle-time
+    # reading of the strip's field (placed half a displacement off) scores worse than the start-time one
+    from types import SimpleNamespace
+
+    from fastev.priors.windows import Windows
+    from fastev.scene.camera import PinholeCamera
+    from fastev.scene.trajectory import Trajectory
+
+    tool = _tool()
+    cam = PinholeCamera.from_fov(40, 20, 60.0)
+    times = np.linspace(0.0, 1.0, 11)
+    poses = np.tile(np.eye(4), (11, 1, 1))
+    poses[:, 0, 3] = 0.1 * times
+    traj = Trajectory(times, poses)
+    depth = np.full((20, 40), 2.0)
+    gt = SimpleNamespace(depth=depth[None], poses=traj.interpolate(np.array([0.5])))
+    scene = SimpleNamespace(gt=gt, camera=cam, trajectory=traj)
+    w = Windows(np.array([0]), np.array([10]), np.array([0.0]), np.array([1.0]), 10, 0)
+    m = np.zeros((20, 40), bool)
+    m[5:15, 10:30] = True
+    flow = np.zeros((20, 40, 2))
+    flow[..., 0] = -cam.fx * 0.1 / 2.0
+    assert tool.start_time_error(scene, flow, w, np.array([0]), 0, m) == pytest.approx(0.0, abs=1e-6)
+    assert tool.start_time_error(scene, flow + [1.0, 0.0], w, np.array([0]), 0, m) == pytest.approx(1.0, abs=1e-6)
+    # a strip at 1 m moves twice as fast: at the window's start it sat half its displacement further right
+    near = depth.copy()
+    near[:, 15:25] = 1.0
+    scene.gt = SimpleNamespace(depth=near[None], poses=gt.poses)
+    fast, slow = -cam.fx * 0.1, -cam.fx * 0.1 / 2.0
+    xs = np.arange(40)[None, :].repeat(20, 0)
+    middle = np.where(((xs >= 15) & (xs < 25))[..., None], [fast, 0.0], [slow, 0.0])
+    shift = -fast / 2.0                                      # px: the strip's start position, right of its middle
+    start = np.where(((xs >= 15 + shift) & (xs < 25 + shift))[..., None], [fast, 0.0], [slow, 0.0])
+    strip = np.zeros((20, 40), bool)
+    strip[5:15, 15:25] = True
+    e_start, e_middle = (tool.start_time_error(scene, f, w, np.array([0]), 0, strip) for f in (start, middle))
+    assert e_start < 0.1 * abs(fast) and e_middle > 2 * e_start
+    # no depth: no score
+    assert math.isnan(tool.start_time_error(SimpleNamespace(gt=SimpleNamespace(depth=None)), flow, w, [0], 0, m))
+
+
 def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
     # priors.batch_windows reaches the prior (windows per launch), and does not change the flow error
     tool, seen = _tool(), []

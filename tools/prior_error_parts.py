@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validate_prior import _subset, centred_windows, scored_truth, window_lengths  # noqa: E402
+from validate_prior import _subset, centred_windows, scored_truth, window_displacement, window_lengths  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
 from fastev.priors import cmax  # noqa: E402
@@ -42,23 +42,6 @@ from fastev.scene.trajectory import Trajectory, look_at  # noqa: E402
 def _across(r: np.ndarray, e: np.ndarray) -> np.ndarray:
     """|r x e| [N]: the distance of displacements r [N, 2] from lines of unit direction e [N, 2]."""
     return np.abs(r[:, 0] * e[:, 1] - r[:, 1] * e[:, 0])
-
-
-def window_displacement(camera: PinholeCamera,
-                        depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
-                        c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
-                        c2w_0: np.ndarray,      # [4, 4] pose at the window's start
-                        c2w_1: np.ndarray,      # [4, 4] pose at its end
-                        ) -> np.ndarray:
-    """[H, W, 2] px: the exact displacement over a window of the static point each pixel of the view sees
-    (unprojected with its depth, projected at the window's two poses); NaN where no depth."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x, y = camera.undistort_points(u.ravel(), v.ravel())
-    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
-    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
-    uv = [np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1) for P in (c2w_0, c2w_1)]
-    return (uv[1] - uv[0]).reshape(h, w, 2)
 
 
 def error_parts(scene: Scene, views: int, frames: int, settings: dict, frames_max: int | None = None) -> list[dict]:

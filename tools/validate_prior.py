@@ -6,7 +6,11 @@
 
 For a simulated scene (ground-truth flow at its test views), one window of ``--frames`` frames is
 centred on every test view; the prior's displacement over the window is compared with the
-ground-truth flow times the window's duration, on pixels with events inside the object mask.
+ground-truth flow times the window's duration, on pixels with events inside the object mask (the
+tables' EPE). Where the scene has depth, also against the exact displacement in the flow's own
+convention (``flow[y, x]``: the content at (x, y) at the window's start; ``start_time_error``): the
+view's flow belongs to the point at a pixel at the window's middle, which over a long window has
+moved several pixels from where it was at the start.
 For an events-only recording (no ground truth) the contrast gain of the trainer's windows is
 reported. Prints a Markdown table row per scene.
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -52,6 +57,23 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
+def window_displacement(camera,
+                        depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
+                        c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
+                        c2w_0: np.ndarray,      # [4, 4] pose at the window's start
+                        c2w_1: np.ndarray,      # [4, 4] pose at its end
+                        ) -> np.ndarray:
+    """[H, W, 2] px: the exact displacement over a window of the static point each pixel of the view sees
+    (unprojected with its depth, projected at the window's two poses); NaN where no depth."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = camera.undistort_points(u.ravel(), v.ravel())
+    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
+    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
+    uv = [np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1) for P in (c2w_0, c2w_1)]
+    return (uv[1] - uv[0]).reshape(h, w, 2)
+
+
 def scored_truth(scene: Scene, prior, w: Windows, pick: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Window ``i``'s ground truth: (displacement [H, W, 2] px over the window, scored pixels [H, W] bool:
     the window's event pixels inside the object mask), the window centred on ground-truth view
@@ -60,6 +82,35 @@ def scored_truth(scene: Scene, prior, w: Windows, pick: np.ndarray, i: int) -> t
     ref = gt.flow[v] * (w.t1[i] - w.t0[i])
     m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
     return (ref, m) if m.sum() >= 20 else None
+
+
+def start_time_error(scene: Scene, flow: np.ndarray, w: Windows, pick: np.ndarray, i: int,
+                     m: np.ndarray) -> float:
+    """EPE px of window ``i``'s ``flow`` [H, W, 2] in its own convention: ``flow[y, x]`` is the displacement
+    over the window of the content at (x, y) at the window's start. Each scored pixel ``m`` [H, W] of the
+    view ``pick[i]`` (at the window's middle) is unprojected with the view's depth, projected at the
+    window's two poses (its start position q0 and the exact displacement), and the flow is read at q0
+    (bilinear); NaN where the scene has no depth or no point stays inside the image."""
+    gt = scene.gt
+    if gt.depth is None:
+        return float("nan")
+    v = pick[i]
+    p0, p1 = scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]]))
+    to_start = window_displacement(scene.camera, gt.depth[v], gt.poses[v], gt.poses[v], p0)[m]   # [M, 2]
+    exact = window_displacement(scene.camera, gt.depth[v], gt.poses[v], p0, p1)[m]             # [M, 2]
+    ys, xs = np.nonzero(m)
+    q0 = np.stack([xs, ys], axis=-1) + to_start
+    h, wd = m.shape
+    keep = np.isfinite(q0).all(1) & np.isfinite(exact).all(1) & (q0[:, 0] >= 0) & (q0[:, 0] <= wd - 1) \
+        & (q0[:, 1] >= 0) & (q0[:, 1] <= h - 1)
+    if not keep.any():
+        return float("nan")
+    q0, exact = q0[keep], exact[keep]
+    x0, y0 = np.minimum(np.floor(q0[:, 0]).astype(int), wd - 2), np.minimum(np.floor(q0[:, 1]).astype(int), h - 2)
+    fx, fy = (q0[:, 0] - x0)[:, None], (q0[:, 1] - y0)[:, None]
+    f = flow.astype(np.float64)
+    read = ((1 - fy) * ((1 - fx) * f[y0, x0] + fx * f[y0, x0 + 1]) + fy * ((1 - fx) * f[y0 + 1, x0] + fx * f[y0 + 1, x0 + 1]))
+    return float(np.linalg.norm(read - exact, axis=1).mean())
 
 
 def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,10 +162,14 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
     scored = np.isfinite(epe_all)
     epe, mags = epe_all[scored].tolist(), mag_all[scored].tolist()
     rel = [e / max(m, 1e-6) for e, m in zip(epe, mags)]
+    start = [start_time_error(scene, prior.flow[i], w, pick, i, scored_truth(scene, prior, w, pick, i)[1])
+             for i in np.flatnonzero(scored)]
     return {"scene": scene.meta.name, "windows": len(epe),
             "frames_per_window": f"U[1, {frames_max}] (median {np.median(lengths):g})" if frames_max else frames,
             "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
             "median_relative_epe": float(np.median(rel)), "median_flow_px": float(np.median(mags)),
+            "median_epe_start_px": float(np.nanmedian(start)) if np.isfinite(start).any() else float("nan"),
+            "mean_epe_start_px": float(np.nanmean(start)) if np.isfinite(start).any() else float("nan"),
             "median_gain": float(np.nanmedian(prior.gain[prior.valid])), "seconds": seconds,
             "windows_per_s": len(w) / seconds, "model": prior.model,
             "fits_on_lines": list(prior.fits_on_lines)}
@@ -196,7 +251,9 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
         r = flow_errors(scene, a.frames, a.device, settings, a.views, a.frames_max)
         print(f"| {r['scene']} | {r['frames_per_window']} | {r['windows']} | {r['median_epe_px']:.3f} | {r['mean_epe_px']:.3f} | "
               f"{r['median_flow_px']:.2f} | {r['median_relative_epe']:.3f} | {r['median_gain']:.2f} | {r['seconds']:.1f} |"
-              + (" fits on the poses' lines: {} of {}".format(*r["fits_on_lines"]) if r["fits_on_lines"][1] else ""))
+              + (" fits on the poses' lines: {} of {}".format(*r["fits_on_lines"]) if r["fits_on_lines"][1] else "")
+              + (f" EPE against the exact displacement from the window's start: {r['median_epe_start_px']:.3f} / "
+                 f"{r['mean_epe_start_px']:.3f}" if math.isfinite(r["median_epe_start_px"]) else ""))
     else:
         r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
         print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "

@@ -32,6 +32,7 @@ from fastev.priors.prior import compute_motion_prior
 from fastev.priors.scene_prior import scene_windows
 from fastev.priors.windows import Windows
 from fastev.scene import Scene
+from fastev.scene.camera import PinholeCamera
 
 
 def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int | np.ndarray) -> Windows:
@@ -57,7 +58,7 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
-def window_displacement(camera,
+def window_displacement(camera: PinholeCamera,
                         depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
                         c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
                         c2w_0: np.ndarray,      # [4, 4] pose at the window's start
@@ -109,7 +110,8 @@ def start_time_error(scene: Scene, flow: np.ndarray, w: Windows, pick: np.ndarra
     x0, y0 = np.minimum(np.floor(q0[:, 0]).astype(int), wd - 2), np.minimum(np.floor(q0[:, 1]).astype(int), h - 2)
     fx, fy = (q0[:, 0] - x0)[:, None], (q0[:, 1] - y0)[:, None]
     f = flow.astype(np.float64)
-    read = ((1 - fy) * ((1 - fx) * f[y0, x0] + fx * f[y0, x0 + 1]) + fy * ((1 - fx) * f[y0 + 1, x0] + fx * f[y0 + 1, x0 + 1]))
+    read = ((1 - fy) * ((1 - fx) * f[y0, x0] + fx * f[y0, x0 + 1])
+            + fy * ((1 - fx) * f[y0 + 1, x0] + fx * f[y0 + 1, x0 + 1]))
     return float(np.linalg.norm(read - exact, axis=1).mean())
 
 

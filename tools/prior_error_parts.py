@@ -128,6 +128,7 @@ def main(argv=None) -> int:
         return 2
     keys = [k for k in rows[0] if k != "view"]
     print("| view | " + " | ".join(keys) + " |\n|" + "---|" * (len(keys) + 1))
+
     def cells(values: dict) -> str:
         return " | ".join(f"{values[k]:.0f}" if k == "frames" else f"{values[k]:.3f}" for k in keys)
 

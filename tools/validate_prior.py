@@ -58,6 +58,22 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
+def view_pixels_at(camera: PinholeCamera,
+                   depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
+                   c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
+                   poses: np.ndarray,      # [P, 4, 4] camera-to-world poses to project into
+                   ) -> np.ndarray:
+    """[P, H, W, 2] px: where the static point each pixel of the view sees (unprojected with its depth)
+    appears in each of ``poses``; NaN where no depth or behind the camera."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = camera.undistort_points(u.ravel(), v.ravel())
+    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
+    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
+    return np.stack([np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1).reshape(h, w, 2)
+                     for P in poses])
+
+
 def window_displacement(camera: PinholeCamera,
                         depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
                         c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
@@ -65,14 +81,9 @@ def window_displacement(camera: PinholeCamera,
                         c2w_1: np.ndarray,      # [4, 4] pose at its end
                         ) -> np.ndarray:
     """[H, W, 2] px: the exact displacement over a window of the static point each pixel of the view sees
-    (unprojected with its depth, projected at the window's two poses); NaN where no depth."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x, y = camera.undistort_points(u.ravel(), v.ravel())
-    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
-    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
-    uv = [np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1) for P in (c2w_0, c2w_1)]
-    return (uv[1] - uv[0]).reshape(h, w, 2)
+    (``view_pixels_at`` the window's two poses); NaN where no depth."""
+    start, end = view_pixels_at(camera, depth, c2w_view, np.stack([c2w_0, c2w_1]))
+    return end - start
 
 
 def scored_truth(scene: Scene, prior, w: Windows, pick: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -96,11 +107,9 @@ def start_time_error(scene: Scene, flow: np.ndarray, w: Windows, pick: np.ndarra
     if gt.depth is None:
         return float("nan")
     v = pick[i]
-    p0, p1 = scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]]))
-    to_start = window_displacement(scene.camera, gt.depth[v], gt.poses[v], gt.poses[v], p0)[m]   # [M, 2]
-    exact = window_displacement(scene.camera, gt.depth[v], gt.poses[v], p0, p1)[m]             # [M, 2]
-    ys, xs = np.nonzero(m)
-    q0 = np.stack([xs, ys], axis=-1) + to_start
+    start, end = view_pixels_at(scene.camera, gt.depth[v], gt.poses[v],
+                                scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]])))
+    q0, exact = start[m], (end - start)[m]                                     # [M, 2] each
     h, wd = m.shape
     keep = np.isfinite(q0).all(1) & np.isfinite(exact).all(1) & (q0[:, 0] >= 0) & (q0[:, 0] <= wd - 1) \
         & (q0[:, 1] >= 0) & (q0[:, 1] <= h - 1)
@@ -268,6 +277,8 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
                   f"EPE {q['epe_anchors_px']:.3f} px -> {q['epe_own_px']:.3f} px")
         if not r["refits"]:
             print("  no window below gain 1 on the anchors' motion")
+    elif a.refits:
+        print(f"  --refits: {path} has no ground-truth flow to score the refits against; skipped", file=sys.stderr)
     if stage_times is not None:
         r["stage_seconds"] = dict(stage_times)
         for key, sec in sorted(stage_times.items(), key=lambda kv: -kv[1]):

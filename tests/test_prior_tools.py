@@ -228,7 +228,7 @@ def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path
 def test_window_displacement_is_exact_for_known_motions():
     from fastev.scene.camera import PinholeCamera
 
-    tool = _tool("prior_error_parts")
+    tool = _tool()
     cam = PinholeCamera.from_fov(16, 12, 60.0)
     depth = np.full((12, 16), 2.0)
     depth[0, 0] = 0.0                                  # no depth there: no displacement

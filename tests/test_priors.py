@@ -311,14 +311,20 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
 
 def test_a_window_at_rest_level_gain_keeps_the_anchors_motion():
     # gains just under 1 are the noise of short windows, whose own fits overfit it (BENCHMARKS): only a
-    # gain below refit_below triggers the refit; with a tiny threshold nothing is refitted
+    # gain below refit_below triggers the refit; a window between the threshold and 1 keeps the anchors'
     ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
     kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
-    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)
-    assert not kept.refitted.any() and np.nanmin(kept.gain[kept.valid]) < 0.95
+    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)   # no refit: the anchors' gains
+    assert not kept.refitted.any()
+    below = kept.valid & (kept.gain < 0.95)
+    between = kept.valid & (kept.gain >= 0.95) & (kept.gain < 0.99)
+    assert below.any() and between.any()
+    mid = compute_motion_prior(ev, short, refit_below=0.95, **kw)
+    np.testing.assert_array_equal(mid.refitted, below)
+    np.testing.assert_array_equal(mid.params[~below], kept.params[~below])
     default = compute_motion_prior(ev, short, **kw)
-    assert default.refitted.any()
+    assert default.refitted[between].all() and default.refitted[below].all()
     same = ~default.refitted
     np.testing.assert_array_equal(kept.params[same], default.params[same])
     for bad in (0.0, 1.5, True, "0.9"):

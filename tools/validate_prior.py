@@ -124,19 +124,21 @@ def start_time_error(scene: Scene, flow: np.ndarray, w: Windows, pick: np.ndarra
     return float(np.linalg.norm(read - exact, axis=1).mean())
 
 
-def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(EPE [W], true displacement [W]), px means over each window's scored pixels (``scored_truth``)
-    for the windows ``w`` centred on ground-truth views ``pick`` [W]; NaN where the window has no prior
-    or too few scored pixels."""
-    epe, mag = np.full(len(w), np.nan), np.full(len(w), np.nan)
+def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+    """(EPE [W], true displacement [W], scored pixels {window: [H, W] bool}): px means over each window's
+    scored pixels (``scored_truth``) for the windows ``w`` centred on ground-truth views ``pick`` [W];
+    NaN (and no mask) where the window has no prior or too few scored pixels."""
+    epe, mag, masks = np.full(len(w), np.nan), np.full(len(w), np.nan), {}
     for i in np.flatnonzero(prior.valid):
         truth = scored_truth(scene, prior, w, pick, i)
         if truth is None:
             continue
-        ref, m = truth
+        ref, masks[int(i)] = truth
+        m = masks[int(i)]
         epe[i] = float(np.mean(np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]))
         mag[i] = float(np.mean(np.linalg.norm(ref, axis=-1)[m]))
-    return epe, mag
+    return epe, mag, masks
 
 
 def refit_report(scene: Scene, frames: int, device: str, settings: dict, views: int | None,
@@ -169,12 +171,11 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
     t0 = time.perf_counter()
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
     seconds = time.perf_counter() - t0
-    epe_all, mag_all = window_errors(scene, prior, w, pick)
+    epe_all, mag_all, masks = window_errors(scene, prior, w, pick)
     scored = np.isfinite(epe_all)
     epe, mags = epe_all[scored].tolist(), mag_all[scored].tolist()
     rel = [e / max(m, 1e-6) for e, m in zip(epe, mags)]
-    start = [start_time_error(scene, prior.flow[i], w, pick, i, scored_truth(scene, prior, w, pick, i)[1])
-             for i in np.flatnonzero(scored)]
+    start = [start_time_error(scene, prior.flow[i], w, pick, i, m) for i, m in masks.items()]
     return {"scene": scene.meta.name, "windows": len(epe),
             "frames_per_window": f"U[1, {frames_max}] (median {np.median(lengths):g})" if frames_max else frames,
             "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),

@@ -43,6 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="drop the events of hot pixels: at least FACTOR x the median active pixel's count and more "
                         "than FACTOR x (their neighbours' mean + 1) over the stream (default FACTOR "
                         f"{DEFAULT_FACTOR:g}; recorded in scene.yaml; fastev inspect lists them)")
+    p.add_argument("--filter-noise", nargs="?", type=float_above(0.0), const=10.0, metavar="MS",
+                   help="drop events that none of their 8 neighbours supports within MS milliseconds before them "
+                        "(background-activity filter: shot noise and leak events are isolated, an edge is not; "
+                        "default MS 10, for edges that cross a pixel in under 10 ms; recorded in scene.yaml)")
     p.add_argument("--poses-count", type=int, metavar="N", help="training poses to write with --to eventnerf "
                    "(default: EventNeRF's 1001)")
     p.add_argument("--overwrite", action="store_true", help="replace DST if it exists")
@@ -63,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
                     width=args.width, height=args.height, contrast_threshold=args.contrast_threshold,
                     aabb=tuple(args.aabb) if args.aabb else None, color=args.color, name=args.name,
                     time_unit=args.time_unit, h5_dataset=args.h5_dataset, sort=args.sort,
-                    trim_to_poses=args.trim_to_poses, hot_pixel_factor=args.drop_hot_pixels)
+                    trim_to_poses=args.trim_to_poses, hot_pixel_factor=args.drop_hot_pixels,
+                    noise_filter_s=None if args.filter_noise is None else args.filter_noise / 1e3)
     poses = f"{len(scene.trajectory):,} poses" if scene.trajectory is not None else "no poses (events-only)"
     print(f"{args.dst}: {len(scene.events):,} events, {scene.events.width} x {scene.events.height}, "
           f"{scene.events.duration:.3f} s, {poses}, intrinsics {scene.meta.extra.get('intrinsics')}")

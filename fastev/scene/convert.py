@@ -19,6 +19,7 @@ from .formats.base import nominal_camera
 from .formats.poses import read_intrinsics, read_poses
 from .events import EventStream
 from .hot_pixels import drop_hot_pixels, find_hot_pixels
+from .noise_filter import filter_background_activity
 from .scene import Scene, SceneMeta
 from .trajectory import Trajectory
 
@@ -43,7 +44,8 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
                contrast_threshold: float | None = None, aabb: tuple[float, ...] | None = None,
                color: str | None = None, name: str | None = None, time_unit: str = "auto",
                h5_dataset: str | None = None, sort: bool = False, trim_to_poses: bool = False,
-               hot_pixel_factor: float | None = None, progress: bool = True) -> Scene:
+               hot_pixel_factor: float | None = None, noise_filter_s: float | None = None,
+               progress: bool = True) -> Scene:
     """Read ``src`` and assemble a validated Scene (nothing is written).
 
     format: a name of ``formats.READABLE`` (None: detected). poses: a pose file (text ``t px py pz
@@ -57,10 +59,15 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
     trim_to_poses: drop events outside the trajectory's span instead of refusing them.
     hot_pixel_factor: drop the events of hot pixels found with this factor (``hot_pixels``; None keeps
     every event); what was dropped is recorded in ``meta.extra["hot_pixels_dropped"]``.
+    noise_filter_s: drop the events no neighbour supports within this many seconds (``noise_filter``,
+    after the hot pixels; None keeps every event); recorded in ``meta.extra["noise_filter"]``.
     """
     src = Path(src)
     if hot_pixel_factor is not None and not (np.isfinite(hot_pixel_factor) and hot_pixel_factor > 1.0):
         raise InputError("options", "hot_pixel_factor (--drop-hot-pixels)", "a number > 1", repr(hot_pixel_factor))
+    if noise_filter_s is not None and not (np.isfinite(noise_filter_s) and noise_filter_s > 0):
+        raise InputError("options", "noise_filter_s (--filter-noise)", "a time window > 0 (milliseconds on the "
+                         "command line)", repr(noise_filter_s))
     fmt = format or detect_format(src)
     t0 = time.perf_counter()
     _say(progress, f"reading {src} ({fmt})")
@@ -77,6 +84,13 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
         extra["hot_pixels_dropped"] = hot.to_dict()
         _say(progress, f"dropped {int(hot.counts.sum()):,} events ({100 * hot.event_share:.1f} %) of {len(hot)} hot "
                        f"pixels (factor {hot_pixel_factor:g})")
+    if noise_filter_s is not None:
+        n_in = len(events)
+        events, dropped = filter_background_activity(events, noise_filter_s)
+        extra["noise_filter"] = {"model": "background activity (8 neighbours)", "dt_s": float(noise_filter_s),
+                                 "events_in": n_in, "dropped": dropped}
+        _say(progress, f"dropped {dropped:,} events ({100 * dropped / max(n_in, 1):.1f} %) that no neighbour "
+                       f"supports within {1e3 * noise_filter_s:g} ms")
 
     if intrinsics is not None:
         camera = read_intrinsics(intrinsics, events.width, events.height)

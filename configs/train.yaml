@@ -14,6 +14,12 @@ event:
   gamma: null              # gamma in log(I^gamma + eps); null: the scene's (simulator), else 2.2
   background: 0.6235294     # constant grey 159/255 behind the object (EventNeRF)
   learn_threshold: false    # optimise log C jointly (Robust e-NeRF / SaENeRF style)
+  pixel_thresholds: false   # learn a per-pixel log-threshold offset for each polarity (C+ where a window's net
+                            # polarity is > 0, C- where < 0), relative to C (mean 0 over the pixels seen): real
+                            # sensors' thresholds vary from pixel to pixel (docs/BENCHMARKS.md "Per-pixel thresholds")
+  pixel_threshold_lr: 0.02  # Adam step of the offsets (0.002 learned a fifth of the spread in 300 steps)
+  pixel_threshold_reg: 0.01 # weight of the offsets' mean square (on the step's event pixels), pulling them to 0
+  pixel_threshold_after: 0  # steps before the offsets start to learn (the field first learns with one C)
 
 window:
   max_frames: 50            # window length per end view drawn once from U[1, max_frames] (EventNeRF synthetic 50, real 100)

@@ -58,6 +58,52 @@ def test_resume_reproduces_the_next_steps(tiny_scene, tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"state {k} differs after resume")
 
 
+def test_per_pixel_thresholds_learn_where_events_are_and_are_reported(tiny_scene, tmp_path):
+    run = tmp_path / "pix"
+    trainer = Trainer(tiny_scene, _cfg("train.event.pixel_thresholds=true", "train.event.pixel_threshold_lr=0.05"), run)
+    assert trainer.true_thresholds is not None and trainer.true_thresholds.shape == (2, 24, 32)
+    summary = trainer.run()
+    offsets = load_checkpoint(latest_checkpoint(run))["model"]["pixel_log_c"]
+    assert offsets.shape == (2, 24, 32) and torch.isfinite(offsets).all()
+    seen = load_checkpoint(latest_checkpoint(run))["model"]["pixel_seen"]
+    assert 0 < seen.float().mean() < 1   # only pixel-polarities some sampled window's events spoke for
+    assert torch.count_nonzero(offsets[~seen]) == 0 and torch.count_nonzero(offsets[seen]) > 0
+    # centred: the offsets are relative to C, which keeps the scale (their mean over the seen ones is 0)
+    assert abs(float(offsets[seen].mean())) < 1e-5
+    rep = summary["pixel_thresholds"]
+    assert rep["seen_fraction"] == pytest.approx(float(seen.float().mean()))
+    assert {"log_correlation", "rms_log_error_global", "rms_log_error_learned"} <= set(rep)
+    assert (run / "thresholds.png").is_file()
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert all(math.isfinite(r["threshold_reg"]) for r in rows if r.get("step") in (1, 2))
+    assert math.isfinite(evaluate_run(run, _cfg()["eval"], progress=False)["eventnerf"]["psnr_db"])
+
+
+def test_per_pixel_thresholds_wait_for_their_start_step(tiny_scene, tmp_path):
+    run = tmp_path / "later"
+    Trainer(tiny_scene, _cfg("train.event.pixel_thresholds=true", "train.event.pixel_threshold_after=5"), run).run()
+    offsets = load_checkpoint(latest_checkpoint(run))["model"]["pixel_log_c"]
+    assert torch.count_nonzero(offsets) == 0
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert not any("threshold_reg" in r for r in rows)
+    # a run with the per-pixel map does not resume without it (the model it builds differs)
+    with pytest.raises(InputError, match="pixel_thresholds"):
+        Trainer(tiny_scene, _cfg("train.steps=3"), run, resume=True)
+
+
+def test_a_bad_sensor_thresholds_file_fails_before_training(tiny_scene, tmp_path):
+    import shutil
+
+    import numpy as np
+
+    scene = tmp_path / "scene"
+    shutil.copytree(tiny_scene, scene)
+    np.savez(scene / "sensor_thresholds.npz", threshold_pos=np.full((24, 32), 0.2), threshold_neg=np.zeros((3, 3)))
+    with pytest.raises(InputError, match="threshold_neg.*shape"):
+        Trainer(scene, _cfg("train.event.pixel_thresholds=true"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_existing_run_needs_resume(tiny_scene, tmp_path):
     Trainer(tiny_scene, _cfg(), tmp_path / "r").run()
     with pytest.raises(FileExistsError, match="--resume"):

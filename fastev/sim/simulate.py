@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io_utils import write_image
+from ..io_utils import write_image, write_npz
 from ..scene.camera import PinholeCamera
 from ..scene.events import EventStream
 from ..scene.scene import GroundTruth, Scene, SceneMeta
 from ..scene.trajectory import Trajectory
+from ..train.pixel_thresholds import THRESHOLDS_FILE
 from .builtin import build_builtin_scene
 from .esim import COLOR_MODES, EsimSettings, EventBuffer, EventGenerator, log_intensity, sensor_image, subdivisions
 from .mesh import Material, TriangleMesh, load_mesh_scene, noise_waves
@@ -174,7 +175,7 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
     view_poses = path.poses_at(view_times)
     gt_times = gt_view_times(view_times, st.gt_every, st.gt_offset)
     with _renderer(mesh, camera, st) as renderer:
-        events, rendered = _simulate_events(renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1], meter)
+        events, rendered, thresholds = _simulate_events(renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1], meter)
         gt = _ground_truth(renderer, path, gt_times, st, meter)
     meter.done(f"{len(events)} events from {rendered} rendered frames, {len(gt)} test views")
 
@@ -191,14 +192,18 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
     if out_dir is not None:
         preview = preview_image(scene, st.preview_window_frames) if st.preview else None
         scene.save(out_dir, overwrite=overwrite)
+        # the sensor's true per-pixel thresholds, to judge learned ones (train.event.pixel_thresholds)
+        write_npz(Path(out_dir) / THRESHOLDS_FILE, threshold_pos=thresholds[0].astype(np.float32),
+                  threshold_neg=thresholds[1].astype(np.float32))
         if preview is not None:
             write_image(Path(out_dir) / "preview.png", preview)
     return scene
 
 
 def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_poses: np.ndarray, st: SimSettings,
-                     rng: np.random.Generator, meter: "_Progress") -> tuple[EventStream, int]:
-    """Render the views (and the adaptive in-between frames) and run ESIM over them in time order.
+                     rng: np.random.Generator, meter: "_Progress") -> tuple[EventStream, int, tuple]:
+    """Render the views (and the adaptive in-between frames) and run ESIM over them in time order;
+    the events, the number of frames rendered and the per-pixel thresholds ([H, W] C+, [H, W] C-).
 
     Views are taken in blocks: render the block's views, choose each interval's subdivisions,
     render all the in-between frames of the block at once (on the renderer's threads), then
@@ -232,7 +237,8 @@ def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_pose
         meter.update(f"events: view {idx[-1] + 1}/{F}, {rendered} frames rendered, {buf.count} events")
     x, y, t, p = buf.arrays()
     cam = renderer.camera
-    return EventStream.from_arrays(x, y, t, p, width=cam.width, height=cam.height, source="fastev simulate"), rendered
+    events = EventStream.from_arrays(x, y, t, p, width=cam.width, height=cam.height, source="fastev simulate")
+    return events, rendered, gen.thresholds
 
 
 def _ground_truth(renderer: Renderer, path, times: np.ndarray, st: SimSettings, meter: "_Progress") -> GroundTruth:

@@ -143,8 +143,9 @@ def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict 
         differ = _settings_that_differ(state.get("config"), cfg)
         if differ:
             parts.append(f"the checkpoint was trained with {_first(differ)}")
-        raise InputError(path, "model", "weights that fit the model the run's config builds (the same train.arch "
-                         "and train.hashgrid / train.mlp sizes as the checkpoint was trained with)", "; ".join(parts))
+        raise InputError(path, "model", "weights that fit the model the run's config builds (the same train.arch, "
+                         "train.hashgrid / train.mlp sizes and train.event.pixel_thresholds as the checkpoint was "
+                         "trained with)", "; ".join(parts))
     try:
         model.load_state_dict(have)
     except RuntimeError as e:   # anything the comparison above did not foresee

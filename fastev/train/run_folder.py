@@ -39,6 +39,8 @@ TRAIN_RANGES = (
     ("divergence.lr_decay_on_rollback", 0, False, False),
     # log(C), log(I^gamma + eps): null takes the scene's value (checked where the scene is read)
     ("event.contrast_threshold", 0, False, True), ("event.log_eps", 0, False, True), ("event.gamma", 0, False, True),
+    ("event.pixel_threshold_lr", 0, False, False), ("event.pixel_threshold_reg", 0, True, False),
+    ("event.pixel_threshold_after", 0, True, False),
 )
 
 

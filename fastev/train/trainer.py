@@ -28,7 +28,8 @@ from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
-from ..losses import event_loss, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity, opacity_threshold
+from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity,
+                      opacity_threshold, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
@@ -39,6 +40,7 @@ from ..scene.hot_pixels import hot_pixel_warning
 from ..timing import PHASES
 from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
                          save_checkpoint)
+from .pixel_thresholds import read_sensor_thresholds, save_threshold_image, threshold_summary
 from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
 from .scalar_log import ScalarLog
 
@@ -65,12 +67,29 @@ def event_settings(scene: Scene, tcfg: dict) -> tuple[float, float, float]:
 
 
 class Model(torch.nn.Module):
-    """Everything that trains or is saved: the renderer (field + occupancy grid) and log C."""
+    """Everything that trains or is saved: the renderer (field + occupancy grid), log C and, with
+    ``pixel_shape`` (H, W), the per-pixel log-threshold offsets ``pixel_log_c`` [2, H, W] (C+, C-)."""
 
-    def __init__(self, renderer: Renderer, contrast_threshold: float, learn_threshold: bool):
+    def __init__(self, renderer: Renderer, contrast_threshold: float, learn_threshold: bool,
+                 pixel_shape: tuple[int, int] | None = None):
         super().__init__()
         self.renderer = renderer
         self.log_c = torch.nn.Parameter(torch.tensor(math.log(contrast_threshold)), requires_grad=learn_threshold)
+        self.pixel_log_c = None if pixel_shape is None else torch.nn.Parameter(torch.zeros(2, *pixel_shape))
+        if pixel_shape is not None:   # [2, H, W] pixel-polarities some step's events have spoken for
+            self.register_buffer("pixel_seen", torch.zeros(2, *pixel_shape, dtype=torch.bool))
+
+    @torch.no_grad()
+    def centre_thresholds(self, counts: torch.Tensor,  # [R] accumulated polarity of the step's pixels
+                          y: torch.Tensor, x: torch.Tensor) -> None:  # [R] int64 rows and columns
+        """After a step: mark the step's event pixels as seen and shift the offsets so that their mean
+        over every pixel-polarity seen so far is 0. The event loss alone would shrink every threshold
+        together with the field's contrast (a smaller C and a flatter field fit the events better and
+        better); centred, the offsets are relative and C keeps the scale."""
+        ev = counts != 0
+        self.pixel_seen[(counts[ev] < 0).long(), y[ev], x[ev]] = True
+        if bool(self.pixel_seen.any()):
+            self.pixel_log_c[self.pixel_seen] -= self.pixel_log_c[self.pixel_seen].mean()
 
     @property
     def field(self):
@@ -88,7 +107,8 @@ def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     far = tcfg["far"] if tcfg["far"] is not None else far
     C, _, _ = event_settings(scene, tcfg)
     renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"])
-    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"])).to(device)
+    pixel_shape = (scene.camera.height, scene.camera.width) if tcfg["event"]["pixel_thresholds"] else None
+    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape).to(device)
 
 
 @dataclass
@@ -145,7 +165,11 @@ class Trainer:
         torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
         t0 = time.perf_counter()
         self.model = build_model(self.scene, cfg, self.device)
-        self.optimizers = self._make_optimizers()
+        self.true_thresholds = None   # [2, H, W] a simulated scene's per-pixel C+ / C-, read before training
+        if self.model.pixel_log_c is not None:
+            self.true_thresholds = read_sensor_thresholds(self.scene_path, (self.scene.camera.height,
+                                                                            self.scene.camera.width))
+        self.optimizers = self._make_optimizers() + self._threshold_optimizers()
         self.setup_s["model"] = time.perf_counter() - t0
         self.data = self._prepare_data()
         self.step = 0
@@ -218,6 +242,13 @@ class Trainer:
         lr = tcfg["mlp"]["lr"]
         coarse, fine = field.param_groups(tcfg["mlp"])
         return [torch.optim.Adam(coarse, lr=lr), torch.optim.Adam(fine + extra, lr=lr)]
+
+    def _threshold_optimizers(self) -> list[torch.optim.Optimizer]:
+        """The per-pixel thresholds' own Adam (none without train.event.pixel_thresholds)."""
+        if self.model.pixel_log_c is None:
+            return []
+        return [torch.optim.Adam([self.model.pixel_log_c], lr=self.tcfg["event"]["pixel_threshold_lr"],
+                                 betas=(0.9, 0.99))]
 
     def _prepare_data(self) -> _Data:
         tr = self.scene.trajectory
@@ -324,8 +355,11 @@ class Trainer:
                 geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
                 step: int) -> dict[str, torch.Tensor]:
         d, dev, L, R = self.data, self.device, self.tcfg["losses"], len(batch)
-        C = torch.exp(self.model.log_c)
-        target = C * batch.target.to(dev)
+        counts, offsets = batch.target.to(dev), self.model.pixel_log_c
+        if offsets is not None and step < self.tcfg["event"]["pixel_threshold_after"]:
+            offsets = offsets.detach()   # not learning yet: no gradient, no penalty
+        y, x = (batch.y.to(dev), batch.x.to(dev)) if offsets is not None else (None, None)
+        target = event_target(counts, self.model.log_c, offsets, y, x)
 
         def logi(color):
             return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
@@ -345,6 +379,10 @@ class Trainer:
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
                 losses["geo"] = geometry_loss(geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev])
         total = sum(L[k]["weight"] * v for k, v in losses.items())
+        if offsets is not None and offsets.requires_grad:
+            self._threshold_pixels = (counts, y, x)   # centred on after the optimiser step
+            losses["threshold_reg"] = threshold_offset_penalty(counts, offsets, y, x)
+            total = total + self.tcfg["event"]["pixel_threshold_reg"] * losses["threshold_reg"]
         losses["total"] = total
         losses["n_samples"] = out["n_samples"]
         return losses
@@ -364,6 +402,7 @@ class Trainer:
             self.model.renderer.update_grid(step)
         with PHASES("sampling"):
             batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
+        self._threshold_pixels = None
         losses = self.compute_losses(batch, step)
         total = losses["total"]
         if not self._healthy(total):
@@ -382,6 +421,8 @@ class Trainer:
             with PHASES("optimiser"):
                 for opt in self.optimizers:
                     opt.step()
+                if self._threshold_pixels is not None:
+                    self.model.centre_thresholds(*self._threshold_pixels)
             self._adapt_rays(n_samples, n_pixels)
         self.step += 1
         return {k: float(v.detach()) for k, v in losses.items()} | extra
@@ -430,7 +471,7 @@ class Trainer:
                 opt.load_state_dict(s)
             except (ValueError, KeyError, TypeError) as e:   # parameter groups of another config
                 raise InputError(path, "optimizers", "optimiser states that fit this config's parameters "
-                                 "(same train.arch, field sizes and train.event.learn_threshold)", str(e)) from None
+                                 "(same train.arch, field sizes, train.event.learn_threshold and pixel_thresholds)", str(e)) from None
         self.step = int(state["step"])
         self.rays_per_step = int(state.get("rays_per_step", self.rays_per_step))
         self.elapsed = float(state.get("elapsed", 0.0))
@@ -529,6 +570,9 @@ class Trainer:
                 now = time.perf_counter()
                 rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,
                        "rays_per_s": rays_acc / max(now - t_last, 1e-9), "C": float(torch.exp(self.model.log_c))}
+                if self.model.pixel_log_c is not None:   # RMS log offset of the pixel-polarities learned so far
+                    moved = self.model.pixel_log_c.detach()[self.model.pixel_seen]
+                    rec["pixel_threshold_rms"] = float(moved.square().mean().sqrt()) if moved.numel() else 0.0
                 if self.model.renderer.grid is not None:
                     rec["occupancy"] = self.model.renderer.grid.occupancy_fraction()
                 self._log(rec)
@@ -560,6 +604,8 @@ class Trainer:
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
                    "contrast_threshold": float(torch.exp(self.model.log_c)),
                    "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
+        if self.model.pixel_log_c is not None:
+            summary["pixel_thresholds"] = self._report_pixel_thresholds()
         if self.init_report is not None:
             summary["initial_optical_depth"] = self.init_report
         write_json(self.run_dir / "summary.json", summary)
@@ -597,6 +643,15 @@ class Trainer:
             paths.append(save_panel(self.run_dir / "val" / f"step_{self.step:07d}_view{k}.png", tiles, labels))
         self.model.train()
         return paths
+
+    def _report_pixel_thresholds(self) -> dict:
+        """The learned per-pixel thresholds' figures (against the scene's true ones when it has them)
+        and their image, RUN/thresholds.png."""
+        offsets = self.model.pixel_log_c.detach().cpu().double().numpy()
+        C = float(torch.exp(self.model.log_c))
+        seen = self.model.pixel_seen.cpu().numpy()
+        save_threshold_image(self.run_dir / "thresholds.png", offsets, seen, C, self.true_thresholds)
+        return threshold_summary(offsets, seen, C, self.true_thresholds)
 
     def _plot_losses(self) -> None:
         from ..plots import plot_curves

@@ -1,0 +1,90 @@
+"""What a run learned of the sensor's per-pixel contrast thresholds (``train.event.pixel_thresholds``).
+
+The trainer learns a log offset per pixel and polarity around the sensor's C; a pixel that never
+had a window with net polarity of a sign keeps offset 0 for it. A simulated scene carries the
+thresholds its events were made with (``sensor_thresholds.npz``: ``threshold_pos`` and
+``threshold_neg``, [H, W] float32 log-intensity units), so the learned map can be judged.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["THRESHOLDS_FILE", "read_sensor_thresholds", "threshold_summary", "save_threshold_image"]
+
+THRESHOLDS_FILE = "sensor_thresholds.npz"
+
+
+def read_sensor_thresholds(scene_dir: str | Path, shape: tuple[int, int]) -> np.ndarray | None:
+    """[2, H, W] float64 true C+ / C- of a simulated scene, or None when the scene has no such file.
+    A file that is there but unreadable, of another size or not positive is an InputError."""
+    path = Path(scene_dir) / THRESHOLDS_FILE
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as f:
+            arrays = {k: np.asarray(f[k], np.float64) for k in ("threshold_pos", "threshold_neg") if k in f}
+    except Exception as e:   # not a zip, truncated, ...
+        raise InputError(path, "file", "an .npz of threshold_pos and threshold_neg", f"unreadable ({e})") from None
+    for key in ("threshold_pos", "threshold_neg"):
+        a = arrays.get(key)
+        if a is None:
+            raise InputError(path, key, f"an [{shape[0]}, {shape[1]}] array of thresholds", "missing")
+        if a.shape != tuple(shape):
+            raise InputError(path, key, f"shape {tuple(shape)} (the sensor's height, width)", str(a.shape))
+        if not np.all(np.isfinite(a)) or not np.all(a > 0):
+            raise InputError(path, key, "finite thresholds > 0 (log-intensity units)", "a value <= 0 or not finite")
+    return np.stack([arrays["threshold_pos"], arrays["threshold_neg"]])
+
+
+def threshold_summary(offsets: np.ndarray,  # [2, H, W] learned log offsets (C+, C-)
+                      seen: np.ndarray,     # [2, H, W] bool: pixel-polarities the training's events spoke for
+                      C: float, truth: np.ndarray | None = None,  # [2, H, W] true thresholds, or None
+                      ) -> dict:
+    """Figures of the learned map: the share of pixel-polarities it learned (``seen_fraction``), the
+    spread of the learned thresholds, and, with ``truth``, how well they match it there: the
+    correlation of log thresholds and the RMS log error of one global C against the learned C(u)."""
+    moved = seen.astype(bool)
+    out = {"seen_fraction": float(moved.mean()), "C": float(C)}
+    if not moved.any():
+        return out
+    learned = C * np.exp(offsets[moved])
+    out["learned_p10_p50_p90"] = [float(v) for v in np.percentile(learned, [10, 50, 90])]
+    if truth is not None:
+        t, g = np.log(truth[moved]), np.log(learned)
+        out["true_p10_p50_p90"] = [float(v) for v in np.percentile(truth[moved], [10, 50, 90])]
+        out["log_correlation"] = float(np.corrcoef(g, t)[0, 1]) if g.std() > 0 and t.std() > 0 else 0.0
+        out["rms_log_error_global"] = float(np.sqrt(np.mean((t - np.log(C)) ** 2)))
+        out["rms_log_error_learned"] = float(np.sqrt(np.mean((t - g) ** 2)))
+    return out
+
+
+def _colour(log_ratio: np.ndarray, span: float) -> np.ndarray:
+    """[H, W] log(C(u) / C) -> uint8 BGR: blue below C, red above, white at C (saturating at +-span)."""
+    n = np.clip(log_ratio / span, -1, 1)
+    img = np.ones(log_ratio.shape + (3,), np.float32)
+    img[..., 0] -= np.clip(n, 0, 1)      # above C: less blue and green -> red
+    img[..., 1] -= np.abs(n)
+    img[..., 2] -= np.clip(-n, 0, 1)     # below C: less red and green -> blue
+    return (img * 255 + 0.5).astype(np.uint8)
+
+
+def save_threshold_image(path: str | Path, offsets: np.ndarray,  # [2, H, W] learned log offsets
+                         seen: np.ndarray,  # [2, H, W] bool: the pixel-polarities learned
+                         C: float, truth: np.ndarray | None = None,  # [2, H, W] true thresholds
+                         span: float = 0.7) -> Path:
+    """Learned C+ and C- as colour maps (and the true ones beside them, on the same pixels, when
+    known), written atomically; sensors under 200 pixels wide are drawn at twice the size."""
+    from ..plots import save_panel
+
+    maps = [offsets[0], offsets[1]]
+    labels = ["learned C+", "learned C-"]
+    if truth is not None:
+        maps += [np.where(seen[k], np.log(truth[k] / C), 0.0) for k in (0, 1)]
+        labels += ["true C+", "true C-"]
+    scale = 2 if offsets.shape[2] < 200 else 1
+    tiles = [np.repeat(np.repeat(_colour(m, span), scale, 0), scale, 1) for m in maps]
+    return save_panel(Path(path), tiles, labels)

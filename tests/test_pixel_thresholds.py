@@ -1,0 +1,63 @@
+"""The per-pixel thresholds' ground truth (simulator) and the figures and image of a learned map."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from fastev.errors import InputError
+from fastev.train.pixel_thresholds import (THRESHOLDS_FILE, read_sensor_thresholds, save_threshold_image,
+                                           threshold_summary)
+
+
+def test_the_simulator_writes_the_thresholds_its_events_were_made_with(tiny_scene):
+    truth = read_sensor_thresholds(tiny_scene, (24, 32))
+    gen = yaml.safe_load((tiny_scene / "scene.yaml").read_text())["extra"]["generator"]
+    assert truth.shape == (2, 24, 32) and truth.min() >= gen["threshold_min"]
+    # drawn per pixel around the nominal C+ / C- with the configured spread
+    for k, key in enumerate(("threshold_pos", "threshold_neg")):
+        assert abs(truth[k].mean() - gen[key]) < 4 * gen["threshold_sigma"] / np.sqrt(truth[k].size) + 1e-9
+        assert truth[k].std() == pytest.approx(gen["threshold_sigma"], rel=0.2)
+
+
+def test_a_scene_without_the_file_has_no_truth(tmp_path):
+    assert read_sensor_thresholds(tmp_path, (3, 4)) is None
+
+
+@pytest.mark.parametrize("arrays, field", [
+    ({"threshold_pos": np.full((3, 4), 0.2)}, "threshold_neg"),                                 # missing
+    ({"threshold_pos": np.full((3, 4), 0.2), "threshold_neg": np.full((4, 3), 0.2)}, "threshold_neg"),  # shape
+    ({"threshold_pos": np.zeros((3, 4)), "threshold_neg": np.full((3, 4), 0.2)}, "threshold_pos"),      # not > 0
+])
+def test_a_bad_thresholds_file_names_the_field(tmp_path, arrays, field):
+    np.savez(tmp_path / THRESHOLDS_FILE, **arrays)
+    with pytest.raises(InputError, match=field) as e:
+        read_sensor_thresholds(tmp_path, (3, 4))
+    assert THRESHOLDS_FILE in str(e.value)
+
+
+def test_an_unreadable_thresholds_file_is_an_error(tmp_path):
+    (tmp_path / THRESHOLDS_FILE).write_bytes(b"not a zip")
+    with pytest.raises(InputError, match="unreadable"):
+        read_sensor_thresholds(tmp_path, (3, 4))
+
+
+def test_summary_of_a_perfect_and_of_an_untrained_map(tmp_path):
+    rng = np.random.default_rng(0)
+    C = 0.25
+    truth = np.clip(C + 0.05 * rng.standard_normal((2, 6, 8)), 0.05, None)
+    seen = np.zeros((2, 6, 8), bool)
+    seen[:, 1:5, 2:7] = True
+    perfect = np.where(seen, np.log(truth / C), 0.0)
+    rep = threshold_summary(perfect, seen, C, truth)
+    assert rep["seen_fraction"] == pytest.approx(seen.mean())
+    assert rep["log_correlation"] == pytest.approx(1.0) and rep["rms_log_error_learned"] == pytest.approx(0.0, abs=1e-12)
+    assert rep["rms_log_error_global"] == pytest.approx(np.sqrt(np.mean(np.log(truth[seen] / C) ** 2)))
+    flat = threshold_summary(np.zeros_like(perfect), seen, C, truth)
+    assert flat["rms_log_error_learned"] == pytest.approx(rep["rms_log_error_global"]) and flat["log_correlation"] == 0.0
+    assert threshold_summary(perfect, np.zeros_like(seen), C) == {"seen_fraction": 0.0, "C": C}
+    path = save_threshold_image(tmp_path / "t.png", perfect, seen, C, truth)
+    import cv2
+    img = cv2.imread(str(path))
+    # four tiles of 16 x 12 (drawn twice the size), 4 px apart, under a 16 px label strip
+    assert img.shape == (16 + 12, 4 * (16 + 4), 3)

@@ -70,7 +70,7 @@ class _Curve:
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
 _BENCH_RANGES = (("budget_s", 0, False, False), ("curve_every", 1, True, False), ("curve_views", 1, True, False),
-                 ("eval_views", 1, True, False), ("profile_steps", 0, True, False))
+                 ("eval_views", 1, True, False), ("profile_steps", 0, True, False), ("noise_filter_ms", 0, False, False))
 
 
 def _length(bcfg: dict) -> list[str]:
@@ -148,7 +148,8 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
-            "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth")}
+            "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
+            "pixel_thresholds": summary.get("pixel_thresholds")}
 
 
 def _empty_start_note(run: dict) -> str:
@@ -398,12 +399,44 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
           f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
           f"simulate.events.refractory={n['refractory']}"]
     simulate(_resimulation_config(Path(scene), ov), noisy, progress=progress, overwrite=True)
-    runs = {}
+    runs, notes, res = {}, [], {"noise": n}
     for sname, sc in (("clean", scene), ("noisy", noisy)):
         for label, presets in (("full", []), ("event only", ["event_only"])):
             runs[f"{sname}, {label}"] = _train_and_eval(sc, presets, extra, out / f"noise_{sname}_{label[:5]}", bcfg,
                                                         False, progress)
-    return {"runs": runs, "noise": n}, [f"Noisy scene: {n}.", "", *_table(runs)]
+    if bcfg["noise_remedies"]:
+        r = runs["noisy, full, per-pixel thresholds"] = _train_and_eval(
+            noisy, [], [*extra, "train.event.pixel_thresholds=true"], out / "noise_noisy_pixel", bcfg, False, progress)
+        th = r.get("pixel_thresholds") or {}
+        if "log_correlation" in th:
+            notes.append(f"Per-pixel thresholds: learned on {100 * th['seen_fraction']:.0f} % of the pixel-polarities; "
+                         f"log correlation with the simulator's {th['log_correlation']:.2f}, RMS log error "
+                         f"{th['rms_log_error_learned']:.3f} against one C's {th['rms_log_error_global']:.3f}.")
+        filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
+        res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
+        notes.append(f"Noise filter: {dropped:,} of {total:,} events dropped (no neighbour within "
+                     f"{bcfg['noise_filter_ms']:g} ms).")
+        runs["noisy, full, noise filter"] = _train_and_eval(filtered, [], extra, out / "noise_noisy_filter", bcfg,
+                                                            False, progress)
+    res["runs"] = runs
+    return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else [])]
+
+
+def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
+    """``scene`` with its events through the background-activity filter, written to ``out``; (out,
+    events dropped, events before)."""
+    from .scene import Scene
+    from .scene.noise_filter import filter_background_activity
+
+    s = Scene.load(scene)
+    total = len(s.events)
+    s.events, dropped = filter_background_activity(s.events, dt)
+    s.meta.extra["noise_filter"] = {"model": "background activity (8 neighbours)", "dt_s": dt, "events_in": total,
+                                    "dropped": dropped}
+    if out.exists():
+        shutil.rmtree(out)
+    s.save(out)
+    return out, dropped, total
 
 
 def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),

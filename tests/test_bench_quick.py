@@ -7,6 +7,7 @@ from fastev.bench import run_suite
 from fastev.config import load_config
 from fastev.sim.simulate import simulate
 from fastev.errors import InputError
+from fastev.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +127,13 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
     run_suite("noise", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
-    assert len(res["runs"]) == 4
+    assert len(res["runs"]) == 6 and res["runs"]["noisy, full, per-pixel thresholds"]["pixel_thresholds"]
+    f = res["noise_filter"]
+    assert 0 < f["dropped"] < f["events"] and f["dt_ms"] == 10.0
+    filtered = Scene.load(bench_dir / "noisy_filtered_scene", load_gt=False)
+    assert len(filtered.events) == f["events"] - f["dropped"]
+    report = (bench_dir / "report.md").read_text()
+    assert "noisy, full, noise filter" in report and "log correlation with the simulator's" in report
 
 
 def test_flat_learning_curves_are_named():

@@ -74,6 +74,9 @@ def test_convert_filters_and_records_it(tmp_path, capsys):
     rec = sc.meta.extra["noise_filter"]
     assert rec["dt_s"] == pytest.approx(0.012) and rec["events_in"] == len(ev)
     assert len(sc.events) == len(ev) - rec["dropped"] == int(supported_events(ev, 0.012).sum())
+    from fastev.scene.inspect import format_summary, inspect_scene
+    text = format_summary(inspect_scene(tmp_path / "f", image=False))
+    assert f"{rec['dropped']:,} of {len(ev):,} events dropped at conversion (no neighbour within 12 ms)" in text
     with pytest.raises(SystemExit) as e:   # refused by the argument parser, before anything is read
         main(["convert", str(tmp_path / "ev.npz"), str(tmp_path / "bad"), "--filter-noise", "0", "--quiet"])
     assert e.value.code == 2

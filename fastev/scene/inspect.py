@@ -71,6 +71,7 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
         "active_pixel_fraction": float(np.mean(counts > 0)), "max_events_per_pixel": int(counts.max()),
         "hot_pixels": find_hot_pixels(ev).to_dict(),
         "hot_pixels_dropped": meta.extra.get("hot_pixels_dropped"),
+        "noise_filter": meta.extra.get("noise_filter"),
         "camera": cam.to_dict(), "intrinsics": meta.extra.get("intrinsics", "recording"),
         "color": meta.color, "contrast_threshold": meta.contrast_threshold, "aabb": list(meta.aabb),
         "poses": _trajectory_facts(scene),
@@ -121,6 +122,9 @@ def format_summary(info: dict) -> str:
         ("active pixels", f"{100 * info['active_pixel_fraction']:.1f}%  (max {info['max_events_per_pixel']:,} "
                           "events at one pixel)"),
         ("hot pixels", _hot_line(info)),
+        ("noise filter", "none" if not info.get("noise_filter") else
+         f"{info['noise_filter']['dropped']:,} of {info['noise_filter']['events_in']:,} events dropped at conversion "
+         f"(no neighbour within {1e3 * info['noise_filter']['dt_s']:g} ms)"),
         ("camera", f"fx {cam['fx']:.2f} fy {cam['fy']:.2f} cx {cam['cx']:.2f} cy {cam['cy']:.2f}"
                    + ("  distortion " + " ".join(f"{d:.4g}" for d in cam["distortion"])
                       if any(cam["distortion"]) else "") + f"  ({info['intrinsics']})"),

@@ -61,3 +61,26 @@ def test_summary_of_a_perfect_and_of_an_untrained_map(tmp_path):
     img = cv2.imread(str(path))
     # four tiles of 16 x 12 (drawn twice the size), 4 px apart, under a 16 px label strip
     assert img.shape == (16 + 12, 4 * (16 + 4), 3)
+
+
+def test_the_true_threshold_tool_trains_with_the_file_fixed(tiny_scene, tmp_path):
+    import shutil
+
+    import torch
+
+    from conftest import TINY_TRAIN
+    from fastev.train.checkpoint import latest_checkpoint, load_checkpoint
+    from tool_loader import load_tool
+
+    tool = load_tool("train_true_thresholds")
+    assert tool.main([str(tiny_scene), "--out", str(tmp_path / "run"), *TINY_TRAIN]) == 0
+    state = load_checkpoint(latest_checkpoint(tmp_path / "run"))["model"]
+    truth = read_sensor_thresholds(tiny_scene, (24, 32))
+    C = yaml.safe_load((tiny_scene / "scene.yaml").read_text())["contrast_threshold"]
+    torch.testing.assert_close(state["pixel_log_c"], torch.from_numpy(np.log(truth / C)).float())
+    # a scene without the file is refused, and no run folder is left
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_scene, bare)
+    (bare / THRESHOLDS_FILE).unlink()
+    assert tool.main([str(bare), "--out", str(tmp_path / "none"), *TINY_TRAIN]) == 2
+    assert not (tmp_path / "none").exists()

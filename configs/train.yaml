@@ -17,7 +17,7 @@ event:
   pixel_thresholds: false   # learn a per-pixel log-threshold offset for each polarity (C+ where a window's net
                             # polarity is > 0, C- where < 0), relative to C (mean 0 over the pixels seen): real
                             # sensors' thresholds vary from pixel to pixel (docs/BENCHMARKS.md "Per-pixel thresholds")
-  pixel_threshold_lr: 0.02  # Adam step of the offsets (0.002 learned a fifth of the spread in 300 steps)
+  pixel_threshold_lr: 0.05  # Adam step of the offsets (0.02: 1.4 dB less on the spread-0.1 scene, two seeds)
   pixel_threshold_reg: 0.1  # weight of the offsets' mean square (on the step's event pixels), pulling them to 0
   pixel_threshold_after: 0  # steps before the offsets start to learn (the field first learns with one C)
 

@@ -45,12 +45,13 @@ def test_two_steps_then_eval_and_render(tiny_scene, tmp_path, arch):
     assert len(written["images"]) == 2 and len(written["depth"]) == 2
 
 
-def test_resume_reproduces_the_next_steps(tiny_scene, tmp_path):
+@pytest.mark.parametrize("extra", [(), ("train.event.pixel_thresholds=true",)], ids=["one C", "per-pixel C"])
+def test_resume_reproduces_the_next_steps(tiny_scene, tmp_path, extra):
     straight = tmp_path / "straight"
-    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), straight).run()
+    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2", *extra), straight).run()
     split = tmp_path / "split"
-    Trainer(tiny_scene, _cfg("train.steps=2"), split).run()
-    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), split, resume=True).run()
+    Trainer(tiny_scene, _cfg("train.steps=2", *extra), split).run()
+    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2", *extra), split, resume=True).run()
     a = load_checkpoint(latest_checkpoint(straight))["model"]
     b = load_checkpoint(latest_checkpoint(split))["model"]
     assert load_checkpoint(latest_checkpoint(split))["step"] == 4

@@ -9,8 +9,8 @@ import torch
 
 from fastev_kernels.patch_grad import patch_gradient
 
-__all__ = ["log_intensity", "event_target", "threshold_offset_penalty", "event_loss", "gradient_loss", "geometry_loss", "flow_inverse_distance",
-           "opacity_threshold"]
+__all__ = ["log_intensity", "pixel_offsets", "event_target", "threshold_offset_penalty", "event_loss", "gradient_loss",
+           "geometry_loss", "flow_inverse_distance", "opacity_threshold"]
 
 
 def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
@@ -18,34 +18,31 @@ def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Te
     return torch.log(intensity.clamp(min=0) ** gamma + eps)
 
 
+def pixel_offsets(counts: torch.Tensor,       # [R] accumulated polarity sum(p) of each pixel's window
+                  pixel_log_c: torch.Tensor,  # [2, H, W] per-pixel log threshold offsets: [0] C+, [1] C-
+                  y: torch.Tensor, x: torch.Tensor,  # [R] int64 rows and columns of the pixels
+                  ) -> torch.Tensor:
+    """[R] each pixel's log offset for its window: C+'s where the net polarity is positive, C-'s
+    where it is negative (a pixel's events over a window mostly share one sign; with no net polarity
+    the offset multiplies nothing)."""
+    return pixel_log_c[(counts < 0).long(), y, x]
+
+
 def event_target(counts: torch.Tensor,  # [R] accumulated polarity sum(p) of each pixel's window
                  log_c: torch.Tensor,   # [] log of the sensor's contrast threshold C
-                 pixel_log_c: torch.Tensor | None = None,  # [2, H, W] per-pixel log offsets: [0] C+, [1] C-
-                 y: torch.Tensor | None = None,  # [R] int64 rows of the pixels (with pixel_log_c)
-                 x: torch.Tensor | None = None,  # [R] int64 columns
+                 offsets: torch.Tensor | None = None,  # [R] per-pixel log offsets (pixel_offsets), or None
                  ) -> torch.Tensor:
-    """[R] E(u) = C(u) * sum(p), in log-intensity units.
-
-    With ``pixel_log_c``, C(u) = C * exp(offset), the offset of C+ where the window's net polarity is
-    positive and of C- where it is negative (a pixel's events over a window mostly share one sign; a
-    pixel with no net polarity gets 0 either way)."""
-    if pixel_log_c is None:
-        return torch.exp(log_c) * counts
-    sign = (counts < 0).long()
-    return torch.exp(log_c + pixel_log_c[sign, y, x]) * counts
+    """[R] E(u) = C(u) * sum(p), in log-intensity units, C(u) = C * exp(offset) (C without offsets)."""
+    return torch.exp(log_c if offsets is None else log_c + offsets) * counts
 
 
-def threshold_offset_penalty(counts: torch.Tensor,      # [R] accumulated polarity of each pixel's window
-                             pixel_log_c: torch.Tensor,  # [2, H, W] per-pixel log offsets
-                             y: torch.Tensor, x: torch.Tensor,  # [R] int64 rows and columns
+def threshold_offset_penalty(counts: torch.Tensor,   # [R] accumulated polarity of each pixel's window
+                             offsets: torch.Tensor,  # [R] the log offsets the event target used
                              ) -> torch.Tensor:
-    """[] mean square of the offsets the event target used (pixels with non-zero net polarity), which
-    pulls each pixel's threshold back to the sensor's C where the events say nothing about it."""
-    ev = counts != 0
-    if not bool(ev.any()):
-        return pixel_log_c.sum() * 0.0
-    sign = (counts[ev] < 0).long()
-    return (pixel_log_c[sign, y[ev], x[ev]] ** 2).mean()
+    """[] mean square of the offsets on pixels with non-zero net polarity (0 when there are none),
+    which pulls each pixel's threshold back to the sensor's C where the events say nothing about it."""
+    ev = (counts != 0).to(offsets.dtype)
+    return (offsets.square() * ev).sum() / ev.sum().clamp(min=1.0)
 
 
 def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose

@@ -7,7 +7,7 @@ import torch
 
 from fastev_kernels.patch_grad import _patch_gradient_reference
 from fastev.losses import (event_loss, event_target, geometry_loss, gradient_loss, log_intensity, opacity_threshold,
-                           threshold_offset_penalty)
+                           pixel_offsets, threshold_offset_penalty)
 
 
 def test_log_intensity_matches_formula():
@@ -34,22 +34,24 @@ def test_event_target_uses_one_threshold_or_each_pixels_by_polarity():
     offsets[1, 0, 1] = 5.0             # C- of (0, 1): unused by a positive window there
     y, x = torch.tensor([0, 1, 1, 0]), torch.tensor([1, 2, 0, 0])
     # pixel (0, 1): +2 at C+ 0.5 = 1.0; (1, 2): -3 at C- 0.125 = -0.375; no net polarity: 0; (0, 0): 0.25
-    torch.testing.assert_close(event_target(counts, log_c, offsets, y, x), torch.tensor([1.0, -0.375, 0.0, 0.25]))
+    picked = pixel_offsets(counts, offsets, y, x)
+    torch.testing.assert_close(picked, torch.tensor([math.log(2.0), math.log(0.5), 0.0, 0.0]))
+    torch.testing.assert_close(event_target(counts, log_c, picked), torch.tensor([1.0, -0.375, 0.0, 0.25]))
 
 
 def test_threshold_offset_penalty_hand_value_and_gradient():
     offsets = torch.zeros(2, 1, 3, requires_grad=True)
     with torch.no_grad():
-        offsets[0, 0, 0], offsets[1, 0, 1], offsets[1, 0, 2] = 0.2, -0.4, 9.0
+        offsets[0, 0, 0], offsets[1, 0, 1], offsets[0, 0, 2] = 0.2, -0.4, 9.0   # (0, 2): what a zero count picks
     counts = torch.tensor([1.0, -2.0, 0.0])   # the third pixel has no net polarity: not counted
     y, x = torch.zeros(3, dtype=torch.long), torch.tensor([0, 1, 2])
-    pen = threshold_offset_penalty(counts, offsets, y, x)
+    pen = threshold_offset_penalty(counts, pixel_offsets(counts, offsets, y, x))
     assert float(pen) == pytest.approx((0.2 ** 2 + 0.4 ** 2) / 2)
     pen.backward()
     expect = torch.zeros(2, 1, 3)
     expect[0, 0, 0], expect[1, 0, 1] = 0.2, -0.4   # d/do of mean(o^2) over two entries = o
     torch.testing.assert_close(offsets.grad, expect)
-    assert float(threshold_offset_penalty(torch.zeros(3), offsets, y, x)) == 0.0
+    assert float(threshold_offset_penalty(torch.zeros(3), pixel_offsets(torch.zeros(3), offsets, y, x))) == 0.0
 
 
 def test_gradient_loss_hand_value():

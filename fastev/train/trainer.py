@@ -29,7 +29,7 @@ from ..field import make_field
 from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
 from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity,
-                      opacity_threshold, threshold_offset_penalty)
+                      opacity_threshold, pixel_offsets, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
@@ -88,8 +88,8 @@ class Model(torch.nn.Module):
         better); centred, the offsets are relative and C keeps the scale."""
         ev = counts != 0
         self.pixel_seen[(counts[ev] < 0).long(), y[ev], x[ev]] = True
-        if bool(self.pixel_seen.any()):
-            self.pixel_log_c[self.pixel_seen] -= self.pixel_log_c[self.pixel_seen].mean()
+        seen = self.pixel_seen.to(self.pixel_log_c.dtype)
+        self.pixel_log_c.sub_(seen * ((self.pixel_log_c * seen).sum() / seen.sum().clamp(min=1.0)))
 
     @property
     def field(self):
@@ -355,11 +355,12 @@ class Trainer:
                 geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
                 step: int) -> dict[str, torch.Tensor]:
         d, dev, L, R = self.data, self.device, self.tcfg["losses"], len(batch)
-        counts, offsets = batch.target.to(dev), self.model.pixel_log_c
-        if offsets is not None and step < self.tcfg["event"]["pixel_threshold_after"]:
-            offsets = offsets.detach()   # not learning yet: no gradient, no penalty
-        y, x = (batch.y.to(dev), batch.x.to(dev)) if offsets is not None else (None, None)
-        target = event_target(counts, self.model.log_c, offsets, y, x)
+        counts, table, offsets = batch.target.to(dev), self.model.pixel_log_c, None
+        if table is not None:
+            learning = step >= self.tcfg["event"]["pixel_threshold_after"]   # before: no gradient, no penalty
+            y, x = batch.y.to(dev), batch.x.to(dev)
+            offsets = pixel_offsets(counts, table if learning else table.detach(), y, x)
+        target = event_target(counts, self.model.log_c, offsets)
 
         def logi(color):
             return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
@@ -381,7 +382,7 @@ class Trainer:
         total = sum(L[k]["weight"] * v for k, v in losses.items())
         if offsets is not None and offsets.requires_grad:
             self._threshold_pixels = (counts, y, x)   # centred on after the optimiser step
-            losses["threshold_reg"] = threshold_offset_penalty(counts, offsets, y, x)
+            losses["threshold_reg"] = threshold_offset_penalty(counts, offsets)
             total = total + self.tcfg["event"]["pixel_threshold_reg"] * losses["threshold_reg"]
         losses["total"] = total
         losses["n_samples"] = out["n_samples"]

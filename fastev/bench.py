@@ -423,20 +423,12 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
 
 def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
-    """``scene`` with its events through the background-activity filter, written to ``out``; (out,
-    events dropped, events before)."""
-    from .scene import Scene
-    from .scene.noise_filter import filter_background_activity
+    """``scene`` converted to ``out`` through the background-activity filter (``fastev convert
+    --filter-noise``); (out, events dropped, events before)."""
+    from .scene.convert import convert
 
-    s = Scene.load(scene)
-    total = len(s.events)
-    s.events, dropped = filter_background_activity(s.events, dt)
-    s.meta.extra["noise_filter"] = {"model": "background activity (8 neighbours)", "dt_s": dt, "events_in": total,
-                                    "dropped": dropped}
-    if out.exists():
-        shutil.rmtree(out)
-    s.save(out)
-    return out, dropped, total
+    rec = convert(scene, out, overwrite=True, progress=False, noise_filter_s=dt).meta.extra["noise_filter"]
+    return out, rec["dropped"], rec["events_in"]
 
 
 def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),

@@ -1,7 +1,7 @@
 """What a run learned of the sensor's per-pixel contrast thresholds (``train.event.pixel_thresholds``).
 
-The trainer learns a log offset per pixel and polarity around the sensor's C; a pixel that never
-had a window with net polarity of a sign keeps offset 0 for it. A simulated scene carries the
+The trainer learns a log offset per pixel and polarity around the sensor's C, centred to mean 0
+over the pixel-polarities seen; one that never had a window with net polarity of its sign keeps 0. A simulated scene carries the
 thresholds its events were made with (``sensor_thresholds.npz``: ``threshold_pos`` and
 ``threshold_neg``, [H, W] float32 log-intensity units), so the learned map can be judged.
 """
@@ -47,15 +47,15 @@ def threshold_summary(offsets: np.ndarray,  # [2, H, W] learned log offsets (C+,
     """Figures of the learned map: the share of pixel-polarities it learned (``seen_fraction``), the
     spread of the learned thresholds, and, with ``truth``, how well they match it there: the
     correlation of log thresholds and the RMS log error of one global C against the learned C(u)."""
-    moved = seen.astype(bool)
-    out = {"seen_fraction": float(moved.mean()), "C": float(C)}
-    if not moved.any():
+    seen = seen.astype(bool)
+    out = {"seen_fraction": float(seen.mean()), "C": float(C)}
+    if not seen.any():
         return out
-    learned = C * np.exp(offsets[moved])
+    learned = C * np.exp(offsets[seen])
     out["learned_p10_p50_p90"] = [float(v) for v in np.percentile(learned, [10, 50, 90])]
     if truth is not None:
-        t, g = np.log(truth[moved]), np.log(learned)
-        out["true_p10_p50_p90"] = [float(v) for v in np.percentile(truth[moved], [10, 50, 90])]
+        t, g = np.log(truth[seen]), np.log(learned)
+        out["true_p10_p50_p90"] = [float(v) for v in np.percentile(truth[seen], [10, 50, 90])]
         out["log_correlation"] = float(np.corrcoef(g, t)[0, 1]) if g.std() > 0 and t.std() > 0 else 0.0
         out["rms_log_error_global"] = float(np.sqrt(np.mean((t - np.log(C)) ** 2)))
         out["rms_log_error_learned"] = float(np.sqrt(np.mean((t - g) ** 2)))

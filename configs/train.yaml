@@ -20,6 +20,12 @@ event:
   pixel_threshold_lr: 0.05  # Adam step of the offsets (0.02: 1.4 dB less on the spread-0.1 scene, two seeds)
   pixel_threshold_reg: 0.1  # weight of the offsets' mean square (on the step's event pixels), pulling them to 0
   pixel_threshold_after: 0  # steps before the offsets start to learn (the field first learns with one C)
+  refractory_s: null        # the sensor's refractory period, seconds: windows where a pixel fired at its top rate
+                            # (two events closer than refractory_slack * this) may have lost crossings, and the
+                            # event loss takes their sum as a lower bound only; scene: the period scene.yaml records
+                            # (Robust e-NeRF's calibration, the simulator's); null: off (EventNeRF's, the paper's loss)
+  refractory_slack: 2.0     # >= 1; a blind pixel's next event comes within one crossing interval after the period
+  refractory_grad: true     # the gradient loss takes those windows' sums as lower bounds too
 
 window:
   max_frames: 50            # window length per end view drawn once from U[1, max_frames] (EventNeRF synthetic 50, real 100)

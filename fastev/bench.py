@@ -149,7 +149,7 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
-            "pixel_thresholds": summary.get("pixel_thresholds")}
+            "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
 
 
 def _empty_start_note(run: dict) -> str:
@@ -418,6 +418,15 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
                      f"{bcfg['noise_filter_ms']:g} ms).")
         runs["noisy, full, noise filter"] = _train_and_eval(filtered, [], extra, out / "noise_noisy_filter", bcfg,
                                                             False, progress)
+        if n["refractory"] > 0:
+            r = runs["noisy, full, refractory bound"] = _train_and_eval(
+                noisy, [], [*extra, "train.event.refractory_s=scene"], out / "noise_noisy_refractory", bcfg, False,
+                progress)
+            share = (r.get("refractory") or {}).get("rate_limited_event_share")
+            if share is not None:
+                notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
+                             f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
+                             "the windows holding them count as lower bounds in the event and gradient losses.")
     res["runs"] = runs
     return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else [])]
 

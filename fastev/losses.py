@@ -48,9 +48,16 @@ def threshold_offset_penalty(counts: torch.Tensor,   # [R] accumulated polarity 
 def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose
                log_end: torch.Tensor,    # [R] L at the window's end pose
                target: torch.Tensor,     # [R] C * accumulated polarity of the window
+               lower_bound: torch.Tensor | None = None,  # [R] bool: windows whose target only bounds the change
                ) -> torch.Tensor:
-    """EventNeRF's event loss: MSE between the rendered log difference and the events."""
-    return torch.mean((log_end - log_start - target) ** 2)
+    """EventNeRF's event loss: MSE between the rendered log difference and the events. Where
+    ``lower_bound`` is set and the target is non-zero (a pixel whose refractory period may have hidden
+    crossings), only a change smaller than the target in its direction is penalised: the lost
+    crossings can only have added to it."""
+    r = log_end - log_start - target
+    if lower_bound is not None:
+        r = torch.where(lower_bound & (r * target > 0), torch.zeros_like(r), r)
+    return torch.mean(r ** 2)
 
 
 def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches
@@ -59,18 +66,21 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
                   valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
                   max_flow_px: float | None = None,
                   min_flow_px: float = 0.0,
+                  lower_bound: torch.Tensor | None = None,  # [P, n, n] bool: targets that only bound the change
                   ) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
     grad L is the finite difference inside each rendered patch (Taichi kernel). Only pixels whose
     displacement over the window is at least ``min_flow_px`` and at most ``max_flow_px`` pixels
-    count (None: no upper bound). The model is a first-order expansion; on the simulator's ground
+    count (None: no upper bound); ``lower_bound`` as in :func:`event_loss`. The model is a first-order expansion; on the simulator's ground
     truth it predicts the events worse than "no events" beyond a few pixels, and below about one
     pixel, where a displacement makes at most one quantised event (``tools/check_event_model.py``).
     """
     gx, gy = patch_gradient(log_patches.unsqueeze(-1).contiguous())
     pred = -(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1])
     err = (pred - target).abs()
+    if lower_bound is not None:   # as event_loss: an overshoot in the target's direction is not penalised
+        err = torch.where(lower_bound & ((pred - target) * target > 0), torch.zeros_like(err), err)
     keep = torch.ones_like(err, dtype=torch.bool)
     if valid is not None:
         keep &= valid[:, None, None]

@@ -31,13 +31,20 @@ STRATEGIES = ("eventnerf_pixels", "density_patches", "random_patches", "anchor_p
 class PixelBatch:
     """Pixels to render: ``window`` [R] index of each pixel's window, ``y``/``x`` [R] int64 rows and
     columns, ``target`` [R] float32 accumulated polarity count (sum of p, not yet times C).
-    ``patch_size`` n > 0 when pixels come as patches (R = P * n * n), else 0."""
+    ``patch_size`` n > 0 when pixels come as patches (R = P * n * n), else 0. ``limited`` [R] bool:
+    windows whose pixel fired at its refractory-limited rate (their count is a lower bound), or None."""
 
     window: torch.Tensor
     y: torch.Tensor
     x: torch.Tensor
     target: torch.Tensor
     patch_size: int
+    limited: torch.Tensor | None = None
+
+    def head(self, k: int) -> "PixelBatch":
+        """The first ``k`` pixels."""
+        return PixelBatch(self.window[:k], self.y[:k], self.x[:k], self.target[:k], self.patch_size,
+                          None if self.limited is None else self.limited[:k])
 
     def __len__(self) -> int:
         return len(self.y)
@@ -70,11 +77,14 @@ class PixelSampler:
     cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``); the
     draws happen on the CPU; start_frames / end_frames: [W] int64 of the windows. All random draws use the
     given CPU generator, which the trainer reseeds from (seed, step) every step (reproducible on resume).
+    limited_cumulative: [F, H, W] int CPU tensor of the cumulative count of rate-limited events
+    (``fastev.scene.refractory``), or None: batches then say which pixels' windows hold one.
     """
 
     def __init__(self, cumulative: torch.Tensor, start_frames: torch.Tensor, end_frames: torch.Tensor,
-                 cfg: dict, generator: torch.Generator):
+                 cfg: dict, generator: torch.Generator, limited_cumulative: torch.Tensor | None = None):
         self.cum = cumulative
+        self.limited_cum = limited_cumulative
         self.start = start_frames.long().cpu()
         self.end = end_frames.long().cpu()
         self.cfg = cfg
@@ -120,7 +130,11 @@ class PixelSampler:
         y = torch.cat([p[0] for p in parts])
         x = torch.cat([p[1] for p in parts])
         target = torch.cat([p[2] for p in parts]).float()
-        return PixelBatch(window=win, y=y, x=x, target=target, patch_size=self.n)
+        limited = None
+        if self.limited_cum is not None:
+            lc = self.limited_cum
+            limited = lc[self.end[win], y, x] != lc[self.start[win], y, x]
+        return PixelBatch(window=win, y=y, x=x, target=target, patch_size=self.n, limited=limited)
 
     # ---------------------------------------------------------------- strategies
     def _sample_window(self, w: int, count: int):

@@ -173,8 +173,11 @@ class EventStream:
         """[height, width] bool: pixels whose net polarity over [t0, t1) is non-zero."""
         return self.accumulate(t0, t1) != 0
 
-    def cumulative_at(self, times: np.ndarray) -> np.ndarray:
-        """Cumulative signed polarity sum of every pixel at each time (events with t < times[k]).
+    def cumulative_at(self, times: np.ndarray,
+                      weights: np.ndarray | None = None,  # [N] int weight of each event instead of its polarity
+                      ) -> np.ndarray:
+        """Cumulative signed polarity sum of every pixel at each time (events with t < times[k]);
+        with ``weights``, the cumulative sum of those instead (e.g. 0/1 flags: a count of flagged events).
 
         times: [F] float64 seconds, non-decreasing. Returns [F, height, width] int16 (int32 if a pixel
         would overflow int16). The accumulated polarity of a window [times[j], times[i]) is
@@ -186,7 +189,9 @@ class EventStream:
         bounds = np.searchsorted(self.t, times, side="left")
         hw = self.width * self.height
         idx = self.y.astype(np.int64) * self.width + self.x.astype(np.int64)
-        pol = self.p.astype(np.int32)
+        pol = self.p.astype(np.int32) if weights is None else np.asarray(weights).astype(np.int32)
+        if len(pol) != len(self.t):
+            raise ValueError(f"weights: {len(pol)} values for {len(self.t)} events")
         running = np.zeros(hw, dtype=np.int32)
         out = np.empty((len(times), hw), dtype=np.int32)
         prev = 0

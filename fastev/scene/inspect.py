@@ -8,6 +8,7 @@ import numpy as np
 from ..io_utils import write_image
 from .events import EventStream
 from .hot_pixels import find_hot_pixels
+from .refractory import pixel_gap_facts
 from .scene import Scene
 
 __all__ = ["inspect_scene", "format_summary", "event_image", "IMAGE_NAME"]
@@ -72,6 +73,10 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
         "hot_pixels": find_hot_pixels(ev).to_dict(),
         "hot_pixels_dropped": meta.extra.get("hot_pixels_dropped"),
         "noise_filter": meta.extra.get("noise_filter"),
+        "pixel_gaps": pixel_gap_facts(ev),
+        "refractory_period_s": meta.extra.get("refractory_period_s",
+                                              (meta.extra.get("generator") or {}).get("refractory")
+                                              if isinstance(meta.extra.get("generator"), dict) else None),
         "camera": cam.to_dict(), "intrinsics": meta.extra.get("intrinsics", "recording"),
         "color": meta.color, "contrast_threshold": meta.contrast_threshold, "aabb": list(meta.aabb),
         "poses": _trajectory_facts(scene),
@@ -106,6 +111,15 @@ def _hot_line(info: dict) -> str:
     return line
 
 
+def _gap_line(info: dict) -> str:
+    g, tau = info.get("pixel_gaps"), info.get("refractory_period_s")
+    line = "-" if g is None else (f"shortest {1e3 * g['min_s']:.4g} ms between two events of one pixel, 0.1 % of "
+                                  f"{g['pairs']:,} under {1e3 * g['q0001_s']:.4g} ms")
+    if tau:
+        line += f"  (refractory period recorded: {1e3 * float(tau):.4g} ms; train.event.refractory_s=scene uses it)"
+    return line
+
+
 def format_summary(info: dict) -> str:
     """A few aligned lines of text for a person, from ``inspect_scene``'s dict."""
     cam = info["camera"]
@@ -125,6 +139,7 @@ def format_summary(info: dict) -> str:
         ("noise filter", "none" if not info.get("noise_filter") else
          f"{info['noise_filter']['dropped']:,} of {info['noise_filter']['events_in']:,} events dropped at conversion "
          f"(no neighbour within {1e3 * info['noise_filter']['dt_s']:g} ms)"),
+        ("pixel gaps", _gap_line(info)),
         ("camera", f"fx {cam['fx']:.2f} fy {cam['fy']:.2f} cx {cam['cx']:.2f} cy {cam['cy']:.2f}"
                    + ("  distortion " + " ".join(f"{d:.4g}" for d in cam["distortion"])
                       if any(cam["distortion"]) else "") + f"  ({info['intrinsics']})"),

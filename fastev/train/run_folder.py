@@ -40,7 +40,7 @@ TRAIN_RANGES = (
     # log(C), log(I^gamma + eps): null takes the scene's value (checked where the scene is read)
     ("event.contrast_threshold", 0, False, True), ("event.log_eps", 0, False, True), ("event.gamma", 0, False, True),
     ("event.pixel_threshold_lr", 0, False, False), ("event.pixel_threshold_reg", 0, True, False),
-    ("event.pixel_threshold_after", 0, True, False),
+    ("event.pixel_threshold_after", 0, True, False), ("event.refractory_slack", 1, True, False),
 )
 
 
@@ -77,6 +77,10 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
         raise InputError(where, "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
     if L["geo"]["flow"] not in ("derotated", "magnitude"):
         raise InputError(where, "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"]["flow"]))
+    tau = tcfg["event"]["refractory_s"]
+    if tau is not None and tau != "scene" and (not _number(tau) or not tau > 0):
+        raise InputError(where, "train.event.refractory_s", "null, scene, or the sensor's refractory period in "
+                         "seconds (> 0)", repr(tau))
     low = L["grad"]["min_flow_px"]
     if not _number(low) or not low >= 0 or (cap is not None and low >= cap):
         raise InputError(where, "train.losses.grad.min_flow_px",

@@ -37,6 +37,7 @@ from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
+from ..scene.refractory import rate_limited_events, scene_refractory_s
 from ..timing import PHASES
 from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
                          save_checkpoint)
@@ -256,7 +257,7 @@ class Trainer:
         # the sampler draws on the CPU: keeping the per-frame sums there avoids a device round trip a window
         cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps))
         sampler = PixelSampler(cum, torch.from_numpy(windows.start_frames), torch.from_numpy(windows.end_frames),
-                               self.tcfg["sampling"], torch.Generator())
+                               self.tcfg["sampling"], torch.Generator(), self._limited_cumulative(tr.timestamps))
         dirs = torch.from_numpy(self.scene.camera.pixel_directions()).to(self.device)
         poses = torch.from_numpy(tr.poses).float().to(self.device)
         flow = valid = None
@@ -275,6 +276,21 @@ class Trainer:
         start = torch.from_numpy(windows.start_frames).to(self.device)
         end = torch.from_numpy(windows.end_frames).to(self.device)
         return _Data(windows, start, end, sampler, dirs, poses, flow, valid)
+
+    def _limited_cumulative(self, times: np.ndarray) -> torch.Tensor | None:  # times: [F] frame times, s
+        """[F, H, W] cumulative count of the rate-limited events (``train.event.refractory_s``), or None."""
+        ecfg = self.tcfg["event"]
+        tau = scene_refractory_s(ecfg["refractory_s"], self.scene.meta.extra, str(self.scene_path / "scene.yaml"))
+        self.refractory = None
+        if tau is None:
+            return None
+        t0 = time.perf_counter()
+        flags = rate_limited_events(self.scene.events, tau, float(ecfg["refractory_slack"]))
+        self.refractory = {"refractory_s": tau, "slack": float(ecfg["refractory_slack"]),
+                           "rate_limited_event_share": round(float(flags.mean()) if len(flags) else 0.0, 4)}
+        cum = torch.from_numpy(self.scene.events.cumulative_at(times, weights=flags))
+        self.setup_s["rate-limited events"] = time.perf_counter() - t0
+        return cum
 
     # ------------------------------------------------------------------ one step
     def _seed_step(self, step: int) -> None:
@@ -346,8 +362,7 @@ class Trainer:
         k = int((torch.cumsum(per_pixel, 0) <= cap).sum())
         q = max(1, batch.patch_size ** 2)
         k = max(q, k // q * q)
-        cut = PixelBatch(batch.window[:k], batch.y[:k], batch.x[:k], batch.target[:k], batch.patch_size)
-        return cut, torch.cat([jitter[:k], jitter[R:R + k]])
+        return batch.head(k), torch.cat([jitter[:k], jitter[R:R + k]])
 
     def _losses(self, out: dict, batch: PixelBatch, win: torch.Tensor,  # [R] window of each pixel
                 channel: torch.Tensor,    # [R] int64 colour channel each pixel sees
@@ -366,15 +381,19 @@ class Trainer:
             return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
 
         L0, L1 = logi(out["color"][:R]), logi(out["color"][R:])
-        losses = {"event": event_loss(L0, L1, target)}
+        bound = None if batch.limited is None else batch.limited.to(dev)
+        losses = {"event": event_loss(L0, L1, target, bound)}
         if "color_coarse" in out:  # EventNeRF trains the coarse network on the same loss
-            losses["event"] = losses["event"] + event_loss(logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]), target)
+            losses["event"] = losses["event"] + event_loss(logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]),
+                                                           target, bound)
         if flow is not None:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
                 losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
-                                               L["grad"]["max_flow_px"], L["grad"]["min_flow_px"])
+                                               L["grad"]["max_flow_px"], L["grad"]["min_flow_px"],
+                                               None if bound is None or not self.tcfg["event"]["refractory_grad"]
+                                               else bound.reshape(-1, n, n))
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
@@ -607,6 +626,8 @@ class Trainer:
                    "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
         if self.model.pixel_log_c is not None:
             summary["pixel_thresholds"] = self._report_pixel_thresholds()
+        if self.refractory is not None:
+            summary["refractory"] = self.refractory
         if self.init_report is not None:
             summary["initial_optical_depth"] = self.init_report
         write_json(self.run_dir / "summary.json", summary)

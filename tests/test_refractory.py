@@ -148,3 +148,10 @@ def test_inspect_shows_the_floor_a_refractory_period_puts_under_the_gaps(refract
     info = inspect_scene(refractory_scene, image=False)
     assert info["pixel_gaps"]["min_s"] >= 0.002 - 1e-9 and info["refractory_period_s"] == 0.002
     assert "refractory period recorded: 2 ms" in format_summary(info)
+
+
+def test_a_recorded_period_that_is_no_number_is_named():
+    with pytest.raises(InputError, match="extra.generator.refractory"):
+        scene_refractory_s("scene", {"generator": {"refractory": "fast"}}, "/x/scene.yaml")
+    with pytest.raises(InputError, match="extra.refractory_period_s"):
+        scene_refractory_s("scene", {"refractory_period_s": -1.0}, "/x/scene.yaml")

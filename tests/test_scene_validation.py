@@ -85,6 +85,7 @@ def test_valid_scene_loads(scene_dir):
     ("extra.gamma", "two", "extra.gamma", "a finite number > 0"),
     ("extra.log_eps", -1.0, "extra.log_eps", "a finite number > 0"),
     ("extra.background", float("nan"), "extra.background", "<= 1"),
+    ("extra.refractory_period_s", -1e-4, "extra.refractory_period_s", ">= 0"),
     ("extra", [1, 2], "extra", "a mapping"),
     ("camera.fx", "big", "camera.fx", "a finite number > 0"),
     ("camera.cx", float("nan"), "camera.cx", "a finite number"),

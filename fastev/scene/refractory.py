@@ -64,12 +64,15 @@ def scene_refractory_s(setting, meta_extra: dict, where: str) -> float | None:
     if setting == "scene":
         value = meta_extra.get("refractory_period_s")
         gen = meta_extra.get("generator")
+        field = "extra.refractory_period_s"
         if value is None and isinstance(gen, dict):
-            value = gen.get("refractory")
+            value, field = gen.get("refractory"), "extra.generator.refractory"
         if value is None:
             raise InputError(where, "extra.refractory_period_s",
                              "a refractory period in seconds for train.event.refractory_s=scene (the scene "
                              "records none: give the period as a number instead)")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            raise InputError(where, field, "a refractory period in seconds (>= 0)", repr(value))
         value = float(value)
         return value if value > 0 else None     # a simulation without one: nothing was lost
     if isinstance(setting, bool) or not isinstance(setting, (int, float)) or not setting > 0:

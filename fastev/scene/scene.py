@@ -318,14 +318,15 @@ def _read_meta(doc: dict, where: Path, default_name: str) -> tuple[SceneMeta, in
 def _read_extra(extra, where: Path) -> dict:
     """``extra`` is free-form, but the entries fastev reads back are checked (and numbers kept as
     numbers): log_eps and gamma (the trainer's event model), background (a display value),
-    time_origin_s (convert), intrinsics and hot_pixels_dropped (inspect)."""
+    time_origin_s (convert), refractory_period_s (train.event.refractory_s=scene), intrinsics and
+    hot_pixels_dropped (inspect)."""
     if extra is None:
         return {}
     if not isinstance(extra, dict):
         raise InputError(where, "extra", "a mapping of free-form facts (or nothing)", repr(extra))
     out = dict(extra)
     for key, kw in (("log_eps", dict(above=0)), ("gamma", dict(above=0)), ("background", dict(minimum=0, maximum=1)),
-                    ("time_origin_s", {})):
+                    ("time_origin_s", {}), ("refractory_period_s", dict(minimum=0))):
         if out.get(key) is not None:
             out[key] = number(out[key], where, f"extra.{key}", **kw)
     if out.get("intrinsics") is not None:

@@ -18,7 +18,8 @@ noise:                      # noise-robustness suite: the simulator settings tur
   refractory: 0.0005
 noise_remedies: true        # noise suite: also the noisy scene with per-pixel thresholds (train.event.pixel_thresholds),
                             # with its events through the background-activity filter (fastev convert --filter-noise),
-                            # and with the refractory bound (train.event.refractory_s=scene; when noise.refractory > 0)
+                            # and with the refractory bound (train.event.refractory_s=scene; when noise.refractory > 0),
+                            # alone and beside the per-pixel thresholds
 noise_filter_ms: 10.0       # the filter's time window for that row
 quick:                      # --quick: tiny sizes for the CPU (CI)
   budget_s: 4

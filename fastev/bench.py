@@ -427,6 +427,9 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
                 notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
                              f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
                              "the windows holding them count as lower bounds in the event and gradient losses.")
+            runs["noisy, full, per-pixel thresholds + refractory bound"] = _train_and_eval(
+                noisy, [], [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
+                out / "noise_noisy_pixel_refractory", bcfg, False, progress)
     res["runs"] = runs
     return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else [])]
 

@@ -127,9 +127,11 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
     run_suite("noise", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
-    assert len(res["runs"]) == 7 and res["runs"]["noisy, full, per-pixel thresholds"]["pixel_thresholds"]
+    assert len(res["runs"]) == 8 and res["runs"]["noisy, full, per-pixel thresholds"]["pixel_thresholds"]
     bound = res["runs"]["noisy, full, refractory bound"]["refractory"]
     assert bound["refractory_s"] == res["noise"]["refractory"] and 0 < bound["rate_limited_event_share"] < 1
+    both = res["runs"]["noisy, full, per-pixel thresholds + refractory bound"]
+    assert both["refractory"] == bound and both["pixel_thresholds"]
     f = res["noise_filter"]
     assert 0 < f["dropped"] < f["events"] and f["dt_ms"] == 10.0
     filtered = Scene.load(bench_dir / "noisy_filtered_scene", load_gt=False)

@@ -148,6 +148,8 @@ def test_inspect_shows_the_floor_a_refractory_period_puts_under_the_gaps(refract
     info = inspect_scene(refractory_scene, image=False)
     assert info["pixel_gaps"]["min_s"] >= 0.002 - 1e-9 and info["refractory_period_s"] == 0.002
     assert "refractory period recorded: 2 ms" in format_summary(info)
+    # a period that is no number is shown as such, not a crash of the summary
+    assert "not a number of seconds" in format_summary({**info, "refractory_period_s": "fast"})
 
 
 def test_a_recorded_period_that_is_no_number_is_named():

@@ -8,7 +8,7 @@ import numpy as np
 from ..io_utils import write_image
 from .events import EventStream
 from .hot_pixels import find_hot_pixels
-from .refractory import pixel_gap_facts
+from .refractory import pixel_gap_facts, recorded_refractory
 from .scene import Scene
 
 __all__ = ["inspect_scene", "format_summary", "event_image", "IMAGE_NAME"]
@@ -74,9 +74,7 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
         "hot_pixels_dropped": meta.extra.get("hot_pixels_dropped"),
         "noise_filter": meta.extra.get("noise_filter"),
         "pixel_gaps": pixel_gap_facts(ev),
-        "refractory_period_s": meta.extra.get("refractory_period_s",
-                                              (meta.extra.get("generator") or {}).get("refractory")
-                                              if isinstance(meta.extra.get("generator"), dict) else None),
+        "refractory_period_s": recorded_refractory(meta.extra)[0],
         "camera": cam.to_dict(), "intrinsics": meta.extra.get("intrinsics", "recording"),
         "color": meta.color, "contrast_threshold": meta.contrast_threshold, "aabb": list(meta.aabb),
         "poses": _trajectory_facts(scene),
@@ -115,8 +113,10 @@ def _gap_line(info: dict) -> str:
     g, tau = info.get("pixel_gaps"), info.get("refractory_period_s")
     line = "-" if g is None else (f"shortest {1e3 * g['min_s']:.4g} ms between two events of one pixel, 0.1 % of "
                                   f"{g['pairs']:,} under {1e3 * g['q0001_s']:.4g} ms")
-    if tau:
+    if isinstance(tau, (int, float)) and not isinstance(tau, bool) and tau > 0:   # as scene.yaml holds it
         line += f"  (refractory period recorded: {1e3 * float(tau):.4g} ms; train.event.refractory_s=scene uses it)"
+    elif tau is not None and tau != 0:
+        line += f"  (refractory period recorded as {tau!r}, not a number of seconds)"
     return line
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError
 from .events import EventStream
 
-__all__ = ["rate_limited_events", "pixel_gap_facts", "scene_refractory_s"]
+__all__ = ["rate_limited_events", "pixel_gap_facts", "recorded_refractory", "scene_refractory_s"]
 
 
 def _successive_pairs(events: EventStream) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -55,26 +55,26 @@ def pixel_gap_facts(events: EventStream) -> dict | None:
     return {"pairs": int(len(gap)), "min_s": float(gap.min()), "q0001_s": float(np.quantile(gap, 0.001))}
 
 
+def recorded_refractory(meta_extra: dict) -> tuple[object, str]:
+    """(value, field) of the refractory period a scene records, unchecked: ``extra.refractory_period_s``
+    of a converted recording, else ``extra.generator.refractory`` of a simulated one (value None: none)."""
+    gen = meta_extra.get("generator")
+    if meta_extra.get("refractory_period_s") is None and isinstance(gen, dict):
+        return gen.get("refractory"), "extra.generator.refractory"
+    return meta_extra.get("refractory_period_s"), "extra.refractory_period_s"
+
+
 def scene_refractory_s(setting, meta_extra: dict, where: str) -> float | None:
-    """The refractory period (seconds) that ``train.event.refractory_s`` asks for: None (off), a
-    number, or ``scene``: the one the scene records (``extra.refractory_period_s`` of a converted
-    recording, or ``extra.generator.refractory`` of a simulated one; an error when it has none)."""
-    if setting is None:
-        return None
-    if setting == "scene":
-        value = meta_extra.get("refractory_period_s")
-        gen = meta_extra.get("generator")
-        field = "extra.refractory_period_s"
-        if value is None and isinstance(gen, dict):
-            value, field = gen.get("refractory"), "extra.generator.refractory"
-        if value is None:
-            raise InputError(where, "extra.refractory_period_s",
-                             "a refractory period in seconds for train.event.refractory_s=scene (the scene "
-                             "records none: give the period as a number instead)")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-            raise InputError(where, field, "a refractory period in seconds (>= 0)", repr(value))
-        value = float(value)
-        return value if value > 0 else None     # a simulation without one: nothing was lost
-    if isinstance(setting, bool) or not isinstance(setting, (int, float)) or not setting > 0:
-        raise InputError("config", "train.event.refractory_s", "null, scene, or seconds > 0", repr(setting))
-    return float(setting)
+    """The refractory period (seconds) that ``train.event.refractory_s`` asks for (a setting that
+    ``check_train_config`` accepted): None (off), a number, or ``scene``: the one the scene records
+    (:func:`recorded_refractory`; an error when it has none; None when it is 0)."""
+    if setting != "scene":
+        return None if setting is None else float(setting)
+    value, field = recorded_refractory(meta_extra)
+    if value is None:
+        raise InputError(where, "extra.refractory_period_s",
+                         "a refractory period in seconds for train.event.refractory_s=scene (the scene "
+                         "records none: give the period as a number instead)")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise InputError(where, field, "a refractory period in seconds (>= 0)", repr(value))
+    return float(value) if value > 0 else None     # a simulation without one: nothing was lost

@@ -14,7 +14,10 @@ The backward pass scatters (atomic adds) into a fresh zero tensor that it return
 corner for each run of consecutive points in one cell (a thread takes 8 consecutive points of one
 level), and, when ``positions.requires_grad``, also returns the gradient of the trilinear weights
 with respect to the positions (zero along an axis where the position was clamped). It is
-differentiable once (no double backward).
+differentiable once (no double backward). On the CPU, when the positions need no gradient, the
+backward runs one task per level over all its points in order instead (no atomics: a level's rows
+belong to that level alone; about half the time on two cores, and the same sums in the same order
+on every run).
 """
 import functools
 import math
@@ -35,7 +38,11 @@ _PRIME_Z = 805459861
 _BACKWARD_RUN = 8
 
 # number of Taichi launches per direction, read by the tests to prove the kernel ran
-_launch_counts = {"forward": 0, "backward": 0}
+# ("backward_by_level": the CPU's backward without atomics, also counted in "backward")
+_launch_counts = {"forward": 0, "backward": 0, "backward_by_level": 0}
+
+# on the CPU the table-only backward takes one task per level (tests turn it off to check the other)
+_CPU_BACKWARD_BY_LEVEL = True
 
 
 def _max_dense_side(table_size: int) -> int:
@@ -154,11 +161,25 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                 out_t[level * F + f, point] = feat[f]
 
     @ti.func
-    def add_corners(grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template()):
-        """Atomically add the 8 accumulated corner gradients ``acc`` (rows of [8, F]) of ``cell``."""
+    def add_corners(grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template(),
+                    atomic: ti.template()):
+        """Add the 8 accumulated corner gradients ``acc`` (rows of [8, F]) of ``cell``: atomically,
+        or (``atomic`` False, where one thread owns the level) as a plain read and write."""
         for corner in ti.static(range(8)):
             row = vertex_row(cell, corner, side, dense, mask)
-            grad_table[level, row] += ti.Vector([acc[corner, f] for f in ti.static(range(F))])
+            add = ti.Vector([acc[corner, f] for f in ti.static(range(F))])
+            if ti.static(atomic):
+                grad_table[level, row] += add
+            else:
+                grad_table[level, row] = grad_table[level, row] + add
+
+    @ti.func
+    def accumulate(acc: ti.template(), frac, g):
+        """``acc[corner] += w_corner(frac) * g`` for the 8 corners (the table's gradient of one point)."""
+        for corner in ti.static(range(8)):
+            wx, wy, wz = axis_weights(frac, corner)
+            for f in ti.static(range(F)):
+                acc[corner, f] += (wx * wy * wz) * g[f]
 
     @ti.kernel
     def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
@@ -185,23 +206,21 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
             for point in range(first, ti.min(first + RUN, n_points)):
                 cell, frac = locate(positions, point, res)
                 if held[0] >= 0 and (cell != held).any():
-                    add_corners(grad_table, level, held, side, dense, mask, acc)
+                    add_corners(grad_table, level, held, side, dense, mask, acc, True)
                     acc = ti.Matrix.zero(ti.f32, 8, F)
                 held = cell
                 g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
-                dfrac = ti.Vector.zero(ti.f32, 3)
-                for corner in ti.static(range(8)):
-                    wx, wy, wz = axis_weights(frac, corner)
-                    for f in ti.static(range(F)):
-                        acc[corner, f] += (wx * wy * wz) * g[f]
-                    if ti.static(position_grad):
+                accumulate(acc, frac, g)
+                if ti.static(position_grad):
+                    dfrac = ti.Vector.zero(ti.f32, 3)
+                    for corner in ti.static(range(8)):
+                        wx, wy, wz = axis_weights(frac, corner)
                         row = vertex_row(cell, corner, side, dense, mask)
                         gdot = g.dot(table[level, row])
                         sx = 1.0 if corner & 1 else -1.0
                         sy = 1.0 if corner & 2 else -1.0
                         sz = 1.0 if corner & 4 else -1.0
                         dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
-                if ti.static(position_grad):
                     scale = ti.cast(res, ti.f32)
                     for d in ti.static(range(3)):
                         p = positions[point, d]
@@ -211,9 +230,35 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                             # tools/check_cuda.py)
                             grad_positions[point, d] += dfrac[d] * scale
             if held[0] >= 0:
-                add_corners(grad_table, level, held, side, dense, mask, acc)
+                add_corners(grad_table, level, held, side, dense, mask, acc, True)
 
-    return forward, backward
+    @ti.kernel
+    def backward_by_level(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                          resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                          max_dense_side: ti.i32,
+                          grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                          grad_table: ti.types.ndarray(dtype=row_t, ndim=2)):
+        # the CPU's table-only backward: one task per level walks all points in order, so no other
+        # thread writes its rows (plain adds, no atomics) and a run in one cell is summed whole
+        mask = ti.cast(grad_table.shape[1] - 1, ti.u32)
+        ti.loop_config(block_dim=1)
+        for level in range(grad_table.shape[0]):
+            res = resolutions[level]
+            side = res + 1
+            dense = side <= max_dense_side
+            acc = ti.Matrix.zero(ti.f32, 8, F)
+            held = ti.Vector([-1, -1, -1])
+            for point in range(positions.shape[0]):
+                cell, frac = locate(positions, point, res)
+                if held[0] >= 0 and (cell != held).any():
+                    add_corners(grad_table, level, held, side, dense, mask, acc, False)
+                    acc = ti.Matrix.zero(ti.f32, 8, F)
+                held = cell
+                accumulate(acc, frac, ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))]))
+            if held[0] >= 0:
+                add_corners(grad_table, level, held, side, dense, mask, acc, False)
+
+    return forward, backward, backward_by_level
 
 
 class _HashEncode(torch.autograd.Function):
@@ -246,9 +291,13 @@ class _HashEncode(torch.autograd.Function):
         # the position-free kernel never touches its grad_positions argument
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
-            _, backward_kernel = _kernels(table.shape[2], position_grad)
-            backward_kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), grad_out_t,
-                            grad_table, grad_positions)
+            _, backward_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
+            max_side = _max_dense_side(table.shape[1])
+            if positions.device.type == "cpu" and not position_grad and _CPU_BACKWARD_BY_LEVEL:
+                by_level_kernel(positions, resolutions, max_side, grad_out_t, grad_table)
+                _launch_counts["backward_by_level"] += 1
+            else:
+                backward_kernel(positions, table, resolutions, max_side, grad_out_t, grad_table, grad_positions)
             _launch_counts["backward"] += 1
         return (grad_positions if position_grad else None), grad_table, None, None
 

@@ -59,13 +59,31 @@ def test_forward_and_backward_match_reference(n_features):
     _close(g_pos, r_pos)
 
 
-def test_table_only_backward_without_position_grad():
+@pytest.mark.parametrize("by_level", [True, False])
+def test_table_only_backward_without_position_grad(monkeypatch, by_level):
+    """Both table-only backwards: the CPU's one task per level (plain adds) and the atomic one the
+    GPU runs (forced here on the CPU); the launch counters say which ran."""
+    monkeypatch.setattr(hash_encoding, "_CPU_BACKWARD_BY_LEVEL", by_level)
     positions, table, resolutions = _inputs()
+    positions = torch.cat([_border_positions(), positions])
     table = table.requires_grad_(True)
     grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * 2)
+    before = dict(hash_encoding._launch_counts)
     (g_table,) = torch.autograd.grad(hash_encode(positions, table, resolutions), [table], grad_out)
+    assert hash_encoding._launch_counts["backward"] == before["backward"] + 1
+    assert hash_encoding._launch_counts["backward_by_level"] == before["backward_by_level"] + int(by_level)
     (r_table,) = torch.autograd.grad(_hash_encode_reference(positions, table, resolutions), [table], grad_out)
     _close(g_table, r_table)
+
+
+def test_by_level_backward_is_bitwise_repeatable():
+    """One task per level sums a level's points in order: every run gives the same bits."""
+    positions, table, resolutions = _inputs(n_points=5000)
+    table = table.requires_grad_(True)
+    grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * 2)
+    grads = [torch.autograd.grad(hash_encode(positions, table, resolutions), [table], grad_out)[0]
+             for _ in range(3)]
+    assert all(torch.equal(grads[0], g) for g in grads[1:])
 
 
 def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
@@ -217,6 +235,10 @@ def test_backward_of_ray_ordered_points_matches_reference():
             want = (tab.grad, pos.grad)
     torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
+    # the table-only backward (one task per level on the CPU) merges the same runs
+    tab = table.clone().requires_grad_(True)
+    (hash_encode(positions, tab, res) * grad_out).sum().backward()
+    torch.testing.assert_close(tab.grad, want[0], rtol=1e-5, atol=1e-5)
 
 
 def test_half_reads_match_the_rounded_reference_with_float32_gradients():
@@ -240,9 +262,9 @@ def test_half_reads_match_the_rounded_reference_with_float32_gradients():
     full = hash_encode(positions, table, resolutions)
     gap = (out - full).abs().max().item()
     assert 1e-5 < gap < 2e-3        # float16 rounding of values in [-1, 1] (2**-11 relative), no more
-    # the table gradient does not depend on the values read: equal to the float32 forward's
-    tab = table.clone().requires_grad_(True)
-    (g32,) = torch.autograd.grad(hash_encode(positions, tab, resolutions), [tab], grad_out)
+    # the table gradient does not depend on the values read: equal to the float32 forward's (the
+    # same backward kernel, the one that also gives the positions' gradient)
+    _, g32, _ = _table_and_position_grads(hash_encode, positions, table, resolutions, grad_out)
     torch.testing.assert_close(g_table, g32, rtol=0, atol=0)
 
 

@@ -1,0 +1,35 @@
+"""tools/profile_step.py: ms per training step, whole and by phase, and its switch to the atomic
+hash-encoding backward (the counters say which backward kernel ran)."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from conftest import TINY_TRAIN
+from fastev_kernels import hash_encoding
+from tool_loader import load_tool
+
+
+@pytest.mark.parametrize("atomic", [False, True])
+def test_profile_step_times_blocks_and_phases(tiny_scene, tmp_path, monkeypatch, atomic):
+    tool = load_tool("profile_step")
+    monkeypatch.setattr(hash_encoding, "_CPU_BACKWARD_BY_LEVEL", True)   # restored after the test
+    out = tmp_path / "p.json"
+    before = dict(hash_encoding._launch_counts)
+    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "2", "--json", str(out)]
+    assert tool.main(argv + (["--atomic-hash-backward"] if atomic else [])) == 0
+    result = json.loads(out.read_text())
+    assert len(result["ms_per_step_blocks"]) == 2 and all(ms > 0 for ms in result["ms_per_step_blocks"])
+    assert min(result["ms_per_step_blocks"]) <= result["ms_per_step_median"] <= max(result["ms_per_step_blocks"])
+    assert result["phases_ms"]["backward"] > 0 and result["phases_ms"]["field (encoding + MLP)"] > 0
+    assert result["device"] == "cpu" and result["hash_backward"] == ("atomic" if atomic else "default")
+    ran_by_level = hash_encoding._launch_counts["backward_by_level"] - before["backward_by_level"]
+    assert hash_encoding._launch_counts["backward"] > before["backward"]
+    assert (ran_by_level == 0) if atomic else (ran_by_level > 0)
+
+
+def test_profile_step_refuses_empty_blocks(tiny_scene):
+    tool = load_tool("profile_step")
+    with pytest.raises(SystemExit):
+        tool.main([str(tiny_scene), "--steps", "0"])

@@ -1,0 +1,97 @@
+#!/usr/bin/env python3
+"""Milliseconds per training step, whole and phase by phase, on this machine.
+
+    python tools/profile_step.py SCENE [--preset demo --preset demo_cpu] [--warmup 60] [--steps 40]
+                                 [--repeats 3] [--atomic-hash-backward] [--json OUT] [KEY=VALUE ...]
+
+Builds the trainer of ``fastev train`` for SCENE (presets and overrides as there; the run folder is a
+temporary one), trains ``--warmup`` steps (compilation, the occupancy grid's first updates), then
+``--repeats`` pairs of blocks of ``--steps`` steps: one timed whole (ms per step: the block's wall
+time over its steps), then one phase by phase (``fastev.timing``: marching, field, compositing,
+losses, backward, ...; on CUDA its per-phase synchronisation makes it a little slower than the
+whole-step figure), so both sample the same stretch of training (a step grows dearer as the field
+fills in). Prints the median of the whole blocks' ms per step, every block's figure, and the phases'
+mean over their blocks.
+
+``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
+runs instead of its one-task-per-level kernel (``fastev_kernels.hash_encoding._CPU_BACKWARD_BY_LEVEL``),
+to compare the two in one session on one machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, steps: int,
+            repeats: int) -> dict:
+    """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
+    Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
+    from fastev.config import load_config
+    from fastev.timing import PHASES
+    from fastev.train.trainer import Trainer
+
+    cfg = load_config(presets, [*overrides, "train.val_every=0", "train.time_budget_s=null",
+                                f"train.steps={warmup + 2 * repeats * steps + 1}"])
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(scene, cfg, Path(tmp) / "run", progress=False)
+        for _ in range(warmup):
+            trainer.train_step()
+        blocks, totals = [], {}
+        for _ in range(repeats):   # a whole-step block, then a block by phase: both over the same steps' range
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                trainer.train_step()
+            blocks.append(1e3 * (time.perf_counter() - t0) / steps)
+            PHASES.enable(cuda=trainer.device.type == "cuda")
+            try:
+                for _ in range(steps):
+                    trainer.train_step()
+                for name, ms in PHASES.report().items():
+                    totals[name] = totals.get(name, 0.0) + ms
+            finally:
+                PHASES.disable()
+        phases = {k: v / (steps * repeats) for k, v in totals.items()}
+        device = str(trainer.device)
+    return {"device": device, "ms_per_step_blocks": blocks, "ms_per_step_median": statistics.median(blocks),
+            "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1]))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", type=Path)
+    ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
+    ap.add_argument("--preset", action="append", default=[])
+    ap.add_argument("--warmup", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--atomic-hash-backward", action="store_true")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    for name in ("warmup", "steps", "repeats"):
+        if getattr(args, name) < (0 if name == "warmup" else 1):
+            ap.error(f"--{name}: expected {'>= 0' if name == 'warmup' else '>= 1'}, got {getattr(args, name)}")
+    if args.atomic_hash_backward:
+        from fastev_kernels import hash_encoding
+        hash_encoding._CPU_BACKWARD_BY_LEVEL = False
+    result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats)
+    result.update(scene=str(args.scene), presets=args.preset, overrides=args.overrides,
+                  hash_backward="atomic" if args.atomic_hash_backward else "default")
+    print(f"{result['device']}: {result['ms_per_step_median']:.1f} ms per step (median of "
+          + ", ".join(f"{b:.1f}" for b in result["ms_per_step_blocks"]) + f"; {args.steps} steps a block)")
+    for name, ms in result["phases_ms"].items():
+        print(f"  {name:28s} {ms:8.1f} ms")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

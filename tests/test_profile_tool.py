@@ -17,12 +17,14 @@ def test_profile_step_times_blocks_and_phases(tiny_scene, tmp_path, monkeypatch,
     monkeypatch.setattr(hash_encoding, "_CPU_BACKWARD_BY_LEVEL", True)   # restored after the test
     out = tmp_path / "p.json"
     before = dict(hash_encoding._launch_counts)
-    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "2", "--json", str(out)]
+    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "2", "--json", str(out),
+            "--torch-profile", "1"]
     assert tool.main(argv + (["--atomic-hash-backward"] if atomic else [])) == 0
     result = json.loads(out.read_text())
     assert len(result["ms_per_step_blocks"]) == 2 and all(ms > 0 for ms in result["ms_per_step_blocks"])
     assert min(result["ms_per_step_blocks"]) <= result["ms_per_step_median"] <= max(result["ms_per_step_blocks"])
     assert result["phases_ms"]["backward"] > 0 and result["phases_ms"]["field (encoding + MLP)"] > 0
+    assert "_HashEncode" in result["torch_profile"]       # the kernel's autograd function is in the table
     assert result["device"] == "cpu" and result["hash_backward"] == ("atomic" if atomic else "default")
     ran_by_level = hash_encoding._launch_counts["backward_by_level"] - before["backward_by_level"]
     assert hash_encoding._launch_counts["backward"] > before["backward"]

@@ -2,7 +2,8 @@
 """Milliseconds per training step, whole and phase by phase, on this machine.
 
     python tools/profile_step.py SCENE [--preset demo --preset demo_cpu] [--warmup 60] [--steps 40]
-                                 [--repeats 3] [--atomic-hash-backward] [--json OUT] [KEY=VALUE ...]
+                                 [--repeats 3] [--atomic-hash-backward] [--torch-profile N] [--json OUT]
+                                 [KEY=VALUE ...]
 
 Builds the trainer of ``fastev train`` for SCENE (presets and overrides as there; the run folder is a
 temporary one), trains ``--warmup`` steps (compilation, the occupancy grid's first updates), then
@@ -12,6 +13,9 @@ losses, backward, ...; on CUDA its per-phase synchronisation makes it a little s
 whole-step figure), so both sample the same stretch of training (a step grows dearer as the field
 fills in). Prints the median of the whole blocks' ms per step, every block's figure, and the phases'
 mean over their blocks.
+
+``--torch-profile N`` then runs N more steps under torch's profiler and prints its table of the
+operators with the most time (kernels' autograd functions such as ``_HashEncodeBackward`` among them).
 
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.hash_encoding._CPU_BACKWARD_BY_LEVEL``),
@@ -31,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, steps: int,
-            repeats: int) -> dict:
+            repeats: int, torch_profile: int = 0) -> dict:
     """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
     Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
     from fastev.config import load_config
@@ -39,7 +43,7 @@ def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, 
     from fastev.train.trainer import Trainer
 
     cfg = load_config(presets, [*overrides, "train.val_every=0", "train.time_budget_s=null",
-                                f"train.steps={warmup + 2 * repeats * steps + 1}"])
+                                f"train.steps={warmup + 2 * repeats * steps + torch_profile + 1}"])
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(scene, cfg, Path(tmp) / "run", progress=False)
         for _ in range(warmup):
@@ -60,8 +64,18 @@ def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, 
                 PHASES.disable()
         phases = {k: v / (steps * repeats) for k, v in totals.items()}
         device = str(trainer.device)
+        table = None
+        if torch_profile:
+            from torch.profiler import ProfilerActivity
+            from torch.profiler import profile as torch_profiler
+
+            activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
+            with torch_profiler(activities=activities) as prof:
+                for _ in range(torch_profile):
+                    trainer.train_step()
+            table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
     return {"device": device, "ms_per_step_blocks": blocks, "ms_per_step_median": statistics.median(blocks),
-            "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1]))}
+            "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])), "torch_profile": table}
 
 
 def main(argv=None) -> int:
@@ -73,21 +87,26 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--atomic-hash-backward", action="store_true")
+    ap.add_argument("--torch-profile", type=int, default=0, metavar="N")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    for name in ("warmup", "steps", "repeats"):
-        if getattr(args, name) < (0 if name == "warmup" else 1):
-            ap.error(f"--{name}: expected {'>= 0' if name == 'warmup' else '>= 1'}, got {getattr(args, name)}")
+    for name in ("warmup", "steps", "repeats", "torch_profile"):
+        least = 1 if name in ("steps", "repeats") else 0
+        if getattr(args, name) < least:
+            ap.error(f"--{name.replace('_', '-')}: expected >= {least}, got {getattr(args, name)}")
     if args.atomic_hash_backward:
         from fastev_kernels import hash_encoding
         hash_encoding._CPU_BACKWARD_BY_LEVEL = False
-    result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats)
+    result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats,
+                     args.torch_profile)
     result.update(scene=str(args.scene), presets=args.preset, overrides=args.overrides,
                   hash_backward="atomic" if args.atomic_hash_backward else "default")
     print(f"{result['device']}: {result['ms_per_step_median']:.1f} ms per step (median of "
           + ", ".join(f"{b:.1f}" for b in result["ms_per_step_blocks"]) + f"; {args.steps} steps a block)")
     for name, ms in result["phases_ms"].items():
         print(f"  {name:28s} {ms:8.1f} ms")
+    if result["torch_profile"]:
+        print(f"torch profiler, {args.torch_profile} steps:\n" + result["torch_profile"])
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
     return 0

@@ -46,6 +46,28 @@ def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
     assert capsys.readouterr().out.count("|") > 5   # the Markdown row
 
 
+@pytest.mark.parametrize("anchor_frames, anchors", [(40, 1), (0, 0)])
+def test_contrast_gains_of_an_events_only_scene_name_their_anchors(tiny_scene, tmp_path, capsys, anchor_frames,
+                                                                   anchors):
+    """No poses, no ground truth: the gain row, with the anchors used, and the note when one anchor
+    spans every window (40 frames at 30 fps are longer than the 1 s recording)."""
+    s = Scene.load(tiny_scene)
+    s.trajectory, s.gt = None, None
+    s.save(tmp_path / "events_only")
+    out = tmp_path / "row.json"
+    rc = _tool().main([str(tmp_path / "events_only"), "--json", str(out), "priors.iterations=5", "priors.min_events=10",
+                       "train.window.events_only_fps=30", "train.window.max_frames=2",
+                       f"priors.anchor_frames={anchor_frames}"])
+    assert rc == 0
+    (row,) = json.loads(out.read_text())
+    assert row["windows"] >= 2 and math.isfinite(row["median_gain"]) and row["anchors"] == anchors
+    text = capsys.readouterr().out
+    if anchors:
+        assert "1 anchor of" in text and "note: one anchor window" in text and row["anchor_note"]
+    else:
+        assert "windows fitted alone" in text and "note:" not in text and row["anchor_note"] is None
+
+
 @pytest.mark.parametrize("answer", ["truth", "rest"])
 def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answer):
     """The error arithmetic itself (units, sign, the window's duration): a prior that answers the ground

@@ -258,6 +258,9 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
     monkeypatch.setattr(prior_mod, "fit_windows", counting)
     prior = compute_motion_prior(ev, short, model="grid_flow", anchor_frames=6, anchor_stride=2, progress=False)
     assert sum(fitted) == 8                         # anchors of 0.3 s every 0.1 s, not the 20 windows
+    assert prior.anchors[0] == 8 and prior.anchors[1] == pytest.approx(0.3)
+    summary = prior.summary()
+    assert summary["anchors"] == 8 and summary["anchor_s"] == pytest.approx(0.3) and "anchor_note" not in summary
     assert prior.valid.all() and not prior.diverged.any()
     epe = endpoint_errors(prior, translation(v), samples, short)
     assert epe.max() < 0.5, epe
@@ -271,6 +274,19 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
         settings_from_config({"anchor_stride": 0})
     with pytest.raises(InputError, match="anchor_frames"):
         settings_from_config({"anchor_frames": -1})
+
+
+def test_one_anchor_over_all_windows_is_named_in_the_summary(translating):
+    """An anchor longer than the whole span (here 40 frames of a 20-frame stream) gives every window
+    one constant velocity: the summary says so and names the settings that avoid it."""
+    _, ev, _ = translating
+    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
+    prior = compute_motion_prior(ev, short, model="translation", anchor_frames=40, progress=False)
+    summary = prior.summary()
+    assert summary["anchors"] == 1 and summary["anchor_s"] == pytest.approx(float(short.t1.max() - short.t0.min()))
+    assert "spans all 20 windows" in summary["anchor_note"] and "priors.anchor_frames=0" in summary["anchor_note"]
+    own = compute_motion_prior(ev, short, model="translation", anchor_frames=0, progress=False)
+    assert own.anchors == (0, 0.0) and "anchor_note" not in own.summary() and own.summary()["anchors"] == 0
 
 
 def reversal_blip(p, t):
@@ -553,7 +569,9 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
                "params ": lambda a: a.__setitem__(valid_w, 1e30),
                "gain": lambda a: a.__setitem__(valid_w, np.nan),
                "gain ": lambda a: a.__setitem__(valid_w, -1.0),
-               "iwe": lambda a: a.__setitem__((valid_w, 0, 0), np.nan)}
+               "iwe": lambda a: a.__setitem__((valid_w, 0, 0), np.nan),
+               "anchors": lambda a: a.__setitem__(0, -1.0),
+               "anchors ": lambda a: a.__setitem__(1, np.nan)}
     for n, (name, damage) in enumerate(damages.items()):
         with np.load(files[0]) as z:
             arrays = {k: z[k] for k in z.files}

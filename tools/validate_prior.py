@@ -197,7 +197,9 @@ def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, v
     g = prior.gain[prior.valid]
     return {"scene": scene.meta.name, "windows": int(prior.valid.sum()), "invalid": int((~prior.valid).sum()),
             "median_gain": float(np.median(g)), "min_gain": float(g.min()), "fraction_gain_above_1.5":
-            float(np.mean(g > 1.5)), "seconds": seconds, "model": prior.model}
+            float(np.mean(g > 1.5)), "seconds": seconds, "model": prior.model,
+            "anchors": int(prior.anchors[0]), "anchor_s": float(prior.anchors[1]),
+            "anchor_note": prior.summary().get("anchor_note")}
 
 
 @contextlib.contextmanager
@@ -269,7 +271,11 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
     else:
         r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
         print(f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
-              f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s |")
+              f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s | "
+              + (f"{r['anchors']} anchor{'' if r['anchors'] == 1 else 's'} of {r['anchor_s']:.3g} s |" if r["anchors"]
+                 else "windows fitted alone |"))
+        if r["anchor_note"]:
+            print(f"  note: {r['anchor_note']}")
     if a.refits and scene.gt is not None and scene.gt.flow is not None:
         r["refits"] = refit_report(scene, a.frames, a.device, settings, a.views, a.frames_max)
         for q in r["refits"]:

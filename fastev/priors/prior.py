@@ -75,6 +75,9 @@ class MotionPrior:
         how many of them the lines held (a window where a node's line strays more than
         ``epipolar.MAX_LINE_ERROR_PX`` from the exact flow, or a node is behind the camera, is fitted
         without).
+    anchors: (anchor windows fitted, seconds an anchor spans) when ``anchor_frames`` > 0, else (0, 0.0).
+        One anchor for several windows gives them all one constant velocity (an anchor as long as
+        the whole span: too long for this scene's frames).
     model: the motion model; patch_grid: its grid (patches of patch_flow, nodes of grid_flow);
     settings: every setting used.
     """
@@ -92,6 +95,7 @@ class MotionPrior:
     refitted: np.ndarray | None = None
     epipolar: bool = False
     fits_on_lines: tuple[int, int] = (0, 0)
+    anchors: tuple[int, float] = (0, 0.0)
 
     def __post_init__(self) -> None:
         if self.refitted is None:
@@ -122,6 +126,13 @@ class MotionPrior:
                                   "than the sensor's size on the window's event pixels",
             "diverged": int(self.diverged.sum()),
             "refitted": int(self.refitted.sum()),
+            "anchors": int(self.anchors[0]),
+            "anchor_s": float(self.anchors[1]),
+            **({"anchor_note": f"one anchor window ({self.anchors[1]:.3g} s) spans all {len(v)} windows, so all "
+                               "get one constant velocity; priors.anchor_frames=0 fits each window on its own "
+                               "events, a smaller anchor_frames (or, events-only, a higher "
+                               "train.window.events_only_fps) gives shorter anchors"}
+               if self.anchors[0] == 1 and len(v) > 1 else {}),
             "median_gain": float(np.median(gains)) if gains.size else float("nan"),
             "min_gain": float(gains.min()) if gains.size else float("nan"),
             "median_mean_flow_px": float(np.median(mag)) if mag.size else float("nan"),
@@ -197,9 +208,9 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     for w in np.flatnonzero(~valid):
         density[w] = np.minimum(events.counts(windows.t0[w], windows.t1[w]), 65535).astype(np.uint16)
 
-    from_anchors = None
+    from_anchors, anchors = None, (0, 0.0)
     if s.anchor_frames > 0 and valid.any():
-        from_anchors = _fit_anchors(events, windows, s, dev, progress, poses)
+        *from_anchors, anchors = _fit_anchors(events, windows, s, dev, progress, poses)
         valid &= from_anchors[1]
     todo = np.flatnonzero(valid)
     meter = _Progress(len(todo), enabled=progress)
@@ -230,7 +241,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
                        refitted=refitted, epipolar=motion is not None,
-                       fits_on_lines=(0, 0) if poses is None else (poses.on_lines, poses.fits))
+                       fits_on_lines=(0, 0) if poses is None else (poses.on_lines, poses.fits), anchors=anchors)
 
 
 def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows) -> CameraMotion | None:
@@ -281,10 +292,12 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
 
 
 def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
-                 progress: bool, poses: "_PoseLines | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 progress: bool, poses: "_PoseLines | None" = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, float]]:
     """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
-    (params [W, K] float32, has_prior [W] bool, diverged [W] bool). An anchor with fewer than
-    ``min_events`` events, or whose motion is undefined on its event pixels, is not used."""
+    (params [W, K] float32, has_prior [W] bool, diverged [W] bool, (anchor windows, seconds an anchor
+    spans)). An anchor with fewer than ``min_events`` events, or whose motion is undefined on its event
+    pixels, is not used."""
     anchors = anchor_windows(windows, s.anchor_frames, s.anchor_stride)
     aw = anchors.windows
     ranges = _event_ranges(events, aw)
@@ -302,7 +315,8 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
         ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
         meter.update(len(ids))
     meter.close()
-    return params_from_anchors(windows, anchors, params, ok, diverged)
+    span = float(np.median(aw.t1 - aw.t0)) if len(aw) else 0.0
+    return (*params_from_anchors(windows, anchors, params, ok, diverged), (len(aw), span))
 
 
 class _PoseLines:
@@ -493,7 +507,8 @@ def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
     write_npz(path, compressed=True, meta=np.array(json.dumps(meta, sort_keys=True)),
               density=prior.density, iwe=prior.iwe, params=prior.params, valid=prior.valid,
               gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged,
-              refitted=prior.refitted, fits_on_lines=np.asarray(prior.fits_on_lines, dtype=np.int64))
+              refitted=prior.refitted, fits_on_lines=np.asarray(prior.fits_on_lines, dtype=np.int64),
+              anchors=np.asarray(prior.anchors, dtype=np.float64))
 
 
 def _cached_flow(arrays: dict, s: CMaxSettings) -> tuple[np.ndarray | None, str | None]:
@@ -522,7 +537,7 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
         with np.load(path, allow_pickle=False) as z:
             stored = json.loads(str(z["meta"]))
             arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged", "refitted",
-                                                 "fits_on_lines")}
+                                                 "fits_on_lines", "anchors")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
         return None
@@ -533,11 +548,15 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     k = param_count(s.model, s.grid)
     want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
             "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_),
-            "refitted": ((n,), np.bool_), "fits_on_lines": ((2,), np.int64)}
+            "refitted": ((n,), np.bool_), "fits_on_lines": ((2,), np.int64), "anchors": ((2,), np.float64)}
     for name, (shape, dtype) in want.items():
         if arrays[name].shape != shape or arrays[name].dtype != dtype:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
             return None
+    count, span = arrays["anchors"]
+    if not (np.isfinite(arrays["anchors"]).all() and count >= 0 and count == int(count) and span >= 0):
+        log.warning("motion prior: cache %s has a bad anchors array; recomputing", path)
+        return None
     valid = arrays["valid"]
     flow, bad = _cached_flow(arrays, s)
     if bad:
@@ -547,4 +566,5 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
                        valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
                        diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
                        settings=s.result_settings(), refitted=arrays["refitted"], epipolar=meta["motion"] is not None,
-                       fits_on_lines=tuple(int(v) for v in arrays["fits_on_lines"]))
+                       fits_on_lines=tuple(int(v) for v in arrays["fits_on_lines"]),
+                       anchors=(int(arrays["anchors"][0]), float(arrays["anchors"][1])))

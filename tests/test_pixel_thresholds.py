@@ -84,3 +84,64 @@ def test_the_true_threshold_tool_trains_with_the_file_fixed(tiny_scene, tmp_path
     (bare / THRESHOLDS_FILE).unlink()
     assert tool.main([str(bare), "--out", str(tmp_path / "none"), *TINY_TRAIN]) == 2
     assert not (tmp_path / "none").exists()
+
+
+def _model_with_offsets(offsets, local_px):
+    """A trainer Model holding ``offsets`` [2, H, W] as its per-pixel thresholds (no field needed)."""
+    import torch
+
+    from fastev.train.trainer import Model
+
+    model = Model(torch.nn.Identity(), 0.25, False, tuple(offsets.shape[1:]), local_px)
+    with torch.no_grad():
+        model.pixel_log_c.copy_(torch.as_tensor(offsets, dtype=torch.float32))
+    return model
+
+
+def _centre(model, seen):
+    """One centring with the pixel-polarities ``seen`` [2, H, W] (bool) as the step's event pixels."""
+    import torch
+
+    k, y, x = np.nonzero(seen)
+    counts = torch.as_tensor(np.where(k == 0, 1.0, -1.0), dtype=torch.float32)
+    model.centre_thresholds(counts, torch.as_tensor(y), torch.as_tensor(x))
+    return model.pixel_log_c.detach().numpy().astype(np.float64)
+
+
+def test_local_centring_keeps_the_pixel_to_pixel_part_and_drops_smooth_variation():
+    """A ramp across the image (smooth, like a field's error) plus one pixel's own offset: centred on
+    the mean within R = 1 pixel, the ramp is gone inside the image and the pixel keeps 8/9 of its own;
+    centred globally (the default) the ramp stays. Pixel-polarities never seen stay as they are and
+    count in no neighbour's mean."""
+    H, W = 9, 12
+    ramp = np.broadcast_to(0.05 * np.arange(W, dtype=np.float64), (2, H, W)).copy()
+    spike = np.zeros((2, H, W))
+    spike[0, 4, 6] = 0.45
+    offsets = ramp + spike
+    seen = np.ones((2, H, W), dtype=bool)
+    seen[1, 0, 0] = False
+    offsets[1, 0, 0] = 5.0   # never seen: must not move nor leak into its neighbours
+    local = _centre(_model_with_offsets(offsets, 1), seen)
+    inner = (slice(None), slice(1, -1), slice(1, -1))
+    expect = spike.copy()
+    for dy in (-1, 0, 1):   # the spike's 3x3 neighbours lose 1/9 of it to their own local means
+        for dx in (-1, 0, 1):
+            expect[0, 4 + dy, 6 + dx] -= 0.45 / 9
+    check = np.zeros((2, H, W), dtype=bool)
+    check[inner] = True
+    check[1, :2, :2] = False   # the unseen pixel's neighbours: their mean lacks it, so the ramp is not symmetric
+    np.testing.assert_allclose(local[check], expect[check], atol=1e-6)
+    assert local[1, 0, 0] == 5.0 and np.isfinite(local).all()
+    globally = _centre(_model_with_offsets(offsets, None), seen)
+    assert np.ptp(globally[0, 4, :5]) == pytest.approx(0.05 * 4, abs=1e-6)   # the ramp is still there
+    assert abs(globally[seen].mean()) < 1e-6 and globally[1, 0, 0] == 5.0
+
+
+def test_local_centring_setting_is_checked():
+    from fastev.config import load_config
+    from fastev.train.run_folder import check_train_config
+
+    for bad in ("0", "1.5", "true"):
+        with pytest.raises(InputError, match="pixel_threshold_local_px"):
+            check_train_config(load_config([], [f"train.event.pixel_threshold_local_px={bad}"])["train"])
+    check_train_config(load_config([], ["train.event.pixel_threshold_local_px=4"])["train"])

@@ -40,7 +40,8 @@ TRAIN_RANGES = (
     # log(C), log(I^gamma + eps): null takes the scene's value (checked where the scene is read)
     ("event.contrast_threshold", 0, False, True), ("event.log_eps", 0, False, True), ("event.gamma", 0, False, True),
     ("event.pixel_threshold_lr", 0, False, False), ("event.pixel_threshold_reg", 0, True, False),
-    ("event.pixel_threshold_after", 0, True, False), ("event.refractory_slack", 1, True, False),
+    ("event.pixel_threshold_after", 0, True, False), ("event.pixel_threshold_local_px", 1, True, True),
+    ("event.refractory_slack", 1, True, False),
 )
 
 
@@ -60,6 +61,10 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
             raise
         field = e.field if e.field.startswith("train.") else f"train.{e.field}"
         raise InputError(where, field, e.expected, e.got) from None
+    local = tcfg["event"]["pixel_threshold_local_px"]
+    if local is not None and not isinstance(local, int):
+        raise InputError(where, "train.event.pixel_threshold_local_px", "null or a whole number of pixels >= 1",
+                         repr(local))
     bg = tcfg["event"]["background"]
     if not _number(bg) or not 0 <= bg <= 1:
         raise InputError(where, "train.event.background", "a grey level in [0, 1] (the constant intensity "

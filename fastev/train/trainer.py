@@ -72,9 +72,10 @@ class Model(torch.nn.Module):
     ``pixel_shape`` (H, W), the per-pixel log-threshold offsets ``pixel_log_c`` [2, H, W] (C+, C-)."""
 
     def __init__(self, renderer: Renderer, contrast_threshold: float, learn_threshold: bool,
-                 pixel_shape: tuple[int, int] | None = None):
+                 pixel_shape: tuple[int, int] | None = None, local_px: int | None = None):
         super().__init__()
         self.renderer = renderer
+        self.local_px = local_px   # centre_thresholds: None, the global mean; R, the mean within R pixels
         self.log_c = torch.nn.Parameter(torch.tensor(math.log(contrast_threshold)), requires_grad=learn_threshold)
         self.pixel_log_c = None if pixel_shape is None else torch.nn.Parameter(torch.zeros(2, *pixel_shape))
         if pixel_shape is not None:   # [2, H, W] pixel-polarities some step's events have spoken for
@@ -86,11 +87,23 @@ class Model(torch.nn.Module):
         """After a step: mark the step's event pixels as seen and shift the offsets so that their mean
         over every pixel-polarity seen so far is 0. The event loss alone would shrink every threshold
         together with the field's contrast (a smaller C and a flatter field fit the events better and
-        better); centred, the offsets are relative and C keeps the scale."""
+        better); centred, the offsets are relative and C keeps the scale. With ``local_px`` = R each
+        seen offset is shifted by the mean of the seen offsets of its polarity within R pixels (a
+        (2R+1)^2 box) instead: what varies smoothly across the image is left to the field, whose own
+        errors would otherwise be taken for thresholds, and only the pixel-to-pixel part stays."""
         ev = counts != 0
         self.pixel_seen[(counts[ev] < 0).long(), y[ev], x[ev]] = True
         seen = self.pixel_seen.to(self.pixel_log_c.dtype)
-        self.pixel_log_c.sub_(seen * ((self.pixel_log_c * seen).sum() / seen.sum().clamp(min=1.0)))
+        if self.local_px is None:
+            self.pixel_log_c.sub_(seen * ((self.pixel_log_c * seen).sum() / seen.sum().clamp(min=1.0)))
+            return
+        k = 2 * self.local_px + 1
+
+        def box_sum(a: torch.Tensor) -> torch.Tensor:   # [2, H, W] -> [2, H, W], zero outside the image
+            return torch.nn.functional.avg_pool2d(a[:, None], k, 1, self.local_px, count_include_pad=True)[:, 0] * k * k
+
+        local_mean = box_sum(self.pixel_log_c * seen) / box_sum(seen).clamp(min=1.0)
+        self.pixel_log_c.sub_(seen * local_mean)
 
     @property
     def field(self):
@@ -109,7 +122,8 @@ def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     C, _, _ = event_settings(scene, tcfg)
     renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"])
     pixel_shape = (scene.camera.height, scene.camera.width) if tcfg["event"]["pixel_thresholds"] else None
-    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape).to(device)
+    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape,
+                 tcfg["event"]["pixel_threshold_local_px"]).to(device)
 
 
 @dataclass

@@ -110,31 +110,45 @@ def _centre(model, seen):
 
 def test_local_centring_keeps_the_pixel_to_pixel_part_and_drops_smooth_variation():
     """A ramp across the image (smooth, like a field's error) plus one pixel's own offset: centred on
-    the mean within R = 1 pixel, the ramp is gone inside the image and the pixel keeps 8/9 of its own;
-    centred globally (the default) the ramp stays. Pixel-polarities never seen stay as they are and
-    count in no neighbour's mean."""
-    H, W = 9, 12
+    the local mean (R = 1: a 3 x 3 box applied twice, a 5 x 5 tent), the ramp is gone inside the image
+    and the pixel keeps all but the tent's centre weight 9/81 of its own; centred globally (the
+    default) the ramp stays. Pixel-polarities never seen stay as they are and count in no mean."""
+    H, W = 11, 14
     ramp = np.broadcast_to(0.05 * np.arange(W, dtype=np.float64), (2, H, W)).copy()
     spike = np.zeros((2, H, W))
-    spike[0, 4, 6] = 0.45
+    spike[0, 5, 7] = 0.45
     offsets = ramp + spike
     seen = np.ones((2, H, W), dtype=bool)
     seen[1, 0, 0] = False
     offsets[1, 0, 0] = 5.0   # never seen: must not move nor leak into its neighbours
     local = _centre(_model_with_offsets(offsets, 1), seen)
-    inner = (slice(None), slice(1, -1), slice(1, -1))
+    tent = np.outer([1, 2, 3, 2, 1], [1, 2, 3, 2, 1]) / 81.0
     expect = spike.copy()
-    for dy in (-1, 0, 1):   # the spike's 3x3 neighbours lose 1/9 of it to their own local means
-        for dx in (-1, 0, 1):
-            expect[0, 4 + dy, 6 + dx] -= 0.45 / 9
+    expect[0, 3:8, 5:10] -= 0.45 * tent        # each neighbour's local mean holds its tent weight of the spike
     check = np.zeros((2, H, W), dtype=bool)
-    check[inner] = True
-    check[1, :2, :2] = False   # the unseen pixel's neighbours: their mean lacks it, so the ramp is not symmetric
+    check[:, 2:-2, 2:-2] = True                # the tent's whole support inside the image
+    check[1, :4, :4] = False                   # the unseen pixel's neighbours: their mean lacks it
     np.testing.assert_allclose(local[check], expect[check], atol=1e-6)
+    assert local[0, 5, 7] == pytest.approx(0.45 * (1 - 9 / 81), abs=1e-6)
     assert local[1, 0, 0] == 5.0 and np.isfinite(local).all()
     globally = _centre(_model_with_offsets(offsets, None), seen)
-    assert np.ptp(globally[0, 4, :5]) == pytest.approx(0.05 * 4, abs=1e-6)   # the ramp is still there
+    assert np.ptp(globally[0, 5, :5]) == pytest.approx(0.05 * 4, abs=1e-6)   # the ramp is still there
     assert abs(globally[seen].mean()) < 1e-6 and globally[1, 0, 0] == 5.0
+
+
+def test_repeated_local_centring_never_grows_a_pattern():
+    """Centring after every step must not amplify anything: a checkerboard (the pattern that one box's
+    negative lobes grew 1.2x a step until training diverged) and random offsets shrink or stay."""
+    rng = np.random.default_rng(0)
+    H, W = 16, 20
+    checker = np.where((np.arange(H)[:, None] + np.arange(W)[None, :]) % 2 == 0, 0.1, -0.1)
+    for offsets in (np.stack([checker, -checker]), rng.normal(0.0, 0.1, (2, H, W))):
+        model = _model_with_offsets(offsets, 3)
+        seen = np.ones((2, H, W), dtype=bool)
+        rms = [np.sqrt(np.mean(offsets ** 2))]
+        for _ in range(30):
+            rms.append(np.sqrt(np.mean(_centre(model, seen) ** 2)))
+        assert max(rms[1:]) <= rms[0] * 1.0001, rms   # (one 7 x 7 box instead: 2.5x in 30 centrings)
 
 
 def test_local_centring_setting_is_checked():

@@ -102,7 +102,9 @@ class Model(torch.nn.Module):
         def box_sum(a: torch.Tensor) -> torch.Tensor:   # [2, H, W] -> [2, H, W], zero outside the image
             return torch.nn.functional.avg_pool2d(a[:, None], k, 1, self.local_px, count_include_pad=True)[:, 0] * k * k
 
-        local_mean = box_sum(self.pixel_log_c * seen) / box_sum(seen).clamp(min=1.0)
+        # the box applied twice (a tent): its spectrum is >= 0, so repeated centring never amplifies a
+        # pattern (one box's negative lobes grew a checkerboard 1.2x a step until training diverged)
+        local_mean = box_sum(box_sum(self.pixel_log_c * seen)) / box_sum(box_sum(seen)).clamp(min=1.0)
         self.pixel_log_c.sub_(seen * local_mean)
 
     @property

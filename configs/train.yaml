@@ -21,8 +21,9 @@ event:
   pixel_threshold_reg: 0.1  # weight of the offsets' mean square (on the step's event pixels), pulling them to 0
   pixel_threshold_after: 0  # steps before the offsets start to learn (the field first learns with one C)
   pixel_threshold_local_px: null  # null: after each step the offsets are centred on their mean over all pixels
-                            # seen; R: on the mean of the seen ones within R pixels (each polarity), so that only
-                            # the pixel-to-pixel part is learned and smooth field errors are not taken for thresholds
+                            # seen; R: on the mean of the seen ones within about R pixels (each polarity; a tent of
+                            # two boxes), so that only the pixel-to-pixel part is learned: a truer map, but 1.4-1.7 dB
+                            # worse images at R = 3 on the spread-0.1 scene (two seeds, docs/BENCHMARKS.md)
   refractory_s: null        # the sensor's refractory period, seconds: windows where a pixel fired at its top rate
                             # (two events closer than refractory_slack * this) may have lost crossings, and the
                             # event loss takes their sum as a lower bound only; scene: the period scene.yaml records

@@ -87,7 +87,8 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     ``half_reads`` a forward that reads a float16 copy of the table (half the bytes per corner, so
     twice the rows fit a cache) and interpolates in float32 (the backward always takes the float32 table).
     Forward threads run over (level, point) pairs, backward threads over (level, run of
-    ``_BACKWARD_RUN`` consecutive points), level-major, so that a warp shares one level (no
+    ``_BACKWARD_RUN`` consecutive points; the third kernel, the CPU's table-only backward: one run of
+    all points per level), level-major, so that a warp shares one level (no
     divergence between dense and hashed levels, coalesced position reads). Features are written
     to (and their gradients read from) a feature-major ``[L*F, N]`` buffer, so that the threads of
     a warp touch consecutive addresses, as tiny-cuda-nn does; the public op hands out its
@@ -97,7 +98,6 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     import taichi as ti
 
     F = n_features
-    RUN = _BACKWARD_RUN
     row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
     read_t = ti.types.vector(F, ti.f16) if half_reads else row_t   # the forward's rows
 
@@ -181,84 +181,69 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
             for f in ti.static(range(F)):
                 acc[corner, f] += (wx * wy * wz) * g[f]
 
-    @ti.kernel
-    def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 table: ti.types.ndarray(dtype=row_t, ndim=2),
-                 resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                 max_dense_side: ti.i32,
-                 grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
-                 grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-        mask = ti.cast(table.shape[1] - 1, ti.u32)
-        n_points = positions.shape[0]
-        n_runs = (n_points + RUN - 1) // RUN
-        for i in range(table.shape[0] * n_runs):
-            # thread = (level, RUN consecutive points), level-major; while consecutive points stay in
-            # one cell their corner gradients add up in registers and reach the table in one atomic
-            # add per corner (ray samples in order share the coarse levels' cells)
-            level = i // n_runs
-            first = (i - level * n_runs) * RUN
-            res = resolutions[level]
-            side = res + 1
-            dense = side <= max_dense_side
-            acc = ti.Matrix.zero(ti.f32, 8, F)
-            held = ti.Vector([-1, -1, -1])
-            for point in range(first, ti.min(first + RUN, n_points)):
-                cell, frac = locate(positions, point, res)
-                if held[0] >= 0 and (cell != held).any():
-                    add_corners(grad_table, level, held, side, dense, mask, acc, True)
-                    acc = ti.Matrix.zero(ti.f32, 8, F)
-                held = cell
-                g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
-                accumulate(acc, frac, g)
-                if ti.static(position_grad):
-                    dfrac = ti.Vector.zero(ti.f32, 3)
-                    for corner in ti.static(range(8)):
-                        wx, wy, wz = axis_weights(frac, corner)
-                        row = vertex_row(cell, corner, side, dense, mask)
-                        gdot = g.dot(table[level, row])
-                        sx = 1.0 if corner & 1 else -1.0
-                        sy = 1.0 if corner & 2 else -1.0
-                        sz = 1.0 if corner & 4 else -1.0
-                        dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
-                    scale = ti.cast(res, ti.f32)
-                    for d in ti.static(range(3)):
-                        p = positions[point, d]
-                        if 0.0 <= p and p <= 1.0:
-                            # Taichi makes += in a parallel loop atomic: the levels of a point add
-                            # into one row (float32 rounding differs from the reference's sum order,
-                            # tools/check_cuda.py)
-                            grad_positions[point, d] += dfrac[d] * scale
-            if held[0] >= 0:
-                add_corners(grad_table, level, held, side, dense, mask, acc, True)
+    def make_backward(by_level: bool):
+        """The backward kernel; ``by_level`` (table only, the CPU's): one task per level over all
+        points (``run_len`` = N), plain adds, since no other thread writes that level's rows."""
+        block_dim = 1 if by_level else None        # by level: each level its own CPU task
+        atomic = not by_level
+        with_positions = position_grad and not by_level
 
-    @ti.kernel
-    def backward_by_level(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                          resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                          max_dense_side: ti.i32,
-                          grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                          grad_table: ti.types.ndarray(dtype=row_t, ndim=2)):
-        # the CPU's table-only backward: one task per level walks all points in order, so no other
-        # thread writes its rows (plain adds, no atomics) and a run in one cell is summed whole
-        mask = ti.cast(grad_table.shape[1] - 1, ti.u32)
-        ti.loop_config(block_dim=1)
-        for level in range(grad_table.shape[0]):
-            res = resolutions[level]
-            side = res + 1
-            dense = side <= max_dense_side
-            acc = ti.Matrix.zero(ti.f32, 8, F)
-            held = ti.Vector([-1, -1, -1])
-            for point in range(positions.shape[0]):
-                cell, frac = locate(positions, point, res)
-                if held[0] >= 0 and (cell != held).any():
-                    add_corners(grad_table, level, held, side, dense, mask, acc, False)
-                    acc = ti.Matrix.zero(ti.f32, 8, F)
-                held = cell
-                accumulate(acc, frac, ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))]))
-            if held[0] >= 0:
-                add_corners(grad_table, level, held, side, dense, mask, acc, False)
+        @ti.kernel
+        def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                     table: ti.types.ndarray(dtype=row_t, ndim=2),
+                     resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     max_dense_side: ti.i32,
+                     run_len: ti.i32,
+                     grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                     grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
+                     grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+            mask = ti.cast(table.shape[1] - 1, ti.u32)
+            n_points = positions.shape[0]
+            n_runs = (n_points + run_len - 1) // run_len
+            ti.loop_config(block_dim=block_dim)
+            for i in range(table.shape[0] * n_runs):
+                # thread = (level, run_len consecutive points), level-major; while consecutive points stay
+                # in one cell their corner gradients add up in registers and reach the table in one add
+                # per corner (ray samples in order share the coarse levels' cells)
+                level = i // n_runs
+                first = (i - level * n_runs) * run_len
+                res = resolutions[level]
+                side = res + 1
+                dense = side <= max_dense_side
+                acc = ti.Matrix.zero(ti.f32, 8, F)
+                held = ti.Vector([-1, -1, -1])
+                for point in range(first, ti.min(first + run_len, n_points)):
+                    cell, frac = locate(positions, point, res)
+                    if held[0] >= 0 and (cell != held).any():
+                        add_corners(grad_table, level, held, side, dense, mask, acc, atomic)
+                        acc = ti.Matrix.zero(ti.f32, 8, F)
+                    held = cell
+                    g = ti.Vector([grad_out_t[level * F + f, point] for f in ti.static(range(F))])
+                    accumulate(acc, frac, g)
+                    if ti.static(with_positions):
+                        dfrac = ti.Vector.zero(ti.f32, 3)
+                        for corner in ti.static(range(8)):
+                            wx, wy, wz = axis_weights(frac, corner)
+                            row = vertex_row(cell, corner, side, dense, mask)
+                            gdot = g.dot(table[level, row])
+                            sx = 1.0 if corner & 1 else -1.0
+                            sy = 1.0 if corner & 2 else -1.0
+                            sz = 1.0 if corner & 4 else -1.0
+                            dfrac += gdot * ti.Vector([sx * wy * wz, wx * sy * wz, wx * wy * sz])
+                        scale = ti.cast(res, ti.f32)
+                        for d in ti.static(range(3)):
+                            p = positions[point, d]
+                            if 0.0 <= p and p <= 1.0:
+                                # Taichi makes += in a parallel loop atomic: the levels of a point add
+                                # into one row (float32 rounding differs from the reference's sum order,
+                                # tools/check_cuda.py)
+                                grad_positions[point, d] += dfrac[d] * scale
+                if held[0] >= 0:
+                    add_corners(grad_table, level, held, side, dense, mask, acc, atomic)
 
-    return forward, backward, backward_by_level
+        return backward
+
+    return forward, make_backward(False), make_backward(True)
 
 
 class _HashEncode(torch.autograd.Function):
@@ -291,14 +276,13 @@ class _HashEncode(torch.autograd.Function):
         # the position-free kernel never touches its grad_positions argument
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
-            _, backward_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
-            max_side = _max_dense_side(table.shape[1])
-            if positions.device.type == "cpu" and not position_grad and _CPU_BACKWARD_BY_LEVEL:
-                by_level_kernel(positions, resolutions, max_side, grad_out_t, grad_table)
-                _launch_counts["backward_by_level"] += 1
-            else:
-                backward_kernel(positions, table, resolutions, max_side, grad_out_t, grad_table, grad_positions)
+            _, atomic_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
+            by_level = positions.device.type == "cpu" and not position_grad and _CPU_BACKWARD_BY_LEVEL
+            kernel, run_len = (by_level_kernel, positions.shape[0]) if by_level else (atomic_kernel, _BACKWARD_RUN)
+            kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), run_len, grad_out_t, grad_table,
+                   grad_positions)
             _launch_counts["backward"] += 1
+            _launch_counts["backward_by_level"] += int(by_level)
         return (grad_positions if position_grad else None), grad_table, None, None
 
 

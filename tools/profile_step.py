@@ -24,7 +24,6 @@ to compare the two in one session on one machine.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import tempfile
@@ -108,7 +107,8 @@ def main(argv=None) -> int:
     if result["torch_profile"]:
         print(f"torch profiler, {args.torch_profile} steps:\n" + result["torch_profile"])
     if args.json:
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
+        from fastev.io_utils import write_json
+        write_json(args.json, result)   # atomic, strict JSON
     return 0
 
 

@@ -25,3 +25,12 @@ def test_quick_table_times_kernels_and_references(tmp_path, capsys):
     table = md.read_text()
     assert table.count("\n| ") == 5 and "| - |" in table   # header + 4 rows; "-" where there is no backward
     assert "patch_gradient" in capsys.readouterr().out
+
+
+def test_backward_column_names_timing_noise_instead_of_a_negative_time():
+    tool = _tool()
+    row = {"op": "x", "size": "s", "kernel_fwd_ms": 2.0, "kernel_fwdbwd_ms": 1.5, "ref_fwd_ms": 1.0,
+           "ref_fwdbwd_ms": 3.0, "ratio_fwd": 0.5, "ratio_fwdbwd": 2.0, "throughput_fwd_per_s": 1e6, "unit": "points"}
+    assert "| < noise |" in tool._fmt_row(row) and "-0.500" not in tool._fmt_row(row)
+    row["kernel_fwdbwd_ms"] = 2.75
+    assert "| 2.000 | 0.750 |" in tool._fmt_row(row)

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # fastev.machine without installing
+from fastev.io_utils import write_json, write_text  # noqa: E402
 from fastev.machine import machine_info  # noqa: E402
 
 GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp", "contrast", "launch")
@@ -76,9 +77,17 @@ def _x(ratio) -> str:
     return "-" if ratio is None else f"{ratio:.1f}x"
 
 
+def _bwd(r: dict) -> str:
+    """The backward's ms as the median forward + backward less the median forward; where timing noise
+    makes that negative, saying so instead of printing a negative time."""
+    if r["kernel_fwdbwd_ms"] is None or r["kernel_fwd_ms"] is None:
+        return "-"
+    bwd = r["kernel_fwdbwd_ms"] - r["kernel_fwd_ms"]
+    return _f(bwd) if bwd >= 0 else "< noise"
+
+
 def _fmt_row(r: dict) -> str:
-    bwd = None if r["kernel_fwdbwd_ms"] is None or r["kernel_fwd_ms"] is None else r["kernel_fwdbwd_ms"] - r["kernel_fwd_ms"]
-    return (f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_f(bwd)} | {_f(r['ref_fwd_ms'])} | "
+    return (f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_bwd(r)} | {_f(r['ref_fwd_ms'])} | "
             f"{_f(r['ref_fwdbwd_ms'])} | {_x(r['ratio_fwd'])} | {_x(r['ratio_fwdbwd'])} | "
             f"{_f(r['throughput_fwd_per_s'], '.3g')} {r['unit']}/s |")
 
@@ -105,10 +114,11 @@ def main(argv=None) -> int:
         md = [f"Kernels vs torch references, {date.today()}, commit {info['commit']}, "
               f"{info.get('gpu', info['cpu'])} (torch {info['torch']}, taichi {info['taichi']}, warp {info['warp']}"
               f"{', CUDA ' + str(info.get('cuda')) + ', driver ' + info.get('driver', '') if 'gpu' in info else ''}); "
-              f"`{cmd}`; medians of {a.repeats} runs.", "", HEADER, *(_fmt_row(r) for r in rows), ""]
-        a.markdown.write_text("\n".join(md))
+              f"`{cmd}`; medians of {a.repeats} runs; kernel bwd = median fwd+bwd - median fwd.", "", HEADER,
+              *(_fmt_row(r) for r in rows), ""]
+        write_text(a.markdown, "\n".join(md))
     if a.json:
-        a.json.write_text(json.dumps({"machine": info, "rows": rows, "command": cmd}, indent=2))
+        write_json(a.json, {"machine": info, "rows": rows, "command": cmd})
     return 0
 
 

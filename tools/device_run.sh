@@ -22,6 +22,9 @@
 #   bash tools/device_run.sh priors           the built-in scene's prior timed: the default (anchor windows,
 #                                             nodes on the poses' lines), the free field (priors.epipolar=none)
 #                                             and the per-window fit (priors.anchor_frames=0)
+#   bash tools/device_run.sh rework           CUDA checks, the kernel table of the 2026-12-16 rework and the
+#                                             same table with the four files it replaced (f179847), then the
+#                                             built-in scene's prior timed if the call has time left
 #   bash tools/device_run.sh all [SCENE S]    the short form in one call: CUDA checks, the scene, the
 #                                             kernel table, the speed suite (default spot, 75 s per run)
 #                                             (SKIP_CHECK=1 / SKIP_KERNELS=1: without the CUDA checks / the
@@ -37,7 +40,7 @@ set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
 export PYTHONUNBUFFERED=1
-stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | suite NAME SCENE [KEY=VALUE ...] | kernels | priors | all [SCENE SECONDS [MESHES]]}
+stage=${1:?usage: device_run.sh check [MESHES] | speed SCENE SECONDS | part SCENE SECONDS RUNS [RESUME] | suite NAME SCENE [KEY=VALUE ...] | kernels | rework | priors | all [SCENE SECONDS [MESHES]]}
 exec > >(tee "$OUT/log_$stage.txt") 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 # the tree's commit: FASTEV_COMMIT when the caller sets it (a copied .git there was once two hours older
@@ -176,6 +179,37 @@ elif [ "$stage" = kernels ]; then
   t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 2 > "$OUT/priors_builtin.json"
   python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
     "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
+elif [ "$stage" = rework ]; then
+  # the kernel table of the 2026-12-16 rework against the four files it replaced, same call and machine,
+  # then (when the call has time left) the built-in scene's prior timed; KDEV=cpu with --quick sizes
+  # (BENCH_ARGS=--quick CHECK_ARGS="--size small") is the CPU dry run
+  kdev=${KDEV:-cuda}; groups="hash_encoding patch_grad rendering launch"
+  t check_cuda timeout "${T_CHECK:-120}" python3 tools/check_cuda.py --device "$kdev" ${CHECK_ARGS:-} \
+    || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+  t "bench_kernels (reworked)" timeout "${T_BENCH:-100}" python3 tools/bench_kernels.py --device "$kdev" \
+    --repeats "${REPEATS:-10}" --groups $groups ${BENCH_ARGS:-} --markdown "$OUT/kernels_rework.md" | tail -n 30
+  keep=$(mktemp -d); files="compositing patch_grad hash_encoding marching"
+  restore() { for f in $files; do [ -f "$keep/$f.py" ] && cp "$keep/$f.py" "kernels/$f.py"; done; }
+  trap restore EXIT
+  for f in $files; do
+    cp "kernels/$f.py" "$keep/$f.py"
+    # the replaced file from git where the copied .git has the commit, else from .gpudata/F_old.py
+    git show "f179847:kernels/$f.py" > "kernels/$f.py" 2>/dev/null || cp ".gpudata/${f}_old.py" "kernels/$f.py" \
+      || { echo "no old kernels/$f.py (git show f179847 failed, no .gpudata/${f}_old.py)"; restore; exit 1; }
+  done
+  t "bench_kernels (before the rework, f179847)" timeout "${T_BENCH_OLD:-80}" python3 tools/bench_kernels.py \
+    --device "$kdev" --repeats "${REPEATS:-10}" --groups $groups ${BENCH_ARGS:-} --markdown "$OUT/kernels_f179847.md" \
+    | tail -n 30
+  restore; trap - EXIT
+  if [ "$SECONDS" -lt "${REWORK_UNTIL:-300}" ]; then  # the second of the stage after which the prior is left out
+    scene_once builtin || exit 1
+    rm -rf "$WORK/scenes/builtin/priors"
+    t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 0 > "$OUT/priors_builtin.json"
+    python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
+      "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
+  else
+    echo "prior left out: ${SECONDS} s gone"
+  fi
 else
   echo "unknown stage $stage"; exit 2
 fi

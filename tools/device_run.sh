@@ -68,6 +68,14 @@ scene_once() {
   t "simulate $1" timeout 120 python3 tools/make_benchmark_scenes.py --out "$WORK/scenes" --only "$1" \
     --shared "${2:-.gpudata}" --quiet ${SIM_EXTRA:-}
 }
+# the built-in scene's whole prior computed afresh and timed, IMAGES ($1) window images, its summary printed
+builtin_prior_timed() {
+  scene_once builtin || return 1
+  rm -rf "$WORK/scenes/builtin/priors"
+  t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images "$1" > "$OUT/priors_builtin.json"
+  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
+    "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
+}
 # the speed suite's report, figures and curve image of scene $1 from folder $2 into $OUT
 speed_outputs() {
   for f in report.md speed.json speed.partial.json speed_psnr_vs_time.png; do
@@ -174,11 +182,7 @@ elif [ "$stage" = priors ]; then
 elif [ "$stage" = kernels ]; then
   t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
-  scene_once builtin || exit 1
-  rm -rf "$WORK/scenes/builtin/priors"
-  t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 2 > "$OUT/priors_builtin.json"
-  python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
-    "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
+  builtin_prior_timed 2 || exit 1
 elif [ "$stage" = rework ]; then
   # the kernel table of the 2026-12-16 rework against the four files it replaced, same call and machine,
   # then (when the call has time left) the built-in scene's prior timed; KDEV=cpu with --quick sizes
@@ -202,11 +206,7 @@ elif [ "$stage" = rework ]; then
     | tail -n 30
   restore; trap - EXIT
   if [ "$SECONDS" -lt "${REWORK_UNTIL:-300}" ]; then  # the second of the stage after which the prior is left out
-    scene_once builtin || exit 1
-    rm -rf "$WORK/scenes/builtin/priors"
-    t "priors builtin" timeout 120 fastev priors "$WORK/scenes/builtin" --quiet --images 0 > "$OUT/priors_builtin.json"
-    python3 -c "import json,sys; d=json.load(open(sys.argv[1])); print({k: v for k, v in d.items() if not isinstance(v, (list, dict))})" \
-      "$OUT/priors_builtin.json" 2>&1 | head -c 1500; echo
+    builtin_prior_timed 0 || exit 1
   else
     echo "prior left out: ${SECONDS} s gone"
   fi

@@ -130,6 +130,13 @@ class OccupancyGrid(torch.nn.Module):
         that ray marching performs on the bitfield, written in torch.
         """
         check_tensor("positions", positions, dtype=torch.float32, shape=(None, 3), device=self.density.device)
+        cells, inside = self._cells_of(positions)
+        return self.occupied.reshape(-1)[cells] & inside
+
+    def _cells_of(self, positions: Tensor,  # [N, 3] float32 world positions, metres
+                  ) -> tuple[Tensor, Tensor]:
+        """Linear cell index [N] int64 of each point (finest cascade containing it, clamped into the
+        outermost one for points outside) and [N] bool: the point lies inside the outermost cascade."""
         centre, half = self._centre_half()
         g = (positions - centre) * (1.0 / half)
         m = g.abs().amax(dim=-1)
@@ -142,7 +149,48 @@ class OccupancyGrid(torch.nn.Module):
         r = self.resolution
         ijk = torch.floor((g * inv_scale + 1.0) * 0.5 * r).to(torch.int64).clamp(0, r - 1)
         cells = ((cascade * r + ijk[:, 0]) * r + ijk[:, 1]) * r + ijk[:, 2]
-        return self.occupied.reshape(-1)[cells] & inside
+        return cells, inside
+
+    @torch.no_grad()
+    def open_along_rays(self, rays_o: Tensor,  # [N, 3] float32 world origins, metres
+                        rays_d: Tensor,        # [N, 3] float32 unit directions
+                        near: float, far: float) -> int:
+        """Mark occupied every visible cell that the rays cross between ``near`` and ``far`` metres,
+        raising its moving maximum to the current threshold, so that the next rays through them march
+        samples again; returns the number of cells newly opened.
+
+        This is the way back for cells pruned while the field was young: once a cell is empty, no
+        sample lands in it, no gradient raises its density, and :meth:`update` keeps it empty. A
+        caller that knows a ray must see something (an event fired at its pixel, yet it rendered
+        nearly transparent) opens the ray's cells; the next :meth:`update` prunes them again unless
+        the field has put density there meanwhile. Cells are visited at points spaced a quarter of
+        the finest cell apart; invisible cells (density -1) stay closed.
+        """
+        device = self.density.device
+        check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3), device=device)
+        check_tensor("rays_d", rays_d, dtype=torch.float32, shape=(rays_o.shape[0], 3), device=device)
+        if not (0.0 <= near < far < math.inf):
+            raise KernelInputError(f"near, far: expected 0 <= near < far < inf metres, got {near}, {far}")
+        if rays_o.shape[0] == 0:
+            return 0
+        _, half = self._centre_half()
+        spacing = float(half.min()) * 2.0 / self.resolution / 4.0
+        t = torch.cat((torch.arange(near, far, spacing, dtype=torch.float32),
+                       torch.tensor([far], dtype=torch.float32))).to(device)                # [T] metres
+        flat_d, flat_o = self.density.view(-1), self.occupied.view(-1)
+        opened, chunk = 0, max(1, _QUERY_CHUNK // t.numel())
+        thr = self._threshold()
+        for a in range(0, rays_o.shape[0], chunk):
+            points = rays_o[a:a + chunk, None] + rays_d[a:a + chunk, None] * t[None, :, None]
+            cells, inside = self._cells_of(points.reshape(-1, 3))
+            cells = torch.unique(cells[inside])
+            cells = cells[flat_d[cells] >= 0]
+            opened += int((~flat_o[cells]).sum())
+            flat_d[cells] = torch.maximum(flat_d[cells], thr)
+            flat_o[cells] = True
+        if opened:
+            self._pack()
+        return opened
 
     @torch.no_grad()
     def update(self, step: int,
@@ -237,13 +285,18 @@ class OccupancyGrid(torch.nn.Module):
     def _rebuild(self) -> None:
         """Threshold ``density`` into ``occupied`` and pack ``bitfield``."""
         visible = self.density >= 0
-        mean = self.density[visible].mean() if bool(visible.any()) else self.density.new_tensor(0.0)
-        thr = torch.clamp(mean, max=self.threshold)
+        thr = self._threshold()
         # a flat field (a new one: every cell's opacity equal up to float rounding, which puts the
         # mean above most cells) must come out fully occupied, not empty: cells within FLAT_MARGIN
         # of the threshold count as above it
         self.occupied.copy_((self.density > thr * (1.0 - FLAT_MARGIN)) & visible)
         self._pack()
+
+    def _threshold(self) -> Tensor:
+        """The occupancy threshold now (0-d tensor): min(mean over visible cells, ``threshold``)."""
+        visible = self.density >= 0
+        mean = self.density[visible].mean() if bool(visible.any()) else self.density.new_tensor(0.0)
+        return torch.clamp(mean, max=self.threshold)
 
     def _pack(self) -> None:
         """Pack ``occupied`` into ``bitfield``."""

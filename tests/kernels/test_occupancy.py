@@ -176,6 +176,72 @@ def test_invisible_cells_stay_empty_and_are_never_queried():
     assert (pts[:, 2] >= 0.0).all()          # no point of a hidden cell (every cell with z < 0)
 
 
+def _emptied(resolution=8, **kw):
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=resolution, warmup_steps=0, **kw)
+    grid.update(0, constant(0.0), STEP)
+    assert grid.occupancy_fraction() == 0.0
+    return grid
+
+
+def test_open_along_rays_opens_exactly_the_crossed_cells():
+    grid = _emptied(threshold=0.01)
+    grid.density[0, 6:, 6:, 6:] = 0.02              # one occupied corner: the threshold is the mean, 3.1e-4
+    grid._rebuild()
+    thr = grid.density.mean()
+    # a ray along +x through the interior of the cells y = 5, z = 2 (centres at -0.875 + 0.25 k)
+    o = torch.tensor([[-3.0, 0.3, -0.4]])
+    d = torch.tensor([[1.0, 0.0, 0.0]])
+    opened = grid.open_along_rays(o, d, near=1.5, far=3.2)   # x from -1.5 to 0.2: cells x = 0 .. 4
+    assert opened == 5
+    expect = torch.zeros(8, 8, 8, dtype=torch.bool)
+    expect[0:5, 5, 2] = True
+    expect[6:, 6:, 6:] = True
+    assert torch.equal(grid.occupied[0], expect)
+    assert torch.equal(unpack(grid.bitfield), grid.occupied.reshape(-1))
+    # the opened cells carry the threshold, so the next update keeps them only if the field agrees
+    torch.testing.assert_close(grid.density[0, 0:5, 5, 2], thr.expand(5))
+    assert grid.open_along_rays(o, d, 1.5, 3.2) == 0          # nothing new the second time
+    assert grid.open_along_rays(o[:0], d[:0], 1.5, 3.2) == 0  # no rays
+    grid.update(1, lambda x: 1e3 * ((x > 0.5).all(dim=1)).float(), STEP)
+    assert grid.occupied[0, 0:5, 5, 2].sum() == 0 and grid.occupied[0, 6:, 6:, 6:].all()
+
+
+def test_open_along_rays_covers_a_diagonal_ray_and_spares_invisible_cells():
+    grid = _emptied(resolution=16)
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.7, 0.45]]), dim=1)
+    o = torch.tensor([[0.05, -0.1, 0.02]]) - 3.0 * d
+    grid.open_along_rays(o, d, 0.0, 6.0)
+    # every cell the line crosses for more than the visiting step (a quarter of a cell) is opened, and no other
+    t = torch.linspace(0.0, 6.0, 200001)
+    pts = o + d * t[:, None]
+    inside = (pts.abs() < 1).all(dim=1)
+    ijk = torch.floor((pts[inside] + 1) * 8).long().clamp(0, 15)
+    lin = (ijk[:, 0] * 16 + ijk[:, 1]) * 16 + ijk[:, 2]
+    cells, length = torch.unique(lin, return_counts=True)
+    chord = length.float() * 6.0 / 200000
+    opened = torch.nonzero(grid.occupied.reshape(-1)).squeeze(1)
+    assert set(cells[chord > 2.0 / 16 / 4 + 1e-4].tolist()) <= set(opened.tolist()) <= set(cells.tolist())
+    # a camera's hidden cells stay closed
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8, warmup_steps=0)
+    grid.mark_invisible_cells(*looking_down_z(), 100, 100)
+    grid.update(0, constant(0.0), STEP)
+    grid.open_along_rays(torch.tensor([[0.1, 0.1, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]]), 0.0, 6.0)
+    seen = grid.density[0, 4, 4] >= 0                 # the column's cells in front of the camera
+    assert seen.sum() == 3 and torch.equal(grid.occupied[0, 4, 4], seen)
+    assert (grid.density[grid.density < 0] == -1).all()
+
+
+def test_open_along_rays_bad_arguments():
+    grid = _emptied()
+    o, d = torch.zeros(2, 3), torch.ones(2, 3)
+    with pytest.raises(KernelInputError, match="near, far"):
+        grid.open_along_rays(o, d, 2.0, 1.0)
+    with pytest.raises(KernelInputError, match="rays_d"):
+        grid.open_along_rays(o, d[:1], 0.0, 1.0)
+    with pytest.raises(KernelInputError, match="rays_o"):
+        grid.open_along_rays(o.double(), d, 0.0, 1.0)
+
+
 def test_query_uses_the_finest_cascade():
     grid = OccupancyGrid([0, 0, 0, 2, 2, 2], resolution=4, n_cascades=2)
     grid.density.zero_()

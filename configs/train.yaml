@@ -81,6 +81,10 @@ hashgrid:
   grid_threshold: 0.01
   grid_warmup_steps: 256
   grid_update_every: 16
+  grid_threshold_ramp_steps: 0  # > 0: the grid's threshold grows linearly from 0 to grid_threshold over these steps
+  grid_reopen_opacity: null  # an opacity in (0, 1]: a step reopens the grid cells along its rays that saw events
+                             # yet rendered less opaque than this (a way back for cells pruned before the field
+                             # learned them); null: off
   step_size: 0.0016914558    # sqrt(3) / 1024 of the unit-radius scene
   max_samples_per_ray: 1024
   density_bias: -1.0         # initial density offset before exp

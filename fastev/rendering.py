@@ -46,6 +46,8 @@ class Renderer(torch.nn.Module):
                                       update_every=hc["grid_update_every"])
             self.step_size = float(hc["step_size"])
             self.max_samples = int(hc["max_samples_per_ray"])
+            self.grid_threshold = float(hc["grid_threshold"])
+            self.grid_ramp = int(hc["grid_threshold_ramp_steps"])
         else:
             mc = train_cfg["mlp"]
             self.grid = None
@@ -54,8 +56,19 @@ class Renderer(torch.nn.Module):
     def update_grid(self, step: int) -> bool:
         if self.grid is None:
             return False
+        if self.grid_ramp:   # the threshold grows linearly to grid_threshold over the first grid_ramp steps
+            self.grid.threshold = self.grid_threshold * min(1.0, step / self.grid_ramp)
         with torch.no_grad():
             return self.grid.update(step, self.field.density, self.step_size)
+
+    def reopen_grid(self, rays_o: torch.Tensor,  # [N, 3] world origins, metres
+                    rays_d: torch.Tensor,  # [N, 3] unit directions
+                    ) -> int:
+        """Open the occupancy-grid cells these rays cross between near and far (see
+        ``OccupancyGrid.open_along_rays``); the number of cells opened (0 for the mlp field)."""
+        if self.grid is None or rays_o.shape[0] == 0:
+            return 0
+        return self.grid.open_along_rays(rays_o.detach(), rays_d.detach(), self.near, self.far)
 
     def forward(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
                 rays_d: torch.Tensor,        # [R, 3] unit directions

@@ -161,6 +161,32 @@ def test_a_grid_that_stays_empty_is_an_error(tiny_scene, tmp_path, monkeypatch):
         trainer.run()
 
 
+def test_grid_reopen_brings_an_emptied_grid_back_on_event_rays(tiny_scene, tmp_path, monkeypatch):
+    # the same stuck grid with train.hashgrid.grid_reopen_opacity: the first step's rays that saw events
+    # (and rendered nothing) open their cells, and the next step marches samples and trains
+    trainer = Trainer(tiny_scene, _cfg("train.steps=2", "train.hashgrid.grid_reopen_opacity=0.5"), tmp_path / "e")
+    _empty_grid(trainer, monkeypatch)
+    trainer.run()
+    rows = [json.loads(l) for l in (tmp_path / "e" / "log.jsonl").read_text().splitlines() if '"samples"' in l]
+    assert rows[0]["empty"] == 1.0 and rows[0]["grid_reopened"] > 0
+    assert rows[1]["samples"] > 0 and "empty" not in rows[1]
+    grid = trainer.model.renderer.grid
+    assert 0.0 < grid.occupancy_fraction() < 1.0
+    # and off (the default), the grid stays shut: no scalar, nothing opened
+    off = Trainer(tiny_scene, _cfg("train.steps=1"), tmp_path / "off")
+    _empty_grid(off, monkeypatch)
+    off.run()
+    assert off.model.renderer.grid.occupancy_fraction() == 0.0
+    assert "grid_reopened" not in (tmp_path / "off" / "log.jsonl").read_text()
+
+
+@pytest.mark.parametrize("value", ["0.0", "1.5", "yes"])
+def test_grid_reopen_opacity_out_of_range_is_refused(tiny_scene, tmp_path, value):
+    with pytest.raises(InputError, match="train.hashgrid.grid_reopen_opacity"):
+        Trainer(tiny_scene, _cfg(f"train.hashgrid.grid_reopen_opacity={value}"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_events_only_scene_is_refused(tiny_scene, tmp_path):
     s = Scene.load(tiny_scene)
     s.trajectory, s.gt = None, None

@@ -32,7 +32,7 @@ TRAIN_RANGES = (
     ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
     ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
-    ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
+    ("hashgrid.max_samples_per_ray", 1, True, False), ("hashgrid.grid_threshold_ramp_steps", 0, True, False), ("mlp.coarse_samples", 1, True, False),
     ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("val_every", 0, True, False),
     ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
     ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),
@@ -65,6 +65,9 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
     if local is not None and not isinstance(local, int):
         raise InputError(where, "train.event.pixel_threshold_local_px", "null or a whole number of pixels >= 1",
                          repr(local))
+    reopen = tcfg["hashgrid"]["grid_reopen_opacity"]
+    if reopen is not None and not (_number(reopen) and 0 < reopen <= 1):
+        raise InputError(where, "train.hashgrid.grid_reopen_opacity", "null or an opacity in (0, 1]", repr(reopen))
     bg = tcfg["event"]["background"]
     if not _number(bg) or not 0 <= bg <= 1:
         raise InputError(where, "train.event.background", "a grey level in [0, 1] (the constant intensity "

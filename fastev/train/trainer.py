@@ -334,6 +334,7 @@ class Trainer:
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
         out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
+        reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
         flow = geo_signal = None
         if d.flow is not None:
             with PHASES("prior lookup"):
@@ -342,7 +343,25 @@ class Trainer:
         with PHASES("losses"):
             losses = self._losses(out, batch, win, self._channel(y, x), flow, geo_signal, step)
         losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
+        if reopened is not None:
+            losses["grid_reopened"] = torch.tensor(float(reopened))
         return losses
+
+    def _reopen_grid(self, batch: PixelBatch, rays_o: torch.Tensor,  # [2R, 3] both ends' origins, metres
+                     rays_d: torch.Tensor,    # [2R, 3] unit directions
+                     opacity: torch.Tensor,   # [2R] accumulated opacity each ray rendered
+                     ) -> int | None:
+        """With ``train.hashgrid.grid_reopen_opacity`` set: open the grid cells along every ray whose
+        pixel saw events in its window (non-zero accumulated polarity) yet rendered less opaque than
+        that setting (the object's cells were pruned before the field learned them, and no sample
+        would land there again); the number of cells opened, None when the setting is off."""
+        tau = self.tcfg["hashgrid"]["grid_reopen_opacity"] if self.model.renderer.grid is not None else None
+        if tau is None:
+            return None
+        with torch.no_grad(), PHASES("occupancy update"):
+            fired = (batch.target != 0).to(opacity.device).repeat(2)
+            pick = fired & (opacity.detach() < float(tau))
+            return self.model.renderer.reopen_grid(rays_o[pick], rays_d[pick])
 
     def _geo_signal(self, flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
                     win: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor | None:  # [R] each

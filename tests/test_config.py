@@ -92,3 +92,16 @@ def test_a_yaml_file_may_write_exponents_too(tmp_path):
     f.write_text("train:\n  steps: lots\n")
     with pytest.raises(InputError, match=r"mine\.yaml: field train\.steps: expected an integer; got 'lots'"):
         load_config([f])
+
+
+def test_every_preset_loads_and_passes_the_train_checks():
+    from fastev.config import preset_names
+    from fastev.train.run_folder import check_train_config
+
+    names = preset_names()
+    assert {"event_only", "ablation_no_geo", "grid_reopen", "mlp"} <= set(names)
+    for name in names:
+        check_train_config(load_config([name])["train"], where=name)
+    # the grid remedy for runs without the geometry loss stacks on their presets
+    cfg = load_config(["event_only", "grid_reopen"])["train"]
+    assert cfg["hashgrid"]["grid_reopen_opacity"] == 0.5 and cfg["losses"]["geo"]["weight"] == 0.0

@@ -81,7 +81,6 @@ hashgrid:
   grid_threshold: 0.01
   grid_warmup_steps: 256
   grid_update_every: 16
-  grid_threshold_ramp_steps: 0  # > 0: the grid's threshold grows linearly from 0 to grid_threshold over these steps
   grid_reopen_opacity: null  # an opacity in (0, 1]: a step reopens the grid cells along its rays that saw events
                              # yet rendered less opaque than this (a way back for cells pruned before the field
                              # learned them); null: off

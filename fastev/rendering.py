@@ -46,8 +46,6 @@ class Renderer(torch.nn.Module):
                                       update_every=hc["grid_update_every"])
             self.step_size = float(hc["step_size"])
             self.max_samples = int(hc["max_samples_per_ray"])
-            self.grid_threshold = float(hc["grid_threshold"])
-            self.grid_ramp = int(hc["grid_threshold_ramp_steps"])
         else:
             mc = train_cfg["mlp"]
             self.grid = None
@@ -56,8 +54,6 @@ class Renderer(torch.nn.Module):
     def update_grid(self, step: int) -> bool:
         if self.grid is None:
             return False
-        if self.grid_ramp:   # the threshold grows linearly to grid_threshold over the first grid_ramp steps
-            self.grid.threshold = self.grid_threshold * min(1.0, step / self.grid_ramp)
         with torch.no_grad():
             return self.grid.update(step, self.field.density, self.step_size)
 

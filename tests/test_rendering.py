@@ -96,23 +96,3 @@ def test_mlp_initial_optical_depth_finds_a_network_that_starts_empty():
     field.initial_optical_depth()
     assert torch.equal(state, torch.get_rng_state())  # the training's random stream is untouched
 
-
-def test_hashgrid_grid_threshold_ramps_linearly_to_its_setting():
-    # train.hashgrid.grid_threshold_ramp_steps: the grid's threshold is grid_threshold * step / ramp until
-    # the ramp ends (a young field's cells are not pruned by the full threshold), then the setting
-    from fastev.config import load_config
-    from fastev.field import make_field
-    from fastev.rendering import Renderer
-
-    over = ["train.hashgrid.log2_table_size=10", "train.hashgrid.n_levels=2", "train.hashgrid.finest_resolution=32",
-            "train.hashgrid.grid_resolution=8", "train.hashgrid.grid_threshold=0.02"]
-    seen = {}
-    for ramp in (0, 100):
-        tcfg = load_config([], over + [f"train.hashgrid.grid_threshold_ramp_steps={ramp}"])["train"]
-        r = Renderer(make_field("hashgrid", [-1, -1, -1, 1, 1, 1], 1, tcfg), tcfg, near=1.0, far=5.0, background=0.6)
-        seen[ramp] = []
-        for step in (0, 25, 50, 100, 400):
-            r.update_grid(step)
-            seen[ramp].append(r.grid.threshold)
-    assert seen[0] == [0.02] * 5
-    np.testing.assert_allclose(seen[100], [0.0, 0.005, 0.01, 0.02, 0.02])

@@ -32,7 +32,7 @@ TRAIN_RANGES = (
     ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
     ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
-    ("hashgrid.max_samples_per_ray", 1, True, False), ("hashgrid.grid_threshold_ramp_steps", 0, True, False), ("mlp.coarse_samples", 1, True, False),
+    ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
     ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("val_every", 0, True, False),
     ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
     ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),

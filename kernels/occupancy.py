@@ -23,15 +23,15 @@ Example::
     >>> 0.0 < grid.occupancy_fraction() < 0.1
     True
 """
-from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_int, check_tensor
+from .backend import KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference
 
 __all__ = ["OccupancyGrid"]
 
@@ -39,6 +39,11 @@ __all__ = ["OccupancyGrid"]
 _QUERY_CHUNK = 1 << 18
 # camera x cell pairs projected at once in mark_invisible_cells()
 _PROJECT_CHUNK = 1 << 22
+# a direction component below this (in magnitude) counts as parallel to that axis (as marching)
+_PARALLEL = 1e-9
+_BIG = 1e9
+# Taichi launches of the ray walk, read by the tests to prove the kernel ran
+_launch_counts = {"walk": 0}
 # relative margin below the occupancy threshold that still counts as occupied (see _rebuild)
 FLAT_MARGIN = 1e-3
 
@@ -163,8 +168,10 @@ class OccupancyGrid(torch.nn.Module):
         sample lands in it, no gradient raises its density, and :meth:`update` keeps it empty. A
         caller that knows a ray must see something (an event fired at its pixel, yet it rendered
         nearly transparent) opens the ray's cells; the next :meth:`update` prunes them again unless
-        the field has put density there meanwhile. Cells are visited at points spaced a quarter of
-        the finest cell apart; invisible cells (density -1) stay closed.
+        the field has put density there meanwhile. Cells are visited at the points ``near + k *
+        spacing`` (``spacing`` a quarter of the finest cell, k = 0, 1, ...) and ``far``; invisible
+        cells (density -1) stay closed. A Taichi kernel walks each ray (clipped to the outermost
+        cascade's box first); ``_touched_cells_reference`` is the same walk in torch.
         """
         device = self.density.device
         check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3), device=device)
@@ -173,24 +180,29 @@ class OccupancyGrid(torch.nn.Module):
             raise KernelInputError(f"near, far: expected 0 <= near < far < inf metres, got {near}, {far}")
         if rays_o.shape[0] == 0:
             return 0
-        _, half = self._centre_half()
-        spacing = float(half.min()) * 2.0 / self.resolution / 4.0
+        check_values((~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
+                      "rays_o, rays_d: expected finite origins and directions (no NaN or inf)"))
+        spacing = self._walk_spacing()
         t = torch.cat((torch.arange(near, far, spacing, dtype=torch.float32),
-                       torch.tensor([far], dtype=torch.float32))).to(device)                # [T] metres
+                       torch.tensor([far], dtype=torch.float32))).to(device)        # [T] metres
+        if force_reference():
+            touched = _touched_cells_reference(self, rays_o, rays_d, t)
+        else:
+            touched = _touched_cells_kernel(self, rays_o, rays_d, t, spacing)
         flat_d, flat_o = self.density.view(-1), self.occupied.view(-1)
-        opened, chunk = 0, max(1, _QUERY_CHUNK // t.numel())
-        thr = self._threshold()
-        for a in range(0, rays_o.shape[0], chunk):
-            points = rays_o[a:a + chunk, None] + rays_d[a:a + chunk, None] * t[None, :, None]
-            cells, inside = self._cells_of(points.reshape(-1, 3))
-            cells = torch.unique(cells[inside])
-            cells = cells[flat_d[cells] >= 0]
-            opened += int((~flat_o[cells]).sum())
-            flat_d[cells] = torch.maximum(flat_d[cells], thr)
-            flat_o[cells] = True
+        touched &= flat_d >= 0
+        opened = int((touched & ~flat_o).sum())
+        flat_d.copy_(torch.where(touched, torch.maximum(flat_d, self._threshold()), flat_d))
         if opened:
+            flat_o |= touched
             self._pack()
         return opened
+
+    def _walk_spacing(self) -> float:
+        """Metres between the points at which :meth:`open_along_rays` visits a ray: a quarter of the
+        finest cell's shortest side."""
+        _, half = self._centre_half()
+        return float(half.min()) * 2.0 / self.resolution / 4.0
 
     @torch.no_grad()
     def update(self, step: int,
@@ -294,8 +306,10 @@ class OccupancyGrid(torch.nn.Module):
 
     def _threshold(self) -> Tensor:
         """The occupancy threshold now (0-d tensor): min(mean over visible cells, ``threshold``)."""
-        visible = self.density >= 0
-        mean = self.density[visible].mean() if bool(visible.any()) else self.density.new_tensor(0.0)
+        # invisible cells hold -1: clamped to 0 they add nothing to the sum (a boolean-mask select
+        # of the visible ones cost 78 ms on the 2-core dev CPU at 128**3 cells, this 5)
+        n_visible = (self.density >= 0).sum().clamp(min=1)
+        mean = self.density.clamp(min=0.0).sum() / n_visible
         return torch.clamp(mean, max=self.threshold)
 
     def _pack(self) -> None:
@@ -303,3 +317,86 @@ class OccupancyGrid(torch.nn.Module):
         bits = self.occupied.view(-1, 8).to(torch.uint8)
         shifts = torch.arange(8, device=bits.device, dtype=torch.uint8)
         self.bitfield.copy_((bits << shifts).sum(dim=1).to(torch.uint8))
+
+
+def _touched_cells_reference(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
+                             rays_d: Tensor,  # [N, 3] float32 unit directions
+                             t: Tensor,       # [T] float32 distances along each ray, metres
+                             ) -> Tensor:
+    """[C*R**3] bool: the cells holding a point ``o + t_k d`` (inside the outermost cascade) of some ray;
+    the torch reference of the walk kernel."""
+    touched = torch.zeros(grid.n_cells, dtype=torch.bool, device=grid.density.device)
+    chunk = max(1, _QUERY_CHUNK // t.numel())
+    for a in range(0, rays_o.shape[0], chunk):
+        points = rays_o[a:a + chunk, None] + rays_d[a:a + chunk, None] * t[None, :, None]
+        cells, inside = grid._cells_of(points.reshape(-1, 3))
+        touched[cells[inside]] = True
+    return touched
+
+
+@functools.lru_cache(maxsize=None)
+def _walk_kernel():
+    """The Taichi ray walk of :meth:`OccupancyGrid.open_along_rays`: one thread per ray, visiting only
+    the lattice points within the ray's chord of the outermost cascade's box (plus a margin of two
+    points each side, so that rounding of the clip never drops one; points outside count for nothing)."""
+    import taichi as ti
+
+    f32, i32 = ti.f32, ti.i32
+    arr = ti.types.ndarray
+
+    @ti.func
+    def visit(o, d, t, centre, inv_half, res, n_cascades, touched: ti.template()):
+        g = (o + d * t - centre) * inv_half
+        m = ti.abs(g).max()
+        c = 0
+        scale = 1.0
+        while c < n_cascades and m > scale:
+            c += 1
+            scale *= 2.0
+        if c < n_cascades:
+            ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
+            touched[((c * res + ijk[0]) * res + ijk[1]) * res + ijk[2]] = ti.u8(1)
+
+    @ti.kernel
+    def walk(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), t: arr(dtype=f32, ndim=1),
+             res: i32, n_cascades: i32, inv_spacing: f32, touched: arr(dtype=ti.u8, ndim=1)):
+        # rays[N, 6] = (origin, direction); t[T]: near + k * spacing, then far (the last entry)
+        n_t = t.shape[0]
+        for r in range(rays.shape[0]):
+            o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
+            d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
+            lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
+            hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
+            centre = (lo + hi) * 0.5
+            half = (hi - lo) * 0.5
+            inv_half = 1.0 / half
+            outer = half * ti.cast(1 << (n_cascades - 1), f32)
+            parallel = ti.abs(d) <= _PARALLEL
+            inv = ti.select(parallel, _BIG, 1.0 / ti.select(parallel, 1.0, d))
+            ta = (centre - outer - o) * inv
+            tb = (centre + outer - o) * inv
+            t_in = ti.min(ta, tb).max()
+            t_out = ti.max(ta, tb).min()
+            if t_in <= t_out:
+                near = t[0]
+                k0 = ti.max(0, ti.cast(ti.floor((t_in - near) * inv_spacing), i32) - 2)
+                k1 = ti.min(n_t - 2, ti.cast(ti.ceil((ti.min(t_out, t[n_t - 1]) - near) * inv_spacing), i32) + 2)
+                for k in range(k0, k1 + 1):
+                    visit(o, d, t[k], centre, inv_half, res, n_cascades, touched)
+                visit(o, d, t[n_t - 1], centre, inv_half, res, n_cascades, touched)
+
+    return walk
+
+
+def _touched_cells_kernel(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
+                          rays_d: Tensor,  # [N, 3] float32 unit directions
+                          t: Tensor,       # [T] float32 distances: near + k * spacing, then far
+                          spacing: float) -> Tensor:
+    """[C*R**3] bool: :func:`_touched_cells_reference` by the Taichi walk kernel."""
+    device = grid.density.device
+    ensure_taichi(device)
+    touched = torch.zeros(grid.n_cells, dtype=torch.uint8, device=device)
+    rays = torch.cat((rays_o.detach(), rays_d.detach()), dim=1).contiguous()   # [N, 6]
+    _walk_kernel()(rays, grid.aabb, t.contiguous(), grid.resolution, grid.n_cascades, 1.0 / spacing, touched)
+    _launch_counts["walk"] += 1
+    return touched.bool()

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from fastev_kernels import KernelInputError
-from fastev_kernels.occupancy import FLAT_MARGIN, OccupancyGrid
+from fastev_kernels import occupancy
+from fastev_kernels.occupancy import FLAT_MARGIN, OccupancyGrid, _touched_cells_kernel, _touched_cells_reference
 
 STEP = math.sqrt(3) / 1024
 
@@ -240,6 +241,54 @@ def test_open_along_rays_bad_arguments():
         grid.open_along_rays(o, d[:1], 0.0, 1.0)
     with pytest.raises(KernelInputError, match="rays_o"):
         grid.open_along_rays(o.double(), d, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("n_cascades, resolution", [(1, 16), (3, 8)])
+def test_open_along_rays_kernel_matches_the_torch_walk(n_cascades, resolution):
+    gen = torch.Generator().manual_seed(7)
+    n = 400
+    # origins outside and inside the box (rays that start within it), some rays missing it, a few
+    # parallel to an axis
+    o = (torch.rand(n, 3, generator=gen) * 2 - 1) * torch.tensor([5.0, 4.0, 5.0]) * (2 ** (n_cascades - 1))
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=gen), dim=1)
+    d[:20] = torch.eye(3)[torch.arange(20) % 3] * torch.where(torch.arange(20) % 2 == 0, 1.0, -1.0)[:, None]
+    grid = OccupancyGrid([-1, -0.5, -1, 1, 1.5, 1], resolution=resolution, n_cascades=n_cascades)
+    spacing = grid._walk_spacing()
+    # the second range ends 0.95 of a spacing past its last lattice point, inside the box for many rays:
+    # the walk must visit far itself
+    for near, far in ((0.0, 12.0), (3.0, 3.0 + (round(2.5 / spacing) + 0.95) * spacing)):
+        t = torch.cat((torch.arange(near, far, spacing), torch.tensor([far])))
+        got = _touched_cells_kernel(grid, o, d, t, spacing)
+        want = _touched_cells_reference(grid, o, d, t)
+        assert 0 < int(want.sum()) < grid.n_cells
+        assert torch.equal(got, want)
+
+
+def test_open_along_rays_runs_the_kernel_and_the_reference_switch(monkeypatch):
+    gen = torch.Generator().manual_seed(3)
+    o = torch.randn(64, 3, generator=gen) * 3
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=gen), dim=1)
+    before = occupancy._launch_counts["walk"]
+    a = _emptied(resolution=16)
+    opened = a.open_along_rays(o, d, 0.0, 8.0)
+    assert occupancy._launch_counts["walk"] == before + 1
+    monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
+    b = _emptied(resolution=16)
+    assert b.open_along_rays(o, d, 0.0, 8.0) == opened > 0
+    assert occupancy._launch_counts["walk"] == before + 1
+    assert torch.equal(a.occupied, b.occupied) and torch.equal(a.density, b.density)
+    assert torch.equal(a.bitfield, b.bitfield)
+
+
+def test_open_along_rays_refuses_non_finite_rays():
+    grid = _emptied()
+    o = torch.zeros(3, 3)
+    d = torch.tensor([[1.0, 0.0, 0.0]]).repeat(3, 1)
+    for bad_o, bad_d in ((o.clone().index_fill_(0, torch.tensor([1]), math.nan), d),
+                         (o, d.clone().index_fill_(0, torch.tensor([2]), math.inf))):
+        with pytest.raises(KernelInputError, match="finite"):
+            grid.open_along_rays(bad_o, bad_d, 0.0, 3.0)
+    assert grid.occupancy_fraction() == 0.0
 
 
 def test_query_uses_the_finest_cascade():

@@ -183,6 +183,26 @@ def check_occupancy_update() -> str:
     return f"occupied fraction {grid.occupancy_fraction():.4f}"
 
 
+def check_occupancy_walk(rays: int) -> str:
+    from fastev_kernels.occupancy import OccupancyGrid, _touched_cells_kernel, _touched_cells_reference
+
+    differ = total = 0
+    for seed in range(3):
+        torch.manual_seed(seed)
+        grid = OccupancyGrid([-1, -0.5, -1, 1, 1.5, 0.5], resolution=[16, 32, 64][seed], n_cascades=[1, 2, 3][seed]).to(DEV)
+        o = torch.randn(rays, 3, device=DEV) * 3.0
+        d = torch.nn.functional.normalize(torch.randn(rays, 3, device=DEV), dim=1)
+        spacing = grid._walk_spacing()
+        t = torch.cat((torch.arange(0.05, 20.0, spacing), torch.tensor([20.0]))).to(DEV)
+        a, b = _touched_cells_kernel(grid, o, d, t, spacing), _touched_cells_reference(grid, o, d, t)
+        differ += int((a != b).sum())
+        total += int(b.sum())
+    # fp32 arithmetic on another chip may move a visiting point across a cell face: allow 0.1 %
+    if differ > 0.001 * total:
+        raise AssertionError(f"{differ} of {total} touched cells differ from the reference")
+    return f"{rays * 3} rays, {total} cells touched, {differ} differ"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", choices=("small", "bench"), default="bench")
@@ -200,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
               ("marching", lambda: check_marching(2000)),
               ("compositing", lambda: check_compositing(4096 if big else 256)),
               ("event_warp", lambda: check_event_warp(2 ** 16 if big else 4096)),
-              ("occupancy_update", check_occupancy_update)]
+              ("occupancy_update", check_occupancy_update),
+              ("occupancy_walk", lambda: check_occupancy_walk(2000 if big else 200))]
     print(f"device: {torch.cuda.get_device_name() if DEV == 'cuda' else 'cpu'}", flush=True)
     failures = 0
     for name, fn in checks:

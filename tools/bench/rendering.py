@@ -1,4 +1,4 @@
-"""Benchmark cases for rendering: occupancy-grid update, ray marching, volume compositing.
+"""Benchmark cases for rendering: occupancy-grid update and ray walk, ray marching, volume compositing.
 
 ``bench_cases(device, quick)`` returns zero-argument callables over pre-built inputs; a runner
 times them (CUDA-synchronised medians). Realistic sizes (quick=False): a 128**3 grid over
@@ -6,7 +6,9 @@ times them (CUDA-synchronised medians). Realistic sizes (quick=False): a 128**3 
 step sqrt(3)/1024 (about 2**18 samples); compositing of 4096 rays x 64 samples, 3 channels.
 
 Marching and the grid update have no backward: their ``*_fwdbwd`` entries run the forward. The
-grid update is torch code (no Taichi kernel): its ``ref_*`` entries are the same call.
+grid update is torch code (no Taichi kernel): its ``ref_*`` entries are the same call. The walk of
+``OccupancyGrid.open_along_rays`` (the cells 4096 camera rays cross, visited every quarter cell) is
+timed as the Taichi kernel against its torch reference, without the grid-wide update that follows.
 """
 import math
 
@@ -14,7 +16,7 @@ import torch
 
 from fastev_kernels.compositing import _composite_reference, composite
 from fastev_kernels.marching import _march_rays_reference, march_rays
-from fastev_kernels.occupancy import OccupancyGrid
+from fastev_kernels.occupancy import OccupancyGrid, _touched_cells_kernel, _touched_cells_reference
 
 _STEP = math.sqrt(3) / 1024
 _SHELL_RADIUS = 0.6
@@ -77,6 +79,25 @@ def _march_case(device: str, resolution: int, n_rays: int) -> dict:
             "ref_fwdbwd": reference}
 
 
+def _walk_case(device: str, resolution: int, n_rays: int) -> dict:
+    generator = torch.Generator().manual_seed(2)
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=resolution).to(device)
+    rays_o, rays_d = _camera_rays(n_rays, 16, device, generator)
+    spacing = grid._walk_spacing()
+    t = torch.cat((torch.arange(0.05, 10.0, spacing), torch.tensor([10.0]))).to(device)
+    n_points = int(((t >= 2.5 - math.sqrt(3)) & (t <= 2.5 + math.sqrt(3))).sum()) * n_rays   # about the chords
+
+    def kernel():
+        return _touched_cells_kernel(grid, rays_o, rays_d, t, spacing)
+
+    def reference():
+        return _touched_cells_reference(grid, rays_o, rays_d, t)
+
+    return {"op": "occupancy_walk", "size": f"R={n_rays} grid={resolution}^3 T={t.numel()}", "items": n_points,
+            "unit": "points", "kernel_fwd": kernel, "kernel_fwdbwd": kernel, "ref_fwd": reference,
+            "ref_fwdbwd": reference}
+
+
 def _composite_case(device: str, n_rays: int, per_ray: int, channels: int) -> dict:
     generator = torch.Generator().manual_seed(1)
     n = n_rays * per_ray
@@ -114,5 +135,6 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
         _grid_update_case(device, resolution, 0, "warm-up"),
         _grid_update_case(device, resolution, 256, "after warm-up"),
         _march_case(device, resolution, n_rays),
+        _walk_case(device, resolution, n_rays),
         _composite_case(device, n_rays, per_ray, 3),
     ]

@@ -25,6 +25,30 @@ def _close(name: str, a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-4, atol
     return (a - b).abs().max().item() if a.numel() else 0.0
 
 
+def _table_grad_against_float64(x: torch.Tensor,  # [N, 3] positions the gradients were taken at
+                                table: torch.Tensor, resolutions: torch.Tensor,
+                                g: torch.Tensor,   # [N, L*F] the output gradient both were given
+                                gt: torch.Tensor,  # [L, T, F] the kernel's table gradient
+                                rt: torch.Tensor,  # [L, T, F] the float32 reference's table gradient
+                                name: str) -> float:
+    """The kernel's table gradient held to a float64 reference, allowed 10 % more error than the float32
+    reference has, plus 1e-5 of the gradient's largest value (atomics add in any order); returns the kernel's
+    largest error. The float32 reference is no exact yardstick: its trilinear weights come from p * res -
+    cell rounded to float32 (at res ~ 2000 an error of ~1e-4 of a weight, times |g| and a few points per
+    entry), which the GPU may fuse into one exact operation -- on an H100 this put 16 of 16.7 M entries
+    2.9e-4 apart, beyond a 1e-5-of-the-maximum tolerance (2026-12-21)."""
+    from fastev_kernels.hash_encoding import _hash_encode_reference
+
+    x64, t64 = x.detach().double(), table.detach().double().requires_grad_()
+    (rt64,) = torch.autograd.grad(_hash_encode_reference(x64, t64, resolutions), [t64], g.double())
+    err_kernel = (gt.double() - rt64).abs().max().item()
+    err_ref32 = (rt.double() - rt64).abs().max().item()
+    if not err_kernel <= 1.1 * err_ref32 + 1e-5 * max(1.0, rt64.abs().max().item()):
+        raise AssertionError(f"{name}: kernel {err_kernel:.3g} from the float64 reference, the float32 "
+                             f"reference {err_ref32:.3g}")
+    return err_kernel
+
+
 def check_hash_encoding(n: int) -> str:
     from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
 
@@ -59,8 +83,9 @@ def check_hash_encoding(n: int) -> str:
     if not err_kernel <= 1.1 * err_ref32 + 1e-6:
         raise AssertionError(f"grad positions (off cell borders): kernel {err_kernel:.3g} from the float64 "
                              f"reference, the float32 reference {err_ref32:.3g}")
-    d = [_close("forward", out, ref), _close("grad table", gt, rt)]
-    return (f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e}; positions off cell borders "
+    d = [_close("forward", out, ref),
+         _table_grad_against_float64(x, enc.table, enc.resolutions, g, gt, rt, "grad table")]
+    return (f"{n} points, max diff fwd {d[0]:.2e}, table against float64 {d[1]:.2e}; positions off cell borders "
             f"({int(off.sum())} points): max |error| against float64 {err_kernel:.3g} (float32 reference "
             f"{err_ref32:.3g}, gradient scale {rp64[off].abs().max().item():.3g})")
 
@@ -77,9 +102,11 @@ def check_hash_half_reads(n: int) -> str:
     g = torch.randn_like(out)
     (gt,) = torch.autograd.grad(out, [enc.table], g)
     (rt,) = torch.autograd.grad(ref, [enc.table], g)
-    d = [_close("forward (fp16 reads)", out, ref), _close("grad table (fp16 reads)", gt, rt)]
+    # the table's gradient does not depend on the table's values (straight through the float16 reads)
+    d = [_close("forward (fp16 reads)", out, ref),
+         _table_grad_against_float64(x, enc.table, enc.resolutions, g, gt, rt, "grad table (fp16 reads)")]
     gap = (out - hash_encode(x, enc.table, enc.resolutions)).abs().max().item()
-    return f"{n} points, max diff fwd {d[0]:.2e} table {d[1]:.2e}; from the float32 reads {gap:.2e}"
+    return f"{n} points, max diff fwd {d[0]:.2e}, table against float64 {d[1]:.2e}; from the float32 reads {gap:.2e}"
 
 
 def check_patch_gradient(n: int) -> str:

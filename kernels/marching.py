@@ -31,14 +31,11 @@ import torch
 from torch import Tensor
 
 from .backend import KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference
-from .occupancy import OccupancyGrid
+# _PARALLEL: a direction component below it (in magnitude) counts as parallel to that axis; _BIG: the
+# inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
+from .occupancy import _BIG, _PARALLEL, OccupancyGrid, _grid_funcs
 
 __all__ = ["PackedSamples", "march_rays"]
-
-# a direction component below this (in magnitude) counts as parallel to that axis
-_PARALLEL = 1e-9
-# inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
-_BIG = 1e9
 
 # Taichi launches per pass, read by the tests to prove the kernel ran
 _launch_counts = {"count": 0, "write": 0}
@@ -95,6 +92,8 @@ def _kernel():
                 u = u_sw + ti.log(t / t_sw) / log_growth
         return u
 
+    ray_chord, locate = _grid_funcs()
+
     @ti.kernel
     def march(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1),
               res: i32, n_cascades: i32, near: f32, far: f32, step: f32, switch_t: f32, log_growth: f32,
@@ -104,22 +103,12 @@ def _kernel():
         # rays[R, 7] = (origin, direction, jitter); intervals[2, S] = (t_starts, t_ends): packed, as a
         # Taichi launch from torch costs about 0.02 ms per array argument (docs/BENCHMARKS.md)
         for r in range(rays.shape[0]):
-            o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
-            d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
-            lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
-            hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
-            centre = (lo + hi) * 0.5
-            half = (hi - lo) * 0.5
+            o, d, centre, half, parallel, inv, t_in, t_out = ray_chord(rays, r, aabb, n_cascades)
             inv_half = 1.0 / half
             inv_step = 1.0 / step
             cell_frac = 2.0 / ti.cast(res, f32)
-            outer = half * ti.cast(1 << (n_cascades - 1), f32)
-            parallel = ti.abs(d) <= _PARALLEL
-            inv = ti.select(parallel, _BIG, 1.0 / ti.select(parallel, 1.0, d))
-            ta = (centre - outer - o) * inv
-            tb = (centre + outer - o) * inv
-            t0 = ti.max(ti.min(ta, tb).max(), near)
-            t_max = ti.min(ti.max(ta, tb).min(), far)
+            t0 = ti.max(t_in, near)
+            t_max = ti.min(t_out, far)
             j = rays[r, 6]
             t_sw = t0
             u_sw = 0.0
@@ -143,17 +132,10 @@ def _kernel():
                 mid = (ts + te) * 0.5
                 if mid >= t_max:
                     break
-                g = (o + mid * d - centre) * inv_half
-                m = ti.abs(g).max()
-                c = 0
-                scale = 1.0
-                while c < n_cascades and m > scale:
-                    c += 1
-                    scale *= 2.0
+                c, scale, ijk = locate((o + mid * d - centre) * inv_half, res, n_cascades)
                 if c >= n_cascades:
                     k += 1
                     continue
-                ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
                 cell = ((c * res + ijk[0]) * res + ijk[1]) * res + ijk[2]
                 if (ti.cast(bitfield[cell >> 3], i32) >> (cell & 7)) & 1:
                     if ti.static(write):

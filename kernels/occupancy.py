@@ -39,7 +39,8 @@ __all__ = ["OccupancyGrid"]
 _QUERY_CHUNK = 1 << 18
 # camera x cell pairs projected at once in mark_invisible_cells()
 _PROJECT_CHUNK = 1 << 22
-# a direction component below this (in magnitude) counts as parallel to that axis (as marching)
+# a direction component below this (in magnitude) counts as parallel to that axis, and the inverse
+# direction used along it (finite: Taichi's fast math assumes no infinities); marching uses both too
 _PARALLEL = 1e-9
 _BIG = 1e9
 # Taichi launches of the ray walk, read by the tests to prove the kernel ran
@@ -335,6 +336,52 @@ def _touched_cells_reference(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] floa
 
 
 @functools.lru_cache(maxsize=None)
+def _grid_funcs():
+    """Taichi functions shared by the ray walk here and the marching kernel (built on first use, so that
+    Taichi is imported only when a kernel runs):
+
+    - ``ray_chord(rays, r, aabb, n_cascades)``: ray r's origin o and direction d (``rays[r, 0:6]``), the
+      grid's centre and half size, the parallel-axis mask, the safe inverse direction, and the ray's
+      entry and exit distances ``t_in, t_out`` through the outermost cascade's box (``t_in > t_out``:
+      a miss);
+    - ``locate(g, res, n_cascades)``: for ``g = (p - centre) / half``, the finest cascade c holding p
+      (``c == n_cascades``: outside every one), its scale 2**c, and the cell's (i, j, k), clamped, as
+      :meth:`OccupancyGrid._cells_of` computes them.
+    """
+    import taichi as ti
+
+    f32, i32 = ti.f32, ti.i32
+
+    @ti.func
+    def ray_chord(rays: ti.template(), r, aabb: ti.template(), n_cascades):
+        o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
+        d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
+        lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
+        hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
+        centre = (lo + hi) * 0.5
+        half = (hi - lo) * 0.5
+        outer = half * ti.cast(1 << (n_cascades - 1), f32)
+        parallel = ti.abs(d) <= _PARALLEL
+        inv = ti.select(parallel, _BIG, 1.0 / ti.select(parallel, 1.0, d))
+        ta = (centre - outer - o) * inv
+        tb = (centre + outer - o) * inv
+        return o, d, centre, half, parallel, inv, ti.min(ta, tb).max(), ti.max(ta, tb).min()
+
+    @ti.func
+    def locate(g, res, n_cascades):
+        m = ti.abs(g).max()
+        c = 0
+        scale = 1.0
+        while c < n_cascades and m > scale:
+            c += 1
+            scale *= 2.0
+        ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
+        return c, scale, ijk
+
+    return ray_chord, locate
+
+
+@functools.lru_cache(maxsize=None)
 def _walk_kernel():
     """The Taichi ray walk of :meth:`OccupancyGrid.open_along_rays`: one thread per ray, visiting only
     the lattice points within the ray's chord of the outermost cascade's box (plus a margin of two
@@ -344,17 +391,12 @@ def _walk_kernel():
     f32, i32 = ti.f32, ti.i32
     arr = ti.types.ndarray
 
+    ray_chord, locate = _grid_funcs()
+
     @ti.func
     def visit(o, d, t, centre, inv_half, res, n_cascades, touched: ti.template()):
-        g = (o + d * t - centre) * inv_half
-        m = ti.abs(g).max()
-        c = 0
-        scale = 1.0
-        while c < n_cascades and m > scale:
-            c += 1
-            scale *= 2.0
+        c, _, ijk = locate((o + d * t - centre) * inv_half, res, n_cascades)
         if c < n_cascades:
-            ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
             touched[((c * res + ijk[0]) * res + ijk[1]) * res + ijk[2]] = ti.u8(1)
 
     @ti.kernel
@@ -363,20 +405,8 @@ def _walk_kernel():
         # rays[N, 6] = (origin, direction); t[T]: near + k * spacing, then far (the last entry)
         n_t = t.shape[0]
         for r in range(rays.shape[0]):
-            o = ti.Vector([rays[r, 0], rays[r, 1], rays[r, 2]])
-            d = ti.Vector([rays[r, 3], rays[r, 4], rays[r, 5]])
-            lo = ti.Vector([aabb[0], aabb[1], aabb[2]])
-            hi = ti.Vector([aabb[3], aabb[4], aabb[5]])
-            centre = (lo + hi) * 0.5
-            half = (hi - lo) * 0.5
+            o, d, centre, half, _, _, t_in, t_out = ray_chord(rays, r, aabb, n_cascades)
             inv_half = 1.0 / half
-            outer = half * ti.cast(1 << (n_cascades - 1), f32)
-            parallel = ti.abs(d) <= _PARALLEL
-            inv = ti.select(parallel, _BIG, 1.0 / ti.select(parallel, 1.0, d))
-            ta = (centre - outer - o) * inv
-            tb = (centre + outer - o) * inv
-            t_in = ti.min(ta, tb).max()
-            t_out = ti.max(ta, tb).min()
             if t_in <= t_out:
                 near = t[0]
                 k0 = ti.max(0, ti.cast(ti.floor((t_in - near) * inv_spacing), i32) - 2)

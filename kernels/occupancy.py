@@ -183,13 +183,8 @@ class OccupancyGrid(torch.nn.Module):
             return 0
         check_values((~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
                       "rays_o, rays_d: expected finite origins and directions (no NaN or inf)"))
-        spacing = self._walk_spacing()
-        t = torch.cat((torch.arange(near, far, spacing, dtype=torch.float32),
-                       torch.tensor([far], dtype=torch.float32))).to(device)        # [T] metres
-        if force_reference():
-            touched = _touched_cells_reference(self, rays_o, rays_d, t)
-        else:
-            touched = _touched_cells_kernel(self, rays_o, rays_d, t, spacing)
+        walk = _touched_cells_reference if force_reference() else _touched_cells_kernel
+        touched = walk(self, rays_o, rays_d, near, far)
         flat_d, flat_o = self.density.view(-1), self.occupied.view(-1)
         touched &= flat_d >= 0
         opened = int((touched & ~flat_o).sum())
@@ -204,6 +199,12 @@ class OccupancyGrid(torch.nn.Module):
         finest cell's shortest side."""
         _, half = self._centre_half()
         return float(half.min()) * 2.0 / self.resolution / 4.0
+
+    def _walk_points(self, near: float, far: float) -> Tensor:
+        """[T] float32 distances (metres) at which :meth:`open_along_rays` visits every ray: ``near + k *
+        spacing`` below ``far`` (k = 0, 1, ...), then ``far``."""
+        return torch.cat((torch.arange(near, far, self._walk_spacing(), dtype=torch.float32),
+                          torch.tensor([far], dtype=torch.float32))).to(self.density.device)
 
     @torch.no_grad()
     def update(self, step: int,
@@ -322,10 +323,10 @@ class OccupancyGrid(torch.nn.Module):
 
 def _touched_cells_reference(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
                              rays_d: Tensor,  # [N, 3] float32 unit directions
-                             t: Tensor,       # [T] float32 distances along each ray, metres
-                             ) -> Tensor:
-    """[C*R**3] bool: the cells holding a point ``o + t_k d`` (inside the outermost cascade) of some ray;
-    the torch reference of the walk kernel."""
+                             near: float, far: float) -> Tensor:
+    """[C*R**3] bool: the cells holding a point ``o + t_k d`` (t_k of ``grid._walk_points(near, far)``, the
+    point inside the outermost cascade) of some ray; the torch reference of the walk kernel."""
+    t = grid._walk_points(near, far)
     touched = torch.zeros(grid.n_cells, dtype=torch.bool, device=grid.density.device)
     chunk = max(1, _QUERY_CHUNK // t.numel())
     for a in range(0, rays_o.shape[0], chunk):
@@ -420,13 +421,13 @@ def _walk_kernel():
 
 def _touched_cells_kernel(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
                           rays_d: Tensor,  # [N, 3] float32 unit directions
-                          t: Tensor,       # [T] float32 distances: near + k * spacing, then far
-                          spacing: float) -> Tensor:
+                          near: float, far: float) -> Tensor:
     """[C*R**3] bool: :func:`_touched_cells_reference` by the Taichi walk kernel."""
     device = grid.density.device
+    t = grid._walk_points(near, far)
     ensure_taichi(device)
     touched = torch.zeros(grid.n_cells, dtype=torch.uint8, device=device)
     rays = torch.cat((rays_o.detach(), rays_d.detach()), dim=1).contiguous()   # [N, 6]
-    _walk_kernel()(rays, grid.aabb, t.contiguous(), grid.resolution, grid.n_cascades, 1.0 / spacing, touched)
+    _walk_kernel()(rays, grid.aabb, t, grid.resolution, grid.n_cascades, 1.0 / grid._walk_spacing(), touched)
     _launch_counts["walk"] += 1
     return touched.bool()

@@ -219,9 +219,7 @@ def check_occupancy_walk(rays: int) -> str:
         grid = OccupancyGrid([-1, -0.5, -1, 1, 1.5, 0.5], resolution=[16, 32, 64][seed], n_cascades=[1, 2, 3][seed]).to(DEV)
         o = torch.randn(rays, 3, device=DEV) * 3.0
         d = torch.nn.functional.normalize(torch.randn(rays, 3, device=DEV), dim=1)
-        spacing = grid._walk_spacing()
-        t = torch.cat((torch.arange(0.05, 20.0, spacing), torch.tensor([20.0]))).to(DEV)
-        a, b = _touched_cells_kernel(grid, o, d, t, spacing), _touched_cells_reference(grid, o, d, t)
+        a, b = _touched_cells_kernel(grid, o, d, 0.05, 20.0), _touched_cells_reference(grid, o, d, 0.05, 20.0)
         differ += int((a != b).sum())
         total += int(b.sum())
     # fp32 arithmetic on another chip may move a visiting point across a cell face: allow 0.1 %

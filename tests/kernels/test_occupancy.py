@@ -257,9 +257,8 @@ def test_open_along_rays_kernel_matches_the_torch_walk(n_cascades, resolution):
     # the second range ends 0.95 of a spacing past its last lattice point, inside the box for many rays:
     # the walk must visit far itself
     for near, far in ((0.0, 12.0), (3.0, 3.0 + (round(2.5 / spacing) + 0.95) * spacing)):
-        t = torch.cat((torch.arange(near, far, spacing), torch.tensor([far])))
-        got = _touched_cells_kernel(grid, o, d, t, spacing)
-        want = _touched_cells_reference(grid, o, d, t)
+        got = _touched_cells_kernel(grid, o, d, near, far)
+        want = _touched_cells_reference(grid, o, d, near, far)
         assert 0 < int(want.sum()) < grid.n_cells
         assert torch.equal(got, want)
 

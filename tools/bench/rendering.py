@@ -83,15 +83,15 @@ def _walk_case(device: str, resolution: int, n_rays: int) -> dict:
     generator = torch.Generator().manual_seed(2)
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=resolution).to(device)
     rays_o, rays_d = _camera_rays(n_rays, 16, device, generator)
-    spacing = grid._walk_spacing()
-    t = torch.cat((torch.arange(0.05, 10.0, spacing), torch.tensor([10.0]))).to(device)
+    near, far = 0.05, 10.0
+    t = grid._walk_points(near, far)
     n_points = int(((t >= 2.5 - math.sqrt(3)) & (t <= 2.5 + math.sqrt(3))).sum()) * n_rays   # about the chords
 
     def kernel():
-        return _touched_cells_kernel(grid, rays_o, rays_d, t, spacing)
+        return _touched_cells_kernel(grid, rays_o, rays_d, near, far)
 
     def reference():
-        return _touched_cells_reference(grid, rays_o, rays_d, t)
+        return _touched_cells_reference(grid, rays_o, rays_d, near, far)
 
     return {"op": "occupancy_walk", "size": f"R={n_rays} grid={resolution}^3 T={t.numel()}", "items": n_points,
             "unit": "points", "kernel_fwd": kernel, "kernel_fwdbwd": kernel, "ref_fwd": reference,

@@ -141,7 +141,7 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
         PHASES.disable()
         trainer.save()
     metrics = evaluate_run(run_dir, cfg["eval"], progress=False)
-    return {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
+    result = {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
             "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
@@ -150,6 +150,19 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
             "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
+    _record_done(run_dir, result)
+    return result
+
+
+DONE_FILE = "runs_done.json"   # a suite folder's finished runs so far (kept when a call is cut short)
+
+
+def _record_done(run_dir: Path, result: dict) -> None:
+    """Add ``result`` (one finished run) to ``DONE_FILE`` in the suite folder, rewritten atomically, so
+    that a suite stopped by a time limit before its report still leaves the figures of its finished runs."""
+    path = run_dir.parent / DONE_FILE
+    done = json.loads(path.read_text()) if path.is_file() else []
+    write_json(path, [*done, {"run_dir": run_dir.name, **result}])
 
 
 def _empty_start_note(run: dict) -> str:
@@ -473,6 +486,7 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
         scene = out / "scene"
         if not (scene / "scene.yaml").is_file():
             simulate(load_config(bcfg["base_presets"], sim_ov)["simulate"], scene, progress=progress)
+    (out / DONE_FILE).unlink(missing_ok=True)   # the finished runs of this invocation only
     info = machine_info()
     fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
     if suite == "noise":

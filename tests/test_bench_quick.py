@@ -1,5 +1,6 @@
 """`fastev bench --quick`: every suite runs end to end on the CPU and writes its report."""
 import json
+from pathlib import Path
 
 import pytest
 
@@ -125,9 +126,13 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
               extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])
     res = json.loads((bench_dir / "windows.json").read_text())
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
+    done = json.loads((bench_dir / "runs_done.json").read_text())   # what a call cut short still returns
+    assert [d["psnr_db"] for d in done] == [r["psnr_db"] for r in res["runs"].values()]
+    assert [d["run_dir"] for d in done] == [Path(r["run"]).name for r in res["runs"].values()]
     run_suite("noise", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
     assert len(res["runs"]) == 8 and res["runs"]["noisy, full, per-pixel thresholds"]["pixel_thresholds"]
+    assert len(json.loads((bench_dir / "runs_done.json").read_text())) == 8   # this suite's runs only
     bound = res["runs"]["noisy, full, refractory bound"]["refractory"]
     assert bound["refractory_s"] == res["noise"]["refractory"] and 0 < bound["rate_limited_event_share"] < 1
     both = res["runs"]["noisy, full, per-pixel thresholds + refractory bound"]

@@ -166,7 +166,8 @@ elif [ "$stage" = suite ]; then
   out="$WORK/${suite}_$scene"; rm -rf "$out"
   t "bench $suite $scene" timeout $((${ALL_UNTIL:-540} - SECONDS)) fastev bench "$suite" --scene "$WORK/scenes/$scene" \
     --out "$out" --quiet "$@" | tail -n 40
-  for f in report.md "$suite.json"; do [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_$f"; done
+  # runs_done.json: the finished runs' figures, there even when the time limit stopped the suite early
+  for f in report.md "$suite.json" runs_done.json; do [ -f "$out/$f" ] && cp "$out/$f" "$OUT/${scene}_${suite}_$f"; done
   for f in "$out"/*.png; do [ -f "$f" ] && cp "$f" "$OUT/${scene}_$(basename "$f")"; done
 elif [ "$stage" = priors ]; then
   scene_once builtin || exit 1

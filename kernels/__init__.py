@@ -5,8 +5,9 @@ repository; the name avoids the unrelated PyPI distribution ``kernels``). This p
 imports ``fastev``: another renderer can use it alone.
 
 Every op is a public function with a private ``torch.autograd.Function`` and an
-underscore-prefixed pure-torch reference beside it.
+underscore-prefixed pure-torch reference beside it. ``with value_checks(False):`` skips the ops'
+checks of input values (device reductions and a host sync per call) in hot loops.
 """
-from .backend import KernelInputError
+from .backend import KernelInputError, value_checks, value_checks_enabled
 
-__all__ = ["KernelInputError"]
+__all__ = ["KernelInputError", "value_checks", "value_checks_enabled"]

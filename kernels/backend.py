@@ -29,11 +29,14 @@ __all__ = [
     "first_order_backward",
     "check_values",
     "check_int",
+    "value_checks",
+    "value_checks_enabled",
 ]
 
 _lock = threading.Lock()
 _taichi_device: str | None = None
 _warp_ready = False
+_switch = threading.local()   # .enabled: this thread's value_checks state (absent: the default, on)
 
 
 class KernelInputError(ValueError):
@@ -80,11 +83,57 @@ def check_int(name: str, v, low: int, high: int | None = None) -> int:
     return int(v)
 
 
+def value_checks_enabled() -> bool:
+    """Whether the ops check the values of their inputs in this thread (see :func:`value_checks`)."""
+    return getattr(_switch, "enabled", True)
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool):
+    """Turn the ops' value checks on or off in this thread for the ``with`` block (default: on).
+
+    Skipped when off: the value checks, i.e. the device reductions over the inputs (finite
+    positions and rays, unit directions, jitter in [0, 1), densities >= 0, ordered intervals,
+    packed ranges inside the samples, window ids in range, finite vote weights, mask weights >= 0)
+    and the one host synchronisation per op call that brings their flags back. They are not even
+    launched. What always runs: the dtype, shape, device and contiguity checks of the tensors and
+    the checks of scalar arguments (host-side, free), and the range check of ``hash_encode``'s
+    ``resolutions`` (a kernel cannot clamp a resolution cheaply; it is cached per tensor and
+    version, so a module's buffer is reduced once).
+
+    With the checks off no op reads or writes out of bounds or loops unbounded; a bad value gives
+    the defined result its op documents (e.g. a NaN position: NaN features; a ray with a NaN or a
+    jitter outside [0, 1): no samples; a packed range outside the samples: clamped; an event of no
+    window: no vote), and purely numeric ones (negative densities, NaN weights) give whatever the
+    arithmetic gives. A training loop that turns them off should watch its loss for NaN.
+
+    Nestable; the previous state comes back on exit, also after an exception. The state is per
+    thread: other threads keep theirs.
+
+    Example::
+
+        >>> with value_checks(False):
+        ...     value_checks_enabled()
+        False
+        >>> value_checks_enabled()
+        True
+    """
+    previous = value_checks_enabled()
+    _switch.enabled = bool(enabled)
+    try:
+        yield
+    finally:
+        _switch.enabled = previous
+
+
 def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:
     """Raise :class:`KernelInputError` with the message of the first ``(bad, message)`` whose ``bad``
     (a 0-d bool tensor: "some value is wrong") is true; a ``None`` message only reports its flag. All
     flags come to the host in one transfer, so an op's value checks cost one synchronisation of a CUDA
-    stream, not one each. Returns the flags."""
+    stream, not one each. Returns the flags.
+
+    Value checks are optional (:func:`value_checks`): a caller builds the flags only under ``if
+    value_checks_enabled():``, so that with the checks off no reduction is launched either."""
     if not checks:
         return []
     flags = torch.stack([bad.reshape(()) for bad, _ in checks]).tolist()

@@ -8,7 +8,11 @@ vertices. A vertex ``(x, y, z)`` owns one row of that level's feature table:
   uint32 arithmetic (``table_size`` is a power of two, so the modulo is a bit mask).
 
 A point's feature at one level is the trilinear interpolation of its cell's 8 corner rows.
-Positions are clamped to ``[0, 1]``; a point at 1 lies in the last cell (local coordinate 1).
+Positions are clamped to ``[0, 1]``; a point at 1 lies in the last cell (local coordinate 1). A
+point with a non-finite coordinate (NaN or +-inf; rejected unless the value checks are off,
+``fastev_kernels.value_checks``) has NaN features, adds nothing to the table's gradient and gets a
+NaN position gradient; the kernels test its float bits (exponent all ones: one integer comparison a
+point, which fast math cannot fold away) and read cell 0 for it, so it reads no memory out of bounds.
 
 The backward pass scatters (atomic adds) into a fresh zero tensor that it returns, one add per
 corner for each run of consecutive points in one cell (a thread takes 8 consecutive points of one
@@ -21,12 +25,13 @@ on every run).
 """
 import functools
 import math
+import weakref
 
 import torch
 from torch import Tensor
 
 from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, first_order_backward,
-                      force_reference)
+                      force_reference, value_checks_enabled)
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -56,6 +61,23 @@ def _max_dense_side(table_size: int) -> int:
 
 
 MAX_RESOLUTION = 1 << 24   # cells per axis of a level at most
+_NAN_BITS = 0x7FC00000      # a quiet float32 NaN
+_INF_BITS = 0x7F800000      # float32 exponent bits: |x|'s bits >= this <=> x is NaN or +-inf
+
+# resolutions tensors whose range check passed: (data_ptr, device, version, shape) -> weak reference to the
+# tensor. The check stays on whatever value_checks says (a kernel cannot clamp a resolution cheaply: it
+# sizes the dense levels' rows), and a module hands the same buffer on every call, so it is reduced once;
+# an in-place change bumps the tensor's version, and another tensor is another key (or not the same object)
+_checked_resolutions: dict[tuple, weakref.ref] = {}
+_MAX_CHECKED = 64
+
+
+def _resolutions_key(resolutions: Tensor) -> tuple | None:
+    """The cache key of a resolutions tensor; None for an inference tensor (no version counter: checked
+    on every call)."""
+    if resolutions.is_inference():
+        return None
+    return resolutions.data_ptr(), resolutions.device, resolutions._version, tuple(resolutions.shape)
 
 
 def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None:
@@ -72,11 +94,23 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
     if positions.shape[0] * n_levels * n_features >= 2 ** 31:
         raise KernelInputError(f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
                                "the kernels' 32-bit indices; encode in chunks")
-    check_values((~((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all(),
-                  f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid coordinates stay "
-                  "exact in float32)"),
-                 (~torch.isfinite(positions).all(), "positions: expected finite values (NaN or inf has no cell "
-                                                    "to read)"))
+    key = _resolutions_key(resolutions)
+    ref = _checked_resolutions.get(key) if key is not None else None
+    known = ref is not None and ref() is resolutions
+    checks = []
+    if not known:
+        checks.append((~((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all(),
+                       f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid coordinates "
+                       "stay exact in float32)"))
+    if value_checks_enabled():
+        checks.append((~torch.isfinite(positions).all(), "positions: expected finite values (NaN or inf has no "
+                                                         "cell to read)"))
+    if checks:
+        check_values(*checks)
+    if not known and key is not None:
+        if len(_checked_resolutions) >= _MAX_CHECKED:
+            _checked_resolutions.clear()
+        _checked_resolutions[key] = weakref.ref(resolutions)
 
 
 @functools.lru_cache(maxsize=None)
@@ -103,11 +137,23 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
 
     @ti.func
     def locate(positions: ti.template(), point, res):
-        """Cell (integer corner 0) and local coordinates in [0, 1] of a clamped position."""
-        p = ti.math.clamp(ti.Vector([positions[point, 0], positions[point, 1], positions[point, 2]]), 0.0, 1.0)
+        """Cell (integer corner 0) and local coordinates in [0, 1] of a clamped position, and whether
+        the position is not finite (then it reads cell 0: no out-of-bounds row)."""
+        x, y, z = positions[point, 0], positions[point, 1], positions[point, 2]
+        m = ti.max(ti.bit_cast(x, ti.i32) & 0x7FFFFFFF,
+                   ti.max(ti.bit_cast(y, ti.i32) & 0x7FFFFFFF, ti.bit_cast(z, ti.i32) & 0x7FFFFFFF))
+        bad = m >= _INF_BITS
+        p = ti.Vector([0.0, 0.0, 0.0])
+        if not bad:
+            p = ti.math.clamp(ti.Vector([x, y, z]), 0.0, 1.0)
         scaled = p * ti.cast(res, ti.f32)
         cell = ti.min(ti.cast(ti.floor(scaled), ti.i32), res - 1)
-        return cell, scaled - ti.cast(cell, ti.f32)
+        return cell, scaled - ti.cast(cell, ti.f32), bad
+
+    @ti.func
+    def nan_if(bad, v):
+        """``v``, or NaN where ``bad`` (an integer select: no float operation for fast math to drop)."""
+        return ti.bit_cast(ti.select(bad, _NAN_BITS, ti.bit_cast(v, ti.i32)), ti.f32)
 
     @ti.func
     def thread_cell(i, positions: ti.template(), resolutions: ti.template(), max_dense_side):
@@ -118,8 +164,8 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
         point = i - level * n_points
         res = resolutions[level]
         side = res + 1
-        cell, frac = locate(positions, point, res)
-        return level, point, res, side, side <= max_dense_side, cell, frac
+        cell, frac, bad = locate(positions, point, res)
+        return level, point, res, side, side <= max_dense_side, cell, frac, bad
 
     @ti.func
     def vertex_row(cell, corner: ti.template(), side, dense, mask):
@@ -151,14 +197,14 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                 out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
-            level, point, res, side, dense, cell, frac = thread_cell(i, positions, resolutions, max_dense_side)
+            level, point, res, side, dense, cell, frac, bad = thread_cell(i, positions, resolutions, max_dense_side)
             feat = ti.Vector.zero(ti.f32, F)
             for corner in ti.static(range(8)):
                 row = vertex_row(cell, corner, side, dense, mask)
                 wx, wy, wz = axis_weights(frac, corner)
                 feat += (wx * wy * wz) * ti.cast(table[level, row], ti.f32)
             for f in ti.static(range(F)):
-                out_t[level * F + f, point] = feat[f]
+                out_t[level * F + f, point] = nan_if(bad, feat[f])
 
     @ti.func
     def add_corners(grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template(),
@@ -213,7 +259,12 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                 acc = ti.Matrix.zero(ti.f32, 8, F)
                 held = ti.Vector([-1, -1, -1])
                 for point in range(first, ti.min(first + run_len, n_points)):
-                    cell, frac = locate(positions, point, res)
+                    cell, frac, bad = locate(positions, point, res)
+                    if bad:   # a non-finite position: no table gradient, a NaN position gradient
+                        if ti.static(with_positions):
+                            for d in ti.static(range(3)):
+                                grad_positions[point, d] = ti.bit_cast(_NAN_BITS, ti.f32)
+                        continue
                     if held[0] >= 0 and (cell != held).any():
                         add_corners(grad_table, level, held, side, dense, mask, acc, atomic)
                         acc = ti.Matrix.zero(ti.f32, 8, F)
@@ -300,6 +351,12 @@ def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outs
     (a float16 copy made per call, read at half the bytes); the gradients stay float32, as if the
     rounding were not there (straight through).
 
+    Value checks (``fastev_kernels.value_checks``): a non-finite position raises
+    :class:`KernelInputError`; with the checks off its point gets NaN features (NaN in, NaN out, as
+    torch ops), contributes nothing to the table's gradient and gets a NaN position gradient; the
+    other points are unaffected. ``resolutions`` is range-checked whatever the switch says, once per
+    tensor and version (a module's buffer: once).
+
     Example::
 
         >>> import torch
@@ -321,7 +378,8 @@ def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor
         table = table + (table.detach().half().to(table.dtype) - table.detach())
     n_levels, table_size, n_features = table.shape
     max_side = _max_dense_side(table_size)
-    p = positions.clamp(0.0, 1.0)
+    bad = ~torch.isfinite(positions).all(dim=1, keepdim=True)   # [N, 1]: NaN features, as the kernel's
+    p = torch.where(bad, 0.0, positions).clamp(0.0, 1.0)
     bits = torch.arange(8, device=positions.device)
     offsets = torch.stack([bits & 1, (bits >> 1) & 1, (bits >> 2) & 1], dim=-1)  # [8, 3]
     upper = offsets.bool()
@@ -341,7 +399,9 @@ def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor
         weights = axis_w[..., 0] * axis_w[..., 1] * axis_w[..., 2]  # [N, 8]
         corner_features = table[level][rows]  # [N, 8, F]
         features.append((weights[..., None] * corner_features).sum(dim=1))
-    return torch.cat(features, dim=1)
+    # NaN on the non-finite rows, whose position gradient is NaN too (the where keeps it off the others)
+    poison = torch.where(bad, positions, 0.0).sum(dim=1, keepdim=True) * math.nan
+    return torch.where(bad, poison, torch.cat(features, dim=1))
 
 
 def _level_resolutions(n_levels: int, base_resolution: int, finest_resolution: int) -> list[int]:

@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
-                      force_reference)
+                      force_reference, value_checks_enabled)
 
 __all__ = ["composite"]
 
@@ -60,17 +60,21 @@ def _kernels(n_channels: int):
     DEPTH, OPACITY, TAU = C, C + 1, C + 2    # rows of `lanes`
 
     @ti.func
-    def lane_range(start: i32, count: i32, lane: i32, n_lanes: i32):
-        seg = (count + n_lanes - 1) // n_lanes
-        a = start + lane * seg
-        return a, ti.min(start + count, a + seg)
+    def lane_range(start: i32, count: i32, lane: i32, n_lanes: i32, n_samples: i32):
+        # the ray's range clamped into [0, n_samples) first: with the value checks off packed_info is
+        # unchecked, and no thread may read or write outside the samples
+        s = ti.min(ti.max(start, 0), n_samples)
+        c = ti.min(ti.max(count, 0), n_samples - s)
+        seg = (c + n_lanes - 1) // n_lanes
+        a = s + lane * seg
+        return a, ti.min(s + c, a + seg)
 
     @ti.kernel
     def lane_optical_depth(samples: arr(dtype=f32, ndim=2), packed_info: arr(dtype=i32, ndim=2),
                            lanes: arr(dtype=f32, ndim=3)):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
-            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
             s = 0.0
             for i in range(a, b):
                 s += samples[i, 0] * (samples[i, 2] - samples[i, 1])
@@ -82,7 +86,7 @@ def _kernels(n_channels: int):
                 lanes: arr(dtype=f32, ndim=3), weights: arr(dtype=f32, ndim=1)):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
-            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
             tau_sum = 0.0
             for k in range(lane):
                 tau_sum += lanes[TAU, r, k]
@@ -111,7 +115,7 @@ def _kernels(n_channels: int):
                           packed_info: arr(dtype=i32, ndim=2), lane_wg: arr(dtype=f32, ndim=2)):
         L = lane_wg.shape[1]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
-            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, weights.shape[0])
             s = 0.0
             for i in range(a, b):
                 s += weights[i] * grad_weights[i]
@@ -125,7 +129,7 @@ def _kernels(n_channels: int):
                  grad_sigmas: arr(dtype=f32, ndim=1), grad_values: arr(dtype=f32, ndim=2)):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
-            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L)
+            a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
             gc = ti.Vector([grads[r, ch] for ch in ti.static(range(C))])
             gd = grads[r, DEPTH]
             go = grads[r, OPACITY]
@@ -232,6 +236,13 @@ def _check_inputs(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tens
         if t.requires_grad and torch.is_grad_enabled():
             raise KernelInputError(f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
                                    "does not require grad (e.g. .detach())")
+    if value_checks_enabled():
+        _check_values(sigmas, t_starts, t_ends, packed_info)
+
+
+def _check_values(sigmas: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor) -> None:
+    """The value checks of :func:`composite` (device reductions, one host sync; two for rays out of order)."""
+    n = sigmas.shape[0]
     overlap = "packed_info: expected rays whose sample ranges do not overlap (a sample belongs to one ray)"
     checks = []
     if n:
@@ -266,6 +277,14 @@ def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
         ``(color [R, C], depth [R] metres, opacity [R], weights [S])``; see the module docstring.
         Rays without samples give zeros. Gradients flow from any of the four outputs.
 
+    Value checks (``fastev_kernels.value_checks``): negative densities, ``t_ends < t_starts``, a
+    ``(start, count)`` outside the samples and overlapping rays raise :class:`KernelInputError`
+    (NaN densities pass). With the checks off, each ray's range is clamped into the samples
+    (``start`` to [0, S], ``count`` to [0, S - start]: no sample outside is read or written), rays
+    that overlap give whatever the kernel computes (a shared sample's weight and gradient are
+    written by both rays' threads, the last write wins), and negative densities or reversed
+    intervals are numeric only (negative optical depth, weights outside [0, 1]).
+
     Example::
 
         >>> sigmas = torch.tensor([0.0, 10.0, 1e4])
@@ -291,6 +310,8 @@ def _composite_reference(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_end
     device, dtype = sigmas.device, sigmas.dtype
     n_rays, n_samples = packed_info.shape[0], sigmas.shape[0]
     start, count = packed_info[:, 0].long(), packed_info[:, 1].long()
+    start = start.clamp(0, n_samples)                               # the kernel's clamp of unchecked ranges
+    count = torch.minimum(count.clamp(min=0), n_samples - start)
     rays = torch.repeat_interleave(torch.arange(n_rays, device=device), count)
     first = torch.cumsum(count, 0) - count
     pos = torch.arange(rays.numel(), device=device) - first[rays]

@@ -28,6 +28,7 @@ __all__ = [
     "force_reference",
     "first_order_backward",
     "check_values",
+    "fetch_checked",
     "check_int",
     "value_checks",
     "value_checks_enabled",
@@ -141,6 +142,18 @@ def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:
         if flag and message is not None:
             raise KernelInputError(message)
     return flags
+
+
+def fetch_checked(value: torch.Tensor, *checks: tuple[torch.Tensor, str | None]) -> int:
+    """``int(value)`` of a 0-d integer tensor that an op needs on the host anyway (e.g. a packed size),
+    brought there in the one transfer that also reads the flags of ``checks``: then the value checks cost
+    no synchronisation of their own. Raises as :func:`check_values` does (before returning)."""
+    got = torch.stack([value.reshape(()).to(torch.int64)] + [bad.reshape(()).to(torch.int64) for bad, _ in checks])
+    first, *flags = got.tolist()
+    for flag, (_, message) in zip(flags, checks):
+        if flag and message is not None:
+            raise KernelInputError(message)
+    return first
 
 
 def ensure_taichi(device: torch.device) -> None:

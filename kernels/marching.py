@@ -19,6 +19,15 @@ arithmetic may round differently there).
 
 Cells are looked up as :meth:`OccupancyGrid.query` describes, in the grid's ``bitfield``.
 
+Bad rays. A ray with a non-finite origin, direction or jitter (tested on the float bits, which fast
+math cannot fold away), or a jitter outside [0, 1), gets no samples: the kernel never starts its
+walk, so no value can make it loop unbounded. With the value checks on (the default,
+``fastev_kernels.value_checks``) such rays, and directions that are not unit, raise
+:class:`KernelInputError` instead; their flags come to the host in the transfer of the sample count
+that packing needs anyway (no synchronisation of their own). With the checks off a finite direction
+that is not unit is numeric only (t in units of its length), its walk still bounded by
+``far / step_size`` lattice steps.
+
 Packing: two launches over all rays (count, then write at the exclusive cumsum of the counts); no
 ``[n_rays, max_samples]`` buffer. Marching has no gradient.
 """
@@ -30,7 +39,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference
+from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, fetch_checked,
+                      force_reference, value_checks_enabled)
 # _PARALLEL: a direction component below it (in magnitude) counts as parallel to that axis; _BIG: the
 # inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
 from .occupancy import _BIG, _PARALLEL, OccupancyGrid, _grid_funcs
@@ -92,7 +102,7 @@ def _kernel():
                 u = u_sw + ti.log(t / t_sw) / log_growth
         return u
 
-    ray_chord, locate = _grid_funcs()
+    ray_chord, locate, nonfinite_ray = _grid_funcs()
 
     @ti.kernel
     def march(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1),
@@ -109,6 +119,9 @@ def _kernel():
             cell_frac = 2.0 / ti.cast(res, f32)
             t0 = ti.max(t_in, near)
             t_max = ti.min(t_out, far)
+            if nonfinite_ray(rays, r, 7) or not (rays[r, 6] >= 0.0 and rays[r, 6] < 1.0):   # no samples (and no walk: a NaN must not steer the loop)
+                t0 = 0.0
+                t_max = -1.0
             j = rays[r, 6]
             t_sw = t0
             u_sw = 0.0
@@ -174,7 +187,10 @@ _MAX_LATTICE = 2 ** 30   # lattice steps from t = 0 to far at most
 
 
 def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: float, far: float,
-                  step_size: float, max_samples_per_ray: int, jitter: Tensor | None, cone_angle: float) -> None:
+                  step_size: float, max_samples_per_ray: int, jitter: Tensor | None, cone_angle: float,
+                  ) -> list[tuple[Tensor, str]]:
+    """Check the arguments; return the value checks (flags not yet read: see :func:`fetch_checked`),
+    none when the value checks are off."""
     check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3))
     device = rays_o.device
     check_tensor("rays_d", rays_d, dtype=torch.float32, shape=(rays_o.shape[0], 3), device=device)
@@ -194,7 +210,8 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
     check_int("max_samples_per_ray", max_samples_per_ray, 1, 2 ** 31 - 1)
     if not 0.0 <= cone_angle < math.inf:
         raise KernelInputError(f"cone_angle: expected a finite number >= 0, got {cone_angle}")
-    if rays_o.numel():
+    checks = []
+    if rays_o.numel() and value_checks_enabled():
         checks = [(~torch.isfinite(rays_o).all(), "rays_o: expected finite origins (no NaN or inf)"),
                   # "not close to 1" also catches NaN, inf and zero directions
                   (~((rays_d.norm(dim=1) - 1.0).abs() < 1e-3).all(),
@@ -202,7 +219,7 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
         if jitter is not None:
             checks.append((~((jitter >= 0.0) & (jitter < 1.0)).all(), "jitter: expected values in [0, 1) (a fraction "
                                                                       "of a step)"))
-        check_values(*checks)
+    return checks
 
 
 def _cone_constants(step_size: float, cone_angle: float) -> tuple[float, float]:
@@ -229,7 +246,8 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
         cone_angle: exponential stepping, step ``max(step_size, cone_angle * t)``; 0 = fixed steps.
 
     Returns:
-        :class:`PackedSamples`; rays that miss the grid's outermost box have no samples.
+        :class:`PackedSamples`; rays that miss the grid's outermost box have no samples, nor (with the
+        value checks off) rays with a NaN or infinite entry or a jitter outside [0, 1).
 
     Example::
 
@@ -240,12 +258,13 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
         >>> s.packed_info.tolist()                        # the box spans t in [2, 4]
         [[0, 20]]
     """
-    _check_inputs(rays_o, rays_d, grid, near, far, step_size, max_samples_per_ray, jitter, cone_angle)
+    checks = _check_inputs(rays_o, rays_d, grid, near, far, step_size, max_samples_per_ray, jitter, cone_angle)
     device = rays_o.device
     n_rays = rays_o.shape[0]
     if jitter is None:
         jitter = torch.zeros(n_rays, dtype=torch.float32, device=device)
     if force_reference():
+        check_values(*checks)
         return _march_rays_reference(rays_o, rays_d, grid, near=near, far=far, step_size=step_size,
                                      max_samples_per_ray=max_samples_per_ray, jitter=jitter, cone_angle=cone_angle)
     if n_rays == 0:
@@ -262,7 +281,7 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
     dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
     march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
     _launch_counts["count"] += 1
-    samples, intervals = _pack_with_intervals(counts)
+    samples, intervals = _pack_with_intervals(counts, checks=checks)   # the checks ride on its one sync
     if samples.ray_indices.numel():
         march(rays, grid.aabb, grid.bitfield, *scalars, counts, samples.packed_info, samples.ray_indices,
               intervals, True, exponential)
@@ -277,11 +296,13 @@ def _pack(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | 
 
 
 def _pack_with_intervals(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
-                         t_ends: Tensor | None = None) -> tuple[PackedSamples, Tensor | None]:
+                         t_ends: Tensor | None = None, checks: list[tuple[Tensor, str]] = (),
+                         ) -> tuple[PackedSamples, Tensor | None]:
     """:func:`_pack`, and the [2, S] buffer whose rows are the fresh ``t_starts`` and ``t_ends``
-    (contiguous views; None when the caller gave the buffers), for the write pass."""
+    (contiguous views; None when the caller gave the buffers), for the write pass. ``checks``: value
+    checks whose flags come to the host with the sample count (one transfer; raised first)."""
     ends = torch.cumsum(counts.to(torch.int64), 0)
-    total = int(ends[-1]) if counts.numel() else 0
+    total = fetch_checked(ends[-1], *checks) if counts.numel() else 0
     if total >= 2 ** 31:
         raise KernelInputError(f"march_rays: {total} samples exceed int32 indexing; march fewer rays")
     device = counts.device
@@ -334,7 +355,9 @@ def _march_rays_reference(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, *
     tb = (centre + outer - rays_o) * inv
     t0 = torch.clamp(torch.minimum(ta, tb).amax(dim=1), min=near)
     t_max = torch.clamp(torch.maximum(ta, tb).amin(dim=1), max=far)
-    hit = t0 < t_max
+    # as the kernel's: a ray with a non-finite entry or a jitter outside [0, 1) has no samples
+    good = torch.isfinite(rays_o).all(dim=1) & torch.isfinite(rays_d).all(dim=1) & (jitter >= 0.0) & (jitter < 1.0)
+    hit = (t0 < t_max) & good
     t_sw, u_sw = t0, torch.zeros_like(t0)
     if cone > 0.0:
         t_sw = torch.maximum(t0, switch_t)

@@ -31,7 +31,8 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
-from .backend import KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference
+from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference,
+                      value_checks_enabled)
 
 __all__ = ["OccupancyGrid"]
 
@@ -173,6 +174,11 @@ class OccupancyGrid(torch.nn.Module):
         spacing`` (``spacing`` a quarter of the finest cell, k = 0, 1, ...) and ``far``; invisible
         cells (density -1) stay closed. A Taichi kernel walks each ray (clipped to the outermost
         cascade's box first); ``_touched_cells_reference`` is the same walk in torch.
+
+        Value checks (``fastev_kernels.value_checks``): a NaN or infinite origin or direction raises
+        :class:`KernelInputError`; with the checks off such a ray opens no cell (the walk skips it;
+        every walk is bounded by the visiting points anyway). A finite direction that is not unit
+        is numeric only (the points ``o + t d`` visited are where they are).
         """
         device = self.density.device
         check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3), device=device)
@@ -181,8 +187,9 @@ class OccupancyGrid(torch.nn.Module):
             raise KernelInputError(f"near, far: expected 0 <= near < far < inf metres, got {near}, {far}")
         if rays_o.shape[0] == 0:
             return 0
-        check_values((~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
-                      "rays_o, rays_d: expected finite origins and directions (no NaN or inf)"))
+        if value_checks_enabled():
+            check_values((~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
+                          "rays_o, rays_d: expected finite origins and directions (no NaN or inf)"))
         walk = _touched_cells_reference if force_reference() else _touched_cells_kernel
         touched = walk(self, rays_o, rays_d, near, far)
         flat_d, flat_o = self.density.view(-1), self.occupied.view(-1)
@@ -328,6 +335,8 @@ def _touched_cells_reference(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] floa
     point inside the outermost cascade) of some ray; the torch reference of the walk kernel."""
     t = grid._walk_points(near, far)
     touched = torch.zeros(grid.n_cells, dtype=torch.bool, device=grid.density.device)
+    good = torch.isfinite(rays_o).all(dim=1) & torch.isfinite(rays_d).all(dim=1)   # the kernel skips the others
+    rays_o, rays_d = rays_o[good], rays_d[good]
     chunk = max(1, _QUERY_CHUNK // t.numel())
     for a in range(0, rays_o.shape[0], chunk):
         points = rays_o[a:a + chunk, None] + rays_d[a:a + chunk, None] * t[None, :, None]
@@ -347,7 +356,9 @@ def _grid_funcs():
       a miss);
     - ``locate(g, res, n_cascades)``: for ``g = (p - centre) / half``, the finest cascade c holding p
       (``c == n_cascades``: outside every one), its scale 2**c, and the cell's (i, j, k), clamped, as
-      :meth:`OccupancyGrid._cells_of` computes them.
+      :meth:`OccupancyGrid._cells_of` computes them;
+    - ``nonfinite_ray(rays, r, n)``: whether one of ``rays[r, 0:n]`` is NaN or infinite, tested on the
+      float bits (|x|'s bits >= the exponent's), which fast math cannot fold away as it may ``x != x``.
     """
     import taichi as ti
 
@@ -379,7 +390,14 @@ def _grid_funcs():
         ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
         return c, scale, ijk
 
-    return ray_chord, locate
+    @ti.func
+    def nonfinite_ray(rays: ti.template(), r, n: ti.template()):
+        m = 0
+        for q in ti.static(range(n)):
+            m = ti.max(m, ti.bit_cast(rays[r, q], i32) & 0x7FFFFFFF)
+        return m >= 0x7F800000
+
+    return ray_chord, locate, nonfinite_ray
 
 
 @functools.lru_cache(maxsize=None)
@@ -392,7 +410,7 @@ def _walk_kernel():
     f32, i32 = ti.f32, ti.i32
     arr = ti.types.ndarray
 
-    ray_chord, locate = _grid_funcs()
+    ray_chord, locate, nonfinite_ray = _grid_funcs()
 
     @ti.func
     def visit(o, d, t, centre, inv_half, res, n_cascades, touched: ti.template()):
@@ -408,7 +426,7 @@ def _walk_kernel():
         for r in range(rays.shape[0]):
             o, d, centre, half, _, _, t_in, t_out = ray_chord(rays, r, aabb, n_cascades)
             inv_half = 1.0 / half
-            if t_in <= t_out:
+            if t_in <= t_out and not nonfinite_ray(rays, r, 6):   # a NaN or inf ray opens nothing
                 near = t[0]
                 k0 = ti.max(0, ti.cast(ti.floor((t_in - near) * inv_spacing), i32) - 2)
                 k1 = ti.min(n_t - 2, ti.cast(ti.ceil((ti.min(t_out, t[n_t - 1]) - near) * inv_spacing), i32) + 2)

@@ -57,7 +57,8 @@ import torch
 import warp as wp
 from torch import Tensor
 
-from .backend import KernelInputError, check_int, check_tensor, ensure_warp, first_order_backward, force_reference
+from .backend import (KernelInputError, check_int, check_tensor, ensure_warp, first_order_backward, force_reference,
+                      value_checks_enabled)
 
 __all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights",
            "grid_axis_stencil"]
@@ -489,7 +490,7 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
                                    "does not require grad (e.g. .detach())")
     if n and params.shape[0] == 0:
         raise KernelInputError("params: expected at least one window when events are given")
-    if n:   # one host sync for both checks
+    if n and value_checks_enabled():   # one host sync for both checks
         lo, hi = torch.aminmax(window_ids)
         lo, hi, bad = torch.stack([lo.long(), hi.long(), (~torch.isfinite(weights)).any().long()]).tolist()
         if lo < 0 or hi >= params.shape[0]:
@@ -513,7 +514,12 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
     The models and their parameters are described in the module docstring; velocities are per
     unit of ``dts`` (pixels per second when ``dts`` is in seconds). An event whose warped position
     is not finite (NaN or infinite xs, ys, dts or params) votes nowhere, as one warped off the image;
-    vote weights must be finite. Differentiable with respect to ``params`` only. Runs on the Warp
+    vote weights must be finite.
+
+    Value checks (``fastev_kernels.value_checks``): a window id outside [0, W) or a non-finite weight
+    raises :class:`KernelInputError`. With the checks off, an event of no window votes nowhere and
+    adds nothing to the gradient (the kernels skip it; the result equals that without the event),
+    and a non-finite weight is numeric only (NaN or inf votes in its window). Differentiable with respect to ``params`` only. Runs on the Warp
     device matching the tensors (cpu or cuda), all windows in one launch; with
     ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
 
@@ -541,9 +547,9 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
     """Pure-torch ``warp_events`` (same math, ``index_add_``), differentiable by autograd; any float dtype."""
     rows, cols = _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid,
                                (torch.float32, torch.float64))
-    wid = window_ids.long()
+    ok = (window_ids >= 0) & (window_ids < params.shape[0])   # the kernels skip events of no window
+    wid = torch.where(ok, window_ids, 0).long()
     p = params[wid]                                   # [N, K]
-    ok = torch.ones_like(xs, dtype=torch.bool)
     if model == "homography":
         f = float(max(width, height))
         cx, cy = width * 0.5, height * 0.5
@@ -552,7 +558,7 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
         a = u - dts * (p[:, 0] * u + p[:, 1] * v + p[:, 2])
         b = v - dts * (p[:, 3] * u + p[:, 4] * v + p[:, 5])
         c = 1.0 - dts * (p[:, 6] * u + p[:, 7] * v)
-        ok = c > _MIN_DEPTH
+        ok = ok & (c > _MIN_DEPTH)
         c = torch.where(ok, c, torch.ones_like(c))
         xw = cx + f * a / c
         yw = cy + f * b / c
@@ -734,7 +740,7 @@ def _check_contrast_inputs(iwe, sigma, mask) -> None:
         if not isinstance(mask, torch.Tensor) or (mask.shape != iwe.shape[1:] and mask.shape != iwe.shape):
             raise KernelInputError(f"mask: expected a tensor of shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
                                    f"got {getattr(mask, 'shape', type(mask).__name__)}")
-        if mask.dtype != torch.bool and bool((mask < 0).any()):
+        if mask.dtype != torch.bool and value_checks_enabled() and bool((mask < 0).any()):
             raise KernelInputError("mask: expected weights >= 0 (or a bool mask)")
 
 
@@ -747,7 +753,8 @@ def iwe_contrast(iwe: Tensor,               # [W, H, Wd] image of warped events 
     The smoothing is a separable Gaussian (radius ceil(3 sigma), normalised taps) with zero
     padding, so the gradient of the variance flows back through ``warp_events`` to the motion
     parameters. The backward is hand-written (``_iwe_contrast_reference`` is the autograd one);
-    no gradient flows into ``mask``.
+    no gradient flows into ``mask``. Negative mask weights raise :class:`KernelInputError` unless the
+    value checks are off (``fastev_kernels.value_checks``); then they are numeric only.
 
     >>> import torch
     >>> sharp = torch.zeros(1, 9, 9); sharp[0, 4, 4] = 4.0

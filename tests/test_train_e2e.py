@@ -264,3 +264,59 @@ def test_mlp_init_scan_reports_what_the_trainer_starts_from(tiny_scene, tmp_path
     for seed, coarse, fine in rows:
         trainer = Trainer(tiny_scene, load_config(["mlp"], [*TINY_TRAIN, f"train.seed={seed}"]), tmp_path / str(seed))
         assert trainer.init_report == pytest.approx({"coarse": coarse, "fine": fine}, rel=1e-6)
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "x", "2.5", "true"])
+def test_a_bad_value_checks_every_fails_before_training(tiny_scene, tmp_path, value):
+    with pytest.raises(InputError, match=r"train\.value_checks_every"):
+        Trainer(tiny_scene, _cfg(f"train.value_checks_every={value}"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_value_checks_run_every_nth_step_and_a_nan_between_them_still_diverges(tiny_scene, tmp_path, monkeypatch):
+    from fastev_kernels import KernelInputError, value_checks_enabled
+    from fastev_kernels.hash_encoding import hash_encode
+
+    trainer = Trainer(tiny_scene, _cfg("train.steps=5", "train.value_checks_every=3"), tmp_path / "vc")
+    original = trainer.compute_losses
+    forward, backward = [], []
+
+    def recorded(batch, step):
+        forward.append(value_checks_enabled())
+        out = original(batch, step)
+        out["total"].register_hook(lambda g: backward.append(value_checks_enabled()) or g)
+        return out
+
+    monkeypatch.setattr(trainer, "compute_losses", recorded)
+    summary = trainer.run()
+    assert summary["steps"] == 5
+    assert forward == [True, False, False, True, False] and backward == forward   # steps 0 and 3 checked
+
+    # a NaN position on an unchecked step: the kernel's NaN features reach the loss, and the divergence
+    # check sees it; on a checked step the hash encoding refuses it
+    trainer = Trainer(tiny_scene, _cfg("train.steps=5", "train.value_checks_every=3"), tmp_path / "nan")
+    encoding = trainer.model.field.encoding
+    plant = {"on": False}
+
+    def poisoned(positions):
+        if plant["on"]:
+            positions = positions.clone()
+            positions[0, 0] = float("nan")
+        return hash_encode(positions, encoding.table, encoding.resolutions)
+
+    def planted(batch, step):
+        plant["on"] = True
+        try:
+            return original_nan(batch, step)
+        finally:
+            plant["on"] = False
+
+    original_nan = trainer.compute_losses
+    monkeypatch.setattr(encoding, "forward", poisoned)
+    monkeypatch.setattr(trainer, "compute_losses", planted)
+    trainer.step = 1
+    result = trainer.train_step()
+    assert result["diverged"] == 1.0 and math.isnan(result["total"]) and trainer.step == 1
+    trainer.step = 3
+    with pytest.raises(KernelInputError, match="positions: expected finite"):
+        trainer.train_step()

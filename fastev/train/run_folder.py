@@ -33,7 +33,8 @@ TRAIN_RANGES = (
     ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
     ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
-    ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("val_every", 0, True, False),
+    ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("value_checks_every", 1, True, False),
+    ("val_every", 0, True, False),
     ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
     ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),
     ("divergence.lr_decay_on_rollback", 0, False, False),
@@ -61,6 +62,9 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
             raise
         field = e.field if e.field.startswith("train.") else f"train.{e.field}"
         raise InputError(where, field, e.expected, e.got) from None
+    if not isinstance(tcfg["value_checks_every"], int):   # a step count (check_ranges took it as a number)
+        raise InputError(where, "train.value_checks_every", "a whole number of steps >= 1 (1: check every step)",
+                         repr(tcfg["value_checks_every"]))
     local = tcfg["event"]["pixel_threshold_local_px"]
     if local is not None and not isinstance(local, int):
         raise InputError(where, "train.event.pixel_threshold_local_px", "null or a whole number of pixels >= 1",

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import yaml
+from fastev_kernels import value_checks
 
 from ..errors import InputError, TrainingError
 from ..field import make_field
@@ -458,7 +459,13 @@ class Trainer:
         with PHASES("sampling"):
             batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
         self._threshold_pixels = None
-        losses = self.compute_losses(batch, step)
+        # the kernels' value checks (a reduction and a host sync per op call) on every
+        # train.value_checks_every-th step, step 0 included; between them a NaN still reaches the loss and
+        # the divergence check below (the kernels give NaN features for NaN positions, composite passes
+        # NaN densities)
+        checked = step % int(self.tcfg["value_checks_every"]) == 0
+        with value_checks(checked):
+            losses = self.compute_losses(batch, step)
         total = losses["total"]
         if not self._healthy(total):
             return {"total": float(total.detach()), "diverged": 1.0}
@@ -471,7 +478,7 @@ class Trainer:
             self.empty_steps = 0
             for opt in self.optimizers:
                 opt.zero_grad(set_to_none=True)
-            with PHASES("backward"):
+            with PHASES("backward"), value_checks(checked):
                 total.backward()
             with PHASES("optimiser"):
                 for opt in self.optimizers:

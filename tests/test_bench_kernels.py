@@ -34,3 +34,19 @@ def test_backward_column_names_timing_noise_instead_of_a_negative_time():
     assert "| < noise |" in tool._fmt_row(row) and "-0.500" not in tool._fmt_row(row)
     row["kernel_fwdbwd_ms"] = 2.75
     assert "| 2.000 | 0.750 |" in tool._fmt_row(row)
+
+
+def test_a_case_that_asks_is_timed_again_with_the_value_checks_off():
+    from fastev_kernels import value_checks_enabled
+
+    tool = _tool()
+    seen = []
+    fn = lambda: seen.append(value_checks_enabled())   # noqa: E731
+    case = {"op": "op", "size": "s", "items": 1, "unit": "points", "kernel_fwd": fn, "kernel_fwdbwd": fn,
+            "ref_fwd": fn, "ref_fwdbwd": fn}
+    assert tool._with_checks_off(case) == [case]                     # not asked: the case alone
+    checked, off = tool._with_checks_off({**case, "checks_off": True})
+    assert checked["op"] == "op" and off["op"] == "op, value checks off"
+    assert off["ref_fwd"] is None and off["ref_fwdbwd"] is None      # the kernel only
+    checked["kernel_fwd"](), off["kernel_fwd"](), off["kernel_fwdbwd"]()
+    assert seen == [True, False, False] and value_checks_enabled()

@@ -50,10 +50,33 @@ def _time(fn, device: str, repeats: int) -> float:
     return statistics.median(times)
 
 
+try:
+    from fastev_kernels import value_checks
+except ImportError:   # an older kernel package, without the switch: no "value checks off" rows
+    value_checks = None
+
+
+def _with_checks_off(case: dict) -> list[dict]:
+    """``case``, and where it asks for it (``"checks_off": True``) its kernel on the same inputs timed
+    inside ``value_checks(False)``, without references: the difference between the two rows is the cost
+    of the op's value checks (device reductions and a host sync a call)."""
+    if not case.get("checks_off") or value_checks is None:
+        return [case]
+
+    def off(fn):
+        def run():
+            with value_checks(False):
+                return fn()
+        return run
+
+    return [case, {**case, "op": case["op"] + ", value checks off", "kernel_fwd": off(case["kernel_fwd"]),
+                   "kernel_fwdbwd": off(case["kernel_fwdbwd"]), "ref_fwd": None, "ref_fwdbwd": None}]
+
+
 def run(device: str, quick: bool, repeats: int, groups=GROUPS) -> list[dict]:
     rows = []
     for g in groups:
-        for case in _load(g).bench_cases(device, quick):
+        for case in (c for listed in _load(g).bench_cases(device, quick) for c in _with_checks_off(listed)):
             r = {"op": case["op"], "size": case["size"], "items": case["items"], "unit": case["unit"]}
             for key in ("kernel_fwd", "kernel_fwdbwd", "ref_fwd", "ref_fwdbwd"):
                 r[key + "_ms"] = _time(case[key], device, repeats) if case.get(key) else None

@@ -14,28 +14,6 @@ import torch
 from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
 
 
-try:
-    from fastev_kernels import value_checks
-except ImportError:   # an older kernel package, without the switch: no "value checks off" rows
-    value_checks = None
-
-
-def _checks_off(case: dict) -> list[dict]:
-    """The kernel of ``case`` on the same inputs, timed inside ``value_checks(False)`` (no references):
-    the difference to ``case``'s row is the cost of the op's value checks."""
-    if value_checks is None:
-        return []
-
-    def off(fn):
-        def run():
-            with value_checks(False):
-                return fn()
-        return run
-
-    return [{**case, "op": case["op"] + ", value checks off", "kernel_fwd": off(case["kernel_fwd"]),
-             "kernel_fwdbwd": off(case["kernel_fwdbwd"]), "ref_fwd": None, "ref_fwdbwd": None}]
-
-
 def _ray_samples(n_points: int, device: str, generator: torch.Generator) -> torch.Tensor:
     """[n_points, 3] samples along random chords of the unit cube, ray after ray, in order."""
     per_ray = min(256, n_points)
@@ -95,7 +73,7 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
                                     base_resolution=16, finest_resolution=2048)
     encoding = encoding.to(device)
     uniform = _cases_for("hash_encode", device, n_points, encoding, position_grad=False)
-    return [uniform, *_checks_off(uniform),
+    return [{**uniform, "checks_off": True},   # also timed with the value checks off (bench_kernels)
         _cases_for("hash_encode+position_grad", device, n_points, encoding, position_grad=True),
         _cases_for("hash_encode", device, n_points, encoding, position_grad=False, rays=True),
     ] + ([

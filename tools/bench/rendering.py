@@ -23,28 +23,6 @@ _SHELL_RADIUS = 0.6
 _SHELL_HALF_WIDTH = 0.02
 
 
-try:
-    from fastev_kernels import value_checks
-except ImportError:   # an older kernel package, without the switch: no "value checks off" rows
-    value_checks = None
-
-
-def _checks_off(case: dict) -> list[dict]:
-    """The kernel of ``case`` on the same inputs, timed inside ``value_checks(False)`` (no references):
-    the difference to ``case``'s row is the cost of the op's value checks."""
-    if value_checks is None:
-        return []
-
-    def off(fn):
-        def run():
-            with value_checks(False):
-                return fn()
-        return run
-
-    return [{**case, "op": case["op"] + ", value checks off", "kernel_fwd": off(case["kernel_fwd"]),
-             "kernel_fwdbwd": off(case["kernel_fwdbwd"]), "ref_fwd": None, "ref_fwdbwd": None}]
-
-
 def _shell_density(x: torch.Tensor) -> torch.Tensor:
     """sigma (1/m): 200 inside a spherical shell of radius 0.6 m and width 0.04 m, 0 elsewhere."""
     return 200.0 * ((x.norm(dim=-1) - _SHELL_RADIUS).abs() < _SHELL_HALF_WIDTH).float()
@@ -157,9 +135,7 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
     return [
         _grid_update_case(device, resolution, 0, "warm-up"),
         _grid_update_case(device, resolution, 256, "after warm-up"),
-        march := _march_case(device, resolution, n_rays),
-        *_checks_off(march),
+        {**_march_case(device, resolution, n_rays), "checks_off": True},   # also timed with the checks off
         _walk_case(device, resolution, n_rays),
-        composite_case := _composite_case(device, n_rays, per_ray, 3),
-        *_checks_off(composite_case),
+        {**_composite_case(device, n_rays, per_ray, 3), "checks_off": True},
     ]

@@ -342,8 +342,28 @@ def _table(runs: dict[str, dict]) -> list[str]:
 
 def _short(label: str) -> str:
     """A row label short enough for a tile: "sampling: random patches" -> "random patches",
-    "without geometry loss" -> "no geometry loss", "full (density ...)" -> "full"."""
-    return label.split(" (")[0].removeprefix("sampling: ").replace("without ", "no ")
+    "without geometry loss" -> "no geometry loss", "full (density ...)" -> "full"; a parenthesis that
+    adds a loss stays: "sampling: EventNeRF pixels (+ geo)" -> "EventNeRF pixels + geo"."""
+    head, _, paren = label.partition(" (")
+    extra = " " + paren.rstrip(")") if paren.startswith("+") else ""
+    return head.removeprefix("sampling: ").replace("without ", "no ") + extra
+
+
+def curves_image(path: Path, runs: dict[str, dict], by_steps: bool, title: str) -> Path:
+    """Every run's learning curve (PSNR on the curve views, EventNeRF protocol) in one plot at ``path``:
+    against training steps (``by_steps``: the runs of an equal-steps suite) or training seconds."""
+    key = "step" if by_steps else "time_s"
+    series = {_short(k): (np.array([q[key] for q in r["curve"]], float), np.array([q["psnr_db"] for q in r["curve"]], float))
+              for k, r in runs.items() if r.get("curve")}
+    return plot_curves(path, series, title, "training steps" if by_steps else "training seconds", "PSNR dB")
+
+
+def _curves_line(out: Path, suite: str, runs: dict[str, dict], bcfg: dict) -> str:
+    """The suite's curve image (``SUITE_curves.png``) and its Markdown line."""
+    by_steps = bcfg.get("steps") is not None
+    curves_image(out / f"{suite}_curves.png", runs, by_steps, f"{suite}: PSNR on {bcfg['curve_views']} view(s) "
+                 f"every {bcfg['curve_every']} steps")
+    return f"![{suite}_curves]({suite}_curves.png)"
 
 
 def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
@@ -370,7 +390,8 @@ def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progres
     rows = rows or ABLATIONS
     runs = {label: _train_and_eval(scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
             for i, (label, presets) in enumerate(rows)}
-    return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs)]
+    return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs), "",
+                            _curves_line(out, "ablation", runs, bcfg)]
 
 
 def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool):
@@ -383,7 +404,7 @@ def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress
     spread = {lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)])) for lab in ("priors", "event only")}
     return {"runs": runs, "psnr_spread_db": spread}, [
         *_table(runs), "", f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, "
-                           f"event only {spread['event only']:.2f} dB."]
+                           f"event only {spread['event only']:.2f} dB.", "", _curves_line(out, "windows", runs, bcfg)]
 
 
 def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
@@ -444,7 +465,8 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
                 noisy, [], [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
                 out / "noise_noisy_pixel_refractory", bcfg, False, progress)
     res["runs"] = runs
-    return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else [])]
+    return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else []), "",
+                 _curves_line(out, "noise", runs, bcfg)]
 
 
 def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:

@@ -10,7 +10,8 @@ from .io_utils import write_image
 
 __all__ = ["plot_curves", "depth_to_color", "to_uint8", "save_panel"]
 
-_COLORS = [(200, 80, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 220), (120, 120, 120)]
+_COLORS = [(200, 80, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 220), (120, 120, 120),
+           (0, 0, 0), (140, 140, 0), (30, 90, 160)]   # BGR; nine series before a colour repeats
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import cv2
 import pytest
 
 from fastev.bench import run_suite
@@ -105,6 +106,9 @@ def test_ablation_suite_quick(scene, bench_dir):
     assert (bench_dir / "ablation_row.png").is_file()
     text = (bench_dir / "report.md").read_text()
     assert "without geometry loss" in text and "3 steps per run" in text
+    assert "![ablation_curves](ablation_curves.png)" in text
+    curves = cv2.imread(str(bench_dir / "ablation_curves.png"))
+    assert curves.shape == (400, 640, 3) and (curves[40:-50, 70:-20] < 250).any()   # lines inside the axes
 
 
 @pytest.mark.parametrize("steps", ["0", "2.5", "true"])
@@ -126,6 +130,7 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
               extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])
     res = json.loads((bench_dir / "windows.json").read_text())
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
+    assert (bench_dir / "windows_curves.png").is_file()
     done = json.loads((bench_dir / "runs_done.json").read_text())   # what a call cut short still returns
     assert [d["psnr_db"] for d in done] == [r["psnr_db"] for r in res["runs"].values()]
     assert [d["run_dir"] for d in done] == [Path(r["run"]).name for r in res["runs"].values()]
@@ -144,6 +149,7 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
     report = (bench_dir / "report.md").read_text()
     assert "noisy, full, noise filter" in report and "log correlation with the simulator's" in report
     assert "noisy, full, refractory bound" in report and "Refractory bound: " in report
+    assert "![noise_curves](noise_curves.png)" in report and (bench_dir / "noise_curves.png").is_file()
 
 
 def test_flat_learning_curves_are_named():
@@ -191,3 +197,12 @@ def test_noise_suite_simulates_the_given_scene_again(tmp_path):
     (same / "scene.yaml").write_text(text.replace("  config:", "  was_config:"))
     with pytest.raises(InputError, match="extra.config"):
         _resimulation_config(same, [])
+
+
+def test_short_labels_keep_an_added_loss():
+    from fastev.bench import _short
+
+    assert _short("sampling: EventNeRF pixels (+ geo)") == "EventNeRF pixels + geo"
+    assert _short("event loss only (EventNeRF pixels)") == "event loss only"
+    assert _short("full (density patches, event + grad + geo)") == "full"
+    assert _short("without gradient loss") == "no gradient loss"

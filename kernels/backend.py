@@ -8,7 +8,7 @@ Taichi can only be initialised for one arch per process: a later call with tenso
 device raises a clear error instead of silently copying between host and device (the Taichi
 trap described in DESIGN.md section 2).
 """
-from __future__ import annotations
+# no `from __future__ import annotations`: Taichi reads the annotations of taichi_nonfinite_row's function
 
 import contextlib
 import functools
@@ -32,6 +32,9 @@ __all__ = [
     "check_int",
     "value_checks",
     "value_checks_enabled",
+    "taichi_nonfinite_row",
+    "F32_INF_BITS",
+    "F32_NAN_BITS",
 ]
 
 _lock = threading.Lock()
@@ -154,6 +157,28 @@ def fetch_checked(value: torch.Tensor, *checks: tuple[torch.Tensor, str | None])
         if flag and message is not None:
             raise KernelInputError(message)
     return first
+
+
+F32_INF_BITS = 0x7F800000   # float32 exponent bits: |x|'s bits >= this <=> x is NaN or +-inf
+F32_NAN_BITS = 0x7FC00000   # a quiet float32 NaN
+
+
+@functools.lru_cache(maxsize=None)
+def taichi_nonfinite_row():
+    """Taichi function ``nonfinite_row(a, i, n)``: whether one of ``a[i, 0:n]`` (float32) is NaN or
+    infinite, tested on the float bits, which fast math cannot fold away as it may ``x != x``. Shared by
+    the kernels that must not let such a value index memory or steer a loop (built on first use, so that
+    Taichi is imported only when a kernel runs)."""
+    import taichi as ti
+
+    @ti.func
+    def nonfinite_row(a: ti.template(), i, n: ti.template()):
+        m = 0
+        for q in ti.static(range(n)):
+            m = ti.max(m, ti.bit_cast(a[i, q], ti.i32) & 0x7FFFFFFF)
+        return m >= F32_INF_BITS
+
+    return nonfinite_row
 
 
 def ensure_taichi(device: torch.device) -> None:

@@ -30,8 +30,8 @@ import weakref
 import torch
 from torch import Tensor
 
-from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, first_order_backward,
-                      force_reference, value_checks_enabled)
+from .backend import (F32_NAN_BITS, KernelInputError, check_int, check_tensor, check_values, ensure_taichi,
+                      first_order_backward, force_reference, taichi_nonfinite_row, value_checks_enabled)
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -61,8 +61,6 @@ def _max_dense_side(table_size: int) -> int:
 
 
 MAX_RESOLUTION = 1 << 24   # cells per axis of a level at most
-_NAN_BITS = 0x7FC00000      # a quiet float32 NaN
-_INF_BITS = 0x7F800000      # float32 exponent bits: |x|'s bits >= this <=> x is NaN or +-inf
 
 # resolutions tensors whose range check passed: (data_ptr, device, version, shape) -> weak reference to the
 # tensor. The check stays on whatever value_checks says (a kernel cannot clamp a resolution cheaply: it
@@ -134,18 +132,16 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     F = n_features
     row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
     read_t = ti.types.vector(F, ti.f16) if half_reads else row_t   # the forward's rows
+    nonfinite_row = taichi_nonfinite_row()
 
     @ti.func
     def locate(positions: ti.template(), point, res):
         """Cell (integer corner 0) and local coordinates in [0, 1] of a clamped position, and whether
         the position is not finite (then it reads cell 0: no out-of-bounds row)."""
-        x, y, z = positions[point, 0], positions[point, 1], positions[point, 2]
-        m = ti.max(ti.bit_cast(x, ti.i32) & 0x7FFFFFFF,
-                   ti.max(ti.bit_cast(y, ti.i32) & 0x7FFFFFFF, ti.bit_cast(z, ti.i32) & 0x7FFFFFFF))
-        bad = m >= _INF_BITS
+        bad = nonfinite_row(positions, point, 3)
         p = ti.Vector([0.0, 0.0, 0.0])
         if not bad:
-            p = ti.math.clamp(ti.Vector([x, y, z]), 0.0, 1.0)
+            p = ti.math.clamp(ti.Vector([positions[point, 0], positions[point, 1], positions[point, 2]]), 0.0, 1.0)
         scaled = p * ti.cast(res, ti.f32)
         cell = ti.min(ti.cast(ti.floor(scaled), ti.i32), res - 1)
         return cell, scaled - ti.cast(cell, ti.f32), bad
@@ -153,7 +149,7 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     @ti.func
     def nan_if(bad, v):
         """``v``, or NaN where ``bad`` (an integer select: no float operation for fast math to drop)."""
-        return ti.bit_cast(ti.select(bad, _NAN_BITS, ti.bit_cast(v, ti.i32)), ti.f32)
+        return ti.bit_cast(ti.select(bad, F32_NAN_BITS, ti.bit_cast(v, ti.i32)), ti.f32)
 
     @ti.func
     def thread_cell(i, positions: ti.template(), resolutions: ti.template(), max_dense_side):
@@ -263,7 +259,7 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                     if bad:   # a non-finite position: no table gradient, a NaN position gradient
                         if ti.static(with_positions):
                             for d in ti.static(range(3)):
-                                grad_positions[point, d] = ti.bit_cast(_NAN_BITS, ti.f32)
+                                grad_positions[point, d] = ti.bit_cast(F32_NAN_BITS, ti.f32)
                         continue
                     if held[0] >= 0 and (cell != held).any():
                         add_corners(grad_table, level, held, side, dense, mask, acc, atomic)

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference,
-                      value_checks_enabled)
+                      taichi_nonfinite_row, value_checks_enabled)
 
 __all__ = ["OccupancyGrid"]
 
@@ -357,8 +357,8 @@ def _grid_funcs():
     - ``locate(g, res, n_cascades)``: for ``g = (p - centre) / half``, the finest cascade c holding p
       (``c == n_cascades``: outside every one), its scale 2**c, and the cell's (i, j, k), clamped, as
       :meth:`OccupancyGrid._cells_of` computes them;
-    - ``nonfinite_ray(rays, r, n)``: whether one of ``rays[r, 0:n]`` is NaN or infinite, tested on the
-      float bits (|x|'s bits >= the exponent's), which fast math cannot fold away as it may ``x != x``.
+    - ``nonfinite_ray(rays, r, n)``: whether one of ``rays[r, 0:n]`` is NaN or infinite
+      (:func:`~fastev_kernels.backend.taichi_nonfinite_row`).
     """
     import taichi as ti
 
@@ -390,14 +390,7 @@ def _grid_funcs():
         ijk = ti.math.clamp(ti.cast(ti.floor((g * (1.0 / scale) + 1.0) * 0.5 * res), i32), 0, res - 1)
         return c, scale, ijk
 
-    @ti.func
-    def nonfinite_ray(rays: ti.template(), r, n: ti.template()):
-        m = 0
-        for q in ti.static(range(n)):
-            m = ti.max(m, ti.bit_cast(rays[r, q], i32) & 0x7FFFFFFF)
-        return m >= 0x7F800000
-
-    return ray_chord, locate, nonfinite_ray
+    return ray_chord, locate, taichi_nonfinite_row()
 
 
 @functools.lru_cache(maxsize=None)

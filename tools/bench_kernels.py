@@ -23,6 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # fastev.machine without installing
 from fastev.io_utils import write_json, write_text  # noqa: E402
 from fastev.machine import machine_info  # noqa: E402
+from fastev_kernels import value_checks  # noqa: E402
 
 GROUPS = ("hash_encoding", "patch_grad", "rendering", "event_warp", "contrast", "launch")
 
@@ -50,17 +51,11 @@ def _time(fn, device: str, repeats: int) -> float:
     return statistics.median(times)
 
 
-try:
-    from fastev_kernels import value_checks
-except ImportError:   # an older kernel package, without the switch: no "value checks off" rows
-    value_checks = None
-
-
 def _with_checks_off(case: dict) -> list[dict]:
     """``case``, and where it asks for it (``"checks_off": True``) its kernel on the same inputs timed
     inside ``value_checks(False)``, without references: the difference between the two rows is the cost
     of the op's value checks (device reductions and a host sync a call)."""
-    if not case.get("checks_off") or value_checks is None:
+    if not case.get("checks_off"):
         return [case]
 
     def off(fn):

@@ -140,7 +140,7 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
         phases = {k: v / int(bcfg["profile_steps"]) for k, v in PHASES.report().items()}
         PHASES.disable()
         trainer.save()
-    metrics = evaluate_run(run_dir, cfg["eval"], progress=False)
+    metrics = evaluate_run(run_dir, cfg["eval"], progress=progress)
     result = {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
             "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),

@@ -40,11 +40,17 @@ def test_priors_train_eval_render_commands(tiny_scene, tmp_path, capsys):
     out = json.loads(capsys.readouterr().out, parse_constant=_no_nan)     # strict JSON: no NaN
     assert out["windows"] > 0 and out["images"]
     run = tmp_path / "run"
-    assert main(["train", str(tiny_scene), *TINY_TRAIN, "--out", str(run), "--arch", "mlp"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    assert main(["train", str(tiny_scene), *TINY_TRAIN, "--out", str(run), "--arch", "mlp", "train.progress=true"]) == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out)
     assert summary["arch"] == "mlp" and summary["steps"] == 2
-    assert main(["eval", str(run), "--quiet", "eval.max_views=1"]) == 0
-    assert "psnr_db" in capsys.readouterr().out
+    # progress in a log: plain lines, the last with the step count, the losses and the ray rate
+    last = [ln for ln in err.splitlines() if ln.startswith("train: ")][-1]
+    assert last.startswith("train: 2/2 step [") and "loss " in last and "event " in last and "k rays/s" in last
+    assert "\r" not in err
+    assert main(["eval", str(run), "eval.max_views=1"]) == 0
+    out, err = capsys.readouterr()
+    assert "psnr_db" in out and [ln for ln in err.splitlines() if ln.startswith("eval: ")][-1].startswith("eval: 1/1 view")
     assert main(["render", str(run), "--quiet", "render.views=2", "render.video=false"]) == 0
     assert len(list((run / "render").glob("frame_*.png"))) == 2
 

@@ -1,7 +1,6 @@
 """Load a trained run and evaluate it against the scene's ground-truth views."""
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import write_json
 from ..plots import depth_to_color, save_panel, to_uint8
+from ..progress import progress_bar
 from ..rendering import render_image
 from ..scene import Scene
 from ..train.checkpoint import latest_checkpoint, load_checkpoint, load_model_state
@@ -45,19 +45,18 @@ def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path |
 
 
 def render_views(model: Model, scene: Scene, poses: np.ndarray,  # [V, 4, 4] camera-to-world
-                 chunk: int, progress: bool = True) -> dict[str, np.ndarray]:
-    """Render views: color [V, H, W, C], depth [V, H, W] metres, opacity [V, H, W]."""
+                 chunk: int, progress: bool = True, desc: str = "render") -> dict[str, np.ndarray]:
+    """Render views: color [V, H, W, C], depth [V, H, W] metres, opacity [V, H, W]. ``progress``: a bar
+    (``desc`` names the stage) on stderr."""
     dev = next(model.parameters()).device
     dirs = torch.from_numpy(scene.camera.pixel_directions()).to(dev)
     out: dict[str, list[np.ndarray]] = {"color": [], "depth": [], "opacity": []}
-    for i, c2w in enumerate(poses):
-        r = render_image(model.renderer, dirs, torch.from_numpy(np.asarray(c2w)).float().to(dev), chunk)
-        for k in out:
-            out[k].append(r[k].cpu().numpy())
-        if progress:
-            print(f"\rrendering {i + 1}/{len(poses)}", end="", file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+    with progress_bar(len(poses), desc, "view", progress) as bar:
+        for c2w in poses:
+            r = render_image(model.renderer, dirs, torch.from_numpy(np.asarray(c2w)).float().to(dev), chunk)
+            for k in out:
+                out[k].append(r[k].cpu().numpy())
+            bar.update()
     return {k: np.stack(v) for k, v in out.items()}
 
 
@@ -82,7 +81,7 @@ def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None
         raise InputError(scene.root, "gt.npz", "ground-truth intensity views to evaluate against "
                          "(a simulated scene, or a dataset converted with its frames)")
     V = len(gt) if eval_cfg["max_views"] is None else min(len(gt), int(eval_cfg["max_views"]))
-    r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress)
+    r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress, desc="eval")
     check_finite_renders(r, run_dir)
     pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
     ref = gt.intensity[:V]

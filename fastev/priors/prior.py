@@ -17,8 +17,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import sys
-import time
 import zipfile
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -30,6 +28,7 @@ from fastev_kernels.event_warp import iwe_contrast
 
 from ..errors import InputError
 from ..io_utils import write_npz
+from ..progress import progress_bar
 from ..scene.events import EventStream
 from .cmax import (T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count,
                    window_iwe)
@@ -213,7 +212,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         *from_anchors, anchors = _fit_anchors(events, windows, s, dev, progress, poses)
         valid &= from_anchors[1]
     todo = np.flatnonzero(valid)
-    meter = _Progress(len(todo), enabled=progress)
+    bar = progress_bar(len(todo), "motion prior", "window", progress and len(todo) > 0)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
@@ -236,8 +235,8 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         valid[ids[wild]] = False
         params[ids[wild]], gain[ids[wild]], iwe[ids[wild]], f[wild] = 0.0, np.nan, 0.0, 0.0
         flow[ids] = f.astype(np.float16)
-        meter.update(len(ids))
-    meter.close()
+        bar.update(len(ids))
+    bar.close()
     return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
                        diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
                        refitted=refitted, epipolar=motion is not None,
@@ -305,7 +304,7 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
     params = np.zeros((len(aw), param_count(s.model, s.grid)), dtype=np.float32)
     diverged = np.zeros(len(aw), dtype=bool)
     todo = np.flatnonzero(ok)
-    meter = _Progress(len(todo), enabled=progress, what="anchor windows")
+    bar = progress_bar(len(todo), "motion prior: anchors", "window", progress and len(todo) > 0)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start:start + s.batch_windows]
         batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
@@ -313,8 +312,8 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
         params[ids] = fit.params.detach().float().cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
         ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
-        meter.update(len(ids))
-    meter.close()
+        bar.update(len(ids))
+    bar.close()
     span = float(np.median(aw.t1 - aw.t0)) if len(aw) else 0.0
     return (*params_from_anchors(windows, anchors, params, ok, diverged), (len(aw), span))
 
@@ -419,29 +418,6 @@ def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tup
             start = stop
         gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-30)
     return iwe_fit.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
-
-
-class _Progress:
-    """A one-line progress meter on stderr: windows done / total and rate."""
-
-    def __init__(self, total: int, enabled: bool, what: str = "windows"):
-        self.what = what
-        self.total = total
-        self.done = 0
-        self.enabled = enabled and total > 0
-        self.t0 = time.perf_counter()
-
-    def update(self, n: int) -> None:
-        self.done += n
-        if self.enabled:
-            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-            sys.stderr.write(f"\rmotion prior: {self.done}/{self.total} {self.what} ({rate:.1f}/s)")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
 
 
 # ----------------------------------------------------------------------------------- cache

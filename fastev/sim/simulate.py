@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io_utils import write_image, write_npz
+from ..progress import progress_bar
 from ..scene.camera import PinholeCamera
 from ..scene.events import EventStream
 from ..scene.scene import GroundTruth, Scene, SceneMeta
@@ -170,14 +171,17 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
         raise FileExistsError(f"{out_dir} exists (pass overwrite=True / --overwrite to replace it)")
     mesh = build_scene_mesh(s, st)
     camera = make_camera(st, path)
-    meter = _Progress(progress)
+    start = time.perf_counter()
     view_times = path.view_times
     view_poses = path.poses_at(view_times)
     gt_times = gt_view_times(view_times, st.gt_every, st.gt_offset)
     with _renderer(mesh, camera, st) as renderer:
-        events, rendered, thresholds = _simulate_events(renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1], meter)
-        gt = _ground_truth(renderer, path, gt_times, st, meter)
-    meter.done(f"{len(events)} events from {rendered} rendered frames, {len(gt)} test views")
+        events, rendered, thresholds = _simulate_events(renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1],
+                                                        progress)
+        gt = _ground_truth(renderer, path, gt_times, st, progress)
+    if progress:
+        print(f"simulate: {len(events)} events from {rendered} rendered frames, {len(gt)} test views in "
+              f"{time.perf_counter() - start:.1f} s", file=sys.stderr)
 
     lo, hi = mesh.bounds
     aabb = tuple(float(v) for v in np.concatenate([lo - st.aabb_margin, hi + st.aabb_margin]))
@@ -201,9 +205,10 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
 
 
 def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_poses: np.ndarray, st: SimSettings,
-                     rng: np.random.Generator, meter: "_Progress") -> tuple[EventStream, int, tuple]:
+                     rng: np.random.Generator, progress: bool) -> tuple[EventStream, int, tuple]:
     """Render the views (and the adaptive in-between frames) and run ESIM over them in time order;
     the events, the number of frames rendered and the per-pixel thresholds ([H, W] C+, [H, W] C-).
+    ``progress``: a bar of the views on stderr.
 
     Views are taken in blocks: render the block's views, choose each interval's subdivisions,
     render all the in-between frames of the block at once (on the renderer's threads), then
@@ -219,6 +224,7 @@ def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_pose
     buf = EventBuffer()
     rendered = 1
     F = len(view_times)
+    bar = progress_bar(F, "simulate: events", "view", progress, initial=1)
     for b0 in range(1, F, _BLOCK_VIEWS):
         idx = np.arange(b0, min(b0 + _BLOCK_VIEWS, F))
         views = renderer.render_many(view_poses[idx], sense)
@@ -234,21 +240,25 @@ def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_pose
                 buf.add(gen.advance(t, next(between)[0]))
             buf.add(gen.advance(view_times[i], L_cur))
         rendered += len(idx) + len(t_sub)
-        meter.update(f"events: view {idx[-1] + 1}/{F}, {rendered} frames rendered, {buf.count} events")
+        bar.set_postfix_str(f"{rendered} frames rendered, {buf.count} events", refresh=False)
+        bar.update(len(idx))
+    bar.close()
     x, y, t, p = buf.arrays()
     cam = renderer.camera
     events = EventStream.from_arrays(x, y, t, p, width=cam.width, height=cam.height, source="fastev simulate")
     return events, rendered, gen.thresholds
 
 
-def _ground_truth(renderer: Renderer, path, times: np.ndarray, st: SimSettings, meter: "_Progress") -> GroundTruth:
-    """Intensity (mono [V, H, W] or RGB [V, H, W, 3]), depth, mask and optical flow at the test views."""
+def _ground_truth(renderer: Renderer, path, times: np.ndarray, st: SimSettings, progress: bool) -> GroundTruth:
+    """Intensity (mono [V, H, W] or RGB [V, H, W, 3]), depth, mask and optical flow at the test views
+    (``progress``: a bar of them on stderr)."""
     poses = path.poses_at(times)
     t_lo, t_hi = times - st.flow_dt / 2, times + st.flow_dt / 2
     if isinstance(path, FilePath):  # a recorded path ends: difference over the part inside it
         t_lo, t_hi = np.maximum(t_lo, path.view_times[0]), np.minimum(t_hi, path.view_times[-1])
     before, after = path.poses_at(t_lo), path.poses_at(t_hi)
     intensity, depth, mask, flow = [], [], [], []
+    bar = progress_bar(len(times), "simulate: ground truth", "view", progress)
     for b0 in range(0, len(times), _BLOCK_VIEWS):
         ks = range(b0, min(b0 + _BLOCK_VIEWS, len(times)))
         for k, fr in zip(ks, renderer.render_many(poses[list(ks)], points=True)):
@@ -256,7 +266,8 @@ def _ground_truth(renderer: Renderer, path, times: np.ndarray, st: SimSettings, 
             depth.append(fr.depth)
             mask.append(fr.mask)
             flow.append(optical_flow(renderer.camera, fr.points, fr.mask, before[k], after[k], t_hi[k] - t_lo[k]))
-        meter.update(f"ground truth: view {ks[-1] + 1}/{len(times)}")
+        bar.update(len(ks))
+    bar.close()
     return GroundTruth(times=times, poses=poses, intensity=np.clip(np.stack(intensity), 0, 1).astype(np.float32),
                        depth=np.stack(depth).astype(np.float32), mask=np.stack(mask),
                        flow=np.stack(flow).astype(np.float32))
@@ -287,26 +298,3 @@ def _plain_config(d):
     if isinstance(d, (list, tuple)):
         return [_plain_config(v) for v in d]
     return str(d) if isinstance(d, Path) else d
-
-
-class _Progress:
-    """A progress line on stderr: rewritten in place on a terminal (every half second), else a
-    new line every ten seconds."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self.tty = enabled and sys.stderr.isatty()
-        self.start = time.perf_counter()
-        self.last = self.start
-
-    def update(self, text: str) -> None:
-        now = time.perf_counter()
-        if self.enabled and now - self.last >= (0.5 if self.tty else 10.0):
-            self.last = now
-            line = f"simulate: {text} ({now - self.start:.0f} s)"
-            print(f"\r{line}\033[K" if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
-
-    def done(self, text: str) -> None:
-        if self.enabled:
-            line = f"simulate: {text} in {time.perf_counter() - self.start:.1f} s"
-            print(f"\r{line}\033[K" if self.tty else line, file=sys.stderr, flush=True)

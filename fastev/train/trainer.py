@@ -33,6 +33,7 @@ from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_
                       opacity_threshold, pixel_offsets, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
+from ..progress import advance_to, progress_bar
 from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
@@ -611,6 +612,7 @@ class Trainer:
         if self.step == 0 and latest_checkpoint(self.run_dir) is None:
             self.save()  # step-0 checkpoint: the rollback target before the first periodic one
         t_last, rays_acc, last = time.perf_counter(), 0, {}
+        bar = progress_bar(steps, "train", "step", self.progress, initial=self.step)
         while self.step < steps and (budget is None or self.elapsed < float(budget)):
             t0 = time.perf_counter()
             scalars = self.train_step()
@@ -620,6 +622,7 @@ class Trainer:
             self._sync()
             self.elapsed += time.perf_counter() - t0
             s = self.step
+            advance_to(bar, s)
             ending = s >= steps or (budget is not None and self.elapsed >= float(budget))
             if s % int(tcfg["checkpoint_every"]) == 0 or ending:
                 bad = self._non_finite_weight()   # no checkpoint ever holds NaN / inf weights
@@ -638,11 +641,9 @@ class Trainer:
                 if self.model.renderer.grid is not None:
                     rec["occupancy"] = self.model.renderer.grid.occupancy_fraction()
                 self._log(rec)
-                if self.progress:
-                    tty = sys.stderr.isatty()
-                    print(f"{chr(13) if tty else ''}step {s}/{steps}  loss {scalars['total']:.5f}  event "
-                          f"{scalars['event']:.5f}  {rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}s",
-                          end="" if tty else "\n", file=sys.stderr, flush=True)
+                bar.set_postfix_str(f"loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
+                                    f"{rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}"
+                                    + (f"/{float(budget):.0f}" if budget is not None else "") + " s", refresh=False)
                 t_last, rays_acc = now, 0
             if int(tcfg["val_every"]) and s % int(tcfg["val_every"]) == 0:
                 self.validate()
@@ -656,8 +657,7 @@ class Trainer:
             # stopped by the time budget between log steps: log where it ended
             self._log({"step": self.step, "time_s": round(self.elapsed, 4), **last,
                        "rays_per_s": rays_acc / max(time.perf_counter() - t_last, 1e-9)})
-        if self.progress and sys.stderr.isatty():
-            print(file=sys.stderr)
+        bar.close()
         final = self.save()
         if self.scalar_log is not None:
             self.scalar_log.close()

@@ -86,6 +86,9 @@ hashgrid:
                              # learned them); null: off
   step_size: 0.0016914558    # sqrt(3) / 1024 of the unit-radius scene
   max_samples_per_ray: 1024
+  render_max_samples: 128    # whole-view renders (validation, eval, render): a ray with more samples in occupied cells
+                             # (every ray while the grid is still full) merges runs of them into this many
+  render_min_transmittance: 1.0e-4  # whole-view renders stop a ray once its transmittance is below this
   density_bias: -1.0         # initial density offset before exp
   half_table_reads: false    # the hash encoding's forward reads a float16 copy of its table (gradients stay float32)
 

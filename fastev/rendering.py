@@ -4,6 +4,13 @@
 ``mlp``: EventNeRF's stratified coarse + importance-sampled fine passes, in torch (the baseline,
 as the original renders it).
 Both add the constant background through the remaining transmittance: C = sum w c + (1 - AO) bg.
+
+Whole views (:func:`render_image`: validation, eval, render) go through :meth:`Renderer.render_inference`:
+no autograd, and for the hash grid two savings that a training step cannot have. Rays stop once their
+transmittance is below ``render_min_transmittance`` (the field is evaluated in rounds of samples, so the
+samples behind an opaque surface are never evaluated), and a ray with more than ``render_max_samples``
+samples in occupied cells (every ray while the occupancy grid is still full, early in training) is
+sampled at a coarser step (:func:`coarsen_samples`).
 """
 from __future__ import annotations
 
@@ -16,7 +23,11 @@ from fastev_kernels.occupancy import OccupancyGrid
 from .field.base import Field
 from .timing import PHASES
 
-__all__ = ["Renderer", "scene_near_far"]
+__all__ = ["Renderer", "coarsen_samples", "scene_near_far"]
+
+# samples per ray of the first inference round, doubled each round after: most rays of a trained field
+# end within the first, and each round costs a host sync and a few kernel launches
+_FIRST_ROUND_SAMPLES = 16
 
 
 def scene_near_far(aabb, camera_centres: torch.Tensor) -> tuple[float, float]:
@@ -46,6 +57,8 @@ class Renderer(torch.nn.Module):
                                       update_every=hc["grid_update_every"])
             self.step_size = float(hc["step_size"])
             self.max_samples = int(hc["max_samples_per_ray"])
+            self.render_max_samples = int(hc["render_max_samples"])
+            self.render_min_transmittance = float(hc["render_min_transmittance"])
         else:
             mc = train_cfg["mlp"]
             self.grid = None
@@ -105,6 +118,51 @@ class Renderer(torch.nn.Module):
                 "depth": depth / opacity.clamp(min=1e-6), "opacity": opacity,
                 "n_samples": torch.tensor(int(s.ray_indices.numel()))}
 
+    @torch.no_grad()
+    def render_inference(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
+                         rays_d: torch.Tensor,        # [R, 3] unit directions
+                         ) -> dict[str, torch.Tensor]:
+        """:meth:`forward` without gradients or jitter, for whole views: color [R, C] (background
+        included), depth [R] metres along the ray (normalised by opacity), opacity [R], n_samples (the
+        field evaluations). The mlp field renders as in :meth:`forward`; the hash grid as the module
+        docstring says, which differs from :meth:`forward` by at most ``render_min_transmittance`` in colour
+        and opacity where no ray has more than ``render_max_samples`` samples."""
+        if self.grid is None:
+            return self._render_mlp(rays_o, rays_d, None)
+        s = coarsen_samples(self.march(rays_o, rays_d), self.render_max_samples)
+        R, C = rays_o.shape[0], self.field.channels
+        start, count = s.packed_info[:, 0].long(), s.packed_info[:, 1].long()
+        color, depth = rays_o.new_zeros(R, C), rays_o.new_zeros(R)
+        trans = rays_o.new_ones(R)                         # transmittance at the end of the samples so far
+        alive = torch.nonzero(count > 0).squeeze(1)       # rays with samples left and light passing
+        done, size, evaluated = 0, _FIRST_ROUND_SAMPLES, 0
+        while alive.numel():
+            n = (count[alive] - done).clamp(max=size)      # > 0: this round's samples of each alive ray
+            first = torch.cumsum(n, 0) - n
+            total = int(first[-1] + n[-1])
+            rays = torch.repeat_interleave(alive, n, output_size=total)
+            idx = torch.repeat_interleave(start[alive] + done - first, n, output_size=total) + \
+                torch.arange(total, device=n.device)
+            t0, t1 = s.t_starts[idx].contiguous(), s.t_ends[idx].contiguous()
+            pos = rays_o[rays] + rays_d[rays] * ((t0 + t1) * 0.5)[:, None]
+            with PHASES("field (encoding + MLP)"):
+                sigma, rgb = self.field(pos.contiguous(), rays_d[rays].contiguous())
+            with PHASES("compositing"):
+                # threshold 0: the round's opacity is then exactly 1 - its transmittance; rays stop between rounds
+                c, d, o, _ = composite(sigma.contiguous(), rgb.contiguous(), t0, t1,
+                                       torch.stack((first, n), dim=1).to(torch.int32), transmittance_threshold=0.0)
+            t_in = trans[alive]
+            color[alive] += t_in[:, None] * c
+            depth[alive] += t_in * d
+            trans[alive] = (t_in * (1.0 - o)).clamp(min=0.0)   # a round's opacity may round to just above 1
+            evaluated += total
+            done += size
+            size *= 2
+            alive = alive[(trans[alive] >= self.render_min_transmittance) & (count[alive] > done)]
+        opacity = 1.0 - trans
+        return {"color": color + trans[:, None] * self.background, "depth": depth / opacity.clamp(min=1e-6),
+                "opacity": opacity, "n_samples": torch.tensor(evaluated)}
+
     # ------------------------------------------------------------------ mlp (EventNeRF)
     def _render_mlp(self, rays_o, rays_d, jitter):
         R = rays_o.shape[0]
@@ -160,13 +218,48 @@ def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
     return b_lo + (u - cdf_lo) / denom * (b_hi - b_lo)
 
 
+def coarsen_samples(s: PackedSamples, max_samples: int) -> PackedSamples:
+    """``s`` with each ray that has more than ``max_samples`` samples sampled at a coarser step: its samples
+    are merged in runs of ``k = ceil(n / max_samples)`` consecutive ones (the last run may be shorter),
+    each run one sample at the midpoint of its middle member with the run's summed length, so the
+    optical depth of a constant density is kept exactly (and gaps between runs' members, empty cells,
+    stay empty). Rays with at most ``max_samples`` samples keep theirs; ``s`` itself when no ray has more.
+
+    Args:
+        s: packed samples, a ray's samples contiguous and in order (as :func:`march_rays` packs them).
+        max_samples: samples per ray at most, >= 1.
+    """
+    start, count = s.packed_info[:, 0].long(), s.packed_info[:, 1].long()
+    if count.numel() == 0 or int(count.max()) <= max_samples:
+        return s
+    k = torch.div(count + max_samples - 1, max_samples, rounding_mode="floor").clamp(min=1)   # [R] run length
+    runs = torch.div(count + k - 1, k, rounding_mode="floor")                                # [R] samples after
+    run_start = torch.cumsum(runs, 0) - runs
+    n_runs = int(run_start[-1] + runs[-1])
+    device = count.device
+    ray = torch.repeat_interleave(torch.arange(count.numel(), device=device), runs, output_size=n_runs)
+    j = torch.arange(n_runs, device=device) - run_start[ray]                                   # run index in its ray
+    first = start[ray] + j * k[ray]                                                            # [G] first member
+    members = torch.minimum(k[ray], count[ray] - j * k[ray])
+    # a run's length from a running sum (float64: exact enough over millions of samples), so that the
+    # per-sample work is one subtraction and one cumsum
+    widths = s.t_ends - s.t_starts
+    upto = torch.cumsum(widths.double(), 0)
+    length = (upto[first + members - 1] - upto[first] + widths[first]).to(s.t_starts.dtype)
+    middle = first + torch.div(members - 1, 2, rounding_mode="floor")
+    mid = (s.t_starts[middle] + s.t_ends[middle]) * 0.5
+    info = torch.stack((run_start, runs), dim=1).to(torch.int32)
+    return PackedSamples(ray, (mid - length * 0.5).contiguous(), (mid + length * 0.5).contiguous(), info)
+
+
 @torch.no_grad()
 def render_image(renderer: Renderer, dirs_cam: torch.Tensor,  # [H, W, 3] unit camera-frame directions
                  c2w: torch.Tensor,                           # [4, 4] camera-to-world, OpenCV axes
                  chunk: int = 16384) -> dict[str, torch.Tensor]:
-    """Render a whole view: color [H, W, C] in [0, 1], depth [H, W] metres along the optical axis (the
-    camera-frame z of the expected hit, as depth maps and the simulator's ground truth are; the
-    renderer's per-ray depth is the distance along the ray), opacity [H, W]."""
+    """Render a whole view (:meth:`Renderer.render_inference`, ``chunk`` rays at a time): color [H, W, C] in
+    [0, 1], depth [H, W] metres along the optical axis (the camera-frame z of the expected hit, as depth
+    maps and the simulator's ground truth are; the renderer's per-ray depth is the distance along the
+    ray), opacity [H, W]."""
     from .scene.camera import rays_from_directions
 
     H, W, _ = dirs_cam.shape
@@ -174,7 +267,7 @@ def render_image(renderer: Renderer, dirs_cam: torch.Tensor,  # [H, W, 3] unit c
     outs: dict[str, list[torch.Tensor]] = {"color": [], "depth": [], "opacity": []}
     for i in range(0, d.shape[0], chunk):
         o, dw = rays_from_directions(d[i:i + chunk], c2w)
-        r = renderer(o, dw)
+        r = renderer.render_inference(o, dw)
         for k in outs:
             outs[k].append(r[k])
     z_depth = torch.cat(outs["depth"]) * d[:, 2]   # distance along the unit ray -> optical-axis depth

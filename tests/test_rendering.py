@@ -1,4 +1,5 @@
-"""fastev.rendering.render_image: whole views, depth along the optical axis."""
+"""fastev.rendering: whole views (depth along the optical axis, inference with early termination and a
+sample budget) and the MLP renderer."""
 from __future__ import annotations
 
 import numpy as np
@@ -19,7 +20,10 @@ def test_render_image_depth_is_along_the_optical_axis():
         n = rays_o.shape[0]
         return {"color": torch.full((n, 1), 0.5), "depth": t, "opacity": torch.ones(n)}
 
-    out = render_image(plane, dirs, torch.eye(4), chunk=50)
+    class Plane:
+        render_inference = staticmethod(plane)
+
+    out = render_image(Plane(), dirs, torch.eye(4), chunk=50)
     assert out["depth"].shape == (12, 16)
     np.testing.assert_allclose(out["depth"].numpy(), 3.0, rtol=1e-5)
     # the corner rays are ~50 % longer than the axis: a distance map would not be flat
@@ -96,3 +100,107 @@ def test_mlp_initial_optical_depth_finds_a_network_that_starts_empty():
     field.initial_optical_depth()
     assert torch.equal(state, torch.get_rng_state())  # the training's random stream is untouched
 
+
+
+# ---------------------------------------------------------------------------- hashgrid inference
+class _Sphere(torch.nn.Module):
+    """A stand-in hashgrid field: density ``inside`` within radius 0.5 of the origin, ``outside`` elsewhere
+    in the box [-1, 1]^3; intensity varying with position (so merged samples could show a wrong one)."""
+
+    arch, channels = "hashgrid", 1
+
+    def __init__(self, inside: float, outside: float):
+        super().__init__()
+        self.inside, self.outside = inside, outside
+        self.register_buffer("aabb", torch.tensor([-1.0, -1.0, -1.0, 1.0, 1.0, 1.0]))
+        self.calls = 0
+
+    def density(self, x):  # x: [N, 3] world points, metres
+        return torch.where(x.norm(dim=1) < 0.5, self.inside, self.outside)
+
+    def forward(self, x, d):  # x, d: [N, 3]
+        self.calls += x.shape[0]
+        return self.density(x), (0.5 + 0.4 * torch.sin(3 * x[:, :1]) * torch.cos(2 * x[:, 1:2]))
+
+
+def _sphere_renderer(inside: float, outside: float, **hashgrid):
+    from fastev.config import load_config
+    from fastev.rendering import Renderer
+
+    tcfg = load_config([], [f"train.hashgrid.{k}={v}" for k, v in
+                            {"grid_resolution": 16, "step_size": 0.02, **hashgrid}.items()])["train"]
+    return Renderer(_Sphere(inside, outside), tcfg, near=0.5, far=5.0, background=0.6)
+
+
+def _rays(n: int, seed: int = 0):
+    """[n, 3] origins on a sphere of radius 3 and [n, 3] unit directions: most towards the centre, one in
+    ten away from the box."""
+    g = torch.Generator().manual_seed(seed)
+    o = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1) * 3.0
+    d = torch.nn.functional.normalize(-o + torch.randn(n, 3, generator=g) * 0.3, dim=-1)
+    d[::10] = -d[::10]
+    return o.contiguous(), d.contiguous()
+
+
+def test_inference_stops_rays_behind_an_opaque_surface_and_renders_as_the_training_forward():
+    r = _sphere_renderer(inside=200.0, outside=0.05, render_max_samples=1024)   # opaque within 2 steps; no ray merged
+    r.update_grid(0)                                           # the fog's cells empty, the sphere's occupied
+    assert 0.01 < r.grid.occupancy_fraction() < 0.2
+    o, d = _rays(300)
+    with torch.no_grad():
+        ref = r(o, d)
+    r.field.calls = 0
+    out = r.render_inference(o, d)
+    assert 0 < int(out["n_samples"]) == r.field.calls < 0.6 * int(ref["n_samples"])   # the far sides never evaluated
+    assert float(ref["opacity"].max()) > 0.99 and float(ref["opacity"].min()) == 0.0   # some rays hit, some miss
+    np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=2e-4)
+    np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=2e-4)
+    hit = ref["opacity"] > 0.5
+    np.testing.assert_allclose(out["depth"][hit].numpy(), ref["depth"][hit].numpy(), rtol=1e-3)
+    # a threshold of 0 evaluates every sample, as the training forward
+    r.render_min_transmittance = 0.0
+    assert int(r.render_inference(o, d)["n_samples"]) == int(ref["n_samples"])
+
+
+def test_inference_samples_a_ray_over_the_budget_at_a_coarser_step():
+    from fastev.rendering import coarsen_samples
+
+    r = _sphere_renderer(inside=1.5, outside=1.5)               # a flat fog: a full grid, every ray at length
+    o, d = _rays(200, seed=1)
+    s = r.march(o, d)
+    count = s.packed_info[:, 1].long()
+    assert int(count.max()) > 60
+    c = coarsen_samples(s, 16)
+    new_count = c.packed_info[:, 1].long()
+    assert int(new_count.max()) <= 16 and bool(((new_count > 0) == (count > 0)).all())
+    assert bool((new_count[count <= 16] == count[count <= 16]).all())
+    lengths = torch.zeros(200).index_add_(0, s.ray_indices, s.t_ends - s.t_starts)
+    new_lengths = torch.zeros(200).index_add_(0, c.ray_indices, c.t_ends - c.t_starts)
+    np.testing.assert_allclose(new_lengths.numpy(), lengths.numpy(), rtol=1e-5, atol=1e-6)
+    starts = c.packed_info[:, 0].long()
+    assert bool((c.ray_indices[starts[new_count > 0]] == torch.nonzero(new_count > 0).squeeze(1)).all())
+    assert bool((c.t_starts[1:][c.ray_indices[1:] == c.ray_indices[:-1]] >=
+                 c.t_starts[:-1][c.ray_indices[1:] == c.ray_indices[:-1]]).all())          # in order along each ray
+    # a constant density keeps its optical depth exactly; the colour moves by the field's variation only
+    with torch.no_grad():
+        ref = r(o, d)
+    r.render_max_samples = 16
+    out = r.render_inference(o, d)
+    assert int(out["n_samples"]) <= 16 * 200
+    np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=5e-3)
+    assert coarsen_samples(s, int(count.max())) is s                 # no ray over the budget: unchanged
+
+
+def test_render_inference_settings_are_checked_by_name(tiny_scene, tmp_path):
+    import pytest
+
+    from fastev.errors import InputError
+    from fastev.config import load_config
+    from fastev.train.run_folder import check_train_config
+
+    for key, bad in (("render_max_samples", 0), ("render_min_transmittance", 1.0),
+                     ("render_min_transmittance", -0.1)):
+        tcfg = load_config([], [f"train.hashgrid.{key}={bad}"])["train"]
+        with pytest.raises(InputError, match=f"train.hashgrid.{key}"):
+            check_train_config(tcfg)

@@ -32,7 +32,8 @@ TRAIN_RANGES = (
     ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
     ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
-    ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
+    ("hashgrid.max_samples_per_ray", 1, True, False), ("hashgrid.render_max_samples", 1, True, False),
+    ("hashgrid.render_min_transmittance", 0, True, False), ("mlp.coarse_samples", 1, True, False),
     ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("value_checks_every", 1, True, False),
     ("val_every", 0, True, False),
     ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
@@ -72,6 +73,9 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
     reopen = tcfg["hashgrid"]["grid_reopen_opacity"]
     if reopen is not None and not (_number(reopen) and 0 < reopen <= 1):
         raise InputError(where, "train.hashgrid.grid_reopen_opacity", "null or an opacity in (0, 1]", repr(reopen))
+    t_min = tcfg["hashgrid"]["render_min_transmittance"]
+    if not t_min < 1:   # a number >= 0 (TRAIN_RANGES)
+        raise InputError(where, "train.hashgrid.render_min_transmittance", "a transmittance in [0, 1)", repr(t_min))
     bg = tcfg["event"]["background"]
     if not _number(bg) or not 0 <= bg <= 1:
         raise InputError(where, "train.event.background", "a grey level in [0, 1] (the constant intensity "

@@ -25,10 +25,10 @@ def test_bad_option_values_exit_2_naming_the_option(tiny_scene, tmp_path, capsys
     assert e.value.code == 2 and "argument --images: expected an integer >= 0, got -1" in capsys.readouterr().err
     assert main(["inspect", str(tiny_scene), "--image", str(tmp_path / "events.jpgx")]) == 2
     assert "field file name: expected an image file name OpenCV can write" in capsys.readouterr().err
-    for minutes in ("-1", "0", "nan"):               # the demo checks before it simulates anything
+    for steps in ("-1", "0", "1.5"):                  # the demo checks before it simulates anything
         with pytest.raises(SystemExit):
-            main(["demo", "--out", str(tmp_path / "demo"), "--minutes", minutes])
-        assert "argument --minutes: expected a finite number > 0" in capsys.readouterr().err
+            main(["demo", "--out", str(tmp_path / "demo"), "--steps", steps])
+        assert "argument --steps: expected an integer >= 1" in capsys.readouterr().err
     (tmp_path / "events.png").mkdir()                                            # a folder in the way
     assert main(["inspect", str(tiny_scene), "--image", str(tmp_path / "events.png")]) == 2
     assert "a folder of that name is in the way" in capsys.readouterr().err

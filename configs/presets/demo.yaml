@@ -1,8 +1,9 @@
-# The README's demo (fastev demo): the built-in scene at the simulator's defaults, a few minutes of
-# hashgrid training with all priors.
+# The README's demo (fastev demo): the built-in scene at the simulator's defaults, hashgrid training
+# with all priors for a fixed number of seeded steps (not a time budget: the result must not depend on
+# the machine or its load), a few minutes on a GPU.
 train:
-  steps: 100000
-  time_budget_s: 180
+  steps: 8000
+  time_budget_s: null
   val_every: 0
   checkpoint_every: 2000
 render:

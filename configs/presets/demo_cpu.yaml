@@ -7,7 +7,7 @@ simulate:
   builtin: {segments: 32}
   gt: {every: 20}
 train:
-  time_budget_s: 120
+  steps: 500
   window: {max_frames: 20, windows_per_step: 2}
   sampling: {rays_per_step: 1024, adaptive_rays: false}
   losses: {geo: {opacity_warmup_steps: 300}}

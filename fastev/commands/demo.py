@@ -1,7 +1,8 @@
 """fastev demo: simulate the built-in scene, compute its priors, train, evaluate, render.
 
 Needs no file and no download. On a CUDA machine it runs the full-size scene; on a CPU it uses the
-smaller `demo_cpu` preset so that the whole demo takes a few minutes.
+smaller `demo_cpu` preset so that the whole demo takes a few minutes. Training runs a fixed number of
+seeded steps (the preset's `train.steps`, or --steps), so its result does not depend on the machine's load.
 """
 from __future__ import annotations
 
@@ -12,13 +13,13 @@ from pathlib import Path
 import torch
 
 from ..config import check_ranges, load_config
-from .common import float_above
+from .common import int_at_least
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="the end-to-end demo on the built-in scene", description=__doc__)
     p.add_argument("--out", default="fastev-demo", help="folder for the scene, the run and the images")
-    p.add_argument("--minutes", type=float_above(0.0), default=None, help="training time budget (default: the preset's)")
+    p.add_argument("--steps", type=int_at_least(1), default=None, help="training steps (default: the preset's)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=run)
@@ -34,8 +35,8 @@ def run(args) -> int:
     out = Path(args.out)
     presets = ["demo"] if torch.cuda.is_available() else ["demo", "demo_cpu"]
     cfg = load_config(presets)
-    if args.minutes is not None:
-        cfg["train"]["time_budget_s"] = 60.0 * args.minutes
+    if args.steps is not None:
+        cfg["train"]["steps"] = args.steps
     # every stage's settings are checked before the scene is simulated: a bad one leaves no folder
     check_train_config(cfg["train"], "demo config")
     check_ranges(cfg["eval"], "eval", _EVAL_RANGES)

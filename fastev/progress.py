@@ -63,7 +63,7 @@ def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, 
     fmt = None if terminal else (_LOG_FORMAT if total is not None else _LOG_FORMAT_NO_TOTAL)
     return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=not enabled, leave=True,
                 file=stream if terminal else _Lines(stream), dynamic_ncols=terminal, bar_format=fmt,
-                mininterval=TERMINAL_INTERVAL_S if terminal else LOG_INTERVAL_S)
+                mininterval=TERMINAL_INTERVAL_S if terminal else LOG_INTERVAL_S, miniters=1)   # redrawn by time alone
 
 
 def advance_to(bar: tqdm, n: int) -> None:

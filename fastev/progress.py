@@ -33,12 +33,14 @@ class _Lines:
 
     def __init__(self, stream: TextIO):
         self.stream = stream
+        self.last = ""
 
     def write(self, text: str) -> int:
         for part in text.split("\r"):
             part = part.rstrip()
-            if part:
+            if part and part != self.last:   # the redraw that closes a bar repeats the last line when nothing moved
                 self.stream.write(part + "\n")
+                self.last = part
         return len(text)
 
     def flush(self) -> None:

@@ -35,6 +35,12 @@ def test_a_log_line_waits_for_the_interval(capsys):
     bar.close()
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) == 2 and lines[0].startswith("train: 0/1000") and lines[1].startswith("train: 1000/1000")
+    # the redraw that closes a bar adds no copy of a line that has not changed
+    log = io.StringIO()
+    lines_out = progress._Lines(log)
+    for text in ("\rpriors: 0/19  ", "\rpriors: 19/19 [01:30<00:00]", "\rpriors: 19/19 [01:30<00:00]", "\n"):
+        lines_out.write(text)
+    assert log.getvalue() == "priors: 0/19\npriors: 19/19 [01:30<00:00]\n"
 
 
 def test_a_terminal_gets_a_bar_redrawn_in_place(monkeypatch):

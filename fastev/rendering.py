@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from fastev_kernels import value_checks
 from fastev_kernels.compositing import composite
 from fastev_kernels.marching import PackedSamples, march_rays
 from fastev_kernels.occupancy import OccupancyGrid
@@ -25,9 +26,9 @@ from .timing import PHASES
 
 __all__ = ["Renderer", "coarsen_samples", "scene_near_far"]
 
-# samples per ray of the first inference round, doubled each round after: most rays of a trained field
-# end within the first, and each round costs a host sync and a few kernel launches
-_FIRST_ROUND_SAMPLES = 16
+# samples per ray of the first inference round, doubled each round after: a ray into an opaque surface
+# ends within the first few, and each round costs a host sync and a few kernel launches
+_FIRST_ROUND_SAMPLES = 32
 
 
 def scene_near_far(aabb, camera_centres: torch.Tensor) -> tuple[float, float]:
@@ -133,32 +134,37 @@ class Renderer(torch.nn.Module):
         R, C = rays_o.shape[0], self.field.channels
         start, count = s.packed_info[:, 0].long(), s.packed_info[:, 1].long()
         color, depth = rays_o.new_zeros(R, C), rays_o.new_zeros(R)
-        trans = rays_o.new_ones(R)                         # transmittance at the end of the samples so far
-        alive = torch.nonzero(count > 0).squeeze(1)       # rays with samples left and light passing
+        trans = rays_o.new_ones(R)                         # transmittance after each ray's samples so far
+        alive = torch.nonzero(count > 0).squeeze(1)       # [A] rays with samples left and light passing
+        start_a, count_a, trans_a = start[alive], count[alive], trans[alive]
         done, size, evaluated = 0, _FIRST_ROUND_SAMPLES, 0
-        while alive.numel():
-            n = (count[alive] - done).clamp(max=size)      # > 0: this round's samples of each alive ray
-            first = torch.cumsum(n, 0) - n
-            total = int(first[-1] + n[-1])
-            rays = torch.repeat_interleave(alive, n, output_size=total)
-            idx = torch.repeat_interleave(start[alive] + done - first, n, output_size=total) + \
-                torch.arange(total, device=n.device)
-            t0, t1 = s.t_starts[idx].contiguous(), s.t_ends[idx].contiguous()
-            pos = rays_o[rays] + rays_d[rays] * ((t0 + t1) * 0.5)[:, None]
-            with PHASES("field (encoding + MLP)"):
-                sigma, rgb = self.field(pos.contiguous(), rays_d[rays].contiguous())
-            with PHASES("compositing"):
-                # threshold 0: the round's opacity is then exactly 1 - its transmittance; rays stop between rounds
-                c, d, o, _ = composite(sigma.contiguous(), rgb.contiguous(), t0, t1,
-                                       torch.stack((first, n), dim=1).to(torch.int32), transmittance_threshold=0.0)
-            t_in = trans[alive]
-            color[alive] += t_in[:, None] * c
-            depth[alive] += t_in * d
-            trans[alive] = (t_in * (1.0 - o)).clamp(min=0.0)   # a round's opacity may round to just above 1
-            evaluated += total
-            done += size
-            size *= 2
-            alive = alive[(trans[alive] >= self.render_min_transmittance) & (count[alive] > done)]
+        # the rounds' inputs are made here from the marched (checked) rays: no value checks, which cost a
+        # few reductions per op call; a non-finite field still shows as NaN in the output
+        with value_checks(False):
+            while alive.numel():
+                n = (count_a - done).clamp(max=size)       # [A] > 0: this round's samples of each alive ray
+                first = torch.cumsum(n, 0) - n
+                total = int(first[-1] + n[-1])
+                of = torch.repeat_interleave(torch.arange(alive.numel(), device=n.device), n, output_size=total)
+                idx = (start_a + done - first)[of] + torch.arange(total, device=n.device)
+                rays = alive[of]
+                t0, t1 = s.t_starts[idx], s.t_ends[idx]
+                pos = torch.addcmul(rays_o[rays], rays_d[rays], ((t0 + t1) * 0.5)[:, None])
+                with PHASES("field (encoding + MLP)"):
+                    sigma, rgb = self.field(pos, rays_d[rays])
+                with PHASES("compositing"):
+                    # threshold 0: a round's opacity is then exactly 1 - its transmittance; rays stop between rounds
+                    c, d, o, _ = composite(sigma.contiguous(), rgb.contiguous(), t0, t1,
+                                           torch.stack((first, n), dim=1).to(torch.int32), transmittance_threshold=0.0)
+                color.index_add_(0, alive, c * trans_a[:, None])
+                depth.index_add_(0, alive, d * trans_a)
+                trans_a = (trans_a * (1.0 - o)).clamp(min=0.0)   # a round's opacity may round to just above 1
+                trans.index_copy_(0, alive, trans_a)
+                evaluated += total
+                done += size
+                size *= 2
+                keep = torch.nonzero((trans_a >= self.render_min_transmittance) & (count_a > done)).squeeze(1)
+                alive, start_a, count_a, trans_a = alive[keep], start_a[keep], count_a[keep], trans_a[keep]
         opacity = 1.0 - trans
         return {"color": color + trans[:, None] * self.background, "depth": depth / opacity.clamp(min=1e-6),
                 "opacity": opacity, "n_samples": torch.tensor(evaluated)}

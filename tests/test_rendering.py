@@ -143,7 +143,8 @@ def _rays(n: int, seed: int = 0):
 
 
 def test_inference_stops_rays_behind_an_opaque_surface_and_renders_as_the_training_forward():
-    r = _sphere_renderer(inside=200.0, outside=0.05, render_max_samples=1024)   # opaque within 2 steps; no ray merged
+    r = _sphere_renderer(inside=200.0, outside=0.05, render_max_samples=1024,   # opaque within 10 of the ~200
+                         step_size=0.005)                                         # steps across; no ray merged
     r.update_grid(0)                                           # the fog's cells empty, the sphere's occupied
     assert 0.01 < r.grid.occupancy_fraction() < 0.2
     o, d = _rays(300)
@@ -151,7 +152,7 @@ def test_inference_stops_rays_behind_an_opaque_surface_and_renders_as_the_traini
         ref = r(o, d)
     r.field.calls = 0
     out = r.render_inference(o, d)
-    assert 0 < int(out["n_samples"]) == r.field.calls < 0.6 * int(ref["n_samples"])   # the far sides never evaluated
+    assert 0 < int(out["n_samples"]) == r.field.calls < 0.4 * int(ref["n_samples"])   # the far sides never evaluated
     assert float(ref["opacity"].max()) > 0.99 and float(ref["opacity"].min()) == 0.0   # some rays hit, some miss
     np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=2e-4)
     np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=2e-4)

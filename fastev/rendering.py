@@ -225,11 +225,12 @@ def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
 
 
 def coarsen_samples(s: PackedSamples, max_samples: int) -> PackedSamples:
-    """``s`` with each ray that has more than ``max_samples`` samples sampled at a coarser step: its samples
-    are merged in runs of ``k = ceil(n / max_samples)`` consecutive ones (the last run may be shorter),
-    each run one sample at the midpoint of its middle member with the run's summed length, so the
-    optical depth of a constant density is kept exactly (and gaps between runs' members, empty cells,
-    stay empty). Rays with at most ``max_samples`` samples keep theirs; ``s`` itself when no ray has more.
+    """``s`` with each ray that has more than ``max_samples`` samples sampled at a coarser step: its ``n``
+    samples are merged into ``max_samples`` runs of consecutive ones, run ``j`` holding samples
+    ``[floor(j n / max_samples), floor((j + 1) n / max_samples))`` (so just past the budget most samples stay
+    single). A run becomes one sample at the midpoint of its middle member with the run's summed length:
+    the optical depth of a constant density is kept exactly, and the gaps between a run's members (empty
+    cells) stay empty. Rays with at most ``max_samples`` samples keep theirs; ``s`` itself when no ray has more.
 
     Args:
         s: packed samples, a ray's samples contiguous and in order (as :func:`march_rays` packs them).
@@ -238,22 +239,28 @@ def coarsen_samples(s: PackedSamples, max_samples: int) -> PackedSamples:
     start, count = s.packed_info[:, 0].long(), s.packed_info[:, 1].long()
     if count.numel() == 0 or int(count.max()) <= max_samples:
         return s
-    k = torch.div(count + max_samples - 1, max_samples, rounding_mode="floor").clamp(min=1)   # [R] run length
-    runs = torch.div(count + k - 1, k, rounding_mode="floor")                                # [R] samples after
+    device = count.device
+    runs = count.clamp(max=max_samples)                                                       # [R] samples after
     run_start = torch.cumsum(runs, 0) - runs
     n_runs = int(run_start[-1] + runs[-1])
-    device = count.device
     ray = torch.repeat_interleave(torch.arange(count.numel(), device=device), runs, output_size=n_runs)
-    j = torch.arange(n_runs, device=device) - run_start[ray]                                   # run index in its ray
-    first = start[ray] + j * k[ray]                                                            # [G] first member
-    members = torch.minimum(k[ray], count[ray] - j * k[ray])
+    j = torch.arange(n_runs, device=device) - run_start[ray]                                   # [G] run in its ray
+    n, g = count[ray], runs[ray]
+    lo = torch.div(j * n, g, rounding_mode="floor")                                            # [G] first member
+    members = torch.div((j + 1) * n, g, rounding_mode="floor") - lo                            # [G] >= 1
+    first = start[ray] + lo
     # a run's length from a running sum (float64: exact enough over millions of samples), so that the
     # per-sample work is one subtraction and one cumsum
     widths = s.t_ends - s.t_starts
     upto = torch.cumsum(widths.double(), 0)
     length = (upto[first + members - 1] - upto[first] + widths[first]).to(s.t_starts.dtype)
+    # the run's centre where its members are contiguous (the midpoint rule of the merged interval); where
+    # an empty cell splits it, the midpoint of its middle member (the centre may lie in the empty cell)
+    last = first + members - 1
+    span_lo, span_hi = s.t_starts[first], s.t_ends[last]
     middle = first + torch.div(members - 1, 2, rounding_mode="floor")
-    mid = (s.t_starts[middle] + s.t_ends[middle]) * 0.5
+    contiguous = (span_hi - span_lo) - length < 0.5 * length / members   # a gap skips one lattice step at least
+    mid = torch.where(contiguous, (span_lo + span_hi) * 0.5, (s.t_starts[middle] + s.t_ends[middle]) * 0.5)
     info = torch.stack((run_start, runs), dim=1).to(torch.int32)
     return PackedSamples(ray, (mid - length * 0.5).contiguous(), (mid + length * 0.5).contiguous(), info)
 

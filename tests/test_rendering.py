@@ -173,8 +173,7 @@ def test_inference_samples_a_ray_over_the_budget_at_a_coarser_step():
     assert int(count.max()) > 60
     c = coarsen_samples(s, 16)
     new_count = c.packed_info[:, 1].long()
-    assert int(new_count.max()) <= 16 and bool(((new_count > 0) == (count > 0)).all())
-    assert bool((new_count[count <= 16] == count[count <= 16]).all())
+    assert bool((new_count == count.clamp(max=16)).all())            # the budget exactly, or the ray's own
     lengths = torch.zeros(200).index_add_(0, s.ray_indices, s.t_ends - s.t_starts)
     new_lengths = torch.zeros(200).index_add_(0, c.ray_indices, c.t_ends - c.t_starts)
     np.testing.assert_allclose(new_lengths.numpy(), lengths.numpy(), rtol=1e-5, atol=1e-6)
@@ -191,6 +190,22 @@ def test_inference_samples_a_ray_over_the_budget_at_a_coarser_step():
     np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=1e-5)
     np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=5e-3)
     assert coarsen_samples(s, int(count.max())) is s                 # no ray over the budget: unchanged
+
+
+def test_coarsened_runs_are_spread_evenly_and_keep_empty_cells_empty():
+    from fastev.rendering import coarsen_samples
+    from fastev_kernels.marching import PackedSamples
+
+    # one ray: lattice samples 0-3 and 6-9 of 0.1 m (cells 4, 5 empty), then a ray of two samples
+    k = torch.tensor([0, 1, 2, 3, 6, 7, 8, 9, 0, 1], dtype=torch.float32)
+    s = PackedSamples(torch.tensor([0] * 8 + [1] * 2), k * 0.1, k * 0.1 + 0.1,
+                      torch.tensor([[0, 8], [8, 2]], dtype=torch.int32))
+    c = coarsen_samples(s, 3)                 # ray 0: runs of samples [0, 2), [2, 5), [5, 8) of its 8
+    assert c.packed_info.tolist() == [[0, 3], [3, 2]] and c.ray_indices.tolist() == [0, 0, 0, 1, 1]
+    # contiguous runs: centred on their span; the run 2, 3, 6 straddles the gap: on its middle member (3)
+    # with its members' summed length, 0.3 m
+    np.testing.assert_allclose(c.t_starts.numpy(), [0.0, 0.35 - 0.15, 0.7, 0.0, 0.1], atol=1e-6)
+    np.testing.assert_allclose(c.t_ends.numpy(), [0.2, 0.35 + 0.15, 1.0, 0.1, 0.2], atol=1e-6)
 
 
 def test_render_inference_settings_are_checked_by_name(tiny_scene, tmp_path):

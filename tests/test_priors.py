@@ -591,7 +591,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
 def test_images_are_written(tmp_path, translating, capsys):
     _, ev, _ = translating
     prior = compute_motion_prior(ev, WINDOWS, iterations=5, progress=True)
-    assert "motion prior: 5/5 windows" in capsys.readouterr().err
+    assert "motion prior: 5/5 window [" in capsys.readouterr().err   # the bar of the 5 windows, finished
     paths = write_prior_images(prior, ev, WINDOWS, tmp_path / "img", n=2)
     assert len(paths) == 2 * 3 + 1 and all(p.exists() for p in paths)
     for p in paths[:-1]:

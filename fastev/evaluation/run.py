@@ -10,7 +10,7 @@ from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import write_json
 from ..plots import depth_to_color, save_panel, to_uint8
-from ..progress import progress_bar
+from ..progress_bars import progress_bar
 from ..rendering import render_image
 from ..scene import Scene
 from ..train.checkpoint import latest_checkpoint, load_checkpoint, load_model_state

@@ -28,7 +28,7 @@ from fastev_kernels.event_warp import iwe_contrast
 
 from ..errors import InputError
 from ..io_utils import write_npz
-from ..progress import progress_bar
+from ..progress_bars import progress_bar
 from ..scene.events import EventStream
 from .cmax import (T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count,
                    window_iwe)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io_utils import write_image, write_npz
-from ..progress import progress_bar
+from ..progress_bars import progress_bar
 from ..scene.camera import PinholeCamera
 from ..scene.events import EventStream
 from ..scene.scene import GroundTruth, Scene, SceneMeta

@@ -33,7 +33,7 @@ from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_
                       opacity_threshold, pixel_offsets, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
-from ..progress import advance_to, progress_bar
+from ..progress_bars import advance_to, progress_bar
 from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene

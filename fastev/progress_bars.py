@@ -4,7 +4,7 @@ A tqdm bar on stderr: where stderr is a terminal, a bar rewritten in place with 
 time, the time left and the rate; elsewhere (a log file, a pipe, CI) the same figures as a plain line
 every ``LOG_INTERVAL_S`` seconds, since a log shows tqdm's carriage returns as one ever-growing line.
 
-    >>> bar = progress_bar(3, "eval", "view", enabled=False)
+    >>> bar = progress_bar(3, "eval", "view")   # writes to stderr; enabled=False: nothing, no count
     >>> for _ in range(3):
     ...     bar.update()
     >>> bar.n

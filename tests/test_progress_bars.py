@@ -1,11 +1,11 @@
-"""fastev.progress: a bar on a terminal, plain lines in a log, nothing when off (the trainer's and the
+"""fastev.progress_bars: a bar on a terminal, plain lines in a log, nothing when off (the trainer's and the
 evaluation's bars: tests/test_cli.py)."""
 from __future__ import annotations
 
 import io
 
-import fastev.progress as progress
-from fastev.progress import advance_to, progress_bar
+import fastev.progress_bars as progress
+from fastev.progress_bars import advance_to, progress_bar
 
 
 class _Terminal(io.StringIO):

@@ -60,7 +60,8 @@ def anchor_windows(windows: Windows, frames: int, stride: int) -> Anchors:
     c = first + step * np.arange(int(np.floor((last - first) / step + 1e-9)) + 1)
     if last - c[-1] > 1e-6 * step:
         c = np.append(c, last)
-    t0, t1 = c - half, c + half
+    # clipped: (hi - half) + half can exceed hi by an ulp, and the anchors must stay inside the poses' span
+    t0, t1 = np.clip(c - half, lo, hi), np.clip(c + half, lo, hi)
     near = _overlap(windows.t0, windows.t1, t0, t1).any(axis=0)
     t0, t1 = t0[near], t1[near]
     idx = np.arange(len(t0), dtype=np.int64)

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..scene import Scene
 from ..scene.hot_pixels import hot_pixel_warning
+from ..scene.trajectory import time_tolerance
 from .epipolar import scene_motion
 from .prior import MotionPrior, load_or_compute_prior
 from .windows import Windows, make_windows
@@ -24,7 +25,8 @@ def scene_windows(scene: Scene, train_cfg: dict) -> Windows:
     else:
         ev = scene.events
         n = max(2, int(round(ev.duration * float(wc["events_only_fps"]))) + 1)
-        times = np.linspace(ev.t_start, ev.t_end + 1e-9, n)
+        # the last window ends just after the last event, so that it holds it (windows are [t0, t1))
+        times = np.linspace(ev.t_start, ev.t_end + time_tolerance(ev.t_end), n)
     return make_windows(times, wc["max_frames"], wc["seed"], wc["min_frames"])
 
 

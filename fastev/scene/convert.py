@@ -32,9 +32,9 @@ def _say(progress: bool, msg: str) -> None:
 
 
 def _trim(events: EventStream, traj: Trajectory) -> tuple[EventStream, int]:
-    """The events with traj.t_start <= t <= traj.t_end, and how many were dropped."""
-    i0 = int(np.searchsorted(events.t, traj.t_start, side="left"))
-    i1 = int(np.searchsorted(events.t, traj.t_end, side="right"))
+    """The events inside the trajectory's span (to within its tolerance), and how many were dropped."""
+    i0 = int(np.searchsorted(events.t, traj.t_start - traj.tolerance, side="left"))
+    i1 = int(np.searchsorted(events.t, traj.t_end + traj.tolerance, side="right"))
     kept = events.slice_index(i0, max(i0, i1))
     return kept, len(events) - len(kept)
 

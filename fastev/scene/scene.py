@@ -118,8 +118,8 @@ class GroundTruth:
             raise InputError(where, "depth", "metres along the optical axis, >= 0 (0 where nothing is hit)",
                              f"depth{list(map(int, bad))} = {float(self.depth[bad]):.4g}")
         if trajectory is not None and v:
-            lo, hi = trajectory.t_start - 1e-9, trajectory.t_end + 1e-9
-            out = np.flatnonzero((times < lo) | (times > hi))
+            tol = trajectory.tolerance
+            out = np.flatnonzero((times < trajectory.t_start - tol) | (times > trajectory.t_end + tol))
             if len(out):
                 k = int(out[0])
                 raise InputError(where, "times", f"view times inside the trajectory's span [{trajectory.t_start:.6f}, "

@@ -7,7 +7,26 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Trajectory", "rotation_to_quaternion", "quaternion_to_rotation", "look_at"]
+__all__ = ["Trajectory", "rotation_to_quaternion", "quaternion_to_rotation", "look_at", "time_tolerance",
+           "TIME_FLOOR_S", "TIME_ULPS"]
+
+#: Times derived from the same clock by a few float64 operations (pose i at ``i / (F - 1) * max(t)``, an anchor
+#: ending at ``(hi - half) + half``) agree to a few ulps, not exactly: every comparison of times, spans and
+#: frame boundaries (coverage checks, interpolation, ground-truth view times, trimming to the poses) counts
+#: two times as equal within ``time_tolerance`` of them, and lookups clip into the span.
+TIME_ULPS = 64
+TIME_FLOOR_S = 1e-9
+
+
+def time_tolerance(*times: float) -> float:
+    """Seconds within which times near ``times`` count as equal: ``TIME_ULPS`` ulps of the largest
+    magnitude among them, and at least ``TIME_FLOOR_S`` (far below any sensor's clock tick).
+
+    >>> time_tolerance(59.0) == TIME_FLOOR_S, time_tolerance(1.7e9) > 1e-6
+    (True, True)
+    """
+    m = max((abs(float(t)) for t in times), default=0.0)
+    return max(TIME_FLOOR_S, TIME_ULPS * float(np.spacing(m)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,16 +78,25 @@ class Trajectory:
         """[F, 3] camera centres in world units."""
         return self.poses[:, :3, 3]
 
+    @property
+    def tolerance(self) -> float:
+        """Seconds within which a time counts as at the span's ends (``time_tolerance``)."""
+        return time_tolerance(self.t_start, self.t_end)
+
     def covers(self, t0: float, t1: float) -> bool:
-        return self.t_start <= t0 and t1 <= self.t_end
+        """True if [t0, t1] (seconds) lies inside the span, to within ``tolerance`` at each end."""
+        tol = self.tolerance
+        return self.t_start - tol <= t0 and t1 <= self.t_end + tol
 
     def interpolate(self, times: np.ndarray) -> np.ndarray:
-        """[M] seconds -> [M, 4, 4] camera-to-world poses. Times outside the span are an error."""
+        """[M] seconds -> [M, 4, 4] camera-to-world poses. Times within ``tolerance`` of the span are
+        clipped into it; times further outside are an error."""
         times = np.atleast_1d(np.asarray(times, dtype=np.float64))
-        if np.any(times < self.t_start - 1e-12) or np.any(times > self.t_end + 1e-12):
+        if len(times) and not self.covers(float(times.min()), float(times.max())):
             raise InputError(self.source, "timestamps",
                              f"query times inside the trajectory's span [{self.t_start}, {self.t_end}] s",
                              f"[{times.min()}, {times.max()}]")
+        times = np.clip(times, self.t_start, self.t_end)
         if len(self) == 1:
             return np.repeat(self.poses[:1], len(times), axis=0)
         i = np.clip(np.searchsorted(self.timestamps, times, side="right") - 1, 0, len(self) - 2)

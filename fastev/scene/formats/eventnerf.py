@@ -7,7 +7,8 @@ Layout (one folder per split; EventNeRF trains on ``train`` and always loads ``v
     <scene>/<split>/pose/NNNNNN.txt         4 x 4 camera-to-world, OpenCV axes (x right, y down, z forward)
     <scene>/<split>/events/*.npz            x, y, t, p (p in {-1, +1}); EventNeRF's loader takes exactly
                                             one file; several (chunks in name order) are read and joined
-    <scene>/<split>/rgb/NNNNNN.png          one image per pose (EventNeRF uses the names as camera keys)
+    <scene>/<split>/rgb/NNNNNN.png          one image per pose (EventNeRF uses the names as camera keys; zero-byte
+                                            placeholder files, or all-black frames, mean no ground truth)
 
 Conventions of EventNeRF's loader (data_loader_split.py, nerf_sample_ray_split.py), and their mapping:
   * Pose i of F is at time ``i / (F - 1) * max(t)``: poses are evenly spaced from t = 0 to the last event.
@@ -17,7 +18,8 @@ Conventions of EventNeRF's loader (data_loader_split.py, nerf_sample_ray_split.p
     (k1, k2, k3) to it over the sensor; writing fits EventNeRF's (k1, k2) to fastev's camera. The largest
     disagreement in pixels is kept in the scene's ``extra`` (reading) or returned (writing).
   * The sensor size is not in the files; the loader hard-codes 346 x 260 (DAVIS346). Reading takes
-    --width/--height, else the rgb images' size, else 346 x 260. Writing another size warns.
+    --width/--height, else the size of the first rgb image that is not a placeholder (training split,
+    then test, validation), else 346 x 260. Writing another size warns.
   * Ground-truth images (8-bit PNG, gamma-encoded): fastev keeps linear intensity (v / 255) ** 2.2, the
     gamma EventNeRF's metric uses, and writes 255 * I ** (1 / 2.2) as 3-channel PNGs.
 """
@@ -225,8 +227,20 @@ def _read_events(split: Path) -> tuple[dict[str, np.ndarray], Path]:
     return {k: np.concatenate([z[k] for z in parts]) for k in ("x", "y", "t", "p")}, where
 
 
+def _images(split: Path) -> list[Path]:
+    return _files(split / "rgb", ("*.png", "*.jpg", "*.PNG", "*.JPG"))
+
+
+def _placeholder(f: Path) -> bool:
+    """An empty image file: EventNeRF's loader reads the rgb folder only for its file names, so
+    datasets without frames often hold zero-byte files there."""
+    return f.stat().st_size == 0
+
+
 def _image_size(split: Path) -> tuple[int, int] | None:
-    imgs = _files(split / "rgb", ("*.png", "*.jpg", "*.PNG", "*.JPG"))
+    """(width, height) of the first image of ``split``, else of the ground-truth splits beside it (the
+    training split often holds placeholders); None if every split holds placeholders only."""
+    imgs = [f for d in (split, *(split.parent / n for n in GT_SPLITS)) for f in _images(d) if not _placeholder(f)]
     if not imgs:
         return None
     img = cv2.imread(str(imgs[0]), cv2.IMREAD_UNCHANGED)
@@ -261,12 +275,18 @@ def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, 
     i / (V - 1) * max(t)."""
     for name in GT_SPLITS:
         split = root / name
-        imgs = _files(split / "rgb", ("*.png", "*.jpg", "*.PNG", "*.JPG"))
+        imgs = _images(split)
         if not (split / "pose").is_dir() or not imgs:
             continue
         poses, _ = _read_poses(split)
         if len(imgs) != len(poses):
             raise InputError(split / "rgb", "rgb/*.png", f"one image per pose ({len(poses)})", f"{len(imgs)} images")
+        empty = [f for f in imgs if _placeholder(f)]
+        if len(empty) == len(imgs):
+            continue  # zero-byte placeholders: names only, no ground truth
+        if empty:
+            raise InputError(empty[0], "image", f"images in every file of {split / 'rgb'} or placeholders "
+                             "(zero-byte files) in all of them", "an empty file among images")
         if (split / "intrinsics").is_dir():
             other, _ = _read_camera(split, len(poses), width, height)
             if not np.allclose(other.K, camera.K) or not np.allclose(other.distortion, camera.distortion):

@@ -32,6 +32,28 @@ def config_from_args(args: argparse.Namespace, overrides_prefix: str = "") -> di
     return load_config([*args.preset, *args.config], ov)
 
 
+def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:
+    """The options of a command that runs tasks on a Ray cluster (``what``: what one task is)."""
+    p.add_argument("--address", default=None, help="the Ray cluster: auto (the one this machine is a node of), "
+                   "HOST:PORT (its head, from a node), ray://HOST:PORT (its Ray Client server); default: a local "
+                   "Ray instance on this machine")
+    p.add_argument("--gpus-per-task", type=float, default=None, metavar="G",
+                   help=f"GPUs each {what} holds (0.5: two share one; 0: CPUs only); default 1 where the cluster "
+                        "has GPUs, else 0")
+    p.add_argument("--cpus-per-task", type=float_above(0.0), default=1.0, metavar="N",
+                   help=f"CPU cores each {what} holds (default %(default)s)")
+    p.add_argument("--max-retries", type=int_at_least(0), default=3, metavar="N",
+                   help=f"times a {what} whose worker or node died is run again (default %(default)s)")
+
+
+def ray_options(args: argparse.Namespace):
+    """The RayOptions of the options ``add_ray_args`` added."""
+    from ..runner import RayOptions
+
+    return RayOptions(address=args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
+                      max_retries=args.max_retries)
+
+
 def _bounded(kind: type, low: float, strict: bool, what: str):
     """An argparse ``type``: a finite ``kind`` (int or float) >= ``low`` (> with ``strict``); argparse then
     names the option in its error."""

@@ -26,6 +26,10 @@ class InputError(FastevError, ValueError):
         tail = f"; got {got}" if got else ""
         super().__init__(f"{head}field {field}: expected {expected}{tail}")
 
+    def __reduce__(self):
+        # pickled with its four parts (a task on another process or node raises it to the driver)
+        return type(self), (self.where, self.field, self.expected, self.got)
+
 
 class TrainingError(FastevError, RuntimeError):
     """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""

@@ -54,6 +54,9 @@ class ManifestError(InputError):
         self.errors = errors
         self.args = ("\n".join(str(e) for e in errors) + (f"\n({len(errors)} problems)" if len(errors) > 1 else ""),)
 
+    def __reduce__(self):
+        return type(self), (self.errors,)
+
 
 @dataclass(frozen=True)
 class BatchEntry:

@@ -103,3 +103,14 @@ def test_a_run_folder_of_other_settings_is_refused(tiny_scene, tmp_path):
     with pytest.raises(ManifestError, match=r"field entries\[0\] \(a\): expected the settings its run folder .*"
                                             r"got other overrides"):
         plan_batch(changed, out)
+
+
+def test_manifest_errors_survive_pickling():
+    # a task's error reaches the driver pickled (Ray): its parts, not just its text
+    import pickle
+
+    err = pickle.loads(pickle.dumps(ManifestError([InputError("m.yaml", "entries[0].name", "a name", "3"),
+                                                   InputError("m.yaml", "entries[1]", "a mapping")])))
+    assert [(e.where, e.field, e.expected, e.got) for e in err.errors] == \
+        [("m.yaml", "entries[0].name", "a name", "3"), ("m.yaml", "entries[1]", "a mapping", None)]
+    assert str(err).endswith("(2 problems)")

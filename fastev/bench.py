@@ -5,6 +5,11 @@ suite's MLP may have a longer budget of its own, ``bench.mlp_budget_s``), logs a
 protocol, fitted on a few ground-truth views at each point), then is evaluated on the test views.
 Each suite appends a Markdown section (machine, date, commit, command, table, images) to
 ``OUT/report.md``; the figures are also written as ``OUT/<suite>.json``.
+
+A suite's runs are run specs (``fastev.runner.RunSpec``): one after the other in this process (the
+default), or all at once as tasks on a Ray cluster (``ray``: ``fastev bench SUITE --ray``), one GPU
+each, so that a suite takes the time of its slowest run. A run whose worker died is re-run from
+scratch (a run's times are what the suite measures).
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -26,6 +32,7 @@ from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
 from .plots import LABEL_BAND, plot_curves, save_panel
+from .runner import Outcome, RayOptions, RunSpec, ray_session, run_ray, run_serial
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -114,9 +121,10 @@ def _mlp_bcfg(bcfg: dict) -> dict:
 
 
 def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
-                    profile: bool = False, progress: bool = True) -> dict:
+                    profile: bool = False, progress: bool = True, live: bool = False) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
-    ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs)."""
+    ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs). ``live``: also
+    keep ``RUN/progress.json`` (at each curve point) for the progress lines of a Ray run."""
     cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, *_length(bcfg), "train.val_every=0",
                                                               f"eval.max_views={bcfg['eval_views']}"])
     if run_dir.exists():
@@ -128,7 +136,18 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
     trainer = Trainer(scene, cfg, run_dir, progress=progress)
     setup_s = time.perf_counter() - t0
     curve = _Curve(int(bcfg["curve_views"]), cfg["eval"])
-    summary = trainer.run(callback=curve, callback_every=int(bcfg["curve_every"]))
+    live_file = None
+    if live:
+        from .progress import ProgressFile
+
+        live_file = ProgressFile(run_dir, run_dir.name, min_interval_s=0.0)
+        live_file.stage("train")
+
+    def callback(t: Trainer) -> None:
+        curve(t)
+        if live_file is not None:
+            live_file(t)
+    summary = trainer.run(callback=callback, callback_every=int(bcfg["curve_every"]))
     peak = torch.cuda.max_memory_allocated() / 2 ** 20 if cuda else None
     rows = [json.loads(l) for l in (run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
     rps = [r["rays_per_s"] for r in rows if "rays_per_s" in r][1:]  # the first window includes compilation
@@ -150,8 +169,50 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
             "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
-    _record_done(run_dir, result)
+    if live_file is not None:
+        live_file.stage("done")
     return result
+
+
+Execute = Callable[..., dict]   # execute(specs, on_done=None) -> {spec name: result}, see _executor
+
+
+def _run_spec(label: str, scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
+              profile: bool, progress: bool) -> RunSpec:
+    """The spec of one benchmark run (``_train_and_eval``'s arguments); its name is the row label."""
+    return RunSpec(label, str(run_dir), _train_and_eval,
+                   {"scene": scene, "presets": presets, "overrides": overrides, "run_dir": run_dir, "bcfg": bcfg,
+                    "profile": profile, "progress": progress})
+
+
+def _executor(ray: RayOptions | None, progress: bool) -> Execute:
+    """``execute(specs, on_done=None)``: the specs run serially here (``ray`` None) or as Ray tasks;
+    each finished run is added to the suite folder's DONE_FILE (here, in the driver) before
+    ``on_done(outcome)``; {name: result} in the specs' order. A failed run raises its error once
+    every other run has ended (serially: at once, as it did before)."""
+
+    def execute(specs: list[RunSpec], on_done: Callable[[Outcome], None] | None = None) -> dict:
+        def done(o: Outcome) -> None:
+            if o.status == "done" and o.spec.fn is _train_and_eval:
+                _record_done(Path(o.spec.run_dir), o.result)
+            if on_done is not None:
+                on_done(o)
+
+        if ray is None:
+            outcomes = run_serial(specs, done)
+        else:   # the workers keep a progress file (their own output would interleave)
+            specs = [RunSpec(s.name, s.run_dir, s.fn, {**s.kwargs, "progress": False,
+                                                       **({"live": True} if s.fn is _train_and_eval else {})})
+                     for s in specs]
+            outcomes = run_ray(specs, ray, done, show_progress=progress)
+        failed = [o for o in outcomes if o.status == "failed"]
+        if failed:
+            others = f" ({len(failed) - 1} more run(s) failed: {', '.join(o.spec.name for o in failed[1:])})" \
+                if len(failed) > 1 else ""
+            print(f"fastev bench: run {failed[0].spec.name!r} failed{others}", file=sys.stderr)
+            raise failed[0].error
+        return {o.spec.name: o.result for o in outcomes}
+    return execute
 
 
 DONE_FILE = "runs_done.json"   # a suite folder's finished runs so far (kept when a call is cut short)
@@ -251,31 +312,49 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     return [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done], done, old.get("prior_s")
 
 
-def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
+def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress: bool) -> dict:
+    """The speed suite's prior, computed afresh (its seconds count in the hashgrid's time)."""
+    from .priors.scene_prior import compute_scene_prior
+
+    _clear_prior_cache(scene)
+    t0 = time.perf_counter()
+    compute_scene_prior(scene, load_config(presets, overrides), progress=progress, n_images=2)
+    return {"prior_s": time.perf_counter() - t0}
+
+
+def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
+                execute: Execute | None = None) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
     ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
     and the MLP are there (event-only is an optional third column), until then the result is marked
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
+    execute = execute or _executor(None, progress)
     info = machine_info()
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
-    if hash_label in todo:
-        _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
-        t0 = time.perf_counter()
-        from .priors.scene_prior import compute_scene_prior
-
-        compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
-        prior_s = time.perf_counter() - t0
+    if hash_label in todo:  # hashgrid's time includes computing the priors
+        prior = RunSpec("priors", str(scene / "priors"), _timed_prior,
+                        {"scene": scene, "presets": bcfg["base_presets"], "overrides": extra, "progress": progress})
+        prior_s = execute([prior])["priors"]["prior_s"]
+    specs, budgets = [], {}
     for label, presets, folder in SPEED_RUNS:
         if label not in todo:
             continue
         rcfg = _mlp_bcfg(bcfg) if presets == ["mlp"] else bcfg
-        runs[label] = _train_and_eval(scene, presets, extra, out / folder, rcfg, True, progress)
-        runs[label]["budget"] = _run_length(rcfg)
+        specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
+        budgets[label] = _run_length(rcfg)
+
+    def keep(o: Outcome) -> None:
+        if o.status != "done":
+            return
+        runs[o.spec.name] = {**o.result, "budget": budgets[o.spec.name]}
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
                                                 "overrides": list(extra), "prior_s": prior_s, "runs": runs})
+
+    execute(specs, keep)
+    runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
     missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
     if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [
@@ -386,21 +465,22 @@ def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
     return f"![{name}]({name}.png)"
 
 
-def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None):
+def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None,
+                   execute: Execute | None = None):
     rows = rows or ABLATIONS
-    runs = {label: _train_and_eval(scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
-            for i, (label, presets) in enumerate(rows)}
+    runs = (execute or _executor(None, progress))(
+        [_run_spec(label, scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
+         for i, (label, presets) in enumerate(rows)])
     return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs), "",
                             _curves_line(out, "ablation", runs, bcfg)]
 
 
-def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool):
-    runs = {}
-    for size in bcfg["window_sizes"]:
-        for label, presets in (("priors", []), ("event only", ["event_only"])):
-            runs[f"{label}, max window {size}"] = _train_and_eval(
-                scene, presets, [*extra, f"train.window.max_frames={size}"], out / f"windows_{label[:5]}_{size}", bcfg,
-                False, progress)
+def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
+                  execute: Execute | None = None):
+    runs = (execute or _executor(None, progress))(
+        [_run_spec(f"{label}, max window {size}", scene, presets, [*extra, f"train.window.max_frames={size}"],
+                   out / f"windows_{label[:5]}_{size}", bcfg, False, progress)
+         for size in bcfg["window_sizes"] for label, presets in (("priors", []), ("event only", ["event_only"]))])
     spread = {lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)])) for lab in ("priors", "event only")}
     return {"runs": runs, "psnr_spread_db": spread}, [
         *_table(runs), "", f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, "
@@ -424,7 +504,8 @@ def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
     return apply_overrides({"simulate": cfg}, overrides)["simulate"]
 
 
-def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str]):
+def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str],
+                execute: Execute | None = None):
     from .sim.simulate import simulate
 
     noisy = out / "noisy_scene"
@@ -433,37 +514,41 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
           f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
           f"simulate.events.refractory={n['refractory']}"]
     simulate(_resimulation_config(Path(scene), ov), noisy, progress=progress, overwrite=True)
-    runs, notes, res = {}, [], {"noise": n}
+    notes, res, specs = [], {"noise": n}, []
+
+    def run(label: str, sc: Path, presets: list[str], overrides: list[str], folder: str) -> None:
+        specs.append(_run_spec(label, sc, presets, overrides, out / folder, bcfg, False, progress))
+
     for sname, sc in (("clean", scene), ("noisy", noisy)):
         for label, presets in (("full", []), ("event only", ["event_only"])):
-            runs[f"{sname}, {label}"] = _train_and_eval(sc, presets, extra, out / f"noise_{sname}_{label[:5]}", bcfg,
-                                                        False, progress)
+            run(f"{sname}, {label}", sc, presets, extra, f"noise_{sname}_{label[:5]}")
     if bcfg["noise_remedies"]:
-        r = runs["noisy, full, per-pixel thresholds"] = _train_and_eval(
-            noisy, [], [*extra, "train.event.pixel_thresholds=true"], out / "noise_noisy_pixel", bcfg, False, progress)
-        th = r.get("pixel_thresholds") or {}
+        run("noisy, full, per-pixel thresholds", noisy, [], [*extra, "train.event.pixel_thresholds=true"],
+            "noise_noisy_pixel")
+        filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
+        res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
+        run("noisy, full, noise filter", filtered, [], extra, "noise_noisy_filter")
+        if n["refractory"] > 0:
+            run("noisy, full, refractory bound", noisy, [], [*extra, "train.event.refractory_s=scene"],
+                "noise_noisy_refractory")
+            run("noisy, full, per-pixel thresholds + refractory bound", noisy, [],
+                [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
+                "noise_noisy_pixel_refractory")
+    runs = (execute or _executor(None, progress))(specs)
+    if bcfg["noise_remedies"]:
+        th = runs["noisy, full, per-pixel thresholds"].get("pixel_thresholds") or {}
         if "log_correlation" in th:
             notes.append(f"Per-pixel thresholds: learned on {100 * th['seen_fraction']:.0f} % of the pixel-polarities; "
                          f"log correlation with the simulator's {th['log_correlation']:.2f}, RMS log error "
                          f"{th['rms_log_error_learned']:.3f} against one C's {th['rms_log_error_global']:.3f}.")
-        filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
-        res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
         notes.append(f"Noise filter: {dropped:,} of {total:,} events dropped (no neighbour within "
                      f"{bcfg['noise_filter_ms']:g} ms).")
-        runs["noisy, full, noise filter"] = _train_and_eval(filtered, [], extra, out / "noise_noisy_filter", bcfg,
-                                                            False, progress)
-        if n["refractory"] > 0:
-            r = runs["noisy, full, refractory bound"] = _train_and_eval(
-                noisy, [], [*extra, "train.event.refractory_s=scene"], out / "noise_noisy_refractory", bcfg, False,
-                progress)
-            share = (r.get("refractory") or {}).get("rate_limited_event_share")
-            if share is not None:
-                notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
-                             f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
-                             "the windows holding them count as lower bounds in the event and gradient losses.")
-            runs["noisy, full, per-pixel thresholds + refractory bound"] = _train_and_eval(
-                noisy, [], [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
-                out / "noise_noisy_pixel_refractory", bcfg, False, progress)
+        r = runs.get("noisy, full, refractory bound")
+        share = ((r or {}).get("refractory") or {}).get("rate_limited_event_share")
+        if share is not None:
+            notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
+                         f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
+                         "the windows holding them count as lower bounds in the event and gradient losses.")
     res["runs"] = runs
     return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else []), "",
                  _curves_line(out, "noise", runs, bcfg)]
@@ -479,8 +564,10 @@ def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
 
 
 def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),
-              progress: bool = True, command: str = "", presets: list[str] = ()) -> Path:
-    """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``."""
+              progress: bool = True, command: str = "", presets: list[str] = (), ray: RayOptions | None = None) -> Path:
+    """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``. ``ray``:
+    the suite's runs are tasks on that Ray cluster (``out`` and the scene on a filesystem every node
+    shares), else they run here one after the other."""
     cfg = load_config([], [o for o in extra if o.startswith("bench.")])
     bcfg = copy.deepcopy(cfg["bench"])
     quick_sizes = bcfg.pop("quick")
@@ -502,6 +589,8 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
 
     check_train_config(load_config(bcfg["base_presets"], [o for o in extra if o.startswith("train.")])["train"],
                        "command line")
+    if ray is not None:   # the workers' own folders are not this one's
+        out, scene = Path(out).resolve(), None if scene is None else Path(scene).resolve()
     if scene is None:
         from .sim.simulate import simulate
 
@@ -511,12 +600,14 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     (out / DONE_FILE).unlink(missing_ok=True)   # the finished runs of this invocation only
     info = machine_info()
     fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
-    if suite == "noise":
-        res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov)
-    elif fn is not None:
-        res, lines = fn(Path(scene), out, bcfg, extra, progress)
-    else:
+    if suite != "noise" and fn is None:
         raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
+    with ray_session(ray):   # one Ray connection for all the suite's runs
+        execute = _executor(ray, progress)
+        if suite == "noise":
+            res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov, execute=execute)
+        else:
+            res, lines = fn(Path(scene), out, bcfg, extra, progress, execute=execute)
     if res.get("partial"):  # a split speed suite: no table yet (speed.partial.json holds the runs)
         print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
         return out / "speed.partial.json"

@@ -15,6 +15,7 @@ from .errors import InputError
 from .io_utils import write_json, write_text
 from .manifest import BatchEntry, ManifestError, read_manifest
 from .pipeline import ENTRY_FILE, entry_run_dir, finished_result, run_entry
+from .progress import PROGRESS_EVERY_S
 from .runner import Outcome, RayOptions, RunSpec, run_ray
 from .train.run_folder import check_output_folder
 
@@ -56,7 +57,7 @@ def plan_batch(manifest: str | Path, out: str | Path) -> tuple[list[BatchEntry],
 
 
 def run_batch(manifest: str | Path, out: str | Path, options: RayOptions = RayOptions(),
-              show_progress: bool = True, progress_every_s: float = 1.0) -> dict:
+              show_progress: bool = True, progress_every_s: float = PROGRESS_EVERY_S) -> dict:
     """Run the manifest's unfinished entries on Ray (see the module's docstring); the batch summary
     (also written to ``OUT/summary.json`` and ``OUT/summary.md``)."""
     out = Path(out).resolve()

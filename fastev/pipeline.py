@@ -26,7 +26,7 @@ import yaml
 
 from .io_utils import write_json
 from .manifest import BatchEntry, entry_config
-from .progress import ProgressFile
+from .progress import PROGRESS_EVERY_S, ProgressFile
 
 __all__ = ["run_entry", "entry_run_dir", "entry_scene_dir", "finished_result", "RESULT_FILE", "ENTRY_FILE",
            "ATTEMPTS_FILE"]
@@ -55,7 +55,7 @@ def finished_result(run_dir: str | Path) -> dict | None:
     return doc if isinstance(doc, dict) else None
 
 
-def run_entry(entry: BatchEntry, out: str, progress_every_s: float = 1.0) -> dict:
+def run_entry(entry: BatchEntry, out: str, progress_every_s: float = PROGRESS_EVERY_S) -> dict:
     """Run (or finish) ``entry``'s pipeline into ``OUT/runs/NAME``; its result row (also written to
     ``RUN/batch_result.json``): PSNR dB and SSIM (EventNeRF protocol), depth AbsRel, training seconds
     (over every attempt), steps, device, host, and the step this attempt resumed from."""

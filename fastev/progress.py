@@ -15,9 +15,10 @@ from pathlib import Path
 
 from .io_utils import write_json
 
-__all__ = ["PROGRESS_FILE", "ProgressFile", "read_progress", "progress_line", "tail_record"]
+__all__ = ["PROGRESS_FILE", "PROGRESS_EVERY_S", "ProgressFile", "read_progress", "progress_line", "tail_record"]
 
 PROGRESS_FILE = "progress.json"
+PROGRESS_EVERY_S = 1.0   # seconds between a training task's progress writes
 
 
 def tail_record(path: Path, max_bytes: int = 8192) -> dict | None:
@@ -46,7 +47,7 @@ class ProgressFile:
     Called as the trainer's callback (``Trainer.run(callback=pf, callback_every=1)``) it rewrites the
     file at most every ``min_interval_s`` seconds (and always on the first call of a stage)."""
 
-    def __init__(self, run_dir: str | Path, name: str, min_interval_s: float = 1.0):
+    def __init__(self, run_dir: str | Path, name: str, min_interval_s: float = PROGRESS_EVERY_S):
         self.path = Path(run_dir) / PROGRESS_FILE
         self.name, self.min_interval_s = name, float(min_interval_s)
         self.fields: dict = {}

@@ -12,6 +12,7 @@ its run folder. While tasks run, a board prints one line per running task (read 
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -114,8 +115,11 @@ def run_serial(specs: Iterable[RunSpec], on_done: Callable[[Outcome], None] | No
     return outcomes
 
 
-def _call(fn: Callable[..., dict], kwargs: dict) -> dict:
-    """The body of every Ray task (one remote function, exported once, for any spec)."""
+def _call(fn: Callable[..., dict], kwargs: dict, cpu_only: bool) -> dict:
+    """The body of every Ray task. ``cpu_only``: the task holds no GPU, so it sees none (whether Ray
+    hides a node's GPUs from such a task has changed between Ray versions)."""
+    if cpu_only:
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
     return fn(**kwargs)
 
 
@@ -151,7 +155,7 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
                      "retry_exceptions": False}
         # a task counts as running once its progress file changes (no clocks compared across nodes)
         before = {s.name: (read_progress(s.run_dir) or {}).get("updated") for s in specs}
-        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs): i for i, s in enumerate(specs)}
+        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0): i for i, s in enumerate(specs)}
         outcomes: list[Outcome | None] = [None] * len(specs)
         board = Board(len(specs), sys.stderr if stream is None else stream) if show_progress else None
         pending = list(refs)
@@ -194,7 +198,9 @@ class Board:
             tqdm = None
         self.tqdm = tqdm
         self.bars: dict[str, object] = {}
-        self.overall = tqdm(total=total, desc="batch", file=stream, position=0, dynamic_ncols=True) if tqdm else None
+        # the bars' own rates and times would be of the redraws: the counts and the tasks' ETAs instead
+        self.overall = tqdm(total=total, desc="batch", file=stream, position=0, dynamic_ncols=True,
+                            bar_format="{bar:20} {desc}") if tqdm else None
 
     def show(self, specs: list[RunSpec], outcomes: list[Outcome | None], before: dict[str, float | None]) -> None:
         """Redraw: ``outcomes`` (None: not ended) of ``specs``; ``before``: each progress file's time
@@ -228,7 +234,7 @@ class Board:
 
     def _show_tqdm(self, running: list[tuple[str, dict]], finished: int, counts: str) -> None:
         self.overall.n = finished
-        self.overall.set_postfix_str(counts, refresh=False)
+        self.overall.set_description_str(f"batch: {counts}", refresh=False)
         self.overall.refresh()
         names = {name for name, _ in running}
         for name in [n for n in self.bars if n not in names]:
@@ -237,10 +243,11 @@ class Board:
             bar = self.bars.get(name)
             if bar is None:
                 bar = self.bars[name] = self.tqdm(total=doc.get("steps") or 1, desc=name, file=self.stream,
-                                                  position=len(self.bars) + 1, leave=False, dynamic_ncols=True)
+                                                  position=len(self.bars) + 1, leave=False, dynamic_ncols=True,
+                                                  bar_format="{bar:20} {desc}")
             bar.total = doc.get("steps") or bar.total
-            bar.n = doc.get("step") or 0
-            bar.set_postfix_str(progress_line(name, doc).removeprefix(name).strip(), refresh=False)
+            bar.n = bar.total if doc.get("stage") in ("eval", "render") else doc.get("step") or 0
+            bar.set_description_str(progress_line(name, doc), refresh=False)
             bar.refresh()
 
     def close(self) -> None:

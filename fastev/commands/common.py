@@ -34,16 +34,20 @@ def config_from_args(args: argparse.Namespace, overrides_prefix: str = "") -> di
 
 def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:
     """The options of a command that runs tasks on a Ray cluster (``what``: what one task is)."""
+    from ..runner import RayOptions
+
+    default = RayOptions()
     p.add_argument("--address", default=None, help="the Ray cluster: auto (the one this machine is a node of), "
                    "HOST:PORT (its head, from a node), ray://HOST:PORT (its Ray Client server); default: a local "
                    "Ray instance on this machine")
     p.add_argument("--gpus-per-task", type=float, default=None, metavar="G",
                    help=f"GPUs each {what} holds (0.5: two share one; 0: CPUs only); default 1 where the cluster "
                         "has GPUs, else 0")
-    p.add_argument("--cpus-per-task", type=float_above(0.0), default=1.0, metavar="N",
+    p.add_argument("--cpus-per-task", type=float_above(0.0), default=default.cpus_per_task, metavar="N",
                    help=f"CPU cores each {what} holds (default %(default)s)")
-    p.add_argument("--max-retries", type=int_at_least(0), default=3, metavar="N",
-                   help=f"times a {what} whose worker or node died is run again (default %(default)s)")
+    p.add_argument("--max-retries", type=int_at_least(0), default=default.max_retries, metavar="N",
+                   help=f"how many times the task of a {what} whose worker or node died is run again "
+                        "(default %(default)s)")
 
 
 def ray_options(args: argparse.Namespace):

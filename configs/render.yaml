@@ -4,7 +4,7 @@ views: 60
 radius: null                # null: the mean camera distance of the training trajectory
 elevation_deg: 20.0
 fps: 24
-video: true                 # mp4 through OpenCV (falls back to PNG frames only, and says so)
+video: auto                 # H.264 mp4 (extra fastev[video]); auto: where installed, else PNG frames and a note
 depth: true
 mesh: false                 # marching cubes of the density (needs scikit-image)
 mesh_resolution: 128

@@ -25,7 +25,7 @@ from .evaluation.run import evaluate_run, render_views
 from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
-from .plots import LABEL_BAND, plot_curves, save_panel
+from .plots import LABEL_BAND, PLOTS_EXTRA, plot_curves, plots_available, save_panel
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -292,11 +292,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
            "step_speedup": m["ms_per_step"] / h["ms_per_step"],
            "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
-    plot_curves(out / "speed_psnr_vs_time.png",
-                {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
-                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
-                "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
-                "PSNR dB")
+    if plots_available():
+        plot_curves(out / "speed_psnr_vs_time.png",
+                    {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
+                         np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
+                    "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
+                    "PSNR dB")
     cols = [h, e, m]
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
@@ -318,7 +319,8 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
              "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
-             "", "![PSNR against time](speed_psnr_vs_time.png)"]
+             "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
+             else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]
     res["flat_runs"] = _flat_runs(runs)
     for label in res["flat_runs"]:
         ps = [p["psnr_db"] for p in runs[label]["curve"]]
@@ -361,6 +363,8 @@ def curves_image(path: Path, runs: dict[str, dict], by_steps: bool, title: str) 
 def _curves_line(out: Path, suite: str, runs: dict[str, dict], bcfg: dict) -> str:
     """The suite's curve image (``SUITE_curves.png``) and its Markdown line."""
     by_steps = bcfg.get("steps") is not None
+    if not plots_available():
+        return f"(no {suite}_curves.png: {PLOTS_EXTRA})"
     curves_image(out / f"{suite}_curves.png", runs, by_steps, f"{suite}: PSNR on {bcfg['curve_views']} view(s) "
                  f"every {bcfg['curve_every']} steps")
     return f"![{suite}_curves]({suite}_curves.png)"

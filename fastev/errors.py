@@ -27,6 +27,11 @@ class InputError(FastevError, ValueError):
         super().__init__(f"{head}field {field}: expected {expected}{tail}")
 
 
+class MissingDependencyError(FastevError, ImportError):
+    """An optional package that this input or output needs is not installed (the message says which
+    extra to install)."""
+
+
 class TrainingError(FastevError, RuntimeError):
     """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""
 

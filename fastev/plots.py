@@ -1,4 +1,5 @@
-"""Images people would rather look at: curves, depth maps, side-by-side panels (OpenCV only)."""
+"""Images people would rather look at: image panels and depth maps (OpenCV), line plots (matplotlib,
+the optional extra ``plots``)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,9 +7,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .io_utils import write_image
+from .errors import MissingDependencyError
+from .io_utils import atomic_path, write_image
 
-__all__ = ["plot_curves", "depth_to_color", "to_uint8", "save_panel"]
+__all__ = ["plot_curves", "plots_available", "depth_to_color", "to_uint8", "save_panel", "PLOTS_EXTRA"]
+
+PLOTS_EXTRA = "pip install 'fastev[plots]' (matplotlib)"
 
 _COLORS = [(200, 80, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 220), (120, 120, 120),
            (0, 0, 0), (140, 140, 0), (30, 90, 160)]   # BGR; nine series before a colour repeats
@@ -63,47 +67,51 @@ def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = N
     return Path(path)
 
 
+def plots_available() -> bool:
+    """Whether matplotlib (the ``plots`` extra) is installed."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def plot_curves(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, xlabel: str,
                 ylabel: str, log_y: bool = False, size: tuple[int, int] = (640, 400)) -> Path:
-    """Line plot of named (x, y) series to a PNG (axes with min/max ticks, legend)."""
-    W, H = size
-    img = np.full((H, W, 3), 255, np.uint8)
-    left, right, top, bottom = 60, 15, 30, 40
-    xs = [np.asarray(x, float) for x, _ in series.values()]
-    ys = [np.asarray(y, float) for _, y in series.values()]
+    """Line plot of named (x, y) series to a PNG, written atomically.
+
+    Args:
+        path: the PNG to write.
+        series: name -> (x [N], y [N]); non-finite y values are left out of the line.
+        title, xlabel, ylabel: the labels.
+        log_y: a logarithmic y axis (values <= 0 are left out).
+        size: (width, height) in pixels.
+    Returns:
+        ``path``. Raises MissingDependencyError without matplotlib (``PLOTS_EXTRA``).
+    """
+    if not plots_available():
+        raise MissingDependencyError(f"{Path(path).name}: line plots need matplotlib: {PLOTS_EXTRA}")
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)   # files only, never a window
+    from matplotlib.figure import Figure
+
+    dpi = 100
+    fig = Figure(figsize=(size[0] / dpi, size[1] / dpi), dpi=dpi, layout="constrained")
+    ax = fig.add_subplot()
+    for name, (x, y) in series.items():
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        ok = np.isfinite(x) & np.isfinite(y) & ((y > 0) if log_y else True)
+        style = "-" if ok.sum() > 1 else "o"
+        ax.plot(x[ok], y[ok], style, label=name, linewidth=1.2, markersize=3)
     if log_y:
-        ys = [np.log10(np.clip(y, 1e-12, None)) for y in ys]
-    finite = [v[np.isfinite(v)] for v in ys]
-    allx = np.concatenate([x for x in xs if len(x)]) if any(len(x) for x in xs) else np.array([0.0, 1.0])
-    ally = np.concatenate([v for v in finite if len(v)]) if any(len(v) for v in finite) else np.array([0.0, 1.0])
-    x0, x1 = float(allx.min()), float(allx.max()) or 1.0
-    y0, y1 = float(ally.min()), float(ally.max())
-    if y1 - y0 < 1e-12:
-        y0, y1 = y0 - 0.5, y1 + 0.5
-    if x1 - x0 < 1e-12:
-        x1 = x0 + 1.0
-
-    def px(x, y):
-        return (int(left + (x - x0) / (x1 - x0) * (W - left - right)),
-                int(H - bottom - (y - y0) / (y1 - y0) * (H - top - bottom)))
-
-    cv2.rectangle(img, (left, top), (W - right, H - bottom), (0, 0, 0), 1)
-    fmt = (lambda v: f"1e{v:.1f}") if log_y else (lambda v: f"{v:.3g}")
-    for v, pos in ((y0, H - bottom), (y1, top + 8)):
-        cv2.putText(img, fmt(v), (2, pos), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{x0:.3g}", (left, H - bottom + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    cv2.putText(img, f"{x1:.3g}", (W - right - 40, H - bottom + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
-    cv2.putText(img, xlabel, (W // 2 - 30, H - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, ylabel, (2, top - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, title, (left + 80, top - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    for k, ((name, _), x, y) in enumerate(zip(series.items(), xs, ys)):
-        c = _COLORS[k % len(_COLORS)]
-        ok = np.isfinite(y)
-        pts = np.array([px(a, b) for a, b in zip(x[ok], y[ok])], np.int32)
-        if len(pts) > 1:
-            cv2.polylines(img, [pts], False, c, 1, cv2.LINE_AA)
-        elif len(pts) == 1:
-            cv2.circle(img, tuple(int(v) for v in pts[0]), 2, c, -1)
-        cv2.putText(img, name, (left + 8, top + 16 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, c, 1, cv2.LINE_AA)
-    write_image(path, img)
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+    if series:
+        ax.legend(fontsize="small")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
     return Path(path)

@@ -38,3 +38,63 @@ def test_the_ablation_row_takes_each_runs_render_without_its_old_label(tmp_path)
     body = img[LABEL_BAND:]
     for k, value in enumerate((30, 90, 160)):                 # ground truth once, then each run's render
         np.testing.assert_array_equal(body[:, k * 34:k * 34 + 30], _tile(value))
+
+
+def test_curves_are_drawn_by_matplotlib_with_labelled_axes(tmp_path):
+    from fastev.plots import plot_curves
+
+    x = np.arange(50)
+    series = {"total": (x, np.exp(-x / 10.0) + 0.01), "geo": (x, np.full(50, np.nan))}
+    img = cv2.imread(str(plot_curves(tmp_path / "c.png", series, "losses", "step", "loss", log_y=True,
+                                     size=(400, 300))))
+    assert img.shape == (300, 400, 3)
+    assert (img < 128).any() and (img > 250).mean() > 0.5     # ink on a light background
+
+
+def test_curves_without_matplotlib_name_the_extra(tmp_path, monkeypatch):
+    import fastev.plots as plots
+    from fastev.errors import MissingDependencyError
+
+    monkeypatch.setattr(plots, "plots_available", lambda: False)
+    try:
+        plots.plot_curves(tmp_path / "c.png", {"a": ([0, 1], [1, 2])}, "t", "x", "y")
+    except MissingDependencyError as e:
+        assert "fastev[plots]" in str(e) and not (tmp_path / "c.png").exists()
+    else:
+        raise AssertionError("no error without matplotlib")
+
+
+def test_video_is_h264_that_browsers_play(tmp_path):
+    import imageio.v3 as iio
+
+    from fastev.video import write_video
+
+    frames = [np.full((25, 33, 3), 10 * i, np.uint8) for i in range(6)]   # odd sizes: padded to even
+    path = write_video(tmp_path / "v.mp4", frames, fps=12)
+    meta = iio.immeta(path, plugin="FFMPEG")
+    assert meta["codec"] == "h264" and meta["pix_fmt"].startswith("yuv420p") and meta["fps"] == 12
+    back = iio.imread(path, plugin="FFMPEG")
+    assert back.shape == (6, 26, 34, 3)
+    assert abs(int(back[5, :25, :33].mean()) - 50) <= 3
+
+
+def test_render_video_setting_is_checked_up_front(monkeypatch):
+    import fastev.evaluation.novel as novel
+    import fastev.video as video
+    from fastev.errors import InputError, MissingDependencyError
+
+    monkeypatch.setattr(video, "video_available", lambda: False)
+    monkeypatch.setattr(novel, "video_available", lambda: False)
+    assert novel.video_wanted({"video": "auto"}) is False and novel.video_wanted({"video": False}) is False
+    try:
+        novel.video_wanted({"video": True})
+    except MissingDependencyError as e:
+        assert "fastev[video]" in str(e)
+    else:
+        raise AssertionError("video: true without the extra passed")
+    try:
+        novel.video_wanted({"video": "sometimes"})
+    except InputError as e:
+        assert e.field == "render.video"
+    else:
+        raise AssertionError("a bad render.video passed")

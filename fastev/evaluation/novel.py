@@ -10,11 +10,12 @@ from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import atomic_path, write_text
 from ..plots import depth_to_color, to_uint8
+from ..video import VIDEO_EXTRA, require_video, video_available, write_video
 from ..scene.trajectory import look_at
 from ..train.run_folder import check_output_folder
 from .run import check_finite_renders, load_run, render_views
 
-__all__ = ["orbit_poses", "render_run"]
+__all__ = ["orbit_poses", "render_run", "video_wanted"]
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
 _RENDER_RANGES = (("views", 1, True, False), ("radius", 0, False, True), ("fps", 0, False, False),
@@ -31,10 +32,25 @@ def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0
     return np.stack(out)
 
 
+def video_wanted(cfg: dict) -> bool:
+    """``render.video``: true (an error up front without the ``video`` extra), false, or auto (a video
+    where the extra is installed; a note beside the frames where not)."""
+    v = cfg["video"]
+    if v is True:
+        require_video("render.video: true")
+        return True
+    if v is False:
+        return False
+    if v != "auto":
+        raise InputError("config", "render.video", "true, false or auto", repr(v))
+    return video_available()
+
+
 def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None, poses_file: str | Path | None = None,
                device: str = "auto", progress: bool = True) -> dict:
     """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote."""
     check_ranges(cfg, "render", _RENDER_RANGES)
+    video = video_wanted(cfg)
     out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "render", "--out")
     scene, _, model, step = load_run(run_dir, device)
     if cfg["trajectory"] == "file" or poses_file:
@@ -65,38 +81,14 @@ def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None
             with atomic_path(p) as tmp:
                 cv2.imwrite(str(tmp), depth_to_color(r["depth"][i], r["opacity"][i] > 0.5))
             written["depth"].append(str(p))
-    if cfg["video"]:
-        written["video"] = _write_video(out_dir / "orbit.mp4", frames, int(cfg["fps"]))
+    if video:
+        written["video"] = str(write_video(out_dir / "orbit.mp4", frames, int(cfg["fps"])))
+    elif cfg["video"] == "auto":
+        write_text(out_dir / "orbit.txt", f"No orbit.mp4: writing videos needs {VIDEO_EXTRA}; the frames are PNGs\n")
     if cfg["mesh"]:
         written["mesh"] = _write_mesh(model, scene, out_dir / "mesh.obj", int(cfg["mesh_resolution"]),
                                       float(cfg["mesh_threshold"]))
     return written
-
-
-def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> str | None:
-    """mp4 through OpenCV; None (with a note beside the frames) where no mp4 writer exists."""
-    try:
-        return _encode(path, frames, fps)
-    except _NoVideo:
-        return None
-
-
-def _encode(path: Path, frames: list[np.ndarray], fps: int) -> str:
-    h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not vw.isOpened():
-            write_text(path.with_suffix(".txt"), "OpenCV could not open an mp4 writer here; the frames are PNGs\n")
-            vw.release()
-            raise _NoVideo()
-        for f in frames:
-            vw.write(f)
-        vw.release()
-    return str(path)
-
-
-class _NoVideo(Exception):
-    pass
 
 
 def _write_mesh(model, scene, path: Path, res: int, threshold: float) -> str:

@@ -718,10 +718,14 @@ class Trainer:
         return threshold_summary(offsets, seen, C, self.true_thresholds)
 
     def _plot_losses(self) -> None:
-        from ..plots import plot_curves
+        from ..plots import PLOTS_EXTRA, plot_curves, plots_available
 
         log = self.run_dir / "log.jsonl"
         if not log.is_file():
+            return
+        if not plots_available():
+            if self.progress:
+                print(f"fastev train: no loss.png (the losses are in log.jsonl): {PLOTS_EXTRA}", file=sys.stderr)
             return
         rows = [json.loads(l) for l in log.read_text().splitlines() if l.strip()]
         rows = [r for r in rows if "step" in r and "event" in r]

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...errors import FastevError, InputError
+from ...errors import InputError, MissingDependencyError
 from ...io_utils import atomic_folder
 from ..camera import PinholeCamera
 from ..events import EventStream
@@ -23,10 +23,6 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 #: carries no intrinsics (aedat4, DSEC h5, PAEv3d h5, plain npz without --intrinsics). Scenes that use it
 #: are marked ``extra.intrinsics: nominal`` and ``fastev inspect`` says so.
 NOMINAL_FOV_X_DEG = 60.0
-
-
-class MissingDependencyError(FastevError, ImportError):
-    """An optional package that this input needs is not installed (the message says which and how)."""
 
 
 @dataclass

@@ -11,7 +11,7 @@ import sys
 
 from .errors import run_reporting_errors
 
-COMMANDS = ("simulate", "convert", "inspect", "priors", "train", "eval", "render", "bench", "demo")
+COMMANDS = ("simulate", "convert", "inspect", "priors", "train", "eval", "render", "view", "bench", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import json
 
-from .common import add_config_args, config_from_args
+from .common import add_config_args, config_from_args, float_above
+from .view import add_viewer_args, viewer_settings
 
 
 def register(sub) -> None:
@@ -14,6 +15,11 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue from the newest checkpoint in --out: the same SCENE and model settings, a "
                         "train.steps beyond the checkpoint's step")
+    p.add_argument("--viewer", action="store_true", help="serve the web viewer of the model while it trains "
+                   "(the extra fastev[viewer]; see fastev view)")
+    p.add_argument("--viewer-budget", type=float_above(0.0), default=0.05, metavar="SHARE",
+                   help="the most of the wall time the viewer may spend rendering (default 0.05)")
+    add_viewer_args(p, "viewer-")
     add_config_args(p)
     p.set_defaults(func=run)
 
@@ -24,6 +30,25 @@ def run(args) -> int:
     cfg = config_from_args(args, "train")
     if args.arch:
         cfg["train"]["arch"] = args.arch
-    summary = Trainer(args.scene, cfg, args.out, resume=args.resume, progress=not args.quiet and None).run()
+    if args.viewer:   # before the run folder is made
+        from ..viewer.server import require_viser
+
+        require_viser()
+    trainer = Trainer(args.scene, cfg, args.out, resume=args.resume, progress=not args.quiet and None)
+    live = None
+    if args.viewer:
+        import sys
+
+        from ..viewer.live import LiveViewer
+
+        live = LiveViewer(trainer, viewer_settings(args, "viewer-"), args.viewer_budget)
+        print(f"fastev train: viewer at {live.viewer.url()}", file=sys.stderr, flush=True)
+    try:
+        summary = trainer.run(callback=live, callback_every=1 if live else 0)
+        if live is not None:
+            summary["viewer_render_share"] = round(live.share(), 4)
+    finally:
+        if live is not None:
+            live.close()
     print(json.dumps(summary, indent=2))
     return 0

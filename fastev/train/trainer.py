@@ -196,6 +196,7 @@ class Trainer:
         self.lr_scale = 1.0
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
+        self.last_scalars: dict = {}   # the latest step's scalars (for callbacks such as the live viewer)
         self.init_report = self._report_dead_init() if existing is None else None
         if state is not None:
             self._restore(state, existing)
@@ -627,7 +628,7 @@ class Trainer:
                     self._rollback(scalars["total"], f"weight {bad} not finite after the step")
                     continue
             rays_acc += scalars["rays"]
-            last = scalars
+            last = self.last_scalars = scalars
             if s % int(tcfg["log_every"]) == 0 or s == steps:
                 now = time.perf_counter()
                 rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,

@@ -1,0 +1,1 @@
+"""The web viewer: ``fastev view RUN`` and ``fastev train ... --viewer`` (the optional extra ``viewer``)."""

@@ -22,7 +22,7 @@ levels: 3                 # up to this many pyramid levels (3: 1/4, 1/2, 1 resol
 max_events: 200000        # events per window used by the optimiser (strided subsample above)
 coarse_thinning: 2.0      # levels at scale s < 1 fit on every round(s^-p)-th event (p = this; 0: all), >= 2000 a window
 stop_tol: 0.003           # a batch's ascent stage stops early once no window's best contrast rose by more than this
-                          # fraction in 10 steps (0: all iterations; 1.15-1.4x less time, same flow error, BENCHMARKS)
+                          # fraction in 10 steps (0: all iterations; stopping saves time at the same flow error)
 batch_windows: 64         # windows per kernel launch (does not change the result)
 polarity: together        # together (one image of warped events per window) | split (one per polarity, contrasts summed)
 anchor_frames: 20         # 0: fit every training window itself; A > 0: fit windows of A frames ("anchors") and give
@@ -30,4 +30,4 @@ anchor_frames: 20         # 0: fit every training window itself; A > 0: fit wind
 anchor_stride: 10         # frames between neighbouring anchors' centres (anchor_frames > 0)
 refit_below: 0.99         # anchor_frames > 0: a window whose contrast gain under the anchors' motion is below this is
                           # fitted on its own events too (keeps the sharper fit); 1.0 refits any gain < 1, but gains
-                          # of 0.997-1 are noise of short windows, whose own fits were 10-40x worse (BENCHMARKS)
+                          # just under 1 are the noise of short windows, whose own fits overfit it (BENCHMARKS)

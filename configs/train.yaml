@@ -16,14 +16,14 @@ event:
   learn_threshold: false    # optimise log C jointly (Robust e-NeRF / SaENeRF style)
   pixel_thresholds: false   # learn a per-pixel log-threshold offset for each polarity (C+ where a window's net
                             # polarity is > 0, C- where < 0), relative to C (mean 0 over the pixels seen): real
-                            # sensors' thresholds vary from pixel to pixel (docs/BENCHMARKS.md "Per-pixel thresholds")
-  pixel_threshold_lr: 0.05  # Adam step of the offsets (0.02: 1.4 dB less on the spread-0.1 scene, two seeds)
+                            # sensors' thresholds vary from pixel to pixel (docs/BENCHMARKS.md "Noise robustness")
+  pixel_threshold_lr: 0.05  # Adam step of the offsets (chosen on a simulated threshold spread; BENCHMARKS)
   pixel_threshold_reg: 0.1  # weight of the offsets' mean square (on the step's event pixels), pulling them to 0
   pixel_threshold_after: 0  # steps before the offsets start to learn (the field first learns with one C)
   pixel_threshold_local_px: null  # null: after each step the offsets are centred on their mean over all pixels
                             # seen; R: on the mean of the seen ones within about R pixels (each polarity; a tent of
-                            # two boxes), so that only the pixel-to-pixel part is learned: a truer map, but 1.4-1.7 dB
-                            # worse images at R = 3 on the spread-0.1 scene (two seeds, docs/BENCHMARKS.md)
+                            # two boxes), so that only the pixel-to-pixel part is learned: a truer map of the
+                            # sensor's thresholds, not better images (docs/BENCHMARKS.md "Noise robustness")
   refractory_s: null        # the sensor's refractory period, seconds: windows where a pixel fired at its top rate
                             # (two events closer than refractory_slack * this) may have lost crossings, and the
                             # event loss takes their sum as a lower bound only; scene: the period scene.yaml records
@@ -60,8 +60,8 @@ losses:
   geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000, flow: derotated}
                             # geometry loss: L1(s / max s, D_min / D) per window on event rays; s = flow: magnitude
                             # (the paper's |F|) or derotated (the inverse distance the flow implies once the known
-                            # camera rotation is removed; on orbits |F| asks for depths 70-90 % off, the de-rotated
-                            # flow for the true ones: tools/check_geometry_prior.py)
+                            # camera rotation is removed; on orbits |F| does not follow the inverse depth, the
+                            # de-rotated flow does: tools/check_geometry_prior.py)
 
 hashgrid:
   n_levels: 16

@@ -184,8 +184,8 @@ def _time_to(curve: list[dict], target: float) -> float | None:
 
 def _flat_runs(runs: dict[str, dict], tol_db: float = 0.05) -> list[str]:
     """Labels of the runs whose learning curve has at least two points within ``tol_db`` of each
-    other everywhere: a field that learned nothing in its budget (the MLP whose density died, seen
-    on an H100), for which a time to a common PSNR measures its first curve point only."""
+    other everywhere: a field that learned nothing in its budget (e.g. an MLP whose density died at
+    the start), for which a time to a common PSNR measures its first curve point only."""
     flat = []
     for label, r in runs.items():
         ps = [p["psnr_db"] for p in r.get("curve") or []]
@@ -253,7 +253,7 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
 
 def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
-    ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
+    ``bench.runs`` a call trains only some of them (to split the suite over shorter runs) and
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
     and the MLP are there (event-only is an optional third column), until then the result is marked
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""

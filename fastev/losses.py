@@ -145,7 +145,7 @@ def flow_inverse_distance(flow: torch.Tensor,      # [R, 2] displacement over th
     This is what PAEv3d's geometry loss assumes |F| to be ("flow magnitude proportional to inverse
     depth", true for a camera that only translates sideways). For a camera that turns to keep the
     object in view (an orbit), |F| ~ |1/D - 1/D_fixated| instead, and the raw magnitude asks for
-    depths off by ~70-90 % (``tools/check_geometry_prior.py``). Lens distortion is ignored here.
+    depths far from the true ones (``tools/check_geometry_prior.py``). Lens distortion is ignored here.
     """
     R0, R1 = pose0[:, :3, :3], pose1[:, :3, :3]
     rel = R1.transpose(1, 2) @ R0                                              # [R, 3, 3]

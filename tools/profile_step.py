@@ -19,7 +19,7 @@ operators with the most time (kernels' autograd functions such as ``_HashEncodeB
 
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.hash_encoding._CPU_BACKWARD_BY_LEVEL``),
-to compare the two in one session on one machine.
+to compare the two on one machine with the same inputs.
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ learning them (``train.event.pixel_thresholds``) can recover.
 SCENE must hold ``sensor_thresholds.npz`` (``fastev simulate`` writes it). The run uses the
 per-pixel map with every offset set to log(C(u) / C) from the file and never updated
 (``train.event.pixel_threshold_after`` beyond the run's steps); then ``fastev eval RUN`` scores it as
-any run. The learned runs are compared with this one in docs/BENCHMARKS.md "Per-pixel thresholds".
+any run. The learned runs are compared with this one in docs/BENCHMARKS.md "Noise robustness".
 """
 from __future__ import annotations
 

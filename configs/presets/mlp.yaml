@@ -1,8 +1,8 @@
 # The EventNeRF baseline: its MLP field and its per-pixel sampling with 1024 rays a step, event loss only.
 # seed 5: EventNeRF's density-head init (bias from N(0, 25)) is a draw, and at the default seed 0 the fine
-# network starts with no density anywhere (optical depth across the box ~1e-6; on an H100 it rendered only
-# the background for 3763 steps). EventNeRF's own configs pick a seed per scene (seed_offset); at 5 both
-# networks start with a density of about 1 / m (the trainer reports a network that starts empty).
+# network starts with no density anywhere and renders only the background. EventNeRF's own configs pick
+# a seed per scene (seed_offset); at 5 both networks start with density (tools/mlp_init_scan.py lists the
+# seeds; the trainer reports a network that starts empty).
 train:
   arch: mlp
   seed: 5

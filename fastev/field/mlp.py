@@ -9,7 +9,7 @@ remap of the trunk + encoded view direction through one 128-wide layer and a sig
 
 The density head's init matters: with PyTorch's default init and a ReLU the first Adam steps push
 every density below zero, the field renders only the background and, with no gradient through the
-ReLU, never recovers (seen on an H100: 1800 steps at a constant PSNR, depth AbsRel 1.0).
+ReLU, never recovers.
 """
 from __future__ import annotations
 

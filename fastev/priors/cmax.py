@@ -663,7 +663,7 @@ def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = No
     sub = batch.subsample(s.max_events)
     scales = _levels(s.levels, batch.height, batch.width)
     # a homography refines the translation on the finest levels anyway: its translation stage stops one
-    # level short (measured on the benchmark scenes: the same flow error, about 20 % less time)
+    # level short (on the benchmark scenes: the same flow error in less time)
     tscales = scales[:-1] if s.model in ("homography", "grid_flow") and len(scales) > 1 else scales
     trans, diverged, _ = _stage(sub, "translation", (1, 1), _search_translation(sub, s), s, None, tscales)
     if s.model == "translation":

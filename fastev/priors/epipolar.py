@@ -35,9 +35,8 @@ __all__ = ["CameraMotion", "MAX_LINE_ERROR_PX", "scene_motion"]
 _INV_DEPTH_STEP = 1e-4   # finite-difference step of the inverse depth, as a fraction of 1 / |camera travel|
 _MIN_TRAVEL = 1e-12      # a window whose camera centre moves less (world units) only rotates
 MAX_LINE_ERROR_PX = 0.25  # a window has lines only where they are this close to the exact flow of a point at
-                          # the depth its camera would orbit (first order: on an orbit of 346 x 260 px, 60-degree
-                          # field, the exact flow strays from them by 0.12 px at 30 degrees a window, 0.95 px at
-                          # 45, 4.1 px at 60: `python tools/prior_error_parts.py --orbit`)
+                          # the depth its camera would orbit: they are first order, and a camera that turns far
+                          # within a window bends them (`python tools/prior_error_parts.py --orbit` prints how far)
 
 
 @dataclass(frozen=True)

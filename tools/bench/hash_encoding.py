@@ -2,7 +2,7 @@
 
 ``bench_cases(device, quick)`` returns zero-argument callables over pre-built inputs; a runner
 times them (CUDA-synchronised medians). Realistic size: 2**20 points, 16 levels x 2 features,
-2**19 rows per level, resolutions 16 to 2048. Points uniform in the unit cube (the issue's case,
+2**19 rows per level, resolutions 16 to 2048. Points uniform in the unit cube (the usual benchmark case,
 no two consecutive points alike) and, as a renderer feeds them, samples along rays in order
 (4096 chords of the cube, 256 evenly spaced samples each); and both reading a float16 copy of
 the table.

@@ -1,10 +1,11 @@
-"""Facts about a scene folder, a printable summary, and an image of its accumulated events."""
+"""Facts about a scene folder (or a recording file), a printable summary, and an image of its accumulated events."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..io_utils import write_image
 from .events import EventStream
 from .hot_pixels import find_hot_pixels
@@ -53,14 +54,27 @@ def _trajectory_facts(scene: Scene) -> dict | None:
     }
 
 
-def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
-    """Load the scene folder ``path`` and describe it (plain types, JSON-ready).
+def inspect_scene(path: str | Path, image: str | Path | bool = True, *, width: int | None = None,
+                  height: int | None = None) -> dict:
+    """Load the scene folder ``path`` (or read the recording file ``path`` as ``fastev convert`` would,
+    writing nothing) and describe it (plain types, JSON-ready).
 
-    ``image``: True writes the event image to ``path/inspect.png``, a path writes it there, False
-    writes none. Times in seconds, rates per second, positions in metres (world frame).
+    ``image``: True writes the event image to ``path/inspect.png`` (for a scene folder; a recording
+    file gets none), a path writes it there, False writes none. ``width``, ``height``: sensor size in
+    pixels for a recording that does not record it. Times in seconds, rates per second, positions in
+    metres (world frame).
     """
     path = Path(path)
-    scene = Scene.load(path)
+    if path.is_file():
+        from .convert import read_scene   # convert imports the format readers; a scene folder needs none
+
+        scene = read_scene(path, width=width, height=height, progress=False)
+        image = False if image is True else image
+    else:
+        if width is not None or height is not None:
+            raise InputError(path, "width/height", "a recording file (a scene folder records its sensor size)",
+                             f"--width {width} --height {height} for a folder")
+        scene = Scene.load(path)
     ev, cam, meta = scene.events, scene.camera, scene.meta
     counts = ev.counts()
     info = {

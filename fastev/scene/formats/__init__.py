@@ -10,6 +10,7 @@ and, where writing makes sense, ``write(scene, dst, *, overwrite=False, ...) -> 
     dsec          DSEC h5 (events/{x,y,t,p}, ms_to_idx, t_offset)             read
     paev3d        PAEv3d's event.h5 (N x 4 [t, x, y, p])                      read, write
     aedat4        DV / DVXplorer aedat4 (needs dv-processing)                 read
+    prophesee     Prophesee RAW EVT 2.0/3.0, DAT (needs fastev[prophesee])    read
     npz           plain npz of x, y, t, p (+ width, height)                   read, write
 
 Detection tries the formats in that order; see docs/SCENE_FORMAT.md for each format's rules.
@@ -23,7 +24,7 @@ from types import ModuleType
 
 from ...errors import InputError
 from ..scene import Scene
-from . import aedat4, dsec, ecd, eventnerf, fastev_scene, npz, paev3d, robust_enerf
+from . import aedat4, dsec, ecd, eventnerf, fastev_scene, npz, paev3d, prophesee, robust_enerf
 from .base import MissingDependencyError, ReadOptions, Recording
 from .poses import read_intrinsics, read_poses
 
@@ -31,7 +32,7 @@ __all__ = ["FORMATS", "READABLE", "WRITABLE", "detect_format", "read_recording",
            "read_intrinsics", "ReadOptions", "Recording", "MissingDependencyError"]
 
 FORMATS: dict[str, ModuleType] = {m.NAME: m for m in (fastev_scene, eventnerf, robust_enerf, ecd, dsec, paev3d,
-                                                        aedat4, npz)}
+                                                        aedat4, prophesee, npz)}
 READABLE = tuple(FORMATS)
 WRITABLE = tuple(name for name, m in FORMATS.items() if hasattr(m, "write"))
 

@@ -623,7 +623,8 @@ def test_aedat4_without_dv_processing(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------------------------- detection
 def test_detection_and_registry(tmp_path):
-    assert set(FORMATS) == {"fastev", "eventnerf", "robust_enerf", "ecd", "dsec", "paev3d", "aedat4", "npz"}
+    assert set(FORMATS) == {"fastev", "eventnerf", "robust_enerf", "ecd", "dsec", "paev3d", "aedat4", "prophesee",
+                            "npz"}
     (tmp_path / "notes.txt").write_text("hello\n")
     e = _err(detect_format, tmp_path / "notes.txt")
     assert e.field == "format" and "--format" in e.expected

@@ -35,7 +35,8 @@ def _header(evt: str = "3.0", size: tuple[int, int] | None = (W, H), end: bool =
     """A Metavision RAW header: '% key value' lines, optionally closed by '% end'."""
     out = ["% date 2024-01-01 00:00:00", f"% evt {evt}"]
     if size is not None:
-        out += [f"% format EVT{evt.replace('.0', '')};height={size[1]};width={size[0]}", f"% geometry {size[0]}x{size[1]}"]
+        out += [f"% format EVT{evt.replace('.0', '')};height={size[1]};width={size[0]}",
+                f"% geometry {size[0]}x{size[1]}"]
     out += list(lines) + (["% end"] if end else [])
     return ("\n".join(out) + "\n").encode()
 
@@ -156,18 +157,23 @@ def test_legacy_header_gets_the_sensor_of_its_camera_plugin(tmp_path):
     assert rec.extra["camera_model"] == "hal_plugin_gen3_fx3"
 
 
-def test_dat_file_written_from_the_specification_reads_back_exactly(tmp_path):
+@pytest.mark.parametrize("event_type", [0x0C, 0x00])   # CD events (Metavision), 2D events (Gen1, N-CARS)
+def test_dat_file_written_from_the_specification_reads_back_exactly(tmp_path, event_type):
     _needs("faery")
     t, x, y, p = _events(200, 70_000, 50_000, seed=2)
-    # DAT: '%' header, then event type (0x0C: CD) and size (8) bytes, then per event a little-endian
-    # uint32 timestamp (us) and a uint32 with x in bits 0..13, y in bits 14..27, polarity in bit 28
+    # DAT: '%' header, then event type and size (8) bytes, then per event a little-endian uint32
+    # timestamp (us) and a uint32 with x in bits 0..13, y in bits 14..27, polarity in bits 28..31
     body = np.zeros(len(t), [("t", "<u4"), ("w", "<u4")])
     body["t"] = t
     body["w"] = x | (y << 14) | (p << 28)
+    head = f"% Date 2024-01-01 00:00:00\n% Version 2\n% Width {W}\n% Height {H}\n".encode()
     path = tmp_path / "rec.dat"
-    path.write_bytes(f"% Version 2\n% Width {W}\n% Height {H}\n".encode() + bytes([0x0C, 8]) + body.tobytes())
+    path.write_bytes(head + bytes([event_type, 8]) + body.tobytes())
     assert detect_format(path) == "prophesee"
     _check_exact(read_recording(path), t, x, y, p)
+    path.write_bytes(head + bytes([0x0E, 8]) + body.tobytes())   # trigger events only
+    e = _err(read_recording, path)
+    assert e.where.endswith("rec.dat") and e.field == "event type"
 
 
 def test_missing_decoder_names_the_extra(tmp_path, monkeypatch):

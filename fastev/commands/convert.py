@@ -13,9 +13,9 @@ from .common import float_above, int_at_least
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("convert", help="convert a recording into a fastev scene folder",
                        description="Convert an event recording (EventNeRF, PAEv3d h5, DSEC h5, Event Camera Dataset "
-                                   "text, Robust e-NeRF npz, aedat4, plain npz, or a fastev scene) into a fastev scene "
-                                   "folder, or export a scene to another layout with --to. A recording without poses "
-                                   "becomes an events-only scene.")
+                                   "text, Robust e-NeRF npz, aedat4, Prophesee RAW / DAT, plain npz, or a fastev "
+                                   "scene) into a fastev scene folder, or export a scene to another layout with --to. "
+                                   "A recording without poses becomes an events-only scene.")
     p.add_argument("src", help="input file or folder")
     p.add_argument("dst", help="output scene folder (or file, for --to npz / paev3d)")
     p.add_argument("--format", choices=READABLE, help="input format (default: detected)")

@@ -8,7 +8,8 @@ from .common import int_at_least
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("inspect", help="summarise a scene folder (or a recording file) and write an image of its events",
+    p = sub.add_parser("inspect", help="summarise a scene folder or a recording file and write an image of its "
+                       "events",
                        description="Print a scene's events, rate, duration, resolution, polarity balance, poses "
                                    "(count, span, camera path) and ground truth, and write an image of the "
                                    "accumulated events (red positive, blue negative). A recording file that "

@@ -25,13 +25,13 @@ from ...errors import InputError
 from ..events import EventStream
 from .base import Clock, MissingDependencyError, ReadOptions, Recording, sensor_size
 
-__all__ = ["NAME", "detect", "read", "read_header", "RawHeader", "LEGACY_PLUGIN_SIZES"]
+__all__ = ["NAME", "detect", "read", "read_header", "decode", "RawHeader", "LEGACY_PLUGIN_SIZES"]
 
 NAME = "prophesee"
 INSTALL = 'pip install "fastev[prophesee]"'
 
-#: header encoding -> (name, bytes per word, decoding package)
-ENCODINGS = {"2.0": ("EVT 2.0", 4, "faery"), "3.0": ("EVT 3.0", 2, "evt3")}
+#: header encoding -> (name, bytes per word)
+ENCODINGS = {"2.0": ("EVT 2.0", 4), "3.0": ("EVT 3.0", 2)}
 #: ``% format`` names of the EVT encodings, as the ``% evt`` line spells them
 FORMAT_NAMES = {"EVT2": "2.0", "EVT2.0": "2.0", "EVT21": "2.1", "EVT2.1": "2.1", "EVT3": "3.0", "EVT3.0": "3.0"}
 #: (width, height) of the cameras that headers without a geometry line name by plugin (Metavision's
@@ -163,13 +163,36 @@ def _decode_faery(path: Path, hdr: RawHeader, width: int, height: int, version: 
     if _faery_header_length(path) != hdr.length:   # data after '% end' that begins like a header line
         raise InputError(path, "header", "event data that faery can tell from the header (its decoder ignores "
                          "'% end')", f"the data after '% end' at byte {hdr.length} reads as one more header line")
+    # faery's file decoders themselves: its stream wrapper refuses DAT files of 2D events (Gen1, N-CARS)
+    ext = importlib.import_module("faery.extension")
     try:
-        stream = faery.events_stream_from_file(path, dimensions_fallback=(width, height), version_fallback=version)
-        chunks = [c for c in stream if len(c)]
+        if version.startswith("dat"):
+            with ext.dat.Decoder(str(path), (width, height), version) as dec:
+                if dec.event_type not in ("cd", "2d"):
+                    raise InputError(path, "event type", "CD or 2D events (type byte 0x0C or 0x00)",
+                                     f"{dec.event_type} events")
+                chunks = [c for c in dec if len(c)]
+            polarity = "payload"
+        else:
+            with ext.evt.Decoder(str(path), (width, height), version) as dec:
+                chunks = [c["events"] for c in dec if len(c.get("events", ()))]
+            polarity = "on"
     except RuntimeError as e:
         raise _faery_error(path, e, width, height) from None
-    a = np.concatenate(chunks) if chunks else np.zeros(0, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("on", "?")])
-    return a["t"], a["x"], a["y"], a["on"]
+    if not chunks:
+        return tuple(np.zeros(0, np.int64) for _ in range(4))
+    a = np.concatenate(chunks)
+    return a["t"], a["x"], a["y"], np.minimum(a[polarity], 1)   # a DAT payload above 1 is ON, as faery reads it
+
+
+def decode(path: Path, hdr: RawHeader, width: int, height: int) -> tuple[np.ndarray, ...]:
+    """[N] t (us), x, y, p (0/1) of the recording at ``path`` (header ``hdr``), as its decoder gives them
+    (EVT 3.0: evt3; EVT 2.0 and DAT: faery, which refuses events outside ``width`` x ``height``)."""
+    if path.suffix.lower() == ".dat":
+        return _decode_faery(path, hdr, width, height, "dat1" if hdr.version in ("1", "1.0") else "dat2")
+    if hdr.version == "3.0":
+        return _decode_evt3(path)
+    return _decode_faery(path, hdr, width, height, "evt2")
 
 
 def _check_inside(path: Path, x: np.ndarray, y: np.ndarray, width: int, height: int, size_from: str) -> None:
@@ -189,7 +212,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     is_dat = path.suffix.lower() == ".dat"
     if is_dat:
         # DAT: 2 bytes (event type, event size) after the header, then 8-byte events
-        word, name, version = 8, "DAT", "dat1" if hdr.version in ("1", "1.0") else "dat2"
+        word, name = 8, "DAT"
         data_start = hdr.length + 2
     else:
         if hdr.version not in ENCODINGS:
@@ -197,13 +220,13 @@ def read(path: Path, opts: ReadOptions) -> Recording:
                 f"'% format {hdr.keys['format']}'" if "format" in hdr.keys else "no '% evt' or '% format' line")
             raise InputError(path, "encoding", "EVT 2.0 or EVT 3.0 ('% evt 2.0' / '% evt 3.0' in the header; "
                              "fastev reads no other Prophesee encoding)", said)
-        name, word, _ = ENCODINGS[hdr.version]
-        version = "evt2" if hdr.version == "2.0" else "evt3"
+        name, word = ENCODINGS[hdr.version]
         data_start = hdr.length
     n_bytes = path.stat().st_size - data_start
     if n_bytes <= 0:
         raise InputError(path, "events", "event data after the header",
-                         f"nothing after the {hdr.length}-byte header (an empty recording, or a file cut at its header)")
+                         f"nothing after the {hdr.length}-byte header (an empty recording, or a file cut at its "
+                         "header)")
     if n_bytes % word:
         raise InputError(path, "file", f"whole {8 * word}-bit {name} words after the header (a complete recording)",
                          f"{n_bytes:,} data bytes, {n_bytes % word} past the last whole word: the file was cut "
@@ -211,10 +234,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     rule = "its header has no '% geometry' line and names no camera whose sensor size fastev knows"
     width, height = sensor_size(opts, path, hdr.size, rule=rule)
     size_from = "--width/--height" if opts.width is not None else hdr.size_from
-    if version == "evt3":
-        t, x, y, p = _decode_evt3(path)
-    else:
-        t, x, y, p = _decode_faery(path, hdr, width, height, version)
+    t, x, y, p = decode(path, hdr, width, height)
     if len(t) == 0:
         raise InputError(path, "events", "at least one CD (change detection) event",
                          f"none in {n_bytes // word:,} {name} words")

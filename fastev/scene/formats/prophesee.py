@@ -41,7 +41,7 @@ LEGACY_PLUGIN_SIZES = {
     "hal_plugin_gen31_evk3": (640, 480), "hal_plugin_gen4_fx3": (1280, 720), "hal_plugin_gen4_evk2": (1280, 720),
     "hal_plugin_gen41_evk2": (1280, 720), "hal_plugin_gen41_evk3": (1280, 720),
 }
-HEADER_LIMIT = 1 << 20   # the most bytes of '%' header lines read
+HEADER_LIMIT = 1 << 16   # the most bytes of '%' header lines read (Metavision writes well under 1 KiB)
 
 
 @dataclass
@@ -81,6 +81,7 @@ def read_header(path: Path) -> RawHeader:
         end = data.find(b"\n", pos)
         if end < 0:
             raise InputError(path, "header", "a text header of complete '%' lines followed by the event data",
+                             f"over {HEADER_LIMIT:,} bytes of header lines" if len(data) == HEADER_LIMIT else
                              f"the file ends inside header line {data[pos:pos + 40]!r} (truncated inside the header)")
         line = data[pos + 1:end].decode("utf-8", "replace").strip()
         pos = end + 1

@@ -7,6 +7,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io_utils import write_image
+from .convert import read_scene
 from .events import EventStream
 from .hot_pixels import find_hot_pixels
 from .refractory import pixel_gap_facts, recorded_refractory
@@ -66,8 +67,6 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True, *, width: i
     """
     path = Path(path)
     if path.is_file():
-        from .convert import read_scene   # convert imports the format readers; a scene folder needs none
-
         scene = read_scene(path, width=width, height=height, progress=False)
         image = False if image is True else image
     else:

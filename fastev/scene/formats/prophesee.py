@@ -160,7 +160,7 @@ def _faery_header_length(path: Path) -> int:
 
 def _decode_faery(path: Path, hdr: RawHeader, width: int, height: int, version: str) -> tuple[np.ndarray, ...]:
     """[N] t (us), x, y, p (0/1) decoded by faery (EVT 2.0 RAW or DAT), checked against the sensor size."""
-    faery = _module("faery", "EVT 2.0 RAW and DAT files")
+    _module("faery", "EVT 2.0 RAW and DAT files")
     if _faery_header_length(path) != hdr.length:   # data after '% end' that begins like a header line
         raise InputError(path, "header", "event data that faery can tell from the header (its decoder ignores "
                          "'% end')", f"the data after '% end' at byte {hdr.length} reads as one more header line")

@@ -38,9 +38,8 @@ def machine_info() -> dict:
 def _git_commit(where: Path) -> str:
     """HEAD's short hash, with "+local changes" when tracked files differ from it ("unknown" without git).
 
-    A copied working tree can carry an older .git than its files (seen on the GPU machine, whose
-    .git printed a commit two hours older than the tree): the marker says so instead of naming a
-    commit whose code did not run; FASTEV_COMMIT, when set, names the commit instead.
+    A copied working tree can carry an older .git than its files: the marker says so instead of naming
+    a commit whose code did not run; FASTEV_COMMIT, when set, names the commit instead.
     """
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,

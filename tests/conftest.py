@@ -1,6 +1,7 @@
-"""Shared fixtures: a tiny simulated built-in scene (no files needed), and the ../shared data path."""
+"""Shared fixtures: a tiny simulated built-in scene (no files needed), and the folder of test recordings."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -10,7 +11,10 @@ import torch
 # with 2 threads on the 2-core CI machine); Taichi keeps its own thread pool
 torch.set_num_threads(1)
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+#: public meshes, textures and real recordings for the tests that need them (meshes/, textures/, events/,
+#: real/): the folder FASTEV_TEST_DATA names, else shared/data beside the checkout; those tests skip without
+SHARED_DATA = Path(os.environ.get("FASTEV_TEST_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data")
+NO_DATA = "absent: set FASTEV_TEST_DATA to the folder of test recordings (meshes/, events/, real/)"
 
 TINY_SIM = ["width=32", "height=24", "views=30", "builtin.segments=16", "gt.every=10"]
 

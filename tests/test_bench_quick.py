@@ -153,7 +153,7 @@ def test_window_and_noise_suites_quick(scene, bench_dir):
 
 
 def test_flat_learning_curves_are_named():
-    # the H100's MLP rendered only background: the same PSNR at every curve point. Such a run is named
+    # an MLP that renders only background has the same PSNR at every curve point. Such a run is named
     # (and the report says a time to a common PSNR then measures its first point, not convergence)
     from fastev.bench import _flat_runs
 

@@ -9,6 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import NO_DATA, SHARED_DATA as SHARED
+
 from fastev.cli import main
 from fastev.errors import InputError
 from fastev.scene import Scene, look_at
@@ -16,7 +18,6 @@ from fastev.scene.convert import convert, read_scene
 from fastev.scene.inspect import event_image, format_summary, inspect_scene
 from fastev.scene.trajectory import rotation_to_quaternion
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 AEDAT = SHARED / "events" / "dvxplorer_sample.aedat4"
 W, H = 24, 18
 RADIUS = 2.0
@@ -207,7 +208,7 @@ def test_cli_convert_and_inspect(tmp_path, capsys):
 
 def test_aedat4_recording_converts_to_events_only_scene(tmp_path):
     if not AEDAT.is_file():
-        pytest.skip(f"{AEDAT} absent (../shared/data not available)")
+        pytest.skip(f"{AEDAT.name} {NO_DATA}")
     pytest.importorskip("dv_processing")
     t0 = time.perf_counter()
     convert(AEDAT, tmp_path / "dvx", progress=False)

@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import NO_DATA, SHARED_DATA as SHARED
+
 from fastev.errors import InputError
 from fastev.scene import EventStream, GroundTruth, PinholeCamera, Scene, SceneMeta, Trajectory, look_at
 from fastev.scene.formats import (FORMATS, MissingDependencyError, ReadOptions, detect_format, read_recording,
@@ -16,7 +18,6 @@ from fastev.scene.formats.base import polarity_mode, resolve_clock
 from fastev.scene.formats.poses import read_intrinsics, read_poses
 from fastev.scene.trajectory import rotation_to_quaternion
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 AEDAT = SHARED / "events" / "dvxplorer_sample.aedat4"
 W, H = 20, 14
 
@@ -521,7 +522,7 @@ def test_fastev_scene_reader(tmp_path):
 # ---------------------------------------------------------------------------------------------- aedat4
 def test_aedat4_sample_recording():
     if not AEDAT.is_file():
-        pytest.skip(f"{AEDAT} absent (../shared/data not available)")
+        pytest.skip(f"{AEDAT.name} {NO_DATA}")
     pytest.importorskip("dv_processing")
     assert detect_format(AEDAT) == "aedat4"
     rec = read_recording(AEDAT)

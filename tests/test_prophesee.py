@@ -1,5 +1,5 @@
 """Prophesee RAW (EVT 2.0 / EVT 3.0) and DAT recordings: files written here byte by byte from Prophesee's
-format specification, the real samples under ../shared, bad inputs, and convert -> inspect."""
+format specification, the real samples (FASTEV_TEST_DATA), bad inputs, and convert -> inspect."""
 from __future__ import annotations
 
 import json
@@ -192,7 +192,7 @@ def test_missing_decoder_names_the_extra(tmp_path, monkeypatch):
 ])
 def test_real_samples_convert_to_scenes(tmp_path, path, count, size, t0_us, span_us):
     if not path.is_file():
-        pytest.skip(f"{path} absent (../shared/data not available)")
+        pytest.skip(f"{path} absent (set FASTEV_TEST_DATA to the folder of test recordings)")
     _needs("faery" if "evt2" in path.name else "evt3")
     convert(path, tmp_path / "scene", progress=False)
     sc = Scene.load(tmp_path / "scene")

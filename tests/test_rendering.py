@@ -38,7 +38,7 @@ def _mlp_renderer(**mlp):
 
 def test_mlp_render_ends_the_last_interval_at_far_so_the_background_shows():
     # EventNeRF (NeRF++) ends a ray's last interval at the scene's sphere; NeRF's 1e10 made any density
-    # at the last sample opaque, so a faint fog hid the constant background (the H100 MLP rendered
+    # at the last sample opaque, so a faint fog hid the constant background (an MLP rendered
     # nothing else). A constant density s from the first sample to far must leave transmittance
     # exp(-s (far - z0)); unjittered, z0 is the middle of the first of 16 coarse bins over [1, 5].
     r = _mlp_renderer(coarse_samples=16, fine_samples=16)
@@ -83,7 +83,7 @@ def test_mlp_settings_are_checked_by_name():
 
 def test_mlp_initial_optical_depth_finds_a_network_that_starts_empty():
     # EventNeRF's N(0, 25) density-head bias: at a strongly negative draw a network has no density
-    # anywhere and almost no gradient (seen on an H100: 3763 steps at the empty scene's PSNR)
+    # anywhere and almost no gradient (thousands of steps at the empty scene's PSNR)
     field = _mlp_renderer().field
     with torch.no_grad():
         field.fine.sigma.bias.fill_(-30.0)

@@ -6,6 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import NO_DATA, SHARED_DATA as SHARED
+
 from fastev.config import load_config
 from fastev.errors import InputError
 from fastev.sim.builtin import build_builtin_scene
@@ -16,7 +18,6 @@ from fastev.sim.simulate import make_renderer, simulate
 
 from tool_loader import load_tool
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 MATERIAL = Material("checker", 5.0, 3.0, (0.1, 0.1, 0.1), (0.9, 0.9, 0.9))
 WAVES = noise_waves(8, np.random.default_rng(0))
 
@@ -152,7 +153,7 @@ def test_renders_are_consistent_and_textured():
 
 
 @pytest.mark.skipif(not (SHARED / "meshes" / "spot" / "spot_triangulated.obj").is_file(),
-                    reason="needs ../shared/data/meshes (Spot)")
+                    reason=f"the Spot mesh is {NO_DATA}")
 def test_spot_with_its_texture_renders_from_the_shared_data():
     spot = SHARED / "meshes" / "spot"
     c = cfg("scene=mesh", f"mesh_path={spot / 'spot_triangulated.obj'}", f"texture_path={spot / 'spot_texture.png'}",
@@ -175,7 +176,7 @@ def _benchmark_tool():
 def test_benchmark_scene_tool_makes_small_scenes(tmp_path, capsys):
     tool = _benchmark_tool()
     only = ["builtin", "spot", "teapot"] if (SHARED / "meshes" / "teapot.obj").is_file() else ["builtin"]
-    assert tool.main(["--out", str(tmp_path), "--shared", str(SHARED), "--only", *only, "--quiet",
+    assert tool.main(["--out", str(tmp_path), "--data", str(SHARED), "--only", *only, "--quiet",
                       "width=32", "height=24", "views=10"]) == 0
     out = capsys.readouterr().out
     for name in only:
@@ -184,4 +185,4 @@ def test_benchmark_scene_tool_makes_small_scenes(tmp_path, capsys):
     if "spot" in only:
         assert "spot_texture.png" in (tmp_path / "spot" / "scene.yaml").read_text()
     with pytest.raises(InputError, match="mesh_path"):
-        tool.main(["--out", str(tmp_path / "x"), "--shared", str(tmp_path / "nowhere"), "--only", "suzanne", "--quiet"])
+        tool.main(["--out", str(tmp_path / "x"), "--data", str(tmp_path / "nowhere"), "--only", "suzanne", "--quiet"])

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs fastev and runs the main job on the built-in scene (no download of data, no ../shared):
+# Installs fastev and runs the main job on the built-in scene (no download, no data files):
 # simulate -> motion priors -> train (hashgrid, all priors) -> evaluate -> render.
 # This is the README's first command. An existing torch (CPU or CUDA) is kept; without one the
 # CPU build torch 2.13.0 is installed first.

@@ -1,7 +1,7 @@
 """Hot pixels: sensor pixels that fire far more often than their neighbours, whatever the scene does.
 
 Real event cameras (DAVIS, DVXplorer, Prophesee) have a few such pixels; in the DVXplorer recording
-of ``../shared/data/events`` 56 of 76,800 pixels hold 8.5 % of the events and 78 % of the sum of
+shipped with the tonic project's tests 56 of 76,800 pixels hold 8.5 % of the events and 78 % of the sum of
 squared per-pixel counts, which is what the contrast of an image of events measures. Their events
 follow no motion, so they dilute the motion prior's contrast and give the event loss a blinking
 target that no radiance field can explain.

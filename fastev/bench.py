@@ -31,7 +31,7 @@ from .evaluation.run import evaluate_run, render_views
 from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
-from .plots import LABEL_BAND, plot_curves, save_panel
+from .plots import LABEL_BAND, PLOTS_EXTRA, plot_curves, plots_available, save_panel
 from .runner import Outcome, RayOptions, RunSpec, ray_session, run_ray, run_serial
 from .timing import PHASES
 from .train.trainer import Trainer
@@ -245,8 +245,8 @@ def _time_to(curve: list[dict], target: float) -> float | None:
 
 def _flat_runs(runs: dict[str, dict], tol_db: float = 0.05) -> list[str]:
     """Labels of the runs whose learning curve has at least two points within ``tol_db`` of each
-    other everywhere: a field that learned nothing in its budget (the MLP whose density died, seen
-    on an H100), for which a time to a common PSNR measures its first curve point only."""
+    other everywhere: a field that learned nothing in its budget (e.g. an MLP whose density died at
+    the start), for which a time to a common PSNR measures its first curve point only."""
     flat = []
     for label, r in runs.items():
         ps = [p["psnr_db"] for p in r.get("curve") or []]
@@ -325,7 +325,7 @@ def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress
 def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
                 execute: Execute | None = None) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
-    ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
+    ``bench.runs`` a call trains only some of them (to split the suite over shorter runs) and
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
     and the MLP are there (event-only is an optional third column), until then the result is marked
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
@@ -371,11 +371,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
            "step_speedup": m["ms_per_step"] / h["ms_per_step"],
            "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
-    plot_curves(out / "speed_psnr_vs_time.png",
-                {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
-                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
-                "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
-                "PSNR dB")
+    if plots_available():
+        plot_curves(out / "speed_psnr_vs_time.png",
+                    {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
+                         np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
+                    "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
+                    "PSNR dB")
     cols = [h, e, m]
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
@@ -397,7 +398,8 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
              "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
-             "", "![PSNR against time](speed_psnr_vs_time.png)"]
+             "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
+             else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]
     res["flat_runs"] = _flat_runs(runs)
     for label in res["flat_runs"]:
         ps = [p["psnr_db"] for p in runs[label]["curve"]]
@@ -440,6 +442,8 @@ def curves_image(path: Path, runs: dict[str, dict], by_steps: bool, title: str) 
 def _curves_line(out: Path, suite: str, runs: dict[str, dict], bcfg: dict) -> str:
     """The suite's curve image (``SUITE_curves.png``) and its Markdown line."""
     by_steps = bcfg.get("steps") is not None
+    if not plots_available():
+        return f"(no {suite}_curves.png: {PLOTS_EXTRA})"
     curves_image(out / f"{suite}_curves.png", runs, by_steps, f"{suite}: PSNR on {bcfg['curve_views']} view(s) "
                  f"every {bcfg['curve_every']} steps")
     return f"![{suite}_curves]({suite}_curves.png)"

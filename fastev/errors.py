@@ -31,6 +31,11 @@ class InputError(FastevError, ValueError):
         return type(self), (self.where, self.field, self.expected, self.got)
 
 
+class MissingDependencyError(FastevError, ImportError):
+    """An optional package that this input or output needs is not installed (the message says which
+    extra to install)."""
+
+
 class TrainingError(FastevError, RuntimeError):
     """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""
 

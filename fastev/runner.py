@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
-from .errors import InputError
+from .errors import InputError, MissingDependencyError
 from .progress import progress_line, read_progress
 
 __all__ = ["RunSpec", "Outcome", "RayOptions", "run_serial", "run_ray", "ray_session", "import_ray"]
@@ -76,8 +76,6 @@ class RayOptions:
 
 def import_ray():
     """The ``ray`` module, or a MissingDependencyError naming the extra that installs it."""
-    from .scene.formats.base import MissingDependencyError
-
     try:
         import ray
     except ImportError:

@@ -64,14 +64,14 @@ def run_entry(entry: BatchEntry, out: str, progress_every_s: float = PROGRESS_EV
     run_dir = entry_run_dir(out, entry.name)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json(run_dir / ENTRY_FILE, entry.settings())
-    ck = latest_checkpoint(run_dir)
-    _record_attempt(run_dir, None if ck is None else _checkpoint_step(ck), (run_dir / "summary.json").is_file())
+    ck, trained = latest_checkpoint(run_dir), (run_dir / "summary.json").is_file()
+    _record_attempt(run_dir, None if ck is None else _checkpoint_step(ck), trained)
     pf = ProgressFile(run_dir, entry.name, progress_every_s)
     pf.stage("start")
     cfg = entry_config(entry)
     scene = Path(entry.scene) if entry.scene is not None else _converted_scene(entry, out, pf)
     L = cfg["train"]["losses"]
-    if L["grad"]["weight"] > 0 or L["geo"]["weight"] > 0:
+    if not trained and (L["grad"]["weight"] > 0 or L["geo"]["weight"] > 0):
         from .priors.scene_prior import compute_scene_prior
 
         pf.stage("priors")

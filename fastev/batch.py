@@ -44,8 +44,8 @@ def plan_batch(manifest: str | Path, out: str | Path) -> tuple[list[BatchEntry],
         if recorded is not None and recorded != _normalised(e.settings()):
             changed = sorted(k for k in set(recorded) | set(e.settings())
                              if recorded.get(k) != _normalised(e.settings()).get(k))
-            errors.append(InputError(manifest, e.label(), f"the settings its run folder {run_dir} was made with (remove "
-                                     "that folder, or give the entry another name, to run it with new ones)",
+            errors.append(InputError(manifest, e.label(), f"the settings its run folder {run_dir} was made with "
+                                     "(remove that folder, or give the entry another name, to run it with new ones)",
                                      f"other {', '.join(changed)}"))
             continue
         row = finished_result(run_dir)

@@ -36,7 +36,8 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 CONVERT_OPTIONS = {
     "format": "a readable format name", "poses": "a pose file", "intrinsics": "an intrinsics file",
     "width": "an integer >= 1 (pixels)", "height": "an integer >= 1 (pixels)",
-    "contrast_threshold": "a number > 0", "aabb": "six finite numbers XMIN YMIN ZMIN XMAX YMAX ZMAX, each min below its max",
+    "contrast_threshold": "a number > 0",
+    "aabb": "six finite numbers XMIN YMIN ZMIN XMAX YMAX ZMAX, each min below its max",
     "color": "mono or bayer_rggb", "scene_name": "text (the scene's name; default: from the input)",
     "time_unit": "auto, s, ms, us or ns", "h5_dataset": "text (a dataset of a PAEv3d event.h5)",
     "sort": "true or false", "trim_to_poses": "true or false",
@@ -107,8 +108,8 @@ def read_manifest(path: str | Path) -> list[BatchEntry]:
             errors.append(e)
             continue
         if entry.name in seen:
-            errors.append(InputError(path, f"{entry.label()}.name", f"a name no other entry has (entries[{seen[entry.name]}] "
-                                     "has it; it names the run folder)", repr(entry.name)))
+            errors.append(InputError(path, f"{entry.label()}.name", f"a name no other entry has (entries["
+                                     f"{seen[entry.name]}] has it; it names the run folder)", repr(entry.name)))
             continue
         seen[entry.name] = i
         entries.append(entry)
@@ -129,7 +130,8 @@ def _read_entry(raw: Any, i: int, manifest: Path) -> BatchEntry:
                          "name), starting with a letter or digit", repr(name))
     for k in raw:
         if k not in ENTRY_KEYS:
-            raise InputError(manifest, f"{where}.{k}", f"one of the entry keys {', '.join(ENTRY_KEYS)}", "an unknown key")
+            raise InputError(manifest, f"{where}.{k}", f"one of the entry keys {', '.join(ENTRY_KEYS)}",
+                             "an unknown key")
     root = manifest.resolve().parent
     if (raw.get("scene") is None) == (raw.get("source") is None):
         raise InputError(manifest, f"{where}.scene/source", "exactly one of scene (a fastev scene folder) and source "
@@ -206,7 +208,8 @@ def _convert_options(v: Any, root: Path, manifest: Path, where: str) -> dict:
     for k, val in v.items():
         key = f"{where}.{k}"
         if k not in CONVERT_OPTIONS:
-            raise InputError(manifest, key, f"one of the convert options {', '.join(CONVERT_OPTIONS)}", "an unknown key")
+            raise InputError(manifest, key, f"one of the convert options {', '.join(CONVERT_OPTIONS)}",
+                             "an unknown key")
         want = CONVERT_OPTIONS[k]
         number = isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
         if k in ("poses", "intrinsics"):
@@ -227,8 +230,8 @@ def _convert_options(v: Any, root: Path, manifest: Path, where: str) -> dict:
                 raise InputError(manifest, key, want, repr(val))
             out[k] = float(val)
         elif k == "aabb":
-            ok = (isinstance(val, list) and len(val) == 6 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
-                                                                  and math.isfinite(a) for a in val)
+            ok = (isinstance(val, list) and len(val) == 6
+                  and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in val)
                   and all(a < b for a, b in zip(val[:3], val[3:])))
             if not ok:
                 raise InputError(manifest, key, want, repr(val))

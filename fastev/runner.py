@@ -153,7 +153,8 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
                      "retry_exceptions": False}
         # a task counts as running once its progress file changes (no clocks compared across nodes)
         before = {s.name: (read_progress(s.run_dir) or {}).get("updated") for s in specs}
-        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0): i for i, s in enumerate(specs)}
+        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0): i
+                for i, s in enumerate(specs)}
         outcomes: list[Outcome | None] = [None] * len(specs)
         board = Board(len(specs), sys.stderr if stream is None else stream) if show_progress else None
         pending = list(refs)

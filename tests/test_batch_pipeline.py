@@ -41,7 +41,8 @@ def test_an_entry_resumes_from_the_checkpoint_a_dead_attempt_left(tiny_scene, tm
     assert [r["step"] for r in log if "step" in r] == [1, 2, 3, 4]   # 3 and 4 came after the checkpoint
     assert attempt["log_records"] == 2 and json.loads((run / RESULT_FILE).read_text()) == json.loads(json.dumps(row))
     # a task run again on the finished folder (a retry that came late) trains and evaluates nothing again
-    kept = {p: p.stat().st_mtime_ns for p in [*run.glob("checkpoints/*"), run / "summary.json", run / "eval" / "metrics.json"]}
+    kept = {p: p.stat().st_mtime_ns
+            for p in [*run.glob("checkpoints/*"), run / "summary.json", run / "eval" / "metrics.json"]}
     again = run_entry(entry, str(out), progress_every_s=0.0)
     assert {p: p.stat().st_mtime_ns for p in kept} == kept and again["psnr_db"] == row["psnr_db"]
     assert json.loads((run / ATTEMPTS_FILE).read_text().splitlines()[-1])["training_done"] is True

@@ -16,7 +16,7 @@ from .io_utils import write_json, write_text
 from .manifest import BatchEntry, ManifestError, read_manifest
 from .pipeline import ENTRY_FILE, entry_run_dir, finished_result, run_entry
 from .progress import PROGRESS_EVERY_S
-from .runner import Outcome, RayOptions, RunSpec, run_ray
+from .runner import Outcome, RayOptions, RunSpec, gpus_per_task, ray_session, run_ray
 from .train.run_folder import check_output_folder
 
 __all__ = ["plan_batch", "run_batch", "summary_table"]
@@ -65,17 +65,21 @@ def run_batch(manifest: str | Path, out: str | Path, options: RayOptions = RayOp
     rows = {e.name: {**finished[e.name], "status": "done", "this_batch": False} if e.name in finished
             else {"name": e.name, "status": "queued"} for e in entries}
     todo = [e for e in entries if e.name not in finished]
-    _write_summary(out, manifest, rows)
-    if todo:
-        specs = [RunSpec(e.name, str(entry_run_dir(out, e.name)), run_entry,
-                         {"entry": e, "out": str(out), "progress_every_s": progress_every_s}) for e in todo]
+    with ray_session(options if todo else None) as ray:
+        if ray is not None:   # a GPU request no node can meet fails before anything is written
+            gpus_per_task(ray, options.gpus_per_task)
+        _write_summary(out, manifest, rows)
+        if todo:
+            specs = [RunSpec(e.name, str(entry_run_dir(out, e.name)), run_entry,
+                             {"entry": e, "out": str(out), "progress_every_s": progress_every_s}) for e in todo]
 
-        def record(o: Outcome) -> None:
-            rows[o.spec.name] = ({**o.result, "status": "done", "this_batch": True} if o.status == "done" else
-                                 {"name": o.spec.name, "status": "failed", "error": o.error_text(), "this_batch": True})
-            _write_summary(out, manifest, rows)
+            def record(o: Outcome) -> None:
+                rows[o.spec.name] = ({**o.result, "status": "done", "this_batch": True} if o.status == "done" else
+                                     {"name": o.spec.name, "status": "failed", "error": o.error_text(),
+                                      "this_batch": True})
+                _write_summary(out, manifest, rows)
 
-        run_ray(specs, options, on_done=record, show_progress=show_progress)
+            run_ray(specs, options, on_done=record, show_progress=show_progress)
     return _write_summary(out, manifest, rows)
 
 

@@ -32,7 +32,7 @@ from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
 from .plots import LABEL_BAND, PLOTS_EXTRA, plot_curves, plots_available, save_panel
-from .runner import Outcome, RayOptions, RunSpec, ray_session, run_ray, run_serial
+from .runner import Outcome, RayOptions, RunSpec, gpus_per_task, ray_session, run_ray, run_serial
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -595,6 +595,15 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
                        "command line")
     if ray is not None:   # the workers' own folders are not this one's
         out, scene = Path(out).resolve(), None if scene is None else Path(scene).resolve()
+    with ray_session(ray) as session:   # one Ray connection for all the suite's runs
+        if session is not None:   # a GPU request no node can meet fails before the scene is simulated
+            gpus_per_task(session, ray.gpus_per_task)
+        return _run_checked(suite, scene, out, bcfg, extra, sim_ov, progress, command, ray)
+
+
+def _run_checked(suite: str, scene: Path | None, out: Path, bcfg: dict, extra: list[str], sim_ov: list[str],
+                 progress: bool, command: str, ray: RayOptions | None) -> Path:
+    """run_suite once its settings are checked."""
     if scene is None:
         from .sim.simulate import simulate
 
@@ -606,12 +615,11 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
     if suite != "noise" and fn is None:
         raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
-    with ray_session(ray):   # one Ray connection for all the suite's runs
-        execute = _executor(ray, progress)
-        if suite == "noise":
-            res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov, execute=execute)
-        else:
-            res, lines = fn(Path(scene), out, bcfg, extra, progress, execute=execute)
+    execute = _executor(ray, progress)
+    if suite == "noise":
+        res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov, execute=execute)
+    else:
+        res, lines = fn(Path(scene), out, bcfg, extra, progress, execute=execute)
     if res.get("partial"):  # a split speed suite: no table yet (speed.partial.json holds the runs)
         print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
         return out / "speed.partial.json"

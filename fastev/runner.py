@@ -21,7 +21,7 @@ from typing import Callable, Iterable
 from .errors import InputError, MissingDependencyError
 from .progress import progress_line, read_progress
 
-__all__ = ["RunSpec", "Outcome", "RayOptions", "run_serial", "run_ray", "ray_session", "import_ray"]
+__all__ = ["RunSpec", "Outcome", "RayOptions", "run_serial", "run_ray", "ray_session", "gpus_per_task", "import_ray"]
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ def _call(fn: Callable[..., dict], kwargs: dict, cpu_only: bool) -> dict:
     return fn(**kwargs)
 
 
-def _gpus_per_task(ray, wanted: float | None) -> float:
+def gpus_per_task(ray, wanted: float | None) -> float:
     """The GPUs each task asks for, checked against the cluster (a request no node can meet would
     wait for ever)."""
     per_node = [float(n.get("Resources", {}).get("GPU", 0)) for n in ray.nodes() if n.get("Alive")]
@@ -147,7 +147,7 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
     the driver, as each task ends. With ``show_progress``, progress lines go to ``stream`` (default
     stderr). Ray started here (no ``ray.init`` before) is shut down at the end."""
     with ray_session(options) as ray:
-        gpus = _gpus_per_task(ray, options.gpus_per_task)
+        gpus = gpus_per_task(ray, options.gpus_per_task)
         remote = ray.remote(_call)
         resources = {"num_gpus": gpus, "num_cpus": options.cpus_per_task, "max_retries": options.max_retries,
                      "retry_exceptions": False}

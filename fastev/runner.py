@@ -93,8 +93,8 @@ def ray_session(options: RayOptions | None):
         return
     ray = import_ray()
     started = not ray.is_initialized()
-    if started:
-        ray.init(address=options.address, log_to_driver=True)
+    if started:   # "local": a new instance even where a cluster runs on this machine (--address auto joins it)
+        ray.init(address=options.address or "local", log_to_driver=True)
     try:
         yield ray
     finally:

@@ -12,6 +12,7 @@ its run folder. While tasks run, a board prints one line per running task (read 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 import time
@@ -113,11 +114,14 @@ def run_serial(specs: Iterable[RunSpec], on_done: Callable[[Outcome], None] | No
     return outcomes
 
 
-def _call(fn: Callable[..., dict], kwargs: dict, cpu_only: bool) -> dict:
+def _call(fn: Callable[..., dict], kwargs: dict, cpu_only: bool, cpus: float) -> dict:
     """The body of every Ray task. ``cpu_only``: the task holds no GPU, so it sees none (whether Ray
-    hides a node's GPUs from such a task has changed between Ray versions)."""
+    hides a node's GPUs from such a task has changed between Ray versions). Taichi's CPU thread pool
+    gets the task's ``cpus`` (Ray sets OMP_NUM_THREADS, which torch follows, but Taichi would take
+    every core of the node)."""
     if cpu_only:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
+    os.environ.setdefault("TI_CPU_MAX_NUM_THREADS", str(max(1, math.ceil(cpus))))
     return fn(**kwargs)
 
 
@@ -153,7 +157,7 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
                      "retry_exceptions": False}
         # a task counts as running once its progress file changes (no clocks compared across nodes)
         before = {s.name: (read_progress(s.run_dir) or {}).get("updated") for s in specs}
-        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0): i
+        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0, options.cpus_per_task): i
                 for i, s in enumerate(specs)}
         outcomes: list[Outcome | None] = [None] * len(specs)
         board = Board(len(specs), sys.stderr if stream is None else stream) if show_progress else None

@@ -36,6 +36,10 @@ window:
   min_frames: 1
   seed: 0                   # window lengths are seeded so priors and training agree
   windows_per_step: 4       # windows sampled per step (rays are split evenly among them)
+  end_frames: all           # all: every frame after the first ends a window (a start before frame 0 is clipped
+                            # to it), so the early views train too | after_max: from frame 1 + max_frames on
+                            # (EventNeRF's loader: no window is clipped and frame 0, whose events may predate
+                            # the recording's start, begins none)
   events_only_fps: 1000     # fastev priors on a recording without poses: frames cut at this rate
 
 sampling:
@@ -46,6 +50,8 @@ sampling:
   max_rays_per_step: 65536
   max_samples_per_step: 1048576 # hashgrid: a step marching more keeps only its leading pixels (null: no cap)
   event_fraction: 0.9       # eventnerf_pixels: share of rays on pixels with non-zero net polarity
+  with_replacement: true    # eventnerf_pixels: every pixel an independent draw (cheapest) | false: EventNeRF's,
+                            # no pixel twice in a share (event pixels repeat only where a window has fewer)
   patch_size: 2             # n of the n x n patches
   density_rule: linear      # linear (paper: p ~ n_e + offset) | quotas (released code: 5/25/25/25/176 of 256)
   linear_offset: 1.0        # f(n_e) = n_e + offset, so empty patches are still drawn
@@ -57,6 +63,11 @@ losses:
                             # pixels whose prior displacement is in [min_flow_px, max_flow_px] (max null: no bound);
                             # beyond ~4 px the linear model predicts the simulator's events worse than zero does
                             # (tools/check_event_model.py), and below ~1 px too (quantised events)
+  ldist: {weight: 0.0}      # mlp: mip-NeRF 360's distortion loss on the end rays' weights at both levels, in the
+                            # field's length unit (EventNeRF's synthetic configs: 1e-4, sphere radii); on colour
+                            # scenes taken 3x, as EventNeRF's event loss averages 3 channels of which a mosaic
+                            # pixel has one. 0 for the hash grid: its occupancy grid already keeps samples off
+                            # empty space
   geo: {weight: 0.01, opacity_threshold: 0.25, opacity_warmup_steps: 2000, flow: derotated}
                             # geometry loss: L1(s / max s, D_min / D) per window on event rays; s = flow: magnitude
                             # (the paper's |F|) or derotated (the inverse distance the flow implies once the known
@@ -102,6 +113,19 @@ mlp:
   lr: 0.0005
   use_viewdirs: true
   chunk: 32768
+  amp: false               # float16 autocast with one GradScaler for both networks (EventNeRF's torch.cuda.amp);
+                           # CUDA only: on the CPU the MLP runs in float32 (bfloat16, the CPU's half type, has 3
+                           # fewer mantissa bits than EventNeRF's float16 and is no faster without bf16 units)
+  ray_bounds: box          # box: one near/far for every ray, covering the scene box from every camera, cut into
+                           # equal bins | sphere: EventNeRF's, each ray from 1e-4 sphere radii to where it leaves
+                           # the scene's sphere, its coarse points from near to far jittered between midpoints
+  frame: world             # the coordinates the networks see: world (metres) | sphere (EventNeRF's normalised
+                           # frame: the sphere's centre at 0, its radius 1; positional encoding and density in it)
+  sphere: null             # ray_bounds / frame sphere: null: centred on the mean camera centre, radius 1.1 x the
+                           # farthest camera or box corner (NeRF++'s normalisation, which EventNeRF's data follows);
+                           # or [cx, cy, cz, radius] metres holding every camera ([0, 0, 0, 1]: EventNeRF's own frame)
+  shared_start_samples: false  # true: a window's start ray takes its end ray's depths (coarse and fine) and far
+                           # bound, as EventNeRF renders the previous pose; false: each ray samples itself
 
 near: null                  # metres; null: from the scene bounds and the camera distance
 far: null

@@ -10,7 +10,11 @@ import torch
 from fastev_kernels.patch_grad import patch_gradient
 
 __all__ = ["log_intensity", "pixel_offsets", "event_target", "threshold_offset_penalty", "event_loss", "gradient_loss",
-           "geometry_loss", "flow_inverse_distance", "opacity_threshold"]
+           "geometry_loss", "flow_inverse_distance", "opacity_threshold", "distortion_loss", "EVENTNERF_CHANNELS",
+           "ldist_balance"]
+
+#: colour channels EventNeRF's event loss averages over, for mono events too (each with the same target)
+EVENTNERF_CHANNELS = 3
 
 
 def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
@@ -58,6 +62,32 @@ def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose
     if lower_bound is not None:
         r = torch.where(lower_bound & (r * target > 0), torch.zeros_like(r), r)
     return torch.mean(r ** 2)
+
+
+def distortion_loss(weights: torch.Tensor,  # [R, S] compositing weights of the samples
+                    edges: torch.Tensor,    # [R, S+1] interval ends: sample i covers [edges[i], edges[i+1]], sorted
+                    ) -> torch.Tensor:      # [R] in the unit of ``edges``
+    """mip-NeRF 360's distortion loss of each ray (EventNeRF's ``ldist``):
+    sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i, with m_i the middle and d_i the length of
+    sample i's interval. The double sum is taken in O(S) over the sorted middles (each pair once,
+    twice over): sum_i w_i (m_i W_<i - (w m)_<i), W_<i and (w m)_<i exclusive prefix sums; the
+    O(S^2) form would hold 192 x 192 products per ray."""
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    lengths = edges[:, 1:] - edges[:, :-1]
+    w_before = torch.cumsum(weights, dim=-1) - weights
+    wm = weights * mids
+    wm_before = torch.cumsum(wm, dim=-1) - wm
+    pairs = 2.0 * (weights * (mids * w_before - wm_before)).sum(-1)
+    return pairs + (weights * weights * lengths).sum(-1) / 3.0
+
+
+def ldist_balance(channels: int) -> float:
+    """The factor on the distortion loss's weight that keeps EventNeRF's balance against the event loss.
+    EventNeRF's event loss averages each pixel's squared error over 3 colour channels; on a colour
+    (RGGB mosaic) scene two of them are masked to 0, so its event loss is 1/3 of fastev's per-pixel one
+    and its ``ldist_reg`` weighs 3x as much against it. On mono events all 3 channels carry the pixel's
+    error: the same scale as fastev's one channel."""
+    return float(EVENTNERF_CHANNELS) if channels == EVENTNERF_CHANNELS else 1.0
 
 
 def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches

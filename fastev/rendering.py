@@ -2,8 +2,14 @@
 
 ``hashgrid``: occupancy-grid ray marching and compositing with the Taichi kernels.
 ``mlp``: EventNeRF's stratified coarse + importance-sampled fine passes, in torch (the baseline,
-as the original renders it).
-Both add the constant background through the remaining transmittance: C = sum w c + (1 - AO) bg.
+as the original renders it). ``train.mlp.ray_bounds`` box: every ray from the global near to far
+(the scene box seen from every camera), cut into equal bins with one jittered sample each; sphere:
+EventNeRF's, each ray from 1e-4 sphere radii in front of its camera to where it leaves the scene's
+sphere (``fastev.sphere``), its coarse points evenly spaced from near to far, each jittered between
+the middles to its neighbours. With ``pairs`` (a window's start rays, then its end rays) and
+``train.mlp.shared_start_samples`` the start rays take the end rays' depths (coarse and fine) and far
+bound, as EventNeRF renders its previous pose.
+Both add the constant background through the remaining transmittance: C = sum w c + T bg.
 """
 from __future__ import annotations
 
@@ -14,9 +20,14 @@ from fastev_kernels.marching import PackedSamples, march_rays
 from fastev_kernels.occupancy import OccupancyGrid
 
 from .field.base import Field
+from .losses import distortion_loss
+from .sphere import sphere_exit
 from .timing import PHASES
 
-__all__ = ["Renderer", "scene_near_far"]
+__all__ = ["Renderer", "scene_near_far", "SPHERE_NEAR"]
+
+SPHERE_NEAR = 1e-4   # EventNeRF's min_depth: rays start this many sphere radii in front of the camera
+_TINY = 1e-6         # EventNeRF's (NeRF++'s) TINY_NUMBER, in the transmittance and the importance sampling
 
 
 def scene_near_far(aabb, camera_centres: torch.Tensor) -> tuple[float, float]:
@@ -30,10 +41,13 @@ def scene_near_far(aabb, camera_centres: torch.Tensor) -> tuple[float, float]:
 class Renderer(torch.nn.Module):
     """Renders rays with ``field``; owns the occupancy grid of a hashgrid field.
 
-    near, far: metres along the ray; background: display value of the constant background.
+    near, far: metres along the ray; background: display value of the constant background; sphere:
+    (centre (3 metres), radius metres) of the scene's sphere (``fastev.sphere.scene_sphere``), which the
+    mlp field needs with ``train.mlp.ray_bounds`` or ``train.mlp.frame`` sphere.
     """
 
-    def __init__(self, field: Field, train_cfg: dict, near: float, far: float, background: float):
+    def __init__(self, field: Field, train_cfg: dict, near: float, far: float, background: float,
+                 sphere: tuple | None = None):
         super().__init__()
         self.field = field
         self.near, self.far = float(near), float(far)
@@ -50,6 +64,17 @@ class Renderer(torch.nn.Module):
             mc = train_cfg["mlp"]
             self.grid = None
             self.n_coarse, self.n_fine = int(mc["coarse_samples"]), int(mc["fine_samples"])
+            self.bounds = mc["ray_bounds"]
+            self.shared_start = bool(mc["shared_start_samples"])
+            self.distortion = float(train_cfg["losses"]["ldist"]["weight"]) > 0
+            self.amp = bool(mc["amp"])   # float16 autocast of the networks on CUDA (fastev.train.precision)
+            if sphere is None and "sphere" in (self.bounds, mc["frame"]):
+                raise ValueError("train.mlp.ray_bounds / frame sphere need the scene's sphere")
+            if sphere is not None:
+                self.register_buffer("sphere_centre", torch.tensor(sphere[0], dtype=torch.float32), persistent=False)
+                self.sphere_radius = float(sphere[1])
+                if mc["frame"] == "sphere":
+                    field.use_frame(sphere[0], sphere[1])
 
     def update_grid(self, step: int) -> bool:
         if self.grid is None:
@@ -70,12 +95,15 @@ class Renderer(torch.nn.Module):
                 rays_d: torch.Tensor,        # [R, 3] unit directions
                 jitter: torch.Tensor | None = None,  # [R] in [0, 1): training jitter
                 samples: PackedSamples | None = None,  # hashgrid: these rays' samples from :meth:`march`
+                pairs: bool = False,  # the rays are a window's start rays, then its end rays (R/2 each)
                 ) -> dict[str, torch.Tensor]:
         """Returns color [R, C] (background included), depth [R] (expected depth, metres, normalised
-        by opacity), opacity [R], n_samples (int tensor); mlp adds color_coarse [R, C]."""
+        by opacity), opacity [R], n_samples (int tensor); mlp adds color_coarse [R, C] and, with
+        ``pairs`` and a distortion-loss weight > 0, distortion [R/2]: the end rays' distortion loss,
+        coarse + fine, in the field's length unit (metres, or sphere radii in the sphere's frame)."""
         if self.grid is not None:
             return self._render_hashgrid(rays_o, rays_d, jitter, samples)
-        return self._render_mlp(rays_o, rays_d, jitter)
+        return self._render_mlp(rays_o, rays_d, jitter, pairs)
 
     # ------------------------------------------------------------------ hashgrid
     def march(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
@@ -106,45 +134,93 @@ class Renderer(torch.nn.Module):
                 "n_samples": torch.tensor(int(s.ray_indices.numel()))}
 
     # ------------------------------------------------------------------ mlp (EventNeRF)
-    def _render_mlp(self, rays_o, rays_d, jitter):
+    def ray_bounds(self, rays_o: torch.Tensor,  # [R, 3] world origins, metres
+                   rays_d: torch.Tensor,        # [R, 3] unit directions
+                   ) -> tuple[torch.Tensor, torch.Tensor]:  # near [R], far [R], metres along the ray
+        """Where each ray's samples start and end (``train.mlp.ray_bounds``)."""
         R = rays_o.shape[0]
-        t = torch.linspace(self.near, self.far, self.n_coarse + 1, device=rays_o.device)
-        lo, hi = t[:-1].expand(R, -1), t[1:].expand(R, -1)
-        u = torch.rand(R, self.n_coarse, device=rays_o.device) if jitter is not None else torch.full_like(lo, 0.5)
-        z_coarse = lo + (hi - lo) * u
-        coarse = self._dense(self.field.coarse, rays_o, rays_d, z_coarse)
+        if self.bounds == "box":
+            return rays_o.new_full((R,), self.near), rays_o.new_full((R,), self.far)
+        near = SPHERE_NEAR * self.sphere_radius
+        far = sphere_exit(rays_o, rays_d, self.sphere_centre, self.sphere_radius).clamp(min=near)
+        return rays_o.new_full((R,), near), far
+
+    def _coarse_depths(self, near: torch.Tensor, far: torch.Tensor,  # [R] metres
+                       train: bool) -> torch.Tensor:                   # [R, n_coarse]
+        R, n, dev = near.shape[0], self.n_coarse, near.device
+        if self.bounds == "box":   # n equal bins between the global near and far, one sample in each
+            t = torch.linspace(self.near, self.far, n + 1, device=dev)
+            lo, hi = t[:-1].expand(R, -1), t[1:].expand(R, -1)
+            u = torch.rand(R, n, device=dev) if train else torch.full_like(lo, 0.5)
+            return lo + (hi - lo) * u
+        # EventNeRF: n points from near to far, each jittered between the middles to its neighbours
+        step = (far - near) / max(1, n - 1)
+        z = near[:, None] + torch.arange(n, device=dev, dtype=near.dtype) * step[:, None]
+        if not train:
+            return z
+        mids = 0.5 * (z[:, 1:] + z[:, :-1])
+        upper = torch.cat([mids, z[:, -1:]], dim=-1)
+        lower = torch.cat([z[:, :1], mids], dim=-1)
+        return lower + (upper - lower) * torch.rand_like(z)
+
+    def _render_mlp(self, rays_o, rays_d, jitter, pairs: bool = False):
+        R, train = rays_o.shape[0], jitter is not None
+        share = pairs and self.shared_start
+        lead = R // 2 if share else 0   # rays [lead:] draw the samples; with sharing the start rays take them
+
+        def both(x):  # the drawing rays' tensor for every ray
+            return torch.cat([x, x]) if share else x
+
+        near, far = self.ray_bounds(rays_o[lead:], rays_d[lead:])
+        z_coarse = self._coarse_depths(near, far, train)
+        far_all = both(far)
+        coarse = self._dense(self.field.coarse, rays_o, rays_d, both(z_coarse), far_all)
         with torch.no_grad():
             mids = 0.5 * (z_coarse[:, 1:] + z_coarse[:, :-1])
-            z_fine = _sample_pdf(mids, coarse["weights"][:, 1:-1], self.n_fine, deterministic=jitter is None)
+            z_fine = _sample_pdf(mids, coarse["weights"][lead:, 1:-1], self.n_fine, deterministic=not train,
+                                 width_eps=_TINY * float(self.field.length_unit))
         z_all, _ = torch.sort(torch.cat([z_coarse, z_fine], dim=-1), dim=-1)
-        fine = self._dense(self.field.fine, rays_o, rays_d, z_all)
-        return {"color": fine["color"], "depth": fine["depth"], "opacity": fine["opacity"],
-                "color_coarse": coarse["color"], "n_samples": torch.tensor(R * (self.n_coarse + z_all.shape[1]))}
+        z_all = both(z_all)
+        fine = self._dense(self.field.fine, rays_o, rays_d, z_all, far_all)
+        out = {"color": fine["color"], "depth": fine["depth"], "opacity": fine["opacity"],
+               "color_coarse": coarse["color"], "n_samples": torch.tensor(R * (self.n_coarse + z_all.shape[1]))}
+        if pairs and self.distortion:   # EventNeRF regularises its end rays only, at both levels
+            end, unit = slice(R // 2, None), float(self.field.length_unit)
+            out["distortion"] = sum(
+                distortion_loss(level["weights"][end], torch.cat([z[end], far_all[end, None]], dim=-1) / unit)
+                for level, z in ((coarse, both(z_coarse)), (fine, z_all)))
+        return out
 
-    def _dense(self, net, rays_o, rays_d, z):
+    def _dense(self, net, rays_o, rays_d,
+               z: torch.Tensor,     # [R, S] sorted sample depths, metres along the ray
+               far: torch.Tensor):  # [R] where the last sample's interval ends, metres
         R, S = z.shape
         pos = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
         dirs = rays_d[:, None, :].expand(R, S, 3)
-        with PHASES("field (encoding + MLP)"):
-            sigma, rgb = net(pos.reshape(-1, 3), dirs.reshape(-1, 3))
+        # EventNeRF's autocast changes the networks only (their linear layers run in float16, the density's
+        # softplus in float32): the sampling and compositing ops run in float32 under it too
+        with PHASES("field (encoding + MLP)"), torch.autocast("cuda", torch.float16, enabled=self.amp and pos.is_cuda):
+            sigma, rgb = self.field.query(net, pos.reshape(-1, 3), dirs.reshape(-1, 3))
         sigma, rgb = sigma.reshape(R, S), rgb.reshape(R, S, -1)
         # the last sample's segment ends at `far` (EventNeRF / NeRF++ end it at the scene's sphere), so the
         # constant background shows through what the field leaves; NeRF's 1e10 would hide it behind any density
-        delta = torch.cat([z[:, 1:] - z[:, :-1], (self.far - z[:, -1:]).clamp(min=0.0)], dim=-1)
+        delta = torch.cat([z[:, 1:] - z[:, :-1], (far[:, None] - z[:, -1:]).clamp(min=0.0)], dim=-1)
         alpha = 1 - torch.exp(-sigma * delta)
-        trans = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], dim=-1), dim=-1)[:, :-1]
-        w = alpha * trans
+        trans = torch.cumprod(1 - alpha + _TINY, dim=-1)   # [R, S] transmittance after each sample
+        w = alpha * torch.cat([torch.ones_like(alpha[:, :1]), trans[:, :-1]], dim=-1)
         opacity = w.sum(-1)
-        color = (w[..., None] * rgb).sum(1) + (1 - opacity)[:, None] * self.background
+        color = (w[..., None] * rgb).sum(1) + trans[:, -1:] * self.background
         depth = (w * z).sum(-1) / opacity.clamp(min=1e-6)
         return {"color": color, "depth": depth, "opacity": opacity, "weights": w}
 
 
 def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
                 weights: torch.Tensor,  # [R, B]
-                n: int, deterministic: bool) -> torch.Tensor:  # [R, n]
-    """Inverse-transform sampling of the coarse weights (NeRF's hierarchical sampling)."""
-    w = weights + 1e-5
+                n: int, deterministic: bool,
+                width_eps: float = _TINY) -> torch.Tensor:  # [R, n]
+    """Inverse-transform sampling of the coarse weights (NeRF's hierarchical sampling, with EventNeRF's
+    constants; ``width_eps``: its 1e-6 added to each bin's width, in the bins' unit: metres)."""
+    w = weights + _TINY
     pdf = w / w.sum(-1, keepdim=True)
     cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, -1)], -1)
     if deterministic:
@@ -156,8 +232,8 @@ def _sample_pdf(bins: torch.Tensor,     # [R, B+1] bin edges
     above = idx.clamp(max=cdf.shape[-1] - 1)
     cdf_lo, cdf_hi = cdf.gather(1, below), cdf.gather(1, above)
     b_lo, b_hi = bins.gather(1, below), bins.gather(1, above)
-    denom = torch.where(cdf_hi - cdf_lo < 1e-5, torch.ones_like(cdf_lo), cdf_hi - cdf_lo)
-    return b_lo + (u - cdf_lo) / denom * (b_hi - b_lo)
+    denom = torch.where(cdf_hi - cdf_lo < _TINY, torch.ones_like(cdf_lo), cdf_hi - cdf_lo)
+    return b_lo + (u - cdf_lo) / denom * (b_hi - b_lo + width_eps)
 
 
 @torch.no_grad()

@@ -3,7 +3,8 @@
 Strategies (``train.sampling.strategy``):
 - ``eventnerf_pixels``: EventNeRF's per-pixel sampling: a share ``event_fraction`` of the pixels
   uniformly among those with non-zero net polarity, the rest uniformly over the image
-  ("negative sampling").
+  ("negative sampling"); with ``with_replacement`` false no pixel comes twice within a share
+  (EventNeRF's np.random.choice(replace=False)), event pixels only where a window has fewer than asked.
 - ``density_patches``: PAEv3d's density-guided patches: the image is tiled into n x n patches; a
   patch holding n_e event pixels (0..n^2) is drawn with probability f(n_e) / sum f, with
   f(n_e) = n_e + offset ("linear", the paper), or by the released code's fixed quotas per n_e
@@ -157,10 +158,20 @@ class PixelSampler:
         flat = torch.nonzero(ev.flatten() != 0).flatten()
         if len(flat) == 0:
             n_ev = 0
-        idx_ev = flat[torch.randint(0, max(1, len(flat)), (n_ev,), generator=self.gen)] if n_ev else flat[:0]
-        idx_uni = torch.randint(0, self.H * self.W, (count - n_ev,), generator=self.gen)
+        if self.cfg["with_replacement"]:
+            idx_ev = flat[torch.randint(0, max(1, len(flat)), (n_ev,), generator=self.gen)] if n_ev else flat[:0]
+            idx_uni = torch.randint(0, self.H * self.W, (count - n_ev,), generator=self.gen)
+        else:
+            idx_ev = flat[self._draw(len(flat), n_ev, replace=n_ev > len(flat))] if n_ev else flat[:0]
+            idx_uni = self._draw(self.H * self.W, count - n_ev, replace=count - n_ev > self.H * self.W)
         idx = torch.cat([idx_ev, idx_uni])
         return idx // self.W, idx % self.W
+
+    def _draw(self, n: int, k: int, replace: bool) -> torch.Tensor:
+        """[k] int64 indices in [0, n): distinct unless ``replace``."""
+        if replace:
+            return torch.randint(0, n, (k,), generator=self.gen)
+        return torch.randperm(n, generator=self.gen)[:k]
 
     def _density_patches(self, counts: torch.Tensor, P: int):  # counts: [hp*wp] event pixels per patch
         prob = patch_probabilities(counts, self.cfg["density_rule"], self.cfg["linear_offset"],

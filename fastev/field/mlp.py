@@ -83,7 +83,12 @@ class NeRFMLP(nn.Module):
 
 
 class MLPField(Field):
-    """Coarse and fine NeRF MLPs (separate networks and optimisers, as EventNeRF)."""
+    """Coarse and fine NeRF MLPs (separate networks and optimisers, as EventNeRF).
+
+    The networks see positions in the field's frame: world metres, or (``use_frame``) the frame of a
+    sphere, its centre at the origin and its radius 1, the normalised frame EventNeRF's scenes come
+    in (``fastev.sphere``); densities are returned per metre either way.
+    """
 
     arch = "mlp"
 
@@ -91,16 +96,34 @@ class MLPField(Field):
         super().__init__()
         self.channels = channels
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
+        # the frame comes from the scene (its sphere), not from training: not saved with the weights
+        self.register_buffer("frame_centre", torch.zeros(3), persistent=False)
+        self.length_unit = 1.0   # metres per unit of the networks' frame
+        self.framed = False      # whether positions are moved into a sphere's frame (a flag: no device sync)
         self.coarse = NeRFMLP(channels, cfg)
         self.fine = NeRFMLP(channels, cfg)
+
+    def use_frame(self, centre, radius: float) -> None:
+        """Let the networks see positions in the frame of the sphere ``centre`` (3 metres), ``radius`` (metres)."""
+        self.frame_centre.copy_(torch.as_tensor(centre, dtype=torch.float32))
+        self.length_unit = float(radius)
+        self.framed = True
+
+    def query(self, net: NeRFMLP, positions: torch.Tensor,  # [N, 3] world positions, metres
+              directions: torch.Tensor):                     # [N, 3] unit view directions
+        """``net``'s density [N] (1/metre) and colour [N, channels] at world positions."""
+        if not self.framed:
+            return net(positions, directions)
+        sigma, rgb = net((positions - self.frame_centre) / self.length_unit, directions)
+        return sigma / self.length_unit, rgb
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         dummy = torch.zeros_like(positions)
         dummy[:, 2] = 1
-        return self.fine(positions, dummy)[0]
+        return self.query(self.fine, positions, dummy)[0]
 
     def forward(self, positions: torch.Tensor, directions: torch.Tensor):
-        return self.fine(positions, directions)
+        return self.query(self.fine, positions, directions)
 
     @torch.no_grad()
     def initial_optical_depth(self, n_points: int = 4096) -> dict[str, float]:
@@ -119,7 +142,7 @@ class MLPField(Field):
         dirs = torch.zeros_like(pts)
         dirs[:, 2] = 1
         diag = float(torch.linalg.norm(hi - lo))
-        return {name: float(net(pts, dirs)[0].median()) * diag
+        return {name: float(self.query(net, pts, dirs)[0].median()) * diag
                 for name, net in (("coarse", self.coarse), ("fine", self.fine))}
 
     def param_groups(self, cfg: dict) -> list[list[nn.Parameter]]:

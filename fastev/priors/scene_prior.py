@@ -27,7 +27,7 @@ def scene_windows(scene: Scene, train_cfg: dict) -> Windows:
         n = max(2, int(round(ev.duration * float(wc["events_only_fps"]))) + 1)
         # the last window ends just after the last event, so that it holds it (windows are [t0, t1))
         times = np.linspace(ev.t_start, ev.t_end + time_tolerance(ev.t_end), n)
-    return make_windows(times, wc["max_frames"], wc["seed"], wc["min_frames"])
+    return make_windows(times, wc["max_frames"], wc["seed"], wc["min_frames"], wc["end_frames"])
 
 
 def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progress: bool = True,

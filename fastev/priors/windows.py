@@ -3,6 +3,8 @@
 A window ends at a pose frame ``i`` (the "end view") and starts ``L_i`` frames earlier, with
 ``L_i`` drawn once per end view, uniformly from [min_frames, max_frames] (EventNeRF: U[1, 50]
 synthetic, U[1, 100] real), from a seeded generator so that the priors and the trainer agree.
+End views are every frame after the first (``end_frames`` all) or, as EventNeRF's loader takes
+them, the frames from 1 + max_frames on (``after_max``); a frame's window is the same either way.
 The events of window w are those with ``t0[w] <= t < t1[w]``.
 """
 from __future__ import annotations
@@ -14,7 +16,9 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Windows", "make_windows"]
+__all__ = ["Windows", "make_windows", "END_FRAMES"]
+
+END_FRAMES = ("all", "after_max")
 
 
 @dataclass(frozen=True)
@@ -62,8 +66,10 @@ class Windows:
         return h.hexdigest()[:16]
 
 
-def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_frames: int = 1) -> Windows:
-    """Windows ending at every frame but the first.
+def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_frames: int = 1,
+                 end_frames: str = "all") -> Windows:
+    """Windows ending at every frame but the first (``end_frames`` all), or at every frame from
+    1 + max_frames on (after_max, EventNeRF's: none starts before frame 1).
 
     frame_times: [F] float64 seconds, increasing. ``max_frames`` >= ``min_frames`` >= 1.
     A window that would start before frame 0 is clipped to start at frame 0.
@@ -79,10 +85,16 @@ def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_fr
         raise InputError("trajectory", "timestamps", "strictly increasing frame times")
     if not 1 <= min_frames <= max_frames:
         raise InputError("config", "window.max_frames", f"an integer >= min_frames ({min_frames})", str(max_frames))
+    if end_frames not in END_FRAMES:
+        raise InputError("config", "train.window.end_frames", " or ".join(END_FRAMES), repr(end_frames))
     rng = np.random.default_rng(seed)
     n = len(frame_times)
-    lengths = rng.integers(min_frames, max_frames + 1, size=n)
-    end = np.arange(1, n, dtype=np.int64)
-    start = np.maximum(0, end - lengths[1:]).astype(np.int64)
+    lengths = rng.integers(min_frames, max_frames + 1, size=n)   # one per frame: its window whichever frames end one
+    first = 1 if end_frames == "all" else 1 + max_frames
+    if first >= n:
+        raise InputError("config", "train.window.end_frames", f"all on a trajectory of at most 1 + max_frames "
+                         f"({1 + max_frames}) frames (after_max leaves no window)", f"{end_frames!r} on {n} frames")
+    end = np.arange(first, n, dtype=np.int64)
+    start = np.maximum(0, end - lengths[end]).astype(np.int64)
     return Windows(start_frames=start, end_frames=end, t0=frame_times[start], t1=frame_times[end],
                    max_frames=int(max_frames), seed=int(seed))

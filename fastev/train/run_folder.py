@@ -14,6 +14,7 @@ import yaml
 
 from ..config import check_ranges, load_defaults, merge
 from ..errors import InputError
+from ..sphere import scene_sphere
 from .scalar_log import tensorboard_writer_class
 
 __all__ = ["check_output_folder", "check_train_config", "read_run_config", "same_path", "TRAIN_RANGES"]
@@ -31,6 +32,7 @@ TRAIN_RANGES = (
     ("sampling.patch_size", 2, True, False), ("sampling.linear_offset", 0, True, False),
     ("losses.event.weight", 0, True, False), ("losses.grad.weight", 0, True, False),
     ("losses.geo.weight", 0, True, False), ("losses.geo.opacity_warmup_steps", 0, True, False),
+    ("losses.ldist.weight", 0, True, False),
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
     ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
     ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("value_checks_every", 1, True, False),
@@ -93,11 +95,31 @@ def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
     if tau is not None and tau != "scene" and (not _number(tau) or not tau > 0):
         raise InputError(where, "train.event.refractory_s", "null, scene, or the sensor's refractory period in "
                          "seconds (> 0)", repr(tau))
+    _check_eventnerf_choices(tcfg, where)
     low = L["grad"]["min_flow_px"]
     if not _number(low) or not low >= 0 or (cap is not None and low >= cap):
         raise InputError(where, "train.losses.grad.min_flow_px",
                          "a number of pixels >= 0" + (f" and below max_flow_px ({cap})" if cap is not None else ""),
                          repr(low))
+
+
+def _check_eventnerf_choices(tcfg: dict, where: str | Path) -> None:
+    """The settings that choose between fastev's and EventNeRF's ways of training the MLP baseline."""
+    m, w = tcfg["mlp"], tcfg["window"]
+    for key, value, choices in (("mlp.ray_bounds", m["ray_bounds"], ("box", "sphere")),
+                                ("mlp.frame", m["frame"], ("world", "sphere")),
+                                ("window.end_frames", w["end_frames"], ("all", "after_max"))):
+        if value not in choices:
+            raise InputError(where, f"train.{key}", " or ".join(choices), repr(value))
+    if m["sphere"] is not None:   # its shape here; whether it holds the cameras where the scene is read
+        scene_sphere((0, 0, 0, 1, 1, 1), [], m["sphere"], str(where))
+    if m["ray_bounds"] == "sphere" and m["coarse_samples"] < 2:
+        raise InputError(where, "train.mlp.coarse_samples", "at least 2 with ray_bounds sphere (EventNeRF's points "
+                         "run from near to far)", repr(m["coarse_samples"]))
+    weight = tcfg["losses"]["ldist"]["weight"]
+    if weight > 0 and tcfg["arch"] != "mlp":
+        raise InputError(where, "train.losses.ldist.weight", "0 with train.arch hashgrid (the distortion loss is "
+                         "the MLP baseline's, EventNeRF's)", repr(weight))
 
 
 def read_run_config(run_dir: str | Path, check: bool = True) -> tuple[str, dict]:

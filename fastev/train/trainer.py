@@ -29,8 +29,8 @@ from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
-from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity,
-                      opacity_threshold, pixel_offsets, threshold_offset_penalty)
+from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, ldist_balance,
+                      log_intensity, opacity_threshold, pixel_offsets, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
@@ -39,10 +39,12 @@ from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
 from ..scene.refractory import rate_limited_events, scene_refractory_s
+from ..sphere import scene_sphere
 from ..timing import PHASES
 from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
                          save_checkpoint)
 from .pixel_thresholds import read_sensor_thresholds, save_threshold_image, threshold_summary
+from .precision import precision_for
 from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
 from .scalar_log import ScalarLog
 
@@ -123,7 +125,8 @@ def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     near = tcfg["near"] if tcfg["near"] is not None else near
     far = tcfg["far"] if tcfg["far"] is not None else far
     C, _, _ = event_settings(scene, tcfg)
-    renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"])
+    sphere = scene_sphere(scene.meta.aabb, centres.numpy(), tcfg["mlp"]["sphere"]) if tcfg["arch"] == "mlp" else None
+    renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"], sphere)
     pixel_shape = (scene.camera.height, scene.camera.width) if tcfg["event"]["pixel_thresholds"] else None
     return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape,
                  tcfg["event"]["pixel_threshold_local_px"]).to(device)
@@ -188,6 +191,7 @@ class Trainer:
             self.true_thresholds = read_sensor_thresholds(self.scene_path, (self.scene.camera.height,
                                                                             self.scene.camera.width))
         self.optimizers = self._make_optimizers() + self._threshold_optimizers()
+        self.precision = precision_for(tcfg, self.device)
         self.setup_s["model"] = time.perf_counter() - t0
         self.data = self._prepare_data()
         self.step = 0
@@ -335,7 +339,7 @@ class Trainer:
                 batch, jitter = self._trim(batch, jitter, samples.packed_info[:, 1], int(cap))
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
-        out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
+        out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples, pairs=True)
         reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
         flow = geo_signal = None
         if d.flow is not None:
@@ -435,7 +439,10 @@ class Trainer:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
                 losses["geo"] = geometry_loss(geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev])
-        total = sum(L[k]["weight"] * v for k, v in losses.items())
+        if "distortion" in out:   # the end rays' (EventNeRF's ldist), weighed against the event loss as there
+            losses["ldist"] = out["distortion"].mean()
+        balance = {"ldist": ldist_balance(self.model.field.channels)}
+        total = sum(L[k]["weight"] * balance.get(k, 1.0) * v for k, v in losses.items())
         if offsets is not None and offsets.requires_grad:
             self._threshold_pixels = (counts, y, x)   # centred on after the optimiser step
             losses["threshold_reg"] = threshold_offset_penalty(counts, offsets)
@@ -480,10 +487,9 @@ class Trainer:
             for opt in self.optimizers:
                 opt.zero_grad(set_to_none=True)
             with PHASES("backward"), value_checks(checked):
-                total.backward()
+                self.precision.backward(total)
             with PHASES("optimiser"):
-                for opt in self.optimizers:
-                    opt.step()
+                self.precision.step(self.optimizers)
                 if self._threshold_pixels is not None:
                     self.model.centre_thresholds(*self._threshold_pixels)
             self._adapt_rays(n_samples, n_pixels)
@@ -520,7 +526,7 @@ class Trainer:
         return {"step": self.step, "model": self.model.state_dict(),
                 "optimizers": [o.state_dict() for o in self.optimizers], "config": self.cfg,
                 "scene": str(self.scene_path), "rays_per_step": self.rays_per_step, "elapsed": self.elapsed,
-                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks}
+                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks, "grad_scaler": self.precision.state_dict()}
 
     def _restore(self, state: dict, path: Path) -> None:
         load_model_state(self.model, state, path, self.cfg)
@@ -540,6 +546,7 @@ class Trainer:
         self.elapsed = float(state.get("elapsed", 0.0))
         self.lr_scale = float(state.get("lr_scale", 1.0))
         self.rollbacks = int(state.get("rollbacks", 0))
+        self.precision.load_state_dict(state.get("grad_scaler") or {})
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir, self.step, self.state(), int(self.tcfg["keep_checkpoints"]))
@@ -666,7 +673,7 @@ class Trainer:
         summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
                    "contrast_threshold": float(torch.exp(self.model.log_c)),
-                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
+                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}, "precision": self.precision.name}
         if self.model.pixel_log_c is not None:
             summary["pixel_thresholds"] = self._report_pixel_thresholds()
         if self.refractory is not None:

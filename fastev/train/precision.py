@@ -1,0 +1,52 @@
+"""Mixed precision for the MLP baseline: EventNeRF trains under ``torch.cuda.amp``, float16 autocast
+with one GradScaler for both networks' optimisers.
+
+``train.mlp.amp`` turns it on for CUDA; on the CPU the MLP trains in float32 (see configs/train.yaml).
+The renderer autocasts the networks (``Renderer.amp``: their outputs are all autocast changes, the
+sampling and the losses run in float32 under it too); this module holds the scaler. Switched off,
+every method is the plain float32 step: backward, then each optimiser's step.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["MixedPrecision", "precision_for"]
+
+
+class MixedPrecision:
+    """A GradScaler shared by all optimisers, or (``enabled`` false) none."""
+
+    def __init__(self, enabled: bool, device_type: str):
+        self.enabled = bool(enabled)
+        self.device_type = device_type
+        self.scaler = torch.amp.GradScaler(device_type, enabled=self.enabled)
+
+    @property
+    def name(self) -> str:
+        return "float16 autocast + GradScaler" if self.enabled else "float32"
+
+    def backward(self, total: torch.Tensor) -> None:
+        self.scaler.scale(total).backward()
+
+    def step(self, optimizers: list[torch.optim.Optimizer]) -> None:
+        """Each optimiser's step (skipped, with the scale lowered, where a gradient overflowed), then the
+        scale's update. An optimiser none of whose parameters has a gradient is left out: the scaler
+        has no overflow check for it, and its step would change nothing."""
+        for opt in optimizers:
+            if self.enabled and not any(p.grad is not None for g in opt.param_groups for p in g["params"]):
+                continue
+            self.scaler.step(opt)
+        self.scaler.update()
+
+    def state_dict(self) -> dict:
+        return self.scaler.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.enabled and state:
+            self.scaler.load_state_dict(state)
+
+
+def precision_for(tcfg: dict, device: torch.device) -> MixedPrecision:
+    """The precision a run trains in: ``train.mlp.amp`` on a CUDA device for the MLP, else float32."""
+    on = tcfg["arch"] == "mlp" and bool(tcfg["mlp"]["amp"]) and device.type == "cuda"
+    return MixedPrecision(on, device.type)

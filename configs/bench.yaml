@@ -1,7 +1,9 @@
 # Benchmark suites (fastev bench SUITE). Each run trains for the same wall-clock budget.
 budget_s: 120               # training seconds per run (priors are timed separately and added for hashgrid)
 steps: null                 # null: every run trains for budget_s (equal wall-clock); N: every run trains N steps (equal steps)
-runs: null                  # speed suite: null (all three) or some of [hashgrid, mlp, event_only], to split it over shorter runs
+runs: null                  # speed suite: null (hashgrid, mlp, event_only) or some of [hashgrid, mlp, event_only, mlp_fastev],
+                            # to split it over shorter runs (mlp_fastev: the MLP with `--preset mlp --preset mlp_fastev`,
+                            # only when named)
 resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget, overrides) whose runs are kept
 curve_every: 100            # steps between PSNR points of the learning curves
 mlp_budget_s: null          # speed suite: the MLP baseline's own training seconds (null: budget_s), so that a slow

@@ -45,8 +45,11 @@ SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field wi
     ("hashgrid (all priors)", [], "speed_hashgrid"),
     ("mlp (EventNeRF)", ["mlp"], "speed_mlp"),
     ("hashgrid (event loss only)", ["event_only"], "speed_event_only"),
+    # the baseline with fastev's earlier choices (float32, global near/far, ...): trained only when bench.runs names it
+    ("mlp (fastev's set-up)", ["mlp", "mlp_fastev"], "speed_mlp_fastev"),
 ]
 SPEED_RUN_NAMES = {folder.removeprefix("speed_"): label for label, _, folder in SPEED_RUNS}  # bench.runs
+SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")   # bench.runs null
 
 
 class _Curve:
@@ -149,6 +152,7 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
+            "precision": summary.get("precision"),
             "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
     _record_done(run_dir, result)
     return result
@@ -229,7 +233,7 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     """The speed runs this call trains (labels), the finished ones it takes over from
     ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
     budget and run overrides), and their prior time."""
-    names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
+    names = bcfg.get("runs") or list(SPEED_DEFAULT_RUNS)
     if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
     if not bcfg.get("resume"):
@@ -270,20 +274,21 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     for label, presets, folder in SPEED_RUNS:
         if label not in todo:
             continue
-        rcfg = _mlp_bcfg(bcfg) if presets == ["mlp"] else bcfg
+        rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
         runs[label] = _train_and_eval(scene, presets, extra, out / folder, rcfg, True, progress)
         runs[label]["budget"] = _run_length(rcfg)
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
                                                 "overrides": list(extra), "prior_s": prior_s, "runs": runs})
-    missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
+    missing = [n for n in SPEED_DEFAULT_RUNS if SPEED_RUN_NAMES[n] not in runs]
     if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [
-            f"speed suite partial: done {[n for n in SPEED_RUN_NAMES if n not in missing]}, missing {missing}; "
+            f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
+            f"{missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
             "kind of machine"]
     # a run not trained (bench.runs without event_only) shows as "-" in its column
-    h, m, e = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
+    h, m, e, mf = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
@@ -298,14 +303,16 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
                          np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
                     "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
                     "PSNR dB")
-    cols = [h, e, m]
+    fastev_mlp = SPEED_RUNS[3][0] in runs   # the optional fourth column
+    cols = [h, e, m] + ([mf] if fastev_mlp else [])
+    extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
-    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) | ratio hashgrid (priors) / mlp |",
-             "|---|---|---|---|---|",
+    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) |" + extra_head
+             + " ratio hashgrid (priors) / mlp |", "|---|---|---|---|" + extra_rule + "---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
              "| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
@@ -315,9 +322,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              row("SSIM", "ssim", ".3f"),
              row("depth AbsRel", "depth_abs_rel", ".3f"),
              f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
-             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} | {_f(res['speedup_to_common'], '.1f')}x |", "",
+             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
+             + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
+             + f" {_f(res['speedup_to_common'], '.1f')}x |", "",
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
-             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
+             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
+             "|---|---|---|---|" + extra_rule,
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
              "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
              else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]

@@ -31,7 +31,8 @@ def _mlp_renderer(**mlp):
     from fastev.field import make_field
     from fastev.rendering import Renderer
 
-    tcfg = load_config(["mlp"], [f"train.mlp.{k}={v}" for k, v in mlp.items()])["train"]
+    # fastev's global near / far (the box), which these tests pin down; EventNeRF's sphere: test_mlp_faithful.py
+    tcfg = load_config(["mlp", "mlp_fastev"], [f"train.mlp.{k}={v}" for k, v in mlp.items()])["train"]
     field = make_field("mlp", [[-1, -1, -1], [1, 1, 1]], 1, tcfg)
     return Renderer(field, tcfg, near=1.0, far=5.0, background=0.6)
 

@@ -22,8 +22,8 @@ def test_redraws_the_curves_of_a_suite_json(tmp_path):
     img = cv2.imread(str(out))
     assert img.shape == (400, 640, 3)
     inside = img[40:-50, 70:-20]
-    # two series in two colours (the first two of the palette, BGR), both drawn inside the axes
-    for colour in ((200, 80, 30), (40, 40, 220)):
+    # two series in two colours (matplotlib's first two, BGR), both drawn inside the axes
+    for colour in ((180, 119, 31), (14, 127, 255)):
         assert (np.abs(inside.astype(int) - colour).sum(axis=2) < 60).sum() > 20
 
 

@@ -155,7 +155,13 @@ def test_ecd_text(tmp_path):
     np.testing.assert_allclose(back.events.t, sc.events.t, atol=1e-9)
     np.testing.assert_allclose(back.trajectory.poses, sc.trajectory.poses, atol=1e-7)
     assert back.camera.fx == sc.camera.fx
-    assert _err(read_recording, tmp_path / "out").field == "sensor size"      # no images.txt there
+    guessed = read_recording(tmp_path / "out")                                # no images.txt there: DAVIS240C
+    assert (guessed.events.width, guessed.events.height) == (240, 180) and "DAVIS240C" in guessed.extra["sensor_size"]
+    assert "sensor_size" not in rec.extra and "sensor_size" not in back.extra
+    wide = _scene(gt=False, width=300, height=H)
+    write_scene(wide, tmp_path / "wide", "ecd")
+    e = _err(read_recording, tmp_path / "wide")                              # events beyond the DAVIS240C
+    assert e.field == "sensor size" and "--width" in e.expected and e.got.startswith(f"x up to {wide.events.x.max()},")
 
 
 def test_ecd_errors(tmp_path):

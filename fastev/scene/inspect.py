@@ -80,7 +80,7 @@ def inspect_scene(path: str | Path, image: str | Path | bool = True, *, width: i
         "path": str(path), "name": meta.name, "source": meta.source,
         "events": len(ev), "t_start_s": ev.t_start, "t_end_s": ev.t_end, "duration_s": ev.duration,
         "event_rate_hz": len(ev) / ev.duration if ev.duration > 0 else None,
-        "resolution": [ev.width, ev.height],
+        "resolution": [ev.width, ev.height], "sensor_size": meta.extra.get("sensor_size", "recording"),
         "positive_fraction": ev.polarity_balance() if len(ev) else None,
         "active_pixel_fraction": float(np.mean(counts > 0)), "max_events_per_pixel": int(counts.max()),
         "hot_pixels": find_hot_pixels(ev).to_dict(),
@@ -143,7 +143,8 @@ def format_summary(info: dict) -> str:
         ("duration", f"{_fmt(info['duration_s'], ' s')}  [{info['t_start_s']:.6f}, {info['t_end_s']:.6f}] s"),
         ("event rate", "-" if info["event_rate_hz"] is None else
          f"{info['event_rate_hz']:,.0f} events/s"),
-        ("resolution", f"{info['resolution'][0]} x {info['resolution'][1]}"),
+        ("resolution", f"{info['resolution'][0]} x {info['resolution'][1]}"
+                       + ("" if info.get("sensor_size", "recording") == "recording" else f"  ({info['sensor_size']})")),
         ("polarity", "-" if info["positive_fraction"] is None else
          f"{100 * info['positive_fraction']:.1f}% positive, {100 * (1 - info['positive_fraction']):.1f}% negative"),
         ("active pixels", f"{100 * info['active_pixel_fraction']:.1f}%  (max {info['max_events_per_pixel']:,} "

@@ -9,9 +9,10 @@
 
 Timestamps follow ReadOptions.time_unit (default "auto": the dataset's fractional seconds stay
 seconds; whole-number clocks are microseconds, see ``base.resolve_clock``); groundtruth.txt is read
-in the same clock. The sensor size is not recorded: --width/--height, else the first image's size
-(DAVIS240C: 240 x 180). The APS frames are not imported as ground truth (they are not calibrated
-intensity). The path may be the folder or its events.txt.
+in the same clock. The sensor size is not recorded: --width/--height, else the first image's size,
+else the Event Camera Dataset's sensor, DAVIS240C, 240 x 180 (marked ``extra.sensor_size``; events
+outside it are an error asking for --width/--height). The APS frames are not imported as ground
+truth (they are not calibrated intensity). The path may be the folder or its events.txt.
 """
 from __future__ import annotations
 
@@ -27,10 +28,12 @@ from ..trajectory import rotation_to_quaternion
 from .base import ReadOptions, Recording, atomic_folder, polarity_mode, resolve_clock, sensor_size
 from .poses import camera_from_vector, poses_from_quaternions, read_numeric_text
 
-__all__ = ["NAME", "detect", "read", "write"]
+__all__ = ["NAME", "detect", "read", "write", "ECD_SENSOR"]
 
 NAME = "ecd"
 EVENTS, CALIB, GROUNDTRUTH, IMAGES = "events.txt", "calib.txt", "groundtruth.txt", "images.txt"
+#: (width, height) of the Event Camera Dataset's DAVIS240C: the sensor of a folder without images.txt
+ECD_SENSOR = (240, 180)
 
 
 def _folder(path: Path) -> Path:
@@ -61,7 +64,12 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     folder = _folder(path)
     ev_file = path if path.is_file() else folder / EVENTS
     rows = read_numeric_text(ev_file, 4, "t x y p")
-    width, height = sensor_size(opts, ev_file, _image_size(folder), rule="no images.txt to take it from")
+    recorded = _image_size(folder)
+    width, height = sensor_size(opts, ev_file, recorded or ECD_SENSOR)
+    extra = {}
+    if opts.width is None and recorded is None:
+        _check_fits_davis240(rows, ev_file)
+        extra["sensor_size"] = "the Event Camera Dataset's DAVIS240C, assumed (no images.txt)"
     clock = resolve_clock(rows[:, 0], opts.time_unit, ev_file)
     p = rows[:, 3]
     events = EventStream.from_arrays(rows[:, 1], rows[:, 2], clock.seconds(rows[:, 0]), p, width=width,
@@ -80,7 +88,19 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         if len(gt):
             trajectory = poses_from_quaternions(clock.seconds(gt[:, 0]), gt[:, 1:4], gt[:, 4:8], folder / GROUNDTRUTH)
     return Recording(events=events, camera=camera, trajectory=trajectory, time_origin_s=clock.origin_s,
-                     name=folder.name, extra={"time_unit": clock.unit})
+                     name=folder.name, extra={"time_unit": clock.unit, **extra})
+
+
+def _check_fits_davis240(rows: np.ndarray,  # [N, 4] t x y p as read
+                         where: Path) -> None:
+    """An InputError asking for the sensor size unless every event lies on the assumed DAVIS240C."""
+    if not len(rows):
+        return
+    xmax, ymax = float(rows[:, 1].max()), float(rows[:, 2].max())
+    if xmax >= ECD_SENSOR[0] or ymax >= ECD_SENSOR[1]:
+        raise InputError(where, "sensor size", f"--width W --height H (no images.txt records it, and the Event "
+                         f"Camera Dataset's {ECD_SENSOR[0]} x {ECD_SENSOR[1]} DAVIS240C does not hold these events)",
+                         f"x up to {xmax:g}, y up to {ymax:g}")
 
 
 def write(scene: Scene, dst: str | Path, *, overwrite: bool = False) -> dict:

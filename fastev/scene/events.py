@@ -14,6 +14,8 @@ from ..errors import InputError
 
 __all__ = ["EventStream"]
 
+_SORTED = "timestamps sorted in time"
+
 
 @dataclass(frozen=True, eq=False)
 class EventStream:
@@ -67,9 +69,15 @@ class EventStream:
         if sort and n:
             order = np.argsort(t, kind="stable")
             x, y, t, p = x[order], y[order], t[order], p[order]
-        return cls(x=_as_int(x, source, "x"), y=_as_int(y, source, "y"), t=_as_time(t, source),
-                   p=_as_pol(p, source), width=_size(width, source, "width"), height=_size(height, source, "height"),
-                   source=source)
+        try:
+            return cls(x=_as_int(x, source, "x"), y=_as_int(y, source, "y"), t=_as_time(t, source),
+                       p=_as_pol(p, source), width=_size(width, source, "width"),
+                       height=_size(height, source, "height"), source=source)
+        except InputError as e:
+            if e.field != "t" or e.expected != _SORTED:
+                raise
+            raise InputError(source, "t", f"{_SORTED} (or sort=True to sort them: fastev convert --sort)",
+                             e.got) from None
 
     def __post_init__(self) -> None:
         src = self.source
@@ -97,7 +105,7 @@ class EventStream:
         dt = np.diff(self.t)
         if np.any(dt < 0):
             bad = int(np.flatnonzero(dt < 0)[0]) + 1
-            raise InputError(src, "t", "timestamps sorted in time",
+            raise InputError(src, "t", _SORTED,
                              f"t[{bad}] = {float(self.t[bad])!r} s < t[{bad - 1}] = {float(self.t[bad - 1])!r} s")
         for name, lim in (("x", self.width), ("y", self.height)):
             a = getattr(self, name)

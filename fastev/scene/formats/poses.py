@@ -38,12 +38,34 @@ def read_numeric_text(path: Path, columns: int | None = None, what: str = "numbe
             warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
             rows = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
     except ValueError as e:
-        raise InputError(path, "text", f"{what}, whitespace-separated", str(e).splitlines()[-1]) from None
+        raise InputError(path, "text", f"{what}, whitespace-separated",
+                         _first_bad_line(path, columns) or str(e).splitlines()[-1]) from None
     if rows.size == 0:
         return np.zeros((0, columns or 0))
     if columns is not None and rows.shape[1] != columns:
         raise InputError(path, "columns", f"{columns} numbers a line ({what})", f"{rows.shape[1]}")
     return rows
+
+
+def _first_bad_line(path: Path, columns: int | None) -> str | None:
+    """Where a text file of numbers that numpy refused goes wrong, by its 1-based line number (numpy
+    counts data rows, which skip comments and blank lines): a word that is no number, or a line with
+    another count of numbers than ``columns`` (or than the first line's)."""
+    want = columns
+    with open(path, errors="replace") as f:
+        for number, line in enumerate(f, 1):
+            words = line.split("#", 1)[0].split()
+            if not words:
+                continue
+            for word in words:
+                try:
+                    float(word)
+                except ValueError:
+                    return f"line {number}: {word!r} is not a number ({line.strip()[:80]!r})"
+            want = len(words) if want is None else want
+            if len(words) != want:
+                return f"line {number}: {len(words)} numbers, not {want} ({line.strip()[:80]!r})"
+    return None
 
 
 def poses_from_quaternions(t: np.ndarray,         # [F] seconds

@@ -248,24 +248,24 @@ def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path
 
 
 def test_window_displacement_is_exact_for_known_motions():
+    from fastev.priors import validation
     from fastev.scene.camera import PinholeCamera
 
-    tool = _tool()
     cam = PinholeCamera.from_fov(16, 12, 60.0)
     depth = np.full((12, 16), 2.0)
     depth[0, 0] = 0.0                                  # no depth there: no displacement
     still = np.eye(4)
-    assert np.allclose(np.nan_to_num(tool.window_displacement(cam, depth, still, still, still)), 0.0)
+    assert np.allclose(np.nan_to_num(validation.window_displacement(cam, depth, still, still, still)), 0.0)
     # the camera moving 0.1 m along +x (OpenCV axes): a plane at 2 m moves by -fx * 0.1 / 2 px in u
     t0, t1 = still.copy(), still.copy()
     t0[0, 3], t1[0, 3] = -0.05, 0.05
-    d = tool.window_displacement(cam, depth, still, t0, t1)
+    d = validation.window_displacement(cam, depth, still, t0, t1)
     assert np.isnan(d[0, 0]).all()
     np.testing.assert_allclose(d[1:, :, 0], -cam.fx * 0.1 / 2.0, rtol=1e-9)
     np.testing.assert_allclose(d[1:, :, 1], 0.0, atol=1e-9)
     # a nearer point moves more (parallax), in proportion to its inverse depth
     depth[5, 5] = 1.0
-    assert tool.window_displacement(cam, depth, still, t0, t1)[5, 5, 0] == pytest.approx(-cam.fx * 0.1)
+    assert validation.window_displacement(cam, depth, still, t0, t1)[5, 5, 0] == pytest.approx(-cam.fx * 0.1)
 
 
 def test_error_parts_split_the_flow_error_and_check_the_lines(tiny_scene, capsys):

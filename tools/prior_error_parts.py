@@ -28,12 +28,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validate_prior import _subset, centred_windows, scored_truth, window_displacement, window_lengths  # noqa: E402
+from validate_prior import _subset, centred_windows, scored_truth, window_lengths  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
 from fastev.priors import cmax  # noqa: E402
 from fastev.priors.epipolar import CameraMotion, scene_motion  # noqa: E402
 from fastev.priors.prior import compute_motion_prior  # noqa: E402
+from fastev.priors.validation import window_displacement  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
 from fastev.scene.camera import PinholeCamera  # noqa: E402
 from fastev.scene.trajectory import Trajectory, look_at  # noqa: E402

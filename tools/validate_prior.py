@@ -27,12 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from fastev.config import load_config
+from fastev.priors import validation
 from fastev.priors.epipolar import scene_motion
 from fastev.priors.prior import compute_motion_prior
 from fastev.priors.scene_prior import scene_windows
+from fastev.priors.validation import error_summary, scored_pixels, view_pixels_at
 from fastev.priors.windows import Windows
 from fastev.scene import Scene
-from fastev.scene.camera import PinholeCamera
 
 
 def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int | np.ndarray) -> Windows:
@@ -58,42 +59,13 @@ def _subset(n: int, count: int | None) -> np.ndarray:
     return np.arange(n) if not count or count >= n else np.linspace(0, n - 1, count).round().astype(int)
 
 
-def view_pixels_at(camera: PinholeCamera,
-                   depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
-                   c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
-                   poses: np.ndarray,      # [P, 4, 4] camera-to-world poses to project into
-                   ) -> np.ndarray:
-    """[P, H, W, 2] px: where the static point each pixel of the view sees (unprojected with its depth)
-    appears in each of ``poses``; NaN where no depth or behind the camera."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    x, y = camera.undistort_points(u.ravel(), v.ravel())
-    z = np.where(depth.ravel() > 0, depth.ravel().astype(np.float64), np.nan)
-    world = np.stack([x * z, y * z, z], axis=-1) @ c2w_view[:3, :3].T + c2w_view[:3, 3]
-    return np.stack([np.stack(camera.project((world - P[:3, 3]) @ P[:3, :3]), axis=-1).reshape(h, w, 2)
-                     for P in poses])
-
-
-def window_displacement(camera: PinholeCamera,
-                        depth: np.ndarray,      # [H, W] depth along the optical axis at the view, metres (0: none)
-                        c2w_view: np.ndarray,   # [4, 4] camera-to-world pose of the view
-                        c2w_0: np.ndarray,      # [4, 4] pose at the window's start
-                        c2w_1: np.ndarray,      # [4, 4] pose at its end
-                        ) -> np.ndarray:
-    """[H, W, 2] px: the exact displacement over a window of the static point each pixel of the view sees
-    (``view_pixels_at`` the window's two poses); NaN where no depth."""
-    start, end = view_pixels_at(camera, depth, c2w_view, np.stack([c2w_0, c2w_1]))
-    return end - start
-
-
 def scored_truth(scene: Scene, prior, w: Windows, pick: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Window ``i``'s ground truth: (displacement [H, W, 2] px over the window, scored pixels [H, W] bool:
     the window's event pixels inside the object mask), the window centred on ground-truth view
-    ``pick[i]``; None with fewer than 20 scored pixels."""
+    ``pick[i]``; None with fewer than ``validation.MIN_SCORED_PIXELS`` scored pixels."""
     gt, v = scene.gt, pick[i]
-    ref = gt.flow[v] * (w.t1[i] - w.t0[i])
-    m = (prior.density[i] > 0) & (gt.mask[v] if gt.mask is not None else True)
-    return (ref, m) if m.sum() >= 20 else None
+    m = scored_pixels(prior.density[i], gt.mask[v] if gt.mask is not None else None)
+    return None if m is None else (gt.flow[v] * (w.t1[i] - w.t0[i]), m)
 
 
 def start_time_error(scene: Scene, flow: np.ndarray, w: Windows, pick: np.ndarray, i: int,
@@ -129,16 +101,7 @@ def window_errors(scene: Scene, prior, w: Windows, pick: np.ndarray,
     """(EPE [W], true displacement [W], scored pixels {window: [H, W] bool}): px means over each window's
     scored pixels (``scored_truth``) for the windows ``w`` centred on ground-truth views ``pick`` [W];
     NaN (and no mask) where the window has no prior or too few scored pixels."""
-    epe, mag, masks = np.full(len(w), np.nan), np.full(len(w), np.nan), {}
-    for i in np.flatnonzero(prior.valid):
-        truth = scored_truth(scene, prior, w, pick, i)
-        if truth is None:
-            continue
-        ref, masks[int(i)] = truth
-        m = masks[int(i)]
-        epe[i] = float(np.mean(np.linalg.norm(prior.flow[i].astype(np.float32) - ref, axis=-1)[m]))
-        mag[i] = float(np.mean(np.linalg.norm(ref, axis=-1)[m]))
-    return epe, mag, masks
+    return validation.window_errors(prior, lambda i: scored_truth(scene, prior, w, pick, i))
 
 
 def refit_report(scene: Scene, frames: int, device: str, settings: dict, views: int | None,
@@ -172,14 +135,11 @@ def flow_errors(scene: Scene, frames: int, device: str, settings: dict, views: i
     prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
     seconds = time.perf_counter() - t0
     epe_all, mag_all, masks = window_errors(scene, prior, w, pick)
-    scored = np.isfinite(epe_all)
-    epe, mags = epe_all[scored].tolist(), mag_all[scored].tolist()
-    rel = [e / max(m, 1e-6) for e, m in zip(epe, mags)]
     start = [start_time_error(scene, prior.flow[i], w, pick, i, m) for i, m in masks.items()]
-    return {"scene": scene.meta.name, "windows": len(epe),
+    errors = error_summary(epe_all, mag_all)
+    return {"scene": scene.meta.name, "windows": errors.pop("windows"),
             "frames_per_window": f"U[1, {frames_max}] (median {np.median(lengths):g})" if frames_max else frames,
-            "median_epe_px": float(np.median(epe)), "mean_epe_px": float(np.mean(epe)),
-            "median_relative_epe": float(np.median(rel)), "median_flow_px": float(np.median(mags)),
+            **errors,
             "median_epe_start_px": float(np.nanmedian(start)) if np.isfinite(start).any() else float("nan"),
             "mean_epe_start_px": float(np.nanmean(start)) if np.isfinite(start).any() else float("nan"),
             "median_gain": float(np.nanmedian(prior.gain[prior.valid])), "seconds": seconds,

@@ -129,6 +129,9 @@ mlp:
 
 near: null                  # metres; null: from the scene bounds and the camera distance
 far: null
+min_camera_travel: 0.01     # the camera centre must move this share of its distance to the scene's box (parallax
+                            # angle, radians; fastev/scene/travel.py), else training stops before it starts: a
+                            # camera that only rotates leaves a radiance field's depth unobservable; 0: train anyway
 
 log_every: 50
 value_checks_every: 1       # check the kernels' input values (NaN, ranges: a reduction and a host sync per op call) every N steps, step 0 included; 1 = every step. Between checked steps a NaN still shows in the loss (train.divergence)

@@ -36,7 +36,7 @@ TRAIN_RANGES = (
     ("hashgrid.lr", 0, False, False), ("mlp.lr", 0, False, False), ("hashgrid.step_size", 0, False, False),
     ("hashgrid.max_samples_per_ray", 1, True, False), ("mlp.coarse_samples", 1, True, False),
     ("mlp.fine_samples", 0, True, False), ("log_every", 1, True, False), ("value_checks_every", 1, True, False),
-    ("val_every", 0, True, False),
+    ("val_every", 0, True, False), ("min_camera_travel", 0, True, False),
     ("val_views", 0, True, False), ("checkpoint_every", 1, True, False), ("keep_checkpoints", 1, True, False),
     ("divergence.max_loss", 0, False, False), ("divergence.max_rollbacks", 0, True, False),
     ("divergence.lr_decay_on_rollback", 0, False, False),

@@ -39,6 +39,7 @@ from ..scene import Scene
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
 from ..scene.refractory import rate_limited_events, scene_refractory_s
+from ..scene.travel import require_camera_travel
 from ..sphere import scene_sphere
 from ..timing import PHASES
 from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
@@ -170,6 +171,7 @@ class Trainer:
         self.device = resolve_device(tcfg["device"])
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
         self._check_config()
+        require_camera_travel(self.scene.trajectory, self.scene.meta.aabb, tcfg["min_camera_travel"])
         state = None
         if existing is not None:
             state = load_checkpoint(existing, map_location=self.device)

@@ -5,7 +5,7 @@
         [KEY=VALUE ...]
 
 ECD_FOLDER is an Event Camera Dataset recording of a camera that rotates (events.txt, calib.txt,
-groundtruth.txt; e.g. the shapes_rotation slice of ../shared/data/real/ecd_shapes_rotation). It is
+groundtruth.txt; e.g. real/ecd_shapes_rotation of the test recordings, FASTEV_TEST_DATA). It is
 converted into a temporary scene, and fastev's motion prior is computed for every window of
 ``--frames`` pose frames (sliding one frame at a time) whose ends lie within the events, with the
 poses (priors.epipolar=auto: grid_flow's nodes move along the lines the poses allow) and without

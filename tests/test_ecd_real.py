@@ -1,12 +1,12 @@
-"""The Event Camera Dataset's layout end to end: the real shapes_rotation slice (../shared/data), the true
-flow of a rotating camera, and the reader's bad input."""
+"""The Event Camera Dataset's layout end to end: the real shapes_rotation slice (of the test recordings,
+FASTEV_TEST_DATA), the true flow of a rotating camera, and the reader's bad input."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from conftest import NO_DATA, SHARED_DATA
 from fastev.cli import main
 from fastev.priors.validation import rotation_displacement
 from fastev.scene import Scene
@@ -18,8 +18,7 @@ ECD = SHARED_DATA / "real" / "ecd_shapes_rotation"
 # the slice's calib.txt, fx fy cx cy k1 k2 p1 p2 k3 (for the tests that need no data files)
 ECD_CALIB = (199.092366542, 198.82882047, 132.192071378, 110.712660011,
              -0.368436311798, 0.150947243557, -0.000296130534385, -0.000759431726241, 0.0)
-needs_slice = pytest.mark.skipif(not (ECD / "events.txt").is_file(),
-                                 reason=f"{ECD} absent (../shared/data not available)")
+needs_slice = pytest.mark.skipif(not (ECD / "events.txt").is_file(), reason=f"real/{ECD.name} {NO_DATA}")
 
 
 def _turn(axis: str, angle: float) -> np.ndarray:
@@ -117,8 +116,8 @@ def test_the_slice_converts_with_its_sensor_calibration_and_poses(tmp_path, caps
 @needs_slice
 def test_the_prior_on_the_slice_follows_the_rotation(tmp_path):
     """One window, poses 4-22 (the 90 ms the events cover), fitted on its own events without the poses:
-    the rotation's flow there is 9.3 px; the prior's error, measured at 2.7 px (its fit also sees the
-    parallax of the camera's 12 mm of travel, which the rotation's flow leaves out), must stay below 4 px."""
+    the rotation's flow there is 9.3 px and the prior's error about 2.7 px (its fit also sees the parallax
+    of the camera's 12 mm of travel, which the rotation's flow leaves out); the bound is loose."""
     from fastev.priors.prior import compute_motion_prior
     from fastev.priors.validation import error_summary, scored_pixels, window_errors
     from fastev.priors.windows import Windows

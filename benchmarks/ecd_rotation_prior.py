@@ -223,7 +223,8 @@ def main(argv=None) -> int:
             r = {"frames": length, "window_ms": 1e3 * length / facts["pose_rate_hz"], "epipolar": mode,
                  "windows_total": len(w), **score(prior, truth), "seconds": seconds}
             rows.append(r)
-            print(f"| {length} ({r['window_ms']:.0f} ms) | {'poses' if prior.epipolar else 'none'} | {r['poses_windows']} "
+            label = "poses" if prior.epipolar else "none"
+            print(f"| {length} ({r['window_ms']:.0f} ms) | {label} | {r['poses_windows']} "
                   f"| {r['poses_median_epe_px']:.2f} | {r['poses_median_relative_epe']:.2f} | "
                   f"{r['poses_median_flow_px']:.2f} | {r['smooth_median_epe_px']:.2f} | "
                   f"{r['smooth_median_relative_epe']:.2f} | {r['smooth_flow_scale']:.2f} | {r['median_gain']:.3f} | "
@@ -236,17 +237,20 @@ def main(argv=None) -> int:
 
 def _print_facts(f: dict) -> None:
     r, imu = f["rotation"], f["imu"]
-    print(f"{f['events']:,} events over {1e3 * f['duration_s']:.1f} ms; {f['poses']} poses at {f['pose_rate_hz']:.0f} Hz, "
+    print(f"{f['events']:,} events over {1e3 * f['duration_s']:.1f} ms; {f['poses']} poses at "
+          f"{f['pose_rate_hz']:.0f} Hz, "
           f"frames {f['frames_within_events'][0]}-{f['frames_within_events'][1]} within the events")
-    print(f"rotation from the poses: {r['omega_norm_rad_s']:.3f} rad/s ({', '.join(f'{v:.3f}' for v in r['omega_rad_s'])})"
+    print(f"rotation from the poses: {r['omega_norm_rad_s']:.3f} rad/s "
+          f"({', '.join(f'{v:.3f}' for v in r['omega_rad_s'])})"
           f"; their orientation departs from its smooth path (degree {SMOOTH_DEGREE}) by {1e3 * r['wobble_rad']:.2f} "
           f"mrad RMS = {r['wobble_px']:.2f} px")
     if imu:
         print(f"IMU: {imu['omega_norm_rad_s']:.3f} rad/s ({', '.join(f'{v:.3f}' for v in imu['omega_rad_s'])}), "
               f"{imu['angle_to_poses_deg']:.1f} degrees from the poses' axis")
     print(f"camera centre travel {1e3 * f['centre_travel_m']:.1f} mm over the poses: a parallax of "
-          f"{f['travel_parallax_px_at_1m']:.2f} px x (1 m / the poster's distance) that the rotation's flow leaves out; "
-          f"with the poster 1 m away the flow over frames {f['frames_within_events'][0]}-{f['frames_within_events'][1]} "
+          f"{f['travel_parallax_px_at_1m']:.2f} px x (1 m / the poster's distance) that the rotation's flow leaves "
+          f"out; with the poster 1 m away the flow over frames "
+          f"{f['frames_within_events'][0]}-{f['frames_within_events'][1]} "
           f"is x{f['parallax_flow_scale_at_1m']:.3f} the rotation's")
 
 

@@ -148,7 +148,8 @@ def _write_ecd(folder, t: np.ndarray, gt_lines: list[str] | None = None) -> None
     np.savetxt(folder / "events.txt", rows, fmt=["%.9f", "%d", "%d", "%d"])
     (folder / "calib.txt").write_text(" ".join(f"{v}" for v in ECD_CALIB) + "\n")
     if gt_lines is None:
-        gt_lines = [f"{s:.9f} 4.45 1.52 1.43 0.48 -0.50 0.57 -0.43" for s in np.linspace(t.min() - 0.01, t.max() + 0.01, 5)]
+        times = np.linspace(t.min() - 0.01, t.max() + 0.01, 5)
+        gt_lines = [f"{s:.9f} 4.45 1.52 1.43 0.48 -0.50 0.57 -0.43" for s in times]
     (folder / "groundtruth.txt").write_text("# timestamp px py pz qx qy qz qw\n" + "\n".join(gt_lines) + "\n")
 
 

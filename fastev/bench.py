@@ -21,7 +21,7 @@ import torch
 from .config import check_ranges, load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
-from .evaluation.run import evaluate_run, render_views
+from .evaluation.run import evaluate_run, reference_views, render_views
 from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
@@ -67,7 +67,8 @@ class _Curve:
         r = render_views(trainer.model, trainer.scene, gt.poses[idx], int(self.eval_cfg["chunk_rays"]), progress=False)
         trainer.model.train()
         pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
-        m, _ = evaluate_images(pred, gt.intensity[idx], {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
+        ref = reference_views(gt.intensity[idx], pred.shape, trainer.scene_path / "gt.npz")
+        m, _ = evaluate_images(pred, ref, {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
 
 

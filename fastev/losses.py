@@ -90,24 +90,32 @@ def ldist_balance(channels: int) -> float:
     return float(EVENTNERF_CHANNELS) if channels == EVENTNERF_CHANNELS else 1.0
 
 
-def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches
+def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches;
+                                              # [P, n, n, C] every channel's L, with ``channel``
                   flow: torch.Tensor,         # [P, n, n, 2] prior displacement over the window, pixels (dx, dy)
                   target: torch.Tensor,       # [P, n, n] C * accumulated polarity
                   valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
                   max_flow_px: float | None = None,
                   min_flow_px: float = 0.0,
                   lower_bound: torch.Tensor | None = None,  # [P, n, n] bool: targets that only bound the change
+                  channel: torch.Tensor | None = None,      # [P, n, n] int64 channel each pixel sees (colour)
                   ) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
-    grad L is the finite difference inside each rendered patch (Taichi kernel). Only pixels whose
+    grad L is the finite difference inside each rendered patch (Taichi kernel). With ``channel`` (a
+    colour sensor) the gradient is taken in every channel and each pixel's own channel compared with
+    its events: neighbours in a Bayer mosaic see other channels, so a difference of the pixels' own
+    values would be a colour difference, not an image gradient. Only pixels whose
     displacement over the window is at least ``min_flow_px`` and at most ``max_flow_px`` pixels
     count (None: no upper bound); ``lower_bound`` as in :func:`event_loss`. The model is a first-order expansion; on the simulator's ground
     truth it predicts the events worse than "no events" beyond a few pixels, and below about one
     pixel, where a displacement makes at most one quantised event (``tools/check_event_model.py``).
     """
-    gx, gy = patch_gradient(log_patches.unsqueeze(-1).contiguous())
-    pred = -(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1])
+    if channel is None:
+        gx, gy = (g[..., 0] for g in patch_gradient(log_patches.unsqueeze(-1).contiguous()))
+    else:
+        gx, gy = (g.gather(-1, channel[..., None])[..., 0] for g in patch_gradient(log_patches.contiguous()))
+    pred = -(gx * flow[..., 0] + gy * flow[..., 1])
     err = (pred - target).abs()
     if lower_bound is not None:   # as event_loss: an overshoot in the target's direction is not penalised
         err = torch.where(lower_bound & ((pred - target) * target > 0), torch.zeros_like(err), err)

@@ -4,7 +4,8 @@ Events fix brightness only up to an affine map in log space, so before any metri
 channel, fit f(GT) ~ A f(pred) + B by least squares pooled over all pixels of all test views, with
 f(v) = log(v^gamma + eps) (gamma 2.2, eps 0.1), map back with g(y) = max(0, exp(y) - eps)^(1/gamma),
 and compute PSNR over the pooled pixels, SSIM (skimage's definition, data_range 1) and LPIPS (alex) per image,
-averaged. The "log" variant (Robust e-NeRF) fits in plain log intensity, log(v + eps).
+averaged; colour images also get each channel's PSNR over its own pooled pixels (R, G, B). The
+"log" variant (Robust e-NeRF) fits in plain log intensity, log(v + eps).
 Every number says which variant produced it.
 """
 from __future__ import annotations
@@ -14,8 +15,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "ssim_image", "ssim_mean", "depth_errors", "evaluate_images",
-           "lpips_status"]
+from ..scene.bayer import CHANNEL_NAMES
+
+__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "psnr_channels", "ssim_image", "ssim_mean", "depth_errors",
+           "evaluate_images", "lpips_status"]
 
 
 @dataclass
@@ -74,6 +77,17 @@ def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
     """PSNR in dB over all pooled pixels (data range 1)."""
     mse = float(np.mean((np.asarray(pred, np.float64) - np.asarray(gt, np.float64)) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def psnr_channels(pred: np.ndarray,  # [V, H, W, 3] display values in [0, 1]
+                  gt: np.ndarray,    # [V, H, W, 3]
+                  ) -> dict[str, float] | None:
+    """PSNR of each colour channel over its pooled pixels, {"R": dB, "G": dB, "B": dB}; None for
+    single-channel images ([V, H, W] or [V, H, W, 1])."""
+    p, g = _channels(pred), _channels(gt)
+    if p.shape[-1] != 3 or g.shape[-1] != 3:
+        return None
+    return {name: psnr(p[..., c], g[..., c]) for c, name in enumerate(CHANNEL_NAMES)}
 
 
 _SSIM_WIN = 7                     # skimage's defaults: 7 x 7 uniform window, sample covariance
@@ -179,9 +193,16 @@ def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, 
         mapped[space] = m
         entry = {"protocol": "EventNeRF metric/main.py: per-channel affine fit in log(v^2.2 + 0.1), pooled"
                  if space == "eventnerf" else "Robust e-NeRF variant: per-channel affine fit in log(v + eps), pooled",
-                 "psnr_db": psnr(m, gt), "ssim": ssim_mean(m, gt),
+                 "psnr_db": psnr(m, gt), **_per_channel(m, gt), "ssim": ssim_mean(m, gt),
                  "lpips": _lpips_mean(m, gt) if reason is None else reason,
                  "fit": {"A": fit.A.tolist(), "B": fit.B.tolist(), "gamma": gamma, "eps": eps}}
         metrics[space] = entry
-    metrics["raw"] = {"psnr_db": psnr(np.clip(pred, 0, 1), gt), "protocol": "no fit (raw renders)"}
+    raw = np.clip(pred, 0, 1)
+    metrics["raw"] = {"psnr_db": psnr(raw, gt), **_per_channel(raw, gt), "protocol": "no fit (raw renders)"}
     return metrics, mapped
+
+
+def _per_channel(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """{"psnr_db_channels": {"R": .., "G": .., "B": ..}} for colour images, else {}."""
+    per = psnr_channels(pred, gt)
+    return {} if per is None else {"psnr_db_channels": per}

@@ -18,7 +18,7 @@ from ..train.run_folder import check_output_folder, read_run_config
 from ..train.trainer import Model, build_model, resolve_device
 from .protocol import depth_errors, evaluate_images
 
-__all__ = ["load_run", "evaluate_run", "render_views"]
+__all__ = ["load_run", "evaluate_run", "render_views", "reference_views"]
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
 _EVAL_RANGES = (("fit_eps", 0, False, False), ("fit_gamma", 0, False, False), ("log_variant_eps", 0, False, False),
@@ -71,6 +71,21 @@ def check_finite_renders(r: dict[str, np.ndarray], run_dir: str | Path) -> None:
                              f"{int(bad.sum())} NaN / inf values of {k} (first in view {view})")
 
 
+def reference_views(intensity: np.ndarray,  # [V, H, W] or [V, H, W, 3] ground-truth display values
+                    shape: tuple[int, ...],  # the renders' shape: [V, H, W] (mono) or [V, H, W, 3] (colour)
+                    where: str | Path) -> np.ndarray:
+    """The ground-truth views shaped like the renders: grey views of a colour scene (readers keep an image
+    whose channels are equal as one channel) in all three channels; an InputError naming ``where`` if
+    they cannot be."""
+    if intensity.ndim == 3 and len(shape) == 4 and intensity.shape == tuple(shape[:3]):
+        return np.repeat(intensity[..., None], shape[3], axis=-1)
+    if intensity.shape != tuple(shape):
+        hint = (" (colour ground truth of a mono scene: for a colour event camera convert the recording with "
+                "--color bayer_rggb)" if intensity.ndim == 4 and len(shape) == 3 else "")
+        raise InputError(where, "intensity", f"views shaped like the renders {tuple(shape)}{hint}", str(intensity.shape))
+    return intensity
+
+
 def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto",
                  progress: bool = True) -> dict:
     """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
@@ -85,9 +100,7 @@ def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None
     r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress)
     check_finite_renders(r, run_dir)
     pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
-    ref = gt.intensity[:V]
-    if pred.shape != ref.shape:
-        raise InputError(scene.root / "gt.npz", "intensity", f"views shaped like the renders {pred.shape}", str(ref.shape))
+    ref = reference_views(gt.intensity[:V], pred.shape, scene.root / "gt.npz")
     metrics, mapped = evaluate_images(pred, ref, eval_cfg)
     if gt.depth is not None:
         metrics["depth"] = depth_errors(r["depth"], gt.depth[:V], None if gt.mask is None else gt.mask[:V])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,12 @@ def _trim(events: EventStream, traj: Trajectory) -> tuple[EventStream, int]:
     i1 = int(np.searchsorted(events.t, traj.t_end + traj.tolerance, side="right"))
     kept = events.slice_index(i0, max(i0, i1))
     return kept, len(events) - len(kept)
+
+
+def _colour_images(intensity: np.ndarray | None) -> bool:  # [V, H, W] or [V, H, W, 3] ground-truth views
+    """Whether ground-truth views hold colour: three channels, not all equal."""
+    return intensity is not None and intensity.ndim == 4 and not (
+        np.array_equal(intensity[..., 0], intensity[..., 1]) and np.array_equal(intensity[..., 0], intensity[..., 2]))
 
 
 def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path | None = None,
@@ -122,6 +129,11 @@ def read_scene(src: str | Path, *, format: str | None = None, poses: str | Path 
     if aabb is not None or rec.aabb is not None:
         meta_kwargs["aabb"] = tuple(aabb if aabb is not None else rec.aabb)
     c = contrast_threshold if contrast_threshold is not None else rec.contrast_threshold
+    if color is None and rec.color == "mono" and rec.gt is not None and _colour_images(rec.gt.intensity):
+        warnings.warn(f"{src}: the ground-truth images are in colour, but the events are read as mono (the {fmt} "
+                      "recording names no colour filter; EventNeRF flags its colour datasets only in its training "
+                      "configs, is_colored = True): pass --color bayer_rggb for an RGGB colour event camera (--color mono keeps mono "
+                      "without this warning)", stacklevel=2)
     meta = SceneMeta(name=name or rec.name or src.stem, contrast_threshold=c, color=color or rec.color,
                      source=f"{fmt}:{src}", extra=extra, **meta_kwargs)
     return Scene(events=events, camera=camera, trajectory=trajectory, meta=meta, gt=rec.gt)

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..scene.bayer import bayer_channel
 from .settings import Section
 
 __all__ = ["EsimSettings", "EventGenerator", "log_intensity", "sensor_image", "bayer_channels", "subdivisions",
@@ -88,9 +89,10 @@ def log_intensity(v: np.ndarray,  # [...] display values in [0, 1]
 
 def bayer_channels(height: int, width: int) -> np.ndarray:
     """[H, W] int64 colour channel (0 R, 1 G, 2 B) each pixel sees through an RGGB mosaic:
-    R at (even row, even column), G at (even, odd) and (odd, even), B at (odd, odd)."""
+    R at (even row, even column), G at (even, odd) and (odd, even), B at (odd, odd)
+    (``fastev.scene.bayer``, which the trainer reads too)."""
     y, x = np.mgrid[0:height, 0:width]
-    return (y % 2) + (x % 2)
+    return bayer_channel(y, x).astype(np.int64)
 
 
 def sensor_image(rgb: np.ndarray,  # [H, W, 3] display values

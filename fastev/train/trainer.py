@@ -36,6 +36,7 @@ from ..priors.windows import Windows
 from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
+from ..scene.bayer import bayer_channel, layout_channels
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
 from ..scene.refractory import rate_limited_events, scene_refractory_s
@@ -119,7 +120,7 @@ class Model(torch.nn.Module):
 def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     """The field and renderer a config describes, for a scene (its bounds, colour, camera path)."""
     tcfg = cfg["train"]
-    channels = 3 if scene.meta.color == "bayer_rggb" else 1
+    channels = layout_channels(scene.meta.color)
     field = make_field(tcfg["arch"], scene.meta.aabb, channels, tcfg)
     centres = torch.from_numpy(scene.require_poses().centres)
     near, far = scene_near_far(scene.meta.aabb, centres)
@@ -432,11 +433,14 @@ class Trainer:
         if flow is not None:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
-                losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
+                colour = self.model.field.channels > 1   # the gradient of every channel, each pixel's own compared
+                start = log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3) if colour \
+                    else L0.reshape(-1, n, n)
+                losses["grad"] = gradient_loss(start, flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
                                                L["grad"]["max_flow_px"], L["grad"]["min_flow_px"],
                                                None if bound is None or not self.tcfg["event"]["refractory_grad"]
-                                               else bound.reshape(-1, n, n))
+                                               else bound.reshape(-1, n, n), channel.reshape(-1, n, n) if colour else None)
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
@@ -457,7 +461,7 @@ class Trainer:
         """[R] int64 channel each pixel sees: 0 for mono; R/G/G/B of an RGGB mosaic for colour."""
         if self.model.field.channels == 1:
             return torch.zeros_like(y)
-        return (y % 2) + (x % 2)
+        return bayer_channel(y, x)
 
     def train_step(self) -> dict[str, float]:
         """One optimiser step (with the occupancy-grid update); returns its scalars."""

@@ -149,7 +149,8 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
-            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
+            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"],
+            "psnr_db_channels": metrics["eventnerf"].get("psnr_db_channels"), "ssim": metrics["eventnerf"]["ssim"],
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
@@ -342,11 +343,14 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
 
 def _table(runs: dict[str, dict]) -> list[str]:
-    lines = ["| run | PSNR dB | SSIM | LPIPS | depth AbsRel | steps | PSNR dB (log variant) |", "|---|---|---|---|---|---|---|"]
+    colour = any(r.get("psnr_db_channels") for r in runs.values())   # a colour scene: PSNR of R, G, B too
+    lines = ["| run | PSNR dB | " + ("PSNR dB R / G / B | " if colour else "") + "SSIM | LPIPS | depth AbsRel | steps | "
+             "PSNR dB (log variant) |", "|---|---|---|---|---|---|---|" + ("---|" if colour else "")]
     for k, r in runs.items():
         lp = r["lpips"] if not isinstance(r["lpips"], str) else None
-        lines.append(f"| {k} | {_f(r['psnr_db'])} | {_f(r['ssim'], '.3f')} | {_f(lp, '.3f')} | "
-                     f"{_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
+        per = " / ".join(_f(v) for v in (r.get("psnr_db_channels") or {}).values()) or "n/a"
+        lines.append(f"| {k} | {_f(r['psnr_db'])} | " + (f"{per} | " if colour else "") + f"{_f(r['ssim'], '.3f')} | "
+                     f"{_f(lp, '.3f')} | {_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
     lp = next((r["lpips"] for r in runs.values() if isinstance(r["lpips"], str)), None)
     if lp:
         lines.append(f"\nLPIPS {lp}.")

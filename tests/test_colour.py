@@ -87,3 +87,15 @@ def test_colour_images_are_written_in_bgr(tmp_path):
     path = save_panel(tmp_path / "p.png", [img])
     back = cv2.imread(str(path))
     assert back[0, 0].tolist() == [0, 0, 255]
+
+
+def test_bench_table_names_each_channels_psnr_for_a_colour_scene():
+    from fastev.bench import _table
+
+    run = {"psnr_db": 24.0, "ssim": 0.9, "lpips": "off", "depth_abs_rel": 0.1, "steps": 10, "psnr_log_db": 23.0}
+    colour = _table({"a": {**run, "psnr_db_channels": {"R": 23.5, "G": 24.25, "B": 22.0}}})
+    assert colour[0].startswith("| run | PSNR dB | PSNR dB R / G / B |")
+    assert "| 24.00 | 23.50 / 24.25 / 22.00 | 0.900 |" in colour[2]
+    assert colour[0].count("|") == colour[1].count("|") == colour[2].count("|")
+    mono = _table({"a": {**run, "psnr_db_channels": None}})
+    assert "R / G / B" not in mono[0] and mono[0].count("|") == mono[2].count("|")

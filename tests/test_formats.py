@@ -43,7 +43,7 @@ def _scene(gt: bool = True, width: int = W, height: int = H) -> Scene:
     if gt:
         vt = np.array([0.25, 0.5, 0.75])
         img = rng.integers(0, 256, (3, height, width, 3)).astype(np.float32) / 255.0
-        g = GroundTruth(times=vt, poses=tr.interpolate(vt), intensity=(img ** 2.2).astype(np.float32))
+        g = GroundTruth(times=vt, poses=tr.interpolate(vt), intensity=img.astype(np.float32))
     cam = PinholeCamera(18.0, 18.5, (width - 1) / 2 + 0.3, (height - 1) / 2 - 0.2, width, height)
     return Scene(ev, cam, tr, SceneMeta(name="synthetic"), g)
 
@@ -415,7 +415,7 @@ def test_eventnerf_read(tmp_path):
     np.testing.assert_allclose(rec.trajectory.timestamps, np.linspace(0, 1, F))
     np.testing.assert_allclose(rec.trajectory.poses, poses)
     assert rec.gt is not None and len(rec.gt) == 2 and rec.extra["eventnerf_gt_split"] == "test"
-    np.testing.assert_allclose(rec.gt.intensity, (imgs / 255.0) ** 2.2, atol=1e-6)
+    np.testing.assert_allclose(rec.gt.intensity, imgs / 255.0, atol=1e-6)   # display values, as EventNeRF's metric
     np.testing.assert_allclose(rec.gt.poses, poses[[1, 3]])
     assert rec.name == "lego"
 

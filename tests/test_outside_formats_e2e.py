@@ -99,7 +99,7 @@ def _write_eventnerf(root: Path, c: dict, *, t_raw: np.ndarray, p: np.ndarray, k
                 f.write_bytes(b"")
             else:
                 im = images[i] if images is not None else np.zeros((c["height"], c["width"]))
-                im8 = np.round(np.clip(im, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)
+                im8 = np.round(np.clip(im, 0, 1) * 255).astype(np.uint8)   # display values, as EventNeRF's PNGs
                 cv2.imwrite(str(f), np.repeat(im8[..., None], 3, -1))
         np.savez(d / "events" / "events.npz", x=c["x"], y=c["y"], t=t_raw, p=p)
 

@@ -20,8 +20,9 @@ Conventions of EventNeRF's loader (data_loader_split.py, nerf_sample_ray_split.p
   * The sensor size is not in the files; the loader hard-codes 346 x 260 (DAVIS346). Reading takes
     --width/--height, else the size of the first rgb image that is not a placeholder (training split,
     then test, validation), else 346 x 260. Writing another size warns.
-  * Ground-truth images (8-bit PNG, gamma-encoded): fastev keeps linear intensity (v / 255) ** 2.2, the
-    gamma EventNeRF's metric uses, and writes 255 * I ** (1 / 2.2) as 3-channel PNGs.
+  * Ground-truth images (8-bit PNG): display values v / 255, as fastev's renders and its simulator hold
+    intensity and as EventNeRF's metric reads its PNGs (it applies the gamma itself, log(v^2.2 + eps));
+    writing stores 255 * I as 3-channel PNGs.
 """
 from __future__ import annotations
 
@@ -42,15 +43,13 @@ from .base import Clock, ReadOptions, Recording, atomic_folder, polarity_mode, r
 from .poses import load_npz_any, read_numeric_text
 
 __all__ = ["NAME", "detect", "read", "write", "parse_intrinsics", "intrinsics_rows", "EVENTNERF_POSES",
-           "EVENTNERF_SENSOR", "GAMMA"]
+           "EVENTNERF_SENSOR"]
 
 NAME = "eventnerf"
 #: EventNeRF's datasets hold 1001 poses evenly spaced over the recording; writing uses it by default
 EVENTNERF_POSES = 1001
 #: (width, height) that EventNeRF's loader hard-codes (DAVIS346)
 EVENTNERF_SENSOR = (346, 260)
-#: gamma of EventNeRF's PNGs as its metric decodes them
-GAMMA = 2.2
 #: views written to "validation" when the scene has no ground truth (EventNeRF always loads that split)
 VALIDATION_VIEWS_WITHOUT_GT = 10
 #: largest disagreement (pixels) between fastev's camera and the EventNeRF intrinsics written for it
@@ -266,7 +265,7 @@ def _read_image(f: Path, width: int, height: int) -> tuple[np.ndarray, np.ndarra
         img = img[..., ::-1]
         if np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2]):
             img = img[..., 0]
-    return ((img.astype(np.float32) / 255.0) ** GAMMA).astype(np.float32), mask
+    return (img.astype(np.float32) / 255.0).astype(np.float32), mask
 
 
 def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, width: int, height: int
@@ -363,8 +362,8 @@ def _write_split(d: Path, poses: np.ndarray, rows: np.ndarray, images: np.ndarra
 
 
 def _gt_images(gt: GroundTruth) -> np.ndarray:
-    """[V, H, W, 3] uint8 gamma-encoded RGB from the linear ground-truth intensity."""
-    im = np.clip(gt.intensity, 0.0, 1.0) ** (1.0 / GAMMA)
+    """[V, H, W, 3] uint8 RGB from the ground truth's display values."""
+    im = np.clip(gt.intensity, 0.0, 1.0)
     im = np.round(im * 255.0).astype(np.uint8)
     return np.repeat(im[..., None], 3, -1) if im.ndim == 3 else im
 

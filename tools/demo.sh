@@ -6,5 +6,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -c "import torch" 2>/dev/null || python3 -m pip install -q "torch==2.13.0" || python3 -m pip install -q torch
-python3 -m pip install -q -e .
+# one command, so that fastev's dependency fastev-kernels (not on PyPI) is the checkout's kernels/
+python3 -m pip install -q -e ./kernels -e .
 exec fastev demo --out "${1:-fastev-demo}" --overwrite

@@ -24,13 +24,11 @@ import math
 import torch
 from torch import Tensor
 
+from . import testing
 from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
                       force_reference, value_checks_enabled)
 
 __all__ = ["composite"]
-
-# Taichi launches per direction, read by the tests to prove the kernel ran
-_launch_counts = {"forward": 0, "backward": 0}
 
 SAMPLES_PER_LANE = 8   # target samples per (ray, lane) thread
 MAX_LANES = 32
@@ -185,7 +183,7 @@ class _Composite(torch.autograd.Function):
             lane_optical_depth, forward, _, _ = _kernels(n_channels)
             lane_optical_depth(samples, packed_info, lanes)
             forward(samples, values, packed_info, threshold, lanes, weights)
-            _launch_counts["forward"] += 1
+            testing.note_launch("composite.forward")
         totals = lanes[:n_channels + 2].sum(dim=2)          # [C + 2, R]
         color = totals[:n_channels].t().contiguous()
         depth, opacity = totals[n_channels], totals[n_channels + 1]
@@ -217,7 +215,7 @@ class _Composite(torch.autograd.Function):
                 lane_weight_grads(weights.detach(), g_weights, packed_info, lane_wg)
             backward(samples, values, packed_info, ctx.threshold, lanes, grads, g_weights, lane_wg,
                      grad_weights is not None, grad_sigmas, grad_values)
-            _launch_counts["backward"] += 1
+            testing.note_launch("composite.backward")
         needs = ctx.needs_input_grad
         return (grad_sigmas if needs[0] else None, grad_values if needs[1] else None, None, None, None, None)
 

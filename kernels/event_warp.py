@@ -57,24 +57,15 @@ import torch
 import warp as wp
 from torch import Tensor
 
+from . import testing
 from .backend import (KernelInputError, check_int, check_tensor, ensure_warp, first_order_backward, force_reference,
                       value_checks_enabled)
 
-__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "launch_counts", "grid_node_weights",
-           "grid_axis_stencil"]
+__all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "grid_node_weights", "grid_axis_stencil"]
 
 MODELS = ("translation", "homography", "patch_flow", "grid_flow")
 _MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2, "grid_flow": 3}
 _MIN_DEPTH = 1e-8
-
-# number of Warp launches made by the public op (tests use it to prove the kernel ran)
-_launches = {"forward": 0, "backward": 0}
-
-
-def launch_counts() -> dict[str, int]:
-    """How many forward and backward Warp launches ``warp_events`` made in this process."""
-    return dict(_launches)
-
 
 def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
     """K, the number of motion parameters per window of ``model``.
@@ -446,7 +437,7 @@ class _WarpEvents(torch.autograd.Function):
         if xs.numel():
             _launch(_forward_kernel, xs.numel(), params.device, [xs, ys, dts, weights, window_ids, params],
                     [model_id, height, width, rows, cols], [iwe], ctx.chunks)
-            _launches["forward"] += 1
+            testing.note_launch("warp_events.forward")
         ctx.save_for_backward(xs, ys, dts, weights, window_ids, params)
         ctx.consts = (model_id, height, width, rows, cols)
         return iwe
@@ -462,7 +453,7 @@ class _WarpEvents(torch.autograd.Function):
             _launch(kernel, xs.numel(), params.device,
                     [xs, ys, dts, weights, window_ids, params], [*ctx.consts, per_thread],
                     [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks, per_thread)
-            _launches["backward"] += 1
+            testing.note_launch("warp_events.backward")
         return None, None, None, None, None, grad_params, None, None, None, None, None
 
 

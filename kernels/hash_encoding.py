@@ -30,6 +30,7 @@ import weakref
 import torch
 from torch import Tensor
 
+from . import testing
 from .backend import (F32_NAN_BITS, KernelInputError, check_int, check_tensor, check_values, ensure_taichi,
                       first_order_backward, force_reference, taichi_nonfinite_row, value_checks_enabled)
 
@@ -41,13 +42,6 @@ _PRIME_Z = 805459861
 # consecutive points per backward thread (per level): their corner gradients are summed in registers
 # while they stay in one cell, before the atomic adds into the table
 _BACKWARD_RUN = 8
-
-# number of Taichi launches per direction, read by the tests to prove the kernel ran
-# ("backward_by_level": the CPU's backward without atomics, also counted in "backward")
-_launch_counts = {"forward": 0, "backward": 0, "backward_by_level": 0}
-
-# on the CPU the table-only backward takes one task per level (tests turn it off to check the other)
-_CPU_BACKWARD_BY_LEVEL = True
 
 
 def _max_dense_side(table_size: int) -> int:
@@ -304,7 +298,7 @@ class _HashEncode(torch.autograd.Function):
         if positions.shape[0] > 0:
             rows = table.half() if half_reads else table     # one cast per call: [L, T, F] float16
             forward_kernel(positions, rows, resolutions, _max_dense_side(table_size), out_t)
-            _launch_counts["forward"] += 1
+            testing.note_launch("hash_encode.forward")
         ctx.half_reads = half_reads
         ctx.save_for_backward(positions, table, resolutions)   # the float32 table: no copy kept
         return out_t.t()
@@ -324,12 +318,13 @@ class _HashEncode(torch.autograd.Function):
         grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
         if positions.shape[0] > 0:
             _, atomic_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
-            by_level = positions.device.type == "cpu" and not position_grad and _CPU_BACKWARD_BY_LEVEL
+            by_level = positions.device.type == "cpu" and not position_grad and testing.hash_cpu_backward_by_level()
             kernel, run_len = (by_level_kernel, positions.shape[0]) if by_level else (atomic_kernel, _BACKWARD_RUN)
             kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), run_len, grad_out_t, grad_table,
                    grad_positions)
-            _launch_counts["backward"] += 1
-            _launch_counts["backward_by_level"] += int(by_level)
+            testing.note_launch("hash_encode.backward")
+            if by_level:
+                testing.note_launch("hash_encode.backward_by_level")
         return (grad_positions if position_grad else None), grad_table, None, None
 
 

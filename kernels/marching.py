@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from . import testing
 from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, fetch_checked,
                       force_reference, value_checks_enabled)
 # _PARALLEL: a direction component below it (in magnitude) counts as parallel to that axis; _BIG: the
@@ -46,9 +47,6 @@ from .backend import (KernelInputError, check_int, check_tensor, check_values, e
 from .occupancy import _BIG, _PARALLEL, OccupancyGrid, _grid_funcs
 
 __all__ = ["PackedSamples", "march_rays"]
-
-# Taichi launches per pass, read by the tests to prove the kernel ran
-_launch_counts = {"count": 0, "write": 0}
 
 
 @dataclass
@@ -280,12 +278,12 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
     dummy_i64 = torch.zeros(1, dtype=torch.int64, device=device)
     dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
     march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
-    _launch_counts["count"] += 1
+    testing.note_launch("march_rays.count")
     samples, intervals = _pack_with_intervals(counts, checks=checks)   # the checks ride on its one sync
     if samples.ray_indices.numel():
         march(rays, grid.aabb, grid.bitfield, *scalars, counts, samples.packed_info, samples.ray_indices,
               intervals, True, exponential)
-        _launch_counts["write"] += 1
+        testing.note_launch("march_rays.write")
     return samples
 
 

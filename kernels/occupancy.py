@@ -31,6 +31,7 @@ from typing import Callable, Sequence
 import torch
 from torch import Tensor
 
+from . import testing
 from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference,
                       taichi_nonfinite_row, value_checks_enabled)
 
@@ -44,8 +45,6 @@ _PROJECT_CHUNK = 1 << 22
 # direction used along it (finite: Taichi's fast math assumes no infinities); marching uses both too
 _PARALLEL = 1e-9
 _BIG = 1e9
-# Taichi launches of the ray walk, read by the tests to prove the kernel ran
-_launch_counts = {"walk": 0}
 # relative margin below the occupancy threshold that still counts as occupied (see _rebuild)
 FLAT_MARGIN = 1e-3
 
@@ -440,5 +439,5 @@ def _touched_cells_kernel(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32
     touched = torch.zeros(grid.n_cells, dtype=torch.uint8, device=device)
     rays = torch.cat((rays_o.detach(), rays_d.detach()), dim=1).contiguous()   # [N, 6]
     _walk_kernel()(rays, grid.aabb, t, grid.resolution, grid.n_cascades, 1.0 / grid._walk_spacing(), touched)
-    _launch_counts["walk"] += 1
+    testing.note_launch("open_along_rays.walk")
     return touched.bool()

@@ -14,12 +14,10 @@ import math
 import torch
 from torch import Tensor
 
+from . import testing
 from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
 
 __all__ = ["patch_gradient"]
-
-# number of Taichi launches per direction, read by the tests to prove the kernel ran
-_launch_counts = {"forward": 0, "backward": 0}
 
 
 def _check_values(values: Tensor) -> None:
@@ -126,7 +124,7 @@ class _PatchGradient(torch.autograd.Function):
         gx, gy = torch.empty_like(values), torch.empty_like(values)
         if values.numel() > 0:
             _forward_kernel()(values, gx, gy)
-            _launch_counts["forward"] += 1
+            testing.note_launch("patch_gradient.forward")
         ctx.set_materialize_grads(False)  # an unused gx or gy arrives as None, not zeros
         ctx.shape = values.shape
         ctx.dtype = values.dtype
@@ -144,7 +142,7 @@ class _PatchGradient(torch.autograd.Function):
         grad_gx = grad_gx.detach().contiguous() if has_x else grad_values
         grad_gy = grad_gy.detach().contiguous() if has_y else grad_values
         _backward_kernel(has_x, has_y, ctx.dtype == torch.float64)(grad_gx, grad_gy, grad_values)
-        _launch_counts["backward"] += 1
+        testing.note_launch("patch_gradient.backward")
         return grad_values
 
 

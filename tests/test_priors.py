@@ -615,13 +615,12 @@ def test_progress_is_silent_when_off(translating, capsys):
 
 
 def test_cmax_uses_the_warp_kernel(translating):
-    from fastev_kernels import event_warp
+    from fastev_kernels import testing
 
     _, ev, _ = translating
-    before = event_warp.launch_counts()
-    compute_motion_prior(ev, WINDOWS, iterations=3, multi_start=1, levels=1, progress=False)
-    after = event_warp.launch_counts()
-    assert after["backward"] > before["backward"] and after["forward"] > before["forward"]
+    with testing.count_launches() as launches:
+        compute_motion_prior(ev, WINDOWS, iterations=3, multi_start=1, levels=1, progress=False)
+    assert launches["warp_events.backward"] > 0 and launches["warp_events.forward"] > 0
     assert cmax.T_REF == 0.5
 
 

@@ -18,7 +18,7 @@ mean over their blocks.
 operators with the most time (kernels' autograd functions such as ``_HashEncodeBackward`` among them).
 
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
-runs instead of its one-task-per-level kernel (``fastev_kernels.hash_encoding._CPU_BACKWARD_BY_LEVEL``),
+runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),
 to compare the two in one session on one machine.
 """
 from __future__ import annotations
@@ -93,11 +93,11 @@ def main(argv=None) -> int:
         least = 1 if name in ("steps", "repeats") else 0
         if getattr(args, name) < least:
             ap.error(f"--{name.replace('_', '-')}: expected >= {least}, got {getattr(args, name)}")
-    if args.atomic_hash_backward:
-        from fastev_kernels import hash_encoding
-        hash_encoding._CPU_BACKWARD_BY_LEVEL = False
-    result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats,
-                     args.torch_profile)
+    from fastev_kernels import testing
+
+    with testing.hash_cpu_backward("atomic" if args.atomic_hash_backward else "by_level"):
+        result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats,
+                         args.torch_profile)
     result.update(scene=str(args.scene), presets=args.preset, overrides=args.overrides,
                   hash_backward="atomic" if args.atomic_hash_backward else "default")
     print(f"{result['device']}: {result['ms_per_step_median']:.1f} ms per step (median of "

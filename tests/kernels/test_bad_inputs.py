@@ -14,6 +14,7 @@ from fastev_kernels.event_warp import iwe_contrast, warp_events
 from fastev_kernels.hash_encoding import HashGridEncoding, hash_encode
 from fastev_kernels.marching import march_rays
 from fastev_kernels.occupancy import OccupancyGrid
+from kernel_support import DEVICE
 
 
 # ------------------------------------------------------------------------------------- hash encoding
@@ -21,14 +22,15 @@ from fastev_kernels.occupancy import OccupancyGrid
 def test_hash_resolutions_out_of_range_are_refused(res):
     """2**31 - 1 and -1000 segfaulted (the vertex count wrapped), -3 read outside the table, 0 was a constant."""
     with pytest.raises(KernelInputError, match="resolutions: expected cells per axis in"):
-        hash_encode(torch.rand(5, 3), torch.randn(2, 64, 2), torch.tensor([res, 16], dtype=torch.int32))
+        hash_encode(torch.rand(5, 3, device=DEVICE), torch.randn(2, 64, 2, device=DEVICE),
+                    torch.tensor([res, 16], dtype=torch.int32, device=DEVICE))
 
 
 def test_hash_non_finite_positions_are_refused():
-    x = torch.rand(4, 3)
+    x = torch.rand(4, 3, device=DEVICE)
     x[1, 2] = math.nan
     with pytest.raises(KernelInputError, match="positions: expected finite values"):
-        hash_encode(x, torch.randn(2, 64, 2), torch.tensor([2, 16], dtype=torch.int32))
+        hash_encode(x, torch.randn(2, 64, 2, device=DEVICE), torch.tensor([2, 16], dtype=torch.int32, device=DEVICE))
 
 
 @pytest.mark.parametrize("kw, said", [
@@ -45,11 +47,12 @@ def test_hash_module_settings_are_refused_by_name(kw, said):
 
 # ------------------------------------------------------------------------------------------ marching
 def _grid():
-    g = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16)
-    return g
+    return OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16).to(DEVICE)
 
 
-O, D = torch.tensor([[0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+def _ray():
+    """One ray along +z through the box: origin, direction ([1, 3] each)."""
+    return torch.tensor([[0.0, 0.0, -3.0]], device=DEVICE), torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE)
 
 
 @pytest.mark.parametrize("kw, said", [
@@ -60,12 +63,12 @@ O, D = torch.tensor([[0.0, 0.0, -3.0]]), torch.tensor([[0.0, 0.0, 1.0]])
 ])
 def test_march_settings_are_refused_by_name(kw, said):
     with pytest.raises(KernelInputError, match=said):
-        march_rays(O, D, _grid(), **{"near": 0.0, "far": 10.0, "step_size": 0.01, **kw})
+        march_rays(*_ray(), _grid(), **{"near": 0.0, "far": 10.0, "step_size": 0.01, **kw})
 
 
 @pytest.mark.parametrize("what", ["nan_origin", "nan_direction", "zero_direction", "long_direction", "jitter"])
 def test_march_rays_must_be_finite_unit_and_jitter_in_range(what):
-    o, d, jitter = O.clone(), D.clone(), None
+    (o, d), jitter = _ray(), None
     if what == "nan_origin":
         o[0, 0] = math.nan
     elif what == "nan_direction":
@@ -75,7 +78,7 @@ def test_march_rays_must_be_finite_unit_and_jitter_in_range(what):
     elif what == "long_direction":
         d *= 2.0
     else:
-        jitter = torch.tensor([5.0])
+        jitter = torch.tensor([5.0], device=DEVICE)
     said = {"nan_origin": "rays_o", "jitter": "jitter"}.get(what, "rays_d: expected unit directions")
     with pytest.raises(KernelInputError, match=said):
         march_rays(o, d, _grid(), near=0.0, far=10.0, step_size=0.01, jitter=jitter)
@@ -83,8 +86,8 @@ def test_march_rays_must_be_finite_unit_and_jitter_in_range(what):
 
 # --------------------------------------------------------------------------------------- compositing
 def _samples(n=4):
-    t = torch.arange(n, dtype=torch.float32) * 0.1
-    return torch.full((n,), 2.0), torch.rand(n, 3), t, t + 0.1
+    t = torch.arange(n, dtype=torch.float32, device=DEVICE) * 0.1
+    return torch.full((n,), 2.0, device=DEVICE), torch.rand(n, 3, device=DEVICE), t, t + 0.1
 
 
 @pytest.mark.parametrize("info, said", [
@@ -93,12 +96,12 @@ def _samples(n=4):
 ])
 def test_composite_packing_is_checked(info, said):
     with pytest.raises(KernelInputError, match=said):
-        composite(*_samples(), torch.tensor(info, dtype=torch.int32))
+        composite(*_samples(), torch.tensor(info, dtype=torch.int32, device=DEVICE))
 
 
 def test_composite_values_and_threshold_are_checked():
     sigmas, values, t0, t1 = _samples()
-    info = torch.tensor([[0, 4]], dtype=torch.int32)
+    info = torch.tensor([[0, 4]], dtype=torch.int32, device=DEVICE)
     with pytest.raises(KernelInputError, match="sigmas: expected densities >= 0"):
         composite(-sigmas, values, t0, t1, info)
     with pytest.raises(KernelInputError, match="t_ends >= t_starts"):
@@ -126,17 +129,17 @@ def test_occupancy_settings_are_refused_by_name(kw, said):
 
 def test_occupancy_nan_density_does_not_empty_the_grid_for_good():
     """A NaN density made every cell NaN, which counts as invisible and is never refreshed again."""
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=1000)
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=1000).to(DEVICE)
     sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # noqa: E731
-    grid.update(0, lambda x: torch.full((x.shape[0],), math.nan), step_size=0.01)
+    grid.update(0, lambda x: torch.full((x.shape[0],), math.nan, device=x.device), step_size=0.01)
     assert not torch.isnan(grid.density).any()
     for step in range(1, 4):
         grid.update(step, sphere, step_size=0.01)
     assert 0.0 < grid.occupancy_fraction() < 0.2
     with pytest.raises(KernelInputError, match="step_size"):
         grid.update(5, sphere, step_size=math.nan)
-    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]])
-    c2w = torch.eye(4)[None].clone()
+    K = torch.tensor([[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]], device=DEVICE)
+    c2w = torch.eye(4, device=DEVICE)[None].clone()
     c2w[0, 2, 3] = -3.0
     for bad in (dict(width=0, height=16), dict(width=16, height=-5)):
         with pytest.raises(KernelInputError, match="width|height"):
@@ -148,8 +151,9 @@ def test_occupancy_nan_density_does_not_empty_the_grid_for_good():
 # ------------------------------------------------------------------------------------- event warping
 def _events(n=50):
     g = torch.Generator().manual_seed(0)
-    return (torch.rand(n, generator=g) * 6, torch.rand(n, generator=g) * 4, torch.rand(n, generator=g) - 0.5,
-            torch.ones(n), torch.zeros(n, dtype=torch.int32), torch.zeros(1, 2))
+    events = (torch.rand(n, generator=g) * 6, torch.rand(n, generator=g) * 4, torch.rand(n, generator=g) - 0.5,
+              torch.ones(n), torch.zeros(n, dtype=torch.int32), torch.zeros(1, 2))
+    return tuple(x.to(DEVICE) for x in events)
 
 
 @pytest.mark.parametrize("kw, said", [
@@ -168,10 +172,11 @@ def test_warp_sizes_must_be_integers(kw, said):
     (dict(mask=[[True]]), "mask"), (dict(mask=-torch.ones(4, 6)), "mask: expected weights >= 0"),
 ])
 def test_contrast_settings_are_refused_by_name(kw, said):
+    kw = {k: v.to(DEVICE) if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
     with pytest.raises(KernelInputError, match=said):
-        iwe_contrast(torch.rand(2, 4, 6), **kw)
+        iwe_contrast(torch.rand(2, 4, 6, device=DEVICE), **kw)
     with pytest.raises(KernelInputError, match="at least one pixel"):
-        iwe_contrast(torch.rand(2, 0, 6))
+        iwe_contrast(torch.rand(2, 0, 6, device=DEVICE))
 
 
 @pytest.mark.parametrize("reference", [False, True])
@@ -201,10 +206,10 @@ def test_warp_refuses_gradients_it_does_not_give():
 
 
 def test_occupancy_query_and_cell_points_check_their_inputs():
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)       # new: fully occupied
-    pts = torch.tensor([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]])
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8).to(DEVICE)   # new: fully occupied
+    pts = torch.tensor([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]], device=DEVICE)
     assert grid.query(pts).tolist() == [True, False]                 # NaN was "occupied"
     with pytest.raises(KernelInputError, match="positions"):
-        grid.query(torch.zeros(3, 2))
+        grid.query(torch.zeros(3, 2, device=DEVICE))
     with pytest.raises(KernelInputError, match="cells: expected cell indices in"):
-        grid.cell_points(torch.tensor([grid.n_cells]), torch.zeros(1, 3))
+        grid.cell_points(torch.tensor([grid.n_cells], device=DEVICE), torch.zeros(1, 3, device=DEVICE))

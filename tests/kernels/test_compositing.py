@@ -4,14 +4,24 @@ import math
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError
+from fastev_kernels import KernelInputError, testing
 from fastev_kernels import compositing
 from fastev_kernels.compositing import _composite_reference, composite
+from kernel_support import DEVICE, ON_CUDA, close_scaled
 
 # Kernel against reference: the kernels agree to ~1e-7 here, while typical sigma gradients of these rays
 # are ~1e-3 and value gradients ~2e-3, so an absolute floor of 1e-6 still checks every entry.
 OUT_TOL = dict(rtol=1e-5, atol=1e-6)
 GRAD_TOL = dict(rtol=1e-5, atol=1e-6)
+
+
+def assert_kernel_close(got, want, tol=GRAD_TOL):
+    """Kernel against reference at ``tol``; on CUDA (another exp, lanes summed in another order) at 1e-3
+    relative and 1e-4 of the largest value."""
+    if ON_CUDA:
+        close_scaled(got, want, rtol=1e-3, atol_rel=1e-4)
+    else:
+        torch.testing.assert_close(got, want, **tol)
 
 
 def random_rays(seed, n_rays=64, max_count=40, channels=3, sigma_scale=30.0, dtype=torch.float32):
@@ -30,7 +40,7 @@ def random_rays(seed, n_rays=64, max_count=40, channels=3, sigma_scale=30.0, dty
     sigmas = sigma_scale * torch.rand(n, generator=gen) ** 2
     sigmas[torch.rand(n, generator=gen) < 0.1] = 0.0
     values = torch.rand(n, channels, generator=gen)
-    return [x.to(dtype) for x in (sigmas, values, t_starts - base, t_ends - base)] + [info]
+    return [x.to(dtype).to(DEVICE) for x in (sigmas, values, t_starts - base, t_ends - base)] + [info.to(DEVICE)]
 
 
 def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(True, True, True, True)):
@@ -38,7 +48,7 @@ def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(Tru
     values = values.clone().requires_grad_(True)
     out = fn(sigmas, values, t_starts, t_ends, info)
     gen = torch.Generator().manual_seed(seed)
-    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype) * o).sum() for o, u in zip(out, use) if u)
+    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype).to(o.device) * o).sum() for o, u in zip(out, use) if u)
     grads = torch.autograd.grad(loss, (sigmas, values), allow_unused=True)
     g_sigma, g_values = (torch.zeros_like(x) if g is None else g for g, x in zip(grads, (sigmas, values)))
     return out, g_sigma, g_values
@@ -47,9 +57,9 @@ def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(Tru
 def assert_all_close(got, want):
     """Four outputs, then the sigma and value gradients, of the kernel against the reference."""
     for g, w in zip(got[0], want[0]):
-        torch.testing.assert_close(g, w, **OUT_TOL)
-    torch.testing.assert_close(got[1], want[1], **GRAD_TOL)
-    torch.testing.assert_close(got[2], want[2], **GRAD_TOL)
+        assert_kernel_close(g, w, OUT_TOL)
+    assert_kernel_close(got[1], want[1])
+    assert_kernel_close(got[2], want[2])
 
 
 @pytest.mark.parametrize("channels", [1, 3])
@@ -72,8 +82,8 @@ def test_gradients_from_each_output_alone(use):
     inputs = random_rays(11, n_rays=32)
     got = outputs_and_grads(composite, *inputs, seed=1, use=use)
     want = outputs_and_grads(_composite_reference, *inputs, seed=1, use=use)
-    torch.testing.assert_close(got[1], want[1], **GRAD_TOL)
-    torch.testing.assert_close(got[2], want[2], **GRAD_TOL)
+    assert_kernel_close(got[1], want[1])
+    assert_kernel_close(got[2], want[2])
 
 
 def test_reference_gradcheck_float64():
@@ -88,7 +98,7 @@ def test_reference_gradcheck_float64():
 def test_kernel_gradient_against_finite_differences():
     sigmas, values, t_starts, t_ends, info = random_rays(6, n_rays=4, max_count=8, channels=1, sigma_scale=10.0)
     sigmas = sigmas.clamp(min=0.5)
-    w = torch.randn(4, 1)
+    w = torch.randn(4, 1, device=DEVICE)
 
     def loss(s):
         color, depth, opacity, _ = composite(s, values, t_starts, t_ends, info)
@@ -106,34 +116,34 @@ def test_kernel_gradient_against_finite_differences():
 
 def test_edge_cases():
     # ray 0: empty; ray 1: one sample; ray 2: opaque first sample terminates the ray; ray 3: sigma 0
-    sigmas = torch.tensor([2.0, 1e4, 5.0, 7.0, 0.0, 0.0])
-    values = torch.tensor([[0.5], [1.0], [0.3], [0.2], [0.9], [0.9]])
-    t_starts = torch.tensor([1.0, 2.0, 2.1, 2.2, 0.0, 0.5])
-    t_ends = t_starts + torch.tensor([0.5, 0.1, 0.1, 0.1, 0.5, 0.5])
-    info = torch.tensor([[0, 0], [0, 1], [1, 3], [4, 2]], dtype=torch.int32)
+    sigmas = torch.tensor([2.0, 1e4, 5.0, 7.0, 0.0, 0.0], device=DEVICE)
+    values = torch.tensor([[0.5], [1.0], [0.3], [0.2], [0.9], [0.9]], device=DEVICE)
+    t_starts = torch.tensor([1.0, 2.0, 2.1, 2.2, 0.0, 0.5], device=DEVICE)
+    t_ends = t_starts + torch.tensor([0.5, 0.1, 0.1, 0.1, 0.5, 0.5], device=DEVICE)
+    info = torch.tensor([[0, 0], [0, 1], [1, 3], [4, 2]], dtype=torch.int32, device=DEVICE)
     s = sigmas.clone().requires_grad_(True)
     v = values.clone().requires_grad_(True)
     color, depth, opacity, weights = composite(s, v, t_starts, t_ends, info)
     a = 1.0 - math.exp(-1.0)
-    torch.testing.assert_close(weights, torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0]))
-    torch.testing.assert_close(color[:, 0], torch.tensor([0.0, 0.5 * a, 1.0, 0.0]))
-    torch.testing.assert_close(depth, torch.tensor([0.0, 1.25 * a, 2.05, 0.0]))
-    torch.testing.assert_close(opacity, torch.tensor([0.0, a, 1.0, 0.0]))
+    torch.testing.assert_close(weights, torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0], device=DEVICE))
+    torch.testing.assert_close(color[:, 0], torch.tensor([0.0, 0.5 * a, 1.0, 0.0], device=DEVICE))
+    torch.testing.assert_close(depth, torch.tensor([0.0, 1.25 * a, 2.05, 0.0], device=DEVICE))
+    torch.testing.assert_close(opacity, torch.tensor([0.0, a, 1.0, 0.0], device=DEVICE))
     (color.sum() + depth.sum() + opacity.sum()).backward()
     assert (s.grad[2:4] == 0).all() and (v.grad[2:4] == 0).all()    # after termination
-    torch.testing.assert_close(v.grad[:, 0], torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(v.grad[:, 0], torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0], device=DEVICE))
     # d/dsigma of (0.5 + 1.25 + 1) * (1 - exp(-0.5 sigma)) at sigma = 2
     assert s.grad[0].item() == pytest.approx(2.75 * 0.5 * math.exp(-1.0), rel=1e-5)
     # sigma 0: weight 0, but the gradient is dt * (T_next * dL/dw_i - sum_{k>i} w_k dL/dw_k)
-    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)]))
+    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)], device=DEVICE))
     ref = _composite_reference(sigmas, values, t_starts, t_ends, info)
     for g, w in zip((color, depth, opacity, weights), ref):
         torch.testing.assert_close(g, w)
 
 
 def test_no_samples_and_gaps_in_packing():
-    empty = torch.zeros(0)
-    out = composite(empty, torch.zeros(0, 3), empty, empty, torch.zeros(5, 2, dtype=torch.int32))
+    empty = torch.zeros(0, device=DEVICE)
+    out = composite(empty, torch.zeros(0, 3, device=DEVICE), empty, empty, torch.zeros(5, 2, dtype=torch.int32, device=DEVICE))
     assert out[0].shape == (5, 3) and (out[0] == 0).all() and out[3].shape == (0,)
     sigmas, values, t_starts, t_ends, info = random_rays(8, n_rays=16)
     sparse = info[::2].contiguous()                       # every other ray: samples in between unused
@@ -144,12 +154,13 @@ def test_no_samples_and_gaps_in_packing():
 
 def test_kernel_really_runs_and_reference_switch(monkeypatch):
     inputs = random_rays(9, n_rays=8)
-    before = dict(compositing._launch_counts)
-    got = outputs_and_grads(composite, *inputs, seed=3)
-    assert compositing._launch_counts == {"forward": before["forward"] + 1, "backward": before["backward"] + 1}
+    with testing.count_launches() as launches:
+        got = outputs_and_grads(composite, *inputs, seed=3)
+    assert launches == {"composite.forward": 1, "composite.backward": 1}
     monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
-    ref = outputs_and_grads(composite, *inputs, seed=3)
-    assert compositing._launch_counts == {"forward": before["forward"] + 1, "backward": before["backward"] + 1}
+    with testing.count_launches() as launches:
+        ref = outputs_and_grads(composite, *inputs, seed=3)
+    assert launches == {}
     assert_all_close(got, ref)                            # the switch gives the reference's result
 
 

@@ -1,20 +1,44 @@
 """fastev_kernels.event_warp: the Warp kernel against its torch reference, semantics, edge cases."""
 from __future__ import annotations
 
+import functools
+
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError
+from fastev_kernels import KernelInputError, testing
 from fastev_kernels import event_warp as ew
 from fastev_kernels.event_warp import _warp_events_reference, iwe_contrast, param_count, warp_events
+from kernel_support import DEVICE, ON_CUDA, close_scaled
 
-DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 H, WD = 20, 30
 GRID = (2, 3)
 
+# tensors of the tests' own values, on the test device
+_tensor, _zeros, _ones, _linspace = (functools.partial(f, device=DEVICE)
+                                     for f in (torch.tensor, torch.zeros, torch.ones, torch.linspace))
 
-def _inputs(model: str, n: int = 3000, windows: int = 3, device: str = "cpu", dtype=torch.float32, seed: int = 0,
-            height: int = H, width: int = WD):
+
+def _iwe_close(got, want):
+    """Kernel against reference: images to 1e-4; on CUDA (votes added in any order) to 1e-3 relative and
+    1e-4 of the largest value."""
+    if ON_CUDA:
+        close_scaled(got, want, rtol=1e-3, atol_rel=1e-4)
+    else:
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+
+def _grad_close(got, want):
+    """Kernel against reference: parameter gradients to 1e-3; on CUDA to 1e-3 relative and 1e-3 of the
+    largest value (sums over thousands of events, in any order)."""
+    if ON_CUDA:
+        close_scaled(got, want, rtol=1e-3, atol_rel=1e-3)
+    else:
+        torch.testing.assert_close(got, want, atol=1e-3, rtol=1e-3)
+
+
+def _inputs(model: str, n: int = 3000, windows: int = 3, dtype=torch.float32, seed: int = 0, height: int = H,
+            width: int = WD):
     g = torch.Generator().manual_seed(seed)
     xs = torch.rand(n, generator=g, dtype=dtype) * width
     ys = torch.rand(n, generator=g, dtype=dtype) * height
@@ -24,7 +48,7 @@ def _inputs(model: str, n: int = 3000, windows: int = 3, device: str = "cpu", dt
     k = param_count(model, GRID)
     scale = 0.2 if model == "homography" else 6.0
     params = torch.randn(windows, k, generator=g, dtype=dtype) * scale
-    return [t.to(device) for t in (xs, ys, dts, weights, wid, params)]
+    return [t.to(DEVICE) for t in (xs, ys, dts, weights, wid, params)]
 
 
 def _run(fn, args, model, **kw):
@@ -33,20 +57,19 @@ def _run(fn, args, model, **kw):
               width=kw.get("width", WD), patch_grid=GRID)
 
 
-@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("model", ew.MODELS)
-def test_forward_and_backward_match_reference(model, device):
-    args = _inputs(model, device=device)
+def test_forward_and_backward_match_reference(model):
+    args = _inputs(model)
     p_k = args[5].clone().requires_grad_(True)
     p_r = args[5].clone().requires_grad_(True)
     iwe_k = _run(warp_events, args[:5] + [p_k], model)
     iwe_r = _run(_warp_events_reference, args[:5] + [p_r], model)
-    torch.testing.assert_close(iwe_k, iwe_r, atol=1e-4, rtol=1e-4)
+    _iwe_close(iwe_k, iwe_r)
     assert iwe_k.abs().sum() > 0
     grad_out = torch.randn_like(iwe_k)
     (g_k,) = torch.autograd.grad(iwe_k, p_k, grad_out)
     (g_r,) = torch.autograd.grad(iwe_r, p_r, grad_out)
-    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
+    _grad_close(g_k, g_r)
     assert g_k.abs().sum() > 0
 
 
@@ -83,24 +106,24 @@ def test_kernel_backward_against_finite_differences(model):
 
 def test_the_warp_kernel_ran_and_reference_switch(monkeypatch):
     args = _inputs("translation")
-    before = ew.launch_counts()
     p = args[5].clone().requires_grad_(True)
-    iwe = _run(warp_events, args[:5] + [p], "translation")
-    iwe.sum().backward()
-    after = ew.launch_counts()
-    assert after["forward"] == before["forward"] + 1 and after["backward"] == before["backward"] + 1
+    with testing.count_launches() as launches:
+        iwe = _run(warp_events, args[:5] + [p], "translation")
+        iwe.sum().backward()
+    assert launches == {"warp_events.forward": 1, "warp_events.backward": 1}
     monkeypatch.setenv("FASTEV_KERNELS_REFERENCE", "1")
-    ref = _run(warp_events, args, "translation")
-    assert ew.launch_counts() == after
+    with testing.count_launches() as launches:
+        ref = _run(warp_events, args, "translation")
+    assert launches == {}
     torch.testing.assert_close(ref, iwe.detach(), atol=1e-4, rtol=1e-4)
 
 
 def test_translation_moves_events_back_and_votes_bilinearly():
     # event at x = 5.25, y = 2.0, dt = 0.5 with vx = 2 -> x' = 4.25: votes 0.75 to x=4, 0.25 to x=5
-    xs, ys, dts = torch.tensor([5.25]), torch.tensor([2.0]), torch.tensor([0.5])
-    iwe = warp_events(xs, ys, dts, torch.tensor([2.0]), torch.zeros(1, dtype=torch.int32),
-                      torch.tensor([[2.0, 0.0]]), model="translation", height=4, width=8)
-    expected = torch.zeros(1, 4, 8)
+    xs, ys, dts = _tensor([5.25]), _tensor([2.0]), _tensor([0.5])
+    iwe = warp_events(xs, ys, dts, _tensor([2.0]), _zeros(1, dtype=torch.int32),
+                      _tensor([[2.0, 0.0]]), model="translation", height=4, width=8)
+    expected = _zeros(1, 4, 8)
     expected[0, 2, 4] = 1.5
     expected[0, 2, 5] = 0.5
     torch.testing.assert_close(iwe, expected)
@@ -109,7 +132,7 @@ def test_translation_moves_events_back_and_votes_bilinearly():
 def test_homography_velocity_of_a_translation_equals_translation():
     args = _inputs("translation", n=500, windows=2, seed=7)
     f = float(max(H, WD))
-    h = torch.zeros(2, 8)
+    h = _zeros(2, 8)
     h[:, 2] = args[5][:, 0] / f
     h[:, 5] = args[5][:, 1] / f
     a = _run(warp_events, args, "translation")
@@ -119,41 +142,41 @@ def test_homography_velocity_of_a_translation_equals_translation():
 
 def test_homography_scaling_contracts_about_the_image_centre():
     # A = s I (h0 = h4 = s): u' = u (1 - dt s); an event at the centre stays, others move towards it
-    xs, ys = torch.tensor([15.0, 25.0]), torch.tensor([10.0, 10.0])
-    h = torch.zeros(1, 8)
+    xs, ys = _tensor([15.0, 25.0]), _tensor([10.0, 10.0])
+    h = _zeros(1, 8)
     h[0, 0] = h[0, 4] = 0.5
-    iwe = warp_events(xs, ys, torch.ones(2), torch.ones(2), torch.zeros(2, dtype=torch.int32), h,
+    iwe = warp_events(xs, ys, _ones(2), _ones(2), _zeros(2, dtype=torch.int32), h,
                       model="homography", height=H, width=WD)
-    assert iwe[0, 10, 15] == pytest.approx(1.0)     # centre (cx, cy) = (15, 10)
-    assert iwe[0, 10, 20] == pytest.approx(1.0)     # 25 -> 15 + 10 * 0.5
+    assert float(iwe[0, 10, 15]) == pytest.approx(1.0)     # centre (cx, cy) = (15, 10)
+    assert float(iwe[0, 10, 20]) == pytest.approx(1.0)     # 25 -> 15 + 10 * 0.5
 
 
 def test_patch_flow_uses_the_patch_of_the_original_position():
     # grid (1, 2): left half moves by +4 px, right half by -4 px (warp subtracts dt * v)
-    xs, ys = torch.tensor([3.0, 20.0]), torch.tensor([5.0, 5.0])
-    params = torch.tensor([[-4.0, 0.0, 4.0, 0.0]])
-    iwe = warp_events(xs, ys, torch.ones(2), torch.ones(2), torch.zeros(2, dtype=torch.int32), params,
+    xs, ys = _tensor([3.0, 20.0]), _tensor([5.0, 5.0])
+    params = _tensor([[-4.0, 0.0, 4.0, 0.0]])
+    iwe = warp_events(xs, ys, _ones(2), _ones(2), _zeros(2, dtype=torch.int32), params,
                       model="patch_flow", height=H, width=WD, patch_grid=(1, 2))
-    assert iwe[0, 5, 7] == pytest.approx(1.0)
-    assert iwe[0, 5, 16] == pytest.approx(1.0)
-    assert iwe.sum() == pytest.approx(2.0)
+    assert float(iwe[0, 5, 7]) == pytest.approx(1.0)
+    assert float(iwe[0, 5, 16]) == pytest.approx(1.0)
+    assert float(iwe.sum()) == pytest.approx(2.0)
 
 
 def test_grid_flow_interpolates_between_nodes_from_border_to_border():
     # nodes (1, 2): vx = -8 at the left border (x = -0.5), 0 at the right border (x = WD - 0.5);
     # the middle column x = 14.5 moves by +4 px, an event left of the first node keeps its velocity
-    xs, ys = torch.tensor([14.5, -2.0, 29.4]), torch.tensor([5.0, 5.0, 5.0])
-    params = torch.tensor([[-8.0, 0.0, 0.0, 0.0]])
-    iwe = warp_events(xs, ys, torch.ones(3), torch.ones(3), torch.zeros(3, dtype=torch.int32), params,
+    xs, ys = _tensor([14.5, -2.0, 29.4]), _tensor([5.0, 5.0, 5.0])
+    params = _tensor([[-8.0, 0.0, 0.0, 0.0]])
+    iwe = warp_events(xs, ys, _ones(3), _ones(3), _zeros(3, dtype=torch.int32), params,
                       model="grid_flow", height=H, width=WD, patch_grid=(1, 2))
-    assert iwe[0, 5, 18:20].sum() == pytest.approx(1.0)          # 14.5 + 4 = 18.5
-    assert iwe[0, 5, 18] == pytest.approx(0.5)
-    assert iwe[0, 5, 6] == pytest.approx(1.0)                    # -2 + 8 = 6
-    assert iwe[0, 5, 29] == pytest.approx(1.0 - (29.4 + 8.0 * 0.1 / 30.0 - 29.0), abs=1e-4)  # vx = -8 * 0.5 / 150
+    assert float(iwe[0, 5, 18:20].sum()) == pytest.approx(1.0)          # 14.5 + 4 = 18.5
+    assert float(iwe[0, 5, 18]) == pytest.approx(0.5)
+    assert float(iwe[0, 5, 6]) == pytest.approx(1.0)                    # -2 + 8 = 6
+    assert float(iwe[0, 5, 29]) == pytest.approx(1.0 - (29.4 + 8.0 * 0.1 / 30.0 - 29.0), abs=1e-4)  # vx = -8 * 0.5 / 150
     # all nodes equal: a translation
-    t = torch.tensor([[2.5, -1.0]])
-    args = (torch.rand(200) * WD, torch.rand(200) * H, torch.rand(200) - 0.5, torch.ones(200),
-            torch.zeros(200, dtype=torch.int32))
+    t = _tensor([[2.5, -1.0]])
+    args = (torch.rand(200, device=DEVICE) * WD, torch.rand(200, device=DEVICE) * H,
+            torch.rand(200, device=DEVICE) - 0.5, _ones(200), _zeros(200, dtype=torch.int32))
     torch.testing.assert_close(warp_events(*args, t.repeat(1, 6), model="grid_flow", height=H, width=WD,
                                            patch_grid=(2, 3)),
                                warp_events(*args, t, model="translation", height=H, width=WD))
@@ -161,27 +184,27 @@ def test_grid_flow_interpolates_between_nodes_from_border_to_border():
 
 def test_grid_node_weights_are_the_kernels_stencil():
     g = torch.Generator().manual_seed(4)
-    xs, ys = torch.rand(500, generator=g) * WD, torch.rand(500, generator=g) * H
+    xs, ys = (torch.rand(500, generator=g) * WD).to(DEVICE), (torch.rand(500, generator=g) * H).to(DEVICE)
     idx, w = ew.grid_node_weights(xs, ys, H, WD, (4, 5))
-    torch.testing.assert_close(w.sum(dim=1), torch.ones(500))
+    torch.testing.assert_close(w.sum(dim=1), _ones(500))
     assert int(idx.min()) >= 0 and int(idx.max()) < 20 and bool((w >= 0).all())
     # the field they interpolate is the one the kernel warps with: one event per point, dt = 1
-    nodes = torch.randn(1, 40, generator=g) * 3.0
+    nodes = (torch.randn(1, 40, generator=g) * 3.0).to(DEVICE)
     vx = (w * nodes[0, 2 * idx]).sum(dim=1)
     vy = (w * nodes[0, 2 * idx + 1]).sum(dim=1)
     for i in range(0, 500, 97):
-        iwe = warp_events(xs[i:i + 1], ys[i:i + 1], torch.ones(1), torch.ones(1), torch.zeros(1, dtype=torch.int32),
+        iwe = warp_events(xs[i:i + 1], ys[i:i + 1], _ones(1), _ones(1), _zeros(1, dtype=torch.int32),
                           nodes, model="grid_flow", height=H, width=WD, patch_grid=(4, 5))
         ref = _warp_events_reference(xs[i:i + 1] - vx[i], ys[i:i + 1] - vy[i],
-                                     torch.zeros(1), torch.ones(1), torch.zeros(1, dtype=torch.int32),
-                                     torch.zeros(1, 2), model="translation", height=H, width=WD)
+                                     _zeros(1), _ones(1), _zeros(1, dtype=torch.int32),
+                                     _zeros(1, 2), model="translation", height=H, width=WD)
         torch.testing.assert_close(iwe, ref, atol=1e-4, rtol=1e-4)
 
 
 def test_zero_events_give_zero_image_and_zero_gradient():
-    empty = torch.zeros(0)
-    params = torch.randn(4, 8, requires_grad=True)
-    iwe = warp_events(empty, empty, empty, empty, torch.zeros(0, dtype=torch.int32), params, model="homography",
+    empty = _zeros(0)
+    params = torch.randn(4, 8, device=DEVICE, requires_grad=True)
+    iwe = warp_events(empty, empty, empty, empty, _zeros(0, dtype=torch.int32), params, model="homography",
                       height=5, width=6)
     assert iwe.shape == (4, 5, 6) and float(iwe.detach().abs().sum()) == 0.0
     (g,) = torch.autograd.grad(iwe.sum(), params)
@@ -190,25 +213,25 @@ def test_zero_events_give_zero_image_and_zero_gradient():
 
 def test_events_outside_are_dropped_and_border_votes_are_partial():
     # x' = -0.25 keeps 0.75 of its vote in column 0; x' = -1.5 and x' = 8.2 (width 8) vanish
-    xs = torch.tensor([0.75, 0.0, 7.0])
-    ys = torch.tensor([1.0, 1.0, 1.0])
-    dts = torch.tensor([1.0, 1.0, -1.0])
-    params = torch.tensor([[1.0, 0.0], [1.5, 0.0], [1.2, 0.0]])
-    wid = torch.arange(3, dtype=torch.int32)
+    xs = _tensor([0.75, 0.0, 7.0])
+    ys = _tensor([1.0, 1.0, 1.0])
+    dts = _tensor([1.0, 1.0, -1.0])
+    params = _tensor([[1.0, 0.0], [1.5, 0.0], [1.2, 0.0]])
+    wid = torch.arange(3, dtype=torch.int32, device=DEVICE)
     p = params.clone().requires_grad_(True)
-    iwe = warp_events(xs, ys, dts, torch.ones(3), wid, p, model="translation", height=3, width=8)
+    iwe = warp_events(xs, ys, dts, _ones(3), wid, p, model="translation", height=3, width=8)
     out = iwe.detach()
     assert float(out[0, 1, 0]) == pytest.approx(0.75) and float(out[0].sum()) == pytest.approx(0.75)
     assert float(out[1].sum()) == 0.0 and float(out[2].sum()) == 0.0
-    ref = _warp_events_reference(xs, ys, dts, torch.ones(3), wid, params, model="translation", height=3, width=8)
+    ref = _warp_events_reference(xs, ys, dts, _ones(3), wid, params, model="translation", height=3, width=8)
     torch.testing.assert_close(out, ref)
     (g,) = torch.autograd.grad(iwe[0, 1, 0], p)
     assert float(g[0, 0]) == pytest.approx(-1.0)    # vote = frac(x'), dx'/dvx = -dt = -1
     # a homography with non-positive depth drops the event
-    h = torch.zeros(1, 8)
+    h = _zeros(1, 8)
     h[0, 6] = 100.0
-    deep = warp_events(torch.tensor([29.0]), torch.tensor([5.0]), torch.ones(1), torch.ones(1),
-                       torch.zeros(1, dtype=torch.int32), h, model="homography", height=H, width=WD)
+    deep = warp_events(_tensor([29.0]), _tensor([5.0]), _ones(1), _ones(1),
+                       _zeros(1, dtype=torch.int32), h, model="homography", height=H, width=WD)
     assert float(deep.sum()) == 0.0
 
 
@@ -218,11 +241,12 @@ def test_many_windows_in_one_launch_equal_one_window_at_a_time():
     for w in (0, 17, 39):
         m = wid == w
         alone = _run(warp_events, [xs[m].contiguous(), ys[m].contiguous(), dts[m].contiguous(),
-                                   weights[m].contiguous(), torch.zeros(int(m.sum()), dtype=torch.int32),
+                                   weights[m].contiguous(), _zeros(int(m.sum()), dtype=torch.int32),
                                    params[w:w + 1].contiguous()], "patch_flow")
         torch.testing.assert_close(together[w], alone[0], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.cpu_only("the CPU's launch split over threads")
 def test_cpu_launch_split_at_window_boundaries_gives_the_same_images_and_gradients(monkeypatch):
     # a batch sorted by window is split into one launch per CPU thread; lower the size threshold so a
     # small batch splits, and compare with the single launch
@@ -238,11 +262,11 @@ def test_cpu_launch_split_at_window_boundaries_gives_the_same_images_and_gradien
         assert b == c and args[4][b - 1] != args[4][b]          # a cut never falls inside a window
     p = params.clone().requires_grad_(True)
     split = _run(warp_events, args[:5] + [p], "grid_flow")
-    (split * torch.linspace(-1, 1, split.numel()).view_as(split)).sum().backward()
+    (split * _linspace(-1, 1, split.numel()).view_as(split)).sum().backward()
     monkeypatch.setattr(ew, "_window_chunks", lambda window_ids: None)
     q = params.clone().requires_grad_(True)
     whole = _run(warp_events, args[:5] + [q], "grid_flow")
-    (whole * torch.linspace(-1, 1, whole.numel()).view_as(whole)).sum().backward()
+    (whole * _linspace(-1, 1, whole.numel()).view_as(whole)).sum().backward()
     torch.testing.assert_close(split, whole, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(p.grad, q.grad, atol=1e-4, rtol=1e-4)
 
@@ -258,23 +282,26 @@ def test_backward_sums_runs_of_events_to_the_same_gradient(model, sort, run, mon
     if sort:
         order = torch.argsort(wid, stable=True)
         xs, ys, dts, weights, wid = (t[order].contiguous() for t in (xs, ys, dts, weights, wid))
-    monkeypatch.setitem(ew._RUN_LENGTH, "cpu", run)
+    monkeypatch.setitem(ew._RUN_LENGTH, DEVICE.type, run)
     monkeypatch.setattr(ew, "_window_chunks", lambda window_ids: None)
     p_k, p_r = params.clone().requires_grad_(True), params.clone().requires_grad_(True)
-    out = torch.randn(4, H, WD, generator=torch.Generator().manual_seed(2))
+    out = torch.randn(4, H, WD, generator=torch.Generator().manual_seed(2)).to(DEVICE)
     (g_k,) = torch.autograd.grad((_run(warp_events, [xs, ys, dts, weights, wid, p_k], model) * out).sum(), p_k)
     (g_r,) = torch.autograd.grad((_run(_warp_events_reference, [xs, ys, dts, weights, wid, p_r], model) * out).sum(), p_r)
-    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
-    assert ew._run_length(ew._MODEL_ID[model], torch.device("cpu")) == (1 if model == "grid_flow" else run)
+    _grad_close(g_k, g_r)
+    # one event a thread where they write scattered entries: grid_flow, and patch_flow on CUDA
+    single = model == "grid_flow" or (model == "patch_flow" and ON_CUDA)
+    assert ew._run_length(ew._MODEL_ID[model], DEVICE) == (1 if single else run)
 
 
+@pytest.mark.cpu_only("the CPU's launch split over threads")
 def test_window_chunks_refuse_unsorted_or_small_batches(monkeypatch):
     monkeypatch.setattr(ew, "_MIN_CHUNK", 10)
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
-    assert ew._window_chunks(torch.tensor([1, 0] * 50, dtype=torch.int32)) is None    # not sorted
-    assert ew._window_chunks(torch.zeros(100, dtype=torch.int32)) is None             # one window
-    assert ew._window_chunks(torch.zeros(15, dtype=torch.int32)) is None              # too few events
-    assert ew._window_chunks(torch.tensor([0] * 90 + [1] * 10, dtype=torch.int32)) == [(0, 90), (90, 100)]
+    assert ew._window_chunks(_tensor([1, 0] * 50, dtype=torch.int32)) is None    # not sorted
+    assert ew._window_chunks(_zeros(100, dtype=torch.int32)) is None             # one window
+    assert ew._window_chunks(_zeros(15, dtype=torch.int32)) is None              # too few events
+    assert ew._window_chunks(_tensor([0] * 90 + [1] * 10, dtype=torch.int32)) == [(0, 90), (90, 100)]
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.3])
@@ -284,15 +311,15 @@ def test_iwe_contrast_matches_its_autograd_reference(sigma, mask_kind, chunk_pix
     if chunk_pixels is not None:
         monkeypatch.setattr(ew, "_CHUNK_PIXELS", chunk_pixels)
     g = torch.Generator().manual_seed(3)
-    img = torch.rand(3, 9, 11, generator=g)
-    assert len(ew._pixel_chunks(img)) == {None: 1, 99: 3, 250: 2}[chunk_pixels]
-    mask = None if mask_kind is None else torch.rand(*((9, 11) if mask_kind == "shared" else (3, 9, 11)),
-                                                     generator=g) > 0.4
+    img = torch.rand(3, 9, 11, generator=g).to(DEVICE)
+    assert len(ew._pixel_chunks(img)) == (1 if ON_CUDA else {None: 1, 99: 3, 250: 2}[chunk_pixels])   # CPU only
+    mask = None if mask_kind is None else (torch.rand(*((9, 11) if mask_kind == "shared" else (3, 9, 11)),
+                                                      generator=g) > 0.4).to(DEVICE)
     a = img.clone().requires_grad_(True)
     b = img.clone().requires_grad_(True)
     out, ref = iwe_contrast(a, sigma, mask), ew._iwe_contrast_reference(b, sigma, mask)
     torch.testing.assert_close(out, ref)
-    w = torch.tensor([0.5, -2.0, 1.0])
+    w = _tensor([0.5, -2.0, 1.0])
     (out * w).sum().backward()
     (ref * w).sum().backward()
     torch.testing.assert_close(a.grad, b.grad)
@@ -301,17 +328,17 @@ def test_iwe_contrast_matches_its_autograd_reference(sigma, mask_kind, chunk_pix
 def test_contrast_gradient_points_to_the_true_velocity():
     # a dot moving at vx = 10 px per unit dt: the contrast gradient at vx = 8 must push vx up
     g = torch.Generator().manual_seed(0)
-    dts = torch.rand(400, generator=g) - 0.5
+    dts = (torch.rand(400, generator=g) - 0.5).to(DEVICE)
     xs = 15.0 + 10.0 * dts
     ys = torch.full_like(xs, 10.0)
-    params = torch.tensor([[8.0, 0.0]], requires_grad=True)
-    c = iwe_contrast(warp_events(xs.contiguous(), ys, dts, torch.ones_like(xs), torch.zeros(400, dtype=torch.int32),
+    params = _tensor([[8.0, 0.0]], requires_grad=True)
+    c = iwe_contrast(warp_events(xs.contiguous(), ys, dts, torch.ones_like(xs), _zeros(400, dtype=torch.int32),
                                  params, model="translation", height=H, width=WD))
     (grad,) = torch.autograd.grad(c.sum(), params)
     assert grad[0, 0] > 0
     with torch.no_grad():
         at_truth = iwe_contrast(warp_events(xs.contiguous(), ys, dts, torch.ones_like(xs),
-                                            torch.zeros(400, dtype=torch.int32), torch.tensor([[10.0, 0.0]]),
+                                            _zeros(400, dtype=torch.int32), _tensor([[10.0, 0.0]]),
                                             model="translation", height=H, width=WD))
     assert at_truth > c
 
@@ -321,8 +348,8 @@ def test_contrast_gradient_points_to_the_true_velocity():
 def test_blur_axis_is_a_zero_padded_convolution(dim, size):
     # against conv1d (cross-correlation, zero padding) with taps that are not symmetric
     g = torch.Generator().manual_seed(5)
-    img = torch.rand(2, size, size + 3, generator=g, dtype=torch.float64)
-    k = torch.rand(7, generator=g, dtype=torch.float64)
+    img = torch.rand(2, size, size + 3, generator=g, dtype=torch.float64).to(DEVICE)
+    k = torch.rand(7, generator=g, dtype=torch.float64).to(DEVICE)
     x = img.movedim(dim, -1)                                   # the blurred axis last
     ref = torch.nn.functional.conv1d(x.reshape(-1, 1, x.shape[-1]), k.view(1, 1, -1), padding=3)
     ref = ref.view(x.shape).movedim(-1, dim)
@@ -330,15 +357,15 @@ def test_blur_axis_is_a_zero_padded_convolution(dim, size):
 
 
 def test_iwe_contrast_mask_sigma_and_gradcheck():
-    img = torch.rand(2, 9, 11, dtype=torch.float64)
+    img = torch.rand(2, 9, 11, dtype=torch.float64, device=DEVICE)
     # sigma 0: plain population variance
     torch.testing.assert_close(iwe_contrast(img, sigma=0.0), img.var(dim=(1, 2), unbiased=False))
-    mask = torch.zeros(9, 11, dtype=torch.bool)
+    mask = _zeros(9, 11, dtype=torch.bool)
     mask[2:5, 3:8] = True
     masked = iwe_contrast(img, sigma=0.0, mask=mask)
     torch.testing.assert_close(masked, img[:, 2:5, 3:8].reshape(2, -1).var(dim=1, unbiased=False))
     # smoothing with normalised taps keeps an interior mass
-    dot = torch.zeros(1, 15, 15, dtype=torch.float64)
+    dot = _zeros(1, 15, 15, dtype=torch.float64)
     dot[0, 7, 7] = 1.0
     k = ew._blur_axis(ew._blur_axis(dot, ew._gaussian_1d(1.5, dot.dtype, dot.device), 2),
                       ew._gaussian_1d(1.5, dot.dtype, dot.device), 1)
@@ -355,11 +382,11 @@ def test_bad_inputs_raise_kernel_input_error():
     with pytest.raises(KernelInputError, match="window_ids"):
         warp_events(xs, ys, dts, weights, wid.long(), params, **call)
     with pytest.raises(KernelInputError, match="params"):
-        warp_events(xs, ys, dts, weights, wid, torch.zeros(3, 8), **call)
+        warp_events(xs, ys, dts, weights, wid, _zeros(3, 8), **call)
     with pytest.raises(KernelInputError, match="ys"):
         warp_events(xs, ys[:5], dts, weights, wid, params, **call)
     with pytest.raises(KernelInputError, match="contiguous"):
-        warp_events(xs, torch.rand(20)[::2], dts, weights, wid, params, **call)
+        warp_events(xs, torch.rand(20, device=DEVICE)[::2], dts, weights, wid, params, **call)
     with pytest.raises(KernelInputError, match="window_ids"):
         warp_events(xs, ys, dts, weights, wid + 3, params, **call)
     with pytest.raises(KernelInputError, match="model"):
@@ -371,14 +398,14 @@ def test_bad_inputs_raise_kernel_input_error():
     with pytest.raises(KernelInputError, match="xs: expected a tensor on"):
         warp_events(xs.to("meta"), ys, dts, weights, wid, params, **call)
     with pytest.raises(KernelInputError, match="iwe"):
-        iwe_contrast(torch.zeros(4, 4))
+        iwe_contrast(_zeros(4, 4))
 
 
 def test_homography_with_events_behind_the_camera_matches_reference():
     """Large perspective parts put the projective depth c of many events at or below 0 (dropped) and others
     at small positive c (warped far, mostly outside): kernel and reference agree forward and backward."""
     xs, ys, dts, weights, wid, params = _inputs("homography", n=3000, windows=2, seed=21)
-    params[:, 6:] = torch.tensor([[8.0, -6.0], [-5.0, 9.0]])
+    params[:, 6:] = _tensor([[8.0, -6.0], [-5.0, 9.0]])
     f = float(max(WD, H))
     u, v = (xs - WD * 0.5) / f, (ys - H * 0.5) / f
     p = params[wid.long()]
@@ -388,11 +415,11 @@ def test_homography_with_events_behind_the_camera_matches_reference():
     p_r = params.clone().requires_grad_(True)
     iwe_k = _run(warp_events, [xs, ys, dts, weights, wid, p_k], "homography")
     iwe_r = _run(_warp_events_reference, [xs, ys, dts, weights, wid, p_r], "homography")
-    torch.testing.assert_close(iwe_k, iwe_r, atol=1e-4, rtol=1e-4)
+    _iwe_close(iwe_k, iwe_r)
     kept = float(iwe_k.detach().abs().sum())
     assert 0 < kept < float(weights.abs().sum()) * 0.9         # some votes land, many are dropped
     grad_out = torch.randn_like(iwe_k)
     (g_k,) = torch.autograd.grad(iwe_k, p_k, grad_out)
     (g_r,) = torch.autograd.grad(iwe_r, p_r, grad_out)
-    torch.testing.assert_close(g_k, g_r, atol=1e-3, rtol=1e-3)
+    _grad_close(g_k, g_r)
     assert g_k[:, 6:].abs().sum() > 0

@@ -7,15 +7,20 @@ import pytest
 import torch
 
 import fastev_kernels
-from fastev_kernels import KernelInputError, value_checks, value_checks_enabled
+from fastev_kernels import KernelInputError, testing, value_checks, value_checks_enabled
 from fastev_kernels import compositing, event_warp, hash_encoding, marching, occupancy
 from fastev_kernels.compositing import _composite_reference, composite
 from fastev_kernels.event_warp import _warp_events_reference, param_count, warp_events
 from fastev_kernels.hash_encoding import _hash_encode_reference, hash_encode
 from fastev_kernels.marching import _march_rays_reference, march_rays
 from fastev_kernels.occupancy import OccupancyGrid, _touched_cells_kernel
+from kernel_support import DEVICE
 
 NAN = float("nan")
+
+
+def _grid():
+    return OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8).to(DEVICE)
 
 
 # ------------------------------------------------------------------ the switch
@@ -63,7 +68,8 @@ class _Counter:
 def _hash_inputs(n=12):
     g = torch.Generator().manual_seed(0)
     table = torch.randn(3, 2 ** 6, 2, generator=g)
-    return torch.rand(n, 3, generator=g), table, torch.tensor([2, 5, 40], dtype=torch.int32)
+    return (torch.rand(n, 3, generator=g).to(DEVICE), table.to(DEVICE),
+            torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE))
 
 
 def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monkeypatch):
@@ -81,7 +87,7 @@ def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monke
     resolutions[1] = 0                                                      # in place: a new version
     with value_checks(False), pytest.raises(KernelInputError, match="resolutions"):
         hash_encode(positions, table, resolutions)
-    other = torch.tensor([2, 5, 40], dtype=torch.int32)                     # another tensor: checked again
+    other = torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE)      # another tensor: checked again
     with value_checks(False):
         hash_encode(positions, table, other)
     assert counter.calls == 4
@@ -89,29 +95,26 @@ def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monke
 
 def test_hash_encode_nan_position_gives_nan_features_and_no_table_gradient():
     positions, table, resolutions = _hash_inputs()
-    bad = torch.zeros(len(positions), dtype=torch.bool)
+    bad = torch.zeros(len(positions), dtype=torch.bool, device=DEVICE)
     bad[[3, 7]] = True
     poisoned = positions.clone()
     poisoned[3, 1] = NAN
     poisoned[7, 0] = float("inf")
     with pytest.raises(KernelInputError, match="positions: expected finite"):
         hash_encode(poisoned, table, resolutions)
-    for by_level in (True, False):   # the CPU's two table-only backwards
-        hash_encoding._CPU_BACKWARD_BY_LEVEL = by_level
-        try:
-            t = table.clone().requires_grad_(True)
-            with value_checks(False):
-                out = hash_encode(poisoned, t, resolutions)
-            assert torch.equal(out.isnan().all(dim=1), bad) and not out[~bad].isnan().any()
-            assert torch.equal(out[~bad], hash_encode(positions, table, resolutions)[~bad])
-            grad_out = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+    for kind in testing.HASH_CPU_BACKWARDS:   # the CPU's two table-only backwards (CUDA: atomic, twice)
+        t = table.clone().requires_grad_(True)
+        with value_checks(False):
+            out = hash_encode(poisoned, t, resolutions)
+        assert torch.equal(out.isnan().all(dim=1), bad) and not out[~bad].isnan().any()
+        assert torch.equal(out[~bad], hash_encode(positions, table, resolutions)[~bad])
+        grad_out = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(DEVICE)
+        with testing.hash_cpu_backward(kind):
             (g_table,) = torch.autograd.grad(out, t, grad_out)
-            t_ref = table.clone().requires_grad_(True)
-            ref = _hash_encode_reference(positions[~bad], t_ref, resolutions)
-            (g_ref,) = torch.autograd.grad(ref, t_ref, grad_out[~bad])
-            torch.testing.assert_close(g_table, g_ref, atol=1e-5, rtol=1e-5)
-        finally:
-            hash_encoding._CPU_BACKWARD_BY_LEVEL = True
+        t_ref = table.clone().requires_grad_(True)
+        ref = _hash_encode_reference(positions[~bad], t_ref, resolutions)
+        (g_ref,) = torch.autograd.grad(ref, t_ref, grad_out[~bad])
+        torch.testing.assert_close(g_table, g_ref, atol=1e-5, rtol=1e-5)
     p = poisoned.clone().requires_grad_(True)
     with value_checks(False):
         (g_pos,) = torch.autograd.grad(hash_encode(p, table, resolutions), p, grad_out)
@@ -126,13 +129,14 @@ def test_hash_encode_nan_position_gives_nan_features_and_no_table_gradient():
 def _composite_inputs(n=12):
     g = torch.Generator().manual_seed(0)
     t0 = torch.arange(n, dtype=torch.float32) * 0.1
-    return torch.rand(n, generator=g) * 5, torch.rand(n, 2, generator=g), t0, t0 + 0.1
+    return [x.to(DEVICE) for x in (torch.rand(n, generator=g) * 5, torch.rand(n, 2, generator=g), t0, t0 + 0.1)]
 
 
 def test_composite_skips_its_checks_and_clamps_bad_ranges(monkeypatch):
     sigmas, values, t0, t1 = _composite_inputs()
     # ray 2 runs past the end (samples 10, 11 kept), ray 3 starts past it, ray 4 has a negative count
-    info = torch.tensor([[0, 4], [4, 4], [10, 50], [2 ** 31 - 1, 2 ** 31 - 1], [8, -3]], dtype=torch.int32)
+    info = torch.tensor([[0, 4], [4, 4], [10, 50], [2 ** 31 - 1, 2 ** 31 - 1], [8, -3]], dtype=torch.int32,
+                        device=DEVICE)
     with pytest.raises(KernelInputError, match="packed_info"):
         composite(sigmas, values, t0, t1, info)
     counter = _Counter(monkeypatch, compositing)
@@ -142,8 +146,8 @@ def test_composite_skips_its_checks_and_clamps_bad_ranges(monkeypatch):
         assert counter.calls == 0
         grads = torch.autograd.grad(color.sum() + depth.sum() + opacity.sum() + w.sum(), (s, v))
     assert torch.isfinite(color).all() and torch.isfinite(w).all()
-    assert torch.equal(color[3:], torch.zeros(2, 2)) and w[8:10].eq(0).all()
-    clamped = torch.tensor([[0, 4], [4, 4], [10, 2], [12, 0], [8, 0]], dtype=torch.int32)
+    assert torch.equal(color[3:], torch.zeros(2, 2, device=DEVICE)) and w[8:10].eq(0).all()
+    clamped = torch.tensor([[0, 4], [4, 4], [10, 2], [12, 0], [8, 0]], dtype=torch.int32, device=DEVICE)
     for got, want in zip((color, depth, opacity, w), composite(sigmas, values, t0, t1, clamped)):
         torch.testing.assert_close(got, want)
     s2, v2 = sigmas.clone().requires_grad_(True), values.clone().requires_grad_(True)
@@ -164,11 +168,13 @@ def test_warp_events_skips_events_of_no_window(monkeypatch, model, grid):
     xs, ys = torch.rand(n, generator=g) * width, torch.rand(n, generator=g) * height
     dts, weights = torch.rand(n, generator=g) * 0.1, torch.ones(n)
     ids = torch.randint(0, windows, (n,), generator=g, dtype=torch.int32).sort().values
-    params = (torch.randn(windows, param_count(model, grid), generator=g) * 0.5).requires_grad_(True)
+    params = torch.randn(windows, param_count(model, grid), generator=g) * 0.5
     bad = ids.clone()
     bad[[5, 17, 30]] = torch.tensor([windows, -1, 2 ** 31 - 1], dtype=torch.int32)
     keep = torch.ones(n, dtype=torch.bool)
     keep[[5, 17, 30]] = False
+    xs, ys, dts, weights, ids, bad, keep = (x.to(DEVICE) for x in (xs, ys, dts, weights, ids, bad, keep))
+    params = params.to(DEVICE).requires_grad_(True)
     kw = dict(model=model, height=height, width=width, patch_grid=grid)
     with pytest.raises(KernelInputError, match="window_ids"):
         warp_events(xs, ys, dts, weights, bad, params, **kw)
@@ -180,24 +186,25 @@ def test_warp_events_skips_events_of_no_window(monkeypatch, model, grid):
     want = warp_events(xs[keep], ys[keep], dts[keep], weights[keep], ids[keep], params, **kw)
     torch.testing.assert_close(iwe, want)
     torch.testing.assert_close(ref, want)
-    grad_iwe = torch.randn(iwe.shape, generator=g)
+    grad_iwe = torch.randn(iwe.shape, generator=g).to(DEVICE)
     (got,) = torch.autograd.grad(iwe, params, grad_iwe)
     (expected,) = torch.autograd.grad(want, params, grad_iwe)
     torch.testing.assert_close(got, expected)
 
 
 def test_warp_events_nan_weight_and_negative_mask_pass_with_checks_off():
-    xs, ys, ids = torch.tensor([1.0, 2.0]), torch.tensor([1.0, 1.0]), torch.zeros(2, dtype=torch.int32)
-    weights = torch.tensor([1.0, NAN])
-    params = torch.zeros(1, 2)
+    xs, ys = torch.tensor([1.0, 2.0], device=DEVICE), torch.tensor([1.0, 1.0], device=DEVICE)
+    ids, dts = torch.zeros(2, dtype=torch.int32, device=DEVICE), torch.zeros(2, device=DEVICE)
+    weights = torch.tensor([1.0, NAN], device=DEVICE)
+    params = torch.zeros(1, 2, device=DEVICE)
     kw = dict(model="translation", height=3, width=4)
     with pytest.raises(KernelInputError, match="weights"):
-        warp_events(xs, ys, torch.zeros(2), weights, ids, params, **kw)
-    mask = -torch.ones(3, 4)
+        warp_events(xs, ys, dts, weights, ids, params, **kw)
+    mask = -torch.ones(3, 4, device=DEVICE)
     with pytest.raises(KernelInputError, match="mask"):
-        event_warp.iwe_contrast(torch.zeros(1, 3, 4), mask=mask)
+        event_warp.iwe_contrast(torch.zeros(1, 3, 4, device=DEVICE), mask=mask)
     with value_checks(False):
-        iwe = warp_events(xs, ys, torch.zeros(2), weights, ids, params, **kw)
+        iwe = warp_events(xs, ys, dts, weights, ids, params, **kw)
         event_warp.iwe_contrast(iwe, mask=mask)
     assert iwe[0, 1, 1] == 1.0 and iwe[0, 1, 2].isnan()
 
@@ -212,11 +219,11 @@ def _bad_rays():
     d[2, 2] = float("inf")
     j[3] = NAN
     j[4] = -1e30   # would walk 2**31 lattice steps back if the kernel started it
-    return o, d, j
+    return o.to(DEVICE), d.to(DEVICE), j.to(DEVICE)
 
 
 def test_march_rays_gives_bad_rays_no_samples(monkeypatch):
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    grid = _grid()
     o, d, j = _bad_rays()
     kw = dict(near=0.0, far=10.0, step_size=0.1, jitter=j)
     with pytest.raises(KernelInputError, match="rays_o"):
@@ -235,16 +242,17 @@ def test_march_rays_gives_bad_rays_no_samples(monkeypatch):
 
 
 def test_march_rays_checks_ride_on_the_sample_count_transfer(monkeypatch):
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    grid = _grid()
     o, d, _ = _bad_rays()
     calls = []
     monkeypatch.setattr(marching, "check_values", lambda *c: calls.append(c))
-    march_rays(o[[0, 5]], d[[0, 5]], grid, near=0.0, far=10.0, step_size=0.1, jitter=torch.full((2,), 0.5))
+    march_rays(o[[0, 5]], d[[0, 5]], grid, near=0.0, far=10.0, step_size=0.1,
+               jitter=torch.full((2,), 0.5, device=DEVICE))
     assert calls == []   # no sync of its own
 
 
 def test_open_along_rays_skips_non_finite_rays(monkeypatch):
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8)
+    grid = _grid()
     o, d, _ = _bad_rays()
     with pytest.raises(KernelInputError, match="rays_o, rays_d"):
         grid.open_along_rays(o, d, 0.0, 10.0)

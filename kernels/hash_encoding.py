@@ -276,8 +276,8 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                             p = positions[point, d]
                             if 0.0 <= p and p <= 1.0:
                                 # Taichi makes += in a parallel loop atomic: the levels of a point add
-                                # into one row (float32 rounding differs from the reference's sum order,
-                                # tools/check_cuda.py)
+                                # into one row (float32 rounding differs from the reference's sum order:
+                                # tests/kernels/test_hash_encoding.py, its float64 test)
                                 grad_positions[point, d] += dfrac[d] * scale
                 if held[0] >= 0:
                     add_corners(grad_table, level, held, side, dense, mask, acc, atomic)

@@ -36,6 +36,7 @@
 # CUDA path costs seconds, not a whole call. SIM_EXTRA="width=48 height=36 views=40" (simulate overrides)
 # makes the scenes tiny, for a dry run of the script on a CPU machine (with BENCH_EXTRA="bench.profile_steps=1
 # train.sampling.rays_per_step=64": more overrides of the 'part' stage's runs, so the MLP's CPU steps stay short).
+# The CUDA checks are the kernel tests on the GPU: FASTEV_TEST_DEVICE=cuda python3 -m pytest -q tests/kernels.
 set -uo pipefail
 OUT=${OUT:-out}; mkdir -p "$OUT"
 WORK=${WORK:-/tmp/fastev-bench}; mkdir -p "$WORK"
@@ -88,8 +89,8 @@ speed_outputs() {
 if [ "$stage" = check ]; then
   meshes=${2:-.gpudata}
   rm -f "$WORK/ok"
-  echo "== every op on CUDA against its torch reference"
-  t check_cuda timeout 150 python3 tools/check_cuda.py; ops=$?
+  echo "== every op on CUDA against its torch reference (tests/kernels on CUDA)"
+  t kernel_tests timeout 240 env FASTEV_TEST_DEVICE=cuda python3 -m pytest -q tests/kernels; ops=$?
   echo "== benchmark scenes (simulator defaults: 346 x 260, 1000 views)"
   for s in builtin spot; do
     if [ ! -f "$WORK/scenes/$s/scene.yaml" ]; then
@@ -142,7 +143,8 @@ elif [ "$stage" = all ]; then
   scene=${2:-spot}; budget=${3:-75}; meshes=${4:-.gpudata}
   # a failed op check is reported and the figures still taken (device time is scarce); 'check' gates 'speed'
   if [ -z "${SKIP_CHECK:-}" ]; then
-    t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+    t kernel_tests timeout 180 env FASTEV_TEST_DEVICE=cuda python3 -m pytest -q tests/kernels \
+      || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   fi
   scene_once "$scene" "$meshes" || exit 1
   if [ -z "${SKIP_KERNELS:-}" ]; then
@@ -181,15 +183,16 @@ elif [ "$stage" = priors ]; then
       "$OUT/priors_builtin_$name.json" 2>&1 | head -c 1500; echo
   done
 elif [ "$stage" = kernels ]; then
-  t check_cuda timeout 120 python3 tools/check_cuda.py || echo "CUDA CHECK FAILED (above): the figures below are suspect"
+  t kernel_tests timeout 180 env FASTEV_TEST_DEVICE=cuda python3 -m pytest -q tests/kernels \
+    || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t bench_kernels timeout 150 python3 tools/bench_kernels.py --device cuda --repeats 5 --markdown "$OUT/kernels.md" | tail -n 30
   builtin_prior_timed 2 || exit 1
 elif [ "$stage" = rework ]; then
   # the kernel table of the 2026-12-16 rework against the four files it replaced, same call and machine,
   # then (when the call has time left) the built-in scene's prior timed; KDEV=cpu with --quick sizes
-  # (BENCH_ARGS=--quick CHECK_ARGS="--size small") is the CPU dry run
+  # (BENCH_ARGS=--quick; CHECK_ARGS: more pytest arguments, e.g. "-x") is the CPU dry run
   kdev=${KDEV:-cuda}; groups="hash_encoding patch_grad rendering launch"
-  t check_cuda timeout "${T_CHECK:-120}" python3 tools/check_cuda.py --device "$kdev" ${CHECK_ARGS:-} \
+  t kernel_tests timeout "${T_CHECK:-180}" env FASTEV_TEST_DEVICE="$kdev" python3 -m pytest -q tests/kernels ${CHECK_ARGS:-} \
     || echo "CUDA CHECK FAILED (above): the figures below are suspect"
   t "bench_kernels (reworked)" timeout "${T_BENCH:-100}" python3 tools/bench_kernels.py --device "$kdev" \
     --repeats "${REPEATS:-10}" --groups $groups ${BENCH_ARGS:-} --markdown "$OUT/kernels_rework.md" | tail -n 30

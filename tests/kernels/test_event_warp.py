@@ -58,8 +58,12 @@ def _run(fn, args, model, **kw):
 
 
 @pytest.mark.parametrize("model", ew.MODELS)
-def test_forward_and_backward_match_reference(model):
+@pytest.mark.parametrize("sort", [False, True])   # sorted by window: long runs of one window a thread
+def test_forward_and_backward_match_reference(model, sort):
     args = _inputs(model)
+    if sort:
+        order = torch.argsort(args[4], stable=True)
+        args = [t[order].contiguous() for t in args[:5]] + [args[5]]
     p_k = args[5].clone().requires_grad_(True)
     p_r = args[5].clone().requires_grad_(True)
     iwe_k = _run(warp_events, args[:5] + [p_k], model)

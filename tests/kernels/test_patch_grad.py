@@ -10,7 +10,7 @@ from fastev_kernels.backend import KernelInputError
 from fastev_kernels.patch_grad import _patch_gradient_reference, patch_gradient
 from kernel_support import DEVICE
 
-SIZES = [(n, c) for n in (2, 3, 4) for c in (1, 3)]
+SIZES = [(n, c) for n in (2, 3, 4) for c in (1, 3)] + [(3, 2)]   # (3, 2): an even channel count too
 
 
 def _values(n, c, n_patches=37, dtype=torch.float32, seed=0):

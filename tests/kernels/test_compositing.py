@@ -48,7 +48,8 @@ def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(Tru
     values = values.clone().requires_grad_(True)
     out = fn(sigmas, values, t_starts, t_ends, info)
     gen = torch.Generator().manual_seed(seed)
-    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype).to(o.device) * o).sum() for o, u in zip(out, use) if u)
+    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype).to(o.device) * o).sum()
+               for o, u in zip(out, use) if u)
     grads = torch.autograd.grad(loss, (sigmas, values), allow_unused=True)
     g_sigma, g_values = (torch.zeros_like(x) if g is None else g for g, x in zip(grads, (sigmas, values)))
     return out, g_sigma, g_values
@@ -135,7 +136,8 @@ def test_edge_cases():
     # d/dsigma of (0.5 + 1.25 + 1) * (1 - exp(-0.5 sigma)) at sigma = 2
     assert s.grad[0].item() == pytest.approx(2.75 * 0.5 * math.exp(-1.0), rel=1e-5)
     # sigma 0: weight 0, but the gradient is dt * (T_next * dL/dw_i - sum_{k>i} w_k dL/dw_k)
-    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)], device=DEVICE))
+    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)],
+                                                        device=DEVICE))
     ref = _composite_reference(sigmas, values, t_starts, t_ends, info)
     for g, w in zip((color, depth, opacity, weights), ref):
         torch.testing.assert_close(g, w)
@@ -143,7 +145,8 @@ def test_edge_cases():
 
 def test_no_samples_and_gaps_in_packing():
     empty = torch.zeros(0, device=DEVICE)
-    out = composite(empty, torch.zeros(0, 3, device=DEVICE), empty, empty, torch.zeros(5, 2, dtype=torch.int32, device=DEVICE))
+    out = composite(empty, torch.zeros(0, 3, device=DEVICE), empty, empty,
+                    torch.zeros(5, 2, dtype=torch.int32, device=DEVICE))
     assert out[0].shape == (5, 3) and (out[0] == 0).all() and out[3].shape == (0,)
     sigmas, values, t_starts, t_ends, info = random_rays(8, n_rays=16)
     sparse = info[::2].contiguous()                       # every other ray: samples in between unused

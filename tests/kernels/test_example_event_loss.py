@@ -12,8 +12,9 @@ from kernel_support import DEVICE
 
 def test_the_example_imports_nothing_but_torch_and_the_kernels():
     tree = ast.parse(inspect.getsource(event_loss))
-    roots = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
-    roots |= {node.module.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level == 0}
+    nodes = list(ast.walk(tree))
+    roots = {alias.name.split(".")[0] for node in nodes if isinstance(node, ast.Import) for alias in node.names}
+    roots |= {node.module.split(".")[0] for node in nodes if isinstance(node, ast.ImportFrom) and node.level == 0}
     assert roots == {"__future__", "argparse", "math", "torch", "fastev_kernels"}
 
 

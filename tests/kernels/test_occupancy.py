@@ -239,8 +239,8 @@ def test_open_along_rays_covers_a_diagonal_ray_and_spares_invisible_cells():
     grid = new_grid([-1, -1, -1, 1, 1, 1], resolution=8, warmup_steps=0)
     grid.mark_invisible_cells(*looking_down_z(), 100, 100)
     grid.update(0, constant(0.0), STEP)
-    grid.open_along_rays(torch.tensor([[0.1, 0.1, -3.0]], device=DEVICE), torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE),
-                         0.0, 6.0)
+    grid.open_along_rays(torch.tensor([[0.1, 0.1, -3.0]], device=DEVICE),
+                         torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE), 0.0, 6.0)
     seen = grid.density[0, 4, 4] >= 0                 # the column's cells in front of the camera
     assert seen.sum() == 3 and torch.equal(grid.occupied[0, 4, 4], seen)
     assert (grid.density[grid.density < 0] == -1).all()

@@ -7,6 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import NO_DATA, SHARED_DATA as SHARED
+
 from fastev.errors import InputError
 from fastev.scene import EventStream, GroundTruth, PinholeCamera, Scene, SceneMeta, Trajectory, look_at
 from fastev.scene.formats import (FORMATS, MissingDependencyError, ReadOptions, detect_format, read_recording,
@@ -16,7 +18,6 @@ from fastev.scene.formats.base import polarity_mode, resolve_clock
 from fastev.scene.formats.poses import read_intrinsics, read_poses
 from fastev.scene.trajectory import rotation_to_quaternion
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 AEDAT = SHARED / "events" / "dvxplorer_sample.aedat4"
 W, H = 20, 14
 
@@ -154,7 +155,13 @@ def test_ecd_text(tmp_path):
     np.testing.assert_allclose(back.events.t, sc.events.t, atol=1e-9)
     np.testing.assert_allclose(back.trajectory.poses, sc.trajectory.poses, atol=1e-7)
     assert back.camera.fx == sc.camera.fx
-    assert _err(read_recording, tmp_path / "out").field == "sensor size"      # no images.txt there
+    guessed = read_recording(tmp_path / "out")                                # no images.txt there: DAVIS240C
+    assert (guessed.events.width, guessed.events.height) == (240, 180) and "DAVIS240C" in guessed.extra["sensor_size"]
+    assert "sensor_size" not in rec.extra and "sensor_size" not in back.extra
+    wide = _scene(gt=False, width=300, height=H)
+    write_scene(wide, tmp_path / "wide", "ecd")
+    e = _err(read_recording, tmp_path / "wide")                              # events beyond the DAVIS240C
+    assert e.field == "sensor size" and "--width" in e.expected and e.got.startswith(f"x up to {wide.events.x.max()},")
 
 
 def test_ecd_errors(tmp_path):
@@ -521,7 +528,7 @@ def test_fastev_scene_reader(tmp_path):
 # ---------------------------------------------------------------------------------------------- aedat4
 def test_aedat4_sample_recording():
     if not AEDAT.is_file():
-        pytest.skip(f"{AEDAT} absent (../shared/data not available)")
+        pytest.skip(f"{AEDAT.name} {NO_DATA}")
     pytest.importorskip("dv_processing")
     assert detect_format(AEDAT) == "aedat4"
     rec = read_recording(AEDAT)
@@ -623,7 +630,8 @@ def test_aedat4_without_dv_processing(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------------------------- detection
 def test_detection_and_registry(tmp_path):
-    assert set(FORMATS) == {"fastev", "eventnerf", "robust_enerf", "ecd", "dsec", "paev3d", "aedat4", "npz"}
+    assert set(FORMATS) == {"fastev", "eventnerf", "robust_enerf", "ecd", "dsec", "paev3d", "aedat4", "prophesee",
+                            "npz"}
     (tmp_path / "notes.txt").write_text("hello\n")
     e = _err(detect_format, tmp_path / "notes.txt")
     assert e.field == "format" and "--format" in e.expected

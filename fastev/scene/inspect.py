@@ -1,11 +1,13 @@
-"""Facts about a scene folder, a printable summary, and an image of its accumulated events."""
+"""Facts about a scene folder (or a recording file), a printable summary, and an image of its accumulated events."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..io_utils import write_image
+from .convert import read_scene
 from .events import EventStream
 from .hot_pixels import find_hot_pixels
 from .refractory import pixel_gap_facts, recorded_refractory
@@ -53,21 +55,32 @@ def _trajectory_facts(scene: Scene) -> dict | None:
     }
 
 
-def inspect_scene(path: str | Path, image: str | Path | bool = True) -> dict:
-    """Load the scene folder ``path`` and describe it (plain types, JSON-ready).
+def inspect_scene(path: str | Path, image: str | Path | bool = True, *, width: int | None = None,
+                  height: int | None = None) -> dict:
+    """Load the scene folder ``path`` (or read the recording file ``path`` as ``fastev convert`` would,
+    writing nothing) and describe it (plain types, JSON-ready).
 
-    ``image``: True writes the event image to ``path/inspect.png``, a path writes it there, False
-    writes none. Times in seconds, rates per second, positions in metres (world frame).
+    ``image``: True writes the event image to ``path/inspect.png`` (for a scene folder; a recording
+    file gets none), a path writes it there, False writes none. ``width``, ``height``: sensor size in
+    pixels for a recording that does not record it. Times in seconds, rates per second, positions in
+    metres (world frame).
     """
     path = Path(path)
-    scene = Scene.load(path)
+    if path.is_file():
+        scene = read_scene(path, width=width, height=height, progress=False)
+        image = False if image is True else image
+    else:
+        if width is not None or height is not None:
+            raise InputError(path, "width/height", "a recording file (a scene folder records its sensor size)",
+                             f"--width {width} --height {height} for a folder")
+        scene = Scene.load(path)
     ev, cam, meta = scene.events, scene.camera, scene.meta
     counts = ev.counts()
     info = {
         "path": str(path), "name": meta.name, "source": meta.source,
         "events": len(ev), "t_start_s": ev.t_start, "t_end_s": ev.t_end, "duration_s": ev.duration,
         "event_rate_hz": len(ev) / ev.duration if ev.duration > 0 else None,
-        "resolution": [ev.width, ev.height],
+        "resolution": [ev.width, ev.height], "sensor_size": meta.extra.get("sensor_size", "recording"),
         "positive_fraction": ev.polarity_balance() if len(ev) else None,
         "active_pixel_fraction": float(np.mean(counts > 0)), "max_events_per_pixel": int(counts.max()),
         "hot_pixels": find_hot_pixels(ev).to_dict(),
@@ -130,7 +143,8 @@ def format_summary(info: dict) -> str:
         ("duration", f"{_fmt(info['duration_s'], ' s')}  [{info['t_start_s']:.6f}, {info['t_end_s']:.6f}] s"),
         ("event rate", "-" if info["event_rate_hz"] is None else
          f"{info['event_rate_hz']:,.0f} events/s"),
-        ("resolution", f"{info['resolution'][0]} x {info['resolution'][1]}"),
+        ("resolution", f"{info['resolution'][0]} x {info['resolution'][1]}"
+                       + ("" if info.get("sensor_size", "recording") == "recording" else f"  ({info['sensor_size']})")),
         ("polarity", "-" if info["positive_fraction"] is None else
          f"{100 * info['positive_fraction']:.1f}% positive, {100 * (1 - info['positive_fraction']):.1f}% negative"),
         ("active pixels", f"{100 * info['active_pixel_fraction']:.1f}%  (max {info['max_events_per_pixel']:,} "

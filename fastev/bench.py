@@ -27,7 +27,7 @@ import torch
 from .config import check_ranges, load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
-from .evaluation.run import evaluate_run, render_views
+from .evaluation.run import evaluate_run, reference_views, render_views
 from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
@@ -52,8 +52,11 @@ SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field wi
     ("hashgrid (all priors)", [], "speed_hashgrid"),
     ("mlp (EventNeRF)", ["mlp"], "speed_mlp"),
     ("hashgrid (event loss only)", ["event_only"], "speed_event_only"),
+    # the baseline with fastev's earlier choices (float32, global near/far, ...): trained only when bench.runs names it
+    ("mlp (fastev's set-up)", ["mlp", "mlp_fastev"], "speed_mlp_fastev"),
 ]
 SPEED_RUN_NAMES = {folder.removeprefix("speed_"): label for label, _, folder in SPEED_RUNS}  # bench.runs
+SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")   # bench.runs null
 
 
 class _Curve:
@@ -71,7 +74,8 @@ class _Curve:
         r = render_views(trainer.model, trainer.scene, gt.poses[idx], int(self.eval_cfg["chunk_rays"]), progress=False)
         trainer.model.train()
         pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
-        m, _ = evaluate_images(pred, gt.intensity[idx], {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
+        ref = reference_views(gt.intensity[idx], pred.shape, trainer.scene_path / "gt.npz")
+        m, _ = evaluate_images(pred, ref, {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
 
 
@@ -164,10 +168,12 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
-            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
+            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"],
+            "psnr_db_channels": metrics["eventnerf"].get("psnr_db_channels"), "ssim": metrics["eventnerf"]["ssim"],
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
+            "precision": summary.get("precision"),
             "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
     if live_file is not None:
         live_file.stage("done")
@@ -290,7 +296,7 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     """The speed runs this call trains (labels), the finished ones it takes over from
     ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
     budget and run overrides), and their prior time."""
-    names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
+    names = bcfg.get("runs") or list(SPEED_DEFAULT_RUNS)
     if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
     if not bcfg.get("resume"):
@@ -341,7 +347,7 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     for label, presets, folder in SPEED_RUNS:
         if label not in todo:
             continue
-        rcfg = _mlp_bcfg(bcfg) if presets == ["mlp"] else bcfg
+        rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
         specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
         budgets[label] = _run_length(rcfg)
 
@@ -355,14 +361,15 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
     execute(specs, keep)
     runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
-    missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
+    missing = [n for n in SPEED_DEFAULT_RUNS if SPEED_RUN_NAMES[n] not in runs]
     if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [
-            f"speed suite partial: done {[n for n in SPEED_RUN_NAMES if n not in missing]}, missing {missing}; "
+            f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
+            f"{missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
             "kind of machine"]
     # a run not trained (bench.runs without event_only) shows as "-" in its column
-    h, m, e = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
+    h, m, e, mf = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
@@ -377,14 +384,16 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
                          np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
                     "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
                     "PSNR dB")
-    cols = [h, e, m]
+    fastev_mlp = SPEED_RUNS[3][0] in runs   # the optional fourth column
+    cols = [h, e, m] + ([mf] if fastev_mlp else [])
+    extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
-    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) | ratio hashgrid (priors) / mlp |",
-             "|---|---|---|---|---|",
+    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) |" + extra_head
+             + " ratio hashgrid (priors) / mlp |", "|---|---|---|---|" + extra_rule + "---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
              "| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
@@ -394,9 +403,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              row("SSIM", "ssim", ".3f"),
              row("depth AbsRel", "depth_abs_rel", ".3f"),
              f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
-             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} | {_f(res['speedup_to_common'], '.1f')}x |", "",
+             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
+             + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
+             + f" {_f(res['speedup_to_common'], '.1f')}x |", "",
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
-             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
+             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
+             "|---|---|---|---|" + extra_rule,
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
              "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
              else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]
@@ -410,11 +422,14 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
 
 def _table(runs: dict[str, dict]) -> list[str]:
-    lines = ["| run | PSNR dB | SSIM | LPIPS | depth AbsRel | steps | PSNR dB (log variant) |", "|---|---|---|---|---|---|---|"]
+    colour = any(r.get("psnr_db_channels") for r in runs.values())   # a colour scene: PSNR of R, G, B too
+    lines = ["| run | PSNR dB | " + ("PSNR dB R / G / B | " if colour else "") + "SSIM | LPIPS | depth AbsRel | steps | "
+             "PSNR dB (log variant) |", "|---|---|---|---|---|---|---|" + ("---|" if colour else "")]
     for k, r in runs.items():
         lp = r["lpips"] if not isinstance(r["lpips"], str) else None
-        lines.append(f"| {k} | {_f(r['psnr_db'])} | {_f(r['ssim'], '.3f')} | {_f(lp, '.3f')} | "
-                     f"{_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
+        per = " / ".join(_f(v) for v in (r.get("psnr_db_channels") or {}).values()) or "n/a"
+        lines.append(f"| {k} | {_f(r['psnr_db'])} | " + (f"{per} | " if colour else "") + f"{_f(r['ssim'], '.3f')} | "
+                     f"{_f(lp, '.3f')} | {_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
     lp = next((r["lpips"] for r in runs.values() if isinstance(r["lpips"], str)), None)
     if lp:
         lines.append(f"\nLPIPS {lp}.")

@@ -10,7 +10,11 @@ import torch
 from fastev_kernels.patch_grad import patch_gradient
 
 __all__ = ["log_intensity", "pixel_offsets", "event_target", "threshold_offset_penalty", "event_loss", "gradient_loss",
-           "geometry_loss", "flow_inverse_distance", "opacity_threshold"]
+           "geometry_loss", "flow_inverse_distance", "opacity_threshold", "distortion_loss", "EVENTNERF_CHANNELS",
+           "ldist_balance"]
+
+#: colour channels EventNeRF's event loss averages over, for mono events too (each with the same target)
+EVENTNERF_CHANNELS = 3
 
 
 def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Tensor:
@@ -60,24 +64,58 @@ def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose
     return torch.mean(r ** 2)
 
 
-def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches
+def distortion_loss(weights: torch.Tensor,  # [R, S] compositing weights of the samples
+                    edges: torch.Tensor,    # [R, S+1] interval ends: sample i covers [edges[i], edges[i+1]], sorted
+                    ) -> torch.Tensor:      # [R] in the unit of ``edges``
+    """mip-NeRF 360's distortion loss of each ray (EventNeRF's ``ldist``):
+    sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i, with m_i the middle and d_i the length of
+    sample i's interval. The double sum is taken in O(S) over the sorted middles (each pair once,
+    twice over): sum_i w_i (m_i W_<i - (w m)_<i), W_<i and (w m)_<i exclusive prefix sums; the
+    O(S^2) form would hold 192 x 192 products per ray."""
+    mids = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    lengths = edges[:, 1:] - edges[:, :-1]
+    w_before = torch.cumsum(weights, dim=-1) - weights
+    wm = weights * mids
+    wm_before = torch.cumsum(wm, dim=-1) - wm
+    pairs = 2.0 * (weights * (mids * w_before - wm_before)).sum(-1)
+    return pairs + (weights * weights * lengths).sum(-1) / 3.0
+
+
+def ldist_balance(channels: int) -> float:
+    """The factor on the distortion loss's weight that keeps EventNeRF's balance against the event loss.
+    EventNeRF's event loss averages each pixel's squared error over 3 colour channels; on a colour
+    (RGGB mosaic) scene two of them are masked to 0, so its event loss is 1/3 of fastev's per-pixel one
+    and its ``ldist_reg`` weighs 3x as much against it. On mono events all 3 channels carry the pixel's
+    error: the same scale as fastev's one channel."""
+    return float(EVENTNERF_CHANNELS) if channels == EVENTNERF_CHANNELS else 1.0
+
+
+def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches;
+                                              # [P, n, n, C] every channel's L, with ``channel``
                   flow: torch.Tensor,         # [P, n, n, 2] prior displacement over the window, pixels (dx, dy)
                   target: torch.Tensor,       # [P, n, n] C * accumulated polarity
                   valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
                   max_flow_px: float | None = None,
                   min_flow_px: float = 0.0,
                   lower_bound: torch.Tensor | None = None,  # [P, n, n] bool: targets that only bound the change
+                  channel: torch.Tensor | None = None,      # [P, n, n] int64 channel each pixel sees (colour)
                   ) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
-    grad L is the finite difference inside each rendered patch (Taichi kernel). Only pixels whose
+    grad L is the finite difference inside each rendered patch (Taichi kernel). With ``channel`` (a
+    colour sensor) the gradient is taken in every channel and each pixel's own channel compared with
+    its events: neighbours in a Bayer mosaic see other channels, so a difference of the pixels' own
+    values would be a colour difference, not an image gradient. Only pixels whose
     displacement over the window is at least ``min_flow_px`` and at most ``max_flow_px`` pixels
     count (None: no upper bound); ``lower_bound`` as in :func:`event_loss`. The model is a first-order expansion; on the simulator's ground
     truth it predicts the events worse than "no events" beyond a few pixels, and below about one
     pixel, where a displacement makes at most one quantised event (``tools/check_event_model.py``).
     """
-    gx, gy = patch_gradient(log_patches.unsqueeze(-1).contiguous())
-    pred = -(gx[..., 0] * flow[..., 0] + gy[..., 0] * flow[..., 1])
+    if channel is None:
+        gx, gy = (g[..., 0] for g in patch_gradient(log_patches.unsqueeze(-1).contiguous()))
+    else:
+        gx, gy = (g.gather(-1, channel[..., None])[..., 0] for g in patch_gradient(log_patches.contiguous()))
+    pred = -(gx * flow[..., 0] + gy * flow[..., 1])
     err = (pred - target).abs()
     if lower_bound is not None:   # as event_loss: an overshoot in the target's direction is not penalised
         err = torch.where(lower_bound & ((pred - target) * target > 0), torch.zeros_like(err), err)

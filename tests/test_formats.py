@@ -43,7 +43,7 @@ def _scene(gt: bool = True, width: int = W, height: int = H) -> Scene:
     if gt:
         vt = np.array([0.25, 0.5, 0.75])
         img = rng.integers(0, 256, (3, height, width, 3)).astype(np.float32) / 255.0
-        g = GroundTruth(times=vt, poses=tr.interpolate(vt), intensity=(img ** 2.2).astype(np.float32))
+        g = GroundTruth(times=vt, poses=tr.interpolate(vt), intensity=img.astype(np.float32))
     cam = PinholeCamera(18.0, 18.5, (width - 1) / 2 + 0.3, (height - 1) / 2 - 0.2, width, height)
     return Scene(ev, cam, tr, SceneMeta(name="synthetic"), g)
 
@@ -155,7 +155,13 @@ def test_ecd_text(tmp_path):
     np.testing.assert_allclose(back.events.t, sc.events.t, atol=1e-9)
     np.testing.assert_allclose(back.trajectory.poses, sc.trajectory.poses, atol=1e-7)
     assert back.camera.fx == sc.camera.fx
-    assert _err(read_recording, tmp_path / "out").field == "sensor size"      # no images.txt there
+    guessed = read_recording(tmp_path / "out")                                # no images.txt there: DAVIS240C
+    assert (guessed.events.width, guessed.events.height) == (240, 180) and "DAVIS240C" in guessed.extra["sensor_size"]
+    assert "sensor_size" not in rec.extra and "sensor_size" not in back.extra
+    wide = _scene(gt=False, width=300, height=H)
+    write_scene(wide, tmp_path / "wide", "ecd")
+    e = _err(read_recording, tmp_path / "wide")                              # events beyond the DAVIS240C
+    assert e.field == "sensor size" and "--width" in e.expected and e.got.startswith(f"x up to {wide.events.x.max()},")
 
 
 def test_ecd_errors(tmp_path):
@@ -409,7 +415,7 @@ def test_eventnerf_read(tmp_path):
     np.testing.assert_allclose(rec.trajectory.timestamps, np.linspace(0, 1, F))
     np.testing.assert_allclose(rec.trajectory.poses, poses)
     assert rec.gt is not None and len(rec.gt) == 2 and rec.extra["eventnerf_gt_split"] == "test"
-    np.testing.assert_allclose(rec.gt.intensity, (imgs / 255.0) ** 2.2, atol=1e-6)
+    np.testing.assert_allclose(rec.gt.intensity, imgs / 255.0, atol=1e-6)   # display values, as EventNeRF's metric
     np.testing.assert_allclose(rec.gt.poses, poses[[1, 3]])
     assert rec.name == "lego"
 

@@ -5,6 +5,11 @@ suite's MLP may have a longer budget of its own, ``bench.mlp_budget_s``), logs a
 protocol, fitted on a few ground-truth views at each point), then is evaluated on the test views.
 Each suite appends a Markdown section (machine, date, commit, command, table, images) to
 ``OUT/report.md``; the figures are also written as ``OUT/<suite>.json``.
+
+A suite's runs are run specs (``fastev.runner.RunSpec``): one after the other in this process (the
+default), or all at once as tasks on a Ray cluster (``ray``: ``fastev bench SUITE --ray``), one GPU
+each, so that a suite takes the time of its slowest run. A run whose worker died is re-run from
+scratch (a run's times are what the suite measures).
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -21,11 +27,12 @@ import torch
 from .config import check_ranges, load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
-from .evaluation.run import evaluate_run, render_views
+from .evaluation.run import evaluate_run, reference_views, render_views
 from .field.mlp import empty_networks
 from .io_utils import write_json
 from .machine import machine_info
-from .plots import LABEL_BAND, plot_curves, save_panel
+from .plots import LABEL_BAND, PLOTS_EXTRA, plot_curves, plots_available, save_panel
+from .runner import Outcome, RayOptions, RunSpec, gpus_per_task, ray_session, run_ray, run_serial
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -45,8 +52,11 @@ SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field wi
     ("hashgrid (all priors)", [], "speed_hashgrid"),
     ("mlp (EventNeRF)", ["mlp"], "speed_mlp"),
     ("hashgrid (event loss only)", ["event_only"], "speed_event_only"),
+    # the baseline with fastev's earlier choices (float32, global near/far, ...): trained only when bench.runs names it
+    ("mlp (fastev's set-up)", ["mlp", "mlp_fastev"], "speed_mlp_fastev"),
 ]
 SPEED_RUN_NAMES = {folder.removeprefix("speed_"): label for label, _, folder in SPEED_RUNS}  # bench.runs
+SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")   # bench.runs null
 
 
 class _Curve:
@@ -64,7 +74,8 @@ class _Curve:
         r = render_views(trainer.model, trainer.scene, gt.poses[idx], int(self.eval_cfg["chunk_rays"]), progress=False)
         trainer.model.train()
         pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
-        m, _ = evaluate_images(pred, gt.intensity[idx], {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
+        ref = reference_views(gt.intensity[idx], pred.shape, trainer.scene_path / "gt.npz")
+        m, _ = evaluate_images(pred, ref, {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
 
 
@@ -114,9 +125,10 @@ def _mlp_bcfg(bcfg: dict) -> dict:
 
 
 def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
-                    profile: bool = False, progress: bool = True) -> dict:
+                    profile: bool = False, progress: bool = True, live: bool = False) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
-    ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs)."""
+    ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs). ``live``: also
+    keep ``RUN/progress.json`` (at each curve point) for the progress lines of a Ray run."""
     cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, *_length(bcfg), "train.val_every=0",
                                                               f"eval.max_views={bcfg['eval_views']}"])
     if run_dir.exists():
@@ -128,7 +140,18 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
     trainer = Trainer(scene, cfg, run_dir, progress=progress)
     setup_s = time.perf_counter() - t0
     curve = _Curve(int(bcfg["curve_views"]), cfg["eval"])
-    summary = trainer.run(callback=curve, callback_every=int(bcfg["curve_every"]))
+    live_file = None
+    if live:
+        from .progress import ProgressFile
+
+        live_file = ProgressFile(run_dir, run_dir.name, min_interval_s=0.0)
+        live_file.stage("train")
+
+    def callback(t: Trainer) -> None:
+        curve(t)
+        if live_file is not None:
+            live_file(t)
+    summary = trainer.run(callback=callback, callback_every=int(bcfg["curve_every"]))
     peak = torch.cuda.max_memory_allocated() / 2 ** 20 if cuda else None
     rows = [json.loads(l) for l in (run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
     rps = [r["rays_per_s"] for r in rows if "rays_per_s" in r][1:]  # the first window includes compilation
@@ -145,13 +168,57 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
             "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
             "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
             "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
-            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"], "ssim": metrics["eventnerf"]["ssim"],
+            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"],
+            "psnr_db_channels": metrics["eventnerf"].get("psnr_db_channels"), "ssim": metrics["eventnerf"]["ssim"],
             "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
             "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
             "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
+            "precision": summary.get("precision"),
             "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
-    _record_done(run_dir, result)
+    if live_file is not None:
+        live_file.stage("done")
     return result
+
+
+Execute = Callable[..., dict]   # execute(specs, on_done=None) -> {spec name: result}, see _executor
+
+
+def _run_spec(label: str, scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
+              profile: bool, progress: bool) -> RunSpec:
+    """The spec of one benchmark run (``_train_and_eval``'s arguments); its name is the row label."""
+    return RunSpec(label, str(run_dir), _train_and_eval,
+                   {"scene": scene, "presets": presets, "overrides": overrides, "run_dir": run_dir, "bcfg": bcfg,
+                    "profile": profile, "progress": progress})
+
+
+def _executor(ray: RayOptions | None, progress: bool) -> Execute:
+    """``execute(specs, on_done=None)``: the specs run serially here (``ray`` None) or as Ray tasks;
+    each finished run is added to the suite folder's DONE_FILE (here, in the driver) before
+    ``on_done(outcome)``; {name: result} in the specs' order. A failed run raises its error once
+    every other run has ended (serially: at once, as it did before)."""
+
+    def execute(specs: list[RunSpec], on_done: Callable[[Outcome], None] | None = None) -> dict:
+        def done(o: Outcome) -> None:
+            if o.status == "done" and o.spec.fn is _train_and_eval:
+                _record_done(Path(o.spec.run_dir), o.result)
+            if on_done is not None:
+                on_done(o)
+
+        if ray is None:
+            outcomes = run_serial(specs, done)
+        else:   # the workers keep a progress file (their own output would interleave)
+            specs = [RunSpec(s.name, s.run_dir, s.fn, {**s.kwargs, "progress": False,
+                                                       **({"live": True} if s.fn is _train_and_eval else {})})
+                     for s in specs]
+            outcomes = run_ray(specs, ray, done, show_progress=progress)
+        failed = [o for o in outcomes if o.status == "failed"]
+        if failed:
+            others = f" ({len(failed) - 1} more run(s) failed: {', '.join(o.spec.name for o in failed[1:])})" \
+                if len(failed) > 1 else ""
+            print(f"fastev bench: run {failed[0].spec.name!r} failed{others}", file=sys.stderr)
+            raise failed[0].error
+        return {o.spec.name: o.result for o in outcomes}
+    return execute
 
 
 DONE_FILE = "runs_done.json"   # a suite folder's finished runs so far (kept when a call is cut short)
@@ -184,8 +251,8 @@ def _time_to(curve: list[dict], target: float) -> float | None:
 
 def _flat_runs(runs: dict[str, dict], tol_db: float = 0.05) -> list[str]:
     """Labels of the runs whose learning curve has at least two points within ``tol_db`` of each
-    other everywhere: a field that learned nothing in its budget (the MLP whose density died, seen
-    on an H100), for which a time to a common PSNR measures its first curve point only."""
+    other everywhere: a field that learned nothing in its budget (e.g. an MLP whose density died at
+    the start), for which a time to a common PSNR measures its first curve point only."""
     flat = []
     for label, r in runs.items():
         ps = [p["psnr_db"] for p in r.get("curve") or []]
@@ -229,7 +296,7 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     """The speed runs this call trains (labels), the finished ones it takes over from
     ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
     budget and run overrides), and their prior time."""
-    names = bcfg.get("runs") or list(SPEED_RUN_NAMES)
+    names = bcfg.get("runs") or list(SPEED_DEFAULT_RUNS)
     if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
     if not bcfg.get("resume"):
@@ -251,39 +318,58 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     return [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done], done, old.get("prior_s")
 
 
-def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool) -> tuple[dict, list[str]]:
+def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress: bool) -> dict:
+    """The speed suite's prior, computed afresh (its seconds count in the hashgrid's time)."""
+    from .priors.scene_prior import compute_scene_prior
+
+    _clear_prior_cache(scene)
+    t0 = time.perf_counter()
+    compute_scene_prior(scene, load_config(presets, overrides), progress=progress, n_images=2)
+    return {"prior_s": time.perf_counter() - t0}
+
+
+def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
+                execute: Execute | None = None) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
-    ``bench.runs`` a call trains only some of them (a GPU call too short for all three) and
+    ``bench.runs`` a call trains only some of them (to split the suite over shorter runs) and
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
     and the MLP are there (event-only is an optional third column), until then the result is marked
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
+    execute = execute or _executor(None, progress)
     info = machine_info()
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
-    if hash_label in todo:
-        _clear_prior_cache(scene)  # hashgrid's time includes computing the priors
-        t0 = time.perf_counter()
-        from .priors.scene_prior import compute_scene_prior
-
-        compute_scene_prior(scene, load_config(bcfg["base_presets"], extra), progress=progress, n_images=2)
-        prior_s = time.perf_counter() - t0
+    if hash_label in todo:  # hashgrid's time includes computing the priors
+        prior = RunSpec("priors", str(scene / "priors"), _timed_prior,
+                        {"scene": scene, "presets": bcfg["base_presets"], "overrides": extra, "progress": progress})
+        prior_s = execute([prior])["priors"]["prior_s"]
+    specs, budgets = [], {}
     for label, presets, folder in SPEED_RUNS:
         if label not in todo:
             continue
-        rcfg = _mlp_bcfg(bcfg) if presets == ["mlp"] else bcfg
-        runs[label] = _train_and_eval(scene, presets, extra, out / folder, rcfg, True, progress)
-        runs[label]["budget"] = _run_length(rcfg)
+        rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
+        specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
+        budgets[label] = _run_length(rcfg)
+
+    def keep(o: Outcome) -> None:
+        if o.status != "done":
+            return
+        runs[o.spec.name] = {**o.result, "budget": budgets[o.spec.name]}
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
                                                 "overrides": list(extra), "prior_s": prior_s, "runs": runs})
-    missing = [n for n, label in SPEED_RUN_NAMES.items() if label not in runs]
+
+    execute(specs, keep)
+    runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
+    missing = [n for n in SPEED_DEFAULT_RUNS if SPEED_RUN_NAMES[n] not in runs]
     if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
         return {"partial": True, "runs": runs, "prior_s": prior_s}, [
-            f"speed suite partial: done {[n for n in SPEED_RUN_NAMES if n not in missing]}, missing {missing}; "
+            f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
+            f"{missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
             "kind of machine"]
     # a run not trained (bench.runs without event_only) shows as "-" in its column
-    h, m, e = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
+    h, m, e, mf = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
@@ -292,19 +378,22 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
            "step_speedup": m["ms_per_step"] / h["ms_per_step"],
            "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
-    plot_curves(out / "speed_psnr_vs_time.png",
-                {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
-                     np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
-                "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
-                "PSNR dB")
-    cols = [h, e, m]
+    if plots_available():
+        plot_curves(out / "speed_psnr_vs_time.png",
+                    {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
+                         np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
+                    "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
+                    "PSNR dB")
+    fastev_mlp = SPEED_RUNS[3][0] in runs   # the optional fourth column
+    cols = [h, e, m] + ([mf] if fastev_mlp else [])
+    extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
-    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) | ratio hashgrid (priors) / mlp |",
-             "|---|---|---|---|---|",
+    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) |" + extra_head
+             + " ratio hashgrid (priors) / mlp |", "|---|---|---|---|" + extra_rule + "---|",
              row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
              row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
              "| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
@@ -314,11 +403,15 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
              row("SSIM", "ssim", ".3f"),
              row("depth AbsRel", "depth_abs_rel", ".3f"),
              f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
-             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} | {_f(res['speedup_to_common'], '.1f')}x |", "",
+             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
+             + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
+             + f" {_f(res['speedup_to_common'], '.1f')}x |", "",
              "Per-phase ms per step (synchronised, from extra profiled steps):", "",
-             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |", "|---|---|---|---|",
+             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
+             "|---|---|---|---|" + extra_rule,
              *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
-             "", "![PSNR against time](speed_psnr_vs_time.png)"]
+             "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
+             else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]
     res["flat_runs"] = _flat_runs(runs)
     for label in res["flat_runs"]:
         ps = [p["psnr_db"] for p in runs[label]["curve"]]
@@ -329,11 +422,14 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
 
 
 def _table(runs: dict[str, dict]) -> list[str]:
-    lines = ["| run | PSNR dB | SSIM | LPIPS | depth AbsRel | steps | PSNR dB (log variant) |", "|---|---|---|---|---|---|---|"]
+    colour = any(r.get("psnr_db_channels") for r in runs.values())   # a colour scene: PSNR of R, G, B too
+    lines = ["| run | PSNR dB | " + ("PSNR dB R / G / B | " if colour else "") + "SSIM | LPIPS | depth AbsRel | steps | "
+             "PSNR dB (log variant) |", "|---|---|---|---|---|---|---|" + ("---|" if colour else "")]
     for k, r in runs.items():
         lp = r["lpips"] if not isinstance(r["lpips"], str) else None
-        lines.append(f"| {k} | {_f(r['psnr_db'])} | {_f(r['ssim'], '.3f')} | {_f(lp, '.3f')} | "
-                     f"{_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
+        per = " / ".join(_f(v) for v in (r.get("psnr_db_channels") or {}).values()) or "n/a"
+        lines.append(f"| {k} | {_f(r['psnr_db'])} | " + (f"{per} | " if colour else "") + f"{_f(r['ssim'], '.3f')} | "
+                     f"{_f(lp, '.3f')} | {_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
     lp = next((r["lpips"] for r in runs.values() if isinstance(r["lpips"], str)), None)
     if lp:
         lines.append(f"\nLPIPS {lp}.")
@@ -361,6 +457,8 @@ def curves_image(path: Path, runs: dict[str, dict], by_steps: bool, title: str) 
 def _curves_line(out: Path, suite: str, runs: dict[str, dict], bcfg: dict) -> str:
     """The suite's curve image (``SUITE_curves.png``) and its Markdown line."""
     by_steps = bcfg.get("steps") is not None
+    if not plots_available():
+        return f"(no {suite}_curves.png: {PLOTS_EXTRA})"
     curves_image(out / f"{suite}_curves.png", runs, by_steps, f"{suite}: PSNR on {bcfg['curve_views']} view(s) "
                  f"every {bcfg['curve_every']} steps")
     return f"![{suite}_curves]({suite}_curves.png)"
@@ -386,21 +484,22 @@ def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
     return f"![{name}]({name}.png)"
 
 
-def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None):
+def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None,
+                   execute: Execute | None = None):
     rows = rows or ABLATIONS
-    runs = {label: _train_and_eval(scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
-            for i, (label, presets) in enumerate(rows)}
+    runs = (execute or _executor(None, progress))(
+        [_run_spec(label, scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
+         for i, (label, presets) in enumerate(rows)])
     return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs), "",
                             _curves_line(out, "ablation", runs, bcfg)]
 
 
-def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool):
-    runs = {}
-    for size in bcfg["window_sizes"]:
-        for label, presets in (("priors", []), ("event only", ["event_only"])):
-            runs[f"{label}, max window {size}"] = _train_and_eval(
-                scene, presets, [*extra, f"train.window.max_frames={size}"], out / f"windows_{label[:5]}_{size}", bcfg,
-                False, progress)
+def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
+                  execute: Execute | None = None):
+    runs = (execute or _executor(None, progress))(
+        [_run_spec(f"{label}, max window {size}", scene, presets, [*extra, f"train.window.max_frames={size}"],
+                   out / f"windows_{label[:5]}_{size}", bcfg, False, progress)
+         for size in bcfg["window_sizes"] for label, presets in (("priors", []), ("event only", ["event_only"]))])
     spread = {lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)])) for lab in ("priors", "event only")}
     return {"runs": runs, "psnr_spread_db": spread}, [
         *_table(runs), "", f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, "
@@ -424,7 +523,8 @@ def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
     return apply_overrides({"simulate": cfg}, overrides)["simulate"]
 
 
-def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str]):
+def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str],
+                execute: Execute | None = None):
     from .sim.simulate import simulate
 
     noisy = out / "noisy_scene"
@@ -433,37 +533,41 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
           f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
           f"simulate.events.refractory={n['refractory']}"]
     simulate(_resimulation_config(Path(scene), ov), noisy, progress=progress, overwrite=True)
-    runs, notes, res = {}, [], {"noise": n}
+    notes, res, specs = [], {"noise": n}, []
+
+    def run(label: str, sc: Path, presets: list[str], overrides: list[str], folder: str) -> None:
+        specs.append(_run_spec(label, sc, presets, overrides, out / folder, bcfg, False, progress))
+
     for sname, sc in (("clean", scene), ("noisy", noisy)):
         for label, presets in (("full", []), ("event only", ["event_only"])):
-            runs[f"{sname}, {label}"] = _train_and_eval(sc, presets, extra, out / f"noise_{sname}_{label[:5]}", bcfg,
-                                                        False, progress)
+            run(f"{sname}, {label}", sc, presets, extra, f"noise_{sname}_{label[:5]}")
     if bcfg["noise_remedies"]:
-        r = runs["noisy, full, per-pixel thresholds"] = _train_and_eval(
-            noisy, [], [*extra, "train.event.pixel_thresholds=true"], out / "noise_noisy_pixel", bcfg, False, progress)
-        th = r.get("pixel_thresholds") or {}
+        run("noisy, full, per-pixel thresholds", noisy, [], [*extra, "train.event.pixel_thresholds=true"],
+            "noise_noisy_pixel")
+        filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
+        res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
+        run("noisy, full, noise filter", filtered, [], extra, "noise_noisy_filter")
+        if n["refractory"] > 0:
+            run("noisy, full, refractory bound", noisy, [], [*extra, "train.event.refractory_s=scene"],
+                "noise_noisy_refractory")
+            run("noisy, full, per-pixel thresholds + refractory bound", noisy, [],
+                [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
+                "noise_noisy_pixel_refractory")
+    runs = (execute or _executor(None, progress))(specs)
+    if bcfg["noise_remedies"]:
+        th = runs["noisy, full, per-pixel thresholds"].get("pixel_thresholds") or {}
         if "log_correlation" in th:
             notes.append(f"Per-pixel thresholds: learned on {100 * th['seen_fraction']:.0f} % of the pixel-polarities; "
                          f"log correlation with the simulator's {th['log_correlation']:.2f}, RMS log error "
                          f"{th['rms_log_error_learned']:.3f} against one C's {th['rms_log_error_global']:.3f}.")
-        filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
-        res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
         notes.append(f"Noise filter: {dropped:,} of {total:,} events dropped (no neighbour within "
                      f"{bcfg['noise_filter_ms']:g} ms).")
-        runs["noisy, full, noise filter"] = _train_and_eval(filtered, [], extra, out / "noise_noisy_filter", bcfg,
-                                                            False, progress)
-        if n["refractory"] > 0:
-            r = runs["noisy, full, refractory bound"] = _train_and_eval(
-                noisy, [], [*extra, "train.event.refractory_s=scene"], out / "noise_noisy_refractory", bcfg, False,
-                progress)
-            share = (r.get("refractory") or {}).get("rate_limited_event_share")
-            if share is not None:
-                notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
-                             f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
-                             "the windows holding them count as lower bounds in the event and gradient losses.")
-            runs["noisy, full, per-pixel thresholds + refractory bound"] = _train_and_eval(
-                noisy, [], [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
-                out / "noise_noisy_pixel_refractory", bcfg, False, progress)
+        r = runs.get("noisy, full, refractory bound")
+        share = ((r or {}).get("refractory") or {}).get("rate_limited_event_share")
+        if share is not None:
+            notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
+                         f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
+                         "the windows holding them count as lower bounds in the event and gradient losses.")
     res["runs"] = runs
     return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else []), "",
                  _curves_line(out, "noise", runs, bcfg)]
@@ -479,8 +583,10 @@ def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
 
 
 def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),
-              progress: bool = True, command: str = "", presets: list[str] = ()) -> Path:
-    """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``."""
+              progress: bool = True, command: str = "", presets: list[str] = (), ray: RayOptions | None = None) -> Path:
+    """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``. ``ray``:
+    the suite's runs are tasks on that Ray cluster (``out`` and the scene on a filesystem every node
+    shares), else they run here one after the other."""
     cfg = load_config([], [o for o in extra if o.startswith("bench.")])
     bcfg = copy.deepcopy(cfg["bench"])
     quick_sizes = bcfg.pop("quick")
@@ -502,6 +608,17 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
 
     check_train_config(load_config(bcfg["base_presets"], [o for o in extra if o.startswith("train.")])["train"],
                        "command line")
+    if ray is not None:   # the workers' own folders are not this one's
+        out, scene = Path(out).resolve(), None if scene is None else Path(scene).resolve()
+    with ray_session(ray) as session:   # one Ray connection for all the suite's runs
+        if session is not None:   # a GPU request no node can meet fails before the scene is simulated
+            gpus_per_task(session, ray.gpus_per_task)
+        return _run_checked(suite, scene, out, bcfg, extra, sim_ov, progress, command, ray)
+
+
+def _run_checked(suite: str, scene: Path | None, out: Path, bcfg: dict, extra: list[str], sim_ov: list[str],
+                 progress: bool, command: str, ray: RayOptions | None) -> Path:
+    """run_suite once its settings are checked."""
     if scene is None:
         from .sim.simulate import simulate
 
@@ -511,12 +628,13 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
     (out / DONE_FILE).unlink(missing_ok=True)   # the finished runs of this invocation only
     info = machine_info()
     fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
-    if suite == "noise":
-        res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov)
-    elif fn is not None:
-        res, lines = fn(Path(scene), out, bcfg, extra, progress)
-    else:
+    if suite != "noise" and fn is None:
         raise ValueError(f"unknown suite {suite!r}; one of {SUITES}")
+    execute = _executor(ray, progress)
+    if suite == "noise":
+        res, lines = suite_noise(Path(scene), out, bcfg, extra, progress, sim_ov, execute=execute)
+    else:
+        res, lines = fn(Path(scene), out, bcfg, extra, progress, execute=execute)
     if res.get("partial"):  # a split speed suite: no table yet (speed.partial.json holds the runs)
         print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
         return out / "speed.partial.json"

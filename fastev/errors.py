@@ -26,6 +26,15 @@ class InputError(FastevError, ValueError):
         tail = f"; got {got}" if got else ""
         super().__init__(f"{head}field {field}: expected {expected}{tail}")
 
+    def __reduce__(self):
+        # pickled with its four parts (a task on another process or node raises it to the driver)
+        return type(self), (self.where, self.field, self.expected, self.got)
+
+
+class MissingDependencyError(FastevError, ImportError):
+    """An optional package that this input or output needs is not installed (the message says which
+    extra to install)."""
+
 
 class TrainingError(FastevError, RuntimeError):
     """Training cannot go on (e.g. divergence with no good checkpoint to roll back to)."""

@@ -29,21 +29,25 @@ from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
-from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, log_intensity,
-                      opacity_threshold, pixel_offsets, threshold_offset_penalty)
+from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, ldist_balance,
+                      log_intensity, opacity_threshold, pixel_offsets, threshold_offset_penalty)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..progress_bars import advance_to, progress_bar
 from ..rendering import Renderer, render_image, scene_near_far
 from ..sampling import PixelBatch, PixelSampler
 from ..scene import Scene
+from ..scene.bayer import bayer_channel, layout_channels
 from ..scene.camera import rays_from_directions
 from ..scene.hot_pixels import hot_pixel_warning
 from ..scene.refractory import rate_limited_events, scene_refractory_s
+from ..scene.travel import require_camera_travel
+from ..sphere import scene_sphere
 from ..timing import PHASES
 from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
                          save_checkpoint)
 from .pixel_thresholds import read_sensor_thresholds, save_threshold_image, threshold_summary
+from .precision import precision_for
 from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
 from .scalar_log import ScalarLog
 
@@ -117,14 +121,15 @@ class Model(torch.nn.Module):
 def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     """The field and renderer a config describes, for a scene (its bounds, colour, camera path)."""
     tcfg = cfg["train"]
-    channels = 3 if scene.meta.color == "bayer_rggb" else 1
+    channels = layout_channels(scene.meta.color)
     field = make_field(tcfg["arch"], scene.meta.aabb, channels, tcfg)
     centres = torch.from_numpy(scene.require_poses().centres)
     near, far = scene_near_far(scene.meta.aabb, centres)
     near = tcfg["near"] if tcfg["near"] is not None else near
     far = tcfg["far"] if tcfg["far"] is not None else far
     C, _, _ = event_settings(scene, tcfg)
-    renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"])
+    sphere = scene_sphere(scene.meta.aabb, centres.numpy(), tcfg["mlp"]["sphere"]) if tcfg["arch"] == "mlp" else None
+    renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"], sphere)
     pixel_shape = (scene.camera.height, scene.camera.width) if tcfg["event"]["pixel_thresholds"] else None
     return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape,
                  tcfg["event"]["pixel_threshold_local_px"]).to(device)
@@ -168,6 +173,7 @@ class Trainer:
         self.device = resolve_device(tcfg["device"])
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
         self._check_config()
+        require_camera_travel(self.scene.trajectory, self.scene.meta.aabb, tcfg["min_camera_travel"])
         state = None
         if existing is not None:
             state = load_checkpoint(existing, map_location=self.device)
@@ -189,6 +195,7 @@ class Trainer:
             self.true_thresholds = read_sensor_thresholds(self.scene_path, (self.scene.camera.height,
                                                                             self.scene.camera.width))
         self.optimizers = self._make_optimizers() + self._threshold_optimizers()
+        self.precision = precision_for(tcfg, self.device)
         self.setup_s["model"] = time.perf_counter() - t0
         self.data = self._prepare_data()
         self.step = 0
@@ -197,6 +204,7 @@ class Trainer:
         self.lr_scale = 1.0
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
+        self.last_scalars: dict = {}   # the latest step's scalars (for callbacks such as the live viewer)
         self.init_report = self._report_dead_init() if existing is None else None
         if state is not None:
             self._restore(state, existing)
@@ -335,7 +343,7 @@ class Trainer:
                 batch, jitter = self._trim(batch, jitter, samples.packed_info[:, 1], int(cap))
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
-        out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples)
+        out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples, pairs=True)
         reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
         flow = geo_signal = None
         if d.flow is not None:
@@ -426,16 +434,22 @@ class Trainer:
         if flow is not None:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
-                losses["grad"] = gradient_loss(L0.reshape(-1, n, n), flow.reshape(-1, n, n, 2),
+                colour = self.model.field.channels > 1   # the gradient of every channel, each pixel's own compared
+                start = log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3) if colour \
+                    else L0.reshape(-1, n, n)
+                losses["grad"] = gradient_loss(start, flow.reshape(-1, n, n, 2),
                                                target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
                                                L["grad"]["max_flow_px"], L["grad"]["min_flow_px"],
                                                None if bound is None or not self.tcfg["event"]["refractory_grad"]
-                                               else bound.reshape(-1, n, n))
+                                               else bound.reshape(-1, n, n), channel.reshape(-1, n, n) if colour else None)
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
                 losses["geo"] = geometry_loss(geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev])
-        total = sum(L[k]["weight"] * v for k, v in losses.items())
+        if "distortion" in out:   # the end rays' (EventNeRF's ldist), weighed against the event loss as there
+            losses["ldist"] = out["distortion"].mean()
+        balance = {"ldist": ldist_balance(self.model.field.channels)}
+        total = sum(L[k]["weight"] * balance.get(k, 1.0) * v for k, v in losses.items())
         if offsets is not None and offsets.requires_grad:
             self._threshold_pixels = (counts, y, x)   # centred on after the optimiser step
             losses["threshold_reg"] = threshold_offset_penalty(counts, offsets)
@@ -448,7 +462,7 @@ class Trainer:
         """[R] int64 channel each pixel sees: 0 for mono; R/G/G/B of an RGGB mosaic for colour."""
         if self.model.field.channels == 1:
             return torch.zeros_like(y)
-        return (y % 2) + (x % 2)
+        return bayer_channel(y, x)
 
     def train_step(self) -> dict[str, float]:
         """One optimiser step (with the occupancy-grid update); returns its scalars."""
@@ -480,10 +494,9 @@ class Trainer:
             for opt in self.optimizers:
                 opt.zero_grad(set_to_none=True)
             with PHASES("backward"), value_checks(checked):
-                total.backward()
+                self.precision.backward(total)
             with PHASES("optimiser"):
-                for opt in self.optimizers:
-                    opt.step()
+                self.precision.step(self.optimizers)
                 if self._threshold_pixels is not None:
                     self.model.centre_thresholds(*self._threshold_pixels)
             self._adapt_rays(n_samples, n_pixels)
@@ -520,7 +533,7 @@ class Trainer:
         return {"step": self.step, "model": self.model.state_dict(),
                 "optimizers": [o.state_dict() for o in self.optimizers], "config": self.cfg,
                 "scene": str(self.scene_path), "rays_per_step": self.rays_per_step, "elapsed": self.elapsed,
-                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks}
+                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks, "grad_scaler": self.precision.state_dict()}
 
     def _restore(self, state: dict, path: Path) -> None:
         load_model_state(self.model, state, path, self.cfg)
@@ -540,6 +553,7 @@ class Trainer:
         self.elapsed = float(state.get("elapsed", 0.0))
         self.lr_scale = float(state.get("lr_scale", 1.0))
         self.rollbacks = int(state.get("rollbacks", 0))
+        self.precision.load_state_dict(state.get("grad_scaler") or {})
 
     def save(self) -> Path:
         return save_checkpoint(self.run_dir, self.step, self.state(), int(self.tcfg["keep_checkpoints"]))
@@ -630,7 +644,7 @@ class Trainer:
                     self._rollback(scalars["total"], f"weight {bad} not finite after the step")
                     continue
             rays_acc += scalars["rays"]
-            last = scalars
+            last = self.last_scalars = scalars
             if s % int(tcfg["log_every"]) == 0 or s == steps:
                 now = time.perf_counter()
                 rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,
@@ -665,7 +679,7 @@ class Trainer:
         summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
                    "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
                    "contrast_threshold": float(torch.exp(self.model.log_c)),
-                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}}
+                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}, "precision": self.precision.name}
         if self.model.pixel_log_c is not None:
             summary["pixel_thresholds"] = self._report_pixel_thresholds()
         if self.refractory is not None:
@@ -718,10 +732,14 @@ class Trainer:
         return threshold_summary(offsets, seen, C, self.true_thresholds)
 
     def _plot_losses(self) -> None:
-        from ..plots import plot_curves
+        from ..plots import PLOTS_EXTRA, plot_curves, plots_available
 
         log = self.run_dir / "log.jsonl"
         if not log.is_file():
+            return
+        if not plots_available():
+            if self.progress:
+                print(f"fastev train: no loss.png (the losses are in log.jsonl): {PLOTS_EXTRA}", file=sys.stderr)
             return
         rows = [json.loads(l) for l in log.read_text().splitlines() if l.strip()]
         rows = [r for r in rows if "step" in r and "event" in r]

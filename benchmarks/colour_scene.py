@@ -6,10 +6,10 @@ trained for the same steps, scored per channel with EventNeRF's protocol.
 Prints a Markdown table (PSNR overall and R / G / B, SSIM, train time) and writes OUT/colour.json.
 Overrides apply to both runs (e.g. simulate.width=96 simulate.height=72 for a CPU).
 """
+
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -35,14 +35,23 @@ def main(argv: list[str] | None = None) -> int:
         run = a.out / f"run_{color}"
         summary = Trainer(scene, cfg, run).run()
         m = evaluate_run(run, cfg["eval"], progress=True)["eventnerf"]
-        rows[color] = {"psnr_db": m["psnr_db"], "psnr_db_channels": m.get("psnr_db_channels"), "ssim": m["ssim"],
-                       "steps": summary["steps"], "train_time_s": summary["train_time_s"], "device": summary["device"]}
+        rows[color] = {
+            "psnr_db": m["psnr_db"],
+            "psnr_db_channels": m.get("psnr_db_channels"),
+            "ssim": m["ssim"],
+            "steps": summary["steps"],
+            "train_time_s": summary["train_time_s"],
+            "device": summary["device"],
+        }
     write_json(a.out / "colour.json", rows)
     print("| scene | PSNR dB | R | G | B | SSIM | steps | train s |\n|---|---|---|---|---|---|---|---|")
     for color, r in rows.items():
         ch = r["psnr_db_channels"] or {}
-        print(f"| {color} | {r['psnr_db']:.2f} | " + " | ".join(f"{ch[k]:.2f}" if k in ch else "-" for k in "RGB")
-              + f" | {r['ssim']:.3f} | {r['steps']} | {r['train_time_s']:.1f} |")
+        print(
+            f"| {color} | {r['psnr_db']:.2f} | "
+            + " | ".join(f"{ch[k]:.2f}" if k in ch else "-" for k in "RGB")
+            + f" | {r['ssim']:.3f} | {r['steps']} | {r['train_time_s']:.1f} |"
+        )
     return 0
 
 

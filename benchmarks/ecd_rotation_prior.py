@@ -33,6 +33,7 @@ distance, and the flow scale it gives a poster 1 m away. With priors.epipolar=au
 lines come from the same poses, so its rows against them are not independent of the truth. Prints
 a Markdown table; ``--out`` writes JSON.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,8 +48,13 @@ import numpy as np
 from fastev.config import load_config
 from fastev.priors.epipolar import scene_motion
 from fastev.priors.prior import compute_motion_prior
-from fastev.priors.validation import error_summary, rotation_displacement, scored_pixels, window_displacement, \
-    window_errors
+from fastev.priors.validation import (
+    error_summary,
+    rotation_displacement,
+    scored_pixels,
+    window_displacement,
+    window_errors,
+)
 from fastev.priors.windows import Windows
 from fastev.scene import Scene
 from fastev.scene.convert import convert
@@ -56,7 +62,7 @@ from fastev.scene.trajectory import Trajectory, quaternion_to_rotation, rotation
 from fastev.scene.travel import camera_travel
 
 IMU_FILE = "imu_angular_velocity.txt"
-SMOOTH_DEGREE = 2    # a hand's turn over a tenth of a second is smooth; what a quadratic leaves is mostly pose noise
+SMOOTH_DEGREE = 2  # a hand's turn over a tenth of a second is smooth; what a quadratic leaves is mostly pose noise
 
 
 def rotation_vector(R: np.ndarray) -> np.ndarray:
@@ -86,8 +92,9 @@ def smooth_trajectory(trajectory: Trajectory, degree: int = SMOOTH_DEGREE) -> Tr
     mid = len(t) // 2
     s = t - t[mid]
     poly = np.polynomial.polynomial
-    rv = poly.polyval(s, poly.polyfit(s, rotation_vector(np.einsum("ji,njk->nik", P[mid, :3, :3], P[:, :3, :3])),
-                                      degree)).T
+    rv = poly.polyval(
+        s, poly.polyfit(s, rotation_vector(np.einsum("ji,njk->nik", P[mid, :3, :3], P[:, :3, :3])), degree)
+    ).T
     angle = np.linalg.norm(rv, axis=1, keepdims=True)
     q = np.concatenate([np.sin(angle / 2) * rv / np.maximum(angle, 1e-300), np.cos(angle / 2)], axis=1)
     out = P.copy()
@@ -102,9 +109,13 @@ def pose_rotation_facts(trajectory: Trajectory, smooth: Trajectory, frames: np.n
     t, R = trajectory.timestamps[frames], trajectory.poses[frames, :3, :3]
     omega = rotation_vector(R[0].T @ R[-1]) / (t[-1] - t[0])
     off = rotation_vector(np.einsum("nji,njk->nik", smooth.poses[:, :3, :3], trajectory.poses[:, :3, :3]))
-    wobble = float(np.sqrt(np.mean(np.sum(off ** 2, axis=1))))
-    return {"omega_rad_s": omega.tolist(), "omega_norm_rad_s": float(np.linalg.norm(omega)),
-            "wobble_rad": wobble, "wobble_px": wobble * focal_px}
+    wobble = float(np.sqrt(np.mean(np.sum(off**2, axis=1))))
+    return {
+        "omega_rad_s": omega.tolist(),
+        "omega_norm_rad_s": float(np.linalg.norm(omega)),
+        "wobble_rad": wobble,
+        "wobble_px": wobble * focal_px,
+    }
 
 
 def parallax_scale(scene: Scene, smooth: Trajectory, frames: np.ndarray, distance_m: float = 1.0) -> float:
@@ -123,8 +134,11 @@ def imu_facts(folder: Path, omega_poses: np.ndarray) -> dict | None:
         return None
     imu = np.loadtxt(path, dtype=np.float64).ravel()[:3]
     cos = float(imu @ omega_poses / (np.linalg.norm(imu) * np.linalg.norm(omega_poses)))
-    return {"omega_rad_s": imu.tolist(), "omega_norm_rad_s": float(np.linalg.norm(imu)),
-            "angle_to_poses_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))}
+    return {
+        "omega_rad_s": imu.tolist(),
+        "omega_norm_rad_s": float(np.linalg.norm(imu)),
+        "angle_to_poses_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
+    }
 
 
 def truths(scene: Scene, smooth: Trajectory, windows: Windows) -> dict:
@@ -135,12 +149,15 @@ def truths(scene: Scene, smooth: Trajectory, windows: Windows) -> dict:
     ends = np.concatenate([windows.t0, windows.t1])
     raw = scene.trajectory.interpolate(ends).reshape(2, len(windows), 4, 4)
     fit = smooth.interpolate(ends).reshape(2, len(windows), 4, 4)
-    return {"poses": lambda i: rotation_displacement(cam, raw[0, i], raw[1, i]),
-            "smooth": lambda i: rotation_displacement(cam, fit[0, i], fit[1, i])}
+    return {
+        "poses": lambda i: rotation_displacement(cam, raw[0, i], raw[1, i]),
+        "smooth": lambda i: rotation_displacement(cam, fit[0, i], fit[1, i]),
+    }
 
 
 def _scored(prior, displacement):
     """``window_errors``' truth of one displacement function: (ref, event pixels where it is defined) or None."""
+
     def truth(i: int):
         ref = displacement(i)
         m = scored_pixels(prior.density[i], np.isfinite(ref).all(axis=-1))
@@ -168,13 +185,21 @@ def score(prior, truth: dict) -> dict:
     each window's event pixels where the truth is defined, and its median contrast gain."""
     out = {}
     for name, displacement in truth.items():
-        out.update({f"{name}_{k}": v for k, v in error_summary(*window_errors(prior, _scored(prior, displacement))[:2])
-                    .items()})
+        out.update(
+            {
+                f"{name}_{k}": v
+                for k, v in error_summary(*window_errors(prior, _scored(prior, displacement))[:2]).items()
+            }
+        )
         out[f"{name}_flow_scale"] = flow_scale(prior, displacement)
     gains = prior.gain[prior.valid]
-    return {**out, "median_gain": float(np.median(gains)) if gains.size else float("nan"),
-            "valid": int(prior.valid.sum()), "fits_on_lines": list(prior.fits_on_lines),
-            "anchors": int(prior.anchors[0])}
+    return {
+        **out,
+        "median_gain": float(np.median(gains)) if gains.size else float("nan"),
+        "valid": int(prior.valid.sum()),
+        "fits_on_lines": list(prior.fits_on_lines),
+        "anchors": int(prior.anchors[0]),
+    }
 
 
 def main(argv=None) -> int:
@@ -183,7 +208,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", default="2,5,10,18", help="window lengths in pose frames, comma-separated")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
-    a, overrides = ap.parse_known_args(argv)   # trailing KEY=VALUE config overrides
+    a, overrides = ap.parse_known_args(argv)  # trailing KEY=VALUE config overrides
     bad = [o for o in overrides if "=" not in o or o.startswith("-")]
     if bad:
         ap.error(f"unrecognized arguments: {' '.join(bad)}")
@@ -195,19 +220,25 @@ def main(argv=None) -> int:
     tr, cam = scene.require_poses("scoring the prior against the poses' flow"), scene.camera
     frames = event_frames(scene)
     smooth = smooth_trajectory(tr)
-    facts = {"events": len(scene.events), "duration_s": scene.events.duration, "poses": len(tr),
-             "pose_rate_hz": (len(tr) - 1) / (tr.t_end - tr.t_start),
-             "frames_within_events": [int(frames[0]), int(frames[-1])],
-             "rotation": pose_rotation_facts(tr, smooth, frames, cam.fx),
-             "centre_travel_m": camera_travel(tr, scene.meta.aabb).span_m}
+    facts = {
+        "events": len(scene.events),
+        "duration_s": scene.events.duration,
+        "poses": len(tr),
+        "pose_rate_hz": (len(tr) - 1) / (tr.t_end - tr.t_start),
+        "frames_within_events": [int(frames[0]), int(frames[-1])],
+        "rotation": pose_rotation_facts(tr, smooth, frames, cam.fx),
+        "centre_travel_m": camera_travel(tr, scene.meta.aabb).span_m,
+    }
     facts["imu"] = imu_facts(a.src, np.asarray(facts["rotation"]["omega_rad_s"]))
     facts["travel_parallax_px_at_1m"] = cam.fx * facts["centre_travel_m"]
     facts["parallax_flow_scale_at_1m"] = parallax_scale(scene, smooth, frames)
     _print_facts(facts)
 
     rows = []
-    print("\n| window | epipolar | windows | median EPE px | relative EPE | true flow px | EPE px, smooth rotation "
-          "| relative | flow scale vs smooth | median gain | s |")
+    print(
+        "\n| window | epipolar | windows | median EPE px | relative EPE | true flow px | EPE px, smooth rotation "
+        "| relative | flow scale vs smooth | median gain | s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for length in lengths:
         if not 1 <= length <= len(frames) - 1:
@@ -217,41 +248,65 @@ def main(argv=None) -> int:
         truth = truths(scene, smooth, w)
         for mode in ("auto", "none"):
             t0 = time.perf_counter()
-            prior = compute_motion_prior(scene.events, w, device=a.device, progress=False, motion=scene_motion(scene),
-                                         **{**settings, "epipolar": mode})
+            prior = compute_motion_prior(
+                scene.events,
+                w,
+                device=a.device,
+                progress=False,
+                motion=scene_motion(scene),
+                **{**settings, "epipolar": mode},
+            )
             seconds = time.perf_counter() - t0
-            r = {"frames": length, "window_ms": 1e3 * length / facts["pose_rate_hz"], "epipolar": mode,
-                 "windows_total": len(w), **score(prior, truth), "seconds": seconds}
+            r = {
+                "frames": length,
+                "window_ms": 1e3 * length / facts["pose_rate_hz"],
+                "epipolar": mode,
+                "windows_total": len(w),
+                **score(prior, truth),
+                "seconds": seconds,
+            }
             rows.append(r)
             label = "poses" if prior.epipolar else "none"
-            print(f"| {length} ({r['window_ms']:.0f} ms) | {label} | {r['poses_windows']} "
-                  f"| {r['poses_median_epe_px']:.2f} | {r['poses_median_relative_epe']:.2f} | "
-                  f"{r['poses_median_flow_px']:.2f} | {r['smooth_median_epe_px']:.2f} | "
-                  f"{r['smooth_median_relative_epe']:.2f} | {r['smooth_flow_scale']:.2f} | {r['median_gain']:.3f} | "
-                  f"{seconds:.0f} |", flush=True)
+            print(
+                f"| {length} ({r['window_ms']:.0f} ms) | {label} | {r['poses_windows']} "
+                f"| {r['poses_median_epe_px']:.2f} | {r['poses_median_relative_epe']:.2f} | "
+                f"{r['poses_median_flow_px']:.2f} | {r['smooth_median_epe_px']:.2f} | "
+                f"{r['smooth_median_relative_epe']:.2f} | {r['smooth_flow_scale']:.2f} | {r['median_gain']:.3f} | "
+                f"{seconds:.0f} |",
+                flush=True,
+            )
     if a.out:
-        a.out.write_text(json.dumps({"source": str(a.src), "settings_overrides": overrides, "facts": facts,
-                                     "rows": rows}, indent=2))
+        a.out.write_text(
+            json.dumps({"source": str(a.src), "settings_overrides": overrides, "facts": facts, "rows": rows}, indent=2)
+        )
     return 0
 
 
 def _print_facts(f: dict) -> None:
     r, imu = f["rotation"], f["imu"]
-    print(f"{f['events']:,} events over {1e3 * f['duration_s']:.1f} ms; {f['poses']} poses at "
-          f"{f['pose_rate_hz']:.0f} Hz, "
-          f"frames {f['frames_within_events'][0]}-{f['frames_within_events'][1]} within the events")
-    print(f"rotation from the poses: {r['omega_norm_rad_s']:.3f} rad/s "
-          f"({', '.join(f'{v:.3f}' for v in r['omega_rad_s'])})"
-          f"; their orientation departs from its smooth path (degree {SMOOTH_DEGREE}) by {1e3 * r['wobble_rad']:.2f} "
-          f"mrad RMS = {r['wobble_px']:.2f} px")
+    print(
+        f"{f['events']:,} events over {1e3 * f['duration_s']:.1f} ms; {f['poses']} poses at "
+        f"{f['pose_rate_hz']:.0f} Hz, "
+        f"frames {f['frames_within_events'][0]}-{f['frames_within_events'][1]} within the events"
+    )
+    print(
+        f"rotation from the poses: {r['omega_norm_rad_s']:.3f} rad/s "
+        f"({', '.join(f'{v:.3f}' for v in r['omega_rad_s'])})"
+        f"; their orientation departs from its smooth path (degree {SMOOTH_DEGREE}) by {1e3 * r['wobble_rad']:.2f} "
+        f"mrad RMS = {r['wobble_px']:.2f} px"
+    )
     if imu:
-        print(f"IMU: {imu['omega_norm_rad_s']:.3f} rad/s ({', '.join(f'{v:.3f}' for v in imu['omega_rad_s'])}), "
-              f"{imu['angle_to_poses_deg']:.1f} degrees from the poses' axis")
-    print(f"camera centre travel {1e3 * f['centre_travel_m']:.1f} mm over the poses: a parallax of "
-          f"{f['travel_parallax_px_at_1m']:.2f} px x (1 m / the poster's distance) that the rotation's flow leaves "
-          f"out; with the poster 1 m away the flow over frames "
-          f"{f['frames_within_events'][0]}-{f['frames_within_events'][1]} "
-          f"is x{f['parallax_flow_scale_at_1m']:.3f} the rotation's")
+        print(
+            f"IMU: {imu['omega_norm_rad_s']:.3f} rad/s ({', '.join(f'{v:.3f}' for v in imu['omega_rad_s'])}), "
+            f"{imu['angle_to_poses_deg']:.1f} degrees from the poses' axis"
+        )
+    print(
+        f"camera centre travel {1e3 * f['centre_travel_m']:.1f} mm over the poses: a parallax of "
+        f"{f['travel_parallax_px_at_1m']:.2f} px x (1 m / the poster's distance) that the rotation's flow leaves "
+        f"out; with the poster 1 m away the flow over frames "
+        f"{f['frames_within_events'][0]}-{f['frames_within_events'][1]} "
+        f"is x{f['parallax_flow_scale_at_1m']:.3f} the rotation's"
+    )
 
 
 if __name__ == "__main__":

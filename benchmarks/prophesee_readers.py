@@ -9,6 +9,7 @@ The other decoders are optional and only compared when importable: faery (also o
 expelliarmus and evlib. Times are the median of --repeat decodes after one warm-up decode
 (imports excluded); speed is events per second of that median.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,8 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fastev.errors import run_reporting_errors
-from fastev.scene.formats import ReadOptions, read_recording
-from fastev.scene.formats import prophesee
+from fastev.scene.formats import ReadOptions, prophesee, read_recording
 
 
 def _median_s(fn, repeat: int):
@@ -72,9 +72,11 @@ def _agreement(ref: tuple[np.ndarray, ...], got: tuple[np.ndarray, ...]) -> str:
     """'identical', or which of t, x, y, p differ and in how many events (or the counts)."""
     if len(got[0]) != len(ref[0]):
         return f"{len(got[0]):,} events, not {len(ref[0]):,}"
-    diff = [f"{k} in {int(np.count_nonzero(np.asarray(a).astype(np.int64) != np.asarray(b).astype(np.int64))):,}"
-            for k, a, b in zip("txyp", ref, got) if not np.array_equal(np.asarray(a).astype(np.int64),
-                                                                         np.asarray(b).astype(np.int64))]
+    diff = [
+        f"{k} in {int(np.count_nonzero(np.asarray(a).astype(np.int64) != np.asarray(b).astype(np.int64))):,}"
+        for k, a, b in zip("txyp", ref, got)
+        if not np.array_equal(np.asarray(a).astype(np.int64), np.asarray(b).astype(np.int64))
+    ]
     return "identical" if not diff else "differs: " + ", ".join(diff)
 
 
@@ -90,21 +92,49 @@ def rows(path: Path, repeat: int) -> list[list[str]]:
     ref, decode_s = _median_s(lambda: prophesee.decode(path, hdr, *size), repeat)
     span_ms = (int(ref[0][-1]) - int(ref[0][0])) * 1e-3
     name = f"{path.name} ({rec.extra['encoding']})"
-    out = [[name, "fastev read", f"{len(ev):,}", f"{size[0]} x {size[1]}", f"{span_ms:.3f}",
-            f"{1e3 * read_s:.1f}", f"{len(ev) / read_s / 1e6:.1f}", f"decoded by {chosen}"],
-           [name, chosen, f"{len(ref[0]):,}", "", f"{span_ms:.3f}", f"{1e3 * decode_s:.1f}",
-            f"{len(ref[0]) / decode_s / 1e6:.1f}", "reference"]]
+    out = [
+        [
+            name,
+            "fastev read",
+            f"{len(ev):,}",
+            f"{size[0]} x {size[1]}",
+            f"{span_ms:.3f}",
+            f"{1e3 * read_s:.1f}",
+            f"{len(ev) / read_s / 1e6:.1f}",
+            f"decoded by {chosen}",
+        ],
+        [
+            name,
+            chosen,
+            f"{len(ref[0]):,}",
+            "",
+            f"{span_ms:.3f}",
+            f"{1e3 * decode_s:.1f}",
+            f"{len(ref[0]) / decode_s / 1e6:.1f}",
+            "reference",
+        ],
+    ]
     for other, fn in OTHERS.items():
         if other == chosen or not _available(other):
             continue
         try:
-            got, s = _median_s(lambda: fn(path, size, version), repeat)
-        except Exception as e:   # a decoder that fails on this file is a row of the table, not the end of it
+            got, s = _median_s(lambda fn=fn: fn(path, size, version), repeat)
+        except Exception as e:  # a decoder that fails on this file is a row of the table, not the end of it
             out.append([name, other, "-", "", "", "", "", f"error: {type(e).__name__}: {str(e)[:60]}"])
             continue
         other_span = (int(np.max(got[0])) - int(got[0][0])) * 1e-3 if len(got[0]) else 0.0
-        out.append([name, other, f"{len(got[0]):,}", "", f"{other_span:.3f}", f"{1e3 * s:.1f}",
-                    f"{len(got[0]) / s / 1e6:.1f}", _agreement(ref, got)])
+        out.append(
+            [
+                name,
+                other,
+                f"{len(got[0]):,}",
+                "",
+                f"{other_span:.3f}",
+                f"{1e3 * s:.1f}",
+                f"{len(got[0]) / s / 1e6:.1f}",
+                _agreement(ref, got),
+            ]
+        )
     return out
 
 

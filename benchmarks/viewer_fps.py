@@ -6,6 +6,7 @@ sizes it uses while the camera moves and when it is still, along an orbit of the
 Prints frames per second per mode and size (median over the frames, after two warm-up frames); the
 web page's transport (a JPEG over a websocket) comes on top.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -6,6 +6,7 @@ the Ray cluster (a local instance by default). The batch's table, ``OUT/summary.
 ``OUT/summary.md``, is rewritten atomically each time a task ends. Layout of OUT (on a filesystem
 every node reads and writes): ``runs/NAME/`` (the run folders), ``scenes/NAME/`` (converted sources).
 """
+
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ SUMMARY_JSON, SUMMARY_MD = "summary.json", "summary.md"
 
 
 def _normalised(settings: dict) -> dict:
-    return json.loads(json.dumps(settings))   # tuples -> lists, as the file holds them
+    return json.loads(json.dumps(settings))  # tuples -> lists, as the file holds them
 
 
 def plan_batch(manifest: str | Path, out: str | Path) -> tuple[list[BatchEntry], dict[str, dict]]:
@@ -42,11 +43,18 @@ def plan_batch(manifest: str | Path, out: str | Path) -> tuple[list[BatchEntry],
         except (OSError, ValueError):
             recorded = None
         if recorded is not None and recorded != _normalised(e.settings()):
-            changed = sorted(k for k in set(recorded) | set(e.settings())
-                             if recorded.get(k) != _normalised(e.settings()).get(k))
-            errors.append(InputError(manifest, e.label(), f"the settings its run folder {run_dir} was made with "
-                                     "(remove that folder, or give the entry another name, to run it with new ones)",
-                                     f"other {', '.join(changed)}"))
+            changed = sorted(
+                k for k in set(recorded) | set(e.settings()) if recorded.get(k) != _normalised(e.settings()).get(k)
+            )
+            errors.append(
+                InputError(
+                    manifest,
+                    e.label(),
+                    f"the settings its run folder {run_dir} was made with "
+                    "(remove that folder, or give the entry another name, to run it with new ones)",
+                    f"other {', '.join(changed)}",
+                )
+            )
             continue
         row = finished_result(run_dir)
         if row is not None:
@@ -56,27 +64,46 @@ def plan_batch(manifest: str | Path, out: str | Path) -> tuple[list[BatchEntry],
     return entries, finished
 
 
-def run_batch(manifest: str | Path, out: str | Path, options: RayOptions = RayOptions(),
-              show_progress: bool = True, progress_every_s: float = PROGRESS_EVERY_S) -> dict:
+def run_batch(
+    manifest: str | Path,
+    out: str | Path,
+    options: RayOptions | None = None,
+    show_progress: bool = True,
+    progress_every_s: float = PROGRESS_EVERY_S,
+) -> dict:
     """Run the manifest's unfinished entries on Ray (see the module's docstring); the batch summary
-    (also written to ``OUT/summary.json`` and ``OUT/summary.md``)."""
+    (also written to ``OUT/summary.json`` and ``OUT/summary.md``). ``options`` None: RayOptions()."""
+    options = RayOptions() if options is None else options
     out = Path(out).resolve()
     entries, finished = plan_batch(manifest, out)
-    rows = {e.name: {**finished[e.name], "status": "done", "this_batch": False} if e.name in finished
-            else {"name": e.name, "status": "queued"} for e in entries}
+    rows = {
+        e.name: {**finished[e.name], "status": "done", "this_batch": False}
+        if e.name in finished
+        else {"name": e.name, "status": "queued"}
+        for e in entries
+    }
     todo = [e for e in entries if e.name not in finished]
     with ray_session(options if todo else None) as ray:
-        if ray is not None:   # a GPU request no node can meet fails before anything is written
+        if ray is not None:  # a GPU request no node can meet fails before anything is written
             gpus_per_task(ray, options.gpus_per_task)
         _write_summary(out, manifest, rows)
         if todo:
-            specs = [RunSpec(e.name, str(entry_run_dir(out, e.name)), run_entry,
-                             {"entry": e, "out": str(out), "progress_every_s": progress_every_s}) for e in todo]
+            specs = [
+                RunSpec(
+                    e.name,
+                    str(entry_run_dir(out, e.name)),
+                    run_entry,
+                    {"entry": e, "out": str(out), "progress_every_s": progress_every_s},
+                )
+                for e in todo
+            ]
 
             def record(o: Outcome) -> None:
-                rows[o.spec.name] = ({**o.result, "status": "done", "this_batch": True} if o.status == "done" else
-                                     {"name": o.spec.name, "status": "failed", "error": o.error_text(),
-                                      "this_batch": True})
+                rows[o.spec.name] = (
+                    {**o.result, "status": "done", "this_batch": True}
+                    if o.status == "done"
+                    else {"name": o.spec.name, "status": "failed", "error": o.error_text(), "this_batch": True}
+                )
                 _write_summary(out, manifest, rows)
 
             run_ray(specs, options, on_done=record, show_progress=show_progress)
@@ -99,8 +126,10 @@ def _cell(v, spec: str) -> str:
 
 def summary_table(rows: list[dict]) -> list[str]:
     """The batch's Markdown table: one row per entry."""
-    lines = ["| entry | scene | PSNR dB | SSIM | depth AbsRel | train s | GPU / device | status |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| entry | scene | PSNR dB | SSIM | depth AbsRel | train s | GPU / device | status |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         status = r["status"]
         if status == "done" and not r.get("this_batch", True):
@@ -108,8 +137,10 @@ def summary_table(rows: list[dict]) -> list[str]:
         elif status == "failed":
             status = f"failed: {r.get('error', '')}"
         device = r.get("device") and f"{r['device']} ({r.get('host', '?')})"
-        lines.append(f"| {_cell(r['name'], '')} | {_cell(r.get('scene') and Path(r['scene']).name, '')} | "
-                     f"{_cell(r.get('psnr_db'), '.2f')} | {_cell(r.get('ssim'), '.3f')} | "
-                     f"{_cell(r.get('depth_abs_rel'), '.3f')} | {_cell(r.get('train_time_s'), '.1f')} | "
-                     f"{_cell(device, '')} | {_cell(status, '')} |")
+        lines.append(
+            f"| {_cell(r['name'], '')} | {_cell(r.get('scene') and Path(r['scene']).name, '')} | "
+            f"{_cell(r.get('psnr_db'), '.2f')} | {_cell(r.get('ssim'), '.3f')} | "
+            f"{_cell(r.get('depth_abs_rel'), '.3f')} | {_cell(r.get('train_time_s'), '.1f')} | "
+            f"{_cell(device, '')} | {_cell(status, '')} |"
+        )
     return lines

@@ -11,6 +11,7 @@ default), or all at once as tasks on a Ray cluster (``ray``: ``fastev bench SUIT
 each, so that a suite takes the time of its slowest run. A run whose worker died is re-run from
 scratch (a run's times are what the suite measures).
 """
+
 from __future__ import annotations
 
 import copy
@@ -18,8 +19,8 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -56,7 +57,7 @@ SPEED_RUNS = [  # (label, presets, run folder): the candidate, the same field wi
     ("mlp (fastev's set-up)", ["mlp", "mlp_fastev"], "speed_mlp_fastev"),
 ]
 SPEED_RUN_NAMES = {folder.removeprefix("speed_"): label for label, _, folder in SPEED_RUNS}  # bench.runs
-SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")   # bench.runs null
+SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")  # bench.runs null
 
 
 class _Curve:
@@ -80,8 +81,14 @@ class _Curve:
 
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_BENCH_RANGES = (("budget_s", 0, False, False), ("curve_every", 1, True, False), ("curve_views", 1, True, False),
-                 ("eval_views", 1, True, False), ("profile_steps", 0, True, False), ("noise_filter_ms", 0, False, False))
+_BENCH_RANGES = (
+    ("budget_s", 0, False, False),
+    ("curve_every", 1, True, False),
+    ("curve_views", 1, True, False),
+    ("eval_views", 1, True, False),
+    ("profile_steps", 0, True, False),
+    ("noise_filter_ms", 0, False, False),
+)
 
 
 def _length(bcfg: dict) -> list[str]:
@@ -114,8 +121,9 @@ def _mlp_bcfg(bcfg: dict) -> dict:
     for key, kind in (("mlp_budget_s", float), ("mlp_curve_every", int)):
         _positive(bcfg, key, kind)
     if bcfg.get("mlp_budget_s") is not None and bcfg.get("steps") is not None:
-        raise InputError("bench config", "mlp_budget_s", "null when bench.steps is set (equal steps)",
-                         repr(bcfg["mlp_budget_s"]))
+        raise InputError(
+            "bench config", "mlp_budget_s", "null when bench.steps is set (equal steps)", repr(bcfg["mlp_budget_s"])
+        )
     out = dict(bcfg)
     if bcfg.get("mlp_budget_s") is not None:
         out["budget_s"] = bcfg["mlp_budget_s"]
@@ -124,13 +132,23 @@ def _mlp_bcfg(bcfg: dict) -> dict:
     return out
 
 
-def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
-                    profile: bool = False, progress: bool = True, live: bool = False) -> dict:
+def _train_and_eval(
+    scene: Path,
+    presets: list[str],
+    overrides: list[str],
+    run_dir: Path,
+    bcfg: dict,
+    profile: bool = False,
+    progress: bool = True,
+    live: bool = False,
+) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
     ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs). ``live``: also
     keep ``RUN/progress.json`` (at each curve point) for the progress lines of a Ray run."""
-    cfg = load_config([*bcfg["base_presets"], *presets], [*overrides, *_length(bcfg), "train.val_every=0",
-                                                              f"eval.max_views={bcfg['eval_views']}"])
+    cfg = load_config(
+        [*bcfg["base_presets"], *presets],
+        [*overrides, *_length(bcfg), "train.val_every=0", f"eval.max_views={bcfg['eval_views']}"],
+    )
     if run_dir.exists():
         shutil.rmtree(run_dir)
     cuda = torch.cuda.is_available()
@@ -151,8 +169,9 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
         curve(t)
         if live_file is not None:
             live_file(t)
+
     summary = trainer.run(callback=callback, callback_every=int(bcfg["curve_every"]))
-    peak = torch.cuda.max_memory_allocated() / 2 ** 20 if cuda else None
+    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else None
     rows = [json.loads(l) for l in (run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
     rps = [r["rays_per_s"] for r in rows if "rays_per_s" in r][1:]  # the first window includes compilation
     phases = None
@@ -164,31 +183,64 @@ def _train_and_eval(scene: Path, presets: list[str], overrides: list[str], run_d
         PHASES.disable()
         trainer.save()
     metrics = evaluate_run(run_dir, cfg["eval"], progress=progress)
-    result = {"presets": presets, "overrides": overrides, "steps": summary["steps"], "train_s": summary["train_time_s"],
-            "setup_s": setup_s, "setup_parts_s": summary["setup_s"],
-            "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
-            "rays_per_s": float(np.median(rps)) if rps else None, "peak_gpu_mib": peak, "phases_ms": phases,
-            "curve": curve.points, "psnr_db": metrics["eventnerf"]["psnr_db"],
-            "psnr_db_channels": metrics["eventnerf"].get("psnr_db_channels"), "ssim": metrics["eventnerf"]["ssim"],
-            "lpips": metrics["eventnerf"]["lpips"], "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
-            "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"), "run": str(run_dir),
-            "seed": cfg["train"]["seed"], "initial_optical_depth": summary.get("initial_optical_depth"),
-            "precision": summary.get("precision"),
-            "pixel_thresholds": summary.get("pixel_thresholds"), "refractory": summary.get("refractory")}
+    result = {
+        "presets": presets,
+        "overrides": overrides,
+        "steps": summary["steps"],
+        "train_s": summary["train_time_s"],
+        "setup_s": setup_s,
+        "setup_parts_s": summary["setup_s"],
+        "ms_per_step": 1e3 * summary["train_time_s"] / max(1, summary["steps"]),
+        "rays_per_s": float(np.median(rps)) if rps else None,
+        "peak_gpu_mib": peak,
+        "phases_ms": phases,
+        "curve": curve.points,
+        "psnr_db": metrics["eventnerf"]["psnr_db"],
+        "psnr_db_channels": metrics["eventnerf"].get("psnr_db_channels"),
+        "ssim": metrics["eventnerf"]["ssim"],
+        "lpips": metrics["eventnerf"]["lpips"],
+        "psnr_log_db": metrics.get("log", {}).get("psnr_db"),
+        "depth_abs_rel": metrics.get("depth", {}).get("abs_rel"),
+        "run": str(run_dir),
+        "seed": cfg["train"]["seed"],
+        "initial_optical_depth": summary.get("initial_optical_depth"),
+        "precision": summary.get("precision"),
+        "pixel_thresholds": summary.get("pixel_thresholds"),
+        "refractory": summary.get("refractory"),
+    }
     if live_file is not None:
         live_file.stage("done")
     return result
 
 
-Execute = Callable[..., dict]   # execute(specs, on_done=None) -> {spec name: result}, see _executor
+Execute = Callable[..., dict]  # execute(specs, on_done=None) -> {spec name: result}, see _executor
 
 
-def _run_spec(label: str, scene: Path, presets: list[str], overrides: list[str], run_dir: Path, bcfg: dict,
-              profile: bool, progress: bool) -> RunSpec:
+def _run_spec(
+    label: str,
+    scene: Path,
+    presets: list[str],
+    overrides: list[str],
+    run_dir: Path,
+    bcfg: dict,
+    profile: bool,
+    progress: bool,
+) -> RunSpec:
     """The spec of one benchmark run (``_train_and_eval``'s arguments); its name is the row label."""
-    return RunSpec(label, str(run_dir), _train_and_eval,
-                   {"scene": scene, "presets": presets, "overrides": overrides, "run_dir": run_dir, "bcfg": bcfg,
-                    "profile": profile, "progress": progress})
+    return RunSpec(
+        label,
+        str(run_dir),
+        _train_and_eval,
+        {
+            "scene": scene,
+            "presets": presets,
+            "overrides": overrides,
+            "run_dir": run_dir,
+            "bcfg": bcfg,
+            "profile": profile,
+            "progress": progress,
+        },
+    )
 
 
 def _executor(ray: RayOptions | None, progress: bool) -> Execute:
@@ -206,22 +258,32 @@ def _executor(ray: RayOptions | None, progress: bool) -> Execute:
 
         if ray is None:
             outcomes = run_serial(specs, done)
-        else:   # the workers keep a progress file (their own output would interleave)
-            specs = [RunSpec(s.name, s.run_dir, s.fn, {**s.kwargs, "progress": False,
-                                                       **({"live": True} if s.fn is _train_and_eval else {})})
-                     for s in specs]
+        else:  # the workers keep a progress file (their own output would interleave)
+            specs = [
+                RunSpec(
+                    s.name,
+                    s.run_dir,
+                    s.fn,
+                    {**s.kwargs, "progress": False, **({"live": True} if s.fn is _train_and_eval else {})},
+                )
+                for s in specs
+            ]
             outcomes = run_ray(specs, ray, done, show_progress=progress)
         failed = [o for o in outcomes if o.status == "failed"]
         if failed:
-            others = f" ({len(failed) - 1} more run(s) failed: {', '.join(o.spec.name for o in failed[1:])})" \
-                if len(failed) > 1 else ""
+            others = (
+                f" ({len(failed) - 1} more run(s) failed: {', '.join(o.spec.name for o in failed[1:])})"
+                if len(failed) > 1
+                else ""
+            )
             print(f"fastev bench: run {failed[0].spec.name!r} failed{others}", file=sys.stderr)
             raise failed[0].error
         return {o.spec.name: o.result for o in outcomes}
+
     return execute
 
 
-DONE_FILE = "runs_done.json"   # a suite folder's finished runs so far (kept when a call is cut short)
+DONE_FILE = "runs_done.json"  # a suite folder's finished runs so far (kept when a call is cut short)
 
 
 def _record_done(run_dir: Path, result: dict) -> None:
@@ -237,9 +299,11 @@ def _empty_start_note(run: dict) -> str:
     dead = empty_networks(run.get("initial_optical_depth"))
     if not dead:
         return ""
-    return (f" At train.seed={run.get('seed')} its {' and '.join(dead)} network started with no density (optical "
-            f"depth across the box {', '.join(f'{k} {v:.2g}' for k, v in dead.items())}): another seed "
-            "(`python tools/mlp_init_scan.py SCENE`) gives it a start.")
+    return (
+        f" At train.seed={run.get('seed')} its {' and '.join(dead)} network started with no density (optical "
+        f"depth across the box {', '.join(f'{k} {v:.2g}' for k, v in dead.items())}): another seed "
+        "(`python tools/mlp_init_scan.py SCENE`) gives it a start."
+    )
 
 
 def _time_to(curve: list[dict], target: float) -> float | None:
@@ -271,9 +335,12 @@ def _f(v, spec=".2f") -> str:
 
 def _section(title: str, info: dict, command: str, lines: list[str]) -> str:
     where = info.get("gpu", info["cpu"])
-    head = (f"## {title}\n\n{info['date']}, commit {info['commit']}, {where} (torch {info['torch']}, taichi "
-            f"{info['taichi']}, warp {info['warp']}" + (f", CUDA {info['cuda']}, driver {info['driver']}" if "gpu" in info else "")
-            + f"). Command: `{command}`\n")
+    head = (
+        f"## {title}\n\n{info['date']}, commit {info['commit']}, {where} (torch {info['torch']}, taichi "
+        f"{info['taichi']}, warp {info['warp']}"
+        + (f", CUDA {info['cuda']}, driver {info['driver']}" if "gpu" in info else "")
+        + f"). Command: `{command}`\n"
+    )
     return "\n".join([head, *lines, ""])
 
 
@@ -309,9 +376,12 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     if not isinstance(old, dict) or not isinstance(old.get("runs"), dict) or not isinstance(old.get("machine"), dict):
         raise InputError(path, "runs", "a speed.partial.json written by fastev bench speed", "another JSON document")
     # a ratio is only a ratio on one kind of machine, scene, budget and configuration
-    for key, want, got in (("machine", _machine_name(info), _machine_name({"cpu": None, **old["machine"]})),
-                           ("scene", scene.name, old.get("scene")), ("budget", _run_length(bcfg), old.get("budget")),
-                           ("overrides", list(extra), old.get("overrides"))):
+    for key, want, got in (
+        ("machine", _machine_name(info), _machine_name({"cpu": None, **old["machine"]})),
+        ("scene", scene.name, old.get("scene")),
+        ("budget", _run_length(bcfg), old.get("budget")),
+        ("overrides", list(extra), old.get("overrides")),
+    ):
         if got != want:
             raise InputError(path, key, f"{want!r} (this call's)", repr(got))
     done = old["runs"]
@@ -328,8 +398,9 @@ def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress
     return {"prior_s": time.perf_counter() - t0}
 
 
-def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
-                execute: Execute | None = None) -> tuple[dict, list[str]]:
+def suite_speed(
+    scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, execute: Execute | None = None
+) -> tuple[dict, list[str]]:
     """hashgrid (all priors), mlp and hashgrid (event loss only) for one budget each. With
     ``bench.runs`` a call trains only some of them (to split the suite over shorter runs) and
     ``bench.resume`` takes over the finished runs of an earlier call; the table comes once hashgrid
@@ -340,8 +411,12 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
     todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
     if hash_label in todo:  # hashgrid's time includes computing the priors
-        prior = RunSpec("priors", str(scene / "priors"), _timed_prior,
-                        {"scene": scene, "presets": bcfg["base_presets"], "overrides": extra, "progress": progress})
+        prior = RunSpec(
+            "priors",
+            str(scene / "priors"),
+            _timed_prior,
+            {"scene": scene, "presets": bcfg["base_presets"], "overrides": extra, "progress": progress},
+        )
         prior_s = execute([prior])["priors"]["prior_s"]
     specs, budgets = [], {}
     for label, presets, folder in SPEED_RUNS:
@@ -356,8 +431,17 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
             return
         runs[o.spec.name] = {**o.result, "budget": budgets[o.spec.name]}
         # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
-        write_json(out / "speed.partial.json", {"machine": info, "scene": scene.name, "budget": _run_length(bcfg),
-                                                "overrides": list(extra), "prior_s": prior_s, "runs": runs})
+        write_json(
+            out / "speed.partial.json",
+            {
+                "machine": info,
+                "scene": scene.name,
+                "budget": _run_length(bcfg),
+                "overrides": list(extra),
+                "prior_s": prior_s,
+                "runs": runs,
+            },
+        )
 
     execute(specs, keep)
     runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
@@ -367,24 +451,38 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
             f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
             f"{missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
-            "kind of machine"]
+            "kind of machine"
+        ]
     # a run not trained (bench.runs without event_only) shows as "-" in its column
     h, m, e, mf = (runs.get(label, {"budget": "not run", "curve": [], "phases_ms": None}) for label, _, _ in SPEED_RUNS)
     common = min(max(p["psnr_db"] for p in h["curve"]), max(p["psnr_db"] for p in m["curve"]))
     th, tm = _time_to(h["curve"], common), _time_to(m["curve"], common)
     th_total = None if th is None else th + prior_s
-    res = {"runs": runs, "prior_s": prior_s, "common_psnr_db": common, "time_to_common_s": {"hashgrid": th_total, "mlp": tm},
-           "speedup_to_common": (tm / th_total) if th_total and tm else None,
-           "step_speedup": m["ms_per_step"] / h["ms_per_step"],
-           "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None}
+    res = {
+        "runs": runs,
+        "prior_s": prior_s,
+        "common_psnr_db": common,
+        "time_to_common_s": {"hashgrid": th_total, "mlp": tm},
+        "speedup_to_common": (tm / th_total) if th_total and tm else None,
+        "step_speedup": m["ms_per_step"] / h["ms_per_step"],
+        "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None,
+    }
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
     if plots_available():
-        plot_curves(out / "speed_psnr_vs_time.png",
-                    {k: (np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
-                         np.array([p["psnr_db"] for p in r["curve"]])) for k, r in runs.items()},
-                    "PSNR (EventNeRF protocol) against training time", "seconds (with priors: their time included)",
-                    "PSNR dB")
-    fastev_mlp = SPEED_RUNS[3][0] in runs   # the optional fourth column
+        plot_curves(
+            out / "speed_psnr_vs_time.png",
+            {
+                k: (
+                    np.array([p["time_s"] for p in r["curve"]]) + (prior_s if uses_prior[k] else 0.0),
+                    np.array([p["psnr_db"] for p in r["curve"]]),
+                )
+                for k, r in runs.items()
+            },
+            "PSNR (EventNeRF protocol) against training time",
+            "seconds (with priors: their time included)",
+            "PSNR dB",
+        )
+    fastev_mlp = SPEED_RUNS[3][0] in runs  # the optional fourth column
     cols = [h, e, m] + ([mf] if fastev_mlp else [])
     extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
@@ -392,44 +490,62 @@ def suite_speed(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
-    lines = ["| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) |" + extra_head
-             + " ratio hashgrid (priors) / mlp |", "|---|---|---|---|" + extra_rule + "---|",
-             row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
-             row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
-             "| training budget | " + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols) + " | |",
-             row("steps", "steps", "d"),
-             row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
-             row("final PSNR dB (EventNeRF protocol)", "psnr_db"),
-             row("SSIM", "ssim", ".3f"),
-             row("depth AbsRel", "depth_abs_rel", ".3f"),
-             f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
-             f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
-             + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
-             + f" {_f(res['speedup_to_common'], '.1f')}x |", "",
-             "Per-phase ms per step (synchronised, from extra profiled steps):", "",
-             "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
-             "|---|---|---|---|" + extra_rule,
-             *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
-             "", "![PSNR against time](speed_psnr_vs_time.png)" if plots_available()
-             else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})"]
+    lines = [
+        "| | hashgrid (all priors) | hashgrid (event loss only) | mlp (EventNeRF) |"
+        + extra_head
+        + " ratio hashgrid (priors) / mlp |",
+        "|---|---|---|---|" + extra_rule + "---|",
+        row("ms per step", "ms_per_step", ratio=f"{_f(res['step_speedup'], '.1f')}x faster"),
+        row("rays per second (median)", "rays_per_s", ".3g", f"{_f(res['rays_per_s_ratio'], '.1f')}x"),
+        "| training budget | "
+        + " | ".join(r.get("budget", _run_length(bcfg)).removesuffix(" per run") for r in cols)
+        + " | |",
+        row("steps", "steps", "d"),
+        row("peak GPU memory MiB", "peak_gpu_mib", ".0f"),
+        row("final PSNR dB (EventNeRF protocol)", "psnr_db"),
+        row("SSIM", "ssim", ".3f"),
+        row("depth AbsRel", "depth_abs_rel", ".3f"),
+        f"| seconds to {common:.2f} dB (priors: + {prior_s:.1f} s) | {_f(th_total, '.1f')} | "
+        f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
+        + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
+        + f" {_f(res['speedup_to_common'], '.1f')}x |",
+        "",
+        "Per-phase ms per step (synchronised, from extra profiled steps):",
+        "",
+        "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
+        "|---|---|---|---|" + extra_rule,
+        *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
+        "",
+        "![PSNR against time](speed_psnr_vs_time.png)"
+        if plots_available()
+        else f"(no speed_psnr_vs_time.png: {PLOTS_EXTRA})",
+    ]
     res["flat_runs"] = _flat_runs(runs)
     for label in res["flat_runs"]:
         ps = [p["psnr_db"] for p in runs[label]["curve"]]
-        lines += ["", f"**{label} did not learn in its budget**: its PSNR stayed within {max(ps) - min(ps):.2f} dB of "
-                      f"{ps[0]:.2f} dB at all {len(ps)} curve points, so a time to {common:.2f} dB measures its first "
-                      "curve point, not convergence." + _empty_start_note(runs[label])]
+        lines += [
+            "",
+            f"**{label} did not learn in its budget**: its PSNR stayed within {max(ps) - min(ps):.2f} dB of "
+            f"{ps[0]:.2f} dB at all {len(ps)} curve points, so a time to {common:.2f} dB measures its first "
+            "curve point, not convergence." + _empty_start_note(runs[label]),
+        ]
     return res, lines
 
 
 def _table(runs: dict[str, dict]) -> list[str]:
-    colour = any(r.get("psnr_db_channels") for r in runs.values())   # a colour scene: PSNR of R, G, B too
-    lines = ["| run | PSNR dB | " + ("PSNR dB R / G / B | " if colour else "") + "SSIM | LPIPS | depth AbsRel | steps | "
-             "PSNR dB (log variant) |", "|---|---|---|---|---|---|---|" + ("---|" if colour else "")]
+    colour = any(r.get("psnr_db_channels") for r in runs.values())  # a colour scene: PSNR of R, G, B too
+    lines = [
+        "| run | PSNR dB | " + ("PSNR dB R / G / B | " if colour else "") + "SSIM | LPIPS | depth AbsRel | steps | "
+        "PSNR dB (log variant) |",
+        "|---|---|---|---|---|---|---|" + ("---|" if colour else ""),
+    ]
     for k, r in runs.items():
         lp = r["lpips"] if not isinstance(r["lpips"], str) else None
         per = " / ".join(_f(v) for v in (r.get("psnr_db_channels") or {}).values()) or "n/a"
-        lines.append(f"| {k} | {_f(r['psnr_db'])} | " + (f"{per} | " if colour else "") + f"{_f(r['ssim'], '.3f')} | "
-                     f"{_f(lp, '.3f')} | {_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |")
+        lines.append(
+            f"| {k} | {_f(r['psnr_db'])} | " + (f"{per} | " if colour else "") + f"{_f(r['ssim'], '.3f')} | "
+            f"{_f(lp, '.3f')} | {_f(r['depth_abs_rel'], '.3f')} | {r['steps']} | {_f(r['psnr_log_db'])} |"
+        )
     lp = next((r["lpips"] for r in runs.values() if isinstance(r["lpips"], str)), None)
     if lp:
         lines.append(f"\nLPIPS {lp}.")
@@ -449,8 +565,11 @@ def curves_image(path: Path, runs: dict[str, dict], by_steps: bool, title: str) 
     """Every run's learning curve (PSNR on the curve views, EventNeRF protocol) in one plot at ``path``:
     against training steps (``by_steps``: the runs of an equal-steps suite) or training seconds."""
     key = "step" if by_steps else "time_s"
-    series = {_short(k): (np.array([q[key] for q in r["curve"]], float), np.array([q["psnr_db"] for q in r["curve"]], float))
-              for k, r in runs.items() if r.get("curve")}
+    series = {
+        _short(k): (np.array([q[key] for q in r["curve"]], float), np.array([q["psnr_db"] for q in r["curve"]], float))
+        for k, r in runs.items()
+        if r.get("curve")
+    }
     return plot_curves(path, series, title, "training steps" if by_steps else "training seconds", "PSNR dB")
 
 
@@ -459,8 +578,12 @@ def _curves_line(out: Path, suite: str, runs: dict[str, dict], bcfg: dict) -> st
     by_steps = bcfg.get("steps") is not None
     if not plots_available():
         return f"(no {suite}_curves.png: {PLOTS_EXTRA})"
-    curves_image(out / f"{suite}_curves.png", runs, by_steps, f"{suite}: PSNR on {bcfg['curve_views']} view(s) "
-                 f"every {bcfg['curve_every']} steps")
+    curves_image(
+        out / f"{suite}_curves.png",
+        runs,
+        by_steps,
+        f"{suite}: PSNR on {bcfg['curve_views']} view(s) every {bcfg['curve_every']} steps",
+    )
     return f"![{suite}_curves]({suite}_curves.png)"
 
 
@@ -471,12 +594,12 @@ def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
         if panel.is_file():
             import cv2
 
-            img = cv2.imread(str(panel))[LABEL_BAND:]   # the eval panel's own labels are dropped
+            img = cv2.imread(str(panel))[LABEL_BAND:]  # the eval panel's own labels are dropped
             w = img.shape[1] // (5 if img.shape[1] > 4 * img.shape[0] else 4)
             if not tiles:
-                tiles.append(img[:, :w - 4])        # each tile is followed by 4 px of padding
+                tiles.append(img[:, : w - 4])  # each tile is followed by 4 px of padding
                 labels.append("ground truth")
-            tiles.append(img[:, w: 2 * w - 4])
+            tiles.append(img[:, w : 2 * w - 4])
             labels.append(_short(k))
     if tiles:
         h = min(t.shape[0] for t in tiles)
@@ -484,26 +607,53 @@ def _image_row(out: Path, name: str, runs: dict[str, dict]) -> str:
     return f"![{name}]({name}.png)"
 
 
-def suite_ablation(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None,
-                   execute: Execute | None = None):
+def suite_ablation(
+    scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, rows=None, execute: Execute | None = None
+):
     rows = rows or ABLATIONS
     runs = (execute or _executor(None, progress))(
-        [_run_spec(label, scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
-         for i, (label, presets) in enumerate(rows)])
-    return {"runs": runs}, [*_table(runs), "", _image_row(out, "ablation_row", runs), "",
-                            _curves_line(out, "ablation", runs, bcfg)]
+        [
+            _run_spec(label, scene, presets, extra, out / f"ablation_{i}", bcfg, False, progress)
+            for i, (label, presets) in enumerate(rows)
+        ]
+    )
+    return {"runs": runs}, [
+        *_table(runs),
+        "",
+        _image_row(out, "ablation_row", runs),
+        "",
+        _curves_line(out, "ablation", runs, bcfg),
+    ]
 
 
-def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool,
-                  execute: Execute | None = None):
+def suite_windows(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, execute: Execute | None = None):
     runs = (execute or _executor(None, progress))(
-        [_run_spec(f"{label}, max window {size}", scene, presets, [*extra, f"train.window.max_frames={size}"],
-                   out / f"windows_{label[:5]}_{size}", bcfg, False, progress)
-         for size in bcfg["window_sizes"] for label, presets in (("priors", []), ("event only", ["event_only"]))])
-    spread = {lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)])) for lab in ("priors", "event only")}
+        [
+            _run_spec(
+                f"{label}, max window {size}",
+                scene,
+                presets,
+                [*extra, f"train.window.max_frames={size}"],
+                out / f"windows_{label[:5]}_{size}",
+                bcfg,
+                False,
+                progress,
+            )
+            for size in bcfg["window_sizes"]
+            for label, presets in (("priors", []), ("event only", ["event_only"]))
+        ]
+    )
+    spread = {
+        lab: float(np.ptp([r["psnr_db"] for k, r in runs.items() if k.startswith(lab)]))
+        for lab in ("priors", "event only")
+    }
     return {"runs": runs, "psnr_spread_db": spread}, [
-        *_table(runs), "", f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, "
-                           f"event only {spread['event only']:.2f} dB.", "", _curves_line(out, "windows", runs, bcfg)]
+        *_table(runs),
+        "",
+        f"PSNR spread across window sizes: priors {spread['priors']:.2f} dB, event only {spread['event only']:.2f} dB.",
+        "",
+        _curves_line(out, "windows", runs, bcfg),
+    ]
 
 
 def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
@@ -515,23 +665,38 @@ def _resimulation_config(scene: Path, overrides: list[str]) -> dict:
     meta = scene / "scene.yaml"
     stored = Scene.load(scene, load_gt=False).meta.extra.get("config")
     if not isinstance(stored, dict):
-        raise InputError(meta, "extra.config", "the simulate settings `fastev simulate` stores (the noise suite "
-                         "simulates the same scene again with more noise, so it needs a simulated scene)",
-                         "missing (a converted or recorded scene?)")
+        raise InputError(
+            meta,
+            "extra.config",
+            "the simulate settings `fastev simulate` stores (the noise suite "
+            "simulates the same scene again with more noise, so it needs a simulated scene)",
+            "missing (a converted or recorded scene?)",
+        )
     # the defaults first, so that a scene written before a setting existed still simulates
     cfg = merge(load_config()["simulate"], stored, f"{meta} extra.config")
     return apply_overrides({"simulate": cfg}, overrides)["simulate"]
 
 
-def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: bool, sim_overrides: list[str],
-                execute: Execute | None = None):
+def suite_noise(
+    scene: Path,
+    out: Path,
+    bcfg: dict,
+    extra: list[str],
+    progress: bool,
+    sim_overrides: list[str],
+    execute: Execute | None = None,
+):
     from .sim.simulate import simulate
 
     noisy = out / "noisy_scene"
     n = bcfg["noise"]
-    ov = [*sim_overrides, f"simulate.events.threshold_sigma={n['threshold_sigma']}",
-          f"simulate.events.shot_noise_rate={n['shot_noise_rate']}", f"simulate.events.leak_rate={n['leak_rate']}",
-          f"simulate.events.refractory={n['refractory']}"]
+    ov = [
+        *sim_overrides,
+        f"simulate.events.threshold_sigma={n['threshold_sigma']}",
+        f"simulate.events.shot_noise_rate={n['shot_noise_rate']}",
+        f"simulate.events.leak_rate={n['leak_rate']}",
+        f"simulate.events.refractory={n['refractory']}",
+    ]
     simulate(_resimulation_config(Path(scene), ov), noisy, progress=progress, overwrite=True)
     notes, res, specs = [], {"noise": n}, []
 
@@ -542,35 +707,61 @@ def suite_noise(scene: Path, out: Path, bcfg: dict, extra: list[str], progress: 
         for label, presets in (("full", []), ("event only", ["event_only"])):
             run(f"{sname}, {label}", sc, presets, extra, f"noise_{sname}_{label[:5]}")
     if bcfg["noise_remedies"]:
-        run("noisy, full, per-pixel thresholds", noisy, [], [*extra, "train.event.pixel_thresholds=true"],
-            "noise_noisy_pixel")
+        run(
+            "noisy, full, per-pixel thresholds",
+            noisy,
+            [],
+            [*extra, "train.event.pixel_thresholds=true"],
+            "noise_noisy_pixel",
+        )
         filtered, dropped, total = _filtered_copy(noisy, out / "noisy_filtered_scene", bcfg["noise_filter_ms"] / 1e3)
         res["noise_filter"] = {"dt_ms": bcfg["noise_filter_ms"], "dropped": dropped, "events": total}
         run("noisy, full, noise filter", filtered, [], extra, "noise_noisy_filter")
         if n["refractory"] > 0:
-            run("noisy, full, refractory bound", noisy, [], [*extra, "train.event.refractory_s=scene"],
-                "noise_noisy_refractory")
-            run("noisy, full, per-pixel thresholds + refractory bound", noisy, [],
+            run(
+                "noisy, full, refractory bound",
+                noisy,
+                [],
+                [*extra, "train.event.refractory_s=scene"],
+                "noise_noisy_refractory",
+            )
+            run(
+                "noisy, full, per-pixel thresholds + refractory bound",
+                noisy,
+                [],
                 [*extra, "train.event.pixel_thresholds=true", "train.event.refractory_s=scene"],
-                "noise_noisy_pixel_refractory")
+                "noise_noisy_pixel_refractory",
+            )
     runs = (execute or _executor(None, progress))(specs)
     if bcfg["noise_remedies"]:
         th = runs["noisy, full, per-pixel thresholds"].get("pixel_thresholds") or {}
         if "log_correlation" in th:
-            notes.append(f"Per-pixel thresholds: learned on {100 * th['seen_fraction']:.0f} % of the pixel-polarities; "
-                         f"log correlation with the simulator's {th['log_correlation']:.2f}, RMS log error "
-                         f"{th['rms_log_error_learned']:.3f} against one C's {th['rms_log_error_global']:.3f}.")
-        notes.append(f"Noise filter: {dropped:,} of {total:,} events dropped (no neighbour within "
-                     f"{bcfg['noise_filter_ms']:g} ms).")
+            notes.append(
+                f"Per-pixel thresholds: learned on {100 * th['seen_fraction']:.0f} % of the pixel-polarities; "
+                f"log correlation with the simulator's {th['log_correlation']:.2f}, RMS log error "
+                f"{th['rms_log_error_learned']:.3f} against one C's {th['rms_log_error_global']:.3f}."
+            )
+        notes.append(
+            f"Noise filter: {dropped:,} of {total:,} events dropped (no neighbour within "
+            f"{bcfg['noise_filter_ms']:g} ms)."
+        )
         r = runs.get("noisy, full, refractory bound")
         share = ((r or {}).get("refractory") or {}).get("rate_limited_event_share")
         if share is not None:
-            notes.append(f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
-                         f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
-                         "the windows holding them count as lower bounds in the event and gradient losses.")
+            notes.append(
+                f"Refractory bound: {100 * share:.1f} % of the noisy scene's events come within "
+                f"{r['refractory']['slack']:g} x {1e3 * n['refractory']:g} ms of another at their pixel; "
+                "the windows holding them count as lower bounds in the event and gradient losses."
+            )
     res["runs"] = runs
-    return res, [f"Noisy scene: {n}.", "", *_table(runs), *([""] + notes if notes else []), "",
-                 _curves_line(out, "noise", runs, bcfg)]
+    return res, [
+        f"Noisy scene: {n}.",
+        "",
+        *_table(runs),
+        *([""] + notes if notes else []),
+        "",
+        _curves_line(out, "noise", runs, bcfg),
+    ]
 
 
 def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
@@ -582,8 +773,17 @@ def _filtered_copy(scene: Path, out: Path, dt: float) -> tuple[Path, int, int]:
     return out, rec["dropped"], rec["events_in"]
 
 
-def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, extra: list[str] = (),
-              progress: bool = True, command: str = "", presets: list[str] = (), ray: RayOptions | None = None) -> Path:
+def run_suite(
+    suite: str,
+    scene: Path | None,
+    out: Path,
+    quick: bool = False,
+    extra: list[str] = (),
+    progress: bool = True,
+    command: str = "",
+    presets: list[str] = (),
+    ray: RayOptions | None = None,
+) -> Path:
     """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``. ``ray``:
     the suite's runs are tasks on that Ray cluster (``out`` and the scene on a filesystem every node
     shares), else they run here one after the other."""
@@ -595,29 +795,44 @@ def run_suite(suite: str, scene: Path | None, out: Path, quick: bool = False, ex
         bcfg.update({k: v for k, v in quick_sizes.items() if k not in given})
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
     extra = [o for o in extra if not o.startswith("bench.")]
-    _length(bcfg)   # a bad bench.steps (or MLP budget) fails here, before any simulation or training
+    _length(bcfg)  # a bad bench.steps (or MLP budget) fails here, before any simulation or training
     check_ranges(bcfg, "bench", _BENCH_RANGES)
-    if not bcfg["window_sizes"] or any(isinstance(v, bool) or not isinstance(v, int) or v < 1
-                                       for v in bcfg["window_sizes"]):
-        raise InputError("config", "bench.window_sizes", "a list of window sizes in frames, each an integer >= 1",
-                         repr(bcfg["window_sizes"]))
+    if not bcfg["window_sizes"] or any(
+        isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in bcfg["window_sizes"]
+    ):
+        raise InputError(
+            "config",
+            "bench.window_sizes",
+            "a list of window sizes in frames, each an integer >= 1",
+            repr(bcfg["window_sizes"]),
+        )
     _mlp_bcfg(bcfg)
     extra, sim_ov = list(extra), []
     # the overrides given for every run are checked before the scene is simulated or a run starts
     from .train.run_folder import check_train_config
 
-    check_train_config(load_config(bcfg["base_presets"], [o for o in extra if o.startswith("train.")])["train"],
-                       "command line")
-    if ray is not None:   # the workers' own folders are not this one's
+    check_train_config(
+        load_config(bcfg["base_presets"], [o for o in extra if o.startswith("train.")])["train"], "command line"
+    )
+    if ray is not None:  # the workers' own folders are not this one's
         out, scene = Path(out).resolve(), None if scene is None else Path(scene).resolve()
-    with ray_session(ray) as session:   # one Ray connection for all the suite's runs
-        if session is not None:   # a GPU request no node can meet fails before the scene is simulated
+    with ray_session(ray) as session:  # one Ray connection for all the suite's runs
+        if session is not None:  # a GPU request no node can meet fails before the scene is simulated
             gpus_per_task(session, ray.gpus_per_task)
         return _run_checked(suite, scene, out, bcfg, extra, sim_ov, progress, command, ray)
 
 
-def _run_checked(suite: str, scene: Path | None, out: Path, bcfg: dict, extra: list[str], sim_ov: list[str],
-                 progress: bool, command: str, ray: RayOptions | None) -> Path:
+def _run_checked(
+    suite: str,
+    scene: Path | None,
+    out: Path,
+    bcfg: dict,
+    extra: list[str],
+    sim_ov: list[str],
+    progress: bool,
+    command: str,
+    ray: RayOptions | None,
+) -> Path:
     """run_suite once its settings are checked."""
     if scene is None:
         from .sim.simulate import simulate
@@ -625,7 +840,7 @@ def _run_checked(suite: str, scene: Path | None, out: Path, bcfg: dict, extra: l
         scene = out / "scene"
         if not (scene / "scene.yaml").is_file():
             simulate(load_config(bcfg["base_presets"], sim_ov)["simulate"], scene, progress=progress)
-    (out / DONE_FILE).unlink(missing_ok=True)   # the finished runs of this invocation only
+    (out / DONE_FILE).unlink(missing_ok=True)  # the finished runs of this invocation only
     info = machine_info()
     fn = {"speed": suite_speed, "ablation": suite_ablation, "windows": suite_windows}.get(suite)
     if suite != "noise" and fn is None:
@@ -639,8 +854,9 @@ def _run_checked(suite: str, scene: Path | None, out: Path, bcfg: dict, extra: l
         print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
         return out / "speed.partial.json"
     write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
-    length = _run_length(bcfg) + (f", mlp {bcfg['mlp_budget_s']} s" if suite == "speed" and bcfg.get("mlp_budget_s") else "")
-    _append(out, _section(f"{suite} ({Path(scene).name}, {length})", info, command or
-                          f"fastev bench {suite}", lines))
+    length = _run_length(bcfg) + (
+        f", mlp {bcfg['mlp_budget_s']} s" if suite == "speed" and bcfg.get("mlp_budget_s") else ""
+    )
+    _append(out, _section(f"{suite} ({Path(scene).name}, {length})", info, command or f"fastev bench {suite}", lines))
     print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)
     return out / "report.md"

@@ -3,6 +3,7 @@
 Each sub-command lives in ``fastev/commands/<name>.py`` with ``register(subparsers)`` adding its
 parser and setting ``func`` (a function of the parsed arguments returning an exit code).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,9 @@ COMMANDS = ("simulate", "convert", "inspect", "priors", "train", "eval", "render
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fastev", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"fastev {importlib.import_module('fastev').__version__}")
+    parser.add_argument(
+        "--version", action="version", version=f"fastev {importlib.import_module('fastev').__version__}"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
         try:

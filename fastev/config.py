@@ -6,14 +6,16 @@ and is loaded under that key. ``configs/presets/<name>.yaml`` holds partial over
 line overrides are ``key.sub=value`` strings, the value parsed as YAML. A key that no default
 file defines is an error (a typo never passes silently).
 """
+
 from __future__ import annotations
 
 import copy
 import math
 import re
+from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import yaml
 
@@ -69,8 +71,9 @@ def merge(base: dict, update: dict, where: str, path: str = "") -> dict:
             raise InputError(where, full, f"a known setting (known here: {near})", "unknown key")
         if isinstance(out[k], dict) and out[k]:
             if not isinstance(v, dict):
-                raise InputError(where, full, f"a mapping of settings ({', '.join(sorted(map(str, out[k]))[:8])})",
-                                 repr(v))
+                raise InputError(
+                    where, full, f"a mapping of settings ({', '.join(sorted(map(str, out[k]))[:8])})", repr(v)
+                )
             out[k] = merge(out[k], v, where, full + ".")
         else:
             out[k] = _checked_leaf(out[k], copy.deepcopy(v), where, full)
@@ -85,7 +88,7 @@ def _checked_leaf(default: Any, value: Any, where: str, key: str) -> Any:
     A default of null (or an empty mapping) takes any kind; text that reads as a number is one
     unless the default is text."""
     if isinstance(value, str) and not isinstance(default, str) and _NUMBER.fullmatch(value.strip()):
-        value = float(value)   # 1e-3, 5e3, nan: YAML 1.1 reads them as text (command line and files alike)
+        value = float(value)  # 1e-3, 5e3, nan: YAML 1.1 reads them as text (command line and files alike)
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(where, key, "a finite number", repr(value))
     if value is None or default is None or (isinstance(default, dict) and not default):
@@ -122,7 +125,7 @@ def apply_overrides(cfg: dict, overrides: Iterable[str]) -> dict:
             raise InputError("command line", item, "an override of the form key.sub=value")
         key, raw = item.split("=", 1)
         try:
-            value = yaml.safe_load(raw)   # numbers YAML leaves as text become numbers in merge
+            value = yaml.safe_load(raw)  # numbers YAML leaves as text become numbers in merge
         except yaml.YAMLError:
             value = raw
         nested: Any = value
@@ -145,8 +148,7 @@ def load_config(presets: Iterable[str | Path] = (), overrides: Iterable[str] = (
     return apply_overrides(cfg, overrides)
 
 
-def check_ranges(settings: dict, stage: str,
-                 ranges: Iterable[tuple[str, float, bool, bool]]) -> None:
+def check_ranges(settings: dict, stage: str, ranges: Iterable[tuple[str, float, bool, bool]]) -> None:
     """An InputError naming the first of ``ranges`` that ``settings`` (one stage's) breaks. Each range is
     (dotted key under the stage, smallest allowed value, whether that value itself is allowed, whether
     null is allowed)."""

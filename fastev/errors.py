@@ -1,9 +1,10 @@
 """Errors that fastev raises for bad input: each names the file, the field and what was expected."""
+
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 
 class FastevError(Exception):

@@ -2,6 +2,7 @@
 
 A crash or a failed check never leaves a half-written file under the final name.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -9,8 +10,9 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -28,8 +30,9 @@ def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
     if path.is_dir():
         raise InputError(path, "path", "a file to write (a folder of that name is in the way)", "a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix,
-                               dir=path.parent)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix, dir=path.parent
+    )
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -117,8 +120,9 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
     import cv2
 
     if not cv2.haveImageWriter(str(path)):
-        raise InputError(path, "file name", "an image file name OpenCV can write (.png, .jpg, .tif, ...)",
-                         repr(Path(path).name))
+        raise InputError(
+            path, "file name", "an image file name OpenCV can write (.png, .jpg, .tif, ...)", repr(Path(path).name)
+        )
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"{path}: OpenCV could not write the image")

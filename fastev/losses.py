@@ -3,15 +3,27 @@
 Notation: I is a rendered display value in [0, 1]; L = log(I^gamma + eps) its log intensity as the
 event camera sees it; E(u) = C * sum(p) the accumulated polarity of a window at pixel u.
 """
+
 from __future__ import annotations
 
 import torch
 
 from fastev_kernels.patch_grad import patch_gradient
 
-__all__ = ["log_intensity", "pixel_offsets", "event_target", "threshold_offset_penalty", "event_loss", "gradient_loss",
-           "geometry_loss", "flow_inverse_distance", "opacity_threshold", "distortion_loss", "EVENTNERF_CHANNELS",
-           "ldist_balance"]
+__all__ = [
+    "log_intensity",
+    "pixel_offsets",
+    "event_target",
+    "threshold_offset_penalty",
+    "event_loss",
+    "gradient_loss",
+    "geometry_loss",
+    "flow_inverse_distance",
+    "opacity_threshold",
+    "distortion_loss",
+    "EVENTNERF_CHANNELS",
+    "ldist_balance",
+]
 
 #: colour channels EventNeRF's event loss averages over, for mono events too (each with the same target)
 EVENTNERF_CHANNELS = 3
@@ -22,38 +34,43 @@ def log_intensity(intensity: torch.Tensor, gamma: float, eps: float) -> torch.Te
     return torch.log(intensity.clamp(min=0) ** gamma + eps)
 
 
-def pixel_offsets(counts: torch.Tensor,       # [R] accumulated polarity sum(p) of each pixel's window
-                  pixel_log_c: torch.Tensor,  # [2, H, W] per-pixel log threshold offsets: [0] C+, [1] C-
-                  y: torch.Tensor, x: torch.Tensor,  # [R] int64 rows and columns of the pixels
-                  ) -> torch.Tensor:
+def pixel_offsets(
+    counts: torch.Tensor,  # [R] accumulated polarity sum(p) of each pixel's window
+    pixel_log_c: torch.Tensor,  # [2, H, W] per-pixel log threshold offsets: [0] C+, [1] C-
+    y: torch.Tensor,
+    x: torch.Tensor,  # [R] int64 rows and columns of the pixels
+) -> torch.Tensor:
     """[R] each pixel's log offset for its window: C+'s where the net polarity is positive, C-'s
     where it is negative (a pixel's events over a window mostly share one sign; with no net polarity
     the offset multiplies nothing)."""
     return pixel_log_c[(counts < 0).long(), y, x]
 
 
-def event_target(counts: torch.Tensor,  # [R] accumulated polarity sum(p) of each pixel's window
-                 log_c: torch.Tensor,   # [] log of the sensor's contrast threshold C
-                 offsets: torch.Tensor | None = None,  # [R] per-pixel log offsets (pixel_offsets), or None
-                 ) -> torch.Tensor:
+def event_target(
+    counts: torch.Tensor,  # [R] accumulated polarity sum(p) of each pixel's window
+    log_c: torch.Tensor,  # [] log of the sensor's contrast threshold C
+    offsets: torch.Tensor | None = None,  # [R] per-pixel log offsets (pixel_offsets), or None
+) -> torch.Tensor:
     """[R] E(u) = C(u) * sum(p), in log-intensity units, C(u) = C * exp(offset) (C without offsets)."""
     return torch.exp(log_c if offsets is None else log_c + offsets) * counts
 
 
-def threshold_offset_penalty(counts: torch.Tensor,   # [R] accumulated polarity of each pixel's window
-                             offsets: torch.Tensor,  # [R] the log offsets the event target used
-                             ) -> torch.Tensor:
+def threshold_offset_penalty(
+    counts: torch.Tensor,  # [R] accumulated polarity of each pixel's window
+    offsets: torch.Tensor,  # [R] the log offsets the event target used
+) -> torch.Tensor:
     """[] mean square of the offsets on pixels with non-zero net polarity (0 when there are none),
     which pulls each pixel's threshold back to the sensor's C where the events say nothing about it."""
     ev = (counts != 0).to(offsets.dtype)
     return (offsets.square() * ev).sum() / ev.sum().clamp(min=1.0)
 
 
-def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose
-               log_end: torch.Tensor,    # [R] L at the window's end pose
-               target: torch.Tensor,     # [R] C * accumulated polarity of the window
-               lower_bound: torch.Tensor | None = None,  # [R] bool: windows whose target only bounds the change
-               ) -> torch.Tensor:
+def event_loss(
+    log_start: torch.Tensor,  # [R] L at the window's start pose
+    log_end: torch.Tensor,  # [R] L at the window's end pose
+    target: torch.Tensor,  # [R] C * accumulated polarity of the window
+    lower_bound: torch.Tensor | None = None,  # [R] bool: windows whose target only bounds the change
+) -> torch.Tensor:
     """EventNeRF's event loss: MSE between the rendered log difference and the events. Where
     ``lower_bound`` is set and the target is non-zero (a pixel whose refractory period may have hidden
     crossings), only a change smaller than the target in its direction is penalised: the lost
@@ -61,12 +78,13 @@ def event_loss(log_start: torch.Tensor,  # [R] L at the window's start pose
     r = log_end - log_start - target
     if lower_bound is not None:
         r = torch.where(lower_bound & (r * target > 0), torch.zeros_like(r), r)
-    return torch.mean(r ** 2)
+    return torch.mean(r**2)
 
 
-def distortion_loss(weights: torch.Tensor,  # [R, S] compositing weights of the samples
-                    edges: torch.Tensor,    # [R, S+1] interval ends: sample i covers [edges[i], edges[i+1]], sorted
-                    ) -> torch.Tensor:      # [R] in the unit of ``edges``
+def distortion_loss(
+    weights: torch.Tensor,  # [R, S] compositing weights of the samples
+    edges: torch.Tensor,  # [R, S+1] interval ends: sample i covers [edges[i], edges[i+1]], sorted
+) -> torch.Tensor:  # [R] in the unit of ``edges``
     """mip-NeRF 360's distortion loss of each ray (EventNeRF's ``ldist``):
     sum_ij w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i, with m_i the middle and d_i the length of
     sample i's interval. The double sum is taken in O(S) over the sorted middles (each pair once,
@@ -90,26 +108,27 @@ def ldist_balance(channels: int) -> float:
     return float(EVENTNERF_CHANNELS) if channels == EVENTNERF_CHANNELS else 1.0
 
 
-def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches;
-                                              # [P, n, n, C] every channel's L, with ``channel``
-                  flow: torch.Tensor,         # [P, n, n, 2] prior displacement over the window, pixels (dx, dy)
-                  target: torch.Tensor,       # [P, n, n] C * accumulated polarity
-                  valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
-                  max_flow_px: float | None = None,
-                  min_flow_px: float = 0.0,
-                  lower_bound: torch.Tensor | None = None,  # [P, n, n] bool: targets that only bound the change
-                  channel: torch.Tensor | None = None,      # [P, n, n] int64 channel each pixel sees (colour)
-                  ) -> torch.Tensor:
+def gradient_loss(
+    log_patches: torch.Tensor,  # [P, n, n] L at the window's start, laid out as patches;
+    # [P, n, n, C] every channel's L, with ``channel``
+    flow: torch.Tensor,  # [P, n, n, 2] prior displacement over the window, pixels (dx, dy)
+    target: torch.Tensor,  # [P, n, n] C * accumulated polarity
+    valid: torch.Tensor | None = None,  # [P] bool: patches whose window has a motion prior
+    max_flow_px: float | None = None,
+    min_flow_px: float = 0.0,
+    lower_bound: torch.Tensor | None = None,  # [P, n, n] bool: targets that only bound the change
+    channel: torch.Tensor | None = None,  # [P, n, n] int64 channel each pixel sees (colour)
+) -> torch.Tensor:
     """The linearised event generation model: E(u) ~ -grad L(u) . v(u) dt (L1).
 
     grad L is the finite difference inside each rendered patch (Taichi kernel). With ``channel`` (a
     colour sensor) the gradient is taken in every channel and each pixel's own channel compared with
     its events: neighbours in a Bayer mosaic see other channels, so a difference of the pixels' own
-    values would be a colour difference, not an image gradient. Only pixels whose
-    displacement over the window is at least ``min_flow_px`` and at most ``max_flow_px`` pixels
-    count (None: no upper bound); ``lower_bound`` as in :func:`event_loss`. The model is a first-order expansion; on the simulator's ground
-    truth it predicts the events worse than "no events" beyond a few pixels, and below about one
-    pixel, where a displacement makes at most one quantised event (``tools/check_event_model.py``).
+    values would be a colour difference, not an image gradient. Only pixels whose displacement over the window is at
+    least ``min_flow_px`` and at most ``max_flow_px`` pixels count (None: no upper bound); ``lower_bound`` as in
+    :func:`event_loss`. The model is a first-order expansion; on the simulator's ground truth it predicts the events
+    worse than "no events" beyond a few pixels, and below about one pixel, where a displacement makes at most one
+    quantised event (``tools/check_event_model.py``).
     """
     if channel is None:
         gx, gy = (g[..., 0] for g in patch_gradient(log_patches.unsqueeze(-1).contiguous()))
@@ -117,7 +136,7 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
         gx, gy = (g.gather(-1, channel[..., None])[..., 0] for g in patch_gradient(log_patches.contiguous()))
     pred = -(gx * flow[..., 0] + gy * flow[..., 1])
     err = (pred - target).abs()
-    if lower_bound is not None:   # as event_loss: an overshoot in the target's direction is not penalised
+    if lower_bound is not None:  # as event_loss: an overshoot in the target's direction is not penalised
         err = torch.where(lower_bound & ((pred - target) * target > 0), torch.zeros_like(err), err)
     keep = torch.ones_like(err, dtype=torch.bool)
     if valid is not None:
@@ -131,13 +150,14 @@ def gradient_loss(log_patches: torch.Tensor,  # [P, n, n] L at the window's star
     return err[keep].mean()
 
 
-def geometry_loss(flow_signal: torch.Tensor,  # [R] s at event rays: |prior flow| (px over the ray's window) or
-                                              # flow_inverse_distance's value; NaN or <= 0: the ray is left out
-                  depth: torch.Tensor,           # [R] rendered depth, metres (> 0)
-                  opacity: torch.Tensor,         # [R] accumulated opacity AO of the rays
-                  threshold: float,
-                  windows: torch.Tensor | None = None,  # [R] int64 window of each ray (None: one window)
-                  ) -> torch.Tensor:
+def geometry_loss(
+    flow_signal: torch.Tensor,  # [R] s at event rays: |prior flow| (px over the ray's window) or
+    # flow_inverse_distance's value; NaN or <= 0: the ray is left out
+    depth: torch.Tensor,  # [R] rendered depth, metres (> 0)
+    opacity: torch.Tensor,  # [R] accumulated opacity AO of the rays
+    threshold: float,
+    windows: torch.Tensor | None = None,  # [R] int64 window of each ray (None: one window)
+) -> torch.Tensor:
     """L1 between s / max s and D_min / D over rays with AO >= threshold and s > 0.
 
     s is the flow side: PAEv3d's flow magnitude |F|, proportional to inverse depth under a locally
@@ -157,19 +177,22 @@ def geometry_loss(flow_signal: torch.Tensor,  # [R] s at event rays: |prior flow
     f, d = flow_signal[keep], depth[keep]
     n = count.numel()
     f_max = torch.zeros(n, dtype=f.dtype, device=f.device).scatter_reduce(0, wid_k, f, "amax", include_self=False)
-    d_min = torch.zeros(n, dtype=d.dtype, device=d.device).scatter_reduce(0, wid_k, d.detach(), "amin",
-                                                                           include_self=False)
+    d_min = torch.zeros(n, dtype=d.dtype, device=d.device).scatter_reduce(
+        0, wid_k, d.detach(), "amin", include_self=False
+    )
     err = (f / f_max[wid_k] - d_min[wid_k] / d).abs()
     use = count[wid_k] >= 2
     return err[use].mean()
 
 
-def flow_inverse_distance(flow: torch.Tensor,      # [R, 2] displacement over the window at the ray's pixel, pixels
-                          dirs_cam: torch.Tensor,  # [R, 3] unit ray direction of the pixel, camera frame (OpenCV)
-                          pose0: torch.Tensor,     # [R, 4, 4] camera-to-world at the window's start (OpenCV axes)
-                          pose1: torch.Tensor,     # [R, 4, 4] camera-to-world at its end
-                          fx: float, fy: float,    # focal lengths, pixels
-                          ) -> torch.Tensor:       # [R] inverse distance up to one scale per window, >= 0; NaN: none
+def flow_inverse_distance(
+    flow: torch.Tensor,  # [R, 2] displacement over the window at the ray's pixel, pixels
+    dirs_cam: torch.Tensor,  # [R, 3] unit ray direction of the pixel, camera frame (OpenCV)
+    pose0: torch.Tensor,  # [R, 4, 4] camera-to-world at the window's start (OpenCV axes)
+    pose1: torch.Tensor,  # [R, 4, 4] camera-to-world at its end
+    fx: float,
+    fy: float,  # focal lengths, pixels
+) -> torch.Tensor:  # [R] inverse distance up to one scale per window, >= 0; NaN: none
     """The inverse distance along the ray that a flow implies, once the known camera rotation is removed.
 
     A point at distance rho along the unit direction d at the start moves to X1 = rho R d + t in the
@@ -186,8 +209,8 @@ def flow_inverse_distance(flow: torch.Tensor,      # [R, 2] displacement over th
     depths far from the true ones (``tools/check_geometry_prior.py``). Lens distortion is ignored here.
     """
     R0, R1 = pose0[:, :3, :3], pose1[:, :3, :3]
-    rel = R1.transpose(1, 2) @ R0                                              # [R, 3, 3]
-    t = torch.einsum("rji,rj->ri", R1, pose0[:, :3, 3] - pose1[:, :3, 3])     # R1^T (c0 - c1)
+    rel = R1.transpose(1, 2) @ R0  # [R, 3, 3]
+    t = torch.einsum("rji,rj->ri", R1, pose0[:, :3, 3] - pose1[:, :3, 3])  # R1^T (c0 - c1)
     r = torch.einsum("rij,rj->ri", rel, dirs_cam)
     ok = r[:, 2] > 1e-6
     rz = torch.where(ok, r[:, 2], torch.ones_like(r[:, 2]))
@@ -197,7 +220,7 @@ def flow_inverse_distance(flow: torch.Tensor,      # [R, 2] displacement over th
     rot_flow = torch.stack([fx * (a - dirs_cam[:, 0] / z0), fy * (b - dirs_cam[:, 1] / z0)], dim=-1)
     g = torch.stack([fx * (t[:, 0] - a * t[:, 2]), fy * (t[:, 1] - b * t[:, 2])], dim=-1) / rz[:, None]
     g2 = (g * g).sum(dim=-1)
-    ok &= g2 > (1e-3 ** 2) * g2.max().clamp(min=1e-30) if g2.numel() else ok
+    ok &= g2 > (1e-3**2) * g2.max().clamp(min=1e-30) if g2.numel() else ok
     inv = ((flow - rot_flow) * g).sum(dim=-1) / g2.clamp(min=1e-30)
     return torch.where(ok, inv.clamp(min=0.0), torch.full_like(inv, float("nan")))
 

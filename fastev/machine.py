@@ -2,6 +2,7 @@
 
 Imports only torch and the standard library, so kernel-only tools can use it too.
 """
+
 from __future__ import annotations
 
 import os
@@ -16,8 +17,12 @@ __all__ = ["machine_info"]
 
 
 def machine_info() -> dict:
-    info = {"date": str(date.today()), "python": platform.python_version(), "torch": torch.__version__,
-            "cpu": platform.processor() or platform.machine()}
+    info = {
+        "date": str(date.today()),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+    }
     for mod in ("taichi", "warp"):
         try:
             v = __import__(mod).__version__
@@ -27,8 +32,12 @@ def machine_info() -> dict:
     if torch.cuda.is_available():
         info.update(gpu=torch.cuda.get_device_name(0), cuda=torch.version.cuda)
         try:
-            info["driver"] = subprocess.run(["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
-                                            capture_output=True, text=True, check=True).stdout.strip()
+            info["driver"] = subprocess.run(
+                ["nvidia-smi", "--query-gpu=driver_version", "--format=csv,noheader"],
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
         except (OSError, subprocess.CalledProcessError):
             info["driver"] = "unknown"
     info["commit"] = os.environ.get("FASTEV_COMMIT") or _git_commit(Path(__file__).parent)
@@ -42,10 +51,16 @@ def _git_commit(where: Path) -> str:
     a commit whose code did not run; FASTEV_COMMIT, when set, names the commit instead.
     """
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=where, check=True).stdout.strip()
-        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                 text=True, cwd=where, check=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=where, check=True
+        ).stdout.strip()
+        changed = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            cwd=where,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return f"{head}+local changes" if changed else head

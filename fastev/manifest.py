@@ -14,6 +14,7 @@ Each entry is a mapping::
 Relative paths are relative to the manifest's folder. Every entry is checked before any work starts
 (:func:`read_manifest`); all the problems found are raised together as one :class:`ManifestError`.
 """
+
 from __future__ import annotations
 
 import math
@@ -34,14 +35,21 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
 # `fastev convert` options an entry's `convert` mapping takes: name -> what it must be
 CONVERT_OPTIONS = {
-    "format": "a readable format name", "poses": "a pose file", "intrinsics": "an intrinsics file",
-    "width": "an integer >= 1 (pixels)", "height": "an integer >= 1 (pixels)",
+    "format": "a readable format name",
+    "poses": "a pose file",
+    "intrinsics": "an intrinsics file",
+    "width": "an integer >= 1 (pixels)",
+    "height": "an integer >= 1 (pixels)",
     "contrast_threshold": "a number > 0",
     "aabb": "six finite numbers XMIN YMIN ZMIN XMAX YMAX ZMAX, each min below its max",
-    "color": "mono or bayer_rggb", "scene_name": "text (the scene's name; default: from the input)",
-    "time_unit": "auto, s, ms, us or ns", "h5_dataset": "text (a dataset of a PAEv3d event.h5)",
-    "sort": "true or false", "trim_to_poses": "true or false",
-    "drop_hot_pixels": "true (the default factor) or a factor > 1", "filter_noise_ms": "a time window in ms > 0",
+    "color": "mono or bayer_rggb",
+    "scene_name": "text (the scene's name; default: from the input)",
+    "time_unit": "auto, s, ms, us or ns",
+    "h5_dataset": "text (a dataset of a PAEv3d event.h5)",
+    "sort": "true or false",
+    "trim_to_poses": "true or false",
+    "drop_hot_pixels": "true (the default factor) or a factor > 1",
+    "filter_noise_ms": "a time window in ms > 0",
 }
 
 
@@ -66,9 +74,9 @@ class BatchEntry:
 
     index: int
     name: str
-    scene: str | None                 # absolute path of a scene folder, or None with a source
-    source: str | None                # absolute path of a recording, or None
-    convert: dict = field(default_factory=dict)   # convert() keyword arguments (absolute paths)
+    scene: str | None  # absolute path of a scene folder, or None with a source
+    source: str | None  # absolute path of a recording, or None
+    convert: dict = field(default_factory=dict)  # convert() keyword arguments (absolute paths)
     presets: tuple[str, ...] = ()
     overrides: tuple[str, ...] = ()
 
@@ -78,8 +86,13 @@ class BatchEntry:
 
     def settings(self) -> dict:
         """What defines the entry's results (a finished run is kept only while these stay the same)."""
-        return {"scene": self.scene, "source": self.source, "convert": dict(self.convert),
-                "presets": list(self.presets), "overrides": list(self.overrides)}
+        return {
+            "scene": self.scene,
+            "source": self.source,
+            "convert": dict(self.convert),
+            "presets": list(self.presets),
+            "overrides": list(self.overrides),
+        }
 
 
 def entry_config(entry: BatchEntry) -> dict:
@@ -98,8 +111,12 @@ def read_manifest(path: str | Path) -> list[BatchEntry]:
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(path, "file", "a readable manifest file (YAML)", str(e)) from None
     if not isinstance(doc, list) or not doc:
-        raise InputError(path, "top level", "a non-empty YAML list of entries (each with a name and a scene or "
-                         "source)", "an empty file" if doc is None else type(doc).__name__)
+        raise InputError(
+            path,
+            "top level",
+            "a non-empty YAML list of entries (each with a name and a scene or source)",
+            "an empty file" if doc is None else type(doc).__name__,
+        )
     entries, errors, seen = [], [], {}
     for i, raw in enumerate(doc):
         try:
@@ -108,8 +125,14 @@ def read_manifest(path: str | Path) -> list[BatchEntry]:
             errors.append(e)
             continue
         if entry.name in seen:
-            errors.append(InputError(path, f"{entry.label()}.name", f"a name no other entry has (entries["
-                                     f"{seen[entry.name]}] has it; it names the run folder)", repr(entry.name)))
+            errors.append(
+                InputError(
+                    path,
+                    f"{entry.label()}.name",
+                    f"a name no other entry has (entries[{seen[entry.name]}] has it; it names the run folder)",
+                    repr(entry.name),
+                )
+            )
             continue
         seen[entry.name] = i
         entries.append(entry)
@@ -126,22 +149,35 @@ def _read_entry(raw: Any, i: int, manifest: Path) -> BatchEntry:
     if isinstance(name, str) and _NAME.fullmatch(name):
         where = f"entries[{i}] ({name})"
     else:
-        raise InputError(manifest, f"{where}.name", "a name of letters, digits, '.', '_' and '-' (the run folder's "
-                         "name), starting with a letter or digit", repr(name))
+        raise InputError(
+            manifest,
+            f"{where}.name",
+            "a name of letters, digits, '.', '_' and '-' (the run folder's name), starting with a letter or digit",
+            repr(name),
+        )
     for k in raw:
         if k not in ENTRY_KEYS:
-            raise InputError(manifest, f"{where}.{k}", f"one of the entry keys {', '.join(ENTRY_KEYS)}",
-                             "an unknown key")
+            raise InputError(
+                manifest, f"{where}.{k}", f"one of the entry keys {', '.join(ENTRY_KEYS)}", "an unknown key"
+            )
     root = manifest.resolve().parent
     if (raw.get("scene") is None) == (raw.get("source") is None):
-        raise InputError(manifest, f"{where}.scene/source", "exactly one of scene (a fastev scene folder) and source "
-                         "(a recording to convert)", "both" if raw.get("scene") is not None else "neither")
+        raise InputError(
+            manifest,
+            f"{where}.scene/source",
+            "exactly one of scene (a fastev scene folder) and source (a recording to convert)",
+            "both" if raw.get("scene") is not None else "neither",
+        )
     scene = source = None
     convert: dict = {}
     if raw.get("scene") is not None:
         if raw.get("convert") is not None:
-            raise InputError(manifest, f"{where}.convert", "no convert options with a scene folder (they go with "
-                             "source)", repr(raw["convert"]))
+            raise InputError(
+                manifest,
+                f"{where}.convert",
+                "no convert options with a scene folder (they go with source)",
+                repr(raw["convert"]),
+            )
         scene = _path(raw["scene"], root, manifest, f"{where}.scene")
         _check_scene_folder(Path(scene), manifest, f"{where}.scene")
     else:
@@ -178,10 +214,17 @@ def _check_scene_folder(path: Path, manifest: Path, where: str) -> None:
     except (yaml.YAMLError, OSError, UnicodeDecodeError):
         doc = None
     if not isinstance(doc, dict) or doc.get("format") != "fastev-scene":
-        got = "no such folder" if not path.exists() else ("no scene.yaml in it" if not meta.is_file()
-                                                          else "a scene.yaml that is not a fastev scene's")
-        raise InputError(manifest, where, "a fastev scene folder (fastev simulate / fastev convert; a recording "
-                         "goes under source)", f"{path}: {got}")
+        got = (
+            "no such folder"
+            if not path.exists()
+            else ("no scene.yaml in it" if not meta.is_file() else "a scene.yaml that is not a fastev scene's")
+        )
+        raise InputError(
+            manifest,
+            where,
+            "a fastev scene folder (fastev simulate / fastev convert; a recording goes under source)",
+            f"{path}: {got}",
+        )
 
 
 def _texts(v: Any, manifest: Path, where: str, what: str) -> tuple[str, ...]:
@@ -208,8 +251,9 @@ def _convert_options(v: Any, root: Path, manifest: Path, where: str) -> dict:
     for k, val in v.items():
         key = f"{where}.{k}"
         if k not in CONVERT_OPTIONS:
-            raise InputError(manifest, key, f"one of the convert options {', '.join(CONVERT_OPTIONS)}",
-                             "an unknown key")
+            raise InputError(
+                manifest, key, f"one of the convert options {', '.join(CONVERT_OPTIONS)}", "an unknown key"
+            )
         want = CONVERT_OPTIONS[k]
         number = isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
         if k in ("poses", "intrinsics"):
@@ -230,9 +274,12 @@ def _convert_options(v: Any, root: Path, manifest: Path, where: str) -> dict:
                 raise InputError(manifest, key, want, repr(val))
             out[k] = float(val)
         elif k == "aabb":
-            ok = (isinstance(val, list) and len(val) == 6
-                  and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in val)
-                  and all(a < b for a, b in zip(val[:3], val[3:])))
+            ok = (
+                isinstance(val, list)
+                and len(val) == 6
+                and all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in val)
+                and all(a < b for a, b in zip(val[:3], val[3:]))
+            )
             if not ok:
                 raise InputError(manifest, key, want, repr(val))
             out[k] = tuple(float(a) for a in val)
@@ -280,5 +327,9 @@ def _check_settings(entry: BatchEntry, manifest: Path) -> None:
         check_ranges(cfg["render"], "render", _RENDER_RANGES)
     except InputError as e:
         part = "presets" if e.field == "preset" or (e.where not in (None, "config", "command line")) else "overrides"
-        raise InputError(manifest, f"{entry.label()}.{part}: {e.field}", e.expected,
-                         e.got if e.where in (None, "config", "command line") else f"{e.got} ({e.where})") from None
+        raise InputError(
+            manifest,
+            f"{entry.label()}.{part}: {e.field}",
+            e.expected,
+            e.got if e.where in (None, "config", "command line") else f"{e.got} ({e.where})",
+        ) from None

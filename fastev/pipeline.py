@@ -14,6 +14,7 @@ only the steps since the newest checkpoint and repeats nothing finished:
 The entry's result row is written last, as ``RUN/batch_result.json``: a run folder holding it is
 finished, and a batch started again does not run it.
 """
+
 from __future__ import annotations
 
 import json
@@ -28,13 +29,20 @@ from .io_utils import write_json
 from .manifest import BatchEntry, entry_config
 from .progress import PROGRESS_EVERY_S, ProgressFile
 
-__all__ = ["run_entry", "entry_run_dir", "entry_scene_dir", "finished_result", "RESULT_FILE", "ENTRY_FILE",
-           "ATTEMPTS_FILE"]
+__all__ = [
+    "run_entry",
+    "entry_run_dir",
+    "entry_scene_dir",
+    "finished_result",
+    "RESULT_FILE",
+    "ENTRY_FILE",
+    "ATTEMPTS_FILE",
+]
 
-RESULT_FILE = "batch_result.json"      # the finished entry's row (written last)
-ENTRY_FILE = "batch_entry.json"        # the entry's settings the run folder was made with
-ATTEMPTS_FILE = "batch_attempts.jsonl" # one line per task attempt: host, pid, the newest checkpoint it found,
-                                       # the records log.jsonl held then
+RESULT_FILE = "batch_result.json"  # the finished entry's row (written last)
+ENTRY_FILE = "batch_entry.json"  # the entry's settings the run folder was made with
+ATTEMPTS_FILE = "batch_attempts.jsonl"  # one line per task attempt: host, pid, the newest checkpoint it found,
+# the records log.jsonl held then
 
 
 def entry_run_dir(out: str | Path, name: str) -> Path:
@@ -83,12 +91,21 @@ def run_entry(entry: BatchEntry, out: str, progress_every_s: float = PROGRESS_EV
 
     written = render_run(run_dir, cfg["render"], progress=False)
     eventnerf = (metrics or {}).get("eventnerf", {})
-    row = {"name": entry.name, "scene": str(scene), "psnr_db": eventnerf.get("psnr_db"), "ssim": eventnerf.get("ssim"),
-           "depth_abs_rel": ((metrics or {}).get("depth") or {}).get("abs_rel"),
-           "eval": "done" if metrics is not None else "no ground-truth views in the scene",
-           "train_time_s": summary.get("train_time_s"), "steps": summary.get("steps"), "device": _device_name(),
-           "host": socket.gethostname(), "resumed_from_step": resumed_from, "run": str(run_dir),
-           "render": {"images": len(written["images"]), "video": written["video"]}}
+    row = {
+        "name": entry.name,
+        "scene": str(scene),
+        "psnr_db": eventnerf.get("psnr_db"),
+        "ssim": eventnerf.get("ssim"),
+        "depth_abs_rel": ((metrics or {}).get("depth") or {}).get("abs_rel"),
+        "eval": "done" if metrics is not None else "no ground-truth views in the scene",
+        "train_time_s": summary.get("train_time_s"),
+        "steps": summary.get("steps"),
+        "device": _device_name(),
+        "host": socket.gethostname(),
+        "resumed_from_step": resumed_from,
+        "run": str(run_dir),
+        "render": {"images": len(written["images"]), "video": written["video"]},
+    }
     write_json(run_dir / RESULT_FILE, row)
     pf.stage("done")
     return row
@@ -108,7 +125,7 @@ def _converted_scene(entry: BatchEntry, out: str, pf: ProgressFile) -> Path:
 
     dst = entry_scene_dir(out, entry.name)
     if (dst / "scene.yaml").is_file():
-        Scene.load(dst, load_gt=False)   # written atomically: there means whole; a damaged one is named
+        Scene.load(dst, load_gt=False)  # written atomically: there means whole; a damaged one is named
         return dst
     pf.stage("convert")
     convert(entry.source, dst, progress=False, **entry.convert)
@@ -140,9 +157,15 @@ def _train(scene: Path, cfg: dict, run_dir: Path, pf: ProgressFile) -> tuple[dic
 def _record_attempt(run_dir: Path, checkpoint_step: int | None, trained: bool) -> None:
     """One line in ATTEMPTS_FILE for this task attempt: where it runs and what it found."""
     log = run_dir / "log.jsonl"
-    records = sum(1 for _ in open(log, "rb")) if log.is_file() else 0   # where this attempt's steps start
-    rec = {"time": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "checkpoint_step": checkpoint_step,
-           "training_done": trained, "log_records": records}
+    records = sum(1 for _ in open(log, "rb")) if log.is_file() else 0  # where this attempt's steps start
+    rec = {
+        "time": time.time(),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "checkpoint_step": checkpoint_step,
+        "training_done": trained,
+        "log_records": records,
+    }
     with open(run_dir / ATTEMPTS_FILE, "a") as f:
         f.write(json.dumps(rec) + "\n")
 
@@ -164,9 +187,14 @@ def _summary_from_checkpoint(ck: Path, cfg: dict, path: Path) -> dict:
     import torch
 
     state = torch.load(ck, map_location="cpu", weights_only=False)
-    summary = {"steps": int(state["step"]), "train_time_s": float(state.get("elapsed", 0.0)),
-               "arch": cfg["train"]["arch"], "checkpoint": str(ck), "rollbacks": int(state.get("rollbacks", 0)),
-               "device": "unknown (summary rebuilt from the final checkpoint)"}
+    summary = {
+        "steps": int(state["step"]),
+        "train_time_s": float(state.get("elapsed", 0.0)),
+        "arch": cfg["train"]["arch"],
+        "checkpoint": str(ck),
+        "rollbacks": int(state.get("rollbacks", 0)),
+        "device": "unknown (summary rebuilt from the final checkpoint)",
+    }
     write_json(path, summary)
     return summary
 

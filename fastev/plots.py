@@ -1,5 +1,6 @@
 """Images people would rather look at: image panels and depth maps (OpenCV), line plots (matplotlib,
 the optional extra ``plots``)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,8 +15,17 @@ __all__ = ["plot_curves", "plots_available", "depth_to_color", "to_uint8", "save
 
 PLOTS_EXTRA = "pip install 'fastev[plots]' (matplotlib)"
 
-_COLORS = [(200, 80, 30), (40, 40, 220), (40, 160, 40), (160, 40, 160), (0, 140, 220), (120, 120, 120),
-           (0, 0, 0), (140, 140, 0), (30, 90, 160)]   # BGR; nine series before a colour repeats
+_COLORS = [
+    (200, 80, 30),
+    (40, 40, 220),
+    (40, 160, 40),
+    (160, 40, 160),
+    (0, 140, 220),
+    (120, 120, 120),
+    (0, 0, 0),
+    (140, 140, 0),
+    (30, 90, 160),
+]  # BGR; nine series before a colour repeats
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
@@ -30,8 +40,9 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
     return (a * 255 + 0.5).astype(np.uint8)
 
 
-def depth_to_color(depth: np.ndarray, mask: np.ndarray | None = None, lo: float | None = None,
-                   hi: float | None = None) -> np.ndarray:
+def depth_to_color(
+    depth: np.ndarray, mask: np.ndarray | None = None, lo: float | None = None, hi: float | None = None
+) -> np.ndarray:
     """[H, W] metres -> uint8 BGR colour map (turbo); pixels outside ``mask`` black."""
     d = np.nan_to_num(np.asarray(depth, dtype=np.float32))
     m = (d > 0) if mask is None else mask.astype(bool)
@@ -46,7 +57,7 @@ def depth_to_color(depth: np.ndarray, mask: np.ndarray | None = None, lo: float 
     return out
 
 
-LABEL_BAND = 16   # px: height of the strip above a labelled panel's tiles that holds their labels
+LABEL_BAND = 16  # px: height of the strip above a labelled panel's tiles that holds their labels
 
 
 def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = None) -> Path:
@@ -59,8 +70,9 @@ def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = N
         band = np.zeros((LABEL_BAND, panel.shape[1], 3), np.uint8)
         x = 0
         for t, lab in zip(padded, labels):
-            cv2.putText(band, lab, (x + 3, LABEL_BAND - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1,
-                        cv2.LINE_AA)
+            cv2.putText(
+                band, lab, (x + 3, LABEL_BAND - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA
+            )
             x += t.shape[1]
         panel = np.concatenate([band, panel], axis=0)
     write_image(path, panel)
@@ -76,8 +88,15 @@ def plots_available() -> bool:
     return True
 
 
-def plot_curves(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], title: str, xlabel: str,
-                ylabel: str, log_y: bool = False, size: tuple[int, int] = (640, 400)) -> Path:
+def plot_curves(
+    path: Path,
+    series: dict[str, tuple[np.ndarray, np.ndarray]],
+    title: str,
+    xlabel: str,
+    ylabel: str,
+    log_y: bool = False,
+    size: tuple[int, int] = (640, 400),
+) -> Path:
     """Line plot of named (x, y) series to a PNG, written atomically.
 
     Args:
@@ -93,7 +112,7 @@ def plot_curves(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]], ti
         raise MissingDependencyError(f"{Path(path).name}: line plots need matplotlib: {PLOTS_EXTRA}")
     import matplotlib
 
-    matplotlib.use("Agg", force=False)   # files only, never a window
+    matplotlib.use("Agg", force=False)  # files only, never a window
     from matplotlib.figure import Figure
 
     dpi = 100

@@ -5,6 +5,7 @@ during training, from the trainer's callback; the batch driver reads it from the
 print one line per running task. A file, not a message channel: it needs nothing but the shared
 folder the runs are written to, and outlives a killed worker (its pid and host are in it).
 """
+
 from __future__ import annotations
 
 import json
@@ -18,7 +19,7 @@ from .io_utils import write_json
 __all__ = ["PROGRESS_FILE", "PROGRESS_EVERY_S", "ProgressFile", "read_progress", "progress_line", "tail_record"]
 
 PROGRESS_FILE = "progress.json"
-PROGRESS_EVERY_S = 1.0   # seconds between a training task's progress writes
+PROGRESS_EVERY_S = 1.0  # seconds between a training task's progress writes
 
 
 def tail_record(path: Path, max_bytes: int = 8192) -> dict | None:
@@ -35,7 +36,7 @@ def tail_record(path: Path, max_bytes: int = 8192) -> dict | None:
         try:
             rec = json.loads(line)
         except ValueError:
-            continue   # a line cut by the window's start, or one being written
+            continue  # a line cut by the window's start, or one being written
         if isinstance(rec, dict):
             return rec
     return None
@@ -52,7 +53,7 @@ class ProgressFile:
         self.name, self.min_interval_s = name, float(min_interval_s)
         self.fields: dict = {}
         self._last_write = float("-inf")
-        self._start: tuple[int, float] | None = None   # (step, seconds) at this call's first training callback
+        self._start: tuple[int, float] | None = None  # (step, seconds) at this call's first training callback
 
     def stage(self, stage: str, **fields) -> None:
         """Enter ``stage`` (convert, priors, train, eval, render, done, failed) and write at once."""
@@ -77,14 +78,28 @@ class ProgressFile:
             eta = left if eta is None else min(eta, left)
         last = tail_record(trainer.run_dir / "log.jsonl") or {}
         ck = latest_checkpoint(trainer.run_dir)
-        self.fields.update(step=step, steps=steps, time_budget_s=budget, elapsed_s=round(elapsed, 2),
-                           eta_s=None if eta is None else round(eta, 1), loss=last.get("total"),
-                           checkpoint_step=int(ck.stem.split("_")[1]) if ck is not None else None)
+        self.fields.update(
+            step=step,
+            steps=steps,
+            time_budget_s=budget,
+            elapsed_s=round(elapsed, 2),
+            eta_s=None if eta is None else round(eta, 1),
+            loss=last.get("total"),
+            checkpoint_step=int(ck.stem.split("_")[1]) if ck is not None else None,
+        )
         self._write()
 
     def _write(self) -> None:
-        write_json(self.path, {"name": self.name, "pid": os.getpid(), "host": socket.gethostname(),
-                               "updated": time.time(), **self.fields})
+        write_json(
+            self.path,
+            {
+                "name": self.name,
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+                "updated": time.time(),
+                **self.fields,
+            },
+        )
         self._last_write = time.monotonic()
 
 

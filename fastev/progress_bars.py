@@ -11,6 +11,7 @@ every ``LOG_INTERVAL_S`` seconds, since a log shows tqdm's carriage returns as o
     3
     >>> bar.close()
 """
+
 from __future__ import annotations
 
 import sys
@@ -20,8 +21,8 @@ from tqdm import tqdm
 
 __all__ = ["LOG_INTERVAL_S", "TERMINAL_INTERVAL_S", "advance_to", "progress_bar"]
 
-TERMINAL_INTERVAL_S = 0.5   # a bar redrawn faster than this costs time and shows nothing new
-LOG_INTERVAL_S = 10.0       # a log line per 10 s: a few minutes of training is a screenful, not thousands of lines
+TERMINAL_INTERVAL_S = 0.5  # a bar redrawn faster than this costs time and shows nothing new
+LOG_INTERVAL_S = 10.0  # a log line per 10 s: a few minutes of training is a screenful, not thousands of lines
 
 # a log line: the count, elapsed < left and rate, without the bar's block characters
 _LOG_FORMAT = "{desc}: {n_fmt}/{total_fmt} {unit} [{elapsed}<{remaining}, {rate_fmt}{postfix}]"
@@ -38,7 +39,7 @@ class _Lines:
     def write(self, text: str) -> int:
         for part in text.split("\r"):
             part = part.rstrip()
-            if part and part != self.last:   # the redraw that closes a bar repeats the last line when nothing moved
+            if part and part != self.last:  # the redraw that closes a bar repeats the last line when nothing moved
                 self.stream.write(part + "\n")
                 self.last = part
         return len(text)
@@ -60,12 +61,22 @@ def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, 
     Returns:
         a ``tqdm`` object: ``update(n)``, ``set_postfix_str(text)``, ``close()``.
     """
-    stream = sys.stderr   # looked up per bar: a caller (or a test) may have replaced it
+    stream = sys.stderr  # looked up per bar: a caller (or a test) may have replaced it
     terminal = enabled and stream.isatty()
     fmt = None if terminal else (_LOG_FORMAT if total is not None else _LOG_FORMAT_NO_TOTAL)
-    return tqdm(total=total, desc=desc, unit=unit, initial=initial, disable=not enabled, leave=True,
-                file=stream if terminal else _Lines(stream), dynamic_ncols=terminal, bar_format=fmt,
-                mininterval=TERMINAL_INTERVAL_S if terminal else LOG_INTERVAL_S, miniters=1)   # redrawn by time alone
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        initial=initial,
+        disable=not enabled,
+        leave=True,
+        file=stream if terminal else _Lines(stream),
+        dynamic_ncols=terminal,
+        bar_format=fmt,
+        mininterval=TERMINAL_INTERVAL_S if terminal else LOG_INTERVAL_S,
+        miniters=1,
+    )  # redrawn by time alone
 
 
 def advance_to(bar: tqdm, n: int) -> None:

@@ -9,6 +9,7 @@ GPUs), and returns once every task has finished or failed. Ray re-runs a task wh
 its run folder. While tasks run, a board prints one line per running task (read from its
 ``progress.json``) and the counts done / running / failed / queued.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -16,8 +17,8 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Callable, Iterable
 
 from .errors import InputError, MissingDependencyError
 from .progress import progress_line, read_progress
@@ -80,8 +81,9 @@ def import_ray():
     try:
         import ray
     except ImportError:
-        raise MissingDependencyError("running on a Ray cluster needs ray: pip install 'fastev[cluster]' "
-                                     "(on every node of the cluster)") from None
+        raise MissingDependencyError(
+            "running on a Ray cluster needs ray: pip install 'fastev[cluster]' (on every node of the cluster)"
+        ) from None
     return ray
 
 
@@ -94,7 +96,7 @@ def ray_session(options: RayOptions | None):
         return
     ray = import_ray()
     started = not ray.is_initialized()
-    if started:   # "local": a new instance even where a cluster runs on this machine (--address auto joins it)
+    if started:  # "local": a new instance even where a cluster runs on this machine (--address auto joins it)
         ray.init(address=options.address or "local", log_to_driver=True)
     try:
         yield ray
@@ -133,17 +135,29 @@ def gpus_per_task(ray, wanted: float | None) -> float:
     if wanted is None:
         return 1.0 if most >= 1 else 0.0
     if wanted < 0 or (wanted > 1 and not float(wanted).is_integer()):
-        raise InputError("command line", "--gpus-per-task", "0, a fraction below 1 (tasks share a GPU) or a whole "
-                         "number of GPUs", f"{wanted:g}")
+        raise InputError(
+            "command line",
+            "--gpus-per-task",
+            "0, a fraction below 1 (tasks share a GPU) or a whole number of GPUs",
+            f"{wanted:g}",
+        )
     if wanted > most:
-        raise InputError("command line", "--gpus-per-task", f"at most the {most:g} GPU(s) of the cluster's largest "
-                         "node (0 runs the tasks on CPUs)", f"{wanted:g}")
+        raise InputError(
+            "command line",
+            "--gpus-per-task",
+            f"at most the {most:g} GPU(s) of the cluster's largest node (0 runs the tasks on CPUs)",
+            f"{wanted:g}",
+        )
     return float(wanted)
 
 
-def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
-            on_done: Callable[[Outcome], None] | None = None, show_progress: bool = True,
-            stream=None) -> list[Outcome]:
+def run_ray(
+    specs: list[RunSpec],
+    options: RayOptions = RayOptions(),
+    on_done: Callable[[Outcome], None] | None = None,
+    show_progress: bool = True,
+    stream=None,
+) -> list[Outcome]:
     """Run every spec as a Ray task and wait for all; the outcomes in the specs' order.
 
     A task that raises is "failed" (not retried: the error is the input's or the run's); one whose
@@ -153,12 +167,18 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
     with ray_session(options) as ray:
         gpus = gpus_per_task(ray, options.gpus_per_task)
         remote = ray.remote(_call)
-        resources = {"num_gpus": gpus, "num_cpus": options.cpus_per_task, "max_retries": options.max_retries,
-                     "retry_exceptions": False}
+        resources = {
+            "num_gpus": gpus,
+            "num_cpus": options.cpus_per_task,
+            "max_retries": options.max_retries,
+            "retry_exceptions": False,
+        }
         # a task counts as running once its progress file changes (no clocks compared across nodes)
         before = {s.name: (read_progress(s.run_dir) or {}).get("updated") for s in specs}
-        refs = {remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0, options.cpus_per_task): i
-                for i, s in enumerate(specs)}
+        refs = {
+            remote.options(name=s.name, **resources).remote(s.fn, s.kwargs, gpus == 0, options.cpus_per_task): i
+            for i, s in enumerate(specs)
+        }
         outcomes: list[Outcome | None] = [None] * len(specs)
         board = Board(len(specs), sys.stderr if stream is None else stream) if show_progress else None
         pending = list(refs)
@@ -169,7 +189,7 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
                     i = refs[ref]
                     try:
                         o = Outcome(specs[i], "done", ray.get(ref))
-                    except Exception as e:   # the task's own exception (its cause), or Ray's on lost workers
+                    except Exception as e:  # the task's own exception (its cause), or Ray's on lost workers
                         o = Outcome(specs[i], "failed", error=getattr(e, "cause", None) or e)
                     outcomes[i] = o
                     if on_done is not None:
@@ -177,13 +197,13 @@ def run_ray(specs: list[RunSpec], options: RayOptions = RayOptions(),
                 if board is not None:
                     board.show(specs, outcomes, before)
         except BaseException:
-            for ref in pending:   # Ctrl-C: the tasks still queued or running stop too
+            for ref in pending:  # Ctrl-C: the tasks still queued or running stop too
                 ray.cancel(ref, force=True)
             raise
         finally:
             if board is not None:
                 board.close()
-        return outcomes   # type: ignore[return-value]
+        return outcomes  # type: ignore[return-value]
 
 
 class Board:
@@ -202,8 +222,11 @@ class Board:
         self.tqdm = tqdm
         self.bars: dict[str, object] = {}
         # the bars' own rates and times would be of the redraws: the counts and the tasks' ETAs instead
-        self.overall = tqdm(total=total, desc="batch", file=stream, position=0, dynamic_ncols=True,
-                            bar_format="{bar:20} {desc}") if tqdm else None
+        self.overall = (
+            tqdm(total=total, desc="batch", file=stream, position=0, dynamic_ncols=True, bar_format="{bar:20} {desc}")
+            if tqdm
+            else None
+        )
 
     def show(self, specs: list[RunSpec], outcomes: list[Outcome | None], before: dict[str, float | None]) -> None:
         """Redraw: ``outcomes`` (None: not ended) of ``specs``; ``before``: each progress file's time
@@ -245,9 +268,15 @@ class Board:
         for name, doc in running:
             bar = self.bars.get(name)
             if bar is None:
-                bar = self.bars[name] = self.tqdm(total=doc.get("steps") or 1, desc=name, file=self.stream,
-                                                  position=len(self.bars) + 1, leave=False, dynamic_ncols=True,
-                                                  bar_format="{bar:20} {desc}")
+                bar = self.bars[name] = self.tqdm(
+                    total=doc.get("steps") or 1,
+                    desc=name,
+                    file=self.stream,
+                    position=len(self.bars) + 1,
+                    leave=False,
+                    dynamic_ncols=True,
+                    bar_format="{bar:20} {desc}",
+                )
             bar.total = doc.get("steps") or bar.total
             bar.n = bar.total if doc.get("stage") in ("eval", "render") else doc.get("step") or 0
             bar.set_description_str(progress_line(name, doc), refresh=False)

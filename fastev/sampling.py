@@ -15,6 +15,7 @@ Strategies (``train.sampling.strategy``):
 Patch strategies return pixels patch-major: P patches x n x n pixels, row-major inside a patch,
 so renders reshape to [P, n, n, C] for the patch-gradient kernel.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -44,23 +45,35 @@ class PixelBatch:
 
     def head(self, k: int) -> "PixelBatch":
         """The first ``k`` pixels."""
-        return PixelBatch(self.window[:k], self.y[:k], self.x[:k], self.target[:k], self.patch_size,
-                          None if self.limited is None else self.limited[:k])
+        return PixelBatch(
+            self.window[:k],
+            self.y[:k],
+            self.x[:k],
+            self.target[:k],
+            self.patch_size,
+            None if self.limited is None else self.limited[:k],
+        )
 
     def __len__(self) -> int:
         return len(self.y)
 
 
-def patch_probabilities(n_e: torch.Tensor,  # [Q] int, event pixels per patch (0..n*n)
-                        rule: str, offset: float, quotas: list[int], n: int) -> torch.Tensor:
+def patch_probabilities(
+    n_e: torch.Tensor,  # [Q] int, event pixels per patch (0..n*n)
+    rule: str,
+    offset: float,
+    quotas: list[int],
+    n: int,
+) -> torch.Tensor:
     """[Q] float64 probability of drawing each patch (sums to 1)."""
     n_e = n_e.long()
     if rule == "linear":
         w = n_e.double() + float(offset)
     elif rule == "quotas":
         if len(quotas) != n * n + 1:
-            raise InputError("config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})",
-                             str(quotas))
+            raise InputError(
+                "config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})", str(quotas)
+            )
         counts = torch.bincount(n_e, minlength=n * n + 1).double()
         q = torch.tensor(quotas, dtype=torch.float64)
         q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
@@ -82,8 +95,15 @@ class PixelSampler:
     (``fastev.scene.refractory``), or None: batches then say which pixels' windows hold one.
     """
 
-    def __init__(self, cumulative: torch.Tensor, start_frames: torch.Tensor, end_frames: torch.Tensor,
-                 cfg: dict, generator: torch.Generator, limited_cumulative: torch.Tensor | None = None):
+    def __init__(
+        self,
+        cumulative: torch.Tensor,
+        start_frames: torch.Tensor,
+        end_frames: torch.Tensor,
+        cfg: dict,
+        generator: torch.Generator,
+        limited_cumulative: torch.Tensor | None = None,
+    ):
         self.cum = cumulative
         self.limited_cum = limited_cumulative
         self.start = start_frames.long().cpu()
@@ -104,8 +124,9 @@ class PixelSampler:
     def _all_patch_counts(self, chunk: int = 64) -> torch.Tensor:
         """[W, hp*wp] uint8 event pixels per n x n patch of each window."""
         if self.n * self.n > 255:
-            raise InputError("config", "train.sampling.patch_size", "n with n*n <= 255 for density_patches",
-                             str(self.n))
+            raise InputError(
+                "config", "train.sampling.patch_size", "n with n*n <= 255 for density_patches", str(self.n)
+            )
         n, hp, wp = self.n, self.H // self.n, self.W // self.n
         out = torch.empty(len(self.end), hp * wp, dtype=torch.uint8)
         for a in range(0, len(self.end), chunk):
@@ -174,8 +195,9 @@ class PixelSampler:
         return torch.randperm(n, generator=self.gen)[:k]
 
     def _density_patches(self, counts: torch.Tensor, P: int):  # counts: [hp*wp] event pixels per patch
-        prob = patch_probabilities(counts, self.cfg["density_rule"], self.cfg["linear_offset"],
-                                   list(self.cfg["quotas"]), self.n)
+        prob = patch_probabilities(
+            counts, self.cfg["density_rule"], self.cfg["linear_offset"], list(self.cfg["quotas"]), self.n
+        )
         idx = torch.multinomial(prob, P, replacement=True, generator=self.gen)
         wp = self.W // self.n
         return (idx // wp) * self.n, (idx % wp) * self.n

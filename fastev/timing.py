@@ -8,6 +8,7 @@
 When enabled each phase is bracketed by CUDA synchronisations, so GPU work is charged to the
 phase that launched it (this slows the step a little: benchmark totals are timed separately).
 """
+
 from __future__ import annotations
 
 import contextlib

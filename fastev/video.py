@@ -3,6 +3,7 @@
 OpenCV's own mp4 writer gives MPEG-4 Part 2 ('mp4v'), which browsers do not play; imageio-ffmpeg
 ships an ffmpeg binary with libx264, so the same file plays everywhere.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -56,8 +57,16 @@ def write_video(path: str | Path, frames: list[np.ndarray], fps: int) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         try:
-            writer = imageio.get_writer(str(tmp), format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                                        pixelformat="yuv420p", macro_block_size=1, ffmpeg_log_level="error")
+            writer = imageio.get_writer(
+                str(tmp),
+                format="FFMPEG",
+                mode="I",
+                fps=fps,
+                codec="libx264",
+                pixelformat="yuv420p",
+                macro_block_size=1,
+                ffmpeg_log_level="error",
+            )
             with writer:
                 for f in frames:
                     if f.shape[:2] != (h, w):

@@ -10,6 +10,7 @@ underscore-prefixed pure-torch reference beside it. ``with value_checks(False):`
 checks of input values (device reductions and a host sync per call) in hot loops;
 ``fastev_kernels.testing`` counts the ops' kernel launches, for tests.
 """
+
 from .backend import KernelInputError, value_checks, value_checks_enabled
 
 __all__ = ["KernelInputError", "value_checks", "value_checks_enabled"]

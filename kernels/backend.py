@@ -40,7 +40,7 @@ __all__ = [
 _lock = threading.Lock()
 _taichi_device: str | None = None
 _warp_ready = False
-_switch = threading.local()   # .enabled: this thread's value_checks state (absent: the default, on)
+_switch = threading.local()  # .enabled: this thread's value_checks state (absent: the default, on)
 
 
 class KernelInputError(ValueError):
@@ -64,6 +64,7 @@ def first_order_backward(op: str):
     when a gradient flowing in requires grad. This raises instead, naming ``op`` and the way out (its
     torch reference, ``FASTEV_KERNELS_REFERENCE=1``); an ordinary backward runs under ``no_grad``.
     """
+
     def wrap(fn):
         @functools.wraps(fn)
         def backward(ctx, *grads):
@@ -71,10 +72,13 @@ def first_order_backward(op: str):
                 raise RuntimeError(
                     f"{op}: the kernel has first derivatives only, and this backward was asked to build "
                     "a graph for second ones (create_graph=True); set FASTEV_KERNELS_REFERENCE=1 to run "
-                    "the torch reference, which has them")
+                    "the torch reference, which has them"
+                )
             with torch.no_grad():
                 return fn(ctx, *grads)
+
         return backward
+
     return wrap
 
 
@@ -159,11 +163,11 @@ def fetch_checked(value: torch.Tensor, *checks: tuple[torch.Tensor, str | None])
     return first
 
 
-F32_INF_BITS = 0x7F800000   # float32 exponent bits: |x|'s bits >= this <=> x is NaN or +-inf
-F32_NAN_BITS = 0x7FC00000   # a quiet float32 NaN
+F32_INF_BITS = 0x7F800000  # float32 exponent bits: |x|'s bits >= this <=> x is NaN or +-inf
+F32_NAN_BITS = 0x7FC00000  # a quiet float32 NaN
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def taichi_nonfinite_row():
     """Taichi function ``nonfinite_row(a, i, n)``: whether one of ``a[i, 0:n]`` (float32) is NaN or
     infinite, tested on the float bits, which fast math cannot fold away as it may ``x != x``. Shared by
@@ -196,13 +200,13 @@ def ensure_taichi(device: torch.device) -> None:
                 arch = ti.cuda if kind == "cuda" else ti.cpu
                 # offline cache keeps compiled kernels across processes (fast test start-up)
                 extra = {"device_memory_GB": 1.0} if kind == "cuda" else {}
-                ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
-                        log_level=ti.WARN, **extra)
+                ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN, **extra)
             _taichi_device = kind
         elif _taichi_device != kind:
             raise KernelInputError(
                 f"Taichi was initialised for {_taichi_device} tensors in this process; got a {kind} "
-                "tensor. Keep all tensors given to fastev_kernels on one device per process.")
+                "tensor. Keep all tensors given to fastev_kernels on one device per process."
+            )
 
 
 def taichi_arch_name() -> str | None:
@@ -222,8 +226,14 @@ def ensure_warp() -> None:
             _warp_ready = True
 
 
-def check_tensor(name: str, t: torch.Tensor, *, dtype: torch.dtype | tuple[torch.dtype, ...] | None = None,
-                 shape: tuple[int | None, ...] | None = None, device: torch.device | None = None) -> None:
+def check_tensor(
+    name: str,
+    t: torch.Tensor,
+    *,
+    dtype: torch.dtype | tuple[torch.dtype, ...] | None = None,
+    shape: tuple[int | None, ...] | None = None,
+    device: torch.device | None = None,
+) -> None:
     """Raise :class:`KernelInputError` naming ``name`` unless ``t`` matches.
 
     ``shape`` entries that are ``None`` match any size. Non-contiguous tensors are refused

@@ -25,12 +25,19 @@ import torch
 from torch import Tensor
 
 from . import testing
-from .backend import (KernelInputError, check_tensor, check_values, ensure_taichi, first_order_backward,
-                      force_reference, value_checks_enabled)
+from .backend import (
+    KernelInputError,
+    check_tensor,
+    check_values,
+    ensure_taichi,
+    first_order_backward,
+    force_reference,
+    value_checks_enabled,
+)
 
 __all__ = ["composite"]
 
-SAMPLES_PER_LANE = 8   # target samples per (ray, lane) thread
+SAMPLES_PER_LANE = 8  # target samples per (ray, lane) thread
 MAX_LANES = 32
 
 
@@ -40,7 +47,7 @@ def lanes_for(n_samples: int, n_rays: int) -> int:
     return int(min(MAX_LANES, max(1, math.ceil(mean / SAMPLES_PER_LANE))))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _kernels(n_channels: int):
     """Lane-sum, forward and backward kernels for ``n_channels`` values per sample (unrolled).
 
@@ -55,7 +62,7 @@ def _kernels(n_channels: int):
     C = n_channels
     f32, i32 = ti.f32, ti.i32
     arr = ti.types.ndarray
-    DEPTH, OPACITY, TAU = C, C + 1, C + 2    # rows of `lanes`
+    DEPTH, OPACITY, TAU = C, C + 1, C + 2  # rows of `lanes`
 
     @ti.func
     def lane_range(start: i32, count: i32, lane: i32, n_lanes: i32, n_samples: i32):
@@ -68,8 +75,9 @@ def _kernels(n_channels: int):
         return a, ti.min(s + c, a + seg)
 
     @ti.kernel
-    def lane_optical_depth(samples: arr(dtype=f32, ndim=2), packed_info: arr(dtype=i32, ndim=2),
-                           lanes: arr(dtype=f32, ndim=3)):
+    def lane_optical_depth(
+        samples: arr(dtype=f32, ndim=2), packed_info: arr(dtype=i32, ndim=2), lanes: arr(dtype=f32, ndim=3)
+    ):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
@@ -79,9 +87,14 @@ def _kernels(n_channels: int):
             lanes[TAU, r, lane] = s
 
     @ti.kernel
-    def forward(samples: arr(dtype=f32, ndim=2), values: arr(dtype=f32, ndim=2),
-                packed_info: arr(dtype=i32, ndim=2), threshold: f32,
-                lanes: arr(dtype=f32, ndim=3), weights: arr(dtype=f32, ndim=1)):
+    def forward(
+        samples: arr(dtype=f32, ndim=2),
+        values: arr(dtype=f32, ndim=2),
+        packed_info: arr(dtype=i32, ndim=2),
+        threshold: f32,
+        lanes: arr(dtype=f32, ndim=3),
+        weights: arr(dtype=f32, ndim=1),
+    ):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
@@ -109,8 +122,12 @@ def _kernels(n_channels: int):
             lanes[OPACITY, r, lane] = opa
 
     @ti.kernel
-    def lane_weight_grads(weights: arr(dtype=f32, ndim=1), grad_weights: arr(dtype=f32, ndim=1),
-                          packed_info: arr(dtype=i32, ndim=2), lane_wg: arr(dtype=f32, ndim=2)):
+    def lane_weight_grads(
+        weights: arr(dtype=f32, ndim=1),
+        grad_weights: arr(dtype=f32, ndim=1),
+        packed_info: arr(dtype=i32, ndim=2),
+        lane_wg: arr(dtype=f32, ndim=2),
+    ):
         L = lane_wg.shape[1]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, weights.shape[0])
@@ -120,11 +137,19 @@ def _kernels(n_channels: int):
             lane_wg[r, lane] = s
 
     @ti.kernel
-    def backward(samples: arr(dtype=f32, ndim=2), values: arr(dtype=f32, ndim=2),
-                 packed_info: arr(dtype=i32, ndim=2), threshold: f32, lanes: arr(dtype=f32, ndim=3),
-                 grads: arr(dtype=f32, ndim=2), grad_weights: arr(dtype=f32, ndim=1),
-                 lane_wg: arr(dtype=f32, ndim=2), has_grad_weights: ti.template(),
-                 grad_sigmas: arr(dtype=f32, ndim=1), grad_values: arr(dtype=f32, ndim=2)):
+    def backward(
+        samples: arr(dtype=f32, ndim=2),
+        values: arr(dtype=f32, ndim=2),
+        packed_info: arr(dtype=i32, ndim=2),
+        threshold: f32,
+        lanes: arr(dtype=f32, ndim=3),
+        grads: arr(dtype=f32, ndim=2),
+        grad_weights: arr(dtype=f32, ndim=1),
+        lane_wg: arr(dtype=f32, ndim=2),
+        has_grad_weights: ti.template(),
+        grad_sigmas: arr(dtype=f32, ndim=1),
+        grad_values: arr(dtype=f32, ndim=2),
+    ):
         L = lanes.shape[2]
         for r, lane in ti.ndrange(packed_info.shape[0], L):
             a, b = lane_range(packed_info[r, 0], packed_info[r, 1], lane, L, samples.shape[0])
@@ -169,8 +194,9 @@ def _kernels(n_channels: int):
 
 class _Composite(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor,
-                threshold: float):
+    def forward(
+        ctx, sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor, threshold: float
+    ):
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         device = sigmas.device
         n_lanes = lanes_for(sigmas.shape[0], n_rays)
@@ -184,7 +210,7 @@ class _Composite(torch.autograd.Function):
             lane_optical_depth(samples, packed_info, lanes)
             forward(samples, values, packed_info, threshold, lanes, weights)
             testing.note_launch("composite.forward")
-        totals = lanes[:n_channels + 2].sum(dim=2)          # [C + 2, R]
+        totals = lanes[: n_channels + 2].sum(dim=2)  # [C + 2, R]
         color = totals[:n_channels].t().contiguous()
         depth, opacity = totals[n_channels], totals[n_channels + 1]
         ctx.set_materialize_grads(False)
@@ -201,27 +227,51 @@ class _Composite(torch.autograd.Function):
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         no_grads = all(g is None for g in (grad_color, grad_depth, grad_opacity, grad_weights))
         if n_rays and samples.shape[0] and not no_grads:
+
             def ready(g, shape):
                 if g is None:
                     return torch.zeros(shape, dtype=torch.float32, device=samples.device)
                 return g.detach().to(torch.float32)
 
             _, _, lane_weight_grads, backward = _kernels(n_channels)
-            grads = torch.cat((ready(grad_color, (n_rays, n_channels)), ready(grad_depth, (n_rays,))[:, None],
-                               ready(grad_opacity, (n_rays,))[:, None]), dim=1)    # [R, C + 2]
+            grads = torch.cat(
+                (
+                    ready(grad_color, (n_rays, n_channels)),
+                    ready(grad_depth, (n_rays,))[:, None],
+                    ready(grad_opacity, (n_rays,))[:, None],
+                ),
+                dim=1,
+            )  # [R, C + 2]
             g_weights = ready(grad_weights, (1,)).contiguous()
             lane_wg = torch.zeros(n_rays, lanes.shape[2], dtype=torch.float32, device=samples.device)
             if grad_weights is not None:
                 lane_weight_grads(weights.detach(), g_weights, packed_info, lane_wg)
-            backward(samples, values, packed_info, ctx.threshold, lanes, grads, g_weights, lane_wg,
-                     grad_weights is not None, grad_sigmas, grad_values)
+            backward(
+                samples,
+                values,
+                packed_info,
+                ctx.threshold,
+                lanes,
+                grads,
+                g_weights,
+                lane_wg,
+                grad_weights is not None,
+                grad_sigmas,
+                grad_values,
+            )
             testing.note_launch("composite.backward")
         needs = ctx.needs_input_grad
         return (grad_sigmas if needs[0] else None, grad_values if needs[1] else None, None, None, None, None)
 
 
-def _check_inputs(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor,
-                  dtype: torch.dtype | tuple[torch.dtype, ...]) -> None:
+def _check_inputs(
+    sigmas: Tensor,
+    values: Tensor,
+    t_starts: Tensor,
+    t_ends: Tensor,
+    packed_info: Tensor,
+    dtype: torch.dtype | tuple[torch.dtype, ...],
+) -> None:
     check_tensor("sigmas", sigmas, dtype=dtype, shape=(None,))
     n, device = sigmas.shape[0], sigmas.device
     check_tensor("values", values, dtype=sigmas.dtype, shape=(n, None), device=device)
@@ -232,8 +282,10 @@ def _check_inputs(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tens
         raise KernelInputError("values: expected at least one channel")
     for name, t in (("t_starts", t_starts), ("t_ends", t_ends)):
         if t.requires_grad and torch.is_grad_enabled():
-            raise KernelInputError(f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
-                                   "does not require grad (e.g. .detach())")
+            raise KernelInputError(
+                f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
+                "does not require grad (e.g. .detach())"
+            )
     if value_checks_enabled():
         _check_values(sigmas, t_starts, t_ends, packed_info)
 
@@ -248,11 +300,14 @@ def _check_values(sigmas: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info:
         checks.append(((sigmas < 0).any(), "sigmas: expected densities >= 0 (1/m)"))
         checks.append(((t_ends < t_starts).any(), "t_starts, t_ends: expected t_ends >= t_starts for every sample"))
     if packed_info.shape[0]:
-        start, count = packed_info[:, 0].long(), packed_info[:, 1].long()   # int64: no wrap-around in the sum
+        start, count = packed_info[:, 0].long(), packed_info[:, 1].long()  # int64: no wrap-around in the sum
         end = start + count
-        checks.append((((start < 0) | (count < 0) | (end > n)).any(),
-                       f"packed_info: every (start, count) must satisfy start, count >= 0 and start + count <= {n} "
-                       "samples"))
+        checks.append(
+            (
+                ((start < 0) | (count < 0) | (end > n)).any(),
+                f"packed_info: every (start, count) must satisfy start, count >= 0 and start + count <= {n} samples",
+            )
+        )
         # rays in sample order (as march_rays packs them) cannot overlap; any other order is sorted first
         checks.append(((start[1:] < end[:-1]).any(), None))
     flags = check_values(*checks)
@@ -262,13 +317,14 @@ def _check_values(sigmas: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info:
         check_values(((s0[1:] < end[used][order][:-1]).any(), overlap))
 
 
-def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
-              values: Tensor,       # [S, C] float32 colour or log-intensity per sample
-              t_starts: Tensor,     # [S] float32 interval starts, metres
-              t_ends: Tensor,       # [S] float32 interval ends, metres
-              packed_info: Tensor,  # [R, 2] int32 (first sample, count); a ray's samples contiguous, in order
-              transmittance_threshold: float = 1e-4,
-              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def composite(
+    sigmas: Tensor,  # [S] float32 density (1/m), >= 0
+    values: Tensor,  # [S, C] float32 colour or log-intensity per sample
+    t_starts: Tensor,  # [S] float32 interval starts, metres
+    t_ends: Tensor,  # [S] float32 interval ends, metres
+    packed_info: Tensor,  # [R, 2] int32 (first sample, count); a ray's samples contiguous, in order
+    transmittance_threshold: float = 1e-4,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Composite packed samples along their rays; differentiable w.r.t. ``sigmas`` and ``values``.
 
     Returns:
@@ -301,14 +357,20 @@ def composite(sigmas: Tensor,       # [S] float32 density (1/m), >= 0
     return _Composite.apply(sigmas, values, t_starts, t_ends, packed_info, float(transmittance_threshold))
 
 
-def _composite_reference(sigmas: Tensor, values: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info: Tensor,
-                         transmittance_threshold: float = 1e-4) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _composite_reference(
+    sigmas: Tensor,
+    values: Tensor,
+    t_starts: Tensor,
+    t_ends: Tensor,
+    packed_info: Tensor,
+    transmittance_threshold: float = 1e-4,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Torch version of :func:`composite` (any float dtype, torch autograd): the samples are laid
     out as a dense [R, longest ray] table for a per-ray exclusive cumsum of ``tau``."""
     device, dtype = sigmas.device, sigmas.dtype
     n_rays, n_samples = packed_info.shape[0], sigmas.shape[0]
     start, count = packed_info[:, 0].long(), packed_info[:, 1].long()
-    start = start.clamp(0, n_samples)                               # the kernel's clamp of unchecked ranges
+    start = start.clamp(0, n_samples)  # the kernel's clamp of unchecked ranges
     count = torch.minimum(count.clamp(min=0), n_samples - start)
     rays = torch.repeat_interleave(torch.arange(n_rays, device=device), count)
     first = torch.cumsum(count, 0) - count

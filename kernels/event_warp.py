@@ -48,6 +48,7 @@ the bilinear weights, by a hand-written Warp kernel. All windows go in one launc
 where Warp runs a launch on one core, a batch sorted by window is split at window boundaries into
 one launch per torch CPU thread, run concurrently (the same votes, so the same result).
 """
+
 from __future__ import annotations
 
 import math
@@ -58,14 +59,22 @@ import warp as wp
 from torch import Tensor
 
 from . import testing
-from .backend import (KernelInputError, check_int, check_tensor, ensure_warp, first_order_backward, force_reference,
-                      value_checks_enabled)
+from .backend import (
+    KernelInputError,
+    check_int,
+    check_tensor,
+    ensure_warp,
+    first_order_backward,
+    force_reference,
+    value_checks_enabled,
+)
 
 __all__ = ["MODELS", "warp_events", "iwe_contrast", "param_count", "grid_node_weights", "grid_axis_stencil"]
 
 MODELS = ("translation", "homography", "patch_flow", "grid_flow")
 _MODEL_ID = {"translation": 0, "homography": 1, "patch_flow": 2, "grid_flow": 3}
 _MIN_DEPTH = 1e-8
+
 
 def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
     """K, the number of motion parameters per window of ``model``.
@@ -138,8 +147,16 @@ def _param_slots(x: float, y: float, model: int, height: int, width: int, rows: 
 @wp.func
 def _gather_params(params: wp.array2d(dtype=float), w: int, sl: _vec8i) -> _vec8:
     # the 8 entries of window w's params at the slots _param_slots picked
-    return _vec8(params[w, sl[0]], params[w, sl[1]], params[w, sl[2]], params[w, sl[3]], params[w, sl[4]],
-                 params[w, sl[5]], params[w, sl[6]], params[w, sl[7]])
+    return _vec8(
+        params[w, sl[0]],
+        params[w, sl[1]],
+        params[w, sl[2]],
+        params[w, sl[3]],
+        params[w, sl[4]],
+        params[w, sl[5]],
+        params[w, sl[6]],
+        params[w, sl[7]],
+    )
 
 
 @wp.func
@@ -163,8 +180,7 @@ def _homography_terms(x: float, y: float, dt: float, p: _vec8, height: int, widt
 
 
 @wp.func
-def _warp_point(x: float, y: float, dt: float, p: _vec8, fr: wp.vec2, model: int, height: int,
-                width: int) -> wp.vec3:
+def _warp_point(x: float, y: float, dt: float, p: _vec8, fr: wp.vec2, model: int, height: int, width: int) -> wp.vec3:
     # (x', y', ok) from the params p that _param_slots picked; ok = 0 where the warp is undefined or
     # every bilinear neighbour of (x', y') lies outside the image (NaN included)
     xw = float(0.0)
@@ -196,10 +212,20 @@ def _bilinear_corner(q: wp.vec3) -> wp.vec4:
 
 
 @wp.kernel
-def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
-                    weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
-                    params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
-                    cols: int, iwe: wp.array3d(dtype=float)):
+def _forward_kernel(
+    xs: wp.array(dtype=float),
+    ys: wp.array(dtype=float),
+    dts: wp.array(dtype=float),
+    weights: wp.array(dtype=float),
+    wids: wp.array(dtype=wp.int32),
+    params: wp.array2d(dtype=float),
+    model: int,
+    height: int,
+    width: int,
+    rows: int,
+    cols: int,
+    iwe: wp.array3d(dtype=float),
+):
     i = wp.tid()
     w = int(wids[i])
     if w < 0 or w >= params.shape[0]:
@@ -237,10 +263,21 @@ def _forward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: w
 
 
 @wp.func
-def _event_param_grad(i: int, xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
-                      weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
-                      params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
-                      cols: int, grad_iwe: wp.array3d(dtype=float)):
+def _event_param_grad(
+    i: int,
+    xs: wp.array(dtype=float),
+    ys: wp.array(dtype=float),
+    dts: wp.array(dtype=float),
+    weights: wp.array(dtype=float),
+    wids: wp.array(dtype=wp.int32),
+    params: wp.array2d(dtype=float),
+    model: int,
+    height: int,
+    width: int,
+    rows: int,
+    cols: int,
+    grad_iwe: wp.array3d(dtype=float),
+):
     # event i's gradient of the loss with respect to its window's params: (window, -1 for none; the 8
     # slots of _param_slots; the 8 values, 0 where a slot is repeated or unused)
     none = _vec8(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -284,7 +321,7 @@ def _event_param_grad(i: int, xs: wp.array(dtype=float), ys: wp.array(dtype=floa
         h = _homography_terms(x, y, dt, p, height, width)
         u = h[0]
         v = h[1]
-        s = -dt * h[5] / h[4]         # d(f a / c)/da times da/dh = -dt * (u, v, 1)
+        s = -dt * h[5] / h[4]  # d(f a / c)/da times da/dh = -dt * (u, v, 1)
         ga = gx * s
         gb = gy * s
         # d(x')/dc = -f a / c^2, dc/dh6 = -dt u -> f a dt u / c^2 (likewise y', h7)
@@ -293,8 +330,20 @@ def _event_param_grad(i: int, xs: wp.array(dtype=float), ys: wp.array(dtype=floa
     if model == 3:
         # x' = x - dt * sum_n w_n vx_n: each of the four nodes gets -dt * w_n * (gx, gy)
         nw = _node_weights(fr)
-        return w, sl, _vec8(-dt * gx * nw[0], -dt * gy * nw[0], -dt * gx * nw[1], -dt * gy * nw[1],
-                            -dt * gx * nw[2], -dt * gy * nw[2], -dt * gx * nw[3], -dt * gy * nw[3])
+        return (
+            w,
+            sl,
+            _vec8(
+                -dt * gx * nw[0],
+                -dt * gy * nw[0],
+                -dt * gx * nw[1],
+                -dt * gy * nw[1],
+                -dt * gx * nw[2],
+                -dt * gy * nw[2],
+                -dt * gx * nw[3],
+                -dt * gy * nw[3],
+            ),
+        )
     return w, sl, _vec8(-dt * gx, -dt * gy, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
@@ -306,11 +355,22 @@ def _add_param_grad(grad_params: wp.array2d(dtype=float), w: int, sl: _vec8i, g:
 
 
 @wp.kernel
-def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
-                     weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
-                     params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
-                     cols: int, per_thread: int, grad_iwe: wp.array3d(dtype=float),
-                     grad_params: wp.array2d(dtype=float)):
+def _backward_kernel(
+    xs: wp.array(dtype=float),
+    ys: wp.array(dtype=float),
+    dts: wp.array(dtype=float),
+    weights: wp.array(dtype=float),
+    wids: wp.array(dtype=wp.int32),
+    params: wp.array2d(dtype=float),
+    model: int,
+    height: int,
+    width: int,
+    rows: int,
+    cols: int,
+    per_thread: int,
+    grad_iwe: wp.array3d(dtype=float),
+    grad_params: wp.array2d(dtype=float),
+):
     # thread t takes events [t * per_thread, (t + 1) * per_thread): consecutive events of one window
     # whose gradients land in the same slots (always for translation and homography) are summed in
     # registers and added once. With one add per event, every event of a window hit the same 8
@@ -324,8 +384,7 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
     run_sl = _vec8i(0, 0, 0, 0, 0, 0, 0, 0)
     acc = _vec8(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     for i in range(a, b):
-        w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols,
-                                     grad_iwe)
+        w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols, grad_iwe)
         if w >= 0:
             same = w == run_w and (model <= 1 or (model == 2 and sl[0] == run_sl[0]))
             if not same:
@@ -341,11 +400,22 @@ def _backward_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: 
 
 
 @wp.kernel
-def _backward_single_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float), dts: wp.array(dtype=float),
-                            weights: wp.array(dtype=float), wids: wp.array(dtype=wp.int32),
-                            params: wp.array2d(dtype=float), model: int, height: int, width: int, rows: int,
-                            cols: int, per_thread: int, grad_iwe: wp.array3d(dtype=float),
-                            grad_params: wp.array2d(dtype=float)):
+def _backward_single_kernel(
+    xs: wp.array(dtype=float),
+    ys: wp.array(dtype=float),
+    dts: wp.array(dtype=float),
+    weights: wp.array(dtype=float),
+    wids: wp.array(dtype=wp.int32),
+    params: wp.array2d(dtype=float),
+    model: int,
+    height: int,
+    width: int,
+    rows: int,
+    cols: int,
+    per_thread: int,
+    grad_iwe: wp.array3d(dtype=float),
+    grad_params: wp.array2d(dtype=float),
+):
     # _backward_kernel at per_thread = 1 without the run bookkeeping (grid_flow; patch_flow on CUDA):
     # with it, those two backwards took 1.4 ms more on an H100 than the one-add form before it. A
     # kernel of its own (same arguments, as Warp needs them spelled out) rather than a branch inside
@@ -357,8 +427,16 @@ def _backward_single_kernel(xs: wp.array(dtype=float), ys: wp.array(dtype=float)
         _add_param_grad(grad_params, w, sl, g)
 
 
-def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, outputs: list,
-            chunks: list[tuple[int, int]] | None = None, per_thread: int = 1) -> None:
+def _launch(
+    kernel,
+    n: int,
+    device: torch.device,
+    arrays: list,
+    scalars: list,
+    outputs: list,
+    chunks: list[tuple[int, int]] | None = None,
+    per_thread: int = 1,
+) -> None:
     """Launch ``kernel`` over the ``n`` events, ``per_thread`` consecutive events per thread; on the
     CPU, over each event range of ``chunks`` in its own thread (Warp's CPU backend runs a launch on
     one core; a launch releases the GIL)."""
@@ -376,7 +454,7 @@ def _launch(kernel, n: int, device: torch.device, arrays: list, scalars: list, o
         wa = [wp.from_torch(t.detach()[a:b] if t.dim() == 1 else t.detach(), requires_grad=False) for t in arrays]
         wp.launch(kernel, dim=-(-(b - a) // per_thread), inputs=wa + scalars, outputs=wo, device=wdev)
 
-    if kernel not in _loaded or len(chunks) == 1:   # the first launch loads the module: not concurrently
+    if kernel not in _loaded or len(chunks) == 1:  # the first launch loads the module: not concurrently
         run(*chunks[0])
         _loaded.add(kernel)
         chunks = chunks[1:]
@@ -396,7 +474,7 @@ def _run_length(model_id: int, device: torch.device) -> int:
 _RUN_LENGTH = {"cuda": 32, "cpu": 256}
 _loaded: set = set()
 _pools: dict[int, ThreadPoolExecutor] = {}
-_MIN_CHUNK = 1 << 16   # events per CPU thread below which splitting a launch does not pay
+_MIN_CHUNK = 1 << 16  # events per CPU thread below which splitting a launch does not pay
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
@@ -419,9 +497,9 @@ def _window_chunks(window_ids: Tensor) -> list[tuple[int, int]] | None:
     cuts = [0]
     for j in range(1, threads):
         target = j * n // threads
-        w = window_ids[target:target + 1]
-        lo = int(torch.searchsorted(window_ids, w, right=False))   # start of that window's run
-        hi = int(torch.searchsorted(window_ids, w, right=True))    # its end
+        w = window_ids[target : target + 1]
+        lo = int(torch.searchsorted(window_ids, w, right=False))  # start of that window's run
+        hi = int(torch.searchsorted(window_ids, w, right=True))  # its end
         cut = lo if target - lo <= hi - target else hi
         if cuts[-1] < cut < n:
             cuts.append(cut)
@@ -435,8 +513,15 @@ class _WarpEvents(torch.autograd.Function):
         iwe = torch.zeros((params.shape[0], height, width), dtype=torch.float32, device=params.device)
         ctx.chunks = _window_chunks(window_ids) if xs.numel() else None
         if xs.numel():
-            _launch(_forward_kernel, xs.numel(), params.device, [xs, ys, dts, weights, window_ids, params],
-                    [model_id, height, width, rows, cols], [iwe], ctx.chunks)
+            _launch(
+                _forward_kernel,
+                xs.numel(),
+                params.device,
+                [xs, ys, dts, weights, window_ids, params],
+                [model_id, height, width, rows, cols],
+                [iwe],
+                ctx.chunks,
+            )
             testing.note_launch("warp_events.forward")
         ctx.save_for_backward(xs, ys, dts, weights, window_ids, params)
         ctx.consts = (model_id, height, width, rows, cols)
@@ -450,18 +535,26 @@ class _WarpEvents(torch.autograd.Function):
         if xs.numel():
             per_thread = _run_length(ctx.consts[0], params.device)
             kernel = _backward_single_kernel if per_thread == 1 else _backward_kernel
-            _launch(kernel, xs.numel(), params.device,
-                    [xs, ys, dts, weights, window_ids, params], [*ctx.consts, per_thread],
-                    [grad_iwe.to(torch.float32).contiguous(), grad_params], ctx.chunks, per_thread)
+            _launch(
+                kernel,
+                xs.numel(),
+                params.device,
+                [xs, ys, dts, weights, window_ids, params],
+                [*ctx.consts, per_thread],
+                [grad_iwe.to(torch.float32).contiguous(), grad_params],
+                ctx.chunks,
+                per_thread,
+            )
             testing.note_launch("warp_events.backward")
         return None, None, None, None, None, grad_params, None, None, None, None, None
 
 
-_MAX_SIDE = 1 << 20   # pixels (or patches, nodes) along an image side at most
+_MAX_SIDE = 1 << 20  # pixels (or patches, nodes) along an image side at most
 
 
-def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid,
-                  float_dtypes) -> tuple[int, int]:
+def _check_inputs(
+    xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid, float_dtypes
+) -> tuple[int, int]:
     if model not in MODELS:
         raise KernelInputError(f"model: expected one of {MODELS}, got {model!r}")
     check_int("height", height, 1, _MAX_SIDE)
@@ -477,11 +570,13 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
     check_tensor("window_ids", window_ids, dtype=torch.int32, shape=(n,), device=device)
     for name, t in (("xs", xs), ("ys", ys), ("dts", dts), ("weights", weights)):
         if t.requires_grad and torch.is_grad_enabled():
-            raise KernelInputError(f"{name}: the kernel gives gradients for params only; pass a tensor that "
-                                   "does not require grad (e.g. .detach())")
+            raise KernelInputError(
+                f"{name}: the kernel gives gradients for params only; pass a tensor that "
+                "does not require grad (e.g. .detach())"
+            )
     if n and params.shape[0] == 0:
         raise KernelInputError("params: expected at least one window when events are given")
-    if n and value_checks_enabled():   # one host sync for both checks
+    if n and value_checks_enabled():  # one host sync for both checks
         lo, hi = torch.aminmax(window_ids)
         lo, hi, bad = torch.stack([lo.long(), hi.long(), (~torch.isfinite(weights)).any().long()]).tolist()
         if lo < 0 or hi >= params.shape[0]:
@@ -491,15 +586,19 @@ def _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width
     return rows, cols
 
 
-def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
-                ys: Tensor,          # [N] float32 pixel row
-                dts: Tensor,         # [N] float32 time offset t_event - t_ref of its window (seconds, or any unit)
-                weights: Tensor,     # [N] float32 vote weight (1, or polarity)
-                window_ids: Tensor,  # [N] int32 window of each event, in [0, W)
-                params: Tensor,      # [W, K] float32 motion parameters per window (K by model)
-                *, model: str, height: int, width: int,
-                patch_grid: tuple[int, int] = (1, 1),  # (rows, cols) of patches (patch_flow) or nodes (grid_flow)
-                ) -> Tensor:         # [W, height, width] float32 image of warped events (IWE)
+def warp_events(
+    xs: Tensor,  # [N] float32 pixel column of each event
+    ys: Tensor,  # [N] float32 pixel row
+    dts: Tensor,  # [N] float32 time offset t_event - t_ref of its window (seconds, or any unit)
+    weights: Tensor,  # [N] float32 vote weight (1, or polarity)
+    window_ids: Tensor,  # [N] int32 window of each event, in [0, W)
+    params: Tensor,  # [W, K] float32 motion parameters per window (K by model)
+    *,
+    model: str,
+    height: int,
+    width: int,
+    patch_grid: tuple[int, int] = (1, 1),  # (rows, cols) of patches (patch_flow) or nodes (grid_flow)
+) -> Tensor:  # [W, height, width] float32 image of warped events (IWE)
     """Warp events to their window's reference time and vote them bilinearly into one IWE per window.
 
     The models and their parameters are described in the module docstring; velocities are per
@@ -510,8 +609,8 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
     Value checks (``fastev_kernels.value_checks``): a window id outside [0, W) or a non-finite weight
     raises :class:`KernelInputError`. With the checks off, an event of no window votes nowhere and
     adds nothing to the gradient (the kernels skip it; the result equals that without the event),
-    and a non-finite weight is numeric only (NaN or inf votes in its window). Differentiable with respect to ``params`` only. Runs on the Warp
-    device matching the tensors (cpu or cuda), all windows in one launch; with
+    and a non-finite weight is numeric only (NaN or inf votes in its window). Differentiable with respect to
+    ``params`` only. Runs on the Warp device matching the tensors (cpu or cuda), all windows in one launch; with
     ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
 
     >>> import torch
@@ -522,25 +621,39 @@ def warp_events(xs: Tensor,          # [N] float32 pixel column of each event
     >>> iwe[0, 1].tolist()   # both events land on x = 2
     [0.0, 0.0, 2.0, 0.0, 0.0]
     """
-    rows, cols = _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid,
-                               (torch.float32,))
+    rows, cols = _check_inputs(
+        xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid, (torch.float32,)
+    )
     if force_reference():
-        return _warp_events_reference(xs, ys, dts, weights, window_ids, params, model=model, height=height,
-                                      width=width, patch_grid=(rows, cols))
+        return _warp_events_reference(
+            xs, ys, dts, weights, window_ids, params, model=model, height=height, width=width, patch_grid=(rows, cols)
+        )
     ensure_warp()
-    return _WarpEvents.apply(xs, ys, dts, weights, window_ids, params, _MODEL_ID[model], int(height),
-                             int(width), rows, cols)
+    return _WarpEvents.apply(
+        xs, ys, dts, weights, window_ids, params, _MODEL_ID[model], int(height), int(width), rows, cols
+    )
 
 
-def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor, window_ids: Tensor,
-                           params: Tensor, *, model: str, height: int, width: int,
-                           patch_grid: tuple[int, int] = (1, 1)) -> Tensor:
+def _warp_events_reference(
+    xs: Tensor,
+    ys: Tensor,
+    dts: Tensor,
+    weights: Tensor,
+    window_ids: Tensor,
+    params: Tensor,
+    *,
+    model: str,
+    height: int,
+    width: int,
+    patch_grid: tuple[int, int] = (1, 1),
+) -> Tensor:
     """Pure-torch ``warp_events`` (same math, ``index_add_``), differentiable by autograd; any float dtype."""
-    rows, cols = _check_inputs(xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid,
-                               (torch.float32, torch.float64))
-    ok = (window_ids >= 0) & (window_ids < params.shape[0])   # the kernels skip events of no window
+    rows, cols = _check_inputs(
+        xs, ys, dts, weights, window_ids, params, model, height, width, patch_grid, (torch.float32, torch.float64)
+    )
+    ok = (window_ids >= 0) & (window_ids < params.shape[0])  # the kernels skip events of no window
     wid = torch.where(ok, window_ids, 0).long()
-    p = params[wid]                                   # [N, K]
+    p = params[wid]  # [N, K]
     if model == "homography":
         f = float(max(width, height))
         cx, cy = width * 0.5, height * 0.5
@@ -588,10 +701,11 @@ def _warp_events_reference(xs: Tensor, ys: Tensor, dts: Tensor, weights: Tensor,
     return flat.view(params.shape[0], height, width)
 
 
-def grid_axis_stencil(x: Tensor,    # [...] coordinate along one image axis, pixels
-                      size: int,      # the image's extent along that axis, pixels
-                      n: int,         # grid_flow's nodes along that axis
-                      ) -> tuple[Tensor, Tensor, Tensor]:  # node i0, i1 [...] long, weight of i1 [...]
+def grid_axis_stencil(
+    x: Tensor,  # [...] coordinate along one image axis, pixels
+    size: int,  # the image's extent along that axis, pixels
+    n: int,  # grid_flow's nodes along that axis
+) -> tuple[Tensor, Tensor, Tensor]:  # node i0, i1 [...] long, weight of i1 [...]
     """grid_flow's bilinear stencil along one axis (nodes spread over the image, positions outside
     clamped to its border); :func:`grid_node_weights` is its product over the two axes."""
     if n == 1:
@@ -602,11 +716,13 @@ def grid_axis_stencil(x: Tensor,    # [...] coordinate along one image axis, pix
     return i0.long(), i0.long() + 1, u - i0
 
 
-def grid_node_weights(xs: Tensor,   # [...] pixel column of each point
-                      ys: Tensor,   # [...] pixel row
-                      height: int, width: int,
-                      nodes: tuple[int, int],  # (rows, cols) of grid_flow's nodes
-                      ) -> tuple[Tensor, Tensor]:  # node index [..., 4] long (r * cols + c), weight [..., 4]
+def grid_node_weights(
+    xs: Tensor,  # [...] pixel column of each point
+    ys: Tensor,  # [...] pixel row
+    height: int,
+    width: int,
+    nodes: tuple[int, int],  # (rows, cols) of grid_flow's nodes
+) -> tuple[Tensor, Tensor]:  # node index [..., 4] long (r * cols + c), weight [..., 4]
     """The four grid_flow nodes around each point and their bilinear weights (summing to 1): the
     stencil the Warp kernel uses, for callers that need the field's nodes (e.g. events per node).
     Positions outside the image are clamped to its border; differentiable in the weights.
@@ -623,8 +739,9 @@ def grid_node_weights(xs: Tensor,   # [...] pixel column of each point
     return idx, wts
 
 
-def _grid_velocity_reference(xs: Tensor, ys: Tensor, p: Tensor, height: int, width: int, rows: int,
-                             cols: int) -> tuple[Tensor, Tensor]:
+def _grid_velocity_reference(
+    xs: Tensor, ys: Tensor, p: Tensor, height: int, width: int, rows: int, cols: int
+) -> tuple[Tensor, Tensor]:
     """Bilinear node velocities (vx [N], vy [N]) at the events' positions; p: [N, 2 rows cols] their window's nodes."""
     idx, wts = grid_node_weights(xs, ys, height, width, (rows, cols))
     return (wts * p.gather(1, 2 * idx)).sum(dim=1), (wts * p.gather(1, 2 * idx + 1)).sum(dim=1)
@@ -650,7 +767,7 @@ def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
     taps = k.tolist()
     out = img * taps[r]
     for i, tap in enumerate(taps):
-        o = i - r   # out[j] += tap * img[j + o] where 0 <= j + o < n
+        o = i - r  # out[j] += tap * img[j + o] where 0 <= j + o < n
         if o == 0 or abs(o) >= n:
             continue
         if o > 0:
@@ -665,7 +782,7 @@ def _smooth(img: Tensor, k: Tensor | None) -> Tensor:
     return img if k is None else _blur_axis(_blur_axis(img, k, 2), k, 1)
 
 
-_CHUNK_PIXELS = 1 << 20   # CPU: the smoothed variance runs over this many pixels of windows at a time
+_CHUNK_PIXELS = 1 << 20  # CPU: the smoothed variance runs over this many pixels of windows at a time
 
 
 def _pixel_chunks(iwe: Tensor) -> list[tuple[int, int]]:
@@ -716,8 +833,11 @@ class _SmoothedVariance(torch.autograd.Function):
     def backward(ctx, grad_out):
         (centred,) = ctx.saved_tensors
         scale = 2.0 * grad_out
-        return _joined([_smooth(centred[a:b] * scale[a:b, None, None], ctx.k)
-                        for a, b in _pixel_chunks(centred)]), None, None
+        return (
+            _joined([_smooth(centred[a:b] * scale[a:b, None, None], ctx.k) for a, b in _pixel_chunks(centred)]),
+            None,
+            None,
+        )
 
 
 def _check_contrast_inputs(iwe, sigma, mask) -> None:
@@ -729,16 +849,19 @@ def _check_contrast_inputs(iwe, sigma, mask) -> None:
         raise KernelInputError(f"iwe: expected images of at least one pixel, got {list(iwe.shape)}")
     if mask is not None:
         if not isinstance(mask, torch.Tensor) or (mask.shape != iwe.shape[1:] and mask.shape != iwe.shape):
-            raise KernelInputError(f"mask: expected a tensor of shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
-                                   f"got {getattr(mask, 'shape', type(mask).__name__)}")
+            raise KernelInputError(
+                f"mask: expected a tensor of shape {list(iwe.shape[1:])} or {list(iwe.shape)}, "
+                f"got {getattr(mask, 'shape', type(mask).__name__)}"
+            )
         if mask.dtype != torch.bool and value_checks_enabled() and bool((mask < 0).any()):
             raise KernelInputError("mask: expected weights >= 0 (or a bool mask)")
 
 
-def iwe_contrast(iwe: Tensor,               # [W, H, Wd] image of warped events per window
-                 sigma: float = 1.0,        # Gaussian smoothing in pixels (0: none)
-                 mask: Tensor | None = None,  # [H, Wd] or [W, H, Wd] pixels to use (bool or weights)
-                 ) -> Tensor:               # [W] variance of the smoothed IWE over the (masked) pixels
+def iwe_contrast(
+    iwe: Tensor,  # [W, H, Wd] image of warped events per window
+    sigma: float = 1.0,  # Gaussian smoothing in pixels (0: none)
+    mask: Tensor | None = None,  # [H, Wd] or [W, H, Wd] pixels to use (bool or weights)
+) -> Tensor:  # [W] variance of the smoothed IWE over the (masked) pixels
     """Contrast of each IWE: the variance of its Gaussian-smoothed image (torch, differentiable in ``iwe``).
 
     The smoothing is a separable Gaussian (radius ceil(3 sigma), normalised taps) with zero

@@ -23,6 +23,7 @@ backward runs one task per level over all its points in order instead (no atomic
 belong to that level alone; about half the time on two cores, and the same sums in the same order
 on every run).
 """
+
 import functools
 import math
 import weakref
@@ -31,8 +32,18 @@ import torch
 from torch import Tensor
 
 from . import testing
-from .backend import (F32_NAN_BITS, KernelInputError, check_int, check_tensor, check_values, ensure_taichi,
-                      first_order_backward, force_reference, taichi_nonfinite_row, value_checks_enabled)
+from .backend import (
+    F32_NAN_BITS,
+    KernelInputError,
+    check_int,
+    check_tensor,
+    check_values,
+    ensure_taichi,
+    first_order_backward,
+    force_reference,
+    taichi_nonfinite_row,
+    value_checks_enabled,
+)
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -47,14 +58,14 @@ _BACKWARD_RUN = 8
 def _max_dense_side(table_size: int) -> int:
     """Largest vertex count per axis ``s`` with ``s**3 <= table_size`` (exact integers)."""
     side = round(table_size ** (1.0 / 3.0))
-    while side ** 3 > table_size:
+    while side**3 > table_size:
         side -= 1
     while (side + 1) ** 3 <= table_size:
         side += 1
     return side
 
 
-MAX_RESOLUTION = 1 << 24   # cells per axis of a level at most
+MAX_RESOLUTION = 1 << 24  # cells per axis of a level at most
 
 # resolutions tensors whose range check passed: (data_ptr, device, version, shape) -> weak reference to the
 # tensor. The check stays on whatever value_checks says (a kernel cannot clamp a resolution cheaply: it
@@ -81,22 +92,29 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
         raise KernelInputError(f"table: expected at least one level and one feature, got {list(table.shape)}")
     if table_size < 1 or table_size & (table_size - 1):
         raise KernelInputError(f"table: the table size (dim 1) must be a power of two, got {table_size}")
-    if table.numel() >= 2 ** 31:
+    if table.numel() >= 2**31:
         raise KernelInputError(f"table: {table.numel()} entries overflow the kernels' 32-bit indices")
-    if positions.shape[0] * n_levels * n_features >= 2 ** 31:
-        raise KernelInputError(f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
-                               "the kernels' 32-bit indices; encode in chunks")
+    if positions.shape[0] * n_levels * n_features >= 2**31:
+        raise KernelInputError(
+            f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
+            "the kernels' 32-bit indices; encode in chunks"
+        )
     key = _resolutions_key(resolutions)
     ref = _checked_resolutions.get(key) if key is not None else None
     known = ref is not None and ref() is resolutions
     checks = []
     if not known:
-        checks.append((~((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all(),
-                       f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid coordinates "
-                       "stay exact in float32)"))
+        checks.append(
+            (
+                ~((resolutions >= 1) & (resolutions <= MAX_RESOLUTION)).all(),
+                f"resolutions: expected cells per axis in [1, {MAX_RESOLUTION}] (2**24: grid coordinates "
+                "stay exact in float32)",
+            )
+        )
     if value_checks_enabled():
-        checks.append((~torch.isfinite(positions).all(), "positions: expected finite values (NaN or inf has no "
-                                                         "cell to read)"))
+        checks.append(
+            (~torch.isfinite(positions).all(), "positions: expected finite values (NaN or inf has no cell to read)")
+        )
     if checks:
         check_values(*checks)
     if not known and key is not None:
@@ -105,7 +123,7 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
         _checked_resolutions[key] = weakref.ref(resolutions)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     """Forward and backward Taichi kernels for ``n_features`` features per level.
 
@@ -124,8 +142,8 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     import taichi as ti
 
     F = n_features
-    row_t = ti.types.vector(F, ti.f32)   # one table row: the F features of a vertex, loaded as one vector
-    read_t = ti.types.vector(F, ti.f16) if half_reads else row_t   # the forward's rows
+    row_t = ti.types.vector(F, ti.f32)  # one table row: the F features of a vertex, loaded as one vector
+    read_t = ti.types.vector(F, ti.f16) if half_reads else row_t  # the forward's rows
     nonfinite_row = taichi_nonfinite_row()
 
     @ti.func
@@ -180,11 +198,13 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
         return wx, wy, wz
 
     @ti.kernel
-    def forward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                table: ti.types.ndarray(dtype=read_t, ndim=2),
-                resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                max_dense_side: ti.i32,
-                out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    def forward(
+        positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+        table: ti.types.ndarray(dtype=read_t, ndim=2),
+        resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+        max_dense_side: ti.i32,
+        out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ):
         mask = ti.cast(table.shape[1] - 1, ti.u32)
         for i in range(table.shape[0] * positions.shape[0]):
             level, point, res, side, dense, cell, frac, bad = thread_cell(i, positions, resolutions, max_dense_side)
@@ -197,8 +217,9 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                 out_t[level * F + f, point] = nan_if(bad, feat[f])
 
     @ti.func
-    def add_corners(grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template(),
-                    atomic: ti.template()):
+    def add_corners(
+        grad_table: ti.template(), level, cell, side, dense, mask, acc: ti.template(), atomic: ti.template()
+    ):
         """Add the 8 accumulated corner gradients ``acc`` (rows of [8, F]) of ``cell``: atomically,
         or (``atomic`` False, where one thread owns the level) as a plain read and write."""
         for corner in ti.static(range(8)):
@@ -220,19 +241,21 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
     def make_backward(by_level: bool):
         """The backward kernel; ``by_level`` (table only, the CPU's): one task per level over all
         points (``run_len`` = N), plain adds, since no other thread writes that level's rows."""
-        block_dim = 1 if by_level else None        # by level: each level its own CPU task
+        block_dim = 1 if by_level else None  # by level: each level its own CPU task
         atomic = not by_level
         with_positions = position_grad and not by_level
 
         @ti.kernel
-        def backward(positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                     table: ti.types.ndarray(dtype=row_t, ndim=2),
-                     resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     max_dense_side: ti.i32,
-                     run_len: ti.i32,
-                     grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                     grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
-                     grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        def backward(
+            positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+            table: ti.types.ndarray(dtype=row_t, ndim=2),
+            resolutions: ti.types.ndarray(dtype=ti.i32, ndim=1),
+            max_dense_side: ti.i32,
+            run_len: ti.i32,
+            grad_out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
+            grad_table: ti.types.ndarray(dtype=row_t, ndim=2),
+            grad_positions: ti.types.ndarray(dtype=ti.f32, ndim=2),
+        ):
             mask = ti.cast(table.shape[1] - 1, ti.u32)
             n_points = positions.shape[0]
             n_runs = (n_points + run_len - 1) // run_len
@@ -250,7 +273,7 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
                 held = ti.Vector([-1, -1, -1])
                 for point in range(first, ti.min(first + run_len, n_points)):
                     cell, frac, bad = locate(positions, point, res)
-                    if bad:   # a non-finite position: no table gradient, a NaN position gradient
+                    if bad:  # a non-finite position: no table gradient, a NaN position gradient
                         if ti.static(with_positions):
                             for d in ti.static(range(3)):
                                 grad_positions[point, d] = ti.bit_cast(F32_NAN_BITS, ti.f32)
@@ -296,11 +319,11 @@ class _HashEncode(torch.autograd.Function):
         forward_kernel = _kernels(n_features, False, half_reads)[0]
         out_t = torch.empty(n_levels * n_features, positions.shape[0], dtype=torch.float32, device=positions.device)
         if positions.shape[0] > 0:
-            rows = table.half() if half_reads else table     # one cast per call: [L, T, F] float16
+            rows = table.half() if half_reads else table  # one cast per call: [L, T, F] float16
             forward_kernel(positions, rows, resolutions, _max_dense_side(table_size), out_t)
             testing.note_launch("hash_encode.forward")
         ctx.half_reads = half_reads
-        ctx.save_for_backward(positions, table, resolutions)   # the float32 table: no copy kept
+        ctx.save_for_backward(positions, table, resolutions)  # the float32 table: no copy kept
         return out_t.t()
 
     @staticmethod
@@ -320,20 +343,29 @@ class _HashEncode(torch.autograd.Function):
             _, atomic_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
             by_level = positions.device.type == "cpu" and not position_grad and testing.hash_cpu_backward_by_level()
             kernel, run_len = (by_level_kernel, positions.shape[0]) if by_level else (atomic_kernel, _BACKWARD_RUN)
-            kernel(positions, table, resolutions, _max_dense_side(table.shape[1]), run_len, grad_out_t, grad_table,
-                   grad_positions)
+            kernel(
+                positions,
+                table,
+                resolutions,
+                _max_dense_side(table.shape[1]),
+                run_len,
+                grad_out_t,
+                grad_table,
+                grad_positions,
+            )
             testing.note_launch("hash_encode.backward")
             if by_level:
                 testing.note_launch("hash_encode.backward_by_level")
         return (grad_positions if position_grad else None), grad_table, None, None
 
 
-def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outside are clamped)
-                table: Tensor,        # [L, 2**T, F] float32, the trainable feature tables
-                resolutions: Tensor,  # [L] int32, grid resolution per level (cells per axis, >= 1)
-                half_reads: bool = False,
-                ) -> Tensor:          # [N, L*F] float32, level-major (level 0 features first); a
-                                      # transposed view of [L*F, N] storage (.contiguous() if needed)
+def hash_encode(
+    positions: Tensor,  # [N, 3] float32, in [0, 1]^3 (values outside are clamped)
+    table: Tensor,  # [L, 2**T, F] float32, the trainable feature tables
+    resolutions: Tensor,  # [L] int32, grid resolution per level (cells per axis, >= 1)
+    half_reads: bool = False,
+) -> Tensor:  # [N, L*F] float32, level-major (level 0 features first); a
+    # transposed view of [L*F, N] storage (.contiguous() if needed)
     """Encode points with a multi-resolution hash grid (trilinear interpolation per level).
 
     Differentiable (once) with respect to ``table`` and, when it requires grad, ``positions``
@@ -365,11 +397,11 @@ def hash_encode(positions: Tensor,    # [N, 3] float32, in [0, 1]^3 (values outs
 
 def _hash_encode_reference(positions: Tensor, table: Tensor, resolutions: Tensor, half_reads: bool = False) -> Tensor:
     """Pure-torch :func:`hash_encode` (same rows, same weights), differentiable by autograd."""
-    if half_reads:   # float16 values forward, the float32 gradient backward
+    if half_reads:  # float16 values forward, the float32 gradient backward
         table = table + (table.detach().half().to(table.dtype) - table.detach())
     n_levels, table_size, n_features = table.shape
     max_side = _max_dense_side(table_size)
-    bad = ~torch.isfinite(positions).all(dim=1, keepdim=True)   # [N, 1]: NaN features, as the kernel's
+    bad = ~torch.isfinite(positions).all(dim=1, keepdim=True)  # [N, 1]: NaN features, as the kernel's
     p = torch.where(bad, 0.0, positions).clamp(0.0, 1.0)
     bits = torch.arange(8, device=positions.device)
     offsets = torch.stack([bits & 1, (bits >> 1) & 1, (bits >> 2) & 1], dim=-1)  # [8, 3]
@@ -404,7 +436,7 @@ def _level_resolutions(n_levels: int, base_resolution: int, finest_resolution: i
     if n_levels == 1:
         return [base_resolution]
     growth = math.exp((math.log(finest_resolution) - math.log(base_resolution)) / (n_levels - 1))
-    return [int(math.floor(base_resolution * growth ** level * (1.0 + 1e-9))) for level in range(n_levels)]
+    return [int(math.floor(base_resolution * growth**level * (1.0 + 1e-9))) for level in range(n_levels)]
 
 
 class HashGridEncoding(torch.nn.Module):
@@ -421,25 +453,33 @@ class HashGridEncoding(torch.nn.Module):
         torch.Size([8, 8])
     """
 
-    def __init__(self, n_levels: int = 16, n_features: int = 2, log2_table_size: int = 19,
-                 base_resolution: int = 16, finest_resolution: int = 2048, init_scale: float = 1e-4,
-                 half_reads: bool = False):
+    def __init__(
+        self,
+        n_levels: int = 16,
+        n_features: int = 2,
+        log2_table_size: int = 19,
+        base_resolution: int = 16,
+        finest_resolution: int = 2048,
+        init_scale: float = 1e-4,
+        half_reads: bool = False,
+    ):
         super().__init__()
-        self.half_reads = bool(half_reads)   # the forward reads a float16 copy of the table (hash_encode)
+        self.half_reads = bool(half_reads)  # the forward reads a float16 copy of the table (hash_encode)
         check_int("n_levels", n_levels, 1, 1 << 10)
         check_int("n_features", n_features, 1, 1 << 10)
         check_int("log2_table_size", log2_table_size, 0, 30)
         check_int("base_resolution", base_resolution, 1, MAX_RESOLUTION)
         check_int("finest_resolution", finest_resolution, base_resolution, MAX_RESOLUTION)
-        if n_levels * n_features << log2_table_size >= 2 ** 31:
-            raise KernelInputError(f"table: {n_levels} x 2**{log2_table_size} x {n_features} entries overflow the "
-                                   "kernels' 32-bit indices")
+        if n_levels * n_features << log2_table_size >= 2**31:
+            raise KernelInputError(
+                f"table: {n_levels} x 2**{log2_table_size} x {n_features} entries overflow the kernels' 32-bit indices"
+            )
         if isinstance(init_scale, bool) or not isinstance(init_scale, (int, float)) or not 0 <= init_scale < math.inf:
             raise KernelInputError(f"init_scale: expected a finite number >= 0, got {init_scale!r}")
         self.n_levels = n_levels
         self.n_features = n_features
         self.out_dim = n_levels * n_features
-        table = torch.empty(n_levels, 2 ** log2_table_size, n_features).uniform_(-init_scale, init_scale)
+        table = torch.empty(n_levels, 2**log2_table_size, n_features).uniform_(-init_scale, init_scale)
         self.table = torch.nn.Parameter(table)
         resolutions = _level_resolutions(n_levels, base_resolution, finest_resolution)
         self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.int32))
@@ -448,5 +488,7 @@ class HashGridEncoding(torch.nn.Module):
         return hash_encode(positions, self.table, self.resolutions, self.half_reads)
 
     def extra_repr(self) -> str:
-        return (f"n_levels={self.n_levels}, n_features={self.n_features}, table_size={self.table.shape[1]}, "
-                f"resolutions={self.resolutions.tolist()}" + (", half_reads=True" if self.half_reads else ""))
+        return (
+            f"n_levels={self.n_levels}, n_features={self.n_features}, table_size={self.table.shape[1]}, "
+            f"resolutions={self.resolutions.tolist()}" + (", half_reads=True" if self.half_reads else "")
+        )

@@ -40,8 +40,17 @@ import torch
 from torch import Tensor
 
 from . import testing
-from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, fetch_checked,
-                      force_reference, value_checks_enabled)
+from .backend import (
+    KernelInputError,
+    check_int,
+    check_tensor,
+    check_values,
+    ensure_taichi,
+    fetch_checked,
+    force_reference,
+    value_checks_enabled,
+)
+
 # _PARALLEL: a direction component below it (in magnitude) counts as parallel to that axis; _BIG: the
 # inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
 from .occupancy import _BIG, _PARALLEL, OccupancyGrid, _grid_funcs
@@ -65,15 +74,17 @@ class PackedSamples:
     t_ends: Tensor
     packed_info: Tensor
 
-    def positions(self, rays_o: Tensor,  # [R, 3] float32 world origins
-                  rays_d: Tensor,        # [R, 3] float32 unit directions
-                  ) -> Tensor:
+    def positions(
+        self,
+        rays_o: Tensor,  # [R, 3] float32 world origins
+        rays_d: Tensor,  # [R, 3] float32 unit directions
+    ) -> Tensor:
         """World positions [S, 3] of the sample midpoints, metres."""
         mid = (self.t_starts + self.t_ends) * 0.5
         return rays_o[self.ray_indices] + mid[:, None] * rays_d[self.ray_indices]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _kernel():
     """The Taichi marching kernel. Compile-time flags: ``write`` selects the write pass (else the
     count pass), ``exponential`` the cone-angle lattice."""
@@ -103,11 +114,25 @@ def _kernel():
     ray_chord, locate, nonfinite_ray = _grid_funcs()
 
     @ti.kernel
-    def march(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), bitfield: arr(dtype=ti.u8, ndim=1),
-              res: i32, n_cascades: i32, near: f32, far: f32, step: f32, switch_t: f32, log_growth: f32,
-              max_samples: i32, counts: arr(dtype=i32, ndim=1), packed_info: arr(dtype=i32, ndim=2),
-              ray_indices: arr(dtype=ti.i64, ndim=1), intervals: arr(dtype=f32, ndim=2),
-              write: ti.template(), exponential: ti.template()):
+    def march(
+        rays: arr(dtype=f32, ndim=2),
+        aabb: arr(dtype=f32, ndim=1),
+        bitfield: arr(dtype=ti.u8, ndim=1),
+        res: i32,
+        n_cascades: i32,
+        near: f32,
+        far: f32,
+        step: f32,
+        switch_t: f32,
+        log_growth: f32,
+        max_samples: i32,
+        counts: arr(dtype=i32, ndim=1),
+        packed_info: arr(dtype=i32, ndim=2),
+        ray_indices: arr(dtype=ti.i64, ndim=1),
+        intervals: arr(dtype=f32, ndim=2),
+        write: ti.template(),
+        exponential: ti.template(),
+    ):
         # rays[R, 7] = (origin, direction, jitter); intervals[2, S] = (t_starts, t_ends): packed, as a
         # Taichi launch from torch costs about 0.02 ms per array argument (docs/BENCHMARKS.md)
         for r in range(rays.shape[0]):
@@ -117,7 +142,9 @@ def _kernel():
             cell_frac = 2.0 / ti.cast(res, f32)
             t0 = ti.max(t_in, near)
             t_max = ti.min(t_out, far)
-            if nonfinite_ray(rays, r, 7) or not (rays[r, 6] >= 0.0 and rays[r, 6] < 1.0):   # no samples (and no walk: a NaN must not steer the loop)
+            if nonfinite_ray(rays, r, 7) or not (
+                rays[r, 6] >= 0.0 and rays[r, 6] < 1.0
+            ):  # no samples (and no walk: a NaN must not steer the loop)
                 t0 = 0.0
                 t_max = -1.0
             j = rays[r, 6]
@@ -181,12 +208,20 @@ def _kernel():
     return march
 
 
-_MAX_LATTICE = 2 ** 30   # lattice steps from t = 0 to far at most
+_MAX_LATTICE = 2**30  # lattice steps from t = 0 to far at most
 
 
-def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: float, far: float,
-                  step_size: float, max_samples_per_ray: int, jitter: Tensor | None, cone_angle: float,
-                  ) -> list[tuple[Tensor, str]]:
+def _check_inputs(
+    rays_o: Tensor,
+    rays_d: Tensor,
+    grid: OccupancyGrid,
+    near: float,
+    far: float,
+    step_size: float,
+    max_samples_per_ray: int,
+    jitter: Tensor | None,
+    cone_angle: float,
+) -> list[tuple[Tensor, str]]:
     """Check the arguments; return the value checks (flags not yet read: see :func:`fetch_checked`),
     none when the value checks are off."""
     check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3))
@@ -202,21 +237,27 @@ def _check_inputs(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, near: flo
         raise KernelInputError(f"step_size: expected > 0 metres, got {step_size}")
     if not 0.0 <= near <= far < math.inf:
         raise KernelInputError(f"near, far: expected 0 <= near <= far, finite, got near={near}, far={far}")
-    if far / step_size >= _MAX_LATTICE:   # the lattice index is an int32: beyond it the march stops advancing
-        raise KernelInputError(f"step_size: expected far / step_size < 2**30 lattice steps, got far={far}, "
-                               f"step_size={step_size}")
-    check_int("max_samples_per_ray", max_samples_per_ray, 1, 2 ** 31 - 1)
+    if far / step_size >= _MAX_LATTICE:  # the lattice index is an int32: beyond it the march stops advancing
+        raise KernelInputError(
+            f"step_size: expected far / step_size < 2**30 lattice steps, got far={far}, step_size={step_size}"
+        )
+    check_int("max_samples_per_ray", max_samples_per_ray, 1, 2**31 - 1)
     if not 0.0 <= cone_angle < math.inf:
         raise KernelInputError(f"cone_angle: expected a finite number >= 0, got {cone_angle}")
     checks = []
     if rays_o.numel() and value_checks_enabled():
-        checks = [(~torch.isfinite(rays_o).all(), "rays_o: expected finite origins (no NaN or inf)"),
-                  # "not close to 1" also catches NaN, inf and zero directions
-                  (~((rays_d.norm(dim=1) - 1.0).abs() < 1e-3).all(),
-                   "rays_d: expected unit directions (|d| within 1e-3 of 1; no NaN, inf or zero)")]
+        checks = [
+            (~torch.isfinite(rays_o).all(), "rays_o: expected finite origins (no NaN or inf)"),
+            # "not close to 1" also catches NaN, inf and zero directions
+            (
+                ~((rays_d.norm(dim=1) - 1.0).abs() < 1e-3).all(),
+                "rays_d: expected unit directions (|d| within 1e-3 of 1; no NaN, inf or zero)",
+            ),
+        ]
         if jitter is not None:
-            checks.append((~((jitter >= 0.0) & (jitter < 1.0)).all(), "jitter: expected values in [0, 1) (a fraction "
-                                                                      "of a step)"))
+            checks.append(
+                (~((jitter >= 0.0) & (jitter < 1.0)).all(), "jitter: expected values in [0, 1) (a fraction of a step)")
+            )
     return checks
 
 
@@ -227,13 +268,18 @@ def _cone_constants(step_size: float, cone_angle: float) -> tuple[float, float]:
     return step_size / cone_angle, math.log1p(cone_angle)
 
 
-def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
-               rays_d: Tensor,  # [R, 3] float32 unit directions
-               grid: OccupancyGrid, *, near: float, far: float, step_size: float,
-               max_samples_per_ray: int = 1024,
-               jitter: Tensor | None = None,  # [R] float32 in [0, 1): start offset in steps; None = 0
-               cone_angle: float = 0.0,
-               ) -> PackedSamples:
+def march_rays(
+    rays_o: Tensor,  # [R, 3] float32 world origins, metres
+    rays_d: Tensor,  # [R, 3] float32 unit directions
+    grid: OccupancyGrid,
+    *,
+    near: float,
+    far: float,
+    step_size: float,
+    max_samples_per_ray: int = 1024,
+    jitter: Tensor | None = None,  # [R] float32 in [0, 1): start offset in steps; None = 0
+    cone_angle: float = 0.0,
+) -> PackedSamples:
     """March rays through the occupied cells of ``grid``; see the module docstring for the lattice.
 
     Args:
@@ -263,8 +309,17 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
         jitter = torch.zeros(n_rays, dtype=torch.float32, device=device)
     if force_reference():
         check_values(*checks)
-        return _march_rays_reference(rays_o, rays_d, grid, near=near, far=far, step_size=step_size,
-                                     max_samples_per_ray=max_samples_per_ray, jitter=jitter, cone_angle=cone_angle)
+        return _march_rays_reference(
+            rays_o,
+            rays_d,
+            grid,
+            near=near,
+            far=far,
+            step_size=step_size,
+            max_samples_per_ray=max_samples_per_ray,
+            jitter=jitter,
+            cone_angle=cone_angle,
+        )
     if n_rays == 0:
         return _pack(torch.zeros(0, dtype=torch.int32, device=device))
     ensure_taichi(device)
@@ -273,35 +328,50 @@ def march_rays(rays_o: Tensor,  # [R, 3] float32 world origins, metres
     scalars = (grid.resolution, grid.n_cascades, near, far, step_size, switch_t, log_growth, max_samples_per_ray)
     exponential = cone_angle > 0.0
     counts = torch.empty(n_rays, dtype=torch.int32, device=device)
-    rays = torch.cat((rays_o.detach(), rays_d.detach(), jitter.detach()[:, None]), dim=1)   # [R, 7]
+    rays = torch.cat((rays_o.detach(), rays_d.detach(), jitter.detach()[:, None]), dim=1)  # [R, 7]
     dummy_i32 = torch.zeros(1, 2, dtype=torch.int32, device=device)
     dummy_i64 = torch.zeros(1, dtype=torch.int64, device=device)
     dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
     march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
     testing.note_launch("march_rays.count")
-    samples, intervals = _pack_with_intervals(counts, checks=checks)   # the checks ride on its one sync
+    samples, intervals = _pack_with_intervals(counts, checks=checks)  # the checks ride on its one sync
     if samples.ray_indices.numel():
-        march(rays, grid.aabb, grid.bitfield, *scalars, counts, samples.packed_info, samples.ray_indices,
-              intervals, True, exponential)
+        march(
+            rays,
+            grid.aabb,
+            grid.bitfield,
+            *scalars,
+            counts,
+            samples.packed_info,
+            samples.ray_indices,
+            intervals,
+            True,
+            exponential,
+        )
         testing.note_launch("march_rays.write")
     return samples
 
 
-def _pack(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
-          t_ends: Tensor | None = None) -> PackedSamples:
+def _pack(
+    counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None, t_ends: Tensor | None = None
+) -> PackedSamples:
     """PackedSamples from per-ray counts; fresh (uninitialised) sample buffers when not given."""
     return _pack_with_intervals(counts, ray_indices, t_starts, t_ends)[0]
 
 
-def _pack_with_intervals(counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None,
-                         t_ends: Tensor | None = None, checks: list[tuple[Tensor, str]] = (),
-                         ) -> tuple[PackedSamples, Tensor | None]:
+def _pack_with_intervals(
+    counts: Tensor,
+    ray_indices: Tensor | None = None,
+    t_starts: Tensor | None = None,
+    t_ends: Tensor | None = None,
+    checks: list[tuple[Tensor, str]] = (),
+) -> tuple[PackedSamples, Tensor | None]:
     """:func:`_pack`, and the [2, S] buffer whose rows are the fresh ``t_starts`` and ``t_ends``
     (contiguous views; None when the caller gave the buffers), for the write pass. ``checks``: value
     checks whose flags come to the host with the sample count (one transfer; raised first)."""
     ends = torch.cumsum(counts.to(torch.int64), 0)
     total = fetch_checked(ends[-1], *checks) if counts.numel() else 0
-    if total >= 2 ** 31:
+    if total >= 2**31:
         raise KernelInputError(f"march_rays: {total} samples exceed int32 indexing; march fewer rays")
     device = counts.device
     packed_info = torch.stack((ends - counts, counts.to(torch.int64)), dim=1).to(torch.int32)
@@ -313,25 +383,36 @@ def _pack_with_intervals(counts: Tensor, ray_indices: Tensor | None = None, t_st
     return PackedSamples(ray_indices, t_starts, t_ends, packed_info.contiguous()), intervals
 
 
-def _lattice_t(u: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,
-               log_growth: Tensor) -> Tensor:
+def _lattice_t(
+    u: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor, log_growth: Tensor
+) -> Tensor:
     t = t0 + u * step
     if cone > 0.0:
         t = torch.where(u > u_sw, t_sw * torch.exp(log_growth * (u - u_sw)), t)
     return t
 
 
-def _lattice_u(t: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor,
-               log_growth: Tensor) -> Tensor:
+def _lattice_u(
+    t: Tensor, t0: Tensor, step: Tensor, cone: float, t_sw: Tensor, u_sw: Tensor, log_growth: Tensor
+) -> Tensor:
     u = (t - t0) / step
     if cone > 0.0:
         u = torch.where(t > t_sw, u_sw + torch.log(t / t_sw) / log_growth, u)
     return u
 
 
-def _march_rays_reference(rays_o: Tensor, rays_d: Tensor, grid: OccupancyGrid, *, near: float, far: float,
-                          step_size: float, max_samples_per_ray: int = 1024, jitter: Tensor | None = None,
-                          cone_angle: float = 0.0) -> PackedSamples:
+def _march_rays_reference(
+    rays_o: Tensor,
+    rays_d: Tensor,
+    grid: OccupancyGrid,
+    *,
+    near: float,
+    far: float,
+    step_size: float,
+    max_samples_per_ray: int = 1024,
+    jitter: Tensor | None = None,
+    cone_angle: float = 0.0,
+) -> PackedSamples:
     """Dense torch version of :func:`march_rays`: every lattice sample up to ``t_max``, then keep
     those whose midpoint is occupied (``grid.query`` on the bool grid), capped per ray.
 

@@ -26,14 +26,22 @@ Example::
 
 import functools
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
 
 from . import testing
-from .backend import (KernelInputError, check_int, check_tensor, check_values, ensure_taichi, force_reference,
-                      taichi_nonfinite_row, value_checks_enabled)
+from .backend import (
+    KernelInputError,
+    check_int,
+    check_tensor,
+    check_values,
+    ensure_taichi,
+    force_reference,
+    taichi_nonfinite_row,
+    value_checks_enabled,
+)
 
 __all__ = ["OccupancyGrid"]
 
@@ -71,19 +79,30 @@ class OccupancyGrid(torch.nn.Module):
     [C, R, R, R] float32, ``occupied`` [C, R, R, R] bool, ``bitfield`` [C*R**3 // 8] uint8.
     """
 
-    def __init__(self, aabb: Sequence[float], resolution: int = 128, n_cascades: int = 1,
-                 ema_decay: float = 0.95, threshold: float = 0.01, warmup_steps: int = 256,
-                 update_every: int = 16):
+    def __init__(
+        self,
+        aabb: Sequence[float],
+        resolution: int = 128,
+        n_cascades: int = 1,
+        ema_decay: float = 0.95,
+        threshold: float = 0.01,
+        warmup_steps: int = 256,
+        update_every: int = 16,
+    ):
         super().__init__()
         box = [float(v) for v in aabb]
-        if len(box) != 6 or not all(math.isfinite(v) for v in box) or \
-                not all(hi > lo for lo, hi in zip(box[:3], box[3:])):
-            raise KernelInputError(f"aabb: expected (xmin, ymin, zmin, xmax, ymax, zmax), finite, with max > min, "
-                                   f"got {aabb}")
+        if (
+            len(box) != 6
+            or not all(math.isfinite(v) for v in box)
+            or not all(hi > lo for lo, hi in zip(box[:3], box[3:]))
+        ):
+            raise KernelInputError(
+                f"aabb: expected (xmin, ymin, zmin, xmax, ymax, zmax), finite, with max > min, got {aabb}"
+            )
         check_int("resolution", resolution, 2, 1 << 10)
         if resolution % 2:
             raise KernelInputError(f"resolution: expected an even integer >= 2, got {resolution}")
-        check_int("n_cascades", n_cascades, 1, 16)   # cascade c spans 2**c times the box
+        check_int("n_cascades", n_cascades, 1, 16)  # cascade c spans 2**c times the box
         if n_cascades > 1 and resolution % 4:
             raise KernelInputError(f"resolution: expected a multiple of 4 with several cascades, got {resolution}")
         if not 0.0 <= ema_decay <= 1.0:
@@ -99,7 +118,7 @@ class OccupancyGrid(torch.nn.Module):
         self.warmup_steps = int(warmup_steps)
         self.update_every = int(update_every)
         shape = (self.n_cascades,) + (self.resolution,) * 3
-        n_cells = self.n_cascades * self.resolution ** 3
+        n_cells = self.n_cascades * self.resolution**3
         self.register_buffer("aabb", torch.tensor(box, dtype=torch.float32))
         self.register_buffer("density", torch.zeros(shape, dtype=torch.float32))
         self.register_buffer("occupied", torch.ones(shape, dtype=torch.bool))
@@ -108,28 +127,32 @@ class OccupancyGrid(torch.nn.Module):
     @property
     def n_cells(self) -> int:
         """Cells over all cascades, C * R**3."""
-        return self.n_cascades * self.resolution ** 3
+        return self.n_cascades * self.resolution**3
 
     def _centre_half(self) -> tuple[Tensor, Tensor]:
         lo, hi = self.aabb[:3], self.aabb[3:]
         return (lo + hi) * 0.5, (hi - lo) * 0.5
 
-    def cell_points(self, cells: Tensor,  # [N] int64 linear cell indices
-                    offsets: Tensor,      # [N, 3] float32 in [0, 1]: position inside the cell
-                    ) -> Tensor:
+    def cell_points(
+        self,
+        cells: Tensor,  # [N] int64 linear cell indices
+        offsets: Tensor,  # [N, 3] float32 in [0, 1]: position inside the cell
+    ) -> Tensor:
         """World positions [N, 3] (metres) at ``offsets`` inside ``cells`` (0.5 = cell centre)."""
         if cells.numel() and not bool(((cells >= 0) & (cells < self.n_cells)).all()):
             raise KernelInputError(f"cells: expected cell indices in [0, {self.n_cells})")
         r = self.resolution
-        cascade = cells // r ** 3
-        rem = cells % r ** 3
+        cascade = cells // r**3
+        rem = cells % r**3
         ijk = torch.stack((rem // (r * r), (rem // r) % r, rem % r), dim=-1).to(torch.float32)
         centre, half = self._centre_half()
         scale = torch.pow(2.0, cascade.to(torch.float32))[:, None]
         return centre + ((ijk + offsets) / r * 2.0 - 1.0) * half * scale
 
-    def query(self, positions: Tensor,  # [N, 3] float32 world positions, metres
-              ) -> Tensor:
+    def query(
+        self,
+        positions: Tensor,  # [N, 3] float32 world positions, metres
+    ) -> Tensor:
         """Occupancy [N] bool of the cell holding each point (finest cascade containing it).
 
         Points outside the outermost cascade, and non-finite ones, are unoccupied. This is the lookup
@@ -139,8 +162,10 @@ class OccupancyGrid(torch.nn.Module):
         cells, inside = self._cells_of(positions)
         return self.occupied.reshape(-1)[cells] & inside
 
-    def _cells_of(self, positions: Tensor,  # [N, 3] float32 world positions, metres
-                  ) -> tuple[Tensor, Tensor]:
+    def _cells_of(
+        self,
+        positions: Tensor,  # [N, 3] float32 world positions, metres
+    ) -> tuple[Tensor, Tensor]:
         """Linear cell index [N] int64 of each point (finest cascade containing it, clamped into the
         outermost one for points outside) and [N] bool: the point lies inside the outermost cascade."""
         centre, half = self._centre_half()
@@ -148,8 +173,8 @@ class OccupancyGrid(torch.nn.Module):
         m = g.abs().amax(dim=-1)
         cascade = torch.zeros(positions.shape[0], dtype=torch.int64, device=positions.device)
         for c in range(self.n_cascades):
-            cascade += (m > 2.0 ** c).to(torch.int64)
-        inside = (cascade < self.n_cascades) & torch.isfinite(m)   # NaN fails every comparison above
+            cascade += (m > 2.0**c).to(torch.int64)
+        inside = (cascade < self.n_cascades) & torch.isfinite(m)  # NaN fails every comparison above
         cascade = cascade.clamp(max=self.n_cascades - 1)
         inv_scale = torch.pow(0.5, cascade.to(torch.float32))[:, None]
         r = self.resolution
@@ -158,9 +183,13 @@ class OccupancyGrid(torch.nn.Module):
         return cells, inside
 
     @torch.no_grad()
-    def open_along_rays(self, rays_o: Tensor,  # [N, 3] float32 world origins, metres
-                        rays_d: Tensor,        # [N, 3] float32 unit directions
-                        near: float, far: float) -> int:
+    def open_along_rays(
+        self,
+        rays_o: Tensor,  # [N, 3] float32 world origins, metres
+        rays_d: Tensor,  # [N, 3] float32 unit directions
+        near: float,
+        far: float,
+    ) -> int:
         """Mark occupied every visible cell that the rays cross between ``near`` and ``far`` metres,
         raising its moving maximum to the current threshold, so that the next rays through them march
         samples again; returns the number of cells newly opened.
@@ -187,8 +216,12 @@ class OccupancyGrid(torch.nn.Module):
         if rays_o.shape[0] == 0:
             return 0
         if value_checks_enabled():
-            check_values((~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
-                          "rays_o, rays_d: expected finite origins and directions (no NaN or inf)"))
+            check_values(
+                (
+                    ~(torch.isfinite(rays_o).all() & torch.isfinite(rays_d).all()),
+                    "rays_o, rays_d: expected finite origins and directions (no NaN or inf)",
+                )
+            )
         walk = _touched_cells_reference if force_reference() else _touched_cells_kernel
         touched = walk(self, rays_o, rays_d, near, far)
         flat_d, flat_o = self.density.view(-1), self.occupied.view(-1)
@@ -209,13 +242,20 @@ class OccupancyGrid(torch.nn.Module):
     def _walk_points(self, near: float, far: float) -> Tensor:
         """[T] float32 distances (metres) at which :meth:`open_along_rays` visits every ray: ``near + k *
         spacing`` below ``far`` (k = 0, 1, ...), then ``far``."""
-        return torch.cat((torch.arange(near, far, self._walk_spacing(), dtype=torch.float32),
-                          torch.tensor([far], dtype=torch.float32))).to(self.density.device)
+        return torch.cat(
+            (
+                torch.arange(near, far, self._walk_spacing(), dtype=torch.float32),
+                torch.tensor([far], dtype=torch.float32),
+            )
+        ).to(self.density.device)
 
     @torch.no_grad()
-    def update(self, step: int,
-               density_fn: Callable[[Tensor], Tensor],  # [M, 3] world positions -> [M] sigma (1/m)
-               step_size: float) -> bool:
+    def update(
+        self,
+        step: int,
+        density_fn: Callable[[Tensor], Tensor],  # [M, 3] world positions -> [M] sigma (1/m)
+        step_size: float,
+    ) -> bool:
         """Refresh the grid from the field's density; acts every ``update_every`` steps, and at every
         step below ``update_every``: a new field is flat (the grid fully occupied, see ``_rebuild``),
         and its first steps give the grid its first contrast.
@@ -244,14 +284,14 @@ class OccupancyGrid(torch.nn.Module):
         cells = cells[flat[cells] >= 0]
         opacity = torch.empty(cells.numel(), dtype=torch.float32, device=device)
         for a in range(0, cells.numel(), _QUERY_CHUNK):
-            chunk = cells[a:a + _QUERY_CHUNK]
+            chunk = cells[a : a + _QUERY_CHUNK]
             points = self.cell_points(chunk, torch.rand(chunk.numel(), 3, device=device))
             sigma = density_fn(points).reshape(-1)
             if sigma.numel() != chunk.numel():
                 raise ValueError(f"density_fn returned {sigma.numel()} values for {chunk.numel()} points")
             # a NaN density (a diverging field) counts as empty this time, not as NaN for good
             sigma = torch.nan_to_num(sigma.to(torch.float32), nan=0.0).clamp(min=0.0)
-            opacity[a:a + _QUERY_CHUNK] = 1.0 - torch.exp(-sigma * step_size)
+            opacity[a : a + _QUERY_CHUNK] = 1.0 - torch.exp(-sigma * step_size)
         fresh = torch.zeros_like(flat).scatter_reduce_(0, cells, opacity, reduce="amax")
         visible = flat >= 0
         flat.copy_(torch.where(visible, torch.maximum(flat * self.ema_decay, fresh), flat))
@@ -259,9 +299,14 @@ class OccupancyGrid(torch.nn.Module):
         return True
 
     @torch.no_grad()
-    def mark_invisible_cells(self, K: Tensor,    # [3, 3] float32 pinhole intrinsics, pixels
-                             c2w: Tensor,        # [M, 4, 4] camera-to-world, OpenCV axes (x right, y down, z forward)
-                             width: int, height: int, near: float = 0.0) -> None:
+    def mark_invisible_cells(
+        self,
+        K: Tensor,  # [3, 3] float32 pinhole intrinsics, pixels
+        c2w: Tensor,  # [M, 4, 4] camera-to-world, OpenCV axes (x right, y down, z forward)
+        width: int,
+        height: int,
+        near: float = 0.0,
+    ) -> None:
         """Mark cells whose centre no camera sees as invisible (density -1, never occupied).
 
         Other cells keep their density and occupancy (a new grid stays occupied where seen).
@@ -287,7 +332,7 @@ class OccupancyGrid(torch.nn.Module):
         for a in range(0, self.n_cells, chunk):
             cells = torch.arange(a, min(a + chunk, self.n_cells), device=device)
             centres = self.cell_points(cells, torch.full((cells.numel(), 3), 0.5, device=device))
-            cam = (centres[None] - origin[:, None]) @ rot        # [M, N, 3], camera frame
+            cam = (centres[None] - origin[:, None]) @ rot  # [M, N, 3], camera frame
             pix = cam @ K.T
             z = cam[..., 2]
             seen = z > near
@@ -327,24 +372,28 @@ class OccupancyGrid(torch.nn.Module):
         self.bitfield.copy_((bits << shifts).sum(dim=1).to(torch.uint8))
 
 
-def _touched_cells_reference(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
-                             rays_d: Tensor,  # [N, 3] float32 unit directions
-                             near: float, far: float) -> Tensor:
+def _touched_cells_reference(
+    grid: OccupancyGrid,
+    rays_o: Tensor,  # [N, 3] float32 world origins, metres
+    rays_d: Tensor,  # [N, 3] float32 unit directions
+    near: float,
+    far: float,
+) -> Tensor:
     """[C*R**3] bool: the cells holding a point ``o + t_k d`` (t_k of ``grid._walk_points(near, far)``, the
     point inside the outermost cascade) of some ray; the torch reference of the walk kernel."""
     t = grid._walk_points(near, far)
     touched = torch.zeros(grid.n_cells, dtype=torch.bool, device=grid.density.device)
-    good = torch.isfinite(rays_o).all(dim=1) & torch.isfinite(rays_d).all(dim=1)   # the kernel skips the others
+    good = torch.isfinite(rays_o).all(dim=1) & torch.isfinite(rays_d).all(dim=1)  # the kernel skips the others
     rays_o, rays_d = rays_o[good], rays_d[good]
     chunk = max(1, _QUERY_CHUNK // t.numel())
     for a in range(0, rays_o.shape[0], chunk):
-        points = rays_o[a:a + chunk, None] + rays_d[a:a + chunk, None] * t[None, :, None]
+        points = rays_o[a : a + chunk, None] + rays_d[a : a + chunk, None] * t[None, :, None]
         cells, inside = grid._cells_of(points.reshape(-1, 3))
         touched[cells[inside]] = True
     return touched
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _grid_funcs():
     """Taichi functions shared by the ray walk here and the marching kernel (built on first use, so that
     Taichi is imported only when a kernel runs):
@@ -392,7 +441,7 @@ def _grid_funcs():
     return ray_chord, locate, taichi_nonfinite_row()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _walk_kernel():
     """The Taichi ray walk of :meth:`OccupancyGrid.open_along_rays`: one thread per ray, visiting only
     the lattice points within the ray's chord of the outermost cascade's box (plus a margin of two
@@ -411,14 +460,21 @@ def _walk_kernel():
             touched[((c * res + ijk[0]) * res + ijk[1]) * res + ijk[2]] = ti.u8(1)
 
     @ti.kernel
-    def walk(rays: arr(dtype=f32, ndim=2), aabb: arr(dtype=f32, ndim=1), t: arr(dtype=f32, ndim=1),
-             res: i32, n_cascades: i32, inv_spacing: f32, touched: arr(dtype=ti.u8, ndim=1)):
+    def walk(
+        rays: arr(dtype=f32, ndim=2),
+        aabb: arr(dtype=f32, ndim=1),
+        t: arr(dtype=f32, ndim=1),
+        res: i32,
+        n_cascades: i32,
+        inv_spacing: f32,
+        touched: arr(dtype=ti.u8, ndim=1),
+    ):
         # rays[N, 6] = (origin, direction); t[T]: near + k * spacing, then far (the last entry)
         n_t = t.shape[0]
         for r in range(rays.shape[0]):
             o, d, centre, half, _, _, t_in, t_out = ray_chord(rays, r, aabb, n_cascades)
             inv_half = 1.0 / half
-            if t_in <= t_out and not nonfinite_ray(rays, r, 6):   # a NaN or inf ray opens nothing
+            if t_in <= t_out and not nonfinite_ray(rays, r, 6):  # a NaN or inf ray opens nothing
                 near = t[0]
                 k0 = ti.max(0, ti.cast(ti.floor((t_in - near) * inv_spacing), i32) - 2)
                 k1 = ti.min(n_t - 2, ti.cast(ti.ceil((ti.min(t_out, t[n_t - 1]) - near) * inv_spacing), i32) + 2)
@@ -429,15 +485,19 @@ def _walk_kernel():
     return walk
 
 
-def _touched_cells_kernel(grid: OccupancyGrid, rays_o: Tensor,  # [N, 3] float32 world origins, metres
-                          rays_d: Tensor,  # [N, 3] float32 unit directions
-                          near: float, far: float) -> Tensor:
+def _touched_cells_kernel(
+    grid: OccupancyGrid,
+    rays_o: Tensor,  # [N, 3] float32 world origins, metres
+    rays_d: Tensor,  # [N, 3] float32 unit directions
+    near: float,
+    far: float,
+) -> Tensor:
     """[C*R**3] bool: :func:`_touched_cells_reference` by the Taichi walk kernel."""
     device = grid.density.device
     t = grid._walk_points(near, far)
     ensure_taichi(device)
     touched = torch.zeros(grid.n_cells, dtype=torch.uint8, device=device)
-    rays = torch.cat((rays_o.detach(), rays_d.detach()), dim=1).contiguous()   # [N, 6]
+    rays = torch.cat((rays_o.detach(), rays_d.detach()), dim=1).contiguous()  # [N, 6]
     _walk_kernel()(rays, grid.aabb, t, grid.resolution, grid.n_cascades, 1.0 / grid._walk_spacing(), touched)
     testing.note_launch("open_along_rays.walk")
     return touched.bool()

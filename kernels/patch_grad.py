@@ -8,6 +8,7 @@ differences ``v[1] - v[0]``, ``v[n-1] - v[n-2]`` on the patch border. No data cr
 The backward pass is the transpose of that stencil, hand-written as a gather (each pixel sums the
 taps that read it); either incoming gradient (of gx or of gy) may be absent.
 """
+
 import functools
 import math
 
@@ -29,7 +30,7 @@ def _check_values(values: Tensor) -> None:
         raise KernelInputError(f"values: expected a cpu or cuda tensor, got {values.device}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _stencil():
     """Taichi function: the two taps (lo, hi) and the scale of the numpy.gradient stencil at i of n."""
     import taichi as ti
@@ -46,7 +47,7 @@ def _stencil():
     return stencil
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _forward_kernel():
     """Taichi kernel writing gx and gy of every patch pixel (dtype-generic: f32 and f64 compile apart)."""
     import taichi as ti
@@ -65,7 +66,7 @@ def _forward_kernel():
     return forward
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
     """Taichi kernel applying the transposed stencil to the incoming gradients present.
 
@@ -102,8 +103,9 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
         return g
 
     @ti.kernel
-    def backward(grad_gx: ti.types.ndarray(ndim=4), grad_gy: ti.types.ndarray(ndim=4),
-                 grad_values: ti.types.ndarray(ndim=4)):
+    def backward(
+        grad_gx: ti.types.ndarray(ndim=4), grad_gy: ti.types.ndarray(ndim=4), grad_values: ti.types.ndarray(ndim=4)
+    ):
         n = grad_values.shape[1]
         for p, y, x, c in ti.ndrange(grad_values.shape[0], n, n, grad_values.shape[3]):
             g = ti.cast(0.0, real)
@@ -146,8 +148,9 @@ class _PatchGradient(torch.autograd.Function):
         return grad_values
 
 
-def patch_gradient(values: Tensor,  # [P, n, n, C] float32 (or float64), n >= 2
-                   ) -> tuple[Tensor, Tensor]:  # (gx, gy), each [P, n, n, C]
+def patch_gradient(
+    values: Tensor,  # [P, n, n, C] float32 (or float64), n >= 2
+) -> tuple[Tensor, Tensor]:  # (gx, gy), each [P, n, n, C]
     """Finite-difference image gradient inside each patch (numpy.gradient, unit pixel spacing).
 
     ``gx`` is d/dx (along columns, dim 2), ``gy`` is d/dy (along rows, dim 1), both in value

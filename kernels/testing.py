@@ -37,6 +37,7 @@ Example::
     >>> launches["hash_encode.forward"], launches["hash_encode.backward"], launches["hash_encode.backward_by_level"]
     (1, 1, 0)
 """
+
 import collections
 import contextlib
 
@@ -44,7 +45,7 @@ __all__ = ["count_launches", "hash_cpu_backward", "HASH_CPU_BACKWARDS"]
 
 HASH_CPU_BACKWARDS = ("by_level", "atomic")
 
-_counters: tuple = ()   # the Counters of the open count_launches blocks (rebound, never changed in place)
+_counters: tuple = ()  # the Counters of the open count_launches blocks (rebound, never changed in place)
 _hash_cpu_backward = "by_level"
 
 

@@ -1,4 +1,5 @@
 """Shared fixtures: a tiny simulated built-in scene (no files needed), and the folder of test recordings."""
+
 from __future__ import annotations
 
 import os
@@ -20,17 +21,33 @@ TINY_SIM = ["width=32", "height=24", "views=30", "builtin.segments=16", "gt.ever
 
 # small, fast training settings for CPU tests (all losses stay on)
 TINY_TRAIN = [
-    "train.steps=2", "train.device=cpu", "train.progress=false", "train.val_every=2", "train.val_views=1",
-    "train.log_every=1", "train.checkpoint_every=2",
-    "train.window.max_frames=5", "train.window.windows_per_step=2",
-    "train.sampling.rays_per_step=128", "train.sampling.adaptive_rays=false",
-    "train.hashgrid.log2_table_size=12", "train.hashgrid.n_levels=4", "train.hashgrid.finest_resolution=64",
-    "train.hashgrid.grid_resolution=16", "train.hashgrid.grid_warmup_steps=1", "train.hashgrid.grid_update_every=1",
+    "train.steps=2",
+    "train.device=cpu",
+    "train.progress=false",
+    "train.val_every=2",
+    "train.val_views=1",
+    "train.log_every=1",
+    "train.checkpoint_every=2",
+    "train.window.max_frames=5",
+    "train.window.windows_per_step=2",
+    "train.sampling.rays_per_step=128",
+    "train.sampling.adaptive_rays=false",
+    "train.hashgrid.log2_table_size=12",
+    "train.hashgrid.n_levels=4",
+    "train.hashgrid.finest_resolution=64",
+    "train.hashgrid.grid_resolution=16",
+    "train.hashgrid.grid_warmup_steps=1",
+    "train.hashgrid.grid_update_every=1",
     "train.hashgrid.step_size=0.05",
-    "train.mlp.width=16", "train.mlp.depth=3", "train.mlp.skip=2", "train.mlp.coarse_samples=8",
+    "train.mlp.width=16",
+    "train.mlp.depth=3",
+    "train.mlp.skip=2",
+    "train.mlp.coarse_samples=8",
     "train.mlp.fine_samples=8",
     "priors.iterations=5",
-    "eval.max_views=1", "render.views=2", "render.video=false",
+    "eval.max_views=1",
+    "render.views=2",
+    "render.video=false",
 ]
 
 

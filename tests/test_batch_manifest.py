@@ -1,4 +1,5 @@
 """`fastev batch` manifests: every problem named (file, entry, field, expected) before anything runs."""
+
 from __future__ import annotations
 
 import json
@@ -23,40 +24,88 @@ def _write(tmp_path, entries, name="manifest.yaml"):
 def test_a_valid_manifest_reads_into_entries(tiny_scene, tmp_path):
     (tmp_path / "poses.txt").write_text("0 0 0 0 0 0 0 1\n")
     (tmp_path / "rec").mkdir()
-    path = _write(tmp_path, [
-        {"name": "lego", "scene": str(tiny_scene), "presets": "mlp", "overrides": ["steps=300", "eval.max_views=2"]},
-        {"name": "rec-1", "source": "rec", "convert": {"poses": "poses.txt", "width": 346, "height": 260.0,
-                                                      "aabb": [-1, -1, -1, 1, 1, 1], "drop_hot_pixels": True,
-                                                      "filter_noise_ms": 5, "scene_name": "r"}}])
+    path = _write(
+        tmp_path,
+        [
+            {
+                "name": "lego",
+                "scene": str(tiny_scene),
+                "presets": "mlp",
+                "overrides": ["steps=300", "eval.max_views=2"],
+            },
+            {
+                "name": "rec-1",
+                "source": "rec",
+                "convert": {
+                    "poses": "poses.txt",
+                    "width": 346,
+                    "height": 260.0,
+                    "aabb": [-1, -1, -1, 1, 1, 1],
+                    "drop_hot_pixels": True,
+                    "filter_noise_ms": 5,
+                    "scene_name": "r",
+                },
+            },
+        ],
+    )
     a, b = read_manifest(path)
     assert (a.index, a.name, a.scene, a.source, a.presets) == (0, "lego", str(tiny_scene.resolve()), None, ("mlp",))
-    assert a.overrides == ("train.steps=300", "eval.max_views=2")   # `fastev train`'s rule: no stage -> train
-    assert b.scene is None and b.source == str(tmp_path / "rec")   # relative to the manifest's folder
-    assert b.convert == {"poses": str(tmp_path / "poses.txt"), "width": 346, "height": 260,
-                         "aabb": (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), "hot_pixel_factor": DEFAULT_FACTOR,
-                         "noise_filter_s": 0.005, "name": "r"}
+    assert a.overrides == ("train.steps=300", "eval.max_views=2")  # `fastev train`'s rule: no stage -> train
+    assert b.scene is None and b.source == str(tmp_path / "rec")  # relative to the manifest's folder
+    assert b.convert == {
+        "poses": str(tmp_path / "poses.txt"),
+        "width": 346,
+        "height": 260,
+        "aabb": (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0),
+        "hot_pixel_factor": DEFAULT_FACTOR,
+        "noise_filter_s": 0.005,
+        "name": "r",
+    }
 
 
-@pytest.mark.parametrize("entry, field, expected", [
-    ({"scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
-    ({"name": "a/b", "scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
-    ({"name": "a", "scene": "S", "steps": 3}, r"entries\[0\] \(a\)\.steps", "one of the entry keys"),
-    ({"name": "a"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
-    ({"name": "a", "scene": "S", "source": "S"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
-    ({"name": "a", "scene": "missing"}, r"entries\[0\] \(a\)\.scene", "a fastev scene folder"),
-    ({"name": "a", "source": "missing.aedat4"}, r"entries\[0\] \(a\)\.source", "an existing recording"),
-    ({"name": "a", "scene": "S", "convert": {"width": 3}}, r"entries\[0\] \(a\)\.convert", "no convert options"),
-    ({"name": "a", "source": "S", "convert": {"width": 0}}, r"entries\[0\] \(a\)\.convert\.width", "an integer >= 1"),
-    ({"name": "a", "source": "S", "convert": {"fps": 3}}, r"entries\[0\] \(a\)\.convert\.fps", "one of the convert"),
-    ({"name": "a", "source": "S", "convert": {"format": "mp4"}}, r"entries\[0\] \(a\)\.convert\.format", "one of"),
-    ({"name": "a", "source": "S", "convert": {"poses": "nope.txt"}}, r"\(a\)\.convert\.poses", "a pose file that"),
-    ({"name": "a", "source": "S", "convert": {"aabb": [1, 0, 0, 0, 1, 1]}}, r"\(a\)\.convert\.aabb", "each min below"),
-    ({"name": "a", "scene": "S", "overrides": ["train.steps=0"]}, r"\(a\)\.overrides: train\.steps", "a number >= 1"),
-    ({"name": "a", "scene": "S", "overrides": ["train.stepz=9"]}, r"\(a\)\.overrides: train\.stepz", "a known setting"),
-    ({"name": "a", "scene": "S", "overrides": "train.steps"}, r"\(a\)\.overrides", "KEY=VALUE overrides, e.g."),
-    ({"name": "a", "scene": "S", "overrides": [3]}, r"\(a\)\.overrides", "a list of KEY=VALUE"),
-    ({"name": "a", "scene": "S", "presets": ["nopreset"]}, r"\(a\)\.presets: preset", r"one of \[.*mlp"),
-])
+@pytest.mark.parametrize(
+    "entry, field, expected",
+    [
+        ({"scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
+        ({"name": "a/b", "scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
+        ({"name": "a", "scene": "S", "steps": 3}, r"entries\[0\] \(a\)\.steps", "one of the entry keys"),
+        ({"name": "a"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
+        ({"name": "a", "scene": "S", "source": "S"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
+        ({"name": "a", "scene": "missing"}, r"entries\[0\] \(a\)\.scene", "a fastev scene folder"),
+        ({"name": "a", "source": "missing.aedat4"}, r"entries\[0\] \(a\)\.source", "an existing recording"),
+        ({"name": "a", "scene": "S", "convert": {"width": 3}}, r"entries\[0\] \(a\)\.convert", "no convert options"),
+        (
+            {"name": "a", "source": "S", "convert": {"width": 0}},
+            r"entries\[0\] \(a\)\.convert\.width",
+            "an integer >= 1",
+        ),
+        (
+            {"name": "a", "source": "S", "convert": {"fps": 3}},
+            r"entries\[0\] \(a\)\.convert\.fps",
+            "one of the convert",
+        ),
+        ({"name": "a", "source": "S", "convert": {"format": "mp4"}}, r"entries\[0\] \(a\)\.convert\.format", "one of"),
+        ({"name": "a", "source": "S", "convert": {"poses": "nope.txt"}}, r"\(a\)\.convert\.poses", "a pose file that"),
+        (
+            {"name": "a", "source": "S", "convert": {"aabb": [1, 0, 0, 0, 1, 1]}},
+            r"\(a\)\.convert\.aabb",
+            "each min below",
+        ),
+        (
+            {"name": "a", "scene": "S", "overrides": ["train.steps=0"]},
+            r"\(a\)\.overrides: train\.steps",
+            "a number >= 1",
+        ),
+        (
+            {"name": "a", "scene": "S", "overrides": ["train.stepz=9"]},
+            r"\(a\)\.overrides: train\.stepz",
+            "a known setting",
+        ),
+        ({"name": "a", "scene": "S", "overrides": "train.steps"}, r"\(a\)\.overrides", "KEY=VALUE overrides, e.g."),
+        ({"name": "a", "scene": "S", "overrides": [3]}, r"\(a\)\.overrides", "a list of KEY=VALUE"),
+        ({"name": "a", "scene": "S", "presets": ["nopreset"]}, r"\(a\)\.presets: preset", r"one of \[.*mlp"),
+    ],
+)
 def test_a_bad_entry_is_named(tiny_scene, tmp_path, entry, field, expected):
     entry = {k: (str(tiny_scene) if v == "S" else v) for k, v in entry.items()}
     field = field if field.startswith("entries") else rf"entries\[0\] {field}"
@@ -65,8 +114,9 @@ def test_a_bad_entry_is_named(tiny_scene, tmp_path, entry, field, expected):
         read_manifest(path)
 
 
-@pytest.mark.parametrize("text, field", [("", "top level"), ("{name: a}", "top level"), ("[]", "top level"),
-                                         ("- name: [", "yaml")])
+@pytest.mark.parametrize(
+    "text, field", [("", "top level"), ("{name: a}", "top level"), ("[]", "top level"), ("- name: [", "yaml")]
+)
 def test_a_manifest_that_is_not_a_list_is_named(tmp_path, text, field):
     with pytest.raises(InputError, match=rf"manifest\.yaml: field {field}: expected"):
         read_manifest(_write(tmp_path, text))
@@ -74,22 +124,34 @@ def test_a_manifest_that_is_not_a_list_is_named(tmp_path, text, field):
 
 def test_every_bad_entry_is_named_at_once_and_nothing_is_written(tiny_scene, tmp_path):
     s = str(tiny_scene)
-    path = _write(tmp_path, [{"name": "ok", "scene": s}, {"name": "x", "scene": s, "overrides": ["train.seed=-1"]},
-                             {"name": "ok", "scene": s}, "not a mapping"])
+    path = _write(
+        tmp_path,
+        [
+            {"name": "ok", "scene": s},
+            {"name": "x", "scene": s, "overrides": ["train.seed=-1"]},
+            {"name": "ok", "scene": s},
+            "not a mapping",
+        ],
+    )
     with pytest.raises(ManifestError) as err:
         read_manifest(path)
     fields = [e.field for e in err.value.errors]
     assert fields == ["entries[1] (x).overrides: train.seed", "entries[2] (ok).name", "entries[3]"]
     assert "a name no other entry has (entries[0] has it" in str(err.value) and "(3 problems)" in str(err.value)
     out = tmp_path / "out"
-    assert main(["batch", str(path), "--out", str(out), "--quiet"]) == 2   # the CLI: named, before Ray is asked
+    assert main(["batch", str(path), "--out", str(out), "--quiet"]) == 2  # the CLI: named, before Ray is asked
     assert not out.exists()
 
 
 def test_a_run_folder_of_other_settings_is_refused(tiny_scene, tmp_path):
     out = tmp_path / "out"
-    path = _write(tmp_path, [{"name": "a", "scene": str(tiny_scene), "overrides": ["train.steps=5"]},
-                             {"name": "b", "scene": str(tiny_scene)}])
+    path = _write(
+        tmp_path,
+        [
+            {"name": "a", "scene": str(tiny_scene), "overrides": ["train.steps=5"]},
+            {"name": "b", "scene": str(tiny_scene)},
+        ],
+    )
     entries, finished = plan_batch(path, out)
     assert finished == {}
     run_a, run_b = entry_run_dir(out, "a"), entry_run_dir(out, "b")
@@ -97,11 +159,14 @@ def test_a_run_folder_of_other_settings_is_refused(tiny_scene, tmp_path):
         run.mkdir(parents=True)
         (run / ENTRY_FILE).write_text(json.dumps(e.settings()))
     (run_b / RESULT_FILE).write_text(json.dumps({"name": "b", "psnr_db": 20.0}))
-    _, finished = plan_batch(path, out)   # the same settings: b is finished, a is resumed
+    _, finished = plan_batch(path, out)  # the same settings: b is finished, a is resumed
     assert finished == {"b": {"name": "b", "psnr_db": 20.0}}
     changed = _write(tmp_path, [{"name": "a", "scene": str(tiny_scene), "overrides": ["train.steps=9"]}], "new.yaml")
-    with pytest.raises(ManifestError, match=r"field entries\[0\] \(a\): expected the settings its run folder .*"
-                                            r"got other overrides"):
+    with pytest.raises(
+        ManifestError,
+        match=r"field entries\[0\] \(a\): expected the settings its run folder .*"
+        r"got other overrides",
+    ):
         plan_batch(changed, out)
 
 
@@ -109,8 +174,18 @@ def test_manifest_errors_survive_pickling():
     # a task's error reaches the driver pickled (Ray): its parts, not just its text
     import pickle
 
-    err = pickle.loads(pickle.dumps(ManifestError([InputError("m.yaml", "entries[0].name", "a name", "3"),
-                                                   InputError("m.yaml", "entries[1]", "a mapping")])))
-    assert [(e.where, e.field, e.expected, e.got) for e in err.errors] == \
-        [("m.yaml", "entries[0].name", "a name", "3"), ("m.yaml", "entries[1]", "a mapping", None)]
+    err = pickle.loads(
+        pickle.dumps(
+            ManifestError(
+                [
+                    InputError("m.yaml", "entries[0].name", "a name", "3"),
+                    InputError("m.yaml", "entries[1]", "a mapping"),
+                ]
+            )
+        )
+    )
+    assert [(e.where, e.field, e.expected, e.got) for e in err.errors] == [
+        ("m.yaml", "entries[0].name", "a name", "3"),
+        ("m.yaml", "entries[1]", "a mapping", None),
+    ]
     assert str(err).endswith("(2 problems)")

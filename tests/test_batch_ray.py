@@ -1,6 +1,7 @@
 """`fastev batch` on a local Ray instance (2 CPU workers): two tiny scenes, one worker killed with
 SIGKILL after its first checkpoint and resumed by Ray's retry; a finished batch started again runs
 nothing; a bench suite's runs as Ray tasks."""
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from fastev.pipeline import ATTEMPTS_FILE, RESULT_FILE  # noqa: E402
 from fastev.progress import read_progress  # noqa: E402
 from fastev.runner import RayOptions  # noqa: E402
 
-STEPS, EVERY = 12, 3   # the run that is killed: a checkpoint every EVERY steps, killed after the first
+STEPS, EVERY = 12, 3  # the run that is killed: a checkpoint every EVERY steps, killed after the first
 
 
 @pytest.fixture(scope="module")
@@ -44,16 +45,23 @@ def killed_batch(local_ray, tiny_scene, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("batch")
     overrides = [*TINY_TRAIN, f"train.steps={STEPS}", f"train.checkpoint_every={EVERY}", "train.val_every=0"]
     manifest = tmp / "manifest.yaml"
-    manifest.write_text(yaml.safe_dump([{"name": "a", "scene": str(tiny_scene), "overrides": overrides},
-                                        {"name": "b", "source": str(tiny_scene), "overrides": overrides}]))
+    manifest.write_text(
+        yaml.safe_dump(
+            [
+                {"name": "a", "scene": str(tiny_scene), "overrides": overrides},
+                {"name": "b", "source": str(tiny_scene), "overrides": overrides},
+            ]
+        )
+    )
     out = tmp / "out"
     done: dict = {}
 
     def batch() -> None:
         try:
-            done["summary"] = run_batch(manifest, out, RayOptions(max_retries=2, poll_s=0.2), show_progress=False,
-                                        progress_every_s=0.0)
-        except BaseException as e:   # re-raised in the test's thread
+            done["summary"] = run_batch(
+                manifest, out, RayOptions(max_retries=2, poll_s=0.2), show_progress=False, progress_every_s=0.0
+            )
+        except BaseException as e:  # re-raised in the test's thread
             done["error"] = e
 
     thread = threading.Thread(target=batch, daemon=True)
@@ -94,8 +102,10 @@ def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(killed_batch):
     assert rows["a"]["resumed_from_step"] == second["checkpoint_step"]
     # the trainer's log: the killed attempt's steps from 1, then the resumed one's from the checkpoint on
     log = [json.loads(line) for line in (out / "runs" / "a" / "log.jsonl").read_text().splitlines()]
-    killed_steps, resumed_steps = ([r["step"] for r in part if "step" in r]
-                                   for part in (log[:second["log_records"]], log[second["log_records"]:]))
+    killed_steps, resumed_steps = (
+        [r["step"] for r in part if "step" in r]
+        for part in (log[: second["log_records"]], log[second["log_records"] :])
+    )
     assert killed_steps == list(range(1, len(killed_steps) + 1)) and len(killed_steps) >= checkpoint
     assert resumed_steps == list(range(second["checkpoint_step"] + 1, STEPS + 1))
     assert len(_attempts(out / "runs" / "b")) == 1 and rows["b"]["resumed_from_step"] is None
@@ -112,7 +122,7 @@ def test_finished_batch_started_again_runs_nothing(killed_batch):
     before = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*") if p.is_file()}
     again = run_batch(manifest, out, RayOptions(max_retries=0), show_progress=False)
     after = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("*") if p.is_file()}
-    assert after == before   # no run folder file written, none added
+    assert after == before  # no run folder file written, none added
     rows = {r["name"]: r for r in again["rows"]}
     assert all(r["status"] == "done" and r["this_batch"] is False for r in rows.values())
     assert {k: rows["a"][k] for k in ("psnr_db", "steps")} == {k: summary["rows"][0][k] for k in ("psnr_db", "steps")}
@@ -124,13 +134,22 @@ def test_bench_suite_runs_as_ray_tasks(local_ray, tiny_scene, tmp_path):
     from fastev.bench import DONE_FILE, run_suite
 
     extra = [o for o in TINY_TRAIN if not o.startswith(("train.steps", "train.val_every"))]
-    report = run_suite("windows", tiny_scene, tmp_path, quick=True, progress=False, ray=RayOptions(max_retries=0),
-                       extra=["bench.window_sizes=[3]", "bench.steps=3", "bench.curve_every=3", *extra])
+    report = run_suite(
+        "windows",
+        tiny_scene,
+        tmp_path,
+        quick=True,
+        progress=False,
+        ray=RayOptions(max_retries=0),
+        extra=["bench.window_sizes=[3]", "bench.steps=3", "bench.curve_every=3", *extra],
+    )
     res = json.loads((tmp_path / "windows.json").read_text())
-    assert list(res["runs"]) == ["priors, max window 3", "event only, max window 3"]   # the specs' order
+    assert list(res["runs"]) == ["priors, max window 3", "event only, max window 3"]  # the specs' order
     assert all(r["steps"] == 3 and math.isfinite(r["psnr_db"]) and r["curve"] for r in res["runs"].values())
-    assert sorted(d["run_dir"] for d in json.loads((tmp_path / DONE_FILE).read_text())) == \
-        ["windows_event_3", "windows_prior_3"]
+    assert sorted(d["run_dir"] for d in json.loads((tmp_path / DONE_FILE).read_text())) == [
+        "windows_event_3",
+        "windows_prior_3",
+    ]
     assert "| priors, max window 3 |" in report.read_text()
 
 
@@ -149,6 +168,8 @@ def test_a_failing_entry_is_named_in_its_row(local_ray, tiny_scene, tmp_path):
     assert row["status"] == "failed" and row["error"].startswith("InputError: ")
     assert str(broken) in row["error"] and "events" in row["error"]
     attempts = (tmp_path / "out" / "runs" / "bad" / ATTEMPTS_FILE).read_text().splitlines()
-    assert len(attempts) == 1   # an error of the input is not retried
-    assert "| bad |" in (tmp_path / "out" / "summary.md").read_text() and "failed: InputError" in \
-        (tmp_path / "out" / "summary.md").read_text()
+    assert len(attempts) == 1  # an error of the input is not retried
+    assert (
+        "| bad |" in (tmp_path / "out" / "summary.md").read_text()
+        and "failed: InputError" in (tmp_path / "out" / "summary.md").read_text()
+    )

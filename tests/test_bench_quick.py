@@ -1,4 +1,5 @@
 """`fastev bench --quick`: every suite runs end to end on the CPU and writes its report."""
+
 import json
 from pathlib import Path
 
@@ -7,9 +8,9 @@ import pytest
 
 from fastev.bench import run_suite
 from fastev.config import load_config
-from fastev.sim.simulate import simulate
 from fastev.errors import InputError
 from fastev.scene import Scene
+from fastev.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +51,14 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
     part = json.loads(out.read_text())
     assert list(part["runs"]) == ["hashgrid (all priors)"] and part["prior_s"] > 0
     second = tmp_path / "b"
-    report = run_suite("speed", scene, second, quick=True, progress=False,
-                       extra=["bench.runs=[mlp, event_only]", f"bench.resume={out}"])
+    report = run_suite(
+        "speed",
+        scene,
+        second,
+        quick=True,
+        progress=False,
+        extra=["bench.runs=[mlp, event_only]", f"bench.resume={out}"],
+    )
     res = json.loads((second / "speed.json").read_text())
     assert set(res["runs"]) == {"hashgrid (all priors)", "mlp (EventNeRF)", "hashgrid (event loss only)"}
     assert res["runs"]["hashgrid (all priors)"] == part["runs"]["hashgrid (all priors)"]
@@ -60,11 +67,23 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**part, "machine": {**part["machine"], "cpu": "another", "gpu": "another"}}))
     with pytest.raises(InputError, match="field machine:"):
-        run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
-                  extra=["bench.runs=[mlp]", f"bench.resume={other}"])
-    with pytest.raises(InputError, match="field overrides"):   # other settings for the runs
-        run_suite("speed", scene, tmp_path / "e", quick=True, progress=False,
-                  extra=["bench.runs=[mlp]", f"bench.resume={out}", "train.seed=3"])
+        run_suite(
+            "speed",
+            scene,
+            tmp_path / "c",
+            quick=True,
+            progress=False,
+            extra=["bench.runs=[mlp]", f"bench.resume={other}"],
+        )
+    with pytest.raises(InputError, match="field overrides"):  # other settings for the runs
+        run_suite(
+            "speed",
+            scene,
+            tmp_path / "e",
+            quick=True,
+            progress=False,
+            extra=["bench.runs=[mlp]", f"bench.resume={out}", "train.seed=3"],
+        )
     with pytest.raises(InputError, match="field runs"):
         run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
 
@@ -73,9 +92,14 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
     # the slow baseline may train longer than the hash grid (so that it reaches the PSNR it is
     # compared at), with its own curve spacing; the report names both budgets
     # one call for the ratio alone: hashgrid and the MLP, no event-only column ("-" there)
-    report = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False,
-                       extra=["bench.runs=[hashgrid, mlp]", "bench.budget_s=1",
-                              "bench.mlp_budget_s=3", "bench.mlp_curve_every=1"])
+    report = run_suite(
+        "speed",
+        scene,
+        tmp_path / "b",
+        quick=True,
+        progress=False,
+        extra=["bench.runs=[hashgrid, mlp]", "bench.budget_s=1", "bench.mlp_budget_s=3", "bench.mlp_curve_every=1"],
+    )
     res = json.loads((tmp_path / "b" / "speed.json").read_text())
     m = res["runs"]["mlp (EventNeRF)"]
     assert m["budget"] == "3 s per run" and m["train_s"] >= 3 and len(m["curve"]) == m["steps"]
@@ -84,22 +108,30 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
     text = report.read_text()
     assert "| training budget | 1 s | not run | 3 s |" in text and "mlp 3 s" in text
     assert "| steps | " in text and " | - | " in text
-    for bad, field in (("bench.mlp_budget_s=-2", "mlp_budget_s"), ("bench.mlp_curve_every=0.5", "mlp_curve_every"),
-                       ("bench.mlp_curve_every=true", "mlp_curve_every")):
+    for bad, field in (
+        ("bench.mlp_budget_s=-2", "mlp_budget_s"),
+        ("bench.mlp_curve_every=0.5", "mlp_curve_every"),
+        ("bench.mlp_curve_every=true", "mlp_curve_every"),
+    ):
         with pytest.raises(InputError, match=f"field {field}"):
             run_suite("speed", scene, tmp_path / "c", quick=True, progress=False, extra=["bench.runs=[mlp]", bad])
     with pytest.raises(InputError, match="field mlp_budget_s.*bench.steps"):
-        run_suite("speed", scene, tmp_path / "c", quick=True, progress=False,
-                  extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"])
-    with pytest.raises(InputError, match="field mlp_budget_s"):   # before the built-in scene is simulated
+        run_suite(
+            "speed",
+            scene,
+            tmp_path / "c",
+            quick=True,
+            progress=False,
+            extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"],
+        )
+    with pytest.raises(InputError, match="field mlp_budget_s"):  # before the built-in scene is simulated
         run_suite("speed", None, tmp_path / "c", quick=True, progress=False, extra=["bench.mlp_budget_s=0"])
-    assert not (tmp_path / "c").exists()   # refused before anything was written
+    assert not (tmp_path / "c").exists()  # refused before anything was written
 
 
 def test_ablation_suite_quick(scene, bench_dir):
     # equal steps (bench.steps) rather than equal wall-clock: every row trains exactly that many
-    run_suite("ablation", scene, bench_dir, quick=True, progress=False,
-              extra=["bench.steps=3"])
+    run_suite("ablation", scene, bench_dir, quick=True, progress=False, extra=["bench.steps=3"])
     res = json.loads((bench_dir / "ablation.json").read_text())
     assert len(res["runs"]) == 7
     assert all(r["steps"] == 3 and r["psnr_db"] == r["psnr_db"] for r in res["runs"].values())
@@ -108,7 +140,7 @@ def test_ablation_suite_quick(scene, bench_dir):
     assert "without geometry loss" in text and "3 steps per run" in text
     assert "![ablation_curves](ablation_curves.png)" in text
     curves = cv2.imread(str(bench_dir / "ablation_curves.png"))
-    assert curves.shape == (400, 640, 3) and (curves[40:-50, 70:-20] < 250).any()   # lines inside the axes
+    assert curves.shape == (400, 640, 3) and (curves[40:-50, 70:-20] < 250).any()  # lines inside the axes
 
 
 @pytest.mark.parametrize("steps", ["0", "2.5", "true"])
@@ -126,18 +158,19 @@ def test_a_bad_train_override_is_refused_before_the_scene_is_simulated(tmp_path,
 
 
 def test_window_and_noise_suites_quick(scene, bench_dir):
-    run_suite("windows", scene, bench_dir, quick=True, progress=False,
-              extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"])
+    run_suite(
+        "windows", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1", "bench.window_sizes=[2, 4]"]
+    )
     res = json.loads((bench_dir / "windows.json").read_text())
     assert len(res["runs"]) == 4 and set(res["psnr_spread_db"]) == {"priors", "event only"}
     assert (bench_dir / "windows_curves.png").is_file()
-    done = json.loads((bench_dir / "runs_done.json").read_text())   # what a call cut short still returns
+    done = json.loads((bench_dir / "runs_done.json").read_text())  # what a call cut short still returns
     assert [d["psnr_db"] for d in done] == [r["psnr_db"] for r in res["runs"].values()]
     assert [d["run_dir"] for d in done] == [Path(r["run"]).name for r in res["runs"].values()]
     run_suite("noise", scene, bench_dir, quick=True, progress=False, extra=["bench.budget_s=1"])
     res = json.loads((bench_dir / "noise.json").read_text())
     assert len(res["runs"]) == 8 and res["runs"]["noisy, full, per-pixel thresholds"]["pixel_thresholds"]
-    assert len(json.loads((bench_dir / "runs_done.json").read_text())) == 8   # this suite's runs only
+    assert len(json.loads((bench_dir / "runs_done.json").read_text())) == 8  # this suite's runs only
     bound = res["runs"]["noisy, full, refractory bound"]["refractory"]
     assert bound["refractory_s"] == res["noise"]["refractory"] and 0 < bound["rate_limited_event_share"] < 1
     both = res["runs"]["noisy, full, per-pixel thresholds + refractory bound"]
@@ -158,8 +191,12 @@ def test_flat_learning_curves_are_named():
     from fastev.bench import _flat_runs
 
     curve = lambda *ps: {"curve": [{"step": i, "time_s": float(i), "psnr_db": p} for i, p in enumerate(ps)]}
-    runs = {"dead": curve(19.84, 19.84, 19.84), "learns": curve(21.0, 26.5, 30.4), "one point": curve(20.0),
-            "noisy but flat": curve(20.40, 20.35, 20.42)}
+    runs = {
+        "dead": curve(19.84, 19.84, 19.84),
+        "learns": curve(21.0, 26.5, 30.4),
+        "one point": curve(20.0),
+        "noisy but flat": curve(20.40, 20.35, 20.42),
+    }
     assert _flat_runs(runs) == ["dead"]
     assert _flat_runs(runs, tol_db=0.1) == ["dead", "noisy but flat"]
 
@@ -181,8 +218,10 @@ def test_noise_suite_simulates_the_given_scene_again(tmp_path):
     from fastev.scene import Scene
     from fastev.sim.simulate import simulate
 
-    cfg = load_config(["bench_quick"], ["simulate.width=20", "simulate.height=14", "simulate.views=6",
-                                        "simulate.orbit.radius=3.5", "simulate.seed=3"])["simulate"]
+    cfg = load_config(
+        ["bench_quick"],
+        ["simulate.width=20", "simulate.height=14", "simulate.views=6", "simulate.orbit.radius=3.5", "simulate.seed=3"],
+    )["simulate"]
     clean = tmp_path / "clean"
     simulate(cfg, clean, progress=False)
     again = _resimulation_config(clean, ["simulate.events.shot_noise_rate=2.0"])

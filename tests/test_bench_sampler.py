@@ -1,4 +1,5 @@
 """tools/bench_sampler.py (the command behind the sampler's per-step figures) at a tiny size."""
+
 from __future__ import annotations
 
 import re
@@ -27,8 +28,25 @@ def test_times_each_strategy_and_the_old_file(tmp_path, capsys):
     # --module times another sampling.py (here the installed one, loaded from its file)
     import fastev.sampling
 
-    assert tool.main(["--shape", "12", "24", "32", "--pixels", "64", "--repeats", "1", "--strategies",
-                      "density_patches", "--module", fastev.sampling.__file__]) == 0
+    assert (
+        tool.main(
+            [
+                "--shape",
+                "12",
+                "24",
+                "32",
+                "--pixels",
+                "64",
+                "--repeats",
+                "1",
+                "--strategies",
+                "density_patches",
+                "--module",
+                fastev.sampling.__file__,
+            ]
+        )
+        == 0
+    )
     assert "density_patches:" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         tool.main(["--shape", "2", "24", "32"])

@@ -1,4 +1,5 @@
 """A camera that only rotates gives no depth: fastev train refuses it by name before it starts."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,16 +33,32 @@ def _write_scene(folder, poses: np.ndarray) -> None:
     rng = np.random.default_rng(0)
     n = 3000
     t = np.sort(rng.uniform(0.0, 1.0, n))
-    np.savez(folder / "events.npz", x=rng.integers(0, W, n).astype(np.int16), y=rng.integers(0, H, n).astype(np.int16),
-             t=t, p=rng.choice([-1, 1], n).astype(np.int8))
+    np.savez(
+        folder / "events.npz",
+        x=rng.integers(0, W, n).astype(np.int16),
+        y=rng.integers(0, H, n).astype(np.int16),
+        t=t,
+        p=rng.choice([-1, 1], n).astype(np.int8),
+    )
     np.savez(folder / "trajectory.npz", timestamps=np.linspace(0.0, 1.0, len(poses)), poses=poses)
-    doc = {"format": "fastev-scene", "format_version": 1, "name": "pan",
-           "sensor": {"width": W, "height": H},
-           "camera": {"fx": 20.0, "fy": 20.0, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "width": W, "height": H,
-                      "distortion": [0.0] * 5},
-           "bounds": {"aabb": list(AABB)},
-           "events": {"file": "events.npz", "count": n, "t_start": float(t[0]), "t_end": float(t[-1])},
-           "trajectory": {"file": "trajectory.npz", "count": len(poses)}}
+    doc = {
+        "format": "fastev-scene",
+        "format_version": 1,
+        "name": "pan",
+        "sensor": {"width": W, "height": H},
+        "camera": {
+            "fx": 20.0,
+            "fy": 20.0,
+            "cx": (W - 1) / 2,
+            "cy": (H - 1) / 2,
+            "width": W,
+            "height": H,
+            "distortion": [0.0] * 5,
+        },
+        "bounds": {"aabb": list(AABB)},
+        "events": {"file": "events.npz", "count": n, "t_start": float(t[0]), "t_end": float(t[-1])},
+        "trajectory": {"file": "trajectory.npz", "count": len(poses)},
+    }
     (folder / "scene.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
@@ -56,13 +73,13 @@ def test_travel_of_a_pan_an_orbit_and_a_still_camera():
     assert moving.share == pytest.approx(3 * np.sqrt(2) / 3)
     # inside its box, a camera's distance is the box's half-diagonal (sqrt 3 for the unit box)
     inside = _panning(shift=0.01)
-    inside[:, 1, 3] = 0.0                                                  # centres at the box's centre
+    inside[:, 1, 3] = 0.0  # centres at the box's centre
     assert camera_travel(Trajectory(times, inside), AABB).distance_m == pytest.approx(np.sqrt(3))
     still = np.repeat(_panning()[:1], 11, axis=0)
     with pytest.raises(InputError) as e:
         require_camera_travel(Trajectory(times, still, source="scene/trajectory.npz"), AABB, 0.01)
     assert e.value.where == "scene/trajectory.npz" and e.value.got.endswith("stands still")
-    require_camera_travel(Trajectory(times, still), AABB, 0.0)            # 0: never refused
+    require_camera_travel(Trajectory(times, still), AABB, 0.0)  # 0: never refused
 
 
 def test_train_refuses_a_rotating_camera_by_name(tmp_path, capsys):
@@ -72,8 +89,10 @@ def test_train_refuses_a_rotating_camera_by_name(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert f"{tmp_path / 'pan' / 'trajectory.npz'}: field poses: expected camera translation of at least 0.01 x" in err
-    assert "got the camera centre moves 0.02 m over the recording (0.0067 x the distance), only rotates (20 degrees)" \
+    assert (
+        "got the camera centre moves 0.02 m over the recording (0.0067 x the distance), only rotates (20 degrees)"
         in err
+    )
     assert "train.min_camera_travel=0 trains anyway" in err
     assert not run.exists()
 
@@ -81,10 +100,29 @@ def test_train_refuses_a_rotating_camera_by_name(tmp_path, capsys):
 def test_train_on_a_rotating_camera_when_told_to(tmp_path, capsys):
     _write_scene(tmp_path / "pan", _panning(shift=0.02))
     run = tmp_path / "run"
-    assert main(["train", str(tmp_path / "pan"), "--out", str(run), *TINY_TRAIN, "--arch", "mlp",
-                 "train.losses.grad.weight=0", "train.losses.geo.weight=0", "train.min_camera_travel=0"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                str(tmp_path / "pan"),
+                "--out",
+                str(run),
+                *TINY_TRAIN,
+                "--arch",
+                "mlp",
+                "train.losses.grad.weight=0",
+                "train.losses.geo.weight=0",
+                "train.min_camera_travel=0",
+            ]
+        )
+        == 0
+    )
     assert (run / "config.yaml").is_file() and yaml.safe_load((run / "config.yaml").read_text())
     capsys.readouterr()
-    assert main(["train", str(tmp_path / "pan"), "--out", str(tmp_path / "bad"), *TINY_TRAIN,
-                 "train.min_camera_travel=-1"]) == 2
+    assert (
+        main(
+            ["train", str(tmp_path / "pan"), "--out", str(tmp_path / "bad"), *TINY_TRAIN, "train.min_camera_travel=-1"]
+        )
+        == 2
+    )
     assert "train.min_camera_travel: expected a number >= 0" in capsys.readouterr().err

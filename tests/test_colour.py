@@ -1,5 +1,6 @@
 """Colour (RGGB Bayer) pieces on their own: the mosaic, the gradient loss per channel, PSNR per
 channel, ground truth shaped like colour renders, and colour images in OpenCV's BGR order."""
+
 from __future__ import annotations
 
 import cv2
@@ -24,7 +25,7 @@ def test_mosaic_is_eventnerfs_for_numpy_and_torch():
     want[1::2, 1::2] = 2
     y, x = np.mgrid[0:5, 0:7]
     np.testing.assert_array_equal(bayer_channel(y, x), want)
-    np.testing.assert_array_equal(bayer_channels(5, 7), want)   # the simulator's
+    np.testing.assert_array_equal(bayer_channels(5, 7), want)  # the simulator's
     t = bayer_channel(torch.from_numpy(y), torch.from_numpy(x))
     assert t.dtype == torch.int64 and t.tolist() == want.tolist()
     assert layout_channels("bayer_rggb") == 3 and layout_channels("mono") == 1
@@ -34,12 +35,12 @@ def test_colour_gradient_loss_takes_each_pixels_channel_gradient():
     # one 2 x 2 patch: R = x, G = 2 x, B = 5 y (log units); moved by (1, 1) px, the linear model
     # predicts -1 (R), -2 (G), -2 (G), -5 (B) at the mosaic's pixels
     yy, xx = torch.meshgrid(torch.arange(2.0), torch.arange(2.0), indexing="ij")
-    L = torch.stack([xx, 2 * xx, 5 * yy], -1)[None]            # [1, 2, 2, 3]
+    L = torch.stack([xx, 2 * xx, 5 * yy], -1)[None]  # [1, 2, 2, 3]
     flow = torch.ones(1, 2, 2, 2)
     target = torch.tensor([[[-1.0, -2.0], [-2.0, -5.0]]])
     ch = bayer_channel(*torch.meshgrid(torch.arange(2), torch.arange(2), indexing="ij"))[None]
     assert float(gradient_loss(L, flow, target, channel=ch)) == pytest.approx(0.0, abs=1e-6)
-    shifted = ch.roll(1, dims=2)                               # the mosaic one column off
+    shifted = ch.roll(1, dims=2)  # the mosaic one column off
     assert float(gradient_loss(L, flow, target, channel=shifted)) == pytest.approx((1 + 1 + 3 + 3) / 4)
     # the mosaic's own values as one image mix channels: their differences are no gradient
     own = L.gather(-1, ch[..., None])[..., 0]
@@ -53,7 +54,7 @@ def test_psnr_per_channel_pools_each_channel_and_is_reported():
     rng = np.random.default_rng(0)
     gt = rng.uniform(0.1, 0.9, (2, 8, 10, 3))
     pred = gt.copy()
-    pred[..., 0] += 0.1          # R off by 0.1: 20 dB; G exact; B off by 0.01: 40 dB
+    pred[..., 0] += 0.1  # R off by 0.1: 20 dB; G exact; B off by 0.01: 40 dB
     pred[..., 2] -= 0.01
     per = psnr_channels(pred, gt)
     assert list(per) == ["R", "G", "B"]
@@ -69,11 +70,11 @@ def test_psnr_per_channel_pools_each_channel_and_is_reported():
 
 def test_reference_views_shape_ground_truth_like_the_renders():
     grey = np.random.default_rng(1).uniform(0, 1, (2, 4, 5)).astype(np.float32)
-    out = reference_views(grey, (2, 4, 5, 3), "gt.npz")       # a grey view of a colour scene
+    out = reference_views(grey, (2, 4, 5, 3), "gt.npz")  # a grey view of a colour scene
     assert out.shape == (2, 4, 5, 3) and all(np.array_equal(out[..., c], grey) for c in range(3))
     assert reference_views(grey, (2, 4, 5), "gt.npz") is grey
     with pytest.raises(InputError, match="--color bayer_rggb") as e:
-        reference_views(np.zeros((2, 4, 5, 3)), (2, 4, 5), "gt.npz")   # colour ground truth, mono renders
+        reference_views(np.zeros((2, 4, 5, 3)), (2, 4, 5), "gt.npz")  # colour ground truth, mono renders
     assert e.value.field == "intensity"
     with pytest.raises(InputError):
         reference_views(grey, (2, 4, 6, 3), "gt.npz")
@@ -81,7 +82,7 @@ def test_reference_views_shape_ground_truth_like_the_renders():
 
 def test_colour_images_are_written_in_bgr(tmp_path):
     rgb = np.zeros((3, 4, 3), np.float32)
-    rgb[..., 0] = 1.0            # pure red
+    rgb[..., 0] = 1.0  # pure red
     img = to_uint8(rgb)
     assert img[0, 0].tolist() == [0, 0, 255]
     path = save_panel(tmp_path / "p.png", [img])

@@ -1,5 +1,6 @@
 """A colour (RGGB Bayer) event camera end to end on the CPU: the mosaic the event loss reads,
 simulate -> priors -> train -> eval (PSNR per channel) -> render (colour PNGs in OpenCV's BGR order)."""
+
 from __future__ import annotations
 
 import math
@@ -22,10 +23,10 @@ from fastev.train.trainer import Trainer
 def eventnerf_color_mask(h: int, w: int) -> np.ndarray:
     """[H, W, 3] EventNeRF's colour mask (nerf_sample_ray_split.py), written out here on its own."""
     m = np.zeros((h, w, 3))
-    m[0::2, 0::2, 0] = 1   # r
-    m[0::2, 1::2, 1] = 1   # g
-    m[1::2, 0::2, 1] = 1   # g
-    m[1::2, 1::2, 2] = 1   # b
+    m[0::2, 0::2, 0] = 1  # r
+    m[0::2, 1::2, 1] = 1  # g
+    m[1::2, 0::2, 1] = 1  # g
+    m[1::2, 1::2, 2] = 1  # b
     return m
 
 
@@ -45,17 +46,26 @@ def test_simulated_events_follow_eventnerfs_mosaic():
     where EventNeRF's mask puts R (positive) and B (negative)."""
     from fastev.sim.esim import EsimSettings, EventGenerator, log_intensity, sensor_image
 
-    s = EsimSettings(threshold_pos=0.25, threshold_neg=0.25, threshold_sigma=0.0, threshold_min=0.01, log_eps=0.1,
-                     gamma=2.2, adaptive_fraction=0.5, max_subdivisions=1, refractory=0.0, shot_noise_rate=0.0,
-                     leak_rate=0.0)
+    s = EsimSettings(
+        threshold_pos=0.25,
+        threshold_neg=0.25,
+        threshold_sigma=0.0,
+        threshold_min=0.01,
+        log_eps=0.1,
+        gamma=2.2,
+        adaptive_fraction=0.5,
+        max_subdivisions=1,
+        refractory=0.0,
+        shot_noise_rate=0.0,
+        leak_rate=0.0,
+    )
     h, w = 6, 8
-    L = lambda v: np.log(0.1 + v ** 2.2)   # noqa: E731
-    up = ((np.exp(L(0.5) + 1.5 * 0.25) - 0.1) ** (1 / 2.2))
-    down = ((np.exp(L(0.5) - 1.5 * 0.25) - 0.1) ** (1 / 2.2))
+    L = lambda v: np.log(0.1 + v**2.2)  # noqa: E731
+    up = (np.exp(L(0.5) + 1.5 * 0.25) - 0.1) ** (1 / 2.2)
+    down = (np.exp(L(0.5) - 1.5 * 0.25) - 0.1) ** (1 / 2.2)
     before = np.full((h, w, 3), 0.5)
     after = np.stack([np.full((h, w), up), np.full((h, w), 0.5), np.full((h, w), down)], -1)
-    gen = EventGenerator(log_intensity(sensor_image(before, "bayer_rggb"), 0.1, 2.2), 0.0, s,
-                         np.random.default_rng(0))
+    gen = EventGenerator(log_intensity(sensor_image(before, "bayer_rggb"), 0.1, 2.2), 0.0, s, np.random.default_rng(0))
     x, y, _, p = gen.advance(1.0, log_intensity(sensor_image(after, "bayer_rggb"), 0.1, 2.2))
     net = np.zeros((h, w))
     np.add.at(net, (y, x), p)
@@ -73,8 +83,8 @@ def test_event_loss_compares_each_pixels_channel_as_eventnerf(colour_scene, tmp_
     h, w = 4, 6
     y, x = (torch.from_numpy(a.ravel()) for a in np.mgrid[0:h, 0:w])
     C, eps, gamma = trainer.C, trainer.log_eps, trainer.gamma
-    lv = lambda L: (math.exp(L) - eps) ** (1 / gamma)   # noqa: E731  inverse of log(v^gamma + eps)
-    L0 = math.log(0.5 ** gamma + eps)
+    lv = lambda L: (math.exp(L) - eps) ** (1 / gamma)  # noqa: E731  inverse of log(v^gamma + eps)
+    L0 = math.log(0.5**gamma + eps)
     start = torch.full((h * w, 3), 0.5)
     end = torch.tensor([[lv(L0 + C), 0.5, lv(L0 - C)]]).expand(h * w, 3)
     out = {"color": torch.cat([start, end]), "n_samples": torch.tensor(1)}
@@ -86,14 +96,14 @@ def test_event_loss_compares_each_pixels_channel_as_eventnerf(colour_scene, tmp_
 
     mask = eventnerf_color_mask(h + 1, w + 1)
     assert loss(mask[:h, :w]) < 1e-10
-    assert loss(mask[1:, :w]) > 0.1 * C ** 2 and loss(mask[:h, 1:]) > 0.1 * C ** 2
+    assert loss(mask[1:, :w]) > 0.1 * C**2 and loss(mask[:h, 1:]) > 0.1 * C**2
 
 
 def test_colour_scene_trains_evaluates_per_channel_and_renders_colour(colour_scene, tmp_path):
     scene = Scene.load(colour_scene)
     assert scene.meta.color == "bayer_rggb" and scene.gt.intensity.shape == (3, 24, 32, 3)
     assert np.abs(scene.gt.intensity[..., 0] - scene.gt.intensity[..., 2]).max() > 0.2
-    cfg = load_config([], TINY_TRAIN)   # every loss on: the motion prior is computed on the Bayer events
+    cfg = load_config([], TINY_TRAIN)  # every loss on: the motion prior is computed on the Bayer events
     run = tmp_path / "run"
     summary = Trainer(colour_scene, cfg, run).run()
     assert summary["steps"] == 2 and math.isfinite(summary["last"]["grad"]) and math.isfinite(summary["last"]["geo"])
@@ -104,14 +114,14 @@ def test_colour_scene_trains_evaluates_per_channel_and_renders_colour(colour_sce
         per = metrics[space]["psnr_db_channels"]
         assert list(per) == ["R", "G", "B"] and all(math.isfinite(v) for v in per.values())
     e = metrics["eventnerf"]
-    assert len(e["fit"]["A"]) == 3   # one affine fit per channel
+    assert len(e["fit"]["A"]) == 3  # one affine fit per channel
     # pooled over the three channels, the overall MSE is the mean of the channels' MSEs
     mse = np.mean([10 ** (-v / 10) for v in e["psnr_db_channels"].values()])
     assert e["psnr_db"] == pytest.approx(-10 * np.log10(mse), rel=1e-9)
 
     # the panels are colour, in OpenCV's BGR order: the ground-truth tile is the scene's RGB reversed
     panel = cv2.imread(str(run / "eval" / "view_000.png"))
-    tile = panel[LABEL_BAND:LABEL_BAND + 24, :32]
+    tile = panel[LABEL_BAND : LABEL_BAND + 24, :32]
     expect = (np.clip(scene.gt.intensity[0], 0, 1) * 255 + 0.5).astype(np.uint8)
     np.testing.assert_array_equal(tile[..., ::-1], expect)
 

@@ -1,5 +1,6 @@
 """Configuration: overrides parsed as numbers where YAML 1.1 leaves them as text, each value checked
 against its default's kind, and the stages' numeric ranges checked before anything is written."""
+
 import pytest
 
 from fastev.bench import _BENCH_RANGES, run_suite
@@ -12,31 +13,42 @@ from fastev.train.trainer import _RANGES as TRAIN_RANGES
 
 
 def test_exponent_numbers_are_numbers_and_ints_stay_ints():
-    cfg = load_config([], ["train.hashgrid.lr=1e-3", "train.steps=5e3", "priors.stop_tol=3E-3",
-                           "train.time_budget_s=1.5e2", "bench.budget_s=90.5"])
+    cfg = load_config(
+        [],
+        [
+            "train.hashgrid.lr=1e-3",
+            "train.steps=5e3",
+            "priors.stop_tol=3E-3",
+            "train.time_budget_s=1.5e2",
+            "bench.budget_s=90.5",
+        ],
+    )
     assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3)
     assert cfg["train"]["steps"] == 5000 and isinstance(cfg["train"]["steps"], int)
     assert cfg["priors"]["stop_tol"] == pytest.approx(3e-3)
-    assert cfg["train"]["time_budget_s"] == 150.0     # a null default takes any kind
-    assert cfg["bench"]["budget_s"] == 90.5           # seconds may be fractional where the default is whole
+    assert cfg["train"]["time_budget_s"] == 150.0  # a null default takes any kind
+    assert cfg["bench"]["budget_s"] == 90.5  # seconds may be fractional where the default is whole
     # an int where the default is a float becomes a float; text stays text; true/false where text is the default
     assert load_config([], ["train.hashgrid.lr=1"])["train"]["hashgrid"]["lr"] == 1.0
     assert load_config([], ["train.arch=mlp"])["train"]["arch"] == "mlp"
     assert load_config([], ["train.tensorboard=false"])["train"]["tensorboard"] is False
 
 
-@pytest.mark.parametrize("override, field, expected", [
-    ("train.steps=abc", "train.steps", "an integer"),
-    ("train.steps=2.5", "train.steps", "an integer"),
-    ("train.steps=true", "train.steps", "an integer"),
-    ("train.hashgrid.lr=fast", "train.hashgrid.lr", "a number"),
-    ("train.losses.grad.weight=nan", "train.losses.grad.weight", "a finite number"),
-    ("train.time_budget_s=inf", "train.time_budget_s", "a finite number"),
-    ("train.progress=1", "train.progress", "true or false"),
-    ("train.arch=3", "train.arch", "text"),
-    ("priors.grid_nodes=17", "priors.grid_nodes", "a list"),
-    ("train.losses=3", "train.losses", "a mapping of settings"),
-])
+@pytest.mark.parametrize(
+    "override, field, expected",
+    [
+        ("train.steps=abc", "train.steps", "an integer"),
+        ("train.steps=2.5", "train.steps", "an integer"),
+        ("train.steps=true", "train.steps", "an integer"),
+        ("train.hashgrid.lr=fast", "train.hashgrid.lr", "a number"),
+        ("train.losses.grad.weight=nan", "train.losses.grad.weight", "a finite number"),
+        ("train.time_budget_s=inf", "train.time_budget_s", "a finite number"),
+        ("train.progress=1", "train.progress", "true or false"),
+        ("train.arch=3", "train.arch", "text"),
+        ("priors.grid_nodes=17", "priors.grid_nodes", "a list"),
+        ("train.losses=3", "train.losses", "a mapping of settings"),
+    ],
+)
 def test_a_value_of_the_wrong_kind_names_its_key(override, field, expected):
     with pytest.raises(InputError) as e:
         load_config([], [override])
@@ -45,8 +57,12 @@ def test_a_value_of_the_wrong_kind_names_its_key(override, field, expected):
 
 def test_the_defaults_pass_every_stage_range():
     cfg = load_config()
-    for stage, table in (("train", TRAIN_RANGES), ("eval", _EVAL_RANGES), ("render", _RENDER_RANGES),
-                         ("bench", _BENCH_RANGES)):
+    for stage, table in (
+        ("train", TRAIN_RANGES),
+        ("eval", _EVAL_RANGES),
+        ("render", _RENDER_RANGES),
+        ("bench", _BENCH_RANGES),
+    ):
         check_ranges(cfg[stage], stage, table)
 
 
@@ -58,18 +74,21 @@ def test_a_range_names_the_key_and_null_only_where_allowed():
     with pytest.raises(InputError, match=r"train\.steps: expected a number >= 1; got None"):
         check_ranges(t, "train", TRAIN_RANGES)
     t = load_config([], ["train.sampling.max_samples_per_step=null"])["train"]
-    check_ranges(t, "train", TRAIN_RANGES)             # null: no cap
+    check_ranges(t, "train", TRAIN_RANGES)  # null: no cap
     with pytest.raises(InputError, match=r"train\.hashgrid\.lr: expected a number > 0"):
         check_ranges(load_config([], ["train.hashgrid.lr=0"])["train"], "train", TRAIN_RANGES)
 
 
 def test_train_with_zero_steps_or_inverted_windows_fails_before_writing(tiny_scene, tmp_path, capsys):
-    for bad, field in (("train.steps=0", "train.steps"), ("train.window.min_frames=99", "train.window.min_frames"),
-                       ("train.sampling.rays_per_step=-4", "train.sampling.rays_per_step")):
+    for bad, field in (
+        ("train.steps=0", "train.steps"),
+        ("train.window.min_frames=99", "train.window.min_frames"),
+        ("train.sampling.rays_per_step=-4", "train.sampling.rays_per_step"),
+    ):
         run = tmp_path / "run"
         assert main(["train", str(tiny_scene), "--out", str(run), "--quiet", bad]) == 2
         assert f"field {field}:" in capsys.readouterr().err
-        assert not run.exists()                        # no untrained checkpoint, no half-made run folder
+        assert not run.exists()  # no untrained checkpoint, no half-made run folder
 
 
 def test_eval_render_and_bench_check_their_ranges_first(tmp_path):
@@ -88,7 +107,7 @@ def test_a_yaml_file_may_write_exponents_too(tmp_path):
     f.write_text("train:\n  hashgrid: {lr: 1e-3}\n  steps: 2e3\n  time_budget_s: 1.5e2\n")
     cfg = load_config([f])
     assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3) and cfg["train"]["steps"] == 2000
-    assert cfg["train"]["time_budget_s"] == 150.0     # a null default, in a file too
+    assert cfg["train"]["time_budget_s"] == 150.0  # a null default, in a file too
     f.write_text("train:\n  steps: lots\n")
     with pytest.raises(InputError, match=r"mine\.yaml: field train\.steps: expected an integer; got 'lots'"):
         load_config([f])

@@ -1,4 +1,5 @@
 """``convert`` / ``fastev convert`` and ``inspect_scene`` / ``fastev inspect``."""
+
 from __future__ import annotations
 
 import json
@@ -9,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import NO_DATA, SHARED_DATA as SHARED
-
+from conftest import NO_DATA
+from conftest import SHARED_DATA as SHARED
 from fastev.cli import main
 from fastev.errors import InputError
 from fastev.scene import Scene, look_at
@@ -26,8 +27,12 @@ RADIUS = 2.0
 def _events_npz(path: Path, t0: float = 0.1, t1: float = 0.9, n: int = 500, integer_us: bool = False) -> dict:
     rng = np.random.default_rng(0)
     t = np.sort(rng.uniform(t0, t1, n))
-    ev = {"x": rng.integers(0, W, n), "y": rng.integers(0, H, n), "p": rng.choice([0, 1], n, p=[0.3, 0.7]),
-          "t": np.round(t * 1e6).astype(np.int64) if integer_us else t}
+    ev = {
+        "x": rng.integers(0, W, n),
+        "y": rng.integers(0, H, n),
+        "p": rng.choice([0, 1], n, p=[0.3, 0.7]),
+        "t": np.round(t * 1e6).astype(np.int64) if integer_us else t,
+    }
     np.savez(path, **ev, width=W, height=H)
     return ev
 
@@ -50,9 +55,16 @@ def test_convert_with_poses_and_intrinsics(tmp_path):
     ev = _events_npz(tmp_path / "ev.npz")
     P = _orbit_text(tmp_path / "poses.txt", 0.0, 1.0)
     (tmp_path / "calib.txt").write_text("30 31 11.5 8.5 -0.05 0 0 0 0\n")
-    sc = convert(tmp_path / "ev.npz", tmp_path / "scene", poses=tmp_path / "poses.txt",
-                 intrinsics=tmp_path / "calib.txt", contrast_threshold=0.2, aabb=(-1, -1, -0.5, 1, 1, 0.5),
-                 name="orbit", progress=False)
+    sc = convert(
+        tmp_path / "ev.npz",
+        tmp_path / "scene",
+        poses=tmp_path / "poses.txt",
+        intrinsics=tmp_path / "calib.txt",
+        contrast_threshold=0.2,
+        aabb=(-1, -1, -0.5, 1, 1, 0.5),
+        name="orbit",
+        progress=False,
+    )
     back = Scene.load(tmp_path / "scene")
     np.testing.assert_array_equal(back.events.t, ev["t"])
     np.testing.assert_array_equal(back.events.p, np.where(ev["p"] > 0, 1, -1))
@@ -76,7 +88,7 @@ def test_convert_events_only_is_valid_but_not_trainable(tmp_path):
 
 def test_convert_integer_clock_and_poses_in_the_source_clock(tmp_path):
     ev = _events_npz(tmp_path / "ev.npz", t0=1000.1, t1=1000.9, integer_us=True)
-    _orbit_text(tmp_path / "poses.txt", 1000.0, 1001.0)                 # same clock as the events, seconds
+    _orbit_text(tmp_path / "poses.txt", 1000.0, 1001.0)  # same clock as the events, seconds
     sc = read_scene(tmp_path / "ev.npz", poses=tmp_path / "poses.txt", progress=False)
     origin = ev["t"][0] * 1e-6
     assert sc.events.t_start == 0.0 and sc.meta.extra["time_origin_s"] == pytest.approx(origin)
@@ -92,8 +104,9 @@ def test_convert_refuses_uncovered_events_unless_trimmed(tmp_path):
     assert e.value.where.endswith("poses.txt") and e.value.field == "timestamps"
     assert "--trim-to-poses" in str(e.value)
     assert not (tmp_path / "scene").exists() and _no_temp_left(tmp_path)
-    sc = convert(tmp_path / "ev.npz", tmp_path / "scene", poses=tmp_path / "poses.txt", trim_to_poses=True,
-                 progress=False)
+    sc = convert(
+        tmp_path / "ev.npz", tmp_path / "scene", poses=tmp_path / "poses.txt", trim_to_poses=True, progress=False
+    )
     assert 0.3 <= sc.events.t_start and sc.events.t_end <= 0.7
     assert sc.meta.extra["trimmed_events"] == 500 - len(sc.events) > 0
 
@@ -124,7 +137,7 @@ def test_convert_overwrite_rules(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 not really a zip")
     with pytest.raises(InputError):
         convert(tmp_path / "bad.npz", tmp_path / "scene", format="npz", overwrite=True, progress=False)
-    assert (tmp_path / "scene" / "events.npz").read_bytes() == before            # untouched
+    assert (tmp_path / "scene" / "events.npz").read_bytes() == before  # untouched
     convert(tmp_path / "ev.npz", tmp_path / "scene", overwrite=True, name="again", progress=False)
     assert Scene.load(tmp_path / "scene").meta.name == "again" and _no_temp_left(tmp_path)
 
@@ -134,8 +147,15 @@ def test_convert_to_eventnerf_and_back(tmp_path):
     _orbit_text(tmp_path / "poses.txt", 0.0, 1.0)
     (tmp_path / "calib.txt").write_text("30 31 11.5 8.5\n")
     with pytest.warns(UserWarning, match="346 x 260"):
-        convert(tmp_path / "ev.npz", tmp_path / "en", to="eventnerf", n_poses=21, poses=tmp_path / "poses.txt",
-                intrinsics=tmp_path / "calib.txt", progress=False)
+        convert(
+            tmp_path / "ev.npz",
+            tmp_path / "en",
+            to="eventnerf",
+            n_poses=21,
+            poses=tmp_path / "poses.txt",
+            intrinsics=tmp_path / "calib.txt",
+            progress=False,
+        )
     assert len(list((tmp_path / "en" / "train" / "pose").iterdir())) == 21
     sc = convert(tmp_path / "en", tmp_path / "scene", progress=False)
     assert sc.meta.extra["format"] == "eventnerf" and len(sc.trajectory) == 21
@@ -157,7 +177,7 @@ def test_inspect_facts_and_image(tmp_path):
     assert info["positive_fraction"] == pytest.approx(np.mean(ev["p"] > 0))
     p = info["poses"]
     assert p["count"] == 41 and p["span_s"] == pytest.approx(1.0) and p["covers_events"]
-    assert p["path_length_m"] == pytest.approx(RADIUS * np.pi / 2, rel=1e-3)    # chords of a quarter circle
+    assert p["path_length_m"] == pytest.approx(RADIUS * np.pi / 2, rel=1e-3)  # chords of a quarter circle
     np.testing.assert_allclose(p["centre_min_m"], [0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(p["centre_max_m"], [RADIUS, RADIUS, 0], atol=1e-9)
     assert info["ground_truth"] is None and info["intrinsics"] == "nominal"
@@ -173,11 +193,11 @@ def test_event_image_colours():
     from fastev.scene import EventStream
 
     ev = EventStream.from_arrays([0, 1, 2, 2], [0, 0, 1, 1], [0.1, 0.2, 0.3, 0.4], [1, -1, 1, -1], width=3, height=2)
-    img = event_image(ev)                        # BGR
-    assert img[0, 0].tolist() == [0, 0, 255]     # positive: red
-    assert img[0, 1].tolist() == [255, 0, 0]     # negative: blue
-    assert img[1, 2].tolist() == [255, 0, 255]   # both
-    assert img[1, 0].tolist() == [0, 0, 0]       # none
+    img = event_image(ev)  # BGR
+    assert img[0, 0].tolist() == [0, 0, 255]  # positive: red
+    assert img[0, 1].tolist() == [255, 0, 0]  # negative: blue
+    assert img[1, 2].tolist() == [255, 0, 255]  # both
+    assert img[1, 0].tolist() == [0, 0, 0]  # none
     # one hot pixel (1000 events) among 150 pixels with 2 each: the others still show at full red
     x = np.concatenate([np.full(1000, 0), np.repeat(np.arange(1, 151) % 20, 2)])
     y = np.concatenate([np.full(1000, 0), np.repeat(np.arange(1, 151) // 20, 2)])
@@ -232,15 +252,19 @@ def test_convert_options_are_checked_by_name_before_reading(tmp_path, capsys):
     src = tmp_path / "ev.npz"
     _events_npz(src)
     dst = tmp_path / "out"
-    for opts, said in ((["--contrast-threshold", "-1"], "argument --contrast-threshold: expected a finite number > 0"),
-                       (["--width", "0"], "argument --width: expected an integer >= 1"),
-                       (["--contrast-threshold", "nan"], "argument --contrast-threshold: expected a finite number")):
+    for opts, said in (
+        (["--contrast-threshold", "-1"], "argument --contrast-threshold: expected a finite number > 0"),
+        (["--width", "0"], "argument --width: expected an integer >= 1"),
+        (["--contrast-threshold", "nan"], "argument --contrast-threshold: expected a finite number"),
+    ):
         with pytest.raises(SystemExit):
             main(["convert", str(src), str(dst), *opts])
         assert said in capsys.readouterr().err
     assert main(["convert", str(src), str(dst), "--aabb", "1", "1", "1", "-1", "-1", "-1"]) == 2
-    assert "field --aabb: expected XMIN YMIN ZMIN XMAX YMAX ZMAX, finite, each min below its max" in \
-        capsys.readouterr().err
+    assert (
+        "field --aabb: expected XMIN YMIN ZMIN XMAX YMAX ZMAX, finite, each min below its max"
+        in capsys.readouterr().err
+    )
     assert not dst.exists()
 
 

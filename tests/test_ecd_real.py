@@ -1,5 +1,6 @@
 """The Event Camera Dataset's layout end to end: the real shapes_rotation slice (of the test recordings,
 FASTEV_TEST_DATA), the true flow of a rotating camera, and the reader's bad input."""
+
 from __future__ import annotations
 
 import cv2
@@ -16,16 +17,28 @@ from fastev.scene.trajectory import quaternion_to_rotation
 
 ECD = SHARED_DATA / "real" / "ecd_shapes_rotation"
 # the slice's calib.txt, fx fy cx cy k1 k2 p1 p2 k3 (for the tests that need no data files)
-ECD_CALIB = (199.092366542, 198.82882047, 132.192071378, 110.712660011,
-             -0.368436311798, 0.150947243557, -0.000296130534385, -0.000759431726241, 0.0)
+ECD_CALIB = (
+    199.092366542,
+    198.82882047,
+    132.192071378,
+    110.712660011,
+    -0.368436311798,
+    0.150947243557,
+    -0.000296130534385,
+    -0.000759431726241,
+    0.0,
+)
 needs_slice = pytest.mark.skipif(not (ECD / "events.txt").is_file(), reason=f"real/{ECD.name} {NO_DATA}")
 
 
 def _turn(axis: str, angle: float) -> np.ndarray:
     """[4, 4] camera-to-world of a camera at the origin turned by ``angle`` radians about a world axis."""
     c, s = np.cos(angle), np.sin(angle)
-    R = {"z": [[c, -s, 0], [s, c, 0], [0, 0, 1]], "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
-         "x": [[1, 0, 0], [0, c, -s], [0, s, c]]}[axis]
+    R = {
+        "z": [[c, -s, 0], [s, c, 0], [0, 0, 1]],
+        "y": [[c, 0, s], [0, 1, 0], [-s, 0, c]],
+        "x": [[1, 0, 0], [0, c, -s], [0, s, c]],
+    }[axis]
     P = np.eye(4)
     P[:3, :3] = R
     return P
@@ -43,7 +56,7 @@ def test_rotation_about_the_optical_axis_turns_pixels_about_the_principal_point(
     want_v = -np.sin(theta) * x + np.cos(theta) * y + cam.cy
     np.testing.assert_allclose(flow[..., 0], want_u - u, atol=1e-9)
     np.testing.assert_allclose(flow[..., 1], want_v - v, atol=1e-9)
-    assert abs(flow[0, 0, 0]) > 0.4                       # a corner moves (the test can fail)
+    assert abs(flow[0, 0, 0]) > 0.4  # a corner moves (the test can fail)
     # only the rotation between the two poses counts: the same turn from elsewhere, with the centre moved
     start, end = _turn("x", 0.3), _turn("x", 0.3) @ _turn("z", theta)
     end[:3, 3] = [0.5, -0.2, 0.1]
@@ -76,7 +89,7 @@ def test_rotation_with_the_slices_distortion_matches_opencv():
     seen, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, d)
     want = seen.reshape(-1, 2) - pix
     got = rotation_displacement(cam, c2w_0, c2w_1)[v.astype(int).ravel(), u.astype(int).ravel()]
-    assert np.abs(want).max() > 5.0                       # a turn of a few pixels
+    assert np.abs(want).max() > 5.0  # a turn of a few pixels
     np.testing.assert_allclose(got, want, atol=1e-4)
 
 
@@ -86,8 +99,8 @@ def test_rotation_with_the_slices_distortion_matches_opencv():
 def test_the_slice_converts_with_its_sensor_calibration_and_poses(tmp_path, capsys):
     assert main(["convert", str(ECD), str(tmp_path / "scene"), "--quiet"]) == 0
     sc = Scene.load(tmp_path / "scene")
-    raw = np.loadtxt(ECD / "events.txt")                  # t x y p, as the dataset writes them
-    gt = np.loadtxt(ECD / "groundtruth.txt")              # t px py pz qx qy qz qw
+    raw = np.loadtxt(ECD / "events.txt")  # t x y p, as the dataset writes them
+    gt = np.loadtxt(ECD / "groundtruth.txt")  # t px py pz qx qy qz qw
     assert len(sc.events) == len(raw) == 20_000
     assert (sc.events.width, sc.events.height) == (240, 180) and "DAVIS240C" in sc.meta.extra["sensor_size"]
     np.testing.assert_allclose(sc.events.t, raw[:, 0], atol=1e-12)
@@ -127,7 +140,7 @@ def test_the_prior_on_the_slice_follows_the_rotation(tmp_path):
     t, P = sc.trajectory.timestamps, sc.trajectory.poses
     w = Windows(np.array([4]), np.array([22]), t[[4]], t[[22]], 18, 0)
     prior = compute_motion_prior(sc.events, w, anchor_frames=0, progress=False)
-    assert prior.valid.all() and prior.gain[0] > 1.5      # the fit sharpens the window's events
+    assert prior.valid.all() and prior.gain[0] > 1.5  # the fit sharpens the window's events
 
     def truth(i):
         m = scored_pixels(prior.density[i])
@@ -136,6 +149,7 @@ def test_the_prior_on_the_slice_follows_the_rotation(tmp_path):
     r = error_summary(*window_errors(prior, truth)[:2])
     assert r["windows"] == 1 and 9.0 < r["median_flow_px"] < 9.7
     assert np.isfinite(r["median_epe_px"]) and r["median_epe_px"] < 4.0
+
 
 # ---------------------------------------------------------------------------------------------- bad input
 def _write_ecd(folder, t: np.ndarray, gt_lines: list[str] | None = None) -> None:
@@ -155,12 +169,12 @@ def _write_ecd(folder, t: np.ndarray, gt_lines: list[str] | None = None) -> None
 
 def test_unsorted_events_are_refused_by_name_and_sorted_on_request(tmp_path, capsys):
     t = np.sort(np.random.default_rng(0).uniform(1.0, 1.1, 400))
-    t[[100, 101]] = t[[101, 100]]                         # two events out of order
+    t[[100, 101]] = t[[101, 100]]  # two events out of order
     _write_ecd(tmp_path / "ecd", t)
     assert main(["convert", str(tmp_path / "ecd"), str(tmp_path / "scene"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert f"{tmp_path / 'ecd' / 'events.txt'}: field t: expected timestamps sorted in time" in err
-    read = [float(f"{v:.9f}") for v in t[[100, 101]]]     # as events.txt holds them
+    read = [float(f"{v:.9f}") for v in t[[100, 101]]]  # as events.txt holds them
     assert f"fastev convert --sort); got t[101] = {read[1]!r} s < t[100] = {read[0]!r} s" in err
     assert not (tmp_path / "scene").exists()
     assert main(["convert", str(tmp_path / "ecd"), str(tmp_path / "scene"), "--quiet", "--sort"]) == 0
@@ -168,14 +182,17 @@ def test_unsorted_events_are_refused_by_name_and_sorted_on_request(tmp_path, cap
     np.testing.assert_allclose(sc.events.t, np.sort(t), atol=1e-9)
 
 
-@pytest.mark.parametrize("bad, said", [
-    ("1.05 4.45 1.52 1.43 0.48 -0.50 0.57x -0.43", "line 4: '0.57x' is not a number"),
-    ("1.05 4.45 1.52 1.43 0.48 -0.50 0.57", "line 4: 7 numbers, not 8"),
-])
+@pytest.mark.parametrize(
+    "bad, said",
+    [
+        ("1.05 4.45 1.52 1.43 0.48 -0.50 0.57x -0.43", "line 4: '0.57x' is not a number"),
+        ("1.05 4.45 1.52 1.43 0.48 -0.50 0.57", "line 4: 7 numbers, not 8"),
+    ],
+)
 def test_a_malformed_groundtruth_line_is_named_by_its_line(tmp_path, capsys, bad, said):
     t = np.sort(np.random.default_rng(0).uniform(1.0, 1.1, 400))
     lines = [f"{s:.9f} 4.45 1.52 1.43 0.48 -0.50 0.57 -0.43" for s in (0.98, 1.0, 1.12, 1.15)]
-    lines[2] = bad                                        # the file's 4th line (after the header)
+    lines[2] = bad  # the file's 4th line (after the header)
     _write_ecd(tmp_path / "ecd", t, lines)
     assert main(["convert", str(tmp_path / "ecd"), str(tmp_path / "scene"), "--quiet"]) == 2
     err = capsys.readouterr().err

@@ -1,11 +1,13 @@
 """The motion prior with known camera motion (priors.epipolar): the node lines against direct
 projection, and the fit on synthetic streams whose flow a camera's motion explains. CPU, tiny sizes."""
+
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
 import pytest
+from test_priors import H, W, _one_torch_thread, depth_bump, edge_stream, endpoint_errors
 
 from fastev.errors import InputError
 from fastev.priors import cmax
@@ -16,9 +18,7 @@ from fastev.priors.windows import make_windows
 from fastev.scene.camera import PinholeCamera
 from fastev.scene.trajectory import Trajectory, look_at
 
-from test_priors import H, W, _one_torch_thread, depth_bump, edge_stream, endpoint_errors
-
-pytestmark = pytest.mark.usefixtures(_one_torch_thread.__name__)   # one torch thread: tiny tensors
+pytestmark = pytest.mark.usefixtures(_one_torch_thread.__name__)  # one torch thread: tiny tensors
 
 CAMERA = PinholeCamera(80.0, 80.0, (W - 1) / 2, (H - 1) / 2, W, H)
 TIMES = np.linspace(0.0, 1.0, 6)
@@ -50,11 +50,11 @@ def projected(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
 def test_a_sliding_camera_gives_lines_away_from_its_motion_and_no_rotation():
     a, e, ok = sliding((1.0, 0.0, 0.0)).node_lines(np.array([0.2]), np.array([0.6]), (5, 7), H, W)
     assert a.shape == (1, 35, 2) and e.shape == (1, 35, 2) and ok.all()
-    np.testing.assert_allclose(a, 0.0, atol=1e-9)           # points at infinity stay put
+    np.testing.assert_allclose(a, 0.0, atol=1e-9)  # points at infinity stay put
     np.testing.assert_allclose(e, np.broadcast_to([-1.0, 0.0], e.shape), atol=1e-9)  # content moves left
     _, e_fwd, _ = sliding((0.0, 0.0, 1.0)).node_lines(np.array([0.2]), np.array([0.6]), (5, 7), H, W)
     x, y = cmax.node_positions((5, 7), H, W)
-    away = np.stack([x - CAMERA.cx, y - CAMERA.cy], axis=-1)   # moving forward: away from the centre
+    away = np.stack([x - CAMERA.cx, y - CAMERA.cy], axis=-1)  # moving forward: away from the centre
     unit = away / np.maximum(np.linalg.norm(away, axis=-1, keepdims=True), 1e-12)
     off_centre = np.linalg.norm(away, axis=-1) > 1.0
     np.testing.assert_allclose(e_fwd[0][off_centre], unit[off_centre], atol=1e-6)
@@ -65,20 +65,21 @@ def test_a_turning_camera_moves_every_node_by_its_rotation_alone():
     t0, t1 = np.array([0.2]), np.array([0.6])
     a, e, ok = motion.node_lines(t0, t1, (3, 4), H, W)
     assert ok.all()
-    np.testing.assert_array_equal(e, 0.0)                  # no travel: the flow is the rotation's, fully known
+    np.testing.assert_array_equal(e, 0.0)  # no travel: the flow is the rotation's, fully known
     p0, pr, p1 = motion.trajectory.interpolate(np.array([0.2, 0.4, 0.6]))
     x, y = cmax.node_positions((3, 4), H, W)
     rays = np.stack([(x - CAMERA.cx) / CAMERA.fx, (y - CAMERA.cy) / CAMERA.fy, np.ones_like(x)], axis=-1)
-    far = 1e6 * rays @ pr[:3, :3].T + pr[:3, 3]            # the points seen at the nodes at t_ref, far away
+    far = 1e6 * rays @ pr[:3, :3].T + pr[:3, 3]  # the points seen at the nodes at t_ref, far away
     np.testing.assert_allclose(a[0], projected(p1, far) - projected(p0, far), atol=1e-3)
-    assert np.abs(a[0, :, 0]).min() > 5.0                   # 8 degrees of yaw move content by pixels
+    assert np.abs(a[0, :, 0]).min() > 5.0  # 8 degrees of yaw move content by pixels
 
 
 def test_the_flow_of_any_point_lies_on_its_nodes_line():
     # an orbit: the camera circles a centre at 4 m, looking at it; points at 3-5 m in front of it
     times = np.linspace(0.0, 1.0, 6)
-    poses = np.stack([look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5]), np.zeros(3))
-                      for a in np.deg2rad(10.0) * times])
+    poses = np.stack(
+        [look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5]), np.zeros(3)) for a in np.deg2rad(10.0) * times]
+    )
     motion = CameraMotion(CAMERA, Trajectory(times, poses))
     t0, t1 = np.array([0.1]), np.array([0.9])
     a, e, ok = motion.node_lines(t0, t1, (4, 5), H, W)
@@ -99,17 +100,21 @@ def test_nodes_behind_the_camera_and_windows_that_turn_too_far_have_no_lines():
     # +-14 degrees of yaw either side of t_ref: a fish-eye-wide pinhole (78 degrees
     # from the axis at the sensor's side edges) turns its side columns behind it, the middle one not
     wide = dataclasses.replace(CAMERA, fx=10.0, fy=10.0)
-    _, _, ok = dataclasses.replace(turning(70.0), camera=wide).node_lines(np.array([0.2]), np.array([0.6]), (3, 3), H, W)
+    _, _, ok = dataclasses.replace(turning(70.0), camera=wide).node_lines(
+        np.array([0.2]), np.array([0.6]), (3, 3), H, W
+    )
     assert ok.reshape(3, 3).tolist() == [[False, True, False]] * 3
+
     # an orbit that turns far within a window bends the lines past MAX_LINE_ERROR_PX: no line at any node
     def orbit(deg: float) -> CameraMotion:
-        poses = np.stack([look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5]), np.zeros(3))
-                          for a in np.deg2rad(deg) * TIMES])
+        poses = np.stack(
+            [look_at(np.array([4 * np.cos(a), 4 * np.sin(a), 0.5]), np.zeros(3)) for a in np.deg2rad(deg) * TIMES]
+        )
         return CameraMotion(CAMERA, Trajectory(TIMES, poses))
 
     assert orbit(20.0).node_lines(np.array([0.0]), np.array([1.0]), (5, 5), H, W)[2].all()
     bent = orbit(120.0).node_lines(np.array([0.0]), np.array([1.0]), (5, 5), H, W)[2]
-    assert bent.mean() < 0.5   # the centre column still sees the orbit's centre on its line; the window is fitted free
+    assert bent.mean() < 0.5  # the centre column still sees the orbit's centre on its line; the window is fitted free
 
 
 def test_lines_need_the_events_sensor_and_poses_over_the_windows():
@@ -131,8 +136,9 @@ def parallax_stream():
 
 
 def fit(ev, motion=None, **settings):
-    return compute_motion_prior(ev, WINDOWS, model="grid_flow", anchor_frames=0, progress=False, motion=motion,
-                                **settings)
+    return compute_motion_prior(
+        ev, WINDOWS, model="grid_flow", anchor_frames=0, progress=False, motion=motion, **settings
+    )
 
 
 def test_known_camera_motion_keeps_the_flow_on_its_lines(parallax_stream):
@@ -167,8 +173,9 @@ def test_epipolar_setting(parallax_stream):
         settings_from_config({"epipolar": "maybe"})
     # "none" ignores the poses; other models have no nodes to put on lines
     assert not fit(ev, sliding((1.0, 0.0, 0.0)), epipolar="none", iterations=2).epipolar
-    other = compute_motion_prior(ev, WINDOWS, model="homography", anchor_frames=0, iterations=2, progress=False,
-                                 motion=sliding((1.0, 0.0, 0.0)))
+    other = compute_motion_prior(
+        ev, WINDOWS, model="homography", anchor_frames=0, iterations=2, progress=False, motion=sliding((1.0, 0.0, 0.0))
+    )
     assert not other.epipolar
     with pytest.raises(InputError, match="poses over every window"):
         late = Trajectory(TIMES + 0.5, sliding((1.0, 0.0, 0.0)).trajectory.poses)
@@ -180,8 +187,11 @@ def test_the_cache_key_holds_the_poses_used(tmp_path, parallax_stream, monkeypat
     cfg = {"model": "grid_flow", "anchor_frames": 0, "iterations": 3, "multi_start": 3, "levels": 1}
     s = settings_from_config(cfg)
     right, down = sliding((1.0, 0.0, 0.0)), sliding((0.0, 1.0, 0.0))
-    keys = {prior_cache_key(ev, WINDOWS, s), prior_cache_key(ev, WINDOWS, s, right),
-            prior_cache_key(ev, WINDOWS, s, down)}
+    keys = {
+        prior_cache_key(ev, WINDOWS, s),
+        prior_cache_key(ev, WINDOWS, s, right),
+        prior_cache_key(ev, WINDOWS, s, down),
+    }
     assert len(keys) == 3
     # poses that the settings do not use change nothing
     off = settings_from_config({**cfg, "epipolar": "none"})
@@ -215,7 +225,7 @@ def test_windows_where_the_camera_turns_too_far_are_fitted_without_lines(paralla
         a = np.deg2rad(max(0.0, t - 0.4) * 200.0 / 0.6)
         poses[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
     spinning = CameraMotion(CAMERA, Trajectory(TIMES, poses))
-    exact = dict(stop_tol=0.0, iterations=10)   # rows stop together otherwise: batches would differ
+    exact = dict(stop_tol=0.0, iterations=10)  # rows stop together otherwise: batches would differ
     mixed = fit(ev, spinning, **exact)
     on = WINDOWS.t1 <= 0.4 + 1e-9
     assert 0 < on.sum() < len(WINDOWS)

@@ -1,4 +1,5 @@
 """Dataset readers and writers, each on small files written here by hand (as the format specifies)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,13 +8,19 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import NO_DATA, SHARED_DATA as SHARED
-
+from conftest import NO_DATA
+from conftest import SHARED_DATA as SHARED
 from fastev.errors import InputError
 from fastev.scene import EventStream, GroundTruth, PinholeCamera, Scene, SceneMeta, Trajectory, look_at
-from fastev.scene.formats import (FORMATS, MissingDependencyError, ReadOptions, detect_format, read_recording,
-                                  write_scene)
-from fastev.scene.formats import eventnerf
+from fastev.scene.formats import (
+    FORMATS,
+    MissingDependencyError,
+    ReadOptions,
+    detect_format,
+    eventnerf,
+    read_recording,
+    write_scene,
+)
 from fastev.scene.formats.base import polarity_mode, resolve_clock
 from fastev.scene.formats.poses import read_intrinsics, read_poses
 from fastev.scene.trajectory import rotation_to_quaternion
@@ -35,8 +42,14 @@ def _orbit(times: np.ndarray) -> np.ndarray:
 def _scene(gt: bool = True, width: int = W, height: int = H) -> Scene:
     rng = np.random.default_rng(1)
     n = 400
-    ev = EventStream.from_arrays(rng.integers(0, width, n), rng.integers(0, height, n),
-                                 np.sort(rng.uniform(0.1, 0.9, n)), rng.choice([-1, 1], n), width=width, height=height)
+    ev = EventStream.from_arrays(
+        rng.integers(0, width, n),
+        rng.integers(0, height, n),
+        np.sort(rng.uniform(0.1, 0.9, n)),
+        rng.choice([-1, 1], n),
+        width=width,
+        height=height,
+    )
     t = np.linspace(0.0, 1.0, 21)
     tr = Trajectory(t, _orbit(t))
     g = None
@@ -61,7 +74,7 @@ def test_time_unit_rule():
     c = resolve_clock(np.array([1605537493718345, 1605537493718400], np.int64), "auto", "f")
     assert c.unit == "us" and c.origin == 1605537493718345
     np.testing.assert_allclose(c.seconds(np.array([1605537493718345, 1605537493718400])), [0.0, 55e-6], atol=1e-15)
-    c = resolve_clock(np.array([10.0, 250.0, 4000.0]), "auto", "f")             # whole-number floats: microseconds
+    c = resolve_clock(np.array([10.0, 250.0, 4000.0]), "auto", "f")  # whole-number floats: microseconds
     assert c.unit == "us" and c.origin == 10
     c = resolve_clock(np.array([10, 20], np.int64), "ns", "f")
     np.testing.assert_allclose(c.seconds(np.array([10, 20])), [0.0, 1e-8])
@@ -122,7 +135,7 @@ def _write_ecd(d: Path, t, x, y, p, poses_t, poses, calib="200 201 9.5 6.5 -0.1 
     d.mkdir()
     with open(d / "events.txt", "w") as f:
         for row in zip(t, x, y, (p > 0).astype(int)):
-            f.write("%.9f %d %d %d\n" % row)
+            f.write("{:.9f} {:d} {:d} {:d}\n".format(*row))
     (d / "calib.txt").write_text(calib + "\n")
     q = rotation_to_quaternion(poses[:, :3, :3])
     with open(d / "groundtruth.txt", "w") as f:
@@ -143,7 +156,7 @@ def test_ecd_text(tmp_path):
     rec = read_recording(tmp_path / "ecd")
     np.testing.assert_allclose(rec.events.t, t, atol=1e-9)
     np.testing.assert_array_equal(rec.events.p, p)
-    assert (rec.events.width, rec.events.height) == (W, H)                     # from the first image
+    assert (rec.events.width, rec.events.height) == (W, H)  # from the first image
     assert (rec.camera.fx, rec.camera.cy) == (200.0, 6.5)
     assert rec.camera.distortion == (-0.1, 0.01, 0.001, 0.002, 0.0)
     np.testing.assert_allclose(rec.trajectory.poses, _orbit(pt), atol=1e-7)
@@ -155,12 +168,12 @@ def test_ecd_text(tmp_path):
     np.testing.assert_allclose(back.events.t, sc.events.t, atol=1e-9)
     np.testing.assert_allclose(back.trajectory.poses, sc.trajectory.poses, atol=1e-7)
     assert back.camera.fx == sc.camera.fx
-    guessed = read_recording(tmp_path / "out")                                # no images.txt there: DAVIS240C
+    guessed = read_recording(tmp_path / "out")  # no images.txt there: DAVIS240C
     assert (guessed.events.width, guessed.events.height) == (240, 180) and "DAVIS240C" in guessed.extra["sensor_size"]
     assert "sensor_size" not in rec.extra and "sensor_size" not in back.extra
     wide = _scene(gt=False, width=300, height=H)
     write_scene(wide, tmp_path / "wide", "ecd")
-    e = _err(read_recording, tmp_path / "wide")                              # events beyond the DAVIS240C
+    e = _err(read_recording, tmp_path / "wide")  # events beyond the DAVIS240C
     assert e.field == "sensor size" and "--width" in e.expected and e.got.startswith(f"x up to {wide.events.x.max()},")
 
 
@@ -175,7 +188,7 @@ def test_ecd_errors(tmp_path):
     assert e.where.endswith("events.txt") and e.field == "text"
     _write_ecd(tmp_path / "b", t, x, y, p, pt, poses)
     lines = (tmp_path / "b" / "groundtruth.txt").read_text().splitlines()
-    lines[2] = lines[2].rsplit(" ", 4)[0] + " 0 0 0 0"                       # a zero quaternion
+    lines[2] = lines[2].rsplit(" ", 4)[0] + " 0 0 0 0"  # a zero quaternion
     (tmp_path / "b" / "groundtruth.txt").write_text("\n".join(lines) + "\n")
     e = _err(read_recording, tmp_path / "b")
     assert e.where.endswith("groundtruth.txt") and e.field == "orientation[1]"
@@ -199,7 +212,7 @@ def test_paev3d_h5(tmp_path):
     np.testing.assert_array_equal(rec.events.p, p)
     assert _err(read_recording, tmp_path / "event.h5").field == "sensor size"
 
-    with h5py.File(tmp_path / "sec.h5", "w") as f:                           # seconds, another dataset name
+    with h5py.File(tmp_path / "sec.h5", "w") as f:  # seconds, another dataset name
         f.create_dataset("data/ev", data=np.stack([t, x, y, p > 0], 1))
     rec = read_recording(tmp_path / "sec.h5", options=opts)
     np.testing.assert_allclose(rec.events.t, t)
@@ -301,14 +314,25 @@ def _write_robust(d: Path, bayer: str = "", model: str = "plumb_bob", dist=(0.01
     np.savez(d / "raw_events.npz", position=np.stack([x, y], 1).astype(np.uint16), timestamp=ts, polarity=p > 0)
     pt = np.linspace(0.0, 1.0, 9)
     P = _orbit(pt)
-    np.savez(d / "camera_poses.npz", T_wc_position=P[:, :3, 3].astype(np.float32),
-             T_wc_orientation=rotation_to_quaternion(P[:, :3, :3]).astype(np.float32),
-             T_wc_timestamp=(np.round(pt * 1e9) + 7_000_000_000).astype(np.int64))
+    np.savez(
+        d / "camera_poses.npz",
+        T_wc_position=P[:, :3, 3].astype(np.float32),
+        T_wc_orientation=rotation_to_quaternion(P[:, :3, :3]).astype(np.float32),
+        T_wc_timestamp=(np.round(pt * 1e9) + 7_000_000_000).astype(np.int64),
+    )
     K = np.array([[30.0, 0, 9.5], [0, 31.0, 6.5], [0, 0, 1]], np.float32)
-    np.savez(d / "camera_calibration.npz", intrinsics=K, distortion_params=np.array(dist, np.float32),
-             distortion_model=np.array(model), img_height=np.array(H, np.uint16), img_width=np.array(W, np.uint16),
-             pos_contrast_threshold=np.array(0.25, np.float32), neg_contrast_threshold=np.array(0.35, np.float32),
-             refractory_period=np.array(0), bayer_pattern=np.array(bayer))
+    np.savez(
+        d / "camera_calibration.npz",
+        intrinsics=K,
+        distortion_params=np.array(dist, np.float32),
+        distortion_model=np.array(model),
+        img_height=np.array(H, np.uint16),
+        img_width=np.array(W, np.uint16),
+        pos_contrast_threshold=np.array(0.25, np.float32),
+        neg_contrast_threshold=np.array(0.35, np.float32),
+        refractory_period=np.array(0),
+        bayer_pattern=np.array(bayer),
+    )
     return ts, P
 
 
@@ -366,7 +390,7 @@ def test_pose_and_intrinsics_files(tmp_path):
     (tmp_path / "K.txt").write_text("100 0 9.5\n0 101 6.5\n0 0 1\n")
     assert read_intrinsics(tmp_path / "K.txt", W, H).K.tolist() == cam.K.tolist()
     (tmp_path / "en.txt").write_text("100 0 10 0\n0 101 7 0\n0 0 1 0\n0 0 0 1\n")
-    assert read_intrinsics(tmp_path / "en.txt", W, H).K.tolist() == cam.K.tolist()   # pixel centres -0.5
+    assert read_intrinsics(tmp_path / "en.txt", W, H).K.tolist() == cam.K.tolist()  # pixel centres -0.5
     np.savez(tmp_path / "cal.npz", K=cam.K, distortion_params=np.array([0.1, 0.0, 0.0, 0.0]))
     assert read_intrinsics(tmp_path / "cal.npz", W, H).distortion == (0.1, 0, 0, 0, 0)
     (tmp_path / "bad.txt").write_text("1 2\n3 4\n")
@@ -375,8 +399,9 @@ def test_pose_and_intrinsics_files(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- EventNeRF
-def _write_eventnerf(root: Path, x, y, t, p, poses, K_rows: np.ndarray, chunks: int = 1, gt_images=None,
-                     gt_poses=None) -> None:
+def _write_eventnerf(
+    root: Path, x, y, t, p, poses, K_rows: np.ndarray, chunks: int = 1, gt_images=None, gt_poses=None
+) -> None:
     split = root / "train"
     for sub in ("intrinsics", "pose", "events", "rgb"):
         (split / sub).mkdir(parents=True)
@@ -398,7 +423,7 @@ def _write_eventnerf(root: Path, x, y, t, p, poses, K_rows: np.ndarray, chunks: 
 
 def test_eventnerf_read(tmp_path):
     x, y, t, p = _raw_events(t1=0.9)
-    t[-1] = 1.0                                                      # pose i of F at i / (F - 1) * max(t)
+    t[-1] = 1.0  # pose i of F at i / (F - 1) * max(t)
     F = 6
     poses = _orbit(np.linspace(0, 1, F))
     K = np.array([[18.0, 0, 10.0, 0], [0, 18.5, 7.0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
@@ -408,14 +433,14 @@ def test_eventnerf_read(tmp_path):
     assert detect_format(tmp_path / "lego") == "eventnerf"
     assert detect_format(tmp_path / "lego" / "train") == "eventnerf"
     rec = read_recording(tmp_path / "lego")
-    assert (rec.events.width, rec.events.height) == (W, H)          # from the rgb images
+    assert (rec.events.width, rec.events.height) == (W, H)  # from the rgb images
     np.testing.assert_array_equal(rec.events.t, t)
     np.testing.assert_array_equal(rec.events.x, x)
     assert (rec.camera.cx, rec.camera.cy) == (9.5, 6.5) and rec.camera.fx == 18.0 and not rec.camera.distorted
     np.testing.assert_allclose(rec.trajectory.timestamps, np.linspace(0, 1, F))
     np.testing.assert_allclose(rec.trajectory.poses, poses)
     assert rec.gt is not None and len(rec.gt) == 2 and rec.extra["eventnerf_gt_split"] == "test"
-    np.testing.assert_allclose(rec.gt.intensity, imgs / 255.0, atol=1e-6)   # display values, as EventNeRF's metric
+    np.testing.assert_allclose(rec.gt.intensity, imgs / 255.0, atol=1e-6)  # display values, as EventNeRF's metric
     np.testing.assert_allclose(rec.gt.poses, poses[[1, 3]])
     assert rec.name == "lego"
 
@@ -455,7 +480,7 @@ def test_eventnerf_distortion_mapping():
     # EventNeRF's ray through pixel (u, v): x_d = (u + 0.5 - cx) / fx, divided by 1 + k1 r^2 + k2 r^4
     v, u = (a.ravel().astype(np.float64) for a in np.mgrid[0:260:13, 0:346:17])
     xd, yd = (u + 0.5 - rows[0, 2]) / rows[0, 0], (v + 0.5 - rows[1, 2]) / rows[1, 1]
-    s = 1 + k1 * (xd ** 2 + yd ** 2) + k2 * (xd ** 2 + yd ** 2) ** 2
+    s = 1 + k1 * (xd**2 + yd**2) + k2 * (xd**2 + yd**2) ** 2
     xu, yu = cam.undistort_points(u, v, iterations=100)
     # a strong distortion over a wide field (corner radius 1.08): the fit stays within a third of a pixel
     assert np.abs((xu - xd / s) * cam.fx).max() < 0.3 and np.abs((yu - yd / s) * cam.fy).max() < 0.3
@@ -480,8 +505,11 @@ def test_eventnerf_write_and_read_back(tmp_path):
     assert K.shape == (5, 4) and K[0, 2] == pytest.approx(sc.camera.cx + 0.5) and K[4, 0] == 0
     ev = np.load(root / "train" / "events" / "events.npz")
     assert ev["t"][0] == 0.0 and ev["t"][-1] == pytest.approx(sc.events.duration)
-    np.testing.assert_allclose(np.loadtxt(root / "train" / "pose" / "000010.txt"),
-                               sc.trajectory.interpolate(np.array([sc.events.t_end]))[0], atol=1e-12)
+    np.testing.assert_allclose(
+        np.loadtxt(root / "train" / "pose" / "000010.txt"),
+        sc.trajectory.interpolate(np.array([sc.events.t_end]))[0],
+        atol=1e-12,
+    )
     img = cv2.imread(str(root / "test" / "rgb" / "000001.png"), cv2.IMREAD_UNCHANGED)
     assert img.shape == (H, W, 3)
 
@@ -491,17 +519,17 @@ def test_eventnerf_write_and_read_back(tmp_path):
     assert rec.camera.K.tolist() == sc.camera.K.tolist()
     times = np.linspace(sc.events.t_start, sc.events.t_end, 11)
     np.testing.assert_allclose(rec.trajectory.poses, sc.trajectory.interpolate(times), atol=1e-12)
-    np.testing.assert_allclose(rec.gt.intensity, sc.gt.intensity, atol=1e-6)   # 8-bit PNGs round-trip exactly
+    np.testing.assert_allclose(rec.gt.intensity, sc.gt.intensity, atol=1e-6)  # 8-bit PNGs round-trip exactly
     np.testing.assert_allclose(rec.gt.poses, sc.gt.poses, atol=1e-12)
 
 
 def test_eventnerf_write_without_gt_and_refusals(tmp_path):
     sc = _scene(gt=False, width=346, height=260)
-    write_scene(sc, tmp_path / "en", "eventnerf", n_poses=31)                   # 346 x 260: no warning
+    write_scene(sc, tmp_path / "en", "eventnerf", n_poses=31)  # 346 x 260: no warning
     assert sorted(p.name for p in (tmp_path / "en").iterdir()) == ["train", "validation"]
     assert len(list((tmp_path / "en" / "validation" / "pose").iterdir())) == eventnerf.VALIDATION_VIEWS_WITHOUT_GT
     back = read_recording(tmp_path / "en")
-    assert back.gt is None and len(back.trajectory) == 31          # black stand-in frames are no ground truth
+    assert back.gt is None and len(back.trajectory) == 31  # black stand-in frames are no ground truth
     with pytest.raises(FileExistsError):
         write_scene(sc, tmp_path / "en", "eventnerf")
     only = Scene(sc.events, sc.camera, None, SceneMeta())
@@ -511,7 +539,7 @@ def test_eventnerf_write_without_gt_and_refusals(tmp_path):
     tangential = PinholeCamera(300.0, 300.0, 172.5, 129.5, 346, 260, (0.0, 0.0, 0.02, 0.02, 0.0))
     e = _err(write_scene, Scene(sc.events, tangential, sc.trajectory, SceneMeta()), tmp_path / "y", "eventnerf")
     assert e.field == "distortion"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["en"]                 # nothing half-written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["en"]  # nothing half-written
 
 
 # ---------------------------------------------------------------------------------------------- fastev scene
@@ -544,14 +572,15 @@ def _write_aedat4(path, width, height, t_us, x, y, on, packets=1):
     """A tiny events-only aedat4 recording written with dv-processing (the reader's own library), in
     ``packets`` packets."""
     dv = pytest.importorskip("dv_processing")
-    writer = dv.io.MonoCameraWriter(str(path), dv.io.MonoCameraWriter.EventOnlyConfig("DVXplorer_test",
-                                                                                      (width, height)))
+    writer = dv.io.MonoCameraWriter(
+        str(path), dv.io.MonoCameraWriter.EventOnlyConfig("DVXplorer_test", (width, height))
+    )
     for part in np.array_split(np.arange(len(t_us)), packets):
         store = dv.EventStore()
         for i in part.tolist():
             store.push_back(int(t_us[i]), int(x[i]), int(y[i]), bool(on[i]))
         writer.writeEvents(store)
-    del writer                                            # closes the file
+    del writer  # closes the file
 
 
 def test_aedat4_written_recording_reads_back(tmp_path):
@@ -590,7 +619,7 @@ def test_aedat4_corrupt_packet_is_reported_not_hung(tmp_path, monkeypatch):
     _write_aedat4(path, 40, 30, t_us, g.integers(0, 40, n), g.integers(0, 30, n), g.random(n) < 0.5, packets=40)
     data = bytearray(path.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 2000] = bytes(b ^ 0x5A for b in data[mid:mid + 2000])
+    data[mid : mid + 2000] = bytes(b ^ 0x5A for b in data[mid : mid + 2000])
     path.write_bytes(bytes(data))
     monkeypatch.setattr(aedat4, "STALL_S", 2.0)
     e = _err(read_recording, path)
@@ -630,8 +659,17 @@ def test_aedat4_without_dv_processing(tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------------------------------------- detection
 def test_detection_and_registry(tmp_path):
-    assert set(FORMATS) == {"fastev", "eventnerf", "robust_enerf", "ecd", "dsec", "paev3d", "aedat4", "prophesee",
-                            "npz"}
+    assert set(FORMATS) == {
+        "fastev",
+        "eventnerf",
+        "robust_enerf",
+        "ecd",
+        "dsec",
+        "paev3d",
+        "aedat4",
+        "prophesee",
+        "npz",
+    }
     (tmp_path / "notes.txt").write_text("hello\n")
     e = _err(detect_format, tmp_path / "notes.txt")
     assert e.field == "format" and "--format" in e.expected

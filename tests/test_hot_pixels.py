@@ -1,4 +1,5 @@
 """Hot pixels: found by ``find_hot_pixels``, dropped by ``fastev convert --drop-hot-pixels``, listed by inspect."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -13,7 +14,7 @@ from fastev.scene.hot_pixels import drop_hot_pixels, find_hot_pixels, hot_pixel_
 from fastev.scene.inspect import format_summary, inspect_scene
 
 W, H = 40, 30
-HOT = [(5, 7, 300), (0, 0, 120), (39, 0, 80)]   # (x, y, events): inside, and two corners
+HOT = [(5, 7, 300), (0, 0, 120), (39, 0, 80)]  # (x, y, events): inside, and two corners
 
 
 def _stream(hot=HOT, seed: int = 0) -> EventStream:
@@ -21,7 +22,7 @@ def _stream(hot=HOT, seed: int = 0) -> EventStream:
     firing at random times."""
     rng = np.random.default_rng(seed)
     xs, ys, ts = [], [], []
-    for col in range(W):                       # the edge: column col at t = col / W
+    for col in range(W):  # the edge: column col at t = col / W
         for row in range(H):
             for k in range(4):
                 xs.append(col), ys.append(row), ts.append((col + 0.2 * k + 0.1 * rng.random()) / W)
@@ -39,8 +40,7 @@ def test_finds_exactly_the_hot_pixels_worst_first():
     ev = _stream()
     hot = find_hot_pixels(ev)
     # a hot pixel also carries the edge's 4 events
-    assert [(int(x), int(y), int(c)) for x, y, c in zip(hot.x, hot.y, hot.counts)] == \
-        [(x, y, n + 4) for x, y, n in HOT]
+    assert [(int(x), int(y), int(c)) for x, y, c in zip(hot.x, hot.y, hot.counts)] == [(x, y, n + 4) for x, y, n in HOT]
     assert hot.event_share == pytest.approx(sum(n + 4 for *_, n in HOT) / len(ev))
     assert hot.mask(H, W).sum() == 3 and hot.mask(H, W)[7, 5]
 
@@ -72,7 +72,7 @@ def test_drop_removes_exactly_their_events_and_keeps_order():
     keep = ~np.isin(ev.y.astype(int) * W + ev.x.astype(int), [y * W + x for x, y, _ in HOT])
     np.testing.assert_array_equal(out.t, ev.t[keep])
     np.testing.assert_array_equal(out.p, ev.p[keep])
-    assert drop_hot_pixels(out, find_hot_pixels(out)) is out      # none left: the same stream back
+    assert drop_hot_pixels(out, find_hot_pixels(out)) is out  # none left: the same stream back
 
 
 def test_bad_factor_and_empty_stream():
@@ -110,15 +110,16 @@ def test_convert_drops_them_and_records_it(tmp_path, capsys):
     # a stricter factor finds only the worst; a bad one is an error before anything is written
     strict = read_scene(tmp_path / "ev.npz", hot_pixel_factor=60.0, progress=False)
     assert strict.meta.extra["hot_pixels_dropped"]["pixels"] == 1
-    assert main(["convert", str(tmp_path / "ev.npz"), str(tmp_path / "bad"), "--drop-hot-pixels", "0.5",
-                 "--quiet"]) == 2
+    assert (
+        main(["convert", str(tmp_path / "ev.npz"), str(tmp_path / "bad"), "--drop-hot-pixels", "0.5", "--quiet"]) == 2
+    )
     assert "factor" in capsys.readouterr().err and not (tmp_path / "bad").exists()
 
 
 def test_warning_names_the_scene_above_one_percent(monkeypatch):
-    msg = hot_pixel_warning(_stream(), "scenes/x")            # 512 of 5300 events on hot pixels
+    msg = hot_pixel_warning(_stream(), "scenes/x")  # 512 of 5300 events on hot pixels
     assert msg.startswith("warning: scenes/x: 3 hot pixels hold 9.7 % of the events") and "--drop-hot-pixels" in msg
-    assert "1.1 %" in hot_pixel_warning(_stream(hot=[(5, 7, 50)]), "s")        # 54 of 4850
+    assert "1.1 %" in hot_pixel_warning(_stream(hot=[(5, 7, 50)]), "s")  # 54 of 4850
     assert hot_pixel_warning(_stream(hot=[]), "s") is None
-    monkeypatch.setattr(hot_pixels, "WARN_SHARE", 0.02)                        # under the share: quiet
+    monkeypatch.setattr(hot_pixels, "WARN_SHARE", 0.02)  # under the share: quiet
     assert hot_pixel_warning(_stream(hot=[(5, 7, 50)]), "s") is None

@@ -1,18 +1,27 @@
 """Each loss against a value computed by hand on a tiny case."""
+
 import math
 
 import numpy as np
 import pytest
 import torch
 
+from fastev.losses import (
+    event_loss,
+    event_target,
+    geometry_loss,
+    gradient_loss,
+    log_intensity,
+    opacity_threshold,
+    pixel_offsets,
+    threshold_offset_penalty,
+)
 from fastev_kernels.patch_grad import _patch_gradient_reference
-from fastev.losses import (event_loss, event_target, geometry_loss, gradient_loss, log_intensity, opacity_threshold,
-                           pixel_offsets, threshold_offset_penalty)
 
 
 def test_log_intensity_matches_formula():
     I = torch.tensor([0.0, 0.5, 1.0])
-    expect = [math.log(0.1), math.log(0.5 ** 2.2 + 0.1), math.log(1.1)]
+    expect = [math.log(0.1), math.log(0.5**2.2 + 0.1), math.log(1.1)]
     torch.testing.assert_close(log_intensity(I, 2.2, 0.1), torch.tensor(expect))
 
 
@@ -29,9 +38,9 @@ def test_event_target_uses_one_threshold_or_each_pixels_by_polarity():
     log_c = torch.tensor(math.log(0.25))
     torch.testing.assert_close(event_target(counts, log_c), torch.tensor([0.5, -0.75, 0.0, 0.25]))
     offsets = torch.zeros(2, 2, 3)
-    offsets[0, 0, 1] = math.log(2.0)   # C+ of pixel (0, 1) doubled
-    offsets[1, 1, 2] = math.log(0.5)   # C- of pixel (1, 2) halved
-    offsets[1, 0, 1] = 5.0             # C- of (0, 1): unused by a positive window there
+    offsets[0, 0, 1] = math.log(2.0)  # C+ of pixel (0, 1) doubled
+    offsets[1, 1, 2] = math.log(0.5)  # C- of pixel (1, 2) halved
+    offsets[1, 0, 1] = 5.0  # C- of (0, 1): unused by a positive window there
     y, x = torch.tensor([0, 1, 1, 0]), torch.tensor([1, 2, 0, 0])
     # pixel (0, 1): +2 at C+ 0.5 = 1.0; (1, 2): -3 at C- 0.125 = -0.375; no net polarity: 0; (0, 0): 0.25
     picked = pixel_offsets(counts, offsets, y, x)
@@ -42,14 +51,14 @@ def test_event_target_uses_one_threshold_or_each_pixels_by_polarity():
 def test_threshold_offset_penalty_hand_value_and_gradient():
     offsets = torch.zeros(2, 1, 3, requires_grad=True)
     with torch.no_grad():
-        offsets[0, 0, 0], offsets[1, 0, 1], offsets[0, 0, 2] = 0.2, -0.4, 9.0   # (0, 2): what a zero count picks
-    counts = torch.tensor([1.0, -2.0, 0.0])   # the third pixel has no net polarity: not counted
+        offsets[0, 0, 0], offsets[1, 0, 1], offsets[0, 0, 2] = 0.2, -0.4, 9.0  # (0, 2): what a zero count picks
+    counts = torch.tensor([1.0, -2.0, 0.0])  # the third pixel has no net polarity: not counted
     y, x = torch.zeros(3, dtype=torch.long), torch.tensor([0, 1, 2])
     pen = threshold_offset_penalty(counts, pixel_offsets(counts, offsets, y, x))
-    assert float(pen) == pytest.approx((0.2 ** 2 + 0.4 ** 2) / 2)
+    assert float(pen) == pytest.approx((0.2**2 + 0.4**2) / 2)
     pen.backward()
     expect = torch.zeros(2, 1, 3)
-    expect[0, 0, 0], expect[1, 0, 1] = 0.2, -0.4   # d/do of mean(o^2) over two entries = o
+    expect[0, 0, 0], expect[1, 0, 1] = 0.2, -0.4  # d/do of mean(o^2) over two entries = o
     torch.testing.assert_close(offsets.grad, expect)
     assert float(threshold_offset_penalty(torch.zeros(3), pixel_offsets(torch.zeros(3), offsets, y, x))) == 0.0
 
@@ -69,9 +78,9 @@ def test_gradient_loss_hand_value():
 
 
 def test_gradient_loss_counts_only_pixels_within_the_displacement_cap():
-    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])        # gx = [[1, 1], [2, 2]], gy = [[2, 3], [2, 3]]
+    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])  # gx = [[1, 1], [2, 2]], gy = [[2, 3], [2, 3]]
     flow = torch.zeros(1, 2, 2, 2)
-    flow[0, :, :, 0] = torch.tensor([[1.0, 6.0], [1.0, 6.0]])   # the right column moves 6 px
+    flow[0, :, :, 0] = torch.tensor([[1.0, 6.0], [1.0, 6.0]])  # the right column moves 6 px
     target = torch.zeros(1, 2, 2)
     # left column: pred = -(1 * 1), -(2 * 1); the right column (|d| = 6 > 4) is left out
     assert float(gradient_loss(L, flow, target, max_flow_px=4.0)) == pytest.approx((1 + 2) / 2)
@@ -84,9 +93,9 @@ def test_gradient_loss_counts_only_pixels_within_the_displacement_cap():
 
 
 def test_gradient_loss_lower_bound_drops_small_displacements():
-    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])        # gx = [[1, 1], [2, 2]]
+    L = torch.tensor([[[0.0, 1.0], [2.0, 4.0]]])  # gx = [[1, 1], [2, 2]]
     flow = torch.zeros(1, 2, 2, 2)
-    flow[0, :, :, 0] = torch.tensor([[0.5, 3.0], [0.5, 3.0]])   # the left column moves 0.5 px
+    flow[0, :, :, 0] = torch.tensor([[0.5, 3.0], [0.5, 3.0]])  # the left column moves 0.5 px
     target = torch.zeros(1, 2, 2)
     # right column only: pred = -(1 * 3), -(2 * 3)
     assert float(gradient_loss(L, flow, target, max_flow_px=4.0, min_flow_px=1.0)) == pytest.approx((3 + 6) / 2)
@@ -127,8 +136,9 @@ def test_geometry_loss_normalises_each_window_on_its_own():
     # per window against hand values: window 1 with depth [2, 2, 1] -> |0.25 - 0.5| over its 3 rays;
     # a window with a single kept ray (id 7) adds nothing
     depth2 = torch.tensor([4.0, 2.0, 1.0, 2.0, 2.0, 1.0, 3.0])
-    got = geometry_loss(torch.cat([flow, torch.tensor([5.0])]), depth2, torch.ones(7), 0.5,
-                        torch.tensor([0, 0, 0, 1, 1, 1, 7]))
+    got = geometry_loss(
+        torch.cat([flow, torch.tensor([5.0])]), depth2, torch.ones(7), 0.5, torch.tensor([0, 0, 0, 1, 1, 1, 7])
+    )
     assert float(got) == pytest.approx(0.25 / 6)
     lone = geometry_loss(torch.tensor([1.0, 2.0]), torch.tensor([1.0, 2.0]), torch.ones(2), 0.5, torch.tensor([0, 1]))
     assert float(lone) == 0.0
@@ -140,22 +150,28 @@ def _pose(R, c):
     return P
 
 
-def _project(X, fx, fy):   # camera-frame points [N, 3] -> pixels relative to the principal point
+def _project(X, fx, fy):  # camera-frame points [N, 3] -> pixels relative to the principal point
     return torch.stack([fx * X[:, 0] / X[:, 2], fy * X[:, 1] / X[:, 2]], dim=-1)
 
 
 def test_flow_inverse_distance_recovers_distances_and_ignores_rotation():
     from fastev.losses import flow_inverse_distance
+
     g = torch.Generator().manual_seed(0)
     n, fx, fy = 200, 300.0, 280.0
-    dirs = torch.nn.functional.normalize(torch.cat([(torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.6,
-                                                    torch.ones(n, 1, dtype=torch.float64)], dim=1), dim=1)
-    rho = 2.0 + 3.0 * torch.rand(n, generator=g, dtype=torch.float64)       # distances along the rays, metres
-    X0 = rho[:, None] * dirs                                                  # start camera = world frame
-    a = 0.02                                                                  # a small turn about y, and a sideways step
+    dirs = torch.nn.functional.normalize(
+        torch.cat(
+            [(torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 0.6, torch.ones(n, 1, dtype=torch.float64)],
+            dim=1,
+        ),
+        dim=1,
+    )
+    rho = 2.0 + 3.0 * torch.rand(n, generator=g, dtype=torch.float64)  # distances along the rays, metres
+    X0 = rho[:, None] * dirs  # start camera = world frame
+    a = 0.02  # a small turn about y, and a sideways step
     R1 = torch.tensor([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]], dtype=torch.float64)
     c1 = torch.tensor([0.01, -0.004, 0.002], dtype=torch.float64)
-    X1 = (X0 - c1) @ R1                                                       # R1^T (X - c1), row-wise
+    X1 = (X0 - c1) @ R1  # R1^T (X - c1), row-wise
     flow = _project(X1, fx, fy) - _project(X0, fx, fy)
     p0 = _pose(torch.eye(3, dtype=torch.float64), [0, 0, 0]).expand(n, 4, 4)
     p1 = _pose(R1, c1).expand(n, 4, 4)
@@ -164,8 +180,9 @@ def test_flow_inverse_distance_recovers_distances_and_ignores_rotation():
     ratio = s * rho
     assert float(ratio.std() / ratio.mean()) < 0.01
     # the same turn without the step: no translation, nothing said about depth (|g| = 0 -> NaN)
-    pure = flow_inverse_distance(_project(X0 @ R1, fx, fy) - _project(X0, fx, fy), dirs, p0,
-                                 _pose(R1, [0, 0, 0]).expand(n, 4, 4), fx, fy)
+    pure = flow_inverse_distance(
+        _project(X0 @ R1, fx, fy) - _project(X0, fx, fy), dirs, p0, _pose(R1, [0, 0, 0]).expand(n, 4, 4), fx, fy
+    )
     assert bool(torch.isnan(pure).all())
     # the paper's |F| under a turn plus step is far from proportional to 1 / rho
     raw = flow.norm(dim=-1) * rho

@@ -1,4 +1,5 @@
 """What a figure's machine line says about the code that ran: the commit, marked when the files differ."""
+
 from __future__ import annotations
 
 import shutil

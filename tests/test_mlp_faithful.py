@@ -3,6 +3,7 @@ its loss on a fixed batch (event loss on log(I^2.2 + eps) differences at both le
 rays' distortion loss at both levels), its per-ray bounds (from 1e-4 to where the ray leaves the scene's
 sphere), the start ray rendered at the end ray's depths, its windows and draws; and every new setting
 refused by name when it is bad."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,9 +14,14 @@ from conftest import TINY_TRAIN
 from fastev.config import load_config
 from fastev.errors import InputError
 
-SMALL_MLP = ["train.mlp.width=16", "train.mlp.depth=3", "train.mlp.skip=2", "train.mlp.coarse_samples=8",
-             "train.mlp.fine_samples=8"]
-TINY = 1e-6   # EventNeRF's TINY_NUMBER
+SMALL_MLP = [
+    "train.mlp.width=16",
+    "train.mlp.depth=3",
+    "train.mlp.skip=2",
+    "train.mlp.coarse_samples=8",
+    "train.mlp.fine_samples=8",
+]
+TINY = 1e-6  # EventNeRF's TINY_NUMBER
 
 
 # ------------------------------------------------------------------ EventNeRF's formulas, by hand
@@ -64,8 +70,9 @@ def official_render(net, o, d, z_max, z, bg):
     w = alpha * torch.cat([torch.ones_like(T[:, :1]), T[:, :-1]], -1)
     rgb_map = (w[..., None] * rgb).sum(-2) + bg_lambda[:, None] * bg
     mid = dnorm * torch.cat([(z[:, 1:] + z[:, :-1]) / 2, (z_max[:, None] + z[:, -1:]) / 2], -1)
-    ldist = (w[..., None] * w[:, None] * (mid[..., None] - mid[:, None]).abs()).sum((-2, -1)) \
-        + (1 / 3 * w ** 2 * dists).sum(-1)
+    ldist = (w[..., None] * w[:, None] * (mid[..., None] - mid[:, None]).abs()).sum((-2, -1)) + (
+        1 / 3 * w**2 * dists
+    ).sum(-1)
     return rgb_map, w, ldist
 
 
@@ -75,7 +82,7 @@ def _official_losses(field, bg, start, end, target, eps):
     R = o1.shape[0]
     far = official_intersect_sphere(o1, d1)
     z = official_coarse(torch.full((R,), 1e-4), far, 8)
-    col0_c, _, _ = official_render(field.coarse, o0, d0, far, z, bg)   # the start ray at the end ray's depths
+    col0_c, _, _ = official_render(field.coarse, o0, d0, far, z, bg)  # the start ray at the end ray's depths
     col1_c, w_c, ld_c = official_render(field.coarse, o1, d1, far, z, bg)
     z_f = official_sample_pdf(0.5 * (z[:, 1:] + z[:, :-1]), w_c[:, 1:-1], 8)
     z_all, _ = torch.sort(torch.cat([z, z_f], -1), -1)
@@ -102,17 +109,27 @@ def test_the_presets_loss_on_a_fixed_batch_is_eventnerfs(tiny_scene, tmp_path):
     tr = _trainer(tiny_scene, tmp_path)
     d = tr.data
     R = 6
-    batch = PixelBatch(window=torch.tensor([3, 3, 3, 10, 10, 10]), y=torch.tensor([4, 12, 12, 20, 7, 11]),
-                       x=torch.tensor([5, 16, 17, 30, 2, 14]), target=torch.tensor([1.0, -2, 0, 3, 0, -1]),
-                       patch_size=0)
+    batch = PixelBatch(
+        window=torch.tensor([3, 3, 3, 10, 10, 10]),
+        y=torch.tensor([4, 12, 12, 20, 7, 11]),
+        x=torch.tensor([5, 16, 17, 30, 2, 14]),
+        target=torch.tensor([1.0, -2, 0, 3, 0, -1]),
+        patch_size=0,
+    )
     torch.manual_seed(123)
     got = tr.compute_losses(batch, step=0)
 
     # by hand: the scene's sphere (NeRF++'s normalisation: mean camera centre, 1.1 x the farthest camera or
     # box corner), the rays moved into its frame, EventNeRF's sampling, rendering and loss
     centres = tr.scene.require_poses().centres
-    corners = np.array([[x, y, z] for x in tr.scene.meta.aabb[0::3] for y in tr.scene.meta.aabb[1::3]
-                        for z in tr.scene.meta.aabb[2::3]])
+    corners = np.array(
+        [
+            [x, y, z]
+            for x in tr.scene.meta.aabb[0::3]
+            for y in tr.scene.meta.aabb[1::3]
+            for z in tr.scene.meta.aabb[2::3]
+        ]
+    )
     mid = centres.mean(0)
     radius = 1.1 * max(np.linalg.norm(centres - mid, axis=1).max(), np.linalg.norm(corners - mid, axis=1).max())
     mid = torch.tensor(mid, dtype=torch.float32)
@@ -125,10 +142,11 @@ def test_the_presets_loss_on_a_fixed_batch_is_eventnerfs(tiny_scene, tmp_path):
 
     (o0, d0), (o1, d1) = rays(d.start_frames), rays(d.end_frames)
     torch.manual_seed(123)
-    torch.rand(2 * R)   # the trainer's jitter draw comes first (it only says "training")
+    torch.rand(2 * R)  # the trainer's jitter draw comes first (it only says "training")
     with torch.no_grad():
-        event_hand, ldist_hand = _official_losses(tr.model.field, tr.tcfg["event"]["background"], (o0, d0), (o1, d1),
-                                                  batch.target * tr.C, tr.log_eps)
+        event_hand, ldist_hand = _official_losses(
+            tr.model.field, tr.tcfg["event"]["background"], (o0, d0), (o1, d1), batch.target * tr.C, tr.log_eps
+        )
     assert tr.gamma == pytest.approx(2.2)
     total_hand = event_hand + 1e-4 * ldist_hand
     got = {k: float(v.detach()) for k, v in got.items()}
@@ -161,12 +179,15 @@ def test_per_ray_bounds_are_the_spheres():
     # EventNeRF's intersect_sphere in its unit sphere, with a non-unit direction (its rays are K^-1 (u, v, 1)):
     # a depth in units of |d|, the same point
     dd = d * torch.tensor([[2.0], [0.5], [1.3]])
-    np.testing.assert_allclose((official_intersect_sphere((o - torch.tensor([1.0, 2.0, 3.0])) / 2, dd) * dd.norm(dim=-1)
-                                * 2).numpy(), far.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(
+        (official_intersect_sphere((o - torch.tensor([1.0, 2.0, 3.0])) / 2, dd) * dd.norm(dim=-1) * 2).numpy(),
+        far.numpy(),
+        rtol=1e-6,
+    )
     # rendered unjittered, the coarse points run from near to the exit (EventNeRF's linspace)
     seen = []
     real = r.field.query
-    r.field.query = lambda net, p, dirs: (seen.append(p.detach().clone()) or real(net, p, dirs))
+    r.field.query = lambda net, p, dirs: seen.append(p.detach().clone()) or real(net, p, dirs)
     r(o[:1], d[:1], jitter=None)
     t = ((seen[0] - o[0]) @ d[0]).numpy()
     np.testing.assert_allclose(t, np.linspace(2e-4, np.sqrt(3.75), 8), rtol=1e-5, atol=1e-6)
@@ -195,10 +216,10 @@ def test_the_start_ray_takes_the_end_rays_depths_and_far_bound():
     g = torch.Generator().manual_seed(1)
     o = torch.randn(8, 3, generator=g) * 0.5
     d = torch.nn.functional.normalize(torch.randn(8, 3, generator=g), dim=-1)
-    o[4:] += 0.3   # the end poses: other origins, so their spheres' exits differ from the start rays'
+    o[4:] += 0.3  # the end poses: other origins, so their spheres' exits differ from the start rays'
     shared = _recorded_depths(_renderer(sphere=((0.0, 0.0, 0.0), 3.0)), o, d)
     assert len(shared) == 2
-    for z in shared:   # coarse, fine: the start rays (first half) at the end rays' depths (read back from positions)
+    for z in shared:  # coarse, fine: the start rays (first half) at the end rays' depths (read back from positions)
         torch.testing.assert_close(z[:4], z[4:], rtol=0, atol=1e-5)
     own = _recorded_depths(_renderer("train.mlp.shared_start_samples=false", sphere=((0.0, 0.0, 0.0), 3.0)), o, d)
     assert all(float((z[:4] - z[4:]).abs().max()) > 0.05 for z in own)
@@ -220,12 +241,12 @@ def test_distortion_loss_is_mip_nerf_360s_double_sum():
     w = torch.rand(5, 40, generator=g) / 40
     edges = torch.sort(torch.rand(5, 41, generator=g) * 3, dim=-1).values
     m, dl = 0.5 * (edges[:, 1:] + edges[:, :-1]), edges[:, 1:] - edges[:, :-1]
-    hand = (w[:, :, None] * w[:, None] * (m[:, :, None] - m[:, None]).abs()).sum((1, 2)) + (w ** 2 * dl).sum(1) / 3
+    hand = (w[:, :, None] * w[:, None] * (m[:, :, None] - m[:, None]).abs()).sum((1, 2)) + (w**2 * dl).sum(1) / 3
     np.testing.assert_allclose(distortion_loss(w, edges).numpy(), hand.numpy(), rtol=1e-5)
     # one sample holding all the weight: only its own interval's third; two far apart: their distance counts
     e = torch.tensor([[0.0, 1.0, 2.0, 5.0]])
     assert float(distortion_loss(torch.tensor([[0.0, 1.0, 0.0]]), e)) == pytest.approx(1 / 3)
-    two = 2 * 0.25 * 3.0 + (0.25 + 0.75) / 3   # the pair (both orders) 3 m apart + each one's own third
+    two = 2 * 0.25 * 3.0 + (0.25 + 0.75) / 3  # the pair (both orders) 3 m apart + each one's own third
     assert float(distortion_loss(torch.tensor([[0.5, 0.0, 0.5]]), e)) == pytest.approx(two)
 
 
@@ -242,8 +263,8 @@ def test_eventnerfs_end_views_start_after_the_longest_window():
     every = make_windows(times, max_frames=3, seed=4)
     late = make_windows(times, max_frames=3, seed=4, end_frames="after_max")
     assert every.end_frames.tolist() == list(range(1, 12)) and late.end_frames.tolist() == list(range(4, 12))
-    assert late.start_frames.min() >= 1   # no window clipped at frame 0
-    np.testing.assert_array_equal(late.start_frames, every.start_frames[3:])   # a frame's window either way
+    assert late.start_frames.min() >= 1  # no window clipped at frame 0
+    np.testing.assert_array_equal(late.start_frames, every.start_frames[3:])  # a frame's window either way
     with pytest.raises(InputError, match="train.window.end_frames"):
         make_windows(times[:4], max_frames=3, end_frames="after_max")
 
@@ -253,16 +274,25 @@ def test_eventnerf_pixels_without_replacement():
     from fastev.sampling import PixelSampler
 
     ev = torch.zeros(10, 10, dtype=torch.int16)
-    ev[2, :6] = 1                                     # 6 event pixels
-    cfg = {**load_defaults()["train"]["sampling"], "strategy": "eventnerf_pixels", "with_replacement": False,
-           "event_fraction": 0.5}
-    s = PixelSampler(torch.stack([torch.zeros_like(ev), ev]), torch.tensor([0]), torch.tensor([1]), cfg,
-                     torch.Generator().manual_seed(0))
+    ev[2, :6] = 1  # 6 event pixels
+    cfg = {
+        **load_defaults()["train"]["sampling"],
+        "strategy": "eventnerf_pixels",
+        "with_replacement": False,
+        "event_fraction": 0.5,
+    }
+    s = PixelSampler(
+        torch.stack([torch.zeros_like(ev), ev]),
+        torch.tensor([0]),
+        torch.tensor([1]),
+        cfg,
+        torch.Generator().manual_seed(0),
+    )
     for _ in range(20):
         b = s.sample(10, 1)
         idx = (b.y * 10 + b.x).tolist()
         assert len(set(idx[:5])) == 5 and len(set(idx[5:])) == 5 and all(b.target[:5] == 1)
-    b = s.sample(20, 1)   # 10 event pixels asked of 6: those repeat, the other 10 do not
+    b = s.sample(20, 1)  # 10 event pixels asked of 6: those repeat, the other 10 do not
     idx = (b.y * 10 + b.x).tolist()
     assert set(idx[:10]) <= {20, 21, 22, 23, 24, 25} and len(set(idx[10:])) == 10
 
@@ -271,16 +301,16 @@ def test_grad_scaler_steps_as_plain_adam_and_skips_an_overflow():
     from fastev.train.precision import MixedPrecision, precision_for
 
     cfg = load_config(["mlp"])["train"]
-    assert precision_for(cfg, torch.device("cpu")).name == "float32"   # CUDA only
+    assert precision_for(cfg, torch.device("cpu")).name == "float32"  # CUDA only
     torch.manual_seed(0)
     a, b, idle = (torch.nn.Parameter(torch.randn(3)) for _ in range(3))
     ref = a.detach().clone().requires_grad_(True)
     opts = [torch.optim.Adam([a], lr=0.1), torch.optim.Adam([idle], lr=0.1)]
-    amp = MixedPrecision(True, "cpu")   # the scaler's mechanics; the trainer only turns it on for CUDA
-    amp.backward((a ** 2).sum())
-    amp.step(opts)                      # the idle optimiser (no gradient) is left out, not an error
+    amp = MixedPrecision(True, "cpu")  # the scaler's mechanics; the trainer only turns it on for CUDA
+    amp.backward((a**2).sum())
+    amp.step(opts)  # the idle optimiser (no gradient) is left out, not an error
     plain = torch.optim.Adam([ref], lr=0.1)
-    (ref ** 2).sum().backward()
+    (ref**2).sum().backward()
     plain.step()
     torch.testing.assert_close(a.detach(), ref.detach())
     before, scale = b.detach().clone(), amp.scaler.get_scale()
@@ -301,23 +331,31 @@ def test_the_preset_trains_and_resumes_on_the_cpu(tiny_scene, tmp_path):
     assert s["precision"] == "float32" and s["steps"] == 2
     rows = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert all(r["ldist"] > 0 for r in rows if "ldist" in r) and any("ldist" in r for r in rows)
-    tr = Trainer(tiny_scene, load_config(["mlp"], [*TINY_TRAIN, *SMALL_MLP, "train.steps=3"]), tmp_path / "run",
-                 resume=True, progress=False)
-    assert tr.step == 2 and len(tr.data.windows) == 30 - 1 - 5   # EventNeRF's end views: frames 6..29
+    tr = Trainer(
+        tiny_scene,
+        load_config(["mlp"], [*TINY_TRAIN, *SMALL_MLP, "train.steps=3"]),
+        tmp_path / "run",
+        resume=True,
+        progress=False,
+    )
+    assert tr.step == 2 and len(tr.data.windows) == 30 - 1 - 5  # EventNeRF's end views: frames 6..29
 
 
-@pytest.mark.parametrize("override, field", [
-    ("train.mlp.amp=3", "train.mlp.amp"),
-    ("train.mlp.ray_bounds=cube", "train.mlp.ray_bounds"),
-    ("train.mlp.frame=camera", "train.mlp.frame"),
-    ("train.mlp.sphere=[0, 0, 1]", "train.mlp.sphere"),
-    ("train.mlp.sphere=[0, 0, 0, -1]", "train.mlp.sphere"),
-    ("train.mlp.shared_start_samples=sometimes", "train.mlp.shared_start_samples"),
-    ("train.mlp.coarse_samples=1", "train.mlp.coarse_samples"),
-    ("train.losses.ldist.weight=-1e-4", "train.losses.ldist.weight"),
-    ("train.window.end_frames=first", "train.window.end_frames"),
-    ("train.sampling.with_replacement=2", "train.sampling.with_replacement"),
-])
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("train.mlp.amp=3", "train.mlp.amp"),
+        ("train.mlp.ray_bounds=cube", "train.mlp.ray_bounds"),
+        ("train.mlp.frame=camera", "train.mlp.frame"),
+        ("train.mlp.sphere=[0, 0, 1]", "train.mlp.sphere"),
+        ("train.mlp.sphere=[0, 0, 0, -1]", "train.mlp.sphere"),
+        ("train.mlp.shared_start_samples=sometimes", "train.mlp.shared_start_samples"),
+        ("train.mlp.coarse_samples=1", "train.mlp.coarse_samples"),
+        ("train.losses.ldist.weight=-1e-4", "train.losses.ldist.weight"),
+        ("train.window.end_frames=first", "train.window.end_frames"),
+        ("train.sampling.with_replacement=2", "train.sampling.with_replacement"),
+    ],
+)
 def test_each_new_setting_is_refused_by_name(override, field):
     from fastev.train.run_folder import check_train_config
 
@@ -330,9 +368,9 @@ def test_settings_refused_against_the_scene_or_the_arch(tiny_scene, tmp_path):
 
     with pytest.raises(InputError, match=r"train\.losses\.ldist\.weight.*hashgrid"):
         check_train_config(load_config([], ["train.losses.ldist.weight=1e-4"])["train"])
-    with pytest.raises(InputError, match=r"train\.mlp\.sphere.*every camera centre"):   # cameras orbit at 3 m
+    with pytest.raises(InputError, match=r"train\.mlp\.sphere.*every camera centre"):  # cameras orbit at 3 m
         _trainer(tiny_scene, tmp_path, "train.mlp.sphere=[0, 0, 0, 1]")
-    with pytest.raises(InputError, match=r"train\.window\.end_frames"):   # 30 frames, windows up to 40
+    with pytest.raises(InputError, match=r"train\.window\.end_frames"):  # 30 frames, windows up to 40
         _trainer(tiny_scene, tmp_path, "train.window.max_frames=40")
 
 
@@ -345,6 +383,12 @@ def test_bench_speed_runs_the_earlier_mlp_set_up_only_when_named():
     assert todo == ["mlp (EventNeRF)", "mlp (fastev's set-up)"]
     assert dict((label, p) for label, p, _ in SPEED_RUNS)[SPEED_RUN_NAMES["mlp_fastev"]] == ["mlp", "mlp_fastev"]
     cfg = load_config(["mlp", "mlp_fastev"])["train"]
-    assert (cfg["mlp"]["amp"], cfg["mlp"]["ray_bounds"], cfg["mlp"]["frame"], cfg["mlp"]["shared_start_samples"],
-            cfg["losses"]["ldist"]["weight"], cfg["window"]["end_frames"], cfg["sampling"]["with_replacement"]) == \
-        (False, "box", "world", False, 0.0, "all", True)
+    assert (
+        cfg["mlp"]["amp"],
+        cfg["mlp"]["ray_bounds"],
+        cfg["mlp"]["frame"],
+        cfg["mlp"]["shared_start_samples"],
+        cfg["losses"]["ldist"]["weight"],
+        cfg["window"]["end_frames"],
+        cfg["sampling"]["with_replacement"],
+    ) == (False, "box", "world", False, 0.0, "all", True)

@@ -1,4 +1,5 @@
 """The background-activity filter (``fastev convert --filter-noise``): isolated events go, edges stay."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,8 +30,14 @@ def _edge_and_noise(seed: int = 0, n_noise: int = 200):
 
 def test_hand_case_neighbours_within_dt_and_not_the_pixel_itself():
     # (x, y, t): a pair of neighbours 1 ms apart, the same pixel twice, a far pair, a late neighbour
-    ev = EventStream.from_arrays([5, 6, 10, 10, 0, 20, 21], [5, 5, 10, 10, 0, 3, 4],
-                                 [0.000, 0.001, 0.002, 0.0025, 0.003, 0.004, 0.030], [1] * 7, width=W, height=H)
+    ev = EventStream.from_arrays(
+        [5, 6, 10, 10, 0, 20, 21],
+        [5, 5, 10, 10, 0, 3, 4],
+        [0.000, 0.001, 0.002, 0.0025, 0.003, 0.004, 0.030],
+        [1] * 7,
+        width=W,
+        height=H,
+    )
     keep = supported_events(ev, 0.005)
     # (6, 5) has its neighbour (5, 5) 1 ms before; (5, 5) has nothing before it; a pixel's own earlier
     # event does not count; (21, 4) is a diagonal neighbour of (20, 3) but 26 ms later
@@ -39,8 +46,9 @@ def test_hand_case_neighbours_within_dt_and_not_the_pixel_itself():
 
 
 def test_equal_timestamps_support_each_other_and_the_border_is_safe():
-    ev = EventStream.from_arrays([0, 1, W - 1, W - 2], [0, 0, H - 1, H - 1], [0.1, 0.1, 0.2, 0.2], [1, -1, 1, 1],
-                                 width=W, height=H)
+    ev = EventStream.from_arrays(
+        [0, 1, W - 1, W - 2], [0, 0, H - 1, H - 1], [0.1, 0.1, 0.2, 0.2], [1, -1, 1, 1], width=W, height=H
+    )
     assert supported_events(ev, 0.001).all()
 
 
@@ -50,10 +58,10 @@ def test_edge_kept_and_most_noise_dropped():
     # every edge pixel but the first column has its left neighbour 8-12 ms before it
     edge_kept = keep[~noise].mean()
     assert edge_kept >= 1 - 1 / W - 1e-9
-    assert keep[noise].mean() < 0.35   # an isolated event survives only by chance
+    assert keep[noise].mean() < 0.35  # an isolated event survives only by chance
     kept, dropped = filter_background_activity(ev, 0.012)
     assert len(kept) == keep.sum() and dropped == (~keep).sum()
-    np.testing.assert_array_equal(kept.t, ev.t[keep])   # order and values kept
+    np.testing.assert_array_equal(kept.t, ev.t[keep])  # order and values kept
 
 
 def test_empty_stream_and_bad_dt():
@@ -75,12 +83,14 @@ def test_convert_filters_and_records_it(tmp_path, capsys):
     assert rec["dt_s"] == pytest.approx(0.012) and rec["events_in"] == len(ev)
     assert len(sc.events) == len(ev) - rec["dropped"] == int(supported_events(ev, 0.012).sum())
     from fastev.scene.inspect import format_summary, inspect_scene
+
     text = format_summary(inspect_scene(tmp_path / "f", image=False))
     assert f"{rec['dropped']:,} of {len(ev):,} events dropped at conversion (no neighbour within 12 ms)" in text
-    with pytest.raises(SystemExit) as e:   # refused by the argument parser, before anything is read
+    with pytest.raises(SystemExit) as e:  # refused by the argument parser, before anything is read
         main(["convert", str(tmp_path / "ev.npz"), str(tmp_path / "bad"), "--filter-noise", "0", "--quiet"])
     assert e.value.code == 2
     from fastev.scene.convert import read_scene
+
     with pytest.raises(InputError, match="--filter-noise"):
         read_scene(tmp_path / "ev.npz", noise_filter_s=-0.01, progress=False)
     assert "--filter-noise" in capsys.readouterr().err and not (tmp_path / "bad").exists()

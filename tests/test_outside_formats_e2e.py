@@ -7,6 +7,7 @@ written here, in EventNeRF's layout (1001 poses; t in seconds, microseconds or f
 {-1, +1} or {0, 1}; a distortion row; zero-byte placeholder images), Event Camera Dataset text,
 a plain npz, PAEv3d's event.h5 and DSEC's h5, with pose and intrinsics files as users write them.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,7 @@ from conftest import TINY_TRAIN
 from fastev.cli import main
 from fastev.scene import Scene
 
-F = 1001   # EventNeRF's pose count
+F = 1001  # EventNeRF's pose count
 # the tiny CPU settings, with a prior that fits fast on 1000 windows of a 32 x 24 sensor
 TRAIN = [o for o in TINY_TRAIN if not o.startswith(("eval.", "render."))]
 EVAL = ["eval.max_views=1"]
@@ -42,10 +43,23 @@ def content(tiny_scene):
     gt_times = s.gt.times - ev.t_start
     keep = (gt_times >= 0) & (gt_times <= t[-1])
     cam = s.camera
-    return {"x": ev.x.astype(np.int16), "y": ev.y.astype(np.int16), "t": t, "p": ev.p.astype(np.int8),
-            "width": ev.width, "height": ev.height, "poses": poses, "pose_times": pose_times,
-            "gt_poses": gt_poses[keep], "gt_times": gt_times[keep], "gt_images": s.gt.intensity[keep],
-            "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy}
+    return {
+        "x": ev.x.astype(np.int16),
+        "y": ev.y.astype(np.int16),
+        "t": t,
+        "p": ev.p.astype(np.int8),
+        "width": ev.width,
+        "height": ev.height,
+        "poses": poses,
+        "pose_times": pose_times,
+        "gt_poses": gt_poses[keep],
+        "gt_times": gt_times[keep],
+        "gt_images": s.gt.intensity[keep],
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+    }
 
 
 def _run(*argv: str) -> int:
@@ -59,7 +73,7 @@ def _pipeline(src: Path, tmp: Path, convert_args: tuple[str, ...] = (), evaluate
     assert _run("train", scene, "--out", run, *TRAIN) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["steps"] == 2 and math.isfinite(summary["last"]["total"])
-    assert "grad" in summary["last"] and "geo" in summary["last"]   # the priors were computed and used
+    assert "grad" in summary["last"] and "geo" in summary["last"]  # the priors were computed and used
     rc = _run("eval", run, *EVAL)
     if evaluates:
         assert rc == 0
@@ -74,15 +88,23 @@ def _pipeline(src: Path, tmp: Path, convert_args: tuple[str, ...] = (), evaluate
 
 
 # ------------------------------------------------------------------------------------------- EventNeRF
-def _write_eventnerf(root: Path, c: dict, *, t_raw: np.ndarray, p: np.ndarray, k12: tuple[float, float] | None,
-                     train_images: str, val_images: str) -> None:
+def _write_eventnerf(
+    root: Path,
+    c: dict,
+    *,
+    t_raw: np.ndarray,
+    p: np.ndarray,
+    k12: tuple[float, float] | None,
+    train_images: str,
+    val_images: str,
+) -> None:
     """EventNeRF's <scene>/<split>/{intrinsics,pose,events,rgb} as its datasets hold them.
 
     train_images / val_images: "png" (gamma-encoded 8-bit RGB frames), "empty" (zero-byte placeholders,
     as datasets without frames hold) or "none" (no validation split)."""
     K = np.eye(4)
     K[0, 0], K[1, 1] = c["fx"], c["fy"]
-    K[0, 2], K[1, 2] = c["cx"] + 0.5, c["cy"] + 0.5   # EventNeRF's rays pass through pixel centres (u + 0.5)
+    K[0, 2], K[1, 2] = c["cx"] + 0.5, c["cy"] + 0.5  # EventNeRF's rays pass through pixel centres (u + 0.5)
     rows = K if k12 is None else np.vstack([K, [k12[0], k12[1], 0.0, 0.0]])
     splits = {"train": (c["poses"], train_images, None)}
     if val_images != "none":
@@ -99,7 +121,7 @@ def _write_eventnerf(root: Path, c: dict, *, t_raw: np.ndarray, p: np.ndarray, k
                 f.write_bytes(b"")
             else:
                 im = images[i] if images is not None else np.zeros((c["height"], c["width"]))
-                im8 = np.round(np.clip(im, 0, 1) * 255).astype(np.uint8)   # display values, as EventNeRF's PNGs
+                im8 = np.round(np.clip(im, 0, 1) * 255).astype(np.uint8)  # display values, as EventNeRF's PNGs
                 cv2.imwrite(str(f), np.repeat(im8[..., None], 3, -1))
         np.savez(d / "events" / "events.npz", x=c["x"], y=c["y"], t=t_raw, p=p)
 
@@ -114,9 +136,16 @@ def test_eventnerf_layout(content, tmp_path, variant):
         _write_eventnerf(src, c, t_raw=c["t"], p=c["p"], k12=None, train_images="png", val_images="png")
     elif variant == "microseconds_binary_distorted":
         t_us = np.round(c["t"] * 1e6).astype(np.int64)
-        _write_eventnerf(src, c, t_raw=t_us, p=(c["p"] > 0).astype(np.uint8), k12=(-0.05, 0.01),
-                         train_images="empty", val_images="png")
-    else:   # frame units, the last event just before the last pose; no frames at all
+        _write_eventnerf(
+            src,
+            c,
+            t_raw=t_us,
+            p=(c["p"] > 0).astype(np.uint8),
+            k12=(-0.05, 0.01),
+            train_images="empty",
+            val_images="png",
+        )
+    else:  # frame units, the last event just before the last pose; no frames at all
         t_frames = (c["t"] / c["t"][-1] * (F - 1) * (1 - 1e-7)).astype(np.float32)
         _write_eventnerf(src, c, t_raw=t_frames, p=c["p"], k12=None, train_images="empty", val_images="empty")
         convert_args += ("--width", str(c["width"]), "--height", str(c["height"]))
@@ -140,7 +169,7 @@ def test_eventnerf_layout(content, tmp_path, variant):
 # ------------------------------------------------------------------------------------------- pose files
 def _write_tum_poses(path: Path, times: np.ndarray, poses: np.ndarray) -> None:
     """`t px py pz qx qy qz qw` per line (the TUM / ECD ground-truth layout), quaternions by scipy."""
-    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()   # x y z w
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
     rows = np.column_stack([times, poses[:, :3, 3], q])
     np.savetxt(path, rows, fmt="%.9f", header="timestamp tx ty tz qx qy qz qw")
 
@@ -154,7 +183,7 @@ def test_event_camera_dataset_text(content, tmp_path):
     c = content
     src = tmp_path / "ecd"
     src.mkdir()
-    with open(src / "events.txt", "w") as f:   # t x y p, p in {0, 1}, seconds with 9 decimals
+    with open(src / "events.txt", "w") as f:  # t x y p, p in {0, 1}, seconds with 9 decimals
         for t, x, y, p in zip(c["t"] + 1403636579.0, c["x"], c["y"], c["p"]):
             f.write(f"{t:.9f} {x} {y} {int(p > 0)}\n")
     (src / "calib.txt").write_text(_calib_line(c))
@@ -169,12 +198,13 @@ def test_event_camera_dataset_text(content, tmp_path):
 def test_plain_npz_with_pose_and_intrinsics_files(content, tmp_path):
     c = content
     src = tmp_path / "rec.npz"
-    t_us = np.round(c["t"] * 1e6).astype(np.int64) + 1_000_000   # a microsecond clock that starts at 1 s
+    t_us = np.round(c["t"] * 1e6).astype(np.int64) + 1_000_000  # a microsecond clock that starts at 1 s
     np.savez(src, x=c["x"], y=c["y"], t=t_us, p=(c["p"] > 0).astype(np.uint8), width=c["width"], height=c["height"])
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"] + 1.0, c["poses"])
     (tmp_path / "calib.txt").write_text(_calib_line(c))
-    found = _pipeline(src, tmp_path, ("--poses", tmp_path / "poses.txt", "--intrinsics", tmp_path / "calib.txt"),
-                      evaluates=False)
+    found = _pipeline(
+        src, tmp_path, ("--poses", tmp_path / "poses.txt", "--intrinsics", tmp_path / "calib.txt"), evaluates=False
+    )
     assert len(found["scene"].events) == len(c["t"]) and found["scene"].camera.fx == pytest.approx(c["fx"])
 
 
@@ -183,12 +213,25 @@ def test_paev3d_h5(content, tmp_path):
     h5py = pytest.importorskip("h5py")
     c = content
     src = tmp_path / "event.h5"
-    with h5py.File(src, "w") as f:   # N x 4 [t, x, y, p], p in {0, 1}, t in seconds
+    with h5py.File(src, "w") as f:  # N x 4 [t, x, y, p], p in {0, 1}, t in seconds
         f.create_dataset("events", data=np.column_stack([c["t"], c["x"], c["y"], c["p"] > 0]).astype(np.float64))
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"], c["poses"])
     (tmp_path / "K.txt").write_text(f"{c['fx']} 0 {c['cx']}\n0 {c['fy']} {c['cy']}\n0 0 1\n")
-    found = _pipeline(src, tmp_path, ("--poses", tmp_path / "poses.txt", "--intrinsics", tmp_path / "K.txt",
-                                      "--width", str(c["width"]), "--height", str(c["height"])), evaluates=False)
+    found = _pipeline(
+        src,
+        tmp_path,
+        (
+            "--poses",
+            tmp_path / "poses.txt",
+            "--intrinsics",
+            tmp_path / "K.txt",
+            "--width",
+            str(c["width"]),
+            "--height",
+            str(c["height"]),
+        ),
+        evaluates=False,
+    )
     assert len(found["scene"].events) == len(c["t"])
 
 
@@ -199,17 +242,32 @@ def test_dsec_h5(content, tmp_path):
     src = tmp_path / "events.h5"
     t_us = np.round(c["t"] * 1e6).astype(np.int64)
     offset = 57_000_000
-    with h5py.File(src, "w") as f:   # DSEC: events/{x,y,t,p}, t in us since t_offset, ms_to_idx
+    with h5py.File(src, "w") as f:  # DSEC: events/{x,y,t,p}, t in us since t_offset, ms_to_idx
         g = f.create_group("events")
         g.create_dataset("x", data=c["x"].astype(np.uint16))
         g.create_dataset("y", data=c["y"].astype(np.uint16))
         g.create_dataset("t", data=t_us.astype(np.uint32))
         g.create_dataset("p", data=(c["p"] > 0).astype(np.uint8))
-        f.create_dataset("ms_to_idx", data=np.searchsorted(t_us, np.arange(int(t_us[-1] // 1000) + 1) * 1000,
-                                                           side="left").astype(np.uint64))
+        f.create_dataset(
+            "ms_to_idx",
+            data=np.searchsorted(t_us, np.arange(int(t_us[-1] // 1000) + 1) * 1000, side="left").astype(np.uint64),
+        )
         f.create_dataset("t_offset", data=np.int64(offset))
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"] + offset * 1e-6, c["poses"])
     (tmp_path / "calib.txt").write_text(_calib_line(c))
-    found = _pipeline(src, tmp_path, ("--poses", tmp_path / "poses.txt", "--intrinsics", tmp_path / "calib.txt",
-                                      "--width", str(c["width"]), "--height", str(c["height"])), evaluates=False)
+    found = _pipeline(
+        src,
+        tmp_path,
+        (
+            "--poses",
+            tmp_path / "poses.txt",
+            "--intrinsics",
+            tmp_path / "calib.txt",
+            "--width",
+            str(c["width"]),
+            "--height",
+            str(c["height"]),
+        ),
+        evaluates=False,
+    )
     assert len(found["scene"].events) == len(c["t"])

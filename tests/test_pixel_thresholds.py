@@ -1,4 +1,5 @@
 """The per-pixel thresholds' ground truth (simulator) and the figures and image of a learned map."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,12 @@ import pytest
 import yaml
 
 from fastev.errors import InputError
-from fastev.train.pixel_thresholds import (THRESHOLDS_FILE, read_sensor_thresholds, save_threshold_image,
-                                           threshold_summary)
+from fastev.train.pixel_thresholds import (
+    THRESHOLDS_FILE,
+    read_sensor_thresholds,
+    save_threshold_image,
+    threshold_summary,
+)
 
 
 def test_the_simulator_writes_the_thresholds_its_events_were_made_with(tiny_scene):
@@ -24,11 +29,14 @@ def test_a_scene_without_the_file_has_no_truth(tmp_path):
     assert read_sensor_thresholds(tmp_path, (3, 4)) is None
 
 
-@pytest.mark.parametrize("arrays, field", [
-    ({"threshold_pos": np.full((3, 4), 0.2)}, "threshold_neg"),                                 # missing
-    ({"threshold_pos": np.full((3, 4), 0.2), "threshold_neg": np.full((4, 3), 0.2)}, "threshold_neg"),  # shape
-    ({"threshold_pos": np.zeros((3, 4)), "threshold_neg": np.full((3, 4), 0.2)}, "threshold_pos"),      # not > 0
-])
+@pytest.mark.parametrize(
+    "arrays, field",
+    [
+        ({"threshold_pos": np.full((3, 4), 0.2)}, "threshold_neg"),  # missing
+        ({"threshold_pos": np.full((3, 4), 0.2), "threshold_neg": np.full((4, 3), 0.2)}, "threshold_neg"),  # shape
+        ({"threshold_pos": np.zeros((3, 4)), "threshold_neg": np.full((3, 4), 0.2)}, "threshold_pos"),  # not > 0
+    ],
+)
 def test_a_bad_thresholds_file_names_the_field(tmp_path, arrays, field):
     np.savez(tmp_path / THRESHOLDS_FILE, **arrays)
     with pytest.raises(InputError, match=field) as e:
@@ -51,13 +59,18 @@ def test_summary_of_a_perfect_and_of_an_untrained_map(tmp_path):
     perfect = np.where(seen, np.log(truth / C), 0.0)
     rep = threshold_summary(perfect, seen, C, truth)
     assert rep["seen_fraction"] == pytest.approx(seen.mean())
-    assert rep["log_correlation"] == pytest.approx(1.0) and rep["rms_log_error_learned"] == pytest.approx(0.0, abs=1e-12)
+    assert rep["log_correlation"] == pytest.approx(1.0) and rep["rms_log_error_learned"] == pytest.approx(
+        0.0, abs=1e-12
+    )
     assert rep["rms_log_error_global"] == pytest.approx(np.sqrt(np.mean(np.log(truth[seen] / C) ** 2)))
     flat = threshold_summary(np.zeros_like(perfect), seen, C, truth)
-    assert flat["rms_log_error_learned"] == pytest.approx(rep["rms_log_error_global"]) and flat["log_correlation"] == 0.0
+    assert (
+        flat["rms_log_error_learned"] == pytest.approx(rep["rms_log_error_global"]) and flat["log_correlation"] == 0.0
+    )
     assert threshold_summary(perfect, np.zeros_like(seen), C) == {"seen_fraction": 0.0, "C": C}
     path = save_threshold_image(tmp_path / "t.png", perfect, seen, C, truth)
     import cv2
+
     img = cv2.imread(str(path))
     # four tiles of 16 x 12 (drawn twice the size), 4 px apart, under a 16 px label strip
     assert img.shape == (16 + 12, 4 * (16 + 4), 3)
@@ -120,19 +133,19 @@ def test_local_centring_keeps_the_pixel_to_pixel_part_and_drops_smooth_variation
     offsets = ramp + spike
     seen = np.ones((2, H, W), dtype=bool)
     seen[1, 0, 0] = False
-    offsets[1, 0, 0] = 5.0   # never seen: must not move nor leak into its neighbours
+    offsets[1, 0, 0] = 5.0  # never seen: must not move nor leak into its neighbours
     local = _centre(_model_with_offsets(offsets, 1), seen)
     tent = np.outer([1, 2, 3, 2, 1], [1, 2, 3, 2, 1]) / 81.0
     expect = spike.copy()
-    expect[0, 3:8, 5:10] -= 0.45 * tent        # each neighbour's local mean holds its tent weight of the spike
+    expect[0, 3:8, 5:10] -= 0.45 * tent  # each neighbour's local mean holds its tent weight of the spike
     check = np.zeros((2, H, W), dtype=bool)
-    check[:, 2:-2, 2:-2] = True                # the tent's whole support inside the image
-    check[1, :4, :4] = False                   # the unseen pixel's neighbours: their mean lacks it
+    check[:, 2:-2, 2:-2] = True  # the tent's whole support inside the image
+    check[1, :4, :4] = False  # the unseen pixel's neighbours: their mean lacks it
     np.testing.assert_allclose(local[check], expect[check], atol=1e-6)
     assert local[0, 5, 7] == pytest.approx(0.45 * (1 - 9 / 81), abs=1e-6)
     assert local[1, 0, 0] == 5.0 and np.isfinite(local).all()
     globally = _centre(_model_with_offsets(offsets, None), seen)
-    assert np.ptp(globally[0, 5, :5]) == pytest.approx(0.05 * 4, abs=1e-6)   # the ramp is still there
+    assert np.ptp(globally[0, 5, :5]) == pytest.approx(0.05 * 4, abs=1e-6)  # the ramp is still there
     assert abs(globally[seen].mean()) < 1e-6 and globally[1, 0, 0] == 5.0
 
 
@@ -145,10 +158,10 @@ def test_repeated_local_centring_never_grows_a_pattern():
     for offsets in (np.stack([checker, -checker]), rng.normal(0.0, 0.1, (2, H, W))):
         model = _model_with_offsets(offsets, 3)
         seen = np.ones((2, H, W), dtype=bool)
-        rms = [np.sqrt(np.mean(offsets ** 2))]
+        rms = [np.sqrt(np.mean(offsets**2))]
         for _ in range(30):
             rms.append(np.sqrt(np.mean(_centre(model, seen) ** 2)))
-        assert max(rms[1:]) <= rms[0] * 1.0001, rms   # (one 7 x 7 box instead: 2.5x in 30 centrings)
+        assert max(rms[1:]) <= rms[0] * 1.0001, rms  # (one 7 x 7 box instead: 2.5x in 30 centrings)
 
 
 def test_local_centring_setting_is_checked():

@@ -1,4 +1,5 @@
 """Anchor windows of the motion prior (``fastev.priors.anchors``): placement and the velocity integral."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,17 +8,17 @@ import pytest
 from fastev.priors.anchors import anchor_windows, frame_period, params_from_anchors
 from fastev.priors.windows import Windows, make_windows
 
-FRAMES = np.linspace(0.0, 1.0, 101)   # 100 frames of 10 ms
+FRAMES = np.linspace(0.0, 1.0, 101)  # 100 frames of 10 ms
 
 
 def test_anchors_span_the_windows_and_are_evenly_spaced():
     w = make_windows(FRAMES, max_frames=50, seed=0)
     assert frame_period(w) == pytest.approx(0.01)
     a = anchor_windows(w, frames=20, stride=5)
-    np.testing.assert_allclose(a.windows.t1 - a.windows.t0, 0.2)             # every anchor 20 frames long
+    np.testing.assert_allclose(a.windows.t1 - a.windows.t0, 0.2)  # every anchor 20 frames long
     assert a.windows.t0[0] == pytest.approx(0.0) and a.windows.t1[-1] == pytest.approx(1.0)
-    np.testing.assert_allclose(np.diff(a.centres), 0.05)                     # 5 frames apart
-    assert len(a) == 17                                                      # centres 0.1, 0.15, ..., 0.9
+    np.testing.assert_allclose(np.diff(a.centres), 0.05)  # 5 frames apart
+    assert len(a) == 17  # centres 0.1, 0.15, ..., 0.9
     # the last anchor ends at the span's end even off the stride's grid
     b = anchor_windows(w, frames=20, stride=7)
     assert b.windows.t1[-1] == pytest.approx(1.0) and np.diff(b.centres)[-1] <= 0.07 + 1e-12
@@ -29,7 +30,7 @@ def test_anchors_span_the_windows_and_are_evenly_spaced():
 
 def test_only_anchors_that_overlap_a_window_are_kept():
     w = make_windows(FRAMES, max_frames=4, seed=0)
-    two = w.take([10, 80])                                    # windows near 0.1 s and near 0.8 s
+    two = w.take([10, 80])  # windows near 0.1 s and near 0.8 s
     a = anchor_windows(two, frames=20, stride=5)
     for t0, t1 in zip(a.windows.t0, a.windows.t1):
         assert any(t0 < b and t1 > s for s, b in zip(two.t0, two.t1))
@@ -42,7 +43,7 @@ def _anchors_with_velocity(vel_fn, k: int = 3):
     w = make_windows(FRAMES, max_frames=50, seed=1)
     a = anchor_windows(w, frames=20, stride=5)
     dur = a.windows.t1 - a.windows.t0
-    params = np.stack([vel_fn(c) * d for c, d in zip(a.centres, dur)]).astype(np.float32)   # [J, k]
+    params = np.stack([vel_fn(c) * d for c, d in zip(a.centres, dur)]).astype(np.float32)  # [J, k]
     return w, a, params
 
 
@@ -54,7 +55,7 @@ def test_window_params_are_the_integral_of_a_linear_velocity():
     assert has.all() and not div.any() and out.dtype == np.float32
     inside = (w.t0 >= anchors.centres[0]) & (w.t1 <= anchors.centres[-1])
     t0, t1 = w.t0[inside, None], w.t1[inside, None]
-    exact = a_ * (t1 - t0) + b_ * (t1 ** 2 - t0 ** 2) / 2
+    exact = a_ * (t1 - t0) + b_ * (t1**2 - t0**2) / 2
     np.testing.assert_allclose(out[inside], exact, rtol=1e-5, atol=1e-6)
     # before the first centre the velocity is held at the first anchor's
     early = w.t1 <= anchors.centres[0]
@@ -64,10 +65,10 @@ def test_window_params_are_the_integral_of_a_linear_velocity():
 def test_invalid_anchors_are_skipped_and_divergence_is_passed_on():
     w, anchors, params = _anchors_with_velocity(lambda t: np.array([5.0, 1.0, 0.0]))
     ok = np.ones(len(anchors), bool)
-    ok[4:7] = False                                # a gap of three anchors: their neighbours bridge it
+    ok[4:7] = False  # a gap of three anchors: their neighbours bridge it
     diverged = np.zeros(len(anchors), bool)
     diverged[10] = True
-    params[4:7] = 1e6                              # garbage that must not be used
+    params[4:7] = 1e6  # garbage that must not be used
     out, has, div = params_from_anchors(w, anchors, params, ok, diverged)
     assert has.all()
     np.testing.assert_allclose(out[:, 0], 5.0 * (w.t1 - w.t0), rtol=1e-5)

@@ -1,5 +1,6 @@
 """tools/validate_prior.py and tools/prior_model_floor.py (the commands behind the prior's tables in
 docs/BENCHMARKS.md) on a tiny scene."""
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,9 @@ def test_centred_windows_hold_their_view_and_stay_on_the_trajectory():
 
 def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
     out = tmp_path / "rows.json"
-    rc = _tool().main([str(tiny_scene), "--frames-max", "5", "--json", str(out), "priors.iterations=5",
-                       "priors.min_events=10"])
+    rc = _tool().main(
+        [str(tiny_scene), "--frames-max", "5", "--json", str(out), "priors.iterations=5", "priors.min_events=10"]
+    )
     assert rc == 0
     (row,) = json.loads(out.read_text())
     assert row["windows"] >= 1 and row["frames_per_window"].startswith("U[1, 5]")
@@ -43,21 +45,31 @@ def test_flow_errors_on_a_tiny_scene(tiny_scene, tmp_path, capsys):
     # optimiser's accuracy is tested on streams of known flow in test_priors.py, the error's arithmetic below)
     assert math.isfinite(row["median_epe_px"]) and row["median_epe_px"] >= 0 and row["median_flow_px"] > 0
     assert row["model"] == "grid_flow"
-    assert capsys.readouterr().out.count("|") > 5   # the Markdown row
+    assert capsys.readouterr().out.count("|") > 5  # the Markdown row
 
 
 @pytest.mark.parametrize("anchor_frames, anchors", [(40, 1), (0, 0)])
-def test_contrast_gains_of_an_events_only_scene_name_their_anchors(tiny_scene, tmp_path, capsys, anchor_frames,
-                                                                   anchors):
+def test_contrast_gains_of_an_events_only_scene_name_their_anchors(
+    tiny_scene, tmp_path, capsys, anchor_frames, anchors
+):
     """No poses, no ground truth: the gain row, with the anchors used, and the note when one anchor
     spans every window (40 frames at 30 fps are longer than the 1 s recording)."""
     s = Scene.load(tiny_scene)
     s.trajectory, s.gt = None, None
     s.save(tmp_path / "events_only")
     out = tmp_path / "row.json"
-    rc = _tool().main([str(tmp_path / "events_only"), "--json", str(out), "priors.iterations=5", "priors.min_events=10",
-                       "train.window.events_only_fps=30", "train.window.max_frames=2",
-                       f"priors.anchor_frames={anchor_frames}"])
+    rc = _tool().main(
+        [
+            str(tmp_path / "events_only"),
+            "--json",
+            str(out),
+            "priors.iterations=5",
+            "priors.min_events=10",
+            "train.window.events_only_fps=30",
+            "train.window.max_frames=2",
+            f"priors.anchor_frames={anchor_frames}",
+        ]
+    )
     assert rc == 0
     (row,) = json.loads(out.read_text())
     assert row["windows"] >= 2 and math.isfinite(row["median_gain"]) and row["anchors"] == anchors
@@ -79,14 +91,16 @@ def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answ
     def oracle(events, windows, **kw):
         prior = real(events, windows, **kw)
         dt = (windows.t1 - windows.t0)[:, None, None, None]
-        truth = scene.gt.flow[: len(windows)] * dt              # every ground-truth view, in order
+        truth = scene.gt.flow[: len(windows)] * dt  # every ground-truth view, in order
         prior.flow = (truth if answer == "truth" else 0.0 * truth).astype(np.float16)
         return prior
 
     tool.compute_motion_prior = oracle
     out = tmp_path / "rows.json"
-    assert tool.main([str(tiny_scene), "--frames", "4", "--json", str(out), "priors.iterations=2",
-                      "priors.min_events=10"]) == 0
+    assert (
+        tool.main([str(tiny_scene), "--frames", "4", "--json", str(out), "priors.iterations=2", "priors.min_events=10"])
+        == 0
+    )
     (row,) = json.loads(out.read_text())
     assert row["windows"] >= 2 and row["median_flow_px"] > 0.5
     if answer == "truth":
@@ -98,8 +112,23 @@ def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answ
 def test_refit_report_scores_each_blurred_window_both_ways(tiny_scene, tmp_path, capsys):
     # --refits: the windows below gain 1 on the anchors' motion, with that motion and with their own fit
     out = tmp_path / "rows.json"
-    assert _tool().main([str(tiny_scene), "--frames-max", "2", "--refits", "--json", str(out), "priors.iterations=5",
-                         "priors.min_events=10", "priors.anchor_frames=4", "priors.anchor_stride=2"]) == 0
+    assert (
+        _tool().main(
+            [
+                str(tiny_scene),
+                "--frames-max",
+                "2",
+                "--refits",
+                "--json",
+                str(out),
+                "priors.iterations=5",
+                "priors.min_events=10",
+                "priors.anchor_frames=4",
+                "priors.anchor_stride=2",
+            ]
+        )
+        == 0
+    )
     (row,) = json.loads(out.read_text())
     assert row["refits"], "this tiny case has a window blurred by the anchors (gain 0.995)"
     for q in row["refits"]:
@@ -143,7 +172,7 @@ def test_start_time_error_reads_the_flow_where_the_content_was_at_the_start():
     fast, slow = -cam.fx * 0.1, -cam.fx * 0.1 / 2.0
     xs = np.arange(40)[None, :].repeat(20, 0)
     middle = np.where(((xs >= 15) & (xs < 25))[..., None], [fast, 0.0], [slow, 0.0])
-    shift = -fast / 2.0                                      # px: the strip's start position, right of its middle
+    shift = -fast / 2.0  # px: the strip's start position, right of its middle
     start = np.where(((xs >= 15 + shift) & (xs < 25 + shift))[..., None], [fast, 0.0], [slow, 0.0])
     strip = np.zeros((20, 40), bool)
     strip[5:15, 15:25] = True
@@ -161,8 +190,21 @@ def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
     rows = []
     for b in (1, 64):
         out = tmp_path / f"rows{b}.json"
-        assert tool.main([str(tiny_scene), "--frames-max", "5", "--json", str(out), "priors.iterations=5",
-                          "priors.min_events=10", f"priors.batch_windows={b}"]) == 0
+        assert (
+            tool.main(
+                [
+                    str(tiny_scene),
+                    "--frames-max",
+                    "5",
+                    "--json",
+                    str(out),
+                    "priors.iterations=5",
+                    "priors.min_events=10",
+                    f"priors.batch_windows={b}",
+                ]
+            )
+            == 0
+        )
         rows.append(json.loads(out.read_text())[0])
     assert seen == [1, 64]
     assert math.isclose(rows[0]["median_epe_px"], rows[1]["median_epe_px"], rel_tol=1e-3, abs_tol=1e-4)
@@ -171,7 +213,7 @@ def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
 def test_model_floor_fits_what_each_model_can_represent():
     floor = _tool("prior_model_floor")
     g = np.random.default_rng(0)
-    xy = g.uniform([0, 0], [79, 59], (400, 2))   # pixel positions of an 80 x 60 image
+    xy = g.uniform([0, 0], [79, 59], (400, 2))  # pixel positions of an 80 x 60 image
     # a translation plus a zoom about the centre: a homography fits exactly, and so does any node field
     # (it is affine); a depth-like bump in the flow: only fine node fields follow it
     affine = 2.0 + 0.05 * (xy - [40, 30])
@@ -190,14 +232,28 @@ def test_model_floor_runs_on_a_tiny_scene(tiny_scene, capsys):
 def test_contrast_check_scores_the_prior_against_the_ground_truth_field(tiny_scene, capsys):
     floor = _tool("prior_model_floor")
 
-    rows = floor.contrast_check(Scene.load(tiny_scene), 3, 4, ["priors.iterations=5", "priors.min_events=10",
-                                                              "priors.grid_nodes=[5,5]"])
+    rows = floor.contrast_check(
+        Scene.load(tiny_scene), 3, 4, ["priors.iterations=5", "priors.min_events=10", "priors.grid_nodes=[5,5]"]
+    )
     assert rows
-    for view, g_fit, g_gt, e_fit, e_gt in rows:
+    for _, g_fit, g_gt, e_fit, e_gt in rows:
         assert math.isfinite(g_fit) and math.isfinite(g_gt) and g_fit > 0 and g_gt > 0
-        assert e_gt <= e_fit + 1e-6   # least squares on the held nodes: never worse than the prior's field
-    assert floor.main([str(tiny_scene), "--contrast", "--views", "3", "--frames", "4", "priors.iterations=5",
-                       "priors.min_events=10"]) == 0
+        assert e_gt <= e_fit + 1e-6  # least squares on the held nodes: never worse than the prior's field
+    assert (
+        floor.main(
+            [
+                str(tiny_scene),
+                "--contrast",
+                "--views",
+                "3",
+                "--frames",
+                "4",
+                "priors.iterations=5",
+                "priors.min_events=10",
+            ]
+        )
+        == 0
+    )
     assert "contrast gain prior" in capsys.readouterr().out
 
 
@@ -219,14 +275,17 @@ def test_event_model_check_on_a_tiny_scene(tiny_scene, capsys):
 def test_geometry_check_finds_the_de_rotated_flow_exact_and_the_magnitude_off(tiny_scene, capsys):
     # ground truth in the geometry loss: on the built-in orbit the de-rotated flow gives the true depths
     # (loss ~0 at the true depth), the paper's |F| does not; the prior's rows run and are finite
-    rc = _tool("check_geometry_prior").main([str(tiny_scene), "--prior-frames", "3", "priors.iterations=5",
-                                            "priors.min_events=10"])
+    rc = _tool("check_geometry_prior").main(
+        [str(tiny_scene), "--prior-frames", "3", "priors.iterations=5", "priors.min_events=10"]
+    )
     assert rc == 0
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines() if line.startswith("| builtin")]
     by = {(r[1].strip(), r[2].strip()): [float(v) for v in r[3:]] for r in rows}
     views, corr, offset, loss_true, loss_const, target_err, shape_err = by[("ground-truth flow", "de-rotated")]
     assert loss_true < 0.01 and target_err < 0.02 and shape_err < 0.02 and corr > 0.99
-    views, corr, offset, loss_true_f, loss_const_f, target_err_f, shape_err_f = by[("ground-truth flow", "abs F (the paper)")]
+    views, corr, offset, loss_true_f, loss_const_f, target_err_f, shape_err_f = by[
+        ("ground-truth flow", "abs F (the paper)")
+    ]
     assert loss_true_f > 0.1 and target_err_f > 0.3 and shape_err_f > 0.1 and offset < -0.3
     assert any(k[0].startswith("prior, 3-frame") for k in by)
     assert all(np.isfinite(v).all() for v in by.values())
@@ -237,13 +296,26 @@ def test_stage_times_name_each_stage_and_restore_the_module(tiny_scene, tmp_path
 
     stage = cmax._stage
     out = tmp_path / "rows.json"
-    assert _tool().main([str(tiny_scene), "--frames", "4", "--stage-times", "--json", str(out),
-                         "priors.iterations=3", "priors.min_events=10"]) == 0
+    assert (
+        _tool().main(
+            [
+                str(tiny_scene),
+                "--frames",
+                "4",
+                "--stage-times",
+                "--json",
+                str(out),
+                "priors.iterations=3",
+                "priors.min_events=10",
+            ]
+        )
+        == 0
+    )
     (row,) = json.loads(out.read_text())
     assert any(k.startswith("translation 1x1") for k in row["stage_seconds"])
     assert any(k.startswith("grid_flow") for k in row["stage_seconds"])
     assert all(v >= 0 for v in row["stage_seconds"].values())
-    assert cmax._stage is stage   # the timers are gone after the command
+    assert cmax._stage is stage  # the timers are gone after the command
     assert "multi-start search" in capsys.readouterr().out
 
 
@@ -253,7 +325,7 @@ def test_window_displacement_is_exact_for_known_motions():
 
     cam = PinholeCamera.from_fov(16, 12, 60.0)
     depth = np.full((12, 16), 2.0)
-    depth[0, 0] = 0.0                                  # no depth there: no displacement
+    depth[0, 0] = 0.0  # no depth there: no displacement
     still = np.eye(4)
     assert np.allclose(np.nan_to_num(validation.window_displacement(cam, depth, still, still, still)), 0.0)
     # the camera moving 0.1 m along +x (OpenCV axes): a plane at 2 m moves by -fx * 0.1 / 2 px in u
@@ -270,12 +342,22 @@ def test_window_displacement_is_exact_for_known_motions():
 
 def test_error_parts_split_the_flow_error_and_check_the_lines(tiny_scene, capsys):
     tool = _tool("prior_error_parts")
-    assert tool.main([str(tiny_scene), "--views", "2", "--frames", "2", "priors.iterations=5",
-                      "priors.min_events=10"]) == 0
+    assert (
+        tool.main([str(tiny_scene), "--views", "2", "--frames", "2", "priors.iterations=5", "priors.min_events=10"])
+        == 0
+    )
     lines = [r.split("|")[1:-1] for r in capsys.readouterr().out.splitlines() if r.startswith("| ")]
     header, median = [c.strip() for c in lines[0]], [float(c) for c in lines[-1][1:]]
-    assert header[1:] == ["frames", "epe_px", "true_px", "mean_flow_error_px", "best_scale", "epe_rescaled_px",
-                          "truth_linearised_px", "truth_off_line_px"]
+    assert header[1:] == [
+        "frames",
+        "epe_px",
+        "true_px",
+        "mean_flow_error_px",
+        "best_scale",
+        "epe_rescaled_px",
+        "truth_linearised_px",
+        "truth_off_line_px",
+    ]
     assert np.isfinite(median).all() and median[0] == 2 and median[1] > 0 and median[2] > 0
     # the simulator's true flow lies on the poses' lines (to the error of flow x duration over 24-degree windows)
     assert median[-1] < 0.05 * median[2], median

@@ -1,5 +1,6 @@
 """The contrast-maximisation motion prior: flow recovery on synthetic streams, invalid windows,
 divergence, the cache, and the pictures. CPU, ~1e4 events per stream."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,11 +12,17 @@ import pytest
 import torch
 
 from fastev.errors import InputError
-from fastev.priors import cmax, prior as prior_mod
+from fastev.priors import cmax
+from fastev.priors import prior as prior_mod
 from fastev.priors.cmax import MAX_FLOW_FRACTION, CMaxSettings, ascend, flow_and_defined, flow_from_params, param_count
 from fastev.priors.images import flow_to_color, write_prior_images
-from fastev.priors.prior import settings_from_config
-from fastev.priors.prior import compute_motion_prior, contrast_gain, load_or_compute_prior, prior_cache_key
+from fastev.priors.prior import (
+    compute_motion_prior,
+    contrast_gain,
+    load_or_compute_prior,
+    prior_cache_key,
+    settings_from_config,
+)
 from fastev.priors.windows import make_windows
 from fastev.scene.events import EventStream
 
@@ -46,6 +53,7 @@ def zoom_rotate(center, rate, omega):
         d = p - c
         rot = np.stack([np.cos(a) * d[:, 0] - np.sin(a) * d[:, 1], np.sin(a) * d[:, 0] + np.cos(a) * d[:, 1]], 1)
         return c + s[:, None] * rot
+
     return motion
 
 
@@ -58,8 +66,9 @@ def parallax(v_near, v_far, split_row):
 def edge_stream(motion, *, n_events=10_000, n_edges=60, length=12.0, shift=(0.0, 0.0), margin=0.3, seed=0):
     """Events sampled on moving line segments (0.5 px spread), over 1 s; and edge sample points at t=0."""
     rng = np.random.default_rng(seed)
-    centres = np.stack([rng.uniform(-margin * W, (1 + margin) * W, n_edges),
-                        rng.uniform(-margin * H, (1 + margin) * H, n_edges)], 1) + np.asarray(shift)
+    centres = np.stack(
+        [rng.uniform(-margin * W, (1 + margin) * W, n_edges), rng.uniform(-margin * H, (1 + margin) * H, n_edges)], 1
+    ) + np.asarray(shift)
     ang = rng.uniform(0, np.pi, n_edges)
     direc = np.stack([np.cos(ang), np.sin(ang)], 1)
     k = rng.integers(0, n_edges, 3 * n_events)
@@ -97,7 +106,7 @@ def fit_each_window(events, windows, **settings):
 
 @pytest.fixture(scope="module")
 def translating():
-    v = (40.0, -15.0)   # px/s: 8 to 24 px over a window
+    v = (40.0, -15.0)  # px/s: 8 to 24 px over a window
     return v, *edge_stream(translation(v), shift=(-0.5 * 40, 0.5 * 15))
 
 
@@ -108,8 +117,9 @@ def depth_bump(v_far, v_near, center, radius):
     vf, vn, c = (np.asarray(a, dtype=float) for a in (v_far, v_near, center))
 
     def motion(p, t):
-        near = np.exp(-0.5 * ((p - c) ** 2).sum(axis=1) / radius ** 2)[:, None]
+        near = np.exp(-0.5 * ((p - c) ** 2).sum(axis=1) / radius**2)[:, None]
         return p + t[:, None] * (vf + near * (vn - vf))
+
     return motion
 
 
@@ -128,8 +138,9 @@ def test_recovers_a_translation_with_forward_flow_sign(translating, model):
     assert prior.flow.dtype == np.float16 and prior.flow.shape == (len(WINDOWS), H, W, 2)
     grid = dataclasses.replace(CMaxSettings.defaults(), model=model).grid
     assert prior.params.shape == (len(WINDOWS), param_count(model, grid))
-    np.testing.assert_array_equal(prior.density.sum(axis=(1, 2)),
-                                  [len(ev.slice_time(a, b).t) for a, b in zip(WINDOWS.t0, WINDOWS.t1)])
+    np.testing.assert_array_equal(
+        prior.density.sum(axis=(1, 2)), [len(ev.slice_time(a, b).t) for a, b in zip(WINDOWS.t0, WINDOWS.t1)]
+    )
 
 
 def test_homography_recovers_zoom_and_rotation():
@@ -147,8 +158,10 @@ def test_patch_flow_beats_homography_with_parallax():
     # the benchmark scenes' ground-truth flow, docs/BENCHMARKS.md)
     motion = parallax((60.0, 0.0), (15.0, 0.0), H / 2)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-30.0, 0.0), seed=3)
-    errors = {m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples,
-                                 WINDOWS).mean() for m in ("homography", "patch_flow")}
+    errors = {
+        m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples, WINDOWS).mean()
+        for m in ("homography", "patch_flow")
+    }
     assert errors["patch_flow"] < 0.75 * errors["homography"], errors
     assert CMaxSettings.defaults().model == "grid_flow"
 
@@ -157,8 +170,10 @@ def test_grid_flow_follows_a_smooth_parallax_field_that_a_homography_cannot():
     # the flow of an object seen from an orbit changes with depth across it: a bump moving 3x faster
     motion = depth_bump((15.0, 0.0), (45.0, 10.0), (W / 2, H / 2), radius=14.0)
     ev, samples = edge_stream(motion, n_events=20_000, shift=(-15.0, 0.0), seed=5)
-    errors = {m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples,
-                                 WINDOWS).mean() for m in ("homography", "grid_flow")}
+    errors = {
+        m: endpoint_errors(fit_each_window(ev, WINDOWS, model=m, progress=False), motion, samples, WINDOWS).mean()
+        for m in ("homography", "grid_flow")
+    }
     assert errors["grid_flow"] < 0.75 * errors["homography"], errors
     assert errors["grid_flow"] < 1.5, errors
 
@@ -185,10 +200,11 @@ def test_batching_does_not_change_the_result(translating):
 
 def test_multi_start_search_scores_every_candidate_of_every_window_alone(translating):
     from fastev.priors.prior import _event_ranges, _gather
+
     _, ev, _ = translating
     batch, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"))
     s = dataclasses.replace(CMaxSettings.defaults(), multi_start=5)
-    found = cmax._search_translation(batch, s)                                     # [B, 2]
+    found = cmax._search_translation(batch, s)  # [B, 2]
     # the same search, one window and one candidate per launch
     sub = batch.subsample(cmax._CANDIDATE_EVENTS)
     scale = cmax._levels(s.levels, H, W)[0]
@@ -198,17 +214,35 @@ def test_multi_start_search_scores_every_candidate_of_every_window_alone(transla
     for b in range(batch.n_windows):
         one = sub.windows(b, b + 1)
         xs, ys, h, w = one.at_scale(scale)
-        scores = [float(cmax.iwe_contrast(cmax.warp_events(xs, ys, one.tau, torch.ones_like(xs), one.window_ids,
-                                                           (c[None] * scale).contiguous(), model="translation",
-                                                           height=h, width=w), s.sigma)[0]) for c in cand]
+        scores = [
+            float(
+                cmax.iwe_contrast(
+                    cmax.warp_events(
+                        xs,
+                        ys,
+                        one.tau,
+                        torch.ones_like(xs),
+                        one.window_ids,
+                        (c[None] * scale).contiguous(),
+                        model="translation",
+                        height=h,
+                        width=w,
+                    ),
+                    s.sigma,
+                )[0]
+            )
+            for c in cand
+        ]
         assert torch.equal(found[b], cand[int(np.argmax(scores))]), b
 
 
 def test_split_polarity_objective_is_the_sum_of_each_polaritys_contrast(translating):
     from fastev.priors.prior import _event_ranges, _gather
+
     _, ev, _ = translating
-    batch, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"),
-                       by_polarity=True)
+    batch, _ = _gather(
+        ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"), by_polarity=True
+    )
     plain, _ = _gather(ev, WINDOWS, _event_ranges(ev, WINDOWS), np.arange(len(WINDOWS)), torch.device("cpu"))
     # the same events per window, negatives first inside each window
     assert torch.equal(batch.offsets, plain.offsets) and plain.positive is None
@@ -218,15 +252,23 @@ def test_split_polarity_objective_is_the_sum_of_each_polaritys_contrast(translat
         assert bool((pos[1:] >= pos[:-1]).all()) and 0 < int(pos.sum()) < z - a
     theta = torch.randn(batch.n_windows, 8, generator=torch.Generator().manual_seed(0)) * 0.05
     theta[:, 6:] = 0.0
-    split = cmax._objective(batch, "homography", (1, 1), 0.5, 1.0, "split")(theta)     # [B]
+    split = cmax._objective(batch, "homography", (1, 1), 0.5, 1.0, "split")(theta)  # [B]
     xs, ys, h, w = batch.at_scale(0.5)
     for b in range(batch.n_windows):
         want = 0.0
         for sign in (False, True):
             m = (batch.window_ids == b) & (batch.positive == sign)
-            iwe = cmax.warp_events(xs[m], ys[m], batch.tau[m], torch.ones(int(m.sum())),
-                                   torch.zeros(int(m.sum()), dtype=torch.int32), theta[b:b + 1].contiguous(),
-                                   model="homography", height=h, width=w)
+            iwe = cmax.warp_events(
+                xs[m],
+                ys[m],
+                batch.tau[m],
+                torch.ones(int(m.sum())),
+                torch.zeros(int(m.sum()), dtype=torch.int32),
+                theta[b : b + 1].contiguous(),
+                model="homography",
+                height=h,
+                width=w,
+            )
             want += float(cmax.iwe_contrast(iwe, 1.0)[0])
         assert float(split[b]) == pytest.approx(want, rel=1e-5)
     together = cmax._objective(plain, "homography", (1, 1), 0.5, 1.0)(theta)
@@ -247,7 +289,7 @@ def test_split_polarity_recovers_a_translation(translating, model):
 
 def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating, monkeypatch):
     v, ev, samples = translating
-    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)       # 1-2 frames: 2-8 px, ~500 events
+    short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)  # 1-2 frames: 2-8 px, ~500 events
     fitted = []
     real_fit = prior_mod.fit_windows
 
@@ -257,7 +299,7 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
 
     monkeypatch.setattr(prior_mod, "fit_windows", counting)
     prior = compute_motion_prior(ev, short, model="grid_flow", anchor_frames=6, anchor_stride=2, progress=False)
-    assert sum(fitted) == 8                         # anchors of 0.3 s every 0.1 s, not the 20 windows
+    assert sum(fitted) == 8  # anchors of 0.3 s every 0.1 s, not the 20 windows
     assert prior.anchors[0] == 8 and prior.anchors[1] == pytest.approx(0.3)
     summary = prior.summary()
     assert summary["anchors"] == 8 and summary["anchor_s"] == pytest.approx(0.3) and "anchor_note" not in summary
@@ -267,8 +309,9 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
     dur = short.t1 - short.t0
     np.testing.assert_allclose(prior.params[:, :2], dur[:, None] * np.array(v)[None], atol=0.5)
     # the final pass still scores every window on its own events
-    np.testing.assert_array_equal(prior.density.sum(axis=(1, 2)),
-                                  [len(ev.slice_time(a, b).t) for a, b in zip(short.t0, short.t1)])
+    np.testing.assert_array_equal(
+        prior.density.sum(axis=(1, 2)), [len(ev.slice_time(a, b).t) for a, b in zip(short.t0, short.t1)]
+    )
     assert np.isfinite(prior.gain).all()
     with pytest.raises(InputError, match="anchor_stride"):
         settings_from_config({"anchor_stride": 0})
@@ -331,7 +374,7 @@ def test_a_window_at_rest_level_gain_keeps_the_anchors_motion():
     ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
     kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
-    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)   # no refit: the anchors' gains
+    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)  # no refit: the anchors' gains
     assert not kept.refitted.any()
     below = kept.valid & (kept.gain < 0.95)
     between = kept.valid & (kept.gain >= 0.95) & (kept.gain < 0.99)
@@ -361,7 +404,7 @@ def test_contrast_gain_rescores_a_fit_as_the_prior_scored_it(translating):
     s = dataclasses.replace(CMaxSettings.defaults(), model="translation", iterations=20)
     np.testing.assert_allclose(contrast_gain(ev, WINDOWS, prior.params, s), prior.gain, rtol=1e-5)
     np.testing.assert_allclose(contrast_gain(ev, WINDOWS, np.zeros_like(prior.params), s), 1.0, rtol=1e-5)
-    wrong = contrast_gain(ev, WINDOWS, -prior.params, s)    # the opposite motion smears the edges twice over
+    wrong = contrast_gain(ev, WINDOWS, -prior.params, s)  # the opposite motion smears the edges twice over
     assert (wrong < 1.0).all() and (prior.gain > 1.2).all()
 
 
@@ -384,7 +427,7 @@ def test_windows_with_too_few_events_are_invalid(translating):
 def test_ascend_freezes_a_row_at_its_best_when_it_turns_nan():
     calls = {"n": 0}
 
-    def objective(theta):          # positive like a contrast; row 0 peaks at 3, row 1 at -2 but turns NaN
+    def objective(theta):  # positive like a contrast; row 0 peaks at 3, row 1 at -2 but turns NaN
         calls["n"] += 1
         val = 20.0 - (theta[:, 0] - torch.tensor([3.0, -2.0])) ** 2
         if calls["n"] >= 5:
@@ -399,7 +442,7 @@ def test_ascend_freezes_a_row_at_its_best_when_it_turns_nan():
 
 def test_ascend_stops_early_only_once_every_row_has_settled():
     calls = {"n": 0}
-    peaks = torch.tensor([1.0, 6.0])     # row 1's peak is far: at lr 0.1 it takes ~60 steps to get there
+    peaks = torch.tensor([1.0, 6.0])  # row 1's peak is far: at lr 0.1 it takes ~60 steps to get there
 
     def objective(theta):
         calls["n"] += 1
@@ -409,14 +452,13 @@ def test_ascend_stops_early_only_once_every_row_has_settled():
     assert calls["n"] == 300 and not diverged.any()
     calls["n"] = 0
     early, _, diverged = ascend(objective, torch.zeros(2, 1), steps=300, lr=torch.tensor([0.1]), stop_tol=1e-4)
-    assert 60 < calls["n"] < 300   # stopped early, and only after the far row had arrived
-    assert not diverged.any() and torch.allclose(early[:, 0], peaks, atol=0.05)   # both rows at their peaks
+    assert 60 < calls["n"] < 300  # stopped early, and only after the far row had arrived
+    assert not diverged.any() and torch.allclose(early[:, 0], peaks, atol=0.05)  # both rows at their peaks
 
 
 def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(translating):
     _, ev, _ = translating
-    prior = fit_each_window(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1,
-                                 progress=False)
+    prior = fit_each_window(ev, WINDOWS, model="translation", lr=500.0, iterations=30, multi_start=1, progress=False)
     assert prior.diverged.any()
     assert np.isfinite(prior.params).all() and (prior.gain >= 0.999).all()
     assert prior.summary()["diverged"] == int(prior.diverged.sum())
@@ -461,7 +503,7 @@ def test_flow_from_params_conventions():
     assert patches[0, 10, 5, 0] == 3.0 and patches[0, 10, W - 5, 0] == -3.0
     # with a global motion the patch is the one holding the content at the middle of the window
     shifted = flow_from_params("patch_flow", np.array([[20.0, 0.0, 3.0, 0.0, -3.0, 0.0]]), (1, 2), H, W)
-    assert shifted[0, 10, W // 2 - 5, 0] == -3.0      # x + 0.5 * 20 lies in the right patch
+    assert shifted[0, 10, W // 2 - 5, 0] == -3.0  # x + 0.5 * 20 lies in the right patch
     with pytest.raises(InputError):
         flow_from_params("patch_flow", np.zeros((1, 4)), (1, 2), H, W)
     # grid_flow on 2 x 2 nodes: vx = 8 on the left border nodes, 0 on the right ones; the field is
@@ -475,7 +517,7 @@ def test_flow_is_zero_and_undefined_where_a_homography_breaks_down():
     # strong perspective: the map's depth turns negative past a line, and blows up next to it
     h = np.zeros((2, 8))
     h[0, 6] = 3.0
-    h[1, 2] = 3.0   # a translation of 3 x the longer side (normalised units): beyond the bound
+    h[1, 2] = 3.0  # a translation of 3 x the longer side (normalised units): beyond the bound
     flow, defined = flow_and_defined("homography", h, (1, 1), H, W)
     assert np.isfinite(flow).all() and flow.dtype == np.float32
     assert defined[0].any() and not defined[0].all()
@@ -488,11 +530,18 @@ def test_flow_is_zero_and_undefined_where_a_homography_breaks_down():
 def test_summary_counts_implausible_windows():
     n = 3
     density = np.zeros((n, H, W), dtype=np.uint16)
-    density[:, 5, 5] = [500, 500, 3]   # the third window has too few events
-    prior = prior_mod.MotionPrior(flow=np.zeros((n, H, W, 2), np.float16), density=density,
-                                  iwe=np.zeros((n, H, W), np.float16), params=np.zeros((n, 2), np.float32),
-                                  valid=np.array([True, False, False]), gain=np.array([1.5, np.nan, np.nan], np.float32),
-                                  diverged=np.zeros(n, bool), model="translation", settings={"min_events": 100})
+    density[:, 5, 5] = [500, 500, 3]  # the third window has too few events
+    prior = prior_mod.MotionPrior(
+        flow=np.zeros((n, H, W, 2), np.float16),
+        density=density,
+        iwe=np.zeros((n, H, W), np.float16),
+        params=np.zeros((n, 2), np.float32),
+        valid=np.array([True, False, False]),
+        gain=np.array([1.5, np.nan, np.nan], np.float32),
+        diverged=np.zeros(n, bool),
+        model="translation",
+        settings={"min_events": 100},
+    )
     summary = prior.summary()
     assert summary["invalid"] == 2 and summary["implausible"] == 1
 
@@ -516,7 +565,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     assert len(calls) == 1 and len(files) == 1
     assert files[0].name == f"motion_{prior_cache_key(ev, WINDOWS, settings_from_config(CONFIG))}.npz"
 
-    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)   # hit
+    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)  # hit
     assert len(calls) == 1
     for name in ("flow", "density", "iwe", "params", "valid", "diverged"):
         np.testing.assert_array_equal(getattr(again, name), getattr(first, name))
@@ -565,13 +614,15 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     # values the prior never writes are refused as well: NaN parameters (crashed the flow's indexing),
     # parameters moving content beyond the sensor in a valid window, NaN gains or images, a gain <= 0
     valid_w = int(np.flatnonzero(first.valid)[0])
-    damages = {"params": lambda a: a.__setitem__((valid_w, 0), np.nan),
-               "params ": lambda a: a.__setitem__(valid_w, 1e30),
-               "gain": lambda a: a.__setitem__(valid_w, np.nan),
-               "gain ": lambda a: a.__setitem__(valid_w, -1.0),
-               "iwe": lambda a: a.__setitem__((valid_w, 0, 0), np.nan),
-               "anchors": lambda a: a.__setitem__(0, -1.0),
-               "anchors ": lambda a: a.__setitem__(1, np.nan)}
+    damages = {
+        "params": lambda a: a.__setitem__((valid_w, 0), np.nan),
+        "params ": lambda a: a.__setitem__(valid_w, 1e30),
+        "gain": lambda a: a.__setitem__(valid_w, np.nan),
+        "gain ": lambda a: a.__setitem__(valid_w, -1.0),
+        "iwe": lambda a: a.__setitem__((valid_w, 0, 0), np.nan),
+        "anchors": lambda a: a.__setitem__(0, -1.0),
+        "anchors ": lambda a: a.__setitem__(1, np.nan),
+    }
     for n, (name, damage) in enumerate(damages.items()):
         with np.load(files[0]) as z:
             arrays = {k: z[k] for k in z.files}
@@ -591,7 +642,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
 def test_images_are_written(tmp_path, translating, capsys):
     _, ev, _ = translating
     prior = compute_motion_prior(ev, WINDOWS, iterations=5, progress=True)
-    assert "motion prior: 5/5 window [" in capsys.readouterr().err   # the bar of the 5 windows, finished
+    assert "motion prior: 5/5 window [" in capsys.readouterr().err  # the bar of the 5 windows, finished
     paths = write_prior_images(prior, ev, WINDOWS, tmp_path / "img", n=2)
     assert len(paths) == 2 * 3 + 1 and all(p.exists() for p in paths)
     for p in paths[:-1]:
@@ -601,8 +652,8 @@ def test_images_are_written(tmp_path, translating, capsys):
     assert flow_path.name.endswith("_flow.png")
     w = int(flow_path.name.split("_")[1])
     flow_img = cv2.imread(str(flow_path))
-    assert np.array_equal(flow_img, flow_to_color(prior.flow[w].astype(np.float32)))   # the window's own flow
-    assert (flow_img != 255).any()                         # the stream moves 8-24 px: not the white of rest
+    assert np.array_equal(flow_img, flow_to_color(prior.flow[w].astype(np.float32)))  # the window's own flow
+    assert (flow_img != 255).any()  # the stream moves 8-24 px: not the white of rest
     # colours: rightwards red, no motion white
     wheel = flow_to_color(np.array([[[1.0, 0.0], [0.0, 0.0]]]))
     assert wheel[0, 0].tolist() == [0, 0, 255] and wheel[0, 1].tolist() == [255, 255, 255]
@@ -632,12 +683,17 @@ def test_grid_flow_map_equals_the_kernels_node_stencil(grid):
 
     rng = np.random.default_rng(3)
     params = np.concatenate([rng.normal(0, 20, (5, 2)), rng.normal(0, 4, (5, 2 * grid[0] * grid[1]))], axis=1)
-    params[0, :2] = [-1e3, 2e3]     # a shift far outside the image: both axes clamp
+    params[0, :2] = [-1e3, 2e3]  # a shift far outside the image: both axes clamp
     got = cmax._raw_flow("grid_flow", params, grid, H, W)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
     for i in range(len(params)):
-        idx, wts = grid_node_weights(torch.from_numpy(xs + cmax.T_REF * params[i, 0]),
-                                     torch.from_numpy(ys + cmax.T_REF * params[i, 1]), H, W, grid)
+        idx, wts = grid_node_weights(
+            torch.from_numpy(xs + cmax.T_REF * params[i, 0]),
+            torch.from_numpy(ys + cmax.T_REF * params[i, 1]),
+            H,
+            W,
+            grid,
+        )
         nodes = torch.from_numpy(params[i, 2:]).view(-1, 2)
         want = (wts[..., None] * nodes[idx]).sum(dim=-2).numpy()
         np.testing.assert_allclose(got[i], want, atol=1e-9)
@@ -675,5 +731,6 @@ def test_windows_and_event_streams_built_by_hand_are_checked():
         with pytest.raises(InputError, match="sensor size"):
             EventStream.from_arrays(p=[1], **{**ok, "width": size})
     with pytest.raises(InputError, match="field x: expected a 1-D numpy array of integers"):
-        EventStream(x=np.array([1.0]), y=np.array([1], np.int16), t=np.array([0.1]), p=np.array([1], np.int8),
-                    width=4, height=4)
+        EventStream(
+            x=np.array([1.0]), y=np.array([1], np.int16), t=np.array([0.1]), p=np.array([1], np.int8), width=4, height=4
+        )

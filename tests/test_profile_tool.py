@@ -1,5 +1,6 @@
 """tools/profile_step.py: ms per training step, whole and by phase, and its switch to the atomic
 hash-encoding backward (the counters say which backward kernel ran)."""
+
 from __future__ import annotations
 
 import json
@@ -15,20 +16,32 @@ from tool_loader import load_tool
 def test_profile_step_times_blocks_and_phases(tiny_scene, tmp_path, atomic):
     tool = load_tool("profile_step")
     out = tmp_path / "p.json"
-    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "2", "--json", str(out),
-            "--torch-profile", "1"]
+    argv = [
+        str(tiny_scene),
+        *TINY_TRAIN,
+        "--warmup",
+        "1",
+        "--steps",
+        "1",
+        "--repeats",
+        "2",
+        "--json",
+        str(out),
+        "--torch-profile",
+        "1",
+    ]
     with testing.count_launches() as launches:
         assert tool.main(argv + (["--atomic-hash-backward"] if atomic else [])) == 0
     result = json.loads(out.read_text())
     assert len(result["ms_per_step_blocks"]) == 2 and all(ms > 0 for ms in result["ms_per_step_blocks"])
     assert min(result["ms_per_step_blocks"]) <= result["ms_per_step_median"] <= max(result["ms_per_step_blocks"])
     assert result["phases_ms"]["backward"] > 0 and result["phases_ms"]["field (encoding + MLP)"] > 0
-    assert "_HashEncode" in result["torch_profile"]       # the kernel's autograd function is in the table
+    assert "_HashEncode" in result["torch_profile"]  # the kernel's autograd function is in the table
     assert result["device"] == "cpu" and result["hash_backward"] == ("atomic" if atomic else "default")
     ran_by_level = launches["hash_encode.backward_by_level"]
     assert launches["hash_encode.backward"] > 0
     assert (ran_by_level == 0) if atomic else (ran_by_level > 0)
-    assert testing.hash_cpu_backward_by_level()                 # the default is back after the tool
+    assert testing.hash_cpu_backward_by_level()  # the default is back after the tool
 
 
 def test_profile_step_refuses_empty_blocks(tiny_scene):

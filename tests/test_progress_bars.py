@@ -1,5 +1,6 @@
 """fastev.progress_bars: a bar on a terminal, plain lines in a log, nothing when off (the trainer's and the
 evaluation's bars: tests/test_cli.py)."""
+
 from __future__ import annotations
 
 import io
@@ -25,7 +26,7 @@ def test_a_log_gets_one_plain_line_per_redraw(monkeypatch, capsys):
     lines = err.splitlines()
     assert lines[0].startswith("eval: 0/3 view [00:00<?")
     assert [ln.split(" view [")[0] for ln in lines[1:4]] == ["eval: 1/3", "eval: 2/3", "eval: 3/3"]
-    assert lines[-1].startswith("eval: 3/3 view [") and lines[-1].endswith("view 2]")   # time, rate, postfix
+    assert lines[-1].startswith("eval: 3/3 view [") and lines[-1].endswith("view 2]")  # time, rate, postfix
 
 
 def test_a_log_line_waits_for_the_interval(capsys):
@@ -48,7 +49,7 @@ def test_a_terminal_gets_a_bar_redrawn_in_place(monkeypatch):
     monkeypatch.setattr("sys.stderr", term)
     bar = progress_bar(4, "simulate: events", "view", initial=1)
     advance_to(bar, 4)
-    advance_to(bar, 2)          # a training rollback: the count goes back
+    advance_to(bar, 2)  # a training rollback: the count goes back
     assert bar.n == 2
     bar.close()
     out = term.getvalue()

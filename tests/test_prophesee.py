@@ -1,5 +1,6 @@
 """Prophesee RAW (EVT 2.0 / EVT 3.0) and DAT recordings: files written here byte by byte from Prophesee's
 format specification, the real samples (FASTEV_TEST_DATA), bad inputs, and convert -> inspect."""
+
 from __future__ import annotations
 
 import json
@@ -7,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
 
+from conftest import SHARED_DATA
 from fastev.cli import main
 from fastev.errors import InputError
 from fastev.scene.convert import convert
@@ -35,8 +36,10 @@ def _header(evt: str = "3.0", size: tuple[int, int] | None = (W, H), end: bool =
     """A Metavision RAW header: '% key value' lines, optionally closed by '% end'."""
     out = ["% date 2024-01-01 00:00:00", f"% evt {evt}"]
     if size is not None:
-        out += [f"% format EVT{evt.replace('.0', '')};height={size[1]};width={size[0]}",
-                f"% geometry {size[0]}x{size[1]}"]
+        out += [
+            f"% format EVT{evt.replace('.0', '')};height={size[1]};width={size[0]}",
+            f"% geometry {size[0]}x{size[1]}",
+        ]
     out += list(lines) + (["% end"] if end else [])
     return ("\n".join(out) + "\n").encode()
 
@@ -51,9 +54,9 @@ def _evt2_words(t, x, y, p, trigger_after: int | None = None) -> np.ndarray:
     cd_at = np.arange(len(t)) + np.cumsum(new)
     words = np.zeros(len(t) + int(new.sum()), np.uint64)
     words[cd_at[new] - 1] = (np.uint64(0x8) << np.uint64(28)) | (high[new] & np.uint64(0x0FFFFFFF))
-    words[cd_at] = ((p << np.uint64(28)) | ((t & np.uint64(63)) << np.uint64(22)) | (x << np.uint64(11)) | y)
+    words[cd_at] = (p << np.uint64(28)) | ((t & np.uint64(63)) << np.uint64(22)) | (x << np.uint64(11)) | y
     words = words.astype("<u4")
-    if trigger_after is not None:   # a rising edge on trigger channel 0, at the same time as that event
+    if trigger_after is not None:  # a rising edge on trigger channel 0, at the same time as that event
         trig = (0xA << 28) | ((int(t[trigger_after]) & 63) << 22) | 1
         words = np.insert(words, cd_at[trigger_after] + 1, np.uint32(trig))
     return words
@@ -79,7 +82,7 @@ def _evt3_words(t, x, y, p) -> np.ndarray:
             words.append((0x8 << 12) | high)
             cur_high, cur_low = high, None
         if low != cur_low:
-            if i % 5 == 0:   # a TIME_LOW ahead of time, at once replaced: real sensors send such pairs
+            if i % 5 == 0:  # a TIME_LOW ahead of time, at once replaced: real sensors send such pairs
                 words.append((0x6 << 12) | min(low + 11, 0xFFF))
             words.append((0x6 << 12) | low)
             cur_low = low
@@ -157,7 +160,7 @@ def test_legacy_header_gets_the_sensor_of_its_camera_plugin(tmp_path):
     assert rec.extra["camera_model"] == "hal_plugin_gen3_fx3"
 
 
-@pytest.mark.parametrize("event_type", [0x0C, 0x00])   # CD events (Metavision), 2D events (Gen1, N-CARS)
+@pytest.mark.parametrize("event_type", [0x0C, 0x00])  # CD events (Metavision), 2D events (Gen1, N-CARS)
 def test_dat_file_written_from_the_specification_reads_back_exactly(tmp_path, event_type):
     _needs("faery")
     t, x, y, p = _events(200, 70_000, 50_000, seed=2)
@@ -171,7 +174,7 @@ def test_dat_file_written_from_the_specification_reads_back_exactly(tmp_path, ev
     path.write_bytes(head + bytes([event_type, 8]) + body.tobytes())
     assert detect_format(path) == "prophesee"
     _check_exact(read_recording(path), t, x, y, p)
-    path.write_bytes(head + bytes([0x0E, 8]) + body.tobytes())   # trigger events only
+    path.write_bytes(head + bytes([0x0E, 8]) + body.tobytes())  # trigger events only
     e = _err(read_recording, path)
     assert e.where.endswith("rec.dat") and e.field == "event type"
 
@@ -179,17 +182,20 @@ def test_dat_file_written_from_the_specification_reads_back_exactly(tmp_path, ev
 def test_missing_decoder_names_the_extra(tmp_path, monkeypatch):
     t, x, y, p = _events(10, 1000, 1000)
     path = _write(tmp_path / "rec.raw", _header("3.0"), _evt3_words(t, x, y, p))
-    monkeypatch.setitem(sys.modules, "evt3", None)   # import evt3 now fails as if it were absent
+    monkeypatch.setitem(sys.modules, "evt3", None)  # import evt3 now fails as if it were absent
     with pytest.raises(MissingDependencyError, match=r"fastev\[prophesee\]"):
         read_recording(path)
 
 
 # ------------------------------------------------------------------------------------ (b) the real samples
 @pytest.mark.shared
-@pytest.mark.parametrize("path, count, size, t0_us, span_us", [
-    (EVT2_SAMPLE, 539_481, (640, 480), 1_317_888, 50_000),
-    (EVT3_SAMPLE, 219_596, (1280, 720), 11_718_656, 8_801),
-])
+@pytest.mark.parametrize(
+    "path, count, size, t0_us, span_us",
+    [
+        (EVT2_SAMPLE, 539_481, (640, 480), 1_317_888, 50_000),
+        (EVT3_SAMPLE, 219_596, (1280, 720), 11_718_656, 8_801),
+    ],
+)
 def test_real_samples_convert_to_scenes(tmp_path, path, count, size, t0_us, span_us):
     if not path.is_file():
         pytest.skip(f"{path} absent (set FASTEV_TEST_DATA to the folder of test recordings)")
@@ -211,7 +217,7 @@ def test_truncated_files_are_refused(tmp_path):
     whole2 = hdr2 + _evt2_words(t, x, y, p).tobytes()
     whole3 = hdr3 + _evt3_words(t, x, y, p).tobytes()
     # cut mid-stream, inside a word (the decoders would hand back the events before the cut)
-    for name, data in (("cut2.raw", whole2[:len(hdr2) + 4 * 60 + 3]), ("cut3.raw", whole3[:len(hdr3) + 2 * 90 + 1])):
+    for name, data in (("cut2.raw", whole2[: len(hdr2) + 4 * 60 + 3]), ("cut3.raw", whole3[: len(hdr3) + 2 * 90 + 1])):
         (tmp_path / name).write_bytes(data)
         e = _err(read_recording, tmp_path / name)
         assert e.where.endswith(name) and e.field == "file" and "mid-word" in e.got
@@ -220,11 +226,14 @@ def test_truncated_files_are_refused(tmp_path):
     assert e.where.endswith("cuthdr.raw") and e.field == "header"
 
 
-@pytest.mark.parametrize("lines, got", [
-    (["% evt 2.1", "% format EVT21;height=48;width=64"], "2.1"),
-    (["% evt 9.9"], "9.9"),
-    (["% geometry 64x48"], "no '% evt'"),
-])
+@pytest.mark.parametrize(
+    "lines, got",
+    [
+        (["% evt 2.1", "% format EVT21;height=48;width=64"], "2.1"),
+        (["% evt 9.9"], "9.9"),
+        (["% geometry 64x48"], "no '% evt'"),
+    ],
+)
 def test_other_encodings_are_refused(tmp_path, lines, got):
     path = tmp_path / "enc.raw"
     path.write_bytes(("\n".join(lines) + "\n% end\n").encode() + bytes(64))

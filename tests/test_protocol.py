@@ -1,4 +1,5 @@
 """The evaluation protocol (EventNeRF metric/main.py) on synthetic images with known answers."""
+
 import numpy as np
 import pytest
 
@@ -10,7 +11,7 @@ rng = np.random.default_rng(0)
 
 
 def _f(v):
-    return np.log(v ** 2.2 + 0.1)
+    return np.log(v**2.2 + 0.1)
 
 
 def _g(y):
@@ -47,9 +48,9 @@ def test_psnr_known_value():
 def test_lpips_never_invented():
     m, _ = evaluate_images(rng.uniform(0, 1, (1, 8, 8)), rng.uniform(0, 1, (1, 8, 8)), EVAL)
     v = m["eventnerf"]["lpips"]
-    if lpips_status() is None:                # the package and its weights are there: a real distance
+    if lpips_status() is None:  # the package and its weights are there: a real distance
         assert isinstance(v, float) and 0.0 < v < 2.0
-    else:                                     # never a number without the network
+    else:  # never a number without the network
         assert isinstance(v, str) and v.startswith("not available")
 
 

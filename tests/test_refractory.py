@@ -1,4 +1,5 @@
 """The refractory-aware event loss: which events are rate-limited, the windows they mark, the bound."""
+
 from __future__ import annotations
 
 import json
@@ -51,19 +52,30 @@ def test_marked_events_count_per_window_through_the_weighted_cumulative_sum():
 def test_the_sampler_says_which_pixel_windows_hold_a_marked_event():
     F, H, W = 3, 4, 4
     cum = torch.zeros(F, H, W, dtype=torch.int16)
-    cum[1:, 1, 2] = 2          # two events at (1, 2) between frames 0 and 1
+    cum[1:, 1, 2] = 2  # two events at (1, 2) between frames 0 and 1
     lim = torch.zeros_like(cum)
-    lim[1:, 1, 2] = 1          # one of them rate-limited
+    lim[1:, 1, 2] = 1  # one of them rate-limited
     cfg = load_config([], [])["train"]["sampling"]
-    s = PixelSampler(cum, torch.tensor([0, 1]), torch.tensor([1, 2]), {**cfg, "strategy": "random_patches"},
-                     torch.Generator().manual_seed(0), limited_cumulative=lim)
+    s = PixelSampler(
+        cum,
+        torch.tensor([0, 1]),
+        torch.tensor([1, 2]),
+        {**cfg, "strategy": "random_patches"},
+        torch.Generator().manual_seed(0),
+        limited_cumulative=lim,
+    )
     batch = s.sample(64, 2)
     expect = (batch.window == 0) & (batch.y == 1) & (batch.x == 2)
     assert torch.equal(batch.limited, expect)
     assert batch.head(5).limited.tolist() == batch.limited[:5].tolist()
     # without the cumulative count of marked events the batches carry none
-    plain = PixelSampler(cum, torch.tensor([0, 1]), torch.tensor([1, 2]), {**cfg, "strategy": "random_patches"},
-                         torch.Generator().manual_seed(0))
+    plain = PixelSampler(
+        cum,
+        torch.tensor([0, 1]),
+        torch.tensor([1, 2]),
+        {**cfg, "strategy": "random_patches"},
+        torch.Generator().manual_seed(0),
+    )
     assert plain.sample(64, 2).limited is None
 
 
@@ -81,7 +93,8 @@ def test_a_bounded_window_is_penalised_only_for_falling_short():
     # unbounded rows: EventNeRF's MSE, as without the mask
     free = torch.zeros(5, dtype=torch.bool)
     assert float(event_loss(log_start, log_end, target, free)) == pytest.approx(
-        float(event_loss(log_start, log_end, target)))
+        float(event_loss(log_start, log_end, target))
+    )
 
 
 def test_the_period_comes_from_the_setting_or_the_scene():
@@ -139,7 +152,7 @@ def test_pixel_gaps_are_between_successive_events_of_one_pixel():
     ev = _stream([0, 1, 0, 0], [0, 0, 0, 0], [0.0, 0.0003, 0.0006, 0.005], [1, 1, -1, 1])
     g = pixel_gap_facts(ev)
     assert g["pairs"] == 2 and g["min_s"] == pytest.approx(0.0006)
-    assert pixel_gap_facts(_stream([0, 1], [0, 0], [0.0, 0.1], [1, 1])) is None   # no pixel fires twice
+    assert pixel_gap_facts(_stream([0, 1], [0, 0], [0.0, 0.1], [1, 1])) is None  # no pixel fires twice
 
 
 def test_inspect_shows_the_floor_a_refractory_period_puts_under_the_gaps(refractory_scene):

@@ -1,5 +1,6 @@
 """fastev.rendering: whole views (depth along the optical axis, inference with early termination and a
 sample budget) and the MLP renderer."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -102,7 +103,6 @@ def test_mlp_initial_optical_depth_finds_a_network_that_starts_empty():
     assert torch.equal(state, torch.get_rng_state())  # the training's random stream is untouched
 
 
-
 # ---------------------------------------------------------------------------- hashgrid inference
 class _Sphere(torch.nn.Module):
     """A stand-in hashgrid field: density ``inside`` within radius 0.5 of the origin, ``outside`` elsewhere
@@ -128,8 +128,9 @@ def _sphere_renderer(inside: float, outside: float, **hashgrid):
     from fastev.config import load_config
     from fastev.rendering import Renderer
 
-    tcfg = load_config([], [f"train.hashgrid.{k}={v}" for k, v in
-                            {"grid_resolution": 16, "step_size": 0.02, **hashgrid}.items()])["train"]
+    tcfg = load_config(
+        [], [f"train.hashgrid.{k}={v}" for k, v in {"grid_resolution": 16, "step_size": 0.02, **hashgrid}.items()]
+    )["train"]
     return Renderer(_Sphere(inside, outside), tcfg, near=0.5, far=5.0, background=0.6)
 
 
@@ -144,17 +145,21 @@ def _rays(n: int, seed: int = 0):
 
 
 def test_inference_stops_rays_behind_an_opaque_surface_and_renders_as_the_training_forward():
-    r = _sphere_renderer(inside=200.0, outside=0.05, render_max_samples=1024,   # opaque within 10 of the ~200
-                         step_size=0.005)                                         # steps across; no ray merged
-    r.update_grid(0)                                           # the fog's cells empty, the sphere's occupied
+    r = _sphere_renderer(
+        inside=200.0,
+        outside=0.05,
+        render_max_samples=1024,  # opaque within 10 of the ~200
+        step_size=0.005,
+    )  # steps across; no ray merged
+    r.update_grid(0)  # the fog's cells empty, the sphere's occupied
     assert 0.01 < r.grid.occupancy_fraction() < 0.2
     o, d = _rays(300)
     with torch.no_grad():
         ref = r(o, d)
     r.field.calls = 0
     out = r.render_inference(o, d)
-    assert 0 < int(out["n_samples"]) == r.field.calls < 0.4 * int(ref["n_samples"])   # the far sides never evaluated
-    assert float(ref["opacity"].max()) > 0.99 and float(ref["opacity"].min()) == 0.0   # some rays hit, some miss
+    assert 0 < int(out["n_samples"]) == r.field.calls < 0.4 * int(ref["n_samples"])  # the far sides never evaluated
+    assert float(ref["opacity"].max()) > 0.99 and float(ref["opacity"].min()) == 0.0  # some rays hit, some miss
     np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=2e-4)
     np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=2e-4)
     hit = ref["opacity"] > 0.5
@@ -167,21 +172,25 @@ def test_inference_stops_rays_behind_an_opaque_surface_and_renders_as_the_traini
 def test_inference_samples_a_ray_over_the_budget_at_a_coarser_step():
     from fastev.rendering import coarsen_samples
 
-    r = _sphere_renderer(inside=1.5, outside=1.5)               # a flat fog: a full grid, every ray at length
+    r = _sphere_renderer(inside=1.5, outside=1.5)  # a flat fog: a full grid, every ray at length
     o, d = _rays(200, seed=1)
     s = r.march(o, d)
     count = s.packed_info[:, 1].long()
     assert int(count.max()) > 60
     c = coarsen_samples(s, 16)
     new_count = c.packed_info[:, 1].long()
-    assert bool((new_count == count.clamp(max=16)).all())            # the budget exactly, or the ray's own
+    assert bool((new_count == count.clamp(max=16)).all())  # the budget exactly, or the ray's own
     lengths = torch.zeros(200).index_add_(0, s.ray_indices, s.t_ends - s.t_starts)
     new_lengths = torch.zeros(200).index_add_(0, c.ray_indices, c.t_ends - c.t_starts)
     np.testing.assert_allclose(new_lengths.numpy(), lengths.numpy(), rtol=1e-5, atol=1e-6)
     starts = c.packed_info[:, 0].long()
     assert bool((c.ray_indices[starts[new_count > 0]] == torch.nonzero(new_count > 0).squeeze(1)).all())
-    assert bool((c.t_starts[1:][c.ray_indices[1:] == c.ray_indices[:-1]] >=
-                 c.t_starts[:-1][c.ray_indices[1:] == c.ray_indices[:-1]]).all())          # in order along each ray
+    assert bool(
+        (
+            c.t_starts[1:][c.ray_indices[1:] == c.ray_indices[:-1]]
+            >= c.t_starts[:-1][c.ray_indices[1:] == c.ray_indices[:-1]]
+        ).all()
+    )  # in order along each ray
     # a constant density keeps its optical depth exactly; the colour moves by the field's variation only
     with torch.no_grad():
         ref = r(o, d)
@@ -190,7 +199,7 @@ def test_inference_samples_a_ray_over_the_budget_at_a_coarser_step():
     assert int(out["n_samples"]) <= 16 * 200
     np.testing.assert_allclose(out["opacity"].numpy(), ref["opacity"].numpy(), atol=1e-5)
     np.testing.assert_allclose(out["color"].numpy(), ref["color"].numpy(), atol=5e-3)
-    assert coarsen_samples(s, int(count.max())) is s                 # no ray over the budget: unchanged
+    assert coarsen_samples(s, int(count.max())) is s  # no ray over the budget: unchanged
 
 
 def test_coarsened_runs_are_spread_evenly_and_keep_empty_cells_empty():
@@ -199,9 +208,10 @@ def test_coarsened_runs_are_spread_evenly_and_keep_empty_cells_empty():
 
     # one ray: lattice samples 0-3 and 6-9 of 0.1 m (cells 4, 5 empty), then a ray of two samples
     k = torch.tensor([0, 1, 2, 3, 6, 7, 8, 9, 0, 1], dtype=torch.float32)
-    s = PackedSamples(torch.tensor([0] * 8 + [1] * 2), k * 0.1, k * 0.1 + 0.1,
-                      torch.tensor([[0, 8], [8, 2]], dtype=torch.int32))
-    c = coarsen_samples(s, 3)                 # ray 0: runs of samples [0, 2), [2, 5), [5, 8) of its 8
+    s = PackedSamples(
+        torch.tensor([0] * 8 + [1] * 2), k * 0.1, k * 0.1 + 0.1, torch.tensor([[0, 8], [8, 2]], dtype=torch.int32)
+    )
+    c = coarsen_samples(s, 3)  # ray 0: runs of samples [0, 2), [2, 5), [5, 8) of its 8
     assert c.packed_info.tolist() == [[0, 3], [3, 2]] and c.ray_indices.tolist() == [0, 0, 0, 1, 1]
     # contiguous runs: centred on their span; the run 2, 3, 6 straddles the gap: on its middle member (3)
     # with its members' summed length, 0.3 m
@@ -212,12 +222,11 @@ def test_coarsened_runs_are_spread_evenly_and_keep_empty_cells_empty():
 def test_render_inference_settings_are_checked_by_name(tiny_scene, tmp_path):
     import pytest
 
-    from fastev.errors import InputError
     from fastev.config import load_config
+    from fastev.errors import InputError
     from fastev.train.run_folder import check_train_config
 
-    for key, bad in (("render_max_samples", 0), ("render_min_transmittance", 1.0),
-                     ("render_min_transmittance", -0.1)):
+    for key, bad in (("render_max_samples", 0), ("render_min_transmittance", 1.0), ("render_min_transmittance", -0.1)):
         tcfg = load_config([], [f"train.hashgrid.{key}={bad}"])["train"]
         with pytest.raises(InputError, match=f"train.hashgrid.{key}"):
             check_train_config(tcfg)

@@ -1,5 +1,6 @@
 """Bad run folders, checkpoints and resumes: one clear error naming the file, the field and what was
 expected, and nothing half-written left behind (no NaN on disk, no stray run folder)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -21,7 +22,7 @@ from fastev.train.checkpoint import latest_checkpoint, list_checkpoints, load_ch
 from fastev.train.scalar_log import ScalarLog
 from fastev.train.trainer import Trainer
 
-FAST = [*TINY_TRAIN, "train.val_every=0", "train.tensorboard=false"]   # 2 steps, checkpoints at 0 and 2
+FAST = [*TINY_TRAIN, "train.val_every=0", "train.tensorboard=false"]  # 2 steps, checkpoints at 0 and 2
 
 
 def _cfg(*extra):
@@ -45,8 +46,11 @@ def run(base_run, tmp_path) -> Path:
 
 def _snapshot(folder: Path) -> dict[str, str]:
     """Every file under ``folder`` and a hash of its bytes (to show a refused call changed nothing)."""
-    return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _edit_config(run: Path, **train) -> None:
@@ -64,8 +68,10 @@ def _edit_config(run: Path, **train) -> None:
 def _eval_and_render_refuse(run: Path, *needles: str) -> None:
     """evaluate_run and render_run both raise an InputError holding ``needles`` and write no output folder."""
     cfg = _cfg()
-    for call, out in ((lambda: evaluate_run(run, cfg["eval"], progress=False), "eval"),
-                      (lambda: render_run(run, cfg["render"], progress=False), "render")):
+    for call, out in (
+        (lambda: evaluate_run(run, cfg["eval"], progress=False), "eval"),
+        (lambda: render_run(run, cfg["render"], progress=False), "render"),
+    ):
         with pytest.raises(InputError) as e:
             call()
         for needle in needles:
@@ -76,6 +82,7 @@ def _eval_and_render_refuse(run: Path, *needles: str) -> None:
 def _strict_json_lines(path: Path) -> list[dict]:
     def no_constant(name):
         raise AssertionError(f"{path} holds {name}, which is not JSON")
+
     return [json.loads(line, parse_constant=no_constant) for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -83,11 +90,20 @@ def _strict_json_lines(path: Path) -> list[dict]:
 def test_a_checkpoint_of_another_arch_or_size_is_refused_naming_it(run):
     ck = latest_checkpoint(run)
     _edit_config(run, arch="mlp")
-    _eval_and_render_refuse(run, f"{ck}: field model: expected weights that fit the model", "missing key(s)",
-                            "unexpected key(s)", "train.arch hashgrid (config mlp)")
+    _eval_and_render_refuse(
+        run,
+        f"{ck}: field model: expected weights that fit the model",
+        "missing key(s)",
+        "unexpected key(s)",
+        "train.arch hashgrid (config mlp)",
+    )
     _edit_config(run, arch="hashgrid", hashgrid__log2_table_size=13)
-    _eval_and_render_refuse(run, str(ck), "1 mismatched shape(s): renderer.field.encoding.table [4, 4096, 2] "
-                            "(the config builds [4, 8192, 2])", "train.hashgrid.log2_table_size 12 (config 13)")
+    _eval_and_render_refuse(
+        run,
+        str(ck),
+        "1 mismatched shape(s): renderer.field.encoding.table [4, 4096, 2] (the config builds [4, 8192, 2])",
+        "train.hashgrid.log2_table_size 12 (config 13)",
+    )
 
 
 def test_a_config_edit_of_a_size_kept_in_a_buffer_is_refused(run):
@@ -96,9 +112,12 @@ def test_a_config_edit_of_a_size_kept_in_a_buffer_is_refused(run):
     ck = latest_checkpoint(run)
     finest = yaml.safe_load((run / "config.yaml").read_text())["config"]["train"]["hashgrid"]["finest_resolution"]
     _edit_config(run, hashgrid__finest_resolution=2 * finest)
-    _eval_and_render_refuse(run, f"{ck}: field model", "setting buffer(s) that differ: "
-                            "renderer.field.encoding.resolutions",
-                            f"train.hashgrid.finest_resolution {finest} (config {2 * finest})")
+    _eval_and_render_refuse(
+        run,
+        f"{ck}: field model",
+        "setting buffer(s) that differ: renderer.field.encoding.resolutions",
+        f"train.hashgrid.finest_resolution {finest} (config {2 * finest})",
+    )
 
 
 def test_a_checkpoint_with_an_edited_tensor_shape_is_refused(run):
@@ -106,16 +125,35 @@ def test_a_checkpoint_with_an_edited_tensor_shape_is_refused(run):
     state = torch.load(ck, weights_only=False)
     state["model"]["renderer.field.density_net.0.weight"] = torch.zeros(3, 5)
     torch.save(state, ck)
-    _eval_and_render_refuse(run, str(ck), "field model", "mismatched shape(s): renderer.field.density_net.0.weight "
-                            "[3, 5] (the config builds [64, 8])")
+    _eval_and_render_refuse(
+        run,
+        str(ck),
+        "field model",
+        "mismatched shape(s): renderer.field.density_net.0.weight [3, 5] (the config builds [64, 8])",
+    )
 
 
 def test_resume_with_other_model_settings_is_refused_and_changes_nothing(tiny_scene, run, capsys):
     before = _snapshot(run)
     with pytest.raises(InputError, match=r"step_0000002\.pt: field model: .*log2_table_size 12 \(config 13\)"):
         Trainer(tiny_scene, _cfg("train.steps=4", "train.hashgrid.log2_table_size=13"), run, resume=True)
-    assert main(["train", str(tiny_scene), *FAST, "train.steps=4", "--out", str(run), "--resume", "--arch", "mlp",
-                 "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                str(tiny_scene),
+                *FAST,
+                "train.steps=4",
+                "--out",
+                str(run),
+                "--resume",
+                "--arch",
+                "mlp",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "step_0000002.pt: field model:" in err and "train.arch hashgrid (config mlp)" in err
     assert "Traceback" not in err
@@ -158,7 +196,7 @@ def test_the_trainer_never_writes_non_finite_weights(tiny_scene, run, tmp_path):
     summary = trainer.run()
     assert planted and summary["rollbacks"] == 1 and summary["steps"] == 2
     for ck in list_checkpoints(tmp_path / "poisoned"):
-        load_checkpoint(ck)   # each one finite (refused otherwise)
+        load_checkpoint(ck)  # each one finite (refused otherwise)
     rows = _strict_json_lines(tmp_path / "poisoned" / "log.jsonl")
     assert any(r.get("event") == "rollback" and "density_net.0.weight not finite" in r.get("reason", "") for r in rows)
 
@@ -168,8 +206,11 @@ def test_invalid_yaml_in_the_run_config_is_named_by_eval_render_and_resume(tiny_
     (run / "config.yaml").write_text("scene: [unclosed\n")
     _eval_and_render_refuse(run, f"{run / 'config.yaml'}: field yaml: expected valid YAML", "line 2, column 1")
     before = _snapshot(run)
-    for argv in (["eval", str(run), "--quiet"], ["render", str(run), "--quiet"],
-                 ["train", str(tiny_scene), *FAST, "train.steps=4", "--out", str(run), "--resume", "--quiet"]):
+    for argv in (
+        ["eval", str(run), "--quiet"],
+        ["render", str(run), "--quiet"],
+        ["train", str(tiny_scene), *FAST, "train.steps=4", "--out", str(run), "--resume", "--quiet"],
+    ):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert "config.yaml: field yaml: expected valid YAML" in err and "Traceback" not in err, err
@@ -196,7 +237,7 @@ def test_the_scalar_log_writes_non_finite_numbers_as_null(tmp_path):
     rows = _strict_json_lines(tmp_path / "log.jsonl")
     assert rows[0] == {"step": 1, "total": None, "event": None, "geo": None, "grad": 0.5}
     assert rows[1]["loss"] is None
-    assert written == ["train/grad", "event/bad_step", "event/to_step"]   # TensorBoard skips them
+    assert written == ["train/grad", "event/bad_step", "event/to_step"]  # TensorBoard skips them
 
 
 def _diverging(monkeypatch):
@@ -233,7 +274,7 @@ def test_a_resumed_run_that_diverges_keeps_its_folder_and_checkpoints(tiny_scene
         Trainer(tiny_scene, _cfg("train.steps=4"), run, resume=True).run()
     assert "training diverged at step 2" in str(e.value) and "removed" not in str(e.value)
     assert [p.name for p in list_checkpoints(run)] == before
-    rows = _strict_json_lines(run / "log.jsonl")   # valid JSON: the NaN losses are null
+    rows = _strict_json_lines(run / "log.jsonl")  # valid JSON: the NaN losses are null
     assert [r["loss"] for r in rows if r.get("event") == "rollback"] == [None] * 3
 
 
@@ -289,8 +330,9 @@ def test_a_run_config_out_of_range_is_refused_by_eval_and_render(run):
     _edit_config(run, steps=-5)
     _eval_and_render_refuse(run, f"{run / 'config.yaml'}: field train.steps: expected a number >= 1; got -5")
     _edit_config(run, steps=2, event__background=5.0)
-    _eval_and_render_refuse(run, f"{run / 'config.yaml'}: field train.event.background: expected a grey level in "
-                            "[0, 1]")
+    _eval_and_render_refuse(
+        run, f"{run / 'config.yaml'}: field train.event.background: expected a grey level in [0, 1]"
+    )
 
 
 @pytest.mark.parametrize("value", ["5", "-0.1"])

@@ -1,4 +1,5 @@
 """The pixel samplers: patch probabilities (chi-square on many draws), layouts, strategies."""
+
 import numpy as np
 import pytest
 import torch
@@ -42,9 +43,9 @@ def test_quota_rule_gives_each_class_its_share():
 def test_density_patches_follow_the_linear_rule_chi_square():
     pytest.importorskip("scipy")
     ev = torch.zeros(4, 4, dtype=torch.int32)
-    ev[0, 0] = 1            # patch 0: 1 event pixel
-    ev[0:2, 2:4] = -1       # patch 1: 4 event pixels
-    ev[2, 0] = 2            # patch 2: 1
+    ev[0, 0] = 1  # patch 0: 1 event pixel
+    ev[0:2, 2:4] = -1  # patch 1: 4 event pixels
+    ev[2, 0] = 2  # patch 2: 1
     s = _sampler(ev, strategy="density_patches", density_rule="linear", linear_offset=1.0)
     b = s.sample(4 * 20000, 1)
     corners = (b.y[::4] // 2) * 2 + b.x[::4] // 2
@@ -107,5 +108,5 @@ def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
 def test_density_patches_refuse_patches_too_large_for_the_count_table():
     ev = torch.zeros(32, 32, dtype=torch.int32)
     with pytest.raises(InputError, match="train.sampling.patch_size"):
-        _sampler(ev, strategy="density_patches", patch_size=16)   # 256 pixels: more than uint8 counts
+        _sampler(ev, strategy="density_patches", patch_size=16)  # 256 pixels: more than uint8 counts
     assert _sampler(ev, strategy="random_patches", patch_size=16).sample(256, 1).patch_size == 16

@@ -1,4 +1,5 @@
 """The run's scalar log: JSON lines always, TensorBoard scalars when asked for and installed."""
+
 from __future__ import annotations
 
 import importlib.util

@@ -2,6 +2,7 @@
 
 Every bad input must raise InputError naming the file (or object) and the field.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -35,8 +36,15 @@ def _orbit(n: int = 5, t0: float = 0.0, t1: float = 1.0) -> Trajectory:
 
 def _events(n: int = 50, seed: int = 0, t1: float = 1.0) -> EventStream:
     rng = np.random.default_rng(seed)
-    return EventStream.from_arrays(rng.integers(0, W, n), rng.integers(0, H, n), np.sort(rng.uniform(0, t1, n)),
-                                   rng.choice([-1, 1], n), width=W, height=H, source="mem")
+    return EventStream.from_arrays(
+        rng.integers(0, W, n),
+        rng.integers(0, H, n),
+        np.sort(rng.uniform(0, t1, n)),
+        rng.choice([-1, 1], n),
+        width=W,
+        height=H,
+        source="mem",
+    )
 
 
 def _scene(with_gt: bool = True) -> Scene:
@@ -45,24 +53,31 @@ def _scene(with_gt: bool = True) -> Scene:
     tr = _orbit(5, -0.1, 1.1)
     gt = None
     if with_gt:
-        gt = GroundTruth(times=np.array([0.2, 0.8]), poses=tr.interpolate(np.array([0.2, 0.8])),
-                         intensity=np.full((2, H, W), 0.5, np.float32), depth=np.ones((2, H, W), np.float32),
-                         mask=np.ones((2, H, W), bool))
+        gt = GroundTruth(
+            times=np.array([0.2, 0.8]),
+            poses=tr.interpolate(np.array([0.2, 0.8])),
+            intensity=np.full((2, H, W), 0.5, np.float32),
+            depth=np.ones((2, H, W), np.float32),
+            mask=np.ones((2, H, W), bool),
+        )
     return Scene(ev, cam, tr, SceneMeta(name="t", contrast_threshold=0.25), gt)
 
 
 # ------------------------------------------------------------------------------------------------ events
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(x=[0, 1], y=[0, 1], t=[0.5, 0.1], p=[1, -1]), "t"),                 # unsorted
-    (dict(x=[0, 1], y=[0, 1], t=[0.0, np.nan], p=[1, -1]), "t"),              # NaN time
-    (dict(x=[0, W], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),                 # outside the sensor
-    (dict(x=[0, 1], y=[-1, 1], t=[0.0, 0.1], p=[1, -1]), "y"),
-    (dict(x=[0, 1], y=[0, 1], t=[0.0, 0.1], p=[1, 2]), "p"),                  # bad polarity
-    (dict(x=[0, 1, 2], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),              # wrong length
-    (dict(x=[0.5, 1], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),               # non-integer pixel
-    (dict(x=[0, 1], y=[0, 1], t=np.zeros((2, 1)), p=[1, -1]), "t"),           # wrong shape of t
-    (dict(x=[0, 1], y=[0, 1], t=np.array(["a", "b"]), p=[1, -1]), "t"),       # wrong dtype
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(x=[0, 1], y=[0, 1], t=[0.5, 0.1], p=[1, -1]), "t"),  # unsorted
+        (dict(x=[0, 1], y=[0, 1], t=[0.0, np.nan], p=[1, -1]), "t"),  # NaN time
+        (dict(x=[0, W], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),  # outside the sensor
+        (dict(x=[0, 1], y=[-1, 1], t=[0.0, 0.1], p=[1, -1]), "y"),
+        (dict(x=[0, 1], y=[0, 1], t=[0.0, 0.1], p=[1, 2]), "p"),  # bad polarity
+        (dict(x=[0, 1, 2], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),  # wrong length
+        (dict(x=[0.5, 1], y=[0, 1], t=[0.0, 0.1], p=[1, -1]), "x"),  # non-integer pixel
+        (dict(x=[0, 1], y=[0, 1], t=np.zeros((2, 1)), p=[1, -1]), "t"),  # wrong shape of t
+        (dict(x=[0, 1], y=[0, 1], t=np.array(["a", "b"]), p=[1, -1]), "t"),  # wrong dtype
+    ],
+)
 def test_event_stream_rejects_bad_input(kwargs, field):
     with pytest.raises(InputError) as e:
         EventStream.from_arrays(**kwargs, width=W, height=H, source="rec/events.npz")
@@ -71,9 +86,10 @@ def test_event_stream_rejects_bad_input(kwargs, field):
 
 
 def test_event_stream_binary_polarity_sort_and_duplicates():
-    ev = EventStream.from_arrays([3, 1, 2], [0, 1, 2], [0.2, 0.1, 0.1], [1, 0, 1], width=W, height=H,
-                                 polarity="binary", sort=True)
-    assert ev.t.tolist() == [0.1, 0.1, 0.2]           # stable sort, duplicate times allowed
+    ev = EventStream.from_arrays(
+        [3, 1, 2], [0, 1, 2], [0.2, 0.1, 0.1], [1, 0, 1], width=W, height=H, polarity="binary", sort=True
+    )
+    assert ev.t.tolist() == [0.1, 0.1, 0.2]  # stable sort, duplicate times allowed
     assert ev.x.tolist() == [1, 2, 3]
     assert ev.p.tolist() == [-1, 1, 1]
     assert ev.x.dtype == np.int16 and ev.p.dtype == np.int8 and ev.t.dtype == np.float64
@@ -97,20 +113,29 @@ def test_event_stream_windows_and_accumulation():
 def test_trajectory_rejects_bad_poses():
     good = np.tile(np.eye(4), (3, 1, 1))
     cases = []
-    dup = (np.array([0.0, 0.0, 0.0]), good, "timestamps")                    # duplicate-only timestamps
+    dup = (np.array([0.0, 0.0, 0.0]), good, "timestamps")  # duplicate-only timestamps
     unsorted = (np.array([0.0, 2.0, 1.0]), good, "timestamps")
     nan_t = (np.array([0.0, np.nan, 1.0]), good, "timestamps")
     nan_pose = good.copy()
     nan_pose[1, 0, 3] = np.nan
     scaled = good.copy()
-    scaled[2, :3, :3] *= 1.5                                                 # not orthonormal
+    scaled[2, :3, :3] *= 1.5  # not orthonormal
     mirror = good.copy()
-    mirror[0, 0, 0] = -1                                                     # det -1
+    mirror[0, 0, 0] = -1  # det -1
     bottom = good.copy()
-    bottom[1, 3, 0] = 0.5                                                    # last row not 0 0 0 1
+    bottom[1, 3, 0] = 0.5  # last row not 0 0 0 1
     t = np.array([0.0, 1.0, 2.0])
-    cases = [dup, unsorted, nan_t, (t, nan_pose, "poses[1]"), (t, scaled, "poses[2]"), (t, mirror, "poses[0]"),
-             (t, bottom, "poses[1]"), (t, good[:2], "poses"), (np.zeros(0), good[:0], "timestamps")]
+    cases = [
+        dup,
+        unsorted,
+        nan_t,
+        (t, nan_pose, "poses[1]"),
+        (t, scaled, "poses[2]"),
+        (t, mirror, "poses[0]"),
+        (t, bottom, "poses[1]"),
+        (t, good[:2], "poses"),
+        (np.zeros(0), good[:0], "timestamps"),
+    ]
     for times, poses, field in cases:
         with pytest.raises(InputError) as e:
             Trajectory(times, poses, source="scene/trajectory.npz")
@@ -137,7 +162,7 @@ def test_se3_interpolation_matches_known_poses():
 
 
 def test_slerp_takes_the_short_way_and_stays_rigid():
-    a, b = _rot_z(np.deg2rad(170)), _rot_z(np.deg2rad(-170))   # 20 degrees apart across +-180
+    a, b = _rot_z(np.deg2rad(170)), _rot_z(np.deg2rad(-170))  # 20 degrees apart across +-180
     tr = Trajectory(np.array([0.0, 1.0]), np.stack([_pose(a, [0, 0, 0]), _pose(b, [0, 0, 0])]))
     mid = tr.interpolate(np.array([0.5]))[0]
     np.testing.assert_allclose(mid[:3, :3], _rot_z(np.pi), atol=1e-12)
@@ -203,14 +228,14 @@ def test_scene_save_refuses_existing_and_is_atomic(tmp_path):
     with pytest.raises(FileExistsError):
         sc.save(tmp_path / "s")
     bad = _scene()
-    bad.gt.depth[0, 0, 0] = np.nan                  # write_npz refuses it after events.npz was written
+    bad.gt.depth[0, 0, 0] = np.nan  # write_npz refuses it after events.npz was written
     with pytest.raises(ValueError):
         bad.save(tmp_path / "s", overwrite=True)
     with pytest.raises(ValueError):
         bad.save(tmp_path / "new")
     assert not (tmp_path / "new").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]          # no temporary folders left
-    assert Scene.load(tmp_path / "s").gt is not None                      # the old scene is intact
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]  # no temporary folders left
+    assert Scene.load(tmp_path / "s").gt is not None  # the old scene is intact
 
 
 def _saved(tmp_path: Path) -> Path:

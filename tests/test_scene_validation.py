@@ -3,6 +3,7 @@ was expected (docs/SCENE_FORMAT.md, "Validation"), and still loads a valid one.
 
 Each test copies the tiny simulated scene, damages one thing and checks the error.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -71,37 +72,40 @@ def test_valid_scene_loads(scene_dir):
 
 
 # ------------------------------------------------------------------------ 1. numbers in scene.yaml
-@pytest.mark.parametrize("key, value, field, expected", [
-    ("sensor.width", "abc", "sensor.width", "an integer"),
-    ("sensor.width", 32.5, "sensor.width", "an integer"),
-    ("sensor.width", True, "sensor.width", "an integer"),
-    ("sensor.height", 0, "sensor.height", "an integer >= 1"),
-    ("events.count", "many", "events.count", "an integer"),
-    ("contrast_threshold", "high", "contrast_threshold", "a finite number > 0"),
-    ("contrast_threshold", -0.25, "contrast_threshold", "a finite number > 0"),
-    ("bounds.aabb", "everywhere", "bounds.aabb", "6 finite numbers"),
-    ("bounds.aabb", [1, 1, 1, -1, -1, -1], "bounds.aabb", "min < max"),
-    ("color", "rgb", "color", "mono, bayer_rggb"),
-    ("extra.gamma", "two", "extra.gamma", "a finite number > 0"),
-    ("extra.log_eps", -1.0, "extra.log_eps", "a finite number > 0"),
-    ("extra.background", float("nan"), "extra.background", "<= 1"),
-    ("extra.refractory_period_s", -1e-4, "extra.refractory_period_s", ">= 0"),
-    ("extra", [1, 2], "extra", "a mapping"),
-    ("camera.fx", "big", "camera.fx", "a finite number > 0"),
-    ("camera.cx", float("nan"), "camera.cx", "a finite number"),
-    ("camera.width", -32, "camera.width", "an integer >= 1"),
-    ("camera.width", 40, "camera.width", "the sensor's width, 32"),
-    ("camera.distortion", [0.0, 0.0], "camera.distortion", "5 finite numbers"),
-    ("format_version", True, "format_version", "1"),
-])
+@pytest.mark.parametrize(
+    "key, value, field, expected",
+    [
+        ("sensor.width", "abc", "sensor.width", "an integer"),
+        ("sensor.width", 32.5, "sensor.width", "an integer"),
+        ("sensor.width", True, "sensor.width", "an integer"),
+        ("sensor.height", 0, "sensor.height", "an integer >= 1"),
+        ("events.count", "many", "events.count", "an integer"),
+        ("contrast_threshold", "high", "contrast_threshold", "a finite number > 0"),
+        ("contrast_threshold", -0.25, "contrast_threshold", "a finite number > 0"),
+        ("bounds.aabb", "everywhere", "bounds.aabb", "6 finite numbers"),
+        ("bounds.aabb", [1, 1, 1, -1, -1, -1], "bounds.aabb", "min < max"),
+        ("color", "rgb", "color", "mono, bayer_rggb"),
+        ("extra.gamma", "two", "extra.gamma", "a finite number > 0"),
+        ("extra.log_eps", -1.0, "extra.log_eps", "a finite number > 0"),
+        ("extra.background", float("nan"), "extra.background", "<= 1"),
+        ("extra.refractory_period_s", -1e-4, "extra.refractory_period_s", ">= 0"),
+        ("extra", [1, 2], "extra", "a mapping"),
+        ("camera.fx", "big", "camera.fx", "a finite number > 0"),
+        ("camera.cx", float("nan"), "camera.cx", "a finite number"),
+        ("camera.width", -32, "camera.width", "an integer >= 1"),
+        ("camera.width", 40, "camera.width", "the sensor's width, 32"),
+        ("camera.distortion", [0.0, 0.0], "camera.distortion", "5 finite numbers"),
+        ("format_version", True, "format_version", "1"),
+    ],
+)
 def test_bad_yaml_values_are_refused(scene_dir, key, value, field, expected):
     _edit(scene_dir, key, value)
     err = _refused(scene_dir, field, expected)
-    assert repr(value)[:4] in str(err)          # says what it got
+    assert repr(value)[:4] in str(err)  # says what it got
 
 
 def test_number_text_and_whole_floats_still_load(scene_dir):
-    _edit(scene_dir, "contrast_threshold", "2.5e-1")   # YAML 1.1 reads 2.5e-1 as text
+    _edit(scene_dir, "contrast_threshold", "2.5e-1")  # YAML 1.1 reads 2.5e-1 as text
     _edit(scene_dir, "sensor.width", 32.0)
     _edit(scene_dir, "extra.gamma", "2.2")
     sc = Scene.load(scene_dir)
@@ -132,14 +136,17 @@ def test_integer_trajectory_times_refused(scene_dir):
 
 
 # ------------------------------------------------------------------------ 4. counts and times in scene.yaml
-@pytest.mark.parametrize("key, value, field, expected, file", [
-    ("events.t_start", 0.5, "events.t_start", "the time of the first event", "scene.yaml"),
-    ("events.t_end", "late", "events.t_end", "a finite number", "scene.yaml"),
-    ("events.t_end", 99.0, "events.t_end", "the time of the last event", "scene.yaml"),
-    ("events.count", 3, "x/y/t/p", "3 events (scene.yaml events.count)", "events.npz"),
-    ("trajectory.count", 3, "timestamps/poses", "3 poses (scene.yaml trajectory.count)", "trajectory.npz"),
-    ("ground_truth.views", 9, "times", "9 views (scene.yaml ground_truth.views)", "gt.npz"),
-])
+@pytest.mark.parametrize(
+    "key, value, field, expected, file",
+    [
+        ("events.t_start", 0.5, "events.t_start", "the time of the first event", "scene.yaml"),
+        ("events.t_end", "late", "events.t_end", "a finite number", "scene.yaml"),
+        ("events.t_end", 99.0, "events.t_end", "the time of the last event", "scene.yaml"),
+        ("events.count", 3, "x/y/t/p", "3 events (scene.yaml events.count)", "events.npz"),
+        ("trajectory.count", 3, "timestamps/poses", "3 poses (scene.yaml trajectory.count)", "trajectory.npz"),
+        ("ground_truth.views", 9, "times", "9 views (scene.yaml ground_truth.views)", "gt.npz"),
+    ],
+)
 def test_yaml_counts_and_times_checked_against_arrays(scene_dir, key, value, field, expected, file):
     _edit(scene_dir, key, value)
     _refused(scene_dir, field, expected, file)
@@ -161,7 +168,7 @@ def test_optional_blocks_may_be_null(scene_dir):
 # ------------------------------------------------------------------------ 5. ground truth
 def test_negative_depth_refused_zero_depth_allowed(scene_dir):
     depth = np.load(scene_dir / "gt.npz")["depth"].copy()
-    depth[0] = 0.0                                      # background: allowed
+    depth[0] = 0.0  # background: allowed
     _npz_edit(scene_dir, "gt.npz", depth=depth)
     assert Scene.load(scene_dir).gt.depth[0].max() == 0
     depth[0, 1, 2] = -5.0
@@ -228,8 +235,10 @@ def test_object_array_named(scene_dir):
     assert "allow_pickle" not in str(err)
 
 
-@pytest.mark.parametrize("name, field", [("events.npz", "events.file"), ("trajectory.npz", "trajectory.file"),
-                                         ("gt.npz", "ground_truth.file")])
+@pytest.mark.parametrize(
+    "name, field",
+    [("events.npz", "events.file"), ("trajectory.npz", "trajectory.file"), ("gt.npz", "ground_truth.file")],
+)
 def test_missing_file_names_its_entry(scene_dir, name, field):
     (scene_dir / name).unlink()
     err = _refused(scene_dir, field, "the file it names to exist")

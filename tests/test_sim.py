@@ -1,4 +1,5 @@
 """The simulator end to end: event physics, ground-truth flow and depth, determinism, colour, CLI."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -93,8 +94,17 @@ def test_flow_and_depth_of_a_translating_camera_match_the_analytic_values(tmp_pa
     lines = [f"{t} {-0.05 + v * t} {-z} 0 {q[0]} {q[1]} {q[2]} {q[3]}" for t in times]
     traj = tmp_path / "traj.txt"
     traj.write_text("# t px py pz qx qy qz qw\n" + "\n".join(lines) + "\n")
-    c = cfg(width=64, height=48, scene="mesh", mesh_path=str(obj), mesh_up_axis="z", trajectory="file",
-            trajectory_file=str(traj), fov_deg=60, gt__every=2)
+    c = cfg(
+        width=64,
+        height=48,
+        scene="mesh",
+        mesh_path=str(obj),
+        mesh_up_axis="z",
+        trajectory="file",
+        trajectory_file=str(traj),
+        fov_deg=60,
+        gt__every=2,
+    )
     scene = simulate(c, progress=False)
     assert len(scene.trajectory) == 11
     gt = scene.gt
@@ -127,9 +137,8 @@ def test_flow_moves_the_rendered_image():
             ok &= np.hypot(gx, gy) < 0.05  # no occlusion edge nearby
             assert ok.sum() > 300
 
-            def err(scale: float) -> float:
-                warped = cv2.remap(Ib, xx + scale * flow[..., 0] * dt, yy + scale * flow[..., 1] * dt,
-                                   cv2.INTER_LINEAR)
+            def err(scale: float, Ia=Ia, Ib=Ib, flow=flow, ok=ok) -> float:  # this pair's images
+                warped = cv2.remap(Ib, xx + scale * flow[..., 0] * dt, yy + scale * flow[..., 1] * dt, cv2.INTER_LINEAR)
                 return float(np.abs(warped - Ia)[ok].mean())
 
             e0, e1 = err(0.0), err(1.0)
@@ -192,8 +201,16 @@ def test_scene_folder_meta_preview_and_progress(tmp_path, capsys):
 
 def test_cli_writes_a_scene_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "cli"
-    args = ["simulate", "width=40", "height=30", "views=12", "events.contrast_threshold=0.3", "--out", str(out),
-            "--quiet"]
+    args = [
+        "simulate",
+        "width=40",
+        "height=30",
+        "views=12",
+        "events.contrast_threshold=0.3",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
     assert main(args) == 0
     assert str(out) in capsys.readouterr().out
     scene = Scene.load(out)

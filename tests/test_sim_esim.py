@@ -1,23 +1,45 @@
 """The ESIM event generator on synthetic log-intensity signals (no rendering)."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from fastev.sim.esim import (EsimSettings, EventBuffer, EventGenerator, bayer_channels, log_intensity, sensor_image,
-                             subdivisions)
+from fastev.sim.esim import (
+    EsimSettings,
+    EventBuffer,
+    EventGenerator,
+    bayer_channels,
+    log_intensity,
+    sensor_image,
+    subdivisions,
+)
 
 
 def settings(**kw) -> EsimSettings:
-    base = dict(threshold_pos=0.25, threshold_neg=0.25, threshold_sigma=0.0, threshold_min=0.01, log_eps=0.1,
-                gamma=2.2, adaptive_fraction=0.5, max_subdivisions=8, refractory=0.0, shot_noise_rate=0.0,
-                leak_rate=0.0)
+    base = dict(
+        threshold_pos=0.25,
+        threshold_neg=0.25,
+        threshold_sigma=0.0,
+        threshold_min=0.01,
+        log_eps=0.1,
+        gamma=2.2,
+        adaptive_fraction=0.5,
+        max_subdivisions=8,
+        refractory=0.0,
+        shot_noise_rate=0.0,
+        leak_rate=0.0,
+    )
     base.update(kw)
     return EsimSettings(**base)
 
 
-def run(L: np.ndarray,  # [F, H, W]
-        times: np.ndarray, s: EsimSettings, seed: int = 0):
+def run(
+    L: np.ndarray,  # [F, H, W]
+    times: np.ndarray,
+    s: EsimSettings,
+    seed: int = 0,
+):
     gen = EventGenerator(L[0], times[0], s, np.random.default_rng(seed))
     buf = EventBuffer()
     for t, Lk in zip(times[1:], L[1:]):
@@ -115,8 +137,8 @@ def test_subdivisions_follow_the_largest_change():
     s = settings(max_subdivisions=8)
     La = np.zeros((2, 3))
     Lb = La.copy()
-    Lb[0, 0] = 0.3       # 0.3 / (0.5 * 0.25) -> 3 parts
-    Lb[1, 2] = 5.0       # a silhouette step, left out below
+    Lb[0, 0] = 0.3  # 0.3 / (0.5 * 0.25) -> 3 parts
+    Lb[1, 2] = 5.0  # a silhouette step, left out below
     valid = np.ones((2, 3), bool)
     valid[1, 2] = False
     assert subdivisions(La, Lb, valid, s) == 3
@@ -127,7 +149,7 @@ def test_subdivisions_follow_the_largest_change():
 
 def test_log_intensity_and_sensor_images():
     v = np.array([0.0, 0.5, 1.0])
-    np.testing.assert_allclose(log_intensity(v, 0.1, 2.2), np.log(0.1 + v ** 2.2))
+    np.testing.assert_allclose(log_intensity(v, 0.1, 2.2), np.log(0.1 + v**2.2))
     ch = bayer_channels(2, 2)
     assert ch.tolist() == [[0, 1], [1, 2]]
     rgb = np.zeros((4, 4, 3), np.float32)

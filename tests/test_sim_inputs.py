@@ -1,13 +1,12 @@
 """Simulator inputs: config checking, OBJ meshes, trajectory files, orbits, the built-in scene."""
-from __future__ import annotations
 
-from pathlib import Path
+from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from conftest import NO_DATA, SHARED_DATA as SHARED
-
+from conftest import NO_DATA
+from conftest import SHARED_DATA as SHARED
 from fastev.config import load_config
 from fastev.errors import InputError
 from fastev.sim.builtin import build_builtin_scene
@@ -15,7 +14,6 @@ from fastev.sim.mesh import Material, load_mesh_scene, load_obj, noise_waves, ve
 from fastev.sim.orbit import Orbit, read_trajectory_file
 from fastev.sim.settings import Section
 from fastev.sim.simulate import make_renderer, simulate
-
 from tool_loader import load_tool
 
 MATERIAL = Material("checker", 5.0, 3.0, (0.1, 0.1, 0.1), (0.9, 0.9, 0.9))
@@ -26,30 +24,35 @@ def cfg(*overrides: str) -> dict:
     return load_config(overrides=[f"simulate.{o}" for o in overrides])["simulate"]
 
 
-@pytest.mark.parametrize("override, key", [
-    ("width=-3", "simulate.width"),
-    ("height=1.5", "simulate.height"),
-    ("events.contrast_threshold=0", "simulate.events.contrast_threshold"),
-    ("events.threshold_sigma=-0.1", "simulate.events.threshold_sigma"),
-    ("events.max_subdivisions=0", "simulate.events.max_subdivisions"),
-    ("events.gamma=nan", "simulate.events.gamma"),
-    ("color=rgb", "simulate.color"),
-    ("device=gpu", "simulate.device"),
-    ("scene=mesh", "simulate.mesh_path"),
-    ("scene=nerf", "simulate.scene"),
-    ("trajectory=file", "simulate.trajectory_file"),
-    ("views=1", "simulate.views"),
-    ("orbit.elevation_deg=85", "simulate.orbit.wobble_deg"),
-    ("orbit.radius=0", "simulate.orbit.radius"),
-    ("lighting.ambient=0.5", "simulate.lighting.diffuse"),
-    ("gt.every=0", "simulate.gt.every"),
-    ("seed=true", "simulate.seed"),
-    ("material.color_a=[1, 2]", "simulate.material.color_a"),
-    ("builtin.primitives=[{shape: cone, center: [0, 0, 0], material: 0}]", "simulate.builtin.primitives[0].shape"),
-    ("builtin.primitives=[{shape: sphere, center: [0, 0, 0], radius: 1, material: 7}]",
-     "simulate.builtin.primitives[0].material"),
-    ("orbit.radius=1.02", "simulate.fov_deg"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("width=-3", "simulate.width"),
+        ("height=1.5", "simulate.height"),
+        ("events.contrast_threshold=0", "simulate.events.contrast_threshold"),
+        ("events.threshold_sigma=-0.1", "simulate.events.threshold_sigma"),
+        ("events.max_subdivisions=0", "simulate.events.max_subdivisions"),
+        ("events.gamma=nan", "simulate.events.gamma"),
+        ("color=rgb", "simulate.color"),
+        ("device=gpu", "simulate.device"),
+        ("scene=mesh", "simulate.mesh_path"),
+        ("scene=nerf", "simulate.scene"),
+        ("trajectory=file", "simulate.trajectory_file"),
+        ("views=1", "simulate.views"),
+        ("orbit.elevation_deg=85", "simulate.orbit.wobble_deg"),
+        ("orbit.radius=0", "simulate.orbit.radius"),
+        ("lighting.ambient=0.5", "simulate.lighting.diffuse"),
+        ("gt.every=0", "simulate.gt.every"),
+        ("seed=true", "simulate.seed"),
+        ("material.color_a=[1, 2]", "simulate.material.color_a"),
+        ("builtin.primitives=[{shape: cone, center: [0, 0, 0], material: 0}]", "simulate.builtin.primitives[0].shape"),
+        (
+            "builtin.primitives=[{shape: sphere, center: [0, 0, 0], radius: 1, material: 7}]",
+            "simulate.builtin.primitives[0].material",
+        ),
+        ("orbit.radius=1.02", "simulate.fov_deg"),
+    ],
+)
 def test_bad_config_values_name_their_key(override, key, tmp_path):
     with pytest.raises(InputError) as e:
         simulate(cfg(override), out_dir=tmp_path / "never", progress=False)
@@ -64,6 +67,7 @@ def test_missing_mesh_file_and_texture_without_uvs(tmp_path):
     obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     tex = tmp_path / "tex.png"
     import cv2
+
     cv2.imwrite(str(tex), np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(InputError, match="vt"):
         load_mesh_scene(Section(cfg("scene=mesh", f"mesh_path={obj}", f"texture_path={tex}")), MATERIAL, WAVES)
@@ -71,8 +75,10 @@ def test_missing_mesh_file_and_texture_without_uvs(tmp_path):
 
 def test_obj_reader_triangulates_polygons_and_reads_uvs(tmp_path):
     p = tmp_path / "quad.obj"
-    p.write_text("# a quad\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
-                 "vn 0 0 1\nf 1/1/1 2/2/1 3/3/1 -1/-1/1\n")
+    p.write_text(
+        "# a quad\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+        "vn 0 0 1\nf 1/1/1 2/2/1 3/3/1 -1/-1/1\n"
+    )
     V, F, uv = load_obj(p)
     assert V.shape == (4, 3) and F.tolist() == [[0, 1, 2], [0, 2, 3]]
     np.testing.assert_allclose(uv[1], [[0, 0], [1, 1], [0, 1]])
@@ -107,8 +113,15 @@ def test_trajectory_files_text_and_npz(tmp_path):
 
 
 def test_orbit_looks_at_the_origin_from_its_radius_and_elevation():
-    o = Orbit(radius=3.0, elevation_deg=20.0, wobble_deg=10.0, wobble_cycles=2.0, turns=1.0, start_azimuth_deg=0.0,
-              duration=1.0)
+    o = Orbit(
+        radius=3.0,
+        elevation_deg=20.0,
+        wobble_deg=10.0,
+        wobble_cycles=2.0,
+        turns=1.0,
+        start_azimuth_deg=0.0,
+        duration=1.0,
+    )
     t = np.linspace(0, 1, 41)
     P = o.poses_at(t)
     c = P[:, :3, 3]
@@ -138,6 +151,7 @@ def test_builtin_scene_fits_the_unit_sphere_with_outward_normals():
 def test_renders_are_consistent_and_textured():
     c = cfg("width=64", "height=48")
     from fastev.scene import look_at
+
     pose = look_at(np.array([3.0, 0.5, 1.0]), np.zeros(3))
     with make_renderer(c) as r:
         a = r.render(pose, points=True)
@@ -152,18 +166,25 @@ def test_renders_are_consistent_and_textured():
     np.testing.assert_allclose(cam_pts[:, 2], a.depth[m], rtol=1e-5)
 
 
-@pytest.mark.skipif(not (SHARED / "meshes" / "spot" / "spot_triangulated.obj").is_file(),
-                    reason=f"the Spot mesh is {NO_DATA}")
+@pytest.mark.skipif(
+    not (SHARED / "meshes" / "spot" / "spot_triangulated.obj").is_file(), reason=f"the Spot mesh is {NO_DATA}"
+)
 def test_spot_with_its_texture_renders_from_the_shared_data():
     spot = SHARED / "meshes" / "spot"
-    c = cfg("scene=mesh", f"mesh_path={spot / 'spot_triangulated.obj'}", f"texture_path={spot / 'spot_texture.png'}",
-            "width=64", "height=48")
+    c = cfg(
+        "scene=mesh",
+        f"mesh_path={spot / 'spot_triangulated.obj'}",
+        f"texture_path={spot / 'spot_texture.png'}",
+        "width=64",
+        "height=48",
+    )
     m = load_mesh_scene(Section(c), MATERIAL, WAVES)
     assert m.name == "spot_triangulated" and m.texture.shape == (1024, 1024, 3) and m.corner_uv.shape == (5856, 3, 2)
     assert abs(np.linalg.norm(m.vertices, axis=1).max() - 1.0) < 1e-5
     V_file = load_obj(spot / "spot_triangulated.obj")[0]
     assert np.corrcoef(V_file[:, 1], m.vertices[:, 2])[0, 1] > 0.9999  # the file's y-up turned to world z-up
     from fastev.scene import look_at
+
     with make_renderer(c) as r:
         f = r.render(look_at(np.array([3.0, 0.0, 0.5]), np.zeros(3)))
     assert f.mask.mean() > 0.1 and f.rgb[f.mask].std() > 0.05
@@ -176,8 +197,23 @@ def _benchmark_tool():
 def test_benchmark_scene_tool_makes_small_scenes(tmp_path, capsys):
     tool = _benchmark_tool()
     only = ["builtin", "spot", "teapot"] if (SHARED / "meshes" / "teapot.obj").is_file() else ["builtin"]
-    assert tool.main(["--out", str(tmp_path), "--data", str(SHARED), "--only", *only, "--quiet",
-                      "width=32", "height=24", "views=10"]) == 0
+    assert (
+        tool.main(
+            [
+                "--out",
+                str(tmp_path),
+                "--data",
+                str(SHARED),
+                "--only",
+                *only,
+                "--quiet",
+                "width=32",
+                "height=24",
+                "views=10",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     for name in only:
         assert f"{name}: " in out and " s\n" in out

@@ -1,4 +1,5 @@
 """tools/suite_curves.py: a suite's learning curves redrawn from its JSON."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,13 @@ def _curve(psnrs):
 
 
 def test_redraws_the_curves_of_a_suite_json(tmp_path):
-    suite = {"bench": {"steps": 300}, "runs": {"full (density patches)": {"curve": _curve([18.0, 21.0, 24.0])},
-                                              "event loss only": {"curve": _curve([18.5, 19.0, 19.2])}}}
+    suite = {
+        "bench": {"steps": 300},
+        "runs": {
+            "full (density patches)": {"curve": _curve([18.0, 21.0, 24.0])},
+            "event loss only": {"curve": _curve([18.5, 19.0, 19.2])},
+        },
+    }
     (tmp_path / "ablation.json").write_text(json.dumps(suite))
     out = tmp_path / "curves.png"
     assert load_tool("suite_curves").main([str(tmp_path / "ablation.json"), str(out)]) == 0
@@ -28,8 +34,10 @@ def test_redraws_the_curves_of_a_suite_json(tmp_path):
 
 
 def test_a_runs_done_list_is_read_too(tmp_path):
-    done = [{"run_dir": "ablation_0", "steps": 600, "curve": _curve([18.0, 20.0])},
-            {"run_dir": "ablation_1", "steps": 600, "curve": _curve([17.0, 22.0])}]
+    done = [
+        {"run_dir": "ablation_0", "steps": 600, "curve": _curve([18.0, 20.0])},
+        {"run_dir": "ablation_1", "steps": 600, "curve": _curve([17.0, 22.0])},
+    ]
     (tmp_path / "runs_done.json").write_text(json.dumps(done))
     out = tmp_path / "c.png"
     assert load_tool("suite_curves").main([str(tmp_path / "runs_done.json"), str(out)]) == 0
@@ -42,4 +50,4 @@ def test_a_file_without_curves_is_refused_by_name(tmp_path, capsys):
     assert load_tool("suite_curves").main([str(tmp_path / "x.json"), str(out)]) == 2
     err = capsys.readouterr().err
     assert "x.json" in err and "runs.*.curve" in err and "['full']" in err
-    assert not out.exists()   # nothing written
+    assert not out.exists()  # nothing written

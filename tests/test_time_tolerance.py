@@ -1,5 +1,6 @@
 """Times derived from one clock by different float64 formulas must agree: a scene whose last event and
 last pose meet is always accepted (coverage checks, interpolation, anchors, ground-truth views)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -40,7 +41,7 @@ def test_eventnerf_pose_times_windows_and_anchors_agree(scale):
         f = int(rng.integers(2, 1200))
         t_max = float(rng.uniform(0.2, 1.0)) * scale
         times = np.array([i / (f - 1) * t_max for i in range(f)])
-        if scale >= 1e9:   # an absolute clock: the poses start far from 0
+        if scale >= 1e9:  # an absolute clock: the poses start far from 0
             times = times * 1e-9 + scale
         tr = _orbit(times)
         w = make_windows(times, int(rng.integers(1, 60)), seed=int(rng.integers(0, 100)))
@@ -61,7 +62,7 @@ def test_tolerance_is_tight():
     with pytest.raises(InputError) as e:
         tr.interpolate(np.array([1.0 + 1e-6]))
     assert e.value.field == "timestamps"
-    assert time_tolerance(1.7e9) < 1e-4   # an absolute seconds clock keeps sub-0.1 ms checks
+    assert time_tolerance(1.7e9) < 1e-4  # an absolute seconds clock keeps sub-0.1 ms checks
 
 
 def test_ground_truth_view_times_at_the_span_ends():

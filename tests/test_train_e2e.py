@@ -1,4 +1,5 @@
 """End to end on the CPU: train both archs with all losses, resume, roll back a NaN, eval, render."""
+
 from __future__ import annotations
 
 import json
@@ -67,7 +68,7 @@ def test_per_pixel_thresholds_learn_where_events_are_and_are_reported(tiny_scene
     offsets = load_checkpoint(latest_checkpoint(run))["model"]["pixel_log_c"]
     assert offsets.shape == (2, 24, 32) and torch.isfinite(offsets).all()
     seen = load_checkpoint(latest_checkpoint(run))["model"]["pixel_seen"]
-    assert 0 < seen.float().mean() < 1   # only pixel-polarities some sampled window's events spoke for
+    assert 0 < seen.float().mean() < 1  # only pixel-polarities some sampled window's events spoke for
     assert torch.count_nonzero(offsets[~seen]) == 0 and torch.count_nonzero(offsets[seen]) > 0
     # centred: the offsets are relative to C, which keeps the scale (their mean over the seen ones is 0)
     assert abs(float(offsets[seen].mean())) < 1e-5
@@ -290,7 +291,7 @@ def test_value_checks_run_every_nth_step_and_a_nan_between_them_still_diverges(t
     monkeypatch.setattr(trainer, "compute_losses", recorded)
     summary = trainer.run()
     assert summary["steps"] == 5
-    assert forward == [True, False, False, True, False] and backward == forward   # steps 0 and 3 checked
+    assert forward == [True, False, False, True, False] and backward == forward  # steps 0 and 3 checked
 
     # a NaN position on an unchecked step: the kernel's NaN features reach the loss, and the divergence
     # check sees it; on a checked step the hash encoding refuses it

@@ -1,6 +1,7 @@
 """The web viewer: what it renders (no browser), and the page as a person uses it (headless Chromium
 through Playwright: the canvas shows the rendered field, a drag on it moves the camera, the mode
 dropdown switches to depth). Skips with the reason where viser, Playwright or Chromium is missing."""
+
 from __future__ import annotations
 
 import os
@@ -75,9 +76,14 @@ def test_modes_render_what_eval_renders(run):
 
 def test_views_are_small_while_moving_and_full_when_still(run):
     scene, cfg, model, _ = load_run(run, "cpu")
-    v = Viewer(model, scene, scene_windows(scene, cfg["train"]),
-               ViewerSettings(port=_free_port(), full_side=40, moving_side=12, still_s=0.2))
+    v = Viewer(
+        model,
+        scene,
+        scene_windows(scene, cfg["train"]),
+        ViewerSettings(port=_free_port(), full_side=40, moving_side=12, still_s=0.2),
+    )
     try:
+
         class _Scene:
             def __init__(self):
                 self.images = []
@@ -85,19 +91,19 @@ def test_views_are_small_while_moving_and_full_when_still(run):
             def set_background_image(self, image, **kw):
                 self.images.append(image)
 
-        class _FakeClient:   # the server's side of a browser: its scene handle
+        class _FakeClient:  # the server's side of a browser: its scene handle
             scene = _Scene()
 
         from fastev.viewer.server import _Client
 
         fake = _FakeClient()
         v._clients[1] = _Client(scene.gt.poses[0], np.deg2rad(50), 4 / 3, time.perf_counter(), None, fake)
-        assert v.step() == 1 and max(fake.scene.images[-1].shape[:2]) == 12   # moving: small
-        assert v.step() == 0                                                  # nothing new to draw
+        assert v.step() == 1 and max(fake.scene.images[-1].shape[:2]) == 12  # moving: small
+        assert v.step() == 0  # nothing new to draw
         time.sleep(0.25)
-        assert v.step() == 1 and max(fake.scene.images[-1].shape[:2]) == 40   # still: full size
+        assert v.step() == 1 and max(fake.scene.images[-1].shape[:2]) == 40  # still: full size
         assert v.step() == 0
-        v.bump(step=7)                                                        # new weights: drawn again
+        v.bump(step=7)  # new weights: drawn again
         assert v.step() == 1
         assert set(v.frame_rates()) == {12, 40}
     finally:
@@ -109,18 +115,32 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
     sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright (pip install playwright) is not installed")
     scene, cfg, model, _ = load_run(run, "cpu")
     port = _free_port()
-    v = Viewer(model, scene, scene_windows(scene, cfg["train"]),
-               ViewerSettings(port=port, full_side=64, moving_side=16, still_s=0.3))
+    v = Viewer(
+        model,
+        scene,
+        scene_windows(scene, cfg["train"]),
+        ViewerSettings(port=port, full_side=64, moving_side=16, still_s=0.3),
+    )
     found: dict = {}
     errors: list[BaseException] = []
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
 
-    def browse():   # the person: open the page, look, drag the view, switch to depth
+    def browse():  # the person: open the page, look, drag the view, switch to depth
         try:
             with sync_api.sync_playwright() as pw:
-                browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=[
-                    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                    "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+                browser = pw.chromium.launch(
+                    executable_path=CHROMIUM,
+                    headless=True,
+                    args=[
+                        "--no-sandbox",
+                        "--disable-gpu",
+                        "--disable-quic",
+                        "--no-first-run",
+                        "--disable-background-networking",
+                        "--disable-component-update",
+                        "--disable-sync",
+                    ],
+                )
                 page = browser.new_page(viewport={"width": 900, "height": 600})
                 page.goto(f"http://127.0.0.1:{port}", wait_until="load")
                 canvas = page.locator("canvas").first
@@ -129,7 +149,7 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
                 deadline = time.time() + 60
                 while v.stats.frames < 2 and time.time() < deadline:
                     time.sleep(0.2)
-                time.sleep(4.0)   # the page fades its loading screen out
+                time.sleep(4.0)  # the page fades its loading screen out
                 page.screenshot(path=str(ARTIFACTS / "viewer_loaded.png"))
                 found["frames_before"] = v.stats.frames
                 box = canvas.bounding_box()
@@ -146,13 +166,13 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
                 found["after"] = page.screenshot(path=str(ARTIFACTS / "viewer_after_drag.png"))
                 found["frames_after"] = v.stats.frames
                 found["camera_after"] = next(iter(v._clients.values())).c2w.copy()
-                page.get_by_role("combobox").first.click()   # the viewer's "Show" control
+                page.get_by_role("combobox").first.click()  # the viewer's "Show" control
                 page.get_by_role("option", name="depth").click()
                 time.sleep(2.0)
                 found["mode"] = v.mode
                 page.screenshot(path=str(ARTIFACTS / "viewer_depth.png"))
                 browser.close()
-        except BaseException as e:   # reported in the main thread
+        except BaseException as e:  # reported in the main thread
             errors.append(e)
 
     camera_before = None
@@ -160,7 +180,7 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
     t.start()
     try:
         deadline = time.time() + 120
-        while t.is_alive() and time.time() < deadline:   # rendering stays in this thread (Taichi's)
+        while t.is_alive() and time.time() < deadline:  # rendering stays in this thread (Taichi's)
             if v.step() == 0:
                 time.sleep(0.02)
             if camera_before is None and v._clients:
@@ -180,11 +200,11 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
         x1, y1 = int(box["x"] + 0.45 * box["width"]), int(box["y"] + 0.95 * box["height"])
         shown = after[y0:y1, x0:x1].astype(float)
         sent = cv2.resize(found["sent"], (int(box["width"]), int(box["height"])), interpolation=cv2.INTER_LINEAR)
-        sent = sent[y0 - int(box["y"]):y1 - int(box["y"]), x0 - int(box["x"]):x1 - int(box["x"])].astype(float)
+        sent = sent[y0 - int(box["y"]) : y1 - int(box["y"]), x0 - int(box["x"]) : x1 - int(box["x"])].astype(float)
         cv2.imwrite(str(ARTIFACTS / "viewer_sent.png"), found["sent"][..., ::-1])
         to_render = np.abs(shown - sent).mean()
         assert to_render < 12, f"the canvas differs from the rendered view by {to_render:.1f} / 255 on average"
-        if np.abs(sent - 255).mean() > 20:   # a render unlike a white page: the page is not blank either
+        if np.abs(sent - 255).mean() > 20:  # a render unlike a white page: the page is not blank either
             assert np.abs(shown - 255).mean() > 15, "the canvas is blank"
         assert found["frames_after"] > found["frames_before"], "dragging did not render new views"
         assert not np.allclose(camera_before, found["camera_after"]), "the drag did not move the camera"

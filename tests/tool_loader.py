@@ -1,4 +1,5 @@
 """Load a script of tools/ as a module, for the tests of the tools (they are scripts, not a package)."""
+
 from __future__ import annotations
 
 import importlib.util

@@ -7,6 +7,7 @@ Each tools/bench/<group>.py exposes ``bench_cases(device, quick)``; every case i
 forward + backward, kernel and reference, as the median of ``--repeats`` runs after warm-up
 (CUDA-synchronised). Ratio = reference ms / kernel ms (forward + backward).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -62,10 +63,20 @@ def _with_checks_off(case: dict) -> list[dict]:
         def run():
             with value_checks(False):
                 return fn()
+
         return run
 
-    return [case, {**case, "op": case["op"] + ", value checks off", "kernel_fwd": off(case["kernel_fwd"]),
-                   "kernel_fwdbwd": off(case["kernel_fwdbwd"]), "ref_fwd": None, "ref_fwdbwd": None}]
+    return [
+        case,
+        {
+            **case,
+            "op": case["op"] + ", value checks off",
+            "kernel_fwd": off(case["kernel_fwd"]),
+            "kernel_fwdbwd": off(case["kernel_fwdbwd"]),
+            "ref_fwd": None,
+            "ref_fwdbwd": None,
+        },
+    ]
 
 
 def run(device: str, quick: bool, repeats: int, groups=GROUPS) -> list[dict]:
@@ -105,13 +116,17 @@ def _bwd(r: dict) -> str:
 
 
 def _fmt_row(r: dict) -> str:
-    return (f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_bwd(r)} | {_f(r['ref_fwd_ms'])} | "
-            f"{_f(r['ref_fwdbwd_ms'])} | {_x(r['ratio_fwd'])} | {_x(r['ratio_fwdbwd'])} | "
-            f"{_f(r['throughput_fwd_per_s'], '.3g')} {r['unit']}/s |")
+    return (
+        f"| {r['op']} | {r['size']} | {_f(r['kernel_fwd_ms'])} | {_bwd(r)} | {_f(r['ref_fwd_ms'])} | "
+        f"{_f(r['ref_fwdbwd_ms'])} | {_x(r['ratio_fwd'])} | {_x(r['ratio_fwdbwd'])} | "
+        f"{_f(r['throughput_fwd_per_s'], '.3g')} {r['unit']}/s |"
+    )
 
 
-HEADER = ("| op | size | kernel fwd ms | kernel bwd ms | ref fwd ms | ref fwd+bwd ms | ratio fwd | ratio fwd+bwd | "
-          "kernel throughput (fwd) |\n|---|---|---|---|---|---|---|---|---|")
+HEADER = (
+    "| op | size | kernel fwd ms | kernel bwd ms | ref fwd ms | ref fwd+bwd ms | ratio fwd | ratio fwd+bwd | "
+    "kernel throughput (fwd) |\n|---|---|---|---|---|---|---|---|---|"
+)
 
 
 def main(argv=None) -> int:
@@ -129,11 +144,16 @@ def main(argv=None) -> int:
     rows = run(a.device, a.quick, a.repeats, a.groups)
     cmd = "python tools/bench_kernels.py " + " ".join(sys.argv[1:])
     if a.markdown:
-        md = [f"Kernels vs torch references, {date.today()}, commit {info['commit']}, "
-              f"{info.get('gpu', info['cpu'])} (torch {info['torch']}, taichi {info['taichi']}, warp {info['warp']}"
-              f"{', CUDA ' + str(info.get('cuda')) + ', driver ' + info.get('driver', '') if 'gpu' in info else ''}); "
-              f"`{cmd}`; medians of {a.repeats} runs; kernel bwd = median fwd+bwd - median fwd.", "", HEADER,
-              *(_fmt_row(r) for r in rows), ""]
+        md = [
+            f"Kernels vs torch references, {date.today()}, commit {info['commit']}, "
+            f"{info.get('gpu', info['cpu'])} (torch {info['torch']}, taichi {info['taichi']}, warp {info['warp']}"
+            f"{', CUDA ' + str(info.get('cuda')) + ', driver ' + info.get('driver', '') if 'gpu' in info else ''}); "
+            f"`{cmd}`; medians of {a.repeats} runs; kernel bwd = median fwd+bwd - median fwd.",
+            "",
+            HEADER,
+            *(_fmt_row(r) for r in rows),
+            "",
+        ]
         write_text(a.markdown, "\n".join(md))
     if a.json:
         write_json(a.json, {"machine": info, "rows": rows, "command": cmd})

@@ -10,6 +10,7 @@ Builds per-frame cumulative polarity sums like the trainer's (default 346 x 260,
 another file (e.g. an older ``fastev/sampling.py`` from ``git show REV:fastev/sampling.py``), so an
 old and a new sampler are timed on the same machine with the same inputs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,9 +45,12 @@ def synthetic_cumulative(frames: int = 1001, height: int = 260, width: int = 346
     steps = torch.randint(-1, 2, (frames, height, width), generator=g, dtype=torch.int16)
     steps *= (torch.rand(frames, height, width, generator=g) < 0.05).to(torch.int16)
     longest = min(99, frames - 2)
-    start = torch.randint(0, frames - longest - 1, (frames - 2,), generator=g)   # the draws of earlier runs at 1001
-    return (torch.cumsum(steps, 0, dtype=torch.int16), start,
-            start + torch.randint(1, longest + 1, (frames - 2,), generator=g))
+    start = torch.randint(0, frames - longest - 1, (frames - 2,), generator=g)  # the draws of earlier runs at 1001
+    return (
+        torch.cumsum(steps, 0, dtype=torch.int16),
+        start,
+        start + torch.randint(1, longest + 1, (frames - 2,), generator=g),
+    )
 
 
 def main(argv=None) -> int:
@@ -62,8 +66,10 @@ def main(argv=None) -> int:
         ap.error(f"--shape: expected at least 3 frames and 2 x 2 pixels, got {a.shape}")
     cls = _sampler_class(a.module)
     cum, start, end = synthetic_cumulative(*a.shape)
-    print(f"sampler {a.module or 'fastev.sampling'}, {a.pixels} pixels x {a.windows} windows per step, "
-          f"{tuple(cum.shape)} cumulative sums, {len(start)} windows, torch threads {torch.get_num_threads()}")
+    print(
+        f"sampler {a.module or 'fastev.sampling'}, {a.pixels} pixels x {a.windows} windows per step, "
+        f"{tuple(cum.shape)} cumulative sums, {len(start)} windows, torch threads {torch.get_num_threads()}"
+    )
     for strategy in a.strategies:
         cfg = {**load_defaults()["train"]["sampling"], "strategy": strategy}
         t = time.perf_counter()
@@ -74,8 +80,10 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             sampler.sample(a.pixels, a.windows)
             times.append(time.perf_counter() - t)
-        print(f"{strategy}: {1e3 * statistics.median(times):.2f} ms per step (median of {a.repeats}), "
-              f"set-up {setup:.2f} s")
+        print(
+            f"{strategy}: {1e3 * statistics.median(times):.2f} ms per step (median of {a.repeats}), "
+            f"set-up {setup:.2f} s"
+        )
     return 0
 
 

@@ -12,6 +12,7 @@ L1 error of that prediction relative to the L1 of predicting no events at all:
 ``sum |pred - E| / sum |E|``. Below 1 the linear model carries information about E; at or above 1
 it does worse than zero, and a loss built on it teaches wrong gradients.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,8 @@ from validate_prior import centred_windows  # noqa: E402
 
 from fastev.config import load_config  # noqa: E402
 from fastev.losses import log_intensity  # noqa: E402
-from fastev.train.trainer import event_settings  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
+from fastev.train.trainer import event_settings  # noqa: E402
 
 
 def summed_polarity(scene: Scene, t0: float, t1: float) -> np.ndarray:
@@ -42,7 +43,7 @@ def linear_model_errors(scene: Scene, frames: int, bins: list[float]) -> list[tu
     gt = scene.gt
     import torch
 
-    C, eps, gamma = event_settings(scene, load_config([], [])["train"])   # as the trainer reads them
+    C, eps, gamma = event_settings(scene, load_config([], [])["train"])  # as the trainer reads them
     w = centred_windows(scene.trajectory.timestamps, gt.times, frames)
     edges = np.array([0.0, *bins, np.inf])
     acc = np.zeros((len(edges) - 1, 3))
@@ -51,7 +52,7 @@ def linear_model_errors(scene: Scene, frames: int, bins: list[float]) -> list[tu
         img = img.mean(-1) if img.ndim == 3 else img
         L = log_intensity(torch.from_numpy(img), gamma, eps).numpy()
         gy, gx = np.gradient(L)
-        d = gt.flow[v].astype(np.float64) * (w.t1[v] - w.t0[v])          # [H, Wd, 2] px over the window
+        d = gt.flow[v].astype(np.float64) * (w.t1[v] - w.t0[v])  # [H, Wd, 2] px over the window
         pred = -(gx * d[..., 0] + gy * d[..., 1])
         E = C * summed_polarity(scene, w.t0[v], w.t1[v])
         m = gt.mask[v] if gt.mask is not None else np.ones(L.shape, bool)

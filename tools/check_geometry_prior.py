@@ -27,6 +27,7 @@ The flow over a short interval h (a tenth of a frame) stands in for a window: th
 or KEY=VALUE overrides of ``priors.*``) over a window of K frames that starts at each view, with the
 window's end poses, in place of the ground-truth flow (event pixels of the object only).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,18 +57,27 @@ def figures(s: np.ndarray, dist: np.ndarray) -> dict | None:
     a, b = np.polyfit(inv, s, 1)
     ones = torch.ones(s.size, dtype=torch.float64)
     st = torch.from_numpy(s)
-    return {"corr": float(np.corrcoef(s, inv)[0, 1]),
-            "offset": float(b / (a * inv.mean())) if a != 0 else float("nan"),
-            "loss_true": float(geometry_loss(st, torch.from_numpy(dist), ones, 0.0)),
-            "loss_const": float(geometry_loss(st, ones * float(np.median(dist)), ones, 0.0)),
-            "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0))),
-            # the same with both sides scaled by their median product instead of max s and min D: the
-            # shape of s alone, without the two extreme pixels the loss's normalisation rests on
-            "shape_depth_error": float(np.median(np.abs(np.median(s * dist) / s / dist - 1.0)))}
+    return {
+        "corr": float(np.corrcoef(s, inv)[0, 1]),
+        "offset": float(b / (a * inv.mean())) if a != 0 else float("nan"),
+        "loss_true": float(geometry_loss(st, torch.from_numpy(dist), ones, 0.0)),
+        "loss_const": float(geometry_loss(st, ones * float(np.median(dist)), ones, 0.0)),
+        "target_depth_error": float(np.median(np.abs(dist.min() * s.max() / s / dist - 1.0))),
+        # the same with both sides scaled by their median product instead of max s and min D: the
+        # shape of s alone, without the two extreme pixels the loss's normalisation rests on
+        "shape_depth_error": float(np.median(np.abs(np.median(s * dist) / s / dist - 1.0))),
+    }
 
 
-def _values(scene: Scene, dirs: np.ndarray, v: int, flow: np.ndarray, pose0: np.ndarray, pose1: np.ndarray,
-            pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+def _values(
+    scene: Scene,
+    dirs: np.ndarray,
+    v: int,
+    flow: np.ndarray,
+    pose0: np.ndarray,
+    pose1: np.ndarray,
+    pixels: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(|F|, the de-rotated inverse distance, the true distance), each [N], on view v's object pixels
     (and ``pixels`` [H, W] bool, if given), from a displacement map ``flow`` [H, W, 2] px between the
     camera-to-world poses ``pose0`` and ``pose1`` [4, 4]; ``dirs`` [H, W, 3] the unit pixel directions."""
@@ -82,9 +92,15 @@ def _values(scene: Scene, dirs: np.ndarray, v: int, flow: np.ndarray, pose0: np.
     d = dirs[m].astype(np.float64)
     f = flow[m].astype(np.float64)
     n = len(d)
-    s = flow_inverse_distance(torch.from_numpy(f), torch.from_numpy(d), torch.from_numpy(pose0).expand(n, 4, 4),
-                              torch.from_numpy(pose1).expand(n, 4, 4), cam.fx, cam.fy).numpy()
-    return np.linalg.norm(f, axis=-1), s, gt.depth[v][m] / d[:, 2]   # optical-axis depth -> distance along the ray
+    s = flow_inverse_distance(
+        torch.from_numpy(f),
+        torch.from_numpy(d),
+        torch.from_numpy(pose0).expand(n, 4, 4),
+        torch.from_numpy(pose1).expand(n, 4, 4),
+        cam.fx,
+        cam.fy,
+    ).numpy()
+    return np.linalg.norm(f, axis=-1), s, gt.depth[v][m] / d[:, 2]  # optical-axis depth -> distance along the ray
 
 
 def truth_values(scene: Scene, dirs: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -100,8 +116,9 @@ def truth_values(scene: Scene, dirs: np.ndarray) -> list[tuple[np.ndarray, np.nd
     return out
 
 
-def prior_values(scene: Scene, dirs: np.ndarray, frames: int,
-                 settings: dict) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def prior_values(
+    scene: Scene, dirs: np.ndarray, frames: int, settings: dict
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per view: ``_values`` of the prior's flow over the window of ``frames`` frames starting at the
     view, on the object's event pixels."""
     gt, tr = scene.gt, scene.trajectory
@@ -121,12 +138,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("items", nargs="+", metavar="SCENE or KEY=VALUE", help="scene folders, then priors.* overrides")
     ap.add_argument("--prior-frames", type=int, default=0, help="also with the prior's flow over K-frame windows")
-    args = ap.parse_intermixed_args(argv)   # scenes and overrides on either side of --prior-frames
+    args = ap.parse_intermixed_args(argv)  # scenes and overrides on either side of --prior-frames
     scenes = [Path(x) for x in args.items if "=" not in x]
     cfg = load_config(overrides=[x for x in args.items if "=" in x])
     settings = {k: v for k, v in cfg["priors"].items() if k != "batch_windows"}
-    print("| scene | flow | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth | loss at constant depth "
-          "| median depth error of the loss's target | the same, scaled by the median instead of the extremes |")
+    print(
+        "| scene | flow | s | views | corr(s, 1/D) | offset of s = a/D + b | loss at true depth "
+        "| loss at constant depth | median depth error of the loss's target "
+        "| the same, scaled by the median instead of the extremes |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for path in scenes:
         scene = Scene.load(path)
@@ -134,21 +154,25 @@ def main(argv=None) -> int:
         if gt is None or gt.flow is None or gt.depth is None or scene.trajectory is None:
             print(f"{path}: no ground-truth flow, depth and poses (simulated scenes carry them)", file=sys.stderr)
             return 2
-        dirs = scene.camera.pixel_directions()                     # [H, W, 3] unit, camera frame
+        dirs = scene.camera.pixel_directions()  # [H, W, 3] unit, camera frame
         sources = [("ground-truth flow", truth_values(scene, dirs))]
         if args.prior_frames:
-            sources.append((f"prior, {args.prior_frames}-frame windows",
-                            prior_values(scene, dirs, args.prior_frames, settings)))
-        for (source, values), (name, k) in ((src, kind) for src in sources
-                                            for kind in (("abs F (the paper)", 0), ("de-rotated", 1))):
+            sources.append(
+                (f"prior, {args.prior_frames}-frame windows", prior_values(scene, dirs, args.prior_frames, settings))
+            )
+        for (source, values), (name, k) in (
+            (src, kind) for src in sources for kind in (("abs F (the paper)", 0), ("de-rotated", 1))
+        ):
             rows = [r for x in values if (r := figures(x[k], x[2])) is not None]
             if not rows:
                 print(f"{path}: no view with enough object pixels", file=sys.stderr)
                 return 2
             med = {key: float(np.nanmedian([r[key] for r in rows])) for key in rows[0]}
-            print(f"| {scene.meta.name} | {source} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
-                  f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} | "
-                  f"{med['shape_depth_error']:.3f} |")
+            print(
+                f"| {scene.meta.name} | {source} | {name} | {len(rows)} | {med['corr']:.2f} | {med['offset']:+.2f} "
+                f"| {med['loss_true']:.3f} | {med['loss_const']:.3f} | {med['target_depth_error']:.2f} | "
+                f"{med['shape_depth_error']:.3f} |"
+            )
     return 0
 
 

@@ -15,6 +15,7 @@ The simulator is deterministic: the same arguments, run from the same folder (me
 recorded as given), rewrite every file byte for byte on the same Warp device. The time each
 scene took is printed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,16 +35,26 @@ def scene_overrides(name: str, data: Path) -> list[str]:
     if name == "builtin":
         return ["name=builtin"]
     if name == "spot":
-        return ["name=spot", "scene=mesh", f"mesh_path={meshes / 'spot' / 'spot_triangulated.obj'}",
-                f"texture_path={meshes / 'spot' / 'spot_texture.png'}"]
+        return [
+            "name=spot",
+            "scene=mesh",
+            f"mesh_path={meshes / 'spot' / 'spot_triangulated.obj'}",
+            f"texture_path={meshes / 'spot' / 'spot_texture.png'}",
+        ]
     return [f"name={name}", "scene=mesh", f"mesh_path={meshes / f'{name}.obj'}"]
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, type=Path, help="folder for the scene folders")
-    p.add_argument("--data", "--shared", dest="data", type=Path, default=Path("data"),
-                   help="the folder holding meshes/ (default ./data)")
+    p.add_argument(
+        "--data",
+        "--shared",
+        dest="data",
+        type=Path,
+        default=Path("data"),
+        help="the folder holding meshes/ (default ./data)",
+    )
     p.add_argument("--only", nargs="+", choices=SCENES, default=list(SCENES), help="make only these scenes")
     p.add_argument("--overwrite", action="store_true", help="replace existing scene folders")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -55,8 +66,11 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         scene = simulate(cfg, out_dir=args.out / name, progress=not args.quiet, overwrite=args.overwrite)
         took = time.perf_counter() - start
-        print(f"{name}: {len(scene.events)} events, {scene.meta.extra['generator']['frames_rendered']} frames "
-              f"rendered, {len(scene.gt)} test views -> {args.out / name} in {took:.1f} s", flush=True)
+        print(
+            f"{name}: {len(scene.events)} events, {scene.meta.extra['generator']['frames_rendered']} frames "
+            f"rendered, {len(scene.gt)} test views -> {args.out / name} in {took:.1f} s",
+            flush=True,
+        )
     return 0
 
 

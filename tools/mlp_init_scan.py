@@ -9,6 +9,7 @@ and their optical depth across the scene box at their median density is printed
 (``MLPField.initial_optical_depth``). EventNeRF's density-head bias is drawn from N(0, 25): below
 ``DEAD_OPTICAL_DEPTH`` (0.01) a network renders only the background and the trainer warns.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,7 @@ def scan(scene_path: Path, seeds: list[int], overrides: list[str]) -> list[tuple
     rows = []
     for seed in seeds:
         cfg = load_config(["mlp"], [*overrides, f"train.seed={seed}"])
-        torch.manual_seed(seed)   # as the trainer: the seed, then the model
+        torch.manual_seed(seed)  # as the trainer: the seed, then the model
         depth = build_model(scene, cfg, torch.device("cpu")).field.initial_optical_depth()
         rows.append((seed, depth["coarse"], depth["fine"]))
     return rows

@@ -19,6 +19,7 @@ Prints one row per window and the medians (``--frames-max``: also by window leng
 window: the largest distance of the exact flow of points 3-5 m away from their nodes' lines (px),
 the first-order error that ``MAX_LINE_ERROR_PX`` bounds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,17 +61,22 @@ def error_parts(scene: Scene, views: int, frames: int, settings: dict, frames_ma
         (ref, m), v = truth, pick[i]
         p, r = prior.flow[i].astype(np.float64)[m], ref[m].astype(np.float64)
         scale = float((p * r).sum() / (r * r).sum())
-        row = {"view": int(v), "frames": int(w.end_frames[i] - w.start_frames[i]),
-               "epe_px": float(np.linalg.norm(p - r, axis=1).mean()),
-               "true_px": float(np.linalg.norm(r, axis=1).mean()),
-               "mean_flow_error_px": float(np.linalg.norm(p.mean(0) - r.mean(0))),
-               "best_scale": scale, "epe_rescaled_px": float(np.linalg.norm(p / scale - r, axis=1).mean())}
-        if gt.depth is not None:   # the truth itself: flow x duration against the exact displacement
-            exact = window_displacement(scene.camera, gt.depth[v], gt.poses[v],
-                                        *scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]])))[m]
+        row = {
+            "view": int(v),
+            "frames": int(w.end_frames[i] - w.start_frames[i]),
+            "epe_px": float(np.linalg.norm(p - r, axis=1).mean()),
+            "true_px": float(np.linalg.norm(r, axis=1).mean()),
+            "mean_flow_error_px": float(np.linalg.norm(p.mean(0) - r.mean(0))),
+            "best_scale": scale,
+            "epe_rescaled_px": float(np.linalg.norm(p / scale - r, axis=1).mean()),
+        }
+        if gt.depth is not None:  # the truth itself: flow x duration against the exact displacement
+            exact = window_displacement(
+                scene.camera, gt.depth[v], gt.poses[v], *scene.trajectory.interpolate(np.array([w.t0[i], w.t1[i]]))
+            )[m]
             row["truth_linearised_px"] = float(np.nanmean(np.linalg.norm(r - exact, axis=1)))
-        if motion is not None:   # the lines at every pixel (a node grid of the sensor's own size)
-            a, e, ok = motion.node_lines(w.t0[i:i + 1], w.t1[i:i + 1], (h, wd), h, wd)
+        if motion is not None:  # the lines at every pixel (a node grid of the sensor's own size)
+            a, e, ok = motion.node_lines(w.t0[i : i + 1], w.t1[i : i + 1], (h, wd), h, wd)
             a, e, ok = a.reshape(h, wd, 2)[m], e.reshape(h, wd, 2)[m], ok.reshape(h, wd)[m]
             row["truth_off_line_px"] = float(_across((r - a)[ok], e[ok]).mean()) if ok.any() else float("nan")
         rows.append(row)
@@ -83,11 +89,14 @@ def orbit_line_errors(width: int, height: int, fov: float) -> list[tuple[float, 
     times = np.linspace(0.0, 1.0, 11)
     out = []
     for deg in (2, 7, 15, 30, 45, 60, 90):
-        poses = np.stack([look_at(np.array([4 * np.cos(t), 4 * np.sin(t), 1.0]), np.zeros(3))
-                          for t in np.deg2rad(deg) * times])
+        poses = np.stack(
+            [look_at(np.array([4 * np.cos(t), 4 * np.sin(t), 1.0]), np.zeros(3)) for t in np.deg2rad(deg) * times]
+        )
         motion = CameraMotion(cam, Trajectory(times, poses))
-        a, e, _ = (t[0] for t in motion.node_lines(np.array([0.0]), np.array([1.0]), (9, 9), height, width,
-                                                   max_error_px=np.inf))   # the check's subject, unchecked
+        a, e, _ = (
+            t[0]
+            for t in motion.node_lines(np.array([0.0]), np.array([1.0]), (9, 9), height, width, max_error_px=np.inf)
+        )  # the check's subject, unchecked
         p0, pr, p1 = motion.trajectory.interpolate(np.array([0.0, 0.5, 1.0]))
         x, y = cmax.node_positions((9, 9), height, width)
         rays = np.stack([(x - cam.cx) / cam.fx, (y - cam.cy) / cam.fy, np.ones_like(x)], axis=-1)
@@ -105,8 +114,12 @@ def main(argv=None) -> int:
     ap.add_argument("scene", nargs="?", type=Path)
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--frames", type=int, default=20)
-    ap.add_argument("--frames-max", type=int, default=None,
-                    help="draw each window's frames from U[1, FRAMES_MAX] (the trainer's windows) instead")
+    ap.add_argument(
+        "--frames-max",
+        type=int,
+        default=None,
+        help="draw each window's frames from U[1, FRAMES_MAX] (the trainer's windows) instead",
+    )
     ap.add_argument("--orbit", action="store_true", help="the lines' first-order error on an orbit instead")
     ap.add_argument("--width", type=int, default=346)
     ap.add_argument("--height", type=int, default=260)

@@ -16,6 +16,7 @@ least-squares fit to the ground truth (nodes with event support; the others keep
 compares the two fields' contrast gain (the prior's objective) and endpoint error on the object's
 event pixels. Where the ground-truth field scores lower, no better ascent of that objective finds it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,7 +73,7 @@ def window_targets(scene: Scene, views: int, frames: int):
     w = centred_windows(scene.trajectory.timestamps, gt.times[pick], frames)
     targets = []
     for i, v in enumerate(pick):
-        disp = gt.flow[v] * (w.t1[i] - w.t0[i])              # [H, Wd, 2] px over the window
+        disp = gt.flow[v] * (w.t1[i] - w.t0[i])  # [H, Wd, 2] px over the window
         m = event_pixels(scene, w.t0[i], w.t1[i])
         if gt.mask is not None:
             m &= gt.mask[v]
@@ -99,14 +100,20 @@ def contrast_check(scene: Scene, views: int, frames: int, overrides: list[str]) 
         if t is None or not prior.valid[i]:
             continue
         a = node_matrix(t[0], s.grid_nodes, h, wd)
-        held = a.sum(axis=0) >= 1.0                            # nodes the object's pixels pin down
+        held = a.sum(axis=0) >= 1.0  # nodes the object's pixels pin down
         nodes = prior.params[i, 2:].reshape(-1, 2).astype(np.float64)
         coef, *_ = np.linalg.lstsq(a[:, held], t[1] - a[:, ~held] @ nodes[~held], rcond=None)
         gt_nodes = nodes.copy()
         gt_nodes[held] = coef
         truth[i, 2:] = gt_nodes.reshape(-1)
-        rows.append([int(pick[i]), i, float(np.linalg.norm(a @ nodes - t[1], axis=1).mean()),
-                     float(np.linalg.norm(a @ gt_nodes - t[1], axis=1).mean())])
+        rows.append(
+            [
+                int(pick[i]),
+                i,
+                float(np.linalg.norm(a @ nodes - t[1], axis=1).mean()),
+                float(np.linalg.norm(a @ gt_nodes - t[1], axis=1).mean()),
+            ]
+        )
     if not rows:
         return []
     keep = np.array([r[1] for r in rows], dtype=np.int64)
@@ -120,8 +127,9 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--nodes", type=int, nargs="+", default=[9, 17, 33])
-    ap.add_argument("--contrast", action="store_true",
-                    help="compare the prior's contrast with that of the ground-truth node field")
+    ap.add_argument(
+        "--contrast", action="store_true", help="compare the prior's contrast with that of the ground-truth node field"
+    )
     a, overrides = ap.parse_known_args(argv)
     bad = [o for o in overrides if "=" not in o or o.startswith("-")]
     if bad or (overrides and not a.contrast):
@@ -135,12 +143,16 @@ def main(argv=None) -> int:
         if a.contrast:
             rows = contrast_check(scene, a.views, a.frames, overrides)
             for v, g_fit, g_gt, e_fit, e_gt in rows:
-                print(f"{name} view {v}: contrast gain prior {g_fit:.3f}, ground-truth field {g_gt:.3f}; "
-                      f"EPE prior {e_fit:.2f} px, ground-truth field {e_gt:.2f} px")
+                print(
+                    f"{name} view {v}: contrast gain prior {g_fit:.3f}, ground-truth field {g_gt:.3f}; "
+                    f"EPE prior {e_fit:.2f} px, ground-truth field {e_gt:.2f} px"
+                )
             r = np.array([row[1:] for row in rows]).reshape(-1, 4)
             higher = int((r[:, 0] >= r[:, 1]).sum())
-            print(f"| {name} | {a.frames} | {len(r)} | {np.median(r[:, 2]):.2f} | {np.median(r[:, 3]):.2f} | "
-                  f"{np.median(r[:, 0]):.3f} | {np.median(r[:, 1]):.3f} | {higher} of {len(r)} |")
+            print(
+                f"| {name} | {a.frames} | {len(r)} | {np.median(r[:, 2]):.2f} | {np.median(r[:, 3]):.2f} | "
+                f"{np.median(r[:, 0]):.3f} | {np.median(r[:, 1]):.3f} | {higher} of {len(r)} |"
+            )
             continue
         pick, _, targets = window_targets(scene, a.views, a.frames)
         rows = []
@@ -151,11 +163,12 @@ def main(argv=None) -> int:
             h, wd = scene.events.height, scene.events.width
             r = [homography_residual(xy, d)] + [node_field_residual(xy, d, n, h, wd) for n in a.nodes]
             rows.append(r)
-            print(f"{name} view {v}: |disp| {np.linalg.norm(d, axis=1).mean():.2f} px, homography "
-                  f"{r[0]:.2f}, " + ", ".join(f"{n}x{n} nodes {x:.2f}" for n, x in zip(a.nodes, r[1:])))
+            print(
+                f"{name} view {v}: |disp| {np.linalg.norm(d, axis=1).mean():.2f} px, homography "
+                f"{r[0]:.2f}, " + ", ".join(f"{n}x{n} nodes {x:.2f}" for n, x in zip(a.nodes, r[1:]))
+            )
         med = np.median(np.array(rows), axis=0)
-        print(f"| {name} | {a.frames} | {len(rows)} | {med[0]:.2f} | "
-              + " | ".join(f"{x:.2f}" for x in med[1:]) + " |")
+        print(f"| {name} | {a.frames} | {len(rows)} | {med[0]:.2f} | " + " | ".join(f"{x:.2f}" for x in med[1:]) + " |")
     return 0
 
 

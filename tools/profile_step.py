@@ -21,6 +21,7 @@ operators with the most time (kernels' autograd functions such as ``_HashEncodeB
 runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),
 to compare the two on one machine with the same inputs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,22 +34,30 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, steps: int,
-            repeats: int, torch_profile: int = 0) -> dict:
+def profile(
+    scene: Path, presets: list[str], overrides: list[str], warmup: int, steps: int, repeats: int, torch_profile: int = 0
+) -> dict:
     """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
     Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
     from fastev.config import load_config
     from fastev.timing import PHASES
     from fastev.train.trainer import Trainer
 
-    cfg = load_config(presets, [*overrides, "train.val_every=0", "train.time_budget_s=null",
-                                f"train.steps={warmup + 2 * repeats * steps + torch_profile + 1}"])
+    cfg = load_config(
+        presets,
+        [
+            *overrides,
+            "train.val_every=0",
+            "train.time_budget_s=null",
+            f"train.steps={warmup + 2 * repeats * steps + torch_profile + 1}",
+        ],
+    )
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(scene, cfg, Path(tmp) / "run", progress=False)
         for _ in range(warmup):
             trainer.train_step()
         blocks, totals = [], {}
-        for _ in range(repeats):   # a whole-step block, then a block by phase: both over the same steps' range
+        for _ in range(repeats):  # a whole-step block, then a block by phase: both over the same steps' range
             t0 = time.perf_counter()
             for _ in range(steps):
                 trainer.train_step()
@@ -73,8 +82,13 @@ def profile(scene: Path, presets: list[str], overrides: list[str], warmup: int, 
                 for _ in range(torch_profile):
                     trainer.train_step()
             table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
-    return {"device": device, "ms_per_step_blocks": blocks, "ms_per_step_median": statistics.median(blocks),
-            "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])), "torch_profile": table}
+    return {
+        "device": device,
+        "ms_per_step_blocks": blocks,
+        "ms_per_step_median": statistics.median(blocks),
+        "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])),
+        "torch_profile": table,
+    }
 
 
 def main(argv=None) -> int:
@@ -96,19 +110,28 @@ def main(argv=None) -> int:
     from fastev_kernels import testing
 
     with testing.hash_cpu_backward("atomic" if args.atomic_hash_backward else "by_level"):
-        result = profile(args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats,
-                         args.torch_profile)
-    result.update(scene=str(args.scene), presets=args.preset, overrides=args.overrides,
-                  hash_backward="atomic" if args.atomic_hash_backward else "default")
-    print(f"{result['device']}: {result['ms_per_step_median']:.1f} ms per step (median of "
-          + ", ".join(f"{b:.1f}" for b in result["ms_per_step_blocks"]) + f"; {args.steps} steps a block)")
+        result = profile(
+            args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats, args.torch_profile
+        )
+    result.update(
+        scene=str(args.scene),
+        presets=args.preset,
+        overrides=args.overrides,
+        hash_backward="atomic" if args.atomic_hash_backward else "default",
+    )
+    print(
+        f"{result['device']}: {result['ms_per_step_median']:.1f} ms per step (median of "
+        + ", ".join(f"{b:.1f}" for b in result["ms_per_step_blocks"])
+        + f"; {args.steps} steps a block)"
+    )
     for name, ms in result["phases_ms"].items():
         print(f"  {name:28s} {ms:8.1f} ms")
     if result["torch_profile"]:
         print(f"torch profiler, {args.torch_profile} steps:\n" + result["torch_profile"])
     if args.json:
         from fastev.io_utils import write_json
-        write_json(args.json, result)   # atomic, strict JSON
+
+        write_json(args.json, result)  # atomic, strict JSON
     return 0
 
 

@@ -10,6 +10,7 @@ before, e.g. the GPU runs kept in docs/gpu/. Curves are PSNR (EventNeRF protocol
 views) against training steps for an equal-steps suite (``bench.steps`` set), else against training
 seconds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,19 +28,24 @@ def _runs(path: Path) -> tuple[dict[str, dict], bool]:
         doc = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise InputError(path, "(file)", "a suite JSON written by fastev bench", str(e)) from None
-    if isinstance(doc, list):   # runs_done.json: [{run_dir, ...}], no labels and no bench settings
+    if isinstance(doc, list):  # runs_done.json: [{run_dir, ...}], no labels and no bench settings
         runs = {r.get("run_dir", f"run {i}"): r for i, r in enumerate(doc) if isinstance(r, dict)}
         by_steps = len({r.get("steps") for r in runs.values()}) == 1
     elif isinstance(doc, dict) and isinstance(doc.get("runs"), dict):
         runs = doc["runs"]
         by_steps = (doc.get("bench") or {}).get("steps") is not None
     else:
-        raise InputError(path, "runs", "a dict of runs (a suite JSON) or a list of runs (runs_done.json)",
-                         type(doc).__name__)
+        raise InputError(
+            path, "runs", "a dict of runs (a suite JSON) or a list of runs (runs_done.json)", type(doc).__name__
+        )
     bad = [k for k, r in runs.items() if not isinstance(r, dict) or not isinstance(r.get("curve"), list)]
     if bad or not runs:
-        raise InputError(path, "runs.*.curve", "each run's learning curve (a list of {step, time_s, psnr_db})",
-                         f"missing for {bad}" if bad else "no runs")
+        raise InputError(
+            path,
+            "runs.*.curve",
+            "each run's learning curve (a list of {step, time_s, psnr_db})",
+            f"missing for {bad}" if bad else "no runs",
+        )
     return runs, by_steps
 
 

@@ -9,6 +9,7 @@ per-pixel map with every offset set to log(C(u) / C) from the file and never upd
 (``train.event.pixel_threshold_after`` beyond the run's steps); then ``fastev eval RUN`` scores it as
 any run. The learned runs are compared with this one in docs/BENCHMARKS.md "Noise robustness".
 """
+
 from __future__ import annotations
 
 import argparse
@@ -34,14 +35,18 @@ def main(argv: list[str] | None = None) -> int:
     fixed = ["train.event.pixel_thresholds=true", "train.event.pixel_threshold_after=1000000000"]
     cfg = load_config(args.preset, [*args.overrides, *fixed])
     try:
-        if not (Path(args.scene) / THRESHOLDS_FILE).is_file():   # before the trainer makes the run folder
-            raise InputError(args.scene, THRESHOLDS_FILE, "the per-pixel thresholds of a simulated scene "
-                             "(fastev simulate writes them)", "missing")
+        if not (Path(args.scene) / THRESHOLDS_FILE).is_file():  # before the trainer makes the run folder
+            raise InputError(
+                args.scene,
+                THRESHOLDS_FILE,
+                "the per-pixel thresholds of a simulated scene (fastev simulate writes them)",
+                "missing",
+            )
         trainer = Trainer(args.scene, cfg, args.out)
     except InputError as e:
         print(f"train_true_thresholds: {e}", file=sys.stderr)
         return 2
-    offsets = np.log(trainer.true_thresholds / trainer.C)   # [2, H, W] log(C(u) / C), C the run's threshold
+    offsets = np.log(trainer.true_thresholds / trainer.C)  # [2, H, W] log(C(u) / C), C the run's threshold
     with torch.no_grad():
         trainer.model.pixel_log_c.copy_(torch.from_numpy(offsets))
         trainer.model.pixel_seen.fill_(True)

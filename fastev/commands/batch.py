@@ -2,6 +2,7 @@
 [--max-retries N]: every manifest entry's pipeline (convert, priors, train, eval, render) as one task on
 a Ray cluster (a local instance by default); the table in OUT/summary.md (docs/CLUSTER.md). A task
 whose worker died is run again from its run's newest checkpoint; a finished entry is not run again."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,8 +13,12 @@ from .common import add_ray_args, ray_options
 def register(sub) -> None:
     p = sub.add_parser("batch", help="run a manifest of scenes on a Ray cluster", description=__doc__)
     p.add_argument("manifest", help="a YAML list of entries (name, scene or source + convert, presets, overrides)")
-    p.add_argument("--out", required=True, help="the batch folder (runs/NAME, scenes/NAME, summary.md), on a "
-                   "filesystem every node of the cluster reads and writes")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="the batch folder (runs/NAME, scenes/NAME, summary.md), on a "
+        "filesystem every node of the cluster reads and writes",
+    )
     add_ray_args(p, "entry")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=run)

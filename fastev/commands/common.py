@@ -1,4 +1,5 @@
 """Argument helpers shared by the sub-commands."""
+
 from __future__ import annotations
 
 import argparse
@@ -19,11 +20,20 @@ def add_device_arg(p: argparse.ArgumentParser) -> None:
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", action="append", default=[], metavar="NAME",
-                   help="a preset of configs/presets (synthetic, real, mlp, ablation_*); repeatable")
+    p.add_argument(
+        "--preset",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a preset of configs/presets (synthetic, real, mlp, ablation_*); repeatable",
+    )
     p.add_argument("--config", action="append", default=[], metavar="FILE", help="a YAML file of overrides; repeatable")
-    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
-                   help="config overrides, e.g. train.steps=2000 train.losses.geo.weight=0")
+    p.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="config overrides, e.g. train.steps=2000 train.losses.geo.weight=0",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -37,25 +47,46 @@ def add_ray_args(p: argparse.ArgumentParser, what: str) -> None:
     from ..runner import RayOptions
 
     default = RayOptions()
-    p.add_argument("--address", default=None, help="the Ray cluster: auto (the one this machine is a node of), "
-                   "HOST:PORT (its head, from a node), ray://HOST:PORT (its Ray Client server); default: a local "
-                   "Ray instance on this machine")
-    p.add_argument("--gpus-per-task", type=float, default=None, metavar="G",
-                   help=f"GPUs each {what} holds (0.5: two share one; 0: CPUs only); default 1 where the cluster "
-                        "has GPUs, else 0")
-    p.add_argument("--cpus-per-task", type=float_above(0.0), default=default.cpus_per_task, metavar="N",
-                   help=f"CPU cores each {what} holds (default %(default)s)")
-    p.add_argument("--max-retries", type=int_at_least(0), default=default.max_retries, metavar="N",
-                   help=f"how many times the task of a {what} whose worker or node died is run again "
-                        "(default %(default)s)")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="the Ray cluster: auto (the one this machine is a node of), "
+        "HOST:PORT (its head, from a node), ray://HOST:PORT (its Ray Client server); default: a local "
+        "Ray instance on this machine",
+    )
+    p.add_argument(
+        "--gpus-per-task",
+        type=float,
+        default=None,
+        metavar="G",
+        help=f"GPUs each {what} holds (0.5: two share one; 0: CPUs only); default 1 where the cluster has GPUs, else 0",
+    )
+    p.add_argument(
+        "--cpus-per-task",
+        type=float_above(0.0),
+        default=default.cpus_per_task,
+        metavar="N",
+        help=f"CPU cores each {what} holds (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-retries",
+        type=int_at_least(0),
+        default=default.max_retries,
+        metavar="N",
+        help=f"how many times the task of a {what} whose worker or node died is run again (default %(default)s)",
+    )
 
 
 def ray_options(args: argparse.Namespace):
     """The RayOptions of the options ``add_ray_args`` added."""
     from ..runner import RayOptions
 
-    return RayOptions(address=args.address, gpus_per_task=args.gpus_per_task, cpus_per_task=args.cpus_per_task,
-                      max_retries=args.max_retries)
+    return RayOptions(
+        address=args.address,
+        gpus_per_task=args.gpus_per_task,
+        cpus_per_task=args.cpus_per_task,
+        max_retries=args.max_retries,
+    )
 
 
 def _bounded(kind: type, low: float, strict: bool, what: str):
@@ -71,6 +102,7 @@ def _bounded(kind: type, low: float, strict: bool, what: str):
         if not (math.isfinite(value) and (value > low if strict else value >= low)):
             raise argparse.ArgumentTypeError(f"expected {what} {bound}, got {text}")
         return value
+
     return parse
 
 

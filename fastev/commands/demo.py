@@ -4,6 +4,7 @@ Needs no file and no download. On a CUDA machine it runs the full-size scene; on
 smaller `demo_cpu` preset so that the whole demo takes a few minutes. Training runs a fixed number of
 seeded steps (the preset's `train.steps`, or --steps), so its result does not depend on the machine's load.
 """
+
 from __future__ import annotations
 
 import json
@@ -55,11 +56,21 @@ def run(args) -> int:
     metrics = evaluate_run(run_dir, cfg["eval"], progress=not args.quiet)
     say("rendering novel views")
     written = render_run(run_dir, cfg["render"], progress=not args.quiet)
-    report = {"train_time_s": round(summary["train_time_s"], 1), "steps": summary["steps"], "device": summary["device"],
-              "psnr_db_eventnerf_protocol": round(metrics["eventnerf"]["psnr_db"], 2),
-              "ssim": metrics["eventnerf"]["ssim"], "depth": metrics.get("depth"),
-              "images": {"evaluation panels": str(run_dir / "eval"), "novel views": str(run_dir / "render"),
-                         "video": written["video"], "loss curve": str(run_dir / "loss.png"),
-                         "validation renders": str(run_dir / "val"), "scene preview": str(out / "scene" / "preview.png")}}
+    report = {
+        "train_time_s": round(summary["train_time_s"], 1),
+        "steps": summary["steps"],
+        "device": summary["device"],
+        "psnr_db_eventnerf_protocol": round(metrics["eventnerf"]["psnr_db"], 2),
+        "ssim": metrics["eventnerf"]["ssim"],
+        "depth": metrics.get("depth"),
+        "images": {
+            "evaluation panels": str(run_dir / "eval"),
+            "novel views": str(run_dir / "render"),
+            "video": written["video"],
+            "loss curve": str(run_dir / "loss.png"),
+            "validation renders": str(run_dir / "val"),
+            "scene preview": str(out / "scene" / "preview.png"),
+        },
+    }
     print(json.dumps(report, indent=2, default=str))
     return 0

@@ -1,4 +1,5 @@
 """fastev eval RUN: render the ground-truth views, compute the metrics (EventNeRF protocol)."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """fastev priors SCENE: contrast-maximisation motion prior for the training windows (cached)."""
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,15 @@ def run(args) -> int:
     from ..priors.scene_prior import compute_scene_prior
 
     cfg = config_from_args(args, "priors")
-    prior, images = compute_scene_prior(Path(args.scene), cfg, device=args.device, progress=not args.quiet,
-                                        n_images=args.images)
-    print(json.dumps(finite_or_null({**prior.summary(), "images": [str(p) for p in images]}), indent=2, default=str,
-                     allow_nan=False))
+    prior, images = compute_scene_prior(
+        Path(args.scene), cfg, device=args.device, progress=not args.quiet, n_images=args.images
+    )
+    print(
+        json.dumps(
+            finite_or_null({**prior.summary(), "images": [str(p) for p in images]}),
+            indent=2,
+            default=str,
+            allow_nan=False,
+        )
+    )
     return 0

@@ -1,4 +1,5 @@
 """fastev render RUN: novel views along an orbit (or --poses FILE), depth maps, a video, a mesh."""
+
 from __future__ import annotations
 
 import json

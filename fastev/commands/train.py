@@ -1,4 +1,5 @@
 """fastev train SCENE --out RUN [--arch hashgrid|mlp] [--resume] [KEY=VALUE ...]"""
+
 from __future__ import annotations
 
 import json
@@ -12,13 +13,24 @@ def register(sub) -> None:
     p.add_argument("scene", help="a fastev scene folder (fastev simulate / fastev convert)")
     p.add_argument("--out", required=True, help="the run folder to write")
     p.add_argument("--arch", choices=("hashgrid", "mlp"), help="field architecture (default: the config's)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from the newest checkpoint in --out: the same SCENE and model settings, a "
-                        "train.steps beyond the checkpoint's step")
-    p.add_argument("--viewer", action="store_true", help="serve the web viewer of the model while it trains "
-                   "(the extra fastev[viewer]; see fastev view)")
-    p.add_argument("--viewer-budget", type=float_above(0.0), default=0.05, metavar="SHARE",
-                   help="the most of the wall time the viewer may spend rendering (default 0.05)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest checkpoint in --out: the same SCENE and model settings, a "
+        "train.steps beyond the checkpoint's step",
+    )
+    p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="serve the web viewer of the model while it trains (the extra fastev[viewer]; see fastev view)",
+    )
+    p.add_argument(
+        "--viewer-budget",
+        type=float_above(0.0),
+        default=0.05,
+        metavar="SHARE",
+        help="the most of the wall time the viewer may spend rendering (default 0.05)",
+    )
     add_viewer_args(p, "viewer-")
     add_config_args(p)
     p.set_defaults(func=run)
@@ -30,7 +42,7 @@ def run(args) -> int:
     cfg = config_from_args(args, "train")
     if args.arch:
         cfg["train"]["arch"] = args.arch
-    if args.viewer:   # before the run folder is made
+    if args.viewer:  # before the run folder is made
         from ..viewer.server import require_viser
 
         require_viser()

@@ -1,4 +1,5 @@
 """Novel views along an orbit or a given trajectory: images, depth maps, a video, a mesh."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,16 +11,21 @@ from ..config import check_ranges
 from ..errors import InputError
 from ..io_utils import atomic_path, write_text
 from ..plots import depth_to_color, to_uint8
-from ..video import VIDEO_EXTRA, require_video, video_available, write_video
 from ..scene.trajectory import look_at
 from ..train.run_folder import check_output_folder
+from ..video import VIDEO_EXTRA, require_video, video_available, write_video
 from .run import check_finite_renders, load_run, render_views
 
 __all__ = ["orbit_poses", "render_run", "video_wanted"]
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_RENDER_RANGES = (("views", 1, True, False), ("radius", 0, False, True), ("fps", 0, False, False),
-                  ("mesh_resolution", 8, True, False), ("chunk_rays", 1, True, False))
+_RENDER_RANGES = (
+    ("views", 1, True, False),
+    ("radius", 0, False, True),
+    ("fps", 0, False, False),
+    ("mesh_resolution", 8, True, False),
+    ("chunk_rays", 1, True, False),
+)
 
 
 def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -46,8 +52,14 @@ def video_wanted(cfg: dict) -> bool:
     return video_available()
 
 
-def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None, poses_file: str | Path | None = None,
-               device: str = "auto", progress: bool = True) -> dict:
+def render_run(
+    run_dir: str | Path,
+    cfg: dict,
+    out_dir: str | Path | None = None,
+    poses_file: str | Path | None = None,
+    device: str = "auto",
+    progress: bool = True,
+) -> dict:
     """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote."""
     check_ranges(cfg, "render", _RENDER_RANGES)
     video = video_wanted(cfg)
@@ -86,8 +98,9 @@ def render_run(run_dir: str | Path, cfg: dict, out_dir: str | Path | None = None
     elif cfg["video"] == "auto":
         write_text(out_dir / "orbit.txt", f"No orbit.mp4: writing videos needs {VIDEO_EXTRA}; the frames are PNGs\n")
     if cfg["mesh"]:
-        written["mesh"] = _write_mesh(model, scene, out_dir / "mesh.obj", int(cfg["mesh_resolution"]),
-                                      float(cfg["mesh_threshold"]))
+        written["mesh"] = _write_mesh(
+            model, scene, out_dir / "mesh.obj", int(cfg["mesh_resolution"]), float(cfg["mesh_threshold"])
+        )
     return written
 
 
@@ -103,13 +116,27 @@ def _write_mesh(model, scene, path: Path, res: int, threshold: float) -> str:
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     dev = next(model.parameters()).device
     with torch.no_grad():
-        sig = torch.cat([model.field.density(torch.from_numpy(pts[i:i + 65536]).to(dev)).cpu()
-                         for i in range(0, len(pts), 65536)]).numpy().reshape(res, res, res)
+        sig = (
+            torch.cat(
+                [
+                    model.field.density(torch.from_numpy(pts[i : i + 65536]).to(dev)).cpu()
+                    for i in range(0, len(pts), 65536)
+                ]
+            )
+            .numpy()
+            .reshape(res, res, res)
+        )
     if sig.max() < threshold:
-        raise InputError("config", "render.mesh_threshold", f"a density level the field reaches (max {sig.max():.3g})",
-                         str(threshold))
+        raise InputError(
+            "config",
+            "render.mesh_threshold",
+            f"a density level the field reaches (max {sig.max():.3g})",
+            str(threshold),
+        )
     verts, faces, _, _ = marching_cubes(sig, threshold, spacing=tuple((a[3:] - a[:3]) / (res - 1)))
     verts += a[:3]
-    lines = [f"v {v[0]:.5f} {v[1]:.5f} {v[2]:.5f}" for v in verts] + [f"f {f[0]+1} {f[1]+1} {f[2]+1}" for f in faces]
+    lines = [f"v {v[0]:.5f} {v[1]:.5f} {v[2]:.5f}" for v in verts] + [
+        f"f {f[0] + 1} {f[1] + 1} {f[2] + 1}" for f in faces
+    ]
     write_text(path, "\n".join(lines) + "\n")
     return str(path)

@@ -8,6 +8,7 @@ averaged; colour images also get each channel's PSNR over its own pooled pixels 
 "log" variant (Robust e-NeRF) fits in plain log intensity, log(v + eps).
 Every number says which variant produced it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -17,23 +18,33 @@ import numpy as np
 
 from ..scene.bayer import CHANNEL_NAMES
 
-__all__ = ["AffineFit", "fit_affine", "apply_affine", "psnr", "psnr_channels", "ssim_image", "ssim_mean", "depth_errors",
-           "evaluate_images", "lpips_status"]
+__all__ = [
+    "AffineFit",
+    "fit_affine",
+    "apply_affine",
+    "psnr",
+    "psnr_channels",
+    "ssim_image",
+    "ssim_mean",
+    "depth_errors",
+    "evaluate_images",
+    "lpips_status",
+]
 
 
 @dataclass
 class AffineFit:
     """Per-channel A, B of f(GT) ~ A f(pred) + B in the named space."""
 
-    space: str          # "eventnerf" (log(v^gamma + eps)) or "log" (log(v + eps))
-    A: np.ndarray       # [C]
-    B: np.ndarray       # [C]
+    space: str  # "eventnerf" (log(v^gamma + eps)) or "log" (log(v + eps))
+    A: np.ndarray  # [C]
+    B: np.ndarray  # [C]
     gamma: float
     eps: float
 
     def forward(self, v: np.ndarray) -> np.ndarray:
         v = np.clip(v, 0, None)
-        return np.log(v ** self.gamma + self.eps) if self.space == "eventnerf" else np.log(v + self.eps)
+        return np.log(v**self.gamma + self.eps) if self.space == "eventnerf" else np.log(v + self.eps)
 
     def inverse(self, y: np.ndarray) -> np.ndarray:
         if self.space == "eventnerf":
@@ -47,8 +58,9 @@ def _channels(a: np.ndarray) -> np.ndarray:
     return a[..., None] if a.ndim == 3 else a
 
 
-def fit_affine(pred: np.ndarray, gt: np.ndarray, space: str = "eventnerf", gamma: float = 2.2,
-               eps: float = 0.1) -> AffineFit:
+def fit_affine(
+    pred: np.ndarray, gt: np.ndarray, space: str = "eventnerf", gamma: float = 2.2, eps: float = 0.1
+) -> AffineFit:
     """Least-squares A, B per channel, pooled over all pixels of all views.
 
     pred, gt: [V, H, W] or [V, H, W, C] display values in [0, 1].
@@ -79,9 +91,10 @@ def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
 
 
-def psnr_channels(pred: np.ndarray,  # [V, H, W, 3] display values in [0, 1]
-                  gt: np.ndarray,    # [V, H, W, 3]
-                  ) -> dict[str, float] | None:
+def psnr_channels(
+    pred: np.ndarray,  # [V, H, W, 3] display values in [0, 1]
+    gt: np.ndarray,  # [V, H, W, 3]
+) -> dict[str, float] | None:
     """PSNR of each colour channel over its pooled pixels, {"R": dB, "G": dB, "B": dB}; None for
     single-channel images ([V, H, W] or [V, H, W, 1])."""
     p, g = _channels(pred), _channels(gt)
@@ -90,13 +103,14 @@ def psnr_channels(pred: np.ndarray,  # [V, H, W, 3] display values in [0, 1]
     return {name: psnr(p[..., c], g[..., c]) for c, name in enumerate(CHANNEL_NAMES)}
 
 
-_SSIM_WIN = 7                     # skimage's defaults: 7 x 7 uniform window, sample covariance
+_SSIM_WIN = 7  # skimage's defaults: 7 x 7 uniform window, sample covariance
 _SSIM_K1, _SSIM_K2 = 0.01, 0.03
 
 
-def ssim_image(pred: np.ndarray,  # [H, W] or [H, W, C] float in [0, 1]
-               gt: np.ndarray,    # same shape
-               ) -> float:
+def ssim_image(
+    pred: np.ndarray,  # [H, W] or [H, W, C] float in [0, 1]
+    gt: np.ndarray,  # same shape
+) -> float:
     """SSIM of one image, data range 1: skimage's ``structural_similarity(gt, pred, data_range=1,
     channel_axis=-1)`` with its defaults (7 x 7 uniform window, sample covariance, K1 0.01,
     K2 0.03, the border of 3 px left out, channels averaged), computed here with OpenCV box filters
@@ -108,11 +122,16 @@ def ssim_image(pred: np.ndarray,  # [H, W] or [H, W, C] float in [0, 1]
         raise ValueError(f"ssim: images of at least {_SSIM_WIN} x {_SSIM_WIN} pixels, got {p.shape[:2]}")
     if p.ndim == 2:
         p, g = p[..., None], g[..., None]
-    blur = lambda a: cv2.boxFilter(a, cv2.CV_64F, (_SSIM_WIN, _SSIM_WIN), normalize=True,  # noqa: E731
-                                   borderType=cv2.BORDER_REFLECT_101)
-    n = _SSIM_WIN ** 2
+    blur = lambda a: cv2.boxFilter(
+        a,
+        cv2.CV_64F,
+        (_SSIM_WIN, _SSIM_WIN),
+        normalize=True,  # noqa: E731
+        borderType=cv2.BORDER_REFLECT_101,
+    )
+    n = _SSIM_WIN**2
     cov = n / (n - 1.0)
-    c1, c2 = _SSIM_K1 ** 2, _SSIM_K2 ** 2
+    c1, c2 = _SSIM_K1**2, _SSIM_K2**2
     r = (_SSIM_WIN - 1) // 2
     vals = []
     for ch in range(p.shape[-1]):
@@ -122,7 +141,7 @@ def ssim_image(pred: np.ndarray,  # [H, W] or [H, W, C] float in [0, 1]
         vy = cov * (blur(y * y) - uy * uy)
         vxy = cov * (blur(x * y) - ux * uy)
         s = ((2 * ux * uy + c1) * (2 * vxy + c2)) / ((ux * ux + uy * uy + c1) * (vx + vy + c2))
-        vals.append(s[r:s.shape[0] - r, r:s.shape[1] - r].mean())
+        vals.append(s[r : s.shape[0] - r, r : s.shape[1] - r].mean())
     return float(np.mean(vals))
 
 
@@ -161,10 +180,11 @@ def _lpips_mean(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.mean(vals))
 
 
-def depth_errors(pred: np.ndarray,  # [V, H, W] metres
-                 gt: np.ndarray,    # [V, H, W] metres, 0 = background
-                 mask: np.ndarray | None = None,  # [V, H, W] bool foreground
-                 ) -> dict[str, float]:
+def depth_errors(
+    pred: np.ndarray,  # [V, H, W] metres
+    gt: np.ndarray,  # [V, H, W] metres, 0 = background
+    mask: np.ndarray | None = None,  # [V, H, W] bool foreground
+) -> dict[str, float]:
     """AbsRel and RMSE (metres) of rendered depth over ground-truth foreground pixels."""
     m = np.asarray(gt) > 0
     if mask is not None:
@@ -173,8 +193,11 @@ def depth_errors(pred: np.ndarray,  # [V, H, W] metres
     if not m.any():
         return {"abs_rel": float("nan"), "rmse_m": float("nan"), "pixels": 0}
     p, g = np.asarray(pred, np.float64)[m], np.asarray(gt, np.float64)[m]
-    return {"abs_rel": float(np.mean(np.abs(p - g) / g)), "rmse_m": float(np.sqrt(np.mean((p - g) ** 2))),
-            "pixels": int(m.sum())}
+    return {
+        "abs_rel": float(np.mean(np.abs(p - g) / g)),
+        "rmse_m": float(np.sqrt(np.mean((p - g) ** 2))),
+        "pixels": int(m.sum()),
+    }
 
 
 def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, dict[str, np.ndarray]]:
@@ -191,11 +214,16 @@ def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, 
         fit = fit_affine(pred, gt, space, gamma, eps)
         m = apply_affine(pred, fit)
         mapped[space] = m
-        entry = {"protocol": "EventNeRF metric/main.py: per-channel affine fit in log(v^2.2 + 0.1), pooled"
-                 if space == "eventnerf" else "Robust e-NeRF variant: per-channel affine fit in log(v + eps), pooled",
-                 "psnr_db": psnr(m, gt), **_per_channel(m, gt), "ssim": ssim_mean(m, gt),
-                 "lpips": _lpips_mean(m, gt) if reason is None else reason,
-                 "fit": {"A": fit.A.tolist(), "B": fit.B.tolist(), "gamma": gamma, "eps": eps}}
+        entry = {
+            "protocol": "EventNeRF metric/main.py: per-channel affine fit in log(v^2.2 + 0.1), pooled"
+            if space == "eventnerf"
+            else "Robust e-NeRF variant: per-channel affine fit in log(v + eps), pooled",
+            "psnr_db": psnr(m, gt),
+            **_per_channel(m, gt),
+            "ssim": ssim_mean(m, gt),
+            "lpips": _lpips_mean(m, gt) if reason is None else reason,
+            "fit": {"A": fit.A.tolist(), "B": fit.B.tolist(), "gamma": gamma, "eps": eps},
+        }
         metrics[space] = entry
     raw = np.clip(pred, 0, 1)
     metrics["raw"] = {"psnr_db": psnr(raw, gt), **_per_channel(raw, gt), "protocol": "no fit (raw renders)"}

@@ -1,4 +1,5 @@
 """Load a trained run and evaluate it against the scene's ground-truth views."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,12 +22,18 @@ from .protocol import depth_errors, evaluate_images
 __all__ = ["load_run", "evaluate_run", "render_views", "reference_views"]
 
 # config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_EVAL_RANGES = (("fit_eps", 0, False, False), ("fit_gamma", 0, False, False), ("log_variant_eps", 0, False, False),
-                ("max_views", 1, True, True), ("chunk_rays", 1, True, False))
+_EVAL_RANGES = (
+    ("fit_eps", 0, False, False),
+    ("fit_gamma", 0, False, False),
+    ("log_variant_eps", 0, False, False),
+    ("max_views", 1, True, True),
+    ("chunk_rays", 1, True, False),
+)
 
 
-def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
-             ) -> tuple[Scene, dict, Model, int]:
+def load_run(
+    run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
+) -> tuple[Scene, dict, Model, int]:
     """(scene, config, model with the newest checkpoint's weights, its step). The run's config.yaml gets
     the train command's checks; a checkpoint that is damaged, holds non-finite weights or does not fit
     the model the config builds is an InputError naming it."""
@@ -44,8 +51,14 @@ def load_run(run_dir: str | Path, device: str = "auto", checkpoint: str | Path |
     return scene, cfg, model, int(state["step"])
 
 
-def render_views(model: Model, scene: Scene, poses: np.ndarray,  # [V, 4, 4] camera-to-world
-                 chunk: int, progress: bool = True, desc: str = "render") -> dict[str, np.ndarray]:
+def render_views(
+    model: Model,
+    scene: Scene,
+    poses: np.ndarray,  # [V, 4, 4] camera-to-world
+    chunk: int,
+    progress: bool = True,
+    desc: str = "render",
+) -> dict[str, np.ndarray]:
     """Render views: color [V, H, W, C], depth [V, H, W] metres, opacity [V, H, W]. ``progress``: a bar
     (``desc`` names the stage) on stderr."""
     dev = next(model.parameters()).device
@@ -66,35 +79,52 @@ def check_finite_renders(r: dict[str, np.ndarray], run_dir: str | Path) -> None:
         bad = ~np.isfinite(r[k])
         if bad.any():
             view = int(np.argwhere(bad)[0][0])
-            raise InputError(run_dir, "checkpoint", "weights whose renders are finite",
-                             f"{int(bad.sum())} NaN / inf values of {k} (first in view {view})")
+            raise InputError(
+                run_dir,
+                "checkpoint",
+                "weights whose renders are finite",
+                f"{int(bad.sum())} NaN / inf values of {k} (first in view {view})",
+            )
 
 
-def reference_views(intensity: np.ndarray,  # [V, H, W] or [V, H, W, 3] ground-truth display values
-                    shape: tuple[int, ...],  # the renders' shape: [V, H, W] (mono) or [V, H, W, 3] (colour)
-                    where: str | Path) -> np.ndarray:
+def reference_views(
+    intensity: np.ndarray,  # [V, H, W] or [V, H, W, 3] ground-truth display values
+    shape: tuple[int, ...],  # the renders' shape: [V, H, W] (mono) or [V, H, W, 3] (colour)
+    where: str | Path,
+) -> np.ndarray:
     """The ground-truth views shaped like the renders: grey views of a colour scene (readers keep an image
     whose channels are equal as one channel) in all three channels; an InputError naming ``where`` if
     they cannot be."""
     if intensity.ndim == 3 and len(shape) == 4 and intensity.shape == tuple(shape[:3]):
         return np.repeat(intensity[..., None], shape[3], axis=-1)
     if intensity.shape != tuple(shape):
-        hint = (" (colour ground truth of a mono scene: for a colour event camera convert the recording with "
-                "--color bayer_rggb)" if intensity.ndim == 4 and len(shape) == 3 else "")
-        raise InputError(where, "intensity", f"views shaped like the renders {tuple(shape)}{hint}", str(intensity.shape))
+        hint = (
+            " (colour ground truth of a mono scene: for a colour event camera convert the recording with "
+            "--color bayer_rggb)"
+            if intensity.ndim == 4 and len(shape) == 3
+            else ""
+        )
+        raise InputError(
+            where, "intensity", f"views shaped like the renders {tuple(shape)}{hint}", str(intensity.shape)
+        )
     return intensity
 
 
-def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto",
-                 progress: bool = True) -> dict:
+def evaluate_run(
+    run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto", progress: bool = True
+) -> dict:
     """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
     check_ranges(eval_cfg, "eval", _EVAL_RANGES)
     out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "eval", "--out")
     scene, cfg, model, step = load_run(run_dir, device)
     gt = scene.gt
     if gt is None or gt.intensity is None:
-        raise InputError(scene.root, "gt.npz", "ground-truth intensity views to evaluate against "
-                         "(a simulated scene, or a dataset converted with its frames)")
+        raise InputError(
+            scene.root,
+            "gt.npz",
+            "ground-truth intensity views to evaluate against "
+            "(a simulated scene, or a dataset converted with its frames)",
+        )
     V = len(gt) if eval_cfg["max_views"] is None else min(len(gt), int(eval_cfg["max_views"]))
     r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress, desc="eval")
     check_finite_renders(r, run_dir)
@@ -108,8 +138,12 @@ def evaluate_run(run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None
         mask = gt.mask[i] if gt.mask is not None else None
         err = np.abs(mapped["eventnerf"][i] - ref[i])
         err = err.mean(-1) if err.ndim == 3 else err
-        tiles = [to_uint8(ref[i]), to_uint8(mapped["eventnerf"][i]), to_uint8(np.clip(err * 4, 0, 1)),
-                 depth_to_color(r["depth"][i], r["opacity"][i] > 0.5)]
+        tiles = [
+            to_uint8(ref[i]),
+            to_uint8(mapped["eventnerf"][i]),
+            to_uint8(np.clip(err * 4, 0, 1)),
+            depth_to_color(r["depth"][i], r["opacity"][i] > 0.5),
+        ]
         labels = ["ground truth", "render (fitted)", "|error| x4", "depth"]
         if gt.depth is not None:
             tiles.append(depth_to_color(gt.depth[i], mask))

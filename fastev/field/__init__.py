@@ -1,4 +1,5 @@
 """Radiance fields: ``hashgrid`` (fast) and ``mlp`` (EventNeRF baseline)."""
+
 from __future__ import annotations
 
 from .base import Field

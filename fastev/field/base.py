@@ -1,4 +1,5 @@
 """What every radiance field of fastev provides to the renderer and the trainer."""
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """The fast field: a Taichi multi-resolution hash encoding with tiny MLPs (instant-ngp style)."""
+
 from __future__ import annotations
 
 import torch
@@ -35,9 +36,13 @@ class HashGridField(Field):
         self.channels = channels
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
         self.encoding = HashGridEncoding(
-            n_levels=cfg["n_levels"], n_features=cfg["n_features"], log2_table_size=cfg["log2_table_size"],
-            base_resolution=cfg["base_resolution"], finest_resolution=cfg["finest_resolution"],
-            half_reads=cfg["half_table_reads"])
+            n_levels=cfg["n_levels"],
+            n_features=cfg["n_features"],
+            log2_table_size=cfg["log2_table_size"],
+            base_resolution=cfg["base_resolution"],
+            finest_resolution=cfg["finest_resolution"],
+            half_reads=cfg["half_table_reads"],
+        )
         self.geo_features = cfg["geo_features"]
         self.density_bias = float(cfg["density_bias"])
         self.density_net = _mlp(self.encoding.out_dim, cfg["hidden"], 1 + self.geo_features, 1)
@@ -64,6 +69,10 @@ class HashGridField(Field):
 
     def param_groups(self, cfg: dict) -> list[dict]:
         """Adam groups: the hash table without weight decay, the MLPs with it."""
-        return [{"params": [self.encoding.table], "weight_decay": 0.0},
-                {"params": list(self.density_net.parameters()) + list(self.color_net.parameters()),
-                 "weight_decay": cfg["weight_decay"]}]
+        return [
+            {"params": [self.encoding.table], "weight_decay": 0.0},
+            {
+                "params": list(self.density_net.parameters()) + list(self.color_net.parameters()),
+                "weight_decay": cfg["weight_decay"],
+            },
+        ]

@@ -11,6 +11,7 @@ The density head's init matters: with PyTorch's default init and a ReLU the firs
 every density below zero, the field renders only the background and, with no gradient through the
 ReLU, never recovers.
 """
+
 from __future__ import annotations
 
 import torch
@@ -29,8 +30,10 @@ def empty_networks(depth: dict[str, float] | None) -> dict[str, float]:
     return {name: tau for name, tau in (depth or {}).items() if tau < DEAD_OPTICAL_DEPTH}
 
 
-def positional_encoding(x: torch.Tensor,  # [N, D]
-                        n_freqs: int) -> torch.Tensor:  # [N, D * (1 + 2 n_freqs)]
+def positional_encoding(
+    x: torch.Tensor,  # [N, D]
+    n_freqs: int,
+) -> torch.Tensor:  # [N, D * (1 + 2 n_freqs)]
     freqs = 2.0 ** torch.arange(n_freqs, device=x.device, dtype=x.dtype)
     xb = x[:, None, :] * freqs[None, :, None]
     return torch.cat([x, torch.sin(xb).flatten(1), torch.cos(xb).flatten(1)], dim=-1)
@@ -48,8 +51,9 @@ class NeRFMLP(nn.Module):
             raise InputError("config", "train.mlp.activation", f"one of {sorted(ACTIVATIONS)}", repr(cfg["activation"]))
         gain = cfg["sigma_init_gain"]
         if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not gain >= 0:
-            raise InputError("config", "train.mlp.sigma_init_gain", "a number >= 0 (0: PyTorch's default init)",
-                             repr(gain))
+            raise InputError(
+                "config", "train.mlp.sigma_init_gain", "a number >= 0 (0: PyTorch's default init)", repr(gain)
+            )
         self.act = ACTIVATIONS[cfg["activation"]]
         d_pos = 3 * (1 + 2 * self.pos_freqs)
         d_dir = 3 * (1 + 2 * self.dir_freqs)
@@ -66,8 +70,11 @@ class NeRFMLP(nn.Module):
         self.view = nn.Linear(w + (d_dir if self.use_viewdirs else 0), w // 2)
         self.rgb = nn.Linear(w // 2, channels)
 
-    def forward(self, positions: torch.Tensor,   # [N, 3] world positions, metres
-                directions: torch.Tensor):       # [N, 3] unit view directions
+    def forward(
+        self,
+        positions: torch.Tensor,  # [N, 3] world positions, metres
+        directions: torch.Tensor,
+    ):  # [N, 3] unit view directions
         """Returns density [N] (1/metre) and colour [N, channels] in [0, 1]."""
         xe = positional_encoding(positions, self.pos_freqs)
         h = xe
@@ -98,8 +105,8 @@ class MLPField(Field):
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
         # the frame comes from the scene (its sphere), not from training: not saved with the weights
         self.register_buffer("frame_centre", torch.zeros(3), persistent=False)
-        self.length_unit = 1.0   # metres per unit of the networks' frame
-        self.framed = False      # whether positions are moved into a sphere's frame (a flag: no device sync)
+        self.length_unit = 1.0  # metres per unit of the networks' frame
+        self.framed = False  # whether positions are moved into a sphere's frame (a flag: no device sync)
         self.coarse = NeRFMLP(channels, cfg)
         self.fine = NeRFMLP(channels, cfg)
 
@@ -109,8 +116,12 @@ class MLPField(Field):
         self.length_unit = float(radius)
         self.framed = True
 
-    def query(self, net: NeRFMLP, positions: torch.Tensor,  # [N, 3] world positions, metres
-              directions: torch.Tensor):                     # [N, 3] unit view directions
+    def query(
+        self,
+        net: NeRFMLP,
+        positions: torch.Tensor,  # [N, 3] world positions, metres
+        directions: torch.Tensor,
+    ):  # [N, 3] unit view directions
         """``net``'s density [N] (1/metre) and colour [N, channels] at world positions."""
         if not self.framed:
             return net(positions, directions)
@@ -142,8 +153,10 @@ class MLPField(Field):
         dirs = torch.zeros_like(pts)
         dirs[:, 2] = 1
         diag = float(torch.linalg.norm(hi - lo))
-        return {name: float(self.query(net, pts, dirs)[0].median()) * diag
-                for name, net in (("coarse", self.coarse), ("fine", self.fine))}
+        return {
+            name: float(self.query(net, pts, dirs)[0].median()) * diag
+            for name, net in (("coarse", self.coarse), ("fine", self.fine))
+        }
 
     def param_groups(self, cfg: dict) -> list[list[nn.Parameter]]:
         """Two optimisers' parameter lists: coarse, fine."""

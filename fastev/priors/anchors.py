@@ -10,6 +10,7 @@ or a velocity matrix per window), taken as piecewise linear in time between the 
 integral over the window, so a window of 2 frames and one of 50 both get the motion of the time
 they span. A window that no valid anchor overlaps gets no prior.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -85,18 +86,20 @@ def _interp_rows(c: np.ndarray, vel: np.ndarray, t: np.ndarray) -> np.ndarray:
     return vel[i] * (1.0 - f)[:, None] + vel[j] * f[:, None]
 
 
-def params_from_anchors(windows: Windows, anchors: Anchors,
-                        params: np.ndarray,      # [J, K] float32 fitted motion per anchor
-                        ok: np.ndarray,          # [J] bool anchor valid (enough events, motion defined)
-                        diverged: np.ndarray,    # [J] bool anchor's ascent diverged
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def params_from_anchors(
+    windows: Windows,
+    anchors: Anchors,
+    params: np.ndarray,  # [J, K] float32 fitted motion per anchor
+    ok: np.ndarray,  # [J] bool anchor valid (enough events, motion defined)
+    diverged: np.ndarray,  # [J] bool anchor's ascent diverged
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each training window's parameters from the anchors' velocities (module docstring).
 
     Returns (params [W, K] float32, zero where no prior; has_prior [W] bool: a valid anchor overlaps
     the window; diverged [W] bool: such an anchor diverged)."""
     n_win, k = len(windows), params.shape[1]
     out = np.zeros((n_win, k), dtype=np.float32)
-    near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)   # [W, J]
+    near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)  # [W, J]
     has = (near & ok[None, :]).any(axis=1)
     div = (near & ok[None, :] & diverged[None, :]).any(axis=1)
     good = np.flatnonzero(ok)
@@ -104,10 +107,10 @@ def params_from_anchors(windows: Windows, anchors: Anchors,
         return out, has, div
     c = anchors.centres[good]
     dur = (anchors.windows.t1 - anchors.windows.t0)[good]
-    vel = params[good].astype(np.float64) / dur[:, None]                      # [G, K] per second
+    vel = params[good].astype(np.float64) / dur[:, None]  # [G, K] per second
     for w in np.flatnonzero(has):
         a, b = windows.t0[w], windows.t1[w]
-        knots = np.concatenate([[a], c[(c > a) & (c < b)], [b]])              # V is linear between these
+        knots = np.concatenate([[a], c[(c > a) & (c < b)], [b]])  # V is linear between these
         v = _interp_rows(c, vel, knots)
         out[w] = (0.5 * (v[1:] + v[:-1]) * np.diff(knots)[:, None]).sum(axis=0)
     return out, has, div

@@ -57,11 +57,12 @@ At each level the best iterate is kept. A window whose objective or gradient tur
 frozen at its best iterate; one whose last objective fell below ``COLLAPSE`` x its best is also
 "diverged" (its best iterate is kept). ``flow_from_params`` turns parameters into per-pixel flow.
 """
+
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import numpy as np
 import torch
@@ -71,24 +72,37 @@ from fastev_kernels.event_warp import MODELS, grid_axis_stencil, grid_node_weigh
 
 from ..errors import InputError
 
-__all__ = ["CMaxSettings", "EventBatch", "FitResult", "fit_windows", "window_iwe", "ascend", "node_positions",
-           "flow_from_params", "flow_and_defined", "param_count", "T_REF", "COLLAPSE", "MAX_FLOW_FRACTION"]
+__all__ = [
+    "CMaxSettings",
+    "EventBatch",
+    "FitResult",
+    "fit_windows",
+    "window_iwe",
+    "ascend",
+    "node_positions",
+    "flow_from_params",
+    "flow_and_defined",
+    "param_count",
+    "T_REF",
+    "COLLAPSE",
+    "MAX_FLOW_FRACTION",
+]
 
-T_REF = 0.5              # reference time of the warp, as a fraction of the window (middle)
-MODEL_LEVELS = 2         # the final model is fitted on the finest MODEL_LEVELS pyramid levels
-MIN_PATCH_GAIN = 0.02    # a patch leaves the window's translation only if that raises its contrast 2 %
-COLLAPSE = 0.5           # last / best contrast below this -> the window diverged
+T_REF = 0.5  # reference time of the warp, as a fraction of the window (middle)
+MODEL_LEVELS = 2  # the final model is fitted on the finest MODEL_LEVELS pyramid levels
+MIN_PATCH_GAIN = 0.02  # a patch leaves the window's translation only if that raises its contrast 2 %
+COLLAPSE = 0.5  # last / best contrast below this -> the window diverged
 MAX_FLOW_FRACTION = 1.0  # a displacement over one window beyond this x the longer side is undefined
 _CANDIDATE_EVENTS = 4096  # events per window scored for each multi-start candidate
-_MIN_LEVEL_PX = 32       # the coarsest pyramid level keeps at least this many pixels on its short side
+_MIN_LEVEL_PX = 32  # the coarsest pyramid level keeps at least this many pixels on its short side
 _ADAM_BETAS = (0.9, 0.999)
 _ADAM_EPS = 1e-12
-_COARSE_FLOOR = 2000     # coarse_thinning never leaves a window fewer events than this
-_STOP_WINDOW = 10        # stop_tol looks this many ascent steps back
-_STOP_EVERY = 5          # ... every this many steps (each look is a device sync)
+_COARSE_FLOOR = 2000  # coarse_thinning never leaves a window fewer events than this
+_STOP_WINDOW = 10  # stop_tol looks this many ascent steps back
+_STOP_EVERY = 5  # ... every this many steps (each look is a device sync)
 POLARITY_MODES = ("together", "split")
 EPIPOLAR_MODES = ("auto", "poses", "none")
-_LR_FLOOR = 0.05         # cosine decay of the step from lr to lr * _LR_FLOOR over each level
+_LR_FLOOR = 0.05  # cosine decay of the step from lr to lr * _LR_FLOOR over each level
 
 
 @dataclass(frozen=True)
@@ -169,7 +183,7 @@ class CMaxSettings:
             try:
                 grid = tuple(int(v) for v in raw)
             except (TypeError, ValueError):
-                raise InputError(where, name, what, repr(raw))
+                raise InputError(where, name, what, repr(raw)) from None
             if len(grid) != 2 or min(grid) < least or any(int(v) != v for v in raw):
                 raise InputError(where, name, what, str(raw))
             object.__setattr__(self, name, grid)
@@ -179,8 +193,18 @@ class CMaxSettings:
             raise InputError(where, "polarity", f"one of {POLARITY_MODES}", repr(self.polarity))
         if self.epipolar not in EPIPOLAR_MODES:
             raise InputError(where, "epipolar", f"one of {EPIPOLAR_MODES}", repr(self.epipolar))
-        for name in ("iterations", "min_events", "multi_start", "levels", "max_events", "batch_windows",
-                     "grid_events_per_node", "epipolar_events_per_node", "anchor_stride", "anchor_frames"):
+        for name in (
+            "iterations",
+            "min_events",
+            "multi_start",
+            "levels",
+            "max_events",
+            "batch_windows",
+            "grid_events_per_node",
+            "epipolar_events_per_node",
+            "anchor_stride",
+            "anchor_frames",
+        ):
             value = getattr(self, name)
             least = 0 if name == "anchor_frames" else 1
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
@@ -284,15 +308,30 @@ class EventBatch:
         keep = rank % stride[wid] == 0
         offsets = torch.zeros_like(self.offsets)
         offsets[1:] = torch.cumsum(torch.bincount(wid[keep], minlength=self.n_windows), 0)
-        return EventBatch(self.xs[keep], self.ys[keep], self.tau[keep], self.window_ids[keep], offsets,
-                          self.height, self.width, self._take(keep))
+        return EventBatch(
+            self.xs[keep],
+            self.ys[keep],
+            self.tau[keep],
+            self.window_ids[keep],
+            offsets,
+            self.height,
+            self.width,
+            self._take(keep),
+        )
 
     def windows(self, start: int, stop: int) -> "EventBatch":
         """Windows [start, stop) of the batch (views; ids renumbered from 0)."""
         a, b = int(self.offsets[start]), int(self.offsets[stop])
-        return EventBatch(self.xs[a:b], self.ys[a:b], self.tau[a:b], (self.window_ids[a:b] - start).contiguous(),
-                          (self.offsets[start:stop + 1] - a).contiguous(), self.height, self.width,
-                          self._take(slice(a, b)))
+        return EventBatch(
+            self.xs[a:b],
+            self.ys[a:b],
+            self.tau[a:b],
+            (self.window_ids[a:b] - start).contiguous(),
+            (self.offsets[start : stop + 1] - a).contiguous(),
+            self.height,
+            self.width,
+            self._take(slice(a, b)),
+        )
 
     def select(self, keep: Tensor) -> "EventBatch":
         """The windows where ``keep`` ([n_windows] bool) is True, in order (ids renumbered from 0)."""
@@ -301,15 +340,30 @@ class EventBatch:
         new_id = torch.cumsum(keep.long(), 0) - 1
         offsets = torch.zeros(counts.numel() + 1, dtype=torch.int64, device=self.xs.device)
         offsets[1:] = torch.cumsum(counts, 0)
-        return EventBatch(self.xs[sel], self.ys[sel], self.tau[sel],
-                          new_id[self.window_ids[sel].long()].to(torch.int32), offsets, self.height, self.width,
-                          self._take(sel))
+        return EventBatch(
+            self.xs[sel],
+            self.ys[sel],
+            self.tau[sel],
+            new_id[self.window_ids[sel].long()].to(torch.int32),
+            offsets,
+            self.height,
+            self.width,
+            self._take(sel),
+        )
 
     def translated(self, trans: Tensor) -> "EventBatch":
         """The events warped to the reference time by a translation per window ([B, 2] px/window)."""
         t = trans[self.window_ids.long()]
-        return EventBatch((self.xs - self.tau * t[:, 0]).contiguous(), (self.ys - self.tau * t[:, 1]).contiguous(),
-                          self.tau, self.window_ids, self.offsets, self.height, self.width, self.positive)
+        return EventBatch(
+            (self.xs - self.tau * t[:, 0]).contiguous(),
+            (self.ys - self.tau * t[:, 1]).contiguous(),
+            self.tau,
+            self.window_ids,
+            self.offsets,
+            self.height,
+            self.width,
+            self.positive,
+        )
 
     def patch_crops(self, patch_grid: tuple[int, int]) -> "EventBatch":
         """One window per (window, patch), id ``window * P + patch``, each on its own crop image.
@@ -329,9 +383,16 @@ class EventBatch:
         ys = self.ys - (r * ph - 0.5 * ph)
         offsets = torch.zeros(self.n_windows * rows * cols + 1, dtype=torch.int64, device=self.xs.device)
         offsets[1:] = torch.cumsum(torch.bincount(vid, minlength=self.n_windows * rows * cols), 0)
-        return EventBatch(xs[order].contiguous(), ys[order].contiguous(), self.tau[order].contiguous(),
-                          vid[order].to(torch.int32), offsets, int(math.ceil(2 * ph)), int(math.ceil(2 * pw)),
-                          self._take(order))
+        return EventBatch(
+            xs[order].contiguous(),
+            ys[order].contiguous(),
+            self.tau[order].contiguous(),
+            vid[order].to(torch.int32),
+            offsets,
+            int(math.ceil(2 * ph)),
+            int(math.ceil(2 * pw)),
+            self._take(order),
+        )
 
     def at_scale(self, scale: float) -> tuple[Tensor, Tensor, int, int]:
         """Event coordinates and image size at a pyramid level (pixel centres kept aligned)."""
@@ -344,14 +405,21 @@ class EventBatch:
 
 @dataclass
 class FitResult:
-    params: Tensor    # [B, param_count] float32 motion per window (see the module docstring)
+    params: Tensor  # [B, param_count] float32 motion per window (see the module docstring)
     diverged: Tensor  # [B] bool
     on_lines: Tensor | None = None  # [B] bool grid_flow windows fitted on their lines (None: no lines given)
 
 
-def ascend(objective: Callable[[Tensor], Tensor], theta: Tensor, *, steps: int, lr: Tensor,
-           active: Tensor | None = None, isotropic: bool = False,
-           stop_tol: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+def ascend(
+    objective: Callable[[Tensor], Tensor],
+    theta: Tensor,
+    *,
+    steps: int,
+    lr: Tensor,
+    active: Tensor | None = None,
+    isotropic: bool = False,
+    stop_tol: float = 0.0,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Maximise ``objective(theta)`` ([B] positive values, one per row of ``theta`` [B, K]) by Adam.
 
     lr: [K] step per parameter (cosine-decayed to 5 % over the steps); active: [B, K] bool, the
@@ -416,8 +484,9 @@ def _levels(n: int, height: int, width: int) -> list[float]:
     return out
 
 
-def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale: float,
-               sigma: float, polarity: str = "together") -> Callable[[Tensor], Tensor]:
+def _objective(
+    batch: EventBatch, model: str, patch_grid: tuple[int, int], scale: float, sigma: float, polarity: str = "together"
+) -> Callable[[Tensor], Tensor]:
     """theta [B, K] (full-resolution units) -> [B] IWE contrast at one pyramid level.
 
     polarity "split" (needs ``batch.positive``): the sum of the contrasts of the two polarities' images,
@@ -433,18 +502,26 @@ def _objective(batch: EventBatch, model: str, patch_grid: tuple[int, int], scale
 
     def contrast(theta: Tensor) -> Tensor:
         params = (theta * kscale).repeat_interleave(2, dim=0) if split else theta * kscale
-        iwe = warp_events(xs, ys, batch.tau, ones, ids, params.contiguous(), model=model,
-                          height=h, width=w, patch_grid=patch_grid)
+        iwe = warp_events(
+            xs, ys, batch.tau, ones, ids, params.contiguous(), model=model, height=h, width=w, patch_grid=patch_grid
+        )
         c = iwe_contrast(iwe, sigma)
         return c.view(-1, 2).sum(dim=1) if split else c
 
     return contrast
 
 
-def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Tensor, s: CMaxSettings,
-           active: Tensor | None, scales: list[float],
-           penalty: Callable[[Tensor], Tensor] | None = None,
-           reparam: Callable[[Tensor], Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def _stage(
+    batch: EventBatch,
+    model: str,
+    patch_grid: tuple[int, int],
+    theta: Tensor,
+    s: CMaxSettings,
+    active: Tensor | None,
+    scales: list[float],
+    penalty: Callable[[Tensor], Tensor] | None = None,
+    reparam: Callable[[Tensor], Tensor] | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Ascent of one kernel model over pyramid ``scales``, coarse to fine.
 
     theta: [B, J] the ascended parameters: the model's own ([B, K]), or those that ``reparam`` maps
@@ -459,20 +536,28 @@ def _stage(batch: EventBatch, model: str, patch_grid: tuple[int, int], theta: Te
         # thinned only where no event-count rule decides which parameters move (active None: the
         # window's translation and homography), so that a patch or node keeps the events it was counted on
         thin = scale < 1.0 and s.coarse_thinning > 0 and active is None
-        level_batch = batch.thinned(scale ** s.coarse_thinning, _COARSE_FLOOR) if thin else batch
+        level_batch = batch.thinned(scale**s.coarse_thinning, _COARSE_FLOOR) if thin else batch
         contrast = _objective(level_batch, model, patch_grid, scale, s.sigma, s.polarity)
         with torch.no_grad():
             ref = contrast(torch.zeros_like(to_model(theta))).clamp_min(1e-30)
-        if model == "homography":   # s.lr level pixels in normalised units
+        if model == "homography":  # s.lr level pixels in normalised units
             lr = s.lr / max(batch.at_scale(scale)[2:])
-        else:                       # s.lr level pixels in full-resolution pixels
+        else:  # s.lr level pixels in full-resolution pixels
             lr = s.lr / scale
+
         def objective(th: Tensor, contrast=contrast, ref=ref) -> Tensor:
             value = contrast(to_model(th)) / ref
             return value if penalty is None else value - penalty(th)
 
-        theta, gain, bad = ascend(objective, theta, steps=s.iterations, lr=torch.full_like(theta[0], lr),
-                                  active=active, isotropic=model != "homography", stop_tol=s.stop_tol)
+        theta, gain, bad = ascend(
+            objective,
+            theta,
+            steps=s.iterations,
+            lr=torch.full_like(theta[0], lr),
+            active=active,
+            isotropic=model != "homography",
+            stop_tol=s.stop_tol,
+        )
         diverged |= bad
     return theta, diverged, gain
 
@@ -488,11 +573,11 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     xs, ys, h, w = sub.at_scale(scale)
     radius = s.search_radius * max(batch.height, batch.width)
     axis = torch.linspace(-radius, radius, s.multi_start, device=device)
-    cand = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)   # [C, 2]
+    cand = torch.stack(torch.meshgrid(axis, axis, indexing="xy"), dim=-1).reshape(-1, 2)  # [C, 2]
     c = cand.shape[0]
     # one virtual window b * C + k per (window b, candidate k), each a copy of b's events, in that order
     # (ids sorted: the CPU launch splits over the torch threads at window boundaries)
-    lengths = (sub.offsets[1:] - sub.offsets[:-1]).repeat_interleave(c)             # [B C]
+    lengths = (sub.offsets[1:] - sub.offsets[:-1]).repeat_interleave(c)  # [B C]
     starts = sub.offsets[:-1].repeat_interleave(c)
     ends = torch.cumsum(lengths, 0)
     total = int(ends[-1]) if ends.numel() else 0
@@ -500,8 +585,17 @@ def _search_translation(batch: EventBatch, s: CMaxSettings) -> Tensor:
     wid = torch.repeat_interleave(torch.arange(n_windows * c, device=device, dtype=torch.int32), lengths)
     params = (cand.repeat(n_windows, 1) * scale).contiguous()
     with torch.no_grad():
-        iwe = warp_events(xs[idx], ys[idx], sub.tau[idx], torch.ones(idx.numel(), device=device), wid, params,
-                          model="translation", height=h, width=w)
+        iwe = warp_events(
+            xs[idx],
+            ys[idx],
+            sub.tau[idx],
+            torch.ones(idx.numel(), device=device),
+            wid,
+            params,
+            model="translation",
+            height=h,
+            width=w,
+        )
         score = iwe_contrast(iwe, s.sigma).view(n_windows, c)
     return cand[score.argmax(dim=1)]
 
@@ -536,7 +630,7 @@ def _node_support(batch: EventBatch, nodes: tuple[int, int]) -> Tensor:
     """[B, R C] events around each node of each window: the sum of the events' bilinear weights to it
     (the kernel's grid_flow weights at the events' positions)."""
     n = nodes[0] * nodes[1]
-    idx, wts = grid_node_weights(batch.xs, batch.ys, batch.height, batch.width, nodes)   # [N, 4]
+    idx, wts = grid_node_weights(batch.xs, batch.ys, batch.height, batch.width, nodes)  # [N, 4]
     out = torch.zeros(batch.n_windows * n, dtype=batch.xs.dtype, device=batch.xs.device)
     out.index_add_(0, (batch.window_ids.long()[:, None] * n + idx).reshape(-1), wts.reshape(-1))
     return out.view(batch.n_windows, n)
@@ -545,6 +639,7 @@ def _node_support(batch: EventBatch, nodes: tuple[int, int]) -> Tensor:
 def _smoothness(nodes: tuple[int, int], weight: float) -> Callable[[Tensor], Tensor]:
     """theta [B, k R C] (k values per node, row-major) -> [B] weight x mean squared difference of
     neighbouring nodes' values (velocities, k = 2; displacements along their lines, k = 1)."""
+
     def penalty(theta: Tensor) -> Tensor:
         v = theta.view(theta.shape[0], nodes[0], nodes[1], -1)
         dx = (v[:, :, 1:] - v[:, :, :-1]).pow(2).sum(dim=(1, 2, 3))
@@ -559,13 +654,13 @@ def node_positions(nodes: tuple[int, int], height: int, width: int) -> tuple[np.
     """([R C] x, [R C] y) float64 pixel positions of a grid's nodes, row-major, border to border
     (x from -0.5 to width - 0.5), where the kernel's grid_flow places them."""
     rows, cols = nodes
-    gx, gy = np.meshgrid(-0.5 + np.arange(cols) * width / max(cols - 1, 1),
-                         -0.5 + np.arange(rows) * height / max(rows - 1, 1))
+    gx, gy = np.meshgrid(
+        -0.5 + np.arange(cols) * width / max(cols - 1, 1), -0.5 + np.arange(rows) * height / max(rows - 1, 1)
+    )
     return gx.ravel(), gy.ravel()
 
 
-def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, int], height: int,
-                         width: int) -> Tensor:
+def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, int], height: int, width: int) -> Tensor:
     """[B, 2 R C] a fitted homography's displacement over the window at the nodes of a grid, minus
     the window's translation (grid_flow's residual start; the translation where it is undefined)."""
     gx, gy = node_positions(nodes, height, width)
@@ -581,8 +676,14 @@ flow over its window is a + d e, d in pixels (``fastev.priors.epipolar.CameraMot
 where a node has no line (then its whole window is fitted without lines)."""
 
 
-def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings, scales: list[float],
-              lines: NodeLines | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+def _fit_grid(
+    sub: EventBatch,
+    trans: Tensor,
+    homography: Tensor,
+    s: CMaxSettings,
+    scales: list[float],
+    lines: NodeLines | None = None,
+) -> tuple[Tensor, Tensor, Tensor | None]:
     """grid_flow's node velocities [B, 2 R C] (px per window; the translation included), diverged [B] and
     the windows fitted on lines ([B] bool; None without ``lines``), refined from a fitted homography on
     node grids from the first of >= 5 nodes per axis up.
@@ -595,57 +696,71 @@ def _fit_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSetting
     if lines is None:
         return (*_refine_grid(sub, trans, homography, s, scales, stages, None), None)
     per_stage = [lines(nodes) for nodes in stages]
-    on = torch.stack([ok.all(dim=1) for _, _, ok in per_stage]).all(dim=0)          # [B]
+    on = torch.stack([ok.all(dim=1) for _, _, ok in per_stage]).all(dim=0)  # [B]
     along = [(a, e) for a, e, _ in per_stage]
     if bool(on.all()) or not bool(on.any()):
         nodes, diverged = _refine_grid(sub, trans, homography, s, scales, stages, along if bool(on.all()) else None)
         return nodes, diverged, on
-    out, diverged = torch.zeros((sub.n_windows, 2 * stages[-1][0] * stages[-1][1]), dtype=trans.dtype,
-                                device=trans.device), torch.zeros_like(on)
+    out, diverged = (
+        torch.zeros((sub.n_windows, 2 * stages[-1][0] * stages[-1][1]), dtype=trans.dtype, device=trans.device),
+        torch.zeros_like(on),
+    )
     for part, part_lines in ((on, [(a[on], e[on]) for a, e in along]), (~on, None)):
-        out[part], diverged[part] = _refine_grid(sub.select(part), trans[part], homography[part], s, scales, stages,
-                                                 part_lines)
+        out[part], diverged[part] = _refine_grid(
+            sub.select(part), trans[part], homography[part], s, scales, stages, part_lines
+        )
     return out, diverged, on
 
 
-def _refine_grid(sub: EventBatch, trans: Tensor, homography: Tensor, s: CMaxSettings, scales: list[float],
-                 stages: list[tuple[int, int]],
-                 lines: list[tuple[Tensor, Tensor]] | None) -> tuple[Tensor, Tensor]:
+def _refine_grid(
+    sub: EventBatch,
+    trans: Tensor,
+    homography: Tensor,
+    s: CMaxSettings,
+    scales: list[float],
+    stages: list[tuple[int, int]],
+    lines: list[tuple[Tensor, Tensor]] | None,
+) -> tuple[Tensor, Tensor]:
     """The node stages of ``_fit_grid`` for windows all fitted one way: free (lines None) or every node
     along its line (``lines``: (a, e) of ``NodeLines`` per stage, every node having one)."""
     moved = sub.translated(trans)
     residual = _homography_at_nodes(homography, trans, stages[0], sub.height, sub.width)
     diverged = torch.zeros(sub.n_windows, dtype=torch.bool, device=trans.device)
-    least, smooth = ((s.grid_events_per_node, s.grid_smooth) if lines is None
-                     else (s.epipolar_events_per_node, s.epipolar_smooth))
+    least, smooth = (
+        (s.grid_events_per_node, s.grid_smooth) if lines is None else (s.epipolar_events_per_node, s.epipolar_smooth)
+    )
     for i, nodes in enumerate(stages):
         if i:
             residual = _refine_nodes(residual, stages[i - 1], nodes)
         # a node with too few events around it keeps the coarser field there (carried exactly)
-        active = _node_support(moved, nodes) >= least                            # [B, R C]
+        active = _node_support(moved, nodes) >= least  # [B, R C]
         level = scales[min(len(scales) - 1, max(0, len(scales) - len(stages) + i + 1))]
         penalty = _smoothness(nodes, smooth) if smooth > 0 else None
         if lines is not None:
             along, reparam = _along_lines(residual, trans, *lines[i])
             if bool(active.any()):
-                along, bad, _ = _stage(moved, "grid_flow", nodes, along, s, active, [level], penalty=penalty,
-                                       reparam=reparam)
+                along, bad, _ = _stage(
+                    moved, "grid_flow", nodes, along, s, active, [level], penalty=penalty, reparam=reparam
+                )
                 diverged |= bad & active.any(dim=1)
             residual = reparam(along).detach()
             continue
         if not bool(active.any()):
             continue
-        residual, bad, _ = _stage(moved, "grid_flow", nodes, residual, s, active.repeat_interleave(2, dim=1),
-                                  [level], penalty=penalty)
+        residual, bad, _ = _stage(
+            moved, "grid_flow", nodes, residual, s, active.repeat_interleave(2, dim=1), [level], penalty=penalty
+        )
         diverged |= bad & active.any(dim=1)
     n = stages[-1][0] * stages[-1][1]
     return trans.repeat(1, n) + residual, diverged
 
 
-def _along_lines(residual: Tensor,   # [B, 2 R C] node velocities minus the window's translation, px
-                 trans: Tensor,      # [B, 2] the window's translation, px
-                 a: Tensor, e: Tensor,  # [B, R C, 2] each: every node's line (NodeLines)
-                 ) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
+def _along_lines(
+    residual: Tensor,  # [B, 2 R C] node velocities minus the window's translation, px
+    trans: Tensor,  # [B, 2] the window's translation, px
+    a: Tensor,
+    e: Tensor,  # [B, R C, 2] each: every node's line (NodeLines)
+) -> tuple[Tensor, Callable[[Tensor], Tensor]]:
     """grid_flow's nodes as displacements d along their lines: (d [B, R C], starting at the coarser field's
     projection onto each line; reparam: d -> residual [B, 2 R C])."""
     b = residual.shape[0]
@@ -689,35 +804,54 @@ def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = No
 def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Tensor:
     """[B, H, Wd] float32 IWE of every event of the batch under fitted ``params`` (None: at rest)."""
     if params is None:
-        return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
-                           torch.zeros((batch.n_windows, 2), device=batch.xs.device), model="translation",
-                           height=batch.height, width=batch.width)
+        return warp_events(
+            batch.xs,
+            batch.ys,
+            batch.tau,
+            torch.ones_like(batch.xs),
+            batch.window_ids,
+            torch.zeros((batch.n_windows, 2), device=batch.xs.device),
+            model="translation",
+            height=batch.height,
+            width=batch.width,
+        )
     if s.model in ("patch_flow", "grid_flow"):
         batch = batch.translated(params[:, :2])
         params = (params[:, 2:] - params[:, :2].repeat(1, (params.shape[1] - 2) // 2)).contiguous()
-    return warp_events(batch.xs, batch.ys, batch.tau, torch.ones_like(batch.xs), batch.window_ids,
-                       params.contiguous(), model=s.model, height=batch.height, width=batch.width,
-                       patch_grid=s.grid)
+    return warp_events(
+        batch.xs,
+        batch.ys,
+        batch.tau,
+        torch.ones_like(batch.xs),
+        batch.window_ids,
+        params.contiguous(),
+        model=s.model,
+        height=batch.height,
+        width=batch.width,
+        patch_grid=s.grid,
+    )
 
 
 # ----------------------------------------------------------------------------------- flow
-def flow_from_params(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
-                     width: int) -> np.ndarray:
+def flow_from_params(
+    model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int, width: int
+) -> np.ndarray:
     """[W, H, Wd, 2] float32 displacement (dx, dy) in pixels over each window, from fitted params;
     zero where the motion is undefined (see :func:`flow_and_defined`)."""
     return flow_and_defined(model, params, patch_grid, height, width)[0]
 
 
-def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
-                     width: int) -> tuple[np.ndarray, np.ndarray]:
+def flow_and_defined(
+    model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int, width: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel flow [W, H, Wd, 2] float32 from fitted params, and where it is defined [W, H, Wd] bool.
 
     ``flow[w, y, x]`` is where the content at pixel (x, y) at t0 has moved to by t1, minus (x, y):
     the forward optical flow over the window. params: [W, param_count] as ``fit_windows`` gives.
     patch_flow: the flow of the patch holding ``(x, y) + T_REF * g`` (that content's position at
-    t_ref); grid_flow: the nodes' bilinear field read there. Homography: the content at q at t0 is at H(1 - T_REF)^-1 H(-T_REF) q at t1
-    (projective). The flow is undefined, and zero, where that map is (singular, non-positive
-    depth) and wherever a displacement exceeds ``MAX_FLOW_FRACTION`` x the sensor's longer side
+    t_ref); grid_flow: the nodes' bilinear field read there. Homography: the content at q at t0 is at H(1 -
+    T_REF)^-1 H(-T_REF) q at t1 (projective). The flow is undefined, and zero, where that map is (singular,
+    non-positive depth) and wherever a displacement exceeds ``MAX_FLOW_FRACTION`` x the sensor's longer side
     (content leaving the image by more than its size within one window: the model is outside the
     region it was fitted on, e.g. near a homography's horizon).
 
@@ -726,17 +860,18 @@ def flow_and_defined(model: str, params: np.ndarray, patch_grid: tuple[int, int]
     """
     params = np.asarray(params, dtype=np.float64)
     if params.ndim != 2 or params.shape[1] != param_count(model, patch_grid):
-        raise InputError("motion prior", "params", f"[W, {param_count(model, patch_grid)}] for {model}",
-                         str(params.shape))
+        raise InputError(
+            "motion prior", "params", f"[W, {param_count(model, patch_grid)}] for {model}", str(params.shape)
+        )
     n, bound = params.shape[0], MAX_FLOW_FRACTION * max(height, width)
     flow = np.zeros((n, height, width, 2), dtype=np.float32)
     defined = np.zeros((n, height, width), dtype=bool)
     for a in range(0, n, 16):  # float64 work in chunks of windows
-        raw = _raw_flow(model, params[a:a + 16], patch_grid, height, width)
+        raw = _raw_flow(model, params[a : a + 16], patch_grid, height, width)
         with np.errstate(invalid="ignore", over="ignore"):  # NaN marks where the model's map is undefined
-            ok = np.isfinite(raw).all(axis=-1) & ((raw ** 2).sum(axis=-1) <= bound * bound)
-        flow[a:a + 16] = np.where(ok[..., None], raw, 0.0)
-        defined[a:a + 16] = ok
+            ok = np.isfinite(raw).all(axis=-1) & ((raw**2).sum(axis=-1) <= bound * bound)
+        flow[a : a + 16] = np.where(ok[..., None], raw, 0.0)
+        defined[a : a + 16] = ok
     return flow, defined
 
 
@@ -748,14 +883,13 @@ def _homography_maps(params: np.ndarray, height: int, width: int):
     maps = []
     for h in params:
         a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
-        to_ref = np.eye(3) + T_REF * a             # H(-T_REF): t0 -> t_ref
-        from_ref = np.eye(3) - (1.0 - T_REF) * a   # H(1 - T_REF): t1 -> t_ref
+        to_ref = np.eye(3) + T_REF * a  # H(-T_REF): t0 -> t_ref
+        from_ref = np.eye(3) - (1.0 - T_REF) * a  # H(1 - T_REF): t1 -> t_ref
         maps.append(None if abs(np.linalg.det(from_ref)) < 1e-12 else np.linalg.inv(from_ref) @ to_ref)
     return maps, (f, cx, cy)
 
 
-def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int,
-              width: int) -> np.ndarray:
+def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int, width: int) -> np.ndarray:
     """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check;
     NaN where a homography's map is undefined (singular, or depth <= 0)."""
     if model == "grid_flow":
@@ -777,30 +911,38 @@ def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], heigh
     return _homography_displacement(params, xs, ys, height, width)
 
 
-def _grid_flow_field(params: np.ndarray,  # [W, 2 + 2 R C] float64 grid_flow params
-                     patch_grid: tuple[int, int], height: int, width: int) -> np.ndarray:  # [W, H, Wd, 2]
+def _grid_flow_field(
+    params: np.ndarray,  # [W, 2 + 2 R C] float64 grid_flow params
+    patch_grid: tuple[int, int],
+    height: int,
+    width: int,
+) -> np.ndarray:  # [W, H, Wd, 2]
     """grid_flow's bilinear node field at every pixel, read at (x, y) + T_REF * g as the Warp kernel
-    does. The stencil (``grid_axis_stencil`` per axis) is separable (columns depend on x only, rows on y only), so the field is
-    interpolated along x on each node row first ([W, R, Wd, 2]) and then along y: two gathers of an
+    does. The stencil (``grid_axis_stencil`` per axis) is separable (columns depend on x only, rows on y only), so
+    the field is interpolated along x on each node row first ([W, R, Wd, 2]) and then along y: two gathers of an
     image per window instead of grid_node_weights' four-node stencil at every pixel (which made
     loading a cached 999-window prior take most of a minute)."""
     rows, cols = (int(v) for v in patch_grid)
     n = params.shape[0]
     nodes = params[:, 2:].reshape(n, rows, cols, 2)
-    c0, c1, fx = (t.numpy() for t in grid_axis_stencil(
-        torch.from_numpy(np.arange(width)[None, :] + T_REF * params[:, :1]), width, cols))        # [W, Wd]
-    r0, r1, fy = (t.numpy() for t in grid_axis_stencil(
-        torch.from_numpy(np.arange(height)[None, :] + T_REF * params[:, 1:2]), height, rows))     # [W, H]
+    c0, c1, fx = (
+        t.numpy()
+        for t in grid_axis_stencil(torch.from_numpy(np.arange(width)[None, :] + T_REF * params[:, :1]), width, cols)
+    )  # [W, Wd]
+    r0, r1, fy = (
+        t.numpy()
+        for t in grid_axis_stencil(torch.from_numpy(np.arange(height)[None, :] + T_REF * params[:, 1:2]), height, rows)
+    )  # [W, H]
     win = np.arange(n)[:, None, None]
     rr = np.arange(rows)[None, :, None]
-    along_x = ((1 - fx)[:, None, :, None] * nodes[win, rr, c0[:, None, :]]
-               + fx[:, None, :, None] * nodes[win, rr, c1[:, None, :]])                      # [W, R, Wd, 2]
+    along_x = (1 - fx)[:, None, :, None] * nodes[win, rr, c0[:, None, :]] + fx[:, None, :, None] * nodes[
+        win, rr, c1[:, None, :]
+    ]  # [W, R, Wd, 2]
     w1 = np.arange(n)[:, None]
-    return ((1 - fy)[:, :, None, None] * along_x[w1, r0] + fy[:, :, None, None] * along_x[w1, r1])
+    return (1 - fy)[:, :, None, None] * along_x[w1, r0] + fy[:, :, None, None] * along_x[w1, r1]
 
 
-def _homography_displacement(params: np.ndarray, xs: np.ndarray, ys: np.ndarray, height: int,
-                             width: int) -> np.ndarray:
+def _homography_displacement(params: np.ndarray, xs: np.ndarray, ys: np.ndarray, height: int, width: int) -> np.ndarray:
     """[W, *xs.shape, 2] float64 displacement over each window of the content at pixels (xs, ys) at t0
     under fitted homographies ``params`` [W, 8]; NaN where the map is undefined (singular, depth <= 0)."""
     maps, (f, cx, cy) = _homography_maps(params, height, width)

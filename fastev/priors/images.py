@@ -4,6 +4,7 @@ All functions return 8-bit BGR images (OpenCV order) and never modify their inpu
 Flow colours: hue = direction (right = red, down = yellow-green, left = cyan, up = violet, with
 image rows pointing down), saturation = magnitude relative to ``max_magnitude``; white = no motion.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,8 +20,10 @@ from .windows import Windows
 __all__ = ["flow_to_color", "flow_wheel", "events_to_image", "iwe_to_image", "write_prior_images"]
 
 
-def flow_to_color(flow: np.ndarray,  # [H, W, 2] (dx, dy) pixels
-                  max_magnitude: float | None = None) -> np.ndarray:  # [H, W, 3] uint8 BGR
+def flow_to_color(
+    flow: np.ndarray,  # [H, W, 2] (dx, dy) pixels
+    max_magnitude: float | None = None,
+) -> np.ndarray:  # [H, W, 3] uint8 BGR
     """Colour-wheel image of a flow field (see the module docstring for the colours).
 
     ``max_magnitude`` (pixels) maps to full saturation; default: the largest magnitude present.
@@ -33,7 +36,7 @@ def flow_to_color(flow: np.ndarray,  # [H, W, 2] (dx, dy) pixels
     mag = np.hypot(dx, dy)
     top = float(mag.max()) if max_magnitude is None else float(max_magnitude)
     sat = np.clip(mag / top, 0.0, 1.0) if top > 0 else np.zeros_like(mag)
-    hue = (np.degrees(np.arctan2(dy, dx)) % 360.0) / 2.0            # OpenCV hue in [0, 180)
+    hue = (np.degrees(np.arctan2(dy, dx)) % 360.0) / 2.0  # OpenCV hue in [0, 180)
     hsv = np.stack([hue, sat * 255.0, np.full_like(mag, 255.0)], axis=-1).astype(np.uint8)
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
 
@@ -57,9 +60,9 @@ def events_to_image(accumulated: np.ndarray) -> np.ndarray:  # [H, W] signed pol
     v = np.clip(a / max(top, 1e-6), -1.0, 1.0)
     img = np.full(a.shape + (3,), 255.0, dtype=np.float32)
     pos, neg = np.clip(v, 0, 1), np.clip(-v, 0, 1)
-    img[..., 1] -= 255.0 * (pos + neg)          # green fades for both signs
-    img[..., 2] -= 255.0 * pos                  # positive: keep blue
-    img[..., 0] -= 255.0 * neg                  # negative: keep red
+    img[..., 1] -= 255.0 * (pos + neg)  # green fades for both signs
+    img[..., 2] -= 255.0 * pos  # positive: keep blue
+    img[..., 0] -= 255.0 * neg  # negative: keep red
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -72,14 +75,18 @@ def iwe_to_image(iwe: np.ndarray) -> np.ndarray:  # [H, W] warped-event counts -
     return cv2.cvtColor(grey.astype(np.uint8), cv2.COLOR_GRAY2BGR)
 
 
-def write_prior_images(prior: MotionPrior, events: EventStream, windows: Windows, out_dir: Path,
-                       n: int = 4) -> list[Path]:
+def write_prior_images(
+    prior: MotionPrior, events: EventStream, windows: Windows, out_dir: Path, n: int = 4
+) -> list[Path]:
     """PNG pictures of ``n`` valid windows, evenly spread: ``window_<w>_{events,iwe,flow}.png``,
     plus the colour legend ``flow_wheel.png``. Returns the paths written (atomically)."""
     out_dir = Path(out_dir)
     valid = np.flatnonzero(prior.valid)
-    picks = valid[np.unique(np.linspace(0, len(valid) - 1, min(n, len(valid))).round().astype(int))] \
-        if len(valid) else valid
+    picks = (
+        valid[np.unique(np.linspace(0, len(valid) - 1, min(n, len(valid))).round().astype(int))]
+        if len(valid)
+        else valid
+    )
     paths: list[Path] = []
     for w in picks:
         flow = prior.flow[w].astype(np.float32)

@@ -12,6 +12,7 @@ unreadable or does not match is recomputed and rewritten atomically, never loade
 Flow sign convention: ``flow[w, y, x] = (dx, dy)`` is the displacement in pixels, over window w
 (from t0 to t1), of the image content that sits at pixel (x, y) at t0: forward optical flow.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -30,19 +31,24 @@ from ..errors import InputError
 from ..io_utils import write_npz
 from ..progress_bars import progress_bar
 from ..scene.events import EventStream
-from .cmax import (T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count,
-                   window_iwe)
 from .anchors import anchor_windows, params_from_anchors
+from .cmax import T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count, window_iwe
 from .epipolar import CameraMotion
 from .windows import Windows
 
-__all__ = ["MotionPrior", "compute_motion_prior", "contrast_gain", "load_or_compute_prior", "prior_cache_key",
-           "settings_from_config"]
+__all__ = [
+    "MotionPrior",
+    "compute_motion_prior",
+    "contrast_gain",
+    "load_or_compute_prior",
+    "prior_cache_key",
+    "settings_from_config",
+]
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 6                  # bump when the cache layout or the algorithm changes
-_FINAL_EVENTS = 1 << 24      # events per launch of the final (all-events) pass
+_FORMAT = 6  # bump when the cache layout or the algorithm changes
+_FINAL_EVENTS = 1 << 24  # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 _D = CMaxSettings.defaults()
 
@@ -118,20 +124,24 @@ class MotionPrior:
             "valid": int(v.sum()),
             "invalid": int((~v).sum()),
             "invalid_reason": (f"fewer than {min_events} events in the window" if min_events else "too few events")
-                              + (" or in every anchor window overlapping it" if self.settings.get("anchor_frames")
-                                 else ""),
+            + (" or in every anchor window overlapping it" if self.settings.get("anchor_frames") else ""),
             "implausible": int((~v & (self.density.sum(axis=(1, 2), dtype=np.int64) >= (min_events or 1))).sum()),
             "implausible_reason": "enough events, but the fitted motion is undefined or moves content by more "
-                                  "than the sensor's size on the window's event pixels",
+            "than the sensor's size on the window's event pixels",
             "diverged": int(self.diverged.sum()),
             "refitted": int(self.refitted.sum()),
             "anchors": int(self.anchors[0]),
             "anchor_s": float(self.anchors[1]),
-            **({"anchor_note": f"one anchor window ({self.anchors[1]:.3g} s) spans all {len(v)} windows, so all "
-                               "get one constant velocity; priors.anchor_frames=0 fits each window on its own "
-                               "events, a smaller anchor_frames (or, events-only, a higher "
-                               "train.window.events_only_fps) gives shorter anchors"}
-               if self.anchors[0] == 1 and len(v) > 1 else {}),
+            **(
+                {
+                    "anchor_note": f"one anchor window ({self.anchors[1]:.3g} s) spans all {len(v)} windows, so all "
+                    "get one constant velocity; priors.anchor_frames=0 fits each window on its own "
+                    "events, a smaller anchor_frames (or, events-only, a higher "
+                    "train.window.events_only_fps) gives shorter anchors"
+                }
+                if self.anchors[0] == 1 and len(v) > 1
+                else {}
+            ),
             "median_gain": float(np.median(gains)) if gains.size else float("nan"),
             "min_gain": float(gains.min()) if gains.size else float("nan"),
             "median_mean_flow_px": float(np.median(mag)) if mag.size else float("nan"),
@@ -151,20 +161,37 @@ def settings_from_config(config: dict | None) -> CMaxSettings:
 
 
 # ----------------------------------------------------------------------------------- compute
-def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = _D.model,
-                         patch_grid: tuple[int, int] = _D.patch_grid, grid_nodes: tuple[int, int] = _D.grid_nodes,
-                         grid_smooth: float = _D.grid_smooth, grid_events_per_node: int = _D.grid_events_per_node,
-                         epipolar: str = _D.epipolar, epipolar_smooth: float = _D.epipolar_smooth,
-                         epipolar_events_per_node: int = _D.epipolar_events_per_node,
-                         iterations: int = _D.iterations,
-                         lr: float = _D.lr, sigma: float = _D.sigma, min_events: int = _D.min_events,
-                         multi_start: int = _D.multi_start, search_radius: float = _D.search_radius,
-                         levels: int = _D.levels, max_events: int = _D.max_events, device: str = "cpu",
-                         batch_windows: int = _D.batch_windows, coarse_thinning: float = _D.coarse_thinning,
-                         stop_tol: float = _D.stop_tol, polarity: str = _D.polarity,
-                         anchor_frames: int = _D.anchor_frames, anchor_stride: int = _D.anchor_stride,
-                         refit_below: float = _D.refit_below, motion: CameraMotion | None = None,
-                         progress: bool = True) -> MotionPrior:
+def compute_motion_prior(
+    events: EventStream,
+    windows: Windows,
+    *,
+    model: str = _D.model,
+    patch_grid: tuple[int, int] = _D.patch_grid,
+    grid_nodes: tuple[int, int] = _D.grid_nodes,
+    grid_smooth: float = _D.grid_smooth,
+    grid_events_per_node: int = _D.grid_events_per_node,
+    epipolar: str = _D.epipolar,
+    epipolar_smooth: float = _D.epipolar_smooth,
+    epipolar_events_per_node: int = _D.epipolar_events_per_node,
+    iterations: int = _D.iterations,
+    lr: float = _D.lr,
+    sigma: float = _D.sigma,
+    min_events: int = _D.min_events,
+    multi_start: int = _D.multi_start,
+    search_radius: float = _D.search_radius,
+    levels: int = _D.levels,
+    max_events: int = _D.max_events,
+    device: str = "cpu",
+    batch_windows: int = _D.batch_windows,
+    coarse_thinning: float = _D.coarse_thinning,
+    stop_tol: float = _D.stop_tol,
+    polarity: str = _D.polarity,
+    anchor_frames: int = _D.anchor_frames,
+    anchor_stride: int = _D.anchor_stride,
+    refit_below: float = _D.refit_below,
+    motion: CameraMotion | None = None,
+    progress: bool = True,
+) -> MotionPrior:
     """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
 
     Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
@@ -179,14 +206,31 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     >>> prior.valid.tolist(), prior.summary()["invalid"]
     ([False], 1)
     """
-    s = CMaxSettings(model=model, patch_grid=patch_grid, grid_nodes=grid_nodes, grid_smooth=grid_smooth,
-                     grid_events_per_node=grid_events_per_node, epipolar=epipolar, epipolar_smooth=epipolar_smooth,
-                     epipolar_events_per_node=epipolar_events_per_node,
-                     iterations=iterations, lr=lr, sigma=sigma,
-                     min_events=min_events, multi_start=multi_start, search_radius=search_radius, polarity=polarity,
-                     levels=levels, max_events=max_events, batch_windows=batch_windows,
-                     coarse_thinning=coarse_thinning, stop_tol=stop_tol, anchor_frames=anchor_frames,
-                     anchor_stride=anchor_stride, refit_below=refit_below)
+    s = CMaxSettings(
+        model=model,
+        patch_grid=patch_grid,
+        grid_nodes=grid_nodes,
+        grid_smooth=grid_smooth,
+        grid_events_per_node=grid_events_per_node,
+        epipolar=epipolar,
+        epipolar_smooth=epipolar_smooth,
+        epipolar_events_per_node=epipolar_events_per_node,
+        iterations=iterations,
+        lr=lr,
+        sigma=sigma,
+        min_events=min_events,
+        multi_start=multi_start,
+        search_radius=search_radius,
+        polarity=polarity,
+        levels=levels,
+        max_events=max_events,
+        batch_windows=batch_windows,
+        coarse_thinning=coarse_thinning,
+        stop_tol=stop_tol,
+        anchor_frames=anchor_frames,
+        anchor_stride=anchor_stride,
+        refit_below=refit_below,
+    )
     motion = _motion_used(s, motion, windows)
     dev = torch.device(device)
     poses = None if motion is None else _PoseLines(motion, events, dev)
@@ -214,7 +258,7 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
     todo = np.flatnonzero(valid)
     bar = progress_bar(len(todo), "motion prior", "window", progress and len(todo) > 0)
     for start in range(0, len(todo), s.batch_windows):
-        ids = todo[start:start + s.batch_windows]
+        ids = todo[start : start + s.batch_windows]
         batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
         if from_anchors is None:
             fit = _fit(batch, s, poses, windows, ids)
@@ -225,8 +269,9 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
             diverged[ids] = from_anchors[2][ids]
         iwe_fit, g = _final_pass(batch, s, p)
         if from_anchors is not None:
-            p, iwe_fit, g = _refit_blurred(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted,
-                                           poses)
+            p, iwe_fit, g = _refit_blurred(
+                events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses
+            )
         params[ids] = p.cpu().numpy()
         iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
         density[ids] = np.minimum(counts, 65535).astype(np.uint16)
@@ -237,10 +282,22 @@ def compute_motion_prior(events: EventStream, windows: Windows, *, model: str = 
         flow[ids] = f.astype(np.float16)
         bar.update(len(ids))
     bar.close()
-    return MotionPrior(flow=flow, density=density, iwe=iwe, params=params, valid=valid, gain=gain,
-                       diverged=diverged, model=s.model, patch_grid=s.grid, settings=s.result_settings(),
-                       refitted=refitted, epipolar=motion is not None,
-                       fits_on_lines=(0, 0) if poses is None else (poses.on_lines, poses.fits), anchors=anchors)
+    return MotionPrior(
+        flow=flow,
+        density=density,
+        iwe=iwe,
+        params=params,
+        valid=valid,
+        gain=gain,
+        diverged=diverged,
+        model=s.model,
+        patch_grid=s.grid,
+        settings=s.result_settings(),
+        refitted=refitted,
+        epipolar=motion is not None,
+        fits_on_lines=(0, 0) if poses is None else (poses.on_lines, poses.fits),
+        anchors=anchors,
+    )
 
 
 def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows) -> CameraMotion | None:
@@ -248,28 +305,43 @@ def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows)
     (only its nodes move along lines) and, under "auto", for a scene without poses; an InputError for
     "poses" without them, or for poses that do not span the windows."""
     if s.epipolar == "poses" and motion is None:
-        raise InputError("motion prior", "priors.epipolar",
-                         "a scene with poses (trajectory.npz) for 'poses'; 'auto' or 'none' for an events-only scene",
-                         "no poses")
+        raise InputError(
+            "motion prior",
+            "priors.epipolar",
+            "a scene with poses (trajectory.npz) for 'poses'; 'auto' or 'none' for an events-only scene",
+            "no poses",
+        )
     if s.epipolar == "none" or s.model != "grid_flow" or motion is None:
         return None
     motion.check_covers(windows.t0, windows.t1)
     return motion
 
 
-def _flow_unless_undefined(s: CMaxSettings, params: np.ndarray,   # [B, K] fitted motion
-                           counts: np.ndarray,                     # [B, H, Wd] events per pixel
-                           ) -> tuple[np.ndarray, np.ndarray]:
+def _flow_unless_undefined(
+    s: CMaxSettings,
+    params: np.ndarray,  # [B, K] fitted motion
+    counts: np.ndarray,  # [B, H, Wd] events per pixel
+) -> tuple[np.ndarray, np.ndarray]:
     """(flow [B, H, Wd, 2] px, wild [B] bool): a fit whose motion is undefined on the window's own event
     pixels gives no prior (wild)."""
     f, defined = flow_and_defined(s.model, params, s.grid, counts.shape[1], counts.shape[2])
     return f, ((~defined) & (counts > 0)).any(axis=(1, 2))
 
 
-def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray, s: CMaxSettings,
-                   dev: torch.device, p: torch.Tensor, iwe_fit: np.ndarray, g: np.ndarray, diverged: np.ndarray,
-                   refitted: np.ndarray, poses: "_PoseLines | None" = None,
-                   ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+def _refit_blurred(
+    events: EventStream,
+    windows: Windows,
+    ranges: np.ndarray,
+    ids: np.ndarray,
+    s: CMaxSettings,
+    dev: torch.device,
+    p: torch.Tensor,
+    iwe_fit: np.ndarray,
+    g: np.ndarray,
+    diverged: np.ndarray,
+    refitted: np.ndarray,
+    poses: "_PoseLines | None" = None,
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] below
     ``s.refit_below``): fit them on their own events, and keep that fit where it scores higher. Updates
     ``diverged`` and ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
@@ -290,9 +362,14 @@ def _refit_blurred(events: EventStream, windows: Windows, ranges: np.ndarray, id
     return p, iwe_fit, g
 
 
-def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: torch.device,
-                 progress: bool, poses: "_PoseLines | None" = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, float]]:
+def _fit_anchors(
+    events: EventStream,
+    windows: Windows,
+    s: CMaxSettings,
+    dev: torch.device,
+    progress: bool,
+    poses: "_PoseLines | None" = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, float]]:
     """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
     (params [W, K] float32, has_prior [W] bool, diverged [W] bool, (anchor windows, seconds an anchor
     spans)). An anchor with fewer than ``min_events`` events, or whose motion is undefined on its event
@@ -306,7 +383,7 @@ def _fit_anchors(events: EventStream, windows: Windows, s: CMaxSettings, dev: to
     todo = np.flatnonzero(ok)
     bar = progress_bar(len(todo), "motion prior: anchors", "window", progress and len(todo) > 0)
     for start in range(0, len(todo), s.batch_windows):
-        ids = todo[start:start + s.batch_windows]
+        ids = todo[start : start + s.batch_windows]
         batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
         fit = _fit(batch, s, poses, aw, ids)
         params[ids] = fit.params.detach().float().cpu().numpy()
@@ -328,8 +405,9 @@ class _PoseLines:
         self.fits = self.on_lines = 0
 
     def fit(self, batch: EventBatch, s: CMaxSettings, windows: Windows, ids: np.ndarray) -> FitResult:
-        lines = self.motion.batch_lines(windows.t0[ids], windows.t1[ids], self.events.height, self.events.width,
-                                        self.dev)
+        lines = self.motion.batch_lines(
+            windows.t0[ids], windows.t1[ids], self.events.height, self.events.width, self.dev
+        )
         out = fit_windows(batch, s, lines)
         if out.on_lines is not None:
             self.fits += len(ids)
@@ -342,30 +420,37 @@ def _fit(batch: EventBatch, s: CMaxSettings, poses: _PoseLines | None, windows: 
     return fit_windows(batch, s) if poses is None else poses.fit(batch, s, windows, ids)
 
 
-def contrast_gain(events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings,
-                  device: str = "cpu") -> np.ndarray:
+def contrast_gain(
+    events: EventStream, windows: Windows, params: np.ndarray, settings: CMaxSettings, device: str = "cpu"
+) -> np.ndarray:
     """[W] float32 contrast gain (IWE variance after / at rest, sigma-smoothed, every event) of any
     motion ``params`` [W, K] (``settings.model``'s layout, as ``MotionPrior.params``) on ``windows``:
     the prior's objective, to score a fit against another motion (e.g. one fitted to ground truth)."""
-    batch, _ = _gather(events, windows, _event_ranges(events, windows), np.arange(len(windows)),
-                       torch.device(device))
+    batch, _ = _gather(events, windows, _event_ranges(events, windows), np.arange(len(windows)), torch.device(device))
     p = torch.as_tensor(np.asarray(params, dtype=np.float32), device=batch.xs.device)
     return _final_pass(batch, settings, p)[1]
 
 
 def _event_ranges(events: EventStream, windows: Windows) -> np.ndarray:
     """[W, 2] int64 (first, end) indices of each window's events in the time-sorted stream."""
-    return np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)],
-                    dtype=np.int64).reshape(len(windows), 2)
+    return np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)], dtype=np.int64).reshape(
+        len(windows), 2
+    )
 
 
-def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.ndarray,
-            device: torch.device, by_polarity: bool = False) -> tuple[EventBatch, np.ndarray]:
+def _gather(
+    events: EventStream,
+    windows: Windows,
+    ranges: np.ndarray,
+    ids: np.ndarray,
+    device: torch.device,
+    by_polarity: bool = False,
+) -> tuple[EventBatch, np.ndarray]:
     """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``, and their
     per-pixel counts ([len(ids), H, Wd] int64). ``by_polarity``: inside each window the negative
     events first (stable), with ``positive`` set, for the split-polarity objective."""
     parts = [np.arange(ranges[w, 0], ranges[w, 1]) for w in ids]
-    if by_polarity:   # (window, polarity) ids stay sorted, so the CPU launches still split at their bounds
+    if by_polarity:  # (window, polarity) ids stay sorted, so the CPU launches still split at their bounds
         parts = [a[np.argsort(events.p[a] > 0, kind="stable")] for a in parts]
     lengths = np.array([len(a) for a in parts], dtype=np.int64)
     idx = np.concatenate(parts)
@@ -382,9 +467,16 @@ def _gather(events: EventStream, windows: Windows, ranges: np.ndarray, ids: np.n
     pix = wid.astype(np.int64) * hw + events.y[idx].astype(np.int64) * events.width + events.x[idx]
     counts = np.bincount(pix, minlength=len(ids) * hw).reshape(len(ids), events.height, events.width)
     jx, jy = _subpixel_jitter(idx)
-    batch = EventBatch(xs=put(events.x[idx] + jx), ys=put(events.y[idx] + jy), tau=put(tau),
-                       window_ids=put(wid), offsets=put(offsets), height=events.height, width=events.width,
-                       positive=put(events.p[idx] > 0) if by_polarity else None)
+    batch = EventBatch(
+        xs=put(events.x[idx] + jx),
+        ys=put(events.y[idx] + jy),
+        tau=put(tau),
+        window_ids=put(wid),
+        offsets=put(offsets),
+        height=events.height,
+        width=events.width,
+        positive=put(events.p[idx] > 0) if by_polarity else None,
+    )
     return batch, counts
 
 
@@ -427,8 +519,14 @@ def _events_fingerprint(events: EventStream) -> dict:
     h = hashlib.sha1()
     for a in (events.x, events.y, events.t, events.p):
         h.update(np.ascontiguousarray(a[::step]).tobytes())
-    return {"n": n, "t_first": events.t_start, "t_last": events.t_end, "width": events.width,
-            "height": events.height, "sample_sha1": h.hexdigest()}
+    return {
+        "n": n,
+        "t_first": events.t_start,
+        "t_last": events.t_end,
+        "width": events.width,
+        "height": events.height,
+        "sample_sha1": h.hexdigest(),
+    }
 
 
 def _motion_fingerprint(motion: CameraMotion | None) -> dict | None:
@@ -442,21 +540,33 @@ def _motion_fingerprint(motion: CameraMotion | None) -> dict | None:
 
 
 def _cache_meta(events: EventStream, windows: Windows, s: CMaxSettings, motion: CameraMotion | None = None) -> dict:
-    return {"format": _FORMAT, "windows": windows.key(), "n_windows": len(windows),
-            "events": _events_fingerprint(events), "settings": s.result_settings(),
-            "motion": _motion_fingerprint(_motion_used(s, motion, windows))}
+    return {
+        "format": _FORMAT,
+        "windows": windows.key(),
+        "n_windows": len(windows),
+        "events": _events_fingerprint(events),
+        "settings": s.result_settings(),
+        "motion": _motion_fingerprint(_motion_used(s, motion, windows)),
+    }
 
 
-def prior_cache_key(events: EventStream, windows: Windows, settings: CMaxSettings,
-                    motion: CameraMotion | None = None) -> str:
+def prior_cache_key(
+    events: EventStream, windows: Windows, settings: CMaxSettings, motion: CameraMotion | None = None
+) -> str:
     """16 hex digits identifying (windows, events, result settings, the camera motion used, cache format)."""
     blob = json.dumps(_cache_meta(events, windows, settings, motion), sort_keys=True).encode()
     return hashlib.sha1(blob).hexdigest()[:16]
 
 
-def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows, config: dict | None,
-                          device: str = "cpu", progress: bool = True,
-                          motion: CameraMotion | None = None) -> MotionPrior:
+def load_or_compute_prior(
+    scene_dir: Path,
+    events: EventStream,
+    windows: Windows,
+    config: dict | None,
+    device: str = "cpu",
+    progress: bool = True,
+    motion: CameraMotion | None = None,
+) -> MotionPrior:
     """The motion prior of ``windows``, from ``scene_dir/priors/motion_<key>.npz`` when it matches.
 
     config: the priors settings (``CMaxSettings`` field names; missing ones take the defaults).
@@ -472,19 +582,35 @@ def load_or_compute_prior(scene_dir: Path, events: EventStream, windows: Windows
         if prior is not None:
             log.info("motion prior: loaded %s", path)
             return prior
-    prior = compute_motion_prior(events, windows, **s.result_settings(), batch_windows=s.batch_windows,
-                                 device=device, progress=progress, motion=motion)
+    prior = compute_motion_prior(
+        events,
+        windows,
+        **s.result_settings(),
+        batch_windows=s.batch_windows,
+        device=device,
+        progress=progress,
+        motion=motion,
+    )
     _save(path, prior, meta)
     log.info("motion prior: computed and cached %s", path)
     return prior
 
 
 def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
-    write_npz(path, compressed=True, meta=np.array(json.dumps(meta, sort_keys=True)),
-              density=prior.density, iwe=prior.iwe, params=prior.params, valid=prior.valid,
-              gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32), diverged=prior.diverged,
-              refitted=prior.refitted, fits_on_lines=np.asarray(prior.fits_on_lines, dtype=np.int64),
-              anchors=np.asarray(prior.anchors, dtype=np.float64))
+    write_npz(
+        path,
+        compressed=True,
+        meta=np.array(json.dumps(meta, sort_keys=True)),
+        density=prior.density,
+        iwe=prior.iwe,
+        params=prior.params,
+        valid=prior.valid,
+        gain=np.where(prior.valid, prior.gain, 0.0).astype(np.float32),
+        diverged=prior.diverged,
+        refitted=prior.refitted,
+        fits_on_lines=np.asarray(prior.fits_on_lines, dtype=np.int64),
+        anchors=np.asarray(prior.anchors, dtype=np.float64),
+    )
 
 
 def _cached_flow(arrays: dict, s: CMaxSettings) -> tuple[np.ndarray | None, str | None]:
@@ -512,8 +638,20 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             stored = json.loads(str(z["meta"]))
-            arrays = {name: z[name] for name in ("density", "iwe", "params", "valid", "gain", "diverged", "refitted",
-                                                 "fits_on_lines", "anchors")}
+            arrays = {
+                name: z[name]
+                for name in (
+                    "density",
+                    "iwe",
+                    "params",
+                    "valid",
+                    "gain",
+                    "diverged",
+                    "refitted",
+                    "fits_on_lines",
+                    "anchors",
+                )
+            }
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
         log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
         return None
@@ -522,9 +660,17 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
         return None
     n, h, w = meta["n_windows"], meta["events"]["height"], meta["events"]["width"]
     k = param_count(s.model, s.grid)
-    want = {"density": ((n, h, w), np.uint16), "iwe": ((n, h, w), np.float16), "params": ((n, k), np.float32),
-            "valid": ((n,), np.bool_), "gain": ((n,), np.float32), "diverged": ((n,), np.bool_),
-            "refitted": ((n,), np.bool_), "fits_on_lines": ((2,), np.int64), "anchors": ((2,), np.float64)}
+    want = {
+        "density": ((n, h, w), np.uint16),
+        "iwe": ((n, h, w), np.float16),
+        "params": ((n, k), np.float32),
+        "valid": ((n,), np.bool_),
+        "gain": ((n,), np.float32),
+        "diverged": ((n,), np.bool_),
+        "refitted": ((n,), np.bool_),
+        "fits_on_lines": ((2,), np.int64),
+        "anchors": ((2,), np.float64),
+    }
     for name, (shape, dtype) in want.items():
         if arrays[name].shape != shape or arrays[name].dtype != dtype:
             log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
@@ -538,9 +684,19 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     if bad:
         log.warning("motion prior: cache %s holds %s; recomputing", path, bad)
         return None
-    return MotionPrior(flow=flow, density=arrays["density"], iwe=arrays["iwe"], params=arrays["params"],
-                       valid=valid, gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
-                       diverged=arrays["diverged"], model=s.model, patch_grid=s.grid,
-                       settings=s.result_settings(), refitted=arrays["refitted"], epipolar=meta["motion"] is not None,
-                       fits_on_lines=tuple(int(v) for v in arrays["fits_on_lines"]),
-                       anchors=(int(arrays["anchors"][0]), float(arrays["anchors"][1])))
+    return MotionPrior(
+        flow=flow,
+        density=arrays["density"],
+        iwe=arrays["iwe"],
+        params=arrays["params"],
+        valid=valid,
+        gain=np.where(valid, arrays["gain"], np.nan).astype(np.float32),
+        diverged=arrays["diverged"],
+        model=s.model,
+        patch_grid=s.grid,
+        settings=s.result_settings(),
+        refitted=arrays["refitted"],
+        epipolar=meta["motion"] is not None,
+        fits_on_lines=tuple(int(v) for v in arrays["fits_on_lines"]),
+        anchors=(int(arrays["anchors"][0]), float(arrays["anchors"][1])),
+    )

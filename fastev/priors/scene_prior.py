@@ -1,4 +1,5 @@
 """The motion prior of a scene folder for the trainer's windows (``fastev priors SCENE``)."""
+
 from __future__ import annotations
 
 import sys
@@ -30,8 +31,9 @@ def scene_windows(scene: Scene, train_cfg: dict) -> Windows:
     return make_windows(times, wc["max_frames"], wc["seed"], wc["min_frames"], wc["end_frames"])
 
 
-def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progress: bool = True,
-                        n_images: int = 4) -> tuple[MotionPrior, list[Path]]:
+def compute_scene_prior(
+    scene_dir: Path, cfg: dict, device: str = "auto", progress: bool = True, n_images: int = 4
+) -> tuple[MotionPrior, list[Path]]:
     """Compute (or reload from the scene's cache) the prior and write images of ``n_images`` windows
     into ``scene_dir/priors/images``. ``cfg`` is the full config (``priors`` and ``train.window``)."""
     import torch
@@ -44,8 +46,12 @@ def compute_scene_prior(scene_dir: Path, cfg: dict, device: str = "auto", progre
         print(f"fastev priors: {warning}", file=sys.stderr)
     windows = scene_windows(scene, cfg["train"])
     dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    prior = load_or_compute_prior(Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress,
-                                  motion=scene_motion(scene))
-    images = write_prior_images(prior, scene.events, windows, Path(scene_dir) / "priors" / "images", n_images) \
-        if n_images else []
+    prior = load_or_compute_prior(
+        Path(scene_dir), scene.events, windows, cfg["priors"], device=dev, progress=progress, motion=scene_motion(scene)
+    )
+    images = (
+        write_prior_images(prior, scene.events, windows, Path(scene_dir) / "priors" / "images", n_images)
+        if n_images
+        else []
+    )
     return prior, images

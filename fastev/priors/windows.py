@@ -7,6 +7,7 @@ End views are every frame after the first (``end_frames`` all) or, as EventNeRF'
 them, the frames from 1 + max_frames on (``after_max``); a frame's window is the same either way.
 The events of window w are those with ``t0[w] <= t < t1[w]``.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -46,8 +47,12 @@ class Windows:
         bad = ~(np.isfinite(t0) & np.isfinite(t1) & (t1 > t0))
         if bad.any():
             w = int(np.flatnonzero(bad)[0])
-            raise InputError("windows", "t0, t1", "finite times with t1 > t0 for every window",
-                             f"window {w}: t0 = {float(t0[w])!r}, t1 = {float(t1[w])!r}")
+            raise InputError(
+                "windows",
+                "t0, t1",
+                "finite times with t1 > t0 for every window",
+                f"window {w}: t0 = {float(t0[w])!r}, t1 = {float(t1[w])!r}",
+            )
 
     def __len__(self) -> int:
         return len(self.end_frames)
@@ -55,8 +60,9 @@ class Windows:
     def take(self, idx: np.ndarray) -> "Windows":
         """The windows at ``idx`` ([K] int indices), in that order."""
         idx = np.asarray(idx, dtype=np.int64)
-        return Windows(self.start_frames[idx], self.end_frames[idx], self.t0[idx], self.t1[idx], self.max_frames,
-                       self.seed)
+        return Windows(
+            self.start_frames[idx], self.end_frames[idx], self.t0[idx], self.t1[idx], self.max_frames, self.seed
+        )
 
     def key(self) -> str:
         """A short hash of the window definition, for cache keys."""
@@ -66,8 +72,9 @@ class Windows:
         return h.hexdigest()[:16]
 
 
-def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_frames: int = 1,
-                 end_frames: str = "all") -> Windows:
+def make_windows(
+    frame_times: np.ndarray, max_frames: int, seed: int = 0, min_frames: int = 1, end_frames: str = "all"
+) -> Windows:
     """Windows ending at every frame but the first (``end_frames`` all), or at every frame from
     1 + max_frames on (after_max, EventNeRF's: none starts before frame 1).
 
@@ -89,12 +96,22 @@ def make_windows(frame_times: np.ndarray, max_frames: int, seed: int = 0, min_fr
         raise InputError("config", "train.window.end_frames", " or ".join(END_FRAMES), repr(end_frames))
     rng = np.random.default_rng(seed)
     n = len(frame_times)
-    lengths = rng.integers(min_frames, max_frames + 1, size=n)   # one per frame: its window whichever frames end one
+    lengths = rng.integers(min_frames, max_frames + 1, size=n)  # one per frame: its window whichever frames end one
     first = 1 if end_frames == "all" else 1 + max_frames
     if first >= n:
-        raise InputError("config", "train.window.end_frames", f"all on a trajectory of at most 1 + max_frames "
-                         f"({1 + max_frames}) frames (after_max leaves no window)", f"{end_frames!r} on {n} frames")
+        raise InputError(
+            "config",
+            "train.window.end_frames",
+            f"all on a trajectory of at most 1 + max_frames ({1 + max_frames}) frames (after_max leaves no window)",
+            f"{end_frames!r} on {n} frames",
+        )
     end = np.arange(first, n, dtype=np.int64)
     start = np.maximum(0, end - lengths[end]).astype(np.int64)
-    return Windows(start_frames=start, end_frames=end, t0=frame_times[start], t1=frame_times[end],
-                   max_frames=int(max_frames), seed=int(seed))
+    return Windows(
+        start_frames=start,
+        end_frames=end,
+        t0=frame_times[start],
+        t1=frame_times[end],
+        max_frames=int(max_frames),
+        seed=int(seed),
+    )

@@ -1,4 +1,5 @@
 """Scenes: events, camera, trajectory, ground truth; readers, writers and the simulator's output."""
+
 from .camera import PinholeCamera
 from .events import EventStream
 from .scene import GroundTruth, Scene, SceneMeta

@@ -5,6 +5,7 @@ rendered channel the event loss compares with them). It is EventNeRF's (nerf_sam
 ``color_mask``): R at (even row, even column), G at (even, odd) and (odd, even), B at (odd, odd),
 rows and columns counted from 0 at the top-left pixel.
 """
+
 from __future__ import annotations
 
 __all__ = ["CHANNEL_NAMES", "layout_channels", "bayer_channel"]

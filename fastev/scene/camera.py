@@ -3,6 +3,7 @@
 Axes are OpenCV's: x right, y down, z forward (the camera looks along +z). Pixel (u, v) has its
 centre at integer coordinates (u = column, v = row), as OpenCV and EventNeRF.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -53,8 +54,15 @@ class PinholeCamera:
     def from_matrix(cls, K: np.ndarray, width: int, height: int, distortion=None) -> "PinholeCamera":
         K = np.asarray(K, dtype=np.float64)
         dist = tuple(distortion) + (0.0,) * (5 - len(distortion)) if distortion is not None else (0.0,) * 5
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height),
-                   tuple(float(v) for v in dist[:5]))
+        return cls(
+            float(K[0, 0]),
+            float(K[1, 1]),
+            float(K[0, 2]),
+            float(K[1, 2]),
+            int(width),
+            int(height),
+            tuple(float(v) for v in dist[:5]),
+        )
 
     # ------------------------------------------------------------------ facts
     @property
@@ -67,8 +75,15 @@ class PinholeCamera:
         return any(v != 0.0 for v in self.distortion)
 
     def to_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width,
-                "height": self.height, "distortion": list(self.distortion)}
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
+            "distortion": list(self.distortion),
+        }
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "camera") -> "PinholeCamera":
@@ -77,8 +92,7 @@ class PinholeCamera:
         left out here (zeros); ``Scene.load`` requires it."""
         prefix = "camera."
         if not isinstance(d, dict):
-            raise InputError(where, "camera", "a mapping with fx, fy, cx, cy, width, height, distortion",
-                             repr(d))
+            raise InputError(where, "camera", "a mapping with fx, fy, cx, cy, width, height, distortion", repr(d))
         for k in ("fx", "fy", "cx", "cy", "width", "height"):
             if d.get(k) is None:
                 raise InputError(where, prefix + k, "a value")
@@ -103,7 +117,7 @@ class PinholeCamera:
         x0, y0 = x.copy(), y.copy()
         for _ in range(iterations):
             r2 = x * x + y * y
-            radial = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+            radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
             dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
             dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
             x = (x0 - dx) / radial
@@ -114,7 +128,7 @@ class PinholeCamera:
         """Normalised ideal coordinates -> pixels, applying the distortion."""
         k1, k2, p1, p2, k3 = self.distortion
         r2 = x * x + y * y
-        radial = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+        radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
         xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         return self.fx * xd + self.cx, self.fy * yd + self.cy
@@ -127,16 +141,17 @@ class PinholeCamera:
 
     def pixel_directions(self) -> np.ndarray:
         """[height, width, 3] float32 unit ray directions in the camera frame for every pixel centre."""
-        v, u = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
         x, y = self.undistort_points(u.ravel(), v.ravel())
         d = np.stack([x, y, np.ones_like(x)], -1)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return d.reshape(self.height, self.width, 3).astype(np.float32)
 
 
-def rays_from_directions(dirs_cam: torch.Tensor,  # [R, 3] unit directions, camera frame
-                         c2w: torch.Tensor,       # [R, 4, 4] or [4, 4] camera-to-world, OpenCV axes
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
+def rays_from_directions(
+    dirs_cam: torch.Tensor,  # [R, 3] unit directions, camera frame
+    c2w: torch.Tensor,  # [R, 4, 4] or [4, 4] camera-to-world, OpenCV axes
+) -> tuple[torch.Tensor, torch.Tensor]:
     """World-space ray origins and unit directions, each [R, 3]."""
     if c2w.dim() == 2:
         rot, trans = c2w[:3, :3], c2w[:3, 3]

@@ -4,6 +4,7 @@ An event (x, y, t, p) says that at pixel column ``x``, row ``y`` (pixels, origin
 ``t`` (seconds, float64), the log brightness moved by one contrast threshold up (p = +1) or down
 (p = -1) since that pixel's last event.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -42,8 +43,19 @@ class EventStream:
 
     # ---------------------------------------------------------------- construction
     @classmethod
-    def from_arrays(cls, x, y, t, p, *, width: int, height: int, source: str = "<memory>",
-                    polarity: str = "signed", sort: bool = False) -> "EventStream":
+    def from_arrays(
+        cls,
+        x,
+        y,
+        t,
+        p,
+        *,
+        width: int,
+        height: int,
+        source: str = "<memory>",
+        polarity: str = "signed",
+        sort: bool = False,
+    ) -> "EventStream":
         """Build and validate a stream from array-likes.
 
         ``polarity``: "signed" expects p in {-1, +1}; "binary" expects p in {0, 1} (0 -> -1).
@@ -70,25 +82,35 @@ class EventStream:
             order = np.argsort(t, kind="stable")
             x, y, t, p = x[order], y[order], t[order], p[order]
         try:
-            return cls(x=_as_int(x, source, "x"), y=_as_int(y, source, "y"), t=_as_time(t, source),
-                       p=_as_pol(p, source), width=_size(width, source, "width"),
-                       height=_size(height, source, "height"), source=source)
+            return cls(
+                x=_as_int(x, source, "x"),
+                y=_as_int(y, source, "y"),
+                t=_as_time(t, source),
+                p=_as_pol(p, source),
+                width=_size(width, source, "width"),
+                height=_size(height, source, "height"),
+                source=source,
+            )
         except InputError as e:
             if e.field != "t" or e.expected != _SORTED:
                 raise
-            raise InputError(source, "t", f"{_SORTED} (or sort=True to sort them: fastev convert --sort)",
-                             e.got) from None
+            raise InputError(
+                source, "t", f"{_SORTED} (or sort=True to sort them: fastev convert --sort)", e.got
+            ) from None
 
     def __post_init__(self) -> None:
         src = self.source
-        want = {"x": "iu", "y": "iu", "t": "f", "p": "i"}   # from_arrays converts; a direct build must match
+        want = {"x": "iu", "y": "iu", "t": "f", "p": "i"}  # from_arrays converts; a direct build must match
         for name, kinds in want.items():
             a = getattr(self, name)
             if not isinstance(a, np.ndarray) or a.ndim != 1 or a.dtype.kind not in kinds:
-                raise InputError(src, name, f"a 1-D numpy array of {'integers' if kinds != 'f' else 'float seconds'} "
-                                 "(EventStream.from_arrays converts array-likes)",
-                                 f"{type(a).__name__}" + (f" of {a.dtype}, shape {a.shape}" if isinstance(a, np.ndarray)
-                                                          else ""))
+                raise InputError(
+                    src,
+                    name,
+                    f"a 1-D numpy array of {'integers' if kinds != 'f' else 'float seconds'} "
+                    "(EventStream.from_arrays converts array-likes)",
+                    f"{type(a).__name__}" + (f" of {a.dtype}, shape {a.shape}" if isinstance(a, np.ndarray) else ""),
+                )
         _size(self.width, src, "width")
         _size(self.height, src, "height")
         if self.width <= 0 or self.height <= 0:
@@ -105,15 +127,20 @@ class EventStream:
         dt = np.diff(self.t)
         if np.any(dt < 0):
             bad = int(np.flatnonzero(dt < 0)[0]) + 1
-            raise InputError(src, "t", _SORTED,
-                             f"t[{bad}] = {float(self.t[bad])!r} s < t[{bad - 1}] = {float(self.t[bad - 1])!r} s")
+            raise InputError(
+                src, "t", _SORTED, f"t[{bad}] = {float(self.t[bad])!r} s < t[{bad - 1}] = {float(self.t[bad - 1])!r} s"
+            )
         for name, lim in (("x", self.width), ("y", self.height)):
             a = getattr(self, name)
             out = (a < 0) | (a >= lim)
             if np.any(out):
                 bad = int(np.flatnonzero(out)[0])
-                raise InputError(src, name, f"coordinates in [0, {lim}) for a {self.width} x {self.height} sensor",
-                                 f"{name}[{bad}] = {int(a[bad])}")
+                raise InputError(
+                    src,
+                    name,
+                    f"coordinates in [0, {lim}) for a {self.width} x {self.height} sensor",
+                    f"{name}[{bad}] = {int(a[bad])}",
+                )
         if not np.all((self.p == 1) | (self.p == -1)):
             bad = int(np.flatnonzero((self.p != 1) & (self.p != -1))[0])
             raise InputError(src, "p", "polarity +1 or -1", f"p[{bad}] = {int(self.p[bad])}")
@@ -155,8 +182,15 @@ class EventStream:
     def slice_index(self, i0: int, i1: int) -> "EventStream":
         s = slice(i0, i1)
         out = object.__new__(EventStream)
-        for name, val in (("x", self.x[s]), ("y", self.y[s]), ("t", self.t[s]), ("p", self.p[s]),
-                          ("width", self.width), ("height", self.height), ("source", self.source)):
+        for name, val in (
+            ("x", self.x[s]),
+            ("y", self.y[s]),
+            ("t", self.t[s]),
+            ("p", self.p[s]),
+            ("width", self.width),
+            ("height", self.height),
+            ("source", self.source),
+        ):
             object.__setattr__(out, name, val)
         return out
 
@@ -166,8 +200,11 @@ class EventStream:
 
         Returns [height, width] int32. ``None`` bounds mean the whole stream.
         """
-        ev = self if t0 is None and t1 is None else self.slice_time(
-            self.t_start if t0 is None else t0, np.inf if t1 is None else t1)
+        ev = (
+            self
+            if t0 is None and t1 is None
+            else self.slice_time(self.t_start if t0 is None else t0, np.inf if t1 is None else t1)
+        )
         idx = ev.y.astype(np.int64) * self.width + ev.x.astype(np.int64)
         w = ev.p.astype(np.int64) if signed else None
         flat = np.bincount(idx, weights=w, minlength=self.width * self.height)
@@ -181,9 +218,11 @@ class EventStream:
         """[height, width] bool: pixels whose net polarity over [t0, t1) is non-zero."""
         return self.accumulate(t0, t1) != 0
 
-    def cumulative_at(self, times: np.ndarray,
-                      weights: np.ndarray | None = None,  # [N] int weight of each event instead of its polarity
-                      ) -> np.ndarray:
+    def cumulative_at(
+        self,
+        times: np.ndarray,
+        weights: np.ndarray | None = None,  # [N] int weight of each event instead of its polarity
+    ) -> np.ndarray:
         """Cumulative signed polarity sum of every pixel at each time (events with t < times[k]);
         with ``weights``, the cumulative sum of those instead (e.g. 0/1 flags: a count of flagged events).
 
@@ -245,7 +284,10 @@ def _as_pol(p: np.ndarray, src: str) -> np.ndarray:
 
 def _size(v, src: str, name: str) -> int:
     """A sensor size: an integer (or an integral float), never text or a fraction."""
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer, float, np.floating)) or \
-            not float(v).is_integer():
+    if (
+        isinstance(v, (bool, np.bool_))
+        or not isinstance(v, (int, np.integer, float, np.floating))
+        or not float(v).is_integer()
+    ):
         raise InputError(src, "sensor size", f"an integer {name} in pixels", repr(v))
     return int(v)

@@ -13,13 +13,15 @@ Traceback (most recent call last):
 ...
 fastev.errors.InputError: s/scene.yaml: field sensor.width: expected an integer; got True
 """
+
 from __future__ import annotations
 
 import math
 import os
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from ..errors import InputError
 
@@ -50,8 +52,9 @@ def integer(v: Any, where, field: str, *, minimum: int | None = None) -> int:
     return v
 
 
-def number(v: Any, where, field: str, *, above: float | None = None, minimum: float | None = None,
-           maximum: float | None = None) -> float:
+def number(
+    v: Any, where, field: str, *, above: float | None = None, minimum: float | None = None, maximum: float | None = None
+) -> float:
     """A finite number; ``above``: it must be > above; ``minimum`` / ``maximum``: inclusive bounds."""
     parts = []
     if above is not None:
@@ -65,8 +68,11 @@ def number(v: Any, where, field: str, *, above: float | None = None, minimum: fl
     if not _is_number(v) or not math.isfinite(float(v)):
         raise InputError(where, field, want, repr(v))
     v = float(v)
-    if (above is not None and not v > above) or (minimum is not None and v < minimum) or (
-            maximum is not None and v > maximum):
+    if (
+        (above is not None and not v > above)
+        or (minimum is not None and v < minimum)
+        or (maximum is not None and v > maximum)
+    ):
         raise InputError(where, field, want, repr(v))
     return v
 
@@ -98,8 +104,9 @@ def mapping(v: Any, where, field: str, allowed: Iterable[str], required: Iterabl
         raise InputError(where, field, f"a mapping with keys {', '.join(allowed)}", repr(v))
     for k in v:
         if k not in allowed:
-            raise InputError(where, f"{field}.{k}", f"one of the keys of {field}: {', '.join(allowed)}",
-                             "an unknown key")
+            raise InputError(
+                where, f"{field}.{k}", f"one of the keys of {field}: {', '.join(allowed)}", "an unknown key"
+            )
     for k in required:
         if v.get(k) is None:
             raise InputError(where, f"{field}.{k}", "a value", "nothing" if k not in v else "null")
@@ -120,6 +127,7 @@ def data_file(v: Any, root: Path, where, field: str) -> Path:
         raise InputError(where, field, want, f"{v!r}, which leaves the scene folder")
     path = root / norm
     if not path.is_file():
-        raise InputError(where, field, f"the file it names to exist ({path})",
-                         "a folder" if path.is_dir() else "no such file")
+        raise InputError(
+            where, field, f"the file it names to exist ({path})", "a folder" if path.is_dir() else "no such file"
+        )
     return path

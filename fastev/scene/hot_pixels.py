@@ -10,6 +10,7 @@ A pixel is hot when, over the whole stream, its event count is at least ``factor
 count of the active pixels and more than ``factor`` times (the mean count of its 8 neighbours + 1).
 An edge of the scene sweeps over neighbouring pixels alike, so it never passes the second test.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ WARN_SHARE = 0.01
 class HotPixels:
     """The hot pixels of a stream: rows ``y`` [K] and columns ``x`` [K] (pixels), their event counts
     ``counts`` [K] (worst first), and the stream's total event count ``total``."""
+
     y: np.ndarray
     x: np.ndarray
     counts: np.ndarray
@@ -52,9 +54,13 @@ class HotPixels:
 
     def to_dict(self) -> dict:
         """Plain types for scene.yaml / JSON: the rule, how many, their share, the worst ten."""
-        return {"factor": self.factor, "pixels": len(self), "events": int(self.counts.sum()),
-                "event_share": round(self.event_share, 6),
-                "worst": [[int(x), int(y), int(c)] for x, y, c in zip(self.x[:10], self.y[:10], self.counts[:10])]}
+        return {
+            "factor": self.factor,
+            "pixels": len(self),
+            "events": int(self.counts.sum()),
+            "event_share": round(self.event_share, 6),
+            "worst": [[int(x), int(y), int(c)] for x, y, c in zip(self.x[:10], self.y[:10], self.counts[:10])],
+        }
 
 
 def _neighbour_mean(counts: np.ndarray) -> np.ndarray:  # counts: [H, W] -> [H, W] float64
@@ -69,8 +75,8 @@ def _neighbour_mean(counts: np.ndarray) -> np.ndarray:  # counts: [H, W] -> [H, 
         for dx in (-1, 0, 1):
             if dy == 0 and dx == 0:
                 continue
-            total += pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
-            n += ones[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            total += pad[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+            n += ones[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
     return total / np.maximum(n, 1.0)
 
 
@@ -96,8 +102,15 @@ def drop_hot_pixels(events: EventStream, hot: HotPixels) -> EventStream:
     if len(hot) == 0:
         return events
     keep = ~hot.mask(events.height, events.width)[events.y.astype(np.int64), events.x.astype(np.int64)]
-    return EventStream(x=events.x[keep], y=events.y[keep], t=events.t[keep], p=events.p[keep],
-                       width=events.width, height=events.height, source=events.source)
+    return EventStream(
+        x=events.x[keep],
+        y=events.y[keep],
+        t=events.t[keep],
+        p=events.p[keep],
+        width=events.width,
+        height=events.height,
+        source=events.source,
+    )
 
 
 def hot_pixel_warning(events: EventStream, scene: str) -> str | None:
@@ -105,5 +118,7 @@ def hot_pixel_warning(events: EventStream, scene: str) -> str | None:
     hot = find_hot_pixels(events)
     if len(hot) == 0 or hot.event_share < WARN_SHARE:
         return None
-    return (f"warning: {scene}: {len(hot):,} hot pixels hold {100 * hot.event_share:.1f} % of the events "
-            "(they follow no motion); `fastev convert SRC DST --drop-hot-pixels` writes a scene without them")
+    return (
+        f"warning: {scene}: {len(hot):,} hot pixels hold {100 * hot.event_share:.1f} % of the events "
+        "(they follow no motion); `fastev convert SRC DST --drop-hot-pixels` writes a scene without them"
+    )

@@ -7,6 +7,7 @@ neighbours did shortly before). An event is kept when one of its 8 neighbours fi
 hot pixel does not support itself). At a noise rate r per pixel, about 1 - exp(-8 r dt) of the
 noise events survive.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -30,10 +31,10 @@ def supported_events(events: EventStream, dt: float) -> np.ndarray:
         return keep
     W, H = events.width, events.height
     x, y = events.x.astype(np.int64), events.y.astype(np.int64)
-    t = events.t - events.t[0]                 # float64 s from the first event: the key stays exact
+    t = events.t - events.t[0]  # float64 s from the first event: the key stays exact
     span = float(t[-1]) + 1.0
     pix = y * W + x
-    key = pix * span + t                       # sorted by pixel, then time
+    key = pix * span + t  # sorted by pixel, then time
     order = np.argsort(key, kind="stable")
     skey, spix, st = key[order], pix[order], t[order]
     for dx, dy in _NEIGHBOURS:
@@ -55,7 +56,13 @@ def supported_events(events: EventStream, dt: float) -> np.ndarray:
 def filter_background_activity(events: EventStream, dt: float) -> tuple[EventStream, int]:
     """The events ``supported_events`` keeps, as a stream (same order), and how many were dropped."""
     keep = supported_events(events, dt)
-    kept = EventStream.from_arrays(events.x[keep], events.y[keep], events.t[keep], events.p[keep],
-                                   width=events.width, height=events.height,
-                                   source=f"{events.source} (background-activity filter, dt {dt:g} s)")
+    kept = EventStream.from_arrays(
+        events.x[keep],
+        events.y[keep],
+        events.t[keep],
+        events.p[keep],
+        width=events.width,
+        height=events.height,
+        source=f"{events.source} (background-activity filter, dt {dt:g} s)",
+    )
     return kept, int(len(keep) - keep.sum())

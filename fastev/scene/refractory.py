@@ -8,6 +8,7 @@ loses crossings while it fires at its top rate, so two events of one pixel close
 them may have lost crossings, and its sum is then a lower bound of the change's magnitude, not its
 value (``fastev.losses.event_loss``'s ``lower_bound``).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +23,7 @@ def _successive_pairs(events: EventStream) -> tuple[np.ndarray, np.ndarray, np.n
     """(earlier [M] int64, later [M] int64, gap [M] float64 s): the indices of every two successive
     events of one pixel (either polarity) and the time between them. O(N log N), one sort."""
     idx = events.y.astype(np.int64) * events.width + events.x.astype(np.int64)
-    order = np.lexsort((events.t, idx))                    # by pixel, then time
+    order = np.lexsort((events.t, idx))  # by pixel, then time
     same = idx[order][1:] == idx[order][:-1]
     gap = np.diff(events.t[order])[same]
     return order[:-1][same], order[1:][same], gap
@@ -72,9 +73,12 @@ def scene_refractory_s(setting, meta_extra: dict, where: str) -> float | None:
         return None if setting is None else float(setting)
     value, field = recorded_refractory(meta_extra)
     if value is None:
-        raise InputError(where, "extra.refractory_period_s",
-                         "a refractory period in seconds for train.event.refractory_s=scene (the scene "
-                         "records none: give the period as a number instead)")
+        raise InputError(
+            where,
+            "extra.refractory_period_s",
+            "a refractory period in seconds for train.event.refractory_s=scene (the scene "
+            "records none: give the period as a number instead)",
+        )
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
         raise InputError(where, field, "a refractory period in seconds (>= 0)", repr(value))
-    return float(value) if value > 0 else None     # a simulation without one: nothing was lost
+    return float(value) if value > 0 else None  # a simulation without one: nothing was lost

@@ -12,6 +12,7 @@ Folder layout (format version 1; see docs/SCENE_FORMAT.md):
                       along z (0 where nothing is hit), mask [V, H, W] bool, flow [V, H, W, 2]
                       float32 pixels per second
 """
+
 from __future__ import annotations
 
 import zipfile
@@ -62,8 +63,9 @@ class SceneMeta:
 def _aabb(v, where) -> tuple[float, ...]:
     a = numbers(v, where, "bounds.aabb", 6, "xmin ymin zmin xmax ymax zmax with min < max")
     if not all(a[i] < a[i + 3] for i in range(3)):
-        raise InputError(where, "bounds.aabb", "6 finite numbers xmin ymin zmin xmax ymax zmax with min < max",
-                         str(list(v)))
+        raise InputError(
+            where, "bounds.aabb", "6 finite numbers xmin ymin zmin xmax ymax zmax with min < max", str(list(v))
+        )
     return a
 
 
@@ -71,12 +73,12 @@ def _aabb(v, where) -> tuple[float, ...]:
 class GroundTruth:
     """Ground truth at V test views (simulated scenes, or datasets that carry frames)."""
 
-    times: np.ndarray                    # [V] float64 seconds
-    poses: np.ndarray                    # [V, 4, 4] float64 camera-to-world
+    times: np.ndarray  # [V] float64 seconds
+    poses: np.ndarray  # [V, 4, 4] float64 camera-to-world
     intensity: np.ndarray | None = None  # [V, H, W] or [V, H, W, 3] float32 display values in [0, 1]
-    depth: np.ndarray | None = None      # [V, H, W] float32 metres along the optical axis, 0 = background
-    mask: np.ndarray | None = None       # [V, H, W] bool foreground
-    flow: np.ndarray | None = None       # [V, H, W, 2] float32 optical flow, pixels per second
+    depth: np.ndarray | None = None  # [V, H, W] float32 metres along the optical axis, 0 = background
+    mask: np.ndarray | None = None  # [V, H, W] bool foreground
+    flow: np.ndarray | None = None  # [V, H, W, 2] float32 optical flow, pixels per second
 
     def __len__(self) -> int:
         return len(self.times)
@@ -86,16 +88,21 @@ class GroundTruth:
         views' times must lie inside its span."""
         times = np.asarray(self.times)
         if times.ndim != 1 or times.dtype.kind != "f":
-            raise InputError(where, "times", "a 1-D array of float64 seconds",
-                             f"shape {list(times.shape)}, dtype {times.dtype}")
+            raise InputError(
+                where, "times", "a 1-D array of float64 seconds", f"shape {list(times.shape)}, dtype {times.dtype}"
+            )
         if not np.all(np.isfinite(times)):
             raise InputError(where, "times", "finite values", "NaN or inf")
         v = len(times)
         if self.poses.shape != (v, 4, 4):
             raise InputError(where, "poses", f"shape [{v}, 4, 4]", str(list(self.poses.shape)))
         Trajectory(np.arange(v, dtype=np.float64), self.poses, source=where)  # rigid, finite
-        specs = {"intensity": ((v, height, width), (v, height, width, 3)), "depth": ((v, height, width),),
-                 "mask": ((v, height, width),), "flow": ((v, height, width, 2),)}
+        specs = {
+            "intensity": ((v, height, width), (v, height, width, 3)),
+            "depth": ((v, height, width),),
+            "mask": ((v, height, width),),
+            "flow": ((v, height, width, 2),),
+        }
         for name, shapes in specs.items():
             a = getattr(self, name)
             if a is None:
@@ -111,19 +118,29 @@ class GroundTruth:
             if not np.all(np.isfinite(a)):
                 raise InputError(where, name, "finite values", "NaN or inf")
         if self.intensity is not None and (self.intensity.min() < 0 or self.intensity.max() > 1):
-            raise InputError(where, "intensity", "values in [0, 1]",
-                             f"[{self.intensity.min():.3g}, {self.intensity.max():.3g}]")
+            raise InputError(
+                where, "intensity", "values in [0, 1]", f"[{self.intensity.min():.3g}, {self.intensity.max():.3g}]"
+            )
         if self.depth is not None and self.depth.min() < 0:
             bad = np.unravel_index(int(np.argmin(self.depth)), self.depth.shape)
-            raise InputError(where, "depth", "metres along the optical axis, >= 0 (0 where nothing is hit)",
-                             f"depth{list(map(int, bad))} = {float(self.depth[bad]):.4g}")
+            raise InputError(
+                where,
+                "depth",
+                "metres along the optical axis, >= 0 (0 where nothing is hit)",
+                f"depth{list(map(int, bad))} = {float(self.depth[bad]):.4g}",
+            )
         if trajectory is not None and v:
             tol = trajectory.tolerance
             out = np.flatnonzero((times < trajectory.t_start - tol) | (times > trajectory.t_end + tol))
             if len(out):
                 k = int(out[0])
-                raise InputError(where, "times", f"view times inside the trajectory's span [{trajectory.t_start:.6f}, "
-                                 f"{trajectory.t_end:.6f}] s ({trajectory.source})", f"times[{k}] = {times[k]:.6f} s")
+                raise InputError(
+                    where,
+                    "times",
+                    f"view times inside the trajectory's span [{trajectory.t_start:.6f}, "
+                    f"{trajectory.t_end:.6f}] s ({trajectory.source})",
+                    f"times[{k}] = {times[k]:.6f} s",
+                )
 
 
 @dataclass
@@ -137,9 +154,12 @@ class Scene:
 
     def __post_init__(self) -> None:
         if (self.events.width, self.events.height) != (self.camera.width, self.camera.height):
-            raise InputError(self.events.source, "sensor size",
-                             f"{self.camera.width} x {self.camera.height} (the camera's)",
-                             f"{self.events.width} x {self.events.height}")
+            raise InputError(
+                self.events.source,
+                "sensor size",
+                f"{self.camera.width} x {self.camera.height} (the camera's)",
+                f"{self.events.width} x {self.events.height}",
+            )
 
     @property
     def has_poses(self) -> bool:
@@ -149,13 +169,19 @@ class Scene:
         """The trajectory, or a clear error saying that ``purpose`` needs camera poses."""
         if self.trajectory is None:
             where = self.root or self.meta.name
-            raise InputError(where, "trajectory", f"camera poses (trajectory.npz) for {purpose}: this is an "
-                             "events-only scene; convert it again with poses (fastev convert --poses FILE)")
+            raise InputError(
+                where,
+                "trajectory",
+                f"camera poses (trajectory.npz) for {purpose}: this is an "
+                "events-only scene; convert it again with poses (fastev convert --poses FILE)",
+            )
         if len(self.events) and not self.trajectory.covers(self.events.t_start, self.events.t_end):
-            raise InputError(self.trajectory.source, "timestamps",
-                             f"a trajectory covering the events' span [{self.events.t_start:.6f}, "
-                             f"{self.events.t_end:.6f}] s",
-                             f"[{self.trajectory.t_start:.6f}, {self.trajectory.t_end:.6f}] s")
+            raise InputError(
+                self.trajectory.source,
+                "timestamps",
+                f"a trajectory covering the events' span [{self.events.t_start:.6f}, {self.events.t_end:.6f}] s",
+                f"[{self.trajectory.t_start:.6f}, {self.trajectory.t_end:.6f}] s",
+            )
         return self.trajectory
 
     # ------------------------------------------------------------------ save
@@ -167,8 +193,12 @@ class Scene:
         if len(self.events) == 0:
             raise InputError(self.events.source, "events", "at least one event for a scene", "none")
         if self.trajectory is not None and len(self.trajectory) < 2:
-            raise InputError(path, "trajectory", "at least two poses (or no trajectory: an events-only scene)",
-                             f"{len(self.trajectory)} pose")
+            raise InputError(
+                path,
+                "trajectory",
+                "at least two poses (or no trajectory: an events-only scene)",
+                f"{len(self.trajectory)} pose",
+            )
         with atomic_folder(path, overwrite) as tmp:
             self._write_into(tmp)
         self.root = path
@@ -184,10 +214,15 @@ class Scene:
             write_npz(d / "gt.npz", compressed=True, **gt)
         m = self.meta
         doc = {
-            "format": "fastev-scene", "format_version": FORMAT_VERSION, "name": m.name,
-            "sensor": {"width": ev.width, "height": ev.height}, "camera": self.camera.to_dict(),
-            "color": m.color, "contrast_threshold": m.contrast_threshold,
-            "bounds": {"aabb": list(m.aabb)}, "source": m.source,
+            "format": "fastev-scene",
+            "format_version": FORMAT_VERSION,
+            "name": m.name,
+            "sensor": {"width": ev.width, "height": ev.height},
+            "camera": self.camera.to_dict(),
+            "color": m.color,
+            "contrast_threshold": m.contrast_threshold,
+            "bounds": {"aabb": list(m.aabb)},
+            "source": m.source,
             "events": {"file": "events.npz", "count": len(ev), "t_start": ev.t_start, "t_end": ev.t_end},
             "trajectory": {"file": "trajectory.npz", "count": len(self.trajectory)} if self.trajectory else None,
             "ground_truth": {"file": "gt.npz", "views": len(self.gt)} if self.gt is not None else None,
@@ -204,8 +239,11 @@ class Scene:
         path = Path(path)
         meta_path = path / "scene.yaml"
         if not meta_path.is_file():
-            raise InputError(path, "scene.yaml", "a fastev scene folder containing scene.yaml "
-                             "(make one with `fastev simulate` or `fastev convert`)")
+            raise InputError(
+                path,
+                "scene.yaml",
+                "a fastev scene folder containing scene.yaml (make one with `fastev simulate` or `fastev convert`)",
+            )
         try:
             doc = yaml.safe_load(meta_path.read_text())
         except yaml.YAMLError as e:
@@ -213,13 +251,17 @@ class Scene:
         except UnicodeDecodeError as e:
             raise InputError(meta_path, "yaml", "a UTF-8 text file", str(e)) from None
         if not isinstance(doc, dict) or doc.get("format") != "fastev-scene":
-            raise InputError(meta_path, "format", "'fastev-scene'", repr(doc.get("format") if isinstance(doc, dict) else doc))
+            raise InputError(
+                meta_path, "format", "'fastev-scene'", repr(doc.get("format") if isinstance(doc, dict) else doc)
+            )
         version = doc.get("format_version")
         if isinstance(version, bool) or version != FORMAT_VERSION:
             raise InputError(meta_path, "format_version", str(FORMAT_VERSION), repr(version))
         for k in doc:
             if k not in TOP_KEYS:
-                raise InputError(meta_path, str(k), f"one of the scene.yaml keys {', '.join(TOP_KEYS)}", "an unknown key")
+                raise InputError(
+                    meta_path, str(k), f"one of the scene.yaml keys {', '.join(TOP_KEYS)}", "an unknown key"
+                )
         for k in REQUIRED_KEYS:
             if doc.get(k) is None:
                 raise InputError(meta_path, k, "a value", "nothing" if k not in doc else "null")
@@ -232,19 +274,32 @@ class Scene:
         t_first = number(block["t_start"], meta_path, "events.t_start")
         t_last = number(block["t_end"], meta_path, "events.t_end")
         arr = load_npz(ev_file, ("x", "y", "t", "p"))
-        _check_seconds(arr["t"], ev_file, "t", "event", f"`fastev convert {ev_file} NEW_SCENE --format npz "
-                       f"--time-unit us --width {width} --height {height}` (plus --intrinsics / --poses)")
-        events = EventStream.from_arrays(arr["x"], arr["y"], arr["t"], arr["p"], width=width, height=height,
-                                         source=str(ev_file))
+        _check_seconds(
+            arr["t"],
+            ev_file,
+            "t",
+            "event",
+            f"`fastev convert {ev_file} NEW_SCENE --format npz "
+            f"--time-unit us --width {width} --height {height}` (plus --intrinsics / --poses)",
+        )
+        events = EventStream.from_arrays(
+            arr["x"], arr["y"], arr["t"], arr["p"], width=width, height=height, source=str(ev_file)
+        )
         if len(events) == 0:
             raise InputError(ev_file, "x/y/t/p", "at least one event", "0 events")
         if count != len(events):
             raise InputError(ev_file, "x/y/t/p", f"{count} events (scene.yaml events.count)", f"{len(events)}")
-        for key, said, actual, which in (("t_start", t_first, events.t_start, "first"),
-                                         ("t_end", t_last, events.t_end, "last")):
+        for key, said, actual, which in (
+            ("t_start", t_first, events.t_start, "first"),
+            ("t_end", t_last, events.t_end, "last"),
+        ):
             if abs(said - actual) > TIME_TOLERANCE_S:
-                raise InputError(meta_path, f"events.{key}", f"the time of the {which} event in {ev_file.name}, "
-                                 f"{actual!r} s (to within {TIME_TOLERANCE_S:g} s)", f"{said!r}")
+                raise InputError(
+                    meta_path,
+                    f"events.{key}",
+                    f"the time of the {which} event in {ev_file.name}, {actual!r} s (to within {TIME_TOLERANCE_S:g} s)",
+                    f"{said!r}",
+                )
 
         # trajectory
         trajectory = None
@@ -253,16 +308,26 @@ class Scene:
             tr_file = data_file(block["file"], path, meta_path, "trajectory.file")
             count = integer(block["count"], meta_path, "trajectory.count", minimum=0)
             tr = load_npz(tr_file, ("timestamps", "poses"))
-            _check_seconds(tr["timestamps"], tr_file, "timestamps", "pose",
-                           "by rebuilding the scene with `fastev convert SRC NEW_SCENE --poses FILE` from a pose "
-                           "file in seconds")
+            _check_seconds(
+                tr["timestamps"],
+                tr_file,
+                "timestamps",
+                "pose",
+                "by rebuilding the scene with `fastev convert SRC NEW_SCENE --poses FILE` from a pose file in seconds",
+            )
             trajectory = Trajectory(tr["timestamps"], tr["poses"], source=str(tr_file))
             if len(trajectory) < 2:
-                raise InputError(tr_file, "timestamps", "at least two poses (a trajectory to interpolate; "
-                                 "trajectory: null in scene.yaml for an events-only scene)", f"{len(trajectory)} pose")
+                raise InputError(
+                    tr_file,
+                    "timestamps",
+                    "at least two poses (a trajectory to interpolate; "
+                    "trajectory: null in scene.yaml for an events-only scene)",
+                    f"{len(trajectory)} pose",
+                )
             if count != len(trajectory):
-                raise InputError(tr_file, "timestamps/poses", f"{count} poses (scene.yaml trajectory.count)",
-                                 f"{len(trajectory)}")
+                raise InputError(
+                    tr_file, "timestamps/poses", f"{count} poses (scene.yaml trajectory.count)", f"{len(trajectory)}"
+                )
 
         # ground truth
         gt = None
@@ -281,14 +346,27 @@ class Scene:
 
 # scene.yaml's keys (docs/SCENE_FORMAT.md); REQUIRED_KEYS must be there, the others default: name (the
 # folder's name), color (mono), contrast_threshold (null), source (''), trajectory, ground_truth (null), extra ({})
-TOP_KEYS = ("format", "format_version", "name", "sensor", "camera", "color", "contrast_threshold", "bounds",
-            "source", "events", "trajectory", "ground_truth", "extra")
+TOP_KEYS = (
+    "format",
+    "format_version",
+    "name",
+    "sensor",
+    "camera",
+    "color",
+    "contrast_threshold",
+    "bounds",
+    "source",
+    "events",
+    "trajectory",
+    "ground_truth",
+    "extra",
+)
 REQUIRED_KEYS = ("sensor", "camera", "bounds", "events")
 CAMERA_KEYS = ("fx", "fy", "cx", "cy", "width", "height", "distortion")
 EVENTS_KEYS = ("file", "count", "t_start", "t_end")
 TRAJECTORY_KEYS = ("file", "count")
 GT_KEYS = ("file", "views")
-TIME_TOLERANCE_S = 1e-6   # events.t_start / t_end against events.npz
+TIME_TOLERANCE_S = 1e-6  # events.t_start / t_end against events.npz
 
 
 def _read_meta(doc: dict, where: Path, default_name: str) -> tuple[SceneMeta, int, int, PinholeCamera]:
@@ -307,9 +385,15 @@ def _read_meta(doc: dict, where: Path, default_name: str) -> tuple[SceneMeta, in
         raise InputError(where, "name", "a non-empty name", repr(name))
     source = "" if doc.get("source") is None else text(doc["source"], where, "source")
     extra = _read_extra(doc.get("extra"), where)
-    try:   # SceneMeta checks colour, threshold and box; its errors name scene.yaml without the folder
-        meta = SceneMeta(name=name, aabb=bounds["aabb"], contrast_threshold=doc.get("contrast_threshold"),
-                         color=doc.get("color", "mono"), source=source, extra=extra)
+    try:  # SceneMeta checks colour, threshold and box; its errors name scene.yaml without the folder
+        meta = SceneMeta(
+            name=name,
+            aabb=bounds["aabb"],
+            contrast_threshold=doc.get("contrast_threshold"),
+            color=doc.get("color", "mono"),
+            source=source,
+            extra=extra,
+        )
     except InputError as e:
         raise InputError(where, e.field, e.expected, e.got) from None
     return meta, width, height, camera
@@ -325,8 +409,13 @@ def _read_extra(extra, where: Path) -> dict:
     if not isinstance(extra, dict):
         raise InputError(where, "extra", "a mapping of free-form facts (or nothing)", repr(extra))
     out = dict(extra)
-    for key, kw in (("log_eps", dict(above=0)), ("gamma", dict(above=0)), ("background", dict(minimum=0, maximum=1)),
-                    ("time_origin_s", {}), ("refractory_period_s", dict(minimum=0))):
+    for key, kw in (
+        ("log_eps", dict(above=0)),
+        ("gamma", dict(above=0)),
+        ("background", dict(minimum=0, maximum=1)),
+        ("time_origin_s", {}),
+        ("refractory_period_s", dict(minimum=0)),
+    ):
         if out.get(key) is not None:
             out[key] = number(out[key], where, f"extra.{key}", **kw)
     if out.get("intrinsics") is not None:
@@ -334,12 +423,17 @@ def _read_extra(extra, where: Path) -> dict:
     hot = out.get("hot_pixels_dropped")
     if hot is not None:
         if not isinstance(hot, dict) or hot.get("pixels") is None or hot.get("event_share") is None:
-            raise InputError(where, "extra.hot_pixels_dropped", "a mapping with pixels and event_share (as "
-                             "`fastev convert --drop-hot-pixels` writes it)", repr(hot))
+            raise InputError(
+                where,
+                "extra.hot_pixels_dropped",
+                "a mapping with pixels and event_share (as `fastev convert --drop-hot-pixels` writes it)",
+                repr(hot),
+            )
         hot = dict(hot)
         hot["pixels"] = integer(hot["pixels"], where, "extra.hot_pixels_dropped.pixels", minimum=0)
-        hot["event_share"] = number(hot["event_share"], where, "extra.hot_pixels_dropped.event_share",
-                                    minimum=0, maximum=1)
+        hot["event_share"] = number(
+            hot["event_share"], where, "extra.hot_pixels_dropped.event_share", minimum=0, maximum=1
+        )
         out["hot_pixels_dropped"] = hot
     return out
 
@@ -361,8 +455,12 @@ def load_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] | 
     if not path.is_file():
         raise InputError(path, "file", "an existing .npz file", "a folder" if path.is_dir() else "no such file")
     if not zipfile.is_zipfile(path):
-        raise InputError(path, "file", "a valid .npz archive (a zip of .npy arrays, as numpy.savez writes)",
-                         "not a zip archive (not an npz file, or truncated)")
+        raise InputError(
+            path,
+            "file",
+            "a valid .npz archive (a zip of .npy arrays, as numpy.savez writes)",
+            "not a zip archive (not an npz file, or truncated)",
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             names = set(z.files)
@@ -378,8 +476,12 @@ def load_npz(path: Path, required: tuple[str, ...], optional: tuple[str, ...] | 
                 except ValueError as e:
                     if "allow_pickle" not in str(e):
                         raise
-                    raise InputError(path, k, "an array of numbers", "an array of Python objects (dtype object, "
-                                     "which fastev does not unpickle)") from None
+                    raise InputError(
+                        path,
+                        k,
+                        "an array of numbers",
+                        "an array of Python objects (dtype object, which fastev does not unpickle)",
+                    ) from None
             return out
     except InputError:
         raise

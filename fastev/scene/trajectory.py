@@ -1,4 +1,5 @@
 """Camera trajectory: timestamps and camera-to-world poses (OpenCV axes), SE(3)-interpolated."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -7,8 +8,15 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["Trajectory", "rotation_to_quaternion", "quaternion_to_rotation", "look_at", "time_tolerance",
-           "TIME_FLOOR_S", "TIME_ULPS"]
+__all__ = [
+    "Trajectory",
+    "rotation_to_quaternion",
+    "quaternion_to_rotation",
+    "look_at",
+    "time_tolerance",
+    "TIME_FLOOR_S",
+    "TIME_ULPS",
+]
 
 #: Times derived from the same clock by a few float64 operations (pose i at ``i / (F - 1) * max(t)``, an anchor
 #: ending at ``(hi - half) + half``) agree to a few ulps, not exactly: every comparison of times, spans and
@@ -50,8 +58,12 @@ class Trajectory:
         if t.ndim != 1 or len(t) < 1:
             raise InputError(src, "timestamps", "a non-empty 1-D array of seconds", f"shape {t.shape}")
         if P.shape != (len(t), 4, 4):
-            raise InputError(src, "poses", f"shape [{len(t)}, 4, 4] (one 4x4 camera-to-world per timestamp)",
-                             f"shape {list(P.shape)}")
+            raise InputError(
+                src,
+                "poses",
+                f"shape [{len(t)}, 4, 4] (one 4x4 camera-to-world per timestamp)",
+                f"shape {list(P.shape)}",
+            )
         if not np.all(np.isfinite(t)):
             raise InputError(src, "timestamps", "finite values", "NaN or inf")
         if np.any(np.diff(t) <= 0):
@@ -93,9 +105,12 @@ class Trajectory:
         clipped into it; times further outside are an error."""
         times = np.atleast_1d(np.asarray(times, dtype=np.float64))
         if len(times) and not self.covers(float(times.min()), float(times.max())):
-            raise InputError(self.source, "timestamps",
-                             f"query times inside the trajectory's span [{self.t_start}, {self.t_end}] s",
-                             f"[{times.min()}, {times.max()}]")
+            raise InputError(
+                self.source,
+                "timestamps",
+                f"query times inside the trajectory's span [{self.t_start}, {self.t_end}] s",
+                f"[{times.min()}, {times.max()}]",
+            )
         times = np.clip(times, self.t_start, self.t_end)
         if len(self) == 1:
             return np.repeat(self.poses[:1], len(times), axis=0)
@@ -120,8 +135,12 @@ def check_rigid(P: np.ndarray, src: str, tol: float = 1e-4) -> None:
     bad = np.flatnonzero((err > tol) | (det < 0) | (bottom > tol))
     if len(bad):
         k = int(bad[0])
-        raise InputError(src, f"poses[{k}]", "a rigid camera-to-world transform (orthonormal rotation, det +1, "
-                         "last row 0 0 0 1)", f"|R^T R - I| = {err[k]:.2e}, det = {det[k]:.4f}")
+        raise InputError(
+            src,
+            f"poses[{k}]",
+            "a rigid camera-to-world transform (orthonormal rotation, det +1, last row 0 0 0 1)",
+            f"|R^T R - I| = {err[k]:.2e}, det = {det[k]:.4f}",
+        )
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -156,11 +175,14 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -176,8 +198,10 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """[4, 4] camera-to-world (OpenCV axes: z toward target, y down) for a camera at ``eye``."""
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
+    """[4, 4] camera-to-world (OpenCV axes: z toward target, y down) for a camera at ``eye`` (``up``
+    None: +z)."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else up
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye
     z /= np.linalg.norm(z)

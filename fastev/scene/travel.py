@@ -7,6 +7,7 @@ equally well. ``camera_travel`` measures how far the centre moves against how fa
 ``require_camera_travel`` refuses a trajectory that moves less than a given share of that distance
 (``train.min_camera_travel``). Units: metres (world), radians.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -39,12 +40,12 @@ class CameraTravel:
 def camera_travel(trajectory: Trajectory, aabb: tuple[float, ...]) -> CameraTravel:
     """How far the camera centre of ``trajectory`` moves against its distance to the box ``aabb``
     (xmin ymin zmin xmax ymax zmax, metres) the scene lies in."""
-    c = trajectory.centres                                                  # [F, 3]
+    c = trajectory.centres  # [F, 3]
     lo, hi = np.asarray(aabb[:3], np.float64), np.asarray(aabb[3:], np.float64)
     span = float(np.linalg.norm(c.max(axis=0) - c.min(axis=0)))
     distance = max(float(np.median(np.linalg.norm(c - 0.5 * (lo + hi), axis=1))), 0.5 * float(np.linalg.norm(hi - lo)))
     R = trajectory.poses[:, :3, :3]
-    cos = (np.einsum("ji,nji->n", R[0], R) - 1.0) / 2.0                     # trace(R0^T Rn) = 1 + 2 cos(angle)
+    cos = (np.einsum("ji,nji->n", R[0], R) - 1.0) / 2.0  # trace(R0^T Rn) = 1 + 2 cos(angle)
     return CameraTravel(span, distance, float(np.arccos(np.clip(cos, -1.0, 1.0)).max()))
 
 
@@ -60,11 +61,14 @@ def require_camera_travel(trajectory: Trajectory, aabb: tuple[float, ...], min_s
     travel = camera_travel(trajectory, aabb)
     if travel.share < min_share:
         motion = "only rotates" if travel.turn_rad > 1e-3 else "stands still"
-        raise InputError(trajectory.source, "poses",
-                         f"camera translation of at least {min_share:g} x the camera's distance to the scene's box "
-                         f"({travel.distance_m:.3g} m) over the recording: without it a radiance field's depth is "
-                         "not observable (train.min_camera_travel=0 trains anyway)",
-                         f"the camera centre moves {travel.span_m:.3g} m over the recording "
-                         f"({travel.share:.2g} x the distance), {motion}"
-                         + (f" ({np.degrees(travel.turn_rad):.3g} degrees)" if motion == "only rotates" else ""))
+        raise InputError(
+            trajectory.source,
+            "poses",
+            f"camera translation of at least {min_share:g} x the camera's distance to the scene's box "
+            f"({travel.distance_m:.3g} m) over the recording: without it a radiance field's depth is "
+            "not observable (train.min_camera_travel=0 trains anyway)",
+            f"the camera centre moves {travel.span_m:.3g} m over the recording "
+            f"({travel.share:.2g} x the distance), {motion}"
+            + (f" ({np.degrees(travel.turn_rad):.3g} degrees)" if motion == "only rotates" else ""),
+        )
     return travel

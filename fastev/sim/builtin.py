@@ -4,6 +4,7 @@ It needs no file, so the default demo and the tests run anywhere. The primitives
 and their materials come from ``simulate.builtin`` in ``configs/simulate.yaml``; the assembled
 mesh is normalised to ``scene_radius`` (the unit sphere, as EventNeRF's scenes).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,11 +17,14 @@ __all__ = ["build_builtin_scene", "sphere_mesh", "torus_mesh", "box_mesh", "SHAP
 SHAPES = ("sphere", "torus", "box")
 
 
-def sphere_mesh(center: np.ndarray,  # [3] metres
-                radius: float, segments: int) -> tuple[np.ndarray, np.ndarray]:
+def sphere_mesh(
+    center: np.ndarray,  # [3] metres
+    radius: float,
+    segments: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """UV sphere: ``segments`` around, ``segments // 2`` rings. Returns vertices [N, 3], faces [M, 3]."""
     rings = max(segments // 2, 2)
-    theta = np.linspace(0, np.pi, rings + 1)[1:-1]                  # polar angles, poles excluded
+    theta = np.linspace(0, np.pi, rings + 1)[1:-1]  # polar angles, poles excluded
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
     st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
     ring = np.stack([st * np.cos(phi), st * np.sin(phi), np.broadcast_to(ct, (len(theta), segments))], -1)
@@ -33,9 +37,13 @@ def sphere_mesh(center: np.ndarray,  # [3] metres
     return V, _orient(V, F, lambda p: p - center)
 
 
-def torus_mesh(center: np.ndarray,  # [3] metres
-               axis: np.ndarray,    # [3] direction of the symmetry axis
-               radius: float, tube: float, segments: int) -> tuple[np.ndarray, np.ndarray]:
+def torus_mesh(
+    center: np.ndarray,  # [3] metres
+    axis: np.ndarray,  # [3] direction of the symmetry axis
+    radius: float,
+    tube: float,
+    segments: int,
+) -> tuple[np.ndarray, np.ndarray]:
     """Torus of major ``radius`` and minor ``tube`` around ``axis``: ``segments`` around the axis,
     ``segments // 2`` around the tube. Returns vertices [N, 3], faces [M, 3]."""
     rot = _frame(axis)
@@ -49,7 +57,7 @@ def torus_mesh(center: np.ndarray,  # [3] metres
     F = _grid_faces(segments, minor, offset=0, wrap_rows=True)
 
     def outward(p: np.ndarray) -> np.ndarray:
-        q = (p - center) @ rot                                      # torus frame
+        q = (p - center) @ rot  # torus frame
         core = q.copy()
         core[:, 2] = 0
         core *= radius / np.maximum(np.linalg.norm(core, axis=1, keepdims=True), 1e-12)
@@ -58,10 +66,11 @@ def torus_mesh(center: np.ndarray,  # [3] metres
     return V, _orient(V, F, outward)
 
 
-def box_mesh(center: np.ndarray,  # [3] metres
-             axis: np.ndarray,    # [3] direction the box's local z is turned to
-             size: np.ndarray,    # [3] edge lengths, metres
-             ) -> tuple[np.ndarray, np.ndarray]:
+def box_mesh(
+    center: np.ndarray,  # [3] metres
+    axis: np.ndarray,  # [3] direction the box's local z is turned to
+    size: np.ndarray,  # [3] edge lengths, metres
+) -> tuple[np.ndarray, np.ndarray]:
     """Box with separate vertices per side (sharp edges under smooth shading). Vertices [24, 3], faces [12, 3]."""
     rot = _frame(axis)
     h = np.asarray(size, np.float64) / 2
@@ -95,8 +104,9 @@ def build_builtin_scene(s: Section, waves: np.ndarray) -> TriangleMesh:
         if shape == "sphere":
             V, F = sphere_mesh(center, p.number("radius", lo=0, lo_open=True), segments)
         elif shape == "torus":
-            V, F = torus_mesh(center, _axis(p), p.number("radius", lo=0, lo_open=True),
-                              p.number("tube", lo=0, lo_open=True), segments)
+            V, F = torus_mesh(
+                center, _axis(p), p.number("radius", lo=0, lo_open=True), p.number("tube", lo=0, lo_open=True), segments
+            )
         else:
             size = np.array(p.vector("size", 3, lo=0))
             if np.any(size <= 0):
@@ -108,9 +118,17 @@ def build_builtin_scene(s: Section, waves: np.ndarray) -> TriangleMesh:
         count += len(V)
     V = normalise_vertices(np.concatenate(verts), s.number("scene_radius", lo=0, lo_open=True)).astype(np.float32)
     F = np.concatenate(faces).astype(np.int32)
-    return TriangleMesh(vertices=V, faces=F, normals=vertex_normals(V, F), corner_uv=None, texture=None,
-                        face_material=np.concatenate(mats), materials=materials, waves=waves,
-                        name=s.text("name", none=True) or "builtin")
+    return TriangleMesh(
+        vertices=V,
+        faces=F,
+        normals=vertex_normals(V, F),
+        corner_uv=None,
+        texture=None,
+        face_material=np.concatenate(mats),
+        materials=materials,
+        waves=waves,
+        name=s.text("name", none=True) or "builtin",
+    )
 
 
 def _axis(p: Section) -> np.ndarray:

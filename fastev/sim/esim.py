@@ -18,6 +18,7 @@ at about ``leak_rate`` Hz per pixel, with a random phase per pixel), and shot no
 random polarity at uniform random pixels and times, ``shot_noise_rate`` Hz per pixel, that do
 not touch the reference). All randomness comes from one seeded ``numpy.random.Generator``.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,8 +29,17 @@ import numpy as np
 from ..scene.bayer import bayer_channel
 from .settings import Section
 
-__all__ = ["EsimSettings", "EventGenerator", "log_intensity", "sensor_image", "bayer_channels", "subdivisions",
-           "EventBuffer", "COLOR_MODES", "LUMA"]
+__all__ = [
+    "EsimSettings",
+    "EventGenerator",
+    "log_intensity",
+    "sensor_image",
+    "bayer_channels",
+    "subdivisions",
+    "EventBuffer",
+    "COLOR_MODES",
+    "LUMA",
+]
 
 COLOR_MODES = ("mono", "bayer_rggb")
 LUMA = np.array([0.299, 0.587, 0.114], np.float32)  # Rec. 601 luma of display values (as OpenCV's gray)
@@ -64,13 +74,19 @@ class EsimSettings:
         tmin = e.number("threshold_min", lo=0, lo_open=True)
         if tmin > min(c_pos, c_neg or c_pos):
             raise e.fail("threshold_min", "a value <= the contrast thresholds", tmin)
-        return cls(threshold_pos=c_pos, threshold_neg=c_pos if c_neg is None else c_neg,
-                   threshold_sigma=e.number("threshold_sigma", lo=0), threshold_min=tmin,
-                   log_eps=e.number("log_eps", lo=0, lo_open=True), gamma=e.number("gamma", lo=0, lo_open=True),
-                   adaptive_fraction=e.number("adaptive_fraction", lo=0, lo_open=True),
-                   max_subdivisions=e.integer("max_subdivisions", lo=1, hi=1000),
-                   refractory=e.number("refractory", lo=0), shot_noise_rate=e.number("shot_noise_rate", lo=0),
-                   leak_rate=e.number("leak_rate", lo=0))
+        return cls(
+            threshold_pos=c_pos,
+            threshold_neg=c_pos if c_neg is None else c_neg,
+            threshold_sigma=e.number("threshold_sigma", lo=0),
+            threshold_min=tmin,
+            log_eps=e.number("log_eps", lo=0, lo_open=True),
+            gamma=e.number("gamma", lo=0, lo_open=True),
+            adaptive_fraction=e.number("adaptive_fraction", lo=0, lo_open=True),
+            max_subdivisions=e.integer("max_subdivisions", lo=1, hi=1000),
+            refractory=e.number("refractory", lo=0),
+            shot_noise_rate=e.number("shot_noise_rate", lo=0),
+            leak_rate=e.number("leak_rate", lo=0),
+        )
 
     @property
     def contrast_threshold(self) -> float:
@@ -81,8 +97,11 @@ class EsimSettings:
         return asdict(self)
 
 
-def log_intensity(v: np.ndarray,  # [...] display values in [0, 1]
-                  log_eps: float, gamma: float) -> np.ndarray:
+def log_intensity(
+    v: np.ndarray,  # [...] display values in [0, 1]
+    log_eps: float,
+    gamma: float,
+) -> np.ndarray:
     """[...] float64 log intensity log(log_eps + v**gamma)."""
     return np.log(log_eps + np.power(np.asarray(v, np.float64), gamma))
 
@@ -95,8 +114,10 @@ def bayer_channels(height: int, width: int) -> np.ndarray:
     return bayer_channel(y, x).astype(np.int64)
 
 
-def sensor_image(rgb: np.ndarray,  # [H, W, 3] display values
-                 color: str) -> np.ndarray:
+def sensor_image(
+    rgb: np.ndarray,  # [H, W, 3] display values
+    color: str,
+) -> np.ndarray:
     """[H, W] float32 display value each pixel senses: Rec. 601 luma ("mono") or its Bayer
     channel ("bayer_rggb")."""
     if color == "mono":
@@ -105,10 +126,12 @@ def sensor_image(rgb: np.ndarray,  # [H, W, 3] display values
     return np.take_along_axis(rgb, ch[:, :, None], axis=2)[:, :, 0]
 
 
-def subdivisions(L_a: np.ndarray,    # [H, W] log intensity at the start of an interval
-                 L_b: np.ndarray,    # [H, W] at its end
-                 valid: np.ndarray,  # [H, W] bool pixels to judge by
-                 settings: EsimSettings) -> int:
+def subdivisions(
+    L_a: np.ndarray,  # [H, W] log intensity at the start of an interval
+    L_b: np.ndarray,  # [H, W] at its end
+    valid: np.ndarray,  # [H, W] bool pixels to judge by
+    settings: EsimSettings,
+) -> int:
     """Adaptive frame rate: into how many equal sub-intervals to cut a frame interval.
 
     ``ceil(max |L_b - L_a| / (adaptive_fraction * C))`` over the ``valid`` pixels, C the smaller
@@ -130,8 +153,13 @@ class EventGenerator:
     >>> x, y, t, p = gen.advance(0.001, L1)                                  # doctest: +SKIP
     """
 
-    def __init__(self, L0: np.ndarray,  # [H, W] log intensity of the first frame
-                 t0: float, settings: EsimSettings, rng: np.random.Generator):
+    def __init__(
+        self,
+        L0: np.ndarray,  # [H, W] log intensity of the first frame
+        t0: float,
+        settings: EsimSettings,
+        rng: np.random.Generator,
+    ):
         self.settings = settings
         self.rng = rng
         self.height, self.width = L0.shape
@@ -157,9 +185,11 @@ class EventGenerator:
             return L
         return L + self.c_pos * (self.settings.leak_rate * (t - self.t0) + self.leak_phase)
 
-    def advance(self, t1: float,
-                L1: np.ndarray,  # [H, W] log intensity at t1
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def advance(
+        self,
+        t1: float,
+        L1: np.ndarray,  # [H, W] log intensity at t1
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Emit the events of (t, t1]; returns x [K] int16, y [K] int16, t [K] float64, p [K] int8, sorted by time."""
         t0, t1 = self.t, float(t1)
         if not t1 > t0:
@@ -169,7 +199,7 @@ class EventGenerator:
         d = Lb - self.ref
         n_pos = np.floor(np.maximum(d, 0.0) / self.c_pos).astype(np.int64)
         n_neg = np.floor(np.maximum(-d, 0.0) / self.c_neg).astype(np.int64)
-        count = n_pos + n_neg                      # at most one of them is non-zero per pixel
+        count = n_pos + n_neg  # at most one of them is non-zero per pixel
         pix = np.flatnonzero(count)
         reps = count[pix]
         idx = np.repeat(pix, reps)

@@ -5,6 +5,7 @@ either from a UV texture image (OBJ ``vt`` + ``texture_path``) or from a procedu
 :class:`Material` evaluated at the surface point in object coordinates, so the pattern is the
 same from every view (brightness constancy holds).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,8 +16,18 @@ import numpy as np
 from ..errors import InputError
 from .settings import Section
 
-__all__ = ["Material", "TriangleMesh", "load_obj", "load_texture", "vertex_normals", "normalise_vertices",
-           "up_axis_rotation", "load_mesh_scene", "noise_waves", "MATERIAL_KINDS"]
+__all__ = [
+    "Material",
+    "TriangleMesh",
+    "load_obj",
+    "load_texture",
+    "vertex_normals",
+    "normalise_vertices",
+    "up_axis_rotation",
+    "load_mesh_scene",
+    "noise_waves",
+    "MATERIAL_KINDS",
+]
 
 MATERIAL_KINDS = ("checker", "noise")
 
@@ -39,9 +50,13 @@ class Material:
 
     @classmethod
     def from_section(cls, s: Section) -> "Material":
-        return cls(kind=s.choice("kind", MATERIAL_KINDS), frequency=s.number("frequency", lo=0, lo_open=True),
-                   sharpness=s.number("sharpness", lo=0, lo_open=True), color_a=s.vector("color_a", 3, lo=0, hi=1),
-                   color_b=s.vector("color_b", 3, lo=0, hi=1))
+        return cls(
+            kind=s.choice("kind", MATERIAL_KINDS),
+            frequency=s.number("frequency", lo=0, lo_open=True),
+            sharpness=s.number("sharpness", lo=0, lo_open=True),
+            color_a=s.vector("color_a", 3, lo=0, hi=1),
+            color_b=s.vector("color_b", 3, lo=0, hi=1),
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,9 +168,10 @@ def load_texture(path: str | Path) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- geometry
-def vertex_normals(vertices: np.ndarray,  # [N, 3]
-                   faces: np.ndarray,     # [M, 3] int
-                   ) -> np.ndarray:
+def vertex_normals(
+    vertices: np.ndarray,  # [N, 3]
+    faces: np.ndarray,  # [M, 3] int
+) -> np.ndarray:
     """[N, 3] float32 area-weighted unit vertex normals (a vertex on no face gets +z)."""
     v = vertices.astype(np.float64)
     fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])  # length = 2 * area
@@ -178,8 +194,10 @@ def up_axis_rotation(axis: str) -> np.ndarray:
     raise ValueError(f"up axis must be x, y or z, got {axis!r}")
 
 
-def normalise_vertices(vertices: np.ndarray,  # [N, 3]
-                       radius: float) -> np.ndarray:
+def normalise_vertices(
+    vertices: np.ndarray,  # [N, 3]
+    radius: float,
+) -> np.ndarray:
     """Centre the box of the vertices at the origin and scale so the farthest vertex is at ``radius``."""
     v = np.asarray(vertices, dtype=np.float64)
     v = v - (v.min(axis=0) + v.max(axis=0)) / 2
@@ -210,12 +228,25 @@ def load_mesh_scene(s: Section, material: Material, waves: np.ndarray) -> Triang
     texture = None
     if tex_path is not None:
         if corner_uv is None:
-            raise InputError(mesh_path, "vt", f"texture coordinates on every face (texture_path {tex_path} is set)",
-                             "faces without vt")
+            raise InputError(
+                mesh_path,
+                "vt",
+                f"texture coordinates on every face (texture_path {tex_path} is set)",
+                "faces without vt",
+            )
         texture = load_texture(tex_path)
     else:
         corner_uv = None
     V = normalise_vertices(V @ up_axis_rotation(up).T, radius).astype(np.float32)
     name = s.text("name", none=True) or mesh_path.stem
-    return TriangleMesh(vertices=V, faces=F, normals=vertex_normals(V, F), corner_uv=corner_uv, texture=texture,
-                        face_material=np.zeros(len(F), np.int32), materials=(material,), waves=waves, name=name)
+    return TriangleMesh(
+        vertices=V,
+        faces=F,
+        normals=vertex_normals(V, F),
+        corner_uv=corner_uv,
+        texture=texture,
+        face_material=np.zeros(len(F), np.int32),
+        materials=(material,),
+        waves=waves,
+        name=name,
+    )

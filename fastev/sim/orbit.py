@@ -5,6 +5,7 @@ metres of the normalised scene (the object fits the sphere of radius ``scene_rad
 A path gives the view timestamps (the frames of the output trajectory) and the pose at any
 time (for the adaptive in-between frames, the test views and the optical-flow differences).
 """
+
 from __future__ import annotations
 
 import math
@@ -44,9 +45,15 @@ class Orbit:
         wobble = o.number("wobble_deg", lo=0.0, hi=89.0)
         if abs(elev) + wobble >= 90.0:
             raise o.fail("wobble_deg", f"|elevation_deg| + wobble_deg < 90 (elevation_deg is {elev})", wobble)
-        return cls(radius=o.number("radius", lo=0, lo_open=True), elevation_deg=elev, wobble_deg=wobble,
-                   wobble_cycles=o.number("wobble_cycles", lo=0), turns=o.number("turns"),
-                   start_azimuth_deg=o.number("start_azimuth_deg"), duration=duration)
+        return cls(
+            radius=o.number("radius", lo=0, lo_open=True),
+            elevation_deg=elev,
+            wobble_deg=wobble,
+            wobble_cycles=o.number("wobble_cycles", lo=0),
+            turns=o.number("turns"),
+            start_azimuth_deg=o.number("start_azimuth_deg"),
+            duration=duration,
+        )
 
     def eyes(self, times: np.ndarray) -> np.ndarray:
         """[M] seconds -> [M, 3] camera centres, metres."""
@@ -104,8 +111,12 @@ def read_trajectory_file(path: str | Path) -> Trajectory:
         try:
             with np.load(path, allow_pickle=False) as z:
                 if "timestamps" not in z.files or "poses" not in z.files:
-                    raise InputError(path, "timestamps/poses", "arrays timestamps [F] and poses [F, 4, 4]",
-                                     f"arrays {sorted(z.files)}")
+                    raise InputError(
+                        path,
+                        "timestamps/poses",
+                        "arrays timestamps [F] and poses [F, 4, 4]",
+                        f"arrays {sorted(z.files)}",
+                    )
                 return Trajectory(z["timestamps"], z["poses"], source=str(path))
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise InputError(path, "file", "a readable .npz archive", str(e)) from None

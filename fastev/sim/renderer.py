@@ -7,13 +7,15 @@ point looks the same from every view: brightness constancy holds, as the event m
 Shading happens in linear light (display**gamma) and is converted back to display values.
 Runs on Warp's CPU backend or on CUDA; the same kernel serves both.
 """
+
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -51,8 +53,13 @@ class Shading:
         diffuse = lt.number("diffuse", lo=0, hi=1)
         if ambient + diffuse > 1:
             raise lt.fail("diffuse", f"ambient + diffuse <= 1 (ambient is {ambient})", diffuse)
-        return cls(light=tuple(d / np.linalg.norm(d)), ambient=ambient, diffuse=diffuse,
-                   background=s.number("background", lo=0, hi=1), gamma=gamma)
+        return cls(
+            light=tuple(d / np.linalg.norm(d)),
+            ambient=ambient,
+            diffuse=diffuse,
+            background=s.number("background", lo=0, hi=1),
+            gamma=gamma,
+        )
 
 
 @dataclass(frozen=True)
@@ -129,26 +136,32 @@ def _sample_texture(tex: wp.array3d(dtype=wp.float32), uv: wp.vec2) -> wp.vec3:
 
 
 @wp.kernel
-def _render_kernel(mesh: wp.uint64,
-                   indices: wp.array(dtype=wp.int32),          # [3M] vertex indices of the faces
-                   normals: wp.array(dtype=wp.vec3),           # [N] unit vertex normals
-                   corner_uv: wp.array(dtype=wp.vec2),         # [3M] texture coordinates (if use_texture)
-                   texture: wp.array3d(dtype=wp.float32),      # [Ht, Wt, 3] RGB display values
-                   use_texture: int,
-                   face_material: wp.array(dtype=wp.int32),    # [M]
-                   mat_kind: wp.array(dtype=wp.int32),         # [K] 0 checker, 1 noise
-                   mat_freq: wp.array(dtype=wp.float32),       # [K] 1 / metres
-                   mat_sharp: wp.array(dtype=wp.float32),      # [K]
-                   mat_a: wp.array(dtype=wp.vec3),             # [K] RGB
-                   mat_b: wp.array(dtype=wp.vec3),             # [K] RGB
-                   waves: wp.array(dtype=wp.vec4),             # [Q] noise plane waves
-                   light: wp.vec3, ambient: float, diffuse: float, inv_gamma: float, background: float,
-                   origin: wp.vec3,                            # camera centre, world metres
-                   rot: wp.mat33,                              # camera-to-world rotation (OpenCV axes)
-                   dirs: wp.array(dtype=wp.vec3),              # [P] unit ray directions, camera frame
-                   out_rgb: wp.array(dtype=wp.vec3),           # [P]
-                   out_depth: wp.array(dtype=wp.float32),      # [P]
-                   out_point: wp.array(dtype=wp.vec3)):        # [P]
+def _render_kernel(
+    mesh: wp.uint64,
+    indices: wp.array(dtype=wp.int32),  # [3M] vertex indices of the faces
+    normals: wp.array(dtype=wp.vec3),  # [N] unit vertex normals
+    corner_uv: wp.array(dtype=wp.vec2),  # [3M] texture coordinates (if use_texture)
+    texture: wp.array3d(dtype=wp.float32),  # [Ht, Wt, 3] RGB display values
+    use_texture: int,
+    face_material: wp.array(dtype=wp.int32),  # [M]
+    mat_kind: wp.array(dtype=wp.int32),  # [K] 0 checker, 1 noise
+    mat_freq: wp.array(dtype=wp.float32),  # [K] 1 / metres
+    mat_sharp: wp.array(dtype=wp.float32),  # [K]
+    mat_a: wp.array(dtype=wp.vec3),  # [K] RGB
+    mat_b: wp.array(dtype=wp.vec3),  # [K] RGB
+    waves: wp.array(dtype=wp.vec4),  # [Q] noise plane waves
+    light: wp.vec3,
+    ambient: float,
+    diffuse: float,
+    inv_gamma: float,
+    background: float,
+    origin: wp.vec3,  # camera centre, world metres
+    rot: wp.mat33,  # camera-to-world rotation (OpenCV axes)
+    dirs: wp.array(dtype=wp.vec3),  # [P] unit ray directions, camera frame
+    out_rgb: wp.array(dtype=wp.vec3),  # [P]
+    out_depth: wp.array(dtype=wp.float32),  # [P]
+    out_point: wp.array(dtype=wp.vec3),
+):  # [P]
     i = wp.tid()
     dc = dirs[i]
     d = rot * dc
@@ -163,8 +176,9 @@ def _render_kernel(mesh: wp.uint64,
     v = q.v
     p = origin + d * q.t
     ng = q.normal
-    ns = wp.normalize(normals[indices[3 * f]] * u + normals[indices[3 * f + 1]] * v
-                      + normals[indices[3 * f + 2]] * (1.0 - u - v))
+    ns = wp.normalize(
+        normals[indices[3 * f]] * u + normals[indices[3 * f + 1]] * v + normals[indices[3 * f + 2]] * (1.0 - u - v)
+    )
     if wp.dot(ng, d) > 0.0:  # the ray sees the back of the face: shade that side
         ng = -ng
         ns = -ns
@@ -180,8 +194,9 @@ def _render_kernel(mesh: wp.uint64,
         albedo = mat_a[m] * (1.0 - a) + mat_b[m] * a
     shade = ambient + diffuse * wp.max(wp.dot(ns, light), 0.0)
     s = wp.pow(shade, inv_gamma)  # (albedo**gamma * shade)**(1/gamma) = albedo * shade**(1/gamma)
-    out_rgb[i] = wp.vec3(wp.clamp(albedo[0] * s, 0.0, 1.0), wp.clamp(albedo[1] * s, 0.0, 1.0),
-                         wp.clamp(albedo[2] * s, 0.0, 1.0))
+    out_rgb[i] = wp.vec3(
+        wp.clamp(albedo[0] * s, 0.0, 1.0), wp.clamp(albedo[1] * s, 0.0, 1.0), wp.clamp(albedo[2] * s, 0.0, 1.0)
+    )
     out_depth[i] = q.t * dc[2]
     out_point[i] = p
 
@@ -198,8 +213,9 @@ class Renderer:
     ...     frame = r.render(look_at(np.array([3.0, 0, 1]), np.zeros(3)))
     """
 
-    def __init__(self, mesh: TriangleMesh, camera: PinholeCamera, shading: Shading, device: str = "cpu",
-                 threads: int = 1):
+    def __init__(
+        self, mesh: TriangleMesh, camera: PinholeCamera, shading: Shading, device: str = "cpu", threads: int = 1
+    ):
         _init_warp()
         self.mesh = mesh
         self.camera = camera
@@ -214,8 +230,9 @@ class Renderer:
         use_texture = mesh.texture is not None and mesh.corner_uv is not None
         self._use_texture = int(use_texture)
         self._corner_uv = arr(mesh.corner_uv.reshape(-1, 2) if use_texture else np.zeros((1, 2), np.float32), wp.vec2)
-        self._texture = wp.array(mesh.texture if use_texture else np.zeros((1, 1, 3), np.float32),
-                                 dtype=wp.float32, device=dev)
+        self._texture = wp.array(
+            mesh.texture if use_texture else np.zeros((1, 1, 3), np.float32), dtype=wp.float32, device=dev
+        )
         self._face_material = arr(mesh.face_material.astype(np.int32), wp.int32)
         mats = mesh.materials
         self._mat_kind = arr(np.array([MATERIAL_KINDS.index(m.kind) for m in mats], np.int32), wp.int32)
@@ -227,8 +244,14 @@ class Renderer:
         self._dirs = arr(camera.pixel_directions().reshape(-1, 3), wp.vec3)
         self.threads = 1 if device != "cpu" else max(1, int(threads))
         n = camera.width * camera.height
-        self._slots = [(wp.empty(n, dtype=wp.vec3, device=dev), wp.empty(n, dtype=wp.float32, device=dev),
-                        wp.empty(n, dtype=wp.vec3, device=dev)) for _ in range(self.threads)]
+        self._slots = [
+            (
+                wp.empty(n, dtype=wp.vec3, device=dev),
+                wp.empty(n, dtype=wp.float32, device=dev),
+                wp.empty(n, dtype=wp.vec3, device=dev),
+            )
+            for _ in range(self.threads)
+        ]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
         with wp.ScopedLogLevel(wp.LOG_WARNING):
             wp.load_module(device=dev)
@@ -244,13 +267,20 @@ class Renderer:
             self._pool.shutdown()
             self._pool = None
 
-    def render(self, c2w: np.ndarray,  # [4, 4] camera-to-world, OpenCV axes
-               points: bool = False) -> Frame:
+    def render(
+        self,
+        c2w: np.ndarray,  # [4, 4] camera-to-world, OpenCV axes
+        points: bool = False,
+    ) -> Frame:
         """Render one view; ``points`` also returns the world points hit (for optical flow)."""
         return self._render(c2w, points, 0)
 
-    def render_many(self, poses: np.ndarray,  # [K, 4, 4] camera-to-world, OpenCV axes
-                    post: Callable[[Frame], Any] | None = None, points: bool = False) -> list:
+    def render_many(
+        self,
+        poses: np.ndarray,  # [K, 4, 4] camera-to-world, OpenCV axes
+        post: Callable[[Frame], Any] | None = None,
+        points: bool = False,
+    ) -> list:
         """Render K views on the renderer's threads; returns ``post(frame)`` (or the frame) for each,
         in the order of ``poses``. ``post`` runs on the rendering thread (keep it thread-safe)."""
         poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
@@ -272,24 +302,53 @@ class Renderer:
         sh = self.shading
         c2w = np.asarray(c2w, dtype=np.float64)
         rgb, depth_buf, point = self._slots[slot]
-        wp.launch(_render_kernel, dim=self.camera.width * self.camera.height, device=self.device, inputs=[
-            self._wp_mesh.id, self._indices, self._normals, self._corner_uv, self._texture, self._use_texture,
-            self._face_material, self._mat_kind, self._mat_freq, self._mat_sharp, self._mat_a, self._mat_b,
-            self._waves, wp.vec3(*sh.light), sh.ambient, sh.diffuse, 1.0 / sh.gamma, sh.background,
-            wp.vec3(*c2w[:3, 3]), wp.mat33(*c2w[:3, :3].ravel()), self._dirs,
-        ], outputs=[rgb, depth_buf, point])
+        wp.launch(
+            _render_kernel,
+            dim=self.camera.width * self.camera.height,
+            device=self.device,
+            inputs=[
+                self._wp_mesh.id,
+                self._indices,
+                self._normals,
+                self._corner_uv,
+                self._texture,
+                self._use_texture,
+                self._face_material,
+                self._mat_kind,
+                self._mat_freq,
+                self._mat_sharp,
+                self._mat_a,
+                self._mat_b,
+                self._waves,
+                wp.vec3(*sh.light),
+                sh.ambient,
+                sh.diffuse,
+                1.0 / sh.gamma,
+                sh.background,
+                wp.vec3(*c2w[:3, 3]),
+                wp.mat33(*c2w[:3, :3].ravel()),
+                self._dirs,
+            ],
+            outputs=[rgb, depth_buf, point],
+        )
         h, w = self.camera.height, self.camera.width
         depth = depth_buf.numpy().reshape(h, w).copy()
-        return Frame(rgb=rgb.numpy().reshape(h, w, 3).copy(), depth=depth, mask=depth > 0,
-                     points=point.numpy().reshape(h, w, 3).copy() if points else None)
+        return Frame(
+            rgb=rgb.numpy().reshape(h, w, 3).copy(),
+            depth=depth,
+            mask=depth > 0,
+            points=point.numpy().reshape(h, w, 3).copy() if points else None,
+        )
 
 
-def optical_flow(camera: PinholeCamera,
-                 points: np.ndarray,    # [H, W, 3] world points seen at time t (metres)
-                 mask: np.ndarray,      # [H, W] bool foreground
-                 c2w_before: np.ndarray,  # [4, 4] pose at t - dt / 2
-                 c2w_after: np.ndarray,   # [4, 4] pose at t + dt / 2
-                 dt: float) -> np.ndarray:
+def optical_flow(
+    camera: PinholeCamera,
+    points: np.ndarray,  # [H, W, 3] world points seen at time t (metres)
+    mask: np.ndarray,  # [H, W] bool foreground
+    c2w_before: np.ndarray,  # [4, 4] pose at t - dt / 2
+    c2w_after: np.ndarray,  # [4, 4] pose at t + dt / 2
+    dt: float,
+) -> np.ndarray:
     """[H, W, 2] float32 optical flow (du/dt, dv/dt) in pixels per second, 0 on background.
 
     Each static surface point is projected at t - dt/2 and t + dt/2 (central difference).

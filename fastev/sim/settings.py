@@ -4,6 +4,7 @@ Every bad value raises :class:`~fastev.errors.InputError` naming the full config
 (``simulate.events.contrast_threshold``) and what was expected, before any work starts.
 The defaults themselves live only in ``configs/simulate.yaml``.
 """
+
 from __future__ import annotations
 
 import math
@@ -40,8 +41,9 @@ class Section:
     def section(self, name: str) -> "Section":
         return Section(self.raw(name), self.key(name))
 
-    def number(self, name: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-               none: bool = False) -> float | None:
+    def number(
+        self, name: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False, none: bool = False
+    ) -> float | None:
         """A finite float with optional bounds ``lo`` (<=, or < if ``lo_open``) and ``hi`` (<=)."""
         v = self.raw(name)
         if v is None and none:
@@ -78,8 +80,13 @@ class Section:
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise self.fail(name, want, v)
         for x in v:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) \
-                    or (lo is not None and x < lo) or (hi is not None and x > hi):
+            if (
+                isinstance(x, bool)
+                or not isinstance(x, (int, float))
+                or not math.isfinite(x)
+                or (lo is not None and x < lo)
+                or (hi is not None and x > hi)
+            ):
                 raise self.fail(name, want, v)
         return tuple(float(x) for x in v)
 

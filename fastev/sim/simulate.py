@@ -4,6 +4,7 @@ This is how the field makes synthetic event data (EventNeRF: 1000 views over one
 orbit in 1 s, ESIM / v2e event model). The trainer, the demo and the benchmarks call
 :func:`simulate` with the merged ``simulate`` config section (defaults: configs/simulate.yaml).
 """
+
 from __future__ import annotations
 
 import sys
@@ -28,8 +29,16 @@ from .orbit import FilePath, OrbitPath, make_path
 from .renderer import Renderer, Shading, cpu_threads, fov_to_frame, optical_flow, resolve_device
 from .settings import WHERE, Section
 
-__all__ = ["simulate", "make_renderer", "SimSettings", "seeded_rngs", "build_scene_mesh", "make_camera",
-           "gt_view_times", "preview_image"]
+__all__ = [
+    "simulate",
+    "make_renderer",
+    "SimSettings",
+    "seeded_rngs",
+    "build_scene_mesh",
+    "make_camera",
+    "gt_view_times",
+    "preview_image",
+]
 
 _BLOCK_VIEWS = 8  # views rendered per batch (with their in-between frames); affects memory, not results
 
@@ -110,12 +119,21 @@ def make_camera(settings: SimSettings, path: OrbitPath | FilePath) -> PinholeCam
     if fov is None:
         dist = path.min_distance
         if dist <= settings.scene_radius * settings.frame_margin:
-            raise InputError(WHERE, "simulate.fov_deg", "a field of view in degrees (the camera comes within "
-                             f"{dist:.3f} m of the origin, too close to frame the scene automatically)", "null")
+            raise InputError(
+                WHERE,
+                "simulate.fov_deg",
+                "a field of view in degrees (the camera comes within "
+                f"{dist:.3f} m of the origin, too close to frame the scene automatically)",
+                "null",
+            )
         fov = fov_to_frame(settings.scene_radius, dist, settings.frame_margin, settings.width, settings.height)
         if fov >= 179:
-            raise InputError(WHERE, "simulate.fov_deg", "a field of view in degrees (automatic framing needs "
-                             f"{fov:.1f} degrees)", "null")
+            raise InputError(
+                WHERE,
+                "simulate.fov_deg",
+                f"a field of view in degrees (automatic framing needs {fov:.1f} degrees)",
+                "null",
+            )
     return PinholeCamera.from_fov(settings.width, settings.height, fov)
 
 
@@ -142,8 +160,11 @@ def _renderer(mesh: TriangleMesh, camera: PinholeCamera, st: SimSettings) -> Ren
     return Renderer(mesh, camera, st.shading, resolve_device(st.device), cpu_threads(st.threads))
 
 
-def gt_view_times(view_times: np.ndarray,  # [F] seconds
-                  every: int, offset: float) -> np.ndarray:
+def gt_view_times(
+    view_times: np.ndarray,  # [F] seconds
+    every: int,
+    offset: float,
+) -> np.ndarray:
     """[V] seconds of the test views: ``offset`` of a frame interval after every ``every``-th frame."""
     i = np.arange(0, len(view_times) - 1, every)
     return view_times[i] + offset * (view_times[i + 1] - view_times[i])
@@ -176,36 +197,62 @@ def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, over
     view_poses = path.poses_at(view_times)
     gt_times = gt_view_times(view_times, st.gt_every, st.gt_offset)
     with _renderer(mesh, camera, st) as renderer:
-        events, rendered, thresholds = _simulate_events(renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1],
-                                                        progress)
+        events, rendered, thresholds = _simulate_events(
+            renderer, path, view_times, view_poses, st, seeded_rngs(st.seed)[1], progress
+        )
         gt = _ground_truth(renderer, path, gt_times, st, progress)
     if progress:
-        print(f"simulate: {len(events)} events from {rendered} rendered frames, {len(gt)} test views in "
-              f"{time.perf_counter() - start:.1f} s", file=sys.stderr)
+        print(
+            f"simulate: {len(events)} events from {rendered} rendered frames, {len(gt)} test views in "
+            f"{time.perf_counter() - start:.1f} s",
+            file=sys.stderr,
+        )
 
     lo, hi = mesh.bounds
     aabb = tuple(float(v) for v in np.concatenate([lo - st.aabb_margin, hi + st.aabb_margin]))
     source = "fastev simulate: built-in scene" if st.scene == "builtin" else f"fastev simulate: {s.raw('mesh_path')}"
-    extra = {"log_eps": st.esim.log_eps, "gamma": st.esim.gamma, "background": st.shading.background,
-             "seed": st.seed, "generator": {"model": "esim", **st.esim.to_dict(), "frames_rendered": rendered},
-             "test_views": {"every": st.gt_every, "offset_frames": st.gt_offset}, "config": _plain_config(cfg)}
-    meta = SceneMeta(name=mesh.name, aabb=aabb, contrast_threshold=st.esim.contrast_threshold, color=st.color,
-                     source=source, extra=extra)
+    extra = {
+        "log_eps": st.esim.log_eps,
+        "gamma": st.esim.gamma,
+        "background": st.shading.background,
+        "seed": st.seed,
+        "generator": {"model": "esim", **st.esim.to_dict(), "frames_rendered": rendered},
+        "test_views": {"every": st.gt_every, "offset_frames": st.gt_offset},
+        "config": _plain_config(cfg),
+    }
+    meta = SceneMeta(
+        name=mesh.name,
+        aabb=aabb,
+        contrast_threshold=st.esim.contrast_threshold,
+        color=st.color,
+        source=source,
+        extra=extra,
+    )
     trajectory = Trajectory(view_times, view_poses, source="fastev simulate")
     scene = Scene(events=events, camera=camera, trajectory=trajectory, meta=meta, gt=gt)
     if out_dir is not None:
         preview = preview_image(scene, st.preview_window_frames) if st.preview else None
         scene.save(out_dir, overwrite=overwrite)
         # the sensor's true per-pixel thresholds, to judge learned ones (train.event.pixel_thresholds)
-        write_npz(Path(out_dir) / THRESHOLDS_FILE, threshold_pos=thresholds[0].astype(np.float32),
-                  threshold_neg=thresholds[1].astype(np.float32))
+        write_npz(
+            Path(out_dir) / THRESHOLDS_FILE,
+            threshold_pos=thresholds[0].astype(np.float32),
+            threshold_neg=thresholds[1].astype(np.float32),
+        )
         if preview is not None:
             write_image(Path(out_dir) / "preview.png", preview)
     return scene
 
 
-def _simulate_events(renderer: Renderer, path, view_times: np.ndarray, view_poses: np.ndarray, st: SimSettings,
-                     rng: np.random.Generator, progress: bool) -> tuple[EventStream, int, tuple]:
+def _simulate_events(
+    renderer: Renderer,
+    path,
+    view_times: np.ndarray,
+    view_poses: np.ndarray,
+    st: SimSettings,
+    rng: np.random.Generator,
+    progress: bool,
+) -> tuple[EventStream, int, tuple]:
     """Render the views (and the adaptive in-between frames) and run ESIM over them in time order;
     the events, the number of frames rendered and the per-pixel thresholds ([H, W] C+, [H, W] C-).
     ``progress``: a bar of the views on stderr.
@@ -268,9 +315,14 @@ def _ground_truth(renderer: Renderer, path, times: np.ndarray, st: SimSettings, 
             flow.append(optical_flow(renderer.camera, fr.points, fr.mask, before[k], after[k], t_hi[k] - t_lo[k]))
         bar.update(len(ks))
     bar.close()
-    return GroundTruth(times=times, poses=poses, intensity=np.clip(np.stack(intensity), 0, 1).astype(np.float32),
-                       depth=np.stack(depth).astype(np.float32), mask=np.stack(mask),
-                       flow=np.stack(flow).astype(np.float32))
+    return GroundTruth(
+        times=times,
+        poses=poses,
+        intensity=np.clip(np.stack(intensity), 0, 1).astype(np.float32),
+        depth=np.stack(depth).astype(np.float32),
+        mask=np.stack(mask),
+        flow=np.stack(flow).astype(np.float32),
+    )
 
 
 def preview_image(scene: Scene, window_frames: int) -> np.ndarray:

@@ -4,6 +4,7 @@ A checkpoint is refused where it is read (an InputError naming the file) when it
 checkpoint, when a weight is NaN or infinite, or when its tensors do not fit the model the run's
 config builds; the trainer never writes one holding a non-finite weight.
 """
+
 from __future__ import annotations
 
 import re
@@ -14,8 +15,14 @@ import torch
 from ..errors import InputError, TrainingError
 from ..io_utils import atomic_path
 
-__all__ = ["save_checkpoint", "latest_checkpoint", "load_checkpoint", "list_checkpoints", "first_non_finite",
-           "load_model_state"]
+__all__ = [
+    "save_checkpoint",
+    "latest_checkpoint",
+    "load_checkpoint",
+    "list_checkpoints",
+    "first_non_finite",
+    "load_model_state",
+]
 
 _NAME = re.compile(r"step_(\d{7})\.pt$")
 
@@ -33,7 +40,11 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 def first_non_finite(tensors: dict) -> str | None:
     """The name of the first floating tensor of ``tensors`` (a state dict) holding NaN or inf, else None."""
     for name, t in tensors.items():
-        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()) and not bool(torch.isfinite(t).all()):
+        if (
+            isinstance(t, torch.Tensor)
+            and (t.is_floating_point() or t.is_complex())
+            and not bool(torch.isfinite(t).all())
+        ):
             return str(name)
     return None
 
@@ -49,11 +60,12 @@ def save_checkpoint(run_dir: Path, step: int, state: dict, keep: int) -> Path:
     path = Path(run_dir) / "checkpoints" / f"step_{step:07d}.pt"
     bad = first_non_finite(state.get("model", {}))
     if bad is not None:
-        raise TrainingError(f"refusing to write {path}: weight {bad} is not finite "
-                            f"({_describe_non_finite(state['model'][bad])})")
+        raise TrainingError(
+            f"refusing to write {path}: weight {bad} is not finite ({_describe_non_finite(state['model'][bad])})"
+        )
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
-    for old in list_checkpoints(run_dir)[:-max(1, keep)]:
+    for old in list_checkpoints(run_dir)[: -max(1, keep)]:
         old.unlink(missing_ok=True)
     return path
 
@@ -66,8 +78,9 @@ def load_checkpoint(path: Path, map_location="cpu") -> dict:
     except Exception as e:  # torch raises many types for a damaged file
         raise InputError(path, "checkpoint", "a readable fastev checkpoint", f"{type(e).__name__}: {e}") from None
     if not isinstance(state, dict):
-        raise InputError(path, "checkpoint", "a fastev checkpoint (a mapping of step, model, config, ...)",
-                         type(state).__name__)
+        raise InputError(
+            path, "checkpoint", "a fastev checkpoint (a mapping of step, model, config, ...)", type(state).__name__
+        )
     for key in ("step", "model", "config"):
         if key not in state:
             raise InputError(path, key, "a fastev checkpoint entry", "missing")
@@ -113,7 +126,7 @@ def _settings_that_differ(saved: object, cfg: dict | None) -> list[str]:
     return out
 
 
-_FIXED_BUFFERS = ("encoding.resolutions", ".aabb")   # state-dict entries set by the config / scene alone
+_FIXED_BUFFERS = ("encoding.resolutions", ".aabb")  # state-dict entries set by the config / scene alone
 
 
 def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict | None = None) -> None:
@@ -123,8 +136,11 @@ def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict 
     have, want = state["model"], model.state_dict()
     missing = [k for k in want if k not in have]
     unexpected = [k for k in have if k not in want]
-    shapes = [f"{k} {list(have[k].shape)} (the config builds {list(want[k].shape)})"
-              for k in want if k in have and have[k].shape != want[k].shape]
+    shapes = [
+        f"{k} {list(have[k].shape)} (the config builds {list(want[k].shape)})"
+        for k in want
+        if k in have and have[k].shape != want[k].shape
+    ]
     parts = []
     if missing:
         parts.append(f"{len(missing)} missing key(s): {_first(missing)}")
@@ -134,20 +150,31 @@ def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict 
         parts.append(f"{len(shapes)} mismatched shape(s): {_first(shapes)}")
     # buffers the config and the scene fix, not training (the levels' resolutions, the scene box): a
     # config edited after training would otherwise load the checkpoint's values and say nothing
-    fixed = [f"{k} {have[k].tolist()} (the config builds {want[k].tolist()})" for k in want
-             if k.endswith(_FIXED_BUFFERS) and k in have and have[k].shape == want[k].shape
-             and not torch.equal(have[k].to(want[k].device, want[k].dtype), want[k])]
+    fixed = [
+        f"{k} {have[k].tolist()} (the config builds {want[k].tolist()})"
+        for k in want
+        if k.endswith(_FIXED_BUFFERS)
+        and k in have
+        and have[k].shape == want[k].shape
+        and not torch.equal(have[k].to(want[k].device, want[k].dtype), want[k])
+    ]
     if fixed:
         parts.append(f"{len(fixed)} setting buffer(s) that differ: {_first(fixed)}")
     if parts:
         differ = _settings_that_differ(state.get("config"), cfg)
         if differ:
             parts.append(f"the checkpoint was trained with {_first(differ)}")
-        raise InputError(path, "model", "weights that fit the model the run's config builds (the same train.arch, "
-                         "train.hashgrid / train.mlp sizes and train.event.pixel_thresholds as the checkpoint was "
-                         "trained with)", "; ".join(parts))
+        raise InputError(
+            path,
+            "model",
+            "weights that fit the model the run's config builds (the same train.arch, "
+            "train.hashgrid / train.mlp sizes and train.event.pixel_thresholds as the checkpoint was "
+            "trained with)",
+            "; ".join(parts),
+        )
     try:
         model.load_state_dict(have)
-    except RuntimeError as e:   # anything the comparison above did not foresee
-        raise InputError(path, "model", "weights that fit the model the run's config builds",
-                         str(e).splitlines()[0]) from None
+    except RuntimeError as e:  # anything the comparison above did not foresee
+        raise InputError(
+            path, "model", "weights that fit the model the run's config builds", str(e).splitlines()[0]
+        ) from None

@@ -1,10 +1,11 @@
 """What a run learned of the sensor's per-pixel contrast thresholds (``train.event.pixel_thresholds``).
 
 The trainer learns a log offset per pixel and polarity around the sensor's C, centred to mean 0
-over the pixel-polarities seen; one that never had a window with net polarity of its sign keeps 0. A simulated scene carries the
-thresholds its events were made with (``sensor_thresholds.npz``: ``threshold_pos`` and
+over the pixel-polarities seen; one that never had a window with net polarity of its sign keeps 0.
+A simulated scene carries the thresholds its events were made with (``sensor_thresholds.npz``: ``threshold_pos`` and
 ``threshold_neg``, [H, W] float32 log-intensity units), so the learned map can be judged.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,7 +28,7 @@ def read_sensor_thresholds(scene_dir: str | Path, shape: tuple[int, int]) -> np.
     try:
         with np.load(path) as f:
             arrays = {k: np.asarray(f[k], np.float64) for k in ("threshold_pos", "threshold_neg") if k in f}
-    except Exception as e:   # not a zip, truncated, ...
+    except Exception as e:  # not a zip, truncated, ...
         raise InputError(path, "file", "an .npz of threshold_pos and threshold_neg", f"unreadable ({e})") from None
     for key in ("threshold_pos", "threshold_neg"):
         a = arrays.get(key)
@@ -40,10 +41,12 @@ def read_sensor_thresholds(scene_dir: str | Path, shape: tuple[int, int]) -> np.
     return np.stack([arrays["threshold_pos"], arrays["threshold_neg"]])
 
 
-def threshold_summary(offsets: np.ndarray,  # [2, H, W] learned log offsets (C+, C-)
-                      seen: np.ndarray,     # [2, H, W] bool: pixel-polarities the training's events spoke for
-                      C: float, truth: np.ndarray | None = None,  # [2, H, W] true thresholds, or None
-                      ) -> dict:
+def threshold_summary(
+    offsets: np.ndarray,  # [2, H, W] learned log offsets (C+, C-)
+    seen: np.ndarray,  # [2, H, W] bool: pixel-polarities the training's events spoke for
+    C: float,
+    truth: np.ndarray | None = None,  # [2, H, W] true thresholds, or None
+) -> dict:
     """Figures of the learned map: the share of pixel-polarities it learned (``seen_fraction``), the
     spread of the learned thresholds, and, with ``truth``, how well they match it there: the
     correlation of log thresholds and the RMS log error of one global C against the learned C(u)."""
@@ -66,16 +69,20 @@ def _colour(log_ratio: np.ndarray, span: float) -> np.ndarray:
     """[H, W] log(C(u) / C) -> uint8 BGR: blue below C, red above, white at C (saturating at +-span)."""
     n = np.clip(log_ratio / span, -1, 1)
     img = np.ones(log_ratio.shape + (3,), np.float32)
-    img[..., 0] -= np.clip(n, 0, 1)      # above C: less blue and green -> red
+    img[..., 0] -= np.clip(n, 0, 1)  # above C: less blue and green -> red
     img[..., 1] -= np.abs(n)
-    img[..., 2] -= np.clip(-n, 0, 1)     # below C: less red and green -> blue
+    img[..., 2] -= np.clip(-n, 0, 1)  # below C: less red and green -> blue
     return (img * 255 + 0.5).astype(np.uint8)
 
 
-def save_threshold_image(path: str | Path, offsets: np.ndarray,  # [2, H, W] learned log offsets
-                         seen: np.ndarray,  # [2, H, W] bool: the pixel-polarities learned
-                         C: float, truth: np.ndarray | None = None,  # [2, H, W] true thresholds
-                         span: float = 0.7) -> Path:
+def save_threshold_image(
+    path: str | Path,
+    offsets: np.ndarray,  # [2, H, W] learned log offsets
+    seen: np.ndarray,  # [2, H, W] bool: the pixel-polarities learned
+    C: float,
+    truth: np.ndarray | None = None,  # [2, H, W] true thresholds
+    span: float = 0.7,
+) -> Path:
     """Learned C+ and C- as colour maps (and the true ones beside them, on the same pixels, when
     known), written atomically; sensors under 200 pixels wide are drawn at twice the size."""
     from ..plots import save_panel

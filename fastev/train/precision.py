@@ -6,6 +6,7 @@ The renderer autocasts the networks (``Renderer.amp``: their outputs are all aut
 sampling and the losses run in float32 under it too); this module holds the scaler. Switched off,
 every method is the plain float32 step: backward, then each optimiser's step.
 """
+
 from __future__ import annotations
 
 import torch

@@ -7,6 +7,7 @@
 the JSON lines hold every record as it is, except that a NaN or infinite number is written as
 ``null`` (JSON has no NaN: a line stays valid JSON, and TensorBoard skips such a value).
 """
+
 from __future__ import annotations
 
 import json
@@ -29,10 +30,14 @@ def tensorboard_writer_class(setting):
         return None
     try:
         from torch.utils.tensorboard import SummaryWriter
-    except ImportError as err:   # torch raises ImportError when the tensorboard package is absent
+    except ImportError as err:  # torch raises ImportError when the tensorboard package is absent
         if setting is True:
-            raise InputError("train config", "tensorboard", "the tensorboard package installed "
-                             "(pip install tensorboard), or auto / false", f"true ({err})") from None
+            raise InputError(
+                "train config",
+                "tensorboard",
+                "the tensorboard package installed (pip install tensorboard), or auto / false",
+                f"true ({err})",
+            ) from None
         return None
     return SummaryWriter
 
@@ -58,7 +63,7 @@ class ScalarLog:
             return
         step = int(record.get("step", record.get("bad_step", 0)))
         kind = record.get("event")
-        prefix = "event" if isinstance(kind, str) else "train"   # "event" is also the event loss of a step
+        prefix = "event" if isinstance(kind, str) else "train"  # "event" is also the event loss of a step
         for name, value in record.items():
             if name == "step" or isinstance(value, bool) or not isinstance(value, (int, float)):
                 continue

@@ -10,6 +10,7 @@ builds the same model, up to a ``train.steps`` beyond the checkpoint's step; any
 error before the run folder is touched. A new run that ends in a TrainingError before any checkpoint
 past step 0 exists leaves no run folder behind (the error says so).
 """
+
 from __future__ import annotations
 
 import json
@@ -23,14 +24,25 @@ from pathlib import Path
 import numpy as np
 import torch
 import yaml
+
 from fastev_kernels import value_checks
 
 from ..errors import InputError, TrainingError
 from ..field import make_field
 from ..field.mlp import empty_networks
 from ..io_utils import write_json, write_text
-from ..losses import (event_loss, event_target, flow_inverse_distance, geometry_loss, gradient_loss, ldist_balance,
-                      log_intensity, opacity_threshold, pixel_offsets, threshold_offset_penalty)
+from ..losses import (
+    event_loss,
+    event_target,
+    flow_inverse_distance,
+    geometry_loss,
+    gradient_loss,
+    ldist_balance,
+    log_intensity,
+    opacity_threshold,
+    pixel_offsets,
+    threshold_offset_penalty,
+)
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..progress_bars import advance_to, progress_bar
@@ -44,8 +56,14 @@ from ..scene.refractory import rate_limited_events, scene_refractory_s
 from ..scene.travel import require_camera_travel
 from ..sphere import scene_sphere
 from ..timing import PHASES
-from .checkpoint import (first_non_finite, latest_checkpoint, list_checkpoints, load_checkpoint, load_model_state,
-                         save_checkpoint)
+from .checkpoint import (
+    first_non_finite,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    load_model_state,
+    save_checkpoint,
+)
 from .pixel_thresholds import read_sensor_thresholds, save_threshold_image, threshold_summary
 from .precision import precision_for
 from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
@@ -77,19 +95,29 @@ class Model(torch.nn.Module):
     """Everything that trains or is saved: the renderer (field + occupancy grid), log C and, with
     ``pixel_shape`` (H, W), the per-pixel log-threshold offsets ``pixel_log_c`` [2, H, W] (C+, C-)."""
 
-    def __init__(self, renderer: Renderer, contrast_threshold: float, learn_threshold: bool,
-                 pixel_shape: tuple[int, int] | None = None, local_px: int | None = None):
+    def __init__(
+        self,
+        renderer: Renderer,
+        contrast_threshold: float,
+        learn_threshold: bool,
+        pixel_shape: tuple[int, int] | None = None,
+        local_px: int | None = None,
+    ):
         super().__init__()
         self.renderer = renderer
-        self.local_px = local_px   # centre_thresholds: None, the global mean; R, the mean within R pixels
+        self.local_px = local_px  # centre_thresholds: None, the global mean; R, the mean within R pixels
         self.log_c = torch.nn.Parameter(torch.tensor(math.log(contrast_threshold)), requires_grad=learn_threshold)
         self.pixel_log_c = None if pixel_shape is None else torch.nn.Parameter(torch.zeros(2, *pixel_shape))
-        if pixel_shape is not None:   # [2, H, W] pixel-polarities some step's events have spoken for
+        if pixel_shape is not None:  # [2, H, W] pixel-polarities some step's events have spoken for
             self.register_buffer("pixel_seen", torch.zeros(2, *pixel_shape, dtype=torch.bool))
 
     @torch.no_grad()
-    def centre_thresholds(self, counts: torch.Tensor,  # [R] accumulated polarity of the step's pixels
-                          y: torch.Tensor, x: torch.Tensor) -> None:  # [R] int64 rows and columns
+    def centre_thresholds(
+        self,
+        counts: torch.Tensor,  # [R] accumulated polarity of the step's pixels
+        y: torch.Tensor,
+        x: torch.Tensor,
+    ) -> None:  # [R] int64 rows and columns
         """After a step: mark the step's event pixels as seen and shift the offsets so that their mean
         over every pixel-polarity seen so far is 0. The event loss alone would shrink every threshold
         together with the field's contrast (a smaller C and a flatter field fit the events better and
@@ -105,7 +133,7 @@ class Model(torch.nn.Module):
             return
         k = 2 * self.local_px + 1
 
-        def box_sum(a: torch.Tensor) -> torch.Tensor:   # [2, H, W] -> [2, H, W], zero outside the image
+        def box_sum(a: torch.Tensor) -> torch.Tensor:  # [2, H, W] -> [2, H, W], zero outside the image
             return torch.nn.functional.avg_pool2d(a[:, None], k, 1, self.local_px, count_include_pad=True)[:, 0] * k * k
 
         # the box applied twice (a tent): its spectrum is >= 0, so repeated centring never amplifies a
@@ -131,19 +159,20 @@ def build_model(scene: Scene, cfg: dict, device: torch.device) -> Model:
     sphere = scene_sphere(scene.meta.aabb, centres.numpy(), tcfg["mlp"]["sphere"]) if tcfg["arch"] == "mlp" else None
     renderer = Renderer(field, tcfg, near, far, tcfg["event"]["background"], sphere)
     pixel_shape = (scene.camera.height, scene.camera.width) if tcfg["event"]["pixel_thresholds"] else None
-    return Model(renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape,
-                 tcfg["event"]["pixel_threshold_local_px"]).to(device)
+    return Model(
+        renderer, C, bool(tcfg["event"]["learn_threshold"]), pixel_shape, tcfg["event"]["pixel_threshold_local_px"]
+    ).to(device)
 
 
 @dataclass
 class _Data:
     windows: Windows
     start_frames: torch.Tensor  # [W] int64 on the device (the windows' start frames)
-    end_frames: torch.Tensor    # [W] int64 on the device
+    end_frames: torch.Tensor  # [W] int64 on the device
     sampler: PixelSampler
-    dirs_cam: torch.Tensor      # [H, W, 3]
-    poses: torch.Tensor         # [F, 4, 4] float32 c2w of the frames
-    flow: torch.Tensor | None   # [W, H, Wd, 2] float16 prior displacement (pixels) per window
+    dirs_cam: torch.Tensor  # [H, W, 3]
+    poses: torch.Tensor  # [F, 4, 4] float32 c2w of the frames
+    flow: torch.Tensor | None  # [W, H, Wd, 2] float16 prior displacement (pixels) per window
     prior_valid: torch.Tensor | None  # [W] bool
 
 
@@ -153,13 +182,14 @@ _RANGES = TRAIN_RANGES  # the train settings' ranges (run_folder.TRAIN_RANGES)
 class Trainer:
     """Trains one field on one scene into ``run_dir``. ``cfg`` is the full merged config."""
 
-    def __init__(self, scene_path: str | Path, cfg: dict, run_dir: str | Path, resume: bool = False,
-                 progress: bool | None = None):
+    def __init__(
+        self, scene_path: str | Path, cfg: dict, run_dir: str | Path, resume: bool = False, progress: bool | None = None
+    ):
         self.cfg = cfg
         self.tcfg = tcfg = cfg["train"]
         self.run_dir = Path(run_dir)
         self.progress = tcfg["progress"] if progress is None else progress
-        self.scalar_log: ScalarLog | None = None   # opened at the first record
+        self.scalar_log: ScalarLog | None = None  # opened at the first record
         self.scene_path = Path(scene_path).resolve()
         existing = self._check_run_folder(resume)
         t0 = time.perf_counter()
@@ -179,21 +209,30 @@ class Trainer:
             state = load_checkpoint(existing, map_location=self.device)
             done, steps = int(state["step"]), int(tcfg["steps"])
             if done >= steps:
-                raise InputError(existing, "train.steps", f"more than the {done} steps this checkpoint has done "
-                                 f"(a resumed run trains from step {done} up to train.steps)",
-                                 f"train.steps={steps}: nothing to train")
+                raise InputError(
+                    existing,
+                    "train.steps",
+                    f"more than the {done} steps this checkpoint has done "
+                    f"(a resumed run trains from step {done} up to train.steps)",
+                    f"train.steps={steps}: nothing to train",
+                )
             budget, spent = tcfg["time_budget_s"], float(state.get("elapsed", 0.0))
             if budget is not None and spent >= float(budget):
-                raise InputError(existing, "train.time_budget_s", f"more than the {spent:.1f} s this checkpoint "
-                                 "has trained (the budget counts the run's whole training time; null: none)",
-                                 f"train.time_budget_s={budget}: nothing to train")
+                raise InputError(
+                    existing,
+                    "train.time_budget_s",
+                    f"more than the {spent:.1f} s this checkpoint "
+                    "has trained (the budget counts the run's whole training time; null: none)",
+                    f"train.time_budget_s={budget}: nothing to train",
+                )
         torch.manual_seed(int(tcfg["seed"]))  # the initial weights are a function of the seed
         t0 = time.perf_counter()
         self.model = build_model(self.scene, cfg, self.device)
-        self.true_thresholds = None   # [2, H, W] a simulated scene's per-pixel C+ / C-, read before training
+        self.true_thresholds = None  # [2, H, W] a simulated scene's per-pixel C+ / C-, read before training
         if self.model.pixel_log_c is not None:
-            self.true_thresholds = read_sensor_thresholds(self.scene_path, (self.scene.camera.height,
-                                                                            self.scene.camera.width))
+            self.true_thresholds = read_sensor_thresholds(
+                self.scene_path, (self.scene.camera.height, self.scene.camera.width)
+            )
         self.optimizers = self._make_optimizers() + self._threshold_optimizers()
         self.precision = precision_for(tcfg, self.device)
         self.setup_s["model"] = time.perf_counter() - t0
@@ -204,7 +243,7 @@ class Trainer:
         self.lr_scale = 1.0
         self.rays_per_step = int(tcfg["sampling"]["rays_per_step"])
         self.elapsed = 0.0
-        self.last_scalars: dict = {}   # the latest step's scalars (for callbacks such as the live viewer)
+        self.last_scalars: dict = {}  # the latest step's scalars (for callbacks such as the live viewer)
         self.init_report = self._report_dead_init() if existing is None else None
         if state is not None:
             self._restore(state, existing)
@@ -225,11 +264,14 @@ class Trainer:
         depth = field.initial_optical_depth()
         dead = empty_networks(depth)
         if dead:
-            print(f"fastev train: warning: at train.seed={self.tcfg['seed']} the MLP's {' and '.join(dead)} "
-                  f"network starts with no density (optical depth across the box "
-                  f"{', '.join(f'{k} {v:.2g}' for k, v in depth.items())}); EventNeRF's density-head init "
-                  "N(0, 25) leaves such a network on the background for thousands of steps: try another "
-                  "train.seed (EventNeRF's configs pick one per scene)", file=sys.stderr)
+            print(
+                f"fastev train: warning: at train.seed={self.tcfg['seed']} the MLP's {' and '.join(dead)} "
+                f"network starts with no density (optical depth across the box "
+                f"{', '.join(f'{k} {v:.2g}' for k, v in depth.items())}); EventNeRF's density-head init "
+                "N(0, 25) leaves such a network on the background for thousands of steps: try another "
+                "train.seed (EventNeRF's configs pick one per scene)",
+                file=sys.stderr,
+            )
         return depth
 
     def _check_run_folder(self, resume: bool) -> Path | None:
@@ -240,18 +282,25 @@ class Trainer:
         existing = latest_checkpoint(self.run_dir)
         if not resume:
             if existing is not None:
-                raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass --resume to continue it "
-                                      "or choose another --out")
+                raise FileExistsError(
+                    f"{self.run_dir} already holds checkpoints; pass --resume to continue it or choose another --out"
+                )
             return None
         if existing is None:
-            raise InputError(self.run_dir, "--resume", "a run folder holding a checkpoint to continue (leave out "
-                             "--resume to start a new run)",
-                             f"nothing to resume: no checkpoint under {self.run_dir / 'checkpoints'}")
-        old_scene, _ = read_run_config(self.run_dir, check=False)   # the config it is about to replace
+            raise InputError(
+                self.run_dir,
+                "--resume",
+                "a run folder holding a checkpoint to continue (leave out --resume to start a new run)",
+                f"nothing to resume: no checkpoint under {self.run_dir / 'checkpoints'}",
+            )
+        old_scene, _ = read_run_config(self.run_dir, check=False)  # the config it is about to replace
         if not same_path(old_scene, self.scene_path):
-            raise InputError(self.run_dir / "config.yaml", "scene", f"the scene the run was trained on "
-                             f"({old_scene}) to resume it (start a new run for another scene)",
-                             f"SCENE {self.scene_path}")
+            raise InputError(
+                self.run_dir / "config.yaml",
+                "scene",
+                f"the scene the run was trained on ({old_scene}) to resume it (start a new run for another scene)",
+                f"SCENE {self.scene_path}",
+            )
         return existing
 
     def _check_config(self) -> None:
@@ -274,16 +323,23 @@ class Trainer:
         """The per-pixel thresholds' own Adam (none without train.event.pixel_thresholds)."""
         if self.model.pixel_log_c is None:
             return []
-        return [torch.optim.Adam([self.model.pixel_log_c], lr=self.tcfg["event"]["pixel_threshold_lr"],
-                                 betas=(0.9, 0.99))]
+        return [
+            torch.optim.Adam([self.model.pixel_log_c], lr=self.tcfg["event"]["pixel_threshold_lr"], betas=(0.9, 0.99))
+        ]
 
     def _prepare_data(self) -> _Data:
         tr = self.scene.trajectory
         windows = scene_windows(self.scene, self.tcfg)
         # the sampler draws on the CPU: keeping the per-frame sums there avoids a device round trip a window
         cum = torch.from_numpy(self.scene.events.cumulative_at(tr.timestamps))
-        sampler = PixelSampler(cum, torch.from_numpy(windows.start_frames), torch.from_numpy(windows.end_frames),
-                               self.tcfg["sampling"], torch.Generator(), self._limited_cumulative(tr.timestamps))
+        sampler = PixelSampler(
+            cum,
+            torch.from_numpy(windows.start_frames),
+            torch.from_numpy(windows.end_frames),
+            self.tcfg["sampling"],
+            torch.Generator(),
+            self._limited_cumulative(tr.timestamps),
+        )
         dirs = torch.from_numpy(self.scene.camera.pixel_directions()).to(self.device)
         poses = torch.from_numpy(tr.poses).float().to(self.device)
         flow = valid = None
@@ -293,9 +349,15 @@ class Trainer:
             from ..priors.prior import load_or_compute_prior
 
             t0 = time.perf_counter()
-            prior = load_or_compute_prior(self.scene_path, self.scene.events, windows, self.cfg["priors"],
-                                          device=str(self.device), progress=self.progress,
-                                          motion=scene_motion(self.scene))
+            prior = load_or_compute_prior(
+                self.scene_path,
+                self.scene.events,
+                windows,
+                self.cfg["priors"],
+                device=str(self.device),
+                progress=self.progress,
+                motion=scene_motion(self.scene),
+            )
             flow = torch.from_numpy(prior.flow).to(self.device)
             valid = torch.from_numpy(prior.valid).to(self.device)
             self.setup_s["prior (load or compute)"] = time.perf_counter() - t0
@@ -312,8 +374,11 @@ class Trainer:
             return None
         t0 = time.perf_counter()
         flags = rate_limited_events(self.scene.events, tau, float(ecfg["refractory_slack"]))
-        self.refractory = {"refractory_s": tau, "slack": float(ecfg["refractory_slack"]),
-                           "rate_limited_event_share": round(float(flags.mean()) if len(flags) else 0.0, 4)}
+        self.refractory = {
+            "refractory_s": tau,
+            "slack": float(ecfg["refractory_slack"]),
+            "rate_limited_event_share": round(float(flags.mean()) if len(flags) else 0.0, 4),
+        }
         cum = torch.from_numpy(self.scene.events.cumulative_at(times, weights=flags))
         self.setup_s["rate-limited events"] = time.perf_counter() - t0
         return cum
@@ -326,7 +391,10 @@ class Trainer:
 
     def _n_pixels(self) -> int:
         s = self.tcfg["sampling"]
-        quantum = max(1, s["patch_size"] ** 2 if self.data.sampler.uses_patches else 1) * self.tcfg["window"]["windows_per_step"]
+        quantum = (
+            max(1, s["patch_size"] ** 2 if self.data.sampler.uses_patches else 1)
+            * self.tcfg["window"]["windows_per_step"]
+        )
         return max(quantum, (self.rays_per_step // quantum) * quantum)
 
     def compute_losses(self, batch: PixelBatch, step: int) -> dict[str, torch.Tensor]:
@@ -357,10 +425,13 @@ class Trainer:
             losses["grid_reopened"] = torch.tensor(float(reopened))
         return losses
 
-    def _reopen_grid(self, batch: PixelBatch, rays_o: torch.Tensor,  # [2R, 3] both ends' origins, metres
-                     rays_d: torch.Tensor,    # [2R, 3] unit directions
-                     opacity: torch.Tensor,   # [2R] accumulated opacity each ray rendered
-                     ) -> int | None:
+    def _reopen_grid(
+        self,
+        batch: PixelBatch,
+        rays_o: torch.Tensor,  # [2R, 3] both ends' origins, metres
+        rays_d: torch.Tensor,  # [2R, 3] unit directions
+        opacity: torch.Tensor,  # [2R] accumulated opacity each ray rendered
+    ) -> int | None:
         """With ``train.hashgrid.grid_reopen_opacity`` set: open the grid cells along every ray whose
         pixel saw events in its window (non-zero accumulated polarity) yet rendered less opaque than
         that setting (the object's cells were pruned before the field learned them, and no sample
@@ -373,8 +444,13 @@ class Trainer:
             pick = fired & (opacity.detach() < float(tau))
             return self.model.renderer.reopen_grid(rays_o[pick], rays_d[pick])
 
-    def _geo_signal(self, flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
-                    win: torch.Tensor, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor | None:  # [R] each
+    def _geo_signal(
+        self,
+        flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
+        win: torch.Tensor,
+        y: torch.Tensor,
+        x: torch.Tensor,
+    ) -> torch.Tensor | None:  # [R] each
         """[R] what the geometry loss compares with inverse depth (None when the loss is off): the flow
         magnitude (``train.losses.geo.flow: magnitude``, the paper's) or the inverse distance the flow
         implies once the window's known camera rotation is removed (``derotated``)."""
@@ -384,8 +460,9 @@ class Trainer:
         if geo["flow"] == "magnitude":
             return flow.norm(dim=-1)
         d, cam = self.data, self.scene.camera
-        return flow_inverse_distance(flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]],
-                                     cam.fx, cam.fy)
+        return flow_inverse_distance(
+            flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]], cam.fx, cam.fy
+        )
 
     def _rays(self, batch: PixelBatch):
         """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
@@ -397,27 +474,36 @@ class Trainer:
         o1, d1 = rays_from_directions(dirs, d.poses[d.end_frames[win]])
         return win, y, x, torch.cat([o0, o1]), torch.cat([d0, d1])
 
-    def _trim(self, batch: PixelBatch, jitter: torch.Tensor,  # [2R] the rays' jitter
-              counts: torch.Tensor,  # [2R] int32 samples of each ray
-              cap: int) -> tuple[PixelBatch, torch.Tensor]:
+    def _trim(
+        self,
+        batch: PixelBatch,
+        jitter: torch.Tensor,  # [2R] the rays' jitter
+        counts: torch.Tensor,  # [2R] int32 samples of each ray
+        cap: int,
+    ) -> tuple[PixelBatch, torch.Tensor]:
         """The leading pixels of ``batch`` (in whole patches, at least one) whose rays at both window
         ends march at most ``cap`` samples together, and their jitter."""
         R = len(batch)
         per_pixel = (counts[:R] + counts[R:]).long()
         k = int((torch.cumsum(per_pixel, 0) <= cap).sum())
-        q = max(1, batch.patch_size ** 2)
+        q = max(1, batch.patch_size**2)
         k = max(q, k // q * q)
-        return batch.head(k), torch.cat([jitter[:k], jitter[R:R + k]])
+        return batch.head(k), torch.cat([jitter[:k], jitter[R : R + k]])
 
-    def _losses(self, out: dict, batch: PixelBatch, win: torch.Tensor,  # [R] window of each pixel
-                channel: torch.Tensor,    # [R] int64 colour channel each pixel sees
-                flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
-                geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
-                step: int) -> dict[str, torch.Tensor]:
+    def _losses(
+        self,
+        out: dict,
+        batch: PixelBatch,
+        win: torch.Tensor,  # [R] window of each pixel
+        channel: torch.Tensor,  # [R] int64 colour channel each pixel sees
+        flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
+        geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
+        step: int,
+    ) -> dict[str, torch.Tensor]:
         d, dev, L, R = self.data, self.device, self.tcfg["losses"], len(batch)
         counts, table, offsets = batch.target.to(dev), self.model.pixel_log_c, None
         if table is not None:
-            learning = step >= self.tcfg["event"]["pixel_threshold_after"]   # before: no gradient, no penalty
+            learning = step >= self.tcfg["event"]["pixel_threshold_after"]  # before: no gradient, no penalty
             y, x = batch.y.to(dev), batch.x.to(dev)
             offsets = pixel_offsets(counts, table if learning else table.detach(), y, x)
         target = event_target(counts, self.model.log_c, offsets)
@@ -429,29 +515,40 @@ class Trainer:
         bound = None if batch.limited is None else batch.limited.to(dev)
         losses = {"event": event_loss(L0, L1, target, bound)}
         if "color_coarse" in out:  # EventNeRF trains the coarse network on the same loss
-            losses["event"] = losses["event"] + event_loss(logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]),
-                                                           target, bound)
+            losses["event"] = losses["event"] + event_loss(
+                logi(out["color_coarse"][:R]), logi(out["color_coarse"][R:]), target, bound
+            )
         if flow is not None:
             if L["grad"]["weight"] > 0:
                 n = batch.patch_size
-                colour = self.model.field.channels > 1   # the gradient of every channel, each pixel's own compared
-                start = log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3) if colour \
+                colour = self.model.field.channels > 1  # the gradient of every channel, each pixel's own compared
+                start = (
+                    log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3)
+                    if colour
                     else L0.reshape(-1, n, n)
-                losses["grad"] = gradient_loss(start, flow.reshape(-1, n, n, 2),
-                                               target.reshape(-1, n, n), d.prior_valid[win.reshape(-1, n * n)[:, 0]],
-                                               L["grad"]["max_flow_px"], L["grad"]["min_flow_px"],
-                                               None if bound is None or not self.tcfg["event"]["refractory_grad"]
-                                               else bound.reshape(-1, n, n), channel.reshape(-1, n, n) if colour else None)
+                )
+                losses["grad"] = gradient_loss(
+                    start,
+                    flow.reshape(-1, n, n, 2),
+                    target.reshape(-1, n, n),
+                    d.prior_valid[win.reshape(-1, n * n)[:, 0]],
+                    L["grad"]["max_flow_px"],
+                    L["grad"]["min_flow_px"],
+                    None if bound is None or not self.tcfg["event"]["refractory_grad"] else bound.reshape(-1, n, n),
+                    channel.reshape(-1, n, n) if colour else None,
+                )
             if L["geo"]["weight"] > 0:
                 ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L["geo"]["opacity_threshold"], L["geo"]["opacity_warmup_steps"])
-                losses["geo"] = geometry_loss(geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev])
-        if "distortion" in out:   # the end rays' (EventNeRF's ldist), weighed against the event loss as there
+                losses["geo"] = geometry_loss(
+                    geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev]
+                )
+        if "distortion" in out:  # the end rays' (EventNeRF's ldist), weighed against the event loss as there
             losses["ldist"] = out["distortion"].mean()
         balance = {"ldist": ldist_balance(self.model.field.channels)}
         total = sum(L[k]["weight"] * balance.get(k, 1.0) * v for k, v in losses.items())
         if offsets is not None and offsets.requires_grad:
-            self._threshold_pixels = (counts, y, x)   # centred on after the optimiser step
+            self._threshold_pixels = (counts, y, x)  # centred on after the optimiser step
             losses["threshold_reg"] = threshold_offset_penalty(counts, offsets)
             total = total + self.tcfg["event"]["pixel_threshold_reg"] * losses["threshold_reg"]
         losses["total"] = total
@@ -510,9 +607,11 @@ class Trainer:
         self.empty_steps += 1
         limit = 4 * int(self.tcfg["hashgrid"]["grid_update_every"])
         if self.empty_steps > limit:
-            raise TrainingError(f"step {self.step + 1}: {self.empty_steps} steps in a row marched no sample (the "
-                                "occupancy grid has no occupied cell on the sampled rays); check the scene's "
-                                "bounds (scene.yaml aabb) and train.hashgrid.grid_threshold")
+            raise TrainingError(
+                f"step {self.step + 1}: {self.empty_steps} steps in a row marched no sample (the "
+                "occupancy grid has no occupied cell on the sampled rays); check the scene's "
+                "bounds (scene.yaml aabb) and train.hashgrid.grid_threshold"
+            )
 
     def _healthy(self, total: torch.Tensor) -> bool:
         v = float(total.detach())
@@ -530,24 +629,40 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:
-        return {"step": self.step, "model": self.model.state_dict(),
-                "optimizers": [o.state_dict() for o in self.optimizers], "config": self.cfg,
-                "scene": str(self.scene_path), "rays_per_step": self.rays_per_step, "elapsed": self.elapsed,
-                "lr_scale": self.lr_scale, "rollbacks": self.rollbacks, "grad_scaler": self.precision.state_dict()}
+        return {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "optimizers": [o.state_dict() for o in self.optimizers],
+            "config": self.cfg,
+            "scene": str(self.scene_path),
+            "rays_per_step": self.rays_per_step,
+            "elapsed": self.elapsed,
+            "lr_scale": self.lr_scale,
+            "rollbacks": self.rollbacks,
+            "grad_scaler": self.precision.state_dict(),
+        }
 
     def _restore(self, state: dict, path: Path) -> None:
         load_model_state(self.model, state, path, self.cfg)
         saved = state.get("optimizers")
         if not isinstance(saved, list) or len(saved) != len(self.optimizers):
-            raise InputError(path, "optimizers", f"{len(self.optimizers)} optimiser state(s), as train.arch "
-                             f"{self.tcfg['arch']} with this config trains", repr(type(saved).__name__ if not
-                             isinstance(saved, list) else len(saved)))
+            raise InputError(
+                path,
+                "optimizers",
+                f"{len(self.optimizers)} optimiser state(s), as train.arch {self.tcfg['arch']} with this config trains",
+                repr(type(saved).__name__ if not isinstance(saved, list) else len(saved)),
+            )
         for opt, s in zip(self.optimizers, saved):
             try:
                 opt.load_state_dict(s)
-            except (ValueError, KeyError, TypeError) as e:   # parameter groups of another config
-                raise InputError(path, "optimizers", "optimiser states that fit this config's parameters "
-                                 "(same train.arch, field sizes, train.event.learn_threshold and pixel_thresholds)", str(e)) from None
+            except (ValueError, KeyError, TypeError) as e:  # parameter groups of another config
+                raise InputError(
+                    path,
+                    "optimizers",
+                    "optimiser states that fit this config's parameters "
+                    "(same train.arch, field sizes, train.event.learn_threshold and pixel_thresholds)",
+                    str(e),
+                ) from None
         self.step = int(state["step"])
         self.rays_per_step = int(state.get("rays_per_step", self.rays_per_step))
         self.elapsed = float(state.get("elapsed", 0.0))
@@ -567,8 +682,10 @@ class Trainer:
         ck = latest_checkpoint(self.run_dir)
         what = reason or f"loss {bad_value}"
         if ck is None or self.rollbacks >= int(dcfg["max_rollbacks"]):
-            raise TrainingError(f"training diverged at step {self.step} ({what}); "
-                                f"{'no checkpoint to roll back to' if ck is None else 'too many rollbacks'}")
+            raise TrainingError(
+                f"training diverged at step {self.step} ({what}); "
+                f"{'no checkpoint to roll back to' if ck is None else 'too many rollbacks'}"
+            )
         bad_step, rollbacks, scale = self.step, self.rollbacks + 1, self.lr_scale * float(dcfg["lr_decay_on_rollback"])
         self._restore(load_checkpoint(ck, map_location=self.device), ck)
         ratio = scale / self.lr_scale  # the checkpoint's optimisers carry its own scale
@@ -576,10 +693,21 @@ class Trainer:
         for opt in self.optimizers:
             for g in opt.param_groups:
                 g["lr"] = g["lr"] * ratio
-        self._log({"event": "rollback", "bad_step": bad_step, "loss": bad_value, "to_step": self.step,
-                   "lr_scale": self.lr_scale, **({"reason": reason} if reason else {})})
-        print(f"fastev train: {what} at step {bad_step}: rolled back to step {self.step}, "
-              f"learning rate x{self.lr_scale:g}", file=sys.stderr)
+        self._log(
+            {
+                "event": "rollback",
+                "bad_step": bad_step,
+                "loss": bad_value,
+                "to_step": self.step,
+                "lr_scale": self.lr_scale,
+                **({"reason": reason} if reason else {}),
+            }
+        )
+        print(
+            f"fastev train: {what} at step {bad_step}: rolled back to step {self.step}, "
+            f"learning rate x{self.lr_scale:g}",
+            file=sys.stderr,
+        )
 
     # ------------------------------------------------------------------ loop
     def _log(self, record: dict) -> None:
@@ -639,7 +767,7 @@ class Trainer:
             advance_to(bar, s)
             ending = s >= steps or (budget is not None and self.elapsed >= float(budget))
             if s % int(tcfg["checkpoint_every"]) == 0 or ending:
-                bad = self._non_finite_weight()   # no checkpoint ever holds NaN / inf weights
+                bad = self._non_finite_weight()  # no checkpoint ever holds NaN / inf weights
                 if bad is not None:
                     self._rollback(scalars["total"], f"weight {bad} not finite after the step")
                     continue
@@ -647,17 +775,26 @@ class Trainer:
             last = self.last_scalars = scalars
             if s % int(tcfg["log_every"]) == 0 or s == steps:
                 now = time.perf_counter()
-                rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars,
-                       "rays_per_s": rays_acc / max(now - t_last, 1e-9), "C": float(torch.exp(self.model.log_c))}
-                if self.model.pixel_log_c is not None:   # RMS log offset of the pixel-polarities learned so far
+                rec = {
+                    "step": s,
+                    "time_s": round(self.elapsed, 4),
+                    **scalars,
+                    "rays_per_s": rays_acc / max(now - t_last, 1e-9),
+                    "C": float(torch.exp(self.model.log_c)),
+                }
+                if self.model.pixel_log_c is not None:  # RMS log offset of the pixel-polarities learned so far
                     moved = self.model.pixel_log_c.detach()[self.model.pixel_seen]
                     rec["pixel_threshold_rms"] = float(moved.square().mean().sqrt()) if moved.numel() else 0.0
                 if self.model.renderer.grid is not None:
                     rec["occupancy"] = self.model.renderer.grid.occupancy_fraction()
                 self._log(rec)
-                bar.set_postfix_str(f"loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
-                                    f"{rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}"
-                                    + (f"/{float(budget):.0f}" if budget is not None else "") + " s", refresh=False)
+                bar.set_postfix_str(
+                    f"loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
+                    f"{rec['rays_per_s'] / 1e3:.1f}k rays/s  {self.elapsed:.0f}"
+                    + (f"/{float(budget):.0f}" if budget is not None else "")
+                    + " s",
+                    refresh=False,
+                )
                 t_last, rays_acc = now, 0
             if int(tcfg["val_every"]) and s % int(tcfg["val_every"]) == 0:
                 self.validate()
@@ -669,17 +806,31 @@ class Trainer:
             callback(self)
         if last and self.step % int(tcfg["log_every"]) != 0 and self.step != steps:
             # stopped by the time budget between log steps: log where it ended
-            self._log({"step": self.step, "time_s": round(self.elapsed, 4), **last,
-                       "rays_per_s": rays_acc / max(time.perf_counter() - t_last, 1e-9)})
+            self._log(
+                {
+                    "step": self.step,
+                    "time_s": round(self.elapsed, 4),
+                    **last,
+                    "rays_per_s": rays_acc / max(time.perf_counter() - t_last, 1e-9),
+                }
+            )
         bar.close()
         final = self.save()
         if self.scalar_log is not None:
             self.scalar_log.close()
             self.scalar_log = None
-        summary = {"steps": self.step, "train_time_s": self.elapsed, "arch": tcfg["arch"], "checkpoint": str(final),
-                   "rollbacks": self.rollbacks, "last": last, "device": str(self.device),
-                   "contrast_threshold": float(torch.exp(self.model.log_c)),
-                   "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()}, "precision": self.precision.name}
+        summary = {
+            "steps": self.step,
+            "train_time_s": self.elapsed,
+            "arch": tcfg["arch"],
+            "checkpoint": str(final),
+            "rollbacks": self.rollbacks,
+            "last": last,
+            "device": str(self.device),
+            "contrast_threshold": float(torch.exp(self.model.log_c)),
+            "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()},
+            "precision": self.precision.name,
+        }
         if self.model.pixel_log_c is not None:
             summary["pixel_thresholds"] = self._report_pixel_thresholds()
         if self.refractory is not None:
@@ -712,8 +863,10 @@ class Trainer:
         paths = []
         for k, (c2w, ref) in enumerate(poses):
             r = render_image(self.model.renderer, self.data.dirs_cam, torch.from_numpy(c2w).float().to(self.device))
-            tiles = [to_uint8(r["color"].cpu().numpy()), depth_to_color(r["depth"].cpu().numpy(),
-                                                                        r["opacity"].cpu().numpy() > 0.5)]
+            tiles = [
+                to_uint8(r["color"].cpu().numpy()),
+                depth_to_color(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy() > 0.5),
+            ]
             labels = ["render", "depth"]
             if ref is not None:
                 tiles.insert(0, to_uint8(ref))
@@ -746,7 +899,11 @@ class Trainer:
         if not rows:
             return
         keys = [k for k in ("total", "event", "grad", "geo") if k in rows[-1]]
-        series = {k: (np.array([r["step"] for r in rows if k in r]),   # a non-finite value is logged as null
-                      np.array([np.nan if r[k] is None else r[k] for r in rows if k in r], dtype=float))
-                  for k in keys}
+        series = {
+            k: (
+                np.array([r["step"] for r in rows if k in r]),  # a non-finite value is logged as null
+                np.array([np.nan if r[k] is None else r[k] for r in rows if k in r], dtype=float),
+            )
+            for k in keys
+        }
         plot_curves(self.run_dir / "loss.png", series, "training losses", "step", "loss", log_y=True)

@@ -1,5 +1,6 @@
 """The viewer during training: a ``Trainer.run`` callback that renders between steps within a share of
 the training time (``budget``), so that watching costs training at most that share."""
+
 from __future__ import annotations
 
 import time
@@ -23,7 +24,7 @@ class LiveViewer:
         self.trainer, self.budget = trainer, float(budget)
         self.viewer = Viewer(trainer.model, trainer.scene, trainer.data.windows, settings, training=True)
         self.t0 = time.perf_counter()
-        self.spent = 0.0        # seconds rendering
+        self.spent = 0.0  # seconds rendering
         self.loss: list[tuple[int, float]] = []
         self._last_step = -1
 

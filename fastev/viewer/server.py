@@ -7,6 +7,7 @@ so the field, Taichi and CUDA are used from one thread. While a client's camera 
 rendered small (``moving_side`` pixels); once it has been still for ``still_s`` seconds, at
 ``full_side`` pixels.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from .views import MODES, display_fit, events_image, fit_from_metrics, render_mo
 __all__ = ["Viewer", "ViewerSettings", "VIEWER_EXTRA", "require_viser"]
 
 VIEWER_EXTRA = "pip install 'fastev[viewer]' (viser)"
-RESEND_S = 1.0   # seconds after a view is sent until it is sent once more
+RESEND_S = 1.0  # seconds after a view is sent until it is sent once more
 
 
 def require_viser():
@@ -58,10 +59,10 @@ class _Client:
     fov_y: float
     aspect: float
     moved_at: float
-    shown: tuple | None = None   # (camera key, side, mode, model version) of the image on screen
+    shown: tuple | None = None  # (camera key, side, mode, model version) of the image on screen
     handle: object = None
-    image: np.ndarray | None = None   # the latest view sent, sent once more a moment later (a page that
-    sent_at: float = 0.0              # was still loading when it came drops it)
+    image: np.ndarray | None = None  # the latest view sent, sent once more a moment later (a page that
+    sent_at: float = 0.0  # was still loading when it came drops it)
     resent: bool = True
 
 
@@ -70,15 +71,19 @@ class _Stats:
     frames: int = 0
     seconds: float = 0.0
     last_side: int = 0
-    per_side: dict = field(default_factory=dict)   # side -> [frames, seconds]
+    per_side: dict = field(default_factory=dict)  # side -> [frames, seconds]
 
 
 def _c2w(position: np.ndarray, wxyz: np.ndarray) -> np.ndarray:
     """[4, 4] camera-to-world from viser's camera (OpenCV axes: +z forward, +y down, as fastev's)."""
     w, x, y, z = (float(v) for v in wxyz)
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     P = np.eye(4)
     P[:3, :3], P[:3, 3] = R, np.asarray(position, float)
     return P
@@ -103,15 +108,22 @@ class Viewer:
         training: show the training panel (step, loss curve).
     """
 
-    def __init__(self, model, scene, windows, settings: ViewerSettings | None = None, metrics: dict | None = None,
-                 training: bool = False):
+    def __init__(
+        self,
+        model,
+        scene,
+        windows,
+        settings: ViewerSettings | None = None,
+        metrics: dict | None = None,
+        training: bool = False,
+    ):
         viser = require_viser()
         self.model, self.scene, self.windows = model, scene, windows
         self.s = settings or ViewerSettings()
-        self.version = 0                       # bumped when the weights change
+        self.version = 0  # bumped when the weights change
         self.mode = "intensity"
         self.stats = _Stats()
-        self.last_image: np.ndarray | None = None   # [H, W, 3] uint8 RGB: the latest view sent to a client
+        self.last_image: np.ndarray | None = None  # [H, W, 3] uint8 RGB: the latest view sent to a client
         self._lock = threading.Lock()
         self._clients: dict[int, _Client] = {}
         self.fit = fit_from_metrics(metrics) if metrics else None
@@ -146,9 +158,13 @@ class Viewer:
         self._step = self._curve = None
         if training:
             self._step = gui.add_markdown("step 0")
-            self._curve = gui.add_uplot((np.zeros(1), np.zeros(1)), (self._series("step"), self._series("loss")),
-                                        title="training loss (log scale)", aspect=1.6,
-                                        scales={"x": {"time": False, "auto": True}, "y": {"distr": 3}})
+            self._curve = gui.add_uplot(
+                (np.zeros(1), np.zeros(1)),
+                (self._series("step"), self._series("loss")),
+                title="training loss (log scale)",
+                aspect=1.6,
+                scales={"x": {"time": False, "auto": True}, "y": {"distr": 3}},
+            )
         self._refit_wanted = self.fit is None and self.scene.gt is not None
 
     @staticmethod
@@ -164,8 +180,14 @@ class Viewer:
         for i in pick:
             P = tr.poses[i]
             self._frustum_handles[int(i)] = self.server.scene.add_camera_frustum(
-                f"/cameras/{int(i):06d}", fov=float(fov_y), aspect=cam.width / cam.height, scale=scale,
-                wxyz=_wxyz(P[:3, :3]), position=P[:3, 3], color=(120, 120, 120))
+                f"/cameras/{int(i):06d}",
+                fov=float(fov_y),
+                aspect=cam.width / cam.height,
+                scale=scale,
+                wxyz=_wxyz(P[:3, :3]),
+                position=P[:3, 3],
+                color=(120, 120, 120),
+            )
 
     def _show_window(self) -> None:
         """The selected window's events in the panel, and on the frustum of its end camera (its start
@@ -178,12 +200,21 @@ class Viewer:
         cam, tr = self.scene.camera, self.scene.trajectory
         fov_y = float(2 * np.arctan(0.5 * cam.height / cam.fy))
         scale = 0.05 * float(np.linalg.norm(np.ptp(tr.centres, axis=0)) or 1.0)
-        for name, frame, color, image in (("start", self.windows.start_frames[w], (40, 90, 220), None),
-                                          ("end", self.windows.end_frames[w], (220, 60, 40), img)):
+        for name, frame, color, image in (
+            ("start", self.windows.start_frames[w], (40, 90, 220), None),
+            ("end", self.windows.end_frames[w], (220, 60, 40), img),
+        ):
             P = tr.poses[int(frame)]
-            self.server.scene.add_camera_frustum(f"/window/{name}", fov=fov_y, aspect=cam.width / cam.height,
-                                                 scale=scale, wxyz=_wxyz(P[:3, :3]), position=P[:3, 3], color=color,
-                                                 image=image)
+            self.server.scene.add_camera_frustum(
+                f"/window/{name}",
+                fov=fov_y,
+                aspect=cam.width / cam.height,
+                scale=scale,
+                wxyz=_wxyz(P[:3, :3]),
+                position=P[:3, 3],
+                color=color,
+                image=image,
+            )
 
     # ------------------------------------------------------------------ client callbacks (viser's threads)
     def _connect(self, client) -> None:
@@ -194,8 +225,9 @@ class Viewer:
         client.camera.wxyz = _wxyz(P[:3, :3])
         client.camera.look_at = (aabb[:3] + aabb[3:]) / 2
         with self._lock:
-            self._clients[client.client_id] = _Client(P.copy(), float(client.camera.fov),
-                                                      float(client.camera.aspect), time.perf_counter(), None, client)
+            self._clients[client.client_id] = _Client(
+                P.copy(), float(client.camera.fov), float(client.camera.aspect), time.perf_counter(), None, client
+            )
 
         @client.camera.on_update
         def _(camera) -> None:
@@ -239,15 +271,16 @@ class Viewer:
         with self._lock:
             todo = list(self._clients.items())
             mode = self.mode
-        for cid, c in todo:
+        for _, c in todo:
             if budget_s is not None and time.perf_counter() - t_start >= budget_s:
                 break
             still = time.perf_counter() - c.moved_at >= self.s.still_s
             side = self.s.full_side if still else self.s.moving_side
             key = (c.c2w.tobytes(), round(c.fov_y, 4), round(c.aspect, 3))
             want = (key, side, mode, self.version)
-            if c.shown == want or (c.shown is not None and c.shown[:3] == want[:3] and c.shown[1] >= side
-                                   and c.shown[3] == self.version):
+            if c.shown == want or (
+                c.shown is not None and c.shown[:3] == want[:3] and c.shown[1] >= side and c.shown[3] == self.version
+            ):
                 if not c.resent and time.perf_counter() - c.sent_at > RESEND_S:
                     self._send(c, c.image)
                     c.resent = True
@@ -266,7 +299,7 @@ class Viewer:
     def _send(c: _Client, image: np.ndarray) -> bool:
         try:
             c.handle.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
-        except Exception:   # the client left while we rendered
+        except Exception:  # the client left while we rendered
             return False
         return True
 

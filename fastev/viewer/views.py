@@ -4,6 +4,7 @@
 Everything here is plain numpy / torch, so it is tested without a browser; ``fastev.viewer.server``
 puts it on a web page.
 """
+
 from __future__ import annotations
 
 import math
@@ -43,7 +44,7 @@ class ViewResult:
     seconds: float
 
 
-def _rgb(color: np.ndarray) -> np.ndarray:   # [H, W, C] floats in [0, 1] -> [H, W, 3] uint8 RGB
+def _rgb(color: np.ndarray) -> np.ndarray:  # [H, W, C] floats in [0, 1] -> [H, W, 3] uint8 RGB
     c = np.clip(np.nan_to_num(color), 0, 1)
     if c.shape[-1] == 1:
         c = np.repeat(c, 3, -1)
@@ -51,8 +52,14 @@ def _rgb(color: np.ndarray) -> np.ndarray:   # [H, W, C] floats in [0, 1] -> [H,
 
 
 @torch.no_grad()
-def render_mode(model, camera: PinholeCamera, c2w: np.ndarray,  # [4, 4] camera-to-world, OpenCV axes
-                mode: str, fit: AffineFit | None = None, chunk: int = 65536) -> ViewResult:
+def render_mode(
+    model,
+    camera: PinholeCamera,
+    c2w: np.ndarray,  # [4, 4] camera-to-world, OpenCV axes
+    mode: str,
+    fit: AffineFit | None = None,
+    chunk: int = 65536,
+) -> ViewResult:
     """Render ``model`` (a fastev Model) through ``camera`` at pose ``c2w`` as ``mode`` (one of MODES):
     intensity through ``fit`` (None: the raw render), depth as a colour map, opacity as grey."""
     import time
@@ -88,12 +95,14 @@ def fit_from_metrics(metrics: dict) -> AffineFit | None:
     fit = entry.get("fit") if isinstance(entry, dict) else None
     if not isinstance(fit, dict) or not {"A", "B", "gamma", "eps"} <= set(fit):
         return None
-    return AffineFit("eventnerf", np.asarray(fit["A"], float), np.asarray(fit["B"], float), float(fit["gamma"]),
-                     float(fit["eps"]))
+    return AffineFit(
+        "eventnerf", np.asarray(fit["A"], float), np.asarray(fit["B"], float), float(fit["gamma"]), float(fit["eps"])
+    )
 
 
-def display_fit(model, scene, max_side: int = 96, views: int = 2, gamma: float = 2.2,
-                eps: float = 0.1) -> AffineFit | None:
+def display_fit(
+    model, scene, max_side: int = 96, views: int = 2, gamma: float = 2.2, eps: float = 0.1
+) -> AffineFit | None:
     """EventNeRF's affine fit of the current field against up to ``views`` ground-truth views at
     ``max_side`` pixels (None for a scene without ground-truth intensity)."""
     gt = scene.gt
@@ -101,8 +110,14 @@ def display_fit(model, scene, max_side: int = 96, views: int = 2, gamma: float =
         return None
     cam = scene.camera
     scale = min(1.0, max_side / max(cam.width, cam.height))
-    small = PinholeCamera(cam.fx * scale, cam.fy * scale, (cam.cx + 0.5) * scale - 0.5, (cam.cy + 0.5) * scale - 0.5,
-                          max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
+    small = PinholeCamera(
+        cam.fx * scale,
+        cam.fy * scale,
+        (cam.cx + 0.5) * scale - 0.5,
+        (cam.cy + 0.5) * scale - 0.5,
+        max(1, round(cam.width * scale)),
+        max(1, round(cam.height * scale)),
+    )
     pick = np.unique(np.linspace(0, len(gt) - 1, min(views, len(gt))).round().astype(int))
     preds, refs = [], []
     dev = next(model.parameters()).device
@@ -119,7 +134,7 @@ def display_fit(model, scene, max_side: int = 96, views: int = 2, gamma: float =
     finally:
         model.train(was_training)
     pred, ref = np.stack(preds), np.stack(refs)
-    if pred.ndim != ref.ndim:   # a colour field on a grey ground truth (or the reverse): fit on the mean
+    if pred.ndim != ref.ndim:  # a colour field on a grey ground truth (or the reverse): fit on the mean
         pred = pred.mean(-1) if pred.ndim == 4 else pred
         ref = ref.mean(-1) if ref.ndim == 4 else ref
     return fit_affine(pred, ref, "eventnerf", gamma, eps)

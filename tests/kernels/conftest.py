@@ -1,5 +1,6 @@
 """The device of the kernel tests (kernel_support.DEVICE, from FASTEV_TEST_DEVICE): refused when unknown,
 every test skipped (with the reason) on cuda without a CUDA device, and ``cpu_only`` tests skipped on cuda."""
+
 from __future__ import annotations
 
 import pytest
@@ -11,8 +12,9 @@ from kernel_support import DEVICE, DEVICE_NAME, DEVICE_NAMES, ON_CUDA
 def pytest_configure(config):
     if DEVICE_NAME not in DEVICE_NAMES:
         raise pytest.UsageError(f"FASTEV_TEST_DEVICE: expected one of {DEVICE_NAMES}, got {DEVICE_NAME!r}")
-    config.addinivalue_line("markers", "cpu_only(reason): a kernel test of the CPU backend alone (skipped "
-                                       "with FASTEV_TEST_DEVICE=cuda)")
+    config.addinivalue_line(
+        "markers", "cpu_only(reason): a kernel test of the CPU backend alone (skipped with FASTEV_TEST_DEVICE=cuda)"
+    )
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -6,6 +6,7 @@ Taichi is initialised for one arch per process (``FASTEV_TEST_DEVICE=cuda python
 Where CUDA rounds differently (fused multiply-adds, atomics in another order), a test takes the
 tolerance of its device from here, saying why.
 """
+
 from __future__ import annotations
 
 import os
@@ -14,31 +15,37 @@ import torch
 
 DEVICE_NAMES = ("cpu", "cuda")
 DEVICE_NAME = os.environ.get("FASTEV_TEST_DEVICE", "cpu")
-DEVICE = torch.device(DEVICE_NAME if DEVICE_NAME in DEVICE_NAMES else "cpu")   # conftest refuses others
+DEVICE = torch.device(DEVICE_NAME if DEVICE_NAME in DEVICE_NAMES else "cpu")  # conftest refuses others
 ON_CUDA = DEVICE.type == "cuda"
 
 
-def close_scaled(actual: torch.Tensor, expected: torch.Tensor, rtol: float = 1e-4, atol_rel: float = 1e-5,
-                 name: str = "") -> float:
+def close_scaled(
+    actual: torch.Tensor, expected: torch.Tensor, rtol: float = 1e-4, atol_rel: float = 1e-5, name: str = ""
+) -> float:
     """assert_close with an absolute tolerance of ``atol_rel`` times the reference's largest magnitude (at
     least 1): float32 sums of many terms (position gradients: terms of size ~resolution) err in proportion
     to their size, not to each entry's. Returns the largest difference."""
     scale = max(1.0, expected.abs().max().item()) if expected.numel() else 1.0
-    torch.testing.assert_close(actual, expected, rtol=rtol, atol=atol_rel * scale,
-                               msg=(lambda m: f"{name}: {m}") if name else None)
+    torch.testing.assert_close(
+        actual, expected, rtol=rtol, atol=atol_rel * scale, msg=(lambda m: f"{name}: {m}") if name else None
+    )
     return (actual - expected).abs().max().item() if actual.numel() else 0.0
 
 
-def no_further_than_float32(kernel: torch.Tensor,     # the kernel's float32 result
-                            ref32: torch.Tensor,      # the float32 torch reference's
-                            ref64: torch.Tensor,      # the float64 reference's (the yardstick)
-                            atol: float, name: str) -> float:
+def no_further_than_float32(
+    kernel: torch.Tensor,  # the kernel's float32 result
+    ref32: torch.Tensor,  # the float32 torch reference's
+    ref64: torch.Tensor,  # the float64 reference's (the yardstick)
+    atol: float,
+    name: str,
+) -> float:
     """The kernel held to a float64 reference: no further from it than the float32 reference is, plus 10 %
     and ``atol``. For results where the float32 reference is no exact yardstick (it rounds p * res - cell
     before using it, which a GPU may fuse into one exact operation); returns the kernel's largest error."""
     err_kernel = (kernel.double() - ref64).abs().max().item()
     err_ref32 = (ref32.double() - ref64).abs().max().item()
     if not err_kernel <= 1.1 * err_ref32 + atol:
-        raise AssertionError(f"{name}: kernel {err_kernel:.3g} from the float64 reference, the float32 "
-                             f"reference {err_ref32:.3g}")
+        raise AssertionError(
+            f"{name}: kernel {err_kernel:.3g} from the float64 reference, the float32 reference {err_ref32:.3g}"
+        )
     return err_kernel

@@ -1,5 +1,6 @@
 """Arguments that crashed, hung or silently gave wrong answers before they were checked: each is now a
 KernelInputError naming the argument (found by probing the public ops with tiny inputs)."""
+
 from __future__ import annotations
 
 import math
@@ -18,12 +19,15 @@ from kernel_support import DEVICE
 
 
 # ------------------------------------------------------------------------------------- hash encoding
-@pytest.mark.parametrize("res", [2 ** 31 - 1, -1000, -3, 0])
+@pytest.mark.parametrize("res", [2**31 - 1, -1000, -3, 0])
 def test_hash_resolutions_out_of_range_are_refused(res):
     """2**31 - 1 and -1000 segfaulted (the vertex count wrapped), -3 read outside the table, 0 was a constant."""
     with pytest.raises(KernelInputError, match="resolutions: expected cells per axis in"):
-        hash_encode(torch.rand(5, 3, device=DEVICE), torch.randn(2, 64, 2, device=DEVICE),
-                    torch.tensor([res, 16], dtype=torch.int32, device=DEVICE))
+        hash_encode(
+            torch.rand(5, 3, device=DEVICE),
+            torch.randn(2, 64, 2, device=DEVICE),
+            torch.tensor([res, 16], dtype=torch.int32, device=DEVICE),
+        )
 
 
 def test_hash_non_finite_positions_are_refused():
@@ -33,16 +37,23 @@ def test_hash_non_finite_positions_are_refused():
         hash_encode(x, torch.randn(2, 64, 2, device=DEVICE), torch.tensor([2, 16], dtype=torch.int32, device=DEVICE))
 
 
-@pytest.mark.parametrize("kw, said", [
-    (dict(base_resolution=2 ** 31 - 1, finest_resolution=2 ** 31 - 1), "base_resolution"),
-    (dict(log2_table_size=12.5), "log2_table_size"), (dict(log2_table_size=31), "log2_table_size"),
-    (dict(init_scale=math.nan), "init_scale"), (dict(n_levels=0), "n_levels"),
-    (dict(base_resolution=32, finest_resolution=16), "finest_resolution"),
-])
+@pytest.mark.parametrize(
+    "kw, said",
+    [
+        (dict(base_resolution=2**31 - 1, finest_resolution=2**31 - 1), "base_resolution"),
+        (dict(log2_table_size=12.5), "log2_table_size"),
+        (dict(log2_table_size=31), "log2_table_size"),
+        (dict(init_scale=math.nan), "init_scale"),
+        (dict(n_levels=0), "n_levels"),
+        (dict(base_resolution=32, finest_resolution=16), "finest_resolution"),
+    ],
+)
 def test_hash_module_settings_are_refused_by_name(kw, said):
     with pytest.raises(KernelInputError, match=said):
         HashGridEncoding(**{"n_levels": 2, "log2_table_size": 8, **kw})
-    assert HashGridEncoding(n_levels=np.int64(2), log2_table_size=8, base_resolution=4, finest_resolution=8).out_dim == 4
+    assert (
+        HashGridEncoding(n_levels=np.int64(2), log2_table_size=8, base_resolution=4, finest_resolution=8).out_dim == 4
+    )
 
 
 # ------------------------------------------------------------------------------------------ marching
@@ -55,12 +66,16 @@ def _ray():
     return torch.tensor([[0.0, 0.0, -3.0]], device=DEVICE), torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE)
 
 
-@pytest.mark.parametrize("kw, said", [
-    (dict(step_size=1e-11), "step_size: expected far / step_size < 2\\*\\*30"),     # hung: the int32 lattice index
-    (dict(max_samples_per_ray=2 ** 40), "max_samples_per_ray"),                   # wrapped to 0 samples
-    (dict(max_samples_per_ray=2.5), "max_samples_per_ray"),                       # a Taichi type error
-    (dict(cone_angle=math.nan), "cone_angle"), (dict(far=math.inf), "near, far"),
-])
+@pytest.mark.parametrize(
+    "kw, said",
+    [
+        (dict(step_size=1e-11), "step_size: expected far / step_size < 2\\*\\*30"),  # hung: the int32 lattice index
+        (dict(max_samples_per_ray=2**40), "max_samples_per_ray"),  # wrapped to 0 samples
+        (dict(max_samples_per_ray=2.5), "max_samples_per_ray"),  # a Taichi type error
+        (dict(cone_angle=math.nan), "cone_angle"),
+        (dict(far=math.inf), "near, far"),
+    ],
+)
 def test_march_settings_are_refused_by_name(kw, said):
     with pytest.raises(KernelInputError, match=said):
         march_rays(*_ray(), _grid(), **{"near": 0.0, "far": 10.0, "step_size": 0.01, **kw})
@@ -90,10 +105,13 @@ def _samples(n=4):
     return torch.full((n,), 2.0, device=DEVICE), torch.rand(n, 3, device=DEVICE), t, t + 0.1
 
 
-@pytest.mark.parametrize("info, said", [
-    ([[2 ** 31 - 1, 1]], "start \\+ count <= 4"),        # start + count wrapped in int32: all zeros came back
-    ([[0, 3], [1, 3]], "do not overlap"),               # two rays sharing samples raced in the kernel
-])
+@pytest.mark.parametrize(
+    "info, said",
+    [
+        ([[2**31 - 1, 1]], "start \\+ count <= 4"),  # start + count wrapped in int32: all zeros came back
+        ([[0, 3], [1, 3]], "do not overlap"),  # two rays sharing samples raced in the kernel
+    ],
+)
 def test_composite_packing_is_checked(info, said):
     with pytest.raises(KernelInputError, match=said):
         composite(*_samples(), torch.tensor(info, dtype=torch.int32, device=DEVICE))
@@ -111,16 +129,21 @@ def test_composite_values_and_threshold_are_checked():
     with pytest.raises(KernelInputError, match="t_starts: the kernel gives no gradient"):
         composite(sigmas, values, t0.clone().requires_grad_(True), t1, info)
     nan = sigmas.clone()
-    nan[1] = math.nan                                   # NaN passes: training's divergence check sees it
+    nan[1] = math.nan  # NaN passes: training's divergence check sees it
     assert torch.isnan(composite(nan, values, t0, t1, info)[0]).any()
 
 
 # ----------------------------------------------------------------------------------------- occupancy
-@pytest.mark.parametrize("kw, said", [
-    (dict(threshold=math.nan), "threshold"), (dict(threshold=-1.0), "threshold"),
-    (dict(n_cascades=33), "n_cascades"), (dict(resolution=4.0), "resolution"),
-    (dict(aabb=[-1, -1, -1, 1, 1, math.inf]), "aabb"),
-])
+@pytest.mark.parametrize(
+    "kw, said",
+    [
+        (dict(threshold=math.nan), "threshold"),
+        (dict(threshold=-1.0), "threshold"),
+        (dict(n_cascades=33), "n_cascades"),
+        (dict(resolution=4.0), "resolution"),
+        (dict(aabb=[-1, -1, -1, 1, 1, math.inf]), "aabb"),
+    ],
+)
 def test_occupancy_settings_are_refused_by_name(kw, said):
     args = {"aabb": [-1, -1, -1, 1, 1, 1], "resolution": 8, **kw}
     with pytest.raises(KernelInputError, match=said):
@@ -130,7 +153,7 @@ def test_occupancy_settings_are_refused_by_name(kw, said):
 def test_occupancy_nan_density_does_not_empty_the_grid_for_good():
     """A NaN density made every cell NaN, which counts as invisible and is never refreshed again."""
     grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=16, warmup_steps=1000).to(DEVICE)
-    sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()     # noqa: E731
+    sphere = lambda x: 100.0 * (x.norm(dim=-1) < 0.5).float()  # noqa: E731
     grid.update(0, lambda x: torch.full((x.shape[0],), math.nan, device=x.device), step_size=0.01)
     assert not torch.isnan(grid.density).any()
     for step in range(1, 4):
@@ -151,26 +174,44 @@ def test_occupancy_nan_density_does_not_empty_the_grid_for_good():
 # ------------------------------------------------------------------------------------- event warping
 def _events(n=50):
     g = torch.Generator().manual_seed(0)
-    events = (torch.rand(n, generator=g) * 6, torch.rand(n, generator=g) * 4, torch.rand(n, generator=g) - 0.5,
-              torch.ones(n), torch.zeros(n, dtype=torch.int32), torch.zeros(1, 2))
+    events = (
+        torch.rand(n, generator=g) * 6,
+        torch.rand(n, generator=g) * 4,
+        torch.rand(n, generator=g) - 0.5,
+        torch.ones(n),
+        torch.zeros(n, dtype=torch.int32),
+        torch.zeros(1, 2),
+    )
     return tuple(x.to(DEVICE) for x in events)
 
 
-@pytest.mark.parametrize("kw, said", [
-    (dict(height=3.7), "height: expected an integer"), (dict(height="4"), "height: expected an integer"),
-    (dict(height=2 ** 31), "height: expected an integer in \\[1, 1048576\\]"),
-    (dict(patch_grid=(2, 2, 2)), "patch_grid"), (dict(patch_grid=2), "patch_grid"), (dict(patch_grid=(1.7, 2)), "patch_grid"),
-])
+@pytest.mark.parametrize(
+    "kw, said",
+    [
+        (dict(height=3.7), "height: expected an integer"),
+        (dict(height="4"), "height: expected an integer"),
+        (dict(height=2**31), "height: expected an integer in \\[1, 1048576\\]"),
+        (dict(patch_grid=(2, 2, 2)), "patch_grid"),
+        (dict(patch_grid=2), "patch_grid"),
+        (dict(patch_grid=(1.7, 2)), "patch_grid"),
+    ],
+)
 def test_warp_sizes_must_be_integers(kw, said):
     with pytest.raises(KernelInputError, match=said):
         warp_events(*_events(), **{"model": "translation", "height": 4, "width": 6, **kw})
     assert warp_events(*_events(), model="translation", height=np.int64(4), width=6).shape == (1, 4, 6)
 
 
-@pytest.mark.parametrize("kw, said", [
-    (dict(sigma=math.nan), "sigma"), (dict(sigma=math.inf), "sigma"), (dict(sigma="1"), "sigma"),
-    (dict(mask=[[True]]), "mask"), (dict(mask=-torch.ones(4, 6)), "mask: expected weights >= 0"),
-])
+@pytest.mark.parametrize(
+    "kw, said",
+    [
+        (dict(sigma=math.nan), "sigma"),
+        (dict(sigma=math.inf), "sigma"),
+        (dict(sigma="1"), "sigma"),
+        (dict(mask=[[True]]), "mask"),
+        (dict(mask=-torch.ones(4, 6)), "mask: expected weights >= 0"),
+    ],
+)
 def test_contrast_settings_are_refused_by_name(kw, said):
     kw = {k: v.to(DEVICE) if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
     with pytest.raises(KernelInputError, match=said):
@@ -188,7 +229,7 @@ def test_warp_drops_events_without_a_position_and_refuses_non_finite_weights(ref
     xs_nan[0] = math.nan
     without = warp_events(xs_nan, ys, dts, w, ids, p, model="translation", height=4, width=6)
     rest = warp_events(xs[1:], ys[1:], dts[1:], w[1:], ids[1:], p, model="translation", height=4, width=6)
-    torch.testing.assert_close(without, rest)   # the others still vote
+    torch.testing.assert_close(without, rest)  # the others still vote
     assert float(clean.sum()) > float(rest.sum())
     nowhere = warp_events(xs, ys, dts, w, ids, torch.full_like(p, math.nan), model="translation", height=4, width=6)
     assert float(nowhere.abs().sum()) == 0.0
@@ -206,9 +247,9 @@ def test_warp_refuses_gradients_it_does_not_give():
 
 
 def test_occupancy_query_and_cell_points_check_their_inputs():
-    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8).to(DEVICE)   # new: fully occupied
+    grid = OccupancyGrid([-1, -1, -1, 1, 1, 1], resolution=8).to(DEVICE)  # new: fully occupied
     pts = torch.tensor([[0.0, 0.0, 0.0], [math.nan, 0.0, 0.0]], device=DEVICE)
-    assert grid.query(pts).tolist() == [True, False]                 # NaN was "occupied"
+    assert grid.query(pts).tolist() == [True, False]  # NaN was "occupied"
     with pytest.raises(KernelInputError, match="positions"):
         grid.query(torch.zeros(3, 2, device=DEVICE))
     with pytest.raises(KernelInputError, match="cells: expected cell indices in"):

@@ -1,11 +1,11 @@
 """composite: Taichi forward/backward against the torch reference, gradcheck, edge cases."""
+
 import math
 
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError, testing
-from fastev_kernels import compositing
+from fastev_kernels import KernelInputError, compositing, testing
 from fastev_kernels.compositing import _composite_reference, composite
 from kernel_support import DEVICE, ON_CUDA, close_scaled
 
@@ -48,8 +48,9 @@ def outputs_and_grads(fn, sigmas, values, t_starts, t_ends, info, seed, use=(Tru
     values = values.clone().requires_grad_(True)
     out = fn(sigmas, values, t_starts, t_ends, info)
     gen = torch.Generator().manual_seed(seed)
-    loss = sum((torch.randn(o.shape, generator=gen, dtype=o.dtype).to(o.device) * o).sum()
-               for o, u in zip(out, use) if u)
+    loss = sum(
+        (torch.randn(o.shape, generator=gen, dtype=o.dtype).to(o.device) * o).sum() for o, u in zip(out, use) if u
+    )
     grads = torch.autograd.grad(loss, (sigmas, values), allow_unused=True)
     g_sigma, g_values = (torch.zeros_like(x) if g is None else g for g, x in zip(grads, (sigmas, values)))
     return out, g_sigma, g_values
@@ -72,13 +73,20 @@ def test_forward_backward_match_reference(channels, threshold):
     want = outputs_and_grads(lambda *a: _composite_reference(*a, threshold), *inputs, seed=0)
     assert_all_close(got, want)
     g_sigma = got[1].abs()
-    assert g_sigma[g_sigma > 0].median() > 100 * GRAD_TOL["atol"]   # the tolerance is small against them
-    if threshold > 0:                                        # samples with density but no weight: past a stop
+    assert g_sigma[g_sigma > 0].median() > 100 * GRAD_TOL["atol"]  # the tolerance is small against them
+    if threshold > 0:  # samples with density but no weight: past a stop
         assert ((got[0][3] == 0) & (inputs[0] > 0)).any()
 
 
-@pytest.mark.parametrize("use", [(True, False, False, False), (False, True, False, False),
-                                 (False, False, True, False), (False, False, False, True)])
+@pytest.mark.parametrize(
+    "use",
+    [
+        (True, False, False, False),
+        (False, True, False, False),
+        (False, False, True, False),
+        (False, False, False, True),
+    ],
+)
 def test_gradients_from_each_output_alone(use):
     inputs = random_rays(11, n_rays=32)
     got = outputs_and_grads(composite, *inputs, seed=1, use=use)
@@ -88,8 +96,9 @@ def test_gradients_from_each_output_alone(use):
 
 
 def test_reference_gradcheck_float64():
-    sigmas, values, t_starts, t_ends, info = random_rays(5, n_rays=6, max_count=6, channels=2, sigma_scale=20.0,
-                                                         dtype=torch.float64)
+    sigmas, values, t_starts, t_ends, info = random_rays(
+        5, n_rays=6, max_count=6, channels=2, sigma_scale=20.0, dtype=torch.float64
+    )
     sigmas = sigmas.clamp(min=0.1).requires_grad_(True)
     values = values.requires_grad_(True)
     fn = lambda s, v: _composite_reference(s, v, t_starts, t_ends, info, 0.0)  # noqa: E731
@@ -131,13 +140,14 @@ def test_edge_cases():
     torch.testing.assert_close(depth, torch.tensor([0.0, 1.25 * a, 2.05, 0.0], device=DEVICE))
     torch.testing.assert_close(opacity, torch.tensor([0.0, a, 1.0, 0.0], device=DEVICE))
     (color.sum() + depth.sum() + opacity.sum()).backward()
-    assert (s.grad[2:4] == 0).all() and (v.grad[2:4] == 0).all()    # after termination
+    assert (s.grad[2:4] == 0).all() and (v.grad[2:4] == 0).all()  # after termination
     torch.testing.assert_close(v.grad[:, 0], torch.tensor([a, 1.0, 0.0, 0.0, 0.0, 0.0], device=DEVICE))
     # d/dsigma of (0.5 + 1.25 + 1) * (1 - exp(-0.5 sigma)) at sigma = 2
     assert s.grad[0].item() == pytest.approx(2.75 * 0.5 * math.exp(-1.0), rel=1e-5)
     # sigma 0: weight 0, but the gradient is dt * (T_next * dL/dw_i - sum_{k>i} w_k dL/dw_k)
-    torch.testing.assert_close(s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)],
-                                                        device=DEVICE))
+    torch.testing.assert_close(
+        s.grad[4:], torch.tensor([0.5 * (0.9 + 0.25 + 1), 0.5 * (0.9 + 0.75 + 1)], device=DEVICE)
+    )
     ref = _composite_reference(sigmas, values, t_starts, t_ends, info)
     for g, w in zip((color, depth, opacity, weights), ref):
         torch.testing.assert_close(g, w)
@@ -145,11 +155,12 @@ def test_edge_cases():
 
 def test_no_samples_and_gaps_in_packing():
     empty = torch.zeros(0, device=DEVICE)
-    out = composite(empty, torch.zeros(0, 3, device=DEVICE), empty, empty,
-                    torch.zeros(5, 2, dtype=torch.int32, device=DEVICE))
+    out = composite(
+        empty, torch.zeros(0, 3, device=DEVICE), empty, empty, torch.zeros(5, 2, dtype=torch.int32, device=DEVICE)
+    )
     assert out[0].shape == (5, 3) and (out[0] == 0).all() and out[3].shape == (0,)
     sigmas, values, t_starts, t_ends, info = random_rays(8, n_rays=16)
-    sparse = info[::2].contiguous()                       # every other ray: samples in between unused
+    sparse = info[::2].contiguous()  # every other ray: samples in between unused
     got = outputs_and_grads(composite, sigmas, values, t_starts, t_ends, sparse, seed=2)
     want = outputs_and_grads(_composite_reference, sigmas, values, t_starts, t_ends, sparse, seed=2)
     assert_all_close(got, want)
@@ -164,7 +175,7 @@ def test_kernel_really_runs_and_reference_switch(monkeypatch):
     with testing.count_launches() as launches:
         ref = outputs_and_grads(composite, *inputs, seed=3)
     assert launches == {}
-    assert_all_close(got, ref)                            # the switch gives the reference's result
+    assert_all_close(got, ref)  # the switch gives the reference's result
 
 
 def test_bad_inputs():
@@ -196,4 +207,4 @@ def test_any_lane_split_matches_reference(monkeypatch, samples_per_lane):
     got = outputs_and_grads(composite, *inputs, seed=4)
     want = outputs_and_grads(_composite_reference, *inputs, seed=4)
     assert_all_close(got, want)
-    assert (1.0 - got[0][2]).min() < 1e-4                  # some rays terminated early
+    assert (1.0 - got[0][2]).min() < 1e-4  # some rays terminated early

@@ -1,6 +1,7 @@
 """Every kernel op has first derivatives only: a backward asked to build a graph (create_graph=True)
 raises, naming the op, instead of handing back gradients whose own derivatives are silently zero;
 with FASTEV_KERNELS_REFERENCE=1 the torch references give second derivatives."""
+
 from __future__ import annotations
 
 import pytest
@@ -16,7 +17,7 @@ from kernel_support import DEVICE
 def _hash():
     gen = torch.Generator().manual_seed(0)
     x = (torch.rand(16, 3, generator=gen) * 0.8 + 0.1).to(DEVICE).requires_grad_(True)
-    table = (torch.randn(2, 2 ** 8, 2, generator=gen) * 0.1).to(DEVICE).requires_grad_(True)
+    table = (torch.randn(2, 2**8, 2, generator=gen) * 0.1).to(DEVICE).requires_grad_(True)
     res = torch.tensor([4, 9], dtype=torch.int32, device=DEVICE)
     return x, lambda v: hash_encode(v, table, res).square().sum()
 
@@ -51,14 +52,19 @@ def _contrast():
     return iwe, lambda x: iwe_contrast(x, sigma=1.0).sum()
 
 
-CASES = {"hash_encode": _hash, "composite": _composite, "patch_gradient": _patch, "warp_events": _warp,
-         "iwe_contrast": _contrast}
+CASES = {
+    "hash_encode": _hash,
+    "composite": _composite,
+    "patch_gradient": _patch,
+    "warp_events": _warp,
+    "iwe_contrast": _contrast,
+}
 
 
 @pytest.mark.parametrize("op", sorted(CASES))
 def test_second_derivative_is_refused_by_name(op):
     x, f = CASES[op]()
-    (g,) = torch.autograd.grad(f(x), x)                   # first derivatives: fine
+    (g,) = torch.autograd.grad(f(x), x)  # first derivatives: fine
     assert g.abs().sum() > 0
     with pytest.raises(RuntimeError, match=f"{op}: the kernel has first derivatives only.*FASTEV_KERNELS_REFERENCE"):
         torch.autograd.grad(f(x), x, create_graph=True)

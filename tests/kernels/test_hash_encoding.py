@@ -1,4 +1,5 @@
 """Tests of fastev_kernels.hash_encoding: Taichi kernel vs torch reference, index rules, edges."""
+
 import doctest
 import math
 
@@ -13,7 +14,7 @@ from kernel_support import DEVICE, ON_CUDA, close_scaled, no_further_than_float3
 
 # 2**10 rows: levels with res <= 9 are dense ((res+1)**3 <= 1024), the others hashed
 RESOLUTIONS = [2, 7, 9, 10, 31, 64]
-TABLE_ROWS = 2 ** 10
+TABLE_ROWS = 2**10
 
 
 def _inputs(n_points=2000, n_features=2, seed=0, outside=True):
@@ -27,11 +28,22 @@ def _inputs(n_points=2000, n_features=2, seed=0, outside=True):
 
 def _border_positions():
     """Points at 0, at 1, on cell borders of several levels, and outside the unit cube."""
-    return torch.tensor([
-        [0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [0.0, 1.0, 0.5], [1.0, 0.0, 0.25],
-        [1 / 2, 1 / 7, 3 / 9], [5 / 31, 16 / 64, 1 / 10], [0.5, 0.5, 0.5], [0.25, 0.75, 0.125],
-        [-0.3, 0.5, 1.7], [2.0, -1.0, 0.5], [1.0 + 1e-6, -1e-6, 0.5],
-    ], device=DEVICE)
+    return torch.tensor(
+        [
+            [0.0, 0.0, 0.0],
+            [1.0, 1.0, 1.0],
+            [0.0, 1.0, 0.5],
+            [1.0, 0.0, 0.25],
+            [1 / 2, 1 / 7, 3 / 9],
+            [5 / 31, 16 / 64, 1 / 10],
+            [0.5, 0.5, 0.5],
+            [0.25, 0.75, 0.125],
+            [-0.3, 0.5, 1.7],
+            [2.0, -1.0, 0.5],
+            [1.0 + 1e-6, -1e-6, 0.5],
+        ],
+        device=DEVICE,
+    )
 
 
 def _table_and_position_grads(fn, positions, table, resolutions, grad_out):
@@ -42,7 +54,7 @@ def _table_and_position_grads(fn, positions, table, resolutions, grad_out):
     return out, grad_table, grad_positions
 
 
-_close = close_scaled   # fp32, scaled by the magnitude (position grads sum many terms of size ~res)
+_close = close_scaled  # fp32, scaled by the magnitude (position grads sum many terms of size ~res)
 
 
 @pytest.mark.parametrize("n_features", [1, 2, 4])
@@ -58,8 +70,7 @@ def test_forward_and_backward_match_reference(n_features):
     _close(g_pos, r_pos)
 
 
-@pytest.mark.parametrize("kind", [pytest.param("by_level", marks=pytest.mark.cpu_only("the CPU's backward")),
-                                  "atomic"])
+@pytest.mark.parametrize("kind", [pytest.param("by_level", marks=pytest.mark.cpu_only("the CPU's backward")), "atomic"])
 def test_table_only_backward_without_position_grad(kind):
     """Both table-only backwards: the CPU's one task per level (plain adds) and the atomic one the
     GPU runs (forced on the CPU); the launch counts say which ran."""
@@ -81,8 +92,7 @@ def test_by_level_backward_is_bitwise_repeatable():
     positions, table, resolutions = _inputs(n_points=5000)
     table = table.requires_grad_(True)
     grad_out = torch.randn(positions.shape[0], len(RESOLUTIONS) * 2)
-    grads = [torch.autograd.grad(hash_encode(positions, table, resolutions), [table], grad_out)[0]
-             for _ in range(3)]
+    grads = [torch.autograd.grad(hash_encode(positions, table, resolutions), [table], grad_out)[0] for _ in range(3)]
     assert all(torch.equal(grads[0], g) for g in grads[1:])
 
 
@@ -98,14 +108,16 @@ def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
         forced = hash_encode(positions, table, resolutions)
     assert launches == {}
     assert forced.grad_fn is not None and "Backward" in type(forced.grad_fn).__name__
-    _close(forced, kernel_out.detach())              # the switch gives what the kernel gave
+    _close(forced, kernel_out.detach())  # the switch gives what the kernel gave
 
 
-@pytest.mark.cpu_only("exact row numbers need p * res - cell exactly 0 at a vertex, which a GPU's fused "
-                      "multiply-add may make a tiny weight (CUDA's rows are held to the reference)")
+@pytest.mark.cpu_only(
+    "exact row numbers need p * res - cell exactly 0 at a vertex, which a GPU's fused "
+    "multiply-add may make a tiny weight (CUDA's rows are held to the reference)"
+)
 def test_vertex_rows_follow_dense_and_hash_rules():
     """Each row holds its own index: at a grid vertex the output is that vertex's row number."""
-    rows = 2 ** 19
+    rows = 2**19
     resolutions = [16, 79, 80, 128, 2048]  # 80**3 <= 2**19 < 81**3: res 79 is dense, 80 hashed
     table = torch.arange(rows, dtype=torch.float32).repeat(len(resolutions), 1)[..., None].contiguous()
     res_t = torch.tensor(resolutions, dtype=torch.int32)
@@ -149,8 +161,9 @@ def test_position_grad_is_zero_along_clamped_axes():
 
 
 def test_gradient_is_written_once_into_the_parameter():
-    enc = HashGridEncoding(n_levels=3, n_features=2, log2_table_size=10, base_resolution=4,
-                           finest_resolution=32, init_scale=1.0).to(DEVICE)
+    enc = HashGridEncoding(
+        n_levels=3, n_features=2, log2_table_size=10, base_resolution=4, finest_resolution=32, init_scale=1.0
+    ).to(DEVICE)
     positions = _inputs(n_points=300)[0]
     enc(positions).square().sum().backward()
     table = enc.table.detach().clone().requires_grad_(True)
@@ -160,7 +173,7 @@ def test_gradient_is_written_once_into_the_parameter():
 
 def test_gradcheck_reference_float64():
     gen = torch.Generator().manual_seed(3)
-    table = torch.randn(3, 2 ** 6, 2, dtype=torch.float64, generator=gen).to(DEVICE).requires_grad_(True)
+    table = torch.randn(3, 2**6, 2, dtype=torch.float64, generator=gen).to(DEVICE).requires_grad_(True)
     positions = (torch.rand(6, 3, dtype=torch.float64, generator=gen) * 0.9 + 0.05).to(DEVICE).requires_grad_(True)
     resolutions = torch.tensor([2, 5, 11], dtype=torch.int32, device=DEVICE)  # 2**6 rows: 1 dense (2^3), 2 hashed
     assert torch.autograd.gradcheck(lambda p, t: _hash_encode_reference(p, t, resolutions), (positions, table))
@@ -180,25 +193,28 @@ def test_default_module_resolutions_and_init():
     growth = math.exp((math.log(2048) - math.log(16)) / 15)
     assert enc.resolutions.dtype == torch.int32 and enc.resolutions.shape == (16,)
     assert enc.resolutions[0].item() == 16 and enc.resolutions[-1].item() == 2048
-    expected = [math.floor(16 * growth ** level + 1e-6) for level in range(16)]
+    expected = [math.floor(16 * growth**level + 1e-6) for level in range(16)]
     assert enc.resolutions.tolist() == expected
-    assert enc.out_dim == 32 and enc.table.shape == (16, 2 ** 12, 2)
+    assert enc.out_dim == 32 and enc.table.shape == (16, 2**12, 2)
     assert enc.table.abs().max().item() <= 1e-4 and enc.table.std().item() > 1e-5
     assert "resolutions" in dict(enc.named_buffers()) and "table" in dict(enc.named_parameters())
     assert enc.to(DEVICE)(torch.rand(7, 3, device=DEVICE)).shape == (7, 32)
     assert HashGridEncoding(n_levels=1, base_resolution=8).resolutions.tolist() == [8]
 
 
-@pytest.mark.parametrize("make, name", [
-    (lambda p, t, r: (p.double(), t, r), "positions"),
-    (lambda p, t, r: (p[:, :2].contiguous(), t, r), "positions"),
-    (lambda p, t, r: (p.t().contiguous().t(), t, r), "positions"),
-    (lambda p, t, r: (p, t[:, :1000].contiguous(), r), "table"),
-    (lambda p, t, r: (p, t[0], r), "table"),
-    (lambda p, t, r: (p, t.to("meta"), r), "table"),
-    (lambda p, t, r: (p, t, r.long()), "resolutions"),
-    (lambda p, t, r: (p, t, r[:-1].contiguous()), "resolutions"),
-])
+@pytest.mark.parametrize(
+    "make, name",
+    [
+        (lambda p, t, r: (p.double(), t, r), "positions"),
+        (lambda p, t, r: (p[:, :2].contiguous(), t, r), "positions"),
+        (lambda p, t, r: (p.t().contiguous().t(), t, r), "positions"),
+        (lambda p, t, r: (p, t[:, :1000].contiguous(), r), "table"),
+        (lambda p, t, r: (p, t[0], r), "table"),
+        (lambda p, t, r: (p, t.to("meta"), r), "table"),
+        (lambda p, t, r: (p, t, r.long()), "resolutions"),
+        (lambda p, t, r: (p, t, r[:-1].contiguous()), "resolutions"),
+    ],
+)
 def test_bad_inputs_raise(make, name):
     args = make(*_inputs(n_points=16))
     with pytest.raises(KernelInputError, match=name):
@@ -206,8 +222,8 @@ def test_bad_inputs_raise(make, name):
 
 
 def test_index_overflow_is_refused():
-    positions = torch.empty(2 ** 26, 3, device="meta")
-    table = torch.empty(16, 2 ** 10, 2, device="meta")
+    positions = torch.empty(2**26, 3, device="meta")
+    table = torch.empty(16, 2**10, 2, device="meta")
     resolutions = torch.empty(16, dtype=torch.int32, device="meta")
     with pytest.raises(KernelInputError, match="chunks"):
         hash_encode(positions, table, resolutions)
@@ -225,8 +241,8 @@ def test_backward_of_ray_ordered_points_matches_reference():
     gen = torch.Generator().manual_seed(5)
     origins, dirs = torch.rand(6, 1, 3, generator=gen), torch.randn(6, 1, 3, generator=gen)
     t = torch.linspace(0.0, 0.6, 37)[None, :, None]
-    positions = (origins + t * dirs * 0.5).reshape(-1, 3).clamp(0.0, 1.0).to(DEVICE)   # 222 points, ray by ray
-    table = torch.randn(3, 2 ** 10, 2, generator=gen).to(DEVICE)
+    positions = (origins + t * dirs * 0.5).reshape(-1, 3).clamp(0.0, 1.0).to(DEVICE)  # 222 points, ray by ray
+    table = torch.randn(3, 2**10, 2, generator=gen).to(DEVICE)
     res = torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE)
     grad_out = torch.randn(positions.shape[0], 6, generator=gen).to(DEVICE)
     for fn in (hash_encode, _hash_encode_reference):
@@ -237,7 +253,7 @@ def test_backward_of_ray_ordered_points_matches_reference():
         else:
             want = (tab.grad, pos.grad)
     torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
-    if ON_CUDA:   # the GPU may fuse p * res - cell (see the float64 test below): scaled, as there
+    if ON_CUDA:  # the GPU may fuse p * res - cell (see the float64 test below): scaled, as there
         _close(got[1], want[1])
     else:
         torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
@@ -259,27 +275,29 @@ def test_half_reads_match_the_rounded_reference_with_float32_gradients():
         return lambda p, t, r: fn(p, t, r, True)
 
     out, g_table, g_pos = _table_and_position_grads(half(hash_encode), positions, table, resolutions, grad_out)
-    ref, r_table, r_pos = _table_and_position_grads(half(_hash_encode_reference), positions, table, resolutions,
-                                                    grad_out)
+    ref, r_table, r_pos = _table_and_position_grads(
+        half(_hash_encode_reference), positions, table, resolutions, grad_out
+    )
     torch.testing.assert_close(out, ref)
     _close(g_table, r_table)
     _close(g_pos, r_pos)
     assert g_table.dtype == torch.float32 and out.dtype == torch.float32
     full = hash_encode(positions, table, resolutions)
     gap = (out - full).abs().max().item()
-    assert 1e-5 < gap < 2e-3        # float16 rounding of values in [-1, 1] (2**-11 relative), no more
+    assert 1e-5 < gap < 2e-3  # float16 rounding of values in [-1, 1] (2**-11 relative), no more
     # the table gradient does not depend on the values read: equal to the float32 forward's (the
     # same backward kernel, the one that also gives the positions' gradient)
     _, g32, _ = _table_and_position_grads(hash_encode, positions, table, resolutions, grad_out)
-    if ON_CUDA:   # equal up to the order of CUDA's atomic adds
+    if ON_CUDA:  # equal up to the order of CUDA's atomic adds
         _close(g_table, g32)
     else:
         torch.testing.assert_close(g_table, g32, rtol=0, atol=0)
 
 
 def test_half_reads_module_option_runs_the_kernel():
-    enc = HashGridEncoding(n_levels=3, log2_table_size=10, finest_resolution=32, init_scale=1.0,
-                           half_reads=True).to(DEVICE)
+    enc = HashGridEncoding(n_levels=3, log2_table_size=10, finest_resolution=32, init_scale=1.0, half_reads=True).to(
+        DEVICE
+    )
     x = torch.rand(50, 3, device=DEVICE)
     with testing.count_launches() as launches:
         out = enc(x)
@@ -304,7 +322,7 @@ def test_fine_levels_against_a_float64_reference(half_reads):
     with torch.no_grad():
         enc.table.uniform_(-1.0, 1.0, generator=gen)
     enc = enc.to(DEVICE)
-    x = torch.rand(4096, 3, generator=gen) * 1.2 - 0.1     # some points outside the unit cube
+    x = torch.rand(4096, 3, generator=gen) * 1.2 - 0.1  # some points outside the unit cube
     x[:4] = torch.tensor([[0.0, 0, 0], [1, 1, 1], [0.5, 0.25, 1.0], [1 / 16, 2 / 16, 3 / 16]])
     x = x.to(DEVICE)
     x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
@@ -315,8 +333,9 @@ def test_fine_levels_against_a_float64_reference(half_reads):
     rt, rp = torch.autograd.grad(ref, [enc.table, x2], g)
     _close(out, ref)
     x64, t64 = x.double().requires_grad_(), enc.table.detach().double().requires_grad_()
-    rt64, rp64 = torch.autograd.grad(_hash_encode_reference(x64, t64, enc.resolutions, half_reads), [t64, x64],
-                                     g.double())
+    rt64, rp64 = torch.autograd.grad(
+        _hash_encode_reference(x64, t64, enc.resolutions, half_reads), [t64, x64], g.double()
+    )
     no_further_than_float32(gt, rt, rt64, 1e-5 * max(1.0, rt64.abs().max().item()), "grad table")
     p = x.clamp(0.0, 1.0)
     near = torch.zeros_like(p, dtype=torch.bool)
@@ -326,7 +345,7 @@ def test_fine_levels_against_a_float64_reference(half_reads):
     off = ~near.any(dim=1)
     assert off.sum() > 1000
     no_further_than_float32(gp[off], rp[off], rp64[off], 1e-6, "grad positions (off cell borders)")
-    if half_reads:   # the float16 reads are there: the forward moved from the float32 one, by their rounding
+    if half_reads:  # the float16 reads are there: the forward moved from the float32 one, by their rounding
         gap = (out - hash_encode(x, enc.table, enc.resolutions)).abs().max().item()
         assert 1e-5 < gap < 2e-3
 

@@ -1,4 +1,5 @@
 """march_rays: Taichi kernel (DDA skipping) against the dense torch reference, packing, clipping."""
+
 import pytest
 import torch
 
@@ -38,21 +39,24 @@ def assert_same_samples(a, b):
         torch.testing.assert_close(a.t_starts, b.t_starts, rtol=1e-6, atol=2e-6)
         torch.testing.assert_close(a.t_ends, b.t_ends, rtol=1e-6, atol=2e-6)
         return
-    same = a.packed_info[:, 1] == b.packed_info[:, 1]                     # [R] rays with the same count
+    same = a.packed_info[:, 1] == b.packed_info[:, 1]  # [R] rays with the same count
     assert int((~same).sum()) <= max(1, 0.001 * same.numel())
-    keep_a, keep_b = same[a.ray_indices], same[b.ray_indices]              # their samples, in ray order
+    keep_a, keep_b = same[a.ray_indices], same[b.ray_indices]  # their samples, in ray order
     assert torch.equal(a.ray_indices[keep_a], b.ray_indices[keep_b])
     close_scaled(a.t_starts[keep_a], b.t_starts[keep_b], atol_rel=1e-6)
     close_scaled(a.t_ends[keep_a], b.t_ends[keep_b], atol_rel=1e-6)
 
 
-@pytest.mark.parametrize("n_cascades,resolution,cone_angle,radius,jittered", [
-    (1, 16, 0.0, 3.0, True),
-    (1, 32, 0.0, 0.5, False),
-    (3, 8, 0.0, 3.0, True),
-    (2, 16, 0.02, 3.0, True),
-    (3, 16, 0.05, 0.5, True),
-])
+@pytest.mark.parametrize(
+    "n_cascades,resolution,cone_angle,radius,jittered",
+    [
+        (1, 16, 0.0, 3.0, True),
+        (1, 32, 0.0, 0.5, False),
+        (3, 8, 0.0, 3.0, True),
+        (2, 16, 0.02, 3.0, True),
+        (3, 16, 0.05, 0.5, True),
+    ],
+)
 def test_kernel_matches_dense_reference(n_cascades, resolution, cone_angle, radius, jittered):
     seed = 7 * n_cascades + resolution
     grid = random_grid(seed, resolution, n_cascades)
@@ -64,13 +68,19 @@ def test_kernel_matches_dense_reference(n_cascades, resolution, cone_angle, radi
     k = torch.arange(48, device=DEVICE)
     d[k, k % 3] = torch.where(k % 2 == 0, 1.0, -1.0)
     o[:48] -= d[:48] * 3.0
-    o[:8, 0] = -1.0 + 2.0 / resolution * 3                # on a cell face along x
-    kw = dict(near=0.05, far=20.0, step_size=0.013, max_samples_per_ray=300, cone_angle=cone_angle,
-              jitter=jitter if jittered else None)
+    o[:8, 0] = -1.0 + 2.0 / resolution * 3  # on a cell face along x
+    kw = dict(
+        near=0.05,
+        far=20.0,
+        step_size=0.013,
+        max_samples_per_ray=300,
+        cone_angle=cone_angle,
+        jitter=jitter if jittered else None,
+    )
     got = march_rays(o, d, grid, **kw)
     want = _march_rays_reference(o, d, grid, **kw)
     assert want.t_starts.numel() > 2000
-    assert int((want.packed_info[:48, 1] > 0).sum()) > 24      # most axis-parallel rays sample the grid
+    assert int((want.packed_info[:48, 1] > 0).sum()) > 24  # most axis-parallel rays sample the grid
     assert_same_samples(got, want)
 
 
@@ -79,14 +89,15 @@ def test_docstring_example_and_lattice():
     o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 0.0, -3.0]], device=DEVICE)
     d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], device=DEVICE)
     s = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1, jitter=torch.tensor([0.0, 0.25], device=DEVICE))
-    assert s.packed_info.tolist() == [[0, 20], [20, 20]]   # the box spans t in [2, 4]
+    assert s.packed_info.tolist() == [[0, 20], [20, 20]]  # the box spans t in [2, 4]
     assert s.ray_indices.tolist() == [0] * 20 + [1] * 20
     lattice = 2.0 + 0.1 * torch.arange(20, device=DEVICE)
     torch.testing.assert_close(s.t_starts[:20], lattice)
-    torch.testing.assert_close(s.t_starts[20:], lattice + 0.025)   # the last one ends past the box
+    torch.testing.assert_close(s.t_starts[20:], lattice + 0.025)  # the last one ends past the box
     torch.testing.assert_close(s.t_ends - s.t_starts, torch.full((40,), 0.1, device=DEVICE))
-    torch.testing.assert_close(s.positions(o, d)[:2], torch.tensor([[0.0, 0.0, -0.95], [0.0, 0.0, -0.85]],
-                                                                   device=DEVICE))
+    torch.testing.assert_close(
+        s.positions(o, d)[:2], torch.tensor([[0.0, 0.0, -0.95], [0.0, 0.0, -0.85]], device=DEVICE)
+    )
 
 
 def test_samples_lie_in_occupied_cells_and_cover_them():
@@ -109,10 +120,10 @@ def test_missing_rays_near_far_and_cap():
     d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.6, 0.0, 0.8]], device=DEVICE)
     s = march_rays(o, d, grid, near=2.5, far=3.5, step_size=0.1)
     counts = s.packed_info[:, 1].tolist()
-    assert counts[1] == 0 and counts[2] == 0        # misses the box / points away from it
+    assert counts[1] == 0 and counts[2] == 0  # misses the box / points away from it
     first = s.t_starts[s.ray_indices == 0]
     assert counts[0] == 10 and first.min() >= 2.5 and ((first + 0.05) < 3.5).all()
-    assert counts[3] == 0                           # starts inside, but leaves the box before near
+    assert counts[3] == 0  # starts inside, but leaves the box before near
     capped = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.1, max_samples_per_ray=7)
     assert capped.packed_info[:, 1].tolist() == [7, 0, 0, 7]
     torch.testing.assert_close(capped.t_starts[:7], 2.0 + 0.1 * torch.arange(7, device=DEVICE))
@@ -148,7 +159,7 @@ def test_kernel_reads_the_bitfield():
     grid = random_grid(2)
     o, d, _ = random_rays(2, 64, 3.0)
     a = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02)
-    grid.bitfield.zero_()                     # occupied untouched: only the kernel sees the change
+    grid.bitfield.zero_()  # occupied untouched: only the kernel sees the change
     b = march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.02)
     assert a.t_starts.numel() > 0 and b.t_starts.numel() == 0
 

@@ -1,4 +1,5 @@
 """OccupancyGrid: update schedule, EMA, threshold, bitfield layout, cascades, invisible cells."""
+
 import math
 
 import pytest
@@ -53,7 +54,7 @@ def test_new_grid_is_fully_occupied():
     grid = new_grid([-1, -1, -1, 1, 1, 1], resolution=8, n_cascades=2)
     assert grid.density.shape == (2, 8, 8, 8)
     assert grid.occupied.all() and grid.occupancy_fraction() == 1.0
-    assert grid.bitfield.dtype == torch.uint8 and grid.bitfield.shape == (2 * 8 ** 3 // 8,)
+    assert grid.bitfield.dtype == torch.uint8 and grid.bitfield.shape == (2 * 8**3 // 8,)
     assert (grid.bitfield == 255).all()
     assert set(grid.state_dict()) == {"aabb", "density", "occupied", "bitfield"}
 
@@ -64,10 +65,9 @@ def test_update_only_every_n_steps():
     assert grid.update(19, fn, STEP) is False
     assert fn.n_points == 0 and grid.occupied.all()
     assert grid.update(32, fn, STEP) is True
-    assert fn.n_points == 8 ** 3
+    assert fn.n_points == 8**3
     # below update_every, every step updates (a new field's first steps give the grid its contrast)
-    assert all(new_grid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=16).update(s, fn, STEP)
-               for s in (1, 7, 15))
+    assert all(new_grid([-1, -1, -1, 1, 1, 1], resolution=8, update_every=16).update(s, fn, STEP) for s in (1, 7, 15))
 
 
 def test_warmup_queries_every_cell_in_bounded_chunks():
@@ -75,11 +75,11 @@ def test_warmup_queries_every_cell_in_bounded_chunks():
     fn = Recorder(constant(1.0))
     grid.update(0, fn, STEP)
     assert fn.n_points == grid.n_cells
-    assert len(fn.chunks) == 2 and max(c.shape[0] for c in fn.chunks) <= 2 ** 18
+    assert len(fn.chunks) == 2 and max(c.shape[0] for c in fn.chunks) <= 2**18
     points = torch.cat(fn.chunks)
     centre, half = torch.tensor([0.0, -1.0, 1.0], device=DEVICE), torch.tensor([1.0, 1.0, 2.0], device=DEVICE)
     g = ((points - centre) / half).abs().amax(dim=1)
-    assert g.max() <= 2.0 + 1e-6                       # inside cascade 1 (box scaled by 2)
+    assert g.max() <= 2.0 + 1e-6  # inside cascade 1 (box scaled by 2)
     assert (g <= 1.0).float().mean().item() == pytest.approx(0.5 + 0.5 / 8, abs=0.01)
 
 
@@ -90,7 +90,7 @@ def test_constant_density_gives_opacity_then_decays():
     torch.testing.assert_close(grid.density, torch.full_like(grid.density, expected))
     grid.update(16, constant(0.0), 0.01)
     torch.testing.assert_close(grid.density, torch.full_like(grid.density, expected * 0.9))
-    grid.update(32, constant(1000.0), 0.01)                     # max(old * decay, new)
+    grid.update(32, constant(1000.0), 0.01)  # max(old * decay, new)
     torch.testing.assert_close(grid.density, torch.full_like(grid.density, 1.0 - math.exp(-10.0)))
 
 
@@ -102,9 +102,9 @@ def test_a_flat_field_is_fully_occupied_not_empty():
     gen = torch.Generator().manual_seed(0)
     rounding = lambda x: 0.37 * (1 + 1e-4 * (torch.rand(x.shape[0], generator=gen) < 1e-3)).to(x.device)
     grid.update(0, rounding, STEP)
-    assert grid.density.max() > grid.density.min()          # the rounding is there
+    assert grid.density.max() > grid.density.min()  # the rounding is there
     assert grid.occupancy_fraction() == 1.0
-    grid.update(16, sphere_sigma(), STEP)                   # a real contrast still empties space
+    grid.update(16, sphere_sigma(), STEP)  # a real contrast still empties space
     assert grid.occupancy_fraction() < 0.2
 
 
@@ -187,7 +187,7 @@ def test_invisible_cells_stay_empty_and_are_never_queried():
     assert (grid.density[invisible] == -1).all() and not grid.occupied[invisible].any()
     assert grid.occupied[~invisible].all()
     pts = torch.cat(fn.chunks)
-    assert (pts[:, 2] >= 0.0).all()          # no point of a hidden cell (every cell with z < 0)
+    assert (pts[:, 2] >= 0.0).all()  # no point of a hidden cell (every cell with z < 0)
 
 
 def _emptied(resolution=8, **kw):
@@ -199,13 +199,13 @@ def _emptied(resolution=8, **kw):
 
 def test_open_along_rays_opens_exactly_the_crossed_cells():
     grid = _emptied(threshold=0.01)
-    grid.density[0, 6:, 6:, 6:] = 0.02              # one occupied corner: the threshold is the mean, 3.1e-4
+    grid.density[0, 6:, 6:, 6:] = 0.02  # one occupied corner: the threshold is the mean, 3.1e-4
     grid._rebuild()
     thr = grid.density.mean()
     # a ray along +x through the interior of the cells y = 5, z = 2 (centres at -0.875 + 0.25 k)
     o = torch.tensor([[-3.0, 0.3, -0.4]], device=DEVICE)
     d = torch.tensor([[1.0, 0.0, 0.0]], device=DEVICE)
-    opened = grid.open_along_rays(o, d, near=1.5, far=3.2)   # x from -1.5 to 0.2: cells x = 0 .. 4
+    opened = grid.open_along_rays(o, d, near=1.5, far=3.2)  # x from -1.5 to 0.2: cells x = 0 .. 4
     assert opened == 5
     expect = torch.zeros(8, 8, 8, dtype=torch.bool, device=DEVICE)
     expect[0:5, 5, 2] = True
@@ -214,7 +214,7 @@ def test_open_along_rays_opens_exactly_the_crossed_cells():
     assert torch.equal(unpack(grid.bitfield), grid.occupied.reshape(-1))
     # the opened cells carry the threshold, so the next update keeps them only if the field agrees
     torch.testing.assert_close(grid.density[0, 0:5, 5, 2], thr.expand(5))
-    assert grid.open_along_rays(o, d, 1.5, 3.2) == 0          # nothing new the second time
+    assert grid.open_along_rays(o, d, 1.5, 3.2) == 0  # nothing new the second time
     assert grid.open_along_rays(o[:0], d[:0], 1.5, 3.2) == 0  # no rays
     grid.update(1, lambda x: 1e3 * ((x > 0.5).all(dim=1)).float(), STEP)
     assert grid.occupied[0, 0:5, 5, 2].sum() == 0 and grid.occupied[0, 6:, 6:, 6:].all()
@@ -239,9 +239,10 @@ def test_open_along_rays_covers_a_diagonal_ray_and_spares_invisible_cells():
     grid = new_grid([-1, -1, -1, 1, 1, 1], resolution=8, warmup_steps=0)
     grid.mark_invisible_cells(*looking_down_z(), 100, 100)
     grid.update(0, constant(0.0), STEP)
-    grid.open_along_rays(torch.tensor([[0.1, 0.1, -3.0]], device=DEVICE),
-                         torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE), 0.0, 6.0)
-    seen = grid.density[0, 4, 4] >= 0                 # the column's cells in front of the camera
+    grid.open_along_rays(
+        torch.tensor([[0.1, 0.1, -3.0]], device=DEVICE), torch.tensor([[0.0, 0.0, 1.0]], device=DEVICE), 0.0, 6.0
+    )
+    seen = grid.density[0, 4, 4] >= 0  # the column's cells in front of the camera
     assert seen.sum() == 3 and torch.equal(grid.occupied[0, 4, 4], seen)
     assert (grid.density[grid.density < 0] == -1).all()
 
@@ -301,8 +302,10 @@ def test_open_along_rays_refuses_non_finite_rays():
     grid = _emptied()
     o = torch.zeros(3, 3, device=DEVICE)
     d = torch.tensor([[1.0, 0.0, 0.0]], device=DEVICE).repeat(3, 1)
-    for bad_o, bad_d in ((o.clone().index_fill_(0, torch.tensor([1], device=DEVICE), math.nan), d),
-                         (o, d.clone().index_fill_(0, torch.tensor([2], device=DEVICE), math.inf))):
+    for bad_o, bad_d in (
+        (o.clone().index_fill_(0, torch.tensor([1], device=DEVICE), math.nan), d),
+        (o, d.clone().index_fill_(0, torch.tensor([2], device=DEVICE), math.inf)),
+    ):
         with pytest.raises(KernelInputError, match="finite"):
             grid.open_along_rays(bad_o, bad_d, 0.0, 3.0)
     assert grid.occupancy_fraction() == 0.0
@@ -311,11 +314,12 @@ def test_open_along_rays_refuses_non_finite_rays():
 def test_query_uses_the_finest_cascade():
     grid = new_grid([0, 0, 0, 2, 2, 2], resolution=4, n_cascades=2)
     grid.density.zero_()
-    grid.density[1, 0, 0, 0] = 1.0                         # cascade 1 covers [-1, 3]^3, cell size 1
-    grid.density[0, 3, 3, 3] = 1.0                         # cascade 0 covers [0, 2]^3, cell size 0.5
+    grid.density[1, 0, 0, 0] = 1.0  # cascade 1 covers [-1, 3]^3, cell size 1
+    grid.density[0, 3, 3, 3] = 1.0  # cascade 0 covers [0, 2]^3, cell size 0.5
     grid._rebuild()
-    pts = torch.tensor([[-0.5, -0.5, -0.5], [1.75, 1.75, 1.75], [1.25, 1.75, 1.75], [3.5, 0.0, 0.0],
-                        [0.25, 0.25, 0.25]], device=DEVICE)
+    pts = torch.tensor(
+        [[-0.5, -0.5, -0.5], [1.75, 1.75, 1.75], [1.25, 1.75, 1.75], [3.5, 0.0, 0.0], [0.25, 0.25, 0.25]], device=DEVICE
+    )
     assert grid.query(pts).tolist() == [True, True, False, False, False]
 
 

@@ -1,4 +1,5 @@
 """Tests of fastev_kernels.patch_grad: Taichi kernel vs torch reference vs numpy.gradient."""
+
 import doctest
 
 import numpy as np
@@ -10,7 +11,7 @@ from fastev_kernels.backend import KernelInputError
 from fastev_kernels.patch_grad import _patch_gradient_reference, patch_gradient
 from kernel_support import DEVICE
 
-SIZES = [(n, c) for n in (2, 3, 4) for c in (1, 3)] + [(3, 2)]   # (3, 2): an even channel count too
+SIZES = [(n, c) for n in (2, 3, 4) for c in (1, 3)] + [(3, 2)]  # (3, 2): an even channel count too
 
 
 def _values(n, c, n_patches=37, dtype=torch.float32, seed=0):
@@ -45,8 +46,9 @@ def test_backward_matches_reference(n, c, which):
     gen = torch.Generator().manual_seed(1)
     grad_gx = torch.randn(values.shape, generator=gen).to(DEVICE) if which in ("both", "gx") else None
     grad_gy = torch.randn(values.shape, generator=gen).to(DEVICE) if which in ("both", "gy") else None
-    torch.testing.assert_close(_grads(patch_gradient, values, grad_gx, grad_gy),
-                               _grads(_patch_gradient_reference, values, grad_gx, grad_gy))
+    torch.testing.assert_close(
+        _grads(patch_gradient, values, grad_gx, grad_gy), _grads(_patch_gradient_reference, values, grad_gx, grad_gy)
+    )
 
 
 @pytest.mark.parametrize("n, c", SIZES)
@@ -69,8 +71,11 @@ def test_patches_are_independent():
 
 def test_linear_ramp_has_constant_gradient():
     n = 4
-    y, x = torch.meshgrid(torch.arange(n, dtype=torch.float32, device=DEVICE),
-                          torch.arange(n, dtype=torch.float32, device=DEVICE), indexing="ij")
+    y, x = torch.meshgrid(
+        torch.arange(n, dtype=torch.float32, device=DEVICE),
+        torch.arange(n, dtype=torch.float32, device=DEVICE),
+        indexing="ij",
+    )
     values = (3.0 * x - 2.0 * y)[None, ..., None].repeat(5, 1, 1, 2).contiguous()
     gx, gy = patch_gradient(values)
     assert torch.all(gx == 3.0) and torch.all(gy == -2.0)
@@ -89,7 +94,7 @@ def test_kernel_is_what_runs_unless_reference_is_forced(monkeypatch):
         forced = patch_gradient(values)
         (forced[0].sum() + forced[1].square().sum()).backward()
     assert launches == {}
-    torch.testing.assert_close(forced, (gx, gy))           # the switch gives what the kernel gave
+    torch.testing.assert_close(forced, (gx, gy))  # the switch gives what the kernel gave
     torch.testing.assert_close(values.grad, kernel_grad)
 
 
@@ -101,18 +106,21 @@ def test_empty_batch():
     assert values.grad.shape == (0, 2, 2, 3)
 
 
-@pytest.mark.parametrize("values", [
-    torch.zeros(4, 2, 3, 1),                       # not square
-    torch.zeros(4, 1, 1, 1),                       # n < 2
-    torch.zeros(4, 2, 2),                          # 3-D
-    torch.zeros(4, 2, 2, 3, dtype=torch.float16),  # dtype
-    torch.zeros(4, 2, 2, 3, dtype=torch.int32),    # dtype
-    torch.zeros(4, 3, 2, 2).permute(0, 2, 3, 1),   # non-contiguous
-    torch.zeros(4, 2, 2, 3, device="meta"),        # device
-])
+@pytest.mark.parametrize(
+    "values",
+    [
+        torch.zeros(4, 2, 3, 1),  # not square
+        torch.zeros(4, 1, 1, 1),  # n < 2
+        torch.zeros(4, 2, 2),  # 3-D
+        torch.zeros(4, 2, 2, 3, dtype=torch.float16),  # dtype
+        torch.zeros(4, 2, 2, 3, dtype=torch.int32),  # dtype
+        torch.zeros(4, 3, 2, 2).permute(0, 2, 3, 1),  # non-contiguous
+        torch.zeros(4, 2, 2, 3, device="meta"),  # device
+    ],
+)
 def test_bad_inputs_raise(values):
     if values.device.type != "meta":
-        values = values.to(DEVICE)   # (keeps the strides: the permuted one stays non-contiguous)
+        values = values.to(DEVICE)  # (keeps the strides: the permuted one stays non-contiguous)
     with pytest.raises(KernelInputError, match="values"):
         patch_gradient(values)
 

@@ -1,4 +1,5 @@
 """kernels/README.md's example runs as written, and its backward reaches the parameters."""
+
 from __future__ import annotations
 
 import re

@@ -1,4 +1,5 @@
 """fastev_kernels.testing: launch counts that nest, and the hash encoding's CPU backward forced and restored."""
+
 from __future__ import annotations
 
 import pytest
@@ -15,10 +16,10 @@ def _one_launch():
 
 def test_nested_counts_each_see_their_own_launches():
     assert testing._counters == ()
-    _one_launch()                                     # outside any block: counted nowhere
+    _one_launch()  # outside any block: counted nowhere
     with testing.count_launches() as outer:
         _one_launch()
-        with testing.count_launches() as inner:       # equal contents at the start: each is its own
+        with testing.count_launches() as inner:  # equal contents at the start: each is its own
             _one_launch()
         _one_launch()
     _one_launch()

@@ -1,4 +1,5 @@
 """The value-check switch (fastev_kernels.value_checks) and what each op does with bad values without it."""
+
 from __future__ import annotations
 
 import threading
@@ -7,8 +8,17 @@ import pytest
 import torch
 
 import fastev_kernels
-from fastev_kernels import KernelInputError, testing, value_checks, value_checks_enabled
-from fastev_kernels import compositing, event_warp, hash_encoding, marching, occupancy
+from fastev_kernels import (
+    KernelInputError,
+    compositing,
+    event_warp,
+    hash_encoding,
+    marching,
+    occupancy,
+    testing,
+    value_checks,
+    value_checks_enabled,
+)
 from fastev_kernels.compositing import _composite_reference, composite
 from fastev_kernels.event_warp import _warp_events_reference, param_count, warp_events
 from fastev_kernels.hash_encoding import _hash_encode_reference, hash_encode
@@ -67,9 +77,12 @@ class _Counter:
 # ------------------------------------------------------------------ hash encoding
 def _hash_inputs(n=12):
     g = torch.Generator().manual_seed(0)
-    table = torch.randn(3, 2 ** 6, 2, generator=g)
-    return (torch.rand(n, 3, generator=g).to(DEVICE), table.to(DEVICE),
-            torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE))
+    table = torch.randn(3, 2**6, 2, generator=g)
+    return (
+        torch.rand(n, 3, generator=g).to(DEVICE),
+        table.to(DEVICE),
+        torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE),
+    )
 
 
 def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monkeypatch):
@@ -79,15 +92,15 @@ def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monke
     finite = _Counter(monkeypatch, hash_encoding.torch, "isfinite")
     with value_checks(False):
         hash_encode(positions, table, resolutions)
-        assert (counter.calls, counter.flags, finite.calls) == (1, 1, 0)   # resolutions only, first time
+        assert (counter.calls, counter.flags, finite.calls) == (1, 1, 0)  # resolutions only, first time
         hash_encode(positions, table, resolutions)
-        assert (counter.calls, counter.flags, finite.calls) == (1, 1, 0)   # cached: no reduction at all
+        assert (counter.calls, counter.flags, finite.calls) == (1, 1, 0)  # cached: no reduction at all
     hash_encode(positions, table, resolutions)
-    assert (counter.calls, counter.flags, finite.calls) == (2, 2, 1)       # checks on: positions only
-    resolutions[1] = 0                                                      # in place: a new version
+    assert (counter.calls, counter.flags, finite.calls) == (2, 2, 1)  # checks on: positions only
+    resolutions[1] = 0  # in place: a new version
     with value_checks(False), pytest.raises(KernelInputError, match="resolutions"):
         hash_encode(positions, table, resolutions)
-    other = torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE)      # another tensor: checked again
+    other = torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE)  # another tensor: checked again
     with value_checks(False):
         hash_encode(positions, table, other)
     assert counter.calls == 4
@@ -102,7 +115,7 @@ def test_hash_encode_nan_position_gives_nan_features_and_no_table_gradient():
     poisoned[7, 0] = float("inf")
     with pytest.raises(KernelInputError, match="positions: expected finite"):
         hash_encode(poisoned, table, resolutions)
-    for kind in testing.HASH_CPU_BACKWARDS:   # the CPU's two table-only backwards (CUDA: atomic, twice)
+    for kind in testing.HASH_CPU_BACKWARDS:  # the CPU's two table-only backwards (CUDA: atomic, twice)
         t = table.clone().requires_grad_(True)
         with value_checks(False):
             out = hash_encode(poisoned, t, resolutions)
@@ -119,7 +132,7 @@ def test_hash_encode_nan_position_gives_nan_features_and_no_table_gradient():
     with value_checks(False):
         (g_pos,) = torch.autograd.grad(hash_encode(p, table, resolutions), p, grad_out)
     assert torch.equal(g_pos.isnan().all(dim=1), bad) and not g_pos[~bad].isnan().any()
-    p_ref = poisoned.clone().requires_grad_(True)   # the reference agrees, NaN pattern included
+    p_ref = poisoned.clone().requires_grad_(True)  # the reference agrees, NaN pattern included
     (g_pos_ref,) = torch.autograd.grad(_hash_encode_reference(p_ref, table, resolutions), p_ref, grad_out)
     assert torch.equal(g_pos_ref.isnan(), g_pos.isnan())
     torch.testing.assert_close(g_pos[~bad], g_pos_ref[~bad], atol=1e-4, rtol=1e-4)
@@ -135,8 +148,7 @@ def _composite_inputs(n=12):
 def test_composite_skips_its_checks_and_clamps_bad_ranges(monkeypatch):
     sigmas, values, t0, t1 = _composite_inputs()
     # ray 2 runs past the end (samples 10, 11 kept), ray 3 starts past it, ray 4 has a negative count
-    info = torch.tensor([[0, 4], [4, 4], [10, 50], [2 ** 31 - 1, 2 ** 31 - 1], [8, -3]], dtype=torch.int32,
-                        device=DEVICE)
+    info = torch.tensor([[0, 4], [4, 4], [10, 50], [2**31 - 1, 2**31 - 1], [8, -3]], dtype=torch.int32, device=DEVICE)
     with pytest.raises(KernelInputError, match="packed_info"):
         composite(sigmas, values, t0, t1, info)
     counter = _Counter(monkeypatch, compositing)
@@ -151,17 +163,18 @@ def test_composite_skips_its_checks_and_clamps_bad_ranges(monkeypatch):
     for got, want in zip((color, depth, opacity, w), composite(sigmas, values, t0, t1, clamped)):
         torch.testing.assert_close(got, want)
     s2, v2 = sigmas.clone().requires_grad_(True), values.clone().requires_grad_(True)
-    ref = _composite_reference(s2, v2, t0, t1, info)   # the reference clamps alike
+    ref = _composite_reference(s2, v2, t0, t1, info)  # the reference clamps alike
     for got, want in zip(grads, torch.autograd.grad(sum(x.sum() for x in ref), (s2, v2))):
         torch.testing.assert_close(got, want)
-    with value_checks(False):   # negative densities, reversed intervals: numeric only, no error
+    with value_checks(False):  # negative densities, reversed intervals: numeric only, no error
         composite(-sigmas, values, t1, t0, clamped)
-    assert counter.calls == 2   # the checked call above (its rays out of order: the sorted overlap check too)
+    assert counter.calls == 2  # the checked call above (its rays out of order: the sorted overlap check too)
 
 
 # ------------------------------------------------------------------ event warping
-@pytest.mark.parametrize("model, grid", [("translation", (1, 1)), ("homography", (1, 1)), ("patch_flow", (2, 2)),
-                                         ("grid_flow", (2, 3))])
+@pytest.mark.parametrize(
+    "model, grid", [("translation", (1, 1)), ("homography", (1, 1)), ("patch_flow", (2, 2)), ("grid_flow", (2, 3))]
+)
 def test_warp_events_skips_events_of_no_window(monkeypatch, model, grid):
     g = torch.Generator().manual_seed(0)
     n, windows, height, width = 40, 3, 6, 7
@@ -170,7 +183,7 @@ def test_warp_events_skips_events_of_no_window(monkeypatch, model, grid):
     ids = torch.randint(0, windows, (n,), generator=g, dtype=torch.int32).sort().values
     params = torch.randn(windows, param_count(model, grid), generator=g) * 0.5
     bad = ids.clone()
-    bad[[5, 17, 30]] = torch.tensor([windows, -1, 2 ** 31 - 1], dtype=torch.int32)
+    bad[[5, 17, 30]] = torch.tensor([windows, -1, 2**31 - 1], dtype=torch.int32)
     keep = torch.ones(n, dtype=torch.bool)
     keep[[5, 17, 30]] = False
     xs, ys, dts, weights, ids, bad, keep = (x.to(DEVICE) for x in (xs, ys, dts, weights, ids, bad, keep))
@@ -218,7 +231,7 @@ def _bad_rays():
     o[1, 0] = NAN
     d[2, 2] = float("inf")
     j[3] = NAN
-    j[4] = -1e30   # would walk 2**31 lattice steps back if the kernel started it
+    j[4] = -1e30  # would walk 2**31 lattice steps back if the kernel started it
     return o.to(DEVICE), d.to(DEVICE), j.to(DEVICE)
 
 
@@ -231,14 +244,14 @@ def test_march_rays_gives_bad_rays_no_samples(monkeypatch):
     counter = _Counter(monkeypatch, marching, "fetch_checked")
     with value_checks(False):
         s = march_rays(o, d, grid, **kw)
-    assert counter.flags == 1   # the sample count alone: no flag rides on it
+    assert counter.flags == 1  # the sample count alone: no flag rides on it
     assert s.packed_info[:, 1].tolist() == [19, 0, 0, 0, 0, 19]
     assert s.ray_indices.tolist() == [0] * 19 + [5] * 19
     ref = _march_rays_reference(o, d, grid, **kw)
     assert torch.equal(ref.packed_info, s.packed_info) and torch.equal(ref.t_starts, s.t_starts)
-    counter.calls = counter.flags = 0   # (the reference packs through fetch_checked too)
+    counter.calls = counter.flags = 0  # (the reference packs through fetch_checked too)
     march_rays(o[[0]], d[[0]], grid, near=0.0, far=10.0, step_size=0.1)
-    assert (counter.calls, counter.flags) == (1, 3)   # checks on: count + the two ray flags, one transfer
+    assert (counter.calls, counter.flags) == (1, 3)  # checks on: count + the two ray flags, one transfer
 
 
 def test_march_rays_checks_ride_on_the_sample_count_transfer(monkeypatch):
@@ -246,9 +259,10 @@ def test_march_rays_checks_ride_on_the_sample_count_transfer(monkeypatch):
     o, d, _ = _bad_rays()
     calls = []
     monkeypatch.setattr(marching, "check_values", lambda *c: calls.append(c))
-    march_rays(o[[0, 5]], d[[0, 5]], grid, near=0.0, far=10.0, step_size=0.1,
-               jitter=torch.full((2,), 0.5, device=DEVICE))
-    assert calls == []   # no sync of its own
+    march_rays(
+        o[[0, 5]], d[[0, 5]], grid, near=0.0, far=10.0, step_size=0.1, jitter=torch.full((2,), 0.5, device=DEVICE)
+    )
+    assert calls == []  # no sync of its own
 
 
 def test_open_along_rays_skips_non_finite_rays(monkeypatch):
@@ -258,7 +272,7 @@ def test_open_along_rays_skips_non_finite_rays(monkeypatch):
         grid.open_along_rays(o, d, 0.0, 10.0)
     touched = _touched_cells_kernel(grid, o, d, 0.0, 10.0)
     assert torch.equal(touched, _touched_cells_kernel(grid, o[[0, 3, 4, 5]], d[[0, 3, 4, 5]], 0.0, 10.0))
-    assert touched.sum() == 8   # the cells of x = y = 0 along z
+    assert touched.sum() == 8  # the cells of x = y = 0 along z
     counter = _Counter(monkeypatch, occupancy)
     with value_checks(False):
         grid.open_along_rays(o, d, 0.0, 10.0)

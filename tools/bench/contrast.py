@@ -6,6 +6,7 @@ of the motion prior, 64 windows of a 346 x 260 sensor (DAVIS346), smoothed at si
 smoothed variance with its hand-written backward (chunked over windows on the CPU) against the
 same math by plain autograd.
 """
+
 import torch
 
 from fastev_kernels.event_warp import _iwe_contrast_reference, iwe_contrast
@@ -21,15 +22,21 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
         def run():
             with torch.no_grad():
                 return fn(iwe, 1.0)
+
         return run
 
     def forward_backward(fn):
         def run():
             return torch.autograd.grad(fn(iwe, 1.0).sum(), iwe)
+
         return run
 
-    case = {"op": "iwe_contrast", "size": f"W={windows} {width}x{height} sigma=1",
-            "items": windows * height * width, "unit": "pixels"}
+    case = {
+        "op": "iwe_contrast",
+        "size": f"W={windows} {width}x{height} sigma=1",
+        "items": windows * height * width,
+        "unit": "pixels",
+    }
     for name, fn in (("kernel", iwe_contrast), ("ref", _iwe_contrast_reference)):
         case[f"{name}_fwd"], case[f"{name}_fwdbwd"] = forward(fn), forward_backward(fn)
     return [case]

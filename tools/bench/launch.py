@@ -5,6 +5,7 @@ ndarray argument plus the launch itself, whatever the work. These cases time a k
 to one element of each of 1 or 8 one-element tensors, against the same number of torch ``add_``
 calls, so that the small ops' rows of the table can be read against the floor of a launch.
 """
+
 import torch
 
 from fastev_kernels.backend import ensure_taichi
@@ -17,10 +18,12 @@ def _kernel(arity: int):
 
     arr = ti.types.ndarray(dtype=ti.f32, ndim=1)
     if arity == 1:
+
         @ti.kernel
         def touch(a: arr):
             for i in range(1):
                 a[i] += 1.0
+
         return touch
 
     @ti.kernel
@@ -34,6 +37,7 @@ def _kernel(arity: int):
             f[i] += 1.0
             g[i] += 1.0
             h[i] += 1.0
+
     return touch8
 
 
@@ -52,6 +56,14 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
             for t in tensors:
                 t.add_(1.0)
 
-        cases.append({"op": f"taichi launch, {arity} ndarray arg{'s' if arity > 1 else ''}", "size": "1 element each",
-                      "items": 1, "unit": "launches", "kernel_fwd": taichi_launch, "ref_fwd": torch_adds})
+        cases.append(
+            {
+                "op": f"taichi launch, {arity} ndarray arg{'s' if arity > 1 else ''}",
+                "size": "1 element each",
+                "items": 1,
+                "unit": "launches",
+                "kernel_fwd": taichi_launch,
+                "ref_fwd": torch_adds,
+            }
+        )
     return cases

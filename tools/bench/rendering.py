@@ -10,6 +10,7 @@ grid update is torch code (no Taichi kernel): its ``ref_*`` entries are the same
 ``OccupancyGrid.open_along_rays`` (the cells 4096 camera rays cross, visited every quarter cell) is
 timed as the Taichi kernel against its torch reference, without the grid-wide update that follows.
 """
+
 import math
 
 import torch
@@ -31,7 +32,7 @@ def _shell_density(x: torch.Tensor) -> torch.Tensor:
 def _camera_rays(n_rays: int, n_cameras: int, device: str, generator: torch.Generator):
     """Rays through random pixels of cameras on a 2.5 m sphere looking at the origin (30 deg fov)."""
     k = torch.arange(n_cameras, dtype=torch.float32)
-    z = 1.0 - 2.0 * (k + 0.5) / n_cameras                      # Fibonacci sphere
+    z = 1.0 - 2.0 * (k + 0.5) / n_cameras  # Fibonacci sphere
     phi = k * math.pi * (3.0 - math.sqrt(5.0))
     centres = 2.5 * torch.stack((torch.sqrt(1 - z * z) * torch.cos(phi), torch.sqrt(1 - z * z) * torch.sin(phi), z), 1)
     forward = -centres / centres.norm(dim=1, keepdim=True)
@@ -54,8 +55,16 @@ def _grid_update_case(device: str, resolution: int, step: int, label: str) -> di
         grid.update(step, _shell_density, _STEP)
 
     items = grid.n_cells if step < grid.warmup_steps else 2 * int(grid.occupied.sum())
-    return {"op": f"occupancy_update[{label}]", "size": f"{resolution}^3 cells", "items": items, "unit": "points",
-            "kernel_fwd": run, "kernel_fwdbwd": run, "ref_fwd": run, "ref_fwdbwd": run}
+    return {
+        "op": f"occupancy_update[{label}]",
+        "size": f"{resolution}^3 cells",
+        "items": items,
+        "unit": "points",
+        "kernel_fwd": run,
+        "kernel_fwdbwd": run,
+        "ref_fwd": run,
+        "ref_fwdbwd": run,
+    }
 
 
 def _march_case(device: str, resolution: int, n_rays: int) -> dict:
@@ -74,9 +83,16 @@ def _march_case(device: str, resolution: int, n_rays: int) -> dict:
     def reference():
         return _march_rays_reference(rays_o, rays_d, grid, **kw)
 
-    return {"op": "march_rays", "size": f"R={n_rays} grid={resolution}^3 S={n_samples}", "items": n_samples,
-            "unit": "samples", "kernel_fwd": kernel, "kernel_fwdbwd": kernel, "ref_fwd": reference,
-            "ref_fwdbwd": reference}
+    return {
+        "op": "march_rays",
+        "size": f"R={n_rays} grid={resolution}^3 S={n_samples}",
+        "items": n_samples,
+        "unit": "samples",
+        "kernel_fwd": kernel,
+        "kernel_fwdbwd": kernel,
+        "ref_fwd": reference,
+        "ref_fwdbwd": reference,
+    }
 
 
 def _walk_case(device: str, resolution: int, n_rays: int) -> dict:
@@ -85,7 +101,7 @@ def _walk_case(device: str, resolution: int, n_rays: int) -> dict:
     rays_o, rays_d = _camera_rays(n_rays, 16, device, generator)
     near, far = 0.05, 10.0
     t = grid._walk_points(near, far)
-    n_points = int(((t >= 2.5 - math.sqrt(3)) & (t <= 2.5 + math.sqrt(3))).sum()) * n_rays   # about the chords
+    n_points = int(((t >= 2.5 - math.sqrt(3)) & (t <= 2.5 + math.sqrt(3))).sum()) * n_rays  # about the chords
 
     def kernel():
         return _touched_cells_kernel(grid, rays_o, rays_d, near, far)
@@ -93,9 +109,16 @@ def _walk_case(device: str, resolution: int, n_rays: int) -> dict:
     def reference():
         return _touched_cells_reference(grid, rays_o, rays_d, near, far)
 
-    return {"op": "occupancy_walk", "size": f"R={n_rays} grid={resolution}^3 T={t.numel()}", "items": n_points,
-            "unit": "points", "kernel_fwd": kernel, "kernel_fwdbwd": kernel, "ref_fwd": reference,
-            "ref_fwdbwd": reference}
+    return {
+        "op": "occupancy_walk",
+        "size": f"R={n_rays} grid={resolution}^3 T={t.numel()}",
+        "items": n_points,
+        "unit": "points",
+        "kernel_fwd": kernel,
+        "kernel_fwdbwd": kernel,
+        "ref_fwd": reference,
+        "ref_fwdbwd": reference,
+    }
 
 
 def _composite_case(device: str, n_rays: int, per_ray: int, channels: int) -> dict:
@@ -114,6 +137,7 @@ def _composite_case(device: str, n_rays: int, per_ray: int, channels: int) -> di
         def run():
             with torch.no_grad():
                 return fn(sigmas, values, t_starts, t_ends, packed_info)
+
         return run
 
     def forward_backward(fn):
@@ -121,11 +145,19 @@ def _composite_case(device: str, n_rays: int, per_ray: int, channels: int) -> di
             color, depth, opacity, _ = fn(sigmas, values, t_starts, t_ends, packed_info)
             loss = (color * grad_color).sum() + (depth * grad_depth).sum() + opacity.sum()
             return torch.autograd.grad(loss, (sigmas, values))
+
         return run
 
-    return {"op": "composite", "size": f"R={n_rays} x {per_ray} samples C={channels}", "items": n,
-            "unit": "samples", "kernel_fwd": forward(composite), "kernel_fwdbwd": forward_backward(composite),
-            "ref_fwd": forward(_composite_reference), "ref_fwdbwd": forward_backward(_composite_reference)}
+    return {
+        "op": "composite",
+        "size": f"R={n_rays} x {per_ray} samples C={channels}",
+        "items": n,
+        "unit": "samples",
+        "kernel_fwd": forward(composite),
+        "kernel_fwdbwd": forward_backward(composite),
+        "ref_fwd": forward(_composite_reference),
+        "ref_fwdbwd": forward_backward(_composite_reference),
+    }
 
 
 def bench_cases(device: str, quick: bool) -> list[dict]:
@@ -135,7 +167,7 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
     return [
         _grid_update_case(device, resolution, 0, "warm-up"),
         _grid_update_case(device, resolution, 256, "after warm-up"),
-        {**_march_case(device, resolution, n_rays), "checks_off": True},   # also timed with the checks off
+        {**_march_case(device, resolution, n_rays), "checks_off": True},  # also timed with the checks off
         _walk_case(device, resolution, n_rays),
         {**_composite_case(device, n_rays, per_ray, 3), "checks_off": True},
     ]

@@ -17,6 +17,7 @@ Detection tries the formats in that order; see docs/SCENE_FORMAT.md for each for
 ``read_poses`` / ``read_intrinsics`` read the stand-alone pose and intrinsics files that
 ``fastev convert --poses / --intrinsics`` (and ``fastev render --poses``) accept.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,11 +29,23 @@ from . import aedat4, dsec, ecd, eventnerf, fastev_scene, npz, paev3d, prophesee
 from .base import MissingDependencyError, ReadOptions, Recording
 from .poses import read_intrinsics, read_poses
 
-__all__ = ["FORMATS", "READABLE", "WRITABLE", "detect_format", "read_recording", "write_scene", "read_poses",
-           "read_intrinsics", "ReadOptions", "Recording", "MissingDependencyError"]
+__all__ = [
+    "FORMATS",
+    "READABLE",
+    "WRITABLE",
+    "detect_format",
+    "read_recording",
+    "write_scene",
+    "read_poses",
+    "read_intrinsics",
+    "ReadOptions",
+    "Recording",
+    "MissingDependencyError",
+]
 
-FORMATS: dict[str, ModuleType] = {m.NAME: m for m in (fastev_scene, eventnerf, robust_enerf, ecd, dsec, paev3d,
-                                                        aedat4, prophesee, npz)}
+FORMATS: dict[str, ModuleType] = {
+    m.NAME: m for m in (fastev_scene, eventnerf, robust_enerf, ecd, dsec, paev3d, aedat4, prophesee, npz)
+}
 READABLE = tuple(FORMATS)
 WRITABLE = tuple(name for name, m in FORMATS.items() if hasattr(m, "write"))
 
@@ -45,8 +58,12 @@ def detect_format(path: str | Path) -> str:
     for name, module in FORMATS.items():
         if module.detect(path):
             return name
-    raise InputError(path, "format", f"a recognised dataset ({', '.join(READABLE)}); name it with --format",
-                     "no format recognises it")
+    raise InputError(
+        path,
+        "format",
+        f"a recognised dataset ({', '.join(READABLE)}); name it with --format",
+        "no format recognises it",
+    )
 
 
 def read_recording(path: str | Path, format: str | None = None, options: ReadOptions | None = None) -> Recording:

@@ -6,6 +6,7 @@ the first event is t = 0 and keeps the shift as the time origin (pose files give
 read in the recording's Unix-epoch clock, in seconds). The sensor size comes from the stream's
 metadata. aedat4 files carry no intrinsics; IMU, frame and pose streams are not read.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -32,11 +33,12 @@ def _dv():
     try:
         return importlib.import_module("dv_processing")
     except ModuleNotFoundError:
-        raise MissingDependencyError("reading aedat4 needs dv-processing: pip install 'fastev[aedat]' "
-                                     "(or pip install dv-processing)") from None
+        raise MissingDependencyError(
+            "reading aedat4 needs dv-processing: pip install 'fastev[aedat]' (or pip install dv-processing)"
+        ) from None
 
 
-STALL_S = 30.0   # seconds without a decoded batch after which the decoder counts as stuck
+STALL_S = 30.0  # seconds without a decoded batch after which the decoder counts as stuck
 
 
 def _reason(err: Exception) -> str:
@@ -85,14 +87,19 @@ def _read_batches(path: Path) -> tuple[tuple[int, int] | None, str, list[np.ndar
     try:
         while True:
             if not recv.poll(STALL_S):
-                raise InputError(path, "file", expected, f"the decoder made no progress for {STALL_S:g} s after "
-                                                         f"{n:,} events (a corrupt packet?)")
+                raise InputError(
+                    path,
+                    "file",
+                    expected,
+                    f"the decoder made no progress for {STALL_S:g} s after {n:,} events (a corrupt packet?)",
+                )
             try:
                 msg = recv.recv()
             except EOFError:
                 proc.join(5)
-                raise InputError(path, "file", expected,
-                                 f"the decoder ended without a result (exit code {proc.exitcode})") from None
+                raise InputError(
+                    path, "file", expected, f"the decoder ended without a result (exit code {proc.exitcode})"
+                ) from None
             if msg[0] == "done":
                 return resolution, camera, batches
             if msg[0] == "batch":
@@ -112,16 +119,32 @@ def _read_batches(path: Path) -> tuple[tuple[int, int] | None, str, list[np.ndar
 
 
 def read(path: Path, opts: ReadOptions) -> Recording:
-    _dv()   # a missing package is said here, before any child process
+    _dv()  # a missing package is said here, before any child process
     if not path.is_file():
         raise InputError(path, "file", "an existing aedat4 recording", "no such file")
     resolution, camera_name, batches = _read_batches(path)
     width, height = sensor_size(opts, path, resolution)
-    a = np.concatenate(batches) if batches else np.zeros(0, dtype=[("timestamp", "<i8"), ("x", "<i2"),
-                                                                    ("y", "<i2"), ("polarity", "i1")])
+    a = (
+        np.concatenate(batches)
+        if batches
+        else np.zeros(0, dtype=[("timestamp", "<i8"), ("x", "<i2"), ("y", "<i2"), ("polarity", "i1")])
+    )
     ts = a["timestamp"]
     clock = Clock(scale=1e-6, origin=int(ts[0]) if len(ts) else 0, unit="us")
-    events = EventStream.from_arrays(a["x"], a["y"], clock.seconds(ts), a["polarity"].astype(np.int8), width=width,
-                                     height=height, source=str(path), polarity="binary", sort=opts.sort)
-    return Recording(events=events, time_origin_s=clock.origin_s, name=path.stem,
-                     extra={"time_unit": "us", "camera_model": str(camera_name)})
+    events = EventStream.from_arrays(
+        a["x"],
+        a["y"],
+        clock.seconds(ts),
+        a["polarity"].astype(np.int8),
+        width=width,
+        height=height,
+        source=str(path),
+        polarity="binary",
+        sort=opts.sort,
+    )
+    return Recording(
+        events=events,
+        time_origin_s=clock.origin_s,
+        name=path.stem,
+        extra={"time_unit": "us", "camera_model": str(camera_name)},
+    )

@@ -1,4 +1,5 @@
 """What every reader returns, the options readers share, time units, and atomic folder output."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -13,8 +14,19 @@ from ..events import EventStream
 from ..scene import GroundTruth
 from ..trajectory import Trajectory
 
-__all__ = ["Recording", "ReadOptions", "Clock", "MissingDependencyError", "TIME_UNITS", "NOMINAL_FOV_X_DEG",
-           "nominal_camera", "resolve_clock", "sensor_size", "polarity_mode", "atomic_folder"]
+__all__ = [
+    "Recording",
+    "ReadOptions",
+    "Clock",
+    "MissingDependencyError",
+    "TIME_UNITS",
+    "NOMINAL_FOV_X_DEG",
+    "nominal_camera",
+    "resolve_clock",
+    "sensor_size",
+    "polarity_mode",
+    "atomic_folder",
+]
 
 #: seconds per tick of each accepted time unit
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
@@ -46,8 +58,12 @@ class ReadOptions:
         if self.time_unit != "auto" and self.time_unit not in TIME_UNITS:
             raise InputError("options", "time_unit", f"'auto' or one of {sorted(TIME_UNITS)}", repr(self.time_unit))
         if (self.width is None) != (self.height is None):
-            raise InputError("options", "width/height", "both width and height, or neither",
-                             f"width={self.width}, height={self.height}")
+            raise InputError(
+                "options",
+                "width/height",
+                "both width and height, or neither",
+                f"width={self.width}, height={self.height}",
+            )
         for name in ("width", "height"):
             v = getattr(self, name)
             if v is not None and int(v) <= 0:
@@ -129,8 +145,9 @@ def resolve_clock(raw_t: np.ndarray, unit: str, where: str | Path, field_name: s
     return Clock(scale=scale, origin=0, unit=unit)
 
 
-def sensor_size(opts: ReadOptions, where: str | Path, recorded: tuple[int, int] | None = None,
-                rule: str = "") -> tuple[int, int]:
+def sensor_size(
+    opts: ReadOptions, where: str | Path, recorded: tuple[int, int] | None = None, rule: str = ""
+) -> tuple[int, int]:
     """(width, height): the options' if given, else the size the file records, else an error.
 
     ``rule`` says in words what the format's fallback is (for the error message).
@@ -139,12 +156,15 @@ def sensor_size(opts: ReadOptions, where: str | Path, recorded: tuple[int, int] 
         return int(opts.width), int(opts.height)
     if recorded is not None:
         return int(recorded[0]), int(recorded[1])
-    raise InputError(where, "sensor size", "--width W --height H (this recording does not say its sensor size"
-                     + (f"; {rule}" if rule else "") + ")")
+    raise InputError(
+        where,
+        "sensor size",
+        "--width W --height H (this recording does not say its sensor size" + (f"; {rule}" if rule else "") + ")",
+    )
 
 
 def polarity_mode(p: np.ndarray, where: str | Path, field_name: str = "p") -> str:
-    """"signed" if p holds -1, "binary" if it holds 0 (and no -1); all-ones counts as signed.
+    """ "signed" if p holds -1, "binary" if it holds 0 (and no -1); all-ones counts as signed.
 
     Values other than -1, 0, +1 (and both -1 and 0 together) are an error.
     """

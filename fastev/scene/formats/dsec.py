@@ -7,6 +7,7 @@ Blosc-compressed: they need ``hdf5plugin`` (see ``h5``). The sensor size is not 
 event cameras are 640 x 480, used unless --width/--height say otherwise. Intrinsics live in DSEC's
 cam_to_cam.yaml: pass them with --intrinsics (fx fy cx cy ...).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -44,25 +45,44 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     if np.ndim(offset) != 0 or np.asarray(offset).dtype.kind not in "iu":
         raise InputError(path, "t_offset", "a scalar integer (microseconds)", f"{np.asarray(offset)!r}")
     width, height = sensor_size(opts, path, DSEC_SENSOR)
-    events = EventStream.from_arrays(arr["x"], arr["y"], t.astype(np.int64) * 1e-6, arr["p"], width=width,
-                                     height=height, source=f"{path}:events",
-                                     polarity=polarity_mode(arr["p"], path, "events/p"), sort=opts.sort)
+    events = EventStream.from_arrays(
+        arr["x"],
+        arr["y"],
+        t.astype(np.int64) * 1e-6,
+        arr["p"],
+        width=width,
+        height=height,
+        source=f"{path}:events",
+        polarity=polarity_mode(arr["p"], path, "events/p"),
+        sort=opts.sort,
+    )
     if ms_to_idx is not None and len(events) and not opts.sort:
         _check_ms_to_idx(ms_to_idx, t, path)
-    return Recording(events=events, time_origin_s=int(offset) * 1e-6, name=path.stem,
-                     extra={"time_unit": "us", "dsec_t_offset_us": int(offset)})
+    return Recording(
+        events=events,
+        time_origin_s=int(offset) * 1e-6,
+        name=path.stem,
+        extra={"time_unit": "us", "dsec_t_offset_us": int(offset)},
+    )
 
 
-def _check_ms_to_idx(ms_to_idx: np.ndarray,  # [M] index of the first event at or after m milliseconds
-                     t: np.ndarray,          # [N] microseconds
-                     path: Path) -> None:
+def _check_ms_to_idx(
+    ms_to_idx: np.ndarray,  # [M] index of the first event at or after m milliseconds
+    t: np.ndarray,  # [N] microseconds
+    path: Path,
+) -> None:
     idx = np.asarray(ms_to_idx, np.int64)
     if np.any(np.diff(idx) < 0) or (len(idx) and (idx[0] < 0 or idx[-1] > len(t))):
-        raise InputError(path, "ms_to_idx", f"non-decreasing event indices in [0, {len(t)}]",
-                         f"range [{idx.min()}, {idx.max()}]")
+        raise InputError(
+            path, "ms_to_idx", f"non-decreasing event indices in [0, {len(t)}]", f"range [{idx.min()}, {idx.max()}]"
+        )
     expect = np.searchsorted(t, np.arange(len(idx), dtype=np.int64) * 1000, side="left")
     bad = np.flatnonzero(expect != idx)
     if len(bad):
         m = int(bad[0])
-        raise InputError(path, "ms_to_idx", "the index of the first event at or after each millisecond of events/t",
-                         f"ms_to_idx[{m}] = {idx[m]}, events/t gives {expect[m]}")
+        raise InputError(
+            path,
+            "ms_to_idx",
+            "the index of the first event at or after each millisecond of events/t",
+            f"ms_to_idx[{m}] = {idx[m]}, events/t gives {expect[m]}",
+        )

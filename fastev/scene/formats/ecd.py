@@ -14,6 +14,7 @@ else the Event Camera Dataset's sensor, DAVIS240C, 240 x 180 (marked ``extra.sen
 outside it are an error asking for --width/--height). The APS frames are not imported as ground
 truth (they are not calibrated intensity). The path may be the folder or its events.txt.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -72,35 +73,56 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         extra["sensor_size"] = "the Event Camera Dataset's DAVIS240C, assumed (no images.txt)"
     clock = resolve_clock(rows[:, 0], opts.time_unit, ev_file)
     p = rows[:, 3]
-    events = EventStream.from_arrays(rows[:, 1], rows[:, 2], clock.seconds(rows[:, 0]), p, width=width,
-                                     height=height, source=str(ev_file), polarity=polarity_mode(p, ev_file),
-                                     sort=opts.sort)
+    events = EventStream.from_arrays(
+        rows[:, 1],
+        rows[:, 2],
+        clock.seconds(rows[:, 0]),
+        p,
+        width=width,
+        height=height,
+        source=str(ev_file),
+        polarity=polarity_mode(p, ev_file),
+        sort=opts.sort,
+    )
     camera = None
     if (folder / CALIB).is_file():
         calib = read_numeric_text(folder / CALIB, None, "fx fy cx cy k1 k2 p1 p2 k3")
         if calib.shape[0] != 1:
-            raise InputError(folder / CALIB, "calibration", "one line fx fy cx cy k1 k2 p1 p2 k3",
-                             f"{calib.shape[0]} lines")
+            raise InputError(
+                folder / CALIB, "calibration", "one line fx fy cx cy k1 k2 p1 p2 k3", f"{calib.shape[0]} lines"
+            )
         camera = camera_from_vector(calib[0], width, height, folder / CALIB)
     trajectory = None
     if (folder / GROUNDTRUTH).is_file():
         gt = read_numeric_text(folder / GROUNDTRUTH, 8, "t px py pz qx qy qz qw")
         if len(gt):
             trajectory = poses_from_quaternions(clock.seconds(gt[:, 0]), gt[:, 1:4], gt[:, 4:8], folder / GROUNDTRUTH)
-    return Recording(events=events, camera=camera, trajectory=trajectory, time_origin_s=clock.origin_s,
-                     name=folder.name, extra={"time_unit": clock.unit, **extra})
+    return Recording(
+        events=events,
+        camera=camera,
+        trajectory=trajectory,
+        time_origin_s=clock.origin_s,
+        name=folder.name,
+        extra={"time_unit": clock.unit, **extra},
+    )
 
 
-def _check_fits_davis240(rows: np.ndarray,  # [N, 4] t x y p as read
-                         where: Path) -> None:
+def _check_fits_davis240(
+    rows: np.ndarray,  # [N, 4] t x y p as read
+    where: Path,
+) -> None:
     """An InputError asking for the sensor size unless every event lies on the assumed DAVIS240C."""
     if not len(rows):
         return
     xmax, ymax = float(rows[:, 1].max()), float(rows[:, 2].max())
     if xmax >= ECD_SENSOR[0] or ymax >= ECD_SENSOR[1]:
-        raise InputError(where, "sensor size", f"--width W --height H (no images.txt records it, and the Event "
-                         f"Camera Dataset's {ECD_SENSOR[0]} x {ECD_SENSOR[1]} DAVIS240C does not hold these events)",
-                         f"x up to {xmax:g}, y up to {ymax:g}")
+        raise InputError(
+            where,
+            "sensor size",
+            f"--width W --height H (no images.txt records it, and the Event "
+            f"Camera Dataset's {ECD_SENSOR[0]} x {ECD_SENSOR[1]} DAVIS240C does not hold these events)",
+            f"x up to {xmax:g}, y up to {ymax:g}",
+        )
 
 
 def write(scene: Scene, dst: str | Path, *, overwrite: bool = False) -> dict:

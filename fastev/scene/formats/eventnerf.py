@@ -24,6 +24,7 @@ Conventions of EventNeRF's loader (data_loader_split.py, nerf_sample_ray_split.p
     intensity and as EventNeRF's metric reads its PNGs (it applies the gamma itself, log(v^2.2 + eps));
     writing stores 255 * I as 3-channel PNGs.
 """
+
 from __future__ import annotations
 
 import os
@@ -42,8 +43,16 @@ from ..trajectory import Trajectory, check_rigid
 from .base import Clock, ReadOptions, Recording, atomic_folder, polarity_mode, resolve_clock, sensor_size
 from .poses import load_npz_any, read_numeric_text
 
-__all__ = ["NAME", "detect", "read", "write", "parse_intrinsics", "intrinsics_rows", "EVENTNERF_POSES",
-           "EVENTNERF_SENSOR"]
+__all__ = [
+    "NAME",
+    "detect",
+    "read",
+    "write",
+    "parse_intrinsics",
+    "intrinsics_rows",
+    "EVENTNERF_POSES",
+    "EVENTNERF_SENSOR",
+]
 
 NAME = "eventnerf"
 #: EventNeRF's datasets hold 1001 poses evenly spaced over the recording; writing uses it by default
@@ -75,7 +84,7 @@ def detect(path: Path) -> bool:
 # ---------------------------------------------------------------------------------------------- intrinsics
 def _sensor_radii(cam: PinholeCamera, step: int = 4) -> np.ndarray:
     """[M] normalised radii of a grid of the sensor's pixels (every ``step`` pixels, plus the corners)."""
-    v, u = (a.ravel().astype(np.float64) for a in np.mgrid[0:cam.height:step, 0:cam.width:step])
+    v, u = (a.ravel().astype(np.float64) for a in np.mgrid[0 : cam.height : step, 0 : cam.width : step])
     u = np.concatenate([u, [0, cam.width - 1, 0, cam.width - 1]])
     v = np.concatenate([v, [0, 0, cam.height - 1, cam.height - 1]])
     r = np.sqrt(((u - cam.cx) / cam.fx) ** 2 + ((v - cam.cy) / cam.fy) ** 2)
@@ -88,8 +97,8 @@ def _fit_opencv_radial(k1: float, k2: float, base: PinholeCamera) -> tuple[tuple
     if k1 == 0 and k2 == 0:
         return (0.0,) * 5, 0.0
     r_d = _sensor_radii(base)
-    r_u = r_d / (1 + k1 * r_d ** 2 + k2 * r_d ** 4)
-    A = r_u[:, None] * np.stack([r_u ** 2, r_u ** 4, r_u ** 6], 1)
+    r_u = r_d / (1 + k1 * r_d**2 + k2 * r_d**4)
+    A = r_u[:, None] * np.stack([r_u**2, r_u**4, r_u**6], 1)
     b = r_d - r_u
     w = np.full(len(b), 1.0 / len(b))
     for _ in range(MINIMAX_ITERATIONS):
@@ -99,17 +108,22 @@ def _fit_opencv_radial(k1: float, k2: float, base: PinholeCamera) -> tuple[tuple
     return (float(c[0]), float(c[1]), 0.0, 0.0, float(c[2])), float(err)
 
 
-def _lawson_update(w: np.ndarray,         # [M] current weights, summing to 1
-                   residual: np.ndarray,  # [M] residuals of the weighted fit
-                   ) -> np.ndarray:
+def _lawson_update(
+    w: np.ndarray,  # [M] current weights, summing to 1
+    residual: np.ndarray,  # [M] residuals of the weighted fit
+) -> np.ndarray:
     """Lawson's reweighting: iterated weighted least squares converges to the minimax fit."""
     w = w * np.abs(residual)
     total = w.sum()
     return np.maximum(w / total, 1e-15) if total > 0 else np.full(len(w), 1.0 / len(w))
 
 
-def parse_intrinsics(rows: np.ndarray,  # [4, 4] or [5, 4] as in an EventNeRF intrinsics file
-                     width: int, height: int, where: str | Path) -> PinholeCamera:
+def parse_intrinsics(
+    rows: np.ndarray,  # [4, 4] or [5, 4] as in an EventNeRF intrinsics file
+    width: int,
+    height: int,
+    where: str | Path,
+) -> PinholeCamera:
     """EventNeRF's K (+ distortion row) -> fastev camera (principal point - 0.5, OpenCV distortion fit)."""
     camera, _ = _parse_intrinsics(rows, width, height, where)
     return camera
@@ -118,8 +132,9 @@ def parse_intrinsics(rows: np.ndarray,  # [4, 4] or [5, 4] as in an EventNeRF in
 def _parse_intrinsics(rows: np.ndarray, width: int, height: int, where: str | Path) -> tuple[PinholeCamera, float]:
     rows = np.asarray(rows, np.float64)
     if rows.shape not in ((4, 4), (5, 4)) or not np.all(np.isfinite(rows)):
-        raise InputError(where, "intrinsics", "a finite 4 x 4 K, optionally with a 5th row k1 k2 0 0",
-                         f"shape {list(rows.shape)}")
+        raise InputError(
+            where, "intrinsics", "a finite 4 x 4 K, optionally with a 5th row k1 k2 0 0", f"shape {list(rows.shape)}"
+        )
     K = rows[:3, :3]
     if abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0) or K[1, 0] != 0 or K[0, 1] != 0:
         raise InputError(where, "intrinsics", "K of the form fx 0 cx / 0 fy cy / 0 0 1", np.array2string(K.ravel()))
@@ -144,20 +159,20 @@ def intrinsics_rows(camera: PinholeCamera) -> tuple[np.ndarray, float]:
     rows[0, 2], rows[1, 2] = camera.cx + 0.5, camera.cy + 0.5
     if not camera.distorted:
         return rows, 0.0
-    v, u = (a.ravel().astype(np.float64) for a in np.mgrid[0:camera.height:4, 0:camera.width:4])
+    v, u = (a.ravel().astype(np.float64) for a in np.mgrid[0 : camera.height : 4, 0 : camera.width : 4])
     u = np.concatenate([u, [0, camera.width - 1, 0, camera.width - 1]])
     v = np.concatenate([v, [0, 0, camera.height - 1, camera.height - 1]])
     xu, yu = camera.undistort_points(u, v, iterations=50)
     xd, yd = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
-    r2 = xd ** 2 + yd ** 2
-    B = np.stack([r2, r2 ** 2], 1)
+    r2 = xd**2 + yd**2
+    B = np.stack([r2, r2**2], 1)
     target = np.concatenate([xu * camera.fx, yu * camera.fy])
     k = np.zeros(2)
     w = np.full(len(target), 1.0 / len(target))
     for _ in range(MINIMAX_ITERATIONS):
         scale = 1 + B @ k
         model = np.concatenate([xd / scale * camera.fx, yd / scale * camera.fy])
-        J = -np.concatenate([(xd * camera.fx / scale ** 2)[:, None] * B, (yd * camera.fy / scale ** 2)[:, None] * B])
+        J = -np.concatenate([(xd * camera.fx / scale**2)[:, None] * B, (yd * camera.fy / scale**2)[:, None] * B])
         step, *_ = np.linalg.lstsq(J * np.sqrt(w)[:, None], (target - model) * np.sqrt(w), rcond=None)
         k += step
         scale = 1 + B @ k
@@ -195,15 +210,23 @@ def _read_poses(split: Path) -> tuple[np.ndarray, list[Path]]:
 def _read_camera(split: Path, count: int, width: int, height: int) -> tuple[PinholeCamera, float]:
     files = _files(split / "intrinsics", ("*.txt",))
     if len(files) not in (1, count):
-        raise InputError(split / "intrinsics", "intrinsics/*.txt", f"one file per pose ({count}) or a single one",
-                         f"{len(files)} files")
+        raise InputError(
+            split / "intrinsics",
+            "intrinsics/*.txt",
+            f"one file per pose ({count}) or a single one",
+            f"{len(files)} files",
+        )
     first = read_numeric_text(files[0], 4, "EventNeRF intrinsics (4 numbers a line)")
     camera, err = _parse_intrinsics(first, width, height, files[0])
     for f in files[1:]:
         rows = read_numeric_text(f, 4, "EventNeRF intrinsics (4 numbers a line)")
         if rows.shape != first.shape or not np.allclose(rows, first, rtol=1e-6, atol=1e-9):
-            raise InputError(f, "intrinsics", f"the same intrinsics as {files[0].name} (fastev has one camera "
-                             "per scene)", "different values")
+            raise InputError(
+                f,
+                "intrinsics",
+                f"the same intrinsics as {files[0].name} (fastev has one camera per scene)",
+                "different values",
+            )
     return camera, err
 
 
@@ -268,8 +291,9 @@ def _read_image(f: Path, width: int, height: int) -> tuple[np.ndarray, np.ndarra
     return (img.astype(np.float32) / 255.0).astype(np.float32), mask
 
 
-def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, width: int, height: int
-             ) -> tuple[GroundTruth | None, str | None]:
+def _read_gt(
+    root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, width: int, height: int
+) -> tuple[GroundTruth | None, str | None]:
     """Ground truth from the first of GT_SPLITS with images that are not all black; view i of V at
     i / (V - 1) * max(t)."""
     for name in GT_SPLITS:
@@ -284,13 +308,18 @@ def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, 
         if len(empty) == len(imgs):
             continue  # zero-byte placeholders: names only, no ground truth
         if empty:
-            raise InputError(empty[0], "image", f"images in every file of {split / 'rgb'} or placeholders "
-                             "(zero-byte files) in all of them", "an empty file among images")
+            raise InputError(
+                empty[0],
+                "image",
+                f"images in every file of {split / 'rgb'} or placeholders (zero-byte files) in all of them",
+                "an empty file among images",
+            )
         if (split / "intrinsics").is_dir():
             other, _ = _read_camera(split, len(poses), width, height)
             if not np.allclose(other.K, camera.K) or not np.allclose(other.distortion, camera.distortion):
-                raise InputError(split / "intrinsics", "intrinsics", "the training split's intrinsics",
-                                 "different values")
+                raise InputError(
+                    split / "intrinsics", "intrinsics", "the training split's intrinsics", "different values"
+                )
         read = [_read_image(f, width, height) for f in imgs]
         if not any(im.any() for im, _ in read):
             continue  # the black stand-in frames written without ground truth carry none
@@ -300,8 +329,12 @@ def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, 
         masks = [m for _, m in read]
         v = len(poses)
         raw = np.linspace(0.0, t_end_raw, v) if v > 1 else np.array([t_end_raw])
-        gt = GroundTruth(times=clock.seconds(raw), poses=poses, intensity=np.stack([im for im, _ in read]),
-                         mask=np.stack(masks) if all(m is not None for m in masks) else None)
+        gt = GroundTruth(
+            times=clock.seconds(raw),
+            poses=poses,
+            intensity=np.stack([im for im, _ in read]),
+            mask=np.stack(masks) if all(m is not None for m in masks) else None,
+        )
         gt.validate(str(split), height, width)
         return gt, name
     return None, None
@@ -310,35 +343,60 @@ def _read_gt(root: Path, camera: PinholeCamera, t_end_raw: float, clock: Clock, 
 def read(path: Path, opts: ReadOptions) -> Recording:
     split = _split_dir(path)
     if split is None:
-        raise InputError(path, "layout", "an EventNeRF scene folder (<scene>/train/{pose,intrinsics,events,rgb}) "
-                         "or one split folder")
+        raise InputError(
+            path, "layout", "an EventNeRF scene folder (<scene>/train/{pose,intrinsics,events,rgb}) or one split folder"
+        )
     root = split.parent if split != path else path.parent
     poses, _ = _read_poses(split)
     width, height = sensor_size(opts, split, _image_size(split) or EVENTNERF_SENSOR)
     camera, fit_err = _read_camera(split, len(poses), width, height)
     arr, ev_where = _read_events(split)
     clock = resolve_clock(arr["t"], opts.time_unit, ev_where)
-    events = EventStream.from_arrays(arr["x"], arr["y"], clock.seconds(arr["t"]), arr["p"], width=width,
-                                     height=height, source=str(ev_where),
-                                     polarity=polarity_mode(arr["p"], ev_where), sort=opts.sort)
+    events = EventStream.from_arrays(
+        arr["x"],
+        arr["y"],
+        clock.seconds(arr["t"]),
+        arr["p"],
+        width=width,
+        height=height,
+        source=str(ev_where),
+        polarity=polarity_mode(arr["p"], ev_where),
+        sort=opts.sort,
+    )
     t_end_raw = float(np.max(arr["t"])) if len(arr["t"]) else 0.0
     f = len(poses)
     if f > 1 and t_end_raw <= 0:
-        raise InputError(ev_where, "t", "events after t = 0 (EventNeRF spaces poses over [0, max t])",
-                         f"max t = {t_end_raw}")
+        raise InputError(
+            ev_where, "t", "events after t = 0 (EventNeRF spaces poses over [0, max t])", f"max t = {t_end_raw}"
+        )
     raw_times = np.linspace(0.0, t_end_raw, f) if f > 1 else np.array([t_end_raw])
     trajectory = Trajectory(clock.seconds(raw_times), poses, source=str(split / "pose"))
     gt, gt_split = _read_gt(root, camera, t_end_raw, clock, width, height)
     extra = {"time_unit": clock.unit, "eventnerf_split": split.name, "eventnerf_distortion_fit_px": fit_err}
     if gt_split:
         extra["eventnerf_gt_split"] = gt_split
-    return Recording(events=events, camera=camera, trajectory=trajectory, gt=gt, time_origin_s=clock.origin_s,
-                     name=root.name, extra=extra)
+    return Recording(
+        events=events,
+        camera=camera,
+        trajectory=trajectory,
+        gt=gt,
+        time_origin_s=clock.origin_s,
+        name=root.name,
+        extra=extra,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- writing
-def _write_split(d: Path, poses: np.ndarray, rows: np.ndarray, images: np.ndarray | None,
-                 events_file: Path | None, events: dict[str, np.ndarray] | None, height: int, width: int) -> Path:
+def _write_split(
+    d: Path,
+    poses: np.ndarray,
+    rows: np.ndarray,
+    images: np.ndarray | None,
+    events_file: Path | None,
+    events: dict[str, np.ndarray] | None,
+    height: int,
+    width: int,
+) -> Path:
     """One split folder; ``images`` [V, H, W, 3] uint8 RGB (None: black frames, names only)."""
     for sub in ("intrinsics", "pose", "events", "rgb"):
         (d / sub).mkdir(parents=True)
@@ -382,16 +440,27 @@ def write(scene: Scene, dst: str | Path, *, n_poses: int | None = None, overwrit
     if f < 2:
         raise InputError("options", "n_poses", "at least 2 poses", str(f))
     if len(ev) < 2 or ev.duration <= 0:
-        raise InputError(ev.source, "t", "events spanning a positive time (EventNeRF spaces poses over it)",
-                         f"{len(ev)} events over {ev.duration} s")
+        raise InputError(
+            ev.source,
+            "t",
+            "events spanning a positive time (EventNeRF spaces poses over it)",
+            f"{len(ev)} events over {ev.duration} s",
+        )
     rows, err = intrinsics_rows(scene.camera)
     if err > WRITE_TOLERANCE_PX:
-        raise InputError("camera", "distortion", f"a distortion that EventNeRF's k1, k2 reproduce within "
-                         f"{WRITE_TOLERANCE_PX} px", f"{err:.3f} px worst disagreement")
+        raise InputError(
+            "camera",
+            "distortion",
+            f"a distortion that EventNeRF's k1, k2 reproduce within {WRITE_TOLERANCE_PX} px",
+            f"{err:.3f} px worst disagreement",
+        )
     if (ev.width, ev.height) != EVENTNERF_SENSOR:
-        warnings.warn(f"EventNeRF's loader hard-codes a {EVENTNERF_SENSOR[0]} x {EVENTNERF_SENSOR[1]} sensor "
-                      f"(data_loader_split.py: H, W = 260, 346); this scene is {ev.width} x {ev.height}: "
-                      "set H, W there to match", stacklevel=2)
+        warnings.warn(
+            f"EventNeRF's loader hard-codes a {EVENTNERF_SENSOR[0]} x {EVENTNERF_SENSOR[1]} sensor "
+            f"(data_loader_split.py: H, W = 260, 346); this scene is {ev.width} x {ev.height}: "
+            "set H, W there to match",
+            stacklevel=2,
+        )
     t0 = ev.t_start
     times = t0 + np.linspace(0.0, 1.0, f) * ev.duration
     poses = traj.interpolate(times)
@@ -406,5 +475,12 @@ def write(scene: Scene, dst: str | Path, *, n_poses: int | None = None, overwrit
         else:
             pick = np.unique(np.linspace(0, f - 1, VALIDATION_VIEWS_WITHOUT_GT).round().astype(int))
             _write_split(tmp / "validation", poses[pick], rows, None, ev_file, None, ev.height, ev.width)
-    return {"path": str(dst), "poses": f, "t0_s": t0, "span_s": ev.duration, "events": len(ev),
-            "gt_views": 0 if gt is None else len(gt), "distortion_fit_px": err}
+    return {
+        "path": str(dst),
+        "poses": f,
+        "t0_s": t0,
+        "span_s": ev.duration,
+        "events": len(ev),
+        "gt_views": 0 if gt is None else len(gt),
+        "distortion_fit_px": err,
+    }

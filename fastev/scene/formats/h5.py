@@ -4,12 +4,13 @@ h5py is an optional dependency (extra ``h5``). ``hdf5plugin`` (same extra) regis
 compression filters (Blosc, Zstd, LZ4, ...) that DSEC's files use; it is imported when present.
 A dataset whose filter is not registered raises MissingDependencyError naming hdf5plugin.
 """
+
 from __future__ import annotations
 
 import contextlib
 import importlib
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -28,8 +29,9 @@ def _h5py():
     try:
         h5py = importlib.import_module("h5py")
     except ModuleNotFoundError:
-        raise MissingDependencyError("reading HDF5 event files needs h5py: pip install 'fastev[h5]' "
-                                     "(or pip install h5py hdf5plugin)") from None
+        raise MissingDependencyError(
+            "reading HDF5 event files needs h5py: pip install 'fastev[h5]' (or pip install h5py hdf5plugin)"
+        ) from None
     with contextlib.suppress(ModuleNotFoundError):
         importlib.import_module("hdf5plugin")
     return h5py
@@ -59,8 +61,10 @@ def check_filters(ds, where: Path, name: str) -> None:
         fid = int(plist.get_filter(i)[0])
         if fid not in _BUILTIN_FILTERS and not h5py.h5z.filter_avail(fid):
             label = _PLUGIN_NAMES.get(fid, f"HDF5 filter {fid}")
-            raise MissingDependencyError(f"{where}: dataset {name} is {label}-compressed; reading it needs the "
-                                         "hdf5plugin package: pip install hdf5plugin (or 'fastev[h5]')")
+            raise MissingDependencyError(
+                f"{where}: dataset {name} is {label}-compressed; reading it needs the "
+                "hdf5plugin package: pip install hdf5plugin (or 'fastev[h5]')"
+            )
 
 
 def read_dataset(f, name: str, where: Path, ndim: int | None = None) -> np.ndarray:

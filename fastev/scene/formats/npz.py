@@ -5,6 +5,7 @@ fractional values are seconds, whole numbers microseconds). The sensor size is -
 else the file's ``width``/``height``, else an error. No intrinsics, no poses: pass --intrinsics and
 --poses. Writing stores t in seconds (float64) with width and height.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -51,8 +52,17 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         recorded = (_size_scalar(z, "width", path), _size_scalar(z, "height", path))
     width, height = sensor_size(opts, path, recorded)
     clock = resolve_clock(z["t"], opts.time_unit, path)
-    events = EventStream.from_arrays(z["x"], z["y"], clock.seconds(z["t"]), z["p"], width=width, height=height,
-                                     source=str(path), polarity=polarity_mode(z["p"], path), sort=opts.sort)
+    events = EventStream.from_arrays(
+        z["x"],
+        z["y"],
+        clock.seconds(z["t"]),
+        z["p"],
+        width=width,
+        height=height,
+        source=str(path),
+        polarity=polarity_mode(z["p"], path),
+        sort=opts.sort,
+    )
     return Recording(events=events, time_origin_s=clock.origin_s, name=path.stem, extra={"time_unit": clock.unit})
 
 

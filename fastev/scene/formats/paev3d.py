@@ -6,6 +6,7 @@ the file (ReadOptions.dataset / --h5-dataset names another). Timestamps follow R
 ``base.resolve_clock``). The file holds no sensor size (PAEv3d's own data: DVXplorer, 640 x 480),
 no intrinsics and no poses: give --width/--height, --intrinsics and --poses.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,8 +29,11 @@ DEFAULT_DATASET = "events"
 def _candidates(f) -> list[str]:
     h5py = _h5py()
     found: list[str] = []
-    f.visititems(lambda name, obj: found.append(name)
-                 if isinstance(obj, h5py.Dataset) and obj.ndim == 2 and obj.shape[1] == 4 else None)
+    f.visititems(
+        lambda name, obj: (
+            found.append(name) if isinstance(obj, h5py.Dataset) and obj.ndim == 2 and obj.shape[1] == 4 else None
+        )
+    )
     return found
 
 
@@ -48,8 +52,12 @@ def _dataset_name(f, path: Path, wanted: str | None) -> str:
     found = _candidates(f)
     if len(found) == 1:
         return found[0]
-    raise InputError(path, "dataset", "one N x 4 dataset [t, x, y, p] (name it with --h5-dataset)",
-                     f"candidates {found}" if found else f"top-level keys {sorted(f.keys())}")
+    raise InputError(
+        path,
+        "dataset",
+        "one N x 4 dataset [t, x, y, p] (name it with --h5-dataset)",
+        f"candidates {found}" if found else f"top-level keys {sorted(f.keys())}",
+    )
 
 
 def read(path: Path, opts: ReadOptions) -> Recording:
@@ -62,10 +70,20 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     t_raw = a[:, 0]
     clock = resolve_clock(t_raw, opts.time_unit, path, f"{name}[:, 0] (t)")
     where = f"{path}:{name}"
-    events = EventStream.from_arrays(a[:, 1], a[:, 2], clock.seconds(t_raw), a[:, 3], width=width, height=height,
-                                     source=where, polarity=polarity_mode(a[:, 3], where), sort=opts.sort)
-    return Recording(events=events, time_origin_s=clock.origin_s, name=path.stem,
-                     extra={"time_unit": clock.unit, "h5_dataset": name})
+    events = EventStream.from_arrays(
+        a[:, 1],
+        a[:, 2],
+        clock.seconds(t_raw),
+        a[:, 3],
+        width=width,
+        height=height,
+        source=where,
+        polarity=polarity_mode(a[:, 3], where),
+        sort=opts.sort,
+    )
+    return Recording(
+        events=events, time_origin_s=clock.origin_s, name=path.stem, extra={"time_unit": clock.unit, "h5_dataset": name}
+    )
 
 
 def write(scene: Scene, dst: str | Path, *, overwrite: bool = False) -> dict:

@@ -13,6 +13,7 @@ Intrinsics (pixels; pixel centres at integer coordinates, as OpenCV):
   * npz with ``intrinsics`` or ``K`` [3, 3] and optional ``distortion_params`` (Robust e-NeRF's
     camera_calibration.npz).
 """
+
 from __future__ import annotations
 
 import warnings
@@ -25,8 +26,16 @@ from ..camera import PinholeCamera
 from ..scene import load_npz
 from ..trajectory import Trajectory, quaternion_to_rotation
 
-__all__ = ["read_poses", "read_pose_text", "poses_from_quaternions", "read_intrinsics",
-           "camera_from_vector", "camera_from_matrix", "read_numeric_text", "load_npz_any"]
+__all__ = [
+    "read_poses",
+    "read_pose_text",
+    "poses_from_quaternions",
+    "read_intrinsics",
+    "camera_from_vector",
+    "camera_from_matrix",
+    "read_numeric_text",
+    "load_npz_any",
+]
 
 
 def read_numeric_text(path: Path, columns: int | None = None, what: str = "numbers") -> np.ndarray:
@@ -38,8 +47,9 @@ def read_numeric_text(path: Path, columns: int | None = None, what: str = "numbe
             warnings.filterwarnings("ignore", message="loadtxt: input contained no data")
             rows = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
     except ValueError as e:
-        raise InputError(path, "text", f"{what}, whitespace-separated",
-                         _first_bad_line(path, columns) or str(e).splitlines()[-1]) from None
+        raise InputError(
+            path, "text", f"{what}, whitespace-separated", _first_bad_line(path, columns) or str(e).splitlines()[-1]
+        ) from None
     if rows.size == 0:
         return np.zeros((0, columns or 0))
     if columns is not None and rows.shape[1] != columns:
@@ -68,10 +78,12 @@ def _first_bad_line(path: Path, columns: int | None) -> str | None:
     return None
 
 
-def poses_from_quaternions(t: np.ndarray,         # [F] seconds
-                           position: np.ndarray,  # [F, 3] metres, camera centre in the world
-                           quat: np.ndarray,      # [F, 4] x y z w, camera-to-world rotation
-                           where: str | Path) -> Trajectory:
+def poses_from_quaternions(
+    t: np.ndarray,  # [F] seconds
+    position: np.ndarray,  # [F, 3] metres, camera centre in the world
+    quat: np.ndarray,  # [F, 4] x y z w, camera-to-world rotation
+    where: str | Path,
+) -> Trajectory:
     """A Trajectory from positions and quaternions; quaternions far from unit length are an error."""
     t = np.asarray(t, np.float64)
     position = np.asarray(position, np.float64)
@@ -120,16 +132,22 @@ def read_poses(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:
     if all(k in z for k in robust):
         t = np.asarray(z["T_wc_timestamp"], np.float64) * 1e-9 - time_origin_s
         return poses_from_quaternions(t, z["T_wc_position"], z["T_wc_orientation"], path)
-    raise InputError(path, "arrays", "timestamps + poses (seconds, [F, 4, 4] camera-to-world) or "
-                     "T_wc_timestamp + T_wc_position + T_wc_orientation (Robust e-NeRF)", f"arrays {sorted(z)}")
+    raise InputError(
+        path,
+        "arrays",
+        "timestamps + poses (seconds, [F, 4, 4] camera-to-world) or "
+        "T_wc_timestamp + T_wc_position + T_wc_orientation (Robust e-NeRF)",
+        f"arrays {sorted(z)}",
+    )
 
 
 def camera_from_vector(v: np.ndarray, width: int, height: int, where: str | Path) -> PinholeCamera:
     """``fx fy cx cy [k1 k2 p1 p2 [k3]]`` -> PinholeCamera."""
     v = np.asarray(v, np.float64).ravel()
     if len(v) not in (4, 8, 9):
-        raise InputError(where, "intrinsics", "fx fy cx cy, optionally followed by k1 k2 p1 p2 [k3]",
-                         f"{len(v)} numbers")
+        raise InputError(
+            where, "intrinsics", "fx fy cx cy, optionally followed by k1 k2 p1 p2 [k3]", f"{len(v)} numbers"
+        )
     dist = tuple(v[4:]) + (0.0,) * (9 - len(v)) if len(v) > 4 else (0.0,) * 5
     try:
         return PinholeCamera(*map(float, v[:4]), int(width), int(height), dist)
@@ -140,10 +158,19 @@ def camera_from_vector(v: np.ndarray, width: int, height: int, where: str | Path
 def camera_from_matrix(K: np.ndarray, dist, width: int, height: int, where: str | Path) -> PinholeCamera:
     """[3, 3] K (+ up to 5 OpenCV coefficients) -> PinholeCamera, checking K's form."""
     K = np.asarray(K, np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0) \
-            or K[1, 0] != 0:
-        raise InputError(where, "intrinsics", "a 3 x 3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]",
-                         np.array2string(K.ravel(), precision=4))
+    if (
+        K.shape != (3, 3)
+        or not np.all(np.isfinite(K))
+        or abs(K[2, 2] - 1) > 1e-9
+        or np.any(K[2, :2] != 0)
+        or K[1, 0] != 0
+    ):
+        raise InputError(
+            where,
+            "intrinsics",
+            "a 3 x 3 matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]",
+            np.array2string(K.ravel(), precision=4),
+        )
     dist = np.asarray(dist if dist is not None else [], np.float64).ravel()
     if len(dist) > 5:
         raise InputError(where, "distortion", "at most 5 OpenCV coefficients k1 k2 p1 p2 k3", f"{len(dist)}")
@@ -175,5 +202,9 @@ def read_intrinsics(path: str | Path, width: int, height: int) -> PinholeCamera:
         return camera_from_matrix(rows, None, width, height, path)
     if rows.shape in ((4, 4), (5, 4)):
         return parse_intrinsics(rows, width, height, path)
-    raise InputError(path, "intrinsics", "one line fx fy cx cy [k1 k2 p1 p2 k3], a 3 x 3 K, or EventNeRF's 4 x 4 "
-                     "(+ distortion row)", f"{rows.shape[0]} lines of {rows.shape[1]} numbers")
+    raise InputError(
+        path,
+        "intrinsics",
+        "one line fx fy cx cy [k1 k2 p1 p2 k3], a 3 x 3 K, or EventNeRF's 4 x 4 (+ distortion row)",
+        f"{rows.shape[0]} lines of {rows.shape[1]} numbers",
+    )

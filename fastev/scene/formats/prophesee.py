@@ -12,6 +12,7 @@ header's ``% geometry WxH`` (or ``% format ...;width=W;height=H``, or ``% width`
 else, for older headers that only name the camera plugin, the plugin's sensor as Metavision's own
 table has it (LEGACY_PLUGIN_SIZES). RAW and DAT files carry no intrinsics; triggers are not read.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -37,11 +38,16 @@ FORMAT_NAMES = {"EVT2": "2.0", "EVT2.0": "2.0", "EVT21": "2.1", "EVT2.1": "2.1",
 #: (width, height) of the cameras that headers without a geometry line name by plugin (Metavision's
 #: table for such legacy RAW files)
 LEGACY_PLUGIN_SIZES = {
-    "hal_plugin_gen3_fx3": (640, 480), "hal_plugin_gen31_fx3": (640, 480), "hal_plugin_gen31_evk2": (640, 480),
-    "hal_plugin_gen31_evk3": (640, 480), "hal_plugin_gen4_fx3": (1280, 720), "hal_plugin_gen4_evk2": (1280, 720),
-    "hal_plugin_gen41_evk2": (1280, 720), "hal_plugin_gen41_evk3": (1280, 720),
+    "hal_plugin_gen3_fx3": (640, 480),
+    "hal_plugin_gen31_fx3": (640, 480),
+    "hal_plugin_gen31_evk2": (640, 480),
+    "hal_plugin_gen31_evk3": (640, 480),
+    "hal_plugin_gen4_fx3": (1280, 720),
+    "hal_plugin_gen4_evk2": (1280, 720),
+    "hal_plugin_gen41_evk2": (1280, 720),
+    "hal_plugin_gen41_evk3": (1280, 720),
 }
-HEADER_LIMIT = 1 << 16   # the most bytes of '%' header lines read (Metavision writes well under 1 KiB)
+HEADER_LIMIT = 1 << 16  # the most bytes of '%' header lines read (Metavision writes well under 1 KiB)
 
 
 @dataclass
@@ -77,15 +83,20 @@ def read_header(path: Path) -> RawHeader:
     with open(path, "rb") as f:
         data = f.read(HEADER_LIMIT)
     hdr, pos = RawHeader(), 0
-    while pos < len(data) and data[pos:pos + 1] == b"%":
+    while pos < len(data) and data[pos : pos + 1] == b"%":
         end = data.find(b"\n", pos)
         if end < 0:
-            raise InputError(path, "header", "a text header of complete '%' lines followed by the event data",
-                             f"over {HEADER_LIMIT:,} bytes of header lines" if len(data) == HEADER_LIMIT else
-                             f"the file ends inside header line {data[pos:pos + 40]!r} (truncated inside the header)")
-        line = data[pos + 1:end].decode("utf-8", "replace").strip()
+            raise InputError(
+                path,
+                "header",
+                "a text header of complete '%' lines followed by the event data",
+                f"over {HEADER_LIMIT:,} bytes of header lines"
+                if len(data) == HEADER_LIMIT
+                else f"the file ends inside header line {data[pos : pos + 40]!r} (truncated inside the header)",
+            )
+        line = data[pos + 1 : end].decode("utf-8", "replace").strip()
         pos = end + 1
-        if line == "end":   # Metavision's explicit end of header: the data may begin with a '%' byte
+        if line == "end":  # Metavision's explicit end of header: the data may begin with a '%' byte
             break
         key, _, value = line.partition(" ")
         if key:
@@ -98,17 +109,27 @@ def read_header(path: Path) -> RawHeader:
     fmt_name, *fmt_opts = [s.strip() for s in fmt.split(";")] if fmt else [""]
     versions = {v for v in (k.get("evt"), FORMAT_NAMES.get(fmt_name.upper(), fmt_name) if fmt_name else None) if v}
     if len(versions) > 1:
-        raise InputError(path, "header", "one encoding ('% evt' and '% format' lines that agree)",
-                         f"'% evt {k.get('evt')}' and '% format {fmt}'")
-    hdr.version = versions.pop() if versions else k.get("Version")   # DAT headers say '% Version 2'
+        raise InputError(
+            path,
+            "header",
+            "one encoding ('% evt' and '% format' lines that agree)",
+            f"'% evt {k.get('evt')}' and '% format {fmt}'",
+        )
+    hdr.version = versions.pop() if versions else k.get("Version")  # DAT headers say '% Version 2'
     opts = dict(o.partition("=")[::2] for o in fmt_opts)
     geometry = re.fullmatch(r"(\d+)\s*x\s*(\d+)", k.get("geometry", ""))
-    for source, pair in (("the header's '% geometry' line", geometry and _size_pair(geometry[1], geometry[2])),
-                         ("the header's '% format' line", _size_pair(opts.get("width", ""), opts.get("height", ""))),
-                         ("the header's '% width' and '% height' lines",
-                          _size_pair(k.get("width", k.get("Width", "")), k.get("height", k.get("Height", "")))),
-                         (f"the sensor of the camera plugin {k.get('plugin_name')} that the header names",
-                          LEGACY_PLUGIN_SIZES.get(k.get("plugin_name", "")))):
+    for source, pair in (
+        ("the header's '% geometry' line", geometry and _size_pair(geometry[1], geometry[2])),
+        ("the header's '% format' line", _size_pair(opts.get("width", ""), opts.get("height", ""))),
+        (
+            "the header's '% width' and '% height' lines",
+            _size_pair(k.get("width", k.get("Width", "")), k.get("height", k.get("Height", ""))),
+        ),
+        (
+            f"the sensor of the camera plugin {k.get('plugin_name')} that the header names",
+            LEGACY_PLUGIN_SIZES.get(k.get("plugin_name", "")),
+        ),
+    ):
         if pair:
             hdr.size, hdr.size_from = pair, source
             break
@@ -119,8 +140,9 @@ def _module(name: str, what: str):
     try:
         return importlib.import_module(name)
     except ModuleNotFoundError:
-        raise MissingDependencyError(f"reading {what} needs the {name} package: {INSTALL} "
-                                     f"(or pip install {name})") from None
+        raise MissingDependencyError(
+            f"reading {what} needs the {name} package: {INSTALL} (or pip install {name})"
+        ) from None
 
 
 def _decode_evt3(path: Path) -> tuple[np.ndarray, ...]:
@@ -138,8 +160,13 @@ def _faery_error(path: Path, err: Exception, width: int, height: int) -> InputEr
     m = re.match(r"([xy]) overflow", msg)
     if m:
         axis = m[1]
-        return InputError(path, axis, f"{'columns' if axis == 'x' else 'rows'} inside the {width} x {height} "
-                          "sensor (the header's size, or --width/--height)", msg)
+        return InputError(
+            path,
+            axis,
+            f"{'columns' if axis == 'x' else 'rows'} inside the {width} x {height} "
+            "sensor (the header's size, or --width/--height)",
+            msg,
+        )
     return InputError(path, "file", "a readable Prophesee recording", msg)
 
 
@@ -149,7 +176,7 @@ def _faery_header_length(path: Path) -> int:
     with open(path, "rb") as f:
         data = f.read(HEADER_LIMIT)
     pos = 0
-    while data[pos:pos + 1] == b"%" and (end := data.find(b"\n", pos)) >= 0:
+    while data[pos : pos + 1] == b"%" and (end := data.find(b"\n", pos)) >= 0:
         try:
             data[pos:end].decode("utf-8")
         except UnicodeDecodeError:
@@ -161,17 +188,22 @@ def _faery_header_length(path: Path) -> int:
 def _decode_faery(path: Path, hdr: RawHeader, width: int, height: int, version: str) -> tuple[np.ndarray, ...]:
     """[N] t (us), x, y, p (0/1) decoded by faery (EVT 2.0 RAW or DAT), checked against the sensor size."""
     _module("faery", "EVT 2.0 RAW and DAT files")
-    if _faery_header_length(path) != hdr.length:   # data after '% end' that begins like a header line
-        raise InputError(path, "header", "event data that faery can tell from the header (its decoder ignores "
-                         "'% end')", f"the data after '% end' at byte {hdr.length} reads as one more header line")
+    if _faery_header_length(path) != hdr.length:  # data after '% end' that begins like a header line
+        raise InputError(
+            path,
+            "header",
+            "event data that faery can tell from the header (its decoder ignores '% end')",
+            f"the data after '% end' at byte {hdr.length} reads as one more header line",
+        )
     # faery's file decoders themselves: its stream wrapper refuses DAT files of 2D events (Gen1, N-CARS)
     ext = importlib.import_module("faery.extension")
     try:
         if version.startswith("dat"):
             with ext.dat.Decoder(str(path), (width, height), version) as dec:
                 if dec.event_type not in ("cd", "2d"):
-                    raise InputError(path, "event type", "CD or 2D events (type byte 0x0C or 0x00)",
-                                     f"{dec.event_type} events")
+                    raise InputError(
+                        path, "event type", "CD or 2D events (type byte 0x0C or 0x00)", f"{dec.event_type} events"
+                    )
                 chunks = [c for c in dec if len(c)]
             polarity = "payload"
         else:
@@ -183,7 +215,7 @@ def _decode_faery(path: Path, hdr: RawHeader, width: int, height: int, version: 
     if not chunks:
         return tuple(np.zeros(0, np.int64) for _ in range(4))
     a = np.concatenate(chunks)
-    return a["t"], a["x"], a["y"], np.minimum(a[polarity], 1)   # a DAT payload above 1 is ON, as faery reads it
+    return a["t"], a["x"], a["y"], np.minimum(a[polarity], 1)  # a DAT payload above 1 is ON, as faery reads it
 
 
 def decode(path: Path, hdr: RawHeader, width: int, height: int) -> tuple[np.ndarray, ...]:
@@ -201,9 +233,13 @@ def _check_inside(path: Path, x: np.ndarray, y: np.ndarray, width: int, height: 
     for axis, a, lim in (("x", x, width), ("y", y, height)):
         if len(a) and int(a.max()) >= lim:
             i = int(np.argmax(a >= lim))
-            raise InputError(path, axis, f"{'columns' if axis == 'x' else 'rows'} inside the {width} x {height} "
-                             f"sensor ({size_from}); pass the true size with --width/--height",
-                             f"{axis}[{i}] = {int(a[i])}")
+            raise InputError(
+                path,
+                axis,
+                f"{'columns' if axis == 'x' else 'rows'} inside the {width} x {height} "
+                f"sensor ({size_from}); pass the true size with --width/--height",
+                f"{axis}[{i}] = {int(a[i])}",
+            )
 
 
 def read(path: Path, opts: ReadOptions) -> Recording:
@@ -217,33 +253,57 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         data_start = hdr.length + 2
     else:
         if hdr.version not in ENCODINGS:
-            said = f"'% evt {hdr.keys['evt']}'" if "evt" in hdr.keys else (
-                f"'% format {hdr.keys['format']}'" if "format" in hdr.keys else "no '% evt' or '% format' line")
-            raise InputError(path, "encoding", "EVT 2.0 or EVT 3.0 ('% evt 2.0' / '% evt 3.0' in the header; "
-                             "fastev reads no other Prophesee encoding)", said)
+            said = (
+                f"'% evt {hdr.keys['evt']}'"
+                if "evt" in hdr.keys
+                else (f"'% format {hdr.keys['format']}'" if "format" in hdr.keys else "no '% evt' or '% format' line")
+            )
+            raise InputError(
+                path,
+                "encoding",
+                "EVT 2.0 or EVT 3.0 ('% evt 2.0' / '% evt 3.0' in the header; "
+                "fastev reads no other Prophesee encoding)",
+                said,
+            )
         name, word = ENCODINGS[hdr.version]
         data_start = hdr.length
     n_bytes = path.stat().st_size - data_start
     if n_bytes <= 0:
-        raise InputError(path, "events", "event data after the header",
-                         f"nothing after the {hdr.length}-byte header (an empty recording, or a file cut at its "
-                         "header)")
+        raise InputError(
+            path,
+            "events",
+            "event data after the header",
+            f"nothing after the {hdr.length}-byte header (an empty recording, or a file cut at its header)",
+        )
     if n_bytes % word:
-        raise InputError(path, "file", f"whole {8 * word}-bit {name} words after the header (a complete recording)",
-                         f"{n_bytes:,} data bytes, {n_bytes % word} past the last whole word: the file was cut "
-                         "mid-word (truncated)")
+        raise InputError(
+            path,
+            "file",
+            f"whole {8 * word}-bit {name} words after the header (a complete recording)",
+            f"{n_bytes:,} data bytes, {n_bytes % word} past the last whole word: the file was cut mid-word (truncated)",
+        )
     rule = "its header has no '% geometry' line and names no camera whose sensor size fastev knows"
     width, height = sensor_size(opts, path, hdr.size, rule=rule)
     size_from = "--width/--height" if opts.width is not None else hdr.size_from
     t, x, y, p = decode(path, hdr, width, height)
     if len(t) == 0:
-        raise InputError(path, "events", "at least one CD (change detection) event",
-                         f"none in {n_bytes // word:,} {name} words")
+        raise InputError(
+            path, "events", "at least one CD (change detection) event", f"none in {n_bytes // word:,} {name} words"
+        )
     _check_inside(path, x, y, width, height, size_from)
     t = np.asarray(t).astype(np.int64)
     clock = Clock(scale=1e-6, origin=int(t[0]), unit="us")
-    events = EventStream.from_arrays(x, y, clock.seconds(t), np.asarray(p).astype(np.int8), width=width,
-                                     height=height, source=str(path), polarity="binary", sort=opts.sort)
+    events = EventStream.from_arrays(
+        x,
+        y,
+        clock.seconds(t),
+        np.asarray(p).astype(np.int8),
+        width=width,
+        height=height,
+        source=str(path),
+        polarity="binary",
+        sort=opts.sort,
+    )
     extra = {"time_unit": "us", "encoding": name, "sensor_size_from": size_from}
     if hdr.keys.get("plugin_name"):
         extra["camera_model"] = hdr.keys["plugin_name"]

@@ -14,6 +14,7 @@ their mean as the scene's contrast threshold (both kept in ``extra``). The posed
 are not imported. The path may be the folder or its raw_events.npz. A missing array is an error
 that lists the arrays found.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -45,8 +46,7 @@ def detect(path: Path) -> bool:
 def _need(z: dict, keys: tuple[str, ...], where: Path) -> None:
     missing = [k for k in keys if k not in z]
     if missing:
-        raise InputError(where, missing[0], f"arrays {', '.join(keys)} (Robust e-NeRF's names)",
-                         f"arrays {sorted(z)}")
+        raise InputError(where, missing[0], f"arrays {', '.join(keys)} (Robust e-NeRF's names)", f"arrays {sorted(z)}")
 
 
 def _scalar(z: dict, key: str, where: Path) -> float:
@@ -66,8 +66,9 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     model = str(cal["distortion_model"]) if "distortion_model" in cal else "plumb_bob"
     dist = np.asarray(cal.get("distortion_params", np.zeros(0)), np.float64).ravel()
     if len(dist) and model != "plumb_bob":
-        raise InputError(cal_file, "distortion_model", "plumb_bob (radial-tangential; fastev has no fisheye model)",
-                         repr(model))
+        raise InputError(
+            cal_file, "distortion_model", "plumb_bob (radial-tangential; fastev has no fisheye model)", repr(model)
+        )
     camera = camera_from_matrix(cal["intrinsics"], dist, width, height, cal_file)
 
     z = load_npz_any(ev_file)
@@ -79,15 +80,25 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         raise InputError(ev_file, "timestamp", "integer nanoseconds", f"dtype {ts.dtype}")
     clock = Clock(scale=1e-9, origin=int(ts[0]) if len(ts) else 0, unit="ns")
     pol = np.asarray(z["polarity"])
-    events = EventStream.from_arrays(pos[:, 0], pos[:, 1], clock.seconds(ts), pol.astype(np.int8), width=width,
-                                     height=height, source=str(ev_file), polarity="binary", sort=opts.sort)
+    events = EventStream.from_arrays(
+        pos[:, 0],
+        pos[:, 1],
+        clock.seconds(ts),
+        pol.astype(np.int8),
+        width=width,
+        height=height,
+        source=str(ev_file),
+        polarity="binary",
+        sort=opts.sort,
+    )
 
     trajectory = None
     if pose_file.is_file():
         pz = load_npz_any(pose_file)
         _need(pz, ("T_wc_position", "T_wc_orientation", "T_wc_timestamp"), pose_file)
-        trajectory = poses_from_quaternions(clock.seconds(np.asarray(pz["T_wc_timestamp"])), pz["T_wc_position"],
-                                            pz["T_wc_orientation"], pose_file)
+        trajectory = poses_from_quaternions(
+            clock.seconds(np.asarray(pz["T_wc_timestamp"])), pz["T_wc_position"], pz["T_wc_orientation"], pose_file
+        )
 
     extra: dict = {"time_unit": "ns"}
     c = None
@@ -100,5 +111,13 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     bayer = str(cal["bayer_pattern"]) if "bayer_pattern" in cal else ""
     if bayer not in ("", "RGGB"):
         raise InputError(cal_file, "bayer_pattern", "'' (monochrome) or 'RGGB'", repr(bayer))
-    return Recording(events=events, camera=camera, trajectory=trajectory, time_origin_s=clock.origin_s,
-                     contrast_threshold=c, color="bayer_rggb" if bayer else "mono", name=folder.name, extra=extra)
+    return Recording(
+        events=events,
+        camera=camera,
+        trajectory=trajectory,
+        time_origin_s=clock.origin_s,
+        contrast_threshold=c,
+        color="bayer_rggb" if bayer else "mono",
+        name=folder.name,
+        extra=extra,
+    )

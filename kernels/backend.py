@@ -44,13 +44,20 @@ _switch = threading.local()  # .enabled: this thread's value_checks state (absen
 
 
 class KernelInputError(ValueError):
-    """An argument handed to a kernel has the wrong device, dtype, shape or layout."""
+    """An argument handed to a kernel has the wrong device, dtype, shape or layout.
+
+    Also raised for a wrong value when the value checks are on (:func:`value_checks`). A
+    ``ValueError``: its message names the argument and what was expected.
+    """
 
 
 def force_reference() -> bool:
-    """True when ``FASTEV_KERNELS_REFERENCE=1``: public ops then run their torch reference.
+    """Whether the public ops run their torch reference instead of the kernels.
 
     Meant for debugging and for comparing against the kernels; never the default.
+
+    Returns:
+        True when ``FASTEV_KERNELS_REFERENCE=1``: public ops then run their torch reference.
     """
     return os.environ.get("FASTEV_KERNELS_REFERENCE", "0") == "1"
 
@@ -63,6 +70,13 @@ def first_order_backward(op: str):
     gradients whose own derivatives are silently zero -- torch's ``once_differentiable`` only raises
     when a gradient flowing in requires grad. This raises instead, naming ``op`` and the way out (its
     torch reference, ``FASTEV_KERNELS_REFERENCE=1``); an ordinary backward runs under ``no_grad``.
+
+    Args:
+        op: the op's name, as the error message gives it (e.g. ``"hash_encode"``).
+
+    Returns:
+        A decorator for ``backward(ctx, *grads)``: the wrapped backward raises ``RuntimeError`` when
+        called with grad mode on (``create_graph=True``), else runs under ``torch.no_grad()``.
     """
 
     def wrap(fn):
@@ -83,8 +97,20 @@ def first_order_backward(op: str):
 
 
 def check_int(name: str, v, low: int, high: int | None = None) -> int:
-    """``v`` as an int when it is an integer (numpy's too, never a bool) in [low, high] (``high`` None: no
-    upper bound); else a :class:`KernelInputError` naming ``name``."""
+    """Check a scalar integer argument of an op (host-side, no tensor involved).
+
+    Args:
+        name: the argument's name, for the error message.
+        v: the value: a Python or numpy integer (never a bool).
+        low: smallest value allowed.
+        high: largest value allowed; None: no upper bound.
+
+    Returns:
+        ``v`` as an int when it is an integer (numpy's too, never a bool) in [low, high].
+
+    Raises:
+        KernelInputError: naming ``name``, when ``v`` is not such an integer.
+    """
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low or (high is not None and v > high):
         bound = f"in [{low}, {high}]" if high is not None else f">= {low}"
         raise KernelInputError(f"{name}: expected an integer {bound}, got {v!r}")
@@ -92,7 +118,11 @@ def check_int(name: str, v, low: int, high: int | None = None) -> int:
 
 
 def value_checks_enabled() -> bool:
-    """Whether the ops check the values of their inputs in this thread (see :func:`value_checks`)."""
+    """Whether the ops check the values of their inputs in this thread (see :func:`value_checks`).
+
+    Returns:
+        True unless a :func:`value_checks` block of this thread turned the checks off.
+    """
     return getattr(_switch, "enabled", True)
 
 
@@ -118,6 +148,12 @@ def value_checks(enabled: bool):
     Nestable; the previous state comes back on exit, also after an exception. The state is per
     thread: other threads keep theirs.
 
+    Args:
+        enabled: True runs the value checks in the block, False skips them.
+
+    Yields:
+        Nothing (``with value_checks(False):`` binds no name); the switch holds until the block ends.
+
     Example::
 
         >>> with value_checks(False):
@@ -138,10 +174,21 @@ def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:
     """Raise :class:`KernelInputError` with the message of the first ``(bad, message)`` whose ``bad``
     (a 0-d bool tensor: "some value is wrong") is true; a ``None`` message only reports its flag. All
     flags come to the host in one transfer, so an op's value checks cost one synchronisation of a CUDA
-    stream, not one each. Returns the flags.
+    stream, not one each.
 
     Value checks are optional (:func:`value_checks`): a caller builds the flags only under ``if
-    value_checks_enabled():``, so that with the checks off no reduction is launched either."""
+    value_checks_enabled():``, so that with the checks off no reduction is launched either.
+
+    Args:
+        *checks: ``(bad, message)`` pairs: ``bad`` a 0-d (or one-element) bool tensor on the op's device,
+            ``message`` the error's text, or None for a flag the caller only wants to read.
+
+    Returns:
+        The flags, one bool per check, in order (``[]`` for no checks).
+
+    Raises:
+        KernelInputError: with the message of the first true flag that has one.
+    """
     if not checks:
         return []
     flags = torch.stack([bad.reshape(()) for bad, _ in checks]).tolist()
@@ -154,7 +201,18 @@ def check_values(*checks: tuple[torch.Tensor, str | None]) -> list[bool]:
 def fetch_checked(value: torch.Tensor, *checks: tuple[torch.Tensor, str | None]) -> int:
     """``int(value)`` of a 0-d integer tensor that an op needs on the host anyway (e.g. a packed size),
     brought there in the one transfer that also reads the flags of ``checks``: then the value checks cost
-    no synchronisation of their own. Raises as :func:`check_values` does (before returning)."""
+    no synchronisation of their own. Raises as :func:`check_values` does (before returning).
+
+    Args:
+        value: 0-d (or one-element) integer tensor on the op's device.
+        *checks: ``(bad, message)`` pairs, as :func:`check_values` takes them.
+
+    Returns:
+        ``int(value)``.
+
+    Raises:
+        KernelInputError: with the message of the first true flag that has one.
+    """
     got = torch.stack([value.reshape(()).to(torch.int64)] + [bad.reshape(()).to(torch.int64) for bad, _ in checks])
     first, *flags = got.tolist()
     for flag, (_, message) in zip(flags, checks):
@@ -172,7 +230,12 @@ def taichi_nonfinite_row():
     """Taichi function ``nonfinite_row(a, i, n)``: whether one of ``a[i, 0:n]`` (float32) is NaN or
     infinite, tested on the float bits, which fast math cannot fold away as it may ``x != x``. Shared by
     the kernels that must not let such a value index memory or steer a loop (built on first use, so that
-    Taichi is imported only when a kernel runs)."""
+    Taichi is imported only when a kernel runs).
+
+    Returns:
+        The ``@ti.func`` ``nonfinite_row(a, i, n)`` (``a`` a 2-D float32 ndarray, ``i`` its row, ``n`` a
+        compile-time column count), for use inside Taichi kernels only; cached: the same one every call.
+    """
     import taichi as ti
 
     @ti.func
@@ -186,7 +249,15 @@ def taichi_nonfinite_row():
 
 
 def ensure_taichi(device: torch.device) -> None:
-    """Initialise Taichi once, on the arch that matches ``device`` (cpu or cuda)."""
+    """Initialise Taichi once, on the arch that matches ``device`` (cpu or cuda).
+
+    Args:
+        device: the device of the tensors a kernel is about to read (``torch.device`` or its name).
+
+    Raises:
+        KernelInputError: for a device other than cpu or cuda, or when Taichi was already initialised
+            for the other one in this process (one arch per process).
+    """
     global _taichi_device
     kind = torch.device(device).type
     if kind not in ("cpu", "cuda"):
@@ -210,7 +281,11 @@ def ensure_taichi(device: torch.device) -> None:
 
 
 def taichi_arch_name() -> str | None:
-    """'cpu' or 'cuda' once Taichi is initialised, else None."""
+    """The arch Taichi was initialised for in this process.
+
+    Returns:
+        'cpu' or 'cuda' once Taichi is initialised, else None.
+    """
     return _taichi_device
 
 
@@ -238,6 +313,16 @@ def check_tensor(
 
     ``shape`` entries that are ``None`` match any size. Non-contiguous tensors are refused
     (Taichi and Warp read raw memory).
+
+    Args:
+        name: the argument's name, for the error message.
+        t: the tensor to check (anything else is refused).
+        dtype: the dtype, or a tuple of allowed dtypes; None: any.
+        shape: the sizes per dimension (``None`` entries: any size); None: any shape.
+        device: the device ``t`` must be on; None: any.
+
+    Raises:
+        KernelInputError: naming ``name``, for a non-tensor or a wrong dtype, shape, device or layout.
     """
     if not isinstance(t, torch.Tensor):
         raise KernelInputError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")

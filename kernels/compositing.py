@@ -327,10 +327,6 @@ def composite(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Composite packed samples along their rays; differentiable w.r.t. ``sigmas`` and ``values``.
 
-    Returns:
-        ``(color [R, C], depth [R] metres, opacity [R], weights [S])``; see the module docstring.
-        Rays without samples give zeros. Gradients flow from any of the four outputs.
-
     Value checks (``fastev_kernels.value_checks``): negative densities, ``t_ends < t_starts``, a
     ``(start, count)`` outside the samples and overlapping rays raise :class:`KernelInputError`
     (NaN densities pass). With the checks off, each ray's range is clamped into the samples
@@ -338,6 +334,24 @@ def composite(
     that overlap give whatever the kernel computes (a shared sample's weight and gradient are
     written by both rays' threads, the last write wins), and negative densities or reversed
     intervals are numeric only (negative optical depth, weights outside [0, 1]).
+
+    Args:
+        sigmas: [S] float32 density of each sample, 1/m, >= 0.
+        values: [S, C] float32 colour or log intensity of each sample (C >= 1 channels).
+        t_starts: [S] float32 start of each sample's interval, metres along its ray (no gradient).
+        t_ends: [S] float32 end of each sample's interval, metres (no gradient).
+        packed_info: [R, 2] int32 (index of the ray's first sample, number of samples) per ray; a ray's
+            samples contiguous and in order along it (:class:`~fastev_kernels.marching.PackedSamples`).
+        transmittance_threshold: samples whose transmittance ``T_i`` is below this get weight 0 (early
+            termination), in [0, 1).
+
+    Returns:
+        ``(color [R, C], depth [R] metres, opacity [R], weights [S])``; see the module docstring.
+        Rays without samples give zeros. Gradients flow from any of the four outputs.
+
+    Raises:
+        KernelInputError: for a wrong dtype, shape, device or layout, intervals that require grad, a
+            threshold outside [0, 1), and (value checks on) the values above.
 
     Example::
 

@@ -79,6 +79,16 @@ _MIN_DEPTH = 1e-8
 def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
     """K, the number of motion parameters per window of ``model``.
 
+    Args:
+        model: one of :data:`MODELS` (``"translation"``, ``"homography"``, ``"patch_flow"``, ``"grid_flow"``).
+        patch_grid: (rows, cols) of patches (patch_flow) or nodes (grid_flow); ignored by the others.
+
+    Returns:
+        K: 2 (translation), 8 (homography), ``2 * rows * cols`` (patch_flow, grid_flow).
+
+    Raises:
+        KernelInputError: for an unknown ``model``.
+
     >>> param_count("homography"), param_count("patch_flow", (4, 4))
     (8, 32)
     """
@@ -613,6 +623,27 @@ def warp_events(
     ``params`` only. Runs on the Warp device matching the tensors (cpu or cuda), all windows in one launch; with
     ``FASTEV_KERNELS_REFERENCE=1`` it runs the torch reference instead.
 
+    Args:
+        xs: [N] float32 pixel column of each event.
+        ys: [N] float32 pixel row of each event.
+        dts: [N] float32 time offset ``t_event - t_ref`` from its window's reference time (seconds, or
+            any unit: the velocities are per that unit).
+        weights: [N] float32 vote weight of each event (1, or its polarity), finite.
+        window_ids: [N] int32 window of each event, in [0, W).
+        params: [W, K] float32 motion parameters per window, K = :func:`param_count` of ``model``
+            (layouts in the module docstring); the one input with a gradient.
+        model: one of :data:`MODELS`.
+        height: image rows, pixels.
+        width: image columns, pixels.
+        patch_grid: (rows, cols) of patches (patch_flow) or nodes (grid_flow); ignored by the others.
+
+    Returns:
+        [W, height, width] float32 image of warped events (IWE) per window: the sum of the bilinear votes.
+
+    Raises:
+        KernelInputError: for a wrong dtype, shape, device or layout, a ``params`` width that does not
+            match ``model``, and (value checks on) the values above.
+
     >>> import torch
     >>> xs, ys = torch.tensor([2.0, 3.0]), torch.tensor([1.0, 1.0])
     >>> dts, ones = torch.tensor([0.0, 1.0]), torch.ones(2)
@@ -707,7 +738,18 @@ def grid_axis_stencil(
     n: int,  # grid_flow's nodes along that axis
 ) -> tuple[Tensor, Tensor, Tensor]:  # node i0, i1 [...] long, weight of i1 [...]
     """grid_flow's bilinear stencil along one axis (nodes spread over the image, positions outside
-    clamped to its border); :func:`grid_node_weights` is its product over the two axes."""
+    clamped to its border); :func:`grid_node_weights` is its product over the two axes.
+
+    Args:
+        x: [...] coordinate of each point along one image axis, pixels (pixel centres at integers).
+        size: the image's extent along that axis, pixels.
+        n: grid_flow's nodes along that axis (1: a constant, every point on node 0).
+
+    Returns:
+        ``(i0, i1, w)``: the two nodes around each point, [...] long each (``i1 = i0 + 1``; both 0 when
+        ``n`` is 1), and the weight of ``i1``, [...] in [0, 1] (that of ``i0`` is ``1 - w``), differentiable
+        in ``x``.
+    """
     if n == 1:
         zero = torch.zeros_like(x, dtype=torch.long)
         return zero, zero, torch.zeros_like(x)
@@ -726,6 +768,17 @@ def grid_node_weights(
     """The four grid_flow nodes around each point and their bilinear weights (summing to 1): the
     stencil the Warp kernel uses, for callers that need the field's nodes (e.g. events per node).
     Positions outside the image are clamped to its border; differentiable in the weights.
+
+    Args:
+        xs: [...] pixel column of each point.
+        ys: [...] pixel row of each point (the shape of ``xs``).
+        height: image rows, pixels.
+        width: image columns, pixels.
+        nodes: (rows, cols) of grid_flow's nodes.
+
+    Returns:
+        ``(idx, w)``: node indices [..., 4] long (``r * cols + c``: top-left, top-right, bottom-left,
+        bottom-right) and their weights [..., 4], summing to 1 over the last axis.
 
     >>> idx, w = grid_node_weights(torch.tensor([14.5]), torch.tensor([1.5]), 20, 30, (2, 2))
     >>> idx.tolist(), [round(v, 3) for v in w[0].tolist()]   # halfway across, a tenth of the way down
@@ -869,6 +922,14 @@ def iwe_contrast(
     parameters. The backward is hand-written (``_iwe_contrast_reference`` is the autograd one);
     no gradient flows into ``mask``. Negative mask weights raise :class:`KernelInputError` unless the
     value checks are off (``fastev_kernels.value_checks``); then they are numeric only.
+
+    Args:
+        iwe: [W, H, Wd] image of warped events per window (:func:`warp_events`'s output), float.
+        sigma: standard deviation of the Gaussian smoothing, pixels, in [0, 1000] (0: none).
+        mask: the pixels to use: [H, Wd] (every window) or [W, H, Wd], bool or weights >= 0; None: all.
+
+    Returns:
+        [W] variance of each smoothed IWE over the (masked, weighted) pixels, in squared vote units.
 
     >>> import torch
     >>> sharp = torch.zeros(1, 9, 9); sharp[0, 4, 4] = 4.0

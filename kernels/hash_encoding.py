@@ -380,6 +380,21 @@ def hash_encode(
     other points are unaffected. ``resolutions`` is range-checked whatever the switch says, once per
     tensor and version (a module's buffer: once).
 
+    Args:
+        positions: [N, 3] float32 points in the normalised unit cube [0, 1]^3 (values outside are clamped).
+        table: [L, 2**T, F] float32 trainable feature tables, one per level (the size a power of two).
+        resolutions: [L] int32 grid resolution per level, cells per axis, in [1, 2**24].
+        half_reads: interpolate a float16 copy of the table (see above); False: float32 reads.
+
+    Returns:
+        [N, L*F] float32 features, level-major (level 0's F features first); a transposed view of
+        [L*F, N] storage (``.contiguous()`` if needed).
+
+    Raises:
+        KernelInputError: for a wrong dtype, shape, device or layout, a table size that is not a power
+            of two, sizes that overflow 32-bit indices, resolutions out of range and (value checks on)
+            non-finite positions.
+
     Example::
 
         >>> import torch
@@ -446,6 +461,24 @@ class HashGridEncoding(torch.nn.Module):
     2048 cells per axis in geometric progression). The table is initialised uniform in
     ``[-init_scale, init_scale]``.
 
+    Args:
+        n_levels: L, the number of levels (1 to 1024).
+        n_features: F, features per level (1 to 1024); the output has ``out_dim = L * F`` features.
+        log2_table_size: T: each level's table has 2**T rows (0 to 30).
+        base_resolution: cells per axis of the coarsest level.
+        finest_resolution: cells per axis of the finest level (>= ``base_resolution``, at most 2**24);
+            level l has ``floor(base * b**l)`` cells with ``b = (finest / base) ** (1 / (L - 1))``.
+        init_scale: half-width of the uniform initialisation, >= 0, finite.
+        half_reads: the forward reads a float16 copy of the table (:func:`hash_encode`'s ``half_reads``).
+
+    Attributes:
+        table: ``torch.nn.Parameter`` [L, 2**T, F] float32, the feature tables.
+        resolutions: buffer [L] int32, cells per axis of each level.
+        out_dim: L * F, the width of the output.
+
+    Raises:
+        KernelInputError: for a setting out of range, or a table too large for 32-bit indices.
+
     Example::
 
         >>> enc = HashGridEncoding(n_levels=4, log2_table_size=12, finest_resolution=64)
@@ -485,9 +518,24 @@ class HashGridEncoding(torch.nn.Module):
         self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.int32))
 
     def forward(self, positions: Tensor) -> Tensor:  # [N, 3] in [0, 1] -> [N, L*F]
+        """Encode points: :func:`hash_encode` with this module's table and resolutions.
+
+        Args:
+            positions: [N, 3] float32 points in the normalised unit cube [0, 1]^3 (values outside are
+                clamped), on the module's device.
+
+        Returns:
+            [N, L*F] float32 features, level-major; differentiable in the table (and in ``positions``
+            when they require grad).
+        """
         return hash_encode(positions, self.table, self.resolutions, self.half_reads)
 
     def extra_repr(self) -> str:
+        """The module's settings in its ``repr``.
+
+        Returns:
+            ``n_levels=..., n_features=..., table_size=..., resolutions=[...]`` (and ``half_reads=True``).
+        """
         return (
             f"n_levels={self.n_levels}, n_features={self.n_features}, table_size={self.table.shape[1]}, "
             f"resolutions={self.resolutions.tolist()}" + (", half_reads=True" if self.half_reads else "")

@@ -79,7 +79,15 @@ class PackedSamples:
         rays_o: Tensor,  # [R, 3] float32 world origins
         rays_d: Tensor,  # [R, 3] float32 unit directions
     ) -> Tensor:
-        """World positions [S, 3] of the sample midpoints, metres."""
+        """World positions of the sample midpoints (no gradient flows through the intervals).
+
+        Args:
+            rays_o: [R, 3] float32 world origins of the rays the samples were marched on, metres.
+            rays_d: [R, 3] float32 unit directions of those rays.
+
+        Returns:
+            World positions [S, 3] of the sample midpoints, metres: ``o + (t_start + t_end) / 2 * d``.
+        """
         mid = (self.t_starts + self.t_ends) * 0.5
         return rays_o[self.ray_indices] + mid[:, None] * rays_d[self.ray_indices]
 
@@ -283,15 +291,23 @@ def march_rays(
     """March rays through the occupied cells of ``grid``; see the module docstring for the lattice.
 
     Args:
+        rays_o: [R, 3] float32 world origins, metres.
+        rays_d: [R, 3] float32 unit directions (the t of the samples are metres along them).
+        grid: the occupancy grid whose occupied cells (its ``bitfield``) keep samples, on the rays' device.
         near, far: clip range in metres along each ray (``0 <= near <= far``).
         step_size: lattice step in metres (the minimum step when ``cone_angle > 0``).
         max_samples_per_ray: at most this many samples per ray (the first ones).
-        jitter: per-ray offset of the lattice in steps (random during training).
+        jitter: [R] float32 per-ray offset of the lattice in steps, in [0, 1) (random during training);
+            None: 0.
         cone_angle: exponential stepping, step ``max(step_size, cone_angle * t)``; 0 = fixed steps.
 
     Returns:
         :class:`PackedSamples`; rays that miss the grid's outermost box have no samples, nor (with the
         value checks off) rays with a NaN or infinite entry or a jitter outside [0, 1).
+
+    Raises:
+        KernelInputError: for a wrong dtype, shape, device or layout, a setting out of range, more samples
+            than int32 indices hold, and (value checks on) the bad rays of the module docstring.
 
     Example::
 

@@ -138,7 +138,18 @@ class OccupancyGrid(torch.nn.Module):
         cells: Tensor,  # [N] int64 linear cell indices
         offsets: Tensor,  # [N, 3] float32 in [0, 1]: position inside the cell
     ) -> Tensor:
-        """World positions [N, 3] (metres) at ``offsets`` inside ``cells`` (0.5 = cell centre)."""
+        """World positions at ``offsets`` inside ``cells`` (0.5 = cell centre).
+
+        Args:
+            cells: [N] int64 linear cell indices (the module docstring's cell order), in [0, n_cells).
+            offsets: [N, 3] float32 in [0, 1]: position inside the cell along x, y, z.
+
+        Returns:
+            World positions [N, 3] (metres).
+
+        Raises:
+            KernelInputError: for a cell index outside [0, n_cells).
+        """
         if cells.numel() and not bool(((cells >= 0) & (cells < self.n_cells)).all()):
             raise KernelInputError(f"cells: expected cell indices in [0, {self.n_cells})")
         r = self.resolution
@@ -157,6 +168,12 @@ class OccupancyGrid(torch.nn.Module):
 
         Points outside the outermost cascade, and non-finite ones, are unoccupied. This is the lookup
         that ray marching performs on the bitfield, written in torch.
+
+        Args:
+            positions: [N, 3] float32 world positions, metres, on the grid's device.
+
+        Returns:
+            Occupancy [N] bool of the cell holding each point.
         """
         check_tensor("positions", positions, dtype=torch.float32, shape=(None, 3), device=self.density.device)
         cells, inside = self._cells_of(positions)
@@ -192,7 +209,7 @@ class OccupancyGrid(torch.nn.Module):
     ) -> int:
         """Mark occupied every visible cell that the rays cross between ``near`` and ``far`` metres,
         raising its moving maximum to the current threshold, so that the next rays through them march
-        samples again; returns the number of cells newly opened.
+        samples again.
 
         This is the way back for cells pruned while the field was young: once a cell is empty, no
         sample lands in it, no gradient raises its density, and :meth:`update` keeps it empty. A
@@ -207,6 +224,15 @@ class OccupancyGrid(torch.nn.Module):
         :class:`KernelInputError`; with the checks off such a ray opens no cell (the walk skips it;
         every walk is bounded by the visiting points anyway). A finite direction that is not unit
         is numeric only (the points ``o + t d`` visited are where they are).
+
+        Args:
+            rays_o: [N, 3] float32 world origins, metres, on the grid's device.
+            rays_d: [N, 3] float32 unit directions.
+            near: start of the stretch visited along each ray, metres (``0 <= near < far``).
+            far: its end, metres, finite.
+
+        Returns:
+            The number of cells newly opened (occupied now, empty before).
         """
         device = self.density.device
         check_tensor("rays_o", rays_o, dtype=torch.float32, shape=(None, 3), device=device)
@@ -267,7 +293,19 @@ class OccupancyGrid(torch.nn.Module):
         metres) enters a moving maximum, as instant-ngp: every visible cell decays by
         ``ema_decay`` and a sampled cell keeps ``max(old * decay, opacity)``. A cell is occupied
         when its value exceeds ``min(mean over visible cells, threshold) * (1 - FLAT_MARGIN)``.
-        Invisible cells (density -1) are never queried and stay empty. Returns True when it updated.
+        Invisible cells (density -1) are never queried and stay empty.
+
+        Args:
+            step: the training step (it decides whether the grid acts, and the warm-up).
+            density_fn: the field's density: [M, 3] float32 world positions (metres) -> [M] sigma (1/m);
+                NaN counts as empty this time, negative as 0.
+            step_size: marching step in metres, which turns a density into an opacity.
+
+        Returns:
+            True when it updated (a step it acts on), else False.
+
+        Raises:
+            KernelInputError: for a ``step_size`` that is not a finite number > 0.
         """
         if not 0.0 < step_size < math.inf:
             raise KernelInputError(f"step_size: expected a finite number > 0 metres, got {step_size}")
@@ -314,6 +352,18 @@ class OccupancyGrid(torch.nn.Module):
         A camera sees a point when it lies more than ``near`` metres in front of it (camera z)
         and projects inside its ``width`` x ``height`` pixel image (``0 <= u < width``,
         ``0 <= v < height``).
+
+        Args:
+            K: [3, 3] float32 pinhole intrinsics, pixels (shared by every camera).
+            c2w: [M, 4, 4] float32 camera-to-world poses (metres), OpenCV axes (x right, y down, z
+                forward), at least one.
+            width: image columns, pixels.
+            height: image rows, pixels.
+            near: distance in front of a camera (along its z, metres) below which it sees nothing.
+
+        Raises:
+            KernelInputError: for a wrong dtype, shape or device, no camera, sizes < 1, a ``near`` that is
+                not finite and >= 0, or non-finite intrinsics or poses.
         """
         device = self.density.device
         check_tensor("K", K, dtype=torch.float32, shape=(3, 3), device=device)
@@ -344,7 +394,11 @@ class OccupancyGrid(torch.nn.Module):
         self._pack()
 
     def occupancy_fraction(self) -> float:
-        """Fraction of all cells (every cascade) that are occupied."""
+        """Fraction of all cells (every cascade) that are occupied.
+
+        Returns:
+            The occupied share of the ``n_cells`` cells, in [0, 1].
+        """
         return float(self.occupied.float().mean())
 
     def _rebuild(self) -> None:

@@ -156,6 +156,15 @@ def patch_gradient(
     ``gx`` is d/dx (along columns, dim 2), ``gy`` is d/dy (along rows, dim 1), both in value
     units per pixel. Differentiable (once) with respect to ``values``; cpu or cuda, contiguous.
 
+    Args:
+        values: [P, n, n, C] float32 (or float64) square patches (patch, row y, column x, channel), n >= 2.
+
+    Returns:
+        ``(gx, gy)``, each [P, n, n, C] of the dtype of ``values``.
+
+    Raises:
+        KernelInputError: for a wrong dtype, shape, device or layout.
+
     Example::
 
         >>> import torch

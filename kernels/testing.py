@@ -51,8 +51,12 @@ _hash_cpu_backward = "by_level"
 
 @contextlib.contextmanager
 def count_launches():
-    """Count the ops' kernel launches in the ``with`` block; yields a :class:`collections.Counter`
-    keyed ``"op.pass"`` (absent keys read 0). Nestable: each open block counts every launch."""
+    """Count the ops' kernel launches in the ``with`` block. Nestable: each open block counts every launch.
+
+    Yields:
+        A :class:`collections.Counter` keyed ``"op.pass"`` (the names in the module docstring; absent keys
+        read 0), counting the launches of every thread until the block ends.
+    """
     global _counters
     counter = collections.Counter()
     _counters = _counters + (counter,)
@@ -65,7 +69,17 @@ def count_launches():
 @contextlib.contextmanager
 def hash_cpu_backward(kind: str):
     """Run the CPU's table-only backward of ``hash_encode`` as ``kind`` (one of
-    :data:`HASH_CPU_BACKWARDS`) in the ``with`` block; the previous choice comes back on exit."""
+    :data:`HASH_CPU_BACKWARDS`) in the ``with`` block; the previous choice comes back on exit.
+
+    Args:
+        kind: ``"by_level"`` (the default: one task per level) or ``"atomic"`` (the kernel CUDA runs).
+
+    Yields:
+        Nothing; the choice holds for every thread until the block ends.
+
+    Raises:
+        ValueError: for a ``kind`` not in :data:`HASH_CPU_BACKWARDS`.
+    """
     global _hash_cpu_backward
     if kind not in HASH_CPU_BACKWARDS:
         raise ValueError(f"kind: expected one of {HASH_CPU_BACKWARDS}, got {kind!r}")

@@ -29,7 +29,14 @@ _COLORS = [
 
 
 def to_uint8(img: np.ndarray) -> np.ndarray:
-    """[H, W] or [H, W, C] floats in [0, 1] -> uint8 BGR (grey expanded to 3 channels)."""
+    """An image of floats as OpenCV writes it.
+
+    Args:
+        img: [H, W] or [H, W, C] floats in [0, 1], RGB (C = 3) or grey (C = 1); NaN as 0, others clipped.
+
+    Returns:
+        [H, W, 3] uint8 BGR (grey expanded to 3 channels).
+    """
     a = np.clip(np.nan_to_num(np.asarray(img, dtype=np.float32)), 0, 1)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[..., 0]
@@ -43,7 +50,17 @@ def to_uint8(img: np.ndarray) -> np.ndarray:
 def depth_to_color(
     depth: np.ndarray, mask: np.ndarray | None = None, lo: float | None = None, hi: float | None = None
 ) -> np.ndarray:
-    """[H, W] metres -> uint8 BGR colour map (turbo); pixels outside ``mask`` black."""
+    """A depth map as a colour image (turbo colour map); pixels outside ``mask`` black.
+
+    Args:
+        depth: [H, W] metres.
+        mask: [H, W] bool pixels to colour; None: those with depth > 0.
+        lo: the depth (metres) at the colour map's low end; None: the 1st percentile inside the mask.
+        hi: the depth at its high end; None: the 99th percentile inside the mask.
+
+    Returns:
+        [H, W, 3] uint8 BGR.
+    """
     d = np.nan_to_num(np.asarray(depth, dtype=np.float32))
     m = (d > 0) if mask is None else mask.astype(bool)
     if m.any():
@@ -61,8 +78,17 @@ LABEL_BAND = 16  # px: height of the strip above a labelled panel's tiles that h
 
 
 def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = None) -> Path:
-    """Tiles (uint8 BGR) side by side, 4 px apart, written atomically; with ``labels``, each tile's
-    label in a black strip of ``LABEL_BAND`` px above it (never over the image)."""
+    """Tiles side by side, 4 px apart, written atomically; with ``labels``, each tile's label in a black
+    strip of ``LABEL_BAND`` px above it (never over the image).
+
+    Args:
+        path: the image file to write (PNG, JPEG: by its suffix).
+        tiles: [H_i, W_i, 3] uint8 BGR images (shorter ones padded below with black).
+        labels: one label per tile; None: no labels.
+
+    Returns:
+        ``path``, as a Path.
+    """
     h = max(t.shape[0] for t in tiles)
     padded = [np.pad(t, ((0, h - t.shape[0]), (0, 4), (0, 0))) for t in tiles]
     panel = np.concatenate(padded, axis=1)
@@ -80,7 +106,11 @@ def save_panel(path: Path, tiles: list[np.ndarray], labels: list[str] | None = N
 
 
 def plots_available() -> bool:
-    """Whether matplotlib (the ``plots`` extra) is installed."""
+    """Whether matplotlib (the ``plots`` extra) is installed.
+
+    Returns:
+        True when :func:`plot_curves` can run.
+    """
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -105,8 +135,12 @@ def plot_curves(
         title, xlabel, ylabel: the labels.
         log_y: a logarithmic y axis (values <= 0 are left out).
         size: (width, height) in pixels.
+
     Returns:
-        ``path``. Raises MissingDependencyError without matplotlib (``PLOTS_EXTRA``).
+        ``path``, as a Path.
+
+    Raises:
+        MissingDependencyError: without matplotlib (``PLOTS_EXTRA``).
     """
     if not plots_available():
         raise MissingDependencyError(f"{Path(path).name}: line plots need matplotlib: {PLOTS_EXTRA}")

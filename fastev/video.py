@@ -19,7 +19,11 @@ VIDEO_EXTRA = "pip install 'fastev[video]' (imageio with imageio-ffmpeg)"
 
 
 def video_available() -> bool:
-    """Whether imageio and its ffmpeg binary are installed."""
+    """Whether imageio and its ffmpeg binary are installed.
+
+    Returns:
+        True when :func:`write_video` can run (the ``video`` extra is installed).
+    """
     try:
         import imageio.v2  # noqa: F401
         import imageio_ffmpeg
@@ -31,7 +35,14 @@ def video_available() -> bool:
 
 
 def require_video(what: str) -> None:
-    """A MissingDependencyError naming ``what`` and the extra to install, unless video can be written."""
+    """A MissingDependencyError naming ``what`` and the extra to install, unless video can be written.
+
+    Args:
+        what: what needs the video, named in the error (e.g. ``"writing a video"``).
+
+    Raises:
+        MissingDependencyError: naming ``what`` and ``VIDEO_EXTRA``, without the ``video`` extra.
+    """
     if not video_available():
         raise MissingDependencyError(f"{what} needs imageio and imageio-ffmpeg: {VIDEO_EXTRA}")
 
@@ -40,12 +51,19 @@ def write_video(path: str | Path, frames: list[np.ndarray], fps: int) -> Path:
     """Write ``frames`` ([H, W, 3] uint8 BGR each, as OpenCV holds images) as an H.264 mp4, atomically.
 
     Odd widths or heights are padded by one black row / column (yuv420p needs even sizes).
+
     Args:
         path: the .mp4 to write.
         frames: at least one frame, all of one size.
         fps: frames per second (> 0).
+
     Returns:
-        ``path``. Raises MissingDependencyError without the ``video`` extra, OSError if ffmpeg fails.
+        ``path``, as a Path.
+
+    Raises:
+        MissingDependencyError: without the ``video`` extra.
+        OSError: if ffmpeg fails.
+        ValueError: for no frames, or frames of different sizes.
     """
     require_video("writing a video")
     import imageio.v2 as imageio

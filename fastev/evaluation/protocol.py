@@ -34,7 +34,15 @@ __all__ = [
 
 @dataclass
 class AffineFit:
-    """Per-channel A, B of f(GT) ~ A f(pred) + B in the named space."""
+    """Per-channel A, B of f(GT) ~ A f(pred) + B in the named space.
+
+    Attributes:
+        space: "eventnerf" (f(v) = log(v^gamma + eps)) or "log" (f(v) = log(v + eps)).
+        A: [C] float64 scale per colour channel.
+        B: [C] float64 offset per colour channel.
+        gamma: the exponent of the "eventnerf" space (unused by "log").
+        eps: the offset inside the log.
+    """
 
     space: str  # "eventnerf" (log(v^gamma + eps)) or "log" (log(v + eps))
     A: np.ndarray  # [C]
@@ -43,10 +51,26 @@ class AffineFit:
     eps: float
 
     def forward(self, v: np.ndarray) -> np.ndarray:
+        """f, display values to the fit's space.
+
+        Args:
+            v: display values in [0, 1], any shape (negative ones clipped to 0).
+
+        Returns:
+            f(v) of the same shape: log(v^gamma + eps) or log(v + eps).
+        """
         v = np.clip(v, 0, None)
         return np.log(v**self.gamma + self.eps) if self.space == "eventnerf" else np.log(v + self.eps)
 
     def inverse(self, y: np.ndarray) -> np.ndarray:
+        """g, the inverse of f: the fit's space back to display values.
+
+        Args:
+            y: values in the fit's space, any shape.
+
+        Returns:
+            g(y) of the same shape: max(0, exp(y) - eps)^(1/gamma), or max(0, exp(y) - eps) for "log".
+        """
         if self.space == "eventnerf":
             return np.maximum(0.0, np.exp(y) - self.eps) ** (1.0 / self.gamma)
         return np.maximum(0.0, np.exp(y) - self.eps)
@@ -63,7 +87,17 @@ def fit_affine(
 ) -> AffineFit:
     """Least-squares A, B per channel, pooled over all pixels of all views.
 
-    pred, gt: [V, H, W] or [V, H, W, C] display values in [0, 1].
+    Args:
+        pred, gt: [V, H, W] or [V, H, W, C] display values in [0, 1] (the same shape).
+        space: "eventnerf" (log(v^gamma + eps), EventNeRF's protocol) or "log" (log(v + eps)).
+        gamma: the exponent of the "eventnerf" space.
+        eps: the offset inside the log.
+
+    Returns:
+        The :class:`AffineFit`: A, B per channel (one for [V, H, W]).
+
+    Raises:
+        ValueError: when the shapes differ.
     """
     p, g = _channels(pred), _channels(gt)
     if p.shape != g.shape:
@@ -79,14 +113,29 @@ def fit_affine(
 
 
 def apply_affine(pred: np.ndarray, fit: AffineFit) -> np.ndarray:
-    """Map predictions through the fit: g(A f(pred) + B), same shape as ``pred``, clipped to [0, 1]."""
+    """Map predictions through the fit: g(A f(pred) + B).
+
+    Args:
+        pred: [V, H, W] or [V, H, W, C] display values in [0, 1] (C as in the fit).
+        fit: the fit from :func:`fit_affine`.
+
+    Returns:
+        The mapped predictions, float64, same shape as ``pred``, clipped to [0, 1].
+    """
     p = _channels(pred)
     out = np.clip(fit.inverse(fit.A * fit.forward(p) + fit.B), 0, 1)
     return out[..., 0] if np.asarray(pred).ndim == 3 else out
 
 
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    """PSNR in dB over all pooled pixels (data range 1)."""
+    """PSNR in dB over all pooled pixels (data range 1).
+
+    Args:
+        pred, gt: arrays of one shape (any), values in [0, 1].
+
+    Returns:
+        10 log10(1 / MSE) in dB; inf when they are equal.
+    """
     mse = float(np.mean((np.asarray(pred, np.float64) - np.asarray(gt, np.float64)) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
 
@@ -95,8 +144,15 @@ def psnr_channels(
     pred: np.ndarray,  # [V, H, W, 3] display values in [0, 1]
     gt: np.ndarray,  # [V, H, W, 3]
 ) -> dict[str, float] | None:
-    """PSNR of each colour channel over its pooled pixels, {"R": dB, "G": dB, "B": dB}; None for
-    single-channel images ([V, H, W] or [V, H, W, 1])."""
+    """PSNR of each colour channel over its pooled pixels.
+
+    Args:
+        pred: [V, H, W, 3] display values in [0, 1].
+        gt: [V, H, W, 3] ground truth in [0, 1].
+
+    Returns:
+        {"R": dB, "G": dB, "B": dB}; None for single-channel images ([V, H, W] or [V, H, W, 1]).
+    """
     p, g = _channels(pred), _channels(gt)
     if p.shape[-1] != 3 or g.shape[-1] != 3:
         return None
@@ -114,7 +170,18 @@ def ssim_image(
     """SSIM of one image, data range 1: skimage's ``structural_similarity(gt, pred, data_range=1,
     channel_axis=-1)`` with its defaults (7 x 7 uniform window, sample covariance, K1 0.01,
     K2 0.03, the border of 3 px left out, channels averaged), computed here with OpenCV box filters
-    so that evaluation needs no scikit-image. The tests compare it with skimage."""
+    so that evaluation needs no scikit-image. The tests compare it with skimage.
+
+    Args:
+        pred: [H, W] or [H, W, C] float in [0, 1], at least 7 x 7 pixels.
+        gt: the ground truth, the same shape.
+
+    Returns:
+        The mean SSIM, in [-1, 1] (1: identical).
+
+    Raises:
+        ValueError: when the shapes differ or the images are smaller than 7 x 7.
+    """
     p, g = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
     if p.shape != g.shape:
         raise ValueError(f"ssim: prediction {p.shape} and ground truth {g.shape} differ")
@@ -146,12 +213,24 @@ def ssim_image(
 
 
 def ssim_mean(pred: np.ndarray, gt: np.ndarray) -> float:
-    """Mean SSIM over views: pred, gt [V, H, W] or [V, H, W, C] in [0, 1] (see :func:`ssim_image`)."""
+    """Mean SSIM over views (see :func:`ssim_image`).
+
+    Args:
+        pred, gt: [V, H, W] or [V, H, W, C] in [0, 1].
+
+    Returns:
+        The mean over the V views of each view's SSIM.
+    """
     return float(np.mean([ssim_image(p, g) for p, g in zip(_channels(pred), _channels(gt))]))
 
 
 def lpips_status() -> str | None:
-    """None when LPIPS (alex) can run offline, else the reason it cannot."""
+    """Whether LPIPS (alex) can run offline: its packages installed and AlexNet's weights in torch's hub
+    folder (no download is attempted).
+
+    Returns:
+        None when LPIPS (alex) can run offline, else the reason it cannot.
+    """
     try:
         import lpips  # noqa: F401
         import torchvision  # noqa: F401
@@ -185,7 +264,17 @@ def depth_errors(
     gt: np.ndarray,  # [V, H, W] metres, 0 = background
     mask: np.ndarray | None = None,  # [V, H, W] bool foreground
 ) -> dict[str, float]:
-    """AbsRel and RMSE (metres) of rendered depth over ground-truth foreground pixels."""
+    """AbsRel and RMSE (metres) of rendered depth over ground-truth foreground pixels.
+
+    Args:
+        pred: [V, H, W] rendered depth, metres (non-finite pixels are left out).
+        gt: [V, H, W] ground-truth depth, metres, 0 = background.
+        mask: [V, H, W] bool foreground, further restricting the pixels; None: where gt > 0.
+
+    Returns:
+        ``{"abs_rel": mean |pred - gt| / gt, "rmse_m": metres, "pixels": count}``; NaN errors and 0
+        pixels when no pixel is left.
+    """
     m = np.asarray(gt) > 0
     if mask is not None:
         m &= np.asarray(mask, bool)
@@ -203,7 +292,15 @@ def depth_errors(
 def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, dict[str, np.ndarray]]:
     """Metrics of predictions against ground truth under the configured protocol(s).
 
-    pred, gt: [V, H, W] or [V, H, W, C] in [0, 1]. Returns (metrics, {space: mapped predictions}).
+    Args:
+        pred, gt: [V, H, W] or [V, H, W, C] in [0, 1].
+        cfg: the ``eval`` config section: ``fit_gamma``, ``fit_eps``, ``also_log_variant``,
+            ``log_variant_eps``, ``lpips`` ("auto"; any other value: off) (configs/eval.yaml).
+
+    Returns:
+        (metrics, {space: mapped predictions}): metrics per space ("eventnerf", "log" if configured)
+        with ``protocol``, ``psnr_db``, ``ssim``, ``lpips`` (a number or the reason it is missing),
+        ``fit`` and, for colour, ``psnr_db_channels``; and ``"raw"``, the PSNR without a fit.
     """
     spaces = [("eventnerf", cfg["fit_gamma"], cfg["fit_eps"])]
     if cfg["also_log_variant"]:

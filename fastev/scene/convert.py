@@ -75,19 +75,35 @@ def read_scene(
 ) -> Scene:
     """Read ``src`` and assemble a validated Scene (nothing is written).
 
-    format: a name of ``formats.READABLE`` (None: detected). poses: a pose file (text ``t px py pz
-    qx qy qz qw`` or npz, see ``formats.poses``) in the recording's own clock, seconds; it replaces
-    the recording's poses. intrinsics: an intrinsics file (see ``formats.poses``); without one and
-    without intrinsics in the recording, a nominal camera stands in (``extra.intrinsics: nominal``).
-    width, height: sensor size in pixels for formats that do not record it. contrast_threshold,
-    aabb (xmin ymin zmin xmax ymax zmax, metres), color ("mono" | "bayer_rggb"), name: override
-    the recording's. time_unit: "auto" or s/ms/us/ns for formats whose unit is not fixed.
-    h5_dataset: PAEv3d's dataset name. sort: sort events by time instead of refusing unsorted input.
-    trim_to_poses: drop events outside the trajectory's span instead of refusing them.
-    hot_pixel_factor: drop the events of hot pixels found with this factor (``hot_pixels``; None keeps
-    every event); what was dropped is recorded in ``meta.extra["hot_pixels_dropped"]``.
-    noise_filter_s: drop the events no neighbour supports within this many seconds (``noise_filter``,
-    after the hot pixels; None keeps every event); recorded in ``meta.extra["noise_filter"]``.
+    Args:
+        src: the recording: a file or folder in one of ``formats.READABLE``.
+        format: a name of ``formats.READABLE`` (None: detected).
+        poses: a pose file (text ``t px py pz qx qy qz qw`` or npz, see ``formats.poses``) in the
+            recording's own clock, seconds; it replaces the recording's poses.
+        intrinsics: an intrinsics file (see ``formats.poses``); without one and without intrinsics in
+            the recording, a nominal camera stands in (``extra.intrinsics: nominal``).
+        width, height: sensor size in pixels for formats that do not record it.
+        contrast_threshold, aabb, color, name: override the recording's: the contrast threshold C (log
+            intensity per event), aabb (xmin ymin zmin xmax ymax zmax, metres), color ("mono" |
+            "bayer_rggb"), the scene's name (None: the recording's, else the file's stem).
+        time_unit: "auto" or s/ms/us/ns for formats whose unit is not fixed.
+        h5_dataset: PAEv3d's dataset name.
+        sort: sort events by time instead of refusing unsorted input.
+        trim_to_poses: drop events outside the trajectory's span instead of refusing them.
+        hot_pixel_factor: drop the events of hot pixels found with this factor (``hot_pixels``; None
+            keeps every event); what was dropped is recorded in ``meta.extra["hot_pixels_dropped"]``.
+        noise_filter_s: drop the events no neighbour supports within this many seconds
+            (``noise_filter``, after the hot pixels; None keeps every event); recorded in
+            ``meta.extra["noise_filter"]``.
+        progress: say what is read and dropped on stderr.
+
+    Returns:
+        The validated :class:`~fastev.scene.scene.Scene` (``meta.source`` names the format and file,
+        ``meta.extra`` where the intrinsics and poses came from and what was dropped).
+
+    Raises:
+        InputError: naming the file and field, for a bad recording or option, or poses that do not
+            cover the events' span (``trim_to_poses`` drops the events outside instead).
     """
     src = Path(src)
     if hot_pixel_factor is not None and not (np.isfinite(hot_pixel_factor) and hot_pixel_factor > 1.0):
@@ -200,9 +216,25 @@ def convert(
 ) -> Scene:
     """Read ``src`` (see ``read_scene`` for ``options``) and write it to ``dst`` in format ``to``.
 
-    ``to``: "fastev" (a scene folder) or another writable format (``formats.WRITABLE``: e.g.
-    "eventnerf" writes EventNeRF's layout; ``n_poses`` sets its number of training poses).
-    Nothing is half-written: a failure leaves ``dst`` as it was. Returns the Scene.
+    Nothing is half-written: a failure leaves ``dst`` as it was.
+
+    Args:
+        src: the recording, as :func:`read_scene` takes it.
+        dst: where to write (a folder for "fastev" and "eventnerf").
+        to: "fastev" (a scene folder) or another writable format (``formats.WRITABLE``: e.g.
+            "eventnerf" writes EventNeRF's layout).
+        overwrite: replace an existing ``dst``; False: an existing one is an error.
+        n_poses: ``to="eventnerf"`` only: its number of training poses (None: the writer's default).
+        progress: say what is read and written on stderr.
+        **options: :func:`read_scene`'s keyword arguments (``poses``, ``intrinsics``, ``time_unit``, ...).
+
+    Returns:
+        The Scene, as written.
+
+    Raises:
+        FileExistsError: ``dst`` exists and ``overwrite`` is False.
+        InputError: for a format that cannot be written, ``n_poses`` with another format, and whatever
+            :func:`read_scene` refuses.
     """
     dst = Path(dst)
     if to not in WRITABLE:

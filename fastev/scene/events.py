@@ -22,11 +22,20 @@ _SORTED = "timestamps sorted in time"
 class EventStream:
     """A validated, time-sorted event stream of one sensor.
 
-    Arrays (all of length N):
-      x: [N] int16 column, 0 <= x < width;  y: [N] int16 row, 0 <= y < height
-      t: [N] float64 seconds, non-decreasing;  p: [N] int8 polarity, +1 or -1
+    Arrays (all of length N) as below: :meth:`from_arrays` builds a stream from array-likes (it converts
+    them); the constructor takes numpy arrays of these kinds and validates them.
 
-    ``source`` names where the events came from (a file path), used in error messages.
+    Attributes:
+        x: [N] int16 column, 0 <= x < width.
+        y: [N] int16 row, 0 <= y < height.
+        t: [N] float64 seconds, non-decreasing.
+        p: [N] int8 polarity, +1 or -1.
+        width: sensor columns, pixels.
+        height: sensor rows, pixels.
+        source: names where the events came from (a file path), used in error messages.
+
+    Raises:
+        InputError: naming ``source`` and the field, for the first array or size that is not as above.
 
     >>> ev = EventStream.from_arrays([1, 2], [0, 1], [0.0, 0.5], [1, -1], width=4, height=3)
     >>> ev.accumulate().tolist()
@@ -58,9 +67,24 @@ class EventStream:
     ) -> "EventStream":
         """Build and validate a stream from array-likes.
 
-        ``polarity``: "signed" expects p in {-1, +1}; "binary" expects p in {0, 1} (0 -> -1).
-        ``sort``: stably sort by time first (for formats that do not guarantee order); otherwise
-        unsorted times are an error.
+        Args:
+            x: [N] pixel columns (integers).
+            y: [N] pixel rows (integers).
+            t: [N] timestamps, seconds.
+            p: [N] polarities, as ``polarity`` says.
+            width: sensor columns, pixels.
+            height: sensor rows, pixels.
+            source: where the events came from (a file path), named in errors.
+            polarity: "signed" expects p in {-1, +1}; "binary" expects p in {0, 1} (0 -> -1).
+            sort: stably sort by time first (for formats that do not guarantee order); otherwise
+                unsorted times are an error.
+
+        Returns:
+            The validated EventStream (x, y int16, t float64, p int8).
+
+        Raises:
+            InputError: naming ``source`` and the field, for arrays of unequal length, values out of
+                range, or unsorted times without ``sort``.
         """
         x = np.asarray(x)
         y = np.asarray(y)
@@ -151,10 +175,12 @@ class EventStream:
 
     @property
     def t_start(self) -> float:
+        """Time of the first event, seconds (0.0 for an empty stream)."""
         return float(self.t[0]) if len(self) else 0.0
 
     @property
     def t_end(self) -> float:
+        """Time of the last event, seconds (0.0 for an empty stream)."""
         return float(self.t[-1]) if len(self) else 0.0
 
     @property
@@ -169,17 +195,42 @@ class EventStream:
 
     # ---------------------------------------------------------------- time windows
     def index_range(self, t0: float, t1: float) -> tuple[int, int]:
-        """Indices [i0, i1) of the events with t0 <= t < t1 (binary search, O(log N))."""
+        """Indices [i0, i1) of the events with t0 <= t < t1 (binary search, O(log N)).
+
+        Args:
+            t0: start of the window, seconds (inclusive).
+            t1: end of the window, seconds (exclusive).
+
+        Returns:
+            ``(i0, i1)`` with ``i0 <= i1`` (equal for an empty window).
+        """
         i0 = int(np.searchsorted(self.t, t0, side="left"))
         i1 = int(np.searchsorted(self.t, t1, side="left"))
         return i0, max(i0, i1)
 
     def slice_time(self, t0: float, t1: float) -> "EventStream":
-        """The events with t0 <= t < t1 (views, no copy; already validated)."""
+        """The events with t0 <= t < t1 (views, no copy; already validated).
+
+        Args:
+            t0: start of the window, seconds (inclusive).
+            t1: end of the window, seconds (exclusive).
+
+        Returns:
+            An EventStream of the same sensor and source.
+        """
         i0, i1 = self.index_range(t0, t1)
         return self.slice_index(i0, i1)
 
     def slice_index(self, i0: int, i1: int) -> "EventStream":
+        """The events i0 to i1 - 1 (views, no copy; already validated, so not checked again).
+
+        Args:
+            i0: index of the first event kept.
+            i1: one past the last event kept.
+
+        Returns:
+            An EventStream of the same sensor and source.
+        """
         s = slice(i0, i1)
         out = object.__new__(EventStream)
         for name, val in (
@@ -198,7 +249,13 @@ class EventStream:
     def accumulate(self, t0: float | None = None, t1: float | None = None, *, signed: bool = True) -> np.ndarray:
         """Per-pixel sum of polarities (``signed``) or event counts over [t0, t1).
 
-        Returns [height, width] int32. ``None`` bounds mean the whole stream.
+        Args:
+            t0: start of the window, seconds (inclusive); ``None`` bounds mean the whole stream.
+            t1: end of the window, seconds (exclusive); None: up to the last event.
+            signed: sum the polarities; False: count the events.
+
+        Returns:
+            [height, width] int32.
         """
         ev = (
             self
@@ -211,11 +268,27 @@ class EventStream:
         return flat.astype(np.int32).reshape(self.height, self.width)
 
     def counts(self, t0: float | None = None, t1: float | None = None) -> np.ndarray:
-        """[height, width] int32 number of events per pixel over [t0, t1)."""
+        """Number of events per pixel over [t0, t1).
+
+        Args:
+            t0: start of the window, seconds (inclusive); None: from the first event.
+            t1: end of the window, seconds (exclusive); None: up to the last event.
+
+        Returns:
+            [height, width] int32 number of events per pixel over [t0, t1).
+        """
         return self.accumulate(t0, t1, signed=False)
 
     def event_mask(self, t0: float | None = None, t1: float | None = None) -> np.ndarray:
-        """[height, width] bool: pixels whose net polarity over [t0, t1) is non-zero."""
+        """Pixels whose net polarity over [t0, t1) is non-zero.
+
+        Args:
+            t0: start of the window, seconds (inclusive); None: from the first event.
+            t1: end of the window, seconds (exclusive); None: up to the last event.
+
+        Returns:
+            [height, width] bool: pixels whose net polarity over [t0, t1) is non-zero.
+        """
         return self.accumulate(t0, t1) != 0
 
     def cumulative_at(
@@ -226,9 +299,18 @@ class EventStream:
         """Cumulative signed polarity sum of every pixel at each time (events with t < times[k]);
         with ``weights``, the cumulative sum of those instead (e.g. 0/1 flags: a count of flagged events).
 
-        times: [F] float64 seconds, non-decreasing. Returns [F, height, width] int16 (int32 if a pixel
-        would overflow int16). The accumulated polarity of a window [times[j], times[i]) is
-        ``out[i] - out[j]``. One pass over the events, O(N + F * H * W).
+        The accumulated polarity of a window [times[j], times[i]) is ``out[i] - out[j]``. One pass over
+        the events, O(N + F * H * W).
+
+        Args:
+            times: [F] float64 seconds, non-decreasing.
+            weights: [N] integer weight of each event instead of its polarity; None: the polarities.
+
+        Returns:
+            [F, height, width] int16 (int32 if a pixel would overflow int16).
+
+        Raises:
+            InputError: for ``times`` that are not a non-decreasing 1-D array.
         """
         times = np.asarray(times, dtype=np.float64)
         if times.ndim != 1 or np.any(np.diff(times) < 0):
@@ -252,7 +334,11 @@ class EventStream:
         return out.reshape(len(times), self.height, self.width)
 
     def polarity_balance(self) -> float:
-        """Fraction of positive events (0.5 = balanced); NaN for an empty stream."""
+        """Fraction of positive events.
+
+        Returns:
+            The share of events with p = +1 (0.5 = balanced); NaN for an empty stream.
+        """
         return float(np.mean(self.p > 0)) if len(self) else float("nan")
 
 

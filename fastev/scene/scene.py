@@ -39,9 +39,17 @@ COLOR_LAYOUTS = ("mono", "bayer_rggb")
 class SceneMeta:
     """Facts about a recording that are not arrays.
 
-    aabb: (xmin, ymin, zmin, xmax, ymax, zmax) metres, the box the object lies in.
-    contrast_threshold: C of the sensor if known (None: unknown; the trainer's config decides).
-    color: "mono" or "bayer_rggb" (colour events through an RGGB mosaic, as EventNeRF).
+    Attributes:
+        name: the scene's name.
+        aabb: (xmin, ymin, zmin, xmax, ymax, zmax) metres, the box the object lies in.
+        contrast_threshold: C of the sensor if known (None: unknown; the trainer's config decides).
+        color: "mono" or "bayer_rggb" (colour events through an RGGB mosaic, as EventNeRF).
+        source: where the scene came from (e.g. ``"ecd:path/to/recording"``), for provenance.
+        extra: further facts kept in scene.yaml (the reader's, convert's, the simulator's settings).
+
+    Raises:
+        InputError: for an aabb that is not 6 finite numbers with min < max, an unknown colour layout
+            or a contrast threshold <= 0.
     """
 
     name: str = "scene"
@@ -71,7 +79,16 @@ def _aabb(v, where) -> tuple[float, ...]:
 
 @dataclass
 class GroundTruth:
-    """Ground truth at V test views (simulated scenes, or datasets that carry frames)."""
+    """Ground truth at V test views (simulated scenes, or datasets that carry frames).
+
+    Attributes:
+        times: [V] float64 seconds.
+        poses: [V, 4, 4] float64 camera-to-world (OpenCV axes, metres).
+        intensity: [V, H, W] or [V, H, W, 3] float32 display values in [0, 1], or None.
+        depth: [V, H, W] float32 metres along the optical axis, 0 = background, or None.
+        mask: [V, H, W] bool foreground, or None.
+        flow: [V, H, W, 2] float32 optical flow, pixels per second, or None.
+    """
 
     times: np.ndarray  # [V] float64 seconds
     poses: np.ndarray  # [V, 4, 4] float64 camera-to-world
@@ -85,7 +102,17 @@ class GroundTruth:
 
     def validate(self, where: str, height: int, width: int, trajectory: Trajectory | None = None) -> None:
         """Shapes, dtypes and values as docs/SCENE_FORMAT.md gives them; with ``trajectory``, the
-        views' times must lie inside its span."""
+        views' times must lie inside its span.
+
+        Args:
+            where: the file the ground truth came from, named in errors.
+            height: sensor rows, pixels.
+            width: sensor columns, pixels.
+            trajectory: the scene's trajectory, or None (events-only: no span to check).
+
+        Raises:
+            InputError: naming ``where`` and the field, for the first thing that does not match.
+        """
         times = np.asarray(self.times)
         if times.ndim != 1 or times.dtype.kind != "f":
             raise InputError(
@@ -145,6 +172,23 @@ class GroundTruth:
 
 @dataclass
 class Scene:
+    """A recording as fastev trains on it: events, camera, trajectory and facts (+ ground truth).
+
+    Made by :func:`~fastev.scene.convert.read_scene` or :func:`~fastev.sim.simulate.simulate`, saved and
+    loaded as a scene folder (the module docstring gives its layout).
+
+    Attributes:
+        events: the event stream.
+        camera: the pinhole camera; its width and height must be the events' sensor size.
+        trajectory: camera-to-world poses over time, or None for an events-only recording.
+        meta: the facts that are not arrays (name, bounds, contrast threshold, colour layout).
+        gt: ground truth at the test views, or None.
+        root: the folder it was loaded from or saved to (None: in memory only).
+
+    Raises:
+        InputError: when the camera's size is not the events' sensor size.
+    """
+
     events: EventStream
     camera: PinholeCamera
     trajectory: Trajectory | None
@@ -163,10 +207,22 @@ class Scene:
 
     @property
     def has_poses(self) -> bool:
+        """Whether the scene has a trajectory (False: an events-only scene)."""
         return self.trajectory is not None
 
     def require_poses(self, purpose: str = "training") -> Trajectory:
-        """The trajectory, or a clear error saying that ``purpose`` needs camera poses."""
+        """The trajectory, or a clear error saying that ``purpose`` needs camera poses.
+
+        Args:
+            purpose: what needs the poses, named in the error (e.g. ``"training"``, ``"rendering"``).
+
+        Returns:
+            The trajectory, which covers the events' span.
+
+        Raises:
+            InputError: for an events-only scene (the message says how to convert it with poses), or a
+                trajectory that does not cover the events' span.
+        """
         if self.trajectory is None:
             where = self.root or self.meta.name
             raise InputError(
@@ -187,7 +243,19 @@ class Scene:
     # ------------------------------------------------------------------ save
     def save(self, path: str | Path, overwrite: bool = False) -> Path:
         """Write the scene folder. Written into a temporary folder beside ``path`` and renamed,
-        so a failure leaves nothing half-written. ``overwrite`` replaces an existing scene."""
+        so a failure leaves nothing half-written.
+
+        Args:
+            path: the scene folder to write.
+            overwrite: replaces an existing scene; False: an existing folder is an error.
+
+        Returns:
+            ``path`` (also kept as ``root``).
+
+        Raises:
+            FileExistsError: ``path`` exists and ``overwrite`` is False.
+            InputError: for a scene that :meth:`load` would refuse (no events, a one-pose trajectory).
+        """
         path = Path(path)
         # what load refuses is never written (a convert of an empty or one-pose recording stops here)
         if len(self.events) == 0:
@@ -234,8 +302,19 @@ class Scene:
     @classmethod
     def load(cls, path: str | Path, load_gt: bool = True) -> "Scene":
         """Load and validate a scene folder; every problem is an InputError naming the file and field
-        (docs/SCENE_FORMAT.md, "Validation"). ``load_gt=False`` checks the ``ground_truth`` entry of
-        scene.yaml but does not read gt.npz."""
+        (docs/SCENE_FORMAT.md, "Validation").
+
+        Args:
+            path: the scene folder (holding scene.yaml).
+            load_gt: read gt.npz; ``load_gt=False`` checks the ``ground_truth`` entry of scene.yaml but
+                does not read gt.npz.
+
+        Returns:
+            The validated Scene, ``root`` set to ``path``.
+
+        Raises:
+            InputError: naming the file and field, for the first problem found.
+        """
         path = Path(path)
         meta_path = path / "scene.yaml"
         if not meta_path.is_file():

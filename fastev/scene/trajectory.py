@@ -27,8 +27,14 @@ TIME_FLOOR_S = 1e-9
 
 
 def time_tolerance(*times: float) -> float:
-    """Seconds within which times near ``times`` count as equal: ``TIME_ULPS`` ulps of the largest
-    magnitude among them, and at least ``TIME_FLOOR_S`` (far below any sensor's clock tick).
+    """Seconds within which times near ``times`` count as equal.
+
+    Args:
+        *times: the times compared, seconds (none: the floor).
+
+    Returns:
+        ``TIME_ULPS`` ulps of the largest magnitude among them, and at least ``TIME_FLOOR_S`` (far below
+        any sensor's clock tick), seconds.
 
     >>> time_tolerance(59.0) == TIME_FLOOR_S, time_tolerance(1.7e9) > 1e-6
     (True, True)
@@ -39,10 +45,19 @@ def time_tolerance(*times: float) -> float:
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:
-    """timestamps: [F] float64 seconds, strictly increasing; poses: [F, 4, 4] float64 camera-to-world.
+    """Camera poses over time: camera-to-world transforms (OpenCV axes: x right, y down, z forward).
 
     Poses must be rigid: orthonormal rotation with determinant +1 and last row (0, 0, 0, 1).
     Interpolation between samples: slerp on rotation, linear on the camera centre.
+
+    Attributes:
+        timestamps: [F] float64 seconds, strictly increasing (F >= 1).
+        poses: [F, 4, 4] float64 camera-to-world (translation in world units, metres).
+        source: where the poses came from (a file path), named in error messages.
+
+    Raises:
+        InputError: naming ``source`` and the field, for shapes that do not match, non-finite or
+            non-increasing times, or poses that are not rigid.
     """
 
     timestamps: np.ndarray
@@ -79,10 +94,12 @@ class Trajectory:
 
     @property
     def t_start(self) -> float:
+        """Time of the first pose, seconds."""
         return float(self.timestamps[0])
 
     @property
     def t_end(self) -> float:
+        """Time of the last pose, seconds."""
         return float(self.timestamps[-1])
 
     @property
@@ -96,13 +113,32 @@ class Trajectory:
         return time_tolerance(self.t_start, self.t_end)
 
     def covers(self, t0: float, t1: float) -> bool:
-        """True if [t0, t1] (seconds) lies inside the span, to within ``tolerance`` at each end."""
+        """Whether the trajectory spans a time window.
+
+        Args:
+            t0: start of the window, seconds.
+            t1: end of the window, seconds.
+
+        Returns:
+            True if [t0, t1] (seconds) lies inside the span, to within ``tolerance`` at each end.
+        """
         tol = self.tolerance
         return self.t_start - tol <= t0 and t1 <= self.t_end + tol
 
     def interpolate(self, times: np.ndarray) -> np.ndarray:
-        """[M] seconds -> [M, 4, 4] camera-to-world poses. Times within ``tolerance`` of the span are
-        clipped into it; times further outside are an error."""
+        """Poses at any times: slerp on rotation, linear on the camera centre, between the samples around
+        each time. Times within ``tolerance`` of the span are clipped into it; times further outside are
+        an error.
+
+        Args:
+            times: [M] seconds (a scalar: one time).
+
+        Returns:
+            [M, 4, 4] float64 camera-to-world poses.
+
+        Raises:
+            InputError: for a time outside the span (beyond ``tolerance``).
+        """
         times = np.atleast_1d(np.asarray(times, dtype=np.float64))
         if len(times) and not self.covers(float(times.min()), float(times.max())):
             raise InputError(
@@ -144,7 +180,14 @@ def check_rigid(P: np.ndarray, src: str, tol: float = 1e-4) -> None:
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """[..., 3, 3] rotations -> [..., 4] unit quaternions (x, y, z, w), w >= 0."""
+    """Rotation matrices to quaternions.
+
+    Args:
+        R: [..., 3, 3] rotations.
+
+    Returns:
+        [..., 4] float64 unit quaternions (x, y, z, w), w >= 0.
+    """
     R = np.asarray(R, dtype=np.float64)
     shp = R.shape[:-2]
     R = R.reshape(-1, 3, 3)
@@ -171,7 +214,14 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """[..., 4] quaternions (x, y, z, w) -> [..., 3, 3] rotation matrices."""
+    """Quaternions to rotation matrices.
+
+    Args:
+        q: [..., 4] quaternions (x, y, z, w), normalised here.
+
+    Returns:
+        [..., 3, 3] float64 rotation matrices.
+    """
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = np.moveaxis(q, -1, 0)
@@ -199,8 +249,16 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
-    """[4, 4] camera-to-world (OpenCV axes: z toward target, y down) for a camera at ``eye`` (``up``
-    None: +z)."""
+    """A camera at ``eye`` looking at ``target``.
+
+    Args:
+        eye: [3] camera centre, world units (metres).
+        target: [3] the point it looks at.
+        up: [3] the world direction that appears up in the image (``up`` None: +z).
+
+    Returns:
+        [4, 4] float64 camera-to-world (OpenCV axes: z toward target, y down).
+    """
     up = np.array([0.0, 0.0, 1.0]) if up is None else up
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye

@@ -141,6 +141,16 @@ def make_renderer(cfg: dict) -> Renderer:
     """The ground-truth renderer of a simulate config (its mesh, camera, lighting, device):
     renders the simulated scene from any pose, e.g. novel views for evaluation.
 
+    Args:
+        cfg: the ``simulate`` section of :func:`fastev.config.load_config` (defaults: configs/simulate.yaml).
+
+    Returns:
+        The :class:`~fastev.sim.renderer.Renderer`, a context manager (``with``, or ``close()``: its
+        worker threads are released at the end); ``render(c2w)`` renders one [4, 4] camera-to-world pose.
+
+    Raises:
+        InputError: naming the key, for a bad config value.
+
     >>> from fastev.config import load_config
     >>> from fastev.scene import look_at
     >>> with make_renderer(load_config(overrides=["simulate.width=48", "simulate.height=36"])["simulate"]) as r:
@@ -173,13 +183,25 @@ def gt_view_times(
 def simulate(cfg: dict, out_dir: Path | None = None, progress: bool = True, overwrite: bool = False) -> Scene:
     """Simulate an event camera moving around a mesh; return (and, with ``out_dir``, write) the scene.
 
-    ``cfg``: the ``simulate`` section of :func:`fastev.config.load_config` (defaults merged with
-    presets and overrides). Every value is checked first; a bad one raises InputError naming its
-    key. The result holds the events, the camera, the trajectory (the view poses at the view
-    timestamps), meta (C, aabb, colour layout, extra: log_eps, gamma, background, seed, generator
-    settings, the config) and ground truth at the test views. With ``out_dir`` the scene folder
-    and ``preview.png`` are written (an existing folder needs ``overwrite``). The same config and
+    Every value is checked first; a bad one raises InputError naming its key. The same config and
     seed give byte-identical output on the same Warp device.
+
+    Args:
+        cfg: the ``simulate`` section of :func:`fastev.config.load_config` (defaults merged with
+            presets and overrides).
+        out_dir: with ``out_dir`` the scene folder and ``preview.png`` are written (an existing folder
+            needs ``overwrite``); None: nothing is written.
+        progress: print progress bars and a summary on stderr.
+        overwrite: replace an existing ``out_dir``.
+
+    Returns:
+        The Scene. The result holds the events, the camera, the trajectory (the view poses at the view
+        timestamps), meta (C, aabb, colour layout, extra: log_eps, gamma, background, seed, generator
+        settings, the config) and ground truth at the test views.
+
+    Raises:
+        InputError: naming the key, for a bad config value.
+        FileExistsError: ``out_dir`` exists and ``overwrite`` is False.
 
     >>> from fastev.config import load_config
     >>> cfg = load_config(overrides=["simulate.width=48", "simulate.height=36", "simulate.views=20"])

@@ -28,7 +28,14 @@ RESEND_S = 1.0  # seconds after a view is sent until it is sent once more
 
 
 def require_viser():
-    """The viser module, or a MissingDependencyError naming the extra."""
+    """The viser module, or a MissingDependencyError naming the extra.
+
+    Returns:
+        The imported ``viser`` module.
+
+    Raises:
+        MissingDependencyError: naming the extra (``VIEWER_EXTRA``) when viser is not installed.
+    """
     try:
         import viser
     except ImportError:
@@ -38,10 +45,15 @@ def require_viser():
 
 @dataclass
 class ViewerSettings:
-    """host, port: where the page is served (127.0.0.1: this machine only; reach a server through
-    ``ssh -L PORT:localhost:PORT``). full_side, moving_side: the longer side in pixels of a still and of
-    a moving view. still_s: seconds without camera motion before the full view. frusta: training
-    cameras drawn at most."""
+    """Where the viewer serves its page and how large it renders.
+
+    Attributes:
+        host, port: where the page is served (127.0.0.1: this machine only; reach a server through
+            ``ssh -L PORT:localhost:PORT``).
+        full_side, moving_side: the longer side in pixels of a still and of a moving view.
+        still_s: seconds without camera motion before the full view.
+        frusta: training cameras drawn at most.
+    """
 
     host: str = "127.0.0.1"
     port: int = 8080
@@ -252,7 +264,12 @@ class Viewer:
     # ------------------------------------------------------------------ rendering (the caller's thread)
     def bump(self, step: int | None = None, loss: list[tuple[int, float]] | None = None) -> None:
         """The weights changed (training): views are rendered again; ``step`` and the ``loss`` curve
-        ((step, loss) pairs) update the training panel."""
+        update the training panel.
+
+        Args:
+            step: the training step now (None: the panel keeps its text).
+            loss: the loss curve so far, (step, loss) pairs (None or empty: unchanged).
+        """
         self.version += 1
         if step is not None and self._step is not None:
             self._step.content = f"step {step}"
@@ -263,7 +280,14 @@ class Viewer:
 
     def step(self, budget_s: float | None = None) -> int:
         """Render what the clients are waiting for (small while a camera moves, full once it is still),
-        stopping when ``budget_s`` seconds are spent (None: everything pending). Returns views rendered."""
+        stopping when ``budget_s`` seconds are spent. Call it from the thread that owns the field.
+
+        Args:
+            budget_s: seconds to spend at most (None: everything pending).
+
+        Returns:
+            The number of views rendered.
+        """
         t_start = time.perf_counter()
         if self._refit_wanted:
             self.fit, self._refit_wanted, self._fit_version = display_fit(self.model, self.scene), False, self.version
@@ -313,13 +337,23 @@ class Viewer:
         self._fps.content = f"{side} px view: {1.0 / max(seconds, 1e-6):.1f} frames/s"
 
     def frame_rates(self) -> dict[int, float]:
-        """Frames per second of the views rendered so far, by longer side in pixels."""
+        """Frames per second of the views rendered so far, by longer side in pixels.
+
+        Returns:
+            {longer side in pixels: frames per second of rendering}.
+        """
         return {side: f / max(s, 1e-9) for side, (f, s) in self.stats.per_side.items()}
 
     def url(self) -> str:
+        """The page's address.
+
+        Returns:
+            ``http://HOST:PORT`` of the running server.
+        """
         return f"http://{self.s.host}:{self.server.get_port()}"
 
     def close(self) -> None:
+        """Stop the server (the page stops updating)."""
         self.server.stop()
 
 

@@ -27,7 +27,16 @@ MODES = ("intensity", "depth", "opacity")
 
 def view_camera(fov_y: float, aspect: float, max_side: int) -> PinholeCamera:
     """A distortion-free camera with vertical field of view ``fov_y`` (radians), ``aspect`` = width /
-    height, and its longer side ``max_side`` pixels."""
+    height, and its longer side ``max_side`` pixels.
+
+    Args:
+        fov_y: vertical field of view, radians.
+        aspect: width / height of the image.
+        max_side: pixels along the longer side.
+
+    Returns:
+        The :class:`~fastev.scene.camera.PinholeCamera`, principal point at the image centre.
+    """
     if aspect >= 1:
         width, height = max_side, max(1, round(max_side / aspect))
     else:
@@ -38,7 +47,12 @@ def view_camera(fov_y: float, aspect: float, max_side: int) -> PinholeCamera:
 
 @dataclass
 class ViewResult:
-    """One rendered view: ``image`` [H, W, 3] uint8 RGB, and the seconds it took."""
+    """One rendered view.
+
+    Attributes:
+        image: [H, W, 3] uint8 RGB.
+        seconds: the seconds it took to render.
+    """
 
     image: np.ndarray
     seconds: float
@@ -61,7 +75,22 @@ def render_mode(
     chunk: int = 65536,
 ) -> ViewResult:
     """Render ``model`` (a fastev Model) through ``camera`` at pose ``c2w`` as ``mode`` (one of MODES):
-    intensity through ``fit`` (None: the raw render), depth as a colour map, opacity as grey."""
+    intensity through ``fit`` (None: the raw render), depth as a colour map, opacity as grey.
+
+    Args:
+        model: the fastev Model (a trained field with its renderer); left in the train/eval mode it had.
+        camera: the camera to render through.
+        c2w: [4, 4] camera-to-world, OpenCV axes (metres).
+        mode: "intensity", "depth" or "opacity".
+        fit: the affine fit for intensity (:func:`display_fit`, :func:`fit_from_metrics`); None: raw.
+        chunk: rays rendered at once (memory, not the result).
+
+    Returns:
+        The :class:`ViewResult`: the image and the seconds it took.
+
+    Raises:
+        ValueError: for an unknown ``mode``.
+    """
     import time
 
     if mode not in MODES:
@@ -90,7 +119,14 @@ def render_mode(
 
 
 def fit_from_metrics(metrics: dict) -> AffineFit | None:
-    """The EventNeRF-protocol fit an evaluation stored (``RUN/eval/metrics.json``), else None."""
+    """The EventNeRF-protocol fit an evaluation stored (``RUN/eval/metrics.json``).
+
+    Args:
+        metrics: the parsed metrics.json (its ``"eventnerf"`` entry holds the fit).
+
+    Returns:
+        The :class:`~fastev.evaluation.protocol.AffineFit`, else None (no such entry, or an incomplete one).
+    """
     entry = metrics.get("eventnerf") if isinstance(metrics, dict) else None
     fit = entry.get("fit") if isinstance(entry, dict) else None
     if not isinstance(fit, dict) or not {"A", "B", "gamma", "eps"} <= set(fit):
@@ -104,7 +140,20 @@ def display_fit(
     model, scene, max_side: int = 96, views: int = 2, gamma: float = 2.2, eps: float = 0.1
 ) -> AffineFit | None:
     """EventNeRF's affine fit of the current field against up to ``views`` ground-truth views at
-    ``max_side`` pixels (None for a scene without ground-truth intensity)."""
+    ``max_side`` pixels.
+
+    Args:
+        model: the fastev Model.
+        scene: its Scene (ground-truth intensity and poses).
+        max_side: the longer side of the renders, pixels (the ground truth is resized to it).
+        views: ground-truth views used at most, spread over the scene's.
+        gamma: the exponent of the fit's space, log(v^gamma + eps).
+        eps: the offset inside the log.
+
+    Returns:
+        The :class:`~fastev.evaluation.protocol.AffineFit` (None for a scene without ground-truth
+        intensity).
+    """
     gt = scene.gt
     if gt is None or gt.intensity is None or len(gt) == 0:
         return None
@@ -141,5 +190,14 @@ def display_fit(
 
 
 def events_image(scene, t0: float, t1: float) -> np.ndarray:
-    """[H, W, 3] uint8 RGB: the events of [t0, t1) accumulated (positive blue, negative red)."""
+    """The events of a time window as an image.
+
+    Args:
+        scene: the Scene whose events to show.
+        t0: start of the window, seconds (inclusive).
+        t1: end of the window, seconds (exclusive).
+
+    Returns:
+        [H, W, 3] uint8 RGB: the events of [t0, t1) accumulated (positive blue, negative red).
+    """
     return np.ascontiguousarray(events_to_image(scene.events.accumulate(t0, t1))[..., ::-1])

@@ -51,7 +51,18 @@ WRITABLE = tuple(name for name, m in FORMATS.items() if hasattr(m, "write"))
 
 
 def detect_format(path: str | Path) -> str:
-    """The name of the first format whose ``detect`` accepts ``path``; InputError if none does."""
+    """Which format a recording is in: the formats are tried in the order of the module docstring.
+
+    Args:
+        path: the recording: a file or a folder.
+
+    Returns:
+        The name of the first format whose ``detect`` accepts ``path`` (a key of ``FORMATS``).
+
+    Raises:
+        InputError: if none does (the message says to name it with ``--format``), or ``path`` does not
+            exist.
+    """
     path = Path(path)
     if not path.exists():
         raise InputError(path, "path", "an existing file or folder", "no such file or folder")
@@ -67,7 +78,22 @@ def detect_format(path: str | Path) -> str:
 
 
 def read_recording(path: str | Path, format: str | None = None, options: ReadOptions | None = None) -> Recording:
-    """Read ``path`` (format detected unless given) into a Recording."""
+    """Read ``path`` (format detected unless given) into a Recording.
+
+    Args:
+        path: the recording: a file or a folder, as its format lays it out (docs/SCENE_FORMAT.md).
+        format: a name of ``READABLE``; None: :func:`detect_format` decides.
+        options: what the readers need beyond the file (sensor size, time unit, h5 dataset, sorting);
+            None: the defaults of :class:`ReadOptions`.
+
+    Returns:
+        The :class:`Recording`, in fastev's units (pixels, seconds, camera-to-world with OpenCV axes);
+        ``extra["format"]`` names the format read.
+
+    Raises:
+        InputError: naming the file and field, for a missing path, an unknown format or bad contents;
+            MissingDependencyError when the format needs an extra that is not installed.
+    """
     path = Path(path)
     name = format or detect_format(path)
     if name not in FORMATS:
@@ -80,7 +106,21 @@ def read_recording(path: str | Path, format: str | None = None, options: ReadOpt
 
 
 def write_scene(scene: Scene, dst: str | Path, format: str = "fastev", *, overwrite: bool = False, **options) -> dict:
-    """Write ``scene`` to ``dst`` in ``format`` (one of WRITABLE); returns what the writer reports."""
+    """Write ``scene`` to ``dst`` in ``format`` (one of WRITABLE).
+
+    Args:
+        scene: the scene to write.
+        dst: the folder (or file) to write, as the format lays it out.
+        format: a name of ``WRITABLE`` (``"fastev"``: fastev's scene folder).
+        overwrite: replace an existing ``dst``; False: an existing one is an error.
+        **options: the writer's own settings (e.g. ``n_poses`` for ``"eventnerf"``).
+
+    Returns:
+        What the writer reports: a dict of facts about what it wrote (its ``"path"``, counts).
+
+    Raises:
+        InputError: for a format that cannot be written.
+    """
     if format not in WRITABLE:
         raise InputError("options", "to", f"a writable format ({', '.join(WRITABLE)})", repr(format))
     return FORMATS[format].write(scene, dst, overwrite=overwrite, **options)

@@ -41,11 +41,16 @@ NOMINAL_FOV_X_DEG = 60.0
 class ReadOptions:
     """Options that readers understand (each reader uses those that apply to its format).
 
-    width, height: sensor size in pixels, for formats that do not record it (None: the format's rule).
-    time_unit: unit of raw timestamps, one of TIME_UNITS or "auto" (see ``resolve_clock``); formats
-      whose unit is fixed by their specification (aedat4, DSEC, Robust e-NeRF) ignore "auto".
-    dataset: name of the HDF5 dataset holding events (PAEv3d h5), None to look for it.
-    sort: stably sort events by time instead of refusing unsorted input.
+    Attributes:
+        width, height: sensor size in pixels, for formats that do not record it (None: the format's
+            rule); both or neither.
+        time_unit: unit of raw timestamps, one of TIME_UNITS or "auto" (see ``resolve_clock``); formats
+            whose unit is fixed by their specification (aedat4, DSEC, Robust e-NeRF) ignore "auto".
+        dataset: name of the HDF5 dataset holding events (PAEv3d h5), None to look for it.
+        sort: stably sort events by time instead of refusing unsorted input.
+
+    Raises:
+        InputError: for an unknown time unit, only one of width and height, or a size <= 0.
     """
 
     width: int | None = None
@@ -74,12 +79,21 @@ class ReadOptions:
 class Recording:
     """What a reader found, in fastev's units (pixels, seconds, camera-to-world with OpenCV axes).
 
-    camera: None when the format carries no intrinsics (convert then needs --intrinsics or uses
-      a nominal camera). trajectory: None for an events-only recording. time_origin_s: the time, in
-      the source's own clock (seconds), that the events' t = 0 stands for (non-zero when integer
-      timestamps were shifted to start at the first event, or a format has an offset such as DSEC's
-      t_offset); pose files given to convert are read in the source's clock and shifted by it.
-    aabb: the scene bounds if the format records them (metres), else None (SceneMeta's default).
+    Attributes:
+        events: the events, time-sorted and validated.
+        camera: None when the format carries no intrinsics (convert then needs --intrinsics or uses
+            a nominal camera).
+        trajectory: None for an events-only recording.
+        gt: ground-truth views if the format carries them, else None.
+        time_origin_s: the time, in the source's own clock (seconds), that the events' t = 0 stands for
+            (non-zero when integer timestamps were shifted to start at the first event, or a format has
+            an offset such as DSEC's t_offset); pose files given to convert are read in the source's
+            clock and shifted by it.
+        contrast_threshold: C of the sensor if the format records it, else None.
+        color: "mono" or "bayer_rggb".
+        name: the recording's name ("" if it has none).
+        aabb: the scene bounds if the format records them (metres), else None (SceneMeta's default).
+        extra: facts the format records beyond these (``"format"``: its name), kept in scene.yaml.
     """
 
     events: EventStream

@@ -121,6 +121,19 @@ def read_poses(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:
     """A pose file (text or npz, see the module docstring) -> Trajectory in the scene's clock.
 
     The file's times are in the source recording's clock (seconds); ``time_origin_s`` is subtracted.
+
+    Args:
+        path: the pose file: text ``t px py pz qx qy qz qw`` a line (seconds, metres, unit quaternion),
+            fastev's trajectory.npz (``timestamps``, ``poses``) or Robust e-NeRF's camera_poses.npz.
+        time_origin_s: the time, in the file's clock (seconds), that the scene's t = 0 stands for
+            (:class:`Recording`'s ``time_origin_s``).
+
+    Returns:
+        The :class:`~fastev.scene.trajectory.Trajectory`: timestamps [F] seconds in the scene's clock and
+        camera-to-world poses [F, 4, 4] (OpenCV axes, metres); ``source`` is the file.
+
+    Raises:
+        InputError: naming the file, for a missing, unreadable or malformed file or non-rigid poses.
     """
     path = Path(path)
     if path.suffix.lower() != ".npz":
@@ -181,7 +194,22 @@ def camera_from_matrix(K: np.ndarray, dist, width: int, height: int, where: str 
 
 
 def read_intrinsics(path: str | Path, width: int, height: int) -> PinholeCamera:
-    """An intrinsics file (see the module docstring) -> PinholeCamera for a width x height sensor."""
+    """An intrinsics file (see the module docstring) -> PinholeCamera for a width x height sensor.
+
+    Args:
+        path: the intrinsics file: text ``fx fy cx cy [k1 k2 p1 p2 [k3]]``, a 3 x 3 K, EventNeRF's 4 x 4
+            (+ distortion row), or an npz with ``intrinsics`` or ``K`` (pixels).
+        width: sensor columns, pixels.
+        height: sensor rows, pixels.
+
+    Returns:
+        The :class:`~fastev.scene.camera.PinholeCamera` (focal lengths and principal point in pixels,
+        pixel centres at integer coordinates, OpenCV distortion coefficients).
+
+    Raises:
+        InputError: naming the file, for a missing or malformed file or a distortion model other than
+            plumb_bob.
+    """
     from .eventnerf import parse_intrinsics  # here, not at the top: eventnerf imports this module
 
     path = Path(path)

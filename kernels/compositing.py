@@ -341,7 +341,7 @@ def composite(
         t_starts: [S] float32 start of each sample's interval, metres along its ray (no gradient).
         t_ends: [S] float32 end of each sample's interval, metres (no gradient).
         packed_info: [R, 2] int32 (index of the ray's first sample, number of samples) per ray; a ray's
-            samples contiguous and in order along it (:class:`~fastev_kernels.marching.PackedSamples`).
+            samples contiguous and in order along it (:class:`fastev_kernels.marching.PackedSamples`).
         transmittance_threshold: samples whose transmittance ``T_i`` is below this get weight 0 (early
             termination), in [0, 1).
 

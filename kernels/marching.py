@@ -1,4 +1,4 @@
-"""Ray marching through an :class:`~fastev_kernels.occupancy.OccupancyGrid` into packed samples.
+"""Ray marching through an :class:`fastev_kernels.occupancy.OccupancyGrid` into packed samples.
 
 Sample lattice. Each ray is clipped to the outermost cascade's box and to ``[near, far]``, giving
 ``[t0, t_max]`` (metres along the unit direction). Samples sit on a fixed lattice: sample ``k``

@@ -98,7 +98,7 @@ def read_scene(
         progress: say what is read and dropped on stderr.
 
     Returns:
-        The validated :class:`~fastev.scene.scene.Scene` (``meta.source`` names the format and file,
+        The validated :class:`fastev.scene.scene.Scene` (``meta.source`` names the format and file,
         ``meta.extra`` where the intrinsics and poses came from and what was dropped).
 
     Raises:

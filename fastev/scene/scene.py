@@ -174,7 +174,7 @@ class GroundTruth:
 class Scene:
     """A recording as fastev trains on it: events, camera, trajectory and facts (+ ground truth).
 
-    Made by :func:`~fastev.scene.convert.read_scene` or :func:`~fastev.sim.simulate.simulate`, saved and
+    Made by :func:`fastev.scene.convert.read_scene` or :func:`fastev.sim.simulate.simulate`, saved and
     loaded as a scene folder (the module docstring gives its layout).
 
     Attributes:

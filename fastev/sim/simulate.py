@@ -145,7 +145,7 @@ def make_renderer(cfg: dict) -> Renderer:
         cfg: the ``simulate`` section of :func:`fastev.config.load_config` (defaults: configs/simulate.yaml).
 
     Returns:
-        The :class:`~fastev.sim.renderer.Renderer`, a context manager (``with``, or ``close()``: its
+        The :class:`fastev.sim.renderer.Renderer`, a context manager (``with``, or ``close()``: its
         worker threads are released at the end); ``render(c2w)`` renders one [4, 4] camera-to-world pose.
 
     Raises:

@@ -35,7 +35,7 @@ def view_camera(fov_y: float, aspect: float, max_side: int) -> PinholeCamera:
         max_side: pixels along the longer side.
 
     Returns:
-        The :class:`~fastev.scene.camera.PinholeCamera`, principal point at the image centre.
+        The :class:`fastev.scene.camera.PinholeCamera`, principal point at the image centre.
     """
     if aspect >= 1:
         width, height = max_side, max(1, round(max_side / aspect))
@@ -125,7 +125,7 @@ def fit_from_metrics(metrics: dict) -> AffineFit | None:
         metrics: the parsed metrics.json (its ``"eventnerf"`` entry holds the fit).
 
     Returns:
-        The :class:`~fastev.evaluation.protocol.AffineFit`, else None (no such entry, or an incomplete one).
+        The :class:`fastev.evaluation.protocol.AffineFit`, else None (no such entry, or an incomplete one).
     """
     entry = metrics.get("eventnerf") if isinstance(metrics, dict) else None
     fit = entry.get("fit") if isinstance(entry, dict) else None
@@ -151,7 +151,7 @@ def display_fit(
         eps: the offset inside the log.
 
     Returns:
-        The :class:`~fastev.evaluation.protocol.AffineFit` (None for a scene without ground-truth
+        The :class:`fastev.evaluation.protocol.AffineFit` (None for a scene without ground-truth
         intensity).
     """
     gt = scene.gt

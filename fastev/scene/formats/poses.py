@@ -129,7 +129,7 @@ def read_poses(path: str | Path, time_origin_s: float = 0.0) -> Trajectory:
             (:class:`Recording`'s ``time_origin_s``).
 
     Returns:
-        The :class:`~fastev.scene.trajectory.Trajectory`: timestamps [F] seconds in the scene's clock and
+        The :class:`fastev.scene.trajectory.Trajectory`: timestamps [F] seconds in the scene's clock and
         camera-to-world poses [F, 4, 4] (OpenCV axes, metres); ``source`` is the file.
 
     Raises:
@@ -203,7 +203,7 @@ def read_intrinsics(path: str | Path, width: int, height: int) -> PinholeCamera:
         height: sensor rows, pixels.
 
     Returns:
-        The :class:`~fastev.scene.camera.PinholeCamera` (focal lengths and principal point in pixels,
+        The :class:`fastev.scene.camera.PinholeCamera` (focal lengths and principal point in pixels,
         pixel centres at integer coordinates, OpenCV distortion coefficients).
 
     Raises:

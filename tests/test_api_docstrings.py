@@ -16,6 +16,7 @@ import dataclasses
 import importlib
 import inspect
 import re
+from pathlib import Path
 
 import pytest
 
@@ -185,6 +186,14 @@ def test_kernel_docstrings(module_name):
 @pytest.mark.parametrize("module_name", sorted(FASTEV_ENTRY_POINTS))
 def test_entry_point_docstrings(module_name):
     assert problems(module_name, FASTEV_ENTRY_POINTS[module_name]) == []
+
+
+def test_the_reference_renders_every_module_the_rule_covers():
+    script = (Path(__file__).resolve().parents[1] / "tools" / "api_docs.sh").read_text()
+    listed = set(re.search(r"^modules=\((.*?)^\)", script, re.S | re.M)[1].split())
+    assert set(KERNEL_MODULES) | set(FASTEV_ENTRY_POINTS) <= listed
+    for name in listed:  # pdoc imports each one
+        importlib.import_module(name)
 
 
 def test_the_rule_can_fail():

@@ -51,8 +51,8 @@ def lanes_for(n_samples: int, n_rays: int) -> int:
 def _kernels(n_channels: int):
     """Lane-sum, forward and backward kernels for ``n_channels`` values per sample (unrolled).
 
-    Arguments are packed into few arrays because a Taichi launch from torch costs about 0.02 ms per
-    array argument on top of 0.07 ms (docs/BENCHMARKS.md, "The Taichi launch floor"):
+    Arguments are packed into few arrays because every array argument adds to a Taichi launch's cost
+    from torch (docs/BENCHMARKS.md, "Kernels"):
     ``samples[S, 3]`` = (sigma, t_start, t_end); ``lanes[C + 3, R, L]`` = the lanes' partial colour
     channels, depth, opacity, then their optical depth; ``grads[R, C + 2]`` = the incoming gradients
     of colour, depth and opacity.

@@ -102,9 +102,8 @@ def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:
 
 
 # ---------------------------------------- Warp code (model ids: 0 translation, 1 homography, 2 patch_flow, 3 grid_flow)
-# On the CPU backend the earlier form, where the motion model read ``params`` inside a branching
-# function and each vote was a function writing the image with its own bounds check, was slow (the
-# prior as a whole: 1.8-1.9x, docs/BENCHMARKS.md). Now one small function gathers the 8 parameters an
+# On the CPU backend a form where the motion model read ``params`` inside a branching function and
+# each vote was a function with its own bounds check was slow. Now one small function gathers the 8 parameters an
 # event needs, the others take and return values, and the kernels write the images themselves, with
 # a fast path for the four votes of an event whose neighbours all lie inside.
 _vec6 = wp.types.vector(length=6, dtype=float)
@@ -384,8 +383,8 @@ def _backward_kernel(
     # thread t takes events [t * per_thread, (t + 1) * per_thread): consecutive events of one window
     # whose gradients land in the same slots (always for translation and homography) are summed in
     # registers and added once. With one add per event, every event of a window hit the same 8
-    # entries: the homography's backward was slower than its torch reference on an H100 (atomic
-    # contention, docs/BENCHMARKS.md); per_thread = 1 is that one-add-per-event form.
+    # entries, and atomic contention made the homography's backward slower than its torch reference on
+    # a GPU; per_thread = 1 is that one-add-per-event form.
     t = wp.tid()
     n = xs.shape[0]
     a = t * per_thread
@@ -426,11 +425,10 @@ def _backward_single_kernel(
     grad_iwe: wp.array3d(dtype=float),
     grad_params: wp.array2d(dtype=float),
 ):
-    # _backward_kernel at per_thread = 1 without the run bookkeeping (grid_flow; patch_flow on CUDA):
-    # with it, those two backwards took 1.4 ms more on an H100 than the one-add form before it. A
-    # kernel of its own (same arguments, as Warp needs them spelled out) rather than a branch inside
-    # _backward_kernel, whose registers are sized for the run loop. On an H100 (docs/BENCHMARKS.md):
-    # patch_flow 3.57 -> 2.0 ms, grid_flow 4.71 -> 2.9 ms at 4M events.
+    # _backward_kernel at per_thread = 1 without the run bookkeeping (grid_flow; patch_flow on CUDA),
+    # where the run bookkeeping costs more than it saves: a kernel of its own (same arguments, as Warp
+    # needs them spelled out) rather than a branch inside _backward_kernel, whose registers are sized
+    # for the run loop (docs/BENCHMARKS.md, "Kernels").
     i = wp.tid()
     w, sl, g = _event_param_grad(i, xs, ys, dts, weights, wids, params, model, height, width, rows, cols, grad_iwe)
     if w >= 0:
@@ -809,8 +807,8 @@ def _gaussian_1d(sigma: float, dtype: torch.dtype, device: torch.device) -> Tens
 def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
     """Zero-padded 1-D convolution of ``img`` [W, H, Wd] along ``dim`` (1 or 2) by shifted sums.
 
-    Measured on CPU: 12x faster than ``conv2d`` with a 1 x n kernel on single-channel images, and
-    as fast on GPU (memory bound); it accumulates in place (no temporary per tap), and each tap adds
+    Faster than ``conv2d`` with a 1 x n kernel on single-channel images on the CPU, and as fast on a
+    GPU (memory bound); it accumulates in place (no temporary per tap), and each tap adds
     only the overlap of the image and its shifted copy (no padded copy: that was a quarter of the
     blur's time on the CPU). ``k`` [n] holds the taps (n odd): ``out[j] = sum_i k[i] img[j + i - r]``,
     zero outside the image.
@@ -840,8 +838,8 @@ _CHUNK_PIXELS = 1 << 20  # CPU: the smoothed variance runs over this many pixels
 
 def _pixel_chunks(iwe: Tensor) -> list[tuple[int, int]]:
     """Window ranges [a, b) of ``iwe`` [W, H, Wd] of about ``_CHUNK_PIXELS`` pixels each on the CPU (so
-    that the blur's shifted sums stay in cache: about 2x on 64 windows of 346 x 260, ``tools/bench_kernels.py
-    --groups contrast``), all at once on a GPU (memory-bound either way; fewer launches)."""
+    that the blur's shifted sums stay in cache), all at once on a GPU (memory-bound either way; fewer
+    launches)."""
     n = iwe.shape[0]
     if iwe.device.type != "cpu" or n == 0:
         return [(0, n)]

@@ -141,8 +141,8 @@ def _kernel():
         write: ti.template(),
         exponential: ti.template(),
     ):
-        # rays[R, 7] = (origin, direction, jitter); intervals[2, S] = (t_starts, t_ends): packed, as a
-        # Taichi launch from torch costs about 0.02 ms per array argument (docs/BENCHMARKS.md)
+        # rays[R, 7] = (origin, direction, jitter); intervals[2, S] = (t_starts, t_ends): packed, as
+        # every array argument adds to a Taichi launch's cost from torch
         for r in range(rays.shape[0]):
             o, d, centre, half, parallel, inv, t_in, t_out = ray_chord(rays, r, aabb, n_cascades)
             inv_half = 1.0 / half

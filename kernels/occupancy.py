@@ -413,8 +413,8 @@ class OccupancyGrid(torch.nn.Module):
 
     def _threshold(self) -> Tensor:
         """The occupancy threshold now (0-d tensor): min(mean over visible cells, ``threshold``)."""
-        # invisible cells hold -1: clamped to 0 they add nothing to the sum (a boolean-mask select
-        # of the visible ones cost 78 ms on the 2-core dev CPU at 128**3 cells, this 5)
+        # invisible cells hold -1: clamped to 0 they add nothing to the sum (far cheaper than a
+        # boolean-mask select of the visible ones at 128**3 cells)
         n_visible = (self.density >= 0).sum().clamp(min=1)
         mean = self.density.clamp(min=0.0).sum() / n_visible
         return torch.clamp(mean, max=self.threshold)

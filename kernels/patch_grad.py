@@ -73,8 +73,8 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
     ``grad_x`` / ``grad_y``: whether a gradient of gx / gy arrives (the other argument is unread);
     ``double``: float64 arrays (the accumulator's type). Each value pixel gathers from the (at most
     three) pixels of its row / column whose stencil reads it, so every output is written once: no
-    atomics, no zeroed buffer (a scatter with ``+=`` made four atomic adds per pixel; on the H100 its
-    backward took 1.0 ms against the forward's 0.23 ms).
+    atomics, no zeroed buffer (a scatter with ``+=`` made four atomic adds per pixel, and its backward
+    took several times the forward).
     """
     import taichi as ti
 

@@ -5,7 +5,8 @@ with its own numpy code (never through fastev's writers), then runs the user's c
 The recordings' content (events, poses, images) is a tiny simulated scene; only the files are
 written here, in EventNeRF's layout (1001 poses; t in seconds, microseconds or frame units; p in
 {-1, +1} or {0, 1}; a distortion row; zero-byte placeholder images), Event Camera Dataset text,
-a plain npz, PAEv3d's event.h5 and DSEC's h5, with pose and intrinsics files as users write them.
+a plain npz, PAEv3d's event.h5, DSEC's h5 and Robust e-NeRF's npz trio, with pose and intrinsics files as
+users write them.
 """
 
 from __future__ import annotations
@@ -271,3 +272,43 @@ def test_dsec_h5(content, tmp_path):
         evaluates=False,
     )
     assert len(found["scene"].events) == len(c["t"])
+
+
+@pytest.mark.slow
+def test_robust_enerf_npz_trio(content, tmp_path):
+    """Robust e-NeRF's preprocessing output: events in nanoseconds, poses with quaternions, a calibration."""
+    c = content
+    src = tmp_path / "robust"
+    src.mkdir()
+    t_ns = np.round(c["t"] * 1e9).astype(np.int64) + 1_700_000_000_000_000_000  # an absolute ns clock
+    np.savez(
+        src / "raw_events.npz",
+        position=np.column_stack([c["x"], c["y"]]).astype(np.uint16),
+        timestamp=t_ns,
+        polarity=c["p"] > 0,
+    )
+    q = Rotation.from_matrix(c["poses"][:, :3, :3]).as_quat()
+    np.savez(
+        src / "camera_poses.npz",
+        T_wc_position=c["poses"][:, :3, 3],
+        T_wc_orientation=q,
+        T_wc_timestamp=np.round(c["pose_times"] * 1e9).astype(np.int64) + 1_700_000_000_000_000_000,
+    )
+    K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+    np.savez(
+        src / "camera_calibration.npz",
+        intrinsics=K,
+        distortion_model="plumb_bob",
+        distortion_params=np.zeros((0, 5)),
+        img_height=c["height"],
+        img_width=c["width"],
+        pos_contrast_threshold=0.25,
+        neg_contrast_threshold=0.25,
+        refractory_period=0,
+        bayer_pattern="",
+    )
+    found = _pipeline(src, tmp_path, evaluates=False)
+    scene = found["scene"]
+    assert len(scene.events) == len(c["t"]) and len(scene.trajectory) == F
+    assert scene.meta.contrast_threshold == pytest.approx(0.25)
+    np.testing.assert_allclose(scene.trajectory.poses[-1], c["poses"][-1], atol=1e-6)

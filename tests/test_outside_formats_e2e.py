@@ -175,6 +175,12 @@ def _write_tum_poses(path: Path, times: np.ndarray, poses: np.ndarray) -> None:
     np.savetxt(path, rows, fmt="%.9f", header="timestamp tx ty tz qx qy qz qw")
 
 
+def _posed_args(tmp: Path, c: dict, intrinsics: str, sensor: bool = True) -> tuple:
+    """convert's options for a recording without poses or intrinsics: the files written beside it."""
+    size = ("--width", str(c["width"]), "--height", str(c["height"])) if sensor else ()
+    return ("--poses", tmp / "poses.txt", "--intrinsics", tmp / intrinsics, *size)
+
+
 def _calib_line(c: dict) -> str:
     return f"{c['fx']} {c['fy']} {c['cx']} {c['cy']} 0 0 0 0 0\n"
 
@@ -203,9 +209,7 @@ def test_plain_npz_with_pose_and_intrinsics_files(content, tmp_path):
     np.savez(src, x=c["x"], y=c["y"], t=t_us, p=(c["p"] > 0).astype(np.uint8), width=c["width"], height=c["height"])
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"] + 1.0, c["poses"])
     (tmp_path / "calib.txt").write_text(_calib_line(c))
-    found = _pipeline(
-        src, tmp_path, ("--poses", tmp_path / "poses.txt", "--intrinsics", tmp_path / "calib.txt"), evaluates=False
-    )
+    found = _pipeline(src, tmp_path, _posed_args(tmp_path, c, "calib.txt", sensor=False), evaluates=False)
     assert len(found["scene"].events) == len(c["t"]) and found["scene"].camera.fx == pytest.approx(c["fx"])
 
 
@@ -218,21 +222,7 @@ def test_paev3d_h5(content, tmp_path):
         f.create_dataset("events", data=np.column_stack([c["t"], c["x"], c["y"], c["p"] > 0]).astype(np.float64))
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"], c["poses"])
     (tmp_path / "K.txt").write_text(f"{c['fx']} 0 {c['cx']}\n0 {c['fy']} {c['cy']}\n0 0 1\n")
-    found = _pipeline(
-        src,
-        tmp_path,
-        (
-            "--poses",
-            tmp_path / "poses.txt",
-            "--intrinsics",
-            tmp_path / "K.txt",
-            "--width",
-            str(c["width"]),
-            "--height",
-            str(c["height"]),
-        ),
-        evaluates=False,
-    )
+    found = _pipeline(src, tmp_path, _posed_args(tmp_path, c, "K.txt"), evaluates=False)
     assert len(found["scene"].events) == len(c["t"])
 
 
@@ -256,21 +246,7 @@ def test_dsec_h5(content, tmp_path):
         f.create_dataset("t_offset", data=np.int64(offset))
     _write_tum_poses(tmp_path / "poses.txt", c["pose_times"] + offset * 1e-6, c["poses"])
     (tmp_path / "calib.txt").write_text(_calib_line(c))
-    found = _pipeline(
-        src,
-        tmp_path,
-        (
-            "--poses",
-            tmp_path / "poses.txt",
-            "--intrinsics",
-            tmp_path / "calib.txt",
-            "--width",
-            str(c["width"]),
-            "--height",
-            str(c["height"]),
-        ),
-        evaluates=False,
-    )
+    found = _pipeline(src, tmp_path, _posed_args(tmp_path, c, "calib.txt"), evaluates=False)
     assert len(found["scene"].events) == len(c["t"])
 
 

@@ -1,10 +1,10 @@
 """A colour (RGGB Bayer) event scene against its mono twin: the same geometry simulated both ways,
 trained for the same steps, scored per channel with EventNeRF's protocol.
 
-    python benchmarks/colour_scene.py --out OUT [--steps 600] [KEY=VALUE ...]
+    python benchmarks/colour_scene.py --out OUT [--steps 600] [--preset NAME ...] [KEY=VALUE ...]
 
 Prints a Markdown table (PSNR overall and R / G / B, SSIM, train time) and writes OUT/colour.json.
-Overrides apply to both runs (e.g. simulate.width=96 simulate.height=72 for a CPU).
+Presets and overrides apply to both runs (``--preset demo --preset demo_cpu``: the CPU demo's sizes).
 """
 
 from __future__ import annotations
@@ -24,11 +24,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--preset", action="append", default=[], metavar="NAME")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     a = p.parse_args(argv)
     rows = {}
     for color in ("bayer_rggb", "mono"):
-        cfg = load_config([], [f"simulate.color={color}", f"train.steps={a.steps}", "train.val_every=0", *a.overrides])
+        overrides = [f"simulate.color={color}", f"train.steps={a.steps}", "train.val_every=0", *a.overrides]
+        cfg = load_config(a.preset, overrides)
         scene = a.out / f"scene_{color}"
         if not (scene / "scene.yaml").is_file():
             simulate(cfg["simulate"], scene, progress=True)

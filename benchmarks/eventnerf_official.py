@@ -297,7 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     run = train(train_command(a.python, config), checkout, env, out / "train.log", budget_s)
     ckpts = checkpoints(exp, run)
     if not ckpts:
-        raise TrainingError(f"no complete checkpoint in {exp} (a checkpoint every {a.save_every} steps)")
+        last = max(run.step_times, default=0)
+        ran = f"after step {last} ({run.train_s(last):.1f} s of its step clock)" if last else "before its first step"
+        raise TrainingError(
+            f"no complete checkpoint in {exp}: training stopped {ran}, before its first checkpoint "
+            f"(every {a.save_every} steps): a larger --budget-s or a smaller --save-every"
+        )
     chosen = pick(ckpts, a.checkpoint_every_s, budget_s)
     curve_cfg = {**cfg["eval"], "also_log_variant": False, "lpips": "off"}  # as bench's curve points
     points, render_s = [], 0.0

@@ -9,6 +9,9 @@ curve_every: 100            # steps between PSNR points of the learning curves
 mlp_budget_s: null          # speed suite: the MLP baseline's own training seconds (null: budget_s), so that a slow
                             # baseline can reach the PSNR it is compared at; the report names both budgets
 mlp_curve_every: null       # speed suite: steps between the MLP's curve points (null: curve_every); its renders are slow
+start_target_db: 30.0       # speed suite: the PSNR that the cold and warm command-start runs are timed to
+start_budget_s: 60          # speed suite: training seconds of each of those two runs (hashgrid in a new process, from
+                            # its launch; cold: empty kernel caches and no cached prior; warm: both kept); null: none
 curve_views: 4              # ground-truth views rendered for each curve point (EventNeRF protocol fit on them)
 eval_views: 20              # views of the final evaluation (null: all)
 profile_steps: 20           # extra steps timed phase by phase after training
@@ -29,3 +32,4 @@ quick:                      # --quick: tiny sizes for the CPU (CI)
   curve_views: 1
   eval_views: 1
   profile_steps: 2
+  start_budget_s: 2

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .bench_start import report_lines, start_runs
 from .config import check_ranges, load_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
@@ -88,6 +89,8 @@ _BENCH_RANGES = (
     ("eval_views", 1, True, False),
     ("profile_steps", 0, True, False),
     ("noise_filter_ms", 0, False, False),
+    ("start_budget_s", 0, False, True),
+    ("start_target_db", 0, False, False),
 )
 
 
@@ -388,6 +391,13 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
     return [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done], done, old.get("prior_s")
 
 
+def _read_start(bcfg: dict) -> dict | None:
+    """The cold / warm start runs that the speed.partial.json of ``bench.resume`` holds, or None."""
+    if not bcfg.get("resume"):
+        return None
+    return json.loads(Path(bcfg["resume"]).read_text()).get("start")
+
+
 def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress: bool) -> dict:
     """The speed suite's prior, computed afresh (its seconds count in the hashgrid's time)."""
     from .priors.scene_prior import compute_scene_prior
@@ -426,6 +436,8 @@ def suite_speed(
         specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
         budgets[label] = _run_length(rcfg)
 
+    start = _read_start(bcfg)  # the cold / warm start runs of an earlier call, kept with its runs
+
     def keep(o: Outcome) -> None:
         if o.status != "done":
             return
@@ -440,14 +452,22 @@ def suite_speed(
                 "overrides": list(extra),
                 "prior_s": prior_s,
                 "runs": runs,
+                "start": start,
             },
         )
 
     execute(specs, keep)
+    if hash_label in todo and bcfg.get("start_budget_s") is not None:  # a user's first and second command
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()  # the child processes need the GPU memory this one's runs cached
+        start = start_runs(scene, out, bcfg["base_presets"], extra, bcfg, quiet=not progress)
+        partial = out / "speed.partial.json"
+        if partial.exists():  # kept beside the runs, for a later call's bench.resume
+            write_json(partial, {**json.loads(partial.read_text()), "start": start})
     runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
     missing = [n for n in SPEED_DEFAULT_RUNS if SPEED_RUN_NAMES[n] not in runs]
     if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
-        return {"partial": True, "runs": runs, "prior_s": prior_s}, [
+        return {"partial": True, "runs": runs, "prior_s": prior_s, "start": start}, [
             f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
             f"{missing}; "
             f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
@@ -461,6 +481,7 @@ def suite_speed(
     res = {
         "runs": runs,
         "prior_s": prior_s,
+        "start": start,
         "common_psnr_db": common,
         "time_to_common_s": {"hashgrid": th_total, "mlp": tm},
         "speedup_to_common": (tm / th_total) if th_total and tm else None,
@@ -515,6 +536,7 @@ def suite_speed(
         "| phase | hashgrid (all priors) | hashgrid (event loss only) | mlp |" + extra_head,
         "|---|---|---|---|" + extra_rule,
         *[f"| {p} | " + " | ".join(_f((r["phases_ms"] or {}).get(p), ".3f") for r in cols) + " |" for p in phases],
+        *(["", *report_lines(start)] if start else []),
         "",
         "![PSNR against time](speed_psnr_vs_time.png)"
         if plots_available()

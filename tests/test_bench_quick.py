@@ -40,6 +40,17 @@ def test_speed_suite_quick(bench_dir):
     assert json.loads((bench_dir / "speed.partial.json").read_text())["runs"].keys() == res["runs"].keys()
     assert res["prior_s"] > 0 and "marching" in h["phases_ms"] and "backward" in m["phases_ms"]
     assert (bench_dir / "speed_psnr_vs_time.png").is_file()
+    # a user's first and second `fastev train`: new processes timed from their launch
+    start = res["start"]
+    for mode in ("cold", "warm"):
+        run = start[mode]
+        assert run["ready_s"] > 0 and run["curve"] and "prior (load or compute)" in run["setup_parts_s"]
+        assert all(p["start_s"] > run["ready_s"] for p in run["curve"])
+    assert (
+        start["cold"]["setup_parts_s"]["prior (load or compute)"]
+        > start["warm"]["setup_parts_s"]["prior (load or compute)"]
+    )
+    assert "Command start to 30 dB" in text and "| launch to 30 dB, s |" in text
 
 
 def test_speed_suite_split_over_calls(scene, tmp_path):
@@ -63,6 +74,7 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
     assert set(res["runs"]) == {"hashgrid (all priors)", "mlp (EventNeRF)", "hashgrid (event loss only)"}
     assert res["runs"]["hashgrid (all priors)"] == part["runs"]["hashgrid (all priors)"]
     assert res["prior_s"] == part["prior_s"] and "ms per step" in report.read_text()
+    assert res["start"] == part["start"] and res["start"]["cold"]["curve"]  # the first call's start runs
     # another machine (or scene, or budget) is not the same comparison: refused, naming the field
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**part, "machine": {**part["machine"], "cpu": "another", "gpu": "another"}}))

@@ -14,6 +14,7 @@ import contextlib
 import functools
 import numbers
 import os
+import re
 import sys
 import threading
 
@@ -43,12 +44,35 @@ _warp_ready = False
 _switch = threading.local()  # .enabled: this thread's value_checks state (absent: the default, on)
 
 
+# "ARGUMENT: expected ...": one name or several, comma-separated (``near, far``, ``grid.bitfield``, ``patch_grid[0]``)
+_ARGUMENT = re.compile(r"([A-Za-z_][\w.\[\]]*(?:, [A-Za-z_][\w.\[\]]*)*): expected ")
+
+
 class KernelInputError(ValueError):
     """An argument handed to a kernel has the wrong device, dtype, shape or layout.
 
     Also raised for a wrong value when the value checks are on (:func:`value_checks`). A
-    ``ValueError``: its message names the argument and what was expected.
+    ``ValueError``: its message names the argument and what was expected, as
+    ``"ARGUMENT: expected ..., got ..."``; ``argument`` holds that name for code (and tests) that
+    ask which argument was refused without reading the wording.
+
+    Args:
+        message: the error's text, starting with the argument(s) it names and ``": expected "``
+            (e.g. ``"rays_d: expected unit directions ..."``, ``"near, far: expected 0 <= near <= far ..."``).
+
+    Attributes:
+        argument: the argument(s) the message names, as it writes them (``"rays_d"``, ``"near, far"``).
+
+    Raises:
+        TypeError: for a message that does not start ``"ARGUMENT: expected "`` (a bug of the raise site).
     """
+
+    def __init__(self, message: str):
+        named = _ARGUMENT.match(message) if isinstance(message, str) else None
+        if named is None:
+            raise TypeError(f"KernelInputError: expected a message 'ARGUMENT: expected ...', got {message!r}")
+        self.argument = named.group(1)
+        super().__init__(message)
 
 
 def force_reference() -> bool:
@@ -261,7 +285,7 @@ def ensure_taichi(device: torch.device) -> None:
     global _taichi_device
     kind = torch.device(device).type
     if kind not in ("cpu", "cuda"):
-        raise KernelInputError(f"Taichi kernels run on cpu or cuda tensors, got device {device}")
+        raise KernelInputError(f"device: expected cpu or cuda tensors (Taichi kernels run on those), got {device}")
     with _lock:
         if _taichi_device is None:
             # Taichi prints its banner on stdout; keep stdout for the program's own output
@@ -275,8 +299,8 @@ def ensure_taichi(device: torch.device) -> None:
             _taichi_device = kind
         elif _taichi_device != kind:
             raise KernelInputError(
-                f"Taichi was initialised for {_taichi_device} tensors in this process; got a {kind} "
-                "tensor. Keep all tensors given to fastev_kernels on one device per process."
+                f"device: expected {_taichi_device} tensors (Taichi was initialised for them in this process), "
+                f"got a {kind} tensor. Keep all tensors given to fastev_kernels on one device per process."
             )
 
 

@@ -283,8 +283,8 @@ def _check_inputs(
     for name, t in (("t_starts", t_starts), ("t_ends", t_ends)):
         if t.requires_grad and torch.is_grad_enabled():
             raise KernelInputError(
-                f"{name}: the kernel gives no gradient for the intervals; pass a tensor that "
-                "does not require grad (e.g. .detach())"
+                f"{name}: expected a tensor that does not require grad (the kernel gives no gradient for "
+                "the intervals; e.g. .detach())"
             )
     if value_checks_enabled():
         _check_values(sigmas, t_starts, t_ends, packed_info)
@@ -305,7 +305,7 @@ def _check_values(sigmas: Tensor, t_starts: Tensor, t_ends: Tensor, packed_info:
         checks.append(
             (
                 ((start < 0) | (count < 0) | (end > n)).any(),
-                f"packed_info: every (start, count) must satisfy start, count >= 0 and start + count <= {n} samples",
+                f"packed_info: expected every (start, count) with start, count >= 0 and start + count <= {n} samples",
             )
         )
         # rays in sample order (as march_rays packs them) cannot overlap; any other order is sorted first

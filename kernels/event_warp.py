@@ -579,8 +579,8 @@ def _check_inputs(
     for name, t in (("xs", xs), ("ys", ys), ("dts", dts), ("weights", weights)):
         if t.requires_grad and torch.is_grad_enabled():
             raise KernelInputError(
-                f"{name}: the kernel gives gradients for params only; pass a tensor that "
-                "does not require grad (e.g. .detach())"
+                f"{name}: expected a tensor that does not require grad (the kernel gives gradients for "
+                "params only; e.g. .detach())"
             )
     if n and params.shape[0] == 0:
         raise KernelInputError("params: expected at least one window when events are given")

@@ -91,13 +91,15 @@ def _check_inputs(positions: Tensor, table: Tensor, resolutions: Tensor) -> None
     if n_levels < 1 or n_features < 1:
         raise KernelInputError(f"table: expected at least one level and one feature, got {list(table.shape)}")
     if table_size < 1 or table_size & (table_size - 1):
-        raise KernelInputError(f"table: the table size (dim 1) must be a power of two, got {table_size}")
+        raise KernelInputError(f"table: expected a power-of-two table size (dim 1), got {table_size}")
     if table.numel() >= 2**31:
-        raise KernelInputError(f"table: {table.numel()} entries overflow the kernels' 32-bit indices")
+        raise KernelInputError(
+            f"table: expected fewer than 2**31 entries (the kernels' indices are 32-bit), got {table.numel()}"
+        )
     if positions.shape[0] * n_levels * n_features >= 2**31:
         raise KernelInputError(
-            f"positions: {positions.shape[0]} points x {n_levels * n_features} outputs overflow "
-            "the kernels' 32-bit indices; encode in chunks"
+            f"positions: expected fewer than 2**31 outputs (the kernels' indices are 32-bit), got "
+            f"{positions.shape[0]} points x {n_levels * n_features} outputs; encode in chunks"
         )
     key = _resolutions_key(resolutions)
     ref = _checked_resolutions.get(key) if key is not None else None
@@ -505,7 +507,8 @@ class HashGridEncoding(torch.nn.Module):
         check_int("finest_resolution", finest_resolution, base_resolution, MAX_RESOLUTION)
         if n_levels * n_features << log2_table_size >= 2**31:
             raise KernelInputError(
-                f"table: {n_levels} x 2**{log2_table_size} x {n_features} entries overflow the kernels' 32-bit indices"
+                f"table: expected fewer than 2**31 entries (the kernels' indices are 32-bit), got "
+                f"{n_levels} x 2**{log2_table_size} x {n_features}"
             )
         if isinstance(init_scale, bool) or not isinstance(init_scale, (int, float)) or not 0 <= init_scale < math.inf:
             raise KernelInputError(f"init_scale: expected a finite number >= 0, got {init_scale!r}")

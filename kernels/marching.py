@@ -388,7 +388,9 @@ def _pack_with_intervals(
     ends = torch.cumsum(counts.to(torch.int64), 0)
     total = fetch_checked(ends[-1], *checks) if counts.numel() else 0
     if total >= 2**31:
-        raise KernelInputError(f"march_rays: {total} samples exceed int32 indexing; march fewer rays")
+        raise KernelInputError(
+            f"march_rays: expected fewer than 2**31 samples in all (int32 indices), got {total}; march fewer rays"
+        )
     device = counts.device
     packed_info = torch.stack((ends - counts, counts.to(torch.int64)), dim=1).to(torch.int32)
     intervals = None

@@ -4,14 +4,19 @@
 hand to the ops, so the same tests check the CPU and the CUDA backends: one device per process, since
 Taichi is initialised for one arch per process (``FASTEV_TEST_DEVICE=cuda python -m pytest tests/kernels``).
 Where CUDA rounds differently (fused multiply-adds, atomics in another order), a test takes the
-tolerance of its device from here, saying why.
+tolerance of its device from here, saying why. A test of a refusal asserts which argument it names
+(:func:`refused`), not its wording, so that messages can be improved without breaking tests.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 
+import pytest
 import torch
+
+from fastev_kernels import KernelInputError
 
 DEVICE_NAMES = ("cpu", "cuda")
 DEVICE_NAME = os.environ.get("FASTEV_TEST_DEVICE", "cpu")
@@ -49,3 +54,13 @@ def no_further_than_float32(
             f"{name}: kernel {err_kernel:.3g} from the float64 reference, the float32 reference {err_ref32:.3g}"
         )
     return err_kernel
+
+
+@contextlib.contextmanager
+def refused(argument: str):
+    """``pytest.raises(KernelInputError)`` whose error must name ``argument`` (its ``.argument``, e.g.
+    ``"rays_d"`` or ``"near, far"``), never its wording; a refusal of another argument fails, showing its
+    message. Yields the ``ExceptionInfo``."""
+    with pytest.raises(KernelInputError) as e:
+        yield e
+    assert e.value.argument == argument, f"refused {e.value.argument!r}, expected {argument!r}: {e.value}"

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError, compositing, testing
+from fastev_kernels import compositing, testing
 from fastev_kernels.compositing import _composite_reference, composite
-from kernel_support import DEVICE, ON_CUDA, close_scaled
+from kernel_support import DEVICE, ON_CUDA, close_scaled, refused
 
 # Kernel against reference: the kernels agree to ~1e-7 here, while typical sigma gradients of these rays
 # are ~1e-3 and value gradients ~2e-3, so an absolute floor of 1e-6 still checks every entry.
@@ -180,19 +180,19 @@ def test_kernel_really_runs_and_reference_switch(monkeypatch):
 
 def test_bad_inputs():
     sigmas, values, t_starts, t_ends, info = random_rays(10, n_rays=4)
-    with pytest.raises(KernelInputError, match="sigmas"):
+    with refused("sigmas"):
         composite(sigmas.double(), values, t_starts, t_ends, info)
-    with pytest.raises(KernelInputError, match="values"):
+    with refused("values"):
         composite(sigmas, values[:-1], t_starts, t_ends, info)
-    with pytest.raises(KernelInputError, match="values"):
+    with refused("values"):
         composite(sigmas, values.t().contiguous().t(), t_starts, t_ends, info)
-    with pytest.raises(KernelInputError, match="t_ends"):
+    with refused("t_ends"):
         composite(sigmas, values, t_starts, t_ends.to("meta"), info)
-    with pytest.raises(KernelInputError, match="packed_info"):
+    with refused("packed_info"):
         composite(sigmas, values, t_starts, t_ends, info.long())
     bad = info.clone()
     bad[-1, 1] += 1
-    with pytest.raises(KernelInputError, match="packed_info"):
+    with refused("packed_info"):
         composite(sigmas, values, t_starts, t_ends, bad)
 
 

@@ -7,10 +7,10 @@ import functools
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError, testing
 from fastev_kernels import event_warp as ew
+from fastev_kernels import testing
 from fastev_kernels.event_warp import _warp_events_reference, iwe_contrast, param_count, warp_events
-from kernel_support import DEVICE, ON_CUDA, close_scaled
+from kernel_support import DEVICE, ON_CUDA, close_scaled, refused
 
 H, WD = 20, 30
 GRID = (2, 3)
@@ -497,27 +497,27 @@ def test_iwe_contrast_mask_sigma_and_gradcheck():
 def test_bad_inputs_raise_kernel_input_error():
     xs, ys, dts, weights, wid, params = _inputs("translation", n=10)
     call = dict(model="translation", height=H, width=WD)
-    with pytest.raises(KernelInputError, match="xs"):
+    with refused("xs"):
         warp_events(xs.double(), ys, dts, weights, wid, params, **call)
-    with pytest.raises(KernelInputError, match="window_ids"):
+    with refused("window_ids"):
         warp_events(xs, ys, dts, weights, wid.long(), params, **call)
-    with pytest.raises(KernelInputError, match="params"):
+    with refused("params"):
         warp_events(xs, ys, dts, weights, wid, _zeros(3, 8), **call)
-    with pytest.raises(KernelInputError, match="ys"):
+    with refused("ys"):
         warp_events(xs, ys[:5], dts, weights, wid, params, **call)
-    with pytest.raises(KernelInputError, match="contiguous"):
+    with refused("ys"):  # the right size, strided: refused for its layout
         warp_events(xs, torch.rand(20, device=DEVICE)[::2], dts, weights, wid, params, **call)
-    with pytest.raises(KernelInputError, match="window_ids"):
+    with refused("window_ids"):
         warp_events(xs, ys, dts, weights, wid + 3, params, **call)
-    with pytest.raises(KernelInputError, match="model"):
+    with refused("model"):
         warp_events(xs, ys, dts, weights, wid, params, model="affine", height=H, width=WD)
-    with pytest.raises(KernelInputError, match="patch_grid"):
+    with refused("patch_grid[0]"):
         warp_events(xs, ys, dts, weights, wid, params, model="patch_flow", height=H, width=WD, patch_grid=(0, 2))
-    with pytest.raises(KernelInputError, match="height"):
+    with refused("height"):
         warp_events(xs, ys, dts, weights, wid, params, model="translation", height=0, width=WD)
-    with pytest.raises(KernelInputError, match="xs: expected a tensor on"):
+    with refused("xs"):  # float32 [10] on another device
         warp_events(xs.to("meta"), ys, dts, weights, wid, params, **call)
-    with pytest.raises(KernelInputError, match="iwe"):
+    with refused("iwe"):
         iwe_contrast(_zeros(4, 4))
 
 

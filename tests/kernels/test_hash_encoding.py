@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from fastev_kernels import hash_encoding, testing
-from fastev_kernels.backend import KernelInputError
 from fastev_kernels.hash_encoding import HashGridEncoding, _hash_encode_reference, hash_encode
-from kernel_support import DEVICE, ON_CUDA, close_scaled, no_further_than_float32
+from kernel_support import DEVICE, ON_CUDA, close_scaled, no_further_than_float32, refused
 
 # 2**10 rows: levels with res <= 9 are dense ((res+1)**3 <= 1024), the others hashed
 RESOLUTIONS = [2, 7, 9, 10, 31, 64]
@@ -217,7 +216,7 @@ def test_default_module_resolutions_and_init():
 )
 def test_bad_inputs_raise(make, name):
     args = make(*_inputs(n_points=16))
-    with pytest.raises(KernelInputError, match=name):
+    with refused(name):
         hash_encode(*args)
 
 
@@ -225,7 +224,7 @@ def test_index_overflow_is_refused():
     positions = torch.empty(2**26, 3, device="meta")
     table = torch.empty(16, 2**10, 2, device="meta")
     resolutions = torch.empty(16, dtype=torch.int32, device="meta")
-    with pytest.raises(KernelInputError, match="chunks"):
+    with refused("positions"):
         hash_encode(positions, table, resolutions)
 
 

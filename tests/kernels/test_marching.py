@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError, testing
+from fastev_kernels import testing
 from fastev_kernels.marching import _march_rays_reference, march_rays
 from fastev_kernels.occupancy import OccupancyGrid
-from kernel_support import DEVICE, ON_CUDA, close_scaled
+from kernel_support import DEVICE, ON_CUDA, close_scaled, refused
 
 
 def random_grid(seed, resolution=16, n_cascades=1, fill=0.3):
@@ -168,19 +168,19 @@ def test_bad_inputs():
     grid = new_grid([-1, -1, -1, 1, 1, 1], resolution=8)
     o, d, jitter = random_rays(0, 8, 3.0)
     kw = dict(near=0.0, far=10.0, step_size=0.01)
-    with pytest.raises(KernelInputError, match="rays_o"):
+    with refused("rays_o"):
         march_rays(o.double(), d, grid, **kw)
-    with pytest.raises(KernelInputError, match="rays_d"):
+    with refused("rays_d"):
         march_rays(o, d[:4], grid, **kw)
-    with pytest.raises(KernelInputError, match="rays_d"):
+    with refused("rays_d"):
         march_rays(o, torch.cat((d, d), 1)[:, ::2], grid, **kw)
-    with pytest.raises(KernelInputError, match="rays_d"):
+    with refused("rays_d"):
         march_rays(o, d.to("meta"), grid, **kw)
-    with pytest.raises(KernelInputError, match="jitter"):
+    with refused("jitter"):
         march_rays(o, d, grid, jitter=jitter[:3], **kw)
-    with pytest.raises(KernelInputError, match="step_size"):
+    with refused("step_size"):
         march_rays(o, d, grid, near=0.0, far=10.0, step_size=0.0)
-    with pytest.raises(KernelInputError, match="near"):
+    with refused("near, far"):
         march_rays(o, d, grid, near=2.0, far=1.0, step_size=0.1)
-    with pytest.raises(KernelInputError, match="grid"):
+    with refused("grid"):
         march_rays(o, d, "grid", **kw)

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from fastev_kernels import KernelInputError, testing
+from fastev_kernels import testing
 from fastev_kernels.occupancy import FLAT_MARGIN, OccupancyGrid, _touched_cells_kernel, _touched_cells_reference
-from kernel_support import DEVICE, ON_CUDA
+from kernel_support import DEVICE, ON_CUDA, refused
 
 STEP = math.sqrt(3) / 1024
 
@@ -250,11 +250,11 @@ def test_open_along_rays_covers_a_diagonal_ray_and_spares_invisible_cells():
 def test_open_along_rays_bad_arguments():
     grid = _emptied()
     o, d = torch.zeros(2, 3, device=DEVICE), torch.ones(2, 3, device=DEVICE)
-    with pytest.raises(KernelInputError, match="near, far"):
+    with refused("near, far"):
         grid.open_along_rays(o, d, 2.0, 1.0)
-    with pytest.raises(KernelInputError, match="rays_d"):
+    with refused("rays_d"):
         grid.open_along_rays(o, d[:1], 0.0, 1.0)
-    with pytest.raises(KernelInputError, match="rays_o"):
+    with refused("rays_o"):
         grid.open_along_rays(o.double(), d, 0.0, 1.0)
 
 
@@ -306,7 +306,7 @@ def test_open_along_rays_refuses_non_finite_rays():
         (o.clone().index_fill_(0, torch.tensor([1], device=DEVICE), math.nan), d),
         (o, d.clone().index_fill_(0, torch.tensor([2], device=DEVICE), math.inf)),
     ):
-        with pytest.raises(KernelInputError, match="finite"):
+        with refused("rays_o, rays_d"):
             grid.open_along_rays(bad_o, bad_d, 0.0, 3.0)
     assert grid.occupancy_fraction() == 0.0
 
@@ -356,7 +356,7 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="density_fn"):
         grid.update(0, lambda x: torch.zeros(3, device=x.device), STEP)
     K, c2w = looking_down_z()
-    with pytest.raises(KernelInputError, match="c2w"):
+    with refused("c2w"):
         grid.mark_invisible_cells(K, c2w[0], 100, 100)
-    with pytest.raises(KernelInputError, match="K"):
+    with refused("K"):
         grid.mark_invisible_cells(K.double(), c2w, 100, 100)

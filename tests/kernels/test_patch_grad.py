@@ -7,9 +7,8 @@ import pytest
 import torch
 
 from fastev_kernels import patch_grad, testing
-from fastev_kernels.backend import KernelInputError
 from fastev_kernels.patch_grad import _patch_gradient_reference, patch_gradient
-from kernel_support import DEVICE
+from kernel_support import DEVICE, refused
 
 SIZES = [(n, c) for n in (2, 3, 4) for c in (1, 3)] + [(3, 2)]  # (3, 2): an even channel count too
 
@@ -121,7 +120,7 @@ def test_empty_batch():
 def test_bad_inputs_raise(values):
     if values.device.type != "meta":
         values = values.to(DEVICE)  # (keeps the strides: the permuted one stays non-contiguous)
-    with pytest.raises(KernelInputError, match="values"):
+    with refused("values"):
         patch_gradient(values)
 
 

@@ -9,7 +9,6 @@ import torch
 
 import fastev_kernels
 from fastev_kernels import (
-    KernelInputError,
     compositing,
     event_warp,
     hash_encoding,
@@ -24,7 +23,7 @@ from fastev_kernels.event_warp import _warp_events_reference, param_count, warp_
 from fastev_kernels.hash_encoding import _hash_encode_reference, hash_encode
 from fastev_kernels.marching import _march_rays_reference, march_rays
 from fastev_kernels.occupancy import OccupancyGrid, _touched_cells_kernel
-from kernel_support import DEVICE
+from kernel_support import DEVICE, refused
 
 NAN = float("nan")
 
@@ -98,7 +97,7 @@ def test_hash_encode_skips_its_reductions_and_caches_the_resolutions_check(monke
     hash_encode(positions, table, resolutions)
     assert (counter.calls, counter.flags, finite.calls) == (2, 2, 1)  # checks on: positions only
     resolutions[1] = 0  # in place: a new version
-    with value_checks(False), pytest.raises(KernelInputError, match="resolutions"):
+    with value_checks(False), refused("resolutions"):
         hash_encode(positions, table, resolutions)
     other = torch.tensor([2, 5, 40], dtype=torch.int32, device=DEVICE)  # another tensor: checked again
     with value_checks(False):
@@ -113,7 +112,7 @@ def test_hash_encode_nan_position_gives_nan_features_and_no_table_gradient():
     poisoned = positions.clone()
     poisoned[3, 1] = NAN
     poisoned[7, 0] = float("inf")
-    with pytest.raises(KernelInputError, match="positions: expected finite"):
+    with refused("positions"):
         hash_encode(poisoned, table, resolutions)
     for kind in testing.HASH_CPU_BACKWARDS:  # the CPU's two table-only backwards (CUDA: atomic, twice)
         t = table.clone().requires_grad_(True)
@@ -149,7 +148,7 @@ def test_composite_skips_its_checks_and_clamps_bad_ranges(monkeypatch):
     sigmas, values, t0, t1 = _composite_inputs()
     # ray 2 runs past the end (samples 10, 11 kept), ray 3 starts past it, ray 4 has a negative count
     info = torch.tensor([[0, 4], [4, 4], [10, 50], [2**31 - 1, 2**31 - 1], [8, -3]], dtype=torch.int32, device=DEVICE)
-    with pytest.raises(KernelInputError, match="packed_info"):
+    with refused("packed_info"):
         composite(sigmas, values, t0, t1, info)
     counter = _Counter(monkeypatch, compositing)
     s, v = sigmas.clone().requires_grad_(True), values.clone().requires_grad_(True)
@@ -189,7 +188,7 @@ def test_warp_events_skips_events_of_no_window(monkeypatch, model, grid):
     xs, ys, dts, weights, ids, bad, keep = (x.to(DEVICE) for x in (xs, ys, dts, weights, ids, bad, keep))
     params = params.to(DEVICE).requires_grad_(True)
     kw = dict(model=model, height=height, width=width, patch_grid=grid)
-    with pytest.raises(KernelInputError, match="window_ids"):
+    with refused("window_ids"):
         warp_events(xs, ys, dts, weights, bad, params, **kw)
     aminmax = _Counter(monkeypatch, event_warp.torch, "aminmax")
     with value_checks(False):
@@ -211,10 +210,10 @@ def test_warp_events_nan_weight_and_negative_mask_pass_with_checks_off():
     weights = torch.tensor([1.0, NAN], device=DEVICE)
     params = torch.zeros(1, 2, device=DEVICE)
     kw = dict(model="translation", height=3, width=4)
-    with pytest.raises(KernelInputError, match="weights"):
+    with refused("weights"):
         warp_events(xs, ys, dts, weights, ids, params, **kw)
     mask = -torch.ones(3, 4, device=DEVICE)
-    with pytest.raises(KernelInputError, match="mask"):
+    with refused("mask"):
         event_warp.iwe_contrast(torch.zeros(1, 3, 4, device=DEVICE), mask=mask)
     with value_checks(False):
         iwe = warp_events(xs, ys, dts, weights, ids, params, **kw)
@@ -239,7 +238,7 @@ def test_march_rays_gives_bad_rays_no_samples(monkeypatch):
     grid = _grid()
     o, d, j = _bad_rays()
     kw = dict(near=0.0, far=10.0, step_size=0.1, jitter=j)
-    with pytest.raises(KernelInputError, match="rays_o"):
+    with refused("rays_o"):
         march_rays(o, d, grid, **kw)
     counter = _Counter(monkeypatch, marching, "fetch_checked")
     with value_checks(False):
@@ -268,7 +267,7 @@ def test_march_rays_checks_ride_on_the_sample_count_transfer(monkeypatch):
 def test_open_along_rays_skips_non_finite_rays(monkeypatch):
     grid = _grid()
     o, d, _ = _bad_rays()
-    with pytest.raises(KernelInputError, match="rays_o, rays_d"):
+    with refused("rays_o, rays_d"):
         grid.open_along_rays(o, d, 0.0, 10.0)
     touched = _touched_cells_kernel(grid, o, d, 0.0, 10.0)
     assert torch.equal(touched, _touched_cells_kernel(grid, o[[0, 3, 4, 5]], d[[0, 3, 4, 5]], 0.0, 10.0))

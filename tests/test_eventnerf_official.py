@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from error_support import input_error
 from fastev.errors import InputError, TrainingError
 from fastev.evaluation.protocol import evaluate_images
 from fastev.scene import GroundTruth, Scene, SceneMeta
@@ -295,10 +296,11 @@ def test_refusals(scene, tmp_path):
         eventnerf_official.main(["--eventnerf", str(other), "--scene", str(scene), "--out", str(out), *ARGS])
     checkout = _fake_checkout(tmp_path / "EventNeRF")
     bare = _scene(tmp_path / "bare", with_gt=False)
-    with pytest.raises(InputError, match="ground-truth intensity"):
+    with input_error("gt.npz", where_ends="bare"):
         eventnerf_official.main(["--eventnerf", str(checkout), "--scene", str(bare), "--out", str(out), *ARGS])
-    with pytest.raises(InputError, match="1 \\+ winsize = 51"):  # 20 poses, EventNeRF's window of 50
+    with input_error("--poses-count") as e:  # 20 poses, EventNeRF's window of 50
         eventnerf_official.main(["--eventnerf", str(checkout), "--scene", str(scene), "--out", str(out), *ARGS])
+    assert "51" in e.value.expected  # the poses it needs: more than 1 + winsize
     assert not out.exists()
 
 

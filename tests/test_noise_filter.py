@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from error_support import input_error
 from fastev.cli import main
-from fastev.errors import InputError
 from fastev.scene import EventStream, Scene
 from fastev.scene.noise_filter import filter_background_activity, supported_events
 
@@ -69,7 +69,7 @@ def test_empty_stream_and_bad_dt():
     assert supported_events(empty, 0.01).shape == (0,)
     ev, _ = _edge_and_noise()
     for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(InputError, match="noise filter dt"):
+        with input_error("noise filter dt"):
             supported_events(ev, bad)
 
 
@@ -91,6 +91,6 @@ def test_convert_filters_and_records_it(tmp_path, capsys):
     assert e.value.code == 2
     from fastev.scene.convert import read_scene
 
-    with pytest.raises(InputError, match="--filter-noise"):
+    with input_error("noise_filter_s (--filter-noise)"):
         read_scene(tmp_path / "ev.npz", noise_filter_s=-0.01, progress=False)
     assert "--filter-noise" in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from fastev.errors import InputError
+from error_support import input_error
 from fastev.train.pixel_thresholds import (
     THRESHOLDS_FILE,
     read_sensor_thresholds,
@@ -39,14 +39,13 @@ def test_a_scene_without_the_file_has_no_truth(tmp_path):
 )
 def test_a_bad_thresholds_file_names_the_field(tmp_path, arrays, field):
     np.savez(tmp_path / THRESHOLDS_FILE, **arrays)
-    with pytest.raises(InputError, match=field) as e:
+    with input_error(field, where_ends=THRESHOLDS_FILE):
         read_sensor_thresholds(tmp_path, (3, 4))
-    assert THRESHOLDS_FILE in str(e.value)
 
 
 def test_an_unreadable_thresholds_file_is_an_error(tmp_path):
     (tmp_path / THRESHOLDS_FILE).write_bytes(b"not a zip")
-    with pytest.raises(InputError, match="unreadable"):
+    with input_error("file", where_ends=THRESHOLDS_FILE):
         read_sensor_thresholds(tmp_path, (3, 4))
 
 
@@ -169,6 +168,6 @@ def test_local_centring_setting_is_checked():
     from fastev.train.run_folder import check_train_config
 
     for bad in ("0", "1.5", "true"):
-        with pytest.raises(InputError, match="pixel_threshold_local_px"):
+        with input_error("train.event.pixel_threshold_local_px"):
             check_train_config(load_config([], [f"train.event.pixel_threshold_local_px={bad}"])["train"])
     check_train_config(load_config([], ["train.event.pixel_threshold_local_px=4"])["train"])

@@ -9,6 +9,7 @@ import types
 
 import pytest
 
+from error_support import input_error
 from fastev.errors import InputError
 from fastev.train.scalar_log import ScalarLog, tensorboard_writer
 
@@ -49,7 +50,7 @@ def test_records_go_to_json_lines_and_numeric_entries_to_the_writer(tmp_path):
 
 
 def test_the_setting_is_checked_and_false_writes_no_tensorboard(tmp_path):
-    with pytest.raises(InputError, match="tensorboard"):
+    with input_error("tensorboard"):
         tensorboard_writer("yes", tmp_path)
     assert tensorboard_writer(False, tmp_path) is None
     ScalarLog(tmp_path, tensorboard=False).write({"step": 1, "total": 1.0})

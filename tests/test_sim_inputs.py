@@ -7,6 +7,7 @@ import pytest
 
 from conftest import NO_DATA
 from conftest import SHARED_DATA as SHARED
+from error_support import input_error
 from fastev.config import load_config
 from fastev.errors import InputError
 from fastev.sim.builtin import build_builtin_scene
@@ -54,14 +55,13 @@ def cfg(*overrides: str) -> dict:
     ],
 )
 def test_bad_config_values_name_their_key(override, key, tmp_path):
-    with pytest.raises(InputError) as e:
+    with input_error(key):
         simulate(cfg(override), out_dir=tmp_path / "never", progress=False)
-    assert key in str(e.value)
     assert not (tmp_path / "never").exists()
 
 
 def test_missing_mesh_file_and_texture_without_uvs(tmp_path):
-    with pytest.raises(InputError, match="simulate.mesh_path"):
+    with input_error("simulate.mesh_path"):
         simulate(cfg("scene=mesh", f"mesh_path={tmp_path / 'nope.obj'}"), progress=False)
     obj = tmp_path / "tri.obj"
     obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -69,7 +69,7 @@ def test_missing_mesh_file_and_texture_without_uvs(tmp_path):
     import cv2
 
     cv2.imwrite(str(tex), np.zeros((4, 4, 3), np.uint8))
-    with pytest.raises(InputError, match="vt"):
+    with input_error("vt", where_ends="tri.obj"):
         load_mesh_scene(Section(cfg("scene=mesh", f"mesh_path={obj}", f"texture_path={tex}")), MATERIAL, WAVES)
 
 
@@ -84,10 +84,10 @@ def test_obj_reader_triangulates_polygons_and_reads_uvs(tmp_path):
     np.testing.assert_allclose(uv[1], [[0, 0], [1, 1], [0, 1]])
     np.testing.assert_allclose(vertex_normals(V, F), np.tile([0, 0, 1.0], (4, 1)))
     p.write_text("v 0 0 0\nv 1 0 0\nf 1 2 x\n")
-    with pytest.raises(InputError, match="line 3"):
+    with input_error("line 3", where_ends="quad.obj"):
         load_obj(p)
     p.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
-    with pytest.raises(InputError, match="vertex indices"):
+    with input_error("f", where_ends="quad.obj"):  # vertex 9 of 3
         load_obj(p)
 
 
@@ -102,10 +102,10 @@ def test_trajectory_files_text_and_npz(tmp_path):
     np.savez(npz, timestamps=tr.timestamps, poses=tr.poses)
     np.testing.assert_array_equal(read_trajectory_file(npz).poses, tr.poses)
     txt.write_text("0.0 1 2 3 0 0 0 1\n0.5 1 2\n")
-    with pytest.raises(InputError, match="line 2"):
+    with input_error("line 2", where_ends="t.txt"):
         read_trajectory_file(txt)
     txt.write_text("0.0 1 2 3 0 0 0 2\n")
-    with pytest.raises(InputError, match="unit quaternion"):
+    with input_error("line 1"):  # 8 numbers, a quaternion of norm 2
         read_trajectory_file(txt)
     np.savez(npz, t=tr.timestamps)
     with pytest.raises(InputError, match="timestamps"):
@@ -220,5 +220,5 @@ def test_benchmark_scene_tool_makes_small_scenes(tmp_path, capsys):
         assert (tmp_path / name / "scene.yaml").is_file()
     if "spot" in only:
         assert "spot_texture.png" in (tmp_path / "spot" / "scene.yaml").read_text()
-    with pytest.raises(InputError, match="mesh_path"):
+    with input_error("simulate.mesh_path"):
         tool.main(["--out", str(tmp_path / "x"), "--data", str(tmp_path / "nowhere"), "--only", "suzanne", "--quiet"])

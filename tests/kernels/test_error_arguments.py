@@ -11,6 +11,7 @@ import pytest
 
 import fastev_kernels
 from fastev_kernels import KernelInputError
+from kernel_support import refused
 
 SOURCES = sorted(Path(fastev_kernels.__file__).parent.glob("*.py"))
 
@@ -72,3 +73,12 @@ def test_argument_comes_from_the_message_and_survives_pickling(message, argument
 def test_a_message_that_names_no_argument_is_a_bug_of_its_raise_site(message):
     with pytest.raises(TypeError):
         KernelInputError(message)
+
+
+def test_refused_fails_for_another_argument_or_no_refusal():
+    with refused("near, far"):
+        raise KernelInputError("near, far: expected 0 <= near <= far")
+    with pytest.raises(AssertionError, match="'rays_o'"), refused("rays_d"):
+        raise KernelInputError("rays_o: expected finite origins")
+    with pytest.raises(pytest.fail.Exception), refused("rays_d"):
+        pass

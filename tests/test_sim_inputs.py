@@ -9,7 +9,6 @@ from conftest import NO_DATA
 from conftest import SHARED_DATA as SHARED
 from error_support import input_error
 from fastev.config import load_config
-from fastev.errors import InputError
 from fastev.sim.builtin import build_builtin_scene
 from fastev.sim.mesh import Material, load_mesh_scene, load_obj, noise_waves, vertex_normals
 from fastev.sim.orbit import Orbit, read_trajectory_file
@@ -108,7 +107,10 @@ def test_trajectory_files_text_and_npz(tmp_path):
     with input_error("line 1"):  # 8 numbers, a quaternion of norm 2
         read_trajectory_file(txt)
     np.savez(npz, t=tr.timestamps)
-    with pytest.raises(InputError, match="timestamps"):
+    with input_error("timestamps/poses", where_ends="t.npz"):  # a missing array, not an unreadable file
+        read_trajectory_file(npz)
+    np.savez(npz, timestamps=tr.timestamps[::-1], poses=tr.poses)
+    with input_error("timestamps"):  # the trajectory's own check, under its own field
         read_trajectory_file(npz)
 
 

@@ -118,6 +118,8 @@ def read_trajectory_file(path: str | Path) -> Trajectory:
                         f"arrays {sorted(z.files)}",
                     )
                 return Trajectory(z["timestamps"], z["poses"], source=str(path))
+        except InputError:
+            raise  # already names the field (a missing array, or Trajectory's own check of the poses)
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
             raise InputError(path, "file", "a readable .npz archive", str(e)) from None
     try:

@@ -41,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(stray or extra)}")
     if extra:
         args.overrides = [*args.overrides, *extra]
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what a launcher (train --gpus) passes on
     return run_reporting_errors(f"fastev {args.command}", lambda: args.func(args))
 
 

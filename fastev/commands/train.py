@@ -1,4 +1,4 @@
-"""fastev train SCENE --out RUN [--arch hashgrid|mlp] [--resume] [KEY=VALUE ...]"""
+"""fastev train SCENE --out RUN [--arch hashgrid|mlp] [--resume] [--gpus N] [KEY=VALUE ...]"""
 
 from __future__ import annotations
 
@@ -31,14 +31,33 @@ def register(sub) -> None:
         metavar="SHARE",
         help="the most of the wall time the viewer may spend rendering (default 0.05)",
     )
+    p.add_argument(
+        "--gpus",
+        type=int,
+        default=1,
+        metavar="N",
+        help="train on N GPUs of this machine (N processes through torchrun, each rendering its share of a "
+        "step's N x train.sampling.rays_per_step pixels; on a machine without CUDA, N CPU processes); "
+        "under torchrun, N must be its process count",
+    )
     add_viewer_args(p, "viewer-")
     add_config_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from ..errors import InputError
+    from ..train import distributed
     from ..train.trainer import Trainer
 
+    launched = distributed.launched_world_size()
+    if args.gpus < 1 or (launched > 1 and args.gpus not in (1, launched)):
+        want = "a GPU count >= 1" if args.gpus < 1 else f"the launch's process count {launched} (or leave it out)"
+        raise InputError("command line", "--gpus", want, str(args.gpus))
+    if args.viewer and max(args.gpus, launched) > 1:
+        raise InputError("command line", "--viewer", "a run on one GPU (the viewer serves one process)", "--gpus > 1")
+    if args.gpus > 1 and launched == 1:  # start the workers; each comes back here under torchrun
+        return distributed.launch(args.gpus, args.argv)
     cfg = config_from_args(args, "train")
     if args.arch:
         cfg["train"]["arch"] = args.arch
@@ -62,5 +81,7 @@ def run(args) -> int:
     finally:
         if live is not None:
             live.close()
-    print(json.dumps(summary, indent=2))
+        distributed.leave_world()
+    if distributed.is_main_process():
+        print(json.dumps(summary, indent=2))
     return 0

@@ -64,6 +64,7 @@ from .checkpoint import (
     load_model_state,
     save_checkpoint,
 )
+from .distributed import join_world
 from .pixel_thresholds import read_sensor_thresholds, save_threshold_image, threshold_summary
 from .precision import precision_for
 from .run_folder import TRAIN_RANGES, check_output_folder, check_train_config, read_run_config, same_path
@@ -188,7 +189,8 @@ class Trainer:
         self.cfg = cfg
         self.tcfg = tcfg = cfg["train"]
         self.run_dir = Path(run_dir)
-        self.progress = tcfg["progress"] if progress is None else progress
+        self.world = join_world(resolve_device(tcfg["device"]))  # ddp: one of a torchrun launch's processes, or alone
+        self.progress = (tcfg["progress"] if progress is None else progress) and self.world.is_main
         self.scalar_log: ScalarLog | None = None  # opened at the first record
         self.scene_path = Path(scene_path).resolve()
         existing = self._check_run_folder(resume)
@@ -247,13 +249,14 @@ class Trainer:
         self.init_report = self._report_dead_init() if existing is None else None
         if state is not None:
             self._restore(state, existing)
+        self.world.broadcast_model(self.model)  # ddp
         # what this call adds to the run folder (removed again if a new run fails before its first checkpoint)
         self.fresh = existing is None
         self.created_dir = not self.run_dir.exists()
         self.entries_before = set() if self.created_dir else {p.name for p in self.run_dir.iterdir()}
         self.run_dir.mkdir(parents=True, exist_ok=True)
         doc = {"scene": str(self.scene_path), "config": cfg}
-        write_text(self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))
+        self.world.on_main(write_text, self.run_dir / "config.yaml", yaml.safe_dump(doc, sort_keys=False))  # ddp
 
     # ------------------------------------------------------------------ set-up
     def _report_dead_init(self) -> dict[str, float] | None:
@@ -349,7 +352,8 @@ class Trainer:
             from ..priors.prior import load_or_compute_prior
 
             t0 = time.perf_counter()
-            prior = load_or_compute_prior(
+            prior = self.world.main_first(  # ddp: rank 0 fills the prior cache, the others read it
+                load_or_compute_prior,
                 self.scene_path,
                 self.scene.events,
                 windows,
@@ -401,6 +405,7 @@ class Trainer:
         """Render both ends of every sampled window and evaluate the configured losses."""
         d, dev = self.data, self.device
         jitter = torch.rand(2 * len(batch), device=dev)
+        batch, jitter = self.world.shard(batch, jitter)  # ddp: this rank's block of the step's pixels
         win, y, x, rays_o, rays_d = self._rays(batch)
         samples = None
         if self.model.renderer.grid is not None:
@@ -412,6 +417,9 @@ class Trainer:
                 win, y, x, rays_o, rays_d = self._rays(batch)
                 samples = self.model.renderer.march(rays_o, rays_d, jitter)
         out = self.model.renderer(rays_o, rays_d, jitter=jitter, samples=samples, pairs=True)
+        if self.world.distributed:  # ddp: every rank's renders; the losses below see the whole batch
+            batch, out = self.world.gather(batch, out)
+            win, y, x, rays_o, rays_d = self._rays(batch)
         reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
         flow = geo_signal = None
         if d.flow is not None:
@@ -569,7 +577,9 @@ class Trainer:
         with PHASES("occupancy update"):
             self.model.renderer.update_grid(step)
         with PHASES("sampling"):
-            batch = self.data.sampler.sample(self._n_pixels(), self.tcfg["window"]["windows_per_step"])
+            batch = self.data.sampler.sample(
+                self._n_pixels() * self.world.size, self.tcfg["window"]["windows_per_step"]
+            )
         self._threshold_pixels = None
         # the kernels' value checks (a reduction and a host sync per op call) on every
         # train.value_checks_every-th step, step 0 included; between them a NaN still reaches the loss and
@@ -592,11 +602,12 @@ class Trainer:
                 opt.zero_grad(set_to_none=True)
             with PHASES("backward"), value_checks(checked):
                 self.precision.backward(total)
+            self.world.reduce_gradients(self.model)  # ddp
             with PHASES("optimiser"):
                 self.precision.step(self.optimizers)
                 if self._threshold_pixels is not None:
                     self.model.centre_thresholds(*self._threshold_pixels)
-            self._adapt_rays(n_samples, n_pixels)
+            self._adapt_rays(n_samples / self.world.size, n_pixels / self.world.size)  # ddp: per rank
         self.step += 1
         return {k: float(v.detach()) for k, v in losses.items()} | extra
 
@@ -671,7 +682,8 @@ class Trainer:
         self.precision.load_state_dict(state.get("grad_scaler") or {})
 
     def save(self) -> Path:
-        return save_checkpoint(self.run_dir, self.step, self.state(), int(self.tcfg["keep_checkpoints"]))
+        keep = int(self.tcfg["keep_checkpoints"])
+        return self.world.on_main(save_checkpoint, self.run_dir, self.step, self.state(), keep)  # ddp
 
     def _non_finite_weight(self) -> str | None:
         """The first weight (state-dict entry) holding NaN or inf, else None."""
@@ -711,6 +723,8 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def _log(self, record: dict) -> None:
+        if not self.world.is_main:  # ddp
+            return
         if self.scalar_log is None:
             self.scalar_log = ScalarLog(self.run_dir, self.tcfg.get("tensorboard", "auto"))
         self.scalar_log.write(record)
@@ -731,6 +745,8 @@ class Trainer:
         """For a new run with no checkpoint past step 0: remove the run folder this call created (or, in a
         folder that was there before, the entries this call added) and say so; else None (a resumed run, or
         one with a later checkpoint, keeps its folder)."""
+        if not self.world.is_main:  # ddp
+            return None
         if self.scalar_log is not None:
             self.scalar_log.close()
             self.scalar_log = None
@@ -762,7 +778,7 @@ class Trainer:
                 self._rollback(scalars["total"])
                 continue
             self._sync()
-            self.elapsed += time.perf_counter() - t0
+            self.elapsed = self.world.same_value(self.elapsed + time.perf_counter() - t0)  # ddp: one budget
             s = self.step
             advance_to(bar, s)
             ending = s >= steps or (budget is not None and self.elapsed >= float(budget))
@@ -837,8 +853,9 @@ class Trainer:
             summary["refractory"] = self.refractory
         if self.init_report is not None:
             summary["initial_optical_depth"] = self.init_report
-        write_json(self.run_dir / "summary.json", summary)
-        self._plot_losses()
+        if self.world.is_main:  # ddp
+            write_json(self.run_dir / "summary.json", summary)
+            self._plot_losses()
         return summary
 
     def _sync(self) -> None:
@@ -849,6 +866,9 @@ class Trainer:
     def validate(self) -> list[Path]:
         """Render a few views (ground-truth views where present) into ``val/``."""
         from ..plots import depth_to_color, save_panel, to_uint8
+
+        if not self.world.is_main:  # ddp
+            return []
 
         self.model.eval()
         gt = self.scene.gt
@@ -881,7 +901,9 @@ class Trainer:
         offsets = self.model.pixel_log_c.detach().cpu().double().numpy()
         C = float(torch.exp(self.model.log_c))
         seen = self.model.pixel_seen.cpu().numpy()
-        save_threshold_image(self.run_dir / "thresholds.png", offsets, seen, C, self.true_thresholds)
+        self.world.on_main(
+            save_threshold_image, self.run_dir / "thresholds.png", offsets, seen, C, self.true_thresholds
+        )
         return threshold_summary(offsets, seen, C, self.true_thresholds)
 
     def _plot_losses(self) -> None:

@@ -44,7 +44,8 @@ window:
 
 sampling:
   strategy: density_patches # density_patches (PAEv3d) | eventnerf_pixels | random_patches | anchor_patches
-  rays_per_step: 4096       # pixels per step, per pose (each pixel is rendered at both ends of its window)
+  rays_per_step: 4096       # pixels per step, per pose (each pixel is rendered at both ends of its window); on
+                            # N GPUs (fastev train --gpus N) per GPU: a step of N x this (docs/USAGE.md)
   adaptive_rays: true       # hashgrid: scale the ray count so a step marches about target_samples samples
   target_samples: 262144
   max_rays_per_step: 65536

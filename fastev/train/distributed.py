@@ -40,12 +40,20 @@ __all__ = ["World", "join_world", "leave_world", "launch", "launched_world_size"
 
 
 def launched_world_size() -> int:
-    """The process count of the torchrun launch this process belongs to (1 when not launched so)."""
+    """The process count of the torchrun launch this process belongs to.
+
+    Returns:
+        torchrun's ``WORLD_SIZE``; 1 for a process not started by torchrun.
+    """
     return int(os.environ.get("WORLD_SIZE", "1"))
 
 
 def is_main_process() -> bool:
-    """Rank 0 of a launch, or a process on its own."""
+    """Whether this process prints and writes: rank 0 of a launch, or a process on its own.
+
+    Returns:
+        True unless torchrun's ``RANK`` names another rank.
+    """
     return int(os.environ.get("RANK", "0")) == 0
 
 
@@ -111,7 +119,15 @@ class World:
     ) -> tuple[PixelBatch, torch.Tensor]:
         """This rank's block of the step's global batch (whole patches) and its rays' jitter. The
         global batch is kept for :meth:`gather`; the torch generator of ranks > 0 is reseeded, so
-        that what the renderer draws for its own rays (the MLP's samples) differs between ranks."""
+        that what the renderer draws for its own rays (the MLP's samples) differs between ranks.
+
+        Args:
+            batch: the step's global batch of R pixels, drawn alike on every rank.
+            jitter: [2R] its rays' jitter in [0, 1).
+
+        Returns:
+            (this rank's pixels, their [2 R_rank] jitter: start rays', then end rays').
+        """
         if not self.distributed:
             return batch, jitter
         R = len(batch)
@@ -119,14 +135,22 @@ class World:
         a, b = bounds[self.rank], bounds[self.rank + 1]
         self._drawn, self._block = batch, (a, b)
         if self.rank:
-            torch.manual_seed(torch.initial_seed() * 1009 + self.rank)
+            torch.manual_seed((torch.initial_seed() * 1009 + self.rank) % 2**63)
         return _take(batch, torch.arange(a, b)), torch.cat([jitter[a:b], jitter[R + a : R + b]])
 
     def gather(self, local: PixelBatch, out: dict[str, torch.Tensor]) -> tuple[PixelBatch, dict[str, torch.Tensor]]:
         """The global batch and the renderer's outputs for it, from this rank's ``local`` pixels (its
         block from :meth:`shard`, possibly trimmed to its leading pixels) and their renders ``out``:
         per-ray tensors [2R_local, ...] (start rays, then end rays), [R_local] (``distortion``, the end
-        rays') or a scalar (``n_samples``, summed over the ranks). Differentiable."""
+        rays') or a scalar (``n_samples``, summed over the ranks). Differentiable.
+
+        Args:
+            local: the pixels this rank rendered.
+            out: the renderer's outputs for them.
+
+        Returns:
+            (the global batch's pixels that every rank rendered, in its order; their outputs, keyed as ``out``).
+        """
         if not self.distributed:
             return local, out
         sizes_t = torch.zeros(self.size, dtype=torch.int64, device=self.device)
@@ -159,7 +183,11 @@ class World:
     def reduce_gradients(self, model: torch.nn.Module) -> None:
         """After the backward pass: sum the gradients of ``model.renderer`` (each rank's are its own
         block's share of the loss) and average the rest (the loss's own parameters, whose whole
-        gradient every rank computed). A parameter no rank has a gradient for keeps none."""
+        gradient every rank computed). A parameter no rank has a gradient for keeps none.
+
+        Args:
+            model: the trainer's Model (``renderer`` and the loss's own parameters).
+        """
         if not self.distributed:
             return
         own = {id(p) for p in model.renderer.parameters()}
@@ -176,7 +204,11 @@ class World:
                 p.grad.div_(self.size)
 
     def broadcast_model(self, model: torch.nn.Module) -> None:
-        """Rank 0's weights and buffers (the occupancy grid among them) on every rank."""
+        """Rank 0's weights and buffers (the occupancy grid among them) on every rank.
+
+        Args:
+            model: the module whose state dict is copied in place.
+        """
         if not self.distributed:
             return
         with torch.no_grad():
@@ -184,7 +216,14 @@ class World:
                 dist.broadcast(t, 0)
 
     def same_value(self, x: float) -> float:
-        """Rank 0's ``x`` on every rank (a decision such as the time budget's must agree)."""
+        """Rank 0's ``x`` on every rank (a decision such as the time budget's must agree).
+
+        Args:
+            x: this rank's value.
+
+        Returns:
+            rank 0's value.
+        """
         if not self.distributed:
             return x
         t = torch.tensor([x], dtype=torch.float64, device=self.device)
@@ -194,7 +233,14 @@ class World:
     # ------------------------------------------------------------------ the run folder
     def on_main(self, fn, *args, **kwargs):
         """``fn(*args, **kwargs)`` on rank 0 only, once every rank got here (so that no rank still
-        checks the run folder rank 0 writes into); its result on every rank."""
+        checks the run folder rank 0 writes into); its result on every rank.
+
+        Args:
+            fn, args, kwargs: what to call (its result must pickle).
+
+        Returns:
+            rank 0's result.
+        """
         if not self.distributed:
             return fn(*args, **kwargs)
         dist.barrier()
@@ -203,7 +249,14 @@ class World:
         return box[0]
 
     def main_first(self, fn, *args, **kwargs):
-        """``fn`` on rank 0, then on the others (a cache that rank 0 fills, the others read)."""
+        """``fn`` on rank 0, then on the others (a cache that rank 0 fills, the others read).
+
+        Args:
+            fn, args, kwargs: what to call.
+
+        Returns:
+            this rank's result.
+        """
         if not self.distributed:
             return fn(*args, **kwargs)
         result = fn(*args, **kwargs) if self.is_main else None
@@ -214,7 +267,14 @@ class World:
 def join_world(device: torch.device) -> World:
     """This process's World: a process on its own, or (under torchrun: ``WORLD_SIZE`` > 1) a member of
     the launch's process group, which is started here on first use (nccl with each rank on GPU
-    ``LOCAL_RANK``, gloo on the CPU)."""
+    ``LOCAL_RANK``, gloo on the CPU).
+
+    Args:
+        device: the training device (``train.device`` resolved): cuda selects nccl, cpu gloo.
+
+    Returns:
+        this process's rank, the process count and the device the collectives use.
+    """
     size = launched_world_size() if not dist.is_initialized() else dist.get_world_size()
     if size <= 1:
         return World(0, 1, device)
@@ -244,7 +304,15 @@ def leave_world() -> None:
 
 def launch(n_processes: int, argv: list[str]) -> int:
     """Run ``python -m fastev *argv`` as ``n_processes`` torchrun workers on this machine (a free
-    port of its own); their exit status."""
+    port of its own).
+
+    Args:
+        n_processes: workers to start (one per GPU).
+        argv: the fastev command line after ``fastev`` (``train SCENE --out RUN --gpus N ...``).
+
+    Returns:
+        torchrun's exit status (non-zero when a worker failed).
+    """
     cmd = [
         sys.executable,
         "-m",

@@ -15,6 +15,7 @@ import torch
 from conftest import TINY_TRAIN
 from fastev.cli import main
 from fastev.config import load_config
+from fastev.errors import InputError
 from fastev.train import distributed
 from fastev.train.checkpoint import load_checkpoint
 from fastev.train.trainer import Trainer
@@ -94,7 +95,7 @@ def test_two_processes_train_as_one_with_their_global_batch_and_resume_in_one(ti
     assert set(a) == set(b) and {"renderer.grid.density", "renderer.grid.bitfield", "pixel_log_c"} <= set(a)
     diff = _max_differences(a, b)
     for k, v in diff.items():
-        assert v <= 1e-4, f"{k} differs by {v} between one process and two with the same global batch"
+        assert v <= 1e-5, f"{k} differs by {v} between one process and two with the same global batch"
     for k in ("renderer.grid.occupied", "renderer.grid.bitfield", "pixel_seen"):
         assert torch.equal(a[k], b[k]), k
     # the comparison can fail: the steps moved the weights far more than the tolerance
@@ -136,6 +137,10 @@ def test_gpus_other_than_the_launchs_process_count_is_refused(tiny_scene, tmp_pa
     monkeypatch.setenv("WORLD_SIZE", "4")
     assert main(["train", str(tiny_scene), "--out", str(tmp_path / "r"), "--gpus", "2"]) == 2
     assert "--gpus" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    # more CUDA processes than visible GPUs is refused before torchrun starts; CPU processes are not counted
+    with pytest.raises(InputError, match="--gpus"):
+        distributed.check_gpu_count(torch.cuda.device_count() + 1, torch.device("cuda"))
+    distributed.check_gpu_count(4, torch.device("cpu"))
 
 
 class _Done:

@@ -48,7 +48,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from ..errors import InputError
     from ..train import distributed
-    from ..train.trainer import Trainer
+    from ..train.trainer import Trainer, resolve_device
 
     launched = distributed.launched_world_size()
     if args.gpus < 1 or (launched > 1 and args.gpus not in (1, launched)):
@@ -56,9 +56,10 @@ def run(args) -> int:
         raise InputError("command line", "--gpus", want, str(args.gpus))
     if args.viewer and max(args.gpus, launched) > 1:
         raise InputError("command line", "--viewer", "a run on one GPU (the viewer serves one process)", "--gpus > 1")
-    if args.gpus > 1 and launched == 1:  # start the workers; each comes back here under torchrun
-        return distributed.launch(args.gpus, args.argv)
     cfg = config_from_args(args, "train")
+    if args.gpus > 1 and launched == 1:  # start the workers; each comes back here under torchrun
+        distributed.check_gpu_count(args.gpus, resolve_device(cfg["train"]["device"]))
+        return distributed.launch(args.gpus, args.argv)
     if args.arch:
         cfg["train"]["arch"] = args.arch
     if args.viewer:  # before the run folder is made

@@ -36,7 +36,15 @@ import torch.distributed as dist
 from ..errors import InputError
 from ..sampling import PixelBatch
 
-__all__ = ["World", "join_world", "leave_world", "launch", "launched_world_size", "is_main_process"]
+__all__ = [
+    "World",
+    "join_world",
+    "leave_world",
+    "launch",
+    "check_gpu_count",
+    "launched_world_size",
+    "is_main_process",
+]
 
 
 def launched_world_size() -> int:
@@ -96,7 +104,6 @@ class World:
     size: int = 1
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     _drawn: PixelBatch | None = None  # the step's global batch, between shard() and gather()
-    _block: tuple[int, int] = (0, 0)  # this rank's rows [a, b) of it
 
     @property
     def distributed(self) -> bool:
@@ -133,7 +140,7 @@ class World:
         R = len(batch)
         bounds = self._blocks(R, max(1, batch.patch_size**2))
         a, b = bounds[self.rank], bounds[self.rank + 1]
-        self._drawn, self._block = batch, (a, b)
+        self._drawn = batch
         if self.rank:
             torch.manual_seed((torch.initial_seed() * 1009 + self.rank) % 2**63)
         return _take(batch, torch.arange(a, b)), torch.cat([jitter[a:b], jitter[R + a : R + b]])
@@ -294,6 +301,19 @@ def join_world(device: torch.device) -> World:
     if not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return World(dist.get_rank(), dist.get_world_size(), comm)
+
+
+def check_gpu_count(n_processes: int, device: torch.device) -> None:
+    """Refuse, before any worker starts, more CUDA processes than this machine has GPUs.
+
+    Args:
+        n_processes: the processes asked for (``--gpus``).
+        device: the training device; on the CPU any count runs.
+    """
+    if device.type == "cuda" and n_processes > torch.cuda.device_count():
+        raise InputError(
+            "command line", "--gpus", f"at most the {torch.cuda.device_count()} visible GPU(s)", str(n_processes)
+        )
 
 
 def leave_world() -> None:

@@ -136,10 +136,11 @@ def test_gpus_starts_torchrun_with_the_same_command_line(tiny_scene, tmp_path, m
 def test_gpus_other_than_the_launchs_process_count_is_refused(tiny_scene, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("WORLD_SIZE", "4")
     assert main(["train", str(tiny_scene), "--out", str(tmp_path / "r"), "--gpus", "2"]) == 2
-    assert "--gpus" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    assert "field --gpus:" in capsys.readouterr().err and not (tmp_path / "r").exists()
     # more CUDA processes than visible GPUs is refused before torchrun starts; CPU processes are not counted
-    with pytest.raises(InputError, match="--gpus"):
+    with pytest.raises(InputError) as e:
         distributed.check_gpu_count(torch.cuda.device_count() + 1, torch.device("cuda"))
+    assert e.value.field == "--gpus"
     distributed.check_gpu_count(4, torch.device("cpu"))
 
 

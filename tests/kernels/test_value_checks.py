@@ -23,7 +23,7 @@ from fastev_kernels.event_warp import _warp_events_reference, param_count, warp_
 from fastev_kernels.hash_encoding import _hash_encode_reference, hash_encode
 from fastev_kernels.marching import _march_rays_reference, march_rays
 from fastev_kernels.occupancy import OccupancyGrid, _touched_cells_kernel
-from kernel_support import DEVICE, refused
+from kernel_support import DEVICE, ON_CUDA, refused
 
 NAN = float("nan")
 
@@ -247,7 +247,9 @@ def test_march_rays_gives_bad_rays_no_samples(monkeypatch):
     assert s.packed_info[:, 1].tolist() == [19, 0, 0, 0, 0, 19]
     assert s.ray_indices.tolist() == [0] * 19 + [5] * 19
     ref = _march_rays_reference(o, d, grid, **kw)
-    assert torch.equal(ref.packed_info, s.packed_info) and torch.equal(ref.t_starts, s.t_starts)
+    assert torch.equal(ref.packed_info, s.packed_info)
+    # exact on the CPU; CUDA fuses the sample positions' multiply-add and rounds once
+    torch.testing.assert_close(s.t_starts, ref.t_starts, rtol=0, atol=1e-6 if ON_CUDA else 0)
     counter.calls = counter.flags = 0  # (the reference packs through fetch_checked too)
     march_rays(o[[0]], d[[0]], grid, near=0.0, far=10.0, step_size=0.1)
     assert (counter.calls, counter.flags) == (1, 3)  # checks on: count + the two ray flags, one transfer

@@ -39,3 +39,20 @@ PINNED = {
     "hashgrid": {"total": 0.2394116371870041, "weights": 103.0377273361554},
     "mlp": {"total": 0.5037279725074768, "weights": 18.07679499953864},
 }
+
+
+def test_the_prior_cache_key_of_the_default_settings_is_pinned():
+    # a change of the key recomputes every user's cached priors: only with a bump of prior._FORMAT
+    import numpy as np
+
+    from fastev.priors.prior import prior_cache_key, settings_from_config
+    from fastev.priors.windows import make_windows
+    from fastev.scene.events import EventStream
+
+    ev = EventStream.from_arrays([1, 2, 3], [0, 1, 2], [0.1, 0.5, 0.7], [1, -1, 1], width=4, height=3)
+    windows = make_windows(np.array([0.0, 0.5, 1.0]), 2)
+    keys = [prior_cache_key(ev, windows, settings_from_config(c)) for c in ({}, {"model": "homography", "lr": 0.25})]
+    assert keys == PINNED_KEYS
+
+
+PINNED_KEYS = ["9c02adc3d88fa2b9", "f8d95dc1698f96d4"]

@@ -47,7 +47,7 @@ import numpy as np
 
 from fastev.config import load_config
 from fastev.priors.epipolar import scene_motion
-from fastev.priors.prior import compute_motion_prior
+from fastev.priors.prior import compute_motion_prior, settings_from_config
 from fastev.priors.validation import (
     error_summary,
     rotation_displacement,
@@ -251,10 +251,10 @@ def main(argv=None) -> int:
             prior = compute_motion_prior(
                 scene.events,
                 w,
+                settings_from_config({**{**settings, "epipolar": mode}}),
                 device=a.device,
                 progress=False,
                 motion=scene_motion(scene),
-                **{**settings, "epipolar": mode},
             )
             seconds = time.perf_counter() - t0
             r = {

@@ -9,9 +9,12 @@ seed: 0
 device: auto              # auto (cuda if present) | cpu | cuda
 
 event:
-  contrast_threshold: null  # C; null: the scene's (scene.yaml contrast_threshold), else 0.25
-  log_eps: null             # eps in log(I^gamma + eps); null: the scene's (simulator), else 0.1 (EventNeRF synthetic)
-  gamma: null              # gamma in log(I^gamma + eps); null: the scene's (simulator), else 2.2
+  contrast_threshold: null  # C; null: the scene's (scene.yaml contrast_threshold), else default_contrast_threshold
+  log_eps: null             # eps in log(I^gamma + eps); null: the scene's (simulator), else default_log_eps
+  gamma: null               # gamma in log(I^gamma + eps); null: the scene's (simulator), else default_gamma
+  default_contrast_threshold: 0.25  # C of a scene that records none (EventNeRF synthetic)
+  default_log_eps: 0.1      # eps of a scene that records none (EventNeRF synthetic)
+  default_gamma: 2.2        # gamma of a scene that records none (EventNeRF)
   background: 0.6235294     # constant grey 159/255 behind the object (EventNeRF)
   learn_threshold: false    # optimise log C jointly (Robust e-NeRF / SaENeRF style)
   pixel_thresholds: false   # learn a per-pixel log-threshold offset for each polarity (C+ where a window's net

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import check_ranges, load_config
+from .config import load_config, merged_config
 from .errors import InputError
 from .evaluation.protocol import evaluate_images
 from .evaluation.run import evaluate_run, reference_views, render_views
@@ -34,6 +34,8 @@ from .io_utils import write_json
 from .machine import machine_info
 from .plots import LABEL_BAND, PLOTS_EXTRA, plot_curves, plots_available, save_panel
 from .runner import Outcome, RayOptions, RunSpec, gpus_per_task, ray_session, run_ray, run_serial
+from .settings.core import build, to_dict
+from .settings.stages import BenchSettings
 from .timing import PHASES
 from .train.trainer import Trainer
 
@@ -80,50 +82,25 @@ class _Curve:
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
 
 
-# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_BENCH_RANGES = (
-    ("budget_s", 0, False, False),
-    ("curve_every", 1, True, False),
-    ("curve_views", 1, True, False),
-    ("eval_views", 1, True, False),
-    ("profile_steps", 0, True, False),
-    ("noise_filter_ms", 0, False, False),
-)
-
-
 def _length(bcfg: dict) -> list[str]:
     """The train overrides of a run's length: equal wall-clock (bench.budget_s) or, with bench.steps,
     equal steps."""
     steps = bcfg.get("steps")
     if steps is None:
         return [f"train.time_budget_s={bcfg['budget_s']}", "train.steps=100000000"]
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise InputError("bench config", "steps", "null or a positive integer", repr(steps))
     return ["train.time_budget_s=null", f"train.steps={steps}"]
 
 
 def _run_length(bcfg: dict) -> str:
     """How long each run trains, for the report's titles."""
-    return f"{bcfg['budget_s']} s per run" if bcfg.get("steps") is None else f"{bcfg['steps']} steps per run"
-
-
-def _positive(bcfg: dict, key: str, kind: type) -> None:
-    """``bench.<key>`` is null or a positive number of ``kind``, else an InputError naming it."""
-    v = bcfg.get(key)
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (kind, int)) or v <= 0):
-        raise InputError("bench config", key, f"null or a positive {kind.__name__}", repr(v))
+    return f"{bcfg['budget_s']:g} s per run" if bcfg.get("steps") is None else f"{bcfg['steps']} steps per run"
 
 
 def _mlp_bcfg(bcfg: dict) -> dict:
     """The bench settings of the MLP baseline's speed run: ``mlp_budget_s`` and ``mlp_curve_every``
     in place of ``budget_s`` and ``curve_every`` where set (a longer budget lets the baseline reach
-    the PSNR it is compared at; its curve renders cost seconds each). Only with equal wall-clock."""
-    for key, kind in (("mlp_budget_s", float), ("mlp_curve_every", int)):
-        _positive(bcfg, key, kind)
-    if bcfg.get("mlp_budget_s") is not None and bcfg.get("steps") is not None:
-        raise InputError(
-            "bench config", "mlp_budget_s", "null when bench.steps is set (equal steps)", repr(bcfg["mlp_budget_s"])
-        )
+    the PSNR it is compared at; its curve renders cost seconds each). Only with equal wall-clock
+    (``BenchSettings`` checks)."""
     out = dict(bcfg)
     if bcfg.get("mlp_budget_s") is not None:
         out["budget_s"] = bcfg["mlp_budget_s"]
@@ -787,26 +764,17 @@ def run_suite(
     """Run one suite; scene None simulates the built-in scene (tiny with ``quick``) into ``out``. ``ray``:
     the suite's runs are tasks on that Ray cluster (``out`` and the scene on a filesystem every node
     shares), else they run here one after the other."""
-    cfg = load_config([], [o for o in extra if o.startswith("bench.")])
+    cfg = merged_config([], [o for o in extra if o.startswith("bench.")])
     bcfg = copy.deepcopy(cfg["bench"])
-    quick_sizes = bcfg.pop("quick")
+    quick_sizes = bcfg.get("quick") or {}
     if quick:  # the tiny sizes, except where the command line set a bench entry itself
         given = {o.split("=", 1)[0].removeprefix("bench.").split(".")[0] for o in extra if o.startswith("bench.")}
         bcfg.update({k: v for k, v in quick_sizes.items() if k not in given})
+    # every bench setting is checked here, before any simulation or training
+    bcfg = to_dict(build(BenchSettings, bcfg, "bench", cfg.sources))
+    bcfg.pop("quick")
     bcfg["base_presets"] = (["bench_quick"] if quick else []) + list(presets)
     extra = [o for o in extra if not o.startswith("bench.")]
-    _length(bcfg)  # a bad bench.steps (or MLP budget) fails here, before any simulation or training
-    check_ranges(bcfg, "bench", _BENCH_RANGES)
-    if not bcfg["window_sizes"] or any(
-        isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in bcfg["window_sizes"]
-    ):
-        raise InputError(
-            "config",
-            "bench.window_sizes",
-            "a list of window sizes in frames, each an integer >= 1",
-            repr(bcfg["window_sizes"]),
-        )
-    _mlp_bcfg(bcfg)
     extra, sim_ov = list(extra), []
     # the overrides given for every run are checked before the scene is simulated or a run starts
     from .train.run_folder import check_train_config
@@ -855,7 +823,7 @@ def _run_checked(
         return out / "speed.partial.json"
     write_json(out / f"{suite}.json", {"machine": info, "bench": bcfg, "scene": str(scene), **res})
     length = _run_length(bcfg) + (
-        f", mlp {bcfg['mlp_budget_s']} s" if suite == "speed" and bcfg.get("mlp_budget_s") else ""
+        f", mlp {bcfg['mlp_budget_s']:g} s" if suite == "speed" and bcfg.get("mlp_budget_s") else ""
     )
     _append(out, _section(f"{suite} ({Path(scene).name}, {length})", info, command or f"fastev bench {suite}", lines))
     print("\n".join(lines), file=sys.stderr if not progress else sys.stdout)

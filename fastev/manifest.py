@@ -25,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from .config import check_ranges, load_config
+from .config import load_config
 from .errors import InputError
 
 __all__ = ["BatchEntry", "ManifestError", "read_manifest", "entry_config", "CONVERT_OPTIONS"]
@@ -316,15 +316,11 @@ def _convert_options(v: Any, root: Path, manifest: Path, where: str) -> dict:
 def _check_settings(entry: BatchEntry, manifest: Path) -> None:
     """The checks `fastev train`, `eval` and `render` apply to their settings, for this entry's config,
     re-raised naming the manifest and the entry."""
-    from .evaluation.novel import _RENDER_RANGES
-    from .evaluation.run import _EVAL_RANGES
     from .train.run_folder import check_train_config
 
     try:
-        cfg = entry_config(entry)
+        cfg = entry_config(entry)  # every stage's settings checked (load_config)
         check_train_config(cfg["train"], "config")
-        check_ranges(cfg["eval"], "eval", _EVAL_RANGES)
-        check_ranges(cfg["render"], "render", _RENDER_RANGES)
     except InputError as e:
         part = "presets" if e.field == "preset" or (e.where not in (None, "config", "command line")) else "overrides"
         raise InputError(

@@ -170,7 +170,7 @@ def _record_attempt(run_dir: Path, checkpoint_step: int | None, trained: bool) -
         f.write(json.dumps(rec) + "\n")
 
 
-def _training_complete(ck: Path, tcfg: dict) -> bool:
+def _training_complete(ck: Path, tcfg: dict) -> bool:  # tcfg: the train settings' mapping
     """Whether checkpoint ``ck`` already reached train.steps or train.time_budget_s (the trainer's end)."""
     import torch
 

@@ -67,7 +67,7 @@ class ProgressFile:
         from .train.checkpoint import latest_checkpoint
 
         tcfg = trainer.tcfg
-        steps, budget, step, elapsed = int(tcfg["steps"]), tcfg["time_budget_s"], trainer.step, trainer.elapsed
+        steps, budget, step, elapsed = tcfg.steps, tcfg.time_budget_s, trainer.step, trainer.elapsed
         if self._start is None:
             self._start = (step, elapsed)
         # the rate of this call's steps (a resumed run's earlier ones may have run elsewhere)

@@ -30,6 +30,7 @@ from fastev_kernels.occupancy import OccupancyGrid
 
 from .field.base import Field
 from .losses import distortion_loss
+from .settings.train import TrainSettings
 from .sphere import sphere_exit
 from .timing import PHASES
 
@@ -59,41 +60,47 @@ class Renderer(torch.nn.Module):
     """
 
     def __init__(
-        self, field: Field, train_cfg: dict, near: float, far: float, background: float, sphere: tuple | None = None
+        self,
+        field: Field,
+        train: TrainSettings,
+        near: float,
+        far: float,
+        background: float,
+        sphere: tuple | None = None,
     ):
         super().__init__()
         self.field = field
         self.near, self.far = float(near), float(far)
         self.background = float(background)
         if field.arch == "hashgrid":
-            hc = train_cfg["hashgrid"]
+            hc = train.hashgrid
             self.grid = OccupancyGrid(
                 field.aabb.tolist(),
-                resolution=hc["grid_resolution"],
-                n_cascades=hc["grid_cascades"],
-                ema_decay=hc["grid_ema_decay"],
-                threshold=hc["grid_threshold"],
-                warmup_steps=hc["grid_warmup_steps"],
-                update_every=hc["grid_update_every"],
+                resolution=hc.grid_resolution,
+                n_cascades=hc.grid_cascades,
+                ema_decay=hc.grid_ema_decay,
+                threshold=hc.grid_threshold,
+                warmup_steps=hc.grid_warmup_steps,
+                update_every=hc.grid_update_every,
             )
-            self.step_size = float(hc["step_size"])
-            self.max_samples = int(hc["max_samples_per_ray"])
-            self.render_max_samples = int(hc["render_max_samples"])
-            self.render_min_transmittance = float(hc["render_min_transmittance"])
+            self.step_size = hc.step_size
+            self.max_samples = hc.max_samples_per_ray
+            self.render_max_samples = hc.render_max_samples
+            self.render_min_transmittance = hc.render_min_transmittance
         else:
-            mc = train_cfg["mlp"]
+            mc = train.mlp
             self.grid = None
-            self.n_coarse, self.n_fine = int(mc["coarse_samples"]), int(mc["fine_samples"])
-            self.bounds = mc["ray_bounds"]
-            self.shared_start = bool(mc["shared_start_samples"])
-            self.distortion = float(train_cfg["losses"]["ldist"]["weight"]) > 0
-            self.amp = bool(mc["amp"])  # float16 autocast of the networks on CUDA (fastev.train.precision)
-            if sphere is None and "sphere" in (self.bounds, mc["frame"]):
+            self.n_coarse, self.n_fine = mc.coarse_samples, mc.fine_samples
+            self.bounds = mc.ray_bounds
+            self.shared_start = mc.shared_start_samples
+            self.distortion = train.losses.ldist.weight > 0
+            self.amp = mc.amp  # float16 autocast of the networks on CUDA (fastev.train.precision)
+            if sphere is None and "sphere" in (self.bounds, mc.frame):
                 raise ValueError("train.mlp.ray_bounds / frame sphere need the scene's sphere")
             if sphere is not None:
                 self.register_buffer("sphere_centre", torch.tensor(sphere[0], dtype=torch.float32), persistent=False)
                 self.sphere_radius = float(sphere[1])
-                if mc["frame"] == "sphere":
+                if mc.frame == "sphere":
                     field.use_frame(sphere[0], sphere[1])
 
     def update_grid(self, step: int) -> bool:

@@ -23,10 +23,11 @@ from dataclasses import dataclass
 import torch
 
 from .errors import InputError
+from .settings.train import SAMPLING_STRATEGIES, SamplingSettings
 
 __all__ = ["PixelBatch", "PixelSampler", "STRATEGIES", "patch_probabilities"]
 
-STRATEGIES = ("eventnerf_pixels", "density_patches", "random_patches", "anchor_patches")
+STRATEGIES = SAMPLING_STRATEGIES
 
 
 @dataclass
@@ -100,7 +101,7 @@ class PixelSampler:
         cumulative: torch.Tensor,
         start_frames: torch.Tensor,
         end_frames: torch.Tensor,
-        cfg: dict,
+        cfg: SamplingSettings,
         generator: torch.Generator,
         limited_cumulative: torch.Tensor | None = None,
     ):
@@ -110,12 +111,8 @@ class PixelSampler:
         self.end = end_frames.long().cpu()
         self.cfg = cfg
         self.gen = generator
-        self.strategy = cfg["strategy"]
-        if self.strategy not in STRATEGIES:
-            raise InputError("config", "train.sampling.strategy", f"one of {STRATEGIES}", repr(self.strategy))
-        self.n = int(cfg["patch_size"]) if self.strategy != "eventnerf_pixels" else 0
-        if self.strategy != "eventnerf_pixels" and self.n < 2:
-            raise InputError("config", "train.sampling.patch_size", "an integer >= 2", str(cfg["patch_size"]))
+        self.strategy = cfg.strategy
+        self.n = cfg.patch_size if cfg.uses_patches else 0
         _, self.H, self.W = cumulative.shape
         # density_patches: the event pixels per patch of every window, counted once (uint8, n*n <= 255
         # is checked), so that a step draws from a table instead of differencing full frames
@@ -123,10 +120,6 @@ class PixelSampler:
 
     def _all_patch_counts(self, chunk: int = 64) -> torch.Tensor:
         """[W, hp*wp] uint8 event pixels per n x n patch of each window."""
-        if self.n * self.n > 255:
-            raise InputError(
-                "config", "train.sampling.patch_size", "n with n*n <= 255 for density_patches", str(self.n)
-            )
         n, hp, wp = self.n, self.H // self.n, self.W // self.n
         out = torch.empty(len(self.end), hp * wp, dtype=torch.uint8)
         for a in range(0, len(self.end), chunk):
@@ -175,11 +168,11 @@ class PixelSampler:
         return y, x, ev[y, x]
 
     def _eventnerf_pixels(self, ev: torch.Tensor, count: int):
-        n_ev = int(round(count * float(self.cfg["event_fraction"])))
+        n_ev = int(round(count * self.cfg.event_fraction))
         flat = torch.nonzero(ev.flatten() != 0).flatten()
         if len(flat) == 0:
             n_ev = 0
-        if self.cfg["with_replacement"]:
+        if self.cfg.with_replacement:
             idx_ev = flat[torch.randint(0, max(1, len(flat)), (n_ev,), generator=self.gen)] if n_ev else flat[:0]
             idx_uni = torch.randint(0, self.H * self.W, (count - n_ev,), generator=self.gen)
         else:
@@ -195,9 +188,7 @@ class PixelSampler:
         return torch.randperm(n, generator=self.gen)[:k]
 
     def _density_patches(self, counts: torch.Tensor, P: int):  # counts: [hp*wp] event pixels per patch
-        prob = patch_probabilities(
-            counts, self.cfg["density_rule"], self.cfg["linear_offset"], list(self.cfg["quotas"]), self.n
-        )
+        prob = patch_probabilities(counts, self.cfg.density_rule, self.cfg.linear_offset, list(self.cfg.quotas), self.n)
         idx = torch.multinomial(prob, P, replacement=True, generator=self.gen)
         wp = self.W // self.n
         return (idx // wp) * self.n, (idx % wp) * self.n

@@ -94,7 +94,7 @@ def test_a_valid_manifest_reads_into_entries(tiny_scene, tmp_path):
         (
             {"name": "a", "scene": "S", "overrides": ["train.steps=0"]},
             r"\(a\)\.overrides: train\.steps",
-            "a number >= 1",
+            "an integer >= 1",
         ),
         (
             {"name": "a", "scene": "S", "overrides": ["train.stepz=9"]},

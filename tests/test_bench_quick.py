@@ -109,13 +109,14 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
     assert "| training budget | 1 s | not run | 3 s |" in text and "mlp 3 s" in text
     assert "| steps | " in text and " | - | " in text
     for bad, field in (
-        ("bench.mlp_budget_s=-2", "mlp_budget_s"),
-        ("bench.mlp_curve_every=0.5", "mlp_curve_every"),
-        ("bench.mlp_curve_every=true", "mlp_curve_every"),
+        ("bench.mlp_budget_s=-2", "bench.mlp_budget_s"),
+        ("bench.mlp_curve_every=0.5", "bench.mlp_curve_every"),
+        ("bench.mlp_curve_every=true", "bench.mlp_curve_every"),
     ):
-        with pytest.raises(InputError, match=f"field {field}"):
+        with pytest.raises(InputError) as e:
             run_suite("speed", scene, tmp_path / "c", quick=True, progress=False, extra=["bench.runs=[mlp]", bad])
-    with pytest.raises(InputError, match="field mlp_budget_s.*bench.steps"):
+        assert (e.value.field, e.value.where) == (field, "command line")
+    with pytest.raises(InputError) as e:
         run_suite(
             "speed",
             scene,
@@ -124,8 +125,10 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
             progress=False,
             extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"],
         )
-    with pytest.raises(InputError, match="field mlp_budget_s"):  # before the built-in scene is simulated
+    assert e.value.field == "bench.mlp_budget_s" and "bench.steps" in e.value.expected
+    with pytest.raises(InputError) as e:  # before the built-in scene is simulated
         run_suite("speed", None, tmp_path / "c", quick=True, progress=False, extra=["bench.mlp_budget_s=0"])
+    assert e.value.field == "bench.mlp_budget_s"
     assert not (tmp_path / "c").exists()  # refused before anything was written
 
 

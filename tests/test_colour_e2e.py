@@ -92,7 +92,10 @@ def test_event_loss_compares_each_pixels_channel_as_eventnerf(colour_scene, tmp_
     def loss(mask: np.ndarray) -> float:
         counts = torch.from_numpy((mask[..., 0] - mask[..., 2]).ravel()).float()
         batch = PixelBatch(torch.zeros(h * w, dtype=torch.int64), y, x, counts, 0)
-        return float(trainer._losses(out, batch, batch.window, trainer._channel(y, x), None, None, 0)["event"])
+        objective = trainer.objective
+        return float(
+            objective._losses(out, batch, batch.window, objective._channel(y, x), None, None, 0).losses["event"]
+        )
 
     mask = eventnerf_color_mask(h + 1, w + 1)
     assert loss(mask[:h, :w]) < 1e-10

@@ -1,15 +1,14 @@
-"""Configuration: overrides parsed as numbers where YAML 1.1 leaves them as text, each value checked
-against its default's kind, and the stages' numeric ranges checked before anything is written."""
+"""Configuration: overrides parsed as numbers where YAML 1.1 leaves them as text, every stage's settings
+typed and checked when the configuration loads, errors naming the setting and where its value came from."""
 
 import pytest
 
-from fastev.bench import _BENCH_RANGES, run_suite
+from fastev.bench import run_suite
 from fastev.cli import main
-from fastev.config import check_ranges, load_config
+from fastev.config import Config, load_config, load_settings
 from fastev.errors import InputError
-from fastev.evaluation.novel import _RENDER_RANGES, render_run
-from fastev.evaluation.run import _EVAL_RANGES, evaluate_run
-from fastev.train.trainer import _RANGES as TRAIN_RANGES
+from fastev.evaluation.novel import render_run
+from fastev.evaluation.run import evaluate_run
 
 
 def test_exponent_numbers_are_numbers_and_ints_stay_ints():
@@ -35,48 +34,63 @@ def test_exponent_numbers_are_numbers_and_ints_stay_ints():
 
 
 @pytest.mark.parametrize(
-    "override, field, expected",
+    "override, field",
     [
-        ("train.steps=abc", "train.steps", "an integer"),
-        ("train.steps=2.5", "train.steps", "an integer"),
-        ("train.steps=true", "train.steps", "an integer"),
-        ("train.hashgrid.lr=fast", "train.hashgrid.lr", "a number"),
-        ("train.losses.grad.weight=nan", "train.losses.grad.weight", "a finite number"),
-        ("train.time_budget_s=inf", "train.time_budget_s", "a finite number"),
-        ("train.progress=1", "train.progress", "true or false"),
-        ("train.arch=3", "train.arch", "text"),
-        ("priors.grid_nodes=17", "priors.grid_nodes", "a list"),
-        ("train.losses=3", "train.losses", "a mapping of settings"),
+        ("train.steps=abc", "train.steps"),
+        ("train.steps=2.5", "train.steps"),
+        ("train.steps=true", "train.steps"),
+        ("train.hashgrid.lr=fast", "train.hashgrid.lr"),
+        ("train.losses.grad.weight=nan", "train.losses.grad.weight"),
+        ("train.time_budget_s=inf", "train.time_budget_s"),
+        ("train.progress=1", "train.progress"),
+        ("train.arch=3", "train.arch"),
+        ("priors.grid_nodes=17", "priors.grid_nodes"),
+        ("train.losses=3", "train.losses"),
+        ("eval.lpips=sometimes", "eval.lpips"),
+        ("render.video=3", "render.video"),
+        ("bench.curve_every=0.5", "bench.curve_every"),
     ],
 )
-def test_a_value_of_the_wrong_kind_names_its_key(override, field, expected):
+def test_a_value_of_the_wrong_kind_names_its_key_and_the_command_line(override, field):
     with pytest.raises(InputError) as e:
         load_config([], [override])
-    assert f"field {field}:" in str(e.value) and expected in str(e.value) and "command line" in str(e.value)
+    assert e.value.field == field and e.value.where == "command line"
 
 
-def test_the_defaults_pass_every_stage_range():
-    cfg = load_config()
-    for stage, table in (
-        ("train", TRAIN_RANGES),
-        ("eval", _EVAL_RANGES),
-        ("render", _RENDER_RANGES),
-        ("bench", _BENCH_RANGES),
-    ):
-        check_ranges(cfg[stage], stage, table)
+def test_the_defaults_build_every_stage_and_round_trip():
+    settings = load_settings()
+    assert settings.train.steps == 5000 and settings.priors.grid == (17, 17) and settings.eval.protocol == "eventnerf"
+    assert Config.from_dict(settings.to_dict()) == settings
+    assert load_config() == settings.to_dict()
 
 
 def test_a_range_names_the_key_and_null_only_where_allowed():
-    t = load_config([], ["train.steps=0"])["train"]
-    with pytest.raises(InputError, match=r"field train\.steps: expected a number >= 1; got 0"):
-        check_ranges(t, "train", TRAIN_RANGES)
-    t = load_config([], ["train.steps=null"])["train"]
-    with pytest.raises(InputError, match=r"train\.steps: expected a number >= 1; got None"):
-        check_ranges(t, "train", TRAIN_RANGES)
-    t = load_config([], ["train.sampling.max_samples_per_step=null"])["train"]
-    check_ranges(t, "train", TRAIN_RANGES)  # null: no cap
-    with pytest.raises(InputError, match=r"train\.hashgrid\.lr: expected a number > 0"):
-        check_ranges(load_config([], ["train.hashgrid.lr=0"])["train"], "train", TRAIN_RANGES)
+    for bad, field in (
+        ("train.steps=0", "train.steps"),
+        ("train.steps=null", "train.steps"),
+        ("train.hashgrid.lr=0", "train.hashgrid.lr"),
+        ("train.hashgrid.grid_reopen_opacity=1.5", "train.hashgrid.grid_reopen_opacity"),
+        ("eval.max_views=0", "eval.max_views"),
+        ("render.views=0", "render.views"),
+    ):
+        with pytest.raises(InputError) as e:
+            load_config([], [bad])
+        assert e.value.field == field and e.value.where == "command line", bad
+    assert (
+        load_config([], ["train.sampling.max_samples_per_step=null"])["train"]["sampling"]["max_samples_per_step"]
+        is None
+    )
+
+
+def test_a_check_between_settings_names_the_setting_and_its_source(tmp_path):
+    f = tmp_path / "mine.yaml"
+    f.write_text("train:\n  window: {min_frames: 99}\n")
+    with pytest.raises(InputError) as e:
+        load_config([f])
+    assert e.value.field == "train.window.min_frames" and e.value.where == str(f)
+    with pytest.raises(InputError) as e:
+        load_config([], ["train.sampling.strategy=eventnerf_pixels"])
+    assert e.value.field == "train.losses.grad.weight"  # its value is the default's
 
 
 def test_train_with_zero_steps_or_inverted_windows_fails_before_writing(tiny_scene, tmp_path, capsys):
@@ -93,12 +107,15 @@ def test_train_with_zero_steps_or_inverted_windows_fails_before_writing(tiny_sce
 
 def test_eval_render_and_bench_check_their_ranges_first(tmp_path):
     # the ranges fail before the run (which does not exist here) is even opened
-    with pytest.raises(InputError, match=r"eval\.max_views: expected a number >= 1 or null; got 0"):
-        evaluate_run(tmp_path / "no_run", load_config([], ["eval.max_views=0"])["eval"])
-    with pytest.raises(InputError, match=r"render\.views: expected a number >= 1; got 0"):
-        render_run(tmp_path / "no_run", load_config([], ["render.views=0"])["render"])
-    with pytest.raises(InputError, match=r"bench\.window_sizes: expected a list of window sizes"):
+    with pytest.raises(InputError) as e:
+        evaluate_run(tmp_path / "no_run", {**load_config()["eval"], "max_views": 0})
+    assert e.value.field == "eval.max_views"
+    with pytest.raises(InputError) as e:
+        render_run(tmp_path / "no_run", {**load_config()["render"], "views": 0})
+    assert e.value.field == "render.views"
+    with pytest.raises(InputError) as e:
         run_suite("windows", None, tmp_path / "bench", quick=True, extra=["bench.window_sizes=[0, 10]"])
+    assert e.value.field == "bench.window_sizes[0]" and e.value.where == "command line"
     assert not (tmp_path / "bench").exists()
 
 
@@ -109,8 +126,9 @@ def test_a_yaml_file_may_write_exponents_too(tmp_path):
     assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3) and cfg["train"]["steps"] == 2000
     assert cfg["train"]["time_budget_s"] == 150.0  # a null default, in a file too
     f.write_text("train:\n  steps: lots\n")
-    with pytest.raises(InputError, match=r"mine\.yaml: field train\.steps: expected an integer; got 'lots'"):
+    with pytest.raises(InputError) as e:
         load_config([f])
+    assert e.value.field == "train.steps" and e.value.where == str(f) and e.value.got == "'lots'"
 
 
 def test_every_preset_loads_and_passes_the_train_checks():

@@ -131,7 +131,7 @@ def test_the_prior_on_the_slice_follows_the_rotation(tmp_path):
     """One window, poses 4-22 (the 90 ms the events cover), fitted on its own events without the poses:
     the rotation's flow there is 9.3 px and the prior's error about 2.7 px (its fit also sees the parallax
     of the camera's 12 mm of travel, which the rotation's flow leaves out); the bound is loose."""
-    from fastev.priors.prior import compute_motion_prior
+    from fastev.priors.prior import compute_motion_prior, settings_from_config
     from fastev.priors.validation import error_summary, scored_pixels, window_errors
     from fastev.priors.windows import Windows
 
@@ -139,7 +139,7 @@ def test_the_prior_on_the_slice_follows_the_rotation(tmp_path):
     sc = Scene.load(tmp_path / "scene")
     t, P = sc.trajectory.timestamps, sc.trajectory.poses
     w = Windows(np.array([4]), np.array([22]), t[[4]], t[[22]], 18, 0)
-    prior = compute_motion_prior(sc.events, w, anchor_frames=0, progress=False)
+    prior = compute_motion_prior(sc.events, w, settings_from_config({"anchor_frames": 0}), progress=False)
     assert prior.valid.all() and prior.gain[0] > 1.5  # the fit sharpens the window's events
 
     def truth(i):

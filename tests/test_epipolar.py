@@ -137,7 +137,11 @@ def parallax_stream():
 
 def fit(ev, motion=None, **settings):
     return compute_motion_prior(
-        ev, WINDOWS, model="grid_flow", anchor_frames=0, progress=False, motion=motion, **settings
+        ev,
+        WINDOWS,
+        settings_from_config({"model": "grid_flow", "anchor_frames": 0, **settings}),
+        progress=False,
+        motion=motion,
     )
 
 
@@ -174,7 +178,11 @@ def test_epipolar_setting(parallax_stream):
     # "none" ignores the poses; other models have no nodes to put on lines
     assert not fit(ev, sliding((1.0, 0.0, 0.0)), epipolar="none", iterations=2).epipolar
     other = compute_motion_prior(
-        ev, WINDOWS, model="homography", anchor_frames=0, iterations=2, progress=False, motion=sliding((1.0, 0.0, 0.0))
+        ev,
+        WINDOWS,
+        settings_from_config({"model": "homography", "anchor_frames": 0, "iterations": 2}),
+        progress=False,
+        motion=sliding((1.0, 0.0, 0.0)),
     )
     assert not other.epipolar
     with pytest.raises(InputError, match="poses over every window"):

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from conftest import TINY_TRAIN
-from fastev.config import load_config
+from fastev.config import load_config, load_settings
 from fastev.errors import InputError
 
 SMALL_MLP = [
@@ -145,7 +145,7 @@ def test_the_presets_loss_on_a_fixed_batch_is_eventnerfs(tiny_scene, tmp_path):
     torch.rand(2 * R)  # the trainer's jitter draw comes first (it only says "training")
     with torch.no_grad():
         event_hand, ldist_hand = _official_losses(
-            tr.model.field, tr.tcfg["event"]["background"], (o0, d0), (o1, d1), batch.target * tr.C, tr.log_eps
+            tr.model.field, tr.tcfg.event.background, (o0, d0), (o1, d1), batch.target * tr.C, tr.log_eps
         )
     assert tr.gamma == pytest.approx(2.2)
     total_hand = event_hand + 1e-4 * ldist_hand
@@ -162,7 +162,7 @@ def _renderer(*over, sphere=None, channels=1):
     from fastev.field import make_field
     from fastev.rendering import Renderer
 
-    tcfg = load_config(["mlp"], [*SMALL_MLP, *over])["train"]
+    tcfg = load_settings(["mlp"], [*SMALL_MLP, *over]).train
     field = make_field("mlp", [-1, -1, -1, 1, 1, 1], channels, tcfg)
     return Renderer(field, tcfg, near=0.5, far=9.0, background=0.6, sphere=sphere)
 
@@ -270,17 +270,12 @@ def test_eventnerfs_end_views_start_after_the_longest_window():
 
 
 def test_eventnerf_pixels_without_replacement():
-    from fastev.config import load_defaults
     from fastev.sampling import PixelSampler
 
     ev = torch.zeros(10, 10, dtype=torch.int16)
     ev[2, :6] = 1  # 6 event pixels
-    cfg = {
-        **load_defaults()["train"]["sampling"],
-        "strategy": "eventnerf_pixels",
-        "with_replacement": False,
-        "event_fraction": 0.5,
-    }
+    over = ["strategy=eventnerf_pixels", "with_replacement=false", "event_fraction=0.5"]
+    cfg = load_settings(["event_only"], [f"train.sampling.{o}" for o in over]).train.sampling
     s = PixelSampler(
         torch.stack([torch.zeros_like(ev), ev]),
         torch.tensor([0]),
@@ -300,7 +295,7 @@ def test_eventnerf_pixels_without_replacement():
 def test_grad_scaler_steps_as_plain_adam_and_skips_an_overflow():
     from fastev.train.precision import MixedPrecision, precision_for
 
-    cfg = load_config(["mlp"])["train"]
+    cfg = load_settings(["mlp"]).train
     assert precision_for(cfg, torch.device("cpu")).name == "float32"  # CUDA only
     torch.manual_seed(0)
     a, b, idle = (torch.nn.Parameter(torch.randn(3)) for _ in range(3))

@@ -103,7 +103,7 @@ def _model_with_offsets(offsets, local_px):
     """A trainer Model holding ``offsets`` [2, H, W] as its per-pixel thresholds (no field needed)."""
     import torch
 
-    from fastev.train.trainer import Model
+    from fastev.model import Model
 
     model = Model(torch.nn.Identity(), 0.25, False, tuple(offsets.shape[1:]), local_px)
     with torch.no_grad():

@@ -86,20 +86,25 @@ def test_video_is_h264_that_browsers_play(tmp_path):
 def test_render_video_setting_is_checked_up_front(monkeypatch):
     import fastev.evaluation.novel as novel
     import fastev.video as video
+    from fastev.config import load_settings
     from fastev.errors import InputError, MissingDependencyError
 
     monkeypatch.setattr(video, "video_available", lambda: False)
     monkeypatch.setattr(novel, "video_available", lambda: False)
-    assert novel.video_wanted({"video": "auto"}) is False and novel.video_wanted({"video": False}) is False
+
+    def render(video):
+        return load_settings([], [f"render.video={video}"]).render
+
+    assert novel.video_wanted(render("auto")) is False and novel.video_wanted(render("false")) is False
     try:
-        novel.video_wanted({"video": True})
+        novel.video_wanted(render("true"))
     except MissingDependencyError as e:
         assert "fastev[video]" in str(e)
     else:
         raise AssertionError("video: true without the extra passed")
     try:
-        novel.video_wanted({"video": "sometimes"})
+        render("sometimes")
     except InputError as e:
-        assert e.field == "render.video"
+        assert e.field == "render.video" and e.where == "command line"
     else:
         raise AssertionError("a bad render.video passed")

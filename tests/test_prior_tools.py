@@ -88,8 +88,8 @@ def test_flow_error_measures_against_the_ground_truth(tiny_scene, tmp_path, answ
     scene = Scene.load(tiny_scene)
     real = tool.compute_motion_prior
 
-    def oracle(events, windows, **kw):
-        prior = real(events, windows, **kw)
+    def oracle(events, windows, settings, **kw):
+        prior = real(events, windows, settings, **kw)
         dt = (windows.t1 - windows.t0)[:, None, None, None]
         truth = scene.gt.flow[: len(windows)] * dt  # every ground-truth view, in order
         prior.flow = (truth if answer == "truth" else 0.0 * truth).astype(np.float16)
@@ -186,7 +186,7 @@ def test_flow_errors_honour_the_batch_size(tiny_scene, tmp_path):
     # priors.batch_windows reaches the prior (windows per launch), and does not change the flow error
     tool, seen = _tool(), []
     real = tool.compute_motion_prior
-    tool.compute_motion_prior = lambda *a, **k: (seen.append(k["batch_windows"]), real(*a, **k))[1]
+    tool.compute_motion_prior = lambda *a, **k: (seen.append(a[2].batch_windows), real(*a, **k))[1]
     rows = []
     for b in (1, 64):
         out = tmp_path / f"rows{b}.json"

@@ -98,10 +98,11 @@ def endpoint_errors(prior, motion, samples, windows):
 WINDOWS = make_windows(np.linspace(0.0, 1.0, 6), max_frames=3, seed=0)
 
 
-def fit_each_window(events, windows, **settings):
+def fit_each_window(events, windows, progress=True, device="cpu", **settings):
     """The prior fitted window by window (``anchor_frames=0``): the tests of the motion models, whose
     windows of 1-3 frames of a 5-frame stream are shorter than the default anchor of 20 frames."""
-    return compute_motion_prior(events, windows, anchor_frames=0, **settings)
+    s = settings_from_config({"anchor_frames": 0, **settings})
+    return compute_motion_prior(events, windows, s, device=device, progress=progress)
 
 
 @pytest.fixture(scope="module")
@@ -298,7 +299,9 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
         return real_fit(batch, s, lines)
 
     monkeypatch.setattr(prior_mod, "fit_windows", counting)
-    prior = compute_motion_prior(ev, short, model="grid_flow", anchor_frames=6, anchor_stride=2, progress=False)
+    prior = compute_motion_prior(
+        ev, short, settings_from_config({"model": "grid_flow", "anchor_frames": 6, "anchor_stride": 2}), progress=False
+    )
     assert sum(fitted) == 8  # anchors of 0.3 s every 0.1 s, not the 20 windows
     assert prior.anchors[0] == 8 and prior.anchors[1] == pytest.approx(0.3)
     summary = prior.summary()
@@ -324,11 +327,15 @@ def test_one_anchor_over_all_windows_is_named_in_the_summary(translating):
     one constant velocity: the summary says so and names the settings that avoid it."""
     _, ev, _ = translating
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
-    prior = compute_motion_prior(ev, short, model="translation", anchor_frames=40, progress=False)
+    prior = compute_motion_prior(
+        ev, short, settings_from_config({"model": "translation", "anchor_frames": 40}), progress=False
+    )
     summary = prior.summary()
     assert summary["anchors"] == 1 and summary["anchor_s"] == pytest.approx(float(short.t1.max() - short.t0.min()))
     assert "spans all 20 windows" in summary["anchor_note"] and "priors.anchor_frames=0" in summary["anchor_note"]
-    own = compute_motion_prior(ev, short, model="translation", anchor_frames=0, progress=False)
+    own = compute_motion_prior(
+        ev, short, settings_from_config({"model": "translation", "anchor_frames": 0}), progress=False
+    )
     assert own.anchors == (0, 0.0) and "anchor_note" not in own.summary() and own.summary()["anchors"] == 0
 
 
@@ -342,7 +349,7 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
     # across it get a motion that blurs their own events: they are fitted alone and keep the sharper fit
     ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
-    kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
+    kw = dict(model="translation", anchor_frames=12, anchor_stride=2)
     blurred = []
     real = prior_mod._refit_blurred
 
@@ -354,7 +361,7 @@ def test_a_window_the_anchors_blur_is_fitted_on_its_own(monkeypatch, tmp_path):
         return real(events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses)
 
     monkeypatch.setattr(prior_mod, "_refit_blurred", spy)
-    prior = compute_motion_prior(ev, short, **kw)
+    prior = compute_motion_prior(ev, short, settings_from_config({**kw}), progress=False)
     assert blurred and prior.refitted[blurred].all() and prior.refitted.sum() == len(blurred)
     assert min(anchor_gains[i] for i in blurred) < 0.95  # the reversal blurs them well beyond noise
     assert (prior.gain[prior.refitted] >= 1.0).all() and prior.summary()["refitted"] == len(blurred)
@@ -373,22 +380,25 @@ def test_a_window_at_rest_level_gain_keeps_the_anchors_motion():
     # gain below refit_below triggers the refit; a window between the threshold and 1 keeps the anchors'
     ev, _ = edge_stream(reversal_blip, shift=(-10.0, 4.0))
     short = make_windows(np.linspace(0.0, 1.0, 21), max_frames=2, seed=0)
-    kw = dict(model="translation", anchor_frames=12, anchor_stride=2, progress=False)
-    kept = compute_motion_prior(ev, short, refit_below=0.01, **kw)  # no refit: the anchors' gains
+    kw = dict(model="translation", anchor_frames=12, anchor_stride=2)
+    kept = compute_motion_prior(
+        ev, short, settings_from_config({"refit_below": 0.01, **kw}), progress=False
+    )  # no refit: the anchors' gains
     assert not kept.refitted.any()
     below = kept.valid & (kept.gain < 0.95)
     between = kept.valid & (kept.gain >= 0.95) & (kept.gain < 0.99)
     assert below.any() and between.any()
-    mid = compute_motion_prior(ev, short, refit_below=0.95, **kw)
+    mid = compute_motion_prior(ev, short, settings_from_config({"refit_below": 0.95, **kw}), progress=False)
     np.testing.assert_array_equal(mid.refitted, below)
     np.testing.assert_array_equal(mid.params[~below], kept.params[~below])
-    default = compute_motion_prior(ev, short, **kw)
+    default = compute_motion_prior(ev, short, settings_from_config({**kw}), progress=False)
     assert default.refitted[between].all() and default.refitted[below].all()
     same = ~default.refitted
     np.testing.assert_array_equal(kept.params[same], default.params[same])
-    for bad in (0.0, 1.5, True, "0.9"):
-        with pytest.raises(InputError, match="refit_below"):
+    for bad in (0.0, 1.5, True, "often"):
+        with pytest.raises(InputError) as e:
             settings_from_config({"refit_below": bad})
+        assert e.value.field == "priors.refit_below"
 
 
 def test_windows_take_keeps_the_chosen_windows_in_order():
@@ -641,7 +651,7 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
 # ------------------------------------------------------------------------------ images and progress
 def test_images_are_written(tmp_path, translating, capsys):
     _, ev, _ = translating
-    prior = compute_motion_prior(ev, WINDOWS, iterations=5, progress=True)
+    prior = compute_motion_prior(ev, WINDOWS, settings_from_config({"iterations": 5}), progress=True)
     assert "motion prior: 5/5 window [" in capsys.readouterr().err  # the bar of the 5 windows, finished
     paths = write_prior_images(prior, ev, WINDOWS, tmp_path / "img", n=2)
     assert len(paths) == 2 * 3 + 1 and all(p.exists() for p in paths)
@@ -661,7 +671,7 @@ def test_images_are_written(tmp_path, translating, capsys):
 
 def test_progress_is_silent_when_off(translating, capsys):
     _, ev, _ = translating
-    compute_motion_prior(ev, WINDOWS, iterations=2, multi_start=1, progress=False)
+    compute_motion_prior(ev, WINDOWS, settings_from_config({"iterations": 2, "multi_start": 1}), progress=False)
     assert capsys.readouterr().err == ""
 
 
@@ -670,7 +680,9 @@ def test_cmax_uses_the_warp_kernel(translating):
 
     _, ev, _ = translating
     with testing.count_launches() as launches:
-        compute_motion_prior(ev, WINDOWS, iterations=3, multi_start=1, levels=1, progress=False)
+        compute_motion_prior(
+            ev, WINDOWS, settings_from_config({"iterations": 3, "multi_start": 1, "levels": 1}), progress=False
+        )
     assert launches["warp_events.backward"] > 0 and launches["warp_events.forward"] > 0
     assert cmax.T_REF == 0.5
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from conftest import TINY_SIM, TINY_TRAIN
-from fastev.config import load_config
+from fastev.config import load_config, load_settings
 from fastev.errors import InputError
 from fastev.losses import event_loss
 from fastev.sampling import PixelSampler
@@ -55,12 +55,12 @@ def test_the_sampler_says_which_pixel_windows_hold_a_marked_event():
     cum[1:, 1, 2] = 2  # two events at (1, 2) between frames 0 and 1
     lim = torch.zeros_like(cum)
     lim[1:, 1, 2] = 1  # one of them rate-limited
-    cfg = load_config([], [])["train"]["sampling"]
+    cfg = load_settings([], ["train.sampling.strategy=random_patches"]).train.sampling
     s = PixelSampler(
         cum,
         torch.tensor([0, 1]),
         torch.tensor([1, 2]),
-        {**cfg, "strategy": "random_patches"},
+        cfg,
         torch.Generator().manual_seed(0),
         limited_cumulative=lim,
     )
@@ -73,7 +73,7 @@ def test_the_sampler_says_which_pixel_windows_hold_a_marked_event():
         cum,
         torch.tensor([0, 1]),
         torch.tensor([1, 2]),
-        {**cfg, "strategy": "random_patches"},
+        cfg,
         torch.Generator().manual_seed(0),
     )
     assert plain.sample(64, 2).limited is None

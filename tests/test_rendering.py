@@ -32,12 +32,12 @@ def test_render_image_depth_is_along_the_optical_axis():
 
 
 def _mlp_renderer(**mlp):
-    from fastev.config import load_config
+    from fastev.config import load_settings
     from fastev.field import make_field
     from fastev.rendering import Renderer
 
     # fastev's global near / far (the box), which these tests pin down; EventNeRF's sphere: test_mlp_faithful.py
-    tcfg = load_config(["mlp", "mlp_fastev"], [f"train.mlp.{k}={v}" for k, v in mlp.items()])["train"]
+    tcfg = load_settings(["mlp", "mlp_fastev"], [f"train.mlp.{k}={v}" for k, v in mlp.items()]).train
     field = make_field("mlp", [[-1, -1, -1], [1, 1, 1]], 1, tcfg)
     return Renderer(field, tcfg, near=1.0, far=5.0, background=0.6)
 
@@ -125,12 +125,12 @@ class _Sphere(torch.nn.Module):
 
 
 def _sphere_renderer(inside: float, outside: float, **hashgrid):
-    from fastev.config import load_config
+    from fastev.config import load_settings
     from fastev.rendering import Renderer
 
-    tcfg = load_config(
+    tcfg = load_settings(
         [], [f"train.hashgrid.{k}={v}" for k, v in {"grid_resolution": 16, "step_size": 0.02, **hashgrid}.items()]
-    )["train"]
+    ).train
     return Renderer(_Sphere(inside, outside), tcfg, near=0.5, far=5.0, background=0.6)
 
 
@@ -224,9 +224,8 @@ def test_render_inference_settings_are_checked_by_name(tiny_scene, tmp_path):
 
     from fastev.config import load_config
     from fastev.errors import InputError
-    from fastev.train.run_folder import check_train_config
 
     for key, bad in (("render_max_samples", 0), ("render_min_transmittance", 1.0), ("render_min_transmittance", -0.1)):
-        tcfg = load_config([], [f"train.hashgrid.{key}={bad}"])["train"]
-        with pytest.raises(InputError, match=f"train.hashgrid.{key}"):
-            check_train_config(tcfg)
+        with pytest.raises(InputError) as e:
+            load_config([], [f"train.hashgrid.{key}={bad}"])
+        assert e.value.field == f"train.hashgrid.{key}" and e.value.where == "command line"

@@ -65,8 +65,9 @@ def _edit_config(run: Path, **train) -> None:
     (run / "config.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
-def _eval_and_render_refuse(run: Path, *needles: str) -> None:
-    """evaluate_run and render_run both raise an InputError holding ``needles`` and write no output folder."""
+def _eval_and_render_refuse(run: Path, *needles: str, field: str | None = None) -> None:
+    """evaluate_run and render_run both raise an InputError holding ``needles`` (and, given ``field``, naming
+    that setting of the run's config.yaml) and write no output folder."""
     cfg = _cfg()
     for call, out in (
         (lambda: evaluate_run(run, cfg["eval"], progress=False), "eval"),
@@ -76,6 +77,8 @@ def _eval_and_render_refuse(run: Path, *needles: str) -> None:
             call()
         for needle in needles:
             assert needle in str(e.value), (needle, str(e.value))
+        if field is not None:
+            assert (e.value.field, e.value.where) == (field, str(run / "config.yaml"))
         assert not (run / out).exists()
 
 
@@ -328,24 +331,26 @@ def test_resume_with_the_time_budget_spent_says_so(tiny_scene, run):
 # ---------------------------------------------------------------- 6. a run config gets the train command's range checks
 def test_a_run_config_out_of_range_is_refused_by_eval_and_render(run):
     _edit_config(run, steps=-5)
-    _eval_and_render_refuse(run, f"{run / 'config.yaml'}: field train.steps: expected a number >= 1; got -5")
+    _eval_and_render_refuse(run, field="train.steps")
     _edit_config(run, steps=2, event__background=5.0)
-    _eval_and_render_refuse(
-        run, f"{run / 'config.yaml'}: field train.event.background: expected a grey level in [0, 1]"
-    )
+    _eval_and_render_refuse(run, field="train.event.background")
+    _edit_config(run, event__background=0.5, sampling__patch_size=1)
+    _eval_and_render_refuse(run, field="train.sampling.patch_size")
 
 
 @pytest.mark.parametrize("value", ["5", "-0.1"])
 def test_train_refuses_a_background_outside_0_1(tiny_scene, tmp_path, value):
-    with pytest.raises(InputError, match=r"config: field train\.event\.background: expected a grey level in \[0, 1\]"):
+    with pytest.raises(InputError) as e:
         Trainer(tiny_scene, _cfg(f"train.event.background={value}"), tmp_path / "r")
+    assert (e.value.field, e.value.where) == ("train.event.background", "command line")
     assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize("key", ["contrast_threshold", "log_eps", "gamma"])
 def test_train_refuses_event_model_settings_that_are_not_positive(tiny_scene, tmp_path, key):
-    with pytest.raises(InputError, match=rf"config: field train\.event\.{key}: expected a number > 0 or null; got -1"):
+    with pytest.raises(InputError) as e:
         Trainer(tiny_scene, _cfg(f"train.event.{key}=-1"), tmp_path / "r")
+    assert (e.value.field, e.value.where) == (f"train.event.{key}", "command line")
     assert not (tmp_path / "r").exists()
 
 

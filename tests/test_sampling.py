@@ -7,12 +7,18 @@ import torch
 from fastev.config import load_defaults
 from fastev.errors import InputError
 from fastev.sampling import PixelSampler, patch_probabilities
+from fastev.settings.core import build
+from fastev.settings.train import SamplingSettings
 
 SAMPLING = load_defaults()["train"]["sampling"]
 
 
+def _settings(**over) -> SamplingSettings:
+    return build(SamplingSettings, {**SAMPLING, **over}, "train.sampling")
+
+
 def _sampler(ev_map: torch.Tensor, **over) -> PixelSampler:
-    cfg = {**SAMPLING, **over}
+    cfg = _settings(**over)
     cum = torch.stack([torch.zeros_like(ev_map), ev_map]).to(torch.int16)  # one window: frame 0 -> 1
     return PixelSampler(cum, torch.tensor([0]), torch.tensor([1]), cfg, torch.Generator().manual_seed(0))
 
@@ -94,7 +100,7 @@ def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
     steps = torch.randint(-1, 2, (6, 7, 9), generator=g) * (torch.rand(6, 7, 9, generator=g) < 0.3)
     cum = torch.cumsum(steps, 0).to(torch.int16)
     start, end = torch.tensor([0, 1, 2, 0]), torch.tensor([5, 3, 4, 1])
-    s = PixelSampler(cum, start, end, {**SAMPLING, "strategy": "density_patches"}, torch.Generator().manual_seed(0))
+    s = PixelSampler(cum, start, end, _settings(strategy="density_patches"), torch.Generator().manual_seed(0))
     for w in range(4):
         ev = s.window_events(w)
         direct = (ev[:6, :8] != 0).int().reshape(3, 2, 4, 2).sum(dim=(1, 3)).flatten()

@@ -223,8 +223,9 @@ def test_a_bad_geometry_flow_setting_fails_before_training(tiny_scene, tmp_path)
 
 
 def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
-    with pytest.raises(InputError, match="tensorboard: expected auto, true or false"):
+    with pytest.raises(InputError) as e:
         Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")
+    assert (e.value.field, e.value.where) == ("train.tensorboard", "command line")
     assert not (tmp_path / "run").exists()
 
 
@@ -235,7 +236,7 @@ def test_sample_cap_trims_the_batch_to_whole_patches(tiny_scene, tmp_path):
     cap = full["samples"] // 3
     capped = Trainer(tiny_scene, _cfg(f"train.sampling.max_samples_per_step={cap}"), tmp_path / "capped")
     cut = capped.train_step()
-    n = capped.tcfg["sampling"]["patch_size"]
+    n = capped.tcfg.sampling.patch_size
     assert 0 < cut["samples"] <= cap < full["samples"]
     assert cut["rays"] < full["rays"] and (cut["rays"] // 2) % (n * n) == 0
     assert math.isfinite(cut["total"])

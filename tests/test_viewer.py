@@ -79,7 +79,7 @@ def test_views_are_small_while_moving_and_full_when_still(run):
     v = Viewer(
         model,
         scene,
-        scene_windows(scene, cfg["train"]),
+        scene_windows(scene, cfg.train.window),
         ViewerSettings(port=_free_port(), full_side=40, moving_side=12, still_s=0.2),
     )
     try:
@@ -118,7 +118,7 @@ def test_the_page_shows_the_field_and_follows_the_mouse(run):
     v = Viewer(
         model,
         scene,
-        scene_windows(scene, cfg["train"]),
+        scene_windows(scene, cfg.train.window),
         ViewerSettings(port=port, full_side=64, moving_side=16, still_s=0.3),
     )
     found: dict = {}

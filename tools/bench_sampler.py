@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from fastev.config import load_defaults
+from fastev.config import load_settings
 
 
 def _sampler_class(module: Path | None):
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
         f"{tuple(cum.shape)} cumulative sums, {len(start)} windows, torch threads {torch.get_num_threads()}"
     )
     for strategy in a.strategies:
-        cfg = {**load_defaults()["train"]["sampling"], "strategy": strategy}
+        cfg = load_settings([], [f"train.sampling.strategy={strategy}", "train.losses.grad.weight=0"]).train.sampling
         t = time.perf_counter()
         sampler = cls(cum, start, end, cfg, torch.Generator().manual_seed(1))
         setup = time.perf_counter() - t

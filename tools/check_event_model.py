@@ -24,10 +24,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_prior import centred_windows  # noqa: E402
 
-from fastev.config import load_config  # noqa: E402
+from fastev.config import load_settings  # noqa: E402
 from fastev.losses import log_intensity  # noqa: E402
+from fastev.model import event_settings  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
-from fastev.train.trainer import event_settings  # noqa: E402
 
 
 def summed_polarity(scene: Scene, t0: float, t1: float) -> np.ndarray:
@@ -43,7 +43,7 @@ def linear_model_errors(scene: Scene, frames: int, bins: list[float]) -> list[tu
     gt = scene.gt
     import torch
 
-    C, eps, gamma = event_settings(scene, load_config([], [])["train"])  # as the trainer reads them
+    C, eps, gamma = event_settings(scene, load_settings().train)  # as the trainer reads them
     w = centred_windows(scene.trajectory.timestamps, gt.times, frames)
     edges = np.array([0.0, *bins, np.inf])
     acc = np.zeros((len(edges) - 1, 3))

@@ -40,7 +40,7 @@ import torch
 from fastev.config import load_config
 from fastev.losses import flow_inverse_distance, geometry_loss
 from fastev.priors.epipolar import scene_motion
-from fastev.priors.prior import compute_motion_prior
+from fastev.priors.prior import compute_motion_prior, settings_from_config
 from fastev.priors.windows import Windows
 from fastev.scene import Scene
 
@@ -125,7 +125,9 @@ def prior_values(
     ft = tr.timestamps
     k = np.clip(np.searchsorted(ft, gt.times), 0, len(ft) - 1 - frames)
     w = Windows(k, k + frames, ft[k], ft[k + frames], frames, 0)
-    prior = compute_motion_prior(scene.events, w, progress=False, motion=scene_motion(scene), **settings)
+    prior = compute_motion_prior(
+        scene.events, w, settings_from_config({**settings}), progress=False, motion=scene_motion(scene)
+    )
     out = []
     for v in np.flatnonzero(prior.valid):
         x = _values(scene, dirs, v, prior.flow[v], tr.poses[k[v]], tr.poses[k[v] + frames], prior.density[v] > 0)

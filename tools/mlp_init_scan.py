@@ -20,8 +20,8 @@ import torch
 
 from fastev.config import load_config
 from fastev.field.mlp import empty_networks
+from fastev.model import build_model
 from fastev.scene import Scene
-from fastev.train.trainer import build_model
 
 
 def scan(scene_path: Path, seeds: list[int], overrides: list[str]) -> list[tuple[int, float, float]]:

@@ -34,7 +34,7 @@ from validate_prior import _subset, centred_windows, scored_truth, window_length
 from fastev.config import load_config  # noqa: E402
 from fastev.priors import cmax  # noqa: E402
 from fastev.priors.epipolar import CameraMotion, scene_motion  # noqa: E402
-from fastev.priors.prior import compute_motion_prior  # noqa: E402
+from fastev.priors.prior import compute_motion_prior, settings_from_config  # noqa: E402
 from fastev.priors.validation import window_displacement  # noqa: E402
 from fastev.scene import Scene  # noqa: E402
 from fastev.scene.camera import PinholeCamera  # noqa: E402
@@ -51,7 +51,7 @@ def error_parts(scene: Scene, views: int, frames: int, settings: dict, frames_ma
     pick = _subset(len(gt), views)
     w = centred_windows(scene.trajectory.timestamps, gt.times[pick], window_lengths(len(pick), frames, frames_max))
     motion = scene_motion(scene)
-    prior = compute_motion_prior(scene.events, w, progress=False, motion=motion, **settings)
+    prior = compute_motion_prior(scene.events, w, settings_from_config({**settings}), progress=False, motion=motion)
     h, wd = scene.events.height, scene.events.width
     rows = []
     for i in np.flatnonzero(prior.valid):

@@ -92,7 +92,9 @@ def contrast_check(scene: Scene, views: int, frames: int, overrides: list[str]) 
         raise SystemExit(f"--contrast compares grid_flow node fields; priors.model is {s.model!r}")
     pick, w, targets = window_targets(scene, views, frames)
     settings = {k: v for k, v in cfg.items() if k != "batch_windows"}
-    prior = compute_motion_prior(scene.events, w, progress=False, motion=scene_motion(scene), **settings)
+    prior = compute_motion_prior(
+        scene.events, w, settings_from_config({**settings}), progress=False, motion=scene_motion(scene)
+    )
     h, wd = scene.events.height, scene.events.width
     truth = prior.params.copy()
     rows = []

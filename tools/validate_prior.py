@@ -27,14 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
-from fastev.config import load_config
+from fastev.config import Config, load_config
 from fastev.priors import validation
 from fastev.priors.epipolar import scene_motion
-from fastev.priors.prior import compute_motion_prior
+from fastev.priors.prior import compute_motion_prior, settings_from_config
 from fastev.priors.scene_prior import scene_windows
 from fastev.priors.validation import error_summary, scored_pixels, view_pixels_at
 from fastev.priors.windows import Windows
 from fastev.scene import Scene
+from fastev.settings.train import WindowSettings
 
 
 def centred_windows(frame_times: np.ndarray, view_times: np.ndarray, frames: int | np.ndarray) -> Windows:
@@ -131,10 +132,10 @@ def refit_report(
         run[name] = compute_motion_prior(
             scene.events,
             w,
+            settings_from_config({**{**settings, "refit_below": below}}),
             device=device,
             progress=False,
             motion=scene_motion(scene),
-            **{**settings, "refit_below": below},
         )
     errs = {name: window_errors(scene, p, w, pick)[0] for name, p in run.items()}
     rows = []
@@ -161,7 +162,9 @@ def flow_errors(
     lengths = window_lengths(len(pick), frames, frames_max)
     w = centred_windows(scene.trajectory.timestamps, gt.times[pick], lengths)
     t0 = time.perf_counter()
-    prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
+    prior = compute_motion_prior(
+        scene.events, w, settings_from_config({**settings}), device=device, progress=False, motion=scene_motion(scene)
+    )
     seconds = time.perf_counter() - t0
     epe_all, mag_all, masks = window_errors(scene, prior, w, pick)
     start = [start_time_error(scene, prior.flow[i], w, pick, i, m) for i, m in masks.items()]
@@ -181,12 +184,14 @@ def flow_errors(
     }
 
 
-def contrast_gains(scene: Scene, device: str, settings: dict, train_cfg: dict, views: int | None) -> dict:
-    w = scene_windows(scene, train_cfg)
+def contrast_gains(scene: Scene, device: str, settings: dict, window: WindowSettings, views: int | None) -> dict:
+    w = scene_windows(scene, window)
     pick = _subset(len(w), views)
     w = w.take(pick)
     t0 = time.perf_counter()
-    prior = compute_motion_prior(scene.events, w, device=device, progress=False, motion=scene_motion(scene), **settings)
+    prior = compute_motion_prior(
+        scene.events, w, settings_from_config({**settings}), device=device, progress=False, motion=scene_motion(scene)
+    )
     seconds = time.perf_counter() - t0
     g = prior.gain[prior.valid]
     return {
@@ -288,7 +293,7 @@ def _validate(path: Path, a: argparse.Namespace, settings: dict, cfg: dict, stag
             )
         )
     else:
-        r = contrast_gains(scene, a.device, settings, cfg["train"], a.views)
+        r = contrast_gains(scene, a.device, settings, Config.from_dict(cfg).train.window, a.views)
         print(
             f"| {r['scene']} | {r['windows']} (+{r['invalid']} too few events) | median gain {r['median_gain']:.2f} | "
             f"min {r['min_gain']:.2f} | share > 1.5: {r['fraction_gain_above_1.5']:.2f} | {r['seconds']:.1f} s | "

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..config import check_ranges, load_config
+from ..config import load_settings
 from .common import int_at_least
 
 
@@ -27,21 +27,18 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..evaluation.novel import _RENDER_RANGES, render_run
-    from ..evaluation.run import _EVAL_RANGES, evaluate_run
+    from ..evaluation.novel import render_run
+    from ..evaluation.run import evaluate_run
     from ..sim.simulate import simulate
     from ..train.run_folder import check_train_config
     from ..train.trainer import Trainer
 
     out = Path(args.out)
     presets = ["demo"] if torch.cuda.is_available() else ["demo", "demo_cpu"]
-    cfg = load_config(presets)
-    if args.steps is not None:
-        cfg["train"]["steps"] = args.steps
     # every stage's settings are checked before the scene is simulated: a bad one leaves no folder
-    check_train_config(cfg["train"], "demo config")
-    check_ranges(cfg["eval"], "eval", _EVAL_RANGES)
-    check_ranges(cfg["render"], "render", _RENDER_RANGES)
+    settings = load_settings(presets, [] if args.steps is None else [f"train.steps={args.steps}"])
+    check_train_config(settings.train, "demo config")
+    cfg = settings.to_dict()
     say = (lambda m: None) if args.quiet else (lambda m: print(f"[fastev demo] {m}", file=sys.stderr))
     say(f"presets {presets}; simulating the built-in scene into {out / 'scene'}")
     simulate(cfg["simulate"], out / "scene", progress=not args.quiet, overwrite=args.overwrite)
@@ -53,9 +50,9 @@ def run(args) -> int:
     say("training (priors are computed first and cached in the scene folder)")
     summary = Trainer(out / "scene", cfg, run_dir, progress=not args.quiet).run()
     say("evaluating against the ground-truth views")
-    metrics = evaluate_run(run_dir, cfg["eval"], progress=not args.quiet)
+    metrics = evaluate_run(run_dir, settings.eval, progress=not args.quiet)
     say("rendering novel views")
-    written = render_run(run_dir, cfg["render"], progress=not args.quiet)
+    written = render_run(run_dir, settings.render, progress=not args.quiet)
     report = {
         "train_time_s": round(summary["train_time_s"], 1),
         "steps": summary["steps"],

@@ -66,7 +66,7 @@ def run(args) -> int:
     require_viser()
     scene, cfg, model, step = load_run(args.run, args.device)
     viewer = Viewer(
-        model, scene, scene_windows(scene, cfg["train"]), viewer_settings(args), metrics=read_metrics(args.run)
+        model, scene, scene_windows(scene, cfg.train.window), viewer_settings(args), metrics=read_metrics(args.run)
     )
     print(f"fastev view: step {step} of {args.run} at {viewer.url()} (Ctrl-C stops)", file=sys.stderr, flush=True)
     end = None if args.seconds is None else time.perf_counter() + args.seconds

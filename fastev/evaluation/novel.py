@@ -7,25 +7,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..config import check_ranges
+from ..config import stage_settings
 from ..errors import InputError
 from ..io_utils import atomic_path, write_text
 from ..plots import depth_to_color, to_uint8
 from ..scene.trajectory import look_at
+from ..settings.stages import RenderSettings
 from ..train.run_folder import check_output_folder
 from ..video import VIDEO_EXTRA, require_video, video_available, write_video
 from .run import check_finite_renders, load_run, render_views
 
 __all__ = ["orbit_poses", "render_run", "video_wanted"]
-
-# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_RENDER_RANGES = (
-    ("views", 1, True, False),
-    ("radius", 0, False, True),
-    ("fps", 0, False, False),
-    ("mesh_resolution", 8, True, False),
-    ("chunk_rays", 1, True, False),
-)
 
 
 def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -38,34 +30,30 @@ def orbit_poses(n: int, radius: float, elevation_deg: float, centre=(0.0, 0.0, 0
     return np.stack(out)
 
 
-def video_wanted(cfg: dict) -> bool:
+def video_wanted(cfg: RenderSettings) -> bool:
     """``render.video``: true (an error up front without the ``video`` extra), false, or auto (a video
     where the extra is installed; a note beside the frames where not)."""
-    v = cfg["video"]
-    if v is True:
+    if cfg.video is True:
         require_video("render.video: true")
         return True
-    if v is False:
-        return False
-    if v != "auto":
-        raise InputError("config", "render.video", "true, false or auto", repr(v))
-    return video_available()
+    return cfg.video == "auto" and video_available()
 
 
 def render_run(
     run_dir: str | Path,
-    cfg: dict,
+    cfg: RenderSettings | dict,
     out_dir: str | Path | None = None,
     poses_file: str | Path | None = None,
     device: str = "auto",
     progress: bool = True,
 ) -> dict:
-    """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote."""
-    check_ranges(cfg, "render", _RENDER_RANGES)
+    """Render novel views of a run into ``out_dir`` (default RUN/render); returns what it wrote. ``cfg``: the
+    ``render`` settings (or their mapping, checked first)."""
+    cfg = stage_settings(RenderSettings, cfg, "render")
     video = video_wanted(cfg)
     out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "render", "--out")
     scene, _, model, step = load_run(run_dir, device)
-    if cfg["trajectory"] == "file" or poses_file:
+    if cfg.trajectory == "file" or poses_file:
         if not poses_file:
             raise InputError("config", "render.trajectory", "a --poses FILE with trajectory 'file'")
         from ..scene.formats import read_poses
@@ -75,9 +63,9 @@ def render_run(
         centres = scene.trajectory.centres
         a = np.asarray(scene.meta.aabb)
         centre = (a[:3] + a[3:]) / 2
-        radius = cfg["radius"] or float(np.linalg.norm(centres - centre, axis=1).mean())
-        poses = orbit_poses(int(cfg["views"]), radius, float(cfg["elevation_deg"]), centre)
-    r = render_views(model, scene, poses, int(cfg["chunk_rays"]), progress)
+        radius = cfg.radius or float(np.linalg.norm(centres - centre, axis=1).mean())
+        poses = orbit_poses(cfg.views, radius, cfg.elevation_deg, centre)
+    r = render_views(model, scene, poses, cfg.chunk_rays, progress)
     check_finite_renders(r, run_dir)
     written = {"images": [], "depth": [], "video": None, "mesh": None, "step": step}
     frames = []
@@ -88,19 +76,17 @@ def render_run(
         with atomic_path(p) as tmp:
             cv2.imwrite(str(tmp), img)
         written["images"].append(str(p))
-        if cfg["depth"]:
+        if cfg.depth:
             p = out_dir / f"depth_{i:04d}.png"
             with atomic_path(p) as tmp:
                 cv2.imwrite(str(tmp), depth_to_color(r["depth"][i], r["opacity"][i] > 0.5))
             written["depth"].append(str(p))
     if video:
-        written["video"] = str(write_video(out_dir / "orbit.mp4", frames, int(cfg["fps"])))
-    elif cfg["video"] == "auto":
+        written["video"] = str(write_video(out_dir / "orbit.mp4", frames, int(cfg.fps)))
+    elif cfg.video == "auto":
         write_text(out_dir / "orbit.txt", f"No orbit.mp4: writing videos needs {VIDEO_EXTRA}; the frames are PNGs\n")
-    if cfg["mesh"]:
-        written["mesh"] = _write_mesh(
-            model, scene, out_dir / "mesh.obj", int(cfg["mesh_resolution"]), float(cfg["mesh_threshold"])
-        )
+    if cfg.mesh:
+        written["mesh"] = _write_mesh(model, scene, out_dir / "mesh.obj", cfg.mesh_resolution, cfg.mesh_threshold)
     return written
 
 

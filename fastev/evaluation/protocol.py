@@ -16,7 +16,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import stage_settings
 from ..scene.bayer import CHANNEL_NAMES
+from ..settings.stages import EvalSettings
 
 __all__ = [
     "AffineFit",
@@ -200,15 +202,18 @@ def depth_errors(
     }
 
 
-def evaluate_images(pred: np.ndarray, gt: np.ndarray, cfg: dict) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metrics of predictions against ground truth under the configured protocol(s).
-
-    pred, gt: [V, H, W] or [V, H, W, C] in [0, 1]. Returns (metrics, {space: mapped predictions}).
-    """
-    spaces = [("eventnerf", cfg["fit_gamma"], cfg["fit_eps"])]
-    if cfg["also_log_variant"]:
-        spaces.append(("log", 1.0, cfg["log_variant_eps"]))
-    reason = lpips_status() if cfg["lpips"] == "auto" else "not available: disabled in the config (eval.lpips)"
+def evaluate_images(
+    pred: np.ndarray,  # [V, H, W] or [V, H, W, C] in [0, 1]
+    gt: np.ndarray,  # the same shape
+    cfg: EvalSettings | dict,
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metrics of predictions against ground truth under the configured protocol(s) (``cfg``: the ``eval``
+    settings, or their mapping). Returns (metrics, {space: mapped predictions})."""
+    cfg = stage_settings(EvalSettings, cfg, "eval")
+    spaces = [("eventnerf", cfg.fit_gamma, cfg.fit_eps)]
+    if cfg.also_log_variant:
+        spaces.append(("log", 1.0, cfg.log_variant_eps))
+    reason = lpips_status() if cfg.lpips == "auto" else "not available: disabled in the config (eval.lpips)"
     metrics, mapped = {}, {}
     for space, gamma, eps in spaces:
         fit = fit_affine(pred, gt, space, gamma, eps)

@@ -7,38 +7,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import check_ranges
+from ..config import Config, stage_settings
 from ..errors import InputError
 from ..io_utils import write_json
+from ..model import Model, build_model, resolve_device
 from ..plots import depth_to_color, save_panel, to_uint8
 from ..progress_bars import progress_bar
 from ..rendering import render_image
 from ..scene import Scene
+from ..settings.stages import EvalSettings
 from ..train.checkpoint import latest_checkpoint, load_checkpoint, load_model_state
-from ..train.run_folder import check_output_folder, read_run_config
-from ..train.trainer import Model, build_model, resolve_device
+from ..train.run_folder import check_output_folder, read_run_settings
 from .protocol import depth_errors, evaluate_images
 
 __all__ = ["load_run", "evaluate_run", "render_views", "reference_views"]
 
-# config.check_ranges: (key, lowest value, whether it is allowed, whether null is)
-_EVAL_RANGES = (
-    ("fit_eps", 0, False, False),
-    ("fit_gamma", 0, False, False),
-    ("log_variant_eps", 0, False, False),
-    ("max_views", 1, True, True),
-    ("chunk_rays", 1, True, False),
-)
-
 
 def load_run(
     run_dir: str | Path, device: str = "auto", checkpoint: str | Path | None = None
-) -> tuple[Scene, dict, Model, int]:
-    """(scene, config, model with the newest checkpoint's weights, its step). The run's config.yaml gets
-    the train command's checks; a checkpoint that is damaged, holds non-finite weights or does not fit
+) -> tuple[Scene, Config, Model, int]:
+    """(scene, typed settings, model with the newest checkpoint's weights, its step). The run's config.yaml
+    gets every stage's checks; a checkpoint that is damaged, holds non-finite weights or does not fit
     the model the config builds is an InputError naming it."""
     run_dir = Path(run_dir)
-    scene_path, cfg = read_run_config(run_dir)
+    scene_path, cfg = read_run_settings(run_dir)
     ck = Path(checkpoint) if checkpoint else latest_checkpoint(run_dir)
     if ck is None:
         raise InputError(run_dir / "checkpoints", "step_*.pt", "at least one checkpoint")
@@ -46,7 +38,7 @@ def load_run(
     state = load_checkpoint(ck, map_location=dev)
     scene = Scene.load(scene_path)
     model = build_model(scene, cfg, dev)
-    load_model_state(model, state, ck, cfg)
+    load_model_state(model, state, ck, cfg.to_dict())
     model.eval()
     return scene, cfg, model, int(state["step"])
 
@@ -111,10 +103,15 @@ def reference_views(
 
 
 def evaluate_run(
-    run_dir: str | Path, eval_cfg: dict, out_dir: str | Path | None = None, device: str = "auto", progress: bool = True
+    run_dir: str | Path,
+    eval_cfg: EvalSettings | dict,
+    out_dir: str | Path | None = None,
+    device: str = "auto",
+    progress: bool = True,
 ) -> dict:
-    """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels."""
-    check_ranges(eval_cfg, "eval", _EVAL_RANGES)
+    """Render the scene's ground-truth views, compute the metrics, write metrics.json and panels.
+    ``eval_cfg``: the ``eval`` settings (or their mapping, checked first)."""
+    eval_cfg = stage_settings(EvalSettings, eval_cfg, "eval")
     out_dir = check_output_folder(Path(out_dir) if out_dir else Path(run_dir) / "eval", "--out")
     scene, cfg, model, step = load_run(run_dir, device)
     gt = scene.gt
@@ -125,15 +122,15 @@ def evaluate_run(
             "ground-truth intensity views to evaluate against "
             "(a simulated scene, or a dataset converted with its frames)",
         )
-    V = len(gt) if eval_cfg["max_views"] is None else min(len(gt), int(eval_cfg["max_views"]))
-    r = render_views(model, scene, gt.poses[:V], int(eval_cfg["chunk_rays"]), progress, desc="eval")
+    V = len(gt) if eval_cfg.max_views is None else min(len(gt), eval_cfg.max_views)
+    r = render_views(model, scene, gt.poses[:V], eval_cfg.chunk_rays, progress, desc="eval")
     check_finite_renders(r, run_dir)
     pred = r["color"][..., 0] if r["color"].shape[-1] == 1 else r["color"]
     ref = reference_views(gt.intensity[:V], pred.shape, scene.root / "gt.npz")
     metrics, mapped = evaluate_images(pred, ref, eval_cfg)
     if gt.depth is not None:
         metrics["depth"] = depth_errors(r["depth"], gt.depth[:V], None if gt.mask is None else gt.mask[:V])
-    metrics.update({"step": step, "views": V, "arch": cfg["train"]["arch"], "run": str(run_dir)})
+    metrics.update({"step": step, "views": V, "arch": cfg.train.arch, "run": str(run_dir)})
     for i in range(V):
         mask = gt.mask[i] if gt.mask is not None else None
         err = np.abs(mapped["eventnerf"][i] - ref[i])

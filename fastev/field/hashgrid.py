@@ -7,6 +7,7 @@ from torch import nn
 
 from fastev_kernels.hash_encoding import HashGridEncoding
 
+from ..settings.train import HashGridSettings
 from .base import Field, trunc_exp
 
 __all__ = ["HashGridField"]
@@ -31,22 +32,22 @@ class HashGridField(Field):
 
     arch = "hashgrid"
 
-    def __init__(self, aabb, channels: int, cfg: dict):
+    def __init__(self, aabb, channels: int, cfg: HashGridSettings):
         super().__init__()
         self.channels = channels
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
         self.encoding = HashGridEncoding(
-            n_levels=cfg["n_levels"],
-            n_features=cfg["n_features"],
-            log2_table_size=cfg["log2_table_size"],
-            base_resolution=cfg["base_resolution"],
-            finest_resolution=cfg["finest_resolution"],
-            half_reads=cfg["half_table_reads"],
+            n_levels=cfg.n_levels,
+            n_features=cfg.n_features,
+            log2_table_size=cfg.log2_table_size,
+            base_resolution=cfg.base_resolution,
+            finest_resolution=cfg.finest_resolution,
+            half_reads=cfg.half_table_reads,
         )
-        self.geo_features = cfg["geo_features"]
-        self.density_bias = float(cfg["density_bias"])
-        self.density_net = _mlp(self.encoding.out_dim, cfg["hidden"], 1 + self.geo_features, 1)
-        self.color_net = _mlp(self.geo_features, cfg["hidden"], channels, cfg["color_layers"])
+        self.geo_features = cfg.geo_features
+        self.density_bias = float(cfg.density_bias)
+        self.density_net = _mlp(self.encoding.out_dim, cfg.hidden, 1 + self.geo_features, 1)
+        self.color_net = _mlp(self.geo_features, cfg.hidden, channels, cfg.color_layers)
 
     def _normalise(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lo, hi = self.aabb[:3], self.aabb[3:]
@@ -67,12 +68,12 @@ class HashGridField(Field):
         sigma, geo = self._geometry(positions)
         return sigma, torch.sigmoid(self.color_net(geo))
 
-    def param_groups(self, cfg: dict) -> list[dict]:
+    def param_groups(self, cfg: HashGridSettings) -> list[dict]:
         """Adam groups: the hash table without weight decay, the MLPs with it."""
         return [
             {"params": [self.encoding.table], "weight_decay": 0.0},
             {
                 "params": list(self.density_net.parameters()) + list(self.color_net.parameters()),
-                "weight_decay": cfg["weight_decay"],
+                "weight_decay": cfg.weight_decay,
             },
         ]

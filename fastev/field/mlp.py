@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..errors import InputError
+from ..settings.train import MLPSettings
 from .base import Field
 
 __all__ = ["NeRFMLP", "MLPField", "positional_encoding", "DEAD_OPTICAL_DEPTH", "empty_networks"]
@@ -43,23 +43,17 @@ ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu}
 
 
 class NeRFMLP(nn.Module):
-    def __init__(self, channels: int, cfg: dict):
+    def __init__(self, channels: int, cfg: MLPSettings):
         super().__init__()
-        self.pos_freqs, self.dir_freqs = cfg["pos_freqs"], cfg["dir_freqs"]
-        self.use_viewdirs = bool(cfg["use_viewdirs"])
-        if cfg["activation"] not in ACTIVATIONS:
-            raise InputError("config", "train.mlp.activation", f"one of {sorted(ACTIVATIONS)}", repr(cfg["activation"]))
-        gain = cfg["sigma_init_gain"]
-        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not gain >= 0:
-            raise InputError(
-                "config", "train.mlp.sigma_init_gain", "a number >= 0 (0: PyTorch's default init)", repr(gain)
-            )
-        self.act = ACTIVATIONS[cfg["activation"]]
+        self.pos_freqs, self.dir_freqs = cfg.pos_freqs, cfg.dir_freqs
+        self.use_viewdirs = cfg.use_viewdirs
+        gain = cfg.sigma_init_gain
+        self.act = ACTIVATIONS[cfg.activation]
         d_pos = 3 * (1 + 2 * self.pos_freqs)
         d_dir = 3 * (1 + 2 * self.dir_freqs)
-        w, self.skip = cfg["width"], cfg["skip"]
+        w, self.skip = cfg.width, cfg.skip
         self.trunk = nn.ModuleList()
-        for i in range(cfg["depth"]):  # the encoded position joins again after layer `skip`
+        for i in range(cfg.depth):  # the encoded position joins again after layer `skip`
             d_in = d_pos if i == 0 else (w + d_pos if i == self.skip + 1 else w)
             self.trunk.append(nn.Linear(d_in, w))
         self.sigma = nn.Linear(w, 1)
@@ -99,7 +93,7 @@ class MLPField(Field):
 
     arch = "mlp"
 
-    def __init__(self, aabb, channels: int, cfg: dict):
+    def __init__(self, aabb, channels: int, cfg: MLPSettings):
         super().__init__()
         self.channels = channels
         self.register_buffer("aabb", torch.tensor(aabb, dtype=torch.float32))
@@ -158,6 +152,6 @@ class MLPField(Field):
             for name, net in (("coarse", self.coarse), ("fine", self.fine))
         }
 
-    def param_groups(self, cfg: dict) -> list[list[nn.Parameter]]:
+    def param_groups(self, cfg: MLPSettings) -> list[list[nn.Parameter]]:
         """Two optimisers' parameter lists: coarse, fine."""
         return [list(self.coarse.parameters()), list(self.fine.parameters())]

@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -71,6 +71,7 @@ from torch import Tensor
 from fastev_kernels.event_warp import MODELS, grid_axis_stencil, grid_node_weights, iwe_contrast, warp_events
 
 from ..errors import InputError
+from ..settings.priors import CMaxSettings
 
 __all__ = [
     "CMaxSettings",
@@ -103,141 +104,6 @@ _STOP_EVERY = 5  # ... every this many steps (each look is a device sync)
 POLARITY_MODES = ("together", "split")
 EPIPOLAR_MODES = ("auto", "poses", "none")
 _LR_FLOOR = 0.05  # cosine decay of the step from lr to lr * _LR_FLOOR over each level
-
-
-@dataclass(frozen=True)
-class CMaxSettings:
-    """Every setting of the motion prior. The defaults live in ``configs/priors.yaml`` (``defaults()``).
-
-    model: "grid_flow" (default, chosen by ground-truth flow error on the benchmark scenes),
-        "homography" (the paper's), "patch_flow" (separate parallax layers) or "translation".
-    patch_grid: (rows, cols) of flow patches for patch_flow.
-    grid_nodes: (rows, cols) of flow nodes for grid_flow (each >= 2).
-    grid_smooth: weight of grid_flow's smoothness penalty (0: none).
-    grid_events_per_node: grid_flow moves a node of a stage only if at least this many events lie
-        around it (bilinear weights); the others keep the coarser stage's field.
-    epipolar: grid_flow with known camera motion: "auto" (use the scene's poses where given), "poses"
-        (require them: an events-only scene is an error) or "none" (ignore them). With poses a node's
-        flow lies on the line the camera's motion allows it (``fastev.priors.epipolar``): a rotation's
-        displacement plus a free multiple of the translation's direction.
-    epipolar_smooth, epipolar_events_per_node: grid_smooth and grid_events_per_node for a fit on lines
-        (the penalty then acts on the displacements along the lines).
-    iterations: Adam steps per pyramid level and stage.
-    lr: Adam step in pixels of the current pyramid level (homography: the same displacement in
-        normalised units, lr / level size).
-    sigma: Gaussian smoothing of the IWE in pixels of the current level.
-    min_events: fewer events in a window -> no prior (valid False); fewer in a patch -> the patch
-        keeps the window's translation.
-    multi_start: translation candidates per axis at the coarsest level (1: start at rest).
-    search_radius: the candidates span +- this fraction of max(width, height) pixels per window.
-    levels: at most this many pyramid levels (3: 1/4, 1/2, 1 resolution).
-    max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
-        density and the final IWE always use every event.
-    batch_windows: windows per launch (does not change the result).
-    coarse_thinning: the window's translation and homography fit a pyramid level at scale s < 1 on
-        every round(s**-p)-th event of a window (p = coarse_thinning; 0: all events), never fewer
-        than 2000 per window (patches and grid nodes always use all).
-    stop_tol: an ascent stage of a batch ends before ``iterations`` once no window's best contrast
-        rose by more than this fraction over the last 10 steps (0: always every iteration).
-    polarity: "together" (one image of warped events per window, every event a vote of 1) or "split"
-        (one image per polarity, the objective the sum of their contrasts: a positive and a negative
-        edge passing one pixel no longer fill each other in).
-    anchor_frames: 0 fits every window itself; A > 0 fits anchor windows of A frames instead, their
-        centres ``anchor_stride`` frames apart, and gives each window the integral of their
-        velocities over its span (``fastev.priors.anchors``).
-    anchor_stride: frames between the centres of neighbouring anchors (anchor_frames > 0).
-    refit_below: with anchors, a window whose contrast gain under the anchors' motion is below this
-        (the anchors left it blurrier than at rest, by more than noise) is also fitted on its own
-        events, and keeps whichever fit scores higher; in (0, 1].
-    """
-
-    model: str
-    patch_grid: tuple[int, int]
-    grid_nodes: tuple[int, int]
-    grid_smooth: float
-    grid_events_per_node: int
-    epipolar: str
-    epipolar_smooth: float
-    epipolar_events_per_node: int
-    iterations: int
-    lr: float
-    sigma: float
-    min_events: int
-    multi_start: int
-    search_radius: float
-    levels: int
-    max_events: int
-    batch_windows: int
-    coarse_thinning: float
-    stop_tol: float
-    polarity: str
-    anchor_frames: int
-    anchor_stride: int
-    refit_below: float
-
-    def __post_init__(self) -> None:
-        where = "priors config"
-        for name, least in (("patch_grid", 1), ("grid_nodes", 2)):
-            what = f"two integers >= {least} (rows, cols)"
-            raw = getattr(self, name)
-            try:
-                grid = tuple(int(v) for v in raw)
-            except (TypeError, ValueError):
-                raise InputError(where, name, what, repr(raw)) from None
-            if len(grid) != 2 or min(grid) < least or any(int(v) != v for v in raw):
-                raise InputError(where, name, what, str(raw))
-            object.__setattr__(self, name, grid)
-        if self.model not in MODELS:
-            raise InputError(where, "model", f"one of {MODELS}", repr(self.model))
-        if self.polarity not in POLARITY_MODES:
-            raise InputError(where, "polarity", f"one of {POLARITY_MODES}", repr(self.polarity))
-        if self.epipolar not in EPIPOLAR_MODES:
-            raise InputError(where, "epipolar", f"one of {EPIPOLAR_MODES}", repr(self.epipolar))
-        for name in (
-            "iterations",
-            "min_events",
-            "multi_start",
-            "levels",
-            "max_events",
-            "batch_windows",
-            "grid_events_per_node",
-            "epipolar_events_per_node",
-            "anchor_stride",
-            "anchor_frames",
-        ):
-            value = getattr(self, name)
-            least = 0 if name == "anchor_frames" else 1
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
-                raise InputError(where, name, "an integer >= 0" if least == 0 else "a positive integer", repr(value))
-        for name in ("lr", "search_radius", "sigma", "grid_smooth", "epipolar_smooth", "coarse_thinning", "stop_tol"):
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value)
-            zero_ok = name in ("sigma", "grid_smooth", "epipolar_smooth", "coarse_thinning", "stop_tol")
-            if not ok or value < 0 or (value == 0 and not zero_ok):
-                raise InputError(where, name, "a number >= 0" if zero_ok else "a positive number", repr(value))
-        r = self.refit_below
-        if isinstance(r, bool) or not isinstance(r, (int, float, np.floating)) or not 0.0 < r <= 1.0:
-            raise InputError(where, "refit_below", "a number in (0, 1] (a contrast gain)", repr(r))
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        """The model's grid: patches (patch_flow), nodes (grid_flow), (1, 1) otherwise."""
-        return {"patch_flow": self.patch_grid, "grid_flow": self.grid_nodes}.get(self.model, (1, 1))
-
-    @classmethod
-    def defaults(cls) -> "CMaxSettings":
-        """The defaults of ``configs/priors.yaml``."""
-        from ..config import load_defaults
-
-        return cls(**load_defaults()["priors"])
-
-    def result_settings(self) -> dict:
-        """The settings that change the result (for cache keys): all but batch_windows."""
-        d = asdict(self)
-        d.pop("batch_windows")
-        d["patch_grid"] = list(self.patch_grid)
-        d["grid_nodes"] = list(self.grid_nodes)
-        return d
 
 
 def param_count(model: str, patch_grid: tuple[int, int] = (1, 1)) -> int:

@@ -19,7 +19,7 @@ import hashlib
 import json
 import logging
 import zipfile
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +31,7 @@ from ..errors import InputError
 from ..io_utils import write_npz
 from ..progress_bars import progress_bar
 from ..scene.events import EventStream
+from ..settings.core import build
 from .anchors import anchor_windows, params_from_anchors
 from .cmax import T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count, window_iwe
 from .epipolar import CameraMotion
@@ -50,7 +51,6 @@ log = logging.getLogger(__name__)
 _FORMAT = 6  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24  # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
-_D = CMaxSettings.defaults()
 
 
 @dataclass
@@ -149,55 +149,42 @@ class MotionPrior:
         }
 
 
-def settings_from_config(config: dict | None) -> CMaxSettings:
-    """CMaxSettings from a config mapping (its keys are CMaxSettings fields; absent keys: the
-    defaults of configs/priors.yaml)."""
-    config = {**vars(_D), **dict(config or {})}
-    known = {f.name for f in fields(CMaxSettings)}
-    unknown = sorted(set(config) - known)
-    if unknown:
-        raise InputError("priors config", unknown[0], f"one of {sorted(known)}", repr(unknown[0]))
-    return CMaxSettings(**config)
+def settings_from_config(config: dict | CMaxSettings | None, where: str | None = None) -> CMaxSettings:
+    """CMaxSettings from a ``priors`` mapping (its keys are CMaxSettings fields; absent keys: the defaults
+    of configs/priors.yaml), each value checked (an InputError naming ``priors.<key>`` and ``where``)."""
+    if isinstance(config, CMaxSettings):
+        return config
+    from ..config import load_defaults, merge
+
+    given = dict(config or {})
+    merged = merge(load_defaults()["priors"], given, where or "priors config", "priors.")
+    sources = {f"priors.{k}": where or "priors config" for k in given}
+    return build(CMaxSettings, merged, "priors", sources)
 
 
 # ----------------------------------------------------------------------------------- compute
 def compute_motion_prior(
     events: EventStream,
     windows: Windows,
+    settings: CMaxSettings | None = None,
     *,
-    model: str = _D.model,
-    patch_grid: tuple[int, int] = _D.patch_grid,
-    grid_nodes: tuple[int, int] = _D.grid_nodes,
-    grid_smooth: float = _D.grid_smooth,
-    grid_events_per_node: int = _D.grid_events_per_node,
-    epipolar: str = _D.epipolar,
-    epipolar_smooth: float = _D.epipolar_smooth,
-    epipolar_events_per_node: int = _D.epipolar_events_per_node,
-    iterations: int = _D.iterations,
-    lr: float = _D.lr,
-    sigma: float = _D.sigma,
-    min_events: int = _D.min_events,
-    multi_start: int = _D.multi_start,
-    search_radius: float = _D.search_radius,
-    levels: int = _D.levels,
-    max_events: int = _D.max_events,
     device: str = "cpu",
-    batch_windows: int = _D.batch_windows,
-    coarse_thinning: float = _D.coarse_thinning,
-    stop_tol: float = _D.stop_tol,
-    polarity: str = _D.polarity,
-    anchor_frames: int = _D.anchor_frames,
-    anchor_stride: int = _D.anchor_stride,
-    refit_below: float = _D.refit_below,
     motion: CameraMotion | None = None,
     progress: bool = True,
 ) -> MotionPrior:
-    """Fit the motion of every window by contrast maximisation (settings: ``CMaxSettings``).
+    """Fit the motion of every window by contrast maximisation.
 
-    Windows are processed ``batch_windows`` at a time, all their events in one kernel launch per
-    ascent step, on ``device`` ("cpu" or "cuda"). With ``anchor_frames`` > 0 the fit runs on anchor
-    windows and each window's motion comes from theirs (``fastev.priors.anchors``). A progress line
-    (windows done / total, rate) goes to stderr unless ``progress`` is False.
+    Args:
+        events: the scene's events.
+        windows: the windows to fit (``fastev.priors.windows``).
+        settings: the prior's settings (None: the defaults of configs/priors.yaml).
+        device: "cpu" or "cuda"; windows are processed ``settings.batch_windows`` at a time, all their
+            events in one kernel launch per ascent step.
+        motion: the scene's camera and poses (None for an events-only scene; see ``priors.epipolar``).
+        progress: a progress line (windows done / total, rate) on stderr.
+    Returns:
+        the prior of every window. With ``anchor_frames`` > 0 the fit runs on anchor windows and each
+        window's motion comes from theirs (``fastev.priors.anchors``).
 
     >>> import numpy as np
     >>> from fastev.priors.windows import make_windows
@@ -206,31 +193,7 @@ def compute_motion_prior(
     >>> prior.valid.tolist(), prior.summary()["invalid"]
     ([False], 1)
     """
-    s = CMaxSettings(
-        model=model,
-        patch_grid=patch_grid,
-        grid_nodes=grid_nodes,
-        grid_smooth=grid_smooth,
-        grid_events_per_node=grid_events_per_node,
-        epipolar=epipolar,
-        epipolar_smooth=epipolar_smooth,
-        epipolar_events_per_node=epipolar_events_per_node,
-        iterations=iterations,
-        lr=lr,
-        sigma=sigma,
-        min_events=min_events,
-        multi_start=multi_start,
-        search_radius=search_radius,
-        polarity=polarity,
-        levels=levels,
-        max_events=max_events,
-        batch_windows=batch_windows,
-        coarse_thinning=coarse_thinning,
-        stop_tol=stop_tol,
-        anchor_frames=anchor_frames,
-        anchor_stride=anchor_stride,
-        refit_below=refit_below,
-    )
+    s = CMaxSettings.defaults() if settings is None else settings
     motion = _motion_used(s, motion, windows)
     dev = torch.device(device)
     poses = None if motion is None else _PoseLines(motion, events, dev)
@@ -562,14 +525,14 @@ def load_or_compute_prior(
     scene_dir: Path,
     events: EventStream,
     windows: Windows,
-    config: dict | None,
+    config: CMaxSettings | dict | None,
     device: str = "cpu",
     progress: bool = True,
     motion: CameraMotion | None = None,
 ) -> MotionPrior:
     """The motion prior of ``windows``, from ``scene_dir/priors/motion_<key>.npz`` when it matches.
 
-    config: the priors settings (``CMaxSettings`` field names; missing ones take the defaults).
+    config: the priors settings (or a mapping of ``CMaxSettings`` field names; missing ones take the defaults).
     motion: the scene's camera and poses (None for an events-only scene; see ``priors.epipolar``).
     A missing, unreadable or mismatched cache file is recomputed and rewritten atomically.
     """
@@ -582,15 +545,7 @@ def load_or_compute_prior(
         if prior is not None:
             log.info("motion prior: loaded %s", path)
             return prior
-    prior = compute_motion_prior(
-        events,
-        windows,
-        **s.result_settings(),
-        batch_windows=s.batch_windows,
-        device=device,
-        progress=progress,
-        motion=motion,
-    )
+    prior = compute_motion_prior(events, windows, s, device=device, progress=progress, motion=motion)
     _save(path, prior, meta)
     log.info("motion prior: computed and cached %s", path)
     return prior

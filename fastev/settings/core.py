@@ -144,6 +144,8 @@ def _value(tp: Any, v: Any, key: str, sources: Sources | None, meta: Mapping) ->
         v = _number(v)
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             raise InputError(where, key, _describe(tp, meta), repr(v))
+        if isinstance(v, float) and not math.isfinite(v):  # "nan", "inf" as text
+            raise InputError(where, key, "a finite number", repr(v))
         if tp is int:
             if isinstance(v, float) and not v.is_integer():
                 raise InputError(where, key, _describe(tp, meta), repr(v))

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..settings.core import _number
 
 __all__ = ["Section", "WHERE"]
 
@@ -35,6 +36,10 @@ class Section:
             raise InputError(WHERE, self.key(name), "a value (every default is in configs/simulate.yaml)", "missing")
         return self.d[name]
 
+    def _numeric(self, name: str) -> Any:
+        """The value, numbers that YAML 1.1 leaves as text (1e-3, 5e3) as numbers."""
+        return _number(self.raw(name))
+
     def fail(self, name: str, expected: str, got: Any = None) -> InputError:
         return InputError(WHERE, self.key(name), expected, None if got is None else repr(got))
 
@@ -45,7 +50,7 @@ class Section:
         self, name: str, *, lo: float | None = None, hi: float | None = None, lo_open: bool = False, none: bool = False
     ) -> float | None:
         """A finite float with optional bounds ``lo`` (<=, or < if ``lo_open``) and ``hi`` (<=)."""
-        v = self.raw(name)
+        v = self._numeric(name)
         if v is None and none:
             return None
         want = _bounds_text("a finite number", lo, hi, lo_open) + (" or null" if none else "")
@@ -56,7 +61,9 @@ class Section:
         return float(v)
 
     def integer(self, name: str, *, lo: int | None = None, hi: int | None = None) -> int:
-        v = self.raw(name)
+        v = self._numeric(name)
+        if isinstance(v, float) and v.is_integer():
+            v = int(v)
         want = _bounds_text("an integer", lo, hi, False)
         if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) or (hi is not None and v > hi):
             raise self.fail(name, want, v)
@@ -79,6 +86,7 @@ class Section:
         want = _bounds_text(f"a list of {n} finite numbers", lo, hi, False)
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise self.fail(name, want, v)
+        v = [_number(x) for x in v]
         for x in v:
             if (
                 isinstance(x, bool)

@@ -22,6 +22,8 @@ __all__ = [
     "list_checkpoints",
     "first_non_finite",
     "load_model_state",
+    "load_optimizer_states",
+    "check_resumable",
 ]
 
 _NAME = re.compile(r"step_(\d{7})\.pt$")
@@ -178,3 +180,50 @@ def load_model_state(model: torch.nn.Module, state: dict, path: Path, cfg: dict 
         raise InputError(
             path, "model", "weights that fit the model the run's config builds", str(e).splitlines()[0]
         ) from None
+
+
+def check_resumable(state: dict, path: Path, steps: int, budget_s: float | None) -> None:
+    """An InputError naming checkpoint ``path`` when resuming it would train nothing: its step is already
+    ``train.steps`` (``steps``) or beyond, or its training time already ``train.time_budget_s``."""
+    done = int(state["step"])
+    if done >= steps:
+        raise InputError(
+            path,
+            "train.steps",
+            f"more than the {done} steps this checkpoint has done "
+            f"(a resumed run trains from step {done} up to train.steps)",
+            f"train.steps={steps}: nothing to train",
+        )
+    spent = float(state.get("elapsed", 0.0))
+    if budget_s is not None and spent >= float(budget_s):
+        raise InputError(
+            path,
+            "train.time_budget_s",
+            f"more than the {spent:.1f} s this checkpoint "
+            "has trained (the budget counts the run's whole training time; null: none)",
+            f"train.time_budget_s={budget_s}: nothing to train",
+        )
+
+
+def load_optimizer_states(optimizers: list[torch.optim.Optimizer], state: dict, path: Path, arch: str) -> None:
+    """Load a checkpoint's ``optimizers`` entry into ``optimizers``; an InputError naming ``path`` when
+    their number or parameter groups differ (another ``train.arch`` or config)."""
+    saved = state.get("optimizers")
+    if not isinstance(saved, list) or len(saved) != len(optimizers):
+        raise InputError(
+            path,
+            "optimizers",
+            f"{len(optimizers)} optimiser state(s), as train.arch {arch} with this config trains",
+            repr(type(saved).__name__ if not isinstance(saved, list) else len(saved)),
+        )
+    for opt, s in zip(optimizers, saved):
+        try:
+            opt.load_state_dict(s)
+        except (ValueError, KeyError, TypeError) as e:  # parameter groups of another config
+            raise InputError(
+                path,
+                "optimizers",
+                "optimiser states that fit this config's parameters "
+                "(same train.arch, field sizes, train.event.learn_threshold and pixel_thresholds)",
+                str(e),
+            ) from None

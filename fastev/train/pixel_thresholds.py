@@ -14,7 +14,13 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["THRESHOLDS_FILE", "read_sensor_thresholds", "threshold_summary", "save_threshold_image"]
+__all__ = [
+    "THRESHOLDS_FILE",
+    "read_sensor_thresholds",
+    "threshold_summary",
+    "save_threshold_image",
+    "report_learned_thresholds",
+]
 
 THRESHOLDS_FILE = "sensor_thresholds.npz"
 
@@ -95,3 +101,16 @@ def save_threshold_image(
     scale = 2 if offsets.shape[2] < 200 else 1
     tiles = [np.repeat(np.repeat(_colour(m, span), scale, 0), scale, 1) for m in maps]
     return save_panel(Path(path), tiles, labels)
+
+
+def report_learned_thresholds(model, image_path: str | Path, truth: np.ndarray | None = None) -> dict:
+    """The learned per-pixel thresholds' figures of ``model`` (a ``fastev.model.Model`` with
+    ``pixel_log_c``; against ``truth`` [2, H, W] where known: :func:`threshold_summary`) and their image
+    at ``image_path`` (:func:`save_threshold_image`)."""
+    import torch
+
+    offsets = model.pixel_log_c.detach().cpu().double().numpy()
+    C = float(torch.exp(model.log_c.detach()))
+    seen = model.pixel_seen.cpu().numpy()
+    save_threshold_image(image_path, offsets, seen, C, truth)
+    return threshold_summary(offsets, seen, C, truth)

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["MixedPrecision", "precision_for"]
+from ..settings.train import TrainSettings
+
+__all__ = ["MixedPrecision", "precision_for", "scale_learning_rates"]
 
 
 class MixedPrecision:
@@ -47,7 +49,14 @@ class MixedPrecision:
             self.scaler.load_state_dict(state)
 
 
-def precision_for(tcfg: dict, device: torch.device) -> MixedPrecision:
+def precision_for(tcfg: TrainSettings, device: torch.device) -> MixedPrecision:
     """The precision a run trains in: ``train.mlp.amp`` on a CUDA device for the MLP, else float32."""
-    on = tcfg["arch"] == "mlp" and bool(tcfg["mlp"]["amp"]) and device.type == "cuda"
+    on = tcfg.arch == "mlp" and tcfg.mlp.amp and device.type == "cuda"
     return MixedPrecision(on, device.type)
+
+
+def scale_learning_rates(optimizers: list[torch.optim.Optimizer], ratio: float) -> None:
+    """Multiply every parameter group's learning rate by ``ratio`` (a rollback's decay)."""
+    for opt in optimizers:
+        for g in opt.param_groups:
+            g["lr"] = g["lr"] * ratio

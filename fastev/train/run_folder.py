@@ -13,181 +13,44 @@ from pathlib import Path
 
 import yaml
 
-from ..config import check_ranges, load_defaults, merge
+from ..config import Config, ConfigDict, load_defaults, merge
 from ..errors import InputError
+from ..settings.core import build
+from ..settings.train import TrainSettings
 from ..sphere import scene_sphere
 from .scalar_log import tensorboard_writer_class
 
-__all__ = ["check_output_folder", "check_train_config", "read_run_config", "same_path", "TRAIN_RANGES"]
-
-# The numeric train settings a run cannot start without (config.check_ranges: key, lowest value, whether
-# it is allowed, whether null is): a step count of 0, a zero learning rate or a negative weight would
-# train nothing (or write untrained weights) instead of failing. (The table holds lower bounds only; a
-# setting with an upper bound too, such as event.background, is checked in check_train_config.)
-TRAIN_RANGES = (
-    ("steps", 1, True, False),
-    ("time_budget_s", 0, False, True),
-    ("seed", 0, True, False),
-    ("window.max_frames", 1, True, False),
-    ("window.min_frames", 1, True, False),
-    ("window.windows_per_step", 1, True, False),
-    ("window.events_only_fps", 0, False, False),
-    ("sampling.rays_per_step", 1, True, False),
-    ("sampling.target_samples", 1, True, False),
-    ("sampling.max_rays_per_step", 1, True, False),
-    ("sampling.max_samples_per_step", 1, True, True),
-    ("sampling.patch_size", 2, True, False),
-    ("sampling.linear_offset", 0, True, False),
-    ("losses.event.weight", 0, True, False),
-    ("losses.grad.weight", 0, True, False),
-    ("losses.geo.weight", 0, True, False),
-    ("losses.geo.opacity_warmup_steps", 0, True, False),
-    ("losses.ldist.weight", 0, True, False),
-    ("hashgrid.lr", 0, False, False),
-    ("mlp.lr", 0, False, False),
-    ("hashgrid.step_size", 0, False, False),
-    ("hashgrid.max_samples_per_ray", 1, True, False),
-    ("hashgrid.render_max_samples", 1, True, False),
-    ("hashgrid.render_min_transmittance", 0, True, False),
-    ("mlp.coarse_samples", 1, True, False),
-    ("mlp.fine_samples", 0, True, False),
-    ("log_every", 1, True, False),
-    ("value_checks_every", 1, True, False),
-    ("val_every", 0, True, False),
-    ("min_camera_travel", 0, True, False),
-    ("val_views", 0, True, False),
-    ("checkpoint_every", 1, True, False),
-    ("keep_checkpoints", 1, True, False),
-    ("divergence.max_loss", 0, False, False),
-    ("divergence.max_rollbacks", 0, True, False),
-    ("divergence.lr_decay_on_rollback", 0, False, False),
-    # log(C), log(I^gamma + eps): null takes the scene's value (checked where the scene is read)
-    ("event.contrast_threshold", 0, False, True),
-    ("event.log_eps", 0, False, True),
-    ("event.gamma", 0, False, True),
-    ("event.pixel_threshold_lr", 0, False, False),
-    ("event.pixel_threshold_reg", 0, True, False),
-    ("event.pixel_threshold_after", 0, True, False),
-    ("event.pixel_threshold_local_px", 1, True, True),
-    ("event.refractory_slack", 1, True, False),
-)
+__all__ = ["check_output_folder", "check_train_config", "read_run_config", "read_run_settings", "same_path"]
 
 
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def check_train_config(tcfg: dict, where: str | Path = "config") -> None:
-    """The checks ``fastev train`` applies to the ``train`` settings before it writes anything (ranges,
-    settings that must agree, choices); an InputError naming ``where`` (the config's origin, or the
-    run's config.yaml) and the setting."""
+def check_train_config(tcfg: dict | TrainSettings, where: str | Path = "config") -> TrainSettings:
+    """The ``train`` settings, typed and checked as ``fastev train`` checks them before it writes anything
+    (kinds, ranges, settings that must agree, the TensorBoard choice against what is installed); an
+    InputError naming ``where`` (the config's origin, or the run's config.yaml) and the setting."""
+    settings = (
+        tcfg
+        if isinstance(tcfg, TrainSettings)
+        else build(TrainSettings, tcfg, "train", getattr(tcfg, "sources", None) or _everywhere(tcfg, where))
+    )
     try:
-        tensorboard_writer_class(tcfg.get("tensorboard", "auto"))  # a bad setting fails here, not at step 50
-        check_ranges(tcfg, "train", TRAIN_RANGES)
+        tensorboard_writer_class(settings.tensorboard)  # a missing package fails here, not at step 50
     except InputError as e:
-        if str(where) == "config":  # the train command's own config: the message as it was
-            raise
-        field = e.field if e.field.startswith("train.") else f"train.{e.field}"
-        raise InputError(where, field, e.expected, e.got) from None
-    if not isinstance(tcfg["value_checks_every"], int):  # a step count (check_ranges took it as a number)
-        raise InputError(
-            where,
-            "train.value_checks_every",
-            "a whole number of steps >= 1 (1: check every step)",
-            repr(tcfg["value_checks_every"]),
-        )
-    local = tcfg["event"]["pixel_threshold_local_px"]
-    if local is not None and not isinstance(local, int):
-        raise InputError(
-            where, "train.event.pixel_threshold_local_px", "null or a whole number of pixels >= 1", repr(local)
-        )
-    reopen = tcfg["hashgrid"]["grid_reopen_opacity"]
-    if reopen is not None and not (_number(reopen) and 0 < reopen <= 1):
-        raise InputError(where, "train.hashgrid.grid_reopen_opacity", "null or an opacity in (0, 1]", repr(reopen))
-    t_min = tcfg["hashgrid"]["render_min_transmittance"]
-    if not t_min < 1:  # a number >= 0 (TRAIN_RANGES)
-        raise InputError(where, "train.hashgrid.render_min_transmittance", "a transmittance in [0, 1)", repr(t_min))
-    bg = tcfg["event"]["background"]
-    if not _number(bg) or not 0 <= bg <= 1:
-        raise InputError(
-            where,
-            "train.event.background",
-            "a grey level in [0, 1] (the constant intensity behind the object; EventNeRF's 159/255 = 0.6235)",
-            repr(bg),
-        )
-    w = tcfg["window"]
-    if w["min_frames"] > w["max_frames"]:
-        raise InputError(
-            where,
-            "train.window.min_frames",
-            f"at most train.window.max_frames ({w['max_frames']})",
-            repr(w["min_frames"]),
-        )
-    s, L = tcfg["sampling"], tcfg["losses"]
-    if s["strategy"] == "eventnerf_pixels" and L["grad"]["weight"] > 0:
-        raise InputError(
-            where,
-            "train.losses.grad.weight",
-            "0 with sampling.strategy eventnerf_pixels (the gradient loss needs patches: use a patch strategy)",
-            str(L["grad"]["weight"]),
-        )
-    cap = L["grad"]["max_flow_px"]
-    if cap is not None and (not _number(cap) or not cap > 0):
-        raise InputError(where, "train.losses.grad.max_flow_px", "null or a number of pixels > 0", repr(cap))
-    if L["geo"]["flow"] not in ("derotated", "magnitude"):
-        raise InputError(where, "train.losses.geo.flow", "derotated or magnitude", repr(L["geo"]["flow"]))
-    tau = tcfg["event"]["refractory_s"]
-    if tau is not None and tau != "scene" and (not _number(tau) or not tau > 0):
-        raise InputError(
-            where,
-            "train.event.refractory_s",
-            "null, scene, or the sensor's refractory period in seconds (> 0)",
-            repr(tau),
-        )
-    _check_eventnerf_choices(tcfg, where)
-    low = L["grad"]["min_flow_px"]
-    if not _number(low) or not low >= 0 or (cap is not None and low >= cap):
-        raise InputError(
-            where,
-            "train.losses.grad.min_flow_px",
-            "a number of pixels >= 0" + (f" and below max_flow_px ({cap})" if cap is not None else ""),
-            repr(low),
-        )
+        raise InputError(where, "train.tensorboard", e.expected, e.got) from None
+    if settings.mlp.sphere is not None:  # its shape here; whether it holds the cameras where the scene is read
+        scene_sphere((0, 0, 0, 1, 1, 1), [], settings.mlp.sphere, str(where))
+    return settings
 
 
-def _check_eventnerf_choices(tcfg: dict, where: str | Path) -> None:
-    """The settings that choose between fastev's and EventNeRF's ways of training the MLP baseline."""
-    m, w = tcfg["mlp"], tcfg["window"]
-    for key, value, choices in (
-        ("mlp.ray_bounds", m["ray_bounds"], ("box", "sphere")),
-        ("mlp.frame", m["frame"], ("world", "sphere")),
-        ("window.end_frames", w["end_frames"], ("all", "after_max")),
-    ):
-        if value not in choices:
-            raise InputError(where, f"train.{key}", " or ".join(choices), repr(value))
-    if m["sphere"] is not None:  # its shape here; whether it holds the cameras where the scene is read
-        scene_sphere((0, 0, 0, 1, 1, 1), [], m["sphere"], str(where))
-    if m["ray_bounds"] == "sphere" and m["coarse_samples"] < 2:
-        raise InputError(
-            where,
-            "train.mlp.coarse_samples",
-            "at least 2 with ray_bounds sphere (EventNeRF's points run from near to far)",
-            repr(m["coarse_samples"]),
-        )
-    weight = tcfg["losses"]["ldist"]["weight"]
-    if weight > 0 and tcfg["arch"] != "mlp":
-        raise InputError(
-            where,
-            "train.losses.ldist.weight",
-            "0 with train.arch hashgrid (the distortion loss is the MLP baseline's, EventNeRF's)",
-            repr(weight),
-        )
+def _everywhere(tcfg: dict, where: str | Path) -> dict[str, str] | None:
+    """Sources naming ``where`` for every train setting (None for the train command's own "config")."""
+    return None if str(where) == "config" else {"train": str(where)}
 
 
 def read_run_config(run_dir: str | Path, check: bool = True) -> tuple[str, dict]:
     """(scene path, full config) of a run folder's ``config.yaml``, the config merged over today's defaults
     (a run made before a setting existed gets that setting's default: what it ran with). ``check``: also
-    the train command's checks of the ``train`` settings. Every problem is an InputError naming the file."""
+    every stage's checks (:class:`fastev.config.Config`; the config returned then holds the checked values).
+    Every problem is an InputError naming the file."""
     run_dir = Path(run_dir)
     path = run_dir / "config.yaml"
     if not path.is_file():
@@ -212,10 +75,19 @@ def read_run_config(run_dir: str | Path, check: bool = True) -> tuple[str, dict]
         raise InputError(path, "scene", "the path of the scene folder the run trained on", repr(doc["scene"]))
     if not isinstance(doc["config"], dict):
         raise InputError(path, "config", "a mapping of stage -> settings", type(doc["config"]).__name__)
-    cfg = merge(load_defaults(), doc["config"], str(path))
+    sources: dict[str, str] = {}
+    cfg = ConfigDict(merge(load_defaults(), doc["config"], str(path), sources=sources), sources)
     if check:
-        check_train_config(cfg["train"], path)
+        settings = Config.from_dict(cfg, {stage: str(path) for stage in cfg} | sources)
+        check_train_config(settings.train, path)
+        cfg = settings.to_dict()
     return doc["scene"], cfg
+
+
+def read_run_settings(run_dir: str | Path) -> tuple[str, Config]:
+    """(scene path, typed settings) of a run folder's ``config.yaml`` (:func:`read_run_config`)."""
+    scene, cfg = read_run_config(run_dir)
+    return scene, Config.from_dict(cfg)
 
 
 def _yaml_problem(e: yaml.YAMLError) -> str:

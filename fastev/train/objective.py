@@ -1,0 +1,220 @@
+"""A training step's objective: render both ends of every sampled window and weigh the configured losses
+(EventNeRF's event loss; PAEv3d's gradient and geometry losses on the motion prior; the MLP's distortion
+loss; the per-pixel thresholds' penalty)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..losses import (
+    event_loss,
+    event_target,
+    flow_inverse_distance,
+    geometry_loss,
+    gradient_loss,
+    ldist_balance,
+    log_intensity,
+    opacity_threshold,
+    pixel_offsets,
+    threshold_offset_penalty,
+)
+from ..model import Model
+from ..sampling import PixelBatch
+from ..scene.bayer import bayer_channel
+from ..scene.camera import PinholeCamera, rays_from_directions
+from ..settings.train import TrainSettings
+from ..timing import PHASES
+from .data import TrainingData
+
+__all__ = ["Objective", "StepLosses"]
+
+
+@dataclass
+class StepLosses:
+    """One step's losses (scalar tensors by name, ``total`` among them; ``n_samples`` and ``n_pixels`` the
+    step's sample and pixel counts) and, where the per-pixel thresholds learn this step, the pixels they
+    are centred on after the optimiser step: (counts [R], y [R], x [R])."""
+
+    losses: dict[str, torch.Tensor]
+    threshold_pixels: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+
+
+class Objective:
+    """The losses of a step for ``model`` on ``data`` (``train`` settings; C, eps, gamma of the event model)."""
+
+    def __init__(
+        self,
+        model: Model,
+        data: TrainingData,
+        train: TrainSettings,
+        camera: PinholeCamera,
+        log_eps: float,
+        gamma: float,
+        device: torch.device,
+    ):
+        self.model, self.data, self.train, self.camera = model, data, train, camera
+        self.log_eps, self.gamma, self.device = log_eps, gamma, device
+
+    def __call__(self, batch: PixelBatch, step: int) -> StepLosses:
+        """Render both ends of every sampled window and evaluate the configured losses."""
+        dev, model = self.device, self.model
+        jitter = torch.rand(2 * len(batch), device=dev)
+        win, y, x, rays_o, rays_d = self._rays(batch)
+        samples = model.march(rays_o, rays_d, jitter)
+        cap = self.train.sampling.max_samples_per_step
+        if samples is not None and cap is not None and samples.t_starts.numel() > cap:
+            # the grid changed under an adapted ray count: keep the first pixels that fit the cap
+            batch, jitter = _trim(batch, jitter, model.samples_per_ray(samples), cap)
+            win, y, x, rays_o, rays_d = self._rays(batch)
+            samples = model.march(rays_o, rays_d, jitter)
+        out = model.render_training(rays_o, rays_d, jitter, samples)
+        reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
+        flow = geo_signal = None
+        if self.data.flow is not None:
+            with PHASES("prior lookup"):
+                flow = self.data.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
+                geo_signal = self._geo_signal(flow, win, y, x)
+        with PHASES("losses"):
+            result = self._losses(out, batch, win, self._channel(y, x), flow, geo_signal, step)
+        result.losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
+        if reopened is not None:
+            result.losses["grid_reopened"] = torch.tensor(float(reopened))
+        return result
+
+    def _reopen_grid(
+        self,
+        batch: PixelBatch,
+        rays_o: torch.Tensor,  # [2R, 3] both ends' origins, metres
+        rays_d: torch.Tensor,  # [2R, 3] unit directions
+        opacity: torch.Tensor,  # [2R] accumulated opacity each ray rendered
+    ) -> int | None:
+        """With ``train.hashgrid.grid_reopen_opacity`` set: open the grid cells along every ray whose
+        pixel saw events in its window (non-zero accumulated polarity) yet rendered less opaque than
+        that setting (the object's cells were pruned before the field learned them, and no sample
+        would land there again); the number of cells opened, None when the setting is off."""
+        tau = self.train.hashgrid.grid_reopen_opacity if self.model.has_grid else None
+        if tau is None:
+            return None
+        with torch.no_grad(), PHASES("occupancy update"):
+            fired = (batch.target != 0).to(opacity.device).repeat(2)
+            pick = fired & (opacity.detach() < tau)
+            return self.model.reopen_grid(rays_o[pick], rays_d[pick])
+
+    def _geo_signal(
+        self,
+        flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
+        win: torch.Tensor,  # [R] window of each ray
+        y: torch.Tensor,  # [R] rows
+        x: torch.Tensor,  # [R] columns
+    ) -> torch.Tensor | None:
+        """[R] what the geometry loss compares with inverse depth (None when the loss is off): the flow
+        magnitude (``train.losses.geo.flow: magnitude``, the paper's) or the inverse distance the flow
+        implies once the window's known camera rotation is removed (``derotated``)."""
+        geo = self.train.losses.geo
+        if geo.weight <= 0:
+            return None
+        if geo.flow == "magnitude":
+            return flow.norm(dim=-1)
+        d, cam = self.data, self.camera
+        return flow_inverse_distance(
+            flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]], cam.fx, cam.fy
+        )
+
+    def _rays(self, batch: PixelBatch):
+        """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
+        ends of each pixel's window: the window's start pose first, then its end pose."""
+        d, dev = self.data, self.device
+        win, y, x = batch.window.to(dev), batch.y.to(dev), batch.x.to(dev)
+        dirs = d.dirs_cam[y, x]
+        o0, d0 = rays_from_directions(dirs, d.poses[d.start_frames[win]])
+        o1, d1 = rays_from_directions(dirs, d.poses[d.end_frames[win]])
+        return win, y, x, torch.cat([o0, o1]), torch.cat([d0, d1])
+
+    def _losses(
+        self,
+        out: dict,
+        batch: PixelBatch,
+        win: torch.Tensor,  # [R] window of each pixel
+        channel: torch.Tensor,  # [R] int64 colour channel each pixel sees
+        flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
+        geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
+        step: int,
+    ) -> StepLosses:
+        d, dev, L, R, ev_cfg = self.data, self.device, self.train.losses, len(batch), self.train.event
+        model = self.model
+        counts, table, offsets = batch.target.to(dev), model.pixel_log_c, None
+        if table is not None:
+            learning = step >= ev_cfg.pixel_threshold_after  # before: no gradient, no penalty
+            y, x = batch.y.to(dev), batch.x.to(dev)
+            offsets = pixel_offsets(counts, table if learning else table.detach(), y, x)
+        target = event_target(counts, model.log_c, offsets)
+
+        def logi(color):
+            return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
+
+        colours = model.event_colours(out)
+        L0, L1 = logi(colours[0][:R]), logi(colours[0][R:])
+        bound = None if batch.limited is None else batch.limited.to(dev)
+        losses = {"event": event_loss(L0, L1, target, bound)}
+        for level in colours[1:]:  # EventNeRF trains the coarse network on the same loss
+            losses["event"] = losses["event"] + event_loss(logi(level[:R]), logi(level[R:]), target, bound)
+        if flow is not None:
+            if L.grad.weight > 0:
+                n = batch.patch_size
+                colour = model.field.channels > 1  # the gradient of every channel, each pixel's own compared
+                start = (
+                    log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3)
+                    if colour
+                    else L0.reshape(-1, n, n)
+                )
+                losses["grad"] = gradient_loss(
+                    start,
+                    flow.reshape(-1, n, n, 2),
+                    target.reshape(-1, n, n),
+                    d.prior_valid[win.reshape(-1, n * n)[:, 0]],
+                    L.grad.max_flow_px,
+                    L.grad.min_flow_px,
+                    None if bound is None or not ev_cfg.refractory_grad else bound.reshape(-1, n, n),
+                    channel.reshape(-1, n, n) if colour else None,
+                )
+            if L.geo.weight > 0:
+                ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
+                thr = opacity_threshold(step, L.geo.opacity_threshold, L.geo.opacity_warmup_steps)
+                losses["geo"] = geometry_loss(
+                    geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev]
+                )
+        losses.update(model.regularisers(out))  # the MLP's ldist, weighed against the event loss as EventNeRF does
+        balance = {"ldist": ldist_balance(model.field.channels)}
+        total = sum(L.weight(k) * balance.get(k, 1.0) * v for k, v in losses.items())
+        centre = None
+        if offsets is not None and offsets.requires_grad:
+            centre = (counts, y, x)  # centred on after the optimiser step
+            losses["threshold_reg"] = threshold_offset_penalty(counts, offsets)
+            total = total + ev_cfg.pixel_threshold_reg * losses["threshold_reg"]
+        losses["total"] = total
+        losses["n_samples"] = out["n_samples"]
+        return StepLosses(losses, centre)
+
+    def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:  # [R] int64 rows, columns
+        """[R] int64 channel each pixel sees: 0 for mono; R/G/G/B of an RGGB mosaic for colour."""
+        if self.model.field.channels == 1:
+            return torch.zeros_like(y)
+        return bayer_channel(y, x)
+
+
+def _trim(
+    batch: PixelBatch,
+    jitter: torch.Tensor,  # [2R] the rays' jitter
+    counts: torch.Tensor,  # [2R] int32 samples of each ray
+    cap: int,
+) -> tuple[PixelBatch, torch.Tensor]:
+    """The leading pixels of ``batch`` (in whole patches, at least one) whose rays at both window
+    ends march at most ``cap`` samples together, and their jitter."""
+    R = len(batch)
+    per_pixel = (counts[:R] + counts[R:]).long()
+    k = int((torch.cumsum(per_pixel, 0) <= cap).sum())
+    q = max(1, batch.patch_size**2)
+    k = max(q, k // q * q)
+    return batch.head(k), torch.cat([jitter[:k], jitter[R : R + k]])

@@ -20,8 +20,8 @@ from ..progress_bars import progress_bar
 from ..scene.camera import PinholeCamera
 from ..scene.events import EventStream
 from ..scene.scene import GroundTruth, Scene, SceneMeta
+from ..scene.sensor_thresholds import THRESHOLDS_FILE
 from ..scene.trajectory import Trajectory
-from ..train.pixel_thresholds import THRESHOLDS_FILE
 from .builtin import build_builtin_scene
 from .esim import COLOR_MODES, EsimSettings, EventBuffer, EventGenerator, log_intensity, sensor_image, subdivisions
 from .mesh import Material, TriangleMesh, load_mesh_scene, noise_waves

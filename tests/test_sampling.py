@@ -116,3 +116,21 @@ def test_density_patches_refuse_patches_too_large_for_the_count_table():
     with pytest.raises(InputError, match="train.sampling.patch_size"):
         _sampler(ev, strategy="density_patches", patch_size=16)  # 256 pixels: more than uint8 counts
     assert _sampler(ev, strategy="random_patches", patch_size=16).sample(256, 1).patch_size == 16
+
+
+def test_the_ray_budget_rounds_to_whole_patches_and_adapts_only_where_the_model_marches_first():
+    from fastev.config import load_settings
+    from fastev.train.ray_budget import RayBudget
+
+    sampling = load_settings(
+        [], ["train.sampling.rays_per_step=1000", "train.sampling.patch_size=3", "train.sampling.target_samples=6000"]
+    ).train.sampling
+    budget = RayBudget(sampling, windows_per_step=2, adapts=True)
+    assert budget.n_pixels() == 990  # whole 3 x 3 patches of 2 windows: 18 pixels a quantum
+    budget.update(n_samples=60000, n_pixels=1000)  # 30 samples a ray: far above the target, down at once
+    assert budget.rays_per_step == 256  # 6000 / 60 = 100 wanted, at least 256
+    budget.update(n_samples=512, n_pixels=256)  # 1 sample a ray: 3000 wanted, approached by a tenth
+    assert budget.rays_per_step == int(0.9 * 256 + 0.1 * 3000)
+    fixed = RayBudget(sampling, windows_per_step=2, adapts=False)  # the MLP renders without marching first
+    fixed.update(n_samples=60000, n_pixels=1000)
+    assert fixed.rays_per_step == 1000

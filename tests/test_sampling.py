@@ -7,12 +7,18 @@ import torch
 from fastev.config import load_defaults
 from fastev.errors import InputError
 from fastev.sampling import PixelSampler, patch_probabilities
+from fastev.settings.core import build
+from fastev.settings.train import SamplingSettings
 
 SAMPLING = load_defaults()["train"]["sampling"]
 
 
+def _settings(**over) -> SamplingSettings:
+    return build(SamplingSettings, {**SAMPLING, **over}, "train.sampling")
+
+
 def _sampler(ev_map: torch.Tensor, **over) -> PixelSampler:
-    cfg = {**SAMPLING, **over}
+    cfg = _settings(**over)
     cum = torch.stack([torch.zeros_like(ev_map), ev_map]).to(torch.int16)  # one window: frame 0 -> 1
     return PixelSampler(cum, torch.tensor([0]), torch.tensor([1]), cfg, torch.Generator().manual_seed(0))
 
@@ -94,7 +100,7 @@ def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
     steps = torch.randint(-1, 2, (6, 7, 9), generator=g) * (torch.rand(6, 7, 9, generator=g) < 0.3)
     cum = torch.cumsum(steps, 0).to(torch.int16)
     start, end = torch.tensor([0, 1, 2, 0]), torch.tensor([5, 3, 4, 1])
-    s = PixelSampler(cum, start, end, {**SAMPLING, "strategy": "density_patches"}, torch.Generator().manual_seed(0))
+    s = PixelSampler(cum, start, end, _settings(strategy="density_patches"), torch.Generator().manual_seed(0))
     for w in range(4):
         ev = s.window_events(w)
         direct = (ev[:6, :8] != 0).int().reshape(3, 2, 4, 2).sum(dim=(1, 3)).flatten()
@@ -110,3 +116,21 @@ def test_density_patches_refuse_patches_too_large_for_the_count_table():
     with pytest.raises(InputError, match="train.sampling.patch_size"):
         _sampler(ev, strategy="density_patches", patch_size=16)  # 256 pixels: more than uint8 counts
     assert _sampler(ev, strategy="random_patches", patch_size=16).sample(256, 1).patch_size == 16
+
+
+def test_the_ray_budget_rounds_to_whole_patches_and_adapts_only_where_the_model_marches_first():
+    from fastev.config import load_settings
+    from fastev.train.ray_budget import RayBudget
+
+    sampling = load_settings(
+        [], ["train.sampling.rays_per_step=1000", "train.sampling.patch_size=3", "train.sampling.target_samples=6000"]
+    ).train.sampling
+    budget = RayBudget(sampling, windows_per_step=2, adapts=True)
+    assert budget.n_pixels() == 990  # whole 3 x 3 patches of 2 windows: 18 pixels a quantum
+    budget.update(n_samples=60000, n_pixels=1000)  # 30 samples a ray: far above the target, down at once
+    assert budget.rays_per_step == 256  # 6000 / 60 = 100 wanted, at least 256
+    budget.update(n_samples=512, n_pixels=256)  # 1 sample a ray: 3000 wanted, approached by a tenth
+    assert budget.rays_per_step == int(0.9 * 256 + 0.1 * 3000)
+    fixed = RayBudget(sampling, windows_per_step=2, adapts=False)  # the MLP renders without marching first
+    fixed.update(n_samples=60000, n_pixels=1000)
+    assert fixed.rays_per_step == 1000

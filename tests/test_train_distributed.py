@@ -37,13 +37,14 @@ import json, os, sys
 from pathlib import Path
 import torch
 torch.set_num_threads(1)
+import fastev.train.folder as folder_module
 import fastev.train.trainer as trainer_module
 scene, cfg_file, run, marks = sys.argv[1:5]
-save = trainer_module.save_checkpoint
+save = folder_module.save_checkpoint
 def recorded(run_dir, step, *args):
     Path(marks, f"rank{os.environ['RANK']}_step{step}").touch()
     return save(run_dir, step, *args)
-trainer_module.save_checkpoint = recorded
+folder_module.save_checkpoint = recorded
 trainer_module.Trainer(scene, json.loads(Path(cfg_file).read_text()), run).run()
 """
 

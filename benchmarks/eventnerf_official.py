@@ -71,15 +71,16 @@ from eventnerf_official_run import (
     train_command,
 )
 
-from fastev.config import load_config
+from fastev.config import load_config, stage_settings
 from fastev.errors import InputError, TrainingError, run_reporting_errors
 from fastev.evaluation.protocol import evaluate_images
 from fastev.evaluation.run import reference_views
 from fastev.io_utils import atomic_folder, write_json, write_text
+from fastev.model import event_settings
 from fastev.scene import Scene
 from fastev.scene.convert import convert
 from fastev.scene.formats.eventnerf import EVENTNERF_POSES
-from fastev.train.trainer import event_settings
+from fastev.settings.train import TrainSettings
 
 EXPNAME = "official"
 NO_PERIODIC_RENDERS = 10**9  # i_img: only the first step renders its validation and training view
@@ -130,7 +131,7 @@ def _template(checkout: Path, name: str) -> Path:
 
 def _settings(a: argparse.Namespace, cfg: dict, scene: Scene, out: Path) -> dict:
     """The config keys this run sets in the template."""
-    C, eps, gamma = event_settings(scene, cfg["train"])
+    C, eps, gamma = event_settings(scene, stage_settings(TrainSettings, cfg["train"], "train"))
     if abs(gamma - EVENTNERF_GAMMA) > 1e-9:
         warnings.warn(f"the scene's gamma is {gamma:g}; EventNeRF's event loss uses 2.2", stacklevel=2)
     settings = {

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from error_support import input_error
+from fastev.config import load_config
 from fastev.errors import InputError, TrainingError
 from fastev.evaluation.protocol import evaluate_images
 from fastev.scene import GroundTruth, Scene, SceneMeta
@@ -263,7 +264,8 @@ def test_official_run_end_to_end(scene, tmp_path):
         pred = np.round(255 * ((1 - a) * g8 + a * 0.5)) / 255
         return evaluate_images(pred, gt[views], cfg)[0]["eventnerf"]
 
-    curve_cfg = {"fit_gamma": 2.2, "fit_eps": 0.1, "also_log_variant": False, "lpips": "off"}
+    curve_cfg = {**load_config([], [])["eval"], "fit_gamma": 2.2, "fit_eps": 0.1, "also_log_variant": False}
+    curve_cfg["lpips"] = "off"
     for p in r["curve"]:
         e = expected(p["step"], [0, 5], curve_cfg)
         assert p["psnr_db"] == pytest.approx(e["psnr_db"], abs=1e-6) and p["ssim"] == pytest.approx(e["ssim"])

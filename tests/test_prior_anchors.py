@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fastev.priors.anchors import anchor_windows, frame_period, params_from_anchors
+from fastev.priors.anchors import _params_from_anchors_reference, anchor_windows, frame_period, params_from_anchors
 from fastev.priors.windows import Windows, make_windows
 
 FRAMES = np.linspace(0.0, 1.0, 101)  # 100 frames of 10 ms
@@ -93,3 +93,22 @@ def test_a_curved_velocity_is_integrated_along_its_interpolant():
             v = np.interp(t, anchors.centres, vel[:, j])
             ref = float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)))
             assert out[i, j] == pytest.approx(ref, rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.parametrize("stride", [5, 7, 200])
+def test_the_integral_of_all_windows_at_once_equals_the_loop_over_windows(stride):
+    # random velocities, gaps of invalid anchors, windows starting before the first centre and ending after
+    # the last, an off-grid last anchor (stride 7) and a single anchor (stride 200)
+    rng = np.random.default_rng(stride)
+    w = make_windows(FRAMES, max_frames=50, seed=2)
+    a = anchor_windows(w, frames=20, stride=stride)
+    params = rng.normal(0.0, 10.0, (len(a), 4)).astype(np.float32)
+    ok = rng.random(len(a)) > 0.3
+    ok[0] = True
+    diverged = rng.random(len(a)) > 0.7
+    got = params_from_anchors(w, a, params, ok, diverged)
+    want = _params_from_anchors_reference(w, a, params, ok, diverged)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-5, atol=1e-4)
+    assert np.abs(got[0]).max() > 1.0
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_array_equal(got[2], want[2])

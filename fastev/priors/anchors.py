@@ -86,6 +86,19 @@ def _interp_rows(c: np.ndarray, vel: np.ndarray, t: np.ndarray) -> np.ndarray:
     return vel[i] * (1.0 - f)[:, None] + vel[j] * f[:, None]
 
 
+def _velocity_integral(
+    c: np.ndarray,  # [G] float64 increasing times of the velocity's knots, seconds
+    vel: np.ndarray,  # [G, K] float64 velocity at each knot, per second
+    t: np.ndarray,  # [T] float64 times, seconds
+) -> np.ndarray:  # [T, K] float64
+    """The integral from c[0] to each t of the velocity piecewise linear through the knots (constant outside
+    [c[0], c[-1]]): the cumulative trapezoids up to the knot before t, plus the part of the next one up to t."""
+    at_knots = np.zeros_like(vel)
+    at_knots[1:] = np.cumsum(0.5 * (vel[1:] + vel[:-1]) * np.diff(c)[:, None], axis=0)
+    i = np.clip(np.searchsorted(c, t, side="right") - 1, 0, len(c) - 1)
+    return at_knots[i] + 0.5 * (vel[i] + _interp_rows(c, vel, t)) * (t - c[i])[:, None]
+
+
 def params_from_anchors(
     windows: Windows,
     anchors: Anchors,
@@ -93,10 +106,36 @@ def params_from_anchors(
     ok: np.ndarray,  # [J] bool anchor valid (enough events, motion defined)
     diverged: np.ndarray,  # [J] bool anchor's ascent diverged
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each training window's parameters from the anchors' velocities (module docstring).
+    """Each training window's parameters from the anchors' velocities (module docstring): the velocity's
+    integral at t1 less that at t0, for every window at once.
 
     Returns (params [W, K] float32, zero where no prior; has_prior [W] bool: a valid anchor overlaps
     the window; diverged [W] bool: such an anchor diverged)."""
+    n_win, k = len(windows), params.shape[1]
+    out = np.zeros((n_win, k), dtype=np.float32)
+    near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)  # [W, J]
+    has = (near & ok[None, :]).any(axis=1)
+    div = (near & ok[None, :] & diverged[None, :]).any(axis=1)
+    good = np.flatnonzero(ok)
+    if good.size == 0:
+        return out, has, div
+    c = anchors.centres[good]
+    dur = (anchors.windows.t1 - anchors.windows.t0)[good]
+    vel = params[good].astype(np.float64) / dur[:, None]  # [G, K] per second
+    t0, t1 = np.asarray(windows.t0, dtype=np.float64)[has], np.asarray(windows.t1, dtype=np.float64)[has]
+    out[has] = _velocity_integral(c, vel, t1) - _velocity_integral(c, vel, t0)
+    return out, has, div
+
+
+def _params_from_anchors_reference(
+    windows: Windows,
+    anchors: Anchors,
+    params: np.ndarray,  # [J, K] float32 fitted motion per anchor
+    ok: np.ndarray,  # [J] bool anchor valid
+    diverged: np.ndarray,  # [J] bool anchor's ascent diverged
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``params_from_anchors`` window by window, the trapezoids between the knots inside each window (the
+    form it replaces; kept to test against)."""
     n_win, k = len(windows), params.shape[1]
     out = np.zeros((n_win, k), dtype=np.float32)
     near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)  # [W, J]

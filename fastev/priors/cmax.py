@@ -82,6 +82,7 @@ __all__ = [
     "node_positions",
     "flow_from_params",
     "flow_and_defined",
+    "window_flow",
     "param_count",
     "T_REF",
     "COLLAPSE",
@@ -319,9 +320,11 @@ class EventBatch:
             self._take(keep),
         )
 
-    def windows(self, start: int, stop: int) -> "EventBatch":
-        """Windows [start, stop) of the batch (views; ids renumbered from 0)."""
-        a, b = int(self.offsets[start]), int(self.offsets[stop])
+    def windows(self, start: int, stop: int, host_offsets: np.ndarray | None = None) -> "EventBatch":
+        """Windows [start, stop) of the batch (views; ids renumbered from 0). ``host_offsets``: a host copy of
+        ``offsets`` ([n_windows + 1] int64), read instead of the device's (no synchronisation)."""
+        at = self.offsets if host_offsets is None else host_offsets
+        a, b = int(at[start]), int(at[stop])
         return EventBatch(
             self.xs[a:b],
             self.ys[a:b],
@@ -663,11 +666,15 @@ def node_positions(nodes: tuple[int, int], height: int, width: int) -> tuple[np.
 def _homography_at_nodes(homography: Tensor, trans: Tensor, nodes: tuple[int, int], height: int, width: int) -> Tensor:
     """[B, 2 R C] a fitted homography's displacement over the window at the nodes of a grid, minus
     the window's translation (grid_flow's residual start; the translation where it is undefined)."""
-    gx, gy = node_positions(nodes, height, width)
-    out = _homography_displacement(homography.detach().cpu().double().numpy(), gx, gy, height, width)  # [B, R C, 2]
-    t = trans.detach().cpu().double().numpy()[:, None, :]
-    res = np.where(np.isfinite(out), out - t, 0.0)
-    return torch.from_numpy(res.reshape(len(res), -1)).to(trans)
+    rows, cols = nodes
+    dev = homography.device
+    # node_positions, built on the device (no host round trip)
+    gx = -0.5 + torch.arange(cols, dtype=torch.float64, device=dev) * width / max(cols - 1, 1)
+    gy = -0.5 + torch.arange(rows, dtype=torch.float64, device=dev) * height / max(rows - 1, 1)
+    gx, gy = gx[None, :].expand(rows, -1).reshape(-1), gy[:, None].expand(-1, cols).reshape(-1)
+    out = _homography_displacement(homography.detach().double(), gx, gy, height, width)  # [B, R C, 2]
+    res = torch.where(torch.isfinite(out), out - trans.detach().double()[:, None, :], 0.0)
+    return res.reshape(len(res), -1).to(trans)
 
 
 NodeLines = Callable[[tuple[int, int]], tuple[Tensor, Tensor, Tensor]]
@@ -853,7 +860,8 @@ def flow_and_defined(
     T_REF)^-1 H(-T_REF) q at t1 (projective). The flow is undefined, and zero, where that map is (singular,
     non-positive depth) and wherever a displacement exceeds ``MAX_FLOW_FRACTION`` x the sensor's longer side
     (content leaving the image by more than its size within one window: the model is outside the
-    region it was fitted on, e.g. near a homography's horizon).
+    region it was fitted on, e.g. near a homography's horizon). :func:`window_flow` is the same on tensors
+    (on any device).
 
     >>> flow_from_params("translation", np.array([[3.0, -1.0]]), (1, 1), 8, 8)[0, 1, 1].tolist()
     [3.0, -1.0]
@@ -863,97 +871,120 @@ def flow_and_defined(
         raise InputError(
             "motion prior", "params", f"[W, {param_count(model, patch_grid)}] for {model}", str(params.shape)
         )
-    n, bound = params.shape[0], MAX_FLOW_FRACTION * max(height, width)
-    flow = np.zeros((n, height, width, 2), dtype=np.float32)
-    defined = np.zeros((n, height, width), dtype=bool)
-    for a in range(0, n, 16):  # float64 work in chunks of windows
-        raw = _raw_flow(model, params[a : a + 16], patch_grid, height, width)
-        with np.errstate(invalid="ignore", over="ignore"):  # NaN marks where the model's map is undefined
-            ok = np.isfinite(raw).all(axis=-1) & ((raw**2).sum(axis=-1) <= bound * bound)
-        flow[a : a + 16] = np.where(ok[..., None], raw, 0.0)
-        defined[a : a + 16] = ok
-    return flow, defined
+    flow, defined = window_flow(model, torch.from_numpy(params), patch_grid, height, width)
+    return flow.numpy(), defined.numpy()
 
 
-def _homography_maps(params: np.ndarray, height: int, width: int):
-    """Per window: the 3x3 map from t0 to t1 in normalised coordinates (None where singular), and
-    (f, cx, cy) of the normalisation."""
-    f = float(max(width, height))
-    cx, cy = width * 0.5, height * 0.5
-    maps = []
-    for h in params:
-        a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
-        to_ref = np.eye(3) + T_REF * a  # H(-T_REF): t0 -> t_ref
-        from_ref = np.eye(3) - (1.0 - T_REF) * a  # H(1 - T_REF): t1 -> t_ref
-        maps.append(None if abs(np.linalg.det(from_ref)) < 1e-12 else np.linalg.inv(from_ref) @ to_ref)
-    return maps, (f, cx, cy)
+_FLOW_PIXELS = {"cpu": 1 << 21, "cuda": 1 << 25}  # float64 flow work over about this many pixels of windows at a time
 
 
-def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int, width: int) -> np.ndarray:
-    """The model's displacement [W, H, Wd, 2] float64 at every pixel, before the defined-region check;
-    NaN where a homography's map is undefined (singular, or depth <= 0)."""
-    if model == "grid_flow":
-        return _grid_flow_field(params, patch_grid, height, width)
-    n = params.shape[0]
-    out = np.zeros((n, height, width, 2), dtype=np.float64)
-    if model == "translation":
-        out[:] = params[:, None, None, :]
-        return out
-    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
-    if model == "patch_flow":
-        rows, cols = patch_grid
-        per_patch = params[:, 2:].reshape(n, rows * cols, 2)
-        for i in range(n):
-            r = np.clip(np.floor((ys + T_REF * params[i, 1]) * rows / height), 0, rows - 1).astype(np.int64)
-            c = np.clip(np.floor((xs + T_REF * params[i, 0]) * cols / width), 0, cols - 1).astype(np.int64)
-            out[i] = per_patch[i, r * cols + c]
-        return out
-    return _homography_displacement(params, xs, ys, height, width)
-
-
-def _grid_flow_field(
-    params: np.ndarray,  # [W, 2 + 2 R C] float64 grid_flow params
+def window_flow(
+    model: str,
+    params: Tensor,  # [W, param_count] fitted motion per window (any float dtype)
     patch_grid: tuple[int, int],
     height: int,
     width: int,
-) -> np.ndarray:  # [W, H, Wd, 2]
+) -> tuple[Tensor, Tensor]:  # flow [W, H, Wd, 2] float32 px, defined [W, H, Wd] bool
+    """:func:`flow_and_defined` on the device of ``params``, every window in a few launches (float64 work in
+    chunks of windows); no host synchronisation."""
+    n, dev = params.shape[0], params.device
+    p = params.detach().to(torch.float64)
+    bound = MAX_FLOW_FRACTION * max(height, width)
+    flow = torch.zeros((n, height, width, 2), dtype=torch.float32, device=dev)
+    defined = torch.zeros((n, height, width), dtype=torch.bool, device=dev)
+    step = max(1, _FLOW_PIXELS.get(dev.type, _FLOW_PIXELS["cuda"]) // (height * width))
+    for a in range(0, n, step):
+        raw = _raw_flow_tensor(model, p[a : a + step], patch_grid, height, width)
+        # NaN marks where the model's map is undefined; a NaN or infinite square fails the bound too
+        ok = raw[..., 0] * raw[..., 0] + raw[..., 1] * raw[..., 1] <= bound * bound
+        flow[a : a + step] = raw.masked_fill_(~ok[..., None], 0.0)
+        defined[a : a + step] = ok
+    return flow, defined
+
+
+def _raw_flow(model: str, params: np.ndarray, patch_grid: tuple[int, int], height: int, width: int) -> np.ndarray:
+    """:func:`_raw_flow_tensor` of numpy params [W, K] (float64 result)."""
+    return _raw_flow_tensor(
+        model, torch.from_numpy(np.asarray(params, dtype=np.float64)), patch_grid, height, width
+    ).numpy()
+
+
+def _raw_flow_tensor(model: str, params: Tensor, patch_grid: tuple[int, int], height: int, width: int) -> Tensor:
+    """The model's displacement [W, H, Wd, 2] float64 at every pixel from float64 ``params`` [W, K], before the
+    defined-region check; NaN where a homography's map is undefined (singular, or depth <= 0)."""
+    n, dev = params.shape[0], params.device
+    if model == "grid_flow":
+        return _grid_flow_field(params, patch_grid, height, width)
+    if model == "translation":
+        return params[:, None, None, :].expand(n, height, width, 2).clone()
+    ys = torch.arange(height, dtype=torch.float64, device=dev)
+    xs = torch.arange(width, dtype=torch.float64, device=dev)
+    if model == "patch_flow":
+        rows, cols = patch_grid
+        per_patch = params[:, 2:].reshape(n, rows * cols, 2)
+        r = torch.clamp(torch.floor((ys[None, :] + T_REF * params[:, 1:2]) * rows / height), 0, rows - 1).long()
+        c = torch.clamp(torch.floor((xs[None, :] + T_REF * params[:, 0:1]) * cols / width), 0, cols - 1).long()
+        patch = (r[:, :, None] * cols + c[:, None, :]).reshape(n, -1, 1).expand(-1, -1, 2)  # [W, H Wd, 2]
+        return per_patch.gather(1, patch).view(n, height, width, 2)
+    return _homography_displacement(
+        params, xs[None, :].expand(height, -1), ys[:, None].expand(-1, width), height, width
+    )
+
+
+def _grid_flow_field(
+    params: Tensor,  # [W, 2 + 2 R C] float64 grid_flow params
+    patch_grid: tuple[int, int],
+    height: int,
+    width: int,
+) -> Tensor:  # [W, H, Wd, 2]
     """grid_flow's bilinear node field at every pixel, read at (x, y) + T_REF * g as the Warp kernel
     does. The stencil (``grid_axis_stencil`` per axis) is separable (columns depend on x only, rows on y only), so
     the field is interpolated along x on each node row first ([W, R, Wd, 2]) and then along y: two gathers of an
     image per window instead of grid_node_weights' four-node stencil at every pixel (which made
     loading a cached 999-window prior take most of a minute)."""
     rows, cols = (int(v) for v in patch_grid)
-    n = params.shape[0]
+    n, dev = params.shape[0], params.device
     nodes = params[:, 2:].reshape(n, rows, cols, 2)
-    c0, c1, fx = (
-        t.numpy()
-        for t in grid_axis_stencil(torch.from_numpy(np.arange(width)[None, :] + T_REF * params[:, :1]), width, cols)
-    )  # [W, Wd]
-    r0, r1, fy = (
-        t.numpy()
-        for t in grid_axis_stencil(torch.from_numpy(np.arange(height)[None, :] + T_REF * params[:, 1:2]), height, rows)
-    )  # [W, H]
-    win = np.arange(n)[:, None, None]
-    rr = np.arange(rows)[None, :, None]
-    along_x = (1 - fx)[:, None, :, None] * nodes[win, rr, c0[:, None, :]] + fx[:, None, :, None] * nodes[
-        win, rr, c1[:, None, :]
-    ]  # [W, R, Wd, 2]
-    w1 = np.arange(n)[:, None]
-    return (1 - fy)[:, :, None, None] * along_x[w1, r0] + fy[:, :, None, None] * along_x[w1, r1]
+    x = torch.arange(width, dtype=torch.float64, device=dev)[None, :] + T_REF * params[:, :1]
+    y = torch.arange(height, dtype=torch.float64, device=dev)[None, :] + T_REF * params[:, 1:2]
+    c0, c1, fx = grid_axis_stencil(x, width, cols)  # [W, Wd]
+    r0, r1, fy = grid_axis_stencil(y, height, rows)  # [W, H]
+    # whole rows gathered by advanced indexing and weighted in place: the same products and sums as
+    # gather() on per-element indices, several times faster on the CPU
+    win, rr = torch.arange(n, device=dev)[:, None, None], torch.arange(rows, device=dev)[None, :, None]
+    along_x = nodes[win, rr, c0[:, None, :]].mul_((1 - fx)[:, None, :, None])  # [W, R, Wd, 2]
+    along_x.add_(nodes[win, rr, c1[:, None, :]].mul_(fx[:, None, :, None]))
+    w1 = win[:, :, 0]
+    out = along_x[w1, r0].mul_((1 - fy)[:, :, None, None])  # [W, H, Wd, 2]
+    return out.add_(along_x[w1, r1].mul_(fy[:, :, None, None]))
 
 
-def _homography_displacement(params: np.ndarray, xs: np.ndarray, ys: np.ndarray, height: int, width: int) -> np.ndarray:
+def _homography_displacement(
+    params: Tensor,  # [W, 8] float64 fitted homographies
+    xs: Tensor,  # [...] float64 pixel columns
+    ys: Tensor,  # [...] float64 pixel rows
+    height: int,
+    width: int,
+) -> Tensor:
     """[W, *xs.shape, 2] float64 displacement over each window of the content at pixels (xs, ys) at t0
-    under fitted homographies ``params`` [W, 8]; NaN where the map is undefined (singular, depth <= 0)."""
-    maps, (f, cx, cy) = _homography_maps(params, height, width)
-    q = np.stack([(xs - cx) / f, (ys - cy) / f, np.ones_like(xs)], axis=-1)
-    out = np.full((len(maps), *np.shape(xs), 2), np.nan)
-    for i, m in enumerate(maps):
-        if m is None:
-            continue
-        p = q @ m.T
-        ok = p[..., 2] > 1e-8
-        z = np.where(ok, p[..., 2], 1.0)
-        out[i, ..., 0] = np.where(ok, cx + f * p[..., 0] / z - xs, np.nan)
-        out[i, ..., 1] = np.where(ok, cy + f * p[..., 1] / z - ys, np.nan)
-    return out
+    under fitted homographies ``params``; NaN where the map is undefined (singular, depth <= 0). The map
+    from t0 to t1 is H(1 - T_REF)^-1 H(-T_REF) in normalised coordinates, every window's at once."""
+    n = params.shape[0]
+    f = float(max(width, height))
+    cx, cy = width * 0.5, height * 0.5
+    a = torch.cat([params, torch.zeros_like(params[:, :1])], dim=1).view(n, 3, 3)
+    eye = torch.eye(3, dtype=params.dtype, device=params.device)
+    to_ref = eye + T_REF * a  # H(-T_REF): t0 -> t_ref
+    from_ref = eye - (1.0 - T_REF) * a  # H(1 - T_REF): t1 -> t_ref
+    singular = torch.linalg.det(from_ref).abs() < 1e-12
+    safe = torch.where(singular[:, None, None], eye, from_ref)
+    m = torch.linalg.inv(safe) @ to_ref  # [W, 3, 3]
+    m = m.view(n, *([1] * xs.dim()), 3, 3)
+    u, v = (xs - cx) / f, (ys - cy) / f
+    p = [u * m[..., i, 0] + v * m[..., i, 1] + m[..., i, 2] for i in range(3)]  # [W, ...] each
+    ok = (p[2] > 1e-8) & ~singular.view(n, *([1] * xs.dim()))
+    z = torch.where(ok, p[2], 1.0)
+    nan = torch.full_like(z, math.nan)
+    return torch.stack(
+        [torch.where(ok, cx + f * p[0] / z - xs, nan), torch.where(ok, cy + f * p[1] / z - ys, nan)], dim=-1
+    )

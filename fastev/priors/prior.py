@@ -32,8 +32,9 @@ from ..io_utils import write_npz
 from ..progress_bars import progress_bar
 from ..scene.events import EventStream
 from .anchors import anchor_windows, params_from_anchors
-from .cmax import T_REF, CMaxSettings, EventBatch, FitResult, fit_windows, flow_and_defined, param_count, window_iwe
+from .cmax import CMaxSettings, EventBatch, FitResult, fit_windows, param_count, window_flow, window_iwe
 from .epipolar import CameraMotion
+from .window_events import WindowEvents, event_ranges
 from .windows import Windows
 
 __all__ = [
@@ -237,8 +238,10 @@ def compute_motion_prior(
     n_win = len(windows)
     height, width = events.height, events.width
     k = param_count(s.model, s.grid)
-    ranges = _event_ranges(events, windows)
+    ranges = event_ranges(events, windows.t0, windows.t1)
     valid = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
+    ev = WindowEvents(events, dev)
+    split = s.polarity == "split"
 
     flow = np.zeros((n_win, height, width, 2), dtype=np.float16)
     density = np.zeros((n_win, height, width), dtype=np.uint16)
@@ -248,38 +251,42 @@ def compute_motion_prior(
     diverged = np.zeros(n_win, dtype=bool)
     refitted = np.zeros(n_win, dtype=bool)
 
-    for w in np.flatnonzero(~valid):
-        density[w] = np.minimum(events.counts(windows.t0[w], windows.t1[w]), 65535).astype(np.uint16)
+    per_chunk = _windows_per_chunk(s.batch_windows, height, width, dev)
+    few = np.flatnonzero(~valid)
+    for start in range(0, len(few), per_chunk):
+        ids = few[start : start + per_chunk]
+        density[ids] = _host_density(ev.gather(windows.t0[ids], windows.t1[ids], ranges[ids])[1])
 
     from_anchors, anchors = None, (0, 0.0)
     if s.anchor_frames > 0 and valid.any():
-        *from_anchors, anchors = _fit_anchors(events, windows, s, dev, progress, poses)
+        *from_anchors, anchors = _fit_anchors(ev, events, windows, s, dev, progress, poses)
         valid &= from_anchors[1]
+        anchor_params = torch.from_numpy(from_anchors[0]).to(dev)
     todo = np.flatnonzero(valid)
     bar = progress_bar(len(todo), "motion prior", "window", progress and len(todo) > 0)
-    for start in range(0, len(todo), s.batch_windows):
-        ids = todo[start : start + s.batch_windows]
-        batch, counts = _gather(events, windows, ranges, ids, dev, by_polarity=s.polarity == "split")
+    # many windows per chunk (final pass, refits, flow: every window on its own); fits of batch_windows each
+    for start in range(0, len(todo), per_chunk):
+        ids = todo[start : start + per_chunk]
+        batch, counts, offsets = ev.gather(windows.t0[ids], windows.t1[ids], ranges[ids], split)
         if from_anchors is None:
-            fit = _fit(batch, s, poses, windows, ids)
-            p = fit.params.detach().float()
-            diverged[ids] = fit.diverged.cpu().numpy()
+            p, div = _fit_in_batches(batch, offsets, s, poses, windows, ids)
+            diverged[ids] = div
         else:
-            p = torch.from_numpy(from_anchors[0][ids]).to(dev)
+            p = anchor_params[torch.from_numpy(ids).to(dev)]
             diverged[ids] = from_anchors[2][ids]
-        iwe_fit, g = _final_pass(batch, s, p)
+        iwe_fit, g = _final_pass(batch, s, p, offsets)
+        g = g.cpu().numpy()
         if from_anchors is not None:
-            p, iwe_fit, g = _refit_blurred(
-                events, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses
-            )
-        params[ids] = p.cpu().numpy()
-        iwe[ids] = np.minimum(iwe_fit, np.finfo(np.float16).max).astype(np.float16)
-        density[ids] = np.minimum(counts, 65535).astype(np.uint16)
-        gain[ids] = g
-        f, wild = _flow_unless_undefined(s, params[ids], counts)
+            p, iwe_fit, g = _refit_blurred(ev, windows, ranges, ids, s, dev, p, iwe_fit, g, diverged, refitted, poses)
+        f, wild = _flow_unless_undefined_tensor(s, p, counts)
+        gone = wild[:, None, None]
+        params[ids] = torch.where(wild[:, None], 0.0, p).cpu().numpy()
+        iwe[ids] = _host_float16(torch.where(gone, 0.0, iwe_fit))
+        density[ids] = _host_density(counts)
+        flow[ids] = _host_float16(torch.where(gone[..., None], 0.0, f))
+        wild = wild.cpu().numpy()
         valid[ids[wild]] = False
-        params[ids[wild]], gain[ids[wild]], iwe[ids[wild]], f[wild] = 0.0, np.nan, 0.0, 0.0
-        flow[ids] = f.astype(np.float16)
+        gain[ids] = np.where(wild, np.nan, g)
         bar.update(len(ids))
     bar.close()
     return MotionPrior(
@@ -317,52 +324,110 @@ def _motion_used(s: CMaxSettings, motion: CameraMotion | None, windows: Windows)
     return motion
 
 
+_CHUNK_PIXELS = {"cpu": 1 << 23, "cuda": 1 << 27}  # image pixels of windows the final pass and flow hold at a time
+
+
+def _windows_per_chunk(batch_windows: int, height: int, width: int, dev: torch.device) -> int:
+    """Windows per chunk of the final pass and the flow: as many as ``_CHUNK_PIXELS`` of images allow, a
+    multiple of ``batch_windows`` (so that a chunk holds whole fit batches), at least one batch."""
+    room = _CHUNK_PIXELS.get(dev.type, _CHUNK_PIXELS["cuda"]) // (height * width)
+    return batch_windows * max(1, room // batch_windows)
+
+
+def _host_float16(a: torch.Tensor) -> np.ndarray:
+    """``a`` as float16 on the host, values beyond float16's range clamped to it (converted on the device)."""
+    big = float(np.finfo(np.float16).max)
+    return a.to(torch.float32).clamp(-big, big).to(torch.float16).cpu().numpy()
+
+
+def _host_density(counts: torch.Tensor) -> np.ndarray:
+    """Per-pixel event counts [B, H, Wd] as uint16 on the host, saturating at 65535 (converted on the device)."""
+    return counts.clamp_max(65535).to(torch.uint16).cpu().numpy()
+
+
+def _flow_unless_undefined_tensor(
+    s: CMaxSettings,
+    params: torch.Tensor,  # [B, K] fitted motion
+    counts: torch.Tensor,  # [B, H, Wd] events per pixel
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(flow [B, H, Wd, 2] float32 px, wild [B] bool) on the device: a fit whose motion is undefined on the
+    window's own event pixels gives no prior (wild)."""
+    f, defined = window_flow(s.model, params, s.grid, counts.shape[1], counts.shape[2])
+    return f, ((~defined) & (counts > 0)).flatten(1).any(dim=1)
+
+
 def _flow_unless_undefined(
     s: CMaxSettings,
     params: np.ndarray,  # [B, K] fitted motion
     counts: np.ndarray,  # [B, H, Wd] events per pixel
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(flow [B, H, Wd, 2] px, wild [B] bool): a fit whose motion is undefined on the window's own event
-    pixels gives no prior (wild)."""
-    f, defined = flow_and_defined(s.model, params, s.grid, counts.shape[1], counts.shape[2])
-    return f, ((~defined) & (counts > 0)).any(axis=(1, 2))
+    """``_flow_unless_undefined_tensor`` on host arrays (the CPU): (flow [B, H, Wd, 2] float32 px, wild [B] bool)."""
+    params = np.asarray(params, dtype=np.float32)
+    f, wild = _flow_unless_undefined_tensor(s, torch.from_numpy(params), torch.from_numpy(np.asarray(counts) > 0))
+    return f.numpy(), wild.numpy()
+
+
+def _fit_in_batches(
+    batch: EventBatch,
+    offsets: np.ndarray,  # [B + 1] int64 host copy of batch.offsets
+    s: CMaxSettings,
+    poses: "_PoseLines | None",
+    windows: Windows,
+    ids: np.ndarray,  # [B] the batch's windows in ``windows``
+) -> tuple[torch.Tensor, np.ndarray]:
+    """The fits of ``batch``'s windows, ``s.batch_windows`` per ``fit_windows`` call: (params [B, K] float32 on
+    the device, diverged [B] bool)."""
+    params, diverged = [], []
+    for a in range(0, len(ids), s.batch_windows):
+        b = min(len(ids), a + s.batch_windows)
+        fit = _fit(batch.windows(a, b, offsets), s, poses, windows, ids[a:b])
+        params.append(fit.params.detach().float())
+        diverged.append(fit.diverged)
+    return torch.cat(params), torch.cat(diverged).cpu().numpy()
 
 
 def _refit_blurred(
-    events: EventStream,
+    events: WindowEvents,
     windows: Windows,
     ranges: np.ndarray,
     ids: np.ndarray,
     s: CMaxSettings,
     dev: torch.device,
     p: torch.Tensor,
-    iwe_fit: np.ndarray,
+    iwe_fit: torch.Tensor,
     g: np.ndarray,
     diverged: np.ndarray,
     refitted: np.ndarray,
     poses: "_PoseLines | None" = None,
-) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
     """Windows ``ids`` whose anchor motion ``p`` [B, K] left them blurrier than at rest (gain ``g`` [B] below
-    ``s.refit_below``): fit them on their own events, and keep that fit where it scores higher. Updates
-    ``diverged`` and ``refitted`` ([W] bool) in place; returns (p, iwe_fit [B, H, Wd], g) with the refits put in."""
+    ``s.refit_below``): fit them on their own events (``s.batch_windows`` per fit), and keep that fit where it
+    scores higher. ``ranges``: [W, 2] every window's events; ``iwe_fit`` [B, H, Wd] on the device. Updates
+    ``diverged`` and ``refitted`` ([W] bool) in place; returns (p, iwe_fit, g) with the refits put in."""
     worse = np.flatnonzero(g < s.refit_below)
     if worse.size == 0:
         return p, iwe_fit, g
-    sub, _ = _gather(events, windows, ranges, ids[worse], dev, by_polarity=s.polarity == "split")
-    fit = _fit(sub, s, poses, windows, ids[worse])
-    q = fit.params.detach().float()
-    iwe_q, g_q = _final_pass(sub, s, q)
-    better = g_q > g[worse]
-    take = worse[better]
-    p = p.clone()
-    p[torch.from_numpy(take).to(p.device)] = q[torch.from_numpy(np.flatnonzero(better)).to(q.device)]
-    iwe_fit[take], g[take] = iwe_q[better], g_q[better]
-    diverged[ids[take]] = fit.diverged.cpu().numpy()[better]
-    refitted[ids[take]] = True
+    p, iwe_fit, g = p.clone(), iwe_fit.clone(), g.copy()
+    for a in range(0, len(worse), s.batch_windows):
+        part = worse[a : a + s.batch_windows]
+        w = ids[part]
+        sub, _, offsets = events.gather(windows.t0[w], windows.t1[w], ranges[w], s.polarity == "split")
+        fit = _fit(sub, s, poses, windows, w)
+        q = fit.params.detach().float()
+        iwe_q, g_q = _final_pass(sub, s, q, offsets)
+        g_q = g_q.cpu().numpy()
+        better = g_q > g[part]
+        take = part[better]
+        put, got = (torch.from_numpy(i).to(dev) for i in (take, np.flatnonzero(better)))
+        p[put], iwe_fit[put] = q[got], iwe_q[got]
+        g[take] = g_q[better]
+        diverged[ids[take]] = fit.diverged.cpu().numpy()[better]
+        refitted[ids[take]] = True
     return p, iwe_fit, g
 
 
 def _fit_anchors(
+    ev: WindowEvents,
     events: EventStream,
     windows: Windows,
     s: CMaxSettings,
@@ -373,10 +438,10 @@ def _fit_anchors(
     """Fit the anchors of ``windows`` and carry their motion to the windows (``anchors.params_from_anchors``):
     (params [W, K] float32, has_prior [W] bool, diverged [W] bool, (anchor windows, seconds an anchor
     spans)). An anchor with fewer than ``min_events`` events, or whose motion is undefined on its event
-    pixels, is not used."""
+    pixels, is not used. ``ev``: ``events`` on the device."""
     anchors = anchor_windows(windows, s.anchor_frames, s.anchor_stride)
     aw = anchors.windows
-    ranges = _event_ranges(events, aw)
+    ranges = event_ranges(events, aw.t0, aw.t1)
     ok = (ranges[:, 1] - ranges[:, 0]) >= s.min_events
     params = np.zeros((len(aw), param_count(s.model, s.grid)), dtype=np.float32)
     diverged = np.zeros(len(aw), dtype=bool)
@@ -384,11 +449,13 @@ def _fit_anchors(
     bar = progress_bar(len(todo), "motion prior: anchors", "window", progress and len(todo) > 0)
     for start in range(0, len(todo), s.batch_windows):
         ids = todo[start : start + s.batch_windows]
-        batch, counts = _gather(events, aw, ranges, ids, dev, by_polarity=s.polarity == "split")
+        batch, counts, _ = ev.gather(aw.t0[ids], aw.t1[ids], ranges[ids], s.polarity == "split")
         fit = _fit(batch, s, poses, aw, ids)
-        params[ids] = fit.params.detach().float().cpu().numpy()
+        p = fit.params.detach().float()
+        wild = _flow_unless_undefined_tensor(s, p, counts)[1]
+        params[ids] = p.cpu().numpy()
         diverged[ids] = fit.diverged.cpu().numpy()
-        ok[ids[_flow_unless_undefined(s, params[ids], counts)[1]]] = False
+        ok[ids[wild.cpu().numpy()]] = False
         bar.update(len(ids))
     bar.close()
     span = float(np.median(aw.t1 - aw.t0)) if len(aw) else 0.0
@@ -426,16 +493,15 @@ def contrast_gain(
     """[W] float32 contrast gain (IWE variance after / at rest, sigma-smoothed, every event) of any
     motion ``params`` [W, K] (``settings.model``'s layout, as ``MotionPrior.params``) on ``windows``:
     the prior's objective, to score a fit against another motion (e.g. one fitted to ground truth)."""
-    batch, _ = _gather(events, windows, _event_ranges(events, windows), np.arange(len(windows)), torch.device(device))
-    p = torch.as_tensor(np.asarray(params, dtype=np.float32), device=batch.xs.device)
-    return _final_pass(batch, settings, p)[1]
+    dev = torch.device(device)
+    batch, _, offsets = WindowEvents(events, dev).gather(windows.t0, windows.t1, _event_ranges(events, windows))
+    p = torch.as_tensor(np.asarray(params, dtype=np.float32), device=dev)
+    return _final_pass(batch, settings, p, offsets)[1].cpu().numpy()
 
 
 def _event_ranges(events: EventStream, windows: Windows) -> np.ndarray:
     """[W, 2] int64 (first, end) indices of each window's events in the time-sorted stream."""
-    return np.array([events.index_range(a, b) for a, b in zip(windows.t0, windows.t1)], dtype=np.int64).reshape(
-        len(windows), 2
-    )
+    return event_ranges(events, windows.t0, windows.t1)
 
 
 def _gather(
@@ -445,71 +511,43 @@ def _gather(
     ids: np.ndarray,
     device: torch.device,
     by_polarity: bool = False,
-) -> tuple[EventBatch, np.ndarray]:
+) -> tuple[EventBatch, torch.Tensor]:
     """The events of windows ``ids``, grouped by window, as an EventBatch on ``device``, and their
-    per-pixel counts ([len(ids), H, Wd] int64). ``by_polarity``: inside each window the negative
-    events first (stable), with ``positive`` set, for the split-polarity objective."""
-    parts = [np.arange(ranges[w, 0], ranges[w, 1]) for w in ids]
-    if by_polarity:  # (window, polarity) ids stay sorted, so the CPU launches still split at their bounds
-        parts = [a[np.argsort(events.p[a] > 0, kind="stable")] for a in parts]
-    lengths = np.array([len(a) for a in parts], dtype=np.int64)
-    idx = np.concatenate(parts)
-    wid = np.repeat(np.arange(len(ids), dtype=np.int32), lengths)
-    t0 = windows.t0[ids][wid]
-    dur = (windows.t1[ids] - windows.t0[ids])[wid]
-    tau = ((events.t[idx] - t0) / dur - T_REF).astype(np.float32)
-    offsets = np.concatenate([[0], np.cumsum(lengths)])
-
-    def put(a: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.ascontiguousarray(a)).to(device)
-
-    hw = events.height * events.width
-    pix = wid.astype(np.int64) * hw + events.y[idx].astype(np.int64) * events.width + events.x[idx]
-    counts = np.bincount(pix, minlength=len(ids) * hw).reshape(len(ids), events.height, events.width)
-    jx, jy = _subpixel_jitter(idx)
-    batch = EventBatch(
-        xs=put(events.x[idx] + jx),
-        ys=put(events.y[idx] + jy),
-        tau=put(tau),
-        window_ids=put(wid),
-        offsets=put(offsets),
-        height=events.height,
-        width=events.width,
-        positive=put(events.p[idx] > 0) if by_polarity else None,
-    )
+    per-pixel counts ([len(ids), H, Wd] int64 on ``device``); ``WindowEvents.gather`` of a stream uploaded
+    for this call."""
+    ids = np.asarray(ids)
+    batch, counts, _ = WindowEvents(events, device).gather(windows.t0[ids], windows.t1[ids], ranges[ids], by_polarity)
     return batch, counts
 
 
-def _subpixel_jitter(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A fixed offset in [-0.5, 0.5) px per event (R2 low-discrepancy sequence of its index).
+def _launch_parts(offsets: np.ndarray, limit: int) -> list[tuple[int, int]]:
+    """Window ranges [a, b) of at most ``limit`` events each (or one window), in order, from a batch's
+    ``offsets`` [B + 1] (host)."""
+    n, parts, start = len(offsets) - 1, [], 0
+    while start < n:
+        stop = int(np.searchsorted(offsets, offsets[start] + limit, side="right")) - 1
+        stop = min(n, max(start + 1, stop))
+        parts.append((start, stop))
+        start = stop
+    return parts
 
-    Events are known to a pixel only. Voting them at the exact pixel centres would favour the
-    warp at rest (an unwarped event hits one pixel, a warped one splits over four); spreading them
-    over their pixel removes that bias. The offset depends on the event only, not on the batching.
-    """
-    jx = np.mod(0.5 + idx * 0.7548776662466927, 1.0) - 0.5
-    jy = np.mod(0.5 + idx * 0.5698402909980532, 1.0) - 0.5
-    return jx.astype(np.float32), jy.astype(np.float32)
 
-
-def _final_pass(batch: EventBatch, s: CMaxSettings, params: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """IWE after the fit ([B, H, Wd] float32) and contrast gain ([B], after / at rest), every event."""
-    n_win = batch.n_windows
-    iwe_fit = torch.zeros((n_win, batch.height, batch.width), device=params.device)
-    iwe_rest = torch.zeros_like(iwe_fit)
-    offsets = batch.offsets.cpu().numpy()
-    start = 0
+def _final_pass(
+    batch: EventBatch, s: CMaxSettings, params: torch.Tensor, offsets: np.ndarray | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """IWE after the fit ([B, H, Wd] float32) and contrast gain ([B], after / at rest), every event, on the
+    device. ``offsets``: a host copy of ``batch.offsets`` (else read from the device)."""
+    offsets = batch.offsets.cpu().numpy() if offsets is None else offsets
+    fit, rest = [], []
     with torch.no_grad():
-        while start < n_win:  # launches of at most _FINAL_EVENTS events (or one window)
-            stop = start + 1
-            while stop < n_win and offsets[stop + 1] - offsets[start] <= _FINAL_EVENTS:
-                stop += 1
-            part = batch.windows(start, stop)
-            iwe_fit[start:stop] = window_iwe(part, s, params[start:stop])
-            iwe_rest[start:stop] = window_iwe(part, s, None)
-            start = stop
+        for start, stop in _launch_parts(offsets, _FINAL_EVENTS):  # launches of at most _FINAL_EVENTS events
+            part = batch.windows(start, stop, offsets)
+            fit.append(window_iwe(part, s, params[start:stop]))
+            rest.append(window_iwe(part, s, None))
+        iwe_fit = fit[0] if len(fit) == 1 else torch.cat(fit)
+        iwe_rest = rest[0] if len(rest) == 1 else torch.cat(rest)
         gain = iwe_contrast(iwe_fit, s.sigma) / iwe_contrast(iwe_rest, s.sigma).clamp_min(1e-30)
-    return iwe_fit.cpu().numpy(), gain.cpu().numpy().astype(np.float32)
+    return iwe_fit, gain.float()
 
 
 # ----------------------------------------------------------------------------------- cache

@@ -1,0 +1,172 @@
+#!/usr/bin/env python3
+"""The motion prior's time by stage: the anchors' fit, the windows' derivation, the cache write.
+
+    python benchmarks/prior_time.py SCENE [--device auto] [--repeat N] [--count] [--cache-dir DIR]
+        [KEY=VALUE ...]
+
+Computes the prior of SCENE's training windows as ``fastev priors SCENE --images 0`` does (the scene's
+own cache is neither read nor written: the prior goes to ``--cache-dir``, a temporary folder by
+default), ``--repeat`` times, and prints a Markdown table of each stage's seconds per run: "anchors
+fit" (contrast maximisation of the anchor windows, ``priors.anchor_frames`` > 0), "windows derive"
+(each training window's motion from the anchors, its refit where the anchors blur it, its IWE, density
+and flow), "cache write" and the total. The first run includes the kernels' compilation or loading
+from Warp's cache. KEY=VALUE entries override the config (``priors.batch_windows=256``).
+
+``--count`` adds, per stage, the kernel launches (``fastev_kernels.testing.count_launches``) and the
+host synchronisations the stage would make on a GPU, counted on the torch calls that need one:
+values read on the host (``.item()``, ``bool()``, ``int()``, ``float()``, ``.tolist()``), copies to
+the host (``.cpu()``, ``.numpy()``), shapes that depend on values (a boolean mask's indexing,
+``nonzero``, ``repeat_interleave`` without ``output_size``, ``unique``) and copies to the device
+(``.to(device)``, ``torch.as_tensor(..., device=...)``); counted on any device, so a CPU run counts
+what a GPU would pay. Counting slows the run: its times are not the prior's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from torch.overrides import TorchFunctionMode
+
+from fastev.config import load_config
+from fastev.priors import prior as prior_mod
+from fastev.priors.epipolar import scene_motion
+from fastev.priors.scene_prior import scene_windows
+from fastev.scene import Scene
+from fastev_kernels import testing
+
+STAGES = ("anchors fit", "windows derive", "cache write")
+_SCALAR_READS = {"__bool__", "item", "__int__", "__float__", "__index__", "tolist"}
+_HOST_COPIES = {"cpu", "numpy"}
+_VALUE_SHAPES = {"nonzero", "masked_select", "unique", "unique_consecutive", "argwhere"}
+
+
+def _bool_index(args) -> bool:
+    """Whether a __getitem__ / __setitem__ index holds a bool tensor (its result's shape depends on values)."""
+    idx = args[1] if len(args) > 1 else None
+    parts = idx if isinstance(idx, tuple) else (idx,)
+    return any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts)
+
+
+class SyncCounter(TorchFunctionMode):
+    """Counts the torch calls that make the host wait for the device (see the module docstring)."""
+
+    def __init__(self):
+        super().__init__()
+        self.counts: collections.Counter = collections.Counter()
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        if name in _SCALAR_READS:
+            self.counts["read"] += 1
+        elif name in _HOST_COPIES:
+            self.counts["to host"] += 1
+        elif name in _VALUE_SHAPES or (name in ("__getitem__", "__setitem__") and _bool_index(args)):
+            self.counts["value shape"] += 1
+        elif name == "repeat_interleave" and isinstance(
+            args[1] if len(args) > 1 else kwargs.get("repeats"), torch.Tensor
+        ):
+            self.counts["value shape"] += kwargs.get("output_size") is None
+        elif name == "to" and any(isinstance(a, (torch.device, str)) for a in (*args[1:], kwargs.get("device"))):
+            self.counts["to device"] += 1
+        elif name == "as_tensor" and kwargs.get("device") is not None:
+            self.counts["to device"] += 1
+        return func(*args, **kwargs)
+
+
+class Stages:
+    """Seconds, launches and syncs per stage of one prior (the stage functions wrapped while it runs)."""
+
+    def __init__(self, device: str, count: bool):
+        self.device, self.count = device, count
+        self.seconds: dict[str, float] = collections.defaultdict(float)
+        self.launches: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+        self.syncs: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+
+    def _sync(self) -> None:
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        self._sync()
+        with contextlib.ExitStack() as stack:
+            launches = stack.enter_context(testing.count_launches()) if self.count else None
+            counter = stack.enter_context(SyncCounter()) if self.count else None
+            start = time.perf_counter()
+            yield
+            self._sync()
+            self.seconds[name] += time.perf_counter() - start
+        if self.count:
+            self.launches[name].update(launches)
+            self.syncs[name].update(counter.counts)
+
+    def wrap(self, name: str, fn):
+        def run(*args, **kwargs):
+            with self.stage(name):
+                return fn(*args, **kwargs)
+
+        return run
+
+
+def one_prior(scene_dir: Path, cfg: dict, device: str, cache_dir: Path, count: bool) -> Stages:
+    """Compute the prior once, timing its stages ("windows derive": the total less the others)."""
+    scene = Scene.load(scene_dir, load_gt=False)
+    windows = scene_windows(scene, cfg["train"])
+    motion = scene_motion(scene)
+    st = Stages(device, count)
+    originals = prior_mod._fit_anchors, prior_mod._save
+    prior_mod._fit_anchors, prior_mod._save = st.wrap("anchors fit", originals[0]), st.wrap("cache write", originals[1])
+    try:
+        for old in cache_dir.glob("priors/motion_*.npz"):
+            old.unlink()
+        with st.stage("total"):
+            prior_mod.load_or_compute_prior(cache_dir, scene.events, windows, cfg["priors"], device, False, motion)
+    finally:
+        prior_mod._fit_anchors, prior_mod._save = originals
+    st.seconds["windows derive"] = st.seconds["total"] - st.seconds["anchors fit"] - st.seconds["cache write"]
+    if count:
+        st.launches["windows derive"] = st.launches["total"] - st.launches["anchors fit"] - st.launches["cache write"]
+        st.syncs["windows derive"] = st.syncs["total"] - st.syncs["anchors fit"] - st.syncs["cache write"]
+    return st
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("scene", type=Path)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--count", action="store_true", help="count kernel launches and host syncs per stage")
+    p.add_argument("--cache-dir", type=Path, default=None, help="folder for the prior's cache (default: temporary)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
+    a = p.parse_args(argv)
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
+    cfg = load_config(overrides=a.overrides)
+    with tempfile.TemporaryDirectory() as tmp:
+        cache_dir = a.cache_dir or Path(tmp)
+        runs = [one_prior(a.scene, cfg, device, cache_dir, a.count) for _ in range(a.repeat)]
+    print(f"scene {a.scene}, device {device}, torch threads {torch.get_num_threads()}")
+    header = "| stage | " + " | ".join(f"run {i + 1} (s)" for i in range(len(runs))) + " | median (s) |"
+    print(header + "\n|---|" + "---|" * (len(runs) + 1))
+    for name in (*STAGES, "total"):
+        secs = [r.seconds[name] for r in runs]
+        print(f"| {name} | " + " | ".join(f"{s:.2f}" for s in secs) + f" | {statistics.median(secs):.2f} |")
+    if a.count:
+        last = runs[-1]
+        print("\n| stage | kernel launches | host syncs | syncs by kind |\n|---|---|---|---|")
+        for name in (*STAGES, "total"):
+            kinds = ", ".join(f"{k} {v}" for k, v in sorted(last.syncs[name].items()))
+            print(f"| {name} | {sum(last.launches[name].values())} | {sum(last.syncs[name].values())} | {kinds} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""The motion prior's batched paths: every window's events gathered at once, and the flow on tensors,
+held against the per-window numpy construction they replace. CPU, tiny streams."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fastev.priors.cmax import T_REF, flow_and_defined, param_count
+from fastev.priors.window_events import WindowEvents, event_ranges, subpixel_jitter
+from fastev.scene.events import EventStream
+
+W, H = 12, 9
+
+
+def _stream(n=3000, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, 1.0, n))
+    return EventStream.from_arrays(
+        rng.integers(0, W, n), rng.integers(0, H, n), t, rng.choice([-1, 1], n), width=W, height=H
+    )
+
+
+@pytest.mark.parametrize("by_polarity", [False, True])
+def test_gather_equals_the_per_window_construction(by_polarity):
+    ev = _stream()
+    t0 = np.array([0.0, 0.1, 0.35, 0.9, 0.5])  # overlapping, out of order, one empty at the end
+    t1 = np.array([0.2, 0.4, 0.6, 0.9, 0.75])
+    ranges = event_ranges(ev, t0, t1)
+    assert ranges.tolist() == [list(ev.index_range(a, b)) for a, b in zip(t0, t1)]
+    batch, counts, offsets = WindowEvents(ev, torch.device("cpu")).gather(t0, t1, ranges, by_polarity)
+    for w in range(len(t0)):
+        idx = np.arange(*ranges[w])
+        if by_polarity:
+            idx = idx[np.argsort(ev.p[idx] > 0, kind="stable")]
+        a, b = offsets[w], offsets[w + 1]
+        jx, jy = subpixel_jitter(idx)
+        np.testing.assert_array_equal(batch.xs[a:b].numpy(), ev.x[idx] + jx)
+        np.testing.assert_array_equal(batch.ys[a:b].numpy(), ev.y[idx] + jy)
+        tau = ((ev.t[idx] - t0[w]) / (t1[w] - t0[w]) - T_REF).astype(np.float32)
+        np.testing.assert_array_equal(batch.tau[a:b].numpy(), tau)
+        assert (batch.window_ids[a:b].numpy() == w).all()
+        want = np.zeros((H, W), dtype=np.int64)
+        np.add.at(want, (ev.y[idx], ev.x[idx]), 1)
+        np.testing.assert_array_equal(counts[w].numpy(), want)
+        if by_polarity:
+            np.testing.assert_array_equal(batch.positive[a:b].numpy(), ev.p[idx] > 0)
+    assert batch.offsets.tolist() == offsets.tolist() and offsets[-1] > 0
+
+
+def _homography_flow_loop(h, height, width):
+    """The content's displacement at each pixel under one homography velocity h [8], by the formula of the
+    module docstring, pixel by pixel (NaN where undefined)."""
+    f, cx, cy = max(width, height), width / 2, height / 2
+    a = np.array([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], 0.0]])
+    from_ref = np.eye(3) - (1 - T_REF) * a
+    m = np.linalg.inv(from_ref) @ (np.eye(3) + T_REF * a)
+    out = np.full((height, width, 2), np.nan)
+    for y in range(height):
+        for x in range(width):
+            p = m @ [(x - cx) / f, (y - cy) / f, 1.0]
+            if p[2] > 1e-8:
+                out[y, x] = (cx + f * p[0] / p[2] - x, cy + f * p[1] / p[2] - y)
+    return out
+
+
+def test_homography_flow_of_every_window_at_once_equals_each_windows_map():
+    rng = np.random.default_rng(1)
+    params = rng.normal(0, 0.3, (4, 8))
+    params[3] = 0.0
+    params[3, [0, 4]] = 2.0  # from_ref singular: undefined everywhere
+    flow, defined = flow_and_defined("homography", params, (1, 1), H, W)
+    assert not defined[3].any() and defined[:3].any()
+    for w in range(3):
+        want = _homography_flow_loop(params[w], H, W)
+        ok = np.isfinite(want).all(axis=-1) & ((want**2).sum(axis=-1) <= max(H, W) ** 2)
+        np.testing.assert_array_equal(defined[w], ok)
+        np.testing.assert_allclose(flow[w][ok], want[ok], atol=1e-4)
+
+
+def test_patch_flow_reads_the_patch_of_the_content_at_the_reference_time():
+    rows, cols = 3, 4
+    rng = np.random.default_rng(2)
+    params = rng.normal(0, 3, (2, param_count("patch_flow", (rows, cols))))
+    flow, _ = flow_and_defined("patch_flow", params, (rows, cols), H, W)
+    for w in range(2):
+        for y, x in ((0, 0), (4, 7), (8, 11), (5, 2)):
+            r = int(np.clip(np.floor((y + T_REF * params[w, 1]) * rows / H), 0, rows - 1))
+            c = int(np.clip(np.floor((x + T_REF * params[w, 0]) * cols / W), 0, cols - 1))
+            np.testing.assert_allclose(flow[w, y, x], params[w, 2 + 2 * (r * cols + c) :][:2], atol=1e-6)

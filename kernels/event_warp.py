@@ -51,6 +51,7 @@ one launch per torch CPU thread, run concurrently (the same votes, so the same r
 
 from __future__ import annotations
 
+import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
 
@@ -753,18 +754,25 @@ def _gaussian_1d(sigma: float, dtype: torch.dtype, device: torch.device) -> Tens
     return k / k.sum()
 
 
-def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
+@functools.lru_cache(maxsize=64)
+def _gaussian_taps(sigma: float, dtype: torch.dtype) -> tuple[float, ...]:
+    """``_gaussian_1d``'s taps as host numbers: the shifted sums read them on the host, so an IWE on a GPU
+    costs no device sync per blur."""
+    return tuple(_gaussian_1d(sigma, dtype, torch.device("cpu")).tolist())
+
+
+def _blur_axis(img: Tensor, k: Tensor | tuple[float, ...], dim: int) -> Tensor:
     """Zero-padded 1-D convolution of ``img`` [W, H, Wd] along ``dim`` (1 or 2) by shifted sums.
 
     Measured on CPU: 12x faster than ``conv2d`` with a 1 x n kernel on single-channel images, and
     as fast on GPU (memory bound); it accumulates in place (no temporary per tap), and each tap adds
     only the overlap of the image and its shifted copy (no padded copy: that was a quarter of the
-    blur's time on the CPU). ``k`` [n] holds the taps (n odd): ``out[j] = sum_i k[i] img[j + i - r]``,
-    zero outside the image.
+    blur's time on the CPU). ``k`` [n] holds the taps (n odd; a tensor or host numbers):
+    ``out[j] = sum_i k[i] img[j + i - r]``, zero outside the image.
     """
-    r = (k.numel() - 1) // 2
+    taps = k.tolist() if isinstance(k, Tensor) else list(k)
+    r = (len(taps) - 1) // 2
     n = img.shape[dim]
-    taps = k.tolist()
     out = img * taps[r]
     for i, tap in enumerate(taps):
         o = i - r  # out[j] += tap * img[j + o] where 0 <= j + o < n
@@ -777,7 +785,7 @@ def _blur_axis(img: Tensor, k: Tensor, dim: int) -> Tensor:
     return out
 
 
-def _smooth(img: Tensor, k: Tensor | None) -> Tensor:
+def _smooth(img: Tensor, k: Tensor | tuple[float, ...] | None) -> Tensor:
     """The separable Gaussian of ``iwe_contrast`` on [W, H, Wd] (``k`` None: none)."""
     return img if k is None else _blur_axis(_blur_axis(img, k, 2), k, 1)
 
@@ -879,14 +887,14 @@ def iwe_contrast(
     _check_contrast_inputs(iwe, sigma, mask)
     if force_reference():
         return _iwe_contrast_reference(iwe, sigma, mask)
-    k = _gaussian_1d(sigma, iwe.dtype, iwe.device) if sigma > 0 else None
+    k = _gaussian_taps(float(sigma), iwe.dtype) if sigma > 0 else None
     return _SmoothedVariance.apply(iwe, k, None if mask is None else mask.detach())
 
 
 def _iwe_contrast_reference(iwe: Tensor, sigma: float = 1.0, mask: Tensor | None = None) -> Tensor:
     """``iwe_contrast`` by plain autograd (the same math)."""
     _check_contrast_inputs(iwe, sigma, mask)
-    img = _smooth(iwe, _gaussian_1d(sigma, iwe.dtype, iwe.device) if sigma > 0 else None)
+    img = _smooth(iwe, _gaussian_taps(float(sigma), iwe.dtype) if sigma > 0 else None)
     if mask is None:
         return img.var(dim=(1, 2), unbiased=False)
     m = mask.to(img.dtype).expand_as(img)

@@ -3,15 +3,27 @@ held against the per-window numpy construction they replace. CPU, tiny streams."
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
-from fastev.priors.cmax import T_REF, flow_and_defined, param_count
+from fastev.priors.cmax import T_REF, CMaxSettings, FitResult, ascend, fit_windows, flow_and_defined, param_count
 from fastev.priors.window_events import WindowEvents, event_ranges, subpixel_jitter
 from fastev.scene.events import EventStream
 
 W, H = 12, 9
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # tiny tensors: more threads only spin against each other; one thread also has no CPU launch split
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _stream(n=3000, seed=0):
@@ -89,3 +101,74 @@ def test_patch_flow_reads_the_patch_of_the_content_at_the_reference_time():
             r = int(np.clip(np.floor((y + T_REF * params[w, 1]) * rows / H), 0, rows - 1))
             c = int(np.clip(np.floor((x + T_REF * params[w, 0]) * cols / W), 0, cols - 1))
             np.testing.assert_allclose(flow[w, y, x], params[w, 2 + 2 * (r * cols + c) :][:2], atol=1e-6)
+
+
+def test_groups_of_rows_stop_as_their_own_ascents_would():
+    peaks = torch.tensor([1.0, 1.2, 3.0, 2.5, 0.5])  # rows 2-3 (group 1) take longer to settle
+    groups = torch.tensor([0, 0, 1, 1, 2])
+    calls = []
+
+    def objective_of(rows):
+        def objective(theta):
+            calls.append(len(rows))
+            return 20.0 - (theta[:, 0] - peaks[rows]) ** 2
+
+        return objective
+
+    kw = dict(steps=100, lr=torch.tensor([0.1]), stop_tol=1e-4)
+    together = ascend(objective_of(torch.arange(5)), torch.zeros(5, 1), groups=groups, **kw)
+    steps_together = len(calls)
+    alone, steps_alone = [], []
+    for g in range(3):
+        rows = torch.nonzero(groups == g)[:, 0]
+        calls.clear()
+        alone.append(ascend(objective_of(rows), torch.zeros(len(rows), 1), **kw))
+        steps_alone.append(len(calls))
+    assert steps_alone[0] < steps_alone[1] and steps_alone[2] < steps_alone[1]  # the groups stop apart
+    assert steps_together == max(steps_alone)  # one launch per step for all, until the last group stops
+    for got, want in zip(together, alone_joined := [torch.cat(parts) for parts in zip(*alone)]):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    ungrouped = ascend(objective_of(torch.arange(5)), torch.zeros(5, 1), **kw)[0]
+    assert not torch.equal(ungrouped, alone_joined[0])  # group 0 ascends further when it must wait for group 1
+
+
+class _HostReads(TorchFunctionMode):
+    """Counts the torch calls that make the host wait for a GPU: values read on the host and copies to it."""
+
+    names = {"__bool__", "item", "__int__", "__float__", "__index__", "tolist", "cpu", "numpy"}
+
+    def __init__(self):
+        super().__init__()
+        self.n = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.n += getattr(func, "__name__", "") in self.names
+        return func(*args, **(kwargs or {}))
+
+
+def _fit_reads(n_windows: int, iterations: int, groups: int) -> tuple[int, FitResult]:
+    ev = _stream(n=400 * n_windows, seed=3)
+    edges = np.linspace(0.0, 1.0, n_windows + 1)
+    t0, t1 = edges[:-1], edges[1:]
+    batch, _, _ = WindowEvents(ev, torch.device("cpu")).gather(t0, t1, event_ranges(ev, t0, t1))
+    batch.groups = torch.arange(n_windows) * groups // n_windows
+    s = dataclasses.replace(
+        CMaxSettings.defaults(),
+        model="grid_flow",
+        grid_nodes=(5, 5),
+        iterations=iterations,
+        multi_start=3,
+        stop_tol=0.0,
+    )
+    with _HostReads() as reads:
+        fit = fit_windows(batch, s)
+    return reads.n, fit
+
+
+def test_the_fit_reads_the_host_as_often_for_any_number_of_windows_and_steps():
+    _fit_reads(1, 1, 1)  # once first: what is built once per process (the blur's taps) is not counted
+    few, fit_few = _fit_reads(2, 4, 1)
+    many, fit_many = _fit_reads(9, 8, 3)
+    assert few == many, (few, many)  # no host work per window, per group or per ascent step
+    assert few < 40
+    assert fit_many.params.shape == (9, param_count("grid_flow", (5, 5))) and torch.isfinite(fit_many.params).all()

@@ -68,6 +68,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fastev_kernels import value_checks
 from fastev_kernels.event_warp import MODELS, grid_axis_stencil, grid_node_weights, iwe_contrast, warp_events
 
 from ..errors import InputError
@@ -266,7 +267,10 @@ class EventBatch:
     window durations ((t - t0) / (t1 - t0) - T_REF); window_ids: [N] int32 in [0, n_windows);
     offsets: [n_windows + 1] int64 start of each window's run (window b owns the events
     offsets[b]:offsets[b + 1]); positive: [N] bool polarity > 0 of each event, or None (inside a
-    window the negative events come first, so that (window, polarity) ids stay sorted).
+    window the negative events come first, so that (window, polarity) ids stay sorted); groups:
+    [n_windows] int64 non-decreasing, or None (one group): the windows of a group end each ascent stage
+    early together, as a batch of their own would (``ascend``), so that fitting several batches in one
+    launch gives each the result it gets alone.
     """
 
     xs: Tensor
@@ -277,9 +281,13 @@ class EventBatch:
     height: int
     width: int
     positive: Tensor | None = None
+    groups: Tensor | None = None
 
     def _take(self, sel) -> Tensor | None:
         return None if self.positive is None else self.positive[sel]
+
+    def _groups(self, sel) -> Tensor | None:
+        return None if self.groups is None else self.groups[sel]
 
     @property
     def n_windows(self) -> int:
@@ -318,6 +326,7 @@ class EventBatch:
             self.height,
             self.width,
             self._take(keep),
+            self.groups,
         )
 
     def windows(self, start: int, stop: int, host_offsets: np.ndarray | None = None) -> "EventBatch":
@@ -334,6 +343,7 @@ class EventBatch:
             self.height,
             self.width,
             self._take(slice(a, b)),
+            self._groups(slice(start, stop)),
         )
 
     def select(self, keep: Tensor) -> "EventBatch":
@@ -352,6 +362,7 @@ class EventBatch:
             self.height,
             self.width,
             self._take(sel),
+            self._groups(keep),
         )
 
     def translated(self, trans: Tensor) -> "EventBatch":
@@ -366,6 +377,7 @@ class EventBatch:
             self.height,
             self.width,
             self.positive,
+            self.groups,
         )
 
     def patch_crops(self, patch_grid: tuple[int, int]) -> "EventBatch":
@@ -395,6 +407,7 @@ class EventBatch:
             int(math.ceil(2 * ph)),
             int(math.ceil(2 * pw)),
             self._take(order),
+            None if self.groups is None else self.groups.repeat_interleave(rows * cols),
         )
 
     def at_scale(self, scale: float) -> tuple[Tensor, Tensor, int, int]:
@@ -422,6 +435,7 @@ def ascend(
     active: Tensor | None = None,
     isotropic: bool = False,
     stop_tol: float = 0.0,
+    groups: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Maximise ``objective(theta)`` ([B] positive values, one per row of ``theta`` [B, K]) by Adam.
 
@@ -434,7 +448,10 @@ def ascend(
     and marked diverged, as is a row whose last value fell below ``COLLAPSE`` x its best.
     ``stop_tol`` > 0 ends the ascent early once no row's best value has risen by more than that
     fraction over the last ``_STOP_WINDOW`` steps (rows share the objective's launches, so all
-    must have settled).
+    must have settled). ``groups`` ([B] int64, non-decreasing; None: one group): each group stops on its
+    own rows' settling, its rows then frozen as if its ascent had ended there (each group gets the result
+    of an ascent of its rows alone), the loop ending once all have; the stop is decided on the device,
+    and one look every ``_STOP_EVERY`` steps is the only host synchronisation.
     """
     theta = theta.detach().clone()
     best = theta.clone()
@@ -446,23 +463,35 @@ def ascend(
     b1, b2 = _ADAM_BETAS
     last_val = best_val
     window_best = []  # best_val every _STOP_EVERY steps, for the early stop
+    # dense group ids 0.. from the sorted ones (no host look at their values)
+    dense = None if groups is None else torch.cat([groups.new_zeros(1), torch.cumsum(groups.diff() != 0, 0)])
+    stopped = torch.zeros_like(frozen)  # rows whose group's ascent has ended
     for i in range(steps):
         if stop_tol > 0 and i % _STOP_EVERY == 0:
             window_best.append(best_val)
             back = _STOP_WINDOW // _STOP_EVERY
             then = window_best[-1 - back] if len(window_best) > back else None
-            if then is not None and bool((torch.isfinite(then) & (best_val - then <= stop_tol * then.abs())).all()):
-                break
+            if then is not None:
+                settled = torch.isfinite(then) & (best_val - then <= stop_tol * then.abs())
+                if dense is None:
+                    stopped = settled.all().expand_as(settled)
+                else:
+                    unsettled = torch.zeros(dense.shape[0], device=dense.device).index_add_(
+                        0, dense, (~settled).float()
+                    )
+                    stopped = stopped | (unsettled[dense] == 0)
+                if bool(stopped.all()):
+                    break
         th = theta.clone().requires_grad_(True)
         val = objective(th)
         (grad,) = torch.autograd.grad(val.sum(), th)
         val = val.detach()
         ok = torch.isfinite(val) & torch.isfinite(grad).all(dim=1) & torch.isfinite(theta).all(dim=1)
-        frozen |= ~ok
-        better = ~frozen & (val > best_val)
+        frozen |= ~ok & ~stopped
+        better = ~frozen & ~stopped & (val > best_val)
         best = torch.where(better[:, None], theta, best)
         best_val = torch.where(better, val, best_val)
-        last_val = torch.where(frozen, torch.full_like(val, math.nan), val)
+        last_val = torch.where(stopped, last_val, torch.where(frozen, torch.full_like(val, math.nan), val))
         if i == steps - 1:
             break
         grad = torch.where(move & ~frozen[:, None], grad, torch.zeros_like(grad))
@@ -473,7 +502,7 @@ def ascend(
         vh = v / (1 - b2 ** (i + 1))
         decay = _LR_FLOOR + (1 - _LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * i / max(1, steps - 2)))
         theta = theta + (lr * decay) * mh / (torch.sqrt(vh) + _ADAM_EPS)
-        theta = torch.where(frozen[:, None], best, theta)
+        theta = torch.where(frozen[:, None], best, torch.where(stopped[:, None], th.detach(), theta))
     collapsed = torch.isfinite(last_val) & (last_val < COLLAPSE * best_val)
     return best, best_val, frozen | collapsed
 
@@ -505,9 +534,10 @@ def _objective(
 
     def contrast(theta: Tensor) -> Tensor:
         params = (theta * kscale).repeat_interleave(2, dim=0) if split else theta * kscale
-        iwe = warp_events(
-            xs, ys, batch.tau, ones, ids, params.contiguous(), model=model, height=h, width=w, patch_grid=patch_grid
-        )
+        with value_checks(False):  # ids and weights built here, valid by construction: no host sync per step
+            iwe = warp_events(
+                xs, ys, batch.tau, ones, ids, params.contiguous(), model=model, height=h, width=w, patch_grid=patch_grid
+            )
         c = iwe_contrast(iwe, sigma)
         return c.view(-1, 2).sum(dim=1) if split else c
 
@@ -560,6 +590,7 @@ def _stage(
             active=active,
             isotropic=model != "homography",
             stop_tol=s.stop_tol,
+            groups=batch.groups,
         )
         diverged |= bad
     return theta, diverged, gain

@@ -375,15 +375,25 @@ def _fit_in_batches(
     windows: Windows,
     ids: np.ndarray,  # [B] the batch's windows in ``windows``
 ) -> tuple[torch.Tensor, np.ndarray]:
-    """The fits of ``batch``'s windows, ``s.batch_windows`` per ``fit_windows`` call: (params [B, K] float32 on
-    the device, diverged [B] bool)."""
-    params, diverged = [], []
-    for a in range(0, len(ids), s.batch_windows):
-        b = min(len(ids), a + s.batch_windows)
-        fit = _fit(batch.windows(a, b, offsets), s, poses, windows, ids[a:b])
-        params.append(fit.params.detach().float())
-        diverged.append(fit.diverged)
-    return torch.cat(params), torch.cat(diverged).cpu().numpy()
+    """The fits of ``batch``'s windows, ``s.batch_windows`` per group (``_grouped_fit``): (params [B, K] float32
+    on the device, diverged [B] bool)."""
+    fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, windows, ids)
+    return fit.params.detach().float(), fit.diverged.cpu().numpy()
+
+
+def _grouped_fit(
+    batch: EventBatch,
+    positions: np.ndarray,  # [B] int64 each window's place in the run of windows being fitted
+    s: CMaxSettings,
+    poses: "_PoseLines | None",
+    windows: Windows,
+    ids: np.ndarray,  # [B] the batch's windows in ``windows``
+) -> FitResult:
+    """One ``fit_windows`` of all of ``batch``'s windows, those of each ``s.batch_windows`` consecutive
+    ``positions`` a group (``EventBatch.groups``): the result each batch of ``batch_windows`` gets fitted
+    alone, in one launch per ascent step for all."""
+    batch.groups = torch.from_numpy(np.asarray(positions, dtype=np.int64) // s.batch_windows).to(batch.xs.device)
+    return _fit(batch, s, poses, windows, ids)
 
 
 def _refit_blurred(
@@ -408,21 +418,20 @@ def _refit_blurred(
     if worse.size == 0:
         return p, iwe_fit, g
     p, iwe_fit, g = p.clone(), iwe_fit.clone(), g.copy()
-    for a in range(0, len(worse), s.batch_windows):
-        part = worse[a : a + s.batch_windows]
-        w = ids[part]
-        sub, _, offsets = events.gather(windows.t0[w], windows.t1[w], ranges[w], s.polarity == "split")
-        fit = _fit(sub, s, poses, windows, w)
-        q = fit.params.detach().float()
-        iwe_q, g_q = _final_pass(sub, s, q, offsets)
-        g_q = g_q.cpu().numpy()
-        better = g_q > g[part]
-        take = part[better]
-        put, got = (torch.from_numpy(i).to(dev) for i in (take, np.flatnonzero(better)))
-        p[put], iwe_fit[put] = q[got], iwe_q[got]
-        g[take] = g_q[better]
-        diverged[ids[take]] = fit.diverged.cpu().numpy()[better]
-        refitted[ids[take]] = True
+    w = ids[worse]
+    sub, _, offsets = events.gather(windows.t0[w], windows.t1[w], ranges[w], s.polarity == "split")
+    # grouped by the batch_windows run of ``ids`` each came from, as when every run was refitted alone
+    fit = _grouped_fit(sub, worse, s, poses, windows, w)
+    q = fit.params.detach().float()
+    iwe_q, g_q = _final_pass(sub, s, q, offsets)
+    g_q = g_q.cpu().numpy()
+    better = g_q > g[worse]
+    take = worse[better]
+    put, got = (torch.from_numpy(i).to(dev) for i in (take, np.flatnonzero(better)))
+    p[put], iwe_fit[put] = q[got], iwe_q[got]
+    g[take] = g_q[better]
+    diverged[ids[take]] = fit.diverged.cpu().numpy()[better]
+    refitted[ids[take]] = True
     return p, iwe_fit, g
 
 
@@ -447,10 +456,11 @@ def _fit_anchors(
     diverged = np.zeros(len(aw), dtype=bool)
     todo = np.flatnonzero(ok)
     bar = progress_bar(len(todo), "motion prior: anchors", "window", progress and len(todo) > 0)
-    for start in range(0, len(todo), s.batch_windows):
-        ids = todo[start : start + s.batch_windows]
+    per_chunk = _windows_per_chunk(s.batch_windows, events.height, events.width, dev)
+    for start in range(0, len(todo), per_chunk):
+        ids = todo[start : start + per_chunk]
         batch, counts, _ = ev.gather(aw.t0[ids], aw.t1[ids], ranges[ids], s.polarity == "split")
-        fit = _fit(batch, s, poses, aw, ids)
+        fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, aw, ids)
         p = fit.params.detach().float()
         wild = _flow_unless_undefined_tensor(s, p, counts)[1]
         params[ids] = p.cpu().numpy()

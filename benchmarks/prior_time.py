@@ -18,7 +18,9 @@ values read on the host (``.item()``, ``bool()``, ``int()``, ``float()``, ``.tol
 the host (``.cpu()``, ``.numpy()``), shapes that depend on values (a boolean mask's indexing,
 ``nonzero``, ``repeat_interleave`` without ``output_size``, ``unique``) and copies to the device
 (``.to(device)``, ``torch.as_tensor(..., device=...)``); counted on any device, so a CPU run counts
-what a GPU would pay. Counting slows the run: its times are not the prior's.
+what a GPU would pay. On the CPU ``--count`` runs on one torch thread: a CPU launch split over threads
+reads window bounds on the host, which a GPU launch does not. Counting slows the run: its times are not
+the prior's.
 """
 
 from __future__ import annotations
@@ -149,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     a = p.parse_args(argv)
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
+    if a.count and device == "cpu":
+        torch.set_num_threads(1)
     cfg = load_config(overrides=a.overrides)
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = a.cache_dir or Path(tmp)

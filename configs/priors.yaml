@@ -23,7 +23,7 @@ max_events: 200000        # events per window used by the optimiser (strided sub
 coarse_thinning: 2.0      # levels at scale s < 1 fit on every round(s^-p)-th event (p = this; 0: all), >= 2000 a window
 stop_tol: 0.003           # a batch's ascent stage stops early once no window's best contrast rose by more than this
                           # fraction in 10 steps (0: all iterations; stopping saves time at the same flow error)
-batch_windows: 64         # windows per kernel launch (does not change the result)
+batch_windows: 64         # windows whose ascent stops early together (stop_tol); many such groups share each launch
 polarity: together        # together (one image of warped events per window) | split (one per polarity, contrasts summed)
 anchor_frames: 20         # 0: fit every training window itself; A > 0: fit windows of A frames ("anchors") and give
                           # each training window the integral of their velocities over its span

@@ -135,7 +135,8 @@ class CMaxSettings:
     levels: at most this many pyramid levels (3: 1/4, 1/2, 1 resolution).
     max_events: events per window the optimiser uses (a fixed-stride subsample above that); the
         density and the final IWE always use every event.
-    batch_windows: windows per launch (does not change the result).
+    batch_windows: windows whose ascent stages end early together (``stop_tol``); many such groups share each
+        launch (the result changes only within the stop's tolerance).
     coarse_thinning: the window's translation and homography fit a pyramid level at scale s < 1 on
         every round(s**-p)-th event of a window (p = coarse_thinning; 0: all events), never fewer
         than 2000 per window (patches and grid nodes always use all).

@@ -264,13 +264,14 @@ def compute_motion_prior(
         anchor_params = torch.from_numpy(from_anchors[0]).to(dev)
     todo = np.flatnonzero(valid)
     bar = progress_bar(len(todo), "motion prior", "window", progress and len(todo) > 0)
-    # many windows per chunk (final pass, refits, flow: every window on its own); fits of batch_windows each
+    # many windows per chunk: one fit (in groups of batch_windows), final pass, refit and flow for all
     for start in range(0, len(todo), per_chunk):
         ids = todo[start : start + per_chunk]
         batch, counts, offsets = ev.gather(windows.t0[ids], windows.t1[ids], ranges[ids], split)
         if from_anchors is None:
-            p, div = _fit_in_batches(batch, offsets, s, poses, windows, ids)
-            diverged[ids] = div
+            fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, windows, ids)
+            p = fit.params.detach().float()
+            diverged[ids] = fit.diverged.cpu().numpy()
         else:
             p = anchor_params[torch.from_numpy(ids).to(dev)]
             diverged[ids] = from_anchors[2][ids]
@@ -328,8 +329,8 @@ _CHUNK_PIXELS = {"cpu": 1 << 23, "cuda": 1 << 27}  # image pixels of windows the
 
 
 def _windows_per_chunk(batch_windows: int, height: int, width: int, dev: torch.device) -> int:
-    """Windows per chunk of the final pass and the flow: as many as ``_CHUNK_PIXELS`` of images allow, a
-    multiple of ``batch_windows`` (so that a chunk holds whole fit batches), at least one batch."""
+    """Windows per chunk (one fit, final pass and flow for all): as many as ``_CHUNK_PIXELS`` of images allow, a
+    multiple of ``batch_windows`` (so that a chunk holds whole groups of the fit), at least one group."""
     room = _CHUNK_PIXELS.get(dev.type, _CHUNK_PIXELS["cuda"]) // (height * width)
     return batch_windows * max(1, room // batch_windows)
 
@@ -365,20 +366,6 @@ def _flow_unless_undefined(
     params = np.asarray(params, dtype=np.float32)
     f, wild = _flow_unless_undefined_tensor(s, torch.from_numpy(params), torch.from_numpy(np.asarray(counts) > 0))
     return f.numpy(), wild.numpy()
-
-
-def _fit_in_batches(
-    batch: EventBatch,
-    offsets: np.ndarray,  # [B + 1] int64 host copy of batch.offsets
-    s: CMaxSettings,
-    poses: "_PoseLines | None",
-    windows: Windows,
-    ids: np.ndarray,  # [B] the batch's windows in ``windows``
-) -> tuple[torch.Tensor, np.ndarray]:
-    """The fits of ``batch``'s windows, ``s.batch_windows`` per group (``_grouped_fit``): (params [B, K] float32
-    on the device, diverged [B] bool)."""
-    fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, windows, ids)
-    return fit.params.detach().float(), fit.diverged.cpu().numpy()
 
 
 def _grouped_fit(

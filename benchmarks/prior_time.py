@@ -18,9 +18,9 @@ values read on the host (``.item()``, ``bool()``, ``int()``, ``float()``, ``.tol
 the host (``.cpu()``, ``.numpy()``), shapes that depend on values (a boolean mask's indexing,
 ``nonzero``, ``repeat_interleave`` without ``output_size``, ``unique``) and copies to the device
 (``.to(device)``, ``torch.as_tensor(..., device=...)``); counted on any device, so a CPU run counts
-what a GPU would pay. On the CPU ``--count`` runs on one torch thread: a CPU launch split over threads
-reads window bounds on the host, which a GPU launch does not. Counting slows the run: its times are not
-the prior's.
+what a GPU would pay. On the CPU ``--count`` takes the GPU's path: one torch thread (a CPU launch split
+over threads reads window bounds on the host, which a GPU launch does not) and the groups of a chunk in
+one fit (``prior._one_fit_call``). Counting slows the run: its times are not the prior's.
 """
 
 from __future__ import annotations
@@ -153,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
     if a.count and device == "cpu":
         torch.set_num_threads(1)
+        prior_mod._one_fit_call = lambda dev: True
     cfg = load_config(overrides=a.overrides)
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = a.cache_dir or Path(tmp)

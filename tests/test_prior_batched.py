@@ -10,8 +10,11 @@ import pytest
 import torch
 from torch.overrides import TorchFunctionMode
 
+from fastev.priors import prior as prior_mod
 from fastev.priors.cmax import T_REF, CMaxSettings, FitResult, ascend, fit_windows, flow_and_defined, param_count
+from fastev.priors.prior import compute_motion_prior
 from fastev.priors.window_events import WindowEvents, event_ranges, subpixel_jitter
+from fastev.priors.windows import make_windows
 from fastev.scene.events import EventStream
 
 W, H = 12, 9
@@ -172,3 +175,25 @@ def test_the_fit_reads_the_host_as_often_for_any_number_of_windows_and_steps():
     assert few == many, (few, many)  # no host work per window, per group or per ascent step
     assert few < 40
     assert fit_many.params.shape == (9, param_count("grid_flow", (5, 5))) and torch.isfinite(fit_many.params).all()
+
+
+@pytest.mark.parametrize("anchor_frames", [0, 4])
+def test_a_chunk_fitted_in_one_call_gives_each_group_its_own_fit(monkeypatch, anchor_frames):
+    rng = np.random.default_rng(4)
+    n = 6000
+    t = np.sort(rng.uniform(0.0, 1.0, n))
+    x0, y0 = rng.uniform(0, W, 40), rng.uniform(0, H, 40)
+    k = rng.integers(0, 40, n)  # 40 dots moving right at 6 px/s
+    ev = EventStream.from_arrays(
+        np.clip(np.round(x0[k] + 6 * t), 0, W - 1), np.clip(np.round(y0[k]), 0, H - 1), t, np.ones(n), width=W, height=H
+    )
+    windows = make_windows(np.linspace(0.0, 1.0, 11), max_frames=2, seed=0)
+    kw = dict(model="translation", iterations=30, multi_start=1, batch_windows=3, min_events=50)
+    kw.update(anchor_frames=anchor_frames, anchor_stride=2, refit_below=1.0, progress=False)
+    per_group = compute_motion_prior(ev, windows, **kw)
+    monkeypatch.setattr(prior_mod, "_one_fit_call", lambda device: True)
+    one_call = compute_motion_prior(ev, windows, **kw)
+    assert per_group.valid.sum() >= 8
+    np.testing.assert_array_equal(one_call.valid, per_group.valid)
+    np.testing.assert_allclose(one_call.params, per_group.params, atol=1e-3)  # float sums only
+    np.testing.assert_array_equal(one_call.refitted, per_group.refitted)

@@ -269,7 +269,7 @@ def compute_motion_prior(
         ids = todo[start : start + per_chunk]
         batch, counts, offsets = ev.gather(windows.t0[ids], windows.t1[ids], ranges[ids], split)
         if from_anchors is None:
-            fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, windows, ids)
+            fit = _grouped_fit(batch, offsets, np.arange(len(ids)), s, poses, windows, ids)
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
         else:
@@ -368,19 +368,40 @@ def _flow_unless_undefined(
     return f.numpy(), wild.numpy()
 
 
+def _one_fit_call(device: torch.device) -> bool:
+    """Whether the groups of a chunk share one ``fit_windows`` call: on a GPU, where a launch costs its call
+    (one launch per ascent step for all), not on the CPU, where it costs its events' work and a group's
+    events would still be warped after it has stopped."""
+    return device.type != "cpu"
+
+
 def _grouped_fit(
     batch: EventBatch,
+    offsets: np.ndarray,  # [B + 1] int64 host copy of batch.offsets
     positions: np.ndarray,  # [B] int64 each window's place in the run of windows being fitted
     s: CMaxSettings,
     poses: "_PoseLines | None",
     windows: Windows,
     ids: np.ndarray,  # [B] the batch's windows in ``windows``
 ) -> FitResult:
-    """One ``fit_windows`` of all of ``batch``'s windows, those of each ``s.batch_windows`` consecutive
-    ``positions`` a group (``EventBatch.groups``): the result each batch of ``batch_windows`` gets fitted
-    alone, in one launch per ascent step for all."""
-    batch.groups = torch.from_numpy(np.asarray(positions, dtype=np.int64) // s.batch_windows).to(batch.xs.device)
-    return _fit(batch, s, poses, windows, ids)
+    """The fits of ``batch``'s windows, those of each ``s.batch_windows`` consecutive ``positions`` a group that
+    stops as a batch of its own (``EventBatch.groups``): one ``fit_windows`` for all or one per group
+    (``_one_fit_call``), the same result."""
+    groups = np.asarray(positions, dtype=np.int64) // s.batch_windows
+    if _one_fit_call(batch.xs.device):
+        batch.groups = torch.from_numpy(groups).to(batch.xs.device)
+        return _fit(batch, s, poses, windows, ids)
+    cuts = np.flatnonzero(np.diff(groups)) + 1
+    fits = [
+        _fit(batch.windows(a, b, offsets), s, poses, windows, ids[a:b])
+        for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(groups)])
+    ]
+    lines = [f.on_lines for f in fits]
+    return FitResult(
+        torch.cat([f.params for f in fits]),
+        torch.cat([f.diverged for f in fits]),
+        None if any(v is None for v in lines) else torch.cat(lines),
+    )
 
 
 def _refit_blurred(
@@ -408,7 +429,7 @@ def _refit_blurred(
     w = ids[worse]
     sub, _, offsets = events.gather(windows.t0[w], windows.t1[w], ranges[w], s.polarity == "split")
     # grouped by the batch_windows run of ``ids`` each came from, as when every run was refitted alone
-    fit = _grouped_fit(sub, worse, s, poses, windows, w)
+    fit = _grouped_fit(sub, offsets, worse, s, poses, windows, w)
     q = fit.params.detach().float()
     iwe_q, g_q = _final_pass(sub, s, q, offsets)
     g_q = g_q.cpu().numpy()
@@ -446,8 +467,8 @@ def _fit_anchors(
     per_chunk = _windows_per_chunk(s.batch_windows, events.height, events.width, dev)
     for start in range(0, len(todo), per_chunk):
         ids = todo[start : start + per_chunk]
-        batch, counts, _ = ev.gather(aw.t0[ids], aw.t1[ids], ranges[ids], s.polarity == "split")
-        fit = _grouped_fit(batch, np.arange(len(ids)), s, poses, aw, ids)
+        batch, counts, offsets = ev.gather(aw.t0[ids], aw.t1[ids], ranges[ids], s.polarity == "split")
+        fit = _grouped_fit(batch, offsets, np.arange(len(ids)), s, poses, aw, ids)
         p = fit.params.detach().float()
         wild = _flow_unless_undefined_tensor(s, p, counts)[1]
         params[ids] = p.cpu().numpy()

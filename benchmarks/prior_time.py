@@ -19,8 +19,9 @@ the host (``.cpu()``, ``.numpy()``), shapes that depend on values (a boolean mas
 ``nonzero``, ``repeat_interleave`` without ``output_size``, ``unique``) and copies to the device
 (``.to(device)``, ``torch.as_tensor(..., device=...)``); counted on any device, so a CPU run counts
 what a GPU would pay. On the CPU ``--count`` takes the GPU's path: one torch thread (a CPU launch split
-over threads reads window bounds on the host, which a GPU launch does not) and the groups of a chunk in
-one fit (``prior._one_fit_call``). Counting slows the run: its times are not the prior's.
+over threads reads window bounds on the host, which a GPU launch does not), a GPU's chunks of windows
+(``prior._CHUNK_PIXELS``) and the groups of a chunk in one fit (``prior._one_fit_call``). Counting slows
+the run: its times are not the prior's.
 """
 
 from __future__ import annotations
@@ -154,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.count and device == "cpu":
         torch.set_num_threads(1)
         prior_mod._one_fit_call = lambda dev: True
+        prior_mod._CHUNK_PIXELS["cpu"] = prior_mod._CHUNK_PIXELS["cuda"]
     cfg = load_config(overrides=a.overrides)
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = a.cache_dir or Path(tmp)

@@ -154,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
     device = ("cuda" if torch.cuda.is_available() else "cpu") if a.device == "auto" else a.device
     if a.count and device == "cpu":
         torch.set_num_threads(1)
-        prior_mod._one_fit_call = lambda dev: True
-        prior_mod._CHUNK_PIXELS["cpu"] = prior_mod._CHUNK_PIXELS["cuda"]
+        if hasattr(prior_mod, "_CHUNK_PIXELS"):  # absent from the prior before the batched fit (a baseline)
+            prior_mod._one_fit_call = lambda dev: True
+            prior_mod._CHUNK_PIXELS["cpu"] = prior_mod._CHUNK_PIXELS["cuda"]
     cfg = load_config(overrides=a.overrides)
     with tempfile.TemporaryDirectory() as tmp:
         cache_dir = a.cache_dir or Path(tmp)

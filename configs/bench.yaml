@@ -32,4 +32,4 @@ quick:                      # --quick: tiny sizes for the CPU (CI)
   curve_views: 1
   eval_views: 1
   profile_steps: 2
-  start_budget_s: 2
+  start_budget_s: null        # the start runs (two more processes) only where a test or the command line asks

@@ -29,7 +29,7 @@ def scene(bench_dir):
 
 
 def test_speed_suite_quick(bench_dir):
-    report = run_suite("speed", None, bench_dir, quick=True, progress=False)
+    report = run_suite("speed", None, bench_dir, quick=True, progress=False, extra=["bench.start_budget_s=2"])
     text = report.read_text()
     assert "ms per step" in text and "hashgrid" in text and "Command:" in text
     res = json.loads((bench_dir / "speed.json").read_text())
@@ -57,7 +57,9 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
     # a GPU call too short for all three runs: one call trains hashgrid (and the prior), a second the
     # other two, taking the first's run over; the table appears only once all three are there
     first = tmp_path / "a"
-    out = run_suite("speed", scene, first, quick=True, progress=False, extra=["bench.runs=[hashgrid]"])
+    out = run_suite(
+        "speed", scene, first, quick=True, progress=False, extra=["bench.runs=[hashgrid]", "bench.start_budget_s=2"]
+    )
     assert out.name == "speed.partial.json" and not (first / "report.md").exists()
     part = json.loads(out.read_text())
     assert list(part["runs"]) == ["hashgrid (all priors)"] and part["prior_s"] > 0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from fastev.errors import InputError
+from error_support import input_error
 from fastev.priors import cmax
 from fastev.priors import prior as prior_mod
 from fastev.priors.cmax import MAX_FLOW_FRACTION, CMaxSettings, ascend, flow_and_defined, flow_from_params, param_count
@@ -316,9 +316,9 @@ def test_anchor_windows_give_short_windows_the_motion_of_longer_ones(translating
         prior.density.sum(axis=(1, 2)), [len(ev.slice_time(a, b).t) for a, b in zip(short.t0, short.t1)]
     )
     assert np.isfinite(prior.gain).all()
-    with pytest.raises(InputError, match="anchor_stride"):
+    with input_error("priors.anchor_stride"):
         settings_from_config({"anchor_stride": 0})
-    with pytest.raises(InputError, match="anchor_frames"):
+    with input_error("priors.anchor_frames"):
         settings_from_config({"anchor_frames": -1})
 
 
@@ -396,9 +396,8 @@ def test_a_window_at_rest_level_gain_keeps_the_anchors_motion():
     same = ~default.refitted
     np.testing.assert_array_equal(kept.params[same], default.params[same])
     for bad in (0.0, 1.5, True, "often"):
-        with pytest.raises(InputError) as e:
+        with input_error("priors.refit_below"):
             settings_from_config({"refit_below": bad})
-        assert e.value.field == "priors.refit_below"
 
 
 def test_windows_take_keeps_the_chosen_windows_in_order():
@@ -475,25 +474,25 @@ def test_huge_steps_are_flagged_as_diverged_and_the_best_iterate_is_kept(transla
 
 
 def test_bad_settings_are_refused():
-    with pytest.raises(InputError, match="model"):
+    with input_error("priors.model"):
         settings_from_config({"model": "affine"})
-    with pytest.raises(InputError, match="patch_grid"):
+    with input_error("priors.patch_grid[0]"):
         settings_from_config({"patch_grid": (0, 4)})
-    with pytest.raises(InputError, match="grid_nodes"):
+    with input_error("priors.grid_nodes[0]"):
         settings_from_config({"grid_nodes": (1, 9)})
-    with pytest.raises(InputError, match="grid_nodes"):
+    with input_error("priors.grid_nodes[0]"):
         settings_from_config({"grid_nodes": (9.5, 9)})
-    with pytest.raises(InputError, match="grid_smooth"):
+    with input_error("priors.grid_smooth"):
         settings_from_config({"grid_smooth": -1.0})
-    with pytest.raises(InputError, match="iterations"):
+    with input_error("priors.iterations"):
         settings_from_config({"iterations": 0})
-    with pytest.raises(InputError, match="lr"):
+    with input_error("priors.lr"):
         settings_from_config({"lr": float("nan")})
-    with pytest.raises(InputError, match="stop_tol"):
+    with input_error("priors.stop_tol"):
         settings_from_config({"stop_tol": -0.1})
-    with pytest.raises(InputError, match="polarity"):
+    with input_error("priors.polarity"):
         settings_from_config({"polarity": "both"})
-    with pytest.raises(InputError, match="bogus"):
+    with input_error("priors.bogus"):
         prior_mod.settings_from_config({"bogus": 1})
 
 
@@ -514,7 +513,7 @@ def test_flow_from_params_conventions():
     # with a global motion the patch is the one holding the content at the middle of the window
     shifted = flow_from_params("patch_flow", np.array([[20.0, 0.0, 3.0, 0.0, -3.0, 0.0]]), (1, 2), H, W)
     assert shifted[0, 10, W // 2 - 5, 0] == -3.0  # x + 0.5 * 20 lies in the right patch
-    with pytest.raises(InputError):
+    with input_error("params"):
         flow_from_params("patch_flow", np.zeros((1, 4)), (1, 2), H, W)
     # grid_flow on 2 x 2 nodes: vx = 8 on the left border nodes, 0 on the right ones; the field is
     # read at the content's position at the middle of the window (x + 0.5 * gx)
@@ -644,8 +643,9 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     # a folder where the cache file goes: a clear error naming it, not IsADirectoryError
     files[0].unlink()
     files[0].mkdir()
-    with pytest.raises(InputError, match="a folder of that name is in the way"):
+    with input_error("path", where=str(files[0])) as e:
         load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert e.value.got == "a folder"
 
 
 # ------------------------------------------------------------------------------ images and progress
@@ -730,19 +730,21 @@ def test_coarse_thinning_keeps_every_kth_event_and_the_floor():
 def test_windows_and_event_streams_built_by_hand_are_checked():
     from fastev.priors.windows import Windows
 
-    with pytest.raises(InputError, match="window 1: t0 = 0.5, t1 = 0.5"):
+    with input_error("t0, t1") as e:
         Windows(np.array([0, 1]), np.array([1, 2]), np.array([0.0, 0.5]), np.array([0.5, 0.5]), 2, 0)
-    with pytest.raises(InputError, match="t0, t1"):
+    assert e.value.got.startswith("window 1:")  # the window it names
+    with input_error("t0, t1"):
         Windows(np.array([0]), np.array([1]), np.array([np.nan]), np.array([0.5]), 1, 0)
-    with pytest.raises(InputError, match="end_frames"):
+    with input_error("end_frames"):
         Windows(np.array([0, 1]), np.array([1]), np.array([0.0, 0.5]), np.array([0.5, 1.0]), 2, 0)
     ok = dict(x=[1], y=[1], t=[0.1], width=4, height=4)
-    with pytest.raises(InputError, match="field p: expected polarity \\+1 or -1; got p\\[0\\] = 1.5"):
+    with input_error("p") as e:
         EventStream.from_arrays(p=[1.5], **ok)
+    assert e.value.got.startswith("p[0]")  # the event it names
     for size in ("5", 4.7, True):
-        with pytest.raises(InputError, match="sensor size"):
+        with input_error("sensor size"):
             EventStream.from_arrays(p=[1], **{**ok, "width": size})
-    with pytest.raises(InputError, match="field x: expected a 1-D numpy array of integers"):
+    with input_error("x"):
         EventStream(
             x=np.array([1.0]), y=np.array([1], np.int16), t=np.array([0.1]), p=np.array([1], np.int8), width=4, height=4
         )

@@ -9,13 +9,15 @@ import pytest
 import torch
 
 from conftest import TINY_TRAIN
+from error_support import input_error
 from fastev.config import load_config
-from fastev.errors import InputError, TrainingError
+from fastev.errors import TrainingError
 from fastev.evaluation.novel import render_run
 from fastev.evaluation.run import evaluate_run
 from fastev.scene import Scene
 from fastev.train.checkpoint import latest_checkpoint, load_checkpoint
 from fastev.train.trainer import Trainer
+from kernel_support import refused
 
 
 def _cfg(*extra, presets=()):
@@ -89,8 +91,9 @@ def test_per_pixel_thresholds_wait_for_their_start_step(tiny_scene, tmp_path):
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
     assert not any("threshold_reg" in r for r in rows)
     # a run with the per-pixel map does not resume without it (the model it builds differs)
-    with pytest.raises(InputError, match="pixel_thresholds"):
+    with input_error("model", where_has=str(run)) as e:
         Trainer(tiny_scene, _cfg("train.steps=3"), run, resume=True)
+    assert "pixel_log_c" in e.value.got  # the map's weights, which the model built without it lacks
 
 
 def test_a_bad_sensor_thresholds_file_fails_before_training(tiny_scene, tmp_path):
@@ -101,8 +104,9 @@ def test_a_bad_sensor_thresholds_file_fails_before_training(tiny_scene, tmp_path
     scene = tmp_path / "scene"
     shutil.copytree(tiny_scene, scene)
     np.savez(scene / "sensor_thresholds.npz", threshold_pos=np.full((24, 32), 0.2), threshold_neg=np.zeros((3, 3)))
-    with pytest.raises(InputError, match="threshold_neg.*shape"):
+    with input_error("threshold_neg", where_ends="sensor_thresholds.npz") as e:
         Trainer(scene, _cfg("train.event.pixel_thresholds=true"), tmp_path / "run")
+    assert "(3, 3)" in e.value.got  # its shape, not its values
     assert not (tmp_path / "run").exists()
 
 
@@ -183,7 +187,7 @@ def test_grid_reopen_brings_an_emptied_grid_back_on_event_rays(tiny_scene, tmp_p
 
 @pytest.mark.parametrize("value", ["0.0", "1.5", "yes"])
 def test_grid_reopen_opacity_out_of_range_is_refused(tiny_scene, tmp_path, value):
-    with pytest.raises(InputError, match="train.hashgrid.grid_reopen_opacity"):
+    with input_error("train.hashgrid.grid_reopen_opacity"):
         Trainer(tiny_scene, _cfg(f"train.hashgrid.grid_reopen_opacity={value}"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
@@ -192,18 +196,18 @@ def test_events_only_scene_is_refused(tiny_scene, tmp_path):
     s = Scene.load(tiny_scene)
     s.trajectory, s.gt = None, None
     s.save(tmp_path / "events_only")
-    with pytest.raises(InputError, match="poses"):
+    with input_error("trajectory", where=str(tmp_path / "events_only")):
         Trainer(tmp_path / "events_only", _cfg(), tmp_path / "run")
 
 
 def test_gradient_loss_needs_patches(tiny_scene, tmp_path):
-    with pytest.raises(InputError, match="train.losses.grad.weight"):
+    with input_error("train.losses.grad.weight"):
         Trainer(tiny_scene, _cfg("train.sampling.strategy=eventnerf_pixels"), tmp_path / "run")
 
 
 @pytest.mark.parametrize("cap", ["0", "-1", "true", "four"])
 def test_a_bad_gradient_loss_cap_fails_before_training(tiny_scene, tmp_path, cap):
-    with pytest.raises(InputError, match="max_flow_px"):
+    with input_error("train.losses.grad.max_flow_px"):
         Trainer(tiny_scene, _cfg(f"train.losses.grad.max_flow_px={cap}"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
@@ -211,21 +215,20 @@ def test_a_bad_gradient_loss_cap_fails_before_training(tiny_scene, tmp_path, cap
 @pytest.mark.parametrize("low", ["-1", "true", "one", "4.0"])
 def test_a_bad_gradient_loss_lower_bound_fails_before_training(tiny_scene, tmp_path, low):
     # 4.0: not below the default max_flow_px (4 px), so no pixel could count
-    with pytest.raises(InputError, match="min_flow_px"):
+    with input_error("train.losses.grad.min_flow_px"):
         Trainer(tiny_scene, _cfg(f"train.losses.grad.min_flow_px={low}"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
 
 def test_a_bad_geometry_flow_setting_fails_before_training(tiny_scene, tmp_path):
-    with pytest.raises(InputError, match="train.losses.geo.flow"):
+    with input_error("train.losses.geo.flow"):
         Trainer(tiny_scene, _cfg("train.losses.geo.flow=raw"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
 
 def test_a_bad_tensorboard_setting_fails_before_training(tiny_scene, tmp_path):
-    with pytest.raises(InputError) as e:
+    with input_error("train.tensorboard", where="command line"):
         Trainer(tiny_scene, _cfg("train.tensorboard=sometimes"), tmp_path / "run")
-    assert (e.value.field, e.value.where) == ("train.tensorboard", "command line")
     assert not (tmp_path / "run").exists()
 
 
@@ -270,13 +273,13 @@ def test_mlp_init_scan_reports_what_the_trainer_starts_from(tiny_scene, tmp_path
 
 @pytest.mark.parametrize("value", ["0", "-1", "x", "2.5", "true"])
 def test_a_bad_value_checks_every_fails_before_training(tiny_scene, tmp_path, value):
-    with pytest.raises(InputError, match=r"train\.value_checks_every"):
+    with input_error("train.value_checks_every"):
         Trainer(tiny_scene, _cfg(f"train.value_checks_every={value}"), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
 
 def test_value_checks_run_every_nth_step_and_a_nan_between_them_still_diverges(tiny_scene, tmp_path, monkeypatch):
-    from fastev_kernels import KernelInputError, value_checks_enabled
+    from fastev_kernels import value_checks_enabled
     from fastev_kernels.hash_encoding import hash_encode
 
     trainer = Trainer(tiny_scene, _cfg("train.steps=5", "train.value_checks_every=3"), tmp_path / "vc")
@@ -320,5 +323,5 @@ def test_value_checks_run_every_nth_step_and_a_nan_between_them_still_diverges(t
     result = trainer.train_step()
     assert result["diverged"] == 1.0 and math.isnan(result["total"]) and trainer.step == 1
     trainer.step = 3
-    with pytest.raises(KernelInputError, match="positions: expected finite"):
+    with refused("positions"):
         trainer.train_step()

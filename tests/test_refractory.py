@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from conftest import TINY_SIM, TINY_TRAIN
+from error_support import input_error
 from fastev.config import load_config, load_settings
-from fastev.errors import InputError
 from fastev.losses import event_loss
 from fastev.sampling import PixelSampler
 from fastev.scene.events import EventStream
@@ -103,7 +103,7 @@ def test_the_period_comes_from_the_setting_or_the_scene():
     assert scene_refractory_s("scene", {"refractory_period_s": 2e-4}, "s") == 2e-4
     assert scene_refractory_s("scene", {"generator": {"refractory": 5e-4}}, "s") == 5e-4
     assert scene_refractory_s("scene", {"generator": {"refractory": 0.0}}, "s") is None
-    with pytest.raises(InputError, match="refractory_period_s"):
+    with input_error("extra.refractory_period_s", where="/x/scene.yaml"):
         scene_refractory_s("scene", {}, "/x/scene.yaml")
 
 
@@ -128,7 +128,7 @@ def test_training_with_the_scene_period_reports_what_it_marked(refractory_scene,
 
 @pytest.mark.parametrize("value", ["0", "-1", "true", "fast"])
 def test_a_bad_refractory_setting_fails_before_training(tiny_scene, tmp_path, value):
-    with pytest.raises(InputError, match="train.event.refractory_s"):
+    with input_error("train.event.refractory_s", where="command line"):
         Trainer(tiny_scene, load_config([], [*TINY_TRAIN, f"train.event.refractory_s={value}"]), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
@@ -143,7 +143,7 @@ def test_the_scene_period_of_a_scene_that_records_none_fails_before_training(tin
     doc = yaml.safe_load((scene / "scene.yaml").read_text())
     doc["extra"].pop("generator", None)
     (scene / "scene.yaml").write_text(yaml.safe_dump(doc))
-    with pytest.raises(InputError, match="scene.yaml.*refractory_period_s"):
+    with input_error("extra.refractory_period_s", where=str(scene / "scene.yaml")):
         Trainer(scene, load_config([], [*TINY_TRAIN, "train.event.refractory_s=scene"]), tmp_path / "run")
     assert not (tmp_path / "run").exists()
 
@@ -166,7 +166,7 @@ def test_inspect_shows_the_floor_a_refractory_period_puts_under_the_gaps(refract
 
 
 def test_a_recorded_period_that_is_no_number_is_named():
-    with pytest.raises(InputError, match="extra.generator.refractory"):
+    with input_error("extra.generator.refractory", where="/x/scene.yaml"):
         scene_refractory_s("scene", {"generator": {"refractory": "fast"}}, "/x/scene.yaml")
-    with pytest.raises(InputError, match="extra.refractory_period_s"):
+    with input_error("extra.refractory_period_s", where="/x/scene.yaml"):
         scene_refractory_s("scene", {"refractory_period_s": -1.0}, "/x/scene.yaml")

@@ -6,9 +6,9 @@ from pathlib import Path
 import cv2
 import pytest
 
+from error_support import input_error
 from fastev.bench import run_suite
 from fastev.config import load_config
-from fastev.errors import InputError
 from fastev.scene import Scene
 from fastev.sim.simulate import simulate
 
@@ -80,7 +80,7 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
     # another machine (or scene, or budget) is not the same comparison: refused, naming the field
     other = tmp_path / "other.json"
     other.write_text(json.dumps({**part, "machine": {**part["machine"], "cpu": "another", "gpu": "another"}}))
-    with pytest.raises(InputError, match="field machine:"):
+    with input_error("machine", where=str(other)):
         run_suite(
             "speed",
             scene,
@@ -89,7 +89,7 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
             progress=False,
             extra=["bench.runs=[mlp]", f"bench.resume={other}"],
         )
-    with pytest.raises(InputError, match="field overrides"):  # other settings for the runs
+    with input_error("overrides", where=str(out)):  # other settings for the runs
         run_suite(
             "speed",
             scene,
@@ -98,7 +98,7 @@ def test_speed_suite_split_over_calls(scene, tmp_path):
             progress=False,
             extra=["bench.runs=[mlp]", f"bench.resume={out}", "train.seed=3"],
         )
-    with pytest.raises(InputError, match="field runs"):
+    with input_error("runs", where="bench config"):
         run_suite("speed", scene, tmp_path / "d", quick=True, progress=False, extra=["bench.runs=[nerf]"])
 
 
@@ -127,10 +127,9 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
         ("bench.mlp_curve_every=0.5", "bench.mlp_curve_every"),
         ("bench.mlp_curve_every=true", "bench.mlp_curve_every"),
     ):
-        with pytest.raises(InputError) as e:
+        with input_error(field, where="command line"):
             run_suite("speed", scene, tmp_path / "c", quick=True, progress=False, extra=["bench.runs=[mlp]", bad])
-        assert (e.value.field, e.value.where) == (field, "command line")
-    with pytest.raises(InputError) as e:
+    with input_error("bench.mlp_budget_s") as e:
         run_suite(
             "speed",
             scene,
@@ -139,10 +138,9 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
             progress=False,
             extra=["bench.runs=[mlp]", "bench.steps=2", "bench.mlp_budget_s=3"],
         )
-    assert e.value.field == "bench.mlp_budget_s" and "bench.steps" in e.value.expected
-    with pytest.raises(InputError) as e:  # before the built-in scene is simulated
+    assert "bench.steps" in e.value.expected  # not with equal steps, rather than not a budget
+    with input_error("bench.mlp_budget_s"):  # before the built-in scene is simulated
         run_suite("speed", None, tmp_path / "c", quick=True, progress=False, extra=["bench.mlp_budget_s=0"])
-    assert e.value.field == "bench.mlp_budget_s"
     assert not (tmp_path / "c").exists()  # refused before anything was written
 
 
@@ -162,14 +160,14 @@ def test_ablation_suite_quick(scene, bench_dir):
 
 @pytest.mark.parametrize("steps", ["0", "2.5", "true"])
 def test_a_bad_step_count_is_refused_before_any_work(tmp_path, steps):
-    with pytest.raises(InputError, match="steps"):
+    with input_error("bench.steps", where="command line"):
         run_suite("ablation", None, tmp_path, quick=True, progress=False, extra=[f"bench.steps={steps}"])
     assert not (tmp_path / "scene").exists()
 
 
 @pytest.mark.parametrize("suite", ["speed", "ablation", "windows", "noise"])
 def test_a_bad_train_override_is_refused_before_the_scene_is_simulated(tmp_path, suite):
-    with pytest.raises(InputError, match="field train.hashgrid.lr: expected a number > 0"):
+    with input_error("train.hashgrid.lr", where="command line"):
         run_suite(suite, None, tmp_path, quick=True, progress=False, extra=["train.hashgrid.lr=-1"])
     assert list(tmp_path.iterdir()) == []
 
@@ -251,7 +249,7 @@ def test_noise_suite_simulates_the_given_scene_again(tmp_path):
     # a scene without its simulate settings (converted, recorded) is refused by name
     text = (clean / "scene.yaml").read_text()
     (same / "scene.yaml").write_text(text.replace("  config:", "  was_config:"))
-    with pytest.raises(InputError, match="extra.config"):
+    with input_error("extra.config", where=str(same / "scene.yaml")):
         _resimulation_config(same, [])
 
 

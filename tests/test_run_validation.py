@@ -13,9 +13,10 @@ import torch
 import yaml
 
 from conftest import TINY_TRAIN
+from error_support import input_error
 from fastev.cli import main
 from fastev.config import load_config
-from fastev.errors import InputError, TrainingError
+from fastev.errors import TrainingError
 from fastev.evaluation.novel import render_run
 from fastev.evaluation.run import evaluate_run
 from fastev.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint, save_checkpoint
@@ -65,20 +66,19 @@ def _edit_config(run: Path, **train) -> None:
     (run / "config.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
-def _eval_and_render_refuse(run: Path, *needles: str, field: str | None = None) -> None:
-    """evaluate_run and render_run both raise an InputError holding ``needles`` (and, given ``field``, naming
-    that setting of the run's config.yaml) and write no output folder."""
+def _eval_and_render_refuse(run: Path, field: str, where: Path | None = None, got_has: tuple[str, ...] = ()) -> None:
+    """evaluate_run and render_run both raise an InputError naming ``field`` of ``where`` (the run's
+    config.yaml unless given), whose got holds each of ``got_has`` (what differs, for the user to act
+    on), and write no output folder."""
     cfg = _cfg()
     for call, out in (
         (lambda: evaluate_run(run, cfg["eval"], progress=False), "eval"),
         (lambda: render_run(run, cfg["render"], progress=False), "render"),
     ):
-        with pytest.raises(InputError) as e:
+        with input_error(field, where=str(where or run / "config.yaml")) as e:
             call()
-        for needle in needles:
-            assert needle in str(e.value), (needle, str(e.value))
-        if field is not None:
-            assert (e.value.field, e.value.where) == (field, str(run / "config.yaml"))
+        for needle in got_has:
+            assert needle in e.value.got, (needle, str(e.value))
         assert not (run / out).exists()
 
 
@@ -94,18 +94,14 @@ def test_a_checkpoint_of_another_arch_or_size_is_refused_naming_it(run):
     ck = latest_checkpoint(run)
     _edit_config(run, arch="mlp")
     _eval_and_render_refuse(
-        run,
-        f"{ck}: field model: expected weights that fit the model",
-        "missing key(s)",
-        "unexpected key(s)",
-        "train.arch hashgrid (config mlp)",
+        run, "model", ck, ("missing key(s)", "unexpected key(s)", "train.arch hashgrid (config mlp)")
     )
     _edit_config(run, arch="hashgrid", hashgrid__log2_table_size=13)
     _eval_and_render_refuse(
         run,
-        str(ck),
-        "1 mismatched shape(s): renderer.field.encoding.table [4, 4096, 2] (the config builds [4, 8192, 2])",
-        "train.hashgrid.log2_table_size 12 (config 13)",
+        "model",
+        ck,
+        ("renderer.field.encoding.table [4, 4096, 2]", "[4, 8192, 2]", "train.hashgrid.log2_table_size 12 (config 13)"),
     )
 
 
@@ -117,9 +113,9 @@ def test_a_config_edit_of_a_size_kept_in_a_buffer_is_refused(run):
     _edit_config(run, hashgrid__finest_resolution=2 * finest)
     _eval_and_render_refuse(
         run,
-        f"{ck}: field model",
-        "setting buffer(s) that differ: renderer.field.encoding.resolutions",
-        f"train.hashgrid.finest_resolution {finest} (config {2 * finest})",
+        "model",
+        ck,
+        ("renderer.field.encoding.resolutions", f"train.hashgrid.finest_resolution {finest} (config {2 * finest})"),
     )
 
 
@@ -128,18 +124,14 @@ def test_a_checkpoint_with_an_edited_tensor_shape_is_refused(run):
     state = torch.load(ck, weights_only=False)
     state["model"]["renderer.field.density_net.0.weight"] = torch.zeros(3, 5)
     torch.save(state, ck)
-    _eval_and_render_refuse(
-        run,
-        str(ck),
-        "field model",
-        "mismatched shape(s): renderer.field.density_net.0.weight [3, 5] (the config builds [64, 8])",
-    )
+    _eval_and_render_refuse(run, "model", ck, ("renderer.field.density_net.0.weight [3, 5]", "[64, 8]"))
 
 
 def test_resume_with_other_model_settings_is_refused_and_changes_nothing(tiny_scene, run, capsys):
     before = _snapshot(run)
-    with pytest.raises(InputError, match=r"step_0000002\.pt: field model: .*log2_table_size 12 \(config 13\)"):
+    with input_error("model", where_ends="step_0000002.pt") as e:
         Trainer(tiny_scene, _cfg("train.steps=4", "train.hashgrid.log2_table_size=13"), run, resume=True)
+    assert "train.hashgrid.log2_table_size 12 (config 13)" in e.value.got
     assert (
         main(
             [
@@ -170,9 +162,9 @@ def test_a_checkpoint_with_non_finite_weights_is_refused(tiny_scene, run, bad):
     state = torch.load(ck, weights_only=False)
     state["model"]["renderer.field.density_net.0.weight"][0, 0] = bad
     torch.save(state, ck)
-    _eval_and_render_refuse(run, f"{ck}: field model.renderer.field.density_net.0.weight: expected finite weights")
+    _eval_and_render_refuse(run, "model.renderer.field.density_net.0.weight", ck)
     before = _snapshot(run)
-    with pytest.raises(InputError, match=r"field model\.renderer\.field\.density_net\.0\.weight: expected finite"):
+    with input_error("model.renderer.field.density_net.0.weight", where=str(ck)):
         Trainer(tiny_scene, _cfg("train.steps=4"), run, resume=True)
     assert _snapshot(run) == before
 
@@ -207,7 +199,7 @@ def test_the_trainer_never_writes_non_finite_weights(tiny_scene, run, tmp_path):
 # ---------------------------------------------------------------- 3. invalid YAML in config.yaml
 def test_invalid_yaml_in_the_run_config_is_named_by_eval_render_and_resume(tiny_scene, run, capsys):
     (run / "config.yaml").write_text("scene: [unclosed\n")
-    _eval_and_render_refuse(run, f"{run / 'config.yaml'}: field yaml: expected valid YAML", "line 2, column 1")
+    _eval_and_render_refuse(run, "yaml", got_has=("line 2, column 1",))
     before = _snapshot(run)
     for argv in (
         ["eval", str(run), "--quiet"],
@@ -288,10 +280,9 @@ def test_resume_needs_a_checkpoint(tiny_scene, run, tmp_path):
         if target == run:
             shutil.rmtree(run / "checkpoints")
         before = _snapshot(target) if target.exists() else None
-        with pytest.raises(InputError) as e:
+        with input_error("--resume", where=str(target)) as e:
             Trainer(tiny_scene, _cfg("train.steps=4"), target, resume=True)
-        assert f"{target}: field --resume: expected a run folder holding a checkpoint" in str(e.value)
-        assert f"nothing to resume: no checkpoint under {target / 'checkpoints'}" in str(e.value)
+        assert str(target / "checkpoints") in e.value.got  # where it looked
         assert (_snapshot(target) if target.exists() else None) == before
     assert not missing.exists()
 
@@ -300,57 +291,49 @@ def test_resume_on_another_scene_is_refused_naming_both(tiny_scene, run, tmp_pat
     other = tmp_path / "other_scene"
     shutil.copytree(tiny_scene, other)
     before = _snapshot(run)
-    with pytest.raises(InputError) as e:
+    with input_error("scene", where=str(run / "config.yaml")) as e:
         Trainer(other, _cfg("train.steps=4"), run, resume=True)
-    msg = str(e.value)
-    assert f"{run / 'config.yaml'}: field scene:" in msg and str(Path(tiny_scene).resolve()) in msg
-    assert str(other.resolve()) in msg
+    assert str(Path(tiny_scene).resolve()) in e.value.expected and str(other.resolve()) in e.value.got
     assert _snapshot(run) == before
 
 
 @pytest.mark.parametrize("steps", [1, 2])
 def test_resume_with_no_steps_left_says_so(tiny_scene, run, steps):
     before = _snapshot(run)
-    with pytest.raises(InputError) as e:
+    with input_error("train.steps", where_ends="step_0000002.pt") as e:
         Trainer(tiny_scene, _cfg(f"train.steps={steps}"), run, resume=True)
-    msg = str(e.value)
-    assert "step_0000002.pt: field train.steps: expected more than the 2 steps this checkpoint has done" in msg
-    assert f"train.steps={steps}: nothing to train" in msg
+    assert " 2 steps" in e.value.expected and f"train.steps={steps}" in e.value.got  # done, and asked for
     assert _snapshot(run) == before
 
 
 def test_resume_with_the_time_budget_spent_says_so(tiny_scene, run):
     before = _snapshot(run)
-    with pytest.raises(InputError) as e:
+    with input_error("train.time_budget_s", where_ends="step_0000002.pt"):
         Trainer(tiny_scene, _cfg("train.steps=50", "train.time_budget_s=0.000001"), run, resume=True)
-    msg = str(e.value)
-    assert "field train.time_budget_s: expected more than the" in msg and "nothing to train" in msg
     assert _snapshot(run) == before
 
 
 # ---------------------------------------------------------------- 6. a run config gets the train command's range checks
 def test_a_run_config_out_of_range_is_refused_by_eval_and_render(run):
     _edit_config(run, steps=-5)
-    _eval_and_render_refuse(run, field="train.steps")
+    _eval_and_render_refuse(run, "train.steps")
     _edit_config(run, steps=2, event__background=5.0)
-    _eval_and_render_refuse(run, field="train.event.background")
+    _eval_and_render_refuse(run, "train.event.background")
     _edit_config(run, event__background=0.5, sampling__patch_size=1)
-    _eval_and_render_refuse(run, field="train.sampling.patch_size")
+    _eval_and_render_refuse(run, "train.sampling.patch_size")
 
 
 @pytest.mark.parametrize("value", ["5", "-0.1"])
 def test_train_refuses_a_background_outside_0_1(tiny_scene, tmp_path, value):
-    with pytest.raises(InputError) as e:
+    with input_error("train.event.background", where="command line"):
         Trainer(tiny_scene, _cfg(f"train.event.background={value}"), tmp_path / "r")
-    assert (e.value.field, e.value.where) == ("train.event.background", "command line")
     assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.parametrize("key", ["contrast_threshold", "log_eps", "gamma"])
 def test_train_refuses_event_model_settings_that_are_not_positive(tiny_scene, tmp_path, key):
-    with pytest.raises(InputError) as e:
+    with input_error(f"train.event.{key}", where="command line"):
         Trainer(tiny_scene, _cfg(f"train.event.{key}=-1"), tmp_path / "r")
-    assert (e.value.field, e.value.where) == (f"train.event.{key}", "command line")
     assert not (tmp_path / "r").exists()
 
 
@@ -371,6 +354,6 @@ def test_an_out_path_that_is_a_file_is_refused_before_loading(run, tmp_path, mon
         err = capsys.readouterr().err
         assert f"{out}: field --out: expected a folder to write into" in err and "Traceback" not in err, err
     assert afile.read_text() == "keep\n"
-    with pytest.raises(InputError, match="field --out: expected a folder to write into"):
+    with input_error("--out", where=str(afile)):
         Trainer(Path("unused"), _cfg(), afile)
     assert afile.read_text() == "keep\n"

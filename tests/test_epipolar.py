@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_priors import H, W, _one_torch_thread, depth_bump, edge_stream, endpoint_errors
 
-from fastev.errors import InputError
+from error_support import input_error
 from fastev.priors import cmax
 from fastev.priors import prior as prior_mod
 from fastev.priors.epipolar import CameraMotion, scene_motion
@@ -119,9 +119,9 @@ def test_nodes_behind_the_camera_and_windows_that_turn_too_far_have_no_lines():
 
 def test_lines_need_the_events_sensor_and_poses_over_the_windows():
     motion = sliding((1.0, 0.0, 0.0))
-    with pytest.raises(InputError, match="camera"):
+    with input_error("camera", where="motion prior"):
         motion.node_lines(np.array([0.2]), np.array([0.6]), (3, 3), H + 1, W)
-    with pytest.raises(InputError, match="poses over every window"):
+    with input_error("timestamps"):  # poses over every window
         motion.node_lines(np.array([0.2]), np.array([1.5]), (3, 3), H, W)
 
 
@@ -171,9 +171,9 @@ def test_wrong_camera_motion_binds_the_flow_to_its_lines(parallax_stream):
 
 def test_epipolar_setting(parallax_stream):
     _, ev, _ = parallax_stream
-    with pytest.raises(InputError, match="priors.epipolar"):
+    with input_error("priors.epipolar", where="motion prior"):  # no poses
         fit(ev, None, epipolar="poses", iterations=2)
-    with pytest.raises(InputError, match="epipolar"):
+    with input_error("priors.epipolar", where="priors config"):
         settings_from_config({"epipolar": "maybe"})
     # "none" ignores the poses; other models have no nodes to put on lines
     assert not fit(ev, sliding((1.0, 0.0, 0.0)), epipolar="none", iterations=2).epipolar
@@ -185,7 +185,7 @@ def test_epipolar_setting(parallax_stream):
         motion=sliding((1.0, 0.0, 0.0)),
     )
     assert not other.epipolar
-    with pytest.raises(InputError, match="poses over every window"):
+    with input_error("timestamps"):  # poses over every window
         late = Trajectory(TIMES + 0.5, sliding((1.0, 0.0, 0.0)).trajectory.poses)
         fit(ev, CameraMotion(CAMERA, late), iterations=2)
 

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from conftest import TINY_TRAIN
+from error_support import input_error
 from fastev.config import load_config, load_settings
-from fastev.errors import InputError
 
 SMALL_MLP = [
     "train.mlp.width=16",
@@ -265,7 +265,7 @@ def test_eventnerfs_end_views_start_after_the_longest_window():
     assert every.end_frames.tolist() == list(range(1, 12)) and late.end_frames.tolist() == list(range(4, 12))
     assert late.start_frames.min() >= 1  # no window clipped at frame 0
     np.testing.assert_array_equal(late.start_frames, every.start_frames[3:])  # a frame's window either way
-    with pytest.raises(InputError, match="train.window.end_frames"):
+    with input_error("train.window.end_frames"):
         make_windows(times[:4], max_frames=3, end_frames="after_max")
 
 
@@ -354,18 +354,20 @@ def test_the_preset_trains_and_resumes_on_the_cpu(tiny_scene, tmp_path):
 def test_each_new_setting_is_refused_by_name(override, field):
     from fastev.train.run_folder import check_train_config
 
-    with pytest.raises(InputError, match=field.replace(".", r"\.")):
+    with input_error(field, where="command line"):
         check_train_config(load_config(["mlp"], [override])["train"])
 
 
 def test_settings_refused_against_the_scene_or_the_arch(tiny_scene, tmp_path):
     from fastev.train.run_folder import check_train_config
 
-    with pytest.raises(InputError, match=r"train\.losses\.ldist\.weight.*hashgrid"):
+    with input_error("train.losses.ldist.weight") as e:
         check_train_config(load_config([], ["train.losses.ldist.weight=1e-4"])["train"])
-    with pytest.raises(InputError, match=r"train\.mlp\.sphere.*every camera centre"):  # cameras orbit at 3 m
+    assert "hashgrid" in e.value.expected  # refused with this arch, not out of range
+    with input_error("train.mlp.sphere") as e:  # cameras orbit at 3 m
         _trainer(tiny_scene, tmp_path, "train.mlp.sphere=[0, 0, 0, 1]")
-    with pytest.raises(InputError, match=r"train\.window\.end_frames"):  # 30 frames, windows up to 40
+    assert "camera" in e.value.got  # the camera outside it, not a sphere of the wrong form
+    with input_error("train.window.end_frames"):  # 30 frames, windows up to 40
         _trainer(tiny_scene, tmp_path, "train.window.max_frames=40")
 
 

@@ -77,13 +77,11 @@ def test_mlp_density_head_has_eventnerfs_init_and_a_live_gradient():
 
 
 def test_mlp_settings_are_checked_by_name():
-    import pytest
+    from error_support import input_error
 
-    from fastev.errors import InputError
-
-    with pytest.raises(InputError, match="train.mlp.activation"):
+    with input_error("train.mlp.activation", where="command line"):
         _mlp_renderer(activation="sine")
-    with pytest.raises(InputError, match="train.mlp.sigma_init_gain"):
+    with input_error("train.mlp.sigma_init_gain", where="command line"):
         _mlp_renderer(sigma_init_gain=-1)
 
 
@@ -220,12 +218,9 @@ def test_coarsened_runs_are_spread_evenly_and_keep_empty_cells_empty():
 
 
 def test_render_inference_settings_are_checked_by_name(tiny_scene, tmp_path):
-    import pytest
-
+    from error_support import input_error
     from fastev.config import load_config
-    from fastev.errors import InputError
 
     for key, bad in (("render_max_samples", 0), ("render_min_transmittance", 1.0), ("render_min_transmittance", -0.1)):
-        with pytest.raises(InputError) as e:
+        with input_error(f"train.hashgrid.{key}", where="command line"):
             load_config([], [f"train.hashgrid.{key}={bad}"])
-        assert e.value.field == f"train.hashgrid.{key}" and e.value.where == "command line"

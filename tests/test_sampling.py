@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from error_support import input_error
 from fastev.config import load_defaults
-from fastev.errors import InputError
 from fastev.sampling import PixelSampler, patch_probabilities
 from fastev.settings.core import build
 from fastev.settings.train import SamplingSettings
@@ -88,7 +88,7 @@ def test_anchor_patches_contain_their_anchor_event():
 
 
 def test_unknown_strategy_is_named():
-    with pytest.raises(InputError, match="train.sampling.strategy"):
+    with input_error("train.sampling.strategy"):
         _sampler(torch.zeros(4, 4, dtype=torch.int32), strategy="nope")
 
 
@@ -113,7 +113,7 @@ def test_density_patch_table_matches_each_window_and_targets_are_its_counts():
 
 def test_density_patches_refuse_patches_too_large_for_the_count_table():
     ev = torch.zeros(32, 32, dtype=torch.int32)
-    with pytest.raises(InputError, match="train.sampling.patch_size"):
+    with input_error("train.sampling.patch_size"):
         _sampler(ev, strategy="density_patches", patch_size=16)  # 256 pixels: more than uint8 counts
     assert _sampler(ev, strategy="random_patches", patch_size=16).sample(256, 1).patch_size == 16
 

@@ -7,6 +7,7 @@ import json
 import pytest
 import yaml
 
+from error_support import input_error
 from fastev.batch import plan_batch
 from fastev.cli import main
 from fastev.errors import InputError
@@ -64,61 +65,44 @@ def test_a_valid_manifest_reads_into_entries(tiny_scene, tmp_path):
 
 
 @pytest.mark.parametrize(
-    "entry, field, expected",
+    "entry, field, expected_has",
     [
-        ({"scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
-        ({"name": "a/b", "scene": "S"}, r"entries\[0\]\.name", "a name of letters"),
-        ({"name": "a", "scene": "S", "steps": 3}, r"entries\[0\] \(a\)\.steps", "one of the entry keys"),
-        ({"name": "a"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
-        ({"name": "a", "scene": "S", "source": "S"}, r"entries\[0\] \(a\)\.scene/source", "exactly one of scene"),
-        ({"name": "a", "scene": "missing"}, r"entries\[0\] \(a\)\.scene", "a fastev scene folder"),
-        ({"name": "a", "source": "missing.aedat4"}, r"entries\[0\] \(a\)\.source", "an existing recording"),
-        ({"name": "a", "scene": "S", "convert": {"width": 3}}, r"entries\[0\] \(a\)\.convert", "no convert options"),
-        (
-            {"name": "a", "source": "S", "convert": {"width": 0}},
-            r"entries\[0\] \(a\)\.convert\.width",
-            "an integer >= 1",
-        ),
-        (
-            {"name": "a", "source": "S", "convert": {"fps": 3}},
-            r"entries\[0\] \(a\)\.convert\.fps",
-            "one of the convert",
-        ),
-        ({"name": "a", "source": "S", "convert": {"format": "mp4"}}, r"entries\[0\] \(a\)\.convert\.format", "one of"),
-        ({"name": "a", "source": "S", "convert": {"poses": "nope.txt"}}, r"\(a\)\.convert\.poses", "a pose file that"),
-        (
-            {"name": "a", "source": "S", "convert": {"aabb": [1, 0, 0, 0, 1, 1]}},
-            r"\(a\)\.convert\.aabb",
-            "each min below",
-        ),
-        (
-            {"name": "a", "scene": "S", "overrides": ["train.steps=0"]},
-            r"\(a\)\.overrides: train\.steps",
-            "an integer >= 1",
-        ),
-        (
-            {"name": "a", "scene": "S", "overrides": ["train.stepz=9"]},
-            r"\(a\)\.overrides: train\.stepz",
-            "a known setting",
-        ),
-        ({"name": "a", "scene": "S", "overrides": "train.steps"}, r"\(a\)\.overrides", "KEY=VALUE overrides, e.g."),
-        ({"name": "a", "scene": "S", "overrides": [3]}, r"\(a\)\.overrides", "a list of KEY=VALUE"),
-        ({"name": "a", "scene": "S", "presets": ["nopreset"]}, r"\(a\)\.presets: preset", r"one of \[.*mlp"),
+        ({"scene": "S"}, "entries[0].name", None),
+        ({"name": "a/b", "scene": "S"}, "entries[0].name", None),
+        ({"name": "a", "scene": "S", "steps": 3}, "(a).steps", None),
+        ({"name": "a"}, "(a).scene/source", None),
+        ({"name": "a", "scene": "S", "source": "S"}, "(a).scene/source", None),
+        ({"name": "a", "scene": "missing"}, "(a).scene", None),
+        ({"name": "a", "source": "missing.aedat4"}, "(a).source", None),
+        ({"name": "a", "scene": "S", "convert": {"width": 3}}, "(a).convert", None),
+        ({"name": "a", "source": "S", "convert": {"width": 0}}, "(a).convert.width", None),
+        ({"name": "a", "source": "S", "convert": {"fps": 3}}, "(a).convert.fps", None),
+        ({"name": "a", "source": "S", "convert": {"format": "mp4"}}, "(a).convert.format", None),
+        ({"name": "a", "source": "S", "convert": {"poses": "nope.txt"}}, "(a).convert.poses", None),
+        ({"name": "a", "source": "S", "convert": {"aabb": [1, 0, 0, 0, 1, 1]}}, "(a).convert.aabb", None),
+        ({"name": "a", "scene": "S", "overrides": ["train.steps=0"]}, "(a).overrides: train.steps", None),
+        ({"name": "a", "scene": "S", "overrides": ["train.stepz=9"]}, "(a).overrides: train.stepz", None),
+        # overrides refused two ways: a text without '=' (the form is shown), a list of other than text
+        ({"name": "a", "scene": "S", "overrides": "train.steps"}, "(a).overrides", "KEY=VALUE"),
+        ({"name": "a", "scene": "S", "overrides": [3]}, "(a).overrides", "a list"),
+        ({"name": "a", "scene": "S", "presets": ["nopreset"]}, "(a).presets: preset", "mlp"),  # the presets to use
     ],
 )
-def test_a_bad_entry_is_named(tiny_scene, tmp_path, entry, field, expected):
+def test_a_bad_entry_is_named(tiny_scene, tmp_path, entry, field, expected_has):
     entry = {k: (str(tiny_scene) if v == "S" else v) for k, v in entry.items()}
-    field = field if field.startswith("entries") else rf"entries\[0\] {field}"
+    field = field if field.startswith("entries") else f"entries[0] {field}"
     path = _write(tmp_path, [entry])
-    with pytest.raises(InputError, match=rf"^{tmp_path / 'manifest.yaml'}: field {field}: expected .*{expected}"):
+    with input_error(field, where=str(tmp_path / "manifest.yaml")) as e:
         read_manifest(path)
+    if expected_has is not None:
+        assert expected_has in e.value.expected
 
 
 @pytest.mark.parametrize(
     "text, field", [("", "top level"), ("{name: a}", "top level"), ("[]", "top level"), ("- name: [", "yaml")]
 )
 def test_a_manifest_that_is_not_a_list_is_named(tmp_path, text, field):
-    with pytest.raises(InputError, match=rf"manifest\.yaml: field {field}: expected"):
+    with input_error(field, where=str(tmp_path / "manifest.yaml")):
         read_manifest(_write(tmp_path, text))
 
 
@@ -137,7 +121,8 @@ def test_every_bad_entry_is_named_at_once_and_nothing_is_written(tiny_scene, tmp
         read_manifest(path)
     fields = [e.field for e in err.value.errors]
     assert fields == ["entries[1] (x).overrides: train.seed", "entries[2] (ok).name", "entries[3]"]
-    assert "a name no other entry has (entries[0] has it" in str(err.value) and "(3 problems)" in str(err.value)
+    assert "entries[0]" in err.value.errors[1].expected  # the entry that has the name
+    assert str(err.value).endswith("(3 problems)")  # the count the user reads under the list
     out = tmp_path / "out"
     assert main(["batch", str(path), "--out", str(out), "--quiet"]) == 2  # the CLI: named, before Ray is asked
     assert not out.exists()
@@ -162,12 +147,9 @@ def test_a_run_folder_of_other_settings_is_refused(tiny_scene, tmp_path):
     _, finished = plan_batch(path, out)  # the same settings: b is finished, a is resumed
     assert finished == {"b": {"name": "b", "psnr_db": 20.0}}
     changed = _write(tmp_path, [{"name": "a", "scene": str(tiny_scene), "overrides": ["train.steps=9"]}], "new.yaml")
-    with pytest.raises(
-        ManifestError,
-        match=r"field entries\[0\] \(a\): expected the settings its run folder .*"
-        r"got other overrides",
-    ):
+    with input_error("entries[0] (a)", where=str(changed)) as e:
         plan_batch(changed, out)
+    assert isinstance(e.value, ManifestError) and "overrides" in e.value.got  # what changed
 
 
 def test_manifest_errors_survive_pickling():

@@ -3,10 +3,10 @@ typed and checked when the configuration loads, errors naming the setting and wh
 
 import pytest
 
+from error_support import input_error
 from fastev.bench import run_suite
 from fastev.cli import main
 from fastev.config import Config, load_config, load_settings
-from fastev.errors import InputError
 from fastev.evaluation.novel import render_run
 from fastev.evaluation.run import evaluate_run
 
@@ -52,9 +52,8 @@ def test_exponent_numbers_are_numbers_and_ints_stay_ints():
     ],
 )
 def test_a_value_of_the_wrong_kind_names_its_key_and_the_command_line(override, field):
-    with pytest.raises(InputError) as e:
+    with input_error(field, where="command line"):
         load_config([], [override])
-    assert e.value.field == field and e.value.where == "command line"
 
 
 def test_the_defaults_build_every_stage_and_round_trip():
@@ -73,9 +72,8 @@ def test_a_range_names_the_key_and_null_only_where_allowed():
         ("eval.max_views=0", "eval.max_views"),
         ("render.views=0", "render.views"),
     ):
-        with pytest.raises(InputError) as e:
+        with input_error(field, where="command line"):
             load_config([], [bad])
-        assert e.value.field == field and e.value.where == "command line", bad
     assert (
         load_config([], ["train.sampling.max_samples_per_step=null"])["train"]["sampling"]["max_samples_per_step"]
         is None
@@ -85,12 +83,10 @@ def test_a_range_names_the_key_and_null_only_where_allowed():
 def test_a_check_between_settings_names_the_setting_and_its_source(tmp_path):
     f = tmp_path / "mine.yaml"
     f.write_text("train:\n  window: {min_frames: 99}\n")
-    with pytest.raises(InputError) as e:
+    with input_error("train.window.min_frames", where=str(f)):
         load_config([f])
-    assert e.value.field == "train.window.min_frames" and e.value.where == str(f)
-    with pytest.raises(InputError) as e:
+    with input_error("train.losses.grad.weight"):  # its value is the default's
         load_config([], ["train.sampling.strategy=eventnerf_pixels"])
-    assert e.value.field == "train.losses.grad.weight"  # its value is the default's
 
 
 def test_train_with_zero_steps_or_inverted_windows_fails_before_writing(tiny_scene, tmp_path, capsys):
@@ -107,15 +103,12 @@ def test_train_with_zero_steps_or_inverted_windows_fails_before_writing(tiny_sce
 
 def test_eval_render_and_bench_check_their_ranges_first(tmp_path):
     # the ranges fail before the run (which does not exist here) is even opened
-    with pytest.raises(InputError) as e:
+    with input_error("eval.max_views"):
         evaluate_run(tmp_path / "no_run", {**load_config()["eval"], "max_views": 0})
-    assert e.value.field == "eval.max_views"
-    with pytest.raises(InputError) as e:
+    with input_error("render.views"):
         render_run(tmp_path / "no_run", {**load_config()["render"], "views": 0})
-    assert e.value.field == "render.views"
-    with pytest.raises(InputError) as e:
+    with input_error("bench.window_sizes[0]", where="command line"):
         run_suite("windows", None, tmp_path / "bench", quick=True, extra=["bench.window_sizes=[0, 10]"])
-    assert e.value.field == "bench.window_sizes[0]" and e.value.where == "command line"
     assert not (tmp_path / "bench").exists()
 
 
@@ -126,9 +119,9 @@ def test_a_yaml_file_may_write_exponents_too(tmp_path):
     assert cfg["train"]["hashgrid"]["lr"] == pytest.approx(1e-3) and cfg["train"]["steps"] == 2000
     assert cfg["train"]["time_budget_s"] == 150.0  # a null default, in a file too
     f.write_text("train:\n  steps: lots\n")
-    with pytest.raises(InputError) as e:
+    with input_error("train.steps", where=str(f)) as e:
         load_config([f])
-    assert e.value.field == "train.steps" and e.value.where == str(f) and e.value.got == "'lots'"
+    assert e.value.got == "'lots'"
 
 
 def test_every_preset_loads_and_passes_the_train_checks():

@@ -8,7 +8,7 @@ from typing import Literal
 
 import pytest
 
-from fastev.errors import InputError
+from error_support import input_error
 from fastev.settings.core import Settings, build, setting, to_dict
 
 
@@ -77,22 +77,18 @@ def test_values_are_checked_and_converted():
 )
 def test_bad_values_name_the_setting_and_their_source(key, value, field):
     sources = {field.split("[")[0]: "presets/mine.yaml"}
-    with pytest.raises(InputError) as e:
+    with input_error(field, where="presets/mine.yaml"):
         build(Outer, {**GOOD, key: value}, "train", sources)
-    assert e.value.field == field
-    assert e.value.where == "presets/mine.yaml"
 
 
 def test_cross_field_checks_name_the_setting():
-    with pytest.raises(InputError) as e:
+    with input_error("train.inner.weight", where="command line"):
         build(Outer, {**GOOD, "inner": {"weight": 5, "cap": None}}, "train", {"train.inner": "command line"})
-    assert e.value.field == "train.inner.weight" and e.value.where == "command line"
 
 
 def test_missing_and_unknown_keys():
-    with pytest.raises(InputError) as e:
+    with input_error("train.flag"):
         build(Outer, {k: v for k, v in GOOD.items() if k != "flag"}, "train")
-    assert e.value.field == "train.flag"
-    with pytest.raises(InputError) as e:
+    with input_error("train.stpes") as e:
         build(Outer, {**GOOD, "stpes": 3}, "train")
-    assert e.value.field == "train.stpes" and e.value.got == "unknown key"
+    assert e.value.got == "unknown key"

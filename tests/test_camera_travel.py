@@ -7,8 +7,8 @@ import pytest
 import yaml
 
 from conftest import TINY_TRAIN
+from error_support import input_error
 from fastev.cli import main
-from fastev.errors import InputError
 from fastev.scene.trajectory import Trajectory, look_at
 from fastev.scene.travel import camera_travel, require_camera_travel
 
@@ -76,9 +76,9 @@ def test_travel_of_a_pan_an_orbit_and_a_still_camera():
     inside[:, 1, 3] = 0.0  # centres at the box's centre
     assert camera_travel(Trajectory(times, inside), AABB).distance_m == pytest.approx(np.sqrt(3))
     still = np.repeat(_panning()[:1], 11, axis=0)
-    with pytest.raises(InputError) as e:
+    with input_error("poses", where="scene/trajectory.npz") as e:
         require_camera_travel(Trajectory(times, still, source="scene/trajectory.npz"), AABB, 0.01)
-    assert e.value.where == "scene/trajectory.npz" and e.value.got.endswith("stands still")
+    assert e.value.got.endswith("stands still")  # not "only rotates"
     require_camera_travel(Trajectory(times, still), AABB, 0.0)  # 0: never refused
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from error_support import input_error
 from fastev.config import load_defaults
-from fastev.errors import InputError
 from fastev.evaluation.protocol import evaluate_images, psnr, psnr_channels
 from fastev.evaluation.run import reference_views
 from fastev.losses import gradient_loss
@@ -73,10 +73,10 @@ def test_reference_views_shape_ground_truth_like_the_renders():
     out = reference_views(grey, (2, 4, 5, 3), "gt.npz")  # a grey view of a colour scene
     assert out.shape == (2, 4, 5, 3) and all(np.array_equal(out[..., c], grey) for c in range(3))
     assert reference_views(grey, (2, 4, 5), "gt.npz") is grey
-    with pytest.raises(InputError, match="--color bayer_rggb") as e:
+    with input_error("intensity", where="gt.npz") as e:
         reference_views(np.zeros((2, 4, 5, 3)), (2, 4, 5), "gt.npz")  # colour ground truth, mono renders
-    assert e.value.field == "intensity"
-    with pytest.raises(InputError):
+    assert "--color bayer_rggb" in e.value.expected  # the option that converts it in colour
+    with input_error("intensity", where="gt.npz"):
         reference_views(grey, (2, 4, 6, 3), "gt.npz")
 
 

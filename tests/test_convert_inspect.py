@@ -12,6 +12,7 @@ import pytest
 
 from conftest import NO_DATA
 from conftest import SHARED_DATA as SHARED
+from error_support import input_error
 from fastev.cli import main
 from fastev.errors import InputError
 from fastev.scene import Scene, look_at
@@ -271,6 +272,7 @@ def test_convert_options_are_checked_by_name_before_reading(tmp_path, capsys):
 def test_a_text_file_named_npz_is_not_called_pickled(tmp_path):
     bad = tmp_path / "events.npz"
     bad.write_text("0.1 3 4 1\n")
-    with pytest.raises(InputError, match="not a zip archive") as e:
+    with input_error("file", where=str(bad)) as e:
         convert(bad, tmp_path / "out", format="npz", width=8, height=8, progress=False)
+    assert "not a zip archive" in e.value.got  # what it is, and no word of allow_pickle to mislead the user
     assert "allow_pickle" not in str(e.value) and not (tmp_path / "out").exists()

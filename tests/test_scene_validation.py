@@ -101,7 +101,7 @@ def test_valid_scene_loads(scene_dir):
 def test_bad_yaml_values_are_refused(scene_dir, key, value, field, expected):
     _edit(scene_dir, key, value)
     err = _refused(scene_dir, field, expected)
-    assert repr(value)[:4] in str(err)  # says what it got
+    assert repr(value)[:4] in (err.got or ""), str(err)  # says what it got
 
 
 def test_number_text_and_whole_floats_still_load(scene_dir):

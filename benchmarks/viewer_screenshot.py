@@ -71,10 +71,10 @@ def main(argv: list[str] | None = None) -> int:
                 page.locator("canvas").first.wait_for(timeout=60000)
                 page.get_by_text("Connected").first.wait_for(timeout=60000)
                 time.sleep(8.0)  # the loading screen fades, then a full-size view arrives between steps
-                notice = page.get_by_text("Software WebGL rendering detected")
-                if notice.count():  # a headless browser's notice that it draws without a GPU: not the viewer's
-                    notice.locator("xpath=..").get_by_role("button").first.click()
-                    time.sleep(1.0)
+                # the page's notices (a headless browser's "software WebGL"), not the viewer's own panels
+                for close in page.locator(".mantine-Notification-closeButton").all():
+                    close.click()
+                time.sleep(1.0)
                 a.out.parent.mkdir(parents=True, exist_ok=True)
                 page.screenshot(path=str(a.out))
                 browser.close()

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from test_priors import _one_torch_thread
 from torch.overrides import TorchFunctionMode
 
 from fastev.priors import prior as prior_mod
@@ -20,13 +21,7 @@ from fastev.scene.events import EventStream
 W, H = 12, 9
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    # tiny tensors: more threads only spin against each other; one thread also has no CPU launch split
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures(_one_torch_thread.__name__)  # tiny tensors: one torch thread
 
 
 def _stream(n=3000, seed=0):

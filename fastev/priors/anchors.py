@@ -111,20 +111,33 @@ def params_from_anchors(
 
     Returns (params [W, K] float32, zero where no prior; has_prior [W] bool: a valid anchor overlaps
     the window; diverged [W] bool: such an anchor diverged)."""
-    n_win, k = len(windows), params.shape[1]
-    out = np.zeros((n_win, k), dtype=np.float32)
+    out, has, div, c, vel = _anchor_velocities(windows, anchors, params, ok, diverged)
+    if c is None:
+        return out, has, div
+    t0, t1 = np.asarray(windows.t0, dtype=np.float64)[has], np.asarray(windows.t1, dtype=np.float64)[has]
+    out[has] = _velocity_integral(c, vel, t1) - _velocity_integral(c, vel, t0)
+    return out, has, div
+
+
+def _anchor_velocities(
+    windows: Windows,
+    anchors: Anchors,
+    params: np.ndarray,  # [J, K] float32 fitted motion per anchor
+    ok: np.ndarray,  # [J] bool anchor valid
+    diverged: np.ndarray,  # [J] bool anchor's ascent diverged
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """What both forms of ``params_from_anchors`` start from: (zero params [W, K] float32, has_prior [W],
+    diverged [W], the valid anchors' centres [G] s and velocities [G, K] per second; None, None when no
+    anchor is valid)."""
+    out = np.zeros((len(windows), params.shape[1]), dtype=np.float32)
     near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)  # [W, J]
     has = (near & ok[None, :]).any(axis=1)
     div = (near & ok[None, :] & diverged[None, :]).any(axis=1)
     good = np.flatnonzero(ok)
     if good.size == 0:
-        return out, has, div
-    c = anchors.centres[good]
+        return out, has, div, None, None
     dur = (anchors.windows.t1 - anchors.windows.t0)[good]
-    vel = params[good].astype(np.float64) / dur[:, None]  # [G, K] per second
-    t0, t1 = np.asarray(windows.t0, dtype=np.float64)[has], np.asarray(windows.t1, dtype=np.float64)[has]
-    out[has] = _velocity_integral(c, vel, t1) - _velocity_integral(c, vel, t0)
-    return out, has, div
+    return out, has, div, anchors.centres[good], params[good].astype(np.float64) / dur[:, None]
 
 
 def _params_from_anchors_reference(
@@ -136,17 +149,9 @@ def _params_from_anchors_reference(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``params_from_anchors`` window by window, the trapezoids between the knots inside each window (the
     form it replaces; kept to test against)."""
-    n_win, k = len(windows), params.shape[1]
-    out = np.zeros((n_win, k), dtype=np.float32)
-    near = _overlap(windows.t0, windows.t1, anchors.windows.t0, anchors.windows.t1)  # [W, J]
-    has = (near & ok[None, :]).any(axis=1)
-    div = (near & ok[None, :] & diverged[None, :]).any(axis=1)
-    good = np.flatnonzero(ok)
-    if good.size == 0:
+    out, has, div, c, vel = _anchor_velocities(windows, anchors, params, ok, diverged)
+    if c is None:
         return out, has, div
-    c = anchors.centres[good]
-    dur = (anchors.windows.t1 - anchors.windows.t0)[good]
-    vel = params[good].astype(np.float64) / dur[:, None]  # [G, K] per second
     for w in np.flatnonzero(has):
         a, b = windows.t0[w], windows.t1[w]
         knots = np.concatenate([[a], c[(c > a) & (c < b)], [b]])  # V is linear between these

@@ -542,7 +542,7 @@ def test_summary_counts_implausible_windows():
     density = np.zeros((n, H, W), dtype=np.uint16)
     density[:, 5, 5] = [500, 500, 3]  # the third window has too few events
     prior = prior_mod.MotionPrior(
-        flow=np.zeros((n, H, W, 2), np.float16),
+        device_flow=torch.zeros((n, H, W, 2), dtype=torch.float16),
         density=density,
         iwe=np.zeros((n, H, W), np.float16),
         params=np.zeros((n, 2), np.float32),
@@ -646,6 +646,70 @@ def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
     files[0].mkdir()
     with pytest.raises(InputError, match="a folder of that name is in the way"):
         load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+
+
+def test_cache_is_stored_and_old_or_damaged_files_are_recomputed(tmp_path, translating, monkeypatch, caplog):
+    import zipfile
+
+    _, ev, _ = translating
+    calls = []
+    real = prior_mod.compute_motion_prior
+
+    def counting(*args, **kw):
+        calls.append(kw)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(prior_mod, "compute_motion_prior", counting)
+    first = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    (path,) = (tmp_path / "priors").glob("motion_*.npz")
+    assert first.device_flow.dtype == torch.float16 and first.device_flow.device.type == "cpu"
+    assert np.shares_memory(first.flow, first.device_flow.numpy())  # a CPU prior's host flow is a view
+    with zipfile.ZipFile(path) as z:  # stored uncompressed: read without decompressing
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+    # the flow derived from the cache's parameters is the flow computed fresh, float16 for float16
+    fresh = real(ev, WINDOWS, settings_from_config(CONFIG), progress=False)
+    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 1 and first.valid.any() and np.abs(first.flow.astype(np.float32)).max() > 1.0
+    torch.testing.assert_close(again.device_flow, fresh.device_flow, rtol=0, atol=0)
+    np.testing.assert_array_equal(again.flow, first.flow)
+
+    # a file of the previous format (compressed, format 6) under this format's name is recomputed,
+    # and the previous format's own name is not this one's (its files are never opened)
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays["meta"]))
+    old = {**arrays, "meta": np.array(json.dumps({**meta, "format": 6}, sort_keys=True))}
+    np.savez_compressed(path, **old)
+    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 2 and "recomputing" in caplog.text
+    np.testing.assert_array_equal(again.flow, first.flow)
+    key = prior_cache_key(ev, WINDOWS, settings_from_config(CONFIG))
+    monkeypatch.setattr(prior_mod, "_FORMAT", 6)
+    assert prior_cache_key(ev, WINDOWS, settings_from_config(CONFIG)) != key
+    monkeypatch.setattr(prior_mod, "_FORMAT", meta["format"])
+
+    # a truncated file, and one with a byte changed inside an array's data (the zip's checksum), are recomputed
+    whole = path.read_bytes()
+    path.write_bytes(whole[: len(whole) // 2])
+    load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 3 and path.read_bytes() == whole
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo("density.npy")
+    name_len, extra_len = np.frombuffer(whole[info.header_offset + 26 : info.header_offset + 30], "<u2")
+    at = info.header_offset + 30 + int(name_len) + int(extra_len) + info.file_size // 2  # inside the counts
+    path.write_bytes(whole[:at] + bytes([whole[at] ^ 1]) + whole[at + 1 :])
+    caplog.clear()
+    again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 4 and "unreadable" in caplog.text and path.read_bytes() == whole
+    np.testing.assert_array_equal(again.density, first.density)
+
+    # a valid window whose cached motion is undefined on its event pixels is refused (derived on the device)
+    w = int(np.flatnonzero(first.valid)[0])
+    arrays["params"][w] = 1e30
+    np.savez(path, **arrays)
+    caplog.clear()
+    load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
+    assert len(calls) == 5 and f"motion undefined on the event pixels of valid window {w}" in caplog.text
 
 
 # ------------------------------------------------------------------------------ images and progress

@@ -49,7 +49,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_FORMAT = 6  # bump when the cache layout or the algorithm changes
+_FORMAT = 7  # bump when the cache layout or the algorithm changes
 _FINAL_EVENTS = 1 << 24  # events per launch of the final (all-events) pass
 _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 
@@ -58,8 +58,9 @@ _CHECKSUM_SAMPLES = 1 << 16  # events hashed for the cache key
 class MotionPrior:
     """Per-window motion prior of W windows on an H x Wd sensor.
 
-    flow: [W, H, Wd, 2] float16 displacement (dx, dy) in pixels over the window of the content at
-        each pixel at t0 (forward optical flow), from the fitted model; zero where not valid.
+    device_flow: [W, H, Wd, 2] float16 tensor on the device the prior was computed or loaded on: the
+        displacement (dx, dy) in pixels over the window of the content at each pixel at t0 (forward
+        optical flow), from the fitted model; zero where not valid. ``flow`` is its host copy (numpy).
     density: [W, H, Wd] uint16 events per pixel in the window (saturates at 65535).
     iwe: [W, H, Wd] float16 image of the window's events warped to its middle time by the fit
         (bilinear votes: an edge map); zero where not valid.
@@ -88,7 +89,7 @@ class MotionPrior:
     settings: every setting used.
     """
 
-    flow: np.ndarray
+    device_flow: torch.Tensor
     density: np.ndarray
     iwe: np.ndarray
     params: np.ndarray
@@ -106,6 +107,21 @@ class MotionPrior:
     def __post_init__(self) -> None:
         if self.refitted is None:
             self.refitted = np.zeros(len(self.valid), dtype=bool)
+        if isinstance(self.device_flow, np.ndarray):
+            self.device_flow = torch.from_numpy(self.device_flow)
+        self._host_flow: np.ndarray | None = None
+
+    @property
+    def flow(self) -> np.ndarray:
+        """[W, H, Wd, 2] float16 ``device_flow`` on the host (copied once, on first read; a CPU prior's is a view)."""
+        if self._host_flow is None:
+            self._host_flow = self.device_flow.cpu().numpy()
+        return self._host_flow
+
+    @flow.setter
+    def flow(self, value: np.ndarray) -> None:  # [W, H, Wd, 2] float16
+        self._host_flow = np.asarray(value)
+        self.device_flow = torch.from_numpy(self._host_flow)
 
     def __len__(self) -> int:
         return len(self.valid)
@@ -206,7 +222,7 @@ def compute_motion_prior(
     ev = WindowEvents(events, dev)
     split = s.polarity == "split"
 
-    flow = np.zeros((n_win, height, width, 2), dtype=np.float16)
+    flow = torch.zeros((n_win, height, width, 2), dtype=torch.float16, device=dev)  # stays there for the trainer
     density = np.zeros((n_win, height, width), dtype=np.uint16)
     iwe = np.zeros((n_win, height, width), dtype=np.float16)
     params = np.zeros((n_win, k), dtype=np.float32)
@@ -230,13 +246,14 @@ def compute_motion_prior(
     # many windows per chunk: one fit (in groups of batch_windows), final pass, refit and flow for all
     for start in range(0, len(todo), per_chunk):
         ids = todo[start : start + per_chunk]
+        ids_dev = torch.from_numpy(ids).to(dev)
         batch, counts, offsets = ev.gather(windows.t0[ids], windows.t1[ids], ranges[ids], split)
         if from_anchors is None:
             fit = _grouped_fit(batch, offsets, np.arange(len(ids)), s, poses, windows, ids)
             p = fit.params.detach().float()
             diverged[ids] = fit.diverged.cpu().numpy()
         else:
-            p = anchor_params[torch.from_numpy(ids).to(dev)]
+            p = anchor_params[ids_dev]
             diverged[ids] = from_anchors[2][ids]
         iwe_fit, g = _final_pass(batch, s, p, offsets)
         g = g.cpu().numpy()
@@ -247,14 +264,14 @@ def compute_motion_prior(
         params[ids] = torch.where(wild[:, None], 0.0, p).cpu().numpy()
         iwe[ids] = _host_float16(torch.where(gone, 0.0, iwe_fit))
         density[ids] = _host_density(counts)
-        flow[ids] = _host_float16(torch.where(gone[..., None], 0.0, f))
+        flow[ids_dev] = _float16(torch.where(gone[..., None], 0.0, f))
         wild = wild.cpu().numpy()
         valid[ids[wild]] = False
         gain[ids] = np.where(wild, np.nan, g)
         bar.update(len(ids))
     bar.close()
     return MotionPrior(
-        flow=flow,
+        device_flow=flow,
         density=density,
         iwe=iwe,
         params=params,
@@ -298,10 +315,15 @@ def _windows_per_chunk(batch_windows: int, height: int, width: int, dev: torch.d
     return batch_windows * max(1, room // batch_windows)
 
 
+def _float16(a: torch.Tensor) -> torch.Tensor:
+    """``a`` as float16 on its device, values beyond float16's range clamped to it."""
+    big = float(np.finfo(np.float16).max)
+    return a.to(torch.float32).clamp(-big, big).to(torch.float16)
+
+
 def _host_float16(a: torch.Tensor) -> np.ndarray:
     """``a`` as float16 on the host, values beyond float16's range clamped to it (converted on the device)."""
-    big = float(np.finfo(np.float16).max)
-    return a.to(torch.float32).clamp(-big, big).to(torch.float16).cpu().numpy()
+    return _float16(a).cpu().numpy()
 
 
 def _host_density(counts: torch.Tensor) -> np.ndarray:
@@ -318,17 +340,6 @@ def _flow_unless_undefined_tensor(
     window's own event pixels gives no prior (wild)."""
     f, defined = window_flow(s.model, params, s.grid, counts.shape[1], counts.shape[2])
     return f, ((~defined) & (counts > 0)).flatten(1).any(dim=1)
-
-
-def _flow_unless_undefined(
-    s: CMaxSettings,
-    params: np.ndarray,  # [B, K] fitted motion
-    counts: np.ndarray,  # [B, H, Wd] events per pixel
-) -> tuple[np.ndarray, np.ndarray]:
-    """``_flow_unless_undefined_tensor`` on host arrays (the CPU): (flow [B, H, Wd, 2] float32 px, wild [B] bool)."""
-    params = np.asarray(params, dtype=np.float32)
-    f, wild = _flow_unless_undefined_tensor(s, torch.from_numpy(params), torch.from_numpy(np.asarray(counts) > 0))
-    return f.numpy(), wild.numpy()
 
 
 def _one_fit_call(device: torch.device) -> bool:
@@ -588,16 +599,25 @@ def load_or_compute_prior(
 ) -> MotionPrior:
     """The motion prior of ``windows``, from ``scene_dir/priors/motion_<key>.npz`` when it matches.
 
-    config: the priors settings (or a mapping of ``CMaxSettings`` field names; missing ones take the defaults).
-    motion: the scene's camera and poses (None for an events-only scene; see ``priors.epipolar``).
-    A missing, unreadable or mismatched cache file is recomputed and rewritten atomically.
+    Args:
+        scene_dir: the scene's folder (the cache lives in its ``priors`` folder).
+        events: the scene's events.
+        windows: the windows of the prior.
+        config: the priors settings (or a mapping of ``CMaxSettings`` field names; missing ones take the
+            defaults).
+        device: where the prior is computed, or its flow derived from a cache's parameters; the prior's
+            ``device_flow`` is left there.
+        progress: a progress line while the prior is computed.
+        motion: the scene's camera and poses (None for an events-only scene; see ``priors.epipolar``).
+    Returns:
+        the prior. A missing, unreadable or mismatched cache file is recomputed and rewritten atomically.
     """
     s = settings_from_config(config)
     meta = _cache_meta(events, windows, s, motion)
     key = prior_cache_key(events, windows, s, motion)
     path = Path(scene_dir) / "priors" / f"motion_{key}.npz"
     if path.exists():
-        prior = _load(path, meta, s)
+        prior = _load(path, meta, s, device)
         if prior is not None:
             log.info("motion prior: loaded %s", path)
             return prior
@@ -608,9 +628,10 @@ def load_or_compute_prior(
 
 
 def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
+    # stored, not compressed: a compressed file is a tenth the size but several times slower to write and read
     write_npz(
         path,
-        compressed=True,
+        compressed=False,
         meta=np.array(json.dumps(meta, sort_keys=True)),
         density=prior.density,
         iwe=prior.iwe,
@@ -624,51 +645,22 @@ def _save(path: Path, prior: MotionPrior, meta: dict) -> None:
     )
 
 
-def _cached_flow(arrays: dict, s: CMaxSettings) -> tuple[np.ndarray | None, str | None]:
-    """(flow [W, H, Wd, 2] float16, zero where not valid; None) from a cached prior's parameters, or
-    (None, what is wrong) where its values are what compute_motion_prior never writes: non-finite
-    parameters, images or gains, a valid window with a gain <= 0 or with motion undefined on its own
-    event pixels (such a window is written as invalid)."""
-    valid = arrays["valid"]
-    for name in ("params", "iwe", "gain"):
-        if not np.isfinite(arrays[name]).all():
-            return None, f"non-finite {name}"
-    if (arrays["gain"][valid] <= 0).any():
-        return None, "a gain <= 0 in a valid window"
-    flow, wild = _flow_unless_undefined(s, arrays["params"], arrays["density"])
-    wild &= valid
-    if wild.any():
-        return None, f"motion undefined on the event pixels of valid window {int(np.argmax(wild))}"
-    flow = flow.astype(np.float16)
-    flow[~valid] = 0
-    return flow, None
+_CACHED = ("density", "iwe", "params", "valid", "gain", "diverged", "refitted", "fits_on_lines", "anchors")
 
 
-def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
-    """The cached prior, or None (logged) if the file is unreadable or does not match ``meta``."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            stored = json.loads(str(z["meta"]))
-            arrays = {
-                name: z[name]
-                for name in (
-                    "density",
-                    "iwe",
-                    "params",
-                    "valid",
-                    "gain",
-                    "diverged",
-                    "refitted",
-                    "fits_on_lines",
-                    "anchors",
-                )
-            }
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
-        log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
-        return None
+def _read_cache(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """(stored meta, arrays) of a cache file; raises what a missing, truncated or damaged file raises (the
+    zip's checksums are checked as it is read)."""
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["meta"])), {name: z[name] for name in _CACHED}
+
+
+def _cache_problem(stored: dict, arrays: dict[str, np.ndarray], meta: dict, s: CMaxSettings) -> str | None:
+    """What is wrong with a cache's content (None: nothing): meta other than ``meta``, an array of the wrong
+    shape or type, or values compute_motion_prior never writes (non-finite parameters, images or gains, a
+    gain <= 0 in a valid window, a bad anchors pair). The flow's own check is ``_cached_flow``'s."""
     if stored != json.loads(json.dumps(meta, sort_keys=True)):
-        log.warning("motion prior: cache %s does not match the events, windows or settings; recomputing", path)
-        return None
+        return "content of other events, windows or settings"
     n, h, w = meta["n_windows"], meta["events"]["height"], meta["events"]["width"]
     k = param_count(s.model, s.grid)
     want = {
@@ -684,19 +676,62 @@ def _load(path: Path, meta: dict, s: CMaxSettings) -> MotionPrior | None:
     }
     for name, (shape, dtype) in want.items():
         if arrays[name].shape != shape or arrays[name].dtype != dtype:
-            log.warning("motion prior: cache %s has a bad %s array; recomputing", path, name)
-            return None
+            return f"a bad {name} array"
     count, span = arrays["anchors"]
     if not (np.isfinite(arrays["anchors"]).all() and count >= 0 and count == int(count) and span >= 0):
-        log.warning("motion prior: cache %s has a bad anchors array; recomputing", path)
+        return "a bad anchors array"
+    for name in ("params", "iwe", "gain"):
+        if not np.isfinite(arrays[name]).all():
+            return f"non-finite {name}"
+    if (arrays["gain"][arrays["valid"]] <= 0).any():
+        return "a gain <= 0 in a valid window"
+    return None
+
+
+def _cached_flow(
+    arrays: dict[str, np.ndarray], s: CMaxSettings, dev: torch.device
+) -> tuple[torch.Tensor | None, str | None]:
+    """(flow [W, H, Wd, 2] float16 on ``dev``, zero where not valid; None) from a cached prior's parameters, as
+    compute_motion_prior derives it, or (None, what is wrong) where a valid window's motion is undefined on its
+    own event pixels (compute_motion_prior writes such a window as invalid). One host sync, at the end."""
+    density, valid = arrays["density"], arrays["valid"]
+    n, height, width = density.shape
+    flow = torch.zeros((n, height, width, 2), dtype=torch.float16, device=dev)
+    params = torch.from_numpy(arrays["params"]).to(dev)
+    todo = np.flatnonzero(valid)
+    step = _windows_per_chunk(1, height, width, dev)
+    wild = []
+    for start in range(0, len(todo), step):
+        ids = todo[start : start + step]
+        ids_dev = torch.from_numpy(ids).to(dev)
+        has_events = torch.from_numpy(density[ids] != 0).to(dev)
+        f, chunk_wild = _flow_unless_undefined_tensor(s, params[ids_dev], has_events)
+        flow[ids_dev] = _float16(f)
+        wild.append(chunk_wild)
+    if wild and bool(torch.cat(wild).any()):
+        first = todo[int(torch.cat(wild).to(torch.uint8).argmax())]
+        return None, f"motion undefined on the event pixels of valid window {first}"
+    return flow, None
+
+
+def _load(path: Path, meta: dict, s: CMaxSettings, device: str = "cpu") -> MotionPrior | None:
+    """The cached prior, its flow derived on ``device``, or None (logged) if the file is unreadable or does
+    not match ``meta``."""
+    try:
+        stored, arrays = _read_cache(path)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        log.warning("motion prior: cache %s unreadable (%s); recomputing", path, err)
         return None
-    valid = arrays["valid"]
-    flow, bad = _cached_flow(arrays, s)
+    bad = _cache_problem(stored, arrays, meta, s)
+    flow = None
+    if bad is None:
+        flow, bad = _cached_flow(arrays, s, torch.device(device))
     if bad:
         log.warning("motion prior: cache %s holds %s; recomputing", path, bad)
         return None
+    valid = arrays["valid"]
     return MotionPrior(
-        flow=flow,
+        device_flow=flow,
         density=arrays["density"],
         iwe=arrays["iwe"],
         params=arrays["params"],

@@ -106,7 +106,7 @@ def build_training_data(
             progress=progress,
             motion=scene_motion(scene),
         )
-        flow = torch.from_numpy(prior.flow).to(device)
+        flow = prior.device_flow.to(device)  # already there: the prior was computed or loaded on it
         valid = torch.from_numpy(prior.valid).to(device)
         setup_s["prior (load or compute)"] = time.perf_counter() - t0
     start = torch.from_numpy(windows.start_frames).to(device)

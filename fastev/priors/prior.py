@@ -696,21 +696,21 @@ def _cached_flow(
     own event pixels (compute_motion_prior writes such a window as invalid). One host sync, at the end."""
     density, valid = arrays["density"], arrays["valid"]
     n, height, width = density.shape
-    flow = torch.zeros((n, height, width, 2), dtype=torch.float16, device=dev)
+    flow = torch.empty((n, height, width, 2), dtype=torch.float16, device=dev)
     params = torch.from_numpy(arrays["params"]).to(dev)
-    todo = np.flatnonzero(valid)
     step = _windows_per_chunk(1, height, width, dev)
-    wild = []
-    for start in range(0, len(todo), step):
-        ids = todo[start : start + step]
-        ids_dev = torch.from_numpy(ids).to(dev)
-        has_events = torch.from_numpy(density[ids] != 0).to(dev)
-        f, chunk_wild = _flow_unless_undefined_tensor(s, params[ids_dev], has_events)
-        flow[ids_dev] = _float16(f)
-        wild.append(chunk_wild)
-    if wild and bool(torch.cat(wild).any()):
-        first = todo[int(torch.cat(wild).to(torch.uint8).argmax())]
-        return None, f"motion undefined on the event pixels of valid window {first}"
+    wild = torch.zeros(n, dtype=torch.bool, device=dev)
+    for start in range(0, n, step):
+        part = slice(start, start + step)
+        has_events = torch.from_numpy(density[part] != 0).to(dev)
+        f, wild[part] = _flow_unless_undefined_tensor(s, params[part], has_events)
+        flow[part] = f  # float16 as compute_motion_prior rounds it (window_flow keeps it within the sensor's size)
+    invalid = np.flatnonzero(~valid)
+    if invalid.size:
+        flow[torch.from_numpy(invalid).to(dev)] = 0
+    wild &= torch.from_numpy(valid).to(dev)
+    if bool(wild.any()):
+        return None, f"motion undefined on the event pixels of valid window {int(wild.to(torch.uint8).argmax())}"
     return flow, None
 
 

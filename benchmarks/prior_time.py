@@ -24,9 +24,9 @@ over threads reads window bounds on the host, which a GPU launch does not), a GP
 the run: its times are not the prior's.
 
 ``--cache`` times the cache instead: the prior is computed once (or found in ``--cache-dir``), then
-``--repeat`` times written ("cache write") and loaded as a warm ``fastev train`` loads it ("cache load":
-"read" the file, "checks" of its content, "flow" derived from its parameters on the device, "to device"
-what the trainer's data then moves there, and "load total").
+``--repeat`` times written ("cache write") and loaded as a warm ``fastev train`` loads it: "read" the file,
+"checks" of its content, "flow" derived from its parameters on the device, "to device" what the trainer's
+data then moves there, and "load total" (all of the load).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from pathlib import Path
 import torch
 from torch.overrides import TorchFunctionMode
 
-from fastev.config import load_settings
+from fastev.config import Config, load_settings
 from fastev.priors import prior as prior_mod
 from fastev.priors.epipolar import scene_motion
 from fastev.priors.scene_prior import scene_windows
@@ -127,7 +127,7 @@ class Stages:
         return run
 
 
-def one_prior(scene_dir: Path, cfg, device: str, cache_dir: Path, count: bool) -> Stages:
+def one_prior(scene_dir: Path, cfg: Config, device: str, cache_dir: Path, count: bool) -> Stages:
     """Compute the prior once, timing its stages ("windows derive": the total less the others)."""
     scene = Scene.load(scene_dir, load_gt=False)
     windows = scene_windows(scene, cfg.train.window)
@@ -149,7 +149,7 @@ def one_prior(scene_dir: Path, cfg, device: str, cache_dir: Path, count: bool) -
     return st
 
 
-def cache_runs(scene_dir: Path, cfg, device: str, cache_dir: Path, repeat: int) -> list[Stages]:
+def cache_runs(scene_dir: Path, cfg: Config, device: str, cache_dir: Path, repeat: int) -> list[Stages]:
     """The prior computed once into ``cache_dir`` (unless its cache is there), then ``repeat`` times: its cache
     written, then loaded (its parts timed), as ``fastev train`` loads it."""
     scene = Scene.load(scene_dir, load_gt=False)

@@ -67,7 +67,7 @@ def killed_batch(local_ray, tiny_scene, tmp_path_factory):
     thread = threading.Thread(target=batch, daemon=True)
     thread.start()
     run_a, killed = out / "runs" / "a", None
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300  # a loaded 2-core machine takes minutes to start Ray's workers and train
     while killed is None and thread.is_alive() and time.monotonic() < deadline:
         doc = read_progress(run_a)
         if doc and doc.get("stage") == "train" and (doc.get("checkpoint_step") or 0) >= EVERY:
@@ -75,7 +75,7 @@ def killed_batch(local_ray, tiny_scene, tmp_path_factory):
             os.kill(doc["pid"], signal.SIGKILL)
             killed = (doc["pid"], doc["checkpoint_step"])
         time.sleep(0.01)
-    thread.join(timeout=180)
+    thread.join(timeout=300)
     if "error" in done:
         raise done["error"]
     assert killed is not None, "entry a never reached a checkpoint past step 0 while the test watched"

@@ -45,14 +45,15 @@ def test_the_prior_cache_key_of_the_default_settings_is_pinned():
     # a change of the key recomputes every user's cached priors: only with a bump of prior._FORMAT
     import numpy as np
 
-    from fastev.priors.prior import prior_cache_key, settings_from_config
+    from fastev.priors.prior import _FORMAT, prior_cache_key, settings_from_config
     from fastev.priors.windows import make_windows
     from fastev.scene.events import EventStream
 
     ev = EventStream.from_arrays([1, 2, 3], [0, 1, 2], [0.1, 0.5, 0.7], [1, -1, 1], width=4, height=3)
     windows = make_windows(np.array([0.0, 0.5, 1.0]), 2)
     keys = [prior_cache_key(ev, windows, settings_from_config(c)) for c in ({}, {"model": "homography", "lr": 0.25})]
-    assert keys == PINNED_KEYS
+    assert _FORMAT in PINNED_KEYS, f"cache format {_FORMAT} has no pinned keys yet: add them with the format's bump"
+    assert keys == PINNED_KEYS[_FORMAT]
 
 
-PINNED_KEYS = ["9c02adc3d88fa2b9", "f8d95dc1698f96d4"]
+PINNED_KEYS = {7: ["fbc557e1ae6941a8", "4bbade55e7268a39"]}  # by prior._FORMAT (7: the uncompressed cache)

@@ -559,16 +559,21 @@ def test_summary_counts_implausible_windows():
 CONFIG = {"iterations": 5, "multi_start": 3, "levels": 1}
 
 
-def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
-    _, ev, _ = translating
-    calls = []
-    real = prior_mod.compute_motion_prior
+def _count_computes(monkeypatch) -> list:
+    """The keyword arguments of every compute_motion_prior call the cache makes from now on (a hit makes none)."""
+    calls, real = [], prior_mod.compute_motion_prior
 
     def counting(*args, **kw):
         calls.append(kw)
         return real(*args, **kw)
 
     monkeypatch.setattr(prior_mod, "compute_motion_prior", counting)
+    return calls
+
+
+def test_cache_hit_stale_and_corrupt(tmp_path, translating, monkeypatch):
+    _, ev, _ = translating
+    calls = _count_computes(monkeypatch)
     first = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
     files = list((tmp_path / "priors").glob("motion_*.npz"))
     assert len(calls) == 1 and len(files) == 1
@@ -652,14 +657,7 @@ def test_cache_is_stored_and_old_or_damaged_files_are_recomputed(tmp_path, trans
     import zipfile
 
     _, ev, _ = translating
-    calls = []
-    real = prior_mod.compute_motion_prior
-
-    def counting(*args, **kw):
-        calls.append(kw)
-        return real(*args, **kw)
-
-    monkeypatch.setattr(prior_mod, "compute_motion_prior", counting)
+    calls = _count_computes(monkeypatch)
     first = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
     (path,) = (tmp_path / "priors").glob("motion_*.npz")
     assert first.device_flow.dtype == torch.float16 and first.device_flow.device.type == "cpu"
@@ -667,7 +665,7 @@ def test_cache_is_stored_and_old_or_damaged_files_are_recomputed(tmp_path, trans
     with zipfile.ZipFile(path) as z:  # stored uncompressed: read without decompressing
         assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
     # the flow derived from the cache's parameters is the flow computed fresh, float16 for float16
-    fresh = real(ev, WINDOWS, settings_from_config(CONFIG), progress=False)
+    fresh = compute_motion_prior(ev, WINDOWS, settings_from_config(CONFIG), progress=False)  # not the counted one
     again = load_or_compute_prior(tmp_path, ev, WINDOWS, CONFIG, device="cpu", progress=False)
     assert len(calls) == 1 and first.valid.any() and np.abs(first.flow.astype(np.float32)).max() > 1.0
     torch.testing.assert_close(again.device_flow, fresh.device_flow, rtol=0, atol=0)

@@ -25,6 +25,7 @@ __all__ = [
     "resolve_clock",
     "sensor_size",
     "polarity_mode",
+    "read_events",
     "atomic_folder",
 ]
 
@@ -189,6 +190,47 @@ def polarity_mode(p: np.ndarray, where: str | Path, field_name: str = "p") -> st
     if not np.all(np.isin(vals, (-1, 0, 1))) or (np.any(vals == -1) and np.any(vals == 0)):
         raise InputError(where, field_name, "polarities in {0, 1} or in {-1, +1}", f"values {vals[:6].tolist()}")
     return "binary" if np.any(vals == 0) else "signed"
+
+
+def read_events(
+    x: np.ndarray,  # [N] columns
+    y: np.ndarray,  # [N] rows
+    t: np.ndarray,  # [N] seconds
+    p: np.ndarray,  # [N] polarities as the file holds them ({-1, +1}, {0, 1} or bool)
+    width: int,
+    height: int,
+    where: str | Path,
+    opts: ReadOptions,
+    field_name: str = "p",
+    source: str | None = None,
+) -> EventStream:
+    """A reader's events: its arrays as an EventStream, the polarity convention read from ``p``.
+
+    Args:
+        x, y, t, p: the events' arrays (t already in seconds).
+        width, height: the sensor size, pixels.
+        where: the file the events came from (named by errors, and the stream's source by default).
+        opts: the read options (``sort``: sort unsorted events instead of refusing them).
+        field_name: the polarity array's name in that file, for the error.
+        source: the stream's source, when it is not ``where``.
+
+    Returns:
+        The EventStream.
+
+    Raises:
+        InputError: polarities outside {0, 1} / {-1, +1}, or any check of ``EventStream.from_arrays``.
+    """
+    return EventStream.from_arrays(
+        x,
+        y,
+        t,
+        p,
+        width=width,
+        height=height,
+        source=source or str(where),
+        polarity=polarity_mode(p, where, field_name),
+        sort=opts.sort,
+    )
 
 
 def nominal_camera(width: int, height: int) -> PinholeCamera:

@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-from ..events import EventStream
-from .base import ReadOptions, Recording, polarity_mode, sensor_size
+from .base import ReadOptions, Recording, read_events, sensor_size
 from .h5 import H5_SUFFIXES, open_h5, read_dataset
 
 __all__ = ["NAME", "detect", "read", "DSEC_SENSOR"]
@@ -45,16 +44,8 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     if np.ndim(offset) != 0 or np.asarray(offset).dtype.kind not in "iu":
         raise InputError(path, "t_offset", "a scalar integer (microseconds)", f"{np.asarray(offset)!r}")
     width, height = sensor_size(opts, path, DSEC_SENSOR)
-    events = EventStream.from_arrays(
-        arr["x"],
-        arr["y"],
-        t.astype(np.int64) * 1e-6,
-        arr["p"],
-        width=width,
-        height=height,
-        source=f"{path}:events",
-        polarity=polarity_mode(arr["p"], path, "events/p"),
-        sort=opts.sort,
+    events = read_events(
+        arr["x"], arr["y"], t.astype(np.int64) * 1e-6, arr["p"], width, height, path, opts, "events/p", f"{path}:events"
     )
     if ms_to_idx is not None and len(events) and not opts.sort:
         _check_ms_to_idx(ms_to_idx, t, path)

@@ -23,10 +23,9 @@ import cv2
 import numpy as np
 
 from ...errors import InputError
-from ..events import EventStream
 from ..scene import Scene
 from ..trajectory import rotation_to_quaternion
-from .base import ReadOptions, Recording, atomic_folder, polarity_mode, resolve_clock, sensor_size
+from .base import ReadOptions, Recording, atomic_folder, read_events, resolve_clock, sensor_size
 from .poses import camera_from_vector, poses_from_quaternions, read_numeric_text
 
 __all__ = ["NAME", "detect", "read", "write", "ECD_SENSOR"]
@@ -73,17 +72,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         extra["sensor_size"] = "the Event Camera Dataset's DAVIS240C, assumed (no images.txt)"
     clock = resolve_clock(rows[:, 0], opts.time_unit, ev_file)
     p = rows[:, 3]
-    events = EventStream.from_arrays(
-        rows[:, 1],
-        rows[:, 2],
-        clock.seconds(rows[:, 0]),
-        p,
-        width=width,
-        height=height,
-        source=str(ev_file),
-        polarity=polarity_mode(p, ev_file),
-        sort=opts.sort,
-    )
+    events = read_events(rows[:, 1], rows[:, 2], clock.seconds(rows[:, 0]), p, width, height, ev_file, opts)
     camera = None
     if (folder / CALIB).is_file():
         calib = read_numeric_text(folder / CALIB, None, "fx fy cx cy k1 k2 p1 p2 k3")

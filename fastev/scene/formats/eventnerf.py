@@ -37,10 +37,9 @@ import numpy as np
 
 from ...errors import InputError
 from ..camera import PinholeCamera
-from ..events import EventStream
 from ..scene import GroundTruth, Scene
 from ..trajectory import Trajectory, check_rigid
-from .base import Clock, ReadOptions, Recording, atomic_folder, polarity_mode, resolve_clock, sensor_size
+from .base import Clock, ReadOptions, Recording, atomic_folder, read_events, resolve_clock, sensor_size
 from .poses import load_npz_any, read_numeric_text
 
 __all__ = [
@@ -352,17 +351,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     camera, fit_err = _read_camera(split, len(poses), width, height)
     arr, ev_where = _read_events(split)
     clock = resolve_clock(arr["t"], opts.time_unit, ev_where)
-    events = EventStream.from_arrays(
-        arr["x"],
-        arr["y"],
-        clock.seconds(arr["t"]),
-        arr["p"],
-        width=width,
-        height=height,
-        source=str(ev_where),
-        polarity=polarity_mode(arr["p"], ev_where),
-        sort=opts.sort,
-    )
+    events = read_events(arr["x"], arr["y"], clock.seconds(arr["t"]), arr["p"], width, height, ev_where, opts)
     t_end_raw = float(np.max(arr["t"])) if len(arr["t"]) else 0.0
     f = len(poses)
     if f > 1 and t_end_raw <= 0:

@@ -14,9 +14,8 @@ import numpy as np
 
 from ...errors import InputError
 from ...io_utils import write_npz
-from ..events import EventStream
 from ..scene import Scene
-from .base import ReadOptions, Recording, polarity_mode, resolve_clock, sensor_size
+from .base import ReadOptions, Recording, read_events, resolve_clock, sensor_size
 from .poses import load_npz_any
 
 __all__ = ["NAME", "detect", "read", "write"]
@@ -52,17 +51,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
         recorded = (_size_scalar(z, "width", path), _size_scalar(z, "height", path))
     width, height = sensor_size(opts, path, recorded)
     clock = resolve_clock(z["t"], opts.time_unit, path)
-    events = EventStream.from_arrays(
-        z["x"],
-        z["y"],
-        clock.seconds(z["t"]),
-        z["p"],
-        width=width,
-        height=height,
-        source=str(path),
-        polarity=polarity_mode(z["p"], path),
-        sort=opts.sort,
-    )
+    events = read_events(z["x"], z["y"], clock.seconds(z["t"]), z["p"], width, height, path, opts)
     return Recording(events=events, time_origin_s=clock.origin_s, name=path.stem, extra={"time_unit": clock.unit})
 
 

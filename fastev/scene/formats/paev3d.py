@@ -15,9 +15,8 @@ import numpy as np
 
 from ...errors import InputError
 from ...io_utils import write_with
-from ..events import EventStream
 from ..scene import Scene
-from .base import ReadOptions, Recording, polarity_mode, resolve_clock, sensor_size
+from .base import ReadOptions, Recording, read_events, resolve_clock, sensor_size
 from .h5 import H5_SUFFIXES, _h5py, open_h5, read_dataset
 
 __all__ = ["NAME", "detect", "read", "write", "DEFAULT_DATASET"]
@@ -70,17 +69,7 @@ def read(path: Path, opts: ReadOptions) -> Recording:
     t_raw = a[:, 0]
     clock = resolve_clock(t_raw, opts.time_unit, path, f"{name}[:, 0] (t)")
     where = f"{path}:{name}"
-    events = EventStream.from_arrays(
-        a[:, 1],
-        a[:, 2],
-        clock.seconds(t_raw),
-        a[:, 3],
-        width=width,
-        height=height,
-        source=where,
-        polarity=polarity_mode(a[:, 3], where),
-        sort=opts.sort,
-    )
+    events = read_events(a[:, 1], a[:, 2], clock.seconds(t_raw), a[:, 3], width, height, where, opts)
     return Recording(
         events=events, time_origin_s=clock.origin_s, name=path.stem, extra={"time_unit": clock.unit, "h5_dataset": name}
     )

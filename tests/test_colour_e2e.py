@@ -44,21 +44,11 @@ def colour_scene(tmp_path_factory):
 def test_simulated_events_follow_eventnerfs_mosaic():
     """Red brightens and blue darkens by 1.5 thresholds, green stays: the simulator's events fire exactly
     where EventNeRF's mask puts R (positive) and B (negative)."""
-    from fastev.sim.esim import EsimSettings, EventGenerator, log_intensity, sensor_image
+    from test_sim_esim import settings
 
-    s = EsimSettings(
-        threshold_pos=0.25,
-        threshold_neg=0.25,
-        threshold_sigma=0.0,
-        threshold_min=0.01,
-        log_eps=0.1,
-        gamma=2.2,
-        adaptive_fraction=0.5,
-        max_subdivisions=1,
-        refractory=0.0,
-        shot_noise_rate=0.0,
-        leak_rate=0.0,
-    )
+    from fastev.sim.esim import EventGenerator, log_intensity, sensor_image
+
+    s = settings(max_subdivisions=1)
     h, w = 6, 8
     L = lambda v: np.log(0.1 + v**2.2)  # noqa: E731
     up = (np.exp(L(0.5) + 1.5 * 0.25) - 0.1) ** (1 / 2.2)

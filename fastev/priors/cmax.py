@@ -707,21 +707,12 @@ def fit_windows(batch: EventBatch, s: CMaxSettings, lines: NodeLines | None = No
 
 def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Tensor:
     """[B, H, Wd] float32 IWE of every event of the batch under fitted ``params`` (None: at rest)."""
-    if params is None:
-        return warp_events(
-            batch.xs,
-            batch.ys,
-            batch.tau,
-            torch.ones_like(batch.xs),
-            batch.window_ids,
-            torch.zeros((batch.n_windows, 2), device=batch.xs.device),
-            model="translation",
-            height=batch.height,
-            width=batch.width,
-        )
-    if s.model in ("patch_flow", "grid_flow"):
+    model, grid = s.model, s.grid
+    if params is None:  # at rest: a translation by zero
+        model, params = "translation", torch.zeros((batch.n_windows, 2), device=batch.xs.device)
+    elif model in ("patch_flow", "grid_flow"):
         batch = batch.translated(params[:, :2])
-        params = (params[:, 2:] - params[:, :2].repeat(1, (params.shape[1] - 2) // 2)).contiguous()
+        params = params[:, 2:] - params[:, :2].repeat(1, (params.shape[1] - 2) // 2)
     return warp_events(
         batch.xs,
         batch.ys,
@@ -729,10 +720,10 @@ def window_iwe(batch: EventBatch, s: CMaxSettings, params: Tensor | None) -> Ten
         torch.ones_like(batch.xs),
         batch.window_ids,
         params.contiguous(),
-        model=s.model,
+        model=model,
         height=batch.height,
         width=batch.width,
-        patch_grid=s.grid,
+        patch_grid=grid,
     )
 
 

@@ -337,15 +337,17 @@ def _machine_name(info: dict) -> str:
     return info.get("gpu", info["cpu"])
 
 
-def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[list[str], dict, float | None]:
+def _speed_plan(
+    bcfg: dict, scene: Path, info: dict, extra: list[str]
+) -> tuple[list[str], dict, float | None, dict | None]:
     """The speed runs this call trains (labels), the finished ones it takes over from
     ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
-    budget and run overrides), and their prior time."""
+    budget and run overrides), their prior time and its cold / warm start runs (None where it had none)."""
     names = bcfg.get("runs") or list(SPEED_DEFAULT_RUNS)
     if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
     if not bcfg.get("resume"):
-        return [SPEED_RUN_NAMES[n] for n in names], {}, None
+        return [SPEED_RUN_NAMES[n] for n in names], {}, None, None
     path = Path(bcfg["resume"])
     try:
         old = json.loads(path.read_text())
@@ -363,14 +365,8 @@ def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> tuple[
         if got != want:
             raise InputError(path, key, f"{want!r} (this call's)", repr(got))
     done = old["runs"]
-    return [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done], done, old.get("prior_s")
-
-
-def _read_start(bcfg: dict) -> dict | None:
-    """The cold / warm start runs that the speed.partial.json of ``bench.resume`` holds, or None."""
-    if not bcfg.get("resume"):
-        return None
-    return json.loads(Path(bcfg["resume"]).read_text()).get("start")
+    todo = [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done]
+    return todo, done, old.get("prior_s"), old.get("start")
 
 
 def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress: bool) -> dict:
@@ -393,7 +389,7 @@ def suite_speed(
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
     execute = execute or _executor(None, progress)
     info = machine_info()
-    todo, runs, prior_s = _speed_plan(bcfg, scene, info, extra)
+    todo, runs, prior_s, start = _speed_plan(bcfg, scene, info, extra)
     hash_label = SPEED_RUNS[0][0]
     if hash_label in todo:  # hashgrid's time includes computing the priors
         prior = RunSpec(
@@ -410,8 +406,6 @@ def suite_speed(
         rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
         specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
         budgets[label] = _run_length(rcfg)
-
-    start = _read_start(bcfg)  # the cold / warm start runs of an earlier call, kept with its runs
 
     def keep(o: Outcome) -> None:
         if o.status != "done":

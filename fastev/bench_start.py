@@ -194,10 +194,10 @@ def _child(spec_path: Path) -> int:
             raise Reached  # the run has shown what it is timed for; the rest of its budget would only cost time
 
     try:
-        summary = trainer.run(callback=callback, callback_every=spec["curve_every"])
-        parts = summary["setup_s"]
+        trainer.run(callback=callback, callback_every=spec["curve_every"])
     except Reached:
-        parts = trainer.setup_s
+        pass
+    parts = {k: round(v, 3) for k, v in trainer.setup_s.items()}
     write_json(
         Path(spec["run_dir"]) / "start.json",
         {"ready_wall": ready, "setup_parts_s": parts, "curve": curve.points},

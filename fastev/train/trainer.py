@@ -59,14 +59,14 @@ class Trainer:
         self.tcfg = tcfg = self.settings.train
         self.run_dir = Path(run_dir)
         self.folder = RunFolder(self.run_dir, tcfg.tensorboard)
-        self.world = join_world(resolve_device(tcfg.device))  # one of a torchrun launch's processes, or alone
+        self.device = resolve_device(tcfg.device)
+        self.world = join_world(self.device)  # one of a torchrun launch's processes, or alone
         self.progress = (tcfg.progress if progress is None else progress) and self.world.is_main
         self.scene_path = Path(scene_path).resolve()
         existing = self.folder.checkpoint_to_resume(resume, self.scene_path)
         t0 = time.perf_counter()
         self.scene = open_training_scene(self.scene_path, tcfg)
         self.setup_s: dict[str, float] = {"scene": time.perf_counter() - t0}  # seconds of set-up by part
-        self.device = resolve_device(tcfg.device)
         self.C, self.log_eps, self.gamma = event_settings(self.scene, tcfg)
         state = None
         if existing is not None:

@@ -183,6 +183,7 @@ def _train_and_eval(
         "seed": cfg["train"]["seed"],
         "initial_optical_depth": summary.get("initial_optical_depth"),
         "precision": summary.get("precision"),
+        "amp_skipped_steps": summary.get("amp_skipped_steps"),
         "pixel_thresholds": summary.get("pixel_thresholds"),
         "refractory": summary.get("refractory"),
     }
@@ -282,6 +283,14 @@ def _empty_start_note(run: dict) -> str:
         f"depth across the box {', '.join(f'{k} {v:.2g}' for k, v in dead.items())}): another seed "
         "(`python tools/mlp_init_scan.py SCENE`) gives it a start."
     )
+
+
+def _skipped_note(run: dict) -> str:
+    """A sentence on the float16 steps the gradient scaler skipped, where it skipped any, or ''."""
+    n = run.get("amp_skipped_steps")
+    if not n:
+        return ""
+    return f" Its gradient scaler skipped {n} of {run.get('steps')} steps (a gradient overflowed float16)."
 
 
 def _time_to(curve: list[dict], target: float) -> float | None:
@@ -518,7 +527,7 @@ def suite_speed(
             "",
             f"**{label} did not learn in its budget**: its PSNR stayed within {max(ps) - min(ps):.2f} dB of "
             f"{ps[0]:.2f} dB at all {len(ps)} curve points, so a time to {common:.2f} dB measures its first "
-            "curve point, not convergence." + _empty_start_note(runs[label]),
+            "curve point, not convergence." + _empty_start_note(runs[label]) + _skipped_note(runs[label]),
         ]
     return res, lines
 

@@ -260,3 +260,11 @@ def test_short_labels_keep_an_added_loss():
     assert _short("event loss only (EventNeRF pixels)") == "event loss only"
     assert _short("full (density patches, event + grad + geo)") == "full"
     assert _short("without gradient loss") == "no gradient loss"
+
+
+def test_a_flat_run_whose_scaler_skipped_steps_says_so():
+    from fastev.bench import _skipped_note
+
+    note = _skipped_note({"amp_skipped_steps": 3456, "steps": 3456})
+    assert "skipped 3456 of 3456 steps" in note
+    assert _skipped_note({"amp_skipped_steps": 0, "steps": 10}) == _skipped_note({"steps": 10}) == ""

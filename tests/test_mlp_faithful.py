@@ -313,7 +313,11 @@ def test_grad_scaler_steps_as_plain_adam_and_skips_an_overflow():
     amp.backward((b * float("inf")).sum())
     amp.step([opt_b])
     assert torch.equal(b.detach(), before) and amp.scaler.get_scale() == scale / 2
-    assert MixedPrecision(False, "cpu").state_dict() == {}
+    assert amp.skipped == 1 and amp.scalars() == {"grad_scale": scale / 2, "amp_skipped_steps": 1.0}
+    again = MixedPrecision(True, "cpu")
+    again.load_state_dict(amp.state_dict())  # a resumed run keeps counting
+    assert again.skipped == 1 and again.scaler.get_scale() == scale / 2
+    assert MixedPrecision(False, "cpu").state_dict() == {} and MixedPrecision(False, "cpu").scalars() == {}
 
 
 def test_the_preset_trains_and_resumes_on_the_cpu(tiny_scene, tmp_path):

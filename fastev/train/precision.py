@@ -23,6 +23,7 @@ class MixedPrecision:
         self.enabled = bool(enabled)
         self.device_type = device_type
         self.scaler = torch.amp.GradScaler(device_type, enabled=self.enabled)
+        self.skipped = 0  # optimiser steps the scaler skipped (a gradient overflowed float16), this process
 
     @property
     def name(self) -> str:
@@ -35,17 +36,29 @@ class MixedPrecision:
         """Each optimiser's step (skipped, with the scale lowered, where a gradient overflowed), then the
         scale's update. An optimiser none of whose parameters has a gradient is left out: the scaler
         has no overflow check for it, and its step would change nothing."""
+        before = self.scaler.get_scale() if self.enabled else None  # a host sync, on the float16 path only
         for opt in optimizers:
             if self.enabled and not any(p.grad is not None for g in opt.param_groups for p in g["params"]):
                 continue
             self.scaler.step(opt)
         self.scaler.update()
+        if self.enabled and self.scaler.get_scale() < before:  # the scale drops only where it skipped
+            self.skipped += 1
+
+    def scalars(self) -> dict[str, float]:
+        """The scale and the skipped steps so far, for the log (empty in float32): a run whose every step
+        overflows would otherwise look like one that does not learn."""
+        if not self.enabled:
+            return {}
+        return {"grad_scale": float(self.scaler.get_scale()), "amp_skipped_steps": float(self.skipped)}
 
     def state_dict(self) -> dict:
-        return self.scaler.state_dict()
+        return self.scaler.state_dict() | ({"skipped": self.skipped} if self.enabled else {})
 
     def load_state_dict(self, state: dict) -> None:
         if self.enabled and state:
+            state = dict(state)
+            self.skipped = int(state.pop("skipped", 0))
             self.scaler.load_state_dict(state)
 
 

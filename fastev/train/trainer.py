@@ -255,7 +255,7 @@ class Trainer:
                 now = time.perf_counter()
                 rate = rays_acc / max(now - t_last, 1e-9)
                 rec = {"step": s, "time_s": round(self.elapsed, 4), **scalars, "rays_per_s": rate}
-                self._log(rec | self.model.scalars())
+                self._log(rec | self.model.scalars() | self.precision.scalars())
                 of = f"/{budget:.0f}" if budget is not None else ""
                 bar.set_postfix_str(
                     f"loss {scalars['total']:.5f}  event {scalars['event']:.5f}  "
@@ -300,7 +300,7 @@ class Trainer:
             "contrast_threshold": float(torch.exp(self.model.log_c.detach())),
             "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()},
             "precision": self.precision.name,
-        }
+        } | ({"amp_skipped_steps": self.precision.skipped} if self.precision.enabled else {})
         if self.model.pixel_log_c is not None:
             image = self.run_dir / "thresholds.png"
             summary["pixel_thresholds"] = self.world.on_main(

@@ -41,7 +41,6 @@ import time
 from pathlib import Path
 
 import torch
-from torch.overrides import TorchFunctionMode
 
 from fastev.config import Config, load_settings
 from fastev.priors import prior as prior_mod
@@ -53,43 +52,6 @@ from fastev_kernels import testing
 STAGES = ("anchors fit", "windows derive", "cache write")
 LOAD_STAGES = ("read", "checks", "flow", "to device")
 _LOAD_PARTS = {"_read_cache": "read", "_cache_problem": "checks", "_cached_flow": "flow"}
-_SCALAR_READS = {"__bool__", "item", "__int__", "__float__", "__index__", "tolist"}
-_HOST_COPIES = {"cpu", "numpy"}
-_VALUE_SHAPES = {"nonzero", "masked_select", "unique", "unique_consecutive", "argwhere"}
-
-
-def _bool_index(args) -> bool:
-    """Whether a __getitem__ / __setitem__ index holds a bool tensor (its result's shape depends on values)."""
-    idx = args[1] if len(args) > 1 else None
-    parts = idx if isinstance(idx, tuple) else (idx,)
-    return any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts)
-
-
-class SyncCounter(TorchFunctionMode):
-    """Counts the torch calls that make the host wait for the device (see the module docstring)."""
-
-    def __init__(self):
-        super().__init__()
-        self.counts: collections.Counter = collections.Counter()
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        name = getattr(func, "__name__", "")
-        if name in _SCALAR_READS:
-            self.counts["read"] += 1
-        elif name in _HOST_COPIES:
-            self.counts["to host"] += 1
-        elif name in _VALUE_SHAPES or (name in ("__getitem__", "__setitem__") and _bool_index(args)):
-            self.counts["value shape"] += 1
-        elif name == "repeat_interleave" and isinstance(
-            args[1] if len(args) > 1 else kwargs.get("repeats"), torch.Tensor
-        ):
-            self.counts["value shape"] += kwargs.get("output_size") is None
-        elif name == "to" and any(isinstance(a, (torch.device, str)) for a in (*args[1:], kwargs.get("device"))):
-            self.counts["to device"] += 1
-        elif name == "as_tensor" and kwargs.get("device") is not None:
-            self.counts["to device"] += 1
-        return func(*args, **kwargs)
 
 
 class Stages:
@@ -110,14 +72,14 @@ class Stages:
         self._sync()
         with contextlib.ExitStack() as stack:
             launches = stack.enter_context(testing.count_launches()) if self.count else None
-            counter = stack.enter_context(SyncCounter()) if self.count else None
+            counter = stack.enter_context(testing.count_host_syncs()) if self.count else None
             start = time.perf_counter()
             yield
             self._sync()
             self.seconds[name] += time.perf_counter() - start
         if self.count:
             self.launches[name].update(launches)
-            self.syncs[name].update(counter.counts)
+            self.syncs[name].update(counter)
 
     def wrap(self, name: str, fn):
         def run(*args, **kwargs):

@@ -7,23 +7,28 @@
 
 When enabled each phase is bracketed by CUDA synchronisations, so GPU work is charged to the
 phase that launched it (this slows the step a little: benchmark totals are timed separately).
+``PHASES.enable(cuda, count=True)`` also counts each phase's kernel launches and host syncs
+(``fastev_kernels.testing``; ``PHASES.counts()``); counting slows the phases, so their times are then not
+the step's.
 """
 
 from __future__ import annotations
 
 import contextlib
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 
 
 class PhaseTimer:
     def __init__(self) -> None:
         self.enabled = False
-        self._cuda = False
+        self._cuda = self._count = False
         self.totals: dict[str, float] = defaultdict(float)
+        self.launches: dict[str, Counter] = defaultdict(Counter)
+        self.syncs: dict[str, Counter] = defaultdict(Counter)
 
-    def enable(self, cuda: bool) -> None:
-        self.enabled, self._cuda = True, cuda
+    def enable(self, cuda: bool, count: bool = False) -> None:
+        self.enabled, self._cuda, self._count = True, cuda, count
         self.reset()
 
     def disable(self) -> None:
@@ -31,6 +36,7 @@ class PhaseTimer:
 
     def reset(self) -> None:
         self.totals = defaultdict(float)
+        self.launches, self.syncs = defaultdict(Counter), defaultdict(Counter)
 
     def _sync(self) -> None:
         if self._cuda:
@@ -45,14 +51,27 @@ class PhaseTimer:
             return
         self._sync()
         t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self._sync()
-            self.totals[name] += (time.perf_counter() - t0) * 1e3
+        with contextlib.ExitStack() as stack:
+            if self._count:
+                from fastev_kernels import testing
+
+                launches = stack.enter_context(testing.count_launches())
+                syncs = stack.enter_context(testing.count_host_syncs())
+            try:
+                yield
+            finally:
+                self._sync()
+                self.totals[name] += (time.perf_counter() - t0) * 1e3
+                if self._count:
+                    self.launches[name].update(launches)
+                    self.syncs[name].update(syncs)
 
     def report(self) -> dict[str, float]:
         return dict(self.totals)
+
+    def counts(self) -> dict[str, dict[str, Counter]]:
+        """Per phase, ``{"launches": Counter, "syncs": Counter}`` since the last reset (when counting)."""
+        return {n: {"launches": self.launches[n], "syncs": self.syncs[n]} for n in self.totals}
 
 
 PHASES = PhaseTimer()

@@ -20,6 +20,13 @@ thread count, and a forced backward holds for every thread, so use them from one
   ``warp_events.forward``, ``.backward``     event warping (one per call, however many CPU threads)
   ========================================  =====================================================
 
+- :func:`count_host_syncs` counts the torch calls in the block that make the host wait for the device
+  when their tensor is on a GPU: values read on the host (``.item()``, ``bool()``, ``int()``, ``float()``,
+  ``.tolist()``), copies to the host (``.cpu()``, ``.numpy()``), shapes that depend on values (a boolean
+  mask's indexing, ``nonzero``, ``unique``, ``repeat_interleave`` without ``output_size``) and copies to a
+  device (``.to(device)``, ``torch.as_tensor(..., device=...)``). It counts them on any device, so a CPU run
+  counts what a GPU run of the same code would pay (and over-counts tensors that stay on the host there).
+
 - :func:`hash_cpu_backward` forces the CPU's table-only backward of ``hash_encode`` to the atomic
   kernel that CUDA runs (``"atomic"``) instead of its default, one task per level (``"by_level"``),
   so both can be tested and timed on one machine. Positions that need a gradient, and CUDA, always
@@ -41,7 +48,15 @@ Example::
 import collections
 import contextlib
 
-__all__ = ["count_launches", "hash_cpu_backward", "HASH_CPU_BACKWARDS"]
+import torch
+from torch.overrides import TorchFunctionMode
+
+__all__ = ["count_launches", "count_host_syncs", "hash_cpu_backward", "HASH_CPU_BACKWARDS", "SYNC_KINDS"]
+
+SYNC_KINDS = ("read", "to host", "value shape", "to device")  # the keys of count_host_syncs' Counter
+_SCALAR_READS = {"__bool__", "item", "__int__", "__float__", "__index__", "tolist"}
+_HOST_COPIES = {"cpu", "numpy"}
+_VALUE_SHAPES = {"nonzero", "masked_select", "unique", "unique_consecutive", "argwhere"}
 
 HASH_CPU_BACKWARDS = ("by_level", "atomic")
 
@@ -64,6 +79,70 @@ def count_launches():
         yield counter
     finally:
         _counters = tuple(c for c in _counters if c is not counter)
+
+
+def _bool_index(args) -> bool:
+    """Whether a __getitem__ / __setitem__ index holds a bool tensor (its result's shape depends on values)."""
+    idx = args[1] if len(args) > 1 else None
+    parts = idx if isinstance(idx, tuple) else (idx,)
+    return any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts)
+
+
+def _sync_kind(func, args, kwargs) -> str | None:
+    """The :data:`SYNC_KINDS` entry of one torch call, or None for a call that needs no host sync."""
+    name = getattr(func, "__name__", "")
+    if name in _SCALAR_READS:
+        return "read"
+    if name in _HOST_COPIES:
+        return "to host"
+    if name in _VALUE_SHAPES or (name in ("__getitem__", "__setitem__") and _bool_index(args)):
+        return "value shape"
+    if name == "repeat_interleave":
+        repeats = args[1] if len(args) > 1 else kwargs.get("repeats")
+        return "value shape" if isinstance(repeats, torch.Tensor) and kwargs.get("output_size") is None else None
+    if name == "to" and any(isinstance(a, (torch.device, str)) for a in (*args[1:], kwargs.get("device"))):
+        return "to device"
+    if name == "as_tensor" and kwargs.get("device") is not None:
+        return "to device"
+    return None
+
+
+class _SyncCounter(TorchFunctionMode):
+    def __init__(self, counter: collections.Counter):
+        super().__init__()
+        self.counter = counter
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        kind = _sync_kind(func, args, kwargs)
+        if kind is not None:
+            self.counter[kind] += 1
+        return func(*args, **kwargs)
+
+
+@contextlib.contextmanager
+def count_host_syncs():
+    """Count the torch calls in the ``with`` block that make the host wait for the device (module docstring).
+
+    Counts this thread's Python-level torch calls (a torch function mode), nestable: each open block counts
+    every call. Kernel launches are :func:`count_launches`' business.
+
+    Yields:
+        A :class:`collections.Counter` keyed by :data:`SYNC_KINDS` (absent keys read 0).
+
+    Example::
+
+        >>> import torch
+        >>> from fastev_kernels import testing
+        >>> x = torch.arange(4.0)
+        >>> with testing.count_host_syncs() as syncs:
+        ...     _ = float(x.sum()), x[x > 1], x.to("cpu"), x * 2
+        >>> syncs["read"], syncs["value shape"], syncs["to device"]
+        (1, 1, 1)
+    """
+    counter = collections.Counter()
+    with _SyncCounter(counter):
+        yield counter
 
 
 @contextlib.contextmanager

@@ -2,8 +2,8 @@
 """Milliseconds per training step, whole and phase by phase, on this machine.
 
     python tools/profile_step.py SCENE [--preset demo --preset demo_cpu] [--warmup 60] [--steps 40]
-                                 [--repeats 3] [--atomic-hash-backward] [--torch-profile N] [--json OUT]
-                                 [KEY=VALUE ...]
+                                 [--repeats 3] [--atomic-hash-backward] [--torch-profile N] [--count]
+                                 [--json OUT] [KEY=VALUE ...]
 
 Builds the trainer of ``fastev train`` for SCENE (presets and overrides as there; the run folder is a
 temporary one), trains ``--warmup`` steps (compilation, the occupancy grid's first updates), then
@@ -17,6 +17,13 @@ mean over their blocks.
 ``--torch-profile N`` then runs N more steps under torch's profiler and prints its table of the
 operators with the most time (kernels' autograd functions such as ``_HashEncodeBackward`` among them).
 
+``--count`` then runs ``--steps`` more steps counting, per step and phase by phase, the ops' kernel
+launches and the torch calls that make the host wait for the device (``fastev_kernels.testing``:
+values read on the host, copies to the host or to the device, shapes that depend on values), the
+whole step's too ("step", which includes what runs outside the phases). Counted on any device, so a CPU
+run counts what the GPU's run of the same code pays; the sampler's draws stay on the host on a GPU too,
+so its phase's copies to the device are the one host-to-device copy of each batch.
+
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),
 to compare the two on one machine with the same inputs.
@@ -25,6 +32,7 @@ to compare the two on one machine with the same inputs.
 from __future__ import annotations
 
 import argparse
+import collections
 import statistics
 import sys
 import tempfile
@@ -35,7 +43,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def profile(
-    scene: Path, presets: list[str], overrides: list[str], warmup: int, steps: int, repeats: int, torch_profile: int = 0
+    scene: Path,
+    presets: list[str],
+    overrides: list[str],
+    warmup: int,
+    steps: int,
+    repeats: int,
+    torch_profile: int = 0,
+    count: bool = False,
 ) -> dict:
     """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
     Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
@@ -49,7 +64,7 @@ def profile(
             *overrides,
             "train.val_every=0",
             "train.time_budget_s=null",
-            f"train.steps={warmup + 2 * repeats * steps + torch_profile + 1}",
+            f"train.steps={warmup + (2 * repeats + count) * steps + torch_profile + 1}",
         ],
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -72,6 +87,7 @@ def profile(
                 PHASES.disable()
         phases = {k: v / (steps * repeats) for k, v in totals.items()}
         device = str(trainer.device)
+        counts = count_step(trainer, steps) if count else None
         table = None
         if torch_profile:
             from torch.profiler import ProfilerActivity
@@ -88,7 +104,45 @@ def profile(
         "ms_per_step_median": statistics.median(blocks),
         "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])),
         "torch_profile": table,
+        "counts_per_step": counts,
     }
+
+
+def count_step(trainer, steps: int) -> dict[str, dict[str, float]]:
+    """Per phase and for the whole step ("step"), kernel launches and host syncs (by kind) per step,
+    over ``steps`` steps."""
+    from fastev.timing import PHASES
+    from fastev_kernels import testing
+
+    whole_launches, whole_syncs = collections.Counter(), collections.Counter()
+    PHASES.enable(cuda=trainer.device.type == "cuda", count=True)
+    try:
+        for _ in range(steps):
+            with testing.count_launches() as launches, testing.count_host_syncs() as syncs:
+                trainer.train_step()
+            whole_launches.update(launches)
+            whole_syncs.update(syncs)
+        per_phase = {**PHASES.counts(), "step": {"launches": whole_launches, "syncs": whole_syncs}}
+    finally:
+        PHASES.disable()
+    return {
+        name: {"launches": sum(c["launches"].values()) / steps}
+        | {kind: c["syncs"][kind] / steps for kind in testing.SYNC_KINDS}
+        | {"syncs": sum(c["syncs"].values()) / steps}
+        for name, c in per_phase.items()
+    }
+
+
+def count_table(counts: dict[str, dict[str, float]]) -> str:
+    """A Markdown table of ``count_step``'s figures, the whole step last."""
+    from fastev_kernels import testing
+
+    rows = ["| phase | launches | host syncs | " + " | ".join(testing.SYNC_KINDS) + " |", "|---|" + "---|" * 6]
+    for name in [n for n in sorted(counts) if n != "step"] + ["step"]:
+        c = counts[name]
+        cells = [f"{c['launches']:.1f}", f"{c['syncs']:.1f}", *(f"{c[k]:.1f}" for k in testing.SYNC_KINDS)]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "per step, over the counted steps:\n" + "\n".join(rows)
 
 
 def main(argv=None) -> int:
@@ -101,6 +155,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--atomic-hash-backward", action="store_true")
     ap.add_argument("--torch-profile", type=int, default=0, metavar="N")
+    ap.add_argument("--count", action="store_true", help="count launches and host syncs per step and phase")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     for name in ("warmup", "steps", "repeats", "torch_profile"):
@@ -111,7 +166,14 @@ def main(argv=None) -> int:
 
     with testing.hash_cpu_backward("atomic" if args.atomic_hash_backward else "by_level"):
         result = profile(
-            args.scene, args.preset, args.overrides, args.warmup, args.steps, args.repeats, args.torch_profile
+            args.scene,
+            args.preset,
+            args.overrides,
+            args.warmup,
+            args.steps,
+            args.repeats,
+            args.torch_profile,
+            args.count,
         )
     result.update(
         scene=str(args.scene),
@@ -126,6 +188,8 @@ def main(argv=None) -> int:
     )
     for name, ms in result["phases_ms"].items():
         print(f"  {name:28s} {ms:8.1f} ms")
+    if result["counts_per_step"]:
+        print(count_table(result["counts_per_step"]))
     if result["torch_profile"]:
         print(f"torch profiler, {args.torch_profile} steps:\n" + result["torch_profile"])
     if args.json:

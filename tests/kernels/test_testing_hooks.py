@@ -42,3 +42,18 @@ def test_forced_hash_backward_comes_back_and_unknown_kinds_are_refused():
     with pytest.raises(ValueError, match="kind: expected one of"):
         with testing.hash_cpu_backward("serial"):
             pass
+
+
+def test_host_sync_counts_name_each_kind_and_nest():
+    x = torch.arange(6.0)
+    with testing.count_host_syncs() as outer:
+        _ = x * 2 + 1, x.sum(), x.reshape(2, 3)  # device work only: nothing counted
+        assert sum(outer.values()) == 0
+        with testing.count_host_syncs() as inner:
+            _ = float(x.sum()), x.sum().item(), x.tolist()
+        _ = x[x > 2], x.nonzero(), torch.repeat_interleave(x, torch.ones(6, dtype=torch.long))
+        _ = torch.repeat_interleave(x, torch.ones(6, dtype=torch.long), output_size=6)  # size given: no wait
+        _ = x.cpu(), x.numpy(), x.to("cpu"), torch.as_tensor([1.0], device="cpu")
+    assert inner == {"read": 3}
+    assert outer == {"read": 3, "value shape": 3, "to host": 2, "to device": 2}
+    assert set(outer) <= set(testing.SYNC_KINDS)

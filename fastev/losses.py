@@ -16,6 +16,7 @@ __all__ = [
     "event_target",
     "threshold_offset_penalty",
     "event_loss",
+    "masked_mean",
     "gradient_loss",
     "geometry_loss",
     "flow_inverse_distance",
@@ -145,9 +146,18 @@ def gradient_loss(
         keep &= flow.norm(dim=-1) <= max_flow_px
     if min_flow_px > 0:
         keep &= flow.norm(dim=-1) >= min_flow_px
-    if not bool(keep.any()):
-        return log_patches.sum() * 0.0
-    return err[keep].mean()
+    return masked_mean(err, keep)
+
+
+def masked_mean(
+    values: torch.Tensor,  # [...] float
+    keep: torch.Tensor,  # [...] bool, the entries that count
+) -> torch.Tensor:  # [] the mean over kept entries; 0 (in the graph, zero gradient) when none is kept
+    """``values[keep].mean()`` without reading ``keep`` on the host (a mask's indexing waits for the device).
+
+    The entries left out pass no value and no gradient, as indexing leaves them out."""
+    kept = torch.where(keep, values, torch.zeros_like(values))
+    return kept.sum() / keep.sum().clamp(min=1)
 
 
 def geometry_loss(
@@ -157,6 +167,8 @@ def geometry_loss(
     opacity: torch.Tensor,  # [R] accumulated opacity AO of the rays
     threshold: float,
     windows: torch.Tensor | None = None,  # [R] int64 window of each ray (None: one window)
+    n_windows: int | None = None,
+    rays: torch.Tensor | None = None,  # [R] bool: the rays that take part (None: all)
 ) -> torch.Tensor:
     """L1 between s / max s and D_min / D over rays with AO >= threshold and s > 0.
 
@@ -166,23 +178,30 @@ def geometry_loss(
     out. The normalisation is per window: s scales with the window's duration and its camera motion,
     so rays of windows of different lengths share no scale (pooling them would ask a short window's
     rays to be far away). A window with fewer than two kept rays adds nothing.
+
+    ``n_windows`` (more than the largest window index) lets the per-window maxima and minima go into
+    buffers of that size; None finds the windows present with ``torch.unique``, which waits for the
+    device. ``rays`` leaves rays out as indexing all inputs with it would, without that wait either.
     """
     keep = (opacity >= threshold) & (flow_signal > 0) & (depth > 1e-6)
+    if rays is not None:
+        keep &= rays
     wid = torch.zeros_like(flow_signal, dtype=torch.int64) if windows is None else windows.long()
-    if keep.any():
-        _, wid_k = torch.unique(wid[keep], return_inverse=True)
-        count = torch.bincount(wid_k)
-    if not keep.any() or int((count >= 2).sum()) == 0:
-        return depth.sum() * 0.0
-    f, d = flow_signal[keep], depth[keep]
-    n = count.numel()
-    f_max = torch.zeros(n, dtype=f.dtype, device=f.device).scatter_reduce(0, wid_k, f, "amax", include_self=False)
-    d_min = torch.zeros(n, dtype=d.dtype, device=d.device).scatter_reduce(
-        0, wid_k, d.detach(), "amin", include_self=False
+    if n_windows is None:
+        wid = torch.unique(wid, return_inverse=True)[1]
+        n_windows = int(wid.max()) + 1 if wid.numel() else 1
+    count = torch.zeros(n_windows, dtype=torch.int64, device=wid.device).scatter_add_(0, wid, keep.long())
+    use = keep & (count[wid] >= 2)
+    # left-out rays take values that reach no maximum, minimum or gradient (their inputs may be NaN)
+    f = torch.where(use, flow_signal, torch.zeros_like(flow_signal))
+    d = torch.where(use, depth, torch.ones_like(depth))
+    f_max = torch.zeros(n_windows, dtype=f.dtype, device=f.device).scatter_reduce(0, wid, f, "amax")
+    d_min = torch.full((n_windows,), float("inf"), dtype=d.dtype, device=d.device).scatter_reduce(
+        0, wid, torch.where(use, d.detach(), torch.full_like(d, float("inf"))), "amin"
     )
-    err = (f / f_max[wid_k] - d_min[wid_k] / d).abs()
-    use = count[wid_k] >= 2
-    return err[use].mean()
+    f_ref = torch.where(use, f_max[wid], torch.ones_like(f))
+    d_ref = torch.where(use, d_min[wid], torch.ones_like(d))
+    return masked_mean((f / f_ref - d_ref / d).abs(), use)
 
 
 def flow_inverse_distance(

@@ -210,3 +210,90 @@ def test_gradient_loss_backpropagates_to_the_render():
     err[flow.norm(dim=-1) <= 2.0].mean().backward()
     assert L.grad.abs().sum() > 0
     torch.testing.assert_close(L.grad, R.grad)
+
+
+def _geometry_loss_by_indexing(flow, depth, opacity, threshold, windows, rays):
+    """The geometry loss as first written: the rays indexed out, the windows found with unique."""
+    flow, depth, opacity, windows = flow[rays], depth[rays], opacity[rays], windows[rays]
+    keep = (opacity >= threshold) & (flow > 0) & (depth > 1e-6)
+    if not keep.any():
+        return depth.sum() * 0.0
+    _, wid = torch.unique(windows[keep], return_inverse=True)
+    count = torch.bincount(wid)
+    if int((count >= 2).sum()) == 0:
+        return depth.sum() * 0.0
+    f, d = flow[keep], depth[keep]
+    f_max = torch.zeros(len(count)).scatter_reduce(0, wid, f, "amax", include_self=False)
+    d_min = torch.zeros(len(count)).scatter_reduce(0, wid, d.detach(), "amin", include_self=False)
+    err = (f / f_max[wid] - d_min[wid] / d).abs()
+    return err[count[wid] >= 2].mean()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_geometry_loss_with_a_ray_mask_equals_indexing_the_rays_value_and_gradient(seed):
+    g = torch.Generator().manual_seed(seed)
+    R = 64
+    flow = torch.rand(R, generator=g) * 3 - 0.5  # some <= 0: left out
+    flow[torch.rand(R, generator=g) < 0.1] = float("nan")  # the prior's invalid rays
+    opacity = torch.rand(R, generator=g)
+    windows = torch.randint(0, 5, (R,), generator=g) * 3  # sparse window ids, as a scene's
+    rays = torch.rand(R, generator=g) < 0.7
+    base = torch.rand(R, generator=g) + 0.2
+    d_mask = base.clone().requires_grad_(True)
+    d_index = base.clone().requires_grad_(True)
+    got = geometry_loss(flow, d_mask, opacity, 0.3, windows, n_windows=15, rays=rays)
+    want = _geometry_loss_by_indexing(flow, d_index, opacity, 0.3, windows, rays)
+    got.backward()
+    want.backward()
+    assert float(got) == pytest.approx(float(want), rel=1e-6) and float(got) > 0
+    assert torch.allclose(d_mask.grad, d_index.grad, atol=1e-7)
+    assert torch.isfinite(d_mask.grad).all()
+    # without n_windows (windows found on the host) the same value
+    assert float(geometry_loss(flow, base, opacity, 0.3, windows, rays=rays)) == pytest.approx(float(want), rel=1e-6)
+
+
+def test_geometry_loss_with_no_ray_left_is_zero_with_a_zero_gradient():
+    depth = torch.ones(4, requires_grad=True)
+    got = geometry_loss(
+        torch.ones(4), depth, torch.ones(4), 0.5, torch.zeros(4, dtype=torch.long), 1, torch.zeros(4, dtype=torch.bool)
+    )
+    got.backward()
+    assert float(got) == 0.0 and torch.equal(depth.grad, torch.zeros(4))
+
+
+def test_the_losses_wait_for_no_device_value():
+    """The gradient and geometry losses of a step read nothing on the host (each read stalls a GPU step)."""
+    from fastev_kernels import testing
+
+    g = torch.Generator().manual_seed(0)
+    P, n = 6, 4
+    with testing.count_host_syncs() as syncs:
+        gradient_loss(
+            torch.rand(P, n, n, generator=g),
+            torch.rand(P, n, n, 2, generator=g) * 3,
+            torch.rand(P, n, n, generator=g),
+            torch.ones(P, dtype=torch.bool),
+            2.0,
+            0.5,
+        )
+        geometry_loss(
+            torch.rand(P * n, generator=g),
+            torch.rand(P * n, generator=g) + 0.1,
+            torch.rand(P * n, generator=g),
+            0.2,
+            torch.zeros(P * n, dtype=torch.long),
+            1,
+            torch.rand(P * n, generator=g) < 0.5,
+        )
+    assert sum(syncs.values()) == 0, dict(syncs)
+
+
+def test_masked_mean_equals_the_indexed_mean_and_is_zero_when_nothing_is_kept():
+    from fastev.losses import masked_mean
+
+    v = torch.tensor([1.0, float("nan"), 3.0, 5.0], requires_grad=True)
+    keep = torch.tensor([True, False, True, False])
+    m = masked_mean(v, keep)
+    m.backward()
+    assert float(m) == 2.0 and v.grad.tolist() == [0.5, 0.0, 0.5, 0.0]
+    assert float(masked_mean(v, torch.zeros(4, dtype=torch.bool))) == 0.0

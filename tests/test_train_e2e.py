@@ -325,3 +325,23 @@ def test_value_checks_run_every_nth_step_and_a_nan_between_them_still_diverges(t
     trainer.step = 3
     with refused("positions"):
         trainer.train_step()
+
+
+def test_a_step_reads_the_device_once_and_its_losses_not_at_all(tiny_scene, tmp_path):
+    """A host read stalls a GPU step: the step's scalars come back in one copy, and the losses (event,
+    gradient, geometry) wait for no value; counted on the CPU, as the GPU's run of the same code pays."""
+    from fastev.timing import PHASES
+
+    cfg = _cfg("train.steps=4", "train.val_every=0", "train.value_checks_every=1000")
+    trainer = Trainer(tiny_scene, cfg, tmp_path / "run", progress=False)
+    trainer.train_step()  # step 0: the kernels' value checks
+    PHASES.enable(cuda=False, count=True)
+    try:
+        scalars = trainer.train_step()
+        counts = PHASES.counts()
+    finally:
+        PHASES.disable()
+    assert {"event", "grad", "geo", "total"} <= set(scalars) and scalars["samples"] > 0
+    losses = counts["losses"]["syncs"]
+    assert losses["read"] == 0 and losses["value shape"] == 0, dict(losses)
+    assert losses["to device"] <= 1  # the batch's event counts

@@ -29,7 +29,10 @@ from ..timing import PHASES
 from .data import TrainingData
 from .distributed import World
 
-__all__ = ["Objective", "StepLosses"]
+__all__ = ["Objective", "StepLosses", "HOST_COUNTS"]
+
+
+HOST_COUNTS = ("n_samples", "n_pixels", "grid_reopened")  # StepLosses entries made on the host (no device read)
 
 
 @dataclass
@@ -135,7 +138,7 @@ class Objective:
         """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
         ends of each pixel's window: the window's start pose first, then its end pose."""
         d, dev = self.data, self.device
-        win, y, x = batch.window.to(dev), batch.y.to(dev), batch.x.to(dev)
+        win, y, x = torch.stack([batch.window.long(), batch.y.long(), batch.x.long()]).to(dev)  # one copy, not three
         dirs = d.dirs_cam[y, x]
         o0, d0 = rays_from_directions(dirs, d.poses[d.start_frames[win]])
         o1, d1 = rays_from_directions(dirs, d.poses[d.end_frames[win]])
@@ -189,10 +192,10 @@ class Objective:
                     channel.reshape(-1, n, n) if colour else None,
                 )
             if L.geo.weight > 0:
-                ev = (batch.target.to(dev) != 0) & d.prior_valid[win]
+                ev = (counts != 0) & d.prior_valid[win]
                 thr = opacity_threshold(step, L.geo.opacity_threshold, L.geo.opacity_warmup_steps)
                 losses["geo"] = geometry_loss(
-                    geo_signal[ev], out["depth"][:R][ev], out["opacity"][:R][ev], thr, win[ev]
+                    geo_signal, out["depth"][:R], out["opacity"][:R], thr, win, len(d.start_frames), rays=ev
                 )
         losses.update(model.regularisers(out))  # the MLP's ldist, weighed against the event loss as EventNeRF does
         balance = {"ldist": ldist_balance(model.field.channels)}

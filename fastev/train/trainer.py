@@ -31,7 +31,7 @@ from .checkpoint import check_resumable, first_non_finite, load_checkpoint, load
 from .data import build_training_data, open_training_scene, warn
 from .distributed import join_world
 from .folder import RunFolder
-from .objective import Objective
+from .objective import HOST_COUNTS, Objective
 from .pixel_thresholds import read_sensor_thresholds, report_learned_thresholds
 from .precision import precision_for, scale_learning_rates
 from .ray_budget import RayBudget
@@ -132,10 +132,11 @@ class Trainer:
         with value_checks(checked):
             losses = self.compute_losses(batch, step)
         total = losses["total"]
-        loss = float(total.detach())
+        scalars = _read_scalars(losses)  # the step's one wait for the device: backward and optimiser run on after it
+        loss = scalars["total"]
         if not (math.isfinite(loss) and loss <= self.tcfg.divergence.max_loss):
             return {"total": loss, "diverged": 1.0}
-        n_samples, n_pixels = int(losses.pop("n_samples")), int(losses.pop("n_pixels"))
+        n_samples, n_pixels = int(scalars.pop("n_samples")), int(scalars.pop("n_pixels"))
         extra = {"rays": 2 * n_pixels, "samples": n_samples}
         if n_samples == 0:
             self._count_empty_step()
@@ -153,7 +154,7 @@ class Trainer:
                     self.model.centre_thresholds(*self._threshold_pixels)
             self.rays.update(n_samples / self.world.size, n_pixels / self.world.size)  # per rank
         self.step += 1
-        return {k: float(v.detach()) for k, v in losses.items()} | extra
+        return scalars | extra
 
     def _count_empty_step(self) -> None:
         """A step whose rays marched no sample (the occupancy grid holds nothing they cross) has nothing to
@@ -320,3 +321,15 @@ class Trainer:
             self.tcfg.val_views,
             lambda k: self.folder.val_path(self.step, k),
         )
+
+
+def _read_scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Every entry of ``losses`` (scalar tensors) as a float, the device's in one copy.
+
+    A float() per entry would wait for the device once each, and a read after the backward would
+    wait for the whole step; one copy of the forward's values, before the backward is queued, is the
+    step's only wait. The objective's counts (``HOST_COUNTS``) were made on the host and are read there.
+    """
+    values = [k for k in losses if k not in HOST_COUNTS]
+    read = torch.stack([losses[k].detach().float().reshape(()) for k in values]).tolist() if values else []
+    return dict(zip(values, read)) | {k: float(losses[k]) for k in losses if k in HOST_COUNTS}

@@ -12,6 +12,8 @@ mlp_curve_every: null       # speed suite: steps between the MLP's curve points 
 start_target_db: 30.0       # speed suite: the PSNR that the cold and warm command-start runs are timed to
 start_budget_s: 60          # speed suite: training seconds of each of those two runs (hashgrid in a new process, from
                             # its launch; cold: empty kernel caches and no cached prior; warm: both kept); null: none
+start_curve_every: 50       # speed suite: steps between those runs' curve points (their renders stay off the training clock,
+                            # so a finer curve only places the time to start_target_db more exactly)
 curve_views: 4              # ground-truth views rendered for each curve point (EventNeRF protocol fit on them)
 eval_views: 20              # views of the final evaluation (null: all)
 profile_steps: 20           # extra steps timed phase by phase after training
@@ -33,3 +35,4 @@ quick:                      # --quick: tiny sizes for the CPU (CI)
   eval_views: 1
   profile_steps: 2
   start_budget_s: null        # the start runs (two more processes) only where a test or the command line asks
+  start_curve_every: 2

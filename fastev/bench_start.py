@@ -75,7 +75,7 @@ def start_runs(
         out: folder of the runs (``OUT/start_cold``, ``OUT/start_warm``) and of the kernel caches.
         presets: presets of the runs (the suite's base presets).
         overrides: ``KEY=VALUE`` overrides of the runs (the suite's, then the run length).
-        bcfg: the bench settings (``start_target_db``, ``start_budget_s``, ``curve_every``, ``curve_views``).
+        bcfg: the bench settings (``start_target_db``, ``start_budget_s``, ``start_curve_every``, ``curve_views``).
         quiet: no progress lines from the child processes.
 
     Returns:
@@ -105,7 +105,7 @@ def start_runs(
                 "train.steps=100000000",
                 "train.val_every=0",
             ],
-            "curve_every": int(bcfg["curve_every"]),
+            "curve_every": int(bcfg["start_curve_every"]),
             "curve_views": int(bcfg["curve_views"]),
             "target_db": target,
             "progress": not quiet,

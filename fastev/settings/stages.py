@@ -65,6 +65,7 @@ class BenchSettings(Settings):
     mlp_curve_every: int | None = setting(ge=1, what="null or a positive int")
     start_target_db: float = setting(gt=0)
     start_budget_s: float | None = setting(gt=0, what="null or a positive float")
+    start_curve_every: int = setting(ge=1)
     curve_views: int = setting(ge=1)
     eval_views: int = setting(ge=1)
     profile_steps: int = setting(ge=0)

@@ -10,6 +10,7 @@ every node reads and writes): ``runs/NAME/`` (the run folders), ``scenes/NAME/``
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from .errors import InputError
@@ -75,6 +76,7 @@ def run_batch(
     (also written to ``OUT/summary.json`` and ``OUT/summary.md``). ``options`` None: RayOptions()."""
     options = RayOptions() if options is None else options
     out = Path(out).resolve()
+    started = time.perf_counter()  # the batch's wall clock: Ray's start, every task, the summaries
     entries, finished = plan_batch(manifest, out)
     rows = {
         e.name: {**finished[e.name], "status": "done", "this_batch": False}
@@ -86,7 +88,7 @@ def run_batch(
     with ray_session(options if todo else None) as ray:
         if ray is not None:  # a GPU request no node can meet fails before anything is written
             gpus_per_task(ray, options.gpus_per_task)
-        _write_summary(out, manifest, rows)
+        _write_summary(out, manifest, rows, started)
         if todo:
             specs = [
                 RunSpec(
@@ -104,17 +106,27 @@ def run_batch(
                     if o.status == "done"
                     else {"name": o.spec.name, "status": "failed", "error": o.error_text(), "this_batch": True}
                 )
-                _write_summary(out, manifest, rows)
+                _write_summary(out, manifest, rows, started)
 
             run_ray(specs, options, on_done=record, show_progress=show_progress)
-    return _write_summary(out, manifest, rows)
+    return _write_summary(out, manifest, rows, started)
 
 
-def _write_summary(out: Path, manifest: str | Path, rows: dict[str, dict]) -> dict:
+def _write_summary(out: Path, manifest: str | Path, rows: dict[str, dict], started: float) -> dict:
+    """Write the summary as it stands (atomically); ``wall_s``: seconds since this call of the batch began."""
     counts = {s: sum(r["status"] == s for r in rows.values()) for s in ("done", "failed", "queued")}
-    doc = {"manifest": str(Path(manifest).resolve()), "out": str(out), "counts": counts, "rows": list(rows.values())}
+    wall_s = round(time.perf_counter() - started, 2)
+    doc = {
+        "manifest": str(Path(manifest).resolve()),
+        "out": str(out),
+        "counts": counts,
+        "wall_s": wall_s,
+        "rows": list(rows.values()),
+    }
     write_json(out / SUMMARY_JSON, doc)
-    write_text(out / SUMMARY_MD, "\n".join(summary_table(list(rows.values()))) + "\n")
+    ran = sum(bool(r.get("this_batch")) for r in rows.values())
+    lines = [*summary_table(list(rows.values())), "", f"This batch ran {ran} of {len(rows)} entries in {wall_s:.1f} s."]
+    write_text(out / SUMMARY_MD, "\n".join(lines) + "\n")
     return doc
 
 

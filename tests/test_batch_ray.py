@@ -112,7 +112,10 @@ def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(killed_batch):
     # b's source was converted into the batch's scenes folder; the table holds both rows
     assert (out / "scenes" / "b" / "scene.yaml").is_file() and rows["b"]["scene"] == str(out / "scenes" / "b")
     table = (out / "summary.md").read_text().splitlines()
-    assert len(table) == 4 and table[2].startswith("| a |") and table[3].startswith("| b |")
+    assert len(table) == 6 and table[2].startswith("| a |") and table[3].startswith("| b |")
+    # the batch's wall clock covers both runs, the killed attempt and its retry among them
+    assert summary["wall_s"] >= max(r["train_time_s"] for r in rows.values())
+    assert table[5] == f"This batch ran 2 of 2 entries in {summary['wall_s']:.1f} s."
     assert f"{rows['a']['psnr_db']:.2f}" in table[2] and "| done |" in table[2]
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
 
@@ -127,6 +130,7 @@ def test_finished_batch_started_again_runs_nothing(killed_batch):
     assert all(r["status"] == "done" and r["this_batch"] is False for r in rows.values())
     assert {k: rows["a"][k] for k in ("psnr_db", "steps")} == {k: summary["rows"][0][k] for k in ("psnr_db", "steps")}
     assert "done (earlier batch)" in (out / "summary.md").read_text()
+    assert "This batch ran 0 of 2 entries in" in (out / "summary.md").read_text()
     assert json.loads((out / "runs" / "a" / RESULT_FILE).read_text())["psnr_db"] == rows["a"]["psnr_db"]
 
 

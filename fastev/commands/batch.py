@@ -31,5 +31,5 @@ def run(args) -> int:
     summary = Path(args.out) / SUMMARY_MD
     print(summary.read_text(), end="")
     c = doc["counts"]
-    print(f"{c['done']} done, {c['failed']} failed: {summary}")
+    print(f"{c['done']} done, {c['failed']} failed in {doc['wall_s']:.1f} s: {summary}")
     return 0 if c["failed"] == 0 else 1

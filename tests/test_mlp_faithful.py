@@ -6,6 +6,8 @@ refused by name when it is bad."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -393,3 +395,75 @@ def test_bench_speed_runs_the_earlier_mlp_set_up_only_when_named():
         cfg["window"]["end_frames"],
         cfg["sampling"]["with_replacement"],
     ) == (False, "box", "world", False, 0.0, "all", True)
+
+
+# ------------------------------------------------------------------ EventNeRF's own network, where a checkout is given
+EVENTNERF = os.environ.get("FASTEV_EVENTNERF")  # the path of a user's EventNeRF checkout (its code is not fastev's)
+
+
+def _official_column_order(n_freqs: int) -> torch.Tensor:
+    """[3 + 6 n_freqs] fastev's encoding column for each of EventNeRF's: it interleaves sin and cos per
+    frequency (x, sin f0 x, cos f0 x, sin f1 x, ...), fastev puts every sine before every cosine."""
+    idx = list(range(3))
+    for i in range(n_freqs):
+        idx += [3 + 3 * i + k for k in range(3)] + [3 + 3 * n_freqs + 3 * i + k for k in range(3)]
+    return torch.tensor(idx)
+
+
+@pytest.mark.skipif(EVENTNERF is None, reason="FASTEV_EVENTNERF (the path of an EventNeRF checkout) is not set")
+def test_the_network_computes_what_eventnerfs_own_network_computes():
+    """fastev's NeRFMLP at the mlp preset's size and EventNeRF's MLPNet (its nerf_network.py, imported from
+    the checkout) give the same density and colour once one's weights are copied into the other, the
+    encoding's columns reordered: the same function, not an approximation of it."""
+    import sys
+
+    from fastev.config import Config
+    from fastev.field.mlp import NeRFMLP
+
+    sys.path.insert(0, EVENTNERF)
+    try:
+        from nerf_network import Embedder, MLPNet
+    finally:
+        sys.path.remove(EVENTNERF)
+    mcfg = Config.from_dict(load_config(["mlp"], ["train.device=cpu"])).train.mlp
+    torch.manual_seed(0)
+    ours = NeRFMLP(3, mcfg)
+    pos = Embedder(3, mcfg.pos_freqs - 1, mcfg.pos_freqs, use_annealing=False)
+    dirs = Embedder(3, mcfg.dir_freqs - 1, mcfg.dir_freqs, use_annealing=False)
+    theirs = MLPNet(
+        D=mcfg.depth,
+        W=mcfg.width,
+        input_ch=pos.out_dim,
+        input_ch_viewdirs=dirs.out_dim,
+        skips=[mcfg.skip],
+        use_viewdirs=True,
+        act=mcfg.activation,
+        crop_r=10.0,
+        crop_y=(-10.0, 10.0),
+    )  # crop wider than the test points: its density mask is EventNeRF's ray bounds, tested above
+    P, Q = _official_column_order(mcfg.pos_freqs), _official_column_order(mcfg.dir_freqs)
+    with torch.no_grad():
+        for i, layer in enumerate(ours.trunk):
+            w = layer.weight
+            if i == 0:
+                w = w[:, P]
+            elif i == mcfg.skip + 1:
+                w = torch.cat([w[:, : len(P)][:, P], w[:, len(P) :]], 1)
+            theirs.base_layers[i][0].weight.copy_(w)
+            theirs.base_layers[i][0].bias.copy_(layer.bias)
+        for mine, their in ((ours.sigma, theirs.sigma_layers[0]), (ours.feature, theirs.base_remap_layers[0])):
+            their.weight.copy_(mine.weight)
+            their.bias.copy_(mine.bias)
+        w = ours.view.weight
+        theirs.rgb_layers[0].weight.copy_(torch.cat([w[:, : mcfg.width], w[:, mcfg.width :][:, Q]], 1))
+        theirs.rgb_layers[0].bias.copy_(ours.view.bias)
+        theirs.rgb_layers[2].weight.copy_(ours.rgb.weight)
+        theirs.rgb_layers[2].bias.copy_(ours.rgb.bias)
+        g = torch.Generator().manual_seed(1)
+        pts = torch.rand(2000, 3, generator=g) * 2 - 1
+        d = torch.nn.functional.normalize(torch.randn(2000, 3, generator=g), dim=-1)
+        sigma, rgb = ours(pts, d)
+        ref = theirs(pts, d, 0, pos, dirs)
+    assert float(sigma.abs().mean()) > 0.1  # a field with density to compare
+    torch.testing.assert_close(sigma, ref["sigma"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(rgb, ref["rgb"], atol=1e-6, rtol=1e-5)

@@ -132,7 +132,7 @@ class Trainer:
         with value_checks(checked):
             losses = self.compute_losses(batch, step)
         total = losses["total"]
-        scalars = _read_scalars(losses)  # the step's one wait for the device: backward and optimiser run on after it
+        scalars = _read_scalars(losses)  # one wait for all of them; the backward and optimiser are not waited for
         loss = scalars["total"]
         if not (math.isfinite(loss) and loss <= self.tcfg.divergence.max_loss):
             return {"total": loss, "diverged": 1.0}
@@ -327,8 +327,8 @@ def _read_scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
     """Every entry of ``losses`` (scalar tensors) as a float, the device's in one copy.
 
     A float() per entry would wait for the device once each, and a read after the backward would
-    wait for the whole step; one copy of the forward's values, before the backward is queued, is the
-    step's only wait. The objective's counts (``HOST_COUNTS``) were made on the host and are read there.
+    wait for the whole step; one copy of the forward's values, before the backward is queued, waits
+    once. The objective's counts (``HOST_COUNTS``) were made on the host and are read there.
     """
     values = [k for k in losses if k not in HOST_COUNTS]
     read = torch.stack([losses[k].detach().float().reshape(()) for k in values]).tolist() if values else []

@@ -25,7 +25,7 @@ import torch
 from .errors import InputError
 from .settings.train import SAMPLING_STRATEGIES, SamplingSettings
 
-__all__ = ["PixelBatch", "PixelSampler", "STRATEGIES", "patch_probabilities"]
+__all__ = ["PixelBatch", "PixelSampler", "STRATEGIES", "patch_probabilities", "patch_weights"]
 
 STRATEGIES = SAMPLING_STRATEGIES
 
@@ -59,6 +59,33 @@ class PixelBatch:
         return len(self.y)
 
 
+def patch_weights(
+    n_e: torch.Tensor,  # [B, Q] int, event pixels per patch (0..n*n), a row per window
+    rule: str,
+    offset: float,
+    quotas: list[int],
+    n: int,
+) -> torch.Tensor:
+    """[B, Q] float64 unnormalised weight of drawing each patch, no row all zero (such a row: all ones)."""
+    if rule == "linear":
+        w = n_e.double() + float(offset)
+    elif rule == "quotas":
+        if len(quotas) != n * n + 1:
+            raise InputError(
+                "config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})", str(quotas)
+            )
+        rows = n_e.long()
+        counts = torch.zeros(len(rows), n * n + 1, dtype=torch.float64).scatter_add_(
+            1, rows, torch.ones_like(rows, dtype=torch.float64)
+        )  # [B, n*n+1] patches per class
+        q = torch.tensor(quotas, dtype=torch.float64).expand_as(counts)
+        q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
+        w = torch.gather(q / counts.clamp(min=1), 1, rows)
+    else:
+        raise InputError("config", "train.sampling.density_rule", "linear or quotas", repr(rule))
+    return w + (w.sum(dim=1, keepdim=True) <= 0)  # nothing to weigh: uniform
+
+
 def patch_probabilities(
     n_e: torch.Tensor,  # [Q] int, event pixels per patch (0..n*n)
     rule: str,
@@ -67,22 +94,7 @@ def patch_probabilities(
     n: int,
 ) -> torch.Tensor:
     """[Q] float64 probability of drawing each patch (sums to 1)."""
-    n_e = n_e.long()
-    if rule == "linear":
-        w = n_e.double() + float(offset)
-    elif rule == "quotas":
-        if len(quotas) != n * n + 1:
-            raise InputError(
-                "config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})", str(quotas)
-            )
-        counts = torch.bincount(n_e, minlength=n * n + 1).double()
-        q = torch.tensor(quotas, dtype=torch.float64)
-        q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
-        w = (q / counts.clamp(min=1))[n_e]
-    else:
-        raise InputError("config", "train.sampling.density_rule", "linear or quotas", repr(rule))
-    if float(w.sum()) <= 0:
-        w = torch.ones_like(w)
+    w = patch_weights(n_e.reshape(1, -1), rule, offset, quotas, n)[0]
     return w / w.sum()
 
 
@@ -140,24 +152,41 @@ class PixelSampler:
         n_win = len(self.end)
         wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen)
         per = max(1, n_pixels // windows_per_step)
-        parts = [self._sample_window(int(w), per) for w in wins]
-        win = torch.cat([torch.full((len(p[0]),), int(w), dtype=torch.long) for w, p in zip(wins, parts)])
-        y = torch.cat([p[0] for p in parts])
-        x = torch.cat([p[1] for p in parts])
-        target = torch.cat([p[2] for p in parts]).float()
+        if self._counts is not None:
+            win, y, x, target = self._density_batch(wins, per)
+        else:
+            parts = [self._sample_window(int(w), per) for w in wins]
+            win = torch.cat([torch.full((len(p[0]),), int(w), dtype=torch.long) for w, p in zip(wins, parts)])
+            y = torch.cat([p[0] for p in parts])
+            x = torch.cat([p[1] for p in parts])
+            target = torch.cat([p[2] for p in parts])
         limited = None
         if self.limited_cum is not None:
             lc = self.limited_cum
             limited = lc[self.end[win], y, x] != lc[self.start[win], y, x]
-        return PixelBatch(window=win, y=y, x=x, target=target, patch_size=self.n, limited=limited)
+        return PixelBatch(window=win, y=y, x=x, target=target.float(), patch_size=self.n, limited=limited)
+
+    def _density_batch(self, wins: torch.Tensor, count: int):  # wins: [B] window indices
+        """density_patches for all of a step's windows at once, from the count table: a few ops per step
+        instead of a few per window, since the sampler runs on the host between the device's launches."""
+        n, H, W = self.n, self.H, self.W
+        P = max(1, count // (n * n))
+        cfg = self.cfg
+        w = patch_weights(self._counts[wins], cfg.density_rule, cfg.linear_offset, list(cfg.quotas), n)
+        # inverse-CDF draws (what torch.multinomial with replacement draws, in a third of its time)
+        cdf = torch.cumsum(w, dim=1)  # [B, Q]
+        u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen) * cdf[:, -1:]
+        idx = torch.searchsorted(cdf, u, right=True).clamp_(max=cdf.shape[1] - 1).flatten()  # [B*P], window-major
+        wp = W // n
+        y, x = self._expand((idx // wp) * n, (idx % wp) * n)
+        win = wins.repeat_interleave(P * n * n)
+        pixel = y * W + x
+        flat = self.cum.view(-1)  # one 1-D gather per end: cheaper than indexing with three tensors
+        target = flat[self.end[win] * (H * W) + pixel].int() - flat[self.start[win] * (H * W) + pixel].int()
+        return win, y, x, target
 
     # ---------------------------------------------------------------- strategies
     def _sample_window(self, w: int, count: int):
-        if self._counts is not None:  # density_patches from the table: the targets by gathering
-            P = max(1, count // (self.n * self.n))
-            py, px = self._density_patches(self._counts[w], P)
-            y, x = self._expand(py, px)
-            return y, x, self.cum[self.end[w], y, x].int() - self.cum[self.start[w], y, x].int()
         ev = self.window_events(w)
         if self.strategy == "eventnerf_pixels":
             y, x = self._eventnerf_pixels(ev, count)
@@ -186,12 +215,6 @@ class PixelSampler:
         if replace:
             return torch.randint(0, n, (k,), generator=self.gen)
         return torch.randperm(n, generator=self.gen)[:k]
-
-    def _density_patches(self, counts: torch.Tensor, P: int):  # counts: [hp*wp] event pixels per patch
-        prob = patch_probabilities(counts, self.cfg.density_rule, self.cfg.linear_offset, list(self.cfg.quotas), self.n)
-        idx = torch.multinomial(prob, P, replacement=True, generator=self.gen)
-        wp = self.W // self.n
-        return (idx // wp) * self.n, (idx % wp) * self.n
 
     def _random_patches(self, ev: torch.Tensor, P: int):
         hp, wp = self.H // self.n, self.W // self.n

@@ -6,7 +6,7 @@ import torch
 
 from error_support import input_error
 from fastev.config import load_defaults
-from fastev.sampling import PixelSampler, patch_probabilities
+from fastev.sampling import PixelSampler, patch_probabilities, patch_weights
 from fastev.settings.core import build
 from fastev.settings.train import SamplingSettings
 
@@ -134,3 +134,45 @@ def test_the_ray_budget_rounds_to_whole_patches_and_adapts_only_where_the_model_
     fixed = RayBudget(sampling, windows_per_step=2, adapts=False)  # the MLP renders without marching first
     fixed.update(n_samples=60000, n_pixels=1000)
     assert fixed.rays_per_step == 1000
+
+
+def test_batched_patch_weights_are_each_rows_own_probabilities():
+    """patch_weights weighs a step's windows in one call; each row, normalised, is that window's
+    patch_probabilities, for both rules, an all-empty window included (uniform under linear, offset 0)."""
+    g = torch.Generator().manual_seed(0)
+    rows = torch.randint(0, 5, (3, 12), generator=g).to(torch.uint8)
+    rows[2] = 0
+    for rule, offset in (("linear", 1.0), ("linear", 0.0), ("quotas", 1.0)):
+        w = patch_weights(rows, rule, offset, [5, 25, 25, 25, 176], 2)
+        for r in range(3):
+            torch.testing.assert_close(
+                w[r] / w[r].sum(), patch_probabilities(rows[r], rule, offset, [5, 25, 25, 25, 176], 2)
+            )
+    torch.testing.assert_close(patch_weights(rows, "linear", 0.0, [], 2)[2], torch.ones(12, dtype=torch.float64))
+
+
+def test_density_patches_of_several_windows_follow_each_windows_rule_chi_square():
+    """Drawn for all windows of a step at once, each window's patches still follow its own counts
+    (chi-square per window), and each pixel's target is its own window's count."""
+    pytest.importorskip("scipy")
+    frames = torch.zeros(3, 4, 4, dtype=torch.int16)
+    frames[1, 0, 0] = 1  # window 0 (frames 0 -> 1): patch 0 holds 1 event pixel
+    frames[2] = frames[1]
+    frames[2, 2:4, 2:4] = -1  # window 1 (frames 1 -> 2): patch 3 holds 4
+    s = PixelSampler(
+        frames,
+        torch.tensor([0, 1]),
+        torch.tensor([1, 2]),
+        _settings(strategy="density_patches"),
+        torch.Generator().manual_seed(0),
+    )
+    s.gen.manual_seed(1)
+    wins, per = torch.tensor([0, 1, 1]), 4 * 6000
+    win, y, x, target = s._density_batch(wins, per)
+    assert len(win) == 3 * per and torch.equal(win[:per], torch.zeros(per, dtype=torch.long))
+    expected = {0: np.array([2, 1, 1, 1]) / 5, 1: np.array([1, 1, 1, 5]) / 8}
+    for w, share in expected.items():
+        sel = win == w
+        corners = ((y[sel][::4] // 2) * 2 + x[sel][::4] // 2).numpy()
+        assert _chi2_ok(np.bincount(corners, minlength=4), share * len(corners))
+        assert torch.equal(target[sel], (frames[w + 1].int() - frames[w].int())[y[sel], x[sel]])

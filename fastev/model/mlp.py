@@ -6,7 +6,7 @@ import torch
 
 from ..field.mlp import empty_networks
 from ..settings.train import TrainSettings
-from .base import Model
+from .base import Model, adam
 
 __all__ = ["MLPModel"]
 
@@ -28,7 +28,7 @@ class MLPModel(Model):
     def optimizers(self, settings: TrainSettings) -> list[torch.optim.Optimizer]:
         lr = settings.mlp.lr
         coarse, fine = self.field.param_groups(settings.mlp)
-        opts = [torch.optim.Adam(coarse, lr=lr), torch.optim.Adam(fine + self._learned_threshold(), lr=lr)]
+        opts = [adam(coarse, lr=lr), adam(fine + self._learned_threshold(), lr=lr)]
         return opts + self.threshold_optimizers(settings)
 
     def initial_report(self) -> dict[str, float]:

@@ -15,7 +15,8 @@ fills in). Prints the median of the whole blocks' ms per step, every block's fig
 mean over their blocks.
 
 ``--torch-profile N`` then runs N more steps under torch's profiler and prints its table of the
-operators with the most time (kernels' autograd functions such as ``_HashEncodeBackward`` among them).
+operators with the most time (kernels' autograd functions such as ``_HashEncodeBackward`` among them);
+on CUDA also the device's busy time per step against the wall time, and the kernels with the most device time.
 
 ``--count`` then runs ``--steps`` more steps counting, per step and phase by phase, the ops' kernel
 launches and the torch calls that make the host wait for the device (``fastev_kernels.testing``:
@@ -90,14 +91,27 @@ def profile(
         counts = count_step(trainer, steps) if count else None
         table = None
         if torch_profile:
+            from torch.autograd import DeviceType
             from torch.profiler import ProfilerActivity
             from torch.profiler import profile as torch_profiler
 
             activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
             with torch_profiler(activities=activities) as prof:
+                t0 = time.perf_counter()
                 for _ in range(torch_profile):
                     trainer.train_step()
-            table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15)
+                wall = time.perf_counter() - t0
+            averages = prof.key_averages()
+            table = averages.table(sort_by="self_cpu_time_total", row_limit=15)
+            if trainer.device.type == "cuda":
+                # the device's busy time: its kernels run one after another on one stream, so their sum
+                # against the wall time says whether the step waits on the device or on the host's launches
+                kernels = [e for e in averages if e.device_type == DeviceType.CUDA]  # not the host ops that launch them
+                busy_ms = sum(e.self_device_time_total for e in kernels) / 1e3 / torch_profile
+                table += (
+                    f"\ndevice busy {busy_ms:.2f} ms per step of {1e3 * wall / torch_profile:.2f} ms wall (profiled)\n"
+                    + averages.table(sort_by="self_device_time_total", row_limit=15)
+                )
     return {
         "device": device,
         "ms_per_step_blocks": blocks,

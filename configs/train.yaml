@@ -141,7 +141,7 @@ min_camera_travel: 0.01     # the camera centre must move this share of its dist
                             # camera that only rotates leaves a radiance field's depth unobservable; 0: train anyway
 
 log_every: 50
-value_checks_every: 1       # check the kernels' input values (NaN, ranges: a reduction and a host sync per op call) every N steps, step 0 included; 1 = every step. Between checked steps a NaN still shows in the loss (train.divergence)
+value_checks_every: 100     # check the kernels' input values (NaN, ranges: a reduction and a host sync per op call) every N steps, step 0 included; 1 = every step (a step waits on the device for each check). Between checked steps a NaN still shows in the loss (train.divergence)
 tensorboard: auto           # also write RUN/tensorboard scalars: auto (when the tensorboard package is installed) | true | false
 val_every: 1000             # validation renders (images) every N steps; 0 = never
 val_views: 2

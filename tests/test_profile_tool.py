@@ -48,3 +48,15 @@ def test_profile_step_refuses_empty_blocks(tiny_scene):
     tool = load_tool("profile_step")
     with pytest.raises(SystemExit):
         tool.main([str(tiny_scene), "--steps", "0"])
+
+
+def test_profile_start_times_each_part_of_a_new_process(capsys):
+    """tools/profile_start.py prints every part of a start, each a non-negative number of seconds, and a
+    total that is their sum (in this process the imports are already paid, the order and sum still hold)."""
+    assert load_tool("profile_start").main(["--device", "cpu"]) == 0
+    lines = [line.rsplit(None, 2) for line in capsys.readouterr().out.splitlines()]
+    parts = {name.strip(): float(s) for name, s, unit in lines if unit == "s"}
+    assert list(parts)[:3] == ["import torch", "cpu context", "fastev imports (parser)"]
+    assert {"Warp init", "Taichi init", "first hash encoding (compile or cache)", "total"} <= set(parts)
+    assert all(v >= 0 for v in parts.values())
+    assert parts["total"] == pytest.approx(sum(v for k, v in parts.items() if k != "total"), abs=0.02)

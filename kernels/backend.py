@@ -288,7 +288,9 @@ def ensure_taichi(device: torch.device) -> None:
         raise KernelInputError(f"device: expected cpu or cuda tensors (Taichi kernels run on those), got {device}")
     with _lock:
         if _taichi_device is None:
-            # Taichi prints its banner on stdout; keep stdout for the program's own output
+            # Taichi prints its banner on stdout; keep stdout for the program's own output. With stdout
+            # redirected at its import, Taichi would take the process for a notebook and wrap every launch
+            os.environ.setdefault("TI_ENABLE_PYBUF", "0")
             with contextlib.redirect_stdout(sys.stderr):
                 import taichi as ti
 

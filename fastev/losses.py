@@ -78,7 +78,7 @@ def event_loss(
     crossings can only have added to it."""
     r = log_end - log_start - target
     if lower_bound is not None:
-        r = torch.where(lower_bound & (r * target > 0), torch.zeros_like(r), r)
+        r = torch.where(lower_bound & (r * target > 0), 0.0, r)
     return torch.mean(r**2)
 
 
@@ -138,7 +138,7 @@ def gradient_loss(
     pred = -(gx * flow[..., 0] + gy * flow[..., 1])
     err = (pred - target).abs()
     if lower_bound is not None:  # as event_loss: an overshoot in the target's direction is not penalised
-        err = torch.where(lower_bound & ((pred - target) * target > 0), torch.zeros_like(err), err)
+        err = torch.where(lower_bound & ((pred - target) * target > 0), 0.0, err)
     keep = torch.ones_like(err, dtype=torch.bool)
     if valid is not None:
         keep &= valid[:, None, None]
@@ -156,7 +156,7 @@ def masked_mean(
     """``values[keep].mean()`` without reading ``keep`` on the host (a mask's indexing waits for the device).
 
     The entries left out pass no value and no gradient, as indexing leaves them out."""
-    kept = torch.where(keep, values, torch.zeros_like(values))
+    kept = torch.where(keep, values, 0.0)  # a scalar, not a tensor of zeros: one launch fewer
     return kept.sum() / keep.sum().clamp(min=1)
 
 
@@ -193,14 +193,14 @@ def geometry_loss(
     count = torch.zeros(n_windows, dtype=torch.int64, device=wid.device).scatter_add_(0, wid, keep.long())
     use = keep & (count[wid] >= 2)
     # left-out rays take values that reach no maximum, minimum or gradient (their inputs may be NaN)
-    f = torch.where(use, flow_signal, torch.zeros_like(flow_signal))
-    d = torch.where(use, depth, torch.ones_like(depth))
+    f = torch.where(use, flow_signal, 0.0)
+    d = torch.where(use, depth, 1.0)
     f_max = torch.zeros(n_windows, dtype=f.dtype, device=f.device).scatter_reduce(0, wid, f, "amax")
     d_min = torch.full((n_windows,), float("inf"), dtype=d.dtype, device=d.device).scatter_reduce(
-        0, wid, torch.where(use, d.detach(), torch.full_like(d, float("inf"))), "amin"
+        0, wid, torch.where(use, d.detach(), float("inf")), "amin"
     )
-    f_ref = torch.where(use, f_max[wid], torch.ones_like(f))
-    d_ref = torch.where(use, d_min[wid], torch.ones_like(d))
+    f_ref = torch.where(use, f_max[wid], 1.0)
+    d_ref = torch.where(use, d_min[wid], 1.0)
     return masked_mean((f / f_ref - d_ref / d).abs(), use)
 
 
@@ -232,7 +232,7 @@ def flow_inverse_distance(
     t = torch.einsum("rji,rj->ri", R1, pose0[:, :3, 3] - pose1[:, :3, 3])  # R1^T (c0 - c1)
     r = torch.einsum("rij,rj->ri", rel, dirs_cam)
     ok = r[:, 2] > 1e-6
-    rz = torch.where(ok, r[:, 2], torch.ones_like(r[:, 2]))
+    rz = torch.where(ok, r[:, 2], 1.0)
     a, b = r[:, 0] / rz, r[:, 1] / rz
     # the start pixel's normalised position: flow is measured from there, the rotation moves it to (a, b)
     z0 = dirs_cam[:, 2].clamp(min=1e-6)
@@ -241,7 +241,7 @@ def flow_inverse_distance(
     g2 = (g * g).sum(dim=-1)
     ok &= g2 > (1e-3**2) * g2.max().clamp(min=1e-30) if g2.numel() else ok
     inv = ((flow - rot_flow) * g).sum(dim=-1) / g2.clamp(min=1e-30)
-    return torch.where(ok, inv.clamp(min=0.0), torch.full_like(inv, float("nan")))
+    return torch.where(ok, inv.clamp(min=0.0), float("nan"))
 
 
 def opacity_threshold(step: int, maximum: float, warmup_steps: int) -> float:

@@ -64,6 +64,8 @@ class Objective:
         self.model, self.data, self.train, self.camera = model, data, train, camera
         self.log_eps, self.gamma, self.device = log_eps, gamma, device
         self.world = world or World(device=device)
+        # [W, 4, 4] each window's start and end pose: a step gathers once per end, not frame then pose
+        self.start_poses, self.end_poses = data.poses[data.start_frames], data.poses[data.end_frames]
 
     def __call__(self, batch: PixelBatch, step: int) -> StepLosses:
         """Render both ends of every sampled window and evaluate the configured losses."""
@@ -130,9 +132,7 @@ class Objective:
         if geo.flow == "magnitude":
             return flow.norm(dim=-1)
         d, cam = self.data, self.camera
-        return flow_inverse_distance(
-            flow, d.dirs_cam[y, x], d.poses[d.start_frames[win]], d.poses[d.end_frames[win]], cam.fx, cam.fy
-        )
+        return flow_inverse_distance(flow, d.dirs_cam[y, x], self.start_poses[win], self.end_poses[win], cam.fx, cam.fy)
 
     def _rays(self, batch: PixelBatch):
         """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
@@ -140,8 +140,8 @@ class Objective:
         d, dev = self.data, self.device
         win, y, x = torch.stack([batch.window.long(), batch.y.long(), batch.x.long()]).to(dev)  # one copy, not three
         dirs = d.dirs_cam[y, x]
-        o0, d0 = rays_from_directions(dirs, d.poses[d.start_frames[win]])
-        o1, d1 = rays_from_directions(dirs, d.poses[d.end_frames[win]])
+        o0, d0 = rays_from_directions(dirs, self.start_poses[win])
+        o1, d1 = rays_from_directions(dirs, self.end_poses[win])
         return win, y, x, torch.cat([o0, o1]), torch.cat([d0, d1])
 
     def _losses(

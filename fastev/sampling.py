@@ -117,7 +117,7 @@ class PixelSampler:
         generator: torch.Generator,
         limited_cumulative: torch.Tensor | None = None,
     ):
-        self.cum = cumulative
+        self.cum = cumulative.contiguous()  # the density draws gather from its flat view
         self.limited_cum = limited_cumulative
         self.start = start_frames.long().cpu()
         self.end = end_frames.long().cpu()

@@ -176,3 +176,22 @@ def test_density_patches_of_several_windows_follow_each_windows_rule_chi_square(
         corners = ((y[sel][::4] // 2) * 2 + x[sel][::4] // 2).numpy()
         assert _chi2_ok(np.bincount(corners, minlength=4), share * len(corners))
         assert torch.equal(target[sel], (frames[w + 1].int() - frames[w].int())[y[sel], x[sel]])
+
+
+def test_density_patches_of_a_non_contiguous_cumulative_stream():
+    """A cumulative stream handed over as a strided view (e.g. cropped) is drawn from as its values say."""
+    g = torch.Generator().manual_seed(5)
+    full = torch.cumsum(torch.randint(-1, 2, (4, 6, 10), generator=g), 0).to(torch.int16)
+    cum = full[:, :, 2:8]  # [4, 6, 6], not contiguous
+    assert not cum.is_contiguous()
+    s = PixelSampler(
+        cum,
+        torch.tensor([0, 1]),
+        torch.tensor([3, 2]),
+        _settings(strategy="density_patches"),
+        torch.Generator().manual_seed(0),
+    )
+    b = s.sample(4 * 40, 2)
+    for w in range(2):
+        sel = b.window == w
+        assert torch.equal(b.target[sel], s.window_events(w)[b.y[sel], b.x[sel]].float())

@@ -23,6 +23,17 @@ def _sampler(ev_map: torch.Tensor, **over) -> PixelSampler:
     return PixelSampler(cum, torch.tensor([0]), torch.tensor([1]), cfg, torch.Generator().manual_seed(0))
 
 
+def _density_sampler(cum: torch.Tensor, start: list[int], end: list[int]) -> PixelSampler:
+    """density_patches over the windows ``start[i] -> end[i]`` of a [F, H, W] cumulative stream."""
+    return PixelSampler(
+        cum,
+        torch.tensor(start),
+        torch.tensor(end),
+        _settings(strategy="density_patches"),
+        torch.Generator().manual_seed(0),
+    )
+
+
 def _chi2_ok(observed: np.ndarray, expected: np.ndarray) -> bool:
     from scipy.stats import chi2
 
@@ -159,13 +170,7 @@ def test_density_patches_of_several_windows_follow_each_windows_rule_chi_square(
     frames[1, 0, 0] = 1  # window 0 (frames 0 -> 1): patch 0 holds 1 event pixel
     frames[2] = frames[1]
     frames[2, 2:4, 2:4] = -1  # window 1 (frames 1 -> 2): patch 3 holds 4
-    s = PixelSampler(
-        frames,
-        torch.tensor([0, 1]),
-        torch.tensor([1, 2]),
-        _settings(strategy="density_patches"),
-        torch.Generator().manual_seed(0),
-    )
+    s = _density_sampler(frames, [0, 1], [1, 2])
     s.gen.manual_seed(1)
     wins, per = torch.tensor([0, 1, 1]), 4 * 6000
     win, y, x, target = s._density_batch(wins, per)
@@ -184,13 +189,7 @@ def test_density_patches_of_a_non_contiguous_cumulative_stream():
     full = torch.cumsum(torch.randint(-1, 2, (4, 6, 10), generator=g), 0).to(torch.int16)
     cum = full[:, :, 2:8]  # [4, 6, 6], not contiguous
     assert not cum.is_contiguous()
-    s = PixelSampler(
-        cum,
-        torch.tensor([0, 1]),
-        torch.tensor([3, 2]),
-        _settings(strategy="density_patches"),
-        torch.Generator().manual_seed(0),
-    )
+    s = _density_sampler(cum, [0, 1], [3, 2])
     b = s.sample(4 * 40, 2)
     for w in range(2):
         sel = b.window == w

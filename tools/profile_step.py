@@ -23,7 +23,7 @@ launches and the torch calls that make the host wait for the device (``fastev_ke
 values read on the host, copies to the host or to the device, shapes that depend on values), the
 whole step's too ("step", which includes what runs outside the phases). Counted on any device, so a CPU
 run counts what the GPU's run of the same code pays, and more: the sampler draws on the host on a GPU too,
-and Adam keeps its step counters there, so the sampling's and the optimiser's reads wait for nothing.
+so reads of its tensors wait for nothing.
 
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),

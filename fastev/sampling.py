@@ -173,7 +173,7 @@ class PixelSampler:
         P = max(1, count // (n * n))
         cfg = self.cfg
         w = patch_weights(self._counts[wins], cfg.density_rule, cfg.linear_offset, list(cfg.quotas), n)
-        # inverse-CDF draws (what torch.multinomial with replacement draws, in a third of its time)
+        # inverse-CDF draws on the weights' cumulative sum: the distribution of torch.multinomial with replacement
         cdf = torch.cumsum(w, dim=1)  # [B, Q]
         u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen) * cdf[:, -1:]
         idx = torch.searchsorted(cdf, u, right=True).clamp_(max=cdf.shape[1] - 1).flatten()  # [B*P], window-major

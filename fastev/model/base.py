@@ -16,7 +16,7 @@ __all__ = ["Model", "adam"]
 
 def adam(params, **options) -> torch.optim.Adam:
     """torch's Adam (``options`` as there) in its fused form: the same update in one kernel per device and
-    dtype instead of several per parameter (about 5x faster a step on a CPU, and fewer launches on a GPU)."""
+    dtype instead of several per parameter, with its step counters on the parameters' device."""
     return torch.optim.Adam(params, fused=True, **options)
 
 

@@ -34,6 +34,7 @@ from .backend import (
     force_reference,
     value_checks_enabled,
 )
+from .taichi_launch import planned
 
 __all__ = ["composite"]
 
@@ -189,7 +190,7 @@ def _kernels(n_channels: int):
                 grad_sigmas[i] = dt * (trans * keep * g_w - (total - prefix))
                 tau_sum += tau
 
-    return lane_optical_depth, forward, lane_weight_grads, backward
+    return planned(lane_optical_depth, forward, lane_weight_grads, backward)
 
 
 class _Composite(torch.autograd.Function):

@@ -44,6 +44,7 @@ from .backend import (
     taichi_nonfinite_row,
     value_checks_enabled,
 )
+from .taichi_launch import planned
 
 __all__ = ["hash_encode", "HashGridEncoding"]
 
@@ -309,7 +310,7 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
 
         return backward
 
-    return forward, make_backward(False), make_backward(True)
+    return planned(forward, make_backward(False), make_backward(True))
 
 
 class _HashEncode(torch.autograd.Function):

@@ -54,6 +54,7 @@ from .backend import (
 # _PARALLEL: a direction component below it (in magnitude) counts as parallel to that axis; _BIG: the
 # inverse direction used along such an axis (finite: Taichi's fast math assumes no infinities)
 from .occupancy import _BIG, _PARALLEL, OccupancyGrid, _grid_funcs
+from .taichi_launch import planned
 
 __all__ = ["PackedSamples", "march_rays"]
 
@@ -213,7 +214,7 @@ def _kernel():
                     intervals[1, base + n] = t_last
                     n += 1
 
-    return march
+    return planned(march)
 
 
 _MAX_LATTICE = 2**30  # lattice steps from t = 0 to far at most

@@ -42,6 +42,7 @@ from .backend import (
     taichi_nonfinite_row,
     value_checks_enabled,
 )
+from .taichi_launch import planned
 
 __all__ = ["OccupancyGrid"]
 
@@ -536,7 +537,7 @@ def _walk_kernel():
                     visit(o, d, t[k], centre, inv_half, res, n_cascades, touched)
                 visit(o, d, t[n_t - 1], centre, inv_half, res, n_cascades, touched)
 
-    return walk
+    return planned(walk)
 
 
 def _touched_cells_kernel(

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from . import testing
 from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
+from .taichi_launch import planned
 
 __all__ = ["patch_gradient"]
 
@@ -63,7 +64,7 @@ def _forward_kernel():
             lo, hi, scale = stencil(y, n)
             gy[p, y, x, c] = scale * (values[p, hi, x, c] - values[p, lo, x, c])
 
-    return forward
+    return planned(forward)
 
 
 @functools.cache
@@ -115,7 +116,7 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
                 g += gather_taps(grad_gy, p, y, x, c, n, False)
             grad_values[p, y, x, c] = g
 
-    return backward
+    return planned(backward)
 
 
 class _PatchGradient(torch.autograd.Function):

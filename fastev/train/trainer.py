@@ -239,10 +239,17 @@ class Trainer:
             if scalars.get("diverged"):
                 self._rollback(scalars["total"])
                 continue
-            if self.device.type == "cuda":
+            s, dt = self.step, time.perf_counter() - t0
+            if self.device.type == "cuda" and (
+                self._reads_model(s, callback_every)
+                or s >= steps
+                or (budget is not None and self.elapsed + dt >= budget)
+            ):
+                # only before what reads the model or ends the run: elsewhere the next step's host work
+                # overlaps this step's queued device work (the next step's loss read waits for it anyway)
                 torch.cuda.synchronize()
-            self.elapsed = self.world.same_value(self.elapsed + time.perf_counter() - t0)  # one budget for all ranks
-            s = self.step
+                dt = time.perf_counter() - t0
+            self.elapsed = self.world.same_value(self.elapsed + dt)  # one budget for all ranks
             advance_to(bar, s)
             ending = s >= steps or (budget is not None and self.elapsed >= budget)
             if s % tcfg.checkpoint_every == 0 or ending:
@@ -284,6 +291,14 @@ class Trainer:
             self.folder.write_summary(summary)
             self.folder.plot_losses(self.progress)
         return summary
+
+    def _reads_model(self, step: int, callback_every: int) -> bool:
+        """Whether something after training step ``step`` reads the model or its weights (a log line, a
+        validation, a checkpoint, the callback)."""
+        t = self.tcfg
+        return any(
+            every and step % every == 0 for every in (t.log_every, t.val_every, t.checkpoint_every, callback_every)
+        )
 
     def _log(self, record: dict) -> None:
         if self.world.is_main:  # one log.jsonl, rank 0's (every rank's scalars are the same)

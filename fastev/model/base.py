@@ -10,14 +10,16 @@ import torch
 
 from ..rendering import Renderer
 from ..settings.train import TrainSettings
+from .fused_adam import FusedAdam
 
 __all__ = ["Model", "adam"]
 
 
-def adam(params, **options) -> torch.optim.Adam:
-    """torch's Adam (``options`` as there) in its fused form: the same update in one kernel per device and
-    dtype instead of several per parameter, with its step counters on the parameters' device."""
-    return torch.optim.Adam(params, fused=True, **options)
+def adam(params, **options) -> FusedAdam:
+    """Adam (``options``: lr, betas, eps, weight_decay) in torch's fused form: one kernel per device and
+    dtype instead of several per parameter, its step counters on the parameters' device, and no
+    torch.optim import of torch._dynamo at the start of a run (:mod:`fastev.model.fused_adam`)."""
+    return FusedAdam(params, **options)
 
 
 class Model(torch.nn.Module):
@@ -83,12 +85,12 @@ class Model(torch.nn.Module):
         """The architecture's own losses of a training render, by name (none here)."""
         return {}
 
-    def optimizers(self, settings: TrainSettings) -> list[torch.optim.Optimizer]:
+    def optimizers(self, settings: TrainSettings) -> list[FusedAdam]:
         """The optimisers of this model's weights, log C among them where it learns (and the per-pixel
         thresholds' own Adam last, when the model has them)."""
         raise NotImplementedError
 
-    def threshold_optimizers(self, settings: TrainSettings) -> list[torch.optim.Optimizer]:
+    def threshold_optimizers(self, settings: TrainSettings) -> list[FusedAdam]:
         """The per-pixel thresholds' own Adam (none without train.event.pixel_thresholds)."""
         if self.pixel_log_c is None:
             return []

@@ -6,6 +6,7 @@ import torch
 
 from ..settings.train import TrainSettings
 from .base import Model, adam
+from .fused_adam import FusedAdam
 
 __all__ = ["HashGridModel"]
 
@@ -23,7 +24,7 @@ class HashGridModel(Model):
     def samples_per_ray(samples) -> torch.Tensor:
         return samples.packed_info[:, 1]
 
-    def optimizers(self, settings: TrainSettings) -> list[torch.optim.Optimizer]:
+    def optimizers(self, settings: TrainSettings) -> list[FusedAdam]:
         hc = settings.hashgrid
         groups = self.field.param_groups(hc)
         extra = self._learned_threshold()

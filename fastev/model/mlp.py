@@ -7,6 +7,7 @@ import torch
 from ..field.mlp import empty_networks
 from ..settings.train import TrainSettings
 from .base import Model, adam
+from .fused_adam import FusedAdam
 
 __all__ = ["MLPModel"]
 
@@ -25,7 +26,7 @@ class MLPModel(Model):
         (``train.losses.ldist.weight`` > 0)."""
         return {"ldist": out["distortion"].mean()} if "distortion" in out else {}
 
-    def optimizers(self, settings: TrainSettings) -> list[torch.optim.Optimizer]:
+    def optimizers(self, settings: TrainSettings) -> list[FusedAdam]:
         lr = settings.mlp.lr
         coarse, fine = self.field.param_groups(settings.mlp)
         opts = [adam(coarse, lr=lr), adam(fine + self._learned_threshold(), lr=lr)]

@@ -14,6 +14,7 @@ import torch
 
 from ..errors import InputError, TrainingError
 from ..io_utils import atomic_path
+from ..model.fused_adam import FusedAdam
 
 __all__ = [
     "save_checkpoint",
@@ -205,7 +206,7 @@ def check_resumable(state: dict, path: Path, steps: int, budget_s: float | None)
         )
 
 
-def load_optimizer_states(optimizers: list[torch.optim.Optimizer], state: dict, path: Path, arch: str) -> None:
+def load_optimizer_states(optimizers: list[FusedAdam], state: dict, path: Path, arch: str) -> None:
     """Load a checkpoint's ``optimizers`` entry into ``optimizers``; an InputError naming ``path`` when
     their number or parameter groups differ (another ``train.arch`` or config)."""
     saved = state.get("optimizers")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from ..model.fused_adam import FusedAdam
 from ..settings.train import TrainSettings
 
 __all__ = ["MixedPrecision", "precision_for", "scale_learning_rates"]
@@ -32,7 +33,7 @@ class MixedPrecision:
     def backward(self, total: torch.Tensor) -> None:
         self.scaler.scale(total).backward()
 
-    def step(self, optimizers: list[torch.optim.Optimizer]) -> None:
+    def step(self, optimizers: list[FusedAdam]) -> None:
         """Each optimiser's step (skipped, with the scale lowered, where a gradient overflowed), then the
         scale's update. An optimiser none of whose parameters has a gradient is left out: the scaler
         has no overflow check for it, and its step would change nothing."""
@@ -68,7 +69,7 @@ def precision_for(tcfg: TrainSettings, device: torch.device) -> MixedPrecision:
     return MixedPrecision(on, device.type)
 
 
-def scale_learning_rates(optimizers: list[torch.optim.Optimizer], ratio: float) -> None:
+def scale_learning_rates(optimizers: list[FusedAdam], ratio: float) -> None:
     """Multiply every parameter group's learning rate by ``ratio`` (a rollback's decay)."""
     for opt in optimizers:
         for g in opt.param_groups:

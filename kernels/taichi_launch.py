@@ -2,18 +2,19 @@
 
 Calling a ``@ti.kernel`` rebuilds, in Python, on every call what the launch needs: the template
 key of all arguments, each argument's type checks, two environment lookups and a numpy limit per
-array, and a compiled-kernel lookup. For the small kernels of a training step that work costs more
-host time than the launch itself, and a GPU training step is bound by its host. :func:`planned`
-wraps a kernel so that the first call for each kind of arguments (dtypes, dimensions, template
-values) goes through Taichi as usual -- compiling, checking and launching -- and later calls of
-that kind launch from a plan made then: one launch context, one setter per argument, the
-compiled kernel kept. Written by hand because Taichi has no public fast-launch path for external
-(torch) arrays; ``FASTEV_TAICHI_PLANS=0`` turns the plans off (every call through Taichi).
+array. For the small kernels of a training step that work costs more host time than the launch
+itself, and a GPU training step is bound by its host. :func:`planned` wraps a kernel so that the
+first call for each kind of arguments (dtypes, dimensions, template values) goes through Taichi as
+usual -- compiling, checking and launching -- and later calls of that kind launch from a plan made
+then: one launch context and one setter per argument. Written by hand because Taichi has no public
+fast-launch path for external (torch) arrays; ``FASTEV_TAICHI_PLANS=0`` turns the plans off (every
+call through Taichi).
 
-Kept on Taichi's own path, call after call: tensors that require grad (Taichi gives them a
-``.grad`` and passes it), tensors on a device the arch does not run (Taichi copies them), numpy
-arrays and anything but tensors and scalars, and kernels with returns, prints or argument kinds
-other than arrays, scalars and templates.
+Plans are dropped when Taichi is initialised again (``ti.init``, ``ti.reset``). Kept on Taichi's own
+path, call after call: tensors that require grad (Taichi gives them a ``.grad`` and passes it),
+tensors on a device the arch does not run (Taichi copies them), numpy arrays and anything but
+tensors and scalars, and kernels with returns, prints or argument kinds other than arrays, scalars
+and templates.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def _argument_kinds(primal) -> list[tuple[int, int]] | None:
 class _Plan:
     """One kind of arguments' launch: the compiled kernel and a setter per non-template argument."""
 
-    __slots__ = ("kernel", "compiled", "program", "setters")
+    __slots__ = ("kernel", "program", "setters")
 
     def __init__(self, primal, kinds: list[tuple[int, int]], args: tuple):
         from taichi.lang import impl
@@ -78,7 +79,6 @@ class _Plan:
         key = primal.ensure_compiled(*args)  # compiled by the ordinary call just made: a lookup
         self.kernel = primal.compiled_kernels[key]
         self.program = impl.get_runtime().prog
-        self.compiled = self.program.compile_kernel(self.program.config(), self.program.get_device_caps(), self.kernel)
         self.setters = []
         slot = 0
         for position, (kind, element_dim) in enumerate(kinds):
@@ -104,7 +104,17 @@ class _Plan:
                 ctx.set_arg_int(slot, int(v))
             else:
                 ctx.set_arg_uint(slot, int(v))
-        self.program.launch_kernel(self.compiled, ctx)
+        # looked up at every launch, as Taichi does: the compiled kernel it returns is a reference into a cache
+        # that later compilations may move (holding it across them crashed)
+        program = self.program
+        program.launch_kernel(program.compile_kernel(program.config(), program.get_device_caps(), self.kernel), ctx)
+
+
+def _runtime():
+    """Taichi's runtime object (its ``prog`` is replaced when Taichi is initialised again)."""
+    from taichi.lang import impl
+
+    return impl.get_runtime()
 
 
 class _Planned:
@@ -113,7 +123,8 @@ class _Planned:
     def __init__(self, kernel):
         self.kernel = kernel
         self.plans: dict[tuple, _Plan] = {}
-        self._kinds: list[tuple[int, int]] | None | bool = False  # False: not read yet
+        self._kinds: list[tuple[int, int]] | None = None
+        self._program = None  # the Taichi program the plans were made in
         self.__name__ = getattr(kernel, "__name__", "kernel")
         self.__doc__ = getattr(kernel, "__doc__", None)
 
@@ -137,11 +148,14 @@ class _Planned:
         return tuple(key)
 
     def __call__(self, *args) -> None:
-        if self._kinds is False:
-            from taichi.lang import impl
-
+        runtime = _runtime()
+        if runtime.prog is not self._program:
+            # Taichi was (re)initialised since the plans were made (ti.init / ti.reset): they launch
+            # kernels of a program that is gone, so they are dropped and made again
+            self.plans.clear()
+            self._program = runtime.prog
             self._kinds = _argument_kinds(self.kernel._primal)
-            self._cuda = str(impl.current_cfg().arch).endswith("cuda")
+            self._cuda = str(runtime.prog.config().arch).endswith("cuda")
         key = self._key(args) if self._kinds is not None and plans_enabled() else None
         plan = self.plans.get(key) if key is not None else None
         if plan is not None:

@@ -1,5 +1,8 @@
 """Launch plans (fastev_kernels.taichi_launch): the same results as Taichi's own launch, and the plan used."""
 
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -13,6 +16,11 @@ def ti():
     import taichi
 
     return taichi
+
+
+@pytest.fixture(autouse=True)
+def plans_on(monkeypatch):
+    monkeypatch.setenv("FASTEV_TAICHI_PLANS", "1")  # whatever the suite's environment says
 
 
 @pytest.fixture(scope="module")
@@ -125,3 +133,34 @@ def test_the_ops_kernels_are_planned():
         patch_grad._backward_kernel(True, True, False),
     ]
     assert all(isinstance(k, _Planned) for k in made)
+
+
+def test_plans_are_made_again_after_taichi_is_initialised_again(tmp_path):
+    # ti.init again destroys the program the plans launch into; a stale plan crashed the process
+    code = """
+import torch, taichi as ti
+from fastev_kernels.backend import ensure_taichi
+from fastev_kernels.taichi_launch import planned
+ensure_taichi(torch.device("cpu"))
+
+@ti.kernel
+def fill(out: ti.types.ndarray(ndim=1), v: ti.f32):
+    for i in range(out.shape[0]):
+        out[i] = v
+
+fast = planned(fill)
+results = []
+for round in range(2):
+    for v in (1.0, 2.0):
+        out = torch.zeros(5)
+        fast(out, v)
+        results.append(out.tolist())
+    if round == 0:
+        ti.init(arch=ti.cpu, log_level=ti.WARN)
+print(results == [[1.0] * 5, [2.0] * 5] * 2, len(fast.plans))
+"""
+    script = tmp_path / "reinit.py"  # a file: Taichi reads its kernels' source
+    script.write_text(code)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["True", "1"]

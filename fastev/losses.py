@@ -191,7 +191,7 @@ def geometry_loss(
         wid = torch.unique(wid, return_inverse=True)[1]
         n_windows = int(wid.max()) + 1 if wid.numel() else 1
     count = torch.zeros(n_windows, dtype=torch.int64, device=wid.device).scatter_add_(0, wid, keep.long())
-    use = keep & (count[wid] >= 2)
+    use = keep & (count.index_select(0, wid) >= 2)
     # left-out rays take values that reach no maximum, minimum or gradient (their inputs may be NaN)
     f = torch.where(use, flow_signal, 0.0)
     d = torch.where(use, depth, 1.0)
@@ -199,8 +199,8 @@ def geometry_loss(
     d_min = torch.full((n_windows,), float("inf"), dtype=d.dtype, device=d.device).scatter_reduce(
         0, wid, torch.where(use, d.detach(), float("inf")), "amin"
     )
-    f_ref = torch.where(use, f_max[wid], 1.0)
-    d_ref = torch.where(use, d_min[wid], 1.0)
+    f_ref = torch.where(use, f_max.index_select(0, wid), 1.0)
+    d_ref = torch.where(use, d_min.index_select(0, wid), 1.0)
     return masked_mean((f / f_ref - d_ref / d).abs(), use)
 
 

@@ -168,9 +168,10 @@ class Renderer(torch.nn.Module):
                 "n_samples": torch.tensor(0),
             }
         mid = (s.t_starts + s.t_ends) * 0.5
-        pos = rays_o[s.ray_indices] + rays_d[s.ray_indices] * mid[:, None]
+        dirs = rays_d.index_select(0, s.ray_indices)  # [S, 3]: gathered once, for the positions and the colour
+        pos = rays_o.index_select(0, s.ray_indices) + dirs * mid[:, None]
         with PHASES("field (encoding + MLP)"):
-            sigma, rgb = self.field(pos.contiguous(), rays_d[s.ray_indices].contiguous())
+            sigma, rgb = self.field(pos.contiguous(), dirs)
         with PHASES("compositing"):
             color, depth, opacity, _ = composite(
                 sigma.contiguous(), rgb.contiguous(), s.t_starts, s.t_ends, s.packed_info

@@ -5,6 +5,7 @@ loss; the per-pixel thresholds' penalty)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -33,6 +34,20 @@ __all__ = ["Objective", "StepLosses", "HOST_COUNTS"]
 
 
 HOST_COUNTS = ("n_samples", "n_pixels", "grid_reopened")  # StepLosses entries made on the host (no device read)
+
+
+class _Rays(NamedTuple):
+    """A step's pixels on the device and the rays of both ends of their windows."""
+
+    win: torch.Tensor  # [R] int64 window of each pixel
+    y: torch.Tensor  # [R] int64 rows
+    x: torch.Tensor  # [R] int64 columns
+    pixel: torch.Tensor  # [R] int64 y * width + x
+    dirs: torch.Tensor  # [R, 3] unit camera-frame directions
+    pose0: torch.Tensor  # [R, 4, 4] camera-to-world at the window's start
+    pose1: torch.Tensor  # [R, 4, 4] at its end
+    origins: torch.Tensor  # [2R, 3] world origins, metres: the start rays, then the end rays
+    directions: torch.Tensor  # [2R, 3] unit world directions
 
 
 @dataclass
@@ -72,26 +87,26 @@ class Objective:
         dev, model = self.device, self.model
         jitter = torch.rand(2 * len(batch), device=dev)
         batch, jitter = self.world.shard(batch, jitter)  # this rank's block of the step's pixels
-        win, y, x, rays_o, rays_d = self._rays(batch)
-        samples = model.march(rays_o, rays_d, jitter)
+        rays = self._rays(batch)
+        samples = model.march(rays.origins, rays.directions, jitter)
         cap = self.train.sampling.max_samples_per_step
         if samples is not None and cap is not None and samples.t_starts.numel() > cap:
             # the grid changed under an adapted ray count: keep the first pixels that fit the cap
             batch, jitter = _trim(batch, jitter, model.samples_per_ray(samples), cap)
-            win, y, x, rays_o, rays_d = self._rays(batch)
-            samples = model.march(rays_o, rays_d, jitter)
-        out = model.render_training(rays_o, rays_d, jitter, samples)
+            rays = self._rays(batch)
+            samples = model.march(rays.origins, rays.directions, jitter)
+        out = model.render_training(rays.origins, rays.directions, jitter, samples)
         if self.world.distributed:  # every rank's renders: the losses below see the whole batch
             batch, out = self.world.gather(batch, out)
-            win, y, x, rays_o, rays_d = self._rays(batch)
-        reopened = self._reopen_grid(batch, rays_o, rays_d, out["opacity"])
+            rays = self._rays(batch)
+        reopened = self._reopen_grid(batch, rays.origins, rays.directions, out["opacity"])
         flow = geo_signal = None
         if self.data.flow is not None:
             with PHASES("prior lookup"):
-                flow = self.data.flow[win, y, x].float()  # [R, 2] displacement over the window, pixels
-                geo_signal = self._geo_signal(flow, win, y, x)
+                flow = self._flow_at(rays)  # [R, 2] displacement over the window, pixels
+                geo_signal = self._geo_signal(flow, rays)
         with PHASES("losses"):
-            result = self._losses(out, batch, win, self._channel(y, x), flow, geo_signal, step)
+            result = self._losses(out, batch, rays.win, self._channel(rays.y, rays.x), flow, geo_signal, step)
         result.losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
         if reopened is not None:
             result.losses["grid_reopened"] = torch.tensor(float(reopened))
@@ -116,12 +131,16 @@ class Objective:
             pick = fired & (opacity.detach() < tau)
             return self.model.reopen_grid(rays_o[pick], rays_d[pick])
 
+    def _flow_at(self, rays: _Rays) -> torch.Tensor:
+        """[R, 2] float32 prior displacement over each pixel's window (pixels), one 1-D gather."""
+        flow = self.data.flow  # [W, H, Wd, 2]
+        plane = flow.shape[1] * flow.shape[2]
+        return flow.reshape(-1, 2).index_select(0, rays.win * plane + rays.pixel).float()
+
     def _geo_signal(
         self,
         flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
-        win: torch.Tensor,  # [R] window of each ray
-        y: torch.Tensor,  # [R] rows
-        x: torch.Tensor,  # [R] columns
+        rays: _Rays,
     ) -> torch.Tensor | None:
         """[R] what the geometry loss compares with inverse depth (None when the loss is off): the flow
         magnitude (``train.losses.geo.flow: magnitude``, the paper's) or the inverse distance the flow
@@ -131,18 +150,21 @@ class Objective:
             return None
         if geo.flow == "magnitude":
             return flow.norm(dim=-1)
-        d, cam = self.data, self.camera
-        return flow_inverse_distance(flow, d.dirs_cam[y, x], self.start_poses[win], self.end_poses[win], cam.fx, cam.fy)
+        cam = self.camera
+        return flow_inverse_distance(flow, rays.dirs, rays.pose0, rays.pose1, cam.fx, cam.fy)
 
-    def _rays(self, batch: PixelBatch):
-        """Window [R], y [R], x [R] on the device and the rays [2R, 3] (origins, directions) of both
-        ends of each pixel's window: the window's start pose first, then its end pose."""
+    def _rays(self, batch: PixelBatch) -> _Rays:
+        """The batch's pixels on the device and the rays of both ends of each pixel's window (the
+        window's start pose first, then its end pose), with what they were made from."""
         d, dev = self.data, self.device
         win, y, x = torch.stack([batch.window.long(), batch.y.long(), batch.x.long()]).to(dev)  # one copy, not three
-        dirs = d.dirs_cam[y, x]
-        o0, d0 = rays_from_directions(dirs, self.start_poses[win])
-        o1, d1 = rays_from_directions(dirs, self.end_poses[win])
-        return win, y, x, torch.cat([o0, o1]), torch.cat([d0, d1])
+        pixel = y * d.dirs_cam.shape[1] + x
+        # 1-D gathers (index_select): a fraction of the host time of indexing with tensors, the same values
+        dirs = d.dirs_cam.reshape(-1, 3).index_select(0, pixel)
+        pose0, pose1 = self.start_poses.index_select(0, win), self.end_poses.index_select(0, win)
+        o0, d0 = rays_from_directions(dirs, pose0)
+        o1, d1 = rays_from_directions(dirs, pose1)
+        return _Rays(win, y, x, pixel, dirs, pose0, pose1, torch.cat([o0, o1]), torch.cat([d0, d1]))
 
     def _losses(
         self,
@@ -185,14 +207,14 @@ class Objective:
                     start,
                     flow.reshape(-1, n, n, 2),
                     target.reshape(-1, n, n),
-                    d.prior_valid[win.reshape(-1, n * n)[:, 0]],
+                    d.prior_valid.index_select(0, win.reshape(-1, n * n)[:, 0]),
                     L.grad.max_flow_px,
                     L.grad.min_flow_px,
                     None if bound is None or not ev_cfg.refractory_grad else bound.reshape(-1, n, n),
                     channel.reshape(-1, n, n) if colour else None,
                 )
             if L.geo.weight > 0:
-                ev = (counts != 0) & d.prior_valid[win]
+                ev = (counts != 0) & d.prior_valid.index_select(0, win)
                 thr = opacity_threshold(step, L.geo.opacity_threshold, L.geo.opacity_warmup_steps)
                 losses["geo"] = geometry_loss(
                     geo_signal, out["depth"][:R], out["opacity"][:R], thr, win, len(d.start_frames), rays=ev

@@ -36,13 +36,20 @@ def test_quick_table_times_kernels_and_references(tmp_path, capsys):
     )
     rows = json.loads(js.read_text())["rows"]
     ops = [r["op"] for r in rows]
-    assert ops == ["patch_gradient", "iwe_contrast", "taichi launch, 1 ndarray arg", "taichi launch, 8 ndarray args"]
+    assert ops == [
+        "patch_gradient",
+        "iwe_contrast",
+        "taichi launch, 1 ndarray arg",
+        "taichi launch from a plan, 1 ndarray arg",
+        "taichi launch, 8 ndarray args",
+        "taichi launch from a plan, 8 ndarray args",
+    ]
     for r in rows:
         assert r["kernel_fwd_ms"] > 0 and r["ref_fwd_ms"] > 0 and math.isfinite(r["ratio_fwd"])
     assert rows[0]["kernel_fwdbwd_ms"] > 0 and rows[1]["kernel_fwdbwd_ms"] > 0
     assert rows[2]["kernel_fwdbwd_ms"] is None  # a launch has no backward
     table = md.read_text()
-    assert table.count("\n| ") == 5 and "| - |" in table  # header + 4 rows; "-" where there is no backward
+    assert table.count("\n| ") == 7 and "| - |" in table  # header + 6 rows; "-" where there is no backward
     assert "patch_gradient" in capsys.readouterr().out
 
 

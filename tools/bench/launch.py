@@ -2,13 +2,15 @@
 
 A Taichi kernel called with torch tensors pays, per call, Python-side argument handling for every
 ndarray argument plus the launch itself, whatever the work. These cases time a kernel that adds 1
-to one element of each of 1 or 8 one-element tensors, against the same number of torch ``add_``
-calls, so that the small ops' rows of the table can be read against the floor of a launch.
+to one element of each of 1 or 8 one-element tensors, called through Taichi and through a launch
+plan (``fastev_kernels.taichi_launch``, as the ops call theirs), against the same number of torch
+``add_`` calls, so that the small ops' rows of the table can be read against the floor of a launch.
 """
 
 import torch
 
 from fastev_kernels.backend import ensure_taichi
+from fastev_kernels.taichi_launch import planned
 
 _ARITIES = (1, 8)
 
@@ -49,21 +51,23 @@ def bench_cases(device: str, quick: bool) -> list[dict]:
         tensors = [torch.zeros(1, device=device) for _ in range(arity)]
         kernel = _kernel(arity)
 
-        def taichi_launch(kernel=kernel, tensors=tensors):
-            kernel(*tensors)
-
         def torch_adds(tensors=tensors):
             for t in tensors:
                 t.add_(1.0)
 
-        cases.append(
-            {
-                "op": f"taichi launch, {arity} ndarray arg{'s' if arity > 1 else ''}",
-                "size": "1 element each",
-                "items": 1,
-                "unit": "launches",
-                "kernel_fwd": taichi_launch,
-                "ref_fwd": torch_adds,
-            }
-        )
+        for how, launch in (("", kernel), (" from a plan", planned(kernel))):
+
+            def taichi_launch(launch=launch, tensors=tensors):
+                launch(*tensors)
+
+            cases.append(
+                {
+                    "op": f"taichi launch{how}, {arity} ndarray arg{'s' if arity > 1 else ''}",
+                    "size": "1 element each",
+                    "items": 1,
+                    "unit": "launches",
+                    "kernel_fwd": taichi_launch,
+                    "ref_fwd": torch_adds,
+                }
+            )
     return cases

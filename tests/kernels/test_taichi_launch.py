@@ -8,11 +8,12 @@ import torch
 
 from fastev_kernels.backend import ensure_taichi
 from fastev_kernels.taichi_launch import planned
+from kernel_support import DEVICE
 
 
 @pytest.fixture(scope="module")
 def ti():
-    ensure_taichi(torch.device("cpu"))
+    ensure_taichi(DEVICE)
     import taichi
 
     return taichi
@@ -49,7 +50,7 @@ def kernels(ti):
 
 
 def _expected(x, points, shift, mask, scale, squared):
-    v = x.double() * scale + shift + (mask & torch.arange(x.shape[0])).double()
+    v = x.double() * scale + shift + (mask & torch.arange(x.shape[0], device=x.device)).double()
     v = v * v if squared else v
     return torch.stack((v, points.double().sum(dim=1)), dim=1)
 
@@ -69,9 +70,9 @@ def test_planned_launches_give_taichis_results_and_skip_its_path(kernels, monkey
     fast = planned(kernels)
     g = torch.Generator().manual_seed(0)
     for n, shift, mask, scale, squared in ((7, 2, 5, 0.5, False), (13, -3, 6, 2.0, False), (4, 1, 3, -1.5, True)):
-        x = torch.rand(n, generator=g, dtype=dtype)
-        points = torch.rand(n, 3, generator=g, dtype=torch.float32)
-        out = torch.zeros(n, 2, dtype=dtype)
+        x = torch.rand(n, generator=g, dtype=dtype).to(DEVICE)
+        points = torch.rand(n, 3, generator=g, dtype=torch.float32).to(DEVICE)
+        out = torch.zeros(n, 2, dtype=dtype, device=DEVICE)
         fast(x, points, out, shift, mask, scale, squared)
         torch.testing.assert_close(
             out.double(), _expected(x, points, shift, mask, scale, squared), rtol=1e-5, atol=1e-5
@@ -83,20 +84,24 @@ def test_planned_launches_give_taichis_results_and_skip_its_path(kernels, monkey
 
 def test_a_plan_launches_new_sizes_and_values_without_taichis_path(kernels, monkeypatch):
     fast = planned(kernels)
-    x, points, out = torch.ones(3), torch.ones(3, 3), torch.zeros(3, 2)
+    x, points, out = (torch.ones(3, device=DEVICE), torch.ones(3, 3, device=DEVICE), torch.zeros(3, 2, device=DEVICE))
     fast(x, points, out, 0, 0, 1.0, False)
     calls = _counting(monkeypatch, kernels)
     for n in (1, 5, 64):
-        x, points, out = torch.full((n,), 2.0), torch.ones(n, 3), torch.zeros(n, 2)
+        x, points = torch.full((n,), 2.0, device=DEVICE), torch.ones(n, 3, device=DEVICE)
+        out = torch.zeros(n, 2, device=DEVICE)
         fast(x, points, out, 1, 0, 3.0, False)
-        assert torch.equal(out[:, 0], torch.full((n,), 7.0)) and torch.equal(out[:, 1], torch.full((n,), 3.0))
+        assert torch.equal(out[:, 0].cpu(), torch.full((n,), 7.0)) and torch.equal(
+            out[:, 1].cpu(), torch.full((n,), 3.0)
+        )
     assert calls == []
 
 
 def test_tensors_that_need_taichis_own_path_keep_it(kernels, monkeypatch):
     fast = planned(kernels)
     calls = _counting(monkeypatch, kernels)
-    x, points, out = torch.ones(4, requires_grad=True), torch.ones(4, 3), torch.zeros(4, 2)
+    x = torch.ones(4, device=DEVICE, requires_grad=True)
+    points, out = torch.ones(4, 3, device=DEVICE), torch.zeros(4, 2, device=DEVICE)
     for _ in range(2):
         fast(x, points, out, 0, 0, 1.0, False)
     assert len(calls) == 2 and fast.plans == {}
@@ -105,9 +110,10 @@ def test_tensors_that_need_taichis_own_path_keep_it(kernels, monkeypatch):
 
 def test_a_non_contiguous_tensor_is_refused_by_the_plan_as_by_taichi(kernels):
     fast = planned(kernels)
-    fast(torch.ones(4), torch.ones(4, 3), torch.zeros(4, 2), 0, 0, 1.0, False)
+    points, out = torch.ones(4, 3, device=DEVICE), torch.zeros(4, 2, device=DEVICE)
+    fast(torch.ones(4, device=DEVICE), points, out, 0, 0, 1.0, False)
     with pytest.raises(ValueError, match="contiguous"):
-        fast(torch.ones(8)[::2], torch.ones(4, 3), torch.zeros(4, 2), 0, 0, 1.0, False)
+        fast(torch.ones(8, device=DEVICE)[::2], points, out, 0, 0, 1.0, False)
 
 
 def test_plans_off_calls_taichi_every_time(kernels, monkeypatch):
@@ -115,7 +121,15 @@ def test_plans_off_calls_taichi_every_time(kernels, monkeypatch):
     fast = planned(kernels)
     calls = _counting(monkeypatch, kernels)
     for _ in range(3):
-        fast(torch.ones(4), torch.ones(4, 3), torch.zeros(4, 2), 0, 0, 1.0, False)
+        fast(
+            torch.ones(4, device=DEVICE),
+            torch.ones(4, 3, device=DEVICE),
+            torch.zeros(4, 2, device=DEVICE),
+            0,
+            0,
+            1.0,
+            False,
+        )
     assert len(calls) == 3 and fast.plans == {}
 
 
@@ -123,7 +137,7 @@ def test_the_ops_kernels_are_planned():
     from fastev_kernels import compositing, hash_encoding, marching, occupancy, patch_grad
     from fastev_kernels.taichi_launch import _Planned
 
-    ensure_taichi(torch.device("cpu"))
+    ensure_taichi(DEVICE)
     made = [
         *compositing._kernels(3),
         *hash_encoding._kernels(2, True),

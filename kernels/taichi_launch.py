@@ -13,8 +13,8 @@ call through Taichi).
 Plans are dropped when Taichi is initialised again (``ti.init``, ``ti.reset``). Kept on Taichi's own
 path, call after call: tensors that require grad (Taichi gives them a ``.grad`` and passes it),
 tensors on a device the arch does not run (Taichi copies them), numpy arrays and anything but
-tensors and scalars, and kernels with returns, prints or argument kinds other than arrays, scalars
-and templates.
+tensors and scalars, template values other than numbers, booleans and strings, and kernels with
+returns, prints or argument kinds other than arrays, scalars and templates.
 """
 
 from __future__ import annotations
@@ -136,6 +136,8 @@ class _Planned:
         key = []
         for v, (kind, _) in zip(args, self._kinds):
             if kind == _TEMPLATE:
+                if not isinstance(v, (bool, int, float, str)):
+                    return None  # a field, a list...: Taichi keys those its own way
                 key.append(v)
             elif kind == _ARRAY:
                 if type(v) is not torch.Tensor or v.requires_grad or v.is_cuda != cuda:
@@ -154,8 +156,8 @@ class _Planned:
             # kernels of a program that is gone, so they are dropped and made again
             self.plans.clear()
             self._program = runtime.prog
-            self._kinds = _argument_kinds(self.kernel._primal)
-            self._cuda = str(runtime.prog.config().arch).endswith("cuda")
+            self._kinds = None if runtime.prog is None else _argument_kinds(self.kernel._primal)
+            self._cuda = self._kinds is not None and str(runtime.prog.config().arch).endswith("cuda")
         key = self._key(args) if self._kinds is not None and plans_enabled() else None
         plan = self.plans.get(key) if key is not None else None
         if plan is not None:

@@ -150,7 +150,7 @@ def test_the_ops_kernels_are_planned():
 
 
 def test_plans_are_made_again_after_taichi_is_initialised_again(tmp_path):
-    # ti.init again destroys the program the plans launch into; a stale plan crashed the process
+    # ti.init again (or ti.reset) destroys the program the plans launch into; a stale plan crashed the process
     code = """
 import torch, taichi as ti
 from fastev_kernels.backend import ensure_taichi
@@ -164,14 +164,17 @@ def fill(out: ti.types.ndarray(ndim=1), v: ti.f32):
 
 fast = planned(fill)
 results = []
-for round in range(2):
+for round in range(3):
     for v in (1.0, 2.0):
         out = torch.zeros(5)
         fast(out, v)
         results.append(out.tolist())
     if round == 0:
         ti.init(arch=ti.cpu, log_level=ti.WARN)
-print(results == [[1.0] * 5, [2.0] * 5] * 2, len(fast.plans))
+    if round == 1:
+        ti.reset()
+        ti.init(arch=ti.cpu, log_level=ti.WARN)
+print(results == [[1.0] * 5, [2.0] * 5] * 3, len(fast.plans))
 """
     script = tmp_path / "reinit.py"  # a file: Taichi reads its kernels' source
     script.write_text(code)

@@ -345,3 +345,14 @@ def test_a_step_reads_the_device_once_and_its_losses_not_at_all(tiny_scene, tmp_
     losses = counts["losses"]["syncs"]
     assert losses["read"] == 0 and losses["value shape"] == 0, dict(losses)
     assert losses["to device"] <= 1  # the batch's event counts
+
+
+def test_the_loop_waits_for_the_device_only_before_what_reads_the_model():
+    # on a GPU the loop synchronises only on these steps (and at the end): elsewhere the next step's host
+    # work overlaps this step's device work
+    from types import SimpleNamespace
+
+    trainer = SimpleNamespace(tcfg=SimpleNamespace(log_every=50, val_every=0, checkpoint_every=1000))
+    due = [s for s in range(1, 2001) if Trainer._reads_model(trainer, s, callback_every=300)]
+    assert due == sorted({*range(50, 2001, 50), *range(300, 2001, 300), 1000, 2000})
+    assert not Trainer._reads_model(trainer, 7, callback_every=0)

@@ -12,14 +12,7 @@ from ..rendering import Renderer
 from ..settings.train import TrainSettings
 from .fused_adam import FusedAdam
 
-__all__ = ["Model", "adam"]
-
-
-def adam(params, **options) -> FusedAdam:
-    """Adam (``options``: lr, betas, eps, weight_decay) in torch's fused form: one kernel per device and
-    dtype instead of several per parameter, its step counters on the parameters' device, and no
-    torch.optim import of torch._dynamo at the start of a run (:mod:`fastev.model.fused_adam`)."""
-    return FusedAdam(params, **options)
+__all__ = ["Model"]
 
 
 class Model(torch.nn.Module):
@@ -94,7 +87,7 @@ class Model(torch.nn.Module):
         """The per-pixel thresholds' own Adam (none without train.event.pixel_thresholds)."""
         if self.pixel_log_c is None:
             return []
-        return [adam([self.pixel_log_c], lr=settings.event.pixel_threshold_lr, betas=(0.9, 0.99))]
+        return [FusedAdam([self.pixel_log_c], lr=settings.event.pixel_threshold_lr, betas=(0.9, 0.99))]
 
     def _learned_threshold(self) -> list[torch.nn.Parameter]:
         return [self.log_c] if self.log_c.requires_grad else []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..settings.train import TrainSettings
-from .base import Model, adam
+from .base import Model
 from .fused_adam import FusedAdam
 
 __all__ = ["HashGridModel"]
@@ -30,7 +30,7 @@ class HashGridModel(Model):
         extra = self._learned_threshold()
         if extra:
             groups.append({"params": extra, "weight_decay": 0.0})
-        return [adam(groups, lr=hc.lr, eps=hc.eps, betas=(0.9, 0.99))] + self.threshold_optimizers(settings)
+        return [FusedAdam(groups, lr=hc.lr, eps=hc.eps, betas=(0.9, 0.99))] + self.threshold_optimizers(settings)
 
     @property
     def adapts_rays(self) -> bool:

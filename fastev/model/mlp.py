@@ -6,7 +6,7 @@ import torch
 
 from ..field.mlp import empty_networks
 from ..settings.train import TrainSettings
-from .base import Model, adam
+from .base import Model
 from .fused_adam import FusedAdam
 
 __all__ = ["MLPModel"]
@@ -29,7 +29,7 @@ class MLPModel(Model):
     def optimizers(self, settings: TrainSettings) -> list[FusedAdam]:
         lr = settings.mlp.lr
         coarse, fine = self.field.param_groups(settings.mlp)
-        opts = [adam(coarse, lr=lr), adam(fine + self._learned_threshold(), lr=lr)]
+        opts = [FusedAdam(coarse, lr=lr), FusedAdam(fine + self._learned_threshold(), lr=lr)]
         return opts + self.threshold_optimizers(settings)
 
     def initial_report(self) -> dict[str, float]:

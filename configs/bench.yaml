@@ -4,8 +4,14 @@ steps: null                 # null: every run trains for budget_s (equal wall-cl
 runs: null                  # speed suite: null (hashgrid, mlp, event_only) or some of [hashgrid, mlp, event_only, mlp_fastev],
                             # to split it over shorter runs (mlp_fastev: the MLP with `--preset mlp --preset mlp_fastev`,
                             # only when named)
-resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget, overrides) whose runs are kept
+resume: null                # speed suite: a speed.partial.json of an earlier call (same machine kind, scene, budget, overrides)
+                            # whose finished runs are kept and whose unfinished ones (bench.stop_after_s) train on
+stop_after_s: null          # speed suite: wall seconds of this call after which a run still training stops at its next
+                            # step with a checkpoint (a time-limited job); bench.resume continues it. null: no limit
 curve_every: 100            # steps between PSNR points of the learning curves
+curve_growth: 1.0           # a curve point only once the step is this factor past the last point's (1: every curve_every
+                            # steps); e.g. 1.1 keeps an hour-long run's curve to a few dozen renders, dense at the start
+equal_times_s: [30, 300, 3600] # speed suite: the training times (priors included) at which each run's PSNR is reported
 mlp_budget_s: null          # speed suite: the MLP baseline's own training seconds (null: budget_s), so that a slow
                             # baseline can reach the PSNR it is compared at; the report names both budgets
 mlp_curve_every: null       # speed suite: steps between the MLP's curve points (null: curve_every); its renders are slow

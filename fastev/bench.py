@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -64,14 +65,28 @@ SPEED_DEFAULT_RUNS = ("hashgrid", "mlp", "event_only")  # bench.runs null
 
 
 class _Curve:
-    """Callback: PSNR (EventNeRF protocol, fitted on ``views`` ground-truth views) against train time."""
+    """Callback: PSNR (EventNeRF protocol, fitted on ``views`` ground-truth views) against train time.
 
-    def __init__(self, views: int, eval_cfg: dict):
-        self.views, self.eval_cfg, self.points = views, eval_cfg, []
+    A point is taken once the step is ``growth`` times the last point's or more (1: at every call), so
+    that an hour-long run's curve is a few dozen renders, dense where it rises fastest. With ``path``
+    the points are also written there (JSON) after each one, for a run that is stopped and resumed."""
 
-    def __call__(self, trainer: Trainer) -> None:
+    def __init__(self, views: int, eval_cfg: dict, growth: float = 1.0, path: Path | None = None):
+        self.views, self.eval_cfg, self.growth, self.path = views, eval_cfg, growth, path
+        self.points: list[dict] = []
+
+    def resume(self, step: int) -> None:
+        """Continue the points written to ``path`` up to ``step`` (the checkpoint a resumed run starts
+        from: points past it came from steps that are trained again)."""
+        old = json.loads(self.path.read_text()) if self.path is not None and self.path.is_file() else []
+        self.points = [p for p in old if p["step"] <= step]
+
+    def __call__(self, trainer: Trainer, force: bool = False) -> None:
         gt = trainer.scene.gt
-        if self.points and self.points[-1]["step"] == trainer.step:
+        if self.points and (
+            self.points[-1]["step"] == trainer.step
+            or (not force and trainer.step < self.growth * self.points[-1]["step"])
+        ):
             return
         idx = np.linspace(0, len(gt) - 1, min(self.views, len(gt))).round().astype(int)
         trainer.model.eval()
@@ -81,6 +96,8 @@ class _Curve:
         ref = reference_views(gt.intensity[idx], pred.shape, trainer.scene_path / "gt.npz")
         m, _ = evaluate_images(pred, ref, {**self.eval_cfg, "also_log_variant": False, "lpips": "off"})
         self.points.append({"step": trainer.step, "time_s": trainer.elapsed, "psnr_db": m["eventnerf"]["psnr_db"]})
+        if self.path is not None:
+            write_json(self.path, self.points)
 
 
 def _length(bcfg: dict) -> list[str]:
@@ -119,23 +136,32 @@ def _train_and_eval(
     profile: bool = False,
     progress: bool = True,
     live: bool = False,
+    resume: bool = False,
+    stop_at: float | None = None,
 ) -> dict:
     """One benchmark run: train for the budget (with a curve), evaluate, optionally profile phases.
     ``bcfg["base_presets"]`` come before ``presets`` (the quick preset for CPU runs). ``live``: also
-    keep ``RUN/progress.json`` (at each curve point) for the progress lines of a Ray run."""
+    keep ``RUN/progress.json`` (at each curve point) for the progress lines of a Ray run. ``resume``:
+    continue the unfinished run in ``run_dir`` (its checkpoint and ``curve.json``). ``stop_at`` (a
+    ``time.time()``): stop training then, leaving the run unfinished: the result is then only
+    ``{"unfinished": True, "steps", "train_s", "setup_s", "curve"}``, with nothing evaluated."""
     cfg = load_config(
         [*bcfg["base_presets"], *presets],
         [*overrides, *_length(bcfg), "train.val_every=0", f"eval.max_views={bcfg['eval_views']}"],
     )
-    if run_dir.exists():
+    if stop_at is not None and time.time() >= stop_at and not resume:  # no time left to start it
+        return {"unfinished": True, "steps": 0, "train_s": 0.0, "setup_s": None, "curve": []}
+    if run_dir.exists() and not resume:
         shutil.rmtree(run_dir)
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
-    trainer = Trainer(scene, cfg, run_dir, progress=progress)
+    trainer = Trainer(scene, cfg, run_dir, resume=resume, progress=progress)
     setup_s = time.perf_counter() - t0
-    curve = _Curve(int(bcfg["curve_views"]), cfg["eval"])
+    curve = _Curve(int(bcfg["curve_views"]), cfg["eval"], float(bcfg["curve_growth"]), run_dir / CURVE_FILE)
+    if resume:
+        curve.resume(trainer.step)
     live_file = None
     if live:
         from .progress import ProgressFile
@@ -148,7 +174,16 @@ def _train_and_eval(
         if live_file is not None:
             live_file(t)
 
-    summary = trainer.run(callback=callback, callback_every=int(bcfg["curve_every"]))
+    summary = trainer.run(callback=callback, callback_every=int(bcfg["curve_every"]), stop_at=stop_at)
+    curve(trainer, force=True)  # the last step's point, past the growth's spacing
+    if not summary["finished"]:
+        return {
+            "unfinished": True,
+            "steps": summary["steps"],
+            "train_s": summary["train_time_s"],
+            "setup_s": setup_s,
+            "curve": curve.points,
+        }
     peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else None
     rows = [json.loads(l) for l in (run_dir / "log.jsonl").read_text().splitlines() if l.strip()]
     rps = [r["rays_per_s"] for r in rows if "rays_per_s" in r][1:]  # the first window includes compilation
@@ -204,8 +239,10 @@ def _run_spec(
     bcfg: dict,
     profile: bool,
     progress: bool,
+    **more,
 ) -> RunSpec:
-    """The spec of one benchmark run (``_train_and_eval``'s arguments); its name is the row label."""
+    """The spec of one benchmark run (``_train_and_eval``'s arguments, ``more`` its optional ones); its
+    name is the row label."""
     return RunSpec(
         label,
         str(run_dir),
@@ -218,6 +255,7 @@ def _run_spec(
             "bcfg": bcfg,
             "profile": profile,
             "progress": progress,
+            **more,
         },
     )
 
@@ -230,7 +268,7 @@ def _executor(ray: RayOptions | None, progress: bool) -> Execute:
 
     def execute(specs: list[RunSpec], on_done: Callable[[Outcome], None] | None = None) -> dict:
         def done(o: Outcome) -> None:
-            if o.status == "done" and o.spec.fn is _train_and_eval:
+            if o.status == "done" and o.spec.fn is _train_and_eval and not o.result.get("unfinished"):
                 _record_done(Path(o.spec.run_dir), o.result)
             if on_done is not None:
                 on_done(o)
@@ -263,6 +301,7 @@ def _executor(ray: RayOptions | None, progress: bool) -> Execute:
 
 
 DONE_FILE = "runs_done.json"  # a suite folder's finished runs so far (kept when a call is cut short)
+CURVE_FILE = "curve.json"  # a run folder's curve points so far (a stopped run continues them)
 
 
 def _record_done(run_dir: Path, result: dict) -> None:
@@ -298,6 +337,25 @@ def _time_to(curve: list[dict], target: float) -> float | None:
         if p["psnr_db"] >= target:
             return p["time_s"]
     return None
+
+
+def _psnr_at(curve: list[dict], t: float, offset: float = 0.0) -> float | None:
+    """The PSNR of the last curve point at or before ``t`` seconds (a point's time plus ``offset``, the
+    priors' seconds for a run that needs them); None where the run trained less than ``t`` or has no
+    point by then."""
+    if not curve or curve[-1]["time_s"] + offset < t:
+        return None
+    before = [p["psnr_db"] for p in curve if p["time_s"] + offset <= t]
+    return before[-1] if before else None
+
+
+def _duration(seconds: float) -> str:
+    """30 -> "30 s", 300 -> "5 min", 3600 -> "1 h"."""
+    if seconds >= 3600 and seconds % 3600 == 0:
+        return f"{seconds / 3600:g} h"
+    if seconds >= 60 and seconds % 60 == 0:
+        return f"{seconds / 60:g} min"
+    return f"{seconds:g} s"
 
 
 def _flat_runs(runs: dict[str, dict], tol_db: float = 0.05) -> list[str]:
@@ -346,17 +404,26 @@ def _machine_name(info: dict) -> str:
     return info.get("gpu", info["cpu"])
 
 
-def _speed_plan(
-    bcfg: dict, scene: Path, info: dict, extra: list[str]
-) -> tuple[list[str], dict, float | None, dict | None]:
-    """The speed runs this call trains (labels), the finished ones it takes over from
-    ``bench.resume`` (a speed.partial.json of an earlier call on the same kind of machine, scene,
-    budget and run overrides), their prior time and its cold / warm start runs (None where it had none)."""
+class _SpeedPlan(NamedTuple):
+    """What a speed call trains and what it takes over from ``bench.resume``."""
+
+    todo: list[str]  # labels of the runs this call trains (or continues)
+    runs: dict[str, dict]  # finished runs taken over, by label
+    unfinished: dict[str, dict]  # runs an earlier call stopped (bench.stop_after_s), by label
+    prior_s: float | None  # the prior's seconds (None: not computed yet)
+    start: dict | None  # the cold / warm start runs (None: none yet)
+    old_dir: Path | None  # the folder of the earlier call's speed.partial.json (its run folders)
+
+
+def _speed_plan(bcfg: dict, scene: Path, info: dict, extra: list[str]) -> _SpeedPlan:
+    """The speed runs this call trains, and what it takes over from ``bench.resume`` (a
+    speed.partial.json of an earlier call on the same kind of machine, scene, budget and run overrides):
+    its finished runs, its unfinished ones (continued here), its prior time and start runs."""
     names = bcfg.get("runs") or list(SPEED_DEFAULT_RUNS)
     if not isinstance(names, list) or any(n not in SPEED_RUN_NAMES for n in names):
         raise InputError("bench config", "runs", f"null or a list of {list(SPEED_RUN_NAMES)}", repr(names))
     if not bcfg.get("resume"):
-        return [SPEED_RUN_NAMES[n] for n in names], {}, None, None
+        return _SpeedPlan([SPEED_RUN_NAMES[n] for n in names], {}, {}, None, None, None)
     path = Path(bcfg["resume"])
     try:
         old = json.loads(path.read_text())
@@ -373,9 +440,28 @@ def _speed_plan(
     ):
         if got != want:
             raise InputError(path, key, f"{want!r} (this call's)", repr(got))
-    done = old["runs"]
+    done, unfinished = old["runs"], old.get("unfinished") or {}
     todo = [SPEED_RUN_NAMES[n] for n in names if SPEED_RUN_NAMES[n] not in done]
-    return todo, done, old.get("prior_s"), old.get("start")
+    return _SpeedPlan(todo, done, unfinished, old.get("prior_s"), old.get("start"), path.parent)
+
+
+def _continue_in(plan: _SpeedPlan, label: str, folder: str, out: Path, budget: str) -> bool:
+    """Whether run ``label`` continues an earlier call's unfinished run (copied into ``out / folder``
+    first where that call wrote elsewhere, which keeps its folder as it was); refuses one whose budget
+    was another or whose folder is gone, naming the partial file."""
+    old = plan.unfinished.get(label)
+    if not old or not old.get("steps"):  # not stopped, or stopped before its first step: a new run
+        return False
+    partial = plan.old_dir / "speed.partial.json"
+    if old.get("budget") != budget:
+        raise InputError(partial, f"unfinished.{label}.budget", f"{budget!r} (this call's)", repr(old.get("budget")))
+    src, dst = plan.old_dir / folder, out / folder
+    if not (src / "checkpoints").is_dir():
+        raise InputError(partial, f"unfinished.{label}", f"its run folder {src} with checkpoints", "no such folder")
+    if src.resolve() != dst.resolve():
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(src, dst)
+    return True
 
 
 def _timed_prior(scene: Path, presets: list[str], overrides: list[str], progress: bool) -> dict:
@@ -398,9 +484,21 @@ def suite_speed(
     partial. ``bench.mlp_budget_s`` gives the MLP a longer budget of its own."""
     execute = execute or _executor(None, progress)
     info = machine_info()
-    todo, runs, prior_s, start = _speed_plan(bcfg, scene, info, extra)
+    plan = _speed_plan(bcfg, scene, info, extra)
+    todo, runs, unfinished, prior_s, start = plan.todo, plan.runs, dict(plan.unfinished), plan.prior_s, plan.start
+    stop_at = None if bcfg.get("stop_after_s") is None else time.time() + float(bcfg["stop_after_s"])
     hash_label = SPEED_RUNS[0][0]
-    if hash_label in todo:  # hashgrid's time includes computing the priors
+    specs, budgets = [], {}
+    for label, presets, folder in SPEED_RUNS:
+        if label not in todo:
+            continue
+        rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
+        budgets[label] = _run_length(rcfg)
+        more = {"stop_at": stop_at, "resume": _continue_in(plan, label, folder, out, budgets[label])}
+        specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress, **more))
+    resumed = {spec.name: spec.kwargs["resume"] for spec in specs}
+    fresh_hash = hash_label in todo and not resumed[hash_label]
+    if fresh_hash:  # hashgrid's time includes computing the priors (a continued run's were timed before)
         prior = RunSpec(
             "priors",
             str(scene / "priors"),
@@ -408,19 +506,17 @@ def suite_speed(
             {"scene": scene, "presets": bcfg["base_presets"], "overrides": extra, "progress": progress},
         )
         prior_s = execute([prior])["priors"]["prior_s"]
-    specs, budgets = [], {}
-    for label, presets, folder in SPEED_RUNS:
-        if label not in todo:
-            continue
-        rcfg = _mlp_bcfg(bcfg) if presets[:1] == ["mlp"] else bcfg
-        specs.append(_run_spec(label, scene, presets, extra, out / folder, rcfg, True, progress))
-        budgets[label] = _run_length(rcfg)
 
     def keep(o: Outcome) -> None:
         if o.status != "done":
             return
-        runs[o.spec.name] = {**o.result, "budget": budgets[o.spec.name]}
-        # each finished run is kept at once: a suite cut short (a time limit) still leaves its figures
+        result = {**o.result, "budget": budgets[o.spec.name]}
+        if result.get("unfinished"):
+            unfinished[o.spec.name] = result
+        else:
+            unfinished.pop(o.spec.name, None)
+            runs[o.spec.name] = result
+        # each finished or stopped run is kept at once: a suite cut short (a time limit) still leaves its figures
         write_json(
             out / "speed.partial.json",
             {
@@ -430,25 +526,31 @@ def suite_speed(
                 "overrides": list(extra),
                 "prior_s": prior_s,
                 "runs": runs,
+                "unfinished": unfinished,
                 "start": start,
             },
         )
 
     execute(specs, keep)
-    if hash_label in todo and bcfg.get("start_budget_s") is not None:  # a user's first and second command
+    in_time = stop_at is None or time.time() < stop_at
+    if fresh_hash and bcfg.get("start_budget_s") is not None and in_time:  # a user's first and second command
         if torch.cuda.is_available():
             torch.cuda.empty_cache()  # the child processes need the GPU memory this one's runs cached
         start = start_runs(scene, out, bcfg["base_presets"], extra, bcfg, quiet=not progress)
         partial = out / "speed.partial.json"
         if partial.exists():  # kept beside the runs, for a later call's bench.resume
             write_json(partial, {**json.loads(partial.read_text()), "start": start})
-    runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets]}  # the specs' order
+    # the specs' order; a stopped run is in ``unfinished`` only
+    runs = {label: runs[label] for label in [*[k for k in runs if k not in budgets], *budgets] if label in runs}
     missing = [n for n in SPEED_DEFAULT_RUNS if SPEED_RUN_NAMES[n] not in runs]
-    if "hashgrid" in missing or "mlp" in missing:  # no ratio yet; event-only is the optional third column
-        return {"partial": True, "runs": runs, "prior_s": prior_s, "start": start}, [
+    stopped = [n for n, label in SPEED_RUN_NAMES.items() if unfinished.get(label, {}).get("steps")]
+    if "hashgrid" in missing or "mlp" in missing or stopped:  # no ratio yet, or a run to continue
+        todo_next = [n for n in SPEED_RUN_NAMES if n in missing or n in stopped]
+        at = ", ".join(f"{n} at {unfinished[SPEED_RUN_NAMES[n]]['train_s']:.0f} s" for n in stopped)
+        return {"partial": True, "runs": runs, "unfinished": unfinished, "prior_s": prior_s, "start": start}, [
             f"speed suite partial: done {[n for n, label in SPEED_RUN_NAMES.items() if label in runs]}, missing "
-            f"{missing}; "
-            f"finish with bench.runs=[{', '.join(missing)}] bench.resume={out / 'speed.partial.json'} on the same "
+            f"{missing}" + (f", stopped by bench.stop_after_s ({at} of training)" if stopped else "") + "; "
+            f"finish with bench.runs=[{', '.join(todo_next)}] bench.resume={out / 'speed.partial.json'} on the same "
             "kind of machine"
         ]
     # a run not trained (bench.runs without event_only) shows as "-" in its column
@@ -467,6 +569,12 @@ def suite_speed(
         "rays_per_s_ratio": (h["rays_per_s"] / m["rays_per_s"]) if h["rays_per_s"] and m["rays_per_s"] else None,
     }
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
+    res["psnr_at_s"] = {
+        label: {
+            str(t): _psnr_at(r["curve"], t, prior_s if uses_prior[label] else 0.0) for t in bcfg["equal_times_s"]
+        }
+        for label, r in runs.items()
+    }
     if plots_available():
         plot_curves(
             out / "speed_psnr_vs_time.png",
@@ -485,8 +593,15 @@ def suite_speed(
     cols = [h, e, m] + ([mf] if fastev_mlp else [])
     extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
+    offsets = [prior_s, 0.0, 0.0, 0.0][: len(cols)]  # the priors' seconds count in hashgrid's time only
+
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
+
+    def at_row(t: float) -> str:
+        got = [_psnr_at(r["curve"], t, o) for r, o in zip(cols, offsets)]
+        diff = f"{got[0] - got[2]:+.2f} dB" if got[0] is not None and got[2] is not None else ""
+        return f"| PSNR dB at {_duration(t)} (priors included) | " + " | ".join(_f(v) for v in got) + f" | {diff} |"
 
     phases = sorted(set().union(*[set(r["phases_ms"] or {}) for r in cols]))
     lines = [
@@ -508,6 +623,7 @@ def suite_speed(
         f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
         + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
         + f" {_f(res['speedup_to_common'], '.1f')}x |",
+        *[at_row(float(t)) for t in bcfg["equal_times_s"]],
         "",
         "Per-phase ms per step (synchronised, from extra profiled steps):",
         "",

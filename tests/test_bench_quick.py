@@ -51,6 +51,17 @@ def test_speed_suite_quick(bench_dir):
         > start["warm"]["setup_parts_s"]["prior (load or compute)"]
     )
     assert "Command start to 30 dB" in text and "| launch to 30 dB, s |" in text
+    assert "| PSNR dB at 5 min (priors included) |" in text and set(res["psnr_at_s"]) == set(res["runs"])
+
+
+def test_psnr_at_equal_time_is_the_last_point_by_then_and_none_past_the_run():
+    from fastev.bench import _duration, _psnr_at
+
+    curve = [{"time_s": 10.0, "psnr_db": 20.0}, {"time_s": 40.0, "psnr_db": 25.0}, {"time_s": 70.0, "psnr_db": 27.0}]
+    assert _psnr_at(curve, 30.0) == 20.0 and _psnr_at(curve, 40.0) == 25.0 and _psnr_at(curve, 70.0) == 27.0
+    assert _psnr_at(curve, 71.0) is None and _psnr_at([], 1.0) is None
+    assert _psnr_at(curve, 30.0, offset=25.0) is None and _psnr_at(curve, 66.0, offset=25.0) == 25.0  # priors' time
+    assert [_duration(t) for t in (30, 90, 300, 3600, 5400)] == ["30 s", "90 s", "5 min", "1 h", "90 min"]
 
 
 def test_speed_suite_split_over_calls(scene, tmp_path):
@@ -142,6 +153,58 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
     with input_error("bench.mlp_budget_s"):  # before the built-in scene is simulated
         run_suite("speed", None, tmp_path / "c", quick=True, progress=False, extra=["bench.mlp_budget_s=0"])
     assert not (tmp_path / "c").exists()  # refused before anything was written
+
+
+def test_a_speed_run_stopped_by_the_call_limit_is_continued_by_the_next_call(scene, tmp_path, monkeypatch):
+    # an hour-long baseline over calls of a few minutes: bench.stop_after_s stops it with a checkpoint,
+    # bench.resume trains it on (in another call's folder), its curve continued, spaced by curve_growth
+    import time
+
+    from fastev.train.trainer import Trainer
+
+    real_time, real_step, jump = time.time, Trainer.train_step, [0.0]
+
+    def step_then_jump(self):  # the call's wall clock passes its limit after step 3
+        out = real_step(self)
+        if self.step == 3:
+            jump[0] = 1e6
+        return out
+
+    monkeypatch.setattr(time, "time", lambda: real_time() + jump[0])
+    monkeypatch.setattr(Trainer, "train_step", step_then_jump)
+    common = ["bench.runs=[mlp]", "bench.steps=6", "bench.curve_every=1", "bench.curve_growth=1.5"]
+    first = run_suite("speed", scene, tmp_path / "a", quick=True, progress=False, extra=[*common, "bench.stop_after_s=900"])
+    part = json.loads(first.read_text())
+    stopped = part["unfinished"]["mlp (EventNeRF)"]
+    assert part["runs"] == {} and stopped["steps"] == 3 and [p["step"] for p in stopped["curve"]] == [1, 2, 3]
+    run = tmp_path / "a" / "speed_mlp"
+    assert (run / "checkpoints").is_dir() and not (run / "summary.json").exists()
+    assert json.loads((run / "curve.json").read_text()) == stopped["curve"]
+    monkeypatch.undo()
+    second = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False, extra=[*common, f"bench.resume={first}"])
+    done = json.loads(second.read_text())
+    m = done["runs"]["mlp (EventNeRF)"]
+    assert done["unfinished"] == {} and m["steps"] == 6 and m["psnr_db"] is not None
+    assert [p["step"] for p in m["curve"]] == [1, 2, 3, 5, 6] and m["curve"][:3] == stopped["curve"]
+    assert not (run / "summary.json").exists()  # the first call's folder is left as it was
+    assert (tmp_path / "b" / "speed_mlp" / "summary.json").is_file()
+
+
+def test_a_stopped_run_is_continued_only_with_its_budget_and_its_folder(tmp_path):
+    from fastev.bench import _continue_in, _SpeedPlan
+
+    label = "mlp (EventNeRF)"
+    old = {label: {"steps": 5, "budget": "3600 s per run"}}
+    plan = _SpeedPlan([label], {}, old, None, None, tmp_path / "a")
+    with input_error(f"unfinished.{label}.budget", where_ends="speed.partial.json"):
+        _continue_in(plan, label, "speed_mlp", tmp_path / "b", "1800 s per run")
+    with input_error(f"unfinished.{label}", where_ends="speed.partial.json"):
+        _continue_in(plan, label, "speed_mlp", tmp_path / "b", "3600 s per run")
+    (tmp_path / "a" / "speed_mlp" / "checkpoints").mkdir(parents=True)
+    assert _continue_in(plan, label, "speed_mlp", tmp_path / "b", "3600 s per run")
+    assert (tmp_path / "b" / "speed_mlp" / "checkpoints").is_dir()
+    unstarted = _SpeedPlan([label], {}, {label: {"steps": 0}}, None, None, tmp_path / "a")
+    assert not _continue_in(unstarted, label, "speed_mlp", tmp_path / "c", "3600 s per run")
 
 
 def test_ablation_suite_quick(scene, bench_dir):

@@ -62,6 +62,34 @@ def test_resume_reproduces_the_next_steps(tiny_scene, tmp_path, extra):
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"state {k} differs after resume")
 
 
+def test_a_run_stopped_at_a_wall_clock_time_resumes_to_the_same_weights(tiny_scene, tmp_path, monkeypatch):
+    # a time-limited job: stop_at ends the call with a checkpoint and no summary.json; --resume finishes it
+    import time
+
+    straight = tmp_path / "straight"
+    Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), straight).run()
+    clock = [1000.0]
+    monkeypatch.setattr(time, "time", lambda: clock[0])
+
+    def tick(t: Trainer) -> None:  # the wall clock passes stop_at during step 3's callback
+        if t.step == 3:
+            clock[0] += 100.0
+
+    split = tmp_path / "split"
+    tr = Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), split)
+    summary = tr.run(callback=tick, callback_every=1, stop_at=1050.0)
+    assert summary["finished"] is False and summary["steps"] == 3 and not tr.finished()
+    assert not (split / "summary.json").exists() and load_checkpoint(latest_checkpoint(split))["step"] == 3
+    again = Trainer(tiny_scene, _cfg("train.steps=4", "train.checkpoint_every=2"), split, resume=True)
+    assert again.run()["finished"] is True and (split / "summary.json").is_file()
+    a, b = (load_checkpoint(latest_checkpoint(r))["model"] for r in (straight, split))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=f"state {k} differs after the stop")
+    # a deadline already past trains nothing and keeps the step-0 checkpoint to resume from
+    none = Trainer(tiny_scene, _cfg("train.steps=4"), tmp_path / "none").run(stop_at=clock[0] - 1.0)
+    assert none["steps"] == 0 and none["finished"] is False
+
+
 def test_per_pixel_thresholds_learn_where_events_are_and_are_reported(tiny_scene, tmp_path):
     run = tmp_path / "pix"
     trainer = Trainer(tiny_scene, _cfg("train.event.pixel_thresholds=true", "train.event.pixel_threshold_lr=0.05"), run)

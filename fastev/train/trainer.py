@@ -214,26 +214,34 @@ class Trainer:
         warn(f"{what} at step {bad_step}: rolled back to step {self.step}, learning rate x{self.lr_scale:g}")
 
     # ------------------------------------------------------------------ loop
-    def run(self, callback=None, callback_every: int = 0) -> dict:
+    def run(self, callback=None, callback_every: int = 0, stop_at: float | None = None) -> dict:
         """Train until ``train.steps`` or ``train.time_budget_s``. ``callback(trainer)`` runs every
-        ``callback_every`` steps (and at the end), outside the timed training time. A TrainingError of a
-        new run before any checkpoint past step 0 removes what this call wrote (``RunFolder.discard``)."""
+        ``callback_every`` steps (and at the end), outside the timed training time. ``stop_at`` (a
+        ``time.time()`` in seconds): stop at the first step that ends after it, with a checkpoint to
+        resume and no ``summary.json`` (the run is not finished; the returned summary says
+        ``finished: False``). A TrainingError of a new run before any checkpoint past step 0 removes
+        what this call wrote (``RunFolder.discard``)."""
         try:
-            return self._run(callback, callback_every)
+            return self._run(callback, callback_every, stop_at)
         except TrainingError as e:
             note = self.folder.discard() if self.world.is_main else None
             if note is None:
                 raise
             raise TrainingError(f"{e}; {note}") from None
 
-    def _run(self, callback, callback_every: int) -> dict:
+    def finished(self) -> bool:
+        """Whether the run has trained its ``train.steps`` or ``train.time_budget_s``."""
+        budget = self.tcfg.time_budget_s
+        return self.step >= self.tcfg.steps or (budget is not None and self.elapsed >= budget)
+
+    def _run(self, callback, callback_every: int, stop_at: float | None) -> dict:
         tcfg = self.tcfg
         steps, budget = tcfg.steps, tcfg.time_budget_s
         if self.step == 0 and self.folder.latest_checkpoint() is None:
             self.save()  # step-0 checkpoint: the rollback target before the first periodic one
         t_last, rays_acc, last = time.perf_counter(), 0, {}
         bar = progress_bar(steps, "train", "step", self.progress, initial=self.step)
-        while self.step < steps and (budget is None or self.elapsed < budget):
+        while not self.finished() and (stop_at is None or self.world.same_value(time.time()) < stop_at):
             t0 = time.perf_counter()
             scalars = self.train_step()
             if scalars.get("diverged"):
@@ -287,6 +295,8 @@ class Trainer:
         final = self.save()
         self.folder.close_log()
         summary = self._summary(final, last)
+        if not summary["finished"]:  # stopped by stop_at: no summary.json, so that --resume continues it
+            return summary
         if self.world.is_main:
             self.folder.write_summary(summary)
             self.folder.plot_losses(self.progress)
@@ -316,6 +326,7 @@ class Trainer:
             "contrast_threshold": float(torch.exp(self.model.log_c.detach())),
             "setup_s": {k: round(v, 3) for k, v in self.setup_s.items()},
             "precision": self.precision.name,
+            "finished": self.finished(),
         } | ({"amp_skipped_steps": self.precision.skipped} if self.precision.enabled else {})
         if self.model.pixel_log_c is not None:
             image = self.run_dir / "thresholds.png"

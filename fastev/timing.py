@@ -9,7 +9,7 @@ When enabled each phase is bracketed by CUDA synchronisations, so GPU work is ch
 phase that launched it (this slows the step a little: benchmark totals are timed separately).
 ``PHASES.enable(cuda, count=True)`` also counts each phase's kernel launches and host syncs
 (``fastev_kernels.testing``; ``PHASES.counts()``); counting slows the phases, so their times are then not
-the step's.
+the step's. ``PHASES.watch(callback)`` tells a profiler which phase runs (``tools/profile_step.py --ops``).
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ class PhaseTimer:
         self.totals: dict[str, float] = defaultdict(float)
         self.launches: dict[str, Counter] = defaultdict(Counter)
         self.syncs: dict[str, Counter] = defaultdict(Counter)
+        self._open: list[str] = []  # the phases open now, innermost last (while enabled)
+        self._watchers: tuple = ()
 
     def enable(self, cuda: bool, count: bool = False) -> None:
         self.enabled, self._cuda, self._count = True, cuda, count
@@ -50,6 +52,8 @@ class PhaseTimer:
             yield
             return
         self._sync()
+        self._open.append(name)
+        self._notify()
         t0 = time.perf_counter()
         with contextlib.ExitStack() as stack:
             if self._count:
@@ -65,6 +69,29 @@ class PhaseTimer:
                 if self._count:
                     self.launches[name].update(launches)
                     self.syncs[name].update(syncs)
+                self._open.pop()
+                self._notify()
+
+    def _notify(self) -> None:
+        for callback in self._watchers:
+            callback(self._open[-1] if self._open else None)
+
+    @contextlib.contextmanager
+    def watch(self, callback):
+        """Call ``callback(name)`` in the ``with`` block whenever the running phase changes while enabled: with
+        the phase's name on entering it, with the enclosing phase's (None: outside every phase) on leaving it.
+
+        Args:
+            callback: a function of the phase's name (str or None).
+
+        Yields:
+            Nothing.
+        """
+        self._watchers = self._watchers + (callback,)
+        try:
+            yield
+        finally:
+            self._watchers = tuple(c for c in self._watchers if c is not callback)
 
     def report(self) -> dict[str, float]:
         return dict(self.totals)

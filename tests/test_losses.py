@@ -297,3 +297,42 @@ def test_masked_mean_equals_the_indexed_mean_and_is_zero_when_nothing_is_kept():
     m.backward()
     assert float(m) == 2.0 and v.grad.tolist() == [0.5, 0.0, 0.5, 0.0]
     assert float(masked_mean(v, torch.zeros(4, dtype=torch.bool))) == 0.0
+
+
+def _gradient_loss_as_first_written(L, flow, target, valid, max_flow_px, min_flow_px, lower_bound):
+    """The gradient loss before its launches were cut: -(grad L . v) - target, masks from a tensor of ones."""
+    from fastev_kernels.patch_grad import patch_gradient
+
+    gx, gy = (g[..., 0] for g in patch_gradient(L.unsqueeze(-1).contiguous()))
+    pred = -(gx * flow[..., 0] + gy * flow[..., 1])
+    err = (pred - target).abs()
+    if lower_bound is not None:
+        err = torch.where(lower_bound & ((pred - target) * target > 0), 0.0, err)
+    keep = torch.ones_like(err, dtype=torch.bool)
+    if valid is not None:
+        keep &= valid[:, None, None]
+    if max_flow_px is not None:
+        keep &= flow.norm(dim=-1) <= max_flow_px
+    if min_flow_px > 0:
+        keep &= flow.norm(dim=-1) >= min_flow_px
+    return torch.where(keep, err, 0.0).sum() / keep.sum().clamp(min=1)
+
+
+@pytest.mark.parametrize("options", [(True, 4.0, 0.5, True), (True, 4.0, 0.0, False), (False, None, 0.0, False)])
+def test_gradient_loss_is_bitwise_its_first_form_value_and_gradients(options):
+    has_valid, max_px, min_px, has_bound = options
+    g = torch.Generator().manual_seed(3)
+    P, n = 6, 4
+    L0, target0 = torch.rand(P, n, n, generator=g), torch.randn(P, n, n, generator=g)
+    flow = torch.randn(P, n, n, 2, generator=g) * 3
+    valid = (torch.rand(P, generator=g) < 0.7) if has_valid else None
+    bound = (torch.rand(P, n, n, generator=g) < 0.5) if has_bound else None
+    results = []
+    for loss in (gradient_loss, _gradient_loss_as_first_written):
+        L, target = L0.clone().requires_grad_(True), target0.clone().requires_grad_(True)  # target: C learns
+        value = loss(L, flow, target, valid, max_px, min_px, bound)
+        value.backward()
+        results.append((value.detach(), L.grad, target.grad))
+    for got, want in zip(*results):
+        assert torch.equal(got, want)
+    assert float(results[0][0]) > 0

@@ -36,8 +36,8 @@ def test_three_seeded_steps_give_the_pinned_losses_and_weights(tiny_scene, tmp_p
 
 
 PINNED = {
-    "hashgrid": {"total": 0.2394116371870041, "weights": 103.0377273361554},
-    "mlp": {"total": 0.5037279725074768, "weights": 18.07679499953864},
+    "hashgrid": {"total": 0.23941269516944885, "weights": 103.0377273361554},
+    "mlp": {"total": 0.5037281513214111, "weights": 18.07679499953864},
 }
 
 

@@ -44,6 +44,21 @@ def test_profile_step_times_blocks_and_phases(tiny_scene, tmp_path, atomic):
     assert testing.hash_cpu_backward_by_level()  # the default is back after the tool
 
 
+def test_profile_step_counts_the_aten_ops_of_a_step_by_phase(tiny_scene, tmp_path, capsys):
+    out = tmp_path / "ops.json"
+    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "1", "--ops"]
+    argv += ["--json", str(out)]
+    assert load_tool("profile_step").main(argv) == 0
+    ops = json.loads(out.read_text())["ops_per_step"]
+    assert ops["prior lookup"]["ops"] > 0 and ops["prior lookup"]["backward ops"] == 0  # the prior has no gradient
+    assert ops["losses"]["ops"] > 0 and ops["losses"]["backward ops"] > 0
+    assert ops["field (encoding + MLP)"]["backward ops"] > 0 and ops["sampling"]["backward ops"] == 0
+    phases = [name for name in ops if name != "step"]
+    for key in ("ops", "backward ops", "views"):
+        assert ops["step"][key] == sum(ops[name][key] for name in phases)
+    assert "| losses |" in capsys.readouterr().out
+
+
 def test_profile_step_refuses_empty_blocks(tiny_scene):
     tool = load_tool("profile_step")
     with pytest.raises(SystemExit):

@@ -32,7 +32,7 @@ def test_two_steps_then_eval_and_render(tiny_scene, tmp_path, arch):
     summary = Trainer(tiny_scene, cfg, run).run()
     assert summary["steps"] == 2 and summary["rollbacks"] == 0
     # set-up outside the training time, by part (so a report can say where the start-up time goes)
-    assert set(summary["setup_s"]) == {"scene", "model", "prior (load or compute)"}
+    assert set(summary["setup_s"]) == {"scene", "model", "prior (load or compute)", "geometry prior table"}
     assert all(v >= 0 for v in summary["setup_s"].values())
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
     last = [r for r in rows if r.get("step") == 2][-1]

@@ -3,7 +3,7 @@
 
     python tools/profile_step.py SCENE [--preset demo --preset demo_cpu] [--warmup 60] [--steps 40]
                                  [--repeats 3] [--atomic-hash-backward] [--torch-profile N] [--count]
-                                 [--json OUT] [KEY=VALUE ...]
+                                 [--ops] [--json OUT] [KEY=VALUE ...]
 
 Builds the trainer of ``fastev train`` for SCENE (presets and overrides as there; the run folder is a
 temporary one), trains ``--warmup`` steps (compilation, the occupancy grid's first updates), then
@@ -25,6 +25,13 @@ whole step's too ("step", which includes what runs outside the phases). Counted 
 run counts what the GPU's run of the same code pays, and more: the sampler draws on the host on a GPU too,
 so reads of its tensors wait for nothing.
 
+``--ops`` then runs ``--steps`` more steps counting the torch operators (aten ops, views among them) a step
+dispatches, phase by phase: on a GPU nearly every op but a view launches a kernel (a Python scalar in an op
+such as ``torch.where`` is one too: a fill), each a few microseconds of host time. A phase's "ops" are those
+that run while it is open; its "backward ops" those that autograd's backward runs for the graph nodes the
+phase made (the "backward" phase's own ops are the rest of it: the seed gradient, the gradients'
+accumulation). The kernels' own launches (Taichi, Warp) are ``--count``'s.
+
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),
 to compare the two on one machine with the same inputs.
@@ -33,6 +40,7 @@ to compare the two on one machine with the same inputs.
 from __future__ import annotations
 
 import argparse
+import bisect
 import collections
 import statistics
 import sys
@@ -52,6 +60,7 @@ def profile(
     repeats: int,
     torch_profile: int = 0,
     count: bool = False,
+    ops: bool = False,
 ) -> dict:
     """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
     Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
@@ -65,7 +74,7 @@ def profile(
             *overrides,
             "train.val_every=0",
             "train.time_budget_s=null",
-            f"train.steps={warmup + (2 * repeats + count) * steps + torch_profile + 1}",
+            f"train.steps={warmup + (2 * repeats + count + ops) * steps + torch_profile + 1}",
         ],
     )
     with tempfile.TemporaryDirectory() as tmp:
@@ -89,6 +98,7 @@ def profile(
         phases = {k: v / (steps * repeats) for k, v in totals.items()}
         device = str(trainer.device)
         counts = count_step(trainer, steps) if count else None
+        op_counts = count_ops(trainer, steps) if ops else None
         table = None
         if torch_profile:
             from torch.autograd import DeviceType
@@ -119,6 +129,7 @@ def profile(
         "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])),
         "torch_profile": table,
         "counts_per_step": counts,
+        "ops_per_step": op_counts,
     }
 
 
@@ -147,6 +158,110 @@ def count_step(trainer, steps: int) -> dict[str, dict[str, float]]:
     }
 
 
+class _OpCounter:
+    """Counts the aten ops dispatched in its ``with`` block by phase (``fastev.timing.PHASES.watch``), those that
+    autograd's backward runs charged to the phase whose forward made their graph node.
+
+    A node's phase is found from its sequence number (autograd numbers the nodes a thread makes in order): on
+    every change of phase a probe node is made and its number noted, so a node belongs to the phase that was
+    open when the last probe before it was made."""
+
+    def __init__(self) -> None:
+        import torch
+
+        self.ops: collections.Counter = collections.Counter()  # by phase, ops run while it is open
+        self.backward: collections.Counter = collections.Counter()  # by phase, ops of its nodes' backward
+        self.views: collections.Counter = collections.Counter()  # by phase, views among both (no kernel)
+        self._phase: str | None = None
+        self._probe_leaf = torch.zeros(1, requires_grad=True)
+        self._marks: list[int] = []  # sequence numbers of the probes, increasing
+        self._mark_phases: list[str | None] = []  # the phase open from each probe on
+        self._probing = False
+
+    def on_phase(self, name: str | None) -> None:
+        """PHASES' callback: ``name`` runs from now on; a probe node marks where in autograd's numbering."""
+        import torch
+
+        self._probing = True  # the probe's own ops are not the step's
+        try:
+            with torch.enable_grad():
+                seq = self._probe_leaf.view(1).grad_fn._sequence_nr()
+        finally:
+            self._probing = False
+        self._phase = name
+        self._marks.append(seq)
+        self._mark_phases.append(name)
+
+    def phase_of(self, seq: int) -> str | None:
+        """The phase that was open when autograd made the node numbered ``seq``."""
+        i = bisect.bisect_left(self._marks, seq) - 1
+        return self._mark_phases[i] if i >= 0 else None
+
+    def __enter__(self):
+        from torch.utils._python_dispatch import TorchDispatchMode
+
+        counter = self
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                if not counter._probing:
+                    counter.count(func)
+                return func(*args, **(kwargs or {}))
+
+        self._mode = Mode()
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._mode.__exit__(*exc)
+
+    def count(self, func) -> None:
+        """Charge one dispatched op ``func`` to its phase."""
+        import torch
+
+        node = torch._C._current_autograd_node()
+        # AccumulateGrad nodes carry no number of their own (the largest one): the open phase's
+        if node is None or node._sequence_nr() >= 2**63:
+            name = self._phase or "(no phase)"
+            self.ops[name] += 1
+        else:
+            name = self.phase_of(node._sequence_nr()) or "(no phase)"
+            self.backward[name] += 1
+        if func.is_view:
+            self.views[name] += 1
+
+
+def count_ops(trainer, steps: int) -> dict[str, dict[str, float]]:
+    """Per phase and for the whole step ("step"), the aten ops of a step over ``steps`` steps (mean):
+    "ops" run while the phase is open, "backward ops" of the phase's graph nodes, "views" among both
+    (they launch no kernel)."""
+    from fastev.timing import PHASES
+
+    counter = _OpCounter()
+    PHASES.enable(cuda=trainer.device.type == "cuda")
+    try:
+        with PHASES.watch(counter.on_phase), counter:
+            for _ in range(steps):
+                trainer.train_step()
+    finally:
+        PHASES.disable()
+    names = sorted(set(counter.ops) | set(counter.backward))
+    kinds = {"ops": counter.ops, "backward ops": counter.backward, "views": counter.views}
+    per = {n: {kind: c[n] / steps for kind, c in kinds.items()} for n in names}
+    per["step"] = {k: sum(c[k] for c in per.values()) for k in ("ops", "backward ops", "views")}
+    return per
+
+
+def ops_table(counts: dict[str, dict[str, float]]) -> str:
+    """A Markdown table of ``count_ops``' figures, the whole step last."""
+    rows = ["| phase | ops | backward ops | all | views among all |", "|---|---|---|---|---|"]
+    for name in [n for n in sorted(counts) if n != "step"] + ["step"]:
+        c = counts[name]
+        both = c["ops"] + c["backward ops"]
+        rows.append(f"| {name} | {c['ops']:.1f} | {c['backward ops']:.1f} | {both:.1f} | {c['views']:.1f} |")
+    return "aten ops per step, over the counted steps:\n" + "\n".join(rows)
+
+
 def count_table(counts: dict[str, dict[str, float]]) -> str:
     """A Markdown table of ``count_step``'s figures, the whole step last."""
     from fastev_kernels import testing
@@ -170,6 +285,7 @@ def main(argv=None) -> int:
     ap.add_argument("--atomic-hash-backward", action="store_true")
     ap.add_argument("--torch-profile", type=int, default=0, metavar="N")
     ap.add_argument("--count", action="store_true", help="count launches and host syncs per step and phase")
+    ap.add_argument("--ops", action="store_true", help="count the aten ops per step and phase")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     for name in ("warmup", "steps", "repeats", "torch_profile"):
@@ -188,6 +304,7 @@ def main(argv=None) -> int:
             args.repeats,
             args.torch_profile,
             args.count,
+            args.ops,
         )
     result.update(
         scene=str(args.scene),
@@ -204,6 +321,8 @@ def main(argv=None) -> int:
         print(f"  {name:28s} {ms:8.1f} ms")
     if result["counts_per_step"]:
         print(count_table(result["counts_per_step"]))
+    if result["ops_per_step"]:
+        print(ops_table(result["ops_per_step"]))
     if result["torch_profile"]:
         print(f"torch profiler, {args.torch_profile} steps:\n" + result["torch_profile"])
     if args.json:

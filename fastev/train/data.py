@@ -1,5 +1,5 @@
 """The training data of a scene, built once before the loop: windows, pixel sampler, camera directions,
-poses, the motion prior, the refractory bound."""
+poses, the motion prior (and the geometry loss's table of it), the refractory bound."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from ..config import Config
+from ..losses import inverse_distance_table
 from ..priors.scene_prior import scene_windows
 from ..priors.windows import Windows
 from ..sampling import PixelSampler
@@ -52,6 +53,9 @@ class TrainingData:
     poses: torch.Tensor  # [F, 4, 4] float32 c2w of the frames
     flow: torch.Tensor | None  # [W, H, Wd, 2] float16 prior displacement (pixels) per window
     prior_valid: torch.Tensor | None  # [W] bool
+    # [W, H, Wd] float16 the geometry loss's de-rotated inverse distance per window (inverse_distance_table),
+    # None unless that loss is on with train.losses.geo.flow: derotated
+    geo_table: torch.Tensor | None = None
     refractory: dict | None = None  # the refractory bound's figures (train.event.refractory_s), for the summary
     setup_s: dict[str, float] = field(default_factory=dict)  # seconds of set-up by part
 
@@ -91,7 +95,7 @@ def build_training_data(
     )
     dirs = torch.from_numpy(scene.camera.pixel_directions()).to(device)
     poses = torch.from_numpy(tr.poses).float().to(device)
-    flow = valid = None
+    flow = valid = geo_table = None
     if train.losses.uses_prior:
         from ..priors.epipolar import scene_motion
         from ..priors.prior import load_or_compute_prior
@@ -111,7 +115,13 @@ def build_training_data(
         setup_s["prior (load or compute)"] = time.perf_counter() - t0
     start = torch.from_numpy(windows.start_frames).to(device)
     end = torch.from_numpy(windows.end_frames).to(device)
-    return TrainingData(windows, start, end, sampler, dirs, poses, flow, valid, refractory, setup_s)
+    if flow is not None and train.losses.geo.weight > 0 and train.losses.geo.flow == "derotated":
+        t0 = time.perf_counter()
+        geo_table = inverse_distance_table(flow, dirs, poses[start], poses[end], scene.camera.fx, scene.camera.fy)
+        if geo_table.is_cuda:  # its time, not its launches' (once, before the loop)
+            torch.cuda.synchronize(geo_table.device)
+        setup_s["geometry prior table"] = time.perf_counter() - t0
+    return TrainingData(windows, start, end, sampler, dirs, poses, flow, valid, geo_table, refractory, setup_s)
 
 
 def _limited_cumulative(

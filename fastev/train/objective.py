@@ -12,7 +12,6 @@ import torch
 from ..losses import (
     event_loss,
     event_target,
-    flow_inverse_distance,
     geometry_loss,
     gradient_loss,
     ldist_balance,
@@ -81,6 +80,7 @@ class Objective:
         self.world = world or World(device=device)
         # [W, 4, 4] each window's start and end pose: a step gathers once per end, not frame then pose
         self.start_poses, self.end_poses = data.poses[data.start_frames], data.poses[data.end_frames]
+        self._plane = data.dirs_cam.shape[0] * data.dirs_cam.shape[1]  # pixels of a window's tables (H * Wd)
 
     def __call__(self, batch: PixelBatch, step: int) -> StepLosses:
         """Render both ends of every sampled window and evaluate the configured losses."""
@@ -103,8 +103,9 @@ class Objective:
         flow = geo_signal = None
         if self.data.flow is not None:
             with PHASES("prior lookup"):
-                flow = self._flow_at(rays)  # [R, 2] displacement over the window, pixels
-                geo_signal = self._geo_signal(flow, rays)
+                cell = rays.pixel.add(rays.win, alpha=self._plane)  # [R] the tables' flat index (one op)
+                flow = self._flow_at(cell)  # [R, 2] displacement over the window, pixels
+                geo_signal = self._geo_signal(flow, cell)
         with PHASES("losses"):
             result = self._losses(out, batch, rays.win, self._channel(rays.y, rays.x), flow, geo_signal, step)
         result.losses["n_pixels"] = torch.tensor(len(batch))  # after a trim, fewer than were drawn
@@ -131,27 +132,26 @@ class Objective:
             pick = fired & (opacity.detach() < tau)
             return self.model.reopen_grid(rays_o[pick], rays_d[pick])
 
-    def _flow_at(self, rays: _Rays) -> torch.Tensor:
+    def _flow_at(self, cell: torch.Tensor) -> torch.Tensor:  # [R] int64 window * H * Wd + pixel
         """[R, 2] float32 prior displacement over each pixel's window (pixels), one 1-D gather."""
-        flow = self.data.flow  # [W, H, Wd, 2]
-        plane = flow.shape[1] * flow.shape[2]
-        return flow.reshape(-1, 2).index_select(0, rays.win * plane + rays.pixel).float()
+        return self.data.flow.reshape(-1, 2).index_select(0, cell).float()  # flow: [W, H, Wd, 2]
 
     def _geo_signal(
         self,
         flow: torch.Tensor,  # [R, 2] prior displacement over each ray's window, pixels
-        rays: _Rays,
+        cell: torch.Tensor,  # [R] int64 window * H * Wd + pixel
     ) -> torch.Tensor | None:
         """[R] what the geometry loss compares with inverse depth (None when the loss is off): the flow
-        magnitude (``train.losses.geo.flow: magnitude``, the paper's) or the inverse distance the flow
-        implies once the window's known camera rotation is removed (``derotated``)."""
+        magnitude (``train.losses.geo.flow: magnitude``, the paper's: the norm of the gathered flow, as cheap
+        as a table's gather) or the inverse distance the flow implies once the window's known camera rotation
+        is removed (``derotated``), up to a scale per window: a 1-D gather from the table built with the data
+        (``fastev.losses.inverse_distance_table``)."""
         geo = self.train.losses.geo
         if geo.weight <= 0:
             return None
         if geo.flow == "magnitude":
             return flow.norm(dim=-1)
-        cam = self.camera
-        return flow_inverse_distance(flow, rays.dirs, rays.pose0, rays.pose1, cam.fx, cam.fy)
+        return self.data.geo_table.reshape(-1).index_select(0, cell).float()  # geo_table: [W, H, Wd]
 
     def _rays(self, batch: PixelBatch) -> _Rays:
         """The batch's pixels on the device and the rays of both ends of each pixel's window (the
@@ -171,7 +171,7 @@ class Objective:
         out: dict,
         batch: PixelBatch,
         win: torch.Tensor,  # [R] window of each pixel
-        channel: torch.Tensor,  # [R] int64 colour channel each pixel sees
+        channel: torch.Tensor | None,  # [R] int64 colour channel each pixel sees; None: mono
         flow: torch.Tensor | None,  # [R, 2] prior displacement over the window, pixels
         geo_signal: torch.Tensor | None,  # [R] the geometry loss's flow side (see _geo_signal)
         step: int,
@@ -185,24 +185,25 @@ class Objective:
             offsets = pixel_offsets(counts, table if learning else table.detach(), y, x)
         target = event_target(counts, model.log_c, offsets)
 
-        def logi(color):
-            return log_intensity(color.gather(1, channel[:, None])[:, 0], self.gamma, self.log_eps)
+        def logi(color: torch.Tensor):  # [2R, C] a level's colours, the start rays' then the end rays'
+            """([2, R] L of each pixel's own channel at both ends, [2, R, C] L of every channel): one
+            log_intensity for both ends and every channel (element by element: the same values as apart)."""
+            every = log_intensity(color.reshape(2, R, -1), self.gamma, self.log_eps)
+            own = every if channel is None else every.gather(2, channel.expand(2, R)[..., None])
+            return own.squeeze(-1), every  # squeeze: a backward that is a view
 
         colours = model.event_colours(out)
-        L0, L1 = logi(colours[0][:R]), logi(colours[0][R:])
+        own, every = logi(colours[0])
+        L0, L1 = own.unbind(0)
         bound = None if batch.limited is None else batch.limited.to(dev)
         losses = {"event": event_loss(L0, L1, target, bound)}
         for level in colours[1:]:  # EventNeRF trains the coarse network on the same loss
-            losses["event"] = losses["event"] + event_loss(logi(level[:R]), logi(level[R:]), target, bound)
+            losses["event"] = losses["event"] + event_loss(*logi(level)[0].unbind(0), target, bound)
         if flow is not None:
             if L.grad.weight > 0:
                 n = batch.patch_size
-                colour = model.field.channels > 1  # the gradient of every channel, each pixel's own compared
-                start = (
-                    log_intensity(out["color"][:R], self.gamma, self.log_eps).reshape(-1, n, n, 3)
-                    if colour
-                    else L0.reshape(-1, n, n)
-                )
+                colour = channel is not None  # the gradient of every channel, each pixel's own compared
+                start = every[0].reshape(-1, n, n, 3) if colour else L0.reshape(-1, n, n)
                 losses["grad"] = gradient_loss(
                     start,
                     flow.reshape(-1, n, n, 2),
@@ -221,7 +222,11 @@ class Objective:
                 )
         losses.update(model.regularisers(out))  # the MLP's ldist, weighed against the event loss as EventNeRF does
         balance = {"ldist": ldist_balance(model.field.channels)}
-        total = sum(L.weight(k) * balance.get(k, 1.0) * v for k, v in losses.items())
+        total = None
+        for k, v in losses.items():  # no 0 + to start from, no product by a factor of 1: the same sum
+            w = L.weight(k) * balance.get(k, 1.0)
+            term = v if w == 1.0 else w * v
+            total = term if total is None else total + term
         centre = None
         if offsets is not None and offsets.requires_grad:
             centre = (counts, y, x)  # centred on after the optimiser step
@@ -231,10 +236,10 @@ class Objective:
         losses["n_samples"] = out["n_samples"]
         return StepLosses(losses, centre)
 
-    def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:  # [R] int64 rows, columns
-        """[R] int64 channel each pixel sees: 0 for mono; R/G/G/B of an RGGB mosaic for colour."""
+    def _channel(self, y: torch.Tensor, x: torch.Tensor) -> torch.Tensor | None:  # [R] int64 rows, columns
+        """[R] int64 channel each pixel sees, R/G/G/B of an RGGB mosaic for colour; None for mono (channel 0)."""
         if self.model.field.channels == 1:
-            return torch.zeros_like(y)
+            return None
         return bayer_channel(y, x)
 
 

@@ -570,9 +570,7 @@ def suite_speed(
     }
     uses_prior = {label: not presets for label, presets, _ in SPEED_RUNS}  # event-only and mlp need no prior
     res["psnr_at_s"] = {
-        label: {
-            str(t): _psnr_at(r["curve"], t, prior_s if uses_prior[label] else 0.0) for t in bcfg["equal_times_s"]
-        }
+        label: {str(t): _psnr_at(r["curve"], t, prior_s if uses_prior[label] else 0.0) for t in bcfg["equal_times_s"]}
         for label, r in runs.items()
     }
     if plots_available():

@@ -173,7 +173,9 @@ def test_a_speed_run_stopped_by_the_call_limit_is_continued_by_the_next_call(sce
     monkeypatch.setattr(time, "time", lambda: real_time() + jump[0])
     monkeypatch.setattr(Trainer, "train_step", step_then_jump)
     common = ["bench.runs=[mlp]", "bench.steps=6", "bench.curve_every=1", "bench.curve_growth=1.5"]
-    first = run_suite("speed", scene, tmp_path / "a", quick=True, progress=False, extra=[*common, "bench.stop_after_s=900"])
+    first = run_suite(
+        "speed", scene, tmp_path / "a", quick=True, progress=False, extra=[*common, "bench.stop_after_s=900"]
+    )
     part = json.loads(first.read_text())
     stopped = part["unfinished"]["mlp (EventNeRF)"]
     assert part["runs"] == {} and stopped["steps"] == 3 and [p["step"] for p in stopped["curve"]] == [1, 2, 3]
@@ -181,7 +183,9 @@ def test_a_speed_run_stopped_by_the_call_limit_is_continued_by_the_next_call(sce
     assert (run / "checkpoints").is_dir() and not (run / "summary.json").exists()
     assert json.loads((run / "curve.json").read_text()) == stopped["curve"]
     monkeypatch.undo()
-    second = run_suite("speed", scene, tmp_path / "b", quick=True, progress=False, extra=[*common, f"bench.resume={first}"])
+    second = run_suite(
+        "speed", scene, tmp_path / "b", quick=True, progress=False, extra=[*common, f"bench.resume={first}"]
+    )
     done = json.loads(second.read_text())
     m = done["runs"]["mlp (EventNeRF)"]
     assert done["unfinished"] == {} and m["steps"] == 6 and m["psnr_db"] is not None

@@ -591,13 +591,13 @@ def suite_speed(
     cols = [h, e, m] + ([mf] if fastev_mlp else [])
     extra_head, extra_rule = (" mlp (fastev's set-up) |", "---|") if fastev_mlp else ("", "")
 
-    offsets = [prior_s, 0.0, 0.0, 0.0][: len(cols)]  # the priors' seconds count in hashgrid's time only
+    col_labels = [SPEED_RUNS[i][0] for i in (0, 2, 1, 3)][: len(cols)]  # cols' runs: h, e, m (, mf)
 
     def row(name: str, key: str, spec: str = ".2f", ratio: str = "") -> str:
         return f"| {name} | " + " | ".join(_f(r.get(key), spec) for r in cols) + f" | {ratio} |"
 
     def at_row(t: float) -> str:
-        got = [_psnr_at(r["curve"], t, o) for r, o in zip(cols, offsets)]
+        got = [res["psnr_at_s"].get(label, {}).get(str(t)) for label in col_labels]
         diff = f"{got[0] - got[2]:+.2f} dB" if got[0] is not None and got[2] is not None else ""
         return f"| PSNR dB at {_duration(t)} (priors included) | " + " | ".join(_f(v) for v in got) + f" | {diff} |"
 
@@ -621,7 +621,7 @@ def suite_speed(
         f"{_f(_time_to(e['curve'], common), '.1f')} | {_f(tm, '.1f')} |"
         + (f" {_f(_time_to(mf['curve'], common), '.1f')} |" if fastev_mlp else "")
         + f" {_f(res['speedup_to_common'], '.1f')}x |",
-        *[at_row(float(t)) for t in bcfg["equal_times_s"]],
+        *[at_row(t) for t in bcfg["equal_times_s"]],
         "",
         "Per-phase ms per step (synchronised, from extra profiled steps):",
         "",

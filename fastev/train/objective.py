@@ -23,7 +23,7 @@ from ..losses import (
 from ..model import Model
 from ..sampling import PixelBatch
 from ..scene.bayer import bayer_channel
-from ..scene.camera import PinholeCamera, rays_from_directions
+from ..scene.camera import rays_from_directions
 from ..settings.train import TrainSettings
 from ..timing import PHASES
 from .data import TrainingData
@@ -42,9 +42,6 @@ class _Rays(NamedTuple):
     y: torch.Tensor  # [R] int64 rows
     x: torch.Tensor  # [R] int64 columns
     pixel: torch.Tensor  # [R] int64 y * width + x
-    dirs: torch.Tensor  # [R, 3] unit camera-frame directions
-    pose0: torch.Tensor  # [R, 4, 4] camera-to-world at the window's start
-    pose1: torch.Tensor  # [R, 4, 4] at its end
     origins: torch.Tensor  # [2R, 3] world origins, metres: the start rays, then the end rays
     directions: torch.Tensor  # [2R, 3] unit world directions
 
@@ -69,13 +66,12 @@ class Objective:
         model: Model,
         data: TrainingData,
         train: TrainSettings,
-        camera: PinholeCamera,
         log_eps: float,
         gamma: float,
         device: torch.device,
         world: World | None = None,
     ):
-        self.model, self.data, self.train, self.camera = model, data, train, camera
+        self.model, self.data, self.train = model, data, train
         self.log_eps, self.gamma, self.device = log_eps, gamma, device
         self.world = world or World(device=device)
         # [W, 4, 4] each window's start and end pose: a step gathers once per end, not frame then pose
@@ -164,7 +160,7 @@ class Objective:
         pose0, pose1 = self.start_poses.index_select(0, win), self.end_poses.index_select(0, win)
         o0, d0 = rays_from_directions(dirs, pose0)
         o1, d1 = rays_from_directions(dirs, pose1)
-        return _Rays(win, y, x, pixel, dirs, pose0, pose1, torch.cat([o0, o1]), torch.cat([d0, d1]))
+        return _Rays(win, y, x, pixel, torch.cat([o0, o1]), torch.cat([d0, d1]))
 
     def _losses(
         self,

@@ -88,9 +88,7 @@ class Trainer:
             build_training_data, self.scene, self.scene_path, self.settings, self.device, self.progress
         )
         self.setup_s.update(self.data.setup_s)
-        self.objective = Objective(
-            self.model, self.data, tcfg, self.scene.camera, self.log_eps, self.gamma, self.device, self.world
-        )
+        self.objective = Objective(self.model, self.data, tcfg, self.log_eps, self.gamma, self.device, self.world)
         self.step = self.rollbacks = self.empty_steps = 0  # empty_steps: see _count_empty_step
         self.lr_scale, self.elapsed = 1.0, 0.0
         self.rays = RayBudget(tcfg.sampling, tcfg.window.windows_per_step, self.model.adapts_rays)
@@ -259,7 +257,7 @@ class Trainer:
                 dt = time.perf_counter() - t0
             self.elapsed = self.world.same_value(self.elapsed + dt)  # one budget for all ranks
             advance_to(bar, s)
-            ending = s >= steps or (budget is not None and self.elapsed >= budget)
+            ending = self.finished()
             if s % tcfg.checkpoint_every == 0 or ending:
                 bad = first_non_finite(self.model.state_dict())  # no checkpoint ever holds NaN / inf weights
                 if bad is not None:

@@ -137,6 +137,10 @@ def test_speed_suite_mlp_own_budget(scene, tmp_path):
         ("bench.mlp_budget_s=-2", "bench.mlp_budget_s"),
         ("bench.mlp_curve_every=0.5", "bench.mlp_curve_every"),
         ("bench.mlp_curve_every=true", "bench.mlp_curve_every"),
+        ("bench.stop_after_s=0", "bench.stop_after_s"),
+        ("bench.curve_growth=0.5", "bench.curve_growth"),
+        ("bench.equal_times_s=30", "bench.equal_times_s"),
+        ("bench.equal_times_s=[30, -1]", "bench.equal_times_s[1]"),
     ):
         with input_error(field, where="command line"):
             run_suite("speed", scene, tmp_path / "c", quick=True, progress=False, extra=["bench.runs=[mlp]", bad])

@@ -75,14 +75,16 @@ def patch_weights(
                 "config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})", str(quotas)
             )
         rows = n_e.long()
-        counts = torch.zeros(len(rows), n * n + 1, dtype=torch.float64).scatter_add_(
+        counts = torch.zeros(len(rows), n * n + 1, dtype=torch.float64, device=rows.device).scatter_add_(
             1, rows, torch.ones_like(rows, dtype=torch.float64)
         )  # [B, n*n+1] patches per class
-        q = torch.tensor(quotas, dtype=torch.float64).expand_as(counts)
+        q = torch.tensor(quotas, dtype=torch.float64, device=rows.device).expand_as(counts)
         q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
         w = torch.gather(q / counts.clamp(min=1), 1, rows)
     else:
         raise InputError("config", "train.sampling.density_rule", "linear or quotas", repr(rule))
+    if rule == "linear" and offset > 0:  # every weight >= offset: no row to fix (the same bits, three ops fewer)
+        return w
     return w + (w.sum(dim=1, keepdim=True) <= 0)  # nothing to weigh: uniform
 
 
@@ -101,11 +103,14 @@ def patch_probabilities(
 class PixelSampler:
     """Draws pixel batches for windows, from the per-frame cumulative polarity sums.
 
-    cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``); the
-    draws happen on the CPU; start_frames / end_frames: [W] int64 of the windows. All random draws use the
-    given CPU generator, which the trainer reseeds from (seed, step) every step (reproducible on resume).
-    limited_cumulative: [F, H, W] int CPU tensor of the cumulative count of rate-limited events
-    (``fastev.scene.refractory``), or None: batches then say which pixels' windows hold one.
+    cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``);
+    start_frames / end_frames: [W] int64 of the windows. All random draws use the given generator, which the
+    trainer reseeds from (seed, step) every step (reproducible on resume). The draws happen on the generator's
+    device: ``density_patches`` draws a step's windows in a few batched ops, so on a GPU its tables (the
+    cumulative sums: F * H * W values) go to the GPU and a draw is a few launches instead of host work; the
+    per-window strategies draw on a CPU generator only. limited_cumulative: [F, H, W] int CPU tensor of the
+    cumulative count of rate-limited events (``fastev.scene.refractory``), or None: batches then say which
+    pixels' windows hold one.
     """
 
     def __init__(
@@ -117,6 +122,9 @@ class PixelSampler:
         generator: torch.Generator,
         limited_cumulative: torch.Tensor | None = None,
     ):
+        self.device = generator.device
+        if self.device.type != "cpu" and cfg.strategy != "density_patches":
+            raise ValueError(f"PixelSampler: {cfg.strategy} draws on a CPU generator, got one on {self.device}")
         self.cum = cumulative.contiguous()  # the density draws gather from its flat view
         self.limited_cum = limited_cumulative
         self.start = start_frames.long().cpu()
@@ -126,9 +134,18 @@ class PixelSampler:
         self.strategy = cfg.strategy
         self.n = cfg.patch_size if cfg.uses_patches else 0
         _, self.H, self.W = cumulative.shape
+        self._quotas = list(cfg.quotas)
+        # [1, n*n] each pixel's row and column offset in its patch, row-major (made once, not per draw)
+        dy, dx = torch.meshgrid(torch.arange(max(self.n, 1)), torch.arange(max(self.n, 1)), indexing="ij")
+        self._dy, self._dx = dy.reshape(1, -1), dx.reshape(1, -1)
         # density_patches: the event pixels per patch of every window, counted once (uint8, n*n <= 255
         # is checked), so that a step draws from a table instead of differencing full frames
         self._counts = self._all_patch_counts() if self.strategy == "density_patches" else None
+        if self.device.type != "cpu":  # what a draw reads, where it draws (counted on the CPU first)
+            dev = self.device
+            self.cum, self.start, self.end = self.cum.to(dev), self.start.to(dev), self.end.to(dev)
+            self._counts, self._dy, self._dx = self._counts.to(dev), self._dy.to(dev), self._dx.to(dev)
+            self.limited_cum = None if limited_cumulative is None else limited_cumulative.to(dev)
 
     def _all_patch_counts(self, chunk: int = 64) -> torch.Tensor:
         """[W, hp*wp] uint8 event pixels per n x n patch of each window."""
@@ -149,8 +166,9 @@ class PixelSampler:
         return (self.cum[int(self.end[w])].int() - self.cum[int(self.start[w])].int()).cpu()
 
     def sample(self, n_pixels: int, windows_per_step: int) -> PixelBatch:
+        """A batch of about ``n_pixels`` pixels from ``windows_per_step`` random windows (on the generator's device)."""
         n_win = len(self.end)
-        wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen)
+        wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen, device=self.device)
         per = max(1, n_pixels // windows_per_step)
         if self._counts is not None:
             win, y, x, target = self._density_batch(wins, per)
@@ -172,17 +190,26 @@ class PixelSampler:
         n, H, W = self.n, self.H, self.W
         P = max(1, count // (n * n))
         cfg = self.cfg
-        w = patch_weights(self._counts[wins], cfg.density_rule, cfg.linear_offset, list(cfg.quotas), n)
+        # index_select, not indexing: a fraction of its time, and it lets go of the GIL while it runs (the sampler
+        # may draw on a worker thread beside the step's own Python)
+        w = patch_weights(self._counts.index_select(0, wins), cfg.density_rule, cfg.linear_offset, self._quotas, n)
         # inverse-CDF draws on the weights' cumulative sum: the distribution of torch.multinomial with replacement
         cdf = torch.cumsum(w, dim=1)  # [B, Q]
-        u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen) * cdf[:, -1:]
+        u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen, device=self.device) * cdf[:, -1:]
         idx = torch.searchsorted(cdf, u, right=True).clamp_(max=cdf.shape[1] - 1).flatten()  # [B*P], window-major
         wp = W // n
         y, x = self._expand((idx // wp) * n, (idx % wp) * n)
-        win = wins.repeat_interleave(P * n * n)
+        per = P * n * n  # pixels of each window
+
+        def each_pixel(v: torch.Tensor) -> torch.Tensor:  # [B] a value per window -> [B * per] one per pixel
+            return v[:, None].expand(-1, per).reshape(-1)
+
+        win = each_pixel(wins)
         pixel = y * W + x
-        flat = self.cum.view(-1)  # one 1-D gather per end: cheaper than indexing with three tensors
-        target = flat[self.end[win] * (H * W) + pixel].int() - flat[self.start[win] * (H * W) + pixel].int()
+        flat = self.cum.view(-1)  # one 1-D gather per end, from each window's frame offsets
+        ends = each_pixel(self.end.index_select(0, wins) * (H * W))
+        starts = each_pixel(self.start.index_select(0, wins) * (H * W))
+        target = flat.index_select(0, ends + pixel).int() - flat.index_select(0, starts + pixel).int()
         return win, y, x, target
 
     # ---------------------------------------------------------------- strategies
@@ -233,7 +260,6 @@ class PixelSampler:
 
     def _expand(self, py: torch.Tensor, px: torch.Tensor):
         """Top-left corners [P] -> pixel coordinates [P * n * n], patch-major, row-major inside."""
-        dy, dx = torch.meshgrid(torch.arange(self.n), torch.arange(self.n), indexing="ij")
-        y = (py[:, None] + dy.flatten()[None]).flatten()
-        x = (px[:, None] + dx.flatten()[None]).flatten()
+        y = (py[:, None] + self._dy).flatten()
+        x = (px[:, None] + self._dx).flatten()
         return y, x

@@ -34,6 +34,7 @@ from .folder import RunFolder
 from .objective import HOST_COUNTS, Objective
 from .pixel_thresholds import read_sensor_thresholds, report_learned_thresholds
 from .precision import precision_for, scale_learning_rates
+from .prefetch import BatchPrefetcher
 from .ray_budget import RayBudget
 from .run_folder import check_train_config
 from .validation import render_validation_views
@@ -92,6 +93,9 @@ class Trainer:
         self.step = self.rollbacks = self.empty_steps = 0  # empty_steps: see _count_empty_step
         self.lr_scale, self.elapsed = 1.0, 0.0
         self.rays = RayBudget(tcfg.sampling, tcfg.window.windows_per_step, self.model.adapts_rays)
+        # a sampler on the device draws in a few launches: a worker thread would only contend for the GIL
+        on_host = self.data.sampler.device.type == "cpu"
+        self.prefetch = BatchPrefetcher(self._draw_batch, tcfg.sampling.prefetch and on_host)
         self.last_scalars: dict = {}  # the latest step's scalars (for callbacks such as the live viewer)
         self.init_report = self.model.initial_report() if existing is None else None
         warn(None if self.init_report is None else self.model.initial_warning(self.init_report, tcfg.seed))
@@ -101,10 +105,18 @@ class Trainer:
         self.world.on_main(self.folder.open, self.scene_path, self.cfg, fresh=existing is None)
 
     # ------------------------------------------------------------------ one step
-    def _seed_step(self, step: int) -> None:
-        seed = self.tcfg.seed * 1_000_003 + step
-        self.data.sampler.gen.manual_seed(seed)
-        torch.manual_seed(seed)
+    def _step_seed(self, step: int) -> int:
+        return self.tcfg.seed * 1_000_003 + step
+
+    def _draw_batch(self, step: int, n_pixels: int) -> PixelBatch:
+        """Step ``step``'s pixels (``n_pixels`` of them, every rank's), from the sampler seeded by the step alone:
+        the same batch whichever thread draws it and whenever (``BatchPrefetcher``)."""
+        self.data.sampler.gen.manual_seed(self._step_seed(step))
+        return self.data.sampler.sample(n_pixels, self.tcfg.window.windows_per_step)
+
+    def _step_pixels(self) -> int:
+        """The pixels of the next step's global batch (every rank draws the same one, renders its block)."""
+        return self.rays.n_pixels() * self.world.size
 
     def compute_losses(self, batch: PixelBatch, step: int) -> dict[str, torch.Tensor]:
         """The step's losses (``Objective``), noting the pixels whose thresholds are centred after it."""
@@ -115,13 +127,12 @@ class Trainer:
     def train_step(self) -> dict[str, float]:
         """One optimiser step (with the occupancy-grid update); returns its scalars."""
         step = self.step
-        self._seed_step(step)
+        torch.manual_seed(self._step_seed(step))  # the rays' jitter and the kernels' draws
         self.model.train()
         with PHASES("occupancy update"):
             self.model.update_grid(step)
-        with PHASES("sampling"):
-            # every rank draws the same global batch (same seeds) and renders its own block of it
-            batch = self.data.sampler.sample(self.rays.n_pixels() * self.world.size, self.tcfg.window.windows_per_step)
+        with PHASES("sampling"):  # drawn during the previous step's backward where it prepared this one
+            batch = self.prefetch.batch(step, self._step_pixels())
         self._threshold_pixels = None
         # the kernels' value checks (a reduction and a host sync per op call) on every
         # train.value_checks_every-th step, step 0 included; between them a NaN still reaches the loss and
@@ -141,6 +152,10 @@ class Trainer:
             extra["empty"] = 1.0
         else:
             self.empty_steps = 0
+            self.rays.update(n_samples / self.world.size, n_pixels / self.world.size)  # per rank
+        # the next step's pixels need only its count: drawn on the worker while the host queues this backward
+        self.prefetch.prepare(step + 1, self._step_pixels())
+        if n_samples:
             for opt in self.optimizers:
                 opt.zero_grad(set_to_none=True)
             with PHASES("backward"), value_checks(checked):
@@ -150,7 +165,6 @@ class Trainer:
                 self.precision.step(self.optimizers)
                 if self._threshold_pixels is not None:
                     self.model.centre_thresholds(*self._threshold_pixels)
-            self.rays.update(n_samples / self.world.size, n_pixels / self.world.size)  # per rank
         self.step += 1
         return scalars | extra
 
@@ -226,6 +240,8 @@ class Trainer:
             if note is None:
                 raise
             raise TrainingError(f"{e}; {note}") from None
+        finally:
+            self.prefetch.drop()  # the draw for a step after the last: nothing waits for it
 
     def finished(self) -> bool:
         """Whether the run has trained its ``train.steps`` or ``train.time_budget_s``."""

@@ -52,14 +52,17 @@ class HashGridField(Field):
     def _normalise(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lo, hi = self.aabb[:3], self.aabb[3:]
         u = (positions - lo) / (hi - lo)
-        inside = ((u >= 0) & (u <= 1)).all(dim=-1)
-        return u.clamp(0, 1).contiguous(), inside
+        clamped = u.clamp(0, 1)
+        inside = (clamped == u).all(dim=-1)  # 0 <= u <= 1 (NaN: outside): two ops, not four
+        return clamped.contiguous(), inside
 
     def _geometry(self, positions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u, inside = self._normalise(positions)
         h = self.density_net(self.encoding(u))
-        sigma = trunc_exp(h[:, 0] + self.density_bias) * inside
-        return sigma, h[:, 1:]
+        # one split, not two slices: its backward is one cat, theirs a zero tensor and a copy each, then their sum
+        raw, geo = h.split([1, self.geo_features], dim=1)
+        sigma = trunc_exp(raw.squeeze(1) + self.density_bias) * inside
+        return sigma, geo
 
     def density(self, positions: torch.Tensor) -> torch.Tensor:
         return self._geometry(positions)[0]

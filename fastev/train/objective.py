@@ -74,8 +74,8 @@ class Objective:
         self.model, self.data, self.train = model, data, train
         self.log_eps, self.gamma, self.device = log_eps, gamma, device
         self.world = world or World(device=device)
-        # [W, 4, 4] each window's start and end pose: a step gathers once per end, not frame then pose
-        self.start_poses, self.end_poses = data.poses[data.start_frames], data.poses[data.end_frames]
+        # [2, W, 4, 4] each window's start pose, then its end pose: a step gathers both ends' in one op
+        self.window_poses = torch.stack([data.poses[data.start_frames], data.poses[data.end_frames]])
         self._plane = data.dirs_cam.shape[0] * data.dirs_cam.shape[1]  # pixels of a window's tables (H * Wd)
 
     def __call__(self, batch: PixelBatch, step: int) -> StepLosses:
@@ -157,10 +157,9 @@ class Objective:
         pixel = y * d.dirs_cam.shape[1] + x
         # 1-D gathers (index_select): a fraction of the host time of indexing with tensors, the same values
         dirs = d.dirs_cam.reshape(-1, 3).index_select(0, pixel)
-        pose0, pose1 = self.start_poses.index_select(0, win), self.end_poses.index_select(0, win)
-        o0, d0 = rays_from_directions(dirs, pose0)
-        o1, d1 = rays_from_directions(dirs, pose1)
-        return _Rays(win, y, x, pixel, torch.cat([o0, o1]), torch.cat([d0, d1]))
+        poses = self.window_poses.index_select(1, win).reshape(-1, 4, 4)  # [2R, 4, 4] start poses, then end poses
+        origins, directions = rays_from_directions(dirs.repeat(2, 1), poses)  # both ends in one batch
+        return _Rays(win, y, x, pixel, origins, directions)
 
     def _losses(
         self,

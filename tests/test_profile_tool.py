@@ -52,11 +52,26 @@ def test_profile_step_counts_the_aten_ops_of_a_step_by_phase(tiny_scene, tmp_pat
     ops = json.loads(out.read_text())["ops_per_step"]
     assert ops["prior lookup"]["ops"] > 0 and ops["prior lookup"]["backward ops"] == 0  # the prior has no gradient
     assert ops["losses"]["ops"] > 0 and ops["losses"]["backward ops"] > 0
-    assert ops["field (encoding + MLP)"]["backward ops"] > 0 and ops["sampling"]["backward ops"] == 0
+    assert ops["field (encoding + MLP)"]["backward ops"] > 0
+    # the sampler draws on its worker thread (train.sampling.prefetch), whose ops the step does not wait for
+    assert "sampling" not in ops or ops["sampling"]["ops"] == 0
     phases = [name for name in ops if name != "step"]
     for key in ("ops", "backward ops", "views"):
         assert ops["step"][key] == sum(ops[name][key] for name in phases)
     assert "| losses |" in capsys.readouterr().out
+
+
+def test_profile_step_times_the_host_by_phase_and_profiles_python(tiny_scene, tmp_path, capsys):
+    out = tmp_path / "host.json"
+    argv = [str(tiny_scene), *TINY_TRAIN, "--warmup", "1", "--steps", "1", "--repeats", "1", "--host-phases"]
+    assert load_tool("profile_step").main(argv + ["--cprofile", "1", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    host = result["host_phases_ms"]
+    assert host["backward"] > 0 and host["field (encoding + MLP)"] > 0 and "(no phase)" in host
+    assert "tottime" in result["cprofile"] and "function calls" in result["cprofile"]
+    assert "fastev" in result["cprofile"] or "kernels" in result["cprofile"]  # the step's own code is profiled
+    printed = capsys.readouterr().out
+    assert "host time by phase, not synchronised:" in printed and "cProfile over 1 steps" in printed
 
 
 def test_profile_step_refuses_empty_blocks(tiny_scene):

@@ -3,7 +3,7 @@
 
     python tools/profile_step.py SCENE [--preset demo --preset demo_cpu] [--warmup 60] [--steps 40]
                                  [--repeats 3] [--atomic-hash-backward] [--torch-profile N] [--count]
-                                 [--ops] [--json OUT] [KEY=VALUE ...]
+                                 [--ops] [--host-phases] [--cprofile N] [--json OUT] [KEY=VALUE ...]
 
 Builds the trainer of ``fastev train`` for SCENE (presets and overrides as there; the run folder is a
 temporary one), trains ``--warmup`` steps (compilation, the occupancy grid's first updates), then
@@ -30,7 +30,16 @@ dispatches, phase by phase: on a GPU nearly every op but a view launches a kerne
 such as ``torch.where`` is one too: a fill), each a few microseconds of host time. A phase's "ops" are those
 that run while it is open; its "backward ops" those that autograd's backward runs for the graph nodes the
 phase made (the "backward" phase's own ops are the rest of it: the seed gradient, the gradients'
-accumulation). The kernels' own launches (Taichi, Warp) are ``--count``'s.
+accumulation). The kernels' own launches (Taichi, Warp) are ``--count``'s. The sampler's draws on its worker thread
+(``train.sampling.prefetch``) are not counted: they run beside the step's ops, not among them.
+
+``--host-phases`` adds a third block to every pair, timed by phase without the synchronisations: each phase's
+host time (the host's waits where the step itself waits, at its reads of the device, included), so against the
+synchronised table it says which phases wait on the device and which on the host's own work; "(no phase)" is
+the whole block's time less the phases'.
+
+``--cprofile N`` then runs N more steps under Python's cProfile and prints the functions with the most time of
+their own (Python's share of a step's host time: where a fused op or a cached value pays).
 
 ``--atomic-hash-backward`` makes the hash encoding's CPU backward take the atomic kernel that the GPU
 runs instead of its one-task-per-level kernel (``fastev_kernels.testing.hash_cpu_backward("atomic")``),
@@ -61,44 +70,46 @@ def profile(
     torch_profile: int = 0,
     count: bool = False,
     ops: bool = False,
+    host_phases: bool = False,
+    cprofile: int = 0,
 ) -> dict:
     """Train ``warmup`` steps, then ``repeats`` pairs of ``steps``-step blocks (whole, by phase).
     Returns ms per step of each whole block, their median, and the phases' mean ms per step."""
     from fastev.config import load_config
-    from fastev.timing import PHASES
     from fastev.train.trainer import Trainer
 
+    blocks = (2 + host_phases) * repeats + count + ops  # blocks of ``steps`` steps after the warm-up
     cfg = load_config(
         presets,
         [
             *overrides,
             "train.val_every=0",
             "train.time_budget_s=null",
-            f"train.steps={warmup + (2 * repeats + count + ops) * steps + torch_profile + 1}",
+            f"train.steps={warmup + blocks * steps + torch_profile + cprofile + 1}",
         ],
     )
     with tempfile.TemporaryDirectory() as tmp:
         trainer = Trainer(scene, cfg, Path(tmp) / "run", progress=False)
         for _ in range(warmup):
             trainer.train_step()
-        blocks, totals = [], {}
+        blocks, totals, host = [], {}, {}
         for _ in range(repeats):  # a whole-step block, then a block by phase: both over the same steps' range
             t0 = time.perf_counter()
             for _ in range(steps):
                 trainer.train_step()
             blocks.append(1e3 * (time.perf_counter() - t0) / steps)
-            PHASES.enable(cuda=trainer.device.type == "cuda")
-            try:
-                for _ in range(steps):
-                    trainer.train_step()
-                for name, ms in PHASES.report().items():
-                    totals[name] = totals.get(name, 0.0) + ms
-            finally:
-                PHASES.disable()
-        phases = {k: v / (steps * repeats) for k, v in totals.items()}
+            _phase_block(trainer, steps, totals, synchronised=True)
+            if host_phases:
+                _phase_block(trainer, steps, host, synchronised=False)
+        phases = {k: v / (steps * repeats) for k, v in totals.items() if k != "block"}
+        host_ms = None
+        if host_phases:
+            host_ms = {k: v / (steps * repeats) for k, v in host.items() if k != "block"}
+            host_ms["(no phase)"] = host["block"] / (steps * repeats) - sum(host_ms.values())
         device = str(trainer.device)
         counts = count_step(trainer, steps) if count else None
         op_counts = count_ops(trainer, steps) if ops else None
+        python_table = _cprofile(trainer, cprofile) if cprofile else None
         table = None
         if torch_profile:
             from torch.autograd import DeviceType
@@ -127,10 +138,53 @@ def profile(
         "ms_per_step_blocks": blocks,
         "ms_per_step_median": statistics.median(blocks),
         "phases_ms": dict(sorted(phases.items(), key=lambda kv: -kv[1])),
+        "host_phases_ms": None if host_ms is None else dict(sorted(host_ms.items(), key=lambda kv: -kv[1])),
+        "cprofile": python_table,
         "torch_profile": table,
         "counts_per_step": counts,
         "ops_per_step": op_counts,
     }
+
+
+def _phase_block(trainer, steps: int, totals: dict[str, float], synchronised: bool) -> None:
+    """Train ``steps`` steps timed by phase (``fastev.timing.PHASES``), adding each phase's ms into ``totals``
+    and the block's whole ms under "block"; ``synchronised``: a CUDA synchronisation around every phase."""
+    from fastev.timing import PHASES
+
+    PHASES.enable(cuda=synchronised and trainer.device.type == "cuda")
+    try:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step()
+        if trainer.device.type == "cuda":
+            import torch
+
+            torch.cuda.synchronize()
+        totals["block"] = totals.get("block", 0.0) + 1e3 * (time.perf_counter() - t0)
+        for name, ms in PHASES.report().items():
+            totals[name] = totals.get(name, 0.0) + ms
+    finally:
+        PHASES.disable()
+
+
+def _cprofile(trainer, steps: int, rows: int = 25) -> str:
+    """cProfile's table of the ``rows`` functions with the most time of their own over ``steps`` steps."""
+    import cProfile
+    import io
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(steps):
+        trainer.train_step()
+    if trainer.device.type == "cuda":
+        import torch
+
+        torch.cuda.synchronize()
+    prof.disable()
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(rows)
+    return f"cProfile over {steps} steps (seconds, the steps together):\n" + out.getvalue()
 
 
 def count_step(trainer, steps: int) -> dict[str, dict[str, float]]:
@@ -286,9 +340,11 @@ def main(argv=None) -> int:
     ap.add_argument("--torch-profile", type=int, default=0, metavar="N")
     ap.add_argument("--count", action="store_true", help="count launches and host syncs per step and phase")
     ap.add_argument("--ops", action="store_true", help="count the aten ops per step and phase")
+    ap.add_argument("--host-phases", action="store_true", help="also time the phases without synchronising")
+    ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="N more steps under cProfile")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    for name in ("warmup", "steps", "repeats", "torch_profile"):
+    for name in ("warmup", "steps", "repeats", "torch_profile", "cprofile"):
         least = 1 if name in ("steps", "repeats") else 0
         if getattr(args, name) < least:
             ap.error(f"--{name.replace('_', '-')}: expected >= {least}, got {getattr(args, name)}")
@@ -305,6 +361,8 @@ def main(argv=None) -> int:
             args.torch_profile,
             args.count,
             args.ops,
+            args.host_phases,
+            args.cprofile,
         )
     result.update(
         scene=str(args.scene),
@@ -319,6 +377,12 @@ def main(argv=None) -> int:
     )
     for name, ms in result["phases_ms"].items():
         print(f"  {name:28s} {ms:8.1f} ms")
+    if result["host_phases_ms"]:
+        print("host time by phase, not synchronised:")
+        for name, ms in result["host_phases_ms"].items():
+            print(f"  {name:28s} {ms:8.1f} ms")
+    if result["cprofile"]:
+        print(result["cprofile"])
     if result["counts_per_step"]:
         print(count_table(result["counts_per_step"]))
     if result["ops_per_step"]:

@@ -112,12 +112,23 @@ def first_order_backward(op: str):
                     "a graph for second ones (create_graph=True); set FASTEV_KERNELS_REFERENCE=1 to run "
                     "the torch reference, which has them"
                 )
-            with torch.no_grad():
-                return fn(ctx, *grads)
+            return fn(ctx, *grads)  # grad mode is off here already: no torch.no_grad() block needed
 
         return backward
 
     return wrap
+
+
+def detached(t: torch.Tensor) -> torch.Tensor:
+    """``t.detach()``, or ``t`` itself where it needs no grad (the same tensor data, one torch call less).
+
+    Args:
+        t: a tensor handed to a kernel (kernels read raw memory: no autograd history is wanted).
+
+    Returns:
+        A tensor of ``t``'s data that does not require grad.
+    """
+    return t.detach() if t.requires_grad else t
 
 
 def check_int(name: str, v, low: int, high: int | None = None) -> int:
@@ -237,6 +248,8 @@ def fetch_checked(value: torch.Tensor, *checks: tuple[torch.Tensor, str | None])
     Raises:
         KernelInputError: with the message of the first true flag that has one.
     """
+    if not checks:
+        return int(value.item())  # the same one transfer, without the stack
     got = torch.stack([value.reshape(()).to(torch.int64)] + [bad.reshape(()).to(torch.int64) for bad, _ in checks])
     first, *flags = got.tolist()
     for flag, (_, message) in zip(flags, checks):
@@ -283,6 +296,8 @@ def ensure_taichi(device: torch.device) -> None:
             for the other one in this process (one arch per process).
     """
     global _taichi_device
+    if _taichi_device is not None and getattr(device, "type", None) == _taichi_device:
+        return  # the common case, once initialised: no lock, no torch.device()
     kind = torch.device(device).type
     if kind not in ("cpu", "cuda"):
         raise KernelInputError(f"device: expected cpu or cuda tensors (Taichi kernels run on those), got {device}")
@@ -350,18 +365,25 @@ def check_tensor(
     Raises:
         KernelInputError: naming ``name``, for a non-tensor or a wrong dtype, shape, device or layout.
     """
+    # runs on every op call: plain comparisons first, the messages built only on failure
     if not isinstance(t, torch.Tensor):
         raise KernelInputError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-    if dtype is not None:
+    if dtype is not None and t.dtype is not dtype:
         allowed = dtype if isinstance(dtype, tuple) else (dtype,)
         if t.dtype not in allowed:
             raise KernelInputError(f"{name}: expected dtype {' or '.join(map(str, allowed))}, got {t.dtype}")
     if shape is not None:
-        ok = t.dim() == len(shape) and all(s is None or s == d for s, d in zip(shape, t.shape))
+        sizes = t.shape
+        ok = len(sizes) == len(shape)
+        if ok:
+            for s, d in zip(shape, sizes):
+                if s is not None and s != d:
+                    ok = False
+                    break
         if not ok:
             want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
             raise KernelInputError(f"{name}: expected shape {want}, got {list(t.shape)}")
-    if device is not None and t.device != torch.device(device):
+    if device is not None and t.device != (device if type(device) is torch.device else torch.device(device)):
         raise KernelInputError(f"{name}: expected a tensor on {device}, got {t.device}")
     if not t.is_contiguous():
         raise KernelInputError(f"{name}: expected a contiguous tensor (call .contiguous())")

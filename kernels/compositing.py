@@ -29,6 +29,7 @@ from .backend import (
     KernelInputError,
     check_tensor,
     check_values,
+    detached,
     ensure_taichi,
     first_order_backward,
     force_reference,
@@ -201,11 +202,15 @@ class _Composite(torch.autograd.Function):
         n_rays, n_channels = packed_info.shape[0], values.shape[1]
         device = sigmas.device
         n_lanes = lanes_for(sigmas.shape[0], n_rays)
-        lanes = torch.zeros(n_channels + 3, n_rays, n_lanes, dtype=torch.float32, device=device)
+        run = n_rays and sigmas.numel()
+        # the two kernels write every entry of `lanes`: zeros only where they do not run
+        lanes = (torch.empty if run else torch.zeros)(
+            n_channels + 3, n_rays, n_lanes, dtype=torch.float32, device=device
+        )
         weights = torch.zeros_like(sigmas)
-        samples = torch.stack((sigmas.detach(), t_starts.detach(), t_ends.detach()), dim=1)  # [S, 3]
-        values = values.detach()
-        if n_rays and sigmas.numel():
+        samples = torch.stack((sigmas, t_starts, t_ends), dim=1)  # [S, 3]; forward runs without grad: no detach needed
+        values = detached(values)
+        if run:
             ensure_taichi(device)
             lane_optical_depth, forward, _, _ = _kernels(n_channels)
             lane_optical_depth(samples, packed_info, lanes)
@@ -232,21 +237,22 @@ class _Composite(torch.autograd.Function):
             def ready(g, shape):
                 if g is None:
                     return torch.zeros(shape, dtype=torch.float32, device=samples.device)
-                return g.detach().to(torch.float32)
+                return detached(g).to(torch.float32)
 
             _, _, lane_weight_grads, backward = _kernels(n_channels)
-            grads = torch.cat(
-                (
-                    ready(grad_color, (n_rays, n_channels)),
-                    ready(grad_depth, (n_rays,))[:, None],
-                    ready(grad_opacity, (n_rays,))[:, None],
-                ),
-                dim=1,
+            # one cat: the 1-D gradients become its columns
+            grads = torch.column_stack(
+                (ready(grad_color, (n_rays, n_channels)), ready(grad_depth, (n_rays,)), ready(grad_opacity, (n_rays,)))
             )  # [R, C + 2]
-            g_weights = ready(grad_weights, (1,)).contiguous()
-            lane_wg = torch.zeros(n_rays, lanes.shape[2], dtype=torch.float32, device=samples.device)
             if grad_weights is not None:
-                lane_weight_grads(weights.detach(), g_weights, packed_info, lane_wg)
+                g_weights = ready(grad_weights, (1,)).contiguous()
+                lane_wg = torch.zeros(n_rays, lanes.shape[2], dtype=torch.float32, device=samples.device)
+                lane_weight_grads(detached(weights), g_weights, packed_info, lane_wg)
+            else:
+                g_weights, lane_wg = (
+                    grad_sigmas,
+                    grads,
+                )  # stand-ins: the kernel without weight gradients never reads them
             backward(
                 samples,
                 values,

@@ -38,6 +38,7 @@ from .backend import (
     check_int,
     check_tensor,
     check_values,
+    detached,
     ensure_taichi,
     first_order_backward,
     force_reference,
@@ -56,6 +57,7 @@ _PRIME_Z = 805459861
 _BACKWARD_RUN = 8
 
 
+@functools.cache
 def _max_dense_side(table_size: int) -> int:
     """Largest vertex count per axis ``s`` with ``s**3 <= table_size`` (exact integers)."""
     side = round(table_size ** (1.0 / 3.0))
@@ -316,7 +318,7 @@ def _kernels(n_features: int, position_grad: bool, half_reads: bool = False):
 class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, positions: Tensor, table: Tensor, resolutions: Tensor, half_reads: bool) -> Tensor:
-        positions, table, resolutions = positions.detach(), table.detach(), resolutions.detach()
+        positions, table, resolutions = detached(positions), detached(table), detached(resolutions)
         n_levels, table_size, n_features = table.shape
         ensure_taichi(positions.device)
         forward_kernel = _kernels(n_features, False, half_reads)[0]
@@ -334,14 +336,14 @@ class _HashEncode(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         positions, table, resolutions = ctx.saved_tensors
         position_grad = ctx.needs_input_grad[0]
-        grad_out_t = grad_out.detach().t().contiguous()  # [L*F, N]; free when it is out_t's layout
+        grad_out_t = detached(grad_out).t().contiguous()  # [L*F, N]; free when it is out_t's layout
         grad_table = torch.zeros_like(table)
         if ctx.half_reads and position_grad:
             # the position gradient takes the values the forward interpolated (the reference's
             # straight-through rounding); the table gradient reads no value
             table = table.half().float()
-        # the position-free kernel never touches its grad_positions argument
-        grad_positions = torch.zeros_like(positions) if position_grad else positions.new_zeros(1, 3)
+        # the position-free kernel never touches its grad_positions argument: any 2-D float32 array stands in
+        grad_positions = torch.zeros_like(positions) if position_grad else grad_out_t
         if positions.shape[0] > 0:
             _, atomic_kernel, by_level_kernel = _kernels(table.shape[2], position_grad)
             by_level = positions.device.type == "cpu" and not position_grad and testing.hash_cpu_backward_by_level()

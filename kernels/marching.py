@@ -45,6 +45,7 @@ from .backend import (
     check_int,
     check_tensor,
     check_values,
+    detached,
     ensure_taichi,
     fetch_checked,
     force_reference,
@@ -345,11 +346,10 @@ def march_rays(
     scalars = (grid.resolution, grid.n_cascades, near, far, step_size, switch_t, log_growth, max_samples_per_ray)
     exponential = cone_angle > 0.0
     counts = torch.empty(n_rays, dtype=torch.int32, device=device)
-    rays = torch.cat((rays_o.detach(), rays_d.detach(), jitter.detach()[:, None]), dim=1)  # [R, 7]
-    dummy_i32 = torch.zeros(1, 2, dtype=torch.int32, device=device)
-    dummy_i64 = torch.zeros(1, dtype=torch.int64, device=device)
-    dummy_f32 = torch.zeros(2, 1, dtype=torch.float32, device=device)
-    march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, dummy_f32, False, exponential)
+    rays = torch.cat((detached(rays_o), detached(rays_d), detached(jitter)[:, None]), dim=1)  # [R, 7]
+    # the count pass never touches the write pass's arrays: stand-ins (a 2-D float32 one is at hand)
+    dummy_i32, dummy_i64 = _count_pass_stand_ins(device)
+    march(rays, grid.aabb, grid.bitfield, *scalars, counts, dummy_i32, dummy_i64, rays, False, exponential)
     testing.note_launch("march_rays.count")
     samples, intervals = _pack_with_intervals(counts, checks=checks)  # the checks ride on its one sync
     if samples.ray_indices.numel():
@@ -369,6 +369,20 @@ def march_rays(
     return samples
 
 
+_stand_ins: dict[torch.device, tuple[Tensor, Tensor]] = {}
+
+
+def _count_pass_stand_ins(device: torch.device) -> tuple[Tensor, Tensor]:
+    """A [1, 2] int32 and a [1] int64 tensor on ``device`` for the count pass's unread arguments (made once)."""
+    pair = _stand_ins.get(device)
+    if pair is None:
+        pair = _stand_ins[device] = (
+            torch.zeros(1, 2, dtype=torch.int32, device=device),
+            torch.zeros(1, dtype=torch.int64, device=device),
+        )
+    return pair
+
+
 def _pack(
     counts: Tensor, ray_indices: Tensor | None = None, t_starts: Tensor | None = None, t_ends: Tensor | None = None
 ) -> PackedSamples:
@@ -386,14 +400,15 @@ def _pack_with_intervals(
     """:func:`_pack`, and the [2, S] buffer whose rows are the fresh ``t_starts`` and ``t_ends``
     (contiguous views; None when the caller gave the buffers), for the write pass. ``checks``: value
     checks whose flags come to the host with the sample count (one transfer; raised first)."""
-    ends = torch.cumsum(counts.to(torch.int64), 0)
+    counts64 = counts.to(torch.int64)
+    ends = torch.cumsum(counts64, 0)
     total = fetch_checked(ends[-1], *checks) if counts.numel() else 0
     if total >= 2**31:
         raise KernelInputError(
             f"march_rays: expected fewer than 2**31 samples in all (int32 indices), got {total}; march fewer rays"
         )
     device = counts.device
-    packed_info = torch.stack((ends - counts, counts.to(torch.int64)), dim=1).to(torch.int32)
+    packed_info = torch.stack((ends - counts, counts64), dim=1).to(torch.int32)
     intervals = None
     if ray_indices is None:
         ray_indices = torch.empty(total, dtype=torch.int64, device=device)

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from . import testing
-from .backend import KernelInputError, check_tensor, ensure_taichi, first_order_backward, force_reference
+from .backend import KernelInputError, check_tensor, detached, ensure_taichi, first_order_backward, force_reference
 from .taichi_launch import planned
 
 __all__ = ["patch_gradient"]
@@ -122,7 +122,7 @@ def _backward_kernel(grad_x: bool, grad_y: bool, double: bool):
 class _PatchGradient(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values: Tensor):
-        values = values.detach()
+        values = detached(values)
         ensure_taichi(values.device)
         gx, gy = torch.empty_like(values), torch.empty_like(values)
         if values.numel() > 0:
@@ -142,8 +142,8 @@ class _PatchGradient(torch.autograd.Function):
             return torch.zeros(ctx.shape, dtype=ctx.dtype, device=ctx.device)
         grad_values = torch.empty(ctx.shape, dtype=ctx.dtype, device=ctx.device)  # every entry written
         # the kernel compiled without a gradient never reads its argument: pass a stand-in
-        grad_gx = grad_gx.detach().contiguous() if has_x else grad_values
-        grad_gy = grad_gy.detach().contiguous() if has_y else grad_values
+        grad_gx = detached(grad_gx).contiguous() if has_x else grad_values
+        grad_gy = detached(grad_gy).contiguous() if has_y else grad_values
         _backward_kernel(has_x, has_y, ctx.dtype == torch.float64)(grad_gx, grad_gy, grad_values)
         testing.note_launch("patch_gradient.backward")
         return grad_values

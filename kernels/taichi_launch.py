@@ -71,7 +71,7 @@ def _argument_kinds(primal) -> list[tuple[int, int]] | None:
 class _Plan:
     """One kind of arguments' launch: the compiled kernel and a setter per non-template argument."""
 
-    __slots__ = ("kernel", "program", "setters")
+    __slots__ = ("kernel", "program", "config", "setters")
 
     def __init__(self, primal, kinds: list[tuple[int, int]], args: tuple):
         from taichi.lang import impl
@@ -79,6 +79,7 @@ class _Plan:
         key = primal.ensure_compiled(*args)  # compiled by the ordinary call just made: a lookup
         self.kernel = primal.compiled_kernels[key]
         self.program = impl.get_runtime().prog
+        self.config = self.program.config()  # a reference to the program's own config (the same object every call)
         self.setters = []
         slot = 0
         for position, (kind, element_dim) in enumerate(kinds):
@@ -96,8 +97,8 @@ class _Plan:
                         "Non contiguous tensors are not supported, please call tensor.contiguous() before "
                         "passing it into taichi kernel."
                     )
-                shape = tuple(v.shape[:-element_dim]) if element_dim else tuple(v.shape)
-                ctx.set_arg_external_array_with_shape(slot, v.data_ptr(), v.element_size() * v.numel(), shape, 0)
+                shape = v.shape[:-element_dim] if element_dim else v.shape  # a torch.Size is a tuple
+                ctx.set_arg_external_array_with_shape(slot, v.data_ptr(), v.nbytes, shape, 0)
             elif kind == _FLOAT:
                 ctx.set_arg_float(slot, float(v))
             elif kind == _INT:
@@ -107,14 +108,20 @@ class _Plan:
         # looked up at every launch, as Taichi does: the compiled kernel it returns is a reference into a cache
         # that later compilations may move (holding it across them crashed)
         program = self.program
-        program.launch_kernel(program.compile_kernel(program.config(), program.get_device_caps(), self.kernel), ctx)
+        program.launch_kernel(program.compile_kernel(self.config, program.get_device_caps(), self.kernel), ctx)
+
+
+_impl = None  # taichi.lang.impl, imported on the first launch
 
 
 def _runtime():
     """Taichi's runtime object (its ``prog`` is replaced when Taichi is initialised again)."""
-    from taichi.lang import impl
+    global _impl
+    if _impl is None:
+        from taichi.lang import impl
 
-    return impl.get_runtime()
+        _impl = impl
+    return _impl.get_runtime()  # looked up every call: ti.reset() replaces the runtime object
 
 
 class _Planned:
@@ -130,19 +137,20 @@ class _Planned:
 
     def _key(self, args: tuple) -> tuple | None:
         """The plan's key for these arguments; None where only Taichi's own path may launch them."""
-        if len(args) != len(self._kinds):
+        kinds = self._kinds
+        if len(args) != len(kinds):
             return None
         cuda = self._cuda
         key = []
-        for v, (kind, _) in zip(args, self._kinds):
-            if kind == _TEMPLATE:
-                if not isinstance(v, (bool, int, float, str)):
-                    return None  # a field, a list...: Taichi keys those its own way
-                key.append(v)
-            elif kind == _ARRAY:
+        for v, (kind, _) in zip(args, kinds):
+            if kind == _ARRAY:
                 if type(v) is not torch.Tensor or v.requires_grad or v.is_cuda != cuda:
                     return None
                 key.append((v.dtype, v.dim()))
+            elif kind == _TEMPLATE:
+                if not isinstance(v, (bool, int, float, str)):
+                    return None  # a field, a list...: Taichi keys those its own way
+                key.append(v)
             elif isinstance(v, torch.Tensor):
                 return None
             else:
@@ -159,10 +167,11 @@ class _Planned:
             self._kinds = None if runtime.prog is None else _argument_kinds(self.kernel._primal)
             self._cuda = self._kinds is not None and str(runtime.prog.config().arch).endswith("cuda")
         key = self._key(args) if self._kinds is not None and plans_enabled() else None
-        plan = self.plans.get(key) if key is not None else None
-        if plan is not None:
-            plan.launch(args)
-            return
+        if key is not None:
+            plan = self.plans.get(key)
+            if plan is not None:
+                plan.launch(args)
+                return
         self.kernel(*args)
         if key is not None:
             self.plans[key] = _Plan(self.kernel._primal, self._kinds, args)

@@ -90,3 +90,12 @@ def test_profile_start_times_each_part_of_a_new_process(capsys):
     assert {"Warp init", "Taichi init", "first hash encoding (compile or cache)", "total"} <= set(parts)
     assert all(v >= 0 for v in parts.values())
     assert parts["total"] == pytest.approx(sum(v for k, v in parts.items() if k != "total"), abs=0.02)
+
+
+def test_bench_host_overhead_times_and_counts_each_op(tmp_path, capsys):
+    out = tmp_path / "host.json"
+    assert load_tool("bench_host_overhead").main(["--repeat", "3", "--rounds", "1", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert {"composite forward", "composite forward+backward", "march_rays forward"} <= set(figures)
+    assert all(f["us"] > 0 and f["aten_ops"] > 0 and 0 <= f["host_us"] <= f["us"] for f in figures.values())
+    assert "launch_kernel" in capsys.readouterr().out

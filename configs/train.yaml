@@ -60,10 +60,8 @@ sampling:
   density_rule: linear      # linear (paper: p ~ n_e + offset) | quotas (released code: 5/25/25/25/176 of 256)
   linear_offset: 1.0        # f(n_e) = n_e + offset, so empty patches are still drawn
   quotas: [5, 25, 25, 25, 176]
-  draw_on: device           # density_patches draws on the training device (a GPU holds the per-frame event sums
-                            # then: frames x height x width int16) | host: on the CPU (the other strategies always)
-  prefetch: true            # a sampler on the CPU draws the next step's pixels on a worker thread while this
-                            # step's backward is queued (the same pixels: each draw is seeded by its step) | false
+  prefetch: true            # draw the next step's pixels on a worker thread while this step's backward is queued
+                            # (the same pixels: every draw is seeded by its step) | false: in the step
 
 losses:
   event: {weight: 1.0}

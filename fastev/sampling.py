@@ -75,10 +75,10 @@ def patch_weights(
                 "config", "train.sampling.quotas", f"{n * n + 1} numbers (one per n_e = 0..{n * n})", str(quotas)
             )
         rows = n_e.long()
-        counts = torch.zeros(len(rows), n * n + 1, dtype=torch.float64, device=rows.device).scatter_add_(
+        counts = torch.zeros(len(rows), n * n + 1, dtype=torch.float64).scatter_add_(
             1, rows, torch.ones_like(rows, dtype=torch.float64)
         )  # [B, n*n+1] patches per class
-        q = torch.tensor(quotas, dtype=torch.float64, device=rows.device).expand_as(counts)
+        q = torch.tensor(quotas, dtype=torch.float64).expand_as(counts)
         q = torch.where(counts > 0, q, torch.zeros_like(q))  # an empty class gives its share to the rest
         w = torch.gather(q / counts.clamp(min=1), 1, rows)
     else:
@@ -103,14 +103,12 @@ def patch_probabilities(
 class PixelSampler:
     """Draws pixel batches for windows, from the per-frame cumulative polarity sums.
 
-    cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``);
-    start_frames / end_frames: [W] int64 of the windows. All random draws use the given generator, which the
-    trainer reseeds from (seed, step) every step (reproducible on resume). The draws happen on the generator's
-    device: ``density_patches`` draws a step's windows in a few batched ops, so on a GPU its tables (the
-    cumulative sums: F * H * W values) go to the GPU and a draw is a few launches instead of host work; the
-    per-window strategies draw on a CPU generator only. limited_cumulative: [F, H, W] int CPU tensor of the
-    cumulative count of rate-limited events (``fastev.scene.refractory``), or None: batches then say which
-    pixels' windows hold one.
+    cumulative: [F, H, W] int16/int32 CPU tensor (``EventStream.cumulative_at(frame_times)``); the
+    draws happen on the CPU (on a GPU too: a step's draw is host work that ``fastev.train.prefetch`` takes off
+    the step's path); start_frames / end_frames: [W] int64 of the windows. All random draws use the
+    given CPU generator, which the trainer reseeds from (seed, step) every step (reproducible on resume).
+    limited_cumulative: [F, H, W] int CPU tensor of the cumulative count of rate-limited events
+    (``fastev.scene.refractory``), or None: batches then say which pixels' windows hold one.
     """
 
     def __init__(
@@ -122,9 +120,6 @@ class PixelSampler:
         generator: torch.Generator,
         limited_cumulative: torch.Tensor | None = None,
     ):
-        self.device = generator.device
-        if self.device.type != "cpu" and cfg.strategy != "density_patches":
-            raise ValueError(f"PixelSampler: {cfg.strategy} draws on a CPU generator, got one on {self.device}")
         self.cum = cumulative.contiguous()  # the density draws gather from its flat view
         self.limited_cum = limited_cumulative
         self.start = start_frames.long().cpu()
@@ -141,11 +136,6 @@ class PixelSampler:
         # density_patches: the event pixels per patch of every window, counted once (uint8, n*n <= 255
         # is checked), so that a step draws from a table instead of differencing full frames
         self._counts = self._all_patch_counts() if self.strategy == "density_patches" else None
-        if self.device.type != "cpu":  # what a draw reads, where it draws (counted on the CPU first)
-            dev = self.device
-            self.cum, self.start, self.end = self.cum.to(dev), self.start.to(dev), self.end.to(dev)
-            self._counts, self._dy, self._dx = self._counts.to(dev), self._dy.to(dev), self._dx.to(dev)
-            self.limited_cum = None if limited_cumulative is None else limited_cumulative.to(dev)
 
     def _all_patch_counts(self, chunk: int = 64) -> torch.Tensor:
         """[W, hp*wp] uint8 event pixels per n x n patch of each window."""
@@ -166,9 +156,9 @@ class PixelSampler:
         return (self.cum[int(self.end[w])].int() - self.cum[int(self.start[w])].int()).cpu()
 
     def sample(self, n_pixels: int, windows_per_step: int) -> PixelBatch:
-        """A batch of about ``n_pixels`` pixels from ``windows_per_step`` random windows (on the generator's device)."""
+        """A batch of about ``n_pixels`` pixels from ``windows_per_step`` random windows."""
         n_win = len(self.end)
-        wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen, device=self.device)
+        wins = torch.randint(0, n_win, (windows_per_step,), generator=self.gen)
         per = max(1, n_pixels // windows_per_step)
         if self._counts is not None:
             win, y, x, target = self._density_batch(wins, per)
@@ -195,7 +185,7 @@ class PixelSampler:
         w = patch_weights(self._counts.index_select(0, wins), cfg.density_rule, cfg.linear_offset, self._quotas, n)
         # inverse-CDF draws on the weights' cumulative sum: the distribution of torch.multinomial with replacement
         cdf = torch.cumsum(w, dim=1)  # [B, Q]
-        u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen, device=self.device) * cdf[:, -1:]
+        u = torch.rand(len(wins), P, dtype=torch.float64, generator=self.gen) * cdf[:, -1:]
         idx = torch.searchsorted(cdf, u, right=True).clamp_(max=cdf.shape[1] - 1).flatten()  # [B*P], window-major
         wp = W // n
         y, x = self._expand((idx // wp) * n, (idx % wp) * n)

@@ -194,24 +194,3 @@ def test_density_patches_of_a_non_contiguous_cumulative_stream():
     for w in range(2):
         sel = b.window == w
         assert torch.equal(b.target[sel], s.window_events(w)[b.y[sel], b.x[sel]].float())
-
-
-def test_the_sampler_draws_where_its_generator_is_and_only_density_patches_away_from_the_cpu():
-    """train.sampling.draw_on: density_patches draws on the training device, the per-window strategies on the
-    CPU; a sampler refuses a device generator for a strategy that reads its windows on the host."""
-    from fastev.train.data import sampler_device
-
-    gpu = torch.device("cuda", 0)  # only named: nothing is allocated there
-    assert sampler_device(_settings(strategy="density_patches", draw_on="device"), gpu) == gpu
-    assert sampler_device(_settings(strategy="density_patches", draw_on="host"), gpu).type == "cpu"
-    assert sampler_device(_settings(strategy="random_patches", draw_on="device"), gpu).type == "cpu"
-    s = _sampler(torch.ones(4, 4, dtype=torch.int16), strategy="density_patches")
-    assert s.device.type == "cpu" and s.sample(8, 1).y.device.type == "cpu"
-
-    class Elsewhere:  # a generator that says it lives on another device
-        device = gpu
-
-    cfg = _settings(strategy="eventnerf_pixels")
-    cum = torch.zeros(2, 4, 4, dtype=torch.int16)
-    with pytest.raises(ValueError, match="eventnerf_pixels draws on a CPU generator"):
-        PixelSampler(cum, torch.tensor([0]), torch.tensor([1]), cfg, Elsewhere())

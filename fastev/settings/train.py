@@ -86,7 +86,6 @@ class SamplingSettings(Settings):
     linear_offset: float = setting(ge=0)
     quotas: list[int] = setting(ge=0)
     prefetch: bool = setting()
-    draw_on: Literal["device", "host"] = setting()
 
     def __post_init__(self) -> None:
         n = self.patch_size

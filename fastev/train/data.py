@@ -20,7 +20,7 @@ from ..scene import Scene
 from ..scene.hot_pixels import hot_pixel_warning
 from ..scene.refractory import rate_limited_events, scene_refractory_s
 from ..scene.travel import require_camera_travel
-from ..settings.train import SamplingSettings, TrainSettings
+from ..settings.train import TrainSettings
 
 __all__ = ["TrainingData", "build_training_data", "open_training_scene", "warn"]
 
@@ -48,7 +48,7 @@ class TrainingData:
     windows: Windows
     start_frames: torch.Tensor  # [W] int64 (the windows' start frames)
     end_frames: torch.Tensor  # [W] int64
-    sampler: PixelSampler  # draws on its generator's device (``sampler_device``)
+    sampler: PixelSampler  # draws on the CPU
     dirs_cam: torch.Tensor  # [H, W, 3] unit camera-frame directions
     poses: torch.Tensor  # [F, 4, 4] float32 c2w of the frames
     flow: torch.Tensor | None  # [W, H, Wd, 2] float16 prior displacement (pixels) per window
@@ -83,13 +83,14 @@ def build_training_data(
         t0 = time.perf_counter()
         limited, refractory = _limited_cumulative(scene, tr.timestamps, tau, train.event.refractory_slack)
         setup_s["rate-limited events"] = time.perf_counter() - t0
+    # the sampler draws on the CPU (its draw, on a GPU too, runs beside the step: fastev.train.prefetch)
     cum = torch.from_numpy(scene.events.cumulative_at(tr.timestamps))
     sampler = PixelSampler(
         cum,
         torch.from_numpy(windows.start_frames),
         torch.from_numpy(windows.end_frames),
         train.sampling,
-        torch.Generator(sampler_device(train.sampling, device)),
+        torch.Generator(),
         limited,
     )
     dirs = torch.from_numpy(scene.camera.pixel_directions()).to(device)
@@ -121,15 +122,6 @@ def build_training_data(
             torch.cuda.synchronize(geo_table.device)
         setup_s["geometry prior table"] = time.perf_counter() - t0
     return TrainingData(windows, start, end, sampler, dirs, poses, flow, valid, geo_table, refractory, setup_s)
-
-
-def sampler_device(sampling: SamplingSettings, device: torch.device) -> torch.device:
-    """Where the pixel sampler draws: the training device with ``train.sampling.draw_on: device`` for
-    ``density_patches`` (its draws are batched ops), else the CPU (the per-window strategies read their
-    windows on the host)."""
-    if sampling.draw_on == "device" and sampling.strategy == "density_patches":
-        return torch.device(device)
-    return torch.device("cpu")
 
 
 def _limited_cumulative(

@@ -93,9 +93,7 @@ class Trainer:
         self.step = self.rollbacks = self.empty_steps = 0  # empty_steps: see _count_empty_step
         self.lr_scale, self.elapsed = 1.0, 0.0
         self.rays = RayBudget(tcfg.sampling, tcfg.window.windows_per_step, self.model.adapts_rays)
-        # a sampler on the device draws in a few launches: a worker thread would only contend for the GIL
-        on_host = self.data.sampler.device.type == "cpu"
-        self.prefetch = BatchPrefetcher(self._draw_batch, tcfg.sampling.prefetch and on_host)
+        self.prefetch = BatchPrefetcher(self._draw_batch, tcfg.sampling.prefetch)
         self.last_scalars: dict = {}  # the latest step's scalars (for callbacks such as the live viewer)
         self.init_report = self.model.initial_report() if existing is None else None
         warn(None if self.init_report is None else self.model.initial_warning(self.init_report, tcfg.seed))

@@ -126,7 +126,8 @@ class Trainer:
         """One optimiser step (with the occupancy-grid update); returns its scalars."""
         step = self.step
         torch.manual_seed(self._step_seed(step))  # the rays' jitter and the kernels' draws
-        self.model.train()
+        if not self.model.training:  # what sets eval mode sets it on the whole model: no walk over it every step
+            self.model.train()
         with PHASES("occupancy update"):
             self.model.update_grid(step)
         with PHASES("sampling"):  # drawn during the previous step's backward where it prepared this one
@@ -369,5 +370,10 @@ def _read_scalars(losses: dict[str, torch.Tensor]) -> dict[str, float]:
     once. The objective's counts (``HOST_COUNTS``) were made on the host and are read there.
     """
     values = [k for k in losses if k not in HOST_COUNTS]
-    read = torch.stack([losses[k].detach().float().reshape(()) for k in values]).tolist() if values else []
+    read = []
+    if values:
+        with torch.no_grad():  # no graph: no detach of each value; float32 0-d values stack as they are
+            parts = [losses[k] for k in values]
+            parts = [v if v.dtype == torch.float32 and v.dim() == 0 else v.float().reshape(()) for v in parts]
+            read = torch.stack(parts).tolist()
     return dict(zip(values, read)) | {k: float(losses[k]) for k in losses if k in HOST_COUNTS}

@@ -180,8 +180,7 @@ class PixelSampler:
         n, H, W = self.n, self.H, self.W
         P = max(1, count // (n * n))
         cfg = self.cfg
-        # index_select, not indexing: a fraction of its time, and it lets go of the GIL while it runs (the sampler
-        # may draw on a worker thread beside the step's own Python)
+        # index_select, not indexing: a fraction of its host time (a draw is host work beside the step's own)
         w = patch_weights(self._counts.index_select(0, wins), cfg.density_rule, cfg.linear_offset, self._quotas, n)
         # inverse-CDF draws on the weights' cumulative sum: the distribution of torch.multinomial with replacement
         cdf = torch.cumsum(w, dim=1)  # [B, Q]

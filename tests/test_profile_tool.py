@@ -3,12 +3,13 @@ hash-encoding backward (the counters say which backward kernel ran)."""
 
 from __future__ import annotations
 
+import gc
 import json
 
 import pytest
 
 from conftest import TINY_TRAIN
-from fastev_kernels import testing
+from fastev_kernels import taichi_launch, testing
 from tool_loader import load_tool
 
 
@@ -99,3 +100,5 @@ def test_bench_host_overhead_times_and_counts_each_op(tmp_path, capsys):
     assert {"composite forward", "composite forward+backward", "march_rays forward"} <= set(figures)
     assert all(f["us"] > 0 and f["aten_ops"] > 0 and 0 <= f["host_us"] <= f["us"] for f in figures.values())
     assert "launch_kernel" in capsys.readouterr().out
+    plans = [p for o in gc.get_objects() if type(o) is taichi_launch._Planned for p in o.plans.values()]
+    assert plans and not any(type(p.program).__name__ == "_TimedProgram" for p in plans)  # the tool's wrappers gone

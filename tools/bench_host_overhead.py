@@ -11,6 +11,7 @@ Run on the CPU: host time is the same Python as on a GPU.
 
 import argparse
 import collections
+import contextlib
 import gc
 import json
 import statistics
@@ -60,6 +61,14 @@ def _time_launches():
         for plan in planned.plans.values():
             if not isinstance(plan.program, _TimedProgram):
                 plan.program = _TimedProgram(plan.program)
+
+
+def _untime_launches():
+    """Give every launch plan its own program back (the wrappers are this tool's, not the process's)."""
+    for planned in [o for o in gc.get_objects() if type(o) is taichi_launch._Planned]:
+        for plan in planned.plans.values():
+            if isinstance(plan.program, _TimedProgram):
+                plan.program = plan.program._program
 
 
 def _cases():
@@ -129,6 +138,14 @@ def _ops(fn) -> int:
     return sum(counter.ops.values()), dict(counter.ops)
 
 
+@contextlib.contextmanager
+def _launches_restored():
+    try:
+        yield
+    finally:
+        _untime_launches()
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=2000)
@@ -140,7 +157,7 @@ def main(argv=None) -> int:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread: the host's own work, not the kernels' spread over cores
     results = {}
-    with value_checks(args.checks):
+    with value_checks(args.checks), _launches_restored():
         for name, (forward, grads) in _cases().items():
             cases = {"forward": forward}
             if grads is not None:
